@@ -1,0 +1,19 @@
+# The two commands of the README:  `make run`  and  `make test`.
+.PHONY: run test setup setup-dev bench sample-data
+
+run: setup
+	.venv/bin/workbench serve
+
+# pytest exits 5 when it collects no test: that is a failure, never a pass.
+test: setup-dev
+	@.venv/bin/python -m pytest -q tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+setup:
+	@bash scripts/setup.sh run
+
+setup-dev:
+	@bash scripts/setup.sh dev
+
+bench: setup-dev
+	.venv/bin/python bench/encode_fuse.py --quick

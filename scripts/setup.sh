@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Creates .venv and installs the project with what it needs. Idempotent: a second run that finds
+# everything in place returns in well under a second.
+#   scripts/setup.sh            runtime install
+#   scripts/setup.sh dev        runtime + test dependencies (pytest, importers' libraries, Chromium)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+want="${1:-run}"
+VENV=.venv
+PY=${PYTHON:-python3}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}   # local CPU build; GPU users: install torch into .venv first
+
+# Debian packages: headless MuJoCo rendering (EGL/OSMesa); Chromium for the browser tests.
+debs=(libegl1 libopengl0 libgl1-mesa-dri libosmesa6)
+[ "$want" = dev ] && debs+=(chromium)
+if [ "$(id -u)" = 0 ] && command -v dpkg-query >/dev/null 2>&1; then
+  missing=()
+  for p in "${debs[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    echo "[setup] installing Debian packages: ${missing[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  fi
+fi
+
+[ -x "$VENV/bin/python" ] || { echo "[setup] creating $VENV"; "$PY" -m venv "$VENV"; }
+
+stamp="$VENV/.installed-$want"
+hash=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$hash" ]; then
+  exit 0
+fi
+echo "[setup] installing Python packages into $VENV ($want)"
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null 2>&1 || true
+if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "$TORCH_SPEC"
+fi
+extras=""
+[ "$want" = dev ] && extras="[dev]"
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".$extras"
+echo "$hash" > "$stamp"
+[ "$want" = dev ] && echo "$hash" > "$VENV/.installed-run"
+echo "[setup] done"

@@ -1,0 +1,40 @@
+"""``stereopatch`` command line: model-library commands (data collection, training, checkpoints)."""
+
+from __future__ import annotations
+
+import sys
+
+from .cliutil import Command, Table, dispatch
+
+COMMANDS: Table = {
+    "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
+    "encode": Command("stereopatch.encoders.cli:encode", "encode + fuse a synthetic frame and print token shapes"),
+}
+
+
+def presets(name: str | None = None) -> int:
+    """Print the named presets (or one of them) as JSON.
+
+    Args:
+        name: a preset name (``compact`` or ``paper``); all presets when omitted.
+    """
+    import json
+
+    from .config import PRESETS, get_preset, to_dict
+
+    names = [name] if name else list(PRESETS)
+    out = {n: to_dict(get_preset(n)) for n in names}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return dispatch("stereopatch", COMMANDS, "StereoPatch: patch-aligned RGB-depth fusion for robot policies.", argv)
+    except KeyError as e:  # unknown preset names and the like: one line, no traceback
+        print(f"stereopatch: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+"""Frozen encoder families behind one protocol (``base.FrozenEncoder``).
+
+``build_encoder(cfg, grid)`` returns the encoder for a config: ``compact_rgb`` / ``compact_depth``
+(seeded stand-ins, the offline default), ``dinov3`` (transformers DINOv3ViTModel from a local
+directory) or ``defm`` (DeFM ViT from a local ``.pth``). Real encoders are imported lazily so the
+default install never needs transformers.
+"""
+
+from __future__ import annotations
+
+from ..config import EncoderConfig
+from .base import FrozenEncoder
+
+
+def build_encoder(cfg: EncoderConfig, grid: tuple[int, int]) -> FrozenEncoder:
+    """The frozen encoder named by ``cfg.kind`` for patch grid ``grid = (H_p, W_p)``."""
+    if cfg.kind == "compact_rgb":
+        from .compact import CompactRGBEncoder
+
+        return CompactRGBEncoder(cfg, grid)
+    if cfg.kind == "compact_depth":
+        from .compact import CompactDepthEncoder
+
+        return CompactDepthEncoder(cfg, grid)
+    if cfg.kind == "dinov3":
+        from .dinov3 import DINOv3Encoder
+
+        return DINOv3Encoder(cfg, grid)
+    if cfg.kind == "defm":
+        from .defm import DeFMEncoder
+
+        return DeFMEncoder(cfg, grid)
+    raise ValueError(f"unknown encoder kind {cfg.kind!r}; known: compact_rgb, compact_depth, dinov3, defm")
+
+
+__all__ = ["FrozenEncoder", "build_encoder"]

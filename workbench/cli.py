@@ -1,0 +1,31 @@
+"""``workbench`` command line: serve the browser workbench, run diagnostics and rollouts headless."""
+
+from __future__ import annotations
+
+import sys
+
+from stereopatch.cliutil import Command, Table, dispatch
+
+COMMANDS: Table = {
+    "version": Command("workbench.cli:version", "print the installed versions of the workbench and its libraries"),
+}
+
+
+def version() -> int:
+    """Print the workbench version and the versions of the libraries it runs on."""
+    import importlib.metadata as md
+
+    for pkg in ("stereopatch-workbench", "torch", "numpy"):
+        try:
+            print(f"{pkg} {md.version(pkg)}")
+        except md.PackageNotFoundError:
+            print(f"{pkg} (not installed)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch("workbench", COMMANDS, "StereoPatch Workbench: inspect, experiment with and run RGB-D policies.", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
