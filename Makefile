@@ -1,8 +1,9 @@
 # The two commands of the README:  `make run`  and  `make test`.
 .PHONY: run test setup setup-dev bench sample-data
 
+# Until the browser app lands (issue 7) the run command starts the terminal demo.
 run: setup
-	.venv/bin/workbench serve
+	.venv/bin/workbench demo
 
 # pytest exits 5 when it collects no test: that is a failure, never a pass.
 test: setup-dev

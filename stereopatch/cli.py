@@ -8,7 +8,6 @@ from .cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
-    "encode": Command("stereopatch.encoders.cli:encode", "encode + fuse a synthetic frame and print token shapes"),
 }
 
 

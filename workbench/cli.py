@@ -7,6 +7,7 @@ import sys
 from stereopatch.cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
+    "demo": Command("workbench.demo:demo", "encode + fuse one simulator frame and print where attention looks"),
     "version": Command("workbench.cli:version", "print the installed versions of the workbench and its libraries"),
 }
 

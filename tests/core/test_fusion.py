@@ -1,0 +1,153 @@
+"""StereoPatch fusion and the controls, checked against the definitions of DESIGN.md section 5."""
+
+import pytest
+import torch
+
+from stereopatch.config import PERCEPTION_VARIANTS, FusionConfig, compact_perception
+from stereopatch.fusion import FusionBlock, StereoPatchFusion, relative_offsets
+from stereopatch.perception import Perception
+from stereopatch.types import ShapeError
+
+GRIDS = [(10, 20), (20, 40), (30, 60)]
+
+
+def _images(grid, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    H, W = grid[0] * 16, grid[1] * 16
+    rgb = torch.randint(0, 256, (B, H, W, 3), generator=g, dtype=torch.uint8)
+    depth = 0.8 + 0.2 * torch.rand(B, H, W, generator=g)
+    return rgb, depth
+
+
+@pytest.mark.parametrize("grid", GRIDS)
+def test_rows_sum_to_one_and_fast_equals_capture(grid):
+    torch.manual_seed(0)
+    p = Perception(compact_perception("stereopatch", grid))
+    for blk in p.fusion.blocks:  # non-trivial bias so the fast path must apply it
+        torch.nn.init.normal_(blk.b_row, std=1.0)
+        torch.nn.init.normal_(blk.b_col, std=1.0)
+    rgb, depth = _images(grid, B=1 if grid == (30, 60) else 2)
+    fast, none = p(rgb, depth, capture=False)
+    cap, trace = p(rgb, depth, capture=True)
+    assert none is None
+    N = grid[0] * grid[1]
+    assert fast.shape == (rgb.shape[0], N, 64)
+    torch.testing.assert_close(fast, cap, atol=1e-5, rtol=1e-5)
+    assert len(trace.alpha) == 2 and trace.grid == grid
+    for a, br, bc in zip(trace.alpha, trace.b_row, trace.b_col):
+        assert a.shape == (rgb.shape[0], 4, N, N)
+        assert (a.sum(-1) - 1).abs().max() < 1e-5
+        assert br.shape == (2 * grid[0] - 1,) and bc.shape == (2 * grid[1] - 1,)
+    assert trace.R0.shape == trace.D0.shape == trace.T_sp.shape == (rgb.shape[0], N, 64)
+
+
+def test_relative_offsets_definition():
+    dy, dx = relative_offsets((3, 4))
+    # query p = (row 1, col 2) -> index 6; key j = (row 2, col 0) -> index 8
+    assert dy[6, 8] - (3 - 1) == 2 - 1 and dx[6, 8] - (4 - 1) == 0 - 2
+
+
+def test_depth_stream_never_receives_rgb():
+    torch.manual_seed(0)
+    grid = (10, 20)
+    blk = FusionBlock(64, 4, grid)
+    fusion = StereoPatchFusion(FusionConfig(width=64), grid)
+    R = torch.randn(2, 200, 64)
+    D = torch.randn(2, 200, 64)
+    _, D1, _ = blk(R, D, fusion.P)
+    _, D2, _ = blk(R + torch.randn_like(R), D, fusion.P)
+    torch.testing.assert_close(D1, D2, atol=0, rtol=0)
+    # ... while the RGB stream does receive depth
+    R1, _, _ = blk(R, D, fusion.P)
+    R2, _, _ = blk(R, D + torch.randn_like(D), fusion.P)
+    assert (R1 - R2).abs().max() > 1e-3
+    # and whole-model: perturbing RGB leaves the captured depth tokens unchanged
+    p = Perception(compact_perception("stereopatch", grid))
+    rgb, depth = _images(grid)
+    _, t1 = p(rgb, depth, capture=True)
+    _, t2 = p(255 - rgb, depth, capture=True)
+    torch.testing.assert_close(t1.D0, t2.D0, atol=0, rtol=0)
+    assert (t1.T_sp - t2.T_sp).abs().max() > 1e-3
+
+
+def test_bias_favouring_zero_offset_attends_own_cell():
+    grid = (10, 20)
+    H_p, W_p = grid
+    blk = FusionBlock(64, 4, grid)
+    with torch.no_grad():  # remove content scores: q = 0
+        blk.w_q.weight.zero_()
+        blk.w_q.bias.zero_()
+        blk.b_row.copy_(-2.0 * (torch.arange(2 * H_p - 1) - (H_p - 1)).abs().float())
+        blk.b_col.copy_(-2.0 * (torch.arange(2 * W_p - 1) - (W_p - 1)).abs().float())
+        blk.b_row[H_p - 1] += 8.0
+        blk.b_col[W_p - 1] += 8.0
+    P = StereoPatchFusion(FusionConfig(), grid).P
+    _, _, alpha = blk(torch.randn(1, 200, 64), torch.randn(1, 200, 64), P, capture=True)
+    own = torch.arange(200)
+    assert (alpha.argmax(-1) == own).all()
+    assert alpha[0, :, own, own].min() > 0.9
+
+
+def test_only_projections_and_fusion_get_gradients():
+    p = Perception(compact_perception("stereopatch"))
+    rgb, depth = _images((10, 20))
+    T, _ = p(rgb, depth)
+    T.square().mean().backward()
+    for name, prm in p.named_parameters():
+        frozen = name.startswith(("rgb_encoder.", "depth_encoder."))
+        assert prm.requires_grad is (not frozen), name
+        if frozen:
+            assert prm.grad is None, name
+        else:
+            assert prm.grad is not None and prm.grad.abs().sum() > 0, name
+    # the encoders stay in eval mode when the parent trains
+    p.train()
+    assert not p.rgb_encoder.training and not p.depth_encoder.training and p.fusion.training
+
+
+@pytest.mark.parametrize("variant", PERCEPTION_VARIANTS)
+def test_every_variant_same_interface_and_trainable_parts_only(variant):
+    p = Perception(compact_perception(variant))
+    rgb, depth = _images((10, 20))
+    T, trace = p(rgb, depth, capture=True)
+    assert T.shape == (2, p.n_tokens, p.out_dim)
+    assert p.n_tokens == (400 if variant == "late_concat" else 200)
+    assert torch.isfinite(T).all()
+    assert (trace.alpha != []) == (variant == "stereopatch")
+    T.square().mean().backward()
+    grads = [n for n, q in p.named_parameters() if q.grad is not None]
+    assert grads and not any(n.startswith(("rgb_encoder.", "depth_encoder.")) for n in grads)
+    # geometry-only ignores RGB, appearance-only ignores depth
+    if variant in ("appearance", "geometry"):
+        T3, _ = p(255 - rgb, depth) if variant == "geometry" else p(rgb, depth * 0.7)
+        torch.testing.assert_close(T3, T.detach(), atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("variant", ["stereopatch", "rgbd", "patch_mlp"])
+def test_invalid_depth_never_makes_nan_tokens(variant):
+    p = Perception(compact_perception(variant))
+    rgb, depth = _images((10, 20))
+    depth[0, :40] = float("nan")
+    depth[0, 40:80] = float("inf")
+    depth[0, 80:100] = 0.0
+    depth[1] = 0.0  # an image with no valid depth at all
+    T, _ = p(rgb, depth)
+    assert torch.isfinite(T).all()
+
+
+def test_shape_errors_name_expected_shapes():
+    p = Perception(compact_perception("stereopatch"))
+    rgb, depth = _images((10, 20))
+    with pytest.raises(ShapeError, match="registered to rgb"):
+        p(rgb, depth[:, :80])
+    with pytest.raises(ShapeError, match="aspect ratio"):
+        p(rgb[:, :, :160], depth[:, :, :160])
+    with pytest.raises(ShapeError, match=r"\(B, 3, 160, 320\)"):
+        p.rgb_encoder.check_input(torch.zeros(1, 3, 100, 320))
+    from stereopatch.encoders import build_encoder
+
+    other = build_encoder(compact_perception().depth, (20, 40))
+    with pytest.raises(ShapeError, match="20x40 lattice"):
+        Perception(compact_perception("stereopatch"), depth_encoder=other)
+    with pytest.raises(ValueError, match="expects 200 tokens"):
+        p.fusion(torch.zeros(1, 200, 64), torch.zeros(1, 800, 64))
