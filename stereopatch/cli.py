@@ -8,6 +8,9 @@ from .cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
+    "episodes": {
+        "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
+    },
 }
 
 
