@@ -1,0 +1,11 @@
+"""Diagnostics engine (DESIGN.md section 8): pure functions from a policy and frames to numpy arrays
+and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi or rerun.
+
+- ``attention``: cross-attention maps, head statistics, attended 3-D points (AttentionBundle)
+- ``swaps``: RGB/depth input swaps between frames, batched, with automatic stack_extract pairing
+- ``saliency``: action-response saliency of the perception and wrist tokens
+- ``support``: patch-grid support of a target region (rho, coverage, N_eff)
+- ``timing``: warm batch-1 latency per stage against a control budget
+
+Import the submodules directly; this package imports nothing heavy on its own.
+"""
