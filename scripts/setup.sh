@@ -33,13 +33,15 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$hash" ]; then
   exit 0
 fi
 echo "[setup] installing Python packages into $VENV ($want)"
+# pip's notes about this machine's extra local index folders are noise here; real errors still show
+quiet() { "$@" 2> >(grep -v -e "is ignored: it is neither a file nor a directory" >&2); }
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null 2>&1 || true
 if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "$TORCH_SPEC"
+  quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check "$TORCH_SPEC"
 fi
 extras=""
 [ "$want" = dev ] && extras="[dev]"
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".$extras"
+quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".$extras"
 echo "$hash" > "$stamp"
 [ "$want" = dev ] && echo "$hash" > "$VENV/.installed-run"
 echo "[setup] done"

@@ -1,0 +1,45 @@
+"""Random-weight real-architecture encoders written to local files, for benchmarks and tests.
+
+They exercise the real loading code (``DINOv3Encoder`` from a model directory, ``DeFMEncoder`` from a
+strictly checked ``.pth``) at the real sizes, so timing figures are meaningful without downloading
+anything; their features are meaningless.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+# transformers DINOv3ViTConfig fields of the released ViT-S/16 (DESIGN.md section 5)
+DINOV3_SIZES = {
+    "vits16": dict(hidden_size=384, intermediate_size=1536, num_hidden_layers=12, num_attention_heads=6,
+                   num_register_tokens=4, patch_size=16),
+    "tiny": dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                 num_register_tokens=4, patch_size=16),
+}
+
+
+def save_random_dinov3(directory: str | Path, size: str = "vits16", seed: int = 0) -> Path:
+    """Save a randomly initialised ``DINOv3ViTModel`` of ``size`` to ``directory``; returns it."""
+    import transformers
+
+    torch.manual_seed(seed)
+    model = transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**DINOV3_SIZES[size]))
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(d)
+    return d
+
+
+def save_random_defm(path: str | Path, variant: str = "vits14", seed: int = 0) -> Path:
+    """Save random weights in the official DeFM state-dict layout of ``variant`` to ``path``."""
+    from .defm import official_layout, resolve_spec
+
+    spec = resolve_spec(variant)
+    g = torch.Generator().manual_seed(seed)
+    state = {k: torch.randn(s, generator=g) * 0.02 for k, s in official_layout(spec).items()}
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, p)
+    return p
