@@ -1,0 +1,216 @@
+"""Automatic swap pairs for ``stack_extract``: similar RGB, different geometry (paper RQ3).
+
+Two frames make a pair when their episodes have the stack at the same location but different stack
+heights (block counts) and the frames are at the same phase of the episode. From the high, narrow
+top view such frames look nearly alike in RGB while their depth differs by whole block heights.
+
+Stack facts per episode come from what the recorder wrote, looked up in this order:
+
+1. the manifest (``extra``, ``source``, then anywhere else, searched recursively) for ``n_blocks``
+   and ``location`` (or ``stack_xy``), as the simulator's ``task_state()`` / reset options name them;
+2. ``key=value`` words in the task string (``"stack_extract n_blocks=3 location=1"``);
+3. failing both, the first frame's depth: the stack top is the nearest surface to the camera;
+   its height above the table (the median depth) and its cell give ``height_m`` and a location.
+
+Phases: ``phase="time"`` picks frames at the same normalised time ``tau`` in both episodes
+(``t = round(tau * (T - 1))``); ``phase="gripper"`` measures tau along the approach, from the
+first frame to the first gripper closing (first frame whose gripper value has moved by more than
+half its range from the start; the gripper is the action (or state) dimension named ``gripper``,
+else the last one), so approaches of different durations line up.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from dataclasses import dataclass
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .swaps import SwapPair
+
+DEFAULT_PHASES = (0.0, 0.25, 0.5, 0.75)
+
+
+@dataclass
+class StackInfo:
+    """Where the stack is and how tall: ``location`` (an index or a rounded-xy key), ``height``
+    (block count, or metres when derived from depth), and where the facts came from."""
+
+    location: Any
+    height: float
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        loc = self.location if isinstance(self.location, (int, str)) else list(self.location)
+        return {"location": loc, "height": self.height, "source": self.source}
+
+
+def _find_key(obj: Any, names: Sequence[str]) -> Any:
+    """The first value stored under one of ``names`` anywhere in nested dicts/lists (breadth first)."""
+    queue = [obj]
+    while queue:
+        x = queue.pop(0)
+        if isinstance(x, dict):
+            for n in names:
+                if n in x and x[n] is not None:
+                    return x[n]
+            queue.extend(x.values())
+        elif isinstance(x, (list, tuple)):
+            queue.extend(v for v in x if isinstance(v, (dict, list, tuple)))
+    return None
+
+
+def _location_key(loc: Any) -> Any:
+    if isinstance(loc, (int, np.integer)):
+        return int(loc)
+    if isinstance(loc, str):
+        return loc
+    arr = np.asarray(loc, dtype=np.float64).ravel()
+    return tuple(np.round(arr[:2] / 0.02).astype(int).tolist())  # 2 cm bins for continuous xy
+
+
+def stack_info(ep: Any, table_min_height: float = 0.01) -> StackInfo | None:
+    """The stack location and height of episode ``ep`` (see the module docstring), or None."""
+    m = getattr(ep, "manifest", {}) or {}
+    for where in ("extra", "source", None):
+        scope = m if where is None else m.get(where) or {}
+        n = _find_key(scope, ("n_blocks", "stack_height", "num_blocks"))
+        loc = _find_key(scope, ("location", "stack_location"))
+        if loc is None:
+            loc = _find_key(scope, ("stack_xy",))
+        if n is not None and loc is not None:
+            return StackInfo(location=_location_key(loc), height=float(n), source=f"manifest.{where or '*'}")
+    task = str(getattr(ep, "task", "") or m.get("task", ""))
+    words = dict(re.findall(r"(\w+)\s*=\s*([\w.\-]+)", task))
+    if "n_blocks" in words and "location" in words:
+        loc = words["location"]
+        return StackInfo(location=int(loc) if loc.lstrip("-").isdigit() else loc, height=float(words["n_blocks"]),
+                         source="task")
+    try:
+        obs = ep.observation(0)
+    except Exception:  # noqa: BLE001 - no readable first frame: no facts
+        return None
+    d = np.asarray(obs.depth, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    if not ok.any():
+        return None
+    table = float(np.median(d[ok]))
+    near = float(np.percentile(d[ok], 0.5))
+    height = table - near
+    if height < table_min_height:
+        return None
+    rows, cols = np.nonzero(ok & (d <= near + 0.005))
+    v, u = float(rows.mean()), float(cols.mean())
+    H, W = d.shape
+    loc = (int(round(u / W * 10)), int(round(v / H * 5)))  # coarse image-plane bins
+    return StackInfo(location=loc, height=round(height, 3), source="depth")
+
+
+def _gripper_series(ep: Any) -> np.ndarray | None:
+    m = getattr(ep, "manifest", {}) or {}
+    for key, names in (("action", m.get("action_names") or []), ("state", m.get("state_names") or [])):
+        if key not in getattr(ep, "keys", []):
+            continue
+        arr = np.asarray(ep.array(key), dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[0] == 0:
+            continue
+        idx = next((i for i, n in enumerate(names) if "grip" in str(n).lower()), arr.shape[1] - 1)
+        return arr[:, idx]
+    return None
+
+
+def approach_end(ep: Any) -> int:
+    """Index of the first gripper closing (see module docstring); the last frame when none."""
+    T = len(ep)
+    g = _gripper_series(ep)
+    if g is None or T < 2:
+        return T - 1
+    dev = np.abs(g - g[0])
+    if dev.max() <= 1e-6:
+        return T - 1
+    return int(np.argmax(dev > 0.5 * dev.max()))
+
+
+def phase_frame(ep: Any, tau: float, phase: str = "time") -> int:
+    """Frame index at normalised phase ``tau`` in [0, 1] of ``ep`` (``phase`` time or gripper)."""
+    if phase not in ("time", "gripper"):
+        raise ValueError(f"phase must be 'time' or 'gripper', got {phase!r}")
+    end = len(ep) - 1 if phase == "time" else approach_end(ep)
+    return int(round(float(np.clip(tau, 0.0, 1.0)) * end))
+
+
+@dataclass
+class PairRef:
+    """A planned pair: base and donor (episode, frame) and the stack facts that made it."""
+
+    base_episode: str
+    base_frame: int
+    donor_episode: str
+    donor_frame: int
+    tau: float
+    location: Any
+    base_height: float
+    donor_height: float
+
+    def to_dict(self) -> dict[str, Any]:
+        loc = self.location if isinstance(self.location, (int, str)) else list(self.location)
+        return {"base": {"episode": self.base_episode, "frame": self.base_frame},
+                "donor": {"episode": self.donor_episode, "frame": self.donor_frame}, "tau": self.tau,
+                "location": loc, "base_height": self.base_height, "donor_height": self.donor_height}
+
+
+def plan_stack_pairs(episodes: Sequence[Any], *, phases: Iterable[float] = DEFAULT_PHASES, phase: str = "time",
+                     max_pairs: int | None = None, min_height_diff: float = 0.5) -> list[PairRef]:
+    """Pairs of frames from episodes at the same stack location with heights differing by at least
+    ``min_height_diff`` (blocks, or metres for depth-derived facts), at every phase in ``phases``.
+
+    Each unordered episode pair is used once, the lower stack as base. Episodes without stack facts,
+    or with fewer than two frames, are skipped. The order is deterministic (by location, heights,
+    names, tau); ``max_pairs`` keeps the first ones.
+    """
+    infos = []
+    for ep in episodes:
+        if len(ep) < 1:
+            continue
+        si = stack_info(ep)
+        if si is not None:
+            infos.append((ep, si))
+    by_loc: dict[Any, list] = {}
+    for ep, si in infos:
+        by_loc.setdefault(si.location, []).append((ep, si))
+    out: list[PairRef] = []
+    taus = [float(t) for t in phases]
+    for loc in sorted(by_loc, key=repr):
+        group = sorted(by_loc[loc], key=lambda x: (x[1].height, x[0].name))
+        for (ea, sa), (eb, sb) in itertools.combinations(group, 2):
+            if abs(sb.height - sa.height) < min_height_diff:
+                continue
+            base, donor = (ea, eb) if sa.height <= sb.height else (eb, ea)
+            hb, hd = min(sa.height, sb.height), max(sa.height, sb.height)
+            for tau in taus:
+                out.append(PairRef(base_episode=base.name, base_frame=phase_frame(base, tau, phase),
+                                   donor_episode=donor.name, donor_frame=phase_frame(donor, tau, phase), tau=tau,
+                                   location=loc, base_height=hb, donor_height=hd))
+    return out[:max_pairs] if max_pairs is not None else out
+
+
+def load_pairs(refs: Sequence[PairRef], episodes_by_name: dict[str, Any]) -> list[SwapPair]:
+    """Read the frames of planned pairs into :class:`SwapPair` objects."""
+    cache: dict[tuple[str, int], Any] = {}
+
+    def obs(name: str, t: int):
+        if (name, t) not in cache:
+            cache[(name, t)] = episodes_by_name[name].observation(t)
+        return cache[(name, t)]
+
+    out = []
+    for r in refs:
+        out.append(SwapPair(base=obs(r.base_episode, r.base_frame), donor=obs(r.donor_episode, r.donor_frame),
+                            label=f"{r.base_episode}@{r.base_frame} <- {r.donor_episode}@{r.donor_frame}",
+                            base_ref={"episode": r.base_episode, "frame": r.base_frame,
+                                      "height": r.base_height, "tau": r.tau},
+                            donor_ref={"episode": r.donor_episode, "frame": r.donor_frame,
+                                       "height": r.donor_height}))
+    return out
