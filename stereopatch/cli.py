@@ -8,9 +8,11 @@ from .cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
+    "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
     "episodes": {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
     },
+    "import": Command("stereopatch.data.cli:import_episodes", "import LeRobot v3 / ACT / robomimic data as native episodes"),
 }
 
 

@@ -385,7 +385,8 @@ class TabletopEnv:
         H, W = cfg.image_size
         h, w = cfg.wrist_size
         left = self.camera("left")
-        extras: dict[str, Any] = {"stereo_baseline": float(cfg.baseline), "camera_right": self.camera("right"),
+        extras: dict[str, Any] = {"stereo_baseline": float(cfg.baseline), "depth_range": self._spec.depth_range,
+                                  "camera_right": self.camera("right"),
                                   "camera_wrist": self.camera("wrist"), "step": self._steps}
         if not cfg.render:
             return Observation(rgb=np.zeros((H, W, 3), np.uint8), depth=np.zeros((H, W), np.float32),

@@ -1,0 +1,134 @@
+"""``stereopatch collect``: record scripted-expert demonstrations into native episodes.
+
+Episode ``i`` is reset with seed ``seed + i`` (the expert's noise too), so a collection is
+reproducible from its command line. Each episode folder ``OUT/episode_XXXXXX`` holds one frame per
+control step: the observation *before* the step and the action taken (keys ``rgb``,
+``rgb_right``, ``depth``, ``wrist``, ``state``, ``action``, ``timestamp``), and its manifest records
+the expert's outcome (success, cumulative milestones, failure class, steps).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..types import Observation
+from .base import StepInfo
+
+
+def episode_meta(env: Any, seed: int, options: dict[str, Any], expert: Any, depth_source: str):
+    """The EpisodeMeta of an episode recorded from the built-in simulator."""
+    import mujoco
+
+    from ..data.store import EpisodeMeta
+
+    spec = env.spec
+    return EpisodeMeta(
+        fps=float(spec.control_hz), task=spec.task,
+        cameras={"rgb": env.camera("left"), "rgb_right": env.camera("right")},
+        state_names=list(spec.state_names), action_names=list(spec.action_names),
+        units={"state": "m (xyz, opening)", "action": "m (target xyz), gripper command 0 open .. 1 closed"},
+        source={"recorder": "stereopatch collect", "simulator": f"mujoco {mujoco.__version__}", "seed": int(seed),
+                "options": options, "expert": type(expert).__name__, "expert_noise": float(expert.noise),
+                "depth_source": depth_source},
+        extra={"env_spec": spec.to_dict(), "stereo_baseline": float(spec.stereo_baseline),
+               "wrist_K": env.camera("wrist").K.tolist(),
+               "wrist_note": "the wrist camera moves with the gripper; its pose is not stored"},
+    )
+
+
+def _frame(obs: Observation, action: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
+    return {"rgb": obs.rgb, "rgb_right": obs.rgb_right, "depth": depth, "wrist": obs.wrist,
+            "state": obs.state, "action": np.asarray(action, dtype=np.float32),
+            "timestamp": np.float64(obs.timestamp)}
+
+
+def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int = 0, *,
+                     preset: str = "compact", split: str | None = None, depth: str = "rendered",
+                     noise: float = 1.0, overwrite: bool = False, fsync: bool = True,
+                     progress: bool = True, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Record ``episodes`` expert episodes of ``task`` into ``out``; returns a summary dict
+    (episodes, successes, success_rate, failures per class, frames, seconds, paths)."""
+    from tqdm import tqdm
+
+    from ..data.store import EpisodeWriter
+    from ..depth import make_depth_source
+    from .experts import make_expert
+    from .tasks import make_env
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    kw = dict(env_kwargs or {})
+    if split is not None:
+        kw["split"] = split
+    env = make_env(task, preset=preset, **kw)
+    source = make_depth_source(depth) if depth != "rendered" else None
+    expert = make_expert(env, noise=noise)
+    summary: dict[str, Any] = {"task": task, "episodes": 0, "successes": 0, "failures": {}, "frames": 0,
+                               "out": str(out), "paths": []}
+    t0 = time.perf_counter()
+    bar = tqdm(range(episodes), desc=f"collect {task}", unit="ep", disable=not progress)
+    try:
+        for i in bar:
+            s = int(seed) + i
+            path = out / f"episode_{i:06d}"
+            obs = env.reset(s)
+            expert.reset(s)
+            meta = episode_meta(env, s, {"split": split} if split else {}, expert, depth)
+            info: StepInfo = env.info
+            with EpisodeWriter(path, meta, flush_every=20, overwrite=overwrite, fsync=fsync) as w:
+                while not info.done:
+                    action = expert.act(obs, info)
+                    d = source.compute(obs) if source is not None else obs.depth
+                    w.append(_frame(obs, action, d))
+                    obs, info = env.step(action)
+                outcome = info.outcome()
+                w.close({"success": bool(info.success), "milestones": outcome["milestones"],
+                         "failure_class": info.failure, "steps": info.step, "seed": s})
+            summary["episodes"] += 1
+            summary["successes"] += int(info.success)
+            summary["frames"] += info.step
+            if info.failure:
+                summary["failures"][info.failure] = summary["failures"].get(info.failure, 0) + 1
+            summary["paths"].append(str(path))
+            bar.set_postfix(success=f"{summary['successes']}/{summary['episodes']}")
+    finally:
+        bar.close()
+        env.close()
+    summary["success_rate"] = summary["successes"] / max(summary["episodes"], 1)
+    summary["seconds"] = time.perf_counter() - t0
+    return summary
+
+
+def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episodes", seed: int = 0,
+            preset: str = "compact", split: str | None = None, depth: str = "rendered", noise: float = 1.0,
+            overwrite: bool = False, fsync: bool = True, progress: bool = True) -> int:
+    """Record scripted-expert demonstrations of a built-in task as native episodes.
+
+    Prints one JSON line with the summary (episodes, successes, failure classes, frames, seconds).
+
+    Args:
+        task: built-in task (stack_extract, pick_place).
+        episodes: number of episodes; episode i uses seed SEED + i.
+        out: output folder; episodes go to OUT/episode_XXXXXX.
+        seed: seed of the first episode.
+        preset: image resolution preset: compact (160x320) or paper (320x640).
+        split: pick_place object positions: seen, between, beyond or heldout (default seen).
+        depth: depth stored with each frame: rendered, sgbm, or onnx:PATH.
+        noise: scale of the expert's waypoint/action noise (0 = noiseless).
+        overwrite: replace existing episode folders.
+        fsync: fsync every flush (turn off only for scratch data).
+        progress: show a progress bar.
+    """
+    summary = collect_episodes(task, episodes, out, seed, preset=preset, split=split, depth=depth, noise=noise,
+                               overwrite=overwrite, fsync=fsync, progress=progress)
+    summary.pop("paths")
+    print(json.dumps(summary))
+    return 0
