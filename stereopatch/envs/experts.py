@@ -104,14 +104,21 @@ class ScriptedExpert:
 
 class StackExtractExpert(ScriptedExpert):
     """Side approach: descend beside the stack to the top block's height (the stack top stays in
-    view of the top camera while the grasp height is decided), slide in, close, lift."""
+    view of the top camera while the grasp height is decided), slide in, close, lift.
+
+    ``grasp_dz`` (m) shifts the grasp height: a perturbed expert for failure-class tests and
+    negative demonstrations (about -1 block height lifts two blocks, +3 cm closes on air)."""
+
+    def __init__(self, env: TabletopEnv, seed: int | None = None, noise: float = 1.0, grasp_dz: float = 0.0) -> None:
+        super().__init__(env, seed=seed, noise=noise)
+        self.grasp_dz = float(grasp_dz)
 
     def plan(self, state: dict[str, Any]) -> list[Phase]:
         top = np.asarray(state["top_pos"], dtype=np.float64)
         hx = float(state["block_half"][0])
         # grasp a little above the top block's centre: the pads (down to 12 mm below the grasp
         # point) then clear the block underneath by >= 8 mm
-        z = top[2] + 0.003 + float(self._jitter(0.001, 0.002, 1)[0])
+        z = top[2] + 0.003 + self.grasp_dz + float(self._jitter(0.001, 0.002, 1)[0])
         xy = top[:2] + self._jitter(0.0015, 0.003, 2)
         side = np.array([xy[0] + hx + 0.05 + float(self._jitter(0.005, 0.01, 1)[0]), xy[1], z])
         grasp = np.array([xy[0], xy[1], z])
@@ -155,12 +162,13 @@ EXPERTS: dict[str, Callable[..., ScriptedExpert]] = {
 }
 
 
-def make_expert(env: TabletopEnv, seed: int | None = None, noise: float = 1.0) -> ScriptedExpert:
-    """The scripted expert of ``env``'s task. ``noise`` scales its waypoint/action noise (0 = none)."""
+def make_expert(env: TabletopEnv, seed: int | None = None, noise: float = 1.0, **kw: Any) -> ScriptedExpert:
+    """The scripted expert of ``env``'s task. ``noise`` scales its waypoint/action noise (0 = none);
+    ``kw`` goes to the expert class (e.g. ``grasp_dz`` for stack_extract)."""
     name = getattr(env, "task_name", "")
     if name not in EXPERTS:
         raise KeyError(f"no scripted expert for task {name!r}; known: {', '.join(sorted(EXPERTS))}")
-    return EXPERTS[name](env, seed=seed, noise=noise)
+    return EXPERTS[name](env, seed=seed, noise=noise, **kw)
 
 
 def run_expert_episode(env: TabletopEnv, expert: ScriptedExpert, seed: int,

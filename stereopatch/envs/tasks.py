@@ -8,8 +8,8 @@
   ``empty`` (nothing lifted: the gripper closed on air, or the episode timed out with nothing
   lifted). Milestones ``reach``, ``grasp``, ``lift``.
 - ``pick_place``: a block at one of the positions of a 3x3 anchor grid (``split="seen"``) or at a
-  held-out position (``"between"`` anchors, up to 5 cm ``"beyond"`` them, or ``"heldout"`` = either);
-  place it in the green target zone. Success: the block rests inside the zone, released.
+  held-out position (``"between"`` anchors, up to 5 cm ``"beyond"`` them, or ``"heldout"`` /
+  ``"held_out"`` = either); place it in the green target zone. Success: the block rests inside the zone, released.
   Failures ``dropped`` (released outside the zone), ``empty`` (timed out with nothing lifted),
   ``timeout``. Milestones ``reach``, ``grasp``, ``lift``, ``place``.
 
@@ -177,7 +177,10 @@ class PickPlaceEnv(TabletopEnv):
     TARGET = (0.15, 0.0)
     TARGET_HALF = 0.04
 
+    ALIASES = {"held_out": "heldout", "held-out": "heldout"}
+
     def __init__(self, config: TabletopConfig | None = None, split: str = "seen", **overrides: Any) -> None:
+        split = self.ALIASES.get(split, split)
         if split not in self.SPLITS:
             raise ValueError(f"pick_place: split must be one of {self.SPLITS}, got {split!r}")
         overrides.setdefault("max_steps", 150)
@@ -220,7 +223,7 @@ class PickPlaceEnv(TabletopEnv):
         raise RuntimeError("pick_place: could not sample a held-out position")  # pragma: no cover
 
     def _task_reset(self, rng: np.random.Generator, options: dict[str, Any]) -> np.ndarray:
-        split = options.get("split", self.split)
+        split = self.ALIASES.get(options.get("split", self.split), options.get("split", self.split))
         if "position" in options:
             xy, kind = np.asarray(options["position"], dtype=np.float64).reshape(2), "given"
         elif "anchor" in options:
