@@ -49,3 +49,71 @@ def episodes_info(dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
     total = sum(r.get("frames", 0) for r in rows)
     print(f"{len(rows)} episodes, {total} frames")
     return 1 if any("error" in r for r in rows) else 0
+
+
+def import_episodes(
+    format: Literal["lerobot", "act", "robomimic"],
+    src: Path,
+    out: Path,
+    episodes: Optional[list[int]] = None,
+    calibration: Optional[Path] = None,
+    overwrite: bool = False,
+    task: Optional[str] = None,
+    rgb_key: Optional[str] = None,
+    wrist_key: Optional[str] = None,
+    depth_key: Optional[str] = None,
+    fps: Optional[float] = None,
+    zero_depth_code_invalid: bool = False,
+    flip_vertical: bool = False,
+) -> int:
+    """Import a LeRobot v3, ACT or robomimic dataset from a local folder as native episodes.
+
+    Args:
+        format: the source format.
+        src: the dataset folder (robomimic and ACT also accept a single .hdf5 file).
+        out: folder that receives one native episode folder per source episode.
+        episodes: import only these episodes (LeRobot episode_index; position for ACT/robomimic).
+        calibration: JSON file of cameras ({"rgb": {K, T_world_from_cam, width, height}}); without it
+            episodes are flagged uncalibrated (no point cloud, everything else works).
+        overwrite: replace episode folders that already exist.
+        task: task text for every episode (overrides what the source records).
+        rgb_key: source image used as the reference rgb (LeRobot feature / ACT or robomimic camera).
+        wrist_key: source image used as the wrist view.
+        depth_key: source depth used as metric depth (LeRobot: default the first is_depth_map
+            feature; robomimic: none unless named, as its depth need not be metres).
+        fps: frame rate for formats that do not record it (ACT default 50, robomimic control_freq).
+        zero_depth_code_invalid: LeRobot depth: read code 0 as invalid depth instead of depth_min.
+        flip_vertical: robomimic: flip images/depth rendered in the OpenGL convention.
+    """
+    from .importers import ImportFormatError, import_dataset
+    from .store import EpisodeError
+
+    opts: dict = {}
+    if format == "lerobot":
+        opts = {"rgb_key": rgb_key, "wrist_key": wrist_key, "depth_key": depth_key,
+                "zero_code_invalid": zero_depth_code_invalid}
+        if fps is not None:
+            print("stereopatch import: --fps is ignored for LeRobot (info.json records it)", file=sys.stderr)
+    elif format == "act":
+        opts = {"rgb_camera": rgb_key, "wrist_camera": wrist_key, "fps": fps}
+        if depth_key:
+            print("stereopatch import: ACT files have no depth; --depth-key ignored", file=sys.stderr)
+    else:
+        opts = {"rgb_camera": rgb_key, "wrist_camera": wrist_key, "depth_key": depth_key, "fps": fps,
+                "flip_vertical": flip_vertical}
+
+    def progress(source, path):
+        print(f"{source.name}: {source.length} frames -> {path}")
+
+    try:
+        written = import_dataset(format, src, out, episodes=episodes, calibration=calibration,
+                                 overwrite=overwrite, task=task, progress=progress, **opts)
+    except (ImportFormatError, EpisodeError, OSError) as e:
+        print(f"stereopatch import: {e}", file=sys.stderr)
+        return 2
+    except ImportError as e:
+        print(f"stereopatch import: {e} (install the importer extras: pip install -e '.[importers]')",
+              file=sys.stderr)
+        return 2
+    print(f"imported {len(written)} episodes into {out}")
+    return 0

@@ -286,3 +286,24 @@ def test_benchmark_reports_throughput(tmp_path):
     r = benchmark(tmp_path, frames=6, size=(32, 64))
     assert r["write_mb_s"] > 0 and r["read_mb_s"] > 0 and r["frames"] == 6
     assert not any(tmp_path.iterdir())  # cleans up after itself
+
+
+def test_episodes_info_command(tmp_path, capsys):
+    from stereopatch.data.cli import episodes_info
+
+    with EpisodeWriter(tmp_path / "ep_a", _meta(), flush_every=2) as w:
+        for t in range(3):
+            w.append(_frame(t))
+        w.close({"success": False, "failure_class": "multi"})
+    EpisodeWriter(tmp_path / "ep_b", EpisodeMeta(fps=5))  # recording, uncalibrated
+    assert episodes_info(tmp_path) == 0
+    out = capsys.readouterr().out
+    assert "ep_a" in out and "complete" in out and "multi" in out and f"{W}x{H}" in out
+    assert "ep_b" in out and "incomplete" in out and "uncalibrated" in out
+    assert episodes_info(tmp_path, json=True) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["frames"] for r in rows] == [3, 0] and rows[0]["outcome"]["failure_class"] == "multi"
+    (tmp_path / "ep_b" / "manifest.json").write_text("{")
+    assert episodes_info(tmp_path) == 1
+    assert "ERROR" in capsys.readouterr().out
+    assert episodes_info(tmp_path / "nowhere") == 2

@@ -1,0 +1,421 @@
+"""LeRobot v3 datasets from a local folder -> native episodes.
+
+Layout read (LeRobot ``codebase_version`` v3.x)::
+
+    meta/info.json                         fps, features, data_path / video_path templates
+    meta/tasks.parquet                     task strings (the pandas index) and task_index
+    meta/episodes/chunk-*/file-*.parquet   one row per episode: length, tasks, data/chunk_index,
+                                           data/file_index, videos/<key>/{chunk_index, file_index,
+                                           from_timestamp, to_timestamp}
+    data/chunk-*/file-*.parquet            one row per frame: non-video features, timestamp,
+                                           frame_index, episode_index, index, task_index
+    videos/<key>/chunk-*/file-*.mp4        several episodes per file, one after the other
+
+Depth features (``info.is_depth_map`` or the legacy ``info["video.is_depth_map"]``) hold 12-bit
+codes (decoded with PyAV as ``gray12le``) of LeRobot's quantiser; ``dequantize_depth`` inverts
+it exactly as LeRobot does (parameters ``video.depth_min``, ``video.depth_max``, ``video.shift``,
+``video.use_log`` from the feature's info, LeRobot's defaults 0.01 m, 10 m, 3.5 m, log otherwise).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from ..episode_format import EpisodeMeta
+from .common import EpisodeSource, ImportFormatError, decode_image_bytes, safe_key
+
+# LeRobot's depth quantiser (lerobot.configs.video / lerobot.datasets.depth_utils)
+DEPTH_QUANT_BITS = 12
+DEPTH_QMAX = (1 << DEPTH_QUANT_BITS) - 1  # 4095
+DEFAULT_DEPTH_MIN = 0.01
+DEFAULT_DEPTH_MAX = 10.0
+DEFAULT_DEPTH_SHIFT = 3.5
+DEFAULT_DEPTH_USE_LOG = True
+
+BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def _as_bool(v: Any) -> bool:
+    if isinstance(v, str):
+        return v.strip().lower() in ("1", "true", "yes", "on")
+    return bool(v)
+
+
+def depth_params(feature: dict[str, Any]) -> dict[str, Any]:
+    """Quantiser parameters (metres) of a depth feature, with LeRobot's defaults."""
+    info = feature.get("info") or {}
+    p = {"depth_min": float(info.get("video.depth_min", DEFAULT_DEPTH_MIN)),
+         "depth_max": float(info.get("video.depth_max", DEFAULT_DEPTH_MAX)),
+         "shift": float(info.get("video.shift", DEFAULT_DEPTH_SHIFT)),
+         "use_log": _as_bool(info.get("video.use_log", DEFAULT_DEPTH_USE_LOG))}
+    if not (math.isfinite(p["depth_min"]) and math.isfinite(p["depth_max"]) and p["depth_max"] > p["depth_min"]):
+        raise ImportFormatError(f"depth quantisation range [{p['depth_min']}, {p['depth_max']}] is invalid")
+    if p["use_log"] and p["depth_min"] + p["shift"] <= 0:
+        raise ImportFormatError(f"depth_min + shift must be positive for log quantisation, got {p}")
+    return p
+
+
+def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
+                     depth_max: float = DEFAULT_DEPTH_MAX, shift: float = DEFAULT_DEPTH_SHIFT,
+                     use_log: bool = DEFAULT_DEPTH_USE_LOG) -> np.ndarray:
+    """12-bit codes (0..4095) -> depth in metres, float32, the inverse LeRobot applies:
+
+    log:    d = exp(q * (log(d_max + s) - log(d_min + s)) / 4095 + log(d_min + s)) - s
+    linear: d = q * (d_max - d_min) / 4095 + d_min
+
+    then clipped to [d_min, d_max] (so code 0 reads as d_min, not as invalid)."""
+    q = np.asarray(codes)
+    if use_log:
+        log_min = math.log(depth_min + shift)
+        log_max = math.log(depth_max + shift)
+        scale, offset = (log_max - log_min) / DEPTH_QMAX, log_min
+    else:
+        scale, offset = (depth_max - depth_min) / DEPTH_QMAX, depth_min
+    buf = np.empty(q.shape, np.float32)
+    np.multiply(q, scale, out=buf, casting="unsafe")
+    np.add(buf, offset, out=buf)
+    if use_log:
+        np.exp(buf, out=buf)
+        np.subtract(buf, shift, out=buf)
+    np.clip(buf, depth_min, depth_max, out=buf)
+    return buf
+
+
+def is_depth_feature(ft: dict[str, Any]) -> bool:
+    info = ft.get("info") or {}
+    vinfo = ft.get("video_info") or {}
+    return bool(_as_bool(info.get("is_depth_map", False)) or _as_bool(info.get("video.is_depth_map", False))
+                or _as_bool(vinfo.get("video.is_depth_map", False)))
+
+
+def _names(ft: dict[str, Any] | None) -> list[str]:
+    names = (ft or {}).get("names")
+    if isinstance(names, dict):
+        out: list[str] = []
+        for v in names.values():
+            out += [str(x) for x in v] if isinstance(v, list) else []
+        return out
+    if isinstance(names, list) and all(isinstance(x, str) for x in names):
+        return list(names)
+    return []
+
+
+# ----------------------------------------------------------------------------------------------
+# parquet helpers (pyarrow only; pandas is not a dependency)
+
+
+def _read_rows(paths: Sequence[Path], skip_prefix: str | None = None) -> list[dict[str, Any]]:
+    import pyarrow.parquet as pq
+
+    rows: list[dict[str, Any]] = []
+    for p in paths:
+        schema = pq.read_schema(p)
+        cols = [n for n in schema.names if not (skip_prefix and n.startswith(skip_prefix))]
+        rows += pq.read_table(p, columns=cols).to_pylist()
+    return rows
+
+
+def _read_tasks(root: Path) -> dict[int, str]:
+    import pyarrow.parquet as pq
+
+    p = root / "meta" / "tasks.parquet"
+    if not p.exists():
+        legacy = root / "meta" / "tasks.jsonl"
+        if legacy.exists():
+            out = {}
+            for line in legacy.read_text().splitlines():
+                if line.strip():
+                    d = json.loads(line)
+                    out[int(d["task_index"])] = str(d["task"])
+            return out
+        return {}
+    t = pq.read_table(p)
+    names = t.column_names
+    task_col = None
+    if "task" in names:
+        task_col = "task"
+    else:  # written by pandas: the task strings are the (possibly unnamed) index
+        meta = t.schema.pandas_metadata or {}
+        for c in meta.get("index_columns", []):
+            if isinstance(c, str) and c in names:
+                task_col = c
+        if task_col is None and "__index_level_0__" in names:
+            task_col = "__index_level_0__"
+    if task_col is None or "task_index" not in names:
+        raise ImportFormatError(f"{p}: expected a task column (or index) and task_index, got {names}")
+    return {int(i): str(s) for i, s in zip(t.column("task_index").to_pylist(), t.column(task_col).to_pylist())}
+
+
+def _column_array(table, name: str, n: int, feature: dict[str, Any] | None) -> np.ndarray:
+    import pyarrow as pa
+
+    col = table.column(name).combine_chunks()
+    typ = col.type
+    if pa.types.is_list(typ) or pa.types.is_large_list(typ) or pa.types.is_fixed_size_list(typ):
+        flat = col
+        while pa.types.is_list(flat.type) or pa.types.is_large_list(flat.type) or pa.types.is_fixed_size_list(flat.type):
+            flat = flat.flatten()
+        values = flat.to_numpy(zero_copy_only=False)
+        shape = tuple(int(s) for s in (feature or {}).get("shape", [])) or (values.size // max(n, 1),)
+        try:
+            return values.reshape((n,) + shape)
+        except ValueError:
+            return values.reshape(n, -1)
+    arr = col.to_numpy(zero_copy_only=False)
+    return arr
+
+
+# ----------------------------------------------------------------------------------------------
+# video decoding
+
+
+def _video_frames(path: Path, query_ts: np.ndarray, tol: float, depth: bool, what: str) -> Iterator[np.ndarray]:
+    """Yield, for each query timestamp (ascending, seconds), the decoded frame nearest to it."""
+    import av
+
+    if not path.exists():
+        raise ImportFormatError(f"{what}: video file {path} does not exist")
+    fmt = "gray12le" if depth else "rgb24"
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        container.seek(max(0, int((float(query_ts[0]) - tol) * av.time_base)), backward=True)
+        qi, nq = 0, len(query_ts)
+        prev = None  # (t, frame)
+        for frame in container.decode(stream):
+            if frame.pts is None:
+                continue
+            tf = float(frame.pts * stream.time_base)
+            while qi < nq and tf >= query_ts[qi]:
+                q = query_ts[qi]
+                best = (tf, frame) if prev is None or abs(tf - q) <= abs(prev[0] - q) else prev
+                if abs(best[0] - q) > tol:
+                    raise ImportFormatError(f"{what}: no frame within {tol:.4f} s of t={q:.4f} s in {path} "
+                                            f"(nearest at {best[0]:.4f} s)")
+                yield best[1].to_ndarray(format=fmt)
+                qi += 1
+            if qi >= nq:
+                return
+            prev = (tf, frame)
+        while qi < nq:  # past the last frame: the last one may still be within tolerance
+            q = query_ts[qi]
+            if prev is None or abs(prev[0] - q) > tol:
+                raise ImportFormatError(f"{what}: video {path} ends before t={q:.4f} s")
+            yield prev[1].to_ndarray(format=fmt)
+            qi += 1
+
+
+# ----------------------------------------------------------------------------------------------
+# the importer
+
+
+class LeRobotDataset:
+    """A local LeRobot v3 dataset: ``episodes(...)`` yields EpisodeSource records."""
+
+    def __init__(self, root: str | Path, *, rgb_key: str | None = None, wrist_key: str | None = None,
+                 depth_key: str | None = None, zero_code_invalid: bool = False,
+                 tolerance_s: float | None = None):
+        self.root = Path(root)
+        info_path = self.root / "meta" / "info.json"
+        try:
+            self.info = json.loads(info_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ImportFormatError(f"{self.root} is not a LeRobot dataset: no meta/info.json") from None
+        except json.JSONDecodeError as e:
+            raise ImportFormatError(f"{info_path} is not valid JSON ({e})") from None
+        version = str(self.info.get("codebase_version", ""))
+        if not version.startswith("v3"):
+            raise ImportFormatError(f"{info_path}: codebase_version {version!r} is not LeRobot v3 (convert "
+                                    "older datasets with LeRobot's v2.1 -> v3.0 converter first)")
+        try:
+            self.fps = float(self.info["fps"])
+            self.features: dict[str, dict[str, Any]] = dict(self.info["features"])
+            self.data_path = str(self.info["data_path"])
+        except KeyError as e:
+            raise ImportFormatError(f"{info_path} lacks {e}") from None
+        self.video_path = self.info.get("video_path")
+        self.zero_code_invalid = zero_code_invalid
+        self.tol = float(tolerance_s) if tolerance_s is not None else 0.4 / self.fps
+        cams = [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
+        self.depth_keys = [k for k in cams if is_depth_feature(self.features[k])]
+        colour = [k for k in cams if k not in self.depth_keys]
+        for name, key in (("rgb_key", rgb_key), ("wrist_key", wrist_key), ("depth_key", depth_key)):
+            if key is not None and key not in cams:
+                raise ImportFormatError(f"{name} {key!r} is not an image/video feature of this dataset ({cams})")
+
+        def wristy(k: str) -> bool:
+            return any(w in k.lower() for w in ("wrist", "hand", "gripper"))
+
+        self.rgb_key = rgb_key or next((k for k in colour if not wristy(k)), colour[0] if colour else None)
+        self.wrist_key = wrist_key or next((k for k in colour if wristy(k) and k != self.rgb_key), None)
+        self.depth_key = depth_key or (self.depth_keys[0] if self.depth_keys else None)
+        self.key_map: dict[str, str] = {}  # LeRobot feature -> native key
+        for k in cams:
+            if k == self.rgb_key:
+                self.key_map[k] = "rgb"
+            elif k == self.wrist_key:
+                self.key_map[k] = "wrist"
+            elif k == self.depth_key:
+                self.key_map[k] = "depth"
+            else:
+                suffix = k.split(".", 2)[-1] if k.startswith("observation.") else k
+                self.key_map[k] = safe_key(("depth." if k in self.depth_keys else "image.") + suffix)
+        for k, f in self.features.items():
+            if k in cams or k in BOOKKEEPING or f.get("dtype") in ("string", "str"):
+                continue
+            self.key_map[k] = {"observation.state": "state", "action": "action"}.get(k, safe_key(k))
+        self.tasks = _read_tasks(self.root)
+        ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        if not ep_files:
+            raise ImportFormatError(f"{self.root}: no meta/episodes/chunk-*/file-*.parquet")
+        self.episode_rows = sorted(_read_rows(ep_files, skip_prefix="stats/"), key=lambda r: int(r["episode_index"]))
+        self._table_cache: tuple[Path, Any] | None = None
+
+    def __len__(self) -> int:
+        return len(self.episode_rows)
+
+    def _data_table(self, path: Path):
+        import pyarrow.parquet as pq
+
+        if self._table_cache is None or self._table_cache[0] != path:
+            if not path.exists():
+                raise ImportFormatError(f"data file {path} does not exist")
+            self._table_cache = (path, pq.read_table(path))
+        return self._table_cache[1]
+
+    def episodes(self, indices: Sequence[int] | None = None) -> Iterator[EpisodeSource]:
+        rows = self.episode_rows
+        if indices is not None:
+            wanted = {int(i) for i in indices}
+            rows = [r for r in rows if int(r["episode_index"]) in wanted]
+            missing = wanted - {int(r["episode_index"]) for r in rows}
+            if missing:
+                raise ImportFormatError(f"episodes {sorted(missing)} are not in {self.root}")
+        for row in rows:
+            yield self._episode(row)
+
+    def _episode(self, row: dict[str, Any]) -> EpisodeSource:
+        import pyarrow.compute as pc
+
+        e = int(row["episode_index"])
+        path = self.root / self.data_path.format(chunk_index=int(row.get("data/chunk_index", 0)),
+                                                 file_index=int(row.get("data/file_index", 0)),
+                                                 episode_chunk=int(row.get("data/chunk_index", 0)),
+                                                 episode_index=e)
+        table = self._data_table(path)
+        table = table.filter(pc.equal(table.column("episode_index"), e))
+        if "frame_index" in table.column_names:
+            table = table.sort_by("frame_index")
+        n = table.num_rows
+        if n == 0:
+            raise ImportFormatError(f"episode {e}: no rows in {path}")
+        if "length" in row and int(row["length"]) != n:
+            raise ImportFormatError(f"episode {e}: meta says {row['length']} frames, {path} holds {n}")
+        ts = (table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
+              if "timestamp" in table.column_names else np.arange(n) / self.fps)
+        tasks = row.get("tasks")
+        if isinstance(tasks, list) and tasks:
+            task = " | ".join(str(t) for t in tasks)
+        elif "task_index" in table.column_names and self.tasks:
+            task = self.tasks.get(int(table.column("task_index")[0].as_py()), "")
+        else:
+            task = ""
+        columns: dict[str, tuple[str, Any]] = {}  # native key -> (feature, per-frame values)
+        for feat, key in self.key_map.items():
+            ft = self.features[feat]
+            if ft.get("dtype") == "video" or feat not in table.column_names:
+                continue
+            if ft.get("dtype") == "image":
+                columns[key] = (feat, table.column(feat).to_pylist())
+            else:
+                columns[key] = (feat, _column_array(table, feat, n, ft))
+        videos = [f for f, ft in self.features.items() if ft.get("dtype") == "video" and f in self.key_map]
+        outcome: dict[str, Any] = {}
+        for succ in ("next.success", "success"):
+            if succ in self.key_map and self.key_map[succ] in columns:
+                outcome = {"success": bool(np.asarray(columns[self.key_map[succ]][1]).astype(bool).any())}
+        meta = EpisodeMeta(
+            fps=self.fps, task=task,
+            state_names=_names(self.features.get("observation.state")),
+            action_names=_names(self.features.get("action")),
+            source={"format": "lerobot", "src": str(self.root), "episode_index": e,
+                    "codebase_version": self.info.get("codebase_version"),
+                    "robot_type": self.info.get("robot_type"),
+                    "keys": {v: k for k, v in self.key_map.items()},
+                    "depth_quantization": {self.key_map[k]: depth_params(self.features[k])
+                                           for k in self.depth_keys if k in self.key_map}})
+        if self.depth_key is not None and self.zero_code_invalid:
+            meta.source["depth_code0"] = "invalid"
+
+        def frames() -> Iterator[dict[str, np.ndarray]]:
+            streams = {}
+            for feat in videos:
+                key = self.key_map[feat]
+                if self.video_path is None:
+                    raise ImportFormatError(f"{feat} is a video feature but info.json has no video_path")
+                vpath = self.root / self.video_path.format(
+                    video_key=feat, chunk_index=int(row.get(f"videos/{feat}/chunk_index", 0)),
+                    file_index=int(row.get(f"videos/{feat}/file_index", 0)),
+                    episode_chunk=int(row.get(f"videos/{feat}/chunk_index", 0)), episode_index=e)
+                t0 = float(row.get(f"videos/{feat}/from_timestamp", 0.0))
+                streams[key] = (feat, _video_frames(vpath, t0 + ts, self.tol, feat in self.depth_keys,
+                                                    f"episode {e} {feat}"))
+            for t in range(n):
+                frame: dict[str, np.ndarray] = {"timestamp": np.float64(ts[t])}
+                for key, (feat, it) in streams.items():
+                    try:
+                        img = next(it)
+                    except StopIteration:
+                        raise ImportFormatError(f"episode {e} {feat}: video ends at frame {t} of {n}") from None
+                    frame[key] = self._convert_image(feat, img, decoded_video=True)
+                for key, (feat, col) in columns.items():
+                    if self.features[feat].get("dtype") == "image":
+                        frame[key] = self._convert_image(feat, col[t], decoded_video=False)
+                    else:
+                        frame[key] = col[t]
+                yield frame
+
+        return EpisodeSource(name=f"episode_{e:06d}", meta=meta, length=n, frames=frames, outcome=outcome)
+
+    def _convert_image(self, feat: str, img: Any, decoded_video: bool) -> np.ndarray:
+        import cv2
+
+        is_depth = feat in self.depth_keys
+        if not decoded_video:  # parquet image struct {"bytes", "path"} (PNG / TIFF)
+            if isinstance(img, dict):
+                raw = img.get("bytes")
+                if raw is None and img.get("path"):
+                    raw = (self.root / img["path"]).read_bytes()
+            else:
+                raw = img
+            if raw is None:
+                raise ImportFormatError(f"{feat}: image entry without bytes or path")
+            arr = decode_image_bytes(raw, feat)
+            if is_depth:
+                if arr.ndim == 3:
+                    arr = arr[..., 0]
+                if arr.dtype.kind == "f":
+                    return arr.astype(np.float32)
+                unit = ((self.features[feat].get("info") or {}).get("depth_unit") or "mm").lower()
+                return (arr.astype(np.float32) / (1000.0 if unit == "mm" else 1.0)).astype(np.float32)
+            if arr.ndim == 2:
+                return np.repeat(arr[..., None], 3, axis=-1).astype(np.uint8)
+            code = cv2.COLOR_BGRA2RGB if arr.shape[2] == 4 else cv2.COLOR_BGR2RGB
+            return cv2.cvtColor(arr, code).astype(np.uint8)
+        if is_depth:
+            d = dequantize_depth(img, **depth_params(self.features[feat]))
+            if self.zero_code_invalid:
+                d[img == 0] = 0.0
+            return d
+        return img
+
+
+def lerobot_sources(src: str | Path, episodes: Sequence[int] | None = None, **options: Any) -> Iterator[EpisodeSource]:
+    """EpisodeSource records of a local LeRobot v3 dataset (options: rgb_key, wrist_key,
+    depth_key, zero_code_invalid, tolerance_s)."""
+    return LeRobotDataset(src, **options).episodes(episodes)
