@@ -13,6 +13,9 @@ COMMANDS: Table = {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
     },
     "import": Command("stereopatch.data.cli:import_episodes", "import LeRobot v3 / ACT / robomimic data as native episodes"),
+    "checkpoint": {
+        "info": Command("stereopatch.checkpoint:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
+    },
 }
 
 

@@ -106,11 +106,18 @@ class DPConfig:
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
-    cond_dim: int = 256
+    cond_dim: int = 256  # width of the flattened-observation feature that FiLM conditions on
     train_steps: int = 100
-    inference_steps: int = 4
-    ema_decay: float = 0.995
+    inference_steps: int = 4  # DDIM steps at inference (the paper's fast setting; 100 = slow)
+    ema_decay: float = 0.995  # cap of the warm-up EMA decay 1 - (1 + step)^-0.75
     token_pool: int = 2
+    horizon: int | None = None  # denoised length; None = n_obs_steps - 1 + chunk rounded up to 2^(levels-1)
+    step_embed_dim: int = 128  # diffusion-step embedding width
+    token_dim: int = 64  # width of the O_t tokens (perception, wrist, state) before flattening
+    token_code: int = 8  # per-token width after compression, flattened over all O_t tokens
+    clip_sample: bool = True  # clip the predicted x0 to [-1, 1] (min/max-normalised actions)
+    ddim_eta: float = 0.0  # 0 = deterministic DDIM (only the initial noise is random)
+    use_ema: bool = True  # keep EMA weights and use them for inference
 
 
 @dataclass(frozen=True)
@@ -129,6 +136,8 @@ class PolicyConfig:
     n_obs_steps: int = 1
     n_action_steps: int = 5  # executed per chunk when not ensembling
     temporal_ensemble: float | None = 0.01  # ACT temporal ensembling k; None = chunk queue
+    # state/action normalisation: "auto" = mean/std for ACT, min/max to [-1, 1] for DP
+    normalization: Literal["auto", "meanstd", "minmax"] = "auto"
 
 
 def compact_perception(variant: str = "stereopatch", grid: tuple[int, int] = (10, 20)) -> PerceptionConfig:
