@@ -133,9 +133,9 @@ class StereoSGBMDepth:
         min_disparity: start of the search range in pixels; ``None`` picks it from the pair's
             ``depth_range`` (far plane; a wide baseline then still fits 64 disparities), else 0.
         mode: ``"3way"``, ``"sgbm"`` or ``"hh"``.
-        pad: pad both images on the left by the search range so that the matcher also returns
-            the left image's first columns (OpenCV leaves ``min_disparity + num_disparities``
-            columns invalid otherwise; what the right camera physically cannot see stays invalid).
+        pad: pad both images on the left so that the matcher also returns the left image's first
+            columns (OpenCV leaves ``num_disparities`` columns invalid otherwise; what the right
+            camera physically cannot see stays invalid).
         uniqueness, speckle_window, speckle_range, disp12_max_diff: OpenCV's post-filters.
     """
 
@@ -164,7 +164,7 @@ class StereoSGBMDepth:
                             disp12MaxDiff=int(disp12_max_diff), uniquenessRatio=int(uniqueness),
                             speckleWindowSize=int(speckle_window), speckleRange=int(speckle_range),
                             mode=modes[mode])
-        self._matchers: dict[int, Any] = {}
+        self._matcher: Any = None
 
     def pick_min_disparity(self, pair: StereoPair) -> int:
         """The search range start for ``pair``: a few pixels below the far plane's disparity."""
@@ -177,33 +177,45 @@ class StereoSGBMDepth:
 
     def disparity(self, pair: StereoPair) -> tuple[np.ndarray, int]:
         """Disparity ``(H, W) float32`` pixels (``min_disparity - 1`` where invalid) and the
-        ``min_disparity`` used."""
+        ``min_disparity`` used.
+
+        A search range starting at ``m`` is the same as matching ``left[:, m:]`` against
+        ``right[:, :W - m]`` over ``[0, num_disparities)``: we crop instead of setting OpenCV's
+        ``minDisparity``, so the ``m`` always-invalid left columns cost nothing, and (with ``pad``)
+        pad the left by ``num_disparities`` so OpenCV's invalid border falls in the padding.
+        """
         cv2 = self._cv2
         mind = self.pick_min_disparity(pair)
-        if mind not in self._matchers:
-            self._matchers[mind] = cv2.StereoSGBM_create(minDisparity=mind, numDisparities=self.num_disparities,
-                                                         **self._params)
+        if self._matcher is None:
+            self._matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=self.num_disparities,
+                                                  **self._params)
         left, right = pair.left, pair.right
         if left.ndim == 3:
             left = cv2.cvtColor(np.ascontiguousarray(left), cv2.COLOR_RGB2GRAY)
             right = cv2.cvtColor(np.ascontiguousarray(right), cv2.COLOR_RGB2GRAY)
-        p = mind + self.num_disparities if self.pad else 0
+        H, W = left.shape
+        out = np.full((H, W), np.float32(mind - 1), dtype=np.float32)
+        if mind >= W:
+            return out, mind
+        left_c = np.ascontiguousarray(left[:, mind:])
+        right_c = np.ascontiguousarray(right[:, :W - mind])
+        p = self.num_disparities if self.pad else 0
         if p:
-            left = cv2.copyMakeBorder(left, 0, 0, p, 0, cv2.BORDER_REPLICATE)
-            right = cv2.copyMakeBorder(right, 0, 0, p, 0, cv2.BORDER_REPLICATE)
-        raw = self._matchers[mind].compute(left, right)  # (H, W + p) int16, 16 x disparity
-        disp = raw[:, p:].astype(np.float32) / 16.0
-        return disp, mind
+            left_c = cv2.copyMakeBorder(left_c, 0, 0, p, 0, cv2.BORDER_REPLICATE)
+            right_c = cv2.copyMakeBorder(right_c, 0, 0, p, 0, cv2.BORDER_REPLICATE)
+        raw = self._matcher.compute(left_c, right_c)  # (H, W - mind + p) int16, 16 x disparity
+        d = raw[:, p:].astype(np.float32) / 16.0
+        ok = d > -0.5
+        if p:
+            # a match inside the padding: the right camera does not see that point
+            ok &= d <= np.arange(W - mind, dtype=np.float32)[None, :]
+        out[:, mind:] = np.where(ok, d + mind, np.float32(mind - 1))
+        return out, mind
 
     def compute(self, obs_or_pair: PairLike) -> np.ndarray:
         pair = _as_pair(obs_or_pair)
         disp, mind = self.disparity(pair)
-        depth = disparity_to_depth(disp, float(pair.K[0, 0]), pair.baseline, min_disparity=max(mind - 0.5, 0.0))
-        if self.pad:
-            # columns whose match would fall in the padding: the right camera does not see them
-            cols = np.arange(disp.shape[1], dtype=np.float32)[None, :]
-            depth[disp > cols] = 0.0
-        return depth
+        return disparity_to_depth(disp, float(pair.K[0, 0]), pair.baseline, min_disparity=max(mind - 0.5, 0.0))
 
 
 class OnnxStereoDepth:
