@@ -23,6 +23,8 @@ Tasks subclass :class:`TabletopEnv` and supply their bodies (``_task_xml``), the
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -37,6 +39,18 @@ from .base import EnvSpec, StepInfo  # noqa: E402
 
 TABLE_Z = 0.0
 PRESET_IMAGE_SIZES: dict[str, tuple[int, int]] = {"compact": (160, 320), "paper": (320, 640)}
+
+_LIVE: "weakref.WeakSet[TabletopEnv]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    # GL contexts must be freed while the GL modules still exist (not from __del__ at shutdown)
+    for env in list(_LIVE):
+        try:
+            env.close()
+        except Exception:  # pragma: no cover - best effort at exit
+            pass
 
 
 @dataclass(frozen=True)
@@ -100,7 +114,7 @@ def _scene_xml(cfg: TabletopConfig, task_assets: str, task_bodies: str) -> str:
   <visual>
     <global offwidth="{off[0]}" offheight="{off[1]}"/>
     <quality shadowsize="0" offsamples="0"/>
-    <headlight ambient=".5 .5 .5" diffuse=".3 .3 .3" specular="0 0 0"/>
+    <headlight ambient=".75 .75 .75" diffuse=".2 .2 .2" specular="0 0 0"/>
     <map znear="0.01" zfar="4"/>
   </visual>
   <default>
@@ -119,7 +133,7 @@ def _scene_xml(cfg: TabletopConfig, task_assets: str, task_bodies: str) -> str:
     {task_assets}
   </asset>
   <worldbody>
-    <light name="top" pos="0 0 2" dir="0 0 -1" directional="true" diffuse=".45 .45 .45" castshadow="false"/>
+    <light name="top" pos="0 0 2" dir="0 0 -1" directional="true" diffuse=".2 .2 .2" castshadow="false"/>
     <geom name="table" type="box" size=".9 .6 .02" pos="0 0 {TABLE_Z - 0.02}" material="m_table"/>
     <camera name="left" pos="{cx} 0 {cz}" fovy="{cfg.fovy}"/>
     <camera name="right" pos="{cx + b} 0 {cz}" fovy="{cfg.fovy}"/>
@@ -198,6 +212,7 @@ class TabletopEnv:
         self._wrist: mujoco.Renderer | None = None
         self._closed = False
         self._spec = self._make_spec()
+        _LIVE.add(self)
 
     # ----------------------------------------------------------------------------------- hooks
     def _task_xml(self) -> tuple[str, str]:

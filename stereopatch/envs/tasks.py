@@ -2,11 +2,12 @@
 
 - ``stack_extract``: 1-4 identical stacked blocks at one of five locations right under the
   reference camera; lift exactly the top one. From the high, narrow top view every stack height
-  looks nearly the same (block footprints and heights are randomised per episode so apparent size
-  is no height cue), so only depth tells where to close the gripper. Success: the top block is
-  lifted >= 5 cm and no other block is lifted; failures ``multi`` (more than one block lifted),
-  ``empty`` (nothing lifted: the gripper closed on air, or the episode timed out with nothing
-  lifted). Milestones ``reach``, ``grasp``, ``lift``.
+  looks nearly the same (block heights are random, and footprints are drawn so that the top face's
+  *apparent* size has the same distribution whatever the stack height; flat lighting makes the
+  sliver of side face seen off-axis hard to tell from the top), so only depth tells where to close
+  the gripper. Success: the top block is lifted >= 5 cm and no other block is lifted; failures
+  ``multi`` (more than one block lifted), ``empty`` (nothing lifted: the gripper closed on air, or
+  the episode timed out with nothing lifted). Milestones ``reach``, ``grasp``, ``lift``.
 - ``pick_place``: a block at one of the positions of a 3x3 anchor grid (``split="seen"``) or at a
   held-out position (``"between"`` anchors, up to 5 cm ``"beyond"`` them, or ``"heldout"`` /
   ``"held_out"`` = either); place it in the green target zone. Success: the block rests inside the zone, released.
@@ -53,7 +54,10 @@ class StackExtractEnv(TabletopEnv):
     milestone_names = ("reach", "grasp", "lift")
     MAX_BLOCKS = 4
     DENSITY = 500.0
-    FOOTPRINT_HALF = (0.017, 0.025)  # range of block half widths (x and y drawn independently)
+    # range of the *apparent* block half widths (x and y drawn independently): the half width the
+    # top face has in the reference image, expressed at table distance. The physical footprint is
+    # scaled by the top face's distance, so how large the stack top looks says nothing of its height.
+    APPARENT_HALF = (0.018, 0.025)
     HEIGHT_HALF = (0.0175, 0.0225)  # range of block half heights
     LIFT_SUCCESS = 0.05  # m the top block must rise
     LIFTED = 0.02  # m above its start that counts as lifted
@@ -93,8 +97,10 @@ class StackExtractEnv(TabletopEnv):
         loc = int(options.get("location", rng.integers(len(self.locations))))
         if not 0 <= loc < len(self.locations):
             raise ValueError(f"stack_extract: location must be in 0..{len(self.locations) - 1}, got {loc}")
-        hx, hy = rng.uniform(*self.FOOTPRINT_HALF, size=2)
+        apparent = rng.uniform(*self.APPARENT_HALF, size=2)
         hz = rng.uniform(*self.HEIGHT_HALF)
+        cam_h = self.config.camera_height
+        hx, hy = apparent * (cam_h - 2 * n * hz) / cam_h
         xy = self.locations[loc] + rng.uniform(-0.005, 0.005, size=2)
         self._n, self._loc, self._xy = n, loc, xy
         self._half = np.array([hx, hy, hz])

@@ -77,3 +77,23 @@ def test_expert_noise_varies_demonstrations(envs):
         acts.append(np.array([ex.act() for _ in range(5)]))
     assert not np.allclose(acts[0], acts[1])
     assert np.abs(acts[0] - acts[1]).max() < 0.02
+
+
+def test_stack_top_stays_visible_while_the_grasp_height_is_decided():
+    env = make_env("stack_extract", image_size=(80, 160))
+    try:
+        expert = make_expert(env)
+        for seed in (0, 1):
+            obs = env.reset(seed, options={"n_blocks": 4 - seed})
+            expert.reset(seed)
+            top = env._blocks[env.task_state()["n_blocks"] - 1]
+            n0 = (env.render_segmentation() == top).sum()
+            info = env.info
+            seen = []
+            while expert.phase_name == "to_side":  # descends beside the stack to the grasp height
+                obs, info = env.step(expert.act(obs, info))
+                seen.append((env.render_segmentation() == top).sum() / n0)
+            assert abs(obs.state[2] - env.task_state()["top_pos"][2]) < 0.01  # at grasp height
+            assert min(seen) > 0.95, seen  # the palm never hides the stack top
+    finally:
+        env.close()
