@@ -96,7 +96,8 @@ class Episode:
     def frame(self, t: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """All arrays (or ``keys``) of frame ``t`` (negative counts from the end)."""
         t = self._index(t)
-        return {k: self._read(k, t, t + 1)[0] for k in (keys if keys is not None else self.keys)}
+        keys = list(keys if keys is not None else self.keys)
+        return {k: v[0] for k, v in self._read_many(keys, t, t + 1).items()}
 
     def observation(self, t: int) -> Observation:
         """Frame ``t`` as an Observation. Missing images/depth/state are filled with zeros (their
@@ -194,15 +195,39 @@ class Episode:
         return CorruptChunkError(f"episode {self.path}: chunk {c} of {key!r} (frames {a}-{b}) is {why}",
                                  key, (a, b))
 
+    def _check_chunks(self, key: str, arr, start: int, stop: int) -> range:
+        cf = int(self.manifest["arrays"][key]["chunk_frames"])
+        chunks = range(start // cf, (stop - 1) // cf + 1)
+        for c in chunks:  # zarr returns the fill value for a missing chunk: treat it as damage
+            rel = arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
+            if not (self.path / DATA / key / rel).is_file():
+                raise self._chunk_error(key, c, cf, "missing")
+        return chunks
+
+    def _read_many(self, keys: list[str], start: int, stop: int) -> dict[str, np.ndarray]:
+        """Several keys at once: one round trip through zarr's event loop for all of them."""
+        arrays = {k: self._array(k, stop) for k in keys}
+        for k, arr in arrays.items():
+            self._check_chunks(k, arr, start, stop)
+        if len(keys) > 1:
+            try:
+                import asyncio
+
+                from zarr.core.sync import sync
+
+                async def gather():
+                    return await asyncio.gather(*(a.async_array.getitem(slice(start, stop))
+                                                  for a in arrays.values()))
+
+                return {k: np.asarray(v) for k, v in zip(keys, sync(gather()))}
+            except Exception:
+                pass  # fall through: read key by key so that an error names its key and frames
+        return {k: self._read(k, start, stop) for k in keys}
+
     def _read(self, key: str, start: int, stop: int) -> np.ndarray:
         arr = self._array(key, stop)
         cf = int(self.manifest["arrays"][key]["chunk_frames"])
-        chunks = range(start // cf, (stop - 1) // cf + 1)
-        ndim = arr.ndim
-        for c in chunks:  # zarr returns the fill value for a missing chunk: treat it as damage
-            rel = arr.metadata.encode_chunk_key((c,) + (0,) * (ndim - 1))
-            if not (self.path / DATA / key / rel).is_file():
-                raise self._chunk_error(key, c, cf, "missing")
+        chunks = self._check_chunks(key, arr, start, stop)
         try:
             return np.asarray(arr[start:stop])
         except Exception as e:

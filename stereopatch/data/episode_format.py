@@ -85,7 +85,8 @@ def _fsync_path(path: Path, directory: bool = False) -> None:
     except OSError:
         return
     try:
-        os.fsync(fd)
+        # data files: fdatasync flushes contents and the size, which is all a reader needs
+        (os.fsync if directory else getattr(os, "fdatasync", os.fsync))(fd)
     except OSError:  # some filesystems refuse fsync on directories
         pass
     finally:

@@ -174,7 +174,7 @@ def test_corrupted_chunk_names_episode_and_frames(tmp_path):
     with EpisodeWriter(path, _meta(), flush_every=3) as w:
         for t in range(6):
             w.append(_frame(t))
-    chunk = path / "data" / "rgb" / "c" / "3" / "0" / "0" / "0"
+    chunk = path / "data" / "rgb" / "c.3.0.0.0"
     raw = bytearray(chunk.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     chunk.write_bytes(bytes(raw))
@@ -188,11 +188,11 @@ def test_corrupted_chunk_names_episode_and_frames(tmp_path):
         _assert_frame_equal(ep.frame(t), _frame(t))
     np.testing.assert_array_equal(ep.frame(3, keys=["state"])["state"], _frame(3)["state"])
     # small arrays share chunks: damage reports the whole range the chunk covers
-    (path / "data" / "state" / "c" / "0" / "0").write_bytes(b"garbage")
+    (path / "data" / "state" / "c.0.0").write_bytes(b"garbage")
     with pytest.raises(CorruptChunkError, match=r"'state' \(frames 0-5\)"):
         ep.array("state")
     # a missing chunk file is damage too, never silent zeros
-    (path / "data" / "depth" / "c" / "5" / "0" / "0").unlink()
+    (path / "data" / "depth" / "c.5.0.0").unlink()
     with pytest.raises(CorruptChunkError, match=r"chunk 5 of 'depth' \(frames 5-5\) is missing"):
         ep.frame(5)
 
