@@ -65,3 +65,26 @@ class ToyImagePolicy:
 
     def noise(self, n, seed):
         return np.random.default_rng(seed).standard_normal((n, self.H_chunk, self.A))
+
+
+def tiny_policy_config(head: str = "act", grid=(4, 8), variant: str = "stereopatch", n_obs_steps: int = 1):
+    """A policy config small enough to build and run in milliseconds (images ``grid * 16`` pixels)."""
+    import dataclasses
+
+    from stereopatch.config import (ACTConfig, DPConfig, FusionConfig, WristConfig, compact_perception,
+                                    get_preset)
+
+    perc = dataclasses.replace(compact_perception(variant, grid), fusion=FusionConfig(width=32, heads=2, blocks=2))
+    return dataclasses.replace(
+        get_preset("compact"), head=head, perception=perc, n_obs_steps=n_obs_steps,
+        wrist=WristConfig(image_size=(16, 16), channels=(8, 16), tokens=4),
+        act=ACTConfig(d_model=32, nheads=2, enc_layers=1, dec_layers=1, cvae_layers=1, ffn_dim=64, latent_dim=8,
+                      dropout=0.0, token_pool=1),
+        dp=DPConfig(down_dims=(16, 32), token_pool=2, token_dim=16, cond_dim=32, step_embed_dim=16),
+        chunk=10, n_action_steps=5)
+
+
+def tiny_policy(head: str = "act", grid=(4, 8), variant: str = "stereopatch", n_obs_steps: int = 1, seed: int = 0):
+    from stereopatch.policy import build_policy
+
+    return build_policy(tiny_policy_config(head, grid, variant, n_obs_steps), seed=seed)

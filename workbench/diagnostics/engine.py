@@ -1,0 +1,208 @@
+"""The diagnostics' bridge to a :class:`stereopatch.policy.Policy` (explicit API, no hooks).
+
+Everything here calls the Policy's public pieces: ``infer`` (batched, with ``noise``),
+``to_tensors``, ``features``, ``perception_tokens(capture=...)``, ``wrist_tokens``,
+``actions_from_tokens`` (the differentiable tokens -> normalised actions map), ``sample_noise``.
+
+Frame analysis (:func:`analyze_frame`) does one forward pass with capture and one backward pass:
+frozen features -> perception tokens + Trace -> head from the tokens with autograd on -> the
+saliency backward. Its actions equal ``infer``'s; the Trace feeds the :class:`AttentionBundle`.
+
+Observation history: for policies that condition on ``n_obs_steps > 1`` steps the diagnostics use a
+*static* history (the analysed frame repeated), so results depend on one frame only; saliency is
+taken with respect to the current (last) step's tokens, earlier steps held fixed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from stereopatch.types import Observation, Trace
+
+from .attention import AttentionBundle
+from .saliency import Saliency, token_saliency
+from .swaps import NoiseFn, PredictFn
+
+
+def _noise_np(policy: Any, n: int, seed: int, steps: int | None = None) -> np.ndarray | None:
+    """Per-observation sampler noise with the observation axis first (``(n, ...)``), or None (ACT)."""
+    nz = policy.sample_noise(n, seed=seed, steps=steps)
+    if nz is None:
+        return None
+    nz = nz.detach().cpu().numpy()
+    if nz.ndim == 4:  # (1 + steps, B, H, A) with ddim_eta > 0: observation axis first for slicing
+        nz = np.moveaxis(nz, 1, 0)
+    return nz
+
+
+def _noise_for_policy(noise: np.ndarray | None) -> torch.Tensor | None:
+    if noise is None:
+        return None
+    nz = torch.as_tensor(np.asarray(noise), dtype=torch.float32)
+    return nz.movedim(0, 1) if nz.ndim == 4 else nz
+
+
+def noise_fn(policy: Any, steps: int | None = None) -> NoiseFn:
+    """``noise_fn(n, seed)`` for :func:`swaps.swap_deltas`: the policy's own sampler noise."""
+    return lambda n, seed: _noise_np(policy, n, seed, steps)
+
+
+def _history(policy: Any) -> list | None:
+    return [] if getattr(policy, "n_obs_steps", 1) > 1 else None  # [] = static history (frame repeated)
+
+
+def predict_fn(policy: Any, steps: int | None = None) -> PredictFn:
+    """``predict(observations, noise) -> (normalised (B, chunk, A), raw (B, chunk, A))`` with one
+    batched ``policy.infer`` call."""
+
+    def predict(obs: list[Observation], noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        out = policy.infer(list(obs), noise=_noise_for_policy(noise), steps=steps, history=_history(policy))
+        return np.asarray(out.actions_normalized), np.asarray(out.actions)
+
+    return predict
+
+
+@dataclass
+class FrameTokens:
+    """One frame's tensors on the policy's device (batch 1 unless stated).
+
+    feats   frozen features ``{name: (B, [T_o,] N_p, C_f)}``; T_sp ``(B, N_out, C)`` and wrist
+    ``(B, N_w, D)`` of the current step; T_past / W_past the earlier steps' tokens or None; state
+    ``(B, [T_o,] S)`` robot units.
+    """
+
+    feats: dict[str, torch.Tensor]
+    T_sp: torch.Tensor
+    wrist: torch.Tensor
+    state: torch.Tensor
+    trace: Trace | None
+    T_past: torch.Tensor | None = None
+    W_past: torch.Tensor | None = None
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+def frame_tokens(policy: Any, obs: Observation | Sequence[Observation], capture: bool = True) -> FrameTokens:
+    """Frozen features, perception tokens (+ Trace when ``capture``) and wrist tokens of a frame."""
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+    t, _ = policy.to_tensors(obs)
+    feats = policy.features(t["rgb"], t["depth"], timing=timing)
+    T_o = getattr(policy, "n_obs_steps", 1)
+    wrist_img, state = t["wrist"], t["state"]
+    if T_o > 1:  # static history: the frame repeated on the step axis
+        feats = {k: v[:, None].expand(v.shape[0], T_o, *v.shape[1:]).contiguous() for k, v in feats.items()}
+        wrist_img = wrist_img[:, None].expand(wrist_img.shape[0], T_o, *wrist_img.shape[1:]).contiguous()
+        state = state[:, None].expand(state.shape[0], T_o, state.shape[-1]).contiguous()
+    t1 = time.perf_counter()
+    with torch.no_grad():
+        T, trace = policy.perception_tokens(feats, capture=capture)
+        W = policy.wrist_tokens(wrist_img)
+    t2 = time.perf_counter()
+    timing["tokens"] = (t2 - t1) * 1e3
+    timing["features"] = (t1 - t0) * 1e3
+    if T_o > 1:
+        return FrameTokens(feats=feats, T_sp=T[:, -1], wrist=W[:, -1], state=state, trace=trace,
+                           T_past=T[:, :-1], W_past=W[:, :-1], timing=timing)
+    return FrameTokens(feats=feats, T_sp=T, wrist=W, state=state, trace=trace, timing=timing)
+
+
+def token_action_fn(policy: Any, ft: FrameTokens, noise: torch.Tensor | None = None, steps: int | None = None,
+                    units: str = "normalized"):
+    """``fn(T_sp, wrist) -> A_hat (B, chunk, A)``: the policy head as a differentiable function of the
+    current step's tokens (normalised units, or robot units with ``units="raw"``)."""
+    if units not in ("normalized", "raw"):
+        raise ValueError(f"units must be 'normalized' or 'raw', got {units!r}")
+
+    def fn(u: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        if ft.T_past is not None:
+            u = torch.cat([ft.T_past.to(u.dtype), u[:, None]], 1)
+            w = torch.cat([ft.W_past.to(w.dtype), w[:, None]], 1)
+        A = policy.actions_from_tokens(u, w, ft.state, noise=noise, steps=steps)
+        return policy.unnormalize_actions(A) if units == "raw" else A
+
+    return fn
+
+
+def _image_hw(obs: Observation | Sequence[Observation]) -> tuple[int, int]:
+    o = obs if isinstance(obs, Observation) else obs[0]
+    return int(o.rgb.shape[0]), int(o.rgb.shape[1])
+
+
+def frame_saliency(policy: Any, obs: Observation, *, noise: Any = None, seed: int = 0, steps: int | None = None,
+                   units: str = "normalized", ft: FrameTokens | None = None) -> tuple[Saliency, np.ndarray]:
+    """Action-response saliency of one frame and the normalised actions it was taken on
+    ``(chunk, A)``. DP: the fixed ``noise`` (default: ``policy.sample_noise(1, seed)``)."""
+    ft = ft or frame_tokens(policy, obs, capture=False)
+    nz = _resolve_noise(policy, noise, seed, steps)
+    fn = token_action_fn(policy, ft, nz, steps, units)
+    s_T, s_w, obj, A = token_saliency(fn, ft.T_sp, ft.wrist)
+    grid = tuple(policy.perception.grid)
+    G = s_T.shape[1] // (grid[0] * grid[1])
+    sal = Saliency(perception=s_T[0].reshape(G, *grid), wrist=s_w[0], grid=grid, image_hw=_image_hw(obs),
+                   objective=float(obj[0]), units=units)
+    return sal, A[0]
+
+
+def _resolve_noise(policy: Any, noise: Any, seed: int, steps: int | None) -> torch.Tensor | None:
+    if getattr(policy, "head_kind", "act") == "act":
+        return None
+    if noise is None:
+        return policy.sample_noise(1, seed=seed, steps=steps)
+    nz = torch.as_tensor(np.asarray(noise), dtype=torch.float32)
+    if nz.ndim == 2:  # (H, A) for one observation
+        nz = nz[None]
+    return nz.to(policy.device)
+
+
+@dataclass
+class FrameAnalysis:
+    """Everything one frame's panel needs, from one forward (with capture) and one backward pass.
+
+    actions_normalized (chunk, A), actions (chunk, A) robot units; attention None for policies
+    without cross-attention (control variants); saliency of T_sp and wrist tokens.
+    """
+
+    actions_normalized: np.ndarray
+    actions: np.ndarray
+    attention: AttentionBundle | None
+    saliency: Saliency
+    trace: Trace | None
+    timing: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"actions": self.actions.tolist(), "actions_normalized": self.actions_normalized.tolist(),
+                "attention": None if self.attention is None else self.attention.to_dict(),
+                "saliency": self.saliency.to_dict(include_maps=False),
+                "timing_ms": {k: round(v, 3) for k, v in self.timing.items()}}
+
+
+def analyze_frame(policy: Any, obs: Observation, *, noise: Any = None, seed: int = 0, steps: int | None = None,
+                  units: str = "normalized", with_points: bool = True) -> FrameAnalysis:
+    """One frame: actions, Trace -> AttentionBundle, and action-response saliency (module docstring)."""
+    t0 = time.perf_counter()
+    ft = frame_tokens(policy, obs, capture=True)
+    sal, A_units = frame_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
+    t1 = time.perf_counter()
+    with torch.no_grad():
+        A = torch.as_tensor(A_units)[None].to(policy.device)
+        if units == "raw":
+            A_raw = A
+            A_n = policy.normalizer.normalize_action(A)
+        else:
+            A_n, A_raw = A, policy.unnormalize_actions(A)
+    trace = ft.trace
+    if trace is not None:
+        trace.wrist = ft.wrist.detach()
+    att = None
+    if trace is not None and trace.alpha:
+        att = AttentionBundle.from_trace(trace, depth=obs.depth if with_points else None,
+                                         camera=obs.camera if with_points else None)
+    t2 = time.perf_counter()
+    timing = {**ft.timing, "forward_backward": (t1 - t0) * 1e3, "bundle": (t2 - t1) * 1e3, "total": (t2 - t0) * 1e3}
+    return FrameAnalysis(actions_normalized=A_n[0].float().cpu().numpy(), actions=A_raw[0].float().cpu().numpy(),
+                         attention=att, saliency=sal, trace=trace, timing=timing)
