@@ -131,9 +131,10 @@ class StepInfo:
     extras: dict[str, Any] = field(default_factory=dict)
 
     def outcome(self) -> dict[str, Any]:
-        """The episode outcome as stored in manifests: success, milestones, failure class."""
+        """The episode outcome in the episode store's manifest form: ``success``, ``milestones``
+        (name -> reached), ``failure_class``, ``steps``."""
         return {"success": bool(self.success), "milestones": {k: bool(v) for k, v in self.milestones.items()},
-                "failure": self.failure, "steps": int(self.step)}
+                "failure_class": self.failure, "steps": int(self.step)}
 
 
 @runtime_checkable

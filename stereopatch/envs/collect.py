@@ -89,9 +89,7 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
                     d = source.compute(obs) if source is not None else obs.depth
                     w.append(_frame(obs, action, d))
                     obs, info = env.step(action)
-                outcome = info.outcome()
-                w.close({"success": bool(info.success), "milestones": outcome["milestones"],
-                         "failure_class": info.failure, "steps": info.step, "seed": s})
+                w.close({**info.outcome(), "seed": s})
             summary["episodes"] += 1
             summary["successes"] += int(info.success)
             summary["frames"] += info.step

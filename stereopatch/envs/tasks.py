@@ -303,6 +303,7 @@ def make_env(task: str, *, preset: str | None = None, **kw: Any) -> TabletopEnv:
         if preset not in PRESET_IMAGE_SIZES:
             raise KeyError(f"unknown preset {preset!r}; known presets: {', '.join(PRESET_IMAGE_SIZES)}")
         kw.setdefault("image_size", PRESET_IMAGE_SIZES[preset])
-    if "image_size" in kw:
-        kw["image_size"] = tuple(int(v) for v in kw["image_size"])
+    for key in ("image_size", "wrist_size"):  # lists from JSON / the CLI
+        if key in kw:
+            kw[key] = tuple(int(v) for v in kw[key])
     return TASKS[task](**kw)

@@ -122,3 +122,16 @@ def test_paper_preset_and_options():
         env.close()
     with pytest.raises(TypeError, match="unknown options"):
         make_env("stack_extract", resolution=3)
+
+
+def test_spec_and_outcome_round_trip(stack_env):
+    import json
+
+    from stereopatch.envs.base import EnvSpec, StepInfo
+
+    spec = stack_env.spec
+    back = EnvSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert back.to_dict() == spec.to_dict()
+    assert np.array_equal(spec.clip_action([9, -9, 9, 2]), spec.action_high * [1, 0, 1, 1] + spec.action_low * [0, 1, 0, 0])
+    out = StepInfo(success=False, milestones={"reach": True}, failure="multi", done=True, step=5).outcome()
+    assert out == {"success": False, "milestones": {"reach": True}, "failure_class": "multi", "steps": 5}
