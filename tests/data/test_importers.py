@@ -20,7 +20,7 @@ from stereopatch import geometry as G  # noqa: E402
 from stereopatch.data.cli import import_episodes  # noqa: E402
 from stereopatch.data.importers import ImportFormatError, import_dataset  # noqa: E402
 from stereopatch.data.importers.lerobot import DEPTH_QMAX, dequantize_depth  # noqa: E402
-from stereopatch.data.store import open_episode  # noqa: E402
+from stereopatch.data.store import PathEscapeError, open_episode  # noqa: E402
 from stereopatch.pointcloud import UncalibratedError, observation_points  # noqa: E402
 
 H, W = 32, 48
@@ -231,6 +231,41 @@ def test_lerobot_selected_episode_calibration_and_zero_code(tmp_path, lerobot_sr
     assert obs.depth[0, 0] == 0.0  # code 0 -> invalid on request
     pts, cols = observation_points(obs)
     assert len(pts) == H * W - 1 and cols.dtype == np.uint8
+
+
+def test_lerobot_default_hevc_12bit_depth_decodes_to_codes(tmp_path):
+    """LeRobot's default depth stream (HEVC, yuv420p12le) decodes to its 12-bit codes."""
+    from stereopatch.data.importers.lerobot import _video_frames
+
+    codes = [_quantize(_depth(0, i), **DEPTH_Q) for i in range(3)]
+    path = tmp_path / "depth.mp4"
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("libx265", rate=FPS)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p12le"
+        s.options = {"x265-params": "lossless=1:log-level=error"}
+        for k, q in enumerate(codes):
+            fr = av.VideoFrame.from_ndarray(q, format="gray12le")
+            fr.pts = k
+            for pkt in s.encode(fr):
+                out.mux(pkt)
+        for pkt in s.encode():
+            out.mux(pkt)
+    got = list(_video_frames(path, np.arange(3) / FPS, 0.04, True, "test"))
+    assert len(got) == 3
+    for g, q in zip(got, codes):
+        assert g.dtype == np.uint16 and np.abs(g.astype(int) - q).max() <= 1
+
+
+def test_lerobot_paths_stay_inside_the_dataset(tmp_path, lerobot_src):
+    import shutil
+
+    src = tmp_path / "copy"
+    shutil.copytree(lerobot_src, src)
+    info = json.loads((src / "meta" / "info.json").read_text())
+    info["data_path"] = "../../{chunk_index}/secret-{file_index}.parquet"
+    (src / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(PathEscapeError, match="outside the data root"):
+        import_dataset("lerobot", src, tmp_path / "o", episodes=[0])
 
 
 def test_import_command(tmp_path, capsys, lerobot_src):

@@ -96,7 +96,7 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
                                             f"but {len(w)} were read")
                 w.close(src.outcome)
         except (EpisodeError, ImportFormatError) as e:
-            raise type(e)(f"importing {src.name}: {e}") from None
+            raise ImportFormatError(f"importing {src.name}: {e}") from e
         written.append(path)
         if progress is not None:
             progress(src, path)

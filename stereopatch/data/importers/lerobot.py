@@ -26,7 +26,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from ..episode_format import EpisodeMeta
+from ..episode_format import EpisodeMeta, resolve_in_root
 from .common import EpisodeSource, ImportFormatError, decode_image_bytes, safe_key
 
 # LeRobot's depth quantiser (lerobot.configs.video / lerobot.datasets.depth_utils)
@@ -269,6 +269,13 @@ class LeRobotDataset:
             if k in cams or k in BOOKKEEPING or f.get("dtype") in ("string", "str"):
                 continue
             self.key_map[k] = {"observation.state": "state", "action": "action"}.get(k, safe_key(k))
+        used: set[str] = set()
+        for k, v in self.key_map.items():  # two features must never land on one native key
+            base, i = v, 1
+            while v in used:
+                v, i = f"{base}_{i}", i + 1
+            used.add(v)
+            self.key_map[k] = v
         self.tasks = _read_tasks(self.root)
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
@@ -307,6 +314,7 @@ class LeRobotDataset:
                                                  file_index=int(row.get("data/file_index", 0)),
                                                  episode_chunk=int(row.get("data/chunk_index", 0)),
                                                  episode_index=e)
+        path = resolve_in_root(path, self.root)  # info.json templates must not lead outside the dataset
         table = self._data_table(path)
         table = table.filter(pc.equal(table.column("episode_index"), e))
         if "frame_index" in table.column_names:
@@ -362,6 +370,7 @@ class LeRobotDataset:
                     video_key=feat, chunk_index=int(row.get(f"videos/{feat}/chunk_index", 0)),
                     file_index=int(row.get(f"videos/{feat}/file_index", 0)),
                     episode_chunk=int(row.get(f"videos/{feat}/chunk_index", 0)), episode_index=e)
+                vpath = resolve_in_root(vpath, self.root)
                 t0 = float(row.get(f"videos/{feat}/from_timestamp", 0.0))
                 streams[key] = (feat, _video_frames(vpath, t0 + ts, self.tol, feat in self.depth_keys,
                                                     f"episode {e} {feat}"))
