@@ -103,7 +103,9 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
     """Deltas of every pair, batched: one ``predict`` call per ``chunk_pairs`` pairs (3 inputs each).
 
     Pair ``i`` uses noise ``noise_fn(len(pairs), seed)[i]`` for all three of its predictions, so the
-    result does not depend on ``chunk_pairs`` and equals :func:`swap_deltas_loop`.
+    result does not depend on ``chunk_pairs`` and equals :func:`swap_deltas_loop` (up to float
+    rounding). A swapped input identical to the base (e.g. a frame swapped with itself) is not
+    evaluated again: it reuses the base row, so its delta is exactly 0.
     """
     _check_units(units)
     if k < 1:
@@ -114,19 +116,36 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
     out: list[SwapResult] = []
     for s in range(0, len(pairs), chunk_pairs):
         chunk = pairs[s:s + chunk_pairs]
-        n = len(chunk)
         obs: list[Observation] = []
-        for p in chunk:
-            obs.extend(swapped(p))  # base, depth-swapped, rgb-swapped
-        nz = None if noise is None else np.repeat(noise[s:s + n], 3, axis=0)
-        a_norm, a_raw = predict(obs, nz)
-        a = np.asarray(a_norm if units == "normalized" else a_raw).reshape(n, 3, *np.shape(a_norm)[1:])
-        kk = min(k, a.shape[2])
+        nz_idx: list[int] = []
+        slots: list[tuple[int, int, int]] = []  # per pair: batch rows of base, depth-swapped, rgb-swapped
         for i, p in enumerate(chunk):
-            dd, dr = _deltas(a[i, 0], a[i, 1], a[i, 2], kk)
+            b, dz, di = swapped(p)
+            rows = []
+            for o, same in ((b, False), (dz, _same(p.base.depth, p.donor.depth)),
+                            (di, _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right))):
+                if same:  # identical input to the base: reuse its row (a zero delta by definition)
+                    rows.append(rows[0])
+                    continue
+                rows.append(len(obs))
+                obs.append(o)
+                nz_idx.append(s + i)
+            slots.append((rows[0], rows[1], rows[2]))
+        nz = None if noise is None else noise[np.asarray(nz_idx)]
+        a_norm, a_raw = predict(obs, nz)
+        a = np.asarray(a_norm if units == "normalized" else a_raw)
+        kk = min(k, a.shape[1])
+        for p, (r0, r1, r2) in zip(chunk, slots):
+            dd, dr = _deltas(a[r0], a[r1], a[r2], kk)
             out.append(SwapResult(d_depth=dd, d_rgb=dr, ratio=_ratio(dd, dr), k=kk, units=units, label=p.label,
                                   base_ref=dict(p.base_ref), donor_ref=dict(p.donor_ref)))
     return out
+
+
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a is b or (a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
 
 
 def swap_deltas_loop(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, units: str = "normalized",
