@@ -7,8 +7,8 @@ not the percentile of the sum). Against a control rate ``control_hz`` (default 3
 ``budget_ms = 1000 / control_hz``, ``headroom_ms = budget_ms - serial_p95_ms`` (and the p50 one),
 ``fits = serial_p95_ms <= budget_ms``.
 
-Stages: ``stereo_depth`` (OpenCV StereoSGBM on the frame's stereo pair: through ``stereopatch.depth``
-when that module offers it, else the same SGBM setting called here), ``rgb_encoder``,
+Stages: ``stereo_depth`` (OpenCV StereoSGBM on the frame's stereo pair through
+``stereopatch.depth``; skipped for frames without a right image), ``rgb_encoder``,
 ``depth_encoder``, ``fusion`` (projections + fusion or the control), ``head`` (wrist encoder, state
 embedding, observation sequence and the action head; for DP one budget per DDIM step count).
 """
@@ -116,37 +116,102 @@ def budget(label: str, samples: Mapping[str, Sequence[float]], control_hz: float
 # stereo depth stage
 
 
-def stereo_depth_fn(left: np.ndarray, right: np.ndarray, fx: float, baseline: float,
-                    num_disparities: int = 64, block_size: int = 5) -> tuple[Callable[[], Any], str]:
-    """A zero-argument callable computing metric depth from a rectified stereo pair, and its source.
+def stereo_depth_stage(obs: Any, baseline: float | None = None) -> tuple[Callable[[], Any], str] | None:
+    """A zero-argument callable computing the frame's stereo depth, and what it runs; None when the
+    frame has no right image or no camera.
 
-    Uses ``stereopatch.depth`` when it provides a stereo depth source, else OpenCV StereoSGBM in
-    3-way mode with the setting DESIGN.md section 7 measured (64 disparities, block 5).
+    Uses ``stereopatch.depth.StereoSGBMDepth`` (OpenCV StereoSGBM, 3-way, 64 disparities, block 5)
+    on ``obs.rgb`` / ``obs.rgb_right``; ``baseline`` (metres) overrides ``obs.extras['stereo_baseline']``
+    (stored episodes may not carry it; the stage's cost barely depends on it).
     """
-    try:  # the library's own depth source, when it exists
-        from stereopatch import depth as sp_depth  # type: ignore[attr-defined]
+    if getattr(obs, "rgb_right", None) is None or getattr(obs, "camera", None) is None:
+        return None
+    from stereopatch.depth import StereoPair, StereoSGBMDepth
 
-        for name in ("stereo_depth", "sgbm_depth", "StereoSGBMDepth"):
-            obj = getattr(sp_depth, name, None)
-            if obj is None:
-                continue
-            if isinstance(obj, type):
-                inst = obj()
-                return (lambda: inst(left, right, fx, baseline)), f"stereopatch.depth.{name}"
-            return (lambda: obj(left, right, fx=fx, baseline=baseline)), f"stereopatch.depth.{name}"
-    except ImportError:
-        pass
-    import cv2
+    b = baseline if baseline is not None else obs.extras.get("stereo_baseline", 0.06)
+    rng = obs.extras.get("depth_range")
+    pair = StereoPair(left=obs.rgb, right=obs.rgb_right, K=obs.camera.K, baseline=float(b),
+                      depth_range=None if rng is None else (float(rng[0]), float(rng[1])))
+    src = StereoSGBMDepth()
+    return (lambda: src.compute(pair)), "stereopatch.depth.StereoSGBMDepth (OpenCV SGBM 3-way, 64 disp, block 5)"
 
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
-                                 P1=8 * 3 * block_size ** 2, P2=32 * 3 * block_size ** 2,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
-    def run() -> np.ndarray:
-        a = cv2.cvtColor(np.ascontiguousarray(left), cv2.COLOR_RGB2GRAY)
-        b = cv2.cvtColor(np.ascontiguousarray(right), cv2.COLOR_RGB2GRAY)
-        disp = sgbm.compute(a, b).astype(np.float32) / 16.0
-        with np.errstate(divide="ignore"):
-            return np.where(disp > 0, fx * baseline / disp, 0.0).astype(np.float32)
+# ----------------------------------------------------------------------------------------------
+# a policy's stages
 
-    return run, "opencv StereoSGBM 3-way (workbench.diagnostics fallback)"
+
+def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
+                   dp_steps: Sequence[int] | None = None, stereo: bool = True, stereo_baseline: float | None = None,
+                   end_to_end: bool = True) -> list[LatencyBudget]:
+    """Warm batch-1 latency of every stage of ``policy`` on observation ``obs`` and the budgets.
+
+    Stages are timed in isolation under ``torch.inference_mode`` through the Policy's public pieces:
+    ``stereo_depth`` (when ``stereo`` and the frame has a right image), ``rgb_encoder`` /
+    ``depth_encoder`` (or ``raw_patches`` for the raw RGB-D control), ``fusion``
+    (``perception_tokens``), ``wrist`` (``wrist_tokens``) and ``head`` (``actions_from_tokens``).
+    ACT gives one budget; DP one per DDIM step count in ``dp_steps`` (default: the configured count
+    and 4, 8, 16), each with ``head_per_step_ms`` in its extras. With ``end_to_end`` each budget's
+    extras also hold the measured ``policy.infer`` p50/p95 (the serial sum is an estimate of it).
+    For ``n_obs_steps > 1`` the fusion, wrist and head stages run on all steps (as ``infer`` does;
+    earlier steps' frozen features are cached, so the encoders run on one frame).
+    """
+    import torch
+
+    from .engine import frame_tokens
+
+    t, _ = policy.to_tensors(obs)
+    rgb, depth = t["rgb"], t["depth"]
+    P = policy.perception
+    samples: dict[str, list[float]] = {}
+    sources: dict[str, str] = {}
+    if stereo:
+        st = stereo_depth_stage(obs, stereo_baseline)
+        if st is not None:
+            fn, sources["stereo_depth"] = st
+            samples["stereo_depth"] = time_ms(fn, reps, warmup)
+    ft = frame_tokens(policy, obs, capture=False)
+    T_o = getattr(policy, "n_obs_steps", 1)
+    wrist_img = t["wrist"]
+    if T_o > 1:
+        wrist_img = wrist_img[:, None].expand(1, T_o, *wrist_img.shape[1:]).contiguous()
+    T_full = ft.T_sp if ft.T_past is None else torch.cat([ft.T_past, ft.T_sp[:, None]], 1)
+    W_full = ft.wrist if ft.W_past is None else torch.cat([ft.W_past, ft.wrist[:, None]], 1)
+    with torch.inference_mode():
+        if P.rgb_encoder is not None:
+            samples["rgb_encoder"] = time_ms(lambda: P.rgb_encoder(rgb), reps, warmup)
+            sources["rgb_encoder"] = type(P.rgb_encoder).__name__
+        if P.depth_encoder is not None:
+            samples["depth_encoder"] = time_ms(lambda: P.depth_encoder(depth), reps, warmup)
+            sources["depth_encoder"] = type(P.depth_encoder).__name__
+        if getattr(P, "raw", None) is not None:
+            samples["raw_patches"] = time_ms(lambda: P.raw(rgb, depth), reps, warmup)
+        samples["fusion"] = time_ms(lambda: policy.perception_tokens(ft.feats), reps, warmup)
+        sources["fusion"] = f"perception variant {P.variant}"
+        samples["wrist"] = time_ms(lambda: policy.wrist_tokens(wrist_img), reps, warmup)
+        if policy.head_kind == "act":
+            configs: list[int | None] = [None]
+        else:
+            default = int(policy.cfg.dp.inference_steps)
+            configs = list(dict.fromkeys(dp_steps if dp_steps else [default, 4, 8, 16]))
+        out = []
+        for steps in configs:
+            noise = policy.sample_noise(1, seed=0, steps=steps)
+            head = time_ms(lambda: policy.actions_from_tokens(T_full, W_full, ft.state, noise=noise, steps=steps),
+                           reps, warmup)
+            label = "act" if steps is None else f"dp-ddim{steps}"
+            b = budget(label, {**samples, "head": head}, control_hz,
+                       {**sources, "head": label.upper() if steps is None else f"DP, {steps} DDIM steps"})
+            if steps is not None:
+                b.extras["ddim_steps"] = int(steps)
+                b.extras["head_per_step_ms"] = round(b.stages[-1].p50_ms / steps, 4)
+            if end_to_end:
+                nz = None if noise is None else noise[0]
+                hist = [] if T_o > 1 else None
+                e2e = StageTiming.from_samples(
+                    "infer", time_ms(lambda: policy.infer(obs, noise=nz, steps=steps, history=hist), reps, warmup))
+                b.extras["infer_p50_ms"] = round(e2e.p50_ms, 4)
+                b.extras["infer_p95_ms"] = round(e2e.p95_ms, 4)
+            b.extras["reps"] = int(reps)
+            b.extras["threads"] = int(torch.get_num_threads())
+            out.append(b)
+    return out
