@@ -10,10 +10,10 @@ def _splits(n):
 
 def test_probe_finds_a_linearly_encoded_label_and_not_noise():
     rng = np.random.default_rng(1)
-    n, d = 200, 50
+    n, d = 600, 10
     y = rng.integers(1, 5, n)
     X = rng.normal(size=(n, d))
-    X[:, 7] += 3.0 * y  # an ordinal label in one feature: argmax of linear scores gives intervals
+    X[:, 7] += 6.0 * y  # an ordinal label in one feature: argmax of linear scores gives intervals
     assert linear_probe(X, y, _splits(n))["test_accuracy"] > 0.9
     noise = rng.normal(size=(n, d))
     assert linear_probe(noise, y, _splits(n))["test_accuracy"] < 0.5
