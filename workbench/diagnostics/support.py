@@ -185,3 +185,18 @@ def scale_region(region: Region, src_hw: tuple[int, int], dst_hw: tuple[int, int
     sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
     u0, v0, u1, v1 = (float(x) for x in arr)
     return ((u0 + 0.5) * sx - 0.5, (v0 + 0.5) * sy - 0.5, (u1 + 0.5) * sx - 0.5, (v1 + 0.5) * sy - 0.5)
+
+
+def compare_support(policies: dict[str, Any], obs: Any, region: Region, *, k: float = 3.0, ring: int = 1,
+                    seed: int = 0, units: str = "normalized") -> list[SupportResult]:
+    """The same frame and region on several policies (e.g. grids 10x20, 20x40, 30x60): each policy's
+    saliency map of the frame, scored by :func:`grid_support` on its own grid. ``region`` is in the
+    frame's pixels; every policy sees the same frame (its encoders resize to their own grid)."""
+    from .engine import frame_saliency  # torch only when policies are involved
+
+    image_hw = (int(obs.rgb.shape[0]), int(obs.rgb.shape[1]))
+    out = []
+    for label, pol in policies.items():
+        sal, _ = frame_saliency(pol, obs, seed=seed, units=units)
+        out.append(grid_support(sal.map, region, image_hw, k=k, ring=ring, response_kind="saliency", label=label))
+    return out

@@ -97,7 +97,7 @@ class LatencyBudget:
     def to_dict(self) -> dict[str, Any]:
         return {"label": self.label, "stages": [s.to_dict() for s in self.stages],
                 "serial_p50_ms": round(self.serial_p50_ms, 4), "serial_p95_ms": round(self.serial_p95_ms, 4),
-                "control_hz": self.control_hz, "budget_ms": round(self.budget_ms, 4),
+                "control_hz": self.control_hz, "budget_ms": self.budget_ms,
                 "headroom_ms": round(self.headroom_ms, 4), "headroom_p50_ms": round(self.headroom_p50_ms, 4),
                 "fits": self.fits, **self.extras}
 

@@ -1,0 +1,538 @@
+"""``workbench attention | swap | saliency | support | profile``: the diagnostics, headless.
+
+Every command loads a policy checkpoint (``--policy DIR``), picks a frame from an episode folder
+(``--episodes DIR --episode NAME|INDEX --frame T``), prints a short text report, or with ``--json``
+one JSON object (schemas in docs/diagnostics.md). Bad input (unknown episode, frame out of range,
+patch outside the grid, box outside the image, ...) prints one line on stderr and exits with 2.
+Heavy imports (torch, the policy) happen inside the commands, so ``--help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import functools
+import json as _json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Callable, Literal, Optional
+
+PROG = "workbench"
+
+
+class DiagnosticsInputError(ValueError):
+    """Bad command-line input; the message says what is wrong and what is allowed."""
+
+
+def _guarded(name: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """Turn the expected input errors of a command into one stderr line and exit status 2."""
+
+    def deco(fn: Callable[..., int]) -> Callable[..., int]:
+        @functools.wraps(fn)
+        def run(*args: Any, **kw: Any) -> int:
+            try:
+                return fn(*args, **kw)
+            except (ValueError, IndexError, KeyError, FileNotFoundError, NotADirectoryError) as e:
+                msg = e.args[0] if (isinstance(e, KeyError) and e.args) else str(e)
+                print(f"{PROG} {name}: {msg}", file=sys.stderr)
+                return 2
+
+        return run
+
+    return deco
+
+
+# ----------------------------------------------------------------------------------------------
+# loading
+
+
+def _load_policy(path: str):
+    from stereopatch.checkpoint import load_policy
+
+    p = Path(path)
+    if not p.exists():
+        raise DiagnosticsInputError(f"policy checkpoint {path!r} does not exist")
+    return load_policy(p)
+
+
+def _episodes(root: str) -> list[tuple[str, Path]]:
+    """``[(name, path)]`` of the episodes under ``root``; the name is the path relative to root."""
+    from stereopatch.data.store import list_episodes
+
+    r = Path(root)
+    if not r.exists():
+        raise DiagnosticsInputError(f"episode folder {root!r} does not exist")
+    paths = list_episodes(r)
+    if not paths:
+        raise DiagnosticsInputError(f"no episodes under {root!r}")
+    return [(p.name if p == r else str(p.relative_to(r)), p) for p in paths]
+
+
+def _select_episode(root: str, episode: str):
+    """Open the episode named ``episode`` (its name, its folder name, or its index in the sorted
+    listing) under ``root``."""
+    from stereopatch.data.store import open_episode
+
+    eps = _episodes(root)
+    names = [n for n, _ in eps]
+    hit = [p for n, p in eps if n == episode]
+    if not hit:
+        hit = [p for n, p in eps if p.name == episode]
+        if len(hit) > 1:
+            raise DiagnosticsInputError(f"episode name {episode!r} is ambiguous under {root!r}; use one of "
+                                        f"{', '.join(n for n, p in eps if p.name == episode)}")
+    if not hit and episode.lstrip("-").isdigit():
+        i = int(episode)
+        if not -len(eps) <= i < len(eps):
+            raise DiagnosticsInputError(f"episode index {i} is out of range: {root!r} holds {len(eps)} episodes "
+                                        f"(0..{len(eps) - 1})")
+        hit = [eps[i][1]]
+    if not hit:
+        shown = ", ".join(names[:8]) + (f", ... ({len(names)} in all)" if len(names) > 8 else "")
+        raise DiagnosticsInputError(f"unknown episode {episode!r} under {root!r}; known: {shown}")
+    return open_episode(hit[0])
+
+
+def _frame(ep: Any, t: int):
+    n = len(ep)
+    if n == 0:
+        raise DiagnosticsInputError(f"episode {ep.name!r} has no frames")
+    if not -n <= t < n:
+        raise DiagnosticsInputError(f"frame {t} is out of range for episode {ep.name!r} with {n} frames "
+                                    f"(0..{n - 1})")
+    return ep.observation(t)
+
+
+def _check_policy_frame(policy: Any, obs: Any, where: str) -> None:
+    S = int(obs.state.shape[0])
+    if S != policy.state_dim:
+        raise DiagnosticsInputError(f"{where}: the frame's state has {S} dims but the policy expects "
+                                    f"{policy.state_dim}")
+
+
+def _print_json(d: Any) -> None:
+    print(_json.dumps(d, allow_nan=False, default=_json_default))
+
+
+def _json_default(x: Any) -> Any:
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def _finite(x: float) -> float | None:
+    return x if (x is not None and math.isfinite(x)) else None
+
+
+def _frame_ref(ep: Any, t: int) -> dict[str, Any]:
+    return {"episode": ep.name, "frame": int(t if t >= 0 else len(ep) + t), "frames": len(ep)}
+
+
+# ----------------------------------------------------------------------------------------------
+# attention
+
+
+@_guarded("attention")
+def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, row: Optional[int] = None,
+              col: Optional[int] = None, u: Optional[float] = None, v: Optional[float] = None,
+              maps: bool = False, points: bool = False, block: int = 0, head: Optional[int] = None,
+              json: bool = False) -> int:  # noqa: A002 - the flag is --json
+    """Cross-attention of one RGB patch of a frame: per block and head, the map over depth cells and
+    its statistics (normalised entropy, mean distance in cells, mass on the same cell and on its 3x3
+    neighbourhood).
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes (or one episode folder).
+        episode: episode name (path under --episodes) or index in the sorted listing.
+        frame: frame index in the episode (negative counts from the end).
+        row: query patch row (0 = top); default: the grid's centre row.
+        col: query patch column (0 = left); default: the grid's centre column.
+        u: pick the patch under this pixel column instead of --row/--col (with --v).
+        v: pixel row of the query pixel (with --u).
+        maps: include the (blocks, heads, H_p, W_p) maps and the bias maps in the JSON.
+        points: include the attended depth cells as world points with weights (block --block, head --head or the head mean).
+        block: fusion block for --points.
+        head: head for --points (default: mean over heads).
+        json: print one JSON object.
+    """
+    from stereopatch.geometry import pixel_to_cell
+
+    from .engine import frame_tokens
+
+    pol = _load_policy(policy)
+    ep = _select_episode(episodes, episode)
+    obs = _frame(ep, frame)
+    _check_policy_frame(pol, obs, "attention")
+    H, W = obs.rgb.shape[:2]
+    grid = tuple(pol.perception.grid)
+    if (u is None) != (v is None):
+        raise DiagnosticsInputError("give both --u and --v (a pixel), or neither")
+    if u is not None:
+        if not (-0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5):
+            raise DiagnosticsInputError(f"pixel ({u}, {v}) is outside the {W}x{H} image")
+        r_, c_ = pixel_to_cell(u, v, (H, W), grid)
+        row, col = int(r_), int(c_)
+    row = grid[0] // 2 if row is None else row
+    col = grid[1] // 2 if col is None else col
+    from .attention import AttentionBundle, check_patch
+
+    check_patch(row, col, grid)
+    ft = frame_tokens(pol, obs, capture=True)
+    if ft.trace is None or not ft.trace.alpha:
+        raise DiagnosticsInputError(f"the policy's perception ({pol.perception.variant}) has no cross-attention "
+                                    "(only StereoPatch fusion has attention maps)")
+    bundle = AttentionBundle.from_trace(ft.trace, depth=obs.depth, camera=obs.camera)
+    pa = bundle.patch(row, col)
+    out: dict[str, Any] = {"command": "attention", "policy": policy, **_frame_ref(ep, frame),
+                           "image_hw": [H, W], "blocks": bundle.blocks, "heads_per_block": bundle.heads,
+                           **pa.to_dict(include_maps=maps)}
+    if points:
+        if obs.camera is None:
+            raise DiagnosticsInputError(f"episode {ep.name!r} is uncalibrated: no 3-D points")
+        out["points"] = {"block": block, "head": head, **bundle.points(row, col, block, head).to_dict()}
+    if json:
+        _print_json(out)
+        return 0
+    print(f"attention of RGB patch ({row}, {col}) on the {grid[0]}x{grid[1]} grid, episode {ep.name} frame "
+          f"{out['frame']}")
+    print(f"  {'block':>5} {'head':>4} {'entropy':>8} {'dist':>7} {'self':>7} {'3x3':>7}  peak")
+    for s in pa.stats:
+        print(f"  {s.block:>5} {s.head:>4} {s.entropy:8.4f} {s.mean_distance:7.3f} {s.self_mass:7.4f} "
+              f"{s.neighbourhood_mass:7.4f}  {s.peak_cell} ({s.peak_weight:.4f})")
+    print("  entropy: normalised (1 = uniform); dist: mean attention distance in cells")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# saliency
+
+
+@_guarded("saliency")
+def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
+             units: Literal["normalized", "raw"] = "normalized", seed: int = 0, steps: Optional[int] = None,
+             top: int = 5, maps: bool = False, save: Optional[str] = None,
+             upsample: Literal["bilinear", "nearest"] = "bilinear", json: bool = False) -> int:  # noqa: A002
+    """Action-response saliency s_i = || u_i * grad_u_i (0.5 ||A_hat||_F^2) ||_1 of every T_sp and wrist
+    token of a frame (one backward pass; DP through the fixed-noise DDIM chain).
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes (or one episode folder).
+        episode: episode name (path under --episodes) or index in the sorted listing.
+        frame: frame index in the episode (negative counts from the end).
+        units: score A_hat in normalised action units or in robot units.
+        seed: seed of the DP sampler noise (ignored by ACT).
+        steps: DDIM step count (DP; default: the policy's).
+        top: how many of the most salient cells to list.
+        maps: include the grid maps (raw and independently normalised) in the JSON.
+        save: write the maps to this .npz file (grid maps, wrist scores, image-size overlays).
+        upsample: how --save brings grid maps to image size.
+        json: print one JSON object.
+    """
+    import numpy as np
+
+    from .engine import frame_saliency
+
+    pol = _load_policy(policy)
+    ep = _select_episode(episodes, episode)
+    obs = _frame(ep, frame)
+    _check_policy_frame(pol, obs, "saliency")
+    sal, _ = frame_saliency(pol, obs, seed=seed, steps=steps, units=units)
+    m = sal.map
+    order = np.argsort(m.ravel())[::-1][:max(0, top)]
+    top_cells = [{"cell": [int(i // m.shape[1]), int(i % m.shape[1])], "score": float(m.ravel()[i])} for i in order]
+    out = {"command": "saliency", "policy": policy, **_frame_ref(ep, frame), "head": pol.head_kind,
+           "seed": seed if pol.head_kind == "dp" else None, "steps": steps,
+           **sal.to_dict(include_maps=maps), "top_cells": top_cells}
+    if save:
+        np.savez_compressed(save, perception=sal.perception, wrist=sal.wrist,
+                            overlay=sal.overlay(mode=upsample, normalized=True), grid=np.array(sal.grid))
+        out["saved"] = save
+    if json:
+        _print_json(out)
+        return 0
+    print(f"action-response saliency, episode {ep.name} frame {out['frame']} ({units} units), grid "
+          f"{sal.grid[0]}x{sal.grid[1]}")
+    print(f"  objective 0.5||A||^2 = {sal.objective:.5g}; perception total {out['perception_total']:.5g}, "
+          f"wrist total {out['wrist_total']:.5g} ({100 * out['wrist_fraction']:.1f}% wrist)")
+    for c in top_cells:
+        print(f"  cell {tuple(c['cell'])}: {c['score']:.5g}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# support
+
+
+@_guarded("support")
+def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: int = 0,
+            box: Optional[tuple[float, float, float, float]] = None, mask: Optional[str] = None,
+            k: float = 3.0, ring: int = 1, seed: int = 0, maps: bool = False,
+            json: bool = False) -> int:  # noqa: A002
+    """Patch-grid support of a target region: nominal footprint rho = |Omega| H_p W_p / (H W) cells,
+    per-cell coverage, and N_eff = target cells whose saliency exceeds median + k * MAD of a ring of
+    background cells. Several --policy folders (e.g. grids 10x20, 20x40, 30x60) compare on one frame.
+
+    Args:
+        policy: one or more policy checkpoint folders.
+        episodes: folder of recorded episodes (or one episode folder).
+        episode: episode name (path under --episodes) or index in the sorted listing.
+        frame: frame index in the episode (negative counts from the end).
+        box: target box U0 V0 U1 V1 in image pixels (pixel centres are integers; the box of pixels a..b is a-0.5..b+0.5).
+        mask: target mask instead of a box: a .npy boolean (H, W) array.
+        k: threshold = median + k * MAD of the ring cells.
+        ring: ring width in cells around the target.
+        seed: DP sampler seed for the saliency.
+        maps: include coverage, response and hot-cell maps in the JSON.
+        json: print one JSON object.
+    """
+    import numpy as np
+
+    from .support import compare_support
+
+    if (box is None) == (mask is None):
+        raise DiagnosticsInputError("give the target as --box U0 V0 U1 V1 or as --mask FILE.npy (exactly one)")
+    ep = _select_episode(episodes, episode)
+    obs = _frame(ep, frame)
+    H, W = obs.rgb.shape[:2]
+    if box is not None:
+        u0, v0, u1, v1 = box
+        if not (u1 > u0 and v1 > v0):
+            raise DiagnosticsInputError(f"box {box} is empty: need U1 > U0 and V1 > V0")
+        if u1 <= -0.5 or v1 <= -0.5 or u0 >= W - 0.5 or v0 >= H - 0.5:
+            raise DiagnosticsInputError(f"box {box} lies outside the {W}x{H} image (u in [-0.5, {W - 0.5}], "
+                                        f"v in [-0.5, {H - 0.5}])")
+        region: Any = tuple(box)
+    else:
+        mp = Path(mask)
+        if not mp.exists():
+            raise DiagnosticsInputError(f"mask file {mask!r} does not exist")
+        region = np.load(mp, allow_pickle=False)
+        if region.shape != (H, W):
+            raise DiagnosticsInputError(f"mask is {region.shape} but the frame is ({H}, {W})")
+        region = region.astype(bool)
+    pols = {}
+    for p in policy:
+        pol = _load_policy(p)
+        _check_policy_frame(pol, obs, f"support ({p})")
+        pols[p] = pol
+    results = compare_support(pols, obs, region, k=k, ring=ring, seed=seed)
+    out = {"command": "support", **_frame_ref(ep, frame), "image_hw": [H, W],
+           "region": {"box": list(box)} if box is not None else {"mask": mask, "pixels": int(region.sum())},
+           "k": k, "ring": ring, "results": [r.to_dict(include_maps=maps) for r in results]}
+    if json:
+        _print_json(out)
+        return 0
+    print(f"patch-grid support, episode {ep.name} frame {out['frame']}, k = {k}, ring = {ring} cells")
+    for r in results:
+        g = r.footprint.grid
+        print(f"  {g[0]}x{g[1]}  rho {r.footprint.rho:7.2f} cells  covered {int(r.footprint.cells.sum()):4d}  "
+              f"N_eff {r.n_eff:4d}  threshold {r.threshold:.4g}  ({r.label})")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# swap
+
+
+class _Named:
+    """An episode seen under its name relative to the episode root (nested folders may share names)."""
+
+    def __init__(self, ep: Any, name: str):
+        self._ep, self.name = ep, name
+
+    def __len__(self) -> int:
+        return len(self._ep)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._ep, attr)
+
+
+def _ref(s: str) -> tuple[str, int]:
+    name, sep, t = s.rpartition("@")
+    if not sep or not t.lstrip("-").isdigit():
+        raise DiagnosticsInputError(f"frame reference {s!r} must be EPISODE@FRAME")
+    return name, int(t)
+
+
+@_guarded("swap")
+def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_episode: Optional[str] = None,
+         donor_frame: int = 0, pairs: Optional[str] = None, auto: bool = False,
+         phase: Literal["time", "gripper"] = "time", phases: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75),
+         max_pairs: Optional[int] = None, k: int = 10, units: Literal["normalized", "raw"] = "normalized",
+         seed: int = 0, steps: Optional[int] = None, chunk_pairs: int = 32, n_boot: int = 2000,
+         per_pair: bool = False, json: bool = False) -> int:  # noqa: A002
+    """RGB / depth input swaps: d_depth = RMS(A(I, Z') - A(I, Z)), d_rgb = RMS(A(I', Z) - A(I, Z)) over the
+    first k actions with wrist view and state fixed, and d_depth / d_rgb; one batched pass over all pairs.
+
+    Pairs: the base frame (--episode/--frame) with a donor (--donor-episode/--donor-frame); or a JSON
+    file (--pairs) of [{"base": "EP@T", "donor": "EP@T"}, ...]; or --auto: stack_extract frames at the
+    same stack location and phase with different stack heights, over every episode in --episodes.
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes.
+        episode: base episode (name or index) for a single pair.
+        frame: base frame for a single pair.
+        donor_episode: donor episode (name or index) for a single pair.
+        donor_frame: donor frame for a single pair.
+        pairs: JSON file listing pairs as {"base": "EP@T", "donor": "EP@T"}.
+        auto: pair stack_extract frames automatically (same location and phase, different heights).
+        phase: --auto phase matching: normalised episode time, or time along the approach up to the first gripper closing.
+        phases: --auto normalised phases tau in [0, 1] to sample in each episode pair.
+        max_pairs: --auto: keep at most this many pairs.
+        k: number of leading actions of the chunk the RMS runs over.
+        units: normalised action units (default) or robot units.
+        seed: seed of the shared DP sampler noise (ignored by ACT).
+        steps: DDIM step count (DP; default: the policy's).
+        chunk_pairs: pairs per batched policy call (bounds memory).
+        n_boot: bootstrap resamples for the ratio's 95% interval.
+        per_pair: include every pair's deltas in the output.
+        json: print one JSON object.
+    """
+    from .engine import noise_fn, predict_fn
+    from .pairing import load_pairs, plan_stack_pairs
+    from .swaps import SwapPair, summarize, swap_deltas
+
+    modes = sum([auto, pairs is not None, donor_episode is not None])
+    if modes != 1:
+        raise DiagnosticsInputError("choose the pairs: --auto, --pairs FILE, or --donor-episode (with --episode, "
+                                    "--frame, --donor-frame) — exactly one")
+    pol = _load_policy(policy)
+    swap_pairs: list[SwapPair] = []
+    planned: list[dict[str, Any]] = []
+    if auto:
+        from stereopatch.data.store import open_episode
+
+        eps = [_Named(open_episode(p), n) for n, p in _episodes(episodes)]
+        refs = plan_stack_pairs(eps, phases=phases, phase=phase, max_pairs=max_pairs)
+        if not refs:
+            raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs stack_extract episodes "
+                                        "at the same stack location with different stack heights")
+        swap_pairs = load_pairs(refs, {e.name: e for e in eps})
+        planned = [r.to_dict() for r in refs]
+    else:
+        if pairs is not None:
+            pp = Path(pairs)
+            if not pp.exists():
+                raise DiagnosticsInputError(f"pairs file {pairs!r} does not exist")
+            spec = _json.loads(pp.read_text())
+            if not isinstance(spec, list) or not spec:
+                raise DiagnosticsInputError(f"{pairs}: expected a non-empty JSON list of {{'base', 'donor'}} objects")
+            items = []
+            for i, it in enumerate(spec):
+                if not isinstance(it, dict) or "base" not in it or "donor" not in it:
+                    raise DiagnosticsInputError(f"{pairs}: item {i} needs 'base' and 'donor' (\"EPISODE@FRAME\")")
+                items.append((_ref(str(it["base"])), _ref(str(it["donor"]))))
+        else:
+            items = [((episode, frame), (donor_episode, donor_frame))]
+        cache: dict[str, Any] = {}
+        for (be, bt), (de, dt) in items:
+            for e in (be, de):
+                if e not in cache:
+                    cache[e] = _select_episode(episodes, e)
+            b_obs, d_obs = _frame(cache[be], bt), _frame(cache[de], dt)
+            br, dr = _frame_ref(cache[be], bt), _frame_ref(cache[de], dt)
+            swap_pairs.append(SwapPair(b_obs, d_obs, label=f"{br['episode']}@{br['frame']} <- "
+                                       f"{dr['episode']}@{dr['frame']}", base_ref=br, donor_ref=dr))
+    _check_policy_frame(pol, swap_pairs[0].base, "swap")
+    results = swap_deltas(predict_fn(pol, steps), swap_pairs, k=k, units=units, noise_fn=noise_fn(pol, steps),
+                          seed=seed, chunk_pairs=chunk_pairs)
+    summ = summarize(results, n_boot=n_boot, seed=seed)
+    out = {"command": "swap", "policy": policy, "mode": "auto" if auto else ("file" if pairs else "single"),
+           **summ.to_dict(include_pairs=per_pair)}
+    if auto:
+        out["phase"] = phase
+        out["phases"] = list(phases)
+    if json:
+        _print_json(out)
+        return 0
+    ci = summ.ratio_ci95
+    print(f"input swaps over {summ.pairs} pairs (first {summ.k} actions, {units} units)")
+    print(f"  d_depth median {summ.d_depth_median:.5g}   d_rgb median {summ.d_rgb_median:.5g}")
+    if math.isfinite(summ.ratio_median):
+        print(f"  ratio d_depth/d_rgb median {summ.ratio_median:.3f}   95% CI [{ci[0]:.3f}, {ci[1]:.3f}] "
+              f"({summ.finite_ratios} finite ratios, {summ.n_boot} bootstrap resamples)")
+    else:
+        print("  ratio undefined: every pair has d_rgb = 0")
+    if per_pair:
+        for r in results:
+            print(f"  {r.label}: d_depth {r.d_depth:.5g}  d_rgb {r.d_rgb:.5g}  ratio {r.ratio:.3f}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# profile
+
+
+@_guarded("profile")
+def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", frame: int = 0, reps: int = 30,
+            warmup: int = 5, hz: float = 30.0, dp_steps: tuple[int, ...] = (), stereo: bool = True,
+            stereo_baseline: Optional[float] = None, threads: Optional[int] = None,
+            json: bool = False) -> int:  # noqa: A002
+    """Warm batch-1 latency per stage (stereo depth, RGB encoder, depth encoder, fusion, wrist, head; DP
+    per DDIM step count), p50/p95, serial sums and the headroom against a control rate.
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes to take the input frame from (default: a synthetic frame of the policy's image size).
+        episode: episode name (path under --episodes) or index in the sorted listing.
+        frame: frame index in the episode.
+        reps: timed repetitions per stage.
+        warmup: untimed warm-up runs per stage.
+        hz: control rate the budget is for.
+        dp_steps: DDIM step counts to profile (DP; default: the policy's, 4, 8 and 16).
+        stereo: time OpenCV stereo depth on the frame's stereo pair when it has one.
+        stereo_baseline: stereo baseline in metres (default: the frame's, else 0.06).
+        threads: torch CPU threads (default: torch's choice).
+        json: print one JSON object.
+    """
+    import numpy as np
+    import torch
+
+    from stereopatch.types import Observation
+
+    from .timing import profile_policy
+
+    if reps < 1:
+        raise DiagnosticsInputError(f"--reps must be at least 1, got {reps}")
+    if not hz > 0:
+        raise DiagnosticsInputError(f"--hz must be positive, got {hz}")
+    if threads:
+        torch.set_num_threads(int(threads))
+    pol = _load_policy(policy)
+    if episodes is not None:
+        ep = _select_episode(episodes, episode)
+        obs = _frame(ep, frame)
+        src: dict[str, Any] = _frame_ref(ep, frame)
+    else:
+        H, W = pol.cfg.perception.image_size
+        h, w = pol.cfg.wrist.image_size
+        rng = np.random.default_rng(0)
+        obs = Observation(rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
+                          depth=(0.8 + 0.4 * rng.random((H, W))).astype(np.float32),
+                          wrist=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                          state=np.zeros(pol.state_dim, np.float32))
+        src = {"episode": None, "frame": None, "synthetic": True}
+    _check_policy_frame(pol, obs, "profile")
+    budgets = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=hz, dp_steps=dp_steps or None,
+                             stereo=stereo, stereo_baseline=stereo_baseline)
+    out = {"command": "profile", "policy": policy, **src, "image_hw": list(obs.rgb.shape[:2]),
+           "budgets": [b.to_dict() for b in budgets]}
+    if json:
+        _print_json(out)
+        return 0
+    for b in budgets:
+        print(f"{b.label}: serial p50 {b.serial_p50_ms:.2f} ms, p95 {b.serial_p95_ms:.2f} ms against "
+              f"{b.budget_ms:.2f} ms ({b.control_hz:g} Hz): headroom {b.headroom_ms:+.2f} ms, "
+              f"{'fits' if b.fits else 'does NOT fit'}")
+        for s in b.stages:
+            print(f"  {s.name:<14} p50 {s.p50_ms:8.3f}  p95 {s.p95_ms:8.3f}  {s.source}")
+        if "infer_p50_ms" in b.extras:
+            print(f"  {'(infer)':<14} p50 {b.extras['infer_p50_ms']:8.3f}  p95 {b.extras['infer_p95_ms']:8.3f}  "
+                  "measured end to end")
+    return 0
