@@ -128,3 +128,18 @@ def test_points_drop_nan_cells_and_carry_weights():
 def test_trace_without_attention_is_a_clear_error():
     with pytest.raises(ValueError, match="no cross-attention"):
         AttentionBundle.from_trace(Trace(grid=GRID))
+
+
+@pytest.mark.parametrize("hw, grid", [((40, 60), (4, 6)), ((45, 61), (4, 6))])
+def test_vectorised_cell_points_equal_geometry(hw, grid, rng):
+    from stereopatch.geometry import cell_world_points
+    from workbench.diagnostics.attention import world_cell_points
+
+    H, W = hw
+    depth = (1.0 + rng.random((H, W))).astype(np.float32)
+    depth[:12, :12] = 0.0
+    depth[20, 20] = np.nan
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 1.0]
+    cam = CameraModel(K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]), T_world_from_cam=T, width=W, height=H)
+    np.testing.assert_allclose(world_cell_points(depth, cam, grid), cell_world_points(depth, cam, grid), equal_nan=True)

@@ -139,3 +139,15 @@ def test_swaps_batched_equal_loop_and_self_swap_is_zero(head, act, dp):
     assert batched[-1].d_depth == 0.0 and batched[-1].d_rgb == 0.0
     assert all(r.d_depth > 0 and r.d_rgb > 0 for r in batched[:-1])
     assert batched[0].k == 10
+
+
+@pytest.mark.parametrize("variant", ["rgbd", "geometry"])
+def test_swaps_on_controls_equal_loop(variant):
+    pol = tiny_policy("act", variant=variant)
+    pairs = [SwapPair(_obs(30 + i), _obs(40 + i, height=0.05)) for i in range(2)]
+    pred = predict_fn(pol)
+    assert pred.can_split_features == (variant != "rgbd")
+    for a, b in zip(swap_deltas(pred, pairs), swap_deltas_loop(pred, pairs)):
+        assert abs(a.d_depth - b.d_depth) < 1e-5 and abs(a.d_rgb - b.d_rgb) < 1e-5
+    if variant == "geometry":  # depth-only perception: an RGB swap can only move actions through nothing
+        assert all(r.d_rgb == 0.0 for r in swap_deltas(pred, pairs))

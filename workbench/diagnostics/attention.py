@@ -19,12 +19,13 @@ Definitions, for fusion block ``l``, head ``h`` and query (RGB) patch ``p`` with
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from stereopatch.geometry import cell_world_points
+from stereopatch.geometry import backproject_pixels, cell_centers, cell_world_points, transform_points, valid_depth
 from stereopatch.types import CameraModel, Trace
 
 
@@ -33,6 +34,23 @@ def _np(x: Any) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().float().numpy()
     return np.asarray(x, dtype=np.float32)
+
+
+def world_cell_points(depth: np.ndarray, camera: CameraModel, grid: tuple[int, int]) -> np.ndarray:
+    """World-frame centre of every cell at its median valid depth ``(H_p, W_p, 3)`` (NaN: no valid
+    depth): ``geometry.cell_world_points``, vectorised when the cells tile the image in whole pixels."""
+    d = np.asarray(depth, dtype=np.float32)
+    H, W = d.shape
+    H_p, W_p = grid
+    if H % H_p or W % W_p:
+        return cell_world_points(d, camera, grid)
+    blocks = np.where(valid_depth(d), d, np.nan).reshape(H_p, H // H_p, W_p, W // W_p)
+    blocks = blocks.transpose(0, 2, 1, 3).reshape(H_p, W_p, -1)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN cells stay NaN
+        z = np.nanmedian(blocks.astype(np.float64), axis=-1)
+    uv = cell_centers((camera.height, camera.width), grid)
+    return transform_points(camera.T_world_from_cam, backproject_pixels(uv[..., 0], uv[..., 1], z, camera.K))
 
 
 def check_patch(row: int, col: int, grid: tuple[int, int]) -> int:
@@ -161,15 +179,18 @@ class AttentionBundle:
     b_row      (L, 2 H_p - 1) float32, index dy + H_p - 1 with dy = y_j - y_p
     b_col      (L, 2 W_p - 1) float32, index dx + W_p - 1
     grid       (H_p, W_p)
-    cell_points (H_p, W_p, 3) float64 world points of the depth cells, or None without depth/camera
+    depth, camera  the frame's depth (H, W) metres and reference camera (None: no 3-D points); the
+                depth cells' world points are computed on the first :meth:`points` call and kept
     """
 
     alpha: np.ndarray
     b_row: np.ndarray
     b_col: np.ndarray
     grid: tuple[int, int]
-    cell_points: np.ndarray | None = None
+    depth: np.ndarray | None = field(default=None, repr=False)
+    camera: CameraModel | None = None
     _stats: dict[str, np.ndarray] | None = field(default=None, repr=False)
+    _points: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def from_trace(cls, trace: Trace, index: int = 0, depth: np.ndarray | None = None,
@@ -185,10 +206,20 @@ class AttentionBundle:
                                                                                        np.float32)
         b_col = np.stack([_np(b) for b in trace.b_col]) if trace.b_col else np.zeros((len(alpha), 2 * grid[1] - 1),
                                                                                        np.float32)
-        pts = None
-        if depth is not None and camera is not None:
-            pts = cell_world_points(np.asarray(depth, dtype=np.float32), camera, grid)
-        return cls(alpha=alpha, b_row=b_row, b_col=b_col, grid=grid, cell_points=pts)
+        ok = depth is not None and camera is not None
+        return cls(alpha=alpha, b_row=b_row, b_col=b_col, grid=grid, depth=depth if ok else None,
+                   camera=camera if ok else None)
+
+    @property
+    def has_points(self) -> bool:
+        return self.depth is not None and self.camera is not None
+
+    @property
+    def cell_points(self) -> np.ndarray | None:
+        """``(H_p, W_p, 3)`` world points of the depth cells (NaN without valid depth), or None."""
+        if self._points is None and self.has_points:
+            self._points = world_cell_points(self.depth, self.camera, self.grid)
+        return self._points
 
     @property
     def blocks(self) -> int:
@@ -263,4 +294,4 @@ class AttentionBundle:
         """A JSON summary of the frame's attention: shapes and bias tables (maps are per patch)."""
         return {"grid": list(self.grid), "blocks": self.blocks, "heads": self.heads,
                 "b_row": np.round(self.b_row, 6).tolist(), "b_col": np.round(self.b_col, 6).tolist(),
-                "has_points": self.cell_points is not None}
+                "has_points": self.has_points}

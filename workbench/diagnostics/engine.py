@@ -56,15 +56,85 @@ def _history(policy: Any) -> list | None:
     return [] if getattr(policy, "n_obs_steps", 1) > 1 else None  # [] = static history (frame repeated)
 
 
-def predict_fn(policy: Any, steps: int | None = None) -> PredictFn:
+class PolicyPredictor:
     """``predict(observations, noise) -> (normalised (B, chunk, A), raw (B, chunk, A))`` with one
-    batched ``policy.infer`` call."""
+    batched ``policy.infer`` call, plus :meth:`swaps`, which :func:`swaps.swap_deltas` uses when present.
 
-    def predict(obs: list[Observation], noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        out = policy.infer(list(obs), noise=_noise_for_policy(noise), steps=steps, history=_history(policy))
+    ``swaps`` evaluates the three inputs of many pairs without redundant work: each distinct RGB
+    image, depth map and wrist image goes through its frozen encoder (or the wrist encoder) once,
+    and the rows ``(I, Z)``, ``(I, Z')``, ``(I', Z)`` are assembled from those features; the trainable
+    perception and the head then run once on all rows (``perception_tokens`` + ``actions_from_tokens``,
+    the same functions ``infer`` runs). Policies whose frozen features mix RGB and depth (the raw
+    RGB-D control) fall back to batched ``infer``.
+    """
+
+    def __init__(self, policy: Any, steps: int | None = None):
+        self.policy, self.steps = policy, steps
+
+    def __call__(self, obs: list[Observation], noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        out = self.policy.infer(list(obs), noise=_noise_for_policy(noise), steps=self.steps,
+                                history=_history(self.policy))
         return np.asarray(out.actions_normalized), np.asarray(out.actions)
 
-    return predict
+    @property
+    def can_split_features(self) -> bool:
+        P = self.policy.perception
+        return getattr(P, "raw", None) is None
+
+    def swaps(self, rows: list[tuple[Observation, Observation, Observation]], noise: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Predictions for rows ``(rgb_source, depth_source, base)``: the RGB image of the first, the
+        depth of the second, wrist/state of the third; ``noise (len(rows), ...)`` per row."""
+        pol = self.policy
+        if not self.can_split_features:
+            obs = [b.replace(rgb=r.rgb, rgb_right=r.rgb_right, depth=d.depth) for r, d, b in rows]
+            return self(obs, noise)
+        P = pol.perception
+        dev = pol.device
+
+        def unique(arrays: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+            index: dict[int, int] = {}
+            uniq: list[np.ndarray] = []
+            idx = []
+            for a in arrays:
+                j = index.get(id(a))
+                if j is None:
+                    j = index[id(a)] = len(uniq)
+                    uniq.append(a)
+                idx.append(j)
+            return uniq, np.asarray(idx)
+
+        rgb_u, rgb_i = unique([r.rgb for r, _, _ in rows])
+        dep_u, dep_i = unique([d.depth for _, d, _ in rows])
+        wr_u, wr_i = unique([b.wrist for _, _, b in rows])
+        rgb = torch.from_numpy(np.stack(rgb_u)).to(dev)  # (U_r, H, W, 3) uint8
+        depth = torch.from_numpy(np.stack([np.asarray(d, np.float32) for d in dep_u])).to(dev)  # (U_d, H, W)
+        if rgb.shape[1:3] != depth.shape[1:3]:
+            raise ValueError(f"swap rows mix image sizes: rgb {tuple(rgb.shape[1:3])}, depth {tuple(depth.shape[1:3])}")
+        state = torch.from_numpy(np.stack([np.asarray(b.state, np.float32) for _, _, b in rows])).to(dev)  # (B, S)
+        T_o = getattr(pol, "n_obs_steps", 1)
+        with torch.inference_mode():
+            feats: dict[str, torch.Tensor] = {}
+            if P.rgb_encoder is not None:
+                feats["rgb"] = P.rgb_encoder(rgb)[torch.as_tensor(rgb_i, device=dev)]  # (B, N_p, C_R)
+            if P.depth_encoder is not None:
+                feats["depth"] = P.depth_encoder(depth)[torch.as_tensor(dep_i, device=dev)]  # (B, N_p, C_D)
+            wimg = torch.from_numpy(np.stack(wr_u)).to(dev)  # (U_w, h, w, 3) uint8
+            if T_o > 1:  # static history: each row's frame repeated on the step axis
+                wimg = wimg[:, None].expand(wimg.shape[0], T_o, *wimg.shape[1:])
+            W = pol.wrist_tokens(wimg)[torch.as_tensor(wr_i, device=dev)]  # (B, [T_o,] N_w, D)
+            if T_o > 1:
+                feats = {k: v[:, None].expand(v.shape[0], T_o, *v.shape[1:]) for k, v in feats.items()}
+                state = state[:, None].expand(state.shape[0], T_o, state.shape[-1])
+            T, _ = pol.perception_tokens(feats)
+            A_n = pol.actions_from_tokens(T, W, state, noise=_noise_for_policy(noise), steps=self.steps)
+            A = pol.unnormalize_actions(A_n)
+        return A_n.float().cpu().numpy(), A.float().cpu().numpy()
+
+
+def predict_fn(policy: Any, steps: int | None = None) -> PolicyPredictor:
+    """The predictor :func:`swaps.swap_deltas` needs for ``policy`` (see :class:`PolicyPredictor`)."""
+    return PolicyPredictor(policy, steps)
 
 
 @dataclass

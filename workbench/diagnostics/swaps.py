@@ -114,25 +114,32 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
         raise ValueError(f"chunk_pairs must be at least 1, got {chunk_pairs}")
     noise = noise_fn(len(pairs), seed) if (noise_fn is not None and pairs) else None
     out: list[SwapResult] = []
+    split = getattr(predict, "swaps", None)  # feature-sharing path of engine.PolicyPredictor
+    if split is not None and not getattr(predict, "can_split_features", True):
+        split = None
     for s in range(0, len(pairs), chunk_pairs):
         chunk = pairs[s:s + chunk_pairs]
-        obs: list[Observation] = []
+        obs: list[Any] = []
         nz_idx: list[int] = []
         slots: list[tuple[int, int, int]] = []  # per pair: batch rows of base, depth-swapped, rgb-swapped
         for i, p in enumerate(chunk):
             b, dz, di = swapped(p)
+            # split rows: (rgb source, depth source, base); plain rows: the swapped observations
+            cand = ((b, (p.base, p.base, p.base), False),
+                    (dz, (p.base, p.donor, p.base), _same(p.base.depth, p.donor.depth)),
+                    (di, (p.donor, p.base, p.base),
+                     _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right)))
             rows = []
-            for o, same in ((b, False), (dz, _same(p.base.depth, p.donor.depth)),
-                            (di, _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right))):
+            for o, split_row, same in cand:
                 if same:  # identical input to the base: reuse its row (a zero delta by definition)
                     rows.append(rows[0])
                     continue
                 rows.append(len(obs))
-                obs.append(o)
+                obs.append(split_row if split is not None else o)
                 nz_idx.append(s + i)
             slots.append((rows[0], rows[1], rows[2]))
         nz = None if noise is None else noise[np.asarray(nz_idx)]
-        a_norm, a_raw = predict(obs, nz)
+        a_norm, a_raw = split(obs, nz) if split is not None else predict(obs, nz)
         a = np.asarray(a_norm if units == "normalized" else a_raw)
         kk = min(k, a.shape[1])
         for p, (r0, r1, r2) in zip(chunk, slots):

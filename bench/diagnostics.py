@@ -1,0 +1,156 @@
+"""Benchmark: the diagnostics engine on the compact ACT policy.
+
+    python bench/diagnostics.py [--quick] [--policy DIR] [--pairs N] [--threads N] [--device cpu|cuda]
+
+Prints one JSON line:
+
+- ``swap_batched_pairs_per_s``: input-swap pairs per second through ``swap_deltas`` (one batched
+  pass per ``--chunk-pairs`` pairs, frozen features of each distinct image computed once);
+- ``swap_loop_pairs_per_s``: the per-pair reference (three batch-1 ``policy.infer`` calls per pair);
+- ``swap_speedup``: their ratio (target >= 5), ``swap_max_abs_diff``: batched vs loop deltas;
+- ``frame_bundle_ms_p50`` / ``_p95``: one frame's forward with capture plus the saliency backward
+  and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
+- ``infer_ms_p50``: plain batch-1 ``infer`` for reference.
+
+Without ``--policy`` it builds an untrained policy from the ``compact`` preset (same cost as a
+trained one) and feeds it random frames of the preset's image size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stereopatch.config import get_preset  # noqa: E402
+from stereopatch.policy import build_policy  # noqa: E402
+from stereopatch.types import CameraModel, Observation  # noqa: E402
+from workbench.diagnostics.engine import analyze_frame, noise_fn, predict_fn  # noqa: E402
+from workbench.diagnostics.swaps import SwapPair, swap_deltas, swap_deltas_loop  # noqa: E402
+
+
+def _p(xs, q):
+    return float(np.percentile(np.asarray(xs), q))
+
+
+def _obs(rng, cfg) -> Observation:
+    H, W = cfg.perception.image_size
+    h, w = cfg.wrist.image_size
+    K = np.array([[1.2 * W, 0, (W - 1) / 2], [0, 1.2 * W, (H - 1) / 2], [0, 0, 1]])
+    cam = CameraModel(K=K, T_world_from_cam=np.eye(4), width=W, height=H)
+    depth = (0.9 + 0.3 * rng.random((H, W))).astype(np.float32)
+    depth[: H // 20] = 0.0  # some invalid pixels, as sensors give
+    return Observation(rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8), depth=depth,
+                       wrist=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                       state=rng.standard_normal(cfg.state_dim).astype(np.float32), camera=cam)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer pairs and repetitions")
+    ap.add_argument("--policy", default=None, help="a policy checkpoint folder (default: untrained compact ACT)")
+    ap.add_argument("--pairs", type=int, default=None, help="swap pairs for the batched run")
+    ap.add_argument("--loop-pairs", type=int, default=None, help="swap pairs for the per-pair loop")
+    ap.add_argument("--chunk-pairs", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    n_pairs = args.pairs or (32 if args.quick else 96)
+    n_loop = args.loop_pairs or (4 if args.quick else 12)
+    reps = 15 if args.quick else 40
+
+    if args.policy:
+        from stereopatch.checkpoint import load_policy
+
+        policy = load_policy(args.policy)
+        untrained = False
+    else:
+        policy = build_policy(get_preset("compact"), seed=0)
+        untrained = True
+    policy = policy.eval().to(args.device)
+    cfg = policy.cfg
+    rng = np.random.default_rng(0)
+    frames = [_obs(rng, cfg) for _ in range(max(n_pairs, n_loop) + 1)]
+    # donors reuse frames, as automatic pairing does (several donors per base and vice versa)
+    pairs = [SwapPair(frames[i], frames[(i + 1) % len(frames)], label=str(i)) for i in range(n_pairs)]
+    pred, nfn = predict_fn(policy), noise_fn(policy)
+
+    def sync():
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    swap_deltas(pred, pairs[:2], noise_fn=nfn)  # warm-up
+    swap_deltas_loop(pred, pairs[:1], noise_fn=nfn)
+    sync()
+    t = time.perf_counter()
+    batched = swap_deltas(pred, pairs, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
+    sync()
+    t_batched = time.perf_counter() - t
+    t = time.perf_counter()
+    loop = swap_deltas_loop(pred, pairs[:n_loop], noise_fn=nfn)
+    sync()
+    t_loop = time.perf_counter() - t
+    # the loop's subset, batched the same way, for the equality check
+    ref = swap_deltas(pred, pairs[:n_loop], noise_fn=nfn, chunk_pairs=args.chunk_pairs)
+    diff = max(max(abs(a.d_depth - b.d_depth), abs(a.d_rgb - b.d_rgb)) for a, b in zip(ref, loop))
+    batched_ps, loop_ps = n_pairs / t_batched, n_loop / t_loop
+
+    obs = frames[0]
+    for _ in range(3):
+        analyze_frame(policy, obs)
+    bundle_ms = []
+    for _ in range(reps):
+        sync()
+        t = time.perf_counter()
+        fa = analyze_frame(policy, obs)
+        sync()
+        bundle_ms.append((time.perf_counter() - t) * 1e3)
+    nz = None if policy.head_kind == "act" else policy.sample_noise(1, seed=0)[0]
+    for _ in range(3):
+        policy.infer(obs, noise=nz)
+    infer_ms = []
+    for _ in range(reps):
+        sync()
+        t = time.perf_counter()
+        policy.infer(obs, noise=nz)
+        sync()
+        infer_ms.append((time.perf_counter() - t) * 1e3)
+
+    out = {
+        "bench": "diagnostics",
+        "policy": args.policy or "compact preset (untrained)",
+        "untrained": untrained,
+        "head": policy.head_kind,
+        "grid": list(policy.perception.grid),
+        "image_hw": list(obs.rgb.shape[:2]),
+        "device": args.device,
+        "threads": torch.get_num_threads(),
+        "swap_pairs": n_pairs,
+        "swap_loop_pairs": n_loop,
+        "swap_chunk_pairs": args.chunk_pairs,
+        "swap_batched_pairs_per_s": round(batched_ps, 3),
+        "swap_loop_pairs_per_s": round(loop_ps, 3),
+        "swap_speedup": round(batched_ps / loop_ps, 3),
+        "swap_max_abs_diff": diff,
+        "swap_ratio_median": float(np.median([r.ratio for r in batched if np.isfinite(r.ratio)])),
+        "frame_bundle_ms_p50": round(_p(bundle_ms, 50), 3),
+        "frame_bundle_ms_p95": round(_p(bundle_ms, 95), 3),
+        "frame_bundle_reps": reps,
+        "infer_ms_p50": round(_p(infer_ms, 50), 3),
+        "infer_ms_p95": round(_p(infer_ms, 95), 3),
+        "saliency_peak_cell": fa.saliency.to_dict(include_maps=False)["peak_cell"],
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
