@@ -9,6 +9,7 @@ from .cliutil import Command, Table, dispatch
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
     "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
+    "train": Command("stereopatch.train:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
     "eval": Command("stereopatch.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
     "task-check": Command("stereopatch.taskcheck:task_check", "linear probes: is a task height-ambiguous in RGB and not in depth?"),
     "episodes": {
