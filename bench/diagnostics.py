@@ -5,9 +5,14 @@
 Prints one JSON line:
 
 - ``swap_batched_pairs_per_s``: input-swap pairs per second through ``swap_deltas`` (one batched
-  pass per ``--chunk-pairs`` pairs, frozen features of each distinct image computed once);
-- ``swap_loop_pairs_per_s``: the per-pair reference (three batch-1 ``policy.infer`` calls per pair);
+  pass per ``--chunk-pairs`` pairs; each distinct image encoded once, each distinct input row
+  evaluated once) on the workload ``swap --auto`` produces: groups of 4 frames at one stack location
+  with heights 1-4, every lower->higher pair of a group (6 pairs from 4 frames);
+- ``swap_loop_pairs_per_s``: the per-pair reference (three batch-1 ``policy.infer`` calls per pair,
+  nothing shared; its cost per pair does not depend on the workload);
 - ``swap_speedup``: their ratio (target >= 5), ``swap_max_abs_diff``: batched vs loop deltas;
+- ``swap_disjoint_pairs_per_s`` / ``swap_speedup_disjoint``: the batched path on pairs that share no
+  frame (two fresh frames per pair): what batching alone gives;
 - ``frame_bundle_ms_p50`` / ``_p95``: one frame's forward with capture plus the saliency backward
   and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
 - ``infer_ms_p50``: plain batch-1 ``infer`` for reference.
@@ -64,7 +69,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    n_pairs = args.pairs or (32 if args.quick else 96)
+    n_pairs = args.pairs or (36 if args.quick else 96)
     n_loop = args.loop_pairs or (4 if args.quick else 12)
     reps = 15 if args.quick else 40
 
@@ -79,9 +84,13 @@ def main() -> None:
     policy = policy.eval().to(args.device)
     cfg = policy.cfg
     rng = np.random.default_rng(0)
-    frames = [_obs(rng, cfg) for _ in range(max(n_pairs, n_loop) + 1)]
-    # donors reuse frames, as automatic pairing does (several donors per base and vice versa)
-    pairs = [SwapPair(frames[i], frames[(i + 1) % len(frames)], label=str(i)) for i in range(n_pairs)]
+    # the --auto workload: per location 4 frames (heights 1..4), every lower -> higher pair
+    pairs = []
+    while len(pairs) < n_pairs:
+        group = [_obs(rng, cfg) for _ in range(4)]
+        pairs += [SwapPair(group[a], group[b], label=f"{len(pairs)}") for a in range(4) for b in range(a + 1, 4)]
+    pairs = pairs[:n_pairs]
+    disjoint = [SwapPair(_obs(rng, cfg), _obs(rng, cfg)) for _ in range(n_pairs)]
     pred, nfn = predict_fn(policy), noise_fn(policy)
 
     def sync():
@@ -99,12 +108,16 @@ def main() -> None:
     loop = swap_deltas_loop(pred, pairs[:n_loop], noise_fn=nfn)
     sync()
     t_loop = time.perf_counter() - t
+    t = time.perf_counter()
+    swap_deltas(pred, disjoint, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
+    sync()
+    t_disjoint = time.perf_counter() - t
     # the loop's subset, batched the same way, for the equality check
     ref = swap_deltas(pred, pairs[:n_loop], noise_fn=nfn, chunk_pairs=args.chunk_pairs)
     diff = max(max(abs(a.d_depth - b.d_depth), abs(a.d_rgb - b.d_rgb)) for a, b in zip(ref, loop))
     batched_ps, loop_ps = n_pairs / t_batched, n_loop / t_loop
 
-    obs = frames[0]
+    obs = pairs[0].base
     for _ in range(3):
         analyze_frame(policy, obs)
     bundle_ms = []
@@ -134,6 +147,7 @@ def main() -> None:
         "image_hw": list(obs.rgb.shape[:2]),
         "device": args.device,
         "threads": torch.get_num_threads(),
+        "swap_workload": "auto-pairing shape: groups of 4 frames, 6 lower->higher pairs per group",
         "swap_pairs": n_pairs,
         "swap_loop_pairs": n_loop,
         "swap_chunk_pairs": args.chunk_pairs,
@@ -141,6 +155,8 @@ def main() -> None:
         "swap_loop_pairs_per_s": round(loop_ps, 3),
         "swap_speedup": round(batched_ps / loop_ps, 3),
         "swap_max_abs_diff": diff,
+        "swap_disjoint_pairs_per_s": round(n_pairs / t_disjoint, 3),
+        "swap_speedup_disjoint": round(n_pairs / t_disjoint / loop_ps, 3),
         "swap_ratio_median": float(np.median([r.ratio for r in batched if np.isfinite(r.ratio)])),
         "frame_bundle_ms_p50": round(_p(bundle_ms, 50), 3),
         "frame_bundle_ms_p95": round(_p(bundle_ms, 95), 3),

@@ -113,3 +113,26 @@ def test_summary_medians_and_seeded_bootstrap(rng):
     assert summarize(res, seed=5).ratio_ci95 == s.ratio_ci95
     d = s.to_dict()
     assert set(d) >= {"pairs", "d_depth_median", "d_rgb_median", "ratio_median", "ratio_ci95"}
+
+
+def test_shared_base_is_evaluated_once_with_its_own_noise(rng):
+    pol = ToyImagePolicy()
+    base_a, base_b = make_obs(rng), make_obs(rng)
+    donors = [make_obs(rng, height=0.02 * (i + 1)) for i in range(3)]
+    pairs = [SwapPair(base_a, d) for d in donors] + [SwapPair(base_b, donors[0])]
+    rows = []
+
+    def counting(obs, noise):
+        rows.append(len(obs))
+        return pol.predict(obs, noise)
+
+    batched = swap_deltas(counting, pairs, noise_fn=pol.noise, seed=1)
+    assert rows == [2 + 3 * 2 + 2]  # two bases, two swapped rows per pair
+    loop = swap_deltas_loop(pol.predict, pairs, noise_fn=pol.noise, seed=1)
+    for a, b in zip(batched, loop):
+        assert abs(a.d_depth - b.d_depth) < 1e-9 and abs(a.d_rgb - b.d_rgb) < 1e-9
+    # base_a's pairs use draw 0, base_b's pair draw 1: by hand for the last pair
+    nz = pol.noise(2, 1)[1:2]
+    A0 = pol.predict([base_b], nz)[0][0, :10]
+    Az = pol.predict([base_b.replace(depth=donors[0].depth)], nz)[0][0, :10]
+    assert batched[3].d_depth == pytest.approx(np.sqrt(np.mean((Az - A0) ** 2)))

@@ -7,7 +7,8 @@ state ``s`` of the base kept fixed:
 
 over the first ``k = 10`` predicted actions and all action dimensions (normalised action units by
 default, robot units with ``units="raw"``), plus ``ratio = d_depth / d_rgb``. The three predictions
-of a pair share one sampler noise (common random numbers; ACT is deterministic anyway). An RGB swap
+of a pair share one sampler noise (common random numbers; ACT is deterministic anyway): one draw per
+distinct base frame, used by every prediction made for that base. An RGB swap
 replaces the reference image and, when both frames have one, the right stereo image; a depth swap
 replaces the depth map only; the camera stays the base frame's.
 
@@ -98,21 +99,41 @@ def _check_units(units: str) -> None:
         raise ValueError(f"units must be 'normalized' or 'raw', got {units!r}")
 
 
+def _base_index(pairs: Sequence[SwapPair]) -> tuple[np.ndarray, int]:
+    """Index of each pair's base frame among the distinct base frames (by identity), and their count."""
+    seen: dict[int, int] = {}
+    idx = [seen.setdefault(id(p.base), len(seen)) for p in pairs]
+    return np.asarray(idx, dtype=np.int64), len(seen)
+
+
+def _pair_noise(noise_fn: NoiseFn | None, pairs: Sequence[SwapPair], seed: int) -> np.ndarray | None:
+    """Sampler noise per pair, ``(len(pairs), ...)``: one draw per distinct base frame, shared by every
+    prediction made for that base (its own and all swaps into it: common random numbers)."""
+    if noise_fn is None or not pairs:
+        return None
+    idx, n = _base_index(pairs)
+    noise = noise_fn(n, seed)
+    return None if noise is None else np.asarray(noise)[idx]
+
+
 def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, units: str = "normalized",
                 noise_fn: NoiseFn | None = None, seed: int = 0, chunk_pairs: int = 32) -> list[SwapResult]:
-    """Deltas of every pair, batched: one ``predict`` call per ``chunk_pairs`` pairs (3 inputs each).
+    """Deltas of every pair, batched: one ``predict`` call per ``chunk_pairs`` pairs.
 
-    Pair ``i`` uses noise ``noise_fn(len(pairs), seed)[i]`` for all three of its predictions, so the
-    result does not depend on ``chunk_pairs`` and equals :func:`swap_deltas_loop` (up to float
-    rounding). A swapped input identical to the base (e.g. a frame swapped with itself) is not
-    evaluated again: it reuses the base row, so its delta is exactly 0.
+    Noise: ``noise_fn(n_bases, seed)`` gives one draw per distinct base frame; all predictions for a
+    base use its draw. Inputs that occur more than once in a chunk are evaluated once: a base frame
+    shared by several pairs (as automatic pairing produces), and a swapped input identical to its base
+    (a frame swapped with itself: its delta is then exactly 0). With a predictor that has a ``swaps``
+    method (``engine.PolicyPredictor``) the frozen features of each distinct image are also computed
+    once. Results do not depend on ``chunk_pairs`` and equal :func:`swap_deltas_loop` up to float
+    rounding.
     """
     _check_units(units)
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     if chunk_pairs < 1:
         raise ValueError(f"chunk_pairs must be at least 1, got {chunk_pairs}")
-    noise = noise_fn(len(pairs), seed) if (noise_fn is not None and pairs) else None
+    noise = _pair_noise(noise_fn, pairs, seed)
     out: list[SwapResult] = []
     split = getattr(predict, "swaps", None)  # feature-sharing path of engine.PolicyPredictor
     if split is not None and not getattr(predict, "can_split_features", True):
@@ -121,7 +142,8 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
         chunk = pairs[s:s + chunk_pairs]
         obs: list[Any] = []
         nz_idx: list[int] = []
-        slots: list[tuple[int, int, int]] = []  # per pair: batch rows of base, depth-swapped, rgb-swapped
+        row_of: dict[tuple[int, int, int], int] = {}  # (rgb source, depth source, base) identities -> row
+        slots: list[tuple[int, int, int]] = []  # per pair: rows of base, depth-swapped, rgb-swapped
         for i, p in enumerate(chunk):
             b, dz, di = swapped(p)
             # split rows: (rgb source, depth source, base); plain rows: the swapped observations
@@ -130,13 +152,16 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
                     (di, (p.donor, p.base, p.base),
                      _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right)))
             rows = []
-            for o, split_row, same in cand:
+            for o, (r_src, d_src, base), same in cand:
                 if same:  # identical input to the base: reuse its row (a zero delta by definition)
                     rows.append(rows[0])
                     continue
-                rows.append(len(obs))
-                obs.append(split_row if split is not None else o)
-                nz_idx.append(s + i)
+                key = (id(r_src.rgb), id(d_src.depth), id(base))
+                if key not in row_of:
+                    row_of[key] = len(obs)
+                    obs.append((r_src, d_src, base) if split is not None else o)
+                    nz_idx.append(s + i)
+                rows.append(row_of[key])
             slots.append((rows[0], rows[1], rows[2]))
         nz = None if noise is None else noise[np.asarray(nz_idx)]
         a_norm, a_raw = split(obs, nz) if split is not None else predict(obs, nz)
@@ -157,9 +182,10 @@ def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 
 def swap_deltas_loop(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, units: str = "normalized",
                      noise_fn: NoiseFn | None = None, seed: int = 0) -> list[SwapResult]:
-    """The per-pair reference of :func:`swap_deltas`: three batch-1 ``predict`` calls per pair."""
+    """The per-pair reference of :func:`swap_deltas`: three batch-1 ``predict`` calls per pair, nothing
+    shared between calls (same noise assignment as :func:`swap_deltas`)."""
     _check_units(units)
-    noise = noise_fn(len(pairs), seed) if (noise_fn is not None and pairs) else None
+    noise = _pair_noise(noise_fn, pairs, seed)
     out = []
     for i, p in enumerate(pairs):
         acts = []
