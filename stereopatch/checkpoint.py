@@ -52,12 +52,22 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, incomplete, corrupted or does not match its own description."""
 
 
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+_HASH_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20, cache: bool = False) -> str:
+    """Hex sha256 of a file. ``cache``: remember it per (path, size, mtime), so that periodic saves
+    and reloads of a policy with large real-encoder weights do not re-hash unchanged files."""
+    st = os.stat(path)
+    key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+    if cache and key in _HASH_CACHE:
+        return _HASH_CACHE[key]
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
-    return h.hexdigest()
+    _HASH_CACHE[key] = h.hexdigest()
+    return _HASH_CACHE[key]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -103,7 +113,7 @@ def _encoder_record(branch: str, enc_cfg: Any, module: Any) -> dict[str, Any]:
            "patch": int(module.patch), "n_prefix": int(module.n_prefix)}
     if enc_cfg.kind in REAL_ENCODERS:
         rec["path"] = str(Path(enc_cfg.path).resolve())
-        rec["files"] = {str(f.resolve()): {"sha256": sha256_file(f), "bytes": f.stat().st_size}
+        rec["files"] = {str(f.resolve()): {"sha256": sha256_file(f, cache=True), "bytes": f.stat().st_size}
                         for f in encoder_weight_files(enc_cfg)}
         rec["weights"] = "external"
     else:
@@ -136,7 +146,7 @@ def _check_encoders(cfg: PolicyConfig, meta: dict[str, Any], verify: bool, only:
             if want is None:
                 raise CheckpointError(f"{branch} encoder file {f} was not part of the weights the checkpoint was "
                                       f"saved with (recorded: {sorted(recorded)})")
-            got = sha256_file(f)
+            got = sha256_file(f, cache=True)
             if got != want:
                 raise CheckpointError(f"{branch} encoder ({enc.kind}) weights changed since the checkpoint was "
                                       f"saved: {f} has sha256 {got[:16]}..., the checkpoint recorded {want[:16]}.... "
