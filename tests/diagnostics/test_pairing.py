@@ -55,3 +55,24 @@ def test_gripper_phase_and_task_string_and_depth_fallback(tmp_path):
     assert refs and refs[0].base_episode == "lo"
     flat = _write(tmp_path / "flat", 1, 1, extra=False)
     assert stack_info(flat) is None
+
+
+def test_simulator_replay_gives_exact_stack_facts(tmp_path):
+    from stereopatch.envs import make_env
+
+    env = make_env("stack_extract", render=False)
+    try:
+        want = []
+        for seed in (3, 4):
+            env.reset(seed)
+            st = env.task_state()
+            want.append((int(st["location"]), float(st["n_blocks"])))
+    finally:
+        env.close()
+    for seed, (loc, n) in zip((3, 4), want):
+        meta = EpisodeMeta(fps=10, task="stack_extract",
+                           source={"recorder": "stereopatch collect", "simulator": "mujoco", "seed": seed, "options": {}})
+        with EpisodeWriter(tmp_path / f"s{seed}", meta, fsync=False) as w:
+            w.append({"depth": np.ones((8, 16), np.float32), "state": np.zeros(4, np.float32)})
+        si = stack_info(open_episode(tmp_path / f"s{seed}"))
+        assert si.source == "replay" and (si.location, si.height) == (loc, n)

@@ -9,7 +9,10 @@ Stack facts per episode come from what the recorder wrote, looked up in this ord
 1. the manifest (``extra``, ``source``, then anywhere else, searched recursively) for ``n_blocks``
    and ``location`` (or ``stack_xy``), as the simulator's ``task_state()`` / reset options name them;
 2. ``key=value`` words in the task string (``"stack_extract n_blocks=3 location=1"``);
-3. failing both, the first frame's depth: the stack top is the nearest surface to the camera;
+3. the simulator, replayed: episodes recorded from the built-in ``stack_extract`` (``stereopatch
+   collect`` writes the reset seed and options to ``source``) are reset again with that seed, without
+   rendering, and the simulator's ``task_state()`` gives ``n_blocks`` and ``location`` exactly;
+4. failing all, the first frame's depth: the stack top is the nearest surface to the camera;
    its height above the table (the median depth) and its cell give ``height_m`` and a location.
 
 Phases: ``phase="time"`` picks frames at the same normalised time ``tau`` in both episodes
@@ -88,6 +91,9 @@ def stack_info(ep: Any, table_min_height: float = 0.01) -> StackInfo | None:
         loc = words["location"]
         return StackInfo(location=int(loc) if loc.lstrip("-").isdigit() else loc, height=float(words["n_blocks"]),
                          source="task")
+    replay = _replay_stack(m)
+    if replay is not None:
+        return replay
     try:
         obs = ep.observation(0)
     except Exception:  # noqa: BLE001 - no readable first frame: no facts
@@ -106,6 +112,29 @@ def stack_info(ep: Any, table_min_height: float = 0.01) -> StackInfo | None:
     H, W = d.shape
     loc = (int(round(u / W * 10)), int(round(v / H * 5)))  # coarse image-plane bins
     return StackInfo(location=loc, height=round(height, 3), source="depth")
+
+
+_REPLAY_ENVS: dict[str, Any] = {}
+
+
+def _replay_stack(m: dict[str, Any]) -> StackInfo | None:
+    """Stack facts of a built-in-simulator episode from its recorded reset seed (None if not one)."""
+    src = m.get("source") or {}
+    task = str(m.get("task", ""))
+    seed = src.get("seed")
+    if task != "stack_extract" or seed is None or "simulator" not in src:
+        return None
+    try:
+        env = _REPLAY_ENVS.get(task)
+        if env is None:
+            from stereopatch.envs import make_env
+
+            env = _REPLAY_ENVS[task] = make_env(task, render=False)
+        env.reset(int(seed), options=dict(src.get("options") or {}))
+        st = env.task_state()
+        return StackInfo(location=_location_key(st["location"]), height=float(st["n_blocks"]), source="replay")
+    except Exception:  # noqa: BLE001 - no simulator here, or a foreign recording: fall back to depth
+        return None
 
 
 def _gripper_series(ep: Any) -> np.ndarray | None:
