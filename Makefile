@@ -16,5 +16,9 @@ setup:
 setup-dev:
 	@bash scripts/setup.sh dev
 
+# Regenerate sample_data/ from scratch (seeded, resumable; see sample_data/README.md).
+sample-data: setup
+	.venv/bin/python scripts/sample_data.py --stage all
+
 bench: setup-dev
 	.venv/bin/python bench/encode_fuse.py --quick

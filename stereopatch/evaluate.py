@@ -165,9 +165,18 @@ def make_controller(policy_spec: str, env):
 
         return _Expert()
     from .checkpoint import load_policy
-    from .executor import PolicyExecutor
+    from .executor import ChunkExecutor
 
-    return PolicyExecutor(load_policy(policy_spec))
+    executor = ChunkExecutor(load_policy(policy_spec), seed=0)
+
+    class _Policy:
+        def reset(self) -> None:
+            executor.reset()
+
+        def act(self, obs, info):
+            return executor.step(obs)
+
+    return _Policy()
 
 
 def _worker(args: tuple) -> list[dict[str, Any]]:

@@ -370,7 +370,7 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
               seed: int = 0, name: str | None = None, resume: bool = False, cache: bool = True,
               cache_dir: str | None = None, val_fraction: float = 0.1, ckpt_every: int = 2000, val_every: int = 500,
               state_noise: float = 0.0, state_dropout: float = 0.0, chunk: int | None = None,
-              config: str | None = None, quiet: bool = False) -> int:
+              config: str | None = None, threads: int | None = None, quiet: bool = False) -> int:
     """Train a policy on native episodes (behaviour cloning with the head's native loss).
 
     Args:
@@ -394,8 +394,11 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
         state_dropout: probability of replacing a sample's state input by the dataset centre.
         chunk: predicted actions per inference (default: the preset's).
         config: a config.json (PolicyConfig) to start from instead of the preset.
+        threads: torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).
         quiet: no progress bars.
     """
+    if threads:
+        torch.set_num_threads(int(threads))
     if config:
         cfg = from_dict(PolicyConfig, json.loads(Path(config).read_text()).get("policy", None)
                         or json.loads(Path(config).read_text()))
@@ -403,7 +406,9 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
         cfg = get_preset(preset)
     perception = dataclasses.replace(cfg.perception, variant=variant)
     cfg = dataclasses.replace(cfg, perception=perception, head=head, name=name or f"{variant}_{head}",
-                              chunk=chunk or cfg.chunk)
+                              chunk=chunk or cfg.chunk,
+                              # ACT executes with temporal ensembling, DP with its receding-horizon queue
+                              temporal_ensemble=cfg.temporal_ensemble if head == "act" else None)
     tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, use_cache=cache,
                      val_fraction=val_fraction, ckpt_every=ckpt_every, val_every=val_every,
                      state_noise=state_noise, state_dropout=state_dropout)

@@ -1,0 +1,220 @@
+"""Regenerate everything in ``sample_data/`` from scratch: seeded, reproducible, resumable.
+
+    .venv/bin/python scripts/sample_data.py [--stage all|demos|episodes|policies|eval|readme] [--only NAME]
+
+Stages (each skips work that is already complete, so an interrupted run continues where it stopped):
+
+1. ``demos``     scripted-expert demonstrations of stack_extract for training (build/demos/, not in git)
+2. ``episodes``  a few recorded episodes of each task for the workbench (sample_data/episodes/<task>/)
+3. ``policies``  train the bundled policies (build/runs/<name>/, resumable), then copy the policy
+                 checkpoint (weights, config, stats; no optimizer state) to sample_data/policies/<name>/
+4. ``eval``      closed-loop evaluation of each bundled policy on unseen seeds -> eval.json / eval.md
+5. ``readme``    sample_data/README.md with the exact commands, settings and measured wall times
+
+Wall times of every stage are recorded in sample_data/BUILD.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+BUILD = ROOT / "build"
+SAMPLE = ROOT / "sample_data"
+
+DEMOS = {"task": "stack_extract", "episodes": 200, "seed": 0}
+SAMPLE_EPISODES = {"stack_extract": {"episodes": 2, "seed": 90_000}, "pick_place": {"episodes": 1, "seed": 90_000}}
+COMMON = ["--batch-size", "32", "--state-noise", "0.01", "--ckpt-every", "1000", "--val-every", "500",
+          "--threads", "1", "--seed", "0"]
+POLICIES = {
+    "stereopatch_act": ["--variant", "stereopatch", "--head", "act", "--steps", "4000"],
+    "appearance_act": ["--variant", "appearance", "--head", "act", "--steps", "4000"],
+    "patch_mlp_act": ["--variant", "patch_mlp", "--head", "act", "--steps", "4000"],
+    "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "4000"],
+}
+EVAL = {"task": "stack_extract", "episodes": 50, "seed": 100_000}
+POLICY_FILES = ("model.safetensors", "config.json", "stats.json", "train_log.jsonl", "run.json")
+
+
+def _run(cmd: list[str], log: Path | None = None) -> None:
+    print("+", " ".join(cmd), flush=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if log is None:
+        subprocess.run(cmd, check=True, env=env)
+    else:
+        with open(log, "a") as f:
+            subprocess.run(cmd, check=True, env=env, stdout=f, stderr=subprocess.STDOUT)
+
+
+def _times() -> dict:
+    p = SAMPLE / "BUILD.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def _record(stage: str, seconds: float, **extra) -> None:
+    t = _times()
+    t[stage] = {"wall_s": round(seconds, 1), **extra}
+    SAMPLE.mkdir(exist_ok=True)
+    (SAMPLE / "BUILD.json").write_text(json.dumps(t, indent=2) + "\n")
+
+
+def _episodes_complete(folder: Path, n: int) -> bool:
+    from stereopatch.data.episode import list_episodes, open_episode
+
+    if not folder.exists():
+        return False
+    eps = list_episodes(folder)
+    return len(eps) >= n and all(open_episode(p).complete for p in eps)
+
+
+def stage_demos() -> None:
+    out = BUILD / "demos" / DEMOS["task"]
+    if _episodes_complete(out, DEMOS["episodes"]):
+        print(f"demos: {out} complete")
+        return
+    t = time.perf_counter()
+    _run([str(BIN / "stereopatch"), "collect", "--task", DEMOS["task"], "--episodes", str(DEMOS["episodes"]),
+          "--out", str(out), "--seed", str(DEMOS["seed"]), "--overwrite"])
+    _record("demos", time.perf_counter() - t, **DEMOS)
+
+
+def stage_episodes() -> None:
+    for task, spec in SAMPLE_EPISODES.items():
+        out = SAMPLE / "episodes" / task
+        if _episodes_complete(out, spec["episodes"]):
+            print(f"episodes: {out} complete")
+            continue
+        t = time.perf_counter()
+        _run([str(BIN / "stereopatch"), "collect", "--task", task, "--episodes", str(spec["episodes"]),
+              "--out", str(out), "--seed", str(spec["seed"]), "--overwrite"])
+        _record(f"episodes/{task}", time.perf_counter() - t, **spec)
+
+
+def _train_state(run: Path) -> int:
+    p = run / "train_state.json"
+    return int(json.loads(p.read_text())["step"]) if p.exists() else 0
+
+
+def stage_policies(only: str | None) -> None:
+    for name, args in POLICIES.items():
+        if only and name != only:
+            continue
+        run = BUILD / "runs" / name
+        steps = int(args[args.index("--steps") + 1])
+        dst = SAMPLE / "policies" / name
+        done = _train_state(run)
+        if done < steps:
+            t = time.perf_counter()
+            cmd = [str(BIN / "stereopatch"), "train", "--data", str(BUILD / "demos" / DEMOS["task"]),
+                   "--out", str(run), "--name", name, "--cache-dir", str(BUILD / "feature_cache"), *COMMON, *args]
+            if done > 0:
+                cmd.append("--resume")
+            elif run.exists():
+                shutil.rmtree(run)
+            run.parent.mkdir(parents=True, exist_ok=True)
+            _run(cmd, BUILD / "runs" / f"{name}.log")
+            _record(f"train/{name}", time.perf_counter() - t + _times().get(f"train/{name}", {}).get("wall_s", 0),
+                    steps=steps)
+        dst.mkdir(parents=True, exist_ok=True)
+        for f in POLICY_FILES:
+            if (run / f).exists():
+                shutil.copy2(run / f, dst / f)
+        print(f"policies: {dst} ready")
+
+
+def stage_eval(only: str | None) -> None:
+    for name in POLICIES:
+        if only and name != only:
+            continue
+        dst = SAMPLE / "policies" / name
+        if not (dst / "model.safetensors").exists():
+            print(f"eval: {name} not trained yet, skipped")
+            continue
+        if (dst / "eval.json").exists() and json.loads((dst / "eval.json").read_text()).get("episodes") == EVAL["episodes"]:
+            print(f"eval: {dst}/eval.json present")
+            continue
+        t = time.perf_counter()
+        _run([str(BIN / "stereopatch"), "eval", "--policy", str(dst), "--task", EVAL["task"], "--episodes",
+              str(EVAL["episodes"]), "--seed", str(EVAL["seed"]), "--workers", "2", "--json", str(dst / "eval.json"),
+              "--markdown", str(dst / "eval.md"), "--quiet"])
+        s = json.loads((dst / "eval.json").read_text())
+        _record(f"eval/{name}", time.perf_counter() - t, success=s["success_str"])
+
+
+def stage_readme() -> None:
+    times = _times()
+    rows = []
+    for name in POLICIES:
+        p = SAMPLE / "policies" / name / "eval.json"
+        if p.exists():
+            s = json.loads(p.read_text())
+            lo, hi = s["success_ci95"]
+            rows.append(f"| `{name}` | {s['success_str']} | [{100 * lo:.1f}, {100 * hi:.1f}]% | "
+                        + ", ".join(f"{k} {v}" for k, v in s["milestones_str"].items()) + " | "
+                        + (", ".join(f"{k} {v}" for k, v in sorted(s["failures"].items())) or "-") + " |")
+    text = f"""# Sample data
+
+Everything here is produced by one seeded command from a fresh clone:
+
+```bash
+make sample-data          # = .venv/bin/python scripts/sample_data.py --stage all
+```
+
+It is resumable (each stage skips finished work; training continues from its last checkpoint) and
+writes intermediate data to `build/` (not in git). Stages and settings:
+
+1. **demos**: `stereopatch collect --task {DEMOS['task']} --episodes {DEMOS['episodes']} --seed {DEMOS['seed']}`
+   (scripted expert with small noise) into `build/demos/`.
+2. **episodes** (in git): """ + ", ".join(f"`{t}`: {s['episodes']} episode(s) from seed {s['seed']}"
+                                            for t, s in SAMPLE_EPISODES.items()) + """ in `episodes/<task>/`.
+3. **policies** (in git, `policies/<name>/`): `stereopatch train --data build/demos/stack_extract """ + " ".join(COMMON) + """` plus
+
+""" + "\n".join(f"   - `{n}`: `{' '.join(a)}`" for n, a in POLICIES.items()) + f"""
+
+4. **eval**: `stereopatch eval --policy sample_data/policies/<name> --task {EVAL['task']} --episodes {EVAL['episodes']} --seed {EVAL['seed']}`
+   (seeds never used for training) -> `eval.json`, `eval.md` beside each policy.
+
+## Results (closed loop, {EVAL['task']}, {EVAL['episodes']} unseen seeds)
+
+| policy | success | 95% Wilson CI | milestones | failures |
+|---|---|---|---|---|
+""" + "\n".join(rows) + """
+
+## Wall time of each stage on the 2-core CPU that produced it
+
+| stage | wall time (s) |
+|---|---|
+""" + "\n".join(f"| {k} | {v['wall_s']} |" for k, v in times.items()) + "\n"
+    (SAMPLE / "README.md").write_text(text)
+    print(f"wrote {SAMPLE / 'README.md'}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--stage", default="all", choices=["all", "demos", "episodes", "policies", "eval", "readme"])
+    ap.add_argument("--only", default=None, help="only this policy (policies / eval stages)")
+    a = ap.parse_args()
+    if a.only and a.only not in POLICIES:
+        ap.error(f"--only: unknown policy {a.only!r}; known: {', '.join(POLICIES)}")
+    if a.stage in ("all", "demos"):
+        stage_demos()
+    if a.stage in ("all", "episodes"):
+        stage_episodes()
+    if a.stage in ("all", "policies"):
+        stage_policies(a.only)
+    if a.stage in ("all", "eval"):
+        stage_eval(a.only)
+    if a.stage in ("all", "readme"):
+        stage_readme()
+
+
+if __name__ == "__main__":
+    main()
