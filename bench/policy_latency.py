@@ -98,7 +98,8 @@ def main() -> None:
         {"act": 100, "4": 60, "10": 30, "100": 10, "batch": 10}
     out: dict = {"bench": "policy_latency", "preset": args.preset, "quick": bool(args.quick),
                  "torch": torch.__version__, "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-                 "machine": platform.machine()}
+                 "machine": platform.machine(),
+                 "load_avg_1m_at_start": round(os.getloadavg()[0], 2)}  # other work on the CPU skews timings
     base = get_preset(args.preset)
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
@@ -163,6 +164,7 @@ def main() -> None:
     out["roundtrip_max_abs_diff_by_head"] = {"act": rt_act, "dp": rt_dp}
     out["capture_vs_fast_by_head"] = {"act": cap_act, "dp": cap_dp}
     out["act_meets_10hz_p95"] = bool(out["act_ms_p95"] < 100.0)
+    out["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
 
 
