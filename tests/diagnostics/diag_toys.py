@@ -88,3 +88,15 @@ def tiny_policy(head: str = "act", grid=(4, 8), variant: str = "stereopatch", n_
     from stereopatch.policy import build_policy
 
     return build_policy(tiny_policy_config(head, grid, variant, n_obs_steps), seed=seed)
+
+
+CLI_HW = (64, 128)  # image size of the CLI test episodes (the tiny policies' 4x8 grid at 16 px)
+
+
+def run_cli(capsys, *args):
+    """Run ``workbench ARGS`` in process: ``(exit status, stdout, stderr)``."""
+    from workbench.cli import main
+
+    rc = main(list(args))
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err

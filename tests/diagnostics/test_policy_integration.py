@@ -27,7 +27,7 @@ def _obs(seed, height=0.0):
     return make_obs(np.random.default_rng(seed), H=64, W=128, height=height)
 
 
-def _fd_scores(policy, obs, noise, tokens, units="normalized"):
+def _fd_scores(policy, obs, noise, tokens, units="normalized", steps=None):
     """Central-difference s_i = sum_c |u_ic * df/du_ic| in float64, every coordinate of the listed
     tokens, perturbed copies evaluated as one batch."""
     ft = frame_tokens(policy, obs, capture=False)
@@ -46,7 +46,7 @@ def _fd_scores(policy, obs, noise, tokens, units="normalized"):
                                   T_past=None if ft.T_past is None else ft.T_past.double().expand(B, *ft.T_past.shape[1:]),
                                   W_past=None if ft.W_past is None else ft.W_past.double().expand(B, *ft.W_past.shape[1:]))
         nz = None if noise is None else noise.double().expand(B, *noise.shape[1:])
-        fn = token_action_fn(p64, ftB, nz, None, units)
+        fn = token_action_fn(p64, ftB, nz, steps, units)
         with torch.no_grad():
             if kind == "T":
                 A = fn(X, ft.wrist.double().expand(B, -1, -1))
@@ -76,17 +76,18 @@ def test_saliency_matches_finite_differences_on_tiny_policy(head, act, dp, monke
 
     monkeypatch.setattr(diffusion.StepEmbedding, "forward", _step_embed_any_dtype)
     policy = act if head == "act" else dp
+    steps = None if head == "act" else 2  # two DDIM steps keep the test fast; the chain is still differentiated
     obs = _obs(1)
     noise = policy.sample_noise(1, seed=4)
-    sal, A = frame_saliency(policy, obs, noise=noise)
+    sal, A = frame_saliency(policy, obs, noise=noise, steps=steps)
     tokens = [("T", 0), ("T", 13), ("W", 2)]
-    fd = _fd_scores(policy, obs, noise, tokens)
+    fd = _fd_scores(policy, obs, noise, tokens, steps=steps)
     flat = sal.perception.reshape(-1)
     for (kind, i), want in fd.items():
         got = flat[i] if kind == "T" else sal.wrist[i]
         assert got == pytest.approx(want, rel=2e-3, abs=1e-6), (kind, i)
     # the objective is 0.5 ||A_hat||^2 of the policy's own normalised prediction
-    out = policy.infer(obs, noise=None if noise is None else noise[0], history=[])
+    out = policy.infer(obs, noise=None if noise is None else noise[0], history=[], steps=steps)
     assert sal.objective == pytest.approx(0.5 * float((out.actions_normalized.astype(np.float64) ** 2).sum()), rel=1e-4)
     np.testing.assert_allclose(A, out.actions_normalized, atol=1e-5)
 
@@ -126,7 +127,8 @@ def test_swaps_batched_equal_loop_and_self_swap_is_zero(head, act, dp):
     policy = act if head == "act" else dp
     pairs = [SwapPair(_obs(10 + i), _obs(20 + i, height=0.05), label=str(i)) for i in range(3)]
     pairs.append(SwapPair(pairs[0].base, pairs[0].base, label="self"))
-    pred, nfn = predict_fn(policy), noise_fn(policy)
+    steps = None if head == "act" else 2
+    pred, nfn = predict_fn(policy, steps), noise_fn(policy, steps)
     batched = swap_deltas(pred, pairs, noise_fn=nfn, seed=2, chunk_pairs=3)
     loop = swap_deltas_loop(pred, pairs, noise_fn=nfn, seed=2)
     # DP's first DDIM step starts at t = 99 where alpha_bar = 2.4e-7: x0 = (x - sqrt(1 - ab) eps) / sqrt(ab)

@@ -188,6 +188,7 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
         samples["fusion"] = time_ms(lambda: policy.perception_tokens(ft.feats), reps, warmup)
         sources["fusion"] = f"perception variant {P.variant}"
         samples["wrist"] = time_ms(lambda: policy.wrist_tokens(wrist_img), reps, warmup)
+        sources["wrist"] = type(policy.wrist).__name__
         if policy.head_kind == "act":
             configs: list[int | None] = [None]
         else:
