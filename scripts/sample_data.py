@@ -38,10 +38,10 @@ POLICIES = {
     "stereopatch_act": ["--variant", "stereopatch", "--head", "act", "--steps", "4000"],
     "appearance_act": ["--variant", "appearance", "--head", "act", "--steps", "4000"],
     "patch_mlp_act": ["--variant", "patch_mlp", "--head", "act", "--steps", "4000"],
-    "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "4000"],
+    "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "4000", "--dp-down-dims", "32", "64", "128"],
 }
 EVAL = {"task": "stack_extract", "episodes": 50, "seed": 100_000}
-POLICY_FILES = ("model.safetensors", "config.json", "stats.json", "train_log.jsonl", "run.json")
+POLICY_FILES = ("train_log.jsonl", "run.json")  # beside the inference-only checkpoint
 
 
 def _run(cmd: list[str], log: Path | None = None) -> None:
@@ -123,7 +123,10 @@ def stage_policies(only: str | None) -> None:
             _run(cmd, BUILD / "runs" / f"{name}.log")
             _record(f"train/{name}", time.perf_counter() - t + _times().get(f"train/{name}", {}).get("wall_s", 0),
                     steps=steps)
-        dst.mkdir(parents=True, exist_ok=True)
+        from stereopatch.checkpoint import load_policy, save_policy
+
+        # inference-only weights (DP: the EMA copy) keep the bundled policies small
+        save_policy(load_policy(run), dst, training_state=False)
         for f in POLICY_FILES:
             if (run / f).exists():
                 shutil.copy2(run / f, dst / f)

@@ -370,7 +370,8 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
               seed: int = 0, name: str | None = None, resume: bool = False, cache: bool = True,
               cache_dir: str | None = None, val_fraction: float = 0.1, ckpt_every: int = 2000, val_every: int = 500,
               state_noise: float = 0.0, state_dropout: float = 0.0, chunk: int | None = None,
-              config: str | None = None, threads: int | None = None, quiet: bool = False) -> int:
+              dp_down_dims: tuple[int, ...] | None = None, config: str | None = None, threads: int | None = None,
+              quiet: bool = False) -> int:
     """Train a policy on native episodes (behaviour cloning with the head's native loss).
 
     Args:
@@ -393,6 +394,7 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
         state_noise: std (robot units) of Gaussian noise added to the state input while training.
         state_dropout: probability of replacing a sample's state input by the dataset centre.
         chunk: predicted actions per inference (default: the preset's).
+        dp_down_dims: DP UNet channel widths (default: the preset's), e.g. 32 64 128 for a small model.
         config: a config.json (PolicyConfig) to start from instead of the preset.
         threads: torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).
         quiet: no progress bars.
@@ -409,6 +411,8 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
                               chunk=chunk or cfg.chunk,
                               # ACT executes with temporal ensembling, DP with its receding-horizon queue
                               temporal_ensemble=cfg.temporal_ensemble if head == "act" else None)
+    if dp_down_dims:
+        cfg = dataclasses.replace(cfg, dp=dataclasses.replace(cfg.dp, down_dims=tuple(int(d) for d in dp_down_dims)))
     tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, use_cache=cache,
                      val_fraction=val_fraction, ckpt_every=ckpt_every, val_every=val_every,
                      state_noise=state_noise, state_dropout=state_dropout)
