@@ -15,7 +15,9 @@ Prints one JSON line:
   frame (two fresh frames per pair): what batching alone gives;
 - ``frame_bundle_ms_p50`` / ``_p95``: one frame's forward with capture plus the saliency backward
   and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
-- ``infer_ms_p50``: plain batch-1 ``infer`` for reference.
+- ``infer_ms_p50``: plain batch-1 ``infer`` for reference;
+- ``load_avg_1min``: the machine's 1-minute load average at the start and the end (on a shared
+  2-core machine other processes' load changes every figure, the swap speedup included).
 
 Without ``--policy`` it builds an untrained policy from the ``compact`` preset (same cost as a
 trained one) and feeds it random frames of the preset's image size.
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,6 +72,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    load_start = os.getloadavg()[0]  # other processes' load skews every figure: record it
     n_pairs = args.pairs or (36 if args.quick else 96)
     n_loop = args.loop_pairs or (4 if args.quick else 12)
     reps = 15 if args.quick else 40
@@ -138,6 +142,7 @@ def main() -> None:
         sync()
         infer_ms.append((time.perf_counter() - t) * 1e3)
 
+    load_end = os.getloadavg()[0]
     out = {
         "bench": "diagnostics",
         "policy": args.policy or "compact preset (untrained)",
@@ -164,6 +169,8 @@ def main() -> None:
         "infer_ms_p50": round(_p(infer_ms, 50), 3),
         "infer_ms_p95": round(_p(infer_ms, 95), 3),
         "saliency_peak_cell": fa.saliency.to_dict(include_maps=False)["peak_cell"],
+        "load_avg_1min": [round(load_start, 2), round(load_end, 2)],
+        "cpu_count": os.cpu_count(),
     }
     print(json.dumps(out))
 

@@ -153,3 +153,18 @@ def test_swaps_on_controls_equal_loop(variant):
         assert abs(a.d_depth - b.d_depth) < 1e-5 and abs(a.d_rgb - b.d_rgb) < 1e-5
     if variant == "geometry":  # depth-only perception: an RGB swap can only move actions through nothing
         assert all(r.d_rgb == 0.0 for r in swap_deltas(pred, pairs))
+
+
+def test_support_across_three_grids():
+    from stereopatch.geometry import cell_box
+    from workbench.diagnostics.support import compare_support
+
+    pols = {f"{g[0]}x{g[1]}": tiny_policy("act", grid=g, seed=i) for i, g in enumerate([(2, 4), (4, 8), (6, 12)])}
+    obs = _obs(5)
+    box = cell_box(1, 2, (64, 128), (2, 4))  # one cell of the coarsest grid
+    res = compare_support(pols, obs, box, k=2.0, ring=1)
+    assert [r.label for r in res] == list(pols)
+    assert [round(r.footprint.rho, 6) for r in res] == [1.0, 4.0, 9.0]
+    for r in res:
+        assert r.response.shape == r.footprint.grid and r.k == 2.0 and r.ring == 1
+        assert 0 <= r.n_eff <= r.footprint.cells.sum()

@@ -6,6 +6,10 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``saliency``: action-response saliency of the perception and wrist tokens
 - ``support``: patch-grid support of a target region (rho, coverage, N_eff)
 - ``timing``: warm batch-1 latency per stage against a control budget
+- ``pairing``: automatic stack_extract swap pairs (same location and phase, different heights)
+- ``engine``: the bridge to ``stereopatch.policy.Policy`` (batched predictor, frame tokens, one-pass
+  frame analysis: forward with capture + saliency backward)
+- ``cli``: the ``workbench attention | swap | saliency | support | profile`` commands
 
 Import the submodules directly; this package imports nothing heavy on its own.
 """

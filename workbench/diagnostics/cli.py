@@ -153,7 +153,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
         col: query patch column (0 = left); default: the grid's centre column.
         u: pick the patch under this pixel column instead of --row/--col (with --v).
         v: pixel row of the query pixel (with --u).
-        maps: include the (blocks, heads, H_p, W_p) maps and the bias maps in the JSON.
+        maps: include the (blocks, heads, H_p, W_p) maps, the bias maps and the bias tables in the JSON.
         points: include the attended depth cells as world points with weights (block --block, head --head or the head mean).
         block: fusion block for --points.
         head: head for --points (default: mean over heads).
@@ -190,6 +190,9 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
     out: dict[str, Any] = {"command": "attention", "policy": policy, **_frame_ref(ep, frame),
                            "image_hw": [H, W], "blocks": bundle.blocks, "heads_per_block": bundle.heads,
                            **pa.to_dict(include_maps=maps)}
+    if maps:
+        out["b_row"] = bundle.b_row.tolist()
+        out["b_col"] = bundle.b_col.tolist()
     if points:
         if obs.camera is None:
             raise DiagnosticsInputError(f"episode {ep.name!r} is uncalibrated: no 3-D points")
