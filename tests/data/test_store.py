@@ -170,31 +170,34 @@ def test_exception_inside_context_marks_incomplete_and_keeps_data(tmp_path):
 
 
 def test_corrupted_chunk_names_episode_and_frames(tmp_path):
+    from stereopatch.data.episode_format import _IMAGE_CHUNK_FRAMES as F
+
     path = tmp_path / "damaged"
+    n = 2 * F + 4
     with EpisodeWriter(path, _meta(), flush_every=3) as w:
-        for t in range(6):
+        for t in range(n):
             w.append(_frame(t))
-    chunk = path / "data" / "rgb" / "c.3.0.0.0"
+    chunk = path / "data" / "rgb" / "c.1.0.0.0"  # image chunk 1 holds frames F .. 2F-1
     raw = bytearray(chunk.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     chunk.write_bytes(bytes(raw))
     ep = open_episode(path)
     with pytest.raises(CorruptChunkError) as ei:
-        ep.frame(3)
+        ep.frame(F + 1)
     msg = str(ei.value)
-    assert str(path) in msg and "'rgb'" in msg and "frames 3-3" in msg
-    assert ei.value.frames == (3, 3)
-    for t in (0, 2, 4, 5):  # the rest stays readable
+    assert str(path) in msg and "'rgb'" in msg and f"frames {F}-{2 * F - 1}" in msg
+    assert ei.value.frames == (F, 2 * F - 1)
+    for t in (0, F - 1, 2 * F, n - 1):  # the rest stays readable
         _assert_frame_equal(ep.frame(t), _frame(t))
-    np.testing.assert_array_equal(ep.frame(3, keys=["state"])["state"], _frame(3)["state"])
+    np.testing.assert_array_equal(ep.frame(F + 1, keys=["state"])["state"], _frame(F + 1)["state"])
     # small arrays share chunks: damage reports the whole range the chunk covers
     (path / "data" / "state" / "c.0.0").write_bytes(b"garbage")
-    with pytest.raises(CorruptChunkError, match=r"'state' \(frames 0-5\)"):
+    with pytest.raises(CorruptChunkError, match=rf"'state' \(frames 0-{n - 1}\)"):
         ep.array("state")
     # a missing chunk file is damage too, never silent zeros
-    (path / "data" / "depth" / "c.5.0.0").unlink()
-    with pytest.raises(CorruptChunkError, match=r"chunk 5 of 'depth' \(frames 5-5\) is missing"):
-        ep.frame(5)
+    (path / "data" / "depth" / "c.2.0.0").unlink()
+    with pytest.raises(CorruptChunkError, match=rf"chunk 2 of 'depth' \(frames {2 * F}-{n - 1}\) is missing"):
+        ep.frame(n - 1)
 
 
 def test_corrupt_manifest_is_a_clear_error(tmp_path):
