@@ -109,8 +109,7 @@ class PolicyPredictor:
         wr_u, wr_i = unique([b.wrist for _, _, b in rows])
         rgb = torch.from_numpy(np.stack(rgb_u)).to(dev)  # (U_r, H, W, 3) uint8
         depth = torch.from_numpy(np.stack([np.asarray(d, np.float32) for d in dep_u])).to(dev)  # (U_d, H, W)
-        if rgb.shape[1:3] != depth.shape[1:3]:
-            raise ValueError(f"swap rows mix image sizes: rgb {tuple(rgb.shape[1:3])}, depth {tuple(depth.shape[1:3])}")
+        P.check_images(rgb[:1], depth[:1])  # the checks Perception.features makes
         state = torch.from_numpy(np.stack([np.asarray(b.state, np.float32) for _, _, b in rows])).to(dev)  # (B, S)
         T_o = getattr(pol, "n_obs_steps", 1)
         with torch.inference_mode():
@@ -223,7 +222,7 @@ def _resolve_noise(policy: Any, noise: Any, seed: int, steps: int | None) -> tor
         return None
     if noise is None:
         return policy.sample_noise(1, seed=seed, steps=steps)
-    nz = torch.as_tensor(np.asarray(noise), dtype=torch.float32)
+    nz = noise.float() if isinstance(noise, torch.Tensor) else torch.as_tensor(np.asarray(noise), dtype=torch.float32)
     if nz.ndim == 2:  # (H, A) for one observation
         nz = nz[None]
     return nz.to(policy.device)

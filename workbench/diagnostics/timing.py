@@ -22,16 +22,22 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 
-def time_ms(fn: Callable[[], Any], reps: int = 20, warmup: int = 3) -> list[float]:
-    """Wall-clock milliseconds of ``reps`` calls of ``fn`` after ``warmup`` untimed calls."""
+def time_ms(fn: Callable[[], Any], reps: int = 20, warmup: int = 3,
+            sync: Callable[[], Any] | None = None) -> list[float]:
+    """Wall-clock milliseconds of ``reps`` calls of ``fn`` after ``warmup`` untimed calls; ``sync``
+    (e.g. ``torch.cuda.synchronize``) runs before the clock starts and before it stops."""
     if reps < 1:
         raise ValueError(f"reps must be at least 1, got {reps}")
     for _ in range(max(0, warmup)):
         fn()
     out = []
     for _ in range(reps):
+        if sync is not None:
+            sync()
         t = time.perf_counter()
         fn()
+        if sync is not None:
+            sync()
         out.append((time.perf_counter() - t) * 1e3)
     return out
 
@@ -139,6 +145,8 @@ def stereo_depth_stage(obs: Any, baseline: float | None = None) -> tuple[Callabl
 # ----------------------------------------------------------------------------------------------
 # a policy's stages
 
+_time_ms = time_ms
+
 
 def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
                    dp_steps: Sequence[int] | None = None, stereo: bool = True, stereo_baseline: float | None = None,
@@ -162,13 +170,18 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
     t, _ = policy.to_tensors(obs)
     rgb, depth = t["rgb"], t["depth"]
     P = policy.perception
+    sync = torch.cuda.synchronize if policy.device.type == "cuda" else None
+
+    def time_ms(fn: Callable[[], Any], reps: int, warmup: int) -> list[float]:  # GPU work is asynchronous
+        return _time_ms(fn, reps, warmup, sync)
+
     samples: dict[str, list[float]] = {}
     sources: dict[str, str] = {}
     if stereo:
         st = stereo_depth_stage(obs, stereo_baseline)
         if st is not None:
             fn, sources["stereo_depth"] = st
-            samples["stereo_depth"] = time_ms(fn, reps, warmup)
+            samples["stereo_depth"] = _time_ms(fn, reps, warmup)
     ft = frame_tokens(policy, obs, capture=False)
     T_o = getattr(policy, "n_obs_steps", 1)
     wrist_img = t["wrist"]
