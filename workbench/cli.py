@@ -7,6 +7,8 @@ import sys
 from stereopatch.cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
+    "serve": Command("workbench.server:serve",
+                     "start the browser workbench: 3-D viewer, HTTP API and landing page (127.0.0.1)"),
     "demo": Command("workbench.demo:demo", "encode + fuse one simulator frame and print where attention looks"),
     "version": Command("workbench.cli:version", "print the installed versions of the workbench and its libraries"),
     "attention": Command("workbench.diagnostics.cli:attention",
@@ -19,6 +21,10 @@ COMMANDS: Table = {
                        "patch-grid support of a target region (rho, coverage, N_eff) across policies"),
     "profile": Command("workbench.diagnostics.cli:profile",
                        "warm batch-1 latency per stage against a control-rate budget"),
+    "rollout": Command("workbench.rollout.cli:rollout",
+                       "live closed-loop rollouts (embedded simulator or robot bridge), safety, recording, --json"),
+    "bridge": Command("workbench.rollout.cli:bridge",
+                      "serve a robot driver (sim:TASK or module:Factory) over the WebSocket robot bridge"),
 }
 
 

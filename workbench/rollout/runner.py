@@ -1,0 +1,692 @@
+"""The live rollout runner (DESIGN.md section 9).
+
+A control thread owns the loop, one tick per control period of the environment::
+
+    observe -> (re)plan (inference thread) -> safety filter -> act -> record -> publish
+
+The action for observation ``o_t`` is computed on the inference thread while the control thread
+sleeps until the next tick, so a tick sends its action on time whatever the inference costs, as
+long as it fits its deadline. Inference goes through the controller (a Policy through the chunk
+executor: chunk queue or temporal ensembling; or a scripted expert). When the observation is
+stale or the action is not ready by its deadline the watchdog *holds* the robot (``env.hold()``
+where the env has one, e.g. the bridge: ``driver.stop()``; the embedded simulator does not move
+between steps, so not stepping holds it) and records why. After a hold the policy re-plans from
+a fresh observation (``env.observe()``) when the old one is too old.
+
+Controls (any thread): ``start``, ``pause``, ``resume``, ``step_once`` (one tick while paused),
+``stop``, ``estop`` (latched; the robot is held at once: through ``env.hold()`` on the caller's
+thread when the env allows it, else at the control thread's next check), ``clear_estop`` (back to
+paused, never straight to running). ``snapshot()`` is a thread-safe copy of the state for viewers;
+``subscribe()`` gives a latest-wins mailbox of :class:`LiveFrame` that never slows control.
+
+Reported (``stats()``): control rate (p50 of 1 / period between consecutive actions), jitter
+(|period - nominal period|, p50/p99, ms), inference latency (p50/p95, ms, steps that re-planned),
+e-stop latency (trigger -> hold command, ms), interventions by kind.
+
+Semantics an Env may add: ``hold()`` (stop now; ``hold_is_threadsafe`` if callable from any
+thread), ``observe()`` (newest observation without acting), ``release()`` (clear a robot-side
+latch such as the bridge's dead-man), ``info`` (StepInfo after reset). An Env without
+``observe()`` is taken to be a simulator whose world does not move between steps.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stereopatch.envs.base import StepInfo
+from stereopatch.types import Observation
+
+from .controllers import Decision
+from .publish import Broadcast, Subscription
+from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog
+
+STATES = ("idle", "running", "paused", "estopped", "finished", "stopped", "error")
+LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
+
+
+@dataclass
+class RunConfig:
+    """How a run goes.
+
+    episodes    number of episodes; episode i resets with seed ``seed + i``
+    realtime    pace the loop at ``rate_hz`` (False: as fast as possible, deadlines relaxed)
+    rate_hz     control rate; None = the environment's ``spec.control_hz``
+    options     reset options of every episode (task specific)
+    max_steps   end an episode after this many steps (None: the environment's own limit)
+    start_paused  begin paused (viewer: reset, show the first frame, wait for start / step)
+    name        episode folder prefix (``<name>_<seed>``)
+    """
+
+    episodes: int = 1
+    seed: int = 0
+    realtime: bool = True
+    rate_hz: float | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+    max_steps: int | None = None
+    start_paused: bool = False
+    name: str = "rollout"
+
+
+@dataclass
+class LiveFrame:
+    """What viewers get after every executed step (arrays are not copied: do not modify them)."""
+
+    episode: int
+    step: int
+    obs: Observation  # the observation the action was computed from
+    next_obs: Observation  # the observation after the step
+    action: np.ndarray  # (A,) executed
+    policy_action: np.ndarray  # (A,) before the safety filter
+    chunk: np.ndarray | None  # (H_chunk, A) newest predicted chunk
+    replanned: bool
+    info: StepInfo
+    interventions: list[str]
+    timing: dict[str, float]
+    state: str
+
+
+class _Planner:
+    """Runs ``controller.act`` on its own thread: one job at a time, the newest job wins."""
+
+    def __init__(self, controller: Any):
+        self.controller = controller
+        self._cv = threading.Condition()
+        self._job: tuple[Observation, int] | None = None
+        self._reset: tuple[int | None] | None = None
+        self._result: tuple[int, Decision | None, BaseException | None] | None = None
+        self._busy = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="rollout-inference", daemon=True)
+        self._thread.start()
+
+    def reset(self, seed: int | None) -> None:
+        with self._cv:
+            self._reset = (seed,)
+            self._job, self._result = None, None
+            self._cv.notify_all()
+
+    def replan(self) -> None:
+        """Forget the plan (chunk queue / ensemble) before the next job, keeping the seed."""
+        with self._cv:
+            if self._reset is None:
+                self._reset = (getattr(getattr(self.controller, "executor", None), "seed", None),)
+            self._cv.notify_all()
+
+    def submit(self, obs: Observation, key: int) -> None:
+        with self._cv:
+            self._job = (obs, key)
+            self._cv.notify_all()
+
+    def poke(self) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+    def wait(self, key: int, until: float, interrupted: Any) -> tuple[str, Decision | None]:
+        """(``ok``, decision) | (``late``, None) at ``until`` | (``interrupted``, None)."""
+        with self._cv:
+            while True:
+                r = self._result
+                if r is not None and r[0] == key:
+                    if r[2] is not None:
+                        raise RuntimeError(f"controller failed: {type(r[2]).__name__}: {r[2]}") from r[2]
+                    return "ok", r[1]
+                if interrupted():
+                    return "interrupted", None
+                left = until - time.perf_counter()
+                if left <= 0:
+                    return "late", None
+                self._cv.wait(left)
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._closed and self._job is None and self._reset is None:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                reset, self._reset = self._reset, None
+                job, self._job = self._job, None
+                self._busy = True
+            err: BaseException | None = None
+            dec: Decision | None = None
+            try:
+                if reset is not None:
+                    self.controller.reset(reset[0])
+                if job is not None:
+                    action = self.controller.act(job[0])
+                    dec = self.controller.last or Decision(action=np.asarray(action, np.float32))
+            except BaseException as e:  # reported to the control thread, which stops safely
+                err = e
+            with self._cv:
+                self._busy = False
+                if job is not None:
+                    self._result = (job[1], dec, err)
+                elif err is not None:
+                    self._result = (-1, None, err)
+                self._cv.notify_all()
+
+
+def _pct(x: Any, q: float) -> float | None:
+    a = np.asarray(list(x), dtype=np.float64)
+    return float(np.percentile(a, q)) if a.size else None
+
+
+class Runner:
+    """Drive ``env`` with ``controller`` (see the module docstring).
+
+    Args:
+        env: an Env (embedded simulator, BridgeEnv, ...).
+        controller: PolicyController / ExpertController (``reset(seed)``, ``act(obs)``, ``last``).
+        config: RunConfig.
+        safety: SafetyConfig (defaults from the env's spec; deadlines from the control rate).
+        recorder: a RolloutRecorder, or None (no recording).
+        env_name / policy_name: provenance written to the episode manifests.
+    """
+
+    def __init__(self, env: Any, controller: Any, config: RunConfig | None = None, *,
+                 safety: SafetyConfig | None = None, recorder: Any = None, env_name: str = "",
+                 policy_name: str = ""):
+        self.env, self.controller = env, controller
+        self.config = cfg = config or RunConfig()
+        if cfg.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+        spec = env.spec
+        self.spec = spec
+        self.rate_hz = float(cfg.rate_hz or spec.control_hz)
+        if not self.rate_hz > 0:
+            raise ValueError(f"control rate must be positive, got {self.rate_hz}")
+        self.period = 1.0 / self.rate_hz
+        scfg = safety or SafetyConfig()
+        self.safety = SafetyFilter(spec, scfg)
+        deadline = scfg.deadline_s if scfg.deadline_s is not None else (self.period if cfg.realtime else LONG_DEADLINE_S)
+        max_age = scfg.max_obs_age_s if scfg.max_obs_age_s is not None else (
+            2 * self.period if cfg.realtime else LONG_DEADLINE_S)
+        self.watchdog = Watchdog(max_obs_age_s=max_age, deadline_s=deadline)
+        self.recorder = recorder
+        self.env_name, self.policy_name = env_name, policy_name
+        self.frozen_world = not hasattr(env, "observe")
+        self.estop = EStop()
+        if getattr(env, "hold_is_threadsafe", False):
+            self.estop.on_trigger(self._estop_hold_now)
+        self.broadcast = Broadcast()
+        self.results: list[dict[str, Any]] = []
+        self.error: str | None = None
+        # control state (guarded by _cv)
+        self._cv = threading.Condition()
+        self._state = "idle"
+        self._paused = bool(cfg.start_paused)
+        self._single = 0
+        self._stop_req: str | None = None
+        self._wake = threading.Event()
+        self.estop.listeners.append(self._wake)
+        self._thread: threading.Thread | None = None
+        self._planner: _Planner | None = None
+        # per-step figures (bounded)
+        n = 100_000
+        self.periods: deque[float] = deque(maxlen=n)
+        self.infer_ms: deque[float] = deque(maxlen=n)
+        self.act_ms: deque[float] = deque(maxlen=n)
+        self.env_ms: deque[float] = deque(maxlen=n)
+        self.estop_latency_ms: list[float] = []
+        self.estop_ack_ms: list[float] = []
+        self.interventions: Counter[str] = Counter()
+        self.holds = 0
+        self.overruns = 0
+        self._snap: dict[str, Any] = {"state": "idle", "episode": -1, "step": 0}
+        self._held = False
+        self._estop_handled = False
+        self._estop_measured: float | None = None
+        self._last_send: float | None = None
+        self._episode_i = -1
+        self._step = 0
+
+    # -- controls ---------------------------------------------------------------------------------
+    def start(self) -> "Runner":
+        """Start the run on the control thread (or resume when it is paused)."""
+        with self._cv:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._main, name="rollout-control", daemon=True)
+                self._state = "paused" if self._paused else "running"
+                self._thread.start()
+                return self
+        self.resume()
+        return self
+
+    def pause(self) -> None:
+        with self._cv:
+            self._paused = True
+            self._cv.notify_all()
+        self._poke()
+
+    def resume(self) -> None:
+        """Continue after pause (an e-stop must be cleared first)."""
+        with self._cv:
+            self._paused = False
+            self._cv.notify_all()
+
+    def step_once(self, n: int = 1) -> None:
+        """Run ``n`` ticks, then stay paused (pauses the run if it was running)."""
+        with self._cv:
+            self._paused = True
+            self._single += int(n)
+            self._cv.notify_all()
+
+    def stop(self, reason: str = "user") -> None:
+        """End the run: the robot is held, the current episode is closed as stopped."""
+        with self._cv:
+            self._stop_req = self._stop_req or str(reason)
+            self._cv.notify_all()
+        self._poke()
+
+    def estop(self, source: str = "api") -> float:
+        """Latch the e-stop (see the module docstring); returns the trigger time (perf_counter)."""
+        t = self.estop.trigger(source)
+        with self._cv:
+            self._cv.notify_all()
+        self._poke()
+        return t
+
+    def clear_estop(self) -> None:
+        """Release the e-stop latch: the run goes to paused (resume / step explicitly)."""
+        release = getattr(self.env, "release", None)
+        if release is not None and self.estop.source and self.estop.source.startswith("bridge:"):
+            try:
+                release()
+            except Exception as e:
+                self._event("env_error", {"during": "release", "error": f"{type(e).__name__}: {e}"})
+        with self._cv:
+            was = self.estop.is_set
+            self.estop.clear()
+            self._estop_handled = False
+            self._paused = True
+            self._cv.notify_all()
+        if was:
+            self._event("estop_clear", {})
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the run to end; True when it has."""
+        t = self._thread
+        if t is None:
+            return True
+        t.join(timeout)
+        return not t.is_alive()
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def subscribe(self) -> Subscription:
+        """A latest-wins mailbox of LiveFrames (``close()`` it when done)."""
+        return self.broadcast.subscribe()
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of the current state: state, episode, step, seed, last action/chunk, info,
+        milestones, estop, stats, results so far, episode path, error."""
+        with self._cv:
+            snap = dict(self._snap)
+            snap["state"] = self._state
+        snap["estop"] = {"latched": self.estop.is_set, "source": self.estop.source, "count": self.estop.count}
+        snap["stats"] = self.stats()
+        snap["results"] = list(self.results)
+        snap["error"] = self.error
+        return snap
+
+    def stats(self) -> dict[str, Any]:
+        """Timing and safety figures of the run so far (see the module docstring)."""
+        periods = list(self.periods)
+        p50 = _pct(periods, 50)
+        nominal = self.period if self.config.realtime else p50
+        jit = [abs(p - nominal) * 1e3 for p in periods] if nominal else []
+        return {"control_hz_target": self.rate_hz if self.config.realtime else None,
+                "control_hz_p50": (1.0 / p50) if p50 else None,
+                "jitter_ms_p50": _pct(jit, 50), "jitter_ms_p99": _pct(jit, 99),
+                "inference_ms_p50": _pct(self.infer_ms, 50), "inference_ms_p95": _pct(self.infer_ms, 95),
+                "act_ms_p95": _pct(self.act_ms, 95), "env_ms_p50": _pct(self.env_ms, 50),
+                "env_ms_p95": _pct(self.env_ms, 95),
+                "estop_latency_ms": list(self.estop_latency_ms), "estop_ack_ms": list(self.estop_ack_ms),
+                "interventions": int(sum(self.interventions.values())),
+                "interventions_by_kind": dict(self.interventions), "holds": self.holds, "overruns": self.overruns,
+                "steps": len(self.env_ms), "recorder_wait_s": getattr(self.recorder, "wait_s", 0.0)}
+
+    # -- helpers ----------------------------------------------------------------------------------
+    def _poke(self) -> None:
+        self._wake.set()
+        if self._planner is not None:
+            self._planner.poke()
+
+    def _interrupted(self) -> bool:
+        return self._wake.is_set() or self.estop.is_set or self._stop_req is not None
+
+    def _event(self, kind: str, data: dict[str, Any]) -> None:
+        if self.recorder is not None and self._episode_i >= 0:
+            try:
+                self.recorder.event(self._step, kind, data)
+            except Exception:
+                pass
+
+    def _set(self, **kw: Any) -> None:
+        with self._cv:
+            if "state" in kw:
+                self._state = kw.pop("state")
+            self._snap.update(kw)
+
+    def _estop_hold_now(self, source: str) -> None:
+        """On the e-stop caller's thread: hold through the env at once (thread-safe envs only)."""
+        t0 = self.estop.t_trigger or time.perf_counter()
+        try:
+            self.env.hold()
+            # the server has called driver.stop() when hold() returns: sent and acknowledged
+            self._estop_measured = t0
+            self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
+            self.estop_ack_ms.append((time.perf_counter() - t0) * 1e3)
+        except Exception as e:  # the control thread will hold again (and stop on a dead env)
+            self._event("env_error", {"during": "estop hold", "error": f"{type(e).__name__}: {e}"})
+
+    def _hold(self, reason: str) -> None:
+        """Hold the robot (``env.hold()`` where it exists); consecutive holds send one command."""
+        self._last_send = None  # the period chain is broken
+        if self._held:
+            return
+        self._held = True
+        self.holds += 1
+        hold = getattr(self.env, "hold", None)
+        if hold is not None:
+            try:
+                hold()
+            except Exception as e:
+                self._event("env_error", {"during": f"hold ({reason})", "error": f"{type(e).__name__}: {e}"})
+                raise
+
+    def _gate(self) -> str:
+        """Block while paused or e-stopped (holding the robot); ``go``, ``single`` or ``stop``."""
+        while True:
+            with self._cv:
+                stop = self._stop_req
+                estopped = self.estop.is_set
+                paused, single = self._paused, self._single
+                if not estopped and not stop:
+                    if single > 0:
+                        self._single -= 1
+                        self._state = "paused"
+                        self._wake.clear()
+                        return "single"
+                    if not paused:
+                        self._state = "running"
+                        self._wake.clear()
+                        return "go"
+            if stop:
+                return "stop"
+            if estopped:
+                if not self._estop_handled:
+                    self._estop_handled = True
+                    t0 = self.estop.t_trigger or time.perf_counter()
+                    # hold again even when the e-stop caller already did: a step that was in
+                    # flight meanwhile may have moved the robot
+                    self._held = False
+                    self._hold("estop")
+                    if self._estop_measured != t0:
+                        self._estop_measured = t0
+                        self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
+                    self.interventions["estop"] += 1
+                    self._event("estop", {"source": self.estop.source,
+                                          "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
+                    self._set(state="estopped")
+            else:  # paused (also between single steps: hold after each)
+                if not self._held:
+                    self._hold("pause")
+                if self._state != "paused":
+                    self._event("control", {"command": "pause"})
+                    self._set(state="paused")
+            with self._cv:
+                if (self._stop_req is None and (self.estop.is_set or (self._paused and self._single == 0))):
+                    self._cv.wait(0.1)
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def _main(self) -> None:
+        self._planner = _Planner(self.controller)
+        try:
+            for i in range(self.config.episodes):
+                if self._stop_req is not None:
+                    break
+                r = self._episode(i)
+                if r is None:
+                    break
+                self.results.append(r)
+                if r.get("error"):
+                    break
+            final = "error" if self.error else ("stopped" if self._stop_req else "finished")
+            self._set(state=final)
+        except BaseException as e:  # anything unexpected: hold, report, end
+            self.error = self.error or f"{type(e).__name__}: {e}"
+            try:
+                self._hold("error")
+            except Exception:
+                pass
+            self._set(state="error")
+        finally:
+            self._planner.close()
+            if self.recorder is not None:
+                self.recorder.drain(timeout=30.0)
+            with self._cv:
+                self._cv.notify_all()
+
+    def _meta(self, obs: Observation, seed: int, i: int) -> Any:
+        from stereopatch.data.store import EpisodeMeta
+        from stereopatch.types import CameraModel
+
+        cams = {"rgb": obs.camera}
+        right = obs.extras.get("camera_right")
+        if isinstance(right, CameraModel) and obs.rgb_right is not None:
+            cams["rgb_right"] = right
+        return EpisodeMeta(
+            fps=self.rate_hz, task=self.spec.task, cameras=cams, state_names=list(self.spec.state_names),
+            action_names=list(self.spec.action_names),
+            source={"recorder": "workbench.rollout", "env": self.env_name, "policy": self.policy_name, "seed": seed,
+                    "episode": i, "options": self.config.options},
+            extra={"safety": self.safety.config.to_dict(), "spec": self.spec.to_dict(),
+                   "mode": getattr(self.controller, "mode", None), "realtime": self.config.realtime,
+                   "rate_hz": self.rate_hz, "watchdog": {"max_obs_age_s": self.watchdog.max_obs_age_s,
+                                                         "deadline_s": self.watchdog.deadline_s}})
+
+    def _episode(self, i: int) -> dict[str, Any] | None:
+        cfg, env, planner = self.config, self.env, self._planner
+        assert planner is not None
+        seed = cfg.seed + i
+        if self._gate() == "stop":
+            return None
+        self._episode_i, self._step = -1, 0
+        try:
+            obs = env.reset(seed=seed, options=dict(cfg.options))
+        except Exception as e:
+            self.error = f"reset failed: {type(e).__name__}: {e}"
+            return {"episode": i, "seed": seed, "error": self.error, "steps": 0}
+        self._held = False
+        info = getattr(env, "info", None) or StepInfo()
+        obs_t = time.perf_counter()
+        planner.reset(seed)
+        self.safety.reset(obs.state)
+        path = None
+        if self.recorder is not None:
+            path = self.recorder.begin(f"{cfg.name}_{seed:06d}", self._meta(obs, seed, i))
+        self._episode_i = i
+        self._set(episode=i, seed=seed, step=0, path=str(path) if path else None, info=_info_dict(info),
+                  action=None, chunk=None)
+        n_iv0 = sum(self.interventions.values())
+        key = 0
+        planner.submit(obs, key)
+        next_tick = time.perf_counter()
+        self._last_send = None
+        t_ep = time.perf_counter()
+        stopped: str | None = None
+        k = 0
+        while True:
+            g = self._gate()
+            if g == "stop":
+                stopped = self._stop_req
+                self._hold("stop")
+                break
+            if self._held:
+                # after a hold: the plan is stale if the world may have moved
+                now = time.perf_counter()
+                if self.frozen_world:
+                    obs_t = now
+                elif now - obs_t + _age(obs) > self.watchdog.max_obs_age_s:
+                    try:
+                        obs = env.observe()
+                    except Exception as e:
+                        return self._env_failed(i, seed, k, path, info, e, "observe")
+                    obs_t = time.perf_counter()
+                    key += 1
+                    planner.replan()
+                    planner.submit(obs, key)
+                next_tick = max(next_tick, now)
+            if cfg.realtime and g == "go":
+                delay = next_tick - time.perf_counter()
+                if delay > 0 and self._wake.wait(delay):
+                    continue  # interrupted: re-check the gate
+            age = time.perf_counter() - obs_t + _age(obs)
+            if not self.frozen_world and age > self.watchdog.max_obs_age_s:
+                self._watchdog(k, "stale_observation", {"age_ms": age * 1e3})
+                next_tick += self.period
+                continue
+            until = obs_t + self.watchdog.deadline_s
+            try:
+                status, dec = planner.wait(key, until, self._interrupted)
+            except RuntimeError as e:  # the controller raised: hold, keep the recording, end the run
+                return self._env_failed(i, seed, k, path, info, e, "controller")
+            if status == "interrupted":
+                continue
+            if status == "late":
+                self._watchdog(k, "inference_deadline", {"deadline_ms": self.watchdog.deadline_s * 1e3,
+                                                         "waited_ms": (time.perf_counter() - obs_t) * 1e3})
+                next_tick = time.perf_counter() + self.period
+                continue
+            assert dec is not None
+            safe, ivs = self.safety.filter(dec.action, obs.state)
+            if ivs:
+                self.interventions["safety"] += 1
+                self._event("safety", {"rules": [v.rule for v in ivs], "dims": {v.rule: v.dims for v in ivs},
+                                       "requested": dec.action.tolist(),
+                                       "sent": safe.tolist() if safe is not None else None})
+            if safe is None:
+                self._watchdog(k, "non_finite_action", {})
+                key += 1
+                planner.replan()
+                planner.submit(obs, key)
+                continue
+            if self.estop.is_set or self._stop_req:
+                continue
+            t_send = time.perf_counter()
+            try:
+                nxt, info = env.step(safe)
+            except Exception as e:
+                return self._env_failed(i, seed, k, path, info, e, "step", action=safe)
+            t_back = time.perf_counter()
+            self._held = False
+            if self._last_send is not None:
+                self.periods.append(t_send - self._last_send)
+            self._last_send = t_send
+            env_ms = (t_back - t_send) * 1e3
+            self.env_ms.append(env_ms)
+            self.act_ms.append(dec.act_ms)
+            if dec.replanned:
+                self.infer_ms.append(dec.infer_ms)
+            timing = {"infer_ms": dec.infer_ms, "env_ms": env_ms, "obs_age_ms": age * 1e3,
+                      "cycle_ms": (t_back - obs_t) * 1e3}
+            if self.recorder is not None:
+                self.recorder.frame(self._frame(obs, safe, dec, bool(ivs), timing, t_send - t_ep))
+            self._step = k + 1
+            self.broadcast.publish(LiveFrame(
+                episode=i, step=k, obs=obs, next_obs=nxt, action=safe, policy_action=dec.action, chunk=dec.chunk,
+                replanned=dec.replanned, info=info, interventions=[v.rule for v in ivs], timing=timing,
+                state=self._state))
+            self._set(step=k + 1, action=safe.tolist(), chunk=None if dec.chunk is None else dec.chunk.tolist(),
+                      info=_info_dict(info))
+            obs, obs_t = nxt, t_back
+            k += 1
+            if info.done or (cfg.max_steps is not None and k >= cfg.max_steps):
+                break
+            key += 1
+            planner.submit(obs, key)
+            next_tick += self.period
+            if next_tick < time.perf_counter():
+                self.overruns += 1
+                next_tick = time.perf_counter()
+        n_iv = sum(self.interventions.values()) - n_iv0
+        outcome = {**info.outcome(), "seed": seed, "stopped": stopped, "interventions": n_iv,
+                   "run_timing": {k_: v for k_, v in self.stats().items()
+                              if k_ in ("control_hz_p50", "jitter_ms_p99", "inference_ms_p95")}}
+        if stopped:
+            self._event("control", {"command": "stop", "reason": stopped})
+        if self.recorder is not None:
+            self.recorder.end(outcome)
+        self._episode_i = -1
+        return {"episode": i, "seed": seed, "success": bool(info.success), "failure": info.failure,
+                "milestones": dict(info.milestones), "steps": k, "stopped": stopped, "interventions": n_iv,
+                "path": str(path) if path else None, "error": None}
+
+    def _watchdog(self, k: int, why: str, data: dict[str, Any]) -> None:
+        self.interventions["watchdog"] += 1
+        self._event("watchdog", {"reason": why, "held": True, **data})
+        self._hold(why)
+
+    def _env_failed(self, i: int, seed: int, k: int, path: Any, info: StepInfo, e: BaseException, during: str,
+                    action: np.ndarray | None = None) -> dict[str, Any]:
+        """The environment broke (e.g. the bridge went away): hold if possible, keep the recording
+        (incomplete, up to the last executed step), end the run."""
+        from .bridge import BridgeHeld
+
+        msg = f"{type(e).__name__}: {e}"
+        if isinstance(e, BridgeHeld):
+            # the robot side stopped the robot (dead-man): treat it as an e-stop from the robot
+            self.estop.trigger("bridge:deadman")
+        self.error = f"{during} failed at step {k}: {msg}"
+        self._event("env_error", {"during": during, "error": msg,
+                                  "unconfirmed_action": action.tolist() if action is not None else None})
+        try:
+            self._held = False
+            self._hold("env_error")
+        except Exception:
+            pass
+        if self.recorder is not None:
+            self.recorder.abort(self.error, {**info.outcome(), "seed": seed})
+        self._episode_i = -1
+        return {"episode": i, "seed": seed, "success": False, "failure": info.failure,
+                "milestones": dict(info.milestones), "steps": k, "stopped": None,
+                "path": str(path) if path else None, "error": self.error}
+
+    def _frame(self, obs: Observation, action: np.ndarray, dec: Decision, intervened: bool,
+               timing: dict[str, float], t_wall: float) -> dict[str, Any]:
+        f: dict[str, Any] = {"rgb": obs.rgb, "depth": obs.depth, "wrist": obs.wrist, "state": obs.state,
+                             "action": action, "policy_action": dec.action,
+                             "replanned": np.bool_(dec.replanned), "intervened": np.bool_(intervened),
+                             "timestamp": np.float64(obs.timestamp), "t_wall": np.float64(t_wall),
+                             **{k: np.float32(v) for k, v in timing.items()}}
+        if obs.rgb_right is not None:
+            f["rgb_right"] = obs.rgb_right
+        shape = getattr(self.controller, "chunk_shape", None)
+        if shape is not None:
+            f["predicted_actions"] = dec.chunk if dec.chunk is not None else np.full(shape, np.nan, np.float32)
+        return f
+
+
+def _age(obs: Observation) -> float:
+    a = obs.extras.get("age_s", 0.0) if obs.extras else 0.0
+    return float(a) if isinstance(a, (int, float)) else 0.0
+
+
+def _info_dict(info: StepInfo) -> dict[str, Any]:
+    return {"success": bool(info.success), "milestones": dict(info.milestones), "failure": info.failure,
+            "done": bool(info.done), "step": int(info.step)}
