@@ -1,0 +1,669 @@
+"""What the workbench has loaded, and the lock that guards it.
+
+A :class:`Session` holds the registered policies (loaded lazily, on first use) and episodes, and
+per-frame caches of what the panels show: observations, :class:`~workbench.diagnostics.engine.FrameAnalysis`
+(actions + Trace -> AttentionBundle + saliency, from one forward and one backward pass), saliency
+timelines, swap results and latency profiles. The viewer (viser callbacks on a thread pool) and the
+HTTP API (uvicorn worker threads) share one Session:
+
+- ``session.lock`` (re-entrant) guards the registries and caches; it is held only for dictionary
+  work, never while a model runs;
+- ``session.compute_lock`` serialises model evaluation (one torch computation at a time keeps a
+  2-core machine responsive and makes cached results deterministic);
+- two requests for the same uncached frame compute it once (the second waits for the first).
+
+Paths that come from a user (the UI's "load" boxes, API requests) resolve only inside the
+configured data roots (:meth:`Session.resolve`). Every number comes from ``workbench.diagnostics``
+or the Policy; this module only caches and routes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
+
+
+class SessionError(ValueError):
+    """Bad input from a user (unknown policy or episode, frame out of range, path outside the
+    data roots, ...); the message says what is wrong and what is allowed. HTTP maps it to 4xx."""
+
+    status = 400
+
+
+class NotFound(SessionError):
+    status = 404
+
+
+class PathNotAllowed(SessionError):
+    status = 403
+
+
+def repo_root() -> Path:
+    """The checkout the workbench runs from (editable install), else the working directory."""
+    here = Path(__file__).resolve().parent.parent
+    return here if (here / "pyproject.toml").is_file() else Path.cwd()
+
+
+def default_policy_dirs() -> list[Path]:
+    """``sample_data/policies/*`` (folders holding a checkpoint); empty when missing."""
+    d = repo_root() / "sample_data" / "policies"
+    return sorted(p for p in d.iterdir() if (p / "config.json").is_file()) if d.is_dir() else []
+
+
+def default_episode_dirs() -> list[Path]:
+    """``sample_data/episodes/*`` (one folder per task); empty when missing."""
+    d = repo_root() / "sample_data" / "episodes"
+    return sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.is_dir() else []
+
+
+# ----------------------------------------------------------------------------------------------
+# registry entries
+
+
+@dataclass
+class PolicyEntry:
+    """A registered policy checkpoint: ``info`` from ``checkpoint.describe`` (no model built),
+    ``policy`` once loaded, ``error`` when loading failed."""
+
+    name: str
+    path: Path
+    info: dict[str, Any] = field(default_factory=dict)
+    policy: Any = None
+    error: str | None = None
+    load_ms: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        i = self.info
+        return {"name": self.name, "path": str(self.path), "loaded": self.policy is not None,
+                "error": self.error, "head": i.get("head"), "variant": (i.get("perception") or {}).get("variant"),
+                "grid": (i.get("perception") or {}).get("grid"),
+                "image_size": (i.get("perception") or {}).get("image_size"), "chunk": i.get("chunk"),
+                "state_dim": i.get("state_dim"), "action_dim": i.get("action_dim"),
+                "has_attention": (i.get("perception") or {}).get("variant") == "stereopatch",
+                "load_ms": None if self.load_ms is None else round(self.load_ms, 1)}
+
+
+@dataclass
+class EpisodeEntry:
+    """A registered episode: ``id`` (unique, URL-safe: ``root:relative/path``), its folder, its root."""
+
+    id: str
+    path: Path
+    root: Path
+    _episode: Any = None
+
+    @property
+    def episode(self) -> Any:
+        if self._episode is None:
+            from stereopatch.data.store import open_episode
+
+            self._episode = open_episode(self.path)
+        return self._episode
+
+    def to_dict(self) -> dict[str, Any]:
+        from stereopatch.data.store import episode_summary
+
+        s = episode_summary(self.episode if self._episode is not None else self.path)
+        s.pop("path", None)
+        return {"id": self.id, "path": str(self.path), **s}
+
+
+class _LRU:
+    """A byte-bounded LRU of computed values (``size(value)`` bytes each)."""
+
+    def __init__(self, max_bytes: int, size: Callable[[Any], int]):
+        self.max_bytes, self.size = int(max_bytes), size
+        self.data: OrderedDict[Any, tuple[Any, int]] = OrderedDict()
+        self.bytes = 0
+
+    def get(self, key: Any) -> Any:
+        hit = self.data.get(key)
+        if hit is None:
+            return None
+        self.data.move_to_end(key)
+        return hit[0]
+
+    def put(self, key: Any, value: Any) -> None:
+        n = int(self.size(value))
+        old = self.data.pop(key, None)
+        if old is not None:
+            self.bytes -= old[1]
+        self.data[key] = (value, n)
+        self.bytes += n
+        while self.bytes > self.max_bytes and len(self.data) > 1:
+            _, (_, m) = self.data.popitem(last=False)
+            self.bytes -= m
+
+    def clear(self) -> None:
+        self.data.clear()
+        self.bytes = 0
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+
+def _obs_bytes(o: Any) -> int:
+    return sum(int(getattr(a, "nbytes", 0)) for a in (o.rgb, o.depth, o.wrist, o.rgb_right) if a is not None)
+
+
+def _analysis_bytes(a: Any) -> int:
+    n = int(a.actions.nbytes) * 2 + 4096
+    if a.attention is not None:
+        n += int(a.attention.alpha.nbytes) * 2  # alpha + lazily computed statistics
+    return n
+
+
+def _unique(name: str, taken: Iterable[str]) -> str:
+    taken = set(taken)
+    if name not in taken:
+        return name
+    i = 2
+    while f"{name}#{i}" in taken:
+        i += 1
+    return f"{name}#{i}"
+
+
+# ----------------------------------------------------------------------------------------------
+# the session
+
+
+class Session:
+    """Loaded policies and episodes, their caches and the locks (see the module docstring).
+
+    ``policies`` / ``episodes``: checkpoint folders / episode folders or roots to register now;
+    ``data_roots``: folders user-supplied paths must stay inside (default: ``sample_data`` plus the
+    folders holding what was given here). Nothing heavy happens here: policies load on first use.
+    """
+
+    def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
+                 data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = 512,
+                 recordings_dir: str | os.PathLike | None = None):
+        self.lock = threading.RLock()
+        self.compute_lock = threading.Lock()
+        self.policies: dict[str, PolicyEntry] = {}
+        self.episodes: dict[str, EpisodeEntry] = {}
+        self.messages: list[str] = []  # problems met while registering (shown by the UI)
+        self._obs = _LRU(256 << 20, _obs_bytes)
+        self._analysis = _LRU(int(cache_mb) << 20, _analysis_bytes)
+        self._misc: dict[Any, Any] = {}  # timelines, profiles, auto swaps: small
+        self._pending: dict[Any, threading.Event] = {}
+        self._listeners: list[ProgressFn] = []
+        self.progress: dict[str, Any] = {"message": "idle", "fraction": 1.0, "time": time.time()}
+        roots = [Path(r) for r in data_roots] if data_roots is not None else self._default_roots(policies, episodes)
+        self.data_roots: list[Path] = []
+        for r in roots:
+            rr = Path(r).expanduser().resolve()
+            if rr not in self.data_roots:
+                self.data_roots.append(rr)
+        self.recordings_dir = Path(recordings_dir) if recordings_dir else None
+        for p in policies:
+            try:
+                self.add_policy(p, confine=False)
+            except SessionError as e:
+                self.messages.append(str(e))
+        for e in episodes:
+            try:
+                self.add_episodes(e, confine=False)
+            except SessionError as err:
+                self.messages.append(str(err))
+
+    @staticmethod
+    def _default_roots(policies: Sequence[Any], episodes: Sequence[Any]) -> list[Path]:
+        roots = [repo_root() / "sample_data"]
+        roots += [Path(p).expanduser().resolve().parent for p in policies]
+        roots += [Path(e).expanduser().resolve() for e in episodes]
+        return roots
+
+    # -- progress --------------------------------------------------------------------------------
+
+    def on_progress(self, fn: ProgressFn) -> None:
+        """Call ``fn(message, fraction)`` whenever a long task reports progress."""
+        with self.lock:
+            self._listeners.append(fn)
+
+    def report(self, message: str, fraction: float) -> None:
+        with self.lock:
+            self.progress = {"message": message, "fraction": float(fraction), "time": time.time()}
+            listeners = list(self._listeners)
+        for fn in listeners:
+            try:
+                fn(message, float(fraction))
+            except Exception:  # noqa: BLE001 - a broken listener (closed client) must not stop the work
+                pass
+
+    # -- paths -----------------------------------------------------------------------------------
+
+    def resolve(self, path: str | os.PathLike) -> Path:
+        """A user-supplied path as an absolute path inside one of the data roots.
+
+        Relative paths are tried against each root in order. ``..``, symlinks and absolute paths that
+        lead outside every root raise :class:`PathNotAllowed`; a path that does not exist raises
+        :class:`NotFound`."""
+        s = str(path)
+        if not s or "\x00" in s:
+            raise SessionError("empty or invalid path")
+        p = Path(s).expanduser()
+        candidates = [p] if p.is_absolute() else [r / p for r in self.data_roots]
+        inside = False
+        for c in candidates:
+            rc = c.resolve()
+            if any(rc == r or rc.is_relative_to(r) for r in self.data_roots):
+                inside = True
+                if rc.exists():
+                    return rc
+        if not inside:
+            raise PathNotAllowed(f"path {s!r} is outside the data roots ({self._roots_text()})")
+        raise NotFound(f"path {s!r} does not exist under the data roots ({self._roots_text()})")
+
+    def _roots_text(self) -> str:
+        return ", ".join(str(r) for r in self.data_roots) or "none configured"
+
+    # -- registering -----------------------------------------------------------------------------
+
+    def add_policy(self, path: str | os.PathLike, *, confine: bool = True, name: str | None = None) -> str:
+        """Register a checkpoint folder (``checkpoint.describe`` reads its config; no model is built);
+        returns its name. ``confine``: the path must lie inside the data roots."""
+        from stereopatch.checkpoint import CheckpointError, describe
+
+        p = self.resolve(path) if confine else Path(path).expanduser().resolve()
+        if not p.exists():
+            raise NotFound(f"policy checkpoint {str(path)!r} does not exist")
+        try:
+            info = describe(p)
+        except (CheckpointError, OSError, ValueError, KeyError) as e:
+            raise SessionError(f"{p} is not a readable policy checkpoint: {e}") from None
+        with self.lock:
+            for n, ent in self.policies.items():
+                if ent.path == p:
+                    return n
+            n = _unique(name or p.name, self.policies)
+            self.policies[n] = PolicyEntry(name=n, path=p, info=info)
+            return n
+
+    def add_episodes(self, path: str | os.PathLike, *, confine: bool = True) -> list[str]:
+        """Register every episode under ``path`` (an episode folder or a folder of them); returns their ids."""
+        from stereopatch.data.store import EpisodeError, list_episodes
+
+        p = self.resolve(path) if confine else Path(path).expanduser().resolve()
+        if not p.is_dir():
+            raise NotFound(f"episode folder {str(path)!r} does not exist")
+        try:
+            found = list_episodes(p)
+        except EpisodeError as e:
+            raise SessionError(str(e)) from None
+        if not found:
+            raise NotFound(f"no episodes under {p}")
+        ids = []
+        with self.lock:
+            known = {e.path: i for i, e in self.episodes.items()}
+            for ep in found:
+                ep = ep.resolve()
+                if ep in known:
+                    ids.append(known[ep])
+                    continue
+                rel = ep.name if ep == p else ep.relative_to(p).as_posix()
+                eid = _unique(f"{p.name}:{rel}" if ep != p else f"{p.parent.name}:{rel}", self.episodes)
+                self.episodes[eid] = EpisodeEntry(id=eid, path=ep, root=p)
+                ids.append(eid)
+        return ids
+
+    # -- lookups ---------------------------------------------------------------------------------
+
+    def policy_names(self) -> list[str]:
+        with self.lock:
+            return list(self.policies)
+
+    def episode_ids(self) -> list[str]:
+        with self.lock:
+            return list(self.episodes)
+
+    def policy_entry(self, name: str) -> PolicyEntry:
+        with self.lock:
+            ent = self.policies.get(name)
+        if ent is None:
+            raise NotFound(f"unknown policy {name!r}; loaded: {', '.join(self.policy_names()) or 'none'}")
+        return ent
+
+    def policy(self, name: str) -> Any:
+        """The loaded Policy ``name`` (loaded on first use, progress reported)."""
+        ent = self.policy_entry(name)
+        if ent.policy is not None:
+            return ent.policy
+        key = ("policy", name)
+        if not self._claim(key):
+            return self.policy_entry(name).policy or self._raise_policy(ent)
+        try:
+            from stereopatch.checkpoint import CheckpointError, load_policy
+
+            self.report(f"loading policy {name} ...", 0.0)
+            t0 = time.perf_counter()
+            try:
+                with self.compute_lock:
+                    pol = load_policy(ent.path)
+            except (CheckpointError, OSError, ValueError) as e:
+                with self.lock:
+                    ent.error = str(e)
+                self.report(f"policy {name} failed to load", 1.0)
+                raise SessionError(f"policy {name!r} cannot be loaded: {e}") from None
+            with self.lock:
+                ent.policy, ent.error, ent.load_ms = pol, None, (time.perf_counter() - t0) * 1e3
+            self.report(f"policy {name} loaded", 1.0)
+            return pol
+        finally:
+            self._release(key)
+
+    def _raise_policy(self, ent: PolicyEntry) -> Any:
+        raise SessionError(f"policy {ent.name!r} cannot be loaded: {ent.error or 'unknown error'}")
+
+    def episode_entry(self, eid: str) -> EpisodeEntry:
+        with self.lock:
+            ent = self.episodes.get(eid)
+        if ent is None:
+            shown = ", ".join(self.episode_ids()[:8]) or "none"
+            raise NotFound(f"unknown episode {eid!r}; loaded: {shown}")
+        return ent
+
+    def episode(self, eid: str) -> Any:
+        ent = self.episode_entry(eid)
+        with self.lock:
+            return ent.episode
+
+    def frames(self, eid: str) -> int:
+        return len(self.episode(eid))
+
+    def check_frame(self, eid: str, t: int) -> int:
+        n = self.frames(eid)
+        if n == 0:
+            raise SessionError(f"episode {eid!r} has no frames")
+        if not 0 <= int(t) < n:
+            raise SessionError(f"frame {t} is out of range for episode {eid!r} with {n} frames (0..{n - 1})")
+        return int(t)
+
+    def observation(self, eid: str, t: int) -> Any:
+        """Frame ``t`` of episode ``eid`` as an Observation (cached)."""
+        t = self.check_frame(eid, t)
+        key = (eid, t)
+        with self.lock:
+            o = self._obs.get(key)
+        if o is not None:
+            return o
+        ep = self.episode(eid)
+        o = ep.observation(t)
+        with self.lock:
+            self._obs.put(key, o)
+        return o
+
+    def check_compatible(self, name: str, obs: Any) -> None:
+        info = self.policy_entry(name).info
+        S = int(obs.state.shape[0])
+        if info.get("state_dim") is not None and S != int(info["state_dim"]):
+            raise SessionError(f"policy {name!r} expects a {info['state_dim']}-dim state but the frame has {S}")
+
+    # -- single-flight caching -------------------------------------------------------------------
+
+    def _claim(self, key: Any) -> bool:
+        """True: the caller computes ``key``; False: someone else did meanwhile (we waited)."""
+        while True:
+            with self.lock:
+                ev = self._pending.get(key)
+                if ev is None:
+                    self._pending[key] = threading.Event()
+                    return True
+            ev.wait()
+            return False
+
+    def _release(self, key: Any) -> None:
+        with self.lock:
+            ev = self._pending.pop(key, None)
+        if ev is not None:
+            ev.set()
+
+    def _cached(self, cache: Any, key: Any, compute: Callable[[], Any]) -> Any:
+        def get() -> Any:
+            return cache.get(key)
+
+        while True:
+            with self.lock:
+                v = get()
+            if v is not None:
+                return v
+            if self._claim(key):
+                break
+        try:
+            with self.lock:
+                v = get()
+            if v is not None:
+                return v
+            v = compute()
+            with self.lock:
+                if isinstance(cache, _LRU):
+                    cache.put(key, v)
+                else:
+                    cache[key] = v
+            return v
+        finally:
+            self._release(key)
+
+    # -- diagnostics (cached) --------------------------------------------------------------------
+
+    def analysis(self, name: str, eid: str, t: int) -> Any:
+        """:func:`workbench.diagnostics.engine.analyze_frame` of frame ``t`` under policy ``name``:
+        actions, AttentionBundle (None for controls) and saliency (cached per frame)."""
+        t = self.check_frame(eid, t)
+        obs = self.observation(eid, t)
+        self.check_compatible(name, obs)
+
+        def compute() -> Any:
+            from workbench.diagnostics.engine import analyze_frame
+
+            pol = self.policy(name)
+            with self.compute_lock:
+                return analyze_frame(pol, obs)
+
+        return self._cached(self._analysis, ("analysis", name, eid, t), compute)
+
+    def cached_analysis(self, name: str, eid: str, t: int) -> Any:
+        """The cached analysis or None (never computes)."""
+        with self.lock:
+            return self._analysis.get(("analysis", name, eid, int(t)))
+
+    def saliency_timeline(self, name: str, eid: str, progress: ProgressFn | None = None) -> dict[str, np.ndarray]:
+        """Per-frame saliency summaries over the whole episode: ``perception_total (T,)``,
+        ``wrist_total (T,)``, ``wrist_fraction (T,)``, ``peak_row/peak_col (T,)`` (from the cached
+        frame analyses, computing missing frames)."""
+        def compute() -> dict[str, np.ndarray]:
+            n = self.frames(eid)
+            P, Wt, pr, pc = (np.zeros(n) for _ in range(4))
+            for t in range(n):
+                a = self.analysis(name, eid, t)
+                s = a.saliency
+                P[t], Wt[t] = float(s.perception.sum()), float(s.wrist.sum())
+                r, c = np.unravel_index(int(np.argmax(s.map)), s.grid)
+                pr[t], pc[t] = r, c
+                msg = f"saliency timeline {name} / {eid}: frame {t + 1}/{n}"
+                self.report(msg, (t + 1) / n)
+                if progress is not None:
+                    progress(msg, (t + 1) / n)
+            tot = P + Wt
+            frac = np.divide(Wt, tot, out=np.zeros_like(tot), where=tot > 0)
+            return {"perception_total": P, "wrist_total": Wt, "wrist_fraction": frac, "peak_row": pr, "peak_col": pc}
+
+        return self._cached(self._misc, ("timeline", name, eid), compute)
+
+    def swap(self, name: str, base: tuple[str, int], donor: tuple[str, int], *, k: int = 10,
+             units: str = "normalized", seed: int = 0) -> dict[str, Any]:
+        """One input swap: ``result`` (:class:`~workbench.diagnostics.swaps.SwapResult`) and the three
+        predicted chunks ``chunks = {"base", "depth_swapped", "rgb_swapped"}`` (robot units,
+        ``(chunk, A)``) and their normalised versions, with one shared sampler noise."""
+        from workbench.diagnostics.engine import noise_fn, predict_fn
+        from workbench.diagnostics.swaps import SwapPair, swap_deltas, swapped
+
+        b_obs, d_obs = self.observation(*base), self.observation(*donor)
+        self.check_compatible(name, b_obs)
+        if b_obs.rgb.shape != d_obs.rgb.shape:
+            raise SessionError(f"base frame {base} and donor frame {donor} have different image sizes")
+        key = ("swap", name, base, donor, int(k), units, int(seed))
+
+        def compute() -> dict[str, Any]:
+            pol = self.policy(name)
+            pair = SwapPair(b_obs, d_obs, label=f"{base[0]}@{base[1]} <- {donor[0]}@{donor[1]}",
+                            base_ref={"episode": base[0], "frame": base[1]},
+                            donor_ref={"episode": donor[0], "frame": donor[1]})
+            with self.compute_lock:
+                pred, nfn = predict_fn(pol), noise_fn(pol)
+                res = swap_deltas(pred, [pair], k=k, units=units, noise_fn=nfn, seed=seed)[0]
+                nz = nfn(1, seed)
+                three = list(swapped(pair))
+                nz3 = None if nz is None else np.repeat(nz, 3, axis=0)
+                a_n, a_raw = pred(three, nz3)
+            names = ("base", "depth_swapped", "rgb_swapped")
+            return {"result": res, "chunks": {n: a_raw[i] for i, n in enumerate(names)},
+                    "chunks_normalized": {n: a_n[i] for i, n in enumerate(names)}}
+
+        return self._cached(self._misc, key, compute)
+
+    def auto_swaps(self, name: str, *, k: int = 10, seed: int = 0, max_pairs: int | None = 64,
+                   phases: Sequence[float] = (0.0, 0.25, 0.5, 0.75)) -> dict[str, Any]:
+        """Automatic stack_extract pairs over every loaded episode (``pairing.plan_stack_pairs``),
+        evaluated in one batched pass; returns ``{"summary": SwapSummary, "pairs": [PairRef dicts]}``."""
+        from workbench.diagnostics.engine import noise_fn, predict_fn
+        from workbench.diagnostics.pairing import load_pairs, plan_stack_pairs
+        from workbench.diagnostics.swaps import summarize, swap_deltas
+
+        key = ("auto_swaps", name, int(k), int(seed), max_pairs, tuple(phases))
+
+        def compute() -> dict[str, Any]:
+            class Named:
+                def __init__(self, ep: Any, eid: str):
+                    self._ep, self.name = ep, eid
+
+                def __len__(self) -> int:
+                    return len(self._ep)
+
+                def __getattr__(self, a: str) -> Any:
+                    return getattr(self._ep, a)
+
+            eps = [Named(self.episode(e), e) for e in self.episode_ids()]
+            refs = plan_stack_pairs(eps, phases=phases, max_pairs=max_pairs)
+            if not refs:
+                raise SessionError("no automatic pairs: they need stack_extract episodes at the same stack "
+                                   "location with different stack heights")
+            pairs = load_pairs(refs, {e.name: e for e in eps})
+            self.check_compatible(name, pairs[0].base)
+            pol = self.policy(name)
+            self.report(f"automatic swaps: {len(pairs)} pairs ...", 0.0)
+            with self.compute_lock:
+                res = swap_deltas(predict_fn(pol), pairs, k=k, noise_fn=noise_fn(pol), seed=seed)
+            self.report(f"automatic swaps: {len(pairs)} pairs done", 1.0)
+            return {"summary": summarize(res, seed=seed), "pairs": [r.to_dict() for r in refs]}
+
+        return self._cached(self._misc, key, compute)
+
+    def support(self, names: Sequence[str], eid: str, t: int, box: Sequence[float], *, k: float = 3.0,
+                ring: int = 1) -> list[Any]:
+        """:func:`workbench.diagnostics.support.grid_support` of ``box`` (pixels ``u0 v0 u1 v1``) on the
+        saliency map of each policy in ``names`` (its own grid), from the cached frame analyses."""
+        from workbench.diagnostics.support import grid_support
+
+        obs = self.observation(eid, t)
+        H, W = obs.rgb.shape[:2]
+        out = []
+        for n in names:
+            a = self.analysis(n, eid, t)
+            try:
+                out.append(grid_support(a.saliency.map, tuple(float(x) for x in box), (H, W), k=k, ring=ring,
+                                        response_kind="saliency", label=n))
+            except ValueError as e:
+                raise SessionError(str(e)) from None
+        return out
+
+    def profile(self, name: str, eid: str | None = None, t: int = 0, *, reps: int = 20, warmup: int = 3,
+                control_hz: float = 30.0) -> list[Any]:
+        """:func:`workbench.diagnostics.timing.profile_policy` on a frame (cached per arguments)."""
+        from workbench.diagnostics.timing import profile_policy
+
+        if eid is None:
+            ids = self.episode_ids()
+            if not ids:
+                raise SessionError("no episodes loaded: the profile needs a frame")
+            eid = ids[0]
+        obs = self.observation(eid, t)
+        self.check_compatible(name, obs)
+        key = ("profile", name, eid, int(t), int(reps), int(warmup), float(control_hz))
+
+        def compute() -> list[Any]:
+            pol = self.policy(name)
+            self.report(f"profiling {name} ({reps} reps per stage) ...", 0.0)
+            with self.compute_lock:
+                out = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=control_hz,
+                                     dp_steps=None if pol.head_kind == "act" else [int(pol.cfg.dp.inference_steps), 4])
+            self.report(f"profiled {name}", 1.0)
+            return out
+
+        return self._cached(self._misc, key, compute)
+
+    def cached_timeline(self, name: str, eid: str) -> dict[str, np.ndarray] | None:
+        """The saliency timeline if it was computed (never computes)."""
+        with self.lock:
+            return self._misc.get(("timeline", name, eid))
+
+    # -- recordings ------------------------------------------------------------------------------
+
+    def recordings_path(self) -> Path:
+        """Where exported .rrd files go (a fresh temporary folder unless configured)."""
+        with self.lock:
+            if self.recordings_dir is None:
+                import tempfile
+
+                self.recordings_dir = Path(tempfile.mkdtemp(prefix="workbench-rrd-"))
+            self.recordings_dir.mkdir(parents=True, exist_ok=True)
+            return self.recordings_dir
+
+    def export_recording(self, policy: str | None, eid: str, *, patch: tuple[int, int] | None = None,
+                         frames: Sequence[int] | None = None) -> dict[str, Any]:
+        """Export episode ``eid`` with ``policy``'s predictions to ``<recordings>/<id>.rrd``
+        (``workbench.record.export_episode``); returns its summary with ``id``."""
+        from workbench import record
+
+        self.episode_entry(eid)
+        if policy is not None:
+            self.policy_entry(policy)
+        rid = record.recording_id(policy, eid, patch)
+        out = record.export_episode(self, policy, eid, self.recordings_path() / f"{rid}.rrd", patch=patch,
+                                    frames=frames, progress=self.report)
+        return {"id": rid, **out}
+
+    def recording_file(self, rid: str) -> Path:
+        """The .rrd file of recording ``rid`` (ids are file-name safe; nothing outside the folder)."""
+        from workbench.record import ID_RE
+
+        if not ID_RE.match(rid or ""):
+            raise SessionError(f"invalid recording id {rid!r}")
+        p = self.recordings_path() / f"{rid}.rrd"
+        if not p.is_file():
+            raise NotFound(f"no recording {rid!r}; export one first (POST /api/recordings)")
+        return p
+
+    def list_recordings(self) -> list[dict[str, Any]]:
+        if self.recordings_dir is None or not self.recordings_dir.is_dir():
+            return []
+        return [{"id": p.stem, "bytes": p.stat().st_size} for p in sorted(self.recordings_dir.glob("*.rrd"))]
+
+    # -- summary ---------------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        """What is loaded (for /api/health and the landing page)."""
+        with self.lock:
+            return {"policies": [e.to_dict() for e in self.policies.values()],
+                    "episodes": len(self.episodes), "data_roots": [str(r) for r in self.data_roots],
+                    "messages": list(self.messages), "progress": dict(self.progress),
+                    "cache": {"frames": len(self._analysis), "mb": round(self._analysis.bytes / 2 ** 20, 1)}}

@@ -1,0 +1,250 @@
+"""The 3-D scene: RGB-coloured point cloud, reference camera frustum with the clickable image plane,
+gripper pose, predicted action chunk(s) against the demonstrated trajectory (polylines), world axes
+and table, and the depth cells the clicked patch attends to.
+
+Clicks on the image plane become pixels (``picking.pixel_from_ray``) and go to the attention panel
+(query patch) or the support panel (box corners), depending on the click mode.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from stereopatch.geometry import pixel_to_cell
+from stereopatch.pointcloud import observation_points
+
+from . import render
+from .panel import Panel
+from .picking import camera_view, image_plane, pixel_from_ray, quat_wxyz_from_matrix
+
+if TYPE_CHECKING:
+    from .app import ClientViewer
+    from .state import ViewState
+
+PLANE_DEPTH = 0.12  # metres in front of the reference camera where the clickable image sits
+PRED = (255, 120, 0)
+DEMO = (0, 170, 60)
+COMP = (150, 60, 220)
+
+
+def add_shared_scene(scene: Any) -> None:
+    """World axes and the table (same for every client)."""
+    scene.set_up_direction("+z")
+    scene.add_frame("/world", show_axes=True, axes_length=0.08, axes_radius=0.003)
+    scene.add_grid("/world/table", width=0.6, height=0.4, plane="xy", cell_size=0.05, section_size=0.1,
+                   position=(-0.025, 0.0, 0.0005), plane_color=(235, 228, 215), plane_opacity=0.6)
+
+
+def _polyline(points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` points -> ``(N - 1, 2, 3)`` segments."""
+    p = np.asarray(points, np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1) if len(p) > 1 else np.zeros((0, 2, 3), np.float32)
+
+
+def xyz_dims(names: list[str] | None, action_dim: int) -> list[int] | None:
+    """Indices of the x, y, z action dimensions (world metres), or None when the actions are not
+    end-effector positions."""
+    names = [str(n).lower() for n in (names or [])]
+    if all(k in names for k in ("x", "y", "z")):
+        return [names.index("x"), names.index("y"), names.index("z")]
+    return None
+
+
+class ScenePanel(Panel):
+    parts = frozenset({"frame", "analysis", "patch", "compare"})
+
+    def __init__(self, v: "ClientViewer"):
+        self.v = v
+        sc, gui = v.scene, v.gui
+        with gui.add_folder("3-D view"):
+            self.look = gui.add_button("View through the reference camera")
+            self.stride = gui.add_slider("Point stride", min=1, max=8, step=1, initial_value=2)
+            self.point_size = gui.add_slider("Point size (mm)", min=1.0, max=10.0, step=0.5, initial_value=3.0)
+            self.show_att = gui.add_checkbox("Show attended depth cells", True)
+            self.hint = gui.add_markdown("Click the RGB image on the camera's image plane to query a patch.")
+        self.points = sc.add_point_cloud("/world/points", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
+                                         point_size=0.003, point_shape="square", visible=False)
+        self.cam = sc.add_frame("/world/camera", show_axes=True, axes_length=0.03, axes_radius=0.002)
+        self.frustum = sc.add_line_segments("/world/camera/frustum", np.zeros((1, 2, 3), np.float32), (30, 30, 30),
+                                            thickness=0.0015)
+        self.image = sc.add_image("/world/camera/image", np.full((2, 2, 3), 200, np.uint8), 0.1, 0.05,
+                                  format="jpeg")
+        self.gripper = sc.add_frame("/world/gripper", show_axes=True, axes_length=0.04, axes_radius=0.003)
+        self.fingers = [sc.add_box(f"/world/gripper/finger{i}", color=(90, 90, 90), dimensions=(0.01, 0.006, 0.03),
+                                   position=(0.0, 0.0, 0.015)) for i in range(2)]
+        self.demo_all = sc.add_line_segments("/world/actions/demo_episode", np.zeros((1, 2, 3), np.float32),
+                                             (170, 220, 180), thickness=0.001)
+        self.demo = sc.add_line_segments("/world/actions/demo_chunk", np.zeros((1, 2, 3), np.float32), DEMO,
+                                         thickness=0.003)
+        self.pred = sc.add_line_segments("/world/actions/pred_chunk", np.zeros((1, 2, 3), np.float32), PRED,
+                                         thickness=0.003)
+        self.pred_pts = sc.add_point_cloud("/world/actions/pred_points", np.zeros((1, 3), np.float32), PRED,
+                                           point_size=0.008, point_shape="circle", visible=False)
+        self.comp = sc.add_line_segments("/world/actions/compare_chunk", np.zeros((1, 2, 3), np.float32), COMP,
+                                         thickness=0.003, visible=False)
+        self.att = sc.add_point_cloud("/world/attention", np.zeros((1, 3), np.float32), (255, 0, 255),
+                                      point_size=0.01, point_shape="circle", visible=False)
+        self._episode_actions: dict[str, np.ndarray] = {}
+        self._camera = None
+
+        @self.image.on_click
+        def _(ev) -> None:
+            self.on_image_click(np.asarray(ev.ray_origin), np.asarray(ev.ray_direction))
+
+        @self.look.on_click
+        def _(ev) -> None:
+            self.look_through(ev.client or v.client)
+
+        @self.stride.on_update
+        def _(_) -> None:
+            v.request("frame")
+
+        @self.point_size.on_update
+        def _(_) -> None:
+            self.points.point_size = float(self.point_size.value) / 1000.0
+
+        @self.show_att.on_update
+        def _(_) -> None:
+            v.request("patch")
+
+    # -- interaction -----------------------------------------------------------------------------
+
+    def look_through(self, client: Any) -> None:
+        """Put the viewer camera at the reference camera, looking along its optical axis."""
+        cam = self._camera
+        if cam is None:
+            return
+        view = camera_view(cam)
+        with client.atomic():
+            client.camera.fov = float(view["fov"])
+            client.camera.position = tuple(view["position"])
+            client.camera.look_at = tuple(view["look_at"])
+            client.camera.up_direction = tuple(view["up"])
+
+    def on_image_click(self, origin: np.ndarray, direction: np.ndarray) -> None:
+        cam = self._camera
+        if cam is None:
+            return
+        px = pixel_from_ray(origin, direction, cam, PLANE_DEPTH)
+        if px is None:
+            return
+        self.v.support.on_pixel(px) if self.v.state.click_mode == "support" else self.v.attention.on_pixel(px)
+
+    # -- drawing ---------------------------------------------------------------------------------
+
+    def _actions(self, eid: str) -> np.ndarray | None:
+        if eid not in self._episode_actions:
+            ep = self.v.session.episode(eid)
+            self._episode_actions[eid] = ep.array("action") if "action" in ep.keys else None
+        return self._episode_actions[eid]
+
+    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+        obs = v.obs
+        if obs is None:
+            return
+        ep = v.session.episode(st.episode)
+        dims = xyz_dims(ep.manifest.get("action_names"), 0)
+        if part == "frame":
+            self._draw_frame(obs, ep, st, dims)
+        elif part == "analysis":
+            self._draw_chunk(self.pred, v.analysis, dims, self.pred_pts)
+        elif part == "compare":
+            if st.compare and st.compare != st.policy:
+                a = v.compare.analysis
+                self._draw_chunk(self.comp, a, dims)
+            else:
+                self.comp.visible = False
+        elif part == "patch":
+            self._draw_attention(v, st)
+
+    def _draw_frame(self, obs: Any, ep: Any, st: "ViewState", dims: list[int] | None) -> None:
+        cam = obs.camera
+        self._camera = cam
+        if cam is None:
+            self.points.visible = self.image.visible = self.frustum.visible = False
+            self.hint.content = "This episode is **uncalibrated**: no point cloud and no clickable image plane."
+        else:
+            pts, cols = observation_points(obs, stride=int(self.stride.value))
+            self.points.points = pts if len(pts) else np.zeros((1, 3), np.float32)
+            self.points.colors = cols if len(cols) else np.zeros((1, 3), np.uint8)
+            self.points.visible = len(pts) > 0
+            T = cam.T_world_from_cam
+            self.cam.wxyz = quat_wxyz_from_matrix(T[:3, :3])
+            self.cam.position = T[:3, 3]
+            plane = image_plane(cam, PLANE_DEPTH)
+            c = plane["corners"]
+            segs = [np.stack([np.zeros(3), k]) for k in c] + [np.stack([c[i], c[(i + 1) % 4]]) for i in range(4)]
+            self.frustum.points = np.asarray(segs, np.float32)
+            self.frustum.visible = True
+            grid = self.v.grid()
+            img = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
+            self.image.image = img
+            self.image.render_width = plane["width"]
+            self.image.render_height = plane["height"]
+            self.image.position = plane["center"]
+            self.image.visible = True
+            self.hint.content = "Click the RGB image on the camera's image plane to query a patch."
+        s = np.asarray(obs.state, np.float64)
+        if len(s) >= 3:
+            self.gripper.position = s[:3]
+            self.gripper.visible = True
+            w = float(s[3]) if len(s) >= 4 else 0.04
+            for i, f in enumerate(self.fingers):
+                f.position = (0.0, (-1) ** i * max(w, 0.0) / 2, 0.015)
+        else:
+            self.gripper.visible = False
+        acts = self._actions(st.episode)
+        if dims is not None and acts is not None and len(acts):
+            xyz = acts[:, dims]
+            self.demo_all.points = _polyline(xyz) if len(xyz) > 1 else np.zeros((1, 2, 3), np.float32)
+            chunk = self.v.session.policy_entry(st.policy).info.get("chunk", 10) if st.policy else 10
+            seg = xyz[st.frame:st.frame + int(chunk or 10)]
+            self.demo.points = _polyline(seg) if len(seg) > 1 else np.zeros((1, 2, 3), np.float32)
+            self.demo.visible = self.demo_all.visible = True
+        else:
+            self.demo.visible = self.demo_all.visible = False
+
+    def _draw_chunk(self, handle: Any, analysis: Any, dims: list[int] | None, pts: Any = None) -> None:
+        if analysis is None or dims is None:
+            handle.visible = False
+            if pts is not None:
+                pts.visible = False
+            return
+        xyz = np.asarray(analysis.actions)[:, dims]
+        handle.points = _polyline(xyz) if len(xyz) > 1 else np.zeros((1, 2, 3), np.float32)
+        handle.visible = True
+        if pts is not None:
+            pts.points = xyz.astype(np.float32)
+            pts.colors = np.tile(np.array(PRED, np.uint8), (len(xyz), 1))
+            pts.visible = True
+
+    def _draw_attention(self, v: "ClientViewer", st: "ViewState") -> None:
+        a = v.analysis
+        if (a is None or a.attention is None or st.patch is None or not a.attention.has_points
+                or not self.show_att.value):
+            self.att.visible = False
+            return
+        b = a.attention
+        block = min(st.attn_block, b.blocks - 1)
+        head = None if st.attn_head is None else min(st.attn_head, b.heads - 1)
+        ap = b.points(st.patch[0], st.patch[1], block, head)
+        if len(ap.points) == 0:
+            self.att.visible = False
+            return
+        w = ap.weights / max(float(ap.weights.max()), 1e-12)
+        keep = w >= 0.05  # the faintest cells would hide the point cloud
+        cols = render.colormap(w[keep][None, :], 0.0, 1.0, "magma")[0]
+        self.att.points = ap.points[keep]
+        self.att.colors = cols
+        self.att.visible = bool(keep.any())
+
+    def empty(self, v: "ClientViewer") -> None:
+        for h in (self.points, self.pred, self.pred_pts, self.comp, self.att, self.demo, self.demo_all):
+            h.visible = False
+
+    def patch_of(self, px: tuple[float, float], grid: tuple[int, int]) -> tuple[int, int]:
+        obs = self.v.obs
+        r, c = pixel_to_cell(px[0], px[1], obs.rgb.shape[:2], grid)
+        return int(r), int(c)

@@ -1,0 +1,31 @@
+"""What one browser tab is looking at (each viser client has its own)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class ViewState:
+    """Selection of one client. ``patch`` is the query RGB patch (row, col) on the primary policy's
+    grid; ``box`` the support target (u0, v0, u1, v1) in image pixels (edges); ``pending_corner``
+    the first click of a box being drawn; ``attn_block`` / ``attn_head`` select which attention the
+    3-D highlight shows (head None = mean over heads)."""
+
+    policy: str | None = None
+    compare: str | None = None
+    episode: str | None = None
+    frame: int = 0
+    patch: tuple[int, int] | None = None
+    pixel: tuple[float, float] | None = None
+    attn_block: int = 0
+    attn_head: int | None = None
+    box: tuple[float, float, float, float] | None = None
+    pending_corner: tuple[float, float] | None = None
+    click_mode: str = "attention"  # "attention" | "support"
+    playing: bool = False
+    fps: float = 10.0
+    donor_episode: str | None = None
+    donor_frame: int = 0
+    extras: dict[str, Any] = field(default_factory=dict)
