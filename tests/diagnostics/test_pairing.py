@@ -35,7 +35,8 @@ def test_pairs_same_location_different_heights(tmp_path):
     assert (r.base_frame, r.donor_frame) == (2, 4)  # round(0.5 * 4), round(0.5 * 8)
     pairs = load_pairs(refs, {e.name: e for e in eps})
     assert pairs[0].base.rgb.shape == (16, 32, 3) and pairs[0].base_ref["episode"] == refs[0].base_episode
-    assert len(plan_stack_pairs(eps, max_pairs=2)) == 2
+    two = plan_stack_pairs(eps, max_pairs=2)
+    assert len(two) == 2 and {r.location for r in two} == {0, 1}  # spread over the list, not its head
 
 
 def test_gripper_phase_and_task_string_and_depth_fallback(tmp_path):

@@ -366,7 +366,7 @@ def _ref(s: str) -> tuple[str, int]:
 def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_episode: Optional[str] = None,
          donor_frame: int = 0, pairs: Optional[str] = None, auto: bool = False,
          phase: Literal["time", "gripper"] = "time", phases: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75),
-         max_pairs: Optional[int] = None, k: int = 10, units: Literal["normalized", "raw"] = "normalized",
+         max_pairs: int = 256, k: int = 10, units: Literal["normalized", "raw"] = "normalized",
          seed: int = 0, steps: Optional[int] = None, chunk_pairs: int = 32, n_boot: int = 2000,
          per_pair: bool = False, json: bool = False) -> int:  # noqa: A002
     """RGB / depth input swaps: d_depth = RMS(A(I, Z') - A(I, Z)), d_rgb = RMS(A(I', Z) - A(I, Z)) over the
@@ -387,7 +387,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         auto: pair stack_extract frames automatically (same location and phase, different heights).
         phase: --auto phase matching: normalised episode time, or time along the approach up to the first gripper closing.
         phases: --auto normalised phases tau in [0, 1] to sample in each episode pair.
-        max_pairs: --auto: keep at most this many pairs.
+        max_pairs: --auto: keep at most this many pairs, spread evenly over locations and heights (0 = all).
         k: number of leading actions of the chunk the RMS runs over.
         units: normalised action units (default) or robot units.
         seed: seed of the shared DP sampler noise (ignored by ACT).

@@ -195,9 +195,10 @@ def plan_stack_pairs(episodes: Sequence[Any], *, phases: Iterable[float] = DEFAU
     """Pairs of frames from episodes at the same stack location with heights differing by at least
     ``min_height_diff`` (blocks, or metres for depth-derived facts), at every phase in ``phases``.
 
-    Each unordered episode pair is used once, the lower stack as base. Episodes without stack facts,
-    or with fewer than two frames, are skipped. The order is deterministic (by location, heights,
-    names, tau); ``max_pairs`` keeps the first ones.
+    Each unordered episode pair is used once, the lower stack as base. Episodes without stack facts
+    are skipped. The order is deterministic (by location, heights, names, tau); ``max_pairs`` keeps
+    that many spread evenly over the whole list (so every location and height pairing stays
+    represented), ``None`` or 0 keeps all.
     """
     infos = []
     for ep in episodes:
@@ -222,7 +223,10 @@ def plan_stack_pairs(episodes: Sequence[Any], *, phases: Iterable[float] = DEFAU
                 out.append(PairRef(base_episode=base.name, base_frame=phase_frame(base, tau, phase),
                                    donor_episode=donor.name, donor_frame=phase_frame(donor, tau, phase), tau=tau,
                                    location=loc, base_height=hb, donor_height=hd))
-    return out[:max_pairs] if max_pairs is not None else out
+    if max_pairs and len(out) > max_pairs:
+        keep = np.unique(np.linspace(0, len(out) - 1, int(max_pairs)).round().astype(int))
+        out = [out[i] for i in keep]
+    return out
 
 
 def load_pairs(refs: Sequence[PairRef], episodes_by_name: dict[str, Any]) -> list[SwapPair]:
