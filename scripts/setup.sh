@@ -42,6 +42,14 @@ fi
 extras=""
 [ "$want" = dev ] && extras="[dev]"
 quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".$extras"
+if [ "$want" = dev ]; then
+  # The official DeFM source (a PyPI wheel, code only, no weights) for the equivalence test of our
+  # DeFM ViT. It is never installed: defm pins numpy<2 and needs torchvision.
+  mkdir -p "$VENV/defm_src"
+  ls "$VENV"/defm_src/defm-*.whl >/dev/null 2>&1 || \
+    quiet "$VENV/bin/python" -m pip download -q --disable-pip-version-check --no-deps "defm==1.1.0" -d "$VENV/defm_src" \
+    || echo "[setup] note: could not fetch the official DeFM wheel; its equivalence test will skip"
+fi
 echo "$hash" > "$stamp"
 [ "$want" = dev ] && echo "$hash" > "$VENV/.installed-run"
 echo "[setup] done"

@@ -422,6 +422,9 @@ def test_defm_preprocess_matches_the_official_formula(rng, size):
 def _find_official_defm(tmp_root: Path) -> Path | None:
     """Folder holding the official ``defm/`` package source, without importing it."""
     src = os.environ.get("STEREOPATCH_DEFM_SRC")
+    if not src:  # where scripts/setup.sh (make test) puts the official wheel
+        wheels = sorted((Path(sys.prefix) / "defm_src").glob("defm-*.whl"))
+        src = str(wheels[-1]) if wheels else None
     if src:
         p = Path(src)
         if p.is_file() and p.suffix == ".whl":
