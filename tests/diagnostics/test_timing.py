@@ -28,3 +28,17 @@ def test_time_ms_counts_reps_and_runs_warmup():
     calls = []
     xs = time_ms(lambda: calls.append(1), reps=4, warmup=2)
     assert len(xs) == 4 and len(calls) == 6 and all(x >= 0 for x in xs)
+
+
+def test_diagnostics_never_import_ui_libraries():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import workbench.diagnostics.attention, workbench.diagnostics.swaps, workbench.diagnostics.saliency\n"
+            "import workbench.diagnostics.support, workbench.diagnostics.timing, workbench.diagnostics.pairing\n"
+            "import workbench.diagnostics.engine, workbench.diagnostics.cli\n"
+            "bad = [m for m in ('viser', 'fastapi', 'rerun') if m in sys.modules]\n"
+            "assert not bad, bad\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
