@@ -208,6 +208,9 @@ class ViewerApp:
         self.clients: dict[int, ClientViewer] = {}
         self._lock = threading.Lock()
         scene3d.add_shared_scene(self.server.scene)
+        cam = self.server.initial_camera
+        cam.position, cam.look_at, cam.up = (0.62, -0.78, 0.72), (-0.03, 0.0, 0.06), (0.0, 0.0, 1.0)
+        cam.fov, cam.near = 0.75, 0.005
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         session.on_progress(self._progress)

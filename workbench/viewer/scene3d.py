@@ -158,6 +158,9 @@ class ScenePanel(Panel):
                 self.comp.visible = False
         elif part == "patch":
             self._draw_attention(v, st)
+            grid = v.grid()
+            if obs.camera is not None and grid is not None:
+                self.image.image = render.patch_grid(obs.rgb, grid, scale=2, highlight=st.patch, box=st.box)
 
     def _draw_frame(self, obs: Any, ep: Any, st: "ViewState", dims: list[int] | None) -> None:
         cam = obs.camera
@@ -179,8 +182,7 @@ class ScenePanel(Panel):
             self.frustum.points = np.asarray(segs, np.float32)
             self.frustum.visible = True
             grid = self.v.grid()
-            img = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
-            self.image.image = img
+            self.image.image = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
             self.image.render_width = plane["width"]
             self.image.render_height = plane["height"]
             self.image.position = plane["center"]
