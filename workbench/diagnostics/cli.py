@@ -319,10 +319,10 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
             raise DiagnosticsInputError(f"mask is {region.shape} but the frame is ({H}, {W})")
         region = region.astype(bool)
     pols = {}
-    for p in policy:
+    for i, p in enumerate(policy):
         pol = _load_policy(p)
         _check_policy_frame(pol, obs, f"support ({p})")
-        pols[p] = pol
+        pols[p if p not in pols else f"{p}#{i + 1}"] = pol
     results = compare_support(pols, obs, region, k=k, ring=ring, seed=seed)
     out = {"command": "support", **_frame_ref(ep, frame), "image_hw": [H, W],
            "region": {"box": list(box)} if box is not None else {"mask": mask, "pixels": int(region.sum())},
