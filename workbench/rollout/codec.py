@@ -51,7 +51,7 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
         raise CodecError(f"array dtype {a.dtype} cannot travel over the bridge (allowed: {', '.join(DTYPES)})")
     if a.ndim > MAX_NDIM:
         raise CodecError(f"array has {a.ndim} dimensions, at most {MAX_NDIM} travel")
-    a = np.ascontiguousarray(a, dtype=DTYPES[name])
+    a = np.asarray(a, dtype=DTYPES[name], order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
     return {ND: name, "shape": [int(s) for s in a.shape], "data": a.tobytes()}
 
 
@@ -74,7 +74,7 @@ def decode_array(d: dict[str, Any], max_bytes: int | None = None) -> np.ndarray:
     if max_bytes is not None and n > max_bytes:
         raise CodecError(f"array of {n} bytes exceeds the limit of {max_bytes}")
     # copy: a writable array that does not pin the frame buffer
-    return np.frombuffer(data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
+    return np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from .controllers import Decision
 from .publish import Broadcast, Subscription
 from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog
 
-STATES = ("idle", "running", "paused", "estopped", "finished", "stopped", "error")
+STATES = ("idle", "resetting", "running", "paused", "estopped", "finished", "stopped", "error")
 LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
 
 
@@ -217,9 +217,9 @@ class Runner:
         self.recorder = recorder
         self.env_name, self.policy_name = env_name, policy_name
         self.frozen_world = not hasattr(env, "observe")
-        self.estop = EStop()
+        self.latch = EStop()
         if getattr(env, "hold_is_threadsafe", False):
-            self.estop.on_trigger(self._estop_hold_now)
+            self.latch.on_trigger(self._estop_hold_now)
         self.broadcast = Broadcast()
         self.results: list[dict[str, Any]] = []
         self.error: str | None = None
@@ -230,7 +230,7 @@ class Runner:
         self._single = 0
         self._stop_req: str | None = None
         self._wake = threading.Event()
-        self.estop.listeners.append(self._wake)
+        self.latch.listeners.append(self._wake)
         self._thread: threading.Thread | None = None
         self._planner: _Planner | None = None
         # per-step figures (bounded)
@@ -292,7 +292,7 @@ class Runner:
 
     def estop(self, source: str = "api") -> float:
         """Latch the e-stop (see the module docstring); returns the trigger time (perf_counter)."""
-        t = self.estop.trigger(source)
+        t = self.latch.trigger(source)
         with self._cv:
             self._cv.notify_all()
         self._poke()
@@ -301,14 +301,14 @@ class Runner:
     def clear_estop(self) -> None:
         """Release the e-stop latch: the run goes to paused (resume / step explicitly)."""
         release = getattr(self.env, "release", None)
-        if release is not None and self.estop.source and self.estop.source.startswith("bridge:"):
+        if release is not None and self.latch.source and self.latch.source.startswith("bridge:"):
             try:
                 release()
             except Exception as e:
                 self._event("env_error", {"during": "release", "error": f"{type(e).__name__}: {e}"})
         with self._cv:
-            was = self.estop.is_set
-            self.estop.clear()
+            was = self.latch.is_set
+            self.latch.clear()
             self._estop_handled = False
             self._paused = True
             self._cv.notify_all()
@@ -337,7 +337,7 @@ class Runner:
         with self._cv:
             snap = dict(self._snap)
             snap["state"] = self._state
-        snap["estop"] = {"latched": self.estop.is_set, "source": self.estop.source, "count": self.estop.count}
+        snap["estop"] = {"latched": self.latch.is_set, "source": self.latch.source, "count": self.latch.count}
         snap["stats"] = self.stats()
         snap["results"] = list(self.results)
         snap["error"] = self.error
@@ -367,7 +367,7 @@ class Runner:
             self._planner.poke()
 
     def _interrupted(self) -> bool:
-        return self._wake.is_set() or self.estop.is_set or self._stop_req is not None
+        return self._wake.is_set() or self.latch.is_set or self._stop_req is not None
 
     def _event(self, kind: str, data: dict[str, Any]) -> None:
         if self.recorder is not None and self._episode_i >= 0:
@@ -384,7 +384,7 @@ class Runner:
 
     def _estop_hold_now(self, source: str) -> None:
         """On the e-stop caller's thread: hold through the env at once (thread-safe envs only)."""
-        t0 = self.estop.t_trigger or time.perf_counter()
+        t0 = self.latch.t_trigger or time.perf_counter()
         try:
             self.env.hold()
             # the server has called driver.stop() when hold() returns: sent and acknowledged
@@ -409,13 +409,16 @@ class Runner:
                 self._event("env_error", {"during": f"hold ({reason})", "error": f"{type(e).__name__}: {e}"})
                 raise
 
-    def _gate(self) -> str:
-        """Block while paused or e-stopped (holding the robot); ``go``, ``single`` or ``stop``."""
+    def _gate(self, pause_blocks: bool = True) -> str:
+        """Block while paused or e-stopped (holding the robot); ``go``, ``single`` or ``stop``.
+        ``pause_blocks=False``: only the e-stop blocks (the reset of a run that starts paused)."""
         while True:
             with self._cv:
                 stop = self._stop_req
-                estopped = self.estop.is_set
+                estopped = self.latch.is_set
                 paused, single = self._paused, self._single
+                if not estopped and not stop and not pause_blocks:
+                    return "go"
                 if not estopped and not stop:
                     if single > 0:
                         self._single -= 1
@@ -431,7 +434,7 @@ class Runner:
             if estopped:
                 if not self._estop_handled:
                     self._estop_handled = True
-                    t0 = self.estop.t_trigger or time.perf_counter()
+                    t0 = self.latch.t_trigger or time.perf_counter()
                     # hold again even when the e-stop caller already did: a step that was in
                     # flight meanwhile may have moved the robot
                     self._held = False
@@ -440,7 +443,7 @@ class Runner:
                         self._estop_measured = t0
                         self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
                     self.interventions["estop"] += 1
-                    self._event("estop", {"source": self.estop.source,
+                    self._event("estop", {"source": self.latch.source,
                                           "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
                     self._set(state="estopped")
             else:  # paused (also between single steps: hold after each)
@@ -450,7 +453,7 @@ class Runner:
                     self._event("control", {"command": "pause"})
                     self._set(state="paused")
             with self._cv:
-                if (self._stop_req is None and (self.estop.is_set or (self._paused and self._single == 0))):
+                if (self._stop_req is None and (self.latch.is_set or (self._paused and self._single == 0))):
                     self._cv.wait(0.1)
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -504,9 +507,11 @@ class Runner:
         cfg, env, planner = self.config, self.env, self._planner
         assert planner is not None
         seed = cfg.seed + i
-        if self._gate() == "stop":
+        # a run that starts paused resets first (the viewer shows the first frame), then waits
+        if self._gate(pause_blocks=not (i == 0 and cfg.start_paused)) == "stop":
             return None
         self._episode_i, self._step = -1, 0
+        self._set(state="resetting", episode=i, seed=seed, step=0)
         try:
             obs = env.reset(seed=seed, options=dict(cfg.options))
         except Exception as e:
@@ -586,7 +591,7 @@ class Runner:
                 planner.replan()
                 planner.submit(obs, key)
                 continue
-            if self.estop.is_set or self._stop_req:
+            if self.latch.is_set or self._stop_req:
                 continue
             t_send = time.perf_counter()
             try:
@@ -651,7 +656,7 @@ class Runner:
         msg = f"{type(e).__name__}: {e}"
         if isinstance(e, BridgeHeld):
             # the robot side stopped the robot (dead-man): treat it as an e-stop from the robot
-            self.estop.trigger("bridge:deadman")
+            self.latch.trigger("bridge:deadman")
         self.error = f"{during} failed at step {k}: {msg}"
         self._event("env_error", {"during": during, "error": msg,
                                   "unconfirmed_action": action.tolist() if action is not None else None})

@@ -1,0 +1,201 @@
+"""Helpers of the rollout tests: a bridge subprocess, a fake fast driver, small policies."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stereopatch.envs.base import EnvSpec, StepInfo
+from stereopatch.types import CameraModel, Observation
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class BridgeProcess:
+    """``workbench bridge`` in a subprocess on 127.0.0.1 with a free port; stopped by its handle."""
+
+    def __init__(self, *args: str, timeout: float = 60.0, log: Path | None = None):
+        self.log = log
+        err = open(log, "wb") if log else subprocess.DEVNULL
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "bridge", "--port", "0",
+                                      "--host", "127.0.0.1", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=err, env=env)
+        if log:
+            err.close()
+        self.url = self._read_url(timeout)
+
+    def _read_url(self, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        buf = b""
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"bridge exited with {self.proc.returncode}: {buf!r} "
+                                   f"{self.log.read_text() if self.log else ''}")
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if r:
+                buf += os.read(self.proc.stdout.fileno(), 4096)
+                for line in buf.decode(errors="replace").splitlines():
+                    if "serving" in line and "ws://" in line:
+                        return line.split(" on ", 1)[1].split()[0]
+        self.stop()
+        raise TimeoutError(f"bridge did not start within {timeout} s: {buf!r}")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        if self.proc.stdout:
+            self.proc.stdout.close()
+
+    def __enter__(self) -> "BridgeProcess":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def fake_spec(max_steps: int = 1000, hz: float = 50.0) -> EnvSpec:
+    return EnvSpec(action_low=np.array([-0.3, -0.15, 0.01, 0.0], np.float32),
+                   action_high=np.array([0.25, 0.15, 0.25, 1.0], np.float32),
+                   action_names=("x", "y", "z", "gripper"), state_names=("x", "y", "z", "opening"),
+                   control_hz=hz, camera_names=("left",), image_sizes={"left": (8, 16)},
+                   workspace_low=np.array([-0.2, -0.1, 0.02], np.float32),
+                   workspace_high=np.array([0.2, 0.1, 0.2], np.float32), max_steps=max_steps, task="fake")
+
+
+def fake_camera() -> CameraModel:
+    K = np.array([[10.0, 0, 7.5], [0, 10.0, 3.5], [0, 0, 1]])
+    return CameraModel(K=K, T_world_from_cam=np.eye(4), width=16, height=8)
+
+
+class FakeDriver:
+    """A robot without rendering: the state follows the commanded target at once."""
+
+    name = "fake"
+
+    def __init__(self, max_steps: int = 1000, step_s: float = 0.0):
+        self._spec = fake_spec(max_steps)
+        self.state = np.array([0.0, 0.0, 0.1, 0.09], np.float32)
+        self.step_s = step_s
+        self.stops: list[float] = []
+        self.actions: list[np.ndarray] = []
+
+    @property
+    def spec(self) -> EnvSpec:
+        return self._spec
+
+    def cameras(self) -> dict[str, CameraModel]:
+        return {"left": fake_camera()}
+
+    def _obs(self) -> Observation:
+        v = int(len(self.actions) % 256)
+        return Observation(rgb=np.full((8, 16, 3), v, np.uint8), depth=np.full((8, 16), 1.0, np.float32),
+                           wrist=np.zeros((4, 4, 3), np.uint8), state=self.state.copy(), camera=fake_camera(),
+                           timestamp=len(self.actions) * 0.02)
+
+    def reset(self, seed=None, options=None):
+        self.actions.clear()
+        self.state = np.array([0.0, 0.0, 0.1, 0.09], np.float32)
+        return self._obs(), StepInfo(step=0)
+
+    def send_action(self, action):
+        if self.step_s:
+            time.sleep(self.step_s)
+        self.actions.append(np.array(action))
+        self.state[:3] = action[:3]
+        return None
+
+    def get_observation(self):
+        return self._obs()
+
+    def stop(self) -> None:
+        self.stops.append(time.monotonic())
+
+    def close(self) -> None:
+        pass
+
+
+class FakeEnv:
+    """An in-process Env without rendering (runner tests); ``observe`` makes it a 'moving world'."""
+
+    def __init__(self, max_steps: int = 40, hz: float = 50.0, moving: bool = False):
+        self.drv = FakeDriver(max_steps)
+        self._spec = fake_spec(max_steps, hz)
+        self.info = StepInfo()
+        self.holds: list[float] = []
+        self.steps = 0
+        if moving:
+            self.observe = self.drv.get_observation  # type: ignore[method-assign]
+
+    @property
+    def spec(self) -> EnvSpec:
+        return self._spec
+
+    def reset(self, seed=None, options=None):
+        self.steps = 0
+        obs, self.info = self.drv.reset(seed, options)
+        return obs
+
+    def step(self, action):
+        self.drv.send_action(np.asarray(action, np.float32))
+        self.steps += 1
+        self.info = StepInfo(step=self.steps, done=self.steps >= self._spec.max_steps,
+                             failure="timeout" if self.steps >= self._spec.max_steps else None)
+        return self.drv.get_observation(), self.info
+
+    def hold(self) -> None:
+        self.holds.append(time.perf_counter())
+
+    def close(self) -> None:
+        pass
+
+
+class ScriptController:
+    """Returns ``fn(step, obs)``; sleeps ``delay_s`` per call (a slow model)."""
+
+    chunk_shape = None
+    name = "script"
+
+    def __init__(self, fn, delay_s: float = 0.0):
+        self.fn, self.delay_s, self.t = fn, delay_s, 0
+        self.last = None
+
+    def reset(self, seed=None):
+        self.t = 0
+
+    def act(self, obs):
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        a = np.asarray(self.fn(self.t, obs), np.float32)
+        self.t += 1
+        return a
+
+
+def save_compact_policy(path: Path, seed: int = 0) -> Path:
+    """An untrained compact-preset StereoPatch-ACT policy saved as a checkpoint directory."""
+    from stereopatch.checkpoint import save_policy
+    from stereopatch.config import get_preset
+    from stereopatch.normalize import NormStats
+    from stereopatch.policy import build_policy
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([-0.1, -0.1, 0.05, 0.0]), np.array([0.1, 0.1, 0.2, 1.0])
+    stats = NormStats.from_arrays(rng.uniform(lo, hi, (256, 4)), rng.uniform(lo, hi, (256, 4)))
+    p = build_policy(get_preset("compact"), stats, seed=seed).eval()
+    return save_policy(p, path)

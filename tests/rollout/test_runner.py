@@ -1,0 +1,321 @@
+"""The live runner: embedded vs bridged rollouts, a dying bridge, controls, watchdog, safety, viewers."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from stereopatch.data.store import open_episode
+from workbench.rollout.bridge import BridgeEnv
+from workbench.rollout.controllers import ExpertController, make_controller
+from workbench.rollout.drivers import make_sim_env
+from workbench.rollout.recorder import RolloutRecorder
+from workbench.rollout.runner import RunConfig, Runner
+from workbench.rollout.safety import SafetyConfig
+from rollout_helpers import BridgeProcess, FakeEnv, ScriptController
+
+
+def run(env, ctrl, cfg, rec=None, **kw) -> Runner:
+    r = Runner(env, ctrl, cfg, recorder=rec, **kw)
+    r.start()
+    assert r.wait(120), "the run did not end"
+    if rec is not None:
+        rec.close()
+    return r
+
+
+def wait_for(cond, timeout=20.0, every=0.01):
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        if cond():
+            return True
+        time.sleep(every)
+    return False
+
+
+@pytest.fixture(scope="module")
+def sim_bridge(tmp_path_factory):
+    with BridgeProcess("--driver", "sim:stack_extract", log=tmp_path_factory.mktemp("bridge") / "bridge.log") as bp:
+        yield bp
+
+
+@pytest.mark.parametrize("which", ["expert", "compact_act"])
+def test_embedded_and_bridged_rollouts_agree(which, compact_policy, sim_bridge, tmp_path):
+    cfg = RunConfig(episodes=1, seed=11, realtime=False, max_steps=None if which == "expert" else 12)
+    policy = "expert" if which == "expert" else str(compact_policy)
+    env = make_sim_env("stack_extract")
+    try:
+        a = run(env, make_controller(policy, env), cfg, RolloutRecorder(tmp_path / "embedded", fsync=False))
+    finally:
+        env.close()
+    benv = BridgeEnv(sim_bridge.url, timeout_s=30)
+    try:
+        b = run(benv, make_controller(policy, benv), cfg, RolloutRecorder(tmp_path / "bridged", fsync=False))
+    finally:
+        benv.close()
+    assert a.error is None and b.error is None and a.state == b.state == "finished"
+    ra, rb = a.results[0], b.results[0]
+    for k in ("success", "failure", "milestones", "steps", "interventions"):
+        assert ra[k] == rb[k], k
+    if which == "expert":
+        assert ra["success"]  # the scripted expert solves it, both ways
+    ea, eb = open_episode(ra["path"]), open_episode(rb["path"])
+    assert len(ea) == len(eb) == ra["steps"] and ea.complete and eb.complete
+    for key in ("action", "policy_action", "state", "rgb", "depth"):
+        assert np.array_equal(ea.array(key), eb.array(key)), key
+    if which != "expert":
+        assert np.array_equal(ea.array("predicted_actions"), eb.array("predicted_actions"))
+    assert ea.outcome["success"] == eb.outcome["success"] == ra["success"]
+
+
+def test_killing_the_bridge_stops_the_runner_and_keeps_the_recording(tmp_path):
+    bp = BridgeProcess("--driver", "sim:stack_extract", log=tmp_path / "bridge.log")
+    try:
+        env = BridgeEnv(bp.url, timeout_s=10)
+        rec = RolloutRecorder(tmp_path / "rec", flush_every=2, fsync=False)
+        r = Runner(env, ExpertController(env), RunConfig(episodes=3, seed=4, realtime=True), recorder=rec)
+        r.start()
+        assert wait_for(lambda: r.snapshot()["step"] >= 10, timeout=30)
+        bp.kill()  # SIGKILL mid-episode
+        assert r.wait(30)
+        rec.close()
+        env.close()
+    finally:
+        bp.stop()
+    assert r.state == "error" and "step failed" in r.error and "bridge" in r.error.lower()
+    assert len(r.results) == 1  # the run ended: no further episodes against a dead robot
+    res = r.results[0]
+    ep = open_episode(res["path"])
+    assert not ep.complete and "interrupted" in ep.manifest
+    # every executed step is on disk, nothing after the last one
+    assert len(ep) == res["steps"] >= 10
+    acts = ep.array("action")
+    assert acts.shape == (len(ep), 4) and np.isfinite(acts).all()
+    assert ep.frame(len(ep) - 1)["rgb"].shape == (160, 320, 3)
+    kinds = [e["kind"] for e in ep.events()]
+    assert "env_error" in kinds
+    err = [e for e in ep.events() if e["kind"] == "env_error"][0]
+    assert err["step"] == res["steps"] and err["data"]["unconfirmed_action"] is not None
+
+
+def test_sigkill_of_a_recording_runner_leaves_a_readable_episode(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from stereopatch.data.store import read_manifest
+    from rollout_helpers import ROOT
+
+    out = tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "rollout", "--policy", "expert", "--env",
+                             "sim:pick_place", "--episodes", "2", "--seed", "3", "--record", str(out),
+                             "--flush-every", "2", "--quiet"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        def frames() -> int:
+            try:
+                return int(read_manifest(out / "rollout_000003")["frames"])
+            except Exception:
+                return 0
+        assert wait_for(lambda: frames() >= 8, timeout=60, every=0.05), "no frames recorded"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    ep = open_episode(out / "rollout_000003")
+    assert not ep.complete and len(ep) >= 8
+    for t in range(len(ep)):  # every frame up to the last flush reads back
+        f = ep.frame(t)
+        assert f["rgb"].shape == (160, 320, 3) and np.isfinite(f["action"]).all()
+    assert ep.array("t_wall").shape == (len(ep),)
+    ep.events()
+
+
+def test_estop_latency_embedded_and_through_the_bridge(tmp_path):
+    from workbench.rollout.bridge import BridgeServer
+    from workbench.rollout.drivers import SimDriver
+
+    def cycle(r: Runner, env_steps, n: int = 4) -> list[float]:
+        lat = []
+        for _ in range(n):
+            assert wait_for(lambda: r.state == "running" and r.snapshot()["step"] >= 1, timeout=20)
+            time.sleep(0.05 + 0.1 * np.random.default_rng(len(lat)).random())
+            t0 = time.perf_counter()
+            r.estop("test")
+            assert wait_for(lambda: r.state == "estopped", timeout=5)
+            lat.append(r.estop_latency_ms[-1])
+            held_steps = env_steps()
+            time.sleep(0.2)
+            assert env_steps() == held_steps, "the robot moved while e-stopped"
+            assert r.state == "estopped"  # latched
+            assert (time.perf_counter() - t0) * 1e3 >= lat[-1]
+            r.clear_estop()
+            assert wait_for(lambda: r.state == "paused", timeout=5)
+            r.resume()
+        return lat
+
+    env = make_sim_env("stack_extract")
+    rec = RolloutRecorder(tmp_path / "rec", fsync=False)
+    r = Runner(env, ExpertController(env), RunConfig(episodes=1, seed=2, realtime=True, max_steps=400),
+               recorder=rec)
+    r.start()
+    try:
+        emb = cycle(r, lambda: r.snapshot()["step"])
+    finally:
+        r.stop()
+        r.wait(20)
+        rec.close()
+        env.close()
+    events = open_episode(r.results[0]["path"]).events()
+    assert sum(e["kind"] == "estop" for e in events) == 4 and sum(e["kind"] == "estop_clear" for e in events) == 4
+
+    drv = SimDriver("stack_extract")
+    with BridgeServer(drv) as srv:
+        benv = BridgeEnv(srv.url, timeout_s=20)
+        r = Runner(benv, ExpertController(benv), RunConfig(episodes=1, seed=2, realtime=True, max_steps=400))
+        stops0 = drv.stops
+        r.start()
+        try:
+            via_bridge = cycle(r, lambda: srv.status()["steps"])
+        finally:
+            r.stop()
+            r.wait(20)
+            benv.close()
+        assert drv.stops >= stops0 + 4  # every e-stop reached driver.stop()
+        drv.close()
+    print(f"e-stop latency ms: embedded {np.round(emb, 2).tolist()}, bridge (acknowledged) "
+          f"{np.round(via_bridge, 2).tolist()}")
+    # embedded: at most one in-flight simulator step; bridge: one round trip to driver.stop()
+    assert max(emb) < 250 and max(via_bridge) < 250
+
+
+def test_pause_step_resume_stop(tmp_path):
+    env = FakeEnv(max_steps=10_000)
+    ctrl = ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0])
+    rec = RolloutRecorder(tmp_path, fsync=False)
+    r = Runner(env, ctrl, RunConfig(episodes=1, realtime=True, start_paused=True), recorder=rec)
+    r.start()
+    assert wait_for(lambda: r.snapshot()["episode"] == 0) and r.state == "paused"
+    time.sleep(0.1)
+    assert env.steps == 0
+    r.step_once(3)
+    assert wait_for(lambda: env.steps == 3)
+    time.sleep(0.15)
+    assert env.steps == 3 and r.state == "paused"
+    r.resume()
+    assert wait_for(lambda: env.steps >= 10)
+    r.pause()
+    assert wait_for(lambda: r.state == "paused")
+    n = env.steps
+    time.sleep(0.15)
+    assert env.steps == n and env.holds  # paused = held
+    r.stop()
+    assert r.wait(10) and r.state == "stopped"
+    rec.close()
+    res = r.results[0]
+    assert res["stopped"] == "user" and res["steps"] == n
+    ep = open_episode(res["path"])
+    assert ep.complete and ep.outcome["stopped"] == "user" and len(ep) == n
+
+
+def test_watchdog_holds_on_missed_deadline_and_stale_observation(tmp_path):
+    env = FakeEnv(max_steps=40, hz=50.0, moving=True)
+    stale_at = 25
+    orig_step = env.step
+
+    def step(action):
+        obs, info = orig_step(action)
+        if info.step == stale_at:
+            obs.extras["age_s"] = 1.0  # the robot reports an old camera frame
+        return obs, info
+
+    env.step = step
+    slow = ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0])
+    base = slow.act
+
+    def act(obs):
+        if slow.t in (10, 11):
+            time.sleep(0.1)  # misses the 20 ms deadline
+        return base(obs)
+
+    slow.act = act
+    rec = RolloutRecorder(tmp_path, fsync=False)
+    r = run(env, slow, RunConfig(episodes=1, realtime=True), rec,
+            safety=SafetyConfig(deadline_s=0.03, max_obs_age_s=0.2))
+    assert r.state == "finished" and r.results[0]["steps"] == 40
+    ev = [e for e in open_episode(r.results[0]["path"]).events() if e["kind"] == "watchdog"]
+    reasons = {e["data"]["reason"] for e in ev}
+    assert {"inference_deadline", "stale_observation"} <= reasons
+    assert all(e["data"]["held"] for e in ev) and env.holds
+    late = [e["step"] for e in ev if e["data"]["reason"] == "inference_deadline"]
+    assert min(late) == 10
+    assert [e["step"] for e in ev if e["data"]["reason"] == "stale_observation"][0] == stale_at
+    assert r.stats()["interventions_by_kind"]["watchdog"] == len(ev)
+
+
+def test_safety_interventions_are_recorded_with_their_step(tmp_path):
+    env = FakeEnv(max_steps=12)
+    wild = {3: [5.0, 0.0, 0.1, 0.0], 7: [0.0, 0.0, -1.0, 2.0], 9: [np.nan, 0, 0.1, 0]}
+    ctrl = ScriptController(lambda t, obs: wild.get(t, [0.0, 0.0, 0.1, 0.0]))
+    rec = RolloutRecorder(tmp_path, fsync=False)
+    r = run(env, ctrl, RunConfig(episodes=1, realtime=False), rec, safety=SafetyConfig(max_step_m=0.05))
+    ep = open_episode(r.results[0]["path"])
+    ev = {e["step"]: e for e in ep.events() if e["kind"] == "safety"}
+    held = [e for e in ep.events() if e["kind"] == "watchdog"]
+    assert [(e["step"], e["data"]["reason"]) for e in held] == [(9, "non_finite_action")]
+    assert set(ev) == {3, 7, 9}
+    assert ev[3]["data"]["rules"] == ["bounds", "workspace", "max_delta"]  # x 5.0 -> 0.25 -> 0.2 -> 0.05
+    assert ev[7]["data"]["rules"] == ["bounds", "workspace", "max_delta"]  # z -1 -> 0.01 -> 0.02 -> 0.05
+    assert ev[7]["data"]["dims"] == {"bounds": [2, 3], "workspace": [2], "max_delta": [2]}
+    assert ev[9]["data"]["rules"] == ["non_finite"]
+    acts, raw, flags = ep.array("action"), ep.array("policy_action"), ep.array("intervened")
+    assert np.allclose(acts[3], [0.05, 0.0, 0.1, 0.0]) and raw[3][0] == 5.0 and flags[3] and not flags[2]
+    assert (acts[:, :3] >= env.spec.workspace_low - 1e-6).all() and (acts[:, :3] <= env.spec.workspace_high + 1e-6).all()
+    assert len(ep) == 12  # the non-finite step was held and re-planned, not skipped over
+
+
+def test_slow_viewer_does_not_slow_control():
+    env = FakeEnv(max_steps=60, hz=50.0)
+    ctrl = ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0])
+    r = Runner(env, ctrl, RunConfig(episodes=1, realtime=True))
+    sub = r.subscribe()
+    got = []
+    stop = threading.Event()
+
+    def viewer():
+        while not stop.is_set():
+            f = sub.get(timeout=0.1)
+            if f is not None:
+                got.append(f.step)
+                time.sleep(0.25)  # a stalled browser
+
+    t = threading.Thread(target=viewer, daemon=True)
+    t.start()
+    r.start()
+    assert r.wait(30)
+    stop.set()
+    t.join(5)
+    st = r.stats()
+    assert r.results[0]["steps"] == 60 and 0 < len(got) < 20 and sub.dropped > 30
+    assert st["control_hz_p50"] == pytest.approx(50.0, rel=0.1)
+
+
+def test_rollout_cli_json(tmp_path, capsys):
+    from workbench.rollout.cli import rollout
+
+    code = rollout(policy="expert", env="sim:pick_place", episodes=1, seed=0, rate=0, json_out=True,
+                   record=str(tmp_path), quiet=True)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0
+    for k in ("episodes", "successes", "control_hz_p50", "jitter_ms_p99", "interventions", "inference_ms_p95"):
+        assert k in out
+    assert out["episodes"] == 1 and out["successes"] == 1 and out["state"] == "finished"
+    ep = open_episode(out["results"][0]["path"])
+    assert ep.complete and ep.outcome["success"] and ep.task == "pick_place"
