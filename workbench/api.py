@@ -280,9 +280,11 @@ def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) 
 def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     """The FastAPI app over ``session`` (see the module docstring)."""
     cfg = config or ApiConfig()
+    # openapi 3.0.2: the swagger-ui shipped in swagger-ui-bundle (4.15) renders 3.0 documents only
     app = FastAPI(title="StereoPatch Workbench API", version=cfg.version or "0", docs_url=None, redoc_url=None,
                   description="Inspect StereoPatch policies on recorded episodes: attention, swaps, saliency, "
                               "support, latency. JSON out; images as PNG.")
+    app.openapi_version = "3.0.2"
     app.add_middleware(TokenGuard, token=cfg.token)
     state: dict[str, Any] = {"rerun": cfg.rerun_viewer}
 

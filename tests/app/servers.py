@@ -1,0 +1,63 @@
+"""Start and stop a real ``workbench serve`` subprocess (127.0.0.1, ephemeral ports), by its handle."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+class Served:
+    """A running ``workbench serve``; ``info`` is its ready line (urls, ports)."""
+
+    def __init__(self, args: list[str], timeout: float = 90.0, cwd: str | None = None):
+        exe = Path(sys.executable).parent / "workbench"
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen([str(exe), "serve", "--port", "0", "--viewer-port", "0", "--quiet", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
+        self.lines: list[str] = []
+        self.info: dict | None = None
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            line = self.proc.stdout.readline()
+            if not line:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            self.lines.append(line)
+            if line.startswith("WORKBENCH "):
+                self.info = json.loads(line[len("WORKBENCH "):])
+                break
+        if self.info is None:
+            self.stop()
+            raise RuntimeError("workbench serve did not start:\n" + "".join(self.lines))
+        # keep draining the output so the server never blocks on a full pipe
+        self._drain = threading.Thread(target=self._read, daemon=True)
+        self._drain.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def api(self) -> str:
+        return self.info["api"]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+
+    def __enter__(self) -> "Served":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,83 @@
+"""Browser end-to-end fixtures: one ``workbench serve`` and one headless Debian Chromium per module.
+
+Every request the page makes is routed through :class:`Gate`, which lets 127.0.0.1 (and in-page
+data:/blob: URLs) through and records and aborts anything else, so tests can assert that nothing
+leaves the machine."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "app"))
+from app_toys import make_data  # noqa: E402
+from servers import Served  # noqa: E402
+
+CHROMIUM_ARGS = ["--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--no-first-run", "--no-sandbox"]
+LOCAL = ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")
+
+
+class Gate:
+    def __init__(self) -> None:
+        self.outside: list[str] = []
+        self.seen: list[str] = []
+
+    def __call__(self, route) -> None:
+        url = route.request.url
+        self.seen.append(url)
+        if url.startswith(LOCAL):
+            route.continue_()
+        else:
+            self.outside.append(url)
+            route.abort()
+
+
+@pytest.fixture(scope="module")
+def e2e_data(tmp_path_factory):
+    return make_data(tmp_path_factory.mktemp("e2e_data"))
+
+
+@pytest.fixture(scope="module")
+def server(e2e_data):
+    s = Served(["--policy", str(e2e_data["policies"] / "tiny_sp"), str(e2e_data["policies"] / "tiny_sp_g2"),
+                "--episodes", str(e2e_data["stack"])])
+    try:
+        yield s
+    finally:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    exe = shutil.which("chromium")
+    if exe is None:
+        pytest.fail("Debian's chromium is not installed (scripts/setup.sh dev installs it)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture
+def page(browser):
+    """A fresh page with the request gate and console/page-error capture (``page.errors``)."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 820})
+    pg = ctx.new_page()
+    gate = Gate()
+    pg.route("**/*", gate)
+    pg.gate = gate
+    pg.errors = []
+    pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
+    pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+    try:
+        yield pg
+    finally:
+        ctx.close()

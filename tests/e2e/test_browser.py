@@ -1,0 +1,100 @@
+"""The workbench in a real browser (Playwright driving Debian's Chromium, software WebGL)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.e2e
+
+READY = "() => document.body.innerText.includes('ready t={t}')"
+# a cheap fingerprint of a GUI image's pixels (GUI images are <img> elements below their label)
+IMG_FINGERPRINT = """(label) => {
+  const t = [...document.querySelectorAll('p,div,span')].find(e => e.childElementCount === 0 && e.textContent.trim() === label);
+  if (!t) return null;
+  const img = t.parentElement.querySelector('img');
+  if (!img || !img.complete || !img.naturalWidth) return null;
+  const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+  const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let h = 0; for (let i = 0; i < d.length; i += 3) { h = (h * 31 + d[i]) >>> 0; }
+  return [c.width, c.height, h];
+}"""
+
+
+def _shot(page, path, clip=None) -> np.ndarray:
+    data = page.screenshot(path=str(path), clip=clip)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def _scene_clip(page) -> dict:
+    box = page.locator("canvas").first.bounding_box()
+    return {"x": box["x"], "y": box["y"], "width": box["width"] * 0.7, "height": box["height"]}  # left of the GUI
+
+
+def _open_viewer(page, server, t: int = 0) -> None:
+    page.goto(server.info["viewer"])
+    page.wait_for_selector("canvas", timeout=60_000)
+    page.wait_for_function(READY.format(t=t), timeout=120_000)
+
+
+def test_landing_page(page, server, tmp_path):
+    page.goto(server.info["url"])
+    page.wait_for_function("() => document.getElementById('status').textContent.includes('policies')",
+                           timeout=30_000)
+    page.screenshot(path=str(tmp_path / "landing.png"), full_page=True)
+    text = page.inner_text("body")
+    assert "tiny_sp" in text and "stack_extract:ep0" in text
+    assert page.get_attribute("#viewer-link", "href") == server.info["viewer"]
+    assert page.errors == []
+    assert page.gate.outside == []
+    page.goto(server.api + "/docs")
+    page.wait_for_selector(".swagger-ui .info", timeout=30_000)
+    page.screenshot(path=str(tmp_path / "docs.png"))
+    assert page.gate.outside == [] and page.errors == []
+
+
+def test_viewer_canvas_attention_click_and_frame_slider(page, server, tmp_path):
+    _open_viewer(page, server)
+    scene = _shot(page, tmp_path / "viewer.png", _scene_clip(page))
+    assert scene.std() > 5 and len(np.unique(scene.reshape(-1, 3), axis=0)) > 50  # not blank
+
+    # attention: look through the reference camera, click two different places of the image plane
+    page.get_by_role("tab", name="Attention").click()
+    page.wait_for_function(f"() => ({IMG_FINGERPRINT})('Attention maps') !== null", timeout=30_000)
+    page.get_by_role("button", name="View through the reference camera").click()
+    page.wait_for_timeout(1500)
+    box = page.locator("canvas").first.bounding_box()
+    clicks = [(0.30, 0.35), (0.55, 0.70)]
+    prints, patches = [], []
+    for fx, fy in clicks:
+        before = page.evaluate(IMG_FINGERPRINT, "Attention maps")
+        page.mouse.click(box["x"] + box["width"] * fx, box["y"] + box["height"] * fy)
+        page.wait_for_function(f"(b) => JSON.stringify(({IMG_FINGERPRINT})('Attention maps')) !== JSON.stringify(b)",
+                               arg=before, timeout=30_000)
+        prints.append(page.evaluate(IMG_FINGERPRINT, "Attention maps"))
+        patches.append(page.locator("text=RGB patch").first.inner_text())
+        page.screenshot(path=str(tmp_path / f"attention_click{len(prints)}.png"))
+    assert prints[0] != prints[1]  # different patches, different attention pixels
+    assert patches[0] != patches[1]
+
+    # frame slider: the point cloud changes with the frame
+    page.get_by_role("tab", name="Images").click()
+    page.mouse.move(box["x"] + 5, box["y"] + 5)
+    # back to a 3-D view: reload gives the default camera
+    _open_viewer(page, server)
+    clip = _scene_clip(page)
+    page.wait_for_timeout(1000)
+    a = _shot(page, tmp_path / "frame0.png", clip)
+    slider = page.get_by_role("slider").first
+    slider.focus()
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowRight")
+    page.wait_for_function(READY.format(t=2), timeout=60_000)
+    page.wait_for_timeout(1000)
+    b = _shot(page, tmp_path / "frame2.png", clip)
+    changed = (np.abs(a.astype(int) - b.astype(int)).sum(-1) > 30).mean()
+    assert changed > 0.001, f"only {changed:.5f} of the scene's pixels changed"
+    assert not [e for e in page.errors if "pageerror" in e]
+    assert page.gate.outside == []
