@@ -45,7 +45,7 @@ def summary(runner: Any, *, policy: str = "", env: str = "", record: str | None 
 def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = None, episodes: int = 1, seed: int = 0,
             record: str | None = None, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
             rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None, max_steps: int | None = None,
-            deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5,
+            deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
@@ -66,6 +66,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         deadline_ms: inference deadline after each observation (default: one control period).
         max_step_m: safety limit on the change of each position target per step (m).
         flush_every: recorded frames become durable at most this many steps late.
+        threads: torch intra-op threads for inference (0: torch's default). One keeps a core for the
+            simulator and the recorder; on a busy 2-core machine two threads made inference 5-50x slower.
         quiet: no progress on stderr.
     """
     from .controllers import make_controller
@@ -81,6 +83,10 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         raise SystemExit(f"rollout: policy {policy!r} is neither 'expert' nor a checkpoint directory")
     if episodes < 1:
         raise SystemExit("rollout: --episodes must be >= 1")
+    if threads > 0 and policy != "expert":
+        import torch
+
+        torch.set_num_threads(threads)
     try:
         e = open_env(env, token)
     except Exception as ex:
