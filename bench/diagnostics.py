@@ -17,7 +17,9 @@ Prints one JSON line:
   and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
 - ``infer_ms_p50``: plain batch-1 ``infer`` for reference;
 - ``load_avg_1min``: the machine's 1-minute load average at the start and the end (on a shared
-  2-core machine other processes' load changes every figure, the swap speedup included).
+  2-core machine other processes' load changes every figure, the swap speedup included: with other
+  busy processes, ``--threads 1`` gives the steadier and faster figures, while two torch threads
+  fighting them slow batch-1 calls most and so inflate the speedup).
 
 Without ``--policy`` it builds an untrained policy from the ``compact`` preset (same cost as a
 trained one) and feeds it random frames of the preset's image size.
