@@ -38,7 +38,7 @@ POLICIES = {
     "stereopatch_act": ["--variant", "stereopatch", "--head", "act", "--steps", "4000"],
     "appearance_act": ["--variant", "appearance", "--head", "act", "--steps", "4000"],
     "patch_mlp_act": ["--variant", "patch_mlp", "--head", "act", "--steps", "4000"],
-    "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "4000", "--dp-down-dims", "32", "64", "128"],
+    "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "3000", "--dp-down-dims", "32", "64", "128"],
 }
 EVAL = {"task": "stack_extract", "episodes": 50, "seed": 100_000}
 POLICY_FILES = ("train_log.jsonl", "run.json")  # beside the inference-only checkpoint
