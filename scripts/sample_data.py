@@ -123,6 +123,12 @@ def stage_policies(only: str | None) -> None:
             _run(cmd, BUILD / "runs" / f"{name}.log")
             _record(f"train/{name}", time.perf_counter() - t + _times().get(f"train/{name}", {}).get("wall_s", 0),
                     steps=steps)
+        if f"train/{name}" not in _times() and (run / "train_log.jsonl").exists():
+            # trained by an earlier invocation: recover its wall time from the training log
+            log = [json.loads(x) for x in (run / "train_log.jsonl").read_text().splitlines() if x.strip()]
+            prev = [0] + [r["step"] for r in log]
+            wall = sum((r["step"] - p) / max(r["steps_per_s"], 1e-9) for r, p in zip(log, prev))
+            _record(f"train/{name}", wall, steps=steps, note="from train_log.jsonl")
         from stereopatch.checkpoint import load_policy, save_policy
 
         # inference-only weights (DP: the EMA copy) keep the bundled policies small
