@@ -13,6 +13,7 @@ of the clicked patch), ``compare`` (second policy), ``support`` (box). The statu
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 import traceback
@@ -22,8 +23,10 @@ import viser
 
 from ..session import Session, SessionError
 from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps
+from . import rollout_panel
 from .state import ViewState
 
+PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
 ORDER = ("lists", "episode", "frame", "analysis", "patch", "compare", "support")
 
 
@@ -40,6 +43,8 @@ class ClientViewer:
         self.obs: Any = None
         self.analysis: Any = None
         self.ready_frame: int | None = None
+        self.render_parts: set[str] = set()  # the parts of the render in progress
+        self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
         self._ready = threading.Event()
         self._pick_default()
         self.controls = controls.ControlsPanel(self)
@@ -60,6 +65,8 @@ class ClientViewer:
             self.compare = compare.ComparePanel(self)
         with tabs.add_tab("Data"):
             self.data = data.DataPanel(self)
+        with tabs.add_tab("Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py, issue 8)
+            self.rollout = rollout_panel.RolloutPanel(self)
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
                        self.compare, self.swaps, self.latency, self.data]
@@ -99,6 +106,12 @@ class ClientViewer:
             self._ready.wait(0.05)
         return False
 
+    def last_part(self, part: str, among: tuple[str, ...]) -> bool:
+        """True when ``part`` is the last of ``among`` (in drawing order) in the render in progress: a
+        panel that reacts to several parts draws a shared picture only once."""
+        present = [p for p in ORDER if p in among and p in self.render_parts]
+        return not present or present[-1] == part
+
     def grid(self, policy: str | None = None) -> tuple[int, int] | None:
         """The patch grid ``(H_p, W_p)`` of ``policy`` (default: the primary one), from its config."""
         name = policy or self.state.policy
@@ -119,6 +132,7 @@ class ClientViewer:
             self._closed = True
             self._cond.notify()
         self.update_state(playing=False)
+        self.rollout.close()
 
     # -- render thread ---------------------------------------------------------------------------
 
@@ -148,6 +162,8 @@ class ClientViewer:
             parts.add("frame")
         if "frame" in parts:
             parts.update(("analysis", "patch", "compare", "support"))
+        self.render_parts = set(parts)
+        self.timings = {}
         with self.session.lock:
             st = ViewState(**vars(self.state))
         if st.episode is None:
@@ -170,10 +186,15 @@ class ClientViewer:
                 self.analysis = self.session.analysis(st.policy, st.episode, st.frame)
             for p in self.panels:
                 if name in p.parts:
+                    tp = time.perf_counter()
                     p.update(self, name, st)
+                    self.timings[f"{type(p).__name__}.{name}"] = (time.perf_counter() - tp) * 1e3
             if name == "frame" and self._superseded():
                 return  # a newer frame is waiting: skip the rest of this one
         ms = (time.perf_counter() - t0) * 1e3
+        if PROFILE:
+            print(f"render {ms:.0f} ms: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(),
+                                                                               key=lambda kv: -kv[1])[:8]), flush=True)
         self.ready_frame = st.frame
         if st.policy is None:
             self.set_status(f"{st.episode} frame {st.frame}: no policy loaded (load one in the *Data* tab) "

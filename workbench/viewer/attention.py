@@ -31,6 +31,8 @@ class AttentionPanel(Panel):
         self.bias = gui.add_image(BLANK, label="Relative-bias maps B[p, :]", format="png")
         self.tables = gui.add_image(BLANK, label="Bias tables b_row / b_col", format="png")
         self._choices: list[tuple[int, int | None]] = [(0, None)]
+        self._tables_key: str | None = None
+        self._bias_key: tuple | None = None
 
         @self.sel.on_update
         def _(_) -> None:
@@ -68,7 +70,9 @@ class AttentionPanel(Panel):
             if labels != list(self.sel.options):
                 self._choices = choices
                 self.sel.options = labels
-            self.tables.image = self.table_plot(b)
+            if self._tables_key != st.policy:
+                self.tables.image = self.table_plot(b)
+                self._tables_key = st.policy
             return
         patch = st.patch
         if patch is None:
@@ -79,8 +83,11 @@ class AttentionPanel(Panel):
         labels = [f"b{l} h{h}" for l in range(b.blocks) for h in range(b.heads)]
         self.maps.image = render.mosaic(pa.maps.reshape(-1, *b.grid), labels, cell_px=max(2, 160 // b.grid[1]),
                                         cols=b.heads, marker=(r, c), title=f"patch ({r}, {c}) -> depth cells")
-        self.bias.image = render.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
-                                        cell_px=max(2, 160 // b.grid[1]), cols=b.blocks, cmap="turbo", marker=(r, c))
+        if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
+            self.bias.image = render.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
+                                            cell_px=max(2, 160 // b.grid[1]), cols=b.blocks, cmap="turbo",
+                                            marker=(r, c))
+            self._bias_key = (st.policy, r, c)
         rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
                  f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in pa.stats]
         self.stats.content = md_table(["block", "head", "entropy", "dist", "self", "3x3", "peak", "w"], rows) + \
@@ -99,5 +106,6 @@ class AttentionPanel(Panel):
         return render.stacked(plots)
 
     def empty(self, v: "ClientViewer") -> None:
+        self._tables_key = self._bias_key = None
         self.maps.image = self.bias.image = self.tables.image = BLANK
         self.stats.content = ""

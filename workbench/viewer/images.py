@@ -25,18 +25,20 @@ class ImagesPanel(Panel):
         self.wrist = gui.add_image(BLANK, label="Wrist view", format="jpeg")
         self.right = gui.add_image(BLANK, label="Right image", format="jpeg")
         self.info = gui.add_markdown("")
+        self._ranges: dict[str, tuple[float, float]] = {}
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
         obs = v.obs
         if obs is None:
             return
         grid = v.grid()
-        if part in ("frame", "patch", "support"):
+        if v.last_part(part, ("frame", "patch", "support")):
             self.rgb.image = self.rgb_with_grid(obs.rgb, grid, st)
         if part != "frame":
             return
-        rng = obs.extras.get("depth_range")
-        d_img, (lo, hi) = render.depth_with_colorbar(obs.depth, None if rng is None else tuple(rng))
+        rng = self._ranges.get(st.episode)
+        d_img, (lo, hi) = render.depth_with_colorbar(obs.depth, rng)
+        self._ranges.setdefault(st.episode, (lo, hi))  # one colour scale per episode
         self.depth.image = d_img
         self.wrist.image = render.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
         self.right.visible = obs.rgb_right is not None

@@ -182,7 +182,8 @@ class ScenePanel(Panel):
             self.frustum.points = np.asarray(segs, np.float32)
             self.frustum.visible = True
             grid = self.v.grid()
-            self.image.image = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
+            if "patch" not in self.v.render_parts:  # else the patch part draws it with the highlight
+                self.image.image = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
             self.image.render_width = plane["width"]
             self.image.render_height = plane["height"]
             self.image.position = plane["center"]

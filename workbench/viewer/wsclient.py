@@ -1,0 +1,96 @@
+"""A headless viewer client that speaks viser's websocket protocol like the browser does (for the
+benchmark and tests): it registers with a camera message, decodes the server's frames (zstd msgpack
++ binary buffers), tracks GUI elements by label and markdown contents by uuid, and sends GUI value
+updates the way a slider drag does."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import msgspec
+import viser
+import zstandard
+from websockets.asyncio.client import connect
+
+
+class HeadlessViewer:
+    """``async with HeadlessViewer(url) as v: await v.set("Frame", 3); await v.wait_markdown("ready t=3")``."""
+
+    def __init__(self, url: str):
+        self.url = url
+        self.labels: dict[str, str] = {}  # GUI label -> uuid (first element with that label)
+        self.markdown: dict[str, str] = {}  # uuid -> content
+        self._changed = asyncio.Event()
+        self._zstd = zstandard.ZstdDecompressor()
+        self._ws: Any = None
+        self._task: asyncio.Task | None = None
+        self.messages = 0
+        self.bytes = 0
+
+    async def __aenter__(self) -> "HeadlessViewer":
+        self._ws = await connect(self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=256 << 20,
+                                 compression=None)
+        cam = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.6, -0.8, 0.7),
+               "fov": 0.75, "near": 0.01, "far": 100.0, "image_height": 720, "image_width": 1280,
+               "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)}
+        await self._ws.send(msgspec.msgpack.encode(cam))
+        self._task = asyncio.ensure_future(self._recv())
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        if self._task is not None:
+            self._task.cancel()
+        await self._ws.close()
+
+    def _decode(self, raw: bytes) -> list[dict]:
+        n_inner = int.from_bytes(raw[0:8], "little")
+        n_comp = int.from_bytes(raw[8:16], "little")
+        inner = self._zstd.decompress(raw[16:16 + n_comp], max_output_size=n_inner)
+        return list(msgspec.msgpack.decode(inner)["messages"])
+
+    async def _recv(self) -> None:
+        async for raw in self._ws:
+            if not isinstance(raw, bytes):
+                continue
+            self.bytes += len(raw)
+            for m in self._decode(raw):
+                self.messages += 1
+                t = m.get("type", "")
+                props = m.get("props") or {}
+                if t.startswith("Gui") and t.endswith("Message") and "label" in props:
+                    self.labels.setdefault(props["label"], m["uuid"])
+                if t == "GuiMarkdownMessage":  # viser sends markdown as the private prop "_markdown"
+                    self.markdown[m["uuid"]] = props.get("_markdown", "")
+                elif t == "GuiUpdateMessage" and "_markdown" in (m.get("updates") or {}):
+                    if m["uuid"] in self.markdown:
+                        self.markdown[m["uuid"]] = m["updates"]["_markdown"]
+            self._changed.set()
+
+    async def wait(self, predicate: Any, timeout: float = 30.0) -> float:
+        """Wait until ``predicate(self)`` holds; returns the monotonic time it first held."""
+        end = time.monotonic() + timeout
+        while True:
+            if predicate(self):
+                return time.monotonic()
+            left = end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("the viewer did not reach the expected state in time")
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), left)
+            except asyncio.TimeoutError:
+                pass
+
+    def has_markdown(self, text: str) -> bool:
+        return any(text in c for c in self.markdown.values())
+
+    async def wait_markdown(self, text: str, timeout: float = 30.0) -> float:
+        return await self.wait(lambda v: v.has_markdown(text), timeout)
+
+    async def set(self, label: str, value: Any) -> None:
+        """Send a GUI value update for the element labelled ``label`` (as the browser does)."""
+        await self.wait(lambda v: label in v.labels)
+        msg = {"type": "GuiUpdateMessage", "uuid": self.labels[label], "updates": {"value": value}}
+        await self._ws.send(msgspec.msgpack.encode(msg))
