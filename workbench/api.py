@@ -12,6 +12,8 @@
     POST /api/diagnostics/attention | swap | saliency | support | profile
     GET  /api/recordings      POST {policy, episode, patch?, frames?}   exported .rrd recordings
     GET  /api/recordings/{id}.rrd             the file;  GET /api/recordings/{id}/viewer: rerun's web viewer
+    POST /api/rollout/start | pause | resume | step | stop | estop | clear_estop,  GET /api/rollout/status
+                                              live rollouts (workbench/rollout/service.py)
     GET  /docs, /openapi.json                 API docs (swagger-ui served locally, no CDN)
     GET  /                                    the landing page (static/)
     GET  /viewer/, WS /viewer/ws              the viser viewer through a token-checked proxy
@@ -600,5 +602,11 @@ def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
                 await ws.close()
             except RuntimeError:
                 pass
+
+    # -- live rollouts: endpoints defined in workbench/rollout/service.py (issue 8) --------------
+    from .rollout.service import api_routes
+
+    for path, method, endpoint in api_routes(session, on_change=cfg.extras.get("on_change")):
+        app.add_api_route(path, endpoint, methods=[method], tags=["rollout"])
 
     return app

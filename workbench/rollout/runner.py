@@ -193,11 +193,12 @@ class Runner:
         safety: SafetyConfig (defaults from the env's spec; deadlines from the control rate).
         recorder: a RolloutRecorder, or None (no recording).
         env_name / policy_name: provenance written to the episode manifests.
+        broadcast: where LiveFrames go (default: a new one; ``subscribe()`` reads it).
     """
 
     def __init__(self, env: Any, controller: Any, config: RunConfig | None = None, *,
                  safety: SafetyConfig | None = None, recorder: Any = None, env_name: str = "",
-                 policy_name: str = ""):
+                 policy_name: str = "", broadcast: Broadcast | None = None):
         self.env, self.controller = env, controller
         self.config = cfg = config or RunConfig()
         if cfg.episodes < 1:
@@ -220,7 +221,7 @@ class Runner:
         self.latch = EStop()
         if getattr(env, "hold_is_threadsafe", False):
             self.latch.on_trigger(self._estop_hold_now)
-        self.broadcast = Broadcast()
+        self.broadcast = broadcast if broadcast is not None else Broadcast()
         self.results: list[dict[str, Any]] = []
         self.error: str | None = None
         # control state (guarded by _cv)

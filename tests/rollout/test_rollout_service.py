@@ -1,0 +1,125 @@
+"""Live rollouts from the workbench server: the HTTP API endpoints and the viewer's Rollout panel."""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from workbench.rollout.service import service_for
+from workbench.session import Session
+
+
+def wait_for(cond, timeout=30.0, every=0.01):
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        if cond():
+            return True
+        time.sleep(every)
+    return False
+
+
+@pytest.fixture
+def api(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from workbench.api import ApiConfig, create_app
+
+    changed = []
+    session = Session([], [], data_roots=[tmp_path])
+    app = create_app(session, ApiConfig(extras={"on_change": lambda: changed.append(1)}))
+    with TestClient(app) as client:
+        yield client, session, changed
+    service_for(session).close()
+
+
+def test_api_start_estop_clear_resume_finish(api):
+    c, session, changed = api
+    assert c.get("/api/rollout/status").json()["state"] == "idle"
+    assert c.post("/api/rollout/pause").status_code == 409  # nothing runs
+    r = c.post("/api/rollout/start", json={"env": "sim:stack_extract", "policy": "expert", "seed": 3})
+    assert r.status_code == 200, r.text
+    assert c.post("/api/rollout/start", json={}).status_code == 409  # one at a time
+    svc = service_for(session)
+    assert wait_for(lambda: svc.runner.state == "running" and svc.runner.snapshot()["step"] >= 3)
+    # e-stop through the API: request -> trigger -> hold command
+    t0 = time.perf_counter()
+    r = c.post("/api/rollout/estop")
+    assert r.status_code == 200 and r.json()["estop"]["latched"]
+    assert wait_for(lambda: svc.runner.state == "estopped", timeout=5)
+    latency_ms = (svc.runner.latch.t_trigger - t0) * 1e3 + svc.runner.estop_latency_ms[-1]
+    print(f"e-stop latency through the API: {latency_ms:.1f} ms")
+    assert latency_ms < 500
+    step = svc.runner.snapshot()["step"]
+    time.sleep(0.2)
+    assert svc.runner.snapshot()["step"] == step  # held
+    assert c.post("/api/rollout/resume").status_code == 409  # the latch must be cleared first
+    assert c.post("/api/rollout/clear_estop").status_code == 200
+    assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
+    assert c.post("/api/rollout/resume").status_code == 200
+    assert svc.wait(60)
+    st = c.get("/api/rollout/status").json()
+    assert st["state"] == "finished" and st["results"][0]["success"] and st["stats"]["interventions"] >= 1
+    # the finished rollout is an episode now, for full inspection
+    eid = st["recorded"][0]
+    assert eid in [e["id"] for e in c.get("/api/episodes").json()["episodes"]] and changed
+    f = c.get(f"/api/episodes/{eid}/frames/0").json()
+    assert f["frame"] == 0
+    events = session.episode(eid).events()
+    assert [e["kind"] for e in events].count("estop") == 1
+
+
+def test_api_validates_bodies(api):
+    c, _, _ = api
+    for body in ({"env": "file:///etc/passwd"}, {"episodes": 0}, {"bogus": 1}, {"rate": -1}, {"mode": "x"}):
+        r = c.post("/api/rollout/start", json=body)
+        assert r.status_code == 422 and "message" in r.json(), body
+    r = c.post("/api/rollout/start", json={"policy": "nope"})
+    assert r.status_code == 404 and "nope" in r.json()["detail"]
+    r = c.post("/api/rollout/start", json={"env": "ws://127.0.0.1:9"})  # nothing listens there
+    assert r.status_code == 400 and "cannot open" in r.json()["detail"]
+    assert c.get("/api/rollout/status").json()["state"] == "idle"
+
+
+def test_viewer_panel_drives_a_rollout(tmp_path):
+    import viser
+
+    from workbench.viewer.rollout_panel import RolloutPanel
+
+    session = Session([], [], data_roots=[tmp_path])
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    refreshed = []
+    v = SimpleNamespace(session=session, gui=server.gui, scene=server.scene, client=SimpleNamespace(client_id=0),
+                        app=SimpleNamespace(refresh_all=lambda: refreshed.append(1)))
+    panel = RolloutPanel(v)
+    try:
+        panel.env.value = "sim:pick_place"
+        panel.seed.value = 1
+        panel._command("start")
+        svc = service_for(session)
+        assert wait_for(lambda: svc.runner is not None and svc.runner.snapshot()["step"] >= 5)
+        assert wait_for(lambda: panel.rgb.image is not None and panel.rgb.image.shape[:2] == (160, 320), timeout=10)
+        assert wait_for(lambda: panel.cloud.visible and panel.trail.visible, timeout=10)
+        panel._command("pause")
+        assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
+        n = svc.runner.snapshot()["step"]
+        panel._command("step")
+        assert wait_for(lambda: svc.runner.snapshot()["step"] == n + 1, timeout=5)
+        panel._command("estop")
+        assert wait_for(lambda: "E-STOP LATCHED" in panel.status.content, timeout=5)
+        panel._command("start")  # refused while latched
+        assert "clear it first" in panel.status.content
+        panel._command("clear_estop")
+        assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
+        panel._command("start")  # resumes
+        assert svc.wait(60) and refreshed
+        assert svc.runner.results[0]["success"]
+        assert wait_for(lambda: "in the episode list" in panel.status.content, timeout=5)
+        assert svc.recorded[0] in session.episode_ids()
+        assert np.isfinite(panel.trail.points).all()
+    finally:
+        panel.close()
+        svc.close()
+        server.stop()

@@ -1,0 +1,267 @@
+"""One live rollout at a time inside ``workbench serve``: what the viewer's Rollout panel and the
+HTTP API (``/api/rollout/*``) share. No UI or web library is imported here: the panel wires viser
+to :class:`RolloutService`, and ``api_routes`` hands plain functions (pydantic bodies, dict
+results, SessionError for user errors) to the FastAPI app factory.
+
+A rollout runs on its own threads (the runner's); every finished or interrupted episode is
+registered with the Session as soon as the run ends, so it appears in the episode list for full
+inspection. Frames reach viewers through a latest-wins Broadcast (never slowing control).
+"""
+
+import tempfile
+import threading
+import time
+import weakref
+from pathlib import Path
+from typing import Any, Callable, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..session import SessionError
+from .publish import Broadcast, Subscription
+
+ACTIVE = ("resetting", "running", "paused", "estopped")
+COMMANDS = ("pause", "resume", "step", "stop", "estop", "clear_estop")
+
+
+class RolloutConflict(SessionError):
+    status = 409
+
+
+class RolloutService:
+    """Start / control / observe live rollouts for one Session (see the module docstring).
+
+    ``record_root``: where rollouts are recorded (default: a new temporary folder); recorded
+    episodes are registered with the Session (outside its data roots, like the ones given at
+    start-up)."""
+
+    def __init__(self, session: Any, record_root: str | Path | None = None):
+        self.session = session
+        self.record_root = Path(record_root) if record_root else Path(tempfile.mkdtemp(prefix="workbench-rollouts-"))
+        self.broadcast = Broadcast()
+        self._lock = threading.Lock()
+        self.runner: Any = None
+        self.policy: Any = None  # the rollout's own Policy copy (the panel's attention uses it)
+        self.config: dict[str, Any] = {}
+        self.recorded: list[str] = []
+        self.error: str | None = None
+        self._env: Any = None
+        self._listeners: dict[Any, Callable[[], None]] = {}
+        self._watcher: threading.Thread | None = None
+
+    # -- listeners --------------------------------------------------------------------------------
+    def on_change(self, key: Any, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` when recorded episodes were registered (one listener per ``key``)."""
+        with self._lock:
+            self._listeners[key] = fn
+
+    def subscribe(self) -> Subscription:
+        """Latest-wins LiveFrames of whatever rollout runs now and later."""
+        return self.broadcast.subscribe()
+
+    # -- running ----------------------------------------------------------------------------------
+    @property
+    def active(self) -> bool:
+        r = self.runner
+        return r is not None and r.state in ACTIVE
+
+    def start(self, env: str = "sim:stack_extract", policy: str = "expert", token: str | None = None,
+              episodes: int = 1, seed: int = 0, rate: float | None = None, mode: str | None = None,
+              max_steps: int | None = None, start_paused: bool = False) -> dict[str, Any]:
+        """Start a rollout. ``policy``: ``expert`` or the name of a policy loaded in the Session;
+        ``env``: ``sim:TASK`` or a bridge URL ``ws://HOST:PORT`` (``token`` for it)."""
+        from .cli import open_env
+        from .controllers import ExpertController, PolicyController
+        from .recorder import RolloutRecorder
+        from .runner import RunConfig, Runner
+
+        with self._lock:
+            if self.active:
+                raise RolloutConflict("a rollout is already running: stop it first")
+            pol = None
+            if policy != "expert":
+                from stereopatch.checkpoint import load_policy
+
+                entry = self.session.policy_entry(policy)  # NotFound for unknown names
+                try:
+                    pol = load_policy(entry.path)  # its own copy: diagnostics keep theirs
+                except Exception as e:
+                    raise SessionError(f"cannot load policy {policy!r}: {e}") from None
+            try:
+                e = open_env(env, token)
+            except Exception as ex:
+                raise SessionError(f"cannot open {env!r}: {type(ex).__name__}: {ex}") from None
+            try:
+                ctrl = ExpertController(e) if pol is None else PolicyController(pol, mode=mode, name=policy)
+                ctrl.check(e.spec)
+                realtime = rate is None or rate > 0
+                cfg = RunConfig(episodes=int(episodes), seed=int(seed), realtime=realtime,
+                                rate_hz=rate if realtime else None, max_steps=max_steps, start_paused=start_paused)
+                rec = RolloutRecorder(self.record_root, flush_every=5)
+                runner = Runner(e, ctrl, cfg, recorder=rec, env_name=env, policy_name=policy,
+                                broadcast=self.broadcast)
+            except Exception as ex:
+                e.close()
+                raise SessionError(f"cannot start the rollout: {ex}") from None
+            self.runner, self.policy, self._env, self.error = runner, pol, e, None
+            self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
+                           "mode": getattr(ctrl, "mode", None), "max_steps": max_steps, "start_paused": start_paused}
+            runner.start()
+            self._watcher = threading.Thread(target=self._watch, args=(runner, e, rec), name="rollout-watch",
+                                             daemon=True)
+            self._watcher.start()
+        return self.status()
+
+    def _watch(self, runner: Any, env: Any, rec: Any) -> None:
+        runner.wait()
+        try:
+            rec.close()
+        finally:
+            try:
+                env.close()
+            except Exception:
+                pass
+        ids: list[str] = []
+        for path in rec.paths:
+            try:
+                ids += self.session.add_episodes(path, confine=False)
+            except Exception as e:  # e.g. nothing was recorded before an early failure
+                self.error = self.error or f"could not register {path}: {e}"
+        with self._lock:
+            self.recorded += [i for i in ids if i not in self.recorded]
+            listeners = list(self._listeners.values())
+        for fn in listeners:
+            try:
+                fn()
+            except Exception:
+                pass
+
+    def command(self, name: str) -> dict[str, Any]:
+        """``pause``, ``resume``, ``step``, ``stop``, ``estop``, ``clear_estop`` on the current run."""
+        if name not in COMMANDS:
+            raise SessionError(f"unknown rollout command {name!r}; known: {', '.join(COMMANDS)}")
+        r = self.runner
+        if r is None or (name != "estop" and not self.active):
+            raise RolloutConflict("no rollout is running")
+        out: dict[str, Any] = {}
+        if name == "estop":
+            t = time.perf_counter()
+            r.estop("api")
+            out["trigger_ms"] = (time.perf_counter() - t) * 1e3
+        elif name == "step":
+            r.step_once()
+        elif name == "resume":
+            if r.latch.is_set:
+                raise RolloutConflict("the e-stop is latched: clear it first (clear_estop), then resume")
+            r.resume()
+        else:
+            getattr(r, name)()
+        return {**self.status(), **out}
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the current run and its bookkeeping (recordings registered)."""
+        w = self._watcher
+        if w is None:
+            return True
+        w.join(timeout)
+        return not w.is_alive()
+
+    def status(self) -> dict[str, Any]:
+        r = self.runner
+        base = {"record_root": str(self.record_root), "recorded": list(self.recorded), "config": dict(self.config),
+                "error": self.error}
+        if r is None:
+            return {"state": "idle", **base}
+        snap = r.snapshot()
+        snap.pop("chunk", None)  # the chunk goes to viewers by frame, not by polling
+        return _json_safe({**snap, **base, "error": snap.get("error") or self.error})
+
+    def close(self) -> None:
+        r = self.runner
+        if r is not None and self.active:
+            r.stop("server shutdown")
+        self.wait(30)
+        self.broadcast.close()
+
+
+def _json_safe(x: Any) -> Any:
+    import math
+
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+_SERVICES: "weakref.WeakKeyDictionary[Any, RolloutService]" = weakref.WeakKeyDictionary()
+_SERVICES_LOCK = threading.Lock()
+
+
+def service_for(session: Any, record_root: str | Path | None = None) -> RolloutService:
+    """The RolloutService of ``session`` (created on first use; one per Session)."""
+    with _SERVICES_LOCK:
+        svc = _SERVICES.get(session)
+        if svc is None:
+            svc = _SERVICES[session] = RolloutService(session, record_root)
+        return svc
+
+
+# ----------------------------------------------------------------------------------------------
+# HTTP API (registered by workbench/api.py)
+
+
+class StartBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    env: str = Field("sim:stack_extract", min_length=5, max_length=512, pattern=r"^(sim:[a-z_]+|wss?://\S+)$",
+                     description="sim:TASK (embedded simulator) or ws://HOST:PORT (a workbench bridge)")
+    policy: str = Field("expert", min_length=1, max_length=256, description="'expert' or a loaded policy's name")
+    token: Optional[str] = Field(None, max_length=512, description="bridge token")
+    episodes: int = Field(1, ge=1, le=1000)
+    seed: int = Field(0, ge=0)
+    rate: Optional[float] = Field(None, ge=0, le=1000, description="control Hz (default: the env's; 0: as fast "
+                                                                    "as possible)")
+    mode: Optional[Literal["queue", "ensemble"]] = None
+    max_steps: Optional[int] = Field(None, ge=1, le=100000)
+    start_paused: bool = False
+
+
+def api_routes(session: Any, on_change: Callable[[], None] | None = None) -> list[tuple[str, str, Callable]]:
+    """``(path, method, endpoint)`` for the app factory: POST /api/rollout/start (StartBody),
+    GET /api/rollout/status, POST /api/rollout/{pause,resume,step,stop,estop,clear_estop}."""
+    svc = service_for(session)
+    if on_change is not None:
+        svc.on_change("api", on_change)
+
+    def start(body: StartBody) -> dict[str, Any]:
+        """Start a live rollout (409 while one runs)."""
+        return svc.start(**body.model_dump())
+
+    def status() -> dict[str, Any]:
+        """State, episode, step, timing and safety figures, e-stop, results, recorded episodes."""
+        return svc.status()
+
+    routes: list[tuple[str, str, Callable]] = [("/api/rollout/start", "POST", start),
+                                               ("/api/rollout/status", "GET", status)]
+    def make(name: str) -> Callable[[], dict[str, Any]]:
+        def endpoint() -> dict[str, Any]:
+            return svc.command(name)
+        return endpoint
+
+    for name in COMMANDS:
+        endpoint = make(name)
+        endpoint.__name__ = f"rollout_{name}"
+        endpoint.__doc__ = {"estop": "Latch the e-stop: the robot is held at once; cleared only by clear_estop.",
+                            "clear_estop": "Release the e-stop latch (the run goes to paused).",
+                            "step": "One control step, then paused.", "pause": "Pause (the robot is held).",
+                            "resume": "Resume a paused run.", "stop": "End the run (the robot is held)."}[name]
+        routes.append((f"/api/rollout/{name}", "POST", endpoint))
+    return routes
