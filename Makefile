@@ -1,9 +1,9 @@
 # The two commands of the README:  `make run`  and  `make test`.
 .PHONY: run test setup setup-dev bench sample-data
 
-# Until the browser app lands (issue 7) the run command starts the terminal demo.
+# The browser workbench on 127.0.0.1 (the sample policies and episodes by default).
 run: setup
-	.venv/bin/workbench demo
+	.venv/bin/workbench serve
 
 # pytest exits 5 when it collects no test: that is a failure, never a pass.
 test: setup-dev

@@ -13,27 +13,11 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "app"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from app_toys import make_data  # noqa: E402
 from servers import Served  # noqa: E402
 
-CHROMIUM_ARGS = ["--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--no-first-run", "--no-sandbox"]
-LOCAL = ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")
-
-
-class Gate:
-    def __init__(self) -> None:
-        self.outside: list[str] = []
-        self.seen: list[str] = []
-
-    def __call__(self, route) -> None:
-        url = route.request.url
-        self.seen.append(url)
-        if url.startswith(LOCAL):
-            route.continue_()
-        else:
-            self.outside.append(url)
-            route.abort()
+from tests_e2e_helpers import CHROMIUM_ARGS  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -69,14 +53,9 @@ def browser():
 @pytest.fixture
 def page(browser):
     """A fresh page with the request gate and console/page-error capture (``page.errors``)."""
-    ctx = browser.new_context(viewport={"width": 1280, "height": 820})
-    pg = ctx.new_page()
-    gate = Gate()
-    pg.route("**/*", gate)
-    pg.gate = gate
-    pg.errors = []
-    pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
-    pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+    from tests_e2e_helpers import new_page
+
+    pg, ctx = new_page(browser)
     try:
         yield pg
     finally:

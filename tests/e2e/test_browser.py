@@ -98,3 +98,25 @@ def test_viewer_canvas_attention_click_and_frame_slider(page, server, tmp_path):
     assert changed > 0.001, f"only {changed:.5f} of the scene's pixels changed"
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
+
+
+def test_token_protected_viewer_through_the_proxy(browser, e2e_data, tmp_path):
+    """With a token the viewer is served by the API's proxy (/viewer/, websocket /viewer/ws) and works."""
+    from servers import Served
+
+    from tests_e2e_helpers import new_page
+
+    with Served(["--policy", str(e2e_data["policies"] / "tiny_sp"), "--episodes", str(e2e_data["stack"]),
+                 "--token", "e2e-token-1234"]) as s:
+        pg, ctx = new_page(browser)
+        try:
+            pg.goto(s.api + "/viewer/")  # no token: refused
+            assert "needs its token" in pg.inner_text("body")
+            pg.goto(s.info["viewer"])
+            pg.wait_for_selector("canvas", timeout=60_000)
+            pg.wait_for_function(READY.format(t=0), timeout=120_000)
+            pg.screenshot(path=str(tmp_path / "proxied_viewer.png"))
+            assert pg.gate.outside == []
+            assert not [e for e in pg.errors if "pageerror" in e]
+        finally:
+            ctx.close()
