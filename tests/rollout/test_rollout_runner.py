@@ -319,3 +319,40 @@ def test_rollout_cli_json(tmp_path, capsys):
     assert out["episodes"] == 1 and out["successes"] == 1 and out["state"] == "finished"
     ep = open_episode(out["results"][0]["path"])
     assert ep.complete and ep.outcome["success"] and ep.task == "pick_place"
+
+
+def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from stereopatch.data.store import read_manifest
+    from rollout_helpers import ROOT
+
+    out = tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "rollout", "--policy", "expert", "--env",
+                             "sim:stack_extract", "--episodes", "3", "--seed", "8", "--record", str(out), "--json",
+                             "--flush-every", "2", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        def frames() -> int:
+            try:
+                return int(read_manifest(out / "rollout_000008")["frames"])
+            except Exception:
+                return 0
+        assert wait_for(lambda: frames() >= 5, timeout=60, every=0.05)
+        proc.send_signal(signal.SIGINT)
+        stdout, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 130
+    summary = json.loads(stdout.decode().strip().splitlines()[-1])
+    assert summary["episodes"] == 1 and summary["state"] == "stopped"
+    assert summary["interventions_by_kind"].get("estop") == 1 and summary["estop_latency_ms"]
+    ep = open_episode(out / "rollout_000008")
+    assert ep.complete and ep.outcome["stopped"] == "ctrl-c"
+    kinds = [(e["kind"], e["data"].get("source")) for e in ep.events()]
+    assert ("estop", "ctrl-c") in kinds

@@ -430,10 +430,8 @@ class Runner:
                         self._state = "running"
                         self._wake.clear()
                         return "go"
-            if stop:
-                return "stop"
             if estopped:
-                if not self._estop_handled:
+                if not self._estop_handled:  # first: hold and record it, even when a stop follows
                     self._estop_handled = True
                     t0 = self.latch.t_trigger or time.perf_counter()
                     # hold again even when the e-stop caller already did: a step that was in
@@ -447,6 +445,10 @@ class Runner:
                     self._event("estop", {"source": self.latch.source,
                                           "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
                     self._set(state="estopped")
+                if stop:
+                    return "stop"
+            elif stop:
+                return "stop"
             else:  # paused (also between single steps: hold after each)
                 if not self._held:
                     self._hold("pause")
