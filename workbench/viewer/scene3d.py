@@ -60,6 +60,7 @@ class ScenePanel(Panel):
         sc, gui = v.scene, v.gui
         with gui.add_folder("3-D view"):
             self.look = gui.add_button("View through the reference camera")
+            self.overview = gui.add_button("Overview of the table")
             self.stride = gui.add_slider("Point stride", min=1, max=8, step=1, initial_value=2)
             self.point_size = gui.add_slider("Point size (mm)", min=1.0, max=10.0, step=0.5, initial_value=3.0)
             self.show_att = gui.add_checkbox("Show attended depth cells", True)
@@ -85,7 +86,7 @@ class ScenePanel(Panel):
         self.comp = sc.add_line_segments("/world/actions/compare_chunk", np.zeros((1, 2, 3), np.float32), COMP,
                                          thickness=0.003, visible=False)
         self.att = sc.add_point_cloud("/world/attention", np.zeros((1, 3), np.float32), (255, 0, 255),
-                                      point_size=0.01, point_shape="circle", visible=False)
+                                      point_size=0.008, point_shape="circle", visible=False)
         self._episode_actions: dict[str, np.ndarray] = {}
         self._camera = None
 
@@ -96,6 +97,15 @@ class ScenePanel(Panel):
         @self.look.on_click
         def _(ev) -> None:
             self.look_through(ev.client or v.client)
+
+        @self.overview.on_click
+        def _(ev) -> None:
+            c = ev.client or v.client
+            with c.atomic():
+                c.camera.fov = 0.75
+                c.camera.position = (0.62, -0.78, 0.72)
+                c.camera.look_at = (-0.03, 0.0, 0.06)
+                c.camera.up_direction = (0.0, 0.0, 1.0)
 
         @self.stride.on_update
         def _(_) -> None:
@@ -237,7 +247,10 @@ class ScenePanel(Panel):
             self.att.visible = False
             return
         w = ap.weights / max(float(ap.weights.max()), 1e-12)
-        keep = w >= 0.05  # the faintest cells would hide the point cloud
+        # the most attended cells only (near-uniform attention would otherwise cover the point cloud)
+        top = max(5, len(w) // 20)
+        keep = np.zeros(len(w), bool)
+        keep[np.argsort(-w)[:top]] = True
         cols = render.colormap(w[keep][None, :], 0.0, 1.0, "magma")[0]
         self.att.points = ap.points[keep]
         self.att.colors = cols
