@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stereopatch.geometry import pixel_to_cell
+from workbench.diagnostics.swaps import rms
 
 from . import render
 from .panel import BLANK, NONE, Panel, md_table
@@ -64,7 +65,7 @@ class ComparePanel(Panel):
                 g = x.saliency.grid
                 rows.append([name, f"{g[0]}x{g[1]}", d["wrist_fraction"], d["objective"],
                              f"({d['peak_cell'][0]}, {d['peak_cell'][1]})", x.timing.get("total", float("nan"))])
-            dA = float(np.sqrt(np.mean((np.asarray(a.actions_normalized) - np.asarray(b.actions_normalized)) ** 2)))
+            dA = rms(np.asarray(a.actions_normalized) - np.asarray(b.actions_normalized))
             self.summary.content = (md_table(["policy", "grid", "wrist frac.", "0.5‖A‖²", "peak cell", "ms"], rows) +
                                     f"\n\nRMS difference of the normalised chunks: **{dA:.4g}**")
         self.att.image = self._attention(v, st, a, b)

@@ -1,0 +1,36 @@
+"""The viewer through a headless client speaking viser's websocket protocol (no browser)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from servers import Served
+
+from workbench.viewer.wsclient import HeadlessViewer
+
+pytestmark = pytest.mark.slow
+
+
+def test_viewer_frames_episodes_and_compare(app_data):
+    pols = app_data["policies"]
+    with Served(["--policy", str(pols / "tiny_sp"), str(pols / "tiny_mlp"), "--episodes", str(app_data["stack"]),
+                 "--no-warm"]) as s:
+        url = f"ws://127.0.0.1:{s.info['viewer_port']}"
+
+        async def run() -> dict:
+            async with HeadlessViewer(url) as v:
+                await v.wait_markdown("ready t=0", timeout=120)
+                assert {"Frame", "Episode", "Policy", "Attention maps", "Second policy"} <= set(v.labels)
+                await v.set("Frame", 2)
+                await v.wait_markdown("frame 2 · tiny_sp", timeout=60)
+                await v.set("Second policy", "tiny_mlp")
+                await v.wait_markdown("RMS difference of the normalised chunks", timeout=60)
+                await v.set("Policy", "tiny_mlp")  # a control: no attention maps, says so
+                await v.wait_markdown("has no cross-attention", timeout=60)
+                await v.set("Episode", "stack_extract:ep2")
+                await v.wait_markdown("stack_extract:ep2 frame 0", timeout=60)
+                return dict(v.markdown)
+
+        md = asyncio.run(run())
+        assert not any("**error:**" in c for c in md.values()), [c for c in md.values() if "error" in c]
