@@ -101,7 +101,8 @@ def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: i
             "estop_latency_ms_max": float(max(lat)) if lat else None, "estops": len(lat),
             "overruns": st["overruns"], "steps": st["steps"], "viewer_frames": seen["frames"],
             "viewer_dropped": sub.dropped, "recorder_wait_s": st["recorder_wait_s"],
-            "watchdog_holds": st["interventions_by_kind"].get("watchdog", 0), "error": r.error}
+            "watchdog_holds": st["interventions_by_kind"].get("watchdog", 0),
+            "deadline_misses": st["watchdog_by_reason"].get("inference_deadline", 0), "error": r.error}
 
 
 def main() -> None:

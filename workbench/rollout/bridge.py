@@ -137,7 +137,6 @@ class BridgeServer:
         self._closed = threading.Event()
         self._server: Any = None
         self._threads: list[threading.Thread] = []
-        self._obs_t = time.monotonic()
         self._t0 = time.monotonic()
         self.stops: deque[dict[str, Any]] = deque(maxlen=256)
         self.stop_count = 0
@@ -399,10 +398,12 @@ class BridgeServer:
                     return
                 log.exception("bridge: request %s failed", kind)
 
-    def _obs_reply(self, id_: Any, obs: Observation, info: StepInfo | None, t0: float) -> dict[str, Any]:
+    def _obs_reply(self, id_: Any, obs: Observation, info: StepInfo | None, t0: float, t_obs: float) -> dict[str, Any]:
+        """``age_s``: what the driver says (``extras["age_s"]``) plus the time since
+        ``get_observation`` returned it (``t_obs``)."""
         now = time.monotonic()
         extra_age = obs.extras.get("age_s", 0.0)
-        age = (now - self._obs_t) + (float(extra_age) if isinstance(extra_age, (int, float)) else 0.0)
+        age = (now - t_obs) + (float(extra_age) if isinstance(extra_age, (int, float)) else 0.0)
         return {"type": "obs", "id": id_, "obs": encode_observation(obs),
                 "info": encode_info(info) if info is not None else None, "age_s": age,
                 "server_ms": (now - t0) * 1e3}
@@ -418,7 +419,8 @@ class BridgeServer:
         if kind == "observe":
             with self._driver_lock:
                 obs = self.driver.get_observation()
-            sess.send(self._obs_reply(id_, obs, None, t0))
+                t_obs = time.monotonic()
+            sess.send(self._obs_reply(id_, obs, None, t0, t_obs))
             return
         if kind == "reset":
             seed, options = msg.get("seed"), msg.get("options") or {}
@@ -429,14 +431,14 @@ class BridgeServer:
                 sess.active = True
                 with self._driver_lock:
                     obs, info = self.driver.reset(seed, options)
-                    self._obs_t = time.monotonic()
+                    t_obs = time.monotonic()
             except Exception as e:
                 sess.active = False
                 self._stop_driver("driver_error", sess, error=f"{type(e).__name__}: {e}")
                 self._error(sess, id_, "driver", f"reset failed: {type(e).__name__}: {e}")
                 return
             sess.held, sess.steps = False, 0
-            sess.send(self._obs_reply(id_, obs, info, t0))
+            sess.send(self._obs_reply(id_, obs, info, t0, t_obs))
             return
         # step
         if sess.held:
@@ -460,7 +462,7 @@ class BridgeServer:
             with self._driver_lock:
                 info = self.driver.send_action(a.astype(np.float32))
                 obs = self.driver.get_observation()
-                self._obs_t = time.monotonic()
+                t_obs = time.monotonic()
         except Exception as e:
             sess.active = False
             self._stop_driver("driver_error", sess, error=f"{type(e).__name__}: {e}")
@@ -470,7 +472,7 @@ class BridgeServer:
         if info is None:
             info = StepInfo(step=sess.steps, done=sess.steps >= spec.max_steps,
                             failure="timeout" if sess.steps >= spec.max_steps else None)
-        sess.send(self._obs_reply(id_, obs, info, t0))
+        sess.send(self._obs_reply(id_, obs, info, t0, t_obs))
 
     def status(self) -> dict[str, Any]:
         """What ``status`` answers: protocol, driver, clients, controller state, stops."""
@@ -679,7 +681,7 @@ class BridgeEnv:
         w = _Waiter()
         with self._wlock:
             self._waiters[id_] = w
-        self._inflight += 1
+            self._inflight += 1
         self._last_use = time.monotonic()
         try:
             self._send({**msg, "id": id_})
@@ -687,9 +689,9 @@ class BridgeEnv:
                 raise BridgeTimeout(f"bridge at {self.url}: no answer to {msg['type']} within "
                                     f"{self.timeout_s if timeout is None else timeout} s")
         finally:
-            self._inflight -= 1
             self._last_use = time.monotonic()
             with self._wlock:
+                self._inflight -= 1
                 self._waiters.pop(id_, None)
         reply = w.reply
         if reply is None:

@@ -48,6 +48,11 @@ from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog
 
 STATES = ("idle", "resetting", "running", "paused", "estopped", "finished", "stopped", "error")
 LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
+HOLD_GIVE_UP_S = 10.0  # a watchdog hold this long (no fresh observation, no action) ends the run
+
+
+class _GiveUp(RuntimeError):
+    pass
 
 
 @dataclass
@@ -249,6 +254,11 @@ class Runner:
         self._held = False
         self._estop_handled = False
         self._estop_measured: float | None = None
+        self._lat_lock = threading.Lock()
+        self.watchdog_reasons: Counter[str] = Counter()
+        self._watch_reason: str | None = None
+        self._give_up: Exception | None = None
+        self._watch_since: float | None = None
         self._last_send: float | None = None
         self._episode_i = -1
         self._step = 0
@@ -358,7 +368,8 @@ class Runner:
                 "env_ms_p95": _pct(self.env_ms, 95),
                 "estop_latency_ms": list(self.estop_latency_ms), "estop_ack_ms": list(self.estop_ack_ms),
                 "interventions": int(sum(self.interventions.values())),
-                "interventions_by_kind": dict(self.interventions), "holds": self.holds, "overruns": self.overruns,
+                "interventions_by_kind": dict(self.interventions), "watchdog_by_reason": dict(self.watchdog_reasons),
+                "holds": self.holds, "overruns": self.overruns,
                 "steps": len(self.env_ms), "recorder_wait_s": getattr(self.recorder, "wait_s", 0.0)}
 
     # -- helpers ----------------------------------------------------------------------------------
@@ -389,11 +400,17 @@ class Runner:
         try:
             self.env.hold()
             # the server has called driver.stop() when hold() returns: sent and acknowledged
-            self._estop_measured = t0
-            self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
             self.estop_ack_ms.append((time.perf_counter() - t0) * 1e3)
+            self._estop_latency(t0)
         except Exception as e:  # the control thread will hold again (and stop on a dead env)
             self._event("env_error", {"during": "estop hold", "error": f"{type(e).__name__}: {e}"})
+
+    def _estop_latency(self, t0: float) -> None:
+        """Record trigger -> hold command once per trigger (whichever path held first)."""
+        with self._lat_lock:
+            if self._estop_measured != t0:
+                self._estop_measured = t0
+                self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _hold(self, reason: str) -> None:
         """Hold the robot (``env.hold()`` where it exists); consecutive holds send one command."""
@@ -438,9 +455,7 @@ class Runner:
                     # flight meanwhile may have moved the robot
                     self._held = False
                     self._hold("estop")
-                    if self._estop_measured != t0:
-                        self._estop_measured = t0
-                        self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
+                    self._estop_latency(t0)
                     self.interventions["estop"] += 1
                     self._event("estop", {"source": self.latch.source,
                                           "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
@@ -539,12 +554,15 @@ class Runner:
         t_ep = time.perf_counter()
         stopped: str | None = None
         k = 0
+        self._give_up = None
         while True:
             g = self._gate()
             if g == "stop":
                 stopped = self._stop_req
                 self._hold("stop")
                 break
+            if self._give_up is not None:
+                return self._env_failed(i, seed, k, path, info, self._give_up, "watchdog")
             if self._held:
                 # after a hold: the plan is stale if the world may have moved
                 now = time.perf_counter()
@@ -603,6 +621,7 @@ class Runner:
                 return self._env_failed(i, seed, k, path, info, e, "step", action=safe)
             t_back = time.perf_counter()
             self._held = False
+            self._watch_reason = self._watch_since = None
             if self._last_send is not None:
                 self.periods.append(t_send - self._last_send)
             self._last_send = t_send
@@ -646,9 +665,20 @@ class Runner:
                 "path": str(path) if path else None, "error": None}
 
     def _watchdog(self, k: int, why: str, data: dict[str, Any]) -> None:
-        self.interventions["watchdog"] += 1
-        self._event("watchdog", {"reason": why, "held": True, **data})
+        """Hold for ``why``; one event (and one intervention) per hold, not per held tick. A hold
+        that lasts ``HOLD_GIVE_UP_S`` ends the run (the robot stays held)."""
+        now = time.perf_counter()
+        if self._watch_reason != why or not self._held:
+            self.interventions["watchdog"] += 1
+            self.watchdog_reasons[why] += 1
+            self._event("watchdog", {"reason": why, "held": True, **data})
+            self._watch_reason = why
+        if self._watch_since is None or not self._held:
+            self._watch_since = now
         self._hold(why)
+        if now - self._watch_since > HOLD_GIVE_UP_S:
+            self._give_up = _GiveUp(f"the watchdog held the robot for {HOLD_GIVE_UP_S:.0f} s "
+                                    f"({why.replace('_', ' ')}): ending the run")
 
     def _env_failed(self, i: int, seed: int, k: int, path: Any, info: StepInfo, e: BaseException, during: str,
                     action: np.ndarray | None = None) -> dict[str, Any]:
