@@ -204,7 +204,17 @@ def _free_port() -> int:
 
 
 def rerun_cli() -> str | None:
-    """The ``rerun`` command-line tool beside this Python (the rerun-sdk wheel ships it), or on PATH."""
+    """The ``rerun`` viewer binary the rerun-sdk wheel ships (``rerun_cli/rerun``; started directly so
+    that stopping it stops the viewer, not only a Python wrapper), else ``rerun`` beside this Python
+    or on PATH."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).resolve().parent / "rerun"
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
+    except ImportError:
+        pass
     here = Path(sys.executable).parent / "rerun"
     return str(here) if here.is_file() else shutil.which("rerun")
 
@@ -230,8 +240,10 @@ class RerunWebViewer:
             grpc, web = _free_port(), _free_port()
             cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web),
                    key]
+            # its own process group: stop() ends the viewer and anything it started, by this handle
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.DEVNULL, env={**os.environ, "RERUN_ANALYTICS": "false"})
+                                    stderr=subprocess.DEVNULL, env={**os.environ, "RERUN_ANALYTICS": "false"},
+                                    start_new_session=True)
             end = time.monotonic() + timeout
             while time.monotonic() < end:
                 if proc.poll() is not None:
@@ -242,7 +254,7 @@ class RerunWebViewer:
                 except OSError:
                     time.sleep(0.2)
             else:
-                proc.terminate()
+                _end(proc)
                 raise RuntimeError("rerun's web viewer did not start in time")
             url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
             self._procs[key] = (proc, url)
@@ -253,9 +265,20 @@ class RerunWebViewer:
             procs = list(self._procs.values())
             self._procs.clear()
         for proc, _ in procs:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            _end(proc)
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """Stop a viewer started by :class:`RerunWebViewer` and its process group."""
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)  # the group this Popen created (start_new_session)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            proc.wait(timeout=5)
+            return
+        except subprocess.TimeoutExpired:
+            continue

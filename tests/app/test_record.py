@@ -46,3 +46,8 @@ def test_rerun_web_viewer_binds_loopback(session, tmp_path):
     finally:
         v.stop()
     assert proc.poll() is not None
+    import os
+    import signal
+
+    with pytest.raises(ProcessLookupError):  # nothing of its process group is left
+        os.killpg(proc.pid, signal.SIGCONT)
