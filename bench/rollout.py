@@ -4,6 +4,11 @@ embedded simulator driven by an (untrained) compact StereoPatch-ACT policy at th
 (keys suffixed ``_slow_viewer``). Without ``--quick`` also through a bridge subprocess
 (``_bridge``). Prints ONE JSON line.
 
+Each configuration runs with synchronous inference (the chunk executor's semantics: the action
+for observation t must be ready by the next tick, else the robot is held; the main keys) and with
+asynchronous inference (keys suffixed ``_async``: continuous inference on the newest
+observation, each step uses the chunks that have arrived).
+
 The viewer does what the viewer panel does per frame (JPEG-encode the reference image,
 back-project a subsampled point cloud); the slow viewer additionally stalls 0.5 s per frame, as a
 browser on a bad link would. During each run the e-stop is triggered a few times at random moments
@@ -28,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stereopatch.pointcloud import depth_to_points  # noqa: E402
-from workbench.rollout.controllers import PolicyController  # noqa: E402
+from workbench.rollout.controllers import AsyncPolicyController, PolicyController  # noqa: E402
 from workbench.rollout.drivers import make_sim_env  # noqa: E402
 from workbench.rollout.recorder import RolloutRecorder  # noqa: E402
 from workbench.rollout.runner import RunConfig, Runner  # noqa: E402
@@ -60,8 +65,9 @@ def viewer(sub, stop: threading.Event, stall_s: float, out: dict) -> None:
             time.sleep(stall_s)
 
 
-def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: int, seed: int, record: str) -> dict:
-    ctrl = PolicyController(policy)
+def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: int, seed: int, record: str,
+            inference: str = "sync") -> dict:
+    ctrl = PolicyController(policy) if inference == "sync" else AsyncPolicyController(policy)
     rec = RolloutRecorder(record, flush_every=5)
     r = Runner(env, ctrl, RunConfig(episodes=episodes, seed=seed, realtime=True, max_steps=steps), recorder=rec)
     sub = r.subscribe()
@@ -92,6 +98,7 @@ def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: i
     stop.set()
     th.join(5)
     rec.close()
+    getattr(ctrl, "close", lambda: None)()
     st = r.stats()
     lat = st["estop_latency_ms"]
     return {"control_hz_p50": st["control_hz_p50"], "jitter_ms_p50": st["jitter_ms_p50"],
@@ -128,10 +135,16 @@ def main() -> None:
                            record=f"{tmp}/a")
             slow = one_run(env, policy, steps=steps, episodes=episodes, stall_s=0.5, estops=estops, seed=100,
                            record=f"{tmp}/b")
+            fast_a = one_run(env, policy, steps=steps, episodes=episodes, stall_s=0.0, estops=estops, seed=100,
+                             record=f"{tmp}/d", inference="async")
+            slow_a = one_run(env, policy, steps=steps, episodes=episodes, stall_s=0.5, estops=estops, seed=100,
+                             record=f"{tmp}/e", inference="async")
         finally:
             env.close()
         out.update(fast)
         out.update({f"{k}_slow_viewer": v for k, v in slow.items()})
+        out.update({f"{k}_async": v for k, v in fast_a.items()})
+        out.update({f"{k}_async_slow_viewer": v for k, v in slow_a.items()})
         if not args.quick:
             out.update({f"{k}_bridge": v for k, v in bridge_run(policy, steps, episodes, estops, tmp).items()})
     out["loadavg_end"] = os.getloadavg()[0]

@@ -199,3 +199,34 @@ def save_compact_policy(path: Path, seed: int = 0) -> Path:
     stats = NormStats.from_arrays(rng.uniform(lo, hi, (256, 4)), rng.uniform(lo, hi, (256, 4)))
     p = build_policy(get_preset("compact"), stats, seed=seed).eval()
     return save_policy(p, path)
+
+
+class FakePolicy:
+    """A Policy stand-in whose chunk predicted at step s is ``[(s + i) * 0.001, 0, 0.1, 0]`` for
+    i in 0..chunk-1 (the step is read from FakeDriver's timestamp), after ``delay_s``: an aligned
+    executor must execute ``t * 0.001`` at step t whichever chunk it uses."""
+
+    def __init__(self, delay_s: float = 0.0, chunk: int = 10, ensemble: bool = True):
+        from types import SimpleNamespace
+
+        self.cfg = SimpleNamespace(temporal_ensemble=0.01 if ensemble else None, n_action_steps=5)
+        self.chunk, self.action_dim, self.state_dim, self.n_obs_steps = chunk, 4, 4, 1
+        self.delay_s = delay_s
+        self.calls = 0
+
+    def reset(self) -> None:
+        pass
+
+    def sample_noise(self, *a, **k):
+        return None
+
+    def infer(self, obs, **kw):
+        from stereopatch.types import PolicyOutput
+
+        time.sleep(self.delay_s)
+        self.calls += 1
+        o = obs[0] if isinstance(obs, list) else obs
+        s = int(round(o.timestamp / 0.02))
+        a = np.array([[(s + i) * 0.001, 0.0, 0.1, 0.0] for i in range(self.chunk)], np.float32)
+        return PolicyOutput(actions=a[None] if isinstance(obs, list) else a,
+                            timing={"total": self.delay_s * 1e3})

@@ -212,6 +212,9 @@ def test_heartbeats_keep_an_idle_client_alive_and_a_stalled_one_held(fake_server
         assert len(drv.stops) == n
         obs, info = env.step(np.array([0.01, 0, 0.1, 0], np.float32))
         assert info.step == 2 and np.allclose(obs.state[:3], [0.01, 0, 0.1])
+        time.sleep(0.3)
+        # the age is what the driver reports plus the time since get_observation, not since the last step
+        assert env.observe().extras["age_s"] < 0.25
     assert srv.stops[-1]["reason"] == "disconnect" or srv.stops[-1]["reason"] == "client"
 
 

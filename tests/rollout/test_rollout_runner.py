@@ -158,7 +158,10 @@ def test_estop_latency_embedded_and_through_the_bridge(tmp_path):
             assert (time.perf_counter() - t0) * 1e3 >= lat[-1]
             r.clear_estop()
             assert wait_for(lambda: r.state == "paused", timeout=5)
+            n = r.snapshot()["step"]
             r.resume()
+            # it really goes on (after a hold the bridge's observation must not look stale forever)
+            assert wait_for(lambda: r.snapshot()["step"] >= n + 3, timeout=10), r.stats()["watchdog_by_reason"]
         return lat
 
     env = make_sim_env("stack_extract")
@@ -356,3 +359,28 @@ def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
     assert ep.complete and ep.outcome["stopped"] == "ctrl-c"
     kinds = [(e["kind"], e["data"].get("source")) for e in ep.events()]
     assert ("estop", "ctrl-c") in kinds
+
+
+@pytest.mark.parametrize("mode", ["ensemble", "queue"])
+def test_async_inference_keeps_the_rate_with_a_slow_model_and_stays_aligned(mode):
+    from workbench.rollout.controllers import AsyncPolicyController, PolicyController
+    from rollout_helpers import FakePolicy
+
+    # 50 Hz control, a model that needs 45 ms (more than two periods)
+    sync = Runner(FakeEnv(max_steps=30, hz=50.0), PolicyController(FakePolicy(0.045), mode=mode),
+                  RunConfig(episodes=1, realtime=True))
+    sync.start()
+    assert sync.wait(30)
+    ctrl = AsyncPolicyController(FakePolicy(0.045), mode=mode, rate_hz=50.0)
+    env = FakeEnv(max_steps=30, hz=50.0)
+    a = Runner(env, ctrl, RunConfig(episodes=1, realtime=True))
+    a.start()
+    assert a.wait(30)
+    ctrl.close()
+    assert a.state == sync.state == "finished"
+    # the synchronous executor misses its one-period deadline; the asynchronous one never holds
+    assert sync.stats()["watchdog_by_reason"].get("inference_deadline", 0) >= 5
+    assert a.stats()["holds"] <= 1 and a.stats()["control_hz_p50"] == pytest.approx(50.0, rel=0.1)
+    # every executed action is the one predicted *for that step*, whichever chunk it came from
+    acts = np.array([x[0] for x in env.drv.actions])
+    assert len(acts) == 30 and np.allclose(acts, np.arange(30) * 0.001, atol=1e-6)

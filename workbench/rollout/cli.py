@@ -44,7 +44,8 @@ def summary(runner: Any, *, policy: str = "", env: str = "", record: str | None 
 
 def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = None, episodes: int = 1, seed: int = 0,
             record: str | None = None, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
-            rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None, max_steps: int | None = None,
+            rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None,
+            inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
@@ -62,6 +63,10 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         json_out: print the summary as one JSON line on stdout.
         rate: control rate in Hz (default: the environment's); 0 runs as fast as possible.
         mode: chunk execution (default: the policy's: ensemble for ACT with temporal_ensemble).
+        inference: ``sync``: the action for observation t is inferred from it before the next tick
+            (the chunk executor's semantics, reproducible; a late one holds the robot); ``async``:
+            inference runs continuously on the newest observation and each step uses the chunks
+            that have arrived (robust to slow or busy CPUs, not reproducible step for step).
         max_steps: end each episode after this many steps (default: the environment's limit).
         deadline_ms: inference deadline after each observation (default: one control period).
         max_step_m: safety limit on the change of each position target per step (m).
@@ -92,9 +97,10 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     except Exception as ex:
         raise SystemExit(f"rollout: cannot open env {env!r}: {ex}") from None
     recorder = None
+    ctrl = None
     try:
         try:
-            ctrl = make_controller(policy, e, mode=mode)
+            ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None)
         except Exception as ex:
             raise SystemExit(f"rollout: {ex}") from None
         realtime = rate is None or rate > 0
@@ -143,6 +149,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     finally:
         if recorder is not None:
             recorder.close()
+        getattr(ctrl, "close", lambda: None)()
         e.close()
 
 

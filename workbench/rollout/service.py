@@ -67,11 +67,12 @@ class RolloutService:
 
     def start(self, env: str = "sim:stack_extract", policy: str = "expert", token: str | None = None,
               episodes: int = 1, seed: int = 0, rate: float | None = None, mode: str | None = None,
-              max_steps: int | None = None, start_paused: bool = False) -> dict[str, Any]:
+              max_steps: int | None = None, start_paused: bool = False, inference: str = "sync") -> dict[str, Any]:
         """Start a rollout. ``policy``: ``expert`` or the name of a policy loaded in the Session;
-        ``env``: ``sim:TASK`` or a bridge URL ``ws://HOST:PORT`` (``token`` for it)."""
+        ``env``: ``sim:TASK`` or a bridge URL ``ws://HOST:PORT`` (``token`` for it); ``inference``:
+        ``sync`` or ``async`` (see ``workbench rollout --help``)."""
         from .cli import open_env
-        from .controllers import ExpertController, PolicyController
+        from .controllers import ExpertController, policy_controller
         from .recorder import RolloutRecorder
         from .runner import RunConfig, Runner
 
@@ -92,8 +93,8 @@ class RolloutService:
             except Exception as ex:
                 raise SessionError(f"cannot open {env!r}: {type(ex).__name__}: {ex}") from None
             try:
-                ctrl = ExpertController(e) if pol is None else PolicyController(pol, mode=mode, name=policy)
-                ctrl.check(e.spec)
+                ctrl = ExpertController(e) if pol is None else policy_controller(
+                    pol, e.spec, mode=mode, inference=inference, rate_hz=rate or None, name=policy)
                 realtime = rate is None or rate > 0
                 cfg = RunConfig(episodes=int(episodes), seed=int(seed), realtime=realtime,
                                 rate_hz=rate if realtime else None, max_steps=max_steps, start_paused=start_paused)
@@ -105,15 +106,17 @@ class RolloutService:
                 raise SessionError(f"cannot start the rollout: {ex}") from None
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
             self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
-                           "mode": getattr(ctrl, "mode", None), "max_steps": max_steps, "start_paused": start_paused}
+                           "mode": getattr(ctrl, "mode", None), "inference": inference if pol is not None else None,
+                           "max_steps": max_steps, "start_paused": start_paused}
             runner.start()
-            self._watcher = threading.Thread(target=self._watch, args=(runner, e, rec), name="rollout-watch",
+            self._watcher = threading.Thread(target=self._watch, args=(runner, e, rec, ctrl), name="rollout-watch",
                                              daemon=True)
             self._watcher.start()
         return self.status()
 
-    def _watch(self, runner: Any, env: Any, rec: Any) -> None:
+    def _watch(self, runner: Any, env: Any, rec: Any, ctrl: Any) -> None:
         runner.wait()
+        getattr(ctrl, "close", lambda: None)()
         try:
             rec.close()
         finally:
@@ -230,6 +233,9 @@ class StartBody(BaseModel):
     rate: Optional[float] = Field(None, ge=0, le=1000, description="control Hz (default: the env's; 0: as fast "
                                                                     "as possible)")
     mode: Optional[Literal["queue", "ensemble"]] = None
+    inference: Literal["sync", "async"] = Field("sync", description="sync: reproducible executor semantics; "
+                                                                     "async: continuous inference on the newest "
+                                                                     "observation")
     max_steps: Optional[int] = Field(None, ge=1, le=100000)
     start_paused: bool = False
 

@@ -55,6 +55,8 @@ class RolloutPanel:
         self.policy = gui.add_dropdown("Controller", self._controllers(), initial_value="expert")
         self.episodes = gui.add_number("Episodes", 1, min=1, max=1000, step=1)
         self.seed = gui.add_number("Seed", 0, min=0, max=10**9, step=1)
+        self.async_inf = gui.add_checkbox("Async inference", True, hint="infer continuously on the newest "
+                                          "observation (robust on a busy CPU); off: the executor's exact timing")
         self.run = gui.add_button_group("Run", ["start", "pause", "step", "stop"])
         self.estop = gui.add_button("E-STOP", color="red")
         self.clear = gui.add_button("Clear e-stop", color="gray")
@@ -115,7 +117,8 @@ class RolloutPanel:
                 env = self.url.value.strip() if self.env.value == "bridge" else self.env.value
                 self._path.clear()
                 self.svc.start(env=env, policy=self.policy.value, token=self.token.value or None,
-                               episodes=int(self.episodes.value), seed=int(self.seed.value))
+                               episodes=int(self.episodes.value), seed=int(self.seed.value),
+                               inference="async" if self.async_inf.value else "sync")
             else:
                 self.svc.command(name)
         except SessionError as e:
