@@ -380,7 +380,7 @@ def test_async_inference_keeps_the_rate_with_a_slow_model_and_stays_aligned(mode
     assert a.state == sync.state == "finished"
     # the synchronous executor misses its one-period deadline; the asynchronous one never holds
     assert sync.stats()["watchdog_by_reason"].get("inference_deadline", 0) >= 5
-    assert a.stats()["holds"] <= 1 and a.stats()["control_hz_p50"] == pytest.approx(50.0, rel=0.1)
+    assert a.stats()["holds"] == 0 and a.stats()["control_hz_p50"] == pytest.approx(50.0, rel=0.1)
     # every executed action is the one predicted *for that step*, whichever chunk it came from
     acts = np.array([x[0] for x in env.drv.actions])
     assert len(acts) == 30 and np.allclose(acts, np.arange(30) * 0.001, atol=1e-6)

@@ -48,6 +48,7 @@ from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog
 
 STATES = ("idle", "resetting", "running", "paused", "estopped", "finished", "stopped", "error")
 LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
+FIRST_DEADLINE_S = 2.0  # deadline of the first action of an episode (the robot is still anyway)
 HOLD_GIVE_UP_S = 10.0  # a watchdog hold this long (no fresh observation, no action) ends the run
 
 
@@ -587,7 +588,9 @@ class Runner:
                 self._watchdog(k, "stale_observation", {"age_ms": age * 1e3})
                 next_tick += self.period
                 continue
-            until = obs_t + self.watchdog.deadline_s
+            # the robot stands still until the first action of an episode: waiting for the first
+            # inference (model warm-up, an empty asynchronous plan) is not a missed deadline
+            until = obs_t + (max(self.watchdog.deadline_s, FIRST_DEADLINE_S) if k == 0 else self.watchdog.deadline_s)
             try:
                 status, dec = planner.wait(key, until, self._interrupted)
             except RuntimeError as e:  # the controller raised: hold, keep the recording, end the run
