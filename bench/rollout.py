@@ -79,12 +79,14 @@ def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: i
     r.start()
     total = steps * episodes
     marks = sorted(rng.uniform(0.15, 0.85, estops) * total)
+    states: list[str] = []
     for m in marks:
         while len(r.env_ms) < m:  # executed steps so far (cheap; snapshot() computes statistics)
             if r.wait(0.005):
                 break
         if r.state in ("finished", "error", "stopped"):
             break
+        states.append(r.state)  # an e-stop during a reset waits for the (uninterruptible) sim reset
         r.estop("bench")
         t0 = time.monotonic()
         while r.state != "estopped" and time.monotonic() - t0 < 5:
@@ -106,6 +108,7 @@ def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: i
             "inference_ms_p95": st["inference_ms_p95"], "env_ms_p50": st["env_ms_p50"],
             "estop_latency_ms_p95": float(np.percentile(lat, 95)) if lat else None,
             "estop_latency_ms_max": float(max(lat)) if lat else None, "estops": len(lat),
+            "estops_during_reset": states.count("resetting"),
             "overruns": st["overruns"], "steps": st["steps"], "viewer_frames": seen["frames"],
             "viewer_dropped": sub.dropped, "recorder_wait_s": st["recorder_wait_s"],
             "watchdog_holds": st["interventions_by_kind"].get("watchdog", 0),
