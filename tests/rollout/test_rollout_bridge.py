@@ -255,3 +255,13 @@ def test_version_mismatch_and_non_loopback_without_token(fake_server):
         assert r["code"] == "version" and close_code(ws) == 1002
     with pytest.raises(ValueError, match="token"):
         BridgeServer(FakeDriver(), host="0.0.0.0")
+
+
+def test_bridge_command_refuses_a_network_bind_without_token(monkeypatch):
+    from workbench.rollout.cli import TOKEN_ENV, bridge
+
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    with pytest.raises(SystemExit, match="token"):
+        bridge(driver="sim:stack_extract", host="0.0.0.0", port=0)
+    with pytest.raises(SystemExit, match="driver"):
+        bridge(driver="nonsense", port=0)

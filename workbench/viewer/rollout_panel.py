@@ -80,6 +80,7 @@ class RolloutPanel:
         self._heat: np.ndarray | None = None
         self._heat_t = 0.0
         self._closed = threading.Event()
+        self._shown = ""
         self._sub = self.svc.subscribe()
 
         @self.env.on_update
@@ -122,7 +123,7 @@ class RolloutPanel:
             else:
                 self.svc.command(name)
         except SessionError as e:
-            self.status.content = f"**{name}:** {e}"
+            self._show(f"**{name}:** {e}")
 
     # -- drawing (own thread) ---------------------------------------------------------------------
     def _loop(self) -> None:
@@ -200,7 +201,7 @@ class RolloutPanel:
         if set(self.policy.options) != set(self._controllers()):
             self.policy.options = self._controllers()
         if st["state"] == "idle":
-            self.status.content = "idle: choose an environment and a controller, then **start**"
+            self._show("idle: choose an environment and a controller, then **start**")
             return
         s, info = st.get("stats") or {}, st.get("info") or {}
         ms = info.get("milestones") or {}
@@ -223,7 +224,12 @@ class RolloutPanel:
             lines.append(f"**error:** {st['error']}")
         if st.get("recorded"):
             lines.append(f"recorded: {', '.join(st['recorded'][-3:])} (in the episode list)")
-        self.status.content = "  \n".join(lines)
+        self._show("  \n".join(lines))
+
+    def _show(self, text: str) -> None:
+        if text != self._shown:  # no GUI message when nothing changed
+            self._shown = text
+            self.status.content = text
 
     def close(self) -> None:
         self._closed.set()
