@@ -265,3 +265,13 @@ def test_bridge_command_refuses_a_network_bind_without_token(monkeypatch):
         bridge(driver="sim:stack_extract", host="0.0.0.0", port=0)
     with pytest.raises(SystemExit, match="driver"):
         bridge(driver="nonsense", port=0)
+
+
+def test_a_silent_connection_is_closed_after_the_hello_timeout():
+    with BridgeServer(FakeDriver(), hello_timeout_s=0.3) as srv, BridgeEnv(srv.url) as env:
+        env.reset()
+        with raw(srv.url) as ws:
+            t = time.monotonic()
+            assert unpack(ws.recv(timeout=5))["code"] == "handshake_timeout"
+            assert close_code(ws) == 1008 and time.monotonic() - t < 3.0
+        env.step(np.array([0, 0, 0.1, 0], np.float32))  # the other client was never disturbed
