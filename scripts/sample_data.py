@@ -31,7 +31,7 @@ BUILD = ROOT / "build"
 SAMPLE = ROOT / "sample_data"
 
 DEMOS = {"task": "stack_extract", "episodes": 200, "seed": 0}
-SAMPLE_EPISODES = {"stack_extract": {"episodes": 2, "seed": 90_000}, "pick_place": {"episodes": 1, "seed": 90_000}}
+SAMPLE_EPISODES = {"stack_extract": {"episodes": 5, "seed": 90_000}, "pick_place": {"episodes": 1, "seed": 90_000}}
 COMMON = ["--batch-size", "32", "--state-noise", "0.01", "--ckpt-every", "1000", "--val-every", "500",
           "--threads", "1", "--seed", "0"]
 POLICIES = {
