@@ -123,3 +123,35 @@ def test_viewer_panel_drives_a_rollout(tmp_path):
         panel.close()
         svc.close()
         server.stop()
+
+
+def test_viewer_panel_shows_the_pinned_patch_attention_of_a_policy(tmp_path, compact_policy):
+    import viser
+
+    from workbench.viewer.rollout_panel import RolloutPanel
+
+    session = Session([], [], data_roots=[tmp_path])
+    name = session.add_policy(compact_policy, confine=False)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    v = SimpleNamespace(session=session, gui=server.gui, scene=server.scene, client=SimpleNamespace(client_id=1),
+                        app=SimpleNamespace(refresh_all=lambda: None))
+    panel = RolloutPanel(v)
+    svc = service_for(session)
+    try:
+        assert name in panel.policy.options
+        panel.policy.value = name
+        panel.show_attn.value = True
+        panel.row.value, panel.col.value = 4, 7
+        panel.episodes.value = 1
+        panel._command("start")
+        assert svc.config["inference"] == "async" and svc.policy is not None
+        assert wait_for(lambda: panel._heat is not None, timeout=30)
+        heat = panel._heat
+        assert heat.shape == (160, 320) and np.isfinite(heat).all() and heat.max() == pytest.approx(1.0)
+        assert wait_for(lambda: panel.chunk.visible, timeout=10)
+        svc.command("stop")
+        assert svc.wait(30) and svc.runner.state == "stopped"
+    finally:
+        panel.close()
+        svc.close()
+        server.stop()

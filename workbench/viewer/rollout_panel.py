@@ -234,6 +234,8 @@ class RolloutPanel:
     def close(self) -> None:
         self._closed.set()
         self._sub.close()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)  # no drawing into a server that is going away
 
 
 def _range(obs: Any) -> tuple[float, float] | None:
