@@ -448,6 +448,7 @@ class Runner:
                         self._state = "running"
                         self._wake.clear()
                         return "go"
+            self._watch_since = self._watch_reason = None  # time paused is not time held by the watchdog
             if estopped:
                 if not self._estop_handled:  # first: hold and record it, even when a stop follows
                     self._estop_handled = True
