@@ -1,0 +1,16 @@
+"""Constants of the robot bridge protocol, shared by the server (``bridge.py``) and the client
+(``bridge_client.py``); docs/rollout.md describes the protocol."""
+
+import logging
+
+PROTOCOL_VERSION = 1
+DEFAULT_DEADMAN_S = 0.5
+DEFAULT_MAX_FRAME_BYTES = 1 << 20  # what the server accepts from a client (actions are tiny)
+DEFAULT_CLIENT_MAX_FRAME_BYTES = 64 << 20  # what a client accepts (observations carry images)
+ROLES = ("control", "observe")
+CONTROL_TYPES = ("reset", "step", "release")
+log = logging.getLogger("workbench.bridge")
+
+# WebSocket close codes (RFC 6455)
+CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_PROTOCOL, CLOSE_BAD_DATA, CLOSE_POLICY, CLOSE_TOO_BIG, CLOSE_TRY_LATER = (
+    1000, 1001, 1002, 1007, 1008, 1009, 1013)
