@@ -24,7 +24,7 @@ Z95 = 1.959963984540054
 
 
 class Controller(Protocol):
-    def reset(self) -> None: ...
+    def reset(self, seed: int | None = None) -> None: ...
 
     def act(self, obs, info) -> np.ndarray: ...
 
@@ -114,7 +114,7 @@ def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] 
     """One closed-loop episode; ``writer`` (an EpisodeWriter) records every step if given."""
     t0 = time.perf_counter()
     obs = env.reset(seed=seed, options=options or {})
-    controller.reset()
+    controller.reset(seed)  # seeded per episode: expert noise and DP sampling are reproducible
     info = None
     while True:
         action = np.asarray(controller.act(obs, info), dtype=np.float32)
@@ -157,8 +157,8 @@ def make_controller(policy_spec: str, env):
         expert = make_expert(env)
 
         class _Expert:
-            def reset(self) -> None:
-                expert.reset()
+            def reset(self, seed: int | None = None) -> None:
+                expert.reset(seed)
 
             def act(self, obs, info):
                 return expert.act(obs, info)
@@ -170,7 +170,8 @@ def make_controller(policy_spec: str, env):
     executor = ChunkExecutor(load_policy(policy_spec), seed=0)
 
     class _Policy:
-        def reset(self) -> None:
+        def reset(self, seed: int | None = None) -> None:
+            executor.seed = seed if seed is not None else executor.seed
             executor.reset()
 
         def act(self, obs, info):

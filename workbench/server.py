@@ -8,7 +8,6 @@ loaded; the first policy loads in the background (progress shows in the viewer).
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import socket
 import sys
@@ -17,15 +16,7 @@ from pathlib import Path
 from typing import Optional
 from urllib.parse import quote
 
-
-def is_loopback(host: str) -> bool:
-    """True for 127.0.0.0/8, ::1 and 'localhost'."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+from .netutil import is_loopback
 
 
 def _bind(host: str, port: int) -> socket.socket:
@@ -133,6 +124,9 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     except KeyboardInterrupt:
         pass
     finally:
+        from .rollout.service import close_service
+
+        close_service(session)  # a live rollout stops (and its recording closes) before we exit
         rerun_viewer.stop()
         viewer.stop()
     return 0

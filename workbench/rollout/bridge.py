@@ -24,7 +24,6 @@ protocol in full (message types, fields, encoding, handshake, errors, timers); i
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import itertools
 import queue
 import threading
@@ -37,21 +36,11 @@ import numpy as np
 from stereopatch.envs.base import EnvSpec, StepInfo
 from stereopatch.types import Observation
 
+from ..netutil import is_loopback  # noqa: F401 - re-exported for callers
 from .codec import CodecError, encode_info, encode_observation, pack, unpack
-
 from .protocol import (CLOSE_BAD_DATA, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY,  # noqa: F401
                        CLOSE_PROTOCOL, CLOSE_TOO_BIG, CLOSE_TRY_LATER, CONTROL_TYPES, DEFAULT_CLIENT_MAX_FRAME_BYTES,
                        DEFAULT_DEADMAN_S, DEFAULT_MAX_FRAME_BYTES, PROTOCOL_VERSION, ROLES, log)
-
-
-def is_loopback(host: str) -> bool:
-    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def token_ok(expected: str | None, given: Any) -> bool:

@@ -218,6 +218,14 @@ def service_for(session: Any, record_root: str | Path | None = None) -> RolloutS
         return svc
 
 
+def close_service(session: Any) -> None:
+    """Stop ``session``'s live rollout (if one was ever started) and release its service."""
+    with _SERVICES_LOCK:
+        svc = _SERVICES.pop(session, None)
+    if svc is not None:
+        svc.close()
+
+
 # ----------------------------------------------------------------------------------------------
 # HTTP API (registered by workbench/api.py)
 
