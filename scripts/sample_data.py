@@ -6,6 +6,7 @@ Stages (each skips work that is already complete, so an interrupted run continue
 
 1. ``demos``     scripted-expert demonstrations of stack_extract for training (build/demos/, not in git)
 2. ``episodes``  a few recorded episodes of each task for the workbench (sample_data/episodes/<task>/)
+   ``taskcheck`` linear probes: stack height from frozen RGB / depth features (task_check.json)
 3. ``policies``  train the bundled policies (build/runs/<name>/, resumable), then copy the policy
                  checkpoint (weights, config, stats; no optimizer state) to sample_data/policies/<name>/
 4. ``eval``      closed-loop evaluation of each bundled policy on unseen seeds -> eval.json / eval.md
@@ -158,8 +159,20 @@ def stage_eval(only: str | None) -> None:
         _record(f"eval/{name}", time.perf_counter() - t, success=s["success_str"])
 
 
+def stage_taskcheck() -> None:
+    out = SAMPLE / "task_check.json"
+    if out.exists():
+        print(f"taskcheck: {out} present")
+        return
+    t = time.perf_counter()
+    _run([str(BIN / "stereopatch"), "task-check", "--task", "stack_extract", "--episodes", "600", "--seed", "50000",
+          "--json", str(out), "--quiet"])
+    _record("task_check", time.perf_counter() - t)
+
+
 def stage_readme() -> None:
     times = _times()
+    tc = json.loads((SAMPLE / "task_check.json").read_text()) if (SAMPLE / "task_check.json").exists() else None
     rows = []
     for name in POLICIES:
         p = SAMPLE / "policies" / name / "eval.json"
@@ -191,7 +204,22 @@ writes intermediate data to `build/` (not in git). Stages and settings:
 4. **eval**: `stereopatch eval --policy sample_data/policies/<name> --task {EVAL['task']} --episodes {EVAL['episodes']} --seed {EVAL['seed']}`
    (seeds never used for training) -> `eval.json`, `eval.md` beside each policy.
 
-## Results (closed loop, {EVAL['task']}, {EVAL['episodes']} unseen seeds)
+""" + (f"""## Task check: is stack_extract height-ambiguous in RGB?
+
+`stereopatch task-check --task stack_extract --episodes {tc['episodes']}`: linear probes (multinomial
+logistic regression, held-out test split) from the frozen compact encoders' first-frame features to
+the stack height (1-4 blocks); chance (majority class) is {100 * tc['chance_accuracy']:.1f}%.
+
+| features | whole grid | 3x3 cells around the stack |
+|---|---|---|
+| RGB encoder | {100 * tc['rgb_probe']['test_accuracy']:.1f}% | {100 * tc['rgb_probe_local']['test_accuracy']:.1f}% |
+| depth encoder | {100 * tc['depth_probe']['test_accuracy']:.1f}% | {100 * tc['depth_probe_local']['test_accuracy']:.1f}% |
+
+The depth features hold the height (near-perfect where the stack is); the RGB features do little
+better than chance. A linear read-out over the whole grid is weaker for depth because the stack's
+cell moves with its location and the gripper's own depth varies.
+
+""" if tc else "") + f"""## Results (closed loop, {EVAL['task']}, {EVAL['episodes']} unseen seeds)
 
 | policy | success | 95% Wilson CI | milestones | failures |
 |---|---|---|---|---|
@@ -208,8 +236,10 @@ writes intermediate data to `build/` (not in git). Stages and settings:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--stage", default="all", choices=["all", "demos", "episodes", "policies", "eval", "readme"])
+    ap.add_argument("--stage", default="all",
+                    choices=["all", "demos", "episodes", "taskcheck", "policies", "eval", "readme"])
     ap.add_argument("--only", default=None, help="only this policy (policies / eval stages)")
+    ap.add_argument("--jobs", type=int, default=2, help="policies trained at the same time (one CPU thread each)")
     a = ap.parse_args()
     if a.only and a.only not in POLICIES:
         ap.error(f"--only: unknown policy {a.only!r}; known: {', '.join(POLICIES)}")
@@ -217,8 +247,22 @@ def main() -> None:
         stage_demos()
     if a.stage in ("all", "episodes"):
         stage_episodes()
+    if a.stage in ("all", "taskcheck"):
+        stage_taskcheck()
     if a.stage in ("all", "policies"):
-        stage_policies(a.only)
+        if a.only or a.jobs <= 1:
+            stage_policies(a.only)
+        else:  # one process per policy, `jobs` at a time (each trains on one thread)
+            names, running = list(POLICIES), []
+            while names or running:
+                while names and len(running) < a.jobs:
+                    n = names.pop(0)
+                    running.append(subprocess.Popen([sys.executable, __file__, "--stage", "policies", "--only", n]))
+                time.sleep(5)
+                for p in [p for p in running if p.poll() is not None]:
+                    running.remove(p)
+                    if p.returncode:
+                        raise SystemExit(f"training failed: {' '.join(p.args)} (exit {p.returncode})")
     if a.stage in ("all", "eval"):
         stage_eval(a.only)
     if a.stage in ("all", "readme"):
