@@ -61,10 +61,17 @@ def _times() -> dict:
 
 
 def _record(stage: str, seconds: float, **extra) -> None:
-    t = _times()
-    t[stage] = {"wall_s": round(seconds, 1), **extra}
+    import fcntl
+
     SAMPLE.mkdir(exist_ok=True)
-    (SAMPLE / "BUILD.json").write_text(json.dumps(t, indent=2) + "\n")
+    BUILD.mkdir(exist_ok=True)
+    with open(BUILD / ".build_json.lock", "w") as lock:  # parallel trainings record their times too
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        t = _times()
+        t[stage] = {"wall_s": round(seconds, 1), **extra}
+        tmp = SAMPLE / "BUILD.json.tmp"
+        tmp.write_text(json.dumps(t, indent=2) + "\n")
+        os.replace(tmp, SAMPLE / "BUILD.json")
 
 
 def _episodes_complete(folder: Path, n: int) -> bool:
