@@ -18,6 +18,16 @@ from stereopatch.types import CameraModel, Observation
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def wait_for(cond, timeout: float = 20.0, every: float = 0.01) -> bool:
+    """Poll ``cond()`` until it is true or ``timeout`` seconds pass; returns whether it became true."""
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        if cond():
+            return True
+        time.sleep(every)
+    return False
+
+
 class BridgeProcess:
     """``workbench bridge`` in a subprocess on 127.0.0.1 with a free port; stopped by its handle."""
 

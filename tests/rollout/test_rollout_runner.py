@@ -16,7 +16,7 @@ from workbench.rollout.drivers import make_sim_env
 from workbench.rollout.recorder import RolloutRecorder
 from workbench.rollout.runner import RunConfig, Runner
 from workbench.rollout.safety import SafetyConfig
-from rollout_helpers import BridgeProcess, FakeEnv, ScriptController
+from rollout_helpers import BridgeProcess, FakeEnv, ScriptController, wait_for
 
 
 def run(env, ctrl, cfg, rec=None, **kw) -> Runner:
@@ -26,15 +26,6 @@ def run(env, ctrl, cfg, rec=None, **kw) -> Runner:
     if rec is not None:
         rec.close()
     return r
-
-
-def wait_for(cond, timeout=20.0, every=0.01):
-    t = time.monotonic()
-    while time.monotonic() - t < timeout:
-        if cond():
-            return True
-        time.sleep(every)
-    return False
 
 
 @pytest.fixture(scope="module")

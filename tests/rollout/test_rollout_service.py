@@ -2,23 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from rollout_helpers import wait_for as _wait_for
 
 from workbench.rollout.service import service_for
 from workbench.session import Session
 
-
-def wait_for(cond, timeout=30.0, every=0.01):
-    t = time.monotonic()
-    while time.monotonic() - t < timeout:
-        if cond():
-            return True
-        time.sleep(every)
-    return False
+wait_for = functools.partial(_wait_for, timeout=30.0)
 
 
 @pytest.fixture
