@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import json
 import time
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 
 def linear_probe(X: np.ndarray, y: np.ndarray, splits: tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -93,7 +95,7 @@ def local_features(F: np.ndarray, cells: np.ndarray, grid: tuple[int, int], radi
 
 
 def task_check(task: str = "stack_extract", episodes: int = 400, seed: int = 50_000, preset: str = "compact",
-               json_out: str | None = None, quiet: bool = False) -> int:
+               json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None, quiet: bool = False) -> int:
     """Linear probes from frozen first-frame RGB / depth features to the stack height.
 
     Args:
