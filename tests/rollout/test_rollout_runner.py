@@ -196,7 +196,8 @@ def test_pause_step_resume_stop(tmp_path):
     rec = RolloutRecorder(tmp_path, fsync=False)
     r = Runner(env, ctrl, RunConfig(episodes=1, realtime=True, start_paused=True), recorder=rec)
     r.start()
-    assert wait_for(lambda: r.snapshot()["episode"] == 0) and r.state == "paused"
+    # the episode counter is set when the reset starts; the paused state follows once it is done
+    assert wait_for(lambda: r.snapshot()["episode"] == 0 and r.state == "paused")
     time.sleep(0.1)
     assert env.steps == 0
     r.step_once(3)
