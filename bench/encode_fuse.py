@@ -12,7 +12,6 @@ import argparse
 import json
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -36,15 +35,6 @@ def _timeit(fn, reps, warmup=2):
     return out
 
 
-def _paper_encoders(args, grid, tmp: Path):
-    """Real-architecture encoders: from the given weights, else random weights saved to ``tmp``."""
-    from stereopatch.encoders import testing
-
-    dinov3 = args.dinov3 or str(testing.save_random_dinov3(tmp / "dinov3", size="vits16"))
-    defm = args.defm or str(testing.save_random_defm(tmp / "defm.pth", variant="vits14"))
-    return dinov3, defm
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="compact", choices=["compact", "paper"])
@@ -58,12 +48,9 @@ def main() -> None:
     random_weights = False
     with tempfile.TemporaryDirectory() as tmp:
         if args.preset == "paper":
-            import dataclasses
+            from stereopatch.encoders.testing import paper_perception_with
 
-            random_weights = not (args.dinov3 and args.defm)
-            dinov3, defm = _paper_encoders(args, cfg.grid, Path(tmp))
-            cfg = dataclasses.replace(cfg, rgb=dataclasses.replace(cfg.rgb, path=dinov3),
-                                      depth=dataclasses.replace(cfg.depth, path=defm))
+            cfg, random_weights = paper_perception_with(tmp, args.dinov3, args.defm)
             reps = 3 if args.quick else 10
         model = Perception(cfg).eval()
     H, W = cfg.image_size

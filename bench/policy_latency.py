@@ -8,7 +8,7 @@ step count ({"4", "10", "100"}), per-stage medians, batched throughput, ``roundt
 parameter counts and checkpoint sizes. Weights are random (untrained): latency does not depend on
 them. Without real weights the ``paper`` preset uses randomly initialised models of the real encoder
 architectures (DINOv3 ViT-S/16, DeFM ViT-S/14) written to a temporary folder: same cost,
-meaningless features; if the real-encoder classes are missing it says so in the JSON.
+meaningless features.
 """
 
 from __future__ import annotations
@@ -79,11 +79,6 @@ def _ckpt_checks(policy, obs_list, tmp: Path, name: str):
             float(np.abs(a.actions_normalized - c.actions_normalized).max()), round(size, 3))
 
 
-def _real_encoder_classes() -> list[str]:
-    root = Path(__file__).resolve().parents[1] / "stereopatch" / "encoders"
-    return [f"stereopatch/encoders/{n}" for n in ("dinov3.py", "defm.py") if not (root / n).is_file()]
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="compact", choices=["compact", "paper"])
@@ -104,21 +99,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
         if args.preset == "paper":
-            missing = _real_encoder_classes()
-            if missing:
-                out.update(error="real-encoder classes missing", missing=missing)
-                print(json.dumps(out))
-                return
-            from stereopatch.encoders import testing
+            from stereopatch.encoders.testing import paper_perception_with
 
-            random_w = not (args.dinov3 and args.defm)
-            dinov3 = args.dinov3 or str(testing.save_random_dinov3(tmp / "dinov3", size="vits16"))
-            defm = args.defm or str(testing.save_random_defm(tmp / "defm.pth", variant="vits14"))
-            perc = dataclasses.replace(base.perception, rgb=dataclasses.replace(base.perception.rgb, path=dinov3),
-                                       depth=dataclasses.replace(base.perception.depth, path=defm))
+            perc, random_w = paper_perception_with(tmp, args.dinov3, args.defm)
             base = dataclasses.replace(base, perception=perc)
             out["encoders"] = ("random-weight DINOv3 ViT-S/16 + DeFM ViT-S/14 (real architectures, meaningless "
-                               "features)" if random_w else {"dinov3": dinov3, "defm": defm})
+                               "features)" if random_w else {"dinov3": perc.rgb.path, "defm": perc.depth.path})
             for k in reps:
                 reps[k] = max(3, reps[k] // 5)
         else:

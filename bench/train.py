@@ -44,11 +44,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         if paper:
-            from stereopatch.config import paper_perception
-            from stereopatch.encoders.testing import save_random_defm, save_random_dinov3
+            from stereopatch.encoders.testing import paper_perception_with
 
-            per = paper_perception(dinov3_path=str(save_random_dinov3(t / "dinov3")),
-                                   defm_path=str(save_random_defm(t / "defm.pth")))
+            per, _ = paper_perception_with(t)
             cfg = dataclasses.replace(cfg, perception=per)
         collect_episodes("stack_extract", 2 if paper else 4, str(t / "eps"), seed=0, progress=False,
                          preset=a.preset)

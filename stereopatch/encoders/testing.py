@@ -43,3 +43,18 @@ def save_random_defm(path: str | Path, variant: str = "vits14", seed: int = 0) -
     p.parent.mkdir(parents=True, exist_ok=True)
     torch.save(state, p)
     return p
+
+
+def paper_perception_with(directory: str | Path, dinov3: str | None = None, defm: str | None = None):
+    """The ``paper`` preset's perception on the given DINOv3 directory / DeFM ``.pth``; whichever is
+    not given is replaced by random weights of the real architecture saved under ``directory``.
+
+    Returns ``(PerceptionConfig, random_weights)`` where ``random_weights`` is True when either
+    encoder is random (timings meaningful, features not)."""
+    from ..config import paper_perception
+
+    d = Path(directory)
+    random_weights = not (dinov3 and defm)
+    dinov3 = dinov3 or str(save_random_dinov3(d / "dinov3", size="vits16"))
+    defm = defm or str(save_random_defm(d / "defm.pth", variant="vits14"))
+    return paper_perception(dinov3_path=dinov3, defm_path=defm), random_weights
