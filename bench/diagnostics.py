@@ -10,7 +10,11 @@ Prints one JSON line:
   with heights 1-4, every lower->higher pair of a group (6 pairs from 4 frames);
 - ``swap_loop_pairs_per_s``: the per-pair reference (three batch-1 ``policy.infer`` calls per pair,
   nothing shared; its cost per pair does not depend on the workload);
-- ``swap_speedup``: their ratio (target >= 5), ``swap_max_abs_diff``: batched vs loop deltas;
+- ``swap_speedup``: their ratio (target >= 5), both on the same thread count, timed in alternating
+  rounds (``swap_speedup_rounds`` per round); ``swap_max_abs_diff``: batched vs loop deltas;
+- ``swap_loop_1thread_pairs_per_s`` / ``swap_speedup_vs_best_loop``: with several threads, the loop
+  also timed on one thread (batch-1 calls are often faster there) and the speedup over the faster
+  of the two loops: the conservative figure;
 - ``swap_disjoint_pairs_per_s`` / ``swap_speedup_disjoint``: the batched path on pairs that share no
   frame (two fresh frames per pair): what batching alone gives;
 - ``frame_bundle_ms_p50`` / ``_p95``: one frame's forward with capture plus the saliency backward
@@ -69,6 +73,7 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=None, help="swap pairs for the batched run")
     ap.add_argument("--loop-pairs", type=int, default=None, help="swap pairs for the per-pair loop")
     ap.add_argument("--chunk-pairs", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=None, help="alternating batched / looped timing rounds")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
@@ -76,7 +81,8 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     load_start = os.getloadavg()[0]  # other processes' load skews every figure: record it
     n_pairs = args.pairs or (36 if args.quick else 96)
-    n_loop = args.loop_pairs or (4 if args.quick else 12)
+    n_loop = args.loop_pairs or (6 if args.quick else 12)
+    rounds = args.rounds or (3 if args.quick else 5)
     reps = 15 if args.quick else 40
 
     if args.policy:
@@ -106,22 +112,36 @@ def main() -> None:
     swap_deltas(pred, pairs[:2], noise_fn=nfn)  # warm-up
     swap_deltas_loop(pred, pairs[:1], noise_fn=nfn)
     sync()
-    t = time.perf_counter()
-    batched = swap_deltas(pred, pairs, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
-    sync()
-    t_batched = time.perf_counter() - t
-    t = time.perf_counter()
-    loop = swap_deltas_loop(pred, pairs[:n_loop], noise_fn=nfn)
-    sync()
-    t_loop = time.perf_counter() - t
-    t = time.perf_counter()
-    swap_deltas(pred, disjoint, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
-    sync()
-    t_disjoint = time.perf_counter() - t
+    # the batched and the looped runs alternate, round after round, so that drifts in the machine's
+    # speed (other tenants of a shared host) hit both alike; the speedup is the ratio of the medians
+    t_batched, t_loop, t_disjoint, t_loop1 = [], [], [], []
+    threads = torch.get_num_threads()
+    for _ in range(rounds):
+        t = time.perf_counter()
+        batched = swap_deltas(pred, pairs, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
+        sync()
+        t_batched.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        loop = swap_deltas_loop(pred, pairs[:n_loop], noise_fn=nfn)
+        sync()
+        t_loop.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        swap_deltas(pred, disjoint, noise_fn=nfn, chunk_pairs=args.chunk_pairs)
+        sync()
+        t_disjoint.append(time.perf_counter() - t)
+        if threads > 1 and args.device == "cpu":  # batch-1 calls often run faster on one thread
+            torch.set_num_threads(1)
+            t = time.perf_counter()
+            swap_deltas_loop(pred, pairs[:n_loop], noise_fn=nfn)
+            t_loop1.append(time.perf_counter() - t)
+            torch.set_num_threads(threads)
     # the loop's subset, batched the same way, for the equality check
     ref = swap_deltas(pred, pairs[:n_loop], noise_fn=nfn, chunk_pairs=args.chunk_pairs)
     diff = max(max(abs(a.d_depth - b.d_depth), abs(a.d_rgb - b.d_rgb)) for a, b in zip(ref, loop))
-    batched_ps, loop_ps = n_pairs / t_batched, n_loop / t_loop
+    batched_ps, loop_ps = n_pairs / float(np.median(t_batched)), n_loop / float(np.median(t_loop))
+    round_speedups = [(n_pairs / b) / (n_loop / lp) for b, lp in zip(t_batched, t_loop)]
+    disjoint_ps = n_pairs / float(np.median(t_disjoint))
+    loop1_ps = n_loop / float(np.median(t_loop1)) if t_loop1 else loop_ps
 
     obs = pairs[0].base
     for _ in range(3):
@@ -161,9 +181,13 @@ def main() -> None:
         "swap_batched_pairs_per_s": round(batched_ps, 3),
         "swap_loop_pairs_per_s": round(loop_ps, 3),
         "swap_speedup": round(batched_ps / loop_ps, 3),
+        "swap_loop_1thread_pairs_per_s": round(loop1_ps, 3),
+        "swap_speedup_vs_best_loop": round(batched_ps / max(loop_ps, loop1_ps), 3),
+        "swap_rounds": rounds,
+        "swap_speedup_rounds": [round(x, 3) for x in round_speedups],
         "swap_max_abs_diff": diff,
-        "swap_disjoint_pairs_per_s": round(n_pairs / t_disjoint, 3),
-        "swap_speedup_disjoint": round(n_pairs / t_disjoint / loop_ps, 3),
+        "swap_disjoint_pairs_per_s": round(disjoint_ps, 3),
+        "swap_speedup_disjoint": round(disjoint_ps / loop_ps, 3),
         "swap_ratio_median": float(np.median([r.ratio for r in batched if np.isfinite(r.ratio)])),
         "frame_bundle_ms_p50": round(_p(bundle_ms, 50), 3),
         "frame_bundle_ms_p95": round(_p(bundle_ms, 95), 3),

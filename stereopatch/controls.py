@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .encoders.base import imagenet_normalize, resize_depth, rgb_to_float
+from .encoders.base import lower_nanmedian, resize_depth, rgb_normalized
 
 
 class AppearanceOnly(nn.Module):
@@ -66,10 +66,10 @@ class RawRGBDPatches(nn.Module):
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         H_p, W_p = self.grid
         size = (H_p * self.cell, W_p * self.cell)
-        x = imagenet_normalize(rgb_to_float(rgb, size))  # (B, 3, h, w)
+        x = rgb_normalized(rgb, size)  # (B, 3, h, w)
         z, m = resize_depth(depth, size)  # (B, h, w)
         zs = torch.where(m > 0, z, torch.full_like(z, float("nan")))
-        ref = torch.nan_to_num(torch.nanmedian(zs.flatten(1), dim=1).values, nan=0.0)
+        ref = torch.nan_to_num(lower_nanmedian(zs.flatten(1)), nan=0.0)
         rel = ((ref[:, None, None] - z) / self.depth_scale).clamp(-10, 10) * m
         stacked = torch.cat([x, rel[:, None], (m * 2 - 1)[:, None]], dim=1)  # (B, 5, h, w)
         patches = F.unfold(stacked, kernel_size=self.cell, stride=self.cell)  # (B, 5*c*c, N_p)

@@ -95,26 +95,46 @@ class FusionBlock(nn.Module):
         dy, dx = relative_offsets(grid)
         self.register_buffer("idx_row", dy, persistent=False)
         self.register_buffer("idx_col", dx, persistent=False)
+        ar_r, ar_c = torch.arange(H_p), torch.arange(W_p)
+        self.register_buffer("idx_row_small", ar_r[None, :] - ar_r[:, None] + H_p - 1, persistent=False)
+        self.register_buffer("idx_col_small", ar_c[None, :] - ar_c[:, None] + W_p - 1, persistent=False)
         self.dropout = dropout
 
     def bias(self) -> torch.Tensor:
-        """The additive relative-position bias ``B (N_p, N_p)``."""
-        return self.b_row[self.idx_row] + self.b_col[self.idx_col]
+        """The additive relative-position bias ``B (N_p, N_p)``, ``B[p, j] = b_row[y_j - y_p] +
+        b_col[x_j - x_p]``: the (H_p, H_p) row table and (W_p, W_p) column table are gathered and
+        broadcast-added on the (H_p, W_p, H_p, W_p) grid (the same sums as gathering ``idx_row`` /
+        ``idx_col`` over all N_p^2 pairs, at a fraction of the cost)."""
+        H_p, W_p = self.grid
+        rows = self.b_row[self.idx_row_small]  # (H_p, H_p): [y_p, y_j]
+        cols = self.b_col[self.idx_col_small]  # (W_p, W_p): [x_p, x_j]
+        return (rows[:, None, :, None] + cols[None, :, None, :]).reshape(H_p * W_p, H_p * W_p)
 
-    def forward(self, R: torch.Tensor, D: torch.Tensor, P: torch.Tensor, capture: bool = False):
-        """``R, D (B, N_p, C)`` -> ``(R_next, D_next, alpha)``; alpha ``(B, heads, N_p, N_p)`` only when
-        ``capture`` (else None)."""
-        B, N, C = R.shape
+    # The block splits into a depth-only part, an RGB-only part and the retrieval that joins them;
+    # ``forward`` chains the three, and ``StereoPatchFusion.forward_indexed`` runs the single-modality
+    # parts once per distinct input when many rows share RGB or depth fields (input swaps).
+    def depth_stream(self, D: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Depth-only part: ``D (B, N_p, C)`` -> ``(D_next = Dbar, k, v)``, ``k, v (B, heads, N_p, d)``."""
+        B, N, C = D.shape
         h = self.heads
-        Rbar = self.sa_r(R, P)
         Dbar = self.sa_d(D, P)
-        q = self.w_q(self.norm_q(Rbar + P)).view(B, N, h, C // h).transpose(1, 2)  # (B, h, N, d)
         k = self.w_k(Dbar + P).view(B, N, h, C // h).transpose(1, 2)
         v = self.w_v(Dbar).view(B, N, h, C // h).transpose(1, 2)
+        return Dbar, k, v
+
+    def query(self, Rbar: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+        """Retrieval queries ``q (B, heads, N_p, d)`` from the self-attended RGB field ``Rbar``."""
+        B, N, C = Rbar.shape
+        return self.w_q(self.norm_q(Rbar + P)).view(B, N, self.heads, C // self.heads).transpose(1, 2)
+
+    def retrieve(self, Rbar: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, capture: bool = False):
+        """Cross-attention from RGB queries to depth keys/values, then the residual FFN:
+        ``(R_next (B, N_p, C), alpha (B, heads, N_p, N_p) or None)``."""
+        B, N, C = Rbar.shape
         bias = self.bias()  # (N, N), shared across heads and batch
         alpha = None
         if capture:
-            scores = q @ k.transpose(-2, -1) / math.sqrt(C // h) + bias  # (B, h, N, N)
+            scores = q @ k.transpose(-2, -1) / math.sqrt(C // self.heads) + bias  # (B, h, N, N)
             alpha = scores.softmax(dim=-1)
             g = alpha @ v
         else:
@@ -122,7 +142,14 @@ class FusionBlock(nn.Module):
                                                dropout_p=self.dropout if self.training else 0.0)
         g = g.transpose(1, 2).reshape(B, N, C)
         Rt = Rbar + self.w_o(g)
-        R_next = Rt + self.ffn(self.norm_ffn(Rt))
+        return Rt + self.ffn(self.norm_ffn(Rt)), alpha
+
+    def forward(self, R: torch.Tensor, D: torch.Tensor, P: torch.Tensor, capture: bool = False):
+        """``R, D (B, N_p, C)`` -> ``(R_next, D_next, alpha)``; alpha ``(B, heads, N_p, N_p)`` only when
+        ``capture`` (else None)."""
+        Rbar = self.sa_r(R, P)
+        Dbar, k, v = self.depth_stream(D, P)
+        R_next, alpha = self.retrieve(Rbar, self.query(Rbar, P), k, v, capture=capture)
         return R_next, Dbar, alpha
 
 
@@ -153,3 +180,38 @@ class StereoPatchFusion(nn.Module):
                 b_rows.append(blk.b_row.detach().clone())
                 b_cols.append(blk.b_col.detach().clone())
         return R, {"alpha": alphas, "b_row": b_rows, "b_col": b_cols}
+
+    def forward_indexed(self, R0: torch.Tensor, D0: torch.Tensor, rgb_index: torch.Tensor,
+                        depth_index: torch.Tensor) -> torch.Tensor:
+        """Fast-path ``T_sp`` of the rows ``(R0[rgb_index[b]], D0[depth_index[b]])``, b = 0..B-1.
+
+        ``R0 (U_r, N_p, C)`` and ``D0 (U_d, N_p, C)`` hold distinct fields; the result ``(B, N_p, C)``
+        equals ``forward(R0[rgb_index], D0[depth_index])[0]`` up to float rounding. Work that depends on
+        one modality only runs once per distinct field: the whole depth stream (depth is never updated
+        by RGB) with its keys and values, and the first block's RGB self-attention and queries (the
+        RGB field has not seen depth yet). Only the retrievals and what follows them run per row.
+        """
+        N = self.grid[0] * self.grid[1]
+        if R0.shape[1] != N or D0.shape[1] != N:
+            raise ValueError(f"fusion on a {self.grid[0]}x{self.grid[1]} grid expects {N} tokens per field, "
+                             f"got RGB {tuple(R0.shape)} and depth {tuple(D0.shape)}")
+        rgb_index = torch.as_tensor(rgb_index, dtype=torch.long, device=R0.device)
+        depth_index = torch.as_tensor(depth_index, dtype=torch.long, device=D0.device)
+        if rgb_index.ndim != 1 or rgb_index.shape != depth_index.shape:
+            raise ValueError(f"rgb_index and depth_index must be 1-D and of one length, got "
+                             f"{tuple(rgb_index.shape)} and {tuple(depth_index.shape)}")
+        for name, idx, n in (("rgb_index", rgb_index, R0.shape[0]), ("depth_index", depth_index, D0.shape[0])):
+            if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= n):
+                raise IndexError(f"{name} must lie in [0, {n}), got values in [{int(idx.min())}, {int(idx.max())}]")
+        R, D = R0, D0
+        for l, blk in enumerate(self.blocks):
+            Dbar, k, v = blk.depth_stream(D, self.P)
+            if l == 0:  # the RGB field is still RGB-only: self-attend and query once per distinct image
+                Rbar_u = blk.sa_r(R, self.P)
+                Rbar, q = Rbar_u[rgb_index], blk.query(Rbar_u, self.P)[rgb_index]
+            else:
+                Rbar = blk.sa_r(R, self.P)
+                q = blk.query(Rbar, self.P)
+            R, _ = blk.retrieve(Rbar, q, k[depth_index], v[depth_index])
+            D = Dbar
+        return R

@@ -138,6 +138,34 @@ class Perception(nn.Module):
                           T_sp=T.detach())
         return T, trace
 
+    @property
+    def splits_modalities(self) -> bool:
+        """Whether the frozen features keep RGB and depth apart (all variants but the raw RGB-D
+        control), so that :meth:`tokens_indexed` can combine them freely."""
+        return self.raw is None
+
+    def tokens_indexed(self, feats: dict[str, torch.Tensor], rgb_index: torch.Tensor,
+                       depth_index: torch.Tensor) -> torch.Tensor:
+        """Fast-path tokens of rows that combine distinct frozen fields: row b takes the RGB features
+        ``feats["rgb"][rgb_index[b]]`` and the depth features ``feats["depth"][depth_index[b]]``.
+
+        Equals ``tokens({"rgb": rgb[rgb_index], "depth": depth[depth_index]})[0]`` up to float rounding
+        (``(B, N_out, C)``); projections run once per distinct field, and StereoPatch fusion runs its
+        single-modality work once per distinct field too (``StereoPatchFusion.forward_indexed``).
+        """
+        if not self.splits_modalities:
+            raise ValueError("the raw RGB-D control mixes RGB and depth in its frozen features; "
+                             "its rows cannot be combined from separate fields")
+        rgb_index = torch.as_tensor(rgb_index, dtype=torch.long)
+        depth_index = torch.as_tensor(depth_index, dtype=torch.long)
+        R0 = self.proj_rgb(feats["rgb"]) if self.proj_rgb is not None else None  # (U_r, N_p, C)
+        D0 = self.proj_depth(feats["depth"]) if self.proj_depth is not None else None  # (U_d, N_p, C)
+        if self.fusion is not None:
+            return self.fusion.forward_indexed(R0, D0, rgb_index.to(R0.device), depth_index.to(D0.device))
+        R = None if R0 is None else R0[rgb_index.to(R0.device)]
+        D = None if D0 is None else D0[depth_index.to(D0.device)]
+        return self.control(R, D)
+
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, capture: bool = False,
                 timing: dict | None = None) -> tuple[torch.Tensor, Trace | None]:
         return self.tokens(self.features(rgb, depth, timing), capture=capture, timing=timing)

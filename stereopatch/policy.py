@@ -92,6 +92,19 @@ class _Nets(nn.Module):
         super().__init__()
         self.perception, self.wrist, self.obs, self.head = perception, wrist, obs, head
 
+    def __setattr__(self, name: str, value: Any) -> None:
+        self.__dict__.pop("_module_list", None)  # a changed attribute may change the module tree
+        super().__setattr__(name, value)
+
+    def module_list(self) -> tuple[nn.Module, ...]:
+        """``tuple(self.modules())``, kept between calls (walking the tree costs about a millisecond,
+        which batch-1 inference would pay on every call). The first entry is ``self``, which also
+        keeps a deep copy's list (the EMA nets) pointing at the copy's own modules."""
+        mods = self.__dict__.get("_module_list")
+        if mods is None or mods[0] is not self:
+            mods = self.__dict__["_module_list"] = tuple(self.modules())
+        return mods
+
 
 class Policy(nn.Module):
     """A StereoPatch policy (see the module docstring for the method overview)."""
@@ -226,14 +239,18 @@ class Policy(nn.Module):
 
     @contextlib.contextmanager
     def _eval(self, nets: _Nets) -> Iterator[None]:
-        """Inference runs in eval mode (no dropout) and restores the previous mode afterwards."""
-        modes = [(m, m.training) for m in nets.modules()]
-        nets.eval()
+        """Inference runs in eval mode (no dropout) and restores the previous mode afterwards.
+
+        Only the modules in training mode are switched (by attribute, as ``Module.train`` does; frozen
+        encoders are in eval mode always), so a policy already in eval mode pays almost nothing."""
+        on = [m for m in nets.module_list() if m.training]
+        for m in on:
+            m.__dict__["training"] = False
         try:
             yield
         finally:
-            for m, mode in modes:
-                m.training = mode
+            for m in on:
+                m.__dict__["training"] = True
 
     # -- input conversion ------------------------------------------------------------------------
     def to_tensors(self, obs: ObsLike) -> tuple[dict[str, torch.Tensor], bool]:
@@ -328,6 +345,21 @@ class Policy(nn.Module):
         with self._eval(nets):
             T, trace = self._tokens(nets, self._feat_steps(feats), capture, None)
         return (T[:, 0] if squeeze else T), trace
+
+    def perception_tokens_indexed(self, feats: dict[str, torch.Tensor], rgb_index: torch.Tensor | np.ndarray,
+                                  depth_index: torch.Tensor | np.ndarray, *,
+                                  use_ema: bool | None = None) -> torch.Tensor:
+        """Fast-path perception tokens ``(B, N_out, C)`` of rows that combine distinct frozen fields of
+        one observation step: row b takes ``feats["rgb"][rgb_index[b]]`` and
+        ``feats["depth"][depth_index[b]]`` (``(U, N_p, C_f)`` each). Equals :meth:`perception_tokens`
+        on the gathered features; single-modality work runs once per distinct field (input swaps).
+        Raises ValueError for the raw RGB-D control (see ``Perception.splits_modalities``)."""
+        nets = self._nets(use_ema)
+        for k, v in feats.items():
+            if v.ndim != 3:
+                raise ShapeError(f"features[{k!r}]: expected (U, N_p, C) of one observation step, got {tuple(v.shape)}")
+        with self._eval(nets):
+            return nets.perception.tokens_indexed({k: v.float() for k, v in feats.items()}, rgb_index, depth_index)
 
     def wrist_tokens(self, wrist: torch.Tensor | np.ndarray, *, use_ema: bool | None = None) -> torch.Tensor:
         """Wrist images ``(B, h, w, 3)`` uint8 -> tokens ``(B, N_w, D)`` (``(B, T_o, ...)`` with a step axis)."""

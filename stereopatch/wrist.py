@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import WristConfig
-from .encoders.base import imagenet_normalize, rgb_to_float
+from .encoders.base import rgb_normalized
 from .types import ShapeError
 
 
@@ -51,7 +51,7 @@ class WristEncoder(nn.Module):
     def forward(self, wrist: torch.Tensor) -> torch.Tensor:
         if wrist.ndim != 4 or wrist.shape[-1] != 3:
             raise ShapeError(f"wrist images must be (B, h, w, 3), got {tuple(wrist.shape)}")
-        x = imagenet_normalize(rgb_to_float(wrist, tuple(self.cfg.image_size)))  # (B, 3, h, w)
+        x = rgb_normalized(wrist, tuple(self.cfg.image_size))  # (B, 3, h, w)
         f = self.convs(x)  # (B, C, h', w')
         f = F.adaptive_avg_pool2d(f, (self.side, self.side))  # (B, C, s, s)
         return self.proj(f.flatten(2).transpose(1, 2))  # (B, N_w, out_dim)

@@ -10,6 +10,7 @@ a parent calls ``train()`` (DINOv3's RoPE jitters coordinates in train mode).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -77,7 +78,15 @@ class FrozenEncoder(nn.Module):
         """Preprocessed input -> ``(B, N_p, out_dim)`` patch tokens, prefix tokens removed."""
         raise NotImplementedError
 
+    micro_batch: int = 8  # images per preprocess + encode pass (see forward)
+
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw observations ``(B, ...)`` -> tokens ``(B, N_p, C)``. Large batches run in slices of
+        ``micro_batch`` images: the per-image work of these encoders gains nothing from more images at
+        once, while full-resolution intermediates of many images fall out of the CPU caches
+        (measured: a batch of 32 compact encodings costs up to 2x more per image than slices of 8)."""
+        if raw.shape[0] > self.micro_batch > 0:
+            return torch.cat([self(raw[s:s + self.micro_batch]) for s in range(0, raw.shape[0], self.micro_batch)])
         x = self.preprocess(raw)
         self.check_input(x)
         with torch.no_grad():
@@ -106,6 +115,38 @@ def imagenet_normalize(x: torch.Tensor) -> torch.Tensor:
     mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     return (x - mean) / std
+
+
+def rgb_normalized(rgb: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``imagenet_normalize(rgb_to_float(rgb, size))`` in one pass where no resize is needed:
+    ``(B, H, W, 3)`` uint8 -> ``(B, 3, h, w)`` float, ``(x / 255 - mean) / std`` computed as one
+    multiply-add per pixel on the channel-last input (equal to the two-step form up to float rounding)."""
+    if rgb.ndim != 4 or rgb.shape[-1] != 3:
+        raise ShapeError(f"rgb batch must be (B, H, W, 3), got {tuple(rgb.shape)}")
+    if rgb.dtype != torch.uint8 or tuple(rgb.shape[1:3]) != tuple(size):
+        return imagenet_normalize(rgb_to_float(rgb, size))
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=rgb.device)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=rgb.device)
+    x = torch.addcmul(-mean / std, rgb.to(torch.float32), 1.0 / (255.0 * std))  # (B, H, W, 3)
+    return x.permute(0, 3, 1, 2)
+
+
+def lower_nanmedian(x: torch.Tensor) -> torch.Tensor:
+    """Per-row median of the non-NaN entries of ``x (B, n)``, the lower middle value when their count
+    is even, NaN for a row without any: exactly ``torch.nanmedian(x, dim=1).values``. On the CPU it
+    uses a linear-time partial sort (numpy), several times faster than torch's sort-based kernel."""
+    if x.ndim != 2:
+        raise ShapeError(f"lower_nanmedian expects (B, n), got {tuple(x.shape)}")
+    if x.device.type != "cpu" or x.requires_grad or x.dtype not in (torch.float32, torch.float64):
+        return torch.nanmedian(x, dim=1).values
+    a = x.detach().numpy()
+    out = np.full(a.shape[0], np.nan, dtype=a.dtype)
+    for i, row in enumerate(a):
+        v = row[~np.isnan(row)]
+        if v.size:
+            k = (v.size - 1) // 2
+            out[i] = np.partition(v, k)[k]
+    return torch.from_numpy(out)
 
 
 def depth_valid_mask(depth: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import EncoderConfig
-from .base import FrozenEncoder, imagenet_normalize, resize_depth, rgb_to_float
+from .base import FrozenEncoder, lower_nanmedian, resize_depth, rgb_normalized
 
 
 def _strides(patch: int, layers: int) -> list[int]:
@@ -96,7 +96,7 @@ class CompactRGBEncoder(_CompactBase):
         super().__init__(cfg, grid, in_ch=3)
 
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
-        return imagenet_normalize(rgb_to_float(x, self.input_size()))
+        return rgb_normalized(x, self.input_size())
 
 
 class CompactDepthEncoder(_CompactBase):
@@ -117,7 +117,7 @@ class CompactDepthEncoder(_CompactBase):
         z, m = resize_depth(x, self.input_size())  # (B, h, w) each
         if self.cfg.depth_norm == "table":
             zs = torch.where(m > 0, z, torch.full_like(z, float("nan")))
-            ref = torch.nanmedian(zs.flatten(1), dim=1).values  # (B,)
+            ref = lower_nanmedian(zs.flatten(1))  # (B,)
             ref = torch.nan_to_num(ref, nan=0.0)
             rel = (ref[:, None, None] - z) / float(self.cfg.depth_scale)
             rel = rel.clamp(-10.0, 10.0)

@@ -24,7 +24,7 @@ import os
 import torch
 
 from ..config import EncoderConfig
-from .base import FrozenEncoder, imagenet_normalize, rgb_to_float
+from .base import FrozenEncoder, rgb_normalized
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"
 _WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
@@ -111,7 +111,7 @@ class DINOv3Encoder(FrozenEncoder):
         self.freeze()
 
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
-        return imagenet_normalize(rgb_to_float(x, self.input_size()))
+        return rgb_normalized(x, self.input_size())
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)

@@ -61,10 +61,11 @@ class PolicyPredictor:
     batched ``policy.infer`` call, plus :meth:`swaps`, which :func:`swaps.swap_deltas` uses when present.
 
     ``swaps`` evaluates the three inputs of many pairs without redundant work: each distinct RGB
-    image, depth map and wrist image goes through its frozen encoder (or the wrist encoder) once,
-    and the rows ``(I, Z)``, ``(I, Z')``, ``(I', Z)`` are assembled from those features; the trainable
-    perception and the head then run once on all rows (``perception_tokens`` + ``actions_from_tokens``,
-    the same functions ``infer`` runs). Policies whose frozen features mix RGB and depth (the raw
+    image, depth map and wrist image goes through its frozen encoder (or the wrist encoder) once;
+    the trainable perception runs once per distinct (RGB, depth) combination, with the fusion's
+    single-modality work (the depth stream, the first block's RGB self-attention) once per distinct
+    field (``perception_tokens_indexed``); the head then runs once on all rows
+    (``actions_from_tokens``, the function ``infer`` runs). Policies whose frozen features mix RGB and depth (the raw
     RGB-D control) fall back to batched ``infer``.
     """
 
@@ -78,19 +79,25 @@ class PolicyPredictor:
 
     @property
     def can_split_features(self) -> bool:
-        P = self.policy.perception
-        return getattr(P, "raw", None) is None
+        return bool(getattr(self.policy.perception, "splits_modalities", False))
 
-    def swaps(self, rows: list[tuple[Observation, Observation, Observation]], noise: np.ndarray | None
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def swaps(self, rows: list[tuple[Observation, Observation, Observation]], noise: np.ndarray | None, *,
+              max_batch: int = 96) -> tuple[np.ndarray, np.ndarray]:
         """Predictions for rows ``(rgb_source, depth_source, base)``: the RGB image of the first, the
-        depth of the second, wrist/state of the third; ``noise (len(rows), ...)`` per row."""
+        depth of the second, wrist/state of the third; ``noise (len(rows), ...)`` per row. No policy
+        call sees more than ``max_batch`` images, combinations or rows at once (memory stays bounded
+        however many rows come in)."""
         pol = self.policy
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be at least 1, got {max_batch}")
         if not self.can_split_features:
             obs = [b.replace(rgb=r.rgb, rgb_right=r.rgb_right, depth=d.depth) for r, d, b in rows]
-            return self(obs, noise)
+            parts = [self(obs[s:s + max_batch], None if noise is None else noise[s:s + max_batch])
+                     for s in range(0, len(obs), max_batch)]
+            return np.concatenate([n for n, _ in parts]), np.concatenate([r for _, r in parts])
         P = pol.perception
         dev = pol.device
+        T_o = getattr(pol, "n_obs_steps", 1)
 
         def unique(arrays: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
             index: dict[int, int] = {}
@@ -102,32 +109,64 @@ class PolicyPredictor:
                     j = index[id(a)] = len(uniq)
                     uniq.append(a)
                 idx.append(j)
-            return uniq, np.asarray(idx)
+            return uniq, np.asarray(idx, dtype=np.int64)
+
+        def batched(items: list, fn) -> torch.Tensor:  # fn(stacked chunk) -> tensor, concatenated
+            return torch.cat([fn(items[s:s + max_batch]) for s in range(0, len(items), max_batch)])
 
         rgb_u, rgb_i = unique([r.rgb for r, _, _ in rows])
         dep_u, dep_i = unique([d.depth for _, d, _ in rows])
         wr_u, wr_i = unique([b.wrist for _, _, b in rows])
-        rgb = torch.from_numpy(np.stack(rgb_u)).to(dev)  # (U_r, H, W, 3) uint8
-        depth = torch.from_numpy(np.stack([np.asarray(d, np.float32) for d in dep_u])).to(dev)  # (U_d, H, W)
-        P.check_images(rgb[:1], depth[:1])  # the checks Perception.features makes
+        # distinct (RGB, depth) combinations: perception tokens depend on nothing else
+        combo: dict[tuple[int, int], int] = {}
+        row_combo = np.asarray([combo.setdefault((int(i), int(j)), len(combo)) for i, j in zip(rgb_i, dep_i)])
+        c_rgb = np.asarray([i for i, _ in combo], dtype=np.int64)
+        c_dep = np.asarray([j for _, j in combo], dtype=np.int64)
+        P.check_images(torch.from_numpy(rgb_u[0][None]), torch.from_numpy(np.asarray(dep_u[0], np.float32)[None]))
+        for what, arrs in (("RGB", rgb_u), ("depth", dep_u), ("wrist", wr_u)):
+            if any(a.shape != arrs[0].shape for a in arrs):
+                raise ValueError(f"swap rows hold {what} images of different sizes: "
+                                 f"{sorted({tuple(a.shape) for a in arrs})}")
         state = torch.from_numpy(np.stack([np.asarray(b.state, np.float32) for _, _, b in rows])).to(dev)  # (B, S)
-        T_o = getattr(pol, "n_obs_steps", 1)
         with torch.inference_mode():
-            feats: dict[str, torch.Tensor] = {}
+            feats: dict[str, torch.Tensor] = {}  # frozen features of each distinct image, (U, N_p, C_f)
             if P.rgb_encoder is not None:
-                feats["rgb"] = P.rgb_encoder(rgb)[torch.as_tensor(rgb_i, device=dev)]  # (B, N_p, C_R)
+                feats["rgb"] = batched(rgb_u, lambda c: P.rgb_encoder(torch.from_numpy(np.stack(c)).to(dev)))
             if P.depth_encoder is not None:
-                feats["depth"] = P.depth_encoder(depth)[torch.as_tensor(dep_i, device=dev)]  # (B, N_p, C_D)
-            wimg = torch.from_numpy(np.stack(wr_u)).to(dev)  # (U_w, h, w, 3) uint8
-            if T_o > 1:  # static history: each row's frame repeated on the step axis
-                wimg = wimg[:, None].expand(wimg.shape[0], T_o, *wimg.shape[1:])
-            W = pol.wrist_tokens(wimg)[torch.as_tensor(wr_i, device=dev)]  # (B, [T_o,] N_w, D)
-            if T_o > 1:
-                feats = {k: v[:, None].expand(v.shape[0], T_o, *v.shape[1:]) for k, v in feats.items()}
+                feats["depth"] = batched(dep_u, lambda c: P.depth_encoder(
+                    torch.from_numpy(np.stack([np.asarray(d, np.float32) for d in c])).to(dev)))
+
+            def wrist_chunk(c: list[np.ndarray]) -> torch.Tensor:
+                w = torch.from_numpy(np.stack(c)).to(dev)  # (n, h, w, 3) uint8
+                if T_o > 1:  # static history: the frame repeated on the step axis
+                    w = w[:, None].expand(w.shape[0], T_o, *w.shape[1:])
+                return pol.wrist_tokens(w)
+
+            W = batched(wr_u, wrist_chunk)[torch.as_tensor(wr_i, device=dev)]  # (B, [T_o,] N_w, D)
+
+            def combo_chunk(cs: list[int]) -> torch.Tensor:
+                # the chunk's own distinct fields: single-modality fusion work runs once per field
+                ur, ir = np.unique(c_rgb[cs], return_inverse=True)
+                ud, id_ = np.unique(c_dep[cs], return_inverse=True)
+                f = {}
+                if "rgb" in feats:
+                    f["rgb"] = feats["rgb"][torch.as_tensor(ur, device=dev)]
+                if "depth" in feats:
+                    f["depth"] = feats["depth"][torch.as_tensor(ud, device=dev)]
+                return pol.perception_tokens_indexed(f, ir, id_)
+
+            T = batched(list(range(len(combo))), combo_chunk)[torch.as_tensor(row_combo, device=dev)]  # (B, N, C)
+            if T_o > 1:  # static history: the step's tokens repeated (perception runs per step)
+                T = T[:, None].expand(T.shape[0], T_o, *T.shape[1:])
                 state = state[:, None].expand(state.shape[0], T_o, state.shape[-1])
-            T, _ = pol.perception_tokens(feats)
-            A_n = pol.actions_from_tokens(T, W, state, noise=_noise_for_policy(noise), steps=self.steps)
-            A = pol.unnormalize_actions(A_n)
+            parts = []
+            for s in range(0, len(rows), max_batch):
+                nz_s = _noise_for_policy(None if noise is None else noise[s:s + max_batch])  # rows first
+                A_n = pol.actions_from_tokens(T[s:s + max_batch], W[s:s + max_batch], state[s:s + max_batch],
+                                              noise=nz_s, steps=self.steps)
+                parts.append((A_n, pol.unnormalize_actions(A_n)))
+            A_n = torch.cat([p[0] for p in parts])
+            A = torch.cat([p[1] for p in parts])
         return A_n.float().cpu().numpy(), A.float().cpu().numpy()
 
 

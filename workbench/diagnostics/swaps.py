@@ -12,8 +12,8 @@ distinct base frame, used by every prediction made for that base. An RGB swap
 replaces the reference image and, when both frames have one, the right stereo image; a depth swap
 replaces the depth map only; the camera stays the base frame's.
 
-``swap_deltas`` evaluates many pairs with one batched policy call per chunk of pairs (3 inputs per
-pair); ``swap_deltas_loop`` is the per-pair reference. ``summarize`` gives medians and a seeded
+``swap_deltas`` evaluates many pairs in batched policy calls (at most 3 inputs per pair, each
+distinct input once); ``swap_deltas_loop`` is the per-pair reference. ``summarize`` gives medians and a seeded
 bootstrap 95% interval of the median ratio. Automatic pairing for ``stack_extract`` lives in
 ``pairing.py``.
 """
@@ -118,59 +118,67 @@ def _pair_noise(noise_fn: NoiseFn | None, pairs: Sequence[SwapPair], seed: int) 
 
 def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, units: str = "normalized",
                 noise_fn: NoiseFn | None = None, seed: int = 0, chunk_pairs: int = 32) -> list[SwapResult]:
-    """Deltas of every pair, batched: one ``predict`` call per ``chunk_pairs`` pairs.
+    """Deltas of every pair, batched: each batched ``predict`` call covers at most the inputs of
+    ``chunk_pairs`` pairs (``3 * chunk_pairs`` rows; this bounds memory).
 
     Noise: ``noise_fn(n_bases, seed)`` gives one draw per distinct base frame; all predictions for a
-    base use its draw. Inputs that occur more than once in a chunk are evaluated once: a base frame
-    shared by several pairs (as automatic pairing produces), and a swapped input identical to its base
-    (a frame swapped with itself: its delta is then exactly 0). With a predictor that has a ``swaps``
-    method (``engine.PolicyPredictor``) the frozen features of each distinct image are also computed
-    once. Results do not depend on ``chunk_pairs`` and equal :func:`swap_deltas_loop` up to float
-    rounding.
+    base use its draw. Inputs that occur more than once among the pairs are evaluated once: a base
+    frame shared by several pairs (as automatic pairing produces), and a swapped input identical to its
+    base (a frame swapped with itself: its delta is then exactly 0). With a predictor that has a
+    ``swaps`` method (``engine.PolicyPredictor``) the frozen features of each distinct image, and the
+    fusion's single-modality work, are also computed once. Results do not depend on ``chunk_pairs``
+    and equal :func:`swap_deltas_loop` up to float rounding.
     """
     _check_units(units)
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     if chunk_pairs < 1:
         raise ValueError(f"chunk_pairs must be at least 1, got {chunk_pairs}")
+    if not pairs:
+        return []
     noise = _pair_noise(noise_fn, pairs, seed)
-    out: list[SwapResult] = []
     split = getattr(predict, "swaps", None)  # feature-sharing path of engine.PolicyPredictor
     if split is not None and not getattr(predict, "can_split_features", True):
         split = None
-    for s in range(0, len(pairs), chunk_pairs):
-        chunk = pairs[s:s + chunk_pairs]
-        obs: list[Any] = []
-        nz_idx: list[int] = []
-        row_of: dict[tuple[int, int, int], int] = {}  # (rgb source, depth source, base) identities -> row
-        slots: list[tuple[int, int, int]] = []  # per pair: rows of base, depth-swapped, rgb-swapped
-        for i, p in enumerate(chunk):
-            b, dz, di = swapped(p)
-            # split rows: (rgb source, depth source, base); plain rows: the swapped observations
-            cand = ((b, (p.base, p.base, p.base), False),
-                    (dz, (p.base, p.donor, p.base), _same(p.base.depth, p.donor.depth)),
-                    (di, (p.donor, p.base, p.base),
-                     _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right)))
-            rows = []
-            for o, (r_src, d_src, base), same in cand:
-                if same:  # identical input to the base: reuse its row (a zero delta by definition)
-                    rows.append(rows[0])
-                    continue
-                key = (id(r_src.rgb), id(d_src.depth), id(base))
-                if key not in row_of:
-                    row_of[key] = len(obs)
-                    obs.append((r_src, d_src, base) if split is not None else o)
-                    nz_idx.append(s + i)
-                rows.append(row_of[key])
-            slots.append((rows[0], rows[1], rows[2]))
-        nz = None if noise is None else noise[np.asarray(nz_idx)]
-        a_norm, a_raw = split(obs, nz) if split is not None else predict(obs, nz)
-        a = np.asarray(a_norm if units == "normalized" else a_raw)
-        kk = min(k, a.shape[1])
-        for p, (r0, r1, r2) in zip(chunk, slots):
-            dd, dr = _deltas(a[r0], a[r1], a[r2], kk)
-            out.append(SwapResult(d_depth=dd, d_rgb=dr, ratio=_ratio(dd, dr), k=kk, units=units, label=p.label,
-                                  base_ref=dict(p.base_ref), donor_ref=dict(p.donor_ref)))
+    obs: list[Any] = []
+    nz_idx: list[int] = []
+    row_of: dict[tuple[int, int, int], int] = {}  # (rgb source, depth source, base) identities -> row
+    slots: list[tuple[int, int, int]] = []  # per pair: rows of base, depth-swapped, rgb-swapped
+    for i, p in enumerate(pairs):
+        b, dz, di = swapped(p)
+        # split rows: (rgb source, depth source, base); plain rows: the swapped observations
+        cand = ((b, (p.base, p.base, p.base), False),
+                (dz, (p.base, p.donor, p.base), _same(p.base.depth, p.donor.depth)),
+                (di, (p.donor, p.base, p.base),
+                 _same(p.base.rgb, p.donor.rgb) and _same(p.base.rgb_right, di.rgb_right)))
+        rows = []
+        for o, (r_src, d_src, base), same in cand:
+            if same:  # identical input to the base: reuse its row (a zero delta by definition)
+                rows.append(rows[0])
+                continue
+            key = (id(r_src.rgb), id(d_src.depth), id(base))
+            if key not in row_of:
+                row_of[key] = len(obs)
+                obs.append((r_src, d_src, base) if split is not None else o)
+                nz_idx.append(i)
+            rows.append(row_of[key])
+        slots.append((rows[0], rows[1], rows[2]))
+    nz = None if noise is None else noise[np.asarray(nz_idx)]
+    max_rows = 3 * chunk_pairs
+    if split is not None:
+        a_norm, a_raw = split(obs, nz, max_batch=max_rows)
+    else:
+        parts = [predict(obs[s:s + max_rows], None if nz is None else nz[s:s + max_rows])
+                 for s in range(0, len(obs), max_rows)]
+        a_norm = np.concatenate([np.asarray(n) for n, _ in parts])
+        a_raw = np.concatenate([np.asarray(r) for _, r in parts])
+    a = np.asarray(a_norm if units == "normalized" else a_raw)
+    kk = min(k, a.shape[1])
+    out: list[SwapResult] = []
+    for p, (r0, r1, r2) in zip(pairs, slots):
+        dd, dr = _deltas(a[r0], a[r1], a[r2], kk)
+        out.append(SwapResult(d_depth=dd, d_rgb=dr, ratio=_ratio(dd, dr), k=kk, units=units, label=p.label,
+                              base_ref=dict(p.base_ref), donor_ref=dict(p.donor_ref)))
     return out
 
 
