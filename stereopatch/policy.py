@@ -176,7 +176,14 @@ class Policy(nn.Module):
         self.normalizer.set_stats(stats)
 
     def _live(self) -> _Nets:
-        return _Nets(self.perception, self.wrist, self.obs, self.head)
+        """The live nets, one object kept between calls (so its module list is too); rebuilt when a
+        part of the policy was replaced."""
+        n = self.__dict__.get("_live_nets")
+        if n is None or n.perception is not self.perception or n.wrist is not self.wrist or n.obs is not self.obs \
+                or n.head is not self.head:
+            n = _Nets(self.perception, self.wrist, self.obs, self.head)
+            object.__setattr__(self, "_live_nets", n)  # not a registered submodule: kept out of state_dict
+        return n
 
     # -- EMA -------------------------------------------------------------------------------------
     def _set_ema(self, ema: _Nets | None) -> None:

@@ -52,3 +52,49 @@ def test_stride_split():
 def test_unknown_encoder_kind():
     with pytest.raises(ValueError, match="known: compact_rgb"):
         build_encoder(EncoderConfig(kind="resnet"), (10, 20))  # type: ignore[arg-type]
+
+
+def test_lower_nanmedian_is_torch_nanmedian_exactly():
+    from stereopatch.encoders.base import lower_nanmedian
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(6, 1001, generator=g)
+    x[1, ::3] = float("nan")  # fewer valid values, an even count
+    x[2] = float("nan")  # none valid -> NaN
+    x[3, :500] = 0.25  # ties
+    x[4, 1:] = float("nan")  # one valid value
+    x[5, 2:] = float("nan")  # two valid values: the lower one
+    want = torch.nanmedian(x, dim=1).values
+    got = lower_nanmedian(x)
+    assert torch.equal(torch.isnan(got), torch.isnan(want))
+    assert torch.equal(got[~torch.isnan(got)], want[~torch.isnan(want)])
+    assert got[5] == x[5, :2].min()
+    d = x.double()
+    assert torch.equal(lower_nanmedian(d)[0], torch.nanmedian(d, dim=1).values[0])
+    with pytest.raises(Exception, match="expects \\(B, n\\)"):
+        lower_nanmedian(x[0])
+
+
+def test_one_pass_rgb_normalisation_equals_the_two_step_form():
+    from stereopatch.encoders.base import imagenet_normalize, rgb_normalized, rgb_to_float
+
+    x = torch.randint(0, 256, (2, 16, 24, 3), dtype=torch.uint8)
+    torch.testing.assert_close(rgb_normalized(x, (16, 24)), imagenet_normalize(rgb_to_float(x, (16, 24))),
+                               atol=1e-6, rtol=1e-6)
+    # with a resize it takes the two-step path
+    assert torch.equal(rgb_normalized(x, (8, 12)), imagenet_normalize(rgb_to_float(x, (8, 12))))
+
+
+@pytest.mark.parametrize("kind", ["compact_rgb", "compact_depth"])
+def test_large_batches_run_in_micro_batches_with_the_same_tokens(kind):
+    enc = build_encoder(EncoderConfig(kind=kind), (4, 8))
+    g = torch.Generator().manual_seed(3)
+    B = 2 * enc.micro_batch + 3
+    x = (torch.randint(0, 256, (B, 64, 128, 3), generator=g, dtype=torch.uint8) if kind == "compact_rgb"
+         else 0.5 + torch.rand(B, 64, 128, generator=g))
+    calls = []
+    enc.register_forward_pre_hook(lambda m, a: calls.append(a[0].shape[0]))
+    out = enc(x)
+    assert calls == [B, enc.micro_batch, enc.micro_batch, 3]  # the outer call, then three slices
+    singles = torch.cat([enc(x[i:i + 1]) for i in range(B)])
+    torch.testing.assert_close(out, singles, atol=1e-5, rtol=1e-5)

@@ -151,3 +151,77 @@ def test_shape_errors_name_expected_shapes():
         Perception(compact_perception("stereopatch"), depth_encoder=other)
     with pytest.raises(ValueError, match="expects 200 tokens"):
         p.fusion(torch.zeros(1, 200, 64), torch.zeros(1, 800, 64))
+
+
+def test_bias_is_the_definition_at_every_pair():
+    grid = (3, 5)
+    blk = FusionBlock(64, 4, grid)
+    torch.manual_seed(1)
+    torch.nn.init.normal_(blk.b_row)
+    torch.nn.init.normal_(blk.b_col)
+    B = blk.bias()
+    H_p, W_p = grid
+    for p in range(H_p * W_p):
+        for j in range(H_p * W_p):
+            (yp, xp), (yj, xj) = divmod(p, W_p), divmod(j, W_p)
+            want = blk.b_row[yj - yp + H_p - 1] + blk.b_col[xj - xp + W_p - 1]
+            assert B[p, j] == want
+
+
+def _fields_with_bias(grid, seed=0):
+    torch.manual_seed(seed)
+    fusion = StereoPatchFusion(FusionConfig(width=64, heads=4, blocks=3), grid)
+    for blk in fusion.blocks:
+        torch.nn.init.normal_(blk.b_row, std=1.0)
+        torch.nn.init.normal_(blk.b_col, std=1.0)
+    N = grid[0] * grid[1]
+    return fusion.eval(), torch.randn(3, N, 64), torch.randn(4, N, 64)
+
+
+@pytest.mark.parametrize("grid", [(10, 20), (4, 6)])
+def test_indexed_rows_equal_the_full_forward_on_gathered_fields(grid):
+    fusion, R_u, D_u = _fields_with_bias(grid)
+    ri = torch.tensor([0, 0, 1, 2, 2, 0, 1])
+    di = torch.tensor([0, 3, 1, 1, 2, 2, 3])
+    with torch.no_grad():
+        want, _ = fusion(R_u[ri], D_u[di])
+        got = fusion.forward_indexed(R_u, D_u, ri, di)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # a row depends on its own pair of fields only: the same combination gives the same tokens
+    torch.testing.assert_close(got[0], fusion.forward_indexed(R_u[:1], D_u[:1], [0], [0])[0], atol=1e-5, rtol=1e-5)
+
+
+def test_indexed_rows_refuse_bad_indices():
+    fusion, R_u, D_u = _fields_with_bias((4, 6))
+    with pytest.raises(IndexError, match="depth_index must lie in \\[0, 4\\)"):
+        fusion.forward_indexed(R_u, D_u, [0, 1], [0, 4])
+    with pytest.raises(IndexError, match="rgb_index"):
+        fusion.forward_indexed(R_u, D_u, [-1], [0])
+    with pytest.raises(ValueError, match="one length"):
+        fusion.forward_indexed(R_u, D_u, [0, 1], [0])
+    with pytest.raises(ValueError, match="expects 24 tokens"):
+        fusion.forward_indexed(R_u[:, :5], D_u, [0], [0])
+
+
+@pytest.mark.parametrize("variant", [v for v in PERCEPTION_VARIANTS if v != "rgbd"])
+def test_tokens_indexed_equal_tokens_of_gathered_features(variant):
+    torch.manual_seed(0)
+    grid = (4, 8)
+    p = Perception(compact_perception(variant, grid)).eval()
+    rgb, depth = _images(grid, B=3, seed=2)
+    f = p.features(rgb, depth)
+    ri, di = torch.tensor([0, 1, 2, 0]), torch.tensor([2, 2, 0, 1])
+    gathered = {k: v[ri] if k == "rgb" else v[di] for k, v in f.items()}
+    with torch.no_grad():
+        want, _ = p.tokens(gathered)
+        got = p.tokens_indexed(f, ri, di)
+    assert p.splits_modalities
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_tokens_indexed_refuses_the_raw_rgbd_control():
+    p = Perception(compact_perception("rgbd", (4, 8)))
+    assert not p.splits_modalities
+    rgb, depth = _images((4, 8), B=1)
+    with pytest.raises(ValueError, match="raw RGB-D control mixes RGB and depth"):
+        p.tokens_indexed(p.features(rgb, depth), [0], [0])

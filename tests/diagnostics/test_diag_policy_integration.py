@@ -168,3 +168,51 @@ def test_support_across_three_grids():
     for r in res:
         assert r.response.shape == r.footprint.grid and r.k == 2.0 and r.ring == 1
         assert 0 <= r.n_eff <= r.footprint.cells.sum()
+
+
+def _eta_policy():
+    import dataclasses
+
+    from diag_toys import tiny_policy_config
+
+    from stereopatch.policy import build_policy
+
+    cfg = tiny_policy_config("dp")
+    return build_policy(dataclasses.replace(cfg, dp=dataclasses.replace(cfg.dp, ddim_eta=0.5)), seed=0)
+
+
+@pytest.mark.parametrize("which", ["act", "dp", "dp_eta"])
+def test_swaps_do_not_depend_on_batch_limits(which, act, dp):
+    """Auto-pairing's shape (a group of frames, every lower -> higher pair, shared bases), evaluated
+    with every batch limit: the predictions of each row are the same, noise slicing included (DP with
+    ddim_eta > 0 carries per-step noise with the rows on its second axis)."""
+    policy = {"act": act, "dp": dp, "dp_eta": None}[which] or _eta_policy()
+    steps = None if which == "act" else 2
+    group = [_obs(50 + i, height=0.02 * i) for i in range(4)]
+    pairs = [SwapPair(group[a], group[b]) for a in range(4) for b in range(a + 1, 4)]
+    pred, nfn = predict_fn(policy, steps), noise_fn(policy, steps)
+    tol = 1e-5 if which == "act" else 1e-3  # DP: see test_swaps_batched_equal_loop_and_self_swap_is_zero
+    ref = swap_deltas(pred, pairs, noise_fn=nfn, seed=4)
+    for chunk in (1, 2, 5):
+        for a, b in zip(swap_deltas(pred, pairs, noise_fn=nfn, seed=4, chunk_pairs=chunk), ref):
+            assert abs(a.d_depth - b.d_depth) < tol and abs(a.d_rgb - b.d_rgb) < tol
+    for a, b in zip(swap_deltas_loop(pred, pairs, noise_fn=nfn, seed=4), ref):
+        assert abs(a.d_depth - b.d_depth) < tol and abs(a.d_rgb - b.d_rgb) < tol
+    rows = [(group[0], group[1], group[0]), (group[1], group[0], group[0]), (group[2], group[2], group[3])]
+    nz = nfn(len(rows), 0)
+    big = pred.swaps(rows, nz)
+    small = pred.swaps(rows, nz, max_batch=1)
+    np.testing.assert_allclose(small[0], big[0], atol=tol)
+    np.testing.assert_allclose(small[1], big[1], atol=tol)
+    # each row is the plain prediction of the observation it stands for
+    obs = [b.replace(rgb=r.rgb, rgb_right=r.rgb_right, depth=d.depth) for r, d, b in rows]
+    np.testing.assert_allclose(pred(obs, nz)[0], big[0], atol=tol)
+    with pytest.raises(ValueError, match="max_batch must be at least 1"):
+        pred.swaps(rows, nz, max_batch=0)
+
+
+def test_swap_rows_of_different_image_sizes_are_refused(act):
+    pred = predict_fn(act)
+    a, b = _obs(1), make_obs(np.random.default_rng(2), H=32, W=64)
+    with pytest.raises(ValueError, match="RGB images of different sizes"):
+        pred.swaps([(a, a, a), (b, b, b)], None)

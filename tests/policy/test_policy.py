@@ -182,3 +182,44 @@ def test_forward_from_features_runs_in_eval_mode_even_while_training():
     p.train()
     np.testing.assert_allclose(p.infer(o).actions, ref, atol=1e-6)  # no dropout at inference
     assert p.training and p.head.training  # mode restored
+
+
+def test_eval_switch_keeps_a_valid_module_list_through_copies_and_changes():
+    import copy
+
+    p = tiny_policy("dp")  # DP keeps an EMA copy of the nets, made by deepcopy
+    for nets in (p._live(), p._ema):
+        mods = nets.module_list()
+        assert mods == tuple(nets.modules()) and mods[0] is nets
+    frozen = {id(m) for e in (p.perception.rgb_encoder, p.perception.depth_encoder) for m in e.modules()}
+    live_ids = {id(m) for m in p._live().module_list()} - frozen
+    assert live_ids and not live_ids & {id(m) for m in p._ema.module_list()}  # the EMA switches its own
+    assert p._live() is p._live()  # one live nets object, so its list is kept
+    c = copy.deepcopy(p._live())
+    assert c.module_list()[0] is c and all(a is not b for a, b in zip(c.module_list(), p._live().module_list()))
+    c.wrist = copy.deepcopy(c.wrist)  # replacing a child refreshes the list
+    assert any(m is c.wrist for m in c.module_list())
+    p.head = copy.deepcopy(p.head)  # replacing a part of the policy refreshes the live nets
+    assert p._live().head is p.head
+    # inference inside training: dropout off during the call, the training flags back afterwards
+    q = tiny_policy("act")
+    q.train()
+    seen = []
+    hook = q.head.register_forward_pre_hook(lambda m, a: seen.append(m.training))
+    q.infer(obs_list(1)[0])
+    hook.remove()
+    assert seen and not any(seen) and q.head.training and q.training
+
+
+def test_indexed_perception_tokens_equal_tokens_of_gathered_features():
+    p = tiny_policy("act")
+    obs = obs_list(3, seed=9)
+    t, _ = p.to_tensors(obs)
+    f = p.features(t["rgb"], t["depth"])
+    ri, di = np.array([0, 2, 1, 1]), np.array([1, 1, 0, 2])
+    want, _ = p.perception_tokens({"rgb": f["rgb"][ri], "depth": f["depth"][di]})
+    with torch.no_grad():
+        got = p.perception_tokens_indexed(f, ri, di)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ShapeError, match="one observation step"):
+        p.perception_tokens_indexed({k: v[:, None] for k, v in f.items()}, ri, di)
