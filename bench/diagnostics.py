@@ -109,7 +109,7 @@ def main() -> None:
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    swap_deltas(pred, pairs[:2], noise_fn=nfn)  # warm-up
+    swap_deltas(pred, pairs, noise_fn=nfn, chunk_pairs=args.chunk_pairs)  # warm-up at the timed batch shapes
     swap_deltas_loop(pred, pairs[:1], noise_fn=nfn)
     sync()
     # the batched and the looped runs alternate, round after round, so that drifts in the machine's
