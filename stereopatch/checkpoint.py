@@ -76,9 +76,9 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20, cache: bool = False) -> 
 
 def _branches(cfg: PolicyConfig) -> dict[str, Any]:
     """The encoder configs the perception variant actually uses: ``{"rgb": EncoderConfig, ...}``."""
-    from .perception import _USES
+    from .perception import uses_encoders
 
-    use_rgb, use_depth = _USES[cfg.perception.variant]
+    use_rgb, use_depth = uses_encoders(cfg.perception.variant)
     out = {}
     if use_rgb:
         out["rgb"] = cfg.perception.rgb

@@ -34,6 +34,13 @@ _USES = {  # variant -> (uses RGB encoder, uses depth encoder)
 }
 
 
+def uses_encoders(variant: str) -> tuple[bool, bool]:
+    """Whether a perception variant runs the frozen ``(RGB, depth)`` encoders."""
+    if variant not in _USES:
+        raise ValueError(f"unknown perception variant {variant!r}; known: {', '.join(_USES)}")
+    return _USES[variant]
+
+
 class Perception(nn.Module):
     """Observation images -> observation tokens for the policy head (see module docstring)."""
 

@@ -225,3 +225,13 @@ def test_tokens_indexed_refuses_the_raw_rgbd_control():
     rgb, depth = _images((4, 8), B=1)
     with pytest.raises(ValueError, match="raw RGB-D control mixes RGB and depth"):
         p.tokens_indexed(p.features(rgb, depth), [0], [0])
+
+
+def test_encoder_use_per_variant():
+    from stereopatch.perception import uses_encoders
+
+    assert uses_encoders("stereopatch") == (True, True)
+    assert uses_encoders("appearance") == (True, False) and uses_encoders("geometry") == (False, True)
+    assert uses_encoders("rgbd") == (False, False)
+    with pytest.raises(ValueError, match="unknown perception variant 'nope'"):
+        uses_encoders("nope")
