@@ -39,15 +39,19 @@ def grid_encoding(grid: tuple[int, int], dim: int) -> torch.Tensor:
     return torch.cat([r.sin(), r.cos(), c.sin(), c.cos()], dim=1)  # (N_p, dim)
 
 
+def offset_index(n: int) -> torch.Tensor:
+    """``(n, n)`` indices into a bias table of ``2 n - 1`` entries: ``[a, b] = b - a + n - 1``."""
+    ar = torch.arange(n)
+    return ar[None, :] - ar[:, None] + n - 1
+
+
 def relative_offsets(grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Index tensors ``(N_p, N_p)`` into the bias tables: ``dy + H_p - 1`` and ``dx + W_p - 1`` with
     ``dy = y_j - y_p``, ``dx = x_j - x_p`` for query (RGB) p and key (depth) j."""
     H_p, W_p = grid
     y = torch.arange(H_p).repeat_interleave(W_p)  # (N_p,)
     x = torch.arange(W_p).repeat(H_p)
-    dy = y[None, :] - y[:, None] + H_p - 1
-    dx = x[None, :] - x[:, None] + W_p - 1
-    return dy, dx
+    return offset_index(H_p)[y[:, None], y[None, :]], offset_index(W_p)[x[:, None], x[None, :]]
 
 
 class SelfAttention(nn.Module):
@@ -92,22 +96,18 @@ class FusionBlock(nn.Module):
         H_p, W_p = grid
         self.b_row = nn.Parameter(torch.zeros(2 * H_p - 1))
         self.b_col = nn.Parameter(torch.zeros(2 * W_p - 1))
-        dy, dx = relative_offsets(grid)
-        self.register_buffer("idx_row", dy, persistent=False)
-        self.register_buffer("idx_col", dx, persistent=False)
-        ar_r, ar_c = torch.arange(H_p), torch.arange(W_p)
-        self.register_buffer("idx_row_small", ar_r[None, :] - ar_r[:, None] + H_p - 1, persistent=False)
-        self.register_buffer("idx_col_small", ar_c[None, :] - ar_c[:, None] + W_p - 1, persistent=False)
+        self.register_buffer("idx_row", offset_index(H_p), persistent=False)  # (H_p, H_p): [y_p, y_j]
+        self.register_buffer("idx_col", offset_index(W_p), persistent=False)  # (W_p, W_p): [x_p, x_j]
         self.dropout = dropout
 
     def bias(self) -> torch.Tensor:
         """The additive relative-position bias ``B (N_p, N_p)``, ``B[p, j] = b_row[y_j - y_p] +
         b_col[x_j - x_p]``: the (H_p, H_p) row table and (W_p, W_p) column table are gathered and
-        broadcast-added on the (H_p, W_p, H_p, W_p) grid (the same sums as gathering ``idx_row`` /
-        ``idx_col`` over all N_p^2 pairs, at a fraction of the cost)."""
+        broadcast-added on the (H_p, W_p, H_p, W_p) grid (the same sums as gathering over all N_p^2
+        pairs with :func:`relative_offsets`, without N_p^2-sized index buffers)."""
         H_p, W_p = self.grid
-        rows = self.b_row[self.idx_row_small]  # (H_p, H_p): [y_p, y_j]
-        cols = self.b_col[self.idx_col_small]  # (W_p, W_p): [x_p, x_j]
+        rows = self.b_row[self.idx_row]  # (H_p, H_p): [y_p, y_j]
+        cols = self.b_col[self.idx_col]  # (W_p, W_p): [x_p, x_j]
         return (rows[:, None, :, None] + cols[None, :, None, :]).reshape(H_p * W_p, H_p * W_p)
 
     # The block splits into a depth-only part, an RGB-only part and the retrieval that joins them;

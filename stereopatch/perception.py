@@ -163,14 +163,12 @@ class Perception(nn.Module):
         if not self.splits_modalities:
             raise ValueError("the raw RGB-D control mixes RGB and depth in its frozen features; "
                              "its rows cannot be combined from separate fields")
-        rgb_index = torch.as_tensor(rgb_index, dtype=torch.long)
-        depth_index = torch.as_tensor(depth_index, dtype=torch.long)
         R0 = self.proj_rgb(feats["rgb"]) if self.proj_rgb is not None else None  # (U_r, N_p, C)
         D0 = self.proj_depth(feats["depth"]) if self.proj_depth is not None else None  # (U_d, N_p, C)
         if self.fusion is not None:
-            return self.fusion.forward_indexed(R0, D0, rgb_index.to(R0.device), depth_index.to(D0.device))
-        R = None if R0 is None else R0[rgb_index.to(R0.device)]
-        D = None if D0 is None else D0[depth_index.to(D0.device)]
+            return self.fusion.forward_indexed(R0, D0, rgb_index, depth_index)
+        R = None if R0 is None else R0[torch.as_tensor(rgb_index, dtype=torch.long, device=R0.device)]
+        D = None if D0 is None else D0[torch.as_tensor(depth_index, dtype=torch.long, device=D0.device)]
         return self.control(R, D)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, capture: bool = False,
