@@ -26,6 +26,9 @@ def episodes_info(dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
     except EpisodeError as e:
         print(f"stereopatch episodes info: {e}", file=sys.stderr)
         return 2
+    for r in rows:
+        if "error" not in r:
+            r["calibration"] = _calibration_record(r["path"])
     if json:
         print(_json.dumps(rows, indent=1))
         return 1 if any("error" in r for r in rows) else 0
@@ -46,9 +49,39 @@ def episodes_info(dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
         fail = r["outcome"].get("failure_class") or "-"
         print(f"{r['name']:<28} {r['frames']:>6} {r['fps']:>5g} {status:<10} {cam_s:<12} {succ_s:<7} "
               f"{fail:<10} {r['task']}")
+        for line in _calibration_lines(r["calibration"]):
+            print("    " + line)
     total = sum(r.get("frames", 0) for r in rows)
     print(f"{len(rows)} episodes, {total} frames")
     return 1 if any("error" in r for r in rows) else 0
+
+
+def _calibration_record(path: str) -> dict:
+    """Where an episode's calibration and depth units came from (manifest ``source``), and what
+    each source camera's stored matrices are (importers' ``camera_report``)."""
+    from .store import EpisodeError, read_manifest
+
+    try:
+        src = read_manifest(path).get("source") or {}
+    except EpisodeError:
+        return {}
+    out = {k: src[k] for k in ("calibration", "depth_units") if k in src}
+    if isinstance(src.get("camera_report"), dict):
+        out["cameras"] = src["camera_report"]
+    return out
+
+
+def _calibration_lines(rec: dict) -> list[str]:
+    lines = []
+    for cam, r in (rec.get("cameras") or {}).items():
+        target = f" -> {r['native_key']}" if r.get("native_key") else ""
+        status = {"pose": "pose", "not_a_pose": "not a pose (not used to place points)",
+                  "unused": "not used"}.get(r.get("status"), str(r.get("status")))
+        lines.append(f"camera {cam}{target}: {status}: {r.get('why', '')}")
+    du = rec.get("depth_units")
+    if isinstance(du, dict):
+        lines.append(f"depth: {du.get('key')} in {du.get('unit')} ({du.get('basis')})")
+    return lines
 
 
 def import_episodes(
@@ -73,17 +106,20 @@ def import_episodes(
         src: the dataset folder (robomimic and ACT also accept a single .hdf5 file).
         out: folder that receives one native episode folder per source episode.
         episodes: import only these episodes (LeRobot episode_index; position for ACT/robomimic).
-        calibration: JSON file of cameras ({"rgb": {K, T_world_from_cam, width, height}}); without it
-            episodes are flagged uncalibrated (no point cloud, everything else works).
+        calibration: JSON file of cameras ({"rgb": {K, T_world_from_cam, width, height}}); it replaces
+            what the source records (robomimic camera_info). Without either, episodes are flagged
+            uncalibrated (no point cloud, everything else works).
         overwrite: replace episode folders that already exist.
         task: task text for every episode (overrides what the source records).
         rgb_key: source image used as the reference rgb (LeRobot feature / ACT or robomimic camera).
         wrist_key: source image used as the wrist view.
         depth_key: source depth used as metric depth (LeRobot: default the first is_depth_map
-            feature; robomimic: none unless named, as its depth need not be metres).
+            feature; robomimic: default the reference camera's *_depth when the file carries
+            robomimic's camera_info, whose writer stores metres; otherwise none unless named).
         fps: frame rate for formats that do not record it (ACT default 50, robomimic control_freq).
         zero_depth_code_invalid: LeRobot depth: read code 0 as invalid depth instead of depth_min.
-        flip_vertical: robomimic: flip images/depth rendered in the OpenGL convention.
+        flip_vertical: robomimic: flip images/depth stored upside down (robomimic's own writer
+            already stores them right way up).
     """
     from .importers import ImportFormatError, import_dataset
     from .store import EpisodeError

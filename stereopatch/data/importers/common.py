@@ -25,7 +25,8 @@ class EpisodeSource:
     """One episode of a foreign dataset, ready to be written as a native episode.
 
     name     folder name of the native episode
-    meta     fps, task, names, provenance (cameras are filled from the calibration, if any)
+    meta     fps, task, names, provenance, cameras the source records (a calibration file
+             replaces them)
     length   number of frames
     frames   callable returning an iterator of frame dicts (store.py's keys), read lazily
     outcome  success / milestones / failure_class as far as the source records them
@@ -74,16 +75,26 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
                   progress: Callable[[EpisodeSource, Path], None] | None = None) -> list[Path]:
     """Write each source as a native episode ``out/<name>``; returns the episode folders.
 
-    ``cameras`` (from ``load_calibration``) calibrate the reference image; without them the
-    manifest records ``camera None`` and ``source.calibration = "missing"``."""
+    ``cameras`` (from ``load_calibration``) calibrate the episodes and replace any calibration the
+    source records (``source.calibration = "provided"``); without them the source's own cameras
+    stay (``source.calibration`` as the importer set it), and with none the manifest records
+    ``camera None`` and ``source.calibration = "missing"``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for src in sources:
         meta = src.meta
         cams = dict(cameras or {})
-        meta.cameras = {"rgb": cams.get("rgb"), **{k: v for k, v in cams.items() if k != "rgb"}}
-        meta.source["calibration"] = "provided" if cams.get("rgb") is not None else "missing"
+        if cams:
+            meta.cameras = {"rgb": cams.get("rgb"), **{k: v for k, v in cams.items() if k != "rgb"}}
+            meta.source["calibration"] = "provided" if cams.get("rgb") is not None else "missing"
+        else:
+            own = dict(meta.cameras)
+            meta.cameras = {"rgb": own.get("rgb"), **{k: v for k, v in own.items() if k != "rgb"}}
+            if own.get("rgb") is None:
+                meta.source["calibration"] = "missing"
+            else:
+                meta.source.setdefault("calibration", "source")
         if task:
             meta.task = task
         path = out / src.name

@@ -13,12 +13,32 @@ The reference image is ``rgb_camera`` (default ``agentview_image``, else the fir
 not an eye-in-hand/wrist view); the eye-in-hand image is the wrist view; other images are kept as
 ``image.<key>``. ``state`` concatenates ``state_keys`` (default robot0_eef_pos, robot0_eef_quat,
 robot0_gripper_qpos when present, else every low-dimensional key); every low-dimensional key is
-also kept on its own as ``obs.<key>``. robomimic's depth observations are whatever the
-environment produced (robosuite's raw buffer is a normalised z-buffer, not metres), so depth is
-imported as metric ``depth`` only when ``depth_key`` names it; otherwise it is kept as
-``obs.<key>``. robosuite renders with the OpenGL convention (images upside down) unless
-configured otherwise: ``flip_vertical`` turns images and depth the right way up. fps is
-``env_kwargs.control_freq`` (default 20). There is no calibration: camera None unless given.
+also kept on its own as ``obs.<key>``. fps is ``env_kwargs.control_freq`` (default 20).
+
+What robomimic's ``dataset_states_to_obs.py`` (the writer of image/depth datasets) stores, read
+from its source (``EnvRobosuite.get_observation``, ``get_camera_info``):
+
+- images and ``*_depth`` are flipped right way up (row 0 at the top: robosuite renders them
+  upside down and robomimic reverses the rows) -- ``flip_vertical`` is for files whose images
+  are upside down anyway (e.g. robosuite configured with the OpenCV image convention);
+- ``*_depth`` is metric z-depth (``EnvRobosuite.get_real_depth_map`` converts MuJoCo's normalised
+  z-buffer with ``near / (1 - d (1 - near / far))``), shape (T, H, W, 1);
+- ``data/demo_N.attrs["camera_info"]`` (JSON, per camera name, computed once, at the demo's
+  first state): ``intrinsics`` ``[[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` with
+  ``f = (H/2) / tan(fovy/2)``, where the image spans [0, W] (pixel i's centre at i + 0.5); and
+  ``extrinsics``, for world-fixed cameras robosuite's ``get_camera_extrinsic_matrix``: the
+  camera's pose in the world, camera -> world, axes already OpenCV (MuJoCo's camera frame times
+  diag(1, -1, -1)). For eye-in-hand cameras robomimic multiplies that pose by the inverse of the
+  end-effector pose (``R.dot(eef_pose_inv)``, i.e. world<-camera composed with eef<-world): a
+  product whose frames do not chain, so it is no pose of the camera in any frame.
+
+So with ``camera_info`` the importer calibrates every world-fixed camera (``CameraModel`` with
+the principal point moved to our pixel-centre convention, ``c - 0.5``), reports eye-in-hand and
+other non-rigid matrices as not a pose (``source.camera_report``; never used to place points),
+and imports the reference camera's ``<camera>_depth`` as metric ``depth`` (the file is then known
+to come from robomimic's writer, which stores metres; ``source.depth_units`` says so). Without
+``camera_info`` the writer is unknown: depth stays ``obs.<key>`` unless ``depth_key`` names it,
+and the episode is uncalibrated unless a calibration file is given (which always wins).
 """
 
 from __future__ import annotations
@@ -29,10 +49,90 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from ...types import CameraModel
 from ..episode_format import EpisodeMeta
 from .common import EpisodeSource, ImportFormatError, h5_blocks, numeric_key_order, safe_key
 
 DEFAULT_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+METRIC_DEPTH_BASIS = ("robomimic dataset_states_to_obs (the writer of camera_info) stores *_depth in metres: "
+                      "EnvRobosuite.get_real_depth_map converts the normalised z-buffer")
+EYE_IN_HAND_WHY = ("robomimic stores an eye-in-hand camera's extrinsics as world<-camera times eef<-world "
+                   "(get_camera_info: R.dot(eef_pose_inv), at the demo's first state): the frames do not chain, "
+                   "so it is no pose of the camera; the camera also moves with the gripper")
+
+
+def camera_name(image_key: str) -> str:
+    """robomimic's camera name of an image observation (``agentview_image`` -> ``agentview``)."""
+    return image_key[: -len("_image")] if image_key.endswith("_image") else image_key
+
+
+def _is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
+    R = T[:3, :3]
+    return (np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol) and np.allclose(R.T @ R, np.eye(3), atol=tol)
+            and abs(float(np.linalg.det(R)) - 1.0) < tol)
+
+
+def read_camera_info(raw: Any, where: str) -> dict[str, dict[str, np.ndarray]]:
+    """Parse ``demo.attrs["camera_info"]`` (robomimic's JSON) -> {camera: {intrinsics, extrinsics}}."""
+    try:
+        info = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+    except ValueError as e:
+        raise ImportFormatError(f"{where}: camera_info is not valid JSON ({e})") from None
+    if not isinstance(info, dict):
+        raise ImportFormatError(f"{where}: camera_info must be an object keyed by camera name")
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for cam, d in info.items():
+        try:
+            K = np.asarray(d["intrinsics"], dtype=np.float64)
+            T = np.asarray(d["extrinsics"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ImportFormatError(f"{where}: camera_info[{cam!r}] lacks numeric intrinsics/extrinsics ({e})") from None
+        if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
+            raise ImportFormatError(f"{where}: camera_info[{cam!r}]: expected finite 3x3 intrinsics and 4x4 "
+                                    f"extrinsics, got {K.shape} and {T.shape}")
+        out[str(cam)] = {"intrinsics": K, "extrinsics": T}
+    return out
+
+
+def cameras_from_info(info: dict[str, dict[str, np.ndarray]], image_sizes: dict[str, tuple[int, int]],
+                      key_of: dict[str, str]) -> tuple[dict[str, CameraModel | None], dict[str, dict[str, Any]]]:
+    """CameraModels (by native image key) for the cameras whose stored matrices are real poses, and
+    a report per camera name: what each matrix is, whether it is used, and why not.
+
+    ``image_sizes``: (H, W) per image obs key; ``key_of``: image obs key -> native key."""
+    cams: dict[str, CameraModel | None] = {}
+    report: dict[str, dict[str, Any]] = {}
+    for cam, d in info.items():
+        K, T = d["intrinsics"], d["extrinsics"]
+        obs_key = f"{cam}_image"
+        r: dict[str, Any] = {"image": obs_key if obs_key in image_sizes else None,
+                             "native_key": key_of.get(obs_key)}
+        report[cam] = r
+        if obs_key not in image_sizes:
+            r.update(status="unused", why=f"no {obs_key} observation in this demo")
+            continue
+        H, W = image_sizes[obs_key]
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(K[0, 2] - W / 2) <= 1.0 and abs(K[1, 2] - H / 2) <= 1.0):
+            r.update(status="unused", why=f"intrinsics {K.tolist()} do not describe a {W}x{H} image "
+                                          "(robomimic writes the principal point at (W/2, H/2))")
+            continue
+        Kc = K.copy()
+        Kc[0, 2] -= 0.5  # robomimic: image spans [0, W]; ours: pixel centres at integers
+        Kc[1, 2] -= 0.5
+        r["K"] = Kc.tolist()
+        if "eye_in_hand" in cam:
+            r.update(status="not_a_pose", why=EYE_IN_HAND_WHY)
+            cams[key_of[obs_key]] = None
+            continue
+        if not _is_rigid(T):
+            r.update(status="not_a_pose", why="the extrinsic matrix is not a rigid transform "
+                                              "(rotation not orthonormal or last row not 0 0 0 1)")
+            cams[key_of[obs_key]] = None
+            continue
+        r.update(status="pose", frame="world", axes="OpenCV (x right, y down, z forward)",
+                 why="robosuite get_camera_extrinsic_matrix: camera -> world at the demo's first state")
+        cams[key_of[obs_key]] = CameraModel(K=Kc, T_world_from_cam=T, width=W, height=H)
+    return cams, report
 
 
 def _files(src: Path) -> list[Path]:
@@ -89,6 +189,7 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
         n = int(g["actions"].shape[0])
         shapes = {k: (g["obs"][k].shape, g["obs"][k].dtype) for k in g["obs"].keys()}
         rewards = np.asarray(g["rewards"]) if "rewards" in g else None
+        cam_info = read_camera_info(g.attrs["camera_info"], f"{path} {demo}") if "camera_info" in g.attrs else None
         extra_ds = {k: v for k, v in (("rewards", "reward"), ("dones", "done"), ("states", "sim_state")) if k in g}
     for k, (shp, _) in shapes.items():
         if shp[0] != n:
@@ -107,6 +208,20 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
     ref = rgb_camera or ("agentview_image" if "agentview_image" in images
                          else next((k for k in images if not handy(k)), None))
     wrist = wrist_camera or next((k for k in images if handy(k) and k != ref), None)
+    depth_units: dict[str, Any] | None = None
+    if depth_key is not None:
+        depth_units = {"key": f"obs/{depth_key}", "unit": "m", "basis": "named by depth_key (taken as metres)"}
+    elif ref is not None:
+        cand = f"{camera_name(ref)}_depth"
+        if cand in shapes:
+            if cam_info is not None and shapes[cand][1].kind == "f" and shapes[cand][0][1:3] == shapes[ref][0][1:3]:
+                depth_key = cand
+                depth_units = {"key": f"obs/{cand}", "unit": "m", "basis": METRIC_DEPTH_BASIS}
+            else:
+                why = ("no camera_info: the writer is not known to be robomimic's dataset_states_to_obs"
+                       if cam_info is None else f"{cand} is not a float map of the {ref} image's size")
+                depth_units = {"key": f"obs/{cand}", "unit": "unknown",
+                               "basis": f"{why}; kept as obs.{cand} (name it with depth_key to import it as metres)"}
     skeys = list(state_keys) if state_keys is not None else (
         [k for k in DEFAULT_STATE_KEYS if k in lowdim] or sorted(lowdim))
     for k in skeys:
@@ -125,6 +240,10 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
     if rewards is not None and rewards.size and np.isin(rewards, (0, 1)).all():
         outcome = {"success": bool(rewards.max() > 0), "success_source": "sparse rewards"}
     env_kwargs = env_args.get("env_kwargs") or {}
+    cameras: dict[str, CameraModel | None] = {}
+    report: dict[str, dict[str, Any]] | None = None
+    if cam_info is not None:
+        cameras, report = cameras_from_info(cam_info, {k: tuple(shapes[k][0][1:3]) for k in images}, key_of)
     meta = EpisodeMeta(
         fps=float(fps or env_kwargs.get("control_freq") or 20.0),
         task=task or str(env_args.get("env_name", "")),
@@ -133,7 +252,13 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
                 "env_name": env_args.get("env_name"), "state_keys": skeys,
                 "keys": {v: f"obs/{k}" for k, v in key_of.items()}
                 | ({"depth": f"obs/{depth_key}"} if depth_key else {}),
-                "flip_vertical": bool(flip)})
+                "flip_vertical": bool(flip)},
+        cameras=cameras)
+    if report is not None:
+        meta.source["camera_report"] = report
+        meta.source["calibration"] = "robomimic camera_info" if cameras.get("rgb") is not None else "missing"
+    if depth_units is not None:
+        meta.source["depth_units"] = depth_units
     name = safe_key(f"{path.stem}_{demo}" if prefix_file else demo)
 
     def frames() -> Iterator[dict[str, np.ndarray]]:
