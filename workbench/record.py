@@ -38,6 +38,9 @@ import rerun.blueprint as rrb
 
 from stereopatch.pointcloud import observation_points
 
+from . import imaging
+from .episodes import xyz_dims
+
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,120}$")
 
 
@@ -77,8 +80,6 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
     predictions, the chosen ``patch``'s attention maps and saliency to ``path`` (.rrd). Returns
     ``{"path", "frames", "entities", "bytes"}``. The file is written beside and renamed into place,
     so a failed export never leaves a half-written recording under its name."""
-    from workbench.viewer import render  # pure numpy/cv2 drawing
-
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     ep = session.episode(episode)
@@ -89,9 +90,7 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
     for t in idx:
         session.check_frame(episode, t)
     names = list(ep.manifest.get("action_names") or [])
-    from workbench.viewer.scene3d import xyz_dims
-
-    dims = xyz_dims(names, 0)
+    dims = xyz_dims(names)
     acts = ep.array("action") if "action" in ep.keys else None
     first = session.analysis(policy, episode, idx[0]) if policy else None
     att0 = first.attention if first is not None else None
@@ -146,7 +145,7 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
                     nm = re.sub(r"[^A-Za-z0-9_]", "_", names[j]) if j < len(names) else f"a{j}"
                     log(f"plots/actions/{nm}", rr.Scalars(float(a.actions[0, j])))
                 sal = a.saliency
-                log("saliency/overlay", rr.Image(render.overlay(obs.rgb, sal.overlay()[0].clip(0, 1), 0.6)))
+                log("saliency/overlay", rr.Image(imaging.overlay(obs.rgb, sal.overlay()[0].clip(0, 1), 0.6)))
                 log("plots/saliency/perception", rr.Scalars(float(sal.perception.sum())))
                 log("plots/saliency/wrist", rr.Scalars(float(sal.wrist.sum())))
                 b = a.attention
@@ -156,12 +155,12 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
                         for h in range(b.heads):
                             m = maps[l, h]
                             log(f"attention/block{l}/head{h}",
-                                rr.Image(render.upscale(render.colormap(m, 0.0, float(m.max()) or 1.0), 4)))
+                                rr.Image(imaging.upscale(imaging.colormap(m, 0.0, float(m.max()) or 1.0), 4)))
                     if b.has_points:
                         ap = b.points(patch[0], patch[1], 0, None)
                         w = ap.weights / max(float(ap.weights.max()), 1e-12)
                         log("world/attention", rr.Points3D(ap.points, radii=0.002 + 0.006 * w,
-                                                           colors=render.colormap(w[None], 0, 1, "magma")[0]))
+                                                           colors=imaging.colormap(w[None], 0, 1, "magma")[0]))
             if progress is not None:
                 progress(f"exporting {episode}: frame {i + 1}/{len(idx)}", (i + 1) / len(idx))
         rec.flush()

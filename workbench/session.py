@@ -29,22 +29,9 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from .errors import NotFound, PathNotAllowed, SessionError
+
 ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
-
-
-class SessionError(ValueError):
-    """Bad input from a user (unknown policy or episode, frame out of range, path outside the
-    data roots, ...); the message says what is wrong and what is allowed. HTTP maps it to 4xx."""
-
-    status = 400
-
-
-class NotFound(SessionError):
-    status = 404
-
-
-class PathNotAllowed(SessionError):
-    status = 403
 
 
 def repo_root() -> Path:

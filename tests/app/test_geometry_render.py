@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from app_toys import camera
 
-from workbench.viewer import render
+from workbench import imaging
 from workbench.viewer.picking import camera_view, image_plane, pixel_from_ray, quat_wxyz_from_matrix
 
 
@@ -52,16 +52,16 @@ def test_image_plane_matches_intrinsics():
 
 
 def test_render_helpers():
-    img = render.colormap(np.array([[0.0, np.nan], [0.5, 1.0]]), 0, 1)
+    img = imaging.colormap(np.array([[0.0, np.nan], [0.5, 1.0]]), 0, 1)
     assert img.shape == (2, 2, 3) and img.dtype == np.uint8 and (img[0, 1] == 0).all()
-    d, rng_ = render.depth_with_colorbar(np.full((20, 30), 1.0, np.float32))
+    d, rng_ = imaging.depth_with_colorbar(np.full((20, 30), 1.0, np.float32))
     assert d.shape[0] == 20 and d.shape[1] > 30
-    g = render.patch_grid(np.zeros((16, 32, 3), np.uint8), (2, 4), scale=2, highlight=(1, 2), box=(0, 0, 5, 5))
+    g = imaging.patch_grid(np.zeros((16, 32, 3), np.uint8), (2, 4), scale=2, highlight=(1, 2), box=(0, 0, 5, 5))
     assert g.shape == (32, 64, 3) and g.any()
-    m = render.mosaic(np.random.default_rng(0).random((4, 3, 5)), ["a", "b", "c", "d"], cols=2)
+    m = imaging.mosaic(np.random.default_rng(0).random((4, 3, 5)), ["a", "b", "c", "d"], cols=2)
     assert m.ndim == 3
-    lp = render.line_plot([("x", np.arange(5), np.arange(5.0))], size=(100, 200), vline=2)
+    lp = imaging.line_plot([("x", np.arange(5), np.arange(5.0))], size=(100, 200), vline=2)
     assert lp.shape == (100, 200, 3)
-    bc = render.budget_chart([{"label": "act", "serial_p50_ms": 3, "serial_p95_ms": 4, "budget_ms": 33.3,
-                               "stages": [{"name": "rgb", "p50_ms": 1.0}, {"name": "head", "p50_ms": 2.0}]}])
+    bc = imaging.budget_chart([{"label": "act", "serial_p50_ms": 3, "serial_p95_ms": 4, "budget_ms": 33.3,
+                                "stages": [{"name": "rgb", "p50_ms": 1.0}, {"name": "head", "p50_ms": 2.0}]}])
     assert bc.shape[1] == 420

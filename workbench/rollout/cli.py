@@ -11,20 +11,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-TOKEN_ENV = "WORKBENCH_BRIDGE_TOKEN"
-
-
-def open_env(spec: str, token: str | None = None, **kw: Any) -> Any:
-    """``sim:TASK`` -> the embedded simulator; ``ws://HOST:PORT`` -> a BridgeEnv (control role)."""
-    if spec.startswith("sim:"):
-        from .drivers import make_sim_env
-
-        return make_sim_env(spec[4:], **kw)
-    if spec.startswith(("ws://", "wss://")):
-        from .bridge import BridgeEnv
-
-        return BridgeEnv(spec, token or os.environ.get(TOKEN_ENV), **kw)
-    raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")
+from .envs import TOKEN_ENV, open_env
 
 
 def summary(runner: Any, *, policy: str = "", env: str = "", record: str | None = None) -> dict[str, Any]:

@@ -1,11 +1,13 @@
 """One live rollout at a time inside ``workbench serve``: what the viewer's Rollout panel and the
-HTTP API (``/api/rollout/*``) share. No UI or web library is imported here: the panel wires viser
-to :class:`RolloutService`, and ``api_routes`` hands plain functions (pydantic bodies, dict
-results, SessionError for user errors) to the FastAPI app factory.
+HTTP API (``/api/rollout/*``, ``workbench/api/rollout.py``) share. No UI or web library is imported
+here: the panel wires viser to :class:`RolloutService`, the API's rollout router calls its methods
+(dict results, :class:`~workbench.errors.SessionError` subclasses for user errors).
 
-A rollout runs on its own threads (the runner's); every finished or interrupted episode is
-registered with the Session as soon as the run ends, so it appears in the episode list for full
-inspection. Frames reach viewers through a latest-wins Broadcast (never slowing control).
+The service does not know the Session: it is given two functions, one that finds a policy's
+checkpoint folder by name and one that registers recorded episode folders (``service_for`` builds
+them from a Session). A rollout runs on its own threads (the runner's); every finished or
+interrupted episode is registered as soon as the run ends, so it appears in the episode list for
+full inspection. Frames reach viewers through a latest-wins Broadcast (never slowing control).
 """
 
 import tempfile
@@ -13,30 +15,36 @@ import threading
 import time
 import weakref
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional
+from typing import Any, Callable
 
-from pydantic import BaseModel, ConfigDict, Field
+from stereopatch.jsonsafe import jsonable
 
-from ..session import SessionError
+from ..errors import Conflict, SessionError
+from .envs import open_env
 from .publish import Broadcast, Subscription
 
 ACTIVE = ("resetting", "running", "paused", "estopped")
 COMMANDS = ("pause", "resume", "step", "stop", "estop", "clear_estop")
 
 
-class RolloutConflict(SessionError):
-    status = 409
+class RolloutConflict(Conflict):
+    """A rollout command that does not fit the current run (409)."""
+
+
+PolicyPath = Callable[[str], Path]  # a loaded policy's name -> its checkpoint folder (NotFound if unknown)
+Register = Callable[[Path], list[str]]  # a recorded episode folder -> the ids it was registered under
 
 
 class RolloutService:
-    """Start / control / observe live rollouts for one Session (see the module docstring).
+    """Start / control / observe live rollouts (see the module docstring).
 
-    ``record_root``: where rollouts are recorded (default: a new temporary folder); recorded
-    episodes are registered with the Session (outside its data roots, like the ones given at
-    start-up)."""
+    ``policy_path(name)``: the checkpoint folder of a policy the workbench knows (raises
+    :class:`~workbench.errors.NotFound` for unknown names); ``register(folder)``: make recorded
+    episodes inspectable, returning their ids. ``record_root``: where rollouts are recorded
+    (default: a new temporary folder)."""
 
-    def __init__(self, session: Any, record_root: str | Path | None = None):
-        self.session = session
+    def __init__(self, policy_path: PolicyPath, register: Register, record_root: str | Path | None = None):
+        self.policy_path, self.register = policy_path, register
         self.record_root = Path(record_root) if record_root else Path(tempfile.mkdtemp(prefix="workbench-rollouts-"))
         self.broadcast = Broadcast()
         self._lock = threading.Lock()
@@ -71,7 +79,6 @@ class RolloutService:
         """Start a rollout. ``policy``: ``expert`` or the name of a policy loaded in the Session;
         ``env``: ``sim:TASK`` or a bridge URL ``ws://HOST:PORT`` (``token`` for it); ``inference``:
         ``sync`` or ``async`` (see ``workbench rollout --help``)."""
-        from .cli import open_env
         from .controllers import ExpertController, policy_controller
         from .recorder import RolloutRecorder
         from .runner import RunConfig, Runner
@@ -83,9 +90,9 @@ class RolloutService:
             if policy != "expert":
                 from stereopatch.checkpoint import load_policy
 
-                entry = self.session.policy_entry(policy)  # NotFound for unknown names
+                path = self.policy_path(policy)  # NotFound for unknown names
                 try:
-                    pol = load_policy(entry.path)  # its own copy: diagnostics keep theirs
+                    pol = load_policy(path)  # its own copy: diagnostics keep theirs
                 except Exception as e:
                     raise SessionError(f"cannot load policy {policy!r}: {e}") from None
             try:
@@ -127,7 +134,7 @@ class RolloutService:
         ids: list[str] = []
         for path in rec.paths:
             try:
-                ids += self.session.add_episodes(path, confine=False)
+                ids += self.register(path)
             except Exception as e:  # e.g. nothing was recorded before an early failure
                 self.error = self.error or f"could not register {path}: {e}"
         with self._lock:
@@ -177,7 +184,7 @@ class RolloutService:
             return {"state": "idle", **base}
         snap = r.snapshot()
         snap.pop("chunk", None)  # the chunk goes to viewers by frame, not by polling
-        return _json_safe({**snap, **base, "error": snap.get("error") or self.error})
+        return jsonable({**snap, **base, "error": snap.get("error") or self.error})
 
     def close(self) -> None:
         r = self.runner
@@ -187,34 +194,27 @@ class RolloutService:
         self.broadcast.close()
 
 
-def _json_safe(x: Any) -> Any:
-    import math
-
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 _SERVICES: "weakref.WeakKeyDictionary[Any, RolloutService]" = weakref.WeakKeyDictionary()
 _SERVICES_LOCK = threading.Lock()
 
 
 def service_for(session: Any, record_root: str | Path | None = None) -> RolloutService:
-    """The RolloutService of ``session`` (created on first use; one per Session)."""
+    """The RolloutService of ``session`` (created on first use; one per Session): policies are
+    looked up by ``session.policy_entry(name).path``, recorded episodes registered with
+    ``session.add_episodes(folder, confine=False)`` (outside the data roots, like the ones given at
+    start-up). The service holds the Session weakly, so a dropped Session frees its service."""
+    ref = weakref.ref(session)
+
+    def policy_path(name: str) -> Path:
+        return ref().policy_entry(name).path
+
+    def register(folder: Path) -> list[str]:
+        return ref().add_episodes(folder, confine=False)
+
     with _SERVICES_LOCK:
         svc = _SERVICES.get(session)
         if svc is None:
-            svc = _SERVICES[session] = RolloutService(session, record_root)
+            svc = _SERVICES[session] = RolloutService(policy_path, register, record_root)
         return svc
 
 
@@ -224,58 +224,3 @@ def close_service(session: Any) -> None:
         svc = _SERVICES.pop(session, None)
     if svc is not None:
         svc.close()
-
-
-# ----------------------------------------------------------------------------------------------
-# HTTP API (registered by workbench/api.py)
-
-
-class StartBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    env: str = Field("sim:stack_extract", min_length=5, max_length=512, pattern=r"^(sim:[a-z_]+|wss?://\S+)$",
-                     description="sim:TASK (embedded simulator) or ws://HOST:PORT (a workbench bridge)")
-    policy: str = Field("expert", min_length=1, max_length=256, description="'expert' or a loaded policy's name")
-    token: Optional[str] = Field(None, max_length=512, description="bridge token")
-    episodes: int = Field(1, ge=1, le=1000)
-    seed: int = Field(0, ge=0)
-    rate: Optional[float] = Field(None, ge=0, le=1000, description="control Hz (default: the env's; 0: as fast "
-                                                                    "as possible)")
-    mode: Optional[Literal["queue", "ensemble"]] = None
-    inference: Literal["sync", "async"] = Field("sync", description="sync: reproducible executor semantics; "
-                                                                     "async: continuous inference on the newest "
-                                                                     "observation")
-    max_steps: Optional[int] = Field(None, ge=1, le=100000)
-    start_paused: bool = False
-
-
-def api_routes(session: Any, on_change: Callable[[], None] | None = None) -> list[tuple[str, str, Callable]]:
-    """``(path, method, endpoint)`` for the app factory: POST /api/rollout/start (StartBody),
-    GET /api/rollout/status, POST /api/rollout/{pause,resume,step,stop,estop,clear_estop}."""
-    svc = service_for(session)
-    if on_change is not None:
-        svc.on_change("api", on_change)
-
-    def start(body: StartBody) -> dict[str, Any]:
-        """Start a live rollout (409 while one runs)."""
-        return svc.start(**body.model_dump())
-
-    def status() -> dict[str, Any]:
-        """State, episode, step, timing and safety figures, e-stop, results, recorded episodes."""
-        return svc.status()
-
-    routes: list[tuple[str, str, Callable]] = [("/api/rollout/start", "POST", start),
-                                               ("/api/rollout/status", "GET", status)]
-    def make(name: str) -> Callable[[], dict[str, Any]]:
-        def endpoint() -> dict[str, Any]:
-            return svc.command(name)
-        return endpoint
-
-    for name in COMMANDS:
-        endpoint = make(name)
-        endpoint.__name__ = f"rollout_{name}"
-        endpoint.__doc__ = {"estop": "Latch the e-stop: the robot is held at once; cleared only by clear_estop.",
-                            "clear_estop": "Release the e-stop latch (the run goes to paused).",
-                            "step": "One control step, then paused.", "pause": "Pause (the robot is held).",
-                            "resume": "Resume a paused run.", "stop": "End the run (the robot is held)."}[name]
-        routes.append((f"/api/rollout/{name}", "POST", endpoint))
-    return routes

@@ -21,7 +21,8 @@ from typing import Any, Callable
 
 import viser
 
-from ..session import Session, SessionError
+from ..errors import SessionError
+from ..session import Session
 from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps
 from . import rollout_panel
 from .state import ViewState

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import render
+from .. import imaging
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
@@ -81,12 +81,12 @@ class AttentionPanel(Panel):
         r, c = patch
         pa = b.patch(r, c)
         labels = [f"b{l} h{h}" for l in range(b.blocks) for h in range(b.heads)]
-        self.maps.image = render.mosaic(pa.maps.reshape(-1, *b.grid), labels, cell_px=max(2, 160 // b.grid[1]),
-                                        cols=b.heads, marker=(r, c), title=f"patch ({r}, {c}) -> depth cells")
+        self.maps.image = imaging.mosaic(pa.maps.reshape(-1, *b.grid), labels, cell_px=max(2, 160 // b.grid[1]),
+                                         cols=b.heads, marker=(r, c), title=f"patch ({r}, {c}) -> depth cells")
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
-            self.bias.image = render.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
-                                            cell_px=max(2, 160 // b.grid[1]), cols=b.blocks, cmap="turbo",
-                                            marker=(r, c))
+            self.bias.image = imaging.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
+                                             cell_px=max(2, 160 // b.grid[1]), cols=b.blocks, cmap="turbo",
+                                             marker=(r, c))
             self._bias_key = (st.policy, r, c)
         rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
                  f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in pa.stats]
@@ -102,8 +102,8 @@ class AttentionPanel(Panel):
         for name, tab, n in (("b_row[dy]", b.b_row, H_p), ("b_col[dx]", b.b_col, W_p)):
             x = np.arange(-(n - 1), n)
             series = [(f"block {l}", x, tab[l]) for l in range(len(tab))]
-            plots.append(render.line_plot(series, size=(150, 380), title=name, xlabel="offset (cells)"))
-        return render.stacked(plots)
+            plots.append(imaging.line_plot(series, size=(150, 380), title=name, xlabel="offset (cells)"))
+        return imaging.stacked(plots)
 
     def empty(self, v: "ClientViewer") -> None:
         self._tables_key = self._bias_key = None

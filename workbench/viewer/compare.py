@@ -11,7 +11,7 @@ import numpy as np
 from stereopatch.geometry import pixel_to_cell
 from workbench.diagnostics.swaps import rms
 
-from . import render
+from .. import imaging
 from .panel import BLANK, NONE, Panel, md_table
 
 if TYPE_CHECKING:
@@ -56,8 +56,8 @@ class ComparePanel(Panel):
             return
         obs = v.obs
         if part == "compare":
-            self.sal.image = render.stacked([render.overlay(obs.rgb, x.saliency.overlay()[0].clip(0, 1), 0.6)
-                                             for x in (a, b)], axis=1)
+            self.sal.image = imaging.stacked([imaging.overlay(obs.rgb, x.saliency.overlay()[0].clip(0, 1), 0.6)
+                                              for x in (a, b)], axis=1)
             self.actions.image = self._actions(v, st, a, b)
             rows = []
             for name, x in ((st.policy, a), (st.compare, b)):
@@ -81,14 +81,14 @@ class ComparePanel(Panel):
             att = x.attention
             if att is None or px is None:
                 pic = np.full((60, 200, 3), 255, np.uint8)
-                render.text(pic, f"{name}: no attention", (4, 30), 0.38)
+                imaging.text(pic, f"{name}: no attention", (4, 30), 0.38)
             else:
                 r, c = pixel_to_cell(px[0], px[1], (H, W), att.grid)
                 m = att.maps(int(r), int(c)).mean(1)  # (L, H_p, W_p): head mean per block
-                pic = render.mosaic(m, [f"{name} b{l}" for l in range(len(m))], cell_px=max(2, 120 // att.grid[1]),
-                                    cols=1, marker=(int(r), int(c)))
+                pic = imaging.mosaic(m, [f"{name} b{l}" for l in range(len(m))], cell_px=max(2, 120 // att.grid[1]),
+                                     cols=1, marker=(int(r), int(c)))
             pics.append(pic)
-        return render.stacked(pics, axis=1)
+        return imaging.stacked(pics, axis=1)
 
     def _actions(self, v: "ClientViewer", st: "ViewState", a: Any, b: Any) -> np.ndarray:
         ep = v.session.episode(st.episode)
@@ -100,9 +100,9 @@ class ComparePanel(Panel):
                       (st.compare, np.arange(len(b.actions)), b.actions[:, j])]
             if demo is not None and len(demo):
                 series.append(("demo", np.arange(len(demo)), demo[:, j]))
-            plots.append(render.line_plot(series, size=(110, 380), title=names[j] if j < len(names) else f"a{j}",
-                                          colors=[(255, 120, 0), (150, 60, 220), (0, 170, 60)]))
-        return render.stacked(plots)
+            plots.append(imaging.line_plot(series, size=(110, 380), title=names[j] if j < len(names) else f"a{j}",
+                                           colors=[(255, 120, 0), (150, 60, 220), (0, 170, 60)]))
+        return imaging.stacked(plots)
 
     def empty(self, v: "ClientViewer") -> None:
         self.sal.image = self.att.image = self.actions.image = BLANK

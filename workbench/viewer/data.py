@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-from ..session import SessionError
+from ..errors import SessionError
 from .panel import Panel
 
 if TYPE_CHECKING:

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import render
+from .. import imaging
 from .panel import BLANK, Panel
 
 if TYPE_CHECKING:
@@ -37,10 +37,10 @@ class ImagesPanel(Panel):
         if part != "frame":
             return
         rng = self._ranges.get(st.episode)
-        d_img, (lo, hi) = render.depth_with_colorbar(obs.depth, rng)
+        d_img, (lo, hi) = imaging.depth_with_colorbar(obs.depth, rng)
         self._ranges.setdefault(st.episode, (lo, hi))  # one colour scale per episode
         self.depth.image = d_img
-        self.wrist.image = render.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
+        self.wrist.image = imaging.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
         self.right.visible = obs.rgb_right is not None
         if obs.rgb_right is not None:
             self.right.image = obs.rgb_right
@@ -58,7 +58,7 @@ class ImagesPanel(Panel):
         if box is None and st.pending_corner is not None:
             u, v = st.pending_corner
             box = (u - 1, v - 1, u + 1, v + 1)
-        return render.patch_grid(rgb, grid, scale=2, highlight=st.patch, box=box)
+        return imaging.patch_grid(rgb, grid, scale=2, highlight=st.patch, box=box)
 
     def empty(self, v: "ClientViewer") -> None:
         for h in (self.rgb, self.depth, self.wrist, self.right):

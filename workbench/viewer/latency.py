@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-from . import render
+from .. import imaging
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
@@ -41,7 +41,7 @@ class LatencyPanel(Panel):
             budgets = self.v.session.profile(st.policy, st.episode, st.frame, reps=int(self.reps.value),
                                              control_hz=float(self.hz.value))
             ds = [b.to_dict() for b in budgets]
-            self.chart.image = render.budget_chart(ds)
+            self.chart.image = imaging.budget_chart(ds)
             parts = []
             for d in ds:
                 rows = [[s["name"], s["p50_ms"], s["p95_ms"], s["source"]] for s in d["stages"]]

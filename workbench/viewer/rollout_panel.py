@@ -23,7 +23,7 @@ import numpy as np
 
 from workbench.rollout.service import service_for
 
-from . import render
+from .. import imaging
 from .panel import BLANK
 
 if TYPE_CHECKING:
@@ -108,7 +108,7 @@ class RolloutPanel:
 
     # -- controls (viser's thread pool) -----------------------------------------------------------
     def _command(self, name: str) -> None:
-        from workbench.session import SessionError
+        from workbench.errors import SessionError
 
         try:
             if name == "start":
@@ -149,10 +149,10 @@ class RolloutPanel:
         rgb = obs.rgb
         heat = self._attention(obs)
         if heat is not None:
-            rgb = render.overlay(rgb, heat)
+            rgb = imaging.overlay(rgb, heat)
         self.rgb.image = rgb
-        self.depth.image, _ = render.depth_with_colorbar(obs.depth, _range(obs))
-        self.wrist.image = render.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
+        self.depth.image, _ = imaging.depth_with_colorbar(obs.depth, _range(obs))
+        self.wrist.image = imaging.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
         if obs.camera is not None:
             from stereopatch.pointcloud import observation_points
 

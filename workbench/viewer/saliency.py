@@ -11,7 +11,7 @@ import numpy as np
 
 from workbench.diagnostics.saliency import normalize_map, upsample
 
-from . import render
+from .. import imaging
 from .panel import BLANK, Panel
 
 if TYPE_CHECKING:
@@ -71,16 +71,16 @@ class SaliencyPanel(Panel):
         s = a.saliency
         H, W = obs.rgb.shape[:2]
         heat = s.overlay(mode="bilinear", normalized=True)  # (G, H, W), each map normalised
-        self.overlay.image = render.stacked([render.overlay(obs.rgb, m, float(self.alpha.value)) for m in heat])
+        self.overlay.image = imaging.stacked([imaging.overlay(obs.rgb, m, float(self.alpha.value)) for m in heat])
         wm = s.wrist_map()
         wh, ww = obs.wrist.shape[:2]
         if wm.shape[0] > 1:
             w_up = normalize_map(upsample(wm, (wh, ww)))
-            self.wrist.image = render.upscale(render.overlay(obs.wrist, w_up, float(self.alpha.value)),
-                                              max(1, 128 // max(wh, 1)))
+            self.wrist.image = imaging.upscale(imaging.overlay(obs.wrist, w_up, float(self.alpha.value)),
+                                               max(1, 128 // max(wh, 1)))
         else:
-            self.wrist.image = render.line_plot([("s_i", np.arange(len(s.wrist)), s.wrist)], size=(120, 300),
-                                                title="wrist tokens", xlabel="token")
+            self.wrist.image = imaging.line_plot([("s_i", np.arange(len(s.wrist)), s.wrist)], size=(120, 300),
+                                                 title="wrist tokens", xlabel="token")
         d = s.to_dict(include_maps=False)
         self.summary.content = (f"objective 0.5‖A‖² = {d['objective']:.4g} ({d['units']} units); perception "
                                 f"total {d['perception_total']:.4g}, wrist total {d['wrist_total']:.4g} "
@@ -95,11 +95,12 @@ class SaliencyPanel(Panel):
             self.timeline.image = BLANK
             return
         x = np.arange(len(tl["perception_total"]))
-        self.timeline.image = render.stacked([
-            render.line_plot([("StereoPatch tokens", x, tl["perception_total"]), ("wrist tokens", x, tl["wrist_total"])],
-                             size=(160, 380), title="total saliency per frame", xlabel="frame", vline=st.frame),
-            render.line_plot([("wrist fraction", x, tl["wrist_fraction"])], size=(130, 380), xlabel="frame",
-                             vline=st.frame, ylim=(0.0, 1.0))])
+        self.timeline.image = imaging.stacked([
+            imaging.line_plot([("StereoPatch tokens", x, tl["perception_total"]),
+                               ("wrist tokens", x, tl["wrist_total"])],
+                               size=(160, 380), title="total saliency per frame", xlabel="frame", vline=st.frame),
+            imaging.line_plot([("wrist fraction", x, tl["wrist_fraction"])], size=(130, 380), xlabel="frame",
+                              vline=st.frame, ylim=(0.0, 1.0))])
 
     def empty(self, v: "ClientViewer") -> None:
         self.overlay.image = self.wrist.image = self.timeline.image = BLANK

@@ -15,7 +15,8 @@ import numpy as np
 from stereopatch.geometry import pixel_to_cell
 from stereopatch.pointcloud import observation_points
 
-from . import render
+from .. import imaging
+from ..episodes import xyz_dims
 from .panel import Panel
 from .picking import camera_view, image_plane, pixel_from_ray, quat_wxyz_from_matrix
 
@@ -41,15 +42,6 @@ def _polyline(points: np.ndarray) -> np.ndarray:
     """``(N, 3)`` points -> ``(N - 1, 2, 3)`` segments."""
     p = np.asarray(points, np.float32)
     return np.stack([p[:-1], p[1:]], axis=1) if len(p) > 1 else np.zeros((0, 2, 3), np.float32)
-
-
-def xyz_dims(names: list[str] | None, action_dim: int) -> list[int] | None:
-    """Indices of the x, y, z action dimensions (world metres), or None when the actions are not
-    end-effector positions."""
-    names = [str(n).lower() for n in (names or [])]
-    if all(k in names for k in ("x", "y", "z")):
-        return [names.index("x"), names.index("y"), names.index("z")]
-    return None
 
 
 class ScenePanel(Panel):
@@ -155,7 +147,7 @@ class ScenePanel(Panel):
         if obs is None:
             return
         ep = v.session.episode(st.episode)
-        dims = xyz_dims(ep.manifest.get("action_names"), 0)
+        dims = xyz_dims(ep.manifest.get("action_names"))
         if part == "frame":
             self._draw_frame(obs, ep, st, dims)
         elif part == "analysis":
@@ -170,7 +162,7 @@ class ScenePanel(Panel):
             self._draw_attention(v, st)
             grid = v.grid()
             if obs.camera is not None and grid is not None:
-                self.image.image = render.patch_grid(obs.rgb, grid, scale=2, highlight=st.patch, box=st.box)
+                self.image.image = imaging.patch_grid(obs.rgb, grid, scale=2, highlight=st.patch, box=st.box)
 
     def _draw_frame(self, obs: Any, ep: Any, st: "ViewState", dims: list[int] | None) -> None:
         cam = obs.camera
@@ -193,7 +185,7 @@ class ScenePanel(Panel):
             self.frustum.visible = True
             grid = self.v.grid()
             if "patch" not in self.v.render_parts:  # else the patch part draws it with the highlight
-                self.image.image = render.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
+                self.image.image = imaging.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
             self.image.render_width = plane["width"]
             self.image.render_height = plane["height"]
             self.image.position = plane["center"]
@@ -251,7 +243,7 @@ class ScenePanel(Panel):
         top = max(5, len(w) // 20)
         keep = np.zeros(len(w), bool)
         keep[np.argsort(-w)[:top]] = True
-        cols = render.colormap(w[keep][None, :], 0.0, 1.0, "magma")[0]
+        cols = imaging.colormap(w[keep][None, :], 0.0, 1.0, "magma")[0]
         self.att.points = ap.points[keep]
         self.att.colors = cols
         self.att.visible = bool(keep.any())

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import render
+from .. import imaging
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
@@ -77,16 +77,16 @@ class SupportPanel(Panel):
         for r in results:
             resp = r.response / max(float(r.response.max()), 1e-12)
             cell = max(2, 240 // r.response.shape[1])
-            img = render.upscale(render.colormap(resp, 0.0, 1.0, "inferno"), cell)
+            img = imaging.upscale(imaging.colormap(resp, 0.0, 1.0, "inferno"), cell)
             for (rr, cc) in zip(*np.nonzero(r.footprint.cells)):
                 img[rr * cell:(rr + 1) * cell, cc * cell] = (0, 255, 255)
                 img[rr * cell, cc * cell:(cc + 1) * cell] = (0, 255, 255)
             for (rr, cc) in zip(*np.nonzero(r.hot & r.footprint.cells)):
                 img[rr * cell + cell // 2 - 1:rr * cell + cell // 2 + 1, cc * cell + 1:(cc + 1) * cell - 1] = (0, 255, 0)
             lab = np.full((14, img.shape[1], 3), 255, np.uint8)
-            render.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 11), 0.35)
+            imaging.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 11), 0.35)
             pics.append(np.concatenate([lab, img], 0))
-        self.image.image = render.stacked(pics)
+        self.image.image = imaging.stacked(pics)
 
     def empty(self, v: "ClientViewer") -> None:
         self.image.image = BLANK

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import render
+from .. import imaging
 from .panel import BLANK, NONE, Panel, md_table, options
 
 if TYPE_CHECKING:
@@ -27,11 +27,11 @@ def chunk_plot(chunks: dict[str, np.ndarray], names: list[str], k: int) -> np.nd
     for j in range(A):
         series = [("base", x, base[:, j]), ("depth swapped", x, chunks["depth_swapped"][:, j]),
                   ("RGB swapped", x, chunks["rgb_swapped"][:, j])]
-        plots.append(render.line_plot(series, size=(120, 380), title=names[j] if j < len(names) else f"a{j}",
-                                      vline=k - 0.5 if k < H else None,
-                                      colors=[(40, 40, 40), (214, 39, 40), (31, 119, 180)],
-                                      styles=["solid", "solid", "dashed"]))
-    return render.stacked(plots)
+        plots.append(imaging.line_plot(series, size=(120, 380), title=names[j] if j < len(names) else f"a{j}",
+                                       vline=k - 0.5 if k < H else None,
+                                       colors=[(40, 40, 40), (214, 39, 40), (31, 119, 180)],
+                                       styles=["solid", "solid", "dashed"]))
+    return imaging.stacked(plots)
 
 
 class SwapsPanel(Panel):

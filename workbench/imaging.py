@@ -1,8 +1,9 @@
 """Pictures of numbers: colour maps, colour bars, patch grids, heat-map mosaics, overlays, line and
 bar charts, drawn with numpy + OpenCV into ``(H, W, 3) uint8`` RGB images.
 
-Pure functions (no viser): the viewer panels show their output as GUI images, the API and the
-rerun export reuse them. They only draw what they are given; every number drawn comes from the
+Pure functions (numpy and OpenCV only, no viser, rerun or web library), so every layer above may
+use them: the viewer panels show their output as GUI images, the API serves them as PNGs and the
+rerun export logs them. They only draw what they are given; every number drawn comes from the
 diagnostics engine or the Policy.
 """
 
@@ -37,6 +38,23 @@ def colormap(values: np.ndarray, vmin: float | None = None, vmax: float | None =
     rgb = bgr[..., ::-1].copy()
     rgb[~ok] = invalid
     return rgb
+
+
+def png_bytes(img: np.ndarray) -> bytes:
+    """``img`` (``(H, W, 3)`` RGB or ``(H, W)`` grey, uint8 or uint16) encoded as a PNG file."""
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = a[..., ::-1]  # RGB -> BGR for OpenCV
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def depth_millimetres(depth: np.ndarray) -> np.ndarray:
+    """Metric depth as ``uint16`` millimetres (0 = invalid), the 16-bit PNG convention."""
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0)
+    return np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
 
 
 def text(img: np.ndarray, s: str, xy: tuple[int, int], scale: float = 0.4, color=INK, thick: int = 1) -> None:

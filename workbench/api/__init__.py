@@ -1,0 +1,66 @@
+"""The HTTP API (FastAPI): ``create_app(session, ApiConfig(...))`` -> the app, JSON out (schemas in
+docs/app.md). The only package that imports fastapi, besides the ``workbench serve`` entry point.
+
+One router per concern, each in its own module (the routes are listed in each module's docstring):
+
+    data.py          /api/policies, /api/episodes, frames and their PNG images
+    diagnostics.py   /api/diagnostics/{attention, swap, saliency, support, profile}
+    recordings.py    /api/recordings: rerun .rrd exports, the files, rerun's web viewer
+    rollout.py       /api/rollout/*: live rollouts (workbench/rollout/service.py)
+    viewer_proxy.py  /viewer/, WS /viewer/ws: the viser viewer through a token-checked relay
+    site.py          /api/health, /api/links, /docs, /openapi.json, the landing page and static files
+
+Routes receive the Session, the ApiConfig and the rollout service as typed dependencies
+(``deps.py``). Every request body is validated (unknown fields, wrong types and out-of-range values
+get 422 with a readable ``message``); user errors get 4xx with ``detail`` (never a stack trace);
+paths resolve only inside the session's data roots. With a token configured every request needs it
+(``auth.py``); the websocket relay checks it too.
+"""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from stereopatch.jsonsafe import jsonable
+
+from ..errors import SessionError
+from ..rollout.service import service_for
+from ..session import Session
+from . import data, diagnostics, recordings, rollout, site, viewer_proxy
+from .auth import TokenGuard
+from .deps import ApiConfig
+
+__all__ = ["ApiConfig", "create_app"]
+
+
+async def _session_error(_: Request, e: SessionError) -> JSONResponse:
+    return JSONResponse({"detail": str(e)}, status_code=getattr(e, "status", 400))
+
+
+async def _invalid(_: Request, e: RequestValidationError) -> JSONResponse:
+    errs = e.errors()
+    msg = "; ".join(f"{'.'.join(str(p) for p in er.get('loc', ()))}: {er.get('msg')}" for er in errs[:8])
+    return JSONResponse({"detail": jsonable([{k: v for k, v in er.items() if k in ("loc", "msg", "type")}
+                                             for er in errs]), "message": msg}, status_code=422)
+
+
+def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
+    """The FastAPI app over ``session`` (see the module docstring)."""
+    cfg = config or ApiConfig()
+    # openapi 3.0.2: the swagger-ui shipped in swagger-ui-bundle (4.15) renders 3.0 documents only
+    app = FastAPI(title="StereoPatch Workbench API", version=cfg.version or "0", docs_url=None, redoc_url=None,
+                  description="Inspect StereoPatch policies on recorded episodes: attention, swaps, saliency, "
+                              "support, latency. JSON out; images as PNG.")
+    app.openapi_version = "3.0.2"
+    app.add_middleware(TokenGuard, token=cfg.token)
+    app.add_exception_handler(SessionError, _session_error)
+    app.add_exception_handler(RequestValidationError, _invalid)
+    rollouts = service_for(session)
+    if cfg.extras.get("on_change") is not None:
+        rollouts.on_change("api", cfg.extras["on_change"])
+    app.state.session, app.state.api_config, app.state.rollouts = session, cfg, rollouts
+    for module in (site, data, diagnostics, recordings, viewer_proxy, rollout):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,84 @@
+"""What every router of the HTTP API shares: the configuration, the typed dependencies that hand a
+route the Session / the ApiConfig / the rollout service of its app, the JSON response helper and
+the mapping of the engine's input errors to 4xx.
+
+A route asks for what it needs by type (``session: SessionDep``); :func:`workbench.api.create_app`
+puts the objects on ``app.state`` once, so routers hold no globals and one process may serve several
+apps (the tests do).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Callable
+
+from fastapi import Depends
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict
+from starlette.requests import HTTPConnection
+
+from stereopatch.jsonsafe import jsonable
+
+from ..errors import SessionError
+from ..rollout.service import RolloutService
+from ..session import Session
+
+
+@dataclass
+class ApiConfig:
+    """What the API needs besides the Session: the token (None: no check), the viewer's URL and
+    internal port (for links and the proxy), a function returning viser's client HTML, and a
+    factory for rerun's web viewer (``url(rrd_path) -> str``). ``extras["on_change"]``: called after
+    policies or episodes were registered (the viewer refreshes its lists)."""
+
+    token: str | None = None
+    viewer_url: str | None = None
+    viewer_port: int | None = None
+    viewer_html: Callable[[], bytes] | None = None
+    rerun_viewer: Any = None
+    version: str = ""
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def changed(self) -> None:
+        """Tell the listener (if any) that the registries changed."""
+        fn = self.extras.get("on_change")
+        if fn is not None:
+            fn()
+
+
+async def _session(conn: HTTPConnection) -> Session:
+    return conn.app.state.session
+
+
+async def _config(conn: HTTPConnection) -> ApiConfig:
+    return conn.app.state.api_config
+
+
+async def _rollouts(conn: HTTPConnection) -> RolloutService:
+    return conn.app.state.rollouts
+
+
+SessionDep = Annotated[Session, Depends(_session)]
+ConfigDep = Annotated[ApiConfig, Depends(_config)]
+RolloutDep = Annotated[RolloutService, Depends(_rollouts)]
+
+
+class Body(BaseModel):
+    """Base of every request body: unknown fields are an error (422)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+def ok(data: Any, status: int = 200) -> JSONResponse:
+    """``data`` as a JSON response (numpy values converted, NaN/inf -> null)."""
+    return JSONResponse(jsonable(data), status_code=status)
+
+
+def guarded(fn: Callable[[], Any]) -> Any:
+    """Map the engine's input errors to 400 (SessionError keeps its own status)."""
+    try:
+        return fn()
+    except SessionError:
+        raise
+    except (ValueError, IndexError, KeyError) as e:
+        raise SessionError(e.args[0] if isinstance(e, KeyError) and e.args else str(e)) from None

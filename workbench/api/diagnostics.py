@@ -1,0 +1,179 @@
+"""Diagnostics routes: each runs one engine diagnostic on the Session's cached frame analyses.
+
+    POST /api/diagnostics/attention   cross-attention of one RGB patch (statistics, maps, 3-D points)
+    POST /api/diagnostics/saliency    action-response saliency of the perception and wrist tokens
+    POST /api/diagnostics/swap        RGB/depth input swap of one pair, or the automatic pairs
+    POST /api/diagnostics/support     patch-grid support of a pixel box on each policy's grid
+    POST /api/diagnostics/profile     warm batch-1 latency per stage against a control-rate budget
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Optional
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from pydantic import Field, field_validator
+
+from ..errors import SessionError
+from .deps import Body, SessionDep, guarded, ok
+
+router = APIRouter(tags=["diagnostics"])
+
+
+class FrameRef(Body):
+    episode: str = Field(min_length=1, max_length=512, description="episode id (see GET /api/episodes)")
+    frame: int = Field(ge=0, description="frame index")
+
+
+class AttentionBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    episode: str = Field(min_length=1, max_length=512)
+    frame: int = Field(0, ge=0)
+    row: Optional[int] = Field(None, ge=0, description="query patch row (default: centre)")
+    col: Optional[int] = Field(None, ge=0, description="query patch column (default: centre)")
+    u: Optional[float] = Field(None, description="pick the patch under pixel column u (with v)")
+    v: Optional[float] = Field(None, description="pixel row v (with u)")
+    maps: bool = Field(False, description="include the (blocks, heads, H_p, W_p) maps and bias maps")
+    points: bool = Field(False, description="include the attended depth cells as world points")
+    block: int = Field(0, ge=0)
+    head: Optional[int] = Field(None, ge=0, description="head for points (default: mean over heads)")
+
+
+class SwapBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    base: Optional[FrameRef] = None
+    donor: Optional[FrameRef] = None
+    auto: bool = Field(False, description="automatic stack_extract pairs over all loaded episodes")
+    k: int = Field(10, ge=1, le=1000)
+    units: Literal["normalized", "raw"] = "normalized"
+    seed: int = Field(0, ge=0)
+    max_pairs: int = Field(64, ge=1, le=4096)
+    chunks: bool = Field(True, description="single pair: include the three predicted chunks")
+
+
+class SaliencyBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    episode: str = Field(min_length=1, max_length=512)
+    frame: int = Field(0, ge=0)
+    maps: bool = False
+
+
+class SupportBody(Body):
+    policies: list[str] = Field(min_length=1, max_length=16)
+    episode: str = Field(min_length=1, max_length=512)
+    frame: int = Field(0, ge=0)
+    box: list[float] = Field(min_length=4, max_length=4, description="u0 v0 u1 v1 in image pixels (edges)")
+    k: float = Field(3.0, ge=0, le=100)
+    ring: int = Field(1, ge=1, le=20)
+    maps: bool = False
+
+    @field_validator("box")
+    @classmethod
+    def _box(cls, b: list[float]) -> list[float]:
+        if not all(math.isfinite(x) for x in b):
+            raise ValueError("box values must be finite")
+        if not (b[2] > b[0] and b[3] > b[1]):
+            raise ValueError("box must have u1 > u0 and v1 > v0")
+        return b
+
+
+class ProfileBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    episode: Optional[str] = Field(None, max_length=512)
+    frame: int = Field(0, ge=0)
+    reps: int = Field(20, ge=1, le=1000)
+    warmup: int = Field(3, ge=0, le=100)
+    hz: float = Field(30.0, gt=0, le=10000)
+
+
+def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
+    """The query patch: the cell under pixel (u, v) if given, else (row, col), else the centre."""
+    from stereopatch.geometry import pixel_to_cell
+
+    if (body.u is None) != (body.v is None):
+        raise SessionError("give both u and v (a pixel), or neither")
+    if body.u is not None:
+        H, W = hw
+        if not (-0.5 <= body.u <= W - 0.5 and -0.5 <= body.v <= H - 0.5):
+            raise SessionError(f"pixel ({body.u}, {body.v}) is outside the {W}x{H} image")
+        r, c = pixel_to_cell(body.u, body.v, hw, grid)
+        return int(r), int(c)
+    r = grid[0] // 2 if body.row is None else body.row
+    c = grid[1] // 2 if body.col is None else body.col
+    if not (0 <= r < grid[0] and 0 <= c < grid[1]):
+        raise SessionError(f"patch ({r}, {c}) is outside the {grid[0]}x{grid[1]} patch grid "
+                           f"(rows 0..{grid[0] - 1}, cols 0..{grid[1] - 1})")
+    return r, c
+
+
+@router.post("/api/diagnostics/attention")
+def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
+    """Cross-attention of one RGB patch: per block and head, statistics (and maps, points)."""
+    obs = session.observation(body.episode, body.frame)
+    a = session.analysis(body.policy, body.episode, body.frame)
+    b = a.attention
+    if b is None:
+        raise SessionError(f"policy {body.policy!r} has no cross-attention (only StereoPatch fusion has "
+                           "attention maps)")
+    r, c = _patch_for(body, b.grid, obs.rgb.shape[:2])
+
+    def run() -> dict[str, Any]:
+        out = {"policy": body.policy, "episode": body.episode, "frame": body.frame, "blocks": b.blocks,
+               "heads_per_block": b.heads, "image_hw": list(obs.rgb.shape[:2]),
+               **b.patch(r, c).to_dict(include_maps=body.maps)}
+        if body.maps:
+            out["b_row"], out["b_col"] = b.b_row, b.b_col
+        if body.points:
+            if not b.has_points:
+                raise SessionError("this episode is uncalibrated: no 3-D points")
+            out["points"] = {"block": body.block, "head": body.head,
+                             **b.points(r, c, body.block, body.head).to_dict()}
+        return out
+
+    return ok(guarded(run))
+
+
+@router.post("/api/diagnostics/saliency")
+def saliency(body: SaliencyBody, session: SessionDep) -> JSONResponse:
+    """Action-response saliency of the StereoPatch and wrist tokens of a frame."""
+    a = session.analysis(body.policy, body.episode, body.frame)
+    return ok({"policy": body.policy, "episode": body.episode, "frame": body.frame,
+               **a.saliency.to_dict(include_maps=body.maps)})
+
+
+@router.post("/api/diagnostics/swap")
+def swap(body: SwapBody, session: SessionDep) -> JSONResponse:
+    """RGB/depth input swap of one pair (base, donor), or the automatic stack_extract pairs."""
+    if body.auto == (body.base is not None or body.donor is not None):
+        raise SessionError("give either auto=true, or base and donor frames (exactly one of the two)")
+    if body.auto:
+        out = guarded(lambda: session.auto_swaps(body.policy, k=body.k, seed=body.seed, max_pairs=body.max_pairs))
+        return ok({"mode": "auto", **out["summary"].to_dict(include_pairs=True), "planned": out["pairs"]})
+    if body.base is None or body.donor is None:
+        raise SessionError("a single swap needs both base and donor frames")
+    out = guarded(lambda: session.swap(body.policy, (body.base.episode, body.base.frame),
+                                       (body.donor.episode, body.donor.frame), k=body.k, units=body.units,
+                                       seed=body.seed))
+    d: dict[str, Any] = {"mode": "single", **out["result"].to_dict()}
+    if body.chunks:
+        d["chunks"] = out["chunks"]
+    return ok(d)
+
+
+@router.post("/api/diagnostics/support")
+def support(body: SupportBody, session: SessionDep) -> JSONResponse:
+    """Patch-grid support of a box on each policy's grid (rho, coverage, N_eff)."""
+    res = guarded(lambda: session.support(body.policies, body.episode, body.frame, body.box, k=body.k,
+                                          ring=body.ring))
+    return ok({"episode": body.episode, "frame": body.frame, "box": body.box, "k": body.k, "ring": body.ring,
+               "results": [r.to_dict(include_maps=body.maps) for r in res]})
+
+
+@router.post("/api/diagnostics/profile")
+def profile(body: ProfileBody, session: SessionDep) -> JSONResponse:
+    """Warm batch-1 latency per stage against a control-rate budget."""
+    bud = guarded(lambda: session.profile(body.policy, body.episode, body.frame, reps=body.reps,
+                                          warmup=body.warmup, control_hz=body.hz))
+    return ok({"policy": body.policy, "budgets": [b.to_dict() for b in bud]})

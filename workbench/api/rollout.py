@@ -1,0 +1,66 @@
+"""Live-rollout routes over the app's :class:`~workbench.rollout.service.RolloutService`.
+
+    POST /api/rollout/start                   start one (StartBody; 409 while one runs)
+    GET  /api/rollout/status                  state, episode, step, timing and safety figures, results
+    POST /api/rollout/pause | resume | step | stop | estop | clear_estop
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Literal, Optional
+
+from fastapi import APIRouter
+from pydantic import Field
+
+from ..rollout.service import COMMANDS
+from .deps import Body, RolloutDep
+
+router = APIRouter(tags=["rollout"])
+
+
+class StartBody(Body):
+    env: str = Field("sim:stack_extract", min_length=5, max_length=512, pattern=r"^(sim:[a-z_]+|wss?://\S+)$",
+                     description="sim:TASK (embedded simulator) or ws://HOST:PORT (a workbench bridge)")
+    policy: str = Field("expert", min_length=1, max_length=256, description="'expert' or a loaded policy's name")
+    token: Optional[str] = Field(None, max_length=512, description="bridge token")
+    episodes: int = Field(1, ge=1, le=1000)
+    seed: int = Field(0, ge=0)
+    rate: Optional[float] = Field(None, ge=0, le=1000, description="control Hz (default: the env's; 0: as fast "
+                                                                    "as possible)")
+    mode: Optional[Literal["queue", "ensemble"]] = None
+    inference: Literal["sync", "async"] = Field("sync", description="sync: reproducible executor semantics; "
+                                                                     "async: continuous inference on the newest "
+                                                                     "observation")
+    max_steps: Optional[int] = Field(None, ge=1, le=100000)
+    start_paused: bool = False
+
+
+@router.post("/api/rollout/start")
+def start(body: StartBody, svc: RolloutDep) -> dict[str, Any]:
+    """Start a live rollout (409 while one runs)."""
+    return svc.start(**body.model_dump())
+
+
+@router.get("/api/rollout/status")
+def status(svc: RolloutDep) -> dict[str, Any]:
+    """State, episode, step, timing and safety figures, e-stop, results, recorded episodes."""
+    return svc.status()
+
+
+_DOCS = {"estop": "Latch the e-stop: the robot is held at once; cleared only by clear_estop.",
+         "clear_estop": "Release the e-stop latch (the run goes to paused).",
+         "step": "One control step, then paused.", "pause": "Pause (the robot is held).",
+         "resume": "Resume a paused run.", "stop": "End the run (the robot is held)."}
+
+
+def _command(name: str) -> Callable[..., dict[str, Any]]:
+    def endpoint(svc: RolloutDep) -> dict[str, Any]:
+        return svc.command(name)
+
+    endpoint.__name__ = f"rollout_{name}"
+    endpoint.__doc__ = _DOCS[name]
+    return endpoint
+
+
+for _name in COMMANDS:
+    router.add_api_route(f"/api/rollout/{_name}", _command(_name), methods=["POST"])

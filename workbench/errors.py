@@ -1,0 +1,34 @@
+"""The errors every layer of the workbench raises for bad user input.
+
+A :class:`SessionError` (or a subclass) means "the request is wrong, here is why": an unknown
+policy or episode, a frame out of range, a path outside the data roots, a rollout command that does
+not fit the current state. The message says what is wrong and what is allowed. Each class carries
+the HTTP status the API answers with (``status``); the viewer shows the message, the command-line
+tools print it. Anything else that escapes is a bug, not a user error.
+"""
+
+from __future__ import annotations
+
+
+class SessionError(ValueError):
+    """Bad input from a user; HTTP maps it to ``status`` (400 unless a subclass says otherwise)."""
+
+    status = 400
+
+
+class PathNotAllowed(SessionError):
+    """A user-supplied path leads outside the configured data roots."""
+
+    status = 403
+
+
+class NotFound(SessionError):
+    """The named thing (policy, episode, recording, file) does not exist."""
+
+    status = 404
+
+
+class Conflict(SessionError):
+    """The request does not fit the current state (e.g. a second rollout while one runs)."""
+
+    status = 409

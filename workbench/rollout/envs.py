@@ -1,0 +1,27 @@
+"""Opening the environment a live rollout runs in, from its one-string name.
+
+``sim:TASK`` is the embedded simulator (``drivers.make_sim_env``); ``ws://HOST:PORT`` (or ``wss://``)
+is a robot behind a workbench bridge, opened in the control role (``bridge.BridgeEnv``), with the
+token from the argument or the ``WORKBENCH_BRIDGE_TOKEN`` environment variable. The headless
+``workbench rollout`` command and the server's rollout service both open environments here.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+TOKEN_ENV = "WORKBENCH_BRIDGE_TOKEN"
+
+
+def open_env(spec: str, token: str | None = None, **kw: Any) -> Any:
+    """``sim:TASK`` -> the embedded simulator; ``ws://HOST:PORT`` -> a BridgeEnv (control role)."""
+    if spec.startswith("sim:"):
+        from .drivers import make_sim_env
+
+        return make_sim_env(spec[4:], **kw)
+    if spec.startswith(("ws://", "wss://")):
+        from .bridge import BridgeEnv
+
+        return BridgeEnv(spec, token or os.environ.get(TOKEN_ENV), **kw)
+    raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")
