@@ -161,7 +161,8 @@ def stage_eval(only: str | None) -> None:
         t = time.perf_counter()
         _run([str(BIN / "stereopatch"), "eval", "--policy", str(dst), "--task", EVAL["task"], "--episodes",
               str(EVAL["episodes"]), "--seed", str(EVAL["seed"]), "--workers", "2", "--json", str(dst / "eval.json"),
-              "--markdown", str(dst / "eval.md"), "--quiet"])
+              "--markdown", str(dst / "eval.md"), "--results", str(BUILD / "eval" / f"{name}.results.jsonl"),
+              "--resume", "--quiet"])  # an interrupted evaluation continues where it stopped
         s = json.loads((dst / "eval.json").read_text())
         _record(f"eval/{name}", time.perf_counter() - t, success=s["success_str"])
 

@@ -2,111 +2,46 @@
 
 A *controller* is anything with ``reset()`` and ``act(obs, info) -> action``: the policy executor
 (chunk queue / temporal ensembling) or a scripted expert, run through the same loop. Episode i of
-a campaign uses reset seed ``seed + i``; for ``pick_place`` the campaign alternates seen (anchor) and
-held-out positions and reports them separately. Reported: successes k/N with a 95% Wilson interval,
-cumulative milestones over a common denominator (every episode), failure classes.
+a campaign uses reset seed ``seed + i``; for ``pick_place`` even episodes use ``seen`` (anchor)
+positions and odd ones ``heldout`` positions (of kind ``between`` or ``beyond``), reported
+separately (``SCHEDULE``).
+
+A campaign is a list of episode indices whose results are appended, one finished episode at a
+time, to a results file (``eval_results``); the summary is computed from that file
+(``eval_report``), so a crash or a kill loses no finished episode, ``resume`` continues a campaign
+without redoing any, and a report can be redone from the file alone. Who runs the episodes is an
+*executor* (``run(campaign, indices) -> iterator of EpisodeResult``): ``SerialExecutor`` in this
+process, ``PoolExecutor`` in worker processes on this machine; another one (a cluster) plugs in
+the same way.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
-import math
 import os
+import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Protocol
+from typing import Annotated, Any, Callable, Iterator, Protocol, Sequence
 
 import numpy as np
 import tyro
 
-Z95 = 1.959963984540054
+from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_rate, markdown_table,  # noqa: F401
+                          report_title, summarize, wilson_interval)
+from .eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results  # noqa: F401
+
+SCHEDULE = "episode i: reset seed seed+i; pick_place: even i seen, odd i heldout"
 
 
 class Controller(Protocol):
     def reset(self, seed: int | None = None) -> None: ...
 
     def act(self, obs, info) -> np.ndarray: ...
-
-
-@dataclass
-class EpisodeResult:
-    index: int
-    seed: int
-    success: bool
-    milestones: dict[str, bool]
-    failure: str | None
-    steps: int
-    split: str | None = None
-    wall_s: float = 0.0
-    extras: dict[str, Any] = field(default_factory=dict)
-
-
-def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n (95% by default); (0, 1) for n = 0."""
-    if n <= 0:
-        return 0.0, 1.0
-    if not 0 <= k <= n:
-        raise ValueError(f"wilson_interval: need 0 <= k <= n, got k={k}, n={n}")
-    p = k / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def format_rate(k: int, n: int) -> str:
-    """The paper's style: ``66/80 (82.5%)``."""
-    return f"{k}/{n} ({100.0 * k / n:.1f}%)" if n else f"{k}/{n} (-)"
-
-
-def summarize(results: list[EpisodeResult], milestone_order: list[str] | None = None) -> dict[str, Any]:
-    """Aggregate episode results: successes with Wilson interval, cumulative milestones, failures."""
-    n = len(results)
-    k = sum(r.success for r in results)
-    names = list(milestone_order or [])
-    for r in results:
-        for m in r.milestones:
-            if m not in names:
-                names.append(m)
-    lo, hi = wilson_interval(k, n)
-    failures: dict[str, int] = {}
-    for r in results:
-        if not r.success:
-            cls = r.failure or "timeout"
-            failures[cls] = failures.get(cls, 0) + 1
-    out = {
-        "episodes": n,
-        "successes": k,
-        "success_rate": k / n if n else 0.0,
-        "success_ci95": [lo, hi],
-        "success_str": format_rate(k, n),
-        "milestones": {m: sum(bool(r.milestones.get(m)) for r in results) for m in names},
-        "milestones_str": {m: format_rate(sum(bool(r.milestones.get(m)) for r in results), n) for m in names},
-        "failures": failures,
-        "mean_steps": float(np.mean([r.steps for r in results])) if n else 0.0,
-    }
-    splits = sorted({r.split for r in results if r.split})
-    if splits:
-        out["splits"] = {s: summarize([r for r in results if r.split == s], names) for s in splits}
-    return out
-
-
-def markdown_table(summary: dict[str, Any], title: str = "") -> str:
-    """A paper-style table: one row per split (or one row), success, milestones, failures."""
-    names = list(summary["milestones"])
-    head = ["split", "success", "95% CI"] + names + ["failures"]
-    rows = []
-    parts = [("all", summary)] + list(summary.get("splits", {}).items())
-    for name, s in parts:
-        lo, hi = s["success_ci95"]
-        fails = ", ".join(f"{k} {v}" for k, v in sorted(s["failures"].items())) or "-"
-        rows.append([name, s["success_str"], f"[{100 * lo:.1f}, {100 * hi:.1f}]%"]
-                    + [s["milestones_str"].get(m, "-") for m in names] + [fails])
-    lines = ([f"**{title}**", ""] if title else []) + ["| " + " | ".join(head) + " |",
-                                                        "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] | None = None,
@@ -127,8 +62,10 @@ def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] 
             break
     task_state = env.task_state() if hasattr(env, "task_state") else {}
     res = EpisodeResult(index=-1, seed=seed, success=bool(info.success), milestones=dict(info.milestones),
-                        failure=info.failure, steps=int(info.step), split=(options or {}).get("split"),
-                        wall_s=time.perf_counter() - t0, extras=_jsonable(task_state))
+                        failure=info.failure, steps=int(info.step), split=task_state.get("split",
+                                                                                         (options or {}).get("split")),
+                        wall_s=time.perf_counter() - t0, extras=_jsonable(task_state),
+                        kind=task_state.get("position_kind"))
     if writer is not None:
         writer.close({**info.outcome(), "seed": seed, "task_state": res.extras})
     return res
@@ -139,9 +76,9 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def episode_options(task: str, index: int) -> dict[str, Any]:
-    """Reset options of campaign episode ``index``: pick_place alternates seen / held-out positions."""
+    """Reset options of campaign episode ``index``: pick_place alternates seen / heldout positions."""
     if task == "pick_place":
-        return {"split": "seen" if index % 2 == 0 else "held_out"}
+        return {"split": "seen" if index % 2 == 0 else "heldout"}
     return {}
 
 
@@ -180,109 +117,309 @@ def make_controller(policy_spec: str, env):
     return _Policy()
 
 
-def _worker(args: tuple) -> list[dict[str, Any]]:
-    policy_spec, task, indices, seed, record, env_kw = args
+def policy_id(policy: str) -> str:
+    """What identifies a policy across moves of its folder: ``expert``, or the sha256 of its
+    ``config.json`` (which holds the weights' sha256) and ``stats.json``."""
+    if policy == "expert":
+        return "expert"
+    h = hashlib.sha256()
+    for name in ("config.json", "stats.json"):
+        f = Path(policy) / name
+        if not f.is_file():
+            raise FileNotFoundError(f"policy {policy}: no {name} (not a policy checkpoint directory)")
+        h.update(name.encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    return "sha256:" + h.hexdigest()
+
+
+def milestone_order(task: str) -> list[str]:
+    """The task's milestones in order (the chain the cumulative counts follow)."""
+    from .envs.tasks import TASKS
+
+    if task not in TASKS:
+        raise KeyError(f"unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}")
+    return list(getattr(TASKS[task], "milestone_names", ()))
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """What a campaign runs: ``episodes`` episodes of ``policy`` on ``task`` (episode i: reset seed
+    ``seed + i``, options ``episode_options``), env built with ``env_kw``, each rollout recorded
+    under ``record`` if given."""
+
+    policy: str
+    task: str
+    episodes: int
+    seed: int = 1000
+    env_kw: dict[str, Any] = field(default_factory=dict)
+    record: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {self.episodes}")
+
+    def identity(self) -> dict[str, Any]:
+        """The results file header's ``campaign``: what a resumed file must agree with."""
+        pol = self.policy if self.policy == "expert" else str(Path(self.policy).resolve())
+        return {"policy": pol, "policy_id": policy_id(self.policy), "task": self.task, "seed": int(self.seed),
+                "episodes": int(self.episodes), "env": _jsonable(self.env_kw), "schedule": SCHEDULE,
+                "milestone_order": milestone_order(self.task), "record": self.record}
+
+
+class EpisodeRunner:
+    """One process's share of a campaign: an env and a controller, reused across its episodes."""
+
+    def __init__(self, campaign: Campaign, overwrite_record: bool = False) -> None:
+        from .envs import make_env
+
+        self.campaign, self.overwrite_record = campaign, overwrite_record
+        self.env = make_env(campaign.task, **campaign.env_kw)
+        try:
+            self.ctrl = make_controller(campaign.policy, self.env)
+        except BaseException:
+            self.env.close()
+            raise
+
+    def run(self, i: int) -> EpisodeResult:
+        """Campaign episode ``i`` (reset seed ``seed + i``), recorded under ``record`` if given."""
+        c, env = self.campaign, self.env
+        writer = None
+        if c.record:
+            from .data.store import EpisodeMeta, EpisodeWriter
+
+            spec = env.spec
+            cams = {"rgb": env.camera("left"), "rgb_right": env.camera("right")} if hasattr(env, "camera") else {}
+            meta = EpisodeMeta(fps=spec.control_hz, task=c.task, cameras=cams, action_names=list(spec.action_names),
+                               state_names=list(spec.state_names))
+            writer = EpisodeWriter(Path(c.record) / f"eval_{c.seed + i:06d}", meta, overwrite=self.overwrite_record)
+        r = run_episode(env, self.ctrl, c.seed + i, episode_options(c.task, i), writer=writer)
+        r.index = i
+        return r
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class Executor(Protocol):
+    """Runs some episodes of a campaign; yields each result as soon as it is finished (any order)."""
+
+    def run(self, campaign: Campaign, indices: Sequence[int], *, overwrite_record: bool = False
+            ) -> Iterator[EpisodeResult]: ...
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+class SerialExecutor:
+    """Every episode in this process, in index order, with one torch thread (as every worker of
+    ``PoolExecutor`` has: results do not depend on the executor)."""
+
+    def run(self, campaign: Campaign, indices: Sequence[int], *, overwrite_record: bool = False
+            ) -> Iterator[EpisodeResult]:
+        if not indices:
+            return
+        with _torch_threads(1):
+            runner = EpisodeRunner(campaign, overwrite_record)
+            try:
+                for i in indices:
+                    yield runner.run(i)
+            finally:
+                runner.close()
+
+
+_POOL: dict[str, Any] = {}  # per worker process: the campaign and its EpisodeRunner
+
+
+def _pool_init(campaign: Campaign, overwrite_record: bool) -> None:
+    import threading
+
     import torch
 
     torch.set_num_threads(1)
-    from .envs import make_env
+    _POOL.update(campaign=campaign, overwrite=overwrite_record, runner=None)
+    parent = os.getppid()
 
-    env = make_env(task, **env_kw)
-    try:
-        ctrl = make_controller(policy_spec, env)
-        out = []
-        for i in indices:
-            out.append(asdict(_one(env, ctrl, task, i, seed, record)))
-        return out
-    finally:
-        env.close()
+    def orphan_watch() -> None:  # a killed campaign (SIGKILL) must not leave its workers behind
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=orphan_watch, name="orphan-watch", daemon=True).start()
 
 
-def _one(env, ctrl, task: str, i: int, seed: int, record: str | None) -> EpisodeResult:
-    """Campaign episode ``i`` (reset seed ``seed + i``), recorded under ``record`` if given."""
-    writer = None
-    if record:
-        from .data.store import EpisodeMeta, EpisodeWriter
-
-        spec = env.spec
-        cams = {"rgb": env.camera("left"), "rgb_right": env.camera("right")} if hasattr(env, "camera") else {}
-        meta = EpisodeMeta(fps=spec.control_hz, task=task, cameras=cams, action_names=list(spec.action_names),
-                           state_names=list(spec.state_names))
-        writer = EpisodeWriter(Path(record) / f"eval_{seed + i:06d}", meta)
-    r = run_episode(env, ctrl, seed + i, episode_options(task, i), writer=writer)
-    r.index = i
-    return r
+def _pool_run(i: int) -> dict[str, Any]:
+    if _POOL["runner"] is None:  # built in the first task, so that its errors reach the caller
+        _POOL["runner"] = EpisodeRunner(_POOL["campaign"], _POOL["overwrite"])
+    return asdict(_POOL["runner"].run(i))
 
 
-def evaluate(policy: str, task: str, episodes: int, seed: int = 1000, workers: int = 1, record: str | None = None,
-             progress: bool = True, env_kw: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run a campaign; returns the summary dict (with per-episode results under ``results``)."""
-    from tqdm import tqdm
+class PoolExecutor:
+    """Episodes in ``workers`` spawned processes on this machine (each builds its env and controller
+    once, one torch thread each); results arrive as they finish."""
 
-    if episodes <= 0:
-        raise ValueError(f"episodes must be positive, got {episodes}")
-    env_kw = dict(env_kw or {})
-    t0 = time.perf_counter()
-    workers = max(1, min(int(workers), episodes))
-    results: list[EpisodeResult] = []
-    bar = tqdm(total=episodes, desc=f"eval {Path(policy).name if policy != 'expert' else 'expert'} on {task}",
-               disable=not progress, unit="ep")
-    if workers == 1:
-        from .envs import make_env
+    def __init__(self, workers: int) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers)
 
-        env = make_env(task, **env_kw)
-        try:
-            ctrl = make_controller(policy, env)
-            for i in range(episodes):
-                results.append(_one(env, ctrl, task, i, seed, record))
-                bar.update(1)
-                bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
-        finally:
-            env.close()
-    else:
+    def run(self, campaign: Campaign, indices: Sequence[int], *, overwrite_record: bool = False
+            ) -> Iterator[EpisodeResult]:
+        if not indices:
+            return
         import multiprocessing as mp
 
-        chunks = [list(range(w, episodes, workers)) for w in range(workers)]
-        # one episode per task so the progress bar moves; each worker process keeps its env per call
-        jobs = [(policy, task, [i], seed, record, env_kw) for c in chunks for i in c]
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for out in pool.imap_unordered(_worker, jobs):
-                results.extend(EpisodeResult(**r) for r in out)
-                bar.update(len(out))
-    bar.close()
-    results.sort(key=lambda r: r.index)
-    order = ["reach", "grasp", "lift", "place"]
-    summary = summarize(results, [m for m in order if any(m in r.milestones for r in results)])
-    summary.update({"policy": policy, "task": task, "seed": seed, "wall_s": time.perf_counter() - t0,
-                    "episodes_per_min": episodes / max(1e-9, time.perf_counter() - t0) * 60.0,
-                    "results": [asdict(r) for r in results]})
+        n = min(self.workers, len(indices))
+        with mp.get_context("spawn").Pool(n, initializer=_pool_init, initargs=(campaign, overwrite_record)) as pool:
+            for d in pool.imap_unordered(_pool_run, list(indices)):
+                yield EpisodeResult(**d)
+
+
+def default_results_path(campaign: Campaign, json_out: str | None = None, markdown: str | None = None) -> Path:
+    """Beside the requested output (``out.json`` -> ``out.results.jsonl``; else beside the markdown),
+    else ``eval_<policy>_<task>_seed<S>_n<N>.results.jsonl`` in the current directory."""
+    for out in (json_out, markdown):
+        if out:
+            return Path(out).with_suffix(".results.jsonl")
+    name = "expert" if campaign.policy == "expert" else Path(campaign.policy).resolve().name
+    return Path(f"eval_{name}_{campaign.task}_seed{campaign.seed}_n{campaign.episodes}.results.jsonl")
+
+
+def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Executor | None = None,
+                 resume: bool = False, progress: bool = True, fsync: bool = True) -> dict[str, Any]:
+    """Run the episodes of ``campaign`` the results file does not have yet, appending each one as it
+    finishes; returns the summary computed from the file (``eval_report.campaign_summary``) plus
+    this run's ``wall_s``, ``episodes_run``, ``episodes_resumed`` and ``episodes_per_min``."""
+    from tqdm import tqdm
+
+    executor = executor or SerialExecutor()
+    t0 = time.perf_counter()
+    from . import __version__
+
+    with ResultsWriter(results, campaign.identity(), resume=resume, fsync=fsync,
+                       info={"stereopatch": __version__}) as writer:
+        done = len(writer.done)
+        todo = [i for i in range(campaign.episodes) if i not in writer.done]
+        wins = sum(r.success for r in writer.done.values())
+        name = "expert" if campaign.policy == "expert" else Path(campaign.policy).name
+        with tqdm(total=campaign.episodes, initial=done, desc=f"eval {name} on {campaign.task}", unit="ep",
+                  disable=not progress) as bar:
+            if done:
+                bar.set_postfix(success=f"{wins}/{done}", resumed=done)
+            with contextlib.closing(executor.run(campaign, todo, overwrite_record=resume)) as it:
+                for r in it:
+                    r.finished = time.time()
+                    writer.append(r)
+                    wins += bool(r.success)
+                    bar.update(1)
+                    bar.set_postfix(success=f"{wins}/{len(writer.done)}")
+    wall = time.perf_counter() - t0
+    summary = campaign_summary(read_results(results))
+    summary.update({"wall_s": wall, "episodes_run": len(todo), "episodes_resumed": done,
+                    "episodes_per_min": len(todo) / max(wall, 1e-9) * 60.0})
     return summary
 
 
-def eval_cli(policy: str, task: str = "stack_extract", episodes: int = 50, seed: int = 1000, workers: int = 1,
-             json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None, markdown: str | None = None, record: str | None = None,
-             quiet: bool = False) -> int:
+def evaluate(policy: str, task: str, episodes: int, seed: int = 1000, workers: int = 1, record: str | None = None,
+             progress: bool = True, env_kw: dict[str, Any] | None = None, *, results: str | os.PathLike | None = None,
+             resume: bool = False, executor: Executor | None = None, fsync: bool = True) -> dict[str, Any]:
+    """Run a campaign; returns the summary dict (per-episode results under ``results``).
+
+    ``results``: the results file (JSON lines) the episodes are appended to; ``resume`` continues
+    the campaign it holds. Without ``results`` a temporary file is used and removed afterwards.
+    ``executor`` replaces the default (``SerialExecutor`` for one worker, else ``PoolExecutor``)."""
+    campaign = Campaign(policy, task, int(episodes), int(seed), dict(env_kw or {}), record)
+    if executor is None:
+        executor = SerialExecutor() if int(workers) <= 1 else PoolExecutor(int(workers))
+    if results is not None:
+        return run_campaign(campaign, results, executor=executor, resume=resume, progress=progress, fsync=fsync)
+    with tempfile.TemporaryDirectory(prefix="stereopatch-eval-") as tmp:
+        summary = run_campaign(campaign, Path(tmp) / "results.jsonl", executor=executor, progress=progress,
+                               fsync=False)
+    summary["results_file"] = None
+    return summary
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+
+
+def _write_atomic(path: str | os.PathLike, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_report(summary: dict[str, Any], json_out: str | None = None, markdown: str | None = None) -> str:
+    """Write the summary JSON and/or the markdown table; returns the table."""
+    table = markdown_table(summary, title=report_title(summary))
+    if json_out:
+        _write_atomic(json_out, json.dumps(summary, indent=2))
+    if markdown:
+        _write_atomic(markdown, table + "\n")
+    return table
+
+
+def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: int = 50, seed: int = 1000,
+             workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
+             markdown: str | None = None, record: str | None = None, results: str | None = None,
+             resume: bool = False, report_only: str | None = None, quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
+
+    Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
+    and odd ones at heldout positions (kinds between / beyond), reported separately. Every finished
+    episode is appended at once to a results file (JSON lines, fsynced) and the summary is computed
+    from that file: a killed campaign loses no finished episode and continues with --resume, and
+    --report-only FILE redoes the report from the file. An existing results file is never
+    overwritten: without --resume it is refused. Milestones are cumulative: an episode counts for a
+    milestone only if it also reached every earlier one in the task's order.
 
     Args:
         policy: a policy checkpoint directory, or ``expert`` for the task's scripted expert.
         task: built-in task (stack_extract, pick_place).
-        episodes: number of rollouts; episode i uses reset seed ``seed + i``.
+        episodes: number of rollouts.
         seed: first reset seed (pick seeds the policy was not trained on).
         workers: worker processes on this machine.
         json_out: write the summary (with per-episode results) to this JSON file.
         markdown: write the paper-style table to this markdown file.
         record: record every rollout as a native episode under this folder.
+        results: results file (JSON lines); default beside --json (X.json -> X.results.jsonl), else beside --markdown, else in the current folder.
+        resume: continue the campaign in the results file, running only the episodes it lacks (same policy, task, seed, episodes required).
+        report_only: only write the report (--json, --markdown, printed table) from this results file (or an older summary JSON); runs nothing.
         quiet: no progress bar.
     """
-    if policy != "expert" and not os.path.isdir(policy):
-        raise SystemExit(f"eval: policy {policy!r} is neither 'expert' nor a checkpoint directory")
-    summary = evaluate(policy, task, episodes, seed, workers, record, progress=not quiet)
-    table = markdown_table(summary, title=f"{Path(policy).name} on {task} (seeds {seed}..{seed + episodes - 1})")
-    if json_out:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(summary, indent=2))
-    if markdown:
-        Path(markdown).write_text(table + "\n")
+    try:
+        if report_only:
+            summary = campaign_summary(read_results(report_only))
+        else:
+            if policy is None:
+                raise SystemExit("eval: --policy is required (a checkpoint directory or 'expert'), "
+                                 "unless --report-only FILE is given")
+            if policy != "expert" and not os.path.isdir(policy):
+                raise SystemExit(f"eval: policy {policy!r} is neither 'expert' nor a checkpoint directory")
+            if episodes <= 0:
+                raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
+            campaign = Campaign(policy, task, episodes, seed, {}, record)
+            path = Path(results) if results else default_results_path(campaign, json_out, markdown)
+            if not quiet:
+                print(f"eval: results file {path}", file=sys.stderr)
+            summary = run_campaign(campaign, path, resume=resume, progress=not quiet,
+                                   executor=SerialExecutor() if workers <= 1 else PoolExecutor(workers))
+    except ResultsFileError as e:
+        raise SystemExit(f"eval: {e}") from None
+    table = write_report(summary, json_out, markdown)
     print(table)
+    if not summary["complete"]:
+        miss = summary["missing"]
+        print(f"eval: incomplete campaign: {len(miss)} episode(s) missing (indices {miss[:10]}"
+              f"{' ...' if len(miss) > 10 else ''}); continue it with --resume", file=sys.stderr)
     return 0

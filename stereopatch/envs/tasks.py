@@ -8,11 +8,15 @@
   the gripper. Success: the top block is lifted >= 5 cm and no other block is lifted; failures
   ``multi`` (more than one block lifted), ``empty`` (nothing lifted: the gripper closed on air, or
   the episode timed out with nothing lifted). Milestones ``reach``, ``grasp``, ``lift``.
-- ``pick_place``: a block at one of the positions of a 3x3 anchor grid (``split="seen"``) or at a
-  held-out position (``"between"`` anchors, up to 5 cm ``"beyond"`` them, or ``"heldout"`` /
-  ``"held_out"`` = either); place it in the green target zone. Success: the block rests inside the zone, released.
-  Failures ``dropped`` (released outside the zone), ``empty`` (timed out with nothing lifted),
-  ``timeout``. Milestones ``reach``, ``grasp``, ``lift``, ``place``.
+- ``pick_place``: a block at one of the positions of a 3x3 anchor grid or at a held-out position;
+  place it in the green target zone. Two splits (``SPLITS``): ``"seen"`` (an anchor) and
+  ``"heldout"``, whose positions are of one of two kinds (``POSITION_KINDS``): ``"between"``
+  anchors or up to 5 cm ``"beyond"`` the grid (``"heldout"`` draws either with equal chance;
+  ``split="between"`` / ``"beyond"`` asks for one kind; the older spelling ``"held_out"`` is read
+  as ``"heldout"``). ``task_state()`` and the step extras report ``split`` and ``position_kind``.
+  Success: the block rests inside the zone, released. Failures ``dropped`` (released outside the
+  zone), ``empty`` (timed out with nothing lifted), ``timeout``. Milestones ``reach``, ``grasp``,
+  ``lift``, ``place``.
 
 ``make_env(task, **kw)`` builds a task by name; ``preset="paper"`` (or ``image_size=(320, 640)``)
 selects the paper resolution.
@@ -27,6 +31,29 @@ import numpy as np
 from .tabletop import PRESET_IMAGE_SIZES, TABLE_Z, TabletopConfig, TabletopEnv, mujoco, speckle_material
 
 PARK_X = 0.65  # unused blocks rest here, outside every camera's view
+
+# pick_place split vocabulary, shared by the env, evaluation campaigns and their reports
+SPLITS = ("seen", "heldout")
+POSITION_KINDS = ("seen", "between", "beyond")  # a held-out position is "between" or "beyond"
+SPLIT_ALIASES = {"held_out": "heldout", "held-out": "heldout"}  # older spellings, still read
+
+
+def canonical_split(name: str) -> str:
+    """``name`` in the current vocabulary: a split (``seen``, ``heldout``) or one held-out kind
+    (``between``, ``beyond``); older spellings map to ``heldout``. Raises ValueError otherwise."""
+    name = SPLIT_ALIASES.get(name, name)
+    if name not in SPLITS + POSITION_KINDS[1:]:
+        raise ValueError(f"pick_place: split must be one of {SPLITS} (or a held-out kind {POSITION_KINDS[1:]}), "
+                         f"got {name!r}")
+    return name
+
+
+def split_of(name: str | None) -> str | None:
+    """The split a split name or position kind belongs to (``between``/``beyond`` -> ``heldout``)."""
+    if name is None:
+        return None
+    name = SPLIT_ALIASES.get(name, name)
+    return "heldout" if name in POSITION_KINDS[1:] else name
 
 
 def _set_box_size(model: mujoco.MjModel, geom: int, half: np.ndarray, density: float) -> None:
@@ -174,7 +201,8 @@ class PickPlaceEnv(TabletopEnv):
 
     task_name = "pick_place"
     milestone_names = ("reach", "grasp", "lift", "place")
-    SPLITS = ("seen", "between", "beyond", "heldout")
+    SPLITS = SPLITS
+    POSITION_KINDS = POSITION_KINDS
     DENSITY = 500.0
     HALF = 0.02  # cube half size
     ANCHOR_X = (-0.16, -0.08, 0.0)
@@ -183,12 +211,10 @@ class PickPlaceEnv(TabletopEnv):
     TARGET = (0.15, 0.0)
     TARGET_HALF = 0.04
 
-    ALIASES = {"held_out": "heldout", "held-out": "heldout"}
+    ALIASES = SPLIT_ALIASES
 
     def __init__(self, config: TabletopConfig | None = None, split: str = "seen", **overrides: Any) -> None:
-        split = self.ALIASES.get(split, split)
-        if split not in self.SPLITS:
-            raise ValueError(f"pick_place: split must be one of {self.SPLITS}, got {split!r}")
+        split = canonical_split(split)
         overrides.setdefault("max_steps", 150)
         super().__init__(config, **overrides)
         self.split = split
@@ -198,6 +224,7 @@ class PickPlaceEnv(TabletopEnv):
         self.anchors = np.array([[x, y] for y in self.ANCHOR_Y for x in self.ANCHOR_X])
         self._z0 = 0.0
         self._pos_kind = "seen"
+        self._split: str | None = "seen"
 
     def _task_xml(self) -> tuple[str, str]:
         assets = speckle_material("m_object", (0.8, 0.2, 0.15)) + speckle_material("m_zone", (0.3, 0.7, 0.35), 32)
@@ -210,7 +237,9 @@ class PickPlaceEnv(TabletopEnv):
         return assets, bodies
 
     def sample_position(self, rng: np.random.Generator, split: str) -> tuple[np.ndarray, str]:
-        """An object position (2,) for ``split`` and the kind it is (``seen``/``between``/``beyond``)."""
+        """An object position (2,) for ``split`` (a split or a held-out kind, see ``canonical_split``)
+        and the kind it is (``seen``/``between``/``beyond``)."""
+        split = canonical_split(split)
         if split == "heldout":
             split = "between" if rng.random() < 0.5 else "beyond"
         if split == "seen":
@@ -229,16 +258,13 @@ class PickPlaceEnv(TabletopEnv):
         raise RuntimeError("pick_place: could not sample a held-out position")  # pragma: no cover
 
     def _task_reset(self, rng: np.random.Generator, options: dict[str, Any]) -> np.ndarray:
-        split = self.ALIASES.get(options.get("split", self.split), options.get("split", self.split))
         if "position" in options:
             xy, kind = np.asarray(options["position"], dtype=np.float64).reshape(2), "given"
         elif "anchor" in options:
             xy, kind = self.anchors[int(options["anchor"])].copy(), "seen"
         else:
-            if split not in self.SPLITS:
-                raise ValueError(f"pick_place: split must be one of {self.SPLITS}, got {split!r}")
-            xy, kind = self.sample_position(rng, split)
-        self._pos_kind = kind
+            xy, kind = self.sample_position(rng, canonical_split(options.get("split", self.split)))
+        self._pos_kind, self._split = kind, split_of(kind) if kind != "given" else None
         _set_free_pose(self.data, self._obj_qadr, np.array([xy[0], xy[1], TABLE_Z + self.HALF]))
         return np.array([rng.uniform(0.12, 0.18), rng.uniform(-0.06, 0.06), rng.uniform(0.18, 0.22)])
 
@@ -259,7 +285,7 @@ class PickPlaceEnv(TabletopEnv):
         grasp = bool(self._grip_cmd > 0.5 and touched == 2)
         placed = bool(resting and self._in_zone(p) and self._milestones.get("lift", False))
         reached = {"reach": reach, "grasp": grasp, "lift": dz > 0.02, "place": placed}
-        extras = {"object_pos": [float(x) for x in p], "position_kind": self._pos_kind}
+        extras = {"object_pos": [float(x) for x in p], "split": self._split, "position_kind": self._pos_kind}
         if placed:
             return True, reached, None, extras
         if self._milestones.get("lift", False) and resting and not self._in_zone(p) and g[2] - p[2] > 0.03:
@@ -272,13 +298,15 @@ class PickPlaceEnv(TabletopEnv):
     def task_state(self) -> dict[str, Any]:
         st = super().task_state()
         st.update(object_pos=self.data.geom_xpos[self._obj].copy(), object_half=self.HALF,
-                  target=np.array(self.TARGET), target_half=self.TARGET_HALF, position_kind=self._pos_kind)
+                  target=np.array(self.TARGET), target_half=self.TARGET_HALF, split=self._split,
+                  position_kind=self._pos_kind)
         return st
 
     def _make_spec(self):  # type: ignore[no-untyped-def]
         spec = super()._make_spec()
         spec.extras.update(anchors=[[float(x), float(y)] for y in self.ANCHOR_Y for x in self.ANCHOR_X],
-                           target=list(self.TARGET), target_half=self.TARGET_HALF, splits=list(self.SPLITS))
+                           target=list(self.TARGET), target_half=self.TARGET_HALF, splits=list(self.SPLITS),
+                           position_kinds=list(self.POSITION_KINDS))
         return spec
 
 
