@@ -29,6 +29,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from .jsonsafe import jsonable
+
 FORMAT = "stereopatch-eval-results"
 VERSION = 1
 # what must agree for a results file to continue a campaign (``policy`` itself may move: its id counts)
@@ -58,7 +60,7 @@ class EpisodeResult:
     finished: float | None = None
 
     def to_line(self) -> str:
-        return json.dumps({"type": "episode", **asdict(self)}, allow_nan=False)
+        return json.dumps(jsonable({"type": "episode", **asdict(self)}, unknown="str"), allow_nan=False)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EpisodeResult:
@@ -225,7 +227,7 @@ class ResultsWriter:
                 header = {"type": "campaign", "format": FORMAT, "version": VERSION, "campaign": campaign,
                           "info": {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                                    **(info or {})}}
-                self._write(json.dumps(header, allow_nan=False))
+                self._write(json.dumps(jsonable(header, unknown="str"), allow_nan=False))
                 _fsync_dir(self.path.parent)
             else:
                 self._resume(campaign)

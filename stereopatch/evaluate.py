@@ -34,6 +34,7 @@ import tyro
 from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_rate, markdown_table,  # noqa: F401
                           report_title, summarize, wilson_interval)
 from .eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results  # noqa: F401
+from .jsonsafe import jsonable
 
 SCHEDULE = "episode i: reset seed seed+i; pick_place: even i seen, odd i heldout"
 
@@ -363,7 +364,7 @@ def write_report(summary: dict[str, Any], json_out: str | None = None, markdown:
     """Write the summary JSON and/or the markdown table; returns the table."""
     table = markdown_table(summary, title=report_title(summary))
     if json_out:
-        _write_atomic(json_out, json.dumps(summary, indent=2))
+        _write_atomic(json_out, json.dumps(jsonable(summary, unknown="str"), indent=2, allow_nan=False))
     if markdown:
         _write_atomic(markdown, table + "\n")
     return table

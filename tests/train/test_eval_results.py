@@ -125,3 +125,18 @@ def test_older_split_names_and_summary_json_are_read(tmp_path):
     with open(q, "a") as f:
         f.write(json.dumps({"type": "episode", **old["results"][1]}) + "\n")
     assert read_results(q).episodes[0].split == "heldout"
+
+
+def test_values_json_cannot_hold_are_stored_safely(tmp_path):
+    import math
+
+    import numpy as np
+
+    p = tmp_path / "r.jsonl"
+    r = _ep(0)
+    r.extras = {"lift_m": np.array([0.01, float("nan")]), "n": np.int64(3)}
+    with ResultsWriter(p, {**CAMPAIGN, "env": {"image_size": (160, 320)}}) as w:
+        w.append(r)
+    back = read_results(p)
+    assert back.episodes[0].extras == {"lift_m": [0.01, None], "n": 3}
+    assert back.campaign["env"] == {"image_size": [160, 320]} and not math.isnan(back.episodes[0].wall_s)
