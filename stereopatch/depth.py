@@ -1,4 +1,4 @@
-"""Depth sources: where the metric depth of an observation comes from (DESIGN.md section 7).
+"""Depth sources: where the metric depth of an observation comes from (docs/simulator.md, depth sources).
 
 All sources share one small protocol::
 

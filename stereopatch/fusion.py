@@ -1,6 +1,6 @@
 """StereoPatch fusion: asymmetric blocks that retrieve depth evidence into RGB-indexed tokens.
 
-Block l (paper section III-C, DESIGN.md section 5):
+Block l (paper section III-C; docs/model.md):
 
     Rbar = SA_R(R; P)          Dbar = SA_D(D; P)            (pre-norm self-attention, residual)
     q = W_Q LN(Rbar + P)       k = W_K (Dbar + P)           v = W_V Dbar

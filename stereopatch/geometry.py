@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .types import CameraModel, ShapeError
+from .types import CameraModel, ShapeError, scale_intrinsics  # noqa: F401 - re-exported
 
 
 def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
@@ -18,21 +18,6 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
     (MuJoCo's convention): ``fy = (H/2) / tan(fovy/2)``, ``fx = fy``, principal point at the centre."""
     fy = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
     return np.array([[fy, 0.0, (width - 1) / 2.0], [0.0, fy, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
-    """``K`` for an image resized from ``src_wh`` to ``dst_wh`` (width, height), pixel-centre convention:
-    ``u' = (u + 0.5) * s - 0.5``."""
-    sx = dst_wh[0] / src_wh[0]
-    sy = dst_wh[1] / src_wh[1]
-    K = np.asarray(K, dtype=np.float64)
-    out = K.copy()
-    out[0, 0] = K[0, 0] * sx
-    out[0, 1] = K[0, 1] * sx
-    out[1, 1] = K[1, 1] * sy
-    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 def opencv_pose_from_mujoco(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Perception: frozen encoders + trainable projections + StereoPatch fusion or a control variant.
 
-Split in two so frozen work can be cached (DESIGN.md section 6, training data path):
+Split in two so frozen work can be cached (docs/data.md, the frozen-feature cache):
 
 - ``features(rgb, depth)`` runs only frozen, parameter-free-to-train parts and returns a dict of
   feature tensors (``{"rgb": (B, N_p, C_R), "depth": (B, N_p, C_D)}``, or ``{"raw": ...}`` for the raw

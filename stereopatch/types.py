@@ -1,6 +1,6 @@
 """Core data types shared by the model library, the data layer and the workbench.
 
-Conventions (DESIGN.md section 4):
+Conventions (docs/architecture.md, conventions):
 - images are ``(H, W, 3) uint8``; depth is ``(H, W) float32`` metres registered to the reference
   (left) RGB image; ``0`` or a non-finite value marks an invalid depth pixel;
 - cameras follow OpenCV: x right, y down, z forward; ``K`` maps camera coordinates to pixels whose
@@ -27,6 +27,21 @@ def _check(name: str, arr: np.ndarray, ndim: int, last: int | None = None) -> No
     if arr.ndim != ndim or (last is not None and arr.shape[-1] != last):
         want = f"{ndim}-D" + (f" with last dim {last}" if last is not None else "")
         raise ShapeError(f"{name}: expected {want}, got shape {tuple(arr.shape)}")
+
+
+def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
+    """``K`` for an image resized from ``src_wh`` to ``dst_wh`` (width, height), pixel-centre convention:
+    ``u' = (u + 0.5) * s - 0.5``."""
+    sx = dst_wh[0] / src_wh[0]
+    sy = dst_wh[1] / src_wh[1]
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[0, 0] = K[0, 0] * sx
+    out[0, 1] = K[0, 1] * sx
+    out[1, 1] = K[1, 1] * sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
 
 
 @dataclass(frozen=True)
@@ -65,9 +80,7 @@ class CameraModel:
         return out
 
     def resized(self, width: int, height: int) -> "CameraModel":
-        """The same camera for the image resized to ``width x height`` (see geometry.scale_intrinsics)."""
-        from .geometry import scale_intrinsics
-
+        """The same camera for the image resized to ``width x height`` (see :func:`scale_intrinsics`)."""
         K = scale_intrinsics(self.K, (self.width, self.height), (width, height))
         return CameraModel(K=K, T_world_from_cam=self.T_world_from_cam, width=width, height=height)
 
@@ -90,7 +103,7 @@ class CameraModel:
 
 @dataclass
 class Observation:
-    """One observation of the scene and the robot (DESIGN.md section 4).
+    """One observation of the scene and the robot (docs/architecture.md, conventions).
 
     rgb        (H, W, 3) uint8   reference (left) top-view image
     depth      (H, W) float32    metres, registered to ``rgb``; 0 / non-finite = invalid

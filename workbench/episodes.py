@@ -1,12 +1,43 @@
 """Small facts about recorded episodes that several layers of the workbench need.
 
-Pure helpers (no model, no UI): which action dimensions are end-effector positions. They sit below
-the diagnostics engine, the recorder and the front ends, so each of those may use them.
+Pure helpers (no model, no UI), below the diagnostics engine, the recorder, the Session and the
+command-line tools, so each of them uses the same rule and the same message:
+
+- :func:`check_frame`: a frame index checked against an episode's length;
+- :class:`NamedEpisode`: an episode seen under the name the caller knows it by;
+- :func:`xyz_dims`: which action dimensions are end-effector positions.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
+
+
+def check_frame(name: str, n: int, t: int, *, negative: bool = False, error: type[Exception] = ValueError) -> int:
+    """Frame ``t`` of the ``n``-frame episode ``name`` as an index in ``0..n-1``; raises ``error``
+    (a ValueError subclass of the caller's) saying what the range is. ``negative``: ``-1`` is the last
+    frame, ``-n`` the first."""
+    t = int(t)
+    if n == 0:
+        raise error(f"episode {name!r} has no frames")
+    lo = -n if negative else 0
+    if not lo <= t < n:
+        raise error(f"frame {t} is out of range for episode {name!r} with {n} frames (0..{n - 1})")
+    return t + n if t < 0 else t
+
+
+class NamedEpisode:
+    """An episode under the name the caller knows it by (a Session id, a path relative to an episode
+    root: nested folders may share a folder name). Everything else is the episode's own."""
+
+    def __init__(self, episode: Any, name: str):
+        self._episode, self.name = episode, name
+
+    def __len__(self) -> int:
+        return len(self._episode)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._episode, attr)
 
 
 def xyz_dims(names: Sequence[str] | None) -> list[int] | None:

@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from .episodes import NamedEpisode, check_frame
 from .errors import NotFound, PathNotAllowed, SessionError
 
 ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
@@ -368,12 +369,8 @@ class Session:
         return len(self.episode(eid))
 
     def check_frame(self, eid: str, t: int) -> int:
-        n = self.frames(eid)
-        if n == 0:
-            raise SessionError(f"episode {eid!r} has no frames")
-        if not 0 <= int(t) < n:
-            raise SessionError(f"frame {t} is out of range for episode {eid!r} with {n} frames (0..{n - 1})")
-        return int(t)
+        """``t`` as a frame index of episode ``eid`` (SessionError when out of range)."""
+        return check_frame(eid, self.frames(eid), t, error=SessionError)
 
     def observation(self, eid: str, t: int) -> Any:
         """Frame ``t`` of episode ``eid`` as an Observation (cached)."""
@@ -529,17 +526,7 @@ class Session:
         key = ("auto_swaps", name, int(k), int(seed), max_pairs, tuple(phases))
 
         def compute() -> dict[str, Any]:
-            class Named:
-                def __init__(self, ep: Any, eid: str):
-                    self._ep, self.name = ep, eid
-
-                def __len__(self) -> int:
-                    return len(self._ep)
-
-                def __getattr__(self, a: str) -> Any:
-                    return getattr(self._ep, a)
-
-            eps = [Named(self.episode(e), e) for e in self.episode_ids()]
+            eps = [NamedEpisode(self.episode(e), e) for e in self.episode_ids()]
             refs = plan_stack_pairs(eps, phases=phases, max_pairs=max_pairs)
             if not refs:
                 raise SessionError("no automatic pairs: they need stack_extract episodes at the same stack "

@@ -1,7 +1,7 @@
 """Frozen-feature cache: encoder patch tokens computed once per (dataset, encoder, grid, preprocessing).
 
 Because the encoders are frozen, ``Perception.features`` is a pure function of the images; training
-then touches only projections, fusion and head (DESIGN.md section 6). Layout::
+then touches only projections, fusion and head (docs/data.md). Layout::
 
     <root>/<perception key>/<episode name>-<episode fingerprint>.safetensors
 

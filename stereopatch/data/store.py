@@ -1,4 +1,4 @@
-"""Native episode store: one folder per episode, zarr v3 arrays + a JSON manifest (DESIGN.md 6).
+"""Native episode store: one folder per episode, zarr v3 arrays + a JSON manifest (docs/data.md).
 
 Layout of an episode folder::
 

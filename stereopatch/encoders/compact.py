@@ -3,7 +3,7 @@
 They are the offline default: no weights to download, a few milliseconds per image on a 2-core CPU,
 and the same token layout as the real encoders (one token per patch cell, row-major, no prefix).
 Random frozen attention layers mix local content away while a fixed random conv stem with a
-nonlinearity and total stride = patch keeps it (DESIGN.md section 5), so these are conv stems.
+nonlinearity and total stride = patch keeps it (docs/model.md, encoders), so these are conv stems.
 The weights are deterministic in ``seed`` and are saved with a checkpoint anyway, so a checkpoint
 never depends on torch's random number generator staying the same across versions.
 """

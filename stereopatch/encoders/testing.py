@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-# transformers DINOv3ViTConfig fields of the released ViT-S/16 (DESIGN.md section 5)
+# transformers DINOv3ViTConfig fields of the released ViT-S/16 (docs/model.md)
 DINOV3_SIZES = {
     "vits16": dict(hidden_size=384, intermediate_size=1536, num_hidden_layers=12, num_attention_heads=6,
                    num_register_tokens=4, patch_size=16),

@@ -1,4 +1,4 @@
-"""The environment protocol (DESIGN.md section 4).
+"""The environment protocol (docs/architecture.md, conventions).
 
 The built-in simulator, a remote robot behind the bridge and any foreign simulator all look like
 this to the rollout runner::

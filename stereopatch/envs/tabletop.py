@@ -104,7 +104,7 @@ def _scene_xml(cfg: TabletopConfig, task_assets: str, task_bodies: str) -> str:
     cx, cz, b = cfg.camera_x, cfg.camera_height + TABLE_Z, cfg.baseline
     q = cfg.finger_open
     # Tight solref/solimp and elliptic cones with impratio 10 keep stacks still and grasps firm
-    # (DESIGN.md section 7). Fingers: condim 4, friction 2, kp 400, force range 15 N.
+    # (docs/simulator.md). Fingers: condim 4, friction 2, kp 400, force range 15 N.
     return f"""
 <mujoco model="stereopatch_tabletop">
   <compiler angle="radian" autolimits="true"/>

@@ -1,4 +1,4 @@
-"""Tabletop tasks and the task registry (DESIGN.md section 7).
+"""Tabletop tasks and the task registry (docs/simulator.md).
 
 - ``stack_extract``: 1-4 identical stacked blocks at one of five locations right under the
   reference camera; lift exactly the top one. From the high, narrow top view every stack height

@@ -1,4 +1,4 @@
-"""StereoPatch fusion and the controls, checked against the definitions of DESIGN.md section 5."""
+"""StereoPatch fusion and the controls, checked against the definitions of docs/model.md."""
 
 import pytest
 import torch

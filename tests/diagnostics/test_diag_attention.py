@@ -1,4 +1,4 @@
-"""Attention maps and head statistics against DESIGN.md section 8 (synthetic and captured traces)."""
+"""Attention maps and head statistics against their definitions in docs/diagnostics.md (synthetic and captured traces)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Patch-grid support (rho, coverage, N_eff) against DESIGN.md section 8."""
+"""Patch-grid support (rho, coverage, N_eff) against its definition in docs/diagnostics.md."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Latency budget arithmetic (DESIGN.md section 8: p50/p95 per stage, serial sums, control budget)."""
+"""Latency budget arithmetic (docs/diagnostics.md: p50/p95 per stage, serial sums, control budget)."""
 
 import numpy as np
 import pytest

@@ -524,7 +524,7 @@ def test_defm_channels_equal_the_official_numpy_function(official, rng):
     ch = defm_depth_channels(torch.from_numpy(z))
     for b in range(z.shape[0]):
         want = convert(z[b])
-        assert want.dtype == np.float64  # numpy 2 promotion, as DESIGN.md measured
+        assert want.dtype == np.float64  # numpy 2 promotion, as in DeFM's own pipeline (encoders/defm.py)
         np.testing.assert_allclose(ch[b].permute(1, 2, 0).numpy(), want, atol=1e-7, rtol=1e-7)
         np.testing.assert_allclose(defm_preprocess(torch.from_numpy(z[b:b + 1]), (28, 42))[0].numpy(),
                                    _official_pipeline(z[b], (28, 42), convert), atol=2e-6, rtol=1e-6)

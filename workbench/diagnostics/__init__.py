@@ -1,4 +1,4 @@
-"""Diagnostics engine (DESIGN.md section 8): pure functions from a policy and frames to numpy arrays
+"""Diagnostics engine (definitions in docs/diagnostics.md): pure functions from a policy and frames to numpy arrays
 and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi or rerun.
 
 - ``attention``: cross-attention maps, head statistics, attended 3-D points (AttentionBundle)

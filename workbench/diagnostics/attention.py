@@ -1,4 +1,4 @@
-"""Cross-attention maps and head statistics for any RGB patch of one frame (DESIGN.md section 8).
+"""Cross-attention maps and head statistics for any RGB patch of one frame (docs/diagnostics.md).
 
 An :class:`AttentionBundle` is built once per frame from the captured :class:`~stereopatch.types.Trace`
 (one forward pass); every patch's maps, head statistics, bias maps and attended 3-D points are then

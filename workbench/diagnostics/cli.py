@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional
 
+from ..episodes import NamedEpisode, check_frame
+
 PROG = "workbench"
 
 
@@ -93,13 +95,7 @@ def _select_episode(root: str, episode: str):
 
 
 def _frame(ep: Any, t: int):
-    n = len(ep)
-    if n == 0:
-        raise DiagnosticsInputError(f"episode {ep.name!r} has no frames")
-    if not -n <= t < n:
-        raise DiagnosticsInputError(f"frame {t} is out of range for episode {ep.name!r} with {n} frames "
-                                    f"(0..{n - 1})")
-    return ep.observation(t)
+    return ep.observation(check_frame(ep.name, len(ep), t, negative=True, error=DiagnosticsInputError))
 
 
 def _check_policy_frame(policy: Any, obs: Any, where: str) -> None:
@@ -342,19 +338,6 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
 # swap
 
 
-class _Named:
-    """An episode seen under its name relative to the episode root (nested folders may share names)."""
-
-    def __init__(self, ep: Any, name: str):
-        self._ep, self.name = ep, name
-
-    def __len__(self) -> int:
-        return len(self._ep)
-
-    def __getattr__(self, attr: str) -> Any:
-        return getattr(self._ep, attr)
-
-
 def _ref(s: str) -> tuple[str, int]:
     name, sep, t = s.rpartition("@")
     if not sep or not t.lstrip("-").isdigit():
@@ -411,7 +394,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
     if auto:
         from stereopatch.data.store import open_episode
 
-        eps = [_Named(open_episode(p), n) for n, p in _episodes(episodes)]
+        eps = [NamedEpisode(open_episode(p), n) for n, p in _episodes(episodes)]
         refs = plan_stack_pairs(eps, phases=phases, phase=phase, max_pairs=max_pairs)
         if not refs:
             raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs stack_extract episodes "

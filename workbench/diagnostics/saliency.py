@@ -1,4 +1,4 @@
-"""Action-response saliency of the perception and wrist tokens (DESIGN.md section 8, paper RQ4).
+"""Action-response saliency of the perception and wrist tokens (docs/diagnostics.md, paper RQ4).
 
 For the predicted (normalised) action chunk ``A_hat (H_chunk, A)`` of one frame and every token
 ``u_i`` of ``T_sp`` and of the wrist tokens:

@@ -1,4 +1,4 @@
-"""RGB / depth input swaps between frames (DESIGN.md section 8, paper RQ3).
+"""RGB / depth input swaps between frames (docs/diagnostics.md, paper RQ3).
 
 For a base frame ``(I, Z, W, s)`` and a donor frame ``(I', Z')``, with the wrist view ``W`` and the
 state ``s`` of the base kept fixed:

@@ -1,4 +1,4 @@
-"""Latency budget: warm batch-1 latency per stage against a control rate (DESIGN.md 8, paper RQ5).
+"""Latency budget: warm batch-1 latency per stage against a control rate (docs/diagnostics.md, paper RQ5).
 
 Each stage is timed on its own, warm (``warmup`` untimed runs first), at batch 1, ``reps`` times;
 a stage reports p50 and p95 in milliseconds. The serial sums ``sum p50`` and ``sum p95`` estimate

@@ -1,4 +1,4 @@
-"""Live closed-loop rollouts (DESIGN.md section 9): the runner (``runner``, its inference thread in
+"""Live closed-loop rollouts (docs/rollout.md): the runner (``runner``, its inference thread in
 ``planner``), safety filter, e-stop and watchdog (``safety``), the robot bridge (``bridge``: the
 WebSocket + msgpack server, re-exporting the ``BridgeEnv`` client of ``bridge_client``; constants
 in ``protocol``, wire encoding in ``codec``), robot drivers (``drivers``), recording into

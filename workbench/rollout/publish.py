@@ -1,4 +1,4 @@
-"""Latest-wins publishing from the control loop to viewers (DESIGN.md section 9).
+"""Latest-wins publishing from the control loop to viewers (docs/architecture.md, concurrency).
 
 ``Broadcast.publish(item)`` costs the control loop one short lock per subscriber and never
 waits: each :class:`Subscription` holds only the newest item, so a slow viewer simply sees fewer

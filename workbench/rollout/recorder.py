@@ -1,4 +1,4 @@
-"""Recording live rollouts into the native episode store while they run (DESIGN.md sections 6, 9).
+"""Recording live rollouts into the native episode store while they run (docs/data.md, docs/rollout.md).
 
 :class:`RolloutRecorder` owns one :class:`~stereopatch.data.store.EpisodeWriter` at a time on its
 own thread, so compression and fsync never stall the control loop. The runner hands it frames,

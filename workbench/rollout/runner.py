@@ -1,4 +1,4 @@
-"""The live rollout runner (DESIGN.md section 9).
+"""The live rollout runner (docs/rollout.md, the runner).
 
 A control thread owns the loop, one tick per control period of the environment::
 

@@ -1,4 +1,4 @@
-"""Safety for live rollouts: action filter, latched e-stop, watchdog (DESIGN.md section 9).
+"""Safety for live rollouts: action filter, latched e-stop, watchdog (docs/rollout.md, safety).
 
 - :class:`SafetyFilter` turns the controller's action into the one sent to the robot: non-finite
   actions become a hold, then clip to the action bounds, clip the position to the workspace box,

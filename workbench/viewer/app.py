@@ -66,7 +66,7 @@ class ClientViewer:
             self.compare = compare.ComparePanel(self)
         with tabs.add_tab("Data"):
             self.data = data.DataPanel(self)
-        with tabs.add_tab("Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py, issue 8)
+        with tabs.add_tab("Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py)
             self.rollout = rollout_panel.RolloutPanel(self)
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,

@@ -1,4 +1,4 @@
-"""Rollout panel: live closed-loop rollouts from the viewer (issue 8; engine in workbench/rollout).
+"""Rollout panel: live closed-loop rollouts from the viewer (engine in workbench/rollout; docs/rollout.md).
 
 Choose the environment (embedded simulator or a bridge URL + token) and the controller (the
 scripted expert or a loaded policy), then start / pause / step / stop / E-STOP / clear. While it

@@ -1,0 +1,243 @@
+"""Imports run downward only: the layers of docs/architecture.md, checked on the source text.
+
+Every module of ``stereopatch/`` and ``workbench/`` is parsed (nothing is imported); every import
+statement in it counts, at module level or inside a function, except those under
+``if TYPE_CHECKING:`` (annotations only, never executed). A module may import modules of its own
+component, of its own layer's shared foundations, and of any lower layer; never upward, never a
+sibling component of the same layer. The visualisation and web libraries each stay in their one
+place. The tables below are the rules; docs/architecture.md explains them in prose.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# (layer, components, siblings independent), lowest first. A component is a module or a package (a
+# prefix); the longest matching prefix names a module's component. Imports within a component are
+# free; across components they go to a lower layer, or to the same layer unless its components are
+# independent of each other (the engines, the front ends).
+LAYERS: list[tuple[str, list[str], bool]] = [
+    # the model library: plain data, geometry, configuration, JSON
+    ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
+                             "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
+                             "stereopatch.executor"], False),
+    # sensors, data and the simulator
+    ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
+                      "stereopatch.encoders"], False),
+    # the networks
+    ("library model parts", ["stereopatch.fusion", "stereopatch.controls", "stereopatch.wrist",
+                             "stereopatch.heads"], False),
+    ("library models", ["stereopatch.perception"], False),
+    ("library policy", ["stereopatch.policy"], False),
+    # what uses a whole policy: files on disk, training, evaluation, checks, the command line
+    ("library workflows", ["stereopatch.checkpoint"], False),
+    ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
+                              "stereopatch.cli"], False),
+    # the workbench: shared helpers with no UI and no model state
+    ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
+                               "workbench.netutil"], False),
+    # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
+    ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record"], True),
+    # what is loaded, cached and locked
+    ("workbench session", ["workbench.session"], False),
+    # the two front ends over one Session
+    ("workbench front ends", ["workbench.api", "workbench.viewer"], True),
+    # processes
+    ("workbench entry points", ["workbench.server", "workbench.cli", "workbench.demo"], False),
+]
+
+# third-party libraries that may be imported only where named (module or package prefixes)
+CONFINED = {
+    "viser": ["workbench.viewer.app", "workbench.viewer.wsclient"],  # wsclient: the headless test/bench client
+    "rerun": ["workbench.record"],
+    "rerun_cli": ["workbench.record"],
+    "fastapi": ["workbench.api"],
+    "starlette": ["workbench.api"],
+    "uvicorn": ["workbench.server"],
+}
+
+OURS = ("stereopatch", "workbench")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """``(line, imported module)`` of every executed import in ``path`` (relative ones resolved;
+    ``from pkg import name`` counts as ``pkg.name``: the name may be a submodule)."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: list[tuple[int, str]] = []
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _is_type_checking(node.test):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            out.extend((node.lineno, a.name) for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.extend((node.lineno, f"{mod}.{a.name}") for a in node.names)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text(), filename=str(path)))
+    return out
+
+
+def _sources() -> list[Path]:
+    return sorted(p for top in OURS for p in (ROOT / top).rglob("*.py"))
+
+
+RANK = {comp: i for i, (_, comps, _) in enumerate(LAYERS) for comp in comps}
+
+
+def _component(module: str) -> str | None:
+    parts = module.split(".")
+    for n in range(len(parts), 0, -1):
+        c = ".".join(parts[:n])
+        if c in RANK:
+            return c
+    return None
+
+
+def _known(module: str) -> str:
+    """The longest prefix of ``module`` that is one of our modules (``pkg.name`` may be a name in pkg)."""
+    mods = _all_modules()
+    parts = module.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in mods:
+            return ".".join(parts[:n])
+    return module
+
+
+_MODULES: set[str] = set()
+
+
+def _all_modules() -> set[str]:
+    if not _MODULES:
+        _MODULES.update(_module_name(p) for p in _sources())
+    return _MODULES
+
+
+def upward_imports() -> list[str]:
+    """Every import that breaks the layer table, as ``file:line: a -> b (why)``."""
+    bad = []
+    for path in _sources():
+        me = _module_name(path)
+        mine = _component(me)
+        for line, imp in _imports(path):
+            if imp.split(".")[0] not in OURS:
+                continue
+            target = _known(imp)
+            theirs = _component(target)
+            where = f"{path.relative_to(ROOT)}:{line}: {me} -> {target}"
+            if mine is None or theirs is None:
+                bad.append(f"{where} (module not in the layer table)")
+            elif me.split(".")[0] == "stereopatch" and target.split(".")[0] == "workbench":
+                bad.append(f"{where} (the library never imports the workbench)")
+            elif mine != theirs and RANK[theirs] > RANK[mine]:
+                bad.append(f"{where} (upward: {LAYERS[RANK[mine]][0]} -> {LAYERS[RANK[theirs]][0]})")
+            elif mine != theirs and RANK[theirs] == RANK[mine] and LAYERS[RANK[mine]][2]:
+                bad.append(f"{where} (sideways between {mine} and {theirs} in {LAYERS[RANK[mine]][0]})")
+    return bad
+
+
+def test_every_module_is_in_the_layer_table():
+    missing = [m for m in sorted(_all_modules()) if _component(m) is None]
+    assert not missing, f"add these modules to LAYERS (and docs/architecture.md): {missing}"
+
+
+def test_imports_run_downward_only():
+    bad = upward_imports()
+    assert not bad, "imports against the layers (see docs/architecture.md):\n" + "\n".join(bad)
+
+
+def test_no_import_cycles():
+    """Module-level or lazy, an import cycle between two of our modules hides a missing layer."""
+    graph: dict[str, set[str]] = {}
+    for path in _sources():
+        me = _module_name(path)
+        graph[me] = {t for _, imp in _imports(path) if imp.split(".")[0] in OURS
+                     for t in [_known(imp)] if t != me and t in _all_modules()}
+    # a package importing its own submodules (to re-export them) is not a cycle with them
+    for me, targets in graph.items():
+        graph[me] = {t for t in targets if not t.startswith(me + ".")}
+    cycles = []
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def dfs(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for t in sorted(graph.get(m, ())):
+            if state.get(t) == 1:
+                cycles.append(" -> ".join(stack[stack.index(t):] + [t]))
+            elif t not in state:
+                dfs(t)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            dfs(m)
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
+
+
+@pytest.mark.parametrize("library", sorted(CONFINED))
+def test_libraries_stay_in_their_module(library):
+    allowed = CONFINED[library]
+    bad = [f"{p.relative_to(ROOT)}:{line}: {imp}" for p in _sources() for line, imp in _imports(p)
+           if imp.split(".")[0] == library
+           and not any(_module_name(p) == a or _module_name(p).startswith(a + ".") for a in allowed)]
+    assert not bad, f"{library} may be imported only in {allowed}:\n" + "\n".join(bad)
+
+
+def test_the_checker_sees_upward_imports(tmp_path, monkeypatch):
+    """The checker itself: a planted upward, sideways and TYPE_CHECKING import are told apart."""
+    pkg = tmp_path / "workbench"
+    (pkg / "diagnostics").mkdir(parents=True)
+    (tmp_path / "stereopatch").mkdir()
+    (tmp_path / "stereopatch" / "__init__.py").write_text("")
+    (tmp_path / "stereopatch" / "types.py").write_text("from workbench import session\n")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "session.py").write_text("from .diagnostics import engine\n")
+    (pkg / "record.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .session import S\n"
+                                   "def f():\n    from .rollout import runner\n")
+    (pkg / "rollout").mkdir()
+    (pkg / "rollout" / "__init__.py").write_text("")
+    (pkg / "rollout" / "runner.py").write_text("")
+    (pkg / "diagnostics" / "__init__.py").write_text("")
+    (pkg / "diagnostics" / "engine.py").write_text("import numpy\nfrom ..session import Session\n")
+    monkeypatch.setattr(f"{__name__}.ROOT", tmp_path)
+    _MODULES.clear()
+    try:
+        bad = upward_imports()
+    finally:
+        _MODULES.clear()
+    text = "\n".join(bad)
+    assert "stereopatch.types -> workbench.session (the library never imports the workbench)" in text
+    assert "workbench.diagnostics.engine -> workbench.session (upward" in text
+    assert "workbench.record -> workbench.rollout.runner (sideways" in text
+    assert "workbench.record -> workbench.session" not in text  # annotation-only import
+    assert "workbench.session -> workbench.diagnostics.engine" not in text  # downward
+    assert len(bad) == 3, text
