@@ -11,6 +11,7 @@ place. The tables below are the rules; docs/architecture.md explains them in pro
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 # (layer, components, siblings independent), lowest first. A component is a module or a package (a
-# prefix); the longest matching prefix names a module's component. Imports within a component are
+# prefix; the top-level packages ``stereopatch`` and ``workbench`` stand for their ``__init__`` only,
+# so a new module must be placed here); the longest matching prefix names a module's component. Imports within a component are
 # free; across components they go to a lower layer, or to the same layer unless its components are
 # independent of each other (the engines, the front ends).
 LAYERS: list[tuple[str, list[str], bool]] = [
@@ -35,7 +37,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library models", ["stereopatch.perception"], False),
     ("library policy", ["stereopatch.policy"], False),
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
-    ("library workflows", ["stereopatch.checkpoint"], False),
+    ("library workflows", ["stereopatch.checkpoint", "stereopatch.eval_results", "stereopatch.eval_report"], False),
     ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
                               "stereopatch.cli"], False),
     # the workbench: shared helpers with no UI and no model state
@@ -76,10 +78,11 @@ def _is_type_checking(test: ast.expr) -> bool:
         isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
+@functools.lru_cache(maxsize=None)
 def _imports(path: Path) -> list[tuple[int, str]]:
     """``(line, imported module)`` of every executed import in ``path`` (relative ones resolved;
     ``from pkg import name`` counts as ``pkg.name``: the name may be a submodule)."""
-    name = _module_name(path)
+    name = ".".join(path.relative_to(_root_of(path)).with_suffix("").parts).removesuffix(".__init__")
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out: list[tuple[int, str]] = []
 
@@ -104,6 +107,14 @@ def _imports(path: Path) -> list[tuple[int, str]]:
     return out
 
 
+def _root_of(path: Path) -> Path:
+    """The folder holding the top-level package ``path`` belongs to."""
+    p = path.parent
+    while p.name not in OURS:
+        p = p.parent
+    return p.parent
+
+
 def _sources() -> list[Path]:
     return sorted(p for top in OURS for p in (ROOT / top).rglob("*.py"))
 
@@ -113,11 +124,11 @@ RANK = {comp: i for i, (_, comps, _) in enumerate(LAYERS) for comp in comps}
 
 def _component(module: str) -> str | None:
     parts = module.split(".")
-    for n in range(len(parts), 0, -1):
+    for n in range(len(parts), 1, -1):
         c = ".".join(parts[:n])
         if c in RANK:
             return c
-    return None
+    return module if module in RANK else None  # a top-level package: its __init__ only
 
 
 def _known(module: str) -> str:
