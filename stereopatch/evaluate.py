@@ -31,6 +31,7 @@ from typing import Annotated, Any, Callable, Iterator, Protocol, Sequence
 import numpy as np
 import tyro
 
+from . import __version__
 from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_rate, markdown_table,  # noqa: F401
                           report_title, summarize, wilson_interval)
 from .eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results  # noqa: F401
@@ -302,8 +303,6 @@ def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Ex
 
     executor = executor or SerialExecutor()
     t0 = time.perf_counter()
-    from . import __version__
-
     with ResultsWriter(results, campaign.identity(), resume=resume, fsync=fsync,
                        info={"stereopatch": __version__}) as writer:
         done = len(writer.done)
