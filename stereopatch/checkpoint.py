@@ -33,23 +33,18 @@ import torch
 import tyro
 
 from . import __version__
-from .config import PolicyConfig, from_dict, to_dict
+from .checkpoint_format import (CONFIG, FORMAT, REAL_ENCODERS, SCHEMA_VERSION, STATS, WEIGHTS,  # noqa: F401
+                                CheckpointError, check_meta)
+from .config import PolicyConfig, to_dict
 from .normalize import NormStats, resolve_mode
+from .validation import DataError
 
-FORMAT = "stereopatch-policy"
-SCHEMA_VERSION = 1
-WEIGHTS, CONFIG, STATS = "model.safetensors", "config.json", "stats.json"
 PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
-REAL_ENCODERS = ("dinov3", "defm")
 EMA_PREFIX = "ema."
 
 _PICKLE_WHY = ("StereoPatch never unpickles a policy checkpoint: loading a pickle runs arbitrary code from the "
                "file. Policy checkpoints are directories with model.safetensors, config.json and stats.json "
                "(written by stereopatch.checkpoint.save_policy).")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint is missing, incomplete, corrupted or does not match its own description."""
 
 
 _HASH_CACHE: dict[tuple[str, int, int], str] = {}
@@ -236,7 +231,7 @@ def resolve_checkpoint_dir(path: str | Path) -> Path:
             raise CheckpointError(f"{p} is a file; a policy checkpoint is a directory holding {WEIGHTS}, {CONFIG} "
                                   f"and {STATS}")
     if not p.exists():
-        raise CheckpointError(f"no checkpoint at {p}: the directory does not exist")
+        raise CheckpointError(f"no checkpoint at {p}: the directory does not exist", kind="missing")
     if not p.is_dir():
         raise CheckpointError(f"{p} is not a directory")
     missing = [n for n in (WEIGHTS, CONFIG, STATS) if not (p / n).is_file()]
@@ -258,31 +253,29 @@ def _read_json(path: Path) -> Any:
 
 
 def read_meta(path: str | Path) -> tuple[Path, dict[str, Any], PolicyConfig]:
-    """``(dir, config.json dict, PolicyConfig)`` after checking format and schema version."""
+    """``(dir, config.json dict, PolicyConfig)`` after validating config.json
+    (``checkpoint_format.check_meta``: format, schema version, every field's type and range)."""
     d = resolve_checkpoint_dir(path)
     meta = _read_json(d / CONFIG)
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{d / CONFIG} is not a StereoPatch policy config (format "
-                              f"{meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r})")
-    version = meta.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise CheckpointError(f"{d / CONFIG} has schema version {version!r}; this StereoPatch ({__version__}) reads "
-                              f"schema version {SCHEMA_VERSION} only. The checkpoint was written by a different "
-                              f"version: load it with that version, or re-save it from there.")
-    try:
-        cfg = from_dict(PolicyConfig, meta["policy"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{d / CONFIG}: the policy config is invalid: {e}") from None
-    return d, meta, cfg
+    return d, meta, check_meta(meta, d / CONFIG)
 
 
-def read_stats(d: Path) -> NormStats:
+def read_stats(d: Path, cfg: PolicyConfig | None = None) -> NormStats:
+    """stats.json as NormStats (validated: see ``normalize``); with ``cfg``, its dimensions must be the
+    policy's ``state_dim`` / ``action_dim``."""
     try:
-        return NormStats.from_dict(_read_json(d / STATS))
-    except ValueError as e:
-        if isinstance(e, CheckpointError):
-            raise
-        raise CheckpointError(f"{d / STATS}: {e}") from None
+        stats = NormStats.from_dict(_read_json(d / STATS))
+    except CheckpointError:
+        raise
+    except DataError as e:
+        raise CheckpointError(e.problem, file=d / STATS, field=e.field) from None
+    if cfg is not None:
+        for k, want in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+            got = getattr(stats, k).dim
+            if got != want:
+                raise CheckpointError(f"statistics of {got} dimensions, but the policy config's {k}_dim is {want}",
+                                      file=d / STATS, field=k)
+    return stats
 
 
 def read_weight_header(d: Path) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -320,6 +313,56 @@ def _check_tensors(expected: dict[str, tuple[int, ...]], found: dict[str, tuple[
     raise CheckpointError("\n".join(lines))
 
 
+class _RecordedEncoder(torch.nn.Module):
+    """Stands in for a real encoder when only the shapes matter (``describe``): the width, patch and
+    prefix its config.json record gives, no weights."""
+
+    def __init__(self, grid: tuple[int, int], rec: dict[str, Any]):
+        super().__init__()
+        self.grid = (int(grid[0]), int(grid[1]))
+        self.out_dim, self.patch = int(rec["out_dim"]), int(rec.get("patch", 16))
+        self.n_prefix = int(rec.get("n_prefix", 0))
+
+
+def _build(cfg: PolicyConfig, stats: NormStats, meta: dict[str, Any], d: Path, *, stand_ins: bool = False):
+    """The Policy ``cfg`` describes (weights not loaded). ``stand_ins``: real encoders replaced by
+    ``_RecordedEncoder`` (None when a record lacks the width)."""
+    from .policy import Policy
+
+    kw = {}
+    if stand_ins:
+        for b, enc in _branches(cfg).items():
+            if enc.kind in REAL_ENCODERS:
+                rec = meta["encoders"][b]
+                if "out_dim" not in rec:
+                    return None
+                kw[f"{b}_encoder"] = _RecordedEncoder(cfg.perception.grid, rec)
+    try:
+        with torch.random.fork_rng(devices=[]):  # building initialises weights that are overwritten next
+            return Policy(cfg, stats, **kw)
+    except ValueError as e:
+        raise CheckpointError(f"the policy it describes cannot be built: {e}", file=d / CONFIG) from None
+
+
+def _expected_tensors(policy: Any, meta: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+    """``{name: shape}`` that model.safetensors must hold for ``policy`` (real encoders excluded)."""
+    skip = _real_prefixes(policy)
+    out = {k: tuple(v.shape) for k, v in policy.state_dict().items() if not any(k.startswith(p) for p in skip)}
+    if meta["weights"]["ema"] == "separate":
+        out.update({EMA_PREFIX + k: tuple(v.shape) for k, v in policy.ema_state_dict().items()})
+    return out
+
+
+def _check_encoder_identity(policy: Any, meta: dict[str, Any], d: Path) -> None:
+    """Each built encoder has the width, patch and prefix its config.json record names."""
+    for b in _branches(policy.cfg):
+        rec, mod = meta["encoders"][b], getattr(policy.perception, f"{b}_encoder")
+        for k in ("out_dim", "patch", "n_prefix"):
+            if k in rec and int(getattr(mod, k)) != rec[k]:
+                raise CheckpointError(f"{rec[k]}, but the {b} encoder built from the config has {k} "
+                                      f"{int(getattr(mod, k))}", file=d / CONFIG, field=f"encoders.{b}.{k}")
+
+
 def load_policy(path: str | Path, *, encoder_paths: dict[str, str] | None = None, verify: bool = True,
                 device: str | torch.device | None = None):
     """Load a policy saved by ``save_policy``; everything is validated before the model is built.
@@ -330,8 +373,6 @@ def load_policy(path: str | Path, *, encoder_paths: dict[str, str] | None = None
     """
     from safetensors.torch import load_file
 
-    from .policy import Policy
-
     d, meta, cfg = read_meta(path)
     for branch, p in (encoder_paths or {}).items():
         if branch not in ("rgb", "depth"):
@@ -339,23 +380,16 @@ def load_policy(path: str | Path, *, encoder_paths: dict[str, str] | None = None
         enc = getattr(cfg.perception, branch)
         cfg = dataclasses.replace(cfg, perception=dataclasses.replace(
             cfg.perception, **{branch: dataclasses.replace(enc, path=str(p))}))
-    stats = read_stats(d)
+    stats = read_stats(d, cfg)
     header = read_weight_header(d)
-    if verify:
-        want = meta.get("weights", {}).get("sha256")
-        if want and sha256_file(d / WEIGHTS) != want:
-            raise CheckpointError(f"{d / WEIGHTS} does not match the sha256 recorded in {CONFIG}: the file was "
-                                  f"corrupted or replaced after saving (pass verify=False to load it anyway)")
+    if verify and sha256_file(d / WEIGHTS) != meta["weights"]["sha256"]:
+        raise CheckpointError(f"{d / WEIGHTS} does not match the sha256 recorded in {CONFIG}: the file was "
+                              f"corrupted or replaced after saving (pass verify=False to load it anyway)")
     _check_encoders(cfg, meta, verify)
-    with torch.random.fork_rng(devices=[]):  # building initialises weights that are overwritten next
-        policy = Policy(cfg, stats)
-    skip = _real_prefixes(policy)
-    sd = {k: tuple(v.shape) for k, v in policy.state_dict().items() if not any(k.startswith(p) for p in skip)}
-    ema_mode = meta.get("weights", {}).get("ema", "none")
-    expected = dict(sd)
-    if ema_mode == "separate":
-        expected.update({EMA_PREFIX + k: tuple(v.shape) for k, v in policy.ema_state_dict().items()})
-    _check_tensors(expected, header, d)
+    policy = _build(cfg, stats, meta, d)
+    _check_encoder_identity(policy, meta, d)
+    ema_mode = meta["weights"]["ema"]
+    _check_tensors(_expected_tensors(policy, meta), header, d)
     try:
         tensors = load_file(str(d / WEIGHTS))
     except Exception as e:  # noqa: BLE001
@@ -378,18 +412,20 @@ def load_policy(path: str | Path, *, encoder_paths: dict[str, str] | None = None
 
 
 def describe(path: str | Path) -> dict[str, Any]:
-    """A JSON-ready summary of a checkpoint without building the model: config summary, parameter
+    """A JSON-ready summary of a checkpoint without loading its weights: config summary, parameter
     counts, encoders (with weight-file status), stats, weights file facts, and ``problems`` (empty
-    when the checkpoint would load)."""
+    exactly when ``load_policy`` would load it: the model is built, with real encoders stood in for
+    by their recorded widths, and its tensor shapes are compared with model.safetensors' header).
+    Raises CheckpointError when config.json, stats.json or the safetensors header is unreadable or
+    invalid (nothing can be described then)."""
     d, meta, cfg = read_meta(path)
     stats = read_stats(d)
     header = read_weight_header(d)
     problems: list[str] = []
-    want = meta.get("weights", {}).get("sha256")
-    if want and sha256_file(d / WEIGHTS) != want:
+    if sha256_file(d / WEIGHTS) != meta["weights"]["sha256"]:
         problems.append(f"{WEIGHTS} does not match its recorded sha256")
     encoders = {}
-    for branch, rec in meta.get("encoders", {}).items():
+    for branch, rec in meta["encoders"].items():
         r = dict(rec)
         if rec.get("kind") in REAL_ENCODERS:
             try:
@@ -401,6 +437,13 @@ def describe(path: str | Path) -> dict[str, Any]:
         else:
             r["status"] = "in model.safetensors"
         encoders[branch] = r
+    try:
+        read_stats(d, cfg)
+        policy = _build(cfg, stats, meta, d, stand_ins=True)
+        if policy is not None:
+            _check_tensors(_expected_tensors(policy, meta), header, d)
+    except CheckpointError as e:
+        problems.append(str(e))
     n_stored = sum(_numel(s) for s, _ in header.values())
     p = cfg.perception
     head_cfg = to_dict(cfg.act if cfg.head == "act" else cfg.dp)
@@ -476,7 +519,7 @@ def info(path: "Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar='PATH
     ]
     for branch, r in info_d["encoders"].items():
         where = r.get("path", r.get("weights"))
-        lines.append(f"encoder      {branch}: {r['kind']} ({r['class']}, {r['out_dim']} wide, patch {r['patch']}) "
+        lines.append(f"encoder      {branch}: {r['kind']} ({r.get('class')}, {r.get('out_dim')} wide, patch {r.get('patch')}) "
                      f"weights {where} [{r['status']}]")
     s = info_d["stats"]
     for k in ("state", "action"):

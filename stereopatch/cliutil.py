@@ -58,5 +58,11 @@ def dispatch(prog: str, table: Table, description: str, argv: Sequence[str] | No
     if isinstance(entry, dict):
         return dispatch(f"{prog} {name}", entry, f"'{name}' commands", rest)
     fn = _load(entry.target)
-    result = tyro.cli(fn, args=rest, prog=f"{prog} {name}")
+    from .validation import DataError
+
+    try:
+        result = tyro.cli(fn, args=rest, prog=f"{prog} {name}")
+    except DataError as e:  # invalid or missing data (a checkpoint, an episode, a config): one line, no traceback
+        print(f"{prog} {name}: {e}", file=sys.stderr)
+        return 2
     return int(result) if isinstance(result, int) else 0

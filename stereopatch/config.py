@@ -11,10 +11,14 @@ describes itself, and tyro turns any of these classes into a CLI. Two named pres
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Callable, Literal
+
+from .validation import (DataError, check_bool, check_choice, check_int, check_list, check_number, check_str,
+                         known, shown)
 
 EncoderKind = Literal["compact_rgb", "compact_depth", "dinov3", "defm"]
 PerceptionVariant = Literal["stereopatch", "appearance", "geometry", "rgbd", "late_concat", "patch_mlp"]
@@ -23,8 +27,44 @@ HeadKind = Literal["act", "dp"]
 PERCEPTION_VARIANTS: tuple[str, ...] = typing.get_args(PerceptionVariant)
 
 
+class ConfigError(DataError):
+    """An invalid config value. The message names the field by its path from the outermost config
+    being built (``PolicyConfig.act.d_model: expected an integer, got '128' (a string)``)."""
+
+    def __init__(self, problem: str, *, field: str | None = None, owner: str | None = None):
+        self.owner = owner
+        super().__init__(problem, field=field)
+
+    @property
+    def message(self) -> str:
+        where = ".".join(p for p in (self.owner, self.field) if p)
+        return ": ".join(p for p in (self.file, where, self.problem) if p)
+
+    def nest(self, owner: str, key: str) -> "ConfigError":
+        """Re-locate an error of the config in field ``key`` of an ``owner`` config."""
+        self.owner, self.field = owner, key if not self.field else f"{key}.{self.field}"
+        self.args = (self.message,)
+        return self
+
+    def locate(self, *, file: Any = None, prefix: str | None = None) -> "ConfigError":
+        if prefix:
+            self.owner = None  # the caller names the path from its own root
+        super().locate(file=file, prefix=prefix)
+        return self
+
+
+class _Checked:
+    """Base of the config dataclasses: ``__post_init__`` checks every field against its type hint
+    (normalising lists to tuples, numpy scalars to Python numbers, ints to floats where a float is
+    expected), then the class's own range checks (``_RULES``). Every way of building a config (the
+    constructor, ``dataclasses.replace``, ``from_dict``, tyro) goes through it."""
+
+    def __post_init__(self) -> None:
+        _check_config(self)
+
+
 @dataclass(frozen=True)
-class EncoderConfig:
+class EncoderConfig(_Checked):
     """One frozen encoder branch.
 
     kind      compact stand-in, or a real foundation encoder loaded from local files
@@ -52,7 +92,7 @@ class EncoderConfig:
 
 
 @dataclass(frozen=True)
-class FusionConfig:
+class FusionConfig(_Checked):
     """StereoPatch fusion: ``blocks`` asymmetric blocks of width ``width`` with ``heads`` heads."""
 
     width: int = 64
@@ -63,7 +103,7 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
-class PerceptionConfig:
+class PerceptionConfig(_Checked):
     """Both branches on one ``grid = (H_p, W_p)`` lattice plus fusion (or a control variant)."""
 
     variant: PerceptionVariant = "stereopatch"
@@ -75,7 +115,7 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True)
-class WristConfig:
+class WristConfig(_Checked):
     """Trainable wrist-camera encoder: a small CNN giving ``tokens`` tokens."""
 
     image_size: tuple[int, int] = (64, 64)
@@ -84,7 +124,7 @@ class WristConfig:
 
 
 @dataclass(frozen=True)
-class ACTConfig:
+class ACTConfig(_Checked):
     """ACT head (Zhao et al. 2023): CVAE encoder, transformer encoder/decoder over O_t."""
 
     d_model: int = 128
@@ -100,7 +140,7 @@ class ACTConfig:
 
 
 @dataclass(frozen=True)
-class DPConfig:
+class DPConfig(_Checked):
     """Diffusion Policy head (Chi et al. 2023): 1-D conv UNet with FiLM, DDPM train / DDIM sample."""
 
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -121,7 +161,7 @@ class DPConfig:
 
 
 @dataclass(frozen=True)
-class PolicyConfig:
+class PolicyConfig(_Checked):
     """A whole policy: perception + wrist + state embedding + head."""
 
     name: str = "stereopatch_act"
@@ -138,6 +178,163 @@ class PolicyConfig:
     temporal_ensemble: float | None = 0.01  # ACT temporal ensembling k; None = chunk queue
     # state/action normalisation: "auto" = mean/std for ACT, min/max to [-1, 1] for DP
     normalization: Literal["auto", "meanstd", "minmax"] = "auto"
+
+
+# ----------------------------------------------------------------------------------------------
+# validation: field types from the type hints, then each class's ranges
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _check_config(cfg: Any) -> None:
+    cls = type(cfg)
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = _HINTS[cls] = typing.get_type_hints(cls)
+    try:
+        for f in dataclasses.fields(cfg):
+            v = getattr(cfg, f.name)
+            w = _typed(hints[f.name], v, f.name)
+            if w is not v:
+                object.__setattr__(cfg, f.name, w)
+        rules = _RULES.get(cls)
+        if rules is not None:
+            rules(cfg)
+    except ConfigError:
+        raise
+    except DataError as e:
+        raise ConfigError(e.problem, field=e.field, owner=cls.__name__) from None
+
+
+def _typed(tp: Any, v: Any, where: str) -> Any:
+    """``v`` checked against the type hint ``tp`` (and normalised; see ``_Checked``)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(v, tp):
+            raise DataError(f"expected a {tp.__name__}, got {shown(v)}", field=where)
+        return v
+    if origin is Literal:
+        return check_choice(v, where, typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if v is None and len(args) < len(typing.get_args(tp)):
+            return None
+        if len(args) == 1:
+            return _typed(args[0], v, where)
+        return v
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            items, item_types = check_list(v, where), None
+        else:
+            items, item_types = check_list(v, where, length=len(args)), args
+        out = tuple(_typed(item_types[i] if item_types else args[0], x, f"{where}[{i}]") for i, x in enumerate(items))
+        return v if isinstance(v, tuple) and all(a is b for a, b in zip(out, v)) else out
+    if tp is bool:
+        return check_bool(v, where)
+    if tp is int:
+        return v if type(v) is int else check_int(v, where)
+    if tp is float:
+        return check_number(v, where)
+    if tp is str:
+        return str(v) if isinstance(v, os.PathLike) else check_str(v, where)
+    return v
+
+
+def _positive(cfg: Any, *names: str) -> None:
+    for n in names:
+        check_int(getattr(cfg, n), n, min=1)
+
+
+def _pair(cfg: Any, name: str) -> None:
+    for i, x in enumerate(getattr(cfg, name)):
+        check_int(x, f"{name}[{i}]", min=1)
+
+
+def _dropout(cfg: Any) -> None:
+    check_number(cfg.dropout, "dropout", min=0.0, below=1.0)
+
+
+def _divides(cfg: Any, name: str, by: str) -> None:
+    if getattr(cfg, name) % getattr(cfg, by):
+        raise DataError(f"{getattr(cfg, name)} is not divisible by {by}={getattr(cfg, by)}", field=name)
+
+
+def _encoder_rules(c: "EncoderConfig") -> None:
+    _positive(c, "width", "patch", "layers")
+    check_number(c.depth_scale, "depth_scale", positive=True)
+    lo, hi = c.depth_range
+    check_number(lo, "depth_range[0]", min=0.0)
+    if not hi > lo:
+        raise DataError(f"must be (near, far) with far > near >= 0, got {c.depth_range}", field="depth_range")
+
+
+def _fusion_rules(c: "FusionConfig") -> None:
+    _positive(c, "width", "heads", "blocks", "ffn_mult")
+    _dropout(c)
+
+
+def _perception_rules(c: "PerceptionConfig") -> None:
+    _pair(c, "grid")
+    _pair(c, "image_size")
+    for branch, kinds in (("rgb", ("compact_rgb", "dinov3")), ("depth", ("compact_depth", "defm"))):
+        kind = getattr(c, branch).kind
+        if kind not in kinds:
+            raise DataError(f"{kind!r} is not a {branch} encoder; known: {known(kinds)}", field=f"{branch}.kind")
+    if c.variant == "stereopatch":
+        w, h = c.fusion.width, c.fusion.heads
+        if w % 4 or w % h:
+            raise DataError(f"StereoPatch fusion needs a width divisible by 4 (grid encoding) and by heads={h}, "
+                            f"got {w}", field="fusion.width")
+
+
+def _wrist_rules(c: "WristConfig") -> None:
+    _pair(c, "image_size")
+    check_list(c.channels, "channels", min_length=1)
+    _pair(c, "channels")
+    check_int(c.tokens, "tokens", min=1)
+    if round(c.tokens ** 0.5) ** 2 != c.tokens:
+        raise DataError(f"must be a perfect square (1, 4, 9, ...), got {c.tokens}", field="tokens")
+
+
+def _act_rules(c: "ACTConfig") -> None:
+    _positive(c, "d_model", "nheads", "dec_layers", "ffn_dim", "latent_dim", "token_pool")
+    for n in ("enc_layers", "cvae_layers"):
+        check_int(getattr(c, n), n, min=0)
+    _divides(c, "d_model", "nheads")
+    check_number(c.kl_weight, "kl_weight", min=0.0)
+    _dropout(c)
+
+
+def _dp_rules(c: "DPConfig") -> None:
+    check_list(c.down_dims, "down_dims", min_length=1)
+    _pair(c, "down_dims")
+    _positive(c, "kernel_size", "n_groups", "cond_dim", "train_steps", "token_pool", "token_dim", "token_code")
+    bad = [d for d in c.down_dims if d % c.n_groups]
+    if bad:
+        raise DataError(f"{tuple(c.down_dims)} must all be divisible by n_groups={c.n_groups}", field="down_dims")
+    check_int(c.inference_steps, "inference_steps", min=1, max=c.train_steps)
+    check_number(c.ema_decay, "ema_decay", min=0.0, max=1.0)
+    if c.horizon is not None:
+        check_int(c.horizon, "horizon", min=1)
+    if c.step_embed_dim < 4 or c.step_embed_dim % 2:
+        raise DataError(f"must be even and >= 4, got {c.step_embed_dim}", field="step_embed_dim")
+    check_number(c.ddim_eta, "ddim_eta", min=0.0)
+
+
+def _policy_rules(c: "PolicyConfig") -> None:
+    check_str(c.name, "name", nonempty=True)
+    _positive(c, "state_dim", "action_dim", "chunk", "n_obs_steps")
+    check_int(c.n_action_steps, "n_action_steps", min=1, max=c.chunk)
+    if c.temporal_ensemble is not None:
+        check_number(c.temporal_ensemble, "temporal_ensemble", min=0.0)
+
+
+_RULES: dict[type, Callable[[Any], None]] = {
+    EncoderConfig: _encoder_rules, FusionConfig: _fusion_rules, PerceptionConfig: _perception_rules,
+    WristConfig: _wrist_rules, ACTConfig: _act_rules, DPConfig: _dp_rules, PolicyConfig: _policy_rules,
+}
 
 
 def compact_perception(variant: str = "stereopatch", grid: tuple[int, int] = (10, 20)) -> PerceptionConfig:
@@ -191,33 +388,21 @@ def _jsonify(x: Any) -> Any:
 
 
 def from_dict(cls: type, d: dict[str, Any]) -> Any:
-    """Build dataclass ``cls`` from a dict made by ``to_dict``; unknown keys are an error."""
+    """Build dataclass ``cls`` from a dict made by ``to_dict``. Unknown keys and every invalid value
+    raise ConfigError naming the field's path (``PolicyConfig.act.d_model: ...``)."""
     if not isinstance(d, dict):
-        raise ValueError(f"{cls.__name__}: expected an object, got {type(d).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
+        raise ConfigError(f"expected an object, got {shown(d)}", owner=cls.__name__)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(d) - set(names))
     if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
-    kwargs = {k: _coerce(hints[k], v, f"{cls.__name__}.{k}") for k, v in d.items()}
+        raise ConfigError(f"unknown config keys {unknown}; known: {known(names)}", owner=cls.__name__)
+    hints = _HINTS.get(cls) or _HINTS.setdefault(cls, typing.get_type_hints(cls))
+    kwargs = {}
+    for k, v in d.items():
+        if dataclasses.is_dataclass(hints[k]):
+            try:
+                v = from_dict(hints[k], v)
+            except ConfigError as e:
+                raise e.nest(cls.__name__, k) from None
+        kwargs[k] = v
     return cls(**kwargs)
-
-
-def _coerce(tp: Any, v: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return from_dict(tp, v)
-    if origin is tuple:
-        return tuple(v)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if v is None:
-            return None
-        if len(args) == 1:
-            return _coerce(args[0], v, where)
-        return v
-    if origin is Literal:
-        if v not in typing.get_args(tp):
-            raise ValueError(f"{where}: {v!r} is not one of {typing.get_args(tp)}")
-        return v
-    return v

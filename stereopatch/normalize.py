@@ -2,14 +2,21 @@
 
 Two schemes, chosen per policy by ``PolicyConfig.normalization`` (``"auto"`` picks the head's own):
 
-- ``meanstd`` (ACT, as in Zhao et al.): ``x_n = (x - mean) / std`` with ``std`` clamped to >= 1e-2
-  so a constant dimension cannot blow up;
+- ``meanstd`` (ACT, as in Zhao et al.): ``x_n = (x - mean) / std`` with ``std`` floored at 1e-2
+  so a (nearly) constant dimension cannot blow up;
 - ``minmax`` (Diffusion Policy, as in Chi et al.): ``[min, max]`` mapped linearly to ``[-1, 1]``; a
   dimension whose range is below 1e-4 maps its midpoint to 0 with scale 1. DP clips its predicted
   x0 to ``[-1, 1]``, so sampled actions stay inside the demonstrated range.
 
 State and actions always use the same scheme. The statistics record all four moments (mean, std,
 min, max), so either scheme can be used from the same ``stats.json``.
+
+Statistics are validated whenever they are built (``__post_init__``: from data, from JSON or by
+hand); a violation raises ``StatsError`` naming the field and dimension (``action.std[0]: ...``):
+every value finite, the four lists of one length >= 1, ``std >= 0``, ``min <= max``, ``mean``
+inside ``[min, max]``. A dimension is *constant* when its recorded ``min == max``; only a constant
+dimension may have ``std == 0`` (and it must: up to rounding). A zero or negative ``std`` anywhere
+else is an error, never silently clamped.
 """
 
 from __future__ import annotations
@@ -23,10 +30,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from .validation import DataError, check_int, check_keys, check_mapping, check_numbers, shown
+
 STATS_SCHEMA = 1
 STD_MIN = 1e-2
 RANGE_MIN = 1e-4
 MODES = ("meanstd", "minmax")
+MOMENTS = ("mean", "std", "min", "max")
+
+
+class StatsError(DataError):
+    """Invalid normalisation statistics; the message names the field (``action.std[0]``)."""
 
 
 @dataclass(frozen=True)
@@ -38,9 +52,39 @@ class FieldStats:
     min: tuple[float, ...]
     max: tuple[float, ...]
 
+    def __post_init__(self) -> None:
+        try:
+            vals = {k: check_numbers(getattr(self, k), k, min_length=1) for k in MOMENTS}
+        except DataError as e:
+            raise StatsError(e.problem, field=e.field) from None
+        dims = {k: len(v) for k, v in vals.items()}
+        if len(set(dims.values())) != 1:
+            raise StatsError(f"mean/std/min/max must have one length, got {dims}")
+        for k, v in vals.items():
+            object.__setattr__(self, k, v)
+        for d, (mu, sd, lo, hi) in enumerate(zip(*(vals[k] for k in MOMENTS))):
+            tol = 1e-6 * max(1.0, abs(lo), abs(hi))
+            if sd < 0:
+                raise StatsError(f"a standard deviation must be >= 0, got {sd}", field=f"std[{d}]")
+            if lo > hi:
+                raise StatsError(f"min {lo} is above max {hi}", field=f"min[{d}]")
+            if not lo - tol <= mu <= hi + tol:
+                raise StatsError(f"mean {mu} lies outside [min, max] = [{lo}, {hi}]", field=f"mean[{d}]")
+            if sd == 0 and lo < hi:
+                raise StatsError(f"std is 0 but min {lo} < max {hi}: only a constant dimension (min == max) may "
+                                 f"have std 0", field=f"std[{d}]")
+            if lo == hi and sd > tol:
+                raise StatsError(f"std is {sd} but min == max == {lo}: a constant dimension has std 0",
+                                 field=f"std[{d}]")
+
     @property
     def dim(self) -> int:
         return len(self.mean)
+
+    @property
+    def constant(self) -> tuple[bool, ...]:
+        """Per dimension: the data never varied (``min == max``)."""
+        return tuple(lo == hi for lo, hi in zip(self.min, self.max))
 
     @classmethod
     def from_array(cls, x: np.ndarray) -> "FieldStats":
@@ -62,17 +106,14 @@ class FieldStats:
         return {k: [float(v) for v in getattr(self, k)] for k in ("mean", "std", "min", "max")}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], where: str) -> "FieldStats":
+    def from_dict(cls, d: Any, where: str) -> "FieldStats":
+        """From ``{"mean": [...], "std": [...], "min": [...], "max": [...]}``; errors name ``where.field``."""
         try:
-            vals = {k: tuple(float(v) for v in d[k]) for k in ("mean", "std", "min", "max")}
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{where}: needs lists 'mean', 'std', 'min', 'max' of numbers ({e})") from None
-        dims = {len(v) for v in vals.values()}
-        if len(dims) != 1:
-            raise ValueError(f"{where}: mean/std/min/max have different lengths {sorted(dims)}")
-        if not all(np.isfinite(v).all() for v in vals.values()):
-            raise ValueError(f"{where}: statistics must be finite")
-        return cls(**vals)
+            check_mapping(d, None)
+            check_keys(d, None, MOMENTS, required=MOMENTS)
+            return cls(**{k: d[k] for k in MOMENTS})
+        except DataError as e:
+            raise StatsError(e.problem, field=e.field).locate(prefix=where) from None
 
 
 @dataclass(frozen=True)
@@ -82,6 +123,15 @@ class NormStats:
     state: FieldStats
     action: FieldStats
     n_samples: int = 0
+
+    def __post_init__(self) -> None:
+        for k in ("state", "action"):
+            if not isinstance(getattr(self, k), FieldStats):
+                raise StatsError(f"expected FieldStats, got {shown(getattr(self, k))}", field=k)
+        try:
+            object.__setattr__(self, "n_samples", check_int(self.n_samples, "n_samples", min=0))
+        except DataError as e:
+            raise StatsError(e.problem, field=e.field) from None
 
     @classmethod
     def from_arrays(cls, states: np.ndarray, actions: np.ndarray) -> "NormStats":
@@ -98,16 +148,19 @@ class NormStats:
                 "action": self.action.to_dict()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "NormStats":
+    def from_dict(cls, d: Any) -> "NormStats":
+        """From the ``stats.json`` object; StatsError names the field (``action.std[0]``, ``n_samples``)."""
         if not isinstance(d, dict):
-            raise ValueError("stats: expected a JSON object")
+            raise StatsError(f"expected a JSON object, got {shown(d)}")
         if d.get("schema") != STATS_SCHEMA:
-            raise ValueError(f"stats: unknown schema {d.get('schema')!r} (this version reads schema {STATS_SCHEMA})")
-        for k in ("state", "action"):
-            if k not in d:
-                raise ValueError(f"stats: missing the {k!r} statistics")
-        return cls(FieldStats.from_dict(d["state"], "stats.state"), FieldStats.from_dict(d["action"], "stats.action"),
-                   int(d.get("n_samples", 0)))
+            raise StatsError(f"unknown schema {d.get('schema')!r} (this version reads schema {STATS_SCHEMA})",
+                             field="schema")
+        try:
+            check_keys(d, None, ("schema", "n_samples", "state", "action"), required=("state", "action"))
+        except DataError as e:
+            raise StatsError(e.problem) from None
+        return cls(FieldStats.from_dict(d["state"], "state"), FieldStats.from_dict(d["action"], "action"),
+                   d.get("n_samples", 0))
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

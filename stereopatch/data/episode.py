@@ -12,7 +12,7 @@ import numpy as np
 
 from ..types import CameraModel, Observation
 from .episode_format import (DATA, EVENTS, MANIFEST, CorruptChunkError, EpisodeError, EpisodeMeta,
-                             ManifestError, read_manifest, resolve_in_root)
+                             ManifestError, inside_episode, read_manifest, resolve_in_root)
 
 
 class Episode:
@@ -83,6 +83,7 @@ class Episode:
         p = self.path / EVENTS
         if not p.exists():
             return []
+        inside_episode(self.path, EVENTS)
         out = []
         for line in p.read_text(encoding="utf-8").splitlines():
             try:
@@ -176,12 +177,14 @@ class Episode:
             raise KeyError(f"episode {self.path}: no key {key!r} (keys: {self.keys})")
         arr = self._arrays.get(key)
         if arr is None or arr.shape[0] < need:  # metadata cached at open: reopen to see growth
+            inside_episode(self.path, f"{DATA}/{key}/zarr.json")
             try:
                 arr = zarr.open_array(str(self.path / DATA / key), mode="r")
             except Exception as e:
                 raise CorruptChunkError(
                     f"episode {self.path}: array {key!r} cannot be opened ({type(e).__name__}: {e}); "
                     f"frames 0-{len(self) - 1} of {key!r} are unreadable", key, (0, len(self) - 1)) from None
+            self._check_layout(key, arr)
             if arr.shape[0] < need:
                 raise CorruptChunkError(
                     f"episode {self.path}: array {key!r} holds {arr.shape[0]} frames but the manifest "
@@ -189,6 +192,17 @@ class Episode:
                     key, (arr.shape[0], need - 1))
             self._arrays[key] = arr
         return arr
+
+    def _check_layout(self, key: str, arr: Any) -> None:
+        """The stored array has the frame shape, dtype and chunking its manifest spec names."""
+        spec = self.manifest["arrays"][key]
+        want = (tuple(spec["shape"]), np.dtype(spec["dtype"]), (int(spec["chunk_frames"]),) + tuple(spec["shape"]))
+        got = (tuple(arr.shape[1:]), np.dtype(arr.dtype), tuple(arr.chunks))
+        if got != want:
+            raise CorruptChunkError(
+                f"episode {self.path}: array {key!r} is stored as frames {got[0]} {got[1]} in chunks {got[2]}, but "
+                f"{MANIFEST} says {want[0]} {want[1]} in chunks {want[2]}; frames 0-{len(self) - 1} of {key!r} "
+                f"cannot be trusted", key, (0, max(len(self) - 1, 0)))
 
     def _chunk_error(self, key: str, c: int, cf: int, why: str) -> CorruptChunkError:
         a, b = c * cf, min((c + 1) * cf, len(self)) - 1
@@ -200,7 +214,7 @@ class Episode:
         chunks = range(start // cf, (stop - 1) // cf + 1)
         for c in chunks:  # zarr returns the fill value for a missing chunk: treat it as damage
             rel = arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
-            if not (self.path / DATA / key / rel).is_file():
+            if not inside_episode(self.path, f"{DATA}/{key}/{rel}").is_file():  # symlinks may not lead out
                 raise self._chunk_error(key, c, cf, "missing")
         return chunks
 

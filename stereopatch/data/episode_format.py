@@ -15,6 +15,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..types import CameraModel
+from ..validation import (DataError, check_bool, check_int, check_inside, check_list, check_mapping,
+                          check_number, check_str)
 
 SCHEMA = "stereopatch.episode"
 SCHEMA_VERSION = 1
@@ -36,7 +38,7 @@ _CHUNK_MAX_FRAMES = 1024
 # errors
 
 
-class EpisodeError(ValueError):
+class EpisodeError(DataError):
     """Base class of every store error; the message names the episode folder."""
 
 
@@ -58,7 +60,19 @@ class FrameError(EpisodeError):
 
 
 class PathEscapeError(EpisodeError):
-    """A path resolves outside the data root it must stay in."""
+    """A path resolves outside the folder it must stay in (the data root, or for every file an
+    episode reads, the episode folder): ``..``, an absolute path or a symlink leading out."""
+
+    kind = "not_allowed"
+
+
+def inside_episode(folder: Path, rel: str) -> Path:
+    """``folder / rel`` with symlinks resolved; PathEscapeError unless it stays inside ``folder``
+    (checked for every file an episode reads, so a symlinked array or chunk cannot lead out)."""
+    try:
+        return check_inside(folder / rel, folder, f"episode {folder}: {rel}", PathEscapeError)
+    except PathEscapeError as e:
+        raise PathEscapeError(e.problem) from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -280,32 +294,88 @@ def _chunk_frames(key: str, frame_shape: tuple[int, ...], dtype: np.dtype) -> in
 
 
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
-    """Parse and check an episode folder's manifest.json; raise ManifestError with the reason."""
-    p = Path(path) / MANIFEST
+    """Parse and check an episode folder's manifest.json (``check_manifest``); raise ManifestError
+    with the reason (PathEscapeError when manifest.json is a symlink leading out of the folder)."""
+    folder = Path(path)
+    p = folder / MANIFEST
     try:
+        if p.is_symlink():
+            inside_episode(folder.resolve(), MANIFEST)
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ManifestError(f"episode {Path(path)}: no {MANIFEST} (not an episode folder)") from None
+        raise ManifestError(f"episode {folder}: no {MANIFEST} (not an episode folder)", kind="missing") from None
     except OSError as e:
-        raise ManifestError(f"episode {Path(path)}: cannot read {MANIFEST}: {e}") from None
+        raise ManifestError(f"episode {folder}: cannot read {MANIFEST}: {e}") from None
     try:
         m = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ManifestError(f"episode {Path(path)}: {MANIFEST} is corrupt ({e})") from None
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise ManifestError(f"episode {folder}: {MANIFEST} is corrupt ({e})") from None
     if not isinstance(m, dict) or m.get("schema") != SCHEMA:
-        raise ManifestError(f"episode {Path(path)}: {MANIFEST} is not a {SCHEMA} manifest")
-    if int(m.get("schema_version", 0)) > SCHEMA_VERSION:
-        raise ManifestError(f"episode {Path(path)}: schema version {m.get('schema_version')} is newer "
-                            f"than this reader ({SCHEMA_VERSION})")
+        raise ManifestError(f"episode {folder}: {MANIFEST} is not a {SCHEMA} manifest")
+    return check_manifest(m, folder)
+
+
+_OPTIONAL_FIELDS: dict[str, Any] = {  # manifest key -> check of its value
+    "task": lambda v, w: check_str(v, w),
+    "complete": lambda v, w: check_bool(v, w),
+    "calibrated": lambda v, w: check_bool(v, w),
+    "interrupted": lambda v, w: check_str(v, w),
+    "cameras": lambda v, w: [check_mapping(c, f"{w}.{k}") for k, c in check_mapping(v, w).items() if c is not None],
+    "units": lambda v, w: [check_str(u, f"{w}.{k}") for k, u in check_mapping(v, w).items()],
+    "state_names": lambda v, w: [check_str(n, f"{w}[{i}]") for i, n in enumerate(check_list(v, w))],
+    "action_names": lambda v, w: [check_str(n, f"{w}[{i}]") for i, n in enumerate(check_list(v, w))],
+    "source": lambda v, w: check_mapping(v, w),
+    "extra": lambda v, w: check_mapping(v, w),
+    "outcome": lambda v, w: v is None or check_mapping(v, w),
+    "created": lambda v, w: check_number(v, w),
+    "updated": lambda v, w: check_number(v, w),
+}
+
+
+def check_manifest(m: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """Validate a parsed manifest: schema version, ``frames`` (int >= 0), ``fps`` (> 0), each array
+    spec (a valid key; numeric ``dtype``; ``shape`` of ints >= 0; ``chunk_frames`` int >= 1) and the
+    types of the optional fields. ManifestError names the episode folder and the field."""
     try:
-        frames = int(m["frames"])
-        arrays = m["arrays"]
-        float(m["fps"])
-        if frames < 0 or not isinstance(arrays, dict) or (frames > 0 and not arrays):
-            raise ValueError("inconsistent frames/arrays")
+        check_int(m.get("schema_version"), "schema_version", min=1)
+        if m["schema_version"] > SCHEMA_VERSION:
+            raise ManifestError(f"episode {folder}: schema version {m['schema_version']} is newer than this reader "
+                                f"({SCHEMA_VERSION})")
+        for k in ("frames", "fps", "arrays"):
+            if k not in m:
+                raise DataError("missing", field=k)
+        frames = check_int(m["frames"], "frames", min=0)
+        check_number(m["fps"], "fps", positive=True)
+        arrays = check_mapping(m["arrays"], "arrays")
+        if frames > 0 and not arrays:
+            raise DataError(f"no arrays, but the manifest promises {frames} frames", field="arrays")
         for k, spec in arrays.items():
-            _check_key(k)
-            np.dtype(spec["dtype"]), list(spec["shape"]), int(spec["chunk_frames"])
-    except (KeyError, TypeError, ValueError, FrameError) as e:
-        raise ManifestError(f"episode {Path(path)}: {MANIFEST} is malformed ({type(e).__name__}: {e})") from None
+            try:
+                _check_key(k)
+            except FrameError:
+                raise DataError(f"{k!r} is not a valid array key", field="arrays") from None
+            _check_spec(spec, f"arrays.{k}")
+        for k, check in _OPTIONAL_FIELDS.items():
+            if k in m:
+                check(m[k], k)
+    except ManifestError:
+        raise
+    except DataError as e:
+        raise ManifestError(f"episode {folder}: {MANIFEST} is malformed: {e}") from None
     return m
+
+
+def _check_spec(spec: Any, where: str) -> None:
+    spec = check_mapping(spec, where)
+    for k in ("dtype", "shape", "chunk_frames"):
+        if k not in spec:
+            raise DataError("missing", field=f"{where}.{k}")
+    try:
+        dt = np.dtype(check_str(spec["dtype"], f"{where}.dtype"))
+    except TypeError:
+        raise DataError(f"{spec['dtype']!r} is not a numpy dtype", field=f"{where}.dtype") from None
+    if dt.kind not in "biuf":
+        raise DataError(f"{spec['dtype']!r} is not a numeric dtype (bool, int, uint or float)", field=f"{where}.dtype")
+    for i, n in enumerate(check_list(spec["shape"], f"{where}.shape")):
+        check_int(n, f"{where}.shape[{i}]", min=0)
+    check_int(spec["chunk_frames"], f"{where}.chunk_frames", min=1)
