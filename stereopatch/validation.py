@@ -195,12 +195,14 @@ def expand_user(path: str | os.PathLike) -> Path:
                         kind="missing") from None
 
 
-def check_inside(path: str | os.PathLike, folder: str | os.PathLike, what: str, cls: type = DataError) -> Path:
+def check_inside(path: str | os.PathLike, folder: str | os.PathLike, what: str | None = None,
+                 cls: type = DataError) -> Path:
     """``path`` resolved (symlinks followed), which must lie inside ``folder`` (resolved); else
-    ``cls`` (a DataError subclass) of kind ``"not_allowed"`` naming both."""
+    ``cls`` (a DataError subclass) of kind ``"not_allowed"``: ``"<what> resolves to X, outside F"``
+    (``what`` defaults to the path)."""
     full = Path(os.path.realpath(path))
     root = Path(os.path.realpath(folder))
     if full != root and not full.is_relative_to(root):
-        raise cls(f"{what} {Path(path)} resolves to {full}, outside {root}; every file read must stay inside it",
+        raise cls(f"{what or Path(path)} resolves to {full}, outside {root}; every file read must stay inside it",
                   kind="not_allowed")
     return full

@@ -69,10 +69,7 @@ class PathEscapeError(EpisodeError):
 def inside_episode(folder: Path, rel: str) -> Path:
     """``folder / rel`` with symlinks resolved; PathEscapeError unless it stays inside ``folder``
     (checked for every file an episode reads, so a symlinked array or chunk cannot lead out)."""
-    try:
-        return check_inside(folder / rel, folder, f"episode {folder}: {rel}", PathEscapeError)
-    except PathEscapeError as e:
-        raise PathEscapeError(e.problem) from None
+    return check_inside(folder / rel, folder, f"episode {folder}: {rel}", PathEscapeError)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -42,3 +42,44 @@ def test_stats_json_round_trip_and_errors(tmp_path):
     assert resolve_mode("auto", "act") == "meanstd" and resolve_mode("auto", "dp") == "minmax"
     with pytest.raises(ValueError):
         resolve_mode("zscore", "act")
+
+
+def _stats_dict(**action):
+    st = NormStats.from_arrays(np.arange(12.0).reshape(4, 3), np.array([[0.0, 2.0], [1.0, 2.0], [3.0, 2.0]]))
+    d = st.to_dict()
+    d["action"].update(action)
+    return d
+
+
+def test_constant_dimensions_have_std_zero_and_nothing_else_may():
+    st = NormStats.from_dict(_stats_dict())  # action dim 1 never varies: min == max, std 0
+    assert st.action.std[1] == 0.0
+    StatsError = ValueError  # stereopatch.normalize.StatsError (checked below)
+    cases = {
+        "action.std[0]: std is 0 but min 0.0 < max 3.0: only a constant dimension": dict(std=[0.0, 0.0]),
+        r"action.std[0]: a standard deviation must be >= 0, got -1.0": dict(std=[-1.0, 0.0]),
+        "action.std[1]: std is 0.5 but min == max == 2.0: a constant dimension has std 0": dict(std=[1.0, 0.5]),
+        "action.std[0]: must be finite, got inf": dict(std=[float("inf"), 0.0]),
+        "action.mean[0]: must be finite, got nan": dict(mean=[float("nan"), 2.0]),
+        "action.min[0]: min 4.0 is above max 3.0": dict(min=[4.0, 2.0]),
+        "action.mean[0]: mean 9.0 lies outside [min, max] = [0.0, 3.0]": dict(mean=[9.0, 2.0]),
+        "action.std[1]: expected a number, got 'x' (a string)": dict(std=[1.0, "x"]),
+        "action: mean/std/min/max must have one length": dict(std=[1.0]),
+    }
+    for msg, edit in cases.items():
+        with pytest.raises(StatsError) as ei:
+            NormStats.from_dict(_stats_dict(**edit))
+        assert str(ei.value).startswith(msg), (msg, str(ei.value))
+    for n, msg in ((float("inf"), "n_samples: expected an integer, got inf"), (-1, "n_samples: must be >= 0, got -1"),
+                   (True, "n_samples: expected an integer, got True")):
+        with pytest.raises(StatsError, match=f"^{msg}"):
+            NormStats.from_dict({**_stats_dict(), "n_samples": n})
+    with pytest.raises(StatsError, match=r"^state: missing 'std', 'min', 'max'"):
+        NormStats.from_dict({**_stats_dict(), "state": {"mean": [0.0]}})
+    with pytest.raises(StatsError, match="std"):  # built in code: validated the same way
+        NormStats(st.state, st.action.__class__((0.0,), (-1.0,), (0.0,), (0.0,)))
+    from stereopatch.normalize import StatsError as SE
+
+    with pytest.raises(SE):
+        NormStats.from_dict(_stats_dict(std=[-1.0, 0.0]))
+    assert st.action.constant == (False, True)
