@@ -5,6 +5,11 @@ policy or episode, a frame out of range, a path outside the data roots, a rollou
 not fit the current state. The message says what is wrong and what is allowed. Each class carries
 the HTTP status the API answers with (``status``); the viewer shows the message, the command-line
 tools print it. Anything else that escapes is a bug, not a user error.
+
+Damaged or invalid *data* (a checkpoint, an episode) is reported by the model library as a
+``stereopatch.validation.DataError`` whose ``kind`` says what went wrong; :func:`from_data_error`
+is the one place that turns it into a SessionError: ``invalid`` -> :class:`InvalidData` (422),
+``missing`` -> :class:`NotFound` (404), ``not_allowed`` -> :class:`PathNotAllowed` (403).
 """
 
 from __future__ import annotations
@@ -32,3 +37,20 @@ class Conflict(SessionError):
     """The request does not fit the current state (e.g. a second rollout while one runs)."""
 
     status = 409
+
+
+class InvalidData(SessionError):
+    """Stored data the request needs is invalid or damaged (a checkpoint whose config.json or
+    stats.json is wrong, an episode with a malformed manifest or a corrupt chunk)."""
+
+    status = 422
+
+
+_BY_KIND = {"invalid": InvalidData, "missing": NotFound, "not_allowed": PathNotAllowed}
+
+
+def from_data_error(e: Exception, context: str | None = None) -> SessionError:
+    """The SessionError for a library ``DataError`` ``e`` (status from its ``kind``), its message
+    prefixed with ``context`` when given."""
+    cls = _BY_KIND.get(getattr(e, "kind", "invalid"), InvalidData)
+    return cls(f"{context}: {e}" if context else str(e))

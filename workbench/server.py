@@ -108,10 +108,10 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     if not session.policy_names() or not session.episode_ids():
         print("  (nothing to show yet: pass --policy DIR / --episodes DIR, or generate sample_data)")
     print("WORKBENCH " + json.dumps(info), flush=True)
-    if warm and session.policy_names():
+    if warm and session.loadable_policy_names():
         def warm_up() -> None:
             try:
-                session.policy(session.policy_names()[0])
+                session.policy(session.loadable_policy_names()[0])
             except Exception as e:  # noqa: BLE001 - shown as a note; the UI reports it too
                 session.messages.append(str(e))
 

@@ -29,8 +29,10 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from stereopatch.validation import DataError, expand_user
+
 from .episodes import NamedEpisode, check_frame
-from .errors import NotFound, PathNotAllowed, SessionError
+from .errors import InvalidData, NotFound, PathNotAllowed, SessionError, from_data_error
 
 ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
 
@@ -60,7 +62,8 @@ def default_episode_dirs() -> list[Path]:
 @dataclass
 class PolicyEntry:
     """A registered policy checkpoint: ``info`` from ``checkpoint.describe`` (no model built),
-    ``policy`` once loaded, ``error`` when loading failed."""
+    ``policy`` once loaded, ``error`` when loading failed. ``loadable`` is False for a checkpoint
+    that was registered broken (``error`` says why; it is listed, never loaded)."""
 
     name: str
     path: Path
@@ -68,11 +71,12 @@ class PolicyEntry:
     policy: Any = None
     error: str | None = None
     load_ms: float | None = None
+    loadable: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         i = self.info
         return {"name": self.name, "path": str(self.path), "loaded": self.policy is not None,
-                "error": self.error, "head": i.get("head"), "variant": (i.get("perception") or {}).get("variant"),
+                "loadable": self.loadable, "error": self.error, "head": i.get("head"), "variant": (i.get("perception") or {}).get("variant"),
                 "grid": (i.get("perception") or {}).get("grid"),
                 "image_size": (i.get("perception") or {}).get("image_size"), "chunk": i.get("chunk"),
                 "state_dim": i.get("state_dim"), "action_dim": i.get("action_dim"),
@@ -189,15 +193,21 @@ class Session:
         roots = [Path(r) for r in data_roots] if data_roots is not None else self._default_roots(policies, episodes)
         self.data_roots: list[Path] = []
         for r in roots:
-            rr = Path(r).expanduser().resolve()
+            try:
+                rr = expand_user(r).resolve()
+            except DataError as e:
+                self.messages.append(f"data root {str(r)!r} skipped: {e}")
+                continue
             if rr not in self.data_roots:
                 self.data_roots.append(rr)
         self.recordings_dir = Path(recordings_dir) if recordings_dir else None
         for p in policies:
             try:
                 self.add_policy(p, confine=False)
-            except SessionError as e:
+            except NotFound as e:
                 self.messages.append(str(e))
+            except SessionError as e:  # an invalid checkpoint: listed as unloadable with the reason
+                self._add_unloadable(p, str(e))
         for e in episodes:
             try:
                 self.add_episodes(e, confine=False)
@@ -207,8 +217,12 @@ class Session:
     @staticmethod
     def _default_roots(policies: Sequence[Any], episodes: Sequence[Any]) -> list[Path]:
         roots = [repo_root() / "sample_data"]
-        roots += [Path(p).expanduser().resolve().parent for p in policies]
-        roots += [Path(e).expanduser().resolve() for e in episodes]
+        for p, parent in [(p, True) for p in policies] + [(e, False) for e in episodes]:
+            try:
+                r = expand_user(p).resolve()
+            except DataError:
+                continue  # reported when the policy / episodes are registered
+            roots.append(r.parent if parent else r)
         return roots
 
     # -- progress --------------------------------------------------------------------------------
@@ -239,7 +253,10 @@ class Session:
         s = str(path)
         if not s or "\x00" in s:
             raise SessionError("empty or invalid path")
-        p = Path(s).expanduser()
+        try:
+            p = expand_user(s)
+        except DataError as e:
+            raise from_data_error(e) from None
         candidates = [p] if p.is_absolute() else [r / p for r in self.data_roots]
         inside = False
         for c in candidates:
@@ -258,17 +275,22 @@ class Session:
     # -- registering -----------------------------------------------------------------------------
 
     def add_policy(self, path: str | os.PathLike, *, confine: bool = True, name: str | None = None) -> str:
-        """Register a checkpoint folder (``checkpoint.describe`` reads its config; no model is built);
-        returns its name. ``confine``: the path must lie inside the data roots."""
-        from stereopatch.checkpoint import CheckpointError, describe
+        """Register a checkpoint folder (``checkpoint.describe`` validates it and reads its config; no
+        weights are loaded); returns its name. ``confine``: the path must lie inside the data roots.
+        A checkpoint that would not load raises InvalidData (422) with describe's reason."""
+        from stereopatch.checkpoint import describe
 
-        p = self.resolve(path) if confine else Path(path).expanduser().resolve()
+        p = self.resolve(path) if confine else self._local_path(path)
         if not p.exists():
             raise NotFound(f"policy checkpoint {str(path)!r} does not exist")
         try:
             info = describe(p)
-        except (CheckpointError, OSError, ValueError, KeyError) as e:
-            raise SessionError(f"{p} is not a readable policy checkpoint: {e}") from None
+        except DataError as e:
+            raise from_data_error(e, f"{p} is not a readable policy checkpoint") from None
+        except OSError as e:
+            raise InvalidData(f"{p} is not a readable policy checkpoint: {e}") from None
+        if info["problems"]:
+            raise InvalidData(f"policy checkpoint {p} cannot be loaded: {'; '.join(info['problems'])}")
         with self.lock:
             for n, ent in self.policies.items():
                 if ent.path == p:
@@ -277,11 +299,27 @@ class Session:
             self.policies[n] = PolicyEntry(name=n, path=p, info=info)
             return n
 
+    @staticmethod
+    def _local_path(path: str | os.PathLike) -> Path:
+        try:
+            return expand_user(path).resolve()
+        except DataError as e:
+            raise from_data_error(e, f"path {str(path)!r}") from None
+
+    def _add_unloadable(self, path: str | os.PathLike, why: str) -> str:
+        """List ``path`` as a policy that cannot be loaded (``loadable`` False, ``error`` = ``why``)."""
+        p = self._local_path(path)
+        with self.lock:
+            n = _unique(p.name or str(p), self.policies)
+            self.policies[n] = PolicyEntry(name=n, path=p, error=why, loadable=False)
+        self.messages.append(f"policy {n!r} cannot be loaded: {why}")
+        return n
+
     def add_episodes(self, path: str | os.PathLike, *, confine: bool = True) -> list[str]:
         """Register every episode under ``path`` (an episode folder or a folder of them); returns their ids."""
         from stereopatch.data.store import EpisodeError, list_episodes
 
-        p = self.resolve(path) if confine else Path(path).expanduser().resolve()
+        p = self.resolve(path) if confine else self._local_path(path)
         if not p.is_dir():
             raise NotFound(f"episode folder {str(path)!r} does not exist")
         try:
@@ -310,6 +348,11 @@ class Session:
         with self.lock:
             return list(self.policies)
 
+    def loadable_policy_names(self) -> list[str]:
+        """The registered policies that were not registered broken (the ones to pick by default)."""
+        with self.lock:
+            return [n for n, e in self.policies.items() if e.loadable]
+
     def episode_ids(self) -> list[str]:
         with self.lock:
             return list(self.episodes)
@@ -326,21 +369,25 @@ class Session:
         ent = self.policy_entry(name)
         if ent.policy is not None:
             return ent.policy
+        if not ent.loadable:
+            self._raise_policy(ent)
         key = ("policy", name)
         if not self._claim(key):
             return self.policy_entry(name).policy or self._raise_policy(ent)
         try:
-            from stereopatch.checkpoint import CheckpointError, load_policy
+            from stereopatch.checkpoint import load_policy
 
             self.report(f"loading policy {name} ...", 0.0)
             t0 = time.perf_counter()
             try:
                 with self.compute_lock:
                     pol = load_policy(ent.path)
-            except (CheckpointError, OSError, ValueError) as e:
+            except (OSError, ValueError) as e:
                 with self.lock:
                     ent.error = str(e)
                 self.report(f"policy {name} failed to load", 1.0)
+                if isinstance(e, DataError):
+                    raise from_data_error(e, f"policy {name!r} cannot be loaded") from None
                 raise SessionError(f"policy {name!r} cannot be loaded: {e}") from None
             with self.lock:
                 ent.policy, ent.error, ent.load_ms = pol, None, (time.perf_counter() - t0) * 1e3
@@ -350,7 +397,7 @@ class Session:
             self._release(key)
 
     def _raise_policy(self, ent: PolicyEntry) -> Any:
-        raise SessionError(f"policy {ent.name!r} cannot be loaded: {ent.error or 'unknown error'}")
+        raise InvalidData(f"policy {ent.name!r} cannot be loaded: {ent.error or 'unknown error'}")
 
     def episode_entry(self, eid: str) -> EpisodeEntry:
         with self.lock:
@@ -362,8 +409,11 @@ class Session:
 
     def episode(self, eid: str) -> Any:
         ent = self.episode_entry(eid)
-        with self.lock:
-            return ent.episode
+        try:
+            with self.lock:
+                return ent.episode
+        except DataError as e:
+            raise from_data_error(e) from None
 
     def frames(self, eid: str) -> int:
         return len(self.episode(eid))
@@ -381,7 +431,10 @@ class Session:
         if o is not None:
             return o
         ep = self.episode(eid)
-        o = ep.observation(t)
+        try:
+            o = ep.observation(t)
+        except DataError as e:  # a damaged chunk, a symlink leading out of the episode: 422 / 403
+            raise from_data_error(e) from None
         with self.lock:
             self._obs.put(key, o)
         return o

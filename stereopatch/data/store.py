@@ -31,6 +31,13 @@ Frames are dicts of numpy arrays. Standard keys (all optional, but fixed by the 
 Any other key may hold a numeric (bool / int / float) array or scalar of fixed shape, e.g.
 ``predicted_actions (H_chunk, A)`` or per-stage timings; object and string dtypes are refused.
 
+Reading validates: ``read_manifest`` checks every manifest field (types, ``frames >= 0``,
+``fps > 0``, each array's numeric dtype, shape and ``chunk_frames >= 1``; ManifestError names the
+field), an array whose stored layout differs from its manifest spec is a CorruptChunkError, and
+every file an episode reads (manifest, events, array metadata, each chunk) must resolve inside the
+episode folder (PathEscapeError otherwise: a symlinked array or chunk cannot lead out). All store
+errors are ``validation.DataError``s.
+
 Typical use::
 
     meta = EpisodeMeta(fps=30, task="stack_extract", cameras={"rgb": camera})

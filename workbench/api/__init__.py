@@ -12,7 +12,8 @@ One router per concern, each in its own module (the routes are listed in each mo
 
 Routes receive the Session, the ApiConfig and the rollout service as typed dependencies
 (``deps.py``). Every request body is validated (unknown fields, wrong types and out-of-range values
-get 422 with a readable ``message``); user errors get 4xx with ``detail`` (never a stack trace);
+get 422 with a readable ``message``); user errors get 4xx with ``detail`` (never a stack trace;
+invalid or damaged data: 422, missing 404, not allowed 403, mapped in ``errors.from_data_error``);
 paths resolve only inside the session's data roots. With a token configured every request needs it
 (``auth.py``); the websocket relay checks it too.
 """
@@ -24,8 +25,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from stereopatch.jsonsafe import jsonable
+from stereopatch.validation import DataError
 
-from ..errors import SessionError
+from ..errors import SessionError, from_data_error
 from ..rollout.service import service_for
 from ..session import Session
 from . import data, diagnostics, recordings, rollout, site, viewer_proxy
@@ -37,6 +39,11 @@ __all__ = ["ApiConfig", "create_app"]
 
 async def _session_error(_: Request, e: SessionError) -> JSONResponse:
     return JSONResponse({"detail": str(e)}, status_code=getattr(e, "status", 400))
+
+
+async def _data_error(req: Request, e: DataError) -> JSONResponse:
+    """Damaged or invalid data that reached a route: 422 / 404 / 403 by its kind (errors.py)."""
+    return await _session_error(req, from_data_error(e))
 
 
 async def _invalid(_: Request, e: RequestValidationError) -> JSONResponse:
@@ -56,6 +63,7 @@ def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     app.openapi_version = "3.0.2"
     app.add_middleware(TokenGuard, token=cfg.token)
     app.add_exception_handler(SessionError, _session_error)
+    app.add_exception_handler(DataError, _data_error)
     app.add_exception_handler(RequestValidationError, _invalid)
     rollouts = service_for(session)
     if cfg.extras.get("on_change") is not None:

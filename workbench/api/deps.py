@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict
 from starlette.requests import HTTPConnection
 
 from stereopatch.jsonsafe import jsonable
+from stereopatch.validation import DataError
 
 from ..errors import SessionError
 from ..rollout.service import RolloutService
@@ -75,10 +76,11 @@ def ok(data: Any, status: int = 200) -> JSONResponse:
 
 
 def guarded(fn: Callable[[], Any]) -> Any:
-    """Map the engine's input errors to 400 (SessionError keeps its own status)."""
+    """Map the engine's input errors to 400 (SessionError and the library's DataError keep their own
+    status)."""
     try:
         return fn()
-    except SessionError:
+    except (SessionError, DataError):
         raise
     except (ValueError, IndexError, KeyError) as e:
         raise SessionError(e.args[0] if isinstance(e, KeyError) and e.args else str(e)) from None

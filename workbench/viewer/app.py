@@ -80,7 +80,8 @@ class ClientViewer:
     def _pick_default(self) -> None:
         s = self.state
         pols, eps = self.session.policy_names(), self.session.episode_ids()
-        s.policy = s.policy if s.policy in pols else (pols[0] if pols else None)
+        good = self.session.loadable_policy_names()  # unloadable ones stay listed, with their reason
+        s.policy = s.policy if s.policy in pols else (good[0] if good else None)
         s.episode = s.episode if s.episode in eps else (eps[0] if eps else None)
         s.donor_episode = s.donor_episode if s.donor_episode in eps else (eps[-1] if eps else None)
 

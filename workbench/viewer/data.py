@@ -25,6 +25,7 @@ class DataPanel(Panel):
         self.load_policy = gui.add_button("Load policy checkpoint")
         self.load_eps = gui.add_button("Load episode folder")
         self.msg = gui.add_markdown("")
+        self.unloadable = gui.add_markdown("")  # policies listed but not loadable, with the reason
         self.export = gui.add_button("Export this episode to rerun (.rrd)")
         self.export_msg = gui.add_markdown("")
 
@@ -74,6 +75,9 @@ class DataPanel(Panel):
             self.export.disabled = False
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+        bad = [v.session.policy_entry(n) for n in v.session.policy_names()
+               if n not in v.session.loadable_policy_names()]
+        self.unloadable.content = "\n\n".join(f"**{e.name}** cannot be loaded: {e.error}" for e in bad)
         ln = v.app.links()
         if not ln:
             self.links.content = ""
