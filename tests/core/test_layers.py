@@ -27,7 +27,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     # the model library: plain data, geometry, configuration, JSON
     ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
                              "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
-                             "stereopatch.executor"], False),
+                             "stereopatch.executor", "stereopatch.validation"], False),
     # sensors, data and the simulator
     ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
                       "stereopatch.encoders"], False),
@@ -37,7 +37,8 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library models", ["stereopatch.perception"], False),
     ("library policy", ["stereopatch.policy"], False),
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
-    ("library workflows", ["stereopatch.checkpoint", "stereopatch.eval_results", "stereopatch.eval_report"], False),
+    ("library workflows", ["stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
+                           "stereopatch.eval_report"], False),
     ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
                               "stereopatch.cli"], False),
     # the workbench: shared helpers with no UI and no model state
