@@ -519,7 +519,8 @@ def info(path: "Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar='PATH
     ]
     for branch, r in info_d["encoders"].items():
         where = r.get("path", r.get("weights"))
-        lines.append(f"encoder      {branch}: {r['kind']} ({r.get('class')}, {r.get('out_dim')} wide, patch {r.get('patch')}) "
+        lines.append(f"encoder      {branch}: {r['kind']} ({r.get('class')}, {r.get('out_dim')} wide, "
+                     f"patch {r.get('patch')}) "
                      f"weights {where} [{r['status']}]")
     s = info_d["stats"]
     for k in ("state", "action"):

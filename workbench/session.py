@@ -76,7 +76,8 @@ class PolicyEntry:
     def to_dict(self) -> dict[str, Any]:
         i = self.info
         return {"name": self.name, "path": str(self.path), "loaded": self.policy is not None,
-                "loadable": self.loadable, "error": self.error, "head": i.get("head"), "variant": (i.get("perception") or {}).get("variant"),
+                "loadable": self.loadable, "error": self.error, "head": i.get("head"),
+                "variant": (i.get("perception") or {}).get("variant"),
                 "grid": (i.get("perception") or {}).get("grid"),
                 "image_size": (i.get("perception") or {}).get("image_size"), "chunk": i.get("chunk"),
                 "state_dim": i.get("state_dim"), "action_dim": i.get("action_dim"),
