@@ -313,6 +313,21 @@ class TabletopEnv:
                 out.add(g1)
         return out
 
+    REACH_MARGIN = 0.005  # m beyond a box's faces that still counts as reached
+
+    def gripper_within(self, geom: int, margin: float | None = None) -> bool:
+        """Whether the gripper's grasp point lies inside box ``geom`` grown by ``margin`` metres.
+
+        Measured in the box's own frame, so it follows the box's size and orientation: the gripper
+        has *reached* an object when it is where a grasp of that object can close. Every two-pad
+        grasp has the grasp point inside the box (the pads close on its faces), so ``reach`` can
+        never come after ``grasp``.
+        """
+        m = self.REACH_MARGIN if margin is None else float(margin)
+        d = self.data
+        local = d.geom_xmat[geom].reshape(3, 3).T @ (self.gripper_pos() - d.geom_xpos[geom])
+        return bool(np.all(np.abs(local) <= self.model.geom_size[geom][:3] + m))
+
     def pads_touching(self, geom: int) -> int:
         """How many finger pads touch ``geom`` (0, 1 or 2)."""
         d = self.data

@@ -135,3 +135,36 @@ def test_spec_and_outcome_round_trip(stack_env):
     assert np.array_equal(spec.clip_action([9, -9, 9, 2]), spec.action_high * [1, 0, 1, 1] + spec.action_low * [0, 1, 0, 0])
     out = StepInfo(success=False, milestones={"reach": True}, failure="multi", done=True, step=5).outcome()
     assert out == {"success": False, "milestones": {"reach": True}, "failure_class": "multi", "steps": 5}
+
+
+def test_reach_is_the_grasp_point_inside_the_grown_box(stack_env, monkeypatch):
+    """``gripper_within``: inside the target's box grown by 5 mm, in the box's own frame."""
+    import mujoco
+
+    env = stack_env
+    env.reset(seed=3, options={"n_blocks": 2})
+    top = env._blocks[env._n - 1]
+    half = env.model.geom_size[top][:3].copy()
+    centre = env.data.geom_xpos[top].copy()
+    where = {"p": centre}
+    monkeypatch.setattr(env, "gripper_pos", lambda: where["p"].copy())  # the grasp point under test
+    for offset, inside in [((0, 0, 0), True),
+                           ((0, 0, half[2] + 0.004), True),     # just above the top face: within the margin
+                           ((0, 0, half[2] + 0.006), False),
+                           ((half[0] + 0.004, 0, 0), True),
+                           ((half[0] + 0.006, 0, 0), False),
+                           ((half[0], half[1], -half[2]), True)]:  # a corner
+        where["p"] = centre + np.array(offset)
+        assert env.gripper_within(top) is inside, (offset, half)
+    # the old test (within 1.5 cm of the centre) missed a grasp point high on a tall block
+    where["p"] = centre + np.array([0, 0, min(half[2], 0.016)])
+    assert env.gripper_within(top)
+    # the box's own frame: yaw the block by 90 degrees and an offset along world x follows its y size
+    qadr = env.model.jnt_qposadr[env.model.body_jntadr[env.model.geom_bodyid[top]]]
+    env.data.qpos[qadr + 3:qadr + 7] = (np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4))
+    mujoco.mj_forward(env.model, env.data)
+    centre = env.data.geom_xpos[top].copy()
+    where["p"] = centre + np.array([half[1] + 0.004, 0, 0])
+    assert env.gripper_within(top)
+    where["p"] = centre + np.array([half[1] + 0.006, 0, 0])
+    assert not env.gripper_within(top)
