@@ -13,8 +13,10 @@ import socket
 import sys
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 from urllib.parse import quote
+
+import tyro
 
 from .netutil import is_loopback
 
@@ -36,7 +38,8 @@ def _url_host(host: str) -> str:
 
 def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: str = "127.0.0.1", port: int = 8000,
           viewer_port: int = 8080, token: Optional[str] = None, data_root: tuple[str, ...] = (),
-          recordings: Optional[str] = None, threads: int = 1, warm: bool = True, quiet: bool = False) -> int:
+          recordings: Optional[str] = None, threads: int = 1, warm: bool = True, quiet: bool = False,
+          allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()) -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -51,6 +54,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         threads: torch CPU threads for inference (1 keeps a small machine responsive).
         warm: load the first policy in the background right after startup.
         quiet: less logging from uvicorn.
+        allow_bridge: ``HOST:PORT`` of a robot bridge rollouts may connect to (repeatable). Without it
+            only loopback bridges are allowed; with it, only the listed ones.
     """
     if not is_loopback(host) and not token:
         print(f"workbench serve: refusing to bind {host!r} without --token: a non-loopback address exposes the "
@@ -58,6 +63,13 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         return 2
     if token is not None and (len(token) < 8 or any(c.isspace() for c in token)):
         print("workbench serve: --token must be at least 8 characters without spaces", file=sys.stderr)
+        return 2
+    from .rollout.targets import set_default as allow_bridges
+
+    try:
+        allow_bridges(allow_bridge)
+    except ValueError as e:
+        print(f"workbench serve: {e}", file=sys.stderr)
         return 2
     import torch
     import uvicorn

@@ -240,3 +240,62 @@ class FakePolicy:
         a = np.array([[(s + i) * 0.001, 0.0, 0.1, 0.0] for i in range(self.chunk)], np.float32)
         return PolicyOutput(actions=a[None] if isinstance(obs, list) else a,
                             timing={"total": self.delay_s * 1e3})
+
+
+class RawBridge:
+    """A bare WebSocket client of the bridge (frames by hand, every receive with a timeout)."""
+
+    def __init__(self, url: str, token: str | None = None, role: str = "control"):
+        from websockets.sync.client import connect
+
+        self.ws = connect(url, compression=None, open_timeout=5, close_timeout=1, max_size=None, proxy=None)
+        self.welcome = self.call_raw({"type": "hello", "protocol": 1, "token": token or "", "role": role,
+                                      "client": "test"})
+
+    def send(self, msg: dict) -> None:
+        from workbench.rollout.codec import pack
+
+        self.ws.send(pack(msg))
+
+    def recv(self, timeout: float = 10.0) -> dict:
+        from workbench.rollout.codec import unpack
+
+        return unpack(self.ws.recv(timeout=timeout))
+
+    def call_raw(self, msg: dict, timeout: float = 10.0) -> dict:
+        self.send(msg)
+        return self.recv(timeout)
+
+    def replies(self, ids: set, timeout: float = 20.0) -> dict:
+        """Read frames until each id in ``ids`` has its answer; {id: reply} (events are skipped)."""
+        out: dict = {}
+        end = time.monotonic() + timeout
+        while set(out) != set(ids):
+            m = self.recv(max(0.01, end - time.monotonic()))
+            if m["type"] != "event":
+                assert m.get("id") in ids and m.get("id") not in out, m
+                out[m["id"]] = m
+        return out
+
+    def call(self, msg: dict, timeout: float = 20.0) -> dict:
+        self.send(msg)
+        return self.replies({msg["id"]}, timeout)[msg["id"]]
+
+    def close_code(self, timeout: float = 10.0) -> int | None:
+        """Wait for the server to close; its close code."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            while True:
+                self.ws.recv(timeout=timeout)
+        except ConnectionClosed as e:
+            return e.rcvd.code if e.rcvd is not None else None
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def __enter__(self) -> "RawBridge":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

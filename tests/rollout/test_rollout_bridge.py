@@ -229,6 +229,10 @@ def test_bad_actions_stop_the_robot_and_keep_the_session(fake_server):
             assert e.value.code == "bad_request" and len(drv.stops) == n + 1
             assert srv.stops[-1]["reason"] == "bad_action"
         assert drv.actions == []  # nothing malformed reached the driver
+        with pytest.raises(BridgeHeld) as e:  # the stop latched: a release (or reset) comes first
+            env.step(np.array([0, 0, 0.1, 0], np.float32))
+        assert e.value.latch == "bad_action"
+        env.release()
         env.step(np.array([0, 0, 0.1, 0], np.float32))
         assert len(drv.actions) == 1
         t = env.hold()

@@ -12,69 +12,46 @@ protocol in full (message types, fields, encoding, handshake, errors, timers); i
   server answers ``welcome`` (EnvSpec.to_dict, cameras with K and T, rate, timers, limits) or an
   ``error`` and closes. Tokens are compared in constant time; one ``control`` client at a time;
 - requests carry an integer ``id`` that the reply repeats: ``reset`` / ``step`` / ``observe`` ->
-  ``obs``, ``stop`` -> ``stopped``, ``release`` -> ``released``, ``status`` -> ``status``;
-  ``ping`` -> ``pong`` (heartbeats); ``bye`` ends the session; errors are ``error`` frames with a
-  ``code``; frames that cannot be decoded end the connection (other clients are unaffected);
-- dead-man: while the robot is active (after ``reset``/``step``, until ``stop``) the server calls
-  ``driver.stop()`` when the controlling client has sent nothing for ``deadman_s``; the robot
-  then stays held (``step`` answers ``held``) until ``release`` or ``reset``. A controlling client
-  that disconnects gets the robot stopped at once.
+  ``obs``, ``stop`` / ``estop`` -> ``stopped``, ``release`` -> ``released``, ``status`` ->
+  ``status``; ``ping`` -> ``pong`` (heartbeats); ``bye`` ends the session; errors are ``error``
+  frames with a ``code``; frames that cannot be decoded are answered ``bad_frame`` and end the
+  connection (other clients are unaffected); nothing a client sends goes unanswered;
+- **a stop stops**: ``stop`` (control client) and ``estop`` (any client) are served at once on the
+  reader thread, drop every request the controller still has queued (each answered with an
+  ``error`` of code ``cancelled``), call ``driver.stop()`` and latch the robot: no ``step`` moves
+  it until ``reset`` or ``release`` (an e-stop: until ``release`` with ``estop: true``). A command
+  already inside the driver finishes (its reply says ``preempted``) and the robot is stopped again
+  right after it. Every other stop (dead-man, disconnect, a refused action, a driver error) does
+  the same with its own latch;
+- actions are checked in float64 before any cast: finite, shape ``(A,)``, inside the driver's
+  declared ``action_low/high``; anything else is refused (``out_of_bounds`` / ``bad_request``)
+  and stops the robot (``limits.py``; the limits are announced in ``welcome``);
+- dead-man: while the robot is active (after ``reset``/``step``, until a stop) the server stops it
+  when the controlling client has sent nothing for ``deadman_s``. A controlling client that
+  disconnects gets the robot stopped at once.
 """
 
 from __future__ import annotations
 
-import hmac
-import itertools
-import queue
 import threading
 import time
 from collections import deque
 from typing import Any
 
-import numpy as np
-
 from stereopatch.envs.base import EnvSpec, StepInfo
 from stereopatch.types import Observation
 
 from ..netutil import is_loopback  # noqa: F401 - re-exported for callers
+from .bridge_session import held_message, ClientSession, token_ok  # noqa: F401 - token_ok re-exported
 from .codec import CodecError, encode_info, encode_observation, pack, unpack
-from .protocol import (CLOSE_BAD_DATA, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY,  # noqa: F401
+from .limits import ActionLimits, ActionRefused
+from .protocol import (CLOSE_BAD_DATA, CLOSE_GOING_AWAY, CLOSE_INTERNAL, CLOSE_NORMAL, CLOSE_POLICY,  # noqa: F401
                        CLOSE_PROTOCOL, CLOSE_TOO_BIG, CLOSE_TRY_LATER, CONTROL_TYPES, DEFAULT_CLIENT_MAX_FRAME_BYTES,
-                       DEFAULT_DEADMAN_S, DEFAULT_MAX_FRAME_BYTES, PROTOCOL_VERSION, ROLES, log)
-
-
-def token_ok(expected: str | None, given: Any) -> bool:
-    """Constant-time token check; no token configured accepts every client."""
-    if not expected:
-        return True
-    if not isinstance(given, str):
-        return False
-    return hmac.compare_digest(expected.encode("utf-8"), given.encode("utf-8"))
+                       DEFAULT_DEADMAN_S, DEFAULT_MAX_FRAME_BYTES, MAX_IN_FLIGHT, PROTOCOL_VERSION, ROLES, log)
 
 
 # ----------------------------------------------------------------------------------------------
 # server
-
-
-class _Session:
-    _ids = itertools.count(1)
-
-    def __init__(self, ws: Any, role: str, name: str):
-        self.id = next(self._ids)
-        self.ws, self.role, self.name = ws, role, name
-        self.last_seen = time.monotonic()
-        self.active = False  # the robot moves under this client's commands: the dead-man is armed
-        self.held = False  # latched by the dead-man until release / reset
-        self.steps = 0
-        self.busy = False  # a request of this client is being served: its silence is not its fault
-        self.send_lock = threading.Lock()
-        self.jobs: queue.Queue = queue.Queue(maxsize=8)
-        self.worker: threading.Thread | None = None
-
-    def send(self, msg: dict[str, Any]) -> None:
-        data = pack(msg)
-        with self.send_lock:
-            self.ws.send(data)
 
 
 class BridgeServer:
@@ -90,8 +67,15 @@ class BridgeServer:
         hello_timeout_s: a connection that has not said ``hello`` by then is closed.
 
     ``start()`` runs it on background threads; ``close()`` stops the robot and the server.
-    ``stops`` lists every ``driver.stop()`` with its reason (``deadman``, ``client``,
-    ``disconnect``, ``bad_action``, ``driver_error``, ``shutdown``).
+    ``stops`` lists every ``driver.stop()`` with its reason (``client``, ``estop``, ``deadman``,
+    ``disconnect``, ``bad_action``, ``out_of_bounds``, ``driver_error``, ``internal``,
+    ``preempted`` (again after a command that was running when a stop came), ``shutdown``).
+
+    The robot's state is the server's, not a connection's: ``active`` (the dead-man is armed),
+    the *latch* (why it was stopped; nothing moves while it is set: ``step`` answers ``held``; a
+    ``reset`` or ``release`` clears it, except ``estop``, which only ``release`` with
+    ``estop: true`` clears) and an *epoch* that every stop advances: a request queued before a
+    stop belongs to an older epoch and is cancelled, never executed.
     """
 
     def __init__(self, driver: Any, *, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
@@ -110,17 +94,25 @@ class BridgeServer:
         self.max_clients = int(max_clients)
         self.hello_timeout_s = float(hello_timeout_s)
         self.driver_name = str(getattr(driver, "name", type(driver).__name__))
+        self.limits = ActionLimits(driver.spec)
         self._lock = threading.Lock()  # sessions / controller slot
         self._driver_lock = threading.Lock()  # reset / send_action / get_observation
-        self._sessions: set[_Session] = set()
-        self._controller: _Session | None = None
+        self._state_lock = threading.Lock()  # robot state: active, latch, epoch, steps
+        self._active = False
+        self._latch: str | None = None
+        self._epoch = 0
+        self._steps = 0
+        self._sessions: set[ClientSession] = set()
+        self._controller: ClientSession | None = None
         self._closed = threading.Event()
         self._server: Any = None
         self._threads: list[threading.Thread] = []
         self._t0 = time.monotonic()
         self.stops: deque[dict[str, Any]] = deque(maxlen=256)
         self.stop_count = 0
+        self.cancelled = 0  # requests dropped by stops
         self.rejected = 0  # connections refused or closed for bad frames
+        self.internal_errors = 0  # exceptions nobody anticipated (each answered and logged)
 
     # -- lifecycle --------------------------------------------------------------------------------
     def start(self) -> "BridgeServer":
@@ -149,7 +141,7 @@ class BridgeServer:
         if self._closed.is_set():
             return
         self._closed.set()
-        self._stop_driver("shutdown")
+        self._preempt("shutdown", None)
         with self._lock:
             sessions = list(self._sessions)
         for s in sessions:
@@ -177,7 +169,7 @@ class BridgeServer:
             self.close()
 
     # -- stopping ---------------------------------------------------------------------------------
-    def _stop_driver(self, reason: str, sess: _Session | None = None, **data: Any) -> dict[str, Any]:
+    def _stop_driver(self, reason: str, sess: ClientSession | None = None, **data: Any) -> dict[str, Any]:
         t0 = time.monotonic()
         err = None
         try:
@@ -193,22 +185,47 @@ class BridgeServer:
         self.stop_count += 1
         return rec
 
+    def _preempt(self, reason: str, sess: ClientSession | None, *, direct: bool = False,
+                 **data: Any) -> tuple[dict[str, Any], list[Any]]:
+        """Stop the robot for ``reason``: latch, new epoch, every queued request of the controller
+        dropped (each answered ``cancelled``), ``driver.stop()``. ``direct``: the caller runs on
+        the controller's own connection and may send the cancellations itself; otherwise they go
+        through its mailbox (this thread never blocks on another client's socket)."""
+        latch = "stop" if reason == "client" else reason
+        with self._state_lock:
+            self._epoch += 1
+            self._active = False
+            if self._latch != "estop":  # nothing weakens a latched e-stop
+                self._latch = latch
+            ctl = self._controller
+            dropped = ctl.mailbox.drain() if ctl is not None else []
+        rec = self._stop_driver(reason, sess, step=self._steps, cancelled=len(dropped), **data)
+        self.cancelled += len(dropped)
+        for _kind, msg, _epoch in dropped:
+            frame = {"type": "error", "id": msg.get("id"), "code": "cancelled", "by": latch, "fatal": False,
+                     "message": f"{msg['type']} cancelled by {latch} before it ran"}
+            if direct and ctl is not None:
+                try:
+                    ctl.send(frame)
+                except Exception:
+                    pass
+            elif ctl is not None:
+                ctl.mailbox.put_frame(frame)
+        return rec, dropped
+
     def _deadman(self) -> None:
         period = min(0.01, self.deadman_s / 10)
         while not self._closed.wait(period):
             s = self._controller
-            if s is None or not s.active or s.busy:
+            if s is None or not self._active or s.busy:
                 continue
             quiet = time.monotonic() - s.last_seen
             if quiet > self.deadman_s:
-                s.active, s.held = False, True
-                rec = self._stop_driver("deadman", s, quiet_s=quiet, step=s.steps)
+                rec, _ = self._preempt("deadman", s, quiet_s=quiet)
                 log.warning("dead-man: client %s quiet for %.3f s, robot stopped", s.name, quiet)
-                try:  # tell the client (the worker sends it; this thread never blocks on a socket)
-                    s.jobs.put_nowait(("event", {"type": "event", "kind": "deadman", "quiet_s": quiet,
-                                                 "step": s.steps, "time": rec["time"]}))
-                except queue.Full:
-                    pass
+                # tell the client (its worker sends it; this thread never blocks on a socket)
+                s.mailbox.put_frame({"type": "event", "kind": "deadman", "quiet_s": quiet, "step": self._steps,
+                                     "time": rec["time"]})
 
     # -- connections ------------------------------------------------------------------------------
     def _reject(self, ws: Any, code: str, message: str, close_code: int, id_: Any = None) -> None:
@@ -226,7 +243,7 @@ class BridgeServer:
     def _handle(self, ws: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        sess: _Session | None = None
+        sess: ClientSession | None = None
         try:
             with self._lock:
                 if len(self._sessions) >= self.max_clients:
@@ -248,12 +265,15 @@ class BridgeServer:
         except ConnectionClosed:
             pass
         except Exception as e:  # never let one client's problem reach the others
+            self.internal_errors += 1
             log.exception("bridge: connection handler failed: %s", e)
+            self._reject(ws, "internal", f"the bridge failed on this frame ({type(e).__name__}); closing",
+                         CLOSE_INTERNAL)
         finally:
             if sess is not None:
                 self._end_session(sess)
 
-    def _handshake(self, ws: Any) -> _Session | None:
+    def _handshake(self, ws: Any) -> ClientSession | None:
         try:
             raw = ws.recv(timeout=self.hello_timeout_s)
         except TimeoutError:
@@ -275,10 +295,10 @@ class BridgeServer:
                          f"{PROTOCOL_VERSION})", CLOSE_PROTOCOL)
             return None
         role = msg.get("role", "control")
-        if role not in ROLES:
+        if not isinstance(role, str) or role not in ROLES:
             self._reject(ws, "bad_request", f"role must be one of {ROLES}, got {role!r}", CLOSE_PROTOCOL)
             return None
-        sess = _Session(ws, role, str(msg.get("client", ""))[:64])
+        sess = ClientSession(ws, role, str(msg.get("client", ""))[:64])
         with self._lock:
             if role == "control":
                 if self._controller is not None:
@@ -298,29 +318,28 @@ class BridgeServer:
         sess.send({"type": "welcome", "protocol": PROTOCOL_VERSION, "session": sess.id, "role": role,
                    "driver": self.driver_name, "spec": spec.to_dict(), "cameras": cams,
                    "control_hz": float(spec.control_hz), "deadman_s": self.deadman_s,
-                   "heartbeat_s": self.heartbeat_s, "max_frame_bytes": self.max_frame_bytes})
+                   "heartbeat_s": self.heartbeat_s, "max_frame_bytes": self.max_frame_bytes,
+                   "action_limits": self.limits.to_dict(), "latch": self._latch})
         log.info("bridge: client %r connected as %s (session %d)", sess.name, role, sess.id)
         return sess
 
-    def _end_session(self, sess: _Session) -> None:
+    def _end_session(self, sess: ClientSession) -> None:
         with self._lock:
             self._sessions.discard(sess)
             was_controller = self._controller is sess
-            if was_controller:
+        if was_controller:
+            if self._active:  # the robot was moving under this client: stop it now, latched
+                self._preempt("disconnect", sess)
+            sess.mailbox.drain()
+            with self._lock:
                 self._controller = None
-        if was_controller and sess.active:
-            sess.active = False
-            self._stop_driver("disconnect", sess, step=sess.steps)
-        try:
-            sess.jobs.put_nowait(None)
-        except queue.Full:
-            pass
+        sess.mailbox.close()
 
     # -- messages ---------------------------------------------------------------------------------
-    def _error(self, sess: _Session, id_: Any, code: str, message: str) -> None:
-        sess.send({"type": "error", "id": id_, "code": code, "message": message, "fatal": False})
+    def _error(self, sess: ClientSession, id_: Any, code: str, message: str, **extra: Any) -> None:
+        sess.send({"type": "error", "id": id_, "code": code, "message": message, "fatal": False, **extra})
 
-    def _dispatch(self, sess: _Session, msg: dict[str, Any]) -> bool:
+    def _dispatch(self, sess: ClientSession, msg: dict[str, Any]) -> bool:
         """Handle one frame on the connection's reader thread; False ends the connection."""
         t, id_ = msg["type"], msg.get("id")
         if id_ is not None and (not isinstance(id_, int) or isinstance(id_, bool)):
@@ -328,13 +347,14 @@ class BridgeServer:
             return False
         if t == "ping":
             sess.send({"type": "pong", "id": id_, "t": msg.get("t"), "server_time": time.time()})
-        elif t == "stop":  # inline: never queued behind a running step
-            if sess.role != "control":
-                self._error(sess, id_, "forbidden", "observers cannot stop the robot; use the controlling client")
+        elif t in ("stop", "estop"):  # inline: never queued behind a running request, and it empties the queue
+            if t == "stop" and sess.role != "control":
+                self._error(sess, id_, "forbidden", "observers cannot stop the robot (they may send estop)")
                 return True
-            sess.active = False
-            rec = self._stop_driver("client", sess, step=sess.steps)
-            sess.send({"type": "stopped", "id": id_, "stop_ms": rec["stop_ms"]})
+            rec, dropped = self._preempt("client" if t == "stop" else "estop", sess,
+                                         direct=sess is self._controller)
+            sess.send({"type": "stopped", "id": id_, "stop_ms": rec["stop_ms"], "latch": self._latch,
+                       "cancelled": [m.get("id") for _k, m, _e in dropped]})
         elif t == "status":
             sess.send({"type": "status", "id": id_, **self.status()})
         elif t == "bye":
@@ -344,41 +364,52 @@ class BridgeServer:
             if t in CONTROL_TYPES and sess.role != "control":
                 self._error(sess, id_, "forbidden", f"'{t}' needs the control role")
                 return True
-            try:
-                sess.jobs.put_nowait((t, msg))
-            except queue.Full:
-                self._reject(sess.ws, "overload", "too many requests in flight (at most 8)", CLOSE_POLICY)
+            if not sess.mailbox.put_request(t, msg, self._epoch):
+                self._reject(sess.ws, "overload", f"too many requests in flight (at most {MAX_IN_FLIGHT})",
+                             CLOSE_POLICY)
                 return False
         elif t == "hello":
             self._error(sess, id_, "bad_request", "already said hello")
         else:
-            self._error(sess, id_, "unknown_type", f"unknown message type {t!r}")
+            self._error(sess, id_, "unknown_type", f"unknown message type {t[:40]!r}")
         return True
 
-    def _work(self, sess: _Session) -> None:
-        """The session's request worker: driver calls happen here, one at a time across sessions."""
+    def _work(self, sess: ClientSession) -> None:
+        """The session's worker: requests in order (driver calls one at a time across sessions)
+        and the frames other threads leave for this client."""
+        from websockets.exceptions import ConnectionClosed
+
         while True:
-            job = sess.jobs.get()
+            job = sess.mailbox.get()
             if job is None:
                 return
-            kind, msg = job
             try:
-                if kind == "event":
-                    sess.send(msg)
-                else:
-                    sess.busy = True
-                    try:
-                        self._request(sess, kind, msg)
-                    finally:
-                        # the dead-man counts the client's silence from our answer on
-                        sess.last_seen = max(sess.last_seen, time.monotonic())
-                        sess.busy = False
-            except Exception as e:
-                if type(e).__name__.startswith("ConnectionClosed"):
+                if job[0] == "frame":
+                    sess.send(job[1])
+                    continue
+                _, kind, msg, epoch = job
+                sess.busy = True
+                try:
+                    self._request(sess, kind, msg, epoch)
+                finally:
+                    # the dead-man counts the client's silence from our answer on
+                    sess.last_seen = max(sess.last_seen, time.monotonic())
+                    sess.busy = False
+            except ConnectionClosed:
+                return
+            except Exception as e:  # a bug: the robot is stopped and the client told, never left waiting
+                self.internal_errors += 1
+                log.exception("bridge: request %s failed", job[1])
+                if job[0] == "request" and job[1] in CONTROL_TYPES:
+                    self._preempt("internal", sess, direct=True, error=f"{type(e).__name__}: {e}")
+                try:
+                    self._error(sess, job[2].get("id") if job[0] == "request" else None, "internal",
+                                f"the bridge failed serving this request ({type(e).__name__})")
+                except Exception:
                     return
-                log.exception("bridge: request %s failed", kind)
 
-    def _obs_reply(self, id_: Any, obs: Observation, info: StepInfo | None, t0: float, t_obs: float) -> dict[str, Any]:
+    def _obs_reply(self, id_: Any, obs: Observation, info: StepInfo | None, t0: float, t_obs: float,
+                   **extra: Any) -> dict[str, Any]:
         """``age_s``: what the driver says (``extras["age_s"]``) plus the time since
         ``get_observation`` returned it (``t_obs``)."""
         now = time.monotonic()
@@ -386,86 +417,129 @@ class BridgeServer:
         age = (now - t_obs) + (float(extra_age) if isinstance(extra_age, (int, float)) else 0.0)
         return {"type": "obs", "id": id_, "obs": encode_observation(obs),
                 "info": encode_info(info) if info is not None else None, "age_s": age,
-                "server_ms": (now - t0) * 1e3}
+                "server_ms": (now - t0) * 1e3, **extra}
 
-    def _request(self, sess: _Session, kind: str, msg: dict[str, Any]) -> None:
+    def _admit(self, sess: ClientSession, id_: Any, kind: str, epoch: int, *, reset: bool = False) -> int | None:
+        """Take the actuation slot for a request of ``epoch``: None (answered) when a stop came after
+        it was queued or the latch holds the robot; else the epoch the command runs in."""
+        with self._state_lock:
+            latch, current = self._latch, self._epoch
+            if epoch == current and (latch is None or (reset and latch != "estop")):
+                self._latch, self._active = None, True
+                return current
+        if epoch != current:
+            self.cancelled += 1
+            self._error(sess, id_, "cancelled", f"{kind} cancelled by {latch or 'stop'} before it ran",
+                        by=latch or "stop")
+        else:
+            self._error(sess, id_, "held", held_message(latch), latch=latch)
+        return None
+
+    def _after(self, sess: ClientSession, started: int) -> bool:
+        """After a command: True when a stop came while it ran (then the robot is stopped again:
+        the command may have been issued after ``driver.stop()``)."""
+        with self._state_lock:
+            preempted = self._epoch != started
+        if preempted:
+            self._stop_driver("preempted", sess, step=self._steps)
+        return preempted
+
+    def _request(self, sess: ClientSession, kind: str, msg: dict[str, Any], epoch: int) -> None:
         id_ = msg.get("id")
         t0 = time.monotonic()
         spec: EnvSpec = self.driver.spec
-        if kind == "release":
-            sess.held = False
-            sess.send({"type": "released", "id": id_})
-            return
         if kind == "observe":
-            with self._driver_lock:
-                obs = self.driver.get_observation()
-                t_obs = time.monotonic()
+            try:
+                with self._driver_lock:
+                    obs = self.driver.get_observation()
+                    t_obs = time.monotonic()
+            except Exception as e:
+                self._error(sess, id_, "driver", f"observe failed: {type(e).__name__}: {e}")
+                return
             sess.send(self._obs_reply(id_, obs, None, t0, t_obs))
             return
+        if kind == "release":
+            est = msg.get("estop", False)
+            if not isinstance(est, bool):
+                self._error(sess, id_, "bad_request", "release: estop must be true or false")
+                return
+            with self._state_lock:
+                latch, stale = self._latch, epoch != self._epoch
+                if not stale and not (latch == "estop" and not est):
+                    self._latch = None
+            if stale:
+                self.cancelled += 1
+                self._error(sess, id_, "cancelled", f"release cancelled by {latch or 'stop'} before it ran",
+                            by=latch or "stop")
+            elif latch == "estop" and not est:
+                self._error(sess, id_, "held", held_message(latch), latch=latch)
+            else:
+                sess.send({"type": "released", "id": id_, "was": latch})
+            return
         if kind == "reset":
-            seed, options = msg.get("seed"), msg.get("options") or {}
-            if (seed is not None and (not isinstance(seed, int) or isinstance(seed, bool))) or not isinstance(options, dict):
-                self._error(sess, id_, "bad_request", "reset: seed must be an int or nil, options a map")
+            seed, options = msg.get("seed"), msg.get("options")
+            options = {} if options is None else options
+            if ((seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0))
+                    or not isinstance(options, dict)):
+                self._error(sess, id_, "bad_request", "reset: seed must be a non-negative int or nil, options a map")
+                return
+            started = self._admit(sess, id_, kind, epoch, reset=True)
+            if started is None:
                 return
             try:
-                sess.active = True
                 with self._driver_lock:
                     obs, info = self.driver.reset(seed, options)
                     t_obs = time.monotonic()
             except Exception as e:
-                sess.active = False
-                self._stop_driver("driver_error", sess, error=f"{type(e).__name__}: {e}")
-                self._error(sess, id_, "driver", f"reset failed: {type(e).__name__}: {e}")
+                self._preempt("driver_error", sess, direct=True, error=f"{type(e).__name__}: {e}")
+                self._error(sess, id_, "driver", f"reset failed: {type(e).__name__}: {e}; the robot was stopped")
                 return
-            sess.held, sess.steps = False, 0
-            sess.send(self._obs_reply(id_, obs, info, t0, t_obs))
+            preempted = self._after(sess, started)
+            if not preempted:
+                self._steps = 0
+            sess.send(self._obs_reply(id_, obs, info, t0, t_obs, preempted=preempted))
             return
-        # step
-        if sess.held:
-            self._error(sess, id_, "held", "the dead-man timer stopped the robot; send release (or reset) first")
+        # step: the action is checked (float64, before any cast) before anything else
+        try:
+            a = self.limits.check(msg.get("action"))
+        except ActionRefused as e:
+            reason = "out_of_bounds" if e.code == "out_of_bounds" else "bad_action"
+            self._preempt(reason, sess, direct=True)
+            self._error(sess, id_, e.code, f"step: {e}; the robot was stopped", dims=e.dims)
             return
-        a = msg.get("action")
-        why = None
-        if not isinstance(a, np.ndarray) or a.dtype.kind != "f":
-            why = "action must be a float array"
-        elif a.shape != (spec.action_dim,):
-            why = f"action must have shape ({spec.action_dim},) {list(spec.action_names)}, got {list(a.shape)}"
-        elif not np.isfinite(a).all():
-            why = "action has non-finite values"
-        if why:
-            sess.active = False
-            self._stop_driver("bad_action", sess, step=sess.steps)
-            self._error(sess, id_, "bad_request", f"step: {why}; the robot was stopped")
+        started = self._admit(sess, id_, kind, epoch)
+        if started is None:
             return
         try:
-            sess.active = True  # before the command: a stop that arrives meanwhile stays in force
             with self._driver_lock:
-                info = self.driver.send_action(a.astype(np.float32))
+                info = self.driver.send_action(a)
                 obs = self.driver.get_observation()
                 t_obs = time.monotonic()
         except Exception as e:
-            sess.active = False
-            self._stop_driver("driver_error", sess, error=f"{type(e).__name__}: {e}")
-            self._error(sess, id_, "driver", f"step failed: {type(e).__name__}: {e}")
+            self._preempt("driver_error", sess, direct=True, error=f"{type(e).__name__}: {e}")
+            self._error(sess, id_, "driver", f"step failed: {type(e).__name__}: {e}; the robot was stopped")
             return
-        sess.steps += 1
+        preempted = self._after(sess, started)
+        with self._state_lock:
+            self._steps += 1
+            steps = self._steps
         if info is None:
-            info = StepInfo(step=sess.steps, done=sess.steps >= spec.max_steps,
-                            failure="timeout" if sess.steps >= spec.max_steps else None)
-        sess.send(self._obs_reply(id_, obs, info, t0, t_obs))
+            info = StepInfo(step=steps, done=steps >= spec.max_steps,
+                            failure="timeout" if steps >= spec.max_steps else None)
+        sess.send(self._obs_reply(id_, obs, info, t0, t_obs, preempted=preempted))
 
     def status(self) -> dict[str, Any]:
-        """What ``status`` answers: protocol, driver, clients, controller state, stops."""
+        """What ``status`` answers: protocol, driver, clients, controller and robot state, stops."""
         with self._lock:
             n = len(self._sessions)
             c = self._controller
         return {"protocol": PROTOCOL_VERSION, "driver": self.driver_name, "clients": n,
-                "controller": c.id if c else None, "active": bool(c and c.active), "held": bool(c and c.held),
-                "steps": c.steps if c else 0, "stops": self.stop_count,
-                "last_stop": dict(self.stops[-1]) if self.stops else None, "rejected": self.rejected,
-                "uptime_s": time.monotonic() - self._t0}
+                "controller": c.id if c else None, "active": self._active, "held": self._latch is not None,
+                "latch": self._latch, "steps": self._steps, "stops": self.stop_count,
+                "last_stop": dict(self.stops[-1]) if self.stops else None, "cancelled": self.cancelled,
+                "rejected": self.rejected, "uptime_s": time.monotonic() - self._t0}
 
 
 # the client lives in bridge_client.py (kept apart for size); import it from here as before
-from .bridge_client import (BridgeClosed, BridgeEnv, BridgeError, BridgeHeld, BridgeRefused,  # noqa: E402,F401
-                            BridgeRequestError, BridgeTimeout)
+from .bridge_client import (BridgeCancelled, BridgeClosed, BridgeEnv, BridgeError, BridgeHeld,  # noqa: E402,F401
+                            BridgeRefused, BridgeRequestError, BridgeTimeout, BridgeUnreachable)

@@ -18,7 +18,6 @@ from .protocol import CLOSE_BAD_DATA, DEFAULT_CLIENT_MAX_FRAME_BYTES, DEFAULT_DE
 from .codec import CodecError, decode_info, decode_observation, pack, unpack
 
 
-
 class BridgeError(RuntimeError):
     """Base class of bridge client errors."""
 
@@ -39,16 +38,45 @@ class BridgeRefused(BridgeError):
         self.code = code
 
 
-class BridgeRequestError(BridgeError):
-    """The server answered a request with an error frame (``code``: bad_request, driver, held, ...)."""
+class BridgeUnreachable(BridgeClosed):
+    """No robot bridge answered at the URL. The message is the same whatever went wrong (nothing
+    listening, no answer in time, something that is not a bridge), so that it cannot be used to
+    probe which ports are open; ``detail`` says what happened, for the operator's own logs."""
 
-    def __init__(self, code: str, message: str):
+    def __init__(self, url: str, detail: str):
+        super().__init__(f"no robot bridge answered at {url}")
+        self.detail = detail
+
+
+class BridgeRequestError(BridgeError):
+    """The server answered a request with an error frame (``code``: bad_request, out_of_bounds,
+    driver, held, cancelled, ...; ``frame``: the whole error frame, e.g. ``dims``)."""
+
+    def __init__(self, code: str, message: str, frame: dict[str, Any] | None = None):
         super().__init__(f"bridge error ({code}): {message}")
         self.code = code
+        self.frame = dict(frame or {})
 
 
 class BridgeHeld(BridgeRequestError):
-    """The dead-man timer stopped the robot; ``release()`` (or ``reset``) before stepping again."""
+    """The robot is held (``latch``: why: ``stop``, ``estop``, ``deadman``, ...): ``release()``
+    (``release(estop=True)`` for an e-stop) or ``reset`` before stepping again."""
+
+    @property
+    def latch(self) -> str | None:
+        return self.frame.get("latch")
+
+
+class BridgeCancelled(BridgeRequestError):
+    """A stop (``by``: ``stop``, ``estop``, ``deadman``, ...) dropped this request before it ran:
+    it did not move the robot."""
+
+    @property
+    def by(self) -> str | None:
+        return self.frame.get("by")
+
+
+_ERRORS = {"held": BridgeHeld, "cancelled": BridgeCancelled}
 
 
 class _Waiter:
@@ -72,12 +100,12 @@ class BridgeEnv:
     """
 
     hold_is_threadsafe = True
+    hold_latches = True  # after hold()/estop() the server refuses steps until release() or reset
 
     def __init__(self, url: str, token: str | None = None, *, role: str = "control", timeout_s: float = 10.0,
                  reset_timeout_s: float = 120.0, open_timeout_s: float = 5.0,
                  max_frame_bytes: int = DEFAULT_CLIENT_MAX_FRAME_BYTES, liveness_s: float = 2.0,
                  client: str = "workbench", on_event: Callable[[dict[str, Any]], None] | None = None):
-        from websockets.exceptions import InvalidHandshake, InvalidURI
         from websockets.sync.client import connect
 
         if role not in ROLES:
@@ -90,8 +118,8 @@ class BridgeEnv:
         try:
             self._ws = connect(url, compression=None, max_size=self.max_frame_bytes, open_timeout=open_timeout_s,
                                close_timeout=1.0, ping_interval=None, proxy=None, user_agent_header=None)
-        except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as e:
-            raise BridgeClosed(f"cannot connect to the bridge at {url}: {type(e).__name__}: {e}") from None
+        except Exception as e:  # refused, timed out, not WebSocket, closed mid-handshake, ...: all alike
+            raise BridgeUnreachable(url, f"connect: {type(e).__name__}: {e}") from None
         self._send_lock = threading.Lock()
         self._waiters: dict[int, _Waiter] = {}
         self._wlock = threading.Lock()
@@ -119,26 +147,30 @@ class BridgeEnv:
     def _hello(self, token: str | None, client: str, timeout: float) -> dict[str, Any]:
         from websockets.exceptions import ConnectionClosed
 
+        # everything that goes wrong before a welcome (or a bridge's own refusal) reads the same
         try:
             self._ws.send(pack({"type": "hello", "protocol": PROTOCOL_VERSION, "token": token or "",
                                 "role": self.role, "client": client}))
-            reply = unpack(self._ws.recv(timeout=timeout))
+            reply = unpack(self._ws.recv(timeout=timeout), self.max_frame_bytes)
         except (ConnectionClosed, OSError) as e:
             self._ws.close()
-            raise BridgeClosed(f"bridge at {self.url} closed during the handshake: {e}") from None
+            raise BridgeUnreachable(self.url, f"closed during the handshake: {e}") from None
         except TimeoutError:
             self._ws.close()
-            raise BridgeTimeout(f"bridge at {self.url}: no welcome within {timeout} s") from None
+            raise BridgeUnreachable(self.url, f"no welcome within {timeout} s") from None
         except CodecError as e:
             self._ws.close()
-            raise BridgeClosed(f"bridge at {self.url} sent a malformed welcome: {e}") from None
+            raise BridgeUnreachable(self.url, f"malformed welcome: {e}") from None
+        except Exception as e:
+            self._ws.close()
+            raise BridgeUnreachable(self.url, f"handshake: {type(e).__name__}: {e}") from None
         if reply["type"] == "error":
             self._ws.close()
             raise BridgeRefused(str(reply.get("code")), str(reply.get("message")))
         if reply["type"] != "welcome" or reply.get("protocol") != PROTOCOL_VERSION or "spec" not in reply:
             self._ws.close()
-            raise BridgeClosed(f"bridge at {self.url} answered hello with {reply['type']!r} "
-                               f"(protocol {reply.get('protocol')!r})")
+            raise BridgeUnreachable(self.url, f"answered hello with {reply['type']!r} "
+                                    f"(protocol {reply.get('protocol')!r})")
         return reply
 
     def _read_loop(self) -> None:
@@ -226,8 +258,8 @@ class BridgeEnv:
         if reply is None:
             raise BridgeClosed(f"bridge at {self.url}: {self._close_reason or 'closed'} (during {msg['type']})")
         if reply["type"] == "error":
-            cls = BridgeHeld if reply.get("code") == "held" else BridgeRequestError
-            raise cls(str(reply.get("code")), str(reply.get("message")))
+            code = str(reply.get("code"))
+            raise _ERRORS.get(code, BridgeRequestError)(code, str(reply.get("message")), reply)
         return reply
 
     @property
@@ -290,8 +322,17 @@ class BridgeEnv:
         self._info = info
         return obs
 
+    @property
+    def action_limits(self) -> dict[str, Any]:
+        """What the server enforces: ``policy`` (``reject``), ``names``, ``low``, ``high``."""
+        return dict(self.welcome.get("action_limits") or {})
+
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
-        a = np.asarray(action, dtype=np.float32).reshape(-1)
+        """One command. float64 actions travel as they are (the server checks them before any
+        cast); anything else as float32. Raises BridgeRequestError (``out_of_bounds``,
+        ``bad_request``: the robot was stopped), BridgeHeld, BridgeCancelled."""
+        a = np.asarray(action)
+        a = (a if a.dtype == np.float64 else a.astype(np.float32)).reshape(-1)
         t = time.monotonic()
         reply = self._call({"type": "step", "action": a})
         obs = self._obs(reply, t)
@@ -304,15 +345,24 @@ class BridgeEnv:
         return self._obs(self._call({"type": "observe"}), t)
 
     def hold(self) -> float:
-        """Stop the robot now (thread-safe). Returns the round trip in seconds (the server has
-        called ``driver.stop()`` when this returns)."""
+        """Stop the robot now (thread-safe): requests still queued at the server are cancelled and
+        the robot stays held until ``release()`` or ``reset``. Returns the round trip in seconds
+        (the server has called ``driver.stop()`` when this returns)."""
         t = time.monotonic()
         self._call({"type": "stop"}, timeout=min(self.timeout_s, 2.0))
         return time.monotonic() - t
 
-    def release(self) -> None:
-        """Clear the server's dead-man latch (after a ``deadman`` event) so that steps move again."""
-        self._call({"type": "release"})
+    def estop(self) -> float:
+        """Like ``hold`` but latched as an e-stop: neither ``reset`` nor a plain ``release`` clears
+        it, only ``release(estop=True)``. Observers may send it too."""
+        t = time.monotonic()
+        self._call({"type": "estop"}, timeout=min(self.timeout_s, 2.0))
+        return time.monotonic() - t
+
+    def release(self, estop: bool = False) -> None:
+        """Clear the server's latch (after a stop, the dead-man, a refused action) so that steps move
+        again; ``estop=True`` also clears a latched e-stop."""
+        self._call({"type": "release", "estop": bool(estop)})
 
     def status(self) -> dict[str, Any]:
         reply = self._call({"type": "status"})

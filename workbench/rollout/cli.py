@@ -34,7 +34,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None,
             inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
-            quiet: bool = False) -> int:
+            allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (), quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
@@ -60,6 +60,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         flush_every: recorded frames become durable at most this many steps late.
         threads: torch intra-op threads for inference (0: torch's default). One keeps a core for the
             simulator and the recorder; on a busy 2-core machine two threads made inference 5-50x slower.
+        allow_bridge: ``HOST:PORT`` of a bridge ``--env`` may name (repeatable). Without it only
+            loopback bridges are allowed; with it, only the listed ones.
         quiet: no progress on stderr.
     """
     from .controllers import make_controller
@@ -75,14 +77,21 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         raise SystemExit(f"rollout: policy {policy!r} is neither 'expert' nor a checkpoint directory")
     if episodes < 1:
         raise SystemExit("rollout: --episodes must be >= 1")
+    from .targets import set_default as allow_bridges
+
+    try:
+        allow_bridges(allow_bridge)
+    except ValueError as ex:
+        raise SystemExit(f"rollout: {ex}") from None
     if threads > 0 and policy != "expert":
         import torch
 
         torch.set_num_threads(threads)
     try:
         e = open_env(env, token)
-    except Exception as ex:
-        raise SystemExit(f"rollout: cannot open env {env!r}: {ex}") from None
+    except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
+        detail = getattr(ex, "detail", None)
+        raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
     recorder = None
     ctrl = None
     try:

@@ -8,8 +8,11 @@ tagged map for numpy arrays::
 
 Only the dtypes in ``DTYPES`` travel; object, string, void and big-endian arrays never do (the
 encoder converts byte order, the decoder refuses anything else). The decoder checks that the byte
-count equals ``prod(shape) * itemsize`` and that a frame stays within ``max_bytes``; msgpack ext
-types (including msgpack timestamps) are refused. No pickle is involved anywhere.
+count equals ``prod(shape) * itemsize``, that every dimension is at most ``MAX_DIM`` and the product
+of the non-zero ones at most ``MAX_ELEMENTS`` (so an empty array cannot claim an absurd shape), and
+that a frame stays within ``max_bytes``; msgpack ext types (including msgpack timestamps) are
+refused. Every problem is a :class:`CodecError`, nothing else escapes ``unpack``. No pickle is
+involved anywhere.
 
 Cameras travel as plain maps (``CameraModel.to_dict``: ``K`` 3x3 and ``T_world_from_cam`` 4x4 as
 nested lists, ``width``, ``height``), observations and step results as the maps described by
@@ -32,6 +35,8 @@ DTYPES: dict[str, np.dtype] = {name: np.dtype(name).newbyteorder("<") for name i
     "bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float16", "float32",
     "float64")}
 MAX_NDIM = 8
+MAX_DIM = 2 ** 31 - 1  # one dimension
+MAX_ELEMENTS = 2 ** 40  # product of the non-zero dimensions (zero-size arrays included)
 MAX_DEPTH = 32  # nesting of maps/lists in one frame
 
 
@@ -63,8 +68,12 @@ def decode_array(d: dict[str, Any], max_bytes: int | None = None) -> np.ndarray:
     if not isinstance(name, str) or name not in DTYPES:
         raise CodecError(f"array dtype {name!r} is not allowed (allowed: {', '.join(DTYPES)})")
     if (not isinstance(shape, list) or len(shape) > MAX_NDIM
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-        raise CodecError(f"array shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}")
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape)):
+        raise CodecError(f"array shape must be a list of at most {MAX_NDIM} ints in 0..{MAX_DIM}, "
+                         f"got {_short(shape)}")
+    if math.prod(max(s, 1) for s in shape) > MAX_ELEMENTS:
+        raise CodecError(f"array shape {shape} is too large (the non-zero dimensions multiply to more than "
+                         f"{MAX_ELEMENTS})")
     if not isinstance(data, bytes):
         raise CodecError(f"array data must be bin, got {type(data).__name__}")
     dt = DTYPES[name]
@@ -73,8 +82,15 @@ def decode_array(d: dict[str, Any], max_bytes: int | None = None) -> np.ndarray:
         raise CodecError(f"array of {name} {shape} needs {n} bytes, the frame holds {len(data)}")
     if max_bytes is not None and n > max_bytes:
         raise CodecError(f"array of {n} bytes exceeds the limit of {max_bytes}")
-    # copy: a writable array that does not pin the frame buffer
-    return np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
+    try:  # copy: a writable array that does not pin the frame buffer
+        return np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
+    except (ValueError, MemoryError) as e:  # numpy's own limits, should the checks above ever miss one
+        raise CodecError(f"array of {name} {shape} cannot be built: {e}") from None
+
+
+def _short(x: Any, n: int = 80) -> str:
+    r = repr(x)
+    return r if len(r) <= n else r[:n] + "..."
 
 
 # ----------------------------------------------------------------------------------------------
@@ -146,7 +162,12 @@ def unpack(data: Any, max_bytes: int | None = None) -> dict[str, Any]:
         raise CodecError(f"frame is not valid msgpack ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
         raise CodecError("a frame must be a map with a string 'type'")
-    return _walk(obj, 0, max_bytes)
+    try:
+        return _walk(obj, 0, max_bytes)
+    except CodecError:
+        raise
+    except Exception as e:  # a decoder bug must still read as a refused frame, never escape
+        raise CodecError(f"frame cannot be decoded ({type(e).__name__}: {e})") from None
 
 
 # ----------------------------------------------------------------------------------------------

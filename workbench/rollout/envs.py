@@ -2,7 +2,8 @@
 
 ``sim:TASK`` is the embedded simulator (``drivers.make_sim_env``); ``ws://HOST:PORT`` (or ``wss://``)
 is a robot behind a workbench bridge, opened in the control role (``bridge.BridgeEnv``), with the
-token from the argument or the ``WORKBENCH_BRIDGE_TOKEN`` environment variable. The headless
+token from the argument or the ``WORKBENCH_BRIDGE_TOKEN`` environment variable, and only if the
+operator allowed that bridge (``targets.py``: ``--allow-bridge``, loopback by default). The headless
 ``workbench rollout`` command and the server's rollout service both open environments here.
 """
 
@@ -22,6 +23,8 @@ def open_env(spec: str, token: str | None = None, **kw: Any) -> Any:
         return make_sim_env(spec[4:], **kw)
     if spec.startswith(("ws://", "wss://")):
         from .bridge import BridgeEnv
+        from .targets import check as check_target
 
+        check_target(spec)  # only the bridges the operator allowed (--allow-bridge; loopback by default)
         return BridgeEnv(spec, token or os.environ.get(TOKEN_ENV), **kw)
     raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")

@@ -9,8 +9,13 @@ DEFAULT_MAX_FRAME_BYTES = 1 << 20  # what the server accepts from a client (acti
 DEFAULT_CLIENT_MAX_FRAME_BYTES = 64 << 20  # what a client accepts (observations carry images)
 ROLES = ("control", "observe")
 CONTROL_TYPES = ("reset", "step", "release")
+MAX_IN_FLIGHT = 8  # queued requests per connection; more close it (overload)
+# why the robot is held (a stop's latch; nothing moves while one is set): a client ``stop``
+# latches "stop"; the others are named after their cause. Only "estop" survives ``reset``.
+LATCHES = ("stop", "estop", "deadman", "disconnect", "bad_action", "out_of_bounds", "driver_error", "internal",
+           "shutdown")
 log = logging.getLogger("workbench.bridge")
 
 # WebSocket close codes (RFC 6455)
-CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_PROTOCOL, CLOSE_BAD_DATA, CLOSE_POLICY, CLOSE_TOO_BIG, CLOSE_TRY_LATER = (
-    1000, 1001, 1002, 1007, 1008, 1009, 1013)
+(CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_PROTOCOL, CLOSE_BAD_DATA, CLOSE_POLICY, CLOSE_TOO_BIG, CLOSE_INTERNAL,
+ CLOSE_TRY_LATER) = (1000, 1001, 1002, 1007, 1008, 1009, 1011, 1013)

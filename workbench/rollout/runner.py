@@ -24,9 +24,12 @@ Reported (``stats()``): control rate (p50 of 1 / period between consecutive acti
 e-stop latency (trigger -> hold command, ms), interventions by kind.
 
 Semantics an Env may add: ``hold()`` (stop now; ``hold_is_threadsafe`` if callable from any
-thread), ``observe()`` (newest observation without acting), ``release()`` (clear a robot-side
-latch such as the bridge's dead-man), ``info`` (StepInfo after reset). An Env without
-``observe()`` is taken to be a simulator whose world does not move between steps.
+thread), ``estop()`` (a hold latched as an e-stop), ``observe()`` (newest observation without
+acting), ``release(estop=False)`` (clear a robot-side latch), ``hold_latches`` (holds latch: the
+bridge refuses steps after a stop until a release, so the runner releases its own holds before it
+steps again, and clears an e-stop with ``estop=True`` only in ``clear_estop``), ``info``
+(StepInfo after reset). An Env without ``observe()`` is taken to be a simulator whose world does
+not move between steps.
 """
 
 from __future__ import annotations
@@ -138,6 +141,8 @@ class Runner:
         self.recorder = recorder
         self.env_name, self.policy_name = env_name, policy_name
         self.frozen_world = not hasattr(env, "observe")
+        # an env whose holds latch (the bridge) is released before the runner moves it again
+        self._release = getattr(env, "release", None) if getattr(env, "hold_latches", False) else None
         self.latch = EStop()
         if getattr(env, "hold_is_threadsafe", False):
             self.latch.on_trigger(self._estop_hold_now)
@@ -227,7 +232,12 @@ class Runner:
     def clear_estop(self) -> None:
         """Release the e-stop latch: the run goes to paused (resume / step explicitly)."""
         release = getattr(self.env, "release", None)
-        if release is not None and self.latch.source and self.latch.source.startswith("bridge:"):
+        if release is not None and getattr(self.env, "hold_latches", False):
+            try:
+                release(estop=True)  # the robot-side e-stop latch (the bridge's)
+            except Exception as e:
+                self._event("env_error", {"during": "release", "error": f"{type(e).__name__}: {e}"})
+        elif release is not None and self.latch.source and self.latch.source.startswith("bridge:"):
             try:
                 release()
             except Exception as e:
@@ -313,7 +323,7 @@ class Runner:
         """On the e-stop caller's thread: hold through the env at once (thread-safe envs only)."""
         t0 = self.latch.t_trigger or time.perf_counter()
         try:
-            self.env.hold()
+            (getattr(self.env, "estop", None) or self.env.hold)()
             # the server has called driver.stop() when hold() returns: sent and acknowledged
             self.estop_ack_ms.append((time.perf_counter() - t0) * 1e3)
             self._estop_latency(t0)
@@ -334,7 +344,7 @@ class Runner:
             return
         self._held = True
         self.holds += 1
-        hold = getattr(self.env, "hold", None)
+        hold = (getattr(self.env, "estop", None) if reason == "estop" else None) or getattr(self.env, "hold", None)
         if hold is not None:
             try:
                 hold()
@@ -534,8 +544,13 @@ class Runner:
                 continue
             t_send = time.perf_counter()
             try:
+                if self._held and self._release is not None:
+                    self._release()  # our own hold latched the robot side: lift it, then move
                 nxt, info = env.step(safe)
             except Exception as e:
+                if _preempted(e) and (self.latch.is_set or self._stop_req):
+                    self._held = True  # our own e-stop / stop held the robot first: nothing moved
+                    continue
                 return self._env_failed(i, seed, k, path, info, e, "step", action=safe)
             t_back = time.perf_counter()
             self._held = False
@@ -636,6 +651,12 @@ class Runner:
         if shape is not None:
             f["predicted_actions"] = dec.chunk if dec.chunk is not None else np.full(shape, np.nan, np.float32)
         return f
+
+
+def _preempted(e: BaseException) -> bool:
+    """A bridge refusal caused by a stop (cancelled, or held by a stop or e-stop), not a failure."""
+    code = getattr(e, "code", None)
+    return code == "cancelled" or (code == "held" and getattr(e, "latch", None) in ("stop", "estop"))
 
 
 def _age(obs: Observation) -> float:

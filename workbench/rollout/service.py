@@ -22,6 +22,7 @@ from stereopatch.jsonsafe import jsonable
 from ..errors import Conflict, SessionError
 from .envs import open_env
 from .publish import Broadcast, Subscription
+from .targets import TargetRefused
 
 ACTIVE = ("resetting", "running", "paused", "estopped")
 COMMANDS = ("pause", "resume", "step", "stop", "estop", "clear_estop")
@@ -33,6 +34,12 @@ class RolloutConflict(Conflict):
 
 PolicyPath = Callable[[str], Path]  # a loaded policy's name -> its checkpoint folder (NotFound if unknown)
 Register = Callable[[Path], list[str]]  # a recorded episode folder -> the ids it was registered under
+
+
+class BridgeNotAllowed(SessionError):
+    """A bridge outside the operator's --allow-bridge list (refused before connecting)."""
+
+    status = 403
 
 
 class RolloutService:
@@ -97,6 +104,8 @@ class RolloutService:
                     raise SessionError(f"cannot load policy {policy!r}: {e}") from None
             try:
                 e = open_env(env, token)
+            except TargetRefused as ex:
+                raise BridgeNotAllowed(str(ex)) from None
             except Exception as ex:
                 raise SessionError(f"cannot open {env!r}: {type(ex).__name__}: {ex}") from None
             try:
