@@ -185,12 +185,11 @@ class BridgeServer:
         self.stop_count += 1
         return rec
 
-    def _preempt(self, reason: str, sess: ClientSession | None, *, direct: bool = False,
+    def _preempt(self, reason: str, sess: ClientSession | None, *, direct: bool = False, tell: bool = True,
                  **data: Any) -> tuple[dict[str, Any], list[Any]]:
         """Stop the robot for ``reason``: latch, new epoch, every queued request of the controller
-        dropped (each answered ``cancelled``), ``driver.stop()``. ``direct``: the caller runs on
-        the controller's own connection and may send the cancellations itself; otherwise they go
-        through its mailbox (this thread never blocks on another client's socket)."""
+        dropped, ``driver.stop()``; then (``tell``) each dropped request is answered ``cancelled``
+        (see ``_tell_cancelled``). Returns the stop record and the dropped (kind, msg, epoch)."""
         latch = "stop" if reason == "client" else reason
         with self._state_lock:
             self._epoch += 1
@@ -201,17 +200,26 @@ class BridgeServer:
             dropped = ctl.mailbox.drain() if ctl is not None else []
         rec = self._stop_driver(reason, sess, step=self._steps, cancelled=len(dropped), **data)
         self.cancelled += len(dropped)
+        if tell:
+            self._tell_cancelled(ctl, dropped, latch, direct)
+        return rec, dropped
+
+    def _tell_cancelled(self, ctl: ClientSession | None, dropped: list[Any], by: str, direct: bool) -> None:
+        """Answer each dropped request ``cancelled``. ``direct``: the caller runs on ``ctl``'s own
+        connection and sends them itself; otherwise they go through its mailbox (a thread never
+        blocks on another client's socket)."""
+        if ctl is None:
+            return
         for _kind, msg, _epoch in dropped:
-            frame = {"type": "error", "id": msg.get("id"), "code": "cancelled", "by": latch, "fatal": False,
-                     "message": f"{msg['type']} cancelled by {latch} before it ran"}
-            if direct and ctl is not None:
+            frame = {"type": "error", "id": msg.get("id"), "code": "cancelled", "by": by, "fatal": False,
+                     "message": f"{msg['type']} cancelled by {by} before it ran"}
+            if direct:
                 try:
                     ctl.send(frame)
                 except Exception:
                     pass
-            elif ctl is not None:
+            else:
                 ctl.mailbox.put_frame(frame)
-        return rec, dropped
 
     def _deadman(self) -> None:
         period = min(0.01, self.deadman_s / 10)
@@ -351,10 +359,12 @@ class BridgeServer:
             if t == "stop" and sess.role != "control":
                 self._error(sess, id_, "forbidden", "observers cannot stop the robot (they may send estop)")
                 return True
-            rec, dropped = self._preempt("client" if t == "stop" else "estop", sess,
-                                         direct=sess is self._controller)
+            ctl = self._controller
+            rec, dropped = self._preempt("client" if t == "stop" else "estop", sess, tell=False)
+            # the acknowledgement first (the e-stop latency a client measures), then the cancellations
             sess.send({"type": "stopped", "id": id_, "stop_ms": rec["stop_ms"], "latch": self._latch,
                        "cancelled": [m.get("id") for _k, m, _e in dropped]})
+            self._tell_cancelled(ctl, dropped, "stop" if t == "stop" else "estop", direct=ctl is sess)
         elif t == "status":
             sess.send({"type": "status", "id": id_, **self.status()})
         elif t == "bye":

@@ -11,8 +11,12 @@ Threading contract (the bridge server relies on it):
   server serialises them under a lock);
 - ``stop`` may be called from any thread at any moment, including while ``send_action`` runs,
   must return quickly (milliseconds) and must leave the robot still: zero velocity / hold the
-  current position, gripper as it is. It is called by the dead-man timer, by an e-stop, when the
-  controlling client disconnects and when the server shuts down. It must be idempotent.
+  current position, gripper as it is. It is called by the dead-man timer, by a stop or e-stop,
+  when the controlling client disconnects, when the server shuts down, and once more right after
+  a command that was running when a stop arrived. It must be idempotent;
+- ``send_action`` only receives finite float32 ``(A,)`` actions inside ``spec.action_low/high``
+  (the server refuses the rest, ``limits.py``), and none after a stop until the client releases
+  the latch or resets.
 """
 
 from __future__ import annotations
