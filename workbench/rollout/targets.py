@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from typing import Iterable
 from urllib.parse import urlsplit
 
+from ..netutil import is_loopback
+
 _NAME = re.compile(r"^[a-z0-9]([a-z0-9-]{0,62})(\.[a-z0-9]([a-z0-9-]{0,62}))*$")
 _FORM = "expected ws://HOST:PORT (or wss://), with nothing after the port but an optional '/'"
 
@@ -50,15 +52,6 @@ def _host(host: str) -> str:
     if not _NAME.match(h) or len(h) > 253:
         raise ValueError(f"{host!r} is not an IP address or host name")
     return h
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _port(text: str) -> int:
@@ -124,7 +117,7 @@ class AllowList:
             if (host, port) not in self.pairs:
                 raise TargetRefused(f"bridge {u.hostname}:{port} is not allowed: it is not in this server's "
                                     "--allow-bridge list")
-        elif not _is_loopback(host):
+        elif not is_loopback(host):
             raise TargetRefused(f"bridge {u.hostname}:{port} is not allowed: without --allow-bridge only "
                                 "loopback bridges (127.0.0.1, ::1, localhost) are; the operator can allow others "
                                 "with --allow-bridge HOST:PORT")
