@@ -16,6 +16,11 @@ COMMANDS: Table = {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
     },
     "import": Command("stereopatch.data.cli:import_episodes", "import LeRobot v3 / ACT / robomimic data as native episodes"),
+    "study": {
+        "run": Command("stereopatch.study.cli:run", "run a study (cells: collect -> train -> evaluate) on Ray; resumable"),
+        "status": Command("stereopatch.study.cli:status", "where a study's cells stand"),
+        "report": Command("stereopatch.study.cli:report", "a study's tables, Wilson intervals, milestones and plots"),
+    },
     "checkpoint": {
         "info": Command("stereopatch.checkpoint:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
     },

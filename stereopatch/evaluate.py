@@ -372,7 +372,8 @@ def write_report(summary: dict[str, Any], json_out: str | None = None, markdown:
 def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: int = 50, seed: int = 1000,
              workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
              markdown: str | None = None, record: str | None = None, results: str | None = None,
-             resume: bool = False, report_only: str | None = None, quiet: bool = False) -> int:
+             resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
+             quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -395,6 +396,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         results: results file (JSON lines); default beside --json (X.json -> X.results.jsonl), else beside --markdown, else in the current folder.
         resume: continue the campaign in the results file, running only the episodes it lacks (same policy, task, seed, episodes required).
         report_only: only write the report (--json, --markdown, printed table) from this results file (or an older summary JSON); runs nothing.
+        ray_address: run the episodes as tasks on this Ray cluster (HOST:PORT; ``local`` starts one on 127.0.0.1) instead of --workers processes; results are the same.
         quiet: no progress bar.
     """
     try:
@@ -412,8 +414,14 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:
                 print(f"eval: results file {path}", file=sys.stderr)
-            summary = run_campaign(campaign, path, resume=resume, progress=not quiet,
-                                   executor=SerialExecutor() if workers <= 1 else PoolExecutor(workers))
+            if ray_address:
+                from .eval_ray import ray_executor
+
+                with ray_executor(ray_address) as ex:
+                    summary = run_campaign(campaign, path, resume=resume, progress=not quiet, executor=ex)
+            else:
+                summary = run_campaign(campaign, path, resume=resume, progress=not quiet,
+                                       executor=SerialExecutor() if workers <= 1 else PoolExecutor(workers))
     except ResultsFileError as e:
         raise SystemExit(f"eval: {e}") from None
     table = write_report(summary, json_out, markdown)

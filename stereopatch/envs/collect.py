@@ -51,9 +51,11 @@ def _frame(obs: Observation, action: np.ndarray, depth: np.ndarray) -> dict[str,
 def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int = 0, *,
                      preset: str = "compact", split: str | None = None, depth: str = "rendered",
                      noise: float = 1.0, overwrite: bool = False, fsync: bool = True,
-                     progress: bool = True, env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+                     progress: bool = True, env_kwargs: dict[str, Any] | None = None,
+                     options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Record ``episodes`` expert episodes of ``task`` into ``out``; returns a summary dict
-    (episodes, successes, success_rate, failures per class, frames, seconds, paths)."""
+    (episodes, successes, success_rate, failures per class, frames, seconds, paths).
+    ``options`` are the reset options of every episode (e.g. ``{"anchor": 3}`` for pick_place)."""
     from tqdm import tqdm
 
     from ..data.store import EpisodeWriter
@@ -79,9 +81,9 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
         for i in bar:
             s = int(seed) + i
             path = out / f"episode_{i:06d}"
-            obs = env.reset(s)
+            obs = env.reset(s, options=dict(options) if options else None)
             expert.reset(s)
-            meta = episode_meta(env, s, {"split": split} if split else {}, expert, depth)
+            meta = episode_meta(env, s, {**({"split": split} if split else {}), **(options or {})}, expert, depth)
             info: StepInfo = env.info
             with EpisodeWriter(path, meta, flush_every=20, overwrite=overwrite, fsync=fsync) as w:
                 while not info.done:

@@ -1,0 +1,209 @@
+"""Study reports: per-cell split results, Wilson intervals, cumulative milestones, failure classes.
+
+Everything is recomputed from the per-episode results each finished cell recorded (its
+``eval.results.jsonl``, else the ``results`` list of its ``eval.json``), so a report never
+depends on how an older evaluation summarised itself.
+
+- Splits: ``seen`` (anchor positions) and ``heldout`` (any other position; the position kind,
+  ``between`` or ``beyond``, is counted too); ``all`` is both. Tasks without splits have ``all`` only.
+- Success: k/N with the 95% Wilson score interval.
+- Milestones are cumulative over the split's episodes, as in the paper: an episode counts for
+  milestone m only if it reached m and every milestone before it in the task's order. So the
+  counts never increase along the chain (reach >= grasp >= lift >= place).
+- Failures: every unsuccessful episode has exactly one class (the env's, else ``timeout``).
+
+``report.json``: ``{"name", "task", "milestone_order", "cells": [...], "groups": [...]}``; each cell
+has ``variant``, ``head``, ``coverage``, ``seed``, ``splits: {seen: {successes, episodes, ...},
+heldout: {...}, all: {...}}``, ``milestones`` and ``failures`` (of all its episodes); ``groups``
+pools the seeds of each (variant, head, coverage).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+from . import cells as C
+from .status import load_cells
+
+SPLITS = ("seen", "heldout")
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    from ..evaluate import wilson_interval
+
+    return wilson_interval(k, n)
+
+
+def cumulative_milestones(episodes: Iterable[dict[str, Any]], order: list[str]) -> dict[str, int]:
+    """Episodes that reached each milestone *and every earlier one* (``order`` is the chain)."""
+    counts = {m: 0 for m in order}
+    for ep in episodes:
+        ms = ep.get("milestones") or {}
+        for m in order:
+            if not ms.get(m):
+                break
+            counts[m] += 1
+    return counts
+
+
+def split_of(ep: dict[str, Any]) -> str | None:
+    s = ep.get("split")
+    if s is None:
+        return None
+    return "seen" if s == "seen" else "heldout"
+
+
+def kind_of(ep: dict[str, Any]) -> str | None:
+    return ep.get("kind") or (ep.get("extras") or {}).get("position_kind")
+
+
+def aggregate(episodes: list[dict[str, Any]], order: list[str]) -> dict[str, Any]:
+    """Success, interval, cumulative milestones and failure classes of a list of episodes."""
+    n = len(episodes)
+    k = sum(bool(e.get("success")) for e in episodes)
+    lo, hi = wilson(k, n)
+    failures: dict[str, int] = {}
+    kinds: dict[str, list[int]] = {}
+    for e in episodes:
+        if not e.get("success"):
+            cls = e.get("failure") or "timeout"
+            failures[cls] = failures.get(cls, 0) + 1
+        kd = kind_of(e)
+        if kd:
+            kinds.setdefault(kd, [0, 0])
+            kinds[kd][0] += bool(e.get("success"))
+            kinds[kd][1] += 1
+    return {"successes": k, "episodes": n, "rate": k / n if n else 0.0, "ci95": [lo, hi],
+            "milestones": cumulative_milestones(episodes, order), "failures": dict(sorted(failures.items())),
+            "kinds": {kd: {"successes": a, "episodes": b} for kd, (a, b) in sorted(kinds.items())}}
+
+
+def read_episodes(cdir: Path) -> list[dict[str, Any]]:
+    """The per-episode results of a finished cell (results file first, else eval.json)."""
+    eps: dict[int, dict[str, Any]] = {}
+    res = cdir / "eval.results.jsonl"
+    if res.is_file():
+        for line in res.read_text().splitlines():
+            try:
+                d = json.loads(line)
+            except ValueError:
+                continue  # a line torn by a crash
+            if d.get("type") == "episode":
+                eps[int(d["index"])] = d
+    if not eps:
+        for d in (C.read_json(cdir / "eval.json", {}) or {}).get("results", []):
+            eps[int(d["index"])] = d
+    return [eps[i] for i in sorted(eps)]
+
+
+def cell_report(cell: dict[str, Any], episodes: list[dict[str, Any]], order: list[str]) -> dict[str, Any]:
+    splits = {}
+    if any(split_of(e) for e in episodes):
+        for s in SPLITS:
+            splits[s] = aggregate([e for e in episodes if split_of(e) == s], order)
+    allsum = aggregate(episodes, order)
+    splits["all"] = allsum
+    return {"key": cell["key"], "name": cell["name"], "task": cell["task"], "variant": cell["variant"],
+            "head": cell["head"], "coverage": cell["coverage"], "seed": cell["seed"], "splits": splits,
+            "milestones": allsum["milestones"], "failures": allsum["failures"],
+            "eval": f"cells/{cell['key']}/eval.json", "eval_seed": cell["eval"]["seed"]}
+
+
+def milestone_order(task: str) -> list[str]:
+    from ..envs.tasks import TASKS
+
+    return list(getattr(TASKS.get(task), "milestone_names", ()) or ())
+
+
+def build_report(out: str | Path, title: str | None = None) -> dict[str, Any]:
+    """The report of every finished cell of the study in ``out`` (unfinished cells are listed)."""
+    root = Path(out)
+    manifest, cells = load_cells(root)
+    task = cells[0]["task"] if cells else None
+    order = milestone_order(task) if task else []
+    done, pending = [], []
+    grouped: dict[tuple, list[list[dict[str, Any]]]] = {}
+    for c in cells:
+        cdir = C.cell_dir(root, c)
+        if not (cdir / "eval.json").is_file():
+            st = C.read_json(cdir / "state.json", {}) or {}
+            pending.append({"name": c["name"], "key": c["key"], "status": st.get("status", "pending")})
+            continue
+        eps = read_episodes(cdir)
+        done.append(cell_report(c, eps, order))
+        grouped.setdefault((c["variant"], c["head"], c["coverage"]["label"]), []).append(eps)
+    groups = []
+    for (variant, head, label), runs in grouped.items():
+        cov = next(r["coverage"] for r in done if r["variant"] == variant and r["head"] == head
+                   and r["coverage"]["label"] == label)
+        pooled = [e for run in runs for e in run]
+        rep = cell_report({"key": None, "name": f"{variant}-{head}-{label}", "task": task, "variant": variant,
+                           "head": head, "coverage": cov, "seed": None, "eval": {"seed": None}}, pooled, order)
+        rep.update(seeds=len(runs))
+        for k in ("key", "seed", "eval", "eval_seed"):
+            rep.pop(k)
+        groups.append(rep)
+    return {"name": title or manifest.get("name"), "task": task, "milestone_order": order,
+            "generated": time.strftime("%Y-%m-%d %H:%M:%S"), "cells": done, "groups": groups,
+            "unfinished": pending}
+
+
+# ----------------------------------------------------------------------------------------------
+# markdown
+
+
+def fmt_rate(s: dict[str, Any], ci: bool = True) -> str:
+    k, n = s["successes"], s["episodes"]
+    if not n:
+        return "-"
+    lo, hi = s["ci95"]
+    txt = f"{k}/{n} ({100.0 * k / n:.1f}%)"
+    return txt + (f" [{100 * lo:.0f}-{100 * hi:.0f}]" if ci else "")
+
+
+def markdown_report(rep: dict[str, Any]) -> str:
+    order = rep["milestone_order"]
+    lines = [f"# {rep['name']}", "",
+             f"Task `{rep['task']}`; success k/N (%) with the 95% Wilson interval in brackets; milestones are "
+             "cumulative (an episode counts for a milestone only if it reached every earlier one too). "
+             f"Generated {rep['generated']}.", ""]
+    by_cov: dict[str, list[dict[str, Any]]] = {}
+    for g in rep["groups"]:
+        by_cov.setdefault(f"{g['head']} | {g['coverage']['label']}", []).append(g)
+    for name, groups in by_cov.items():
+        head, label = name.split(" | ")
+        cov = groups[0]["coverage"]
+        desc = (f"{cov['n_anchors']} anchors x {cov['demos_per_anchor']} demonstrations = {cov['demos']}"
+                if cov.get("n_anchors") else f"{cov['demos']} demonstrations")
+        has_splits = "seen" in groups[0]["splits"]
+        lines += [f"## {head.upper()}, coverage {label} ({desc})", ""]
+        if has_splits:
+            lines += ["| variant | seeds | seen | held-out | combined |", "|---|---|---|---|---|"]
+            for g in groups:
+                s = g["splits"]
+                lines.append(f"| {g['variant']} | {g['seeds']} | {fmt_rate(s['seen'])} | {fmt_rate(s['heldout'])} "
+                             f"| {fmt_rate(s['all'])} |")
+        else:
+            lines += ["| variant | seeds | success |", "|---|---|---|"]
+            for g in groups:
+                lines.append(f"| {g['variant']} | {g['seeds']} | {fmt_rate(g['splits']['all'])} |")
+        lines += ["", "Cumulative milestones and failure classes:", "",
+                  "| variant | split | " + " | ".join(order) + " | failures |",
+                  "|---|---|" + "---|" * len(order) + "---|"]
+        for g in groups:
+            for sname, s in g["splits"].items():
+                if not s["episodes"]:
+                    continue
+                ms = " | ".join(f"{s['milestones'].get(m, 0)}/{s['episodes']}" for m in order)
+                fails = ", ".join(f"{k} {v}" for k, v in s["failures"].items()) or "-"
+                kinds = ""
+                if sname == "heldout" and s["kinds"]:
+                    kinds = " (" + ", ".join(f"{kd} {v['successes']}/{v['episodes']}" for kd, v in s["kinds"].items()) + ")"
+                lines.append(f"| {g['variant']} | {sname}{kinds} | {ms} | {fails} |")
+        lines.append("")
+    if rep["unfinished"]:
+        lines += ["Unfinished cells: " + ", ".join(f"{u['name']} ({u['status']})" for u in rep["unfinished"]), ""]
+    return "\n".join(lines)

@@ -1,0 +1,294 @@
+"""Study specifications: a TOML file naming a grid of cells, validated and expanded.
+
+A study is a grid ``task x variant x head x coverage x seed``. Each cell is
+collect (shared by every cell with the same data) -> train -> evaluate. Every stage is keyed by a
+content hash of the configuration it depends on, so a re-run finds finished work by name:
+
+- data key   = hash(task, preset, coverage, collect settings)
+- train key  = hash(data key, variant, head, seed, train settings)
+- cell key   = hash(train key, evaluation settings)
+
+Changing only the evaluation (more episodes) reuses the trained policies; changing the steps
+retrains; adding a variant adds cells and leaves the finished ones alone.
+
+The file (every table but ``[study]`` is optional)::
+
+    [study]
+    name = "rq2_pick_place"
+    task = "pick_place"              # a built-in task
+    preset = "compact"               # policy + image preset
+    variants = ["patch_mlp", "stereopatch"]
+    heads = ["act"]
+    seeds = [0]                      # training seeds
+
+    [[coverage]]                     # one or more; pick_place: anchors used x demos per anchor
+    anchors = 9
+    demos_per_anchor = 2
+    # stack_extract (no anchors): demos = 20
+
+    [collect]   seed = 0, noise = 1.0
+    [train]     steps, batch_size, lr and any other option of ``stereopatch train``
+    [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10
+    [resources] collect_cpus, train_cpus, train_gpus ("auto" | 0 | 1), eval_cpus
+    [retries]   max = 2                 # attempts per stage after the first
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..config import PERCEPTION_VARIANTS, PRESETS
+
+HEADS = ("act", "dp")
+# pick_place anchor grid index = iy * 3 + ix; reduced coverage takes anchors in this order, so 4
+# anchors are the corners, 5 add the centre, 9 are the whole grid.
+ANCHOR_ORDER = (0, 2, 6, 8, 4, 1, 3, 5, 7)
+N_ANCHORS = len(ANCHOR_ORDER)
+ANCHOR_TASKS = ("pick_place",)
+
+
+class SpecError(ValueError):
+    """A study specification that cannot be run; the message names the problem."""
+
+
+def content_hash(obj: Any) -> str:
+    """A short, stable hash of JSON-able data (sorted keys), used as a folder name."""
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """Training coverage: which anchors (pick_place) and how many demonstrations of each."""
+
+    anchors: tuple[int, ...] = ()  # anchor indices; empty for tasks without anchors
+    demos_per_anchor: int = 0
+    demos: int = 0  # total successful demonstrations
+
+    @property
+    def label(self) -> str:
+        return f"{len(self.anchors)}x{self.demos_per_anchor}" if self.anchors else f"{self.demos}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"anchors": list(self.anchors), "n_anchors": len(self.anchors),
+                "demos_per_anchor": self.demos_per_anchor, "demos": self.demos, "label": self.label}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One resolved cell of a study; every field is plain data (it is written to ``cell.json``)."""
+
+    task: str
+    preset: str
+    variant: str
+    head: str
+    seed: int
+    coverage: Coverage
+    collect: dict[str, Any]
+    train: dict[str, Any]
+    eval: dict[str, Any]
+    resources: dict[str, Any] = field(default_factory=dict)
+
+    def data_config(self) -> dict[str, Any]:
+        return {"task": self.task, "preset": self.preset, "coverage": self.coverage.to_dict(),
+                "collect": self.collect}
+
+    @property
+    def data_key(self) -> str:
+        return content_hash(self.data_config())
+
+    def train_config(self) -> dict[str, Any]:
+        return {"data": self.data_key, "variant": self.variant, "head": self.head, "seed": self.seed,
+                "train": self.train}
+
+    @property
+    def train_key(self) -> str:
+        return content_hash(self.train_config())
+
+    @property
+    def key(self) -> str:
+        return content_hash({"train": self.train_key, "eval": self.eval})
+
+    @property
+    def name(self) -> str:
+        return f"{self.variant}-{self.head}-{self.coverage.label}-s{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["coverage"] = self.coverage.to_dict()
+        d.update(key=self.key, data_key=self.data_key, train_key=self.train_key, name=self.name)
+        return d
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    cells: tuple[Cell, ...]
+    retries: int
+    raw: dict[str, Any]
+
+
+_TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries"}
+_STUDY = {"name", "task", "preset", "variants", "heads", "seeds"}
+_COLLECT = {"seed", "noise", "depth"}
+_EVAL = {"seen", "heldout", "episodes", "seed", "chunk"}
+_RES = {"collect_cpus", "train_cpus", "train_gpus", "eval_cpus"}
+_TRAIN_RESERVED = {"data", "out", "variant", "head", "seed", "resume", "quiet", "preset", "cache_dir", "name"}
+
+
+def _unknown(where: str, got: dict[str, Any], known: set[str]) -> None:
+    extra = sorted(set(got) - known)
+    if extra:
+        raise SpecError(f"{where}: unknown key(s) {', '.join(map(repr, extra))}; known: {', '.join(sorted(known))}")
+
+
+def _int(where: str, v: Any, lo: int = 0) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise SpecError(f"{where}: expected an integer >= {lo}, got {v!r}")
+    return v
+
+
+def _list(where: str, v: Any) -> list:
+    if isinstance(v, (str, int)):
+        v = [v]
+    if not isinstance(v, list) or not v:
+        raise SpecError(f"{where}: expected a non-empty list, got {v!r}")
+    return v
+
+
+def train_options() -> set[str]:
+    """Options of ``stereopatch train`` a spec's ``[train]`` table may set."""
+    from ..train import train_cli
+
+    return set(inspect.signature(train_cli).parameters) - _TRAIN_RESERVED
+
+
+def _coverage(task: str, i: int, c: Any) -> Coverage:
+    where = f"coverage[{i}]"
+    if not isinstance(c, dict):
+        raise SpecError(f"{where}: expected a table, got {c!r}")
+    if task in ANCHOR_TASKS:
+        _unknown(where, c, {"anchors", "demos_per_anchor"})
+        if "anchors" not in c or "demos_per_anchor" not in c:
+            raise SpecError(f"{where}: {task} coverage needs 'anchors' (a count 1..{N_ANCHORS} or a list of "
+                            f"anchor indices) and 'demos_per_anchor'")
+        a = c["anchors"]
+        if isinstance(a, list):
+            if not a or any(isinstance(x, bool) or not isinstance(x, int) or not 0 <= x < N_ANCHORS for x in a) \
+                    or len(set(a)) != len(a):
+                raise SpecError(f"{where}: anchors must be distinct indices in 0..{N_ANCHORS - 1}, got {a!r}")
+            anchors = tuple(sorted(a))
+        else:
+            n = _int(f"{where}.anchors", a, 1)
+            if n > N_ANCHORS:
+                raise SpecError(f"{where}: anchors must be 1..{N_ANCHORS} (the {task} grid), got {n}")
+            anchors = tuple(sorted(ANCHOR_ORDER[:n]))
+        k = _int(f"{where}.demos_per_anchor", c["demos_per_anchor"], 1)
+        return Coverage(anchors=anchors, demos_per_anchor=k, demos=k * len(anchors))
+    if "demos" not in c or "anchors" in c or "demos_per_anchor" in c:
+        raise SpecError(f"{where}: {task} has no anchor grid; give 'demos' (the number of demonstrations)")
+    return Coverage(demos=_int(f"{where}.demos", c["demos"], 1))
+
+
+def parse_spec(raw: dict[str, Any], source: str = "spec") -> Study:
+    """Validate a parsed TOML document and expand it into cells (``SpecError`` on any problem)."""
+    from ..envs.tasks import TASKS
+
+    _unknown(source, raw, _TOP)
+    st = raw.get("study")
+    if not isinstance(st, dict):
+        raise SpecError(f"{source}: missing the [study] table")
+    _unknown("[study]", st, _STUDY)
+    task = st.get("task")
+    if task is None:
+        raise SpecError(f"[study]: missing 'task' (one of {', '.join(sorted(TASKS))})")
+    if task not in TASKS:
+        raise SpecError(f"[study]: unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}")
+    preset = st.get("preset", "compact")
+    if preset not in PRESETS:
+        raise SpecError(f"[study]: unknown preset {preset!r}; known presets: {', '.join(sorted(PRESETS))}")
+    variants = _list("[study].variants", st.get("variants", ["stereopatch"]))
+    for v in variants:
+        if v not in PERCEPTION_VARIANTS:
+            raise SpecError(f"[study]: unknown variant {v!r}; known variants: {', '.join(PERCEPTION_VARIANTS)}")
+    heads = _list("[study].heads", st.get("heads", ["act"]))
+    for h in heads:
+        if h not in HEADS:
+            raise SpecError(f"[study]: unknown head {h!r}; known heads: {', '.join(HEADS)}")
+    seeds = [_int("[study].seeds", s) for s in _list("[study].seeds", st.get("seeds", [0]))]
+    cov_raw = raw.get("coverage")
+    if cov_raw is None:
+        raise SpecError(f"{source}: missing [[coverage]] (at least one coverage level)")
+    coverages = [_coverage(task, i, c) for i, c in enumerate(_list("coverage", cov_raw))]
+
+    collect = dict(raw.get("collect", {}))
+    _unknown("[collect]", collect, _COLLECT)
+    collect.setdefault("seed", 0)
+    collect.setdefault("noise", 1.0)
+    collect.setdefault("depth", "rendered")
+    _int("[collect].seed", collect["seed"])
+
+    train = dict(raw.get("train", {}))
+    _unknown("[train]", train, train_options())
+    train.setdefault("steps", 2000)
+
+    ev = dict(raw.get("eval", {}))
+    _unknown("[eval]", ev, _EVAL)
+    ev.setdefault("seed", 100_000)
+    ev.setdefault("chunk", 10)
+    _int("[eval].chunk", ev["chunk"], 1)
+    if task in ANCHOR_TASKS:
+        if "episodes" in ev:
+            raise SpecError(f"[eval]: {task} is evaluated per split; give 'seen' and 'heldout', not 'episodes'")
+        ev["seen"] = _int("[eval].seen", ev.get("seen", 40), 1)
+        ev["heldout"] = _int("[eval].heldout", ev.get("heldout", 40), 1)
+        if ev["seen"] != ev["heldout"]:
+            raise SpecError("[eval]: episodes alternate seen / held-out positions, so 'seen' must equal 'heldout'")
+    else:
+        if "seen" in ev or "heldout" in ev:
+            raise SpecError(f"[eval]: {task} has no seen/held-out split; give 'episodes'")
+        ev["episodes"] = _int("[eval].episodes", ev.get("episodes", 50), 1)
+    # collection may skip failed expert episodes: reserve 100 seeds per demonstration
+    n_demo_seeds = 100 * max(c.demos for c in coverages)
+    n_eval = ev.get("episodes", 0) or 2 * ev["seen"]
+    if ev["seed"] < collect["seed"] + n_demo_seeds and collect["seed"] < ev["seed"] + n_eval:
+        raise SpecError(f"[eval]: seed {ev['seed']} overlaps the collection seeds from {collect['seed']}; "
+                        "evaluate on seeds never used in training")
+
+    res = dict(raw.get("resources", {}))
+    _unknown("[resources]", res, _RES)
+    res.setdefault("collect_cpus", 1)
+    res.setdefault("train_cpus", 1)
+    res.setdefault("eval_cpus", 1)
+    res.setdefault("train_gpus", "auto")
+    if res["train_gpus"] not in ("auto", 0, 1):
+        raise SpecError(f"[resources]: train_gpus must be 'auto', 0 or 1, got {res['train_gpus']!r}")
+    retries = raw.get("retries", {})
+    _unknown("[retries]", retries, {"max"})
+    n_retries = _int("[retries].max", retries.get("max", 2))
+
+    cells = tuple(Cell(task=task, preset=preset, variant=v, head=h, seed=s, coverage=c, collect=collect,
+                       train=train, eval=ev, resources=res)
+                  for c in coverages for h in heads for s in seeds for v in variants)
+    keys = [c.key for c in cells]
+    if len(set(keys)) != len(keys):
+        raise SpecError(f"{source}: two cells resolve to the same configuration (duplicate coverage, variant or seed)")
+    return Study(name=str(st.get("name", Path(source).stem)), cells=cells, retries=n_retries, raw=raw)
+
+
+def load_spec(path: str | Path) -> Study:
+    """Read and validate a study TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"study spec {str(p)!r} not found")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{p}: not valid TOML: {e}") from None
+    return parse_spec(raw, str(p))

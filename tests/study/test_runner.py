@@ -1,0 +1,164 @@
+"""The study runner on a real embedded Ray instance with tiny cells (stack_extract, a few training
+steps, two evaluation episodes): a raising stage is retried then reported with its log, a study
+killed with SIGKILL resumes without redoing finished cells (and continues a half-trained one from
+its checkpoint), Ray-distributed evaluation equals the serial one, the folder lock."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray")
+
+from stereopatch.study.cells import read_json  # noqa: E402
+from stereopatch.study.runner import StudyStateError, run_study  # noqa: E402
+from stereopatch.study.spec import load_spec, parse_spec  # noqa: E402
+from stereopatch.study.status import format_status, study_status  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+def tiny(tmp_path, variants=("patch_mlp",), steps=4, retries=1, **train):
+    text = f"""
+[study]
+name = "tiny"
+task = "stack_extract"
+variants = {json.dumps(list(variants))}
+[[coverage]]
+demos = 2
+[train]
+steps = {steps}
+batch_size = 4
+ckpt_every = {train.pop("ckpt_every", 2)}
+val_fraction = 0.0
+threads = 1
+{"".join(f"{k} = {json.dumps(v)}" + chr(10) for k, v in train.items())}
+[eval]
+episodes = 2
+seed = 90000
+[retries]
+max = {retries}
+"""
+    p = tmp_path / "tiny.toml"
+    p.write_text(text)
+    return p
+
+
+def test_a_raising_stage_is_retried_then_reported_with_its_log(tmp_path):
+    study = load_spec(tiny(tmp_path, lr=-1.0, retries=1))  # AdamW refuses a negative learning rate
+    out = tmp_path / "out"
+    s = run_study(study, out, num_cpus=2, progress=False)
+    assert s["done"] == 0 and len(s["failed"]) == 1
+    f = s["failed"][0]
+    assert f["stage"] == "train" and "Invalid learning rate" in f["error"]
+    cell = study.cells[0].to_dict()
+    st = read_json(out / "cells" / cell["key"] / "state.json")
+    assert st["status"] == "failed" and st["failed_stage"] == "train"
+    assert st["attempts"]["train"] == 2  # the first attempt and one retry
+    assert len(st["errors"]) == 2 and all("Invalid learning rate" in e["traceback"] for e in st["errors"])
+    log = Path(f["log"]).read_text()
+    assert log.count("=== train patch_mlp-act-2-s0") == 2 and "ValueError: Invalid learning rate" in log
+    assert (out / "data" / cell["data_key"] / "data.json").is_file()  # collection itself succeeded
+    txt = format_status(study_status(out))
+    assert "failed in train: ValueError: Invalid learning rate" in txt and f["log"] in txt
+    # the CLI's exit status says so too, and a second driver on the same folder is refused
+    with pytest.raises(StudyStateError, match="already holds study 'tiny'; pass --resume"):
+        run_study(study, out, num_cpus=1, progress=False)
+
+
+def test_study_folder_lock(tmp_path):
+    import fcntl
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".lock", "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        f.write("pid 12345")
+        f.flush()
+        with pytest.raises(StudyStateError, match="in use by another 'study run' \\(pid 12345\\)"):
+            run_study(load_spec(tiny(tmp_path)), out, progress=False)
+
+
+def _kill_group(p):
+    try:
+        os.killpg(p.pid, signal.SIGKILL)  # the driver and what it started (its own session)
+    except ProcessLookupError:
+        pass
+
+
+def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_path):
+    spec = tiny(tmp_path, variants=("patch_mlp", "appearance"), steps=200, ckpt_every=5)
+    study = load_spec(spec)
+    first, second = [c.to_dict() for c in study.cells]
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "stereopatch.cli", "study", "run", str(spec), "--out", str(out),
+           "--num-cpus", "1", "--quiet"]
+    p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    done_eval = out / "cells" / first["key"] / "eval.json"
+    half = out / "train" / second["train_key"] / "train_state.json"
+    try:
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline and not (done_eval.is_file() and half.is_file()):
+            assert p.poll() is None, "the study ended before it could be killed"
+            time.sleep(0.2)
+        assert done_eval.is_file() and half.is_file()
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        _kill_group(p)
+    assert not (out / "train" / second["train_key"] / "done.json").is_file()
+    step_at_kill = read_json(half)["step"]
+    assert 0 < step_at_kill < 200
+    before = done_eval.read_bytes(), done_eval.stat().st_mtime_ns
+    s = run_study(study, out, resume=True, num_cpus=1, progress=False)
+    assert s["skipped"] == 1 and s["done"] == 1 and not s["failed"]
+    assert (done_eval.read_bytes(), done_eval.stat().st_mtime_ns) == before  # not redone
+    log = (out / "cells" / second["key"] / "log.txt").read_text()
+    assert "=== train appearance-act-2-s0 (resume)" in log
+    assert read_json(out / "train" / second["train_key"] / "done.json")["resumed"] is True
+    # the resumed training continued the logged steps (none lost beyond the last checkpoint, none twice)
+    steps = [json.loads(x)["step"] for x in (out / "train" / second["train_key"] / "train_log.jsonl")
+             .read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 200
+    st = study_status(out)
+    assert st["counts"] == {"done": 2}
+    again = run_study(study, out, resume=True, progress=False)  # all finished: nothing to do, no Ray
+    assert again["skipped"] == 2 and again["ray"] is None
+
+
+def test_ray_evaluation_equals_the_serial_one(tmp_path):
+    from stereopatch.eval_ray import RayExecutor
+    from stereopatch.evaluate import SerialExecutor, evaluate
+    from stereopatch.raynet import init_ray, shutdown_ray
+
+    def stable(s):
+        return [{k: v for k, v in r.items() if k not in ("wall_s", "finished")} for r in s["results"]]
+
+    serial = evaluate("expert", "pick_place", 4, seed=424200, progress=False, executor=SerialExecutor())
+    info = init_ray(num_cpus=2)
+    try:
+        assert info["address"].startswith("127.0.0.1:")
+        dist = evaluate("expert", "pick_place", 4, seed=424200, progress=False, executor=RayExecutor())
+    finally:
+        shutdown_ray(info)
+    assert stable(dist) == stable(serial)
+    assert [r["split"] for r in stable(dist)] == ["seen", "heldout", "seen", "heldout"]
+
+
+def test_train_gpu_request_follows_the_spec():
+    from stereopatch.study.runner import _Scheduler
+
+    raw = {"study": {"task": "stack_extract"}, "coverage": [{"demos": 2}], "eval": {"episodes": 2}}
+    cell = parse_spec(raw).cells[0].to_dict()
+    sched = _Scheduler(Path("."), [cell], {cell["key"]: {"attempts": {}, "errors": []}}, {}, None, True, 0, 2, False)
+    assert sched._opts("train", cell) == {"num_cpus": 1.0, "num_gpus": 1}  # auto + a GPU in the cluster
+    sched.gpu = False
+    assert sched._opts("train", cell) == {"num_cpus": 1.0, "num_gpus": 0}
+    cell["resources"]["train_gpus"] = 0
+    sched.gpu = True
+    assert sched._opts("train", cell)["num_gpus"] == 0
