@@ -39,7 +39,8 @@ def _url_host(host: str) -> str:
 def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: str = "127.0.0.1", port: int = 8000,
           viewer_port: int = 8080, token: Optional[str] = None, data_root: tuple[str, ...] = (),
           recordings: Optional[str] = None, threads: int = 1, warm: bool = True, quiet: bool = False,
-          allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()) -> int:
+          allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
+          study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()) -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -56,6 +57,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         quiet: less logging from uvicorn.
         allow_bridge: ``HOST:PORT`` of a robot bridge rollouts may connect to (repeatable). Without it
             only loopback bridges are allowed; with it, only the listed ones.
+        study: a study folder (``stereopatch study run --out DIR``) for the Studies panel and
+            /api/studies (repeatable; default: every study under sample_data/studies).
     """
     if not is_loopback(host) and not token:
         print(f"workbench serve: refusing to bind {host!r} without --token: a non-loopback address exposes the "
@@ -76,6 +79,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 
     from . import __version__
     from .api import ApiConfig, create_app
+    from .errors import SessionError
     from .record import RerunWebViewer
     from .session import Session, default_episode_dirs, default_policy_dirs
     from .viewer.app import ViewerApp, client_index_html
@@ -102,10 +106,18 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         viewer_url = f"{api_url}/viewer/{q}&websocket={quote(ws, safe='')}"
     else:
         viewer_url = f"http://{uh}:{viewer.port}/"
+    from .studies import StudyLibrary, default_study_dirs
+
+    try:
+        viewer.studies = StudyLibrary(list(study) if study else default_study_dirs())
+    except SessionError as e:
+        print(f"workbench serve: --study: {e}", file=sys.stderr)
+        return 2
     rerun_viewer = RerunWebViewer()
     app = create_app(session, ApiConfig(token=token, viewer_url=viewer_url, viewer_port=viewer.port,
                                         viewer_html=client_index_html, rerun_viewer=rerun_viewer,
-                                        version=__version__, extras={"on_change": viewer.refresh_all}))
+                                        version=__version__, extras={"on_change": viewer.refresh_all,
+                                                                            "studies": viewer.studies}))
     info = {"event": "ready", "url": f"{api_url}/{q}", "api": api_url, "docs": f"{api_url}/docs{q}",
             "viewer": viewer_url, "api_port": api_port, "viewer_port": viewer.port,
             "policies": session.policy_names(), "episodes": len(session.episode_ids()),

@@ -60,3 +60,19 @@ def page(browser):
         yield pg
     finally:
         ctx.close()
+
+
+@pytest.fixture(scope="module")
+def study_server(e2e_data, tmp_path_factory):
+    """``workbench serve --study DIR`` on a tiny finished study (tests/app/study_toys.py)."""
+    from study_toys import make_study
+
+    root = tmp_path_factory.mktemp("e2e_study") / "tiny"
+    cells = make_study(root)
+    s = Served(["--policy", str(e2e_data["policies"] / "tiny_sp"), "--episodes", str(e2e_data["stack"]),
+                "--study", str(root)])
+    s.study_cells = cells
+    try:
+        yield s
+    finally:
+        s.stop()

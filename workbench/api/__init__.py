@@ -8,6 +8,7 @@ One router per concern, each in its own module (the routes are listed in each mo
     recordings.py    /api/recordings: rerun .rrd exports, the files, rerun's web viewer
     rollout.py       /api/rollout/*: live rollouts (workbench/rollout/service.py)
     viewer_proxy.py  /viewer/, WS /viewer/ws: the viser viewer through a token-checked relay
+    studies.py       /api/studies: study reports, plots, a cell's episodes, opening one
     site.py          /api/health, /api/links, /docs, /openapi.json, the landing page and static files
 
 Routes receive the Session, the ApiConfig and the rollout service as typed dependencies
@@ -30,7 +31,7 @@ from stereopatch.validation import DataError
 from ..errors import SessionError, from_data_error
 from ..rollout.service import service_for
 from ..session import Session
-from . import data, diagnostics, recordings, rollout, site, viewer_proxy
+from . import data, diagnostics, recordings, rollout, site, studies, viewer_proxy
 from .auth import TokenGuard
 from .deps import ApiConfig
 
@@ -69,6 +70,6 @@ def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     if cfg.extras.get("on_change") is not None:
         rollouts.on_change("api", cfg.extras["on_change"])
     app.state.session, app.state.api_config, app.state.rollouts = session, cfg, rollouts
-    for module in (site, data, diagnostics, recordings, viewer_proxy, rollout):
+    for module in (site, data, diagnostics, recordings, viewer_proxy, rollout, studies):
         app.include_router(module.router)
     return app

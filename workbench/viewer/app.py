@@ -24,7 +24,7 @@ import viser
 from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps
-from . import rollout_panel
+from . import rollout_panel, studies
 from .state import ViewState
 
 PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
@@ -68,6 +68,8 @@ class ClientViewer:
             self.data = data.DataPanel(self)
         with tabs.add_tab("Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py)
             self.rollout = rollout_panel.RolloutPanel(self)
+        with tabs.add_tab("Studies"):  # study tables, plots, a cell's episodes (workbench/viewer/studies.py)
+            self.studies = studies.StudiesPanel(self)
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
                        self.compare, self.swaps, self.latency, self.data]
@@ -229,6 +231,7 @@ class ViewerApp:
         self.server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.clients: dict[int, ClientViewer] = {}
+        self.studies: Any = None  # a workbench.studies.StudyLibrary for the Studies panel
         self._lock = threading.Lock()
         scene3d.add_shared_scene(self.server.scene)
         cam = self.server.initial_camera

@@ -1,0 +1,70 @@
+"""Study routes: registered study folders, their reports and plots, a cell's evaluation episodes,
+and opening one of them (the cell's policy + that episode, ready in the viewer).
+
+    GET  /api/studies                                        registered studies (name, task, cells)
+    GET  /api/studies/{name}                                 the report (``stereopatch study report`` JSON)
+    GET  /api/studies/{name}/plot.png                        its plots
+    GET  /api/studies/{name}/cells/{key}/episodes            a cell's episodes: split, kind, outcome, failure
+    POST /api/studies/{name}/cells/{key}/episodes/{index}/open   -> {policy, episode, rerun, outcome_matches}
+
+Study folders are given to ``workbench serve --study DIR`` (engine: ``workbench/studies.py``).
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Path
+from fastapi.responses import JSONResponse, Response
+
+from ..errors import NotFound
+from ..studies import StudyLibrary
+from .deps import ConfigDep, SessionDep, ok
+
+router = APIRouter(tags=["studies"])
+
+Name = Path(min_length=1, max_length=200)
+Key = Path(pattern=r"^[0-9a-f]{6,64}$")
+
+
+def library(cfg) -> StudyLibrary:
+    lib = cfg.extras.get("studies")
+    if lib is None:
+        lib = cfg.extras["studies"] = StudyLibrary()
+    return lib
+
+
+@router.get("/api/studies")
+def studies(cfg: ConfigDep) -> JSONResponse:
+    """The registered studies (``workbench serve --study DIR``)."""
+    lib = library(cfg)
+    return ok({"studies": [lib.summary(n) for n in lib.names()]})
+
+
+@router.get("/api/studies/{name}")
+def study(cfg: ConfigDep, name: str = Name) -> JSONResponse:
+    """A study's report: cells with seen / held-out / all splits, Wilson intervals, cumulative
+    milestones, failure classes; seeds pooled per variant, head and coverage; unfinished cells."""
+    return ok(library(cfg).report(name))
+
+
+@router.get("/api/studies/{name}/plot.png")
+def plot(cfg: ConfigDep, name: str = Name) -> Response:
+    """Success vs coverage per variant and seen vs held-out per variant, with 95% intervals."""
+    return Response(library(cfg).plot_png(name), media_type="image/png")
+
+
+@router.get("/api/studies/{name}/cells/{key}/episodes")
+def cell_episodes(cfg: ConfigDep, name: str = Name, key: str = Key) -> JSONResponse:
+    """A cell's evaluation episodes with outcome and failure class."""
+    return ok(library(cfg).episodes(name, key))
+
+
+@router.post("/api/studies/{name}/cells/{key}/episodes/{index}/open")
+def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str = Key,
+                 index: int = Path(ge=0, le=1_000_000)) -> JSONResponse:
+    """Register the cell's policy and this evaluation episode (recorded again if needed)."""
+    lib = library(cfg)
+    if name not in lib.names():
+        raise NotFound(f"no study {name!r}")
+    out = lib.open_episode(session, name, key, index)
+    cfg.changed()
+    return ok(out)

@@ -1,0 +1,171 @@
+"""Studies in the workbench (engine; no web or viewer imports): registered study folders, their
+reports, a cell's evaluation episodes, and opening one of them with the cell's policy.
+
+A study folder is what ``stereopatch study run`` writes (see docs/studies.md). Its report is
+recomputed when a cell finishes (keyed by the folder's finished-cell files). Opening evaluation
+episode ``i`` of a cell registers the cell's trained policy with the Session and the recorded
+rollout of that episode: ``cells/<key>/episodes/eval_<seed>`` if it is there, else the episode is
+run again now and recorded there. A re-run is the same episode (reset seed ``seed + i``, the
+controller re-seeded, one torch thread), and its outcome is checked against the recorded one.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+from stereopatch.study import cells as C
+from stereopatch.study.report import build_report, kind_of, read_episodes, split_of
+from stereopatch.study.status import StudyFolderError, load_cells
+
+from .errors import InvalidData, NotFound, SessionError
+
+
+def default_study_dirs() -> list[Path]:
+    """Every study folder under the repository's ``sample_data/studies``."""
+    root = Path(__file__).resolve().parent.parent / "sample_data" / "studies"
+    return sorted(p for p in root.glob("*") if (p / "study.json").is_file()) if root.is_dir() else []
+
+
+class StudyLibrary:
+    """The studies a workbench serves, by name (the folder's name, made unique)."""
+
+    def __init__(self, folders: list[str | Path] | None = None):
+        self.folders: dict[str, Path] = {}
+        self._reports: dict[str, tuple[tuple, dict[str, Any]]] = {}
+        self._plots: dict[str, tuple[tuple, bytes]] = {}
+        self.lock = threading.RLock()
+        for f in folders or []:
+            self.add(f)
+
+    def add(self, folder: str | Path) -> str:
+        p = Path(folder).expanduser().resolve()
+        try:
+            manifest, _ = load_cells(p)
+        except StudyFolderError as e:
+            raise InvalidData(str(e)) from None
+        with self.lock:
+            for n, q in self.folders.items():
+                if q == p:
+                    return n
+            name = str(manifest.get("name") or p.name)
+            base, i = name, 2
+            while name in self.folders:
+                name, i = f"{base}-{i}", i + 1
+            self.folders[name] = p
+            return name
+
+    def names(self) -> list[str]:
+        return list(self.folders)
+
+    def folder(self, name: str) -> Path:
+        try:
+            return self.folders[name]
+        except KeyError:
+            raise NotFound(f"no study {name!r}; known: {', '.join(self.folders) or 'none'}") from None
+
+    def _stamp(self, name: str) -> tuple:
+        root = self.folder(name)
+        files = sorted(root.glob("cells/*/eval.json")) + [root / "study.json"]
+        return tuple((str(f), f.stat().st_mtime_ns) for f in files if f.exists())
+
+    def report(self, name: str) -> dict[str, Any]:
+        """The study's report (``stereopatch study report``'s JSON), cached until a cell finishes."""
+        stamp = self._stamp(name)
+        with self.lock:
+            hit = self._reports.get(name)
+            if hit and hit[0] == stamp:
+                return hit[1]
+        rep = build_report(self.folder(name))
+        with self.lock:
+            self._reports[name] = (stamp, rep)
+        return rep
+
+    def summary(self, name: str) -> dict[str, Any]:
+        rep = self.report(name)
+        return {"name": name, "task": rep["task"], "cells": len(rep["cells"]) + len(rep["unfinished"]),
+                "finished": len(rep["cells"]), "folder": str(self.folder(name))}
+
+    def plot_png(self, name: str) -> bytes:
+        """The report's plots as PNG bytes (needs matplotlib), cached like the report."""
+        import tempfile
+
+        stamp = self._stamp(name)
+        with self.lock:
+            hit = self._plots.get(name)
+            if hit and hit[0] == stamp:
+                return hit[1]
+        rep = self.report(name)
+        if not rep["cells"]:
+            raise NotFound(f"study {name!r} has no finished cell to plot yet")
+        try:
+            from stereopatch.study.plots import save_plots
+        except ImportError as e:  # pragma: no cover - without the studies extra
+            raise SessionError(f"plots need matplotlib: {e}") from None
+        with tempfile.TemporaryDirectory() as tmp:
+            png = save_plots(rep, Path(tmp) / "plot.png").read_bytes()
+        with self.lock:
+            self._plots[name] = (stamp, png)
+        return png
+
+    def cell(self, name: str, key: str) -> dict[str, Any]:
+        root = self.folder(name)
+        _, cells = load_cells(root)
+        for c in cells:
+            if c["key"] == key:
+                return c
+        raise NotFound(f"study {name!r} has no cell {key!r}")
+
+    def episodes(self, name: str, key: str) -> dict[str, Any]:
+        """A cell's evaluation episodes: index, seed, split, kind, success, failure class, milestones,
+        whether a recording is there, and whether its policy is (so it can be opened)."""
+        root = self.folder(name)
+        cell = self.cell(name, key)
+        cdir = C.cell_dir(root, cell)
+        rows = []
+        for e in read_episodes(cdir):
+            seed = int(e["seed"])
+            rows.append({"index": int(e["index"]), "seed": seed, "split": split_of(e), "kind": kind_of(e),
+                         "success": bool(e.get("success")),
+                         "failure": None if e.get("success") else (e.get("failure") or "timeout"),
+                         "milestones": e.get("milestones") or {}, "steps": e.get("steps"),
+                         "recorded": (cdir / "episodes" / f"eval_{seed:06d}").is_dir()})
+        policy = C.train_dir(root, cell)
+        return {"study": name, "cell": key, "name": cell["name"], "variant": cell["variant"], "head": cell["head"],
+                "coverage": cell["coverage"], "policy_available": (policy / "config.json").is_file(),
+                "episodes": rows}
+
+    def open_episode(self, session, name: str, key: str, index: int) -> dict[str, Any]:
+        """Register the cell's policy and evaluation episode ``index`` with ``session`` (recording the
+        episode first if needed); returns ``{"policy", "episode", "rerun", "outcome_matches"}``."""
+        root = self.folder(name)
+        cell = self.cell(name, key)
+        listing = {e["index"]: e for e in self.episodes(name, key)["episodes"]}
+        if index not in listing:
+            raise NotFound(f"cell {cell['name']} has no evaluation episode {index}")
+        ep = listing[index]
+        policy_dir = C.train_dir(root, cell)
+        if not (policy_dir / "config.json").is_file():
+            raise NotFound(f"the policy of cell {cell['name']} is not in this study folder "
+                           f"({policy_dir}); re-train it with 'stereopatch study run --resume'")
+        rec_root = C.cell_dir(root, cell) / "episodes"
+        rec = rec_root / f"eval_{ep['seed']:06d}"
+        rerun = not rec.is_dir()
+        matches = True
+        if rerun:
+            from stereopatch.evaluate import Campaign, EpisodeRunner
+
+            seed0 = int(cell["eval"]["seed"])
+            n = C.eval_episodes(cell)
+            runner = EpisodeRunner(Campaign(str(policy_dir), cell["task"], n, seed0, {"preset": cell["preset"]},
+                                            str(rec_root)), overwrite_record=True)
+            try:
+                r = runner.run(index)
+            finally:
+                runner.close()
+            matches = bool(r.success) == ep["success"] and (ep["success"] or (r.failure or "timeout") == ep["failure"])
+        pol = session.add_policy(policy_dir, confine=False, name=cell["name"])
+        ids = session.add_episodes(rec, confine=False)
+        return {"policy": pol, "episode": ids[0] if ids else None, "rerun": rerun, "outcome_matches": matches,
+                "success": ep["success"], "failure": ep["failure"]}

@@ -1,0 +1,125 @@
+"""Studies panel: a study's table and plots; a cell's evaluation episodes with outcome and failure
+class; opening one loads the cell's policy and that episode in the viewer (engine:
+``workbench/studies.py``), so a held-out failure is two clicks from its attention maps and swaps."""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..errors import SessionError
+from .panel import BLANK, NONE, Panel, md_table, options
+
+if TYPE_CHECKING:
+    from .app import ClientViewer
+    from .state import ViewState
+
+
+def _decode_png(data: bytes) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return BLANK if img is None else img[:, :, ::-1].copy()
+
+
+class StudiesPanel(Panel):
+    parts = frozenset()
+
+    def __init__(self, v: "ClientViewer"):
+        gui = v.gui
+        self.v = v
+        self.lib = getattr(v.app, "studies", None)
+        names = self.lib.names() if self.lib else []
+        self.study = gui.add_dropdown("Study", options(names), initial_value=options(names)[0])
+        self.table = gui.add_markdown("No study registered: start with `workbench serve --study DIR`."
+                                      if not names else "")
+        self.plot = gui.add_image(BLANK, label="Success vs coverage; seen vs held-out (95% intervals)",
+                                  format="png")
+        self.cell = gui.add_dropdown("Cell", [NONE])
+        self.listing = gui.add_markdown("")
+        self.index = gui.add_number("Evaluation episode (index)", 0, min=0, max=1_000_000, step=1)
+        self.open = gui.add_button("Open this episode with the cell's policy")
+        self.msg = gui.add_markdown("")
+        self._keys: dict[str, str] = {}
+
+        @self.study.on_update
+        def _(_) -> None:
+            threading.Thread(target=self.show_study, daemon=True, name="studies-panel").start()
+
+        @self.cell.on_update
+        def _(_) -> None:
+            self.show_cell()
+
+        @self.open.on_click
+        def _(_) -> None:
+            threading.Thread(target=self.open_episode, daemon=True, name="studies-open").start()
+
+        if names:
+            threading.Thread(target=self.show_study, daemon=True, name="studies-panel").start()
+
+    def show_study(self) -> None:
+        name = self.study.value
+        if self.lib is None or name == NONE:
+            return
+        try:
+            rep = self.lib.report(name)
+        except SessionError as e:
+            self.table.content = f"**cannot read the study:** {e}"
+            return
+        rows = []
+        for c in rep["cells"]:
+            s = c["splits"]
+            rates = [f"{s[k]['successes']}/{s[k]['episodes']}" for k in ("seen", "heldout", "all") if k in s]
+            rows.append([c["name"], *rates])
+        split = bool(rep["cells"]) and "seen" in rep["cells"][0]["splits"]
+        header = ["cell", "seen", "held-out", "all"] if split else ["cell", "success"]
+        text = (f"**{rep['name']}** ({rep['task']}): {len(rep['cells'])} finished, "
+                f"{len(rep['unfinished'])} unfinished\n\n" + (md_table(header, rows) if rows else ""))
+        self.table.content = text
+        self._keys = {c["name"]: c["key"] for c in rep["cells"]}
+        self.cell.options = options(list(self._keys))
+        self.cell.value = options(list(self._keys))[0]
+        if rep["cells"]:
+            try:
+                self.plot.image = _decode_png(self.lib.plot_png(name))
+            except SessionError as e:
+                self.msg.content = f"no plot: {e}"
+        self.show_cell()
+
+    def show_cell(self) -> None:
+        key = self._keys.get(self.cell.value)
+        if self.lib is None or key is None:
+            self.listing.content = ""
+            return
+        d = self.lib.episodes(self.study.value, key)
+        rows = [[e["index"], e["seed"], e["split"] or "-", e["kind"] or "-",
+                 "success" if e["success"] else e["failure"], "yes" if e["recorded"] else "no"]
+                for e in d["episodes"]]
+        note = "" if d["policy_available"] else "\n\n*This cell's policy is not in the study folder: episodes cannot be opened.*"
+        self.listing.content = (f"**{d['name']}**: {sum(e['success'] for e in d['episodes'])}/{len(d['episodes'])} "
+                                f"successes{note}\n\n" + md_table(["index", "seed", "split", "kind", "outcome",
+                                                                   "recorded"], rows))
+
+    def open_episode(self) -> None:
+        key = self._keys.get(self.cell.value)
+        if self.lib is None or key is None:
+            self.msg.content = "Pick a study and a cell first."
+            return
+        self.msg.content = f"opening episode {int(self.index.value)} of {self.cell.value} ..."
+        try:
+            out = self.lib.open_episode(self.v.session, self.study.value, key, int(self.index.value))
+        except SessionError as e:
+            self.msg.content = f"**cannot open:** {e}"
+            return
+        self.v.app.refresh_all()
+        self.v.update_state(policy=out["policy"], episode=out["episode"], frame=0)
+        self.v.request("lists", "episode")
+        how = "recorded again now" if out["rerun"] else "recorded"
+        same = "" if out["outcome_matches"] else " (**its outcome differs from the study's record**)"
+        self.msg.content = (f"opened **{out['episode']}** with policy **{out['policy']}** ({how}{same}); "
+                            "see the Attention, Swaps and Support tabs")
+
+    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:  # no per-frame drawing
+        pass
