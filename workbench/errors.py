@@ -54,3 +54,9 @@ def from_data_error(e: Exception, context: str | None = None) -> SessionError:
     prefixed with ``context`` when given."""
     cls = _BY_KIND.get(getattr(e, "kind", "invalid"), InvalidData)
     return cls(f"{context}: {e}" if context else str(e))
+
+
+class Busy(SessionError):
+    """Another long computation runs (and one waits): try again when it is done."""
+
+    status = 429

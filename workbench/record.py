@@ -15,20 +15,14 @@
     plots/saliency/{perception,wrist}          saliency totals; plots/actions/{name} predicted action 0
 
 Everything drawn comes from the Session's cached frame analyses (diagnostics engine + Policy).
-Live viewing goes through the ``rerun`` command-line viewer bound to 127.0.0.1 (rerun's Python
-``serve_*`` functions bind 0.0.0.0 and are never used): :class:`RerunWebViewer`.
+Live viewing: ``workbench/rerun_web.py`` (one ``rerun --serve-web`` process bound to 127.0.0.1 that
+loads recordings from the API; rerun's Python ``serve_*`` functions bind 0.0.0.0 and are never used).
 """
 
 from __future__ import annotations
 
 import os
 import re
-import shutil
-import socket
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -190,94 +184,3 @@ def read_back(path: str | os.PathLike) -> dict[str, Any]:
             frames.update(int(x) for x in col.to_pylist() if x is not None)
     entities.discard("__properties")  # rerun's own recording properties
     return {"entities": sorted(entities), "frames": sorted(frames), "blueprints": len(reader.blueprints())}
-
-
-# ----------------------------------------------------------------------------------------------
-# rerun's web viewer, through the command-line tool bound to 127.0.0.1
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def rerun_cli() -> str | None:
-    """The ``rerun`` viewer binary the rerun-sdk wheel ships (``rerun_cli/rerun``; started directly so
-    that stopping it stops the viewer, not only a Python wrapper), else ``rerun`` beside this Python
-    or on PATH."""
-    try:
-        import rerun_cli
-
-        binary = Path(rerun_cli.__file__).resolve().parent / "rerun"
-        if binary.is_file() and os.access(binary, os.X_OK):
-            return str(binary)
-    except ImportError:
-        pass
-    here = Path(sys.executable).parent / "rerun"
-    return str(here) if here.is_file() else shutil.which("rerun")
-
-
-class RerunWebViewer:
-    """One ``rerun --serve-web --bind 127.0.0.1`` process per recording, started on demand and stopped
-    with :meth:`stop` (by its own handle)."""
-
-    def __init__(self) -> None:
-        self._procs: dict[str, tuple[subprocess.Popen, str]] = {}
-        self._lock = threading.Lock()
-
-    def url(self, rrd: str | os.PathLike, timeout: float = 20.0) -> str:
-        """Start (once) the web viewer serving ``rrd``; returns the viewer's URL on 127.0.0.1."""
-        key = str(Path(rrd).resolve())
-        with self._lock:
-            hit = self._procs.get(key)
-            if hit is not None and hit[0].poll() is None:
-                return hit[1]
-            exe = rerun_cli()
-            if exe is None:
-                raise RuntimeError("the `rerun` command-line tool is not installed (pip install rerun-sdk)")
-            grpc, web = _free_port(), _free_port()
-            cmd = [exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web),
-                   key]
-            # its own process group: stop() ends the viewer and anything it started, by this handle
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.DEVNULL, env={**os.environ, "RERUN_ANALYTICS": "false"},
-                                    start_new_session=True)
-            end = time.monotonic() + timeout
-            while time.monotonic() < end:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"rerun exited with status {proc.returncode}")
-                try:
-                    with socket.create_connection(("127.0.0.1", web), timeout=0.5):
-                        break
-                except OSError:
-                    time.sleep(0.2)
-            else:
-                _end(proc)
-                raise RuntimeError("rerun's web viewer did not start in time")
-            url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
-            self._procs[key] = (proc, url)
-            return url
-
-    def stop(self) -> None:
-        with self._lock:
-            procs = list(self._procs.values())
-            self._procs.clear()
-        for proc, _ in procs:
-            _end(proc)
-
-
-def _end(proc: subprocess.Popen) -> None:
-    """Stop a viewer started by :class:`RerunWebViewer` and its process group."""
-    import signal
-
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)  # the group this Popen created (start_new_session)
-        except (ProcessLookupError, PermissionError):
-            pass
-        try:
-            proc.wait(timeout=5)
-            return
-        except subprocess.TimeoutExpired:
-            continue

@@ -1,24 +1,42 @@
 """``workbench serve``: the API + landing page (FastAPI on uvicorn) and the viser viewer, one process.
 
-Binds 127.0.0.1 unless ``--host`` says otherwise; a non-loopback bind needs ``--token`` (it refuses
-to start without one), and then the viewer is reachable only through the API's token-checked proxy
-(``/viewer/``) while viser itself stays on 127.0.0.1. Startup is quick: policies are described, not
-loaded; the first policy loads in the background (progress shows in the viewer).
+Binds 127.0.0.1 unless ``--host`` says otherwise; a non-loopback bind needs a token (it refuses to
+start without one). The token comes from ``--token-file PATH`` or the ``WORKBENCH_TOKEN``
+environment variable (``--token T`` works but shows it to every local user in the process list);
+it never appears in a printed URL, a link or the access log. With a token the viewer is reached
+through the API's token-checked proxy (``/viewer/``); viser itself stays on 127.0.0.1 and admits
+only the proxy or a client with the token. Both servers check Host (DNS rebinding) and Origin
+(``workbench/access.py``).
+
+SIGTERM and SIGINT both end the server cleanly: a live rollout stops, rerun's web viewer and viser
+stop, nothing started by the server is left running. Startup is quick: policies are described,
+not loaded; the first policy loads in the background (progress shows in the viewer).
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
+import signal
 import socket
+import stat
 import sys
 import threading
 from pathlib import Path
-from typing import Annotated, Optional
-from urllib.parse import quote
+from typing import Annotated, Any, Callable, Optional
 
 import tyro
 
+from .access import TOKEN_ENV, check_token_text, redact
 from .netutil import is_loopback
+
+
+GRACE_S = 5  # seconds that running requests get to finish after SIGTERM / SIGINT
+
+
+class _Stop(Exception):
+    """SIGTERM or SIGINT arrived: leave the serving loop and clean up."""
 
 
 def _bind(host: str, port: int) -> socket.socket:
@@ -36,9 +54,57 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def read_token(token: Optional[str], token_file: Optional[str]) -> tuple[Optional[str], list[str]]:
+    """The token (``--token``, ``--token-file`` or ``$WORKBENCH_TOKEN``, in that order) and warnings;
+    ValueError for a bad one. The environment variable is removed so child processes never see it."""
+    notes: list[str] = []
+    if token is not None and token_file is not None:
+        raise ValueError("give --token or --token-file, not both")
+    env = os.environ.pop(TOKEN_ENV, None)
+    if token is not None:
+        notes.append("--token puts the token on the command line, where every local user can read it; "
+                     f"use --token-file PATH or the {TOKEN_ENV} environment variable")
+    elif token_file is not None:
+        p = Path(token_file).expanduser()
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"cannot read the token file {str(p)!r}: {e}") from None
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        if len(lines) != 1:
+            raise ValueError(f"the token file {str(p)!r} must hold the token on one line (found {len(lines)} lines)")
+        token = lines[0]
+        if os.name == "posix" and p.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+            notes.append(f"the token file {str(p)!r} is readable by other users (chmod 600 it)")
+    elif env:
+        token = env.strip()
+    if token is not None:
+        try:
+            check_token_text(token)
+        except ValueError as e:
+            raise ValueError(str(e)) from None
+    return token, notes
+
+
+class _RedactTokens(logging.Filter):
+    """Replaces ``token=`` / ``key=`` values in log records (uvicorn's access log prints query strings)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
+def _on_signal(signum: int, _frame: Any) -> None:
+    raise _Stop(signal.Signals(signum).name)
+
+
 def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: str = "127.0.0.1", port: int = 8000,
-          viewer_port: int = 8080, token: Optional[str] = None, data_root: tuple[str, ...] = (),
-          recordings: Optional[str] = None, threads: int = 1, warm: bool = True, quiet: bool = False,
+          viewer_port: int = 8080, token_file: Optional[str] = None, token: Optional[str] = None,
+          allow_host: tuple[str, ...] = (), data_root: tuple[str, ...] = (), recordings: Optional[str] = None,
+          threads: int = 1, warm: bool = True, quiet: bool = False,
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()) -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
@@ -46,10 +112,14 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     Args:
         policy: policy checkpoint folders (default: every folder in sample_data/policies).
         episodes: episode folders or folders of them (default: every folder in sample_data/episodes).
-        host: address to bind; anything but loopback requires --token.
+        host: address to bind; anything but loopback requires a token.
         port: port of the API and landing page (0: any free port).
         viewer_port: port of the viser viewer (0: any free port; viser moves on when it is busy).
-        token: shared secret every request and the viewer connection must carry (required off loopback).
+        token_file: file holding the shared secret (one line, 8+ characters) every request and the viewer must
+            carry; or set the WORKBENCH_TOKEN environment variable. Required off loopback.
+        token: the shared secret itself (visible to every local user in the process list: prefer --token-file).
+        allow_host: host names (besides IP addresses and localhost) that browsers may use to reach this server;
+            any other Host header is refused (protection against DNS rebinding).
         data_root: folders that paths given in the UI/API must stay inside (default: sample_data and the folders given above).
         recordings: folder for exported .rrd recordings (default: a temporary folder).
         threads: torch CPU threads for inference (1 keeps a small machine responsive).
@@ -60,13 +130,13 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         study: a study folder (``stereopatch study run --out DIR``) for the Studies panel and
             /api/studies (repeatable; default: every study under sample_data/studies).
     """
-    if not is_loopback(host) and not token:
-        print(f"workbench serve: refusing to bind {host!r} without --token: a non-loopback address exposes the "
-              "workbench to the network; pass --token SECRET (or bind 127.0.0.1)", file=sys.stderr)
+    try:
+        token, notes = read_token(token, token_file)
+    except ValueError as e:
+        print(f"workbench serve: {e}", file=sys.stderr)
         return 2
-    if token is not None and (len(token) < 8 or any(c.isspace() for c in token)):
-        print("workbench serve: --token must be at least 8 characters without spaces", file=sys.stderr)
-        return 2
+    for n in notes:
+        print(f"workbench serve: warning: {n}", file=sys.stderr)
     from .rollout.targets import set_default as allow_bridges
 
     try:
@@ -74,13 +144,41 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     except ValueError as e:
         print(f"workbench serve: {e}", file=sys.stderr)
         return 2
+    if not is_loopback(host) and not token:
+        print(f"workbench serve: refusing to bind {host!r} without a token: a non-loopback address exposes the "
+              f"workbench to the network; pass --token-file PATH (or set {TOKEN_ENV}), or bind 127.0.0.1",
+              file=sys.stderr)
+        return 2
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
+    try:
+        return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
+                    warm, quiet, study, stops)
+    except (_Stop, KeyboardInterrupt):
+        return 0
+    finally:
+        for s in previous:  # a second signal must not cut the clean-up short (it is bounded in time)
+            signal.signal(s, signal.SIG_IGN)
+        for stop in reversed(stops):
+            try:
+                stop()
+            except Exception as e:  # noqa: BLE001 - report and go on with the rest
+                print(f"workbench serve: clean-up: {type(e).__name__}: {e}", file=sys.stderr)
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
+         token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
+         threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]]) -> int:
     import torch
     import uvicorn
 
     from . import __version__
+    from .access import AccessPolicy
     from .api import ApiConfig, create_app
     from .errors import SessionError
-    from .record import RerunWebViewer
+    from .rerun_web import RerunWebViewer
     from .session import Session, default_episode_dirs, default_policy_dirs
     from .viewer.app import ViewerApp, client_index_html
 
@@ -89,21 +187,30 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     eps = list(episodes) if episodes else [str(p) for p in default_episode_dirs()]
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
                       recordings_dir=recordings)
+
+    def close_rollout() -> None:
+        from .rollout.service import close_service
+
+        close_service(session)  # a live rollout stops (and its recording closes) before we exit
+
+    stops.append(close_rollout)
     try:
         api_sock = _bind(host, port)
     except OSError as e:
         print(f"workbench serve: cannot bind {host}:{port}: {e}", file=sys.stderr)
         return 2
+    stops.append(api_sock.close)
     api_port = api_sock.getsockname()[1]
     uh = _url_host(host)
     api_url = f"http://{uh}:{api_port}"
-    q = f"?token={quote(token)}" if token else ""
-    # off loopback viser stays on 127.0.0.1 and the browser goes through the API's proxy
-    viewer = ViewerApp(session, host="127.0.0.1" if token or is_loopback(host) else host, port=viewer_port,
-                       links=lambda: {"api": api_url, "query": q})
+    access = AccessPolicy.for_server(token, host, allow_host)
+    rerun_viewer = RerunWebViewer()
+    stops.append(rerun_viewer.stop)
+    # viser always binds 127.0.0.1; off loopback the browser goes through the API's proxy
+    viewer = ViewerApp(session, host="127.0.0.1", port=viewer_port, links=lambda: {"api": api_url}, access=access)
+    stops.append(viewer.stop)
     if token:
-        ws = f"ws://{uh}:{api_port}/viewer/ws{q}"
-        viewer_url = f"{api_url}/viewer/{q}&websocket={quote(ws, safe='')}"
+        viewer_url = f"{api_url}/viewer/?websocket=ws://{uh}:{api_port}/viewer/ws"
     else:
         viewer_url = f"http://{uh}:{viewer.port}/"
     from .studies import StudyLibrary, default_study_dirs
@@ -113,19 +220,21 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     except SessionError as e:
         print(f"workbench serve: --study: {e}", file=sys.stderr)
         return 2
-    rerun_viewer = RerunWebViewer()
-    app = create_app(session, ApiConfig(token=token, viewer_url=viewer_url, viewer_port=viewer.port,
+    app = create_app(session, ApiConfig(access=access, viewer_url=viewer_url, viewer_port=viewer.port,
                                         viewer_html=client_index_html, rerun_viewer=rerun_viewer,
                                         version=__version__, extras={"on_change": viewer.refresh_all,
-                                                                            "studies": viewer.studies}))
-    info = {"event": "ready", "url": f"{api_url}/{q}", "api": api_url, "docs": f"{api_url}/docs{q}",
-            "viewer": viewer_url, "api_port": api_port, "viewer_port": viewer.port,
+                                                                     "studies": viewer.studies}))
+    info = {"event": "ready", "url": f"{api_url}/", "api": api_url, "docs": f"{api_url}/docs",
+            "viewer": viewer_url, "api_port": api_port, "viewer_port": viewer.port, "pid": os.getpid(),
             "policies": session.policy_names(), "episodes": len(session.episode_ids()),
             "token_required": bool(token)}
     print(f"StereoPatch Workbench {__version__}")
-    print(f"  landing page + API  {api_url}/{q}")
-    print(f"  API docs            {api_url}/docs{q}")
+    print(f"  landing page + API  {api_url}/")
+    print(f"  API docs            {api_url}/docs")
     print(f"  3-D viewer          {viewer_url}")
+    if token:
+        print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
+              "or send 'Authorization: Bearer <TOKEN>'")
     print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
     for m in session.messages:
         print(f"  note: {m}")
@@ -140,17 +249,12 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
                 session.messages.append(str(e))
 
         threading.Thread(target=warm_up, daemon=True, name="warm-policy").start()
+    # on a signal, requests still running get GRACE_S seconds to finish before the clean-up
     config = uvicorn.Config(app, log_level="warning" if quiet else "info", access_log=not quiet, ws="websockets-sansio",
-                            lifespan="off")
-    server = uvicorn.Server(config)
-    try:
-        server.run(sockets=[api_sock])
-    except KeyboardInterrupt:
-        pass
-    finally:
-        from .rollout.service import close_service
-
-        close_service(session)  # a live rollout stops (and its recording closes) before we exit
-        rerun_viewer.stop()
-        viewer.stop()
+                            lifespan="off", timeout_graceful_shutdown=GRACE_S)
+    for name in ("uvicorn.access", "uvicorn.error"):
+        logging.getLogger(name).addFilter(_RedactTokens())
+    # uvicorn handles SIGTERM/SIGINT while it runs (graceful shutdown), then restores our handler and
+    # raises the signal again: _on_signal turns that into _Stop, and serve() cleans up
+    uvicorn.Server(config).run(sockets=[api_sock])
     return 0

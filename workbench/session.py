@@ -9,7 +9,11 @@ HTTP API (uvicorn worker threads) share one Session:
 - ``session.lock`` (re-entrant) guards the registries and caches; it is held only for dictionary
   work, never while a model runs;
 - ``session.compute_lock`` serialises model evaluation (one torch computation at a time keeps a
-  2-core machine responsive and makes cached results deterministic);
+  2-core machine responsive and makes cached results deterministic). It is first-come-first-served
+  and long work takes it per slice (one timed call of a profile, one micro-batch of a swap pass, one
+  frame of an export), so no request holds the others up for longer than a slice
+  (``workbench/compute.py``); ``session.jobs`` lets one long job run and one wait, and refuses
+  more with :class:`Busy` (HTTP 429);
 - two requests for the same uncached frame compute it once (the second waits for the first).
 
 Paths that come from a user (the UI's "load" boxes, API requests) resolve only inside the
@@ -31,8 +35,9 @@ import numpy as np
 
 from stereopatch.validation import DataError, expand_user
 
+from .compute import FairLock, JobGate
 from .episodes import NamedEpisode, check_frame
-from .errors import InvalidData, NotFound, PathNotAllowed, SessionError, from_data_error
+from .errors import Busy, InvalidData, NotFound, PathNotAllowed, SessionError, from_data_error
 
 ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
 
@@ -181,7 +186,8 @@ class Session:
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = 512,
                  recordings_dir: str | os.PathLike | None = None):
         self.lock = threading.RLock()
-        self.compute_lock = threading.Lock()
+        self.compute_lock = FairLock()
+        self.jobs = JobGate(running=1, waiting=1, error=Busy)
         self.policies: dict[str, PolicyEntry] = {}
         self.episodes: dict[str, EpisodeEntry] = {}
         self.messages: list[str] = []  # problems met while registering (shown by the UI)
@@ -589,8 +595,9 @@ class Session:
             self.check_compatible(name, pairs[0].base)
             pol = self.policy(name)
             self.report(f"automatic swaps: {len(pairs)} pairs ...", 0.0)
-            with self.compute_lock:
-                res = swap_deltas(predict_fn(pol), pairs, k=k, noise_fn=noise_fn(pol), seed=seed)
+            with self.jobs.job(f"automatic swaps ({name})"):  # the compute lock per micro-batch
+                res = swap_deltas(predict_fn(pol, hold=self.compute_lock), pairs, k=k, noise_fn=noise_fn(pol),
+                                  seed=seed)
             self.report(f"automatic swaps: {len(pairs)} pairs done", 1.0)
             return {"summary": summarize(res, seed=seed), "pairs": [r.to_dict() for r in refs]}
 
@@ -631,8 +638,8 @@ class Session:
         def compute() -> list[Any]:
             pol = self.policy(name)
             self.report(f"profiling {name} ({reps} reps per stage) ...", 0.0)
-            with self.compute_lock:
-                out = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=control_hz,
+            with self.jobs.job(f"a profile of {name}"):  # the compute lock per timed call
+                out = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=control_hz, hold=self.compute_lock,
                                      dp_steps=None if pol.head_kind == "act" else [int(pol.cfg.dp.inference_steps), 4])
             self.report(f"profiled {name}", 1.0)
             return out
@@ -666,8 +673,9 @@ class Session:
         if policy is not None:
             self.policy_entry(policy)
         rid = record.recording_id(policy, eid, patch)
-        out = record.export_episode(self, policy, eid, self.recordings_path() / f"{rid}.rrd", patch=patch,
-                                    frames=frames, progress=self.report)
+        with self.jobs.job(f"an export of {eid}"):  # frame by frame: the compute lock per frame analysis
+            out = record.export_episode(self, policy, eid, self.recordings_path() / f"{rid}.rrd", patch=patch,
+                                        frames=frames, progress=self.report)
         return {"id": rid, **out}
 
     def recording_file(self, rid: str) -> Path:

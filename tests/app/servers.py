@@ -14,10 +14,11 @@ from pathlib import Path
 class Served:
     """A running ``workbench serve``; ``info`` is its ready line (urls, ports)."""
 
-    def __init__(self, args: list[str], timeout: float = 90.0, cwd: str | None = None):
+    def __init__(self, args: list[str], timeout: float = 90.0, cwd: str | None = None,
+                 env: dict[str, str] | None = None, quiet: bool = True):
         exe = Path(sys.executable).parent / "workbench"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([str(exe), "serve", "--port", "0", "--viewer-port", "0", "--quiet", *args],
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.proc = subprocess.Popen([str(exe), "serve", "--port", "0", "--viewer-port", "0", *(["--quiet"] if quiet else []), *args],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
         self.lines: list[str] = []
         self.info: dict | None = None

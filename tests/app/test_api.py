@@ -159,8 +159,10 @@ def test_token_guard(session):
         assert c.get("/api/health", headers={"Authorization": "Bearer wrong-token"}).status_code == 401
         assert c.get("/api/health", headers={"Authorization": "Bearer s3cret-token"}).status_code == 200
         assert c.get("/api/health", headers={"X-Workbench-Token": "s3cret-token"}).status_code == 200
-        r = c.get("/", params={"token": "s3cret-token"})
-        assert r.status_code == 200 and "workbench_token" in r.headers.get("set-cookie", "")
+        # a page opened with ?token= gets the cookie and is sent to the same address without the token
+        r = c.get("/", params={"token": "s3cret-token", "x": "1"}, follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"] == "/?x=1"
+        assert "workbench_token=s3cret-token" in r.headers["set-cookie"] and "HttpOnly" in r.headers["set-cookie"]
         assert c.get("/static/app.js").status_code == 200  # the cookie now carries the token
         c.cookies.clear()
         assert c.get("/docs").status_code == 401

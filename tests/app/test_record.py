@@ -1,12 +1,11 @@
-"""rerun export: entities and frames read back with rerun's own reader; no half-written files; the
-web viewer through the `rerun` command-line tool on 127.0.0.1."""
+"""rerun export: entities and frames read back with rerun's own reader; no half-written files
+(rerun's web viewer: tests/app/test_rerun_web.py)."""
 
 from __future__ import annotations
 
-import httpx
 import pytest
 
-from workbench.record import RerunWebViewer, export_episode, read_back, recording_id
+from workbench.record import export_episode, read_back, recording_id
 
 
 def test_export_reads_back(session, tmp_path):
@@ -30,24 +29,3 @@ def test_export_without_policy_and_failures_leave_nothing(session, tmp_path):
         export_episode(session, "tiny_sp", "stack_extract:ep0", target, frames=[0, 99])
     assert not target.exists() and not list(tmp_path.glob("bad.rrd.part*"))
     assert recording_id("p/x", "a:b", (1, 2)) == "p_x__a_b__p1-2"
-
-
-@pytest.mark.slow
-def test_rerun_web_viewer_binds_loopback(session, tmp_path):
-    out = export_episode(session, "tiny_sp", "stack_extract:ep0", tmp_path / "v.rrd", frames=[0])
-    v = RerunWebViewer()
-    try:
-        url = v.url(out["path"])
-        assert url.startswith("http://127.0.0.1:") and "rerun%2Bhttp://127.0.0.1:" in url
-        assert v.url(out["path"]) == url  # started once
-        r = httpx.get(url.split("?")[0], timeout=20)
-        assert r.status_code == 200 and "rerun" in r.text.lower()
-        proc = next(iter(v._procs.values()))[0]
-    finally:
-        v.stop()
-    assert proc.poll() is not None
-    import os
-    import signal
-
-    with pytest.raises(ProcessLookupError):  # nothing of its process group is left
-        os.killpg(proc.pid, signal.SIGCONT)

@@ -48,10 +48,11 @@ def test_token_serving_and_empty_state(app_data, tmp_path):
     empty.mkdir()
     with Served(["--episodes", str(empty), "--policy", str(tmp_path / "nope"), "--token", "tok-12345678",
                  "--data-root", str(tmp_path)]) as s:
-        assert s.info["token_required"] and "token=tok-12345678" in s.info["viewer"]
+        assert s.info["token_required"] and "tok-12345678" not in s.info["viewer"]  # never in a printed URL
         assert httpx.get(s.api + "/api/health", timeout=10).status_code == 401
         h = httpx.get(s.api + "/api/health", headers={"Authorization": "Bearer tok-12345678"}, timeout=10).json()
         assert h["episodes"] == 0 and h["policies"] == 0 and len(h["messages"]) == 2
-        page = httpx.get(s.api + "/viewer/", params={"token": "tok-12345678"}, timeout=10)
-        assert page.status_code == 200 and "<html" in page.text.lower()
+        with httpx.Client(timeout=10) as c:  # ?token= -> cookie, and the same page without the token
+            page = c.get(s.api + "/viewer/", params={"token": "tok-12345678"}, follow_redirects=True)
+            assert page.status_code == 200 and "<html" in page.text.lower() and "token=" not in str(page.url)
         assert httpx.get(s.api + "/viewer/", timeout=10).status_code == 401

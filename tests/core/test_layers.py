@@ -43,9 +43,10 @@ LAYERS: list[tuple[str, list[str], bool]] = [
                               "stereopatch.cli"], False),
     # the workbench: shared helpers with no UI and no model state
     ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
-                               "workbench.netutil"], False),
+                               "workbench.netutil", "workbench.access", "workbench.compute"], False),
     # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
-    ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record"], True),
+    ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
+                           "workbench.rerun_web"], True),
     # what is loaded, cached and locked
     ("workbench session", ["workbench.session"], False),
     # the two front ends over one Session
@@ -58,7 +59,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
 CONFINED = {
     "viser": ["workbench.viewer.app", "workbench.viewer.wsclient"],  # wsclient: the headless test/bench client
     "rerun": ["workbench.record"],
-    "rerun_cli": ["workbench.record"],
+    "rerun_cli": ["workbench.rerun_web"],  # the viewer binary whose web viewer the API serves
     "fastapi": ["workbench.api"],
     "starlette": ["workbench.api"],
     "uvicorn": ["workbench.server"],

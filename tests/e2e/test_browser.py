@@ -112,6 +112,9 @@ def test_token_protected_viewer_through_the_proxy(browser, e2e_data, tmp_path):
         try:
             pg.goto(s.api + "/viewer/")  # no token: refused
             assert "needs its token" in pg.inner_text("body")
+            assert "e2e-token" not in s.info["viewer"]  # the printed URL never carries the token
+            pg.goto(s.api + "/?token=e2e-token-1234")  # once: the token goes into a cookie, out of the URL
+            assert "token" not in pg.url
             pg.goto(s.info["viewer"])
             pg.wait_for_selector("canvas", timeout=60_000)
             pg.wait_for_function(READY.format(t=0), timeout=120_000)
@@ -120,3 +123,26 @@ def test_token_protected_viewer_through_the_proxy(browser, e2e_data, tmp_path):
             assert not [e for e in pg.errors if "pageerror" in e]
         finally:
             ctx.close()
+
+
+def test_rerun_web_viewer_loads_the_recording_and_nothing_from_outside(page, server, tmp_path):
+    """rerun's web viewer is served by the API with a policy that keeps every request on this origin
+    (the viewer's usage reporting, update check and web fonts are blocked by the browser)."""
+    import httpx
+
+    rec = httpx.post(server.api + "/api/recordings", json={"policy": "tiny_sp", "episode": "stack_extract:ep0",
+                                                           "stop": 2}, timeout=120).json()
+    rrd = []
+    page.on("response", lambda r: rrd.append(r.status) if "/api/recordings/" in r.url and ".rrd" in r.url else None)
+    page.goto(server.api + rec["viewer"])
+    assert "/rerun/?url=" in page.url
+    page.wait_for_function("() => document.querySelector('canvas') !== null", timeout=60_000)
+    page.wait_for_timeout(3000)
+    deadline = 60
+    while not rrd and deadline > 0:
+        page.wait_for_timeout(1000)
+        deadline -= 1
+    assert rrd == [200]  # the page fetched the recording from the API
+    assert page.gate.outside == []
+    blocked = [e for e in page.errors if "Content Security Policy" in e]
+    assert blocked  # the viewer did try to reach outside, and the browser stopped it before the network

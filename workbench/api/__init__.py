@@ -15,11 +15,14 @@ Routes receive the Session, the ApiConfig and the rollout service as typed depen
 (``deps.py``). Every request body is validated (unknown fields, wrong types and out-of-range values
 get 422 with a readable ``message``); user errors get 4xx with ``detail`` (never a stack trace;
 invalid or damaged data: 422, missing 404, not allowed 403, mapped in ``errors.from_data_error``);
-paths resolve only inside the session's data roots. With a token configured every request needs it
-(``auth.py``); the websocket relay checks it too.
+paths resolve only inside the session's data roots. Every request and websocket passes the gate
+of ``auth.py`` first: Host allow-list, Origin checks and the token (``workbench/access.py``), the
+body-size cap (also for chunked bodies).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -28,11 +31,12 @@ from fastapi.responses import JSONResponse
 from stereopatch.jsonsafe import jsonable
 from stereopatch.validation import DataError
 
+from ..access import AccessPolicy
 from ..errors import SessionError, from_data_error
 from ..rollout.service import service_for
 from ..session import Session
 from . import data, diagnostics, recordings, rollout, site, studies, viewer_proxy
-from .auth import TokenGuard
+from .auth import Guard
 from .deps import ApiConfig
 
 __all__ = ["ApiConfig", "create_app"]
@@ -57,12 +61,14 @@ async def _invalid(_: Request, e: RequestValidationError) -> JSONResponse:
 def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     """The FastAPI app over ``session`` (see the module docstring)."""
     cfg = config or ApiConfig()
+    access = cfg.access if cfg.access is not None else AccessPolicy(token=cfg.token)
+    cfg = dataclasses.replace(cfg, access=access, token=access.token)
     # openapi 3.0.2: the swagger-ui shipped in swagger-ui-bundle (4.15) renders 3.0 documents only
     app = FastAPI(title="StereoPatch Workbench API", version=cfg.version or "0", docs_url=None, redoc_url=None,
                   description="Inspect StereoPatch policies on recorded episodes: attention, swaps, saliency, "
                               "support, latency. JSON out; images as PNG.")
     app.openapi_version = "3.0.2"
-    app.add_middleware(TokenGuard, token=cfg.token)
+    app.add_middleware(Guard, access=access)
     app.add_exception_handler(SessionError, _session_error)
     app.add_exception_handler(DataError, _data_error)
     app.add_exception_handler(RequestValidationError, _invalid)

@@ -20,6 +20,7 @@ from starlette.requests import HTTPConnection
 from stereopatch.jsonsafe import jsonable
 from stereopatch.validation import DataError
 
+from ..access import AccessPolicy
 from ..errors import SessionError
 from ..rollout.service import RolloutService
 from ..session import Session
@@ -27,12 +28,15 @@ from ..session import Session
 
 @dataclass
 class ApiConfig:
-    """What the API needs besides the Session: the token (None: no check), the viewer's URL and
-    internal port (for links and the proxy), a function returning viser's client HTML, and a
-    factory for rerun's web viewer (``url(rrd_path) -> str``). ``extras["on_change"]``: called after
-    policies or episodes were registered (the viewer refreshes its lists)."""
+    """What the API needs besides the Session: the token (None: no check) or the whole access policy
+    (``workbench/access.py``: token, Host allow-list, proxy secret; ``workbench serve`` passes it),
+    the viewer's URL and internal port (for links and the proxy), a function returning viser's client
+    HTML, and rerun's web viewer (``workbench/rerun_web.py``). ``extras["on_change"]``: called after
+    policies or episodes were registered (the viewer refreshes its lists). ``create_app`` fills
+    ``access`` (from ``token`` when not given)."""
 
     token: str | None = None
+    access: AccessPolicy | None = None
     viewer_url: str | None = None
     viewer_port: int | None = None
     viewer_html: Callable[[], bytes] | None = None

@@ -20,6 +20,8 @@ from ..errors import SessionError
 from .deps import Body, SessionDep, guarded, ok
 
 router = APIRouter(tags=["diagnostics"])
+# work per request (docs/app.md, "Limits"): a maximal profile is 110 calls per stage
+MAX_PROFILE_REPS, MAX_PROFILE_WARMUP, MAX_SWAP_PAIRS = 100, 10, 256
 
 
 class FrameRef(Body):
@@ -49,7 +51,7 @@ class SwapBody(Body):
     k: int = Field(10, ge=1, le=1000)
     units: Literal["normalized", "raw"] = "normalized"
     seed: int = Field(0, ge=0)
-    max_pairs: int = Field(64, ge=1, le=4096)
+    max_pairs: int = Field(64, ge=1, le=MAX_SWAP_PAIRS)
     chunks: bool = Field(True, description="single pair: include the three predicted chunks")
 
 
@@ -83,8 +85,8 @@ class ProfileBody(Body):
     policy: str = Field(min_length=1, max_length=256)
     episode: Optional[str] = Field(None, max_length=512)
     frame: int = Field(0, ge=0)
-    reps: int = Field(20, ge=1, le=1000)
-    warmup: int = Field(3, ge=0, le=100)
+    reps: int = Field(20, ge=1, le=MAX_PROFILE_REPS, description="timed calls per stage")
+    warmup: int = Field(3, ge=0, le=MAX_PROFILE_WARMUP, description="untimed calls per stage first")
     hz: float = Field(30.0, gt=0, le=10000)
 
 

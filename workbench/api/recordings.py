@@ -2,18 +2,20 @@
 
     GET  /api/recordings      POST {policy, episode, patch?, start?, stop?}   exported recordings / export one
     GET  /api/recordings/{id}.rrd             the file
-    GET  /api/recordings/{id}/viewer          rerun's web viewer on it (bound to 127.0.0.1; ?json=true: its URL)
+    GET  /api/recordings/{id}/viewer          rerun's web viewer on it (?json=true: its URL)
+    GET  /rerun/, /rerun/{file}               rerun's web viewer itself (workbench/rerun_web.py), served
+                                              with a policy that keeps every request on this origin
 """
 
 from __future__ import annotations
 
 from typing import Optional
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from pydantic import Field
 
-from ..errors import SessionError
+from ..errors import NotFound, SessionError
 from .deps import Body, ConfigDep, SessionDep, guarded, ok
 
 router = APIRouter(tags=["recordings"])
@@ -53,15 +55,34 @@ def recording_file(rid: str, session: SessionDep) -> FileResponse:
 
 
 @router.get("/api/recordings/{rid}/viewer")
-def recording_viewer(rid: str, session: SessionDep, cfg: ConfigDep,
+def recording_viewer(rid: str, request: Request, session: SessionDep, cfg: ConfigDep,
                      json: bool = False) -> Response:  # noqa: A002 - ?json=true
-    """Start rerun's web viewer (``rerun --serve-web --bind 127.0.0.1``) on the recording and go there."""
-    path = session.recording_file(rid)
+    """rerun's web viewer on the recording (served by this server under ``/rerun/``): go there."""
+    session.recording_file(rid)
     viewer = cfg.rerun_viewer
     if viewer is None:
         raise SessionError("rerun's web viewer is not available in this server")
+    # the viewer fetches the file without cookies: a token-protected server adds its download key
+    key = f"?key={cfg.access.recording_key(rid)}" if cfg.access is not None and cfg.token is not None else ""
     try:
-        url = viewer.url(path)
+        url = viewer.url(f"{str(request.base_url).rstrip('/')}/api/recordings/{rid}.rrd{key}")
     except RuntimeError as e:
         return JSONResponse({"detail": str(e)}, status_code=503)
     return ok({"url": url}) if json else RedirectResponse(url, status_code=303)
+
+
+@router.get("/rerun/", include_in_schema=False)
+@router.get("/rerun/{name}", include_in_schema=False)
+def rerun_asset(cfg: ConfigDep, name: str = "index.html") -> Response:
+    """rerun's web viewer (files copied from the rerun binary; the page may talk to this origin only)."""
+    from ..rerun_web import CSP, MEDIA
+
+    viewer = cfg.rerun_viewer
+    try:
+        p = viewer.asset(name) if viewer is not None else None
+    except RuntimeError as e:
+        return JSONResponse({"detail": str(e)}, status_code=503)
+    if p is None:
+        raise NotFound(f"no file {name!r} in rerun's web viewer")
+    return FileResponse(p, media_type=MEDIA.get(p.suffix, "application/octet-stream"),
+                        headers={"Content-Security-Policy": CSP, "Cache-Control": "no-store"})

@@ -13,7 +13,7 @@ from __future__ import annotations
 import mimetypes
 from pathlib import Path
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
@@ -36,9 +36,9 @@ def health(session: SessionDep, cfg: ConfigDep) -> JSONResponse:
 
 
 @router.get("/docs", include_in_schema=False)
-def docs(request: Request, cfg: ConfigDep) -> HTMLResponse:
-    q = f"?token={cfg.token}" if cfg.token and request.query_params.get("token") else ""
-    return get_swagger_ui_html(openapi_url=f"/openapi.json{q}", title="StereoPatch Workbench API",
+def docs() -> HTMLResponse:
+    # a token-protected server: the page was opened once with ?token= (now a cookie), or sends the header
+    return get_swagger_ui_html(openapi_url="/openapi.json", title="StereoPatch Workbench API",
                                swagger_js_url="/_swagger/swagger-ui-bundle.js",
                                swagger_css_url="/_swagger/swagger-ui.css",
                                swagger_favicon_url="/static/favicon.svg")

@@ -1,10 +1,11 @@
 """The viser viewer through the API's port (for token-protected, non-loopback serving).
 
     GET /viewer/      viser's client page (``ApiConfig.viewer_html``)
-    WS  /viewer/ws    a byte-for-byte websocket relay to viser on 127.0.0.1 (the token guard has
-                      already checked the token when this runs)
+    WS  /viewer/ws    a byte-for-byte websocket relay to viser on 127.0.0.1 (the gate has already
+                      checked Host, Origin and the token when this runs)
 
-viser itself stays bound to 127.0.0.1; the browser reaches it only through this relay.
+viser itself stays bound to 127.0.0.1 and admits the relay by the per-process secret it sends
+(``AccessPolicy.proxy_secret``); off loopback the browser reaches viser only through this relay.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import asyncio
 from fastapi import APIRouter, WebSocket
 from fastapi.responses import Response
 
+from ..access import PROXY_HEADER
 from ..errors import NotFound
 from .deps import ConfigDep
 
@@ -38,7 +40,8 @@ async def viewer_ws(ws: WebSocket, cfg: ConfigDep) -> None:
     proto = next((p for p in protos if p.startswith("viser-v")), None)
     try:
         upstream = await connect(f"ws://127.0.0.1:{cfg.viewer_port}", subprotocols=[proto] if proto else None,
-                                 max_size=64 << 20, compression=None)
+                                 max_size=64 << 20, compression=None,
+                                 additional_headers={PROXY_HEADER: cfg.access.proxy_secret} if cfg.access else None)
     except OSError:
         await ws.close(code=1011)
         return

@@ -16,6 +16,7 @@ taken with respect to the current (last) step's tokens, earlier steps held fixed
 from __future__ import annotations
 
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -67,14 +68,19 @@ class PolicyPredictor:
     field (``perception_tokens_indexed``); the head then runs once on all rows
     (``actions_from_tokens``, the function ``infer`` runs). Policies whose frozen features mix RGB and depth (the raw
     RGB-D control) fall back to batched ``infer``.
+
+    ``hold`` (a re-usable context manager, e.g. a shared compute lock) is entered around each
+    policy call on its own (one ``infer`` batch, one micro-batch of a stage), never for a whole pass.
     """
 
-    def __init__(self, policy: Any, steps: int | None = None):
+    def __init__(self, policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None):
         self.policy, self.steps = policy, steps
+        self.hold = hold if hold is not None else nullcontext()
 
     def __call__(self, obs: list[Observation], noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        out = self.policy.infer(list(obs), noise=_noise_for_policy(noise), steps=self.steps,
-                                history=_history(self.policy))
+        with self.hold:
+            out = self.policy.infer(list(obs), noise=_noise_for_policy(noise), steps=self.steps,
+                                    history=_history(self.policy))
         return np.asarray(out.actions_normalized), np.asarray(out.actions)
 
     @property
@@ -111,8 +117,12 @@ class PolicyPredictor:
                 idx.append(j)
             return uniq, np.asarray(idx, dtype=np.int64)
 
+        def held(fn, *args):
+            with self.hold:
+                return fn(*args)
+
         def batched(items: list, fn) -> torch.Tensor:  # fn(stacked chunk) -> tensor, concatenated
-            return torch.cat([fn(items[s:s + max_batch]) for s in range(0, len(items), max_batch)])
+            return torch.cat([held(fn, items[s:s + max_batch]) for s in range(0, len(items), max_batch)])
 
         rgb_u, rgb_i = unique([r.rgb for r, _, _ in rows])
         dep_u, dep_i = unique([d.depth for _, d, _ in rows])
@@ -162,17 +172,17 @@ class PolicyPredictor:
             parts = []
             for s in range(0, len(rows), max_batch):
                 nz_s = _noise_for_policy(None if noise is None else noise[s:s + max_batch])  # rows first
-                A_n = pol.actions_from_tokens(T[s:s + max_batch], W[s:s + max_batch], state[s:s + max_batch],
-                                              noise=nz_s, steps=self.steps)
+                A_n = held(lambda: pol.actions_from_tokens(T[s:s + max_batch], W[s:s + max_batch],
+                                                           state[s:s + max_batch], noise=nz_s, steps=self.steps))
                 parts.append((A_n, pol.unnormalize_actions(A_n)))
             A_n = torch.cat([p[0] for p in parts])
             A = torch.cat([p[1] for p in parts])
         return A_n.float().cpu().numpy(), A.float().cpu().numpy()
 
 
-def predict_fn(policy: Any, steps: int | None = None) -> PolicyPredictor:
+def predict_fn(policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None) -> PolicyPredictor:
     """The predictor :func:`swaps.swap_deltas` needs for ``policy`` (see :class:`PolicyPredictor`)."""
-    return PolicyPredictor(policy, steps)
+    return PolicyPredictor(policy, steps, hold)
 
 
 @dataclass

@@ -16,6 +16,7 @@ embedding, observation sequence and the action head; for DP one budget per DDIM 
 from __future__ import annotations
 
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -23,22 +24,27 @@ import numpy as np
 
 
 def time_ms(fn: Callable[[], Any], reps: int = 20, warmup: int = 3,
-            sync: Callable[[], Any] | None = None) -> list[float]:
+            sync: Callable[[], Any] | None = None, hold: AbstractContextManager | None = None) -> list[float]:
     """Wall-clock milliseconds of ``reps`` calls of ``fn`` after ``warmup`` untimed calls; ``sync``
-    (e.g. ``torch.cuda.synchronize``) runs before the clock starts and before it stops."""
+    (e.g. ``torch.cuda.synchronize``) runs before the clock starts and before it stops. ``hold``
+    (a re-usable context manager such as a lock) is entered around each call on its own, so that
+    others can take it between calls; the time spent waiting for it is not counted."""
     if reps < 1:
         raise ValueError(f"reps must be at least 1, got {reps}")
+    gate = hold if hold is not None else nullcontext()
     for _ in range(max(0, warmup)):
-        fn()
+        with gate:
+            fn()
     out = []
     for _ in range(reps):
-        if sync is not None:
-            sync()
-        t = time.perf_counter()
-        fn()
-        if sync is not None:
-            sync()
-        out.append((time.perf_counter() - t) * 1e3)
+        with gate:
+            if sync is not None:
+                sync()
+            t = time.perf_counter()
+            fn()
+            if sync is not None:
+                sync()
+            out.append((time.perf_counter() - t) * 1e3)
     return out
 
 
@@ -150,7 +156,7 @@ _time_ms = time_ms
 
 def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
                    dp_steps: Sequence[int] | None = None, stereo: bool = True, stereo_baseline: float | None = None,
-                   end_to_end: bool = True) -> list[LatencyBudget]:
+                   end_to_end: bool = True, hold: AbstractContextManager | None = None) -> list[LatencyBudget]:
     """Warm batch-1 latency of every stage of ``policy`` on observation ``obs`` and the budgets.
 
     Stages are timed in isolation under ``torch.inference_mode`` through the Policy's public pieces:
@@ -160,6 +166,8 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
     ACT gives one budget; DP one per DDIM step count in ``dp_steps`` (default: the configured count
     and 4, 8, 16), each with ``head_per_step_ms`` in its extras. With ``end_to_end`` each budget's
     extras also hold the measured ``policy.infer`` p50/p95 (the serial sum is an estimate of it).
+    ``hold`` (e.g. a shared compute lock) is taken around each single call, never for the whole
+    profile (see :func:`time_ms`).
     For ``n_obs_steps > 1`` the fusion, wrist and head stages run on all steps (as ``infer`` does;
     earlier steps' frozen features are cached, so the encoders run on one frame).
     """
@@ -171,9 +179,10 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
     rgb, depth = t["rgb"], t["depth"]
     P = policy.perception
     sync = torch.cuda.synchronize if policy.device.type == "cuda" else None
+    gate = hold if hold is not None else nullcontext()
 
     def time_ms(fn: Callable[[], Any], reps: int, warmup: int) -> list[float]:  # GPU work is asynchronous
-        return _time_ms(fn, reps, warmup, sync)
+        return _time_ms(fn, reps, warmup, sync, hold)
 
     samples: dict[str, list[float]] = {}
     sources: dict[str, str] = {}
@@ -181,8 +190,9 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
         st = stereo_depth_stage(obs, stereo_baseline)
         if st is not None:
             fn, sources["stereo_depth"] = st
-            samples["stereo_depth"] = _time_ms(fn, reps, warmup)
-    ft = frame_tokens(policy, obs, capture=False)
+            samples["stereo_depth"] = _time_ms(fn, reps, warmup, hold=hold)
+    with gate:
+        ft = frame_tokens(policy, obs, capture=False)
     T_o = getattr(policy, "n_obs_steps", 1)
     wrist_img = t["wrist"]
     if T_o > 1:

@@ -222,13 +222,25 @@ def client_index_html() -> bytes:
 
 class ViewerApp:
     """The viser server and its clients. ``host``/``port`` of the viser server (port 0: any free one;
-    read :attr:`port`); ``links`` gives the API/landing-page URLs shown in the Data tab."""
+    read :attr:`port`); ``links`` gives the API/landing-page URLs shown in the Data tab.
+
+    ``access`` (a :class:`workbench.access.AccessPolicy`) checks every websocket connection to viser
+    before it gets anything: Host and Origin, and with a token the token or the API proxy's secret.
+    viser 1.1.1 has no public hook for this; the check is the first of its internal per-connection
+    callbacks, which run after the handshake and before any message is sent or received, and it
+    closes the connection (code 4403) when refused. Clients it did not admit never get a GUI.
+    (viser's own HTTP answers serve only viser's public client files; all data goes over the websocket.)
+    """
 
     def __init__(self, session: Session, host: str = "127.0.0.1", port: int = 0, *, label: str = "StereoPatch Workbench",
-                 links: Callable[[], dict[str, str]] | None = None, verbose: bool = False):
+                 links: Callable[[], dict[str, str]] | None = None, verbose: bool = False, access: Any = None):
         self.session = session
         self.links = links or (lambda: {})
+        self.access = access
+        self._admitted: set[int] = set()
+        self.refused = 0  # connections refused by the access check
         self.server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        self._install_gate()
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.clients: dict[int, ClientViewer] = {}
         self.studies: Any = None  # a workbench.studies.StudyLibrary for the Studies panel
@@ -245,7 +257,33 @@ class ViewerApp:
     def port(self) -> int:
         return int(self.server.get_port())
 
+    def _install_gate(self) -> None:
+        ws_server = self.server._websock_server  # viser 1.1.1 internals (the version is pinned)
+
+        async def gate(conn: Any) -> None:
+            raw = ws_server._live_connections.get(conn.client_id)
+            if raw is None:
+                return
+            if self.access is not None:
+                from ..access import header_map
+
+                headers = header_map(raw.request.headers.raw_items())
+                denied = self.access.check_viewer(headers, raw.request.path.partition("?")[2])
+                if denied is not None:
+                    self.refused += 1
+                    await raw.close(4403, denied.detail[:120])
+                    return
+            self._admitted.add(conn.client_id)
+
+        ws_server._client_connect_cb.insert(0, gate)
+
+        @ws_server.on_client_disconnect
+        async def _(conn: Any) -> None:
+            self._admitted.discard(conn.client_id)
+
     def _connect(self, client: viser.ClientHandle) -> None:
+        if client.client_id not in self._admitted:
+            return  # refused (or connected before the check was in place): no GUI, nothing drawn
         cv = ClientViewer(self, client)
         with self._lock:
             self.clients[client.client_id] = cv
