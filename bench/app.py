@@ -6,6 +6,14 @@ one client, waits for the first frame, then changes the frame slider to frames i
 (uncached: the model runs) and measures until the status line says ``ready t=<frame>``; then the
 same with 4 clients changing frames at the same time. Prints one JSON line with p50/p95 in ms.
 
+Two more figures of the server's limits:
+
+- ``p95_ms_while_heavy_request``: frame requests (``GET .../frames/{t}?policy=``, uncached: the model
+  runs) while a maximal profile (100 reps, 10 warm-up per stage) runs in another request; only the
+  requests answered while the profile still ran count (goal < 1000 ms);
+- ``memory_growth_mb_chunked_300mb``: the server's resident memory growth (peak, sampled every 10 ms)
+  while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB).
+
     .venv/bin/python bench/app.py [--quick] [--policy DIR] [--episodes DIR]
 """
 
@@ -50,6 +58,74 @@ def pct(x: list[float]) -> dict:
             "n": int(a.size)}
 
 
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS")
+
+
+def while_heavy(api: str, policy: str, episode: str, frames: list[int]) -> dict:
+    """Frame requests while a maximal profile runs (see the module docstring)."""
+    import threading
+
+    import httpx
+
+    done, prof = threading.Event(), {}
+
+    def heavy() -> None:
+        t0 = time.monotonic()
+        r = httpx.post(api + "/api/diagnostics/profile", timeout=1800,
+                       json={"policy": policy, "episode": episode, "reps": 100, "warmup": 10, "hz": 29.5})
+        prof.update(status=r.status_code, seconds=round(time.monotonic() - t0, 1))
+        done.set()
+
+    th = threading.Thread(target=heavy, daemon=True)
+    th.start()
+    end = time.monotonic() + 120
+    while "profiling" not in httpx.get(api + "/api/health", timeout=30).json()["progress"]["message"]:
+        if done.is_set() or time.monotonic() > end:
+            raise RuntimeError(f"the profile did not start: {prof}")
+        time.sleep(0.05)
+    lat = []
+    for t in frames:
+        t0 = time.monotonic()
+        r = httpx.get(f"{api}/api/episodes/{episode}/frames/{t}", params={"policy": policy}, timeout=1800)
+        if done.is_set():
+            break  # answered after the profile ended: not "while"
+        assert r.status_code == 200, r.text
+        lat.append((time.monotonic() - t0) * 1e3)
+    th.join()
+    if not lat:
+        raise RuntimeError("the profile ended before the first frame request was answered")
+    return {**pct(lat), "profile_s": prof.get("seconds"), "profile_status": prof.get("status")}
+
+
+def chunked_growth(port: int, pid: int, total: int = 300 << 20) -> dict:
+    """Peak resident-memory growth of the server while a chunked body of ``total`` bytes arrives."""
+    import threading
+
+    from servers import chunked_upload
+
+    base = rss_mb(pid)
+    peak, stop = [base], threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak[0] = max(peak[0], rss_mb(pid))
+            time.sleep(0.01)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    sent, answer = chunked_upload(port, total)
+    time.sleep(1.0)  # whatever the server does with the body after reading it
+    stop.set()
+    th.join()
+    return {"growth_mb": round(peak[0] - base, 1), "sent_mb": round(sent / 2 ** 20, 1),
+            "answer": answer.split(b"\r\n", 1)[0].decode("latin-1")}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer frames")
@@ -84,11 +160,19 @@ def main() -> int:
             return await asyncio.gather(*jobs)
 
         multi = [x for xs in asyncio.run(four()) for x in xs]
+        pname = httpx.get(s.api + "/api/policies", timeout=30).json()["policies"][0]["name"]
+        ep_h = eps[1] if len(eps) > 1 else eps[0]  # frames no viewer client has asked for
+        heavy = while_heavy(s.api, pname, ep_h["id"], list(range(ep_h["frames"]))[:8 if a.quick else 16])
+        chunked = chunked_growth(s.info["api_port"], s.info.get("pid", s.proc.pid))
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
            "frame_change_4_clients_uncached": pct(multi) if multi else None,
-           "target_p95_ms": 150}
+           "target_p95_ms": 150,
+           "p95_ms_while_heavy_request": heavy["p95_ms"], "while_heavy_request": heavy,
+           "target_p95_ms_while_heavy_request": 1000,
+           "memory_growth_mb_chunked_300mb": chunked["growth_mb"], "chunked_300mb": chunked,
+           "target_memory_growth_mb_chunked_300mb": 16}
     print(json.dumps(out))
     return 0
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import select
+import socket
 import subprocess
 import sys
 import threading
@@ -62,3 +64,37 @@ class Served:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def chunked_upload(port: int, total: int, chunk: int = 1 << 16) -> tuple[int, bytes]:
+    """Send a chunked body of ``total`` bytes as long as the server reads it; stop at its first
+    answer. Returns (bytes sent, the answer's first bytes)."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=30)
+    s.sendall(b"POST /api/diagnostics/saliency HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+              b"Transfer-Encoding: chunked\r\n\r\n")
+    piece = f"{chunk:x}\r\n".encode() + b" " * chunk + b"\r\n"
+    sent, answer = 0, b""
+    try:
+        end = time.monotonic() + 120
+        while sent < total and time.monotonic() < end:
+            r, w, _ = select.select([s], [s], [], 5)
+            if r:
+                answer = s.recv(4096)
+                break
+            if w:
+                try:
+                    s.sendall(piece)
+                except OSError:
+                    break
+                sent += chunk
+        if not answer:
+            if sent >= total:
+                s.sendall(b"0\r\n\r\n")
+            s.settimeout(60)
+            try:
+                answer = s.recv(4096)
+            except OSError:
+                pass
+    finally:
+        s.close()
+    return sent, answer

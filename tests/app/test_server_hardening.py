@@ -5,17 +5,16 @@ are checked; a chunked body over the cap is cut off early; SIGTERM and SIGINT bo
 from __future__ import annotations
 
 import asyncio
+from json import dumps as json_dumps
 import os
-import select
 import signal
-import socket
 import threading
 import time
 
 import httpx
 import pytest
 import viser
-from servers import Served
+from servers import Served, chunked_upload
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -70,9 +69,20 @@ def test_token_from_the_environment_and_a_warning_for_the_argument(app_data):
     with Served(_args(app_data), env={"WORKBENCH_TOKEN": TOKEN}) as s:
         assert s.info["token_required"]
         assert httpx.get(s.api + "/api/health", headers={"X-Workbench-Token": TOKEN}, timeout=10).status_code == 200
-    with Served(_args(app_data, "--token", TOKEN)) as s:
-        pass
-    assert "warning: --token puts the token on the command line" in "".join(s.lines)
+
+
+def test_with_token_viser_is_closed_and_the_token_stays_out_of_logs_and_urls(app_data):
+    """The same with ``--token`` (the flag older setups use): it warns, and nothing leaks either."""
+    with Served(_args(app_data, "--token", TOKEN), quiet=False) as s:
+        vws = f"ws://127.0.0.1:{s.info['viewer_port']}"
+        assert asyncio.run(_viewer_ws(vws)) == "closed 4403"  # no GUI for a client without the token
+        assert httpx.get(s.api + "/api/health", params={"token": TOKEN}, timeout=10).status_code == 200
+        links = httpx.get(s.api + "/api/links", headers={"X-Workbench-Token": TOKEN}, timeout=10).json()
+        time.sleep(0.5)
+    out = "".join(s.lines)
+    assert "warning: --token puts the token on the command line" in out
+    assert TOKEN not in out and TOKEN not in json_dumps(s.info)
+    assert TOKEN not in json_dumps(links)
 
 
 def test_host_and_origin_checks_on_both_servers(app_data):
@@ -90,43 +100,9 @@ def test_host_and_origin_checks_on_both_servers(app_data):
         assert asyncio.run(_viewer_ws(vws, {"Host": f"rebound.example:{s.info['viewer_port']}"})) == "closed 4403"
 
 
-def _chunked_upload(port: int, total: int, chunk: int = 1 << 16) -> tuple[int, bytes]:
-    """Send a chunked body of ``total`` bytes as long as the server reads it; stop at its first
-    answer. Returns (bytes sent, the answer's first bytes)."""
-    s = socket.create_connection(("127.0.0.1", port), timeout=30)
-    s.sendall(b"POST /api/diagnostics/saliency HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-              b"Transfer-Encoding: chunked\r\n\r\n")
-    piece = f"{chunk:x}\r\n".encode() + b" " * chunk + b"\r\n"
-    sent, answer = 0, b""
-    try:
-        end = time.monotonic() + 120
-        while sent < total and time.monotonic() < end:
-            r, w, _ = select.select([s], [s], [], 5)
-            if r:
-                answer = s.recv(4096)
-                break
-            if w:
-                try:
-                    s.sendall(piece)
-                except OSError:
-                    break
-                sent += chunk
-        if not answer:
-            if sent >= total:
-                s.sendall(b"0\r\n\r\n")
-            s.settimeout(60)
-            try:
-                answer = s.recv(4096)
-            except OSError:
-                pass
-    finally:
-        s.close()
-    return sent, answer
-
-
 def test_a_chunked_body_over_the_cap_is_answered_before_it_is_read(app_data):
     with Served(_args(app_data)) as s:
-        sent, answer = _chunked_upload(s.info["api_port"], 64 << 20)
+        sent, answer = chunked_upload(s.info["api_port"], 64 << 20)
         assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
         assert sent <= 16 << 20  # the server stopped reading at the cap (plus socket buffers)
         assert httpx.get(s.api + "/api/health", timeout=10).status_code == 200

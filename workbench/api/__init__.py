@@ -35,7 +35,7 @@ from ..access import AccessPolicy
 from ..errors import SessionError, from_data_error
 from ..rollout.service import service_for
 from ..session import Session
-from . import data, diagnostics, recordings, rollout, site, studies, viewer_proxy
+from . import data, diagnostics, openapi, recordings, rollout, site, studies, viewer_proxy
 from .auth import Guard
 from .deps import ApiConfig
 
@@ -63,11 +63,10 @@ def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     cfg = config or ApiConfig()
     access = cfg.access if cfg.access is not None else AccessPolicy(token=cfg.token)
     cfg = dataclasses.replace(cfg, access=access, token=access.token)
-    # openapi 3.0.2: the swagger-ui shipped in swagger-ui-bundle (4.15) renders 3.0 documents only
     app = FastAPI(title="StereoPatch Workbench API", version=cfg.version or "0", docs_url=None, redoc_url=None,
                   description="Inspect StereoPatch policies on recorded episodes: attention, swaps, saliency, "
                               "support, latency. JSON out; images as PNG.")
-    app.openapi_version = "3.0.2"
+    app.openapi = lambda: openapi.document(app)  # OpenAPI 3.0.3, every status code (openapi.py)
     app.add_middleware(Guard, access=access)
     app.add_exception_handler(SessionError, _session_error)
     app.add_exception_handler(DataError, _data_error)

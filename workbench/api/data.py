@@ -19,6 +19,7 @@ from pydantic import Field
 from .. import imaging
 from ..errors import NotFound
 from .deps import Body, ConfigDep, SessionDep, ok
+from .models import EpisodeIdsOut, EpisodeOut, EpisodesOut, FrameOut, PoliciesOut, PolicyOut, responses
 
 router = APIRouter(tags=["data"])
 
@@ -27,13 +28,13 @@ class PathBody(Body):
     path: str = Field(min_length=1, max_length=4096, description="a folder inside one of the data roots")
 
 
-@router.get("/api/policies")
+@router.get("/api/policies", response_model=PoliciesOut)
 def policies(session: SessionDep) -> JSONResponse:
     """Registered policy checkpoints (config summary; ``loaded`` once used)."""
     return ok({"policies": [session.policy_entry(n).to_dict() for n in session.policy_names()]})
 
 
-@router.post("/api/policies", status_code=201)
+@router.post("/api/policies", status_code=201, response_model=PolicyOut, responses=responses(400, 403, 404, 422))
 def add_policy(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONResponse:
     """Register a checkpoint folder inside a data root (it loads on first use)."""
     n = session.add_policy(body.path)
@@ -41,13 +42,14 @@ def add_policy(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONRespo
     return ok({"name": n, **session.policy_entry(n).to_dict()}, 201)
 
 
-@router.get("/api/episodes")
+@router.get("/api/episodes", response_model=EpisodesOut)
 def episodes(session: SessionDep) -> JSONResponse:
     """Registered episodes with frames, fps, task, calibration, outcome."""
     return ok({"episodes": [session.episode_entry(e).to_dict() for e in session.episode_ids()]})
 
 
-@router.post("/api/episodes", status_code=201)
+@router.post("/api/episodes", status_code=201, response_model=EpisodeIdsOut,
+             responses=responses(400, 403, 404, 422))
 def add_episodes(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONResponse:
     """Register every episode under a folder inside a data root."""
     ids = session.add_episodes(body.path)
@@ -55,12 +57,12 @@ def add_episodes(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONRes
     return ok({"ids": ids}, 201)
 
 
-@router.get("/api/episodes/{episode_id}")
+@router.get("/api/episodes/{episode_id}", response_model=EpisodeOut, responses=responses(404, 422))
 def episode(episode_id: str, session: SessionDep) -> JSONResponse:
     return ok(session.episode_entry(episode_id).to_dict())
 
 
-@router.get("/api/episodes/{episode_id}/frames/{t}")
+@router.get("/api/episodes/{episode_id}/frames/{t}", response_model=FrameOut, responses=responses(400, 404, 422))
 def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = None) -> JSONResponse:
     """One frame: arrays as JSON, images as links to PNGs; ``?policy=`` adds its predicted chunk."""
     obs = session.observation(episode_id, t)
@@ -83,7 +85,9 @@ def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = 
     return ok(out)
 
 
-@router.get("/api/episodes/{episode_id}/frames/{t}/{image}.png", responses={200: {"content": {"image/png": {}}}})
+@router.get("/api/episodes/{episode_id}/frames/{t}/{image}.png", response_class=Response,
+            responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "the image as PNG"}, **responses(400, 404, 422)})
 def frame_image(episode_id: str, t: int, image: Literal["rgb", "right", "wrist", "depth", "depth_color"],
                 session: SessionDep) -> Response:
     """A frame's image as PNG (``depth``: 16-bit millimetres; ``depth_color``: colourised with a bar)."""

@@ -18,6 +18,7 @@ from pydantic import Field, field_validator
 
 from ..errors import SessionError
 from .deps import Body, SessionDep, guarded, ok
+from .models import AttentionOut, ProfileOut, SaliencyOut, SupportOut, SwapOut, responses
 
 router = APIRouter(tags=["diagnostics"])
 # work per request (docs/app.md, "Limits"): a maximal profile is 110 calls per stage
@@ -110,7 +111,7 @@ def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) 
     return r, c
 
 
-@router.post("/api/diagnostics/attention")
+@router.post("/api/diagnostics/attention", response_model=AttentionOut, responses=responses(400, 404, 422))
 def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
     """Cross-attention of one RGB patch: per block and head, statistics (and maps, points)."""
     obs = session.observation(body.episode, body.frame)
@@ -137,7 +138,7 @@ def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
     return ok(guarded(run))
 
 
-@router.post("/api/diagnostics/saliency")
+@router.post("/api/diagnostics/saliency", response_model=SaliencyOut, responses=responses(400, 404, 422))
 def saliency(body: SaliencyBody, session: SessionDep) -> JSONResponse:
     """Action-response saliency of the StereoPatch and wrist tokens of a frame."""
     a = session.analysis(body.policy, body.episode, body.frame)
@@ -145,7 +146,7 @@ def saliency(body: SaliencyBody, session: SessionDep) -> JSONResponse:
                **a.saliency.to_dict(include_maps=body.maps)})
 
 
-@router.post("/api/diagnostics/swap")
+@router.post("/api/diagnostics/swap", response_model=SwapOut, responses=responses(400, 404, 422, 429))
 def swap(body: SwapBody, session: SessionDep) -> JSONResponse:
     """RGB/depth input swap of one pair (base, donor), or the automatic stack_extract pairs."""
     if body.auto == (body.base is not None or body.donor is not None):
@@ -164,7 +165,7 @@ def swap(body: SwapBody, session: SessionDep) -> JSONResponse:
     return ok(d)
 
 
-@router.post("/api/diagnostics/support")
+@router.post("/api/diagnostics/support", response_model=SupportOut, responses=responses(400, 404, 422))
 def support(body: SupportBody, session: SessionDep) -> JSONResponse:
     """Patch-grid support of a box on each policy's grid (rho, coverage, N_eff)."""
     res = guarded(lambda: session.support(body.policies, body.episode, body.frame, body.box, k=body.k,
@@ -173,7 +174,7 @@ def support(body: SupportBody, session: SessionDep) -> JSONResponse:
                "results": [r.to_dict(include_maps=body.maps) for r in res]})
 
 
-@router.post("/api/diagnostics/profile")
+@router.post("/api/diagnostics/profile", response_model=ProfileOut, responses=responses(400, 404, 422, 429))
 def profile(body: ProfileBody, session: SessionDep) -> JSONResponse:
     """Warm batch-1 latency per stage against a control-rate budget."""
     bud = guarded(lambda: session.profile(body.policy, body.episode, body.frame, reps=body.reps,

@@ -17,6 +17,7 @@ from pydantic import Field
 
 from ..errors import NotFound, SessionError
 from .deps import Body, ConfigDep, SessionDep, guarded, ok
+from .models import RecordingOut, RecordingsOut, UrlOut, responses
 
 router = APIRouter(tags=["recordings"])
 
@@ -29,12 +30,13 @@ class RecordingBody(Body):
     stop: Optional[int] = Field(None, ge=1)
 
 
-@router.get("/api/recordings")
+@router.get("/api/recordings", response_model=RecordingsOut)
 def recordings(session: SessionDep) -> JSONResponse:
     return ok({"recordings": session.list_recordings()})
 
 
-@router.post("/api/recordings", status_code=201)
+@router.post("/api/recordings", status_code=201, response_model=RecordingOut,
+             responses=responses(400, 404, 422, 429))
 def make_recording(body: RecordingBody, session: SessionDep) -> JSONResponse:
     """Export an episode (frames start..stop) with a policy's predictions to a rerun .rrd file."""
     n = session.frames(body.episode)
@@ -49,12 +51,16 @@ def make_recording(body: RecordingBody, session: SessionDep) -> JSONResponse:
               201)
 
 
-@router.get("/api/recordings/{rid}.rrd", responses={200: {"content": {"application/octet-stream": {}}}})
+@router.get("/api/recordings/{rid}.rrd", response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "the .rrd file"}, **responses(400, 404)})
 def recording_file(rid: str, session: SessionDep) -> FileResponse:
     return FileResponse(session.recording_file(rid), media_type="application/octet-stream", filename=f"{rid}.rrd")
 
 
-@router.get("/api/recordings/{rid}/viewer")
+@router.get("/api/recordings/{rid}/viewer", response_model=UrlOut,
+            responses={303: {"description": "to rerun's web viewer (without ?json=true)"},
+                       **responses(400, 404, 422, 503)})
 def recording_viewer(rid: str, request: Request, session: SessionDep, cfg: ConfigDep,
                      json: bool = False) -> Response:  # noqa: A002 - ?json=true
     """rerun's web viewer on the recording (served by this server under ``/rerun/``): go there."""

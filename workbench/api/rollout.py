@@ -7,13 +7,15 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable, Literal, Optional
+from typing import Callable, Literal, Optional
 
 from fastapi import APIRouter
+from fastapi.responses import JSONResponse
 from pydantic import Field
 
 from ..rollout.service import COMMANDS
-from .deps import Body, RolloutDep
+from .deps import Body, RolloutDep, ok
+from .models import RolloutStatusOut, responses
 
 router = APIRouter(tags=["rollout"])
 
@@ -35,16 +37,16 @@ class StartBody(Body):
     start_paused: bool = False
 
 
-@router.post("/api/rollout/start")
-def start(body: StartBody, svc: RolloutDep) -> dict[str, Any]:
+@router.post("/api/rollout/start", response_model=RolloutStatusOut, responses=responses(400, 403, 404, 409, 422))
+def start(body: StartBody, svc: RolloutDep) -> JSONResponse:
     """Start a live rollout (409 while one runs)."""
-    return svc.start(**body.model_dump())
+    return ok(svc.start(**body.model_dump()))
 
 
-@router.get("/api/rollout/status")
-def status(svc: RolloutDep) -> dict[str, Any]:
+@router.get("/api/rollout/status", response_model=RolloutStatusOut)
+def status(svc: RolloutDep) -> JSONResponse:
     """State, episode, step, timing and safety figures, e-stop, results, recorded episodes."""
-    return svc.status()
+    return ok(svc.status())
 
 
 _DOCS = {"estop": "Latch the e-stop: the robot is held at once; cleared only by clear_estop.",
@@ -53,9 +55,9 @@ _DOCS = {"estop": "Latch the e-stop: the robot is held at once; cleared only by 
          "resume": "Resume a paused run.", "stop": "End the run (the robot is held)."}
 
 
-def _command(name: str) -> Callable[..., dict[str, Any]]:
-    def endpoint(svc: RolloutDep) -> dict[str, Any]:
-        return svc.command(name)
+def _command(name: str) -> Callable[..., JSONResponse]:
+    def endpoint(svc: RolloutDep) -> JSONResponse:
+        return ok(svc.command(name))
 
     endpoint.__name__ = f"rollout_{name}"
     endpoint.__doc__ = _DOCS[name]
@@ -63,4 +65,5 @@ def _command(name: str) -> Callable[..., dict[str, Any]]:
 
 
 for _name in COMMANDS:
-    router.add_api_route(f"/api/rollout/{_name}", _command(_name), methods=["POST"])
+    router.add_api_route(f"/api/rollout/{_name}", _command(_name), methods=["POST"], response_model=RolloutStatusOut,
+                         responses=responses(400, 409))

@@ -19,13 +19,14 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 from ..errors import NotFound
 from .deps import ConfigDep, SessionDep, ok
+from .models import HealthOut, LinksOut
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
 
 router = APIRouter()
 
 
-@router.get("/api/health", tags=["status"])
+@router.get("/api/health", tags=["status"], response_model=HealthOut)
 def health(session: SessionDep, cfg: ConfigDep) -> JSONResponse:
     """Liveness and what is loaded."""
     s = session.summary()
@@ -73,7 +74,7 @@ def static(name: str) -> Response:
     return FileResponse(p, media_type=mimetypes.guess_type(p.name)[0] or "application/octet-stream")
 
 
-@router.get("/api/links", tags=["status"])
+@router.get("/api/links", tags=["status"], response_model=LinksOut)
 def links(cfg: ConfigDep) -> JSONResponse:
     """Where the viewer, docs and recordings are (the landing page reads this)."""
     return ok({"viewer": cfg.viewer_url, "viewer_proxy": "/viewer/" if cfg.viewer_html else None,

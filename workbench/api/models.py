@@ -1,0 +1,369 @@
+"""Response models of the HTTP API: what each route answers, for the OpenAPI document.
+
+The routes build their JSON themselves (numpy values converted, non-finite numbers as ``null``);
+these models describe it, so that ``/openapi.json`` gives every operation a real response schema
+and every status code it can return (``responses(...)``), and a client or a fuzzer can check the
+answers (``tests/app/test_api_fuzz.py`` does). Extra fields are allowed (a summary may grow), the
+listed ones are as stated. ``Num`` is a measured number: ``null`` when it is not finite (NaN, inf).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Num = Optional[float]  # null when not finite
+Matrix = list[list[Num]]
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# -- errors ----------------------------------------------------------------------------------------
+
+
+class ErrorOut(Out):
+    detail: str = Field(description="what is wrong and what is allowed")
+
+
+class ValidationItem(Out):
+    loc: list[Any]
+    msg: str
+    type: str
+
+
+class ValidationOut(Out):
+    detail: list[ValidationItem]
+    message: str = Field(description="the problems in one line")
+
+
+ERROR_TEXT = {
+    400: "bad input: unknown value, out of range, inconsistent fields; or a bad Host header / Content-Length",
+    401: "the token is missing or wrong (servers started with a token)",
+    403: "a path outside the data roots, or a cross-origin / cross-site request",
+    404: "no such policy, episode, frame image or recording",
+    408: "the request body did not arrive in time",
+    409: "the request does not fit the current state (e.g. a rollout already runs)",
+    413: "request body over the size limit (1 MiB)",
+    422: "the body or a parameter is malformed, or stored data it needs is invalid",
+    429: "a long computation already runs and one waits: try again when it is done",
+    503: "rerun's web viewer could not be started",
+}
+GATE = (400, 401, 403, 408, 413)  # what the gate in front of every route may answer
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` of a route: its error codes (with their models) besides the success answer."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for c in sorted(set(codes)):
+        out[c] = {"model": ValidationOut if c == 422 else ErrorOut, "description": ERROR_TEXT[c]}
+    return out
+
+
+# -- status ----------------------------------------------------------------------------------------
+
+
+class Progress(Out):
+    message: str
+    fraction: float
+
+
+class CacheInfo(Out):
+    frames: int
+    mb: float
+
+
+class HealthOut(Out):
+    status: Literal["ok"]
+    version: str
+    policies: int
+    episodes: int
+    viewer_url: Optional[str]
+    token_required: bool
+    progress: Progress
+    messages: list[str]
+    cache: CacheInfo
+    data_roots: list[str]
+
+
+class LinksOut(Out):
+    viewer: Optional[str]
+    viewer_proxy: Optional[str]
+    docs: str
+    openapi: str
+    recordings: str
+    token_required: bool
+
+
+# -- data ------------------------------------------------------------------------------------------
+
+
+class PolicyOut(Out):
+    name: str
+    path: str
+    loaded: bool
+    loadable: Optional[bool] = None
+    error: Optional[str] = Field(None, description="why it cannot be loaded")
+    head: Optional[str] = None
+    variant: Optional[str] = None
+    grid: Optional[list[int]] = None
+    image_size: Optional[list[int]] = None
+    chunk: Optional[int] = None
+    state_dim: Optional[int] = None
+    action_dim: Optional[int] = None
+    has_attention: Optional[bool] = None
+    load_ms: Num = None
+
+
+class PoliciesOut(Out):
+    policies: list[PolicyOut]
+
+
+class EpisodeOut(Out):
+    id: str = Field(description="<folder>:<episode>")
+    path: str
+    name: str
+    frames: Optional[int] = None
+    fps: Num = None
+    task: Optional[str] = None
+    complete: Optional[bool] = None
+    calibrated: Optional[bool] = None
+    cameras: Optional[dict[str, Optional[dict[str, int]]]] = None
+    keys: Optional[dict[str, list[int]]] = Field(None, description="array name -> shape")
+    outcome: Optional[dict[str, Any]] = None
+    events: Optional[int] = None
+    error: Optional[str] = Field(None, description="why the episode cannot be read")
+
+
+class EpisodesOut(Out):
+    episodes: list[EpisodeOut]
+
+
+class EpisodeIdsOut(Out):
+    ids: list[str]
+
+
+class CameraOut(Out):
+    K: Matrix
+    T_world_from_cam: Matrix
+    width: int
+    height: int
+
+
+class PredictionOut(Out):
+    policy: str
+    actions: Matrix = Field(description="(chunk, A) robot units")
+    actions_normalized: Matrix
+    timing_ms: dict[str, Num]
+
+
+class FrameOut(Out):
+    episode: str
+    frame: int
+    frames: int
+    timestamp: Num
+    state: list[Num]
+    image_hw: list[int]
+    wrist_hw: list[int]
+    camera: Optional[CameraOut]
+    action: Optional[list[Num]]
+    missing: list[str]
+    images: dict[str, str] = Field(description="image name -> PNG link")
+    depth_png: str
+    prediction: Optional[PredictionOut] = None
+
+
+# -- diagnostics -------------------------------------------------------------------------------------
+
+
+class HeadStats(Out):
+    block: int
+    head: int
+    entropy: Num
+    mean_distance: Num
+    self_mass: Num
+    neighbourhood_mass: Num
+    peak_cell: list[int]
+    peak_weight: Num
+
+
+class AttentionPoints(Out):
+    block: int
+    head: Optional[int]
+    points: Matrix = Field(description="(n, 3) world points of the attended depth cells")
+    weights: list[Num]
+    cells: list[list[int]]
+
+
+class AttentionOut(Out):
+    policy: str
+    episode: str
+    frame: int
+    blocks: int
+    heads_per_block: int
+    image_hw: list[int]
+    patch: list[int]
+    grid: list[int]
+    heads: list[HeadStats]
+    maps: Optional[list[Any]] = Field(None, description="(blocks, heads, H_p, W_p), with maps=true")
+    bias: Optional[list[Any]] = None
+    b_row: Optional[list[Any]] = None
+    b_col: Optional[list[Any]] = None
+    points: Optional[AttentionPoints] = None
+
+
+class SaliencyOut(Out):
+    policy: str
+    episode: str
+    frame: int
+    grid: list[int]
+    image_hw: list[int]
+    units: str
+    objective: Num
+    groups: int
+    perception_total: Num
+    wrist_total: Num
+    wrist_fraction: Num
+    peak_cell: list[int]
+    perception: Optional[list[Any]] = Field(None, description="with maps=true")
+    perception_normalized: Optional[list[Any]] = None
+    wrist: Optional[list[Any]] = None
+
+
+class SwapResultOut(Out):
+    label: str
+    base: dict[str, Any]
+    donor: dict[str, Any]
+    d_depth: Num
+    d_rgb: Num
+    ratio: Num = Field(description="d_depth / d_rgb (null when d_rgb is 0)")
+    k: int
+    units: str
+
+
+class SwapOut(Out):
+    """``mode: single``: one pair (``label``, ``d_depth``, ``d_rgb``, ``ratio``, ``chunks``);
+    ``mode: auto``: the summary over the automatic pairs (medians, CI, ``results``, ``planned``)."""
+
+    mode: Literal["single", "auto"]
+    label: Optional[str] = None
+    d_depth: Num = None
+    d_rgb: Num = None
+    ratio: Num = None
+    k: Optional[int] = None
+    units: Optional[str] = None
+    chunks: Optional[dict[str, Matrix]] = None
+    pairs: Optional[int] = None
+    d_depth_median: Num = None
+    d_rgb_median: Num = None
+    ratio_median: Num = None
+    ratio_ci95: Optional[list[Num]] = None
+    finite_ratios: Optional[int] = None
+    results: Optional[list[SwapResultOut]] = None
+    planned: Optional[list[dict[str, Any]]] = None
+
+
+class SupportResultOut(Out):
+    label: str
+    grid: list[int]
+    rho: Num
+    area_px: Num
+    covered_cells: int
+    n_eff: int
+    n_hot_ring: int
+    threshold: Num
+    background_median: Num
+    background_mad: Num
+    k: Num
+    ring: int
+    ring_cells: int
+
+
+class SupportOut(Out):
+    episode: str
+    frame: int
+    box: list[float]
+    k: float
+    ring: int
+    results: list[SupportResultOut]
+
+
+class StageOut(Out):
+    name: str
+    p50_ms: Num
+    p95_ms: Num
+    mean_ms: Num
+    n: int
+    source: str
+
+
+class BudgetOut(Out):
+    label: str
+    stages: list[StageOut]
+    serial_p50_ms: Num
+    serial_p95_ms: Num
+    control_hz: float
+    budget_ms: Num
+    headroom_ms: Num
+    headroom_p50_ms: Num
+    fits: bool
+    reps: Optional[int] = None
+    infer_p50_ms: Num = None
+    infer_p95_ms: Num = None
+
+
+class ProfileOut(Out):
+    policy: str
+    budgets: list[BudgetOut]
+
+
+# -- recordings ------------------------------------------------------------------------------------
+
+
+class RecordingItem(Out):
+    id: str
+    bytes: int
+
+
+class RecordingsOut(Out):
+    recordings: list[RecordingItem]
+
+
+class RecordingOut(Out):
+    id: str
+    frames: int
+    entities: list[str]
+    bytes: int
+    url: str = Field(description="the .rrd download")
+    viewer: str = Field(description="rerun's web viewer on it")
+
+
+class UrlOut(Out):
+    url: str
+
+
+# -- rollouts --------------------------------------------------------------------------------------
+
+
+class EstopOut(Out):
+    latched: bool
+    source: Optional[str] = None
+    count: int
+
+
+class RolloutStatusOut(Out):
+    """``state`` is ``idle`` before the first run; the run's figures come once one started."""
+
+    state: str
+    record_root: str
+    recorded: list[str] = Field(description="episode ids recorded by this server's rollouts")
+    config: dict[str, Any]
+    error: Optional[str]
+    episode: Optional[int] = None
+    step: Optional[int] = None
+    estop: Optional[EstopOut] = None
+    stats: Optional[dict[str, Any]] = None
+    results: Optional[list[dict[str, Any]]] = None
+    trigger_ms: Num = Field(None, description="estop: time until the latch was set")
