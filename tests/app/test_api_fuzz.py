@@ -28,6 +28,10 @@ from servers import Served
 pytestmark = pytest.mark.slow
 EXAMPLES = 10  # per operation and mode (valid / invalid inputs)
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
+# no 2xx possible in this set-up: no rollout runs between cases (each is 3 steps), and the sample
+# study (if any) has no finished cell to plot and no policy to open
+NO_SUCCESS_HERE = {f"POST /api/rollout/{c}" for c in ("pause", "resume", "step", "stop", "clear_estop")} | {
+    "GET /api/studies/{name}/plot.png", "POST /api/studies/{name}/cells/{key}/episodes/{index}/open"}
 POLICIES = ["tiny_sp", "tiny_sp_g2", "tiny_mlp"]
 EPISODES = ["stack_extract:ep0", "stack_extract:ep1", "stack_extract:ep2"]
 
@@ -41,6 +45,10 @@ def served(app_data):
                          timeout=120)
         assert rec.status_code == 201, rec.text
         s.recording = rec.json()["id"]
+        studies = httpx.get(s.api + "/api/studies", timeout=60).json()["studies"]  # sample_data's, if any
+        s.studies = [x["name"] for x in studies] or ["none"]
+        rep = httpx.get(f"{s.api}/api/studies/{s.studies[0]}", timeout=60).json() if studies else {}
+        s.cells = [c["key"] for c in rep.get("cells", []) + rep.get("unfinished", [])] or ["00000000"]
         yield s
 
 
@@ -66,14 +74,21 @@ def api_schema(served):
                 pp["t"] = pp["t"] % 4
             if "rid" in pp:
                 pp["rid"] = _real(pp["rid"], [served.recording])
+            if "name" in pp and path.startswith("/api/studies"):
+                pp["name"] = _real(pp["name"], served.studies)
+            if "key" in pp:
+                pp["key"] = _real(pp["key"], served.cells)
+            if isinstance(pp.get("index"), int) and pp["index"] % 3:
+                pp["index"] = pp["index"] % 4
         if isinstance(case.query, dict) and "policy" in case.query:
             case.query["policy"] = _real(case.query["policy"], POLICIES)
         b = case.body
         if isinstance(b, dict):
             if "policy" in b:
                 b["policy"] = _real(b["policy"], POLICIES if "rollout" not in path else ["expert", *POLICIES])
-            if isinstance(b.get("policies"), list):
-                b["policies"] = [_real(p, POLICIES) for p in b["policies"]]
+            pl = b.get("policies")
+            if isinstance(pl, list) and len(pl) % 3:  # most lists: real names only
+                b["policies"] = [POLICIES[i % len(POLICIES)] for i in range(len(pl))]
             for key in ("episode",):
                 if key in b:
                     b[key] = _real(b[key], EPISODES)
@@ -88,8 +103,8 @@ def api_schema(served):
             box = b.get("box")
             if isinstance(box, list) and len(box) == 4 and all(isinstance(x, (int, float)) for x in box) \
                     and int(abs(sum(box))) % 3:  # most boxes made well-formed (u0 < u1, v0 < v1)
-                u0, u1 = sorted(box[0::2])
-                v0, v1 = sorted(box[1::2])
+                u0, u1 = sorted(abs(x) % 100 for x in box[0::2])  # inside the 128x64 images
+                v0, v1 = sorted(abs(x) % 50 for x in box[1::2])
                 b["box"] = [u0, v0, u1 + 1, v1 + 1]
             # bounded work: short profiles, short rollouts
             if path == "/api/diagnostics/profile":
@@ -128,6 +143,6 @@ def test_every_answer_is_documented_and_no_server_error(api_schema):
                 failures.append(f"{op.method.upper()} {op.path} ({mode.value}): {type(e).__name__}: {e}"[:2000])
     assert not failures, "\n\n".join(failures)
     print("answers per operation:", {k: dict(v) for k, v in seen.items()})
-    # not vacuous: the valid cases reached the successful answers of (nearly) every operation
+    # not vacuous: the valid cases reached the successful answer of every operation that can give one here
     ok = {k for k, v in seen.items() if any(200 <= c < 300 for c in v)}
-    assert len(ok) >= len(ops) - 6, sorted(set(seen) - ok)
+    assert set(seen) - ok <= NO_SUCCESS_HERE, sorted(set(seen) - ok - NO_SUCCESS_HERE)

@@ -367,3 +367,68 @@ class RolloutStatusOut(Out):
     stats: Optional[dict[str, Any]] = None
     results: Optional[list[dict[str, Any]]] = None
     trigger_ms: Num = Field(None, description="estop: time until the latch was set")
+
+
+# -- studies ---------------------------------------------------------------------------------------
+
+
+class StudySummary(Out):
+    name: str
+    task: str
+    cells: int
+    finished: int
+    folder: str
+
+
+class StudiesOut(Out):
+    studies: list[StudySummary]
+
+
+class UnfinishedCell(Out):
+    name: str
+    key: str
+    status: str
+
+
+class StudyReportOut(Out):
+    """``stereopatch study report``'s JSON: finished cells with their splits and intervals, groups
+    (seeds pooled), unfinished cells."""
+
+    name: str
+    task: str
+    cells: list[dict[str, Any]]
+    groups: list[dict[str, Any]]
+    unfinished: list[UnfinishedCell]
+    milestone_order: Optional[list[str]] = None
+
+
+class CellEpisode(Out):
+    index: int
+    seed: int
+    split: Optional[str]
+    kind: Optional[str]
+    success: bool
+    failure: Optional[str]
+    milestones: dict[str, Any]
+    steps: Optional[int]
+    recorded: bool
+
+
+class CellEpisodesOut(Out):
+    study: str
+    cell: str
+    name: str
+    variant: Optional[str]
+    head: Optional[str]
+    coverage: Any
+    policy_available: bool
+    episodes: list[CellEpisode]
+
+
+class OpenedEpisodeOut(Out):
+    policy: str
+    episode: Optional[str]
+    rerun: bool = Field(description="the episode was recorded again for this")
+    outcome_matches: Optional[bool]
+    success: bool
+    failure: Optional[str]

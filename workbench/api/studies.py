@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse, Response
 from ..errors import NotFound
 from ..studies import StudyLibrary
 from .deps import ConfigDep, SessionDep, ok
+from .models import CellEpisodesOut, OpenedEpisodeOut, StudiesOut, StudyReportOut, responses
 
 router = APIRouter(tags=["studies"])
 
@@ -32,39 +33,44 @@ def library(cfg) -> StudyLibrary:
     return lib
 
 
-@router.get("/api/studies")
+@router.get("/api/studies", response_model=StudiesOut)
 def studies(cfg: ConfigDep) -> JSONResponse:
     """The registered studies (``workbench serve --study DIR``)."""
     lib = library(cfg)
     return ok({"studies": [lib.summary(n) for n in lib.names()]})
 
 
-@router.get("/api/studies/{name}")
+@router.get("/api/studies/{name}", response_model=StudyReportOut, responses=responses(404, 422))
 def study(cfg: ConfigDep, name: str = Name) -> JSONResponse:
     """A study's report: cells with seen / held-out / all splits, Wilson intervals, cumulative
     milestones, failure classes; seeds pooled per variant, head and coverage; unfinished cells."""
     return ok(library(cfg).report(name))
 
 
-@router.get("/api/studies/{name}/plot.png")
+@router.get("/api/studies/{name}/plot.png", response_class=Response,
+            responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "the plots as PNG"}, **responses(400, 404, 422)})
 def plot(cfg: ConfigDep, name: str = Name) -> Response:
     """Success vs coverage per variant and seen vs held-out per variant, with 95% intervals."""
     return Response(library(cfg).plot_png(name), media_type="image/png")
 
 
-@router.get("/api/studies/{name}/cells/{key}/episodes")
+@router.get("/api/studies/{name}/cells/{key}/episodes", response_model=CellEpisodesOut,
+            responses=responses(404, 422))
 def cell_episodes(cfg: ConfigDep, name: str = Name, key: str = Key) -> JSONResponse:
     """A cell's evaluation episodes with outcome and failure class."""
     return ok(library(cfg).episodes(name, key))
 
 
-@router.post("/api/studies/{name}/cells/{key}/episodes/{index}/open")
+@router.post("/api/studies/{name}/cells/{key}/episodes/{index}/open", response_model=OpenedEpisodeOut,
+             responses=responses(400, 404, 422, 429))
 def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str = Key,
                  index: int = Path(ge=0, le=1_000_000)) -> JSONResponse:
     """Register the cell's policy and this evaluation episode (recorded again if needed)."""
     lib = library(cfg)
     if name not in lib.names():
         raise NotFound(f"no study {name!r}")
-    out = lib.open_episode(session, name, key, index)
+    with session.jobs.job(f"opening an episode of {name}"):  # may record the episode again: a long job
+        out = lib.open_episode(session, name, key, index)
     cfg.changed()
     return ok(out)
