@@ -47,16 +47,24 @@ def save_plots(rep: dict[str, Any], path: str | Path) -> Path:
         return g["variant"] + ("" if g["head"] == "act" else f"-{g['head']}")
 
     anchored = bool(groups) and bool(groups[0]["coverage"].get("n_anchors"))
-    for v in variants:
+    ticks = sorted({_x(g) for g in groups})
+    step = min([b - a for a, b in zip(ticks, ticks[1:])] or [1.0])
+    for vi, v in enumerate(variants):
         gs = sorted((g for g in groups if name(g) == v), key=_x)
         if not gs:
             continue
-        xs = [_x(g) for g in gs]
-        for sname, style, marker in (("heldout", "-", "o"), ("seen", "--", "s")) if split else (("all", "-", "o"),):
+        for si, (sname, style, marker) in enumerate((("heldout", "-", "o"), ("seen", "--", "s")) if split
+                                                    else (("all", "-", "o"),)):
+            # a small horizontal offset per variant and split keeps the interval bars apart
+            off = step * 0.06 * (vi - (len(variants) - 1) / 2 + 0.35 * si)
+            xs = [_x(g) + off for g in gs]
             ss = [g["splits"][sname] for g in gs]
             err = list(zip(*[_err(s) for s in ss]))
             ax1.errorbar(xs, [s["rate"] for s in ss], yerr=err, color=colors[v], linestyle=style, marker=marker,
                          capsize=3, label=f"{v} ({'held-out' if sname == 'heldout' else sname})" if split else v)
+    ax1.set_xticks(ticks)
+    ax1.set_xticklabels([f"{t:g}" for t in ticks])
+    ax1.set_xlim(ticks[0] - step * 0.5, ticks[-1] + step * 0.5) if ticks else None
     ax1.set_xlabel("demonstrations per anchor" if anchored else "demonstrations")
     ax1.set_ylabel("success rate (95% Wilson interval)")
     ax1.set_ylim(-0.02, 1.02)
