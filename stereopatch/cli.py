@@ -11,6 +11,8 @@ COMMANDS: Table = {
     "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
     "train": Command("stereopatch.train:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
     "eval": Command("stereopatch.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
+    "features": Command("stereopatch.features:features_cli",
+                        "precompute a policy's frozen encoder features for episodes (shared feature cache)"),
     "task-check": Command("stereopatch.taskcheck:task_check", "linear probes: is a task height-ambiguous in RGB and not in depth?"),
     "episodes": {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
@@ -27,27 +29,34 @@ COMMANDS: Table = {
 }
 
 
-def presets(name: str | None = None) -> int:
+def presets(name: str | None = None, head: str | None = None) -> int:
     """Print the named presets (or one of them) as JSON.
 
     Args:
         name: a preset name (``compact`` or ``paper``); all presets when omitted.
+        head: ``act`` or ``dp``: the presets as resolved for that head (DP: its observation steps,
+            chunk-queue execution).
     """
     import json
 
     from .config import PRESETS, get_preset, to_dict
 
     names = [name] if name else list(PRESETS)
-    out = {n: to_dict(get_preset(n)) for n in names}
+    out = {n: to_dict(get_preset(n, head=head)) for n in names}
     print(json.dumps(out, indent=2))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .device import DeviceError
+
     try:
         return dispatch("stereopatch", COMMANDS, "StereoPatch: patch-aligned RGB-depth fusion for robot policies.", argv)
     except KeyError as e:  # unknown preset names and the like: one line, no traceback
         print(f"stereopatch: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+    except DeviceError as e:  # --device names a device this machine does not have
+        print(f"stereopatch: {e}", file=sys.stderr)
         return 2
 
 

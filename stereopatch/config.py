@@ -5,7 +5,18 @@ describes itself, and tyro turns any of these classes into a CLI. Two named pres
 
 - ``compact``: the offline default, sized for a 2-core CPU (seeded conv-stem stand-in encoders,
   160x320 images, a 10x20 patch grid, fusion width 64);
-- ``paper``: DINOv3 ViT-S/16 at 640x320 and DeFM ViT-S/14 at 560x280, both on a 20x40 grid.
+- ``paper``: the paper's model where the paper speaks (docs/fidelity.md lists every element):
+  DINOv3 ViT-S/16 at 640x320 and DeFM ViT-S/14 at 560x280, both on a 20x40 grid, all 800
+  StereoPatch tokens to the head (``token_pool = 1``), ACT with a 7-layer decoder, Diffusion Policy
+  with the standard UNet widths (256, 512, 1024), Chi et al.'s spatial-softmax observation readout
+  and 2 observation steps; trained 80k steps at batch 32 (``TRAIN_RECIPES`` in ``stereopatch.train``).
+
+``get_preset(name, head=...)`` resolves a preset for one head: ACT conditions on one observation step
+and executes with temporal ensembling, DP on the preset's observation steps with its receding-horizon
+chunk queue.
+
+Fields added after the first checkpoints were written resolve, when a stored config lacks them, to
+the behaviour those checkpoints were trained with (``LEGACY_VALUES``), never to a newer default.
 """
 
 from __future__ import annotations
@@ -153,8 +164,16 @@ class DPConfig(_Checked):
     token_pool: int = 2
     horizon: int | None = None  # denoised length; None = n_obs_steps - 1 + chunk rounded up to 2^(levels-1)
     step_embed_dim: int = 128  # diffusion-step embedding width
-    token_dim: int = 64  # width of the O_t tokens (perception, wrist, state) before flattening
-    token_code: int = 8  # per-token width after compression, flattened over all O_t tokens
+    token_dim: int = 64  # width of the O_t tokens (perception, wrist, state)
+    # how O_t becomes the UNet's global condition:
+    #   token_code       every token compressed to token_code channels, flattened, mapped to cond_dim
+    #   spatial_softmax  Chi et al.'s image readout: per step, `keypoints` spatial-softmax keypoints
+    #                    over each perception token grid -> obs_feature_dim, the wrist tokens ->
+    #                    obs_feature_dim, plus the state embedding; concatenated over the steps
+    obs_encoder: Literal["token_code", "spatial_softmax"] = "token_code"
+    token_code: int = 8  # token_code: per-token width after compression
+    keypoints: int = 32  # spatial_softmax: keypoints per perception token grid
+    obs_feature_dim: int = 64  # spatial_softmax: feature width per camera (perception grid, wrist)
     clip_sample: bool = True  # clip the predicted x0 to [-1, 1] (min/max-normalised actions)
     ddim_eta: float = 0.0  # 0 = deterministic DDIM (only the initial noise is random)
     use_ema: bool = True  # keep EMA weights and use them for inference
@@ -175,7 +194,9 @@ class PolicyConfig(_Checked):
     chunk: int = 10  # H_chunk, predicted actions per inference
     n_obs_steps: int = 1
     n_action_steps: int = 5  # executed per chunk when not ensembling
-    temporal_ensemble: float | None = 0.01  # ACT temporal ensembling k; None = chunk queue
+    # ACT temporal ensembling k; None = chunk queue. DP always executes with its receding-horizon queue
+    # unless an executor is explicitly asked to ensemble (see stereopatch.executor.default_mode)
+    temporal_ensemble: float | None = 0.01
     # state/action normalisation: "auto" = mean/std for ACT, min/max to [-1, 1] for DP
     normalization: Literal["auto", "meanstd", "minmax"] = "auto"
 
@@ -310,7 +331,8 @@ def _act_rules(c: "ACTConfig") -> None:
 def _dp_rules(c: "DPConfig") -> None:
     check_list(c.down_dims, "down_dims", min_length=1)
     _pair(c, "down_dims")
-    _positive(c, "kernel_size", "n_groups", "cond_dim", "train_steps", "token_pool", "token_dim", "token_code")
+    _positive(c, "kernel_size", "n_groups", "cond_dim", "train_steps", "token_pool", "token_dim", "token_code",
+              "keypoints", "obs_feature_dim")
     bad = [d for d in c.down_dims if d % c.n_groups]
     if bad:
         raise DataError(f"{tuple(c.down_dims)} must all be divisible by n_groups={c.n_groups}", field="down_dims")
@@ -357,17 +379,45 @@ def paper_perception(variant: str = "stereopatch", dinov3_path: str | None = Non
 
 
 PRESETS: dict[str, PolicyConfig] = {
+    # the CPU default: a 10x20 grid pooled to 5x10 head tokens keeps training and the viewer
+    # interactive on a 2-core machine (docs/fidelity.md, "compact preset")
     "compact": PolicyConfig(),
-    "paper": PolicyConfig(perception=paper_perception(), act=ACTConfig(d_model=256, dec_layers=7, enc_layers=4)),
+    "paper": PolicyConfig(
+        perception=paper_perception(),
+        act=ACTConfig(d_model=256, enc_layers=4, dec_layers=7, token_pool=1),
+        dp=DPConfig(down_dims=(256, 512, 1024), step_embed_dim=256, token_pool=1, obs_encoder="spatial_softmax"),
+    ),
 }
 
+# observation steps per head and preset: ACT conditions on the current step only; DP on the preset's
+# steps (Chi et al.: 2)
+HEAD_OBS_STEPS: dict[tuple[str, str], int] = {("compact", "dp"): 1, ("paper", "dp"): 2}
 
-def get_preset(name: str) -> PolicyConfig:
-    """A named preset (``compact`` or ``paper``); unknown names list the known ones."""
+
+def with_head(cfg: PolicyConfig, head: str, *, n_obs_steps: int | None = None) -> PolicyConfig:
+    """``cfg`` switched to ``head`` with that head's execution: ACT conditions on one step and keeps
+    temporal ensembling (k = 0.01 when ``cfg`` had none), DP executes with its chunk queue
+    (``temporal_ensemble = None``) on ``n_obs_steps`` steps (default: ``cfg``'s)."""
+    if head not in ("act", "dp"):
+        raise ValueError(f"unknown head {head!r}; known: act, dp")
+    if head == "act":
+        k = cfg.temporal_ensemble if cfg.temporal_ensemble is not None else 0.01
+        return dataclasses.replace(cfg, head="act", n_obs_steps=1, temporal_ensemble=k)
+    return dataclasses.replace(cfg, head="dp", temporal_ensemble=None,
+                               n_obs_steps=int(n_obs_steps) if n_obs_steps is not None else cfg.n_obs_steps)
+
+
+def get_preset(name: str, head: str | None = None) -> PolicyConfig:
+    """A named preset (``compact`` or ``paper``); unknown names list the known ones. With ``head``
+    (``act`` / ``dp``) the preset resolved for that head (:func:`with_head`, the preset's DP
+    observation steps)."""
     try:
-        return PRESETS[name]
+        cfg = PRESETS[name]
     except KeyError:
         raise KeyError(f"unknown preset {name!r}; known presets: {', '.join(sorted(PRESETS))}") from None
+    if head is None:
+        return cfg
+    return with_head(cfg, head, n_obs_steps=HEAD_OBS_STEPS.get((name, head), 1) if head == "dp" else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -387,11 +437,21 @@ def _jsonify(x: Any) -> Any:
     return x
 
 
+# Values of fields added after checkpoints were first written: what a stored config that lacks the
+# field was trained with. from_dict fills them in before the dataclass defaults could (a default may
+# change; what an old checkpoint means must not).
+LEGACY_VALUES: dict[type, dict[str, Any]] = {
+    DPConfig: {"obs_encoder": "token_code", "keypoints": 32, "obs_feature_dim": 64},
+}
+
+
 def from_dict(cls: type, d: dict[str, Any]) -> Any:
     """Build dataclass ``cls`` from a dict made by ``to_dict``. Unknown keys and every invalid value
-    raise ConfigError naming the field's path (``PolicyConfig.act.d_model: ...``)."""
+    raise ConfigError naming the field's path (``PolicyConfig.act.d_model: ...``); missing fields take
+    their ``LEGACY_VALUES`` (else the dataclass default)."""
     if not isinstance(d, dict):
         raise ConfigError(f"expected an object, got {shown(d)}", owner=cls.__name__)
+    d = {**LEGACY_VALUES.get(cls, {}), **d}
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(d) - set(names))
     if unknown:

@@ -29,17 +29,26 @@ from .types import Observation, PolicyOutput
 MODES = ("queue", "ensemble")
 
 
+def default_mode(cfg: Any) -> str:
+    """A policy config's execution mode: ``ensemble`` for ACT with ``temporal_ensemble`` set, else
+    ``queue``. Diffusion Policy executes with its receding-horizon queue whatever its config's
+    ``temporal_ensemble`` says (a DP config built by hand keeps ACT's default k); ensembling DP
+    chunks needs an explicit ``mode="ensemble"``."""
+    head = getattr(cfg, "head", "act")  # duck-typed policies without a head kind: by temporal_ensemble
+    return "ensemble" if head == "act" and cfg.temporal_ensemble is not None else "queue"
+
+
 class ChunkExecutor:
     """Turns a policy's action chunks into one action per control step (see module docstring)."""
 
     def __init__(self, policy: Any, *, mode: str | None = None, n_action_steps: int | None = None,
                  k: float | None = None, steps: int | None = None, seed: int | None = None):
-        """``mode``: ``queue`` or ``ensemble`` (default: ``ensemble`` when the policy config sets
+        """``mode``: ``queue`` or ``ensemble`` (default: :func:`default_mode`, ``ensemble`` for ACT with
         ``temporal_ensemble``, else ``queue``); ``n_action_steps`` / ``k`` default to the config;
         ``steps`` = DDIM steps for DP; ``seed`` makes DP's sampler noise reproducible."""
         cfg = policy.cfg
         if mode is None:
-            mode = "ensemble" if cfg.temporal_ensemble is not None else "queue"
+            mode = default_mode(cfg)
         if mode not in MODES:
             raise ValueError(f"unknown executor mode {mode!r}; known: {', '.join(MODES)}")
         self.policy, self.mode, self.steps, self.seed = policy, mode, steps, seed

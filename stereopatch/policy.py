@@ -83,6 +83,12 @@ def validate_config(cfg: PolicyConfig) -> None:
         raise ValueError(f"token_pool must be >= 1, got {pool}")
     if cfg.head == "dp":
         dp_horizon(cfg)
+        mode = resolve_mode(cfg.normalization, cfg.head)
+        if cfg.dp.clip_sample and mode != "minmax":
+            raise ValueError(f"dp.clip_sample clips the sampler's x0 estimate to [-1, 1], which is the action range "
+                             f"only under minmax normalisation; with {mode} normalisation it would clip every action "
+                             f"to +-1 standard deviation of the data. Set dp.clip_sample=False or "
+                             f"normalization='minmax' (or 'auto', which is minmax for DP).")
 
 
 class _Nets(nn.Module):
@@ -128,7 +134,7 @@ class Policy(nn.Module):
         else:
             self.horizon = dp_horizon(cfg)
             self.action_offset = cfg.n_obs_steps - 1
-            self.head = DiffusionHead(cfg.dp, self.obs.n_tokens, cfg.action_dim, self.horizon)
+            self.head = DiffusionHead(cfg.dp, self.obs.n_tokens, cfg.action_dim, self.horizon, self.obs.layout)
         self.normalizer = Normalizer(stats or NormStats.identity(cfg.state_dim, cfg.action_dim),
                                      resolve_mode(cfg.normalization, cfg.head))
         self._set_ema(self._make_ema() if cfg.head == "dp" and cfg.dp.use_ema else None)
@@ -159,6 +165,12 @@ class Policy(nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
+
+    @property
+    def head_tokens(self) -> int:
+        """Perception tokens per observation step that reach the head (after ``token_pool``): 800 for
+        the paper's 20x40 grid unpooled."""
+        return int(self.obs.n_perception)
 
     @property
     def has_ema(self) -> bool:
@@ -420,15 +432,26 @@ class Policy(nn.Module):
             trace.wrist = W[:, -1].detach()
         return A, trace
 
+    def loss_noise(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The head's per-sample training randomness for ``batch_size`` samples, drawn on the CPU from
+        ``generator`` in the order ``loss`` would draw it (ACT: ``{"eps"}``; DP: ``{"t", "eps"}``).
+        Drawn once for a whole batch and sliced, it gives data-parallel shards the same numbers a
+        single process uses; pass a slice to ``loss(noise=...)``."""
+        return self.head.draw_noise(int(batch_size), generator)
+
     def loss(self, feats_or_obs: dict[str, torch.Tensor] | ObsLike, wrist: torch.Tensor | None = None,
              state: torch.Tensor | None = None, actions: torch.Tensor | np.ndarray | None = None, *,
-             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+             noise: dict[str, torch.Tensor] | None = None, valid_steps: float | None = None) -> dict[str, torch.Tensor]:
         """The head's native training loss on the live weights, in the current train/eval mode.
 
         ``feats_or_obs``: frozen features (cached) or observations (then ``wrist`` / ``state`` default
         to theirs). ``actions (B, horizon, A)`` robot units: ACT horizon = chunk starting at the
         current step; DP horizon = ``self.horizon`` starting ``n_obs_steps - 1`` steps in the past.
-        ``action_mask (B, horizon)`` bool marks real (not padded) steps. Returns ``{"loss", ...}``
+        ``action_mask (B, horizon)`` bool marks real (not padded) steps. ``noise``: a slice of
+        ``loss_noise`` (else drawn from ``generator``); ``valid_steps``: the number of real (sample,
+        step) pairs the masked loss is averaged over (default: this batch's; data-parallel training
+        passes the whole batch's count divided by the number of workers). Returns ``{"loss", ...}``
         (ACT: ``l1``, ``kl``; DP: ``mse``).
         """
         if actions is None:
@@ -454,8 +477,8 @@ class Policy(nn.Module):
         a_n = self.normalizer.normalize_action(a)
         mask = None if action_mask is None else torch.as_tensor(action_mask, device=self.device).bool()
         if self.head_kind == "act":
-            return nets.head.loss(O, nets.obs.pos, s_n[:, -1], a_n, mask, generator)
-        return nets.head.loss(O, nets.obs.pos, a_n, mask, generator)
+            return nets.head.loss(O, nets.obs.pos, s_n[:, -1], a_n, mask, generator, noise=noise, valid_steps=valid_steps)
+        return nets.head.loss(O, nets.obs.pos, a_n, mask, generator, noise=noise, valid_steps=valid_steps)
 
     # -- sampler noise ---------------------------------------------------------------------------
     def noise_shape(self, batch_size: int) -> tuple[int, ...] | None:

@@ -14,6 +14,14 @@ Run layout (``--out DIR``)::
 
 Checkpoints and training state are written to a temporary name and renamed, so a crash never
 leaves a half-written one; ``--resume`` continues the same run bit for bit.
+
+Devices: ``--device auto|cpu|cuda[:N]|mps`` (``stereopatch.device``). Host batches bound for a GPU
+go through pinned memory; the frozen ViT encoders run under bfloat16 autocast on CUDA (the feature
+cache keys on that precision). Several GPUs (or CPU processes): start the same command under
+``torchrun --nproc-per-node N -m stereopatch.cli train ...``; ``--batch-size`` is then the global
+batch, split evenly over the processes, and the run matches a single process at that batch
+(``stereopatch.distributed``). ``TRAIN_RECIPES`` holds each preset's default steps and batch size
+(the paper's: 80k steps at batch 32).
 """
 
 from __future__ import annotations
@@ -31,9 +39,15 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .config import PolicyConfig, from_dict, get_preset, to_dict
+from .config import PolicyConfig, from_dict, get_preset, to_dict, with_head
 
 TRAIN_STATE_VERSION = 1
+
+# default steps / batch size per preset when the command line does not give them
+TRAIN_RECIPES: dict[str, dict[str, int]] = {
+    "compact": {"steps": 10_000, "batch_size": 32},
+    "paper": {"steps": 80_000, "batch_size": 32},  # the paper: 80,000 steps at batch size 32
+}
 
 
 @dataclass(frozen=True)
@@ -73,7 +87,7 @@ class EpisodeData:
         self.policy = policy
         self.use_cache = use_cache
         self.eps: list[dict[str, Any]] = []
-        cache = FeatureCache(cache_root, policy.perception) if (use_cache and cache_root) else None
+        cache = FeatureCache(cache_root, policy.perception, device=policy.device) if (use_cache and cache_root) else None
         for ep in tqdm(episodes, desc="loading episodes" + (" + features" if cache else ""), disable=not progress):
             if len(ep) < 2:
                 continue
@@ -93,9 +107,13 @@ class EpisodeData:
     def __len__(self) -> int:
         return len(self.index)
 
-    def batch(self, rows: np.ndarray) -> dict[str, Any]:
-        """Samples -> tensors: feats/images of the n_obs_steps observation steps (B, T_o, ...),
-        wrist, state, target actions (B, horizon, A) padded with the last action + mask."""
+    def batch(self, rows: np.ndarray, device: torch.device | None = None) -> dict[str, Any]:
+        """Samples -> tensors on ``device`` (default: the policy's; pinned host memory on the way to a
+        GPU): feats/images of the n_obs_steps observation steps (B, T_o, ...), wrist, state, target
+        actions (B, horizon, A) padded with the last action + mask."""
+        from .device import to_device
+
+        dev = self.policy.device if device is None else device
         p = self.policy
         T_o, H, off = p.n_obs_steps, p.horizon, p.action_offset
         obs_t, act_t, mask = [], [], []
@@ -120,12 +138,13 @@ class EpisodeData:
             keys = self.eps[0]["feats"].keys()
             out["feats"] = {k: torch.from_numpy(np.stack([np.stack([self.eps[e]["feats"][k][t] for e, t in steps])
                                                           for steps in obs_t])) for k in keys}
-        else:
-            rgb = torch.from_numpy(gather("rgb", obs_t))  # (B, T_o, H, W, 3)
-            depth = torch.from_numpy(gather("depth", obs_t))
-            B = rgb.shape[0]
-            f = p.features(rgb.flatten(0, 1), depth.flatten(0, 1))
-            out["feats"] = {k: v.reshape(B, T_o, *v.shape[1:]) for k, v in f.items()}
+            return to_device(out, dev)
+        out = to_device(out, dev)
+        rgb = to_device(torch.from_numpy(gather("rgb", obs_t)), dev)  # (B, T_o, H, W, 3)
+        depth = to_device(torch.from_numpy(gather("depth", obs_t)), dev)
+        B = rgb.shape[0]
+        f = p.features(rgb.flatten(0, 1), depth.flatten(0, 1))
+        out["feats"] = {k: v.reshape(B, T_o, *v.shape[1:]) for k, v in f.items()}
         return out
 
 
@@ -216,19 +235,59 @@ def load_train_state(out: Path, opt: torch.optim.Optimizer, rng: np.random.Gener
 # the loop
 
 
+class _LossModule(torch.nn.Module):
+    """``policy.loss`` as a module's forward, so that DistributedDataParallel (which synchronises
+    gradients around ``forward``) can wrap it; the policy's parameters are its parameters."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, feats, wrist, state, actions, mask, noise, valid_steps):
+        return self.policy.loss(feats, wrist, state, actions, action_mask=mask, noise=noise, valid_steps=valid_steps)
+
+
+def _slice_noise(noise: dict[str, torch.Tensor], sl: slice, device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v[sl].to(device) for k, v in noise.items()}
+
+
 def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, *, resume: bool = False,
-          cache_dir: str | None = None, progress: bool = True, stop_at: int | None = None) -> dict[str, Any]:
+          cache_dir: str | None = None, progress: bool = True, stop_at: int | None = None,
+          device: str | torch.device | None = "cpu", compile: bool = False) -> dict[str, Any]:  # noqa: A002
     """Train a policy; returns ``{"step", "loss", "val_loss", "log": [...], ...}``. See module docstring.
 
     ``stop_at`` ends this call after that many steps (with a checkpoint), as if the run had been
-    interrupted there; ``resume=True`` later continues it exactly."""
+    interrupted there; ``resume=True`` later continues it exactly. ``device``: ``auto``, ``cpu``,
+    ``cuda[:N]``, ``mps`` (checked first: an unavailable one raises ``DeviceError``); under ``torchrun``
+    each process takes ``cuda:LOCAL_RANK``. ``compile``: ``torch.compile`` the trainable forward
+    (measure first: ``bench/paper_preset.py``)."""
+    from .device import local_device, resolve_device
+    from .distributed import from_env
+
+    base = resolve_device(device)  # refuse an unavailable device before any work
+    dist = from_env(base.type)
+    try:
+        dev = local_device(None if device is None else str(device), dist.local_rank if dist.enabled else None)
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+        return _train(policy_cfg, data, out, tc, resume=resume, cache_dir=cache_dir, progress=progress,
+                      stop_at=stop_at, dev=dev, dist=dist, compile=compile)
+    finally:
+        dist.close()
+
+
+def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, *, resume: bool,
+           cache_dir: str | None, progress: bool, stop_at: int | None, dev: torch.device, dist,
+           compile: bool) -> dict[str, Any]:  # noqa: A002
     from tqdm import tqdm
 
     from .checkpoint import load_policy, save_policy
+    from .data.cache import default_cache_dir
     from .data.episode import list_episodes, open_episode
     from .normalize import NormStats
     from .policy import build_policy
 
+    main = dist.main
     out_p = Path(out)
     paths: list[Path] = []
     for d in data:
@@ -239,6 +298,7 @@ def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, 
     train_paths, val_paths = split_episodes(sorted(paths), tc.val_fraction, tc.seed)
     train_eps = [open_episode(p) for p in train_paths]
     val_eps = [open_episode(p) for p in val_paths]
+    shard = dist.shard(tc.batch_size)  # also checks that the batch divides over the processes
     if resume:
         if not (out_p / "train_state.json").exists():
             raise FileNotFoundError(f"--resume: {out_p}/train_state.json not found (nothing to resume)")
@@ -250,10 +310,19 @@ def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, 
         states = np.concatenate([e.array("state") for e in train_eps])
         actions = np.concatenate([e.array("action") for e in train_eps])
         policy = build_policy(policy_cfg, NormStats.from_arrays(states, actions), seed=tc.seed)
-    out_p.mkdir(parents=True, exist_ok=True)
-    cache_root = cache_dir or str(out_p.parent / ".feature_cache")
-    train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, progress)
-    val_data = EpisodeData(val_eps, policy, cache_root, tc.use_cache, progress) if val_eps else None
+    policy = policy.to(dev)
+    dist.barrier()  # every process has checked the run folder before the main one writes into it
+    if main:
+        out_p.mkdir(parents=True, exist_ok=True)
+    cache_root = cache_dir or str(default_cache_dir())
+    show = progress and main
+    if main:  # the main process fills the feature cache; the others then read it
+        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, show)
+        val_data = EpisodeData(val_eps, policy, cache_root, tc.use_cache, show) if val_eps else None
+    dist.barrier()
+    if not main:
+        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, False)
+        val_data = None  # validation runs on the main process only
 
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
@@ -269,30 +338,48 @@ def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, 
         if log_path.exists():
             log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()
                    and json.loads(line)["step"] <= step]
-            log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
-    (out_p / "run.json").write_text(json.dumps({"policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc),
-                                                "data": [str(d) for d in data], "train_episodes": len(train_eps),
-                                                "val_episodes": len(val_eps)}, indent=1))
-    bar = tqdm(total=tc.steps, initial=step, desc=f"train {policy_cfg.name}", disable=not progress, unit="step")
+            if main:
+                log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
+    if main:
+        (out_p / "run.json").write_text(json.dumps({
+            "policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc), "data": [str(d) for d in data],
+            "train_episodes": len(train_eps), "val_episodes": len(val_eps), "device": str(dev),
+            "processes": dist.world}, indent=1))
+    loss_mod: torch.nn.Module = _LossModule(policy)
+    if dist.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        import inspect
+
+        # nothing here keeps rank-local buffers in sync-worthy state (no batch norm): skip the syncs
+        no_sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in
+                   inspect.signature(DistributedDataParallel.__init__).parameters else {"broadcast_buffers": False})
+        loss_mod = DistributedDataParallel(loss_mod, device_ids=[dev] if dev.type == "cuda" else None, **no_sync)
+    if compile:
+        loss_mod = torch.compile(loss_mod)
+    bar = tqdm(total=tc.steps, initial=step, desc=f"train {policy_cfg.name}", disable=not show, unit="step")
     t_last, n_last = time.perf_counter(), step
     loss_ema = None
-    log_f = open(out_p / "train_log.jsonl", "a")
+    log_f = open(out_p / "train_log.jsonl", "a") if main else None
     try:
         policy.train()
         end = tc.steps if stop_at is None else min(tc.steps, int(stop_at))
         while step < end:
+            # every process draws the whole batch and its noise (same seeds) and trains on its slice
             rows = rng.integers(0, len(train_data), tc.batch_size)
-            b = train_data.batch(rows)
+            b = train_data.batch(rows[shard], dev)
             state = b["state"]
             if tc.state_noise > 0:
-                state = state + tc.state_noise * torch.randn(state.shape, generator=gen)
+                state = state + tc.state_noise * torch.randn((tc.batch_size, *state.shape[1:]), generator=gen)[shard].to(dev)
             if tc.state_dropout > 0:
-                keep = (torch.rand(state.shape[0], generator=gen) >= tc.state_dropout).float()
-                centre = torch.as_tensor(policy.stats.state.mean, dtype=state.dtype)
+                keep = (torch.rand(tc.batch_size, generator=gen) >= tc.state_dropout).float()[shard].to(dev)
+                centre = torch.as_tensor(policy.stats.state.mean, dtype=state.dtype, device=dev)
                 state = keep[:, None, None] * state + (1 - keep[:, None, None]) * centre
+            noise = _slice_noise(policy.loss_noise(tc.batch_size, gen), shard, dev)
+            valid = dist.all_sum(float(b["mask"].sum()), dev) / dist.world
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, tc)
-            losses = policy.loss(b["feats"], b["wrist"], state, b["actions"], action_mask=b["mask"], generator=gen)
+            losses = loss_mod(b["feats"], b["wrist"], state, b["actions"], b["mask"], noise, valid)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             gnorm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
@@ -300,31 +387,36 @@ def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, 
             if policy.has_ema:
                 policy.ema_update()
             step += 1
-            lv = float(losses["loss"].detach())
+            vals = dist.all_mean({k: float(v.detach()) for k, v in losses.items()}, dev)
+            lv = vals["loss"]
             loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
             bar.update(1)
             if step % tc.log_every == 0 or step == tc.steps:
                 now = time.perf_counter()
                 rec = {"step": step, "loss": lv, "lr": _lr_at(step - 1, tc), "grad_norm": gnorm,
                        "steps_per_s": (step - n_last) / max(1e-9, now - t_last),
-                       **{k: float(v.detach()) for k, v in losses.items() if k != "loss"}}
+                       **{k: v for k, v in vals.items() if k != "loss"}}
                 t_last, n_last = now, step
                 if val_data is not None and (step % tc.val_every == 0 or step == tc.steps):
                     rec["val_loss"] = validation_loss(policy, val_data, tc)
                     policy.train()
                 log.append(rec)
-                log_f.write(json.dumps(rec) + "\n")
-                log_f.flush()
+                if log_f is not None:
+                    log_f.write(json.dumps(rec) + "\n")
+                    log_f.flush()
                 bar.set_postfix(loss=f"{loss_ema:.4f}", **({"val": f"{rec['val_loss']:.4f}"} if "val_loss" in rec else {}),
                                 rate=f"{rec['steps_per_s']:.1f}/s")
-            if step % tc.ckpt_every == 0 or step == end:
+            if main and (step % tc.ckpt_every == 0 or step == end):
                 _save_all(policy, out_p, step, opt, rng, gen, tc, save_policy)
     finally:
-        log_f.close()
+        if log_f is not None:
+            log_f.close()
         bar.close()
+    dist.barrier()  # the last checkpoint is complete before any process returns
     val = [r["val_loss"] for r in log if "val_loss" in r]
     return {"step": step, "loss": log[-1]["loss"] if log else None, "val_loss": val[-1] if val else None,
-            "log": log, "cache": train_data.cache_stats, "out": str(out_p)}
+            "log": log, "cache": train_data.cache_stats, "out": str(out_p), "device": str(dev),
+            "processes": dist.world}
 
 
 def _save_all(policy, out_p: Path, step: int, opt, rng, gen, tc: TrainConfig, save_policy) -> None:
@@ -353,8 +445,9 @@ def validation_loss(policy, data: EpisodeData, tc: TrainConfig, max_batches: int
     tot, n = 0.0, 0
     for s in range(0, len(rows), tc.batch_size):
         b = data.batch(rows[s:s + tc.batch_size])
+        noise = {k: v.to(policy.device) for k, v in policy.loss_noise(len(rows[s:s + tc.batch_size]), g).items()}
         lv = float(policy.loss(b["feats"], b["wrist"], b["state"], b["actions"], action_mask=b["mask"],
-                               generator=g)["loss"].detach())
+                               noise=noise)["loss"].detach())
         tot += lv * len(rows[s:s + tc.batch_size])
         n += len(rows[s:s + tc.batch_size])
     return tot / max(1, n)
@@ -366,56 +459,139 @@ def validation_loss(policy, data: EpisodeData, tc: TrainConfig, max_batches: int
 
 def train_cli(data: list[str], out: str, preset: str = "compact",
               variant: Literal["stereopatch", "appearance", "geometry", "rgbd", "late_concat", "patch_mlp"] = "stereopatch",
-              head: Literal["act", "dp"] = "act", steps: int = 10_000, batch_size: int = 32, lr: float = 3e-4,
-              seed: int = 0, name: str | None = None, resume: bool = False, cache: bool = True,
+              head: Literal["act", "dp"] = "act", steps: int | None = None, batch_size: int | None = None,
+              lr: float = 3e-4, seed: int = 0, name: str | None = None, resume: bool = False, cache: bool = True,
               cache_dir: str | None = None, val_fraction: float = 0.1, ckpt_every: int = 2000, val_every: int = 500,
-              state_noise: float = 0.0, state_dropout: float = 0.0, chunk: int | None = None,
+              log_every: int = 50, state_noise: float = 0.0, state_dropout: float = 0.0, chunk: int | None = None,
               dp_down_dims: tuple[int, ...] | None = None, config: str | None = None, threads: int | None = None,
-              quiet: bool = False) -> int:
+              quiet: bool = False, device: str = "auto", grid: tuple[int, int] | None = None,
+              token_pool: int | None = None, n_obs_steps: int | None = None, n_action_steps: int | None = None,
+              dp_step_embed_dim: int | None = None, dp_obs_encoder: Literal["token_code", "spatial_softmax"] | None = None,
+              dp_keypoints: int | None = None, dp_inference_steps: int | None = None,
+              dp_clip_sample: bool | None = None, act_d_model: int | None = None, act_nheads: int | None = None,
+              act_enc_layers: int | None = None, act_dec_layers: int | None = None, act_ffn_dim: int | None = None,
+              fusion_width: int | None = None, dinov3: str | None = None, defm: str | None = None,
+              compile: bool = False) -> int:  # noqa: A002
     """Train a policy on native episodes (behaviour cloning with the head's native loss).
+
+    Run it under ``torchrun --nproc-per-node N -m stereopatch.cli train ...`` for data-parallel
+    training on N GPUs (or N CPU processes); ``--batch-size`` is then the global batch.
 
     Args:
         data: episode folder(s) (each holding episode directories, e.g. from ``stereopatch collect``).
         out: run directory; it becomes a policy checkpoint (``--resume`` continues it).
-        preset: config preset (compact, paper).
+        preset: config preset (compact, paper); see ``stereopatch presets`` and docs/fidelity.md.
         variant: perception: stereopatch or one of the paper's controls.
         head: act (ACT, CVAE transformer) or dp (Diffusion Policy, 1-D UNet).
-        steps: optimisation steps.
-        batch_size: samples per step.
+        steps: optimisation steps (default: the preset's recipe, compact 10000, paper 80000).
+        batch_size: samples per step, over all processes (default: the preset's recipe, 32).
         lr: peak learning rate (linear warm-up, cosine decay to 10%).
         seed: seeds weights, sampling, noise and the train/validation split.
         name: policy name stored in its config (default: <variant>_<head>).
         resume: continue the run in ``out`` from its last checkpoint.
         cache: cache frozen features on disk (``--no-cache`` computes them on the fly).
-        cache_dir: feature-cache root (default: <out>/../.feature_cache).
+        cache_dir: feature-cache root (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
         val_fraction: fraction of episodes held out for the validation loss.
         ckpt_every: steps between checkpoints.
         val_every: steps between validation-loss evaluations.
+        log_every: steps between train_log.jsonl lines.
         state_noise: std (robot units) of Gaussian noise added to the state input while training.
         state_dropout: probability of replacing a sample's state input by the dataset centre.
         chunk: predicted actions per inference (default: the preset's).
-        dp_down_dims: DP UNet channel widths (default: the preset's), e.g. 32 64 128 for a small model.
+        dp_down_dims: DP UNet channel widths (default: the preset's), e.g. 256 512 1024.
         config: a config.json (PolicyConfig) to start from instead of the preset.
         threads: torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).
         quiet: no progress bars.
+        device: auto, cpu, cuda, cuda:N or mps (under torchrun: cuda means cuda:LOCAL_RANK).
+        grid: patch grid rows cols of both encoders, e.g. 30 60 (the paper's grid sweep: 10 20, 20 40, 30 60).
+        token_pool: average-pool the perception grid by this factor before the head (1 = every token).
+        n_obs_steps: observation steps the head conditions on (DP only; ACT uses 1).
+        n_action_steps: actions executed per chunk when not ensembling.
+        dp_step_embed_dim: DP diffusion-step embedding width.
+        dp_obs_encoder: DP observation readout: spatial_softmax (Chi et al.) or token_code.
+        dp_keypoints: DP spatial-softmax keypoints per perception grid.
+        dp_inference_steps: DDIM steps at inference.
+        dp_clip_sample: clip DDIM's x0 estimate to [-1, 1] (needs minmax normalisation).
+        act_d_model: ACT transformer width.
+        act_nheads: ACT attention heads.
+        act_enc_layers: ACT encoder layers.
+        act_dec_layers: ACT decoder layers (the paper: 7).
+        act_ffn_dim: ACT feed-forward width.
+        fusion_width: StereoPatch fusion width C.
+        dinov3: local DINOv3 model directory (paper preset's RGB encoder).
+        defm: local DeFM .pth file (paper preset's depth encoder).
+        compile: torch.compile the trainable forward (helps on GPUs; see docs/fidelity.md).
     """
+    from .device import resolve_device
+
+    resolve_device(device)  # an unavailable device is refused before anything is read
     if threads:
         torch.set_num_threads(int(threads))
     if config:
-        cfg = from_dict(PolicyConfig, json.loads(Path(config).read_text()).get("policy", None)
-                        or json.loads(Path(config).read_text()))
+        raw = json.loads(Path(config).read_text())
+        cfg = from_dict(PolicyConfig, raw.get("policy", None) or raw)
+        cfg = with_head(cfg, head, n_obs_steps=cfg.n_obs_steps if cfg.head == "dp" else 1)
     else:
-        cfg = get_preset(preset)
-    perception = dataclasses.replace(cfg.perception, variant=variant)
-    cfg = dataclasses.replace(cfg, perception=perception, head=head, name=name or f"{variant}_{head}",
-                              chunk=chunk or cfg.chunk,
-                              # ACT executes with temporal ensembling, DP with its receding-horizon queue
-                              temporal_ensemble=cfg.temporal_ensemble if head == "act" else None)
-    if dp_down_dims:
-        cfg = dataclasses.replace(cfg, dp=dataclasses.replace(cfg.dp, down_dims=tuple(int(d) for d in dp_down_dims)))
-    tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, use_cache=cache,
-                     val_fraction=val_fraction, ckpt_every=ckpt_every, val_every=val_every,
-                     state_noise=state_noise, state_dropout=state_dropout)
-    res = train(cfg, data, out, tc, resume=resume, cache_dir=cache_dir, progress=not quiet)
-    print(json.dumps({k: v for k, v in res.items() if k != "log"}))
+        cfg = get_preset(preset, head=head)
+    cfg = resolve_cli_config(cfg, variant=variant, name=name, chunk=chunk, grid=grid, token_pool=token_pool,
+                             n_obs_steps=n_obs_steps, n_action_steps=n_action_steps, dp_down_dims=dp_down_dims,
+                             dp_step_embed_dim=dp_step_embed_dim, dp_obs_encoder=dp_obs_encoder,
+                             dp_keypoints=dp_keypoints, dp_inference_steps=dp_inference_steps,
+                             dp_clip_sample=dp_clip_sample, act_d_model=act_d_model, act_nheads=act_nheads,
+                             act_enc_layers=act_enc_layers, act_dec_layers=act_dec_layers, act_ffn_dim=act_ffn_dim,
+                             fusion_width=fusion_width, dinov3=dinov3, defm=defm)
+    recipe = TRAIN_RECIPES.get(preset, TRAIN_RECIPES["compact"])
+    tc = TrainConfig(steps=int(steps or recipe["steps"]), batch_size=int(batch_size or recipe["batch_size"]), lr=lr,
+                     seed=seed, use_cache=cache, val_fraction=val_fraction, ckpt_every=ckpt_every, val_every=val_every,
+                     log_every=log_every, state_noise=state_noise, state_dropout=state_dropout)
+    res = train(cfg, data, out, tc, resume=resume, cache_dir=cache_dir, progress=not quiet, device=device,
+                compile=compile)
+    if int(os.environ.get("RANK", "0") or 0) == 0:
+        print(json.dumps({k: v for k, v in res.items() if k != "log"}))
     return 0
+
+
+def resolve_cli_config(cfg: PolicyConfig, *, variant: str, name: str | None = None, chunk: int | None = None,
+                       grid: tuple[int, int] | None = None, token_pool: int | None = None,
+                       n_obs_steps: int | None = None, n_action_steps: int | None = None,
+                       dp_down_dims: tuple[int, ...] | None = None, dp_step_embed_dim: int | None = None,
+                       dp_obs_encoder: str | None = None, dp_keypoints: int | None = None,
+                       dp_inference_steps: int | None = None, dp_clip_sample: bool | None = None,
+                       act_d_model: int | None = None, act_nheads: int | None = None,
+                       act_enc_layers: int | None = None, act_dec_layers: int | None = None,
+                       act_ffn_dim: int | None = None, fusion_width: int | None = None,
+                       dinov3: str | None = None, defm: str | None = None) -> PolicyConfig:
+    """The command line's overrides applied to ``cfg`` (None = keep); validated by building nothing:
+    ``validate_config`` runs when the policy is built."""
+    R = dataclasses.replace
+    per = R(cfg.perception, variant=variant)
+    if grid is not None:
+        per = R(per, grid=(int(grid[0]), int(grid[1])))
+    if fusion_width is not None:
+        per = R(per, fusion=R(per.fusion, width=int(fusion_width)))
+    if dinov3 is not None:
+        per = R(per, rgb=R(per.rgb, path=str(dinov3)))
+    if defm is not None:
+        per = R(per, depth=R(per.depth, path=str(defm)))
+    act, dp = cfg.act, cfg.dp
+    act_over = {k: v for k, v in dict(d_model=act_d_model, nheads=act_nheads, enc_layers=act_enc_layers,
+                                      dec_layers=act_dec_layers, ffn_dim=act_ffn_dim, token_pool=token_pool).items()
+                if v is not None}
+    dp_over = {k: v for k, v in dict(step_embed_dim=dp_step_embed_dim, obs_encoder=dp_obs_encoder,
+                                     keypoints=dp_keypoints, inference_steps=dp_inference_steps,
+                                     clip_sample=dp_clip_sample, token_pool=token_pool).items() if v is not None}
+    if dp_down_dims:
+        dp_over["down_dims"] = tuple(int(d) for d in dp_down_dims)
+    over: dict[str, Any] = {"perception": per, "act": R(act, **act_over), "dp": R(dp, **dp_over),
+                            "name": name or f"{variant}_{cfg.head}"}
+    if chunk is not None:
+        over["chunk"] = int(chunk)
+        over["n_action_steps"] = min(cfg.n_action_steps, int(chunk))
+    if n_action_steps is not None:
+        over["n_action_steps"] = int(n_action_steps)
+    if n_obs_steps is not None:
+        if cfg.head == "act" and int(n_obs_steps) != 1:
+            raise ValueError("--n-obs-steps: ACT conditions on the current observation only (1 step); "
+                             "use --head dp for several steps")
+        over["n_obs_steps"] = int(n_obs_steps)
+    return R(cfg, **over)

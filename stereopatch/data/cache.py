@@ -1,18 +1,31 @@
-"""Frozen-feature cache: encoder patch tokens computed once per (dataset, encoder, grid, preprocessing).
+"""Frozen-feature cache: encoder patch tokens computed once per (episode, encoder, grid, preprocessing).
 
 Because the encoders are frozen, ``Perception.features`` is a pure function of the images; training
-then touches only projections, fusion and head (docs/data.md). Layout::
+then touches only projections, fusion and head (docs/data.md), and the workbench reads a frame's
+features instead of running the encoders again. One cache serves all three (``stereopatch features``
+fills it ahead of time). Layout::
 
     <root>/<perception key>/<episode name>-<episode fingerprint>.safetensors
 
-- the *perception key* hashes everything the features depend on: the variant's frozen parts,
-  encoder configs, a hash of every frozen encoder weight, the grid, and ``PREPROCESS_VERSION``
-  (bump it whenever preprocessing code changes meaning);
+- the *perception key* hashes everything the features depend on: the variant's frozen parts, the
+  grid, and per encoder its config, a hash of its weights (``encoder_key``), its preprocessing
+  (class, version, input size, constants: ``FrozenEncoder.preprocess_signature``), the precision its
+  features are computed in on the device at hand (float32, or bfloat16/float16 under CUDA autocast),
+  plus ``CACHE_VERSION`` (bump it whenever preprocessing code changes meaning without changing a
+  signature, or the file layout changes). A changed weight file or preprocessing is another key:
+  the old entries are never read for it;
 - the *episode fingerprint* hashes the episode's manifest bytes and the size and mtime of every
-  data file, so a re-recorded or appended episode gets a new entry and is never served stale;
+  data file, so a re-recorded or appended episode gets a new entry and is never served stale; the
+  entries of earlier versions of the same episode are deleted when the new one is written;
 - each file stores per-key ``(T, N_p, C)`` float32 features and, in its metadata, the SHA-256 of
-  every tensor; a file that fails to load or whose content hash differs is reported, deleted and
-  rebuilt, never used.
+  every frame of every tensor. Every read is verified: a whole-episode read checks every frame, a
+  one-frame read (the workbench) checks that frame. A file that fails to load, or whose content
+  differs from its hashes, is reported, deleted and rebuilt (whole-episode reads) or ignored
+  (frame reads), never used.
+
+The default root is ``$STEREOPATCH_FEATURE_CACHE``, else ``$XDG_CACHE_HOME/stereopatch/features``
+(``~/.cache/stereopatch/features``): content-addressed, so one root serves every run and every
+dataset.
 """
 
 from __future__ import annotations
@@ -20,9 +33,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -30,33 +44,52 @@ import torch
 from ..config import to_dict
 from .episode import Episode
 
-PREPROCESS_VERSION = 1
+CACHE_VERSION = 2
+PREPROCESS_VERSION = CACHE_VERSION  # the name earlier code used
+
+
+def default_cache_dir() -> Path:
+    """``$STEREOPATCH_FEATURE_CACHE``, else ``$XDG_CACHE_HOME/stereopatch/features`` (``~/.cache/...``)."""
+    env = os.environ.get("STEREOPATCH_FEATURE_CACHE")
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "stereopatch" / "features"
 
 
 def _sha(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-def perception_key(perception) -> str:
-    """Hash of everything ``perception.features`` depends on (see module docstring)."""
+def _frame_hashes(a: np.ndarray) -> list[str]:
+    a = np.ascontiguousarray(a)
+    return [_sha(a[t].tobytes()) for t in range(a.shape[0])]
+
+
+# ----------------------------------------------------------------------------------------------
+# keys
+
+
+def encoder_key(enc: Any) -> str:
+    """Hash of one frozen encoder's identity: class, config, architecture spec, every weight tensor and
+    the preprocessing signature. Computed once per encoder object (encoders are frozen)."""
+    k = enc.__dict__.get("_encoder_key")
+    if k is not None:
+        return k
     h = hashlib.sha256()
-    ident: dict[str, Any] = {"version": PREPROCESS_VERSION, "variant_frozen": sorted(_frozen_parts(perception)),
-                             "grid": list(perception.grid)}
-    cfg = perception.cfg
-    if perception.rgb_encoder is not None:
-        ident["rgb"] = to_dict(cfg.rgb)
-    if perception.depth_encoder is not None:
-        ident["depth"] = to_dict(cfg.depth)
-    if perception.raw is not None:
-        ident["raw"] = {"cell": perception.raw.cell, "depth_scale": perception.raw.depth_scale}
+    cfg = getattr(enc, "cfg", None)
+    ident = {"class": type(enc).__name__, "grid": list(enc.grid), "out_dim": int(enc.out_dim),
+             "config": to_dict(cfg) if cfg is not None else None,
+             "spec": repr(getattr(enc, "spec", None)), "preprocess": enc.preprocess_signature()}
+    ident["config"] and ident["config"].pop("path", None)  # where the weights live is not what they are
     h.update(json.dumps(ident, sort_keys=True).encode())
-    for enc in (perception.rgb_encoder, perception.depth_encoder):
-        if enc is None:
-            continue
-        for name, t in sorted(enc.state_dict().items()):
-            h.update(name.encode())
-            h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:20]
+    for name, t in sorted(enc.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    k = h.hexdigest()[:24]
+    enc.__dict__["_encoder_key"] = k
+    return k
 
 
 def _frozen_parts(perception) -> list[str]:
@@ -68,6 +101,20 @@ def _frozen_parts(perception) -> list[str]:
     if perception.raw is not None:
         parts.append("raw")
     return parts
+
+
+def perception_key(perception, device: torch.device | str | None = None) -> str:
+    """Hash of everything ``perception.features`` depends on (see module docstring), for features
+    computed on ``device`` (default: where the encoders are)."""
+    dev = None if device is None else torch.device(device)
+    ident: dict[str, Any] = {"version": CACHE_VERSION, "variant_frozen": sorted(_frozen_parts(perception)),
+                             "grid": list(perception.grid)}
+    for branch, enc in (("rgb", perception.rgb_encoder), ("depth", perception.depth_encoder)):
+        if enc is not None:
+            ident[branch] = {"encoder": encoder_key(enc), "precision": enc.precision_used(dev)}
+    if perception.raw is not None:
+        ident["raw"] = {"cell": perception.raw.cell, "depth_scale": perception.raw.depth_scale}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
 def episode_fingerprint(ep: Episode) -> str:
@@ -82,25 +129,40 @@ def episode_fingerprint(ep: Episode) -> str:
     return h.hexdigest()[:16]
 
 
+# ----------------------------------------------------------------------------------------------
+# the cache
+
+
 class FeatureCache:
     """Per-episode frozen features of one Perception, computed on first use and kept on disk.
 
     ``get(ep)`` returns ``{"rgb": (T, N_p, C_R), "depth": (T, N_p, C_D)}`` (the keys
-    ``perception.features`` produces) as float32 numpy arrays.
+    ``perception.features`` produces) as float32 numpy arrays, computing and storing them when absent;
+    ``frame(ep, t)`` returns one frame's ``{key: (N_p, C)}`` from a stored file, or None (it never
+    computes). ``progress(done, total)`` is called while an episode is encoded.
     """
 
-    def __init__(self, root: str | os.PathLike, perception, batch_size: int = 32, progress: bool = False):
+    def __init__(self, root: str | os.PathLike | None, perception, batch_size: int = 32, progress: bool = False,
+                 device: torch.device | str | None = None):
         self.perception = perception
-        self.key = perception_key(perception)
-        self.dir = Path(root) / self.key
+        self.key = perception_key(perception, device)
+        self.root = Path(root) if root is not None else default_cache_dir()
+        self.dir = self.root / self.key
         self.batch_size = int(batch_size)
         self.progress = progress
-        self.stats = {"hits": 0, "misses": 0, "rebuilt_corrupt": 0}
+        self.stats = {"hits": 0, "misses": 0, "rebuilt_corrupt": 0, "stale_removed": 0}
+        self._meta: dict[tuple[str, int, int], dict[str, Any]] = {}  # parsed headers by (path, size, mtime)
+        self._lock = threading.Lock()
 
     def path_for(self, ep: Episode) -> Path:
         return self.dir / f"{ep.name}-{episode_fingerprint(ep)}.safetensors"
 
-    def get(self, ep: Episode) -> dict[str, np.ndarray]:
+    def has(self, ep: Episode) -> bool:
+        """Whether a stored file exists for the episode as it is now (not verified)."""
+        return self.path_for(ep).is_file()
+
+    # -- whole episodes --------------------------------------------------------------------------
+    def get(self, ep: Episode, progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
         path = self.path_for(ep)
         if path.exists():
             feats = self._load(path, ep)
@@ -109,25 +171,48 @@ class FeatureCache:
                 return feats
             self.stats["rebuilt_corrupt"] += 1
         self.stats["misses"] += 1
-        feats = compute_episode_features(self.perception, ep, self.batch_size)
+        feats = compute_episode_features(self.perception, ep, self.batch_size, progress=progress)
         self._save(path, feats, ep)
         return feats
+
+    def _header(self, path: Path) -> dict[str, Any]:
+        st = path.stat()
+        mk = (str(path), st.st_size, st.st_mtime_ns)
+        with self._lock:
+            hit = self._meta.get(mk)
+        if hit is not None:
+            return hit
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="numpy") as f:
+            meta = dict(f.metadata() or {})
+            keys = list(f.keys())
+        hdr = {"frames": int(meta.get("frames", -1)), "keys": keys,
+               "frame_sha256": json.loads(meta.get("frame_sha256", "{}")), "perception_key": meta.get("perception_key")}
+        with self._lock:
+            self._meta[mk] = hdr
+        return hdr
 
     def _load(self, path: Path, ep: Episode) -> dict[str, np.ndarray] | None:
         from safetensors import safe_open
 
         try:
+            hdr = self._header(path)
             with safe_open(str(path), framework="numpy") as f:
-                meta = f.metadata() or {}
                 feats = {k: f.get_tensor(k) for k in f.keys()}
-            hashes = json.loads(meta.get("sha256", "{}"))
-            bad = [k for k, v in feats.items() if _sha(np.ascontiguousarray(v).tobytes()) != hashes.get(k)]
-            if bad or set(hashes) != set(feats):
-                raise ValueError(f"content hash mismatch for {bad or sorted(set(hashes) ^ set(feats))}")
-            if any(v.shape[0] != len(ep) for v in feats.values()):
-                raise ValueError("frame count differs from the episode")
+            hashes = hdr["frame_sha256"]
+            if set(hashes) != set(feats):
+                raise ValueError(f"hashes recorded for {sorted(hashes)}, tensors stored for {sorted(feats)}")
+            if hdr["perception_key"] != self.key:
+                raise ValueError(f"written for perception key {hdr['perception_key']}, not {self.key}")
+            for k, v in feats.items():
+                if v.shape[0] != len(ep) or len(hashes[k]) != len(ep):
+                    raise ValueError(f"{k}: {v.shape[0]} frames stored, the episode has {len(ep)}")
+                bad = [t for t, hx in enumerate(_frame_hashes(v)) if hx != hashes[k][t]]
+                if bad:
+                    raise ValueError(f"content hash mismatch for {k} at frames {bad[:5]}")
         except Exception as e:  # noqa: BLE001 - any damage means: rebuild, never use
-            warnings.warn(f"feature cache file {path} is corrupt ({e}); rebuilding it", stacklevel=2)
+            warnings.warn(f"feature cache file {path} is corrupt ({e}); rebuilding it", stacklevel=3)
             path.unlink(missing_ok=True)
             return None
         return feats
@@ -136,21 +221,72 @@ class FeatureCache:
         from safetensors.numpy import save_file
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"sha256": json.dumps({k: _sha(np.ascontiguousarray(v).tobytes()) for k, v in feats.items()}),
-                "episode": str(ep.path), "frames": str(len(ep)), "perception_key": self.key}
+        meta = {"frame_sha256": json.dumps({k: _frame_hashes(v) for k, v in feats.items()}),
+                "episode": str(Path(ep.path).resolve()), "frames": str(len(ep)), "perception_key": self.key,
+                "cache_version": str(CACHE_VERSION)}
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         save_file({k: np.ascontiguousarray(v) for k, v in feats.items()}, str(tmp), metadata=meta)
         os.replace(tmp, path)
+        self._remove_stale(path, ep)
+
+    def _remove_stale(self, current: Path, ep: Episode) -> None:
+        """Delete this episode's entries for earlier fingerprints (same episode folder)."""
+        from safetensors import safe_open
+
+        here = str(Path(ep.path).resolve())
+        for p in self.dir.glob(f"{ep.name}-*.safetensors"):
+            if p == current:
+                continue
+            try:
+                with safe_open(str(p), framework="numpy") as f:
+                    same = (f.metadata() or {}).get("episode") == here
+            except Exception:  # noqa: BLE001 - unreadable: not ours to judge, leave it
+                continue
+            if same:
+                p.unlink(missing_ok=True)
+                self.stats["stale_removed"] += 1
+
+    # -- one frame (the workbench) ---------------------------------------------------------------
+    def frame(self, ep: Episode, t: int) -> dict[str, np.ndarray] | None:
+        """Frame ``t``'s stored features ``{key: (N_p, C)}`` (verified against its hashes), or None when
+        the episode has no stored file (or it does not verify: a warning says so). Never computes."""
+        path = self.path_for(ep)
+        if not path.is_file():
+            return None
+        from safetensors import safe_open
+
+        try:
+            hdr = self._header(path)
+            if hdr["perception_key"] != self.key or hdr["frames"] != len(ep):
+                raise ValueError("written for another perception or another length of the episode")
+            out = {}
+            with safe_open(str(path), framework="numpy") as f:
+                for k in f.keys():
+                    a = np.ascontiguousarray(f.get_slice(k)[int(t):int(t) + 1])[0]
+                    if _sha(a.tobytes()) != hdr["frame_sha256"][k][int(t)]:
+                        raise ValueError(f"content hash mismatch for {k} at frame {t}")
+                    out[k] = a
+            return out
+        except Exception as e:  # noqa: BLE001 - never serve damaged features
+            warnings.warn(f"feature cache file {path} cannot serve frame {t} ({e}); encoding the frame instead",
+                          stacklevel=2)
+            return None
 
 
 @torch.no_grad()
-def compute_episode_features(perception, ep: Episode, batch_size: int = 32) -> dict[str, np.ndarray]:
-    """Run the frozen part of ``perception`` over every frame of ``ep`` -> per-key ``(T, N_p, C)``."""
+def compute_episode_features(perception, ep: Episode, batch_size: int = 32,
+                             progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
+    """Run the frozen part of ``perception`` over every frame of ``ep`` -> per-key ``(T, N_p, C)``
+    float32, on the device the encoders are on. ``progress(done, total)`` after every batch."""
     out: dict[str, list[np.ndarray]] = {}
+    p = next(iter(perception.parameters()), None)
+    dev = p.device if p is not None else torch.device("cpu")
     for s in range(0, len(ep), batch_size):
         e = min(len(ep), s + batch_size)
-        rgb = torch.from_numpy(np.ascontiguousarray(ep.array("rgb", s, e)))
-        depth = torch.from_numpy(np.ascontiguousarray(ep.array("depth", s, e)).astype(np.float32))
+        rgb = torch.from_numpy(np.ascontiguousarray(ep.array("rgb", s, e))).to(dev)
+        depth = torch.from_numpy(np.ascontiguousarray(ep.array("depth", s, e)).astype(np.float32)).to(dev)
         for k, v in perception.features(rgb, depth).items():
-            out.setdefault(k, []).append(v.float().numpy())
+            out.setdefault(k, []).append(v.float().cpu().numpy())
+        if progress is not None:
+            progress(e, len(ep))
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}

@@ -6,15 +6,24 @@ width, the input size that yields the grid (``grid * patch``), how to preprocess
 ``(B, H_p * W_p, C)`` patch tokens in row-major order with every prefix token (CLS, registers)
 removed. Encoders are frozen: no parameter requires grad and the module stays in eval mode even when
 a parent calls ``train()`` (DINOv3's RoPE jitters coordinates in train mode).
+
+Precision: encoders that set ``autocast_ok`` (the ViTs) run ``encode`` under ``torch.autocast`` on
+CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.device``); ``precision = "float32"`` on an
+encoder turns that off for exactness checks. Preprocessing always runs in float32 and the tokens are
+returned as float32. ``memo`` (a ``FeatureMemo``, set by the workbench) makes every distinct input
+image go through the network at most once.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..device import autocast, encoder_autocast_dtype, precision_name
 from ..types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -30,6 +39,10 @@ class FrozenEncoder(nn.Module):
     out_dim: int = 0
     n_prefix: int = 0  # prefix tokens the underlying model emits before the patch tokens
     in_channels: int = 3  # channels of the preprocessed input
+    autocast_ok: bool = False  # run encode under autocast on CUDA ("auto" precision): the ViT encoders
+    precision: str = "auto"  # auto | float32 | bfloat16 | float16 (stereopatch.device)
+    preprocess_version: int = 1  # bump when this class's preprocessing changes meaning (feature cache key)
+    memo: Any = None  # a FeatureMemo: each distinct raw input encoded at most once (workbench)
 
     def __init__(self, grid: tuple[int, int]):
         super().__init__()
@@ -78,19 +91,52 @@ class FrozenEncoder(nn.Module):
         """Preprocessed input -> ``(B, N_p, out_dim)`` patch tokens, prefix tokens removed."""
         raise NotImplementedError
 
+    def preprocess_signature(self) -> dict[str, Any]:
+        """What the preprocessing depends on, for the feature-cache key: class, version, input size
+        and the class's constants (``_preprocess_constants``)."""
+        return {"class": type(self).__name__, "version": int(self.preprocess_version),
+                "input_size": list(self.input_size()), "patch": int(self.patch), **self._preprocess_constants()}
+
+    def _preprocess_constants(self) -> dict[str, Any]:
+        return {}
+
+    # -- precision -------------------------------------------------------------------------------
+    def autocast_dtype(self, device: torch.device | None = None) -> torch.dtype | None:
+        """The dtype ``encode`` runs in on ``device`` (default: where the weights are); None = float32."""
+        if device is None:
+            p = next(iter(self.parameters()), None)
+            device = p.device if p is not None else torch.device("cpu")
+        if self.precision == "auto" and not self.autocast_ok:
+            return None
+        return encoder_autocast_dtype(device, self.precision)
+
+    def precision_used(self, device: torch.device | None = None) -> str:
+        """``float32``, ``bfloat16`` or ``float16``: the precision of this encoder's features on ``device``."""
+        return precision_name(self.autocast_dtype(device))
+
     micro_batch: int = 8  # images per preprocess + encode pass (see forward)
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
-        """Raw observations ``(B, ...)`` -> tokens ``(B, N_p, C)``. Large batches run in slices of
+        """Raw observations ``(B, ...)`` -> tokens ``(B, N_p, C)`` float32. Large batches run in slices of
         ``micro_batch`` images: the per-image work of these encoders gains nothing from more images at
         once, while full-resolution intermediates of many images fall out of the CPU caches
-        (measured: a batch of 32 compact encodings costs up to 2x more per image than slices of 8)."""
+        (measured: a batch of 32 compact encodings costs up to 2x more per image than slices of 8).
+        With a ``memo`` attached, inputs it has seen are not encoded again."""
+        if self.memo is not None:
+            return self.memo.encode(self, raw)
+        return self.encode_raw(raw)
+
+    def encode_raw(self, raw: torch.Tensor) -> torch.Tensor:
+        """``forward`` without the memo: always runs the network."""
         if raw.shape[0] > self.micro_batch > 0:
-            return torch.cat([self(raw[s:s + self.micro_batch]) for s in range(0, raw.shape[0], self.micro_batch)])
+            return torch.cat([self.encode_raw(raw[s:s + self.micro_batch])
+                              for s in range(0, raw.shape[0], self.micro_batch)])
         x = self.preprocess(raw)
         self.check_input(x)
-        with torch.no_grad():
-            return self.check_output(self.encode(x))
+        dtype = self.autocast_dtype(x.device)
+        with torch.no_grad(), autocast(x.device, dtype):
+            out = self.encode(x)
+        return self.check_output(out.float())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,6 +154,11 @@ def rgb_to_float(rgb: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if tuple(x.shape[-2:]) != tuple(size):
         x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
     return x
+
+
+def rgb_constants() -> dict[str, Any]:
+    """The RGB preprocessing constants (ImageNet mean/std) for ``preprocess_signature``."""
+    return {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD), "resize": "bilinear-antialias"}
 
 
 def imagenet_normalize(x: torch.Tensor) -> torch.Tensor:

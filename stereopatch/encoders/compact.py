@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import EncoderConfig
-from .base import FrozenEncoder, lower_nanmedian, resize_depth, rgb_normalized
+from .base import FrozenEncoder, lower_nanmedian, resize_depth, rgb_constants, rgb_normalized
 
 
 def _strides(patch: int, layers: int) -> list[int]:
@@ -98,6 +98,9 @@ class CompactRGBEncoder(_CompactBase):
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
         return rgb_normalized(x, self.input_size())
 
+    def _preprocess_constants(self) -> dict:
+        return rgb_constants()
+
 
 class CompactDepthEncoder(_CompactBase):
     """Seeded conv stem over two depth channels: normalised metric depth and the validity mask.
@@ -112,6 +115,11 @@ class CompactDepthEncoder(_CompactBase):
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int]):
         super().__init__(cfg, grid, in_ch=2)
+
+    def _preprocess_constants(self) -> dict:
+        c = self.cfg
+        return {"depth_norm": c.depth_norm, "depth_scale": float(c.depth_scale), "depth_range": list(c.depth_range),
+                "clip": [-10.0, 10.0] if c.depth_norm == "table" else [-1.5, 1.5], "resize": "valid-area"}
 
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
         z, m = resize_depth(x, self.input_size())  # (B, h, w) each

@@ -85,12 +85,17 @@ DEFM_SPECS: dict[str, DeFMSpec] = {
     "vits14": DeFMSpec("defm_vit_s14", embed_dim=384, depth=12, num_heads=6),
     "vitl14": DeFMSpec("defm_vit_l14", embed_dim=1024, depth=24, num_heads=16),
 }
+# not released models: a tiny ViT of the same structure that tests and benchmarks save with random
+# weights (encoders.testing); accepted by resolve_spec, never offered as a choice
+TEST_SPECS: dict[str, DeFMSpec] = {
+    "tiny14": DeFMSpec("defm_vit_tiny14", embed_dim=32, depth=2, num_heads=2, pos_grid=4, block_chunks=2),
+}
 
 
 def resolve_spec(variant: str) -> DeFMSpec:
     """The spec of ``variant`` (``vits14`` or ``vitl14``); unknown names list the known ones."""
     try:
-        return DEFM_SPECS[variant]
+        return DEFM_SPECS[variant] if variant in DEFM_SPECS else TEST_SPECS[variant]
     except KeyError:
         raise ValueError(f"unknown DeFM variant {variant!r}; known: {', '.join(sorted(DEFM_SPECS))}") from None
 
@@ -365,6 +370,8 @@ def defm_depth_channels(depth: torch.Tensor) -> torch.Tensor:
 def defm_preprocess(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """``(B, H, W)`` metres -> ``(B, 3, h, w)`` float32 DeFM input: 3-channel normalisation at the
     native resolution, bilinear antialiased resize to ``size = (h, w)``, DeFM mean/std."""
+    if depth.device.type == "mps":  # MPS has no float64: compute on the CPU, hand the result back
+        return defm_preprocess(depth.cpu(), size).to(depth.device)
     x = defm_depth_channels(depth)  # (B, 3, H, W) float64
     if tuple(x.shape[-2:]) != tuple(size):
         x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
@@ -389,6 +396,7 @@ class DeFMEncoder(FrozenEncoder):
     modality = "depth"
     in_channels = 3
     n_prefix = 1  # CLS; DeFM has no register tokens
+    autocast_ok = True
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int], *, spec: DeFMSpec | None = None):
         super().__init__(grid)
@@ -403,6 +411,10 @@ class DeFMEncoder(FrozenEncoder):
 
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
         return defm_preprocess(x, self.input_size())
+
+    def _preprocess_constants(self) -> dict:
+        return {"mean": list(DEFM_MEAN), "std": list(DEFM_STD), "max_depth_c1": DEFM_MAX_DEPTH_C1,
+                "max_depth_c2": DEFM_MAX_DEPTH_C2, "resize": "bilinear-antialias", "compute": "float64"}
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)

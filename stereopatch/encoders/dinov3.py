@@ -24,7 +24,7 @@ import os
 import torch
 
 from ..config import EncoderConfig
-from .base import FrozenEncoder, rgb_normalized
+from .base import FrozenEncoder, rgb_constants, rgb_normalized
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"
 _WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
@@ -97,6 +97,7 @@ class DINOv3Encoder(FrozenEncoder):
 
     modality = "rgb"
     in_channels = 3
+    autocast_ok = True
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int]):
         super().__init__(grid)
@@ -112,6 +113,9 @@ class DINOv3Encoder(FrozenEncoder):
 
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
         return rgb_normalized(x, self.input_size())
+
+    def _preprocess_constants(self) -> dict:
+        return rgb_constants()
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)

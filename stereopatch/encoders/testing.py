@@ -45,6 +45,21 @@ def save_random_defm(path: str | Path, variant: str = "vits14", seed: int = 0) -
     return p
 
 
+def tiny_paper_perception(directory: str | Path, grid: tuple[int, int] = (20, 40), seed: int = 0):
+    """The ``paper`` preset's perception on *tiny* random DINOv3 / DeFM models of the real structure
+    (patch 16 / 14, registers, SwiGLU, the strict loaders) saved under ``directory``: the paper's code
+    paths at test speed. Returns the PerceptionConfig."""
+    import dataclasses
+
+    from ..config import paper_perception
+
+    d = Path(directory)
+    dv3 = save_random_dinov3(d / "dinov3_tiny", size="tiny", seed=seed)
+    defm = save_random_defm(d / "defm_vit_tiny14.pth", variant="tiny14", seed=seed)
+    per = paper_perception(dinov3_path=str(dv3), defm_path=str(defm))
+    return dataclasses.replace(per, grid=tuple(grid), depth=dataclasses.replace(per.depth, variant="tiny14"))
+
+
 def paper_perception_with(directory: str | Path, dinov3: str | None = None, defm: str | None = None):
     """The ``paper`` preset's perception on the given DINOv3 directory / DeFM ``.pth``; whichever is
     not given is replaced by random weights of the real architecture saved under ``directory``.

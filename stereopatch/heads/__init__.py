@@ -3,6 +3,6 @@
 
 from .act import ACTHead
 from .diffusion import DiffusionHead
-from .observation import ObservationSequence, pool_token_groups, pooled_grid
+from .observation import ObservationSequence, ObsLayout, pool_token_groups, pooled_grid
 
-__all__ = ["ACTHead", "DiffusionHead", "ObservationSequence", "pool_token_groups", "pooled_grid"]
+__all__ = ["ACTHead", "DiffusionHead", "ObservationSequence", "ObsLayout", "pool_token_groups", "pooled_grid"]

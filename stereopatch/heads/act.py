@@ -145,16 +145,24 @@ class ACTHead(nn.Module):
         mu, logvar = self.latent_params(x[:, 0]).chunk(2, dim=-1)
         return mu, logvar
 
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The training randomness of ``batch_size`` samples, ``{"eps": (B, latent)}`` (the CVAE
+        reparameterisation noise), drawn on the CPU exactly as ``loss`` draws it without ``noise``."""
+        return {"eps": torch.randn((batch_size, self.latent_dim), generator=generator)}
+
     def forward(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor | None = None,
                 actions: torch.Tensor | None = None, action_mask: torch.Tensor | None = None,
-                generator: torch.Generator | None = None):
+                generator: torch.Generator | None = None, eps: torch.Tensor | None = None):
         B = O.shape[0]
         if actions is not None:
             if state is None:
                 raise ValueError("ACT training needs the state for the CVAE encoder")
             mu, logvar = self.posterior(state, actions, action_mask)
-            eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-            z = mu + torch.exp(0.5 * logvar) * eps
+            if eps is None:
+                eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            elif tuple(eps.shape) != tuple(mu.shape):
+                raise ValueError(f"ACT noise eps must be {tuple(mu.shape)}, got {tuple(eps.shape)}")
+            z = mu + torch.exp(0.5 * logvar) * eps.to(device=mu.device, dtype=mu.dtype)
         else:
             mu = logvar = None
             z = O.new_zeros(B, self.latent_dim)
@@ -172,13 +180,20 @@ class ACTHead(nn.Module):
         return self(O, pos)[0]
 
     def loss(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor, actions: torch.Tensor,
-             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """``{"loss", "l1", "kl"}`` for demonstrated ``actions (B, chunk, A)`` (normalised)."""
-        pred, mu, logvar = self(O, pos, state, actions, action_mask, generator)
+             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+             noise: dict[str, torch.Tensor] | None = None, valid_steps: float | None = None) -> dict[str, torch.Tensor]:
+        """``{"loss", "l1", "kl"}`` for demonstrated ``actions (B, chunk, A)`` (normalised).
+
+        ``noise``: ``draw_noise``'s draw (else drawn from ``generator``); ``valid_steps``: the number of
+        real (sample, step) pairs the masked L1 is averaged over (default: this batch's), so that
+        data-parallel shards of one batch average to the whole batch's loss."""
+        pred, mu, logvar = self(O, pos, state, actions, action_mask, generator,
+                                eps=None if noise is None else noise["eps"])
         err = (pred - actions).abs()  # (B, chunk, A)
         if action_mask is not None:
             m = action_mask.to(err.dtype)[..., None]
-            l1 = (err * m).sum() / (m.sum() * err.shape[-1]).clamp_min(1.0)
+            n = m.sum() if valid_steps is None else torch.as_tensor(float(valid_steps), dtype=err.dtype)
+            l1 = (err * m).sum() / (n * err.shape[-1]).clamp_min(1.0)
         else:
             l1 = err.mean()
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()

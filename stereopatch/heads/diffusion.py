@@ -5,9 +5,16 @@
   convolves over time (kernel 5, GroupNorm, Mish), halves the horizon at every level but the last
   (``down_dims`` widths), and every residual block is FiLM-modulated (per-channel scale and bias)
   by ``[step embedding ; observation feature]``.
-- Observation feature: every ``O_t`` token (+ its learned position) is layer-normalised and
-  compressed to ``token_code`` channels, the codes are flattened over all tokens (so spatial
-  layout is kept, like the paper's flattened keypoint features) and mapped to ``cond_dim``.
+- Observation feature (``obs_encoder``), from the layer-normalised ``O_t`` tokens (+ their learned
+  positions):
+  - ``token_code``: every token compressed to ``token_code`` channels, the codes flattened over all
+    tokens (spatial layout kept) and mapped to ``cond_dim``;
+  - ``spatial_softmax`` (Chi et al.'s image readout, the ``paper`` preset): per observation step,
+    each perception token grid goes through a spatial softmax (``keypoints`` learned 1x1
+    projections, a softmax over the grid per keypoint, the expected (x, y) cell centre in [-1, 1])
+    and a linear map to ``obs_feature_dim``; the wrist tokens are flattened and mapped to
+    ``obs_feature_dim``; the state token is kept as is. The per-step vectors are concatenated over
+    the observation steps: that is the global condition, as in Chi et al. (``obs_as_global_cond``).
 - Training: epsilon prediction, DDPM forward process with ``train_steps`` (100) steps on the
   squared-cosine schedule (beta capped at 0.999); loss = MSE(eps_hat, eps).
 - Sampling: DDIM with any number of steps (4 fast, 100 slow), "trailing" timestep spacing (the
@@ -44,6 +51,62 @@ def ddim_timesteps(train_steps: int, steps: int) -> list[int]:
     if not 1 <= steps <= train_steps:
         raise ValueError(f"DDIM steps must be in 1..{train_steps}, got {steps}")
     return [int(round(train_steps - i * train_steps / steps)) - 1 for i in range(steps)]
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoints of a token grid: ``(B, h*w, C)`` row-major -> ``(B, 2K)`` expected (x, y) per keypoint.
+
+    ``K`` learned linear projections score every cell; a softmax over the cells per keypoint gives an
+    attention map whose expected cell centre (x and y in [-1, 1], cell centres of the grid) is the
+    keypoint. This is the pooling Chi et al. put on their ResNet feature maps in place of global
+    average pooling, here applied to the perception token grid."""
+
+    def __init__(self, in_dim: int, grid: tuple[int, int], keypoints: int):
+        super().__init__()
+        h, w = grid
+        self.grid, self.keypoints = (int(h), int(w)), int(keypoints)
+        self.score = nn.Linear(in_dim, keypoints)
+        ys = torch.linspace(-1.0, 1.0, h) if h > 1 else torch.zeros(1)
+        xs = torch.linspace(-1.0, 1.0, w) if w > 1 else torch.zeros(1)
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+        self.register_buffer("coords", torch.stack([xx.flatten(), yy.flatten()], dim=-1), persistent=False)  # (N, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.score(x).softmax(dim=1)  # (B, N, K): one distribution over the cells per keypoint
+        kp = torch.einsum("bnk,nd->bkd", a, self.coords.to(a.dtype))  # (B, K, 2)
+        return kp.flatten(1)
+
+
+class SpatialSoftmaxCondition(nn.Module):
+    """``spatial_softmax`` observation readout (module docstring): ``O (B, N_o, D)`` laid out as
+    ``layout`` -> ``(B, n_steps * (groups * F + F + D))`` with ``F = obs_feature_dim``."""
+
+    def __init__(self, cfg: DPConfig, layout):
+        super().__init__()
+        D, F = cfg.token_dim, cfg.obs_feature_dim
+        self.layout = layout
+        n_grid = layout.grid[0] * layout.grid[1]
+        self.n_grid = n_grid
+        self.keypoints = nn.ModuleList(SpatialSoftmax(D, layout.grid, cfg.keypoints) for _ in range(layout.groups))
+        self.kp_out = nn.ModuleList(nn.Linear(2 * cfg.keypoints, F) for _ in range(layout.groups))
+        self.wrist_out = nn.Linear(layout.n_wrist * D, F) if layout.n_wrist else None
+        self.out_dim = layout.n_steps * (layout.groups * F + (F if layout.n_wrist else 0) + D)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        L = self.layout
+        B = x.shape[0]
+        steps = x.view(B, L.n_steps, L.n_step, x.shape[-1])
+        parts = []
+        for s in range(L.n_steps):
+            o = steps[:, s]  # (B, n_step, D)
+            for g in range(L.groups):
+                grid_tokens = o[:, g * self.n_grid:(g + 1) * self.n_grid]
+                parts.append(torch.relu(self.kp_out[g](self.keypoints[g](grid_tokens))))
+            if self.wrist_out is not None:
+                w = o[:, L.n_perception:L.n_perception + L.n_wrist].flatten(1)
+                parts.append(torch.relu(self.wrist_out(w)))
+            parts.append(o[:, -1])  # the state embedding e_s(s_t)
+        return torch.cat(parts, dim=-1)
 
 
 def horizon_multiple(cfg: DPConfig) -> int:
@@ -145,38 +208,71 @@ class DiffusionHead(nn.Module):
     """DP over ``O_t (B, N_o, token_dim)`` with positions ``pos (N_o, token_dim)``; actions over the
     horizon ``(B, H, A)`` in normalised units."""
 
-    def __init__(self, cfg: DPConfig, n_obs_tokens: int, action_dim: int, horizon: int):
+    def __init__(self, cfg: DPConfig, n_obs_tokens: int, action_dim: int, horizon: int, layout=None):
+        """``layout`` (an ``ObsLayout``) tells the ``spatial_softmax`` readout where the perception
+        grids, wrist tokens and state sit in ``O_t``; ``token_code`` needs only ``n_obs_tokens``."""
         super().__init__()
         if horizon % horizon_multiple(cfg):
             raise ValueError(f"DP horizon {horizon} must be a multiple of {horizon_multiple(cfg)} "
                              f"for down_dims {tuple(cfg.down_dims)}")
         self.cfg, self.action_dim, self.horizon = cfg, action_dim, horizon
         self.obs_norm = nn.LayerNorm(cfg.token_dim)
-        self.obs_code = nn.Linear(cfg.token_dim, cfg.token_code)
-        self.obs_feature = nn.Sequential(nn.Linear(n_obs_tokens * cfg.token_code, cfg.cond_dim), nn.Mish())
-        self.unet = TemporalUNet(action_dim, cfg.cond_dim, cfg)
+        if cfg.obs_encoder == "spatial_softmax":
+            if layout is None:
+                raise ValueError("the spatial_softmax observation readout needs the O_t layout (ObsLayout)")
+            self.readout = SpatialSoftmaxCondition(cfg, layout)
+            global_dim = self.readout.out_dim
+        elif cfg.obs_encoder == "token_code":
+            self.obs_code = nn.Linear(cfg.token_dim, cfg.token_code)
+            self.obs_feature = nn.Sequential(nn.Linear(n_obs_tokens * cfg.token_code, cfg.cond_dim), nn.Mish())
+            global_dim = cfg.cond_dim
+        else:
+            raise ValueError(f"unknown DP obs_encoder {cfg.obs_encoder!r}; known: token_code, spatial_softmax")
+        self.global_dim = global_dim
+        self.unet = TemporalUNet(action_dim, global_dim, cfg)
         self.register_buffer("alphas_cumprod", squared_cosine_alphas_cumprod(cfg.train_steps), persistent=False)
 
     def condition(self, O: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """Global condition ``(B, cond_dim)`` from the observation sequence."""
-        code = self.obs_code(self.obs_norm(O + pos))  # (B, N_o, code)
-        return self.obs_feature(code.flatten(1))
+        """Global condition ``(B, global_dim)`` from the observation sequence."""
+        x = self.obs_norm(O + pos)  # (B, N_o, D)
+        if self.cfg.obs_encoder == "spatial_softmax":
+            return self.readout(x)
+        return self.obs_feature(self.obs_code(x).flatten(1))  # codes (B, N_o, code) flattened
+
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The training randomness of ``batch_size`` samples on the CPU, drawn exactly as ``loss``
+        draws it without ``noise``: diffusion steps ``{"t": (B,)}`` then ``{"eps": (B, H, A)}``."""
+        t = torch.randint(0, self.cfg.train_steps, (batch_size,), generator=generator)
+        eps = torch.randn((batch_size, self.horizon, self.action_dim), generator=generator)
+        return {"t": t, "eps": eps}
 
     def loss(self, O: torch.Tensor, pos: torch.Tensor, actions: torch.Tensor,
-             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """``{"loss", "mse"}``: epsilon-prediction MSE at uniformly drawn steps for ``actions (B, H, A)``."""
+             action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+             noise: dict[str, torch.Tensor] | None = None, valid_steps: float | None = None) -> dict[str, torch.Tensor]:
+        """``{"loss", "mse"}``: epsilon-prediction MSE at uniformly drawn steps for ``actions (B, H, A)``.
+
+        ``noise``: ``draw_noise``'s draw (else drawn from ``generator``); ``valid_steps``: the number of
+        real (sample, step) pairs the masked MSE is averaged over (default: this batch's)."""
         B = actions.shape[0]
         if tuple(actions.shape[1:]) != (self.horizon, self.action_dim):
             raise ValueError(f"DP loss expects actions (B, {self.horizon}, {self.action_dim}), got {tuple(actions.shape)}")
         cond = self.condition(O, pos)
-        t = torch.randint(0, self.cfg.train_steps, (B,), generator=generator, device=actions.device)
-        eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+        if noise is None:
+            t = torch.randint(0, self.cfg.train_steps, (B,), generator=generator, device=actions.device)
+            eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+        else:
+            t = noise["t"].to(actions.device)
+            eps = noise["eps"].to(device=actions.device, dtype=actions.dtype)
+            if tuple(t.shape) != (B,) or tuple(eps.shape) != tuple(actions.shape):
+                raise ValueError(f"DP noise must be t {(B,)} and eps {tuple(actions.shape)}, got "
+                                 f"{tuple(t.shape)} and {tuple(eps.shape)}")
         ab = self.alphas_cumprod[t][:, None, None]
         x_t = ab.sqrt() * actions + (1 - ab).sqrt() * eps
         err = (self.unet(x_t, t, cond) - eps).pow(2)
         if action_mask is not None:
             m = action_mask.to(err.dtype)[..., None]
-            mse = (err * m).sum() / (m.sum() * err.shape[-1]).clamp_min(1.0)
+            n = m.sum() if valid_steps is None else torch.as_tensor(float(valid_steps), dtype=err.dtype)
+            mse = (err * m).sum() / (n * err.shape[-1]).clamp_min(1.0)
         else:
             mse = err.mean()
         return {"loss": mse, "mse": mse}
@@ -229,4 +325,4 @@ class DiffusionHead(nn.Module):
         return x
 
 
-__all__ = ["DiffusionHead", "TemporalUNet", "ddim_timesteps", "squared_cosine_alphas_cumprod", "horizon_multiple"]
+__all__ = ["DiffusionHead", "SpatialSoftmax", "TemporalUNet", "ddim_timesteps", "squared_cosine_alphas_cumprod", "horizon_multiple"]

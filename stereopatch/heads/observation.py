@@ -11,6 +11,7 @@ them once before compressing the tokens.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +39,25 @@ def pool_token_groups(T: torch.Tensor, grid: tuple[int, int], groups: int, facto
     return x.flatten(2).transpose(1, 2).reshape(B, -1, C)
 
 
+@dataclass(frozen=True)
+class ObsLayout:
+    """Where each kind of token sits in ``O_t``: per observation step, ``groups`` perception grids of
+    ``grid`` (after pooling) tokens each, then ``n_wrist`` wrist tokens, then the state token."""
+
+    n_steps: int
+    groups: int
+    grid: tuple[int, int]
+    n_wrist: int
+
+    @property
+    def n_perception(self) -> int:
+        return self.groups * self.grid[0] * self.grid[1]
+
+    @property
+    def n_step(self) -> int:
+        return self.n_perception + self.n_wrist + 1
+
+
 class ObservationSequence(nn.Module):
     """Builds ``O_t (B, T_o * N_step, D)`` from perception tokens, wrist tokens and normalised state;
     ``self.pos (T_o * N_step, D)`` holds their learned positional embeddings.
@@ -59,6 +79,7 @@ class ObservationSequence(nn.Module):
         self.proj = nn.Linear(in_dim, width)  # perception tokens -> D
         self.state_embed = nn.Linear(state_dim, width)  # e_s
         self.pos = nn.Parameter(torch.randn(self.n_tokens, width) * 0.02)
+        self.layout = ObsLayout(n_obs_steps, groups, (h, w), n_wrist)
 
     def forward(self, T: torch.Tensor, W: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """``T (B, T_o, N_out, C)``, ``W (B, T_o, N_w, D)``, ``s (B, T_o, S)`` -> ``(B, T_o N_step, D)``."""

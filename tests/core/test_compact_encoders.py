@@ -93,8 +93,9 @@ def test_large_batches_run_in_micro_batches_with_the_same_tokens(kind):
     x = (torch.randint(0, 256, (B, 64, 128, 3), generator=g, dtype=torch.uint8) if kind == "compact_rgb"
          else 0.5 + torch.rand(B, 64, 128, generator=g))
     calls = []
-    enc.register_forward_pre_hook(lambda m, a: calls.append(a[0].shape[0]))
+    pre = enc.preprocess
+    enc.preprocess = lambda raw: (calls.append(raw.shape[0]), pre(raw))[1]
     out = enc(x)
-    assert calls == [B, enc.micro_batch, enc.micro_batch, 3]  # the outer call, then three slices
+    assert calls == [enc.micro_batch, enc.micro_batch, 3]  # three slices through the network
     singles = torch.cat([enc(x[i:i + 1]) for i in range(B)])
     torch.testing.assert_close(out, singles, atol=1e-5, rtol=1e-5)

@@ -1,3 +1,4 @@
+import dataclasses
 import warnings
 
 import numpy as np
@@ -33,7 +34,7 @@ def test_cached_features_equal_direct_computation(tmp_path, perception):
     cache = FeatureCache(tmp_path / "cache", perception, batch_size=4)
     a = cache.get(ep)
     b = cache.get(ep)
-    assert cache.stats == {"hits": 1, "misses": 1, "rebuilt_corrupt": 0}
+    assert cache.stats == {"hits": 1, "misses": 1, "rebuilt_corrupt": 0, "stale_removed": 0}
     direct = perception.features(torch.from_numpy(ep.array("rgb")), torch.from_numpy(ep.array("depth")))
     for k in ("rgb", "depth"):
         assert a[k].shape == (6, 200, 64)
@@ -93,3 +94,121 @@ def test_raw_rgbd_variant_caches_raw_patches(tmp_path):
     ep = _episode(tmp_path / "ep0", frames=3)
     feats = compute_episode_features(p, ep)
     assert set(feats) == {"raw"} and feats["raw"].shape == (3, 200, 80)
+
+
+# ----------------------------------------------------------------------------------------------
+# keys follow weights, preprocessing and precision; one-frame reads; stale entries
+
+
+@pytest.fixture
+def tiny_paper_dir(tmp_path):
+    pytest.importorskip("transformers")
+    from stereopatch.encoders.testing import tiny_paper_perception
+
+    return tiny_paper_perception(tmp_path / "enc", grid=(10, 20))
+
+
+def test_a_changed_encoder_weight_file_is_another_key(tmp_path, tiny_paper_dir):
+    from stereopatch.encoders.testing import save_random_defm
+
+    ep = _episode(tmp_path / "ep0", frames=3)
+    a = Perception(tiny_paper_dir)
+    cache_a = FeatureCache(tmp_path / "cache", a)
+    fa = cache_a.get(ep)
+    save_random_defm(tiny_paper_dir.depth.path, variant="tiny14", seed=7)  # the same file, other weights
+    b = Perception(tiny_paper_dir)
+    cache_b = FeatureCache(tmp_path / "cache", b)
+    assert cache_b.key != cache_a.key
+    fb = cache_b.get(ep)
+    assert cache_b.stats["misses"] == 1 and cache_b.stats["hits"] == 0  # never served the old entry
+    np.testing.assert_array_equal(fa["rgb"], fb["rgb"])  # the RGB encoder did not change
+    assert not np.allclose(fa["depth"], fb["depth"])
+    direct = b.features(torch.from_numpy(ep.array("rgb")), torch.from_numpy(ep.array("depth")))
+    np.testing.assert_allclose(fb["depth"], direct["depth"].numpy(), atol=1e-5)
+    # the weights, not where they live: the same weights elsewhere are the same key
+    import shutil
+
+    moved = tmp_path / "moved.pth"
+    shutil.copy(tiny_paper_dir.depth.path, moved)
+    c = Perception(dataclasses.replace(tiny_paper_dir, depth=dataclasses.replace(tiny_paper_dir.depth, path=str(moved))))
+    assert perception_key(c) == cache_b.key
+
+
+def test_a_changed_preprocessing_is_another_key(tmp_path, tiny_paper_dir, monkeypatch):
+    import stereopatch.encoders.defm as defm
+    from stereopatch.encoders.compact import CompactDepthEncoder
+
+    ep = _episode(tmp_path / "ep0", frames=2)
+    base = Perception(tiny_paper_dir)
+    key0 = perception_key(base)
+    f0 = FeatureCache(tmp_path / "cache", base).get(ep)
+    monkeypatch.setattr(defm, "DEFM_MEAN", (0.3, 0.5, 0.5))  # another depth normalisation
+    other = Perception(tiny_paper_dir)
+    assert perception_key(other) != key0
+    f1 = FeatureCache(tmp_path / "cache", other).get(ep)
+    assert not np.allclose(f0["depth"], f1["depth"])
+    monkeypatch.undo()
+    assert perception_key(Perception(tiny_paper_dir)) == key0
+    # compact encoders: their preprocessing parameters and a version bump of the class
+    cfg = compact_perception("stereopatch")
+    k = perception_key(Perception(cfg))
+    assert perception_key(Perception(dataclasses.replace(cfg, depth=dataclasses.replace(cfg.depth, depth_scale=0.1)))) != k
+    monkeypatch.setattr(CompactDepthEncoder, "preprocess_version", 99)
+    assert perception_key(Perception(cfg)) != k
+
+
+def test_the_precision_used_is_part_of_the_key(tiny_paper_dir):
+    p = Perception(tiny_paper_dir)
+    k32 = perception_key(p)
+    p.depth_encoder.precision = "bfloat16"
+    assert perception_key(p) != k32
+    p.depth_encoder.precision = "auto"
+    assert perception_key(p) == k32
+    assert perception_key(p, device="cpu") == k32
+
+
+def test_one_frame_reads_are_verified(tmp_path, perception):
+    ep = _episode(tmp_path / "ep0", frames=5)
+    cache = FeatureCache(tmp_path / "cache", perception)
+    assert cache.frame(ep, 2) is None and not cache.has(ep)  # nothing stored: never computes
+    full = cache.get(ep)
+    for t in (0, 2, 4):
+        one = cache.frame(ep, t)
+        assert set(one) == {"rgb", "depth"}
+        for k in one:
+            np.testing.assert_array_equal(one[k], full[k][t])
+    path = cache.path_for(ep)
+    raw = bytearray(path.read_bytes())
+    raw[-8] ^= 0xFF  # inside the last frame of the last tensor
+    path.write_bytes(bytes(raw))
+    with pytest.warns(UserWarning, match="cannot serve frame 4"):
+        assert cache.frame(ep, 4) is None
+    assert cache.frame(ep, 0) is not None  # other frames still verify
+
+
+def test_entries_of_an_earlier_version_of_an_episode_are_removed(tmp_path, perception):
+    import shutil
+
+    ep = _episode(tmp_path / "ep0", seed=0)
+    cache = FeatureCache(tmp_path / "cache", perception)
+    cache.get(ep)
+    old = cache.path_for(ep)
+    shutil.rmtree(tmp_path / "ep0")
+    ep2 = _episode(tmp_path / "ep0", seed=3)  # re-recorded in the same folder
+    cache.get(ep2)
+    assert not old.exists() and cache.path_for(ep2).exists()
+    assert cache.stats["stale_removed"] == 1
+    # another episode of the same name elsewhere is not touched
+    ep3 = _episode(tmp_path / "other" / "ep0", seed=4)
+    cache.get(ep3)
+    assert cache.path_for(ep2).exists() and cache.stats["stale_removed"] == 1
+
+
+def test_default_root_follows_the_environment(monkeypatch, tmp_path):
+    from stereopatch.data.cache import default_cache_dir
+
+    monkeypatch.setenv("STEREOPATCH_FEATURE_CACHE", str(tmp_path / "x"))
+    assert default_cache_dir() == tmp_path / "x"
+    monkeypatch.delenv("STEREOPATCH_FEATURE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "stereopatch" / "features"

@@ -43,7 +43,7 @@ def test_cached_and_uncached_training_give_the_same_loss_curve(episodes, tmp_pat
     np.testing.assert_allclose(_curve(a), _curve(b), rtol=1e-4, atol=1e-6)
     # a second cached run reads the cache instead of recomputing
     c = train(_tiny(), [episodes], str(tmp_path / "cached2"), TC, cache_dir=str(tmp_path / "cache"), progress=False)
-    assert c["cache"] == {"hits": 3, "misses": 0, "rebuilt_corrupt": 0}
+    assert c["cache"] == {"hits": 3, "misses": 0, "rebuilt_corrupt": 0, "stale_removed": 0}
     np.testing.assert_allclose(_curve(a), _curve(c), rtol=1e-5, atol=1e-7)
 
 

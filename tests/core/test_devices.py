@@ -1,0 +1,105 @@
+"""Device selection: ``--device auto|cpu|cuda[:N]|mps`` on every command, refused at once (exit 2, one
+line naming the device and why) when this machine does not have it; encoder precision rules."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stereopatch.device import (DeviceError, encoder_autocast_dtype, local_device, precision_name, resolve_device,
+                                to_device)
+
+HAS_CUDA = torch.cuda.is_available()
+HAS_MPS = bool(getattr(torch.backends, "mps", None) and torch.backends.mps.is_available())
+MISSING = "cuda:99"  # no machine this runs on has a hundred GPUs
+
+
+def test_resolve_device_names_what_exists():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device(" CPU ") == torch.device("cpu")
+    auto = resolve_device("auto")
+    assert auto == (torch.device("cuda", 0) if HAS_CUDA else torch.device("mps") if HAS_MPS else torch.device("cpu"))
+    assert resolve_device(None) == auto
+    assert resolve_device(torch.device("cpu")) == torch.device("cpu")
+    if HAS_CUDA:
+        assert resolve_device("cuda") == torch.device("cuda", 0)
+
+
+def test_unavailable_or_unknown_devices_are_refused_with_the_reason():
+    with pytest.raises(DeviceError, match=r"'cuda:99' is not available") as ei:
+        resolve_device(MISSING)
+    assert ("CUDA device(s) visible" if HAS_CUDA else "--device cpu") in str(ei.value)
+    if not HAS_CUDA:
+        with pytest.raises(DeviceError, match="no CUDA support|no CUDA GPU is visible"):
+            resolve_device("cuda")
+    if not HAS_MPS:
+        with pytest.raises(DeviceError, match="MPS needs Apple silicon"):
+            resolve_device("mps")
+    with pytest.raises(DeviceError, match="unknown device 'tpu'; use auto, cpu, cuda, cuda:N or mps"):
+        resolve_device("tpu")
+    with pytest.raises(DeviceError, match="index must be a number"):
+        resolve_device("cuda:x")
+    assert issubclass(DeviceError, ValueError)
+
+
+def test_local_device_of_a_data_parallel_worker():
+    assert local_device("cpu", 1) == torch.device("cpu")
+    if HAS_CUDA:
+        assert local_device("cuda", 0) == torch.device("cuda", 0)
+
+
+def test_encoder_precision_rules():
+    cpu = torch.device("cpu")
+    assert encoder_autocast_dtype(cpu, "auto") is None  # float32 on the CPU
+    assert encoder_autocast_dtype(cpu, "float32") is None
+    assert encoder_autocast_dtype(cpu, "bfloat16") is torch.bfloat16
+    assert encoder_autocast_dtype("cuda", "float32") is None  # exactness checks turn autocast off
+    with pytest.raises(ValueError, match="unknown encoder precision 'int8'"):
+        encoder_autocast_dtype(cpu, "int8")
+    assert precision_name(None) == "float32" and precision_name(torch.bfloat16) == "bfloat16"
+    if HAS_CUDA:
+        want = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        assert encoder_autocast_dtype("cuda", "auto") is want
+
+
+def test_to_device_moves_nested_batches():
+    b = {"a": torch.ones(2), "b": [torch.zeros(1), 3], "c": {"d": torch.arange(3)}}
+    out = to_device(b, torch.device("cpu"))
+    assert out["a"] is b["a"] and out["b"][1] == 3 and torch.equal(out["c"]["d"], torch.arange(3))
+
+
+def _stereopatch(argv):
+    from stereopatch.cli import main
+
+    return main(argv)
+
+
+def _workbench(argv):
+    from workbench.cli import main
+
+    return main(argv)
+
+
+# every command that runs a model; data paths do not exist: the device must be refused first
+COMMANDS = [
+    (_stereopatch, ["train", "--data", "/nonexistent", "--out", "/nonexistent/run"]),
+    (_stereopatch, ["features", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+]
+
+
+@pytest.mark.parametrize("run,argv", COMMANDS, ids=[" ".join(a[:1]) for _, a in COMMANDS])
+def test_every_command_refuses_an_unavailable_device(run, argv, capsys):
+    rc = run([*argv, "--device", MISSING])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"device '{MISSING}' is not available" in err
+    assert "Traceback" not in err and "nonexistent" not in err
+
+
+@pytest.mark.parametrize("run,argv", COMMANDS, ids=[" ".join(a[:1]) for _, a in COMMANDS])
+def test_every_command_documents_device(run, argv, capsys):
+    with pytest.raises(SystemExit) as ei:
+        run([argv[0], "--help"])
+    assert ei.value.code == 0
+    out = capsys.readouterr().out
+    assert "--device" in out and "cuda:N" in out
