@@ -143,6 +143,16 @@ def to_device(tensors: Any, device: torch.device, *, pin: bool | None = None) ->
     return tensors.to(device)
 
 
+def sync(device: torch.device | str) -> None:
+    """Wait for the work queued on a GPU (CUDA, MPS), so that a wall-clock reading taken next covers it
+    (stage timings); a no-op on the CPU."""
+    d = torch.device(device)
+    if d.type == "cuda":
+        torch.cuda.synchronize(d)
+    elif d.type == "mps":
+        torch.mps.synchronize()
+
+
 def describe(device: torch.device) -> dict[str, Any]:
     """JSON-ready facts about ``device`` (name, memory, torch build) for logs and benchmark output."""
     out: dict[str, Any] = {"device": str(device), "torch": torch.__version__}

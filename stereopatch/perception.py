@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from .config import PerceptionConfig
+from .device import sync
 from .controls import AppearanceOnly, GeometryOnly, LateConcat, PatchMLP, RawRGBDEmbed, RawRGBDPatches
 from .encoders import FrozenEncoder, build_encoder
 from .fusion import StereoPatchFusion
@@ -112,11 +113,13 @@ class Perception(nn.Module):
             t = time.perf_counter()
             out["rgb"] = self.rgb_encoder(rgb)  # (B, N_p, C_R)
             if timing is not None:
+                sync(rgb.device)  # GPU work is asynchronous: the stage ends when it has run
                 timing["rgb_encoder"] = (time.perf_counter() - t) * 1e3
         if self.depth_encoder is not None:
             t = time.perf_counter()
             out["depth"] = self.depth_encoder(depth)  # (B, N_p, C_D)
             if timing is not None:
+                sync(depth.device)
                 timing["depth_encoder"] = (time.perf_counter() - t) * 1e3
         if self.raw is not None:
             out["raw"] = self.raw(rgb, depth)  # (B, N_p, 5 c^2)
@@ -137,6 +140,7 @@ class Perception(nn.Module):
         else:
             T = self.control(R0, D0)
         if timing is not None:
+            sync(T.device)
             timing["fusion"] = (time.perf_counter() - t) * 1e3
         trace = None
         if capture:

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from .config import PolicyConfig
+from .device import sync
 from .heads.act import ACTHead
 from .heads.diffusion import DiffusionHead, horizon_multiple
 from .heads.observation import ObservationSequence
@@ -422,8 +423,12 @@ class Policy(nn.Module):
             T, trace = self._tokens(nets, f, capture, timing)
             t0 = time.perf_counter()
             W = self._wrist(nets, w)
+            if timing is not None:
+                sync(W.device)  # GPU work is asynchronous: each stage ends when it has run
             t1 = time.perf_counter()
             A = self._head(nets, T, W, self.normalizer.normalize_state(s), noise, steps)
+            if timing is not None:
+                sync(A.device)
             t2 = time.perf_counter()
         if timing is not None:
             timing["wrist"] = (t1 - t0) * 1e3

@@ -27,7 +27,8 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     # the model library: plain data, geometry, configuration, JSON
     ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
                              "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
-                             "stereopatch.executor", "stereopatch.validation"], False),
+                             "stereopatch.executor", "stereopatch.validation", "stereopatch.device",
+                             "stereopatch.distributed"], False),
     # sensors, data and the simulator
     ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
                       "stereopatch.encoders"], False),
@@ -40,7 +41,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library workflows", ["stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
                            "stereopatch.eval_report"], False),
     ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
-                              "stereopatch.cli"], False),
+                              "stereopatch.features", "stereopatch.cli"], False),
     # the workbench: shared helpers with no UI and no model state
     ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
                                "workbench.netutil", "workbench.access", "workbench.compute"], False),
@@ -48,7 +49,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
                            "workbench.rerun_web"], True),
     # what is loaded, cached and locked
-    ("workbench session", ["workbench.session"], False),
+    ("workbench session", ["workbench.session", "workbench.features"], False),
     # the two front ends over one Session
     ("workbench front ends", ["workbench.api", "workbench.viewer"], True),
     # processes
