@@ -113,7 +113,7 @@ def test_a_profile_does_not_hold_the_compute_lock_for_its_whole_run(session):
     t = threading.Thread(target=profile)
     t.start()
     try:
-        _wait(lambda: session.jobs.busy() or "budgets" in out)
+        _wait(lambda: session.progress["message"].startswith("profiling") or "budgets" in out)
         a = session.analysis("tiny_sp_g2", EP, 3)  # uncached: needs the compute lock
         assert a.actions.shape == (6, 4)
         assert t.is_alive(), "the analysis had to wait for the whole profile"

@@ -18,6 +18,8 @@ from servers import Served, chunked_upload
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from workbench.viewer.wsclient import HeadlessViewer
+
 pytestmark = pytest.mark.slow
 TOKEN = "tok-hardening-1"
 
@@ -78,6 +80,14 @@ def test_with_token_viser_is_closed_and_the_token_stays_out_of_logs_and_urls(app
         assert asyncio.run(_viewer_ws(vws)) == "closed 4403"  # no GUI for a client without the token
         assert httpx.get(s.api + "/api/health", params={"token": TOKEN}, timeout=10).status_code == 200
         links = httpx.get(s.api + "/api/links", headers={"X-Workbench-Token": TOKEN}, timeout=10).json()
+
+        async def data_tab() -> list[str]:  # what the viewer's Data tab shows (its links)
+            async with HeadlessViewer(f"{vws}/?token={TOKEN}") as v:
+                await v.wait_markdown("landing page", timeout=120)
+                return [c for c in v.markdown.values() if "landing page" in c]
+
+        tab = asyncio.run(data_tab())
+        assert tab and all(TOKEN not in c for c in tab), tab
         time.sleep(0.5)
     out = "".join(s.lines)
     assert "warning: --token puts the token on the command line" in out
@@ -86,18 +96,22 @@ def test_with_token_viser_is_closed_and_the_token_stays_out_of_logs_and_urls(app
 
 
 def test_host_and_origin_checks_on_both_servers(app_data):
-    with Served(_args(app_data, "--allow-host", "lab.example")) as s:
+    with Served(_args(app_data)) as s:
         r = httpx.get(s.api + "/api/health", headers={"Host": "rebound.example"}, timeout=10)
         assert r.status_code == 400 and "DNS rebinding" in r.json()["detail"]
-        assert httpx.get(s.api + "/api/health", headers={"Host": "lab.example:1"}, timeout=10).status_code == 200
-        r = httpx.post(s.api + "/api/episodes", json={"path": "x"}, headers={"Origin": "http://evil.example"},
-                       timeout=10)
-        assert r.status_code == 403
+        assert httpx.get(s.api + "/api/health", headers={"Origin": "http://evil.example"}, timeout=10).status_code == 403
+        assert httpx.get(s.api + "/api/health", headers={"Origin": s.api}, timeout=10).status_code == 200
         vws = f"ws://127.0.0.1:{s.info['viewer_port']}"
         own = f"http://127.0.0.1:{s.info['viewer_port']}"
         assert asyncio.run(_viewer_ws(vws, {"Origin": own})) == "open"  # the viewer page's own origin
         assert asyncio.run(_viewer_ws(vws, {"Origin": "http://evil.example"})) == "closed 4403"
         assert asyncio.run(_viewer_ws(vws, {"Host": f"rebound.example:{s.info['viewer_port']}"})) == "closed 4403"
+
+
+def test_allow_host_names_a_host(app_data):
+    with Served(_args(app_data, "--allow-host", "lab.example")) as s:
+        assert httpx.get(s.api + "/api/health", headers={"Host": "lab.example:1"}, timeout=10).status_code == 200
+        assert httpx.get(s.api + "/api/health", headers={"Host": "other.example"}, timeout=10).status_code == 400
 
 
 def test_a_chunked_body_over_the_cap_is_answered_before_it_is_read(app_data):
