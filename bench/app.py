@@ -9,8 +9,8 @@ same with 4 clients changing frames at the same time. Prints one JSON line with 
 Two more figures of the server's limits:
 
 - ``p95_ms_while_heavy_request``: frame requests (``GET .../frames/{t}?policy=``, uncached: the model
-  runs) while a maximal profile (100 reps, 10 warm-up per stage) runs in another request; only the
-  requests answered while the profile still ran count (goal < 1000 ms);
+  runs) while a maximal profile (100 reps, 10 warm-up per stage) runs in another request; the
+  requests sent while the profile still ran count (goal < 1000 ms);
 - ``memory_growth_mb_chunked_300mb``: the server's resident memory growth (peak, sampled every 10 ms)
   while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB).
 
@@ -90,15 +90,13 @@ def while_heavy(api: str, policy: str, episode: str, frames: list[int]) -> dict:
         time.sleep(0.05)
     lat = []
     for t in frames:
+        if done.is_set():
+            break  # only requests sent while the profile runs count
         t0 = time.monotonic()
         r = httpx.get(f"{api}/api/episodes/{episode}/frames/{t}", params={"policy": policy}, timeout=1800)
-        if done.is_set():
-            break  # answered after the profile ended: not "while"
         assert r.status_code == 200, r.text
         lat.append((time.monotonic() - t0) * 1e3)
     th.join()
-    if not lat:
-        raise RuntimeError("the profile ended before the first frame request was answered")
     return {**pct(lat), "profile_s": prof.get("seconds"), "profile_status": prof.get("status")}
 
 
