@@ -18,6 +18,7 @@ COMMANDS: Table = {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
     },
     "import": Command("stereopatch.data.cli:import_episodes", "import LeRobot v3 / ACT / robomimic data as native episodes"),
+    "export": Command("stereopatch.data.cli:export_episodes", "export native episodes (and recorded rollouts) as a LeRobot v3 dataset"),
     "study": {
         "run": Command("stereopatch.study.cli:run", "run a study (cells: collect -> train -> evaluate) on Ray; resumable"),
         "status": Command("stereopatch.study.cli:status", "where a study's cells stand"),

@@ -1,4 +1,4 @@
-"""``stereopatch episodes info`` and ``stereopatch import``: the data layer's commands."""
+"""``stereopatch episodes info``, ``stereopatch import`` and ``stereopatch export``: the data layer's commands."""
 
 from __future__ import annotations
 
@@ -152,4 +152,75 @@ def import_episodes(
               file=sys.stderr)
         return 2
     print(f"imported {len(written)} episodes into {out}")
+    return 0
+
+
+def export_episodes(
+    src: list[Path],
+    out: Path,
+    format: Literal["lerobot"] = "lerobot",
+    fps: Optional[float] = None,
+    depth_codec: Literal["hevc-lossless", "hevc-lossy", "none"] = "hevc-lossless",
+    rgb_codec: Literal["av1", "h264", "hevc"] = "av1",
+    overwrite: bool = False,
+    include_incomplete: bool = False,
+    robot_type: Optional[str] = None,
+    depth_min: float = 0.01,
+    depth_max: float = 10.0,
+    depth_shift: float = 3.5,
+    progress: bool = True,
+) -> int:
+    """Export native episodes (demonstrations, imports, recorded rollouts) as a LeRobot v3.0 dataset.
+
+    Writes meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/, data/ and one mp4
+    stream per camera under videos/; depth as LeRobot writes it (is_depth_map, 12-bit
+    log-quantised codes in lossless HEVC gray12le). Each episode's outcome (success, failure
+    class) and cameras go into its row of meta/episodes. Prints one JSON line with the summary.
+
+    Args:
+        src: episode folders, or folders holding them (searched recursively).
+        out: the dataset folder to create (refused if it exists, unless --overwrite).
+        format: the target format.
+        fps: frame rate to declare (default: the episodes'; LeRobot needs one integer rate).
+        depth_codec: hevc-lossless (LeRobot's default: exact 12-bit codes), hevc-lossy (CRF 30,
+            smaller, codes change), or none (no depth feature).
+        rgb_codec: av1 (LeRobot's default, libsvtav1 CRF 30), h264 or hevc.
+        overwrite: replace an existing dataset at OUT (only once the new one is complete).
+        include_incomplete: also export episodes whose recording did not finish.
+        robot_type: info.json robot_type.
+        depth_min: depth (m) at code 0 of the depth quantiser.
+        depth_max: depth (m) at code 4095.
+        depth_shift: the log quantiser's shift (m).
+        progress: show a progress bar (frames).
+    """
+    import json as _json
+
+    from tqdm import tqdm
+
+    from .exporters import ExportError, export_lerobot
+    from .store import EpisodeError
+
+    bar = tqdm(total=0, unit="frame", desc=f"export {format}", disable=not progress)
+
+    def step(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        summary = export_lerobot(src, out, fps=fps, depth_codec=depth_codec, rgb_codec=rgb_codec,
+                                 overwrite=overwrite, include_incomplete=include_incomplete,
+                                 robot_type=robot_type, depth_min=depth_min, depth_max=depth_max,
+                                 depth_shift=depth_shift, progress=step)
+    except (ExportError, EpisodeError, OSError) as e:
+        bar.close()
+        print(f"stereopatch export: {e}", file=sys.stderr)
+        return 2
+    except ImportError as e:
+        bar.close()
+        print(f"stereopatch export: {e} (install the importer extras: pip install -e '.[importers]')",
+              file=sys.stderr)
+        return 2
+    bar.close()
+    print(_json.dumps(summary))
     return 0

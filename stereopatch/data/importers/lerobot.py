@@ -11,6 +11,11 @@ Layout read (LeRobot ``codebase_version`` v3.x)::
                                            frame_index, episode_index, index, task_index
     videos/<key>/chunk-*/file-*.mp4        several episodes per file, one after the other
 
+Datasets written by our exporter (stereopatch.data.exporters.lerobot) also carry, per episode
+row, ``outcome/json`` (the native outcome) and ``calibration/cameras`` (the native cameras),
+which come back as the episode's outcome and calibration; ``observation.images.rgb_right``
+becomes the right stereo image.
+
 Depth features (``info.is_depth_map`` or the legacy ``info["video.is_depth_map"]``) hold 12-bit
 codes (decoded with PyAV as ``gray12le``) of LeRobot's quantiser; ``dequantize_depth`` inverts
 it exactly as LeRobot does (parameters ``video.depth_min``, ``video.depth_max``, ``video.shift``,
@@ -26,6 +31,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from ...types import CameraModel
 from ..episode_format import EpisodeMeta, resolve_in_root
 from .common import EpisodeSource, ImportFormatError, decode_image_bytes, safe_key
 
@@ -58,6 +64,34 @@ def depth_params(feature: dict[str, Any]) -> dict[str, Any]:
     if p["use_log"] and p["depth_min"] + p["shift"] <= 0:
         raise ImportFormatError(f"depth_min + shift must be positive for log quantisation, got {p}")
     return p
+
+
+def quantize_depth(depth: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
+                   shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG) -> np.ndarray:
+    """Depth in metres -> 12-bit codes ``uint16`` (0..4095), LeRobot's forward quantiser:
+
+    log:    q = rint((log(d + s) - log(d_min + s)) / (log(d_max + s) - log(d_min + s)) * 4095)
+    linear: q = rint((d - d_min) / (d_max - d_min) * 4095)
+
+    clipped to [0, 4095]; invalid depth (0, negative, NaN) lands on code 0 (= d_min), as in LeRobot."""
+    d = np.asarray(depth, dtype=np.float32)
+    if use_log:
+        lo = math.log(float(np.float32(depth_min) + np.float32(shift)))
+        hi = math.log(float(np.float32(depth_max) + np.float32(shift)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            norm = (np.log(d + np.float32(shift)) - lo) / (hi - lo)
+    else:
+        norm = (d - np.float32(depth_min)) / np.float32(depth_max - depth_min)
+    norm = np.nan_to_num(norm, nan=0.0, posinf=1.0, neginf=0.0)
+    return np.rint(norm * DEPTH_QMAX).clip(0, DEPTH_QMAX).astype(np.uint16)
+
+
+def depth_step(depth: float, depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
+               shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG) -> float:
+    """One quantiser step (metres) at ``depth``: the largest round-trip error is half of it."""
+    if use_log:
+        return (depth + shift) * (math.log(depth_max + shift) - math.log(depth_min + shift)) / DEPTH_QMAX
+    return (depth_max - depth_min) / DEPTH_QMAX
 
 
 def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
@@ -262,6 +296,8 @@ class LeRobotDataset:
                 self.key_map[k] = "wrist"
             elif k == self.depth_key:
                 self.key_map[k] = "depth"
+            elif k == "observation.images.rgb_right" and k not in self.depth_keys:
+                self.key_map[k] = "rgb_right"  # as our exporter names the right stereo image
             else:
                 suffix = k.split(".", 2)[-1] if k.startswith("observation.") else k
                 self.key_map[k] = safe_key(("depth." if k in self.depth_keys else "image.") + suffix)
@@ -347,6 +383,18 @@ class LeRobotDataset:
         for succ in ("next.success", "success"):
             if succ in self.key_map and self.key_map[succ] in columns:
                 outcome = {"success": bool(np.asarray(columns[self.key_map[succ]][1]).astype(bool).any())}
+        if isinstance(row.get("outcome/json"), str):  # written by our exporter: the native outcome
+            try:
+                outcome = dict(json.loads(row["outcome/json"]))
+            except (ValueError, TypeError):
+                raise ImportFormatError(f"episode {e}: outcome/json is not a JSON object") from None
+        cameras: dict[str, Any] = {}
+        if isinstance(row.get("calibration/cameras"), str):
+            try:
+                cameras = {k: (CameraModel.from_dict(v) if v is not None else None)
+                           for k, v in json.loads(row["calibration/cameras"]).items()}
+            except (ValueError, TypeError, AttributeError) as ex:
+                raise ImportFormatError(f"episode {e}: calibration/cameras is not a camera record ({ex})") from None
         meta = EpisodeMeta(
             fps=self.fps, task=task,
             state_names=_names(self.features.get("observation.state")),
@@ -359,6 +407,9 @@ class LeRobotDataset:
                                            for k in self.depth_keys if k in self.key_map}})
         if self.depth_key is not None and self.zero_code_invalid:
             meta.source["depth_code0"] = "invalid"
+        if cameras.get("rgb") is not None:
+            meta.cameras = cameras
+            meta.source["calibration"] = "lerobot calibration/cameras"
 
         def frames() -> Iterator[dict[str, np.ndarray]]:
             streams = {}

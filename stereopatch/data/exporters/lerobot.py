@@ -1,0 +1,492 @@
+"""Native episodes -> a LeRobot v3.0 dataset (the layout LeRobot's own writer produces).
+
+Layout written (``codebase_version`` v3.0; file sizes as LeRobot's defaults)::
+
+    meta/info.json                        fps, features, totals, path templates, chunk settings
+    meta/stats.json                       per-feature stats over the dataset (lerobot_stats.py)
+    meta/tasks.parquet                    task strings as the pandas index ``task``, ``task_index``
+    meta/episodes/chunk-000/file-000.parquet
+                                          one row per episode: episode_index, tasks, length,
+                                          data/{chunk,file}_index, dataset_{from,to}_index,
+                                          videos/<key>/{chunk_index, file_index, from_timestamp,
+                                          to_timestamp}, meta/episodes/{chunk,file}_index,
+                                          stats/<feature>/<stat>, and ours: outcome/success,
+                                          outcome/failure_class, outcome/json, calibration/cameras,
+                                          source/episode
+    data/chunk-000/file-NNN.parquet       one row per frame (one row group per episode): state,
+                                          action, other numeric keys, timestamp, frame_index,
+                                          episode_index, index, task_index
+    videos/<key>/chunk-000/file-NNN.mp4   one stream per camera, episodes one after the other
+
+Features: native ``rgb``, ``rgb_right``, ``wrist`` -> ``observation.images.<key>`` (video,
+``(H, W, 3)``), ``depth`` -> ``observation.images.depth`` (video ``(H, W, 1)`` with
+``info.is_depth_map = true``), ``state`` -> ``observation.state`` and ``action`` -> ``action``
+(float32, names from the manifest), other numeric keys of at most two dimensions under their
+own name (scalars as shape ``(1,)``). Keys holding larger arrays are left out (listed in the
+summary).
+
+Video, as LeRobot's encoder configs (``lerobot.configs.video``): RGB ``libsvtav1`` (``av1``),
+``yuv420p``, GOP 2, CRF 30, preset 12 (or ``h264``/``hevc``); depth LeRobot's
+``DepthEncoderConfig``: 12-bit log-quantised codes (``quantize_depth``: depth_min 0.01 m,
+depth_max 10 m, shift 3.5 m by default) in ``gray12le`` HEVC with ``x265-params lossless=1``, the
+settings recorded under the feature's ``info`` (``video.depth_min``, ``video.depth_max``,
+``video.shift``, ``video.use_log``, ``depth_unit`` "m"). ``hevc-lossy`` drops ``lossless=1``
+(CRF 30), as LeRobot documents for smaller lossy depth streams; ``none`` exports no depth.
+
+The dataset is written into a hidden ``.<name>.partial-<pid>`` folder beside ``out`` (its
+``meta/info.json`` last) and renamed to ``out`` only when everything is written, so an
+interrupted export never leaves a folder that looks like a complete dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..episode import Episode, EpisodeSet, is_episode
+from ..importers.lerobot import (DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT, DEFAULT_DEPTH_USE_LOG,
+                                 quantize_depth)
+from . import lerobot_stats as S
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+DATA_FILE_MB = 100
+VIDEO_FILE_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+BOOKKEEPING = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
+               "task_index": "int64"}
+CAMERAS = {"rgb": "observation.images.rgb", "rgb_right": "observation.images.rgb_right",
+           "wrist": "observation.images.wrist", "depth": "observation.images.depth"}
+
+# RGB encoders: name -> (PyAV encoder, options), LeRobot's RGBEncoderConfig defaults for av1
+RGB_CODECS = {
+    "av1": ("libsvtav1", {"g": 2, "crf": 30, "preset": 12}),
+    "h264": ("libx264", {"g": 2, "crf": 23, "preset": "medium"}),
+    "hevc": ("libx265", {"g": 2, "crf": 28, "preset": "medium"}),
+}
+# depth encoders: LeRobot's DepthEncoderConfig (hevc, gray12le, x265-params lossless=1)
+DEPTH_CODECS = {
+    "hevc-lossless": ("libx265", {"g": 2, "crf": 30}, {"x265-params": "lossless=1"}),
+    "hevc-lossy": ("libx265", {"g": 2, "crf": 30}, {}),
+    "none": None,
+}
+_X265_QUIET = "log-level=error"
+
+
+class ExportError(ValueError):
+    """The episodes cannot be exported as asked; the message says why."""
+
+
+def check_encoder(encoder: str, pix_fmt: str) -> None:
+    """Raise ExportError unless PyAV's FFmpeg has ``encoder`` and it accepts ``pix_fmt``."""
+    import av
+
+    try:
+        codec = av.codec.Codec(encoder, "w")
+    except Exception:
+        raise ExportError(f"this PyAV build ({av.__version__}) has no {encoder} encoder") from None
+    fmts = [f.name for f in (codec.video_formats or [])]
+    if fmts and pix_fmt not in fmts:
+        raise ExportError(f"{encoder} in this PyAV build cannot encode {pix_fmt} (it takes {fmts})")
+
+
+# ----------------------------------------------------------------------------------------------
+# the plan: which keys become which features
+
+
+@dataclass
+class _Plan:
+    fps: int
+    cameras: dict[str, tuple[int, int]]  # native key -> (H, W)
+    vectors: dict[str, tuple[str, tuple[int, ...]]]  # native key -> (dtype, shape)
+    skipped: dict[str, str] = field(default_factory=dict)
+    state_names: list[str] = field(default_factory=list)
+    action_names: list[str] = field(default_factory=list)
+
+
+def _feature_name(key: str) -> str:
+    return CAMERAS.get(key) or {"state": "observation.state", "action": "action"}.get(key, key)
+
+
+def _lerobot_dtype(dt: np.dtype) -> str:
+    dt = np.dtype(dt)
+    if dt.kind == "b":
+        return "bool"
+    if dt.kind == "f":
+        return "float64" if dt.itemsize == 8 else "float32"
+    if dt.kind in "iu":
+        return "int64" if dt.itemsize == 8 or dt.kind == "u" else "int32"
+    raise ExportError(f"dtype {dt} has no LeRobot feature type")
+
+
+def _plan(episodes: list[Episode], fps: float | None, depth: bool) -> _Plan:
+    rates = sorted({float(ep.fps) for ep in episodes})
+    if fps is None:
+        if len(rates) > 1:
+            raise ExportError(f"the episodes record different frame rates {rates}: give --fps")
+        fps = rates[0]
+    if not (fps > 0 and abs(fps - round(fps)) < 1e-6):
+        raise ExportError(f"LeRobot datasets have an integer fps; got {fps} (give --fps)")
+    specs = [ep.manifest["arrays"] for ep in episodes]
+    common = set(specs[0]).intersection(*specs[1:])
+    plan = _Plan(fps=int(round(fps)), cameras={}, vectors={})
+    for k in sorted(set().union(*specs)):
+        if k not in common:
+            plan.skipped[k] = "not in every episode"
+            continue
+        shapes = {tuple(s[k]["shape"]) for s in specs}
+        dtypes = {s[k]["dtype"] for s in specs}
+        if len(shapes) > 1 or len(dtypes) > 1:
+            plan.skipped[k] = f"shapes/dtypes differ between episodes ({sorted(shapes)}, {sorted(dtypes)})"
+            continue
+        shape, dt = shapes.pop(), np.dtype(dtypes.pop())
+        if k in ("rgb", "rgb_right", "wrist"):
+            plan.cameras[k] = shape[:2]
+        elif k == "depth":
+            if depth:
+                plan.cameras[k] = shape[:2]
+            else:
+                plan.skipped[k] = "--depth-codec none"
+        elif k == "timestamp":
+            continue  # LeRobot's timestamp column is frame_index / fps
+        elif k in BOOKKEEPING or k == "task":
+            plan.skipped[k] = "name reserved by LeRobot"
+        elif len(shape) <= 2 and dt.kind in "biuf":
+            plan.vectors[k] = (_lerobot_dtype(dt), shape if shape else (1,))
+        else:
+            plan.skipped[k] = f"{len(shape)}-D arrays are not exported"
+    for k in ("state", "action"):
+        if k not in plan.vectors:
+            raise ExportError(f"every episode needs {k!r} to export as LeRobot (missing or inconsistent)")
+    names = {k: [list(ep.manifest.get(f"{k}_names") or []) for ep in episodes] for k in ("state", "action")}
+    for k in ("state", "action"):
+        dim = plan.vectors[k][1][0]
+        first = names[k][0]
+        ok = len(first) == dim and all(n == first for n in names[k])
+        setattr(plan, f"{k}_names", first if ok else [f"{k}_{i}" for i in range(dim)])
+    return plan
+
+
+def _features(plan: _Plan) -> dict[str, dict[str, Any]]:
+    feats: dict[str, dict[str, Any]] = {}
+    for k, (h, w) in plan.cameras.items():
+        feats[_feature_name(k)] = {"dtype": "video", "shape": [h, w, 1 if k == "depth" else 3],
+                                   "names": ["height", "width", "channels"], "info": None}
+    for k, (dt, shape) in plan.vectors.items():
+        names: Any = None
+        if k in ("state", "action"):
+            names = plan.state_names if k == "state" else plan.action_names
+        feats[_feature_name(k)] = {"dtype": dt, "shape": list(shape), "names": names}
+    for k, dt in BOOKKEEPING.items():
+        feats[k] = {"dtype": dt, "shape": [1], "names": None}
+    return feats
+
+
+# ----------------------------------------------------------------------------------------------
+# video streams: one open file per camera, episodes appended one after the other
+
+
+class _VideoStream:
+    def __init__(self, root: Path, feature: str, fps: int, hw: tuple[int, int], encoder: str,
+                 options: dict[str, Any], pix_fmt: str):
+        self.root, self.feature, self.fps, self.hw = root, feature, fps, hw
+        self.encoder, self.options, self.pix_fmt = encoder, options, pix_fmt
+        self.file_index, self.frames, self.bytes = -1, 0, 0
+        self.container = self.stream = None
+
+    def _open(self) -> None:
+        import av
+
+        self.close()
+        self.file_index += 1
+        self.frames, self.bytes = 0, 0
+        path = self.root / VIDEO_PATH.format(video_key=self.feature, chunk_index=0, file_index=self.file_index)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.container = av.open(str(path), "w")
+        opts = {k: str(v) for k, v in self.options.items()}
+        if self.encoder == "libsvtav1":
+            os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner and notes otherwise
+        if self.encoder == "libx265":
+            opts["x265-params"] = ":".join(p for p in (opts.get("x265-params", ""), _X265_QUIET) if p)
+        self.stream = self.container.add_stream(self.encoder, rate=self.fps, options=opts)
+        self.stream.height, self.stream.width = self.hw
+        self.stream.pix_fmt = self.pix_fmt
+
+    def start_episode(self) -> tuple[int, float]:
+        """(file_index, from_timestamp) of the episode about to be written."""
+        if self.container is None or self.bytes >= VIDEO_FILE_MB * 1e6:
+            self._open()
+        return self.file_index, self.frames / self.fps
+
+    def write(self, frame: Any) -> None:
+        frame.pts = self.frames
+        for pkt in self.stream.encode(frame):
+            self.bytes += pkt.size
+            self.container.mux(pkt)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.container is not None:
+            for pkt in self.stream.encode():
+                self.container.mux(pkt)
+            self.container.close()
+            self.container = self.stream = None
+
+
+def _video_info(path: Path, encoder_fields: dict[str, Any]) -> dict[str, Any]:
+    """The feature ``info`` LeRobot's get_video_info records: stream-derived, then encoder fields."""
+    import av
+
+    with av.open(str(path)) as c:
+        st = c.streams.video[0]
+        info = {"video.height": st.height, "video.width": st.width, "video.codec": st.codec.canonical_name,
+                "video.pix_fmt": st.pix_fmt, "video.fps": int(st.base_rate),
+                "video.channels": len(av.VideoFormat(st.pix_fmt).components), "has_audio": False}
+    for k, v in encoder_fields.items():
+        info.setdefault(f"video.{k}", v)
+    return info
+
+
+# ----------------------------------------------------------------------------------------------
+# parquet helpers
+
+
+def _arrow_column(values: np.ndarray, dtype: str):
+    import pyarrow as pa
+
+    typ = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "int32": pa.int32(),
+           "bool": pa.bool_()}[dtype]
+    arr = np.ascontiguousarray(values.astype(np.dtype(dtype)))
+    if arr.ndim == 1:
+        return pa.array(arr, typ)
+    col = pa.array(arr.reshape(-1), typ)
+    for size in reversed(arr.shape[1:]):  # HF datasets' Sequence(length=...): fixed-size lists
+        col = pa.FixedSizeListArray.from_arrays(col, size)
+    return col
+
+
+def _write_tasks(root: Path, tasks: list[str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    # as pandas writes DataFrame({"task_index": ...}, index=Index(tasks, name="task")).to_parquet()
+    t = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [{"name": None, "field_name": None,
+                                                                  "pandas_type": "unicode", "numpy_type": "object",
+                                                                  "metadata": {"encoding": "UTF-8"}}],
+                   "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                                "numpy_type": "int64", "metadata": None},
+                               {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                                "numpy_type": "object", "metadata": None}],
+                   "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
+    t = t.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    pq.write_table(t, root / "meta" / "tasks.parquet")
+
+
+# ----------------------------------------------------------------------------------------------
+# the export
+
+
+def _collect(sources: Sequence[str | os.PathLike], include_incomplete: bool) -> tuple[list[Episode], list[str]]:
+    eps, skipped = [], []
+    for s in sources:
+        p = Path(s)
+        if not p.exists():
+            raise ExportError(f"{p} does not exist")
+        paths = [p] if is_episode(p) else EpisodeSet(p).paths
+        if not paths:
+            raise ExportError(f"{p} holds no episodes")
+        for q in paths:
+            ep = Episode(q)
+            if len(ep) == 0 or (not ep.complete and not include_incomplete):
+                skipped.append(f"{q} ({'empty' if len(ep) == 0 else 'incomplete'})")
+                continue
+            eps.append(ep)
+    if not eps:
+        raise ExportError("no complete episodes to export" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
+    return eps, skipped
+
+
+def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *, fps: float | None = None,
+                   depth_codec: str = "hevc-lossless", rgb_codec: str = "av1", overwrite: bool = False,
+                   include_incomplete: bool = False, robot_type: str | None = None,
+                   depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
+                   depth_shift: float = DEFAULT_DEPTH_SHIFT,
+                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Write the native episodes under ``sources`` as one LeRobot v3.0 dataset at ``out``.
+
+    Returns a summary: episodes, frames, features, skipped keys/episodes, seconds, out.
+    ``progress(frames_done, frames_total)`` is called after every frame."""
+    import time
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ExportError(f"{out} exists: pass --overwrite to replace it")
+    if rgb_codec not in RGB_CODECS:
+        raise ExportError(f"unknown rgb codec {rgb_codec!r} (known: {', '.join(RGB_CODECS)})")
+    if depth_codec not in DEPTH_CODECS:
+        raise ExportError(f"unknown depth codec {depth_codec!r} (known: {', '.join(DEPTH_CODECS)})")
+    eps, skipped_eps = _collect(sources, include_incomplete)
+    plan = _plan(eps, fps, depth_codec != "none")
+    rgb_enc, rgb_opts = RGB_CODECS[rgb_codec]
+    if any(k != "depth" for k in plan.cameras):
+        check_encoder(rgb_enc, "yuv420p")
+    if "depth" in plan.cameras:
+        check_encoder(DEPTH_CODECS[depth_codec][0], "gray12le")
+    qparams = {"depth_min": float(depth_min), "depth_max": float(depth_max), "shift": float(depth_shift),
+               "use_log": DEFAULT_DEPTH_USE_LOG}
+    if not (qparams["depth_max"] > qparams["depth_min"] and qparams["depth_min"] + qparams["shift"] > 0):
+        raise ExportError(f"invalid depth quantiser settings {qparams}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        summary = _write(tmp, eps, plan, rgb_enc, rgb_opts, depth_codec, qparams, robot_type, progress)
+        if out.exists():  # --overwrite: swap only once the new dataset is whole
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary.update(out=str(out), skipped_episodes=skipped_eps, seconds=time.perf_counter() - t0)
+    return summary
+
+
+def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: dict[str, Any], depth_codec: str,
+           q: dict[str, Any], robot_type: str | None, progress: Callable[[int, int], None] | None) -> dict[str, Any]:
+    import av
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    features = _features(plan)
+    tasks: list[str] = []
+    for ep in eps:
+        if ep.task not in tasks:
+            tasks.append(ep.task)
+    streams: dict[str, _VideoStream] = {}
+    enc_fields: dict[str, dict[str, Any]] = {}
+    for k, hw in plan.cameras.items():
+        if k == "depth":
+            enc, opts, extra = DEPTH_CODECS[depth_codec]
+            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, "gray12le")
+            enc_fields[k] = {"pix_fmt": "gray12le", **opts, "preset": None, "fast_decode": 0, "video_backend": "pyav",
+                             "extra_options": extra, "depth_min": q["depth_min"], "depth_max": q["depth_max"],
+                             "shift": q["shift"], "use_log": q["use_log"]}
+        else:
+            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, rgb_enc, rgb_opts, "yuv420p")
+            enc_fields[k] = {"pix_fmt": "yuv420p", "g": rgb_opts["g"], "crf": rgb_opts["crf"],
+                             "preset": rgb_opts.get("preset"), "fast_decode": 0, "video_backend": "pyav",
+                             "extra_options": {}}
+    total = sum(len(ep) for ep in eps)
+    done, index = 0, 0
+    rows: list[dict[str, Any]] = []
+    ep_stats: list[dict[str, dict[str, np.ndarray]]] = []
+    data_file, data_bytes, writer = 0, 0, None
+    try:
+        for e, ep in enumerate(eps):
+            n = len(ep)
+            if writer is not None and data_bytes >= DATA_FILE_MB * 1e6:
+                writer.close()
+                writer, data_file, data_bytes = None, data_file + 1, 0
+            row: dict[str, Any] = {"episode_index": e, "tasks": [ep.task], "length": n,
+                                   "data/chunk_index": 0, "data/file_index": data_file,
+                                   "dataset_from_index": index, "dataset_to_index": index + n}
+            starts = {k: s.start_episode() for k, s in streams.items()}
+            for k, (fi, t_from) in starts.items():
+                f = _feature_name(k)
+                row |= {f"videos/{f}/chunk_index": 0, f"videos/{f}/file_index": fi,
+                        f"videos/{f}/from_timestamp": t_from, f"videos/{f}/to_timestamp": t_from + n / plan.fps}
+            sample = set(S.sample_frame_indices(n).tolist())
+            cam_samples: dict[str, list[np.ndarray]] = {k: [] for k in plan.cameras}
+            cols: dict[str, list[np.ndarray]] = {k: [] for k in plan.vectors}
+            for t in range(n):
+                fr = ep.frame(t, list(plan.cameras) + list(plan.vectors))
+                for k, s in streams.items():
+                    img = fr[k]
+                    if k == "depth":
+                        frame = av.VideoFrame.from_ndarray(quantize_depth(img, **q), format="gray12le")
+                    else:
+                        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+                    s.write(frame)
+                    if t in sample:
+                        cam_samples[k].append(np.where(np.isfinite(img), img, 0) if k == "depth" else img)
+                for k in plan.vectors:
+                    cols[k].append(np.asarray(fr[k]))
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+            # shape (1,) features are plain columns (HF datasets' Value), as LeRobot writes them
+            arrays = {k: np.stack(v).reshape((n,) if plan.vectors[k][1] == (1,) else (n,) + plan.vectors[k][1])
+                      for k, v in cols.items()}
+            book = {"timestamp": np.arange(n, dtype=np.float32) / np.float32(plan.fps),
+                    "frame_index": np.arange(n, dtype=np.int64), "episode_index": np.full(n, e, np.int64),
+                    "index": np.arange(index, index + n, dtype=np.int64),
+                    "task_index": np.full(n, tasks.index(ep.task), np.int64)}
+            table = pa.table({**{_feature_name(k): _arrow_column(v, plan.vectors[k][0]) for k, v in arrays.items()},
+                              **{k: _arrow_column(v, BOOKKEEPING[k]) for k, v in book.items()}})
+            if writer is None:
+                p = root / DATA_PATH.format(chunk_index=0, file_index=data_file)
+                p.parent.mkdir(parents=True, exist_ok=True)
+                writer = pq.ParquetWriter(p, table.schema, compression="snappy")
+            writer.write_table(table)
+            data_bytes += table.nbytes
+            st = {_feature_name(k): S.vector_stats(v) for k, v in arrays.items()}
+            st |= {k: S.vector_stats(v) for k, v in book.items()}
+            st |= {_feature_name(k): S.image_stats(np.stack(v), 1.0 if k == "depth" else 255.0)
+                   for k, v in cam_samples.items()}
+            ep_stats.append(st)
+            for f, fst in st.items():
+                row |= {f"stats/{f}/{s}": np.asarray(v).tolist() for s, v in fst.items()}
+            outcome = ep.outcome
+            row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                    "outcome/success": outcome.get("success"), "outcome/failure_class": outcome.get("failure_class"),
+                    "outcome/json": json.dumps(outcome, allow_nan=False),
+                    "calibration/cameras": json.dumps({k: (c.to_dict() if c is not None else None)
+                                                       for k, c in ep.cameras.items()}),
+                    "source/episode": str(ep.path)}
+            rows.append(row)
+            index += n
+    finally:
+        if writer is not None:
+            writer.close()
+        for s in streams.values():
+            s.close()
+    for k in plan.cameras:
+        f = _feature_name(k)
+        info = _video_info(root / VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0), enc_fields[k])
+        info["is_depth_map"] = k == "depth"
+        if k == "depth":
+            info["depth_unit"] = "m"
+        features[f]["info"] = info
+    pq.write_table(pa.Table.from_pylist(rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0))
+    _write_tasks(root, tasks)
+    stats = {f: S.aggregate([s[f] for s in ep_stats]) for f in ep_stats[0]}
+    (root / "meta" / "stats.json").write_text(json.dumps(S.to_json(stats), indent=4, allow_nan=False))
+    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(eps),
+            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": plan.fps,
+            "splits": {"train": f"0:{len(eps)}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if plan.cameras else None, "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4, allow_nan=False))  # last: marks it whole
+    return {"episodes": len(eps), "frames": index, "fps": plan.fps, "features": list(features),
+            "skipped_keys": plan.skipped, "tasks": tasks}
+
+
+__all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "RGB_CODECS", "ExportError", "check_encoder", "export_lerobot"]
