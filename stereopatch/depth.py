@@ -9,7 +9,10 @@ All sources share one small protocol::
 - :class:`StereoSGBMDepth` runs OpenCV's semi-global matcher on a rectified left/right pair
   (3-way mode, 64 disparities, block 5) and converts ``depth = fx * baseline / disparity``;
 - :class:`OnnxStereoDepth` runs an external stereo network the user supplies as an ONNX file (for
-  example an exported FoundationStereo) with onnxruntime, behind the same protocol.
+  example an exported FoundationStereo) with onnxruntime, behind the same protocol
+  (docs/interop.md: the expected input/output layout and how to export a model);
+- :class:`DepthSourceEnv` (``with_depth_source``) gives a live environment's observations the
+  depth of one of these sources (``--depth-source`` of ``workbench rollout`` and ``serve``).
 
 A *rectified* pair means: both images share ``K`` and orientation and the right camera sits at
 ``+baseline`` along the left camera's x axis, so a scene point at z-depth ``Z`` appears
@@ -241,6 +244,7 @@ class OnnxStereoDepth:
         session: an already-built inference session (anything with ``get_inputs()``,
             ``get_outputs()`` and ``run(names, feeds)``, as onnxruntime's); skips loading ``path``.
         providers: onnxruntime execution providers (default: CPU).
+        threads: onnxruntime intra-op threads (default: onnxruntime's choice, all cores).
     """
 
     name = "onnx"
@@ -249,7 +253,7 @@ class OnnxStereoDepth:
                  input_names: Sequence[str] | None = None, output_name: str | None = None,
                  output: str = "disparity", mean: Sequence[float] = (0.0, 0.0, 0.0),
                  std: Sequence[float] = (1.0, 1.0, 1.0), session: Any = None,
-                 providers: Sequence[str] = ("CPUExecutionProvider",)) -> None:
+                 providers: Sequence[str] = ("CPUExecutionProvider",), threads: int | None = None) -> None:
         if output not in ("disparity", "depth"):
             raise ValueError(f"output must be 'disparity' or 'depth', got {output!r}")
         self.output = output
@@ -257,7 +261,7 @@ class OnnxStereoDepth:
         self.mean = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
         self.std = np.asarray(std, dtype=np.float32).reshape(1, 3, 1, 1)
         if session is None:
-            session = self._load(path, providers)
+            session = self._load(path, providers, threads)
         self.session = session
         inputs = [i.name for i in session.get_inputs()]
         self.input_names = list(input_names) if input_names is not None else inputs[:2]
@@ -266,7 +270,7 @@ class OnnxStereoDepth:
         self.output_name = output_name or session.get_outputs()[0].name
 
     @staticmethod
-    def _load(path: str | os.PathLike | None, providers: Sequence[str]) -> Any:
+    def _load(path: str | os.PathLike | None, providers: Sequence[str], threads: int | None = None) -> Any:
         if path is None:
             raise ValueError("OnnxStereoDepth: give the path of the stereo network's .onnx file")
         if not os.path.isfile(path):
@@ -279,7 +283,13 @@ class OnnxStereoDepth:
         except ImportError:
             raise ImportError("OnnxStereoDepth needs onnxruntime, which is not installed: "
                               "pip install onnxruntime (or onnxruntime-gpu)") from None
-        return ort.InferenceSession(os.fspath(path), providers=list(providers))
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            return ort.InferenceSession(os.fspath(path), sess_options=opts, providers=list(providers))
+        except Exception as e:  # onnxruntime's own errors: not a model, wrong opset, ...
+            raise ValueError(f"onnxruntime cannot load {os.fspath(path)!r}: {e}") from None
 
     def _prep(self, img: np.ndarray) -> np.ndarray:
         import cv2
@@ -310,6 +320,54 @@ class OnnxStereoDepth:
             with np.errstate(invalid="ignore"):
                 return np.where(np.isfinite(out) & (out > 0), out, np.float32(0)).astype(np.float32)
         return disparity_to_depth(out, float(pair.K[0, 0]), pair.baseline)
+
+
+class DepthSourceEnv:
+    """An environment whose observations carry the depth of ``source`` (e.g. a stereo network run
+    on the observation's left/right pair) instead of the environment's own; everything else
+    (``spec``, ``info``, ``hold``, ``close``, ...) is the wrapped environment's.
+
+    ``reset(...)`` and ``step(action)`` return what the environment returns, with each
+    :class:`Observation`'s ``depth`` replaced and ``extras["depth_source"]`` naming the source."""
+
+    def __init__(self, env: Any, source: DepthSource) -> None:
+        self.env = env
+        self.depth_source = source
+
+    def _apply(self, obs: Any) -> Any:
+        if isinstance(obs, Observation):
+            import dataclasses
+
+            return dataclasses.replace(obs, depth=self.depth_source.compute(obs),
+                                       extras={**obs.extras, "depth_source": self.depth_source.name})
+        if isinstance(obs, tuple) and obs and isinstance(obs[0], Observation):
+            return (self._apply(obs[0]),) + obs[1:]
+        return obs
+
+    def reset(self, *args: Any, **kw: Any) -> Any:
+        return self._apply(self.env.reset(*args, **kw))
+
+    def step(self, action: Any) -> Any:
+        return self._apply(self.env.step(action))
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("env", "depth_source"):  # not set yet (e.g. during unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def __enter__(self) -> "DepthSourceEnv":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.env.close()
+
+
+def with_depth_source(env: Any, spec: str | None, **kw: Any) -> Any:
+    """``env`` itself for ``None`` / ``"rendered"``; otherwise a :class:`DepthSourceEnv` with
+    ``make_depth_source(spec, **kw)`` (``sgbm``, ``onnx:PATH``)."""
+    if spec is None or spec == "rendered":
+        return env
+    return DepthSourceEnv(env, make_depth_source(spec, **kw))
 
 
 DEPTH_SOURCES = ("rendered", "sgbm", "onnx")

@@ -106,7 +106,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           allow_host: tuple[str, ...] = (), data_root: tuple[str, ...] = (), recordings: Optional[str] = None,
           threads: int = 1, warm: bool = True, quiet: bool = False,
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-          study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()) -> int:
+          study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
+          depth_source: str = "rendered") -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -129,6 +130,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
             only loopback bridges are allowed; with it, only the listed ones.
         study: a study folder (``stereopatch study run --out DIR``) for the Studies panel and
             /api/studies (repeatable; default: every study under sample_data/studies).
+        depth_source: depth of live rollouts started in the workbench: rendered (the environment's),
+            sgbm, or onnx:PATH (a stereo network exported to ONNX; docs/interop.md).
     """
     try:
         token, notes = read_token(token, token_file)
@@ -153,7 +156,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
     try:
         return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
-                    warm, quiet, study, stops)
+                    warm, quiet, study, stops, depth_source)
     except (_Stop, KeyboardInterrupt):
         return 0
     finally:
@@ -170,7 +173,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
-         threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]]) -> int:
+         threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
+         depth_source: str = "rendered") -> int:
     import torch
     import uvicorn
 
@@ -185,6 +189,14 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     torch.set_num_threads(max(1, int(threads)))
     pols = list(policy) if policy else [str(p) for p in default_policy_dirs()]
     eps = list(episodes) if episodes else [str(p) for p in default_episode_dirs()]
+    if depth_source != "rendered":  # fail now, not at the first rollout
+        from stereopatch.depth import make_depth_source
+
+        try:
+            make_depth_source(depth_source)
+        except (KeyError, ValueError, OSError, ImportError) as e:
+            print(f"workbench serve: --depth-source {depth_source}: {e}", file=sys.stderr)
+            return 2
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
                       recordings_dir=recordings)
 
@@ -194,6 +206,9 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
         close_service(session)  # a live rollout stops (and its recording closes) before we exit
 
     stops.append(close_rollout)
+    from .rollout.service import service_for
+
+    service_for(session).depth_source = depth_source
     try:
         api_sock = _bind(host, port)
     except OSError as e:

@@ -13,9 +13,10 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from ..types import Observation
 from .base import StepInfo
@@ -108,7 +109,8 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
 
 
 def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episodes", seed: int = 0,
-            preset: str = "compact", split: str | None = None, depth: str = "rendered", noise: float = 1.0,
+            preset: str = "compact", split: str | None = None,
+            depth: Annotated[str, tyro.conf.arg(aliases=("--depth-source",))] = "rendered", noise: float = 1.0,
             overwrite: bool = False, fsync: bool = True, progress: bool = True) -> int:
     """Record scripted-expert demonstrations of a built-in task as native episodes.
 
@@ -121,7 +123,8 @@ def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episode
         seed: seed of the first episode.
         preset: image resolution preset: compact (160x320) or paper (320x640).
         split: pick_place object positions: seen, between, beyond or heldout (default seen).
-        depth: depth stored with each frame: rendered, sgbm, or onnx:PATH.
+        depth: depth stored with each frame: rendered, sgbm, or onnx:PATH (a stereo network
+            exported to ONNX; docs/interop.md).
         noise: scale of the expert's waypoint/action noise (0 = noiseless).
         overwrite: replace existing episode folders.
         fsync: fsync every flush (turn off only for scratch data).

@@ -34,7 +34,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None,
             inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
-            allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (), quiet: bool = False) -> int:
+            allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
+            depth_source: str = "rendered", quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
@@ -62,6 +63,9 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             simulator and the recorder; on a busy 2-core machine two threads made inference 5-50x slower.
         allow_bridge: ``HOST:PORT`` of a bridge ``--env`` may name (repeatable). Without it only
             loopback bridges are allowed; with it, only the listed ones.
+        depth_source: depth the policy sees and the recording keeps: ``rendered`` (the
+            environment's own), ``sgbm`` (OpenCV on the stereo pair) or ``onnx:PATH`` (a stereo
+            network exported to ONNX; docs/interop.md).
         quiet: no progress on stderr.
     """
     from .controllers import make_controller
@@ -88,7 +92,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
 
         torch.set_num_threads(threads)
     try:
-        e = open_env(env, token)
+        e = open_env(env, token, depth_source=depth_source)
     except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
         detail = getattr(ex, "detail", None)
         raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None

@@ -15,16 +15,29 @@ from typing import Any
 TOKEN_ENV = "WORKBENCH_BRIDGE_TOKEN"
 
 
-def open_env(spec: str, token: str | None = None, **kw: Any) -> Any:
-    """``sim:TASK`` -> the embedded simulator; ``ws://HOST:PORT`` -> a BridgeEnv (control role)."""
+def open_env(spec: str, token: str | None = None, depth_source: str | None = None, **kw: Any) -> Any:
+    """``sim:TASK`` -> the embedded simulator; ``ws://HOST:PORT`` -> a BridgeEnv (control role).
+
+    ``depth_source`` (``sgbm``, ``onnx:PATH``; default the environment's own depth) recomputes each
+    observation's depth from its stereo pair (``stereopatch.depth.with_depth_source``)."""
     if spec.startswith("sim:"):
         from .drivers import make_sim_env
 
-        return make_sim_env(spec[4:], **kw)
-    if spec.startswith(("ws://", "wss://")):
+        env = make_sim_env(spec[4:], **kw)
+    elif spec.startswith(("ws://", "wss://")):
         from .bridge import BridgeEnv
         from .targets import check as check_target
 
         check_target(spec)  # only the bridges the operator allowed (--allow-bridge; loopback by default)
-        return BridgeEnv(spec, token or os.environ.get(TOKEN_ENV), **kw)
-    raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")
+        env = BridgeEnv(spec, token or os.environ.get(TOKEN_ENV), **kw)
+    else:
+        raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")
+    if depth_source is None or depth_source == "rendered":
+        return env
+    from stereopatch.depth import with_depth_source
+
+    try:
+        return with_depth_source(env, depth_source)
+    except BaseException:
+        env.close()
+        raise

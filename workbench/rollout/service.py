@@ -63,6 +63,7 @@ class RolloutService:
         self._env: Any = None
         self._listeners: dict[Any, Callable[[], None]] = {}
         self._watcher: threading.Thread | None = None
+        self.depth_source: str | None = None  # e.g. onnx:PATH (workbench serve --depth-source)
 
     # -- listeners --------------------------------------------------------------------------------
     def on_change(self, key: Any, fn: Callable[[], None]) -> None:
@@ -103,7 +104,7 @@ class RolloutService:
                 except Exception as e:
                     raise SessionError(f"cannot load policy {policy!r}: {e}") from None
             try:
-                e = open_env(env, token)
+                e = open_env(env, token, depth_source=self.depth_source)
             except TargetRefused as ex:
                 raise BridgeNotAllowed(str(ex)) from None
             except Exception as ex:
@@ -123,7 +124,8 @@ class RolloutService:
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
             self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
                            "mode": getattr(ctrl, "mode", None), "inference": inference if pol is not None else None,
-                           "max_steps": max_steps, "start_paused": start_paused}
+                           "max_steps": max_steps, "start_paused": start_paused,
+                           "depth_source": self.depth_source or "rendered"}
             runner.start()
             self._watcher = threading.Thread(target=self._watch, args=(runner, e, rec, ctrl), name="rollout-watch",
                                              daemon=True)
