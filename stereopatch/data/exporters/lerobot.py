@@ -61,6 +61,7 @@ VIDEO_FILE_MB = 200
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+READ_BLOCK = 32  # frames read from an episode at once (a multiple of the store's image chunks)
 BOOKKEEPING = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                "task_index": "int64"}
 CAMERAS = {"rgb": "observation.images.rgb", "rgb_right": "observation.images.rgb_right",
@@ -416,8 +417,12 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
             sample = set(S.sample_frame_indices(n).tolist())
             cam_samples: dict[str, list[np.ndarray]] = {k: [] for k in plan.cameras}
             cols: dict[str, list[np.ndarray]] = {k: [] for k in plan.vectors}
+            keys = list(plan.cameras) + list(plan.vectors)
+            block: dict[str, np.ndarray] = {}
             for t in range(n):
-                fr = ep.frame(t, list(plan.cameras) + list(plan.vectors))
+                if t % READ_BLOCK == 0:  # whole stored chunks at a time, not one frame per read
+                    block = {k: ep.array(k, t, min(n, t + READ_BLOCK)) for k in keys}
+                fr = {k: v[t % READ_BLOCK] for k, v in block.items()}
                 for k, s in streams.items():
                     img = fr[k]
                     if k == "depth":
