@@ -151,7 +151,7 @@ def test_a_signal_runs_the_clean_up_and_leaves_no_child(app_data, tmp_path, sig)
     tmp.mkdir()
     s = Served(_args(app_data), env={"TMPDIR": str(tmp)})
     try:
-        pid = s.info["pid"]
+        pid = s.proc.pid  # the server process itself (the console script runs in it)
         rid = httpx.post(s.api + "/api/recordings", json={"policy": "tiny_sp", "episode": "stack_extract:ep0",
                                                           "stop": 1}, timeout=120).json()["id"]
         threading.Thread(target=lambda: httpx.get(f"{s.api}/api/recordings/{rid}/viewer", timeout=60),
