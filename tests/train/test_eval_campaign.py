@@ -185,11 +185,19 @@ def test_report_only_on_a_partial_file_and_on_an_older_summary(tmp_path, capsys)
     assert eval_cli(report_only=str(res)) == 0
     cap = capsys.readouterr()
     assert "incomplete: 2 of 5 episodes" in cap.out and "3 episode(s) missing (indices [2, 3, 4])" in cap.err
-    # a bundled policy's summary JSON (written before results files) is reported with cumulative milestones
-    old = json.loads((BUNDLED / "stereopatch_act" / "eval.json").read_text())
-    assert eval_cli(report_only=str(BUNDLED / "stereopatch_act" / "eval.json"), json_out=str(tmp_path / "o.json")) == 0
+    # a summary JSON as written before results files existed (raw milestone counts under "milestones",
+    # no milestones_raw / campaign header) is reported again with cumulative milestones
+    cur = json.loads((BUNDLED / "stereopatch_act" / "eval.json").read_text())
+    old = {k: v for k, v in cur.items() if k not in ("complete", "episode_wall_s", "episodes_planned",
+                                                "episodes_resumed", "episodes_run", "milestone_order",
+                                                "milestones_raw", "missing", "results_file")}
+    old["milestones"] = {m: sum(bool(r["milestones"].get(m)) for r in cur["results"]) for m in cur["milestones"]}
+    old["results"] = [{k: v for k, v in r.items() if k not in ("kind", "finished")} for r in cur["results"]]
+    (tmp_path / "older.json").write_text(json.dumps(old))
+    assert eval_cli(report_only=str(tmp_path / "older.json"), json_out=str(tmp_path / "o.json")) == 0
     s = json.loads((tmp_path / "o.json").read_text())
-    assert s["success_str"] == old["success_str"] and s["milestones_raw"] == old["milestones"]
+    assert s["success_str"] == cur["success_str"] and s["milestones_raw"] == old["milestones"]
+    assert s["milestones"] == cur["milestones"]
     m = [s["milestones"][k] for k in ("reach", "grasp", "lift")]
     assert m == sorted(m, reverse=True) and m[0] == old["milestones"]["reach"]
     with pytest.raises(SystemExit, match="does not exist"):
