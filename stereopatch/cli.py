@@ -23,6 +23,7 @@ COMMANDS: Table = {
         "run": Command("stereopatch.study.cli:run", "run a study (cells: collect -> train -> evaluate) on Ray; resumable"),
         "status": Command("stereopatch.study.cli:status", "where a study's cells stand"),
         "report": Command("stereopatch.study.cli:report", "a study's tables, Wilson intervals, milestones and plots"),
+        "positions": Command("stereopatch.study.cli:positions", "replay a cell's episodes: where the gripper closes vs object and nearest anchor"),
     },
     "checkpoint": {
         "info": Command("stereopatch.checkpoint:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),

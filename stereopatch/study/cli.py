@@ -98,3 +98,31 @@ def report(out: Dir, json: str | None = None, markdown: str | None = None, plot:
         save_plots(rep, p)
     print(md)
     return 0
+
+
+def positions(out: Dir, cell: str, split: Literal["seen", "heldout", "all"] = "heldout", limit: int | None = None,
+              json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None) -> int:
+    """Replay a cell's evaluation episodes: where does the gripper first close, relative to the
+    object and to the nearest demonstration anchor? (Needs the cell's trained policy.)
+
+    Args:
+        out: the study folder.
+        cell: the cell's name (e.g. stereopatch-act-9x2-s0) or key.
+        split: which evaluation episodes to replay.
+        limit: at most this many episodes.
+        json_out: write the per-episode rows and the summary to this file.
+    """
+    from .positions import replay_positions
+    from .status import StudyFolderError
+
+    try:
+        res = replay_positions(out, cell, None if split == "all" else split, limit)
+    except StudyFolderError as e:
+        print(f"study positions: {e}", file=sys.stderr)
+        return 2
+    if json_out:
+        from .cells import write_json
+
+        write_json(json_out, res)
+    print(json.dumps(res["summary"], indent=1))
+    return 0
