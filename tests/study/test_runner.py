@@ -162,3 +162,16 @@ def test_train_gpu_request_follows_the_spec():
     cell["resources"]["train_gpus"] = 0
     sched.gpu = True
     assert sched._opts("train", cell)["num_gpus"] == 0
+
+
+def test_eval_cli_ray_address_local_gives_the_serial_results(tmp_path):
+    from stereopatch.evaluate import eval_cli
+
+    outs = {}
+    for name, kw in (("serial", {}), ("ray", {"ray_address": "local"})):
+        js = tmp_path / f"{name}.json"
+        assert eval_cli(policy="expert", task="pick_place", episodes=2, seed=515100, json_out=str(js), quiet=True,
+                        **kw) == 0
+        outs[name] = [{k: v for k, v in r.items() if k not in ("wall_s", "finished")}
+                      for r in json.loads(js.read_text())["results"]]
+    assert outs["ray"] == outs["serial"] and len(outs["ray"]) == 2
