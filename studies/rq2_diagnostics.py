@@ -1,0 +1,123 @@
+"""Why (or whether) StereoPatch and Patch MLP differ at held-out positions: the workbench's own
+diagnostics on a study's evaluation episodes.
+
+    python studies/rq2_diagnostics.py sample_data/studies/rq2 --cells stereopatch-act-9x2-s0 patch_mlp-act-9x2-s0 \\
+        [--split heldout] [--episodes 6] [--json OUT]
+
+For the first N evaluation episodes of the split, each cell's policy replays the episode (the
+evaluation's own seed; recorded to a temporary folder) and, on its first frame, the workbench
+diagnostics are run through their command lines:
+
+- ``workbench support --box <object>``: the object's pixel box (its 8 corners projected through the
+  recorded camera): nominal footprint ``rho``, and ``N_eff``, the object cells whose action-response
+  saliency stands out of the surrounding ring (median + 3 MAD): does the policy's action depend on
+  the object's cells at all?
+- ``workbench attention --u --v`` (policies with cross-attention): from the object's patch, the
+  mean over blocks and heads of the attention's mass on the same cell, on its 3x3 neighbourhood,
+  and its mean distance in cells: does the RGB patch on the object retrieve geometry from where the
+  object is, or from elsewhere?
+
+Prints one JSON object (per cell: per-episode rows and their means).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def object_box(ep, xy) -> list[float]:
+    from stereopatch.envs.tabletop import TABLE_Z
+    from stereopatch.envs.tasks import PickPlaceEnv
+    from stereopatch.geometry import project
+
+    h = PickPlaceEnv.HALF
+    corners = np.array([[xy[0] + sx * h, xy[1] + sy * h, TABLE_Z + z] for sx in (-1, 1) for sy in (-1, 1)
+                        for z in (0.0, 2 * h)])
+    uv, _ = project(corners, ep.camera)
+    return [float(uv[:, 0].min()), float(uv[:, 1].min()), float(uv[:, 0].max()), float(uv[:, 1].max())]
+
+
+def wb(*args: str) -> dict:
+    exe = Path(sys.executable).parent / "workbench"
+    r = subprocess.run([str(exe), *args, "--json"], capture_output=True, text=True, timeout=900)
+    if r.returncode != 0:
+        raise RuntimeError(f"workbench {args[0]} failed: {r.stderr[-2000:]}")
+    return json.loads(r.stdout)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("study")
+    ap.add_argument("--cells", nargs="+", required=True)
+    ap.add_argument("--split", default="heldout", choices=["seen", "heldout"])
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from stereopatch.data.episode import open_episode
+    from stereopatch.evaluate import Campaign, EpisodeRunner, episode_options
+    from stereopatch.study import cells as C
+    from stereopatch.study.report import read_episodes, split_of
+    from stereopatch.study.status import load_cells
+
+    root = Path(a.study)
+    _, cells = load_cells(root)
+    by_name = {c["name"]: c for c in cells}
+    out = {"study": str(root), "split": a.split, "cells": {}}
+    with tempfile.TemporaryDirectory(prefix="rq2diag_") as tmp:
+        for name in a.cells:
+            cell = by_name[name]
+            policy = str(C.train_dir(root, cell))
+            eps = [e for e in read_episodes(C.cell_dir(root, cell)) if split_of(e) == a.split][: a.episodes]
+            rec = Path(tmp) / cell["key"]
+            n = C.eval_episodes(cell)
+            runner = EpisodeRunner(Campaign(policy, cell["task"], n, int(cell["eval"]["seed"]),
+                                            {"preset": cell["preset"]}, str(rec)))
+            rows = []
+            try:
+                for e in eps:
+                    runner.env.reset(seed=int(e["seed"]), options=episode_options(cell["task"], int(e["index"])))
+                    xy = np.asarray(runner.env.task_state()["object_pos"])[:2]
+                    r = runner.run(int(e["index"]))
+                    ep_dir = rec / f"eval_{int(e['seed']):06d}"
+                    ep = open_episode(ep_dir)
+                    box = object_box(ep, xy)
+                    sup = wb("support", "--policy", policy, "--episodes", str(ep_dir), "--frame", "0",
+                             "--box", *[f"{b:.2f}" for b in box])["results"][0]
+                    row = {"index": int(e["index"]), "kind": e.get("kind"), "success": bool(r.success),
+                           "recorded_success": bool(e.get("success")), "box": [round(b, 1) for b in box],
+                           "rho": sup["rho"], "n_eff": sup["n_eff"], "covered_cells": sup["covered_cells"]}
+                    if cell["variant"] == "stereopatch":
+                        uc, vc = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+                        att = wb("attention", "--policy", policy, "--episodes", str(ep_dir), "--frame", "0",
+                                 "--u", f"{uc:.1f}", "--v", f"{vc:.1f}")
+                        hs = att["heads"]
+                        row.update(attention_self_mass=float(np.mean([h["self_mass"] for h in hs])),
+                                   attention_neighbourhood_mass=float(np.mean([h["neighbourhood_mass"] for h in hs])),
+                                   attention_mean_distance=float(np.mean([h["mean_distance"] for h in hs])),
+                                   attention_patch=att["patch"])
+                    rows.append(row)
+            finally:
+                runner.close()
+            keys = [k for k in rows[0] if isinstance(rows[0][k], (int, float)) and not isinstance(rows[0][k], bool)
+                    and k != "index"] if rows else []
+            out["cells"][name] = {"episodes": rows,
+                                  "mean": {k: float(np.mean([r[k] for r in rows])) for k in keys},
+                                  "replayed_as_recorded": sum(r["success"] == r["recorded_success"] for r in rows)}
+    text = json.dumps(out)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
