@@ -73,9 +73,12 @@ class RayExecutor:
 def ray_executor(address: str, num_cpus: float = 1.0) -> Iterator[RayExecutor]:
     """Connect to the Ray cluster at ``address`` (``local``: start an embedded one on 127.0.0.1)
     for the duration of a campaign."""
-    from .raynet import init_ray, shutdown_ray
+    from .raynet import RayConnectError, init_ray, shutdown_ray
 
-    info = init_ray(None if address == "local" else address)
+    try:
+        info = init_ray(None if address == "local" else address)
+    except RayConnectError as e:
+        raise SystemExit(f"eval: {e}") from None
     try:
         yield RayExecutor(num_cpus)
     finally:

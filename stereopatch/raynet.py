@@ -32,6 +32,10 @@ from pathlib import Path
 from typing import Any
 
 
+class RayConnectError(RuntimeError):
+    """``--ray-address`` names no reachable Ray cluster (or a malformed address)."""
+
+
 def loopback_only() -> None:
     """Keep loopback addresses as given when Ray resolves node and bootstrap addresses."""
     import ray._private.services as services
@@ -97,9 +101,25 @@ def init_ray(address: str | None = None, *, num_cpus: int | None = None, num_gpu
                        dashboard_host="127.0.0.1", num_cpus=num_cpus, num_gpus=num_gpus, _temp_dir=temp_dir,
                        **common)
     else:
-        ctx = ray.init(address=address, **common)
+        _check_reachable(address)
+        try:
+            ctx = ray.init(address=address, **common)
+        except (ConnectionError, ValueError, RuntimeError) as e:
+            raise RayConnectError(f"cannot connect to the Ray cluster at {address!r}: "
+                                  f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
     return {"address": ctx.address_info.get("address") or address, "embedded": address is None,
             "temp_dir": temp_dir, "resources": dict(ray.cluster_resources())}
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast (Ray itself retries for minutes) when ``HOST:PORT`` accepts no connection."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise RayConnectError(f"--ray-address must be HOST:PORT of a Ray cluster's head, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise RayConnectError(f"cannot connect to the Ray cluster at {address!r}: {e}") from None
 
 
 def shutdown_ray(info: dict[str, Any] | None = None) -> None:

@@ -31,6 +31,7 @@ def run(spec: Spec, out: str, ray_address: str | None = None, resume: bool = Fal
         dashboard: start Ray's dashboard (embedded instance only; bound to 127.0.0.1).
         quiet: no progress bars.
     """
+    from ..raynet import RayConnectError
     from .runner import StudyStateError, run_study
     from .spec import SpecError, load_spec
 
@@ -38,7 +39,7 @@ def run(spec: Spec, out: str, ray_address: str | None = None, resume: bool = Fal
         study = load_spec(spec)
         summary = run_study(study, out, ray_address=ray_address, resume=resume, stop_after=stop_after,
                             num_cpus=num_cpus, dashboard=dashboard, progress=not quiet)
-    except (SpecError, StudyStateError) as e:
+    except (SpecError, StudyStateError, RayConnectError) as e:
         print(f"study run: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary, default=str))

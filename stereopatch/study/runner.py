@@ -295,6 +295,8 @@ class _Scheduler:
                     self.submit("collect", key)
                 return
             if stage == "train":
+                self.states[key]["status"] = "queued"
+                _save_state(self.root, cell, self.states[key])
                 self.train_queue.append(key)
                 # half-finished trainings first (finish what was started), then the spec's order
                 self.train_queue.sort(key=lambda k: (not (C.train_dir(self.root, self.cells[k])

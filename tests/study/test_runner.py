@@ -175,3 +175,13 @@ def test_eval_cli_ray_address_local_gives_the_serial_results(tmp_path):
         outs[name] = [{k: v for k, v in r.items() if k not in ("wall_s", "finished")}
                       for r in json.loads(js.read_text())["results"]]
     assert outs["ray"] == outs["serial"] and len(outs["ray"]) == 2
+
+
+def test_unreachable_ray_address_is_one_clear_line(tmp_path, capsys):
+    from stereopatch.raynet import free_port
+    from stereopatch.study.cli import run
+
+    spec = tiny(tmp_path)
+    rc = run(str(spec), str(tmp_path / "out"), ray_address=f"127.0.0.1:{free_port()}", quiet=True)
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("study run: cannot connect to the Ray cluster at '127.0.0.1:")
