@@ -417,7 +417,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
             if ray_address:
                 from .eval_ray import ray_executor
 
-                with ray_executor(ray_address) as ex:
+                with ray_executor(ray_address, EpisodeRunner) as ex:
                     summary = run_campaign(campaign, path, resume=resume, progress=not quiet, executor=ex)
             else:
                 summary = run_campaign(campaign, path, resume=resume, progress=not quiet,

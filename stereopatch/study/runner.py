@@ -84,10 +84,11 @@ def _remote_fns():
 
     def run_eval(cell, root, board):
         from ..eval_ray import RayExecutor
+        from ..evaluate import EpisodeRunner
 
         board.update.remote(cell["key"], "eval", 0, C.eval_episodes(cell))
         return C.eval_stage(cell, root, reporter(board, cell["key"]),
-                            executor=RayExecutor(num_cpus=float(cell["resources"]["eval_cpus"])))
+                            executor=RayExecutor(EpisodeRunner, num_cpus=float(cell["resources"]["eval_cpus"])))
 
     _REMOTE.update(Board=Board, collect=ray.remote(max_retries=0)(timed(run_collect)),
                    train=ray.remote(max_retries=0)(timed(run_train)),

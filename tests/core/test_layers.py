@@ -28,7 +28,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
                              "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
                              "stereopatch.executor", "stereopatch.validation", "stereopatch.device",
-                             "stereopatch.distributed"], False),
+                             "stereopatch.distributed", "stereopatch.raynet"], False),
     # sensors, data and the simulator
     ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
                       "stereopatch.encoders"], False),
@@ -41,13 +41,15 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library workflows", ["stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
                            "stereopatch.eval_report"], False),
     ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
-                              "stereopatch.features", "stereopatch.cli"], False),
+                              "stereopatch.features", "stereopatch.cli", "stereopatch.eval_ray"], False),
+    # studies: grids of collect -> train -> evaluate cells on Ray
+    ("library studies", ["stereopatch.study"], False),
     # the workbench: shared helpers with no UI and no model state
     ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
                                "workbench.netutil", "workbench.access", "workbench.compute"], False),
     # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
-                           "workbench.rerun_web"], True),
+                           "workbench.rerun_web", "workbench.studies"], True),
     # what is loaded, cached and locked
     ("workbench session", ["workbench.session", "workbench.features"], False),
     # the two front ends over one Session

@@ -133,7 +133,7 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
 
 def test_ray_evaluation_equals_the_serial_one(tmp_path):
     from stereopatch.eval_ray import RayExecutor
-    from stereopatch.evaluate import SerialExecutor, evaluate
+    from stereopatch.evaluate import EpisodeRunner, SerialExecutor, evaluate
     from stereopatch.raynet import init_ray, shutdown_ray
 
     def stable(s):
@@ -143,7 +143,7 @@ def test_ray_evaluation_equals_the_serial_one(tmp_path):
     info = init_ray(num_cpus=2)
     try:
         assert info["address"].startswith("127.0.0.1:")
-        dist = evaluate("expert", "pick_place", 4, seed=424200, progress=False, executor=RayExecutor())
+        dist = evaluate("expert", "pick_place", 4, seed=424200, progress=False, executor=RayExecutor(EpisodeRunner))
     finally:
         shutdown_ray(info)
     assert stable(dist) == stable(serial)
