@@ -198,7 +198,8 @@ class TabletopEnv:
         self._free_adr = m.jnt_qposadr[m.joint("gripper_free").id]
         self._free_dof = m.jnt_dofadr[m.joint("gripper_free").id]
         self._finger_adr = [m.jnt_qposadr[m.joint(n).id] for n in ("finger_l", "finger_r")]
-        self._pads = {m.geom("pad_l").id, m.geom("pad_r").id}
+        self._pad_ids = (m.geom("pad_l").id, m.geom("pad_r").id)
+        self._pads = set(self._pad_ids)
         self._cam_ids = {n: m.camera(n).id for n in ("left", "right", "wrist")}
         self._ws_low = np.asarray(cfg.workspace_low, dtype=np.float64)
         self._ws_high = np.asarray(cfg.workspace_high, dtype=np.float64)
@@ -313,20 +314,26 @@ class TabletopEnv:
                 out.add(g1)
         return out
 
-    REACH_MARGIN = 0.005  # m beyond a box's faces that still counts as reached
+    REACH_TOLERANCE = 0.002  # m of clearance that still counts as between the fingers
 
-    def gripper_within(self, geom: int, margin: float | None = None) -> bool:
-        """Whether the gripper's grasp point lies inside box ``geom`` grown by ``margin`` metres.
+    def between_fingers(self, geom: int, tol: float | None = None) -> bool:
+        """Whether box ``geom`` overlaps the space between the two finger pads.
 
-        Measured in the box's own frame, so it follows the box's size and orientation: the gripper
-        has *reached* an object when it is where a grasp of that object can close. Every two-pad
-        grasp has the grasp point inside the box (the pads close on its faces), so ``reach`` can
-        never come after ``grasp``.
+        That space spans the pads' own length and width and the gap between their inner faces;
+        an object in it is caught if the gripper closes now, so this is what ``reach`` means.
+        Tested on the pads' axes (the gripper never rotates), with the box's extent along each
+        axis taken from its own orientation. A two-pad grasp always has the object there (the
+        pads close on its faces), so ``reach`` can never come after ``grasp``.
         """
-        m = self.REACH_MARGIN if margin is None else float(margin)
-        d = self.data
-        local = d.geom_xmat[geom].reshape(3, 3).T @ (self.gripper_pos() - d.geom_xpos[geom])
-        return bool(np.all(np.abs(local) <= self.model.geom_size[geom][:3] + m))
+        t = self.REACH_TOLERANCE if tol is None else float(tol)
+        m, d = self.model, self.data
+        pl, pr = self._pad_ids
+        half_pad = m.geom_size[pl][:3]
+        centre = 0.5 * (d.geom_xpos[pl] + d.geom_xpos[pr])
+        gap = max(0.0, 0.5 * abs(float(d.geom_xpos[pl][1] - d.geom_xpos[pr][1])) - float(half_pad[1]))
+        space = np.array([half_pad[0], gap, half_pad[2]])
+        extent = np.abs(d.geom_xmat[geom].reshape(3, 3)) @ m.geom_size[geom][:3]  # box half extents on x, y, z
+        return bool(np.all(np.abs(d.geom_xpos[geom] - centre) <= space + extent + t))
 
     def pads_touching(self, geom: int) -> int:
         """How many finger pads touch ``geom`` (0, 1 or 2)."""

@@ -21,8 +21,9 @@
 ``make_env(task, **kw)`` builds a task by name; ``preset="paper"`` (or ``image_size=(320, 640)``)
 selects the paper resolution.
 
-Milestones (latched once reached): ``reach``: the gripper's grasp point is inside the target
-block's box grown by 5 mm (``TabletopEnv.gripper_within``), so any two-pad grasp has reached;
+Milestones (latched once reached): ``reach``: the target block overlaps the space between the two
+finger pads, within 2 mm (``TabletopEnv.between_fingers``): closing now would catch it, and any
+two-pad grasp has reached;
 ``grasp``: the gripper is closing with both pads on the target; ``lift``: the target is 2 cm
 above where it started; ``place`` (pick_place): the lifted block rests, released, in the zone.
 """
@@ -161,7 +162,7 @@ class StackExtractEnv(TabletopEnv):
         top = self._blocks[self._n - 1]
         lifted = dz > self.LIFTED
         g = self.gripper_pos()
-        reach = self.gripper_within(top)
+        reach = self.between_fingers(top)
         grasp = bool(self._grip_cmd > 0.5 and self.pads_touching(top) == 2)
         reached = {"reach": reach, "grasp": grasp, "lift": bool(lifted[-1])}
         extras = {"lift_m": [float(x) for x in dz], "n_blocks": self._n}
@@ -285,7 +286,7 @@ class PickPlaceEnv(TabletopEnv):
         dz = float(p[2] - self._z0)
         touched = self.pads_touching(self._obj)
         resting = dz < 0.005 and touched == 0 and self._grip_cmd < 0.5
-        reach = self.gripper_within(self._obj)
+        reach = self.between_fingers(self._obj)
         grasp = bool(self._grip_cmd > 0.5 and touched == 2)
         placed = bool(resting and self._in_zone(p) and self._milestones.get("lift", False))
         reached = {"reach": reach, "grasp": grasp, "lift": dz > 0.02, "place": placed}

@@ -137,34 +137,52 @@ def test_spec_and_outcome_round_trip(stack_env):
     assert out == {"success": False, "milestones": {"reach": True}, "failure_class": "multi", "steps": 5}
 
 
-def test_reach_is_the_grasp_point_inside_the_grown_box(stack_env, monkeypatch):
-    """``gripper_within``: inside the target's box grown by 5 mm, in the box's own frame."""
+def test_reach_is_the_block_between_the_fingers(stack_env):
+    """``between_fingers``: the box overlaps the space between the pads (2 mm tolerance), any yaw."""
     import mujoco
 
     env = stack_env
-    env.reset(seed=3, options={"n_blocks": 2})
-    top = env._blocks[env._n - 1]
-    half = env.model.geom_size[top][:3].copy()
-    centre = env.data.geom_xpos[top].copy()
-    where = {"p": centre}
-    monkeypatch.setattr(env, "gripper_pos", lambda: where["p"].copy())  # the grasp point under test
-    for offset, inside in [((0, 0, 0), True),
-                           ((0, 0, half[2] + 0.004), True),     # just above the top face: within the margin
-                           ((0, 0, half[2] + 0.006), False),
-                           ((half[0] + 0.004, 0, 0), True),
-                           ((half[0] + 0.006, 0, 0), False),
-                           ((half[0], half[1], -half[2]), True)]:  # a corner
-        where["p"] = centre + np.array(offset)
-        assert env.gripper_within(top) is inside, (offset, half)
-    # the old test (within 1.5 cm of the centre) missed a grasp point high on a tall block
-    where["p"] = centre + np.array([0, 0, min(half[2], 0.016)])
-    assert env.gripper_within(top)
-    # the box's own frame: yaw the block by 90 degrees and an offset along world x follows its y size
-    qadr = env.model.jnt_qposadr[env.model.body_jntadr[env.model.geom_bodyid[top]]]
-    env.data.qpos[qadr + 3:qadr + 7] = (np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4))
-    mujoco.mj_forward(env.model, env.data)
-    centre = env.data.geom_xpos[top].copy()
-    where["p"] = centre + np.array([half[1] + 0.004, 0, 0])
-    assert env.gripper_within(top)
-    where["p"] = centre + np.array([half[1] + 0.006, 0, 0])
-    assert not env.gripper_within(top)
+    env.reset(seed=3, options={"n_blocks": 1})
+    m, d = env.model, env.data
+    top = env._blocks[0]
+    pl, pr = m.geom("pad_l").id, m.geom("pad_r").id
+    pad = m.geom_size[pl][:3]
+    centre = 0.5 * (d.geom_xpos[pl] + d.geom_xpos[pr])
+    gap = 0.5 * abs(d.geom_xpos[pl][1] - d.geom_xpos[pr][1]) - pad[1]
+    half = m.geom_size[top][:3].copy()
+    qadr = m.jnt_qposadr[m.body_jntadr[m.geom_bodyid[top]]]
+
+    def place(offset, yaw=0.0):
+        d.qpos[qadr:qadr + 3] = centre + np.asarray(offset, dtype=np.float64)
+        d.qpos[qadr + 3:qadr + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        mujoco.mj_forward(m, d)
+        return env.between_fingers(top)
+
+    assert place((0, 0, 0))
+    for axis, reach in [(0, pad[0] + half[0]), (1, gap + half[1]), (2, pad[2] + half[2])]:
+        for sign in (1, -1):
+            off = np.zeros(3)
+            off[axis] = sign * (reach + 0.001)
+            assert place(off), (axis, sign)
+            off[axis] = sign * (reach + 0.003)
+            assert not place(off), (axis, sign)
+    # yawed by 90 degrees, the box's y size is what reaches along x
+    assert place((pad[0] + half[1] + 0.001, 0, 0), yaw=np.pi / 2)
+    assert not place((pad[0] + half[1] + 0.003, 0, 0), yaw=np.pi / 2)
+
+
+def test_a_grasp_high_on_the_block_has_reached_it():
+    """Closing with the grasp point 2.8 cm above the block's centre still grasps and lifts it; reach
+    must hold too (a test on the grasp point near the centre would miss it)."""
+    env = make_env("pick_place", render=False)
+    try:
+        env.reset(seed=1, options={"anchor": 4})
+        p = env.data.geom_xpos[env._obj].copy()
+        assert env.HALF + 0.005 < 0.028  # outside the block's box, even grown by 5 mm
+        for z, grip, n in [(0.08, 0.0, 40), (0.028, 0.0, 40), (0.028, 1.0, 15), (0.088, 1.0, 20)]:
+            for _ in range(n):
+                _, info = env.step(np.array([p[0], p[1], p[2] + z, grip]))
+        assert info.milestones["grasp"] and info.milestones["lift"]
+        assert info.milestones["reach"]
+    finally:
+        env.close()
