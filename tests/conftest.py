@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
 import shutil
+import sys
 import tempfile
 
 import numpy as np
+import psutil
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -20,3 +23,54 @@ atexit.register(shutil.rmtree, _features, ignore_errors=True)
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+# --- nothing a test starts outlives the suite ---------------------------------------------------
+# The test process becomes a child subreaper (Linux prctl): a process a test starts that outlives
+# its parent (a daemon, a pool worker of a killed campaign, a Ray raylet) is reparented to pytest
+# instead of init. At the end of the session every process still below pytest is listed (so the
+# leak is visible in the output) and stopped by its PID. A leaked process holding the terminal or
+# CI's output pipe open would otherwise keep CI waiting long after the last test.
+_PR_SET_CHILD_SUBREAPER = 36
+
+
+def pytest_configure(config):
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+        except (OSError, AttributeError):  # not Linux's libc: leaks are then only those still attached
+            pass
+
+
+def _descendants() -> list[psutil.Process]:
+    try:
+        return psutil.Process().children(recursive=True)
+    except psutil.Error:
+        return []
+
+
+def pytest_sessionfinish(session, exitstatus):
+    left = _descendants()
+    if not left:
+        return
+    lines = []
+    for p in left:
+        try:
+            lines.append(f"  pid {p.pid}: {' '.join(p.cmdline())[:160]}")
+        except psutil.Error:
+            continue
+    if lines:
+        print("\n[tests] processes still running after the suite, now stopped:\n" + "\n".join(lines),
+              file=sys.stderr)
+    for p in left:
+        try:
+            p.terminate()
+        except psutil.Error:
+            pass
+    _, alive = psutil.wait_procs(left, timeout=5)
+    for p in alive:
+        try:
+            p.kill()
+        except psutil.Error:
+            pass
+    psutil.wait_procs(alive, timeout=5)
