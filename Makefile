@@ -5,9 +5,10 @@
 run: setup
 	.venv/bin/workbench serve
 
-# pytest exits 5 when it collects no test: that is a failure, never a pass.
+# pytest exits 5 when it collects no test: that is a failure, never a pass. No test reads a terminal:
+# stdin is /dev/null, so nothing can wait on an input that never comes.
 test: setup-dev
-	@.venv/bin/python -m pytest -q tests; rc=$$?; \
+	@.venv/bin/python -m pytest -q tests </dev/null; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 setup:
