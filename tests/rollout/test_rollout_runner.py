@@ -110,7 +110,7 @@ def test_sigkill_of_a_recording_runner_leaves_a_readable_episode(tmp_path):
     try:
         def frames() -> int:
             try:
-                return int(read_manifest(out / "rollout_000003")["frames"])
+                return int(read_manifest(out / "expert_pick_place_seed3_incomplete")["frames"])
             except Exception:
                 return 0
         assert wait_for(lambda: frames() >= 8, timeout=60, every=0.05), "no frames recorded"
@@ -120,7 +120,7 @@ def test_sigkill_of_a_recording_runner_leaves_a_readable_episode(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    ep = open_episode(out / "rollout_000003")
+    ep = open_episode(out / "expert_pick_place_seed3_incomplete")  # killed: never got its outcome
     assert not ep.complete and len(ep) >= 8
     for t in range(len(ep)):  # every frame up to the last flush reads back
         f = ep.frame(t)
@@ -253,6 +253,11 @@ def test_watchdog_holds_on_missed_deadline_and_stale_observation(tmp_path):
     assert 10 in late or 11 in late
     assert [e["step"] for e in ev if e["data"]["reason"] == "stale_observation"][0] == stale_at
     assert r.stats()["interventions_by_kind"]["watchdog"] == len(ev)
+    # each hold names the rule that fired, in the recording and in the figures
+    assert {e["data"]["name"] for e in ev} == {"deadline", "stale observation"}
+    by_rule = r.stats()["interventions_by_rule"]
+    assert by_rule["deadline"] + by_rule["stale observation"] == len(ev)
+    assert r.results[0]["interventions_by_rule"] == by_rule
 
 
 def test_safety_interventions_are_recorded_with_their_step(tmp_path):
@@ -270,6 +275,13 @@ def test_safety_interventions_are_recorded_with_their_step(tmp_path):
     assert ev[7]["data"]["rules"] == ["bounds", "workspace", "max_delta"]  # z -1 -> 0.01 -> 0.02 -> 0.05
     assert ev[7]["data"]["dims"] == {"bounds": [2, 3], "workspace": [2], "max_delta": [2]}
     assert ev[9]["data"]["rules"] == ["non_finite"]
+    assert ev[3]["data"]["names"] == ["clip", "workspace", "step limit"] and ev[9]["data"]["names"] == ["non-finite action"]
+    # counted by the rule that fired (3 and 7: all three rules; 9: the non-finite one, once)
+    by_rule = {"clip": 2, "workspace": 2, "step limit": 2, "non-finite action": 1}
+    assert r.stats()["interventions_by_rule"] == by_rule
+    assert ep.outcome["interventions_by_rule"] == by_rule
+    # named <policy>_<task>_seed<S>_<outcome>; no limit-less verdict -> "unfinished" or the task's
+    assert ep.path.name == f"{r.results[0]['policy'] or 'controller'}_{env.spec.task}_seed0_{r.results[0]['outcome']}"
     acts, raw, flags = ep.array("action"), ep.array("policy_action"), ep.array("intervened")
     assert np.allclose(acts[3], [0.05, 0.0, 0.1, 0.0]) and raw[3][0] == 5.0 and flags[3] and not flags[2]
     assert (acts[:, :3] >= env.spec.workspace_low - 1e-6).all() and (acts[:, :3] <= env.spec.workspace_high + 1e-6).all()
@@ -333,7 +345,7 @@ def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
     try:
         def frames() -> int:
             try:
-                return int(read_manifest(out / "rollout_000008")["frames"])
+                return int(read_manifest(out / "expert_stack_extract_seed8_incomplete")["frames"])
             except Exception:
                 return 0
         assert wait_for(lambda: frames() >= 5, timeout=60, every=0.05)
@@ -347,7 +359,8 @@ def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
     summary = json.loads(stdout.decode().strip().splitlines()[-1])
     assert summary["episodes"] == 1 and summary["state"] == "stopped"
     assert summary["interventions_by_kind"].get("estop") == 1 and summary["estop_latency_ms"]
-    ep = open_episode(out / "rollout_000008")
+    assert [p.name for p in out.iterdir()] == ["expert_stack_extract_seed8_stopped"]
+    ep = open_episode(out / "expert_stack_extract_seed8_stopped")
     assert ep.complete and ep.outcome["stopped"] == "ctrl-c"
     kinds = [(e["kind"], e["data"].get("source")) for e in ep.events()]
     assert ("estop", "ctrl-c") in kinds

@@ -40,9 +40,14 @@ def test_api_start_estop_clear_resume_finish(api):
     svc = service_for(session)
     assert wait_for(lambda: svc.runner.state == "running" and svc.runner.snapshot()["step"] >= 3)
     # e-stop through the API: request -> trigger -> hold command
-    t0 = time.perf_counter()
+    seen = []
+    svc.on_estop("test", seen.append)  # told on the latching thread (the viewer's banner listens)
+    t0, wall0 = time.perf_counter(), time.time() * 1e3
     r = c.post("/api/rollout/estop")
     assert r.status_code == 200 and r.json()["estop"]["latched"]
+    at = r.json()["estop"]["latched_at_ms"]
+    assert wall0 <= at <= time.time() * 1e3
+    assert seen and seen[0]["latched"] and seen[0]["latched_at_ms"] == at and seen[0]["source"] == "api"
     assert wait_for(lambda: svc.runner.state == "estopped", timeout=5)
     latency_ms = (svc.runner.latch.t_trigger - t0) * 1e3 + svc.runner.estop_latency_ms[-1]
     print(f"e-stop latency through the API: {latency_ms:.1f} ms")
@@ -53,10 +58,19 @@ def test_api_start_estop_clear_resume_finish(api):
     assert c.post("/api/rollout/resume").status_code == 409  # the latch must be cleared first
     assert c.post("/api/rollout/clear_estop").status_code == 200
     assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
+    assert seen[-1]["latched"] is False and seen[-1]["latched_at_ms"] is None
+    svc.on_estop("test", None)
     assert c.post("/api/rollout/resume").status_code == 200
     assert svc.wait(60)
     st = c.get("/api/rollout/status").json()
     assert st["state"] == "finished" and st["results"][0]["success"] and st["stats"]["interventions"] >= 1
+    assert st["stats"]["interventions_by_rule"]["e-stop"] == 1
+    # listed with policy, seed, outcome and failure class, under its <policy>_<task>_seed<S>_<outcome> name
+    row = st["recordings"][0]
+    assert row["id"] == st["recorded"][0] and row["name"] == "expert_stack_extract_seed3_success"
+    assert (row["policy"], row["task"], row["seed"], row["outcome"], row["failure"]) == (
+        "expert", "stack_extract", 3, "success", None)
+    assert row["interventions_by_rule"]["e-stop"] == 1
     # the finished rollout is an episode now, for full inspection
     eid = st["recorded"][0]
     assert eid in [e["id"] for e in c.get("/api/episodes").json()["episodes"]] and changed

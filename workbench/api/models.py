@@ -351,6 +351,23 @@ class EstopOut(Out):
     latched: bool
     source: Optional[str] = None
     count: int
+    latched_at_ms: Num = Field(None, description="when the e-stop latched: wall-clock ms since the epoch")
+
+
+class RolloutRecordingOut(Out):
+    """A recorded rollout episode, named ``<policy>_<task>_seed<S>_<outcome>``."""
+
+    id: str = Field(description="its episode id (GET /api/episodes/{id})")
+    name: str
+    policy: Optional[str] = None
+    task: Optional[str] = None
+    seed: Optional[int] = None
+    outcome: str = Field(description="success, failure, stopped, unfinished (step limit) or interrupted")
+    failure: Optional[str] = Field(None, description="the task's failure class (empty, multi, timeout, ...)")
+    steps: Optional[int] = None
+    interventions_by_rule: dict[str, int] = Field(default_factory=dict, description=(
+        "steps changed or held, by the rule that fired: clip, workspace, step limit, non-finite action, "
+        "stale observation, deadline, e-stop"))
 
 
 class RolloutStatusOut(Out):
@@ -359,6 +376,8 @@ class RolloutStatusOut(Out):
     state: str
     record_root: str
     recorded: list[str] = Field(description="episode ids recorded by this server's rollouts")
+    recordings: list[RolloutRecordingOut] = Field(default_factory=list, description=(
+        "the recorded episodes with policy, task, seed, outcome and failure class"))
     config: dict[str, Any]
     error: Optional[str]
     episode: Optional[int] = None

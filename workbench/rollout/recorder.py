@@ -95,14 +95,28 @@ class RolloutRecorder:
     def event(self, step: int, kind: str, data: Mapping[str, Any] | None = None) -> None:
         self._put(("event", int(step), str(kind), dict(data or {})))
 
-    def end(self, outcome: Mapping[str, Any]) -> None:
-        """Close the episode with its outcome (marked complete)."""
-        self._put(("end", dict(outcome)))
+    def _final(self, name: str | None) -> Path | None:
+        """The folder the open episode moves to once closed (``name``, made unique), or None."""
+        if name is None or self.path is None:
+            return None
+        old = self.path
+        new = self.unique_path(name) if self.root / name != old else old
+        if new != old:
+            self.paths[self.paths.index(old)] = new
+            self.path = new
+        return new
 
-    def abort(self, reason: str, outcome: Mapping[str, Any] | None = None) -> None:
+    def end(self, outcome: Mapping[str, Any], name: str | None = None) -> Path | None:
+        """Close the episode with its outcome (marked complete); with ``name`` its folder is renamed
+        to ``root/name`` (made unique) once written. Returns the episode's final folder."""
+        self._put(("end", dict(outcome), self._final(name)))
+        return self.path
+
+    def abort(self, reason: str, outcome: Mapping[str, Any] | None = None, name: str | None = None) -> Path | None:
         """Flush what was recorded and leave the episode marked incomplete (``interrupted`` =
-        ``reason``); ``outcome`` (what was known) goes to an ``outcome`` event."""
-        self._put(("abort", str(reason), dict(outcome or {})))
+        ``reason``); ``outcome`` (what was known) goes to an ``outcome`` event; ``name`` as in :meth:`end`."""
+        self._put(("abort", str(reason), dict(outcome or {}), self._final(name)))
+        return self.path
 
     def drain(self, timeout: float | None = None) -> bool:
         """Wait until everything queued so far is written; False on timeout."""
@@ -159,6 +173,7 @@ class RolloutRecorder:
         elif kind == "end":
             self._writer = None
             w.close(item[1])
+            self._rename(w, item[2])
         elif kind == "abort":
             self._writer = None
             try:
@@ -166,3 +181,10 @@ class RolloutRecorder:
                     w.event(len(w), "outcome", item[2])
             finally:
                 w.abort(item[1])
+                self._rename(w, item[3])
+
+    def _rename(self, w: EpisodeWriter, new: Path | None) -> None:
+        """Move a closed episode folder to its final name (chosen by the producer side)."""
+        old = Path(w.path)
+        if new is not None and new != old and old.is_dir():
+            old.rename(new)

@@ -34,10 +34,12 @@ not move between steps.
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,7 +50,7 @@ from stereopatch.types import Observation
 from .controllers import Decision
 from .planner import Planner
 from .publish import Broadcast, Subscription
-from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog
+from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog, rule_name
 
 STATES = ("idle", "resetting", "running", "paused", "estopped", "finished", "stopped", "error")
 LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
@@ -70,7 +72,9 @@ class RunConfig:
     options     reset options of every episode (task specific)
     max_steps   end an episode after this many steps (None: the environment's own limit)
     start_paused  begin paused (viewer: reset, show the first frame, wait for start / step)
-    name        episode folder prefix (``<name>_<seed>``)
+    name        episode folder prefix; None (default): ``<policy>_<task>_seed<S>``. The folder is
+                ``<prefix>_incomplete`` while it runs and ``<prefix>_<outcome>`` once it ends
+                (:func:`outcome_word`: success, failure, stopped, unfinished, interrupted)
     """
 
     episodes: int = 1
@@ -80,7 +84,7 @@ class RunConfig:
     options: dict[str, Any] = field(default_factory=dict)
     max_steps: int | None = None
     start_paused: bool = False
-    name: str = "rollout"
+    name: str | None = None
 
 
 @dataclass
@@ -96,7 +100,7 @@ class LiveFrame:
     chunk: np.ndarray | None  # (H_chunk, A) newest predicted chunk
     replanned: bool
     info: StepInfo
-    interventions: list[str]
+    interventions: list[str]  # the safety rules that changed this step's action (raw: bounds, max_delta, ...)
     timing: dict[str, float]
     state: str
 
@@ -168,6 +172,7 @@ class Runner:
         self.estop_latency_ms: list[float] = []
         self.estop_ack_ms: list[float] = []
         self.interventions: Counter[str] = Counter()
+        self.by_rule: Counter[str] = Counter()  # interventions by the shown rule name (safety.RULE_NAMES)
         self.holds = 0
         self.overruns = 0
         self._snap: dict[str, Any] = {"state": "idle", "episode": -1, "step": 0}
@@ -273,11 +278,18 @@ class Runner:
         with self._cv:
             snap = dict(self._snap)
             snap["state"] = self._state
-        snap["estop"] = {"latched": self.latch.is_set, "source": self.latch.source, "count": self.latch.count}
+        snap["estop"] = self.estop_state()
         snap["stats"] = self.stats()
         snap["results"] = list(self.results)
         snap["error"] = self.error
         return snap
+
+    def estop_state(self) -> dict[str, Any]:
+        """``latched``, ``source``, ``count`` and ``latched_at_ms`` (the latch's wall-clock time, ms
+        since the epoch; None when not latched)."""
+        w = self.latch.wall_trigger
+        return {"latched": self.latch.is_set, "source": self.latch.source, "count": self.latch.count,
+                "latched_at_ms": None if w is None or not self.latch.is_set else round(w * 1e3, 1)}
 
     def stats(self) -> dict[str, Any]:
         """Timing and safety figures of the run so far (see the module docstring)."""
@@ -293,7 +305,8 @@ class Runner:
                 "env_ms_p95": _pct(self.env_ms, 95),
                 "estop_latency_ms": list(self.estop_latency_ms), "estop_ack_ms": list(self.estop_ack_ms),
                 "interventions": int(sum(self.interventions.values())),
-                "interventions_by_kind": dict(self.interventions), "watchdog_by_reason": dict(self.watchdog_reasons),
+                "interventions_by_kind": dict(self.interventions), "interventions_by_rule": dict(self.by_rule),
+                "watchdog_by_reason": dict(self.watchdog_reasons),
                 "holds": self.holds, "overruns": self.overruns,
                 "steps": len(self.env_ms), "recorder_wait_s": getattr(self.recorder, "wait_s", 0.0)}
 
@@ -383,6 +396,7 @@ class Runner:
                     self._hold("estop")
                     self._estop_latency(t0)
                     self.interventions["estop"] += 1
+                    self.by_rule[rule_name("estop")] += 1
                     self._event("estop", {"source": self.latch.source,
                                           "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
                     self._set(state="estopped")
@@ -468,11 +482,12 @@ class Runner:
         self.safety.reset(obs.state)
         path = None
         if self.recorder is not None:
-            path = self.recorder.begin(f"{cfg.name}_{seed:06d}", self._meta(obs, seed, i))
+            path = self.recorder.begin(f"{self._prefix(seed)}_incomplete", self._meta(obs, seed, i))
         self._episode_i = i
         self._set(episode=i, seed=seed, step=0, path=str(path) if path else None, info=_info_dict(info),
                   action=None, chunk=None)
         n_iv0 = sum(self.interventions.values())
+        rules0 = Counter(self.by_rule)
         key = 0
         planner.submit(obs, key)
         next_tick = time.perf_counter()
@@ -531,7 +546,10 @@ class Runner:
             safe, ivs = self.safety.filter(dec.action, obs.state)
             if ivs:
                 self.interventions["safety"] += 1
-                self._event("safety", {"rules": [v.rule for v in ivs], "dims": {v.rule: v.dims for v in ivs},
+                for v in ivs:
+                    self.by_rule[rule_name(v.rule)] += 1
+                self._event("safety", {"rules": [v.rule for v in ivs], "names": [rule_name(v.rule) for v in ivs],
+                                       "dims": {v.rule: v.dims for v in ivs},
                                        "requested": dec.action.tolist(),
                                        "sent": safe.tolist() if safe is not None else None})
             if safe is None:
@@ -585,17 +603,29 @@ class Runner:
                 self.overruns += 1
                 next_tick = time.perf_counter()
         n_iv = sum(self.interventions.values()) - n_iv0
+        by_rule = {k_: v for k_, v in (self.by_rule - rules0).items() if v > 0}
         outcome = {**info.outcome(), "seed": seed, "stopped": stopped, "interventions": n_iv,
+                   "interventions_by_rule": by_rule,
                    "run_timing": {k_: v for k_, v in self.stats().items()
                               if k_ in ("control_hz_p50", "jitter_ms_p99", "inference_ms_p95")}}
         if stopped:
             self._event("control", {"command": "stop", "reason": stopped})
+        word = outcome_word(bool(info.success), info.failure, stopped)
         if self.recorder is not None:
-            self.recorder.end(outcome)
+            path = self.recorder.end(outcome, name=f"{self._prefix(seed)}_{word}")
+            self._set(path=str(path))
         self._episode_i = -1
-        return {"episode": i, "seed": seed, "success": bool(info.success), "failure": info.failure,
+        return {"episode": i, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
+                "outcome": word, "success": bool(info.success), "failure": info.failure,
                 "milestones": dict(info.milestones), "steps": k, "stopped": stopped, "interventions": n_iv,
-                "path": str(path) if path else None, "error": None}
+                "interventions_by_rule": by_rule, "path": str(path) if path else None, "error": None}
+
+    def _prefix(self, seed: int) -> str:
+        """The recorded episode's folder prefix (RunConfig.name, else ``<policy>_<task>_seed<S>``)."""
+        if self.config.name:
+            return f"{self.config.name}_{seed:06d}"
+        pol = Path(str(self.policy_name)).name if self.policy_name else "controller"
+        return f"{_safe(pol)}_{_safe(self.spec.task or 'env')}_seed{int(seed)}"
 
     def _watchdog(self, k: int, why: str, data: dict[str, Any]) -> None:
         """Hold for ``why``; one event (and one intervention) per hold, not per held tick. A hold
@@ -604,7 +634,9 @@ class Runner:
         if self._watch_reason != why or not self._held:
             self.interventions["watchdog"] += 1
             self.watchdog_reasons[why] += 1
-            self._event("watchdog", {"reason": why, "held": True, **data})
+            if why != "non_finite_action":  # already counted as the safety filter's non-finite rule
+                self.by_rule[rule_name(why)] += 1
+            self._event("watchdog", {"reason": why, "name": rule_name(why), "held": True, **data})
             self._watch_reason = why
         if self._watch_since is None or not self._held:
             self._watch_since = now
@@ -632,9 +664,12 @@ class Runner:
         except Exception:
             pass
         if self.recorder is not None:
-            self.recorder.abort(self.error, {**info.outcome(), "seed": seed})
+            path = self.recorder.abort(self.error, {**info.outcome(), "seed": seed},
+                                       name=f"{self._prefix(seed)}_interrupted")
+            self._set(path=str(path))
         self._episode_i = -1
-        return {"episode": i, "seed": seed, "success": False, "failure": info.failure,
+        return {"episode": i, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
+                "outcome": "interrupted", "success": False, "failure": info.failure,
                 "milestones": dict(info.milestones), "steps": k, "stopped": None,
                 "path": str(path) if path else None, "error": self.error}
 
@@ -651,6 +686,22 @@ class Runner:
         if shape is not None:
             f["predicted_actions"] = dec.chunk if dec.chunk is not None else np.full(shape, np.nan, np.float32)
         return f
+
+
+def outcome_word(success: bool, failure: str | None, stopped: str | None) -> str:
+    """The outcome part of a recorded episode's name: ``success``, ``stopped`` (ended by a stop
+    before success), ``failure`` (the task reported a failure class), ``unfinished`` (no verdict
+    when the step limit ended it); ``interrupted`` is given to episodes that broke off."""
+    if success:
+        return "success"
+    if stopped:
+        return "stopped"
+    return "failure" if failure else "unfinished"
+
+
+def _safe(name: str) -> str:
+    """A folder-name-safe piece of a name (letters, digits, ``.``, ``_``, ``-``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip(".-") or "x"
 
 
 def _preempted(e: BaseException) -> bool:

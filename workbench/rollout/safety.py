@@ -27,6 +27,17 @@ from stereopatch.envs.base import EnvSpec
 
 POSITION_NAMES = ("x", "y", "z")
 
+# the name every front end shows for a rule that intervened (the panel, the recording's events, the
+# API's ``interventions_by_rule``): the safety filter's rules and the watchdog's hold reasons
+RULE_NAMES = {"bounds": "clip", "workspace": "workspace", "max_delta": "step limit",
+              "non_finite": "non-finite action", "stale_observation": "stale observation",
+              "inference_deadline": "deadline", "estop": "e-stop"}
+
+
+def rule_name(rule: str) -> str:
+    """The shown name of a safety rule or watchdog reason (``bounds`` -> ``clip``, ...)."""
+    return RULE_NAMES.get(rule, rule.replace("_", " "))
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
@@ -158,12 +169,19 @@ class EStop:
         self._set = threading.Event()
         self.source: str | None = None
         self.t_trigger: float | None = None  # time.perf_counter() of the first trigger
+        self.wall_trigger: float | None = None  # time.time() of the same moment (shown to browsers)
         self.count = 0
         self._callbacks: list[Callable[[str], None]] = []
+        self._clear_callbacks: list[Callable[[], None]] = []
         self.listeners: list[threading.Event] = []
 
     def on_trigger(self, fn: Callable[[str], None]) -> None:
+        """Call ``fn(source)`` on the triggering thread when the latch is set (first trigger only)."""
         self._callbacks.append(fn)
+
+    def on_clear(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` on the clearing thread when the latch is released."""
+        self._clear_callbacks.append(fn)
 
     @property
     def is_set(self) -> bool:
@@ -176,6 +194,7 @@ class EStop:
             first = not self._set.is_set()
             if first:
                 self.source, self.t_trigger = str(source), now
+                self.wall_trigger = time.time()
                 self.count += 1
                 self._set.set()
         for ev in list(self.listeners):
@@ -192,7 +211,12 @@ class EStop:
         """Explicitly release the latch (the runner goes to paused, never straight to running)."""
         with self._lock:
             self._set.clear()
-            self.source, self.t_trigger = None, None
+            self.source, self.t_trigger, self.wall_trigger = None, None, None
+        for fn in list(self._clear_callbacks):
+            try:
+                fn()
+            except Exception:
+                pass
 
 
 @dataclass

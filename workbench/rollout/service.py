@@ -59,6 +59,8 @@ class RolloutService:
         self.policy: Any = None  # the rollout's own Policy copy (the panel's attention uses it)
         self.config: dict[str, Any] = {}
         self.recorded: list[str] = []
+        self.recordings: list[dict[str, Any]] = []  # one row per recorded episode (see ``status``)
+        self._estop_listeners: dict[Any, Callable[[dict[str, Any]], None]] = {}
         self.error: str | None = None
         self._env: Any = None
         self._listeners: dict[Any, Callable[[], None]] = {}
@@ -70,6 +72,26 @@ class RolloutService:
         """Call ``fn()`` when recorded episodes were registered (one listener per ``key``)."""
         with self._lock:
             self._listeners[key] = fn
+
+    def on_estop(self, key: Any, fn: Callable[[dict[str, Any]], None] | None) -> None:
+        """Call ``fn(estop)`` on the latching (or clearing) thread the moment the current run's
+        e-stop latches or is cleared; ``estop`` is the status's ``estop`` map (``latched``,
+        ``source``, ``latched_at_ms``). One listener per ``key``; ``None`` removes it."""
+        with self._lock:
+            if fn is None:
+                self._estop_listeners.pop(key, None)
+            else:
+                self._estop_listeners[key] = fn
+
+    def _estop_changed(self, runner: Any) -> None:
+        with self._lock:
+            fns = list(self._estop_listeners.values())
+        est = runner.estop_state()
+        for fn in fns:
+            try:
+                fn(est)
+            except Exception:
+                pass
 
     def subscribe(self) -> Subscription:
         """Latest-wins LiveFrames of whatever rollout runs now and later."""
@@ -121,6 +143,8 @@ class RolloutService:
             except Exception as ex:
                 e.close()
                 raise SessionError(f"cannot start the rollout: {ex}") from None
+            runner.latch.on_trigger(lambda _src, r=runner: self._estop_changed(r))
+            runner.latch.on_clear(lambda r=runner: self._estop_changed(r))
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
             self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
                            "mode": getattr(ctrl, "mode", None), "inference": inference if pol is not None else None,
@@ -143,12 +167,24 @@ class RolloutService:
             except Exception:
                 pass
         ids: list[str] = []
+        rows: list[dict[str, Any]] = []
+        by_path = {r.get("path"): r for r in runner.results if r.get("path")}
         for path in rec.paths:
             try:
-                ids += self.register(path)
+                got = self.register(path)
             except Exception as e:  # e.g. nothing was recorded before an early failure
                 self.error = self.error or f"could not register {path}: {e}"
+                continue
+            ids += got
+            r = by_path.get(str(path), {})
+            rows += [{"id": i, "name": Path(path).name, "policy": r.get("policy") or runner.policy_name,
+                      "task": r.get("task") or runner.spec.task, "seed": r.get("seed"),
+                      "outcome": r.get("outcome", "interrupted"), "failure": r.get("failure"),
+                      "steps": r.get("steps"), "interventions_by_rule": r.get("interventions_by_rule") or {}}
+                     for i in got]
         with self._lock:
+            known = {row["id"] for row in self.recordings}
+            self.recordings += [row for row in rows if row["id"] not in known]
             self.recorded += [i for i in ids if i not in self.recorded]
             listeners = list(self._listeners.values())
         for fn in listeners:
@@ -189,8 +225,8 @@ class RolloutService:
 
     def status(self) -> dict[str, Any]:
         r = self.runner
-        base = {"record_root": str(self.record_root), "recorded": list(self.recorded), "config": dict(self.config),
-                "error": self.error}
+        base = {"record_root": str(self.record_root), "recorded": list(self.recorded),
+                "recordings": [dict(r) for r in self.recordings], "config": dict(self.config), "error": self.error}
         if r is None:
             return {"state": "idle", **base}
         snap = r.snapshot()
