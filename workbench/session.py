@@ -3,7 +3,10 @@
 A :class:`Session` holds the registered policies (loaded lazily, on first use) and episodes, and
 per-frame caches of what the panels show: observations, :class:`~workbench.diagnostics.engine.FrameAnalysis`
 (actions + Trace -> AttentionBundle + saliency, from one forward and one backward pass), saliency
-timelines, swap results and latency profiles. The viewer (viser callbacks on a thread pool) and the
+timelines, swap results and latency profiles. Loaded policies share one memo of frozen-encoder
+features, filled from the on-disk feature cache before a frame is analysed
+(:class:`workbench.features.SessionFeatures`): after ``stereopatch features`` no panel re-encodes a
+frame, and any other frame is encoded at most once. The viewer (viser callbacks on a thread pool) and the
 HTTP API (uvicorn worker threads) share one Session:
 
 - ``session.lock`` (re-entrant) guards the registries and caches; it is held only for dictionary
@@ -184,7 +187,9 @@ class Session:
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = 512,
-                 recordings_dir: str | os.PathLike | None = None):
+                 recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None):
+        from .features import SessionFeatures
+
         self.lock = threading.RLock()
         self.compute_lock = FairLock()
         self.jobs = JobGate(running=1, waiting=1, error=Busy)
@@ -194,6 +199,7 @@ class Session:
         self._obs = _LRU(256 << 20, _obs_bytes)
         self._analysis = _LRU(int(cache_mb) << 20, _analysis_bytes)
         self._misc: dict[Any, Any] = {}  # timelines, profiles, auto swaps: small
+        self.features = SessionFeatures(feature_cache)  # frozen features: disk cache + shared memo
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
         self.progress: dict[str, Any] = {"message": "idle", "fraction": 1.0, "time": time.time()}
@@ -389,6 +395,7 @@ class Session:
             try:
                 with self.compute_lock:
                     pol = load_policy(ent.path)
+                    self.features.attach(pol)
             except (OSError, ValueError) as e:
                 with self.lock:
                     ent.error = str(e)
@@ -510,6 +517,7 @@ class Session:
             from workbench.diagnostics.engine import analyze_frame
 
             pol = self.policy(name)
+            self.features.prime(pol, self.episode(eid), [t], [obs])  # stored features: no encoder runs
             with self.compute_lock:
                 return analyze_frame(pol, obs)
 
@@ -562,6 +570,8 @@ class Session:
             pair = SwapPair(b_obs, d_obs, label=f"{base[0]}@{base[1]} <- {donor[0]}@{donor[1]}",
                             base_ref={"episode": base[0], "frame": base[1]},
                             donor_ref={"episode": donor[0], "frame": donor[1]})
+            for (e, t), o in ((base, b_obs), (donor, d_obs)):
+                self.features.prime(pol, self.episode(e), [t], [o])
             with self.compute_lock:
                 pred, nfn = predict_fn(pol), noise_fn(pol)
                 res = swap_deltas(pred, [pair], k=k, units=units, noise_fn=nfn, seed=seed)[0]
@@ -594,6 +604,9 @@ class Session:
             pairs = load_pairs(refs, {e.name: e for e in eps})
             self.check_compatible(name, pairs[0].base)
             pol = self.policy(name)
+            for r, p in zip(refs, pairs):
+                for (e, t), o in (((r.base_episode, r.base_frame), p.base), ((r.donor_episode, r.donor_frame), p.donor)):
+                    self.features.prime(pol, self.episode(e), [t], [o])
             self.report(f"automatic swaps: {len(pairs)} pairs ...", 0.0)
             with self.jobs.job(f"automatic swaps ({name})"):  # the compute lock per micro-batch
                 res = swap_deltas(predict_fn(pol, hold=self.compute_lock), pairs, k=k, noise_fn=noise_fn(pol),
@@ -638,7 +651,7 @@ class Session:
         def compute() -> list[Any]:
             pol = self.policy(name)
             self.report(f"profiling {name} ({reps} reps per stage) ...", 0.0)
-            with self.jobs.job(f"a profile of {name}"):  # the compute lock per timed call
+            with self.jobs.job(f"a profile of {name}"), self.features.suspended():  # real encoders, timed
                 out = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=control_hz, hold=self.compute_lock,
                                      dp_steps=None if pol.head_kind == "act" else [int(pol.cfg.dp.inference_steps), 4])
             self.report(f"profiled {name}", 1.0)

@@ -5,6 +5,12 @@ Every command loads a policy checkpoint (``--policy DIR``), picks a frame from a
 one JSON object (schemas in docs/diagnostics.md). Bad input (unknown episode, frame out of range,
 patch outside the grid, box outside the image, ...) prints one line on stderr and exits with 2.
 Heavy imports (torch, the policy) happen inside the commands, so ``--help`` stays instant.
+
+``attention``, ``saliency``, ``swap`` and ``support`` read the frames' frozen features from the
+on-disk feature cache when ``stereopatch features`` (or training) stored them
+(``stereopatch.features.CachedFeatures``: verified reads, nothing computed or written), so no
+encoder runs on those frames; ``--cache-dir`` names the cache root, ``--no-feature-cache`` encodes
+every frame.
 """
 
 from __future__ import annotations
@@ -94,6 +100,19 @@ def _select_episode(root: str, episode: str):
     return open_episode(hit[0])
 
 
+def _serve_cached(pol: Any, frames: list[tuple[Any, int, Any]], cache_dir: Optional[str], enabled: bool) -> Any:
+    """Put the stored features of ``frames`` (``(episode, t, observation)``) into a memo on ``pol``'s
+    encoders (see the module docstring); returns the reader (None when turned off)."""
+    if not enabled:
+        return None
+    from stereopatch.features import CachedFeatures
+
+    reader = CachedFeatures(pol, cache_dir)
+    for ep, t, obs in frames:
+        reader.prime(ep, [t], [obs])
+    return reader
+
+
 def _frame(ep: Any, t: int):
     return ep.observation(check_frame(ep.name, len(ep), t, negative=True, error=DiagnosticsInputError))
 
@@ -135,6 +154,7 @@ def _frame_ref(ep: Any, t: int) -> dict[str, Any]:
 def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, row: Optional[int] = None,
               col: Optional[int] = None, u: Optional[float] = None, v: Optional[float] = None,
               maps: bool = False, points: bool = False, block: int = 0, head: Optional[int] = None,
+              cache_dir: Optional[str] = None, feature_cache: bool = True,
               json: bool = False) -> int:  # noqa: A002 - the flag is --json
     """Cross-attention of one RGB patch of a frame: per block and head, the map over depth cells and
     its statistics (normalised entropy, mean distance in cells, mass on the same cell and on its 3x3
@@ -153,6 +173,8 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
         points: include the attended depth cells as world points with weights (block --block, head --head or the head mean).
         block: fusion block for --points.
         head: head for --points (default: mean over heads).
+        cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
+        feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
         json: print one JSON object.
     """
     from stereopatch.geometry import pixel_to_cell
@@ -177,6 +199,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
     from .attention import AttentionBundle, check_patch
 
     check_patch(row, col, grid)
+    _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
     ft = frame_tokens(pol, obs, capture=True)
     if ft.trace is None or not ft.trace.alpha:
         raise DiagnosticsInputError(f"the policy's perception ({pol.perception.variant}) has no cross-attention "
@@ -214,7 +237,8 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
 def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
              units: Literal["normalized", "raw"] = "normalized", seed: int = 0, steps: Optional[int] = None,
              top: int = 5, maps: bool = False, save: Optional[str] = None,
-             upsample: Literal["bilinear", "nearest"] = "bilinear", json: bool = False) -> int:  # noqa: A002
+             upsample: Literal["bilinear", "nearest"] = "bilinear", cache_dir: Optional[str] = None,
+             feature_cache: bool = True, json: bool = False) -> int:  # noqa: A002
     """Action-response saliency s_i = || u_i * grad_u_i (0.5 ||A_hat||_F^2) ||_1 of every T_sp and wrist
     token of a frame (one backward pass; DP through the fixed-noise DDIM chain).
 
@@ -230,6 +254,8 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
         maps: include the grid maps (raw and independently normalised) in the JSON.
         save: write the maps to this .npz file (grid maps, wrist scores, image-size overlays).
         upsample: how --save brings grid maps to image size.
+        cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
+        feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
         json: print one JSON object.
     """
     import numpy as np
@@ -240,6 +266,7 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
     ep = _select_episode(episodes, episode)
     obs = _frame(ep, frame)
     _check_policy_frame(pol, obs, "saliency")
+    _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
     sal, _ = frame_saliency(pol, obs, seed=seed, steps=steps, units=units)
     m = sal.map
     order = np.argsort(m.ravel())[::-1][:max(0, top)]
@@ -270,8 +297,8 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
 @_guarded("support")
 def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: int = 0,
             box: Optional[tuple[float, float, float, float]] = None, mask: Optional[str] = None,
-            k: float = 3.0, ring: int = 1, seed: int = 0, maps: bool = False,
-            json: bool = False) -> int:  # noqa: A002
+            k: float = 3.0, ring: int = 1, seed: int = 0, maps: bool = False, cache_dir: Optional[str] = None,
+            feature_cache: bool = True, json: bool = False) -> int:  # noqa: A002
     """Patch-grid support of a target region: nominal footprint rho = |Omega| H_p W_p / (H W) cells,
     per-cell coverage, and N_eff = target cells whose saliency exceeds median + k * MAD of a ring of
     background cells. Several --policy folders (e.g. grids 10x20, 20x40, 30x60) compare on one frame.
@@ -287,6 +314,8 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
         ring: ring width in cells around the target.
         seed: DP sampler seed for the saliency.
         maps: include coverage, response and hot-cell maps in the JSON.
+        cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
+        feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
         json: print one JSON object.
     """
     import numpy as np
@@ -318,6 +347,7 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
     for i, p in enumerate(policy):
         pol = _load_policy(p)
         _check_policy_frame(pol, obs, f"support ({p})")
+        _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
         pols[p if p not in pols else f"{p}#{i + 1}"] = pol
     results = compare_support(pols, obs, region, k=k, ring=ring, seed=seed)
     out = {"command": "support", **_frame_ref(ep, frame), "image_hw": [H, W],
@@ -351,7 +381,8 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
          phase: Literal["time", "gripper"] = "time", phases: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75),
          max_pairs: int = 256, k: int = 10, units: Literal["normalized", "raw"] = "normalized",
          seed: int = 0, steps: Optional[int] = None, chunk_pairs: int = 32, n_boot: int = 2000,
-         per_pair: bool = False, json: bool = False) -> int:  # noqa: A002
+         per_pair: bool = False, cache_dir: Optional[str] = None, feature_cache: bool = True,
+         json: bool = False) -> int:  # noqa: A002
     """RGB / depth input swaps: d_depth = RMS(A(I, Z') - A(I, Z)), d_rgb = RMS(A(I', Z) - A(I, Z)) over the
     first k actions with wrist view and state fixed, and d_depth / d_rgb; one batched pass over all pairs.
 
@@ -378,6 +409,8 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         chunk_pairs: pairs per batched policy call (bounds memory).
         n_boot: bootstrap resamples for the ratio's 95% interval.
         per_pair: include every pair's deltas in the output.
+        cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
+        feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
         json: print one JSON object.
     """
     from .engine import noise_fn, predict_fn
@@ -390,6 +423,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
                                     "--frame, --donor-frame) — exactly one")
     pol = _load_policy(policy)
     swap_pairs: list[SwapPair] = []
+    served: list[tuple[Any, int, Any]] = []  # (episode, frame, observation) of every pair, for the feature cache
     planned: list[dict[str, Any]] = []
     if auto:
         from stereopatch.data.store import open_episode
@@ -399,8 +433,11 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         if not refs:
             raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs stack_extract episodes "
                                         "at the same stack location with different stack heights")
-        swap_pairs = load_pairs(refs, {e.name: e for e in eps})
+        by_name = {e.name: e for e in eps}
+        swap_pairs = load_pairs(refs, by_name)
         planned = [r.to_dict() for r in refs]
+        for r, sp in zip(refs, swap_pairs):
+            served += [(by_name[r.base_episode], r.base_frame, sp.base), (by_name[r.donor_episode], r.donor_frame, sp.donor)]
     else:
         if pairs is not None:
             pp = Path(pairs)
@@ -422,10 +459,12 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
                 if e not in cache:
                     cache[e] = _select_episode(episodes, e)
             b_obs, d_obs = _frame(cache[be], bt), _frame(cache[de], dt)
+            served += [(cache[be], bt, b_obs), (cache[de], dt, d_obs)]
             br, dr = _frame_ref(cache[be], bt), _frame_ref(cache[de], dt)
             swap_pairs.append(SwapPair(b_obs, d_obs, label=f"{br['episode']}@{br['frame']} <- "
                                        f"{dr['episode']}@{dr['frame']}", base_ref=br, donor_ref=dr))
     _check_policy_frame(pol, swap_pairs[0].base, "swap")
+    _serve_cached(pol, served, cache_dir, feature_cache)
     results = swap_deltas(predict_fn(pol, steps), swap_pairs, k=k, units=units, noise_fn=noise_fn(pol, steps),
                           seed=seed, chunk_pairs=chunk_pairs)
     summ = summarize(results, n_boot=n_boot, seed=seed)
