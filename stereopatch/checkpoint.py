@@ -401,8 +401,7 @@ def load_policy(path: str | Path, *, encoder_paths: dict[str, str] | None = None
     ema = {k[len(EMA_PREFIX):]: tensors.pop(k) for k in list(tensors) if k.startswith(EMA_PREFIX)}
     policy.load_state_dict(tensors, strict=False)
     if policy.has_ema:
-        policy.load_ema_state_dict(ema if ema_mode == "separate" else None)
-        object.__setattr__(policy, "ema_step", int(meta.get("ema_step", 0)))
+        policy.load_ema_state_dict(ema if ema_mode == "separate" else None, step=int(meta.get("ema_step", 0)))
     policy.eval()
     return policy.to(device) if device is not None else policy
 

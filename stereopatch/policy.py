@@ -26,7 +26,6 @@ of them) and is not part of ``state_dict()`` (see ``ema_state_dict``).
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
 import time
 from collections import deque
@@ -39,6 +38,7 @@ from torch import nn
 
 from .config import PolicyConfig
 from .device import sync
+from .ema import EMA
 from .heads.act import ACTHead
 from .heads.diffusion import DiffusionHead, horizon_multiple
 from .heads.observation import ObservationSequence
@@ -138,7 +138,10 @@ class Policy(nn.Module):
             self.head = DiffusionHead(cfg.dp, self.obs.n_tokens, cfg.action_dim, self.horizon, self.obs.layout)
         self.normalizer = Normalizer(stats or NormStats.identity(cfg.state_dim, cfg.action_dim),
                                      resolve_mode(cfg.normalization, cfg.head))
-        self._set_ema(self._make_ema() if cfg.head == "dp" and cfg.dp.use_ema else None)
+        shared = [m for m in (self.perception.rgb_encoder, self.perception.depth_encoder) if m is not None]
+        # a plain attribute (EMA is no nn.Module): the shadow stays out of state_dict and parameters()
+        self._ema: EMA | None = (EMA(self._live(), max_decay=cfg.dp.ema_decay, share=shared)
+                                 if cfg.head == "dp" and cfg.dp.use_ema else None)
         self._history: deque = deque(maxlen=max(cfg.n_obs_steps - 1, 1))
 
     # -- basic facts -----------------------------------------------------------------------------
@@ -198,64 +201,34 @@ class Policy(nn.Module):
             object.__setattr__(self, "_live_nets", n)  # not a registered submodule: kept out of state_dict
         return n
 
-    # -- EMA -------------------------------------------------------------------------------------
-    def _set_ema(self, ema: _Nets | None) -> None:
-        object.__setattr__(self, "_ema", ema)  # not a registered submodule: kept out of state_dict
-        object.__setattr__(self, "ema_step", 0)
-
-    def _make_ema(self) -> _Nets:
-        shared = [m for m in (self.perception.rgb_encoder, self.perception.depth_encoder) if m is not None]
-        memo = {id(m): m for m in shared}  # deepcopy returns these objects themselves: encoders are shared
-        ema = copy.deepcopy(self._live(), memo)
-        for p in ema.parameters():
-            p.requires_grad_(False)
-        return ema.eval()
-
-    def _apply(self, fn, recurse=True):  # .to(device) / .double() also move the EMA copy
-        super()._apply(fn, recurse)
-        if self._ema is not None:
-            self._ema._apply(fn, recurse)
-        return self
-
-    def _trainable_named(self) -> list[tuple[str, nn.Parameter]]:
-        return [(n, p) for n, p in self._live().named_parameters() if p.requires_grad]
+    # -- EMA (stereopatch/ema.py owns the shadow weights) ----------------------------------------
+    @property
+    def ema_step(self) -> int:
+        """EMA updates so far (0 without EMA)."""
+        return 0 if self._ema is None else self._ema.step
 
     @torch.no_grad()
     def ema_update(self, decay: float | None = None) -> float:
         """Move the EMA weights towards the live ones; returns the decay used. Default decay warms up
         as ``min(ema_decay, 1 - (1 + step)^-0.75)`` (0 at the first call: a plain copy)."""
-        if self._ema is None:
-            return 0.0
-        if decay is None:
-            decay = min(self.cfg.dp.ema_decay, 1.0 - (1.0 + self.ema_step) ** -0.75)
-        ema = dict(self._ema.named_parameters())
-        live = self._trainable_named()
-        torch._foreach_lerp_([ema[n] for n, _ in live], [p.detach() for _, p in live], 1.0 - decay)
-        object.__setattr__(self, "ema_step", self.ema_step + 1)
-        return float(decay)
+        return 0.0 if self._ema is None else self._ema.update(self._live(), decay)
 
     def ema_state_dict(self) -> dict[str, torch.Tensor]:
         """EMA copies of the trainable parameters, under the live parameters' names (empty without EMA)."""
-        if self._ema is None:
-            return {}
-        ema = dict(self._ema.named_parameters())
-        return {n: ema[n].detach() for n, _ in self._trainable_named()}
+        return {} if self._ema is None else self._ema.state_dict(self._live())
 
-    @torch.no_grad()
-    def load_ema_state_dict(self, sd: dict[str, torch.Tensor] | None) -> None:
-        """Load EMA weights (names as in ``ema_state_dict``); ``None`` resets the EMA to the live weights."""
-        if self._ema is None:
-            return
-        ema = dict(self._ema.named_parameters())
-        for n, p in self._trainable_named():
-            ema[n].copy_(p if sd is None else sd[n])
+    def load_ema_state_dict(self, sd: dict[str, torch.Tensor] | None, *, step: int | None = None) -> None:
+        """Load EMA weights (names as in ``ema_state_dict``) and optionally the step count; ``None``
+        resets the EMA to the live weights."""
+        if self._ema is not None:
+            self._ema.load_state_dict(self._live(), sd, step=step)
 
     def _nets(self, use_ema: bool | None) -> _Nets:
         if use_ema is None:
             use_ema = self._ema is not None
         if use_ema and self._ema is None:
             raise ValueError("this policy keeps no EMA weights (ACT, or DP with use_ema=False)")
-        return self._ema if use_ema else self._live()
+        return self._ema.shadow(self._live()) if use_ema else self._live()
 
     @contextlib.contextmanager
     def _eval(self, nets: _Nets) -> Iterator[None]:

@@ -43,10 +43,19 @@ def pytest_configure(config):
 
 
 def _descendants() -> list[psutil.Process]:
+    """Processes below pytest, except multiprocessing's resource tracker (it ends with pytest)."""
     try:
-        return psutil.Process().children(recursive=True)
+        procs = psutil.Process().children(recursive=True)
     except psutil.Error:
         return []
+    out = []
+    for p in procs:
+        try:
+            if "multiprocessing.resource_tracker" not in " ".join(p.cmdline()):
+                out.append(p)
+        except psutil.Error:
+            continue
+    return out
 
 
 def pytest_sessionfinish(session, exitstatus):

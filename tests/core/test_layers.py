@@ -28,7 +28,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
                              "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
                              "stereopatch.executor", "stereopatch.validation", "stereopatch.device",
-                             "stereopatch.distributed", "stereopatch.raynet"], False),
+                             "stereopatch.distributed", "stereopatch.raynet", "stereopatch.ema"], False),
     # sensors, data and the simulator
     ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
                       "stereopatch.encoders"], False),

@@ -188,12 +188,12 @@ def test_eval_switch_keeps_a_valid_module_list_through_copies_and_changes():
     import copy
 
     p = tiny_policy("dp")  # DP keeps an EMA copy of the nets, made by deepcopy
-    for nets in (p._live(), p._ema):
+    for nets in (p._live(), p._nets(True)):
         mods = nets.module_list()
         assert mods == tuple(nets.modules()) and mods[0] is nets
     frozen = {id(m) for e in (p.perception.rgb_encoder, p.perception.depth_encoder) for m in e.modules()}
     live_ids = {id(m) for m in p._live().module_list()} - frozen
-    assert live_ids and not live_ids & {id(m) for m in p._ema.module_list()}  # the EMA switches its own
+    assert live_ids and not live_ids & {id(m) for m in p._nets(True).module_list()}  # the EMA switches its own
     assert p._live() is p._live()  # one live nets object, so its list is kept
     c = copy.deepcopy(p._live())
     assert c.module_list()[0] is c and all(a is not b for a, b in zip(c.module_list(), p._live().module_list()))
