@@ -35,15 +35,10 @@ from . import __version__
 from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_rate, markdown_table,  # noqa: F401
                           report_title, summarize, wilson_interval)
 from .eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results  # noqa: F401
+from .controllers import Controller, make_controller  # noqa: F401  (the one protocol and factory)
 from .jsonsafe import jsonable
 
 SCHEDULE = "episode i: reset seed seed+i; pick_place: even i seen, odd i heldout"
-
-
-class Controller(Protocol):
-    def reset(self, seed: int | None = None) -> None: ...
-
-    def act(self, obs, info) -> np.ndarray: ...
 
 
 def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] | None = None,
@@ -86,37 +81,6 @@ def episode_options(task: str, index: int) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------------------------
 # controllers and campaigns
-
-
-def make_controller(policy_spec: str, env):
-    """``expert`` (the task's scripted expert, through the same loop) or a policy checkpoint dir."""
-    if policy_spec == "expert":
-        from .envs.experts import make_expert
-
-        expert = make_expert(env)
-
-        class _Expert:
-            def reset(self, seed: int | None = None) -> None:
-                expert.reset(seed)
-
-            def act(self, obs, info):
-                return expert.act(obs, info)
-
-        return _Expert()
-    from .checkpoint import load_policy
-    from .executor import ChunkExecutor
-
-    executor = ChunkExecutor(load_policy(policy_spec), seed=0)
-
-    class _Policy:
-        def reset(self, seed: int | None = None) -> None:
-            executor.seed = seed if seed is not None else executor.seed
-            executor.reset()
-
-        def act(self, obs, info):
-            return executor.step(obs)
-
-    return _Policy()
 
 
 def policy_id(policy: str) -> str:

@@ -38,7 +38,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library models", ["stereopatch.perception"], False),
     ("library policy", ["stereopatch.policy"], False),
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
-    ("library workflows", ["stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
+    ("library workflows", ["stereopatch.controllers", "stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
                            "stereopatch.eval_report"], False),
     ("library entry points", ["stereopatch.train", "stereopatch.evaluate", "stereopatch.taskcheck",
                               "stereopatch.features", "stereopatch.cli", "stereopatch.eval_ray"], False),

@@ -1,76 +1,21 @@
-"""What the runner asks for actions: a policy through the chunk executor, or a scripted expert.
+"""What the runner asks for actions: the library's controllers (``stereopatch/controllers.py``: a
+policy through the chunk executor, the scripted expert) and, for live rollouts, an asynchronous
+policy controller that keeps inferring on the newest observation while the robot moves.
 
-A controller has ``reset(seed)`` (new episode), ``act(obs) -> action (A,)`` in robot units, and
-reports what it did in ``last``: a :class:`Decision` with the newest predicted chunk (policies),
-whether it re-planned at this step and how long inference took. ``chunk_shape`` is
-``(H_chunk, A)`` for controllers that predict chunks, else None. ``act`` runs on the runner's
-inference thread, never concurrently with itself.
+All follow the one protocol of ``stereopatch.controllers.Controller`` (``reset``, ``act``,
+``check``, ``last``, ``chunk_shape``). ``act`` runs on the runner's inference thread, never
+concurrently with itself.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from stereopatch.controllers import Decision, ExpertController, PolicyController  # noqa: F401
 from stereopatch.types import Observation
-
-
-@dataclass
-class Decision:
-    """One step's controller output: ``action (A,)``; ``chunk (H_chunk, A)`` or None; ``replanned``;
-    ``infer_ms`` (model time of this step's inference, 0 without one); ``act_ms`` (whole call)."""
-
-    action: np.ndarray
-    chunk: np.ndarray | None = None
-    replanned: bool = False
-    infer_ms: float = 0.0
-    act_ms: float = 0.0
-
-
-class PolicyController:
-    """A Policy run through ``stereopatch.executor.ChunkExecutor`` (chunk queue or temporal
-    ensembling, ``mode``). DP sampler noise is seeded per episode with the episode's seed."""
-
-    def __init__(self, policy: Any, *, mode: str | None = None, n_action_steps: int | None = None,
-                 k: float | None = None, steps: int | None = None, name: str = "policy"):
-        from stereopatch.executor import ChunkExecutor
-
-        self.policy = policy
-        self.name = name
-        self.executor = ChunkExecutor(policy, mode=mode, n_action_steps=n_action_steps, k=k, steps=steps)
-        self.mode = self.executor.mode
-        self.chunk_shape: tuple[int, int] | None = (int(policy.chunk), int(policy.action_dim))
-        self.last: Decision | None = None
-        self._chunk: np.ndarray | None = None
-
-    def check(self, spec: Any) -> None:
-        """Raise ValueError when the policy does not fit the environment's action/state sizes."""
-        if self.policy.action_dim != spec.action_dim or self.policy.state_dim != spec.state_dim:
-            raise ValueError(f"policy {self.name} has action_dim {self.policy.action_dim} / state_dim "
-                             f"{self.policy.state_dim}, the environment has {spec.action_dim} {list(spec.action_names)}"
-                             f" / {spec.state_dim} {list(spec.state_names)}")
-
-    def reset(self, seed: int | None = None) -> None:
-        self.executor.seed = seed
-        self.executor.reset()
-        self._chunk = None
-        self.last = None
-
-    def act(self, obs: Observation) -> np.ndarray:
-        t = time.perf_counter()
-        action = np.asarray(self.executor.step(obs), dtype=np.float32)
-        replanned = bool(self.executor.replanned)
-        infer_ms = 0.0
-        if replanned and self.executor.last_output is not None:
-            out = self.executor.last_output
-            self._chunk = np.asarray(out.actions, dtype=np.float32).reshape(self.chunk_shape)
-            infer_ms = float(out.timing.get("total", 0.0))
-        self.last = Decision(action=action, chunk=self._chunk, replanned=replanned, infer_ms=infer_ms,
-                             act_ms=(time.perf_counter() - t) * 1e3)
-        return action
 
 
 class AsyncPolicyController:
@@ -146,7 +91,7 @@ class AsyncPolicyController:
         H = self.chunk_shape[0]
         return [c for c in self._chunks if c[0] <= t < c[0] + H]
 
-    def act(self, obs: Observation) -> np.ndarray:
+    def act(self, obs: Observation, info: Any = None) -> np.ndarray:
         from stereopatch.executor import ensemble
 
         t0_call = time.perf_counter()
@@ -208,44 +153,16 @@ class AsyncPolicyController:
                     self._cv.notify_all()
 
 
-class ExpertController:
-    """The task's scripted expert (needs the simulator's privileged ``task_state``: the embedded
-    simulator, or a bridge serving a ``sim:`` driver). Its noise is reseeded with the episode seed."""
-
-    name = "expert"
-
-    def __init__(self, env: Any, noise: float = 1.0):
-        from stereopatch.envs.experts import EXPERTS
-
-        task = env.spec.task
-        if task not in EXPERTS:
-            raise ValueError(f"no scripted expert for task {task!r}; known: {', '.join(sorted(EXPERTS))}")
-        if not hasattr(env, "task_state"):
-            raise ValueError("the scripted expert needs the simulator's state (task_state); this environment has none")
-        self.expert = EXPERTS[task](env, seed=None, noise=noise)
-        self.chunk_shape = None
-        self.last: Decision | None = None
-
-    def check(self, spec: Any) -> None:
-        pass
-
-    def reset(self, seed: int | None = None) -> None:
-        self.expert.reset(seed)
-        self.last = None
-
-    def act(self, obs: Observation) -> np.ndarray:
-        t = time.perf_counter()
-        a = np.asarray(self.expert.act(obs), dtype=np.float32)
-        self.last = Decision(action=a, act_ms=(time.perf_counter() - t) * 1e3)
-        return a
-
-
 def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync",
                     rate_hz: float | None = None) -> Any:
     """``expert`` (the scripted expert) or a policy checkpoint directory (``load_policy``), run
     through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``)."""
     if policy == "expert":
         return ExpertController(env)
+    if inference == "sync":
+        from stereopatch.controllers import make_controller as library_controller
+
+        return library_controller(policy, env, mode=mode)
     from pathlib import Path
 
     from stereopatch.checkpoint import load_policy
