@@ -561,3 +561,157 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
             print(f"  {'(infer)':<14} p50 {b.extras['infer_p50_ms']:8.3f}  p95 {b.extras['infer_p95_ms']:8.3f}  "
                   "measured end to end")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# counterfactual probes: depth edit, deletion curves
+
+
+def _probe_setup(policy: str, episodes: str, episode: Optional[str], device: str):
+    """Resolve the device first (an unavailable one is refused before any file is read), then load
+    the policy and the episodes (all under --episodes, or the one --episode names)."""
+    from stereopatch.checkpoint import load_policy
+    from stereopatch.data.store import open_episode
+    from stereopatch.device import resolve_device
+
+    dev = resolve_device(device)
+    if not Path(policy).exists():
+        raise DiagnosticsInputError(f"policy checkpoint {policy!r} does not exist")
+    pol = load_policy(Path(policy), device=dev)
+    if episode is not None:
+        ep = _select_episode(episodes, episode)
+        eps = [NamedEpisode(ep, ep.name)]
+    else:
+        eps = [NamedEpisode(open_episode(p), n) for n, p in _episodes(episodes)]
+    _check_policy_frame(pol, eps[0].observation(0), "probe")
+    return pol, eps
+
+
+def _write_json(out: dict[str, Any], target: Optional[str]) -> None:
+    if target in (None, "-"):
+        _print_json(out)
+        return
+    p = Path(target)
+    if p.parent and not p.parent.exists():
+        raise DiagnosticsInputError(f"folder {str(p.parent)!r} for --json does not exist")
+    p.write_text(_json.dumps(out, allow_nan=False, default=_json_default, indent=1) + "\n")
+
+
+@_guarded("depth-edit")
+def depth_edit(policy: str, episodes: str, episode: Optional[str] = None, frames: tuple[int, ...] = (),
+               region: str = "auto", h_mm: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0),
+               readout: Literal["auto", "grasp_z", "z_mean"] = "auto", k: int = 10, per_episode: int = 4,
+               seed: int = 0, steps: Optional[int] = None, n_boot: int = 2000, device: str = "auto",
+               json: Optional[str] = None) -> int:  # noqa: A002 - the flag is --json
+    """Depth-edit probe (metric sensitivity): add h mm to the metric depth of a region of patch cells,
+    re-encode, and read the predicted grasp height (z of the first chunk action that closes the
+    gripper); slope = mm of action per mm of depth (least squares per frame, mean over frames, bootstrap
+    95% interval over frames), and the same for a far-away control region. One batched pass.
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes (or one episode folder).
+        episode: only this episode (name or index in the sorted listing); default: every episode.
+        frames: frame indices to probe in each episode (default: approach frames whose predicted chunk closes the gripper).
+        region: 'auto' (the target the episode records: the stack's top block, the object) or R0,C0,R1,C1 in patch cells (inclusive).
+        h_mm: depth edits in millimetres (positive = farther from the camera).
+        readout: grasp_z (z at the first closing step), z_mean (mean z of the first k actions), or auto (grasp_z when every probed chunk closes).
+        k: leading chunk actions the per-dimension means (and z_mean) run over.
+        per_episode: frames per episode when --frames is not given.
+        seed: seed of the DP sampler noise (one draw per frame) and of the bootstrap.
+        steps: DDIM step count (DP; default: the policy's).
+        n_boot: bootstrap resamples for the 95% intervals.
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
+        json: write one JSON object to this file ('-': print it).
+    """
+    from .probes import run_depth_edit
+
+    if len(set(h_mm)) < 2:
+        raise DiagnosticsInputError(f"--h-mm needs at least two different values, got {list(h_mm)}")
+    if not all(math.isfinite(h) for h in h_mm):
+        raise DiagnosticsInputError(f"--h-mm values must be finite, got {list(h_mm)}")
+    if per_episode < 1:
+        raise DiagnosticsInputError(f"--per-episode must be at least 1, got {per_episode}")
+    pol, eps = _probe_setup(policy, episodes, episode, device)
+    res = run_depth_edit(pol, eps, frames=list(frames) or None, region=region, h_mm=h_mm, readout=readout, k=k,
+                         seed=seed, n_boot=n_boot, per_episode=per_episode, steps=steps)
+    out = {"command": "depth-edit", "policy": policy, "episodes": episodes, "device": str(pol.device),
+           **res.to_dict()}
+    if json is not None:
+        _write_json(out, json)
+        if json == "-":
+            return 0
+    ci, cci = out["slope_ci95"], out["control_slope_ci95"]
+
+    def f(x: Any) -> str:
+        return "n/a" if x is None else f"{x:+.3f}"
+
+    print(f"depth edit over {len(out['frames'])} frames, h = {', '.join(f'{h:g}' for h in res.h_mm)} mm, "
+          f"readout {res.readout}")
+    print(f"  slope          {f(out['slope'])} mm/mm  95% CI [{f(ci[0])}, {f(ci[1])}]")
+    print(f"  control slope  {f(out['control_slope'])} mm/mm  95% CI [{f(cci[0])}, {f(cci[1])}]")
+    if out["geometric_slope"] is not None:
+        print(f"  geometric      {f(out['geometric_slope'])} mm/mm (a policy that reads metric height)")
+    return 0
+
+
+@_guarded("deletion")
+def deletion(policy: str, episodes: str, episode: Optional[str] = None, frames: tuple[int, ...] = (),
+             block: int = 0, k_max: int = 10, query: Optional[tuple[int, int]] = None, n_random: int = 3,
+             fill: Literal["table", "donor"] = "table", donor: Optional[str] = None, k: int = 10,
+             units: Literal["normalized", "raw"] = "normalized", seed: int = 0, steps: Optional[int] = None,
+             device: str = "auto", json: Optional[str] = None) -> int:  # noqa: A002
+    """Deletion curves (attention faithfulness): delete the k cells a query patch attends to most in
+    fusion block --block (mean over heads), for k = 1..K, and measure the action delta (RMS over the
+    first --k actions); compare with k random cells and k cells ranked by saliency, for depth (table
+    plane fill) and RGB (mean colour fill). auc_X = mean of delta_X(k) over k = 1..K. One batched pass.
+
+    Args:
+        policy: policy checkpoint folder.
+        episodes: folder of recorded episodes (or one episode folder).
+        episode: only this episode (name or index in the sorted listing); default: every episode.
+        frames: frame indices in each episode (default: the frame halfway through the approach).
+        block: fusion block whose attention ranks the cells.
+        k_max: largest number of deleted cells K.
+        query: query patch ROW COL (default: the centre cell of the episode's target region).
+        n_random: random cell orders averaged into the random curve.
+        fill: table (table-plane depth, mean colour) or donor (the --donor frame's pixels).
+        donor: donor frame EPISODE@FRAME for --fill donor.
+        k: leading chunk actions the RMS runs over.
+        units: normalised action units (default) or robot units.
+        seed: seed of the random orders and the DP sampler noise.
+        steps: DDIM step count (DP; default: the policy's).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
+        json: write one JSON object to this file ('-': print it).
+    """
+    from .probes import run_deletion
+
+    if k_max < 1:
+        raise DiagnosticsInputError(f"--k-max must be at least 1, got {k_max}")
+    if n_random < 0:
+        raise DiagnosticsInputError(f"--n-random must be at least 0, got {n_random}")
+    if (fill == "donor") != (donor is not None):
+        raise DiagnosticsInputError("--fill donor needs --donor EPISODE@FRAME (and --donor needs --fill donor)")
+    pol, eps = _probe_setup(policy, episodes, episode, device)
+    donor_obs = None
+    if donor is not None:
+        de, dt = _ref(donor)
+        donor_obs = _frame(_select_episode(episodes, de), dt)
+    res = run_deletion(pol, eps, frames=list(frames) or None, query="auto" if query is None else tuple(query),
+                       block=block, k_max=k_max, n_random=n_random, fill=fill, donor=donor_obs, k_actions=k,
+                       seed=seed, steps=steps, units=units)
+    out = {"command": "deletion", "policy": policy, "episodes": episodes, "device": str(pol.device),
+           "block": block, "fill": fill, **res.to_dict()}
+    if json is not None:
+        _write_json(out, json)
+        if json == "-":
+            return 0
+
+    def f(x: Any) -> str:
+        return "n/a" if x is None else f"{x:.4f}"
+
+    print(f"deletion curves over {len(res.frames)} frames, k = 1..{k_max}, block {block}, {units} units")
+    for pre, label in (("", "depth"), ("rgb_", "rgb")):
+        print(f"  {label:<5} auc attention {f(out[pre + 'auc_attention'])}  random {f(out[pre + 'auc_random'])}  "
+              f"saliency {f(out[pre + 'auc_saliency'])}")
+    return 0
