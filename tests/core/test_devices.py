@@ -84,6 +84,8 @@ def _workbench(argv):
 COMMANDS = [
     (_stereopatch, ["train", "--data", "/nonexistent", "--out", "/nonexistent/run"]),
     (_stereopatch, ["features", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["depth-edit", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["deletion", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
 ]
 
 

@@ -50,7 +50,7 @@ def validate(v, s, where="$"):
 
 
 def test_every_command_has_a_schema():
-    assert set(_schemas()) == {"attention", "saliency", "support", "swap", "profile"}
+    assert set(_schemas()) == {"attention", "saliency", "support", "swap", "profile", "depth-edit", "deletion"}
 
 
 @pytest.mark.parametrize("cmd, extra", [
@@ -62,5 +62,16 @@ def test_every_command_has_a_schema():
 ])
 def test_output_matches_schema(setup, capsys, cmd, extra):
     rc, out, err = run_cli(capsys, cmd, "--policy", setup["policy"], "--episodes", setup["episodes"], *extra, "--json")
+    assert rc == 0, err
+    validate(json.loads(out), _schemas()[cmd])
+
+
+@pytest.mark.parametrize("cmd, extra", [
+    ("depth-edit", ["--episode", "ep_b", "--h-mm", "-10", "0", "10", "--n-boot", "50"]),
+    ("deletion", ["--episode", "ep_b", "--k-max", "3"]),
+])
+def test_probe_output_matches_schema(setup, capsys, cmd, extra):
+    rc, out, err = run_cli(capsys, cmd, "--policy", setup["policy"], "--episodes", setup["episodes"], *extra,
+                           "--json", "-")
     assert rc == 0, err
     validate(json.loads(out), _schemas()[cmd])

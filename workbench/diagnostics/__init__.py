@@ -7,9 +7,11 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``support``: patch-grid support of a target region (rho, coverage, N_eff)
 - ``timing``: warm batch-1 latency per stage against a control budget
 - ``pairing``: automatic stack_extract swap pairs (same location and phase, different heights)
+- ``probes``: counterfactual probes, batched: depth edits (slope of the grasp height against a depth
+  edit, and a control region) and deletion curves (attention vs random vs saliency, depth and RGB)
 - ``engine``: the bridge to ``stereopatch.policy.Policy`` (batched predictor, frame tokens, one-pass
   frame analysis: forward with capture + saliency backward)
-- ``cli``: the ``workbench attention | swap | saliency | support | profile`` commands
+- ``cli``: the ``workbench attention | swap | saliency | support | profile | depth-edit | deletion`` commands
 
 Import the submodules directly; this package imports nothing heavy on its own.
 """

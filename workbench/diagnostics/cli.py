@@ -1,8 +1,9 @@
-"""``workbench attention | swap | saliency | support | profile``: the diagnostics, headless.
+"""``workbench attention | swap | saliency | support | profile | depth-edit | deletion``: the diagnostics, headless.
 
 Every command loads a policy checkpoint (``--policy DIR``), picks a frame from an episode folder
 (``--episodes DIR --episode NAME|INDEX --frame T``), prints a short text report, or with ``--json``
-one JSON object (schemas in docs/diagnostics.md). Bad input (unknown episode, frame out of range,
+one JSON object (schemas in docs/diagnostics.md; the probes ``depth-edit`` and ``deletion`` run over
+every episode unless ``--episode`` names one, and write ``--json OUT`` to a file, ``-`` for stdout). Bad input (unknown episode, frame out of range,
 patch outside the grid, box outside the image, ...) prints one line on stderr and exits with 2.
 Heavy imports (torch, the policy) happen inside the commands, so ``--help`` stays instant.
 

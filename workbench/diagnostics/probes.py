@@ -220,8 +220,8 @@ def target_region(ep: Any, obs: Observation, grid: tuple[int, int], *, half_m: f
        top face of the stack's top block (``stack_extract``) or of the object (``pick_place``);
     2. ``grasp``: the gripper position where the recording first closes the gripper, with a
        ``half_m`` square around it, projected (calibrated episodes);
-    3. ``depth``: the cells of ``obs`` nearest to the camera (median cell depth within 5 mm of the
-       nearest), the top of whatever stands highest.
+    3. ``depth``: the cells holding the pixels of ``obs`` within 5 mm of its nearest surface (the
+       0.5th percentile of the valid depth): the top of whatever stands highest.
     """
     H, W = obs.depth.shape
     m = getattr(ep, "manifest", {}) or {}
@@ -242,28 +242,13 @@ def target_region(ep: Any, obs: Observation, grid: tuple[int, int], *, half_m: f
                 ctr = uv.mean(0)
                 if -0.5 <= ctr[0] <= W - 0.5 and -0.5 <= ctr[1] <= H - 0.5:
                     return Target(box_around_pixels(uv, grid, (H, W)), source)
-    from stereopatch.geometry import cell_depths
-
-    cd = cell_depths(np.asarray(obs.depth, np.float32), grid)
-    if not np.isfinite(cd).any():
+    d = np.asarray(obs.depth, np.float64)
+    ok = valid_depth(d)
+    if not ok.any():
         raise ValueError("no valid depth in the frame: cannot find a target region; give one as R0,C0,R1,C1")
-    near = np.nanmin(cd)
-    rows, cols = np.nonzero(np.isfinite(cd) & (cd <= near + 0.005))
-    # the connected part around the nearest cell: keep cells within the bounding box of that cell's
-    # 8-neighbourhood growth (simple flood fill)
-    r_n, c_n = np.unravel_index(int(np.nanargmin(cd)), cd.shape)
-    on = np.zeros(cd.shape, bool)
-    on[rows, cols] = True
-    seen = np.zeros_like(on)
-    stack = [(int(r_n), int(c_n))]
-    while stack:
-        r, c = stack.pop()
-        if not (0 <= r < on.shape[0] and 0 <= c < on.shape[1]) or seen[r, c] or not on[r, c]:
-            continue
-        seen[r, c] = True
-        stack += [(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
-    rr, cc = np.nonzero(seen)
-    return Target(CellBox(int(rr.min()), int(cc.min()), int(rr.max()), int(cc.max())), "depth")
+    near = float(np.percentile(d[ok], 0.5))
+    v, u = np.nonzero(ok & (d <= near + 0.005))
+    return Target(box_around_pixels(np.stack([u, v], -1).astype(np.float64), grid, (H, W)), "depth")
 
 
 def geometric_slope(obs: Observation, box: CellBox, grid: tuple[int, int]) -> float | None:
