@@ -48,6 +48,7 @@ _PICKLE_WHY = ("StereoPatch never unpickles a policy checkpoint: loading a pickl
 
 
 _HASH_CACHE: dict[tuple[str, int, int], str] = {}
+_HASH_CACHE_ENTRIES = 256  # the newest (path, size, mtime) hashes kept; every save adds one
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20, cache: bool = False) -> str:
@@ -61,8 +62,12 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20, cache: bool = False) -> 
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
-    _HASH_CACHE[key] = h.hexdigest()
-    return _HASH_CACHE[key]
+    digest = h.hexdigest()
+    if cache:
+        _HASH_CACHE[key] = digest
+        while len(_HASH_CACHE) > _HASH_CACHE_ENTRIES:  # oldest first (insertion order)
+            del _HASH_CACHE[next(iter(_HASH_CACHE))]
+    return digest
 
 
 # ----------------------------------------------------------------------------------------------

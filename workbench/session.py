@@ -118,6 +118,9 @@ class EpisodeEntry:
         return {"id": self.id, "path": str(self.path), **s}
 
 
+MISC_ENTRIES = 256  # timelines, profiles, automatic swap pairs kept at most
+
+
 class _LRU:
     """A byte-bounded LRU of computed values (``size(value)`` bytes each)."""
 
@@ -198,7 +201,8 @@ class Session:
         self.messages: list[str] = []  # problems met while registering (shown by the UI)
         self._obs = _LRU(256 << 20, _obs_bytes)
         self._analysis = _LRU(int(cache_mb) << 20, _analysis_bytes)
-        self._misc: dict[Any, Any] = {}  # timelines, profiles, auto swaps: small
+        # timelines, profiles, auto swaps: small values, bounded by count (the newest MISC_ENTRIES)
+        self._misc = _LRU(MISC_ENTRIES, lambda v: 1)
         self.features = SessionFeatures(feature_cache)  # frozen features: disk cache + shared memo
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
@@ -478,7 +482,7 @@ class Session:
         if ev is not None:
             ev.set()
 
-    def _cached(self, cache: Any, key: Any, compute: Callable[[], Any]) -> Any:
+    def _cached(self, cache: _LRU, key: Any, compute: Callable[[], Any]) -> Any:
         def get() -> Any:
             return cache.get(key)
 
@@ -496,10 +500,7 @@ class Session:
                 return v
             v = compute()
             with self.lock:
-                if isinstance(cache, _LRU):
-                    cache.put(key, v)
-                else:
-                    cache[key] = v
+                cache.put(key, v)
             return v
         finally:
             self._release(key)

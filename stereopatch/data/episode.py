@@ -3,6 +3,7 @@ The writer is in store.py, which re-exports everything here."""
 
 from __future__ import annotations
 
+import logging
 import json
 import os
 from pathlib import Path
@@ -13,6 +14,8 @@ import numpy as np
 from ..types import CameraModel, Observation
 from .episode_format import (DATA, EVENTS, MANIFEST, CorruptChunkError, EpisodeError, EpisodeMeta,
                              ManifestError, inside_episode, read_manifest, resolve_in_root)
+
+log = logging.getLogger("stereopatch.data")
 
 
 class Episode:
@@ -234,8 +237,8 @@ class Episode:
                                                   for a in arrays.values()))
 
                 return {k: np.asarray(v) for k, v in zip(keys, sync(gather()))}
-            except Exception:
-                pass  # fall through: read key by key so that an error names its key and frames
+            except Exception as e:  # read key by key below, so that an error names its key and frames
+                log.debug("episode %s: batched read failed (%s); reading key by key", self.path, e)
         return {k: self._read(k, start, stop) for k in keys}
 
     def _read(self, key: str, start: int, stop: int) -> np.ndarray:

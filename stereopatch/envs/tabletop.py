@@ -468,5 +468,5 @@ class TabletopEnv:
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
             self.close()
-        except Exception:
-            pass
+        except Exception:  # noqa: BLE001 - at interpreter exit modules may already be gone: nothing to report to
+            return

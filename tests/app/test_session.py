@@ -90,3 +90,23 @@ def test_swap_support_profile(session):
         session.support(["tiny_sp"], "stack_extract:ep0", 0, (500, 500, 600, 600))
     bud = session.profile("tiny_sp", "stack_extract:ep0", 0, reps=2, warmup=0)
     assert bud[0].label == "act" and bud[0].serial_p50_ms > 0
+
+
+def test_small_results_and_file_hashes_are_bounded(tmp_path, monkeypatch):
+    """The session's cache of small results (timelines, profiles, automatic swaps) and the
+    checkpoint hash memo keep only their newest entries."""
+    import stereopatch.checkpoint as ck
+    from workbench import session as S
+
+    s = S.Session()
+    for i in range(S.MISC_ENTRIES + 10):
+        s._cached(s._misc, ("k", i), lambda i=i: i)
+    assert len(s._misc.data) == S.MISC_ENTRIES
+    assert s._misc.get(("k", 0)) is None and s._misc.get(("k", S.MISC_ENTRIES + 9)) == S.MISC_ENTRIES + 9
+    monkeypatch.setattr(ck, "_HASH_CACHE", {})
+    monkeypatch.setattr(ck, "_HASH_CACHE_ENTRIES", 3)
+    for i in range(5):
+        f = tmp_path / f"w{i}.bin"
+        f.write_bytes(bytes([i]) * 10)
+        ck.sha256_file(f, cache=True)
+    assert len(ck._HASH_CACHE) == 3 and all(k[0].endswith(("w2.bin", "w3.bin", "w4.bin")) for k in ck._HASH_CACHE)

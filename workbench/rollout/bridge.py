@@ -147,8 +147,8 @@ class BridgeServer:
         for s in sessions:
             try:
                 s.ws.close(CLOSE_GOING_AWAY, "server shutting down")
-            except Exception:
-                pass
+            except Exception as e:  # the client went first: nothing left to close
+                log.debug("bridge: closing a session at shutdown: %s", e)
         if self._server is not None:
             self._server.shutdown()
         for t in self._threads:
@@ -216,8 +216,8 @@ class BridgeServer:
             if direct:
                 try:
                     ctl.send(frame)
-                except Exception:
-                    pass
+                except Exception as e:  # the client is gone: the cancellation has no one to tell
+                    log.debug("bridge: could not send a cancellation: %s", e)
             else:
                 ctl.mailbox.put_frame(frame)
 
@@ -241,8 +241,8 @@ class BridgeServer:
         log.info("bridge: rejecting %s: %s", getattr(ws, "remote_address", "?"), message)
         try:
             ws.send(pack({"type": "error", "id": id_, "code": code, "message": message, "fatal": True}))
-        except Exception:
-            pass
+        except Exception as e:  # the rejected client left before hearing why
+            log.debug("bridge: could not send the rejection: %s", e)
         try:
             ws.close(close_code, code)
         except Exception:
@@ -553,3 +553,4 @@ class BridgeServer:
 # the client lives in bridge_client.py (kept apart for size); import it from here as before
 from .bridge_client import (BridgeCancelled, BridgeClosed, BridgeEnv, BridgeError, BridgeHeld,  # noqa: E402,F401
                             BridgeRefused, BridgeRequestError, BridgeTimeout, BridgeUnreachable)
+

@@ -279,8 +279,8 @@ class BridgeEnv:
                 pass
         try:
             self._ws.close()
-        except Exception:
-            pass
+        except Exception as e:  # the connection was already broken: closing it is moot
+            log.debug("bridge client: close: %s", e)
         self._closed.set()
         self._reader.join(timeout=2.0)
         self._beater.join(timeout=2.0)

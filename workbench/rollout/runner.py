@@ -34,6 +34,7 @@ not move between steps.
 
 from __future__ import annotations
 
+import logging
 import re
 import threading
 import time
@@ -51,6 +52,8 @@ from .controllers import Decision
 from .planner import Planner
 from .publish import Broadcast, Subscription
 from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog, rule_name
+
+log = logging.getLogger("workbench.rollout")
 
 STATES = ("idle", "resetting", "running", "paused", "estopped", "finished", "stopped", "error")
 LONG_DEADLINE_S = 120.0  # deadlines when not running in real time (tests, offline evaluation)
@@ -323,8 +326,8 @@ class Runner:
         if self.recorder is not None and self._episode_i >= 0:
             try:
                 self.recorder.event(self._step, kind, data)
-            except Exception:
-                pass
+            except Exception as e:  # a failing recorder must not stop the robot; it is reported
+                log.warning("rollout: could not record the %s event: %s", kind, e)
 
     def _set(self, **kw: Any) -> None:
         with self._cv:
@@ -433,8 +436,8 @@ class Runner:
             self.error = self.error or f"{type(e).__name__}: {e}"
             try:
                 self._hold("error")
-            except Exception:
-                pass
+            except Exception as h:  # the run ends either way; the original error is what it reports
+                log.error("rollout: holding after %s failed too: %s", self.error, h)
             self._set(state="error")
         finally:
             self._planner.close()
@@ -661,8 +664,8 @@ class Runner:
         try:
             self._held = False
             self._hold("env_error")
-        except Exception:
-            pass
+        except Exception as h:  # the environment is what failed: its hold may fail the same way
+            log.error("rollout: holding after the environment error failed too: %s", h)
         if self.recorder is not None:
             path = self.recorder.abort(self.error, {**info.outcome(), "seed": seed},
                                        name=f"{self._prefix(seed)}_interrupted")

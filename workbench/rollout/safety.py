@@ -15,6 +15,7 @@ Units are the robot's (metres for positions, the gripper command in [0, 1]); tim
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -24,6 +25,8 @@ from typing import Any, Callable
 import numpy as np
 
 from stereopatch.envs.base import EnvSpec
+
+log = logging.getLogger("workbench.rollout")
 
 POSITION_NAMES = ("x", "y", "z")
 
@@ -215,8 +218,8 @@ class EStop:
         for fn in list(self._clear_callbacks):
             try:
                 fn()
-            except Exception:
-                pass
+            except Exception as e:  # a broken listener must not keep the e-stop latched
+                log.warning("e-stop: a clear listener failed: %s", e)
 
 
 @dataclass

@@ -10,6 +10,7 @@ interrupted episode is registered as soon as the run ends, so it appears in the 
 full inspection. Frames reach viewers through a latest-wins Broadcast (never slowing control).
 """
 
+import logging
 import tempfile
 import threading
 import time
@@ -23,6 +24,8 @@ from ..errors import Conflict, SessionError
 from .envs import open_env
 from .publish import Broadcast, Subscription
 from .targets import TargetRefused
+
+log = logging.getLogger("workbench.rollout")
 
 ACTIVE = ("resetting", "running", "paused", "estopped")
 COMMANDS = ("pause", "resume", "step", "stop", "estop", "clear_estop")
@@ -90,8 +93,8 @@ class RolloutService:
         for fn in fns:
             try:
                 fn(est)
-            except Exception:
-                pass
+            except Exception as e:  # a broken listener (a closed client) must not stop the others
+                log.warning("rollout: an e-stop listener failed: %s", e)
 
     def subscribe(self) -> Subscription:
         """Latest-wins LiveFrames of whatever rollout runs now and later."""
@@ -164,8 +167,8 @@ class RolloutService:
         finally:
             try:
                 env.close()
-            except Exception:
-                pass
+            except Exception as e:  # the run is over; a failing close leaves nothing to undo
+                log.warning("rollout: closing the environment failed: %s", e)
         ids: list[str] = []
         rows: list[dict[str, Any]] = []
         by_path = {r.get("path"): r for r in runner.results if r.get("path")}
@@ -190,8 +193,8 @@ class RolloutService:
         for fn in listeners:
             try:
                 fn()
-            except Exception:
-                pass
+            except Exception as e:  # a broken listener (a closed client) must not stop the others
+                log.warning("rollout: a recordings listener failed: %s", e)
 
     def command(self, name: str) -> dict[str, Any]:
         """``pause``, ``resume``, ``step``, ``stop``, ``estop``, ``clear_estop`` on the current run."""
