@@ -81,7 +81,7 @@ def one_run(env, policy, *, steps: int, episodes: int, stall_s: float, estops: i
     marks = sorted(rng.uniform(0.15, 0.85, estops) * total)
     states: list[str] = []
     for m in marks:
-        while len(r.env_ms) < m:  # executed steps so far (cheap; snapshot() computes statistics)
+        while len(r.run_stats.env_ms) < m:  # executed steps so far (cheap; snapshot() computes statistics)
             if r.wait(0.005):
                 break
         if r.state in ("finished", "error", "stopped"):

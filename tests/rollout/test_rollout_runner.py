@@ -141,7 +141,7 @@ def test_estop_latency_embedded_and_through_the_bridge(tmp_path):
             t0 = time.perf_counter()
             r.estop("test")
             assert wait_for(lambda: r.state == "estopped", timeout=5)
-            lat.append(r.estop_latency_ms[-1])
+            lat.append(r.run_stats.estop_latency_ms[-1])
             held_steps = env_steps()
             time.sleep(0.2)
             assert env_steps() == held_steps, "the robot moved while e-stopped"

@@ -49,7 +49,7 @@ def test_api_start_estop_clear_resume_finish(api):
     assert wall0 <= at <= time.time() * 1e3
     assert seen and seen[0]["latched"] and seen[0]["latched_at_ms"] == at and seen[0]["source"] == "api"
     assert wait_for(lambda: svc.runner.state == "estopped", timeout=5)
-    latency_ms = (svc.runner.latch.t_trigger - t0) * 1e3 + svc.runner.estop_latency_ms[-1]
+    latency_ms = (svc.runner.latch.t_trigger - t0) * 1e3 + svc.runner.run_stats.estop_latency_ms[-1]
     print(f"e-stop latency through the API: {latency_ms:.1f} ms")
     assert latency_ms < 500
     step = svc.runner.snapshot()["step"]

@@ -245,8 +245,8 @@ class BridgeServer:
             log.debug("bridge: could not send the rejection: %s", e)
         try:
             ws.close(close_code, code)
-        except Exception:
-            pass
+        except Exception as e:  # already closed by the client: the rejection stands
+            log.debug("bridge: closing a rejected connection: %s", e)
 
     def _handle(self, ws: Any) -> None:
         from websockets.exceptions import ConnectionClosed

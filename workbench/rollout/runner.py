@@ -38,7 +38,7 @@ import logging
 import re
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,7 @@ from stereopatch.types import Observation
 from .controllers import Decision
 from .planner import Planner
 from .publish import Broadcast, Subscription
+from .runstate import EpisodeState, RunStats
 from .safety import EStop, SafetyConfig, SafetyFilter, Watchdog, rule_name
 
 log = logging.getLogger("workbench.rollout")
@@ -108,11 +109,6 @@ class LiveFrame:
     state: str
 
 
-def _pct(x: Any, q: float) -> float | None:
-    a = np.asarray(list(x), dtype=np.float64)
-    return float(np.percentile(a, q)) if a.size else None
-
-
 class Runner:
     """Drive ``env`` with ``controller`` (see the module docstring).
 
@@ -166,24 +162,12 @@ class Runner:
         self.latch.listeners.append(self._wake)
         self._thread: threading.Thread | None = None
         self._planner: Planner | None = None
-        # per-step figures (bounded)
-        n = 100_000
-        self.periods: deque[float] = deque(maxlen=n)
-        self.infer_ms: deque[float] = deque(maxlen=n)
-        self.act_ms: deque[float] = deque(maxlen=n)
-        self.env_ms: deque[float] = deque(maxlen=n)
-        self.estop_latency_ms: list[float] = []
-        self.estop_ack_ms: list[float] = []
-        self.interventions: Counter[str] = Counter()
-        self.by_rule: Counter[str] = Counter()  # interventions by the shown rule name (safety.RULE_NAMES)
-        self.holds = 0
-        self.overruns = 0
+        self.run_stats = RunStats()  # per-step figures (bounded), interventions, holds
         self._snap: dict[str, Any] = {"state": "idle", "episode": -1, "step": 0}
         self._held = False
         self._estop_handled = False
         self._estop_measured: float | None = None
         self._lat_lock = threading.Lock()
-        self.watchdog_reasons: Counter[str] = Counter()
         self._watch_reason: str | None = None
         self._give_up: Exception | None = None
         self._watch_since: float | None = None
@@ -296,22 +280,8 @@ class Runner:
 
     def stats(self) -> dict[str, Any]:
         """Timing and safety figures of the run so far (see the module docstring)."""
-        periods = list(self.periods)
-        p50 = _pct(periods, 50)
-        nominal = self.period if self.config.realtime else p50
-        jit = [abs(p - nominal) * 1e3 for p in periods] if nominal else []
-        return {"control_hz_target": self.rate_hz if self.config.realtime else None,
-                "control_hz_p50": (1.0 / p50) if p50 else None,
-                "jitter_ms_p50": _pct(jit, 50), "jitter_ms_p99": _pct(jit, 99),
-                "inference_ms_p50": _pct(self.infer_ms, 50), "inference_ms_p95": _pct(self.infer_ms, 95),
-                "act_ms_p95": _pct(self.act_ms, 95), "env_ms_p50": _pct(self.env_ms, 50),
-                "env_ms_p95": _pct(self.env_ms, 95),
-                "estop_latency_ms": list(self.estop_latency_ms), "estop_ack_ms": list(self.estop_ack_ms),
-                "interventions": int(sum(self.interventions.values())),
-                "interventions_by_kind": dict(self.interventions), "interventions_by_rule": dict(self.by_rule),
-                "watchdog_by_reason": dict(self.watchdog_reasons),
-                "holds": self.holds, "overruns": self.overruns,
-                "steps": len(self.env_ms), "recorder_wait_s": getattr(self.recorder, "wait_s", 0.0)}
+        return self.run_stats.summary(rate_hz=self.rate_hz, period=self.period, realtime=self.config.realtime,
+                                      recorder_wait_s=getattr(self.recorder, "wait_s", 0.0))
 
     # -- helpers ----------------------------------------------------------------------------------
     def _poke(self) -> None:
@@ -341,7 +311,7 @@ class Runner:
         try:
             (getattr(self.env, "estop", None) or self.env.hold)()
             # the server has called driver.stop() when hold() returns: sent and acknowledged
-            self.estop_ack_ms.append((time.perf_counter() - t0) * 1e3)
+            self.run_stats.estop_ack_ms.append((time.perf_counter() - t0) * 1e3)
             self._estop_latency(t0)
         except Exception as e:  # the control thread will hold again (and stop on a dead env)
             self._event("env_error", {"during": "estop hold", "error": f"{type(e).__name__}: {e}"})
@@ -351,7 +321,7 @@ class Runner:
         with self._lat_lock:
             if self._estop_measured != t0:
                 self._estop_measured = t0
-                self.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
+                self.run_stats.estop_latency_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _hold(self, reason: str) -> None:
         """Hold the robot (``env.hold()`` where it exists); consecutive holds send one command."""
@@ -359,7 +329,7 @@ class Runner:
         if self._held:
             return
         self._held = True
-        self.holds += 1
+        self.run_stats.holds += 1
         hold = (getattr(self.env, "estop", None) if reason == "estop" else None) or getattr(self.env, "hold", None)
         if hold is not None:
             try:
@@ -398,10 +368,10 @@ class Runner:
                     self._held = False
                     self._hold("estop")
                     self._estop_latency(t0)
-                    self.interventions["estop"] += 1
-                    self.by_rule[rule_name("estop")] += 1
+                    self.run_stats.interventions["estop"] += 1
+                    self.run_stats.by_rule[rule_name("estop")] += 1
                     self._event("estop", {"source": self.latch.source,
-                                          "latency_ms": self.estop_latency_ms[-1] if self.estop_latency_ms else None})
+                                          "latency_ms": self.run_stats.estop_latency_ms[-1] if self.run_stats.estop_latency_ms else None})
                     self._set(state="estopped")
                 if stop:
                     return "stop"
@@ -465,6 +435,21 @@ class Runner:
                                                          "deadline_s": self.watchdog.deadline_s}})
 
     def _episode(self, i: int) -> dict[str, Any] | None:
+        """Episode ``i``: begin, tick until it ends, end. Returns its result (None when stopped
+        before it began)."""
+        ep = self._begin(i)
+        if not isinstance(ep, EpisodeState):
+            return ep
+        while True:
+            r = self._tick(ep)
+            if r == "end":
+                return self._end(ep)
+            if isinstance(r, dict):  # the environment or the controller broke off the episode
+                return r
+
+    def _begin(self, i: int) -> EpisodeState | dict[str, Any] | None:
+        """Reset the environment, the planner and the safety filter, open the recording and submit
+        the first observation. None when stopped first, a result dict when the reset failed."""
         cfg, env, planner = self.config, self.env, self._planner
         assert planner is not None
         seed = cfg.seed + i
@@ -489,138 +474,152 @@ class Runner:
         self._episode_i = i
         self._set(episode=i, seed=seed, step=0, path=str(path) if path else None, info=_info_dict(info),
                   action=None, chunk=None)
-        n_iv0 = sum(self.interventions.values())
-        rules0 = Counter(self.by_rule)
-        key = 0
-        planner.submit(obs, key)
-        next_tick = time.perf_counter()
+        st = self.run_stats
+        ep = EpisodeState(index=i, seed=seed, obs=obs, obs_t=obs_t, info=info, path=path,
+                          t_start=time.perf_counter(), next_tick=time.perf_counter(),
+                          interventions0=sum(st.interventions.values()), rules0=Counter(st.by_rule))
+        planner.submit(obs, ep.key)
         self._last_send = None
-        t_ep = time.perf_counter()
-        stopped: str | None = None
-        k = 0
         self._give_up = None
-        while True:
-            g = self._gate()
-            if g == "stop":
-                stopped = self._stop_req
-                self._hold("stop")
-                break
-            if self._give_up is not None:
-                return self._env_failed(i, seed, k, path, info, self._give_up, "watchdog")
-            if self._held:
-                # after a hold: the plan is stale if the world may have moved
-                now = time.perf_counter()
-                if self.frozen_world:
-                    obs_t = now
-                elif now - obs_t + _age(obs) > self.watchdog.max_obs_age_s:
-                    try:
-                        obs = env.observe()
-                    except Exception as e:
-                        return self._env_failed(i, seed, k, path, info, e, "observe")
-                    obs_t = time.perf_counter()
-                    key += 1
-                    planner.replan()
-                    planner.submit(obs, key)
-                next_tick = max(next_tick, now)
-            if cfg.realtime and g == "go":
-                delay = next_tick - time.perf_counter()
-                if delay > 0 and self._wake.wait(delay):
-                    continue  # interrupted: re-check the gate
-            age = time.perf_counter() - obs_t + _age(obs)
-            if not self.frozen_world and age > self.watchdog.max_obs_age_s:
-                self._watchdog(k, "stale_observation", {"age_ms": age * 1e3})
-                next_tick += self.period
-                continue
-            # the robot stands still until the first action of an episode: waiting for the first
-            # inference (model warm-up, an empty asynchronous plan) is not a missed deadline
-            until = obs_t + (max(self.watchdog.deadline_s, FIRST_DEADLINE_S) if k == 0 else self.watchdog.deadline_s)
-            try:
-                status, dec = planner.wait(key, until, self._interrupted)
-            except RuntimeError as e:  # the controller raised: hold, keep the recording, end the run
-                return self._env_failed(i, seed, k, path, info, e, "controller")
-            if status == "interrupted":
-                continue
-            if status == "late":
-                self._watchdog(k, "inference_deadline", {"deadline_ms": self.watchdog.deadline_s * 1e3,
-                                                         "waited_ms": (time.perf_counter() - obs_t) * 1e3})
-                next_tick = time.perf_counter() + self.period
-                continue
-            assert dec is not None
-            safe, ivs = self.safety.filter(dec.action, obs.state)
-            if ivs:
-                self.interventions["safety"] += 1
-                for v in ivs:
-                    self.by_rule[rule_name(v.rule)] += 1
-                self._event("safety", {"rules": [v.rule for v in ivs], "names": [rule_name(v.rule) for v in ivs],
-                                       "dims": {v.rule: v.dims for v in ivs},
-                                       "requested": dec.action.tolist(),
-                                       "sent": safe.tolist() if safe is not None else None})
-            if safe is None:
-                self._watchdog(k, "non_finite_action", {})
-                key += 1
-                planner.replan()
-                planner.submit(obs, key)
-                continue
-            if self.latch.is_set or self._stop_req:
-                continue
-            t_send = time.perf_counter()
-            try:
-                if self._held and self._release is not None:
-                    self._release()  # our own hold latched the robot side: lift it, then move
-                nxt, info = env.step(safe)
-            except Exception as e:
-                if _preempted(e) and (self.latch.is_set or self._stop_req):
-                    self._held = True  # our own e-stop / stop held the robot first: nothing moved
-                    continue
-                return self._env_failed(i, seed, k, path, info, e, "step", action=safe)
-            t_back = time.perf_counter()
-            self._held = False
-            self._watch_reason = self._watch_since = None
-            if self._last_send is not None:
-                self.periods.append(t_send - self._last_send)
-            self._last_send = t_send
-            env_ms = (t_back - t_send) * 1e3
-            self.env_ms.append(env_ms)
-            self.act_ms.append(dec.act_ms)
-            if dec.replanned:
-                self.infer_ms.append(dec.infer_ms)
-            timing = {"infer_ms": dec.infer_ms, "env_ms": env_ms, "obs_age_ms": age * 1e3,
-                      "cycle_ms": (t_back - obs_t) * 1e3}
-            if self.recorder is not None:
-                self.recorder.frame(self._frame(obs, safe, dec, bool(ivs), timing, t_send - t_ep))
-            self._step = k + 1
-            self.broadcast.publish(LiveFrame(
-                episode=i, step=k, obs=obs, next_obs=nxt, action=safe, policy_action=dec.action, chunk=dec.chunk,
-                replanned=dec.replanned, info=info, interventions=[v.rule for v in ivs], timing=timing,
-                state=self._state))
-            self._set(step=k + 1, action=safe.tolist(), chunk=None if dec.chunk is None else dec.chunk.tolist(),
-                      info=_info_dict(info))
-            obs, obs_t = nxt, t_back
-            k += 1
-            if info.done or (cfg.max_steps is not None and k >= cfg.max_steps):
-                break
-            key += 1
-            planner.submit(obs, key)
-            next_tick += self.period
-            if next_tick < time.perf_counter():
-                self.overruns += 1
-                next_tick = time.perf_counter()
-        n_iv = sum(self.interventions.values()) - n_iv0
-        by_rule = {k_: v for k_, v in (self.by_rule - rules0).items() if v > 0}
+        return ep
+
+    def _replan(self, ep: EpisodeState) -> None:
+        ep.key += 1
+        self._planner.replan()
+        self._planner.submit(ep.obs, ep.key)
+
+    def _tick(self, ep: EpisodeState) -> str | dict[str, Any] | None:
+        """One pass of the control loop: ``"end"`` when the episode is over (done, step limit,
+        stop), a result dict when it broke off, None to go round again (waited, held, replanned
+        or stepped)."""
+        cfg, env, planner = self.config, self.env, self._planner
+        i, seed, k = ep.index, ep.seed, ep.step
+        g = self._gate()
+        if g == "stop":
+            ep.stopped = self._stop_req
+            self._hold("stop")
+            return "end"
+        if self._give_up is not None:
+            return self._env_failed(i, seed, k, ep.path, ep.info, self._give_up, "watchdog")
+        if self._held:
+            # after a hold: the plan is stale if the world may have moved
+            now = time.perf_counter()
+            if self.frozen_world:
+                ep.obs_t = now
+            elif now - ep.obs_t + _age(ep.obs) > self.watchdog.max_obs_age_s:
+                try:
+                    ep.obs = env.observe()
+                except Exception as e:
+                    return self._env_failed(i, seed, k, ep.path, ep.info, e, "observe")
+                ep.obs_t = time.perf_counter()
+                self._replan(ep)
+            ep.next_tick = max(ep.next_tick, now)
+        if cfg.realtime and g == "go":
+            delay = ep.next_tick - time.perf_counter()
+            if delay > 0 and self._wake.wait(delay):
+                return None  # interrupted: re-check the gate
+        obs = ep.obs
+        age = time.perf_counter() - ep.obs_t + _age(obs)
+        if not self.frozen_world and age > self.watchdog.max_obs_age_s:
+            self._watchdog(k, "stale_observation", {"age_ms": age * 1e3})
+            ep.next_tick += self.period
+            return None
+        # the robot stands still until the first action of an episode: waiting for the first
+        # inference (model warm-up, an empty asynchronous plan) is not a missed deadline
+        until = ep.obs_t + (max(self.watchdog.deadline_s, FIRST_DEADLINE_S) if k == 0 else self.watchdog.deadline_s)
+        try:
+            status, dec = planner.wait(ep.key, until, self._interrupted)
+        except RuntimeError as e:  # the controller raised: hold, keep the recording, end the run
+            return self._env_failed(i, seed, k, ep.path, ep.info, e, "controller")
+        if status == "interrupted":
+            return None
+        if status == "late":
+            self._watchdog(k, "inference_deadline", {"deadline_ms": self.watchdog.deadline_s * 1e3,
+                                                     "waited_ms": (time.perf_counter() - ep.obs_t) * 1e3})
+            ep.next_tick = time.perf_counter() + self.period
+            return None
+        assert dec is not None
+        st = self.run_stats
+        safe, ivs = self.safety.filter(dec.action, obs.state)
+        if ivs:
+            st.interventions["safety"] += 1
+            for v in ivs:
+                st.by_rule[rule_name(v.rule)] += 1
+            self._event("safety", {"rules": [v.rule for v in ivs], "names": [rule_name(v.rule) for v in ivs],
+                                   "dims": {v.rule: v.dims for v in ivs},
+                                   "requested": dec.action.tolist(),
+                                   "sent": safe.tolist() if safe is not None else None})
+        if safe is None:
+            self._watchdog(k, "non_finite_action", {})
+            self._replan(ep)
+            return None
+        if self.latch.is_set or self._stop_req:
+            return None
+        t_send = time.perf_counter()
+        try:
+            if self._held and self._release is not None:
+                self._release()  # our own hold latched the robot side: lift it, then move
+            nxt, info = env.step(safe)
+        except Exception as e:
+            if _preempted(e) and (self.latch.is_set or self._stop_req):
+                self._held = True  # our own e-stop / stop held the robot first: nothing moved
+                return None
+            return self._env_failed(i, seed, k, ep.path, ep.info, e, "step", action=safe)
+        ep.info = info
+        t_back = time.perf_counter()
+        self._held = False
+        self._watch_reason = self._watch_since = None
+        if self._last_send is not None:
+            st.periods.append(t_send - self._last_send)
+        self._last_send = t_send
+        env_ms = (t_back - t_send) * 1e3
+        st.env_ms.append(env_ms)
+        st.act_ms.append(dec.act_ms)
+        if dec.replanned:
+            st.infer_ms.append(dec.infer_ms)
+        timing = {"infer_ms": dec.infer_ms, "env_ms": env_ms, "obs_age_ms": age * 1e3,
+                  "cycle_ms": (t_back - ep.obs_t) * 1e3}
+        if self.recorder is not None:
+            self.recorder.frame(self._frame(obs, safe, dec, bool(ivs), timing, t_send - ep.t_start))
+        self._step = k + 1
+        self.broadcast.publish(LiveFrame(
+            episode=i, step=k, obs=obs, next_obs=nxt, action=safe, policy_action=dec.action, chunk=dec.chunk,
+            replanned=dec.replanned, info=info, interventions=[v.rule for v in ivs], timing=timing,
+            state=self._state))
+        self._set(step=k + 1, action=safe.tolist(), chunk=None if dec.chunk is None else dec.chunk.tolist(),
+                  info=_info_dict(info))
+        ep.obs, ep.obs_t = nxt, t_back
+        ep.step = k = k + 1
+        if info.done or (cfg.max_steps is not None and k >= cfg.max_steps):
+            return "end"
+        ep.key += 1
+        planner.submit(ep.obs, ep.key)
+        ep.next_tick += self.period
+        if ep.next_tick < time.perf_counter():
+            st.overruns += 1
+            ep.next_tick = time.perf_counter()
+        return None
+
+    def _end(self, ep: EpisodeState) -> dict[str, Any]:
+        """Close the episode: its outcome, the recording renamed after it, the result dict."""
+        st, info, stopped, seed = self.run_stats, ep.info, ep.stopped, ep.seed
+        n_iv = sum(st.interventions.values()) - ep.interventions0
+        by_rule = {k_: v for k_, v in (st.by_rule - ep.rules0).items() if v > 0}
         outcome = {**info.outcome(), "seed": seed, "stopped": stopped, "interventions": n_iv,
                    "interventions_by_rule": by_rule,
                    "run_timing": {k_: v for k_, v in self.stats().items()
-                              if k_ in ("control_hz_p50", "jitter_ms_p99", "inference_ms_p95")}}
+                                  if k_ in ("control_hz_p50", "jitter_ms_p99", "inference_ms_p95")}}
         if stopped:
             self._event("control", {"command": "stop", "reason": stopped})
         word = outcome_word(bool(info.success), info.failure, stopped)
+        path = ep.path
         if self.recorder is not None:
             path = self.recorder.end(outcome, name=f"{self._prefix(seed)}_{word}")
             self._set(path=str(path))
         self._episode_i = -1
-        return {"episode": i, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
+        return {"episode": ep.index, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
                 "outcome": word, "success": bool(info.success), "failure": info.failure,
-                "milestones": dict(info.milestones), "steps": k, "stopped": stopped, "interventions": n_iv,
+                "milestones": dict(info.milestones), "steps": ep.step, "stopped": stopped, "interventions": n_iv,
                 "interventions_by_rule": by_rule, "path": str(path) if path else None, "error": None}
 
     def _prefix(self, seed: int) -> str:
@@ -635,10 +634,10 @@ class Runner:
         that lasts ``HOLD_GIVE_UP_S`` ends the run (the robot stays held)."""
         now = time.perf_counter()
         if self._watch_reason != why or not self._held:
-            self.interventions["watchdog"] += 1
-            self.watchdog_reasons[why] += 1
+            self.run_stats.interventions["watchdog"] += 1
+            self.run_stats.watchdog_reasons[why] += 1
             if why != "non_finite_action":  # already counted as the safety filter's non-finite rule
-                self.by_rule[rule_name(why)] += 1
+                self.run_stats.by_rule[rule_name(why)] += 1
             self._event("watchdog", {"reason": why, "name": rule_name(why), "held": True, **data})
             self._watch_reason = why
         if self._watch_since is None or not self._held:
