@@ -62,17 +62,38 @@ def text(img: np.ndarray, s: str, xy: tuple[int, int], scale: float = 0.4, color
     cv2.putText(img, s, (int(xy[0]), int(xy[1])), FONT, scale, color, thick, cv2.LINE_AA)
 
 
+BAR_W = 14  # px of the colour strip of every colour bar (the browser tests look for it)
+
+
 def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit: str = "", width: int = 64,
-             ticks: int = 5) -> np.ndarray:
-    """A vertical colour bar ``(height, width, 3)`` with ``ticks`` labelled values (top = vmax)."""
-    out = np.full((height, width, 3), 255, np.uint8)
-    bar = colormap(np.linspace(vmax, vmin, height)[:, None].repeat(12, 1), vmin, vmax, cmap)
-    out[:, 2:14] = bar
+             ticks: int = 5, title: str = "") -> np.ndarray:
+    """A vertical colour bar ``(height, width, 3)`` with ``ticks`` labelled values (top = vmax); ``title``
+    (the quantity and its unit) is written above the strip."""
+    top = 14 if title else 0
+    tw = int(cv2.getTextSize(title, FONT, 0.36, 1)[0][0]) + 4 if title else 0
+    width = max(width, tw)
+    out = np.full((height + top, width, 3), 255, np.uint8)
+    if title:
+        text(out, title, (2, 10), 0.36)
+    h = height
+    ticks = max(2, min(ticks, h // 14 + 1))
+    out[top:, 2:2 + BAR_W] = colormap(np.linspace(vmax, vmin, h)[:, None].repeat(BAR_W, 1), vmin, vmax, cmap)
     for i in range(ticks):
-        y = int(round(i * (height - 1) / max(ticks - 1, 1)))
+        y = int(round(i * (h - 1) / max(ticks - 1, 1)))
         val = vmax - i * (vmax - vmin) / max(ticks - 1, 1)
-        cv2.line(out, (14, y), (18, y), INK, 1)
-        text(out, f"{val:.3g}{unit}", (20, min(max(y + 4, 9), height - 2)), 0.33)
+        cv2.line(out, (2 + BAR_W, top + y), (6 + BAR_W, top + y), INK, 1)
+        text(out, f"{val:.3g}{unit}", (8 + BAR_W, top + min(max(y + 4, 9), h - 2)), 0.33)
+    return out
+
+
+def with_colorbar(img: np.ndarray, vmin: float, vmax: float, cmap: str, title: str, *, gap: int = 6) -> np.ndarray:
+    """``img`` with a colour bar of ``[vmin, vmax]`` through ``cmap`` on its right, ``title`` above it
+    (the quantity and its unit); the bar spans the image's height."""
+    bar = colorbar(max(img.shape[0] - 14, 24), vmin, vmax, cmap, width=64, title=title)
+    H = max(img.shape[0], bar.shape[0])
+    out = np.full((H, img.shape[1] + gap + bar.shape[1], 3), 255, np.uint8)
+    out[:img.shape[0], :img.shape[1]] = img[..., :3]
+    out[:bar.shape[0], img.shape[1] + gap:] = bar
     return out
 
 
@@ -87,6 +108,13 @@ def depth_with_colorbar(depth: np.ndarray, depth_range: tuple[float, float] | No
     img = colormap(np.where(ok, d, np.nan), lo, hi, cmap)
     bar = colorbar(img.shape[0], lo, hi, cmap, " m", width=70)
     return np.concatenate([img, bar], axis=1), (lo, hi)
+
+
+def depth_picture(depth: np.ndarray, depth_range: tuple[float, float], cmap: str = "turbo") -> np.ndarray:
+    """Colourised depth (metres, invalid pixels black) without a bar."""
+    d = np.asarray(depth, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    return colormap(np.where(ok, d, np.nan), depth_range[0], depth_range[1], cmap)
 
 
 def upscale(img: np.ndarray, factor: int) -> np.ndarray:
@@ -136,32 +164,49 @@ def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.55, cmap: str = 
 
 def mosaic(maps: np.ndarray, labels: Sequence[str], *, cell_px: int = 8, cols: int | None = None,
            cmap: str = "viridis", shared_scale: bool = False, marker: tuple[int, int] | None = None,
-           title: str = "") -> np.ndarray:
-    """Tile ``maps (n, h, w)`` as heat maps (each scaled to its own max unless ``shared_scale``),
-    each labelled with its max; ``marker`` outlines one (row, col) cell in every tile."""
+           title: str = "", unit: str | None = None, vrange: tuple[float, float] | None = None) -> np.ndarray:
+    """Tile ``maps (n, h, w)`` as heat maps, each labelled with its max; ``marker`` outlines one
+    (row, col) cell in every tile. Scales: ``vrange`` (one given range for every tile), else
+    ``shared_scale`` (the range of all tiles together), else each tile its own range. With ``unit``
+    (the quantity and its unit) a colour bar is drawn: one on the right for a common range, else one
+    beside every tile."""
     m = np.asarray(maps, dtype=np.float64)
     n, h, w = m.shape
     cols = cols or min(n, 4)
     rows = int(np.ceil(n / cols))
+    common = vrange is not None or shared_scale
+    tbar = 50 if unit is not None and not common else 0
     tw, th = w * cell_px, h * cell_px
-    pad, lab = 6, 14
+    pad, lab = 6, 16
     top = 18 if title else 0
-    out = np.full((top + rows * (th + lab + pad) + pad, cols * (tw + pad) + pad, 3), 255, np.uint8)
+    out = np.full((top + rows * (th + lab + pad) + pad, cols * (tw + tbar + pad) + pad, 3), 255, np.uint8)
     if title:
-        text(out, title, (pad, 13), 0.42)
-    gmax = float(np.nanmax(m)) if m.size else 1.0
+        text(out, title, (pad, 13), 0.45)
+    if vrange is not None:
+        glo, ghi = float(vrange[0]), float(vrange[1])
+    else:
+        glo = min(0.0, float(np.nanmin(m))) if m.size else 0.0
+        ghi = float(np.nanmax(m)) if m.size else 1.0
     for i in range(n):
         r, c = divmod(i, cols)
-        x0, y0 = pad + c * (tw + pad), top + pad + r * (th + lab + pad) + lab
-        hi = gmax if shared_scale else float(np.nanmax(m[i]))
-        lo = 0.0 if np.nanmin(m[i]) >= 0 else float(np.nanmin(m[i]))
-        tile = upscale(colormap(m[i], lo, hi if hi > lo else lo + 1e-12, cmap), cell_px)
+        x0, y0 = pad + c * (tw + tbar + pad), top + pad + r * (th + lab + pad) + lab
+        if common:
+            lo, hi = glo, ghi
+        else:
+            lo = 0.0 if np.nanmin(m[i]) >= 0 else float(np.nanmin(m[i]))
+            hi = float(np.nanmax(m[i]))
+        hi = hi if hi > lo else lo + 1e-12
+        tile = upscale(colormap(m[i], lo, hi, cmap), cell_px)
         if marker is not None:
             mr, mc = marker
             cv2.rectangle(tile, (mc * cell_px, mr * cell_px), ((mc + 1) * cell_px - 1, (mr + 1) * cell_px - 1),
                           (255, 0, 255), 1)
         out[y0:y0 + th, x0:x0 + tw] = tile
-        text(out, f"{labels[i]}  max {hi:.3g}", (x0, y0 - 3), 0.33)
+        if tbar:
+            out[y0:y0 + th, x0 + tw + 2:x0 + tw + 2 + tbar - 2] = colorbar(th, lo, hi, cmap, width=tbar - 2, ticks=3)
+        text(out, f"{labels[i]}  max {float(np.nanmax(m[i])):.3g}", (x0, y0 - 4), 0.38)
+    if unit is not None and common:
+        out = with_colorbar(out, glo, ghi, cmap, unit)
     return out
 
 

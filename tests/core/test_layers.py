@@ -66,6 +66,7 @@ CONFINED = {
     "fastapi": ["workbench.api"],
     "starlette": ["workbench.api"],
     "uvicorn": ["workbench.server"],
+    "plotly": [],  # the viewer's figures are plain plotly JSON (workbench/viewer/plots.py); viser sends plotly.js
 }
 
 OURS = ("stereopatch", "workbench")

@@ -30,7 +30,7 @@ def _shot(page, path, clip=None) -> np.ndarray:
 
 def _scene_clip(page) -> dict:
     box = page.locator("canvas").first.bounding_box()
-    return {"x": box["x"], "y": box["y"], "width": box["width"] * 0.7, "height": box["height"]}  # left of the GUI
+    return {"x": box["x"], "y": box["y"], "width": box["width"] * 0.38, "height": box["height"]}  # left of the GUI
 
 
 def _open_viewer(page, server, t: int = 0) -> None:
@@ -66,7 +66,7 @@ def test_viewer_canvas_attention_click_and_frame_slider(page, server, tmp_path):
     page.get_by_role("button", name="View through the reference camera").click()
     page.wait_for_timeout(1500)
     box = page.locator("canvas").first.bounding_box()
-    clicks = [(0.30, 0.35), (0.55, 0.70)]
+    clicks = [(0.10, 0.35), (0.30, 0.70)]  # left of the (wide) control column
     prints, patches = [], []
     for fx, fy in clicks:
         before = page.evaluate(IMG_FINGERPRINT, "Attention maps")

@@ -35,3 +35,62 @@ def new_page(browser):
     pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
     pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
     return pg, ctx
+
+
+def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma"), min_len: int = 40, width: int = 8) -> list:
+    """Colour bars found in an ``(H, W, 3)`` RGB picture: vertical strips at least ``width`` px wide and
+    ``min_len`` px tall whose rows are each one colour of a colour map, running monotonically over most
+    of the map (what :func:`workbench.imaging.colorbar` draws). Returns ``[(x, y0, y1, cmap), ...]``."""
+    import numpy as np
+
+    from workbench import imaging
+
+    a = np.asarray(img, np.int32)[..., :3]
+    H, W = a.shape[:2]
+    if H < min_len or W < width:
+        return []
+    luts = {c: imaging.colormap(np.arange(256.0)[None], 0, 255, c)[0].astype(np.int32) for c in cmaps}
+    # rows of a strip are flat across its width (JPEG noise tolerated)
+    flat = np.abs(np.diff(a, axis=1)).sum(-1) <= 30  # (H, W - 1)
+    win = np.lib.stride_tricks.sliding_window_view(flat, width - 1, axis=1).all(-1)  # (H, W - width + 1)
+    found: list = []
+    for x in range(0, win.shape[1], 2):
+        ok = win[:, x]
+        if ok.sum() < min_len:
+            continue
+        col = a[:, x + width // 2]
+        for name, lut in luts.items():
+            d = np.abs(col[:, None, :] - lut[None, :, :]).sum(-1)  # (H, 256)
+            idx, good = d.argmin(1), ok & (d.min(1) <= 45)
+            y = 0
+            while y < H:
+                if not good[y]:
+                    y += 1
+                    continue
+                y1 = y
+                while y1 < H and good[y1]:
+                    y1 += 1
+                seg = idx[y:y1]
+                if (y1 - y >= min_len and _narrow(flat, (y + y1) // 2, x, width)
+                        and len(np.unique(seg // 4)) >= 20 and seg.max() - seg.min() >= 150):
+                    moving = np.diff(seg)
+                    moving = moving[moving != 0]
+                    if moving.size and max((moving < 0).mean(), (moving > 0).mean()) > 0.9:  # monotone
+                        found.append((x, y, y1, name))
+                y = y1
+        if found and found[-1][0] == x:
+            return found
+    return found
+
+
+def _narrow(flat, y: int, x: int, width: int, widest: int = 40) -> bool:
+    """The flat run through column ``x`` of row ``y`` is at most ``widest`` px wide (a bar, not a
+    smooth region of a map)."""
+    row = flat[y]
+    lo = x
+    while lo > 0 and row[lo - 1]:
+        lo -= 1
+    hi = x + width - 1
+    while hi < len(row) and row[hi]:
+        hi += 1
+    return hi - lo <= widest

@@ -23,11 +23,12 @@ import viser
 
 from ..errors import SessionError
 from ..session import Session
-from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps
-from . import rollout_panel, studies
+from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps, timeline
+from . import defaults, plots, relay, rollout_panel, studies
 from .state import ViewState
 
 PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
+CONTROL_WIDTH = 760  # px of the control column: maps and tables readable at 1600x1000
 ORDER = ("lists", "episode", "frame", "analysis", "patch", "compare", "support")
 
 
@@ -47,13 +48,20 @@ class ClientViewer:
         self.render_parts: set[str] = set()  # the parts of the render in progress
         self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
         self._ready = threading.Event()
+        self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
         self._pick_default()
+        self._story_defaults()  # policy, episode, frame and patch chosen before any panel draws
+        self.plots = plots.Plots(self.gui)
+        self.pickers: dict[str, Callable[[relay.Pick], tuple[float, float] | None]] = {}
+        self.plot_clicks: dict[str, Callable[[relay.Pick], None]] = {}
         self.controls = controls.ControlsPanel(self)
         tabs = self.gui.add_tab_group()
         with tabs.add_tab("Images"):
             self.images = images.ImagesPanel(self)
         with tabs.add_tab("Attention"):
             self.attention = attention.AttentionPanel(self)
+        with tabs.add_tab("Timeline"):
+            self.timeline = timeline.TimelinePanel(self)
         with tabs.add_tab("Swaps"):
             self.swaps = swaps.SwapsPanel(self)
         with tabs.add_tab("Saliency"):
@@ -72,10 +80,73 @@ class ClientViewer:
             self.studies = studies.StudiesPanel(self)
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
-                       self.compare, self.swaps, self.latency, self.data]
+                       self.compare, self.swaps, self.latency, self.data, self.timeline]
+        self._install_relay()
         self._thread = threading.Thread(target=self._loop, name=f"viewer-client-{client.client_id}", daemon=True)
         self._thread.start()
         self.request("lists", "episode")
+
+    # -- clicks on GUI images and plots (workbench/viewer/relay.py) -------------------------------
+
+    def pickable(self, label: str, to_pixel: Callable[[relay.Pick], tuple[float, float] | None]) -> None:
+        """Clicks on the GUI image labelled ``label`` select the patch under ``to_pixel(pick)``."""
+        self.pickers[label] = to_pixel
+
+    def on_plot_click(self, meta: str, fn: Callable[[relay.Pick], None]) -> None:
+        """Clicks on the plotly figure whose ``layout.meta`` is ``meta`` call ``fn(pick)``."""
+        self.plot_clicks[meta] = fn
+
+    def _install_relay(self) -> None:
+        from viser import _messages  # viser 1.1.1 (pinned): the message that runs a script in the browser
+
+        self.relay = self.gui.add_text(relay.RELAY_LABEL, "", order=1e9)
+
+        @self.relay.on_update
+        def _(_) -> None:
+            pick = relay.Pick.parse(self.relay.value)
+            if pick is not None:
+                self.on_pick(pick)
+
+        src = relay.script(self.relay._impl.uuid, list(self.pickers))
+        self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
+
+    def on_pick(self, pick: relay.Pick) -> None:
+        if pick.what.startswith("plot:"):
+            fn = self.plot_clicks.get(pick.what[5:])
+            if fn is not None:
+                fn(pick)
+            return
+        fn = self.pickers.get(pick.what)
+        px = fn(pick) if fn is not None else None
+        if px is None:
+            return
+        if self.state.click_mode == "support":
+            self.support.on_pixel(px)
+        else:
+            self.select_pixel(px, note=f"clicked on {pick.what!r}")
+
+    def jump(self, frame: int) -> None:
+        """Go to ``frame`` of the current episode (timeline clicks)."""
+        if self.state.episode is None:
+            return
+        n = self.session.frames(self.state.episode)
+        self.controls.stop_play()
+        self.controls.frame.value = int(min(max(frame, 0), n - 1))  # the slider callback requests it
+
+    def popout(self, title: str, items: list[tuple[str, Any]]) -> None:
+        """A floating window with ``items`` (label, picture) at twice their size (full resolution for
+        the small maps), closed by its own button; the user can move, dock and resize it."""
+        from .. import imaging
+
+        panel = self.gui.add_panel()
+        with panel.add_tab(f"{title} (pop-out)"):
+            for label, img in items:
+                if img is None or img.shape[0] <= 8:
+                    continue
+                self.gui.add_image(imaging.upscale(img, 2 if img.shape[1] <= 800 else 1), label=label, format="png")
+            close = self.gui.add_button("Close this window")
+        close.on_click(lambda _: panel.remove())
+        panel.float(x=12, y=12, width=1180, height=900)
 
     # -- state -----------------------------------------------------------------------------------
 
@@ -86,6 +157,90 @@ class ClientViewer:
         s.policy = s.policy if s.policy in pols else (good[0] if good else None)
         s.episode = s.episode if s.episode in eps else (eps[0] if eps else None)
         s.donor_episode = s.donor_episode if s.donor_episode in eps else (eps[-1] if eps else None)
+
+    def _story_defaults(self) -> None:
+        """Open on the main StereoPatch policy, a stack_extract episode just before the grasp and the
+        stack's patch (``workbench/viewer/defaults.py``)."""
+        s = self.state
+        s.policy = defaults.pick_policy(self.session) or s.policy
+        eid, t = defaults.pick_episode(self.session)
+        if eid is None:
+            return
+        s.episode, s.frame = eid, t
+        grid, hw = self.grid(s.policy), self.image_hw(eid)
+        if grid is None or hw is None:
+            return
+        px = defaults.grasp_pixel(self.session, eid)
+        if px is None:
+            s.patch = (grid[0] // 2, grid[1] // 2)
+            s.pixel = defaults.cell_centre(s.patch, grid, hw)
+            s.selection_note = "default: the grid's centre"
+        else:
+            s.pixel, s.patch = px, self.cell_of(px, grid, hw)
+            s.selection_note = "default: the stack the demonstration grasps"
+
+    def image_hw(self, eid: str | None) -> tuple[int, int] | None:
+        """The reference image size ``(H, W)`` of episode ``eid``."""
+        if eid is None:
+            return None
+        try:
+            return tuple(int(x) for x in self.session.observation(eid, 0).rgb.shape[:2])  # type: ignore[return-value]
+        except SessionError:
+            return None
+
+    @staticmethod
+    def cell_of(px: tuple[float, float], grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
+        from stereopatch.geometry import pixel_to_cell
+
+        r, c = pixel_to_cell(px[0], px[1], hw, grid)
+        return int(r), int(c)
+
+    def select_pixel(self, px: tuple[float, float], note: str = "") -> None:
+        """Select the patch under reference-image pixel ``px`` on the primary policy's grid."""
+        grid, hw = self.grid(), self.image_hw(self.state.episode)
+        if grid is None or hw is None:
+            return
+        self.update_state(patch=self.cell_of(px, grid, hw), pixel=px, selection_note=note)
+        self._label_now()
+        self.request("patch")
+
+    def switch(self, *, policy: str | None = None, episode: str | None = None) -> None:
+        """Change the primary policy and/or the episode, carrying the selected patch over when the new
+        grid and image allow it (same image size: the same pixel on the new grid), else resetting it
+        to the new episode's default patch, and saying which in ``selection_note``."""
+        with self.session.lock:
+            st = self.state
+            old_pol, old_eid, px, patch = st.policy, st.episode, st.pixel, st.patch
+        new_pol, new_eid = policy or old_pol, episode or old_eid
+        old_grid, new_grid = self.grid(old_pol), self.grid(new_pol)
+        old_hw, new_hw = self.image_hw(old_eid), self.image_hw(new_eid)
+        changes: dict[str, Any] = {"policy": new_pol, "episode": new_eid}
+        if episode is not None and episode != old_eid:
+            changes.update(frame=0, box=None, pending_corner=None)
+        if new_grid is None or new_hw is None:
+            changes.update(patch=None, pixel=None, selection_note=f"selection cleared: {new_pol} has no patch grid")
+        elif px is not None and patch is not None and old_hw == new_hw:
+            cell = self.cell_of(px, new_grid, new_hw)
+            note = st.selection_note if old_grid == new_grid else (
+                f"carried over from the {old_grid[0]}x{old_grid[1]} grid (same pixel)" if old_grid else "")
+            changes.update(patch=cell, pixel=px, selection_note=note)
+        else:
+            dpx = defaults.grasp_pixel(self.session, new_eid) if new_eid else None
+            cell = self.cell_of(dpx, new_grid, new_hw) if dpx else (new_grid[0] // 2, new_grid[1] // 2)
+            why = (f"image size {new_hw[1]}x{new_hw[0]} differs from {old_hw[1]}x{old_hw[0]}" if old_hw and
+                   old_hw != new_hw else "nothing was selected")
+            changes.update(patch=cell, pixel=dpx or defaults.cell_centre(cell, new_grid, new_hw),
+                           selection_note=f"selection reset ({why})")
+        self.update_state(**changes)
+        self._label_now()
+        self.request("episode" if "frame" in changes else "analysis")
+        self.request("patch", "compare", "support")
+
+    def _label_now(self) -> None:
+        """Redraw the selection label at once (the panels follow on the render thread)."""
+        with self.session.lock:
+            st = ViewState(**vars(self.state))
+        self.controls.show_selection(self, st)
 
     def update_state(self, **changes: Any) -> None:
         """Change the view state (under the session lock: callbacks run on viser's thread pool)."""
@@ -166,10 +321,19 @@ class ClientViewer:
             parts.add("frame")
         if "frame" in parts:
             parts.update(("analysis", "patch", "compare", "support"))
+        with self.session.lock:
+            if self.state.patch is None and self.state.episode is not None:
+                grid, hw = self.grid(self.state.policy), self.image_hw(self.state.episode)
+                if grid is not None and hw is not None:  # a patch is always selected where there is a grid
+                    self.state.patch = (grid[0] // 2, grid[1] // 2)
+                    self.state.pixel = defaults.cell_centre(self.state.patch, grid, hw)
+                    self.state.selection_note = "default: the grid's centre"
+                    parts.add("patch")
+            st = ViewState(**vars(self.state))
         self.render_parts = set(parts)
         self.timings = {}
-        with self.session.lock:
-            st = ViewState(**vars(self.state))
+        # while playing, only the panels that follow the frame draw; the rest catch up on stop
+        panels = [p for p in self.panels if getattr(p, "during_playback", False)] if st.playing else self.panels
         if st.episode is None:
             for p in self.panels:
                 p.empty(self)
@@ -179,20 +343,30 @@ class ClientViewer:
             self._ready.set()
             return
         if "frame" in parts:
+            tp = time.perf_counter()
             self.obs = self.session.observation(st.episode, st.frame)
             self.analysis = None
+            self.timings["observation"] = (time.perf_counter() - tp) * 1e3
         for name in ORDER:
             if name not in parts:
                 continue
             if name == "analysis" and st.policy is not None:
-                if self.session.cached_analysis(st.policy, st.episode, st.frame) is None:
+                cached = self.session.cached_analysis(st.policy, st.episode, st.frame)
+                if cached is None and st.playing:
+                    self.analysis = None  # playback drops the model run, not the frame (chunk hidden)
+                    continue
+                if cached is None:
                     self.set_status(f"computing frame {st.frame} with {st.policy} ...")
+                tp = time.perf_counter()
                 self.analysis = self.session.analysis(st.policy, st.episode, st.frame)
-            for p in self.panels:
+                self.timings["analysis"] = (time.perf_counter() - tp) * 1e3
+            for p in panels:
                 if name in p.parts:
                     tp = time.perf_counter()
                     p.update(self, name, st)
                     self.timings[f"{type(p).__name__}.{name}"] = (time.perf_counter() - tp) * 1e3
+            if name == "frame" and st.playing:
+                self._played(st)
             if name == "frame" and self._superseded():
                 return  # a newer frame is waiting: skip the rest of this one
         ms = (time.perf_counter() - t0) * 1e3
@@ -200,12 +374,22 @@ class ClientViewer:
             print(f"render {ms:.0f} ms: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(),
                                                                                key=lambda kv: -kv[1])[:8]), flush=True)
         self.ready_frame = st.frame
+        if st.playing:
+            return  # not "ready": the panels that only draw when stopped have not drawn this frame
         if st.policy is None:
             self.set_status(f"{st.episode} frame {st.frame}: no policy loaded (load one in the *Data* tab) "
                             f"· ready t={st.frame}")
         else:
             self.set_status(f"{st.episode} frame {st.frame} · {st.policy} · {ms:.0f} ms · ready t={st.frame}")
         self._ready.set()
+
+    def _played(self, st: ViewState) -> None:
+        """A frame was drawn during playback: the status line shows it and the rate achieved."""
+        now = time.monotonic()
+        self.drawn = [d for d in self.drawn if now - d[0] < 2.0] + [(now, st.frame)]
+        span = self.drawn[-1][0] - self.drawn[0][0]
+        fps = (len(self.drawn) - 1) / span if span > 0 else 0.0
+        self.set_status(f"{st.episode} · {st.policy} · **playing** t={st.frame} at {fps:.1f} fps (asked {st.fps:g})")
 
     def _superseded(self) -> bool:
         with self._cond:
@@ -242,12 +426,13 @@ class ViewerApp:
         self.server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
         self._install_gate()
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.server.gui.main_panel.set_width(CONTROL_WIDTH)  # a wide column (the user can resize it)
         self.clients: dict[int, ClientViewer] = {}
         self.studies: Any = None  # a workbench.studies.StudyLibrary for the Studies panel
         self._lock = threading.Lock()
         scene3d.add_shared_scene(self.server.scene)
         cam = self.server.initial_camera
-        cam.position, cam.look_at, cam.up = (0.62, -0.78, 0.72), (-0.03, 0.0, 0.06), (0.0, 0.0, 1.0)
+        cam.position, cam.look_at, cam.up = scene3d.OVERVIEW_POSITION, scene3d.OVERVIEW_LOOK_AT, (0.0, 0.0, 1.0)
         cam.fov, cam.near = 0.75, 0.005
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)

@@ -30,7 +30,7 @@ class ComparePanel(Panel):
         self.sal = gui.add_image(BLANK, label="Saliency: primary | second", format="jpeg")
         self.att = gui.add_image(BLANK, label="Attention of the same pixel (block-mean): primary | second",
                                  format="png")
-        self.actions = gui.add_image(BLANK, label="Predicted chunks vs demonstration", format="png")
+        self.actions = v.plots.add("Predicted chunks vs demonstration", aspect=1.0)
         self.analysis: Any = None
 
         @self.sel.on_update
@@ -46,7 +46,8 @@ class ComparePanel(Panel):
             return
         if not st.compare or st.policy is None or v.analysis is None or v.obs is None:
             self.analysis = None
-            self.sal.image = self.att.image = self.actions.image = BLANK
+            self.sal.image = self.att.image = BLANK
+            v.plots.clear(self.actions, "pick a second policy")
             self.summary.content = "Pick a second policy to compare on the same frame."
             return
         if part == "compare":
@@ -56,9 +57,10 @@ class ComparePanel(Panel):
             return
         obs = v.obs
         if part == "compare":
-            self.sal.image = imaging.stacked([imaging.overlay(obs.rgb, x.saliency.overlay()[0].clip(0, 1), 0.6)
-                                              for x in (a, b)], axis=1)
-            self.actions.image = self._actions(v, st, a, b)
+            pic = imaging.stacked([imaging.overlay(obs.rgb, x.saliency.overlay()[0].clip(0, 1), 0.6)
+                                   for x in (a, b)], axis=1, pad=8)
+            self.sal.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", "saliency / map max")
+            self._actions(v, st, a, b)
             rows = []
             for name, x in ((st.policy, a), (st.compare, b)):
                 d = x.saliency.to_dict(include_maps=False)
@@ -76,33 +78,40 @@ class ComparePanel(Panel):
         if px is None and a.attention is not None and st.patch is not None:
             g = a.attention.grid
             px = ((st.patch[1] + 0.5) * W / g[1] - 0.5, (st.patch[0] + 0.5) * H / g[0] - 0.5)
-        pics = []
+        from .attention import ATT_UNIT, scale_range
+
+        found = []
         for name, x in ((st.policy, a), (st.compare, b)):
             att = x.attention
             if att is None or px is None:
-                pic = np.full((60, 200, 3), 255, np.uint8)
-                imaging.text(pic, f"{name}: no attention", (4, 30), 0.38)
+                found.append((name, None, None))
             else:
                 r, c = pixel_to_cell(px[0], px[1], (H, W), att.grid)
-                m = att.maps(int(r), int(c)).mean(1)  # (L, H_p, W_p): head mean per block
-                pic = imaging.mosaic(m, [f"{name} b{l}" for l in range(len(m))], cell_px=max(2, 120 // att.grid[1]),
-                                     cols=1, marker=(int(r), int(c)))
+                found.append((name, att.maps(int(r), int(c)).mean(1), (int(r), int(c))))  # (L, H_p, W_p)
+        vr = scale_range(st.scale, [m for _, m, _ in found if m is not None])  # shared: one scale for both
+        pics = []
+        for name, m, cell in found:
+            if m is None:
+                pic = np.full((60, 200, 3), 255, np.uint8)
+                imaging.text(pic, f"{name}: no attention", (4, 30), 0.4)
+            else:
+                pic = imaging.mosaic(m, [f"{name} block {l}" for l in range(len(m))], cols=1, marker=cell,
+                                     cell_px=max(2, 260 // m.shape[2]), unit=ATT_UNIT, vrange=vr)
             pics.append(pic)
-        return imaging.stacked(pics, axis=1)
+        return imaging.stacked(pics, axis=1, pad=10)
 
-    def _actions(self, v: "ClientViewer", st: "ViewState", a: Any, b: Any) -> np.ndarray:
+    def _actions(self, v: "ClientViewer", st: "ViewState", a: Any, b: Any) -> None:
         ep = v.session.episode(st.episode)
         names = list(ep.manifest.get("action_names") or [])
-        demo = ep.array("action", st.frame, st.frame + len(a.actions)) if "action" in ep.keys else None
-        plots = []
-        for j in range(a.actions.shape[1]):
-            series = [(st.policy, np.arange(len(a.actions)), a.actions[:, j]),
-                      (st.compare, np.arange(len(b.actions)), b.actions[:, j])]
-            if demo is not None and len(demo):
-                series.append(("demo", np.arange(len(demo)), demo[:, j]))
-            plots.append(imaging.line_plot(series, size=(110, 380), title=names[j] if j < len(names) else f"a{j}",
-                                           colors=[(255, 120, 0), (150, 60, 220), (0, 170, 60)]))
-        return imaging.stacked(plots)
+        full = ep.array("action") if "action" in ep.keys else None
+        demo = full[st.frame:st.frame + len(a.actions)] if full is not None else None
+        curves = {st.policy: a.actions, st.compare: b.actions}
+        colors = {st.policy: "rgb(255,120,0)", st.compare: "rgb(150,60,220)", "demonstrated": "rgb(0,150,60)"}
+        if demo is not None and len(demo):
+            curves["demonstrated"] = demo
+        v.plots.chunks(self.actions, f"Predicted chunks at frame {st.frame} vs demonstration", "compare_chunks",
+                       curves, colors, names, "robot", context=full)
 
     def empty(self, v: "ClientViewer") -> None:
-        self.sal.image = self.att.image = self.actions.image = BLANK
+        self.sal.image = self.att.image = BLANK
+        v.plots.clear(self.actions)

@@ -1,4 +1,10 @@
-"""Episode and frame selection, play/pause/step, the primary policy, the status line and progress."""
+"""Episode and frame selection, play/pause/step, the primary policy, the status line, the selected
+patch and progress.
+
+Playback keeps the requested rate by the clock: frame ``f0 + k`` is requested at ``t0 + k / fps``
+whether or not the previous one has been drawn in full; while playing, the render thread draws only
+the panels that follow the frame (images, 3-D scene, timeline) and the others catch up when playback
+stops (work is dropped, frames are not). The play button reads "pause" while playing."""
 
 from __future__ import annotations
 
@@ -8,18 +14,23 @@ from typing import TYPE_CHECKING
 
 from .panel import NONE, Panel, options
 
+PLAY, PAUSE = "▶ play", "❚❚ pause"
+BUTTONS = ("|<", "<", PLAY, ">", ">|")
+
 if TYPE_CHECKING:
     from .app import ClientViewer
     from .state import ViewState
 
 
 class ControlsPanel(Panel):
-    parts = frozenset({"lists", "episode"})
+    parts = frozenset({"lists", "episode", "patch"})
+    during_playback = True
 
     def __init__(self, v: "ClientViewer"):
         gui, s = v.gui, v.state
         self.v = v
         self.status = gui.add_markdown("starting ...")
+        self.selection = gui.add_markdown("")  # the selected patch: always drawn from the view state
         self.progress = gui.add_progress_bar(100.0, visible=False)
         self.progress_text = gui.add_markdown("", visible=False)
         self.policy = gui.add_dropdown("Policy", options(v.session.policy_names()),
@@ -27,7 +38,7 @@ class ControlsPanel(Panel):
         self.episode = gui.add_dropdown("Episode", options(v.session.episode_ids()),
                                         initial_value=s.episode or NONE)
         self.frame = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
-        self.buttons = gui.add_button_group("Playback", ["|<", "<", "play", ">", ">|"])
+        self.buttons = gui.add_button_group("Playback", list(BUTTONS))
         self.fps = gui.add_number("Play fps", 10.0, min=0.5, max=60.0, step=0.5)
         self._syncing = False
         self._play_thread: threading.Thread | None = None
@@ -36,15 +47,13 @@ class ControlsPanel(Panel):
         def _(_) -> None:
             if self._syncing or self.policy.value == NONE:
                 return
-            v.update_state(policy=self.policy.value, patch=None)
-            v.request("analysis", "patch", "compare", "support")
+            v.switch(policy=self.policy.value)
 
         @self.episode.on_update
         def _(_) -> None:
             if self._syncing or self.episode.value == NONE:
                 return
-            v.update_state(episode=self.episode.value, frame=0, box=None, pending_corner=None)
-            v.request("episode")
+            v.switch(episode=self.episode.value)
 
         @self.frame.on_update
         def _(_) -> None:
@@ -62,7 +71,7 @@ class ControlsPanel(Panel):
             b = ev.target.value
             n = int(self.frame.max) + 1
             t = int(self.frame.value)
-            if b == "play":
+            if b in (PLAY, PAUSE):
                 self.toggle_play()
                 return
             self.stop_play()
@@ -76,23 +85,32 @@ class ControlsPanel(Panel):
             self.stop_play()
             return
         self.v.update_state(playing=True)
+        self.v.drawn = []
+        self.buttons.options = [PAUSE if b == PLAY else b for b in BUTTONS]
         self._play_thread = threading.Thread(target=self._play, daemon=True, name="viewer-play")
         self._play_thread.start()
 
     def stop_play(self) -> None:
+        was = self.v.state.playing
         self.v.update_state(playing=False)
+        self.buttons.options = list(BUTTONS)
+        if was:
+            self.v.request("frame")  # every panel catches up with the frame playback stopped on
 
     def _play(self) -> None:
-        """Advance one frame after each fully drawn frame, at most ``fps`` frames per second."""
+        """Request frame ``f0 + k`` at ``t0 + k / fps`` (the clock, not the drawing, sets the pace)."""
+        t0, f0, k, fps = time.monotonic(), int(self.frame.value), 0, 0.0
         while self.v.state.playing and not self.v._closed:
-            t0 = time.monotonic()
-            n = int(self.frame.max) + 1
-            nxt = (int(self.frame.value) + 1) % max(n, 1)
-            self.frame.value = nxt
-            self.v.wait_ready(nxt, timeout=30.0)
-            rest = 1.0 / max(self.v.state.fps, 0.1) - (time.monotonic() - t0)
+            if self.v.state.fps != fps:  # a new rate starts a new schedule from here
+                t0, f0, k, fps = time.monotonic(), int(self.frame.value), 0, max(self.v.state.fps, 0.1)
+            k += 1
+            rest = t0 + k / fps - time.monotonic()
             if rest > 0:
                 time.sleep(rest)
+            if not self.v.state.playing:
+                break
+            n = int(self.frame.max) + 1
+            self.frame.value = (f0 + k) % max(n, 1)  # the slider callback requests the frame
 
     # -- drawing ---------------------------------------------------------------------------------
 
@@ -103,8 +121,23 @@ class ControlsPanel(Panel):
         self.progress_text.content = message
         self.progress_text.visible = busy
 
+    def show_selection(self, v: "ClientViewer", st: "ViewState") -> None:
+        """The selection label, from the state being drawn (so it never names an old patch)."""
+        grid = v.grid(st.policy)
+        if st.patch is None or grid is None:
+            self.selection.content = "**Selected patch:** none" + (f" ({st.selection_note})" if st.selection_note else "")
+            return
+        r, c = st.patch
+        px = f" at pixel ({st.pixel[0]:.0f}, {st.pixel[1]:.0f})" if st.pixel else ""
+        note = f" · {st.selection_note}" if st.selection_note else ""
+        self.selection.content = (f"**Selected patch ({r}, {c})**{px} on the {grid[0]}x{grid[1]} grid of "
+                                  f"{st.policy}{note}")
+
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
         sess = v.session
+        if part == "patch":
+            self.show_selection(v, st)
+            return
         self._syncing = True
         try:
             if part == "lists":

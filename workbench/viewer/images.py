@@ -1,5 +1,6 @@
 """Images panel: reference RGB with the patch grid (clicked patch and support box drawn), depth with
-a colour bar, the wrist view and the right stereo image."""
+a colour bar in metres, the wrist view and the right stereo image. Clicking the RGB or the depth
+image selects the patch under the click (or places a support-box corner), from any 3-D view."""
 
 from __future__ import annotations
 
@@ -8,7 +9,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import imaging
+from . import relay
 from .panel import BLANK, Panel
+
+RGB_LABEL = "Reference RGB + patch grid (click to pick a patch)"
+DEPTH_LABEL = "Depth (m) (click to pick a patch)"
+SCALE = 2  # the RGB and depth pictures show the image at twice its size
 
 if TYPE_CHECKING:
     from .app import ClientViewer
@@ -17,11 +23,17 @@ if TYPE_CHECKING:
 
 class ImagesPanel(Panel):
     parts = frozenset({"frame", "patch", "support"})
+    during_playback = True
 
     def __init__(self, v: "ClientViewer"):
         gui = v.gui
-        self.rgb = gui.add_image(BLANK, label="Reference RGB + patch grid", format="jpeg")
-        self.depth = gui.add_image(BLANK, label="Depth (m)", format="png")
+        self.rgb = gui.add_image(BLANK, label=RGB_LABEL, format="jpeg")
+        self.depth = gui.add_image(BLANK, label=DEPTH_LABEL, format="png")
+        self._hw: tuple[int, int] | None = None
+        v.pickable(RGB_LABEL, lambda p: relay.image_pixel(p.x, p.y, (0, 0), SCALE, self._hw) if self._hw else None)
+        v.pickable(DEPTH_LABEL, lambda p: relay.image_pixel(p.x, p.y, (0, 0), SCALE, self._hw) if self._hw else None)
+        self.pop = gui.add_button("Pop out the images at full size")
+        self.pop.on_click(lambda _: v.popout("Images", [(RGB_LABEL, self.rgb.image), (DEPTH_LABEL, self.depth.image)]))
         self.wrist = gui.add_image(BLANK, label="Wrist view", format="jpeg")
         self.right = gui.add_image(BLANK, label="Right image", format="jpeg")
         self.info = gui.add_markdown("")
@@ -32,14 +44,19 @@ class ImagesPanel(Panel):
         if obs is None:
             return
         grid = v.grid()
+        self._hw = obs.rgb.shape[:2]
+        rng = self._ranges.get(st.episode)
+        if rng is None:  # one colour scale per episode (from its first frame shown)
+            rng = self._ranges[st.episode] = imaging.depth_with_colorbar(obs.depth)[1]
+        lo, hi = rng
         if v.last_part(part, ("frame", "patch", "support")):
             self.rgb.image = self.rgb_with_grid(obs.rgb, grid, st)
+            pic = imaging.upscale(imaging.depth_picture(obs.depth, (lo, hi)), SCALE)
+            if grid is not None:
+                pic = imaging.patch_grid(pic, grid, scale=1, highlight=st.patch)
+            self.depth.image = imaging.with_colorbar(pic, lo, hi, "turbo", "depth (m)")
         if part != "frame":
             return
-        rng = self._ranges.get(st.episode)
-        d_img, (lo, hi) = imaging.depth_with_colorbar(obs.depth, rng)
-        self._ranges.setdefault(st.episode, (lo, hi))  # one colour scale per episode
-        self.depth.image = d_img
         self.wrist.image = imaging.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
         self.right.visible = obs.rgb_right is not None
         if obs.rgb_right is not None:
@@ -58,7 +75,7 @@ class ImagesPanel(Panel):
         if box is None and st.pending_corner is not None:
             u, v = st.pending_corner
             box = (u - 1, v - 1, u + 1, v + 1)
-        return imaging.patch_grid(rgb, grid, scale=2, highlight=st.patch, box=box)
+        return imaging.patch_grid(rgb, grid, scale=SCALE, highlight=st.patch, box=box)
 
     def empty(self, v: "ClientViewer") -> None:
         for h in (self.rgb, self.depth, self.wrist, self.right):

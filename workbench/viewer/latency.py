@@ -6,8 +6,7 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-from .. import imaging
-from .panel import BLANK, Panel, md_table
+from .panel import Panel, md_table
 
 if TYPE_CHECKING:
     from .app import ClientViewer
@@ -15,16 +14,17 @@ if TYPE_CHECKING:
 
 
 class LatencyPanel(Panel):
-    parts: frozenset[str] = frozenset()
+    parts: frozenset[str] = frozenset({"episode"})
 
     def __init__(self, v: "ClientViewer"):
         gui = v.gui
         self.v = v
-        self.hz = gui.add_number("Control rate (Hz)", 30.0, min=1.0, max=1000.0, step=1.0)
+        self.hz = gui.add_number("Control rate (Hz)", 20.0, min=1.0, max=1000.0, step=1.0)  # set to the episode's fps
         self.reps = gui.add_number("Timed runs per stage", 20, min=3, max=500, step=1)
         self.run = gui.add_button("Profile the policy on this frame")
-        self.chart = gui.add_image(BLANK, label="Latency budget", format="png")
+        self.chart = v.plots.add("Latency budget", aspect=0.4)
         self.table = gui.add_markdown("Press *Profile* (it takes a few seconds).")
+        self._episode: str | None = None
 
         @self.run.on_click
         def _(_) -> None:
@@ -41,7 +41,7 @@ class LatencyPanel(Panel):
             budgets = self.v.session.profile(st.policy, st.episode, st.frame, reps=int(self.reps.value),
                                              control_hz=float(self.hz.value))
             ds = [b.to_dict() for b in budgets]
-            self.chart.image = imaging.budget_chart(ds)
+            self.v.plots.latency(self.chart, ds)
             parts = []
             for d in ds:
                 rows = [[s["name"], s["p50_ms"], s["p95_ms"], s["source"]] for s in d["stages"]]
@@ -59,4 +59,7 @@ class LatencyPanel(Panel):
             self.run.disabled = False
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
-        pass
+        fps = (v.session.episode(st.episode).manifest or {}).get("fps")
+        if fps and st.episode != self._episode:  # the budget of the rate the data was recorded at
+            self._episode = st.episode
+            self.hz.value = float(fps)

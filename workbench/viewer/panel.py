@@ -19,6 +19,7 @@ class Panel:
     dirty part it lists in ``parts``; :meth:`empty` clears it when nothing is loaded."""
 
     parts: frozenset[str] = frozenset()
+    during_playback: bool = False  # drawn while playing (else only once playback stops)
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:  # pragma: no cover - interface
         raise NotImplementedError

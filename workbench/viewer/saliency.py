@@ -12,7 +12,11 @@ import numpy as np
 from workbench.diagnostics.saliency import normalize_map, upsample
 
 from .. import imaging
+from . import relay
 from .panel import BLANK, Panel
+
+OVERLAY_LABEL = "StereoPatch-token saliency over RGB (click to pick a patch)"
+SAL_UNIT = "saliency / map max"
 
 if TYPE_CHECKING:
     from .app import ClientViewer
@@ -26,12 +30,22 @@ class SaliencyPanel(Panel):
         gui = v.gui
         self.v = v
         self.summary = gui.add_markdown("")
-        self.overlay = gui.add_image(BLANK, label="StereoPatch-token saliency over RGB", format="jpeg")
+        self.overlay = gui.add_image(BLANK, label=OVERLAY_LABEL, format="jpeg")
         self.wrist = gui.add_image(BLANK, label="Wrist-token saliency over the wrist view", format="jpeg")
         self.alpha = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.6)
+        self.pop = gui.add_button("Pop out the saliency maps at full size")
         self.run = gui.add_button("Compute the saliency timeline of this episode")
-        self.timeline = gui.add_image(BLANK, label="Saliency timeline", format="png")
+        self.timeline = v.plots.add("Saliency over the episode", aspect=0.6)
         self._running = False
+        self._shown: tuple | None = None
+        self._hw: tuple[int, int] | None = None
+        # the first map of the stacked overlay is the RGB image at scale 2: clicks on it pick a patch
+        v.pickable(OVERLAY_LABEL, lambda p: relay.image_pixel(p.x, p.y, (0, 0), 2, self._hw) if self._hw else None)
+        v.on_plot_click("saliency_timeline", lambda p: v.jump(int(round(p.x))))
+
+        @self.pop.on_click
+        def _(_) -> None:
+            v.popout("Saliency", [(OVERLAY_LABEL, self.overlay.image), ("Wrist-token saliency", self.wrist.image)])
 
         @self.alpha.on_update
         def _(_) -> None:
@@ -71,16 +85,18 @@ class SaliencyPanel(Panel):
         s = a.saliency
         H, W = obs.rgb.shape[:2]
         heat = s.overlay(mode="bilinear", normalized=True)  # (G, H, W), each map normalised
-        self.overlay.image = imaging.stacked([imaging.overlay(obs.rgb, m, float(self.alpha.value)) for m in heat])
+        self._hw = (H, W)
+        pic = imaging.upscale(imaging.stacked([imaging.overlay(obs.rgb, m, float(self.alpha.value)) for m in heat]), 2)
+        self.overlay.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
         wm = s.wrist_map()
         wh, ww = obs.wrist.shape[:2]
         if wm.shape[0] > 1:
             w_up = normalize_map(upsample(wm, (wh, ww)))
-            self.wrist.image = imaging.upscale(imaging.overlay(obs.wrist, w_up, float(self.alpha.value)),
-                                               max(1, 128 // max(wh, 1)))
-        else:
-            self.wrist.image = imaging.line_plot([("s_i", np.arange(len(s.wrist)), s.wrist)], size=(120, 300),
-                                                 title="wrist tokens", xlabel="token")
+            pic = imaging.upscale(imaging.overlay(obs.wrist, w_up, float(self.alpha.value)), max(1, 160 // max(wh, 1)))
+        else:  # the wrist tokens have no square grid: their values as a strip
+            w = np.asarray(s.wrist, np.float64)
+            pic = imaging.upscale(imaging.colormap(normalize_map(w)[None, :], 0.0, 1.0, "inferno"), 24)
+        self.wrist.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
         d = s.to_dict(include_maps=False)
         self.summary.content = (f"objective 0.5‖A‖² = {d['objective']:.4g} ({d['units']} units); perception "
                                 f"total {d['perception_total']:.4g}, wrist total {d['wrist_total']:.4g} "
@@ -91,17 +107,17 @@ class SaliencyPanel(Panel):
         if st.policy is None:
             return
         tl = v.session.cached_timeline(st.policy, st.episode)
-        if tl is None:
-            self.timeline.image = BLANK
+        key = (st.policy, st.episode, st.frame, tl is not None)
+        if key == self._shown:
             return
-        x = np.arange(len(tl["perception_total"]))
-        self.timeline.image = imaging.stacked([
-            imaging.line_plot([("StereoPatch tokens", x, tl["perception_total"]),
-                               ("wrist tokens", x, tl["wrist_total"])],
-                               size=(160, 380), title="total saliency per frame", xlabel="frame", vline=st.frame),
-            imaging.line_plot([("wrist fraction", x, tl["wrist_fraction"])], size=(130, 380), xlabel="frame",
-                              vline=st.frame, ylim=(0.0, 1.0))])
+        self._shown = key
+        if tl is None:
+            v.plots.clear(self.timeline, "press *Compute the saliency timeline*")
+            return
+        v.plots.saliency_timeline(self.timeline, tl, st.frame)
 
     def empty(self, v: "ClientViewer") -> None:
-        self.overlay.image = self.wrist.image = self.timeline.image = BLANK
+        self.overlay.image = self.wrist.image = BLANK
+        v.plots.clear(self.timeline)
+        self._shown = None
         self.summary.content = ""

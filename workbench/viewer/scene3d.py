@@ -25,6 +25,10 @@ if TYPE_CHECKING:
     from .state import ViewState
 
 PLANE_DEPTH = 0.12  # metres in front of the reference camera where the clickable image sits
+# the overview camera, shifted to its right so that the table sits in the free space left of the
+# (wide) control column
+OVERVIEW_POSITION = (0.62 + 0.17, -0.78 + 0.14, 0.72)
+OVERVIEW_LOOK_AT = (-0.03 + 0.17, 0.0 + 0.14, 0.06)
 PRED = (255, 120, 0)
 DEMO = (0, 170, 60)
 COMP = (150, 60, 220)
@@ -46,6 +50,7 @@ def _polyline(points: np.ndarray) -> np.ndarray:
 
 class ScenePanel(Panel):
     parts = frozenset({"frame", "analysis", "patch", "compare"})
+    during_playback = True
 
     def __init__(self, v: "ClientViewer"):
         self.v = v
@@ -95,8 +100,8 @@ class ScenePanel(Panel):
             c = ev.client or v.client
             with c.atomic():
                 c.camera.fov = 0.75
-                c.camera.position = (0.62, -0.78, 0.72)
-                c.camera.look_at = (-0.03, 0.0, 0.06)
+                c.camera.position = OVERVIEW_POSITION
+                c.camera.look_at = OVERVIEW_LOOK_AT
                 c.camera.up_direction = (0.0, 0.0, 1.0)
 
         @self.stride.on_update

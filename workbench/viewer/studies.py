@@ -114,8 +114,8 @@ class StudiesPanel(Panel):
             self.msg.content = f"**cannot open:** {e}"
             return
         self.v.app.refresh_all()
-        self.v.update_state(policy=out["policy"], episode=out["episode"], frame=0)
-        self.v.request("lists", "episode")
+        self.v.request("lists")
+        self.v.switch(policy=out["policy"], episode=out["episode"])
         how = "recorded again now" if out["rerun"] else "recorded"
         same = "" if out["outcome_matches"] else " (**its outcome differs from the study's record**)"
         self.msg.content = (f"opened **{out['episode']}** with policy **{out['policy']}** ({how}{same}); "

@@ -21,17 +21,19 @@ class SupportPanel(Panel):
     def __init__(self, v: "ClientViewer"):
         gui = v.gui
         self.v = v
-        self.draw = gui.add_button("Draw a target box (click two corners on the image plane)")
+        self.draw = gui.add_button("Draw a target box (click two corners on the RGB image)")
         self.clear = gui.add_button("Clear the box")
         self.k = gui.add_number("k (threshold = median + k MAD)", 3.0, min=0.0, max=20.0, step=0.5)
         self.ring = gui.add_number("Ring width (cells)", 1, min=1, max=10, step=1)
         self.msg = gui.add_markdown("No target box yet.")
         self.image = gui.add_image(BLANK, label="Saliency response, target cells and hot cells", format="png")
+        self.pop = gui.add_button("Pop out the response maps at full size")
+        self.pop.on_click(lambda _: v.popout("Support", [("Saliency response, target and hot cells", self.image.image)]))
 
         @self.draw.on_click
         def _(_) -> None:
             v.update_state(click_mode="support", pending_corner=None)
-            self.msg.content = "Click the **first corner** of the target on the image plane."
+            self.msg.content = "Click the **first corner** of the target on the RGB image (Images tab or 3-D)."
 
         @self.clear.on_click
         def _(_) -> None:
@@ -76,16 +78,17 @@ class SupportPanel(Panel):
         pics = []
         for r in results:
             resp = r.response / max(float(r.response.max()), 1e-12)
-            cell = max(2, 240 // r.response.shape[1])
+            cell = max(2, 520 // r.response.shape[1])
             img = imaging.upscale(imaging.colormap(resp, 0.0, 1.0, "inferno"), cell)
             for (rr, cc) in zip(*np.nonzero(r.footprint.cells)):
                 img[rr * cell:(rr + 1) * cell, cc * cell] = (0, 255, 255)
                 img[rr * cell, cc * cell:(cc + 1) * cell] = (0, 255, 255)
             for (rr, cc) in zip(*np.nonzero(r.hot & r.footprint.cells)):
                 img[rr * cell + cell // 2 - 1:rr * cell + cell // 2 + 1, cc * cell + 1:(cc + 1) * cell - 1] = (0, 255, 0)
-            lab = np.full((14, img.shape[1], 3), 255, np.uint8)
-            imaging.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 11), 0.35)
-            pics.append(np.concatenate([lab, img], 0))
+            lab = np.full((16, img.shape[1], 3), 255, np.uint8)
+            imaging.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 12), 0.4)
+            pics.append(imaging.with_colorbar(np.concatenate([lab, img], 0), 0.0, 1.0, "inferno",
+                                              "response / max"))
         self.image.image = imaging.stacked(pics)
 
     def empty(self, v: "ClientViewer") -> None:

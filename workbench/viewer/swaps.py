@@ -8,30 +8,15 @@ import math
 import threading
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from .. import imaging
-from .panel import BLANK, NONE, Panel, md_table, options
+from .panel import NONE, Panel, md_table, options
 
 if TYPE_CHECKING:
     from .app import ClientViewer
     from .state import ViewState
 
 
-def chunk_plot(chunks: dict[str, np.ndarray], names: list[str], k: int) -> np.ndarray:
-    """One small line chart per action dimension: base / depth-swapped / RGB-swapped chunks."""
-    base = chunks["base"]
-    H, A = base.shape
-    x = np.arange(H)
-    plots = []
-    for j in range(A):
-        series = [("base", x, base[:, j]), ("depth swapped", x, chunks["depth_swapped"][:, j]),
-                  ("RGB swapped", x, chunks["rgb_swapped"][:, j])]
-        plots.append(imaging.line_plot(series, size=(120, 380), title=names[j] if j < len(names) else f"a{j}",
-                                       vline=k - 0.5 if k < H else None,
-                                       colors=[(40, 40, 40), (214, 39, 40), (31, 119, 180)],
-                                       styles=["solid", "solid", "dashed"]))
-    return imaging.stacked(plots)
+UNITS = {"robot units (m; gripper 0 open .. 1 closed)": "raw", "normalised (per-dimension mean/std)": "normalized"}
+COLORS = {"base": "rgb(40,40,40)", "depth swapped": "rgb(214,39,40)", "RGB swapped": "rgb(31,119,180)"}
 
 
 class SwapsPanel(Panel):
@@ -44,10 +29,11 @@ class SwapsPanel(Panel):
         self.donor = gui.add_dropdown("Donor episode", options(eps), initial_value=v.state.donor_episode or NONE)
         self.donor_frame = gui.add_slider("Donor frame", min=0, max=1, step=1, initial_value=0)
         self.k = gui.add_number("k (leading actions)", 10, min=1, max=100, step=1)
+        self.units = gui.add_dropdown("Units", list(UNITS), initial_value=list(UNITS)[0])
         self.run = gui.add_button("Swap with the donor frame")
         self.auto = gui.add_button("Automatic pairs (stack_extract, all episodes)")
         self.result = gui.add_markdown("Pick a donor frame and press *Swap*.")
-        self.plot = gui.add_image(BLANK, label="Predicted chunks: base / depth-swapped / RGB-swapped", format="png")
+        self.plot = v.plots.add("Predicted chunks: base / depth-swapped / RGB-swapped", aspect=1.0)
         self.auto_md = gui.add_markdown("")
         self._busy = threading.Lock()
 
@@ -97,17 +83,28 @@ class SwapsPanel(Panel):
             self.result.content = "Load a policy and episodes first."
             return
         k = int(self.k.value)
+        units = UNITS[self.units.value]
         self.result.content = "running the swap ..."
-        out = self.v.session.swap(st.policy, (st.episode, st.frame), (st.donor_episode, st.donor_frame), k=k)
+        out = self.v.session.swap(st.policy, (st.episode, st.frame), (st.donor_episode, st.donor_frame), k=k,
+                                  units=units)
         r = out["result"]
+        uname = "robot units (m and gripper command mixed; RMS over all dimensions)" if units == "raw" else \
+            "normalised units (each dimension by its training mean/std)"
         ratio = "undefined (both 0)" if math.isnan(r.ratio) else ("inf" if math.isinf(r.ratio) else f"{r.ratio:.3f}")
         self.result.content = (f"base **{st.episode}@{st.frame}**, donor **{st.donor_episode}@{st.donor_frame}**, "
-                               f"first {r.k} actions ({r.units} units):\n\n"
+                               f"first {r.k} actions, {uname}:\n\n"
                                f"- d_depth = RMS(A(I, Z') - A(I, Z)) = **{r.d_depth:.4g}**\n"
                                f"- d_rgb = RMS(A(I', Z) - A(I, Z)) = **{r.d_rgb:.4g}**\n"
                                f"- ratio d_depth / d_rgb = **{ratio}**")
-        names = list(self.v.session.episode(st.episode).manifest.get("action_names") or [])
-        self.plot.image = chunk_plot(out["chunks"], names, r.k)
+        ep = self.v.session.episode(st.episode)
+        names = list(ep.manifest.get("action_names") or [])
+        norm = units == "normalized"
+        ch = out["chunks_normalized" if norm else "chunks"]
+        curves = {"base": ch["base"], "depth swapped": ch["depth_swapped"], "RGB swapped": ch["rgb_swapped"]}
+        context = None if norm or "action" not in ep.keys else ep.array("action")  # the episode's range
+        self.v.plots.chunks(self.plot, f"Swap at frame {st.frame}: predicted chunks (shaded: the first {r.k})",
+                            "swap_chunks", curves, COLORS, names, "normalized" if norm else "robot", context=context,
+                            k=r.k, dashes={"RGB swapped": "dash"})
 
     def run_auto(self) -> None:
         st = self.v.state
@@ -123,7 +120,7 @@ class SwapsPanel(Panel):
         ci = d["ratio_ci95"]
         ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
         med = f"{d['ratio_median']:.3f}" if d["ratio_median"] is not None else "—"
-        self.auto_md.content = (f"**{d['pairs']} automatic pairs**: median d_depth {d['d_depth_median']:.4g}, "
+        self.auto_md.content = (f"**{d['pairs']} automatic pairs** (normalised units): median d_depth {d['d_depth_median']:.4g}, "
                                 f"median d_rgb {d['d_rgb_median']:.4g}, median ratio **{med}** (95% CI {ci_s}, "
                                 f"{d['finite_ratios']} finite)\n\n" +
                                 md_table(["pair", "d_depth", "d_rgb", "ratio"], rows))
@@ -135,4 +132,4 @@ class SwapsPanel(Panel):
         self._donor_range()
 
     def empty(self, v: "ClientViewer") -> None:
-        self.plot.image = BLANK
+        v.plots.clear(self.plot)

@@ -28,6 +28,7 @@ class HeadlessViewer:
         self._task: asyncio.Task | None = None
         self.messages = 0
         self.bytes = 0
+        self.log: list[tuple[float, str]] | None = None  # set to [] to record (time, content) of markdown updates
 
     async def __aenter__(self) -> "HeadlessViewer":
         self._ws = await connect(self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=256 << 20,
@@ -66,6 +67,8 @@ class HeadlessViewer:
                 elif t == "GuiUpdateMessage" and "_markdown" in (m.get("updates") or {}):
                     if m["uuid"] in self.markdown:
                         self.markdown[m["uuid"]] = m["updates"]["_markdown"]
+                        if self.log is not None:
+                            self.log.append((time.monotonic(), m["updates"]["_markdown"]))
             self._changed.set()
 
     async def wait(self, predicate: Any, timeout: float = 30.0) -> float:

@@ -1,0 +1,147 @@
+"""The viewer's readability pieces without a browser: what it opens on, where a click on a GUI image
+lands, colour bars on every map picture, and the plot figures (axis titles, integer ticks, legends
+above the data, one y-scale for compared curves)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
+from tests_e2e_helpers import colorbar_strips  # noqa: E402
+
+from workbench import imaging  # noqa: E402
+from workbench.viewer import defaults, plots, relay  # noqa: E402
+
+
+# -- what the viewer opens on ---------------------------------------------------------------------
+
+def test_grasp_frame_is_the_first_closing_command():
+    acts = np.zeros((10, 4))
+    acts[6:, 3] = 1.0
+    assert defaults.grasp_frame(acts, ["x", "y", "z", "gripper"]) == 6
+    assert defaults.grasp_frame(acts, ["x", "y", "z", "w"]) is None  # no gripper dimension
+    assert defaults.grasp_frame(np.zeros((5, 4)), ["x", "y", "z", "gripper"]) is None  # never closes
+
+
+def _closing_episode(path: Path, close_at: int, grasp_xyz: tuple[float, float, float]) -> Path:
+    from app_toys import H, W, camera
+
+    from stereopatch.data.store import EpisodeMeta, EpisodeWriter
+
+    meta = EpisodeMeta(fps=10, task="stack_extract", cameras={"rgb": camera()},
+                       state_names=["x", "y", "z", "opening"], action_names=["x", "y", "z", "gripper"])
+    with EpisodeWriter(path, meta, fsync=False) as w:
+        for t in range(close_at + 3):
+            xyz = grasp_xyz if t == close_at else (0.0, 0.0, 0.3)
+            w.append({"rgb": np.zeros((H, W, 3), np.uint8), "depth": np.ones((H, W), np.float32),
+                      "wrist": np.zeros((16, 16, 3), np.uint8), "state": np.array([*xyz, 0.04], np.float32),
+                      "action": np.array([*xyz, 1.0 if t >= close_at else 0.0], np.float32)})
+    return path
+
+
+def test_defaults_open_on_stereopatch_act_before_the_grasp_on_the_stack(app_data, tmp_path):
+    from workbench.session import Session
+
+    eps = tmp_path / "eps"
+    _closing_episode(eps / "a_never", 0, (0.0, 0.0, 0.3))  # closes at frame 0: LEAD frames before clip to 0
+    _closing_episode(eps / "b_grasp", 5, (0.02, -0.01, 0.0))
+    pols = app_data["policies"]
+    s = Session([pols / "tiny_mlp", pols / "tiny_sp_g2", pols / "tiny_sp"], [eps])
+    assert s.policy_names()[0] == "tiny_mlp"  # the first one listed is a control without attention
+    assert defaults.pick_policy(s) == "tiny_sp_g2"  # the first with StereoPatch fusion and an ACT head
+    eid, t = defaults.pick_episode(s)
+    assert eid.endswith("a_never") and t == 0
+    px = defaults.grasp_pixel(s, [e for e in s.episode_ids() if e.endswith("b_grasp")][0])
+    # camera looking straight down from (0, 0, 1), f = 110, c = ((W-1)/2, (H-1)/2): the world point
+    # (0.02, -0.01, 0) is at camera (0.02, 0.01, 1)
+    from app_toys import H, W
+
+    assert px == pytest.approx((110 * 0.02 + (W - 1) / 2, 110 * 0.01 + (H - 1) / 2))
+    assert defaults.cell_centre((1, 2), (4, 8), (H, W)) == pytest.approx((2.5 * W / 8 - 0.5, 1.5 * H / 4 - 0.5))
+
+
+# -- clicks on GUI pictures -----------------------------------------------------------------------
+
+def test_relayed_clicks_map_back_to_image_pixels():
+    p = relay.Pick.parse("Reference RGB|101.00|41.00|256|128|1766")
+    assert p == relay.Pick("Reference RGB", 101.0, 41.0, 256, 128)
+    assert relay.Pick.parse("nonsense") is None and relay.Pick.parse("a|b|c|d|e") is None
+    # the picture shows the image at scale 2: picture pixel (2u + 1, 2v + 1) is image pixel (u, v)
+    assert relay.image_pixel(2 * 50 + 1, 2 * 20 + 1, (0, 0), 2, (64, 128)) == pytest.approx((50.0, 20.0))
+    assert relay.image_pixel(10, 18 + 3, (0, 18), 2, (64, 128)) == pytest.approx((4.5, 1.0))
+    assert relay.image_pixel(2 * 128 + 5, 10, (0, 0), 2, (64, 128)) is None  # on the colour bar
+    js = relay.script("uuid-1", ["b", "a"])
+    assert '"uuid-1"' in js and '["a", "b"]' in js and "plotly_click" in js
+
+
+# -- colour bars ----------------------------------------------------------------------------------
+
+def test_every_map_picture_carries_a_colour_bar_and_the_detector_tells():
+    rng = np.random.default_rng(0)
+    maps = rng.random((8, 10, 20))
+    shared = imaging.mosaic(maps, [f"m{i}" for i in range(8)], cell_px=8, cols=4, unit="attention weight",
+                            shared_scale=True)
+    own = imaging.mosaic(maps, [f"m{i}" for i in range(8)], cell_px=8, cols=4, unit="attention weight")
+    fixed = imaging.mosaic(maps, [f"m{i}" for i in range(8)], cell_px=8, cols=4, unit="w", vrange=(0.0, 1.0))
+    bare = imaging.mosaic(maps, [f"m{i}" for i in range(8)], cell_px=8, cols=4)
+    assert colorbar_strips(shared) and colorbar_strips(own) and colorbar_strips(fixed)
+    assert colorbar_strips(bare) == []  # a map without a bar is caught
+    photo = rng.integers(0, 256, (160, 320, 3)).astype(np.uint8)
+    assert colorbar_strips(photo) == []
+    assert colorbar_strips(imaging.with_colorbar(photo, 0.85, 1.2, "turbo", "depth (m)"))
+    smooth = imaging.colormap(np.repeat(np.linspace(0, 1, 160)[:, None], 320, 1), 0, 1)
+    assert colorbar_strips(smooth) == []  # a smooth map is not a bar
+
+
+def test_shared_scale_is_one_range_for_every_tile():
+    m = np.stack([np.full((4, 8), 0.1), np.full((4, 8), 0.4)])
+    pic = imaging.mosaic(m, ["a", "b"], cell_px=10, cols=2, shared_scale=True, unit="w")
+    own = imaging.mosaic(m, ["a", "b"], cell_px=10, cols=2, unit="w")
+    # shared: the two constant tiles get different colours (0.1 and 0.4 of one scale); own: each is its max
+    y = 6 + 16 + 5
+    assert not np.array_equal(pic[y, 6 + 5], pic[y, 6 + 80 + 6 + 5])
+    assert np.array_equal(own[y, 6 + 5], own[y, 6 + 80 + 50 + 6 + 5])
+
+
+# -- plots ----------------------------------------------------------------------------------------
+
+def test_chunk_figure_axes_units_integer_steps_legend_outside_and_one_metre_scale():
+    base = np.stack([np.linspace(0, 0.10, 10), np.full(10, 0.02), np.linspace(0.2, 0.15, 10), np.zeros(10)], 1)
+    swapped = base + np.array([0.005, 0.005, 0.0, 0.0])
+    fig = plots.chunk_figure("t", "swap_chunks", {"base": base, "swapped": swapped}, {}, ["x", "y", "z", "gripper"],
+                             "robot", k=5)
+    doc = json.loads(fig.to_json())
+    lay = doc["layout"]
+    ys = [lay[f"yaxis{'' if i == 0 else i + 1}"] for i in range(4)]
+    xs = [lay[f"xaxis{'' if i == 0 else i + 1}"] for i in range(4)]
+    assert [y["title"]["text"] for y in ys] == ["m", "m", "m", "0 open .. 1 closed"]
+    assert all(x["dtick"] == 1 and x["tickformat"] == "d" for x in xs)  # integer action steps
+    assert xs[-1]["title"]["text"] == "action step in the chunk"
+    spans = [y["range"][1] - y["range"][0] for y in ys[:3]]
+    assert spans == pytest.approx([spans[0]] * 3)  # x, y, z at one scale: 5 mm looks like 5 mm
+    assert spans[0] == pytest.approx(0.105 * 1.12, rel=1e-6)
+    # the legend sits above the top subplot (container coordinates above the plot area's top margin)
+    assert lay["legend"]["yref"] == "container" and lay["legend"]["yanchor"] == "top"
+    assert (1 - lay["legend"]["y"]) * lay["height"] < lay["margin"]["t"]
+    assert len(doc["data"]) == 8 and sum(t["showlegend"] for t in doc["data"]) == 2
+    assert [s for s in lay["shapes"] if s["type"] == "rect"]  # the k leading actions shaded
+
+
+def test_timeline_figure_gaps_for_frames_not_computed_and_marks():
+    demo = np.zeros((6, 4))
+    pred = np.full((6, 4), np.nan)
+    pred[2] = 0.01
+    fig = plots.episode_timeline(6, ["x", "y", "z", "gripper"], demo, pred, {"gripper opening (m)": np.ones(6)},
+                                 {"gripper closes": 4}, 3, policy="p")
+    doc = json.loads(fig.to_json())  # valid JSON: NaN became null
+    assert doc["layout"]["meta"] == "timeline"
+    pr = [t for t in doc["data"] if t["name"].startswith("predicted")][0]
+    assert pr["y"] == [None, None, 0.01, None, None, None]
+    xs = [line["x0"] for line in doc["layout"]["shapes"]]
+    assert 4.0 in xs and 3.0 in xs  # the milestone and the current frame
+    assert doc["layout"]["yaxis5"]["title"]["text"] == "m"  # the opening in metres

@@ -1,0 +1,106 @@
+"""What the viewer opens on: the main StereoPatch policy, a ``stack_extract`` episode at a frame just
+before the grasp decision, and the patch of the stack the gripper is about to grasp.
+
+Pure rules over the Session's registries and the episode's recorded arrays (no drawing):
+
+- policy: the first loadable policy with StereoPatch fusion and an ACT head, else with StereoPatch
+  fusion, else the first loadable one (an alphabetical control would open on "no attention");
+- episode: the first ``stack_extract`` episode whose demonstration closes the gripper, else the first
+  ``stack_extract`` episode, else the first episode;
+- frame: :data:`LEAD` frames before the first frame whose gripper command closes (> 0.5), else 0;
+- patch: the cell of the grid that holds the gripper's recorded position at that closing frame,
+  projected through the reference camera (the top of the stack being grasped), else the grid centre.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+LEAD = 3  # frames before the gripper closes: the policy is deciding where to grasp
+MAX_SCAN = 32  # episodes looked at for the default (each opening reads a manifest only)
+
+
+def pick_policy(session: Any) -> str | None:
+    good = session.loadable_policy_names()
+    if not good:
+        return None
+
+    def info(n: str) -> dict:
+        return session.policy_entry(n).info or {}
+
+    sp = [n for n in good if (info(n).get("perception") or {}).get("variant") == "stereopatch"]
+    act = [n for n in sp if info(n).get("head") == "act"]
+    return (act or sp or good)[0]
+
+
+def grasp_frame(actions: np.ndarray | None, names: list[str] | None) -> int | None:
+    """The first frame whose gripper command closes (> 0.5), or None (no gripper dimension, never closes)."""
+    low = [str(n).lower() for n in (names or [])]
+    if actions is None or "gripper" not in low or not len(actions):
+        return None
+    g = np.asarray(actions, np.float64)[:, low.index("gripper")]
+    hits = np.nonzero(g > 0.5)[0]
+    return int(hits[0]) if hits.size else None
+
+
+def _task(session: Any, eid: str) -> str | None:
+    try:
+        return (session.episode(eid).manifest or {}).get("task")
+    except Exception:  # noqa: BLE001 - a damaged episode is simply not the default
+        return None
+
+
+def _closing(session: Any, eid: str) -> int | None:
+    try:
+        ep = session.episode(eid)
+        if "action" not in ep.keys:
+            return None
+        return grasp_frame(ep.array("action"), list(ep.manifest.get("action_names") or []))
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def pick_episode(session: Any) -> tuple[str | None, int]:
+    """``(episode id, frame)`` to open on."""
+    eids = session.episode_ids()
+    if not eids:
+        return None, 0
+    stack = [e for e in eids[:MAX_SCAN] if _task(session, e) == "stack_extract"]
+    for e in stack:
+        g = _closing(session, e)
+        if g is not None:
+            return e, max(0, g - LEAD)
+    return (stack[0] if stack else eids[0]), 0
+
+
+def grasp_pixel(session: Any, eid: str) -> tuple[float, float] | None:
+    """The reference-image pixel of the gripper's recorded position where it first closes, or None."""
+    g = _closing(session, eid)
+    if g is None:
+        return None
+    try:
+        ep = session.episode(eid)
+        obs = session.observation(eid, g)
+        cam = obs.camera
+        if cam is None or "state" not in ep.keys:
+            return None
+        p = np.asarray(ep.array("state", g, g + 1)[0][:3], np.float64)
+    except Exception:  # noqa: BLE001
+        return None
+    T = cam.T_cam_from_world
+    q = T[:3, :3] @ p + T[:3, 3]
+    if q[2] <= 1e-6:
+        return None
+    u = cam.K[0, 0] * q[0] / q[2] + cam.K[0, 1] * q[1] / q[2] + cam.K[0, 2]
+    v = cam.K[1, 1] * q[1] / q[2] + cam.K[1, 2]
+    if not (-0.5 <= u <= cam.width - 0.5 and -0.5 <= v <= cam.height - 0.5):
+        return None
+    return float(u), float(v)
+
+
+def cell_centre(cell: tuple[int, int], grid: tuple[int, int], hw: tuple[int, int]) -> tuple[float, float]:
+    """The pixel at the centre of patch ``cell`` (pixel centres are integers)."""
+    (r, c), (H_p, W_p), (H, W) = cell, grid, hw
+    return (c + 0.5) * W / W_p - 0.5, (r + 0.5) * H / H_p - 0.5

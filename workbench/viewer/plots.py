@@ -1,0 +1,312 @@
+"""Plots of the viewer as plotly figures (viser's ``add_plotly``): axis titles with units, integer
+ticks on action steps and frames, legends above the plot area (outside the data), and one y-range
+for the curves being compared (a dimension's range over the whole demonstration, so a 5 mm
+difference looks like 5 mm and not like the whole axis).
+
+The figures' ``layout.meta`` names the plot; the browser's click relay sends ``plot:<meta>`` with
+the clicked x (a frame) so that timelines can jump to the frame clicked (``ClientViewer.on_pick``).
+The figures are plain plotly JSON (:class:`Figure`); viser sends plotly.js itself (the ``plotly``
+package must be installed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+PRED, DEMO, COMP = "rgb(255,120,0)", "rgb(0,150,60)", "rgb(150,60,220)"
+SERIES = ["rgb(40,40,40)", "rgb(214,39,40)", "rgb(31,119,180)", "rgb(44,160,44)", "rgb(148,103,189)"]
+CONFIG = {"displayModeBar": False, "scrollZoom": False}
+
+
+class Figure(dict):
+    """A plotly figure as plain JSON data (``{"data": [...], "layout": {...}}``). Building figures
+    through plotly's validated objects costs about half a second each on a small CPU; this is what
+    viser sends anyway (it only calls ``to_json``)."""
+
+    def to_json(self) -> str:
+        return json.dumps(self, allow_nan=False, separators=(",", ":"))
+
+    @property
+    def height(self) -> int:
+        return int(self["layout"].get("height", 300))
+
+
+def _num(x: Any) -> Any:
+    """Numbers (arrays too) as JSON values; non-finite -> null (a gap in a curve)."""
+    a = np.asarray(x, np.float64)
+    if a.ndim == 0:
+        v = float(a)
+        return v if math.isfinite(v) else None
+    return [float(v) if math.isfinite(v) else None for v in a.ravel()]
+
+
+def _ax(i: int) -> str:
+    return "" if i == 0 else str(i + 1)
+
+
+def subplots(rows: int, titles: Sequence[str], height: int, title: str, meta: str, gap_px: int = 34) -> Figure:
+    """``rows`` subplots stacked on one shared x axis (tick labels on the bottom one), each titled;
+    the figure title on the first line and the legend on the second, above the plot area."""
+    t, b = 92, 56
+    plot_h = max(height - t - b, 40)
+    gap = min(gap_px / plot_h, 0.3 / max(rows - 1, 1)) if rows > 1 else 0.0
+    each = (1.0 - gap * (rows - 1)) / rows
+    layout: dict[str, Any] = {
+        "height": height, "meta": meta, "template": "plotly_white", "hovermode": "closest", "clickmode": "event",
+        "font": {"size": 13}, "margin": {"l": 78, "r": 16, "t": t, "b": b},
+        "title": {"text": title, "x": 0.01, "xref": "container", "y": 1 - 6 / height, "yref": "container",
+                  "yanchor": "top", "font": {"size": 14}},
+        "legend": {"orientation": "h", "x": 0.0, "xref": "container", "y": 1 - 30 / height, "yref": "container",
+                   "yanchor": "top", "font": {"size": 12}},
+        "annotations": [], "shapes": [], "plot_bgcolor": "white"}
+    for i in range(rows):
+        top = 1.0 - i * (each + gap)
+        a = _ax(i)
+        layout[f"yaxis{a}"] = {"domain": [max(top - each, 0.0), top], "anchor": f"x{a}", "zeroline": False,
+                               "gridcolor": "rgb(230,230,230)", "automargin": True}
+        layout[f"xaxis{a}"] = {"anchor": f"y{a}", "showticklabels": i == rows - 1, "gridcolor": "rgb(235,235,235)",
+                               **({"matches": "x"} if i else {})}
+        if i < len(titles):
+            layout["annotations"].append({"text": titles[i], "x": 0.0, "xref": "paper", "y": top, "yref": "paper",
+                                          "xanchor": "left", "yanchor": "bottom", "showarrow": False,
+                                          "font": {"size": 12}})
+    return Figure(data=[], layout=layout)
+
+
+def line(fig: Figure, row: int, x: Any, y: Any, name: str, color: str | None, *, mode: str = "lines",
+         dash: str = "solid", legend: bool = True, group: str | None = None, size: int = 5) -> None:
+    a = _ax(row)
+    tr: dict[str, Any] = {"type": "scatter", "x": _num(x), "y": _num(y), "name": name, "mode": mode,
+                          "xaxis": f"x{a}", "yaxis": f"y{a}", "showlegend": legend, "legendgroup": group or name,
+                          "line": {"color": color, "dash": dash, "width": 2}, "marker": {"color": color, "size": size}}
+    fig["data"].append(tr)
+
+
+def axes(fig: Figure, row: int, *, x: dict | None = None, y: dict | None = None) -> None:
+    a = _ax(row)
+    fig["layout"][f"xaxis{a}"].update(x or {})
+    fig["layout"][f"yaxis{a}"].update(y or {})
+
+
+def vline(fig: Figure, x: float, color: str, width: int = 1, dash: str = "solid", label: str = "") -> None:
+    fig["layout"]["shapes"].append({"type": "line", "x0": float(x), "x1": float(x), "xref": "x", "y0": 0, "y1": 1,
+                                    "yref": "paper", "line": {"color": color, "width": width, "dash": dash}})
+    if label:
+        fig["layout"]["annotations"].append({"text": label, "x": float(x), "xref": "x", "y": 1.0, "yref": "paper",
+                                              "yanchor": "bottom", "showarrow": False, "font": {"size": 11}})
+
+
+def shade(fig: Figure, row: int, x0: float, x1: float) -> None:
+    a = _ax(row)
+    fig["layout"]["shapes"].append({"type": "rect", "x0": x0, "x1": x1, "xref": f"x{a}", "y0": 0, "y1": 1,
+                                    "yref": f"y{a} domain", "fillcolor": "rgba(0,0,0,0.06)", "line": {"width": 0}})
+
+
+def unit_of(name: str, units: str) -> str:
+    """The unit of an action dimension ``name`` in ``units`` ("robot" | "normalized")."""
+    if units != "robot":
+        return "normalised"
+    return "0 open .. 1 closed" if name.lower() in ("gripper", "grip") else "m"
+
+
+def shared_range(arrays: Sequence[Any], floor: Sequence[Any] = ()) -> list[float] | None:
+    """One y-range over ``arrays`` and the context ``floor`` arrays (padded 6 %); None if empty."""
+    vals = [np.asarray(a, np.float64).ravel() for a in (*arrays, *floor) if a is not None and np.size(a)]
+    if not vals:
+        return None
+    v = np.concatenate(vals)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return None
+    lo, hi = float(v.min()), float(v.max())
+    pad = 0.06 * (hi - lo) if hi > lo else max(abs(hi) * 0.1, 1e-3)
+    return [lo - pad, hi + pad]
+
+
+def metre_ranges(ranges: list[list[float] | None], units: list[str]) -> list[list[float] | None]:
+    """The y-ranges of the dimensions in metres widened to one common span (centred on their own
+    data): x, y and z are drawn at the same scale, so millimetres look like millimetres."""
+    spans = [r[1] - r[0] for r, u in zip(ranges, units) if r is not None and u == "m"]
+    if not spans:
+        return ranges
+    span = max(spans)
+    out = []
+    for r, u in zip(ranges, units):
+        if r is None or u != "m":
+            out.append(r)
+        else:
+            c = 0.5 * (r[0] + r[1])
+            out.append([c - span / 2, c + span / 2])
+    return out
+
+
+def int_ticks(n: int) -> dict:
+    """Integer ticks on a 0..n-1 axis of steps or frames (at most ~15 of them)."""
+    return {"dtick": max(1, int(math.ceil(n / 15))), "tickformat": "d", "range": [-0.5, n - 0.5]}
+
+
+def empty(title: str, meta: str = "", note: str = "nothing to show yet", height: int = 200) -> Figure:
+    fig = subplots(1, [], height, title, meta)
+    axes(fig, 0, x={"visible": False}, y={"visible": False})
+    fig["layout"]["annotations"].append({"text": note, "x": 0.5, "y": 0.5, "xref": "paper", "yref": "paper",
+                                          "showarrow": False, "font": {"size": 14}})
+    return fig
+
+
+def chunk_figure(title: str, meta: str, curves: dict[str, Any], colors: dict[str, str], names: list[str],
+                 units: str, context: Any = None, k: int | None = None, dashes: dict[str, str] | None = None) -> Figure:
+    """One subplot per action dimension of chunks ``curves = {label: (H, A)}`` against the action step
+    (integer ticks); the compared curves share each dimension's y-range, widened to the ``context``
+    (e.g. the episode's demonstrated actions ``(T, A)``). ``k`` shades the leading actions that count."""
+    cs = {lab: np.asarray(c, np.float64) for lab, c in curves.items()}
+    A = max(c.shape[1] for c in cs.values())
+    H = max(c.shape[0] for c in cs.values())
+    labels = [names[j] if j < len(names) else f"a{j}" for j in range(A)]
+    fig = subplots(A, [f"{n} ({unit_of(n, units)})" for n in labels], 130 + 140 * A, title, meta)
+    ctx = None if context is None else np.asarray(context, np.float64)
+    yrs = []
+    for j in range(A):
+        for lab, c in cs.items():
+            if j < c.shape[1]:
+                line(fig, j, np.arange(len(c)), c[:, j], lab, colors.get(lab), mode="lines+markers",
+                     dash=(dashes or {}).get(lab, "solid"), legend=j == 0)
+        yrs.append(shared_range([c[:, j] for c in cs.values() if j < c.shape[1]],
+                                [ctx[:, j]] if ctx is not None and j < ctx.shape[1] else []))
+    yrs = metre_ranges(yrs, [unit_of(n, units) for n in labels])
+    for j in range(A):
+        axes(fig, j, x=int_ticks(H), y={"range": yrs[j], "title": {"text": unit_of(labels[j], units)}})
+        if k is not None and k < H:
+            shade(fig, j, -0.5, k - 0.5)
+    axes(fig, A - 1, x={"title": {"text": "action step in the chunk"}})
+    return fig
+
+
+def bias_tables(b_row: Any, b_col: Any) -> Figure:
+    """The learned relative-bias tables ``b_row[dy]`` and ``b_col[dx]`` of every block."""
+    fig = subplots(2, ["b_row[dy] (bias logit by row offset)", "b_col[dx] (bias logit by column offset)"], 470,
+                   "Relative-bias tables", "bias_tables", gap_px=70)
+    for i, tab in enumerate((np.asarray(b_row), np.asarray(b_col))):
+        n = (tab.shape[1] + 1) // 2
+        x = np.arange(-(n - 1), n)
+        for l in range(tab.shape[0]):
+            line(fig, i, x, tab[l], f"block {l}", SERIES[(l + 2) % len(SERIES)], mode="lines+markers",
+                 legend=i == 0, group=f"b{l}")
+        axes(fig, i, x={"title": {"text": "row offset dy (cells)" if i == 0 else "column offset dx (cells)"},
+                        "dtick": max(1, n // 6), "tickformat": "d", "showticklabels": True, "matches": None},
+             y={"title": {"text": "bias (logit)"}})
+    return fig
+
+
+def saliency_timeline(tl: dict[str, Any], frame: int) -> Figure:
+    n = len(tl["perception_total"])
+    x = np.arange(n)
+    fig = subplots(2, ["total saliency per frame (sum of |dJ/dtoken|)", "wrist fraction of the saliency (0..1)"], 440,
+                   "Saliency over the episode (click a frame to go there)", "saliency_timeline")
+    line(fig, 0, x, tl["perception_total"], "StereoPatch tokens", SERIES[2], mode="lines+markers")
+    line(fig, 0, x, tl["wrist_total"], "wrist tokens", SERIES[1], mode="lines+markers")
+    line(fig, 1, x, tl["wrist_fraction"], "wrist fraction", SERIES[0], mode="lines+markers", legend=False)
+    axes(fig, 0, x=int_ticks(n), y={"title": {"text": "saliency"}})
+    axes(fig, 1, x={**int_ticks(n), "title": {"text": "frame"}}, y={"title": {"text": "fraction"}, "range": [0, 1]})
+    vline(fig, frame, "magenta", 2)
+    return fig
+
+
+def episode_timeline(frames: int, names: list[str], demo: Any, pred: Any, metrics: dict[str, Any],
+                     milestones: dict[str, int], frame: int, units: str = "robot", policy: str = "") -> Figure:
+    """Predicted (first action of each frame's chunk) vs demonstrated actions per dimension and the
+    per-frame metrics, on one frame axis; milestones as dotted lines, the current frame in magenta."""
+    demo = None if demo is None else np.asarray(demo, np.float64)
+    pred = None if pred is None else np.asarray(pred, np.float64)
+    A = demo.shape[1] if demo is not None else (pred.shape[1] if pred is not None else 0)
+    rows = max(A + len(metrics), 1)
+    labels = [names[j] if j < len(names) else f"a{j}" for j in range(A)]
+    titles = [f"action {n} ({unit_of(n, units)})" for n in labels] + list(metrics)
+    fig = subplots(rows, titles, 110 + 118 * rows, "Episode timeline (click a frame to go there)", "timeline")
+    x = np.arange(frames)
+    yrs = []
+    for j in range(A):
+        if demo is not None:
+            line(fig, j, x, demo[:, j], "demonstrated", DEMO, legend=j == 0, group="demo")
+        if pred is not None:
+            line(fig, j, x, pred[:, j], f"predicted by {policy} (first action of each chunk)", PRED, mode="markers",
+                 legend=j == 0, group="pred", size=6)
+        yrs.append(shared_range([demo[:, j]] if demo is not None else [], [pred[:, j]] if pred is not None else []))
+    yrs = metre_ranges(yrs, [unit_of(n, units) for n in labels])
+    for j in range(A):
+        axes(fig, j, x=int_ticks(frames), y={"range": yrs[j], "title": {"text": unit_of(labels[j], units)}})
+    for i, (name, y) in enumerate(metrics.items()):
+        line(fig, A + i, x, y, name, SERIES[(i + 1) % len(SERIES)], mode="lines+markers", legend=False, size=4)
+        unit = name.rsplit("(", 1)[-1].rstrip(")") if "(" in name else ""
+        axes(fig, A + i, x=int_ticks(frames), y={"title": {"text": unit}})
+    for name, t in milestones.items():
+        vline(fig, t, "rgba(0,0,0,0.45)", 1, "dot", name)
+    vline(fig, frame, "magenta", 2)
+    axes(fig, rows - 1, x={"title": {"text": "frame"}})
+    return fig
+
+
+def latency_figure(budgets: list[dict]) -> Figure:
+    """Stacked horizontal bars of the stage p50s per configuration, the serial p95 and the budget."""
+    fig = subplots(1, [], 170 + 56 * max(len(budgets), 1), "Latency budget (p50 per stage; | serial p95; red: budget)",
+                   "latency")
+    names: list[str] = []
+    for b in budgets:
+        for st in b["stages"]:
+            if st["name"] not in names:
+                names.append(st["name"])
+    labels = [b["label"] for b in budgets]
+    for i, n in enumerate(names):
+        fig["data"].append({"type": "bar", "orientation": "h", "y": labels, "name": n,
+                            "x": [next((s["p50_ms"] for s in b["stages"] if s["name"] == n), 0.0) for b in budgets],
+                            "marker": {"color": SERIES[i % len(SERIES)]}})
+    fig["data"].append({"type": "scatter", "mode": "markers", "y": labels, "x": [b["serial_p95_ms"] for b in budgets],
+                        "name": "serial p95", "marker": {"symbol": "line-ns-open", "size": 20, "color": "black"}})
+    if budgets:
+        fig["layout"]["shapes"].append({"type": "line", "x0": budgets[0]["budget_ms"], "x1": budgets[0]["budget_ms"],
+                                        "xref": "x", "y0": 0, "y1": 1, "yref": "paper",
+                                        "line": {"color": "red", "width": 2}})
+    fig["layout"]["barmode"] = "stack"
+    axes(fig, 0, x={"title": {"text": "latency (ms)"}, "rangemode": "tozero"})
+    return fig
+
+
+class Plots:
+    """Adds and fills the plotly elements of one client's GUI (``gui`` is the client's viser GUI)."""
+
+    def __init__(self, gui: Any):
+        self.gui = gui
+
+    def add(self, title: str, aspect: float = 0.6) -> Any:
+        """A plotly element showing an empty figure; ``aspect`` = height / width in the column."""
+        h = self.gui.add_plotly(empty(title), aspect=aspect, config=CONFIG)
+        h._wb_title = title
+        return h
+
+    @staticmethod
+    def show(h: Any, fig: Figure) -> None:
+        aspect = max(0.2, fig.height / 700.0)
+        if getattr(h, "_wb_aspect", None) != aspect:
+            h.aspect = h._wb_aspect = aspect
+        h.figure = fig
+
+    def clear(self, h: Any, note: str = "nothing to show yet") -> None:
+        self.show(h, empty(getattr(h, "_wb_title", ""), note=note))
+
+    def bias_tables(self, h: Any, b_row: np.ndarray, b_col: np.ndarray) -> None:
+        self.show(h, bias_tables(b_row, b_col))
+
+    def saliency_timeline(self, h: Any, tl: dict[str, np.ndarray], frame: int) -> None:
+        self.show(h, saliency_timeline(tl, frame))
+
+    def chunks(self, h: Any, *args: Any, **kw: Any) -> None:
+        self.show(h, chunk_figure(*args, **kw))
+
+    def latency(self, h: Any, budgets: list[dict]) -> None:
+        self.show(h, latency_figure(budgets))
+
+    def timeline(self, h: Any, *args: Any, **kw: Any) -> None:
+        self.show(h, episode_timeline(*args, **kw))

@@ -1,0 +1,118 @@
+"""Clicks on GUI images and plots, relayed from the browser to the server.
+
+viser's GUI images and plotly figures have no click events on the server side. The viewer sends
+this script to each browser tab once (viser runs it as it runs plotly.js): it listens for clicks on
+the GUI images whose label is *pickable* and for plotly clicks on figures whose ``layout.meta``
+names them, and writes ``<what>|<x>|<y>|<width>|<height>|<nonce>`` into a hidden GUI text input, so
+the click arrives through viser's own websocket as an ordinary GUI update (same origin, same token
+checks). ``x``/``y`` are in the image's own pixels (its natural size ``width`` x ``height``), or the
+clicked data coordinates of a plot (``what = "plot:<meta>"``, width and height 0). The server maps
+them to reference-image pixels with the layout it drew (:class:`Pick`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+RELAY_LABEL = "pick relay"
+
+_JS = r"""
+(() => {
+  const RELAY = __RELAY__, LABELS = __LABELS__;
+  const w = window;
+  w.__wbRelay = RELAY; w.__wbLabels = new Set(LABELS);
+  if (!document.getElementById('wb-style')) {
+    const st = document.createElement('style');
+    st.id = 'wb-style';
+    document.head.appendChild(st);
+  }
+  document.getElementById('wb-style').textContent =
+    `div:has(> div.mantine-Flex-root label[for="${RELAY}"]) { display: none !important; }
+     .wb-pickable { cursor: crosshair; outline: 1px dashed rgba(200,0,200,0.35); }
+     .mantine-Table-table { table-layout: auto; max-width: 100%; }
+     .mantine-Table-table td, .mantine-Table-table th { overflow-wrap: anywhere; }`;
+  if (w.__wbInstalled) return;
+  w.__wbInstalled = true;
+  const send = (text) => {
+    const lab = document.querySelector(`label[for="${w.__wbRelay}"]`);
+    const row = lab && lab.closest('.mantine-Flex-root');
+    const inp = row && row.querySelector('input');
+    if (!inp) return false;
+    const set = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
+    set.call(inp, text);
+    inp.dispatchEvent(new Event('input', {bubbles: true}));
+    return true;
+  };
+  w.__wbSend = send;
+  const labelOf = (img) => {
+    const p = img.parentElement && img.parentElement.previousElementSibling;
+    return p ? p.textContent.trim() : '';
+  };
+  document.addEventListener('click', (e) => {
+    const img = e.target && e.target.closest ? e.target.closest('img') : null;
+    if (!img || !img.naturalWidth) return;
+    const label = labelOf(img);
+    if (!w.__wbLabels.has(label)) return;
+    const r = img.getBoundingClientRect();
+    const x = (e.clientX - r.left) * img.naturalWidth / r.width;
+    const y = (e.clientY - r.top) * img.naturalHeight / r.height;
+    send([label, x.toFixed(2), y.toFixed(2), img.naturalWidth, img.naturalHeight, Date.now()].join('|'));
+  }, true);
+  const mark = () => {
+    for (const img of document.querySelectorAll('img')) {
+      if (w.__wbLabels.has(labelOf(img))) img.classList.add('wb-pickable');
+    }
+    for (const gd of document.querySelectorAll('.js-plotly-plot')) {
+      if (gd.__wbClick || !gd.on) continue;
+      gd.__wbClick = true;
+      gd.on('plotly_click', (ev) => {
+        const pt = ev && ev.points && ev.points[0];
+        const meta = gd.layout && gd.layout.meta;
+        if (!pt || !meta) return;
+        send(['plot:' + meta, Number(pt.x).toFixed(3), Number(pt.y).toFixed(4), 0, 0, Date.now()].join('|'));
+      });
+    }
+  };
+  setInterval(mark, 400);
+})();
+"""
+
+
+def script(relay_uuid: str, labels: list[str]) -> str:
+    """The browser script for the hidden input ``relay_uuid`` and the pickable image ``labels``."""
+    return _JS.replace("__RELAY__", json.dumps(relay_uuid)).replace("__LABELS__", json.dumps(sorted(set(labels))))
+
+
+@dataclass(frozen=True)
+class Pick:
+    """One relayed click: ``what`` (an image label or ``plot:<meta>``), ``x``, ``y`` (image pixels of the
+    picture as drawn, or plot data coordinates) and the picture's natural ``width`` x ``height``."""
+
+    what: str
+    x: float
+    y: float
+    width: int
+    height: int
+
+    @staticmethod
+    def parse(text: str) -> "Pick | None":
+        parts = str(text).split("|")
+        if len(parts) < 5:
+            return None
+        try:
+            return Pick(parts[0], float(parts[1]), float(parts[2]), int(float(parts[3])), int(float(parts[4])))
+        except ValueError:
+            return None
+
+
+def image_pixel(x: float, y: float, origin: tuple[float, float], scale: float,
+                hw: tuple[int, int]) -> tuple[float, float] | None:
+    """The reference-image pixel (integer = pixel centre) under picture pixel ``(x, y)`` of a picture
+    that shows the image scaled by ``scale`` with its top-left corner at ``origin``; None outside."""
+    u = (x - origin[0]) / scale - 0.5
+    v = (y - origin[1]) / scale - 0.5
+    H, W = hw
+    if not (-0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5):
+        return None
+    return float(u), float(v)

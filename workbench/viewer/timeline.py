@@ -1,0 +1,116 @@
+"""Timeline panel: the whole episode on one frame axis: per action dimension the demonstrated action
+against the primary policy's prediction (the first action of each frame's chunk, robot units), and
+per-frame metrics (total saliency, wrist fraction, the gripper opening), with the moment the
+demonstration closes the gripper marked and the current frame in magenta. Clicking the plot jumps to
+the clicked frame.
+
+Predictions come from the frame analyses already cached (every frame drawn once); *Compute over the
+episode* fills the rest in the background (one frame analysis per frame, which also gives the
+saliency timeline), with progress in the status bar.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from . import defaults
+from .panel import Panel
+
+if TYPE_CHECKING:
+    from .app import ClientViewer
+    from .state import ViewState
+
+
+class TimelinePanel(Panel):
+    parts = frozenset({"episode", "frame", "analysis"})
+    during_playback = True
+
+    def __init__(self, v: "ClientViewer"):
+        gui = v.gui
+        self.v = v
+        self.note = gui.add_markdown("")
+        self.run = gui.add_button("Compute predictions and saliency over the whole episode")
+        self.plot = v.plots.add("Episode timeline", aspect=1.2)
+        self._running = False
+        self._key: tuple | None = None
+        v.on_plot_click("timeline", lambda p: v.jump(int(round(p.x))))
+
+        @self.run.on_click
+        def _(_) -> None:
+            self.start()
+
+    def start(self) -> None:
+        st = self.v.state
+        if self._running or st.policy is None or st.episode is None:
+            return
+        self._running = True
+        self.run.disabled = True
+        name, eid = st.policy, st.episode
+
+        def work() -> None:
+            try:
+                self.v.session.saliency_timeline(name, eid)
+            except Exception as e:  # noqa: BLE001 - shown in the panel
+                self.note.content = f"**timeline failed:** {e}"
+            finally:
+                self._running = False
+                self.run.disabled = False
+                self._key = None
+                self.v.request("analysis")
+
+        threading.Thread(target=work, daemon=True, name="viewer-timeline").start()
+
+    def series(self, st: "ViewState") -> dict[str, Any]:
+        """What the plot shows (numbers read from the episode and the Session's caches)."""
+        sess = self.v.session
+        ep = sess.episode(st.episode)
+        n = len(ep)
+        names = list(ep.manifest.get("action_names") or [])
+        demo = ep.array("action") if "action" in ep.keys else None
+        pred, sal, frac, have = None, np.full(n, np.nan), np.full(n, np.nan), 0
+        if st.policy is not None:
+            for t in range(n):
+                a = sess.cached_analysis(st.policy, st.episode, t)
+                if a is None:
+                    continue
+                if pred is None:
+                    pred = np.full((n, np.asarray(a.actions).shape[1]), np.nan)
+                pred[t] = np.asarray(a.actions)[0]
+                p, w = float(a.saliency.perception.sum()), float(a.saliency.wrist.sum())
+                sal[t], frac[t] = p + w, (w / (p + w) if p + w > 0 else 0.0)
+                have += 1
+        metrics: dict[str, np.ndarray] = {}
+        if have:
+            metrics["total saliency (sum |dJ/dtoken|)"] = sal
+            metrics["wrist fraction of saliency (0..1)"] = frac
+        snames = [s.lower() for s in (ep.manifest.get("state_names") or [])]
+        if "opening" in snames and "state" in ep.keys:
+            metrics["gripper opening (m)"] = np.asarray(ep.array("state"), np.float64)[:, snames.index("opening")]
+        g = defaults.grasp_frame(demo, names)
+        milestones = {"gripper closes": g} if g is not None else {}
+        return {"frames": n, "names": names, "demo": demo, "pred": pred, "metrics": metrics,
+                "milestones": milestones, "have": have}
+
+    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+        if st.episode is None or not v.last_part(part, ("episode", "frame", "analysis")):
+            return
+        cached = 0 if st.policy is None else sum(
+            v.session.cached_analysis(st.policy, st.episode, t) is not None for t in range(v.session.frames(st.episode)))
+        key = (st.policy, st.episode, cached)
+        if key != self._key:  # new predictions: the whole figure; else only the frame marker moves
+            self._key = key
+            self._data = self.series(st)
+            d = self._data
+            self.note.content = (f"Predictions of **{st.policy}** for {d['have']}/{d['frames']} frames (the first "
+                                 "action of each frame's chunk, robot units); click the plot to go to a frame.")
+        d = self._data
+        v.plots.timeline(self.plot, d["frames"], d["names"], d["demo"], d["pred"], d["metrics"], d["milestones"],
+                         st.frame, policy=st.policy or "")
+
+    def empty(self, v: "ClientViewer") -> None:
+        self._key = None
+        v.plots.clear(self.plot)
+        self.note.content = ""
