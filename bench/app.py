@@ -11,6 +11,8 @@ Two more figures of the server's limits:
 - ``p95_ms_while_heavy_request``: frame requests (``GET .../frames/{t}?policy=``, uncached: the model
   runs) while a maximal profile (100 reps, 10 warm-up per stage) runs in another request; the
   requests sent while the profile still ran count (goal < 1000 ms);
+- ``playback_fps_achieved``: one client presses play at 10 fps; the frames it sees drawn per second
+  (status ``playing t=<frame>``; goal >= 9.5);
 - ``memory_growth_mb_chunked_300mb``: the server's resident memory growth (peak, sampled every 10 ms)
   while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB).
 
@@ -30,6 +32,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "app"))
+sys.path.insert(0, str(ROOT))
+
+from workbench.viewer.wsclient import HeadlessViewer  # noqa: E402
 
 
 def _defaults() -> tuple[str, str]:
@@ -39,8 +44,6 @@ def _defaults() -> tuple[str, str]:
 
 
 async def one_client(url: str, frames: list[int], revisit: bool = False) -> list[float]:
-    from workbench.viewer.wsclient import HeadlessViewer
-
     out = []
     async with HeadlessViewer(url) as v:
         await v.wait_markdown("ready t=", timeout=180)
@@ -50,6 +53,34 @@ async def one_client(url: str, frames: list[int], revisit: bool = False) -> list
             t1 = await v.wait_markdown(f"ready t={t}", timeout=120)
             out.append((t1 - t0) * 1e3)
     return out
+
+
+async def playback(url: str, fps: float = 10.0, seconds: float = 6.0) -> dict:
+    """Press play at ``fps`` and count the frames the client sees drawn (status ``playing t=<frame>``)
+    over ``seconds``: ``fps_achieved`` = (distinct frames shown - 1) / time from the first to the last."""
+    import re
+
+    from workbench.viewer.controls import PAUSE, PLAY
+
+    async with HeadlessViewer(url) as v:
+        await v.wait_markdown("ready t=", timeout=180)
+        await v.set("Play fps", float(fps))
+        v.log = []
+        await v.set("Playback", PLAY)
+        await asyncio.sleep(seconds)
+        await v.set("Playback", PAUSE)
+        log = list(v.log)
+        await v.wait_markdown("ready t=", timeout=120)
+    shown: list[tuple[float, int]] = []
+    for ts, text in log:
+        m = re.search(r"\*\*playing\*\* t=(\d+)", text)
+        if m and (not shown or shown[-1][1] != int(m.group(1))):
+            shown.append((ts, int(m.group(1))))
+    span = shown[-1][0] - shown[0][0] if len(shown) > 1 else 0.0
+    steps = [(b[1] - a[1]) for a, b in zip(shown, shown[1:])]
+    skipped = sum(max(d - 1, 0) for d in steps if d > 0)
+    return {"fps_requested": fps, "fps_achieved": round((len(shown) - 1) / span, 2) if span > 0 else 0.0,
+            "frames_shown": len(shown), "frames_skipped": skipped, "seconds": round(span, 2)}
 
 
 def pct(x: list[float]) -> dict:
@@ -158,6 +189,7 @@ def main() -> int:
             return await asyncio.gather(*jobs)
 
         multi = [x for xs in asyncio.run(four()) for x in xs]
+        play = asyncio.run(playback(url, 10.0, 4.0 if a.quick else 8.0))  # one client
         pname = httpx.get(s.api + "/api/policies", timeout=30).json()["policies"][0]["name"]
         ep_h = eps[1] if len(eps) > 1 else eps[0]  # frames no viewer client has asked for
         heavy = while_heavy(s.api, pname, ep_h["id"], list(range(ep_h["frames"]))[:8 if a.quick else 16])
@@ -167,6 +199,7 @@ def main() -> int:
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
            "frame_change_4_clients_uncached": pct(multi) if multi else None,
            "target_p95_ms": 150,
+           "playback_fps_achieved": play["fps_achieved"], "playback": play, "target_playback_fps_achieved": 9.5,
            "p95_ms_while_heavy_request": heavy["p95_ms"], "while_heavy_request": heavy,
            "target_p95_ms_while_heavy_request": 1000,
            "memory_growth_mb_chunked_300mb": chunked["growth_mb"], "chunked_300mb": chunked,
