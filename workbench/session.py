@@ -617,6 +617,86 @@ class Session:
 
         return self._cached(self._misc, key, compute)
 
+    # -- counterfactual probes (workbench.diagnostics.probes) -------------------------------------
+
+    MAX_PROBE_VARIANTS = 2048  # inputs one probe request may evaluate (docs/app.md, "Limits")
+
+    def _probe_episodes(self, name: str, eids: Sequence[str]) -> list[NamedEpisode]:
+        if not eids:
+            raise SessionError("give at least one episode to probe")
+        eps = [NamedEpisode(self.episode(e), e) for e in dict.fromkeys(eids)]
+        self.check_compatible(name, self.observation(eps[0].name, 0))
+        return eps
+
+    def depth_edit(self, name: str, eids: Sequence[str], *, frames: Sequence[int] | None = None,
+                   region: str = "auto", h_mm: Sequence[float] = (-30, -20, -10, 0, 10, 20, 30),
+                   readout: str = "auto", k: int = 10, seed: int = 0, n_boot: int = 2000,
+                   per_episode: int = 4) -> Any:
+        """:func:`workbench.diagnostics.probes.run_depth_edit` of policy ``name`` on episodes ``eids``
+        (cached per arguments; the compute lock per micro-batch)."""
+        from workbench.diagnostics.probes import run_depth_edit
+
+        eps = self._probe_episodes(name, eids)
+        if frames:
+            for e in eps:
+                for t in frames:
+                    self.check_frame(e.name, t)
+        n_frames = len(eps) * (len(set(frames)) if frames else 3 * per_episode)
+        if n_frames * (2 * len(h_mm) + 1) > self.MAX_PROBE_VARIANTS:
+            raise SessionError(f"the depth edit would evaluate {n_frames * (2 * len(h_mm) + 1)} inputs; at most "
+                               f"{self.MAX_PROBE_VARIANTS} per request (fewer episodes, frames or h values)")
+        key = ("depth_edit", name, tuple(eids), tuple(frames or ()), str(region), tuple(float(h) for h in h_mm),
+               readout, int(k), int(seed), int(n_boot), int(per_episode))
+
+        def compute() -> Any:
+            pol = self.policy(name)
+            self.report(f"depth edit ({name}) ...", 0.0)
+            with self.jobs.job(f"a depth edit ({name})"):
+                res = run_depth_edit(pol, eps, frames=list(frames) if frames else None, region=region, h_mm=h_mm,
+                                     readout=readout, k=k, seed=seed, n_boot=n_boot, per_episode=per_episode,
+                                     hold=self.compute_lock)
+            self.report(f"depth edit ({name}) done", 1.0)
+            return res
+
+        return self._cached(self._misc, key, compute)
+
+    def deletion(self, name: str, eids: Sequence[str], *, frames: Sequence[int] | None = None,
+                 query: tuple[int, int] | None = None, block: int = 0, k_max: int = 10, n_random: int = 3,
+                 fill: str = "table", donor: tuple[str, int] | None = None, k: int = 10, units: str = "normalized",
+                 seed: int = 0) -> Any:
+        """:func:`workbench.diagnostics.probes.run_deletion` of policy ``name`` on episodes ``eids``
+        (cached per arguments; the compute lock per frame analysis and per micro-batch)."""
+        from workbench.diagnostics.probes import run_deletion
+
+        eps = self._probe_episodes(name, eids)
+        if frames:
+            for e in eps:
+                for t in frames:
+                    self.check_frame(e.name, t)
+        n_frames = len(eps) * (len(set(frames)) if frames else 1)
+        n_var = n_frames * (1 + 2 * (2 + n_random) * k_max)
+        if n_var > self.MAX_PROBE_VARIANTS:
+            raise SessionError(f"the deletion curves would evaluate up to {n_var} inputs; at most "
+                               f"{self.MAX_PROBE_VARIANTS} per request (fewer episodes, frames, k_max or n_random)")
+        donor_obs = None
+        if donor is not None:
+            donor_obs = self.observation(*donor)
+        key = ("deletion", name, tuple(eids), tuple(frames or ()), None if query is None else tuple(query),
+               int(block), int(k_max), int(n_random), fill, donor, int(k), units, int(seed))
+
+        def compute() -> Any:
+            pol = self.policy(name)
+            self.report(f"deletion curves ({name}) ...", 0.0)
+            with self.jobs.job(f"deletion curves ({name})"):
+                res = run_deletion(pol, eps, frames=list(frames) if frames else None,
+                                   query="auto" if query is None else tuple(query), block=block, k_max=k_max,
+                                   n_random=n_random, fill=fill, donor=donor_obs, k_actions=k, units=units,
+                                   seed=seed, hold=self.compute_lock)
+            self.report(f"deletion curves ({name}) done", 1.0)
+            return res
+
+        return self._cached(self._misc, key, compute)
+
     def support(self, names: Sequence[str], eid: str, t: int, box: Sequence[float], *, k: float = 3.0,
                 ring: int = 1) -> list[Any]:
         """:func:`workbench.diagnostics.support.grid_support` of ``box`` (pixels ``u0 v0 u1 v1``) on the

@@ -92,6 +92,9 @@ def api_schema(served):
             for key in ("episode",):
                 if key in b:
                     b[key] = _real(b[key], EPISODES)
+            el = b.get("episodes")
+            if isinstance(el, list) and path.startswith("/api/diagnostics") and len(el) % 3:  # mostly real ids
+                b["episodes"] = [EPISODES[i % len(EPISODES)] for i in range(len(el))]
             for ref in ("base", "donor"):
                 if isinstance(b.get(ref), dict) and "episode" in b[ref]:
                     b[ref]["episode"] = _real(b[ref]["episode"], EPISODES)
@@ -111,6 +114,15 @@ def api_schema(served):
                 for key, cap in (("reps", 3), ("warmup", 1)):
                     if isinstance(b.get(key), int) and b[key] > cap:
                         b[key] = cap
+            if path in ("/api/diagnostics/depth-edit", "/api/diagnostics/deletion"):  # small probes
+                if isinstance(b.get("h_mm"), list) and len(b["h_mm"]) > 4:
+                    b["h_mm"] = b["h_mm"][:4]
+                for key, cap in (("k_max", 4), ("n_random", 2), ("n_boot", 100), ("per_episode", 2)):
+                    if isinstance(b.get(key), int) and not isinstance(b[key], bool) and b[key] > cap:
+                        b[key] = cap
+                if isinstance(b.get("frames"), list):
+                    b["frames"] = [t % 4 if isinstance(t, int) and not isinstance(t, bool) and t % 3 else t
+                                   for t in b["frames"][:3]]
             if path == "/api/rollout/start":
                 b["episodes"], b["max_steps"], b["rate"] = 1, 3, 0
         return case

@@ -5,6 +5,8 @@
     POST /api/diagnostics/swap        RGB/depth input swap of one pair, or the automatic pairs
     POST /api/diagnostics/support     patch-grid support of a pixel box on each policy's grid
     POST /api/diagnostics/profile     warm batch-1 latency per stage against a control-rate budget
+    POST /api/diagnostics/depth-edit  depth-edit probe: slope of the grasp height against a depth edit
+    POST /api/diagnostics/deletion    deletion curves: attention vs random vs saliency, depth and RGB
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ from pydantic import Field, field_validator
 
 from ..errors import SessionError
 from .deps import Body, SessionDep, guarded, ok
-from .models import AttentionOut, ProfileOut, SaliencyOut, SupportOut, SwapOut, responses
+from .models import (AttentionOut, DeletionOut, DepthEditOut, ProfileOut, SaliencyOut, SupportOut, SwapOut,
+                     responses)
 
 router = APIRouter(tags=["diagnostics"])
 # work per request (docs/app.md, "Limits"): a maximal profile is 110 calls per stage
 MAX_PROFILE_REPS, MAX_PROFILE_WARMUP, MAX_SWAP_PAIRS = 100, 10, 256
+MAX_PROBE_EPISODES, MAX_PROBE_FRAMES, MAX_PROBE_H = 16, 32, 41
 
 
 class FrameRef(Body):
@@ -89,6 +93,61 @@ class ProfileBody(Body):
     reps: int = Field(20, ge=1, le=MAX_PROFILE_REPS, description="timed calls per stage")
     warmup: int = Field(3, ge=0, le=MAX_PROFILE_WARMUP, description="untimed calls per stage first")
     hz: float = Field(30.0, gt=0, le=10000)
+
+
+class DepthEditBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    episodes: list[str] = Field(min_length=1, max_length=MAX_PROBE_EPISODES, description="episode ids to probe")
+    frames: Optional[list[int]] = Field(None, max_length=MAX_PROBE_FRAMES,
+                                        description="frames in every episode (default: approach frames that close)")
+    region: str = Field("auto", min_length=1, max_length=64, description="'auto' or 'R0,C0,R1,C1' (patch cells, inclusive)")
+    h_mm: list[float] = Field([-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0], min_length=2, max_length=MAX_PROBE_H,
+                              description="depth edits in mm (positive: farther from the camera)")
+    readout: Literal["auto", "grasp_z", "z_mean"] = "auto"
+    k: int = Field(10, ge=1, le=1000)
+    per_episode: int = Field(4, ge=1, le=8)
+    seed: int = Field(0, ge=0)
+    n_boot: int = Field(2000, ge=10, le=20000)
+
+    @field_validator("h_mm")
+    @classmethod
+    def _h(cls, h: list[float]) -> list[float]:
+        if not all(math.isfinite(x) and abs(x) <= 1000 for x in h):
+            raise ValueError("h_mm values must be finite, within +-1000 mm")
+        if len(set(h)) < 2:
+            raise ValueError("h_mm needs at least two different values")
+        return h
+
+    @field_validator("frames")
+    @classmethod
+    def _frames(cls, f: Optional[list[int]]) -> Optional[list[int]]:
+        if f is not None and any(t < 0 for t in f):
+            raise ValueError("frames must be >= 0")
+        return f
+
+
+class DeletionBody(Body):
+    policy: str = Field(min_length=1, max_length=256)
+    episodes: list[str] = Field(min_length=1, max_length=MAX_PROBE_EPISODES, description="episode ids to probe")
+    frames: Optional[list[int]] = Field(None, max_length=MAX_PROBE_FRAMES,
+                                        description="frames in every episode (default: halfway through the approach)")
+    block: int = Field(0, ge=0, le=64)
+    k_max: int = Field(10, ge=1, le=256)
+    query: Optional[list[int]] = Field(None, min_length=2, max_length=2,
+                                       description="query patch [row, col] (default: the target region's centre)")
+    n_random: int = Field(3, ge=0, le=32)
+    fill: Literal["table", "donor"] = "table"
+    donor: Optional[FrameRef] = None
+    k: int = Field(10, ge=1, le=1000)
+    units: Literal["normalized", "raw"] = "normalized"
+    seed: int = Field(0, ge=0)
+
+    @field_validator("frames")
+    @classmethod
+    def _frames(cls, f: Optional[list[int]]) -> Optional[list[int]]:
+        if f is not None and any(t < 0 for t in f):
+            raise ValueError("frames must be >= 0")
+        return f
 
 
 def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
@@ -180,3 +239,27 @@ def profile(body: ProfileBody, session: SessionDep) -> JSONResponse:
     bud = guarded(lambda: session.profile(body.policy, body.episode, body.frame, reps=body.reps,
                                           warmup=body.warmup, control_hz=body.hz))
     return ok({"policy": body.policy, "budgets": [b.to_dict() for b in bud]})
+
+
+@router.post("/api/diagnostics/depth-edit", response_model=DepthEditOut, responses=responses(400, 404, 422, 429))
+def depth_edit(body: DepthEditBody, session: SessionDep) -> JSONResponse:
+    """Depth-edit probe: slope of the predicted grasp height against a depth edit of a region, and of a
+    far-away control region (bootstrap 95% intervals over frames)."""
+    res = guarded(lambda: session.depth_edit(body.policy, body.episodes, frames=body.frames, region=body.region,
+                                             h_mm=body.h_mm, readout=body.readout, k=body.k, seed=body.seed,
+                                             n_boot=body.n_boot, per_episode=body.per_episode))
+    return ok({"policy": body.policy, **res.to_dict()})
+
+
+@router.post("/api/diagnostics/deletion", response_model=DeletionOut, responses=responses(400, 404, 422, 429))
+def deletion(body: DeletionBody, session: SessionDep) -> JSONResponse:
+    """Deletion curves: the action delta as the k most-attended, random or most-salient cells are
+    deleted (depth: table plane; RGB: mean colour), k = 1..k_max, and the areas under the curves."""
+    if (body.fill == "donor") != (body.donor is not None):
+        raise SessionError("fill 'donor' needs a donor frame (and a donor needs fill 'donor')")
+    res = guarded(lambda: session.deletion(
+        body.policy, body.episodes, frames=body.frames, query=None if body.query is None else tuple(body.query),
+        block=body.block, k_max=body.k_max, n_random=body.n_random, fill=body.fill,
+        donor=None if body.donor is None else (body.donor.episode, body.donor.frame), k=body.k, units=body.units,
+        seed=body.seed))
+    return ok({"policy": body.policy, "fill": body.fill, **res.to_dict()})

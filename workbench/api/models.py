@@ -265,6 +265,76 @@ class SwapOut(Out):
     planned: Optional[list[dict[str, Any]]] = None
 
 
+class ProbeRegionOut(Out):
+    r0: int
+    c0: int
+    r1: int
+    c1: int
+    cells: int
+    source: Optional[str] = Field(None, description="replay, grasp, depth or given (the target region)")
+
+
+class DepthEditFrameOut(Out):
+    episode: str
+    frame: int
+    region: ProbeRegionOut
+    control_region: ProbeRegionOut
+    slope: Num
+    control_slope: Num
+    y: list[Num] = Field(description="readout (mm) per h on the target region")
+    y_control: list[Num]
+
+
+class DepthEditOut(Out):
+    """The depth-edit probe (docs/diagnostics.md): slopes in mm of readout per mm of depth."""
+
+    policy: str
+    h_mm: list[float]
+    readout: Literal["grasp_z", "z_mean"]
+    slope: Num
+    slope_ci95: list[Num]
+    control_slope: Num
+    control_slope_ci95: list[Num]
+    geometric_slope: Num
+    dim_slopes: dict[str, Num]
+    control_dim_slopes: dict[str, Num]
+    k: int
+    n_boot: int
+    seed: int
+    y_mean: list[Num]
+    y_control_mean: list[Num]
+    frames: list[DepthEditFrameOut]
+
+
+class DeletionFrameOut(Out):
+    episode: str
+    frame: int
+    query: list[int]
+    block: int
+
+
+class DeletionOut(Out):
+    """Deletion curves (docs/diagnostics.md): delta(k) per ranking, areas, depth and RGB."""
+
+    policy: str
+    k: list[int]
+    k_max: int
+    k_actions: int
+    units: Literal["normalized", "raw"]
+    n_random: int
+    variants: int
+    fill: Literal["table", "donor"]
+    auc_attention: Num = Field(description="null for policies without cross-attention")
+    auc_random: Num
+    auc_saliency: Num
+    curves: dict[str, list[Num]]
+    rgb_auc_attention: Num
+    rgb_auc_random: Num
+    rgb_auc_saliency: Num
+    rgb_curves: dict[str, list[Num]]
+    frames: list[DeletionFrameOut]
+
+
 class SupportResultOut(Out):
     label: str
     grid: list[int]
