@@ -78,3 +78,17 @@ def test_deletion_route(client):
     dn = client.post("/api/diagnostics/deletion", json={**body, "fill": "donor",
                                                        "donor": {"episode": EPS[1], "frame": 0}})
     assert dn.status_code == 200 and dn.json()["fill"] == "donor"
+
+
+def test_probe_panel_pictures_and_text(session):
+    """The Probes panel's drawings of real results: plots of the documented size, legends in the text."""
+    from workbench.viewer.probes import deletion_markdown, deletion_plot, depth_edit_markdown, depth_edit_plot
+
+    d = session.depth_edit("tiny_sp", EPS[:1], frames=[1], h_mm=(-10, 0, 10), n_boot=50).to_dict()
+    img = depth_edit_plot(d)
+    assert img.shape == (220, 420, 3) and img.dtype.name == "uint8" and (img != 255).any()
+    assert "slope" in depth_edit_markdown(d) and "(depth)" in depth_edit_markdown(d)
+    x = session.deletion("tiny_sp", EPS[:1], frames=[1], k_max=3, n_random=1).to_dict()
+    assert deletion_plot(x).shape == (220, 420, 3)
+    md = deletion_markdown(x)
+    assert "| depth |" in md and "| RGB |" in md and f"{x['auc_attention']:.4g}" in md

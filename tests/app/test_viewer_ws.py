@@ -24,6 +24,7 @@ def test_viewer_frames_episodes_and_compare(app_data):
             async with HeadlessViewer(url) as v:
                 await v.wait_markdown("ready t=0", timeout=120)
                 assert {"Frame", "Episode", "Policy", "Attention maps", "Second policy"} <= set(v.labels)
+                assert {"Depth-edit region (auto or R0,C0,R1,C1)", "Deletion block"} <= set(v.labels)  # Probes tab
                 # the toy episodes never close the gripper: the grid's centre of the first StereoPatch policy
                 assert v.has_markdown("**Selected patch (2, 4)** at pixel (72, 40) on the 4x8 grid of tiny_sp")
                 # a click on the Images tab's RGB picture (scale 2), as the browser relays it

@@ -23,8 +23,8 @@ import viser
 
 from ..errors import SessionError
 from ..session import Session
-from . import attention, compare, controls, data, images, latency, saliency, scene3d, support, swaps, timeline
-from . import defaults, plots, relay, rollout_panel, studies
+from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
+from . import defaults, plots, relay, rollout_panel, studies, timeline
 from .state import ViewState
 
 PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
@@ -64,6 +64,8 @@ class ClientViewer:
             self.timeline = timeline.TimelinePanel(self)
         with tabs.add_tab("Swaps"):
             self.swaps = swaps.SwapsPanel(self)
+        with tabs.add_tab("Probes"):  # depth edit and deletion curves (workbench/viewer/probes.py)
+            self.probes = probes.ProbesPanel(self)
         with tabs.add_tab("Saliency"):
             self.saliency = saliency.SaliencyPanel(self)
         with tabs.add_tab("Support"):
@@ -80,7 +82,7 @@ class ClientViewer:
             self.studies = studies.StudiesPanel(self)
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
-                       self.compare, self.swaps, self.latency, self.data, self.timeline]
+                       self.compare, self.swaps, self.probes, self.latency, self.data, self.timeline]
         self._install_relay()
         self._thread = threading.Thread(target=self._loop, name=f"viewer-client-{client.client_id}", daemon=True)
         self._thread.start()
