@@ -20,6 +20,16 @@ Prints one JSON line:
 - ``frame_bundle_ms_p50`` / ``_p95``: one frame's forward with capture plus the saliency backward
   and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
 - ``infer_ms_p50``: plain batch-1 ``infer`` for reference;
+- ``depth_edit_frames_per_s``: frames per second through the batched depth-edit probe
+  (``probes.depth_edit``: the default 7 edits on a 2x2-cell target and on its control region, 13
+  inputs per frame; each frame's RGB image, wrist view and RGB-only fusion work once);
+  ``depth_edit_loop_frames_per_s``: the per-input reference (one batch-1 prediction per input);
+  ``depth_edit_speedup``: their ratio (target >= 3), alternating rounds as for the swaps;
+- ``deletion_curve_ms_p50`` / ``_p95``: one frame's deletion curves (``probes.deletion_curves``,
+  K = 10, the attention, saliency and 3 random rankings, depth and RGB: up to 101 inputs, one batched
+  pass; the rankings come from one frame analysis, not timed); ``deletion_loop_ms_p50`` the same
+  inputs one batch-1 prediction each; ``deletion_speedup`` their ratio (target >= 3);
+  ``probe_max_abs_diff``: batched vs looped readouts and curves;
 - ``load_avg_1min``: the machine's 1-minute load average at the start and the end (on a shared
   2-core machine other processes' load changes every figure, the swap speedup included: with other
   busy processes, ``--threads 1`` gives the steadier and faster figures, while two torch threads
@@ -66,6 +76,68 @@ def _obs(rng, cfg) -> Observation:
                        state=rng.standard_normal(cfg.state_dim).astype(np.float32), camera=cam)
 
 
+def _probes(policy, pairs, args, rounds, sync) -> dict:
+    """The counterfactual probes, batched vs looped, in alternating rounds (see the module docstring)."""
+    from workbench.diagnostics import probes
+
+    grid = tuple(policy.perception.grid)
+    distinct = list({id(o): o for p in pairs for o in (p.base, p.donor)}.values())
+    frames = distinct[: (args.probe_frames or (4 if args.quick else 8))]
+    hw = frames[0].depth.shape
+    r, c = grid[0] // 2 - 1, grid[1] // 2 - 1
+    tgt = probes.CellBox(r, c, r + 1, c + 1)
+    masks = [probes.box_pixel_mask(tgt, grid, hw)] * len(frames)
+    cmasks = [probes.box_pixel_mask(probes.control_box(tgt, grid), grid, hw)] * len(frames)
+    dims = probes.ActionDims.from_names(["x", "y", "z", "gripper"] if policy.action_dim == 4 else None,
+                                        policy.action_dim)
+    if dims.z is None:
+        dims.z = 0
+    pred, nfn = predict_fn(policy), noise_fn(policy)
+    nz = nfn(len(frames), 0)
+    kw = dict(readout="z_mean", noise=nz, n_boot=100)
+    N = grid[0] * grid[1]
+    fa = analyze_frame(policy, frames[0], with_points=False)
+    ranks = probes.analysis_rankings(fa, (grid[0] // 2, grid[1] // 2), 0)
+    fd, fc = probes.neutral_fills(frames[0])
+    dfr = [probes.DeletionFrame(obs=frames[0], rankings=ranks, random=probes.random_orders(N, 3, 0), fill_depth=fd,
+                                fill_rgb=fc)]
+    nz1 = nfn(1, 0)
+    probes.depth_edit(pred, frames[:2], masks[:2], cmasks[:2], dims, **kw)  # warm-up
+    probes.deletion_curves(pred, dfr, grid, noise=nz1)
+    t_b, t_l, d_b, d_l = [], [], [], []
+    n_loop = max(1, len(frames) // 4)
+    for _ in range(rounds):
+        t = time.perf_counter()
+        a = probes.depth_edit(pred, frames, masks, cmasks, dims, **kw)
+        sync()
+        t_b.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        b = probes.depth_edit(pred, frames[:n_loop], masks[:n_loop], cmasks[:n_loop], dims, loop=True, **kw)
+        sync()
+        t_l.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        x = probes.deletion_curves(pred, dfr, grid, noise=nz1)
+        sync()
+        d_b.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        y = probes.deletion_curves(pred, dfr, grid, noise=nz1, loop=True)
+        sync()
+        d_l.append(time.perf_counter() - t)
+    diff = float(max(np.abs(a.y[:n_loop] - b.y).max(), np.abs(a.y_control[:n_loop] - b.y_control).max(),
+                     max(np.abs(np.subtract(x.curves[m][n], y.curves[m][n])).max()
+                         for m in x.curves for n in x.curves[m])))
+    fps_b = len(frames) / float(np.median(t_b))
+    fps_l = n_loop / float(np.median(t_l))
+    return {"depth_edit_frames": len(frames), "depth_edit_inputs_per_frame": 1 + 2 * 6,
+            "depth_edit_frames_per_s": round(fps_b, 3), "depth_edit_loop_frames_per_s": round(fps_l, 3),
+            "depth_edit_speedup": round(fps_b / fps_l, 3),
+            "deletion_inputs": x.variants,
+            "deletion_curve_ms_p50": round(_p(d_b, 50) * 1e3, 2), "deletion_curve_ms_p95": round(_p(d_b, 95) * 1e3, 2),
+            "deletion_loop_ms_p50": round(_p(d_l, 50) * 1e3, 2),
+            "deletion_speedup": round(float(np.median(d_l)) / float(np.median(d_b)), 3),
+            "probe_rounds": rounds, "probe_max_abs_diff": diff}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer pairs and repetitions")
@@ -76,6 +148,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None, help="alternating batched / looped timing rounds")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--probe-frames", type=int, default=None, help="frames of the depth-edit run")
+    ap.add_argument("--only-probes", action="store_true", help="time only the counterfactual probes")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -109,6 +183,14 @@ def main() -> None:
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
 
+    if args.only_probes:
+        pr = _probes(policy, pairs, args, rounds, sync)
+        print(json.dumps({"bench": "diagnostics", "policy": args.policy or "compact preset (untrained)",
+                          "untrained": untrained, "head": policy.head_kind, "grid": list(policy.perception.grid),
+                          "device": args.device, "threads": torch.get_num_threads(), **pr,
+                          "load_avg_1min": [round(load_start, 2), round(os.getloadavg()[0], 2)],
+                          "cpu_count": os.cpu_count()}))
+        return
     swap_deltas(pred, pairs, noise_fn=nfn, chunk_pairs=args.chunk_pairs)  # warm-up at the timed batch shapes
     swap_deltas_loop(pred, pairs[:1], noise_fn=nfn)
     sync()
@@ -164,6 +246,7 @@ def main() -> None:
         sync()
         infer_ms.append((time.perf_counter() - t) * 1e3)
 
+    probe_out = _probes(policy, pairs, args, rounds, sync)
     load_end = os.getloadavg()[0]
     out = {
         "bench": "diagnostics",
@@ -195,6 +278,7 @@ def main() -> None:
         "infer_ms_p50": round(_p(infer_ms, 50), 3),
         "infer_ms_p95": round(_p(infer_ms, 95), 3),
         "saliency_peak_cell": fa.saliency.to_dict(include_maps=False)["peak_cell"],
+        **probe_out,
         "load_avg_1min": [round(load_start, 2), round(load_end, 2)],
         "cpu_count": os.cpu_count(),
     }
