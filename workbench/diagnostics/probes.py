@@ -588,7 +588,6 @@ def deletion_curves(predict: PredictFn, frames: Sequence[DeletionFrame], grid: t
         raise ValueError("no frames to probe")
     variants: list[Variant] = []
     base_rows: list[int] = []
-    index: list[dict[tuple[str, bytes], int]] = []
     plan: list[dict[str, dict[str, list[list[int]]]]] = []  # frame -> modality -> ranking -> [draw][k] rows
     for i, fr in enumerate(frames):
         o = fr.obs
@@ -604,8 +603,7 @@ def deletion_curves(predict: PredictFn, frames: Sequence[DeletionFrame], grid: t
             if k_max > grid_n:
                 raise ValueError(f"k_max {k_max} exceeds the {grid_n} cells of the grid")
         H, W = o.depth.shape
-        seen: dict[tuple[str, bytes], int] = {}
-        index.append(seen)
+        seen: dict[tuple[str, bytes], int] = {}  # (modality, deleted cells) -> variant row
         base_rows.append(len(variants))
         variants.append(Variant(o, o, o, i))
         fp: dict[str, dict[str, list[list[int]]]] = {}
