@@ -80,15 +80,24 @@ def test_deletion_route(client):
     assert dn.status_code == 200 and dn.json()["fill"] == "donor"
 
 
-def test_probe_panel_pictures_and_text(session):
-    """The Probes panel's drawings of real results: plots of the documented size, legends in the text."""
-    from workbench.viewer.probes import deletion_markdown, deletion_plot, depth_edit_markdown, depth_edit_plot
+def test_probe_panel_figures_and_text(session):
+    """The Probes panel's plotly figures and text, from real results."""
+    import json
+
+    from workbench.viewer.probes import deletion_figure, deletion_markdown, depth_edit_figure, depth_edit_markdown
 
     d = session.depth_edit("tiny_sp", EPS[:1], frames=[1], h_mm=(-10, 0, 10), n_boot=50).to_dict()
-    img = depth_edit_plot(d)
-    assert img.shape == (220, 420, 3) and img.dtype.name == "uint8" and (img != 255).any()
+    fig = json.loads(depth_edit_figure(d).to_json())
+    names = [t["name"] for t in fig["data"]]
+    assert len(names) == 3 and names[0].startswith("target region") and names[2].startswith("geometric (-1.000)")
+    assert fig["data"][0]["x"] == [-10.0, 0.0, 10.0] and fig["data"][0]["y"] == pytest.approx(d["y_mean"])
+    # the geometric line passes through the target's h = 0 value with slope -1
+    assert fig["data"][2]["y"][0] - fig["data"][2]["y"][1] == pytest.approx(10.0)
     assert "slope" in depth_edit_markdown(d) and "(depth)" in depth_edit_markdown(d)
     x = session.deletion("tiny_sp", EPS[:1], frames=[1], k_max=3, n_random=1).to_dict()
-    assert deletion_plot(x).shape == (220, 420, 3)
+    fx = json.loads(deletion_figure(x).to_json())
+    assert {t["name"] for t in fx["data"]} == {f"{m} {r}" for m in ("depth", "RGB")
+                                              for r in ("attention", "saliency", "random")}
+    assert all(t["x"] == [1.0, 2.0, 3.0] for t in fx["data"])
     md = deletion_markdown(x)
     assert "| depth |" in md and "| RGB |" in md and f"{x['auc_attention']:.4g}" in md

@@ -15,49 +15,53 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import imaging
-from .panel import BLANK, Panel, md_table
+from . import plots
+from .panel import Panel, md_table
 
 if TYPE_CHECKING:
     from .app import ClientViewer
     from .state import ViewState
 
-RANKING_COLOURS = {"attention": (214, 39, 40), "random": (120, 120, 120), "saliency": (31, 119, 180)}
+RANKING_COLOURS = {"attention": "rgb(214,39,40)", "random": "rgb(120,120,120)", "saliency": "rgb(31,119,180)"}
 
 
 def _num(x: Any) -> float:
     return float("nan") if x is None else float(x)
 
 
-def depth_edit_plot(d: dict[str, Any], size: tuple[int, int] = (220, 420)) -> np.ndarray:
+def depth_edit_figure(d: dict[str, Any]) -> plots.Figure:
     """Readout (mm) against h (mm), mean over frames: target, control, and the geometric line through
-    the target's h = 0 value."""
+    the target's h = 0 value (a policy that reads metric height)."""
     h = np.asarray(d["h_mm"], np.float64)
     y = np.array([_num(v) for v in d["y_mean"]])
     yc = np.array([_num(v) for v in d["y_control_mean"]])
-    series = [("target region", h, y), ("control region", h, yc)]
-    colors, styles = [(214, 39, 40), (120, 120, 120)], ["solid", "solid"]
+    fig = plots.subplots(1, [], 360, f"Depth edit: predicted {d['readout']} vs h (mean over {len(d['frames'])} frames)",
+                         "depth_edit")
+    plots.line(fig, 0, h, y, f"target region (slope {_fmt(d['slope'])})", "rgb(214,39,40)", mode="lines+markers")
+    plots.line(fig, 0, h, yc, f"control region (slope {_fmt(d['control_slope'])})", "rgb(120,120,120)",
+               mode="lines+markers")
     geo = d.get("geometric_slope")
     if geo is not None and 0.0 in d["h_mm"]:
         y0 = y[list(d["h_mm"]).index(0.0)]
-        series.append(("geometric (reads metric height)", h, y0 + float(geo) * h))
-        colors.append((44, 160, 44))
-        styles.append("dashed")
-    return imaging.line_plot(series, size=size, title=f"{d['readout']} (mm) vs depth edit h", xlabel="h (mm)",
-                             colors=colors, styles=styles)
+        plots.line(fig, 0, h, y0 + float(geo) * h, f"geometric ({_fmt(geo)})", "rgb(44,160,44)", dash="dash")
+    plots.axes(fig, 0, x={"title": {"text": "depth edit h (mm, + = farther)"}},
+               y={"title": {"text": f"{d['readout']} (mm)"}})
+    return fig
 
 
-def deletion_plot(d: dict[str, Any], size: tuple[int, int] = (220, 420)) -> np.ndarray:
+def deletion_figure(d: dict[str, Any]) -> plots.Figure:
     """delta(k) against k for every ranking: depth solid, RGB dashed."""
     k = np.asarray(d["k"], np.float64)
-    series, colors, styles = [], [], []
-    for pre, style, label in (("", "solid", "depth"), ("rgb_", "dashed", "RGB")):
+    fig = plots.subplots(1, [], 380, "Deletion curves: action delta vs deleted cells (depth solid, RGB dashed)",
+                         "deletion")
+    for pre, dash, label in (("", "solid", "depth"), ("rgb_", "dash", "RGB")):
         for name, c in d[f"{pre}curves"].items():
-            series.append((f"{label} {name}", k, np.array([_num(v) for v in c])))
-            colors.append(RANKING_COLOURS.get(name, (0, 0, 0)))
-            styles.append(style)
-    return imaging.line_plot(series, size=size, title="action delta vs deleted cells", xlabel="k (cells deleted)",
-                             colors=colors, styles=styles)
+            plots.line(fig, 0, k, np.array([_num(v) for v in c]), f"{label} {name}",
+                       RANKING_COLOURS.get(name, "rgb(0,0,0)"), dash=dash, mode="lines+markers")
+    plots.axes(fig, 0, x={"title": {"text": "k (cells deleted)"}, **plots.int_ticks(int(d["k_max"])),
+                                "range": [0.5, int(d["k_max"]) + 0.5]},
+               y={"title": {"text": f"RMS action delta ({d['units']})"}, "rangemode": "tozero"})
+    return fig
 
 
 def _fmt(x: Any) -> str:
@@ -93,12 +97,12 @@ class ProbesPanel(Panel):
         self.h = gui.add_text("Depth edits h (mm)", initial_value="-30,-20,-10,0,10,20,30")
         self.run_edit = gui.add_button("Depth edit (this episode)")
         self.edit_md = gui.add_markdown("Press *Depth edit* to probe the current episode.")
-        self.edit_plot = gui.add_image(BLANK, label="Grasp height vs depth edit", format="png")
+        self.edit_plot = v.plots.add("Depth edit: grasp height vs h", aspect=0.6)
         self.block = gui.add_number("Deletion block", 0, min=0, max=16, step=1)
         self.k_max = gui.add_number("Deletion k max", 10, min=1, max=64, step=1)
         self.run_del = gui.add_button("Deletion curves (this frame, clicked patch)")
         self.del_md = gui.add_markdown("Click a patch (or leave the target's centre) and press *Deletion curves*.")
-        self.del_plot = gui.add_image(BLANK, label="Deletion curves: depth solid, RGB dashed", format="png")
+        self.del_plot = v.plots.add("Deletion curves: depth solid, RGB dashed", aspect=0.6)
         self._busy = threading.Lock()
 
         @self.run_edit.on_click
@@ -137,7 +141,7 @@ class ProbesPanel(Panel):
                                         h_mm=h)
         d = res.to_dict()
         self.edit_md.content = depth_edit_markdown(d)
-        self.edit_plot.image = depth_edit_plot(d)
+        self.v.plots.show(self.edit_plot, depth_edit_figure(d))
 
     def deletion(self) -> None:
         st = self.v.state
@@ -149,7 +153,7 @@ class ProbesPanel(Panel):
                                       block=int(self.block.value), k_max=int(self.k_max.value))
         d = res.to_dict()
         self.del_md.content = deletion_markdown(d)
-        self.del_plot.image = deletion_plot(d)
+        self.v.plots.show(self.del_plot, deletion_figure(d))
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
         if not self._busy.locked():
@@ -158,5 +162,5 @@ class ProbesPanel(Panel):
             self.del_md.content = "Click a patch (or leave the target's centre) and press *Deletion curves*."
 
     def empty(self, v: "ClientViewer") -> None:
-        self.edit_plot.image = BLANK
-        self.del_plot.image = BLANK
+        v.plots.clear(self.edit_plot)
+        v.plots.clear(self.del_plot)
