@@ -69,6 +69,8 @@ def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit:
              ticks: int = 5, title: str = "") -> np.ndarray:
     """A vertical colour bar ``(height, width, 3)`` with ``ticks`` labelled values (top = vmax); ``title``
     (the quantity and its unit) is written above the strip."""
+    if not vmax > vmin:  # a constant map: the bar still shows the colour map, every tick reads the value
+        vmax = vmin + max(abs(vmin) * 1e-6, 1e-12)
     top = 14 if title else 0
     tw = int(cv2.getTextSize(title, FONT, 0.36, 1)[0][0]) + 4 if title else 0
     width = max(width, tw)

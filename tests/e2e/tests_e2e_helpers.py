@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 CHROMIUM_ARGS = ["--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--no-first-run", "--no-sandbox"]
 LOCAL = ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")
@@ -43,13 +45,12 @@ def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma"), min_len
     of the map (what :func:`workbench.imaging.colorbar` draws). Returns ``[(x, y0, y1, cmap), ...]``."""
     import numpy as np
 
-    from workbench import imaging
-
     a = np.asarray(img, np.int32)[..., :3]
     H, W = a.shape[:2]
     if H < min_len or W < width:
         return []
-    luts = {c: imaging.colormap(np.arange(256.0)[None], 0, 255, c)[0].astype(np.int32) for c in cmaps}
+    luts = {c: _nearest(c) for c in cmaps}
+    q = (a[..., 0] >> 3) * 1024 + (a[..., 1] >> 3) * 32 + (a[..., 2] >> 3)  # 5-bit colour cube index
     # rows of a strip are flat across its width (JPEG noise tolerated)
     flat = np.abs(np.diff(a, axis=1)).sum(-1) <= 30  # (H, W - 1)
     win = np.lib.stride_tricks.sliding_window_view(flat, width - 1, axis=1).all(-1)  # (H, W - width + 1)
@@ -58,10 +59,9 @@ def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma"), min_len
         ok = win[:, x]
         if ok.sum() < min_len:
             continue
-        col = a[:, x + width // 2]
-        for name, lut in luts.items():
-            d = np.abs(col[:, None, :] - lut[None, :, :]).sum(-1)  # (H, 256)
-            idx, good = d.argmin(1), ok & (d.min(1) <= 45)
+        col = q[:, x + width // 2]
+        for name, (near, err) in luts.items():
+            idx, good = near[col], ok & (err[col] <= 45)
             y = 0
             while y < H:
                 if not good[y]:
@@ -94,3 +94,22 @@ def _narrow(flat, y: int, x: int, width: int, widest: int = 40) -> bool:
     while hi < len(row) and row[hi]:
         hi += 1
     return hi - lo <= widest
+
+
+@functools.lru_cache(maxsize=None)
+def _nearest(cmap: str):
+    """For every colour of a 5-bit colour cube (cell centres): the nearest entry of ``cmap``'s 256
+    colours and its L1 distance."""
+    import numpy as np
+
+    from workbench import imaging
+
+    lut = imaging.colormap(np.arange(256.0)[None], 0, 255, cmap)[0].astype(np.int32)
+    g = np.arange(32) * 8 + 4
+    cube = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    near = np.empty(len(cube), np.int32)
+    err = np.empty(len(cube), np.int32)
+    for i in range(0, len(cube), 4096):
+        d = np.abs(cube[i:i + 4096, None, :] - lut[None]).sum(-1)
+        near[i:i + 4096], err[i:i + 4096] = d.argmin(1), d.min(1)
+    return near, err

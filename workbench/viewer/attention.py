@@ -55,7 +55,7 @@ class AttentionPanel(Panel):
         self.scale = gui.add_dropdown("Colour scale", list(SCALES), initial_value=v.state.scale)
         self.maps = gui.add_image(BLANK, label="Attention maps", format="png")
         self.sel = gui.add_dropdown("Highlight", ["block 0, " + MEAN], initial_value="block 0, " + MEAN)
-        self.over = gui.add_image(BLANK, label=OVER_LABEL, format="jpeg")
+        self.over = gui.add_image(BLANK, label=OVER_LABEL, format="png")  # exact colours of the bar
         v.pickable(OVER_LABEL, self._over_pixel)
         self.stats = gui.add_markdown("")
         self.bias = gui.add_image(BLANK, label="Relative-bias maps B[p, :]", format="png")

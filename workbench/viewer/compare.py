@@ -27,7 +27,7 @@ class ComparePanel(Panel):
         self.v = v
         self.sel = gui.add_dropdown("Second policy", [NONE] + v.session.policy_names(), initial_value=NONE)
         self.summary = gui.add_markdown("Pick a second policy to compare on the same frame.")
-        self.sal = gui.add_image(BLANK, label="Saliency: primary | second", format="jpeg")
+        self.sal = gui.add_image(BLANK, label="Saliency: primary | second", format="png")
         self.att = gui.add_image(BLANK, label="Attention of the same pixel (block-mean): primary | second",
                                  format="png")
         self.actions = v.plots.add("Predicted chunks vs demonstration", aspect=1.0)

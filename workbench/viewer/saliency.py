@@ -30,8 +30,8 @@ class SaliencyPanel(Panel):
         gui = v.gui
         self.v = v
         self.summary = gui.add_markdown("")
-        self.overlay = gui.add_image(BLANK, label=OVERLAY_LABEL, format="jpeg")
-        self.wrist = gui.add_image(BLANK, label="Wrist-token saliency over the wrist view", format="jpeg")
+        self.overlay = gui.add_image(BLANK, label=OVERLAY_LABEL, format="png")
+        self.wrist = gui.add_image(BLANK, label="Wrist-token saliency over the wrist view", format="png")
         self.alpha = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.6)
         self.pop = gui.add_button("Pop out the saliency maps at full size")
         self.run = gui.add_button("Compute the saliency timeline of this episode")
