@@ -53,3 +53,17 @@ def test_presets_command_prints_json():
     assert json.loads(r.stdout)["paper"]["perception"]["grid"] == [20, 40]
     r = _run("stereopatch", "presets", "--name", "nope")
     assert r.returncode == 2 and "known presets" in r.stderr
+
+
+def test_top_level_help_does_not_load_torch():
+    """``stereopatch --help`` (and a bad command name) answer without importing torch, which costs
+    seconds: only a command that needs a model loads it."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom stereopatch.cli import main\n"
+            "for argv in (['--help'], ['no-such-command']):\n"
+            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "False", out.stdout + out.stderr
