@@ -3,39 +3,77 @@
 from __future__ import annotations
 
 import functools
+from urllib.parse import urlsplit
 
 CHROMIUM_ARGS = ["--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--no-first-run", "--no-sandbox"]
-LOCAL = ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+IN_PAGE = ("data:", "blob:", "about:")
+
+
+def _host_port(url: str) -> tuple[str, int | None]:
+    u = urlsplit(url)
+    port = u.port or {"http": 80, "ws": 80, "https": 443, "wss": 443}.get(u.scheme)
+    return (u.hostname or "").lower(), port
+
+
+def allowed(url: str, page_url: str | None, navigation: bool, hosts: tuple[str, ...] = LOOPBACK) -> bool:
+    """Whether the browser may make this request: in-page URLs (data:, blob:) always; a page load
+    (top-level navigation: the test's own ``goto``) only to a loopback host (or one of ``hosts``);
+    anything else only to the very host and port that served the page asking for it (its own
+    origin, http or ws), never to another host or another port."""
+    if url.startswith(IN_PAGE):
+        return True
+    host, port = _host_port(url)
+    if urlsplit(url).scheme not in ("http", "https", "ws", "wss"):
+        return False
+    if navigation or not page_url or page_url.startswith(IN_PAGE):
+        return host in hosts
+    return (host, port) == _host_port(page_url)
 
 
 class Gate:
-    """Routes every request: 127.0.0.1 (and data:/blob:) passes, anything else is recorded and aborted."""
+    """Routes every request of a context: what :func:`allowed` admits passes, anything else is
+    recorded in ``outside`` and aborted. Websockets (which routing does not see) are checked the
+    same way when they open (``socket``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, hosts: tuple[str, ...] = LOOPBACK) -> None:
+        self.hosts = hosts
         self.outside: list[str] = []
         self.seen: list[str] = []
 
     def __call__(self, route) -> None:
-        url = route.request.url
+        req = route.request
+        url = req.url
         self.seen.append(url)
-        if url.startswith(LOCAL):
+        try:
+            page_url = req.frame.url
+        except Exception:  # a worker's request: no frame; its page's origin is the worker's
+            page_url = None
+        nav = req.is_navigation_request() and req.frame.parent_frame is None if page_url is not None else False
+        if allowed(url, page_url, nav, self.hosts):
             route.continue_()
         else:
             self.outside.append(url)
             route.abort()
 
+    def socket(self, url: str, page_url: str) -> None:
+        self.seen.append(url)
+        if not allowed(url, page_url, False, self.hosts):
+            self.outside.append(url)
 
-def new_page(browser):
+
+def new_page(browser, hosts: tuple[str, ...] = LOOPBACK):
     """``(page, context)``: a fresh context and page with ``page.gate`` and ``page.errors``."""
     ctx = browser.new_context(viewport={"width": 1280, "height": 820})
+    gate = Gate(hosts)
+    ctx.route("**/*", gate)
     pg = ctx.new_page()
-    gate = Gate()
-    pg.route("**/*", gate)
     pg.gate = gate
     pg.errors = []
     pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
     pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
+    pg.on("websocket", lambda ws: gate.socket(ws.url, pg.url))
     return pg, ctx
 
 

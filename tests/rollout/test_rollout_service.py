@@ -101,7 +101,7 @@ def test_viewer_panel_drives_a_rollout(tmp_path):
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     refreshed = []
     v = SimpleNamespace(session=session, gui=server.gui, scene=server.scene, client=SimpleNamespace(client_id=0),
-                        app=SimpleNamespace(refresh_all=lambda: refreshed.append(1)))
+                        app=SimpleNamespace(refresh_all=lambda: refreshed.append(1)), state=SimpleNamespace(episode="a"))
     panel = RolloutPanel(v)
     try:
         panel.env.value = "sim:pick_place"
@@ -110,24 +110,34 @@ def test_viewer_panel_drives_a_rollout(tmp_path):
         svc = service_for(session)
         assert wait_for(lambda: svc.runner is not None and svc.runner.snapshot()["step"] >= 5)
         assert wait_for(lambda: panel.rgb.image is not None and panel.rgb.image.shape[:2] == (160, 320), timeout=10)
-        assert wait_for(lambda: panel.cloud.visible and panel.trail.visible, timeout=10)
+        assert wait_for(lambda: panel.cloud is not None and panel.cloud.visible and panel.trail.visible, timeout=10)
+        assert panel.layer.name == "/live" and panel.cloud.name.startswith("/live/")  # its own scene layer
+        assert wait_for(lambda: panel.bar.line.content.startswith("**LIVE** sim:pick_place"), timeout=5)
+        assert wait_for(lambda: np.isfinite(panel.trail.points).all() and len(panel._path) > 1, timeout=5)
         panel._command("pause")
         assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
         n = svc.runner.snapshot()["step"]
         panel._command("step")
         assert wait_for(lambda: svc.runner.snapshot()["step"] == n + 1, timeout=5)
         panel._command("estop")
+        # the banner is set on the latching thread, carrying the latch's wall-clock time
+        at = svc.runner.estop_state()["latched_at_ms"]
+        assert f'data-latched="{at}"' in panel.bar.banner.content and 'id="estop-banner"' in panel.bar.banner.content
         assert wait_for(lambda: "E-STOP LATCHED" in panel.status.content, timeout=5)
         panel._command("start")  # refused while latched
         assert "clear it first" in panel.status.content
         panel._command("clear_estop")
         assert wait_for(lambda: svc.runner.state == "paused", timeout=5)
+        assert panel.bar.banner.content == ""
         panel._command("start")  # resumes
         assert svc.wait(60) and refreshed
         assert svc.runner.results[0]["success"]
         assert wait_for(lambda: "in the episode list" in panel.status.content, timeout=5)
         assert svc.recorded[0] in session.episode_ids()
-        assert np.isfinite(panel.trail.points).all()
+        # the run ended: its scene layer and status line are gone; the recording is listed
+        assert wait_for(lambda: panel.layer is None and panel.bar.line.content == "", timeout=5)
+        assert "expert_pick_place_seed1_success" in panel.recordings.content
+        assert "| expert | 1 | success | - |" in panel.recordings.content
     finally:
         panel.close()
         svc.close()
@@ -143,7 +153,7 @@ def test_viewer_panel_shows_the_pinned_patch_attention_of_a_policy(tmp_path, com
     name = session.add_policy(compact_policy, confine=False)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     v = SimpleNamespace(session=session, gui=server.gui, scene=server.scene, client=SimpleNamespace(client_id=1),
-                        app=SimpleNamespace(refresh_all=lambda: None))
+                        app=SimpleNamespace(refresh_all=lambda: None), state=SimpleNamespace(episode="a"))
     panel = RolloutPanel(v)
     svc = service_for(session)
     try:
@@ -157,7 +167,12 @@ def test_viewer_panel_shows_the_pinned_patch_attention_of_a_policy(tmp_path, com
         assert wait_for(lambda: panel._heat is not None, timeout=30)
         heat = panel._heat
         assert heat.shape == (160, 320) and np.isfinite(heat).all() and heat.max() == pytest.approx(1.0)
-        assert wait_for(lambda: panel.chunk.visible, timeout=10)
+        assert wait_for(lambda: panel.chunk is not None and panel.chunk.visible, timeout=10)
+        v.state.episode = "b"  # the viewer switches episode: the live layer and status line go
+        assert wait_for(lambda: panel.layer is None and panel.bar.line.content == "", timeout=5)
+        assert not panel.follow.value
+        time.sleep(0.3)
+        assert panel.layer is None  # and stay away while the run goes on
         svc.command("stop")
         assert svc.wait(30) and svc.runner.state == "stopped"
     finally:

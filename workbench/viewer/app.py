@@ -55,6 +55,7 @@ class ClientViewer:
         self.pickers: dict[str, Callable[[relay.Pick], tuple[float, float] | None]] = {}
         self.plot_clicks: dict[str, Callable[[relay.Pick], None]] = {}
         self.controls = controls.ControlsPanel(self)
+        self.live_bar = rollout_panel.LiveBar(self.gui, order=self.controls.status.order)  # live status, e-stop
         tabs = self.gui.add_tab_group()
         with tabs.add_tab("Images"):
             self.images = images.ImagesPanel(self)
