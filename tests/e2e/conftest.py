@@ -1,8 +1,9 @@
 """Browser end-to-end fixtures: one ``workbench serve`` and one headless Debian Chromium per module.
 
-Every request the page makes is routed through :class:`Gate`, which lets 127.0.0.1 (and in-page
-data:/blob: URLs) through and records and aborts anything else, so tests can assert that nothing
-leaves the machine."""
+Every request the page makes is routed through :class:`Gate`, which lets through the test's own
+page loads (loopback), in-page data:/blob: URLs and requests to the very host and port that served
+the page, and records and aborts anything else (websockets are checked as they open), so tests can
+assert that no page asks another host."""
 
 from __future__ import annotations
 

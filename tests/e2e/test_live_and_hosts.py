@@ -134,8 +134,8 @@ def test_live_run_has_its_own_layer_cleared_on_stop_and_an_estop_banner_within_2
     pg.wait_for_function("() => document.body.innerText.includes('ready t=0')", timeout=120_000)
     recorded = pg.evaluate(RECORDED_NODES)
     assert "/world/points" in recorded and not pg.evaluate(LIVE_NODES)
-    # a slow live run (2 Hz: it is still running when the checks are done)
-    _post(named, "/api/rollout/start", env="sim:stack_extract", policy="expert", rate=2)
+    # a slow live run (1 Hz: still running at the first e-stop, which then holds it until the stop)
+    _post(named, "/api/rollout/start", env="sim:stack_extract", policy="expert", rate=1)
     try:
         pg.wait_for_function(f"() => ({LIVE_NODES})().includes('/live/points')", timeout=60_000)
         pg.wait_for_function("() => document.body.innerText.includes('LIVE sim:stack_extract')", timeout=30_000)
