@@ -38,6 +38,9 @@ def test_viewer_frames_episodes_and_compare(app_data):
                 await v.wait_markdown("RGB patch **(0, 3)** at pixel (100, 10) on the 2x4 grid", timeout=60)
                 assert not v.has_markdown("on the 4x8 grid of tiny_sp_g2")
                 await v.set("Policy", "tiny_sp")
+                # a click on the episode timeline at frame 3, as the browser relays plotly clicks
+                await v.set(RELAY_LABEL, "plot:timeline|3.000|0.1|0|0|2")
+                await v.wait_markdown("stack_extract:ep0 frame 3 · tiny_sp", timeout=60)
                 await v.set("Frame", 2)
                 await v.wait_markdown("frame 2 · tiny_sp", timeout=60)
                 await v.set("Second policy", "tiny_mlp")

@@ -1,7 +1,7 @@
 """The viewer's readability in a real browser at 1600x1000: every diagnostic picture carries a colour
 bar, no table is wider than its column, clicks on the Images tab's RGB picture select patches, the
 selection label follows policy switches (never naming an old grid), and the play button shows
-its state. One server and one page for the whole module (browser tests are slow)."""
+its state, and a click on the episode timeline goes to the clicked frame. One server and one page for the whole module (browser tests are slow)."""
 
 from __future__ import annotations
 
@@ -59,6 +59,12 @@ TABLES = """() => [...document.querySelectorAll('table')].filter(t => t.offsetPa
   const r = t.getBoundingClientRect(), c = col.getBoundingClientRect();
   return {over: r.right - c.right, scroll: t.scrollWidth - t.parentElement.clientWidth,
           text: t.innerText.slice(0, 60)}; })"""
+# where frame t of the timeline's first curve (the demonstration) is drawn, in page pixels
+TIMELINE_POINT = """(t) => { for (const gd of document.querySelectorAll('.js-plotly-plot')) {
+  if (!gd.offsetParent || !gd.layout || gd.layout.meta !== 'timeline') continue;
+  const L = gd._fullLayout, r = gd.getBoundingClientRect(), tr = gd.data[0];
+  return [r.x + L.xaxis.l2p(t) + L.xaxis._offset, r.y + L.yaxis.l2p(tr.y[t]) + L.yaxis._offset]; }
+  return null; }"""
 SELECTION = """() => { const s = [...document.querySelectorAll('p')].find(p => p.textContent.startsWith('Selected patch'));
   return s ? s.textContent : ''; }"""
 
@@ -146,6 +152,17 @@ def test_colour_bars_tables_picking_selection_label_and_play_state(page, server,
     page.wait_for_function("() => document.body.innerText.includes('N_eff')", timeout=60_000)
     _check_tab(page, "Support")
     page.screenshot(path=str(tmp_path / "support.png"))
+
+    # a click on the timeline's demonstrated curve at frame 2 goes to frame 2
+    _tab(page, "Timeline")
+    page.wait_for_function("() => [...document.querySelectorAll('.js-plotly-plot')].some(g => g.offsetParent && "
+                           "g.layout && g.layout.meta === 'timeline' && g.data && g.data.length)", timeout=30_000)
+    page.wait_for_timeout(500)
+    x, y = page.evaluate(TIMELINE_POINT, 2)
+    page.mouse.move(x, y)
+    page.wait_for_timeout(200)
+    page.mouse.click(x, y)
+    page.wait_for_function(READY.format(t=2), timeout=30_000)
 
     # the play button shows that it plays, and playback hands back a fully drawn frame on pause
     page.get_by_role("button", name="▶ play").click()

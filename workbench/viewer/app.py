@@ -324,9 +324,11 @@ class ClientViewer:
             parts.add("frame")
         if "frame" in parts:
             parts.update(("analysis", "patch", "compare", "support"))
+        grid = hw = None
+        if self.state.patch is None and self.state.episode is not None:
+            grid, hw = self.grid(self.state.policy), self.image_hw(self.state.episode)
         with self.session.lock:
             if self.state.patch is None and self.state.episode is not None:
-                grid, hw = self.grid(self.state.policy), self.image_hw(self.state.episode)
                 if grid is not None and hw is not None:  # a patch is always selected where there is a grid
                     self.state.patch = (grid[0] // 2, grid[1] // 2)
                     self.state.pixel = defaults.cell_centre(self.state.patch, grid, hw)

@@ -44,3 +44,10 @@ def md_table(header: list[str], rows: list[list[Any]]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(f(x) for x in r) + " |" for r in rows]
     return "\n".join(out)
+
+
+def id_prefix(ids: list[str]) -> str:
+    """The folder part ``root:`` shared by every episode id in ``ids`` ('' if they differ): tables
+    show ids without it so that an id never wraps over several lines."""
+    roots = {i.split(":", 1)[0] for i in ids if ":" in i}
+    return f"{roots.pop()}:" if len(roots) == 1 and all(":" in i for i in ids) else ""

@@ -8,7 +8,7 @@ import math
 import threading
 from typing import TYPE_CHECKING, Any
 
-from .panel import NONE, Panel, md_table, options
+from .panel import NONE, Panel, id_prefix, md_table, options
 
 if TYPE_CHECKING:
     from .app import ClientViewer
@@ -115,14 +115,15 @@ class SwapsPanel(Panel):
         out = self.v.session.auto_swaps(st.policy, k=int(self.k.value))
         s = out["summary"]
         d = s.to_dict(include_pairs=True)
-        rows = [[p["label"], p["d_depth"], p["d_rgb"], p["ratio"] if p["ratio"] is not None else float("nan")]
-                for p in d["results"][:24]]
+        pre = id_prefix(self.v.session.episode_ids())
+        rows = [[p["label"].replace(pre, "") if pre else p["label"], p["d_depth"], p["d_rgb"],
+                 p["ratio"] if p["ratio"] is not None else float("nan")] for p in d["results"][:24]]
         ci = d["ratio_ci95"]
         ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
         med = f"{d['ratio_median']:.3f}" if d["ratio_median"] is not None else "—"
         self.auto_md.content = (f"**{d['pairs']} automatic pairs** (normalised units): median d_depth {d['d_depth_median']:.4g}, "
                                 f"median d_rgb {d['d_rgb_median']:.4g}, median ratio **{med}** (95% CI {ci_s}, "
-                                f"{d['finite_ratios']} finite)\n\n" +
+                                f"{d['finite_ratios']} finite)" + (f"; episodes of `{pre}`" if pre else "") + "\n\n" +
                                 md_table(["pair", "d_depth", "d_rgb", "ratio"], rows))
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
