@@ -65,6 +65,27 @@ def test_defaults_open_on_stereopatch_act_before_the_grasp_on_the_stack(app_data
     assert defaults.cell_centre((1, 2), (4, 8), (H, W)) == pytest.approx((2.5 * W / 8 - 0.5, 1.5 * H / 4 - 0.5))
 
 
+def test_a_switch_carries_the_pixel_over_or_resets_visibly():
+    carry = defaults.carry_selection
+    none = lambda: None  # noqa: E731
+    # same image, another grid: the same pixel, that grid's cell, and the note says so
+    assert carry((100.0, 10.0), (0, 6), "clicked", (4, 8), (2, 4), (64, 128), (64, 128), none) == \
+        ((0, 3), (100.0, 10.0), "carried over from the 4x8 grid (same pixel)")
+    # same grid: unchanged, the note kept
+    assert carry((100.0, 10.0), (0, 6), "clicked", (4, 8), (4, 8), (64, 128), (64, 128), none) == \
+        ((0, 6), (100.0, 10.0), "clicked")
+    # another image size: reset to the new episode's default (its grasp pixel), saying why
+    cell, px, note = carry((100.0, 10.0), (0, 6), "clicked", (4, 8), (10, 20), (64, 128), (160, 320),
+                           lambda: (140.0, 56.0))
+    assert cell == (3, 8) and px == (140.0, 56.0) and note == "selection reset (image size 320x160 differs from 128x64)"
+    # no default pixel: the grid's centre, its pixel
+    cell, px, note = carry(None, None, "", None, (4, 8), None, (64, 128), none)
+    assert cell == (2, 4) and px == pytest.approx((71.5, 39.5)) and note == "selection reset (nothing was selected)"
+    # a policy without a grid: no selection, and the label says so
+    assert carry((1.0, 1.0), (0, 0), "", (4, 8), None, (64, 128), (64, 128), none, "ctrl") == \
+        (None, None, "selection cleared: ctrl has no patch grid")
+
+
 # -- clicks on GUI pictures -----------------------------------------------------------------------
 
 def test_relayed_clicks_map_back_to_image_pixels():

@@ -220,20 +220,10 @@ class ClientViewer:
         changes: dict[str, Any] = {"policy": new_pol, "episode": new_eid}
         if episode is not None and episode != old_eid:
             changes.update(frame=0, box=None, pending_corner=None)
-        if new_grid is None or new_hw is None:
-            changes.update(patch=None, pixel=None, selection_note=f"selection cleared: {new_pol} has no patch grid")
-        elif px is not None and patch is not None and old_hw == new_hw:
-            cell = self.cell_of(px, new_grid, new_hw)
-            note = st.selection_note if old_grid == new_grid else (
-                f"carried over from the {old_grid[0]}x{old_grid[1]} grid (same pixel)" if old_grid else "")
-            changes.update(patch=cell, pixel=px, selection_note=note)
-        else:
-            dpx = defaults.grasp_pixel(self.session, new_eid) if new_eid else None
-            cell = self.cell_of(dpx, new_grid, new_hw) if dpx else (new_grid[0] // 2, new_grid[1] // 2)
-            why = (f"image size {new_hw[1]}x{new_hw[0]} differs from {old_hw[1]}x{old_hw[0]}" if old_hw and
-                   old_hw != new_hw else "nothing was selected")
-            changes.update(patch=cell, pixel=dpx or defaults.cell_centre(cell, new_grid, new_hw),
-                           selection_note=f"selection reset ({why})")
+        cell, pixel, note = defaults.carry_selection(
+            px, patch, st.selection_note, old_grid, new_grid, old_hw, new_hw,
+            lambda: defaults.grasp_pixel(self.session, new_eid) if new_eid else None, new_pol or "")
+        changes.update(patch=cell, pixel=pixel, selection_note=note)
         self.update_state(**changes)
         self._label_now()
         self.request("episode" if "frame" in changes else "analysis")

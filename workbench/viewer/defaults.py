@@ -10,11 +10,13 @@ Pure rules over the Session's registries and the episode's recorded arrays (no d
 - frame: :data:`LEAD` frames before the first frame whose gripper command closes (> 0.5), else 0;
 - patch: the cell of the grid that holds the gripper's recorded position at that closing frame,
   projected through the reference camera (the top of the stack being grasped), else the grid centre.
+
+And what a switch of policy or episode does to the selection (:func:`carry_selection`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -104,3 +106,36 @@ def cell_centre(cell: tuple[int, int], grid: tuple[int, int], hw: tuple[int, int
     """The pixel at the centre of patch ``cell`` (pixel centres are integers)."""
     (r, c), (H_p, W_p), (H, W) = cell, grid, hw
     return (c + 0.5) * W / W_p - 0.5, (r + 0.5) * H / H_p - 0.5
+
+
+Grid = tuple[int, int]
+Pixel = tuple[float, float]
+
+
+def carry_selection(pixel: Pixel | None, patch: Grid | None, note: str, old_grid: Grid | None,
+                    new_grid: Grid | None, old_hw: Grid | None, new_hw: Grid | None,
+                    default_pixel: Callable[[], Pixel | None], policy: str = "") -> tuple[Grid | None, Pixel | None, str]:
+    """``(patch, pixel, note)`` after a switch from (``old_grid``, image ``old_hw``) to (``new_grid``,
+    ``new_hw``): the same pixel's cell on the new grid when the image size is the same (the note says
+    it was carried over when the grid changed), else the new episode's default patch (``default_pixel()``
+    or the grid's centre) with a note saying why the selection was reset; no grid, no selection."""
+    if new_grid is None or new_hw is None:
+        return None, None, f"selection cleared: {policy or 'this policy'} has no patch grid"
+    if pixel is not None and patch is not None and old_hw == new_hw:
+        from stereopatch.geometry import pixel_to_cell
+
+        r, c = pixel_to_cell(pixel[0], pixel[1], new_hw, new_grid)
+        if old_grid != new_grid and old_grid is not None:
+            note = f"carried over from the {old_grid[0]}x{old_grid[1]} grid (same pixel)"
+        return (int(r), int(c)), pixel, note
+    dpx = default_pixel()
+    if dpx is not None:
+        from stereopatch.geometry import pixel_to_cell
+
+        r, c = pixel_to_cell(dpx[0], dpx[1], new_hw, new_grid)
+        cell = (int(r), int(c))
+    else:
+        cell = (new_grid[0] // 2, new_grid[1] // 2)
+    why = (f"image size {new_hw[1]}x{new_hw[0]} differs from {old_hw[1]}x{old_hw[0]}"
+           if old_hw is not None and old_hw != new_hw else "nothing was selected")
+    return cell, dpx or cell_centre(cell, new_grid, new_hw), f"selection reset ({why})"
