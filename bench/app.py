@@ -14,7 +14,9 @@ Two more figures of the server's limits:
 - ``playback_fps_achieved``: one client presses play at 10 fps; the frames it sees drawn per second
   (status ``playing t=<frame>``; goal >= 9.5);
 - ``memory_growth_mb_chunked_300mb``: the server's resident memory growth (peak, sampled every 10 ms)
-  while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB).
+  while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB);
+- ``estop_banner_ms_p95``: e-stop latched during a live rollout -> the viewer's banner reaches a
+  client (``bench/estop_banner.py``; 5 latches with --quick, else 10; goal < 200 ms).
 
     .venv/bin/python bench/app.py [--quick] [--policy DIR] [--episodes DIR]
 """
@@ -33,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "app"))
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from workbench.viewer.wsclient import HeadlessViewer  # noqa: E402
 
@@ -194,6 +197,9 @@ def main() -> int:
         ep_h = eps[1] if len(eps) > 1 else eps[0]  # frames no viewer client has asked for
         heavy = while_heavy(s.api, pname, ep_h["id"], list(range(ep_h["frames"]))[:8 if a.quick else 16])
         chunked = chunked_growth(s.info["api_port"], s.info.get("pid", s.proc.pid))
+        from estop_banner import measure as banner_latency  # bench/estop_banner.py
+
+        banner = banner_latency(url, s.api, 5 if a.quick else 10)
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
@@ -203,7 +209,8 @@ def main() -> int:
            "p95_ms_while_heavy_request": heavy["p95_ms"], "while_heavy_request": heavy,
            "target_p95_ms_while_heavy_request": 1000,
            "memory_growth_mb_chunked_300mb": chunked["growth_mb"], "chunked_300mb": chunked,
-           "target_memory_growth_mb_chunked_300mb": 16}
+           "target_memory_growth_mb_chunked_300mb": 16,
+           "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200}
     print(json.dumps(out))
     return 0
 

@@ -321,11 +321,13 @@ def test_rollout_cli_json(tmp_path, capsys):
                    record=str(tmp_path), quiet=True)
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0
-    for k in ("episodes", "successes", "control_hz_p50", "jitter_ms_p99", "interventions", "inference_ms_p95"):
+    for k in ("episodes", "successes", "control_hz_p50", "jitter_ms_p99", "interventions", "inference_ms_p95",
+              "interventions_by_rule"):
         assert k in out
     assert out["episodes"] == 1 and out["successes"] == 1 and out["state"] == "finished"
     ep = open_episode(out["results"][0]["path"])
     assert ep.complete and ep.outcome["success"] and ep.task == "pick_place"
+    assert ep.path.name == "expert_pick_place_seed0_success" and out["results"][0]["outcome"] == "success"
 
 
 def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):

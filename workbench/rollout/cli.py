@@ -24,7 +24,8 @@ def summary(runner: Any, *, policy: str = "", env: str = "", record: str | None 
             "jitter_ms_p50": st["jitter_ms_p50"], "jitter_ms_p99": st["jitter_ms_p99"],
             "inference_ms_p50": st["inference_ms_p50"], "inference_ms_p95": st["inference_ms_p95"],
             "env_ms_p50": st["env_ms_p50"], "interventions": st["interventions"],
-            "interventions_by_kind": st["interventions_by_kind"], "holds": st["holds"], "overruns": st["overruns"],
+            "interventions_by_kind": st["interventions_by_kind"], "interventions_by_rule": st["interventions_by_rule"],
+            "holds": st["holds"], "overruns": st["overruns"],
             "estop_latency_ms": st["estop_latency_ms"], "steps": st["steps"], "state": runner.state,
             "error": runner.error, "policy": policy, "env": env, "record": record, "results": res}
 

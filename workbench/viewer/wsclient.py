@@ -22,6 +22,8 @@ class HeadlessViewer:
         self.url = url
         self.labels: dict[str, str] = {}  # GUI label -> uuid (first element with that label)
         self.markdown: dict[str, str] = {}  # uuid -> content
+        self.html: dict[str, str] = {}  # uuid -> content of HTML elements
+        self.html_log: list[tuple[float, str]] | None = None  # set to [] to record (wall time, content) of HTML updates
         self._changed = asyncio.Event()
         self._zstd = zstandard.ZstdDecompressor()
         self._ws: Any = None
@@ -62,6 +64,12 @@ class HeadlessViewer:
                 props = m.get("props") or {}
                 if t.startswith("Gui") and t.endswith("Message") and "label" in props:
                     self.labels.setdefault(props["label"], m["uuid"])
+                if t == "GuiHtmlMessage":
+                    self.html[m["uuid"]] = props.get("content", "")
+                elif t == "GuiUpdateMessage" and "content" in (m.get("updates") or {}) and m["uuid"] in self.html:
+                    self.html[m["uuid"]] = m["updates"]["content"]
+                    if self.html_log is not None:
+                        self.html_log.append((time.time(), m["updates"]["content"]))
                 if t == "GuiMarkdownMessage":  # viser sends markdown as the private prop "_markdown"
                     self.markdown[m["uuid"]] = props.get("_markdown", "")
                 elif t == "GuiUpdateMessage" and "_markdown" in (m.get("updates") or {}):
@@ -85,6 +93,9 @@ class HeadlessViewer:
                 await asyncio.wait_for(self._changed.wait(), left)
             except asyncio.TimeoutError:
                 pass
+
+    def has_html(self, text: str) -> bool:
+        return any(text in c for c in self.html.values())
 
     def has_markdown(self, text: str) -> bool:
         return any(text in c for c in self.markdown.values())
