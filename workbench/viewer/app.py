@@ -8,7 +8,13 @@ per-client render thread draws the latest state (superseded requests are merged,
 Parts: ``lists`` (policy/episode choices changed), ``episode``, ``frame`` (observation panels),
 ``analysis`` (everything computed from the primary policy's frame analysis), ``patch`` (attention
 of the clicked patch), ``compare`` (second policy), ``support`` (box). The status line ends with
-``ready t=<frame>`` once every panel shows frame ``t`` (the benchmark and tests wait for it).
+``ready t=<frame>`` once every panel shows frame ``t`` (the benchmark and tests wait for it); while
+playing, only the panels marked ``during_playback`` draw and the status line reads ``playing t=``.
+
+The selection (patch and pixel) is chosen before any panel draws (``defaults``), changes through
+:meth:`ClientViewer.select_pixel` and :meth:`ClientViewer.switch`, and its label is redrawn from the
+state at once. Clicks on GUI pictures and plots reach the server through a hidden GUI input that a
+script sent to each browser tab fills in (``relay``).
 """
 
 from __future__ import annotations
@@ -47,7 +53,6 @@ class ClientViewer:
         self.ready_frame: int | None = None
         self.render_parts: set[str] = set()  # the parts of the render in progress
         self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
-        self._ready = threading.Event()
         self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
         self._pick_default()
         self._story_defaults()  # policy, episode, frame and patch chosen before any panel draws
@@ -245,18 +250,7 @@ class ClientViewer:
         """Mark parts dirty; the render thread draws them soon (merged with pending requests)."""
         with self._cond:
             self._dirty.update(parts)
-            if "frame" in parts or "episode" in parts:
-                self._ready.clear()
             self._cond.notify()
-
-    def wait_ready(self, frame: int, timeout: float = 10.0) -> bool:
-        """Block until frame ``frame`` is fully drawn (used by playback)."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if self.ready_frame == frame and self._ready.is_set():
-                return True
-            self._ready.wait(0.05)
-        return False
 
     def last_part(self, part: str, among: tuple[str, ...]) -> bool:
         """True when ``part`` is the last of ``among`` (in drawing order) in the render in progress: a
@@ -300,11 +294,9 @@ class ClientViewer:
                 self._render(parts)
             except SessionError as e:
                 self.set_status(f"**problem:** {e}")
-                self._ready.set()
             except Exception as e:  # noqa: BLE001 - show it, keep the viewer alive
                 traceback.print_exc()
                 self.set_status(f"**error:** {type(e).__name__}: {e}")
-                self._ready.set()
 
     def _render(self, parts: set[str]) -> None:
         t0 = time.perf_counter()
@@ -335,7 +327,6 @@ class ClientViewer:
             msg = "; ".join(self.session.messages)
             self.set_status("**No episodes loaded.** Start with `workbench serve --episodes DIR` or load a folder "
                             "in the *Data* tab." + (f"\n\n{msg}" if msg else ""))
-            self._ready.set()
             return
         if "frame" in parts:
             tp = time.perf_counter()
@@ -376,7 +367,6 @@ class ClientViewer:
                             f"· ready t={st.frame}")
         else:
             self.set_status(f"{st.episode} frame {st.frame} · {st.policy} · {ms:.0f} ms · ready t={st.frame}")
-        self._ready.set()
 
     def _played(self, st: ViewState) -> None:
         """A frame was drawn during playback: the status line shows it and the rate achieved."""
