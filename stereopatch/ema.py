@@ -40,6 +40,8 @@ class EMA:
                 p.requires_grad_(False)
         self._shadow.eval()
         self.step = 0
+        # the name of one parameter the shadow owns (not a shared one): where placement is compared
+        self._probe = next((n for n, q in module.named_parameters() if id(q) not in kept), None)
 
     # -- names -----------------------------------------------------------------------------------
     @staticmethod
@@ -47,10 +49,11 @@ class EMA:
         return [(n, p) for n, p in live.named_parameters() if p.requires_grad]
 
     def _placed(self, live: nn.Module) -> nn.Module:
-        ref = next(iter(live.parameters()), None)
-        own = next(iter(self._shadow.parameters()), None)
-        if ref is not None and own is not None and (own.device != ref.device or own.dtype != ref.dtype):
-            self._shadow.to(device=ref.device, dtype=ref.dtype)
+        # compared on a parameter the shadow owns (a shared module's are the live ones themselves)
+        if self._probe is not None:
+            own, ref = self._shadow.get_parameter(self._probe), live.get_parameter(self._probe)
+            if own.device != ref.device or own.dtype != ref.dtype:
+                self._shadow.to(device=ref.device, dtype=ref.dtype)
         return self._shadow
 
     def shadow(self, live: nn.Module) -> nn.Module:

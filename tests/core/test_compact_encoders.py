@@ -36,6 +36,7 @@ def test_token_layout(kind, grid):
 
 def test_tokens_are_local():
     """A conv stem keeps local content: changing one cell's pixels changes mostly that cell's token."""
+    torch.manual_seed(0)  # the same image whatever ran before (the margin to a neighbour depends on it)
     enc = build_encoder(EncoderConfig(kind="compact_rgb"), (10, 20))
     x = torch.randint(0, 256, (1, 160, 320, 3), dtype=torch.uint8)
     y = x.clone()

@@ -70,10 +70,11 @@ def test_state_round_trip_missing_name_and_reset():
 
 def test_shadow_follows_the_live_dtype():
     live = _net()
-    ema = EMA(live, max_decay=0.5)
+    ema = EMA(live, max_decay=0.5, share=[live[0]])  # the first parameters are shared ones
     live.double()
     assert ema.shadow(live)[1].weight.dtype == torch.float64
     ema.update(live)  # works after the move
+    assert ema.shadow(live)(torch.zeros(1, 3, dtype=torch.float64)).dtype == torch.float64
 
 
 def test_bad_decay_is_refused():
