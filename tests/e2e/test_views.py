@@ -28,6 +28,7 @@ MAPS = {
     "Saliency": [OVERLAY_LABEL, "Wrist-token saliency over the wrist view"],
     "Support": ["Saliency response, target cells and hot cells"],
     "Compare": ["Saliency: primary | second", "Attention of the same pixel (block-mean): primary | second"],
+    "Swaps": [],
 }
 # the GUI pictures shown in the active tab: (label, natural width, natural height)
 SHOWN = """() => [...document.querySelectorAll('img')].filter(i => i.offsetParent !== null && i.naturalWidth > 8)
@@ -57,8 +58,11 @@ RECT = """(label) => {
 TABLES = """() => [...document.querySelectorAll('table')].filter(t => t.offsetParent !== null).map(t => {
   const col = t.closest('.mantine-Tabs-panel') || t.parentElement;
   const r = t.getBoundingClientRect(), c = col.getBoundingClientRect();
+  const lines = (e) => { const lh = parseFloat(getComputedStyle(e).lineHeight) || 20;
+                         return Math.round((e.getBoundingClientRect().height - 1) / lh); };
+  const cells = [...t.querySelectorAll('td')].filter(d => /:|ep/.test(d.innerText));
   return {over: r.right - c.right, scroll: t.scrollWidth - t.parentElement.clientWidth,
-          text: t.innerText.slice(0, 60)}; })"""
+          id_lines: Math.max(0, ...cells.map(lines)), text: t.innerText.slice(0, 60)}; })"""
 # where frame t of the timeline's first curve (the demonstration) is drawn, in page pixels
 TIMELINE_POINT = """(t) => { for (const gd of document.querySelectorAll('.js-plotly-plot')) {
   if (!gd.offsetParent || !gd.layout || gd.layout.meta !== 'timeline') continue;
@@ -86,8 +90,9 @@ def _wait_maps(page, labels: list[str], timeout: int = 60_000) -> None:
                            " return want.every(w => have.has(w)); }", arg=labels, timeout=timeout)
 
 
-def _check_tab(page, tab: str) -> None:
-    """Every map picture of the tab has a colour bar; no table is wider than its column."""
+def _check_tab(page, tab: str) -> list[dict]:
+    """Every map picture of the tab has a colour bar; no table is wider than its column, no episode id
+    in a table wraps onto three lines. Returns the tables seen."""
     _tab(page, tab)
     _wait_maps(page, MAPS[tab])
     page.wait_for_timeout(500)
@@ -96,8 +101,11 @@ def _check_tab(page, tab: str) -> None:
             continue
         img = _picture(page, label)
         assert colorbar_strips(img), f"{tab}: the picture {label!r} ({w}x{h}) has no colour bar"
-    for t in page.evaluate(TABLES):
+    tables = page.evaluate(TABLES)
+    for t in tables:
         assert t["over"] <= 1 and t["scroll"] <= 1, f"{tab}: a table is wider than its column: {t}"
+        assert t["id_lines"] <= 2, f"{tab}: an episode id wraps onto {t['id_lines']} lines: {t}"
+    return tables
 
 
 def _pick(page, label: str, fx: float, fy: float) -> None:
@@ -152,6 +160,13 @@ def test_colour_bars_tables_picking_selection_label_and_play_state(page, server,
     page.wait_for_function("() => document.body.innerText.includes('N_eff')", timeout=60_000)
     _check_tab(page, "Support")
     page.screenshot(path=str(tmp_path / "support.png"))
+
+    # the automatic swap pairs: a table of episode ids, none wrapping onto three lines
+    _tab(page, "Swaps")
+    page.get_by_role("button", name="Automatic pairs (stack_extract, all episodes)").click()
+    page.wait_for_function("() => /\\d+ automatic pairs/.test(document.body.innerText)", timeout=60_000)
+    seen = _check_tab(page, "Swaps")
+    assert any("ep0@" in t["text"] for t in seen), seen  # the pairs' table, ids without their folder
 
     # a click on the timeline's demonstrated curve at frame 2 goes to frame 2
     _tab(page, "Timeline")
