@@ -740,6 +740,18 @@ class Session:
 
         return self._cached(self._misc, key, compute)
 
+    def cached_swap_deltas(self, name: str, eid: str) -> dict[int, tuple[float, float, str]]:
+        """``{base frame: (d_depth, d_rgb, units)}`` of the single swaps of policy ``name`` already
+        computed with a base frame of episode ``eid`` (the latest one per frame; never computes)."""
+        with self.lock:
+            items = [(k, v) for k, (v, _) in self._misc.data.items()
+                     if isinstance(k, tuple) and len(k) > 2 and k[0] == "swap" and k[1] == name and k[2][0] == eid]
+        out: dict[int, tuple[float, float, str]] = {}
+        for k, v in items:
+            r = v["result"]
+            out[int(k[2][1])] = (float(r.d_depth), float(r.d_rgb), str(r.units))
+        return out
+
     def cached_timeline(self, name: str, eid: str) -> dict[str, np.ndarray] | None:
         """The saliency timeline if it was computed (never computes)."""
         with self.lock:

@@ -166,3 +166,19 @@ def test_timeline_figure_gaps_for_frames_not_computed_and_marks():
     xs = [line["x0"] for line in doc["layout"]["shapes"]]
     assert 4.0 in xs and 3.0 in xs  # the milestone and the current frame
     assert doc["layout"]["yaxis5"]["title"]["text"] == "m"  # the opening in metres
+    dd = np.full(6, np.nan)
+    dd[1] = 0.3
+    two = json.loads(plots.episode_timeline(6, ["x"], demo[:, :1], None, {"swap deltas (robot units)":
+                                            {"d_depth": dd, "d_rgb": dd / 10}}, {}, 0).to_json())
+    assert [t["name"] for t in two["data"]] == ["demonstrated", "d_depth", "d_rgb"]
+    assert two["data"][2]["y"][1] == pytest.approx(0.03) and two["layout"]["yaxis2"]["title"]["text"] == "robot units"
+
+
+def test_the_timeline_shows_the_swaps_computed_for_this_episode(session):
+    eids = session.episode_ids()
+    assert session.cached_swap_deltas("tiny_sp", eids[0]) == {}
+    out = session.swap("tiny_sp", (eids[0], 2), (eids[1], 0), k=3, units="raw")
+    got = session.cached_swap_deltas("tiny_sp", eids[0])
+    assert got == {2: (pytest.approx(out["result"].d_depth), pytest.approx(out["result"].d_rgb), "raw")}
+    assert session.cached_swap_deltas("tiny_sp", eids[1]) == {}  # the donor's episode is not the base
+    assert session.cached_swap_deltas("tiny_sp_g2", eids[0]) == {}

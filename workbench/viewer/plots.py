@@ -218,7 +218,8 @@ def saliency_timeline(tl: dict[str, Any], frame: int) -> Figure:
 def episode_timeline(frames: int, names: list[str], demo: Any, pred: Any, metrics: dict[str, Any],
                      milestones: dict[str, int], frame: int, units: str = "robot", policy: str = "") -> Figure:
     """Predicted (first action of each frame's chunk) vs demonstrated actions per dimension and the
-    per-frame metrics, on one frame axis; milestones as dotted lines, the current frame in magenta."""
+    per-frame metrics (``{title (unit): y}``, or ``{title: {series: y}}`` for several series on one
+    row), on one frame axis; milestones as dotted lines, the current frame in magenta."""
     demo = None if demo is None else np.asarray(demo, np.float64)
     pred = None if pred is None else np.asarray(pred, np.float64)
     A = demo.shape[1] if demo is not None else (pred.shape[1] if pred is not None else 0)
@@ -239,7 +240,11 @@ def episode_timeline(frames: int, names: list[str], demo: Any, pred: Any, metric
     for j in range(A):
         axes(fig, j, x=int_ticks(frames), y={"range": yrs[j], "title": {"text": unit_of(labels[j], units)}})
     for i, (name, y) in enumerate(metrics.items()):
-        line(fig, A + i, x, y, name, SERIES[(i + 1) % len(SERIES)], mode="lines+markers", legend=False, size=4)
+        if isinstance(y, dict):  # several series on one row (markers: the frames they exist for)
+            for k, (lab, yy) in enumerate(y.items()):
+                line(fig, A + i, x, yy, lab, SERIES[(k + 1) % len(SERIES)], mode="markers", size=8)
+        else:
+            line(fig, A + i, x, y, name, SERIES[(i + 1) % len(SERIES)], mode="lines+markers", legend=False, size=4)
         unit = name.rsplit("(", 1)[-1].rstrip(")") if "(" in name else ""
         axes(fig, A + i, x=int_ticks(frames), y={"title": {"text": unit}})
     for name, t in milestones.items():

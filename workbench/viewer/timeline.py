@@ -1,6 +1,7 @@
 """Timeline panel: the whole episode on one frame axis: per action dimension the demonstrated action
 against the primary policy's prediction (the first action of each frame's chunk, robot units), and
-per-frame metrics (total saliency, wrist fraction, the gripper opening), with the moment the
+per-frame metrics (total saliency, wrist fraction, the input-swap deltas of the frames swapped in
+the Swaps tab, the gripper opening), with the moment the
 demonstration closes the gripper marked and the current frame in magenta. Clicking the plot jumps to
 the clicked frame.
 
@@ -86,6 +87,15 @@ class TimelinePanel(Panel):
         if have:
             metrics["total saliency (sum |dJ/dtoken|)"] = sal
             metrics["wrist fraction of saliency (0..1)"] = frac
+        swaps = sess.cached_swap_deltas(st.policy, st.episode) if st.policy is not None else {}
+        if swaps:
+            units = max({u for *_, u in swaps.values()}, key=lambda u: sum(x[2] == u for x in swaps.values()))
+            dd, dr = np.full(n, np.nan), np.full(n, np.nan)
+            for t, (a_d, a_r, u) in swaps.items():
+                if u == units and 0 <= t < n:
+                    dd[t], dr[t] = a_d, a_r
+            uname = "robot units" if units == "raw" else "normalised"
+            metrics[f"input-swap deltas, Swaps tab ({uname})"] = {"d_depth": dd, "d_rgb": dr}
         snames = [s.lower() for s in (ep.manifest.get("state_names") or [])]
         if "opening" in snames and "state" in ep.keys:
             metrics["gripper opening (m)"] = np.asarray(ep.array("state"), np.float64)[:, snames.index("opening")]
@@ -99,7 +109,8 @@ class TimelinePanel(Panel):
             return
         cached = 0 if st.policy is None else sum(
             v.session.cached_analysis(st.policy, st.episode, t) is not None for t in range(v.session.frames(st.episode)))
-        key = (st.policy, st.episode, cached)
+        swaps = len(v.session.cached_swap_deltas(st.policy, st.episode)) if st.policy is not None else 0
+        key = (st.policy, st.episode, cached, swaps)
         if key != self._key:  # new predictions: the whole figure; else only the frame marker moves
             self._key = key
             self._data = self.series(st)
