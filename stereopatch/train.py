@@ -377,6 +377,8 @@ def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig,
                 state = keep[:, None, None] * state + (1 - keep[:, None, None]) * centre
             noise = _slice_noise(policy.loss_noise(tc.batch_size, gen), shard, dev)
             valid = dist.all_sum(float(b["mask"].sum()), dev) / dist.world
+            # a tensor, not a Python float: torch.compile would specialise on each value (a recompile per step)
+            valid = torch.tensor(valid, dtype=torch.float32, device=dev)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, tc)
             losses = loss_mod(b["feats"], b["wrist"], state, b["actions"], b["mask"], noise, valid)

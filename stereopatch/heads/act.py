@@ -192,7 +192,7 @@ class ACTHead(nn.Module):
         err = (pred - actions).abs()  # (B, chunk, A)
         if action_mask is not None:
             m = action_mask.to(err.dtype)[..., None]
-            n = m.sum() if valid_steps is None else torch.as_tensor(float(valid_steps), dtype=err.dtype)
+            n = m.sum() if valid_steps is None else torch.as_tensor(valid_steps, dtype=err.dtype, device=err.device)
             l1 = (err * m).sum() / (n * err.shape[-1]).clamp_min(1.0)
         else:
             l1 = err.mean()

@@ -271,7 +271,7 @@ class DiffusionHead(nn.Module):
         err = (self.unet(x_t, t, cond) - eps).pow(2)
         if action_mask is not None:
             m = action_mask.to(err.dtype)[..., None]
-            n = m.sum() if valid_steps is None else torch.as_tensor(float(valid_steps), dtype=err.dtype)
+            n = m.sum() if valid_steps is None else torch.as_tensor(valid_steps, dtype=err.dtype, device=err.device)
             mse = (err * m).sum() / (n * err.shape[-1]).clamp_min(1.0)
         else:
             mse = err.mean()
