@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "tests" / "app"))
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from workbench.viewer.wsclient import HeadlessViewer  # noqa: E402
+from workbench.viewer.wsclient import HeadlessViewer, frame_change_ms  # noqa: E402
 
 
 def _defaults() -> tuple[str, str]:
@@ -46,16 +46,9 @@ def _defaults() -> tuple[str, str]:
     return str(pol), str(eps)
 
 
-async def one_client(url: str, frames: list[int], revisit: bool = False) -> list[float]:
-    out = []
-    async with HeadlessViewer(url) as v:
-        await v.wait_markdown("ready t=", timeout=180)
-        for t in frames:
-            t0 = time.monotonic()
-            await v.set("Frame", int(t))
-            t1 = await v.wait_markdown(f"ready t={t}", timeout=120)
-            out.append((t1 - t0) * 1e3)
-    return out
+async def one_client(url: str, frames: list[int]) -> list[float]:
+    """Frame-change-to-every-panel milliseconds of one headless client (``wsclient.frame_change_ms``)."""
+    return await frame_change_ms(url, frames)
 
 
 async def playback(url: str, fps: float = 10.0, seconds: float = 6.0) -> dict:

@@ -1,6 +1,6 @@
 """Benchmark: frozen encoders + StereoPatch fusion at batch 1 (fast vs capture path).
 
-    python bench/encode_fuse.py [--preset compact|paper] [--quick] [--dinov3 DIR] [--defm FILE]
+    python bench/encode_fuse.py [--preset compact|paper] [--quick] [--device D] [--dinov3 DIR] [--defm FILE]
 
 Prints one JSON line. Without real weights the ``paper`` preset uses randomly initialised models of
 the real architectures (DINOv3 ViT-S/16, DeFM ViT-S/14): same cost, meaningless features.
@@ -24,13 +24,19 @@ def _p(xs, q):
     return float(np.percentile(np.asarray(xs), q))
 
 
-def _timeit(fn, reps, warmup=2):
+def _timeit(fn, reps, warmup=2, dev=None):
+    from stereopatch.device import sync
+
     for _ in range(warmup):
         fn()
     out = []
     for _ in range(reps):
+        if dev is not None:
+            sync(dev)
         t = time.perf_counter()
         fn()
+        if dev is not None:
+            sync(dev)  # GPU work is asynchronous: the call ends when it has run
         out.append((time.perf_counter() - t) * 1e3)
     return out
 
@@ -41,7 +47,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--dinov3", default=None, help="paper preset: local DINOv3 model directory")
     ap.add_argument("--defm", default=None, help="paper preset: local DeFM .pth file")
+    ap.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:N or mps (encoders in bf16 autocast on CUDA)")
     args = ap.parse_args()
+    from stereopatch.device import describe, resolve_device
+
+    dev = resolve_device(args.device)
     reps = 10 if args.quick else 50
     torch.manual_seed(0)
     cfg = get_preset(args.preset).perception
@@ -52,19 +62,20 @@ def main() -> None:
 
             cfg, random_weights = paper_perception_with(tmp, args.dinov3, args.defm)
             reps = 3 if args.quick else 10
-        model = Perception(cfg).eval()
+        model = Perception(cfg).eval().to(dev)
     H, W = cfg.image_size
     rgb = torch.randint(0, 256, (1, H, W, 3), dtype=torch.uint8)
     depth = 0.6 + 0.4 * torch.rand(1, H, W)
     depth[0, :4] = 0.0  # a few invalid pixels, as real sensors give
+    rgb, depth = rgb.to(dev), depth.to(dev)
 
     with torch.inference_mode():
-        rgb_ms = _timeit(lambda: model.rgb_encoder(rgb), reps)
-        depth_ms = _timeit(lambda: model.depth_encoder(depth), reps)
+        rgb_ms = _timeit(lambda: model.rgb_encoder(rgb), reps, dev=dev)
+        depth_ms = _timeit(lambda: model.depth_encoder(depth), reps, dev=dev)
         feats = model.features(rgb, depth)
-        fast_ms = _timeit(lambda: model.tokens(feats, capture=False), reps * 2)
-        cap_ms = _timeit(lambda: model.tokens(feats, capture=True), reps * 2)
-        total_ms = _timeit(lambda: model(rgb, depth), reps)
+        fast_ms = _timeit(lambda: model.tokens(feats, capture=False), reps * 2, dev=dev)
+        cap_ms = _timeit(lambda: model.tokens(feats, capture=True), reps * 2, dev=dev)
+        total_ms = _timeit(lambda: model(rgb, depth), reps, dev=dev)
         T_fast, _ = model.tokens(feats, capture=False)
         T_cap, trace = model.tokens(feats, capture=True)
         row_err = max(float((a.sum(-1) - 1).abs().max()) for a in trace.alpha)
@@ -82,6 +93,9 @@ def main() -> None:
     out = {
         "bench": "encode_fuse",
         "preset": args.preset,
+        "device": describe(dev),
+        "precision": {b: e.precision_used() for b, e in (("rgb", model.rgb_encoder), ("depth", model.depth_encoder))
+                      if e is not None},
         "random_weights": random_weights,
         "image_hw": [H, W],
         "grid": list(cfg.grid),

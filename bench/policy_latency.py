@@ -1,6 +1,6 @@
 """Benchmark: whole-policy inference latency (Observation in, robot-unit chunk out) at batch 1.
 
-    python bench/policy_latency.py [--preset compact|paper] [--quick] [--dinov3 DIR] [--defm FILE]
+    python bench/policy_latency.py [--preset compact|paper] [--quick] [--device D] [--dinov3 DIR] [--defm FILE]
 
 Prints ONE JSON line: ``act_ms_p50`` / ``act_ms_p95`` (ACT), ``dp_ms_p50`` / ``dp_ms_p95`` per DDIM
 step count ({"4", "10", "100"}), per-stage medians, batched throughput, ``roundtrip_max_abs_diff``
@@ -70,7 +70,7 @@ def _ckpt_checks(policy, obs_list, tmp: Path, name: str):
     """(round-trip max |diff|, capture-vs-fast max |diff|, checkpoint MB) with shared noise."""
     noise = policy.sample_noise(len(obs_list), seed=0)
     d = save_policy(policy, tmp / name)
-    loaded = load_policy(d)
+    loaded = load_policy(d, device=policy.device)
     a = policy.infer(obs_list, noise=noise)
     b = loaded.infer(obs_list, noise=noise)
     c = policy.infer(obs_list, noise=noise, capture=True)
@@ -86,14 +86,21 @@ def main() -> None:
     ap.add_argument("--dinov3", default=None, help="paper preset: local DINOv3 model directory")
     ap.add_argument("--defm", default=None, help="paper preset: local DeFM .pth file")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--reps", type=int, default=None, help="every repetition count set to N (e.g. 1 for a smoke run)")
+    ap.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:N or mps (encoders in bf16 autocast on CUDA)")
     args = ap.parse_args()
+    from stereopatch.device import describe, resolve_device
+
+    dev = resolve_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     reps = {"act": 20, "4": 20, "10": 10, "100": 3, "batch": 3} if args.quick else \
         {"act": 100, "4": 60, "10": 30, "100": 10, "batch": 10}
+    if args.reps:
+        reps = {k: int(args.reps) for k in reps}
     out: dict = {"bench": "policy_latency", "preset": args.preset, "quick": bool(args.quick),
                  "torch": torch.__version__, "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-                 "machine": platform.machine(),
+                 "machine": platform.machine(), "device": describe(dev),
                  "load_avg_1m_at_start": round(os.getloadavg()[0], 2)}  # other work on the CPU skews timings
     base = get_preset(args.preset)
     with tempfile.TemporaryDirectory() as tmp_s:
@@ -106,7 +113,7 @@ def main() -> None:
             out["encoders"] = ("random-weight DINOv3 ViT-S/16 + DeFM ViT-S/14 (real architectures, meaningless "
                                "features)" if random_w else {"dinov3": perc.rgb.path, "defm": perc.depth.path})
             for k in reps:
-                reps[k] = max(3, reps[k] // 5)
+                reps[k] = args.reps or max(3, reps[k] // 5)
         else:
             out["encoders"] = "compact seeded conv stems"
         H, W = base.perception.image_size
@@ -116,8 +123,8 @@ def main() -> None:
         obs_b = [_obs(base, seed=i) for i in range(4)]
 
         # -- ACT -------------------------------------------------------------------------------------
-        act = build_policy(dataclasses.replace(base, head="act"), seed=0).eval()
-        ms, stages = _time_infer(act, obs, reps["act"])
+        act = build_policy(dataclasses.replace(base, head="act"), seed=0).to(dev).eval()
+        ms, stages = _time_infer(act, obs, reps["act"], warmup=1 if args.reps else 3)
         out.update(act_ms_p50=_pct(ms, 50), act_ms_p95=_pct(ms, 95), act_stage_ms_p50=stages,
                    act_hz_p95=round(1e3 / _pct(ms, 95), 1))
         rt_act, cap_act, size_act = _ckpt_checks(act, obs_b, tmp, "act")
@@ -130,11 +137,11 @@ def main() -> None:
         del act
 
         # -- DP --------------------------------------------------------------------------------------
-        dp = build_policy(dataclasses.replace(base, head="dp", temporal_ensemble=None), seed=0).eval()
+        dp = build_policy(dataclasses.replace(base, head="dp", temporal_ensemble=None), seed=0).to(dev).eval()
         noise = dp.sample_noise(1, seed=0)[0]
         p50, p95, step_ms, dp_stages = {}, {}, {}, {}
         for steps in (4, 10, 100):
-            ms, st = _time_infer(dp, obs, reps[str(steps)], warmup=2, noise=noise, steps=steps)
+            ms, st = _time_infer(dp, obs, reps[str(steps)], warmup=1 if args.reps else 2, noise=noise, steps=steps)
             p50[str(steps)], p95[str(steps)] = _pct(ms, 50), _pct(ms, 95)
             step_ms[str(steps)] = round(st["head"] / steps, 3)
             dp_stages[str(steps)] = st

@@ -108,3 +108,29 @@ class HeadlessViewer:
         await self.wait(lambda v: label in v.labels)
         msg = {"type": "GuiUpdateMessage", "uuid": self.labels[label], "updates": {"value": value}}
         await self._ws.send(msgspec.msgpack.encode(msg))
+
+
+def _ready(v: HeadlessViewer, t: int, episode: str | None = None) -> bool:
+    """The status line says every panel shows frame ``t`` (of ``episode``, when given)."""
+    end = f"ready t={int(t)}"
+    return any(c.rstrip().endswith(end) and (episode is None or f"{episode} frame " in c) for c in v.markdown.values())
+
+
+async def frame_change_ms(url: str, frames: list[int], *, episode: str | None = None, first_timeout: float = 180.0,
+                          timeout: float = 120.0) -> list[float]:
+    """Frame-change latency as a browser sees it: connect one headless client to the viewer at ``url``,
+    wait for its first complete frame (switching to ``episode`` first when given), then move the
+    frame slider to each of ``frames`` in turn and time, in milliseconds, how long until the status
+    line says ``ready t=<frame>``, i.e. every panel has drawn that frame."""
+    out = []
+    async with HeadlessViewer(url) as v:
+        await v.wait(lambda v: any("ready t=" in c for c in v.markdown.values()), first_timeout)
+        if episode is not None:
+            await v.set("Episode", episode)
+            await v.wait(lambda v: _ready(v, 0, episode), first_timeout)  # a new episode opens at frame 0
+        for t in frames:
+            t0 = time.monotonic()
+            await v.set("Frame", int(t))
+            t1 = await v.wait(lambda v, t=t: _ready(v, t, episode), timeout)
+            out.append((t1 - t0) * 1e3)
+    return out
