@@ -159,8 +159,11 @@ def _f(x: Any) -> str:
 
 
 def _line(r: dict[str, Any]) -> str:
-    verdict = "success" if r.get("success") else (r.get("failure") or r.get("stopped") or r.get("error") or "failed")
-    return f"episode {r['episode']} (seed {r['seed']}): {verdict} after {r.get('steps', 0)} steps"
+    verdict = "success" if r.get("success") else (r.get("failure") or r.get("stopped") or r.get("error") or r.get("outcome") or "failed")
+    rules = r.get("interventions_by_rule") or {}
+    why = f"; interventions: {', '.join(f'{k} {v}' for k, v in rules.items())}" if rules else ""
+    where = f" -> {os.path.basename(r['path'])}" if r.get("path") else ""
+    return f"episode {r['episode']} (seed {r['seed']}): {verdict} after {r.get('steps', 0)} steps{why}{where}"
 
 
 def _json_default(x: Any) -> Any:
