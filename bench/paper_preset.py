@@ -35,7 +35,7 @@ What is measured (prints ONE JSON line):
   (``workbench.diagnostics.timing.profile_policy``) on ``--device``, their serial sums and the
   headroom against 33.3 ms (30 Hz); with DP at 4 DDIM steps too unless ``--quick``.
 
-The viewer runs where ``workbench serve`` runs its policies (the CPU). ``--quick`` (fewer frames,
+The viewer's server runs its policies on ``--device`` too (``workbench serve --device``). ``--quick`` (fewer frames,
 steps and repetitions) finishes within a few minutes on a 2-core CPU. ``--smoke`` checks the
 plumbing in seconds (``scripts/gpu_check.sh --smoke``): tiny random encoders of the real structure
 (patch 16 / 14, the real loaders) on the paper's 20x40 grid with a tiny ACT head, a few frames and
@@ -84,7 +84,8 @@ def short_episodes(dst: Path, frames: int, n: int = 2) -> list[Path]:
     return out
 
 
-def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute) -> dict:
+def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute,
+                   device: str = "cpu") -> dict:
     """Frame changes without and with the feature cache (see the module docstring)."""
     import httpx
     from servers import Served
@@ -92,7 +93,8 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
     from workbench.viewer.wsclient import frame_change_ms
 
     env = {"STEREOPATCH_FEATURE_CACHE": str(cache), "OMP_NUM_THREADS": str(threads)}
-    with Served(["--policy", str(ckpt), "--episodes", str(eps_root), "--threads", str(threads), "--no-warm"],
+    with Served(["--policy", str(ckpt), "--episodes", str(eps_root), "--threads", str(threads), "--no-warm",
+                 "--device", device],
                 env=env, timeout=180) as s:
         url = f"ws://127.0.0.1:{s.info['viewer_port']}"
         eids = sorted(e["id"] for e in httpx.get(s.api + "/api/episodes", timeout=30).json()["episodes"])
@@ -257,7 +259,7 @@ def main() -> int:
             one_pass()
             out["features_pass_s"] = round(time.monotonic() - t0, 2)
         else:
-            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass))
+            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev)))
             out["meets_300ms_p95"] = bool(out["cached_frame_change_ms_p95"] is not None
                                           and out["cached_frame_change_ms_p95"] < 300.0)
         secs["viewer"] = round(time.monotonic() - t0, 1)

@@ -107,7 +107,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           threads: int = 1, warm: bool = True, quiet: bool = False,
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-          depth_source: str = "rendered") -> int:
+          depth_source: str = "rendered", device: str = "cpu") -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -132,7 +132,16 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
             /api/studies (repeatable; default: every study under sample_data/studies).
         depth_source: depth of live rollouts started in the workbench: rendered (the environment's),
             sgbm, or onnx:PATH (a stereo network exported to ONNX; docs/interop.md).
+        device: where the loaded policies run: auto, cpu, cuda, cuda:N or mps (refused at once when this
+            machine does not have it); on CUDA the frozen ViT encoders run in bfloat16 autocast.
     """
+    from stereopatch.device import DeviceError, resolve_device
+
+    try:
+        dev = resolve_device(device)
+    except DeviceError as e:
+        print(f"workbench serve: {e}", file=sys.stderr)
+        return 2
     try:
         token, notes = read_token(token, token_file)
     except ValueError as e:
@@ -156,7 +165,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
     try:
         return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
-                    warm, quiet, study, stops, depth_source)
+                    warm, quiet, study, stops, depth_source, str(dev))
     except (_Stop, KeyboardInterrupt):
         return 0
     finally:
@@ -174,7 +183,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
-         depth_source: str = "rendered") -> int:
+         depth_source: str = "rendered", device: str = "cpu") -> int:
     import torch
     import uvicorn
 
@@ -198,7 +207,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
             print(f"workbench serve: --depth-source {depth_source}: {e}", file=sys.stderr)
             return 2
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
-                      recordings_dir=recordings)
+                      recordings_dir=recordings, device=device)
 
     def close_rollout() -> None:
         from .rollout.service import close_service

@@ -190,7 +190,8 @@ class Session:
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = 512,
-                 recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None):
+                 recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None,
+                 device: str = "cpu"):
         from .features import SessionFeatures
 
         self.lock = threading.RLock()
@@ -204,6 +205,7 @@ class Session:
         # timelines, profiles, auto swaps: small values, bounded by count (the newest MISC_ENTRIES)
         self._misc = _LRU(MISC_ENTRIES, lambda v: 1)
         self.features = SessionFeatures(feature_cache)  # frozen features: disk cache + shared memo
+        self.device = device  # where loaded policies run (checked by the caller: serve --device)
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
         self.progress: dict[str, Any] = {"message": "idle", "fraction": 1.0, "time": time.time()}
@@ -398,7 +400,7 @@ class Session:
             t0 = time.perf_counter()
             try:
                 with self.compute_lock:
-                    pol = load_policy(ent.path)
+                    pol = load_policy(ent.path, device=self.device)
                     self.features.attach(pol)
             except (OSError, ValueError) as e:
                 with self.lock:
