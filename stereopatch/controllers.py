@@ -123,13 +123,13 @@ class ExpertController:
         return a
 
 
-def make_controller(policy: str, env: Any, *, mode: str | None = None) -> Controller:
-    """``expert`` (the task's scripted expert) or a policy checkpoint directory (``load_policy``) run
-    through the chunk executor; sizes checked against ``env.spec``."""
+def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None) -> Controller:
+    """``expert`` (the task's scripted expert) or a policy checkpoint directory (``load_policy`` on
+    ``device``, default CPU) run through the chunk executor; sizes checked against ``env.spec``."""
     if policy == "expert":
         return ExpertController(env)
     from .checkpoint import load_policy
 
-    ctrl = PolicyController(load_policy(policy), mode=mode, name=Path(policy).name)
+    ctrl = PolicyController(load_policy(policy, device=device), mode=mode, name=Path(policy).name)
     ctrl.check(env.spec)
     return ctrl

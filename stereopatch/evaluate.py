@@ -118,6 +118,7 @@ class Campaign:
     seed: int = 1000
     env_kw: dict[str, Any] = field(default_factory=dict)
     record: str | None = None
+    device: str = "cpu"  # where the policy runs (not part of the identity: a resume may move it)
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -140,7 +141,7 @@ class EpisodeRunner:
         self.campaign, self.overwrite_record = campaign, overwrite_record
         self.env = make_env(campaign.task, **campaign.env_kw)
         try:
-            self.ctrl = make_controller(campaign.policy, self.env)
+            self.ctrl = make_controller(campaign.policy, self.env, device=campaign.device)
         except BaseException:
             self.env.close()
             raise
@@ -337,7 +338,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
              workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
              markdown: str | None = None, record: str | None = None, results: str | None = None,
              resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
-             quiet: bool = False) -> int:
+             device: str = "auto", quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -361,12 +362,16 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         resume: continue the campaign in the results file, running only the episodes it lacks (same policy, task, seed, episodes required).
         report_only: only write the report (--json, --markdown, printed table) from this results file (or an older summary JSON); runs nothing.
         ray_address: run the episodes as tasks on this Ray cluster (HOST:PORT; ``local`` starts one on 127.0.0.1) instead of --workers processes; results are the same.
+        device: where the policy runs: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one; each worker loads its own copy there).
         quiet: no progress bar.
     """
     try:
         if report_only:
             summary = campaign_summary(read_results(report_only))
         else:
+            from .device import resolve_device
+
+            dev = str(resolve_device(device))  # an unavailable device is refused before anything runs
             if policy is None:
                 raise SystemExit("eval: --policy is required (a checkpoint directory or 'expert'), "
                                  "unless --report-only FILE is given")
@@ -374,7 +379,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
                 raise SystemExit(f"eval: policy {policy!r} is neither 'expert' nor a checkpoint directory")
             if episodes <= 0:
                 raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
-            campaign = Campaign(policy, task, episodes, seed, {}, record)
+            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev)
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:
                 print(f"eval: results file {path}", file=sys.stderr)

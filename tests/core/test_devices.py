@@ -87,6 +87,13 @@ COMMANDS = [
     (_workbench, ["depth-edit", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["deletion", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["serve", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["attention", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["saliency", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["support", "--policy", "/nonexistent", "--episodes", "/nonexistent", "--box", "0", "0", "1", "1"]),
+    (_workbench, ["swap", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["profile", "--policy", "/nonexistent"]),
+    (_stereopatch, ["eval", "--policy", "/nonexistent", "--episodes", "2"]),
+    (_workbench, ["rollout", "--policy", "/nonexistent"]),
 ]
 
 
@@ -106,3 +113,39 @@ def test_every_command_documents_device(run, argv, capsys):
     assert ei.value.code == 0
     out = capsys.readouterr().out
     assert "--device" in out and "cuda:N" in out
+
+
+# commands that take no --device, each with the reason; every other command must take one
+NO_DEVICE = {
+    "stereopatch presets": "prints configurations",
+    "stereopatch collect": "runs the scripted experts in the simulator (no policy)",
+    "stereopatch episodes info": "reads episode files",
+    "stereopatch import": "converts files",
+    "stereopatch export": "converts files",
+    "stereopatch checkpoint info": "reads a checkpoint's files without building the model",
+    "stereopatch study status": "reads a study folder",
+    "stereopatch study report": "reads a study folder",
+    "stereopatch study run": "each cell is placed by its resources: a training cell given a GPU trains on cuda",
+    "stereopatch study positions": "replays evaluation episodes on the CPU at one thread, as the campaign it mirrors",
+    "stereopatch task-check": "linear probes on the compact preset's frozen features (CPU)",
+    "workbench version": "prints versions",
+    "workbench demo": "the compact preset's one-frame demo (CPU)",
+    "workbench bridge": "serves a robot driver; the policy runs on the other side (workbench rollout --device)",
+}
+
+
+def _leaves(table, prefix=()):
+    for k, v in table.items():
+        yield from _leaves(v, prefix + (k,)) if isinstance(v, dict) else [" ".join(prefix + (k,))]
+
+
+def test_every_command_is_classified_and_model_commands_take_device():
+    """A new command fails this until it either takes --device (and refuses a missing one) or is
+    listed above with the reason it needs none."""
+    from stereopatch.cli import COMMANDS as S
+    from workbench.cli import COMMANDS as W
+
+    every = {f"stereopatch {c}" for c in _leaves(S)} | {f"workbench {c}" for c in _leaves(W)}
+    checked = {f"{'stereopatch' if run is _stereopatch else 'workbench'} {argv[0]}" for run, argv in COMMANDS}
+    assert not set(NO_DEVICE) - every, "listed commands that do not exist"
+    assert every - set(NO_DEVICE) == checked, "commands neither checked for --device nor listed in NO_DEVICE"

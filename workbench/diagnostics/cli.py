@@ -54,13 +54,16 @@ def _guarded(name: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
 # loading
 
 
-def _load_policy(path: str):
+def _load_policy(path: str, device: str = "auto"):
+    """The policy on ``device``; an unavailable device is refused before any file is read."""
     from stereopatch.checkpoint import load_policy
+    from stereopatch.device import resolve_device
 
+    dev = resolve_device(device)
     p = Path(path)
     if not p.exists():
         raise DiagnosticsInputError(f"policy checkpoint {path!r} does not exist")
-    return load_policy(p)
+    return load_policy(p, device=dev)
 
 
 def _episodes(root: str) -> list[tuple[str, Path]]:
@@ -156,7 +159,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
               col: Optional[int] = None, u: Optional[float] = None, v: Optional[float] = None,
               maps: bool = False, points: bool = False, block: int = 0, head: Optional[int] = None,
               cache_dir: Optional[str] = None, feature_cache: bool = True,
-              json: bool = False) -> int:  # noqa: A002 - the flag is --json
+              device: str = "auto", json: bool = False) -> int:  # noqa: A002 - the flag is --json
     """Cross-attention of one RGB patch of a frame: per block and head, the map over depth cells and
     its statistics (normalised entropy, mean distance in cells, mass on the same cell and on its 3x3
     neighbourhood).
@@ -176,13 +179,14 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
         head: head for --points (default: mean over heads).
         cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
         feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
     from stereopatch.geometry import pixel_to_cell
 
     from .engine import frame_tokens
 
-    pol = _load_policy(policy)
+    pol = _load_policy(policy, device)
     ep = _select_episode(episodes, episode)
     obs = _frame(ep, frame)
     _check_policy_frame(pol, obs, "attention")
@@ -239,7 +243,7 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
              units: Literal["normalized", "raw"] = "normalized", seed: int = 0, steps: Optional[int] = None,
              top: int = 5, maps: bool = False, save: Optional[str] = None,
              upsample: Literal["bilinear", "nearest"] = "bilinear", cache_dir: Optional[str] = None,
-             feature_cache: bool = True, json: bool = False) -> int:  # noqa: A002
+             feature_cache: bool = True, device: str = "auto", json: bool = False) -> int:  # noqa: A002
     """Action-response saliency s_i = || u_i * grad_u_i (0.5 ||A_hat||_F^2) ||_1 of every T_sp and wrist
     token of a frame (one backward pass; DP through the fixed-noise DDIM chain).
 
@@ -257,13 +261,14 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
         upsample: how --save brings grid maps to image size.
         cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
         feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
     import numpy as np
 
     from .engine import frame_saliency
 
-    pol = _load_policy(policy)
+    pol = _load_policy(policy, device)
     ep = _select_episode(episodes, episode)
     obs = _frame(ep, frame)
     _check_policy_frame(pol, obs, "saliency")
@@ -299,7 +304,7 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
 def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: int = 0,
             box: Optional[tuple[float, float, float, float]] = None, mask: Optional[str] = None,
             k: float = 3.0, ring: int = 1, seed: int = 0, maps: bool = False, cache_dir: Optional[str] = None,
-            feature_cache: bool = True, json: bool = False) -> int:  # noqa: A002
+            feature_cache: bool = True, device: str = "auto", json: bool = False) -> int:  # noqa: A002
     """Patch-grid support of a target region: nominal footprint rho = |Omega| H_p W_p / (H W) cells,
     per-cell coverage, and N_eff = target cells whose saliency exceeds median + k * MAD of a ring of
     background cells. Several --policy folders (e.g. grids 10x20, 20x40, 30x60) compare on one frame.
@@ -317,12 +322,16 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
         maps: include coverage, response and hot-cell maps in the JSON.
         cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
         feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
     import numpy as np
 
     from .support import compare_support
 
+    from stereopatch.device import resolve_device
+
+    resolve_device(device)  # an unavailable device is refused before any file is read
     if (box is None) == (mask is None):
         raise DiagnosticsInputError("give the target as --box U0 V0 U1 V1 or as --mask FILE.npy (exactly one)")
     ep = _select_episode(episodes, episode)
@@ -346,7 +355,7 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
         region = region.astype(bool)
     pols = {}
     for i, p in enumerate(policy):
-        pol = _load_policy(p)
+        pol = _load_policy(p, device)
         _check_policy_frame(pol, obs, f"support ({p})")
         _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
         pols[p if p not in pols else f"{p}#{i + 1}"] = pol
@@ -383,7 +392,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
          max_pairs: int = 256, k: int = 10, units: Literal["normalized", "raw"] = "normalized",
          seed: int = 0, steps: Optional[int] = None, chunk_pairs: int = 32, n_boot: int = 2000,
          per_pair: bool = False, cache_dir: Optional[str] = None, feature_cache: bool = True,
-         json: bool = False) -> int:  # noqa: A002
+         device: str = "auto", json: bool = False) -> int:  # noqa: A002
     """RGB / depth input swaps: d_depth = RMS(A(I, Z') - A(I, Z)), d_rgb = RMS(A(I', Z) - A(I, Z)) over the
     first k actions with wrist view and state fixed, and d_depth / d_rgb; one batched pass over all pairs.
 
@@ -412,17 +421,21 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         per_pair: include every pair's deltas in the output.
         cache_dir: feature-cache root to read stored frozen features from (default: $STEREOPATCH_FEATURE_CACHE or ~/.cache/stereopatch/features).
         feature_cache: read stored frozen features (--no-feature-cache: run the encoders on every frame).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
     from .engine import noise_fn, predict_fn
     from .pairing import load_pairs, plan_stack_pairs
     from .swaps import SwapPair, summarize, swap_deltas
 
+    from stereopatch.device import resolve_device
+
+    resolve_device(device)  # an unavailable device is refused before the arguments' files are checked
     modes = sum([auto, pairs is not None, donor_episode is not None])
     if modes != 1:
         raise DiagnosticsInputError("choose the pairs: --auto, --pairs FILE, or --donor-episode (with --episode, "
                                     "--frame, --donor-frame) — exactly one")
-    pol = _load_policy(policy)
+    pol = _load_policy(policy, device)
     swap_pairs: list[SwapPair] = []
     served: list[tuple[Any, int, Any]] = []  # (episode, frame, observation) of every pair, for the feature cache
     planned: list[dict[str, Any]] = []
@@ -499,7 +512,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
 def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", frame: int = 0, reps: int = 30,
             warmup: int = 5, hz: float = 30.0, dp_steps: tuple[int, ...] = (), stereo: bool = True,
             stereo_baseline: Optional[float] = None, threads: Optional[int] = None,
-            json: bool = False) -> int:  # noqa: A002
+            device: str = "auto", json: bool = False) -> int:  # noqa: A002
     """Warm batch-1 latency per stage (stereo depth, RGB encoder, depth encoder, fusion, wrist, head; DP
     per DDIM step count), p50/p95, serial sums and the headroom against a control rate.
 
@@ -515,6 +528,7 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
         stereo: time OpenCV stereo depth on the frame's stereo pair when it has one.
         stereo_baseline: stereo baseline in metres (default: the frame's, else 0.06).
         threads: torch CPU threads (default: torch's choice).
+        device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
     import numpy as np
@@ -530,7 +544,7 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
         raise DiagnosticsInputError(f"--hz must be positive, got {hz}")
     if threads:
         torch.set_num_threads(int(threads))
-    pol = _load_policy(policy)
+    pol = _load_policy(policy, device)
     if episodes is not None:
         ep = _select_episode(episodes, episode)
         obs = _frame(ep, frame)

@@ -36,7 +36,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-            depth_source: str = "rendered", quiet: bool = False) -> int:
+            depth_source: str = "rendered", device: str = "auto", quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
@@ -67,10 +67,15 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         depth_source: depth the policy sees and the recording keeps: ``rendered`` (the
             environment's own), ``sgbm`` (OpenCV on the stereo pair) or ``onnx:PATH`` (a stereo
             network exported to ONNX; docs/interop.md).
+        device: where the policy's inference runs (this side of a bridge): auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         quiet: no progress on stderr.
     """
+    from stereopatch.device import resolve_device
+
     from .controllers import make_controller
     from .recorder import RolloutRecorder
+
+    dev = resolve_device(device)  # an unavailable device is refused before anything connects
     from .runner import RunConfig, Runner
     from .safety import SafetyConfig
 
@@ -101,7 +106,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     ctrl = None
     try:
         try:
-            ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None)
+            ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev)
         except Exception as ex:
             raise SystemExit(f"rollout: {ex}") from None
         realtime = rate is None or rate > 0

@@ -153,7 +153,7 @@ class AsyncPolicyController:
                     self._cv.notify_all()
 
 
-def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync",
+def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync", device: Any = None,
                     rate_hz: float | None = None) -> Any:
     """``expert`` (the scripted expert) or a policy checkpoint directory (``load_policy``), run
     through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``)."""
@@ -162,12 +162,12 @@ def make_controller(policy: str, env: Any, *, mode: str | None = None, inference
     if inference == "sync":
         from stereopatch.controllers import make_controller as library_controller
 
-        return library_controller(policy, env, mode=mode)
+        return library_controller(policy, env, mode=mode, device=device)
     from pathlib import Path
 
     from stereopatch.checkpoint import load_policy
 
-    return policy_controller(load_policy(policy), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
+    return policy_controller(load_policy(policy, device=device), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
                              name=Path(policy).name)
 
 
