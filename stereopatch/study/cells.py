@@ -19,6 +19,7 @@ Stages are plain functions (no Ray in here): the runner wraps them in Ray tasks.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -169,16 +170,50 @@ def _tail_steps(log: Path, stop: threading.Event, total: int, progress: Progress
             pass
 
 
+TRAIN_LOCK_WAIT_S = 120.0  # how long a stage waits for another process still training the same run
+
+
+@contextlib.contextmanager
+def _training_lock(path: Path, what: str, wait_s: float = TRAIN_LOCK_WAIT_S) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` while training. A worker of a killed driver can go on for
+    a while (until it notices its cluster is gone); a resumed stage waits for it rather than
+    training the same run beside it, and gives up after ``wait_s`` naming the holder."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    f.seek(0)
+                    raise RuntimeError(f"{what}: another process is still training it ({f.read().strip() or 'unknown'}) "
+                                       f"after {wait_s:.0f} s") from None
+                time.sleep(0.2)
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        yield  # the lock goes with the file (and with the process, however it ends)
+
+
 def train_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None = None,
                 device: str | None = None, threads: int | None = None) -> dict[str, Any]:
     """Train the cell's policy with ``stereopatch train`` (its public entry point), continuing a
-    half-finished run from its checkpoint."""
+    half-finished run from its checkpoint. One process at a time trains a run (``_training_lock``)."""
+    root = Path(root)
+    out = train_dir(root, cell)
+    with _training_lock(out.parent / f".{out.name}.lock", f"cell {cell['name']}"):
+        return _train_stage(cell, root, out, progress, device, threads)
+
+
+def _train_stage(cell: dict[str, Any], root: Path, out: Path, progress: Progress | None,
+                 device: str | None, threads: int | None) -> dict[str, Any]:
     import inspect
 
     from ..train import train_cli
 
-    root = Path(root)
-    out = train_dir(root, cell)
     if (out / "done.json").is_file():
         return read_json(out / "done.json")
     resume = (out / "train_state.json").is_file()

@@ -174,7 +174,11 @@ def test_timeline_figure_gaps_for_frames_not_computed_and_marks():
     assert two["data"][2]["y"][1] == pytest.approx(0.03) and two["layout"]["yaxis2"]["title"]["text"] == "robot units"
 
 
-def test_the_timeline_shows_the_swaps_computed_for_this_episode(session):
+def test_the_timeline_shows_the_swaps_computed_for_this_episode(app_data):
+    from workbench.session import Session
+
+    # a session of its own: the shared one may already hold swaps other tests computed
+    session = Session(sorted(app_data["policies"].iterdir()), [app_data["stack"]], data_roots=[app_data["root"]])
     eids = session.episode_ids()
     assert session.cached_swap_deltas("tiny_sp", eids[0]) == {}
     out = session.swap("tiny_sp", (eids[0], 2), (eids[1], 0), k=3, units="raw")

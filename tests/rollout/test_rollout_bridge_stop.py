@@ -99,7 +99,7 @@ def test_pipelined_steps_then_stop_through_a_real_bridge(tmp_path):
 
 
 def test_an_observer_estop_latches_until_released_with_estop():
-    drv = SlowDriver(step_s=0.2)
+    drv = SlowDriver(step_s=1.0)  # the e-stop must arrive while step 10 runs, also on a loaded machine
     with BridgeServer(drv, deadman_s=5.0) as srv, RawBridge(srv.url) as c, RawBridge(srv.url, role="observe") as o:
         c.call({"type": "reset", "id": 1})
         for m in steps(10, 4):

@@ -3,6 +3,7 @@ steps, two evaluation episodes): a raising stage is retried then reported with i
 killed with SIGKILL resumes without redoing finished cells (and continues a half-trained one from
 its checkpoint), Ray-distributed evaluation equals the serial one, the folder lock."""
 
+import contextlib
 import json
 import os
 import signal
@@ -98,6 +99,9 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "stereopatch.cli", "study", "run", str(spec), "--out", str(out),
            "--num-cpus", "1", "--quiet"]
+    import psutil
+
+    ours = {q.pid for q in psutil.Process().children(recursive=True)}
     p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     done_eval = out / "cells" / first["key"] / "eval.json"
     half = out / "train" / second["train_key"] / "train_state.json"
@@ -111,6 +115,13 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
         p.wait(timeout=30)
     finally:
         _kill_group(p)
+        # what the driver started in sessions of its own (Ray's processes) goes too: the test suite is
+        # a subreaper (tests/conftest.py), so they are below pytest, not below init
+        left = [q for q in psutil.Process().children(recursive=True) if q.pid not in ours]
+        for q in left:
+            with contextlib.suppress(psutil.Error):
+                q.kill()
+        psutil.wait_procs(left, timeout=30)
     assert not (out / "train" / second["train_key"] / "done.json").is_file()
     step_at_kill = read_json(half)["step"]
     assert 0 < step_at_kill < 200
@@ -185,3 +196,23 @@ def test_unreachable_ray_address_is_one_clear_line(tmp_path, capsys):
     rc = run(str(spec), str(tmp_path / "out"), ray_address=f"127.0.0.1:{free_port()}", quiet=True)
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("study run: cannot connect to the Ray cluster at '127.0.0.1:")
+
+
+def test_a_stage_waits_for_another_process_still_training_its_run(tmp_path):
+    """The training lock: a second holder waits, and gives up after its wait naming the holder."""
+    import fcntl
+
+    from stereopatch.study.cells import _training_lock
+
+    lock = tmp_path / ".run.lock"
+    with open(lock, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        f.write("pid 4242")
+        f.flush()
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match=r"cell c: another process is still training it \(pid 4242\) after 1 s"):
+            with _training_lock(lock, "cell c", wait_s=0.6):
+                pass
+        assert time.monotonic() - t0 >= 0.6
+    with _training_lock(lock, "cell c", wait_s=0.6):  # released: taken at once
+        assert lock.read_text() == f"pid {os.getpid()}"
