@@ -220,7 +220,7 @@ class RolloutPanel:
         for h in reversed(nodes):  # children first, then the layer
             try:
                 h.remove()
-            except Exception:
+            except Exception:  # noqa: BLE001 - already gone with its parent layer or a closed client: nothing to remove
                 pass
         self._path.clear()
         if self.bar.line.content:
