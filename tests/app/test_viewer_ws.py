@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
+import numpy as np
 import pytest
 from servers import Served
 
@@ -53,3 +54,93 @@ def test_viewer_frames_episodes_and_compare(app_data):
 
         md = asyncio.run(run())
         assert not any("**error:**" in c for c in md.values()), [c for c in md.values() if "error" in c]
+
+
+def test_attention_on_the_point_cloud(app_data):
+    """Each point of the 3-D cloud, as the browser receives it, has the colour of its depth cell's
+    weight alpha[l][h, p, cell] through the Attention tab's colour map and scale; toggling it off
+    removes it (the RGB cloud is back), and a control policy gets none."""
+    from app_toys import H, W, camera
+
+    from stereopatch.geometry import cell_depths, project
+    from workbench import imaging
+    from workbench.session import Session
+    from workbench.viewer import attention, scene3d
+    from workbench.viewer.app import ViewerApp
+
+    pols = app_data["policies"]
+    session = Session([pols / "tiny_sp", pols / "tiny_mlp"], [app_data["stack"]])
+    app = ViewerApp(session, port=0)
+    try:
+        url = f"ws://127.0.0.1:{app.port}"
+
+        async def run() -> None:
+            async with HeadlessViewer(url) as v:
+                await v.wait_markdown("ready t=", timeout=60)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=30)
+                (cv,) = app.clients.values()
+                st = cv.state
+                r, c = st.patch
+                grid = (4, 8)
+                p = r * grid[1] + c
+                alpha = session.analysis(st.policy, st.episode, st.frame).attention.alpha  # (L, heads, N_p, N_p)
+                hi = float(alpha[:, :, p, :].max())  # the shared scale: every block and head of this patch
+
+                def expected(weights: np.ndarray) -> np.ndarray:
+                    """The colour of every point of the cloud: its pixel (back through the camera), that
+                    pixel's cell, the cell's weight through viridis on [0, hi]."""
+                    pts, _ = v.cloud(scene3d.CLOUD_NODE)
+                    uv, z = project(pts.astype(np.float64), camera())
+                    u, vv = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+                    assert np.abs(uv - np.stack([u, vv], -1)).max() < 0.1 and (z > 0).all()  # float16 on the wire
+                    cell = (vv * grid[0] // H) * grid[1] + u * grid[1] // W
+                    return imaging.colormap(weights.reshape(-1)[cell][None, :], 0.0, hi, "viridis")[0]
+
+                def check(weights: np.ndarray) -> None:
+                    pts, cols = v.cloud(scene3d.CLOUD_NODE)
+                    base, _ = v.cloud("/world/points")
+                    np.testing.assert_array_equal(pts, base)  # the RGB cloud's points, which it hides
+                    assert v.clouds["/world/points"]["visible"] is False
+                    np.testing.assert_array_equal(cols, expected(weights))
+                    assert len(np.unique(cols, axis=0)) > 3  # the colours do vary over the cells
+
+                check(alpha[0, :, p, :].mean(0))  # block 0, mean over heads (the default)
+                # the three most attended cells with their weight and depth
+                mean0 = alpha[0, :, p, :].mean(0)
+                top = np.argsort(-mean0, kind="stable")[:3]
+                depth = cell_depths(session.observation(st.episode, st.frame).depth.astype(np.float64), grid)
+                k = top[0]
+                row1 = f"| 1 | ({k // 8}, {k % 8}) | {float(mean0[k]):.4g} | {depth[k // 8, k % 8]:.3f} |"
+                await v.wait_markdown(row1, timeout=10)
+                # another block and head: the colours follow
+                await v.set("Highlight", "block 1, head 1")
+                await v.wait_markdown("block 1, head 1:", timeout=20)
+                await v.wait(lambda v: np.array_equal(v.cloud(scene3d.CLOUD_NODE)[1], expected(alpha[1, 1, p, :])),
+                             timeout=20)
+                check(alpha[1, 1, p, :])
+                # another frame: its points and its attention
+                t = 2 if st.frame != 2 else 1
+                await v.set("Frame", t)
+                await v.wait_markdown(f"ready t={t}", timeout=60)
+                alpha = session.analysis(st.policy, st.episode, t).attention.alpha
+                hi = float(alpha[:, :, p, :].max())
+                await v.wait(lambda v: np.array_equal(v.cloud(scene3d.CLOUD_NODE)[1], expected(alpha[1, 1, p, :])),
+                             timeout=20)
+                check(alpha[1, 1, p, :])
+                # off: the node is removed and the RGB cloud is visible again
+                await v.set(attention.CLOUD_LABEL, False)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is None, timeout=20)
+                assert v.clouds["/world/points"]["visible"] is True
+                await v.set(attention.CLOUD_LABEL, True)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=20)
+                check(alpha[1, 1, p, :])
+                # a control policy: no attention on the cloud, the checkbox disabled with a note
+                await v.set("Policy", "tiny_mlp")
+                await v.wait_markdown(attention.NO_CLOUD_NOTE, timeout=60)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is None, timeout=20)
+                assert v.clouds["/world/points"]["visible"] is True
+                assert v.value(attention.CLOUD_LABEL).get("disabled") is True
+
+        asyncio.run(run())
+    finally:
+        app.stop()

@@ -3,10 +3,14 @@ the depth cells (with a colour bar of the attention weight; one scale shared acr
 and the Compare tab's policies, each map its own, or fixed 0 to 1), the chosen block/head drawn over
 the RGB and depth images, head statistics (normalised entropy, mean distance, self and 3x3 mass,
 peak), the relative-bias maps and tables (plotly); the attended depth cells are highlighted in 3-D
-(scene3d)."""
+(scene3d), and with *Attention on the point cloud* every point of the 3-D cloud takes its depth cell's
+weight of the chosen block/head in the colours and on the scale of the picture over RGB and depth
+(:func:`highlight` is that one definition, for this panel and the scene); the three most attended
+cells are listed with their weight and depth."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +29,11 @@ SCALES = (SHARED, OWN, FIXED)
 ATT_UNIT = "attention weight (sums to 1)"
 OVER_LABEL = "Attention over the RGB and depth images (click to pick a patch)"
 OVER_SCALE, OVER_GAP, OVER_TOP = 2, 8, 18  # layout of that picture (the click mapping uses it)
+CMAP = "viridis"  # the attention weight's colour map: maps, the picture over RGB/depth, the point cloud
+CLOUD_LABEL = "Attention on the point cloud"
+CLOUD_NOTE = ("Each point of the 3-D cloud takes the weight of its depth cell (the cell its pixel lies in) "
+              "for the highlighted block/head, in the colours and on the scale of the picture above.")
+NO_CLOUD_NOTE = "This policy has no cross-attention: there is no attention to colour the point cloud with."
 
 
 def scale_range(mode: str, maps: list[np.ndarray]) -> tuple[float, float] | None:
@@ -39,10 +48,69 @@ def scale_range(mode: str, maps: list[np.ndarray]) -> tuple[float, float] | None
 
 def upsample_cells(m: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """A ``(H_p, W_p)`` cell map as an ``(H, W)`` image (each pixel its cell's value)."""
-    H, W = hw
-    rows = np.minimum((np.arange(H) * m.shape[0]) // H, m.shape[0] - 1)
-    cols = np.minimum((np.arange(W) * m.shape[1]) // W, m.shape[1] - 1)
+    rows, cols = pixel_cells(np.arange(hw[0]), np.arange(hw[1]), hw, m.shape)
     return m[rows][:, cols]
+
+
+def pixel_cells(v: np.ndarray, u: np.ndarray, hw: tuple[int, int], grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The cell ``(row, col)`` of integer pixels ``(u, v)`` of an ``hw`` image on ``grid``, as the
+    pictures of this panel draw cells: ``row = v H_p // H``, ``col = u W_p // W``."""
+    H, W = hw
+    rows = np.minimum((np.asarray(v, np.int64) * grid[0]) // H, grid[0] - 1)
+    cols = np.minimum((np.asarray(u, np.int64) * grid[1]) // W, grid[1] - 1)
+    return rows, cols
+
+
+@dataclass
+class Highlight:
+    """The attention the panel highlights: ``weights (H_p, W_p)`` of query patch ``patch`` over the
+    depth cells for ``block`` and ``head`` (None: the mean over the block's heads), drawn through
+    :data:`CMAP` from ``lo`` to ``hi`` (the colour bar of the picture over RGB and depth); ``vrange``
+    is the scale mode's range (None: each map its own)."""
+
+    patch: tuple[int, int]
+    grid: tuple[int, int]
+    block: int
+    head: int | None
+    weights: np.ndarray
+    lo: float
+    hi: float
+    vrange: tuple[float, float] | None
+    maps: np.ndarray  # (L, heads, H_p, W_p) of the patch
+
+    @property
+    def what(self) -> str:
+        return f"block {self.block}, " + (MEAN if self.head is None else f"head {self.head}")
+
+    def colors(self, weights: np.ndarray) -> np.ndarray:
+        """``weights (N,)`` as ``(N, 3) uint8`` colours of this highlight's colour bar."""
+        return imaging.colormap(np.asarray(weights, np.float64)[None, :], self.lo, self.hi, CMAP)[0]
+
+
+def highlight(v: "ClientViewer", st: "ViewState") -> Highlight | None:
+    """The highlighted attention of the selected patch for the client's state, or None (no analysis,
+    no cross-attention, no patch on the grid)."""
+    a = v.analysis
+    b = None if a is None else a.attention
+    patch = st.patch
+    if b is None or patch is None or not (0 <= patch[0] < b.grid[0] and 0 <= patch[1] < b.grid[1]):
+        return None
+    r, c = patch
+    own = b.maps(r, c)
+    maps = [own]
+    other = v.compare.analysis if st.compare and st.scale == SHARED else None
+    if other is not None and other.attention is not None and st.pixel is not None and v.obs is not None:
+        from stereopatch.geometry import pixel_to_cell
+
+        rr, cc = pixel_to_cell(st.pixel[0], st.pixel[1], v.obs.rgb.shape[:2], other.attention.grid)
+        maps.append(other.attention.maps(int(rr), int(cc)))  # one scale with the compared policy
+    vr = scale_range(st.scale, maps)
+    block = min(st.attn_block, b.blocks - 1)
+    head = None if st.attn_head is None else min(st.attn_head, b.heads - 1)
+    m = own[block].mean(0) if head is None else own[block, head]
+    lo, hi = vr if vr is not None else (0.0, max(float(m.max()), 1e-12))
+    return Highlight(patch=(r, c), grid=b.grid, block=block, head=head, weights=m, lo=float(lo), hi=float(hi),
+                     vrange=vr, maps=own)
 
 
 class AttentionPanel(Panel):
@@ -57,6 +125,11 @@ class AttentionPanel(Panel):
         self.sel = gui.add_dropdown("Highlight", ["block 0, " + MEAN], initial_value="block 0, " + MEAN)
         self.over = gui.add_image(BLANK, label=OVER_LABEL, format="png")  # exact colours of the bar
         v.pickable(OVER_LABEL, self._over_pixel)
+        self.cloud = gui.add_checkbox(CLOUD_LABEL, v.state.attn_cloud)
+        self.cloud_note = gui.add_markdown(CLOUD_NOTE)
+        self.top = gui.add_markdown("")
+        self._depth_key: tuple | None = None
+        self._depths: np.ndarray | None = None
         self.stats = gui.add_markdown("")
         self.bias = gui.add_image(BLANK, label="Relative-bias maps B[p, :]", format="png")
         self.tables = v.plots.add("Bias tables b_row / b_col", aspect=0.75)
@@ -73,6 +146,11 @@ class AttentionPanel(Panel):
                 return
             block, head = self._choices[i]
             v.update_state(attn_block=block, attn_head=head)
+            v.request("patch")
+
+        @self.cloud.on_update
+        def _(_) -> None:
+            v.update_state(attn_cloud=bool(self.cloud.value))
             v.request("patch")
 
         @self.scale.on_update
@@ -108,8 +186,12 @@ class AttentionPanel(Panel):
                                   "only StereoPatch fusion has attention maps.")
             self.maps.image = self.bias.image = self.over.image = BLANK
             v.plots.clear(self.tables)
-            self.stats.content = ""
+            self.stats.content = self.top.content = ""
+            self.cloud.disabled = True
+            self.cloud_note.content = NO_CLOUD_NOTE
             return
+        self.cloud.disabled = False
+        self.cloud_note.content = CLOUD_NOTE
         if part == "analysis":
             choices = [(l, None) for l in range(b.blocks)] + [(l, h) for l in range(b.blocks) for h in range(b.heads)]
             labels = [f"block {l}, {MEAN}" if h is None else f"block {l}, head {h}" for l, h in choices]
@@ -124,28 +206,20 @@ class AttentionPanel(Panel):
         if patch is None or not (0 <= patch[0] < b.grid[0] and 0 <= patch[1] < b.grid[1]):
             self.where.content = "No patch selected: click the RGB image (Images tab or the 3-D image plane)."
             self.maps.image = BLANK
-            self.stats.content = ""
+            self.stats.content = self.top.content = ""
             return
         r, c = patch
         pa = b.patch(r, c)
         labels = [f"block {l} head {h}" for l in range(b.blocks) for h in range(b.heads)]
-        maps = [pa.maps]
-        other = v.compare.analysis if st.compare and st.scale == SHARED else None
-        if other is not None and other.attention is not None and st.pixel is not None:
-            from stereopatch.geometry import pixel_to_cell
-
-            rr, cc = pixel_to_cell(st.pixel[0], st.pixel[1], v.obs.rgb.shape[:2], other.attention.grid)
-            maps.append(other.attention.maps(int(rr), int(cc)))  # one scale with the compared policy
-        vr = scale_range(st.scale, maps)
+        hl = highlight(v, st)
+        vr = hl.vrange
         cols = b.heads
         cell = max(2, (640 - (50 * cols if vr is None else 80)) // (cols * b.grid[1]))
         self.maps.image = imaging.mosaic(pa.maps.reshape(-1, *b.grid), labels, cell_px=cell, cols=cols,
                                          marker=(r, c), title=f"patch ({r}, {c}) -> depth cells", unit=ATT_UNIT,
                                          vrange=vr)
-        block = min(st.attn_block, b.blocks - 1)
-        m = pa.maps[block].mean(0) if st.attn_head is None else pa.maps[block, min(st.attn_head, b.heads - 1)]
-        self.over.image = self.overlay_picture(v.obs, m, vr, f"block {block}, " + (
-            MEAN if st.attn_head is None else f"head {st.attn_head}"), (r, c), b.grid)
+        self.over.image = self.overlay_picture(v.obs, hl.weights, vr, hl.what, (r, c), b.grid)
+        self.top.content = self.top_cells(v, st, hl)
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
             self.bias.image = imaging.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
                                              cell_px=max(2, (620 - 80) // (b.blocks * b.grid[1])), cols=b.blocks,
@@ -157,6 +231,29 @@ class AttentionPanel(Panel):
             "\n\nentropy normalised (1 = uniform); dist = mean attention distance in cells"
         px = f" at pixel ({st.pixel[0]:.0f}, {st.pixel[1]:.0f})" if st.pixel else ""
         self.where.content = f"RGB patch **({r}, {c})**{px} on the {b.grid[0]}x{b.grid[1]} grid, frame {st.frame}."
+
+    def cell_depths(self, v: "ClientViewer", st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
+        """Median valid depth (metres, camera z) of every depth cell of the frame (NaN: none valid)."""
+        key = (st.episode, st.frame, grid)
+        if self._depth_key != key or self._depths is None:
+            from stereopatch.geometry import cell_depths
+
+            self._depths = cell_depths(np.asarray(v.obs.depth, np.float64), grid)
+            self._depth_key = key
+        return self._depths
+
+    def top_cells(self, v: "ClientViewer", st: "ViewState", hl: Highlight, k: int = 3) -> str:
+        """The ``k`` most attended depth cells of the highlight, with weight and depth, as markdown."""
+        flat = hl.weights.ravel()
+        z = self.cell_depths(v, st, hl.grid)
+        rows = []
+        for i, j in enumerate(np.argsort(-flat, kind="stable")[:k]):
+            rr, cc = divmod(int(j), hl.grid[1])
+            d = float(z[rr, cc])
+            rows.append([i + 1, f"({rr}, {cc})", float(flat[j]), f"{d:.3f}" if np.isfinite(d) else "no valid depth"])
+        return (f"**Most attended depth cells** of patch ({hl.patch[0]}, {hl.patch[1]}), {hl.what}:\n\n"
+                + md_table(["#", "cell", "weight", "depth (m)"], rows)
+                + "\n\ndepth: the cell's median valid depth along the camera axis")
 
     @staticmethod
     def overlay_picture(obs, m: np.ndarray, vr: tuple[float, float] | None, what: str, patch: tuple[int, int],
@@ -173,15 +270,15 @@ class AttentionPanel(Panel):
                           * 200 + 30).astype(np.uint8)[..., None], 3, -1)
         pics = []
         for base in (obs.rgb, grey):
-            o = imaging.overlay(base, heat, 0.75, "viridis")
+            o = imaging.overlay(base, heat, 0.75, CMAP)
             pics.append(imaging.patch_grid(o, grid, scale=OVER_SCALE, highlight=patch))
         img = imaging.stacked(pics, axis=0, pad=OVER_GAP)[:-OVER_GAP]
         lab = np.full((OVER_TOP, img.shape[1], 3), 255, np.uint8)
         imaging.text(lab, f"{what}: over RGB (top), over depth (bottom; grey, near = light)", (2, 13), 0.42)
-        return imaging.with_colorbar(np.concatenate([lab, img], 0), lo, hi, "viridis", ATT_UNIT)
+        return imaging.with_colorbar(np.concatenate([lab, img], 0), lo, hi, CMAP, ATT_UNIT)
 
     def empty(self, v: "ClientViewer") -> None:
         self._tables_key = self._bias_key = None
         self.maps.image = self.bias.image = self.over.image = BLANK
         v.plots.clear(self.tables)
-        self.stats.content = ""
+        self.stats.content = self.top.content = ""

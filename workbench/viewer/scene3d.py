@@ -1,6 +1,10 @@
 """The 3-D scene: RGB-coloured point cloud, reference camera frustum with the clickable image plane,
 gripper pose, predicted action chunk(s) against the demonstrated trajectory (polylines), world axes
-and table, and the depth cells the clicked patch attends to.
+and table, and the depth cells the clicked patch attends to. With the Attention tab's *Attention on
+the point cloud*, the cloud itself is drawn in attention colours (``/world/attention_cloud``, in
+place of the RGB-coloured ``/world/points``): each point the weight of the depth cell its pixel lies
+in, for the highlighted block/head, through the colour map and scale of that tab
+(``attention.highlight``).
 
 Clicks on the image plane become pixels (``picking.pixel_from_ray``) and go to the attention panel
 (query patch) or the support panel (box corners), depending on the click mode.
@@ -12,11 +16,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stereopatch.geometry import pixel_to_cell
+from stereopatch.geometry import pixel_to_cell, valid_depth
 from stereopatch.pointcloud import observation_points
 
 from .. import imaging
 from ..episodes import xyz_dims
+from . import attention
 from .panel import Panel
 from .picking import camera_view, image_plane, pixel_from_ray, quat_wxyz_from_matrix
 
@@ -32,6 +37,7 @@ OVERVIEW_LOOK_AT = (-0.03 + 0.17, 0.0 + 0.14, 0.06)
 PRED = (255, 120, 0)
 DEMO = (0, 170, 60)
 COMP = (150, 60, 220)
+CLOUD_NODE = "/world/attention_cloud"
 
 
 def add_shared_scene(scene: Any) -> None:
@@ -84,6 +90,9 @@ class ScenePanel(Panel):
                                          thickness=0.003, visible=False)
         self.att = sc.add_point_cloud("/world/attention", np.zeros((1, 3), np.float32), (255, 0, 255),
                                       point_size=0.008, point_shape="circle", visible=False)
+        self.att_cloud: Any = None  # the attention-coloured point cloud (None: not drawn)
+        self._cloud_pts: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]] | None = None  # points, v, u, hw
+        self._cloud_stale = True  # the frame's points changed since att_cloud was made
         self._episode_actions: dict[str, np.ndarray] = {}
         self._camera = None
 
@@ -111,6 +120,8 @@ class ScenePanel(Panel):
         @self.point_size.on_update
         def _(_) -> None:
             self.points.point_size = float(self.point_size.value) / 1000.0
+            if self.att_cloud is not None:
+                self.att_cloud.point_size = self.points.point_size
 
         @self.show_att.on_update
         def _(_) -> None:
@@ -174,12 +185,19 @@ class ScenePanel(Panel):
         self._camera = cam
         if cam is None:
             self.points.visible = self.image.visible = self.frustum.visible = False
+            self._cloud_pts, self._cloud_stale = None, True
             self.hint.content = "This episode is **uncalibrated**: no point cloud and no clickable image plane."
         else:
-            pts, cols = observation_points(obs, stride=int(self.stride.value))
+            stride = int(self.stride.value)
+            pts, cols = observation_points(obs, stride=stride)
             self.points.points = pts if len(pts) else np.zeros((1, 3), np.float32)
             self.points.colors = cols if len(cols) else np.zeros((1, 3), np.uint8)
-            self.points.visible = len(pts) > 0
+            self.points.visible = len(pts) > 0 and self.att_cloud is None
+            # the pixel of every point (observation_points keeps the valid pixels of the strided grid,
+            # row-major): the attention colours look their cells up from it
+            vs, us = np.nonzero(valid_depth(np.asarray(obs.depth)[::stride, ::stride]))
+            self._cloud_pts = (pts, vs * stride, us * stride, tuple(np.asarray(obs.depth).shape[:2]))
+            self._cloud_stale = True
             T = cam.T_world_from_cam
             self.cam.wxyz = quat_wxyz_from_matrix(T[:3, :3])
             self.cam.position = T[:3, 3]
@@ -231,6 +249,7 @@ class ScenePanel(Panel):
             pts.visible = True
 
     def _draw_attention(self, v: "ClientViewer", st: "ViewState") -> None:
+        self._draw_cloud(v, st)
         a = v.analysis
         if (a is None or a.attention is None or st.patch is None or not a.attention.has_points
                 or not self.show_att.value):
@@ -253,7 +272,31 @@ class ScenePanel(Panel):
         self.att.colors = cols
         self.att.visible = bool(keep.any())
 
+    def _draw_cloud(self, v: "ClientViewer", st: "ViewState") -> None:
+        """The point cloud in the colours of the highlighted attention, or the RGB cloud again."""
+        hl = attention.highlight(v, st) if st.attn_cloud else None
+        if hl is None or self._cloud_pts is None or not len(self._cloud_pts[0]):
+            self._remove_cloud()
+            return
+        pts, vs, us, hw = self._cloud_pts
+        rows, cols = attention.pixel_cells(vs, us, hw, hl.grid)
+        colors = hl.colors(hl.weights[rows, cols])
+        if self.att_cloud is None or self._cloud_stale:  # new points: one message with points and colours
+            self.att_cloud = self.v.scene.add_point_cloud(CLOUD_NODE, pts, colors, point_size=self.points.point_size,
+                                                          point_shape="square")
+            self._cloud_stale = False
+        else:
+            self.att_cloud.colors = colors
+        self.points.visible = False
+
+    def _remove_cloud(self) -> None:
+        if self.att_cloud is not None:
+            self.att_cloud.remove()
+            self.att_cloud = None
+        self.points.visible = self._cloud_pts is not None and len(self._cloud_pts[0]) > 0
+
     def empty(self, v: "ClientViewer") -> None:
+        self._remove_cloud()
         for h in (self.points, self.pred, self.pred_pts, self.comp, self.att, self.demo, self.demo_all):
             h.visible = False
 

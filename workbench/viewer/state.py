@@ -11,7 +11,8 @@ class ViewState:
     """Selection of one client. ``patch`` is the query RGB patch (row, col) on the primary policy's
     grid; ``box`` the support target (u0, v0, u1, v1) in image pixels (edges); ``pending_corner``
     the first click of a box being drawn; ``attn_block`` / ``attn_head`` select which attention the
-    3-D highlight shows (head None = mean over heads). ``pixel`` is the reference-image pixel the patch
+    3-D highlight shows (head None = mean over heads), ``attn_cloud`` whether it colours the point
+    cloud. ``pixel`` is the reference-image pixel the patch
 was picked at (or its centre): a switch to another grid over the same image size keeps the pixel
 and picks that grid's cell; anything else resets the selection and says so in ``selection_note``."""
 
@@ -24,6 +25,7 @@ and picks that grid's cell; anything else resets the selection and says so in ``
     selection_note: str = ""  # why the selection is what it is (carried over, reset) after a switch
     attn_block: int = 0
     attn_head: int | None = None
+    attn_cloud: bool = True  # the highlighted attention coloured onto the 3-D point cloud (Attention tab)
     scale: str = "shared: heads, blocks, policies"  # colour scale of attention maps (attention.SCALES)
     box: tuple[float, float, float, float] | None = None
     pending_corner: tuple[float, float] | None = None

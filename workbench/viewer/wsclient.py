@@ -1,7 +1,7 @@
 """A headless viewer client that speaks viser's websocket protocol like the browser does (for the
 benchmark and tests): it registers with a camera message, decodes the server's frames (zstd msgpack
-+ binary buffers), tracks GUI elements by label and markdown contents by uuid, and sends GUI value
-updates the way a slider drag does."""
++ binary buffers), tracks GUI elements by label and markdown contents by uuid, the point clouds of
+the 3-D scene by node name, and sends GUI value updates the way a slider drag does."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import time
 from typing import Any
 
 import msgspec
+import numpy as np
 import viser
 import zstandard
 from websockets.asyncio.client import connect
@@ -24,6 +25,8 @@ class HeadlessViewer:
         self.markdown: dict[str, str] = {}  # uuid -> content
         self.html: dict[str, str] = {}  # uuid -> content of HTML elements
         self.html_log: list[tuple[float, str]] | None = None  # set to [] to record (wall time, content) of HTML updates
+        self.clouds: dict[str, dict[str, Any]] = {}  # scene node name -> props of a point cloud (updates merged)
+        self.gui_props: dict[str, dict[str, Any]] = {}  # uuid -> GUI element props (updates merged)
         self._changed = asyncio.Event()
         self._zstd = zstandard.ZstdDecompressor()
         self._ws: Any = None
@@ -50,8 +53,25 @@ class HeadlessViewer:
     def _decode(self, raw: bytes) -> list[dict]:
         n_inner = int.from_bytes(raw[0:8], "little")
         n_comp = int.from_bytes(raw[8:16], "little")
-        inner = self._zstd.decompress(raw[16:16 + n_comp], max_output_size=n_inner)
-        return list(msgspec.msgpack.decode(inner)["messages"])
+        inner = msgspec.msgpack.decode(self._zstd.decompress(raw[16:16 + n_comp], max_output_size=n_inner))
+        # numpy arrays travel as raw buffers after the msgpack (each 8-byte aligned), referenced by
+        # {"__binary_index": i, "dtype": ...} placeholders: put the arrays back in their place
+        bufs, off = [], 16 + n_comp
+        for n in inner.get("binaryBufferLengths") or ():
+            off += (8 - off % 8) % 8
+            bufs.append(raw[off:off + n])
+            off += n
+
+        def fill(x: Any) -> Any:
+            if isinstance(x, dict):
+                if "__binary_index" in x and "dtype" in x:
+                    return np.frombuffer(bufs[x["__binary_index"]], np.dtype(x["dtype"]))
+                return {k: fill(v) for k, v in x.items()}
+            if isinstance(x, list):
+                return [fill(v) for v in x]
+            return x
+
+        return [fill(m) for m in inner["messages"]] if bufs else list(inner["messages"])
 
     async def _recv(self) -> None:
         async for raw in self._ws:
@@ -64,6 +84,10 @@ class HeadlessViewer:
                 props = m.get("props") or {}
                 if t.startswith("Gui") and t.endswith("Message") and "label" in props:
                     self.labels.setdefault(props["label"], m["uuid"])
+                    self.gui_props[m["uuid"]] = dict(props)
+                elif t == "GuiUpdateMessage" and m.get("uuid") in self.gui_props:
+                    self.gui_props[m["uuid"]].update(m.get("updates") or {})
+                self._track_scene(t, m, props)
                 if t == "GuiHtmlMessage":
                     self.html[m["uuid"]] = props.get("content", "")
                 elif t == "GuiUpdateMessage" and "content" in (m.get("updates") or {}) and m["uuid"] in self.html:
@@ -78,6 +102,33 @@ class HeadlessViewer:
                         if self.log is not None:
                             self.log.append((time.monotonic(), m["updates"]["_markdown"]))
             self._changed.set()
+
+    def _track_scene(self, t: str, m: dict, props: dict) -> None:
+        name = m.get("name")
+        if t == "PointCloudMessage":
+            self.clouds[name] = {**props, "visible": True}
+        elif name not in self.clouds:
+            return
+        elif t == "SceneNodeUpdateMessage":
+            self.clouds[name].update(m.get("updates") or {})
+        elif t == "SetSceneNodeVisibilityMessage":
+            self.clouds[name]["visible"] = bool(m.get("visible"))
+        elif t == "RemoveSceneNodeMessage":
+            del self.clouds[name]
+
+    def cloud(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The points ``(N, 3) float32`` and colours ``(N, 3) uint8`` of the point cloud ``name`` as the
+        browser holds them (None: no such node, or removed)."""
+        c = self.clouds.get(name)
+        if c is None:
+            return None
+        pts = np.asarray(c["points"]).reshape(-1, 3).astype(np.float32)
+        col = np.asarray(c["colors"], np.uint8).reshape(-1)
+        return pts, (np.tile(col, (len(pts), 1)) if col.size == 3 else col.reshape(-1, 3))
+
+    def value(self, label: str) -> Any:
+        """The last known props of the GUI element labelled ``label`` (value, disabled, ...)."""
+        return self.gui_props.get(self.labels.get(label, ""), {})
 
     async def wait(self, predicate: Any, timeout: float = 30.0) -> float:
         """Wait until ``predicate(self)`` holds; returns the monotonic time it first held."""
