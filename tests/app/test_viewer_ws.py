@@ -58,8 +58,9 @@ def test_viewer_frames_episodes_and_compare(app_data):
 
 def test_attention_on_the_point_cloud(app_data):
     """Each point of the 3-D cloud, as the browser receives it, has the colour of its depth cell's
-    weight alpha[l][h, p, cell] through the Attention tab's colour map and scale; toggling it off
-    removes it (the RGB cloud is back), and a control policy gets none."""
+    weight alpha[l][h, p, cell] through the Attention tab's colour map and scale, following the chosen
+    block/head and the frame; the top-3 readout lists the most attended cells with weight and depth;
+    toggling it off removes it (the RGB cloud is back), and a control policy gets none."""
     from app_toys import H, W, camera
 
     from stereopatch.geometry import cell_depths, project
@@ -67,6 +68,7 @@ def test_attention_on_the_point_cloud(app_data):
     from workbench.session import Session
     from workbench.viewer import attention, scene3d
     from workbench.viewer.app import ViewerApp
+    from workbench.viewer.state import ViewState
 
     pols = app_data["policies"]
     session = Session([pols / "tiny_sp", pols / "tiny_mlp"], [app_data["stack"]])
@@ -79,7 +81,7 @@ def test_attention_on_the_point_cloud(app_data):
                 await v.wait_markdown("ready t=", timeout=60)
                 await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=30)
                 (cv,) = app.clients.values()
-                st = cv.state
+                st = ViewState(**vars(cv.state))  # what it opened on (the live state changes below)
                 r, c = st.patch
                 grid = (4, 8)
                 p = r * grid[1] + c

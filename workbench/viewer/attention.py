@@ -52,7 +52,8 @@ def upsample_cells(m: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return m[rows][:, cols]
 
 
-def pixel_cells(v: np.ndarray, u: np.ndarray, hw: tuple[int, int], grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def pixel_cells(v: np.ndarray, u: np.ndarray, hw: tuple[int, int],
+                grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """The cell ``(row, col)`` of integer pixels ``(u, v)`` of an ``hw`` image on ``grid``, as the
     pictures of this panel draw cells: ``row = v H_p // H``, ``col = u W_p // W``."""
     H, W = hw
