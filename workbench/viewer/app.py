@@ -62,30 +62,32 @@ class ClientViewer:
         self.controls = controls.ControlsPanel(self)
         self.live_bar = rollout_panel.LiveBar(self.gui, order=self.controls.status.order)  # live status, e-stop
         tabs = self.gui.add_tab_group()
-        with tabs.add_tab("Images"):
+        with self._tab(tabs, "Images"):
             self.images = images.ImagesPanel(self)
-        with tabs.add_tab("Attention"):
+        with self._tab(tabs, "Attention"):
             self.attention = attention.AttentionPanel(self)
-        with tabs.add_tab("Timeline"):
+        with self._tab(tabs, "Timeline"):
             self.timeline = timeline.TimelinePanel(self)
-        with tabs.add_tab("Swaps"):
+        with self._tab(tabs, "Swaps"):
             self.swaps = swaps.SwapsPanel(self)
-        with tabs.add_tab("Probes"):  # depth edit and deletion curves (workbench/viewer/probes.py)
+        with self._tab(tabs, "Probes"):  # depth edit and deletion curves (workbench/viewer/probes.py)
             self.probes = probes.ProbesPanel(self)
-        with tabs.add_tab("Saliency"):
+        with self._tab(tabs, "Saliency"):
             self.saliency = saliency.SaliencyPanel(self)
-        with tabs.add_tab("Support"):
+        with self._tab(tabs, "Support"):
             self.support = support.SupportPanel(self)
-        with tabs.add_tab("Latency"):
+        with self._tab(tabs, "Latency"):
             self.latency = latency.LatencyPanel(self)
-        with tabs.add_tab("Compare"):
+        with self._tab(tabs, "Compare"):
             self.compare = compare.ComparePanel(self)
-        with tabs.add_tab("Data"):
+        with self._tab(tabs, "Data"):
             self.data = data.DataPanel(self)
-        with tabs.add_tab("Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py)
+        with self._tab(tabs, "Rollout"):  # live rollouts (workbench/viewer/rollout_panel.py)
             self.rollout = rollout_panel.RolloutPanel(self)
-        with tabs.add_tab("Studies"):  # study tables, plots, a cell's episodes (workbench/viewer/studies.py)
+        with self._tab(tabs, "Studies"):  # study tables, plots, a cell's episodes (workbench/viewer/studies.py)
             self.studies = studies.StudiesPanel(self)
+        self.plots.building = None
+        self.plots.open_tab("Images")  # the tab the browser shows first
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
                        self.compare, self.swaps, self.probes, self.latency, self.data, self.timeline]
@@ -93,6 +95,12 @@ class ClientViewer:
         self._thread = threading.Thread(target=self._loop, name=f"viewer-client-{client.client_id}", daemon=True)
         self._thread.start()
         self.request("lists", "episode")
+
+    def _tab(self, tabs: Any, name: str) -> Any:
+        """Tab ``name`` of ``tabs`` as the GUI context; its plots are added when it is first shown."""
+        tab = tabs.add_tab(name)
+        self.plots.building = (name, tab)
+        return tab
 
     # -- clicks on GUI images and plots (workbench/viewer/relay.py) -------------------------------
 
@@ -119,6 +127,9 @@ class ClientViewer:
         self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
 
     def on_pick(self, pick: relay.Pick) -> None:
+        if pick.what.startswith("tab:"):  # the browser shows another tab: its plots are drawn now
+            self.plots.open_tab(pick.what[4:])
+            return
         if pick.what.startswith("plot:"):
             fn = self.plot_clicks.get(pick.what[5:])
             if fn is not None:

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Sequence
+import threading
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -279,39 +280,104 @@ def latency_figure(budgets: list[dict]) -> Figure:
     return fig
 
 
+class LazyPlot:
+    """A plot of a tab that the browser has not shown yet: its place (tab, order) is kept and the
+    plotly element is added when the tab first opens; ``pending`` is the latest figure (or the
+    function that builds it) not yet sent."""
+
+    def __init__(self, title: str, aspect: float, tab: str | None, tab_handle: Any, order: float):
+        self.title, self.aspect, self.tab, self.tab_handle, self.order = title, aspect, tab, tab_handle, order
+        self.handle: Any = None  # viser's GuiPlotlyHandle once added
+        self.pending: Any = None  # Figure | Callable[[], Figure] | None
+        self.sent: str | None = None  # the JSON of the figure last sent
+
+
 class Plots:
-    """Adds and fills the plotly elements of one client's GUI (``gui`` is the client's viser GUI)."""
+    """Adds and fills the plotly elements of one client's GUI (``gui`` is the client's viser GUI).
+
+    Plots in a tab are added to the page when that tab is first shown (:meth:`open_tab`, from the
+    browser's click relay), and only the shown tab's plots get their figures; the others keep the
+    latest one (not even built: a function) until their tab opens. The viewer's first draw sends no
+    plotly.js and no figure when it opens on a tab without plots. A figure is sent only when its JSON
+    differs from the one last sent."""
 
     def __init__(self, gui: Any):
         self.gui = gui
+        self.plots: list[LazyPlot] = []
+        self.current_tab: str | None = None  # the tab shown in the browser
+        self.building: tuple[str, Any] | None = None  # (name, tab handle) whose panel is being built
+        self._lock = threading.RLock()
 
-    def add(self, title: str, aspect: float = 0.6) -> Any:
-        """A plotly element showing an empty figure; ``aspect`` = height / width in the column."""
-        h = self.gui.add_plotly(empty(title), aspect=aspect, config=CONFIG)
-        h._wb_title = title
+    def add(self, title: str, aspect: float = 0.6) -> LazyPlot:
+        """A plot showing an empty figure; ``aspect`` = height / width in the column."""
+        from viser._gui_api import _apply_default_order  # viser 1.1.1 (pinned): the element order counter
+
+        tab, handle = self.building if self.building is not None else (None, None)
+        h = LazyPlot(title, aspect, tab, handle, _apply_default_order(None))
+        h.pending = empty(title)
+        with self._lock:
+            self.plots.append(h)
+            if tab is None or tab == self.current_tab:
+                self._realize(h)
         return h
 
+    def open_tab(self, name: str) -> None:
+        """The browser shows tab ``name``: its plots are added (the first time) and get their figures."""
+        with self._lock:
+            self.current_tab = name
+            for h in self.plots:
+                if h.tab == name:
+                    self._realize(h)
+
+    def _realize(self, h: LazyPlot) -> None:
+        fig, h.pending = h.pending, None
+        fig = None if fig is None else (fig() if callable(fig) else fig)
+        if h.handle is None:  # added with its current figure (one message, not an empty one first)
+            fig = fig if fig is not None else empty(h.title)
+            h._wb_aspect = max(0.2, fig.height / 700.0)
+            if h.tab_handle is not None:
+                with h.tab_handle:
+                    h.handle = self.gui.add_plotly(fig, aspect=h._wb_aspect, order=h.order, config=CONFIG)
+            else:
+                h.handle = self.gui.add_plotly(fig, aspect=h._wb_aspect, order=h.order, config=CONFIG)
+            h.sent = fig.to_json()
+            return
+        if fig is None:
+            return
+        self._aspect(h, fig)
+        js = fig.to_json()
+        if js != h.sent:
+            h.handle.figure = fig
+            h.sent = js
+
     @staticmethod
-    def show(h: Any, fig: Figure) -> None:
+    def _aspect(h: LazyPlot, fig: Figure) -> None:
         aspect = max(0.2, fig.height / 700.0)
         if getattr(h, "_wb_aspect", None) != aspect:
-            h.aspect = h._wb_aspect = aspect
-        h.figure = fig
+            h.handle.aspect = h._wb_aspect = aspect
 
-    def clear(self, h: Any, note: str = "nothing to show yet") -> None:
-        self.show(h, empty(getattr(h, "_wb_title", ""), note=note))
+    def show(self, h: LazyPlot, fig: "Figure | Callable[[], Figure]") -> None:
+        """Show ``fig`` (a figure, or a function that builds it) in ``h``: sent now if its tab is shown,
+        else kept until the tab opens."""
+        with self._lock:
+            h.pending = fig
+            if h.tab is None or h.tab == self.current_tab:
+                self._realize(h)
+
+    def clear(self, h: LazyPlot, note: str = "nothing to show yet") -> None:
+        self.show(h, lambda: empty(h.title, note=note))
 
     def bias_tables(self, h: Any, b_row: np.ndarray, b_col: np.ndarray) -> None:
-        self.show(h, bias_tables(b_row, b_col))
+        self.show(h, lambda: bias_tables(b_row, b_col))
 
     def saliency_timeline(self, h: Any, tl: dict[str, np.ndarray], frame: int) -> None:
-        self.show(h, saliency_timeline(tl, frame))
+        self.show(h, lambda: saliency_timeline(tl, frame))
 
     def chunks(self, h: Any, *args: Any, **kw: Any) -> None:
-        self.show(h, chunk_figure(*args, **kw))
+        self.show(h, lambda: chunk_figure(*args, **kw))
 
     def latency(self, h: Any, budgets: list[dict]) -> None:
-        self.show(h, latency_figure(budgets))
+        self.show(h, lambda: latency_figure(budgets))
 
     def timeline(self, h: Any, *args: Any, **kw: Any) -> None:
-        self.show(h, episode_timeline(*args, **kw))
+        self.show(h, lambda: episode_timeline(*args, **kw))

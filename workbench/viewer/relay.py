@@ -7,7 +7,8 @@ names them, and writes ``<what>|<x>|<y>|<width>|<height>|<nonce>`` into a hidden
 the click arrives through viser's own websocket as an ordinary GUI update (same origin, same token
 checks). ``x``/``y`` are in the image's own pixels (its natural size ``width`` x ``height``), or the
 clicked data coordinates of a plot (``what = "plot:<meta>"``, width and height 0). The server maps
-them to reference-image pixels with the layout it drew (:class:`Pick`).
+them to reference-image pixels with the layout it drew (:class:`Pick`). When the browser shows
+another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ _JS = r"""
 (() => {
   const RELAY = __RELAY__, LABELS = __LABELS__;
   const w = window;
-  w.__wbRelay = RELAY; w.__wbLabels = new Set(LABELS);
+  w.__wbRelay = RELAY; w.__wbLabels = new Set(LABELS); w.__wbTabs = '';
   if (!document.getElementById('wb-style')) {
     const st = document.createElement('style');
     st.id = 'wb-style';
@@ -59,7 +60,22 @@ _JS = r"""
     const y = (e.clientY - r.top) * img.naturalHeight / r.height;
     send([label, x.toFixed(2), y.toFixed(2), img.naturalWidth, img.naturalHeight, Date.now()].join('|'));
   }, true);
+  const tabs = () => {  // the tabs shown: the server draws a tab's plots once it is shown
+    const now = [...document.querySelectorAll('[role="tab"][aria-selected="true"]')].map(t => t.textContent.trim());
+    const key = now.join('\n');
+    if (key === w.__wbTabs) return;
+    const before = new Set(w.__wbTabs.split('\n'));
+    let ok = true;
+    for (const name of now) {
+      if (!before.has(name) && name) ok = send(['tab:' + name, 0, 0, 0, 0, Date.now()].join('|')) && ok;
+    }
+    if (ok) w.__wbTabs = key;  // else tried again on the next tick
+  };
+  document.addEventListener('click', (e) => {
+    if (e.target && e.target.closest && e.target.closest('[role="tab"]')) setTimeout(tabs, 0);
+  }, true);
   const mark = () => {
+    tabs();
     for (const img of document.querySelectorAll('img')) {
       if (w.__wbLabels.has(labelOf(img))) img.classList.add('wb-pickable');
     }
