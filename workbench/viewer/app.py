@@ -56,7 +56,9 @@ class ClientViewer:
         self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
         self._pick_default()
         self._story_defaults()  # policy, episode, frame and patch chosen before any panel draws
-        self.plots = plots.Plots(self.gui)
+        from viser._gui_api import _apply_default_order  # viser 1.1.1 (pinned): the GUI's element order counter
+
+        self.plots = plots.Plots(self.gui, lambda: _apply_default_order(None))
         self.pickers: dict[str, Callable[[relay.Pick], tuple[float, float] | None]] = {}
         self.plot_clicks: dict[str, Callable[[relay.Pick], None]] = {}
         self.controls = controls.ControlsPanel(self)

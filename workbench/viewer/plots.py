@@ -285,7 +285,7 @@ class LazyPlot:
     plotly element is added when the tab first opens; ``pending`` is the latest figure (or the
     function that builds it) not yet sent."""
 
-    def __init__(self, title: str, aspect: float, tab: str | None, tab_handle: Any, order: float):
+    def __init__(self, title: str, aspect: float, tab: str | None, tab_handle: Any, order: float | None):
         self.title, self.aspect, self.tab, self.tab_handle, self.order = title, aspect, tab, tab_handle, order
         self.handle: Any = None  # viser's GuiPlotlyHandle once added
         self.pending: Any = None  # Figure | Callable[[], Figure] | None
@@ -301,8 +301,9 @@ class Plots:
     plotly.js and no figure when it opens on a tab without plots. A figure is sent only when its JSON
     differs from the one last sent."""
 
-    def __init__(self, gui: Any):
+    def __init__(self, gui: Any, next_order: Callable[[], float] | None = None):
         self.gui = gui
+        self.next_order = next_order or (lambda: None)  # viser's element order counter (a place in the tab)
         self.plots: list[LazyPlot] = []
         self.current_tab: str | None = None  # the tab shown in the browser
         self.building: tuple[str, Any] | None = None  # (name, tab handle) whose panel is being built
@@ -310,10 +311,8 @@ class Plots:
 
     def add(self, title: str, aspect: float = 0.6) -> LazyPlot:
         """A plot showing an empty figure; ``aspect`` = height / width in the column."""
-        from viser._gui_api import _apply_default_order  # viser 1.1.1 (pinned): the element order counter
-
         tab, handle = self.building if self.building is not None else (None, None)
-        h = LazyPlot(title, aspect, tab, handle, _apply_default_order(None))
+        h = LazyPlot(title, aspect, tab, handle, self.next_order())
         h.pending = empty(title)
         with self._lock:
             self.plots.append(h)
