@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 
 import numpy as np
 import pytest
@@ -15,6 +16,16 @@ from workbench.viewer.wsclient import HeadlessViewer
 pytestmark = pytest.mark.slow
 
 
+def _marker(v: HeadlessViewer) -> float | None:
+    """The frame the timeline figure the client holds marks as current (its magenta line), or None."""
+    for f in v.plotly.values():
+        fig = json.loads(f) if f else {}
+        if fig.get("layout", {}).get("meta") == "timeline":
+            xs = [s["x0"] for s in fig["layout"]["shapes"] if s.get("line", {}).get("color") == "magenta"]
+            return float(xs[0]) if xs else None
+    return None
+
+
 def test_viewer_frames_episodes_and_compare(app_data):
     pols = app_data["policies"]
     with Served(["--policy", str(pols / "tiny_sp"), str(pols / "tiny_mlp"), str(pols / "tiny_sp_g2"),
@@ -24,6 +35,13 @@ def test_viewer_frames_episodes_and_compare(app_data):
         async def run() -> dict:
             async with HeadlessViewer(url) as v:
                 await v.wait_markdown("ready t=0", timeout=120)
+                # the first draw (Images tab) sends no plot and no plotly.js: only the click relay script
+                assert v.plotly == {} and v.scripts == 1
+                # the browser reports the Timeline tab shown: its plot is added with the current frame marked
+                await v.set(RELAY_LABEL, "tab:Timeline|0|0|0|0|9")
+                await v.wait(lambda v: _marker(v) is not None, timeout=30)
+                assert len(v.plotly) == 1 and v.scripts == 2  # plotly.js, then only this tab's plot
+                assert _marker(v) == 0.0
                 assert {"Frame", "Episode", "Policy", "Attention maps", "Second policy"} <= set(v.labels)
                 assert {"Depth-edit region (auto or R0,C0,R1,C1)", "Deletion block"} <= set(v.labels)  # Probes tab
                 # the toy episodes never close the gripper: the grid's centre of the first StereoPatch policy
@@ -44,6 +62,8 @@ def test_viewer_frames_episodes_and_compare(app_data):
                 await v.wait_markdown("stack_extract:ep0 frame 3 · tiny_sp", timeout=60)
                 await v.set("Frame", 2)
                 await v.wait_markdown("frame 2 · tiny_sp", timeout=60)
+                # the shown timeline follows the frame (its marker at frame 2)
+                await v.wait(lambda v: _marker(v) == 2.0, timeout=30)
                 await v.set("Second policy", "tiny_mlp")
                 await v.wait_markdown("RMS difference of the normalised chunks", timeout=60)
                 await v.set("Policy", "tiny_mlp")  # a control: no attention maps, says so

@@ -24,6 +24,8 @@ class HeadlessViewer:
         self.labels: dict[str, str] = {}  # GUI label -> uuid (first element with that label)
         self.markdown: dict[str, str] = {}  # uuid -> content
         self.html: dict[str, str] = {}  # uuid -> content of HTML elements
+        self.plotly: dict[str, str] = {}  # uuid -> the figure JSON of plotly elements
+        self.scripts = 0  # scripts the server ran in the page (the click relay, plotly.js)
         self.html_log: list[tuple[float, str]] | None = None  # set to [] to record (wall time, content) of HTML updates
         self.clouds: dict[str, dict[str, Any]] = {}  # scene node name -> props of a point cloud (updates merged)
         self.gui_props: dict[str, dict[str, Any]] = {}  # uuid -> GUI element props (updates merged)
@@ -88,6 +90,12 @@ class HeadlessViewer:
                 elif t == "GuiUpdateMessage" and m.get("uuid") in self.gui_props:
                     self.gui_props[m["uuid"]].update(m.get("updates") or {})
                 self._track_scene(t, m, props)
+                if t == "RunJavascriptMessage":
+                    self.scripts += 1
+                if t == "GuiPlotlyMessage":
+                    self.plotly[m["uuid"]] = props.get("_plotly_json_str", "")
+                elif t == "GuiUpdateMessage" and "_plotly_json_str" in (m.get("updates") or {}):
+                    self.plotly[m["uuid"]] = m["updates"]["_plotly_json_str"]
                 if t == "GuiHtmlMessage":
                     self.html[m["uuid"]] = props.get("content", "")
                 elif t == "GuiUpdateMessage" and "content" in (m.get("updates") or {}) and m["uuid"] in self.html:
