@@ -55,14 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as e:  # unknown preset names and the like: one line, no traceback
         print(f"stereopatch: {e.args[0] if e.args else e}", file=sys.stderr)
         return 2
-    except ValueError as e:
-        # --device names a device this machine does not have. The class is looked up only where a
-        # command has loaded it: importing it here would load torch (seconds) for every --help.
-        device = sys.modules.get("stereopatch.device")
-        if device is not None and isinstance(e, device.DeviceError):
-            print(f"stereopatch: {e}", file=sys.stderr)
-            return 2
-        raise
 
 
 if __name__ == "__main__":

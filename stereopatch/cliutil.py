@@ -65,4 +65,12 @@ def dispatch(prog: str, table: Table, description: str, argv: Sequence[str] | No
     except DataError as e:  # invalid or missing data (a checkpoint, an episode, a config): one line, no traceback
         print(f"{prog} {name}: {e}", file=sys.stderr)
         return 2
+    except ValueError as e:
+        # --device names a device this machine does not have: one line, exit 2. The class is looked
+        # up only where the command loaded it: importing it here would load torch for every --help.
+        device = sys.modules.get("stereopatch.device")
+        if device is not None and isinstance(e, device.DeviceError):
+            print(f"{prog} {name}: {e}", file=sys.stderr)
+            return 2
+        raise
     return int(result) if isinstance(result, int) else 0

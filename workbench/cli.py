@@ -45,17 +45,7 @@ def version() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return dispatch("workbench", COMMANDS, "StereoPatch Workbench: inspect, experiment with and run RGB-D policies.",
-                        argv)
-    except ValueError as e:
-        # --device names a device this machine does not have: one line, exit 2. The class is looked
-        # up only where a command loaded it (importing it here would load torch for every --help).
-        device = sys.modules.get("stereopatch.device")
-        if device is not None and isinstance(e, device.DeviceError):
-            print(f"workbench: {e}", file=sys.stderr)
-            return 2
-        raise
+    return dispatch("workbench", COMMANDS, "StereoPatch Workbench: inspect, experiment with and run RGB-D policies.", argv)
 
 
 if __name__ == "__main__":
