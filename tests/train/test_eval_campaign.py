@@ -102,7 +102,7 @@ def _alive(pid):
 def test_killed_campaign_resumes_without_redoing_finished_episodes(tmp_path):
     """SIGKILL a two-worker CLI campaign mid-way; its workers go too; resuming it (here in one
     process) runs only the missing episodes and gives the summary of an uninterrupted run."""
-    n = 8
+    n = 14  # killed after 3 of them: a loaded machine must not finish the other 11 before the kill lands
     res = tmp_path / "killed.results.jsonl"
     cmd = [sys.executable, "-m", "stereopatch.cli", "eval", "--policy", "expert", "--task", "pick_place",
            "--episodes", str(n), "--seed", str(SEED), "--workers", "2", "--results", str(res), "--quiet"]
