@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import threading
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -51,3 +52,30 @@ def id_prefix(ids: list[str]) -> str:
     show ids without it so that an id never wraps over several lines."""
     roots = {i.split(":", 1)[0] for i in ids if ":" in i}
     return f"{roots.pop()}:" if len(roots) == 1 and all(":" in i for i in ids) else ""
+
+
+def start_saliency_timeline(panel: Any, on_error: Callable[[str], None], on_done: Callable[[], None],
+                            thread_name: str) -> None:
+    """Compute the saliency timeline of the viewer's current policy and episode on a thread of its
+    own (the Timeline and Saliency tabs both offer it). ``panel`` has ``v``, a ``run`` button
+    (disabled meanwhile) and a ``_running`` flag; a second start while one runs does nothing.
+    ``on_error`` gets the message to show, ``on_done`` runs when the work ends either way."""
+    v = panel.v
+    st = v.state
+    if panel._running or st.policy is None or st.episode is None:
+        return
+    panel._running = True
+    panel.run.disabled = True
+    name, eid = st.policy, st.episode
+
+    def work() -> None:
+        try:
+            v.session.saliency_timeline(name, eid)
+        except Exception as e:  # noqa: BLE001 - shown in the panel
+            on_error(f"**timeline failed:** {e}")
+        finally:
+            panel._running = False
+            panel.run.disabled = False
+            on_done()
+
+    threading.Thread(target=work, daemon=True, name=thread_name).start()

@@ -4,7 +4,6 @@ episode (computed on request in the background, frame by frame, with progress sh
 
 from __future__ import annotations
 
-import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -13,7 +12,7 @@ from workbench.diagnostics.saliency import normalize_map, upsample
 
 from .. import imaging
 from . import relay
-from .panel import BLANK, Panel
+from .panel import BLANK, Panel, start_saliency_timeline
 
 OVERLAY_LABEL = "StereoPatch-token saliency over RGB (click to pick a patch)"
 SAL_UNIT = "saliency / map max"
@@ -56,24 +55,10 @@ class SaliencyPanel(Panel):
             self.start_timeline()
 
     def start_timeline(self) -> None:
-        st = self.v.state
-        if self._running or st.policy is None or st.episode is None:
-            return
-        self._running = True
-        self.run.disabled = True
-        name, eid = st.policy, st.episode
+        def failed(msg: str) -> None:
+            self.summary.content = msg
 
-        def work() -> None:
-            try:
-                self.v.session.saliency_timeline(name, eid)
-            except Exception as e:  # noqa: BLE001 - shown in the panel
-                self.summary.content = f"**timeline failed:** {e}"
-            finally:
-                self._running = False
-                self.run.disabled = False
-                self.v.request("frame")
-
-        threading.Thread(target=work, daemon=True, name="saliency-timeline").start()
+        start_saliency_timeline(self, failed, lambda: self.v.request("frame"), "saliency-timeline")
 
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
         a, obs = v.analysis, v.obs

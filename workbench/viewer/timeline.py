@@ -12,13 +12,12 @@ saliency timeline), with progress in the status bar.
 
 from __future__ import annotations
 
-import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import defaults
-from .panel import Panel
+from .panel import Panel, start_saliency_timeline
 
 if TYPE_CHECKING:
     from .app import ClientViewer
@@ -44,25 +43,14 @@ class TimelinePanel(Panel):
             self.start()
 
     def start(self) -> None:
-        st = self.v.state
-        if self._running or st.policy is None or st.episode is None:
-            return
-        self._running = True
-        self.run.disabled = True
-        name, eid = st.policy, st.episode
+        def failed(msg: str) -> None:
+            self.note.content = msg
 
-        def work() -> None:
-            try:
-                self.v.session.saliency_timeline(name, eid)
-            except Exception as e:  # noqa: BLE001 - shown in the panel
-                self.note.content = f"**timeline failed:** {e}"
-            finally:
-                self._running = False
-                self.run.disabled = False
-                self._key = None
-                self.v.request("analysis")
+        def done() -> None:
+            self._key = None
+            self.v.request("analysis")
 
-        threading.Thread(target=work, daemon=True, name="viewer-timeline").start()
+        start_saliency_timeline(self, failed, done, "viewer-timeline")
 
     def series(self, st: "ViewState") -> dict[str, Any]:
         """What the plot shows (numbers read from the episode and the Session's caches)."""
