@@ -179,7 +179,10 @@ def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard
     cells = prepare(study, root, resume)
     last = STAGES.index(stop_after)
     states = {c["key"]: cell_state(root, c) for c in cells}
-    todo = [c for c in cells if not all(C.stage_done(root, c, s) for s in STAGES[:last + 1])]
+    # a stage's result stands on its own: a finished evaluation needs neither its demonstrations nor
+    # its trained policy again (neither is shipped with a study's results), so a cell is finished
+    # when its last requested stage is
+    todo = [c for c in cells if not C.stage_done(root, c, STAGES[last])]
     skipped = len(cells) - len(todo)
     summary: dict[str, Any] = {"name": study.name, "out": str(root), "cells": len(cells), "skipped": skipped,
                                "done": 0, "failed": [], "stopped_after": stop_after}
@@ -280,6 +283,10 @@ class _Scheduler:
         """Submit the next unfinished stage of cell ``key`` (after stage ``after`` finished)."""
         cell = self.cells[key]
         start = 0 if after is None else STAGES.index(after) + 1
+        for j in range(self.last, start - 1, -1):  # continue after the latest finished stage
+            if C.stage_done(self.root, cell, STAGES[j]):
+                start = j + 1
+                break
         for i in range(start, self.last + 1):
             stage = STAGES[i]
             if C.stage_done(self.root, cell, stage):

@@ -6,6 +6,7 @@ its checkpoint), Ray-distributed evaluation equals the serial one, the folder lo
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -138,8 +139,13 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
     assert steps == sorted(set(steps)) and steps[-1] == 200
     st = study_status(out)
     assert st["counts"] == {"done": 2}
-    again = run_study(study, out, resume=True, progress=False)  # all finished: nothing to do, no Ray
+    # all finished: nothing to do, no Ray -- even with the demonstrations and the trained policies
+    # gone, as in a study folder that ships only its results
+    shutil.rmtree(out / "data")
+    shutil.rmtree(out / "train")
+    again = run_study(study, out, resume=True, progress=False)
     assert again["skipped"] == 2 and again["ray"] is None
+    assert study_status(out)["counts"] == {"done": 2}
 
 
 def test_ray_evaluation_equals_the_serial_one(tmp_path):
