@@ -9,7 +9,7 @@ from .cliutil import Command, Table, dispatch
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
     "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
-    "train": Command("stereopatch.train:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
+    "train": Command("stereopatch.train_cli:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
     "eval": Command("stereopatch.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
     "features": Command("stereopatch.features:features_cli",
                         "precompute a policy's frozen encoder features for episodes (shared feature cache)"),

@@ -212,7 +212,7 @@ def _train_stage(cell: dict[str, Any], root: Path, out: Path, progress: Progress
                  device: str | None, threads: int | None) -> dict[str, Any]:
     import inspect
 
-    from ..train import train_cli
+    from ..train_cli import train_cli
 
     if (out / "done.json").is_file():
         return read_json(out / "done.json")

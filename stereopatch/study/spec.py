@@ -164,7 +164,7 @@ def _list(where: str, v: Any) -> list:
 
 def train_options() -> set[str]:
     """Options of ``stereopatch train`` a spec's ``[train]`` table may set."""
-    from ..train import train_cli
+    from ..train_cli import train_cli
 
     return set(inspect.signature(train_cli).parameters) - _TRAIN_RESERVED
 

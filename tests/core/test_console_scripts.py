@@ -56,13 +56,13 @@ def test_presets_command_prints_json():
 
 
 def test_top_level_help_does_not_load_torch():
-    """``stereopatch --help`` (and a bad command name) answer without importing torch, which costs
-    seconds: only a command that needs a model loads it."""
+    """``stereopatch --help``, a bad command name and ``train --help`` answer without importing
+    torch, which costs seconds: only a command that runs a model loads it."""
     import subprocess
     import sys
 
     code = ("import sys\nfrom stereopatch.cli import main\n"
-            "for argv in (['--help'], ['no-such-command']):\n"
+            "for argv in (['--help'], ['no-such-command'], ['train', '--help']):\n"
             "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
