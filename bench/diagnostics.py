@@ -21,8 +21,13 @@ Prints one JSON line:
   and the AttentionBundle (``engine.analyze_frame``; target p95 < 150 ms on a 2-core CPU);
 - ``infer_ms_p50``: plain batch-1 ``infer`` for reference;
 - ``depth_edit_frames_per_s``: frames per second through the batched depth-edit probe
-  (``probes.depth_edit``: the default 7 edits on a 2x2-cell target and on its control region, 13
-  inputs per frame; each frame's RGB image, wrist view and RGB-only fusion work once);
+  (``probes.depth_edit``: the default 7 edits on the target region and on its control region, 13
+  inputs per frame; each frame's RGB image, wrist view and RGB-only fusion work once, each edited
+  depth map re-encoded only where the edit reaches when the encoder is patch-local). The probes run
+  on recorded frames (``--probe-episodes``, default with ``--policy``: the bundled stack_extract
+  episodes, approach frames, the target each episode records; ``probe_frames_source``), or on
+  synthetic frames of uniform random depth with a 2x2-cell target at the centre (``none``; there
+  every edit moves the depth encoder's table reference, so every edited map is encoded whole);
   ``depth_edit_loop_frames_per_s``: the per-input reference (one batch-1 prediction per input);
   ``depth_edit_speedup``: their ratio (target >= 3), alternating rounds as for the swaps;
 - ``deletion_curve_ms_p50`` / ``_p95``: one frame's deletion curves (``probes.deletion_curves``,
@@ -81,13 +86,24 @@ def _probes(policy, pairs, args, rounds, sync) -> dict:
     from workbench.diagnostics import probes
 
     grid = tuple(policy.perception.grid)
-    distinct = list({id(o): o for p in pairs for o in (p.base, p.donor)}.values())
-    frames = distinct[: (args.probe_frames or (4 if args.quick else 8))]
-    hw = frames[0].depth.shape
-    r, c = grid[0] // 2 - 1, grid[1] // 2 - 1
-    tgt = probes.CellBox(r, c, r + 1, c + 1)
-    masks = [probes.box_pixel_mask(tgt, grid, hw)] * len(frames)
-    cmasks = [probes.box_pixel_mask(probes.control_box(tgt, grid), grid, hw)] * len(frames)
+    n_frames = args.probe_frames or (4 if args.quick else 8)
+    eps = _probe_episodes(args)
+    if eps:  # recorded frames, each probed on the target its episode records (as the commands do)
+        picked = probes.probe_frames(eps, grid, region="auto", per_episode=-(-n_frames // len(eps)))[:n_frames]
+        frames = [p.obs for p in picked]
+        hw = frames[0].depth.shape
+        masks = [probes.box_pixel_mask(p.target.box, grid, hw) for p in picked]
+        cmasks = [probes.box_pixel_mask(p.control, grid, hw) for p in picked]
+        query = tuple(int(x + 0.5) for x in picked[0].target.box.center)
+    else:  # synthetic frames: uniform random depth, a 2x2-cell target at the centre
+        distinct = list({id(o): o for p in pairs for o in (p.base, p.donor)}.values())
+        frames = distinct[:n_frames]
+        hw = frames[0].depth.shape
+        r, c = grid[0] // 2 - 1, grid[1] // 2 - 1
+        tgt = probes.CellBox(r, c, r + 1, c + 1)
+        masks = [probes.box_pixel_mask(tgt, grid, hw)] * len(frames)
+        cmasks = [probes.box_pixel_mask(probes.control_box(tgt, grid), grid, hw)] * len(frames)
+        query = (grid[0] // 2, grid[1] // 2)
     dims = probes.ActionDims.from_names(["x", "y", "z", "gripper"] if policy.action_dim == 4 else None,
                                         policy.action_dim)
     if dims.z is None:
@@ -97,7 +113,7 @@ def _probes(policy, pairs, args, rounds, sync) -> dict:
     kw = dict(readout="z_mean", noise=nz, n_boot=100)
     N = grid[0] * grid[1]
     fa = analyze_frame(policy, frames[0], with_points=False)
-    ranks = probes.analysis_rankings(fa, (grid[0] // 2, grid[1] // 2), 0)
+    ranks = probes.analysis_rankings(fa, query, 0)
     fd, fc = probes.neutral_fills(frames[0])
     dfr = [probes.DeletionFrame(obs=frames[0], rankings=ranks, random=probes.random_orders(N, 3, 0), fill_depth=fd,
                                 fill_rgb=fc)]
@@ -128,7 +144,8 @@ def _probes(policy, pairs, args, rounds, sync) -> dict:
                          for m in x.curves for n in x.curves[m])))
     fps_b = len(frames) / float(np.median(t_b))
     fps_l = n_loop / float(np.median(t_l))
-    return {"depth_edit_frames": len(frames), "depth_edit_inputs_per_frame": 1 + 2 * 6,
+    return {"probe_frames_source": "episodes: " + args.probe_episodes if eps else "synthetic (random depth)",
+            "depth_edit_frames": len(frames), "depth_edit_inputs_per_frame": 1 + 2 * 6,
             "depth_edit_frames_per_s": round(fps_b, 3), "depth_edit_loop_frames_per_s": round(fps_l, 3),
             "depth_edit_speedup": round(fps_b / fps_l, 3),
             "deletion_inputs": x.variants,
@@ -136,6 +153,24 @@ def _probes(policy, pairs, args, rounds, sync) -> dict:
             "deletion_loop_ms_p50": round(_p(d_l, 50) * 1e3, 2),
             "deletion_speedup": round(float(np.median(d_l)) / float(np.median(d_b)), 3),
             "probe_rounds": rounds, "probe_max_abs_diff": diff}
+
+
+def _probe_episodes(args) -> list:
+    """The episodes the probes run on (``--probe-episodes``): the bundled stack_extract episodes when
+    a ``--policy`` is given and they exist; none (synthetic frames) for ``none`` or an untrained policy."""
+    from workbench.episodes import NamedEpisode
+
+    root = args.probe_episodes
+    if root is None:
+        default = Path(__file__).resolve().parents[1] / "sample_data" / "episodes" / "stack_extract"
+        root = str(default) if args.policy and default.is_dir() else "none"
+        args.probe_episodes = root
+    if root == "none":
+        return []
+    from stereopatch.data.store import open_episode
+
+    paths = sorted(p.parent for p in Path(root).glob("*/manifest.json")) or [Path(root)]
+    return [NamedEpisode(open_episode(p), p.name) for p in paths]
 
 
 def main() -> None:
@@ -150,6 +185,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--probe-frames", type=int, default=None, help="frames of the depth-edit run")
     ap.add_argument("--only-probes", action="store_true", help="time only the counterfactual probes")
+    ap.add_argument("--probe-episodes", default=None,
+                    help="episode folder the probes run on (default with --policy: the bundled stack_extract "
+                         "episodes; 'none': synthetic random-depth frames)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

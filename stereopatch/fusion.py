@@ -203,15 +203,22 @@ class StereoPatchFusion(nn.Module):
         for name, idx, n in (("rgb_index", rgb_index, R0.shape[0]), ("depth_index", depth_index, D0.shape[0])):
             if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= n):
                 raise IndexError(f"{name} must lie in [0, {n}), got values in [{int(idx.min())}, {int(idx.max())}]")
+        B = rgb_index.shape[0]
+
+        def rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:  # x[index], without a copy when it is x
+            if x.shape[0] == B and bool((index == torch.arange(B, device=index.device)).all()):
+                return x
+            return x[index]
+
         R, D = R0, D0
         for l, blk in enumerate(self.blocks):
             Dbar, k, v = blk.depth_stream(D, self.P)
             if l == 0:  # the RGB field is still RGB-only: self-attend and query once per distinct image
                 Rbar_u = blk.sa_r(R, self.P)
-                Rbar, q = Rbar_u[rgb_index], blk.query(Rbar_u, self.P)[rgb_index]
+                Rbar, q = rows(Rbar_u, rgb_index), rows(blk.query(Rbar_u, self.P), rgb_index)
             else:
                 Rbar = blk.sa_r(R, self.P)
                 q = blk.query(Rbar, self.P)
-            R, _ = blk.retrieve(Rbar, q, k[depth_index], v[depth_index])
+            R, _ = blk.retrieve(Rbar, q, rows(k, depth_index), rows(v, depth_index))
             D = Dbar
         return R

@@ -126,6 +126,30 @@ class FrozenEncoder(nn.Module):
             return self.memo.encode(self, raw)
         return self.encode_raw(raw)
 
+    def encode_edited(self, raws: torch.Tensor, parents: torch.Tensor, parent_tokens: torch.Tensor,
+                      index: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
+        """Tokens ``(B, N_p, C)`` of ``raws (B, ...)``, each an edit of the parent image
+        ``parents[index[b]]`` whose tokens ``parent_tokens[index[b]] (N_p, C)`` are known (the
+        counterfactual probes edit a few cells of a frame); ``index`` defaults to ``0..B-1``.
+
+        Equals ``encode_raw(raws)`` up to float rounding. This default runs the network on every
+        image; encoders whose tokens depend only on nearby pixels (the compact conv stems) re-encode
+        only the cells an edit can reach. Never consults the memo (edited images are one-offs)."""
+        self._parent_index(raws, parents, parent_tokens, index)
+        return self.encode_raw(raws)
+
+    @staticmethod
+    def _parent_index(raws: torch.Tensor, parents: torch.Tensor, parent_tokens: torch.Tensor,
+                      index: torch.Tensor | np.ndarray | None) -> np.ndarray:
+        idx = np.arange(raws.shape[0]) if index is None else np.asarray(
+            index.cpu() if isinstance(index, torch.Tensor) else index, dtype=np.int64).reshape(-1)
+        if (idx.shape[0] != raws.shape[0] or tuple(parents.shape[1:]) != tuple(raws.shape[1:])
+                or parent_tokens.shape[0] != parents.shape[0]
+                or (idx.size and (idx.min() < 0 or idx.max() >= parents.shape[0]))):
+            raise ShapeError(f"encode_edited: {tuple(raws.shape)} edits need one parent index each into "
+                             f"{tuple(parents.shape)} parents with {tuple(parent_tokens.shape)} tokens")
+        return idx
+
     def encode_raw(self, raw: torch.Tensor) -> torch.Tensor:
         """``forward`` without the memo: always runs the network."""
         if raw.shape[0] > self.micro_batch > 0:

@@ -73,6 +73,11 @@ class PolicyPredictor:
     policy call on its own (one ``infer`` batch, one micro-batch of a stage), never for a whole pass.
     """
 
+    # rows per pass of the trainable perception in :meth:`swaps`: the fusion's attention and per-token
+    # layers run fastest per row on working sets of a few dozen rows (measured on a 2-core CPU at one
+    # thread: about 20% less time per row at 32 than at 96, whose activations fall out of the caches)
+    fusion_batch = 32
+
     def __init__(self, policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None):
         self.policy, self.steps = policy, steps
         self.hold = hold if hold is not None else nullcontext()
@@ -88,11 +93,16 @@ class PolicyPredictor:
         return bool(getattr(self.policy.perception, "splits_modalities", False))
 
     def swaps(self, rows: list[tuple[Observation, Observation, Observation]], noise: np.ndarray | None, *,
-              max_batch: int = 96) -> tuple[np.ndarray, np.ndarray]:
+              max_batch: int = 96, parents: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Predictions for rows ``(rgb_source, depth_source, base)``: the RGB image of the first, the
         depth of the second, wrist/state of the third; ``noise (len(rows), ...)`` per row. No policy
         call sees more than ``max_batch`` images, combinations or rows at once (memory stays bounded
-        however many rows come in)."""
+        however many rows come in).
+
+        ``parents`` maps ``id(image)`` of an edited RGB image or depth map to the array it was edited
+        from (the counterfactual probes); when that parent is among the rows' images too, the edited
+        image goes through ``encoder.encode_edited`` from the parent's features (patch-local encoders
+        re-encode only the cells the edit reaches; the same features up to float rounding)."""
         pol = self.policy
         if max_batch < 1:
             raise ValueError(f"max_batch must be at least 1, got {max_batch}")
@@ -121,11 +131,24 @@ class PolicyPredictor:
             with self.hold:
                 return fn(*args)
 
-        def batched(items: list, fn) -> torch.Tensor:  # fn(stacked chunk) -> tensor, concatenated
-            return torch.cat([held(fn, items[s:s + max_batch]) for s in range(0, len(items), max_batch)])
+        def batched(items: list, fn, n: int = max_batch) -> torch.Tensor:  # fn(chunk) -> tensor, concatenated
+            return torch.cat([held(fn, items[s:s + n]) for s in range(0, len(items), n)])
 
-        rgb_u, rgb_i = unique([r.rgb for r, _, _ in rows])
-        dep_u, dep_i = unique([d.depth for _, d, _ in rows])
+        canon: dict[int, np.ndarray] = {}
+
+        def canonical(a: np.ndarray) -> np.ndarray:
+            """An edited image identical to the image it was edited from (the edit wrote the values the
+            pixels already held, e.g. the table depth into table cells) is that image."""
+            key = id(a)
+            if key not in canon:
+                canon[key] = a  # (a guard against a cycle of parents)
+                p = parents.get(key) if parents else None
+                if p is not None and p is not a and _same_bits(a, p):
+                    canon[key] = canonical(p)
+            return canon[key]
+
+        rgb_u, rgb_i = unique([canonical(r.rgb) for r, _, _ in rows])
+        dep_u, dep_i = unique([canonical(d.depth) for _, d, _ in rows])
         wr_u, wr_i = unique([b.wrist for _, _, b in rows])
         # distinct (RGB, depth) combinations: perception tokens depend on nothing else
         combo: dict[tuple[int, int], int] = {}
@@ -141,10 +164,11 @@ class PolicyPredictor:
         with torch.inference_mode():
             feats: dict[str, torch.Tensor] = {}  # frozen features of each distinct image, (U, N_p, C_f)
             if P.rgb_encoder is not None:
-                feats["rgb"] = batched(rgb_u, lambda c: P.rgb_encoder(torch.from_numpy(np.stack(c)).to(dev)))
+                feats["rgb"] = self._encode(P.rgb_encoder, rgb_u, parents, max_batch,
+                                            lambda c: torch.from_numpy(np.stack(c)).to(dev))
             if P.depth_encoder is not None:
-                feats["depth"] = batched(dep_u, lambda c: P.depth_encoder(
-                    torch.from_numpy(np.stack([np.asarray(d, np.float32) for d in c])).to(dev)))
+                feats["depth"] = self._encode(P.depth_encoder, dep_u, parents, max_batch, lambda c: torch.from_numpy(
+                    np.stack([np.asarray(d, np.float32) for d in c])).to(dev))
 
             def wrist_chunk(c: list[np.ndarray]) -> torch.Tensor:
                 w = torch.from_numpy(np.stack(c)).to(dev)  # (n, h, w, 3) uint8
@@ -165,19 +189,83 @@ class PolicyPredictor:
                     f["depth"] = feats["depth"][torch.as_tensor(ud, device=dev)]
                 return pol.perception_tokens_indexed(f, ir, id_)
 
-            T = batched(list(range(len(combo))), combo_chunk)[torch.as_tensor(row_combo, device=dev)]  # (B, N, C)
+            # rows with the same tokens, wrist view, state and noise have the same actions: the head
+            # runs once for each distinct one
+            head_of: dict[tuple, int] = {}
+            head_i = np.asarray([head_of.setdefault(
+                (int(row_combo[r]), int(wr_i[r]), np.asarray(rows[r][2].state, np.float32).tobytes(),
+                 None if noise is None else np.asarray(noise[r]).tobytes()), len(head_of)) for r in range(len(rows))])
+            rep = np.zeros(len(head_of), np.int64)
+            rep[head_i[::-1]] = np.arange(len(rows))[::-1]  # the first row of each
+            rep_t = torch.as_tensor(rep, device=dev)
+            T = batched(list(range(len(combo))), combo_chunk, max(1, min(max_batch, self.fusion_batch)))[
+                torch.as_tensor(row_combo[rep], device=dev)]  # (R, N, C)
+            W, state = W[rep_t], state[rep_t]
+            noise_u = None if noise is None else np.asarray(noise)[rep]
             if T_o > 1:  # static history: the step's tokens repeated (perception runs per step)
                 T = T[:, None].expand(T.shape[0], T_o, *T.shape[1:])
                 state = state[:, None].expand(state.shape[0], T_o, state.shape[-1])
             parts = []
-            for s in range(0, len(rows), max_batch):
-                nz_s = _noise_for_policy(None if noise is None else noise[s:s + max_batch])  # rows first
+            for s in range(0, len(rep), max_batch):
+                nz_s = _noise_for_policy(None if noise_u is None else noise_u[s:s + max_batch])  # rows first
                 A_n = held(lambda: pol.actions_from_tokens(T[s:s + max_batch], W[s:s + max_batch],
                                                            state[s:s + max_batch], noise=nz_s, steps=self.steps))
                 parts.append((A_n, pol.unnormalize_actions(A_n)))
-            A_n = torch.cat([p[0] for p in parts])
-            A = torch.cat([p[1] for p in parts])
+            back = torch.as_tensor(head_i, device=dev)
+            A_n = torch.cat([p[0] for p in parts])[back]
+            A = torch.cat([p[1] for p in parts])[back]
         return A_n.float().cpu().numpy(), A.float().cpu().numpy()
+
+
+    def _encode(self, enc: Any, images: list[np.ndarray], parents: dict[int, np.ndarray] | None, max_batch: int,
+                stack) -> torch.Tensor:
+        """Frozen features ``(U, N_p, C)`` of the distinct ``images``: those without a parent among
+        them through ``enc`` (its memo included), then, generation by generation, each edited image from
+        its parent's features (``enc.encode_edited``)."""
+        n = len(images)
+        pos = {id(a): i for i, a in enumerate(images)}
+        par = np.full(n, -1, np.int64)
+        for i, a in enumerate(images):
+            p = None if not parents else parents.get(id(a))
+            if p is not None and id(p) in pos and pos[id(p)] != i:
+                par[i] = pos[id(p)]
+        done = np.zeros(n, bool)
+        out: list[torch.Tensor | None] = [None] * n
+
+        def put(ix: np.ndarray, t: torch.Tensor) -> None:
+            for k, i in enumerate(ix):
+                out[i] = t[k]
+            done[ix] = True
+
+        while not done.all():
+            roots = np.flatnonzero(~done & (par < 0))
+            if roots.size:
+                for s in range(0, roots.size, max_batch):
+                    ix = roots[s:s + max_batch]
+                    with self.hold:
+                        put(ix, enc(stack([images[i] for i in ix])))
+                continue
+            ready = np.flatnonzero(~done & (par >= 0) & done[np.maximum(par, 0)])
+            if not ready.size:  # a cycle of parents: encode one of them whole
+                par[np.flatnonzero(~done)[0]] = -1
+                continue
+            for s in range(0, ready.size, max_batch):
+                ix = ready[s:s + max_batch]
+                up, inv = np.unique(par[ix], return_inverse=True)
+                with self.hold:
+                    put(ix, enc.encode_edited(stack([images[i] for i in ix]), stack([images[j] for j in up]),
+                                              torch.stack([out[j] for j in up]), inv))
+        return torch.stack(out)
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two images hold the same values bit for bit (a NaN equals a copy of itself)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype.kind == "f":
+        a, b = a.view(np.dtype(f"i{a.dtype.itemsize}")), b.view(np.dtype(f"i{b.dtype.itemsize}"))
+    return bool(np.array_equal(a, b))
 
 
 def predict_fn(policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None) -> PolicyPredictor:

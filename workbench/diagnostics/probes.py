@@ -305,6 +305,8 @@ class Variant:
     depth: Observation
     base: Observation
     frame: int  # index of the base frame (noise row)
+    rgb_parent: np.ndarray | None = None  # the RGB image this variant's was edited from (feature reuse)
+    depth_parent: np.ndarray | None = None  # the depth map this variant's was edited from
 
     def observation(self) -> Observation:
         b = self.base
@@ -327,7 +329,14 @@ def evaluate_variants(predict: PredictFn, variants: Sequence[Variant], noise: np
         return np.concatenate([np.asarray(p[0]) for p in parts]), np.concatenate([np.asarray(p[1]) for p in parts])
     split = getattr(predict, "swaps", None)
     if split is not None and getattr(predict, "can_split_features", True):
-        a_n, a_r = split([(v.rgb, v.depth, v.base) for v in variants], nz, max_batch=max_batch)
+        parents = {}
+        for v in variants:
+            if v.rgb_parent is not None and v.rgb.rgb is not v.rgb_parent:
+                parents[id(v.rgb.rgb)] = v.rgb_parent
+            if v.depth_parent is not None and v.depth.depth is not v.depth_parent:
+                parents[id(v.depth.depth)] = v.depth_parent
+        a_n, a_r = split([(v.rgb, v.depth, v.base) for v in variants], nz, max_batch=max_batch,
+                         **({"parents": parents} if parents else {}))
         return np.asarray(a_n), np.asarray(a_r)
     obs = [v.observation() for v in variants]
     parts = [predict(obs[s:s + max_batch], None if nz is None else nz[s:s + max_batch])
@@ -481,7 +490,8 @@ def depth_edit(predict: PredictFn, frames: Sequence[Observation], masks: Sequenc
                     rows[i, g, j] = base_rows[i]
                     continue
                 rows[i, g, j] = len(variants)
-                variants.append(Variant(o, o.replace(depth=edit_depth(o.depth, mk, hv * 1e-3)), o, i))
+                variants.append(Variant(o, o.replace(depth=edit_depth(o.depth, mk, hv * 1e-3)), o, i,
+                                        depth_parent=o.depth))
     _, raw = evaluate_variants(predict, variants, noise, loop=loop, max_batch=max_batch)
     base_chunks = raw[base_rows]
     closes = [closing_index(c, dims) for c in base_chunks]
@@ -613,21 +623,24 @@ def deletion_curves(predict: PredictFn, frames: Sequence[DeletionFrame], grid: t
                 fp[mod][n] = []
                 for order in np.asarray(r):
                     rows_k = []
+                    prev = base_rows[-1]  # the set of k - 1 cells: its image is the parent of k's
                     for kk in range(1, k_max + 1):
                         cells = np.sort(order[:kk])
                         key = (mod, cells.tobytes())
                         if key not in seen:
                             mask = cells_pixel_mask(cells, grid, (H, W))
                             seen[key] = len(variants)
+                            pv = variants[prev]
                             if mod == "depth":
                                 d = np.array(o.depth, np.float32, copy=True)
                                 d[mask] = fr.fill_depth[mask]
-                                variants.append(Variant(o, o.replace(depth=d), o, i))
+                                variants.append(Variant(o, o.replace(depth=d), o, i, depth_parent=pv.depth.depth))
                             else:
                                 c = np.array(o.rgb, np.uint8, copy=True)
                                 c[mask] = fr.fill_rgb[mask]
-                                variants.append(Variant(o.replace(rgb=c), o, o, i))
-                        rows_k.append(seen[key])
+                                variants.append(Variant(o.replace(rgb=c), o, o, i, rgb_parent=pv.rgb.rgb))
+                        prev = seen[key]
+                        rows_k.append(prev)
                     fp[mod][n].append(rows_k)
         plan.append(fp)
     a_n, a_raw = evaluate_variants(predict, variants, noise, loop=loop, max_batch=max_batch)
