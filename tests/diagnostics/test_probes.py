@@ -270,3 +270,32 @@ def test_probe_commands_on_a_bundled_episode_folder(capsys, tmp_path):
     d = json.loads(out.read_text())
     assert d["k"] == list(range(1, 11)) and all(d[k] is not None for k in ("auc_attention", "auc_random",
                                                                             "auc_saliency"))
+
+
+def test_deleting_cells_that_hold_the_fill_already_is_evaluated_once(monkeypatch):
+    """Deleting table cells with the table fill leaves the depth map as it was: such a variant is its
+    parent's input, the head runs once for all of them, and the curves still equal the loop's."""
+    from workbench.diagnostics.engine import predict_fn
+
+    pol = tiny_policy("act")
+    grid = tuple(pol.perception.grid)
+    o = _tiny_frames(1)[0]  # a table at 1.2 m (the median) with a block in cells (1, 2..3)
+    N = grid[0] * grid[1]
+    order = np.array([0, 1, 10, 11] + [c for c in range(N) if c not in (0, 1, 10, 11)])  # table, table, block, ...
+    fd, fc = probes.neutral_fills(o)
+    dfr = [probes.DeletionFrame(obs=o, rankings={"saliency": order}, random=np.zeros((0, N), np.int64),
+                                fill_depth=fd, fill_rgb=fc)]
+    seen = []
+    real = pol.actions_from_tokens
+
+    def counting(T, *a, **kw):
+        seen.append(int(T.shape[0]))
+        return real(T, *a, **kw)
+
+    monkeypatch.setattr(pol, "actions_from_tokens", counting)
+    pred = predict_fn(pol)
+    x = probes.deletion_curves(pred, dfr, grid, k_max=4, modalities=("depth",))
+    assert x.variants == 5 and sum(seen) == 3  # the frame, k = 1, 2 (both = the frame), 3, 4: three distinct inputs
+    assert x.curves["depth"]["saliency"][:2] == [0.0, 0.0]
+    y = probes.deletion_curves(pred, dfr, grid, k_max=4, modalities=("depth",), loop=True)
+    np.testing.assert_allclose(x.curves["depth"]["saliency"], y.curves["depth"]["saliency"], atol=1e-4)
