@@ -23,6 +23,9 @@ COMMANDS: Table = {
                           "depth-edit probe: slope of the predicted grasp height against a depth edit, and a control"),
     "deletion": Command("workbench.diagnostics.cli:deletion",
                         "deletion curves: action delta as the most-attended / random / salient cells are deleted"),
+    "probe-study": Command("workbench.diagnostics.probe_study:probe_study",
+                           "the depth-edit / deletion probes over a dataset: resumable units per episode, "
+                           "aggregate JSON + plot (Ray optional)"),
     "profile": Command("workbench.diagnostics.cli:profile",
                        "warm batch-1 latency per stage against a control-rate budget"),
     "rollout": Command("workbench.rollout.cli:rollout",
