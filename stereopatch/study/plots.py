@@ -1,4 +1,4 @@
-"""Study plots (matplotlib, the only module that imports it; optional extra ``studies``).
+"""Study plots (matplotlib, imported only here and by the probe-study plot; optional extra ``studies``).
 
 One figure, two panels:
 

@@ -9,6 +9,8 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``pairing``: automatic stack_extract swap pairs (same location and phase, different heights)
 - ``probes``: counterfactual probes, batched: depth edits (slope of the grasp height against a depth
   edit, and a control region) and deletion curves (attention vs random vs saliency, depth and RGB)
+- ``probe_study``: the probes over a dataset (``workbench probe-study``): resumable per-episode units,
+  in process or on Ray, aggregate with intervals over frames and episodes, plot
 - ``engine``: the bridge to ``stereopatch.policy.Policy`` (batched predictor, frame tokens, one-pass
   frame analysis: forward with capture + saliency backward)
 - ``cli``: the ``workbench attention | swap | saliency | support | profile | depth-edit | deletion`` commands
