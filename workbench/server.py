@@ -135,13 +135,6 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         device: where the loaded policies run: auto, cpu, cuda, cuda:N or mps (refused at once when this
             machine does not have it); on CUDA the frozen ViT encoders run in bfloat16 autocast.
     """
-    from stereopatch.device import DeviceError, resolve_device
-
-    try:
-        dev = resolve_device(device)
-    except DeviceError as e:
-        print(f"workbench serve: {e}", file=sys.stderr)
-        return 2
     try:
         token, notes = read_token(token, token_file)
     except ValueError as e:
@@ -160,6 +153,14 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         print(f"workbench serve: refusing to bind {host!r} without a token: a non-loopback address exposes the "
               f"workbench to the network; pass --token-file PATH (or set {TOKEN_ENV}), or bind 127.0.0.1",
               file=sys.stderr)
+        return 2
+    # the device last: resolving it imports torch (seconds), the refusals above answer at once
+    from stereopatch.device import DeviceError, resolve_device
+
+    try:
+        dev = resolve_device(device)
+    except DeviceError as e:
+        print(f"workbench serve: {e}", file=sys.stderr)
         return 2
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order

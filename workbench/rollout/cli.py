@@ -70,12 +70,14 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         device: where the policy's inference runs (this side of a bridge): auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         quiet: no progress on stderr.
     """
-    from stereopatch.device import resolve_device
-
     from .controllers import make_controller
     from .recorder import RolloutRecorder
 
-    dev = resolve_device(device)  # an unavailable device is refused before anything connects
+    dev = None  # the scripted expert runs no model: no torch to load unless a device is named
+    if policy != "expert" or device not in ("auto", "cpu"):
+        from stereopatch.device import resolve_device
+
+        dev = resolve_device(device)  # an unavailable device is refused before anything connects
     from .runner import RunConfig, Runner
     from .safety import SafetyConfig
 
