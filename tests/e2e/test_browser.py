@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -26,6 +28,28 @@ IMG_FINGERPRINT = """(label) => {
 def _shot(page, path, clip=None) -> np.ndarray:
     data = page.screenshot(path=str(path), clip=clip)
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> float:
+    """The fraction of pixels that differ visibly between two pictures of the scene."""
+    return float((np.abs(a.astype(int) - b.astype(int)).sum(-1) > 30).mean())
+
+
+def _settled_shot(page, path, clip, differ_from: np.ndarray | None = None, timeout: float = 30.0) -> np.ndarray:
+    """A picture of ``clip`` once the scene has stopped moving (two pictures in a row agree) and, with
+    ``differ_from``, once it differs from that picture (the change asked for was drawn). At the deadline
+    the latest picture is returned, for the caller's assertion to judge."""
+    end = time.monotonic() + timeout
+    prev = None
+    while True:
+        img = _shot(page, path, clip)
+        moved = differ_from is None or _changed(differ_from, img) > 0.001
+        if moved and prev is not None and _changed(prev, img) < 0.0002:
+            return img
+        if time.monotonic() > end:
+            return img
+        prev = img if moved else None
+        page.wait_for_timeout(100)
 
 
 def _scene_clip(page) -> dict:
@@ -63,8 +87,9 @@ def test_viewer_canvas_attention_click_and_frame_slider(page, server, tmp_path):
     # attention: look through the reference camera, click two different places of the image plane
     page.get_by_role("tab", name="Attention").click()
     page.wait_for_function(f"() => ({IMG_FINGERPRINT})('Attention maps') !== null", timeout=30_000)
+    overview = _shot(page, tmp_path / "before_reference_view.png", _scene_clip(page))
     page.get_by_role("button", name="View through the reference camera").click()
-    page.wait_for_timeout(1500)
+    _settled_shot(page, tmp_path / "reference_view.png", _scene_clip(page), differ_from=overview)
     box = page.locator("canvas").first.bounding_box()
     clicks = [(0.10, 0.35), (0.30, 0.70)]  # left of the (wide) control column
     prints, patches = [], []
@@ -82,19 +107,18 @@ def test_viewer_canvas_attention_click_and_frame_slider(page, server, tmp_path):
     # frame slider: the point cloud changes with the frame
     page.get_by_role("tab", name="Images").click()
     page.mouse.move(box["x"] + 5, box["y"] + 5)
-    # back to a 3-D view: reload gives the default camera
-    _open_viewer(page, server)
+    # back to a 3-D view: the overview is the camera the viewer opens with
     clip = _scene_clip(page)
-    page.wait_for_timeout(1000)
-    a = _shot(page, tmp_path / "frame0.png", clip)
+    near = _shot(page, tmp_path / "before_overview.png", clip)
+    page.get_by_role("button", name="Overview of the table").click()
+    a = _settled_shot(page, tmp_path / "frame0.png", clip, differ_from=near)
     slider = page.get_by_role("slider").first
     slider.focus()
     page.keyboard.press("ArrowRight")
     page.keyboard.press("ArrowRight")
     page.wait_for_function(READY.format(t=2), timeout=60_000)
-    page.wait_for_timeout(1000)
-    b = _shot(page, tmp_path / "frame2.png", clip)
-    changed = (np.abs(a.astype(int) - b.astype(int)).sum(-1) > 30).mean()
+    b = _settled_shot(page, tmp_path / "frame2.png", clip, differ_from=a)
+    changed = _changed(a, b)
     assert changed > 0.001, f"only {changed:.5f} of the scene's pixels changed"
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
