@@ -162,6 +162,7 @@ def test_bad_input_gives_one_clear_line(setup, capsys, tmp_path):
         rc, _, err = run_cli(capsys, "probe-study", *base, *argv)
         assert rc == 2 and msg in err, (argv, err)
         assert "Traceback" not in err
+        assert not (tmp_path / "j" / "probe_study.json").exists()  # refused before anything was written
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "x.txt").write_text("not a job")

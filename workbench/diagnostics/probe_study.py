@@ -311,8 +311,16 @@ def _lock(root: Path):
 
 
 def prepare(root: Path, job: dict[str, Any], resume: bool) -> None:
-    """Check the output folder against the job and write ``probe_study.json``."""
-    from stereopatch.study.cells import read_json, write_json
+    """Check the output folder against the job (:func:`check_folder`) and write ``probe_study.json``."""
+    from stereopatch.study.cells import write_json
+
+    check_folder(root, job, resume)
+    write_json(root / JOB_FILE, job)
+
+
+def check_folder(root: Path, job: dict[str, Any], resume: bool) -> None:
+    """Whether ``root`` may hold this job: empty, or (with ``resume``) holding the same job."""
+    from stereopatch.study.cells import read_json
 
     manifest = root / JOB_FILE
     if manifest.is_file():
@@ -328,7 +336,6 @@ def prepare(root: Path, job: dict[str, Any], resume: bool) -> None:
                                   "--resume continues it only with the same ones (or pick another --out)")
     elif root.exists() and any(not p.name.startswith(".") for p in root.iterdir()):
         raise ProbeStudyError(f"{root} is not empty and holds no probe study; pick another --out")
-    write_json(manifest, job)
 
 
 def _progress(total: int, enabled: bool):
@@ -373,15 +380,11 @@ def _serial(policy_path: str, device: str, todo: list[tuple[str, str, Path]], op
             yield u, None, f"{type(e).__name__}: {e}"
 
 
-def _on_ray(ray_address: str, policy_path: str, device: str, todo: list[tuple[str, str, Path]],
-            options: dict[str, Any], info_out: dict[str, Any]
+def _on_ray(policy_path: str, device: str, todo: list[tuple[str, str, Path]], options: dict[str, Any]
             ) -> Iterator[tuple[tuple[str, str, Path], dict[str, Any] | None, str | None]]:
+    """The units as Ray tasks (Ray initialised by the caller), results as they finish."""
     import ray
 
-    from stereopatch.raynet import init_ray, shutdown_ray
-
-    info = init_ray(None if ray_address == "local" else ray_address)
-    info_out.update({k: info[k] for k in ("address", "embedded")})
     pending: dict[Any, tuple[str, str, Path]] = {}
     try:
         fn = ray.remote(num_cpus=1, max_retries=1)(_unit_task)
@@ -402,7 +405,6 @@ def _on_ray(ray_address: str, policy_path: str, device: str, todo: list[tuple[st
     finally:
         for ref in pending:  # stopped early (an error, a closed generator)
             ray.cancel(ref, force=True)
-        shutdown_ray(info)
 
 
 def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both", resume: bool = False,
@@ -433,7 +435,7 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
     try:
         job = {"policy": str(Path(policy).resolve()), "episodes": str(Path(episodes).resolve()), "probes": probes,
                "options": _jsonable(opts)}
-        prepare(root, job, resume)
+        check_folder(root, job, resume)
         todo, skipped, redone = [], 0, []
         for p in probes:
             for name, path in eps:
@@ -447,20 +449,32 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
                 todo.append((p, name, path))
         failed: list[dict[str, str]] = []
         ray_info: dict[str, Any] = {}
-        if todo:
-            bar = _progress(len(todo), progress)
-            runs = (_serial(policy, device, todo, opts) if ray_address is None
-                    else _on_ray(ray_address, policy, device, todo, opts, ray_info))
-            try:
-                for (p, name, _), unit, err in runs:
-                    if unit is not None:
-                        write_json(unit_path(root, p, name), unit)  # committed as soon as it is finished
-                    else:
-                        failed.append({"unit": f"{p}:{name}", "error": err or "unknown error"})
-                        log(f"probe-study: unit {p}:{name} failed: {err}")
-                    bar.update(1)
-            finally:
-                bar.close()
+        info = None
+        if todo and ray_address is not None:  # connect (or start) first: a bad address changes nothing here
+            from stereopatch.raynet import init_ray
+
+            info = init_ray(None if ray_address == "local" else ray_address)
+            ray_info = {k: info[k] for k in ("address", "embedded")}
+        try:
+            prepare(root, job, resume)
+            if todo:
+                bar = _progress(len(todo), progress)
+                runs = _serial(policy, device, todo, opts) if info is None else _on_ray(policy, device, todo, opts)
+                try:
+                    for (p, name, _), unit, err in runs:
+                        if unit is not None:
+                            write_json(unit_path(root, p, name), unit)  # committed as soon as it is finished
+                        else:
+                            failed.append({"unit": f"{p}:{name}", "error": err or "unknown error"})
+                            log(f"probe-study: unit {p}:{name} failed: {err}")
+                        bar.update(1)
+                finally:
+                    bar.close()
+        finally:
+            if info is not None:
+                from stereopatch.raynet import shutdown_ray
+
+                shutdown_ray(info)  # the instance this job started (or its connection)
         agg = aggregate(root, probes, [n for n, _ in eps], opts)
         agg.update(skipped=skipped, redone=redone, failed=failed, ran=len(todo) - len(failed),
                    wall_s=round(time.perf_counter() - t0, 3), ray=ray_info or None)

@@ -335,8 +335,11 @@ def evaluate_variants(predict: PredictFn, variants: Sequence[Variant], noise: np
                 parents[id(v.rgb.rgb)] = v.rgb_parent
             if v.depth_parent is not None and v.depth.depth is not v.depth_parent:
                 parents[id(v.depth.depth)] = v.depth_parent
+        import inspect
+
+        takes = "parents" in inspect.signature(split).parameters  # a predictor that reuses parents' features
         a_n, a_r = split([(v.rgb, v.depth, v.base) for v in variants], nz, max_batch=max_batch,
-                         **({"parents": parents} if parents else {}))
+                         **({"parents": parents} if parents and takes else {}))
         return np.asarray(a_n), np.asarray(a_r)
     obs = [v.observation() for v in variants]
     parts = [predict(obs[s:s + max_batch], None if nz is None else nz[s:s + max_batch])
