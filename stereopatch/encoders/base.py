@@ -132,11 +132,12 @@ class FrozenEncoder(nn.Module):
         ``parents[index[b]]`` whose tokens ``parent_tokens[index[b]] (N_p, C)`` are known (the
         counterfactual probes edit a few cells of a frame); ``index`` defaults to ``0..B-1``.
 
-        Equals ``encode_raw(raws)`` up to float rounding. This default runs the network on every
-        image; encoders whose tokens depend only on nearby pixels (the compact conv stems) re-encode
-        only the cells an edit can reach. Never consults the memo (edited images are one-offs)."""
+        Equals ``encode_raw(raws)`` up to float rounding. This default encodes every image whole
+        (through ``forward``: the memo, when one is attached, still answers images it has seen);
+        encoders whose tokens depend only on nearby pixels (the compact conv stems) re-encode only the
+        cells an edit can reach."""
         self._parent_index(raws, parents, parent_tokens, index)
-        return self.encode_raw(raws)
+        return self(raws)
 
     @staticmethod
     def _parent_index(raws: torch.Tensor, parents: torch.Tensor, parent_tokens: torch.Tensor,
