@@ -2,9 +2,9 @@
 
 A :class:`Session` holds the registered policies (loaded lazily, on first use) and episodes, and
 per-frame caches of what the panels show: observations, :class:`~workbench.diagnostics.engine.FrameAnalysis`
-(actions + Trace -> AttentionBundle + saliency, from one forward and one backward pass), saliency
-timelines, swap results and latency profiles. Loaded policies share one memo of frozen-encoder
-features, filled from the on-disk feature cache before a frame is analysed
+(actions + Trace -> AttentionBundle + saliency, from one forward and one backward pass; for callers
+that show no saliency, the forward pass alone: :meth:`Session.prediction`), saliency timelines, swap
+results and latency profiles. Loaded policies share one memo of frozen-encoder features, filled from the on-disk feature cache before a frame is analysed
 (:class:`workbench.features.SessionFeatures`): after ``stereopatch features`` no panel re-encodes a
 frame, and any other frame is encoded at most once. The viewer (viser callbacks on a thread pool) and the
 HTTP API (uvicorn worker threads) share one Session:
@@ -146,6 +146,11 @@ class _LRU:
         while self.bytes > self.max_bytes and len(self.data) > 1:
             _, (_, m) = self.data.popitem(last=False)
             self.bytes -= m
+
+    def pop(self, key: Any) -> None:
+        old = self.data.pop(key, None)
+        if old is not None:
+            self.bytes -= old[1]
 
     def clear(self) -> None:
         self.data.clear()
@@ -522,14 +527,44 @@ class Session:
             pol = self.policy(name)
             self.features.prime(pol, self.episode(eid), [t], [obs])  # stored features: no encoder runs
             with self.compute_lock:
-                return analyze_frame(pol, obs)
+                a = analyze_frame(pol, obs)
+            with self.lock:  # the full analysis holds everything the prediction did
+                self._analysis.pop(("prediction", name, eid, t))
+            return a
 
         return self._cached(self._analysis, ("analysis", name, eid, t), compute)
+
+    def prediction(self, name: str, eid: str, t: int) -> Any:
+        """Frame ``t``'s actions and attention without saliency: the cached :meth:`analysis` when there
+        is one, else ``analyze_frame(..., saliency=False)`` (the same forward pass, no backward; its
+        ``saliency`` is None), cached per frame as well. For callers that show no saliency."""
+        t = self.check_frame(eid, t)
+        full = self.cached_analysis(name, eid, t)
+        if full is not None:
+            return full
+        obs = self.observation(eid, t)
+        self.check_compatible(name, obs)
+
+        def compute() -> Any:
+            from workbench.diagnostics.engine import analyze_frame
+
+            pol = self.policy(name)
+            self.features.prime(pol, self.episode(eid), [t], [obs])
+            with self.compute_lock:
+                return analyze_frame(pol, obs, saliency=False)
+
+        return self._cached(self._analysis, ("prediction", name, eid, t), compute)
 
     def cached_analysis(self, name: str, eid: str, t: int) -> Any:
         """The cached analysis or None (never computes)."""
         with self.lock:
             return self._analysis.get(("analysis", name, eid, int(t)))
+
+    def cached_prediction(self, name: str, eid: str, t: int) -> Any:
+        """The cached analysis, else the cached :meth:`prediction`, else None (never computes)."""
+        with self.lock:
+            return (self._analysis.get(("analysis", name, eid, int(t)))
+                    or self._analysis.get(("prediction", name, eid, int(t))))
 
     def saliency_timeline(self, name: str, eid: str, progress: ProgressFn | None = None) -> dict[str, np.ndarray]:
         """Per-frame saliency summaries over the whole episode: ``perception_total (T,)``,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import threading
 
+import numpy as np
 import pytest
 
 from workbench.session import NotFound, PathNotAllowed, Session, SessionError
@@ -65,6 +66,21 @@ def test_analysis_is_cached_and_computed_once(app_data):
     assert len(calls) == 1 and len(out) == 4 and all(o is out[0] for o in out)
     assert s.cached_analysis("tiny_sp", "stack_extract:ep0", 2) is out[0]
     assert out[0].actions.shape == (6, 4) and out[0].attention.grid == (4, 8)
+
+
+def test_prediction_is_the_forward_pass_cached_until_the_full_analysis(app_data):
+    s = Session([app_data["policies"] / "tiny_sp"], [app_data["stack"]], data_roots=[app_data["root"]])
+    eid = "stack_extract:ep0"
+    assert s.cached_prediction("tiny_sp", eid, 1) is None
+    p = s.prediction("tiny_sp", eid, 1)
+    assert p.saliency is None and s.prediction("tiny_sp", eid, 1) is p
+    assert s.cached_prediction("tiny_sp", eid, 1) is p and s.cached_analysis("tiny_sp", eid, 1) is None
+    full = s.analysis("tiny_sp", eid, 1)  # the backward too; it replaces the prediction
+    assert full.saliency is not None
+    np.testing.assert_array_equal(full.actions, p.actions)
+    np.testing.assert_array_equal(full.attention.alpha, p.attention.alpha)
+    assert s.cached_prediction("tiny_sp", eid, 1) is full and s.prediction("tiny_sp", eid, 1) is full
+    assert ("prediction", "tiny_sp", eid, 1) not in s._analysis.data
 
 
 def test_empty_session_and_bad_registrations(tmp_path):

@@ -166,3 +166,73 @@ def test_attention_on_the_point_cloud(app_data):
         asyncio.run(run())
     finally:
         app.stop()
+
+
+def _picture(v: HeadlessViewer, label: str) -> np.ndarray:
+    """The GUI picture labelled ``label`` as the browser holds it, ``(H, W, 3)`` BGR."""
+    import cv2
+
+    data = v.value(label).get("_data")
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray)) else np.asarray(data, np.uint8)
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(app_data):
+    """A frame change draws what the user sees: the shown tab's pictures (Images) and the 3-D scene;
+    the pictures of the hidden tabs wait and are drawn, for the frame shown, when the browser shows
+    their tab. The frame change runs the forward pass only; the saliency's backward runs when a
+    panel that shows saliency is drawn (the Saliency tab shown), and its numbers are the frame's."""
+    from workbench.session import Session
+    from workbench.viewer.app import ViewerApp
+    from workbench.viewer.saliency import OVERLAY_LABEL
+
+    pols = app_data["policies"]
+    session = Session([pols / "tiny_sp"], [app_data["stack"]])
+    app = ViewerApp(session, port=0)
+    try:
+        url = f"ws://127.0.0.1:{app.port}"
+
+        async def run() -> None:
+            async with HeadlessViewer(url) as v:
+                await v.wait_markdown("ready t=", timeout=60)
+                (cv,) = app.clients.values()
+                pol, eid, t0 = cv.state.policy, cv.state.episode, cv.state.frame
+                blank = (8, 8, 3)
+                assert _picture(v, "Attention maps").shape == blank  # hidden: never drawn
+                assert _picture(v, OVERLAY_LABEL).shape == blank
+                assert _picture(v, RGB_LABEL).shape != blank  # the Images tab, shown
+                t = 2 if t0 != 2 else 1
+                await v.set("Frame", t)
+                await v.wait_markdown(f"ready t={t}", timeout=60)
+                assert _picture(v, "Attention maps").shape == blank
+                assert session.cached_analysis(pol, eid, t) is None  # no backward ran
+                assert session.cached_prediction(pol, eid, t).saliency is None
+                await v.wait_markdown(f"grid, frame {t}.", timeout=10)  # the tab's text follows the frame
+                # the browser shows the Attention tab: its pictures of frame t are drawn
+                await v.set(RELAY_LABEL, "tab:Attention|0|0|0|0|5")
+                await v.wait(lambda v: _picture(v, "Attention maps").shape != blank, timeout=30)
+                at_t = _picture(v, "Attention maps")
+                np.testing.assert_array_equal(at_t[..., ::-1], cv.attention.maps.image)  # what the panel drew
+                # while it is shown, a frame change draws it before the status line says ready
+                await v.set("Frame", t0)
+                await v.wait_markdown(f"ready t={t0}", timeout=60)
+                assert not np.array_equal(_picture(v, "Attention maps"), at_t)
+                np.testing.assert_array_equal(_picture(v, "Attention maps")[..., ::-1], cv.attention.maps.image)
+                assert session.cached_analysis(pol, eid, t0) is None
+                # the Saliency tab: the backward runs now, and the panel shows that frame's numbers
+                await v.set(RELAY_LABEL, "tab:Saliency|0|0|0|0|6")
+                await v.wait(lambda v: _picture(v, OVERLAY_LABEL).shape != blank, timeout=60)
+                full = session.cached_analysis(pol, eid, t0)
+                assert full is not None
+                d = full.saliency.to_dict(include_maps=False)
+                await v.wait_markdown(f"objective 0.5‖A‖² = {d['objective']:.4g}", timeout=10)
+                np.testing.assert_array_equal(full.actions, session.cached_prediction(pol, eid, t0).actions)
+                # a pop-out window's tab is not a tab of the panels: the Saliency tab stays the shown one
+                await v.set(RELAY_LABEL, "tab:Saliency (pop-out)|0|0|0|0|7")
+                await v.set("Frame", t)
+                await v.wait_markdown(f"ready t={t}", timeout=60)
+                assert session.cached_analysis(pol, eid, t) is not None  # drawn: the tab is still shown
+
+        asyncio.run(run())
+    finally:
+        app.stop()

@@ -115,6 +115,38 @@ def test_analyze_frame_matches_infer_and_trace(head, act, dp):
     assert len(pts.points) == 32 and pts.weights.sum() == pytest.approx(1.0, abs=1e-5)
 
 
+@pytest.mark.parametrize("head", ["act", "dp"])
+def test_analysis_without_saliency_has_the_full_analysis_actions_and_attention(head, act, dp):
+    """``saliency=False``: the forward pass alone; the same actions and attention as the full analysis."""
+    policy = act if head == "act" else dp
+    obs = _obs(5)
+    noise = policy.sample_noise(1, seed=3)
+    full = analyze_frame(policy, obs, noise=noise)
+    fwd = analyze_frame(policy, obs, noise=noise, saliency=False)
+    assert fwd.saliency is None and full.saliency is not None
+    np.testing.assert_array_equal(fwd.actions, full.actions)
+    np.testing.assert_array_equal(fwd.actions_normalized, full.actions_normalized)
+    np.testing.assert_array_equal(fwd.attention.alpha, full.attention.alpha)
+    assert "forward" in fwd.timing and "forward_backward" not in fwd.timing
+    assert fwd.to_dict()["saliency"] is None
+
+
+def test_head_stats_of_one_patch_equal_the_every_patch_statistics():
+    from workbench.diagnostics.attention import AttentionBundle
+
+    rng = np.random.default_rng(4)
+    a = rng.random((2, 3, 32, 32)).astype(np.float32)
+    a[0, 1, 9, :5] = 0.0  # zero weights: entropy's 0 log 0
+    a /= a.sum(-1, keepdims=True)
+    z = np.zeros((2, 7), np.float32)
+    one = AttentionBundle(alpha=a, b_row=z, b_col=np.zeros((2, 15), np.float32), grid=(4, 8))
+    every = AttentionBundle(alpha=a, b_row=z, b_col=np.zeros((2, 15), np.float32), grid=(4, 8))
+    every.statistics()
+    for r, c in [(0, 0), (1, 1), (3, 7), (2, 5)]:
+        assert one.head_stats(r, c) == every.head_stats(r, c)
+    assert one._stats is None  # the one patch's rows only
+
+
 def test_control_variant_has_no_attention_but_saliency():
     pol = tiny_policy("act", variant="late_concat")
     fa = analyze_frame(pol, _obs(4))

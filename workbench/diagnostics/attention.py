@@ -95,20 +95,44 @@ def head_statistics_arrays(alpha: np.ndarray, grid: tuple[int, int]) -> dict[str
     flat = a.reshape(-1, N, N)
     dist_m = cell_distance_matrix(grid)
     neigh_m = neighbourhood_matrix(grid).astype(np.float32)
-    keys = ("entropy", "mean_distance", "self_mass", "neighbourhood_mass", "peak_weight")
-    out = {k: np.empty((len(flat), N), np.float64) for k in keys}
-    out["peak"] = np.empty((len(flat), N), np.int64)
+    keys = ("entropy", "mean_distance", "self_mass", "neighbourhood_mass", "peak_weight", "peak")
+    out = {k: np.empty((len(flat), N), np.int64 if k == "peak" else np.float64) for k in keys}
+    queries = np.arange(N)
     # one (N_p, N_p) slab at a time: a 30x60 grid has 1800^2 weights per head
     for i, s in enumerate(flat):
-        safe = np.where(s > 0, s, 1.0)
-        out["entropy"][i] = -(s * np.log(safe)).sum(-1, dtype=np.float64) / (math.log(N) if N > 1 else 1.0)
-        out["mean_distance"][i] = (s * dist_m).sum(-1, dtype=np.float64)
-        out["self_mass"][i] = np.diagonal(s)
-        out["neighbourhood_mass"][i] = (s * neigh_m).sum(-1, dtype=np.float64)
-        out["peak"][i] = s.argmax(-1)
-        out["peak_weight"][i] = s.max(-1)
-    out["entropy"] = np.clip(out["entropy"], 0.0, 1.0)
+        for k, v in _row_statistics(s, queries, dist_m, neigh_m).items():
+            out[k][i] = v
     return {k: v.reshape(*lead, N) for k, v in out.items()}
+
+
+def head_statistics_rows(rows: np.ndarray, query: int, grid: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The statistics of :func:`head_statistics_arrays` for one query patch (flat index ``query``) only:
+    ``rows (..., N_p)`` its attention rows (e.g. every block and head) -> arrays of shape ``(...)``."""
+    a = np.asarray(rows, dtype=np.float32)
+    N = grid[0] * grid[1]
+    if a.shape[-1] != N or not 0 <= int(query) < N:
+        raise ValueError(f"attention rows must be (..., {N}) with a query in 0..{N - 1}, got {a.shape}, {query}")
+    q = np.array([int(query)])
+    dist_row = cell_distance_matrix(grid)[q]  # (1, N_p)
+    neigh_row = neighbourhood_matrix(grid)[q].astype(np.float32)
+    flat = a.reshape(-1, N)
+    out = _row_statistics(flat, np.full(len(flat), int(query)), dist_row, neigh_row)
+    return {k: v.reshape(a.shape[:-1]) for k, v in out.items()}
+
+
+def _row_statistics(s: np.ndarray, queries: np.ndarray, dist: np.ndarray, neigh: np.ndarray) -> dict[str, np.ndarray]:
+    """Statistics of attention rows ``s (M, N_p)`` whose query cells are ``queries (M,)``; ``dist`` and
+    ``neigh`` hold (or broadcast to) the rows of the distance and 3x3-neighbourhood matrices of
+    those queries. The one definition both functions above use."""
+    N = s.shape[-1]
+    safe = np.where(s > 0, s, 1.0)
+    entropy = -(s * np.log(safe)).sum(-1, dtype=np.float64) / (math.log(N) if N > 1 else 1.0)
+    return {"entropy": np.clip(entropy, 0.0, 1.0),
+            "mean_distance": (s * dist).sum(-1, dtype=np.float64),
+            "self_mass": s[np.arange(len(s)), queries].astype(np.float64),
+            "neighbourhood_mass": (s * neigh).sum(-1, dtype=np.float64),
+            "peak": s.argmax(-1).astype(np.int64),
+            "peak_weight": s.max(-1).astype(np.float64)}
 
 
 @dataclass
@@ -243,17 +267,20 @@ class AttentionBundle:
     def head_stats(self, row: int, col: int) -> list[HeadStats]:
         """One :class:`HeadStats` per (block, head) for patch ``(row, col)``."""
         p = check_patch(row, col, self.grid)
-        st = self.statistics()
+        if self._stats is not None:
+            st = {k: v[:, :, p] for k, v in self._stats.items()}
+        else:  # this patch's rows only (every patch's are computed once by :meth:`statistics`)
+            st = head_statistics_rows(self.alpha[:, :, p, :], p, self.grid)
         W_p = self.grid[1]
         out = []
         for l in range(self.blocks):
             for h in range(self.heads):
-                pk = int(st["peak"][l, h, p])
-                out.append(HeadStats(block=l, head=h, entropy=float(st["entropy"][l, h, p]),
-                                     mean_distance=float(st["mean_distance"][l, h, p]),
-                                     self_mass=float(st["self_mass"][l, h, p]),
-                                     neighbourhood_mass=float(st["neighbourhood_mass"][l, h, p]),
-                                     peak_cell=(pk // W_p, pk % W_p), peak_weight=float(st["peak_weight"][l, h, p])))
+                pk = int(st["peak"][l, h])
+                out.append(HeadStats(block=l, head=h, entropy=float(st["entropy"][l, h]),
+                                     mean_distance=float(st["mean_distance"][l, h]),
+                                     self_mass=float(st["self_mass"][l, h]),
+                                     neighbourhood_mass=float(st["neighbourhood_mass"][l, h]),
+                                     peak_cell=(pk // W_p, pk % W_p), peak_weight=float(st["peak_weight"][l, h])))
         return out
 
     def bias_map(self, row: int, col: int) -> np.ndarray:

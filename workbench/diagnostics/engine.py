@@ -7,6 +7,8 @@ Everything here calls the Policy's public pieces: ``infer`` (batched, with ``noi
 Frame analysis (:func:`analyze_frame`) does one forward pass with capture and one backward pass:
 frozen features -> perception tokens + Trace -> head from the tokens with autograd on -> the
 saliency backward. Its actions equal ``infer``'s; the Trace feeds the :class:`AttentionBundle`.
+``saliency=False`` leaves the backward out (and autograd off): the same actions and attention, no
+saliency, for a caller that shows none (the viewer's frame change when no saliency is on screen).
 
 Observation history: for policies that condition on ``n_obs_steps > 1`` steps the diagnostics use a
 *static* history (the analysed frame repeated), so results depend on one frame only; saliency is
@@ -370,29 +372,40 @@ class FrameAnalysis:
     """Everything one frame's panel needs, from one forward (with capture) and one backward pass.
 
     actions_normalized (chunk, A), actions (chunk, A) robot units; attention None for policies
-    without cross-attention (control variants); saliency of T_sp and wrist tokens.
+    without cross-attention (control variants); saliency of T_sp and wrist tokens, None when the
+    analysis was asked for without it (``analyze_frame(..., saliency=False)``: no backward pass).
     """
 
     actions_normalized: np.ndarray
     actions: np.ndarray
     attention: AttentionBundle | None
-    saliency: Saliency
+    saliency: Saliency | None
     trace: Trace | None
     timing: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"actions": self.actions.tolist(), "actions_normalized": self.actions_normalized.tolist(),
                 "attention": None if self.attention is None else self.attention.to_dict(),
-                "saliency": self.saliency.to_dict(include_maps=False),
+                "saliency": None if self.saliency is None else self.saliency.to_dict(include_maps=False),
                 "timing_ms": {k: round(v, 3) for k, v in self.timing.items()}}
 
 
 def analyze_frame(policy: Any, obs: Observation, *, noise: Any = None, seed: int = 0, steps: int | None = None,
-                  units: str = "normalized", with_points: bool = True) -> FrameAnalysis:
-    """One frame: actions, Trace -> AttentionBundle, and action-response saliency (module docstring)."""
+                  units: str = "normalized", with_points: bool = True, saliency: bool = True) -> FrameAnalysis:
+    """One frame: actions, Trace -> AttentionBundle, and action-response saliency (module docstring).
+
+    ``saliency=False``: the same forward pass without autograd and no backward pass (the actions and
+    attention are those of the full analysis; ``saliency`` is None), for callers that show no saliency."""
     t0 = time.perf_counter()
     ft = frame_tokens(policy, obs, capture=True)
-    sal, A_units = frame_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
+    if saliency:
+        sal, A_units = frame_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
+    else:
+        sal = None
+        with torch.no_grad():
+            fn = token_action_fn(policy, ft, _resolve_noise(policy, noise, seed, steps), steps, units)
+            lift = (lambda x: x if x.dtype == torch.float64 else x.float())  # as token_saliency does
+            A_units = fn(lift(ft.T_sp), lift(ft.wrist))[0].detach().cpu().numpy()
     t1 = time.perf_counter()
     with torch.no_grad():
         A = torch.as_tensor(A_units)[None].to(policy.device)
@@ -409,6 +422,7 @@ def analyze_frame(policy: Any, obs: Observation, *, noise: Any = None, seed: int
         att = AttentionBundle.from_trace(trace, depth=obs.depth if with_points else None,
                                          camera=obs.camera if with_points else None)
     t2 = time.perf_counter()
-    timing = {**ft.timing, "forward_backward": (t1 - t0) * 1e3, "bundle": (t2 - t1) * 1e3, "total": (t2 - t0) * 1e3}
+    timing = {**ft.timing, ("forward_backward" if saliency else "forward"): (t1 - t0) * 1e3,
+              "bundle": (t2 - t1) * 1e3, "total": (t2 - t0) * 1e3}
     return FrameAnalysis(actions_normalized=A_n[0].float().cpu().numpy(), actions=A_raw[0].float().cpu().numpy(),
                          attention=att, saliency=sal, trace=trace, timing=timing)

@@ -31,11 +31,13 @@ from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
 from . import defaults, plots, relay, rollout_panel, studies, timeline
+from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
 PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
 CONTROL_WIDTH = 760  # px of the control column: maps and tables readable at 1600x1000
 ORDER = ("lists", "episode", "frame", "analysis", "patch", "compare", "support")
+POPOUT = " (pop-out)"  # the tab name of a pop-out window ends with this
 
 
 class ClientViewer:
@@ -59,6 +61,7 @@ class ClientViewer:
         from viser._gui_api import _apply_default_order  # viser 1.1.1 (pinned): the GUI's element order counter
 
         self.plots = plots.Plots(self.gui, lambda: _apply_default_order(None))
+        self.pictures = Pictures(lambda: self.plots.current_tab)  # pictures of hidden tabs wait for the tab
         self.pickers: dict[str, Callable[[relay.Pick], tuple[float, float] | None]] = {}
         self.plot_clicks: dict[str, Callable[[relay.Pick], None]] = {}
         self.controls = controls.ControlsPanel(self)
@@ -88,7 +91,7 @@ class ClientViewer:
             self.rollout = rollout_panel.RolloutPanel(self)
         with self._tab(tabs, "Studies"):  # study tables, plots, a cell's episodes (workbench/viewer/studies.py)
             self.studies = studies.StudiesPanel(self)
-        self.plots.building = None
+        self.plots.building = self.pictures.building = None
         self.plots.open_tab("Images")  # the tab the browser shows first
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
@@ -102,6 +105,7 @@ class ClientViewer:
         """Tab ``name`` of ``tabs`` as the GUI context; its plots are added when it is first shown."""
         tab = tabs.add_tab(name)
         self.plots.building = (name, tab)
+        self.pictures.building = name
         return tab
 
     # -- clicks on GUI images and plots (workbench/viewer/relay.py) -------------------------------
@@ -129,8 +133,12 @@ class ClientViewer:
         self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
 
     def on_pick(self, pick: relay.Pick) -> None:
-        if pick.what.startswith("tab:"):  # the browser shows another tab: its plots are drawn now
-            self.plots.open_tab(pick.what[4:])
+        if pick.what.startswith("tab:"):  # the browser shows another tab: its plots and pictures are drawn now
+            name = pick.what[4:]
+            if name.endswith(POPOUT):  # a pop-out window's own tab: the main tab group still shows its tab
+                return
+            self.plots.open_tab(name)
+            self.request("tab")  # the render thread draws the pictures that waited for this tab
             return
         if pick.what.startswith("plot:"):
             fn = self.plot_clicks.get(pick.what[5:])
@@ -160,7 +168,7 @@ class ClientViewer:
         from .. import imaging
 
         panel = self.gui.add_panel()
-        with panel.add_tab(f"{title} (pop-out)"):
+        with panel.add_tab(f"{title}{POPOUT}"):
             for label, img in items:
                 if img is None or img.shape[0] <= 8:
                     continue
@@ -350,14 +358,16 @@ class ClientViewer:
             if name not in parts:
                 continue
             if name == "analysis" and st.policy is not None:
-                cached = self.session.cached_analysis(st.policy, st.episode, st.frame)
+                cached = self.session.cached_prediction(st.policy, st.episode, st.frame)
                 if cached is None and st.playing:
                     self.analysis = None  # playback drops the model run, not the frame (chunk hidden)
                     continue
                 if cached is None:
                     self.set_status(f"computing frame {st.frame} with {st.policy} ...")
                 tp = time.perf_counter()
-                self.analysis = self.session.analysis(st.policy, st.episode, st.frame)
+                # the forward pass; the saliency's backward runs when a panel drawn reads it
+                self.analysis = ShownAnalysis(self.session, st.policy, st.episode, st.frame,
+                                              self.session.prediction(st.policy, st.episode, st.frame))
                 self.timings["analysis"] = (time.perf_counter() - tp) * 1e3
             for p in panels:
                 if name in p.parts:
@@ -368,6 +378,10 @@ class ClientViewer:
                 self._played(st)
             if name == "frame" and self._superseded():
                 return  # a newer frame is waiting: skip the rest of this one
+        if "tab" in parts:  # a tab was shown: its pictures that waited (drawn after the panels above)
+            tp = time.perf_counter()
+            self.pictures.open_tab(self.plots.current_tab or "")
+            self.timings["tab"] = (time.perf_counter() - tp) * 1e3
         ms = (time.perf_counter() - t0) * 1e3
         if PROFILE:
             print(f"render {ms:.0f} ms: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(),

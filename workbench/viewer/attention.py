@@ -122,9 +122,10 @@ class AttentionPanel(Panel):
         self.v = v
         self.where = gui.add_markdown("Click the RGB image (Images tab, or the camera's image plane in 3-D).")
         self.scale = gui.add_dropdown("Colour scale", list(SCALES), initial_value=v.state.scale)
-        self.maps = gui.add_image(BLANK, label="Attention maps", format="png")
+        pics = v.pictures  # drawn when the tab is shown (panel.Pictures)
+        self.maps = pics.add(gui, label="Attention maps", format="png")
         self.sel = gui.add_dropdown("Highlight", ["block 0, " + MEAN], initial_value="block 0, " + MEAN)
-        self.over = gui.add_image(BLANK, label=OVER_LABEL, format="png")  # exact colours of the bar
+        self.over = pics.add(gui, label=OVER_LABEL, format="png")  # exact colours of the bar
         v.pickable(OVER_LABEL, self._over_pixel)
         self.cloud = gui.add_checkbox(CLOUD_LABEL, v.state.attn_cloud)
         self.cloud_note = gui.add_markdown(CLOUD_NOTE)
@@ -132,7 +133,7 @@ class AttentionPanel(Panel):
         self._depth_key: tuple | None = None
         self._depths: np.ndarray | None = None
         self.stats = gui.add_markdown("")
-        self.bias = gui.add_image(BLANK, label="Relative-bias maps B[p, :]", format="png")
+        self.bias = pics.add(gui, label="Relative-bias maps B[p, :]", format="png")
         self.tables = v.plots.add("Bias tables b_row / b_col", aspect=0.75)
         self.pop = gui.add_button("Pop out the maps at full size")
         self._choices: list[tuple[int, int | None]] = [(0, None)]
@@ -185,7 +186,7 @@ class AttentionPanel(Panel):
             self.where.content = (f"Policy **{st.policy}** has no cross-attention (perception variant "
                                   f"`{v.session.policy_entry(st.policy).info.get('perception', {}).get('variant')}`): "
                                   "only StereoPatch fusion has attention maps.")
-            self.maps.image = self.bias.image = self.over.image = BLANK
+            self._blank(v, self.maps, self.bias, self.over)
             v.plots.clear(self.tables)
             self.stats.content = self.top.content = ""
             self.cloud.disabled = True
@@ -206,7 +207,7 @@ class AttentionPanel(Panel):
         patch = st.patch
         if patch is None or not (0 <= patch[0] < b.grid[0] and 0 <= patch[1] < b.grid[1]):
             self.where.content = "No patch selected: click the RGB image (Images tab or the 3-D image plane)."
-            self.maps.image = BLANK
+            self._blank(v, self.maps)
             self.stats.content = self.top.content = ""
             return
         r, c = patch
@@ -216,15 +217,16 @@ class AttentionPanel(Panel):
         vr = hl.vrange
         cols = b.heads
         cell = max(2, (640 - (50 * cols if vr is None else 80)) // (cols * b.grid[1]))
-        self.maps.image = imaging.mosaic(pa.maps.reshape(-1, *b.grid), labels, cell_px=cell, cols=cols,
-                                         marker=(r, c), title=f"patch ({r}, {c}) -> depth cells", unit=ATT_UNIT,
-                                         vrange=vr)
-        self.over.image = self.overlay_picture(v.obs, hl.weights, vr, hl.what, (r, c), b.grid)
+        obs = v.obs
+        v.pictures.show(self.maps, lambda: imaging.mosaic(
+            pa.maps.reshape(-1, *b.grid), labels, cell_px=cell, cols=cols, marker=(r, c),
+            title=f"patch ({r}, {c}) -> depth cells", unit=ATT_UNIT, vrange=vr))
+        v.pictures.show(self.over, lambda: self.overlay_picture(obs, hl.weights, vr, hl.what, (r, c), b.grid))
         self.top.content = self.top_cells(v, st, hl)
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
-            self.bias.image = imaging.mosaic(pa.bias, [f"block {l}" for l in range(b.blocks)],
-                                             cell_px=max(2, (620 - 80) // (b.blocks * b.grid[1])), cols=b.blocks,
-                                             cmap="turbo", marker=(r, c), shared_scale=True, unit="bias (logit)")
+            v.pictures.show(self.bias, lambda: imaging.mosaic(
+                pa.bias, [f"block {l}" for l in range(b.blocks)], cell_px=max(2, (620 - 80) // (b.blocks * b.grid[1])),
+                cols=b.blocks, cmap="turbo", marker=(r, c), shared_scale=True, unit="bias (logit)"))
             self._bias_key = (st.policy, r, c)
         rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
                  f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in pa.stats]
@@ -278,8 +280,13 @@ class AttentionPanel(Panel):
         imaging.text(lab, f"{what}: over RGB (top), over depth (bottom; grey, near = light)", (2, 13), 0.42)
         return imaging.with_colorbar(np.concatenate([lab, img], 0), lo, hi, CMAP, ATT_UNIT)
 
+    @staticmethod
+    def _blank(v: "ClientViewer", *handles) -> None:
+        for h in handles:
+            v.pictures.show(h, BLANK)
+
     def empty(self, v: "ClientViewer") -> None:
         self._tables_key = self._bias_key = None
-        self.maps.image = self.bias.image = self.over.image = BLANK
+        self._blank(v, self.maps, self.bias, self.over)
         v.plots.clear(self.tables)
         self.stats.content = self.top.content = ""

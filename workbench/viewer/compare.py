@@ -27,9 +27,9 @@ class ComparePanel(Panel):
         self.v = v
         self.sel = gui.add_dropdown("Second policy", [NONE] + v.session.policy_names(), initial_value=NONE)
         self.summary = gui.add_markdown("Pick a second policy to compare on the same frame.")
-        self.sal = gui.add_image(BLANK, label="Saliency: primary | second", format="png")
-        self.att = gui.add_image(BLANK, label="Attention of the same pixel (block-mean): primary | second",
-                                 format="png")
+        self.sal = v.pictures.add(gui, label="Saliency: primary | second", format="png")  # drawn when shown
+        self.att = v.pictures.add(gui, label="Attention of the same pixel (block-mean): primary | second",
+                                  format="png")
         self.actions = v.plots.add("Predicted chunks vs demonstration", aspect=1.0)
         self.analysis: Any = None
 
@@ -46,7 +46,8 @@ class ComparePanel(Panel):
             return
         if not st.compare or st.policy is None or v.analysis is None or v.obs is None:
             self.analysis = None
-            self.sal.image = self.att.image = BLANK
+            v.pictures.show(self.sal, BLANK)
+            v.pictures.show(self.att, BLANK)
             v.plots.clear(self.actions, "pick a second policy")
             self.summary.content = "Pick a second policy to compare on the same frame."
             return
@@ -57,9 +58,10 @@ class ComparePanel(Panel):
             return
         obs = v.obs
         if part == "compare":
-            pic = imaging.stacked([imaging.overlay(obs.rgb, x.saliency.overlay()[0].clip(0, 1), 0.6)
-                                   for x in (a, b)], axis=1, pad=8)
-            self.sal.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", "saliency / map max")
+            maps = [x.saliency.overlay()[0].clip(0, 1) for x in (a, b)]
+            v.pictures.show(self.sal, lambda: imaging.with_colorbar(
+                imaging.stacked([imaging.overlay(obs.rgb, m, 0.6) for m in maps], axis=1, pad=8),
+                0.0, 1.0, "inferno", "saliency / map max"))
             self._actions(v, st, a, b)
             rows = []
             for name, x in ((st.policy, a), (st.compare, b)):
@@ -70,10 +72,10 @@ class ComparePanel(Panel):
             dA = rms(np.asarray(a.actions_normalized) - np.asarray(b.actions_normalized))
             self.summary.content = (md_table(["policy", "grid", "wrist frac.", "0.5‖A‖²", "peak cell", "ms"], rows) +
                                     f"\n\nRMS difference of the normalised chunks: **{dA:.4g}**")
-        self.att.image = self._attention(v, st, a, b)
+        v.pictures.show(self.att, lambda: self._attention(obs, st, a, b))
 
-    def _attention(self, v: "ClientViewer", st: "ViewState", a: Any, b: Any) -> np.ndarray:
-        H, W = v.obs.rgb.shape[:2]
+    def _attention(self, obs: Any, st: "ViewState", a: Any, b: Any) -> np.ndarray:
+        H, W = obs.rgb.shape[:2]
         px = st.pixel
         if px is None and a.attention is not None and st.patch is not None:
             g = a.attention.grid
@@ -113,5 +115,6 @@ class ComparePanel(Panel):
                        curves, colors, names, "robot", context=full)
 
     def empty(self, v: "ClientViewer") -> None:
-        self.sal.image = self.att.image = BLANK
+        v.pictures.show(self.sal, BLANK)
+        v.pictures.show(self.att, BLANK)
         v.plots.clear(self.actions)

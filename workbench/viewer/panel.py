@@ -29,6 +29,75 @@ class Panel:
         pass
 
 
+class Pictures:
+    """The GUI pictures of one client's tabs. A picture in a tab the browser does not show is not
+    drawn: the latest one waits as the function that draws it (not even built) and is drawn when its
+    tab is shown (:meth:`open_tab`, on the render thread); a picture of the shown tab, or outside the
+    tabs, is drawn at once. So a frame change draws and sends only what the user sees, and a tab
+    shows the current frame as soon as it is opened."""
+
+    def __init__(self, current_tab: Callable[[], str | None]):
+        self.current_tab = current_tab
+        self.building: str | None = None  # the tab whose panel is being built
+        self._tab: dict[int, str | None] = {}  # id(handle) -> its tab (None: outside the tabs)
+        self._pending: dict[int, tuple[Any, Callable[[], np.ndarray]]] = {}
+        self._lock = threading.Lock()
+
+    def add(self, gui: Any, *, label: str, format: str) -> Any:
+        """A GUI picture (blank until drawn) in the tab being built."""
+        h = gui.add_image(BLANK, label=label, format=format)
+        self._tab[id(h)] = self.building
+        return h
+
+    def shown(self, h: Any) -> bool:
+        tab = self._tab.get(id(h))
+        return tab is None or tab == self.current_tab()
+
+    def show(self, h: Any, pic: "np.ndarray | Callable[[], np.ndarray]") -> None:
+        """Show ``pic`` (a picture, or a function that draws it) in ``h``: now if its tab is shown, else
+        when the tab is next shown."""
+        with self._lock:
+            if not self.shown(h):
+                self._pending[id(h)] = (h, pic if callable(pic) else (lambda: pic))
+                return
+            self._pending.pop(id(h), None)
+        h.image = pic() if callable(pic) else pic
+
+    def deferred(self, h: Any) -> bool:
+        """True while ``h`` waits for its tab (its ``image`` is older than what it will show)."""
+        with self._lock:
+            return id(h) in self._pending
+
+    def open_tab(self, name: str) -> int:
+        """Draw the pictures of tab ``name`` that waited for it; returns how many."""
+        with self._lock:
+            todo = [(k, hp) for k, hp in self._pending.items() if self._tab.get(k) == name]
+            for k, _ in todo:
+                del self._pending[k]
+        for _, (h, fn) in todo:
+            h.image = fn()
+        return len(todo)
+
+
+class ShownAnalysis:
+    """The primary policy's analysis of the frame being shown, as the panels read it: actions and
+    attention from the forward pass (``Session.prediction``); ``saliency`` from the full analysis
+    (``Session.analysis``: the backward pass), run the first time a panel reads it, so a frame change
+    pays for the saliency only when a panel that shows it is drawn."""
+
+    def __init__(self, session: Any, policy: str, episode: str, frame: int, base: Any):
+        self._session, self._key, self._base = session, (policy, episode, int(frame)), base
+
+    def __getattr__(self, name: str) -> Any:  # actions, actions_normalized, attention, trace, timing
+        return getattr(self._base, name)
+
+    @property
+    def saliency(self) -> Any:
+        if self._base.saliency is None:
+            self._base = self._session.analysis(*self._key)
+        return self._base.saliency
+
+
 def options(names: list[str]) -> list[str]:
     """Dropdown options: viser needs at least one."""
     return list(names) if names else [NONE]

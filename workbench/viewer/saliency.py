@@ -4,6 +4,7 @@ episode (computed on request in the background, frame by frame, with progress sh
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,8 +30,9 @@ class SaliencyPanel(Panel):
         gui = v.gui
         self.v = v
         self.summary = gui.add_markdown("")
-        self.overlay = gui.add_image(BLANK, label=OVERLAY_LABEL, format="png")
-        self.wrist = gui.add_image(BLANK, label="Wrist-token saliency over the wrist view", format="png")
+        # drawn when the tab is shown (panel.Pictures): the saliency's backward pass runs then too
+        self.overlay = v.pictures.add(gui, label=OVERLAY_LABEL, format="png")
+        self.wrist = v.pictures.add(gui, label="Wrist-token saliency over the wrist view", format="png")
         self.alpha = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.6)
         self.pop = gui.add_button("Pop out the saliency maps at full size")
         self.run = gui.add_button("Compute the saliency timeline of this episode")
@@ -67,26 +69,42 @@ class SaliencyPanel(Panel):
             return
         if a is None or obs is None:
             return
-        s = a.saliency
-        H, W = obs.rgb.shape[:2]
+        self._hw = tuple(obs.rgb.shape[:2])
+        alpha = float(self.alpha.value)
+
+        @functools.cache
+        def drawn() -> tuple[np.ndarray, np.ndarray, str]:  # once, for whichever picture is drawn first
+            return self.draw(a.saliency, obs, alpha)
+
+        def overlay() -> np.ndarray:
+            pic, _, summary = drawn()
+            self.summary.content = summary
+            return pic
+
+        v.pictures.show(self.overlay, overlay)
+        v.pictures.show(self.wrist, lambda: drawn()[1])
+
+    @staticmethod
+    def draw(s, obs, alpha: float) -> tuple[np.ndarray, np.ndarray, str]:
+        """The overlay over RGB, the wrist picture and the summary line of saliency ``s``."""
         heat = s.overlay(mode="bilinear", normalized=True)  # (G, H, W), each map normalised
-        self._hw = (H, W)
-        pic = imaging.upscale(imaging.stacked([imaging.overlay(obs.rgb, m, float(self.alpha.value)) for m in heat]), 2)
-        self.overlay.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
+        pic = imaging.upscale(imaging.stacked([imaging.overlay(obs.rgb, m, alpha) for m in heat]), 2)
+        over = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
         wm = s.wrist_map()
         wh, ww = obs.wrist.shape[:2]
         if wm.shape[0] > 1:
             w_up = normalize_map(upsample(wm, (wh, ww)))
-            pic = imaging.upscale(imaging.overlay(obs.wrist, w_up, float(self.alpha.value)), max(1, 160 // max(wh, 1)))
+            pic = imaging.upscale(imaging.overlay(obs.wrist, w_up, alpha), max(1, 160 // max(wh, 1)))
         else:  # the wrist tokens have no square grid: their values as a strip
             w = np.asarray(s.wrist, np.float64)
             pic = imaging.upscale(imaging.colormap(normalize_map(w)[None, :], 0.0, 1.0, "inferno"), 24)
-        self.wrist.image = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
+        wrist = imaging.with_colorbar(pic, 0.0, 1.0, "inferno", SAL_UNIT)
         d = s.to_dict(include_maps=False)
-        self.summary.content = (f"objective 0.5‖A‖² = {d['objective']:.4g} ({d['units']} units); perception "
-                                f"total {d['perception_total']:.4g}, wrist total {d['wrist_total']:.4g} "
-                                f"(**{100 * d['wrist_fraction']:.1f}% wrist**); peak cell "
-                                f"({d['peak_cell'][0]}, {d['peak_cell'][1]}) of {s.grid[0]}x{s.grid[1]}")
+        summary = (f"objective 0.5‖A‖² = {d['objective']:.4g} ({d['units']} units); perception "
+                   f"total {d['perception_total']:.4g}, wrist total {d['wrist_total']:.4g} "
+                   f"(**{100 * d['wrist_fraction']:.1f}% wrist**); peak cell "
+                   f"({d['peak_cell'][0]}, {d['peak_cell'][1]}) of {s.grid[0]}x{s.grid[1]}")
+        return over, wrist, summary
 
     def _timeline(self, v: "ClientViewer", st: "ViewState") -> None:
         if st.policy is None:
@@ -102,7 +120,8 @@ class SaliencyPanel(Panel):
         v.plots.saliency_timeline(self.timeline, tl, st.frame)
 
     def empty(self, v: "ClientViewer") -> None:
-        self.overlay.image = self.wrist.image = BLANK
+        v.pictures.show(self.overlay, BLANK)
+        v.pictures.show(self.wrist, BLANK)
         v.plots.clear(self.timeline)
         self._shown = None
         self.summary.content = ""

@@ -26,7 +26,7 @@ class SupportPanel(Panel):
         self.k = gui.add_number("k (threshold = median + k MAD)", 3.0, min=0.0, max=20.0, step=0.5)
         self.ring = gui.add_number("Ring width (cells)", 1, min=1, max=10, step=1)
         self.msg = gui.add_markdown("No target box yet.")
-        self.image = gui.add_image(BLANK, label="Saliency response, target cells and hot cells", format="png")
+        self.image = v.pictures.add(gui, label="Saliency response, target cells and hot cells", format="png")
         self.pop = gui.add_button("Pop out the response maps at full size")
         self.pop.on_click(lambda _: v.popout("Support", [("Saliency response, target and hot cells", self.image.image)]))
 
@@ -61,19 +61,24 @@ class SupportPanel(Panel):
         if st.box is None:
             if st.click_mode != "support":
                 self.msg.content = "No target box yet."
-            self.image.image = BLANK
+            v.pictures.show(self.image, BLANK)
             return
         if part == "analysis" and v.analysis is None:
             return
+        obs, k, ring = v.obs, float(self.k.value), int(self.ring.value)
+        # computed and drawn when the tab is shown (the saliency of every policy's frame analysis)
+        v.pictures.show(self.image, lambda: self.draw(v, st, obs, k, ring))
+
+    def draw(self, v: "ClientViewer", st: "ViewState", obs, k: float, ring: int) -> np.ndarray:
+        """The numbers (into the panel's table) and the picture of the box of ``st`` on frame ``obs``."""
         names = [n for n in v.session.policy_names()
-                 if v.session.policy_entry(n).info.get("state_dim") == len(v.obs.state)]
-        results = v.session.support(names, st.episode, st.frame, st.box, k=float(self.k.value),
-                                    ring=int(self.ring.value))
+                 if v.session.policy_entry(n).info.get("state_dim") == len(obs.state)]
+        results = v.session.support(names, st.episode, st.frame, st.box, k=k, ring=ring)
         rows = [[r.label, f"{r.footprint.grid[0]}x{r.footprint.grid[1]}", r.footprint.rho,
                  int(r.footprint.cells.sum()), r.n_eff, r.threshold, r.n_hot_ring] for r in results]
         u0, v0, u1, v1 = st.box
-        self.msg.content = (f"box ({u0:.1f}, {v0:.1f}) - ({u1:.1f}, {v1:.1f}) px, k = {self.k.value}, ring = "
-                            f"{int(self.ring.value)}\n\n" +
+        self.msg.content = (f"box ({u0:.1f}, {v0:.1f}) - ({u1:.1f}, {v1:.1f}) px, k = {k}, ring = "
+                            f"{ring}\n\n" +
                             md_table(["policy", "grid", "rho", "covered", "N_eff", "threshold", "hot in ring"], rows))
         pics = []
         for r in results:
@@ -89,7 +94,7 @@ class SupportPanel(Panel):
             imaging.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 12), 0.4)
             pics.append(imaging.with_colorbar(np.concatenate([lab, img], 0), 0.0, 1.0, "inferno",
                                               "response / max"))
-        self.image.image = imaging.stacked(pics)
+        return imaging.stacked(pics)
 
     def empty(self, v: "ClientViewer") -> None:
-        self.image.image = BLANK
+        v.pictures.show(self.image, BLANK)

@@ -5,9 +5,10 @@ the Swaps tab, the gripper opening), with the moment the
 demonstration closes the gripper marked and the current frame in magenta. Clicking the plot jumps to
 the clicked frame.
 
-Predictions come from the frame analyses already cached (every frame drawn once); *Compute over the
-episode* fills the rest in the background (one frame analysis per frame, which also gives the
-saliency timeline), with progress in the status bar.
+Predictions come from the frame analyses already cached (every frame drawn once), the saliency
+metrics from the frames whose saliency was computed (shown in the Saliency tab, or asked for by
+another panel); *Compute over the episode* fills the rest in the background (one frame analysis
+per frame, which also gives the saliency timeline), with progress in the status bar.
 """
 
 from __future__ import annotations
@@ -22,6 +23,11 @@ from .panel import Panel, start_saliency_timeline
 if TYPE_CHECKING:
     from .app import ClientViewer
     from .state import ViewState
+
+
+def _kind(a: Any) -> int:
+    """0: nothing cached for the frame, 1: its prediction, 2: its full analysis (with saliency)."""
+    return 0 if a is None else (1 if a.saliency is None else 2)
 
 
 class TimelinePanel(Panel):
@@ -59,20 +65,23 @@ class TimelinePanel(Panel):
         n = len(ep)
         names = list(ep.manifest.get("action_names") or [])
         demo = ep.array("action") if "action" in ep.keys else None
-        pred, sal, frac, have = None, np.full(n, np.nan), np.full(n, np.nan), 0
+        pred, sal, frac, have, have_sal = None, np.full(n, np.nan), np.full(n, np.nan), 0, 0
         if st.policy is not None:
             for t in range(n):
-                a = sess.cached_analysis(st.policy, st.episode, t)
+                a = sess.cached_prediction(st.policy, st.episode, t)  # the full analysis, or the forward pass
                 if a is None:
                     continue
                 if pred is None:
                     pred = np.full((n, np.asarray(a.actions).shape[1]), np.nan)
                 pred[t] = np.asarray(a.actions)[0]
+                have += 1
+                if a.saliency is None:  # no saliency computed for this frame yet: a gap
+                    continue
                 p, w = float(a.saliency.perception.sum()), float(a.saliency.wrist.sum())
                 sal[t], frac[t] = p + w, (w / (p + w) if p + w > 0 else 0.0)
-                have += 1
+                have_sal += 1
         metrics: dict[str, np.ndarray] = {}
-        if have:
+        if have_sal:
             metrics["total saliency (sum |dJ/dtoken|)"] = sal
             metrics["wrist fraction of saliency (0..1)"] = frac
         swaps = sess.cached_swap_deltas(st.policy, st.episode) if st.policy is not None else {}
@@ -95,8 +104,9 @@ class TimelinePanel(Panel):
     def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
         if st.episode is None or not v.last_part(part, ("episode", "frame", "analysis")):
             return
-        cached = 0 if st.policy is None else sum(
-            v.session.cached_analysis(st.policy, st.episode, t) is not None for t in range(v.session.frames(st.episode)))
+        kinds = [] if st.policy is None else [_kind(v.session.cached_prediction(st.policy, st.episode, t))
+                                              for t in range(v.session.frames(st.episode))]
+        cached = (kinds.count(1), kinds.count(2))  # frames with a prediction, frames with saliency too
         swaps = len(v.session.cached_swap_deltas(st.policy, st.episode)) if st.policy is not None else 0
         key = (st.policy, st.episode, cached, swaps)
         if key != self._key:  # new predictions: the whole figure; else only the frame marker moves
