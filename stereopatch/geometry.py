@@ -7,6 +7,7 @@ Pixel convention: integer pixel coordinates are pixel centres; the image spans
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
@@ -143,8 +144,15 @@ def cell_depths(depth: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Median valid depth of each patch cell ``(H_p, W_p)``; NaN where a cell has no valid pixel."""
     H, W = depth.shape
     H_p, W_p = grid
-    out = np.full((H_p, W_p), np.nan)
     mask = valid_depth(depth)
+    if H % H_p == 0 and W % W_p == 0 and np.issubdtype(np.asarray(depth).dtype, np.floating):
+        # cells of whole pixels: every cell's median at once (the same medians as the loop below)
+        d = np.asarray(depth)
+        blocks = np.where(mask, d, np.nan).reshape(H_p, H // H_p, W_p, W // W_p).transpose(0, 2, 1, 3)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-invalid cells: NaN
+            return np.nanmedian(blocks.reshape(H_p, W_p, -1), axis=-1).astype(np.float64)
+    out = np.full((H_p, W_p), np.nan)
     r_edges = np.round(np.linspace(0, H, H_p + 1)).astype(int)
     c_edges = np.round(np.linspace(0, W, W_p + 1)).astype(int)
     for r in range(H_p):

@@ -104,3 +104,30 @@ def test_observation_validation_names_the_field():
     with pytest.raises(ShapeError, match=r"\(3, 3\)"):
         CameraModel(K=np.eye(4), T_world_from_cam=np.eye(4), width=1, height=1)
     assert CameraModel.from_dict(cam.to_dict()).K.tolist() == cam.K.tolist()
+
+
+def test_cell_depths_is_each_cells_median_of_its_valid_pixels():
+    """Whole-pixel cells (computed all at once) and uneven ones (cell by cell): the median of the
+    cell's finite, positive depths, NaN where it has none."""
+    import numpy as np
+
+    from stereopatch.geometry import cell_depths
+
+    rng = np.random.default_rng(0)
+    for hw, grid in (((40, 80), (5, 10)), ((37, 61), (5, 10))):
+        for dt in (np.float32, np.float64):
+            d = rng.random(hw).astype(dt)
+            d[rng.random(hw) < 0.3] = np.nan
+            d[:8, :8] = 0.0  # the first cell: nothing valid
+            d[9, :] = -1.0
+            d[10, :] = np.inf
+            got = cell_depths(d, grid)
+            r_e = np.round(np.linspace(0, hw[0], grid[0] + 1)).astype(int)
+            c_e = np.round(np.linspace(0, hw[1], grid[1] + 1)).astype(int)
+            for r in range(grid[0]):
+                for c in range(grid[1]):
+                    blk = d[r_e[r]:r_e[r + 1], c_e[c]:c_e[c + 1]]
+                    ok = blk[np.isfinite(blk) & (blk > 0)]
+                    want = float(np.median(ok)) if ok.size else np.nan
+                    np.testing.assert_equal(got[r, c], want)
+            assert got.dtype == np.float64 and np.isnan(got[0, 0])

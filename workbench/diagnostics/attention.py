@@ -112,9 +112,11 @@ def head_statistics_rows(rows: np.ndarray, query: int, grid: tuple[int, int]) ->
     N = grid[0] * grid[1]
     if a.shape[-1] != N or not 0 <= int(query) < N:
         raise ValueError(f"attention rows must be (..., {N}) with a query in 0..{N - 1}, got {a.shape}, {query}")
-    q = np.array([int(query)])
-    dist_row = cell_distance_matrix(grid)[q]  # (1, N_p)
-    neigh_row = neighbourhood_matrix(grid)[q].astype(np.float32)
+    H_p, W_p = grid
+    rows, cols = np.divmod(np.arange(N), W_p)
+    dy, dx = rows - int(query) // W_p, cols - int(query) % W_p
+    dist_row = np.sqrt(dy * dy + dx * dx).astype(np.float32)[None]  # row `query` of cell_distance_matrix
+    neigh_row = ((np.abs(dy) <= 1) & (np.abs(dx) <= 1)).astype(np.float32)[None]  # of neighbourhood_matrix
     flat = a.reshape(-1, N)
     out = _row_statistics(flat, np.full(len(flat), int(query)), dist_row, neigh_row)
     return {k: v.reshape(a.shape[:-1]) for k, v in out.items()}
