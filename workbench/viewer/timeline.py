@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import defaults
+from . import defaults, plots
 from .panel import Panel, start_saliency_timeline
 
 if TYPE_CHECKING:
@@ -111,13 +111,20 @@ class TimelinePanel(Panel):
         key = (st.policy, st.episode, cached, swaps)
         if key != self._key:  # new predictions: the whole figure; else only the frame marker moves
             self._key = key
-            self._data = self.series(st)
-            d = self._data
-            self.note.content = (f"Predictions of **{st.policy}** for {d['have']}/{d['frames']} frames (the first "
+            self._data = {}  # the series, read when the plot is drawn (its tab shown)
+            have, n = cached[0] + cached[1], v.session.frames(st.episode)
+            self.note.content = (f"Predictions of **{st.policy}** for {have}/{n} frames (the first "
                                  "action of each frame's chunk, robot units); click the plot to go to a frame.")
-        d = self._data
-        v.plots.timeline(self.plot, d["frames"], d["names"], d["demo"], d["pred"], d["metrics"], d["milestones"],
-                         st.frame, policy=st.policy or "")
+        box, frame = self._data, st.frame
+
+        def figure() -> plots.Figure:
+            if "d" not in box:
+                box["d"] = self.series(st)
+            d = box["d"]
+            return plots.episode_timeline(d["frames"], d["names"], d["demo"], d["pred"], d["metrics"],
+                                          d["milestones"], frame, policy=st.policy or "")
+
+        v.plots.show(self.plot, figure)
 
     def empty(self, v: "ClientViewer") -> None:
         self._key = None
