@@ -227,8 +227,23 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
                 d = full.saliency.to_dict(include_maps=False)
                 await v.wait_markdown(f"objective 0.5‖A‖² = {d['objective']:.4g}", timeout=10)
                 np.testing.assert_array_equal(full.actions, session.cached_prediction(pol, eid, t0).actions)
+                # a support box drawn on the Images tab: the Support tab computes and shows it when shown
+                await v.set("Draw a target box (click two corners on the RGB image)", True)
+                await v.wait_markdown("Click the **first corner**", timeout=10)
+                await v.set(RELAY_LABEL, "tab:Images|0|0|0|0|8")
+                await v.set(RELAY_LABEL, f"{RGB_LABEL}|60|30|256|128|9")
+                await v.wait_markdown("click the **opposite corner**", timeout=10)
+                await v.set(RELAY_LABEL, f"{RGB_LABEL}|150|90|256|128|10")
+                await v.wait(lambda v: cv.state.box is not None, timeout=10)
+                await asyncio.sleep(0.5)
+                assert _picture(v, "Saliency response, target cells and hot cells").shape == blank
+                await v.set(RELAY_LABEL, "tab:Support|0|0|0|0|11")
+                await v.wait_markdown("N_eff", timeout=30)
+                await v.wait(lambda v: _picture(v, "Saliency response, target cells and hot cells").shape != blank,
+                             timeout=10)
+                await v.set(RELAY_LABEL, "tab:Saliency|0|0|0|0|12")
                 # a pop-out window's tab is not a tab of the panels: the Saliency tab stays the shown one
-                await v.set(RELAY_LABEL, "tab:Saliency (pop-out)|0|0|0|0|7")
+                await v.set(RELAY_LABEL, "tab:Saliency (pop-out)|0|0|0|0|13")
                 await v.set("Frame", t)
                 await v.wait_markdown(f"ready t={t}", timeout=60)
                 assert session.cached_analysis(pol, eid, t) is not None  # drawn: the tab is still shown

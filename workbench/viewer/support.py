@@ -67,9 +67,9 @@ class SupportPanel(Panel):
             return
         obs, k, ring = v.obs, float(self.k.value), int(self.ring.value)
         # computed and drawn when the tab is shown (the saliency of every policy's frame analysis)
-        v.pictures.show(self.image, lambda: self.draw(v, st, obs, k, ring))
+        v.pictures.show(self.image, lambda: self.compute(v, st, obs, k, ring))
 
-    def draw(self, v: "ClientViewer", st: "ViewState", obs, k: float, ring: int) -> np.ndarray:
+    def compute(self, v: "ClientViewer", st: "ViewState", obs, k: float, ring: int) -> np.ndarray:
         """The numbers (into the panel's table) and the picture of the box of ``st`` on frame ``obs``."""
         names = [n for n in v.session.policy_names()
                  if v.session.policy_entry(n).info.get("state_dim") == len(obs.state)]
