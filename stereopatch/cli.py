@@ -26,7 +26,7 @@ COMMANDS: Table = {
         "positions": Command("stereopatch.study.cli:positions", "replay a cell's episodes: where the gripper closes vs object and nearest anchor"),
     },
     "checkpoint": {
-        "info": Command("stereopatch.checkpoint:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
+        "info": Command("stereopatch.checkpoint_cli:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
     },
 }
 

@@ -56,13 +56,14 @@ def test_presets_command_prints_json():
 
 
 def test_top_level_help_does_not_load_torch():
-    """``stereopatch --help``, a bad command name and ``train --help`` answer without importing
-    torch, which costs seconds: only a command that runs a model loads it."""
+    """``stereopatch --help``, a bad command name, ``train --help`` and ``checkpoint info --help``
+    answer without importing torch, which costs seconds: only a command that runs a model loads it."""
     import subprocess
     import sys
 
     code = ("import sys\nfrom stereopatch.cli import main\n"
-            "for argv in (['--help'], ['no-such-command'], ['train', '--help']):\n"
+            "for argv in (['--help'], ['no-such-command'], ['train', '--help'],\n"
+            "             ['checkpoint', 'info', '--help']):\n"
             "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

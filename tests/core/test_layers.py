@@ -40,7 +40,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
     ("library workflows", ["stereopatch.controllers", "stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
                            "stereopatch.eval_report"], False),
-    ("library entry points", ["stereopatch.train", "stereopatch.train_cli", "stereopatch.evaluate", "stereopatch.taskcheck",
+    ("library entry points", ["stereopatch.train", "stereopatch.train_cli", "stereopatch.checkpoint_cli", "stereopatch.evaluate", "stereopatch.taskcheck",
                               "stereopatch.features", "stereopatch.cli", "stereopatch.eval_ray"], False),
     # studies: grids of collect -> train -> evaluate cells on Ray
     ("library studies", ["stereopatch.study"], False),
