@@ -1,4 +1,5 @@
-"""Browser end-to-end fixtures: one ``workbench serve`` and one headless Debian Chromium per module.
+"""Browser end-to-end fixtures: one ``workbench serve`` for the session and one headless Debian
+Chromium per module (Playwright's sync API runs an event loop that must not outlive the module).
 
 Every request the page makes is routed through :class:`Gate`, which lets through the test's own
 page loads (loopback), in-page data:/blob: URLs and requests to the very host and port that served
@@ -21,13 +22,16 @@ from servers import Served  # noqa: E402
 from tests_e2e_helpers import CHROMIUM_ARGS  # noqa: E402
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def e2e_data(tmp_path_factory):
+    """Tiny policies and episodes, written once and only read by the browser tests."""
     return make_data(tmp_path_factory.mktemp("e2e_data"))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def server(e2e_data):
+    """One ``workbench serve`` for every module that uses it (each test opens its own page, so its
+    own viewer tab and state); stopped by its handle when the session ends."""
     s = Served(["--policy", str(e2e_data["policies"] / "tiny_sp"), str(e2e_data["policies"] / "tiny_sp_g2"),
                 "--episodes", str(e2e_data["stack"])])
     try:
