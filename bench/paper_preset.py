@@ -17,8 +17,12 @@ What is measured (prints ONE JSON line):
 - ``uncached_frame_change_ms_p50`` / ``_p95``: ``workbench serve`` on the policy, an empty feature
   cache; one headless websocket client (``workbench.viewer.wsclient.frame_change_ms``, as
   ``bench/app.py``) moves the frame slider to frames it has not shown and waits until the status line
-  says every panel shows the frame (``ready t=<frame>``): the encoders, the fusion with capture, the
-  head and the saliency backward run for every frame;
+  says every panel shows the frame (``ready t=<frame>``): the encoders, the fusion with capture and the
+  head run for every frame. "Every panel" is every panel the user sees: the viewer opens on the Images
+  tab (the headless client shows no other tab), so that tab's pictures, the 3-D scene (point cloud,
+  predicted chunk, attention on the cloud) and the status line; the pictures of the hidden tabs
+  (Attention maps, Saliency, Support, Compare) are drawn when their tab is shown, and the saliency
+  backward runs only when a panel that shows saliency is drawn (``workbench/viewer/panel.py``);
 - ``features_pass_s``: ``stereopatch features`` (``stereopatch.features.precompute``) over the second
   episode, on ``--device``: the one pass;
 - ``cached_frame_change_ms_p50`` / ``_p95``: the same server and client on the second episode after
