@@ -41,7 +41,7 @@ def save_plots(rep: dict[str, Any], path: str | Path) -> Path:
     split = bool(groups) and "seen" in groups[0]["splits"]
     variants = list(dict.fromkeys(g["variant"] + ("" if g["head"] == "act" else f"-{g['head']}") for g in groups))
     colors = {v: plt.get_cmap("tab10")(i % 10) for i, v in enumerate(variants)}
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.6))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5.6))
 
     def name(g):
         return g["variant"] + ("" if g["head"] == "act" else f"-{g['head']}")
@@ -70,7 +70,8 @@ def save_plots(rep: dict[str, Any], path: str | Path) -> Path:
     ax1.set_ylim(-0.02, 1.02)
     ax1.set_title("success vs coverage" + (" (solid: held-out, dashed: seen)" if split else ""))
     ax1.grid(alpha=0.3)
-    ax1.legend(fontsize=7, ncol=2)
+    # legends below the axes, never over the points and bars
+    ax1.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.13))
 
     labels = sorted({g["coverage"]["label"] for g in groups}, key=lambda lb: next(_x(g) for g in groups
                                                                                   if g["coverage"]["label"] == lb))
@@ -94,7 +95,7 @@ def save_plots(rep: dict[str, Any], path: str | Path) -> Path:
     ax2.set_ylabel("success rate")
     ax2.set_title("seen (light) vs held-out (dark) per variant" if split else "success per variant")
     ax2.grid(alpha=0.3, axis="y")
-    ax2.legend(fontsize=7, ncol=2)
+    ax2.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.13))
     fig.suptitle(f"{rep['name']} ({rep['task']})")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
