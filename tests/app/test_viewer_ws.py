@@ -37,6 +37,8 @@ def test_viewer_frames_episodes_and_compare(app_data):
                 await v.wait_markdown("ready t=0", timeout=120)
                 # the first draw (Images tab) sends no plot and no plotly.js: only the click relay script
                 assert v.plotly == {} and v.scripts == 1
+                # no image-based lighting: its preparation stalls software-rendered WebGL for seconds
+                assert v.environment_maps and v.environment_maps[-1] is None
                 # the browser reports the Timeline tab shown: its plot is added with the current frame marked
                 await v.set(RELAY_LABEL, "tab:Timeline|0|0|0|0|9")
                 await v.wait(lambda v: _marker(v) is not None, timeout=30)

@@ -86,6 +86,7 @@ COMMANDS = [
     (_stereopatch, ["features", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["depth-edit", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["deletion", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
+    (_workbench, ["probe-study", "--policy", "/nonexistent", "--episodes", "/nonexistent", "--out", "/nonexistent/o"]),
     (_workbench, ["serve", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["attention", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),
     (_workbench, ["saliency", "--policy", "/nonexistent", "--episodes", "/nonexistent"]),

@@ -41,7 +41,12 @@ CLOUD_NODE = "/world/attention_cloud"
 
 
 def add_shared_scene(scene: Any) -> None:
-    """World axes and the table (same for every client)."""
+    """World axes and the table (same for every client), lit by the default lights only.
+
+    viser's default image-based lighting (an HDR environment map) is switched off: on machines
+    without a GPU the browser renders WebGL in software, where preparing that map stalls the first
+    frame of every page by 8-12 s; the scene's flat boxes, lines and points gain nothing from it."""
+    scene.configure_environment_map(None)
     scene.set_up_direction("+z")
     scene.add_frame("/world", show_axes=True, axes_length=0.08, axes_radius=0.003)
     scene.add_grid("/world/table", width=0.6, height=0.4, plane="xy", cell_size=0.05, section_size=0.1,

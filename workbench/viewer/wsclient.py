@@ -26,6 +26,7 @@ class HeadlessViewer:
         self.html: dict[str, str] = {}  # uuid -> content of HTML elements
         self.plotly: dict[str, str] = {}  # uuid -> the figure JSON of plotly elements
         self.scripts = 0  # scripts the server ran in the page (the click relay, plotly.js)
+        self.environment_maps: list[Any] = []  # the hdri_data of each environment-map message (None: off)
         self.html_log: list[tuple[float, str]] | None = None  # set to [] to record (wall time, content) of HTML updates
         self.clouds: dict[str, dict[str, Any]] = {}  # scene node name -> props of a point cloud (updates merged)
         self.gui_props: dict[str, dict[str, Any]] = {}  # uuid -> GUI element props (updates merged)
@@ -92,6 +93,8 @@ class HeadlessViewer:
                 self._track_scene(t, m, props)
                 if t == "RunJavascriptMessage":
                     self.scripts += 1
+                if t == "EnvironmentMapMessage":
+                    self.environment_maps.append(m.get("hdri_data"))
                 if t == "GuiPlotlyMessage":
                     self.plotly[m["uuid"]] = props.get("_plotly_json_str", "")
                 elif t == "GuiUpdateMessage" and "_plotly_json_str" in (m.get("updates") or {}):
