@@ -105,6 +105,9 @@ def test_an_observer_estop_latches_until_released_with_estop():
         for m in steps(10, 4):
             c.send(m)
         assert drv.started.wait(5)
+        # steps 11..13 wait in the server's queue before the observer's e-stop goes out: they come on
+        # another connection, so nothing else orders them (on a loaded machine 13 could come later)
+        assert wait_for(lambda: srv._controller is not None and srv._controller.mailbox._requests == 3, 10)
         r = o.call({"type": "estop", "id": 7})  # anyone on the bridge may hit the e-stop
         assert r["type"] == "stopped" and r["latch"] == "estop" and sorted(r["cancelled"]) == [11, 12, 13]
         got = c.replies(set(range(10, 14)))
