@@ -518,16 +518,9 @@ class Session:
         """:func:`workbench.diagnostics.engine.analyze_frame` of frame ``t`` under policy ``name``:
         actions, AttentionBundle (None for controls) and saliency (cached per frame)."""
         t = self.check_frame(eid, t)
-        obs = self.observation(eid, t)
-        self.check_compatible(name, obs)
 
         def compute() -> Any:
-            from workbench.diagnostics.engine import analyze_frame
-
-            pol = self.policy(name)
-            self.features.prime(pol, self.episode(eid), [t], [obs])  # stored features: no encoder runs
-            with self.compute_lock:
-                a = analyze_frame(pol, obs)
+            a = self._analyze(name, eid, t, saliency=True)
             with self.lock:  # the full analysis holds everything the prediction did
                 self._analysis.pop(("prediction", name, eid, t))
             return a
@@ -542,18 +535,19 @@ class Session:
         full = self.cached_analysis(name, eid, t)
         if full is not None:
             return full
+        return self._cached(self._analysis, ("prediction", name, eid, t),
+                            lambda: self._analyze(name, eid, t, saliency=False))
+
+    def _analyze(self, name: str, eid: str, t: int, *, saliency: bool) -> Any:
+        """One frame's analysis, uncached: stored features first (no encoder runs), then the model."""
+        from workbench.diagnostics.engine import analyze_frame
+
         obs = self.observation(eid, t)
         self.check_compatible(name, obs)
-
-        def compute() -> Any:
-            from workbench.diagnostics.engine import analyze_frame
-
-            pol = self.policy(name)
-            self.features.prime(pol, self.episode(eid), [t], [obs])
-            with self.compute_lock:
-                return analyze_frame(pol, obs, saliency=False)
-
-        return self._cached(self._analysis, ("prediction", name, eid, t), compute)
+        pol = self.policy(name)
+        self.features.prime(pol, self.episode(eid), [t], [obs])
+        with self.compute_lock:
+            return analyze_frame(pol, obs, saliency=saliency)
 
     def cached_analysis(self, name: str, eid: str, t: int) -> Any:
         """The cached analysis or None (never computes)."""
