@@ -234,10 +234,14 @@ def test_watchdog_holds_on_missed_deadline_and_stale_observation(tmp_path):
     env.step = step
     slow = ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0])
     base = slow.act
+    slowed: set[int] = set()
 
     def act(obs):
-        if slow.t in (10, 11):
-            time.sleep(0.1)  # misses the 20 ms deadline
+        # keyed to the env step the action is for (not to the controller's call count, which a
+        # replan after a hold advances without a step): the first plan for steps 10 and 11 is slow
+        if env.steps in (10, 11) and env.steps not in slowed:
+            slowed.add(env.steps)
+            time.sleep(0.1)  # misses the 30 ms deadline
         return base(obs)
 
     slow.act = act
