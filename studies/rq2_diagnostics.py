@@ -16,6 +16,8 @@ diagnostics are run through their command lines:
   mean over blocks and heads of the attention's mass on the same cell, on its 3x3 neighbourhood,
   and its mean distance in cells: does the RGB patch on the object retrieve geometry from where the
   object is, or from elsewhere?
+- ``workbench saliency``: the share of the action-response saliency on the wrist camera's tokens
+  (the rest is on the scene camera's fused patch tokens): which camera do the actions hinge on?
 - ``workbench swap --pairs``: each replayed episode's frame with the next one's (at frame 0 the same
   start pose, the object elsewhere) as donor: ``d_depth`` (the donor's depth, own RGB), ``d_rgb``
   (the donor's RGB, own depth) and their ratio: which modality moves the first actions when the
@@ -124,9 +126,11 @@ def main() -> None:
                     box = object_box(ep, xy)
                     sup = wb("support", "--policy", policy, "--episodes", str(ep_dir), "--frame", str(a.frame),
                              "--box", *[f"{b:.2f}" for b in box])["results"][0]
+                    sal = wb("saliency", "--policy", policy, "--episodes", str(ep_dir), "--frame", str(a.frame))
                     row = {"index": int(e["index"]), "kind": e.get("kind"), "success": bool(r.success),
                            "recorded_success": bool(e.get("success")), "box": [round(b, 1) for b in box],
-                           "rho": sup["rho"], "n_eff": sup["n_eff"], "covered_cells": sup["covered_cells"]}
+                           "rho": sup["rho"], "n_eff": sup["n_eff"], "covered_cells": sup["covered_cells"],
+                           "wrist_saliency_fraction": sal["wrist_fraction"]}
                     if cell["variant"] == "stereopatch":
                         uc, vc = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
                         att = wb("attention", "--policy", policy, "--episodes", str(ep_dir), "--frame", str(a.frame),

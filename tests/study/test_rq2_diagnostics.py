@@ -46,6 +46,7 @@ def test_diagnostics_script_on_a_tiny_study(tmp_path):
         assert c["swap"]["pairs"] == 2 and c["swap"]["k"] == 10
         for e in c["episodes"]:
             assert e["rho"] > 0 and e["covered_cells"] >= 1 and e["n_eff"] >= 0
+            assert 0 <= e["wrist_saliency_fraction"] <= 1
     # an RGB-only policy does not read depth: swapping it in changes nothing, swapping RGB does
     assert app["swap"]["d_depth_median"] == 0.0 and app["swap"]["d_rgb_median"] > 0
     assert "bias_tables" not in app and "attention_self_mass" not in app["episodes"][0]
