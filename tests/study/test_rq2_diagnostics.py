@@ -64,3 +64,41 @@ def test_diagnostics_script_on_a_tiny_study(tmp_path):
         assert rec["b_row_range"] == pytest.approx(float(blk.b_row.detach().max() - blk.b_row.detach().min()), rel=1e-5)
         assert rec["b_col_range"] == pytest.approx(float(blk.b_col.detach().max() - blk.b_col.detach().min()), rel=1e-5)
         assert rec["b_row_at_0"] == pytest.approx(float(blk.b_row.detach()[blk.b_row.numel() // 2]), rel=1e-5, abs=1e-9)
+
+
+def _load_plot_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rq2_diagnostics_plot", ROOT / "studies" / "rq2_diagnostics_plot.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_diagnostics_plot_draws_the_files_and_refuses_others(tmp_path):
+    mod = _load_plot_module()
+    ep = {"index": 1, "success": True, "wrist_saliency_fraction": 0.4, "attention_self_mass": 0.006,
+          "attention_neighbourhood_mass": 0.05, "attention_patch": [0, 0]}
+    cells = {"stereopatch-act-9x10-s0": {"episodes": [ep], "swap": {"d_depth_median": 0.3, "d_rgb_median": 0.03}},
+             "appearance-act-9x10-s0": {"episodes": [{"index": 1, "wrist_saliency_fraction": 0.7}],
+                                        "swap": {"d_depth_median": 0.0, "d_rgb_median": 0.02}}}
+    files = []
+    for sp in ("seen", "heldout"):
+        f = tmp_path / f"{sp}.json"
+        f.write_text(json.dumps({"split": sp, "frame": 0, "cells": cells}))
+        files.append(str(f))
+    out = tmp_path / "d.png"
+    assert mod.main([*files, "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    # a corner cell has 4 cells in its 3x3 neighbourhood; an inner one 9 (10 x 20 grid: 200 cells)
+    assert mod.uniform_masses((10, 20), (0, 0)) == pytest.approx((1 / 200, 4 / 200))
+    assert mod.uniform_masses((10, 20), (5, 5)) == pytest.approx((1 / 200, 9 / 200))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"cells": []}))
+    with pytest.raises(SystemExit, match="not an rq2_diagnostics.py output"):
+        mod.main([str(bad), "--out", str(out)])
+    bad.write_text("{")
+    with pytest.raises(SystemExit, match="not a readable JSON file"):
+        mod.main([str(bad), "--out", str(out)])
+    with pytest.raises(SystemExit, match="no file is for frame 15"):
+        mod.main([*files, "--out", str(out), "--frame", "15"])
