@@ -125,7 +125,7 @@ def plot(runs: list[dict], out: str, frame: int | None = None, grid: tuple[int, 
         ax.scatter(xx, uniform, marker="_", s=600, linewidths=2, color="#d62728", zorder=3, label="uniform attention")
         ax.set_xticks(xx, labels, fontsize=7)
         ax.set_yscale("log")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     ax.set_ylabel("attention mass (mean over blocks and heads)")
     ax.set_title(("StereoPatch: " if len(sp_names) == 1 else "") + "the object patch's cross-attention")
     ax.grid(axis="y", alpha=0.3)
