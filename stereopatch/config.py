@@ -104,13 +104,18 @@ class EncoderConfig(_Checked):
 
 @dataclass(frozen=True)
 class FusionConfig(_Checked):
-    """StereoPatch fusion: ``blocks`` asymmetric blocks of width ``width`` with ``heads`` heads."""
+    """StereoPatch fusion: ``blocks`` asymmetric blocks of width ``width`` with ``heads`` heads.
+
+    ``bias_init_slope``: the offset-bias tables start at ``b[d] = -slope * |d|`` (logits per cell of
+    row or column offset) instead of zeros, a locality prior the training may undo. 0 (the default)
+    is the paper's recipe: tables learnt from zero."""
 
     width: int = 64
     heads: int = 4
     blocks: int = 2
     ffn_mult: int = 2
     dropout: float = 0.0
+    bias_init_slope: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -294,6 +299,7 @@ def _encoder_rules(c: "EncoderConfig") -> None:
 def _fusion_rules(c: "FusionConfig") -> None:
     _positive(c, "width", "heads", "blocks", "ffn_mult")
     _dropout(c)
+    check_number(c.bias_init_slope, "bias_init_slope", min=0.0)
 
 
 def _perception_rules(c: "PerceptionConfig") -> None:

@@ -79,7 +79,8 @@ class SelfAttention(nn.Module):
 class FusionBlock(nn.Module):
     """One asymmetric StereoPatch block (see module docstring)."""
 
-    def __init__(self, dim: int, heads: int, grid: tuple[int, int], ffn_mult: int = 2, dropout: float = 0.0):
+    def __init__(self, dim: int, heads: int, grid: tuple[int, int], ffn_mult: int = 2, dropout: float = 0.0,
+                 bias_init_slope: float = 0.0):
         super().__init__()
         if dim % heads:
             raise ValueError(f"fusion width {dim} is not divisible by {heads} heads")
@@ -94,8 +95,9 @@ class FusionBlock(nn.Module):
         self.norm_ffn = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Linear(ffn_mult * dim, dim))
         H_p, W_p = grid
-        self.b_row = nn.Parameter(torch.zeros(2 * H_p - 1))
-        self.b_col = nn.Parameter(torch.zeros(2 * W_p - 1))
+        # zeros (the paper), or a locality prior -slope * |offset| (FusionConfig.bias_init_slope)
+        self.b_row = nn.Parameter(-float(bias_init_slope) * torch.arange(1 - H_p, H_p, dtype=torch.float32).abs())
+        self.b_col = nn.Parameter(-float(bias_init_slope) * torch.arange(1 - W_p, W_p, dtype=torch.float32).abs())
         self.register_buffer("idx_row", offset_index(H_p), persistent=False)  # (H_p, H_p): [y_p, y_j]
         self.register_buffer("idx_col", offset_index(W_p), persistent=False)  # (W_p, W_p): [x_p, x_j]
         self.dropout = dropout
@@ -162,7 +164,8 @@ class StereoPatchFusion(nn.Module):
         self.grid = grid
         self.register_buffer("P", grid_encoding(grid, cfg.width), persistent=False)
         self.blocks = nn.ModuleList(
-            FusionBlock(cfg.width, cfg.heads, grid, cfg.ffn_mult, cfg.dropout) for _ in range(cfg.blocks))
+            FusionBlock(cfg.width, cfg.heads, grid, cfg.ffn_mult, cfg.dropout, cfg.bias_init_slope)
+            for _ in range(cfg.blocks))
 
     def forward(self, R0: torch.Tensor, D0: torch.Tensor, capture: bool = False):
         """Returns ``(T_sp (B, N_p, C), extras)`` where extras has lists ``alpha``, ``b_row``, ``b_col``

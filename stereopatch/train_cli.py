@@ -26,8 +26,8 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
               dp_keypoints: int | None = None, dp_inference_steps: int | None = None,
               dp_clip_sample: bool | None = None, act_d_model: int | None = None, act_nheads: int | None = None,
               act_enc_layers: int | None = None, act_dec_layers: int | None = None, act_ffn_dim: int | None = None,
-              fusion_width: int | None = None, dinov3: str | None = None, defm: str | None = None,
-              compile: bool = False) -> int:  # noqa: A002
+              fusion_width: int | None = None, fusion_bias_slope: float | None = None,
+              dinov3: str | None = None, defm: str | None = None, compile: bool = False) -> int:  # noqa: A002
     """Train a policy on native episodes (behaviour cloning with the head's native loss).
 
     Run it under ``torchrun --nproc-per-node N -m stereopatch.cli train ...`` for data-parallel
@@ -74,6 +74,7 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
         act_dec_layers: ACT decoder layers (the paper: 7).
         act_ffn_dim: ACT feed-forward width.
         fusion_width: StereoPatch fusion width C.
+        fusion_bias_slope: start the offset-bias tables at -slope * |offset| (a locality prior; default 0: zeros, the paper's recipe).
         dinov3: local DINOv3 model directory (paper preset's RGB encoder).
         defm: local DeFM .pth file (paper preset's depth encoder).
         compile: torch.compile the trainable forward (helps on GPUs; see docs/fidelity.md).
@@ -99,7 +100,8 @@ def train_cli(data: list[str], out: str, preset: str = "compact",
                              dp_keypoints=dp_keypoints, dp_inference_steps=dp_inference_steps,
                              dp_clip_sample=dp_clip_sample, act_d_model=act_d_model, act_nheads=act_nheads,
                              act_enc_layers=act_enc_layers, act_dec_layers=act_dec_layers, act_ffn_dim=act_ffn_dim,
-                             fusion_width=fusion_width, dinov3=dinov3, defm=defm)
+                             fusion_width=fusion_width, fusion_bias_slope=fusion_bias_slope, dinov3=dinov3,
+                             defm=defm)
     recipe = TRAIN_RECIPES.get(preset, TRAIN_RECIPES["compact"])
     tc = TrainConfig(steps=int(steps or recipe["steps"]), batch_size=int(batch_size or recipe["batch_size"]), lr=lr,
                      seed=seed, use_cache=cache, val_fraction=val_fraction, ckpt_every=ckpt_every, val_every=val_every,
@@ -120,7 +122,8 @@ def resolve_cli_config(cfg: PolicyConfig, *, variant: str, name: str | None = No
                        act_d_model: int | None = None, act_nheads: int | None = None,
                        act_enc_layers: int | None = None, act_dec_layers: int | None = None,
                        act_ffn_dim: int | None = None, fusion_width: int | None = None,
-                       dinov3: str | None = None, defm: str | None = None) -> PolicyConfig:
+                       fusion_bias_slope: float | None = None, dinov3: str | None = None,
+                       defm: str | None = None) -> PolicyConfig:
     """The command line's overrides applied to ``cfg`` (None = keep); validated by building nothing:
     ``validate_config`` runs when the policy is built."""
     R = dataclasses.replace
@@ -129,6 +132,8 @@ def resolve_cli_config(cfg: PolicyConfig, *, variant: str, name: str | None = No
         per = R(per, grid=(int(grid[0]), int(grid[1])))
     if fusion_width is not None:
         per = R(per, fusion=R(per.fusion, width=int(fusion_width)))
+    if fusion_bias_slope is not None:
+        per = R(per, fusion=R(per.fusion, bias_init_slope=float(fusion_bias_slope)))
     if dinov3 is not None:
         per = R(per, rgb=R(per.rgb, path=str(dinov3)))
     if defm is not None:

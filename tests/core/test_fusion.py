@@ -235,3 +235,37 @@ def test_encoder_use_per_variant():
     assert uses_encoders("rgbd") == (False, False)
     with pytest.raises(ValueError, match="unknown perception variant 'nope'"):
         uses_encoders("nope")
+
+
+def test_locality_prior_initialises_the_offset_tables_and_defaults_to_zeros():
+    grid = (10, 20)
+    zero = StereoPatchFusion(FusionConfig(), grid)
+    for blk in zero.blocks:  # the paper's recipe: tables learnt from zero
+        assert torch.count_nonzero(blk.b_row) == 0 and torch.count_nonzero(blk.b_col) == 0
+    fus = StereoPatchFusion(FusionConfig(bias_init_slope=1.0), grid)
+    for blk in fus.blocks:
+        # b[d] = -slope * |d|, indexed by offset + n - 1 (offset 0 in the middle)
+        assert blk.b_row.tolist() == [-abs(d) * 1.0 for d in range(-9, 10)]
+        assert blk.b_col.tolist() == [-abs(d) * 1.0 for d in range(-19, 20)]
+        B = blk.bias()
+        p = 5 * 20 + 7  # cell (5, 7)
+        assert B[p, p] == 0 and B[p, 6 * 20 + 9].item() == -3.0  # one row and two columns away
+        assert blk.b_row.requires_grad  # a prior the training may move
+    # with content scores at zero, the attention is the softmax of the bias: local at initialisation
+    a = fus.blocks[0].bias().softmax(-1)[5 * 20 + 7].view(10, 20)
+    assert a[4:7, 6:9].sum() > 0.6 and a[5, 7] == a.max()
+    with pytest.raises(ValueError, match="bias_init_slope"):
+        FusionConfig(bias_init_slope=-1.0)
+    with pytest.raises(ValueError, match="bias_init_slope"):
+        FusionConfig(bias_init_slope=float("nan"))
+
+
+def test_train_option_sets_the_locality_prior():
+    from stereopatch.config import get_preset
+    from stereopatch.study.spec import train_options
+    from stereopatch.train_cli import resolve_cli_config
+
+    cfg = resolve_cli_config(get_preset("compact", head="act"), variant="stereopatch", fusion_bias_slope=0.5)
+    assert cfg.perception.fusion.bias_init_slope == 0.5
+    assert resolve_cli_config(cfg, variant="stereopatch").perception.fusion.bias_init_slope == 0.5  # None keeps
+    assert "fusion_bias_slope" in train_options()  # a study spec's [train] table may set it

@@ -111,3 +111,16 @@ def test_the_shipped_rq2_spec_is_valid():
     assert {c.variant for c in st.cells} == {"appearance", "geometry", "late_concat", "patch_mlp", "stereopatch"}
     assert all(c.eval["seen"] >= 40 and c.eval["heldout"] >= 40 for c in st.cells)
     assert {c.coverage.demos_per_anchor for c in st.cells} >= {2}
+
+
+def test_the_shipped_specs_parse():
+    import tomllib
+    from pathlib import Path
+
+    specs = sorted((Path(__file__).resolve().parents[2] / "studies").glob("*.toml"))
+    assert len(specs) >= 2
+    for f in specs:
+        spec = parse_spec(tomllib.loads(f.read_text()))
+        assert spec.cells, f.name
+    lp = parse_spec(tomllib.loads((specs[0].parent / "rq2_local_prior.toml").read_text()))
+    assert [(c.variant, c.train["fusion_bias_slope"]) for c in lp.cells] == [("stereopatch", 1.0)]
