@@ -74,7 +74,28 @@ def new_page(browser, hosts: tuple[str, ...] = LOOPBACK):
     pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
     pg.on("pageerror", lambda e: pg.errors.append(f"pageerror: {e}"))
     pg.on("websocket", lambda ws: gate.socket(ws.url, pg.url))
+    pg.screenshot = retrying_screenshot(pg.screenshot)
     return pg, ctx
+
+
+def retrying_screenshot(shot, tries: int = 3, wait_s: float = 1.0):
+    """``page.screenshot`` that retries Chromium's "Unable to capture screenshot" (the compositor
+    produced no frame in time, which a loaded machine causes) up to ``tries`` times; any other error,
+    or the last try's, is raised."""
+
+    @functools.wraps(shot)
+    def screenshot(*args, **kwargs):
+        import time
+
+        for attempt in range(tries):
+            try:
+                return shot(*args, **kwargs)
+            except Exception as e:  # playwright's Error
+                if "Unable to capture screenshot" not in str(e) or attempt == tries - 1:
+                    raise
+                time.sleep(wait_s * (attempt + 1))
+
+    return screenshot
 
 
 def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma"), min_len: int = 40, width: int = 8) -> list:

@@ -30,7 +30,10 @@ def run(env, ctrl, cfg, rec=None, **kw) -> Runner:
 
 @pytest.fixture(scope="module")
 def sim_bridge(tmp_path_factory):
-    with BridgeProcess("--driver", "sim:stack_extract", log=tmp_path_factory.mktemp("bridge") / "bridge.log") as bp:
+    # a generous dead-man: these tests compare rollouts, and a loaded machine can starve the client's
+    # heartbeat thread past the default 0.5 s (the dead-man itself is tested in test_rollout_bridge)
+    with BridgeProcess("--driver", "sim:stack_extract", "--deadman-ms", "5000",
+                       log=tmp_path_factory.mktemp("bridge") / "bridge.log") as bp:
         yield bp
 
 
