@@ -47,8 +47,10 @@ def served(app_data):
         s.recording = rec.json()["id"]
         studies = httpx.get(s.api + "/api/studies", timeout=60).json()["studies"]  # sample_data's, if any
         s.studies = [x["name"] for x in studies] or ["none"]
-        rep = httpx.get(f"{s.api}/api/studies/{s.studies[0]}", timeout=60).json() if studies else {}
-        s.cells = [c["key"] for c in rep.get("cells", []) + rep.get("unfinished", [])] or ["00000000"]
+        s.cells = {}  # each study's cell keys: a drawn key is made one of the drawn study's own
+        for name in s.studies if studies else []:
+            rep = httpx.get(f"{s.api}/api/studies/{name}", timeout=60).json()
+            s.cells[name] = [c["key"] for c in rep.get("cells", []) + rep.get("unfinished", [])]
         yield s
 
 
@@ -77,7 +79,7 @@ def api_schema(served):
             if "name" in pp and path.startswith("/api/studies"):
                 pp["name"] = _real(pp["name"], served.studies)
             if "key" in pp:
-                pp["key"] = _real(pp["key"], served.cells)
+                pp["key"] = _real(pp["key"], served.cells.get(pp.get("name")) or ["00000000"])
             if isinstance(pp.get("index"), int) and pp["index"] % 3:
                 pp["index"] = pp["index"] % 4
         if isinstance(case.query, dict) and "policy" in case.query:
