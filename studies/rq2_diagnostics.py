@@ -53,14 +53,11 @@ def object_box(ep, xy) -> list[float]:
 def bias_tables(policy: str) -> list[dict]:
     """Per fusion block: the range (max - min, in logits) of the learned row and column offset tables
     and their value at offset 0 (zeros at initialisation)."""
-    from safetensors.torch import load_file
+    from stereopatch.checkpoint import load_policy
 
-    sd = load_file(str(Path(policy) / "model.safetensors"))
     out = []
-    for b in range(64):
-        r, c = sd.get(f"perception.fusion.blocks.{b}.b_row"), sd.get(f"perception.fusion.blocks.{b}.b_col")
-        if r is None or c is None:
-            break
+    for b, blk in enumerate(load_policy(policy).perception.fusion.blocks):
+        r, c = blk.b_row.detach(), blk.b_col.detach()
         out.append({"block": b, "b_row_range": float(r.max() - r.min()), "b_col_range": float(c.max() - c.min()),
                     "b_row_at_0": float(r[r.numel() // 2]), "b_col_at_0": float(c[c.numel() // 2])})
     return out
