@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import re
+import threading
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -39,9 +40,38 @@ ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,120}$")
 
 
 def recording_id(policy: str | None, episode: str, patch: tuple[int, int] | None) -> str:
-    """A file-name-safe id for (policy, episode, patch)."""
+    """A file-name-safe id for (policy, episode, patch): the name an export is first given."""
     raw = f"{policy or 'nopolicy'}__{episode}" + (f"__p{patch[0]}-{patch[1]}" if patch else "")
-    return re.sub(r"[^A-Za-z0-9_.\-]", "_", raw)[:120].lstrip("._-") or "recording"
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", raw)[:BASE_CHARS].lstrip("._-") or "recording"
+
+
+BASE_CHARS = 112  # room for a "-<n>" suffix within ID_RE's 121 characters
+
+
+def _place(tmp: Path, out: Path, overwrite: bool) -> Path:
+    """Move the finished file ``tmp`` to ``out``, or, unless ``overwrite``, to the first free name of
+    ``out``, ``<stem>-2``, ``<stem>-3``, ... A name is taken atomically (a hard link, else an
+    exclusive create), so two exports never share a name and an existing recording is never replaced."""
+    if overwrite:
+        os.replace(tmp, out)
+        return out
+    for i in range(1, 100000):
+        cand = out if i == 1 else out.with_name(f"{out.stem}-{i}{out.suffix}")
+        try:
+            os.link(tmp, cand)
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links on this filesystem: reserve the name, then move over it
+            try:
+                fd = os.open(cand, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                continue
+            os.close(fd)
+            os.replace(tmp, cand)
+            return cand
+        tmp.unlink()
+        return cand
+    raise FileExistsError(f"no free recording name left for {out.name}")
 
 
 def blueprint(blocks: int, heads: int) -> rrb.Blueprint:
@@ -69,11 +99,13 @@ def _strip(points: np.ndarray) -> list[np.ndarray]:
 
 def export_episode(session: Any, policy: str | None, episode: str, path: str | os.PathLike, *,
                    patch: tuple[int, int] | None = None, frames: Sequence[int] | None = None,
-                   progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
+                   progress: Callable[[str, float], None] | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Write episode ``episode`` (frames ``frames``, default all) with ``policy``'s per-frame
     predictions, the chosen ``patch``'s attention maps and saliency to ``path`` (.rrd). Returns
     ``{"path", "frames", "entities", "bytes"}``. The file is written beside and renamed into place,
-    so a failed export never leaves a half-written recording under its name."""
+    so a failed export never leaves a half-written recording under its name. An existing file is
+    never replaced unless ``overwrite``: the export takes the next free name (``<stem>-2.rrd``, ...),
+    and ``path`` in the answer says which."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     ep = session.episode(episode)
@@ -91,7 +123,7 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
     blocks, heads = (att0.blocks, att0.heads) if att0 is not None else (0, 0)
     if att0 is not None and patch is None:
         patch = (att0.grid[0] // 2, att0.grid[1] // 2)
-    tmp = out.with_name(out.name + f".part{os.getpid()}")
+    tmp = out.with_name(out.name + f".part{os.getpid()}-{threading.get_ident()}")
     rec = rr.RecordingStream("stereopatch_workbench", recording_id=recording_id(policy, episode, patch))
     entities: set[str] = set()
 
@@ -159,7 +191,7 @@ def export_episode(session: Any, policy: str | None, episode: str, path: str | o
                 progress(f"exporting {episode}: frame {i + 1}/{len(idx)}", (i + 1) / len(idx))
         rec.flush()
         rec.disconnect()
-        os.replace(tmp, out)
+        out = _place(tmp, out, overwrite)
     except BaseException:
         try:
             rec.disconnect()

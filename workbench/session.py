@@ -171,6 +171,41 @@ def _analysis_bytes(a: Any) -> int:
     return n
 
 
+@dataclass
+class _Vectors:
+    """The per-frame vectors :func:`_check_finite` reads, without images."""
+
+    state: Any = None
+    action: Any = None
+    timestamp: float = 0.0
+
+    @property
+    def extras(self) -> dict[str, Any]:
+        return {} if self.action is None else {"action": self.action}
+
+
+def _check_finite(eid: str, t: int, obs: Any) -> None:
+    """Refuse a stored frame whose state, action or timestamp is not finite (InvalidData, 422).
+
+    The episode writer never stores such values (``episode_format``), so they mean the arrays were
+    written or edited by something else; a policy fed a NaN state answers NaN everywhere (null numbers
+    in JSON, an argmax that lands on cell 0), so no number is computed from the frame at all. Depth
+    may hold NaN: it marks invalid pixels."""
+    from stereopatch.data.episode_format import VECTOR_KEYS
+
+    fields = {"state": obs.state, **{k: obs.extras[k] for k in VECTOR_KEYS if k != "state" and k in obs.extras},
+              "timestamp": obs.timestamp}
+    for name, v in fields.items():
+        a = np.asarray(v, dtype=np.float64) if v is not None else None
+        if a is None or np.isfinite(a).all():
+            continue
+        bad = np.flatnonzero(~np.isfinite(a.reshape(-1)))
+        shown = ", ".join(str(int(i)) for i in bad[:8]) + (", ..." if len(bad) > 8 else "")
+        where = "" if a.ndim == 0 else f" at index {shown}" if len(bad) == 1 else f" at indices {shown}"
+        raise InvalidData(f"episode {eid!r} frame {t}: field {name!r} holds non-finite values (NaN/inf){where}; "
+                          "the stored data is damaged (the episode writer refuses such frames)")
+
+
 def _unique(name: str, taken: Iterable[str]) -> str:
     taken = set(taken)
     if name not in taken:
@@ -460,9 +495,28 @@ class Session:
             o = ep.observation(t)
         except DataError as e:  # a damaged chunk, a symlink leading out of the episode: 422 / 403
             raise from_data_error(e) from None
+        _check_finite(eid, t, o)
         with self.lock:
             self._obs.put(key, o)
         return o
+
+    def check_vectors(self, eid: str) -> None:
+        """Every frame's state and action of episode ``eid`` is finite, else InvalidData (422) naming
+        the first bad frame and field (small arrays: read whole)."""
+        from stereopatch.data.episode_format import VECTOR_KEYS
+
+        ep = self.episode(eid)
+        for k in VECTOR_KEYS:
+            if k not in ep.keys:
+                continue
+            try:
+                a = np.asarray(ep.array(k), dtype=np.float64)
+            except DataError as e:
+                raise from_data_error(e) from None
+            bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1) if len(a) else np.zeros(0, bool)
+            if bad.any():
+                t = int(np.flatnonzero(bad)[0])
+                _check_finite(eid, t, _Vectors(**{k: a[t]}))
 
     def check_compatible(self, name: str, obs: Any) -> None:
         info = self.policy_entry(name).info
@@ -634,6 +688,9 @@ class Session:
                 raise SessionError("no automatic pairs: they need stack_extract episodes at the same stack "
                                    "location with different stack heights")
             pairs = load_pairs(refs, {e.name: e for e in eps})
+            for r, p in zip(refs, pairs):
+                _check_finite(r.base_episode, r.base_frame, p.base)
+                _check_finite(r.donor_episode, r.donor_frame, p.donor)
             self.check_compatible(name, pairs[0].base)
             pol = self.policy(name)
             for r, p in zip(refs, pairs):
@@ -656,6 +713,8 @@ class Session:
         if not eids:
             raise SessionError("give at least one episode to probe")
         eps = [NamedEpisode(self.episode(e), e) for e in dict.fromkeys(eids)]
+        for e in eps:  # the probes pick their frames themselves: every frame's vectors must be finite
+            self.check_vectors(e.name)
         self.check_compatible(name, self.observation(eps[0].name, 0))
         return eps
 
@@ -801,9 +860,12 @@ class Session:
             return self.recordings_dir
 
     def export_recording(self, policy: str | None, eid: str, *, patch: tuple[int, int] | None = None,
-                         frames: Sequence[int] | None = None) -> dict[str, Any]:
+                         frames: Sequence[int] | None = None, overwrite: bool = False) -> dict[str, Any]:
         """Export episode ``eid`` with ``policy``'s predictions to ``<recordings>/<id>.rrd``
-        (``workbench.record.export_episode``); returns its summary with ``id``."""
+        (``workbench.record.export_episode``); returns its summary with ``id``. The id is
+        ``record.recording_id(policy, eid, patch)``, or, when a recording of that name exists, the
+        next free ``<id>-2``, ``<id>-3``, ...: an export never replaces an earlier one unless
+        ``overwrite`` (then it replaces ``<id>`` itself)."""
         from workbench import record
 
         self.episode_entry(eid)
@@ -812,8 +874,8 @@ class Session:
         rid = record.recording_id(policy, eid, patch)
         with self.jobs.job(f"an export of {eid}"):  # frame by frame: the compute lock per frame analysis
             out = record.export_episode(self, policy, eid, self.recordings_path() / f"{rid}.rrd", patch=patch,
-                                        frames=frames, progress=self.report)
-        return {"id": rid, **out}
+                                        frames=frames, progress=self.report, overwrite=overwrite)
+        return {"id": Path(out["path"]).stem, **out}
 
     def recording_file(self, rid: str) -> Path:
         """The .rrd file of recording ``rid`` (ids are file-name safe; nothing outside the folder)."""

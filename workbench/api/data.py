@@ -6,11 +6,17 @@
     GET  /api/episodes/{id}/frames/{t}        a frame: state, action, camera, timestamp, image links
                                               (?policy=NAME adds the predicted chunk)
     GET  /api/episodes/{id}/frames/{t}/{rgb|right|wrist|depth|depth_color}.png
+
+Episode ids are ``<folder>:<relative path>`` and may hold ``/`` (an episode in a folder of folders):
+the routes take the id as a path (``{episode_id:path}``, raw or percent-encoded slashes alike), the
+frame routes are declared before the summary route so that ``.../frames/{t}`` is never read as part
+of an id, and the links a frame answers with are percent-encoded.
 """
 
 from __future__ import annotations
 
 from typing import Any, Literal, Optional
+from urllib.parse import quote
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
@@ -57,16 +63,11 @@ def add_episodes(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONRes
     return ok({"ids": ids}, 201)
 
 
-@router.get("/api/episodes/{episode_id}", response_model=EpisodeOut, responses=responses(404, 422))
-def episode(episode_id: str, session: SessionDep) -> JSONResponse:
-    return ok(session.episode_entry(episode_id).to_dict())
-
-
-@router.get("/api/episodes/{episode_id}/frames/{t}", response_model=FrameOut, responses=responses(400, 404, 422))
+@router.get("/api/episodes/{episode_id:path}/frames/{t}", response_model=FrameOut, responses=responses(400, 404, 422))
 def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = None) -> JSONResponse:
     """One frame: arrays as JSON, images as links to PNGs; ``?policy=`` adds its predicted chunk."""
     obs = session.observation(episode_id, t)
-    base = f"/api/episodes/{episode_id}/frames/{t}"
+    base = f"/api/episodes/{quote(episode_id, safe='/:')}/frames/{t}"
     imgs = {"rgb": f"{base}/rgb.png", "wrist": f"{base}/wrist.png", "depth": f"{base}/depth.png",
             "depth_color": f"{base}/depth_color.png"}
     if obs.rgb_right is not None:
@@ -85,7 +86,7 @@ def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = 
     return ok(out)
 
 
-@router.get("/api/episodes/{episode_id}/frames/{t}/{image}.png", response_class=Response,
+@router.get("/api/episodes/{episode_id:path}/frames/{t}/{image}.png", response_class=Response,
             responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
                              "description": "the image as PNG"}, **responses(400, 404, 422)})
 def frame_image(episode_id: str, t: int, image: Literal["rgb", "right", "wrist", "depth", "depth_color"],
@@ -105,3 +106,8 @@ def frame_image(episode_id: str, t: int, image: Literal["rgb", "right", "wrist",
     else:
         img = imaging.depth_with_colorbar(obs.depth)[0]
     return Response(imaging.png_bytes(img), media_type="image/png")
+
+
+@router.get("/api/episodes/{episode_id:path}", response_model=EpisodeOut, responses=responses(404, 422))
+def episode(episode_id: str, session: SessionDep) -> JSONResponse:
+    return ok(session.episode_entry(episode_id).to_dict())

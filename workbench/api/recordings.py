@@ -1,6 +1,7 @@
 """Recording routes: rerun ``.rrd`` exports of an episode with a policy's predictions.
 
-    GET  /api/recordings      POST {policy, episode, patch?, start?, stop?}   exported recordings / export one
+    GET  /api/recordings      POST {policy, episode, patch?, start?, stop?, overwrite?}   exported recordings / export one
+                                              (never replaces an earlier one unless overwrite: the next free id)
     GET  /api/recordings/{id}.rrd             the file
     GET  /api/recordings/{id}/viewer          rerun's web viewer on it (?json=true: its URL)
     GET  /rerun/, /rerun/{file}               rerun's web viewer itself (workbench/rerun_web.py), served
@@ -28,6 +29,9 @@ class RecordingBody(Body):
     patch: Optional[list[int]] = Field(None, min_length=2, max_length=2)
     start: int = Field(0, ge=0)
     stop: Optional[int] = Field(None, ge=1)
+    overwrite: bool = Field(False, description="replace the recording of the same policy, episode and patch; "
+                                               "without it an existing recording is kept and this one gets "
+                                               "the next free id (<id>-2, <id>-3, ...)")
 
 
 @router.get("/api/recordings", response_model=RecordingsOut)
@@ -45,7 +49,7 @@ def make_recording(body: RecordingBody, session: SessionDep) -> JSONResponse:
         raise SessionError(f"empty frame range {body.start}..{stop} (the episode has {n} frames)")
     patch = tuple(body.patch) if body.patch else None
     rec = guarded(lambda: session.export_recording(body.policy, body.episode, patch=patch,
-                                                   frames=range(body.start, stop)))
+                                                   frames=range(body.start, stop), overwrite=body.overwrite))
     rec.pop("path", None)
     return ok({**rec, "url": f"/api/recordings/{rec['id']}.rrd", "viewer": f"/api/recordings/{rec['id']}/viewer"},
               201)
