@@ -5,7 +5,9 @@ so they are not stored twice), a fixed input batch
 (``input.*``, DP sampler ``input.noise``) and the outputs (``output.*``); its metadata holds the
 config and stats as JSON. ``test_golden.py`` rebuilds the policy from the metadata, loads the stored
 weights and compares the outputs (a forward-pass regression, independent of torch's RNG), and checks
-that the seeded build still reproduces the stored weights (an initialisation regression).
+that the seeded build still reproduces the stored weights (an initialisation regression), both
+within tolerances that hold on any CPU and kernel set (``test_golden.py`` says why they are safe).
+The metadata names the torch version and kernel set (``cpu_capability``) that wrote the file.
 
 Regenerate after an intentional change of the model's numerics (and say why in the commit):
 
@@ -71,6 +73,7 @@ def regenerate() -> list[Path]:
         tensors.update({f"output.{k}": v.contiguous() for k, v in out.items()})
         meta = {"config": json.dumps(to_dict(p.cfg)), "stats": json.dumps(p.stats.to_dict()),
                 "seed": str(SEED), "torch": torch.__version__,
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": str(torch.get_num_threads()),
                 "regenerate": ".venv/bin/python tests/policy/golden.py --regenerate"}
         save_file(tensors, str(golden_path(head)), metadata=meta)
         written.append(golden_path(head))
