@@ -245,6 +245,9 @@ def _train_stage(cell: dict[str, Any], root: Path, out: Path, progress: Progress
         if watcher:
             watcher.join()
     last = read_json(out / "train_state.json", {})
+    missing = [f for f in ("config.json", "stats.json", "model.safetensors") if not (out / f).is_file()]
+    if missing:  # a training that saved no policy is not finished: never mark it done
+        raise RuntimeError(f"stereopatch train finished without a policy in {out} (no {', '.join(missing)})")
     info = {"step": last.get("step"), "resumed": resume, "wall_s": time.perf_counter() - t0}
     write_json(out / "done.json", info)
     if progress:

@@ -175,7 +175,10 @@ def _lock(root: Path):
 
 def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard, progress, poll_s, t_start):
     from ..raynet import init_ray, shutdown_ray
+    from .spec import check_resources
 
+    if ray_address is None:  # the embedded instance has what this machine (or --num-cpus) gives it
+        check_resources(study, num_cpus or os.cpu_count(), None, "this machine" if not num_cpus else "--num-cpus")
     cells = prepare(study, root, resume)
     last = STAGES.index(stop_after)
     states = {c["key"]: cell_state(root, c) for c in cells}
@@ -192,6 +195,9 @@ def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard
     info = init_ray(ray_address, num_cpus=num_cpus, dashboard=dashboard)
     t_ray = time.perf_counter()
     try:
+        res = info["resources"]  # a task that asks for more than the cluster has would wait forever
+        check_resources(study, res.get("CPU", 0), res.get("GPU", 0),
+                        "the embedded Ray instance" if info["embedded"] else f"the Ray cluster at {ray_address}")
         summary["ray"] = {k: info[k] for k in ("address", "embedded", "resources")}
         fns = _remote_fns()
         board = fns["Board"].remote()

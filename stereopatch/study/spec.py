@@ -31,6 +31,12 @@ The file (every table but ``[study]`` is optional)::
     [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10
     [resources] collect_cpus, train_cpus, train_gpus ("auto" | 0 | 1), eval_cpus
     [retries]   max = 2                 # attempts per stage after the first
+
+Every key is checked against its type and range before anything runs: ``[train]`` keys against
+``stereopatch train``'s signature (types) and the ranges of the training recipe and of the policy
+config they resolve into (``resolve_cli_config``, for every variant and head of the grid), seeds
+against ``0..2**31-1``, resources against what the machine or the Ray cluster provides
+(:func:`check_resources`, called by the runner). A refusal is one line naming the file and the key.
 """
 
 from __future__ import annotations
@@ -38,12 +44,16 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import re
 import tomllib
+import types
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ..config import PERCEPTION_VARIANTS, PRESETS
+from ..validation import DataError, check_bool, check_choice, check_int, check_list, check_number, check_str
 
 HEADS = ("act", "dp")
 # pick_place anchor grid index = iy * 3 + ix; reduced coverage takes anchors in this order, so 4
@@ -132,6 +142,7 @@ class Study:
     cells: tuple[Cell, ...]
     retries: int
     raw: dict[str, Any]
+    source: str = "spec"  # the spec file (or "spec"), named by errors found later (check_resources)
 
 
 _TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries"}
@@ -148,10 +159,31 @@ def _unknown(where: str, got: dict[str, Any], known: set[str]) -> None:
         raise SpecError(f"{where}: unknown key(s) {', '.join(map(repr, extra))}; known: {', '.join(sorted(known))}")
 
 
-def _int(where: str, v: Any, lo: int = 0) -> int:
+def _int(where: str, v: Any, lo: int = 0, hi: int | None = None) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v < lo:
         raise SpecError(f"{where}: expected an integer >= {lo}, got {v!r}")
+    if hi is not None and v > hi:
+        raise SpecError(f"{where}: expected an integer <= {hi}, got {v!r}")
     return v
+
+
+SEED_MAX = 2**31 - 1  # seeds (and seed + episodes) stay in the range every seeded library accepts
+
+
+def _seed(where: str, v: Any, span: int = 1) -> int:
+    """A seed in ``0..SEED_MAX`` whose ``span`` consecutive seeds stay in range too."""
+    s = _int(where, v, 0)
+    if s + span - 1 > SEED_MAX:
+        raise SpecError(f"{where}: seeds {s}..{s + span - 1} go past {SEED_MAX}; pick a smaller seed")
+    return s
+
+
+def _checked(fn, v: Any, where: str, **kw: Any) -> Any:
+    """A ``stereopatch.validation`` check whose DataError becomes a SpecError (same one-line text)."""
+    try:
+        return fn(v, where, **kw)
+    except DataError as e:
+        raise SpecError(str(e)) from None
 
 
 def _list(where: str, v: Any) -> list:
@@ -167,6 +199,124 @@ def train_options() -> set[str]:
     from ..train_cli import train_cli
 
     return set(inspect.signature(train_cli).parameters) - _TRAIN_RESERVED
+
+
+def _typed(tp: Any, v: Any, where: str) -> None:
+    """``v`` (a TOML value) checked against the type hint ``tp`` of a ``stereopatch train`` option."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        check_choice(v, where, typing.get_args(tp))
+    elif origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            _typed(args[0], v, where)
+    elif origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = check_list(v, where, min_length=1)
+            for i, x in enumerate(items):
+                _typed(args[0], x, f"{where}[{i}]")
+        else:
+            items = check_list(v, where, length=len(args))
+            for i, (a, x) in enumerate(zip(args, items)):
+                _typed(a, x, f"{where}[{i}]")
+    elif origin is list:
+        (a,) = typing.get_args(tp) or (Any,)
+        for i, x in enumerate(check_list(v, where)):
+            _typed(a, x, f"{where}[{i}]")
+    elif tp is bool:
+        check_bool(v, where)
+    elif tp is int:
+        check_int(v, where)
+    elif tp is float:
+        check_number(v, where)
+    elif tp is str:
+        check_str(v, where, nonempty=True)
+
+
+def _device(v: str, where: str) -> None:
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", v.strip().lower()):
+        raise DataError(f"{v!r} is not a device; known: auto, cpu, cuda, cuda:N, mps", field=where)
+
+
+def _config_file(v: str, where: str) -> None:
+    if not Path(v).expanduser().is_file():
+        raise DataError(f"config file {v!r} not found", field=where, kind="missing")
+
+
+# ranges of the training recipe's options (stereopatch.train.TrainConfig and the run's own); the
+# options that change the policy are checked by building its config (_check_policy_options)
+_TRAIN_RANGES: dict[str, Any] = {
+    "steps": lambda v, w: check_int(v, w, min=1),
+    "batch_size": lambda v, w: check_int(v, w, min=1),
+    "lr": lambda v, w: check_number(v, w, positive=True),
+    "val_fraction": lambda v, w: check_number(v, w, min=0.0, below=1.0),
+    "ckpt_every": lambda v, w: check_int(v, w, min=1),
+    "val_every": lambda v, w: check_int(v, w, min=1),
+    "log_every": lambda v, w: check_int(v, w, min=1),
+    "state_noise": lambda v, w: check_number(v, w, min=0.0),
+    "state_dropout": lambda v, w: check_number(v, w, min=0.0, below=1.0),
+    "threads": lambda v, w: check_int(v, w, min=1),
+    "device": _device,
+    "config": _config_file,
+}
+
+
+def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
+    """Every ``[train]`` key: known, of its option's type, in its range; then the policy config the
+    options resolve into, for every variant and head of the grid."""
+    from ..train_cli import train_cli
+
+    _unknown("[train]", train, train_options())
+    hints = typing.get_type_hints(train_cli)
+    for k, v in train.items():
+        where = f"[train].{k}"
+        try:
+            _typed(hints.get(k, Any), v, where)
+            rule = _TRAIN_RANGES.get(k)
+            if rule is not None:
+                rule(v, where)
+        except DataError as e:
+            raise SpecError(str(e)) from None
+    _check_policy_options(train, preset, variants, heads)
+
+
+def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
+    from ..config import PolicyConfig, from_dict, get_preset, with_head
+    from ..train_cli import resolve_cli_config
+
+    names = set(inspect.signature(resolve_cli_config).parameters) - {"cfg", "variant", "name"}
+    over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in train.items() if k in names}
+    for head in heads:
+        if "config" in train:
+            try:
+                raw = json.loads(Path(train["config"]).expanduser().read_text())
+                base = from_dict(PolicyConfig, raw.get("policy", None) or raw)
+                base = with_head(base, head, n_obs_steps=base.n_obs_steps if base.head == "dp" else 1)
+            except (OSError, ValueError, AttributeError, TypeError) as e:
+                raise SpecError(f"[train].config: {train['config']!r} is no policy config: "
+                                f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        else:
+            base = get_preset(preset, head=head)
+        for variant in variants:
+            try:
+                resolve_cli_config(base, variant=variant, **over)
+                continue
+            except (ValueError, TypeError) as e:
+                together = e
+            for k, v in over.items():  # name the key when one alone is out of range
+                try:
+                    resolve_cli_config(base, variant=variant, **{k: v})
+                except (ValueError, TypeError) as e:
+                    raise SpecError(f"[train].{k}: {v!r} does not fit the {variant}-{head} policy: "
+                                    f"{_one_line(e)}") from None
+            raise SpecError(f"[train]: {', '.join(sorted(over))} do not fit together for {variant}-{head}: "
+                            f"{_one_line(together)}")
+
+
+def _one_line(e: BaseException) -> str:
+    s = str(e)
+    return s.splitlines()[0] if s else type(e).__name__
 
 
 def _coverage(task: str, i: int, c: Any) -> Coverage:
@@ -197,8 +347,20 @@ def _coverage(task: str, i: int, c: Any) -> Coverage:
 
 
 def parse_spec(raw: dict[str, Any], source: str = "spec") -> Study:
-    """Validate a parsed TOML document and expand it into cells (``SpecError`` on any problem)."""
+    """Validate a parsed TOML document and expand it into cells (``SpecError`` on any problem; its
+    message starts with ``source``, the spec file)."""
+    try:
+        return _parse_spec(raw, source)
+    except SpecError as e:
+        msg = str(e)
+        raise SpecError(msg if msg.startswith(f"{source}:") else f"{source}: {msg}") from None
+
+
+def _parse_spec(raw: dict[str, Any], source: str) -> Study:
     from ..envs.tasks import TASKS
+
+    if not isinstance(raw, dict):
+        raise SpecError(f"expected a TOML document, got {type(raw).__name__}")
 
     _unknown(source, raw, _TOP)
     st = raw.get("study")
@@ -221,24 +383,30 @@ def parse_spec(raw: dict[str, Any], source: str = "spec") -> Study:
     for h in heads:
         if h not in HEADS:
             raise SpecError(f"[study]: unknown head {h!r}; known heads: {', '.join(HEADS)}")
-    seeds = [_int("[study].seeds", s) for s in _list("[study].seeds", st.get("seeds", [0]))]
+    seeds = [_seed("[study].seeds", s) for s in _list("[study].seeds", st.get("seeds", [0]))]
+    if "name" in st and (not isinstance(st["name"], str) or not st["name"].strip()):
+        raise SpecError(f"[study].name: expected a non-empty string, got {st['name']!r}")
     cov_raw = raw.get("coverage")
     if cov_raw is None:
         raise SpecError(f"{source}: missing [[coverage]] (at least one coverage level)")
     coverages = [_coverage(task, i, c) for i, c in enumerate(_list("coverage", cov_raw))]
 
-    collect = dict(raw.get("collect", {}))
+    # collection may skip failed expert episodes: reserve 100 seeds per demonstration
+    n_demo_seeds = 100 * max(c.demos for c in coverages)
+    collect = dict(_table(raw, "collect"))
     _unknown("[collect]", collect, _COLLECT)
     collect.setdefault("seed", 0)
     collect.setdefault("noise", 1.0)
     collect.setdefault("depth", "rendered")
-    _int("[collect].seed", collect["seed"])
+    _seed("[collect].seed", collect["seed"], n_demo_seeds)
+    _checked(check_number, collect["noise"], "[collect].noise", min=0.0)
+    _check_depth(collect["depth"])
 
-    train = dict(raw.get("train", {}))
-    _unknown("[train]", train, train_options())
+    train = dict(_table(raw, "train"))
     train.setdefault("steps", 2000)
+    _check_train(train, preset, variants, heads)
 
-    ev = dict(raw.get("eval", {}))
+    ev = dict(_table(raw, "eval"))
     _unknown("[eval]", ev, _EVAL)
     ev.setdefault("seed", 100_000)
     ev.setdefault("chunk", 10)
@@ -254,24 +422,26 @@ def parse_spec(raw: dict[str, Any], source: str = "spec") -> Study:
         if "seen" in ev or "heldout" in ev:
             raise SpecError(f"[eval]: {task} has no seen/held-out split; give 'episodes'")
         ev["episodes"] = _int("[eval].episodes", ev.get("episodes", 50), 1)
-    # collection may skip failed expert episodes: reserve 100 seeds per demonstration
-    n_demo_seeds = 100 * max(c.demos for c in coverages)
     n_eval = ev.get("episodes", 0) or 2 * ev["seen"]
+    _seed("[eval].seed", ev["seed"], n_eval)
     if ev["seed"] < collect["seed"] + n_demo_seeds and collect["seed"] < ev["seed"] + n_eval:
         raise SpecError(f"[eval]: seed {ev['seed']} overlaps the collection seeds from {collect['seed']}; "
                         "evaluate on seeds never used in training")
 
-    res = dict(raw.get("resources", {}))
+    res = dict(_table(raw, "resources"))
     _unknown("[resources]", res, _RES)
     res.setdefault("collect_cpus", 1)
     res.setdefault("train_cpus", 1)
     res.setdefault("eval_cpus", 1)
     res.setdefault("train_gpus", "auto")
-    if res["train_gpus"] not in ("auto", 0, 1):
+    if not any(res["train_gpus"] == c and type(res["train_gpus"]) is type(c) for c in ("auto", 0, 1)):
         raise SpecError(f"[resources]: train_gpus must be 'auto', 0 or 1, got {res['train_gpus']!r}")
-    retries = raw.get("retries", {})
+    _int("[resources].train_cpus", res["train_cpus"], 1)  # also the training's torch threads
+    for k in ("collect_cpus", "eval_cpus"):  # Ray takes fractions of a CPU
+        _checked(check_number, res[k], f"[resources].{k}", positive=True)
+    retries = _table(raw, "retries")
     _unknown("[retries]", retries, {"max"})
-    n_retries = _int("[retries].max", retries.get("max", 2))
+    n_retries = _int("[retries].max", retries.get("max", 2), 0, 100)
 
     cells = tuple(Cell(task=task, preset=preset, variant=v, head=h, seed=s, coverage=c, collect=collect,
                        train=train, eval=ev, resources=res)
@@ -279,7 +449,41 @@ def parse_spec(raw: dict[str, Any], source: str = "spec") -> Study:
     keys = [c.key for c in cells]
     if len(set(keys)) != len(keys):
         raise SpecError(f"{source}: two cells resolve to the same configuration (duplicate coverage, variant or seed)")
-    return Study(name=str(st.get("name", Path(source).stem)), cells=cells, retries=n_retries, raw=raw)
+    return Study(name=str(st.get("name", Path(source).stem)), cells=cells, retries=n_retries, raw=raw,
+                 source=source)
+
+
+def _table(raw: dict[str, Any], name: str) -> dict[str, Any]:
+    t = raw.get(name, {})
+    if not isinstance(t, dict):
+        raise SpecError(f"[{name}]: expected a table, got {t!r}")
+    return t
+
+
+def _check_depth(v: Any) -> None:
+    from ..depth import DEPTH_SOURCES
+
+    if not isinstance(v, str) or not (v in DEPTH_SOURCES and v != "onnx" or v.startswith("onnx:") and len(v) > 5):
+        raise SpecError(f"[collect].depth: expected one of rendered, sgbm, onnx:PATH, got {v!r}")
+
+
+def check_resources(study: Study, cpus: float | None, gpus: float | None = None, where: str = "this machine") -> None:
+    """Refuse a study whose stages ask for more than ``where`` provides (``cpus`` CPUs, ``gpus``
+    GPUs; None = unknown, not checked): Ray would wait for them forever. One line naming the spec
+    file, the key, what is asked and what there is."""
+    for c in study.cells:
+        r = c.resources
+        for k in ("collect_cpus", "train_cpus", "eval_cpus"):
+            if cpus is not None and float(r[k]) > float(cpus) + 1e-9:
+                raise SpecError(f"{study.source}: [resources].{k} = {r[k]} but {where} has {_count(cpus)} CPU(s); "
+                                "a task asking for more would wait forever: lower it or add CPUs")
+        if r["train_gpus"] == 1 and gpus is not None and float(gpus) < 1:
+            raise SpecError(f"{study.source}: [resources].train_gpus = 1 but {where} has no GPU; "
+                            "use 'auto' (a GPU where there is one) or 0")
+
+
+def _count(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
 def load_spec(path: str | Path) -> Study:

@@ -124,3 +124,129 @@ def test_the_shipped_specs_parse():
         assert spec.cells, f.name
     lp = parse_spec(tomllib.loads((specs[0].parent / "rq2_local_prior.toml").read_text()))
     assert [(c.variant, c.train["fusion_bias_slope"]) for c in lp.cells] == [("stereopatch", 1.0)]
+
+
+NAN = float("nan")
+
+
+@pytest.mark.parametrize("train, needle", [
+    ({"steps": -5}, "[train].steps: must be >= 1, got -5"),
+    ({"steps": 0}, "[train].steps: must be >= 1, got 0"),
+    ({"steps": 2.5}, "[train].steps: expected an integer, got 2.5"),
+    ({"batch_size": 0}, "[train].batch_size: must be >= 1, got 0"),
+    ({"lr": "fast"}, "[train].lr: expected a number, got 'fast' (a string)"),
+    ({"lr": NAN}, "[train].lr: must be finite, got nan"),
+    ({"lr": 0}, "[train].lr: must be > 0, got 0.0"),
+    ({"val_fraction": 1.0}, "[train].val_fraction: must be < 1.0, got 1.0"),
+    ({"state_dropout": -0.1}, "[train].state_dropout: must be >= 0.0, got -0.1"),
+    ({"ckpt_every": 0}, "[train].ckpt_every: must be >= 1, got 0"),
+    ({"threads": 0}, "[train].threads: must be >= 1, got 0"),
+    ({"cache": 1}, "[train].cache: expected true or false, got 1"),
+    ({"device": "tpu"}, "[train].device: 'tpu' is not a device; known: auto, cpu, cuda, cuda:N, mps"),
+    ({"dp_obs_encoder": "pixels"}, "[train].dp_obs_encoder: 'pixels' is not a known name; known: token_code,"),
+    ({"grid": [10]}, "[train].grid: expected 2 values, got 1"),
+    ({"grid": [0, 20]}, "[train].grid: (0, 20) does not fit the patch_mlp-act policy: PerceptionConfig.grid[0]: "
+                        "must be >= 1, got 0"),
+    ({"act_d_model": 0}, "[train].act_d_model: 0 does not fit the patch_mlp-act policy: ACTConfig.d_model: must be"),
+    ({"chunk": 0}, "[train].chunk: 0 does not fit the patch_mlp-act policy: PolicyConfig.chunk: must be >= 1, got 0"),
+    ({"fusion_width": 30}, "[train].fusion_width: 30 does not fit the stereopatch-act policy"),
+    ({"n_obs_steps": 2}, "[train].n_obs_steps: 2 does not fit the patch_mlp-act policy: --n-obs-steps: ACT conditions"),
+    ({"config": "/nonexistent/config.json"}, "[train].config: config file '/nonexistent/config.json' not found"),
+    ({"stepz": 3}, "[train]: unknown key(s) 'stepz'"),
+])
+def test_bad_train_values_name_the_file_and_key(train, needle):
+    msg = err_from("spec.toml", base(train={"steps": 10, **train}))
+    assert msg.startswith("spec.toml: ") and needle in msg and "\n" not in msg, msg
+
+
+def test_train_options_are_checked_together_not_one_by_one():
+    # d_model 96 with 3 heads is valid although 3 heads alone (d_model 128) would not be
+    ok = parse_spec(base(train={"steps": 10, "act_d_model": 96, "act_nheads": 3}))
+    assert ok.cells[0].train == {"steps": 10, "act_d_model": 96, "act_nheads": 3}
+    msg = err(base(train={"steps": 10, "act_d_model": 100, "act_nheads": 8}))
+    assert "[train]: act_d_model, act_nheads do not fit together for patch_mlp-act" in msg
+    assert "100 is not divisible by nheads=8" in msg
+
+
+def test_validation_keeps_the_values_as_written():
+    """Checking converts nothing: the content hashes (folder names) of existing studies stay."""
+    a = parse_spec(base(train={"steps": 10, "lr": 1, "grid": [10, 20]})).cells[0]
+    assert a.train == {"steps": 10, "lr": 1, "grid": [10, 20]}
+    assert a.train_key == parse_spec(base(train={"steps": 10, "lr": 1, "grid": [10, 20]})).cells[0].train_key
+
+
+@pytest.mark.parametrize("section, value, needle", [
+    ("eval", {"seen": 2, "heldout": 2, "seed": -1000}, "[eval].seed: expected an integer >= 0, got -1000"),
+    ("eval", {"seen": 2, "heldout": 2, "seed": NAN}, "[eval].seed: expected an integer >= 0, got nan"),
+    ("eval", {"seen": 2, "heldout": 2, "seed": "abc"}, "[eval].seed: expected an integer >= 0, got 'abc'"),
+    ("eval", {"seen": 2, "heldout": 2, "seed": 2**31 - 2}, "[eval].seed: seeds 2147483646..2147483649 go past"),
+    ("eval", {"seen": 2, "heldout": 2, "chunk": 0}, "[eval].chunk: expected an integer >= 1, got 0"),
+    ("collect", {"seed": -1}, "[collect].seed: expected an integer >= 0, got -1"),
+    ("collect", {"noise": -1.0}, "[collect].noise: must be >= 0.0, got -1.0"),
+    ("collect", {"depth": "lidar"}, "[collect].depth: expected one of rendered, sgbm, onnx:PATH, got 'lidar'"),
+    ("resources", {"train_cpus": 0}, "[resources].train_cpus: expected an integer >= 1, got 0"),
+    ("resources", {"train_cpus": 1.5}, "[resources].train_cpus: expected an integer >= 1, got 1.5"),
+    ("resources", {"eval_cpus": 0}, "[resources].eval_cpus: must be > 0, got 0"),
+    ("resources", {"collect_cpus": "many"}, "[resources].collect_cpus: expected a number, got 'many' (a string)"),
+    ("resources", {"train_gpus": True}, "train_gpus must be 'auto', 0 or 1, got True"),
+    ("retries", {"max": -1}, "[retries].max: expected an integer >= 0, got -1"),
+    ("train", [1, 2], "[train]: expected a table, got [1, 2]"),
+])
+def test_bad_values_of_the_other_tables(section, value, needle):
+    msg = err_from("spec.toml", base(**{section: value}))
+    assert msg.startswith("spec.toml: ") and needle in msg, msg
+
+
+def test_study_seeds_are_checked():
+    assert "[study].seeds: expected an integer >= 0, got -1" in err(base(study={"task": "pick_place", "seeds": [-1]}))
+
+
+def test_resources_beyond_what_the_machine_or_cluster_has_are_refused():
+    from stereopatch.study.spec import check_resources
+
+    st = parse_spec(base(resources={"train_cpus": 1000}), "big.toml")
+    with pytest.raises(SpecError) as e:
+        check_resources(st, 16, 0, "the Ray cluster at 10.0.0.1:6379")
+    assert str(e.value) == ("big.toml: [resources].train_cpus = 1000 but the Ray cluster at 10.0.0.1:6379 has 16 "
+                            "CPU(s); a task asking for more would wait forever: lower it or add CPUs")
+    check_resources(st, 1000, 0)  # exactly enough
+    ev = parse_spec(base(resources={"eval_cpus": 2.5}), "e.toml")
+    with pytest.raises(SpecError, match=r"\[resources\].eval_cpus = 2.5 but this machine has 2 CPU"):
+        check_resources(ev, 2)
+    gpu = parse_spec(base(resources={"train_gpus": 1}), "g.toml")
+    with pytest.raises(SpecError, match="train_gpus = 1 but the embedded Ray instance has no GPU"):
+        check_resources(gpu, 8, 0, "the embedded Ray instance")
+    check_resources(gpu, 8, 1)
+    check_resources(parse_spec(base(resources={"train_gpus": "auto"})), 8, 0)  # auto: none needed
+
+
+def test_run_refuses_too_many_cpus_before_writing_anything(tmp_path):
+    import os
+
+    from stereopatch.study.runner import run_study
+
+    st = parse_spec(base(resources={"train_cpus": 1000}), "big.toml")
+    out = tmp_path / "out"
+    with pytest.raises(SpecError, match=f"train_cpus = 1000 but this machine has {os.cpu_count()} CPU"):
+        run_study(st, out, progress=False)
+    with pytest.raises(SpecError, match="train_cpus = 1000 but --num-cpus has 4 CPU"):
+        run_study(st, out, num_cpus=4, progress=False)
+    assert not (out / "study.json").exists() and not (out / "cells").exists()
+
+
+def test_the_cli_reports_a_bad_spec_in_one_line(tmp_path, capsys):
+    from stereopatch.study.cli import run
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('[study]\ntask = "pick_place"\n[[coverage]]\nanchors = 9\ndemos_per_anchor = 1\n'
+                    '[train]\nsteps = -5\n[eval]\nseen = 2\nheldout = 2\n')
+    assert run(str(spec), str(tmp_path / "out"), quiet=True) == 2
+    e = capsys.readouterr().err
+    assert e == f"study run: {spec}: [train].steps: must be >= 1, got -5\n"
+    assert not (tmp_path / "out").exists()
+
+
+def err_from(source, raw) -> str:
+    with pytest.raises(SpecError) as e:
+        parse_spec(raw, source)
+    return str(e.value)
