@@ -84,6 +84,11 @@ def _calibration_lines(rec: dict) -> list[str]:
     return lines
 
 
+def _one_line(e: BaseException) -> str:
+    """An error's message on one line (a foreign library's message may span several)."""
+    return " ".join(str(e).split()) or type(e).__name__
+
+
 def import_episodes(
     format: Literal["lerobot", "act", "robomimic"],
     src: Path,
@@ -121,8 +126,8 @@ def import_episodes(
         flip_vertical: robomimic: flip images/depth stored upside down (robomimic's own writer
             already stores them right way up).
     """
-    from .importers import ImportFormatError, import_dataset
-    from .store import EpisodeError
+    from ..validation import DataError
+    from .importers import import_dataset
 
     opts: dict = {}
     if format == "lerobot":
@@ -144,8 +149,8 @@ def import_episodes(
     try:
         written = import_dataset(format, src, out, episodes=episodes, calibration=calibration,
                                  overwrite=overwrite, task=task, progress=progress, **opts)
-    except (ImportFormatError, EpisodeError, OSError) as e:
-        print(f"stereopatch import: {e}", file=sys.stderr)
+    except (DataError, OSError) as e:  # ImportFormatError, the store's EpisodeError: one line, exit 2
+        print(f"stereopatch import: {_one_line(e)}", file=sys.stderr)
         return 2
     except ImportError as e:
         print(f"stereopatch import: {e} (install the importer extras: pip install -e '.[importers]')",
@@ -197,8 +202,8 @@ def export_episodes(
 
     from tqdm import tqdm
 
-    from .exporters import ExportError, export_lerobot
-    from .store import EpisodeError
+    from ..validation import DataError
+    from .exporters import export_lerobot
 
     bar = tqdm(total=0, unit="frame", desc=f"export {format}", disable=not progress)
 
@@ -212,9 +217,9 @@ def export_episodes(
                                  overwrite=overwrite, include_incomplete=include_incomplete,
                                  robot_type=robot_type, depth_min=depth_min, depth_max=depth_max,
                                  depth_shift=depth_shift, progress=step)
-    except (ExportError, EpisodeError, OSError) as e:
+    except (DataError, OSError) as e:  # ExportError, the store's EpisodeError: one line, exit 2
         bar.close()
-        print(f"stereopatch export: {e}", file=sys.stderr)
+        print(f"stereopatch export: {_one_line(e)}", file=sys.stderr)
         return 2
     except ImportError as e:
         bar.close()

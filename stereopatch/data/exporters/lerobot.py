@@ -36,6 +36,10 @@ settings recorded under the feature's ``info`` (``video.depth_min``, ``video.dep
 The dataset is written into a hidden ``.<name>.partial-<pid>`` folder beside ``out`` (its
 ``meta/info.json`` last) and renamed to ``out`` only when everything is written, so an
 interrupted export never leaves a folder that looks like a complete dataset.
+
+Every exported vector (state, action, other numeric keys) must be finite: a NaN or inf (which the
+episode store never writes, so the files were changed after recording) is refused with an
+ExportError naming the episode, the key, the frame and the index, and nothing is left at ``out``.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ...validation import DataError
 from ..episode import Episode, EpisodeSet, is_episode
 from ..importers.lerobot import (DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT, DEFAULT_DEPTH_USE_LOG,
                                  quantize_depth)
@@ -82,8 +87,24 @@ DEPTH_CODECS = {
 _X265_QUIET = "log-level=error"
 
 
-class ExportError(ValueError):
-    """The episodes cannot be exported as asked; the message says why."""
+class ExportError(DataError):
+    """The episodes cannot be exported as asked; the message says why (a DataError: file, field,
+    problem)."""
+
+
+def _check_finite(ep: Episode, key: str, values: np.ndarray, t0: int) -> None:
+    """Refuse non-finite values in frames ``t0 ...`` of ``key``: LeRobot's parquet columns and
+    stats.json hold finite numbers only."""
+    v = np.asarray(values)
+    if v.dtype.kind != "f":
+        return
+    bad = ~np.isfinite(v)
+    if bad.any():
+        at = np.argwhere(bad)[0]
+        idx = "".join(f"[{int(i)}]" for i in at[1:])
+        raise ExportError(f"frame {t0 + int(at[0])} holds {v[tuple(at)]}; only finite values can be exported "
+                          f"(the episode store never writes others, so its files were changed)",
+                          file=ep.path, field=f"{key}{idx}")
 
 
 def check_encoder(encoder: str, pix_fmt: str) -> None:
@@ -422,6 +443,8 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
             for t in range(n):
                 if t % READ_BLOCK == 0:  # whole stored chunks at a time, not one frame per read
                     block = {k: ep.array(k, t, min(n, t + READ_BLOCK)) for k in keys}
+                    for k in plan.vectors:
+                        _check_finite(ep, k, block[k], t)
                 fr = {k: v[t % READ_BLOCK] for k, v in block.items()}
                 for k, s in streams.items():
                     img = fr[k]

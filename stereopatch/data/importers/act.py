@@ -14,6 +14,10 @@ ACT records at 50 Hz (DT = 0.02 s) and has no depth, task text or calibration; `
 image is ``rgb_camera`` (default: ``top`` if present, else the first other camera); every other
 camera is kept as ``image.<cam>``. ALOHA encodes RGB arrays directly, so decoded compressed
 images keep RGB order.
+
+As in every importer, shapes are bounded from the HDF5 metadata (``MAX_IMAGE_SIDE``,
+``MAX_FRAME_BYTES``, and each encoded image's header) before anything is read, and episodes of 0
+frames are refused.
 """
 
 from __future__ import annotations
@@ -23,8 +27,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from ...validation import DataError, check_number
 from ..episode_format import EpisodeMeta
-from .common import EpisodeSource, ImportFormatError, decode_image_bytes, h5_blocks, numeric_key_order, safe_key
+from .common import (EpisodeSource, ImportFormatError, check_frame_shape, check_length, decode_image_bytes, h5_blocks,
+                     numeric_key_order, open_h5, safe_key)
 
 ACT_FPS = 50.0
 
@@ -48,25 +54,41 @@ def act_sources(src: str | Path, episodes: Sequence[int] | None = None, *, rgb_c
     import h5py
 
     files = _episode_files(Path(src))
+    if fps is not None:
+        try:
+            fps = check_number(fps, "fps", positive=True)
+        except DataError as e:
+            raise ImportFormatError(e.problem, field=e.field) from None
     if episodes is not None:
         bad = [i for i in episodes if not 0 <= int(i) < len(files)]
         if bad:
             raise ImportFormatError(f"episodes {bad} out of range: {src} holds {len(files)} episode files")
         files = [files[int(i)] for i in episodes]
     for path in files:
-        with h5py.File(path, "r") as f:
+        with open_h5(path) as f:
             try:
                 qpos = f["observations/qpos"]
                 action = f["action"]
-                cams = sorted(f["observations/images"].keys())
-            except KeyError as e:
+                images = f["observations/images"]
+                cams = sorted(images.keys())
+            except (KeyError, AttributeError, TypeError) as e:
                 raise ImportFormatError(f"{path}: not an ACT episode file (missing {e})") from None
-            n = int(action.shape[0])
-            if qpos.shape[0] != n:
-                raise ImportFormatError(f"{path}: qpos has {qpos.shape[0]} rows, action {n}")
-            compressed = bool(f.attrs.get("compress", False))
-            sim = bool(f.attrs.get("sim", False))
             extras = [k for k in ("qvel", "effort") if k in f["observations"]]
+            sets = {"action": action, "observations/qpos": qpos,
+                    **{f"observations/{k}": f[f"observations/{k}"] for k in extras},
+                    **{f"observations/images/{c}": images[c] for c in cams}}
+            for where, ds in sets.items():
+                if not isinstance(ds, h5py.Dataset) or not ds.shape:
+                    raise ImportFormatError("expected a dataset with a time axis", file=path, field=where)
+            n = int(action.shape[0])
+            check_length(n, "action", file=path)
+            compressed = bool(f.attrs.get("compress", False))
+            for where, ds in sets.items():
+                if ds.shape[0] != n:
+                    raise ImportFormatError(f"{path}: {where.split('/')[-1]} has {ds.shape[0]} rows, action {n}")
+                image = where.startswith("observations/images/") and not compressed
+                check_frame_shape(ds.shape[1:], ds.dtype.itemsize, where, file=path, image_dims=2 if image else 0)
+            sim = bool(f.attrs.get("sim", False))
         if not cams:
             raise ImportFormatError(f"{path}: no cameras under /observations/images")
         for name, cam in (("rgb_camera", rgb_camera), ("wrist_camera", wrist_camera)):
@@ -85,9 +107,7 @@ def act_sources(src: str | Path, episodes: Sequence[int] | None = None, *, rgb_c
 
 def _frames_fn(path: Path, n: int, key_of: dict[str, str], compressed: bool, extras: list[str]):
     def frames() -> Iterator[dict[str, np.ndarray]]:
-        import h5py
-
-        with h5py.File(path, "r") as f:
+        with open_h5(path) as f:
             images = f["observations/images"]
             iters: dict[str, Any] = {}
             for cam, key in key_of.items():
@@ -105,7 +125,8 @@ def _frames_fn(path: Path, n: int, key_of: dict[str, str], compressed: bool, ext
                 frame: dict[str, np.ndarray] = {}
                 for key, (cam, it) in iters.items():
                     row = next(it)
-                    frame[key] = (decode_image_bytes(row, f"{path.name} {cam}") if compressed else row)
+                    frame[key] = (decode_image_bytes(row, f"observations/images/{cam}", file=path)
+                                  if compressed else row)
                 for key, it in vec.items():
                     frame[key] = next(it)
                 yield frame

@@ -1,4 +1,15 @@
-"""What every importer shares: the episode source record, calibration files, the write loop."""
+"""What every importer shares: the episode source record, calibration files, the write loop, and
+the bounds every importer checks before it allocates anything for a frame.
+
+Limits (checked from metadata -- an HDF5 dataset's shape, a LeRobot feature's ``shape``, a video
+stream's header, an encoded image's header -- before any pixel is read or decoded):
+
+    MAX_IMAGE_SIDE   4096 pixels: the largest height or width of an image, depth map or video
+    MAX_FRAME_BYTES  256 MiB: the largest size of one array of one frame (any key)
+
+Anything larger, an image with a zero side, and an episode of 0 frames are refused with an
+:class:`ImportFormatError` naming the file, the field and the problem.
+"""
 
 from __future__ import annotations
 
@@ -12,12 +23,50 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from ...types import CameraModel
-from ..episode_format import EpisodeError, EpisodeMeta
+from ...validation import DataError
+from ..episode_format import EpisodeError, EpisodeMeta, PathEscapeError
 from ..store import EpisodeWriter
 
+MAX_IMAGE_SIDE = 4096
+MAX_FRAME_BYTES = 256 * 2**20
+READ_BLOCK_BYTES = 64 * 2**20  # h5_blocks reads at most this much (or one row) per I/O call
 
-class ImportFormatError(ValueError):
-    """The source dataset does not have the layout its format promises; the message says where."""
+
+class ImportFormatError(DataError):
+    """The source dataset does not have the layout its format promises, or holds values no episode
+    can be made of; the message says where (a :class:`DataError`: ``file``, ``field``, ``problem``)."""
+
+
+def check_frame_shape(shape: Iterable[int], itemsize: int, what: str, *, file: Any = None,
+                      image_dims: int = 2) -> tuple[int, ...]:
+    """Refuse a per-frame array shape before anything of that size is allocated: an image whose
+    first ``image_dims`` sides are 0 or above MAX_IMAGE_SIDE, or more than MAX_FRAME_BYTES per
+    frame. ``shape`` is one frame's (no time axis); returns it as ints."""
+    try:
+        shp = tuple(int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ImportFormatError(f"shape {shape!r} is not a list of integers", file=file, field=what) from None
+    if any(s < 0 for s in shp):
+        raise ImportFormatError(f"shape {list(shp)} has a negative side", file=file, field=what)
+    sides = shp[:image_dims]
+    if image_dims and len(shp) >= image_dims:
+        if any(s == 0 for s in sides):
+            raise ImportFormatError(f"image of {' x '.join(map(str, sides))} pixels is empty", file=file, field=what)
+        if any(s > MAX_IMAGE_SIDE for s in sides):
+            raise ImportFormatError(f"image of {' x '.join(map(str, sides))} pixels exceeds the limit of "
+                                    f"{MAX_IMAGE_SIDE} pixels per side", file=file, field=what)
+    nbytes = int(np.prod(shp, dtype=np.float64)) * int(itemsize) if shp else int(itemsize)
+    if nbytes > MAX_FRAME_BYTES:
+        raise ImportFormatError(f"one frame of shape {list(shp)} holds {nbytes / 2**20:.0f} MiB, over the limit "
+                                f"of {MAX_FRAME_BYTES // 2**20} MiB per frame", file=file, field=what)
+    return shp
+
+
+def check_length(n: int, what: str, *, file: Any = None) -> int:
+    """An episode must hold at least one frame."""
+    if n <= 0:
+        raise ImportFormatError("the episode holds 0 frames (nothing to import)", file=file, field=what)
+    return n
 
 
 @dataclass
@@ -106,30 +155,112 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
                     raise ImportFormatError(f"{src.name}: the source promised {src.length} frames "
                                             f"but {len(w)} were read")
                 w.close(src.outcome)
-        except (EpisodeError, ImportFormatError) as e:
-            raise ImportFormatError(f"importing {src.name}: {e}") from e
+        except PathEscapeError as e:
+            raise PathEscapeError(f"importing {src.name}: {e}") from e
+        except DataError as e:  # ImportFormatError and the store's EpisodeError (FrameError, ...)
+            raise ImportFormatError(f"importing {src.name}: {e}", kind=e.kind) from e
         written.append(path)
         if progress is not None:
             progress(src, path)
     return written
 
 
+def open_h5(path: Path):
+    """``h5py.File(path, "r")``; a file HDF5 cannot open is an ImportFormatError naming it."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ImportFormatError(f"not a readable HDF5 file ({first})", file=path) from None
+
+
 def h5_blocks(ds, n: int, block: int = 32) -> Iterator[np.ndarray]:
-    """Rows of an HDF5 dataset one at a time, read ``block`` rows per I/O call."""
+    """Rows of an HDF5 dataset one at a time, read ``block`` rows per I/O call (fewer when that
+    would exceed READ_BLOCK_BYTES). A dataset of fewer than ``n`` rows is an ImportFormatError."""
+    if not ds.shape or ds.shape[0] < n:
+        raise ImportFormatError(f"holds {ds.shape[0] if ds.shape else 0} rows, the episode {n}",
+                                file=getattr(ds.file, "filename", None), field=ds.name)
+    row_bytes = int(np.prod(ds.shape[1:], dtype=np.float64)) * ds.dtype.itemsize
+    block = max(1, min(block, READ_BLOCK_BYTES // max(row_bytes, 1)))
     for s in range(0, n, block):
         chunk = ds[s:min(n, s + block)]
         yield from chunk
 
 
-def decode_image_bytes(buf: bytes | np.ndarray, what: str) -> np.ndarray:
-    """An encoded image (PNG/JPEG, as OpenCV reads it) -> array; colour images come back in the
-    channel order they were encoded from (the caller knows whether that was RGB or BGR)."""
+def encoded_image_size(buf: bytes) -> tuple[int, int] | None:
+    """(height, width) from the header of a PNG, JPEG or TIFF image, or None if ``buf`` is none of
+    them (read without decoding a pixel)."""
+    b = bytes(buf[:8])
+    if b.startswith(b"\x89PNG\r\n\x1a\n"):
+        if len(buf) < 24 or bytes(buf[12:16]) != b"IHDR":
+            return (0, 0)
+        return int.from_bytes(buf[20:24], "big"), int.from_bytes(buf[16:20], "big")
+    if b.startswith(b"\xff\xd8"):
+        i, L = 2, len(buf)
+        while i + 4 <= L:
+            if buf[i] != 0xFF:
+                return (0, 0)
+            m = buf[i + 1]
+            if m == 0xFF:  # fill byte
+                i += 1
+                continue
+            if m in (0xD8, 0x01) or 0xD0 <= m <= 0xD7:
+                i += 2
+                continue
+            seg = int.from_bytes(buf[i + 2:i + 4], "big")
+            if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):
+                if i + 9 > L:
+                    return (0, 0)
+                return int.from_bytes(buf[i + 5:i + 7], "big"), int.from_bytes(buf[i + 7:i + 9], "big")
+            if m in (0xD9, 0xDA) or seg < 2:  # end of image / start of scan before any frame header
+                return (0, 0)
+            i += 2 + seg
+        return (0, 0)
+    if b[:4] in (b"II*\x00", b"MM\x00*"):
+        order = "little" if b[:2] == b"II" else "big"
+        try:
+            off = int.from_bytes(buf[4:8], order)
+            count = int.from_bytes(buf[off:off + 2], order)
+            size: dict[int, int] = {}
+            for k in range(count):
+                e = off + 2 + 12 * k
+                tag, typ = int.from_bytes(buf[e:e + 2], order), int.from_bytes(buf[e + 2:e + 4], order)
+                if tag in (256, 257):
+                    w = 2 if typ == 3 else 4
+                    size[tag] = int.from_bytes(buf[e + 8:e + 8 + w], order)
+            return size.get(257, 0), size.get(256, 0)
+        except (IndexError, ValueError):
+            return (0, 0)
+    return None
+
+
+def decode_image_bytes(buf: bytes | np.ndarray, what: str, *, file: Any = None) -> np.ndarray:
+    """An encoded image (PNG/JPEG/TIFF, as OpenCV reads it) -> array; colour images come back in the
+    channel order they were encoded from (the caller knows whether that was RGB or BGR).
+
+    The size in the image's header is checked against MAX_IMAGE_SIDE before it is decoded; other
+    encodings (whose header is not read here) are refused."""
     import cv2
 
-    arr = np.frombuffer(bytes(buf), np.uint8) if not isinstance(buf, np.ndarray) else buf.astype(np.uint8).ravel()
+    if isinstance(buf, np.ndarray):
+        arr = buf.astype(np.uint8, copy=False).ravel()
+    elif isinstance(buf, (bytes, bytearray, memoryview)):
+        arr = np.frombuffer(bytes(buf), np.uint8)
+    else:
+        raise ImportFormatError(f"expected encoded image bytes, got {type(buf).__name__}", file=file, field=what)
+    hw = encoded_image_size(arr.tobytes()[:65536] if arr.size > 65536 else arr.tobytes())
+    if hw is None:
+        raise ImportFormatError("the stored image is not PNG, JPEG or TIFF (the encodings read)", file=file, field=what)
+    if 0 in hw:
+        raise ImportFormatError("the stored image has no readable size in its header (damaged or empty)",
+                                file=file, field=what)
+    check_frame_shape(hw, 1, what, file=file)
     img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ImportFormatError(f"{what}: cannot decode the stored image bytes")
+        raise ImportFormatError("cannot decode the stored image bytes", file=file, field=what)
+    check_frame_shape(img.shape, img.dtype.itemsize, what, file=file)
     return img
 
 

@@ -20,6 +20,14 @@ Depth features (``info.is_depth_map`` or the legacy ``info["video.is_depth_map"]
 codes (decoded with PyAV as ``gray12le``) of LeRobot's quantiser; ``dequantize_depth`` inverts
 it exactly as LeRobot does (parameters ``video.depth_min``, ``video.depth_max``, ``video.shift``,
 ``video.use_log`` from the feature's info, LeRobot's defaults 0.01 m, 10 m, 3.5 m, log otherwise).
+
+Hostile datasets are refused with an ImportFormatError naming the file, the field and the problem:
+``info.json`` must be an object whose ``fps`` is a positive number and whose ``features`` is an
+object of feature objects; every image/video feature's ``shape`` (and each video stream's header)
+is bounded by ``MAX_IMAGE_SIDE`` / ``MAX_FRAME_BYTES`` (``importers.common``) before a frame is
+decoded; an image cell ``{bytes: null, path: P}`` is read only when P is relative and resolves
+inside the dataset folder (symlinks followed); unreadable parquet files and mp4 files are errors,
+not crashes.
 """
 
 from __future__ import annotations
@@ -32,8 +40,9 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ...types import CameraModel
-from ..episode_format import EpisodeMeta, resolve_in_root
-from .common import EpisodeSource, ImportFormatError, decode_image_bytes, safe_key
+from ...validation import DataError, check_number
+from ..episode_format import EpisodeMeta, PathEscapeError, resolve_in_root
+from .common import EpisodeSource, ImportFormatError, check_frame_shape, check_length, decode_image_bytes, safe_key
 
 # LeRobot's depth quantiser (lerobot.configs.video / lerobot.datasets.depth_utils)
 DEPTH_QUANT_BITS = 12
@@ -52,13 +61,22 @@ def _as_bool(v: Any) -> bool:
     return bool(v)
 
 
+def _obj(v: Any) -> dict[str, Any]:
+    return v if isinstance(v, dict) else {}
+
+
 def depth_params(feature: dict[str, Any]) -> dict[str, Any]:
     """Quantiser parameters (metres) of a depth feature, with LeRobot's defaults."""
-    info = feature.get("info") or {}
-    p = {"depth_min": float(info.get("video.depth_min", DEFAULT_DEPTH_MIN)),
-         "depth_max": float(info.get("video.depth_max", DEFAULT_DEPTH_MAX)),
-         "shift": float(info.get("video.shift", DEFAULT_DEPTH_SHIFT)),
-         "use_log": _as_bool(info.get("video.use_log", DEFAULT_DEPTH_USE_LOG))}
+    info = _obj(feature.get("info"))
+    p: dict[str, Any] = {}
+    for k, name, default in (("depth_min", "video.depth_min", DEFAULT_DEPTH_MIN),
+                             ("depth_max", "video.depth_max", DEFAULT_DEPTH_MAX),
+                             ("shift", "video.shift", DEFAULT_DEPTH_SHIFT)):
+        try:
+            p[k] = check_number(info.get(name, default), f"info.{name}")
+        except DataError as e:
+            raise ImportFormatError(e.problem, field=e.field) from None
+    p["use_log"] = _as_bool(info.get("video.use_log", DEFAULT_DEPTH_USE_LOG))
     if not (math.isfinite(p["depth_min"]) and math.isfinite(p["depth_max"]) and p["depth_max"] > p["depth_min"]):
         raise ImportFormatError(f"depth quantisation range [{p['depth_min']}, {p['depth_max']}] is invalid")
     if p["use_log"] and p["depth_min"] + p["shift"] <= 0:
@@ -121,8 +139,8 @@ def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
 
 
 def is_depth_feature(ft: dict[str, Any]) -> bool:
-    info = ft.get("info") or {}
-    vinfo = ft.get("video_info") or {}
+    info = _obj(ft.get("info"))
+    vinfo = _obj(ft.get("video_info"))
     return bool(_as_bool(info.get("is_depth_map", False)) or _as_bool(info.get("video.is_depth_map", False))
                 or _as_bool(vinfo.get("video.is_depth_map", False)))
 
@@ -143,14 +161,28 @@ def _names(ft: dict[str, Any] | None) -> list[str]:
 # parquet helpers (pyarrow only; pandas is not a dependency)
 
 
+def _parquet(p: Path, fn, *args, **kw):
+    """``fn(p, ...)`` (a pyarrow.parquet reader) with a damaged or unreadable file as ImportFormatError."""
+    import pyarrow as pa
+
+    try:
+        return fn(p, *args, **kw)
+    except FileNotFoundError:
+        raise ImportFormatError("the parquet file does not exist", file=p, kind="missing") from None
+    except (pa.ArrowException, OSError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        first = first.replace(f" '{p}'", "").replace(f" {p}", "")
+        raise ImportFormatError(f"not a readable parquet file ({first})", file=p) from None
+
+
 def _read_rows(paths: Sequence[Path], skip_prefix: str | None = None) -> list[dict[str, Any]]:
     import pyarrow.parquet as pq
 
     rows: list[dict[str, Any]] = []
     for p in paths:
-        schema = pq.read_schema(p)
+        schema = _parquet(p, pq.read_schema)
         cols = [n for n in schema.names if not (skip_prefix and n.startswith(skip_prefix))]
-        rows += pq.read_table(p, columns=cols).to_pylist()
+        rows += _parquet(p, pq.read_table, columns=cols).to_pylist()
     return rows
 
 
@@ -162,13 +194,17 @@ def _read_tasks(root: Path) -> dict[int, str]:
         legacy = root / "meta" / "tasks.jsonl"
         if legacy.exists():
             out = {}
-            for line in legacy.read_text().splitlines():
-                if line.strip():
-                    d = json.loads(line)
-                    out[int(d["task_index"])] = str(d["task"])
+            try:
+                for line in legacy.read_text(encoding="utf-8").splitlines():
+                    if line.strip():
+                        d = json.loads(line)
+                        out[int(d["task_index"])] = str(d["task"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise ImportFormatError(f"each line must be a JSON object with task_index and task ({e})",
+                                        file=legacy) from None
             return out
         return {}
-    t = pq.read_table(p)
+    t = _parquet(p, pq.read_table)
     names = t.column_names
     task_col = None
     if "task" in names:
@@ -182,7 +218,10 @@ def _read_tasks(root: Path) -> dict[int, str]:
             task_col = "__index_level_0__"
     if task_col is None or "task_index" not in names:
         raise ImportFormatError(f"{p}: expected a task column (or index) and task_index, got {names}")
-    return {int(i): str(s) for i, s in zip(t.column("task_index").to_pylist(), t.column(task_col).to_pylist())}
+    try:
+        return {int(i): str(s) for i, s in zip(t.column("task_index").to_pylist(), t.column(task_col).to_pylist())}
+    except (TypeError, ValueError):
+        raise ImportFormatError("task_index holds a value that is not an integer", file=p, field="task_index") from None
 
 
 def _column_array(table, name: str, n: int, feature: dict[str, Any] | None) -> np.ndarray:
@@ -195,10 +234,12 @@ def _column_array(table, name: str, n: int, feature: dict[str, Any] | None) -> n
         while pa.types.is_list(flat.type) or pa.types.is_large_list(flat.type) or pa.types.is_fixed_size_list(flat.type):
             flat = flat.flatten()
         values = flat.to_numpy(zero_copy_only=False)
-        shape = tuple(int(s) for s in (feature or {}).get("shape", [])) or (values.size // max(n, 1),)
+        shape = tuple(int(s) for s in _obj(feature).get("shape", [])) or (values.size // max(n, 1),)
         try:
             return values.reshape((n,) + shape)
         except ValueError:
+            if values.size % max(n, 1) or values.size == 0:
+                raise ImportFormatError(f"{values.size} values do not split into {n} frames", field=name) from None
             return values.reshape(n, -1)
     arr = col.to_numpy(zero_copy_only=False)
     return arr
@@ -209,14 +250,31 @@ def _column_array(table, name: str, n: int, feature: dict[str, Any] | None) -> n
 
 
 def _video_frames(path: Path, query_ts: np.ndarray, tol: float, depth: bool, what: str) -> Iterator[np.ndarray]:
-    """Yield, for each query timestamp (ascending, seconds), the decoded frame nearest to it."""
+    """Yield, for each query timestamp (ascending, seconds), the decoded frame nearest to it.
+
+    The stream's size is read from its header and bounded (MAX_IMAGE_SIDE, MAX_FRAME_BYTES)
+    before a frame is decoded; a damaged or truncated file is an ImportFormatError."""
+    import av
+
+    try:
+        yield from _decode_video(path, query_ts, tol, depth, what)
+    except av.FFmpegError as e:
+        raise ImportFormatError(f"{what}: cannot decode the video ({type(e).__name__}: "
+                                f"{getattr(e, 'strerror', None) or e})", file=path) from None
+
+
+def _decode_video(path: Path, query_ts: np.ndarray, tol: float, depth: bool, what: str) -> Iterator[np.ndarray]:
     import av
 
     if not path.exists():
-        raise ImportFormatError(f"{what}: video file {path} does not exist")
+        raise ImportFormatError(f"{what}: video file {path} does not exist", kind="missing")
     fmt = "gray12le" if depth else "rgb24"
     with av.open(str(path)) as container:
+        if not container.streams.video:
+            raise ImportFormatError(f"{what}: the file holds no video stream", file=path)
         stream = container.streams.video[0]
+        check_frame_shape((stream.height or 0, stream.width or 0, 1 if depth else 3), 2 if depth else 1,
+                          f"{what} (video stream header)", file=path)
         stream.thread_type = "AUTO"
         container.seek(max(0, int((float(query_ts[0]) - tol) * av.time_base)), backward=True)
         qi, nq = 0, len(query_ts)
@@ -259,23 +317,50 @@ class LeRobotDataset:
         try:
             self.info = json.loads(info_path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise ImportFormatError(f"{self.root} is not a LeRobot dataset: no meta/info.json") from None
-        except json.JSONDecodeError as e:
+            raise ImportFormatError(f"{self.root} is not a LeRobot dataset: no meta/info.json", kind="missing") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ImportFormatError(f"{info_path} is not valid JSON ({e})") from None
+        if not isinstance(self.info, dict):
+            raise ImportFormatError(f"expected a JSON object, got {type(self.info).__name__}", file=info_path)
         version = str(self.info.get("codebase_version", ""))
         if not version.startswith("v3"):
             raise ImportFormatError(f"{info_path}: codebase_version {version!r} is not LeRobot v3 (convert "
                                     "older datasets with LeRobot's v2.1 -> v3.0 converter first)")
+        for k in ("fps", "features", "data_path"):
+            if k not in self.info:
+                raise ImportFormatError(f"{info_path} lacks {k!r}") from None
         try:
-            self.fps = float(self.info["fps"])
-            self.features: dict[str, dict[str, Any]] = dict(self.info["features"])
-            self.data_path = str(self.info["data_path"])
-        except KeyError as e:
-            raise ImportFormatError(f"{info_path} lacks {e}") from None
+            self.fps = check_number(self.info["fps"], "fps", positive=True)
+            self.tol = (check_number(tolerance_s, "tolerance_s", positive=True) if tolerance_s is not None
+                        else 0.4 / self.fps)
+        except DataError as e:
+            raise ImportFormatError(e.problem, file=info_path if e.field == "fps" else None, field=e.field) from None
+        feats = self.info["features"]
+        if not isinstance(feats, dict):
+            raise ImportFormatError(f"expected an object of features, got {type(feats).__name__}", file=info_path,
+                                    field="features")
+        for k, f in feats.items():
+            if not isinstance(f, dict):
+                raise ImportFormatError(f"expected a feature object, got {type(f).__name__}", file=info_path,
+                                        field=f"features.{k}")
+        self.features: dict[str, dict[str, Any]] = dict(feats)
+        for k in ("data_path", "video_path"):
+            if k in self.info and not (isinstance(self.info[k], str) or (k == "video_path" and self.info[k] is None)):
+                raise ImportFormatError(f"expected a path template string, got {type(self.info[k]).__name__}",
+                                        file=info_path, field=k)
+        self.data_path = self.info["data_path"]
         self.video_path = self.info.get("video_path")
         self.zero_code_invalid = zero_code_invalid
-        self.tol = float(tolerance_s) if tolerance_s is not None else 0.4 / self.fps
         cams = [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
+        for k in cams:  # bound every image before a frame is read: the shape info.json declares
+            shape = self.features[k].get("shape")
+            if not isinstance(shape, list) or not 2 <= len(shape) <= 3 or \
+                    not all(isinstance(x, int) and not isinstance(x, bool) for x in shape):
+                raise ImportFormatError(f"expected [height, width, channels], got {shape!r}", file=info_path,
+                                        field=f"features.{k}.shape")
+            hw = shape[1:3] if len(shape) == 3 and shape[0] in (1, 3, 4) and shape[-1] not in (1, 3, 4) else shape[:2]
+            check_frame_shape(list(hw) + [int(np.prod(shape)) // max(1, int(np.prod(hw)))], 4,
+                              f"features.{k}.shape", file=info_path)
         self.depth_keys = [k for k in cams if is_depth_feature(self.features[k])]
         colour = [k for k in cams if k not in self.depth_keys]
         for name, key in (("rgb_key", rgb_key), ("wrist_key", wrist_key), ("depth_key", depth_key)):
@@ -316,7 +401,12 @@ class LeRobotDataset:
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
             raise ImportFormatError(f"{self.root}: no meta/episodes/chunk-*/file-*.parquet")
-        self.episode_rows = sorted(_read_rows(ep_files, skip_prefix="stats/"), key=lambda r: int(r["episode_index"]))
+        rows = _read_rows(ep_files, skip_prefix="stats/")
+        for r in rows:
+            if not isinstance(r.get("episode_index"), int):
+                raise ImportFormatError(f"an episode row has episode_index {r.get('episode_index')!r}, not an integer",
+                                        file=self.root / "meta" / "episodes", field="episode_index")
+        self.episode_rows = sorted(rows, key=lambda r: int(r["episode_index"]))
         self._table_cache: tuple[Path, Any] | None = None
 
     def __len__(self) -> int:
@@ -327,8 +417,8 @@ class LeRobotDataset:
 
         if self._table_cache is None or self._table_cache[0] != path:
             if not path.exists():
-                raise ImportFormatError(f"data file {path} does not exist")
-            self._table_cache = (path, pq.read_table(path))
+                raise ImportFormatError(f"data file {path} does not exist", kind="missing")
+            self._table_cache = (path, _parquet(path, pq.read_table))
         return self._table_cache[1]
 
     def episodes(self, indices: Sequence[int] | None = None) -> Iterator[EpisodeSource]:
@@ -346,19 +436,19 @@ class LeRobotDataset:
         import pyarrow.compute as pc
 
         e = int(row["episode_index"])
-        path = self.root / self.data_path.format(chunk_index=int(row.get("data/chunk_index", 0)),
-                                                 file_index=int(row.get("data/file_index", 0)),
-                                                 episode_chunk=int(row.get("data/chunk_index", 0)),
-                                                 episode_index=e)
+        path = self.root / self._template("data_path", self.data_path, row, "data", e)
         path = resolve_in_root(path, self.root)  # info.json templates must not lead outside the dataset
         table = self._data_table(path)
+        if "episode_index" not in table.column_names:
+            raise ImportFormatError("the data file has no episode_index column", file=path)
         table = table.filter(pc.equal(table.column("episode_index"), e))
         if "frame_index" in table.column_names:
             table = table.sort_by("frame_index")
         n = table.num_rows
         if n == 0:
-            raise ImportFormatError(f"episode {e}: no rows in {path}")
-        if "length" in row and int(row["length"]) != n:
+            raise ImportFormatError(f"episode {e}: no rows in {path} (an episode of 0 frames)")
+        check_length(n, f"episode {e}", file=path)
+        if "length" in row and row["length"] != n:
             raise ImportFormatError(f"episode {e}: meta says {row['length']} frames, {path} holds {n}")
         ts = (table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
               if "timestamp" in table.column_names else np.arange(n) / self.fps)
@@ -366,7 +456,7 @@ class LeRobotDataset:
         if isinstance(tasks, list) and tasks:
             task = " | ".join(str(t) for t in tasks)
         elif "task_index" in table.column_names and self.tasks:
-            task = self.tasks.get(int(table.column("task_index")[0].as_py()), "")
+            task = self.tasks.get(table.column("task_index")[0].as_py(), "")
         else:
             task = ""
         columns: dict[str, tuple[str, Any]] = {}  # native key -> (feature, per-frame values)
@@ -393,7 +483,7 @@ class LeRobotDataset:
             try:
                 cameras = {k: (CameraModel.from_dict(v) if v is not None else None)
                            for k, v in json.loads(row["calibration/cameras"]).items()}
-            except (ValueError, TypeError, AttributeError) as ex:
+            except (ValueError, TypeError, AttributeError, KeyError) as ex:
                 raise ImportFormatError(f"episode {e}: calibration/cameras is not a camera record ({ex})") from None
         meta = EpisodeMeta(
             fps=self.fps, task=task,
@@ -417,12 +507,13 @@ class LeRobotDataset:
                 key = self.key_map[feat]
                 if self.video_path is None:
                     raise ImportFormatError(f"{feat} is a video feature but info.json has no video_path")
-                vpath = self.root / self.video_path.format(
-                    video_key=feat, chunk_index=int(row.get(f"videos/{feat}/chunk_index", 0)),
-                    file_index=int(row.get(f"videos/{feat}/file_index", 0)),
-                    episode_chunk=int(row.get(f"videos/{feat}/chunk_index", 0)), episode_index=e)
+                vpath = self.root / self._template("video_path", self.video_path, row, f"videos/{feat}", e,
+                                                   video_key=feat)
                 vpath = resolve_in_root(vpath, self.root)
-                t0 = float(row.get(f"videos/{feat}/from_timestamp", 0.0))
+                try:
+                    t0 = check_number(row.get(f"videos/{feat}/from_timestamp", 0.0), f"videos/{feat}/from_timestamp")
+                except DataError as ex:
+                    raise ImportFormatError(f"episode {e}: {ex.problem}", field=ex.field) from None
                 streams[key] = (feat, _video_frames(vpath, t0 + ts, self.tol, feat in self.depth_keys,
                                                     f"episode {e} {feat}"))
             for t in range(n):
@@ -442,15 +533,48 @@ class LeRobotDataset:
 
         return EpisodeSource(name=f"episode_{e:06d}", meta=meta, length=n, frames=frames, outcome=outcome)
 
+    def _template(self, name: str, template: str, row: dict[str, Any], prefix: str, e: int, **extra: Any) -> str:
+        """A path from an info.json template (``data_path`` / ``video_path``) and an episode row."""
+        idx = {}
+        for k in ("chunk_index", "file_index"):
+            v = row.get(f"{prefix}/{k}", 0)
+            if v is None:
+                v = 0
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ImportFormatError(f"episode {e}: expected a non-negative integer, got {v!r}",
+                                        field=f"{prefix}/{k}")
+            idx[k] = v
+        try:
+            return template.format(**idx, episode_chunk=idx["chunk_index"], episode_index=e, **extra)
+        except (KeyError, IndexError, ValueError, AttributeError) as ex:
+            raise ImportFormatError(f"the template {template!r} cannot be filled ({type(ex).__name__}: {ex})",
+                                    file=self.root / "meta" / "info.json", field=name) from None
+
+    def _image_file(self, feat: str, rel: Any) -> bytes:
+        """The bytes of an image cell's ``path``: relative to the dataset folder and inside it."""
+        if not isinstance(rel, str):
+            raise ImportFormatError(f"image path must be a string, got {type(rel).__name__}", field=feat)
+        if rel.startswith(("/", "\\")) or Path(rel).is_absolute() or (len(rel) > 1 and rel[1] == ":"):
+            raise PathEscapeError(f"{feat}: image path {rel!r} is absolute; image paths must be relative to "
+                                  f"the dataset folder {self.root.resolve()}")
+        full = resolve_in_root(rel, self.root)  # '..' or a symlink leading out: PathEscapeError
+        try:
+            return full.read_bytes()
+        except FileNotFoundError:
+            raise ImportFormatError(f"image file {rel!r} does not exist in the dataset", field=feat,
+                                    kind="missing") from None
+        except IsADirectoryError:
+            raise ImportFormatError(f"image path {rel!r} is a folder", field=feat) from None
+
     def _convert_image(self, feat: str, img: Any, decoded_video: bool) -> np.ndarray:
         import cv2
 
         is_depth = feat in self.depth_keys
-        if not decoded_video:  # parquet image struct {"bytes", "path"} (PNG / TIFF)
+        if not decoded_video:  # parquet image struct {"bytes", "path"} (PNG / JPEG / TIFF)
             if isinstance(img, dict):
                 raw = img.get("bytes")
                 if raw is None and img.get("path"):
-                    raw = (self.root / img["path"]).read_bytes()
+                    raw = self._image_file(feat, img["path"])
             else:
                 raw = img
             if raw is None:
@@ -461,7 +585,7 @@ class LeRobotDataset:
                     arr = arr[..., 0]
                 if arr.dtype.kind == "f":
                     return arr.astype(np.float32)
-                unit = ((self.features[feat].get("info") or {}).get("depth_unit") or "mm").lower()
+                unit = str(_obj(self.features[feat].get("info")).get("depth_unit") or "mm").lower()
                 return (arr.astype(np.float32) / (1000.0 if unit == "mm" else 1.0)).astype(np.float32)
             if arr.ndim == 2:
                 return np.repeat(arr[..., None], 3, axis=-1).astype(np.uint8)

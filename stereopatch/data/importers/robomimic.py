@@ -39,6 +39,12 @@ and imports the reference camera's ``<camera>_depth`` as metric ``depth`` (the f
 to come from robomimic's writer, which stores metres; ``source.depth_units`` says so). Without
 ``camera_info`` the writer is unknown: depth stays ``obs.<key>`` unless ``depth_key`` names it,
 and the episode is uncalibrated unless a calibration file is given (which always wins).
+
+Hostile files are refused with an ImportFormatError naming the file, the field and the problem,
+before anything large is read: ``env_args`` must be a JSON object (``env_kwargs`` an object,
+``control_freq`` a positive number); every dataset's shape is checked from the HDF5 metadata
+against ``MAX_IMAGE_SIDE`` / ``MAX_FRAME_BYTES`` (``importers.common``); a demo of 0 frames or an
+image with a side of 0 is refused; every per-frame dataset must have as many rows as ``actions``.
 """
 
 from __future__ import annotations
@@ -50,8 +56,10 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ...types import CameraModel
+from ...validation import DataError, check_number
 from ..episode_format import EpisodeMeta
-from .common import EpisodeSource, ImportFormatError, h5_blocks, numeric_key_order, safe_key
+from .common import (EpisodeSource, ImportFormatError, check_frame_shape, check_length, h5_blocks, numeric_key_order,
+                     open_h5, safe_key)
 
 DEFAULT_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 METRIC_DEPTH_BASIS = ("robomimic dataset_states_to_obs (the writer of camera_info) stores *_depth in metres: "
@@ -156,10 +164,15 @@ def robomimic_sources(src: str | Path, episodes: Sequence[int] | None = None, *,
     import h5py
 
     files = _files(Path(src))
+    if fps is not None:
+        try:
+            fps = check_number(fps, "fps", positive=True)
+        except DataError as e:
+            raise ImportFormatError(e.problem, field=e.field) from None
     demos: list[tuple[Path, str]] = []
     for path in files:
-        with h5py.File(path, "r") as f:
-            if "data" not in f:
+        with open_h5(path) as f:
+            if "data" not in f or not isinstance(f["data"], h5py.Group):
                 raise ImportFormatError(f"{path}: not a robomimic file (no /data group)")
             demos += [(path, d) for d in numeric_key_order(f["data"].keys())]
     if episodes is not None:
@@ -172,28 +185,75 @@ def robomimic_sources(src: str | Path, episodes: Sequence[int] | None = None, *,
                       task, flip_vertical)
 
 
+def read_env_args(attrs: Any, path: Path) -> dict[str, Any]:
+    """``data.attrs["env_args"]`` (robomimic's JSON) -> a dict; absent -> {}. Anything but a JSON
+    object, or an ``env_kwargs`` that is not an object, is an ImportFormatError."""
+    if "env_args" not in attrs:
+        return {}
+    raw = attrs["env_args"]
+    where = "data.attrs.env_args"
+    try:
+        env = json.loads(raw.decode() if isinstance(raw, bytes) else raw if isinstance(raw, str) else str(raw))
+    except (ValueError, TypeError) as e:
+        raise ImportFormatError(f"not valid JSON ({e})", file=path, field=where) from None
+    if not isinstance(env, dict):
+        raise ImportFormatError(f"expected a JSON object, got {type(env).__name__}", file=path, field=where)
+    kw = env.get("env_kwargs")
+    if kw is not None and not isinstance(kw, dict):
+        raise ImportFormatError(f"expected a JSON object, got {type(kw).__name__}", file=path,
+                                field=f"{where}.env_kwargs")
+    return env
+
+
+def _sparse_success(ds, n: int, block: int = 1 << 16) -> bool | None:
+    """True/False when every reward is 0 or 1 (success: any 1), else None; read in blocks."""
+    hit = False
+    for s in range(0, n, block):
+        r = np.asarray(ds[s:min(n, s + block)])
+        if r.dtype.kind not in "biuf" or not np.isin(r, (0, 1)).all():
+            return None
+        hit = hit or bool(r.size and r.max() > 0)
+    return hit
+
+
 def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_keys, fps, task, flip):
     import h5py
 
-    with h5py.File(path, "r") as f:
+    where = f"data/{demo}"
+    with open_h5(path) as f:
         data = f["data"]
-        env_args: dict[str, Any] = {}
-        if "env_args" in data.attrs:
-            try:
-                env_args = json.loads(data.attrs["env_args"])
-            except (TypeError, ValueError):
-                env_args = {}
+        env_args = read_env_args(data.attrs, path)
         g = data[demo]
+        if not isinstance(g, h5py.Group):
+            raise ImportFormatError("expected a demo group, got a dataset", file=path, field=where)
         if "actions" not in g or "obs" not in g:
             raise ImportFormatError(f"{path} {demo}: missing actions or obs")
-        n = int(g["actions"].shape[0])
-        shapes = {k: (g["obs"][k].shape, g["obs"][k].dtype) for k in g["obs"].keys()}
-        rewards = np.asarray(g["rewards"]) if "rewards" in g else None
-        cam_info = read_camera_info(g.attrs["camera_info"], f"{path} {demo}") if "camera_info" in g.attrs else None
+        if not isinstance(g["actions"], h5py.Dataset) or not isinstance(g["obs"], h5py.Group):
+            raise ImportFormatError("expected an actions dataset and an obs group", file=path, field=where)
+        acts = g["actions"]
+        n = int(acts.shape[0]) if acts.shape else 0
+        check_length(n, f"{where}/actions", file=path)
+        check_frame_shape(acts.shape[1:], acts.dtype.itemsize, f"{where}/actions", file=path, image_dims=0)
+        shapes = {}
+        for k in g["obs"].keys():
+            ds = g["obs"][k]
+            if not isinstance(ds, h5py.Dataset) or not ds.shape:
+                raise ImportFormatError("expected a dataset with a time axis", file=path, field=f"{where}/obs/{k}")
+            shapes[k] = (ds.shape, ds.dtype)
         extra_ds = {k: v for k, v in (("rewards", "reward"), ("dones", "done"), ("states", "sim_state")) if k in g}
-    for k, (shp, _) in shapes.items():
+        for k in extra_ds:
+            ds = g[k]
+            if not isinstance(ds, h5py.Dataset) or not ds.shape or ds.shape[0] != n:
+                rows = ds.shape[0] if isinstance(ds, h5py.Dataset) and ds.shape else 0
+                raise ImportFormatError(f"has {rows} rows, actions {n}", file=path, field=f"{where}/{k}")
+            check_frame_shape(ds.shape[1:], ds.dtype.itemsize, f"{where}/{k}", file=path, image_dims=0)
+        success = _sparse_success(g["rewards"], n) if "rewards" in g else None
+        cam_info = read_camera_info(g.attrs["camera_info"], f"{path} {demo}") if "camera_info" in g.attrs else None
+    for k, (shp, dt) in shapes.items():
         if shp[0] != n:
             raise ImportFormatError(f"{path} {demo}: obs/{k} has {shp[0]} rows, actions {n}")
+        # bounded from the HDF5 metadata, before a row is read: (T, H, W[, C]) sides, bytes per frame
+        check_frame_shape(shp[1:], dt.itemsize, f"{where}/obs/{k}", file=path, image_dims=2 if len(shp) >= 3 else 0)
     images = [k for k, (s, dt) in shapes.items() if len(s) == 4 and s[-1] == 3 and dt == np.uint8]
     lowdim = [k for k, (s, dt) in shapes.items() if len(s) <= 2 and k != depth_key and dt.kind in "biuf"]
     for name, key in (("rgb_camera", rgb_camera), ("wrist_camera", wrist_camera)):
@@ -237,15 +297,22 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
         if k not in key_of and k != depth_key and k not in lowdim and len(s) >= 3:
             key_of[k] = safe_key("obs." + k)  # e.g. raw depth buffers
     outcome: dict[str, Any] = {}
-    if rewards is not None and rewards.size and np.isin(rewards, (0, 1)).all():
-        outcome = {"success": bool(rewards.max() > 0), "success_source": "sparse rewards"}
+    if success is not None:
+        outcome = {"success": success, "success_source": "sparse rewards"}
     env_kwargs = env_args.get("env_kwargs") or {}
+    if fps is None:
+        try:
+            cf = env_kwargs.get("control_freq")
+            fps = check_number(20.0 if cf is None else cf, "data.attrs.env_args.env_kwargs.control_freq",
+                               positive=True)
+        except DataError as e:
+            raise ImportFormatError(e.problem, file=path, field=e.field) from None
     cameras: dict[str, CameraModel | None] = {}
     report: dict[str, dict[str, Any]] | None = None
     if cam_info is not None:
         cameras, report = cameras_from_info(cam_info, {k: tuple(shapes[k][0][1:3]) for k in images}, key_of)
     meta = EpisodeMeta(
-        fps=float(fps or env_kwargs.get("control_freq") or 20.0),
+        fps=float(fps),
         task=task or str(env_args.get("env_name", "")),
         state_names=state_names,
         source={"format": "robomimic", "src": str(path), "demo": demo,
@@ -262,7 +329,7 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
     name = safe_key(f"{path.stem}_{demo}" if prefix_file else demo)
 
     def frames() -> Iterator[dict[str, np.ndarray]]:
-        with h5py.File(path, "r") as f:
+        with open_h5(path) as f:
             g = f["data"][demo]
             its: dict[str, Any] = {key: h5_blocks(g["obs"][k], n) for k, key in key_of.items()}
             low = {k: h5_blocks(g["obs"][k], n) for k in lowdim}
