@@ -26,13 +26,20 @@ def _run(argv, capsys):
 
 
 def test_features_then_training_reads_them(tmp_path, capsys):
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint import load_policy, save_policy
     from stereopatch.data.cache import FeatureCache
     from stereopatch.data.episode import list_episodes, open_episode
+    from stereopatch.policy import build_policy
     from stereopatch.train import TrainConfig, train
 
+    # the bundled policy's config, built here as training builds it: its frozen compact encoders are
+    # drawn from their seed by torch's kernels, which differ in the last ulps between CPU kernel sets,
+    # so the bundled weights (drawn on another machine) need not be the ones a training here draws
+    bundled = load_policy(POLICY)
+    fresh = tmp_path / "fresh"
+    save_policy(build_policy(bundled.cfg, bundled.stats, seed=0), fresh)
     cache = tmp_path / "cache"
-    argv = ["features", "--policy", str(POLICY), "--episodes", str(EPISODES), "--cache-dir", str(cache), "--quiet",
+    argv = ["features", "--policy", str(fresh), "--episodes", str(EPISODES), "--cache-dir", str(cache), "--quiet",
             "--device", "cpu"]
     first = _run(argv, capsys)
     n_eps = len(list_episodes(EPISODES))
@@ -42,7 +49,7 @@ def test_features_then_training_reads_them(tmp_path, capsys):
     again = _run(argv, capsys)
     assert again["hits"] == n_eps and again["frames_encoded"] == 0 and again["perception_key"] == first["perception_key"]
     # the stored features are the policy's own
-    pol = load_policy(POLICY)
+    pol = load_policy(fresh)
     ep = open_episode(list_episodes(EPISODES)[0])
     got = FeatureCache(cache, pol.perception).frame(ep, 3)
     want = pol.features(torch.from_numpy(ep.array("rgb", 3, 4)), torch.from_numpy(ep.array("depth", 3, 4)))
