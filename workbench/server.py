@@ -23,6 +23,7 @@ import socket
 import stat
 import sys
 import threading
+import warnings
 from pathlib import Path
 from typing import Annotated, Any, Callable, Optional
 
@@ -197,6 +198,9 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     from .viewer.app import ViewerApp, client_index_html
 
     torch.set_num_threads(max(1, int(threads)))
+    # a tab that closes while its panels are still being drawn makes viser warn once per queued
+    # message ("Queued a ... on a closed connection"): expected, harmless, and not worth a log line
+    warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
     pols = list(policy) if policy else [str(p) for p in default_policy_dirs()]
     eps = list(episodes) if episodes else [str(p) for p in default_episode_dirs()]
     if depth_source != "rendered":  # fail now, not at the first rollout
