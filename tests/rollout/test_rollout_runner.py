@@ -371,8 +371,11 @@ def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
     assert [p.name for p in out.iterdir()] == ["expert_stack_extract_seed8_stopped"]
     ep = open_episode(out / "expert_stack_extract_seed8_stopped")
     assert ep.complete and ep.outcome["stopped"] == "ctrl-c"
-    kinds = [(e["kind"], e["data"].get("source")) for e in ep.events()]
-    assert ("estop", "ctrl-c") in kinds
+    kinds = [(e["kind"], e["data"].get("source"), e["data"].get("reason")) for e in ep.events()]
+    assert ("estop", "cli", "Ctrl-C") in kinds  # the e-stop names its caller (the CLI) and why
+    est = summary["estop"]  # the run ended latched: the summary says so, in the viewer's words
+    assert est["latched"] and est["source"] == "cli" and est["text"].startswith("E-STOP LATCHED (cli) at ")
+    assert est["text"].endswith(": Ctrl-C")
 
 
 @pytest.mark.parametrize("mode", ["ensemble", "queue"])
@@ -399,3 +402,57 @@ def test_async_inference_keeps_the_rate_with_a_slow_model_and_stays_aligned(mode
     # every executed action is the one predicted *for that step*, whichever chunk it came from
     acts = np.array([x[0] for x in env.drv.actions])
     assert len(acts) == 30 and np.allclose(acts, np.arange(30) * 0.001, atol=1e-6)
+
+
+def test_minor_clips_are_applied_and_counted_apart(tmp_path):
+    # a policy whose gripper command sits 0.003 under its range [0, 1] at every step, and 0.5 over it once
+    env = FakeEnv(max_steps=20)
+    ctrl = ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 1.5 if t == 5 else -0.003])
+    rec = RolloutRecorder(tmp_path, fsync=False)
+    r = run(env, ctrl, RunConfig(episodes=1, realtime=False), rec)
+    st, res = r.stats(), r.results[0]
+    acts = np.array(env.drv.actions)
+    assert len(acts) == 20 and acts[5, 3] == 1.0 and (np.delete(acts[:, 3], 5) == 0.0).all()  # all clamped
+    # one intervention (the overshoot); the 19 tiny clips are counted apart
+    assert st["interventions"] == 1 and st["interventions_by_rule"] == {"clip": 1}
+    assert st["clip_minor"] == 19 and st["clip_minor_by_rule"] == {"clip": 19}
+    assert res["interventions"] == 1 and res["clip_minor"] == 19 and res["interventions_by_rule"] == {"clip": 1}
+    ep = open_episode(res["path"])
+    assert ep.outcome["clip_minor"] == 19 and ep.outcome["interventions_by_rule"] == {"clip": 1}
+    assert [e["step"] for e in ep.events() if e["kind"] == "safety"] == [5]
+    assert np.flatnonzero(ep.array("intervened")).tolist() == [5]
+    assert ep.manifest["extra"]["safety"]["clip_tolerance"] == pytest.approx(0.01)
+
+
+def test_a_run_obeys_the_latch_it_is_given_and_lets_go_of_it_when_it_ends():
+    from workbench.rollout.safety import EStop
+
+    latch = EStop()
+    latch.trigger("viewer")  # latched before the run starts (the service's latch outlives runs)
+    env = FakeEnv(max_steps=30)
+    env.hold_is_threadsafe = True  # the e-stop holds on the caller's thread too
+    r = Runner(env, ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0]), RunConfig(episodes=1, realtime=True),
+               latch=latch)
+    r.start()
+    try:
+        assert wait_for(lambda: r.state == "estopped", timeout=10)
+        time.sleep(0.2)
+        assert env.steps == 0 and r.snapshot()["estop"]["source"] == "viewer"
+        assert r.clear_estop(by="api") is True and not latch.is_set
+        assert wait_for(lambda: r.state == "paused", timeout=5)
+        assert r.estop_state()["cleared_by"] == "api"
+        assert r.clear_estop() is False and r.state == "paused"  # nothing latched: nothing changes
+        r.resume()
+        assert wait_for(lambda: env.steps >= 3, timeout=10)
+        holds = len(env.holds)
+        r.estop("api", "test")  # held at once, on this thread
+        assert len(env.holds) == holds + 1 and latch.state()["reason"] == "test"
+        r.clear_estop()
+        r.resume()
+        assert r.wait(30) and r.state == "finished"
+    finally:
+        r.stop()
+        r.wait(10)
+    holds = len(env.holds)
+    latch.trigger("api")  # the run is over: the latch is no longer wired to its env
+    assert len(env.holds) == holds and r.state == "finished" and latch.is_set

@@ -418,10 +418,17 @@ class UrlOut(Out):
 
 
 class EstopOut(Out):
+    """The e-stop latch (the service's: it exists whether or not a run is active)."""
+
+    state: Optional[str] = Field(None, description="clear or latched")
     latched: bool
-    source: Optional[str] = None
+    source: Optional[str] = Field(None, description="who latched it: viewer, api, cli, bridge, ...")
+    reason: Optional[str] = None
     count: int
     latched_at_ms: Num = Field(None, description="when the e-stop latched: wall-clock ms since the epoch")
+    cleared_by: Optional[str] = Field(None, description="who cleared the last latch")
+    cleared_at_ms: Num = None
+    text: Optional[str] = Field(None, description="the line the viewer's banner and status line show")
 
 
 class RolloutRecordingOut(Out):

@@ -2,7 +2,9 @@
 
     POST /api/rollout/start                   start one (StartBody; 409 while one runs)
     GET  /api/rollout/status                  state, episode, step, timing and safety figures, results
-    POST /api/rollout/pause | resume | step | stop | estop | clear_estop
+    POST /api/rollout/pause | resume | step | stop     the current run (409 when none is active)
+    POST /api/rollout/estop | clear_estop              the e-stop latch, run or no run (EstopBody:
+                                                       ``source`` names the caller, default ``api``)
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import Field
 
+from ..rollout.safety import SOURCE_RE
 from ..rollout.service import COMMANDS
 from .deps import Body, RolloutDep, ok
 from .models import RolloutStatusOut, responses
@@ -49,15 +52,31 @@ def status(svc: RolloutDep) -> JSONResponse:
     return ok(svc.status())
 
 
-_DOCS = {"estop": "Latch the e-stop: the robot is held at once; cleared only by clear_estop.",
-         "clear_estop": "Release the e-stop latch (the run goes to paused).",
+class EstopBody(Body):
+    source: str = Field("api", min_length=1, max_length=40, pattern=SOURCE_RE.pattern,
+                        description="who latches (estop) or clears (clear_estop): viewer, api, cli, bridge, ... "
+                                    "(a short lower-case label)")
+    reason: Optional[str] = Field(None, max_length=200, description="estop: why (kept with the latch)")
+
+
+_DOCS = {"estop": "Latch the e-stop, run or no run: a running robot is held at once; a latched e-stop refuses the "
+                  "next start. Cleared only by clear_estop. Optional body {source, reason}.",
+         "clear_estop": "Release the e-stop latch, run or no run (a run goes to paused; nothing happens when it is "
+                        "not latched). Optional body {source}.",
          "step": "One control step, then paused.", "pause": "Pause (the robot is held).",
          "resume": "Resume a paused run.", "stop": "End the run (the robot is held)."}
 
 
 def _command(name: str) -> Callable[..., JSONResponse]:
-    def endpoint(svc: RolloutDep) -> JSONResponse:
-        return ok(svc.command(name))
+    if name in ("estop", "clear_estop"):
+        def latch_endpoint(svc: RolloutDep, body: Optional[EstopBody] = None) -> JSONResponse:
+            b = body or EstopBody()
+            return ok(svc.command(name, source=b.source, reason=b.reason if name == "estop" else None))
+
+        endpoint = latch_endpoint
+    else:
+        def endpoint(svc: RolloutDep) -> JSONResponse:
+            return ok(svc.command(name))
 
     endpoint.__name__ = f"rollout_{name}"
     endpoint.__doc__ = _DOCS[name]
@@ -66,4 +85,5 @@ def _command(name: str) -> Callable[..., JSONResponse]:
 
 for _name in COMMANDS:
     router.add_api_route(f"/api/rollout/{_name}", _command(_name), methods=["POST"], response_model=RolloutStatusOut,
-                         responses=responses(400, 409))
+                         responses=responses(400, 409, 422) if _name in ("estop", "clear_estop")
+                         else responses(400, 409))

@@ -25,12 +25,14 @@ def summary(runner: Any, *, policy: str = "", env: str = "", record: str | None 
             "inference_ms_p50": st["inference_ms_p50"], "inference_ms_p95": st["inference_ms_p95"],
             "env_ms_p50": st["env_ms_p50"], "interventions": st["interventions"],
             "interventions_by_kind": st["interventions_by_kind"], "interventions_by_rule": st["interventions_by_rule"],
-            "holds": st["holds"], "overruns": st["overruns"],
+            "clip_minor": st["clip_minor"], "clip_minor_by_rule": st["clip_minor_by_rule"],
+            "holds": st["holds"], "overruns": st["overruns"], "estop": runner.estop_state(),
             "estop_latency_ms": st["estop_latency_ms"], "steps": st["steps"], "state": runner.state,
             "error": runner.error, "policy": policy, "env": env, "record": record, "results": res}
 
 
-def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = None, episodes: int = 1, seed: int = 0,
+def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = None, token_file: str | None = None,
+            episodes: int = 1, seed: int = 0,
             record: str | None = None, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
             rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None,
             inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
@@ -45,7 +47,9 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         policy: a policy checkpoint directory, or ``expert`` (the task's scripted expert; needs the
             embedded simulator or a bridge serving a sim: driver).
         env: ``sim:TASK`` (stack_extract, pick_place) or ``ws://HOST:PORT`` (a ``workbench bridge``).
-        token: bridge token (default: the WORKBENCH_BRIDGE_TOKEN environment variable).
+        token: bridge token (default: ``--token-file``, then the WORKBENCH_BRIDGE_TOKEN environment
+            variable, then for a loopback bridge the token file ``workbench bridge`` wrote for its port).
+        token_file: file holding the bridge token (one line).
         episodes: number of episodes; episode i resets with seed ``seed + i``.
         seed: first reset seed.
         record: record every rollout into this folder (native episodes, readable while they run).
@@ -89,6 +93,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         raise SystemExit(f"rollout: policy {policy!r} is neither 'expert' nor a checkpoint directory")
     if episodes < 1:
         raise SystemExit("rollout: --episodes must be >= 1")
+    if token_file is not None and not env.startswith(("ws://", "wss://")):
+        raise SystemExit("rollout: --token-file is for a bridge (--env ws://HOST:PORT)")
     from .targets import set_default as allow_bridges
 
     try:
@@ -100,7 +106,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
 
         torch.set_num_threads(threads)
     try:
-        e = open_env(env, token, depth_source=depth_source)
+        e = open_env(env, token, depth_source=depth_source, **({"token_file": token_file} if token_file else {}))
     except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
         detail = getattr(ex, "detail", None)
         raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
@@ -123,7 +129,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             if interrupted.is_set():
                 return
             interrupted.set()
-            runner.estop("ctrl-c")
+            runner.estop("cli", "Ctrl-C")
             say("rollout: Ctrl-C: e-stop latched, robot held; stopping")
             runner.stop("ctrl-c")
 
@@ -150,7 +156,9 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         else:
             say(f"rollout: {out['successes']}/{out['episodes']} successes, control {_f(out['control_hz_p50'])} Hz p50, "
                 f"jitter {_f(out['jitter_ms_p99'])} ms p99, inference {_f(out['inference_ms_p95'])} ms p95, "
-                f"{out['interventions']} interventions")
+                f"{out['interventions']} interventions, {out['clip_minor']} minor clips")
+            if out["estop"]["latched"]:
+                say(f"rollout: {out['estop']['text']}")
         if interrupted.is_set():
             return 130
         return 1 if runner.error else 0
@@ -180,8 +188,16 @@ def _json_default(x: Any) -> Any:
 
 
 def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127.0.0.1", token: str | None = None,
+           token_file: str | None = None, no_token: bool = False,
+           allow_host: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
            deadman_ms: float = 500.0, max_frame_kb: int = 1024, max_clients: int = 8, quiet: bool = False) -> int:
     """Serve a robot driver over the robot bridge (WebSocket + msgpack; docs/rollout.md).
+
+    A token is required by default: without ``--token`` / ``--token-file`` /
+    ``$WORKBENCH_BRIDGE_TOKEN`` one is generated and written to a 0600 file whose path is printed
+    (``bridge: token in PATH``; clients on this machine read it from there by themselves), removed
+    when the bridge stops. The WebSocket upgrade is refused to web pages (an ``Origin`` that is not
+    the bridge's own, ``Origin: null``) and to foreign ``Host`` names (DNS rebinding).
 
     Prints ``bridge: serving DRIVER on ws://HOST:PORT`` once it listens (``--port 0`` picks a free
     port). Ctrl-C / SIGTERM stop the robot and the server.
@@ -190,7 +206,12 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
         driver: ``sim:TASK`` (the built-in simulator) or ``package.module:Factory`` (a RobotDriver class).
         port: TCP port (0: any free port).
         host: interface to bind; anything but loopback requires a token.
-        token: clients must present it (default: the WORKBENCH_BRIDGE_TOKEN environment variable).
+        token: the token itself (visible to every local user in the process list: prefer --token-file).
+        token_file: file holding the token (one line, 8+ characters, mode 0600); when it does not exist a
+            new token is generated and written there (kept when the bridge stops).
+        no_token: serve without a token (loopback only): any local process may then drive the robot.
+        allow_host: a name besides IP addresses and ``localhost`` that clients may reach the bridge by
+            (the ``Host`` header; repeatable).
         deadman_ms: stop the robot when the controlling client has been quiet this long.
         max_frame_kb: largest frame a client may send.
         max_clients: connections at once (one controls, the others observe).
@@ -199,20 +220,51 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
     import logging
 
     from .bridge import BridgeServer, is_loopback
+    from .bridge_token import default_token_path, new_token, read_token_file, write_token_file
     from .drivers import make_driver
 
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, format="%(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)  # one line per connection is ours
-    token = token or os.environ.get(TOKEN_ENV) or None
-    if not is_loopback(host) and not token:
-        raise SystemExit(f"bridge: binding {host!r} exposes the robot to the network; pass --token "
-                         f"(or set {TOKEN_ENV})")
+    if sum(x is not None for x in (token, token_file)) + bool(no_token) > 1:
+        raise SystemExit("bridge: give at most one of --token, --token-file and --no-token")
+    env_token = os.environ.get(TOKEN_ENV, "").strip() or None
+    if no_token:
+        if not is_loopback(host):
+            raise SystemExit(f"bridge: --no-token is only allowed on loopback; binding {host!r} exposes the robot "
+                             f"to the network (drop --no-token: a token is generated)")
+        if env_token:
+            raise SystemExit(f"bridge: --no-token but {TOKEN_ENV} is set; unset one of them")
+    source, written_to = "--token", None
+    ephemeral = None  # the token file this process generated for its port (removed at exit)
+    if token is not None:
+        print("bridge: --token puts the token on the command line, where every local user can read it; "
+              f"prefer --token-file PATH or {TOKEN_ENV}", file=sys.stderr, flush=True)
+    elif token_file is not None:
+        path = os.path.expanduser(token_file)
+        source = f"from {path}"
+        try:
+            if os.path.exists(path):
+                token = read_token_file(path, private=True)
+            else:
+                token = new_token()
+                written_to = write_token_file(path, token)
+        except (ValueError, OSError) as e:
+            raise SystemExit(f"bridge: {e}") from None
+    elif env_token:
+        token, source = env_token, f"from {TOKEN_ENV}"
+    elif not no_token:
+        token, source = new_token(), "generated"
     try:
         drv = make_driver(driver)
     except (ValueError, KeyError) as e:
         raise SystemExit(f"bridge: {e}") from None
-    server = BridgeServer(drv, host=host, port=port, token=token, deadman_s=deadman_ms / 1e3,
-                          max_frame_bytes=int(max_frame_kb) * 1024, max_clients=max_clients)
+    try:
+        server = BridgeServer(drv, host=host, port=port, token=token, deadman_s=deadman_ms / 1e3,
+                              max_frame_bytes=int(max_frame_kb) * 1024, max_clients=max_clients,
+                              allow_hosts=allow_host)
+    except ValueError as e:
+        getattr(drv, "close", lambda: None)()
+        raise SystemExit(str(e) if str(e).startswith("bridge:") else f"bridge: {e}") from None
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -222,12 +274,26 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
     signal.signal(signal.SIGINT, on_signal)
     try:
         server.start()
+        if source == "generated":  # the port is known now (also with --port 0)
+            try:
+                ephemeral = written_to = write_token_file(default_token_path(server.port), token)
+            except OSError as e:
+                raise SystemExit(f"bridge: cannot write the token file: {e}") from None
+        if written_to is not None:
+            print(f"bridge: token in {written_to} (mode 0600; clients on this machine read it from there, "
+                  f"others need --token-file or {TOKEN_ENV})", flush=True)
+        how = "off (--no-token: any local process may drive the robot)" if token is None else f"required ({source})"
         print(f"bridge: serving {server.driver_name} on {server.url} (dead-man {deadman_ms:.0f} ms, "
-              f"token {'required' if token else 'off'})", flush=True)
+              f"token {how})", flush=True)
         while not stop.wait(0.2):
             pass
     finally:
         server.close()
+        if ephemeral is not None:
+            try:
+                os.unlink(ephemeral)
+            except OSError as e:
+                print(f"bridge: could not remove {ephemeral}: {e}", file=sys.stderr, flush=True)
         close = getattr(drv, "close", None)
         if close is not None:
             close()

@@ -14,22 +14,26 @@ between steps, so not stepping holds it) and records why. After a hold the polic
 a fresh observation (``env.observe()``) when the old one is too old.
 
 Controls (any thread): ``start``, ``pause``, ``resume``, ``step_once`` (one tick while paused),
-``stop``, ``estop`` (latched; the robot is held at once: through ``env.hold()`` on the caller's
-thread when the env allows it, else at the control thread's next check), ``clear_estop`` (back to
-paused, never straight to running). ``snapshot()`` is a thread-safe copy of the state for viewers;
-``subscribe()`` gives a latest-wins mailbox of :class:`LiveFrame` that never slows control.
+``stop``, ``estop(source, reason)`` (latched; the robot is held at once: through ``env.hold()`` on
+the caller's thread when the env allows it, else at the control thread's next check),
+``clear_estop`` (back to paused, never straight to running). The latch is an
+:class:`~workbench.rollout.safety.EStop` the runner is given (the rollout service's, which outlives
+runs) or makes; it is read before every action, and a run that starts latched waits, held.
+``snapshot()`` is a thread-safe copy of the state for viewers; ``subscribe()`` gives a
+latest-wins mailbox of :class:`LiveFrame` that never slows control.
 
 Reported (``stats()``): control rate (p50 of 1 / period between consecutive actions), jitter
 (|period - nominal period|, p50/p99, ms), inference latency (p50/p95, ms, steps that re-planned),
-e-stop latency (trigger -> hold command, ms), interventions by kind.
+e-stop latency (trigger -> hold command, ms), interventions by kind, minor clips.
 
 Semantics an Env may add: ``hold()`` (stop now; ``hold_is_threadsafe`` if callable from any
 thread), ``estop()`` (a hold latched as an e-stop), ``observe()`` (newest observation without
 acting), ``release(estop=False)`` (clear a robot-side latch), ``hold_latches`` (holds latch: the
 bridge refuses steps after a stop until a release, so the runner releases its own holds before it
 steps again, and clears an e-stop with ``estop=True`` only in ``clear_estop``), ``info``
-(StepInfo after reset). An Env without ``observe()`` is taken to be a simulator whose world does
-not move between steps.
+(StepInfo after reset), ``welcome["latch"]`` (the robot's latch when it connected: ``estop``
+latches the runner's e-stop as well, source ``bridge``). An Env without ``observe()`` is taken to
+be a simulator whose world does not move between steps.
 """
 
 from __future__ import annotations
@@ -107,6 +111,7 @@ class LiveFrame:
     interventions: list[str]  # the safety rules that changed this step's action (raw: bounds, max_delta, ...)
     timing: dict[str, float]
     state: str
+    minor: list[str] = field(default_factory=list)  # rules that clipped within the tolerance (bounds, workspace)
 
 
 class Runner:
@@ -120,11 +125,12 @@ class Runner:
         recorder: a RolloutRecorder, or None (no recording).
         env_name / policy_name: provenance written to the episode manifests.
         broadcast: where LiveFrames go (default: a new one; ``subscribe()`` reads it).
+        latch: the e-stop latch to obey (default: a new one); the rollout service passes its own.
     """
 
     def __init__(self, env: Any, controller: Any, config: RunConfig | None = None, *,
                  safety: SafetyConfig | None = None, recorder: Any = None, env_name: str = "",
-                 policy_name: str = "", broadcast: Broadcast | None = None):
+                 policy_name: str = "", broadcast: Broadcast | None = None, latch: EStop | None = None):
         self.env, self.controller = env, controller
         self.config = cfg = config or RunConfig()
         if cfg.episodes < 1:
@@ -146,9 +152,8 @@ class Runner:
         self.frozen_world = not hasattr(env, "observe")
         # an env whose holds latch (the bridge) is released before the runner moves it again
         self._release = getattr(env, "release", None) if getattr(env, "hold_latches", False) else None
-        self.latch = EStop()
-        if getattr(env, "hold_is_threadsafe", False):
-            self.latch.on_trigger(self._estop_hold_now)
+        self.latch = latch if latch is not None else EStop()
+        self._hold_now = bool(getattr(env, "hold_is_threadsafe", False))
         self.broadcast = broadcast if broadcast is not None else Broadcast()
         self.results: list[dict[str, Any]] = []
         self.error: str | None = None
@@ -159,7 +164,7 @@ class Runner:
         self._single = 0
         self._stop_req: str | None = None
         self._wake = threading.Event()
-        self.latch.listeners.append(self._wake)
+        self.latch.on_trigger(self._on_latch)  # removed again when the run ends
         self._thread: threading.Thread | None = None
         self._planner: Planner | None = None
         self.run_stats = RunStats()  # per-step figures (bounded), interventions, holds
@@ -180,6 +185,9 @@ class Runner:
         """Start the run on the control thread (or resume when it is paused)."""
         with self._cv:
             if self._thread is None:
+                robot = (getattr(self.env, "welcome", None) or {}).get("latch")
+                if robot == "estop" and not self.latch.is_set:  # the robot side is e-stopped already
+                    self.latch.trigger("bridge", "the robot's e-stop was latched when the run started")
                 self._thread = threading.Thread(target=self._main, name="rollout-control", daemon=True)
                 self._state = "paused" if self._paused else "running"
                 self._thread.start()
@@ -213,35 +221,36 @@ class Runner:
             self._cv.notify_all()
         self._poke()
 
-    def estop(self, source: str = "api") -> float:
+    def estop(self, source: str = "api", reason: str | None = None) -> float:
         """Latch the e-stop (see the module docstring); returns the trigger time (perf_counter)."""
-        t = self.latch.trigger(source)
-        with self._cv:
-            self._cv.notify_all()
+        t = self.latch.trigger(source, reason)
         self._poke()
         return t
 
-    def clear_estop(self) -> None:
-        """Release the e-stop latch: the run goes to paused (resume / step explicitly)."""
+    def clear_estop(self, by: str | None = None) -> bool:
+        """Release the e-stop latch: the run goes to paused (resume / step explicitly). Nothing
+        happens when it is not latched; True when it was."""
+        if not self.latch.is_set:
+            return False
         release = getattr(self.env, "release", None)
         if release is not None and getattr(self.env, "hold_latches", False):
             try:
                 release(estop=True)  # the robot-side e-stop latch (the bridge's)
             except Exception as e:
                 self._event("env_error", {"during": "release", "error": f"{type(e).__name__}: {e}"})
-        elif release is not None and self.latch.source and self.latch.source.startswith("bridge:"):
+        elif release is not None and self.latch.source == "bridge":
             try:
                 release()
             except Exception as e:
                 self._event("env_error", {"during": "release", "error": f"{type(e).__name__}: {e}"})
         with self._cv:
-            was = self.latch.is_set
-            self.latch.clear()
+            was = self.latch.clear(by)
             self._estop_handled = False
             self._paused = True
             self._cv.notify_all()
         if was:
-            self._event("estop_clear", {})
+            self._event("estop_clear", {"by": by})
+        return was
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait for the run to end; True when it has."""
@@ -272,11 +281,9 @@ class Runner:
         return snap
 
     def estop_state(self) -> dict[str, Any]:
-        """``latched``, ``source``, ``count`` and ``latched_at_ms`` (the latch's wall-clock time, ms
-        since the epoch; None when not latched)."""
-        w = self.latch.wall_trigger
-        return {"latched": self.latch.is_set, "source": self.latch.source, "count": self.latch.count,
-                "latched_at_ms": None if w is None or not self.latch.is_set else round(w * 1e3, 1)}
+        """The latch's :meth:`~workbench.rollout.safety.EStop.state` (``state``, ``latched``,
+        ``source``, ``reason``, ``count``, ``latched_at_ms``, ..., ``text``)."""
+        return self.latch.state()
 
     def stats(self) -> dict[str, Any]:
         """Timing and safety figures of the run so far (see the module docstring)."""
@@ -304,6 +311,15 @@ class Runner:
             if "state" in kw:
                 self._state = kw.pop("state")
             self._snap.update(kw)
+
+    def _on_latch(self, source: str) -> None:
+        """On the e-stop caller's thread: wake the control thread, and hold through the env at once
+        where it allows it (thread-safe envs only; else the control thread holds at its next check)."""
+        self._wake.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._hold_now and self._thread is not None and self._thread.is_alive():
+            self._estop_hold_now(source)
 
     def _estop_hold_now(self, source: str) -> None:
         """On the e-stop caller's thread: hold through the env at once (thread-safe envs only)."""
@@ -370,7 +386,7 @@ class Runner:
                     self._estop_latency(t0)
                     self.run_stats.interventions["estop"] += 1
                     self.run_stats.by_rule[rule_name("estop")] += 1
-                    self._event("estop", {"source": self.latch.source,
+                    self._event("estop", {"source": self.latch.source, "reason": self.latch.reason,
                                           "latency_ms": self.run_stats.estop_latency_ms[-1] if self.run_stats.estop_latency_ms else None})
                     self._set(state="estopped")
                 if stop:
@@ -410,6 +426,7 @@ class Runner:
                 log.error("rollout: holding after %s failed too: %s", self.error, h)
             self._set(state="error")
         finally:
+            self.latch.off(self._on_latch)  # a latch that outlives the run no longer wakes or holds it
             self._planner.close()
             if self.recorder is not None:
                 self.recorder.drain(timeout=30.0)
@@ -477,7 +494,8 @@ class Runner:
         st = self.run_stats
         ep = EpisodeState(index=i, seed=seed, obs=obs, obs_t=obs_t, info=info, path=path,
                           t_start=time.perf_counter(), next_tick=time.perf_counter(),
-                          interventions0=sum(st.interventions.values()), rules0=Counter(st.by_rule))
+                          interventions0=sum(st.interventions.values()), rules0=Counter(st.by_rule),
+                          clip_minor0=st.clip_minor)
         planner.submit(obs, ep.key)
         self._last_send = None
         self._give_up = None
@@ -540,7 +558,12 @@ class Runner:
             return None
         assert dec is not None
         st = self.run_stats
-        safe, ivs = self.safety.filter(dec.action, obs.state)
+        checked = self.safety.check(dec.action, obs.state)
+        safe, ivs = checked.action, checked.interventions
+        if checked.minor:  # within the tolerance: applied, counted apart, not an intervention
+            st.clip_minor += 1
+            for v in checked.minor:
+                st.clip_minor_by_rule[rule_name(v.rule)] += 1
         if ivs:
             st.interventions["safety"] += 1
             for v in ivs:
@@ -585,7 +608,7 @@ class Runner:
         self.broadcast.publish(LiveFrame(
             episode=i, step=k, obs=obs, next_obs=nxt, action=safe, policy_action=dec.action, chunk=dec.chunk,
             replanned=dec.replanned, info=info, interventions=[v.rule for v in ivs], timing=timing,
-            state=self._state))
+            state=self._state, minor=[v.rule for v in checked.minor]))
         self._set(step=k + 1, action=safe.tolist(), chunk=None if dec.chunk is None else dec.chunk.tolist(),
                   info=_info_dict(info))
         ep.obs, ep.obs_t = nxt, t_back
@@ -605,8 +628,9 @@ class Runner:
         st, info, stopped, seed = self.run_stats, ep.info, ep.stopped, ep.seed
         n_iv = sum(st.interventions.values()) - ep.interventions0
         by_rule = {k_: v for k_, v in (st.by_rule - ep.rules0).items() if v > 0}
+        n_minor = st.clip_minor - ep.clip_minor0
         outcome = {**info.outcome(), "seed": seed, "stopped": stopped, "interventions": n_iv,
-                   "interventions_by_rule": by_rule,
+                   "interventions_by_rule": by_rule, "clip_minor": n_minor,
                    "run_timing": {k_: v for k_, v in self.stats().items()
                                   if k_ in ("control_hz_p50", "jitter_ms_p99", "inference_ms_p95")}}
         if stopped:
@@ -620,7 +644,8 @@ class Runner:
         return {"episode": ep.index, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
                 "outcome": word, "success": bool(info.success), "failure": info.failure,
                 "milestones": dict(info.milestones), "steps": ep.step, "stopped": stopped, "interventions": n_iv,
-                "interventions_by_rule": by_rule, "path": str(path) if path else None, "error": None}
+                "interventions_by_rule": by_rule, "clip_minor": n_minor, "path": str(path) if path else None,
+                "error": None}
 
     def _prefix(self, seed: int) -> str:
         """The recorded episode's folder prefix (RunConfig.name, else ``<policy>_<task>_seed<S>``)."""
@@ -655,8 +680,8 @@ class Runner:
 
         msg = f"{type(e).__name__}: {e}"
         if isinstance(e, BridgeHeld):
-            # the robot side stopped the robot (dead-man): treat it as an e-stop from the robot
-            self.latch.trigger("bridge:deadman")
+            # the robot side stopped the robot (dead-man, ...): treat it as an e-stop from the robot
+            self.latch.trigger("bridge", f"the robot side holds the robot ({getattr(e, 'latch', None) or 'held'})")
         self.error = f"{during} failed at step {k}: {msg}"
         self._event("env_error", {"during": during, "error": msg,
                                   "unconfirmed_action": action.tolist() if action is not None else None})

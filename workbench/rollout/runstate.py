@@ -43,13 +43,16 @@ class RunStats:
     interventions: Counter = field(default_factory=Counter)  # by kind: safety, watchdog
     by_rule: Counter = field(default_factory=Counter)  # by the shown rule name (safety.RULE_NAMES)
     watchdog_reasons: Counter = field(default_factory=Counter)
+    clip_minor: int = 0  # steps with a clip within the tolerance (applied, not an intervention)
+    clip_minor_by_rule: Counter = field(default_factory=Counter)  # by the shown rule name: clip, workspace
     holds: int = 0
     overruns: int = 0
 
     def summary(self, *, rate_hz: float, period: float, realtime: bool, recorder_wait_s: float = 0.0) -> dict[str, Any]:
         """Control rate (1 / p50 period), jitter (|period - nominal|, p50/p99 ms; nominal is the
         control period in real time, else the p50 period), inference and env latencies, e-stop
-        latencies, interventions by kind and rule, watchdog reasons, holds, overruns, steps."""
+        latencies, interventions by kind and rule, watchdog reasons, minor clips (steps, and by
+        rule), holds, overruns, steps."""
         periods = list(self.periods)
         p50 = _pct(periods, 50)
         nominal = period if realtime else p50
@@ -64,6 +67,7 @@ class RunStats:
                 "interventions": int(sum(self.interventions.values())),
                 "interventions_by_kind": dict(self.interventions), "interventions_by_rule": dict(self.by_rule),
                 "watchdog_by_reason": dict(self.watchdog_reasons),
+                "clip_minor": self.clip_minor, "clip_minor_by_rule": dict(self.clip_minor_by_rule),
                 "holds": self.holds, "overruns": self.overruns,
                 "steps": len(self.env_ms), "recorder_wait_s": recorder_wait_s}
 
@@ -82,6 +86,7 @@ class EpisodeState:
     next_tick: float
     interventions0: int  # the run's intervention count when the episode began
     rules0: Counter
+    clip_minor0: int = 0  # the run's minor-clip count when the episode began
     key: int = 0  # the plan key of the observation being acted on
     step: int = 0  # executed steps
     stopped: str | None = None

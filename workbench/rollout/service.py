@@ -8,6 +8,12 @@ checkpoint folder by name and one that registers recorded episode folders (``ser
 them from a Session). A rollout runs on its own threads (the runner's); every finished or
 interrupted episode is registered as soon as the run ends, so it appears in the episode list for
 full inspection. Frames reach viewers through a latest-wins Broadcast (never slowing control).
+
+The e-stop latch (:class:`~workbench.rollout.safety.EStop`) belongs to the service, not to a run:
+it exists whether or not a run is active, every runner obeys it, and it outlives the run. An
+e-stop pressed while nothing runs latches it; a latched e-stop refuses the next ``start`` (409)
+until it is cleared; a run that stops or finishes while latched leaves it latched; ``clear_estop``
+works with or without a run. Banner, status line, API and CLI all show ``latch.state()``.
 """
 
 import logging
@@ -23,6 +29,7 @@ from stereopatch.jsonsafe import jsonable
 from ..errors import Conflict, SessionError
 from .envs import open_env
 from .publish import Broadcast, Subscription
+from .safety import EStop
 from .targets import TargetRefused
 
 log = logging.getLogger("workbench.rollout")
@@ -64,6 +71,9 @@ class RolloutService:
         self.recorded: list[str] = []
         self.recordings: list[dict[str, Any]] = []  # one row per recorded episode (see ``status``)
         self._estop_listeners: dict[Any, Callable[[dict[str, Any]], None]] = {}
+        self.latch = EStop()  # the e-stop, run or no run (see the module docstring)
+        self.latch.on_trigger(lambda _src: self._estop_changed())
+        self.latch.on_clear(self._estop_changed)
         self.error: str | None = None
         self._env: Any = None
         self._listeners: dict[Any, Callable[[], None]] = {}
@@ -77,19 +87,20 @@ class RolloutService:
             self._listeners[key] = fn
 
     def on_estop(self, key: Any, fn: Callable[[dict[str, Any]], None] | None) -> None:
-        """Call ``fn(estop)`` on the latching (or clearing) thread the moment the current run's
-        e-stop latches or is cleared; ``estop`` is the status's ``estop`` map (``latched``,
-        ``source``, ``latched_at_ms``). One listener per ``key``; ``None`` removes it."""
+        """Call ``fn(estop)`` on the latching (or clearing) thread the moment the e-stop latches or
+        is cleared (run or no run); ``estop`` is the status's ``estop`` map (``latch.state()``:
+        ``latched``, ``source``, ``latched_at_ms``, ``text``, ...). One listener per ``key``;
+        ``None`` removes it."""
         with self._lock:
             if fn is None:
                 self._estop_listeners.pop(key, None)
             else:
                 self._estop_listeners[key] = fn
 
-    def _estop_changed(self, runner: Any) -> None:
+    def _estop_changed(self) -> None:
         with self._lock:
             fns = list(self._estop_listeners.values())
-        est = runner.estop_state()
+        est = self.latch.state()
         for fn in fns:
             try:
                 fn(est)
@@ -119,6 +130,8 @@ class RolloutService:
         with self._lock:
             if self.active:
                 raise RolloutConflict("a rollout is already running: stop it first")
+            if self.latch.is_set:
+                raise RolloutConflict(f"{self.latch.state()['text']}: clear it first (clear_estop), then start")
             pol = None
             if policy != "expert":
                 from stereopatch.checkpoint import load_policy
@@ -142,12 +155,10 @@ class RolloutService:
                                 rate_hz=rate if realtime else None, max_steps=max_steps, start_paused=start_paused)
                 rec = RolloutRecorder(self.record_root, flush_every=5)
                 runner = Runner(e, ctrl, cfg, recorder=rec, env_name=env, policy_name=policy,
-                                broadcast=self.broadcast)
+                                broadcast=self.broadcast, latch=self.latch)
             except Exception as ex:
                 e.close()
                 raise SessionError(f"cannot start the rollout: {ex}") from None
-            runner.latch.on_trigger(lambda _src, r=runner: self._estop_changed(r))
-            runner.latch.on_clear(lambda r=runner: self._estop_changed(r))
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
             self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
                            "mode": getattr(ctrl, "mode", None), "inference": inference if pol is not None else None,
@@ -183,7 +194,8 @@ class RolloutService:
             rows += [{"id": i, "name": Path(path).name, "policy": r.get("policy") or runner.policy_name,
                       "task": r.get("task") or runner.spec.task, "seed": r.get("seed"),
                       "outcome": r.get("outcome", "interrupted"), "failure": r.get("failure"),
-                      "steps": r.get("steps"), "interventions_by_rule": r.get("interventions_by_rule") or {}}
+                      "steps": r.get("steps"), "interventions_by_rule": r.get("interventions_by_rule") or {},
+                      "clip_minor": r.get("clip_minor")}
                      for i in got]
         with self._lock:
             known = {row["id"] for row in self.recordings}
@@ -196,23 +208,40 @@ class RolloutService:
             except Exception as e:  # a broken listener (a closed client) must not stop the others
                 log.warning("rollout: a recordings listener failed: %s", e)
 
-    def command(self, name: str) -> dict[str, Any]:
-        """``pause``, ``resume``, ``step``, ``stop``, ``estop``, ``clear_estop`` on the current run."""
+    def command(self, name: str, source: str = "api", reason: str | None = None) -> dict[str, Any]:
+        """``pause``, ``resume``, ``step``, ``stop`` on the current run (409 when none is active);
+        ``estop`` and ``clear_estop`` on the service's latch, run or no run. ``source`` names the
+        caller (``viewer``, ``api``, ...): who latched (``estop``) or cleared (``clear_estop``);
+        ``reason`` is kept with an ``estop``."""
         if name not in COMMANDS:
             raise SessionError(f"unknown rollout command {name!r}; known: {', '.join(COMMANDS)}")
         r = self.runner
-        if r is None or (name != "estop" and not self.active):
-            raise RolloutConflict("no rollout is running")
+        active = self.active
         out: dict[str, Any] = {}
         if name == "estop":
             t = time.perf_counter()
-            r.estop("api")
+            try:
+                if r is not None and active:
+                    r.estop(source, reason)
+                else:
+                    self.latch.trigger(source, reason)
+            except ValueError as e:  # a malformed source
+                raise SessionError(str(e)) from None
             out["trigger_ms"] = (time.perf_counter() - t) * 1e3
-        elif name == "step":
+            return {**self.status(), **out}
+        if name == "clear_estop":
+            if r is not None and active:
+                r.clear_estop(by=source)  # the robot-side latch too; the run goes to paused
+            else:
+                self.latch.clear(by=source)
+            return self.status()
+        if r is None or not active:
+            raise RolloutConflict("no rollout is running")
+        if name == "step":
             r.step_once()
         elif name == "resume":
-            if r.latch.is_set:
-                raise RolloutConflict("the e-stop is latched: clear it first (clear_estop), then resume")
+            if self.latch.is_set:
+                raise RolloutConflict(f"{self.latch.state()['text']}: clear it first (clear_estop), then resume")
             r.resume()
         else:
             getattr(r, name)()
@@ -231,10 +260,10 @@ class RolloutService:
         base = {"record_root": str(self.record_root), "recorded": list(self.recorded),
                 "recordings": [dict(r) for r in self.recordings], "config": dict(self.config), "error": self.error}
         if r is None:
-            return {"state": "idle", **base}
+            return jsonable({"state": "idle", **base, "estop": self.latch.state()})
         snap = r.snapshot()
         snap.pop("chunk", None)  # the chunk goes to viewers by frame, not by polling
-        return jsonable({**snap, **base, "error": snap.get("error") or self.error})
+        return jsonable({**snap, **base, "error": snap.get("error") or self.error, "estop": self.latch.state()})
 
     def close(self) -> None:
         r = self.runner

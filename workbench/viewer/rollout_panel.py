@@ -16,7 +16,10 @@ Live and recorded stay apart:
 - both are cleared when the run stops (or finishes) and when the viewer switches episode (the
   *Show the live run in the 3-D scene* box is then unticked; a new start ticks it again);
 - an e-stop shows at once as a red banner at the top (set on the latching thread through
-  ``RolloutService.on_estop``; its ``data-latched`` attribute is the latch's wall-clock time in ms).
+  ``RolloutService.on_estop``; its ``data-latched`` attribute is the latch's wall-clock time in ms,
+  ``data-source`` who latched it). The latch is the service's, so the banner and the status line
+  show it whether or not a run is active, in the same words as the API's ``estop.text``; it goes
+  only when the latch is cleared, never because a run stopped or finished.
 
 Publishing never slows control: this panel reads a latest-wins mailbox on its own thread and
 draws at most ``MAX_FPS`` frames per second; the attention of the pinned patch (one extra forward
@@ -33,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from workbench.rollout.safety import rule_name
+from workbench.rollout.safety import CLEAR_HINT, rule_name
 from workbench.rollout.service import service_for
 
 from .. import imaging
@@ -53,7 +56,20 @@ LAYER = "/live"  # the live run's scene layer (the recorded episode draws under 
 POLL_S = 0.1  # how often the draw thread looks at the run's state, the episode and the mailbox
 BANNER = ('<div id="estop-banner" data-latched="{at}" data-source="{src}" style="background:#d00000;'
           'color:#fff;font-weight:700;padding:8px 10px;border-radius:6px;text-align:center">'
-          'E-STOP LATCHED ({src}): the robot is held. Clear it in the Rollout tab, then start or step.</div>')
+          '{text}: {hint} (Rollout tab: Clear e-stop).</div>')
+
+
+def banner_html(est: dict[str, Any]) -> str:
+    """The banner for the latch state ``est`` (``RolloutService.latch.state()``); empty when clear."""
+    if not est.get("latched"):
+        return ""
+    return BANNER.format(at=est.get("latched_at_ms"), src=html.escape(str(est.get("source") or "?"), quote=True),
+                         text=html.escape(str(est.get("text"))), hint=CLEAR_HINT)
+
+
+def estop_line(est: dict[str, Any]) -> str:
+    """The status line's e-stop line (the same ``text`` as the banner and the API); empty when clear."""
+    return f"**{html.escape(str(est.get('text')))}** · {CLEAR_HINT}" if est.get("latched") else ""
 
 
 class LiveBar:
@@ -119,10 +135,10 @@ class RolloutPanel:
         self._heat_t = 0.0
         self._closed = threading.Event()
         self._shown = ""
+        self._banner_lock = threading.Lock()
         self._sub = self.svc.subscribe()
         self.svc.on_estop(id(self), self._on_estop)
-        if self.svc.runner is not None and self.svc.active:
-            self._on_estop(self.svc.runner.estop_state())
+        self._sync_banner()  # a latch that is set already (run or no run) shows at once
 
         @self.env.on_update
         def _(_) -> None:
@@ -135,7 +151,7 @@ class RolloutPanel:
 
         @self.estop.on_click
         def _(_) -> None:
-            self._command("estop")
+            self._command("estop")  # source "viewer"
 
         @self.clear.on_click
         def _(_) -> None:
@@ -162,18 +178,25 @@ class RolloutPanel:
                 self.svc.start(env=env, policy=self.policy.value, token=self.token.value or None,
                                episodes=int(self.episodes.value), seed=int(self.seed.value),
                                inference="async" if self.async_inf.value else "sync")
+            elif name in ("estop", "clear_estop"):
+                self.svc.command(name, source="viewer")  # the latch, run or no run
+                self._sync_banner()
             else:
                 self.svc.command(name)
         except SessionError as e:
-            self._show(f"**{name}:** {e}")
+            self._show(f"**{name}:** {html.escape(str(e))}")
 
     # -- e-stop banner (the latching thread) ------------------------------------------------------
     def _on_estop(self, est: dict[str, Any]) -> None:
-        if est.get("latched"):
-            src = html.escape(str(est.get("source") or "?"), quote=True)
-            self.bar.banner.content = BANNER.format(at=est.get("latched_at_ms"), src=src)
-        else:
-            self.bar.banner.content = ""
+        self._sync_banner()
+
+    def _sync_banner(self) -> None:
+        """Show the latch as it is now (read under a lock, so a latch and a clear on two threads
+        cannot leave a stale banner)."""
+        with self._banner_lock:
+            content = banner_html(self.svc.latch.state())
+            if content != self.bar.banner.content:
+                self.bar.banner.content = content
 
     # -- drawing (own thread) ---------------------------------------------------------------------
     def _recorded_episode(self) -> Any:
@@ -197,8 +220,7 @@ class RolloutPanel:
                 live = active and bool(self.follow.value)
                 if not live:
                     self._clear_live()
-                if not active and self.bar.banner.content:
-                    self.bar.banner.content = ""  # the run is over: nothing is held by it any more
+                self._sync_banner()  # the latch outlives runs: only a clear removes the banner
                 if f is not None and f.interventions:
                     self._last_iv = (f.step, [rule_name(r) for r in f.interventions])
                 if f is not None and active and now - last_draw >= 1.0 / MAX_FPS:
@@ -316,14 +338,17 @@ class RolloutPanel:
         if set(self.policy.options) != set(self._controllers()):
             self.policy.options = self._controllers()
         self._draw_recordings(st.get("recordings") or [])
+        est = st.get("estop") or {}
         if st["state"] == "idle":
-            self._show("idle: choose an environment and a controller, then **start**")
+            lines = ["idle: choose an environment and a controller, then **start**"]
+            if est.get("latched"):
+                lines = [estop_line(est), "idle: **start** is refused until the e-stop is cleared"]
+            self._show("  \n".join(lines))
             return
         s, info = st.get("stats") or {}, st.get("info") or {}
         ms = info.get("milestones") or {}
         verdict = ("**success**" if info.get("success") else
                    f"failure: {info['failure']}" if info.get("failure") else "running")
-        est = st.get("estop") or {}
         lines = [f"**{st['state']}** · episode {st.get('episode', 0) + 1}/{st['config'].get('episodes')} "
                  f"(seed {st.get('seed')}) · step {st.get('step')}",
                  "milestones: " + (" ".join(("✔ " if v else "· ") + k for k, v in ms.items()) or "-")
@@ -331,9 +356,11 @@ class RolloutPanel:
                  f"control {_f(s.get('control_hz_p50'))} Hz · jitter p99 {_f(s.get('jitter_ms_p99'))} ms · "
                  f"inference p95 {_f(s.get('inference_ms_p95'))} ms",
                  "interventions: " + _rules(s.get("interventions_by_rule") or {})
-                 + (f" · last at step {self._last_iv[0]}: {', '.join(self._last_iv[1])}" if self._last_iv else "")]
+                 + (f" · last at step {self._last_iv[0]}: {', '.join(self._last_iv[1])}" if self._last_iv else "")
+                 + (f" · minor clips (within tolerance, applied, not counted): {s['clip_minor']} steps"
+                    if s.get("clip_minor") else "")]
         if est.get("latched"):
-            lines.append(f"**E-STOP LATCHED** ({est.get('source')}): clear it, then start/step")
+            lines.insert(0, estop_line(est))
         done = st.get("results") or []
         if done:
             k = sum(bool(r.get("success")) for r in done)
@@ -355,9 +382,9 @@ class RolloutPanel:
         if not rows:
             return
         text = "**Recorded rollouts** (in the episode list)\n\n" + md_table(
-            ["recording", "policy", "seed", "outcome", "failure class", "interventions"],
+            ["recording", "policy", "seed", "outcome", "failure class", "interventions", "minor clips"],
             [[r["name"], r.get("policy") or "-", r.get("seed"), r.get("outcome"), r.get("failure") or "-",
-              _rules(r.get("interventions_by_rule") or {})] for r in rows[-10:]])
+              _rules(r.get("interventions_by_rule") or {}), r.get("clip_minor") or 0] for r in rows[-10:]])
         if text != self.recordings.content:
             self.recordings.content = text
 
