@@ -54,6 +54,11 @@ def canonical_split(name: str) -> str:
     return name
 
 
+def _is_number(v: Any) -> bool:
+    """A real number that is not a bool (``True`` is no coordinate or index)."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
 def split_of(name: str | None) -> str | None:
     """The split a split name or position kind belongs to (``between``/``beyond`` -> ``heldout``)."""
     if name is None:
@@ -262,13 +267,57 @@ class PickPlaceEnv(TabletopEnv):
                     return p, "beyond"
         raise RuntimeError("pick_place: could not sample a held-out position")  # pragma: no cover
 
+    RESET_OPTIONS = ("position", "anchor", "split")
+
+    def check_options(self, options: dict[str, Any] | None) -> dict[str, Any]:
+        """The reset options, checked: ``position`` two finite numbers [x, y] (m, world frame)
+        inside the workspace's x/y box, ``anchor`` an index into ``anchors`` (0..8), ``split`` a
+        split name (``canonical_split``); not ``position`` and ``anchor`` together, no other keys.
+        Returns them normalised (``position`` a float64 (2,) array, ``split`` canonical); raises
+        ValueError naming the problem."""
+        opts = dict(options or {})
+        unknown = sorted(set(opts) - set(self.RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"pick_place: unknown reset option(s) {', '.join(map(str, unknown))} "
+                             f"(known: {', '.join(self.RESET_OPTIONS)})")
+        if "position" in opts and "anchor" in opts:
+            raise ValueError("pick_place: give the reset option position or anchor, not both")
+        if "position" in opts:
+            p = opts["position"]
+            vals = list(p) if isinstance(p, (list, tuple, np.ndarray)) else None
+            if vals is None or len(vals) != 2 or not all(_is_number(v) for v in vals):
+                raise ValueError(f"pick_place: position must be two numbers [x, y] in metres, got {p!r}")
+            xy = np.array([float(v) for v in vals], dtype=np.float64)
+            if not np.isfinite(xy).all():
+                raise ValueError(f"pick_place: position must be finite, got {xy.tolist()}")
+            lo, hi = np.asarray(self.config.workspace_low[:2]), np.asarray(self.config.workspace_high[:2])
+            if np.any(xy < lo) or np.any(xy > hi):
+                raise ValueError(f"pick_place: position {xy.tolist()} is outside the workspace (x in "
+                                 f"[{lo[0]:g}, {hi[0]:g}], y in [{lo[1]:g}, {hi[1]:g}] m)")
+            opts["position"] = xy
+        if "anchor" in opts:
+            a = opts["anchor"]
+            if not _is_number(a) or isinstance(a, (float, np.floating)) or not 0 <= int(a) < len(self.anchors):
+                raise ValueError(f"pick_place: anchor must be an integer in 0..{len(self.anchors) - 1}, got {a!r}")
+            opts["anchor"] = int(a)
+        if "split" in opts:
+            if not isinstance(opts["split"], str):
+                raise ValueError(f"pick_place: split must be a string, got {opts['split']!r}")
+            opts["split"] = canonical_split(opts["split"])
+        return opts
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[no-untyped-def]
+        self.check_options(options)  # bad options are refused before the scene changes
+        return super().reset(seed, options)
+
     def _task_reset(self, rng: np.random.Generator, options: dict[str, Any]) -> np.ndarray:
+        options = self.check_options(options)
         if "position" in options:
-            xy, kind = np.asarray(options["position"], dtype=np.float64).reshape(2), "given"
+            xy, kind = options["position"].copy(), "given"
         elif "anchor" in options:
-            xy, kind = self.anchors[int(options["anchor"])].copy(), "seen"
+            xy, kind = self.anchors[options["anchor"]].copy(), "seen"
         else:
-            xy, kind = self.sample_position(rng, canonical_split(options.get("split", self.split)))
+            xy, kind = self.sample_position(rng, options.get("split", self.split))
         self._pos_kind, self._split = kind, split_of(kind) if kind != "given" else None
         _set_free_pose(self.data, self._obj_qadr, np.array([xy[0], xy[1], TABLE_Z + self.HALF]))
         return np.array([rng.uniform(0.12, 0.18), rng.uniform(-0.06, 0.06), rng.uniform(0.18, 0.22)])

@@ -6,7 +6,9 @@ import os
 import select
 import signal
 import subprocess
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,18 +31,34 @@ def wait_for(cond, timeout: float = 20.0, every: float = 0.01) -> bool:
 
 
 class BridgeProcess:
-    """``workbench bridge`` in a subprocess on 127.0.0.1 with a free port; stopped by its handle."""
+    """``workbench bridge`` in a subprocess on 127.0.0.1 with a free port; stopped by its handle.
 
-    def __init__(self, *args: str, timeout: float = 60.0, log: Path | None = None):
+    Without ``--token``/``--token-file``/``--no-token`` the bridge generates its token: it writes
+    it under a private runtime folder of this handle (``XDG_RUNTIME_DIR``), and ``token`` /
+    ``token_file`` are what it printed; ``printed`` holds its stdout up to the serving line."""
+
+    def __init__(self, *args: str, timeout: float = 60.0, log: Path | None = None, env: dict | None = None):
         self.log = log
+        self._rundir = tempfile.mkdtemp(prefix="bridge-run-")
         err = open(log, "wb") if log else subprocess.DEVNULL
-        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
+        base = {k: v for k, v in os.environ.items() if k != "WORKBENCH_BRIDGE_TOKEN"}  # only what the test gives
+        env = {**base, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1",
+               "XDG_RUNTIME_DIR": self._rundir, **(env or {})}
         self.proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "bridge", "--port", "0",
                                       "--host", "127.0.0.1", *args], cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=err, env=env)
         if log:
             err.close()
+        self.printed = ""
         self.url = self._read_url(timeout)
+        self.token_file: Path | None = None
+        self.token: str | None = None
+        for line in self.printed.splitlines():
+            if line.startswith("bridge: token in "):
+                self.token_file = Path(line[len("bridge: token in "):].split(" (mode")[0])
+                self.token = self.token_file.read_text().strip()
+        if "--token" in args:
+            self.token = args[args.index("--token") + 1]
 
     def _read_url(self, timeout: float) -> str:
         deadline = time.monotonic() + timeout
@@ -54,6 +72,7 @@ class BridgeProcess:
                 buf += os.read(self.proc.stdout.fileno(), 4096)
                 for line in buf.decode(errors="replace").splitlines():
                     if "serving" in line and "ws://" in line:
+                        self.printed = buf.decode(errors="replace")
                         return line.split(" on ", 1)[1].split()[0]
         self.stop()
         raise TimeoutError(f"bridge did not start within {timeout} s: {buf!r}")
@@ -72,6 +91,7 @@ class BridgeProcess:
                 self.kill()
         if self.proc.stdout:
             self.proc.stdout.close()
+        shutil.rmtree(self._rundir, ignore_errors=True)
 
     def __enter__(self) -> "BridgeProcess":
         return self
@@ -275,6 +295,16 @@ class RawBridge:
             if m["type"] != "event":
                 assert m.get("id") in ids and m.get("id") not in out, m
                 out[m["id"]] = m
+        return out
+
+    def frames_until(self, id_: int, timeout: float = 20.0) -> list[dict]:
+        """Every frame (events skipped) up to and including the answer to ``id_``, in arrival order."""
+        out: list[dict] = []
+        end = time.monotonic() + timeout
+        while not out or out[-1].get("id") != id_:
+            m = self.recv(max(0.01, end - time.monotonic()))
+            if m["type"] != "event":
+                out.append(m)
         return out
 
     def call(self, msg: dict, timeout: float = 20.0) -> dict:

@@ -243,13 +243,20 @@ def test_stop_is_served_while_a_step_is_running():
     drv = FakeDriver(step_s=0.5)  # a slow robot command
     with BridgeServer(drv) as srv, BridgeEnv(srv.url) as env:
         env.reset()
-        th = threading.Thread(target=env.step, args=(np.array([0, 0, 0.1, 0], np.float32),), daemon=True)
+        done: list[float] = []
+        th = threading.Thread(target=lambda: (env.step(np.array([0, 0, 0.1, 0], np.float32)),
+                                              done.append(time.monotonic())), daemon=True)
         th.start()
         time.sleep(0.1)
         t0 = time.monotonic()
         env.hold()  # the e-stop path: not queued behind the running step
-        assert time.monotonic() - t0 < 0.3 and drv.stops
+        t1 = time.monotonic()
         th.join(5)
+        # driver.stop() came at once, while the step ran (not after it) ...
+        assert drv.stops and drv.stops[0] - t0 < 0.3 and drv.stops[0] < t0 + 0.4
+        # ... and the acknowledgement only once that step had returned and been answered
+        assert done and done[0] <= t1 and env.last_stop["running"]["type"] == "step"
+        assert env.last_stop["settle_ms"] > 100
 
 
 def test_version_mismatch_and_non_loopback_without_token(fake_server):
@@ -265,10 +272,12 @@ def test_bridge_command_refuses_a_network_bind_without_token(monkeypatch):
     from workbench.rollout.cli import TOKEN_ENV, bridge
 
     monkeypatch.delenv(TOKEN_ENV, raising=False)
-    with pytest.raises(SystemExit, match="token"):
-        bridge(driver="sim:stack_extract", host="0.0.0.0", port=0)
+    with pytest.raises(SystemExit, match="--no-token is only allowed on loopback"):
+        bridge(driver="sim:stack_extract", host="0.0.0.0", port=0, no_token=True)
+    with pytest.raises(SystemExit, match="at most one of --token, --token-file and --no-token"):
+        bridge(driver="sim:stack_extract", port=0, token="s3cret-token", no_token=True)
     with pytest.raises(SystemExit, match="driver"):
-        bridge(driver="nonsense", port=0)
+        bridge(driver="nonsense", port=0, no_token=True)
 
 
 def test_a_silent_connection_is_closed_after_the_hello_timeout():

@@ -23,15 +23,15 @@ class SlowDriver(FakeDriver):
     """FakeDriver whose ``send_action`` takes ``step_s`` and records when each command ran."""
 
     def __init__(self, step_s: float):
-        super().__init__(step_s=0.0)
-        self.step_s = step_s
+        super().__init__(step_s=0.0)  # the base class does not sleep: this one does, once
+        self.slow_s = step_s
         self.started = threading.Event()
         self.spans: list[tuple[float, float]] = []
 
     def send_action(self, action):
         t0 = time.monotonic()
         self.started.set()
-        time.sleep(self.step_s)
+        time.sleep(self.slow_s)
         out = super().send_action(action)
         self.spans.append((t0, time.monotonic()))
         return out
@@ -51,10 +51,15 @@ def test_stop_cancels_every_queued_step_and_restops_after_the_one_in_flight():
         assert drv.started.wait(5)  # step 10 is inside the driver, 11..16 wait in the queue
         t_stop = time.monotonic()
         c.send({"type": "stop", "id": 99})
-        r = c.replies({99, *range(10, 17)})
+        order = c.frames_until(99)  # every frame up to the stop's answer, in arrival order
+        r = {m["id"]: m for m in order}
         t_done = time.monotonic()
+        assert set(r) == {99, *range(10, 17)}
         assert r[99]["type"] == "stopped" and sorted(r[99]["cancelled"]) == list(range(11, 17))
-        assert r[10]["type"] == "obs"  # it was already running: it finished and says so
+        assert r[10]["type"] == "obs" and r[10]["preempted"]  # it was already running: it finished and says so
+        # stopped comes last, after the running step's obs, and names that step
+        assert order[-1]["id"] == 99 and r[99]["running"] == {"id": 10, "type": "step"}
+        assert r[99]["settle_ms"] > 0 and r[99]["stop_ms"] < r[99]["settle_ms"]
         for i in range(11, 17):
             assert r[i]["type"] == "error" and r[i]["code"] == "cancelled" and r[i]["by"] == "stop", r[i]
             assert not r[i]["fatal"]
@@ -79,7 +84,7 @@ def test_stop_cancels_every_queued_step_and_restops_after_the_one_in_flight():
 
 def test_pipelined_steps_then_stop_through_a_real_bridge(tmp_path):
     """The reported case as a client sends it: hello, reset, 7 steps, stop without waiting."""
-    with BridgeProcess("--driver", "sim:stack_extract", log=tmp_path / "bridge.log") as bp, RawBridge(bp.url) as c:
+    with BridgeProcess("--driver", "sim:stack_extract", log=tmp_path / "bridge.log") as bp, RawBridge(bp.url, bp.token) as c:
         state = c.call({"type": "reset", "id": 1, "seed": 0}, timeout=60)["obs"]["state"]
         a = np.array([*state[:3], 0.0], np.float32)
         for i in range(7):
@@ -109,7 +114,10 @@ def test_an_observer_estop_latches_until_released_with_estop():
         # another connection, so nothing else orders them (on a loaded machine 13 could come later)
         assert wait_for(lambda: srv._controller is not None and srv._controller.mailbox._requests == 3, 10)
         r = o.call({"type": "estop", "id": 7})  # anyone on the bridge may hit the e-stop
+        t_stopped = time.monotonic()
         assert r["type"] == "stopped" and r["latch"] == "estop" and sorted(r["cancelled"]) == [11, 12, 13]
+        # the observer hears stopped only once the step the controller was running has returned
+        assert r["running"] == {"id": 10, "type": "step"} and drv.spans and drv.spans[0][1] <= t_stopped
         got = c.replies(set(range(10, 14)))
         assert got[10]["type"] == "obs" and all(got[i]["code"] == "cancelled" and got[i]["by"] == "estop"
                                                 for i in (11, 12, 13))

@@ -46,7 +46,7 @@ def test_embedded_and_bridged_rollouts_agree(which, compact_policy, sim_bridge, 
         a = run(env, make_controller(policy, env), cfg, RolloutRecorder(tmp_path / "embedded", fsync=False))
     finally:
         env.close()
-    benv = BridgeEnv(sim_bridge.url, timeout_s=30)
+    benv = BridgeEnv(sim_bridge.url, sim_bridge.token, timeout_s=30)
     try:
         b = run(benv, make_controller(policy, benv), cfg, RolloutRecorder(tmp_path / "bridged", fsync=False))
     finally:
@@ -69,7 +69,7 @@ def test_embedded_and_bridged_rollouts_agree(which, compact_policy, sim_bridge, 
 def test_killing_the_bridge_stops_the_runner_and_keeps_the_recording(tmp_path):
     bp = BridgeProcess("--driver", "sim:stack_extract", log=tmp_path / "bridge.log")
     try:
-        env = BridgeEnv(bp.url, timeout_s=10)
+        env = BridgeEnv(bp.url, bp.token, timeout_s=10)
         rec = RolloutRecorder(tmp_path / "rec", flush_every=2, fsync=False)
         r = Runner(env, ExpertController(env), RunConfig(episodes=3, seed=4, realtime=True), recorder=rec)
         r.start()

@@ -16,13 +16,19 @@ protocol in full (message types, fields, encoding, handshake, errors, timers); i
   ``status``; ``ping`` -> ``pong`` (heartbeats); ``bye`` ends the session; errors are ``error``
   frames with a ``code``; frames that cannot be decoded are answered ``bad_frame`` and end the
   connection (other clients are unaffected); nothing a client sends goes unanswered;
+- **who may connect**: the WebSocket upgrade passes the HTTP server's rules
+  (``workbench/access.py``): ``Host`` an IP address or an allowed name, ``Origin`` absent or the
+  bridge's own, ``Origin: null`` and repeated ``Host``/``Origin`` headers refused (HTTP 400 / 403,
+  before any frame), so no web page can drive the robot; then ``hello`` must carry the token
+  (``workbench bridge`` requires one unless ``--no-token`` on loopback: ``bridge_token.py``);
 - **a stop stops**: ``stop`` (control client) and ``estop`` (any client) are served at once on the
   reader thread, drop every request the controller still has queued (each answered with an
   ``error`` of code ``cancelled``), call ``driver.stop()`` and latch the robot: no ``step`` moves
   it until ``reset`` or ``release`` (an e-stop: until ``release`` with ``estop: true``). A command
   already inside the driver finishes (its reply says ``preempted``) and the robot is stopped again
-  right after it. Every other stop (dead-man, disconnect, a refused action, a driver error) does
-  the same with its own latch;
+  right after it; only then is ``stopped`` sent (naming that command in ``running``), so that
+  after ``stopped`` nothing moves and no ``obs`` of an earlier request follows. Every other stop
+  (dead-man, disconnect, a refused action, a driver error) does the same with its own latch;
 - actions are checked in float64 before any cast: finite, shape ``(A,)``, inside the driver's
   declared ``action_low/high``; anything else is refused (``out_of_bounds`` / ``bad_request``)
   and stops the robot (``limits.py``; the limits are announced in ``welcome``);
@@ -41,13 +47,15 @@ from typing import Any
 from stereopatch.envs.base import EnvSpec, StepInfo
 from stereopatch.types import Observation
 
+from ..access import AccessPolicy, check_token_text, header_map
 from ..netutil import is_loopback  # noqa: F401 - re-exported for callers
 from .bridge_session import held_message, ClientSession, token_ok  # noqa: F401 - token_ok re-exported
 from .codec import CodecError, encode_info, encode_observation, pack, unpack
 from .limits import ActionLimits, ActionRefused
 from .protocol import (CLOSE_BAD_DATA, CLOSE_GOING_AWAY, CLOSE_INTERNAL, CLOSE_NORMAL, CLOSE_POLICY,  # noqa: F401
                        CLOSE_PROTOCOL, CLOSE_TOO_BIG, CLOSE_TRY_LATER, CONTROL_TYPES, DEFAULT_CLIENT_MAX_FRAME_BYTES,
-                       DEFAULT_DEADMAN_S, DEFAULT_MAX_FRAME_BYTES, MAX_IN_FLIGHT, PROTOCOL_VERSION, ROLES, log)
+                       DEFAULT_DEADMAN_S, DEFAULT_MAX_FRAME_BYTES, DEFAULT_SETTLE_S, MAX_IN_FLIGHT, PROTOCOL_VERSION,
+                       ROLES, log)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -59,12 +67,17 @@ class BridgeServer:
 
     Args:
         driver: a RobotDriver (see drivers.py).
-        token: clients must present it in ``hello``; required unless ``host`` is loopback.
+        token: clients must present it in ``hello`` (8+ characters without spaces); required unless
+            ``host`` is loopback (``workbench bridge`` generates one unless told ``--no-token``).
+        allow_hosts: names besides IP addresses, ``localhost`` and ``host`` itself that the
+            ``Host`` header may carry (DNS rebinding; the HTTP server's rule, ``access.py``).
         deadman_s: stop the robot when the controlling client is quiet this long.
         heartbeat_s: the heartbeat period clients are asked to keep (default ``deadman_s / 4``).
         max_frame_bytes: largest frame a client may send (bigger ones close that connection, 1009).
         max_clients: connections at once (control + observers).
         hello_timeout_s: a connection that has not said ``hello`` by then is closed.
+        settle_timeout_s: how long a ``stop`` waits for the command already inside the driver to
+            return before it answers (``stopped`` after it; past this an ``unsettled`` error).
 
     ``start()`` runs it on background threads; ``close()`` stops the robot and the server.
     ``stops`` lists every ``driver.stop()`` with its reason (``client``, ``estop``, ``deadman``,
@@ -81,9 +94,17 @@ class BridgeServer:
     def __init__(self, driver: Any, *, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
                  deadman_s: float = DEFAULT_DEADMAN_S, heartbeat_s: float | None = None,
                  max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, max_clients: int = 8,
-                 hello_timeout_s: float = 5.0):
+                 hello_timeout_s: float = 5.0, allow_hosts: tuple[str, ...] | list[str] = (),
+                 settle_timeout_s: float = DEFAULT_SETTLE_S):
         if not is_loopback(host) and not token:
             raise ValueError(f"bridge: binding {host!r} (not loopback) requires a token")
+        if token is not None:
+            try:
+                check_token_text(token)
+            except ValueError as e:
+                raise ValueError(f"bridge: {e}") from None
+        if settle_timeout_s <= 0:
+            raise ValueError(f"settle_timeout_s must be positive, got {settle_timeout_s}")
         if deadman_s <= 0:
             raise ValueError(f"deadman_s must be positive, got {deadman_s}")
         self.driver = driver
@@ -93,6 +114,9 @@ class BridgeServer:
         self.max_frame_bytes = int(max_frame_bytes)
         self.max_clients = int(max_clients)
         self.hello_timeout_s = float(hello_timeout_s)
+        self.settle_timeout_s = float(settle_timeout_s)
+        # Host / Origin of the WebSocket upgrade: the HTTP server's rules (the token is hello's)
+        self._access = AccessPolicy.for_server(None, host, allow_hosts)
         self.driver_name = str(getattr(driver, "name", type(driver).__name__))
         self.limits = ActionLimits(driver.spec)
         self._lock = threading.Lock()  # sessions / controller slot
@@ -120,7 +144,8 @@ class BridgeServer:
 
         self._server = serve(self._handle, self.host, self.requested_port, compression=None,
                              max_size=self.max_frame_bytes, max_queue=4, open_timeout=self.hello_timeout_s,
-                             close_timeout=1.0, ping_interval=None, server_header=None)
+                             close_timeout=1.0, ping_interval=None, server_header=None,
+                             process_request=self._check_upgrade)
         for target, name in ((self._server.serve_forever, "bridge-serve"), (self._deadman, "bridge-deadman")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -186,10 +211,11 @@ class BridgeServer:
         return rec
 
     def _preempt(self, reason: str, sess: ClientSession | None, *, direct: bool = False, tell: bool = True,
-                 **data: Any) -> tuple[dict[str, Any], list[Any]]:
+                 **data: Any) -> tuple[dict[str, Any], list[Any], Any]:
         """Stop the robot for ``reason``: latch, new epoch, every queued request of the controller
         dropped, ``driver.stop()``; then (``tell``) each dropped request is answered ``cancelled``
-        (see ``_tell_cancelled``). Returns the stop record and the dropped (kind, msg, epoch)."""
+        (see ``_tell_cancelled``). Returns the stop record, the dropped (kind, msg, epoch) and the
+        request the controller's worker was serving at that instant (None if none)."""
         latch = "stop" if reason == "client" else reason
         with self._state_lock:
             self._epoch += 1
@@ -197,12 +223,12 @@ class BridgeServer:
             if self._latch != "estop":  # nothing weakens a latched e-stop
                 self._latch = latch
             ctl = self._controller
-            dropped = ctl.mailbox.drain() if ctl is not None else []
+            dropped, running = ctl.mailbox.drain() if ctl is not None else ([], None)
         rec = self._stop_driver(reason, sess, step=self._steps, cancelled=len(dropped), **data)
         self.cancelled += len(dropped)
         if tell:
             self._tell_cancelled(ctl, dropped, latch, direct)
-        return rec, dropped
+        return rec, dropped, running
 
     def _tell_cancelled(self, ctl: ClientSession | None, dropped: list[Any], by: str, direct: bool) -> None:
         """Answer each dropped request ``cancelled``. ``direct``: the caller runs on ``ctl``'s own
@@ -229,13 +255,25 @@ class BridgeServer:
                 continue
             quiet = time.monotonic() - s.last_seen
             if quiet > self.deadman_s:
-                rec, _ = self._preempt("deadman", s, quiet_s=quiet)
+                rec, _, _ = self._preempt("deadman", s, quiet_s=quiet)
                 log.warning("dead-man: client %s quiet for %.3f s, robot stopped", s.name, quiet)
                 # tell the client (its worker sends it; this thread never blocks on a socket)
                 s.mailbox.put_frame({"type": "event", "kind": "deadman", "quiet_s": quiet, "step": self._steps,
                                      "time": rec["time"]})
 
     # -- connections ------------------------------------------------------------------------------
+    def _check_upgrade(self, connection: Any, request: Any) -> Any:
+        """Refuse the WebSocket upgrade of a web page (``Origin`` not the bridge's own, ``null``)
+        or of a foreign ``Host`` (DNS rebinding), and repeated ``Host``/``Origin`` headers, with the
+        HTTP server's rules: HTTP 400 (Host) or 403 (Origin) before any frame."""
+        denied = self._access.check(header_map(request.headers.raw_items()), "", websocket=True)
+        if denied is None:
+            return None
+        self.rejected += 1
+        log.warning("bridge: refusing a connection from %s: %s", getattr(connection, "remote_address", "?"),
+                    denied.detail)
+        return connection.respond(denied.status, f"robot bridge: {denied.detail}\n")
+
     def _reject(self, ws: Any, code: str, message: str, close_code: int, id_: Any = None) -> None:
         self.rejected += 1
         log.info("bridge: rejecting %s: %s", getattr(ws, "remote_address", "?"), message)
@@ -327,7 +365,8 @@ class BridgeServer:
                    "driver": self.driver_name, "spec": spec.to_dict(), "cameras": cams,
                    "control_hz": float(spec.control_hz), "deadman_s": self.deadman_s,
                    "heartbeat_s": self.heartbeat_s, "max_frame_bytes": self.max_frame_bytes,
-                   "action_limits": self.limits.to_dict(), "latch": self._latch})
+                   "action_limits": self.limits.to_dict(), "latch": self._latch,
+                   "settle_timeout_s": self.settle_timeout_s})
         log.info("bridge: client %r connected as %s (session %d)", sess.name, role, sess.id)
         return sess
 
@@ -359,12 +398,7 @@ class BridgeServer:
             if t == "stop" and sess.role != "control":
                 self._error(sess, id_, "forbidden", "observers cannot stop the robot (they may send estop)")
                 return True
-            ctl = self._controller
-            rec, dropped = self._preempt("client" if t == "stop" else "estop", sess, tell=False)
-            # the acknowledgement first (the e-stop latency a client measures), then the cancellations
-            sess.send({"type": "stopped", "id": id_, "stop_ms": rec["stop_ms"], "latch": self._latch,
-                       "cancelled": [m.get("id") for _k, m, _e in dropped]})
-            self._tell_cancelled(ctl, dropped, "stop" if t == "stop" else "estop", direct=ctl is sess)
+            self._serve_stop(sess, id_, t)
         elif t == "status":
             sess.send({"type": "status", "id": id_, **self.status()})
         elif t == "bye":
@@ -383,6 +417,37 @@ class BridgeServer:
         else:
             self._error(sess, id_, "unknown_type", f"unknown message type {t[:40]!r}")
         return True
+
+    def _serve_stop(self, sess: ClientSession, id_: Any, t: str) -> None:
+        """``stop`` / ``estop`` on the reader thread: ``driver.stop()`` at once, the queued requests
+        answered ``cancelled``; then wait (at most ``settle_timeout_s``) until the request the
+        controller's worker was serving has returned from the driver and been answered, and only
+        then answer ``stopped`` (naming that request in ``running``): after ``stopped`` nothing
+        moves and no reply of an earlier request follows. This connection reads nothing meanwhile."""
+        by = "stop" if t == "stop" else "estop"
+        ctl = self._controller
+        rec, dropped, running = self._preempt("client" if t == "stop" else "estop", sess, tell=False)
+        self._tell_cancelled(ctl, dropped, by, direct=ctl is sess)
+        t0 = time.monotonic()
+        waits = [(ctl.mailbox, running)] if ctl is not None and running is not None else []
+        own = sess.mailbox.current  # an observer's own observe: answered before its stopped too
+        if sess is not ctl and own is not None:
+            waits.append((sess.mailbox, own))
+        settled = all(box.wait_done(job, max(0.0, self.settle_timeout_s - (time.monotonic() - t0)))
+                      for box, job in waits)
+        run = {"id": running[1].get("id"), "type": running[0]} if running is not None else None
+        settle_ms = (time.monotonic() - t0) * 1e3
+        cancelled = [m.get("id") for _k, m, _e in dropped]
+        if not settled:
+            what = f"{run['type']} (id {run['id']})" if run is not None else "observe"
+            log.error("bridge: %s: the driver has not returned from %s %.1f s after driver.stop()", by, what,
+                      self.settle_timeout_s)
+            self._error(sess, id_, "unsettled", f"driver.stop() was called but the running {what} has not returned "
+                        f"after {self.settle_timeout_s:g} s: the robot is latched ({self._latch}) but may still move",
+                        running=run, latch=self._latch, stop_ms=rec["stop_ms"], cancelled=cancelled)
+            return
+        sess.send({"type": "stopped", "id": id_, "stop_ms": rec["stop_ms"], "settle_ms": settle_ms,
+                   "latch": self._latch, "cancelled": cancelled, "running": run})
 
     def _work(self, sess: ClientSession) -> None:
         """The session's worker: requests in order (driver calls one at a time across sessions)
@@ -417,6 +482,9 @@ class BridgeServer:
                                 f"the bridge failed serving this request ({type(e).__name__})")
                 except Exception:
                     return
+            finally:
+                if job is not None and job[0] == "request":
+                    sess.mailbox.done()  # answered (or the client is gone): a waiting stop may answer
 
     def _obs_reply(self, id_: Any, obs: Observation, info: StepInfo | None, t0: float, t_obs: float,
                    **extra: Any) -> dict[str, Any]:
@@ -493,6 +561,14 @@ class BridgeServer:
                     or not isinstance(options, dict)):
                 self._error(sess, id_, "bad_request", "reset: seed must be a non-negative int or nil, options a map")
                 return
+            check = getattr(self.driver, "check_reset_options", None)
+            if check is not None:  # bad options are refused before anything moves (the robot is not stopped)
+                try:
+                    checked = check(options)
+                    options = options if checked is None else checked
+                except (ValueError, TypeError) as e:
+                    self._error(sess, id_, "bad_request", f"reset: {e}")
+                    return
             started = self._admit(sess, id_, kind, epoch, reset=True)
             if started is None:
                 return

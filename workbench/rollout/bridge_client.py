@@ -14,7 +14,9 @@ import numpy as np
 from stereopatch.envs.base import EnvSpec, StepInfo
 from stereopatch.types import CameraModel, Observation
 
-from .protocol import CLOSE_BAD_DATA, DEFAULT_CLIENT_MAX_FRAME_BYTES, DEFAULT_DEADMAN_S, PROTOCOL_VERSION, ROLES, log
+from .bridge_token import client_token
+from .protocol import (CLOSE_BAD_DATA, DEFAULT_CLIENT_MAX_FRAME_BYTES, DEFAULT_DEADMAN_S, DEFAULT_SETTLE_S,
+                       PROTOCOL_VERSION, ROLES, log)
 from .codec import CodecError, decode_info, decode_observation, pack, unpack
 
 
@@ -97,6 +99,9 @@ class BridgeEnv:
     every ``heartbeat_s`` (the server's value) from a background thread while the env is in use:
     when no call has been made for ``liveness_s`` seconds they stop, so a stalled control loop lets
     the server's dead-man stop the robot.
+
+    The token: ``token``, else the file ``token_file``, else ``$WORKBENCH_BRIDGE_TOKEN``, else (a
+    loopback bridge) the file ``workbench bridge`` wrote for that port (``bridge_token.py``).
     """
 
     hold_is_threadsafe = True
@@ -105,11 +110,13 @@ class BridgeEnv:
     def __init__(self, url: str, token: str | None = None, *, role: str = "control", timeout_s: float = 10.0,
                  reset_timeout_s: float = 120.0, open_timeout_s: float = 5.0,
                  max_frame_bytes: int = DEFAULT_CLIENT_MAX_FRAME_BYTES, liveness_s: float = 2.0,
-                 client: str = "workbench", on_event: Callable[[dict[str, Any]], None] | None = None):
+                 client: str = "workbench", on_event: Callable[[dict[str, Any]], None] | None = None,
+                 token_file: str | None = None):
         from websockets.sync.client import connect
 
         if role not in ROLES:
             raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        token = client_token(url, token, token_file)
         self.url, self.role = url, role
         self.timeout_s, self.reset_timeout_s, self.liveness_s = float(timeout_s), float(reset_timeout_s), float(liveness_s)
         self.max_frame_bytes = int(max_frame_bytes)
@@ -132,12 +139,15 @@ class BridgeEnv:
         self.rtt_s: float | None = None
         self._info = StepInfo()
         self._task_state: dict[str, Any] | None = None
+        self.last_stop: dict[str, Any] | None = None
         self.welcome = self._hello(token, client, open_timeout_s)
         self._spec = EnvSpec.from_dict(self.welcome["spec"])
         self.cameras: dict[str, CameraModel] = {n: CameraModel.from_dict(c)
                                                  for n, c in (self.welcome.get("cameras") or {}).items()}
         self.heartbeat_s = float(self.welcome.get("heartbeat_s") or DEFAULT_DEADMAN_S / 4)
         self.deadman_s = float(self.welcome.get("deadman_s") or DEFAULT_DEADMAN_S)
+        # a stop is answered once the command inside the driver has returned (at most settle_timeout_s)
+        self.stop_timeout_s = min(self.timeout_s, float(self.welcome.get("settle_timeout_s") or DEFAULT_SETTLE_S) + 2.0)
         self._reader = threading.Thread(target=self._read_loop, name="bridge-client-reader", daemon=True)
         self._reader.start()
         self._beater = threading.Thread(target=self._heartbeat_loop, name="bridge-client-heartbeat", daemon=True)
@@ -346,17 +356,19 @@ class BridgeEnv:
 
     def hold(self) -> float:
         """Stop the robot now (thread-safe): requests still queued at the server are cancelled and
-        the robot stays held until ``release()`` or ``reset``. Returns the round trip in seconds
-        (the server has called ``driver.stop()`` when this returns)."""
+        the robot stays held until ``release()`` or ``reset``. Returns the round trip in seconds:
+        the server has called ``driver.stop()`` and the command that was running has returned
+        (``last_stop``: the ``stopped`` reply, ``running`` names that command). A driver that did
+        not return in time raises BridgeRequestError ``unsettled``."""
         t = time.monotonic()
-        self._call({"type": "stop"}, timeout=min(self.timeout_s, 2.0))
+        self.last_stop = self._call({"type": "stop"}, timeout=self.stop_timeout_s)
         return time.monotonic() - t
 
     def estop(self) -> float:
         """Like ``hold`` but latched as an e-stop: neither ``reset`` nor a plain ``release`` clears
         it, only ``release(estop=True)``. Observers may send it too."""
         t = time.monotonic()
-        self._call({"type": "estop"}, timeout=min(self.timeout_s, 2.0))
+        self.last_stop = self._call({"type": "estop"}, timeout=self.stop_timeout_s)
         return time.monotonic() - t
 
     def release(self, estop: bool = False) -> None:

@@ -16,7 +16,11 @@ Threading contract (the bridge server relies on it):
   a command that was running when a stop arrived. It must be idempotent;
 - ``send_action`` only receives finite float32 ``(A,)`` actions inside ``spec.action_low/high``
   (the server refuses the rest, ``limits.py``), and none after a stop until the client releases
-  the latch or resets.
+  the latch or resets. A ``send_action`` that is running when ``stop`` comes should return soon
+  (abort the motion): the server answers the client's ``stop`` with ``stopped`` only once it has
+  returned (at most ``settle_timeout_s``, then an ``unsettled`` error);
+- an optional ``check_reset_options(options) -> options`` is called before ``reset``; a
+  ValueError/TypeError it raises is answered ``bad_request`` with its message, nothing moves.
 """
 
 from __future__ import annotations
@@ -164,6 +168,14 @@ class SimDriver:
 
     def cameras(self) -> dict[str, CameraModel]:
         return {n: self.env.camera(n) for n in self.env.spec.camera_names}
+
+    def check_reset_options(self, options: dict[str, Any]) -> dict[str, Any]:
+        """The task's own check of reset options (pick_place: ``position``, ``anchor``, ``split``);
+        the bridge calls it before ``reset`` and answers ``bad_request`` with its message."""
+        check = getattr(self.env, "check_options", None)
+        if check is not None:
+            check(options)  # raises ValueError naming the problem
+        return options
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Observation, StepInfo]:
         with self._lock:

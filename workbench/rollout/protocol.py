@@ -9,6 +9,7 @@ DEFAULT_MAX_FRAME_BYTES = 1 << 20  # what the server accepts from a client (acti
 DEFAULT_CLIENT_MAX_FRAME_BYTES = 64 << 20  # what a client accepts (observations carry images)
 ROLES = ("control", "observe")
 CONTROL_TYPES = ("reset", "step", "release")
+DEFAULT_SETTLE_S = 3.0  # a stop waits this long for the command inside the driver before answering
 MAX_IN_FLIGHT = 8  # queued requests per connection; more close it (overload)
 # why the robot is held (a stop's latch; nothing moves while one is set): a client ``stop``
 # latches "stop"; the others are named after their cause. Only "estop" survives ``reset``.
