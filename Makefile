@@ -1,15 +1,38 @@
 # The two commands of the README:  `make run`  and  `make test`.
-.PHONY: run test setup setup-dev bench sample-data
+.PHONY: run test test-kernels test-kernels-only setup setup-dev bench sample-data
 
 # The browser workbench on 127.0.0.1 (the sample policies and episodes by default).
 run: setup
 	.venv/bin/workbench serve
 
 # pytest exits 5 when it collects no test: that is a failure, never a pass. No test reads a terminal:
-# stdin is /dev/null, so nothing can wait on an input that never comes.
+# stdin is /dev/null, so nothing can wait on an input that never comes. The whole suite runs under
+# the machine's own CPU kernel set, then the numeric tests again under a second one (test-kernels);
+# both run, and either failing fails `make test`.
 test: setup-dev
 	@.venv/bin/python -m pytest -q tests </dev/null; rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; rc=1; fi; \
+	$(MAKE) --no-print-directory test-kernels-only; rc2=$$?; \
+	if [ $$rc -ne 0 ]; then exit $$rc; fi; exit $$rc2
+
+# The tests that touch numerics (policy, training, evaluation, diagnostics, studies, encoders, the
+# simulator, golden files) under a second CPU kernel set (scripts/kernel_set.py: `default` where the
+# machine runs avx2/avx512 kernels, else avx2): a test that passes only on the kernels of the machine
+# that wrote its expectations fails here, not on a user's machine (docs/evaluation.md,
+# "Reproducibility"). About 6 minutes on a 2-core CPU.
+NUMERIC_TESTS = tests/policy tests/train tests/diagnostics tests/study tests/encoders tests/envs \
+	tests/core/test_compact_encoders.py tests/core/test_fusion.py tests/core/test_geometry.py
+
+test-kernels: setup-dev
+	@$(MAKE) --no-print-directory test-kernels-only
+
+test-kernels-only:
+	@ks=$$(.venv/bin/python scripts/kernel_set.py) || exit 1; \
+	if [ -z "$$ks" ]; then echo "test-kernels: this CPU has one kernel set only; second pass skipped" >&2; exit 0; fi; \
+	echo "test-kernels: numeric tests again under ATEN_CPU_CAPABILITY=$$ks" >&2; \
+	ATEN_CPU_CAPABILITY=$$ks .venv/bin/python -m pytest -q $(NUMERIC_TESTS) </dev/null; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests (ATEN_CPU_CAPABILITY=$$ks)" >&2; exit 1; fi; \
+	if [ $$rc -ne 0 ]; then echo "test-kernels: failed under ATEN_CPU_CAPABILITY=$$ks" >&2; fi; exit $$rc
 
 setup:
 	@bash scripts/setup.sh run
