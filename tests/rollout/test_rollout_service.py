@@ -179,3 +179,104 @@ def test_viewer_panel_shows_the_pinned_patch_attention_of_a_policy(tmp_path, com
         panel.close()
         svc.close()
         server.stop()
+
+
+def test_an_idle_estop_latches_refuses_start_until_cleared_and_names_its_source(api):
+    c, session, _ = api
+    svc = service_for(session)
+    st = c.get("/api/rollout/status").json()
+    assert st["state"] == "idle" and st["estop"]["state"] == "clear" and st["estop"]["text"] == "e-stop clear"
+    seen = []
+    svc.on_estop("test", seen.append)  # the viewer's banner listens the same way, run or no run
+    r = c.post("/api/rollout/estop", json={"source": "script", "reason": "gripper cable caught"})
+    assert r.status_code == 200, r.text
+    est = r.json()["estop"]
+    assert (est["state"], est["latched"], est["source"], est["reason"], est["count"]) == (
+        "latched", True, "script", "gripper cable caught", 1)
+    assert est["text"].startswith("E-STOP LATCHED (script) at ") and est["text"].endswith(": gripper cable caught")
+    assert seen[-1] == est and c.get("/api/rollout/status").json()["estop"] == est
+    r = c.post("/api/rollout/start", json={"env": "sim:pick_place", "max_steps": 3, "rate": 0})
+    assert r.status_code == 409 and r.json()["detail"] == f"{est['text']}: clear it first (clear_estop), then start"
+    assert svc.runner is None  # nothing was opened
+    assert c.post("/api/rollout/estop").json()["estop"] == est  # latched already: the first press stays
+    for body in ({"source": "Viewer!"}, {"source": ""}, {"bogus": 1}, {"reason": "x" * 201}):
+        r = c.post("/api/rollout/estop", json=body)
+        assert r.status_code == 422 and "message" in r.json(), body
+    r = c.post("/api/rollout/clear_estop", json={"source": "cli"})  # no run: the latch clears all the same
+    assert r.status_code == 200, r.text
+    est = r.json()["estop"]
+    assert (est["latched"], est["source"], est["cleared_by"], est["text"]) == (False, None, "cli", "e-stop clear")
+    assert seen[-1]["latched"] is False
+    r = c.post("/api/rollout/clear_estop")  # nothing latched: nothing changes
+    assert r.status_code == 200 and r.json()["estop"]["cleared_by"] == "cli" and r.json()["estop"]["count"] == 1
+    svc.on_estop("test", None)
+    r = c.post("/api/rollout/start", json={"env": "sim:pick_place", "max_steps": 3, "rate": 0})
+    assert r.status_code == 200, r.text
+    assert svc.wait(60) and c.get("/api/rollout/status").json()["state"] == "finished"
+
+
+def test_viewer_estop_idle_and_after_stop_or_finish_is_one_latch_everywhere(api):
+    """The banner, the panel's status line and the API's state show the same latch: pressed in the
+    viewer while idle (source viewer), latched through the API during a run that is then stopped,
+    pressed again after a run finished; each cleared with no run active."""
+    import viser
+
+    from workbench.viewer.rollout_panel import RolloutPanel
+
+    c, session, _ = api
+    svc = service_for(session)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    v = SimpleNamespace(session=session, gui=server.gui, scene=server.scene, client=SimpleNamespace(client_id=2),
+                        app=SimpleNamespace(refresh_all=lambda: None), state=SimpleNamespace(episode="a"))
+    panel = RolloutPanel(v)
+
+    def shown_everywhere(text: str) -> bool:
+        return (c.get("/api/rollout/status").json()["estop"]["text"] == text and text in panel.bar.banner.content
+                and text in panel.status.content)
+
+    def cleared() -> bool:
+        return (not c.get("/api/rollout/status").json()["estop"]["latched"] and panel.bar.banner.content == ""
+                and "E-STOP" not in panel.status.content)
+
+    try:
+        # idle: the viewer's button latches, names the viewer, shows at once; start is refused
+        panel._command("estop")
+        est = c.get("/api/rollout/status").json()["estop"]
+        assert est["source"] == "viewer" and 'data-source="viewer"' in panel.bar.banner.content
+        assert est["text"] in panel.bar.banner.content  # set on the pressing thread, no wait
+        assert wait_for(lambda: shown_everywhere(est["text"]), timeout=5)
+        assert "start** is refused until the e-stop is cleared" in panel.status.content
+        panel._command("start")
+        assert svc.runner is None and "clear it first" in panel.status.content
+        panel._command("clear_estop")
+        assert panel.bar.banner.content == "" and svc.latch.state()["cleared_by"] == "viewer"
+        assert wait_for(cleared, timeout=5)
+
+        # a run latched through the API, then stopped: still latched, shown the same everywhere
+        assert c.post("/api/rollout/start", json={"env": "sim:stack_extract", "seed": 1}).status_code == 200
+        assert wait_for(lambda: svc.runner.snapshot()["step"] >= 3)
+        est = c.post("/api/rollout/estop").json()["estop"]
+        assert est["source"] == "api"
+        assert wait_for(lambda: svc.runner.state == "estopped", timeout=5)
+        assert c.post("/api/rollout/stop").status_code == 200
+        assert svc.wait(30) and svc.runner.state == "stopped"
+        assert wait_for(lambda: shown_everywhere(est["text"]) and "**stopped**" in panel.status.content, timeout=5)
+        time.sleep(0.3)  # the panel's loop went round: the banner stays while the latch does
+        assert shown_everywhere(est["text"])
+        assert c.post("/api/rollout/clear_estop").status_code == 200  # no run active: it clears
+        assert wait_for(cleared, timeout=5)
+
+        # after a finished run: the viewer's button latches (named viewer) and clears again
+        r = c.post("/api/rollout/start", json={"env": "sim:pick_place", "max_steps": 4, "rate": 0})
+        assert r.status_code == 200 and svc.wait(60) and svc.runner.state == "finished"
+        panel._command("estop")
+        est = svc.latch.state()
+        assert est["source"] == "viewer" and est["count"] == 3
+        assert wait_for(lambda: shown_everywhere(est["text"]), timeout=5)
+        panel._command("clear_estop")
+        assert wait_for(cleared, timeout=5)
+        assert wait_for(lambda: "| minor clips |" in panel.recordings.content, timeout=5)
+    finally:
+        panel.close()
+        svc.close()
+        server.stop()
