@@ -557,7 +557,10 @@ class LeRobotDataset:
         if rel.startswith(("/", "\\")) or Path(rel).is_absolute() or (len(rel) > 1 and rel[1] == ":"):
             raise PathEscapeError(f"{feat}: image path {rel!r} is absolute; image paths must be relative to "
                                   f"the dataset folder {self.root.resolve()}")
-        full = resolve_in_root(rel, self.root)  # '..' or a symlink leading out: PathEscapeError
+        try:
+            full = resolve_in_root(rel, self.root)  # '..' or a symlink leading out
+        except PathEscapeError as e:
+            raise PathEscapeError(f"{feat}: image {e}") from None
         try:
             return full.read_bytes()
         except FileNotFoundError:
