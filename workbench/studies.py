@@ -2,7 +2,11 @@
 reports, a cell's evaluation episodes, and opening one of them with the cell's policy.
 
 A study folder is what ``stereopatch study run`` writes (see docs/studies.md). Its report is
-recomputed when a cell finishes (keyed by the folder's finished-cell files). Opening evaluation
+recomputed when a cell finishes (keyed by the folder's finished-cell files). A damaged cell (a
+``cell.json`` that lacks a field or whose keys are no plain folder names, a results line that is no
+episode record) is listed under ``damaged`` with its reason and left out; the other cells are
+served, and the damaged one's routes answer 422 with the reason. Every path a cell leads to
+(its folder, its policy, its recordings) is checked to lie inside the study folder. Opening evaluation
 episode ``i`` of a cell registers the cell's trained policy with the Session and the recorded
 rollout of that episode: ``cells/<key>/episodes/eval_<seed>`` if it is there, else the episode is
 run again now and recorded there. A re-run is the same episode (reset seed ``seed + i``, the
@@ -17,9 +21,10 @@ from typing import Any
 
 from stereopatch.study import cells as C
 from stereopatch.study.report import build_report, kind_of, read_episodes, split_of
-from stereopatch.study.status import StudyFolderError, load_cells
+from stereopatch.study.status import CellDamaged, StudyFolderError, scan_cells
+from stereopatch.validation import DataError, check_inside
 
-from .errors import InvalidData, NotFound, SessionError
+from .errors import InvalidData, NotFound, PathNotAllowed, SessionError
 
 
 def default_study_dirs() -> list[Path]:
@@ -42,7 +47,7 @@ class StudyLibrary:
     def add(self, folder: str | Path) -> str:
         p = Path(folder).expanduser().resolve()
         try:
-            manifest, _ = load_cells(p)
+            manifest, _, _ = scan_cells(p)
         except StudyFolderError as e:
             raise InvalidData(str(e)) from None
         with self.lock:
@@ -67,8 +72,17 @@ class StudyLibrary:
 
     def _stamp(self, name: str) -> tuple:
         root = self.folder(name)
-        files = sorted(root.glob("cells/*/eval.json")) + [root / "study.json"]
-        return tuple((str(f), f.stat().st_mtime_ns) for f in files if f.exists())
+        files = [root / "study.json"]
+        for f in ("cell.json", "eval.json", "eval.results.jsonl"):  # a cell finished, changed or damaged
+            files += sorted(root.glob(f"cells/*/{f}"))
+        out = []
+        for f in files:
+            try:
+                st = f.stat()
+            except OSError:
+                continue
+            out.append((str(f), st.st_mtime_ns, st.st_size))
+        return tuple(out)
 
     def report(self, name: str) -> dict[str, Any]:
         """The study's report (``stereopatch study report``'s JSON), cached until a cell finishes."""
@@ -77,15 +91,26 @@ class StudyLibrary:
             hit = self._reports.get(name)
             if hit and hit[0] == stamp:
                 return hit[1]
-        rep = build_report(self.folder(name))
+        try:
+            rep = build_report(self.folder(name))
+        except StudyFolderError as e:  # study.json went away or was damaged since it was added
+            raise InvalidData(f"study {name!r}: {e}") from None
         with self.lock:
             self._reports[name] = (stamp, rep)
         return rep
 
     def summary(self, name: str) -> dict[str, Any]:
-        rep = self.report(name)
-        return {"name": name, "task": rep["task"], "cells": len(rep["cells"]) + len(rep["unfinished"]),
-                "finished": len(rep["cells"]), "folder": str(self.folder(name))}
+        """Name, task, cell counts and the damaged cells (``{"key", "name", "reason"}``). A study
+        whose folder became unreadable is listed with ``error`` rather than failing the list."""
+        try:
+            rep = self.report(name)
+        except (SessionError, StudyFolderError) as e:
+            return {"name": name, "task": "", "cells": 0, "finished": 0, "folder": str(self.folder(name)),
+                    "damaged": [], "error": str(e)}
+        damaged = rep.get("damaged", [])
+        return {"name": name, "task": rep["task"] or "",
+                "cells": len(rep["cells"]) + len(rep["unfinished"]) + len(damaged),
+                "finished": len(rep["cells"]), "folder": str(self.folder(name)), "damaged": damaged}
 
     def plot_png(self, name: str) -> bytes:
         """The report's plots as PNG bytes (needs matplotlib), cached like the report."""
@@ -110,30 +135,55 @@ class StudyLibrary:
         return png
 
     def cell(self, name: str, key: str) -> dict[str, Any]:
+        """The configuration of cell ``key``; InvalidData (422) with the reason for a damaged one."""
         root = self.folder(name)
-        _, cells = load_cells(root)
+        try:
+            _, cells, damaged = scan_cells(root)
+        except StudyFolderError as e:
+            raise InvalidData(f"study {name!r}: {e}") from None
         for c in cells:
             if c["key"] == key:
                 return c
+        for d in damaged:
+            if d["key"] == key:
+                raise InvalidData(f"cell {key} of study {name!r} is damaged: {d['reason']}")
         raise NotFound(f"study {name!r} has no cell {key!r}")
+
+    def _inside(self, name: str, path: Path, what: str) -> Path:
+        """``path`` (symlinks followed) if it lies inside the study folder, else PathNotAllowed."""
+        try:
+            return check_inside(path, self.folder(name), what)
+        except DataError as e:
+            raise PathNotAllowed(f"study {name!r}: {e}") from None
+
+    def _read_episodes(self, name: str, cell: dict[str, Any], cdir: Path) -> list[dict[str, Any]]:
+        try:
+            return read_episodes(cdir)
+        except CellDamaged as e:
+            raise InvalidData(f"cell {cell['key']} of study {name!r} is damaged: {e}") from None
+
+    def _policy_dir(self, name: str, cell: dict[str, Any]) -> Path | None:
+        if "train_key" not in cell:
+            return None
+        return self._inside(name, C.train_dir(self.folder(name), cell), f"the policy of cell {cell['name']}")
 
     def episodes(self, name: str, key: str) -> dict[str, Any]:
         """A cell's evaluation episodes: index, seed, split, kind, success, failure class, milestones,
         whether a recording is there, and whether its policy is (so it can be opened)."""
         root = self.folder(name)
         cell = self.cell(name, key)
-        cdir = C.cell_dir(root, cell)
+        cdir = self._inside(name, C.cell_dir(root, cell), f"the folder of cell {cell['name']}")
         rows = []
-        for e in read_episodes(cdir):
+        for e in self._read_episodes(name, cell, cdir):
             seed = int(e["seed"])
             rows.append({"index": int(e["index"]), "seed": seed, "split": split_of(e), "kind": kind_of(e),
                          "success": bool(e.get("success")),
                          "failure": None if e.get("success") else (e.get("failure") or "timeout"),
                          "milestones": e.get("milestones") or {}, "steps": e.get("steps"),
                          "recorded": (cdir / "episodes" / f"eval_{seed:06d}").is_dir()})
-        policy = C.train_dir(root, cell)
+        policy = self._policy_dir(name, cell)
         return {"study": name, "cell": key, "name": cell["name"], "variant": cell["variant"], "head": cell["head"],
-                "coverage": cell["coverage"], "policy_available": (policy / "config.json").is_file(),
+                "coverage": cell["coverage"], "policy_available": policy is not None and (policy / "config.json").is_file(),
                 "episodes": rows}
 
     def open_episode(self, session, name: str, key: str, index: int) -> dict[str, Any]:
@@ -145,12 +195,12 @@ class StudyLibrary:
         if index not in listing:
             raise NotFound(f"cell {cell['name']} has no evaluation episode {index}")
         ep = listing[index]
-        policy_dir = C.train_dir(root, cell)
-        if not (policy_dir / "config.json").is_file():
+        policy_dir = self._policy_dir(name, cell)
+        if policy_dir is None or not (policy_dir / "config.json").is_file():
             raise NotFound(f"the policy of cell {cell['name']} is not in this study folder "
-                           f"({policy_dir}); re-train it with 'stereopatch study run --resume'")
-        rec_root = C.cell_dir(root, cell) / "episodes"
-        rec = rec_root / f"eval_{ep['seed']:06d}"
+                           f"({policy_dir or 'no train_key'}); re-train it with 'stereopatch study run --resume'")
+        rec_root = self._inside(name, C.cell_dir(root, cell) / "episodes", f"the recordings of cell {cell['name']}")
+        rec = self._inside(name, rec_root / f"eval_{ep['seed']:06d}", f"the recording of episode {index}")
         rerun = not rec.is_dir()
         matches = True
         if rerun:
@@ -165,6 +215,7 @@ class StudyLibrary:
             finally:
                 runner.close()
             matches = bool(r.success) == ep["success"] and (ep["success"] or (r.failure or "timeout") == ep["failure"])
+        # both lie inside the study folder (checked above), which --study registered: not the data roots
         pol = session.add_policy(policy_dir, confine=False, name=cell["name"])
         ids = session.add_episodes(rec, confine=False)
         return {"policy": pol, "episode": ids[0] if ids else None, "rerun": rerun, "outcome_matches": matches,

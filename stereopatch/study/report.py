@@ -15,7 +15,10 @@ depends on how an older evaluation summarised itself.
 ``report.json``: ``{"name", "task", "milestone_order", "cells": [...], "groups": [...]}``; each cell
 has ``variant``, ``head``, ``coverage``, ``seed``, ``splits: {seen: {successes, episodes, ...},
 heldout: {...}, all: {...}}``, ``milestones`` and ``failures`` (of all its episodes); ``groups``
-pools the seeds of each (variant, head, coverage).
+pools the seeds of each (variant, head, coverage); ``unfinished`` lists the cells not evaluated yet,
+``damaged`` the cells left out because their files are damaged (``{"key", "name", "reason"}``: a
+``cell.json`` that lacks a field or whose keys are no content hashes, a results line that is no
+episode record), so one damaged cell never hides the others.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from . import cells as C
-from .status import load_cells
+from .status import CellDamaged, scan_cells
 
 SPLITS = ("seen", "heldout")
 
@@ -81,22 +84,67 @@ def aggregate(episodes: list[dict[str, Any]], order: list[str]) -> dict[str, Any
             "kinds": {kd: {"successes": a, "episodes": b} for kd, (a, b) in sorted(kinds.items())}}
 
 
+def check_episode(d: Any) -> str | None:
+    """Why the episode record ``d`` (a results line or an ``eval.json`` result) cannot be read, or None."""
+    if not isinstance(d, dict):
+        return f"expected a JSON object, got {type(d).__name__}"
+    for k, lo in (("index", 0), ("seed", 0)):
+        v = d.get(k)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            return f"episode {k} {v!r} is not an integer >= {lo}"
+    if not isinstance(d.get("success"), bool):
+        return f"episode {d['index']}: success {d.get('success')!r} is not true or false"
+    for k, types in (("milestones", (dict,)), ("failure", (str,)), ("split", (str,)), ("kind", (str,)),
+                     ("extras", (dict,)), ("steps", (int,))):
+        v = d.get(k)
+        if v is not None and (not isinstance(v, types) or isinstance(v, bool)):
+            return f"episode {d['index']}: {k} {v!r} is not a {types[0].__name__}"
+    return None
+
+
 def read_episodes(cdir: Path) -> list[dict[str, Any]]:
-    """The per-episode results of a finished cell (results file first, else eval.json)."""
+    """The per-episode results of a finished cell (results file first, else eval.json). A last line
+    cut off by a crash is ignored; any other line that is not an episode record (or the header)
+    raises :class:`CellDamaged` naming the file and line."""
     eps: dict[int, dict[str, Any]] = {}
     res = cdir / "eval.results.jsonl"
     if res.is_file():
-        for line in res.read_text().splitlines():
+        try:
+            text = res.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise CellDamaged(f"{res.name} is unreadable ({type(e).__name__})") from None
+        lines = text.split("\n")
+        torn_ok = not text.endswith("\n")  # no final newline: the last line may be torn
+        if lines and lines[-1] == "":
+            lines.pop()
+        for no, line in enumerate(lines, 1):
             try:
                 d = json.loads(line)
             except ValueError:
-                continue  # a line torn by a crash
-            if d.get("type") == "episode":
-                eps[int(d["index"])] = d
+                if torn_ok and no == len(lines):
+                    continue  # a line torn by a crash
+                raise CellDamaged(f"{res.name} line {no} is not JSON: {_short(line)}") from None
+            if isinstance(d, dict) and d.get("type") != "episode":
+                continue  # the campaign header
+            why = check_episode(d)
+            if why is not None:
+                raise CellDamaged(f"{res.name} line {no}: {why}")
+            eps.setdefault(d["index"], d)  # first record per index, as the results reader
     if not eps:
-        for d in (C.read_json(cdir / "eval.json", {}) or {}).get("results", []):
-            eps[int(d["index"])] = d
+        summary = C.read_json(cdir / "eval.json", {})
+        results = summary.get("results", []) if isinstance(summary, dict) else None
+        if not isinstance(results, list):
+            raise CellDamaged("eval.json is not a JSON object with a 'results' list")
+        for i, d in enumerate(results):
+            why = check_episode(d)
+            if why is not None:
+                raise CellDamaged(f"eval.json results[{i}]: {why}")
+            eps.setdefault(d["index"], d)
     return [eps[i] for i in sorted(eps)]
+
+
+def _short(line: str, n: int = 40) -> str:
+    return repr(line if len(line) <= n else line[:n] + "...")
 
 
 def cell_report(cell: dict[str, Any], episodes: list[dict[str, Any]], order: list[str]) -> dict[str, Any]:
@@ -121,18 +169,25 @@ def milestone_order(task: str) -> list[str]:
 def build_report(out: str | Path, title: str | None = None) -> dict[str, Any]:
     """The report of every finished cell of the study in ``out`` (unfinished cells are listed)."""
     root = Path(out)
-    manifest, cells = load_cells(root)
-    task = cells[0]["task"] if cells else None
+    manifest, cells, damaged = scan_cells(root)
+    spec_study = (manifest.get("spec") or {}).get("study") if isinstance(manifest.get("spec"), dict) else None
+    task = cells[0]["task"] if cells else (spec_study or {}).get("task") if isinstance(spec_study, dict) else None
+    task = task if isinstance(task, str) else None
     order = milestone_order(task) if task else []
     done, pending = [], []
     grouped: dict[tuple, list[list[dict[str, Any]]]] = {}
     for c in cells:
         cdir = C.cell_dir(root, c)
         if not (cdir / "eval.json").is_file():
-            st = C.read_json(cdir / "state.json", {}) or {}
-            pending.append({"name": c["name"], "key": c["key"], "status": st.get("status", "pending")})
+            st = C.read_json(cdir / "state.json", {})
+            status = st.get("status", "pending") if isinstance(st, dict) else "pending"
+            pending.append({"name": c["name"], "key": c["key"], "status": str(status)})
             continue
-        eps = read_episodes(cdir)
+        try:
+            eps = read_episodes(cdir)
+        except CellDamaged as e:
+            damaged.append({"key": c["key"], "name": c["name"], "reason": str(e)})
+            continue
         done.append(cell_report(c, eps, order))
         grouped.setdefault((c["variant"], c["head"], c["coverage"]["label"]), []).append(eps)
     groups = []
@@ -148,7 +203,7 @@ def build_report(out: str | Path, title: str | None = None) -> dict[str, Any]:
         groups.append(rep)
     return {"name": title or manifest.get("name"), "task": task, "milestone_order": order,
             "generated": time.strftime("%Y-%m-%d %H:%M:%S"), "cells": done, "groups": groups,
-            "unfinished": pending}
+            "unfinished": pending, "damaged": damaged}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -206,4 +261,7 @@ def markdown_report(rep: dict[str, Any]) -> str:
         lines.append("")
     if rep["unfinished"]:
         lines += ["Unfinished cells: " + ", ".join(f"{u['name']} ({u['status']})" for u in rep["unfinished"]), ""]
+    if rep.get("damaged"):
+        lines += ["Damaged cells (left out): " + "; ".join(f"{d['name'] or d['key']} ({d['reason']})"
+                                                          for d in rep["damaged"]), ""]
     return "\n".join(lines)

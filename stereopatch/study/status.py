@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -13,18 +14,90 @@ class StudyFolderError(ValueError):
     """The folder holds no study (no ``study.json``) or a broken one."""
 
 
-def load_cells(out: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """The study manifest and its cells' configurations, in the spec's order."""
+class CellDamaged(StudyFolderError):
+    """One cell's files are damaged (its ``cell.json``, its results); the rest of the study is not."""
+
+
+# a key names a folder (cells/<key>, train/<train key>, data/<data key>): one plain path component
+# (the runner's are 12 hex digits), never "..", never a slash
+KEY = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def _is_int(v: Any, lo: int | None = None) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and (lo is None or v >= lo)
+
+
+def check_cell(cell: Any, key: str) -> str | None:
+    """Why ``cell`` (read from ``cells/<key>/cell.json``) cannot be used, or None when it can: every
+    field the report, the status and the workbench read, of its type. Keys are folder names, so
+    each must be one plain path component (``../`` in a ``train_key`` would lead outside the study
+    folder); ``data_key`` and ``train_key`` may be absent (no data or policy to look for)."""
+    if not isinstance(cell, dict):
+        return "cell.json is missing or not a JSON object"
+    for k in ("key", "data_key", "train_key"):
+        v = cell.get(k)
+        if (k == "key" or v is not None) and (not isinstance(v, str) or not KEY.fullmatch(v)):
+            return f"cell.json: {k} {v!r} is not a cell key (letters, digits, '-', '_'; no path)"
+    if cell["key"] != key:
+        return f"cell.json: key {cell['key']!r} is not its folder's name {key!r}"
+    for k in ("name", "task", "variant", "head"):
+        if not isinstance(cell.get(k), str) or not cell[k]:
+            return f"cell.json: missing {k!r} (a string)"
+    if not _is_int(cell.get("seed"), 0):
+        return f"cell.json: seed {cell.get('seed')!r} is not an integer >= 0"
+    cov = cell.get("coverage")
+    if not isinstance(cov, dict) or not isinstance(cov.get("label"), str) or not _is_int(cov.get("demos"), 0) \
+            or not isinstance(cov.get("anchors", []), list):
+        return "cell.json: missing or malformed 'coverage' (label, demos, anchors)"
+    if not isinstance(cell.get("eval"), dict):
+        return "cell.json: missing 'eval' (a table)"
+    for k in ("collect", "train", "resources"):
+        if cell.get(k) is not None and not isinstance(cell[k], dict):
+            return f"cell.json: {k!r} is not a table"
+    if not _is_int((cell.get("train") or {}).get("steps", 0), 0):
+        return f"cell.json: train.steps {cell['train'].get('steps')!r} is not an integer >= 0"
+    ev = cell["eval"]
+    if not _is_int(ev.get("seed"), 0):
+        return f"cell.json: eval.seed {ev.get('seed')!r} is not an integer >= 0"
+    if "seen" in ev or "heldout" in ev:
+        if not (_is_int(ev.get("seen"), 0) and _is_int(ev.get("heldout"), 0)):
+            return "cell.json: eval.seen and eval.heldout must be integers >= 0"
+    elif not _is_int(ev.get("episodes"), 0):
+        return "cell.json: eval needs 'episodes' (or 'seen' and 'heldout')"
+    return None
+
+
+def scan_cells(out: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+    """The study manifest, its usable cells (the spec's order) and its damaged ones
+    (``{"key", "name", "reason"}``); StudyFolderError only when the folder holds no study."""
     root = Path(out)
     manifest = C.read_json(root / "study.json")
-    if not isinstance(manifest, dict) or "cells" not in manifest:
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("cells"), list):
         raise StudyFolderError(f"{root} holds no study (study.json missing or unreadable)")
-    cells = []
+    cells, damaged = [], []
     for key in manifest["cells"]:
+        if not isinstance(key, str) or not KEY.fullmatch(key):
+            damaged.append({"key": str(key), "name": None,
+                            "reason": f"study.json lists {key!r}, which is not a cell key (a plain folder name)"})
+            continue
         cell = C.read_json(root / "cells" / key / "cell.json")
-        if not isinstance(cell, dict):
-            raise StudyFolderError(f"{root}/cells/{key}/cell.json missing or unreadable")
+        why = check_cell(cell, key)
+        if why is not None:
+            name = cell.get("name") if isinstance(cell, dict) and isinstance(cell.get("name"), str) else None
+            damaged.append({"key": key, "name": name, "reason": why})
+            continue
         cells.append(cell)
+    return manifest, cells, damaged
+
+
+def load_cells(out: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The study manifest and its cells' configurations, in the spec's order; a damaged cell raises
+    :class:`CellDamaged` naming it (:func:`scan_cells` lists damaged cells instead)."""
+    root = Path(out)
+    manifest, cells, damaged = scan_cells(root)
+    if damaged:
+        d = damaged[0]
+        raise CellDamaged(f"{root}/cells/{d['key']}: {d['reason']}")
     return manifest, cells
 
 
@@ -32,8 +105,12 @@ def _last_step(log: Path) -> int | None:
     try:
         lines = log.read_text().splitlines()
         return int(json.loads(lines[-1])["step"]) if lines else None
-    except (OSError, ValueError, KeyError, IndexError):
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
         return None
+
+
+def _dict(v: Any) -> dict[str, Any]:
+    return v if isinstance(v, dict) else {}
 
 
 def _episodes_done(results: Path) -> tuple[int, int]:
@@ -44,37 +121,40 @@ def _episodes_done(results: Path) -> tuple[int, int]:
                 d = json.loads(line)
             except ValueError:
                 continue
-            if d.get("type") == "episode":
+            if isinstance(d, dict) and d.get("type") == "episode":
                 n += 1
                 k += bool(d.get("success"))
-    except OSError:
+    except (OSError, UnicodeDecodeError):
         pass
     return n, k
 
 
 def study_status(out: str | Path) -> dict[str, Any]:
     root = Path(out)
-    manifest, cells = load_cells(root)
+    manifest, cells, damaged = scan_cells(root)
     rows = []
     for c in cells:
-        st = C.read_json(C.cell_dir(root, c) / "state.json", {}) or {}
-        status = "done" if C.stage_done(root, c, "eval") else st.get("status", "pending")
-        ev = C.read_json(C.cell_dir(root, c) / "eval.json", {}) or {}
+        st = _dict(C.read_json(C.cell_dir(root, c) / "state.json", {}))
+        status = "done" if C.stage_done(root, c, "eval") else str(st.get("status", "pending"))
+        ev = _dict(C.read_json(C.cell_dir(root, c) / "eval.json", {}))
         n, k = _episodes_done(C.cell_dir(root, c) / "eval.results.jsonl")
-        if ev:
-            n, k = int(ev.get("episodes", n)), int(ev.get("successes", k))
-        errors = st.get("errors", [])
+        if _is_int(ev.get("episodes"), 0) and _is_int(ev.get("successes"), 0):
+            n, k = ev["episodes"], ev["successes"]
+        errors = st.get("errors") if isinstance(st.get("errors"), list) else []
         rows.append({"key": c["key"], "name": c["name"], "variant": c["variant"], "head": c["head"],
                      "coverage": c["coverage"]["label"], "seed": c["seed"], "status": status,
-                     "collected": C.stage_done(root, c, "collect"), "trained": C.stage_done(root, c, "train"),
-                     "train_step": _last_step(C.train_dir(root, c) / "train_log.jsonl"),
-                     "train_steps": int(c["train"].get("steps", 0)), "eval_episodes": n,
+                     "collected": "data_key" in c and C.stage_done(root, c, "collect"),
+                     "trained": "train_key" in c and C.stage_done(root, c, "train"),
+                     "train_step": _last_step(C.train_dir(root, c) / "train_log.jsonl") if "train_key" in c else None,
+                     "train_steps": int((c.get("train") or {}).get("steps", 0)), "eval_episodes": n,
                      "eval_total": C.eval_episodes(c), "eval_successes": k,
                      "attempts": st.get("attempts", {}), "last_error": errors[-1] if errors else None})
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    return {"name": manifest.get("name"), "out": str(root), "cells": rows, "counts": counts}
+    if damaged:
+        counts["damaged"] = len(damaged)
+    return {"name": manifest.get("name"), "out": str(root), "cells": rows, "counts": counts, "damaged": damaged}
 
 
 def format_status(st: dict[str, Any]) -> str:
@@ -90,4 +170,6 @@ def format_status(st: dict[str, Any]) -> str:
         if r["status"] == "failed" and r["last_error"]:
             e = r["last_error"]
             lines.append(f"    failed in {e.get('stage')}: {e.get('error')} (log: {e.get('log')})")
+    for d in st.get("damaged", []):
+        lines.append(f"{d['name'] or d['key']:<34} {'damaged':<12} {d['reason']}")
     return "\n".join(lines)

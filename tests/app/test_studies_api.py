@@ -1,11 +1,15 @@
 """/api/studies on a real (tiny) study folder: its report and plot, a cell's episodes with outcome
 and failure class, opening one (the cell's policy + the episode recorded again, same outcome),
 errors as 4xx. The study's stages run in-process (no Ray): collect 2 stack_extract demonstrations,
-train 4 steps, evaluate 2 episodes."""
+train 4 steps, evaluate 2 episodes. Then copies of the bundled RQ2 study with damaged cells (a
+cell.json without eval, a garbage results line, a train_key or a policy link leading outside the
+folder): the damaged cells are listed with their reason, the others served, nothing registered."""
 
 from __future__ import annotations
 
+import json
 import shutil
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -39,7 +43,7 @@ def test_study_list_report_and_plot(client, study_dir):
     r = client.get("/api/studies")
     assert r.status_code == 200
     assert r.json()["studies"] == [{"name": "tiny", "task": "stack_extract", "cells": 2, "finished": 1,
-                                    "folder": str(root.resolve())}]
+                                    "folder": str(root.resolve()), "damaged": []}]
     rep = client.get("/api/studies/tiny").json()
     assert [c["key"] for c in rep["cells"]] == [cells[0]["key"]]
     assert rep["cells"][0]["splits"]["all"]["episodes"] == 2
@@ -92,3 +96,155 @@ def test_library_refuses_a_folder_without_a_study(tmp_path):
 
     with pytest.raises(InvalidData, match="holds no study"):
         StudyLibrary([tmp_path])
+
+
+# ------------------------------------------------------------------------------------------------
+# a copy of the bundled RQ2 study with damaged cells: the rest is served, nothing leaves the folder
+
+REPO = Path(__file__).resolve().parents[2]
+BUNDLED = REPO / "sample_data" / "studies" / "rq2"
+
+
+def _copy_rq2(tmp_path) -> tuple[Path, list[str]]:
+    root = tmp_path / "rq2"
+    shutil.copytree(BUNDLED, root)  # never touch the bundled data itself
+    return root, json.loads((root / "study.json").read_text())["cells"]
+
+
+def _edit_cell(root: Path, key: str, fn) -> dict:
+    p = root / "cells" / key / "cell.json"
+    cell = json.loads(p.read_text())
+    fn(cell)
+    p.write_text(json.dumps(cell))
+    return cell
+
+
+@pytest.fixture
+def damaged(tmp_path):
+    root, keys = _copy_rq2(tmp_path)
+    no_eval = _edit_cell(root, keys[0], lambda c: c.pop("eval"))
+    res = root / "cells" / keys[1] / "eval.results.jsonl"
+    lines = res.read_text().splitlines(keepends=True)
+    res.write_text("".join(lines[:5] + ["garbage {not json\n"] + lines[5:]))
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    lib = StudyLibrary([root])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+        c.session, c.root, c.keys, c.no_eval = session, root, keys, no_eval
+        yield c
+
+
+def test_damaged_cells_are_listed_with_their_reason_and_the_rest_is_served(damaged):
+    c, keys = damaged, damaged.keys
+    r = c.get("/api/studies")
+    assert r.status_code == 200, r.text
+    (s,) = r.json()["studies"]
+    assert s["name"] == "rq2_pick_place" and s["task"] == "pick_place"
+    assert s["cells"] == len(keys) == 15 and s["finished"] == 13
+    by_key = {d["key"]: d for d in s["damaged"]}
+    assert sorted(by_key) == sorted(keys[:2])
+    assert by_key[keys[0]] == {"key": keys[0], "name": damaged.no_eval["name"],
+                               "reason": "cell.json: missing 'eval' (a table)"}
+    assert by_key[keys[1]]["reason"] == "eval.results.jsonl line 6 is not JSON: 'garbage {not json'"
+    rep = c.get("/api/studies/rq2_pick_place")
+    assert rep.status_code == 200
+    rep = rep.json()
+    assert len(rep["cells"]) == 13 and not rep["unfinished"]
+    assert {d["key"] for d in rep["damaged"]} == set(keys[:2])
+    assert keys[0] not in {x["key"] for x in rep["cells"]} and keys[1] not in {x["key"] for x in rep["cells"]}
+    for x in rep["cells"]:  # the served cells are whole: 40 seen + 40 held-out episodes each
+        assert x["splits"]["seen"]["episodes"] == 40 and x["splits"]["heldout"]["episodes"] == 40
+    png = c.get("/api/studies/rq2_pick_place/plot.png")
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    for k in keys[2:]:  # every other cell's routes answer
+        ep = c.get(f"/api/studies/rq2_pick_place/cells/{k}/episodes")
+        assert ep.status_code == 200, ep.text
+        assert len(ep.json()["episodes"]) == 80 and ep.json()["policy_available"] is False
+    for k, why in ((keys[0], "missing 'eval'"), (keys[1], "line 6 is not JSON")):
+        for r in (c.get(f"/api/studies/rq2_pick_place/cells/{k}/episodes"),
+                  c.post(f"/api/studies/rq2_pick_place/cells/{k}/episodes/0/open")):
+            assert r.status_code == 422, r.text
+            assert r.json()["detail"].startswith(f"cell {k} of study 'rq2_pick_place' is damaged: ")
+            assert why in r.json()["detail"]
+    assert c.session.policy_names() == [] and c.session.episode_ids() == []
+
+
+@pytest.mark.parametrize("line, why", [
+    ('{"type": "episode", "index": "x", "seed": 1, "success": true}\n', "line 2: episode index 'x' is not an integer"),
+    ('[1, 2]\n', "line 2: expected a JSON object, got list"),
+    ('{"type": "episode", "index": 0, "seed": 5, "success": "yes"}\n', "success 'yes' is not true or false"),
+])
+def test_a_results_line_that_is_no_episode_record_damages_only_its_cell(tmp_path, line, why):
+    root, keys = _copy_rq2(tmp_path)
+    res = root / "cells" / keys[3] / "eval.results.jsonl"
+    lines = res.read_text().splitlines(keepends=True)
+    res.write_text("".join(lines[:1] + [line] + lines[1:]))
+    lib = StudyLibrary([root])
+    (s,) = [lib.summary(n) for n in lib.names()]
+    assert [d["key"] for d in s["damaged"]] == [keys[3]] and why in s["damaged"][0]["reason"]
+    assert s["finished"] == 14
+
+
+def test_a_torn_last_line_is_not_damage(tmp_path):
+    root, keys = _copy_rq2(tmp_path)
+    res = root / "cells" / keys[4] / "eval.results.jsonl"
+    res.write_text(res.read_text() + '{"type": "episode", "ind')  # a crash mid-write
+    lib = StudyLibrary([root])
+    assert lib.summary(lib.names()[0])["damaged"] == []
+    assert len(lib.episodes(lib.names()[0], keys[4])["episodes"]) == 80
+
+
+def test_a_train_key_leading_outside_the_study_is_refused_and_nothing_registered(tmp_path):
+    root, keys = _copy_rq2(tmp_path)
+    outside = tmp_path / "outside" / "pol"
+    shutil.copytree(REPO / "sample_data" / "policies" / "patch_mlp_act", outside)  # a loadable policy
+    # from root/train/, "../../outside/pol" is tmp_path/outside/pol; the other one climbs further
+    _edit_cell(root, keys[0], lambda c: c.update(train_key="../../outside/pol"))
+    _edit_cell(root, keys[1], lambda c: c.update(train_key="../../../../outside/pol"))
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    lib = StudyLibrary([root])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+        (s,) = c.get("/api/studies").json()["studies"]
+        reasons = {d["key"]: d["reason"] for d in s["damaged"]}
+        assert set(reasons) == set(keys[:2])
+        assert "train_key '../../outside/pol' is not a cell key" in reasons[keys[0]]
+        for k in keys[:2]:
+            r = c.post(f"/api/studies/rq2_pick_place/cells/{k}/episodes/0/open")
+            assert 400 <= r.status_code < 500 and "is damaged: cell.json: train_key" in r.json()["detail"], r.text
+        assert session.policy_names() == [] and session.episode_ids() == []
+
+
+def test_a_policy_folder_linked_outside_the_study_is_refused(tmp_path):
+    root, keys = _copy_rq2(tmp_path)
+    outside = tmp_path / "outside" / "pol"
+    shutil.copytree(REPO / "sample_data" / "policies" / "patch_mlp_act", outside)
+    cell = json.loads((root / "cells" / keys[2] / "cell.json").read_text())
+    (root / "train").mkdir()
+    (root / "train" / cell["train_key"]).symlink_to(outside, target_is_directory=True)
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    lib = StudyLibrary([root])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+        r = c.post(f"/api/studies/rq2_pick_place/cells/{keys[2]}/episodes/0/open")
+        assert r.status_code == 403, r.text
+        assert f"resolves to {outside}, outside {root}" in r.json()["detail"]
+        assert c.get(f"/api/studies/rq2_pick_place/cells/{keys[2]}/episodes").status_code == 403
+        assert session.policy_names() == [] and session.episode_ids() == []
+
+
+def test_a_study_folder_damaged_after_it_was_added_is_listed_with_the_error(tmp_path):
+    root, _ = _copy_rq2(tmp_path)
+    lib = StudyLibrary([root])
+    (root / "study.json").write_text("{broken")
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+        r = c.get("/api/studies")
+        assert r.status_code == 200
+        (s,) = r.json()["studies"]
+        assert s["name"] == "rq2_pick_place" and "holds no study" in s["error"]
+        r = c.get("/api/studies/rq2_pick_place")
+        assert r.status_code == 422 and "holds no study" in r.json()["detail"]
+
+
+def test_the_bundled_study_was_not_modified():
+    for key in json.loads((BUNDLED / "study.json").read_text())["cells"]:
+        cell = json.loads((BUNDLED / "cells" / key / "cell.json").read_text())
+        assert "eval" in cell and cell["train_key"].isalnum()

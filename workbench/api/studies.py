@@ -1,13 +1,16 @@
 """Study routes: registered study folders, their reports and plots, a cell's evaluation episodes,
 and opening one of them (the cell's policy + that episode, ready in the viewer).
 
-    GET  /api/studies                                        registered studies (name, task, cells)
+    GET  /api/studies                                        registered studies (name, task, cells, damaged)
     GET  /api/studies/{name}                                 the report (``stereopatch study report`` JSON)
     GET  /api/studies/{name}/plot.png                        its plots
     GET  /api/studies/{name}/cells/{key}/episodes            a cell's episodes: split, kind, outcome, failure
     POST /api/studies/{name}/cells/{key}/episodes/{index}/open   -> {policy, episode, rerun, outcome_matches}
 
 Study folders are given to ``workbench serve --study DIR`` (engine: ``workbench/studies.py``).
+A damaged cell never takes a study down: the list and the report name it under ``damaged`` with
+its reason and serve the other cells; the damaged cell's own routes answer 422 with that reason.
+A cell whose folder, policy or recording would resolve outside its study folder answers 403.
 """
 
 from __future__ import annotations
@@ -56,14 +59,14 @@ def plot(cfg: ConfigDep, name: str = Name) -> Response:
 
 
 @router.get("/api/studies/{name}/cells/{key}/episodes", response_model=CellEpisodesOut,
-            responses=responses(404, 422))
+            responses=responses(403, 404, 422))
 def cell_episodes(cfg: ConfigDep, name: str = Name, key: str = Key) -> JSONResponse:
     """A cell's evaluation episodes with outcome and failure class."""
     return ok(library(cfg).episodes(name, key))
 
 
 @router.post("/api/studies/{name}/cells/{key}/episodes/{index}/open", response_model=OpenedEpisodeOut,
-             responses=responses(400, 404, 422, 429))
+             responses=responses(400, 403, 404, 422, 429))
 def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str = Key,
                  index: int = Path(ge=0, le=1_000_000)) -> JSONResponse:
     """Register the cell's policy and this evaluation episode (recorded again if needed)."""

@@ -24,6 +24,11 @@ def _decode_png(data: bytes) -> np.ndarray:
     return BLANK if img is None else img[:, :, ::-1].copy()
 
 
+def _cell_text(x: object) -> str:
+    """Text read from a (possibly damaged) file, safe inside a markdown table cell."""
+    return str(x).replace("\\", "\\\\").replace("|", "\\|").replace("<", "&lt;").replace("\n", " ")
+
+
 class StudiesPanel(Panel):
     parts = frozenset()
 
@@ -75,8 +80,13 @@ class StudiesPanel(Panel):
             rows.append([c["name"], *rates])
         split = bool(rep["cells"]) and "seen" in rep["cells"][0]["splits"]
         header = ["cell", "seen", "held-out", "all"] if split else ["cell", "success"]
+        damaged = rep.get("damaged") or []
         text = (f"**{rep['name']}** ({rep['task']}): {len(rep['cells'])} finished, "
-                f"{len(rep['unfinished'])} unfinished\n\n" + (md_table(header, rows) if rows else ""))
+                f"{len(rep['unfinished'])} unfinished" + (f", {len(damaged)} damaged" if damaged else "") + "\n\n"
+                + (md_table(header, rows) if rows else ""))
+        if damaged:  # left out of the table; the reason says what to repair
+            text += "\n\n**Damaged cells** (left out):\n\n" + md_table(
+                ["cell", "reason"], [[_cell_text(d.get("name") or d["key"]), _cell_text(d["reason"])] for d in damaged])
         self.table.content = text
         self._keys = {c["name"]: c["key"] for c in rep["cells"]}
         self.cell.options = options(list(self._keys))
@@ -93,7 +103,11 @@ class StudiesPanel(Panel):
         if self.lib is None or key is None:
             self.listing.content = ""
             return
-        d = self.lib.episodes(self.study.value, key)
+        try:
+            d = self.lib.episodes(self.study.value, key)
+        except SessionError as e:
+            self.listing.content = f"**cannot read the cell:** {e}"
+            return
         rows = [[e["index"], e["seed"], e["split"] or "-", e["kind"] or "-",
                  "success" if e["success"] else e["failure"], "yes" if e["recorded"] else "no"]
                 for e in d["episodes"]]
