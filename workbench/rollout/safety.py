@@ -228,7 +228,7 @@ SOURCE_RE = re.compile(r"^[a-z][a-z0-9_.:-]{0,39}$")
 # button, the HTTP API, the headless CLI (Ctrl-C), the robot side (the bridge's dead-man, or its
 # own e-stop found latched when a run starts), the runner's watchdog
 SOURCES = ("viewer", "api", "cli", "bridge", "watchdog")
-CLEAR_HINT = "the robot is held; clear the e-stop before anything moves again"
+CLEAR_HINT = "nothing moves until it is cleared"
 
 
 def estop_text(state: dict[str, Any]) -> str:
