@@ -452,6 +452,8 @@ class LeRobotDataset:
             raise ImportFormatError(f"episode {e}: meta says {row['length']} frames, {path} holds {n}")
         ts = (table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
               if "timestamp" in table.column_names else np.arange(n) / self.fps)
+        if not np.isfinite(ts).all():
+            raise ImportFormatError(f"episode {e}: timestamps must be finite numbers", file=path, field="timestamp")
         tasks = row.get("tasks")
         if isinstance(tasks, list) and tasks:
             task = " | ".join(str(t) for t in tasks)
