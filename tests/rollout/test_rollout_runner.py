@@ -456,3 +456,34 @@ def test_a_run_obeys_the_latch_it_is_given_and_lets_go_of_it_when_it_ends():
     holds = len(env.holds)
     latch.trigger("api")  # the run is over: the latch is no longer wired to its env
     assert len(env.holds) == holds and r.state == "finished" and latch.is_set
+
+
+def test_a_robot_side_estop_found_at_start_latches_the_run_until_cleared():
+    from workbench.rollout.bridge import BridgeServer
+    from workbench.rollout.safety import EStop
+    from rollout_helpers import FakeDriver
+
+    drv = FakeDriver()
+    with BridgeServer(drv, deadman_s=5.0) as srv:
+        with BridgeEnv(srv.url) as env:
+            env.estop()  # someone hit the robot's e-stop; it outlives this connection
+        assert wait_for(lambda: srv.status()["controller"] is None, timeout=5)
+        latch = EStop()
+        with BridgeEnv(srv.url) as env:
+            assert env.welcome["latch"] == "estop"
+            r = Runner(env, ScriptController(lambda t, obs: [0.0, 0.0, 0.1, 0.0]),
+                       RunConfig(episodes=1, realtime=True, rate_hz=50.0, max_steps=20), latch=latch)
+            r.start()
+            try:
+                st = latch.state()
+                assert st["latched"] and st["source"] == "bridge" and "latched when the run started" in st["reason"]
+                assert wait_for(lambda: r.state == "estopped", timeout=5)
+                time.sleep(0.2)
+                assert drv.actions == [] and srv.status()["latch"] == "estop"
+                assert r.clear_estop(by="viewer")  # releases the robot side's e-stop too
+                assert wait_for(lambda: r.state == "paused", timeout=5) and srv.status()["latch"] is None
+                r.resume()
+                assert r.wait(30) and r.state == "finished" and r.error is None and len(drv.actions) == 20
+            finally:
+                r.stop()
+                r.wait(10)
