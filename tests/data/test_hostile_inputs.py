@@ -176,6 +176,13 @@ def _feature_shape(shape) -> Callable[[dict], dict]:
     return fn
 
 
+def _depth_info(finfo: dict) -> Callable[[dict], dict]:
+    def fn(info):
+        info["features"]["observation.images.top"]["info"] = finfo
+        return info
+    return fn
+
+
 def _truncate(rel: str) -> Callable[[Path], Path]:
     def build(d: Path) -> Path:
         make_lerobot(d)
@@ -264,6 +271,9 @@ CASES: dict[str, Case] = {
     "lerobot_template_unknown_field": Case("lerobot", _edit_info(_set("data_path", "data/{nope}.parquet")),
                                            "data_path: the template 'data/{nope}.parquet' cannot be filled",
                                            "info.json"),
+    "lerobot_depth_param_string": Case("lerobot", _edit_info(_depth_info({"is_depth_map": True, "video.depth_min": "x"})),
+                                       "features.observation.images.top.info.video.depth_min: expected a number",
+                                       "info.json"),
     # LeRobot: sizes, bounded from info.json and the headers before anything is decoded
     "lerobot_feature_20000px": Case("lerobot", _edit_info(_feature_shape([20000, 20000, 3])),
                                     f"exceeds the limit of {MAX_IMAGE_SIDE} pixels per side", "info.json"),

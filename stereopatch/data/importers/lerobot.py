@@ -362,6 +362,11 @@ class LeRobotDataset:
             check_frame_shape(list(hw) + [int(np.prod(shape)) // max(1, int(np.prod(hw)))], 4,
                               f"features.{k}.shape", file=info_path)
         self.depth_keys = [k for k in cams if is_depth_feature(self.features[k])]
+        for k in self.depth_keys:
+            try:
+                depth_params(self.features[k])
+            except ImportFormatError as e:
+                raise e.locate(file=info_path, prefix=f"features.{k}") from None
         colour = [k for k in cams if k not in self.depth_keys]
         for name, key in (("rgb_key", rgb_key), ("wrist_key", wrist_key), ("depth_key", depth_key)):
             if key is not None and key not in cams:
@@ -544,7 +549,7 @@ class LeRobotDataset:
                 v = 0
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ImportFormatError(f"episode {e}: expected a non-negative integer, got {v!r}",
-                                        field=f"{prefix}/{k}")
+                                        file=self.root / "meta" / "episodes", field=f"{prefix}/{k}")
             idx[k] = v
         try:
             return template.format(**idx, episode_chunk=idx["chunk_index"], episode_index=e, **extra)
