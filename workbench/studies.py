@@ -182,9 +182,9 @@ class StudyLibrary:
                          "milestones": e.get("milestones") or {}, "steps": e.get("steps"),
                          "recorded": (cdir / "episodes" / f"eval_{seed:06d}").is_dir()})
         policy = self._policy_dir(name, cell)
+        available = policy is not None and (policy / "config.json").is_file()
         return {"study": name, "cell": key, "name": cell["name"], "variant": cell["variant"], "head": cell["head"],
-                "coverage": cell["coverage"], "policy_available": policy is not None and (policy / "config.json").is_file(),
-                "episodes": rows}
+                "coverage": cell["coverage"], "policy_available": available, "episodes": rows}
 
     def open_episode(self, session, name: str, key: str, index: int) -> dict[str, Any]:
         """Register the cell's policy and evaluation episode ``index`` with ``session`` (recording the

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -187,3 +188,75 @@ def test_units_on_an_embedded_ray_equal_the_in_process_ones(setup, capsys, tmp_p
     for k in ua:
         np.testing.assert_allclose(ub[k]["result"]["frame_auc"]["depth"]["attention"],
                                    ua[k]["result"]["frame_auc"]["depth"]["attention"], atol=1e-6)
+
+
+def test_resume_redoes_units_whose_numbers_are_all_nan_or_do_not_fit_their_frames(setup, capsys, tmp_path):
+    out = tmp_path / "job"
+    rc, _, err = _study(capsys, setup, out)
+    assert rc == 0, err
+    first = _units(out)
+    for key, d in first.items():  # every unit a real run writes passes the check
+        probe, ep = key.split(":")
+        assert ps.check_unit(d, probe, ep) is None, key
+    # deletion ep_a: every curve NaN (null) and one frame's areas missing; depth-edit ep_b: all slopes NaN
+    a = json.loads(json.dumps(first["deletion:ep_a"]))
+    a["result"]["curves"] = {name: [None] * len(c) for name, c in a["result"]["curves"].items()}
+    (out / "units" / "deletion" / "ep_a.json").write_text(json.dumps(a))
+    b = json.loads(json.dumps(first["depth-edit:ep_b"]))
+    for f in b["result"]["frames"]:
+        f["slope"] = f["control_slope"] = float("nan")  # json writes NaN, as a torn float() would
+    (out / "units" / "depth-edit" / "ep_b.json").write_text(json.dumps(b))
+    c = json.loads(json.dumps(first["deletion:ep_c"]))
+    n = len(c["result"]["frames"])
+    c["result"]["frame_auc"]["depth"]["attention"] = c["result"]["frame_auc"]["depth"]["attention"][:-1]
+    (out / "units" / "deletion" / "ep_c.json").write_text(json.dumps(c))
+    rc, text, err = _study(capsys, setup, out, "--resume", "--json")
+    assert rc == 0, err
+    assert re.search(r"unit deletion:ep_a is corrupt \(depth (attention|random|saliency) curve: all NaN\): redoing it",
+                     err), err
+    assert "unit depth-edit:ep_b is corrupt (per-frame slopes: all NaN): redoing it" in err
+    assert f"unit deletion:ep_c is corrupt (depth attention areas: {n - 1} values for {n} frames)" in err
+    agg = json.loads(text)
+    assert sorted(agg["redone"]) == ["deletion:ep_a", "deletion:ep_c", "depth-edit:ep_b"] and agg["ran"] == 3
+    again = _units(out)
+    for key in ("deletion:ep_a", "deletion:ep_c", "depth-edit:ep_b"):  # redone: the same numbers as the first run
+        assert again[key]["result"] == first[key]["result"]
+    assert agg["deletion"]["curves"]["depth"]["attention"] == pytest.approx(
+        json.loads((out / "aggregate.json").read_text())["deletion"]["curves"]["depth"]["attention"])
+    assert all(v is not None for v in agg["deletion"]["curves"]["depth"]["attention"])
+
+
+def _unit(probe, result):
+    return {"unit": f"{probe}:e", "probe": probe, "episode": "e", "result": result}
+
+
+def _deletion(**over):
+    r = {"frames": [{}, {}, {}], "k": [1, 2],
+         "frame_auc": {"depth": {"attention": [0.1, 0.2, 0.3], "random": [0.1, None, 0.2]}},
+         "curves": {"attention": [0.1, 0.2], "random": [0.05, 0.1]}}
+    r.update(over)
+    return _unit("deletion", r)
+
+
+@pytest.mark.parametrize("unit, why", [
+    (_deletion(), None),
+    (_deletion(curves={"attention": [None, None], "random": [0.05, 0.1]}), "depth attention curve: all NaN"),
+    (_deletion(frame_auc={"depth": {"attention": [0.1, 0.2], "random": [0.1, 0.2, 0.3]}}),
+     "depth attention areas: 2 values for 3 frames"),
+    (_deletion(frame_auc={"depth": {"attention": [None, None, None], "random": [0.1, 0.2, 0.3]}}),
+     "depth attention areas: all NaN"),
+    (_deletion(frame_auc={"depth": {"attention": ["a", 0.2, 0.3], "random": [0.1, 0.2, 0.3]}}),
+     "depth attention areas: not numbers"),
+    (_deletion(curves={"attention": [0.1], "random": [0.05, 0.1]}),
+     "depth attention curve: 1 values for 2 deletion sizes"),
+    (_deletion(k=[]), "no deletion sizes k"),
+    (_deletion(frames=[]), "no frames"),
+    (_unit("depth-edit", {"frames": [{"slope": 0.5, "control_slope": None}, {"slope": None, "control_slope": 0.1}]}),
+     None),
+    (_unit("depth-edit", {"frames": [{"slope": None, "control_slope": 0.1}, {"slope": float("nan"),
+                                                                             "control_slope": 0.2}]}),
+     "per-frame slopes: all NaN"),
+    (_unit("depth-edit", {"frames": [{"slope": 0.1}]}), "no per-frame slopes"),
+])
+def test_check_unit_on_hand_made_units(unit, why):
+    assert ps.check_unit(unit, unit["probe"], "e") == why

@@ -11,8 +11,9 @@ A unit is one (probe, episode): the probe's batched pass over the episode's fram
 (``probes.run_depth_edit`` / ``probes.run_deletion`` on that episode alone). Every finished unit is
 written at once, atomically (temporary name, fsync, rename: ``stereopatch.study.cells.write_json``,
 as the study runner writes its markers), so a job killed at any moment loses only the units in
-flight. A re-run with ``--resume`` skips the finished units; a unit file that does not parse or
-does not hold the unit it is named for is reported and redone. The aggregate is always recomputed
+flight. A re-run with ``--resume`` skips the finished units; a unit file that does not parse, does
+not hold the unit it is named for, or whose numbers do not fit it (all NaN, fewer values than the
+frames it reports: :func:`check_unit`) is reported and redone. The aggregate is always recomputed
 from the unit files, so it never depends on which run computed which unit.
 
 Units run in this process (default) or, with ``--ray-address``, as Ray tasks (``local``: an
@@ -94,7 +95,10 @@ def run_unit(policy: Any, episode: Any, probe: str, options: dict[str, Any]) -> 
 
 
 def check_unit(d: Any, probe: str, episode: str) -> str | None:
-    """Why the stored unit ``d`` is not a finished (probe, episode) unit, or None when it is."""
+    """Why the stored unit ``d`` is not a finished (probe, episode) unit, or None when it is. Besides
+    its shape, its numbers must agree with it: one value per frame it reports, one curve point per
+    deletion size, and not all of a list NaN (``null``); a unit whose numbers are all NaN is damage
+    (a torn or hand-edited file), not a result, and is redone."""
     if not isinstance(d, dict):
         return "not a JSON object"
     if d.get("unit") != f"{probe}:{episode}" or d.get("probe") != probe or d.get("episode") != episode:
@@ -102,15 +106,54 @@ def check_unit(d: Any, probe: str, episode: str) -> str | None:
     r = d.get("result")
     if not isinstance(r, dict):
         return "no result"
+    fr = r.get("frames")
+    if not isinstance(fr, list) or not fr or not all(isinstance(f, dict) for f in fr):
+        return "no frames"
     if probe == "depth-edit":
-        fr = r.get("frames")
-        if not isinstance(fr, list) or not fr or not all(isinstance(f, dict) and "slope" in f and "control_slope" in f
-                                                         for f in fr):
+        if not all("slope" in f and "control_slope" in f for f in fr):
             return "no per-frame slopes"
-    else:
-        fa = r.get("frame_auc")
-        if not isinstance(fa, dict) or "depth" not in fa or not isinstance(r.get("curves"), dict):
-            return "no per-frame areas"
+        for key in ("slope", "control_slope"):
+            why = _numbers([f[key] for f in fr], len(fr), f"per-frame {key}s")
+            if why:
+                return why
+        return None
+    fa = r.get("frame_auc")
+    if not isinstance(fa, dict) or "depth" not in fa or not isinstance(r.get("curves"), dict):
+        return "no per-frame areas"
+    ks = r.get("k")
+    if not isinstance(ks, list) or not ks or not all(_is_int(k) and k >= 1 for k in ks):
+        return "no deletion sizes k"
+    for mod, ranks in fa.items():
+        if not isinstance(ranks, dict) or not ranks:
+            return f"no {mod} areas"
+        for name, vals in ranks.items():
+            why = _numbers(vals, len(fr), f"{mod} {name} areas")
+            if why:
+                return why
+        curves = r.get("curves" if mod == "depth" else f"{mod}_curves")
+        if not isinstance(curves, dict) or set(curves) != set(ranks):
+            return f"{mod} curves do not match its areas"
+        for name, c in curves.items():
+            why = _numbers(c, len(ks), f"{mod} {name} curve", "deletion sizes")
+            if why:
+                return why
+    return None
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _numbers(vals: Any, n: int, what: str, per: str = "frames") -> str | None:
+    """Why ``vals`` is not ``n`` numbers (``null`` allowed) with at least one finite, or None."""
+    if not isinstance(vals, list):
+        return f"{what}: not a list"
+    if len(vals) != n:
+        return f"{what}: {len(vals)} values for {n} {per}"
+    if any(v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))) for v in vals):
+        return f"{what}: not numbers"
+    if not any(v is not None and math.isfinite(v) for v in vals):
+        return f"{what}: all NaN"
     return None
 
 
