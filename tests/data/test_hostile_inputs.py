@@ -354,9 +354,8 @@ def test_hostile_case_refused_through_the_api(name, corpus, tmp_path):
     assert "\n" not in msg and ei.value.kind == case.kind, (msg, ei.value.kind)
     if case.fmt == "export":
         assert not out.exists() and not list(tmp_path.glob(".out.partial-*"))  # nothing half-written is left
-    else:  # no complete episode came out of a refused source
-        assert not any((p / "manifest.json").exists() and open_episode(p).complete
-                       for p in (out.iterdir() if out.exists() else ()))
+    else:  # a refused source leaves no episode folder, not even a half-written one
+        assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -24,7 +25,7 @@ import numpy as np
 
 from ...types import CameraModel
 from ...validation import DataError
-from ..episode_format import EpisodeError, EpisodeMeta, PathEscapeError
+from ..episode_format import EpisodeMeta, PathEscapeError
 from ..store import EpisodeWriter
 
 MAX_IMAGE_SIDE = 4096
@@ -127,7 +128,8 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
     ``cameras`` (from ``load_calibration``) calibrate the episodes and replace any calibration the
     source records (``source.calibration = "provided"``); without them the source's own cameras
     stay (``source.calibration`` as the importer set it), and with none the manifest records
-    ``camera None`` and ``source.calibration = "missing"``."""
+    ``camera None`` and ``source.calibration = "missing"``. A source refused while its frames
+    are written (an ImportFormatError) leaves no episode folder behind."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -147,6 +149,7 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
         if task:
             meta.task = task
         path = out / src.name
+        w = None
         try:
             with EpisodeWriter(path, meta, flush_every=flush_every, overwrite=overwrite) as w:
                 for frame in src.frames():
@@ -155,9 +158,11 @@ def write_sources(sources: Iterable[EpisodeSource], out: str | os.PathLike, *,
                     raise ImportFormatError(f"{src.name}: the source promised {src.length} frames "
                                             f"but {len(w)} were read")
                 w.close(src.outcome)
-        except PathEscapeError as e:
-            raise PathEscapeError(f"importing {src.name}: {e}") from e
         except DataError as e:  # ImportFormatError and the store's EpisodeError (FrameError, ...)
+            if w is not None:  # the folder this writer made: a refused source leaves no half episode
+                shutil.rmtree(path, ignore_errors=True)
+            if isinstance(e, PathEscapeError):
+                raise PathEscapeError(f"importing {src.name}: {e}") from e
             raise ImportFormatError(f"importing {src.name}: {e}", kind=e.kind) from e
         written.append(path)
         if progress is not None:
