@@ -218,6 +218,7 @@ def export_episodes(
                                  robot_type=robot_type, depth_min=depth_min, depth_max=depth_max,
                                  depth_shift=depth_shift, progress=step)
     except (DataError, OSError) as e:  # ExportError, the store's EpisodeError: one line, exit 2
+        bar.leave = False  # the error replaces the progress bar's line
         bar.close()
         print(f"stereopatch export: {_one_line(e)}", file=sys.stderr)
         return 2
