@@ -445,6 +445,8 @@ class RolloutRecordingOut(Out):
     interventions_by_rule: dict[str, int] = Field(default_factory=dict, description=(
         "steps changed or held, by the rule that fired: clip, workspace, step limit, non-finite action, "
         "stale observation, deadline, e-stop"))
+    clip_minor: Optional[int] = Field(None, description=(
+        "steps with a clip within the tolerance (1 % of the limit's range): applied, not an intervention"))
 
 
 class RolloutStatusOut(Out):
