@@ -17,6 +17,13 @@ creates or resumes a file (refusing one that belongs to another campaign, or one
 writing: it holds an exclusive ``flock``), ``read_results`` reads one back. Reading also accepts a
 summary JSON written before results files existed (an ``eval.json`` with a ``results`` list), and
 maps older split names (``held_out``) to the current ones.
+
+Paths in files are relative to the file that names them (``relative_path``), so a folder of results
+moves between machines and checkouts whole: the header's ``policy`` and ``record`` are written
+relative to the results file and read back resolved against it (``resolve_path``; absolute paths of
+older files are read as they are). Free text that may hold this machine's paths (logs, tracebacks)
+goes through ``scrub_paths`` before it is stored. In memory (``Results.campaign``, summaries) paths
+are absolute.
 """
 
 from __future__ import annotations
@@ -25,6 +32,9 @@ import datetime as _dt
 import fcntl
 import json
 import os
+import re
+import sys
+import sysconfig
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -35,6 +45,74 @@ FORMAT = "stereopatch-eval-results"
 VERSION = 1
 # what must agree for a results file to continue a campaign (``policy`` itself may move: its id counts)
 IDENTITY_KEYS = ("policy_id", "task", "seed", "episodes", "env", "schedule")
+
+
+# ----------------------------------------------------------------------------------------------
+# paths in files
+
+
+def relative_path(target: str | os.PathLike, file: str | os.PathLike) -> str:
+    """``target`` as ``file`` should name it: relative to the folder that holds ``file``, with ``/``
+    separators (absolute only where no relative path exists: another drive on Windows)."""
+    t, base = Path(target).resolve(), Path(file).resolve().parent
+    try:
+        return Path(os.path.relpath(t, base)).as_posix()
+    except ValueError:
+        return t.as_posix()
+
+
+def resolve_path(value: str | os.PathLike, file: str | os.PathLike) -> str:
+    """A path read from ``file``: relative ones against the folder that holds ``file``; absolute ones
+    (files written before paths were relative) as they are."""
+    p = Path(value)
+    if p.is_absolute():
+        return str(p)
+    return str((Path(file).resolve().parent / p).resolve())
+
+
+def _machine_prefixes() -> list[tuple[str, str]]:
+    """(prefix, placeholder): where this Python, its packages, this source tree and home live."""
+    paths = sysconfig.get_paths()
+    src = Path(__file__).resolve().parents[1]  # the folder that holds the stereopatch package
+    out = [(paths.get("purelib", ""), "<site-packages>"), (paths.get("platlib", ""), "<site-packages>"),
+           (str(src), "<src>"), (sys.prefix, "<python>"), (sys.base_prefix, "<python>"), (str(Path.home()), "~")]
+    return [(p.rstrip("/\\"), label) for p, label in out if len(p.rstrip("/\\")) > 1]
+
+
+def scrub_paths(text: str, bases: dict[str | os.PathLike, str] | None = None) -> str:
+    """``text`` without this machine's absolute paths: each folder in ``bases`` (folder -> what to
+    write instead, e.g. its path relative to the file the text goes into), then this Python's
+    packages (``<site-packages>``), its prefix (``<python>``), the source tree (``<src>``) and the
+    home folder (``~``), longest first, each only as whole path components. Idempotent."""
+    pairs = [(form.rstrip("/\\"), str(v)) for p, v in (bases or {}).items()
+             for form in {str(Path(p).resolve()), os.path.abspath(p)}]
+    for prefix, label in sorted(pairs + _machine_prefixes(), key=lambda x: -len(x[0])):
+        # followed by a separator, a quote, a space, a bracket, a comma or colon, or the end
+        text = re.sub(re.escape(prefix) + r"(?=[/\\\s'\")\],:]|$)", lambda _m, lab=label: lab, text)
+    return text
+
+
+CAMPAIGN_PATHS = ("policy", "record")  # the header's paths (``policy`` may also be ``expert``)
+
+
+def campaign_for_file(campaign: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
+    """A campaign header as ``file`` stores it: its paths relative to ``file``."""
+    out = dict(campaign)
+    for k in CAMPAIGN_PATHS:
+        v = out.get(k)
+        if isinstance(v, str) and v and not (k == "policy" and v == "expert"):
+            out[k] = relative_path(v, file)
+    return out
+
+
+def campaign_from_file(campaign: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
+    """A campaign header read from ``file``: its paths absolute again (``resolve_path``)."""
+    out = dict(campaign)
+    for k in CAMPAIGN_PATHS:
+        v = out.get(k)
+        if isinstance(v, str) and v and not (k == "policy" and v == "expert"):
+            out[k] = resolve_path(v, file)
+    return out
 
 
 class ResultsFileError(ValueError):
@@ -172,6 +250,8 @@ def read_results(path: str | os.PathLike) -> Results:
             dup += 1
             continue
         by_index[r.index] = r
+    if isinstance(header.get("campaign"), dict):
+        header = {**header, "campaign": campaign_from_file(header["campaign"], path)}
     return Results(path, header, [by_index[i] for i in sorted(by_index)], torn=torn, duplicates=dup)
 
 
@@ -180,7 +260,7 @@ def _from_summary(path: Path, s: dict[str, Any]) -> Results:
     for i, r in enumerate(eps):
         if r.index < 0:
             r.index = i
-    campaign = {k: s.get(k) for k in ("policy", "task", "seed")}
+    campaign = campaign_from_file({k: s.get(k) for k in ("policy", "task", "seed")}, path)
     campaign["episodes"] = int(s.get("episodes") or len(eps))
     if s.get("milestone_order"):
         campaign["milestone_order"] = list(s["milestone_order"])
@@ -224,7 +304,8 @@ class ResultsWriter:
             raise ResultsFileError(f"results file {self.path} is being written by another campaign right now") from None
         try:
             if os.fstat(self._f.fileno()).st_size == 0:
-                header = {"type": "campaign", "format": FORMAT, "version": VERSION, "campaign": campaign,
+                header = {"type": "campaign", "format": FORMAT, "version": VERSION,
+                          "campaign": campaign_for_file(campaign, self.path),
                           "info": {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                                    **(info or {})}}
                 self._write(json.dumps(jsonable(header, unknown="str"), allow_nan=False))

@@ -34,7 +34,8 @@ import tyro
 from . import __version__
 from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_rate, markdown_table,  # noqa: F401
                           report_title, summarize, wilson_interval)
-from .eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results  # noqa: F401
+from .eval_results import (EpisodeResult, ResultsFileError, ResultsWriter, read_results,  # noqa: F401
+                           relative_path)
 from .controllers import Controller, make_controller  # noqa: F401  (the one protocol and factory)
 from .jsonsafe import jsonable
 
@@ -264,12 +265,16 @@ def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Ex
     """Run the episodes of ``campaign`` the results file does not have yet, appending each one as it
     finishes; returns the summary computed from the file (``eval_report.campaign_summary``) plus
     this run's ``wall_s``, ``episodes_run``, ``episodes_resumed`` and ``episodes_per_min``."""
+    import torch
     from tqdm import tqdm
 
     executor = executor or SerialExecutor()
     t0 = time.perf_counter()
-    with ResultsWriter(results, campaign.identity(), resume=resume, fsync=fsync,
-                       info={"stereopatch": __version__}) as writer:
+    # what results are bit-identical under (docs/evaluation.md, "Reproducibility"): the kernel set
+    # of the process that opened the file (workers on this machine share it)
+    info = {"stereopatch": __version__, "torch": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    with ResultsWriter(results, campaign.identity(), resume=resume, fsync=fsync, info=info) as writer:
         done = len(writer.done)
         todo = [i for i in range(campaign.episodes) if i not in writer.done]
         wins = sum(r.success for r in writer.done.values())
@@ -324,11 +329,24 @@ def _write_atomic(path: str | os.PathLike, text: str) -> None:
     os.replace(tmp, path)
 
 
+def summary_for_file(summary: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
+    """The summary as ``file`` stores it: ``policy`` and ``results_file`` relative to ``file`` (a
+    reader resolves them against it: ``eval_results.resolve_path``)."""
+    out = dict(summary)
+    pol = out.get("policy")
+    if isinstance(pol, str) and pol and pol != "expert":
+        out["policy"] = relative_path(pol, file)
+    if out.get("results_file"):
+        out["results_file"] = relative_path(out["results_file"], file)
+    return out
+
+
 def write_report(summary: dict[str, Any], json_out: str | None = None, markdown: str | None = None) -> str:
-    """Write the summary JSON and/or the markdown table; returns the table."""
+    """Write the summary JSON (paths relative to it) and/or the markdown table; returns the table."""
     table = markdown_table(summary, title=report_title(summary))
     if json_out:
-        _write_atomic(json_out, json.dumps(jsonable(summary, unknown="str"), indent=2, allow_nan=False))
+        _write_atomic(json_out, json.dumps(jsonable(summary_for_file(summary, json_out), unknown="str"), indent=2,
+                                           allow_nan=False))
     if markdown:
         _write_atomic(markdown, table + "\n")
     return table

@@ -341,8 +341,12 @@ def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig,
             if main:
                 log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
     if main:
+        from .eval_results import relative_path
+
+        # the data folders relative to run.json: the run folder moves between machines whole
         (out_p / "run.json").write_text(json.dumps({
-            "policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc), "data": [str(d) for d in data],
+            "policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc),
+            "data": [relative_path(d, out_p / "run.json") for d in data],
             "train_episodes": len(train_eps), "val_episodes": len(val_eps), "device": str(dev),
             "processes": dist.world}, indent=1))
     loss_mod: torch.nn.Module = _LossModule(policy)

@@ -8,6 +8,11 @@ Study folder (``--out DIR``)::
     DIR/train/.feature_cache/      frozen-encoder features, shared by every training
     DIR/cells/<cell key>/          cell.json, state.json, eval.results.jsonl, eval.json, log.txt
 
+Paths in these files are relative to the file that names them (``eval.json``: ``policy`` is
+``../../train/<train key>``), and the logs name this machine's folders relative to themselves (the
+study folder) or by placeholder (``<src>``, ``<site-packages>``: ``eval_results.scrub_paths``), so a
+study folder reads the same on any machine it is copied to.
+
 A stage is finished when its marker file exists (written atomically as its last act), so any
 stage can be killed at any moment: collection keeps the demonstrations it had staged, training
 continues from its last checkpoint (``stereopatch train --resume``), evaluation continues from its
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import io
 import json
 import os
 import shutil
@@ -69,11 +75,38 @@ def stage_done(root: Path, cell: dict[str, Any], stage: str) -> bool:
     return marker.is_file()
 
 
+class _Scrubbed(io.TextIOBase):
+    """A log file that writes this machine's folders relative to itself (``scrub_paths``)."""
+
+    def __init__(self, f: Any, bases: dict[str, str]) -> None:
+        self._f, self._bases = f, bases
+
+    def write(self, s: str) -> int:
+        from ..eval_results import scrub_paths
+
+        self._f.write(scrub_paths(s, self._bases))
+        return len(s)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def writable(self) -> bool:
+        return True
+
+
 @contextlib.contextmanager
-def logged(log: Path, title: str) -> Iterator[None]:
-    """Send this stage's prints (and its traceback, if it raises) to ``log``."""
+def logged(log: Path, title: str, root: str | Path | None = None) -> Iterator[None]:
+    """Send this stage's prints (and its traceback, if it raises) to ``log``; the study folder
+    ``root`` is written relative to the log, other machine folders by placeholder."""
+    from ..eval_results import relative_path
+
     log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a", buffering=1) as f:
+    bases = {str(root): relative_path(root, log)} if root is not None else {}
+    with open(log, "a", buffering=1) as raw:
+        f = _Scrubbed(raw, bases)
         f.write(f"\n=== {title} ({time.strftime('%Y-%m-%d %H:%M:%S')}, pid {os.getpid()})\n")
         try:
             with contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
@@ -103,7 +136,7 @@ def collect_stage(cell: dict[str, Any], root: str | Path, progress: Progress | N
     kept_per, seed, kept = _staged(stage, int(col["seed"]))
     tried = 0
     total = sum(k for _, k in groups)
-    with logged(out.with_name(out.name + ".log"), f"collect {cell['task']} {cov['label']} ({kept} staged)"):
+    with logged(out.with_name(out.name + ".log"), f"collect {cell['task']} {cov['label']} ({kept} staged)", root):
         for options, want in groups:
             got = kept_per.get(json.dumps(options, sort_keys=True), 0)
             while got < want:
@@ -234,7 +267,8 @@ def _train_stage(cell: dict[str, Any], root: Path, out: Path, progress: Progress
         watcher.start()
     t0 = time.perf_counter()
     try:
-        with logged(cell_dir(root, cell) / "log.txt", f"train {cell['name']} ({'resume' if resume else 'new'})"):
+        with logged(cell_dir(root, cell) / "log.txt", f"train {cell['name']} ({'resume' if resume else 'new'})",
+                    root):
             rc = train_cli(data=[str(data_dir(root, cell))], out=str(out), preset=cell["preset"],
                            variant=cell["variant"], head=cell["head"], seed=int(cell["seed"]), resume=resume,
                            quiet=True, cache_dir=str(root / "train" / ".feature_cache"), **opts)
@@ -268,7 +302,7 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
                executor: Any = None) -> dict[str, Any]:
     """Closed-loop evaluation of the cell's policy; episodes append to ``eval.results.jsonl`` as
     they finish (a killed evaluation continues there), the summary goes to ``eval.json``."""
-    from ..evaluate import evaluate
+    from ..evaluate import evaluate, summary_for_file
 
     root = Path(root)
     cdir = cell_dir(root, cell)
@@ -287,7 +321,7 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
         watcher = threading.Thread(target=tail, daemon=True)
         watcher.start()
     try:
-        with logged(cdir / "log.txt", f"eval {cell['name']} ({n} episodes from seed {cell['eval']['seed']})"):
+        with logged(cdir / "log.txt", f"eval {cell['name']} ({n} episodes from seed {cell['eval']['seed']})", root):
             summary = evaluate(str(train_dir(root, cell)), cell["task"], n, seed=int(cell["eval"]["seed"]),
                                progress=False, env_kw={"preset": cell["preset"]}, results=str(results),
                                resume=results.is_file(), executor=executor)
@@ -296,7 +330,7 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
         if watcher:
             watcher.join()
     summary["cell"] = {k: cell[k] for k in ("key", "name", "variant", "head", "seed", "coverage", "task")}
-    write_json(cdir / "eval.json", summary)
+    write_json(cdir / "eval.json", summary_for_file(summary, cdir / "eval.json"))
     if progress:
         progress("eval", n, n)
     return summary

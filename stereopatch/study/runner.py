@@ -101,8 +101,13 @@ def _remote_fns():
 
 
 def cell_state(root: Path, cell: dict[str, Any]) -> dict[str, Any]:
-    st = C.read_json(C.cell_dir(root, cell) / "state.json", None) or {"status": "pending", "attempts": {},
-                                                                     "errors": []}
+    from ..eval_results import resolve_path
+
+    path = C.cell_dir(root, cell) / "state.json"
+    st = C.read_json(path, None) or {"status": "pending", "attempts": {}, "errors": []}
+    for err in st.get("errors") or []:  # the log each error names is relative to state.json
+        if isinstance(err, dict) and isinstance(err.get("log"), str) and err["log"]:
+            err["log"] = resolve_path(err["log"], path)
     if C.stage_done(root, cell, "eval"):
         st["status"] = "done"
     return st
@@ -127,8 +132,28 @@ def prepare(study: Study, out: str | Path, resume: bool) -> list[dict[str, Any]]
     return cells
 
 
+def state_for_file(st: dict[str, Any], path: Path, root: Path) -> dict[str, Any]:
+    """A cell's state as ``state.json`` stores it: each error's log relative to the file, its message
+    and traceback without this machine's folders (the study folder relative to the file)."""
+    from ..eval_results import relative_path, scrub_paths
+
+    bases = {str(root): relative_path(root, path)}
+    errors = []
+    for err in st.get("errors") or []:
+        if isinstance(err, dict):
+            err = dict(err)
+            if isinstance(err.get("log"), str) and err["log"]:
+                err["log"] = relative_path(err["log"], path)
+            for k in ("error", "traceback"):
+                if isinstance(err.get(k), str):
+                    err[k] = scrub_paths(err[k], bases)
+        errors.append(err)
+    return {**st, "errors": errors}
+
+
 def _save_state(root: Path, cell: dict[str, Any], st: dict[str, Any]) -> None:
-    C.write_json(C.cell_dir(root, cell) / "state.json", st)
+    path = C.cell_dir(root, cell) / "state.json"
+    C.write_json(path, state_for_file(st, path, Path(root)))
 
 
 # ----------------------------------------------------------------------------------------------

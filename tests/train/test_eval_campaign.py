@@ -37,7 +37,8 @@ def test_pick_place_cli_campaign_with_json_markdown_and_splits(tmp_path, capsys)
                     markdown=str(tmp_path / "pp.md"), quiet=True) == 0
     s = json.loads(out.read_text())
     res_file = tmp_path / "out" / "pp.results.jsonl"
-    assert s["results_file"] == str(res_file) and res_file.is_file()
+    # paths in the summary are relative to it (the folder moves whole)
+    assert s["results_file"] == "pp.results.jsonl" and res_file.is_file()
     assert s["policy"] == "expert" and s["task"] == "pick_place" and s["seed"] == SEED and s["complete"]
     rs = s["results"]
     assert [r["seed"] for r in rs] == [SEED + i for i in range(4)]
