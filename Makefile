@@ -19,9 +19,14 @@ test: setup-dev
 # simulator, golden files) under a second CPU kernel set (scripts/kernel_set.py: `default` where the
 # machine runs avx2/avx512 kernels, else avx2): a test that passes only on the kernels of the machine
 # that wrote its expectations fails here, not on a user's machine (docs/evaluation.md,
-# "Reproducibility"). About 6 minutes on a 2-core CPU.
-NUMERIC_TESTS = tests/policy tests/train tests/diagnostics tests/study tests/encoders tests/envs \
-	tests/core/test_compact_encoders.py tests/core/test_fusion.py tests/core/test_geometry.py
+# "Reproducibility"). Of the studies, the tests that compare numbers (Ray vs serial evaluation, replays,
+# reports, diagnostics), not the orchestration ones (kill, resume, locks: 8 more minutes). Measured
+# under ATEN_CPU_CAPABILITY=default on the shared 2-core CPU at load 4-6: policy 40 s, train 97 s,
+# diagnostics 86 s, encoders + envs + core 30 s, studies 260 s: under 10 minutes in all.
+NUMERIC_TESTS = tests/policy tests/train tests/diagnostics tests/encoders tests/envs \
+	tests/core/test_compact_encoders.py tests/core/test_fusion.py tests/core/test_geometry.py \
+	tests/study/test_positions.py tests/study/test_report.py tests/study/test_rq2_diagnostics.py \
+	tests/study/test_runner.py::test_ray_evaluation_equals_the_serial_one
 
 test-kernels: setup-dev
 	@$(MAKE) --no-print-directory test-kernels-only
