@@ -141,6 +141,11 @@ def study_status(out: str | Path) -> dict[str, Any]:
         if _is_int(ev.get("episodes"), 0) and _is_int(ev.get("successes"), 0):
             n, k = ev["episodes"], ev["successes"]
         errors = st.get("errors") if isinstance(st.get("errors"), list) else []
+        last = errors[-1] if errors else None
+        if isinstance(last, dict) and isinstance(last.get("log"), str) and last["log"]:
+            from ..eval_results import resolve_path  # state.json names its log relative to itself
+
+            last = {**last, "log": resolve_path(last["log"], C.cell_dir(root, c) / "state.json")}
         rows.append({"key": c["key"], "name": c["name"], "variant": c["variant"], "head": c["head"],
                      "coverage": c["coverage"]["label"], "seed": c["seed"], "status": status,
                      "collected": "data_key" in c and C.stage_done(root, c, "collect"),
@@ -148,7 +153,7 @@ def study_status(out: str | Path) -> dict[str, Any]:
                      "train_step": _last_step(C.train_dir(root, c) / "train_log.jsonl") if "train_key" in c else None,
                      "train_steps": int((c.get("train") or {}).get("steps", 0)), "eval_episodes": n,
                      "eval_total": C.eval_episodes(c), "eval_successes": k,
-                     "attempts": st.get("attempts", {}), "last_error": errors[-1] if errors else None})
+                     "attempts": st.get("attempts", {}), "last_error": last})
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -60,3 +61,7 @@ def test_features_then_training_reads_them(tmp_path, capsys):
     res = train(cfg, [str(EPISODES)], str(tmp_path / "run"), TrainConfig(steps=1, batch_size=4, val_fraction=0.0),
                 cache_dir=str(cache), progress=False)
     assert res["cache"]["hits"] == n_eps and res["cache"]["misses"] == 0
+    # the run folder names its data relative to its run.json (it moves between machines whole)
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["data"] == [os.path.relpath(EPISODES, tmp_path / "run")]
+    assert str(tmp_path) not in (tmp_path / "run" / "run.json").read_text()
