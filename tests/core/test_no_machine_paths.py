@@ -16,9 +16,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 SCANNED = ("sample_data", "docs")
 TEXT = {".json", ".jsonl", ".md", ".txt", ".toml", ".svg", ".csv", ".yaml", ".yml"}
-# an absolute path under a folder that only exists on some machine, not inside a URL or a word
-MACHINE_PATH = re.compile(r"(?<![\w.:/~<>$-])(/(?:root|home|tmp|work|Users|mnt|private/var|var/folders)/[^\s\"'`),\]]*)"
-                          r"|(?<![\w])([A-Za-z]:\\\\?[^\s\"']*)")
+# a path under a folder that only exists on some machine (not inside a URL, a word or a relative
+# path; the bare folder names, as this docstring writes them, are no path)
+MACHINE_PATH = re.compile(r"(?<![\w.:/~<>$-])/(?:root|home|tmp|work|Users|mnt|private/var|var/folders)/[^\s\"'`),\]]+"
+                          r"|(?<![\w])[A-Za-z]:\\{1,2}[^\s\"'`\\]+")
 
 
 def machine_paths(text: str) -> list[tuple[int, str]]:
@@ -36,7 +37,7 @@ def test_the_detector_finds_machine_paths_and_only_them():
     clean = ('{"policy": "../../train/abc", "results_file": "eval.results.jsonl"}\n'
              '  File "<src>/stereopatch/study/cells.py", File "<site-packages>/ray/worker.py"\n'
              "https://example.org/home/page ~/data/x sample_data/policies/stereopatch_act /api/studies/rq2 "
-             "`stereopatch eval --results runs/pp.results.jsonl` a:b ratio 3:1\n")
+             "`stereopatch eval --results runs/pp.results.jsonl` a:b ratio 3:1 (`/root/`, `/tmp/`, `C:\\`)\n")
     assert machine_paths(clean) == []
 
 
