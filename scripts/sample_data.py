@@ -144,6 +144,12 @@ def stage_policies(only: str | None) -> None:
         for f in POLICY_FILES:
             if (run / f).exists():
                 shutil.copy2(run / f, dst / f)
+        if (dst / "run.json").exists():  # it names its data relative to itself: rebase them to the copy
+            from stereopatch.eval_results import relative_path, resolve_path
+
+            r = json.loads((dst / "run.json").read_text())
+            r["data"] = [relative_path(resolve_path(d, run / "run.json"), dst / "run.json") for d in r.get("data", [])]
+            (dst / "run.json").write_text(json.dumps(r, indent=1))
         print(f"policies: {dst} ready")
 
 
