@@ -104,6 +104,10 @@ def encoder_weight_files(enc_cfg: Any) -> list[Path]:
         if not path or not p.is_file():
             raise FileNotFoundError(missing_weights_message(spec, path))
         return [p]
+    if enc_cfg.kind in ("dinov2s", "dinov2s_depth"):  # the extracted safetensors (made from the wheel if absent)
+        from .encoders.dinov2 import dinov2s_weights
+
+        return [dinov2s_weights(path)]
     return []
 
 
@@ -111,9 +115,10 @@ def _encoder_record(branch: str, enc_cfg: Any, module: Any) -> dict[str, Any]:
     rec = {"kind": enc_cfg.kind, "class": type(module).__name__, "out_dim": int(module.out_dim),
            "patch": int(module.patch), "n_prefix": int(module.n_prefix)}
     if enc_cfg.kind in REAL_ENCODERS:
-        rec["path"] = str(Path(enc_cfg.path).resolve())
+        files = encoder_weight_files(enc_cfg)
+        rec["path"] = str(Path(enc_cfg.path or files[0]).resolve())
         rec["files"] = {str(f.resolve()): {"sha256": sha256_file(f, cache=True), "bytes": f.stat().st_size}
-                        for f in encoder_weight_files(enc_cfg)}
+                        for f in files}
         rec["weights"] = "external"
     else:
         rec["seed"] = int(enc_cfg.seed)

@@ -35,7 +35,7 @@ from .validation import (DataError, check_bool, check_choice, check_int, check_m
 FORMAT = "stereopatch-policy"
 SCHEMA_VERSION = 1
 WEIGHTS, CONFIG, STATS = "model.safetensors", "config.json", "stats.json"
-REAL_ENCODERS = ("dinov3", "defm")
+REAL_ENCODERS = ("dinov3", "defm", "dinov2s", "dinov2s_depth")
 ENCODER_KINDS = ("compact_rgb", "compact_depth") + REAL_ENCODERS
 EMA_MODES = ("none", "separate", "merged")
 BRANCHES = ("rgb", "depth")
