@@ -319,11 +319,14 @@ class Session:
         candidates = [p] if p.is_absolute() else [r / p for r in self.data_roots]
         inside = False
         for c in candidates:
-            rc = c.resolve()
-            if any(rc == r or rc.is_relative_to(r) for r in self.data_roots):
-                inside = True
-                if rc.exists():
-                    return rc
+            try:
+                rc = c.resolve()
+                if any(rc == r or rc.is_relative_to(r) for r in self.data_roots):
+                    inside = True
+                    if rc.exists():
+                        return rc
+            except OSError as e:  # a name over the file system's limits (ENAMETOOLONG), a loop of links
+                raise SessionError(f"path {s[:200]!r} cannot be used: {e.strerror or e}") from None
         if not inside:
             raise PathNotAllowed(f"path {s!r} is outside the data roots ({self._roots_text()})")
         raise NotFound(f"path {s!r} does not exist under the data roots ({self._roots_text()})")
