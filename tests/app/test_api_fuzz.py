@@ -127,6 +127,8 @@ def api_schema(served):
                                    for t in b["frames"][:3]]
             if path == "/api/rollout/start":
                 b["episodes"], b["max_steps"], b["rate"] = 1, 3, 0
+                # an estop case drawn earlier leaves the server's e-stop latched, which refuses every start (409)
+                httpx.post(served.api + "/api/rollout/clear_estop", timeout=30)
         return case
 
     return schema
