@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import fcntl
+import functools
 import json
 import os
 import re
@@ -70,13 +71,14 @@ def resolve_path(value: str | os.PathLike, file: str | os.PathLike) -> str:
     return str((Path(file).resolve().parent / p).resolve())
 
 
-def _machine_prefixes() -> list[tuple[str, str]]:
+@functools.lru_cache(maxsize=1)
+def _machine_prefixes() -> tuple[tuple[str, str], ...]:
     """(prefix, placeholder): where this Python, its packages, this source tree and home live."""
     paths = sysconfig.get_paths()
     src = Path(__file__).resolve().parents[1]  # the folder that holds the stereopatch package
     out = [(paths.get("purelib", ""), "<site-packages>"), (paths.get("platlib", ""), "<site-packages>"),
            (str(src), "<src>"), (sys.prefix, "<python>"), (sys.base_prefix, "<python>"), (str(Path.home()), "~")]
-    return [(p.rstrip("/\\"), label) for p, label in out if len(p.rstrip("/\\")) > 1]
+    return tuple((p.rstrip("/\\"), label) for p, label in out if len(p.rstrip("/\\")) > 1)
 
 
 def scrub_paths(text: str, bases: dict[str | os.PathLike, str] | None = None) -> str:
@@ -86,7 +88,7 @@ def scrub_paths(text: str, bases: dict[str | os.PathLike, str] | None = None) ->
     home folder (``~``), longest first, each only as whole path components. Idempotent."""
     pairs = [(form.rstrip("/\\"), str(v)) for p, v in (bases or {}).items()
              for form in {str(Path(p).resolve()), os.path.abspath(p)}]
-    for prefix, label in sorted(pairs + _machine_prefixes(), key=lambda x: -len(x[0])):
+    for prefix, label in sorted(pairs + list(_machine_prefixes()), key=lambda x: -len(x[0])):
         # followed by a separator, a quote, a space, a bracket, a comma or colon, or the end
         text = re.sub(re.escape(prefix) + r"(?=[/\\\s'\")\],:]|$)", lambda _m, lab=label: lab, text)
     return text
