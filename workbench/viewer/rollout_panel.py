@@ -357,8 +357,8 @@ class RolloutPanel:
                  f"inference p95 {_f(s.get('inference_ms_p95'))} ms",
                  "interventions: " + _rules(s.get("interventions_by_rule") or {})
                  + (f" · last at step {self._last_iv[0]}: {', '.join(self._last_iv[1])}" if self._last_iv else "")
-                 + (f" · minor clips (within tolerance, applied, not counted): {s['clip_minor']} steps"
-                    if s.get("clip_minor") else "")]
+                 + (f" · minor clips (within tolerance: applied, not interventions): "
+                    f"{_rules(s.get('clip_minor_by_rule') or {})}" if s.get("clip_minor") else "")]
         if est.get("latched"):
             lines.insert(0, estop_line(est))
         done = st.get("results") or []
