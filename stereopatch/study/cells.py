@@ -88,7 +88,8 @@ class _Scrubbed(io.TextIOBase):
         return len(s)
 
     def flush(self) -> None:
-        self._f.flush()
+        if not self._f.closed:  # also called when this wrapper is collected, after the file closed
+            self._f.flush()
 
     def fileno(self) -> int:
         return self._f.fileno()
