@@ -248,3 +248,31 @@ def test_the_bundled_study_was_not_modified():
     for key in json.loads((BUNDLED / "study.json").read_text())["cells"]:
         cell = json.loads((BUNDLED / "cells" / key / "cell.json").read_text())
         assert "eval" in cell and cell["train_key"].isalnum()
+
+
+@pytest.mark.slow
+def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_path):
+    """``workbench serve --study DIR`` on a copy with a damaged cell: the server starts, the API
+    lists the cell with its reason, and the viewer's Studies panel shows it beside the table."""
+    import asyncio
+
+    import httpx
+    from servers import Served
+
+    from workbench.viewer.wsclient import HeadlessViewer
+
+    root, keys = _copy_rq2(tmp_path)
+    cell = _edit_cell(root, keys[0], lambda c: c.pop("eval"))
+    pols = app_data["policies"]
+    with Served(["--policy", str(pols / "tiny_sp"), "--episodes", str(app_data["stack"]), "--no-warm",
+                 "--study", str(root)]) as s:
+        r = httpx.get(s.api + "/api/studies", timeout=60)
+        assert r.status_code == 200 and r.json()["studies"][0]["damaged"][0]["key"] == keys[0]
+
+        async def run() -> None:
+            async with HeadlessViewer(f"ws://127.0.0.1:{s.info['viewer_port']}") as v:
+                await v.wait_markdown("14 finished, 0 unfinished, 1 damaged", timeout=120)
+                assert v.has_markdown("**Damaged cells** (left out)")
+                assert v.has_markdown(f"| {cell['name']} | cell.json: missing 'eval' (a table) |")
+
+        asyncio.run(run())
