@@ -7,7 +7,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -224,8 +224,16 @@ def _connect(url: str) -> RawBridge:
     return box["c"]
 
 
+_MOVES = [{"type": "step", "id": i, "action": np.full(4, 0.015625 * (i + 1), np.float32)} for i in range(4)]
+
+
 @settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(reset_first=st.booleans(), frames=st.lists(_frames, min_size=1, max_size=4))
+# valid moves among the junk whatever hypothesis draws (how many it draws itself varies from run to run)
+@example(reset_first=True, frames=_MOVES)
+@example(reset_first=True, frames=[_MOVES[0], {"type": "nope", "id": 9}, _MOVES[1], {"type": "stop", "id": 10}])
+@example(reset_first=True, frames=[_MOVES[2], {"type": "step", "id": 11, "action": np.zeros(4)}, _MOVES[3]])
+@example(reset_first=True, frames=_MOVES[::-1])
 def test_fuzzed_frames_are_answered_and_only_valid_actions_move_the_robot(fuzz_server, reset_first, frames):
     from websockets.exceptions import ConnectionClosed
 
