@@ -349,7 +349,7 @@ def test_ctrl_c_in_the_cli_latches_the_estop_and_records_it(tmp_path):
     out = tmp_path / "rec"
     proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "rollout", "--policy", "expert", "--env",
                              "sim:stack_extract", "--episodes", "3", "--seed", "8", "--record", str(out), "--json",
-                             "--flush-every", "2", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                             "--flush-every", "2", "--quiet", "--rate", "5"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         def frames() -> int:
