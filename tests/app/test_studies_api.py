@@ -276,3 +276,19 @@ def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_p
                 assert v.has_markdown(f"| {cell['name']} | cell.json: missing 'eval' (a table) |")
 
         asyncio.run(run())
+
+
+def test_a_training_that_saves_no_policy_is_not_marked_done(study_dir, tmp_path):
+    """A cell whose training ends without a policy (steps = -5 slipped past the spec: written by
+    hand or by an older version) fails its attempt instead of writing done.json, so --resume
+    trains it again rather than evaluating a policy that is not there."""
+    root, cells = study_dir
+    cell = json.loads(json.dumps(cells[1]))
+    cell["train"]["steps"] = -5
+    shutil.copytree(C.data_dir(root, cell), C.data_dir(tmp_path, cell))
+    with pytest.raises(RuntimeError, match="stereopatch train finished without a policy in .* \\(no ") as e:
+        C.train_stage(cell, tmp_path)
+    missing = str(e.value).rsplit("(no ", 1)[1].rstrip(")").split(", ")
+    assert missing and all(not (C.train_dir(tmp_path, cell) / f).exists() for f in missing)
+    assert not (C.train_dir(tmp_path, cell) / "done.json").exists()
+    assert not C.stage_done(tmp_path, cell, "train")
