@@ -35,7 +35,8 @@ class BridgeProcess:
 
     Without ``--token``/``--token-file``/``--no-token`` the bridge generates its token: it writes
     it under a private runtime folder of this handle (``XDG_RUNTIME_DIR``), and ``token`` /
-    ``token_file`` are what it printed; ``printed`` holds its stdout up to the serving line."""
+    ``token_file`` are what it printed; ``printed`` holds its stdout up to the serving line (and
+    the token file's line after it)."""
 
     def __init__(self, *args: str, timeout: float = 60.0, log: Path | None = None, env: dict | None = None):
         self.log = log
@@ -70,9 +71,13 @@ class BridgeProcess:
             r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
             if r:
                 buf += os.read(self.proc.stdout.fileno(), 4096)
-                for line in buf.decode(errors="replace").splitlines():
+                text = buf.decode(errors="replace")
+                lines = text.splitlines() if text.endswith("\n") else text.splitlines()[:-1]  # whole lines only
+                for line in lines:
                     if "serving" in line and "ws://" in line:
-                        self.printed = buf.decode(errors="replace")
+                        if "(generated" in line and not any(ln.startswith("bridge: token in ") for ln in lines):
+                            break  # the token file's line follows the serving line
+                        self.printed = text
                         return line.split(" on ", 1)[1].split()[0]
         self.stop()
         raise TimeoutError(f"bridge did not start within {timeout} s: {buf!r}")

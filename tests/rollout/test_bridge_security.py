@@ -146,7 +146,9 @@ def test_the_generated_token_file_is_private_printed_read_by_clients_and_removed
         assert bp.token_file == path and path.is_file()
         assert stat.S_IMODE(path.stat().st_mode) == 0o600
         assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
-        assert f"bridge: token in {path} (mode 0600" in bp.printed and bp.token not in bp.printed
+        lines = bp.printed.splitlines()
+        assert "serving fake on ws://" in lines[0] and "token required (generated)" in lines[0]  # URL line first
+        assert lines[1].startswith(f"bridge: token in {path} (mode 0600") and bp.token not in bp.printed
         assert len(bp.token) >= 24
         # a client on this machine finds it by itself (same runtime folder): BridgeEnv and `workbench rollout`
         monkeypatch.setenv("XDG_RUNTIME_DIR", bp._rundir)

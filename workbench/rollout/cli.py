@@ -195,9 +195,10 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
 
     A token is required by default: without ``--token`` / ``--token-file`` /
     ``$WORKBENCH_BRIDGE_TOKEN`` one is generated and written to a 0600 file whose path is printed
-    (``bridge: token in PATH``; clients on this machine read it from there by themselves), removed
-    when the bridge stops. The WebSocket upgrade is refused to web pages (an ``Origin`` that is not
-    the bridge's own, ``Origin: null``) and to foreign ``Host`` names (DNS rebinding).
+    after the serving line (``bridge: token in PATH``; clients on this machine read it from there by
+    themselves), removed when the bridge stops. The WebSocket upgrade is refused to web pages (an
+    ``Origin`` that is not the bridge's own, ``Origin: null``) and to foreign ``Host`` names (DNS
+    rebinding).
 
     Prints ``bridge: serving DRIVER on ws://HOST:PORT`` once it listens (``--port 0`` picks a free
     port). Ctrl-C / SIGTERM stop the robot and the server.
@@ -248,6 +249,7 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
             else:
                 token = new_token()
                 written_to = write_token_file(path, token)
+                source = f"generated into {path}"
         except (ValueError, OSError) as e:
             raise SystemExit(f"bridge: {e}") from None
     elif env_token:
@@ -279,12 +281,13 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
                 ephemeral = written_to = write_token_file(default_token_path(server.port), token)
             except OSError as e:
                 raise SystemExit(f"bridge: cannot write the token file: {e}") from None
-        if written_to is not None:
-            print(f"bridge: token in {written_to} (mode 0600; clients on this machine read it from there, "
-                  f"others need --token-file or {TOKEN_ENV})", flush=True)
         how = "off (--no-token: any local process may drive the robot)" if token is None else f"required ({source})"
+        # the serving line first (scripts read the URL from it), then where the token is
         print(f"bridge: serving {server.driver_name} on {server.url} (dead-man {deadman_ms:.0f} ms, "
               f"token {how})", flush=True)
+        if written_to is not None:
+            print(f"bridge: token in {written_to} (mode 0600; local clients read it from there, elsewhere pass "
+                  f"--token-file or set {TOKEN_ENV})", flush=True)
         while not stop.wait(0.2):
             pass
     finally:
