@@ -224,6 +224,19 @@ def test_the_server_class_checks_origin_too_and_names_can_be_allowed(monkeypatch
         assert upgrade(srv.url, [("Host", f"robot.lab:{port}"), ("Origin", "http://evil.example")])[0] == 403
         with BridgeEnv(f"ws://localhost:{port}", "in-process-token") as env:  # localhost: always allowed
             env.reset()
+        # a client that reaches it by a name not allowed hears why (and what to do), not "no bridge"
+        name_url = f"ws://name.invalid:{port}"
+        import websockets.sync.client as wsc
+
+        real = wsc.connect  # the name resolves nowhere: the real client, its socket opened to 127.0.0.1
+        monkeypatch.setattr(wsc, "connect", lambda uri, **kw: real(
+            uri, sock=socket.create_connection(("127.0.0.1", port), timeout=5), **kw))
+        with pytest.raises(BridgeRefused) as e:
+            BridgeEnv(name_url, "in-process-token")
+        assert e.value.code == "host" and "--allow-host name.invalid" in str(e.value)
+        with BridgeEnv(f"ws://robot.lab:{port}", "in-process-token") as env:  # the allowed name
+            env.reset()
+        monkeypatch.setattr(wsc, "connect", real)
         with pytest.raises(BridgeRefused):
             BridgeEnv(srv.url)  # no token given, none in the environment or a file: refused
     with BridgeServer(FakeDriver()) as srv:  # the class without a token (the command's --no-token)

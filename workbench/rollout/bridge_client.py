@@ -81,6 +81,18 @@ class BridgeCancelled(BridgeRequestError):
 _ERRORS = {"held": BridgeHeld, "cancelled": BridgeCancelled}
 
 
+def _upgrade_refusal(e: Exception) -> tuple[str, str] | None:
+    """(code, message) when ``e`` is a bridge refusing the WebSocket upgrade (HTTP 400: ``host``,
+    403: ``origin``; the body starts ``robot bridge: ``), else None (anything else reads as no bridge)."""
+    resp = getattr(e, "response", None)
+    body = getattr(resp, "body", None) or b""
+    status = getattr(resp, "status_code", None)
+    if status in (400, 403) and body.startswith(b"robot bridge: "):
+        text = body.decode("utf-8", "replace").strip()[len("robot bridge: "):][:300]
+        return ("host" if status == 400 else "origin"), text
+    return None
+
+
 class _Waiter:
     __slots__ = ("event", "reply")
 
@@ -126,6 +138,9 @@ class BridgeEnv:
             self._ws = connect(url, compression=None, max_size=self.max_frame_bytes, open_timeout=open_timeout_s,
                                close_timeout=1.0, ping_interval=None, proxy=None, user_agent_header=None)
         except Exception as e:  # refused, timed out, not WebSocket, closed mid-handshake, ...: all alike
+            refusal = _upgrade_refusal(e)
+            if refusal is not None:  # a bridge's own refusal of the upgrade (Host not allowed, ...)
+                raise BridgeRefused(*refusal) from None
             raise BridgeUnreachable(url, f"connect: {type(e).__name__}: {e}") from None
         self._send_lock = threading.Lock()
         self._waiters: dict[int, _Waiter] = {}
