@@ -43,7 +43,7 @@ from .. import imaging
 from .panel import BLANK, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
 
 ENVS = ("sim:stack_extract", "sim:pick_place", "bridge")
 MAX_FPS = 10.0
@@ -89,7 +89,7 @@ def _polyline(p: np.ndarray) -> np.ndarray:
 class RolloutPanel:
     """The Rollout tab of one client (not a frame-driven Panel: it has its own draw thread)."""
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         self.v = v
         self.svc = service_for(v.session)
         self.svc.on_change(id(v.app), v.app.refresh_all)  # recorded episodes -> everyone's episode list

@@ -13,7 +13,7 @@ from ..errors import SessionError
 from .panel import BLANK, NONE, Panel, md_table, options
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
@@ -32,7 +32,7 @@ def _cell_text(x: object) -> str:
 class StudiesPanel(Panel):
     parts = frozenset()
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.lib = getattr(v.app, "studies", None)
@@ -135,5 +135,5 @@ class StudiesPanel(Panel):
         self.msg.content = (f"opened **{out['episode']}** with policy **{out['policy']}** ({how}{same}); "
                             "see the Attention, Swaps and Support tabs")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:  # no per-frame drawing
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:  # no per-frame drawing
         pass
