@@ -140,6 +140,7 @@ def eval_figures(ckpt: Path, steps: int) -> dict:
     finally:
         env.close()
     return {"eval_steps_per_s": round(steps / wall, 2), "eval_steps": steps, "eval_task": "stack_extract",
+            "eval_policy": "the cached training run's checkpoint (a few steps from a fresh policy: untrained)",
             "eval_control_hz": float(env.spec.control_hz)}
 
 

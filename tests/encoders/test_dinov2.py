@@ -185,6 +185,7 @@ def test_inverse_depth_colouring_follows_its_definition():
     assert torch.all(none == 0)
 
 
+@pytest.mark.slow
 @needs_wheel
 def test_pretrained_presets_build_run_and_round_trip_a_checkpoint(wcache, frames, tmp_path):
     from stereopatch.checkpoint import load_policy, save_policy
