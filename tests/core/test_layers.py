@@ -1,11 +1,13 @@
 """Imports run downward only: the layers of docs/architecture.md, checked on the source text.
 
 Every module of ``stereopatch/`` and ``workbench/`` is parsed (nothing is imported); every import
-statement in it counts, at module level or inside a function, except those under
-``if TYPE_CHECKING:`` (annotations only, never executed). A module may import modules of its own
+statement in it counts, at module level or inside a function. A module may import modules of its own
 component, of its own layer's shared foundations, and of any lower layer; never upward, never a
-sibling component of the same layer. The visualisation and web libraries each stay in their one
-place. The tables below are the rules; docs/architecture.md explains them in prose.
+sibling component of the same layer. Imports under ``if TYPE_CHECKING:`` (annotations only, never
+executed) are exempt from the layer rule (an engine may name the Session it is handed) but not from
+the cycle rule: no two modules may depend on each other, not even through their type hints. The
+visualisation and web libraries each stay in their one place. The tables below are the rules;
+docs/architecture.md explains them in prose, and scripts/code_metrics.py reports the same figures.
 """
 
 from __future__ import annotations
@@ -85,32 +87,40 @@ def _is_type_checking(test: ast.expr) -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def _imports(path: Path) -> list[tuple[int, str]]:
-    """``(line, imported module)`` of every executed import in ``path`` (relative ones resolved;
-    ``from pkg import name`` counts as ``pkg.name``: the name may be a submodule)."""
+def _all_imports(path: Path) -> list[tuple[int, str, bool]]:
+    """``(line, imported module, type_only)`` of every import in ``path`` (relative ones resolved;
+    ``from pkg import name`` counts as ``pkg.name``: the name may be a submodule); ``type_only`` marks
+    the ones under ``if TYPE_CHECKING:``."""
     name = ".".join(path.relative_to(_root_of(path)).with_suffix("").parts).removesuffix(".__init__")
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    out: list[tuple[int, str]] = []
+    out: list[tuple[int, str, bool]] = []
 
-    def visit(node: ast.AST) -> None:
+    def visit(node: ast.AST, type_only: bool) -> None:
         if isinstance(node, ast.If) and _is_type_checking(node.test):
+            for child in node.body:
+                visit(child, True)
             for child in node.orelse:
-                visit(child)
+                visit(child, type_only)
             return
         if isinstance(node, ast.Import):
-            out.extend((node.lineno, a.name) for a in node.names)
+            out.extend((node.lineno, a.name, type_only) for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[: len(package.split(".")) - node.level + 1]
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            out.extend((node.lineno, f"{mod}.{a.name}") for a in node.names)
+            out.extend((node.lineno, f"{mod}.{a.name}", type_only) for a in node.names)
         for child in ast.iter_child_nodes(node):
-            visit(child)
+            visit(child, type_only)
 
-    visit(ast.parse(path.read_text(), filename=str(path)))
+    visit(ast.parse(path.read_text(), filename=str(path)), False)
     return out
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """``(line, imported module)`` of every executed import in ``path`` (not those under TYPE_CHECKING)."""
+    return [(line, mod) for line, mod, type_only in _all_imports(path) if not type_only]
 
 
 def _root_of(path: Path) -> Path:
@@ -189,35 +199,81 @@ def test_imports_run_downward_only():
     assert not bad, "imports against the layers (see docs/architecture.md):\n" + "\n".join(bad)
 
 
-def test_no_import_cycles():
-    """Module-level or lazy, an import cycle between two of our modules hides a missing layer."""
-    graph: dict[str, set[str]] = {}
+def import_edges(type_only: bool = True) -> dict[tuple[str, str], list[str]]:
+    """Our module -> our module imports, each with its places (``file:line``, `` (type-only)`` where
+    it is under TYPE_CHECKING); ``type_only=False`` leaves those out. A package importing its own
+    submodules (to re-export them) is no edge: the package is their common parent, not a peer."""
+    edges: dict[tuple[str, str], list[str]] = {}
     for path in _sources():
         me = _module_name(path)
-        graph[me] = {t for _, imp in _imports(path) if imp.split(".")[0] in OURS
-                     for t in [_known(imp)] if t != me and t in _all_modules()}
-    # a package importing its own submodules (to re-export them) is not a cycle with them
-    for me, targets in graph.items():
-        graph[me] = {t for t in targets if not t.startswith(me + ".")}
-    cycles = []
-    state: dict[str, int] = {}
-    stack: list[str] = []
+        for line, imp, annotation in _all_imports(path):
+            if imp.split(".")[0] not in OURS or (annotation and not type_only):
+                continue
+            target = _known(imp)
+            if target == me or target not in _all_modules() or target.startswith(me + "."):
+                continue
+            where = f"{path.relative_to(ROOT)}:{line}" + (" (type-only)" if annotation else "")
+            places = edges.setdefault((me, target), [])
+            if where not in places:
+                places.append(where)
+    return edges
 
-    def dfs(m: str) -> None:
-        state[m] = 1
+
+def import_circles(type_only: bool = True) -> list[list[str]]:
+    """The import circles: each a set of two or more modules every one of which imports every other,
+    directly or through the rest (a strongly connected component of :func:`import_edges`), sorted."""
+    graph: dict[str, set[str]] = {m: set() for m in _all_modules()}
+    for a, b in import_edges(type_only):
+        graph[a].add(b)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+
+    def strongconnect(m: str) -> None:  # Tarjan's algorithm
+        index[m] = low[m] = len(index)
         stack.append(m)
-        for t in sorted(graph.get(m, ())):
-            if state.get(t) == 1:
-                cycles.append(" -> ".join(stack[stack.index(t):] + [t]))
-            elif t not in state:
-                dfs(t)
-        stack.pop()
-        state[m] = 2
+        on_stack.add(m)
+        for t in sorted(graph[m]):
+            if t not in index:
+                strongconnect(t)
+                low[m] = min(low[m], low[t])
+            elif t in on_stack:
+                low[m] = min(low[m], index[t])
+        if low[m] == index[m]:
+            comp = []
+            while True:
+                t = stack.pop()
+                on_stack.discard(t)
+                comp.append(t)
+                if t == m:
+                    break
+            if len(comp) > 1:
+                circles.append(sorted(comp))
 
     for m in sorted(graph):
-        if m not in state:
-            dfs(m)
-    assert not cycles, "import cycles:\n" + "\n".join(cycles)
+        if m not in index:
+            strongconnect(m)
+    return sorted(circles)
+
+
+def describe_circles(type_only: bool = True) -> list[str]:
+    """One paragraph per circle: its modules and the imports between them, with their places."""
+    edges = import_edges(type_only)
+    out = []
+    for circle in import_circles(type_only):
+        inside = set(circle)
+        lines = [f"  {a} -> {b}: {', '.join(w)}" for (a, b), w in sorted(edges.items()) if a in inside and b in inside]
+        out.append(f"{len(circle)} modules: {', '.join(circle)}\n" + "\n".join(lines))
+    return out
+
+
+def test_no_import_cycles():
+    """Module-level, lazy or type-only, an import cycle between our modules hides a missing layer (or,
+    for type hints, a module typed against the whole of another that depends on it)."""
+    circles = describe_circles(type_only=True)
+    assert not circles, "import cycles (type-only imports count):\n" + "\n".join(circles)
 
 
 @pytest.mark.parametrize("library", sorted(CONFINED))
@@ -258,3 +314,32 @@ def test_the_checker_sees_upward_imports(tmp_path, monkeypatch):
     assert "workbench.record -> workbench.session" not in text  # annotation-only import
     assert "workbench.session -> workbench.diagnostics.engine" not in text  # downward
     assert len(bad) == 3, text
+
+
+def test_the_checker_sees_type_only_circles(tmp_path, monkeypatch):
+    """A circle closed only by a TYPE_CHECKING import is a circle; a package importing its submodule
+    is not; a chain is not."""
+    pkg = tmp_path / "workbench"
+    (pkg / "viewer").mkdir(parents=True)
+    (tmp_path / "stereopatch").mkdir()
+    (tmp_path / "stereopatch" / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "viewer" / "__init__.py").write_text("from . import app\n")
+    (pkg / "viewer" / "app.py").write_text("from . import panel\n")
+    (pkg / "viewer" / "panel.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                             "    from .app import ClientViewer\n")
+    (pkg / "viewer" / "context.py").write_text("from .state import ViewState\n")
+    (pkg / "viewer" / "state.py").write_text("")
+    monkeypatch.setattr(f"{__name__}.ROOT", tmp_path)
+    _MODULES.clear()
+    _all_imports.cache_clear()
+    try:
+        with_types = import_circles(type_only=True)
+        executed = import_circles(type_only=False)
+        text = "\n".join(describe_circles(type_only=True))
+    finally:
+        _MODULES.clear()
+        _all_imports.cache_clear()
+    assert with_types == [["workbench.viewer.app", "workbench.viewer.panel"]], with_types
+    assert executed == []
+    assert "workbench/viewer/panel.py:3 (type-only)" in text, text

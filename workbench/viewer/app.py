@@ -41,7 +41,8 @@ POPOUT = " (pop-out)"  # the tab name of a pop-out window ends with this
 
 
 class ClientViewer:
-    """The GUI, scene and render thread of one connected client."""
+    """The GUI, scene and render thread of one connected client; to its panels, a
+    :class:`~workbench.viewer.context.PanelContext` (the part of it they may use)."""
 
     def __init__(self, app: "ViewerApp", client: viser.ClientHandle):
         self.app, self.client, self.session = app, client, app.session
@@ -293,6 +294,11 @@ class ClientViewer:
     def refresh_lists(self) -> None:
         self._pick_default()
         self.request("lists", "episode")
+
+    @property
+    def closed(self) -> bool:
+        """True once the browser tab is gone (:meth:`close`): the panels' own threads stop."""
+        return self._closed
 
     def close(self) -> None:
         with self._cond:

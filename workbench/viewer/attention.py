@@ -20,7 +20,7 @@ from . import relay
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 MEAN = "mean over heads"
@@ -88,7 +88,7 @@ class Highlight:
         return imaging.colormap(np.asarray(weights, np.float64)[None, :], self.lo, self.hi, CMAP)[0]
 
 
-def highlight(v: "ClientViewer", st: "ViewState") -> Highlight | None:
+def highlight(v: "PanelContext", st: "ViewState") -> Highlight | None:
     """The highlighted attention of the selected patch for the client's state, or None (no analysis,
     no cross-attention, no patch on the grid)."""
     a = v.analysis
@@ -117,7 +117,7 @@ def highlight(v: "ClientViewer", st: "ViewState") -> Highlight | None:
 class AttentionPanel(Panel):
     parts = frozenset({"analysis", "patch"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.where = gui.add_markdown("Click the RGB image (Images tab, or the camera's image plane in 3-D).")
@@ -176,7 +176,7 @@ class AttentionPanel(Panel):
     def on_pixel(self, px: tuple[float, float], where: str = "3-D image plane") -> None:
         self.v.select_pixel(px, note=f"clicked on the {where}")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         a = v.analysis
         if a is None:
             self.empty(v)
@@ -235,7 +235,7 @@ class AttentionPanel(Panel):
         px = f" at pixel ({st.pixel[0]:.0f}, {st.pixel[1]:.0f})" if st.pixel else ""
         self.where.content = f"RGB patch **({r}, {c})**{px} on the {b.grid[0]}x{b.grid[1]} grid, frame {st.frame}."
 
-    def cell_depths(self, v: "ClientViewer", st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
+    def cell_depths(self, v: "PanelContext", st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
         """Median valid depth (metres, camera z) of every depth cell of the frame (NaN: none valid)."""
         key = (st.episode, st.frame, grid)
         if self._depth_key != key or self._depths is None:
@@ -245,7 +245,7 @@ class AttentionPanel(Panel):
             self._depth_key = key
         return self._depths
 
-    def top_cells(self, v: "ClientViewer", st: "ViewState", hl: Highlight, k: int = 3) -> str:
+    def top_cells(self, v: "PanelContext", st: "ViewState", hl: Highlight, k: int = 3) -> str:
         """The ``k`` most attended depth cells of the highlight, with weight and depth, as markdown."""
         flat = hl.weights.ravel()
         z = self.cell_depths(v, st, hl.grid)
@@ -281,11 +281,11 @@ class AttentionPanel(Panel):
         return imaging.with_colorbar(np.concatenate([lab, img], 0), lo, hi, CMAP, ATT_UNIT)
 
     @staticmethod
-    def _blank(v: "ClientViewer", *handles) -> None:
+    def _blank(v: "PanelContext", *handles) -> None:
         for h in handles:
             v.pictures.show(h, BLANK)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         self._tables_key = self._bias_key = None
         self._blank(v, self.maps, self.bias, self.over)
         v.plots.clear(self.tables)

@@ -15,14 +15,14 @@ from .. import imaging
 from .panel import BLANK, NONE, Panel, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
 class ComparePanel(Panel):
     parts = frozenset({"lists", "compare", "patch"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.sel = gui.add_dropdown("Second policy", [NONE] + v.session.policy_names(), initial_value=NONE)
@@ -38,7 +38,7 @@ class ComparePanel(Panel):
             v.update_state(compare=None if self.sel.value == NONE else self.sel.value)
             v.request("compare")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         if part == "lists":
             opts = [NONE] + v.session.policy_names()
             if list(self.sel.options) != opts:
@@ -102,7 +102,7 @@ class ComparePanel(Panel):
             pics.append(pic)
         return imaging.stacked(pics, axis=1, pad=10)
 
-    def _actions(self, v: "ClientViewer", st: "ViewState", a: Any, b: Any) -> None:
+    def _actions(self, v: "PanelContext", st: "ViewState", a: Any, b: Any) -> None:
         ep = v.session.episode(st.episode)
         names = list(ep.manifest.get("action_names") or [])
         full = ep.array("action") if "action" in ep.keys else None
@@ -114,7 +114,7 @@ class ComparePanel(Panel):
         v.plots.chunks(self.actions, f"Predicted chunks at frame {st.frame} vs demonstration", "compare_chunks",
                        curves, colors, names, "robot", context=full)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         v.pictures.show(self.sal, BLANK)
         v.pictures.show(self.att, BLANK)
         v.plots.clear(self.actions)

@@ -16,7 +16,7 @@ included, and a panel is typed against what it may use, not against the whole vi
   drawn when their tab is shown), ``popout`` (a floating window);
 - clicks: ``pickable`` (a GUI picture whose clicks select a pixel), ``on_plot_click``;
 - the few panels others forward to: ``attention`` and ``support`` take a clicked pixel, ``compare``
-  holds the second policy's analysis;
+  holds the second policy's analysis, ``live_bar`` is the live run's status line above the tabs;
 - playback bookkeeping: ``drawn`` (frames drawn while playing) and ``closed`` (the tab is gone).
 
 ``tests/app/test_viewer_context.py`` checks that panels use nothing else of ``v`` and that
@@ -91,6 +91,7 @@ class PanelContext(Protocol):
     attention: PixelTarget
     support: PixelTarget
     compare: Compared
+    live_bar: Any  # rollout_panel.LiveBar: the live run's status line and e-stop banner, above the tabs
     # playback
     drawn: list[tuple[float, int]]
 

@@ -18,7 +18,7 @@ PLAY, PAUSE = "▶ play", "❚❚ pause"
 BUTTONS = ("|<", "<", PLAY, ">", ">|")
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
@@ -26,7 +26,7 @@ class ControlsPanel(Panel):
     parts = frozenset({"lists", "episode", "patch"})
     during_playback = True
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui, s = v.gui, v.state
         self.v = v
         self.status = gui.add_markdown("starting ...")
@@ -100,7 +100,7 @@ class ControlsPanel(Panel):
     def _play(self) -> None:
         """Request frame ``f0 + k`` at ``t0 + k / fps`` (the clock, not the drawing, sets the pace)."""
         t0, f0, k, fps = time.monotonic(), int(self.frame.value), 0, 0.0
-        while self.v.state.playing and not self.v._closed:
+        while self.v.state.playing and not self.v.closed:
             if self.v.state.fps != fps:  # a new rate starts a new schedule from here
                 t0, f0, k, fps = time.monotonic(), int(self.frame.value), 0, max(self.v.state.fps, 0.1)
             k += 1
@@ -121,7 +121,7 @@ class ControlsPanel(Panel):
         self.progress_text.content = message
         self.progress_text.visible = busy
 
-    def show_selection(self, v: "ClientViewer", st: "ViewState") -> None:
+    def show_selection(self, v: "PanelContext", st: "ViewState") -> None:
         """The selection label, from the state being drawn (so it never names an old patch)."""
         grid = v.grid(st.policy)
         if st.patch is None or grid is None:
@@ -133,7 +133,7 @@ class ControlsPanel(Panel):
         self.selection.content = (f"**Selected patch ({r}, {c})**{px} on the {grid[0]}x{grid[1]} grid of "
                                   f"{st.policy}{note}")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         sess = v.session
         if part == "patch":
             self.show_selection(v, st)
@@ -153,7 +153,7 @@ class ControlsPanel(Panel):
         finally:
             self._syncing = False
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         self._syncing = True
         try:
             self.policy.options = options(v.session.policy_names())

@@ -10,14 +10,14 @@ from ..errors import SessionError
 from .panel import Panel
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
 class DataPanel(Panel):
     parts = frozenset({"lists"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.links = gui.add_markdown("")
@@ -74,7 +74,7 @@ class DataPanel(Panel):
         finally:
             self.export.disabled = False
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         bad = [v.session.policy_entry(n) for n in v.session.policy_names()
                if n not in v.session.loadable_policy_names()]
         self.unloadable.content = "\n\n".join(f"**{e.name}** cannot be loaded: {e.error}" for e in bad)
@@ -87,5 +87,5 @@ class DataPanel(Panel):
         self.links.content = (f"[landing page]({ln['api']}/{q}) · [API docs]({ln['api']}/docs{q}) · "
                               f"[recordings]({ln['api']}/api/recordings{q})\n\nData roots: {roots}")
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         self.update(v, "lists", v.state)

@@ -17,7 +17,7 @@ DEPTH_LABEL = "Depth (m) (click to pick a patch)"
 SCALE = 2  # the RGB and depth pictures show the image at twice its size
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
@@ -25,7 +25,7 @@ class ImagesPanel(Panel):
     parts = frozenset({"frame", "patch", "support"})
     during_playback = True
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.rgb = gui.add_image(BLANK, label=RGB_LABEL, format="jpeg")
         self.depth = gui.add_image(BLANK, label=DEPTH_LABEL, format="png")
@@ -39,7 +39,7 @@ class ImagesPanel(Panel):
         self.info = gui.add_markdown("")
         self._ranges: dict[str, tuple[float, float]] = {}
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         obs = v.obs
         if obs is None:
             return
@@ -77,7 +77,7 @@ class ImagesPanel(Panel):
             box = (u - 1, v - 1, u + 1, v + 1)
         return imaging.patch_grid(rgb, grid, scale=SCALE, highlight=st.patch, box=box)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         for h in (self.rgb, self.depth, self.wrist, self.right):
             h.image = BLANK
         self.info.content = ""

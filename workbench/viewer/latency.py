@@ -9,14 +9,14 @@ from typing import TYPE_CHECKING
 from .panel import Panel, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
 class LatencyPanel(Panel):
     parts: frozenset[str] = frozenset({"episode"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.hz = gui.add_number("Control rate (Hz)", 20.0, min=1.0, max=1000.0, step=1.0)  # set to the episode's fps
@@ -58,7 +58,7 @@ class LatencyPanel(Panel):
         finally:
             self.run.disabled = False
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         fps = (v.session.episode(st.episode).manifest or {}).get("fps")
         if fps and st.episode != self._episode:  # the budget of the rate the data was recorded at
             self._episode = st.episode

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 NONE = "(none)"
@@ -22,10 +22,10 @@ class Panel:
     parts: frozenset[str] = frozenset()
     during_playback: bool = False  # drawn while playing (else only once playback stops)
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:  # pragma: no cover - interface
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         pass
 
 

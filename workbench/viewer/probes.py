@@ -19,7 +19,7 @@ from . import plots
 from .panel import Panel, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 RANKING_COLOURS = {"attention": "rgb(214,39,40)", "random": "rgb(120,120,120)", "saliency": "rgb(31,119,180)"}
@@ -90,7 +90,7 @@ def deletion_markdown(d: dict[str, Any]) -> str:
 class ProbesPanel(Panel):
     parts = frozenset({"episode"})  # results belong to an episode: a new one clears them
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.region = gui.add_text("Depth-edit region (auto or R0,C0,R1,C1)", initial_value="auto")
@@ -155,12 +155,12 @@ class ProbesPanel(Panel):
         self.del_md.content = deletion_markdown(d)
         self.v.plots.show(self.del_plot, deletion_figure(d))
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         if not self._busy.locked():
             self.empty(v)
             self.edit_md.content = "Press *Depth edit* to probe the current episode."
             self.del_md.content = "Click a patch (or leave the target's centre) and press *Deletion curves*."
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         v.plots.clear(self.edit_plot)
         v.plots.clear(self.del_plot)

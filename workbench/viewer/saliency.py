@@ -19,14 +19,14 @@ OVERLAY_LABEL = "StereoPatch-token saliency over RGB (click to pick a patch)"
 SAL_UNIT = "saliency / map max"
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
 class SaliencyPanel(Panel):
     parts = frozenset({"analysis", "frame"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.summary = gui.add_markdown("")
@@ -62,7 +62,7 @@ class SaliencyPanel(Panel):
 
         start_saliency_timeline(self, failed, lambda: self.v.request("frame"), "saliency-timeline")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         a, obs = v.analysis, v.obs
         if part == "frame":
             self._timeline(v, st)
@@ -106,7 +106,7 @@ class SaliencyPanel(Panel):
                    f"({d['peak_cell'][0]}, {d['peak_cell'][1]}) of {s.grid[0]}x{s.grid[1]}")
         return over, wrist, summary
 
-    def _timeline(self, v: "ClientViewer", st: "ViewState") -> None:
+    def _timeline(self, v: "PanelContext", st: "ViewState") -> None:
         if st.policy is None:
             return
         tl = v.session.cached_timeline(st.policy, st.episode)
@@ -119,7 +119,7 @@ class SaliencyPanel(Panel):
             return
         v.plots.saliency_timeline(self.timeline, tl, st.frame)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         v.pictures.show(self.overlay, BLANK)
         v.pictures.show(self.wrist, BLANK)
         v.plots.clear(self.timeline)

@@ -26,7 +26,7 @@ from .panel import Panel
 from .picking import camera_view, image_plane, pixel_from_ray, quat_wxyz_from_matrix
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 PLANE_DEPTH = 0.12  # metres in front of the reference camera where the clickable image sits
@@ -63,7 +63,7 @@ class ScenePanel(Panel):
     parts = frozenset({"frame", "analysis", "patch", "compare"})
     during_playback = True
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         self.v = v
         sc, gui = v.scene, v.gui
         with gui.add_folder("3-D view"):
@@ -163,7 +163,7 @@ class ScenePanel(Panel):
             self._episode_actions[eid] = ep.array("action") if "action" in ep.keys else None
         return self._episode_actions[eid]
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         obs = v.obs
         if obs is None:
             return
@@ -253,7 +253,7 @@ class ScenePanel(Panel):
             pts.colors = np.tile(np.array(PRED, np.uint8), (len(xyz), 1))
             pts.visible = True
 
-    def _draw_attention(self, v: "ClientViewer", st: "ViewState") -> None:
+    def _draw_attention(self, v: "PanelContext", st: "ViewState") -> None:
         self._draw_cloud(v, st)
         a = v.analysis
         if (a is None or a.attention is None or st.patch is None or not a.attention.has_points
@@ -277,7 +277,7 @@ class ScenePanel(Panel):
         self.att.colors = cols
         self.att.visible = bool(keep.any())
 
-    def _draw_cloud(self, v: "ClientViewer", st: "ViewState") -> None:
+    def _draw_cloud(self, v: "PanelContext", st: "ViewState") -> None:
         """The point cloud in the colours of the highlighted attention, or the RGB cloud again."""
         hl = attention.highlight(v, st) if st.attn_cloud else None
         if hl is None or self._cloud_pts is None or not len(self._cloud_pts[0]):
@@ -300,7 +300,7 @@ class ScenePanel(Panel):
             self.att_cloud = None
         self.points.visible = self._cloud_pts is not None and len(self._cloud_pts[0]) > 0
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         self._remove_cloud()
         for h in (self.points, self.pred, self.pred_pts, self.comp, self.att, self.demo, self.demo_all):
             h.visible = False

@@ -11,14 +11,14 @@ from .. import imaging
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
 class SupportPanel(Panel):
     parts = frozenset({"support", "analysis"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.draw = gui.add_button("Draw a target box (click two corners on the RGB image)")
@@ -57,7 +57,7 @@ class SupportPanel(Panel):
         self.v.update_state(box=(a0 - 0.5, b0 - 0.5, a1 + 0.5, b1 + 0.5), pending_corner=None, click_mode="attention")
         self.v.request("support")
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         if st.box is None:
             if st.click_mode != "support":
                 self.msg.content = "No target box yet."
@@ -69,7 +69,7 @@ class SupportPanel(Panel):
         # computed and drawn when the tab is shown (the saliency of every policy's frame analysis)
         v.pictures.show(self.image, lambda: self.compute(v, st, obs, k, ring))
 
-    def compute(self, v: "ClientViewer", st: "ViewState", obs, k: float, ring: int) -> np.ndarray:
+    def compute(self, v: "PanelContext", st: "ViewState", obs, k: float, ring: int) -> np.ndarray:
         """The numbers (into the panel's table) and the picture of the box of ``st`` on frame ``obs``."""
         names = [n for n in v.session.policy_names()
                  if v.session.policy_entry(n).info.get("state_dim") == len(obs.state)]
@@ -96,5 +96,5 @@ class SupportPanel(Panel):
                                               "response / max"))
         return imaging.stacked(pics)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         v.pictures.show(self.image, BLANK)

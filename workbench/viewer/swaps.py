@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from .panel import NONE, Panel, id_prefix, md_table, options
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
@@ -22,7 +22,7 @@ COLORS = {"base": "rgb(40,40,40)", "depth swapped": "rgb(214,39,40)", "RGB swapp
 class SwapsPanel(Panel):
     parts = frozenset({"lists", "episode"})
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         eps = v.session.episode_ids()
@@ -126,11 +126,11 @@ class SwapsPanel(Panel):
                                 f"{d['finite_ratios']} finite)" + (f"; episodes of `{pre}`" if pre else "") + "\n\n" +
                                 md_table(["pair", "d_depth", "d_rgb", "ratio"], rows))
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         if part == "lists":
             self.donor.options = options(v.session.episode_ids())
             self.donor.value = st.donor_episode or NONE
         self._donor_range()
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         v.plots.clear(self.plot)

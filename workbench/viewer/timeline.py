@@ -21,7 +21,7 @@ from . import defaults, plots
 from .panel import Panel, start_saliency_timeline
 
 if TYPE_CHECKING:
-    from .app import ClientViewer
+    from .context import PanelContext
     from .state import ViewState
 
 
@@ -34,7 +34,7 @@ class TimelinePanel(Panel):
     parts = frozenset({"episode", "frame", "analysis"})
     during_playback = True
 
-    def __init__(self, v: "ClientViewer"):
+    def __init__(self, v: "PanelContext"):
         gui = v.gui
         self.v = v
         self.note = gui.add_markdown("")
@@ -101,7 +101,7 @@ class TimelinePanel(Panel):
         return {"frames": n, "names": names, "demo": demo, "pred": pred, "metrics": metrics,
                 "milestones": milestones, "have": have}
 
-    def update(self, v: "ClientViewer", part: str, st: "ViewState") -> None:
+    def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         if st.episode is None or not v.last_part(part, ("episode", "frame", "analysis")):
             return
         kinds = [] if st.policy is None else [_kind(v.session.cached_prediction(st.policy, st.episode, t))
@@ -126,7 +126,7 @@ class TimelinePanel(Panel):
 
         v.plots.show(self.plot, figure)
 
-    def empty(self, v: "ClientViewer") -> None:
+    def empty(self, v: "PanelContext") -> None:
         self._key = None
         v.plots.clear(self.plot)
         self.note.content = ""
