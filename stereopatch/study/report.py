@@ -99,6 +99,9 @@ def check_episode(d: Any) -> str | None:
         v = d.get(k)
         if v is not None and (not isinstance(v, types) or isinstance(v, bool)):
             return f"episode {d['index']}: {k} {v!r} is not a {types[0].__name__}"
+    kd = kind_of(d)
+    if kd is not None and not isinstance(kd, str):
+        return f"episode {d['index']}: position kind {kd!r} is not a string"
     return None
 
 

@@ -370,10 +370,10 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
     task = st.get("task")
     if task is None:
         raise SpecError(f"[study]: missing 'task' (one of {', '.join(sorted(TASKS))})")
-    if task not in TASKS:
+    if not isinstance(task, str) or task not in TASKS:
         raise SpecError(f"[study]: unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}")
     preset = st.get("preset", "compact")
-    if preset not in PRESETS:
+    if not isinstance(preset, str) or preset not in PRESETS:
         raise SpecError(f"[study]: unknown preset {preset!r}; known presets: {', '.join(sorted(PRESETS))}")
     variants = _list("[study].variants", st.get("variants", ["stereopatch"]))
     for v in variants:

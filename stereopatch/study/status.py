@@ -36,7 +36,7 @@ def check_cell(cell: Any, key: str) -> str | None:
         return "cell.json is missing or not a JSON object"
     for k in ("key", "data_key", "train_key"):
         v = cell.get(k)
-        if (k == "key" or v is not None) and (not isinstance(v, str) or not KEY.fullmatch(v)):
+        if (k == "key" or k in cell) and (not isinstance(v, str) or not KEY.fullmatch(v)):
             return f"cell.json: {k} {v!r} is not a cell key (letters, digits, '-', '_'; no path)"
     if cell["key"] != key:
         return f"cell.json: key {cell['key']!r} is not its folder's name {key!r}"
@@ -135,7 +135,7 @@ def study_status(out: str | Path) -> dict[str, Any]:
     rows = []
     for c in cells:
         st = _dict(C.read_json(C.cell_dir(root, c) / "state.json", {}))
-        status = "done" if C.stage_done(root, c, "eval") else str(st.get("status", "pending"))
+        status = "done" if (C.cell_dir(root, c) / "eval.json").is_file() else str(st.get("status", "pending"))
         ev = _dict(C.read_json(C.cell_dir(root, c) / "eval.json", {}))
         n, k = _episodes_done(C.cell_dir(root, c) / "eval.results.jsonl")
         if _is_int(ev.get("episodes"), 0) and _is_int(ev.get("successes"), 0):

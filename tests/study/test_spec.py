@@ -50,6 +50,10 @@ def test_keys_are_content_hashes_eval_changes_keep_the_training():
     ({"task": "pick_place", "heads": ["mlp"]}, "unknown head 'mlp'"),
     ({"task": "pick_place", "preset": "huge"}, "unknown preset 'huge'"),
     ({"task": "pick_place", "colour": 3}, "[study]: unknown key(s) 'colour'"),
+    ({"task": ["pick_place"]}, "unknown task ['pick_place']; known tasks:"),
+    ({"task": "pick_place", "preset": {"a": 1}}, "unknown preset {'a': 1}"),
+    ({"task": "pick_place", "variants": [["stereopatch"]]}, "unknown variant ['stereopatch']"),
+    ({"task": "pick_place", "name": ""}, "[study].name: expected a non-empty string, got ''"),
 ])
 def test_study_table_errors(study, needle):
     assert needle in err(base(study=study))
