@@ -33,12 +33,16 @@ import numpy as np
 from . import _gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import mujoco  # noqa: E402
 
+from ..config import PRESETS  # noqa: E402
 from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco  # noqa: E402
 from ..types import CameraModel, Observation  # noqa: E402
 from .base import EnvSpec, StepInfo  # noqa: E402
 
 TABLE_Z = 0.0
-PRESET_IMAGE_SIZES: dict[str, tuple[int, int]] = {"compact": (160, 320), "paper": (320, 640)}
+# the observation image size of every named policy preset (compact 160x320, paper 320x640, the
+# pretrained presets the compact size): an env made for a preset renders what its policy takes
+PRESET_IMAGE_SIZES: dict[str, tuple[int, int]] = {
+    name: tuple(cfg.perception.image_size) for name, cfg in PRESETS.items()}  # type: ignore[misc]
 
 _LIVE: "weakref.WeakSet[TabletopEnv]" = weakref.WeakSet()
 

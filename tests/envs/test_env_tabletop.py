@@ -186,3 +186,16 @@ def test_a_grasp_high_on_the_block_has_reached_it():
         assert info.milestones["reach"]
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("preset", ["compact", "paper", "pretrained", "pretrained_vitdepth"])
+def test_every_policy_preset_has_an_env(preset):
+    """An env made for any named policy preset renders the observation size that preset's policy
+    takes (a study or `collect` with a new preset must not fail at env construction)."""
+    from stereopatch.config import PRESETS
+
+    env = make_env("stack_extract", preset=preset, render=False)
+    try:
+        assert env.spec.image_sizes["left"] == tuple(PRESETS[preset].perception.image_size)
+    finally:
+        env.close()
