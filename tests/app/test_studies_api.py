@@ -292,3 +292,19 @@ def test_a_training_that_saves_no_policy_is_not_marked_done(study_dir, tmp_path)
     assert missing and all(not (C.train_dir(tmp_path, cell) / f).exists() for f in missing)
     assert not (C.train_dir(tmp_path, cell) / "done.json").exists()
     assert not C.stage_done(tmp_path, cell, "train")
+
+
+def test_study_status_and_report_commands_list_a_damaged_cell(tmp_path, capsys):
+    from stereopatch.study.cli import report, status
+
+    root, keys = _copy_rq2(tmp_path)
+    cell = _edit_cell(root, keys[0], lambda c: c.update(train_key="../../outside/pol"))
+    assert status(str(root)) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].endswith("1 damaged, 14 done")
+    assert f"{cell['name']:<34} damaged      cell.json: train_key '../../outside/pol' is not a cell key" in out
+    assert report(str(root), json=str(tmp_path / "r.json"), markdown=str(tmp_path / "r.md")) == 0
+    md = (tmp_path / "r.md").read_text()
+    assert f"Damaged cells (left out): {cell['name']} (cell.json: train_key '../../outside/pol'" in md
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert [d["key"] for d in rep["damaged"]] == [keys[0]] and len(rep["cells"]) == 14
