@@ -254,3 +254,21 @@ def err_from(source, raw) -> str:
     with pytest.raises(SpecError) as e:
         parse_spec(raw, source)
     return str(e.value)
+
+
+@pytest.mark.slow
+def test_run_checks_the_connected_ray_instance_and_stops_it(tmp_path, monkeypatch):
+    """The check against what Ray reports (a cluster's resources are known only once connected):
+    a GPU asked for on an instance without one is refused, and the instance is stopped."""
+    pytest.importorskip("ray")
+    import ray
+
+    from stereopatch.study.runner import run_study
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")  # the embedded instance sees no GPU on any machine
+    st = parse_spec(base(resources={"train_gpus": 1}), "gpu.toml")
+    with pytest.raises(SpecError, match=r"^gpu.toml: \[resources\].train_gpus = 1 but the embedded Ray instance "
+                                        "has no GPU; use 'auto'"):
+        run_study(st, tmp_path / "out", num_cpus=1, progress=False)
+    assert not ray.is_initialized()
+    assert not list((tmp_path / "out" / "cells").glob("*/state.json"))  # no stage was started
