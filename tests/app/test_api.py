@@ -73,7 +73,7 @@ def test_saliency_swap_support_profile(client):
     assert a["mode"] == "auto" and a["pairs"] == 4 and len(a["planned"]) == 4
     r = client.post("/api/diagnostics/swap", json={"policy": "tiny_sp", "auto": True,
                                                      "base": {"episode": EP, "frame": 0}})
-    assert r.status_code == 400
+    assert r.status_code == 422 and "auto=true takes no base or donor frame" in r.json()["message"]
     sp = client.post("/api/diagnostics/support", json={"policies": ["tiny_sp", "tiny_sp_g2"], "episode": EP,
                                                          "frame": 0, "box": [19.5, 19.5, 39.5, 39.5]}).json()
     assert [x["grid"] for x in sp["results"]] == [[4, 8], [2, 4]]

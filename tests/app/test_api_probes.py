@@ -36,11 +36,11 @@ def test_depth_edit_route(client):
 
 @pytest.mark.parametrize("patch, status, msg", [
     ({"region": "0,0,9,9"}, 400, "outside the 4x8 patch grid"),
-    ({"region": "left"}, 400, "must be 'auto' or four integers"),
+    ({"region": "left"}, 422, "should match pattern"),
     ({"episodes": ["nope"]}, 404, "nope"),
     ({"frames": [99]}, 400, "out of range"),
-    ({"h_mm": [5, 5]}, 422, "at least two different values"),
-    ({"h_mm": [0, 5, 2000]}, 422, "finite"),
+    ({"h_mm": [5, 5]}, 422, "h_mm values must be different"),
+    ({"h_mm": [0, 5, 2000]}, 422, "less than or equal to 1000"),
     ({"h_mm": list(range(41)), "frames": [0, 1, 2, 3], "episodes": EPS}, 400, "at most 200 per request"),
 ])
 def test_depth_edit_bad_input(client, session, monkeypatch, patch, status, msg):
@@ -71,10 +71,11 @@ def test_deletion_route(client):
     assert m["auc_attention"] is None and "attention" not in m["curves"]  # no cross-attention
     for patch, status, msg in (({"block": 5}, 400, "fusion blocks 0..1"), ({"k_max": 40}, 400, "k_max must be in 1..32"),
                                ({"query": [9, 0]}, 400, "outside the 4x8 patch grid"),
-                               ({"fill": "donor"}, 400, "needs a donor frame"),
+                               ({"fill": "donor"}, 422, "needs a donor frame"),
                                ({"episodes": ["nope"]}, 404, "nope")):
         r = client.post("/api/diagnostics/deletion", json={**body, **patch})
-        assert r.status_code == status and msg in r.json()["detail"], (patch, r.text)
+        assert r.status_code == status, (patch, r.text)
+        assert msg in r.json()["message" if status == 422 else "detail"], (patch, r.text)
     dn = client.post("/api/diagnostics/deletion", json={**body, "fill": "donor",
                                                        "donor": {"episode": EPS[1], "frame": 0}})
     assert dn.status_code == 200 and dn.json()["fill"] == "donor"

@@ -11,7 +11,10 @@
 3. a page opened with a valid ``?token=`` gets the token as an HttpOnly, SameSite=Strict cookie and
    is redirected to the same address without it (out of the address bar, history and referrers);
 4. every answer says ``Referrer-Policy: no-referrer``, ``X-Content-Type-Options: nosniff`` and
-   ``X-Frame-Options: DENY``.
+   ``X-Frame-Options: DENY``;
+5. a 405 (a method the path does not have, ``OPTIONS`` among them) lists in ``Allow`` every method of
+   every route on that path (the router alone names the first route's: ``GET`` where a path also
+   has a ``POST`` route).
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ import re
 from typing import Any, Callable
 from urllib.parse import parse_qsl, urlencode
 
+from starlette.routing import Match
+
 from ..access import TOKEN_COOKIE, AccessPolicy, header_map
+from .models import RECORDING_ID
 
 MAX_BODY = 1 << 20  # bytes; requests are small JSON objects
 
-RECORDING_PATH = re.compile(r"^/api/recordings/([A-Za-z0-9][A-Za-z0-9_.\-]{0,120})\.rrd$")
+RECORDING_PATH = re.compile(r"^/api/recordings/(" + RECORDING_ID.strip("^$") + r")\.rrd$")
 PAGES = frozenset({"/", "/docs", "/viewer/"})  # HTML pages: a ?token= there is turned into the cookie
 SECURITY_HEADERS = [(b"referrer-policy", b"no-referrer"), (b"x-content-type-options", b"nosniff"),
                     (b"x-frame-options", b"DENY")]
@@ -42,6 +48,16 @@ async def respond(send: Callable, status: int, body: dict, headers: list[tuple[b
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode()),
                             *SECURITY_HEADERS, *headers]})
     await send({"type": "http.response.body", "body": data})
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(scope: dict) -> list[str]:
+    """The methods some route of the app (``scope["app"]``) answers on the request's path: those for
+    which a route matches fully (asked through each route's ``matches``, included routers alike)."""
+    routes = getattr(getattr(scope.get("app"), "router", None), "routes", [])
+    return [m for m in METHODS if any(r.matches({**scope, "method": m})[0] == Match.FULL for r in routes)]
 
 
 class Guard:
@@ -93,6 +109,10 @@ class Guard:
             if msg["type"] == "http.response.start":
                 msg = dict(msg)
                 msg["headers"] = list(msg.get("headers", [])) + extra
+                allow = allowed_methods(scope) if msg.get("status") == 405 else None
+                if allow:
+                    msg["headers"] = [(k, v) for k, v in msg["headers"] if k.lower() != b"allow"] + \
+                        [(b"allow", ", ".join(allow).encode())]
             await send(msg)
 
         return await self.app(scope, replay, send_with_headers)

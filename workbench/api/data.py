@@ -24,8 +24,8 @@ from pydantic import Field
 
 from .. import imaging
 from ..errors import NotFound
-from .deps import Body, ConfigDep, SessionDep, ok
-from .models import EpisodeIdsOut, EpisodeOut, EpisodesOut, FrameOut, PoliciesOut, PolicyOut, responses
+from .deps import Body, ConfigDep, FramePath, SessionDep, ok
+from .models import FRAME_RULE, EpisodeIdsOut, EpisodeOut, EpisodesOut, FrameOut, PoliciesOut, PolicyOut, responses
 
 router = APIRouter(tags=["data"])
 
@@ -40,7 +40,8 @@ def policies(session: SessionDep) -> JSONResponse:
     return ok({"policies": [session.policy_entry(n).to_dict() for n in session.policy_names()]})
 
 
-@router.post("/api/policies", status_code=201, response_model=PolicyOut, responses=responses(400, 403, 404, 422))
+@router.post("/api/policies", status_code=201, response_model=PolicyOut,
+             responses=responses(400, 403, 404, rules={422: "a folder that holds no readable checkpoint"}))
 def add_policy(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONResponse:
     """Register a checkpoint folder inside a data root (it loads on first use)."""
     n = session.add_policy(body.path)
@@ -63,8 +64,9 @@ def add_episodes(body: PathBody, session: SessionDep, cfg: ConfigDep) -> JSONRes
     return ok({"ids": ids}, 201)
 
 
-@router.get("/api/episodes/{episode_id:path}/frames/{t}", response_model=FrameOut, responses=responses(400, 404, 422))
-def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = None) -> JSONResponse:
+@router.get("/api/episodes/{episode_id:path}/frames/{t}", response_model=FrameOut,
+            responses=responses(404, 422, rules={400: FRAME_RULE}))
+def frame(episode_id: str, t: FramePath, session: SessionDep, policy: Optional[str] = None) -> JSONResponse:
     """One frame: arrays as JSON, images as links to PNGs; ``?policy=`` adds its predicted chunk."""
     obs = session.observation(episode_id, t)
     base = f"/api/episodes/{quote(episode_id, safe='/:')}/frames/{t}"
@@ -88,8 +90,8 @@ def frame(episode_id: str, t: int, session: SessionDep, policy: Optional[str] = 
 
 @router.get("/api/episodes/{episode_id:path}/frames/{t}/{image}.png", response_class=Response,
             responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-                             "description": "the image as PNG"}, **responses(400, 404, 422)})
-def frame_image(episode_id: str, t: int, image: Literal["rgb", "right", "wrist", "depth", "depth_color"],
+                             "description": "the image as PNG"}, **responses(404, 422, rules={400: FRAME_RULE})})
+def frame_image(episode_id: str, t: FramePath, image: Literal["rgb", "right", "wrist", "depth", "depth_color"],
                 session: SessionDep) -> Response:
     """A frame's image as PNG (``depth``: 16-bit millimetres; ``depth_color``: colourised with a bar)."""
     obs = session.observation(episode_id, t)

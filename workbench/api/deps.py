@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Callable
 
-from fastapi import Depends
+from fastapi import Depends, Path
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.requests import HTTPConnection
@@ -24,6 +24,7 @@ from ..access import AccessPolicy
 from ..errors import SessionError
 from ..rollout.service import RolloutService
 from ..session import Session
+from .models import RECORDING_ID
 
 
 @dataclass
@@ -66,12 +67,20 @@ async def _rollouts(conn: HTTPConnection) -> RolloutService:
 SessionDep = Annotated[Session, Depends(_session)]
 ConfigDep = Annotated[ApiConfig, Depends(_config)]
 RolloutDep = Annotated[RolloutService, Depends(_rollouts)]
+# path parameters with their limits in the schema (a negative frame or a malformed id: 422); a frame
+# past the episode's end depends on the data (400, named in the route's responses)
+FramePath = Annotated[int, Path(ge=0, description="frame index (0 .. the episode's frames - 1)")]
+RecordingPath = Annotated[str, Path(pattern=RECORDING_ID, description="a recording id (GET /api/recordings)")]
 
 
 class Body(BaseModel):
-    """Base of every request body: unknown fields are an error (422)."""
+    """Base of every request body: unknown fields and values of another JSON type are an error (422).
 
-    model_config = ConfigDict(extra="forbid")
+    Strict: what the OpenAPI document says is what is accepted, no more: ``true`` is no integer, ``0``
+    no boolean, ``2.0`` no integer (a JSON integer is accepted for a number). Each limit a field has
+    is a pydantic constraint, so the document states it and the validation enforces it."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 def ok(data: Any, status: int = 200) -> JSONResponse:

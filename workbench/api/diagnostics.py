@@ -11,22 +11,34 @@
 
 from __future__ import annotations
 
-import math
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
-from pydantic import Field, field_validator
+from pydantic import ConfigDict, Field, field_validator, model_validator
 
 from ..errors import SessionError
 from .deps import Body, SessionDep, guarded, ok
-from .models import (AttentionOut, DeletionOut, DepthEditOut, ProfileOut, SaliencyOut, SupportOut, SwapOut,
-                     responses)
+from .models import (FRAME_RULE, AttentionOut, DeletionOut, DepthEditOut, ProfileOut, SaliencyOut, SupportOut,
+                     SwapOut, responses)
 
 router = APIRouter(tags=["diagnostics"])
 # work per request (docs/app.md, "Limits"): a maximal profile is 110 calls per stage
 MAX_PROFILE_REPS, MAX_PROFILE_WARMUP, MAX_SWAP_PAIRS = 100, 10, 256
-MAX_PROBE_EPISODES, MAX_PROBE_FRAMES, MAX_PROBE_H = 16, 32, 41
+MAX_PROBE_EPISODES, MAX_PROBE_FRAMES, MAX_PROBE_H, MAX_H_MM = 16, 32, 41, 1000.0
+# every limit of a body is in its schema (pydantic constraints; a relation between fields as a
+# ``oneOf`` of the allowed combinations, enforced by a model validator); what the schema cannot state
+# (limits that depend on the data, relations between two values) is named in the route's responses
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+FrameIndex = Annotated[int, Field(ge=0)]
+EditMm = Annotated[float, Field(ge=-MAX_H_MM, le=MAX_H_MM, allow_inf_nan=False)]
+_NULL = {"type": "null"}
+
+
+def one_of(*branches: dict[str, Any]) -> ConfigDict:
+    """A body's ``model_config`` whose schema allows exactly one of ``branches`` (JSON Schema objects
+    over the body's fields: ``properties`` and ``required``)."""
+    return ConfigDict(json_schema_extra={"oneOf": list(branches)})
 
 
 class FrameRef(Body):
@@ -35,20 +47,36 @@ class FrameRef(Body):
 
 
 class AttentionBody(Body):
+    """``u`` and ``v`` come together (a pixel) or not at all."""
+
+    model_config = one_of({"required": ["u", "v"], "properties": {"u": {"type": "number"}, "v": {"type": "number"}}},
+                          {"properties": {"u": _NULL, "v": _NULL}})
     policy: str = Field(min_length=1, max_length=256)
     episode: str = Field(min_length=1, max_length=512)
     frame: int = Field(0, ge=0)
     row: Optional[int] = Field(None, ge=0, description="query patch row (default: centre)")
     col: Optional[int] = Field(None, ge=0, description="query patch column (default: centre)")
-    u: Optional[float] = Field(None, description="pick the patch under pixel column u (with v)")
-    v: Optional[float] = Field(None, description="pixel row v (with u)")
+    u: Optional[Finite] = Field(None, description="pick the patch under pixel column u (with v)")
+    v: Optional[Finite] = Field(None, description="pixel row v (with u)")
     maps: bool = Field(False, description="include the (blocks, heads, H_p, W_p) maps and bias maps")
     points: bool = Field(False, description="include the attended depth cells as world points")
     block: int = Field(0, ge=0)
     head: Optional[int] = Field(None, ge=0, description="head for points (default: mean over heads)")
 
+    @model_validator(mode="after")
+    def _pixel(self) -> "AttentionBody":
+        if (self.u is None) != (self.v is None):
+            raise ValueError("give both u and v (a pixel), or neither")
+        return self
+
 
 class SwapBody(Body):
+    """Either ``auto: true`` (no base, no donor), or a ``base`` and a ``donor`` frame (``auto`` false)."""
+
+    model_config = one_of(
+        {"required": ["auto"], "properties": {"auto": {"enum": [True]}, "base": _NULL, "donor": _NULL}},
+        {"required": ["base", "donor"], "properties": {"auto": {"enum": [False]}, "base": {"type": "object"},
+                                                       "donor": {"type": "object"}}})
     policy: str = Field(min_length=1, max_length=256)
     base: Optional[FrameRef] = None
     donor: Optional[FrameRef] = None
@@ -58,6 +86,14 @@ class SwapBody(Body):
     seed: int = Field(0, ge=0)
     max_pairs: int = Field(64, ge=1, le=MAX_SWAP_PAIRS)
     chunks: bool = Field(True, description="single pair: include the three predicted chunks")
+
+    @model_validator(mode="after")
+    def _pair_or_auto(self) -> "SwapBody":
+        if self.auto and (self.base is not None or self.donor is not None):
+            raise ValueError("auto=true takes no base or donor frame")
+        if not self.auto and (self.base is None or self.donor is None):
+            raise ValueError("give auto=true, or both base and donor frames")
+        return self
 
 
 class SaliencyBody(Body):
@@ -71,7 +107,8 @@ class SupportBody(Body):
     policies: list[str] = Field(min_length=1, max_length=16)
     episode: str = Field(min_length=1, max_length=512)
     frame: int = Field(0, ge=0)
-    box: list[float] = Field(min_length=4, max_length=4, description="u0 v0 u1 v1 in image pixels (edges)")
+    box: list[Finite] = Field(min_length=4, max_length=4, description="u0 v0 u1 v1 in image pixels (edges), "
+                                                                      "u1 > u0 and v1 > v0")
     k: float = Field(3.0, ge=0, le=100)
     ring: int = Field(1, ge=1, le=20)
     maps: bool = False
@@ -79,9 +116,7 @@ class SupportBody(Body):
     @field_validator("box")
     @classmethod
     def _box(cls, b: list[float]) -> list[float]:
-        if not all(math.isfinite(x) for x in b):
-            raise ValueError("box values must be finite")
-        if not (b[2] > b[0] and b[3] > b[1]):
+        if not (b[2] > b[0] and b[3] > b[1]):  # the one rule of the box its schema cannot state
             raise ValueError("box must have u1 > u0 and v1 > v0")
         return b
 
@@ -98,11 +133,15 @@ class ProfileBody(Body):
 class DepthEditBody(Body):
     policy: str = Field(min_length=1, max_length=256)
     episodes: list[str] = Field(min_length=1, max_length=MAX_PROBE_EPISODES, description="episode ids to probe")
-    frames: Optional[list[int]] = Field(None, max_length=MAX_PROBE_FRAMES,
-                                        description="frames in every episode (default: approach frames that close)")
-    region: str = Field("auto", min_length=1, max_length=64, description="'auto' or 'R0,C0,R1,C1' (patch cells, inclusive)")
-    h_mm: list[float] = Field([-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0], min_length=2, max_length=MAX_PROBE_H,
-                              description="depth edits in mm (positive: farther from the camera)")
+    frames: Optional[list[FrameIndex]] = Field(None, max_length=MAX_PROBE_FRAMES,
+                                               description="frames in every episode (default: approach frames that "
+                                                           "close)")
+    region: str = Field("auto", min_length=1, max_length=64, pattern=r"^(auto|[0-9]+,[0-9]+,[0-9]+,[0-9]+)$",
+                        description="'auto' or 'R0,C0,R1,C1' (patch cells, inclusive)")
+    h_mm: list[EditMm] = Field([-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0], min_length=2, max_length=MAX_PROBE_H,
+                               json_schema_extra={"uniqueItems": True},
+                               description="depth edits in mm (positive: farther from the camera), each once, "
+                                           f"within +-{MAX_H_MM:g} mm")
     readout: Literal["auto", "grasp_z", "z_mean"] = "auto"
     k: int = Field(10, ge=1, le=1000)
     per_episode: int = Field(4, ge=1, le=8)
@@ -112,28 +151,25 @@ class DepthEditBody(Body):
     @field_validator("h_mm")
     @classmethod
     def _h(cls, h: list[float]) -> list[float]:
-        if not all(math.isfinite(x) and abs(x) <= 1000 for x in h):
-            raise ValueError("h_mm values must be finite, within +-1000 mm")
-        if len(set(h)) < 2:
-            raise ValueError("h_mm needs at least two different values")
+        if len(set(h)) < len(h):
+            raise ValueError("h_mm values must be different (each edit once)")
         return h
-
-    @field_validator("frames")
-    @classmethod
-    def _frames(cls, f: Optional[list[int]]) -> Optional[list[int]]:
-        if f is not None and any(t < 0 for t in f):
-            raise ValueError("frames must be >= 0")
-        return f
 
 
 class DeletionBody(Body):
+    """``fill: donor`` takes a ``donor`` frame; ``fill: table`` (the default) none."""
+
+    model_config = one_of(
+        {"properties": {"fill": {"enum": ["table"]}, "donor": _NULL}},
+        {"required": ["fill", "donor"], "properties": {"fill": {"enum": ["donor"]}, "donor": {"type": "object"}}})
     policy: str = Field(min_length=1, max_length=256)
     episodes: list[str] = Field(min_length=1, max_length=MAX_PROBE_EPISODES, description="episode ids to probe")
-    frames: Optional[list[int]] = Field(None, max_length=MAX_PROBE_FRAMES,
-                                        description="frames in every episode (default: halfway through the approach)")
+    frames: Optional[list[FrameIndex]] = Field(None, max_length=MAX_PROBE_FRAMES,
+                                               description="frames in every episode (default: halfway through the "
+                                                           "approach)")
     block: int = Field(0, ge=0, le=64)
     k_max: int = Field(10, ge=1, le=256)
-    query: Optional[list[int]] = Field(None, min_length=2, max_length=2,
+    query: Optional[list[Annotated[int, Field(ge=0)]]] = Field(None, min_length=2, max_length=2,
                                        description="query patch [row, col] (default: the target region's centre)")
     n_random: int = Field(3, ge=0, le=32)
     fill: Literal["table", "donor"] = "table"
@@ -142,12 +178,11 @@ class DeletionBody(Body):
     units: Literal["normalized", "raw"] = "normalized"
     seed: int = Field(0, ge=0)
 
-    @field_validator("frames")
-    @classmethod
-    def _frames(cls, f: Optional[list[int]]) -> Optional[list[int]]:
-        if f is not None and any(t < 0 for t in f):
-            raise ValueError("frames must be >= 0")
-        return f
+    @model_validator(mode="after")
+    def _fill(self) -> "DeletionBody":
+        if (self.fill == "donor") != (self.donor is not None):
+            raise ValueError("fill 'donor' needs a donor frame (and a donor needs fill 'donor')")
+        return self
 
 
 def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
@@ -170,7 +205,9 @@ def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) 
     return r, c
 
 
-@router.post("/api/diagnostics/attention", response_model=AttentionOut, responses=responses(400, 404, 422))
+@router.post("/api/diagnostics/attention", response_model=AttentionOut, responses=responses(404, 422, rules={
+    400: f"{FRAME_RULE}; a patch outside the policy's grid or a pixel outside the image; a block or head the "
+         "policy does not have; a policy without cross-attention; 3-D points of an uncalibrated episode"}))
 def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
     """Cross-attention of one RGB patch: per block and head, statistics (and maps, points)."""
     obs = session.observation(body.episode, body.frame)
@@ -197,7 +234,8 @@ def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
     return ok(guarded(run))
 
 
-@router.post("/api/diagnostics/saliency", response_model=SaliencyOut, responses=responses(400, 404, 422))
+@router.post("/api/diagnostics/saliency", response_model=SaliencyOut,
+             responses=responses(404, 422, rules={400: FRAME_RULE}))
 def saliency(body: SaliencyBody, session: SessionDep) -> JSONResponse:
     """Action-response saliency of the StereoPatch and wrist tokens of a frame."""
     a = session.analysis(body.policy, body.episode, body.frame)
@@ -205,7 +243,8 @@ def saliency(body: SaliencyBody, session: SessionDep) -> JSONResponse:
                **a.saliency.to_dict(include_maps=body.maps)})
 
 
-@router.post("/api/diagnostics/swap", response_model=SwapOut, responses=responses(400, 404, 422, 429))
+@router.post("/api/diagnostics/swap", response_model=SwapOut, responses=responses(404, 422, 429, rules={
+    400: f"{FRAME_RULE}; auto=true with no automatic pairs among the loaded episodes"}))
 def swap(body: SwapBody, session: SessionDep) -> JSONResponse:
     """RGB/depth input swap of one pair (base, donor), or the automatic stack_extract pairs."""
     if body.auto == (body.base is not None or body.donor is not None):
@@ -224,7 +263,8 @@ def swap(body: SwapBody, session: SessionDep) -> JSONResponse:
     return ok(d)
 
 
-@router.post("/api/diagnostics/support", response_model=SupportOut, responses=responses(400, 404, 422))
+@router.post("/api/diagnostics/support", response_model=SupportOut, responses=responses(404, rules={
+    400: FRAME_RULE, 422: "a box whose corners are not in order (u1 > u0 and v1 > v0)"}))
 def support(body: SupportBody, session: SessionDep) -> JSONResponse:
     """Patch-grid support of a box on each policy's grid (rho, coverage, N_eff)."""
     res = guarded(lambda: session.support(body.policies, body.episode, body.frame, body.box, k=body.k,
@@ -233,7 +273,8 @@ def support(body: SupportBody, session: SessionDep) -> JSONResponse:
                "results": [r.to_dict(include_maps=body.maps) for r in res]})
 
 
-@router.post("/api/diagnostics/profile", response_model=ProfileOut, responses=responses(400, 404, 422, 429))
+@router.post("/api/diagnostics/profile", response_model=ProfileOut,
+             responses=responses(404, 422, 429, rules={400: FRAME_RULE}))
 def profile(body: ProfileBody, session: SessionDep) -> JSONResponse:
     """Warm batch-1 latency per stage against a control-rate budget."""
     bud = guarded(lambda: session.profile(body.policy, body.episode, body.frame, reps=body.reps,
@@ -241,7 +282,9 @@ def profile(body: ProfileBody, session: SessionDep) -> JSONResponse:
     return ok({"policy": body.policy, "budgets": [b.to_dict() for b in bud]})
 
 
-@router.post("/api/diagnostics/depth-edit", response_model=DepthEditOut, responses=responses(400, 404, 422, 429))
+@router.post("/api/diagnostics/depth-edit", response_model=DepthEditOut, responses=responses(404, 422, 429, rules={
+    400: f"{FRAME_RULE}; a region outside the policy's grid or empty (R0 > R1, C0 > C1); more inputs than "
+         "one request may evaluate (episodes x frames x edits)"}))
 def depth_edit(body: DepthEditBody, session: SessionDep) -> JSONResponse:
     """Depth-edit probe: slope of the predicted grasp height against a depth edit of a region, and of a
     far-away control region (bootstrap 95% intervals over frames)."""
@@ -251,7 +294,9 @@ def depth_edit(body: DepthEditBody, session: SessionDep) -> JSONResponse:
     return ok({"policy": body.policy, **res.to_dict()})
 
 
-@router.post("/api/diagnostics/deletion", response_model=DeletionOut, responses=responses(400, 404, 422, 429))
+@router.post("/api/diagnostics/deletion", response_model=DeletionOut, responses=responses(404, 422, 429, rules={
+    400: f"{FRAME_RULE}; a block or query cell the policy does not have; k_max over the policy's grid cells; "
+         "more inputs than one request may evaluate (episodes x frames x k_max x rankings)"}))
 def deletion(body: DeletionBody, session: SessionDep) -> JSONResponse:
     """Deletion curves: the action delta as the k most-attended, random or most-salient cells are
     deleted (depth: table plane; RGB: mean colour), k = 1..k_max, and the areas under the curves."""

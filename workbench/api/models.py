@@ -9,7 +9,7 @@ listed ones are as stated. ``Num`` is a measured number: ``null`` when it is not
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional
+from typing import Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -52,13 +52,25 @@ ERROR_TEXT = {
     503: "rerun's web viewer could not be started",
 }
 GATE = (400, 401, 403, 408, 413)  # what the gate in front of every route may answer
+# a 422 is either a malformed request (ValidationOut: a list of problems and one line) or stored data
+# that is invalid (ErrorOut: one text), so both are documented for every 422 (openapi.py)
+Invalid = Union[ValidationOut, ErrorOut]
+# recording ids: file-name safe (workbench/record.py ID_RE; the gate's key check and the routes' path
+# parameter use this one pattern)
+RECORDING_ID = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,120}$"
 
 
-def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """``responses=`` of a route: its error codes (with their models) besides the success answer."""
+FRAME_RULE = "a frame past the episode's last one (the schema says only frame >= 0)"
+
+
+def responses(*codes: int, rules: dict[int, str] | None = None) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` of a route: its error codes (with their models) besides the success answer.
+    ``rules``: per code, the rules the request schema cannot state that this route answers with that
+    code (limits that depend on the data, relations between two values), added to its description."""
     out: dict[int | str, dict[str, Any]] = {}
-    for c in sorted(set(codes)):
-        out[c] = {"model": ValidationOut if c == 422 else ErrorOut, "description": ERROR_TEXT[c]}
+    for c in sorted(set(codes) | set(rules or {})):
+        text = ERROR_TEXT[c] + (f". Here also: {rules[c]}" if rules and c in rules else "")
+        out[c] = {"model": Invalid if c == 422 else ErrorOut, "description": text}
     return out
 
 

@@ -7,7 +7,10 @@ OpenAPI 3.0 only, so :func:`document` states 3.0.3 and rewrites those constructs
 spelling (``nullable``, ``enum``, boolean ``exclusiveMinimum`` + ``minimum``, one ``example``,
 ``allOf: [$ref]``) in every schema of the document. It also adds the answers of the gate in front of
 every route (``auth.py``: 400 bad Host / Content-Length, 401 token, 403 origin, 408 slow body, 413
-too large) to each operation, so that no operation returns a status code it does not document.
+too large) to each operation, so that no operation returns a status code it does not document, and
+gives every 422 both of its bodies (a malformed request: ``ValidationOut``; invalid stored data:
+``ErrorOut``). A server started with a token declares it (``securitySchemes``: a bearer token, needed
+by every operation).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from .models import ERROR_TEXT, GATE, ErrorOut
+from .models import ERROR_TEXT, GATE, ErrorOut, ValidationOut
 
 VERSION = "3.0.3"
 _NULL = {"type": "null"}
@@ -66,6 +69,8 @@ def schema_30(node: Any) -> Any:
         node["enum"] = [None]
     if "const" in node:
         node["enum"] = [node.pop("const")]
+    if node.get("nullable") and isinstance(node.get("enum"), list) and None not in node["enum"]:
+        node["enum"] = [*node["enum"], None]  # OpenAPI 3.0.3: a nullable enum lists null among its values
     if isinstance(node.get("examples"), list):
         ex = node.pop("examples")
         if ex:
@@ -93,9 +98,13 @@ def document(app: FastAPI) -> dict[str, Any]:
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
                       openapi_version=VERSION, tags=app.openapi_tags)
     comps = doc.setdefault("components", {}).setdefault("schemas", {})
-    comps.setdefault("ErrorOut", ErrorOut.model_json_schema(ref_template="#/components/schemas/{model}"))
+    for model in (ErrorOut, ValidationOut):
+        js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        comps.update(js.pop("$defs", {}))
+        comps.setdefault(model.__name__, js)
     for name, s in list(comps.items()):
         comps[name] = schema_30(s)
+    invalid = {"anyOf": [{"$ref": "#/components/schemas/ValidationOut"}, {"$ref": "#/components/schemas/ErrorOut"}]}
     for ops in doc.get("paths", {}).values():
         for op in ops.values():
             for p in op.get("parameters", []):
@@ -107,7 +116,19 @@ def document(app: FastAPI) -> dict[str, Any]:
             for code in GATE:
                 resp.setdefault(str(code), {"description": ERROR_TEXT[code], "content": {
                     "application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}})
+            if "422" in resp:  # FastAPI's own 422 (HTTPValidationError) as well as the routes' own
+                resp["422"]["content"] = {"application/json": {"schema": dict(invalid)}}
             for r in resp.values():
                 _content_schemas(r)
+    for unused in ("HTTPValidationError", "ValidationError"):
+        if unused not in str(doc["paths"]):
+            comps.pop(unused, None)
+    cfg = getattr(app.state, "api_config", None)
+    if cfg is not None and cfg.token is not None:
+        doc["components"]["securitySchemes"] = {"token": {
+            "type": "http", "scheme": "bearer",
+            "description": "the server's token: 'Authorization: Bearer TOKEN' (or the header 'X-Workbench-Token', "
+                           "or the cookie a page opened once with '?token=TOKEN' sets)"}}
+        doc["security"] = [{"token": []}]
     app.openapi_schema = doc
     return doc

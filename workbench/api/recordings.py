@@ -17,7 +17,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Resp
 from pydantic import Field
 
 from ..errors import NotFound, SessionError
-from .deps import Body, ConfigDep, SessionDep, guarded, ok
+from .deps import Body, ConfigDep, RecordingPath, SessionDep, guarded, ok
 from .models import RecordingOut, RecordingsOut, UrlOut, responses
 
 router = APIRouter(tags=["recordings"])
@@ -39,8 +39,8 @@ def recordings(session: SessionDep) -> JSONResponse:
     return ok({"recordings": session.list_recordings()})
 
 
-@router.post("/api/recordings", status_code=201, response_model=RecordingOut,
-             responses=responses(400, 404, 422, 429))
+@router.post("/api/recordings", status_code=201, response_model=RecordingOut, responses=responses(
+    404, 422, 429, rules={400: "an empty frame range (start >= stop, or start past the episode's last frame)"}))
 def make_recording(body: RecordingBody, session: SessionDep) -> JSONResponse:
     """Export an episode (frames start..stop) with a policy's predictions to a rerun .rrd file."""
     n = session.frames(body.episode)
@@ -58,14 +58,14 @@ def make_recording(body: RecordingBody, session: SessionDep) -> JSONResponse:
 @router.get("/api/recordings/{rid}.rrd", response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
                              "description": "the .rrd file"}, **responses(400, 404)})
-def recording_file(rid: str, session: SessionDep) -> FileResponse:
+def recording_file(rid: RecordingPath, session: SessionDep) -> FileResponse:
     return FileResponse(session.recording_file(rid), media_type="application/octet-stream", filename=f"{rid}.rrd")
 
 
 @router.get("/api/recordings/{rid}/viewer", response_model=UrlOut,
             responses={303: {"description": "to rerun's web viewer (without ?json=true)"},
                        **responses(400, 404, 422, 503)})
-def recording_viewer(rid: str, request: Request, session: SessionDep, cfg: ConfigDep,
+def recording_viewer(rid: RecordingPath, request: Request, session: SessionDep, cfg: ConfigDep,
                      json: bool = False) -> Response:  # noqa: A002 - ?json=true
     """rerun's web viewer on the recording (served by this server under ``/rerun/``): go there."""
     session.recording_file(rid)
