@@ -43,10 +43,15 @@ SCHEDULE = "episode i: reset seed seed+i; pick_place: even i seen, odd i heldout
 
 
 def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] | None = None,
-                writer=None, extras_fn: Callable[[], dict[str, Any]] | None = None) -> EpisodeResult:
-    """One closed-loop episode; ``writer`` (an EpisodeWriter) records every step if given."""
+                writer=None, extras_fn: Callable[[], dict[str, Any]] | None = None,
+                open_writer: Callable[[], Any] | None = None) -> EpisodeResult:
+    """One closed-loop episode; ``writer`` (an EpisodeWriter) records every step if given.
+    ``open_writer`` makes the writer after the reset, so that the cameras it stores are the
+    episode's (before a first reset the simulator's camera poses are not computed yet)."""
     t0 = time.perf_counter()
     obs = env.reset(seed=seed, options=options or {})
+    if open_writer is not None:
+        writer = open_writer()
     controller.reset(seed)  # seeded per episode: expert noise and DP sampling are reproducible
     info = None
     while True:
@@ -150,16 +155,18 @@ class EpisodeRunner:
     def run(self, i: int) -> EpisodeResult:
         """Campaign episode ``i`` (reset seed ``seed + i``), recorded under ``record`` if given."""
         c, env = self.campaign, self.env
-        writer = None
-        if c.record:
+
+        def open_writer():  # after the reset: the cameras are the episode's
             from .data.store import EpisodeMeta, EpisodeWriter
 
             spec = env.spec
             cams = {"rgb": env.camera("left"), "rgb_right": env.camera("right")} if hasattr(env, "camera") else {}
             meta = EpisodeMeta(fps=spec.control_hz, task=c.task, cameras=cams, action_names=list(spec.action_names),
                                state_names=list(spec.state_names))
-            writer = EpisodeWriter(Path(c.record) / f"eval_{c.seed + i:06d}", meta, overwrite=self.overwrite_record)
-        r = run_episode(env, self.ctrl, c.seed + i, episode_options(c.task, i), writer=writer)
+            return EpisodeWriter(Path(c.record) / f"eval_{c.seed + i:06d}", meta, overwrite=self.overwrite_record)
+
+        r = run_episode(env, self.ctrl, c.seed + i, episode_options(c.task, i),
+                        open_writer=open_writer if c.record else None)
         r.index = i
         return r
 
