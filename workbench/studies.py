@@ -24,7 +24,7 @@ from stereopatch.study.report import build_report, kind_of, read_episodes, split
 from stereopatch.study.status import CellDamaged, StudyFolderError, scan_cells
 from stereopatch.validation import DataError, check_inside
 
-from .errors import InvalidData, NotFound, PathNotAllowed, SessionError
+from .errors import Conflict, InvalidData, NotFound, PathNotAllowed, SessionError
 
 
 def default_study_dirs() -> list[Path]:
@@ -181,10 +181,23 @@ class StudyLibrary:
                          "failure": None if e.get("success") else (e.get("failure") or "timeout"),
                          "milestones": e.get("milestones") or {}, "steps": e.get("steps"),
                          "recorded": (cdir / "episodes" / f"eval_{seed:06d}").is_dir()})
-        policy = self._policy_dir(name, cell)
-        available = policy is not None and (policy / "config.json").is_file()
+        available = self.open_refusal(name, key) is None
         return {"study": name, "cell": key, "name": cell["name"], "variant": cell["variant"], "head": cell["head"],
                 "coverage": cell["coverage"], "policy_available": available, "episodes": rows}
+
+    def open_refusal(self, name: str, key: str) -> str | None:
+        """Why the episodes of cell ``key`` cannot be opened (its trained policy is not in the study
+        folder: a study is shipped without ``train/``), or None when they can. The reason names the
+        command that trains the missing policies again and keeps the finished evaluations."""
+        cell = self.cell(name, key)
+        policy = self._policy_dir(name, cell)
+        if policy is not None and (policy / "config.json").is_file():
+            return None
+        root = self.folder(name)
+        where = f"no train/{cell['train_key']}/config.json" if "train_key" in cell else "the cell names no train_key"
+        return (f"the policy of cell {cell['name']} is not bundled with study {name!r} ({where}): "
+                f"re-train it with `stereopatch study run SPEC.toml --out {root} --resume --stop-after train` "
+                "(SPEC.toml: the study's spec; the finished evaluations are kept)")
 
     def open_episode(self, session, name: str, key: str, index: int) -> dict[str, Any]:
         """Register the cell's policy and evaluation episode ``index`` with ``session`` (recording the
@@ -195,10 +208,10 @@ class StudyLibrary:
         if index not in listing:
             raise NotFound(f"cell {cell['name']} has no evaluation episode {index}")
         ep = listing[index]
+        refusal = self.open_refusal(name, key)
+        if refusal is not None:
+            raise Conflict(refusal)
         policy_dir = self._policy_dir(name, cell)
-        if policy_dir is None or not (policy_dir / "config.json").is_file():
-            raise NotFound(f"the policy of cell {cell['name']} is not in this study folder "
-                           f"({policy_dir or 'no train_key'}); re-train it with 'stereopatch study run --resume'")
         rec_root = self._inside(name, C.cell_dir(root, cell) / "episodes", f"the recordings of cell {cell['name']}")
         rec = self._inside(name, rec_root / f"eval_{ep['seed']:06d}", f"the recording of episode {index}")
         rerun = not rec.is_dir()

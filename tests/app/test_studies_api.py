@@ -244,6 +244,33 @@ def test_a_study_folder_damaged_after_it_was_added_is_listed_with_the_error(tmp_
         assert r.status_code == 422 and "holds no study" in r.json()["detail"]
 
 
+def test_opening_an_episode_of_the_bundled_study_is_refused_with_the_retraining_command(tmp_path):
+    """The bundled RQ2 study ships no policies (``train/`` is not committed): Open answers 409
+    with the reason and the command that trains them again, registers nothing, and the listing
+    says the cell cannot be opened; a cell whose policy folder is there can be opened again."""
+    root, keys = _copy_rq2(tmp_path)
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    lib = StudyLibrary([root])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+        for k in keys:
+            cell = json.loads((root / "cells" / k / "cell.json").read_text())
+            assert c.get(f"/api/studies/rq2_pick_place/cells/{k}/episodes").json()["policy_available"] is False
+            r = c.post(f"/api/studies/rq2_pick_place/cells/{k}/episodes/0/open")
+            assert r.status_code == 409, r.text
+            want = (f"the policy of cell {cell['name']} is not bundled with study 'rq2_pick_place' "
+                    f"(no train/{cell['train_key']}/config.json): re-train it with "
+                    f"`stereopatch study run SPEC.toml --out {root.resolve()} --resume --stop-after train` "
+                    "(SPEC.toml: the study's spec; the finished evaluations are kept)")
+            assert r.json()["detail"] == want
+            assert lib.open_refusal("rq2_pick_place", k) == want
+        assert session.policy_names() == [] and session.episode_ids() == []
+        # the same cell with its policy folder in place: the refusal is gone
+        cell = json.loads((root / "cells" / keys[2] / "cell.json").read_text())
+        shutil.copytree(REPO / "sample_data" / "policies" / "patch_mlp_act", root / "train" / cell["train_key"])
+        assert lib.open_refusal("rq2_pick_place", keys[2]) is None
+        assert c.get(f"/api/studies/rq2_pick_place/cells/{keys[2]}/episodes").json()["policy_available"] is True
+
+
 def test_the_bundled_study_was_not_modified():
     for key in json.loads((BUNDLED / "study.json").read_text())["cells"]:
         cell = json.loads((BUNDLED / "cells" / key / "cell.json").read_text())

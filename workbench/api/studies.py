@@ -6,6 +6,7 @@ and opening one of them (the cell's policy + that episode, ready in the viewer).
     GET  /api/studies/{name}/plot.png                        its plots
     GET  /api/studies/{name}/cells/{key}/episodes            a cell's episodes: split, kind, outcome, failure
     POST /api/studies/{name}/cells/{key}/episodes/{index}/open   -> {policy, episode, rerun, outcome_matches}
+                                                             (409 when the cell's policy is not bundled)
 
 Study folders are given to ``workbench serve --study DIR`` (engine: ``workbench/studies.py``).
 A damaged cell never takes a study down: the list and the report name it under ``damaged`` with
@@ -66,10 +67,11 @@ def cell_episodes(cfg: ConfigDep, name: str = Name, key: str = Key) -> JSONRespo
 
 
 @router.post("/api/studies/{name}/cells/{key}/episodes/{index}/open", response_model=OpenedEpisodeOut,
-             responses=responses(400, 403, 404, 422, 429))
+             responses=responses(400, 403, 404, 409, 422, 429))
 def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str = Key,
                  index: int = Path(ge=0, le=1_000_000)) -> JSONResponse:
-    """Register the cell's policy and this evaluation episode (recorded again if needed)."""
+    """Register the cell's policy and this evaluation episode (recorded again if needed); 409 with
+    the re-training command when the study folder does not hold the cell's policy (a shipped study)."""
     lib = library(cfg)
     if name not in lib.names():
         raise NotFound(f"no study {name!r}")
