@@ -24,18 +24,113 @@ PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 1
 _CMAPS = {"turbo": cv2.COLORMAP_TURBO, "viridis": cv2.COLORMAP_VIRIDIS, "inferno": cv2.COLORMAP_INFERNO,
           "magma": cv2.COLORMAP_MAGMA, "jet": cv2.COLORMAP_JET}
 
+# -- text sizes ------------------------------------------------------------------------------------
+# Sizes are given as font sizes in CSS pixels, as the browser's own text: a font of size s has
+# capitals CAP_FRACTION * s tall. FONT's capitals are HERSHEY_CAP px tall (ink) at scale 1.
+CAP_FRACTION = 0.72
+HERSHEY_CAP = 21.0
+TITLE_PX = 14.0  # picture titles and map labels
+LABEL_PX = 13.0  # colour-bar titles, legends
+TICK_PX = 12.0  # colour-bar tick labels
+DISPLAY_W = 720  # px: the widest a GUI picture is shown in the viewer's control column (wider ones are shrunk)
+ELLIPSIS = "..."  # FONT has no ellipsis glyph
+
+
+def font_scale(px: float) -> float:
+    """The OpenCV scale of ``FONT`` whose capitals are as tall as those of a ``px``-pixel font."""
+    return float(px) * CAP_FRACTION / HERSHEY_CAP
+
+
+def font_px(scale: float) -> float:
+    """The font size (px) that ``FONT`` at ``scale`` reads as (inverse of :func:`font_scale`)."""
+    return float(scale) * HERSHEY_CAP / CAP_FRACTION
+
+
+def text_width(s: str, scale: float) -> int:
+    return int(cv2.getTextSize(s, FONT, scale, 1)[0][0])
+
+
+def line_height(scale: float) -> int:
+    """Pixels from one text line's baseline to the next (capitals, descenders and a gap)."""
+    return int(np.ceil(scale * HERSHEY_CAP * 1.6)) + 2
+
+
+def fit_text(s: str, max_w: int, scale: float) -> str:
+    """``s``, or its longest head that fits ``max_w`` px followed by :data:`ELLIPSIS`."""
+    if text_width(s, scale) <= max_w:
+        return s
+    for n in range(len(s) - 1, 0, -1):
+        t = s[:n].rstrip() + ELLIPSIS
+        if text_width(t, scale) <= max_w:
+            return t
+    return ""
+
+
+def wrap_text(s: str, max_w: int, scale: float, lines: int = 2) -> list[str]:
+    """``s`` broken at spaces into at most ``lines`` lines of at most ``max_w`` px (the last one
+    truncated with an ellipsis when the text does not fit)."""
+    words, out, cur = s.split(), [], ""
+    for i, w in enumerate(words):
+        t = f"{cur} {w}".strip()
+        if text_width(t, scale) <= max_w or not cur:
+            cur = t
+            continue
+        out.append(cur)
+        cur = w
+        if len(out) == lines - 1:
+            cur = " ".join(words[i:])
+            break
+    out.append(cur)
+    return [fit_text(x, max_w, scale) for x in out[:lines]]
+
+
+# -- colour maps -----------------------------------------------------------------------------------
+
+def _diverging_lut() -> np.ndarray:
+    """A blue - white - red map (256 RGB entries): entries 127 and 128, where 0 falls on a range
+    symmetric about 0, are the neutral colour :data:`NEUTRAL`."""
+    neg = np.array([(33, 102, 172), (67, 147, 195), (146, 197, 222), (209, 229, 240), NEUTRAL], np.float64)
+    pos = np.array([NEUTRAL, (253, 219, 199), (244, 165, 130), (214, 96, 77), (178, 24, 43)], np.float64)
+
+    def ramp(ctrl: np.ndarray, n: int) -> np.ndarray:
+        t = np.linspace(0.0, len(ctrl) - 1, n)
+        i = np.minimum(t.astype(int), len(ctrl) - 2)
+        f = (t - i)[:, None]
+        return ctrl[i] * (1 - f) + ctrl[i + 1] * f
+
+    return np.round(np.concatenate([ramp(neg, 128), ramp(pos, 128)])).astype(np.uint8)
+
+
+NEUTRAL = (247, 247, 247)  # the diverging map's colour of 0
+_LUTS = {"diverging": _diverging_lut()}
+DIVERGING = frozenset(_LUTS)  # colour maps centred on 0: their range is always symmetric
+
+
+def symmetric_range(values: np.ndarray) -> tuple[float, float]:
+    """``(-m, m)`` with ``m = max |values|`` over the finite values (a diverging map's range: 0 in the
+    middle, the neutral colour)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    m = float(np.abs(v).max()) if v.size else 0.0
+    m = m if m > 0 else 1e-12
+    return -m, m
+
 
 def colormap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None,
              cmap: str = "viridis", invalid: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
-    """``values (h, w)`` -> ``(h, w, 3) uint8`` RGB through ``cmap``; non-finite values get ``invalid``."""
+    """``values (h, w)`` -> ``(h, w, 3) uint8`` RGB through ``cmap`` (an OpenCV map: turbo, viridis,
+    inferno, magma, jet; or ``"diverging"``, blue - white - red, for signed values: give it a range
+    symmetric about 0, :func:`symmetric_range`); non-finite values get ``invalid``."""
     v = np.asarray(values, dtype=np.float64)
     ok = np.isfinite(v)
     lo = float(np.min(v[ok])) if vmin is None and ok.any() else (0.0 if vmin is None else float(vmin))
     hi = float(np.max(v[ok])) if vmax is None and ok.any() else (1.0 if vmax is None else float(vmax))
     scale = 255.0 / (hi - lo) if hi > lo else 0.0
     u8 = np.clip((np.where(ok, v, lo) - lo) * scale, 0, 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(u8, _CMAPS.get(cmap, cv2.COLORMAP_VIRIDIS))
-    rgb = bgr[..., ::-1].copy()
+    if cmap in _LUTS:
+        rgb = _LUTS[cmap][u8]
+    else:
+        rgb = cv2.applyColorMap(u8, _CMAPS.get(cmap, cv2.COLORMAP_VIRIDIS))[..., ::-1].copy()
     rgb[~ok] = invalid
     return rgb
 
@@ -65,33 +160,62 @@ def text(img: np.ndarray, s: str, xy: tuple[int, int], scale: float = 0.4, color
 BAR_W = 14  # px of the colour strip of every colour bar (the browser tests look for it)
 
 
+def _ticks(vmin: float, vmax: float, ticks: int, unit: str) -> list[str]:
+    return [f"{vmax - i * (vmax - vmin) / max(ticks - 1, 1):.3g}{unit}" for i in range(ticks)]
+
+
+def colorbar_width(vmin: float, vmax: float, *, unit: str = "", ticks: int = 5, title: str = "", height: int = 200,
+                   k: float = 1.0) -> int:
+    """The width :func:`colorbar` needs for these labels (fonts ``k`` times their size)."""
+    ts = font_scale(TICK_PX * k)
+    w = 2 + BAR_W + 6 + max(text_width(t, ts) for t in _ticks(vmin, vmax, max(ticks, 2), unit)) + 4
+    if title:
+        ls = font_scale(LABEL_PX * k)
+        w += line_height(ls) * len(wrap_text(title, max(height - 4, 20), ls)) + 2
+    return w
+
+
 def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit: str = "", width: int = 64,
-             ticks: int = 5, title: str = "") -> np.ndarray:
-    """A vertical colour bar ``(height, width, 3)`` with ``ticks`` labelled values (top = vmax); ``title``
-    (the quantity and its unit) is written above the strip."""
+             ticks: int = 5, title: str = "", *, k: float = 1.0) -> np.ndarray:
+    """A vertical colour bar ``(height, width', 3)`` (``width'`` at least ``width``, as wide as its
+    labels need) with ``ticks`` labelled values (top = vmax) in :data:`TICK_PX` type; ``title`` (the
+    quantity and its unit) runs up its right side in :data:`LABEL_PX` type (on two lines, or
+    truncated, when longer than the bar). ``k`` scales the fonts (a picture shown shrunk)."""
     if not vmax > vmin:  # a constant map: the bar still shows the colour map, every tick reads the value
         vmax = vmin + max(abs(vmin) * 1e-6, 1e-12)
-    top = 14 if title else 0
-    tw = int(cv2.getTextSize(title, FONT, 0.36, 1)[0][0]) + 4 if title else 0
-    width = max(width, tw)
-    out = np.full((height + top, width, 3), 255, np.uint8)
+    ts = font_scale(TICK_PX * k)
+    cap = int(np.ceil(ts * HERSHEY_CAP))
+    h = int(height)
+    ticks = max(2, min(ticks, h // (2 * cap + 2) + 1))
+    labels = _ticks(vmin, vmax, ticks, unit)
+    xl = 2 + BAR_W + 6
+    lw = max(text_width(t, ts) for t in labels)
+    lines: list[str] = []
     if title:
-        text(out, title, (2, 10), 0.36)
-    h = height
-    ticks = max(2, min(ticks, h // 14 + 1))
-    out[top:, 2:2 + BAR_W] = colormap(np.linspace(vmax, vmin, h)[:, None].repeat(BAR_W, 1), vmin, vmax, cmap)
-    for i in range(ticks):
+        ls = font_scale(LABEL_PX * k)
+        lines = wrap_text(title, max(h - 4, 20), ls)
+    lh = line_height(font_scale(LABEL_PX * k)) if lines else 0
+    width = max(width, xl + lw + 4 + lh * len(lines) + (2 if lines else 0))
+    out = np.full((h, width, 3), 255, np.uint8)
+    out[:, 2:2 + BAR_W] = colormap(np.linspace(vmax, vmin, h)[:, None].repeat(BAR_W, 1), vmin, vmax, cmap)
+    for i, lab in enumerate(labels):
         y = int(round(i * (h - 1) / max(ticks - 1, 1)))
-        val = vmax - i * (vmax - vmin) / max(ticks - 1, 1)
-        cv2.line(out, (2 + BAR_W, top + y), (6 + BAR_W, top + y), INK, 1)
-        text(out, f"{val:.3g}{unit}", (8 + BAR_W, top + min(max(y + 4, 9), h - 2)), 0.33)
+        cv2.line(out, (2 + BAR_W, y), (5 + BAR_W, y), INK, 1)
+        text(out, lab, (xl, min(max(y + cap // 2, cap + 1), h - 2)), ts)
+    if lines:
+        ls = font_scale(LABEL_PX * k)
+        side = np.full((lh * len(lines), h, 3), 255, np.uint8)  # drawn across, then turned to run upwards
+        for j, ln in enumerate(lines):
+            text(side, ln, (2, lh * j + int(np.ceil(ls * HERSHEY_CAP)) + 2), ls)
+        out[:, xl + lw + 4:xl + lw + 4 + side.shape[0]] = np.rot90(side, 1)
     return out
 
 
-def with_colorbar(img: np.ndarray, vmin: float, vmax: float, cmap: str, title: str, *, gap: int = 6) -> np.ndarray:
-    """``img`` with a colour bar of ``[vmin, vmax]`` through ``cmap`` on its right, ``title`` above it
-    (the quantity and its unit); the bar spans the image's height."""
-    bar = colorbar(max(img.shape[0] - 14, 24), vmin, vmax, cmap, width=64, title=title)
+def with_colorbar(img: np.ndarray, vmin: float, vmax: float, cmap: str, title: str, *, gap: int = 6,
+                  k: float = 1.0) -> np.ndarray:
+    """``img`` with a colour bar of ``[vmin, vmax]`` through ``cmap`` on its right, ``title`` (the
+    quantity and its unit) along it; the bar spans the image's height."""
+    bar = colorbar(max(img.shape[0], 48), vmin, vmax, cmap, width=64, title=title, k=k)
     H = max(img.shape[0], bar.shape[0])
     out = np.full((H, img.shape[1] + gap + bar.shape[1], 3), 255, np.uint8)
     out[:img.shape[0], :img.shape[1]] = img[..., :3]
@@ -164,40 +288,80 @@ def overlay(rgb: np.ndarray, heat: np.ndarray, alpha: float = 0.55, cmap: str = 
     return np.clip(rgb[..., :3].astype(np.float64) * (1 - w) + col * w, 0, 255).astype(np.uint8)
 
 
+def _tile_ranges(m: np.ndarray, cmap: str, common: bool,
+                 vrange: tuple[float, float] | None) -> list[tuple[float, float]]:
+    """The colour range of every tile of ``m (n, h, w)`` (see :func:`mosaic`)."""
+    if vrange is not None:
+        return [(float(vrange[0]), float(vrange[1]))] * len(m)
+    if cmap in DIVERGING:  # centred on 0: the neutral colour is 0
+        return [symmetric_range(m)] * len(m) if common else [symmetric_range(t) for t in m]
+    if common:
+        lo = min(0.0, float(np.nanmin(m))) if m.size else 0.0
+        hi = float(np.nanmax(m)) if m.size else 1.0
+        return [(lo, hi if hi > lo else lo + 1e-12)] * len(m)
+    out = []
+    for t in m:
+        lo = 0.0 if np.nanmin(t) >= 0 else float(np.nanmin(t))
+        hi = float(np.nanmax(t))
+        out.append((lo, hi if hi > lo else lo + 1e-12))
+    return out
+
+
+def mosaic_labels(label: str, tile: np.ndarray, cmap: str) -> tuple[str, str]:
+    """The two label lines of a tile: its name, and its max (min and max on a diverging map)."""
+    if cmap in DIVERGING:
+        return label, f"min {float(np.nanmin(tile)):.3g}  max {float(np.nanmax(tile)):.3g}"
+    return label, f"max {float(np.nanmax(tile)):.3g}"
+
+
+def mosaic_label_band(k: float = 1.0) -> int:
+    """The height (px) of the two label lines above every tile of :func:`mosaic` (fonts ``k``x)."""
+    return 2 * line_height(font_scale(TITLE_PX * k)) + 2
+
+
 def mosaic(maps: np.ndarray, labels: Sequence[str], *, cell_px: int = 8, cols: int | None = None,
            cmap: str = "viridis", shared_scale: bool = False, marker: tuple[int, int] | None = None,
-           title: str = "", unit: str | None = None, vrange: tuple[float, float] | None = None) -> np.ndarray:
-    """Tile ``maps (n, h, w)`` as heat maps, each labelled with its max; ``marker`` outlines one
-    (row, col) cell in every tile. Scales: ``vrange`` (one given range for every tile), else
-    ``shared_scale`` (the range of all tiles together), else each tile its own range. With ``unit``
-    (the quantity and its unit) a colour bar is drawn: one on the right for a common range, else one
-    beside every tile."""
+           title: str = "", unit: str | None = None, vrange: tuple[float, float] | None = None,
+           display_w: int = DISPLAY_W) -> np.ndarray:
+    """Tile ``maps (n, h, w)`` as heat maps, each labelled on two lines above it (its name, its max),
+    each line within its tile's width (truncated with an ellipsis); ``marker`` outlines one (row, col)
+    cell in every tile. Scales: ``vrange`` (one given range for every tile), else ``shared_scale``
+    (the range of all tiles together), else each tile its own range; a diverging ``cmap`` always gets
+    a range symmetric about 0. With ``unit`` (the quantity and its unit) a colour bar is drawn: one on
+    the right for a common range, else one beside every tile. Text is :data:`TITLE_PX` (title, names)
+    and :data:`TICK_PX` (ticks) at the size the picture is shown: a picture wider than ``display_w``
+    is shown shrunk, so its fonts grow in proportion."""
     m = np.asarray(maps, dtype=np.float64)
     n, h, w = m.shape
     cols = cols or min(n, 4)
     rows = int(np.ceil(n / cols))
     common = vrange is not None or shared_scale
-    tbar = 50 if unit is not None and not common else 0
+    ranges = _tile_ranges(m, cmap, common, vrange)
     tw, th = w * cell_px, h * cell_px
-    pad, lab = 6, 16
-    top = 18 if title else 0
+    pad = 6
+    k = 1.0
+    for _ in range(4):  # the fonts, so that the shown picture reads TITLE_PX (wider bars -> wider picture)
+        tbar = (max(colorbar_width(lo, hi, ticks=3, k=k) for lo, hi in ranges) + 2
+                if unit is not None and not common and n else 0)
+        W = pad + cols * (tw + tbar + pad)
+        if unit is not None and common:
+            W += 6 + colorbar_width(*ranges[0], title=unit, height=rows * th, k=k)
+        k_new = max(1.0, W / max(display_w, 1))
+        if abs(k_new - k) < 0.01:
+            break
+        k = k_new
+    ls, ts = font_scale(TITLE_PX * k), font_scale(TITLE_PX * k)
+    lh = line_height(ls)
+    lab = mosaic_label_band(k)
+    top = line_height(ts) + 4 if title else 0
     out = np.full((top + rows * (th + lab + pad) + pad, cols * (tw + tbar + pad) + pad, 3), 255, np.uint8)
     if title:
-        text(out, title, (pad, 13), 0.45)
-    if vrange is not None:
-        glo, ghi = float(vrange[0]), float(vrange[1])
-    else:
-        glo = min(0.0, float(np.nanmin(m))) if m.size else 0.0
-        ghi = float(np.nanmax(m)) if m.size else 1.0
+        text(out, fit_text(title, out.shape[1] - 2 * pad, ts), (pad, top - 6), ts)
+    cap = int(np.ceil(ls * HERSHEY_CAP))
     for i in range(n):
         r, c = divmod(i, cols)
         x0, y0 = pad + c * (tw + tbar + pad), top + pad + r * (th + lab + pad) + lab
-        if common:
-            lo, hi = glo, ghi
-        else:
-            lo = 0.0 if np.nanmin(m[i]) >= 0 else float(np.nanmin(m[i]))
-            hi = float(np.nanmax(m[i]))
-        hi = hi if hi > lo else lo + 1e-12
+        lo, hi = ranges[i]
         tile = upscale(colormap(m[i], lo, hi, cmap), cell_px)
         if marker is not None:
             mr, mc = marker
@@ -205,10 +369,12 @@ def mosaic(maps: np.ndarray, labels: Sequence[str], *, cell_px: int = 8, cols: i
                           (255, 0, 255), 1)
         out[y0:y0 + th, x0:x0 + tw] = tile
         if tbar:
-            out[y0:y0 + th, x0 + tw + 2:x0 + tw + 2 + tbar - 2] = colorbar(th, lo, hi, cmap, width=tbar - 2, ticks=3)
-        text(out, f"{labels[i]}  max {float(np.nanmax(m[i])):.3g}", (x0, y0 - 4), 0.38)
+            out[y0:y0 + th, x0 + tw + 2:x0 + tw + tbar] = colorbar(th, lo, hi, cmap, width=tbar - 2, ticks=3, k=k)
+        span = tw + tbar - 2  # a label stays above its own tile and bar
+        for j, line in enumerate(mosaic_labels(str(labels[i]), m[i], cmap)):
+            text(out, fit_text(line, span, ls), (x0, y0 - lab + cap + 2 + j * lh), ls)
     if unit is not None and common:
-        out = with_colorbar(out, glo, ghi, cmap, unit)
+        out = with_colorbar(out, *ranges[0], cmap, unit, k=k)
     return out
 
 

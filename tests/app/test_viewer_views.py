@@ -124,9 +124,11 @@ def test_shared_scale_is_one_range_for_every_tile():
     pic = imaging.mosaic(m, ["a", "b"], cell_px=10, cols=2, shared_scale=True, unit="w")
     own = imaging.mosaic(m, ["a", "b"], cell_px=10, cols=2, unit="w")
     # shared: the two constant tiles get different colours (0.1 and 0.4 of one scale); own: each is its max
-    y = 6 + 16 + 5
+    y = 6 + imaging.mosaic_label_band() + 5
+    bar = max(imaging.colorbar_width(0.0, hi, ticks=3) for hi in (0.1, 0.4)) + 2  # own: a bar beside every tile
     assert not np.array_equal(pic[y, 6 + 5], pic[y, 6 + 80 + 6 + 5])
-    assert np.array_equal(own[y, 6 + 5], own[y, 6 + 80 + 50 + 6 + 5])
+    assert np.array_equal(own[y, 6 + 5], own[y, 6 + 80 + bar + 6 + 5])
+    assert not np.array_equal(own[y, 6 + 5], (255, 255, 255))
 
 
 # -- plots ----------------------------------------------------------------------------------------
