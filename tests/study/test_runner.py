@@ -19,7 +19,7 @@ pytest.importorskip("ray")
 
 from stereopatch.study.cells import read_json  # noqa: E402
 from stereopatch.study.runner import StudyStateError, run_study  # noqa: E402
-from stereopatch.study.spec import load_spec, parse_spec  # noqa: E402
+from stereopatch.study.spec import SpecError, load_spec, parse_spec  # noqa: E402
 from stereopatch.study.status import format_status, study_status  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -52,7 +52,12 @@ max = {retries}
 
 
 def test_a_raising_stage_is_retried_then_reported_with_its_log(tmp_path):
-    study = load_spec(tiny(tmp_path, lr=-1.0, retries=1))  # AdamW refuses a negative learning rate
+    # the spec check refuses lr = -1 up front; a stage that raises at run time is made by changing the
+    # checked cell afterwards (AdamW then refuses the negative learning rate inside the train stage)
+    with pytest.raises(SpecError, match=r"\[train\]\.lr"):
+        load_spec(tiny(tmp_path, lr=-1.0, retries=1))
+    study = load_spec(tiny(tmp_path, retries=1))
+    study.cells[0].train["lr"] = -1.0
     out = tmp_path / "out"
     s = run_study(study, out, num_cpus=2, progress=False)
     assert s["done"] == 0 and len(s["failed"]) == 1
