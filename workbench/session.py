@@ -675,21 +675,27 @@ class Session:
         return self._cached(self._misc, key, compute)
 
     def auto_swaps(self, name: str, *, k: int = 10, seed: int = 0, max_pairs: int | None = 64,
-                   phases: Sequence[float] = (0.0, 0.25, 0.5, 0.75)) -> dict[str, Any]:
-        """Automatic stack_extract pairs over every loaded episode (``pairing.plan_stack_pairs``),
-        evaluated in one batched pass; returns ``{"summary": SwapSummary, "pairs": [PairRef dicts]}``."""
+                   phases: Sequence[float] = (0.0, 0.25, 0.5, 0.75), task: str | None = None) -> dict[str, Any]:
+        """Automatic pairs over the loaded episodes, evaluated in one batched pass; returns
+        ``{"summary": SwapSummary, "pairs": [PairRef dicts]}``. ``task``: the pairs of that task among
+        its episodes (``pairing.plan_pairs``: the viewer passes the open episode's task); None: the
+        stack_extract pairs over every loaded episode (``pairing.plan_stack_pairs``)."""
         from workbench.diagnostics.engine import noise_fn, predict_fn
-        from workbench.diagnostics.pairing import load_pairs, plan_stack_pairs
+        from workbench.diagnostics.pairing import PAIRS_NEED, PLANNERS, load_pairs, plan_pairs, plan_stack_pairs
         from workbench.diagnostics.swaps import summarize, swap_deltas
 
-        key = ("auto_swaps", name, int(k), int(seed), max_pairs, tuple(phases))
+        if task is not None and task not in PLANNERS:
+            raise SessionError(f"no automatic swap pairs for task {task!r}; known: {', '.join(PLANNERS)}")
+        key = ("auto_swaps", name, int(k), int(seed), max_pairs, tuple(phases), task)
 
         def compute() -> dict[str, Any]:
             eps = [NamedEpisode(self.episode(e), e) for e in self.episode_ids()]
-            refs = plan_stack_pairs(eps, phases=phases, max_pairs=max_pairs)
+            if task is None:
+                refs = plan_stack_pairs(eps, phases=phases, max_pairs=max_pairs)
+            else:
+                refs = plan_pairs(task, eps, phases=phases, max_pairs=max_pairs)
             if not refs:
-                raise SessionError("no automatic pairs: they need stack_extract episodes at the same stack "
-                                   "location with different stack heights")
+                raise SessionError(f"no automatic pairs: they need {PAIRS_NEED[task or 'stack_extract']}")
             pairs = load_pairs(refs, {e.name: e for e in eps})
             for r, p in zip(refs, pairs):
                 _check_finite(r.base_episode, r.base_frame, p.base)

@@ -1,4 +1,6 @@
-"""Automatic swap pairs for ``stack_extract``: similar RGB, different geometry (paper RQ3).
+"""Automatic swap pairs, per task (:func:`plan_pairs`): for ``stack_extract`` similar RGB, different
+geometry (paper RQ3, :func:`plan_stack_pairs`); for ``pick_place`` each episode's frame with the next
+episode's at the same phase (the same start pose, the object elsewhere: :func:`plan_object_pairs`).
 
 Two frames make a pair when their episodes have the stack at the same location but different stack
 heights (block counts) and the frames are at the same phase of the episode. From the high, narrow
@@ -247,3 +249,48 @@ def load_pairs(refs: Sequence[PairRef], episodes_by_name: dict[str, Any]) -> lis
                             donor_ref={"episode": r.donor_episode, "frame": r.donor_frame,
                                        "height": r.donor_height}))
     return out
+
+
+def episode_task(ep: Any) -> str:
+    """The task an episode was recorded on: the first word of its manifest's ``task`` ("" if none)."""
+    m = getattr(ep, "manifest", {}) or {}
+    words = str(getattr(ep, "task", "") or m.get("task", "") or "").split()
+    return words[0] if words else ""
+
+
+def plan_object_pairs(episodes: Sequence[Any], *, phases: Iterable[float] = DEFAULT_PHASES, phase: str = "time",
+                      max_pairs: int | None = None) -> list[PairRef]:
+    """Pairs for a pick-and-place task: each episode (by name) with the next one as donor, at every
+    phase in ``phases``; with three or more episodes the last one's donor is the first. Both start
+    from the same pose with the object elsewhere, so the donor's RGB and depth both move the object:
+    which of the two moves the first actions is the question (the study's own diagnostics pair
+    episodes the same way). ``location`` is ``"object"``, the heights 0; ``max_pairs`` as in
+    :func:`plan_stack_pairs`."""
+    eps = sorted((e for e in episodes if len(e) >= 1), key=lambda e: e.name)
+    if len(eps) < 2:
+        return []
+    links = list(zip(eps, eps[1:])) + ([(eps[-1], eps[0])] if len(eps) > 2 else [])
+    out: list[PairRef] = []
+    taus = [float(t) for t in phases]
+    for base, donor in links:
+        for tau in taus:
+            out.append(PairRef(base_episode=base.name, base_frame=phase_frame(base, tau, phase),
+                               donor_episode=donor.name, donor_frame=phase_frame(donor, tau, phase), tau=tau,
+                               location="object", base_height=0.0, donor_height=0.0))
+    if max_pairs and len(out) > max_pairs:
+        keep = np.unique(np.linspace(0, len(out) - 1, int(max_pairs)).round().astype(int))
+        out = [out[i] for i in keep]
+    return out
+
+
+PLANNERS = {"stack_extract": plan_stack_pairs, "pick_place": plan_object_pairs}
+PAIRS_NEED = {"stack_extract": "stack_extract episodes at the same stack location with different stack heights",
+              "pick_place": "two pick_place episodes"}
+
+
+def plan_pairs(task: str, episodes: Sequence[Any], **kw: Any) -> list[PairRef]:
+    """The automatic pairs of ``task`` among the ``episodes`` recorded on that task (see
+    :data:`PLANNERS`); a task without a planner raises ValueError naming the known ones."""
+    if task not in PLANNERS:
+        raise ValueError(f"no automatic swap pairs for task {task!r}; known: {', '.join(PLANNERS)}")
+    return PLANNERS[task]([e for e in episodes if episode_task(e) == task], **kw)

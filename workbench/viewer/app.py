@@ -207,7 +207,7 @@ class ClientViewer:
             s.selection_note = "default: the grid's centre"
         else:
             s.pixel, s.patch = px, self.cell_of(px, grid, hw)
-            s.selection_note = "default: the stack the demonstration grasps"
+            s.selection_note = defaults.grasp_note(self.session, eid)
 
     def image_hw(self, eid: str | None) -> tuple[int, int] | None:
         """The reference image size ``(H, W)`` of episode ``eid``."""
@@ -249,7 +249,8 @@ class ClientViewer:
             changes.update(frame=0, box=None, pending_corner=None)
         cell, pixel, note = defaults.carry_selection(
             px, patch, st.selection_note, old_grid, new_grid, old_hw, new_hw,
-            lambda: defaults.grasp_pixel(self.session, new_eid) if new_eid else None, new_pol or "")
+            lambda: defaults.grasp_pixel(self.session, new_eid) if new_eid else None, new_pol or "",
+            new_episode=new_eid != old_eid, default_note=lambda: defaults.grasp_note(self.session, new_eid))
         changes.update(patch=cell, pixel=pixel, selection_note=note)
         self.update_state(**changes)
         self._label_now()

@@ -133,18 +133,31 @@ class ControlsPanel(Panel):
         self.selection.content = (f"**Selected patch ({r}, {c})**{px} on the {grid[0]}x{grid[1]} grid of "
                                   f"{st.policy}{note}")
 
+    def sync_choices(self, v: "PanelContext", st: "ViewState", *, lists: bool = False) -> None:
+        """The Policy and Episode dropdowns show the state being drawn: a switch made elsewhere (the
+        Studies panel's Open, a rollout's episode) selects its policy and episode here too. ``lists``:
+        their choices are read again (policies or episodes were added)."""
+        sess = v.session
+        self._syncing = True
+        try:
+            for dd, names, want in ((self.policy, sess.policy_names, st.policy),
+                                    (self.episode, sess.episode_ids, st.episode)):
+                want = want or NONE
+                if lists or want not in dd.options:
+                    dd.options = options(names())
+                if dd.value != want:
+                    dd.value = want
+        finally:
+            self._syncing = False
+
     def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:
         sess = v.session
+        self.sync_choices(v, st, lists=part == "lists")
         if part == "patch":
             self.show_selection(v, st)
             return
         self._syncing = True
         try:
-            if part == "lists":
-                self.policy.options = options(sess.policy_names())
-                self.policy.value = st.policy or NONE
-                self.episode.options = options(sess.episode_ids())
-                self.episode.value = st.episode or NONE
             if part == "episode" and st.episode is not None:
                 n = sess.frames(st.episode)
                 self.frame.max = max(n - 1, 1)

@@ -9,9 +9,11 @@ Pure rules over the Session's registries and the episode's recorded arrays (no d
   ``stack_extract`` episode, else the first episode;
 - frame: :data:`LEAD` frames before the first frame whose gripper command closes (> 0.5), else 0;
 - patch: the cell of the grid that holds the gripper's recorded position at that closing frame,
-  projected through the reference camera (the top of the stack being grasped), else the grid centre.
+  projected through the reference camera (what the episode's task grasps: the top of the stack for
+  stack_extract, the object for pick_place; :func:`grasp_note` names it), else the grid centre.
 
-And what a switch of policy or episode does to the selection (:func:`carry_selection`).
+And what a switch of policy or episode does to the selection (:func:`carry_selection`): a default
+selection belongs to its episode, so a switch to another episode takes that episode's default.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from typing import Any, Callable
 import numpy as np
 
 LEAD = 3  # frames before the gripper closes: the policy is deciding where to grasp
+DEFAULT = "default: "  # how the note of a default selection begins
+GRASPED = {"stack_extract": "the stack", "pick_place": "the object"}  # what each task's gripper closes on
 MAX_SCAN = 32  # episodes looked at for the default (each opening reads a manifest only)
 
 
@@ -52,6 +56,13 @@ def _task(session: Any, eid: str) -> str | None:
         return (session.episode(eid).manifest or {}).get("task")
     except Exception:  # noqa: BLE001 - a damaged episode is simply not the default
         return None
+
+
+def grasp_note(session: Any, eid: str | None) -> str:
+    """The note of a default selection on the grasp pixel of episode ``eid``: what its task grasps."""
+    task = (str(_task(session, eid) or "").split() or [""])[0] if eid else ""
+    thing = GRASPED.get(task)
+    return f"{DEFAULT}{thing} grasped in this episode" if thing else f"{DEFAULT}where the gripper first closes"
 
 
 def _closing(session: Any, eid: str) -> int | None:
@@ -114,14 +125,19 @@ Pixel = tuple[float, float]
 
 def carry_selection(pixel: Pixel | None, patch: Grid | None, note: str, old_grid: Grid | None,
                     new_grid: Grid | None, old_hw: Grid | None, new_hw: Grid | None,
-                    default_pixel: Callable[[], Pixel | None], policy: str = "") -> tuple[Grid | None, Pixel | None, str]:
+                    default_pixel: Callable[[], Pixel | None], policy: str = "", *,
+                    new_episode: bool = False, default_note: Callable[[], str] | None = None,
+                    ) -> tuple[Grid | None, Pixel | None, str]:
     """``(patch, pixel, note)`` after a switch from (``old_grid``, image ``old_hw``) to (``new_grid``,
     ``new_hw``): the same pixel's cell on the new grid when the image size is the same (the note says
     it was carried over when the grid changed), else the new episode's default patch (``default_pixel()``
-    or the grid's centre) with a note saying why the selection was reset; no grid, no selection."""
+    or the grid's centre) with a note saying why the selection was reset; no grid, no selection.
+    A default selection (its note begins with :data:`DEFAULT`) is not carried to another episode
+    (``new_episode``): that episode's default is taken, with ``default_note()`` as its note."""
     if new_grid is None or new_hw is None:
         return None, None, f"selection cleared: {policy or 'this policy'} has no patch grid"
-    if pixel is not None and patch is not None and old_hw == new_hw:
+    redefault = new_episode and note.startswith(DEFAULT)
+    if pixel is not None and patch is not None and old_hw == new_hw and not redefault:
         from stereopatch.geometry import pixel_to_cell
 
         r, c = pixel_to_cell(pixel[0], pixel[1], new_hw, new_grid)
@@ -136,6 +152,9 @@ def carry_selection(pixel: Pixel | None, patch: Grid | None, note: str, old_grid
         cell = (int(r), int(c))
     else:
         cell = (new_grid[0] // 2, new_grid[1] // 2)
+    if redefault:
+        why = default_note() if dpx is not None and default_note else f"{DEFAULT}the grid's centre"
+        return cell, dpx or cell_centre(cell, new_grid, new_hw), why
     why = (f"image size {new_hw[1]}x{new_hw[0]} differs from {old_hw[1]}x{old_hw[0]}"
            if old_hw is not None and old_hw != new_hw else "nothing was selected")
     return cell, dpx or cell_centre(cell, new_grid, new_hw), f"selection reset ({why})"

@@ -24,6 +24,9 @@ def _decode_png(data: bytes) -> np.ndarray:
     return BLANK if img is None else img[:, :, ::-1].copy()
 
 
+OPEN_LABEL = "Open this episode with the cell's policy"
+
+
 def _cell_text(x: object) -> str:
     """Text read from a (possibly damaged) file, safe inside a markdown table cell."""
     return str(x).replace("\\", "\\\\").replace("|", "\\|").replace("<", "&lt;").replace("\n", " ")
@@ -45,7 +48,7 @@ class StudiesPanel(Panel):
         self.cell = gui.add_dropdown("Cell", [NONE])
         self.listing = gui.add_markdown("")
         self.index = gui.add_number("Evaluation episode (index)", 0, min=0, max=1_000_000, step=1)
-        self.open = gui.add_button("Open this episode with the cell's policy")
+        self.open = gui.add_button(OPEN_LABEL, disabled=True)  # enabled for a cell whose policy is there
         self.msg = gui.add_markdown("")
         self._keys: dict[str, str] = {}
 
@@ -102,19 +105,28 @@ class StudiesPanel(Panel):
         key = self._keys.get(self.cell.value)
         if self.lib is None or key is None:
             self.listing.content = ""
+            self._allow_open("pick a study with a finished cell first")
             return
         try:
             d = self.lib.episodes(self.study.value, key)
+            refusal = self.lib.open_refusal(self.study.value, key)
         except SessionError as e:
             self.listing.content = f"**cannot read the cell:** {e}"
+            self._allow_open(str(e))
             return
+        self._allow_open(refusal)
         rows = [[e["index"], e["seed"], e["split"] or "-", e["kind"] or "-",
                  "success" if e["success"] else e["failure"], "yes" if e["recorded"] else "no"]
                 for e in d["episodes"]]
-        note = "" if d["policy_available"] else "\n\n*This cell's policy is not in the study folder: episodes cannot be opened.*"
+        note = "" if refusal is None else "\n\n*This cell's policy is not in the study folder: its episodes cannot be opened.*"
         self.listing.content = (f"**{d['name']}**: {sum(e['success'] for e in d['episodes'])}/{len(d['episodes'])} "
                                 f"successes{note}\n\n" + md_table(["index", "seed", "split", "kind", "outcome",
                                                                    "recorded"], rows))
+
+    def _allow_open(self, refusal: str | None) -> None:
+        """Open enabled, or disabled with the reason shown under it (``refusal``)."""
+        self.open.disabled = refusal is not None
+        self.msg.content = "" if refusal is None else f"**Open is disabled:** {refusal}"
 
     def open_episode(self) -> None:
         key = self._keys.get(self.cell.value)

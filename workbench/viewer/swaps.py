@@ -1,6 +1,8 @@
 """Swaps panel: swap the depth or the RGB image of the current frame with a donor frame's (wrist view
 and state kept) -> d_depth, d_rgb and their ratio over the first k actions, and plots of the base,
-depth-swapped and RGB-swapped chunks; or the automatic stack_extract pairs over all episodes."""
+depth-swapped and RGB-swapped chunks; or the automatic pairs of the open episode's task over that task's
+episodes (``workbench/diagnostics/pairing.plan_pairs``: stack_extract stacks of different heights at
+one location, pick_place each episode with the next)."""
 
 from __future__ import annotations
 
@@ -17,6 +19,23 @@ if TYPE_CHECKING:
 
 UNITS = {"robot units (m; gripper 0 open .. 1 closed)": "raw", "normalised (per-dimension mean/std)": "normalized"}
 COLORS = {"base": "rgb(40,40,40)", "depth swapped": "rgb(214,39,40)", "RGB swapped": "rgb(31,119,180)"}
+AUTO_LABEL = "Automatic pairs (the open episode's task, its episodes)"
+
+
+def auto_label(task: str | None) -> str:
+    """The automatic-pairs button's label for an open episode of ``task``."""
+    return f"Automatic pairs ({task}, all {task} episodes)" if task else AUTO_LABEL
+
+
+def episode_task(session: Any, eid: str | None) -> str | None:
+    """The task episode ``eid`` was recorded on (the first word of its manifest's task), or None."""
+    if eid is None:
+        return None
+    try:
+        words = str((session.episode(eid).manifest or {}).get("task") or "").split()
+    except Exception:  # noqa: BLE001 - an unreadable episode has no task to pair by
+        return None
+    return words[0] if words else None
 
 
 class SwapsPanel(Panel):
@@ -31,7 +50,7 @@ class SwapsPanel(Panel):
         self.k = gui.add_number("k (leading actions)", 10, min=1, max=100, step=1)
         self.units = gui.add_dropdown("Units", list(UNITS), initial_value=list(UNITS)[0])
         self.run = gui.add_button("Swap with the donor frame")
-        self.auto = gui.add_button("Automatic pairs (stack_extract, all episodes)")
+        self.auto = gui.add_button(AUTO_LABEL)
         self.result = gui.add_markdown("Pick a donor frame and press *Swap*.")
         self.plot = v.plots.add("Predicted chunks: base / depth-swapped / RGB-swapped", aspect=1.0)
         self.auto_md = gui.add_markdown("")
@@ -111,8 +130,12 @@ class SwapsPanel(Panel):
         if st.policy is None:
             self.auto_md.content = "Load a policy first."
             return
-        self.auto_md.content = "planning and evaluating the automatic pairs ..."
-        out = self.v.session.auto_swaps(st.policy, k=int(self.k.value))
+        task = episode_task(self.v.session, st.episode)
+        if task is None:
+            self.auto_md.content = "Open an episode first: the automatic pairs are those of its task."
+            return
+        self.auto_md.content = f"planning and evaluating the automatic {task} pairs ..."
+        out = self.v.session.auto_swaps(st.policy, k=int(self.k.value), task=task)
         s = out["summary"]
         d = s.to_dict(include_pairs=True)
         pre = id_prefix(self.v.session.episode_ids())
@@ -121,7 +144,7 @@ class SwapsPanel(Panel):
         ci = d["ratio_ci95"]
         ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
         med = f"{d['ratio_median']:.3f}" if d["ratio_median"] is not None else "—"
-        self.auto_md.content = (f"**{d['pairs']} automatic pairs** (normalised units): median d_depth {d['d_depth_median']:.4g}, "
+        self.auto_md.content = (f"**{d['pairs']} automatic {task} pairs** (normalised units): median d_depth {d['d_depth_median']:.4g}, "
                                 f"median d_rgb {d['d_rgb_median']:.4g}, median ratio **{med}** (95% CI {ci_s}, "
                                 f"{d['finite_ratios']} finite)" + (f"; episodes of `{pre}`" if pre else "") + "\n\n" +
                                 md_table(["pair", "d_depth", "d_rgb", "ratio"], rows))
@@ -130,6 +153,7 @@ class SwapsPanel(Panel):
         if part == "lists":
             self.donor.options = options(v.session.episode_ids())
             self.donor.value = st.donor_episode or NONE
+        self.auto.label = auto_label(episode_task(v.session, st.episode))
         self._donor_range()
 
     def empty(self, v: "PanelContext") -> None:
