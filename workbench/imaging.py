@@ -198,6 +198,7 @@ def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit:
     width = max(width, xl + lw + 4 + lh * len(lines) + (2 if lines else 0))
     out = np.full((h, width, 3), 255, np.uint8)
     out[:, 2:2 + BAR_W] = colormap(np.linspace(vmax, vmin, h)[:, None].repeat(BAR_W, 1), vmin, vmax, cmap)
+    out[:, 1] = out[:, 2 + BAR_W] = (150, 150, 150)  # a frame: a light end of the map stays a bar on white
     for i, lab in enumerate(labels):
         y = int(round(i * (h - 1) / max(ticks - 1, 1)))
         cv2.line(out, (2 + BAR_W, y), (5 + BAR_W, y), INK, 1)

@@ -101,6 +101,8 @@ def test_attention_on_the_point_cloud(app_data):
         async def run() -> None:
             async with HeadlessViewer(url) as v:
                 await v.wait_markdown("ready t=", timeout=60)
+                assert v.cloud(scene3d.CLOUD_NODE) is None  # the cloud opens in its RGB colours
+                await v.set(attention.CLOUD_LABEL, True)
                 await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=30)
                 (cv,) = app.clients.values()
                 st = ViewState(**vars(cv.state))  # what it opened on (the live state changes below)

@@ -98,7 +98,8 @@ def retrying_screenshot(shot, tries: int = 3, wait_s: float = 1.0):
     return screenshot
 
 
-def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma"), min_len: int = 40, width: int = 8) -> list:
+def colorbar_strips(img, cmaps=("viridis", "inferno", "turbo", "magma", "diverging"), min_len: int = 40,
+                    width: int = 8) -> list:
     """Colour bars found in an ``(H, W, 3)`` RGB picture: vertical strips at least ``width`` px wide and
     ``min_len`` px tall whose rows are each one colour of a colour map, running monotonically over most
     of the map (what :func:`workbench.imaging.colorbar` draws). Returns ``[(x, y0, y1, cmap), ...]``."""

@@ -2,11 +2,13 @@
 the depth cells (with a colour bar of the attention weight; one scale shared across heads, blocks
 and the Compare tab's policies, each map its own, or fixed 0 to 1), the chosen block/head drawn over
 the RGB and depth images, head statistics (normalised entropy, mean distance, self and 3x3 mass,
-peak), the relative-bias maps and tables (plotly); the attended depth cells are highlighted in 3-D
-(scene3d), and with *Attention on the point cloud* every point of the 3-D cloud takes its depth cell's
-weight of the chosen block/head in the colours and on the scale of the picture over RGB and depth
-(:func:`highlight` is that one definition, for this panel and the scene); the three most attended
-cells are listed with their weight and depth."""
+peak), the relative-bias maps (a diverging blue - white - red map centred on 0, limits +-max|bias|)
+and tables (plotly); the attended depth cells are highlighted in 3-D (scene3d). The 3-D cloud shows
+its RGB colours unless *Attention on the point cloud* is ticked: then every point takes its depth
+cell's weight of the chosen block/head in the colours and on the scale of the picture over RGB and
+depth (:func:`highlight` is that one definition, for this panel and the scene), with the colour bar
+and legend of that overlay under the box; the three most attended cells are listed with their
+weight and depth."""
 
 from __future__ import annotations
 
@@ -28,11 +30,17 @@ SHARED, OWN, FIXED = "shared: heads, blocks, policies", "each map its own", "fix
 SCALES = (SHARED, OWN, FIXED)
 ATT_UNIT = "attention weight (sums to 1)"
 OVER_LABEL = "Attention over the RGB and depth images (click to pick a patch)"
-OVER_SCALE, OVER_GAP, OVER_TOP = 2, 8, 18  # layout of that picture (the click mapping uses it)
+OVER_FONT = imaging.font_scale(imaging.TITLE_PX)
+OVER_SCALE, OVER_GAP = 2, 8  # layout of that picture (the click mapping uses it): two title lines on top
+OVER_TOP = 2 * imaging.line_height(OVER_FONT) + 4
 CMAP = "viridis"  # the attention weight's colour map: maps, the picture over RGB/depth, the point cloud
 CLOUD_LABEL = "Attention on the point cloud"
-CLOUD_NOTE = ("Each point of the 3-D cloud takes the weight of its depth cell (the cell its pixel lies in) "
-              "for the highlighted block/head, in the colours and on the scale of the picture above.")
+CLOUD_NOTE = ("Off: the 3-D cloud shows its RGB colours. On: each point takes the weight of its depth cell "
+              "(the cell its pixel lies in) for the highlighted block/head, in the colours and on the scale "
+              "of the picture above (colour bar below).")
+CLOUD_LEGEND = "3-D point cloud colours (attention on the point cloud)"
+BIAS_CMAP = "diverging"  # the relative bias is signed: blue < 0 < red, white at 0
+BIAS_UNIT = "bias (logit)"
 NO_CLOUD_NOTE = "This policy has no cross-attention: there is no attention to colour the point cloud with."
 
 
@@ -129,6 +137,8 @@ class AttentionPanel(Panel):
         v.pickable(OVER_LABEL, self._over_pixel)
         self.cloud = gui.add_checkbox(CLOUD_LABEL, v.state.attn_cloud)
         self.cloud_note = gui.add_markdown(CLOUD_NOTE)
+        self.cloud_key = pics.add(gui, label=CLOUD_LEGEND, format="png")  # the overlay's colour bar and legend
+        self.cloud_key.visible = bool(v.state.attn_cloud)
         self.top = gui.add_markdown("")
         self._depth_key: tuple | None = None
         self._depths: np.ndarray | None = None
@@ -153,6 +163,7 @@ class AttentionPanel(Panel):
         @self.cloud.on_update
         def _(_) -> None:
             v.update_state(attn_cloud=bool(self.cloud.value))
+            self.cloud_key.visible = bool(self.cloud.value)
             v.request("patch")
 
         @self.scale.on_update
@@ -191,9 +202,11 @@ class AttentionPanel(Panel):
             self.stats.content = self.top.content = ""
             self.cloud.disabled = True
             self.cloud_note.content = NO_CLOUD_NOTE
+            self.cloud_key.visible = False
             return
         self.cloud.disabled = False
         self.cloud_note.content = CLOUD_NOTE
+        self.cloud_key.visible = bool(st.attn_cloud)
         if part == "analysis":
             choices = [(l, None) for l in range(b.blocks)] + [(l, h) for l in range(b.blocks) for h in range(b.heads)]
             labels = [f"block {l}, {MEAN}" if h is None else f"block {l}, head {h}" for l, h in choices]
@@ -216,17 +229,21 @@ class AttentionPanel(Panel):
         hl = highlight(v, st)
         vr = hl.vrange
         cols = b.heads
-        cell = max(2, (640 - (50 * cols if vr is None else 80)) // (cols * b.grid[1]))
+        # the mosaic as wide as the column shows it (tiles, their bars or one bar on the right)
+        cell = max(2, (imaging.DISPLAY_W - 12 - (76 * cols if vr is None else 110)) // (cols * b.grid[1]))
         obs = v.obs
         v.pictures.show(self.maps, lambda: imaging.mosaic(
             pa.maps.reshape(-1, *b.grid), labels, cell_px=cell, cols=cols, marker=(r, c),
             title=f"patch ({r}, {c}) -> depth cells", unit=ATT_UNIT, vrange=vr))
         v.pictures.show(self.over, lambda: self.overlay_picture(obs, hl.weights, vr, hl.what, (r, c), b.grid))
+        if st.attn_cloud:
+            v.pictures.show(self.cloud_key, lambda: self.cloud_legend(hl))
         self.top.content = self.top_cells(v, st, hl)
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
             v.pictures.show(self.bias, lambda: imaging.mosaic(
-                pa.bias, [f"block {l}" for l in range(b.blocks)], cell_px=max(2, (620 - 80) // (b.blocks * b.grid[1])),
-                cols=b.blocks, cmap="turbo", marker=(r, c), shared_scale=True, unit="bias (logit)"))
+                pa.bias, [f"block {l}" for l in range(b.blocks)],
+                cell_px=max(2, (imaging.DISPLAY_W - 12 - 110) // (b.blocks * b.grid[1])),
+                cols=b.blocks, cmap=BIAS_CMAP, marker=(r, c), shared_scale=True, unit=BIAS_UNIT))
             self._bias_key = (st.policy, r, c)
         rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
                  f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in pa.stats]
@@ -277,8 +294,24 @@ class AttentionPanel(Panel):
             pics.append(imaging.patch_grid(o, grid, scale=OVER_SCALE, highlight=patch))
         img = imaging.stacked(pics, axis=0, pad=OVER_GAP)[:-OVER_GAP]
         lab = np.full((OVER_TOP, img.shape[1], 3), 255, np.uint8)
-        imaging.text(lab, f"{what}: over RGB (top), over depth (bottom; grey, near = light)", (2, 13), 0.42)
+        lh = imaging.line_height(OVER_FONT)
+        for i, line in enumerate((f"{what}", "top: over RGB; bottom: over depth (grey, near = light)")):
+            imaging.text(lab, imaging.fit_text(line, img.shape[1] - 4, OVER_FONT), (2, lh * (i + 1) - 4), OVER_FONT)
         return imaging.with_colorbar(np.concatenate([lab, img], 0), lo, hi, CMAP, ATT_UNIT)
+
+    @staticmethod
+    def cloud_legend(hl: Highlight) -> np.ndarray:
+        """The legend of the point cloud's attention colours: what a point's colour means, with the
+        colour bar of the highlight (its colours and scale)."""
+        fs = imaging.font_scale(imaging.LABEL_PX)
+        lh = imaging.line_height(fs)
+        lines = (f"point colour = attention weight of RGB patch ({hl.patch[0]}, {hl.patch[1]})",
+                 f"{hl.what}, on the depth cell under the point",
+                 "untick the box for the RGB colours")
+        pic = np.full((max(lh * len(lines) + 8, 72), 470, 3), 255, np.uint8)
+        for i, line in enumerate(lines):
+            imaging.text(pic, imaging.fit_text(line, pic.shape[1] - 4, fs), (2, lh * (i + 1)), fs)
+        return imaging.with_colorbar(pic, hl.lo, hl.hi, CMAP, "weight")
 
     @staticmethod
     def _blank(v: "PanelContext", *handles) -> None:
@@ -287,6 +320,6 @@ class AttentionPanel(Panel):
 
     def empty(self, v: "PanelContext") -> None:
         self._tables_key = self._bias_key = None
-        self._blank(v, self.maps, self.bias, self.over)
+        self._blank(v, self.maps, self.bias, self.over, self.cloud_key)
         v.plots.clear(self.tables)
         self.stats.content = self.top.content = ""

@@ -16,7 +16,8 @@ included, and a panel is typed against what it may use, not against the whole vi
   drawn when their tab is shown), ``popout`` (a floating window);
 - clicks: ``pickable`` (a GUI picture whose clicks select a pixel), ``on_plot_click``;
 - the few panels others forward to: ``attention`` and ``support`` take a clicked pixel, ``compare``
-  holds the second policy's analysis, ``live_bar`` is the live run's status line above the tabs;
+  holds the second policy's analysis, ``live_bar`` is the live run's status line above the tabs,
+  ``scene3d`` hides the recorded episode's 3-D nodes while a live run is shown;
 - playback bookkeeping: ``drawn`` (frames drawn while playing) and ``closed`` (the tab is gone).
 
 ``tests/app/test_viewer_context.py`` checks that panels use nothing else of ``v`` and that
@@ -63,6 +64,12 @@ class PixelTarget(Protocol):
     def on_pixel(self, px: tuple[float, float]) -> None: ...
 
 
+class RecordedScene(Protocol):
+    """The 3-D panel: the recorded episode's nodes, hidden while a live run's layer is shown."""
+
+    def show_recorded(self, shown: bool) -> None: ...
+
+
 class Compared(Protocol):
     """The Compare panel: the second policy's analysis of the frame (None when there is none)."""
 
@@ -91,6 +98,7 @@ class PanelContext(Protocol):
     attention: PixelTarget
     support: PixelTarget
     compare: Compared
+    scene3d: RecordedScene
     live_bar: Any  # rollout_panel.LiveBar: the live run's status line and e-stop banner, above the tabs
     # playback
     drawn: list[tuple[float, int]]

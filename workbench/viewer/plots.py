@@ -380,3 +380,83 @@ class Plots:
 
     def timeline(self, h: Any, *args: Any, **kw: Any) -> None:
         self.show(h, lambda: episode_timeline(*args, **kw))
+
+
+# tab10: one colour per variant of a study (up to ten)
+VARIANT_COLORS = ["rgb(31,119,180)", "rgb(255,127,14)", "rgb(44,160,44)", "rgb(214,39,40)", "rgb(148,103,189)",
+                  "rgb(140,86,75)", "rgb(227,119,194)", "rgb(127,127,127)", "rgb(188,189,34)", "rgb(23,190,207)"]
+STUDY_META = "study"
+
+
+def _study_x(g: dict[str, Any]) -> float:
+    c = g["coverage"]
+    return float(c["demos_per_anchor"] if c.get("n_anchors") else c["demos"])
+
+
+def _variant(g: dict[str, Any]) -> str:
+    return g["variant"] + ("" if g["head"] == "act" else f"-{g['head']}")
+
+
+def study_figure(rep: dict[str, Any]) -> Figure:
+    """A study report's two plots (``stereopatch study report``'s JSON), interactive: success rate
+    against coverage per variant (held-out solid, seen dashed; 95% Wilson intervals as error bars;
+    hover for k/n and the interval), and the success per variant at each coverage level (seen light,
+    held-out dark). One legend entry per variant (clicking it hides the variant in both plots);
+    tasks without a seen/held-out split plot their single success rate."""
+    groups = rep.get("groups") or []
+    split = bool(groups) and "seen" in groups[0]["splits"]
+    anchored = bool(groups) and bool(groups[0]["coverage"].get("n_anchors"))
+    variants = list(dict.fromkeys(_variant(g) for g in groups))
+    color = {v: VARIANT_COLORS[i % len(VARIANT_COLORS)] for i, v in enumerate(variants)}
+    keys = (("heldout", "held-out", "solid", "circle"), ("seen", "seen", "dash", "square")) if split \
+        else (("all", "all", "solid", "circle"),)
+    titles = ["success vs coverage" + (" (solid: held-out, dashed: seen)" if split else ""),
+              ("seen (light) vs held-out (dark) per variant" if split else "success per variant")]
+    fig = subplots(2, titles, 760, f"Study {rep.get('name', '')} ({rep.get('task') or 'no task'})",
+                   STUDY_META, gap_px=96)
+    ticks = sorted({_study_x(g) for g in groups})
+    step = min([b - a for a, b in zip(ticks, ticks[1:])] or [1.0])
+
+    def hover(s: dict[str, Any], what: str) -> str:
+        lo, hi = s["ci95"]
+        return f"{what}: {s['successes']}/{s['episodes']} = {s['rate']:.2f} (95% CI {lo:.2f}-{hi:.2f})"
+
+    for vi, v in enumerate(variants):
+        gs = sorted((g for g in groups if _variant(g) == v), key=_study_x)
+        for si, (k, name, dash, symbol) in enumerate(keys):
+            ss = [g["splits"][k] for g in gs]
+            off = step * 0.06 * (vi - (len(variants) - 1) / 2 + 0.35 * si)  # interval bars apart
+            fig["data"].append({
+                "type": "scatter", "mode": "lines+markers", "name": v, "legendgroup": v, "showlegend": si == 0,
+                "x": [_study_x(g) + off for g in gs], "y": [s["rate"] for s in ss], "xaxis": "x", "yaxis": "y",
+                "line": {"color": color[v], "dash": dash, "width": 2}, "marker": {"color": color[v], "symbol": symbol,
+                                                                                  "size": 7},
+                "error_y": {"type": "data", "symmetric": False, "array": [max(0.0, s["ci95"][1] - s["rate"]) for s in ss],
+                            "arrayminus": [max(0.0, s["rate"] - s["ci95"][0]) for s in ss], "color": color[v],
+                            "thickness": 1.2, "width": 3},
+                "text": [hover(s, f"{v} {name}, coverage {g['coverage']['label']}") for g, s in zip(gs, ss)],
+                "hovertemplate": "%{text}<extra></extra>"})
+    labels = sorted({g["coverage"]["label"] for g in groups},
+                    key=lambda lb: next(_study_x(g) for g in groups if g["coverage"]["label"] == lb))
+    for v in variants:
+        for k, name, _, _ in reversed(keys):  # seen first (light), then held-out
+            gs = [next((g for g in groups if _variant(g) == v and g["coverage"]["label"] == lb), None) for lb in labels]
+            ss = [None if g is None else g["splits"][k] for g in gs]
+            fig["data"].append({
+                "type": "bar", "name": v, "legendgroup": v, "showlegend": False, "xaxis": "x2", "yaxis": "y2",
+                "x": [f"coverage {lb}" for lb in labels], "y": [None if s is None else s["rate"] for s in ss],
+                "offsetgroup": f"{v}|{k}", "marker": {"color": color[v], "opacity": 0.45 if k == "seen" else 1.0,
+                                                       "line": {"color": "black", "width": 0.5}},
+                "error_y": {"type": "data", "symmetric": False, "color": "black", "thickness": 1, "width": 2,
+                            "array": [0.0 if s is None else max(0.0, s["ci95"][1] - s["rate"]) for s in ss],
+                            "arrayminus": [0.0 if s is None else max(0.0, s["rate"] - s["ci95"][0]) for s in ss]},
+                "text": ["" if s is None else hover(s, f"{v} {name}") for s in ss],
+                "hovertemplate": "%{text}<extra></extra>"})
+    fig["layout"]["barmode"] = "group"
+    axes(fig, 0, x={"title": {"text": "demonstrations per anchor" if anchored else "demonstrations"},
+                    "tickvals": ticks, "ticktext": [f"{t:g}" for t in ticks], "showticklabels": True,
+                    **({"range": [ticks[0] - step * 0.5, ticks[-1] + step * 0.5]} if ticks else {})},
+         y={"title": {"text": "success rate (95% interval)"}, "range": [-0.02, 1.02]})
+    axes(fig, 1, x={"type": "category", "showticklabels": True}, y={"title": {"text": "success rate"}, "range": [0, 1.02]})
+    fig["layout"]["xaxis2"].pop("matches", None)  # categories, not the coverage axis above
+    return fig

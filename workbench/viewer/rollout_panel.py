@@ -10,7 +10,9 @@ policy, seed, outcome and failure class, and appears in the episode list.
 Live and recorded stay apart:
 
 - the live run draws into its own scene layer, ``/live`` (point cloud, gripper, predicted chunk in
-  orange, executed path in blue), never into the recorded episode's nodes;
+  orange, executed path in blue), never into the recorded episode's nodes; while that layer is
+  shown the recorded episode's nodes are hidden (``scene3d.ScenePanel.show_recorded``: one table,
+  one gripper in the scene) and they come back, as the recorded frame now is, when it goes;
 - it has its own status line (:class:`LiveBar`, at the top of the panel under the recorded
   frame's status line), ``LIVE · ...``;
 - both are cleared when the run stops (or finishes) and when the viewer switches episode (the
@@ -236,8 +238,10 @@ class RolloutPanel:
                 self.status.content = f"**viewer error:** {type(e).__name__}: {e}"
 
     def _clear_live(self) -> None:
-        """Remove the live scene layer and the live status line (the recorded scene stays)."""
+        """Remove the live scene layer and the live status line; the recorded scene shows again."""
         nodes, self._nodes = self._nodes, []
+        if nodes:
+            self.v.scene3d.show_recorded(True)
         self.layer = self.cloud = self.chunk = self.trail = self.gripper = None
         for h in reversed(nodes):  # children first, then the layer
             try:
@@ -262,6 +266,7 @@ class RolloutPanel:
                    for i in range(2)]
         self._fingers = fingers
         self._nodes = [self.layer, self.cloud, self.chunk, self.trail, self.gripper, *fingers]
+        self.v.scene3d.show_recorded(False)  # one scene at a time: the live one
 
     def _draw(self, f: Any, scene: bool = True) -> None:
         obs = f.obs

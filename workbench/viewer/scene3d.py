@@ -1,10 +1,15 @@
 """The 3-D scene: RGB-coloured point cloud, reference camera frustum with the clickable image plane,
 gripper pose, predicted action chunk(s) against the demonstrated trajectory (polylines), world axes
-and table, and the depth cells the clicked patch attends to. With the Attention tab's *Attention on
-the point cloud*, the cloud itself is drawn in attention colours (``/world/attention_cloud``, in
-place of the RGB-coloured ``/world/points``): each point the weight of the depth cell its pixel lies
-in, for the highlighted block/head, through the colour map and scale of that tab
-(``attention.highlight``).
+and table, and the depth cells the clicked patch attends to. The cloud starts in its RGB colours
+(``/world/points``); with the Attention tab's *Attention on the point cloud* (off by default) it is
+drawn in attention colours instead (``/world/attention_cloud``): each point the weight of the depth
+cell its pixel lies in, for the highlighted block/head, through the colour map and scale of that
+tab (``attention.highlight``), whose colour bar and legend sit under the box.
+
+While a live rollout is shown (its own layer, ``/live``: ``rollout_panel``), the recorded episode's
+nodes are hidden (:meth:`ScenePanel.show_recorded`), so the scene shows one table and one gripper;
+they come back as they were when the live layer goes. Drawing goes on meanwhile: what a node should
+show is kept (``_want``) and applied when the recorded scene is shown again.
 
 Clicks on the image plane become pixels (``picking.pixel_from_ray``) and go to the attention panel
 (query patch) or the support panel (box corners), depending on the click mode.
@@ -12,6 +17,7 @@ Clicks on the image plane become pixels (``picking.pixel_from_ray``) and go to t
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -100,6 +106,13 @@ class ScenePanel(Panel):
         self._cloud_stale = True  # the frame's points changed since att_cloud was made
         self._episode_actions: dict[str, np.ndarray] = {}
         self._camera = None
+        self._recorded_shown = True  # False while a live run's layer is shown
+        self._want: dict[int, bool] = {}  # id(node) -> whether it should show (recorded scene shown)
+        self._vis_lock = threading.Lock()  # the render thread draws, the rollout panel's thread hides/shows
+        self._recorded = [self.points, self.cam, self.gripper, self.demo_all, self.demo, self.pred, self.pred_pts,
+                          self.comp, self.att]  # the frustum, image plane and fingers hide with their parent
+        for h in self._recorded:
+            self._want[id(h)] = bool(h.visible)
 
         @self.image.on_click
         def _(ev) -> None:
@@ -155,6 +168,35 @@ class ScenePanel(Panel):
             return
         self.v.support.on_pixel(px) if self.v.state.click_mode == "support" else self.v.attention.on_pixel(px)
 
+    # -- the recorded scene and a live run ----------------------------------------------------------
+
+    def _vis(self, h: Any, on: bool) -> None:
+        """Node ``h`` should show ``on`` (it does while the recorded scene is shown)."""
+        on = bool(on)
+        with self._vis_lock:
+            self._want[id(h)] = on
+            shown = on and self._recorded_shown
+            if bool(h.visible) != shown:
+                h.visible = shown
+
+    def show_recorded(self, shown: bool) -> None:
+        """Show (True) or hide (False) every node of the recorded episode: point cloud (RGB or
+        attention), camera, gripper, chunks, attended cells. Hidden while a live run's layer is
+        shown; shown again, each node is as the drawing meanwhile left it."""
+        shown = bool(shown)
+        with self._vis_lock:
+            if shown == self._recorded_shown:
+                return
+            self._recorded_shown = shown
+            for h in self._recorded + ([self.att_cloud] if self.att_cloud is not None else []):
+                want = self._want.get(id(h), True) and shown
+                if bool(h.visible) != want:
+                    h.visible = want
+
+    @property
+    def recorded_shown(self) -> bool:
+        return self._recorded_shown
+
     # -- drawing ---------------------------------------------------------------------------------
 
     def _actions(self, eid: str) -> np.ndarray | None:
@@ -178,7 +220,7 @@ class ScenePanel(Panel):
                 a = v.compare.analysis
                 self._draw_chunk(self.comp, a, dims)
             else:
-                self.comp.visible = False
+                self._vis(self.comp, False)
         elif part == "patch":
             self._draw_attention(v, st)
             grid = v.grid()
@@ -189,7 +231,8 @@ class ScenePanel(Panel):
         cam = obs.camera
         self._camera = cam
         if cam is None:
-            self.points.visible = self.image.visible = self.frustum.visible = False
+            self._vis(self.points, False)
+            self.image.visible = self.frustum.visible = False
             self._cloud_pts, self._cloud_stale = None, True
             self.hint.content = "This episode is **uncalibrated**: no point cloud and no clickable image plane."
         else:
@@ -197,7 +240,7 @@ class ScenePanel(Panel):
             pts, cols = observation_points(obs, stride=stride)
             self.points.points = pts if len(pts) else np.zeros((1, 3), np.float32)
             self.points.colors = cols if len(cols) else np.zeros((1, 3), np.uint8)
-            self.points.visible = len(pts) > 0 and self.att_cloud is None
+            self._vis(self.points, len(pts) > 0 and self.att_cloud is None)
             # the pixel of every point (observation_points keeps the valid pixels of the strided grid,
             # row-major): the attention colours look their cells up from it
             vs, us = np.nonzero(valid_depth(np.asarray(obs.depth)[::stride, ::stride]))
@@ -222,12 +265,12 @@ class ScenePanel(Panel):
         s = np.asarray(obs.state, np.float64)
         if len(s) >= 3:
             self.gripper.position = s[:3]
-            self.gripper.visible = True
+            self._vis(self.gripper, True)
             w = float(s[3]) if len(s) >= 4 else 0.04
             for i, f in enumerate(self.fingers):
                 f.position = (0.0, (-1) ** i * max(w, 0.0) / 2, 0.015)
         else:
-            self.gripper.visible = False
+            self._vis(self.gripper, False)
         acts = self._actions(st.episode)
         if dims is not None and acts is not None and len(acts):
             xyz = acts[:, dims]
@@ -235,37 +278,39 @@ class ScenePanel(Panel):
             chunk = self.v.session.policy_entry(st.policy).info.get("chunk", 10) if st.policy else 10
             seg = xyz[st.frame:st.frame + int(chunk or 10)]
             self.demo.points = _polyline(seg) if len(seg) > 1 else np.zeros((1, 2, 3), np.float32)
-            self.demo.visible = self.demo_all.visible = True
+            self._vis(self.demo, True)
+            self._vis(self.demo_all, True)
         else:
-            self.demo.visible = self.demo_all.visible = False
+            self._vis(self.demo, False)
+            self._vis(self.demo_all, False)
 
     def _draw_chunk(self, handle: Any, analysis: Any, dims: list[int] | None, pts: Any = None) -> None:
         if analysis is None or dims is None:
-            handle.visible = False
+            self._vis(handle, False)
             if pts is not None:
-                pts.visible = False
+                self._vis(pts, False)
             return
         xyz = np.asarray(analysis.actions)[:, dims]
         handle.points = _polyline(xyz) if len(xyz) > 1 else np.zeros((1, 2, 3), np.float32)
-        handle.visible = True
+        self._vis(handle, True)
         if pts is not None:
             pts.points = xyz.astype(np.float32)
             pts.colors = np.tile(np.array(PRED, np.uint8), (len(xyz), 1))
-            pts.visible = True
+            self._vis(pts, True)
 
     def _draw_attention(self, v: "PanelContext", st: "ViewState") -> None:
         self._draw_cloud(v, st)
         a = v.analysis
         if (a is None or a.attention is None or st.patch is None or not a.attention.has_points
                 or not self.show_att.value):
-            self.att.visible = False
+            self._vis(self.att, False)
             return
         b = a.attention
         block = min(st.attn_block, b.blocks - 1)
         head = None if st.attn_head is None else min(st.attn_head, b.heads - 1)
         ap = b.points(st.patch[0], st.patch[1], block, head)
         if len(ap.points) == 0:
-            self.att.visible = False
+            self._vis(self.att, False)
             return
         w = ap.weights / max(float(ap.weights.max()), 1e-12)
         # the most attended cells only (near-uniform attention would otherwise cover the point cloud)
@@ -275,7 +320,7 @@ class ScenePanel(Panel):
         cols = imaging.colormap(w[keep][None, :], 0.0, 1.0, "magma")[0]
         self.att.points = ap.points[keep]
         self.att.colors = cols
-        self.att.visible = bool(keep.any())
+        self._vis(self.att, bool(keep.any()))
 
     def _draw_cloud(self, v: "PanelContext", st: "ViewState") -> None:
         """The point cloud in the colours of the highlighted attention, or the RGB cloud again."""
@@ -287,23 +332,29 @@ class ScenePanel(Panel):
         rows, cols = attention.pixel_cells(vs, us, hw, hl.grid)
         colors = hl.colors(hl.weights[rows, cols])
         if self.att_cloud is None or self._cloud_stale:  # new points: one message with points and colours
-            self.att_cloud = self.v.scene.add_point_cloud(CLOUD_NODE, pts, colors, point_size=self.points.point_size,
-                                                          point_shape="square")
+            with self._vis_lock:
+                self.att_cloud = self.v.scene.add_point_cloud(CLOUD_NODE, pts, colors, point_shape="square",
+                                                              point_size=self.points.point_size,
+                                                              visible=self._recorded_shown)
+                self._want[id(self.att_cloud)] = True
             self._cloud_stale = False
         else:
             self.att_cloud.colors = colors
-        self.points.visible = False
+        self._vis(self.points, False)
 
     def _remove_cloud(self) -> None:
-        if self.att_cloud is not None:
-            self.att_cloud.remove()
-            self.att_cloud = None
-        self.points.visible = self._cloud_pts is not None and len(self._cloud_pts[0]) > 0
+        with self._vis_lock:
+            cloud, self.att_cloud = self.att_cloud, None
+            if cloud is not None:
+                self._want.pop(id(cloud), None)
+        if cloud is not None:
+            cloud.remove()
+        self._vis(self.points, self._cloud_pts is not None and len(self._cloud_pts[0]) > 0)
 
     def empty(self, v: "PanelContext") -> None:
         self._remove_cloud()
         for h in (self.points, self.pred, self.pred_pts, self.comp, self.att, self.demo, self.demo_all):
-            h.visible = False
+            self._vis(h, False)
 
     def patch_of(self, px: tuple[float, float], grid: tuple[int, int]) -> tuple[int, int]:
         obs = self.v.obs

@@ -25,7 +25,7 @@ and picks that grid's cell; anything else resets the selection and says so in ``
     selection_note: str = ""  # why the selection is what it is (carried over, reset) after a switch
     attn_block: int = 0
     attn_head: int | None = None
-    attn_cloud: bool = True  # the highlighted attention coloured onto the 3-D point cloud (Attention tab)
+    attn_cloud: bool = False  # the highlighted attention coloured onto the 3-D point cloud (Attention tab; off: RGB)
     scale: str = "shared: heads, blocks, policies"  # colour scale of attention maps (attention.SCALES)
     box: tuple[float, float, float, float] | None = None
     pending_corner: tuple[float, float] | None = None

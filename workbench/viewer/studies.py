@@ -1,4 +1,5 @@
-"""Studies panel: a study's table and plots; a cell's evaluation episodes with outcome and failure
+"""Studies panel: a study's table and its plots (an interactive plotly figure, ``plots.study_figure``:
+hover for k/n and the interval, a legend entry per variant); a cell's evaluation episodes with outcome and failure
 class; opening one loads the cell's policy and that episode in the viewer (engine:
 ``workbench/studies.py``), so a held-out failure is two clicks from its attention maps and swaps."""
 
@@ -7,21 +8,16 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from ..errors import SessionError
-from .panel import BLANK, NONE, Panel, md_table, options
+from . import plots
+from .panel import NONE, Panel, md_table, options
 
 if TYPE_CHECKING:
     from .context import PanelContext
     from .state import ViewState
 
 
-def _decode_png(data: bytes) -> np.ndarray:
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    return BLANK if img is None else img[:, :, ::-1].copy()
+PLOT_TITLE = "Success vs coverage; seen vs held-out (95% intervals)"
 
 
 OPEN_LABEL = "Open this episode with the cell's policy"
@@ -43,8 +39,7 @@ class StudiesPanel(Panel):
         self.study = gui.add_dropdown("Study", options(names), initial_value=options(names)[0])
         self.table = gui.add_markdown("No study registered: start with `workbench serve --study DIR`."
                                       if not names else "")
-        self.plot = gui.add_image(BLANK, label="Success vs coverage; seen vs held-out (95% intervals)",
-                                  format="png")
+        self.plot = v.plots.add(PLOT_TITLE, aspect=1.0)
         self.cell = gui.add_dropdown("Cell", [NONE])
         self.listing = gui.add_markdown("")
         self.index = gui.add_number("Evaluation episode (index)", 0, min=0, max=1_000_000, step=1)
@@ -95,10 +90,9 @@ class StudiesPanel(Panel):
         self.cell.options = options(list(self._keys))
         self.cell.value = options(list(self._keys))[0]
         if rep["cells"]:
-            try:
-                self.plot.image = _decode_png(self.lib.plot_png(name))
-            except SessionError as e:
-                self.msg.content = f"no plot: {e}"
+            self.v.plots.show(self.plot, lambda: plots.study_figure(rep))
+        else:
+            self.v.plots.clear(self.plot, "no finished cell to plot yet")
         self.show_cell()
 
     def show_cell(self) -> None:

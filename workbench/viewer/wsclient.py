@@ -29,6 +29,7 @@ class HeadlessViewer:
         self.environment_maps: list[Any] = []  # the hdri_data of each environment-map message (None: off)
         self.html_log: list[tuple[float, str]] | None = None  # set to [] to record (wall time, content) of HTML updates
         self.clouds: dict[str, dict[str, Any]] = {}  # scene node name -> props of a point cloud (updates merged)
+        self.nodes: dict[str, bool] = {}  # scene node name (any kind) -> whether it is visible
         self.gui_props: dict[str, dict[str, Any]] = {}  # uuid -> GUI element props (updates merged)
         self._changed = asyncio.Event()
         self._zstd = zstandard.ZstdDecompressor()
@@ -116,6 +117,13 @@ class HeadlessViewer:
 
     def _track_scene(self, t: str, m: dict, props: dict) -> None:
         name = m.get("name")
+        if isinstance(name, str) and not t.startswith("Gui"):
+            if t == "SetSceneNodeVisibilityMessage":
+                self.nodes[name] = bool(m.get("visible"))
+            elif t == "RemoveSceneNodeMessage":
+                self.nodes.pop(name, None)
+            elif "props" in m:  # a node added (viser sends its visibility afterwards when hidden)
+                self.nodes[name] = True
         if t == "PointCloudMessage":
             self.clouds[name] = {**props, "visible": True}
         elif name not in self.clouds:
