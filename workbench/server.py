@@ -98,6 +98,95 @@ class _RedactTokens(logging.Filter):
         return True
 
 
+class MemoryKeeper:
+    """Gives memory back while the server runs (a daemon thread, ``memory-keeper``).
+
+    A closed viewer tab leaves its whole GUI (pictures, point clouds, plots, every handle) in
+    reference cycles that only Python's full garbage collection frees, and a long-running process
+    with many long-lived objects runs that rarely: closed tabs piled up by the hundred MB. So after a
+    tab closes (``poke``; ``settle_s`` later, when its render thread has ended) and every ``period_s``
+    seconds, the keeper runs a full collection and, on glibc, ``malloc_trim(0)``, which returns the
+    free pages of every malloc arena to the system. ``runs`` counts the passes, ``last_ms`` is the
+    duration of the last one (it holds the GIL for that long)."""
+
+    def __init__(self, period_s: float = 60.0, settle_s: float = 2.0):
+        self.period_s, self.settle_s = float(period_s), float(settle_s)
+        self.runs, self.last_ms = 0, 0.0
+        self._poke = threading.Event()
+        self._stop = threading.Event()
+        self._trim = _malloc_trim()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="memory-keeper")
+
+    def start(self) -> "MemoryKeeper":
+        self._thread.start()
+        return self
+
+    def poke(self, *_: Any) -> None:
+        self._poke.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._poke.set()
+        self._thread.join(5)
+
+    def collect(self) -> None:
+        import gc
+        import time
+
+        t0 = time.perf_counter()
+        gc.collect()
+        if self._trim is not None:
+            self._trim(0)
+        self.last_ms = (time.perf_counter() - t0) * 1e3
+        self.runs += 1
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            poked = self._poke.wait(self.period_s)
+            if self._stop.is_set():
+                return
+            if poked:
+                self._poke.clear()
+                if self._stop.wait(self.settle_s):
+                    return
+                self._poke.clear()  # tabs that closed meanwhile are collected by this pass too
+            self.collect()
+
+
+MALLOC_ARENAS = 2  # glibc malloc arenas for the whole process (its default: 8 per core)
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``) unless ``$MALLOC_ARENA_MAX``
+    says otherwise. Every thread that allocates (uvicorn's workers, viser's pool, one render thread
+    per tab) otherwise gets an arena of its own, and each keeps the pages it once used: under 8
+    clients the cap saves about 50 MB of resident memory (docs/app.md, "Memory"). True when set."""
+    if os.environ.get("MALLOC_ARENA_MAX") or not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-8, int(n)))  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        return False
+
+
+def _malloc_trim() -> Optional[Callable[[int], int]]:
+    """glibc's ``malloc_trim`` (None elsewhere: musl, macOS, Windows)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
+
+
 def _on_signal(signum: int, _frame: Any) -> None:
     raise _Stop(signal.Signals(signum).name)
 
@@ -108,7 +197,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           threads: int = 1, warm: bool = True, quiet: bool = False,
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-          depth_source: str = "rendered", device: str = "cpu") -> int:
+          depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024) -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -135,6 +224,9 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
             sgbm, or onnx:PATH (a stereo network exported to ONNX; docs/interop.md).
         device: where the loaded policies run: auto, cpu, cuda, cuda:N or mps (refused at once when this
             machine does not have it); on CUDA the frozen ViT encoders run in bfloat16 autocast.
+        cache_mb: memory for every cache together, in MB (at least 16): frame analyses 1/2, observations
+            1/4, encoder features 3/16, other results (timelines, swaps, profiles, probes) 1/16. /api/health
+            reports each cache and the process's resident memory (docs/app.md, "Memory").
     """
     try:
         token, notes = read_token(token, token_file)
@@ -143,6 +235,9 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         return 2
     for n in notes:
         print(f"workbench serve: warning: {n}", file=sys.stderr)
+    if int(cache_mb) < 16:
+        print(f"workbench serve: --cache-mb must be at least 16 (got {cache_mb})", file=sys.stderr)
+        return 2
     from .rollout.targets import set_default as allow_bridges
 
     try:
@@ -155,6 +250,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
               f"workbench to the network; pass --token-file PATH (or set {TOKEN_ENV}), or bind 127.0.0.1",
               file=sys.stderr)
         return 2
+    limit_malloc_arenas()  # before torch and any thread start
     # the device last: resolving it imports torch (seconds), the refusals above answer at once
     from stereopatch.device import DeviceError, resolve_device
 
@@ -167,7 +263,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
     try:
         return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
-                    warm, quiet, study, stops, depth_source, str(dev))
+                    warm, quiet, study, stops, depth_source, str(dev), int(cache_mb))
     except (_Stop, KeyboardInterrupt):
         return 0
     finally:
@@ -185,7 +281,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
-         depth_source: str = "rendered", device: str = "cpu") -> int:
+         depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024) -> int:
     import torch
     import uvicorn
 
@@ -212,7 +308,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
             print(f"workbench serve: --depth-source {depth_source}: {e}", file=sys.stderr)
             return 2
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
-                      recordings_dir=recordings, device=device)
+                      recordings_dir=recordings, device=device, cache_mb=cache_mb)
 
     def close_rollout() -> None:
         from .rollout.service import close_service
@@ -238,6 +334,9 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     # viser always binds 127.0.0.1; off loopback the browser goes through the API's proxy
     viewer = ViewerApp(session, host="127.0.0.1", port=viewer_port, links=lambda: {"api": api_url}, access=access)
     stops.append(viewer.stop)
+    keeper = MemoryKeeper().start()
+    stops.append(keeper.stop)
+    viewer.server.on_client_disconnect(keeper.poke)  # a closed tab: collect its GUI (MemoryKeeper)
     if token:
         viewer_url = f"{api_url}/viewer/?websocket=ws://{uh}:{api_port}/viewer/ws"
     else:

@@ -26,6 +26,7 @@ or the Policy; this module only caches and routes.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -43,6 +44,18 @@ from .episodes import NamedEpisode, check_frame
 from .errors import Busy, InvalidData, NotFound, PathNotAllowed, SessionError, from_data_error
 
 ProgressFn = Callable[[str, float], None]  # (message, fraction in [0, 1])
+
+
+def rss_mb() -> float | None:
+    """This process's resident memory in MB (Linux ``/proc``; None elsewhere)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
+    return None
 
 
 def repo_root() -> Path:
@@ -118,16 +131,21 @@ class EpisodeEntry:
         return {"id": self.id, "path": str(self.path), **s}
 
 
-MISC_ENTRIES = 256  # timelines, profiles, automatic swap pairs kept at most
+MISC_ENTRIES = 256  # timelines, profiles, swaps, probe results kept at most (besides their byte share)
+DEFAULT_CACHE_MB = 1024
+# how the cache budget (``Session(cache_mb=...)``, ``serve --cache-mb``) is shared out; every cache is
+# byte-bounded and /api/health reports each (docs/app.md, "Memory")
+CACHE_SHARES = {"analysis": 8, "observations": 4, "features": 3, "results": 1}  # sixteenths
 
 
 class _LRU:
-    """A byte-bounded LRU of computed values (``size(value)`` bytes each)."""
+    """A byte-bounded LRU of computed values (``size(value)`` bytes each; at most ``max_entries``)."""
 
-    def __init__(self, max_bytes: int, size: Callable[[Any], int]):
-        self.max_bytes, self.size = int(max_bytes), size
+    def __init__(self, max_bytes: int, size: Callable[[Any], int], max_entries: int | None = None):
+        self.max_bytes, self.size, self.max_entries = int(max_bytes), size, max_entries
         self.data: OrderedDict[Any, tuple[Any, int]] = OrderedDict()
         self.bytes = 0
+        self.evictions = 0
 
     def get(self, key: Any) -> Any:
         hit = self.data.get(key)
@@ -143,9 +161,11 @@ class _LRU:
             self.bytes -= old[1]
         self.data[key] = (value, n)
         self.bytes += n
-        while self.bytes > self.max_bytes and len(self.data) > 1:
+        while len(self.data) > 1 and (self.bytes > self.max_bytes or
+                                      (self.max_entries is not None and len(self.data) > self.max_entries)):
             _, (_, m) = self.data.popitem(last=False)
             self.bytes -= m
+            self.evictions += 1
 
     def pop(self, key: Any) -> None:
         old = self.data.pop(key, None)
@@ -159,15 +179,74 @@ class _LRU:
     def __len__(self) -> int:
         return len(self.data)
 
+    def info(self) -> dict[str, Any]:
+        out = {"entries": len(self.data), "mb": round(self.bytes / 2 ** 20, 1),
+               "max_mb": round(self.max_bytes / 2 ** 20, 1), "evictions": self.evictions}
+        if self.max_entries is not None:
+            out["max_entries"] = self.max_entries
+        return out
+
+
+def nbytes(value: Any) -> int:
+    """Memory held by ``value``: the buffers of every numpy array and torch tensor reachable from it
+    (through dataclasses, objects, dicts, lists, tuples; each buffer counted once, a view counts its
+    whole base buffer: that is what stays alive), plus strings and bytes and 64 bytes per object."""
+    seen: set[Any] = set()
+    total = 0
+    stack = [value]
+    while stack and len(seen) < 1_000_000:  # a bound on the walk, never reached by cached values
+        o = stack.pop()
+        if o is None or isinstance(o, (bool, int, float, complex)) or id(o) in seen:
+            continue
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            root = o
+            while isinstance(root.base, np.ndarray):
+                root = root.base
+            if root is not o:
+                if id(root) in seen:
+                    continue
+                seen.add(id(root))
+            total += int(root.nbytes)
+            if root.dtype == object:
+                stack.extend(root.ravel().tolist())
+            continue
+        storage = getattr(o, "untyped_storage", None)
+        if storage is not None and callable(storage):  # a torch tensor: its storage, once
+            st = storage()
+            key = ("storage", st.data_ptr())
+            if key not in seen:
+                seen.add(key)
+                total += int(st.nbytes())
+            continue
+        if isinstance(o, (str, bytes, bytearray)):
+            total += len(o)
+            continue
+        total += 64
+        if isinstance(o, dict):
+            stack.extend(o.keys())
+            stack.extend(o.values())
+        elif isinstance(o, (list, tuple, set, frozenset)):
+            stack.extend(o)
+        elif hasattr(o, "__dict__") and not isinstance(o, type) and not callable(o):
+            stack.extend(vars(o).values())
+        elif hasattr(o, "__slots__"):
+            stack.extend(getattr(o, k) for k in o.__slots__ if hasattr(o, k))
+    return total
+
 
 def _obs_bytes(o: Any) -> int:
-    return sum(int(getattr(a, "nbytes", 0)) for a in (o.rgb, o.depth, o.wrist, o.rgb_right) if a is not None)
+    return nbytes(o)
 
 
 def _analysis_bytes(a: Any) -> int:
-    n = int(a.actions.nbytes) * 2 + 4096
-    if a.attention is not None:
-        n += int(a.attention.alpha.nbytes) * 2  # alpha + lazily computed statistics
+    """A cached analysis: what it holds now plus what it computes lazily (head statistics: six
+    ``(L, heads, N_p)`` arrays; the attended cells' world points)."""
+    n = nbytes(a)
+    b = a.attention
+    if b is not None:
+        L, heads, n_p = (int(x) for x in b.alpha.shape[:3])
+        n += 6 * 8 * L * heads * n_p + 3 * 8 * n_p
     return n
 
 
@@ -229,7 +308,7 @@ class Session:
     """
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
-                 data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = 512,
+                 data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = DEFAULT_CACHE_MB,
                  recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None,
                  device: str = "cpu"):
         from .features import SessionFeatures
@@ -240,11 +319,16 @@ class Session:
         self.policies: dict[str, PolicyEntry] = {}
         self.episodes: dict[str, EpisodeEntry] = {}
         self.messages: list[str] = []  # problems met while registering (shown by the UI)
-        self._obs = _LRU(256 << 20, _obs_bytes)
-        self._analysis = _LRU(int(cache_mb) << 20, _analysis_bytes)
-        # timelines, profiles, auto swaps: small values, bounded by count (the newest MISC_ENTRIES)
-        self._misc = _LRU(MISC_ENTRIES, lambda v: 1)
-        self.features = SessionFeatures(feature_cache)  # frozen features: disk cache + shared memo
+        if int(cache_mb) < 16:
+            raise ValueError(f"cache_mb must be at least 16 (got {cache_mb})")
+        self.cache_mb = int(cache_mb)
+        share = {k: (self.cache_mb << 20) * v // sum(CACHE_SHARES.values()) for k, v in CACHE_SHARES.items()}
+        self._obs = _LRU(share["observations"], _obs_bytes)
+        self._analysis = _LRU(share["analysis"], _analysis_bytes)
+        # timelines, profiles, swaps, probe results: bounded by bytes and by count
+        self._misc = _LRU(share["results"], nbytes, max_entries=MISC_ENTRIES)
+        # frozen features: disk cache + shared memo
+        self.features = SessionFeatures(feature_cache, memo_mb=max(1, share["features"] >> 20))
         self.device = device  # where loaded policies run (checked by the caller: serve --device)
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
@@ -604,7 +688,10 @@ class Session:
         pol = self.policy(name)
         self.features.prime(pol, self.episode(eid), [t], [obs])
         with self.compute_lock:
-            return analyze_frame(pol, obs, saliency=saliency)
+            a = analyze_frame(pol, obs, saliency=saliency)
+        # the cached analysis keeps what the panels and routes read; the raw capture (a second copy
+        # of every attention map, the token tensors) is dropped: no reader of the cache uses it
+        return dataclasses.replace(a, trace=None)
 
     def cached_analysis(self, name: str, eid: str, t: int) -> Any:
         """The cached analysis or None (never computes)."""
@@ -909,5 +996,18 @@ class Session:
         with self.lock:
             return {"policies": [e.to_dict() for e in self.policies.values()],
                     "episodes": len(self.episodes), "data_roots": [str(r) for r in self.data_roots],
-                    "messages": list(self.messages), "progress": dict(self.progress),
-                    "cache": {"frames": len(self._analysis), "mb": round(self._analysis.bytes / 2 ** 20, 1)}}
+                    "messages": list(self.messages), "progress": dict(self.progress), "cache": self.cache_report()}
+
+    def cache_report(self) -> dict[str, Any]:
+        """Every cache this Session holds, its entries, size and bound (MB), and the process's resident
+        memory: ``{"frames", "mb"`` (the frame-analysis cache, as before), ``"total_mb", "bound_mb",
+        "caches": {"analysis", "observations", "features", "results"}, "rss_mb"}``."""
+        with self.lock:
+            caches = {"analysis": self._analysis.info(), "observations": self._obs.info(),
+                      "results": self._misc.info()}
+        memo = self.features.memo
+        caches["features"] = {"entries": len(memo), "mb": round(memo.bytes / 2 ** 20, 1),
+                              "max_mb": round(memo.max_bytes / 2 ** 20, 1)}
+        return {"frames": caches["analysis"]["entries"], "mb": caches["analysis"]["mb"],
+                "total_mb": round(sum(c["mb"] for c in caches.values()), 1), "bound_mb": self.cache_mb,
+                "caches": caches, "rss_mb": rss_mb()}

@@ -72,6 +72,8 @@ class FeatureMemo:
         k = self._key(enc, raw1)
         v = tokens.detach().to(torch.float32).contiguous()
         n = v.numel() * v.element_size()
+        if v.untyped_storage().nbytes() != n:  # a view (one row of a batch): keep its own bytes only
+            v = v.clone()
         with self._lock:
             old = self._data.pop(k, None)
             if old is not None:
