@@ -280,12 +280,14 @@ def test_the_bundled_study_was_not_modified():
 @pytest.mark.slow
 def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_path):
     """``workbench serve --study DIR`` on a copy with a damaged cell: the server starts, the API
-    lists the cell with its reason, and the viewer's Studies panel shows it beside the table."""
+    lists the cell with its reason, and the viewer's Studies panel shows it beside the table; the
+    shown cell has no policy in the folder, so Open is disabled with the reason."""
     import asyncio
 
     import httpx
     from servers import Served
 
+    from workbench.viewer.studies import OPEN_LABEL
     from workbench.viewer.wsclient import HeadlessViewer
 
     root, keys = _copy_rq2(tmp_path)
@@ -301,6 +303,10 @@ def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_p
                 await v.wait_markdown("14 finished, 0 unfinished, 1 damaged", timeout=120)
                 assert v.has_markdown("**Damaged cells** (left out)")
                 assert v.has_markdown(f"| {cell['name']} | cell.json: missing 'eval' (a table) |")
+                # the bundled cells ship no policy: Open is disabled and the reason says how to get it
+                await v.wait_markdown("**Open is disabled:** the policy of cell ", timeout=60)
+                assert v.value(OPEN_LABEL).get("disabled") is True
+                assert v.has_markdown(f"`stereopatch study run SPEC.toml --out {root.resolve()} --resume --stop-after train`")
 
         asyncio.run(run())
 
