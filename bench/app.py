@@ -15,6 +15,10 @@ Two more figures of the server's limits:
   (status ``playing t=<frame>``; goal >= 9.5);
 - ``memory_growth_mb_chunked_300mb``: the server's resident memory growth (peak, sampled every 10 ms)
   while a 300 MB request body arrives with ``Transfer-Encoding: chunked`` (goal < 16 MB);
+- ``rss_growth_mb_8_clients``: a second server with ``--cache-mb 64`` under 8 loopback clients (4 viewer
+  tabs that close and reopen, 4 HTTP clients asking for uncached frames, attention, saliency;
+  ``tests/app/soak_load.py``) for 20 s of warm-up and 40 s (15 s with --quick): the peak resident memory
+  over the server with its policies loaded (goal <= the 64 MB budget + 120 MB, docs/app.md "Memory");
 - ``estop_banner_ms_p95``: e-stop latched during a live rollout -> the viewer's banner reaches a
   client (``bench/estop_banner.py``; 5 latches with --quick, else 10; goal < 200 ms).
 
@@ -151,6 +155,32 @@ def chunked_growth(port: int, pid: int, total: int = 300 << 20) -> dict:
             "answer": answer.split(b"\r\n", 1)[0].decode("latin-1")}
 
 
+def soak_growth(policy_dirs: list[str], episodes: str, seconds: float, cache_mb: int = 64) -> dict:
+    """Peak RSS growth of a fresh server under 8 clients (see the module docstring)."""
+    import httpx
+    from servers import Served
+    from soak_load import Sampler, rss_mb, run_load
+
+    args = ["--no-warm", "--cache-mb", str(cache_mb), "--episodes", episodes]
+    for p in policy_dirs:
+        args += ["--policy", p]
+    with Served(args, timeout=180) as s:
+        pid, api, viewer = s.info["pid"], s.api, f"ws://127.0.0.1:{s.info['viewer_port']}"
+        with httpx.Client(base_url=api, timeout=120) as c:
+            ep = c.get("/api/episodes").json()["episodes"][0]["id"]
+            for p in c.get("/api/policies").json()["policies"]:
+                c.get(f"/api/episodes/{ep}/frames/0", params={"policy": p["name"]})
+        run_load(api, viewer, 3.0, 2, seed=0)
+        time.sleep(3.0)
+        base = rss_mb(pid)
+        run_load(api, viewer, min(20.0, seconds), 8, seed=1, reconnect_s=8.0)
+        with Sampler(pid, api, every=0.5) as smp:
+            counts = run_load(api, viewer, seconds, 8, seed=2, reconnect_s=8.0)
+        cache = httpx.get(api + "/api/health", timeout=60).json()["cache"]
+    return {"growth_mb": round(smp.peak_after(0.0) - base, 1), "base_mb": round(base, 1), "cache_mb": cache_mb,
+            "caches_total_mb": cache["total_mb"], "seconds": seconds, **counts}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer frames")
@@ -193,6 +223,7 @@ def main() -> int:
         from estop_banner import measure as banner_latency  # bench/estop_banner.py
 
         banner = banner_latency(url, s.api, 5 if a.quick else 10)
+    soak = soak_growth([a.policy], a.episodes, 15.0 if a.quick else 40.0)
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
@@ -203,6 +234,8 @@ def main() -> int:
            "target_p95_ms_while_heavy_request": 1000,
            "memory_growth_mb_chunked_300mb": chunked["growth_mb"], "chunked_300mb": chunked,
            "target_memory_growth_mb_chunked_300mb": 16,
+           "rss_growth_mb_8_clients": soak["growth_mb"], "soak_8_clients": soak,
+           "target_rss_growth_mb_8_clients": 64 + 120,
            "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200}
     print(json.dumps(out))
     return 0
