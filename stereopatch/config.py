@@ -34,6 +34,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal
 
+from .jsonsafe import jsonable
 from .validation import (DataError, check_bool, check_choice, check_int, check_list, check_number, check_str,
                          known, shown)
 
@@ -459,16 +460,8 @@ def get_preset(name: str, head: str | None = None) -> PolicyConfig:
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
-    """A dataclass config as JSON-ready dict (tuples become lists)."""
-    return _jsonify(dataclasses.asdict(cfg))
-
-
-def _jsonify(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonify(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonify(v) for v in x]
-    return x
+    """A dataclass config as JSON-ready dict (tuples become lists; ``jsonsafe.jsonable``)."""
+    return jsonable(dataclasses.asdict(cfg), what=type(cfg).__name__)
 
 
 # Values of fields added after checkpoints were first written: what a stored config that lacks the

@@ -21,12 +21,12 @@ _CACHE: dict[str, Any] = {}  # per Ray worker process: the last campaign's Episo
 
 
 def _run_one(campaign, runner_cls, i: int, overwrite_record: bool) -> dict[str, Any]:
-    import json
-
     import torch
 
+    from .jsonsafe import dumps
+
     torch.set_num_threads(1)
-    key = json.dumps(asdict(campaign), sort_keys=True, default=str)
+    key = dumps(asdict(campaign), what="campaign", sort_keys=True)
     if _CACHE.get("key") != key:
         old = _CACHE.pop("runner", None)
         if old is not None:

@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .jsonsafe import jsonable
+from .jsonsafe import dumps
 
 FORMAT = "stereopatch-eval-results"
 VERSION = 1
@@ -140,7 +140,7 @@ class EpisodeResult:
     finished: float | None = None
 
     def to_line(self) -> str:
-        return json.dumps(jsonable({"type": "episode", **asdict(self)}, unknown="str"), allow_nan=False)
+        return dumps({"type": "episode", **asdict(self)}, what="episode result")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EpisodeResult:
@@ -310,7 +310,7 @@ class ResultsWriter:
                           "campaign": campaign_for_file(campaign, self.path),
                           "info": {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                                    **(info or {})}}
-                self._write(json.dumps(jsonable(header, unknown="str"), allow_nan=False))
+                self._write(dumps(header, what="results header"))
                 _fsync_dir(self.path.parent)
             else:
                 self._resume(campaign)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import os
 import sys
 import tempfile
@@ -37,7 +36,7 @@ from .eval_report import (Z95, campaign_summary, cumulative_milestones, format_r
 from .eval_results import (EpisodeResult, ResultsFileError, ResultsWriter, read_results,  # noqa: F401
                            relative_path)
 from .controllers import Controller, make_controller  # noqa: F401  (the one protocol and factory)
-from .jsonsafe import jsonable
+from .jsonsafe import dumps, jsonable
 
 SCHEDULE = "episode i: reset seed seed+i; pick_place: even i seen, odd i heldout"
 
@@ -67,15 +66,11 @@ def run_episode(env, controller: Controller, seed: int, options: dict[str, Any] 
     res = EpisodeResult(index=-1, seed=seed, success=bool(info.success), milestones=dict(info.milestones),
                         failure=info.failure, steps=int(info.step), split=task_state.get("split",
                                                                                          (options or {}).get("split")),
-                        wall_s=time.perf_counter() - t0, extras=_jsonable(task_state),
+                        wall_s=time.perf_counter() - t0, extras=jsonable(task_state, what="task_state"),
                         kind=task_state.get("position_kind"))
     if writer is not None:
         writer.close({**info.outcome(), "seed": seed, "task_state": res.extras})
     return res
-
-
-def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
-    return json.loads(json.dumps(d, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)))
 
 
 def episode_options(task: str, index: int) -> dict[str, Any]:
@@ -134,7 +129,7 @@ class Campaign:
         """The results file header's ``campaign``: what a resumed file must agree with."""
         pol = self.policy if self.policy == "expert" else str(Path(self.policy).resolve())
         return {"policy": pol, "policy_id": policy_id(self.policy), "task": self.task, "seed": int(self.seed),
-                "episodes": int(self.episodes), "env": _jsonable(self.env_kw), "schedule": SCHEDULE,
+                "episodes": int(self.episodes), "env": jsonable(self.env_kw, what="env"), "schedule": SCHEDULE,
                 "milestone_order": milestone_order(self.task), "record": self.record}
 
 
@@ -352,8 +347,7 @@ def write_report(summary: dict[str, Any], json_out: str | None = None, markdown:
     """Write the summary JSON (paths relative to it) and/or the markdown table; returns the table."""
     table = markdown_table(summary, title=report_title(summary))
     if json_out:
-        _write_atomic(json_out, json.dumps(jsonable(summary_for_file(summary, json_out), unknown="str"), indent=2,
-                                           allow_nan=False))
+        _write_atomic(json_out, dumps(summary_for_file(summary, json_out), what="summary", indent=2))
     if markdown:
         _write_atomic(markdown, table + "\n")
     return table

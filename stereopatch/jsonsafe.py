@@ -6,48 +6,117 @@
 - numpy arrays become (nested) lists, numpy scalars their Python value;
 - NaN and infinities become ``None`` (JSON has no such numbers; ``json.dumps(..., allow_nan=False)``
   then never fails on a stray NaN);
-- mapping keys become strings, tuples lists, ``pathlib`` paths strings;
-- anything else is handled as ``unknown`` says: ``"keep"`` returns it as it is (a web framework's own
-  encoder may know it), ``"str"`` writes its ``str()``, ``"raise"`` raises ``TypeError`` naming the
-  type and ``what`` it was found in (so a caller can refuse data it cannot store).
+- mapping keys become strings (a key must be a string, number, boolean, ``None``, enum member or
+  path), tuples lists, ``pathlib`` paths strings, enum members their value, dataclass instances a
+  dict of their fields;
+- anything else is refused: ``TypeError`` naming its type and where it was found (``what`` and the
+  key path, e.g. ``summary['cells'][3]['policy']: Foo is not JSON-serialisable``). Nothing is
+  written as its ``str()``: a value JSON cannot hold is a bug to see, not text to store.
 
 With ``numeric_arrays=True`` an array whose dtype is not boolean or numeric (strings, objects) is
-refused with ``TypeError`` as well. Every JSON writer of the model library and the workbench goes
-through this function.
+refused with ``TypeError`` as well. :func:`dumps` is ``json.dumps`` of :func:`jsonable`'s result
+with ``allow_nan=False``. Every JSON writer of the model library and the workbench goes through
+this module: no ``json.dump`` / ``json.dumps`` elsewhere passes ``default=`` or ``cls=``
+(``tests/core/test_jsonsafe.py`` checks the source).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import json
 import math
 from collections.abc import Mapping
 from pathlib import PurePath
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-Unknown = Literal["keep", "str", "raise"]
+
+class _Refused(Exception):
+    """Raised inside the walk; carries the key path (innermost first) out to :func:`jsonable`."""
+
+    def __init__(self, why: str) -> None:
+        super().__init__(why)
+        self.why = why
+        self.path: list[str] = []
 
 
-def jsonable(x: Any, *, unknown: Unknown = "keep", what: str = "value", numeric_arrays: bool = False) -> Any:
-    """``x`` with every part JSON can hold as it is and the rest converted (see the module docstring)."""
-    if x is None or isinstance(x, (bool, int, str)):
+def _refuse(x: Any) -> _Refused:
+    return _Refused(f"{type(x).__name__} is not JSON-serialisable")
+
+
+def _key(k: Any) -> str:
+    if isinstance(k, enum.Enum):
+        k = k.value
+    if isinstance(k, str):
+        return str(k)
+    if k is None or isinstance(k, bool):
+        return json.dumps(k)  # as json.dumps writes such a key: "null", "true", "false"
+    if isinstance(k, (int, np.integer)):
+        return str(int(k))
+    if isinstance(k, (float, np.floating)):
+        return json.dumps(float(k))
+    if isinstance(k, PurePath):
+        return str(k)
+    raise _Refused(f"key {k!r} ({type(k).__name__}) is not a JSON key")
+
+
+def _walk(x: Any, numeric_arrays: bool) -> Any:
+    if isinstance(x, enum.Enum):
+        return _walk(x.value, numeric_arrays)
+    if x is None or type(x) in (bool, int, str):
         return x
     if isinstance(x, float):
-        return x if math.isfinite(x) else None
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, int):  # subclasses (bool cannot be subclassed): their plain value
+        return int(x)
+    if isinstance(x, str):
+        return str(x)
     if isinstance(x, Mapping):
-        return {str(k): jsonable(v, unknown=unknown, what=what, numeric_arrays=numeric_arrays) for k, v in x.items()}
+        out = {}
+        for k, v in x.items():
+            key = _key(k)  # a refused key is named at this mapping's path
+            try:
+                out[key] = _walk(v, numeric_arrays)
+            except _Refused as e:
+                e.path.append(f"[{k!r}]")
+                raise
+        return out
     if isinstance(x, (list, tuple)):
-        return [jsonable(v, unknown=unknown, what=what, numeric_arrays=numeric_arrays) for v in x]
+        items = []
+        for i, v in enumerate(x):
+            try:
+                items.append(_walk(v, numeric_arrays))
+            except _Refused as e:
+                e.path.append(f"[{i}]")
+                raise
+        return items
     if isinstance(x, np.ndarray):
-        if numeric_arrays and x.dtype.kind not in "biuf":
-            raise TypeError(f"{what}: arrays must be numeric, got dtype {x.dtype}")
-        return jsonable(x.tolist(), unknown=unknown, what=what)
+        if x.dtype.kind in "biu":
+            return x.tolist()  # plain ints / bools already
+        if numeric_arrays and x.dtype.kind != "f":
+            raise _Refused(f"arrays must be numeric, got dtype {x.dtype}")
+        return _walk(x.tolist(), numeric_arrays)
     if isinstance(x, np.generic):
-        return jsonable(x.item(), unknown=unknown, what=what)
+        return _walk(x.item(), numeric_arrays)
     if isinstance(x, PurePath):
         return str(x)
-    if unknown == "str":
-        return str(x)
-    if unknown == "raise":
-        raise TypeError(f"{what}: {type(x).__name__} is not JSON-serialisable")
-    return x
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _walk({f.name: getattr(x, f.name) for f in dataclasses.fields(x)}, numeric_arrays)
+    raise _refuse(x)
+
+
+def jsonable(x: Any, *, what: str = "value", numeric_arrays: bool = False) -> Any:
+    """``x`` with every part JSON can hold as it is and the rest converted (see the module docstring);
+    ``TypeError`` naming ``what``, the key path and the type of a part JSON cannot hold."""
+    try:
+        return _walk(x, numeric_arrays)
+    except _Refused as e:
+        raise TypeError(f"{what}{''.join(reversed(e.path))}: {e.why}") from None
+
+
+def dumps(x: Any, *, what: str = "value", numeric_arrays: bool = False, **kw: Any) -> str:
+    """``json.dumps`` of :func:`jsonable` (``x``), never writing NaN; ``kw`` go to ``json.dumps``
+    (``indent``, ``sort_keys``, ...)."""
+    return json.dumps(jsonable(x, what=what, numeric_arrays=numeric_arrays), allow_nan=False, **kw)

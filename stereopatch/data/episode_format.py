@@ -14,6 +14,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..jsonsafe import jsonable
 from ..types import CameraModel
 from ..validation import (DataError, check_bool, check_int, check_inside, check_list, check_mapping,
                           check_number, check_str)
@@ -117,25 +118,13 @@ def _atomic_write_json(path: Path, obj: Any, fsync: bool) -> None:
         _fsync_path(path.parent, directory=True)
 
 
-def _jsonable(obj: Any, what: str) -> Any:
-    """Convert numpy scalars/arrays to plain JSON values; refuse anything else JSON cannot hold."""
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in "biuf":
-            raise EpisodeError(f"{what}: arrays must be numeric, got dtype {obj.dtype}")
-        return _jsonable(obj.tolist(), what)
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item(), what)
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if obj is None or isinstance(obj, (bool, int, str)):
-        return obj
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v, what) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v, what) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    raise EpisodeError(f"{what}: {type(obj).__name__} is not JSON-serialisable")
+def _json_fields(obj: Any, what: str) -> Any:
+    """``obj`` as plain JSON values (``jsonsafe.jsonable``, numeric arrays only); EpisodeError naming
+    what JSON cannot hold."""
+    try:
+        return jsonable(obj, what=what, numeric_arrays=True)
+    except TypeError as e:
+        raise EpisodeError(str(e)) from None
 
 
 def _now() -> float:
@@ -193,8 +182,8 @@ class EpisodeMeta:
             "units": {**DEFAULT_UNITS, **{str(k): str(v) for k, v in self.units.items()}},
             "state_names": [str(n) for n in self.state_names],
             "action_names": [str(n) for n in self.action_names],
-            "source": _jsonable(self.source, "EpisodeMeta.source"),
-            "extra": _jsonable(self.extra, "EpisodeMeta.extra"),
+            "source": _json_fields(self.source, "EpisodeMeta.source"),
+            "extra": _json_fields(self.extra, "EpisodeMeta.extra"),
         }
 
     @classmethod
@@ -215,7 +204,7 @@ def normalize_outcome(outcome: Mapping[str, Any] | None) -> dict[str, Any]:
         return out
     if not isinstance(outcome, Mapping):
         raise EpisodeError(f"outcome must be a dict, got {type(outcome).__name__}")
-    out.update(_jsonable(dict(outcome), "outcome"))
+    out.update(_json_fields(dict(outcome), "outcome"))
     if out["success"] is not None and not isinstance(out["success"], bool):
         raise EpisodeError(f"outcome.success must be true, false or null, got {out['success']!r}")
     if not isinstance(out["milestones"], (list, dict)):

@@ -68,7 +68,7 @@ from .episode import (Episode, EpisodeSet, episode_summary, is_episode, list_epi
 from .episode_format import (DATA, DEFAULT_UNITS, EVENTS, IMAGE_KEYS, MANIFEST,  # noqa: F401
                              SCHEMA, SCHEMA_VERSION, VECTOR_KEYS, CorruptChunkError, EpisodeError,
                              EpisodeMeta, FrameError, ManifestError, PathEscapeError, _atomic_write_json,
-                             _check_key, _chunk_frames, _coerce, _fsync_path, _jsonable, _now,
+                             _check_key, _chunk_frames, _coerce, _fsync_path, _json_fields, _now,
                              normalize_outcome, read_manifest, resolve_in_root)
 
 __all__ = [
@@ -221,7 +221,7 @@ class EpisodeWriter:
             raise EpisodeError(f"episode {self.path}: event after close")
         if not isinstance(kind, str) or not kind:
             raise EpisodeError(f"event kind must be a non-empty string, got {kind!r}")
-        rec = {"step": int(step), "kind": kind, "time": _now(), "data": _jsonable(dict(data or {}), "event data")}
+        rec = {"step": int(step), "kind": kind, "time": _now(), "data": _json_fields(dict(data or {}), "event data")}
         self._events.write(json.dumps(rec, allow_nan=False) + "\n")
         self._events.flush()
         if self.fsync:

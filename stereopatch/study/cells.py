@@ -35,16 +35,20 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from ..jsonsafe import dumps
+
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write JSON atomically (temporary name, fsync, rename)."""
+    """Write JSON atomically (temporary name, fsync, rename); ``jsonsafe.dumps`` refuses (TypeError
+    naming the file and the key path) what JSON cannot hold."""
     path = Path(path)
+    text = dumps(obj, what=path.name, indent=1)  # before any file is touched
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     with open(tmp, "w") as f:
-        f.write(json.dumps(obj, indent=1, default=str))
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)

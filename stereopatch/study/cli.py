@@ -9,6 +9,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+from ..jsonsafe import dumps
+
 Spec = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SPEC.toml")]
 Dir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
 
@@ -42,7 +44,7 @@ def run(spec: Spec, out: str, ray_address: str | None = None, resume: bool = Fal
     except (SpecError, StudyStateError, RayConnectError) as e:
         print(f"study run: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, default=str))
+    print(dumps(summary, what="study run summary"))
     return 1 if summary["failed"] else 0
 
 

@@ -23,6 +23,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional
 
+from stereopatch.jsonsafe import dumps
+
 from ..episodes import NamedEpisode, check_frame
 
 PROG = "workbench"
@@ -129,17 +131,7 @@ def _check_policy_frame(policy: Any, obs: Any, where: str) -> None:
 
 
 def _print_json(d: Any) -> None:
-    print(_json.dumps(d, allow_nan=False, default=_json_default))
-
-
-def _json_default(x: Any) -> Any:
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+    print(dumps(d, what="output"))
 
 
 def _finite(x: float) -> float | None:
@@ -609,7 +601,7 @@ def _write_json(out: dict[str, Any], target: Optional[str]) -> None:
     p = Path(target)
     if p.parent and not p.parent.exists():
         raise DiagnosticsInputError(f"folder {str(p.parent)!r} for --json does not exist")
-    p.write_text(_json.dumps(out, allow_nan=False, default=_json_default, indent=1) + "\n")
+    p.write_text(dumps(out, what="output", indent=1) + "\n")
 
 
 @_guarded("depth-edit")

@@ -44,6 +44,8 @@ from typing import Any, Callable, Iterator, Literal, Optional, Sequence
 
 import numpy as np
 
+from stereopatch.jsonsafe import jsonable
+
 PROBES = ("depth-edit", "deletion")
 JOB_FILE = "probe_study.json"
 AGGREGATE = "aggregate.json"
@@ -91,7 +93,7 @@ def run_unit(policy: Any, episode: Any, probe: str, options: dict[str, Any]) -> 
         out["frame_auc"] = {m: {n: [float(x) for x in np.asarray(c, np.float64).mean(1)] for n, c in cs.items()}
                             for m, cs in res.frame_curves.items()}
     return {"unit": f"{probe}:{episode.name}", "probe": probe, "episode": episode.name,
-            "wall_s": round(time.perf_counter() - t0, 3), "result": _jsonable(out)}
+            "wall_s": round(time.perf_counter() - t0, 3), "result": jsonable(out, what=f"{probe} result")}
 
 
 def check_unit(d: Any, probe: str, episode: str) -> str | None:
@@ -170,12 +172,6 @@ def read_unit(path: Path, probe: str, episode: str) -> tuple[dict[str, Any] | No
         return None, f"unreadable ({type(e).__name__})"
     why = check_unit(d, probe, episode)
     return (d, None) if why is None else (None, why)
-
-
-def _jsonable(x: Any) -> Any:
-    from stereopatch.jsonsafe import jsonable
-
-    return jsonable(x)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -477,7 +473,7 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
     t0 = time.perf_counter()
     try:
         job = {"policy": str(Path(policy).resolve()), "episodes": str(Path(episodes).resolve()), "probes": probes,
-               "options": _jsonable(opts)}
+               "options": jsonable(opts, what="options")}
         check_folder(root, job, resume)
         todo, skipped, redone = [], 0, []
         for p in probes:

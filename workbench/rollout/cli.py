@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sys
@@ -10,6 +9,8 @@ import threading
 from typing import Annotated, Any, Literal
 
 import tyro
+
+from stereopatch.jsonsafe import dumps
 
 from .envs import TOKEN_ENV, open_env
 
@@ -152,7 +153,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             if recorder.error:
                 out["recorder_error"] = recorder.error
         if json_out:
-            print(json.dumps(out, allow_nan=False, default=_json_default), flush=True)
+            print(dumps(out, what="rollout summary"), flush=True)
         else:
             say(f"rollout: {out['successes']}/{out['episodes']} successes, control {_f(out['control_hz_p50'])} Hz p50, "
                 f"jitter {_f(out['jitter_ms_p99'])} ms p99, inference {_f(out['inference_ms_p95'])} ms p95, "
@@ -179,12 +180,6 @@ def _line(r: dict[str, Any]) -> str:
     why = f"; interventions: {', '.join(f'{k} {v}' for k, v in rules.items())}" if rules else ""
     where = f" -> {os.path.basename(r['path'])}" if r.get("path") else ""
     return f"episode {r['episode']} (seed {r['seed']}): {verdict} after {r.get('steps', 0)} steps{why}{where}"
-
-
-def _json_default(x: Any) -> Any:
-    if hasattr(x, "tolist"):
-        return x.tolist()
-    return str(x)
 
 
 def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127.0.0.1", token: str | None = None,
