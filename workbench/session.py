@@ -19,6 +19,12 @@ HTTP API (uvicorn worker threads) share one Session:
   more with :class:`Busy` (HTTP 429);
 - two requests for the same uncached frame compute it once (the second waits for the first).
 
+Every cache is byte-bounded and they share one budget (``cache_mb``: analyses 1/2, observations 1/4,
+encoder features 3/16, other results 1/16; :data:`CACHE_SHARES`), sized by what each value keeps
+alive (:func:`nbytes`) and reported by :meth:`Session.cache_report` (``/api/health``). Stored frames
+whose state, action or timestamp is not finite are refused (InvalidData, 422) before any number is
+computed from them.
+
 Paths that come from a user (the UI's "load" boxes, API requests) resolve only inside the
 configured data roots (:meth:`Session.resolve`). Every number comes from ``workbench.diagnostics``
 or the Policy; this module only caches and routes.
@@ -304,7 +310,8 @@ class Session:
 
     ``policies`` / ``episodes``: checkpoint folders / episode folders or roots to register now;
     ``data_roots``: folders user-supplied paths must stay inside (default: ``sample_data`` plus the
-    folders holding what was given here). Nothing heavy happens here: policies load on first use.
+    folders holding what was given here); ``cache_mb``: the memory budget of every cache together
+    (module docstring). Nothing heavy happens here: policies load on first use.
     """
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
