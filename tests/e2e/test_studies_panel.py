@@ -16,8 +16,8 @@ def test_studies_panel_table_episodes_and_open(page, study_server, tmp_path):
     page.wait_for_function("() => document.body.innerText.includes('1 finished, 1 unfinished')", timeout=60_000)
     text = page.inner_text("body")
     assert "stereopatch-act-2-s0" in text
-    page.wait_for_function(f"() => ({IMG_FINGERPRINT})('Success vs coverage; seen vs held-out (95% intervals)') "
-                           "!== null", timeout=60_000)
+    page.wait_for_function("() => [...document.querySelectorAll('.js-plotly-plot')].some(g => g.offsetParent && "
+                           "g.layout && g.layout.meta === 'study' && g.data.length > 0)", timeout=60_000)
     # the finished cell is selected: its two evaluation episodes are listed with their outcome
     page.wait_for_function("() => document.body.innerText.includes('recorded')", timeout=30_000)
     listing = page.inner_text("body")

@@ -74,13 +74,21 @@ def estop_line(est: dict[str, Any]) -> str:
     return f"**{html.escape(str(est.get('text')))}** · {CLEAR_HINT}" if est.get("latched") else ""
 
 
+# viser's markdown lets any table cell break anywhere (overflow-wrap: anywhere), so a narrow column
+# header reads "outco me"; headers break between words only (their column is as wide as their
+# longest word), cells keep breaking long ids
+TABLE_CSS = "<style>th { overflow-wrap: normal !important; word-break: normal !important; }</style>"
+
+
 class LiveBar:
     """The live run's status line and e-stop banner, at the top of the panel (built by the
-    ClientViewer before its tabs, so they show on every tab); empty while nothing runs."""
+    ClientViewer before its tabs, so they show on every tab); empty while nothing runs. It also
+    carries the page's table style (:data:`TABLE_CSS`), which every tab needs."""
 
     def __init__(self, gui: Any, order: float | None = None):
         self.line = gui.add_markdown("", order=None if order is None else order + 0.25)
         self.banner = gui.add_html("", order=None if order is None else order + 0.5)
+        self.style = gui.add_html(TABLE_CSS, order=None if order is None else order + 0.75)
 
 
 def _polyline(p: np.ndarray) -> np.ndarray:
