@@ -90,8 +90,10 @@ class SupportPanel(Panel):
                 img[rr * cell, cc * cell:(cc + 1) * cell] = (0, 255, 255)
             for (rr, cc) in zip(*np.nonzero(r.hot & r.footprint.cells)):
                 img[rr * cell + cell // 2 - 1:rr * cell + cell // 2 + 1, cc * cell + 1:(cc + 1) * cell - 1] = (0, 255, 0)
-            lab = np.full((16, img.shape[1], 3), 255, np.uint8)
-            imaging.text(lab, f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}", (2, 12), 0.4)
+            fs = imaging.font_scale(imaging.TITLE_PX)
+            lab = np.full((imaging.line_height(fs) + 2, img.shape[1], 3), 255, np.uint8)
+            imaging.text(lab, imaging.fit_text(f"{r.label}: N_eff {r.n_eff}, rho {r.footprint.rho:.2f}",
+                                               img.shape[1] - 4, fs), (2, lab.shape[0] - 6), fs)
             pics.append(imaging.with_colorbar(np.concatenate([lab, img], 0), 0.0, 1.0, "inferno",
                                               "response / max"))
         return imaging.stacked(pics)
