@@ -143,8 +143,14 @@ def import_episodes(
         opts = {"rgb_camera": rgb_key, "wrist_camera": wrist_key, "depth_key": depth_key, "fps": fps,
                 "flip_vertical": flip_vertical}
 
+    noted: list[str] = []
+
     def progress(source, path):
         print(f"{source.name}: {source.length} frames -> {path}")
+        note = (source.meta.source or {}).get("depth_note")
+        if note and note not in noted:  # once: a lossy depth profile
+            noted.append(note)
+            print(f"stereopatch import: note: {note}", file=sys.stderr)
 
     try:
         written = import_dataset(format, src, out, episodes=episodes, calibration=calibration,
@@ -166,6 +172,7 @@ def export_episodes(
     format: Literal["lerobot"] = "lerobot",
     fps: Optional[float] = None,
     depth_codec: Literal["hevc-lossless", "hevc-lossy", "none"] = "hevc-lossless",
+    depth_profile: Literal["native", "lerobot-0.4", "none"] = "native",
     rgb_codec: Literal["av1", "h264", "hevc"] = "av1",
     overwrite: bool = False,
     include_incomplete: bool = False,
@@ -178,17 +185,24 @@ def export_episodes(
     """Export native episodes (demonstrations, imports, recorded rollouts) as a LeRobot v3.0 dataset.
 
     Writes meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/, data/ and one mp4
-    stream per camera under videos/; depth as LeRobot writes it (is_depth_map, 12-bit
-    log-quantised codes in lossless HEVC gray12le). Each episode's outcome (success, failure
-    class) and cameras go into its row of meta/episodes. Prints one JSON line with the summary.
+    stream per camera under videos/ (none with B-frames, so every frame can be sought); depth as
+    LeRobot >= 0.6 writes it (is_depth_map, 12-bit log-quantised codes in lossless HEVC gray12le),
+    or with --depth-profile lerobot-0.4 as an RGB video that LeRobot 0.4.x trains on as is. Each
+    episode's outcome (success, failure class), cameras and source id go into its row of
+    meta/episodes. Prints one JSON line with the summary.
 
     Args:
         src: episode folders, or folders holding them (searched recursively).
         out: the dataset folder to create (refused if it exists, unless --overwrite).
         format: the target format.
         fps: frame rate to declare (default: the episodes'; LeRobot needs one integer rate).
-        depth_codec: hevc-lossless (LeRobot's default: exact 12-bit codes), hevc-lossy (CRF 30,
+        depth_codec: hevc-lossless (LeRobot's default: exact codes), hevc-lossy (CRF 30,
             smaller, codes change), or none (no depth feature).
+        depth_profile: native (one channel, 12-bit codes, is_depth_map: read losslessly by our
+            importer and LeRobot >= 0.6.0; LeRobot 0.4.x/0.5.x cannot train on it), lerobot-0.4
+            (8-bit codes of the same quantiser as a grey RGB video with (3, 1, 1) stats: what
+            LeRobot 0.4.x/0.5.x accept as is; lossy, about 22 mm per code at 0.7 m with the default
+            range, narrower with --depth-min/--depth-max), or none (no depth feature).
         rgb_codec: av1 (LeRobot's default, libsvtav1 CRF 30), h264 or hevc.
         overwrite: replace an existing dataset at OUT (only once the new one is complete).
         include_incomplete: also export episodes whose recording did not finish.
@@ -213,7 +227,8 @@ def export_episodes(
         bar.update(done - bar.n)
 
     try:
-        summary = export_lerobot(src, out, fps=fps, depth_codec=depth_codec, rgb_codec=rgb_codec,
+        summary = export_lerobot(src, out, fps=fps, depth_codec=depth_codec, depth_profile=depth_profile,
+                                 rgb_codec=rgb_codec,
                                  overwrite=overwrite, include_incomplete=include_incomplete,
                                  robot_type=robot_type, depth_min=depth_min, depth_max=depth_max,
                                  depth_shift=depth_shift, progress=step)

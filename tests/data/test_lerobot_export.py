@@ -97,7 +97,7 @@ def test_layout_and_info_json_as_lerobot_writes_them(exported):
     di = d["info"]
     assert di["is_depth_map"] is True and di["video.codec"] == "hevc" and di["video.pix_fmt"] == "gray12le"
     assert (di["video.depth_min"], di["video.depth_max"], di["video.shift"], di["video.use_log"]) == (0.01, 10.0, 3.5, True)
-    assert di["video.extra_options"] == {"x265-params": "lossless=1"} and di["depth_unit"] == "m"
+    assert di["video.extra_options"] == {"x265-params": "lossless=1:bframes=0"} and di["depth_unit"] == "m"
     assert di["video.channels"] == 1 and di["video.fps"] == 20 and di["has_audio"] is False
     ri = f["observation.images.rgb"]["info"]
     assert (ri["video.codec"], ri["video.pix_fmt"], ri["video.channels"], ri["is_depth_map"]) == ("av1", "yuv420p", 3, False)

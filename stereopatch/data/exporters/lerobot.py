@@ -56,7 +56,7 @@ import numpy as np
 from ...validation import DataError
 from ..episode import Episode, EpisodeSet, is_episode
 from ..importers.lerobot import (DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT, DEFAULT_DEPTH_USE_LOG,
-                                 quantize_depth)
+                                 DEPTH_IMAGE_INFO, quantize_depth)
 from . import lerobot_stats as S
 
 CODEBASE_VERSION = "v3.0"
@@ -72,18 +72,29 @@ BOOKKEEPING = {"timestamp": "float32", "frame_index": "int64", "episode_index": 
 CAMERAS = {"rgb": "observation.images.rgb", "rgb_right": "observation.images.rgb_right",
            "wrist": "observation.images.wrist", "depth": "observation.images.depth"}
 
-# RGB encoders: name -> (PyAV encoder, options), LeRobot's RGBEncoderConfig defaults for av1
+# RGB encoders: name -> (PyAV encoder, options, extra options), LeRobot's defaults for av1. No
+# stream may hold B-frames: x264 and x265 add them even at GOP 2 (x265 four), and a frame decoded
+# after a later one in presentation order defeats the seek-then-decode random access of LeRobot's
+# decoders (FrameTimestampError on odd frames). SVT-AV1 streams have none.
 RGB_CODECS = {
-    "av1": ("libsvtav1", {"g": 2, "crf": 30, "preset": 12}),
-    "h264": ("libx264", {"g": 2, "crf": 23, "preset": "medium"}),
-    "hevc": ("libx265", {"g": 2, "crf": 28, "preset": "medium"}),
+    "av1": ("libsvtav1", {"g": 2, "crf": 30, "preset": 12}, {}),
+    "h264": ("libx264", {"g": 2, "crf": 23, "preset": "medium"}, {"bf": 0}),
+    "hevc": ("libx265", {"g": 2, "crf": 28, "preset": "medium"}, {"x265-params": "bframes=0"}),
 }
-# depth encoders: LeRobot's DepthEncoderConfig (hevc, gray12le, x265-params lossless=1)
+# depth encoders: HEVC (x265) with lossless=1 (the 12-bit codes exactly) or CRF 30, never B-frames
 DEPTH_CODECS = {
-    "hevc-lossless": ("libx265", {"g": 2, "crf": 30}, {"x265-params": "lossless=1"}),
-    "hevc-lossy": ("libx265", {"g": 2, "crf": 30}, {}),
+    "hevc-lossless": ("libx265", {"g": 2, "crf": 30}, {"x265-params": "lossless=1:bframes=0"}),
+    "hevc-lossy": ("libx265", {"g": 2, "crf": 30}, {"x265-params": "bframes=0"}),
     "none": None,
 }
+# how depth is written:
+#   native       one channel, 12-bit log-quantised codes in gray12le (is_depth_map): read losslessly
+#                by our importer and by LeRobot >= 0.6.0, the first release with depth support
+#   lerobot-0.4  an RGB video of 8-bit codes of the same quantiser (R = G = B, yuv420p), stats of
+#                shape (3, 1, 1): what LeRobot 0.4.x / 0.5.x read and train on as an image; lossy
+#   none         no depth feature
+DEPTH_PROFILES = ("native", "lerobot-0.4", "none")
+DEPTH_IMAGE_BITS = 8  # DEPTH_IMAGE_INFO: the feature info key of a lerobot-0.4 depth video
 _X265_QUIET = "log-level=error"
 
 
@@ -132,6 +143,7 @@ class _Plan:
     skipped: dict[str, str] = field(default_factory=dict)
     state_names: list[str] = field(default_factory=list)
     action_names: list[str] = field(default_factory=list)
+    depth_profile: str = "native"
 
 
 def _feature_name(key: str) -> str:
@@ -149,7 +161,7 @@ def _lerobot_dtype(dt: np.dtype) -> str:
     raise ExportError(f"dtype {dt} has no LeRobot feature type")
 
 
-def _plan(episodes: list[Episode], fps: float | None, depth: bool) -> _Plan:
+def _plan(episodes: list[Episode], fps: float | None, depth_profile: str, no_depth: str | None) -> _Plan:
     rates = sorted({float(ep.fps) for ep in episodes})
     if fps is None:
         if len(rates) > 1:
@@ -159,7 +171,7 @@ def _plan(episodes: list[Episode], fps: float | None, depth: bool) -> _Plan:
         raise ExportError(f"LeRobot datasets have an integer fps; got {fps} (give --fps)")
     specs = [ep.manifest["arrays"] for ep in episodes]
     common = set(specs[0]).intersection(*specs[1:])
-    plan = _Plan(fps=int(round(fps)), cameras={}, vectors={})
+    plan = _Plan(fps=int(round(fps)), cameras={}, vectors={}, depth_profile=depth_profile)
     for k in sorted(set().union(*specs)):
         if k not in common:
             plan.skipped[k] = "not in every episode"
@@ -173,10 +185,10 @@ def _plan(episodes: list[Episode], fps: float | None, depth: bool) -> _Plan:
         if k in ("rgb", "rgb_right", "wrist"):
             plan.cameras[k] = shape[:2]
         elif k == "depth":
-            if depth:
+            if no_depth is None:
                 plan.cameras[k] = shape[:2]
             else:
-                plan.skipped[k] = "--depth-codec none"
+                plan.skipped[k] = no_depth
         elif k == "timestamp":
             continue  # LeRobot's timestamp column is frame_index / fps
         elif k in BOOKKEEPING or k == "task":
@@ -200,7 +212,8 @@ def _plan(episodes: list[Episode], fps: float | None, depth: bool) -> _Plan:
 def _features(plan: _Plan) -> dict[str, dict[str, Any]]:
     feats: dict[str, dict[str, Any]] = {}
     for k, (h, w) in plan.cameras.items():
-        feats[_feature_name(k)] = {"dtype": "video", "shape": [h, w, 1 if k == "depth" else 3],
+        channels = 1 if k == "depth" and plan.depth_profile == "native" else 3
+        feats[_feature_name(k)] = {"dtype": "video", "shape": [h, w, channels],
                                    "names": ["height", "width", "channels"], "info": None}
     for k, (dt, shape) in plan.vectors.items():
         names: Any = None
@@ -278,6 +291,13 @@ def _video_info(path: Path, encoder_fields: dict[str, Any]) -> dict[str, Any]:
     return info
 
 
+def depth_image(depth: np.ndarray, q: dict[str, Any]) -> np.ndarray:
+    """Depth (H, W) in metres -> the lerobot-0.4 profile's frame: (H, W, 3) uint8, R = G = B = the
+    depth's code of the log quantiser ``q`` at DEPTH_IMAGE_BITS bits (invalid depth: code 0)."""
+    codes = quantize_depth(depth, **q, qmax=(1 << DEPTH_IMAGE_BITS) - 1).astype(np.uint8)
+    return np.ascontiguousarray(np.repeat(codes[..., None], 3, axis=-1))
+
+
 # ----------------------------------------------------------------------------------------------
 # parquet helpers
 
@@ -318,8 +338,21 @@ def _write_tasks(root: Path, tasks: list[str]) -> None:
 # the export
 
 
-def _collect(sources: Sequence[str | os.PathLike], include_incomplete: bool) -> tuple[list[Episode], list[str]]:
-    eps, skipped = [], []
+def source_id(source: str | os.PathLike, episode: str | os.PathLike) -> str:
+    """The episode's ``source/episode`` id: its path relative to the folder that holds ``source``
+    (``demos/ep_0003`` for ``--src demos``; an episode given itself: its folder name), POSIX
+    separators, never absolute, so a dataset names no folder of the machine that wrote it."""
+    src, ep = Path(source).resolve(), Path(episode).resolve()
+    try:
+        rel = ep.relative_to(src)
+    except ValueError:  # not under it (a symlinked episode set): the episode's own name
+        return ep.name
+    return "/".join(p for p in (src.name, *rel.parts) if p)
+
+
+def _collect(sources: Sequence[str | os.PathLike],
+             include_incomplete: bool) -> tuple[list[Episode], list[str], list[str]]:
+    eps, ids, skipped = [], [], []
     for s in sources:
         p = Path(s)
         if not p.exists():
@@ -333,18 +366,23 @@ def _collect(sources: Sequence[str | os.PathLike], include_incomplete: bool) -> 
                 skipped.append(f"{q} ({'empty' if len(ep) == 0 else 'incomplete'})")
                 continue
             eps.append(ep)
+            ids.append(source_id(p, q))
     if not eps:
         raise ExportError("no complete episodes to export" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
-    return eps, skipped
+    return eps, ids, skipped
 
 
 def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *, fps: float | None = None,
                    depth_codec: str = "hevc-lossless", rgb_codec: str = "av1", overwrite: bool = False,
                    include_incomplete: bool = False, robot_type: str | None = None,
                    depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
-                   depth_shift: float = DEFAULT_DEPTH_SHIFT,
+                   depth_shift: float = DEFAULT_DEPTH_SHIFT, depth_profile: str = "native",
                    progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Write the native episodes under ``sources`` as one LeRobot v3.0 dataset at ``out``.
+
+    ``depth_profile`` (DEPTH_PROFILES): ``native`` (12-bit one-channel depth, lossless with
+    ``hevc-lossless``), ``lerobot-0.4`` (8-bit codes as an RGB video, which LeRobot 0.4.x and 0.5.x
+    read as an image; lossy) or ``none``.
 
     Returns a summary: episodes, frames, features, skipped keys/episodes, seconds, out.
     ``progress(frames_done, frames_total)`` is called after every frame."""
@@ -358,13 +396,16 @@ def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
         raise ExportError(f"unknown rgb codec {rgb_codec!r} (known: {', '.join(RGB_CODECS)})")
     if depth_codec not in DEPTH_CODECS:
         raise ExportError(f"unknown depth codec {depth_codec!r} (known: {', '.join(DEPTH_CODECS)})")
-    eps, skipped_eps = _collect(sources, include_incomplete)
-    plan = _plan(eps, fps, depth_codec != "none")
-    rgb_enc, rgb_opts = RGB_CODECS[rgb_codec]
+    if depth_profile not in DEPTH_PROFILES:
+        raise ExportError(f"unknown depth profile {depth_profile!r} (known: {', '.join(DEPTH_PROFILES)})")
+    eps, ids, skipped_eps = _collect(sources, include_incomplete)
+    no_depth = ("--depth-profile none" if depth_profile == "none" else
+                "--depth-codec none" if depth_codec == "none" else None)
+    plan = _plan(eps, fps, depth_profile, no_depth)
     if any(k != "depth" for k in plan.cameras):
-        check_encoder(rgb_enc, "yuv420p")
+        check_encoder(RGB_CODECS[rgb_codec][0], "yuv420p")
     if "depth" in plan.cameras:
-        check_encoder(DEPTH_CODECS[depth_codec][0], "gray12le")
+        check_encoder(DEPTH_CODECS[depth_codec][0], "gray12le" if depth_profile == "native" else "yuv420p")
     qparams = {"depth_min": float(depth_min), "depth_max": float(depth_max), "shift": float(depth_shift),
                "use_log": DEFAULT_DEPTH_USE_LOG}
     if not (qparams["depth_max"] > qparams["depth_min"] and qparams["depth_min"] + qparams["shift"] > 0):
@@ -375,7 +416,7 @@ def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        summary = _write(tmp, eps, plan, rgb_enc, rgb_opts, depth_codec, qparams, robot_type, progress)
+        summary = _write(tmp, eps, ids, plan, rgb_codec, depth_codec, qparams, robot_type, progress)
         if out.exists():  # --overwrite: swap only once the new dataset is whole
             old = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(old)
@@ -390,7 +431,7 @@ def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     return summary
 
 
-def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: dict[str, Any], depth_codec: str,
+def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_codec: str, depth_codec: str,
            q: dict[str, Any], robot_type: str | None, progress: Callable[[int, int], None] | None) -> dict[str, Any]:
     import av
     import pyarrow as pa
@@ -404,18 +445,22 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
             tasks.append(ep.task)
     streams: dict[str, _VideoStream] = {}
     enc_fields: dict[str, dict[str, Any]] = {}
+    native_depth = plan.depth_profile == "native"
     for k, hw in plan.cameras.items():
         if k == "depth":
             enc, opts, extra = DEPTH_CODECS[depth_codec]
-            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, "gray12le")
-            enc_fields[k] = {"pix_fmt": "gray12le", **opts, "preset": None, "fast_decode": 0, "video_backend": "pyav",
-                             "extra_options": extra, "depth_min": q["depth_min"], "depth_max": q["depth_max"],
-                             "shift": q["shift"], "use_log": q["use_log"]}
+            pix = "gray12le" if native_depth else "yuv420p"
+            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, pix)
+            enc_fields[k] = {"pix_fmt": pix, **opts, "preset": None, "fast_decode": 0, "video_backend": "pyav",
+                             "extra_options": extra}
+            if native_depth:  # LeRobot's DepthEncoderConfig fields (>= 0.6.0)
+                enc_fields[k] |= {"depth_min": q["depth_min"], "depth_max": q["depth_max"], "shift": q["shift"],
+                                  "use_log": q["use_log"]}
         else:
-            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, rgb_enc, rgb_opts, "yuv420p")
-            enc_fields[k] = {"pix_fmt": "yuv420p", "g": rgb_opts["g"], "crf": rgb_opts["crf"],
-                             "preset": rgb_opts.get("preset"), "fast_decode": 0, "video_backend": "pyav",
-                             "extra_options": {}}
+            enc, opts, extra = RGB_CODECS[rgb_codec]
+            streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, "yuv420p")
+            enc_fields[k] = {"pix_fmt": "yuv420p", "g": opts["g"], "crf": opts["crf"], "preset": opts.get("preset"),
+                             "fast_decode": 0, "video_backend": "pyav", "extra_options": extra}
     total = sum(len(ep) for ep in eps)
     done, index = 0, 0
     rows: list[dict[str, Any]] = []
@@ -448,8 +493,11 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
                 fr = {k: v[t % READ_BLOCK] for k, v in block.items()}
                 for k, s in streams.items():
                     img = fr[k]
-                    if k == "depth":
+                    if k == "depth" and native_depth:
                         frame = av.VideoFrame.from_ndarray(quantize_depth(img, **q), format="gray12le")
+                    elif k == "depth":  # lerobot-0.4: the 8-bit codes as a grey RGB image
+                        img = depth_image(img, q)
+                        frame = av.VideoFrame.from_ndarray(img, format="rgb24")
                     else:
                         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
                     s.write(frame)
@@ -477,7 +525,8 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
             data_bytes += table.nbytes
             st = {_feature_name(k): S.vector_stats(v) for k, v in arrays.items()}
             st |= {k: S.vector_stats(v) for k, v in book.items()}
-            st |= {_feature_name(k): S.image_stats(np.stack(v), 1.0 if k == "depth" else 255.0)
+            # native depth in metres (its unit); everything decoded as RGB in [0, 1], as LeRobot reads it
+            st |= {_feature_name(k): S.image_stats(np.stack(v), 1.0 if k == "depth" and native_depth else 255.0)
                    for k, v in cam_samples.items()}
             ep_stats.append(st)
             for f, fst in st.items():
@@ -488,7 +537,7 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
                     "outcome/json": json.dumps(outcome, allow_nan=False),
                     "calibration/cameras": json.dumps({k: (c.to_dict() if c is not None else None)
                                                        for k, c in ep.cameras.items()}),
-                    "source/episode": str(ep.path)}
+                    "source/episode": ids[e]}
             rows.append(row)
             index += n
     finally:
@@ -499,9 +548,13 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
     for k in plan.cameras:
         f = _feature_name(k)
         info = _video_info(root / VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0), enc_fields[k])
-        info["is_depth_map"] = k == "depth"
-        if k == "depth":
+        info["is_depth_map"] = k == "depth" and native_depth
+        if k == "depth" and native_depth:
             info["depth_unit"] = "m"
+        elif k == "depth":  # an image for LeRobot; how to read metres back from it, for our importer
+            info[DEPTH_IMAGE_INFO] = {"profile": "lerobot-0.4", "bits": DEPTH_IMAGE_BITS, "channels": "R = G = B",
+                                      "depth_min": q["depth_min"], "depth_max": q["depth_max"],
+                                      "shift": q["shift"], "use_log": q["use_log"], "depth_unit": "m"}
         features[f]["info"] = info
     pq.write_table(pa.Table.from_pylist(rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0))
     _write_tasks(root, tasks)
@@ -514,7 +567,9 @@ def _write(root: Path, eps: list[Episode], plan: _Plan, rgb_enc: str, rgb_opts: 
             "video_path": VIDEO_PATH if plan.cameras else None, "features": features}
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4, allow_nan=False))  # last: marks it whole
     return {"episodes": len(eps), "frames": index, "fps": plan.fps, "features": list(features),
-            "skipped_keys": plan.skipped, "tasks": tasks}
+            "skipped_keys": plan.skipped, "tasks": tasks,
+            "depth_profile": plan.depth_profile if "depth" in plan.cameras else None}
 
 
-__all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "RGB_CODECS", "ExportError", "check_encoder", "export_lerobot"]
+__all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "DEPTH_IMAGE_BITS", "DEPTH_IMAGE_INFO", "DEPTH_PROFILES", "RGB_CODECS",
+           "ExportError", "check_encoder", "depth_image", "export_lerobot", "source_id"]

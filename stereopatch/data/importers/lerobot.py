@@ -20,6 +20,9 @@ Depth features (``info.is_depth_map`` or the legacy ``info["video.is_depth_map"]
 codes (decoded with PyAV as ``gray12le``) of LeRobot's quantiser; ``dequantize_depth`` inverts
 it exactly as LeRobot does (parameters ``video.depth_min``, ``video.depth_max``, ``video.shift``,
 ``video.use_log`` from the feature's info, LeRobot's defaults 0.01 m, 10 m, 3.5 m, log otherwise).
+A depth video of our exporter's ``lerobot-0.4`` profile (an RGB video for LeRobot, not a depth map;
+feature info ``stereopatch.depth_image``: bits, quantiser settings) is read back as depth too, from
+its 8-bit codes (R = G = B): lossy, so the episode's manifest says so under ``source.depth_note``.
 
 Hostile datasets are refused with an ImportFormatError naming the file, the field and the problem:
 ``info.json`` must be an object whose ``fps`` is a positive number and whose ``features`` is an
@@ -53,6 +56,9 @@ DEFAULT_DEPTH_SHIFT = 3.5
 DEFAULT_DEPTH_USE_LOG = True
 
 BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+# our exporter's lerobot-0.4 depth profile: a feature info record {bits, depth_min, depth_max, shift,
+# use_log, ...} on an RGB video whose R = G = B channels hold ``bits``-bit codes of the quantiser
+DEPTH_IMAGE_INFO = "stereopatch.depth_image"
 
 
 def _as_bool(v: Any) -> bool:
@@ -65,9 +71,24 @@ def _obj(v: Any) -> dict[str, Any]:
     return v if isinstance(v, dict) else {}
 
 
+def depth_image_bits(feature: dict[str, Any]) -> int | None:
+    """The code width of a lerobot-0.4 profile depth video (our exporter's), None for other features."""
+    rec = _obj(feature.get("info")).get(DEPTH_IMAGE_INFO)
+    if rec is None:
+        return None
+    bits = _obj(rec).get("bits")
+    if not isinstance(bits, int) or isinstance(bits, bool) or not 1 <= bits <= 8:
+        raise ImportFormatError(f"expected an object with integer bits 1..8, got {rec!r}", field=DEPTH_IMAGE_INFO)
+    return bits
+
+
 def depth_params(feature: dict[str, Any]) -> dict[str, Any]:
-    """Quantiser parameters (metres) of a depth feature, with LeRobot's defaults."""
+    """Quantiser parameters (metres) of a depth feature, with LeRobot's defaults (a lerobot-0.4
+    profile depth video: those of its DEPTH_IMAGE_INFO record, and ``qmax`` its largest code)."""
     info = _obj(feature.get("info"))
+    bits = depth_image_bits(feature)
+    if bits is not None:
+        info = {f"video.{k}": v for k, v in _obj(info.get(DEPTH_IMAGE_INFO)).items()}
     p: dict[str, Any] = {}
     for k, name, default in (("depth_min", "video.depth_min", DEFAULT_DEPTH_MIN),
                              ("depth_max", "video.depth_max", DEFAULT_DEPTH_MAX),
@@ -81,12 +102,15 @@ def depth_params(feature: dict[str, Any]) -> dict[str, Any]:
         raise ImportFormatError(f"depth quantisation range [{p['depth_min']}, {p['depth_max']}] is invalid")
     if p["use_log"] and p["depth_min"] + p["shift"] <= 0:
         raise ImportFormatError(f"depth_min + shift must be positive for log quantisation, got {p}")
+    if bits is not None:
+        p["qmax"] = (1 << bits) - 1
     return p
 
 
 def quantize_depth(depth: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
-                   shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG) -> np.ndarray:
-    """Depth in metres -> 12-bit codes ``uint16`` (0..4095), LeRobot's forward quantiser:
+                   shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG,
+                   qmax: int = DEPTH_QMAX) -> np.ndarray:
+    """Depth in metres -> 12-bit codes ``uint16`` (0..4095; 0..qmax with ``qmax``), LeRobot's forward quantiser:
 
     log:    q = rint((log(d + s) - log(d_min + s)) / (log(d_max + s) - log(d_min + s)) * 4095)
     linear: q = rint((d - d_min) / (d_max - d_min) * 4095)
@@ -101,21 +125,22 @@ def quantize_depth(depth: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN, dept
     else:
         norm = (d - np.float32(depth_min)) / np.float32(depth_max - depth_min)
     norm = np.nan_to_num(norm, nan=0.0, posinf=1.0, neginf=0.0)
-    return np.rint(norm * DEPTH_QMAX).clip(0, DEPTH_QMAX).astype(np.uint16)
+    return np.rint(norm * qmax).clip(0, qmax).astype(np.uint16)
 
 
 def depth_step(depth: float, depth_min: float = DEFAULT_DEPTH_MIN, depth_max: float = DEFAULT_DEPTH_MAX,
-               shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG) -> float:
+               shift: float = DEFAULT_DEPTH_SHIFT, use_log: bool = DEFAULT_DEPTH_USE_LOG,
+               qmax: int = DEPTH_QMAX) -> float:
     """One quantiser step (metres) at ``depth``: the largest round-trip error is half of it."""
     if use_log:
-        return (depth + shift) * (math.log(depth_max + shift) - math.log(depth_min + shift)) / DEPTH_QMAX
-    return (depth_max - depth_min) / DEPTH_QMAX
+        return (depth + shift) * (math.log(depth_max + shift) - math.log(depth_min + shift)) / qmax
+    return (depth_max - depth_min) / qmax
 
 
 def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
                      depth_max: float = DEFAULT_DEPTH_MAX, shift: float = DEFAULT_DEPTH_SHIFT,
-                     use_log: bool = DEFAULT_DEPTH_USE_LOG) -> np.ndarray:
-    """12-bit codes (0..4095) -> depth in metres, float32, the inverse LeRobot applies:
+                     use_log: bool = DEFAULT_DEPTH_USE_LOG, qmax: int = DEPTH_QMAX) -> np.ndarray:
+    """12-bit codes (0..4095; 0..qmax with ``qmax``) -> depth in metres, float32, the inverse LeRobot applies:
 
     log:    d = exp(q * (log(d_max + s) - log(d_min + s)) / 4095 + log(d_min + s)) - s
     linear: d = q * (d_max - d_min) / 4095 + d_min
@@ -125,9 +150,9 @@ def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
     if use_log:
         log_min = math.log(depth_min + shift)
         log_max = math.log(depth_max + shift)
-        scale, offset = (log_max - log_min) / DEPTH_QMAX, log_min
+        scale, offset = (log_max - log_min) / qmax, log_min
     else:
-        scale, offset = (depth_max - depth_min) / DEPTH_QMAX, depth_min
+        scale, offset = (depth_max - depth_min) / qmax, depth_min
     buf = np.empty(q.shape, np.float32)
     np.multiply(q, scale, out=buf, casting="unsafe")
     np.add(buf, offset, out=buf)
@@ -138,11 +163,19 @@ def dequantize_depth(codes: np.ndarray, depth_min: float = DEFAULT_DEPTH_MIN,
     return buf
 
 
+def depth_image_note(params: dict[str, Any]) -> str:
+    """What an episode imported from a lerobot-0.4 profile depth video is told about its depth."""
+    step = depth_step(0.7, **{k: params[k] for k in ("depth_min", "depth_max", "shift", "use_log", "qmax")})
+    return (f"depth read from the lerobot-0.4 export profile: {params['qmax'] + 1} codes in an RGB video, so "
+            f"about {step * 1e3:.0f} mm per code at 0.7 m and lossy; export with --depth-profile native for the "
+            "exact 12-bit codes")
+
+
 def is_depth_feature(ft: dict[str, Any]) -> bool:
     info = _obj(ft.get("info"))
     vinfo = _obj(ft.get("video_info"))
     return bool(_as_bool(info.get("is_depth_map", False)) or _as_bool(info.get("video.is_depth_map", False))
-                or _as_bool(vinfo.get("video.is_depth_map", False)))
+                or _as_bool(vinfo.get("video.is_depth_map", False)) or info.get(DEPTH_IMAGE_INFO) is not None)
 
 
 def _names(ft: dict[str, Any] | None) -> list[str]:
@@ -367,6 +400,8 @@ class LeRobotDataset:
                 depth_params(self.features[k])
             except ImportFormatError as e:
                 raise e.locate(file=info_path, prefix=f"features.{k}") from None
+        # our exporter's lerobot-0.4 profile: depth as 8-bit codes in an RGB video (lossy)
+        self.depth_image_keys = {k for k in self.depth_keys if depth_image_bits(self.features[k]) is not None}
         colour = [k for k in cams if k not in self.depth_keys]
         for name, key in (("rgb_key", rgb_key), ("wrist_key", wrist_key), ("depth_key", depth_key)):
             if key is not None and key not in cams:
@@ -504,6 +539,8 @@ class LeRobotDataset:
                                            for k in self.depth_keys if k in self.key_map}})
         if self.depth_key is not None and self.zero_code_invalid:
             meta.source["depth_code0"] = "invalid"
+        if self.depth_key in self.depth_image_keys:
+            meta.source["depth_note"] = depth_image_note(depth_params(self.features[self.depth_key]))
         if cameras.get("rgb") is not None:
             meta.cameras = cameras
             meta.source["calibration"] = "lerobot calibration/cameras"
@@ -521,7 +558,8 @@ class LeRobotDataset:
                     t0 = check_number(row.get(f"videos/{feat}/from_timestamp", 0.0), f"videos/{feat}/from_timestamp")
                 except DataError as ex:
                     raise ImportFormatError(f"episode {e}: {ex.problem}", field=ex.field) from None
-                streams[key] = (feat, _video_frames(vpath, t0 + ts, self.tol, feat in self.depth_keys,
+                depth12 = feat in self.depth_keys and feat not in self.depth_image_keys
+                streams[key] = (feat, _video_frames(vpath, t0 + ts, self.tol, depth12,
                                                     f"episode {e} {feat}"))
             for t in range(n):
                 frame: dict[str, np.ndarray] = {"timestamp": np.float64(ts[t])}
@@ -602,6 +640,8 @@ class LeRobotDataset:
             code = cv2.COLOR_BGRA2RGB if arr.shape[2] == 4 else cv2.COLOR_BGR2RGB
             return cv2.cvtColor(arr, code).astype(np.uint8)
         if is_depth:
+            if feat in self.depth_image_keys:  # R = G = B = the code (their mean: robust to a codec's rounding)
+                img = np.rint(img.astype(np.float32).mean(axis=-1)).astype(np.uint16)
             d = dequantize_depth(img, **depth_params(self.features[feat]))
             if self.zero_code_invalid:
                 d[img == 0] = 0.0
