@@ -12,26 +12,41 @@ Layout written (``codebase_version`` v3.0; file sizes as LeRobot's defaults)::
                                           to_timestamp}, meta/episodes/{chunk,file}_index,
                                           stats/<feature>/<stat>, and ours: outcome/success,
                                           outcome/failure_class, outcome/json, calibration/cameras,
-                                          source/episode
+                                          source/episode (the episode's path relative to the
+                                          folder holding its --src: an id, never absolute)
     data/chunk-000/file-NNN.parquet       one row per frame (one row group per episode): state,
                                           action, other numeric keys, timestamp, frame_index,
                                           episode_index, index, task_index
     videos/<key>/chunk-000/file-NNN.mp4   one stream per camera, episodes one after the other
 
 Features: native ``rgb``, ``rgb_right``, ``wrist`` -> ``observation.images.<key>`` (video,
-``(H, W, 3)``), ``depth`` -> ``observation.images.depth`` (video ``(H, W, 1)`` with
-``info.is_depth_map = true``), ``state`` -> ``observation.state`` and ``action`` -> ``action``
+``(H, W, 3)``), ``depth`` -> ``observation.images.depth`` (``native`` profile: video ``(H, W, 1)``
+with ``info.is_depth_map = true``; ``lerobot-0.4``: video ``(H, W, 3)``, see below), ``state`` -> ``observation.state`` and ``action`` -> ``action``
 (float32, names from the manifest), other numeric keys of at most two dimensions under their
 own name (scalars as shape ``(1,)``). Keys holding larger arrays are left out (listed in the
 summary).
 
-Video, as LeRobot's encoder configs (``lerobot.configs.video``): RGB ``libsvtav1`` (``av1``),
-``yuv420p``, GOP 2, CRF 30, preset 12 (or ``h264``/``hevc``); depth LeRobot's
-``DepthEncoderConfig``: 12-bit log-quantised codes (``quantize_depth``: depth_min 0.01 m,
-depth_max 10 m, shift 3.5 m by default) in ``gray12le`` HEVC with ``x265-params lossless=1``, the
-settings recorded under the feature's ``info`` (``video.depth_min``, ``video.depth_max``,
-``video.shift``, ``video.use_log``, ``depth_unit`` "m"). ``hevc-lossy`` drops ``lossless=1``
-(CRF 30), as LeRobot documents for smaller lossy depth streams; ``none`` exports no depth.
+Video, as LeRobot's encoder defaults: RGB ``libsvtav1`` (``av1``), ``yuv420p``, GOP 2, CRF 30,
+preset 12 (or ``h264``/``hevc``). No stream holds B-frames (x264 ``bf=0``, x265 ``bframes=0``):
+LeRobot's decoders seek to the key frame before a query and decode forward, and a B-frame stream
+(x265 adds them even at GOP 2) then misses frames (FrameTimestampError).
+
+Depth profiles (``depth_profile``):
+
+- ``native``: 12-bit log-quantised codes (``quantize_depth``: depth_min 0.01 m, depth_max 10 m,
+  shift 3.5 m by default) in ``gray12le`` HEVC with ``x265-params lossless=1:bframes=0``, the
+  settings recorded under the feature's ``info`` (``video.depth_min``, ``video.depth_max``,
+  ``video.shift``, ``video.use_log``, ``depth_unit`` "m"), as LeRobot's ``DepthEncoderConfig``
+  writes them; that class, and reading such a feature, exist from LeRobot 0.6.0 on (0.4.x and
+  0.5.x have no depth support). Stats in metres, shape ``(1, 1, 1)``.
+- ``lerobot-0.4``: the same quantiser at 8 bits as a grey RGB video (R = G = B = the code,
+  ``yuv420p`` HEVC, lossless with ``hevc-lossless``), shape ``(H, W, 3)``, ``is_depth_map`` false,
+  stats of the decoded image in [0, 1] with shape ``(3, 1, 1)``: what LeRobot 0.4.x and 0.5.x
+  validate and train on. The settings go under ``info["stereopatch.depth_image"]``, from which
+  our importer reads depth back (lossy: about 22 mm per code at 0.7 m with the default range).
+- ``none`` (or ``depth_codec="none"``): no depth feature.
+
+``hevc-lossy`` drops ``lossless=1`` (CRF 30) from either depth video.
 
 The dataset is written into a hidden ``.<name>.partial-<pid>`` folder beside ``out`` (its
 ``meta/info.json`` last) and renamed to ``out`` only when everything is written, so an
