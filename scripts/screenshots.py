@@ -88,6 +88,10 @@ def prepare(page, tab: str) -> None:
     elif tab == "Latency":
         page.get_by_role("button", name="Profile the policy on this frame").click()
         body_has(page, "headroom", 90_000)
+    elif tab == "Studies":  # a cell's episodes and Open: disabled, with the reason, for a study without policies
+        body_has(page, "successes", 60_000)
+        body_has(page, "Open is disabled", 30_000)
+        page.get_by_role("button", name="Open this episode with the cell's policy").scroll_into_view_if_needed()
     elif tab == "Compare":
         sel = page.locator("label", has_text="Second policy")
         if sel.count():

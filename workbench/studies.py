@@ -188,15 +188,20 @@ class StudyLibrary:
     def open_refusal(self, name: str, key: str) -> str | None:
         """Why the episodes of cell ``key`` cannot be opened (its trained policy is not in the study
         folder: a study is shipped without ``train/``), or None when they can. The reason names the
-        command that trains the missing policies again and keeps the finished evaluations."""
+        command that trains the missing policies again and keeps the finished evaluations (the study
+        folder relative to the working directory when it lies inside it)."""
         cell = self.cell(name, key)
         policy = self._policy_dir(name, cell)
         if policy is not None and (policy / "config.json").is_file():
             return None
         root = self.folder(name)
+        try:  # the folder as the command is typed where the workbench was started
+            out = root.relative_to(Path.cwd())
+        except (ValueError, OSError):  # outside it, or no working directory any more
+            out = root
         where = f"no train/{cell['train_key']}/config.json" if "train_key" in cell else "the cell names no train_key"
         return (f"the policy of cell {cell['name']} is not bundled with study {name!r} ({where}): "
-                f"re-train it with `stereopatch study run SPEC.toml --out {root} --resume --stop-after train` "
+                f"re-train it with `stereopatch study run SPEC.toml --out {out} --resume --stop-after train` "
                 "(SPEC.toml: the study's spec; the finished evaluations are kept)")
 
     def open_episode(self, session, name: str, key: str, index: int) -> dict[str, Any]:
