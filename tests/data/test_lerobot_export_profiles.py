@@ -199,3 +199,18 @@ def test_depth_profile_none_and_unknown(episodes, tmp_path):
     with pytest.raises(ExportError, match="unknown depth profile 'lerobot-0.3'"):
         export_lerobot([episodes], tmp_path / "b", depth_profile="lerobot-0.3")
     assert not (tmp_path / "b").exists()
+
+
+def test_a_damaged_depth_image_record_is_refused_by_name(episodes, tmp_path):
+    from stereopatch.data.importers.common import ImportFormatError
+
+    out = tmp_path / "ds"
+    export_lerobot([episodes], out, depth_profile="lerobot-0.4", rgb_codec="h264")
+    info_path = out / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["observation.images.depth"]["info"]["stereopatch.depth_image"]["bits"] = 12
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(ImportFormatError, match="integer bits 1..8") as e:
+        import_dataset("lerobot", out, tmp_path / "back")
+    assert "features.observation.images.depth.info.stereopatch.depth_image" in str(e.value)
+    assert str(info_path) in str(e.value)

@@ -78,7 +78,8 @@ def depth_image_bits(feature: dict[str, Any]) -> int | None:
         return None
     bits = _obj(rec).get("bits")
     if not isinstance(bits, int) or isinstance(bits, bool) or not 1 <= bits <= 8:
-        raise ImportFormatError(f"expected an object with integer bits 1..8, got {rec!r}", field=DEPTH_IMAGE_INFO)
+        raise ImportFormatError(f"expected an object with integer bits 1..8, got {rec!r}",
+                                field=f"info.{DEPTH_IMAGE_INFO}")
     return bits
 
 
