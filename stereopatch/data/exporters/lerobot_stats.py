@@ -3,9 +3,9 @@
 Per feature: ``min``, ``max``, ``mean``, ``std``, ``count`` and the quantiles ``q01``, ``q10``,
 ``q50``, ``q90``, ``q99`` (LeRobot's DEFAULT_QUANTILES), reduced over frames. Vectors keep their
 shape (``(D,)``; LeRobot's bookkeeping scalars ``(1,)``). Camera features are per channel with
-shape ``(C, 1, 1)``: RGB divided by 255 (so in [0, 1]), depth in metres (its recorded unit), both
-over up to ``IMAGE_SAMPLE_FRAMES`` evenly spaced frames of an episode, subsampled to at most
-about 150 pixels a side, as LeRobot samples images. Quantiles here are exact over what is
+shape ``(C, 1, 1)``: RGB (and a lerobot-0.4 profile depth image) divided by 255 (so in [0, 1]),
+native depth in metres (its recorded unit), all over up to ``IMAGE_SAMPLE_FRAMES`` evenly spaced
+frames of an episode, subsampled to at most about 150 pixels a side, as LeRobot samples images. Quantiles here are exact over what is
 reduced (LeRobot estimates them from histograms). Episodes are combined as LeRobot's
 ``aggregate_stats`` does: count-weighted mean, pooled variance, min of mins, max of maxes, and
 for quantiles the envelope (min for q <= 50, max above).
