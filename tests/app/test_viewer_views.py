@@ -188,3 +188,27 @@ def test_the_timeline_shows_the_swaps_computed_for_this_episode(app_data):
     assert got == {2: (pytest.approx(out["result"].d_depth), pytest.approx(out["result"].d_rgb), "raw")}
     assert session.cached_swap_deltas("tiny_sp", eids[1]) == {}  # the donor's episode is not the base
     assert session.cached_swap_deltas("tiny_sp_g2", eids[0]) == {}
+
+
+def test_study_figure_one_legend_entry_per_variant_and_the_intervals_of_the_report():
+    def split(k: int, n: int, lo: float, hi: float) -> dict:
+        return {"successes": k, "episodes": n, "rate": k / n, "ci95": [lo, hi]}
+
+    groups = [{"variant": v, "head": "act", "coverage": {"n_anchors": 9, "demos_per_anchor": d, "demos": 9 * d,
+                                                          "label": f"9x{d}"},
+               "splits": {"seen": split(8, 10, 0.49, 0.94), "heldout": split(3, 10, 0.11, 0.6)}}
+              for v in ("stereopatch", "appearance") for d in (2, 5)]
+    doc = json.loads(plots.study_figure({"name": "s", "task": "pick_place", "groups": groups}).to_json())
+    lay = doc["layout"]
+    assert lay["meta"] == plots.STUDY_META and lay["legend"]["font"]["size"] >= 11
+    shown = [t["name"] for t in doc["data"] if t.get("showlegend")]
+    assert shown == ["stereopatch", "appearance"]  # one entry per variant (its lines and bars toggle together)
+    lines = [t for t in doc["data"] if t["type"] == "scatter"]
+    bars = [t for t in doc["data"] if t["type"] == "bar"]
+    assert len(lines) == 4 and len(bars) == 4 and all(t["legendgroup"] == t["name"] for t in doc["data"])
+    held = next(t for t in lines if t["name"] == "stereopatch" and t["line"]["dash"] == "solid")
+    assert held["y"] == [0.3, 0.3]
+    assert held["error_y"]["array"] == pytest.approx([0.3, 0.3]) and held["error_y"]["arrayminus"] == pytest.approx([0.19, 0.19])
+    assert "3/10 = 0.30 (95% CI 0.11-0.60)" in held["hovertext"][0]
+    assert bars[0]["x"] == ["coverage 9x2", "coverage 9x5"] and "text" not in bars[0]  # nothing written on the bars
+    assert lay["xaxis2"].get("matches") is None and lay["xaxis2"]["type"] == "category"

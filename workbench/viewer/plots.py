@@ -434,8 +434,8 @@ def study_figure(rep: dict[str, Any]) -> Figure:
                 "error_y": {"type": "data", "symmetric": False, "array": [max(0.0, s["ci95"][1] - s["rate"]) for s in ss],
                             "arrayminus": [max(0.0, s["rate"] - s["ci95"][0]) for s in ss], "color": color[v],
                             "thickness": 1.2, "width": 3},
-                "text": [hover(s, f"{v} {name}, coverage {g['coverage']['label']}") for g, s in zip(gs, ss)],
-                "hovertemplate": "%{text}<extra></extra>"})
+                "hovertext": [hover(s, f"{v} {name}, coverage {g['coverage']['label']}") for g, s in zip(gs, ss)],
+                "hovertemplate": "%{hovertext}<extra></extra>"})
     labels = sorted({g["coverage"]["label"] for g in groups},
                     key=lambda lb: next(_study_x(g) for g in groups if g["coverage"]["label"] == lb))
     for v in variants:
@@ -450,13 +450,13 @@ def study_figure(rep: dict[str, Any]) -> Figure:
                 "error_y": {"type": "data", "symmetric": False, "color": "black", "thickness": 1, "width": 2,
                             "array": [0.0 if s is None else max(0.0, s["ci95"][1] - s["rate"]) for s in ss],
                             "arrayminus": [0.0 if s is None else max(0.0, s["rate"] - s["ci95"][0]) for s in ss]},
-                "text": ["" if s is None else hover(s, f"{v} {name}") for s in ss],
-                "hovertemplate": "%{text}<extra></extra>"})
+                "hovertext": ["" if s is None else hover(s, f"{v} {name}") for s in ss],  # not written on the bars
+                "hovertemplate": "%{hovertext}<extra></extra>"})
     fig["layout"]["barmode"] = "group"
     axes(fig, 0, x={"title": {"text": "demonstrations per anchor" if anchored else "demonstrations"},
                     "tickvals": ticks, "ticktext": [f"{t:g}" for t in ticks], "showticklabels": True,
                     **({"range": [ticks[0] - step * 0.5, ticks[-1] + step * 0.5]} if ticks else {})},
-         y={"title": {"text": "success rate (95% interval)"}, "range": [-0.02, 1.02]})
+         y={"title": {"text": "success rate"}, "range": [-0.02, 1.02]})
     axes(fig, 1, x={"type": "category", "showticklabels": True}, y={"title": {"text": "success rate"}, "range": [0, 1.02]})
     fig["layout"]["xaxis2"].pop("matches", None)  # categories, not the coverage axis above
     return fig
