@@ -19,11 +19,13 @@ import os
 import sys
 import time
 import traceback
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from . import cells as C
 from .spec import Study
+from .states import CellState, transition
 
 STAGES = ("collect", "train", "eval")
 
@@ -104,12 +106,12 @@ def cell_state(root: Path, cell: dict[str, Any]) -> dict[str, Any]:
     from ..eval_results import resolve_path
 
     path = C.cell_dir(root, cell) / "state.json"
-    st = C.read_json(path, None) or {"status": "pending", "attempts": {}, "errors": []}
+    st = C.read_json(path, None) or {"status": CellState.PENDING.value, "attempts": {}, "errors": []}
     for err in st.get("errors") or []:  # the log each error names is relative to state.json
         if isinstance(err, dict) and isinstance(err.get("log"), str) and err["log"]:
             err["log"] = resolve_path(err["log"], path)
     if C.stage_done(root, cell, "eval"):
-        st["status"] = "done"
+        st["status"] = CellState.DONE.value
     return st
 
 
@@ -173,8 +175,8 @@ def run_study(study: Study, out: str | Path, *, ray_address: str | None = None, 
     root.mkdir(parents=True, exist_ok=True)
     lock = _lock(root)
     try:
-        return _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard, progress, poll_s,
-                    t_start)
+        return _run(study, root, ray_address=ray_address, resume=resume, stop_after=stop_after, num_cpus=num_cpus,
+                    dashboard=dashboard, progress=progress, poll_s=poll_s, t_start=t_start)
     finally:
         lock.close()
 
@@ -198,7 +200,8 @@ def _lock(root: Path):
     return f
 
 
-def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard, progress, poll_s, t_start):
+def _run(study: Study, root: Path, *, ray_address: str | None, resume: bool, stop_after: str, num_cpus: int | None,
+         dashboard: bool, progress: bool, poll_s: float, t_start: float) -> dict[str, Any]:
     from ..raynet import init_ray, shutdown_ray
     from .spec import check_resources
 
@@ -227,7 +230,8 @@ def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard
         fns = _remote_fns()
         board = fns["Board"].remote()
         gpu = info["resources"].get("GPU", 0) > 0
-        sched = _Scheduler(root, todo, states, fns, board, gpu, study.retries, last, progress)
+        sched = Scheduler(root=root, todo=todo, states=states, tasks=fns, board=board, gpu=gpu,
+                          retries=study.retries, stop_after=stop_after, progress=progress)
         summary["stage_wall_s"] = sched.loop(poll_s)
         summary["done"] = sched.finished
         summary["failed"] = sched.failed
@@ -245,26 +249,56 @@ def _run(study, root, lock, ray_address, resume, stop_after, num_cpus, dashboard
     return summary
 
 
-class _Scheduler:
-    def __init__(self, root, cells, states, fns, board, gpu, retries, last, progress):
-        self.root, self.fns, self.board, self.gpu, self.retries, self.last = root, fns, board, gpu, retries, last
-        self.cells = {c["key"]: c for c in cells}
-        self.order = {c["key"]: i for i, c in enumerate(cells)}
-        self.states = states
+@dataclass(kw_only=True)
+class Scheduler:
+    """Runs the unfinished stages of the cells ``todo`` on Ray and keeps their ``state.json``.
+
+    Each cell moves through the states of :mod:`.states` (every move checked by
+    ``states.transition``); ``states`` holds each cell's ``state.json`` content (``cell_state``),
+    updated and saved as the cell moves. :meth:`loop` runs until every cell is finished or failed
+    and returns the wall time per stage; ``finished``, ``failed`` and ``busy_s`` then say how it went.
+    """
+
+    root: Path  # the study folder
+    todo: list[dict[str, Any]]  # the cells to run, in the spec's order (``Cell.to_dict()``)
+    states: dict[str, dict[str, Any]]  # cell key -> its state.json content
+    tasks: dict[str, Any]  # the Ray tasks ``collect`` / ``train`` / ``eval`` (``_remote_fns``)
+    board: Any  # the progress actor the tasks report to
+    gpu: bool = False  # the cluster has a GPU (``train_gpus = "auto"`` then asks for one)
+    retries: int = 0  # further attempts of a stage that raised, before its cell is failed
+    stop_after: str = "eval"  # the last stage to run (collect | train | eval)
+    progress: bool = True  # draw progress bars
+
+    finished: int = field(default=0, init=False)  # cells finished in this run
+    failed: list[dict[str, Any]] = field(default_factory=list, init=False)  # {"cell", "name", "stage", "error", "log"}
+    busy_s: float = field(default=0.0, init=False)  # the stages' own time, summed over their tasks
+    stage_wall: dict[str, float] = field(default_factory=dict, init=False)  # stage -> wall time of its tasks
+
+    def __post_init__(self) -> None:
+        if self.stop_after not in STAGES:
+            raise ValueError(f"stop_after must be one of {STAGES}, got {self.stop_after!r}")
+        self.root = Path(self.root)
+        self.last = STAGES.index(self.stop_after)
+        self.cells: dict[str, dict[str, Any]] = {c["key"]: c for c in self.todo}
+        self.order = {c["key"]: i for i, c in enumerate(self.todo)}
+        # every cell of this run starts pending; its state.json status changes with its first move
+        self.phase: dict[str, CellState] = {k: CellState.PENDING for k in self.cells}
         self.inflight: dict[Any, tuple[str, str]] = {}  # ref -> (stage, cell key or data key)
         self.data_waiting: dict[str, list[str]] = {}
         self.data_ok: set[str] = set()
-        self.finished = 0
-        self.failed: list[dict[str, Any]] = []
-        self.progress = progress
         self.bars: dict[str, Any] = {}
-        self.overall = None
-        self.stage_wall: dict[str, float] = {}
+        self.overall: Any = None
         self.started: dict[Any, float] = {}
         self.train_queue: list[str] = []
         self.cpus = 1.0
-        self.busy_s = 0.0
         self.holding = False
+
+    def _move(self, key: str, new: CellState) -> dict[str, Any]:
+        """Move cell ``key`` to ``new`` (a legal move, or IllegalTransition); its state, not yet saved."""
+        self.phase[key] = transition(self.phase[key], new, f"cell {self.cells[key]['name']}")
+        st = self.states[key]
+        st["status"] = new.value
+        return st
 
     def _running(self, stage: str) -> int:
         return sum(1 for s, _ in self.inflight.values() if s == stage)
@@ -296,17 +330,16 @@ class _Scheduler:
         cell = self.cells[key]
         keys = self.data_waiting.get(cell["data_key"], [key]) if stage == "collect" else [key]
         for k in keys:
-            st = self.states[k]
+            st = self._move(k, CellState.running(stage))
             st["attempts"][stage] = st["attempts"].get(stage, 0) + 1
-            st["status"] = stage
             _save_state(self.root, self.cells[k], st)
         if stage == "collect":
-            ref = self.fns["collect"].options(**self._opts(stage, cell)).remote(cell, str(self.root), self.board)
+            ref = self.tasks["collect"].options(**self._opts(stage, cell)).remote(cell, str(self.root), self.board)
         elif stage == "train":
             opts = self._opts(stage, cell)
-            ref = self.fns["train"].options(**opts).remote(cell, str(self.root), self.board, opts["num_gpus"] > 0)
+            ref = self.tasks["train"].options(**opts).remote(cell, str(self.root), self.board, opts["num_gpus"] > 0)
         else:
-            ref = self.fns["eval"].remote(cell, str(self.root), self.board)
+            ref = self.tasks["eval"].remote(cell, str(self.root), self.board)
         self.inflight[ref] = (stage, key if stage != "collect" else cell["data_key"])
         self.started[ref] = time.perf_counter()
 
@@ -334,8 +367,7 @@ class _Scheduler:
                     self.submit("collect", key)
                 return
             if stage == "train":
-                self.states[key]["status"] = "queued"
-                _save_state(self.root, cell, self.states[key])
+                _save_state(self.root, cell, self._move(key, CellState.QUEUED))
                 self.train_queue.append(key)
                 # half-finished trainings first (finish what was started), then the spec's order
                 self.train_queue.sort(key=lambda k: (not (C.train_dir(self.root, self.cells[k])
@@ -347,9 +379,7 @@ class _Scheduler:
         self._finish(key)
 
     def _finish(self, key: str) -> None:
-        st = self.states[key]
-        st["status"] = "done" if self.last == len(STAGES) - 1 else f"{STAGES[self.last]} done"
-        _save_state(self.root, self.cells[key], st)
+        _save_state(self.root, self.cells[key], self._move(key, CellState.finished(self.stop_after)))
         self.finished += 1
         self._close_bar(key)
         if self.overall is not None:
@@ -357,8 +387,7 @@ class _Scheduler:
 
     def _fail(self, key: str, stage: str, err: dict[str, Any]) -> None:
         cell = self.cells[key]
-        st = self.states[key]
-        st["status"] = "failed"
+        st = self._move(key, CellState.FAILED)
         st["failed_stage"] = stage
         _save_state(self.root, cell, st)
         self.failed.append({"cell": key, "name": cell["name"], "stage": stage, "error": err["error"],

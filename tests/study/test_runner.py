@@ -20,6 +20,7 @@ pytest.importorskip("ray")
 from stereopatch.study.cells import read_json  # noqa: E402
 from stereopatch.study.runner import StudyStateError, run_study  # noqa: E402
 from stereopatch.study.spec import SpecError, load_spec, parse_spec  # noqa: E402
+from stereopatch.study.states import CellState  # noqa: E402
 from stereopatch.study.status import format_status, study_status  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -66,6 +67,7 @@ def test_a_raising_stage_is_retried_then_reported_with_its_log(tmp_path):
     cell = study.cells[0].to_dict()
     st = read_json(out / "cells" / cell["key"] / "state.json")
     assert st["status"] == "failed" and st["failed_stage"] == "train"
+    assert CellState.parse(st["status"]) is CellState.FAILED
     assert st["attempts"]["train"] == 2  # the first attempt and one retry
     assert len(st["errors"]) == 2 and all("Invalid learning rate" in e["traceback"] for e in st["errors"])
     log = Path(f["log"]).read_text()
@@ -129,6 +131,9 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
                 q.kill()
         psutil.wait_procs(left, timeout=30)
     assert not (out / "train" / second["train_key"] / "done.json").is_file()
+    # what the killed run left in state.json reads as the cell states: one done, one training
+    assert [CellState.parse(read_json(out / "cells" / c["key"] / "state.json")["status"]) for c in (first, second)] \
+        == [CellState.DONE, CellState.TRAINING]
     step_at_kill = read_json(half)["step"]
     assert 0 < step_at_kill < 200
     before = done_eval.read_bytes(), done_eval.stat().st_mtime_ns
@@ -173,11 +178,12 @@ def test_ray_evaluation_equals_the_serial_one(tmp_path):
 
 
 def test_train_gpu_request_follows_the_spec():
-    from stereopatch.study.runner import _Scheduler
+    from stereopatch.study.runner import Scheduler
 
     raw = {"study": {"task": "stack_extract"}, "coverage": [{"demos": 2}], "eval": {"episodes": 2}}
     cell = parse_spec(raw).cells[0].to_dict()
-    sched = _Scheduler(Path("."), [cell], {cell["key"]: {"attempts": {}, "errors": []}}, {}, None, True, 0, 2, False)
+    sched = Scheduler(root=Path("."), todo=[cell], states={cell["key"]: {"attempts": {}, "errors": []}}, tasks={},
+                      board=None, gpu=True, progress=False)
     assert sched._opts("train", cell) == {"num_cpus": 1.0, "num_gpus": 1}  # auto + a GPU in the cluster
     sched.gpu = False
     assert sched._opts("train", cell) == {"num_cpus": 1.0, "num_gpus": 0}
