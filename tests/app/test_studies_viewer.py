@@ -92,9 +92,9 @@ def test_open_selects_the_policy_and_episode_and_shows_the_episodes_task(studies
                 await v.wait(lambda v: v.value(AUTO_LABEL).get("label") == "Automatic pairs (pick_place, all pick_place episodes)",
                              timeout=60)
                 await v.set(AUTO_LABEL, True)
-                await v.wait_markdown("automatic pick_place pairs**", timeout=300)
-                auto = next(c for c in v.markdown.values() if "automatic pick_place pairs**" in c)
-                assert auto.startswith("**12 automatic pick_place pairs**"), auto
+                await v.wait_markdown("automatic pairs** of pick_place episodes", timeout=300)
+                auto = next(c for c in v.markdown.values() if "automatic pairs** of" in c)
+                assert auto.startswith("**12 automatic pairs** of pick_place episodes"), auto
                 assert "stack" not in auto.split("\n\n", 1)[1]
                 # a pick_place demonstration: its expert grasps the object, and the label says so
                 demo = next(e for e in v.value("Episode").get("options") if "tinypp" not in e and e != eid

@@ -163,7 +163,7 @@ def test_colour_bars_tables_picking_selection_label_and_play_state(page, server,
 
     # the automatic swap pairs: a table of episode ids, none wrapping onto three lines
     _tab(page, "Swaps")
-    page.get_by_role("button", name="Automatic pairs (stack_extract, all episodes)").click()
+    page.get_by_role("button", name="Automatic pairs (stack_extract, all stack_extract episodes)").click()
     page.wait_for_function("() => /\\d+ automatic pairs/.test(document.body.innerText)", timeout=60_000)
     seen = _check_tab(page, "Swaps")
     assert any("ep0@" in t["text"] for t in seen), seen  # the pairs' table, ids without their folder

@@ -144,7 +144,7 @@ class SwapsPanel(Panel):
         ci = d["ratio_ci95"]
         ci_s = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci[0] is not None else "—"
         med = f"{d['ratio_median']:.3f}" if d["ratio_median"] is not None else "—"
-        self.auto_md.content = (f"**{d['pairs']} automatic {task} pairs** (normalised units): median d_depth {d['d_depth_median']:.4g}, "
+        self.auto_md.content = (f"**{d['pairs']} automatic pairs** of {task} episodes (normalised units): median d_depth {d['d_depth_median']:.4g}, "
                                 f"median d_rgb {d['d_rgb_median']:.4g}, median ratio **{med}** (95% CI {ci_s}, "
                                 f"{d['finite_ratios']} finite)" + (f"; episodes of `{pre}`" if pre else "") + "\n\n" +
                                 md_table(["pair", "d_depth", "d_rgb", "ratio"], rows))
