@@ -18,7 +18,8 @@ stage can be killed at any moment: collection keeps the demonstrations it had st
 continues from its last checkpoint (``stereopatch train --resume``), evaluation continues from its
 results file (each finished episode is a line of it).
 
-Stages are plain functions (no Ray in here): the runner wraps them in Ray tasks.
+Stages are plain functions (no Ray in here): the runner wraps them in Ray tasks. A cell's state
+(``state.json``'s ``status``) and the moves between states are ``states.py``'s state machine.
 """
 
 from __future__ import annotations
