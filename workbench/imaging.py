@@ -171,7 +171,7 @@ def colorbar_width(vmin: float, vmax: float, *, unit: str = "", ticks: int = 5, 
     w = 2 + BAR_W + 6 + max(text_width(t, ts) for t in _ticks(vmin, vmax, max(ticks, 2), unit)) + 4
     if title:
         ls = font_scale(LABEL_PX * k)
-        w += line_height(ls) * len(wrap_text(title, max(height - 4, 20), ls)) + 2
+        w += line_height(ls) * len(wrap_text(title, max(height - 4, 20), ls)) + 4
     return w
 
 
@@ -195,7 +195,7 @@ def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit:
         ls = font_scale(LABEL_PX * k)
         lines = wrap_text(title, max(h - 4, 20), ls)
     lh = line_height(font_scale(LABEL_PX * k)) if lines else 0
-    width = max(width, xl + lw + 4 + lh * len(lines) + (2 if lines else 0))
+    width = max(width, xl + lw + 4 + lh * len(lines) + (4 if lines else 0))
     out = np.full((h, width, 3), 255, np.uint8)
     out[:, 2:2 + BAR_W] = colormap(np.linspace(vmax, vmin, h)[:, None].repeat(BAR_W, 1), vmin, vmax, cmap)
     out[:, 1] = out[:, 2 + BAR_W] = (150, 150, 150)  # a frame: a light end of the map stays a bar on white
@@ -206,8 +206,8 @@ def colorbar(height: int, vmin: float, vmax: float, cmap: str = "viridis", unit:
     if lines:
         ls = font_scale(LABEL_PX * k)
         side = np.full((lh * len(lines), h, 3), 255, np.uint8)  # drawn across, then turned to run upwards
-        for j, ln in enumerate(lines):
-            text(side, ln, (2, lh * j + int(np.ceil(ls * HERSHEY_CAP)) + 2), ls)
+        for j, ln in enumerate(lines):  # centred along the bar
+            text(side, ln, (max(2, (h - text_width(ln, ls)) // 2), lh * j + int(np.ceil(ls * HERSHEY_CAP)) + 2), ls)
         out[:, xl + lw + 4:xl + lw + 4 + side.shape[0]] = np.rot90(side, 1)
     return out
 
