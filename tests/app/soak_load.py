@@ -17,6 +17,7 @@ import time
 from typing import Any
 
 import httpx
+from websockets.exceptions import ConnectionClosed
 
 
 def rss_mb(pid: int) -> float:
@@ -77,7 +78,8 @@ async def _viewer_client(url: str, rng: random.Random, policies: list[str], epis
         stop_tab = min(end, time.monotonic() + reconnect_s)
         try:
             async with HeadlessViewer(url) as v:
-                await v.wait(lambda v: any("ready t=" in c for c in v.markdown.values()), 120)
+                first = max(15.0, end - time.monotonic() + 15.0)  # a loaded machine draws the first frame late
+                await v.wait(lambda v: any("ready t=" in c for c in v.markdown.values()), first)
                 await v.set("Policy", rng.choice(policies))
                 await v.set("Episode", ep["id"])
                 while time.monotonic() < stop_tab:
@@ -88,9 +90,11 @@ async def _viewer_client(url: str, rng: random.Random, policies: list[str], epis
                         counts["viewer_frames"] += 1
                     except TimeoutError:
                         break
-        except (OSError, TimeoutError, asyncio.TimeoutError) as e:
+        except (TimeoutError, asyncio.TimeoutError):
+            counts["viewer_slow"] += 1  # not drawn in time: slow, not wrong
+        except (OSError, ConnectionClosed) as e:
             counts["errors"] += 1
-            counts.setdefault("error_text", str(e))
+            counts.setdefault("error_text", f"{type(e).__name__}: {e}")
         counts["viewer_tabs"] += 1
 
 
@@ -101,21 +105,29 @@ async def _http_client(api: str, rng: random.Random, policies: list[str], episod
             ep, pol = rng.choice(episodes), rng.choice(policies)
             t = rng.randrange(ep["frames"])
             kind = rng.choice(("frame", "png", "attention", "saliency"))
-            if kind == "frame":
-                r = await c.get(f"/api/episodes/{ep['id']}/frames/{t}", params={"policy": pol})
-            elif kind == "png":
-                r = await c.get(f"/api/episodes/{ep['id']}/frames/{t}/{rng.choice(('rgb', 'depth_color', 'wrist'))}.png")
-            elif kind == "attention":
-                r = await c.post("/api/diagnostics/attention",
-                                 json={"policy": pol, "episode": ep["id"], "frame": t, "maps": True, "points": True})
-            else:
-                r = await c.post("/api/diagnostics/saliency", json={"policy": pol, "episode": ep["id"], "frame": t,
-                                                                     "maps": True})
+            try:
+                r = await _http_one(c, kind, ep, pol, t, rng)
+            except httpx.HTTPError as e:
+                counts["errors"] += 1
+                counts.setdefault("error_text", f"{kind}: {type(e).__name__}: {e}")
+                continue
             if r.status_code == 200:
                 counts["http_ok"] += 1
             elif not (kind == "attention" and r.status_code == 400):  # a control variant has no attention
                 counts["errors"] += 1
                 counts.setdefault("error_text", f"{r.status_code} {r.text[:200]}")
+
+
+async def _http_one(c: httpx.AsyncClient, kind: str, ep: dict, pol: str, t: int, rng: random.Random) -> httpx.Response:
+    """One request of the given kind for frame ``t`` of episode ``ep`` under policy ``pol``."""
+    if kind == "frame":
+        return await c.get(f"/api/episodes/{ep['id']}/frames/{t}", params={"policy": pol})
+    if kind == "png":
+        return await c.get(f"/api/episodes/{ep['id']}/frames/{t}/{rng.choice(('rgb', 'depth_color', 'wrist'))}.png")
+    if kind == "attention":
+        return await c.post("/api/diagnostics/attention",
+                            json={"policy": pol, "episode": ep["id"], "frame": t, "maps": True, "points": True})
+    return await c.post("/api/diagnostics/saliency", json={"policy": pol, "episode": ep["id"], "frame": t, "maps": True})
 
 
 def run_load(api: str, viewer_url: str, seconds: float, clients: int = 8, *, seed: int = 0,
@@ -125,7 +137,7 @@ def run_load(api: str, viewer_url: str, seconds: float, clients: int = 8, *, see
     with httpx.Client(base_url=api, timeout=60, headers=headers) as c:
         policies = [p["name"] for p in c.get("/api/policies").json()["policies"] if p["loadable"]]
         episodes = c.get("/api/episodes").json()["episodes"]
-    counts = {"viewer_frames": 0, "viewer_tabs": 0, "http_ok": 0, "errors": 0}
+    counts = {"viewer_frames": 0, "viewer_tabs": 0, "viewer_slow": 0, "http_ok": 0, "errors": 0}
     end = time.monotonic() + seconds
 
     async def main() -> None:

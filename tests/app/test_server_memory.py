@@ -6,6 +6,7 @@ after warm-up stays within that bound plus a stated margin instead of growing wi
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -26,6 +27,8 @@ WARM_S, SOAK_S = 15.0, 40.0
 
 
 def test_rss_stays_within_the_cache_bound_under_8_clients():
+    if not Path("/proc/self/status").is_file():
+        pytest.skip("resident memory is read from /proc (Linux)")
     pols = repo_root() / "sample_data" / "policies"
     eps = repo_root() / "sample_data" / "episodes"
     if not (pols / "stereopatch_act").is_dir() or not (eps / "stack_extract").is_dir():
