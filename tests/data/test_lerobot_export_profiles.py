@@ -144,7 +144,7 @@ def test_lerobot_04_profile_is_an_rgb_video_with_stats_lerobot_04_accepts(episod
     assert (f["dtype"], f["shape"], f["names"]) == ("video", [H, W, 3], ["height", "width", "channels"])
     fi = f["info"]
     assert fi["is_depth_map"] is False and "depth_unit" not in fi  # an image to LeRobot, not a depth map
-    assert (fi["video.channels"], fi["video.pix_fmt"], fi["video.codec"]) == (3, "yuv420p", "hevc")
+    assert (fi["video.channels"], fi["video.pix_fmt"], fi["video.codec"]) == (3, "yuv444p10le", "hevc")
     rec = fi["stereopatch.depth_image"]
     assert (rec["bits"], rec["depth_min"], rec["depth_max"], rec["shift"]) == (8, 0.01, 10.0, 3.5)
 
@@ -157,7 +157,7 @@ def test_lerobot_04_profile_is_an_rgb_video_with_stats_lerobot_04_accepts(episod
             for s, v in where[key].items():
                 assert np.asarray(v).shape == ((1,) if s == "count" else (3, 1, 1)), (key, s)
 
-    # the video: R = G = B = the 8-bit codes of the quantiser (within the yuv420p conversion's one level)
+    # the video: R = G = B = the 8-bit codes of the quantiser, exactly (lossless, 256 levels in 10-bit luma)
     src = [open_episode(p) for p in sorted(episodes.iterdir())]
     depth = np.concatenate([e.array("depth") for e in src])
     codes = _codes8(depth)
@@ -165,7 +165,7 @@ def test_lerobot_04_profile_is_an_rgb_video_with_stats_lerobot_04_accepts(episod
                                     "rgb24").values())).astype(np.int16)
     assert vid.shape == (len(depth), H, W, 3)
     np.testing.assert_array_equal(vid[..., 0], vid[..., 2])
-    assert np.abs(vid[..., 0] - codes).max() <= 1
+    np.testing.assert_array_equal(vid[..., 0], codes)
     s = stats["observation.images.depth"]  # stats of what LeRobot decodes: codes / 255, per channel
     assert np.allclose(np.asarray(s["mean"]).ravel(), codes.mean() / 255, rtol=1e-6)
     assert np.allclose(np.asarray(s["max"]).ravel(), codes.max() / 255) and 0 <= np.min(s["min"])
@@ -178,7 +178,7 @@ def test_lerobot_04_profile_is_an_rgb_video_with_stats_lerobot_04_accepts(episod
         assert "lossy" in b.manifest["source"]["depth_note"]
         da, db = a.array("depth"), b.array("depth")
         ok = da > 0.01
-        bound = 1.5 * (da[ok] + 3.5) * (LOG_HI - LOG_LO) / 255  # half a code + the one level of the video
+        bound = (da[ok] + 3.5) * np.expm1(0.5 * (LOG_HI - LOG_LO) / 255)  # half a code (in log space)
         assert (np.abs(db[ok] - da[ok]) <= bound + 1e-6).all()
         np.testing.assert_array_equal(b.array("state"), a.array("state"))
 

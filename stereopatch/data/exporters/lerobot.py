@@ -40,7 +40,7 @@ Depth profiles (``depth_profile``):
   writes them; that class, and reading such a feature, exist from LeRobot 0.6.0 on (0.4.x and
   0.5.x have no depth support). Stats in metres, shape ``(1, 1, 1)``.
 - ``lerobot-0.4``: the same quantiser at 8 bits as a grey RGB video (R = G = B = the code,
-  ``yuv420p`` HEVC, lossless with ``hevc-lossless``), shape ``(H, W, 3)``, ``is_depth_map`` false,
+  ``yuv444p10le`` HEVC, lossless with ``hevc-lossless``: PyAV decodes the codes exactly), shape ``(H, W, 3)``, ``is_depth_map`` false,
   stats of the decoded image in [0, 1] with shape ``(3, 1, 1)``: what LeRobot 0.4.x and 0.5.x
   validate and train on. The settings go under ``info["stereopatch.depth_image"]``, from which
   our importer reads depth back (lossy: about 22 mm per code at 0.7 m with the default range).
@@ -105,11 +105,14 @@ DEPTH_CODECS = {
 # how depth is written:
 #   native       one channel, 12-bit log-quantised codes in gray12le (is_depth_map): read losslessly
 #                by our importer and by LeRobot >= 0.6.0, the first release with depth support
-#   lerobot-0.4  an RGB video of 8-bit codes of the same quantiser (R = G = B, yuv420p), stats of
+#   lerobot-0.4  an RGB video of 8-bit codes of the same quantiser (R = G = B, yuv444p10le), stats of
 #                shape (3, 1, 1): what LeRobot 0.4.x / 0.5.x read and train on as an image; lossy
 #   none         no depth feature
 DEPTH_PROFILES = ("native", "lerobot-0.4", "none")
 DEPTH_IMAGE_BITS = 8  # DEPTH_IMAGE_INFO: the feature info key of a lerobot-0.4 depth video
+# its pixel format: 4:4:4 10-bit, into which RGB's 256 grey levels map one to one (8-bit yuv420p's
+# limited range has 220 luma levels: half the codes came back one lower)
+DEPTH_IMAGE_PIX_FMT = "yuv444p10le"
 _X265_QUIET = "log-level=error"
 
 
@@ -420,7 +423,7 @@ def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
     if any(k != "depth" for k in plan.cameras):
         check_encoder(RGB_CODECS[rgb_codec][0], "yuv420p")
     if "depth" in plan.cameras:
-        check_encoder(DEPTH_CODECS[depth_codec][0], "gray12le" if depth_profile == "native" else "yuv420p")
+        check_encoder(DEPTH_CODECS[depth_codec][0], "gray12le" if depth_profile == "native" else DEPTH_IMAGE_PIX_FMT)
     qparams = {"depth_min": float(depth_min), "depth_max": float(depth_max), "shift": float(depth_shift),
                "use_log": DEFAULT_DEPTH_USE_LOG}
     if not (qparams["depth_max"] > qparams["depth_min"] and qparams["depth_min"] + qparams["shift"] > 0):
@@ -464,7 +467,7 @@ def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_code
     for k, hw in plan.cameras.items():
         if k == "depth":
             enc, opts, extra = DEPTH_CODECS[depth_codec]
-            pix = "gray12le" if native_depth else "yuv420p"
+            pix = "gray12le" if native_depth else DEPTH_IMAGE_PIX_FMT
             streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, pix)
             enc_fields[k] = {"pix_fmt": pix, **opts, "preset": None, "fast_decode": 0, "video_backend": "pyav",
                              "extra_options": extra}
@@ -586,5 +589,6 @@ def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_code
             "depth_profile": plan.depth_profile if "depth" in plan.cameras else None}
 
 
-__all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "DEPTH_IMAGE_BITS", "DEPTH_IMAGE_INFO", "DEPTH_PROFILES", "RGB_CODECS",
+__all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "DEPTH_IMAGE_BITS", "DEPTH_IMAGE_INFO", "DEPTH_IMAGE_PIX_FMT", "DEPTH_PROFILES",
+           "RGB_CODECS",
            "ExportError", "check_encoder", "depth_image", "export_lerobot", "source_id"]
