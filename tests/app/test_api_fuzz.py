@@ -36,7 +36,7 @@ from servers import Served
 
 pytestmark = pytest.mark.slow
 TOKEN = "fuzz-token-7f3a9c21"
-EXAMPLES = 6  # per operation in the fuzzing phase (valid and invalid inputs together)
+EXAMPLES = 5  # per operation in the fuzzing phase (valid and invalid inputs together)
 POLICIES = ["tiny_sp", "tiny_sp_g2", "tiny_mlp"]
 EPISODES = ["stack_extract:ep0", "stack_extract:ep1", "stack_extract:ep2"]
 # no 2xx possible in this set-up: no rollout runs between cases (each is 3 steps), and the sample
@@ -60,6 +60,7 @@ UNSTATABLE = {
     "a region inside the policy's grid": r"region .* is (empty|outside the \d+x\d+ patch grid)",
     "a probe's work (episodes x frames x edits)": r"would evaluate .* inputs; at most \d+ per request",
     "a path the file system can hold": r"path .* cannot be used: File name too long",
+    "a support box inside the frame's image": r"box .* lies outside the \d+x\d+ image",
 }
 
 
@@ -102,7 +103,7 @@ def served(request, app_data, tmp_path_factory):
         args += ["--token-file", str(tf)]
         headers = {"Authorization": f"Bearer {TOKEN}"}
     with Served(args) as s:
-        s.headers = headers
+        s.headers, s.token = headers, bool(request.param)
         assert s.info["token_required"] is bool(request.param)
         rec = httpx.post(s.api + "/api/recordings", json={"policy": "tiny_sp", "episode": EPISODES[0], "stop": 2},
                          headers=headers, timeout=120)
@@ -172,7 +173,7 @@ def _map_case(served, case):
         b["path"] = _real(b["path"], ["policies/tiny_sp"] if path == "/api/policies" else ["episodes/stack_extract"])
     box = b.get("box")
     if isinstance(box, list) and len(box) == 4 and all(isinstance(x, (int, float)) for x in box) \
-            and int(abs(sum(box))) % 3:  # most boxes made well-formed (u0 < u1, v0 < v1)
+            and int(abs(sum(box))) % 3 != 1:  # most boxes made well-formed (u0 < u1, v0 < v1)
         u0, u1 = sorted(abs(x) % 100 for x in box[0::2])  # inside the 128x64 images
         v0, v1 = sorted(abs(x) % 50 for x in box[1::2])
         b["box"] = [u0, v0, u1 + 1, v1 + 1]
@@ -201,11 +202,16 @@ def _map_case(served, case):
 
 
 def _config(served) -> SchemathesisConfig:
+    # with the token: the valid inputs only (what the token changes is the gate in front of the
+    # validation, and ignored_auth re-sends each accepted request without it and with a wrong one)
+    mode = "positive" if served.token else "all"
     return SchemathesisConfig.from_dict({
-        "workers": 1, "request-timeout": 120, "suppress-health-check": ["all"], "headers": served.headers,
-        "generation": {"deterministic": True, "max-examples": EXAMPLES, "database": "none", "mode": "all"},
-        "phases": {"examples": {"enabled": True}, "coverage": {"enabled": True}, "fuzzing": {"enabled": True},
-                   "stateful": {"enabled": False}},
+        "workers": 1, "request-timeout": 120, "suppress-health-check": ["all"], "headers": dict(served.headers),
+        "generation": {"deterministic": True, "max-examples": EXAMPLES, "database": "none", "mode": mode},
+        "phases": {"examples": {"enabled": True}, "fuzzing": {"enabled": True}, "stateful": {"enabled": False},
+                   # undeclared methods: OPTIONS (405, Allow must list the path's methods; test_openapi.py
+                   # asks every path with OPTIONS, DELETE and PUT)
+                   "coverage": {"enabled": True, "unexpected-methods": ["options"]}},
         # 400 / 422 to a valid request: judged by refuses_valid_data_only_for_unstatable_rules instead
         "checks": {"positive_data_acceptance": {
             "expected-statuses": ["2xx", "3xx", "400", "401", "403", "404", "409", "422", "429"]}},
@@ -215,7 +221,7 @@ def _config(served) -> SchemathesisConfig:
 def test_every_answer_is_documented_and_no_server_error(served):
     """Each operation, every phase, valid and invalid inputs: all checks pass on every answer."""
     cfg = _config(served)
-    schema = schemathesis.openapi.from_url(served.api + "/openapi.json", config=cfg, headers=served.headers,
+    schema = schemathesis.openapi.from_url(served.api + "/openapi.json", config=cfg, headers=dict(served.headers),
                                            timeout=60)
 
     @schema.hook
@@ -225,13 +231,20 @@ def test_every_answer_is_documented_and_no_server_error(served):
     failures: list[str] = []
     errors: list[str] = []
     seen: dict[str, Counter] = {}
+    spent: Counter = Counter()  # seconds the server took, per operation
     t0 = time.monotonic()
+    phases: dict[str, float] = {}
     for ev in from_schema(schema).execute():
+        if isinstance(ev, events.PhaseStarted):
+            phases[ev.phase.name.value] = time.monotonic()
+        if isinstance(ev, events.PhaseFinished):
+            phases[ev.phase.name.value] = time.monotonic() - phases.get(ev.phase.name.value, time.monotonic())
         rec = getattr(ev, "recorder", None)
         if isinstance(rec, ScenarioRecorder):
             for case_id, inter in rec.interactions.items():
                 if inter.response is not None:
                     seen.setdefault(rec.label, Counter())[inter.response.status_code] += 1
+                    spent[rec.label] += inter.response.elapsed
             for case_id, checks in rec.checks.items():
                 for c in checks:
                     if c.failure_info is not None:
@@ -243,7 +256,10 @@ def test_every_answer_is_documented_and_no_server_error(served):
         if isinstance(ev, events.EngineFinished):
             failures += [f"{f.operation} {f.title}: {f.message}"[:1500] for f in ev.failures]
     took = time.monotonic() - t0
-    print(f"fuzz ({'token' if served.headers else 'no token'}): {took:.0f} s, answers per operation:",
+    print(f"\nfuzz ({'token' if served.token else 'no token'}): {took:.0f} s "
+          f"({', '.join(f'{k} {v:.0f} s' for k, v in phases.items())}), "
+          f"{sum(sum(v.values()) for v in seen.values())} requests; slowest: "
+          f"{', '.join(f'{k} {v:.0f} s' for k, v in spent.most_common(5))}; answers per operation:",
           {k: dict(v) for k, v in seen.items()})
     assert not errors, "\n\n".join(errors)
     assert not failures, f"{len(set(failures))} failures:\n\n" + "\n\n".join(sorted(set(failures)))

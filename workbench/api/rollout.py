@@ -21,10 +21,12 @@ from .deps import Body, RolloutDep, ok
 from .models import RolloutStatusOut, responses
 
 router = APIRouter(tags=["rollout"])
+# the simulator's tasks (stereopatch/envs/tasks.py TASKS, checked by tests/app/test_openapi.py) or a bridge
+ENV_PATTERN = r"^(sim:(pick_place|stack_extract)|wss?://\S+)$"
 
 
 class StartBody(Body):
-    env: str = Field("sim:stack_extract", min_length=5, max_length=512, pattern=r"^(sim:[a-z_]+|wss?://\S+)$",
+    env: str = Field("sim:stack_extract", min_length=5, max_length=512, pattern=ENV_PATTERN,
                      description="sim:TASK (embedded simulator) or ws://HOST:PORT (a workbench bridge)")
     policy: str = Field("expert", min_length=1, max_length=256, description="'expert' or a loaded policy's name")
     token: Optional[str] = Field(None, max_length=512, description="bridge token")
