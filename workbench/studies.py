@@ -8,9 +8,12 @@ episode record) is listed under ``damaged`` with its reason and left out; the ot
 served, and the damaged one's routes answer 422 with the reason. Every path a cell leads to
 (its folder, its policy, its recordings) is checked to lie inside the study folder. Opening evaluation
 episode ``i`` of a cell registers the cell's trained policy with the Session and the recorded
-rollout of that episode: ``cells/<key>/episodes/eval_<seed>`` if it is there, else the episode is
-run again now and recorded there. A re-run is the same episode (reset seed ``seed + i``, the
-controller re-seeded, one torch thread), and its outcome is checked against the recorded one.
+rollout of that episode: ``cells/<key>/episodes/eval_<seed>`` if it is there and its cameras are
+placed, else the episode is run again now and recorded there (a recording whose camera pose is all
+zeros, written before evaluations read the cameras after the reset, is recorded again). A re-run
+is the same episode (reset seed ``seed + i``, the controller re-seeded, one torch thread), and its
+outcome is checked against the recorded one. A cell whose policy is not in the folder (a study
+shipped without ``train/``) cannot be opened: :meth:`StudyLibrary.open_refusal` says why (409).
 """
 
 from __future__ import annotations
@@ -31,6 +34,22 @@ def default_study_dirs() -> list[Path]:
     """Every study folder under the repository's ``sample_data/studies``."""
     root = Path(__file__).resolve().parent.parent / "sample_data" / "studies"
     return sorted(p for p in root.glob("*") if (p / "study.json").is_file()) if root.is_dir() else []
+
+
+def _cameras_unplaced(rec: Path) -> bool:
+    """True when a recorded episode's reference camera has an all-zero pose: recorded by an
+    evaluation that read the cameras before the simulator's first reset placed them (its point
+    cloud would collapse onto the origin), so Open records it again."""
+    import json
+
+    import numpy as np
+
+    try:
+        cam = (json.loads((rec / "manifest.json").read_text()).get("cameras") or {}).get("rgb")
+        T = np.asarray(cam["T_world_from_cam"], np.float64) if cam else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return False  # unreadable: registering it reports what is wrong
+    return T is not None and T.shape == (4, 4) and not np.abs(T[:3]).any()
 
 
 class StudyLibrary:
@@ -219,7 +238,7 @@ class StudyLibrary:
         policy_dir = self._policy_dir(name, cell)
         rec_root = self._inside(name, C.cell_dir(root, cell) / "episodes", f"the recordings of cell {cell['name']}")
         rec = self._inside(name, rec_root / f"eval_{ep['seed']:06d}", f"the recording of episode {index}")
-        rerun = not rec.is_dir()
+        rerun = not rec.is_dir() or _cameras_unplaced(rec)
         matches = True
         if rerun:
             from stereopatch.evaluate import Campaign, EpisodeRunner

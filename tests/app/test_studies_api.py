@@ -76,6 +76,41 @@ def test_cell_episodes_and_opening_one(client, study_dir):
     assert r2["rerun"] is False and r2["policy"] == out["policy"] and r2["episode"] == out["episode"]
 
 
+def test_a_recording_with_an_unplaced_camera_is_recorded_again(study_dir, tmp_path):
+    """A recorded evaluation episode whose camera pose is all zeros (recorded before evaluations
+    read the cameras after the reset) is recorded again on Open, with the pose the simulator gives
+    after that episode's reset."""
+    import numpy as np
+
+    from stereopatch.data.episode import open_episode
+    from stereopatch.envs import make_env
+
+    src, cells = study_dir
+    root = tmp_path / "tiny"
+    shutil.copytree(src, root)
+    cell, key = cells[0], cells[0]["key"]
+    rec = C.cell_dir(root, cell) / "episodes" / "eval_090000"
+    session = Session([], [], data_roots=[tmp_path / "data"])
+    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": StudyLibrary([root])}))) as c:
+        if not rec.is_dir():  # recorded by an earlier Open of the shared folder, or now
+            assert c.post(f"/api/studies/tiny/cells/{key}/episodes/0/open").status_code == 200
+        m = json.loads((rec / "manifest.json").read_text())
+        for cam in m["cameras"].values():
+            cam["T_world_from_cam"] = [[0.0] * 4, [0.0] * 4, [0.0] * 4, [0.0, 0.0, 0.0, 1.0]]
+        (rec / "manifest.json").write_text(json.dumps(m))
+        r = c.post(f"/api/studies/tiny/cells/{key}/episodes/0/open")
+        assert r.status_code == 200, r.text
+        assert r.json()["rerun"] is True and r.json()["outcome_matches"] is True
+        assert c.post(f"/api/studies/tiny/cells/{key}/episodes/0/open").json()["rerun"] is False
+    env = make_env("stack_extract", preset=cell["preset"])
+    try:
+        env.reset(seed=90000, options={})
+        want = env.camera("left").T_world_from_cam
+    finally:
+        env.close()
+    np.testing.assert_allclose(open_episode(rec).camera.T_world_from_cam, want, atol=1e-9)
+
+
 def test_errors_are_4xx(client, study_dir):
     root, cells = study_dir
     key = cells[0]["key"]
