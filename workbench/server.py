@@ -107,7 +107,8 @@ class MemoryKeeper:
     tab closes (``poke``; ``settle_s`` later, when its render thread has ended) and every ``period_s``
     seconds, the keeper runs a full collection and, on glibc, ``malloc_trim(0)``, which returns the
     free pages of every malloc arena to the system. ``runs`` counts the passes, ``last_ms`` is the
-    duration of the last one (it holds the GIL for that long)."""
+    duration of the last one (it holds the GIL for that long; ``serve`` freezes what exists at
+    start-up, so a pass scans only what came later: about 50 ms on a 2-core VM)."""
 
     def __init__(self, period_s: float = 60.0, settle_s: float = 2.0):
         self.period_s, self.settle_s = float(period_s), float(settle_s)
@@ -384,5 +385,11 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
         logging.getLogger(name).addFilter(_RedactTokens())
     # uvicorn handles SIGTERM/SIGINT while it runs (graceful shutdown), then restores our handler and
     # raises the signal again: _on_signal turns that into _Stop, and serve() cleans up
+    # what exists now lives as long as the server: moved out of the collector's sight, a full
+    # collection (MemoryKeeper) scans only what came later (here ~50 ms instead of ~300 ms)
+    import gc
+
+    gc.collect()
+    gc.freeze()
     uvicorn.Server(config).run(sockets=[api_sock])
     return 0
