@@ -103,7 +103,8 @@ def test_attention_on_the_point_cloud(app_data):
                 await v.wait_markdown("ready t=", timeout=60)
                 assert v.cloud(scene3d.CLOUD_NODE) is None  # the cloud opens in its RGB colours
                 await v.set(attention.CLOUD_LABEL, True)
-                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=30)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None
+                             and v.clouds["/world/points"]["visible"] is False, timeout=30)
                 (cv,) = app.clients.values()
                 st = ViewState(**vars(cv.state))  # what it opened on (the live state changes below)
                 r, c = st.patch
@@ -158,7 +159,8 @@ def test_attention_on_the_point_cloud(app_data):
                 await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is None, timeout=20)
                 assert v.clouds["/world/points"]["visible"] is True
                 await v.set(attention.CLOUD_LABEL, True)
-                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None, timeout=20)
+                await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None
+                             and v.clouds["/world/points"]["visible"] is False, timeout=20)
                 check(alpha[1, 1, p, :])
                 # a control policy: no attention on the cloud, the checkbox disabled with a note
                 await v.set("Policy", "tiny_mlp")
