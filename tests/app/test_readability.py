@@ -155,14 +155,33 @@ async def _until(pred, timeout: float, what: str) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _decoded(v, label: str) -> np.ndarray:
+    """The GUI picture ``label`` as the browser holds it, ``(H, W, 3)`` BGR (an empty one if none yet)."""
+    import cv2
+
+    data = v.value(label).get("_data")
+    if data is None:
+        return np.zeros((0, 0, 3), np.uint8)
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray)) else np.asarray(data, np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return np.zeros((0, 0, 3), np.uint8) if img is None else img
+
+
 def test_the_cloud_starts_in_rgb_and_a_live_run_hides_the_recorded_scene(app_data):
     """The browser receives the point cloud in the colours of the RGB image (no attention overlay
-    until it is asked for); while a live rollout draws its layer (/live) the recorded episode's
+    until it is asked for; asked for, a legend with its colour bar shows under the box); while a live rollout draws its layer (/live) the recorded episode's
     nodes are hidden (one table, one gripper), and they show again once the run stops."""
     from stereopatch.pointcloud import observation_points
     from workbench.session import Session
-    from workbench.viewer import scene3d
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
+    from tests_e2e_helpers import colorbar_strips
+
+    from workbench.viewer import attention, scene3d
     from workbench.viewer.app import ViewerApp
+    from workbench.viewer.relay import RELAY_LABEL
     from workbench.viewer.wsclient import HeadlessViewer
 
     pols = app_data["policies"]
@@ -183,6 +202,19 @@ def test_the_cloud_starts_in_rgb_and_a_live_run_hides_the_recorded_scene(app_dat
                 np.testing.assert_array_equal(cols, want_cols)  # the RGB of each point's pixel
                 assert v.cloud(scene3d.CLOUD_NODE) is None and v.nodes["/world/points"] is True
                 assert all(v.nodes.get(n) is True for n in recorded), {n: v.nodes.get(n) for n in recorded}
+                # the attention colours are an explicit option; on, a legend with the overlay's colour bar shows
+                await v.set(RELAY_LABEL, "tab:Attention|0|0|0|0|5")
+                assert v.value(attention.CLOUD_LEGEND).get("visible") is False
+                await v.set(attention.CLOUD_LABEL, True)
+                await _until(lambda: v.cloud(scene3d.CLOUD_NODE) is not None, 30, "the attention cloud")
+                await _until(lambda: v.value(attention.CLOUD_LEGEND).get("visible") is True
+                             and _decoded(v, attention.CLOUD_LEGEND).shape[0] > 8, 30, "the cloud's legend")
+                strips = colorbar_strips(_decoded(v, attention.CLOUD_LEGEND)[..., ::-1])
+                assert strips and strips[0][3] == attention.CMAP  # the colours of the cloud
+                await v.set(attention.CLOUD_LABEL, False)
+                await _until(lambda: v.cloud(scene3d.CLOUD_NODE) is None and v.nodes["/world/points"] is True, 30,
+                             "the RGB cloud back")
+                assert v.value(attention.CLOUD_LEGEND).get("visible") is False
                 # a live run: its layer appears and the recorded nodes go
                 svc = cv.rollout.svc
                 svc.start(env="sim:stack_extract", policy="expert", episodes=1, max_steps=400, rate=5.0)
