@@ -15,9 +15,10 @@
 
 With ``numeric_arrays=True`` an array whose dtype is not boolean or numeric (strings, objects) is
 refused with ``TypeError`` as well. :func:`dumps` is ``json.dumps`` of :func:`jsonable`'s result
-with ``allow_nan=False``. Every JSON writer of the model library and the workbench goes through
-this module: no ``json.dump`` / ``json.dumps`` elsewhere passes ``default=`` or ``cls=``
-(``tests/core/test_jsonsafe.py`` checks the source).
+with ``allow_nan=False``. It is the only converter of the model library and the workbench: a
+writer whose data may hold numpy values, paths, NaN, enums or dataclasses passes it through here,
+and no ``json.dump`` / ``json.dumps`` elsewhere brings its own (``default=``, ``cls=``;
+``tests/core/test_jsonsafe.py`` checks the source).
 """
 
 from __future__ import annotations
