@@ -162,3 +162,14 @@ def test_damaged_episodes_are_4xx_with_the_reason(data, kind):
         assert r.status_code == status and msg in r.json()["detail"]
         listed = c.get("/api/episodes").json()["episodes"]  # the listing itself never fails
         assert [e["id"] for e in listed] == [eid]
+
+
+def test_a_path_over_the_file_system_limits_is_400_naming_it(data):
+    """A name longer than the file system allows (ENAMETOOLONG) inside a data root: 400 with the
+    path and the reason, for both registering routes, never a server error."""
+    session = Session([], [], data_roots=[data["root"]])
+    with _client(session) as c:
+        for route in ("/api/policies", "/api/episodes"):
+            r = c.post(route, json={"path": "n" * 300})
+            assert r.status_code == 400, r.text
+            assert r.json()["detail"] == f"path {'n' * 200!r} cannot be used: File name too long"
