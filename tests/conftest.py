@@ -18,6 +18,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # cache folder write into a throw-away one (subprocesses inherit it)
 os.environ["STEREOPATCH_FEATURE_CACHE"] = _features = tempfile.mkdtemp(prefix="stereopatch-test-features-")
 atexit.register(shutil.rmtree, _features, ignore_errors=True)
+# ... and so does the default recordings root of `workbench serve` (~/.local/share/...; each server
+# of tests/app/servers.py gets a fresh one of its own)
+os.environ["WORKBENCH_RECORDINGS"] = _recordings = tempfile.mkdtemp(prefix="stereopatch-test-recordings-")
+atexit.register(shutil.rmtree, _recordings, ignore_errors=True)
 
 
 @pytest.fixture

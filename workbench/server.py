@@ -213,7 +213,9 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         allow_host: host names (besides IP addresses and localhost) that browsers may use to reach this server;
             any other Host header is refused (protection against DNS rebinding).
         data_root: folders that paths given in the UI/API must stay inside (default: sample_data and the folders given above).
-        recordings: folder for exported .rrd recordings (default: a temporary folder).
+        recordings: the recordings root: live rollouts record their episodes here and .rrd exports go here;
+            what earlier runs recorded there is listed at start (default: $WORKBENCH_RECORDINGS, else
+            ~/.local/share/stereopatch-workbench/recordings, honouring $XDG_DATA_HOME; never sample_data).
         threads: torch CPU threads for inference (1 keeps a small machine responsive).
         warm: load the first policy in the background right after startup.
         quiet: less logging from uvicorn.
@@ -250,6 +252,13 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         print(f"workbench serve: refusing to bind {host!r} without a token: a non-loopback address exposes the "
               f"workbench to the network; pass --token-file PATH (or set {TOKEN_ENV}), or bind 127.0.0.1",
               file=sys.stderr)
+        return 2
+    from .session import open_recordings_root
+
+    try:
+        recordings = str(open_recordings_root(recordings))
+    except ValueError as e:
+        print(f"workbench serve: --recordings: {e}", file=sys.stderr)
         return 2
     limit_malloc_arenas()  # before torch and any thread start
     # the device last: resolving it imports torch (seconds), the refusals above answer at once
@@ -319,7 +328,8 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     stops.append(close_rollout)
     from .rollout.service import service_for
 
-    service_for(session).depth_source = depth_source
+    rollouts = service_for(session)  # registers and lists what earlier runs recorded under --recordings
+    rollouts.depth_source = depth_source
     try:
         api_sock = _bind(host, port)
     except OSError as e:
@@ -356,7 +366,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     info = {"event": "ready", "url": f"{api_url}/", "api": api_url, "docs": f"{api_url}/docs",
             "viewer": viewer_url, "api_port": api_port, "viewer_port": viewer.port, "pid": os.getpid(),
             "policies": session.policy_names(), "episodes": len(session.episode_ids()),
-            "token_required": bool(token)}
+            "token_required": bool(token), "recordings": recordings, "recorded": len(rollouts.recordings)}
     print(f"StereoPatch Workbench {__version__}")
     print(f"  landing page + API  {api_url}/")
     print(f"  API docs            {api_url}/docs")
@@ -365,6 +375,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
         print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
               "or send 'Authorization: Bearer <TOKEN>'")
     print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
+    print(f"  recordings          {recordings} ({len(rollouts.recordings)} recorded rollouts listed)")
     for m in session.messages:
         print(f"  note: {m}")
     if not session.policy_names() or not session.episode_ids():

@@ -82,6 +82,39 @@ def default_episode_dirs() -> list[Path]:
     return sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.is_dir() else []
 
 
+RECORDINGS_ENV = "WORKBENCH_RECORDINGS"  # overrides the default recordings root (the tests set it)
+
+
+def default_recordings_root() -> Path:
+    """Where ``workbench serve`` keeps its recordings (live rollouts and .rrd exports) unless
+    ``--recordings DIR`` says otherwise: ``$WORKBENCH_RECORDINGS``, else
+    ``$XDG_DATA_HOME/stereopatch-workbench/recordings`` (``~/.local/share/...``). Never inside the
+    bundled ``sample_data`` (the default data root), which the workbench only reads."""
+    env = os.environ.get(RECORDINGS_ENV)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_DATA_HOME") or str(Path("~/.local/share").expanduser())
+    return Path(base).expanduser() / "stereopatch-workbench" / "recordings"
+
+
+def open_recordings_root(path: str | os.PathLike | None = None) -> Path:
+    """The recordings root ``path`` (default: :func:`default_recordings_root`), absolute and
+    created; ValueError with a one-line reason when it is a file or cannot be created."""
+    try:
+        p = expand_user(path).resolve() if path else default_recordings_root().resolve()
+    except (DataError, OSError, RuntimeError) as e:
+        raise ValueError(f"recordings folder {str(path)!r} cannot be used: {e}") from None
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"recordings folder {str(p)!r} is a file, not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"cannot create the recordings folder {str(p)!r}: {e.strerror or e}") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ValueError(f"the recordings folder {str(p)!r} is not writable")
+    return p
+
+
 # ----------------------------------------------------------------------------------------------
 # registry entries
 
@@ -953,12 +986,13 @@ class Session:
     # -- recordings ------------------------------------------------------------------------------
 
     def recordings_path(self) -> Path:
-        """Where exported .rrd files go (a fresh temporary folder unless configured)."""
+        """The recordings root: exported ``<id>.rrd`` files and the live rollouts' episode folders
+        (``recordings_dir``: ``serve --recordings``; a fresh temporary folder unless configured)."""
         with self.lock:
             if self.recordings_dir is None:
                 import tempfile
 
-                self.recordings_dir = Path(tempfile.mkdtemp(prefix="workbench-rrd-"))
+                self.recordings_dir = Path(tempfile.mkdtemp(prefix="workbench-recordings-"))
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
             return self.recordings_dir
 

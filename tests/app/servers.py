@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import os
 import select
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -19,7 +21,10 @@ class Served:
     def __init__(self, args: list[str], timeout: float = 90.0, cwd: str | None = None,
                  env: dict[str, str] | None = None, quiet: bool = True):
         exe = Path(sys.executable).parent / "workbench"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        # a fresh recordings root per server unless given (--recordings or env), as a new temporary one was
+        self._recordings = None if "--recordings" in args else tempfile.mkdtemp(prefix="served-recordings-")
+        rec = {"WORKBENCH_RECORDINGS": self._recordings} if self._recordings else {}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **rec, **(env or {})}
         self.proc = subprocess.Popen([str(exe), "serve", "--port", "0", "--viewer-port", "0", *(["--quiet"] if quiet else []), *args],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
         self.lines: list[str] = []
@@ -58,6 +63,8 @@ class Served:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
+        if self._recordings:
+            shutil.rmtree(self._recordings, ignore_errors=True)
 
     def __enter__(self) -> "Served":
         return self

@@ -58,7 +58,8 @@ class RolloutService:
     ``policy_path(name)``: the checkpoint folder of a policy the workbench knows (raises
     :class:`~workbench.errors.NotFound` for unknown names); ``register(folder)``: make recorded
     episodes inspectable, returning their ids. ``record_root``: where rollouts are recorded
-    (default: a new temporary folder)."""
+    (default: a new temporary folder; ``workbench serve`` gives its recordings root, and
+    :meth:`load_recorded` lists what earlier runs left there)."""
 
     def __init__(self, policy_path: PolicyPath, register: Register, record_root: str | Path | None = None):
         self.policy_path, self.register = policy_path, register
@@ -70,6 +71,8 @@ class RolloutService:
         self.config: dict[str, Any] = {}
         self.recorded: list[str] = []
         self.recordings: list[dict[str, Any]] = []  # one row per recorded episode (see ``status``)
+        self.run_recorded: list[str] = []  # the ids the current (or last) run recorded: cleared by ``start``
+        self._rec: Any = None  # the current run's recorder (its folders, while it runs)
         self._estop_listeners: dict[Any, Callable[[dict[str, Any]], None]] = {}
         self.latch = EStop()  # the e-stop, run or no run (see the module docstring)
         self.latch.on_trigger(lambda _src: self._estop_changed())
@@ -160,6 +163,7 @@ class RolloutService:
                 e.close()
                 raise SessionError(f"cannot start the rollout: {ex}") from None
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
+            self._rec, self.run_recorded = rec, []
             self.config = {"env": env, "policy": policy, "episodes": int(episodes), "seed": int(seed), "rate": rate,
                            "mode": getattr(ctrl, "mode", None), "inference": inference if pol is not None else None,
                            "max_steps": max_steps, "start_paused": start_paused,
@@ -201,6 +205,7 @@ class RolloutService:
             known = {row["id"] for row in self.recordings}
             self.recordings += [row for row in rows if row["id"] not in known]
             self.recorded += [i for i in ids if i not in self.recorded]
+            self.run_recorded += [i for i in ids if i not in self.run_recorded]
             listeners = list(self._listeners.values())
         for fn in listeners:
             try:
@@ -255,10 +260,41 @@ class RolloutService:
         w.join(timeout)
         return not w.is_alive()
 
+    def load_recorded(self) -> list[dict[str, Any]]:
+        """Register every episode already under ``record_root`` (earlier runs, before a restart) and
+        list it in ``recordings`` with what its manifest says; an episode whose manifest cannot be
+        read is listed with outcome ``damaged`` and the reason in ``error`` (never raised). Returns
+        the new rows."""
+        from stereopatch.data.store import EpisodeError, list_episodes
+
+        try:
+            found = list_episodes(self.record_root) if self.record_root.is_dir() else []
+        except (EpisodeError, OSError) as e:
+            self.error = f"cannot list the recordings in {self.record_root}: {e}"
+            return []
+        rows: list[dict[str, Any]] = []
+        for path in found:
+            try:
+                got = self.register(path)
+            except Exception as e:  # e.g. vanished meanwhile: say so, list the others
+                log.warning("rollout: could not register %s: %s", path, e)
+                continue
+            row = recorded_row(path)
+            rows += [{"id": i, **row} for i in got]
+        with self._lock:
+            known = {row["id"] for row in self.recordings}
+            rows = [row for row in rows if row["id"] not in known]
+            self.recordings += rows
+            self.recorded += [row["id"] for row in rows if row["id"] not in self.recorded]
+        return rows
+
     def status(self) -> dict[str, Any]:
         r = self.runner
+        rec = self._rec
         base = {"record_root": str(self.record_root), "recorded": list(self.recorded),
-                "recordings": [dict(r) for r in self.recordings], "config": dict(self.config), "error": self.error}
+                "recordings": [dict(r) for r in self.recordings], "run_recorded": list(self.run_recorded),
+                "recording": [Path(p).name for p in (rec.paths if rec is not None and self.active else [])],
+                "config": dict(self.config), "error": self.error}
         if r is None:
             return jsonable({"state": "idle", **base, "estop": self.latch.state()})
         snap = r.snapshot()
@@ -273,6 +309,34 @@ class RolloutService:
         self.broadcast.close()
 
 
+def recorded_row(path: Path) -> dict[str, Any]:
+    """A ``recordings`` row (without ``id``) of a rollout episode folder, from its manifest:
+    ``name, policy, task, seed, outcome, failure, steps, interventions_by_rule, clip_minor`` (and
+    ``error``). An episode that did not finish is ``interrupted``; one that cannot be read is
+    ``damaged``, with the reason in ``error``."""
+    from stereopatch.data.store import open_episode
+
+    from .runner import outcome_word
+
+    row: dict[str, Any] = {"name": Path(path).name, "policy": None, "task": None, "seed": None,
+                           "outcome": "damaged", "failure": None, "steps": None, "interventions_by_rule": {},
+                           "clip_minor": None, "error": None}
+    try:
+        ep = open_episode(path)
+        m = ep.manifest
+        src, out = dict(m.get("source") or {}), dict(m.get("outcome") or {})
+        seed = src.get("seed")
+        row.update(policy=src.get("policy"), task=ep.task or None, seed=int(seed) if isinstance(seed, int) else None,
+                   failure=out.get("failure_class"), steps=out.get("steps", len(ep)),
+                   interventions_by_rule={str(k): int(v) for k, v in (out.get("interventions_by_rule") or {}).items()},
+                   clip_minor=out.get("clip_minor"))
+        row["outcome"] = (outcome_word(bool(out.get("success")), out.get("failure_class"), out.get("stopped"))
+                          if ep.complete else "interrupted")
+    except Exception as e:  # a damaged recording is listed as such, never raised
+        row["error"] = f"{type(e).__name__}: {e}" if not str(e).startswith("episode") else str(e)
+    return row
+
+
 _SERVICES: "weakref.WeakKeyDictionary[Any, RolloutService]" = weakref.WeakKeyDictionary()
 _SERVICES_LOCK = threading.Lock()
 
@@ -281,7 +345,10 @@ def service_for(session: Any, record_root: str | Path | None = None) -> RolloutS
     """The RolloutService of ``session`` (created on first use; one per Session): policies are
     looked up by ``session.policy_entry(name).path``, recorded episodes registered with
     ``session.add_episodes(folder, confine=False)`` (outside the data roots, like the ones given at
-    start-up). The service holds the Session weakly, so a dropped Session frees its service."""
+    start-up). Rollouts record under ``record_root``, else the Session's recordings root
+    (``session.recordings_path()``: ``serve --recordings``); the episodes already there are
+    registered and listed when the service is created (:meth:`RolloutService.load_recorded`). The
+    service holds the Session weakly, so a dropped Session frees its service."""
     ref = weakref.ref(session)
 
     def policy_path(name: str) -> Path:
@@ -293,7 +360,11 @@ def service_for(session: Any, record_root: str | Path | None = None) -> RolloutS
     with _SERVICES_LOCK:
         svc = _SERVICES.get(session)
         if svc is None:
-            svc = _SERVICES[session] = RolloutService(policy_path, register, record_root)
+            root = record_root if record_root is not None else session.recordings_path()
+            svc = _SERVICES[session] = RolloutService(policy_path, register, root)
+            for row in svc.load_recorded():
+                if row.get("error"):
+                    session.messages.append(f"damaged recording {row['name']!r}: {row['error']}")
         return svc
 
 

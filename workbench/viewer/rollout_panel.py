@@ -380,8 +380,11 @@ class RolloutPanel:
             lines.append(f"finished episodes: {k}/{len(done)} successes")
         if st.get("error"):
             lines.append(f"**error:** {st['error']}")
-        if st.get("recorded"):
-            lines.append(f"recorded: {', '.join(st['recorded'][-3:])} (in the episode list)")
+        # this run's files only (``start`` clears them): being written, then registered as episodes
+        if st.get("recording"):
+            lines.append(f"recording: {', '.join(st['recording'][-3:])}")
+        elif st.get("run_recorded"):
+            lines.append(f"recorded: {', '.join(st['run_recorded'][-3:])} (in the episode list)")
         self._show("  \n".join(lines))
         if live:
             cfg = st.get("config") or {}
