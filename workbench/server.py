@@ -375,7 +375,9 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
         print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
               "or send 'Authorization: Bearer <TOKEN>'")
     print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
-    print(f"  recordings          {recordings} ({len(rollouts.recordings)} recorded rollouts listed)")
+    bad = sum(1 for r in rollouts.recordings if r.get("error"))
+    print(f"  recordings          {recordings} ({len(rollouts.recordings)} recorded episodes listed"
+          + (f", {bad} of them damaged)" if bad else ")"))
     for m in session.messages:
         print(f"  note: {m}")
     if not session.policy_names() or not session.episode_ids():
