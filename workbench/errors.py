@@ -60,3 +60,10 @@ class Busy(SessionError):
     """Another long computation runs (and one waits): try again when it is done."""
 
     status = 429
+
+
+class MissingCapability(SessionError):
+    """The policy lacks a capability the diagnostic needs (attention capture, saliency, a depth
+    input, ...); the message is one line: ``policy X lacks <capability>: <why>``."""
+
+    status = 422

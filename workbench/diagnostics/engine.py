@@ -1,6 +1,13 @@
-"""The diagnostics' bridge to a :class:`stereopatch.policy.Policy` (explicit API, no hooks).
+"""The diagnostics' entry points, through the policy contract, and the StereoPatch paths behind it.
 
-Everything here calls the Policy's public pieces: ``infer`` (batched, with ``noise``),
+The public entry points (:func:`analyze_frame`, :func:`frame_attention`, :func:`frame_saliency`,
+:func:`predict_fn`, :func:`noise_fn`) take any :class:`~.contract.DiagnosablePolicy` (a bundled
+``stereopatch.policy.Policy`` is wrapped by :func:`~.contract.as_diagnosable`), check the
+capability they need with :func:`~.contract.require` (a one-line ``policy X lacks ...`` error) and
+call the protocol only. What follows is how :class:`~.contract.StereoPatchDiagnosable` implements
+it on a :class:`stereopatch.policy.Policy` (explicit API, no hooks).
+
+The StereoPatch paths call the Policy's public pieces: ``infer`` (batched, with ``noise``),
 ``to_tensors``, ``features``, ``perception_tokens(capture=...)``, ``wrist_tokens``,
 ``actions_from_tokens`` (the differentiable tokens -> normalised actions map), ``sample_noise``.
 
@@ -20,7 +27,7 @@ from __future__ import annotations
 import time
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -28,11 +35,15 @@ import torch
 from stereopatch.types import Observation, Trace
 
 from .attention import AttentionBundle
+from .contract import Capability, DiagnosablePolicy, as_diagnosable, require
 from .saliency import Saliency, token_saliency
 from .swaps import NoiseFn, PredictFn
 
+if TYPE_CHECKING:
+    from stereopatch.policy import Policy
 
-def _noise_np(policy: Any, n: int, seed: int, steps: int | None = None) -> np.ndarray | None:
+
+def _noise_np(policy: "Policy", n: int, seed: int, steps: int | None = None) -> np.ndarray | None:
     """Per-observation sampler noise with the observation axis first (``(n, ...)``), or None (ACT)."""
     nz = policy.sample_noise(n, seed=seed, steps=steps)
     if nz is None:
@@ -50,13 +61,14 @@ def _noise_for_policy(noise: np.ndarray | None) -> torch.Tensor | None:
     return nz.movedim(0, 1) if nz.ndim == 4 else nz
 
 
-def noise_fn(policy: Any, steps: int | None = None) -> NoiseFn:
+def noise_fn(policy: DiagnosablePolicy | "Policy", steps: int | None = None) -> NoiseFn:
     """``noise_fn(n, seed)`` for :func:`swaps.swap_deltas`: the policy's own sampler noise."""
-    return lambda n, seed: _noise_np(policy, n, seed, steps)
+    d = as_diagnosable(policy)
+    return lambda n, seed: d.sample_noise(n, seed, steps)
 
 
-def _history(policy: Any) -> list | None:
-    return [] if getattr(policy, "n_obs_steps", 1) > 1 else None  # [] = static history (frame repeated)
+def _history(policy: "Policy") -> list | None:
+    return [] if policy.n_obs_steps > 1 else None  # [] = static history (frame repeated)
 
 
 class PolicyPredictor:
@@ -80,7 +92,7 @@ class PolicyPredictor:
     # thread: about 20% less time per row at 32 than at 96, whose activations fall out of the caches)
     fusion_batch = 32
 
-    def __init__(self, policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None):
+    def __init__(self, policy: "Policy", steps: int | None = None, hold: AbstractContextManager | None = None):
         self.policy, self.steps = policy, steps
         self.hold = hold if hold is not None else nullcontext()
 
@@ -92,7 +104,7 @@ class PolicyPredictor:
 
     @property
     def can_split_features(self) -> bool:
-        return bool(getattr(self.policy.perception, "splits_modalities", False))
+        return bool(self.policy.perception.splits_modalities)
 
     def swaps(self, rows: list[tuple[Observation, Observation, Observation]], noise: np.ndarray | None, *,
               max_batch: int = 96, parents: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +127,7 @@ class PolicyPredictor:
             return np.concatenate([n for n, _ in parts]), np.concatenate([r for _, r in parts])
         P = pol.perception
         dev = pol.device
-        T_o = getattr(pol, "n_obs_steps", 1)
+        T_o = pol.n_obs_steps
 
         def unique(arrays: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
             index: dict[int, int] = {}
@@ -270,9 +282,14 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(a, b))
 
 
-def predict_fn(policy: Any, steps: int | None = None, hold: AbstractContextManager | None = None) -> PolicyPredictor:
-    """The predictor :func:`swaps.swap_deltas` needs for ``policy`` (see :class:`PolicyPredictor`)."""
-    return PolicyPredictor(policy, steps, hold)
+def predict_fn(policy: DiagnosablePolicy | "Policy", steps: int | None = None,
+               hold: AbstractContextManager | None = None) -> PredictFn:
+    """The batched predictor :func:`swaps.swap_deltas` and the probes need for ``policy`` (for a
+    StereoPatch Policy a :class:`PolicyPredictor`); a policy without batched inference is a one-line
+    error."""
+    d = as_diagnosable(policy)
+    require(d, Capability.BATCHED)
+    return d.predictor(steps, hold)
 
 
 @dataclass
@@ -294,13 +311,13 @@ class FrameTokens:
     timing: dict[str, float] = field(default_factory=dict)
 
 
-def frame_tokens(policy: Any, obs: Observation | Sequence[Observation], capture: bool = True) -> FrameTokens:
+def frame_tokens(policy: "Policy", obs: Observation | Sequence[Observation], capture: bool = True) -> FrameTokens:
     """Frozen features, perception tokens (+ Trace when ``capture``) and wrist tokens of a frame."""
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
     t, _ = policy.to_tensors(obs)
     feats = policy.features(t["rgb"], t["depth"], timing=timing)
-    T_o = getattr(policy, "n_obs_steps", 1)
+    T_o = policy.n_obs_steps
     wrist_img, state = t["wrist"], t["state"]
     if T_o > 1:  # static history: the frame repeated on the step axis
         feats = {k: v[:, None].expand(v.shape[0], T_o, *v.shape[1:]).contiguous() for k, v in feats.items()}
@@ -319,7 +336,7 @@ def frame_tokens(policy: Any, obs: Observation | Sequence[Observation], capture:
     return FrameTokens(feats=feats, T_sp=T, wrist=W, state=state, trace=trace, timing=timing)
 
 
-def token_action_fn(policy: Any, ft: FrameTokens, noise: torch.Tensor | None = None, steps: int | None = None,
+def token_action_fn(policy: "Policy", ft: FrameTokens, noise: torch.Tensor | None = None, steps: int | None = None,
                     units: str = "normalized"):
     """``fn(T_sp, wrist) -> A_hat (B, chunk, A)``: the policy head as a differentiable function of the
     current step's tokens (normalised units, or robot units with ``units="raw"``)."""
@@ -341,10 +358,23 @@ def _image_hw(obs: Observation | Sequence[Observation]) -> tuple[int, int]:
     return int(o.rgb.shape[0]), int(o.rgb.shape[1])
 
 
-def frame_saliency(policy: Any, obs: Observation, *, noise: Any = None, seed: int = 0, steps: int | None = None,
-                   units: str = "normalized", ft: FrameTokens | None = None) -> tuple[Saliency, np.ndarray]:
-    """Action-response saliency of one frame and the normalised actions it was taken on
-    ``(chunk, A)``. DP: the fixed ``noise`` (default: ``policy.sample_noise(1, seed)``)."""
+def frame_saliency(policy: DiagnosablePolicy | "Policy", obs: Observation, *, noise: Any = None, seed: int = 0,
+                   steps: int | None = None, units: str = "normalized",
+                   ft: FrameTokens | None = None) -> tuple[Saliency, np.ndarray]:
+    """Action-response saliency of one frame and the actions it was taken on ``(chunk, A)`` (in
+    ``units``). DP: the fixed ``noise`` (default: ``policy.sample_noise(1, seed)``). ``ft``: a
+    StereoPatch Policy's :class:`FrameTokens` of the frame, already computed."""
+    if ft is not None:
+        return stereopatch_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
+    d = as_diagnosable(policy)
+    require(d, Capability.SALIENCY)
+    return d.saliency(obs, noise=noise, seed=seed, steps=steps, units=units)
+
+
+def stereopatch_saliency(policy: "Policy", obs: Observation, *, noise: Any = None, seed: int = 0,
+                         steps: int | None = None, units: str = "normalized",
+                         ft: FrameTokens | None = None) -> tuple[Saliency, np.ndarray]:
+    """:func:`frame_saliency` of a StereoPatch Policy (the saliency of the perception and wrist tokens)."""
     ft = ft or frame_tokens(policy, obs, capture=False)
     nz = _resolve_noise(policy, noise, seed, steps)
     fn = token_action_fn(policy, ft, nz, steps, units)
@@ -356,8 +386,8 @@ def frame_saliency(policy: Any, obs: Observation, *, noise: Any = None, seed: in
     return sal, A[0]
 
 
-def _resolve_noise(policy: Any, noise: Any, seed: int, steps: int | None) -> torch.Tensor | None:
-    if getattr(policy, "head_kind", "act") == "act":
+def _resolve_noise(policy: "Policy", noise: Any, seed: int, steps: int | None) -> torch.Tensor | None:
+    if policy.head_kind == "act":
         return None
     if noise is None:
         return policy.sample_noise(1, seed=seed, steps=steps)
@@ -390,16 +420,45 @@ class FrameAnalysis:
                 "timing_ms": {k: round(v, 3) for k, v in self.timing.items()}}
 
 
-def analyze_frame(policy: Any, obs: Observation, *, noise: Any = None, seed: int = 0, steps: int | None = None,
-                  units: str = "normalized", with_points: bool = True, saliency: bool = True) -> FrameAnalysis:
-    """One frame: actions, Trace -> AttentionBundle, and action-response saliency (module docstring).
+def analyze_frame(policy: DiagnosablePolicy | "Policy", obs: Observation, *, noise: Any = None, seed: int = 0,
+                  steps: int | None = None, units: str = "normalized", with_points: bool = True,
+                  saliency: bool = True) -> FrameAnalysis:
+    """One frame: actions, attention (None for a policy without attention capture) and
+    action-response saliency (module docstring), through the policy contract.
 
     ``saliency=False``: the same forward pass without autograd and no backward pass (the actions and
-    attention are those of the full analysis; ``saliency`` is None), for callers that show no saliency."""
+    attention are those of the full analysis; ``saliency`` is None), for callers that show no saliency.
+    With ``saliency`` a policy without input saliency is a one-line error."""
+    d = as_diagnosable(policy)
+    if saliency:
+        require(d, Capability.SALIENCY)
+    return d.analyze(obs, noise=noise, seed=seed, steps=steps, units=units, with_points=with_points,
+                     saliency=saliency)
+
+
+def frame_attention(policy: DiagnosablePolicy | "Policy", obs: Observation, *, seed: int = 0,
+                    steps: int | None = None, with_points: bool = True) -> AttentionBundle:
+    """The captured attention of one frame (forward pass only); a policy without attention capture
+    is a one-line error (``policy X lacks attention capture: ...``)."""
+    d = as_diagnosable(policy)
+    require(d, Capability.ATTENTION)
+    att = d.analyze(obs, seed=seed, steps=steps, with_points=with_points, saliency=False).attention
+    if att is None:
+        from .contract import MissingCapability
+
+        raise MissingCapability(f"policy {d.name!r} lacks {Capability.ATTENTION.value}: this frame's forward "
+                                "pass captured no attention map")
+    return att
+
+
+def stereopatch_analyze(policy: "Policy", obs: Observation, *, noise: Any = None, seed: int = 0,
+                        steps: int | None = None, units: str = "normalized", with_points: bool = True,
+                        saliency: bool = True) -> FrameAnalysis:
+    """:func:`analyze_frame` of a StereoPatch Policy: one forward with capture, one backward."""
     t0 = time.perf_counter()
     ft = frame_tokens(policy, obs, capture=True)
     if saliency:
-        sal, A_units = frame_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
+        sal, A_units = stereopatch_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
     else:
         sal = None
         with torch.no_grad():

@@ -709,14 +709,18 @@ def policy_rankings(policy: Any, obs: Observation, query: tuple[int, int], block
 
 
 def policy_dims(policy: Any, ep: Any) -> ActionDims:
-    """The readout dimensions of ``policy``'s actions, named by the episode's manifest (gripper range
-    from its recorded env spec when present)."""
+    """The readout dimensions of ``policy``'s actions (a :class:`~.contract.DiagnosablePolicy` or a
+    StereoPatch Policy), named by the episode's manifest (gripper range from its recorded env spec
+    when present)."""
+    from .contract import as_diagnosable
+
+    action_dim = as_diagnosable(policy).observation_spec().action_dim
     m = getattr(ep, "manifest", {}) or {}
     names = m.get("action_names")
     spec = (m.get("extra") or {}).get("env_spec") or {}
-    dims = ActionDims.from_names(names, int(policy.action_dim))
+    dims = ActionDims.from_names(names, int(action_dim))
     lo, hi = spec.get("action_low"), spec.get("action_high")
-    if dims.gripper is not None and lo is not None and hi is not None and len(lo) == len(hi) == policy.action_dim:
+    if dims.gripper is not None and lo is not None and hi is not None and len(lo) == len(hi) == action_dim:
         dims.threshold = 0.5 * (float(lo[dims.gripper]) + float(hi[dims.gripper]))
     return dims
 
@@ -782,9 +786,13 @@ def run_depth_edit(policy: Any, episodes: Sequence[Any], *, frames: Sequence[int
     """The depth-edit probe of ``policy`` on ``episodes``. Without ``frames``, the approach frames of
     each episode whose unedited chunk closes the gripper are kept (``per_episode`` of them, spread
     over the approach; all approach frames when no chunk closes), so that ``grasp_z`` is defined."""
+    from .contract import Capability, as_diagnosable, require
     from .engine import noise_fn, predict_fn
 
-    grid = tuple(policy.perception.grid)
+    policy = as_diagnosable(policy)
+    # a policy that reads no depth is the probe's control (slope near 0): no depth capability needed
+    require(policy, Capability.BATCHED, Capability.SUPPORT)
+    grid = tuple(policy.observation_spec().grid)
     pred = predict_fn(policy, steps, hold)
     nfn = noise_fn(policy, steps)
     dims = policy_dims(policy, episodes[0]) if episodes else None
@@ -828,15 +836,19 @@ def run_deletion(policy: Any, episodes: Sequence[Any], *, frames: Sequence[int] 
     ``(row, col)``); ``fill`` ``table`` (table plane, mean colour) or ``donor`` (``donor``'s images)."""
     from contextlib import nullcontext
 
+    from .contract import Capability, as_diagnosable, require
     from .engine import analyze_frame, noise_fn, predict_fn
 
+    policy = as_diagnosable(policy)
+    # attention rankings join when the policy captures attention (saliency and random orders always)
+    require(policy, Capability.SALIENCY, Capability.BATCHED, Capability.SUPPORT)
     if fill not in ("table", "donor"):
         raise ValueError(f"fill must be 'table' or 'donor', got {fill!r}")
     if fill == "donor" and donor is None:
         raise ValueError("fill 'donor' needs a donor frame")
     if not episodes:
         raise ValueError("no episodes to probe")
-    grid = tuple(policy.perception.grid)
+    grid = tuple(policy.observation_spec().grid)
     N = grid[0] * grid[1]
     if not 1 <= k_max <= N:
         raise ValueError(f"k_max must be in 1..{N} (the cells of the {grid[0]}x{grid[1]} grid), got {k_max}")

@@ -196,7 +196,11 @@ def compare_support(policies: dict[str, Any], obs: Any, region: Region, *, k: fl
 
     image_hw = (int(obs.rgb.shape[0]), int(obs.rgb.shape[1]))
     out = []
+    from .contract import Capability, as_diagnosable, require
+
     for label, pol in policies.items():
-        sal, _ = frame_saliency(pol, obs, seed=seed, units=units)
+        d = as_diagnosable(pol)
+        require(d, Capability.SALIENCY, Capability.SUPPORT)
+        sal, _ = frame_saliency(d, obs, seed=seed, units=units)
         out.append(grid_support(sal.map, region, image_hw, k=k, ring=ring, response_kind="saliency", label=label))
     return out

@@ -154,10 +154,22 @@ def stereo_depth_stage(obs: Any, baseline: float | None = None) -> tuple[Callabl
 _time_ms = time_ms
 
 
-def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
-                   dp_steps: Sequence[int] | None = None, stereo: bool = True, stereo_baseline: float | None = None,
-                   end_to_end: bool = True, hold: AbstractContextManager | None = None) -> list[LatencyBudget]:
-    """Warm batch-1 latency of every stage of ``policy`` on observation ``obs`` and the budgets.
+def profile_policy(policy: Any, obs: Any, **kw: Any) -> list[LatencyBudget]:
+    """Warm batch-1 latency of every stage of ``policy`` (a :class:`~.contract.DiagnosablePolicy`, or
+    a StereoPatch Policy it wraps) on ``obs`` and the budgets: ``policy.profile(obs, **kw)``; a policy
+    without a per-stage profile is a one-line error. The StereoPatch stages: :func:`stereopatch_profile`."""
+    from .contract import Capability, as_diagnosable, require
+
+    d = as_diagnosable(policy)
+    require(d, Capability.LATENCY)
+    return d.profile(obs, **kw)
+
+
+def stereopatch_profile(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
+                        dp_steps: Sequence[int] | None = None, stereo: bool = True,
+                        stereo_baseline: float | None = None, end_to_end: bool = True,
+                        hold: AbstractContextManager | None = None) -> list[LatencyBudget]:
+    """Warm batch-1 latency of every stage of a StereoPatch ``policy`` on observation ``obs`` and the budgets.
 
     Stages are timed in isolation under ``torch.inference_mode`` through the Policy's public pieces:
     ``stereo_depth`` (when ``stereo`` and the frame has a right image), ``rgb_encoder`` /
@@ -193,7 +205,7 @@ def profile_policy(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, co
             samples["stereo_depth"] = _time_ms(fn, reps, warmup, hold=hold)
     with gate:
         ft = frame_tokens(policy, obs, capture=False)
-    T_o = getattr(policy, "n_obs_steps", 1)
+    T_o = policy.n_obs_steps
     wrist_img = t["wrist"]
     if T_o > 1:
         wrist_img = wrist_img[:, None].expand(1, T_o, *wrist_img.shape[1:]).contiguous()
