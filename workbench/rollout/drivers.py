@@ -210,7 +210,11 @@ class SimDriver:
 
 def make_driver(spec: str, **kw: Any) -> Any:
     """A driver from a command-line spec: ``sim:TASK`` (the built-in simulator; ``kw`` go to
-    ``make_env``) or ``package.module:Factory`` (called with ``kw``; must return a RobotDriver)."""
+    ``make_env``), ``sim:robosuite/TASK`` (robosuite_driver.py) or ``package.module:Factory`` (called with ``kw``; must return a RobotDriver)."""
+    if spec.startswith("sim:robosuite/"):  # robosuite (run in .venv-robosuite: docs/simulator.md)
+        from .robosuite_driver import RobosuiteDriver
+
+        return RobosuiteDriver(spec[len("sim:robosuite/"):], **kw)
     if spec.startswith("sim:"):
         return SimDriver(spec[4:], **kw)
     mod, sep, attr = spec.partition(":")

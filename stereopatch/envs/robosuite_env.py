@@ -1,0 +1,215 @@
+"""robosuite tasks as an environment of this project (docs/simulator.md, "robosuite").
+
+Runs only inside ``.venv-robosuite`` (``scripts/robosuite_env.sh``: robosuite 1.5.2 needs
+mujoco 3.3.x, the project's own environment has MuJoCo 4); the project reaches it through the robot
+bridge: ``workbench bridge --driver sim:robosuite/Lift`` started with that environment's python.
+
+Sensing (the paper's): the fixed reference camera ``agentview`` with RGB and metric depth, its
+``CameraModel`` from the MuJoCo camera, the eye-in-hand wrist camera ``robot0_eye_in_hand``, and the
+robot state. Images are (H, W) = (160, 320) for the reference camera and (64, 64) for the wrist, in
+OpenCV row order (row 0 at the top: robosuite's ``IMAGE_CONVENTION`` is set to ``opencv``).
+
+- **depth**: robosuite renders MuJoCo's normalised depth buffer ``d`` in [0, 1]; metres are
+  ``near / (1 - d (1 - near / far))`` with ``near = znear * extent`` and ``far = zfar * extent``
+  (``model.vis.map``, ``model.stat.extent``): robosuite's ``camera_utils.get_real_depth_map``. It is
+  the z-depth along the optical axis, as the project's depth maps are.
+- **camera**: ``T_world_from_cam`` from ``cam_xpos`` / ``cam_xmat`` with the axes flipped to OpenCV
+  (equal to robosuite's ``get_camera_extrinsic_matrix``); ``K`` from the vertical field of view with
+  the principal point at ``((W - 1) / 2, (H - 1) / 2)`` (pixel centres at integer coordinates, the
+  project's convention; robosuite's ``get_camera_intrinsic_matrix`` puts it at ``(W / 2, H / 2)``,
+  half a pixel away).
+- **action** (4,): target end-effector position xyz (metres, world frame, absolute, clipped to the
+  workspace box) + gripper command in [0, 1] (0 open, 1 closed), the built-in tabletop's convention.
+  Each step sends robosuite's OSC_POSE controller (delta input, ``input_max`` 1, ``output_max``
+  0.05 m / 0.5 rad) the position delta ``clip(target - eef, +-0.05 m) / 0.05``, a zero orientation
+  delta (the hand keeps its orientation) and the gripper ``2 * command - 1`` (-1 open, +1 closed).
+- **state** (8,): end-effector xyz (m), its orientation quaternion (x, y, z, w), finger opening (m).
+- **success**: the task's own ``_check_success``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco
+from ..types import CameraModel, Observation
+from .base import EnvSpec, StepInfo
+
+#: robosuite environment and its object of interest (a body name, for task_state) per task name
+TASKS: dict[str, dict[str, Any]] = {
+    "Lift": {"env_name": "Lift", "object": "cube_main"},
+    "Stack": {"env_name": "Stack", "object": "cubeA_main"},
+    "PickPlaceCan": {"env_name": "PickPlaceCan", "object": "Can_main"},
+    "NutAssemblySquare": {"env_name": "NutAssemblySquare", "object": "SquareNut_main"},
+}
+REFERENCE = "agentview"
+WRIST = "robot0_eye_in_hand"
+POS_STEP = 0.05  # metres per control step at full OSC input (output_max)
+ROT_STEP = 0.5  # radians per control step at full OSC input
+
+
+class RobosuiteEnv:
+    """A robosuite task (Panda, OSC_POSE) behind the project's Env protocol (module docstring)."""
+
+    def __init__(self, task: str = "Lift", image_size: tuple[int, int] = (160, 320),
+                 wrist_size: tuple[int, int] = (64, 64), control_hz: float = 20.0, max_steps: int = 300) -> None:
+        if task not in TASKS:
+            raise ValueError(f"robosuite task {task!r}: expected one of {', '.join(TASKS)}")
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        try:
+            import robosuite
+            import robosuite.macros as macros
+        except ImportError as e:
+            raise RuntimeError(f"robosuite is not installed in this python ({e}); run scripts/robosuite_env.sh "
+                               "and use .venv-robosuite/bin/python") from None
+        macros.IMAGE_CONVENTION = "opencv"  # row 0 at the top (read when the camera sensors are made)
+        from robosuite.controllers import load_composite_controller_config
+
+        self.task = task
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.wrist_size = (int(wrist_size[0]), int(wrist_size[1]))
+        cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
+        arm = cfg["body_parts"]["right"]
+        if arm.get("type") != "OSC_POSE":
+            raise RuntimeError(f"robosuite's BASIC Panda controller is {arm.get('type')!r}, expected OSC_POSE")
+        arm.update(input_type="delta", input_max=1, input_min=-1,
+                   output_max=[POS_STEP] * 3 + [ROT_STEP] * 3, output_min=[-POS_STEP] * 3 + [-ROT_STEP] * 3)
+        (H, W), (h, w) = self.image_size, self.wrist_size
+        self._env = robosuite.make(
+            TASKS[task]["env_name"], robots="Panda", controller_configs=cfg, has_renderer=False,
+            has_offscreen_renderer=True, use_camera_obs=True, use_object_obs=True,
+            camera_names=[REFERENCE, WRIST], camera_heights=[H, h], camera_widths=[W, w],
+            camera_depths=[True, False], control_freq=int(control_hz), horizon=10**9, ignore_done=True,
+            reward_shaping=False)
+        self._obs_raw = self._env.reset()
+        sim = self._env.sim
+        self._cam_ids = {n: sim.model.camera_name2id(n) for n in (REFERENCE, WRIST)}
+        self._object_body = sim.model.body_name2id(TASKS[task]["object"])
+        self.table_z = float(self._env.model.mujoco_arena.table_offset[2])
+        tx, ty = np.asarray(self._env.model.mujoco_arena.table_offset[:2], dtype=np.float64)
+        ws_low = np.array([tx - 0.3, ty - 0.35, self.table_z + 0.005], dtype=np.float32)
+        ws_high = np.array([tx + 0.3, ty + 0.35, self.table_z + 0.45], dtype=np.float32)
+        extent = float(sim.model.stat.extent)
+        self.near = float(sim.model.vis.map.znear) * extent
+        self.far = float(sim.model.vis.map.zfar) * extent
+        self._spec = EnvSpec(
+            action_low=np.array([*ws_low, 0.0], np.float32), action_high=np.array([*ws_high, 1.0], np.float32),
+            action_names=("x", "y", "z", "gripper"),
+            state_names=("x", "y", "z", "qx", "qy", "qz", "qw", "opening"), control_hz=float(control_hz),
+            camera_names=(REFERENCE, WRIST), image_sizes={REFERENCE: self.image_size, WRIST: self.wrist_size},
+            workspace_low=ws_low, workspace_high=ws_high, max_steps=int(max_steps), task=f"robosuite/{task}",
+            depth_range=(0.3, 3.0),
+            extras={"table_z": self.table_z, "gripper_command": "0 = open, 1 = closed", "milestones": [],
+                    "simulator": "robosuite 1.5.2", "controller": "OSC_POSE (delta)"})
+        self._steps = 0
+        self._info = StepInfo()
+        self._closed = False
+
+    # ---------------------------------------------------------------------------- protocol
+    @property
+    def spec(self) -> EnvSpec:
+        return self._spec
+
+    @property
+    def info(self) -> StepInfo:
+        """The StepInfo of the latest reset/step."""
+        return self._info
+
+    @property
+    def robosuite_env(self) -> Any:
+        """The wrapped robosuite environment (tests compare against robosuite's own utilities)."""
+        return self._env
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> Observation:
+        self._check_open()
+        if options:
+            raise ValueError(f"robosuite/{self.task}: reset takes no options, got {sorted(options)}")
+        if seed is not None:
+            # the placement samplers hold this very Generator: reseed it in place
+            self._env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
+        self._obs_raw = self._env.reset()
+        self._steps = 0
+        self._info = StepInfo(success=bool(self._env._check_success()), step=0)
+        return self._observe()
+
+    def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
+        """Move towards the target xyz and set the gripper (module docstring) for one control step."""
+        self._check_open()
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape[0] != 4:
+            raise ValueError(f"action: expected 4 values (x, y, z, gripper), got {a.shape[0]}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action: non-finite values {a.tolist()}")
+        self._obs_raw, _, _, _ = self._env.step(self.robosuite_action(a))
+        self._steps += 1
+        success = bool(self._env._check_success())
+        done = success or self._steps >= self._spec.max_steps
+        failure = "timeout" if done and not success else None
+        if self._info.done:  # keep the first verdict once the episode is over
+            success, failure, done = self._info.success, self._info.failure, True
+        self._info = StepInfo(success=success, failure=failure, done=done, step=self._steps,
+                              extras={"object_z": float(self.object_pos()[2])})
+        return self._observe(), self._info
+
+    def robosuite_action(self, action: np.ndarray) -> np.ndarray:
+        """robosuite's 7-vector (OSC delta position, zero rotation, gripper) for a project action."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        target = np.clip(a[:3], self._spec.workspace_low, self._spec.workspace_high)
+        delta = np.clip(target - self.eef_pos(), -POS_STEP, POS_STEP) / POS_STEP
+        grip = 2.0 * float(np.clip(a[3], 0.0, 1.0)) - 1.0
+        return np.array([*delta, 0.0, 0.0, 0.0, grip], dtype=np.float64)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._env.close()
+
+    # ------------------------------------------------------------------------ state, cameras
+    def eef_pos(self) -> np.ndarray:
+        return np.asarray(self._obs_raw["robot0_eef_pos"], dtype=np.float64).copy()
+
+    def object_pos(self) -> np.ndarray:
+        return np.asarray(self._env.sim.data.body_xpos[self._object_body], dtype=np.float64).copy()
+
+    def task_state(self) -> dict[str, Any]:
+        """Privileged simulator state for tests and scripted experts (not part of Observation)."""
+        return {"gripper": self.eef_pos(), "object": self.object_pos(), "table_z": self.table_z}
+
+    def camera(self, name: str = REFERENCE) -> CameraModel:
+        """``CameraModel`` of ``agentview`` or ``robot0_eye_in_hand`` at the current state."""
+        if name not in self._cam_ids:
+            raise ValueError(f"camera {name!r}: expected one of {', '.join(self._cam_ids)}")
+        cid = self._cam_ids[name]
+        sim = self._env.sim
+        H, W = self.image_size if name == REFERENCE else self.wrist_size
+        T = opencv_pose_from_mujoco(sim.data.cam_xpos[cid], sim.data.cam_xmat[cid])
+        return CameraModel(K=intrinsics_from_fovy(float(sim.model.cam_fovy[cid]), W, H), T_world_from_cam=T,
+                           width=W, height=H)
+
+    def metric_depth(self, normalised: np.ndarray) -> np.ndarray:
+        """Metres (z-depth) from MuJoCo's normalised depth buffer (module docstring)."""
+        d = np.asarray(normalised, dtype=np.float64)
+        return (self.near / (1.0 - d * (1.0 - self.near / self.far))).astype(np.float32)
+
+    def _state(self) -> np.ndarray:
+        o = self._obs_raw
+        q = np.asarray(o["robot0_gripper_qpos"], dtype=np.float64)
+        return np.array([*o["robot0_eef_pos"], *o["robot0_eef_quat"], abs(q[0] - q[1])], dtype=np.float32)
+
+    def _observe(self) -> Observation:
+        o = self._obs_raw
+        rgb = np.ascontiguousarray(o[f"{REFERENCE}_image"], dtype=np.uint8)
+        depth = self.metric_depth(o[f"{REFERENCE}_depth"][..., 0])
+        wrist = np.ascontiguousarray(o[f"{WRIST}_image"], dtype=np.uint8)
+        return Observation(rgb=rgb, depth=depth, wrist=wrist, state=self._state(), camera=self.camera(REFERENCE),
+                           timestamp=float(self._env.sim.data.time),
+                           extras={"camera_wrist": self.camera(WRIST), "step": self._steps,
+                                   "depth_range": self._spec.depth_range}).validate()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__} is closed")
