@@ -82,9 +82,22 @@ class Progress(Out):
     fraction: float
 
 
+class OneCacheInfo(Out):
+    entries: int
+    mb: float = Field(description="bytes held, in MB (what each value keeps alive)")
+    max_mb: float = Field(description="its share of the budget, in MB")
+    evictions: Optional[int] = None
+    max_entries: Optional[int] = None
+
+
 class CacheInfo(Out):
-    frames: int
-    mb: float
+    frames: int = Field(description="entries of the frame-analysis cache")
+    mb: float = Field(description="MB held by the frame-analysis cache")
+    total_mb: Optional[float] = Field(None, description="MB held by every cache together")
+    bound_mb: Optional[float] = Field(None, description="the budget all caches share (serve --cache-mb)")
+    caches: Optional[dict[str, OneCacheInfo]] = Field(None, description=(
+        "each cache: analysis, observations, features, results"))
+    rss_mb: Optional[float] = Field(None, description="the server process's resident memory, in MB")
 
 
 class HealthOut(Out):
@@ -459,6 +472,7 @@ class RolloutRecordingOut(Out):
         "stale observation, deadline, e-stop"))
     clip_minor: Optional[int] = Field(None, description=(
         "steps with a clip within the tolerance (1 % of the limit's range): applied, not an intervention"))
+    error: Optional[str] = Field(None, description="why a damaged recording (outcome `damaged`) cannot be read")
 
 
 class RolloutStatusOut(Out):
@@ -467,6 +481,9 @@ class RolloutStatusOut(Out):
     state: str
     record_root: str
     recorded: list[str] = Field(description="episode ids recorded by this server's rollouts")
+    run_recorded: list[str] = Field(default_factory=list, description=(
+        "episode ids recorded by the current (or last) run only; cleared when a run starts"))
+    recording: list[str] = Field(default_factory=list, description="episode folders being written now")
     recordings: list[RolloutRecordingOut] = Field(default_factory=list, description=(
         "the recorded episodes with policy, task, seed, outcome and failure class"))
     config: dict[str, Any]
