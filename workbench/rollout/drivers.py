@@ -1,7 +1,7 @@
 """Robot drivers: what the bridge server drives (docs/rollout.md, "Writing a driver").
 
-A real robot, or a foreign simulator running in its own Python environment (robosuite needs
-numpy < 2 and mujoco < 3.10, so it cannot live in this process), plugs into the bridge as a class
+A real robot, or a foreign simulator running in its own Python environment (robosuite 1.5.2 needs
+mujoco 3.3, not this process's MuJoCo 4: ``sim:robosuite/TASK``, robosuite_driver.py), plugs into the bridge as a class
 that implements :class:`RobotDriver`; the built-in simulator's :class:`SimDriver` is the reference
 implementation. ``workbench bridge --driver module.path:Factory`` serves any such class.
 

@@ -1,0 +1,193 @@
+"""robosuite as a simulator (docs/simulator.md, "robosuite"): the real robosuite 1.5.2 in
+``.venv-robosuite`` (the project's own environment cannot import it), driven through a subprocess;
+then a bridge round trip from this environment."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+RS_PY = ROOT / ".venv-robosuite" / "bin" / "python"
+BUILD = "scripts/robosuite_env.sh"
+
+pytestmark = [
+    pytest.mark.skipif(not RS_PY.exists(), reason=f"no .venv-robosuite: build it with `bash {BUILD}`"),
+    pytest.mark.timeout(600),
+]
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "WORKBENCH_BRIDGE_TOKEN"}
+    env.update(MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    return env
+
+
+# Runs in .venv-robosuite; prints one JSON line of measurements the test checks. Table pixels are
+# chosen by geometry alone (their ray meets the table-top plane inside the table and on its near
+# half, away from the robot's base), never by their depth.
+PROBE = r'''
+import json, sys
+import numpy as np
+from robosuite.utils import camera_utils as CU
+from stereopatch.envs.robosuite_env import RobosuiteEnv, REFERENCE
+from stereopatch.geometry import backproject, project
+
+env = RobosuiteEnv("Lift")
+obs = env.reset(seed=7)
+rs = env.robosuite_env
+sim = rs.sim
+out = {"rgb": list(obs.rgb.shape), "depth": list(obs.depth.shape), "wrist": list(obs.wrist.shape),
+       "state": list(obs.state.shape), "dtypes": [str(obs.rgb.dtype), str(obs.depth.dtype), str(obs.wrist.dtype)],
+       "rgb_std": float(obs.rgb.std()), "wrist_std": float(obs.wrist.std())}
+H, W = obs.depth.shape
+raw = rs._get_observations(force_update=True)[REFERENCE + "_depth"][..., 0]
+out["depth_vs_robosuite"] = float(np.abs(env.metric_depth(raw) - CU.get_real_depth_map(sim, raw)).max())
+cam = obs.camera
+out["T_vs_robosuite"] = float(np.abs(cam.T_world_from_cam - CU.get_camera_extrinsic_matrix(sim, REFERENCE)).max())
+K_rs = CU.get_camera_intrinsic_matrix(sim, REFERENCE, H, W)
+out["K"], out["K_rs"] = cam.K.tolist(), K_rs.tolist()
+# table plane
+tz = env.table_z
+tx, ty = rs.model.mujoco_arena.table_offset[:2]
+hx, hy = rs.table_full_size[0] / 2, rs.table_full_size[1] / 2
+vs, us = np.mgrid[0:H, 0:W]
+rays = np.stack([(us - cam.K[0, 2]) / cam.K[0, 0], (vs - cam.K[1, 2]) / cam.K[1, 1], np.ones_like(us, float)], -1)
+R, t = cam.T_world_from_cam[:3, :3], cam.T_world_from_cam[:3, 3]
+dw = rays @ R.T
+s = (tz - t[2]) / dw[..., 2]
+hit = t + s[..., None] * dw
+obj = env.object_pos()
+sel = ((s > 0) & (np.abs(hit[..., 0] - tx) < hx - 0.02) & (np.abs(hit[..., 1] - ty) < hy - 0.02)
+       & (hit[..., 0] > tx + 0.08) & (np.linalg.norm(hit[..., :2] - obj[:2], axis=-1) > 0.06))
+pts, mask = backproject(obs.depth, cam)
+err = np.abs(pts[..., 2] - tz)[sel & mask]
+out["table_pixels"] = int(sel.sum())
+out["table_err_median"] = float(np.median(err))
+out["table_within_3mm"] = float((err < 0.003).mean())
+# the cube re-projects to its pixel; robosuite's own projection agrees
+uv, z = project(obj, cam)
+out["cube_uv"], out["cube_z"] = uv.tolist(), float(z)
+rc = CU.project_points_from_world_to_camera(obj[None], CU.get_camera_transform_matrix(sim, REFERENCE, H, W), H, W)[0]
+out["cube_rc_robosuite"] = [int(rc[0]), int(rc[1])]
+u, v = int(round(uv[0])), int(round(uv[1]))
+out["depth_at_cube"] = float(obs.depth[v, u])
+out["rgb_at_cube"] = obs.rgb[v, u].tolist()
+# seeded resets place the cube the same way; another seed elsewhere
+env.reset(seed=7); a = env.object_pos()
+env.reset(seed=8); b = env.object_pos()
+out["same_seed"], out["other_seed"] = float(np.abs(a - obj).max()), float(np.abs(b - obj).max())
+# steps: a target 10 cm above the hand raises it; the gripper command closes the fingers
+z0, open0 = float(env.eef_pos()[2]), float(obs.state[7])
+target = env.eef_pos() + np.array([0.0, 0.0, 0.10])
+for _ in range(3):
+    o2, info = env.step(np.array([*target, 1.0], np.float32))
+out["rs_action"] = env.robosuite_action(np.array([*(env.eef_pos() + [0.2, -0.01, 0.0]), 0.0])).tolist()
+out["dz"], out["d_open"] = float(env.eef_pos()[2] - z0), float(o2.state[7] - open0)
+out["step"], out["success"], out["success_rs"] = info.step, info.success, bool(rs._check_success())
+try:
+    env.step(np.zeros(3, np.float32))
+except ValueError as e:
+    out["bad_action"] = str(e)
+env.close()
+print("PROBE " + json.dumps(out))
+'''
+
+
+@pytest.fixture(scope="module")
+def probe() -> dict:
+    p = subprocess.run([str(RS_PY), "-c", PROBE], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=540)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("PROBE ")]
+    assert p.returncode == 0 and lines, f"robosuite probe failed ({p.returncode}):\n{p.stderr[-3000:]}"
+    return json.loads(lines[-1][6:])
+
+
+def test_reset_step_render_shapes(probe):
+    assert probe["rgb"] == [160, 320, 3] and probe["depth"] == [160, 320] and probe["wrist"] == [64, 64, 3]
+    assert probe["state"] == [8] and probe["dtypes"] == ["uint8", "float32", "uint8"]
+    assert probe["rgb_std"] > 5 and probe["wrist_std"] > 2  # real renders, not blank frames
+    assert probe["step"] == 3 and probe["success"] is False and probe["success_rs"] is False
+    assert 0.01 < probe["dz"] < 0.1  # three OSC steps towards a target 10 cm up (the arm lags its goal)
+    assert probe["d_open"] < -0.005  # gripper command 1 closes the fingers
+    # the mapping onto robosuite's OSC input: position delta / 0.05 m clipped to 1, no rotation, -1 = open
+    assert probe["rs_action"][0] == pytest.approx(1.0) and probe["rs_action"][1] == pytest.approx(-0.2, abs=1e-6)
+    assert probe["rs_action"][3:6] == [0.0, 0.0, 0.0] and probe["rs_action"][6] == -1.0
+    assert probe["bad_action"] == "action: expected 4 values (x, y, z, gripper), got 3"
+    assert probe["same_seed"] == 0.0 and probe["other_seed"] > 1e-3
+
+
+def test_depth_in_metres_against_robosuite_and_the_table_plane(probe):
+    assert probe["depth_vs_robosuite"] < 1e-4  # robosuite's get_real_depth_map (float32 rounding far away)
+    assert probe["T_vs_robosuite"] < 1e-9  # robosuite's get_camera_extrinsic_matrix
+    K, K_rs = np.array(probe["K"]), np.array(probe["K_rs"])
+    assert K[0, 0] == pytest.approx(K_rs[0, 0]) and K[1, 1] == pytest.approx(K_rs[1, 1])
+    assert K[0, 2] == pytest.approx(K_rs[0, 2] - 0.5) and K[1, 2] == pytest.approx(K_rs[1, 2] - 0.5)  # pixel centres
+    assert probe["table_pixels"] > 3000
+    assert probe["table_err_median"] < 0.002 and probe["table_within_3mm"] > 0.9
+
+
+def test_cube_reprojects_to_its_pixel(probe):
+    u, v = probe["cube_uv"]
+    assert 0 <= u < 320 and 0 <= v < 160
+    row, col = probe["cube_rc_robosuite"]
+    assert abs(row - v) <= 1 and abs(col - u) <= 1  # robosuite's own projection (integer pixels)
+    # the depth there is the cube's near surface: between its centre and one cube size in front
+    assert probe["cube_z"] - 0.05 < probe["depth_at_cube"] < probe["cube_z"]
+    r, g, b = probe["rgb_at_cube"]
+    assert r > g + 40 and r > b + 40  # Lift's cube is red
+
+
+def test_bridge_round_trip(tmp_path):
+    from workbench.rollout.bridge_client import BridgeEnv
+
+    token_file = tmp_path / "token"
+    env = {**_env(), "XDG_RUNTIME_DIR": str(tmp_path)}
+    proc = subprocess.Popen([str(RS_PY), "-m", "workbench.cli", "bridge", "--driver", "sim:robosuite/Lift",
+                             "--port", "0", "--host", "127.0.0.1", "--token-file", str(token_file),
+                             "--deadman-ms", "5000"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    try:
+        buf, url, printed_token = b"", None, None
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and printed_token is None:
+            assert proc.poll() is None, f"bridge exited: {proc.stderr.read().decode()[-3000:]}"
+            r, _, _ = select.select([proc.stdout], [], [], 0.5)
+            if r:
+                buf += os.read(proc.stdout.fileno(), 4096)
+            for line in buf.decode(errors="replace").splitlines():
+                if line.startswith("bridge: serving sim:robosuite/Lift on ws://"):
+                    url = line.split(" on ", 1)[1].split()[0]
+                if line.startswith("bridge: token in "):
+                    printed_token = line[len("bridge: token in "):].split(" (mode")[0]
+        assert url and printed_token == str(token_file), buf.decode()
+        with BridgeEnv(url, token_file=printed_token, timeout_s=300) as client:
+            spec = client.spec
+            assert spec.task == "robosuite/Lift" and spec.camera_names == ("agentview", "robot0_eye_in_hand")
+            assert spec.action_names == ("x", "y", "z", "gripper") and spec.image_sizes["agentview"] == (160, 320)
+            obs = client.reset(seed=3)
+            assert obs.rgb.shape == (160, 320, 3) and obs.depth.shape == (160, 320) and obs.wrist.shape == (64, 64, 3)
+            assert obs.camera is not None and (obs.camera.height, obs.camera.width) == (160, 320)
+            assert abs(np.linalg.det(obs.camera.T_world_from_cam[:3, :3]) - 1) < 1e-6
+            depth = obs.depth[np.isfinite(obs.depth) & (obs.depth > 0)]
+            assert 0.3 < float(np.median(depth)) < 3.0  # metres
+            x, y, z = (float(v) for v in obs.state[:3])
+            for _ in range(2):
+                obs, info = client.step(np.array([x, y, z + 0.1, 0.0], np.float32))
+            assert info.step == 2 and not info.done and obs.state[2] > z + 0.005  # the hand rises
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+        proc.stderr.close()
