@@ -12,7 +12,7 @@
 # pytest is left out; h5py is added, undeclared (robosuite.utils.camera_utils imports it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=.venv-robosuite
+VENV=${ROBOSUITE_VENV:-.venv-robosuite}  # another folder only to try the script elsewhere
 PY=${PYTHON:-python3}
 fail() { echo "[robosuite_env] FAILED: $*" >&2; exit 1; }
 

@@ -62,9 +62,9 @@ class RobosuiteEnv:
         try:
             import robosuite
             import robosuite.macros as macros
-        except ImportError as e:
-            raise RuntimeError(f"robosuite is not installed in this python ({e}); run scripts/robosuite_env.sh "
-                               "and use .venv-robosuite/bin/python") from None
+        except ImportError as e:  # a ValueError: `workbench bridge` answers it in one line
+            raise ValueError(f"robosuite is not installed in this python ({e}): build .venv-robosuite with "
+                             "`bash scripts/robosuite_env.sh` and run this with .venv-robosuite/bin/python") from None
         macros.IMAGE_CONVENTION = "opencv"  # row 0 at the top (read when the camera sensors are made)
         from robosuite.controllers import load_composite_controller_config
 
@@ -88,10 +88,16 @@ class RobosuiteEnv:
         sim = self._env.sim
         self._cam_ids = {n: sim.model.camera_name2id(n) for n in (REFERENCE, WRIST)}
         self._object_body = sim.model.body_name2id(TASKS[task]["object"])
-        self.table_z = float(self._env.model.mujoco_arena.table_offset[2])
-        tx, ty = np.asarray(self._env.model.mujoco_arena.table_offset[:2], dtype=np.float64)
-        ws_low = np.array([tx - 0.3, ty - 0.35, self.table_z + 0.005], dtype=np.float32)
-        ws_high = np.array([tx + 0.3, ty + 0.35, self.table_z + 0.45], dtype=np.float32)
+        # the workspace box: over the table top (over both bins for PickPlace's bins arena)
+        arena = self._env.model.mujoco_arena
+        if hasattr(arena, "table_offset"):
+            centre, half = np.asarray(arena.table_offset, dtype=np.float64), (0.3, 0.35)
+        else:
+            centre, half = (np.asarray(self._env.bin1_pos) + np.asarray(self._env.bin2_pos)) / 2.0, (0.3, 0.55)
+        self.table_z = float(centre[2])
+        tx, ty = float(centre[0]), float(centre[1])
+        ws_low = np.array([tx - half[0], ty - half[1], self.table_z + 0.005], dtype=np.float32)
+        ws_high = np.array([tx + half[0], ty + half[1], self.table_z + 0.45], dtype=np.float32)
         extent = float(sim.model.stat.extent)
         self.near = float(sim.model.vis.map.znear) * extent
         self.far = float(sim.model.vis.map.zfar) * extent

@@ -4,6 +4,7 @@ then a bridge round trip from this environment."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import select
@@ -19,10 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
 RS_PY = ROOT / ".venv-robosuite" / "bin" / "python"
 BUILD = "scripts/robosuite_env.sh"
 
-pytestmark = [
-    pytest.mark.skipif(not RS_PY.exists(), reason=f"no .venv-robosuite: build it with `bash {BUILD}`"),
-    pytest.mark.timeout(600),
-]
+pytestmark = pytest.mark.timeout(600)
+needs_robosuite = pytest.mark.skipif(not RS_PY.exists(), reason=f"no .venv-robosuite: build it with `bash {BUILD}`")
 
 
 def _env() -> dict[str, str]:
@@ -110,6 +109,7 @@ def probe() -> dict:
     return json.loads(lines[-1][6:])
 
 
+@needs_robosuite
 def test_reset_step_render_shapes(probe):
     assert probe["rgb"] == [160, 320, 3] and probe["depth"] == [160, 320] and probe["wrist"] == [64, 64, 3]
     assert probe["state"] == [8] and probe["dtypes"] == ["uint8", "float32", "uint8"]
@@ -124,6 +124,7 @@ def test_reset_step_render_shapes(probe):
     assert probe["same_seed"] == 0.0 and probe["other_seed"] > 1e-3
 
 
+@needs_robosuite
 def test_depth_in_metres_against_robosuite_and_the_table_plane(probe):
     assert probe["depth_vs_robosuite"] < 1e-4  # robosuite's get_real_depth_map (float32 rounding far away)
     assert probe["T_vs_robosuite"] < 1e-9  # robosuite's get_camera_extrinsic_matrix
@@ -134,6 +135,7 @@ def test_depth_in_metres_against_robosuite_and_the_table_plane(probe):
     assert probe["table_err_median"] < 0.002 and probe["table_within_3mm"] > 0.9
 
 
+@needs_robosuite
 def test_cube_reprojects_to_its_pixel(probe):
     u, v = probe["cube_uv"]
     assert 0 <= u < 320 and 0 <= v < 160
@@ -145,6 +147,51 @@ def test_cube_reprojects_to_its_pixel(probe):
     assert r > g + 40 and r > b + 40  # Lift's cube is red
 
 
+OTHERS = r'''
+import json
+import numpy as np
+from stereopatch.envs.robosuite_env import RobosuiteEnv
+from stereopatch.geometry import project
+out = {}
+for task in ("Stack", "PickPlaceCan", "NutAssemblySquare"):
+    env = RobosuiteEnv(task)
+    obs = env.reset(seed=1)
+    uv, z = project(env.object_pos(), obs.camera)
+    o2, info = env.step(np.array([*env.eef_pos(), 0.0], np.float32))
+    out[task] = {"shapes": [list(obs.rgb.shape), list(obs.depth.shape), list(o2.wrist.shape)], "uv": uv.tolist(),
+                 "z": float(z), "rgb_std": float(o2.rgb.std()), "step": info.step, "success": info.success,
+                 "task": env.spec.task, "median_depth": float(np.median(obs.depth))}
+    env.close()
+print("OTHERS " + json.dumps(out))
+'''
+
+
+@needs_robosuite
+def test_stack_pickplace_nutassembly_reset_step_render():
+    p = subprocess.run([str(RS_PY), "-c", OTHERS], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=540)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("OTHERS ")]
+    assert p.returncode == 0 and lines, f"robosuite failed ({p.returncode}):\n{p.stderr[-3000:]}"
+    out = json.loads(lines[-1][7:])
+    for task, r in out.items():
+        assert r["task"] == f"robosuite/{task}" and r["step"] == 1 and r["success"] is False
+        assert r["shapes"] == [[160, 320, 3], [160, 320], [64, 64, 3]] and r["rgb_std"] > 5
+        u, v = r["uv"]
+        assert 0 <= u < 320 and 0 <= v < 160 and 0.3 < r["z"] < 2.0, (task, r)  # the object is in view
+        assert 0.3 < r["median_depth"] < 3.0  # metres
+
+
+@pytest.mark.skipif(importlib.util.find_spec("robosuite") is not None, reason="robosuite is installed in this environment")
+def test_without_robosuite_the_driver_says_how_to_build_it():
+    """The project's own environment has no robosuite: the driver refuses in one line."""
+    p = subprocess.run([sys.executable, "-m", "workbench.cli", "bridge", "--driver", "sim:robosuite/Lift", "--port", "0"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and p.stdout == ""
+    assert p.stderr.strip().splitlines() == [
+        "bridge: robosuite is not installed in this python (No module named 'robosuite'): build .venv-robosuite "
+        "with `bash scripts/robosuite_env.sh` and run this with .venv-robosuite/bin/python"]
+
+
+@needs_robosuite
 def test_bridge_round_trip(tmp_path):
     from workbench.rollout.bridge_client import BridgeEnv
 
