@@ -22,7 +22,8 @@ OpenCV row order (row 0 at the top: robosuite's ``IMAGE_CONVENTION`` is set to `
   workspace box) + gripper command in [0, 1] (0 open, 1 closed), the built-in tabletop's convention.
   Each step sends robosuite's OSC_POSE controller (delta input, ``input_max`` 1, ``output_max``
   0.05 m / 0.5 rad) the position delta ``clip(target - eef, +-0.05 m) / 0.05``, a zero orientation
-  delta (the hand keeps its orientation) and the gripper ``2 * command - 1`` (-1 open, +1 closed).
+  delta (OSC holds the current orientation, up to slow drift) and the gripper ``2 * command - 1``
+  (-1 open, +1 closed).
 - **state** (8,): end-effector xyz (m), its orientation quaternion (x, y, z, w), finger opening (m).
 - **success**: the task's own ``_check_success``.
 """
