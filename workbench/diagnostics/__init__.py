@@ -11,6 +11,8 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
   edit, and a control region) and deletion curves (attention vs random vs saliency, depth and RGB)
 - ``probe_study``: the probes over a dataset (``workbench probe-study``): resumable per-episode units,
   in process or on Ray, aggregate with intervals over frames and episodes, plot
+- ``contract``: the policy contract every diagnostic goes through (``DiagnosablePolicy``, observation spec,
+  token layouts, capabilities; a missing capability is a one-line ``MissingCapability``)
 - ``engine``: the bridge to ``stereopatch.policy.Policy`` (batched predictor, frame tokens, one-pass
   frame analysis: forward with capture + saliency backward)
 - ``cli``: the ``workbench attention | swap | saliency | support | profile | depth-edit | deletion`` commands
