@@ -944,6 +944,7 @@ class Session:
     def profile(self, name: str, eid: str | None = None, t: int = 0, *, reps: int = 20, warmup: int = 3,
                 control_hz: float = 30.0) -> list[Any]:
         """:func:`workbench.diagnostics.timing.profile_policy` on a frame (cached per arguments)."""
+        from workbench.diagnostics.contract import Capability, as_diagnosable, require
         from workbench.diagnostics.timing import profile_policy
 
         if eid is None:
@@ -957,6 +958,7 @@ class Session:
 
         def compute() -> list[Any]:
             pol = self.policy(name)
+            require(as_diagnosable(pol), Capability.LATENCY)  # before the StereoPatch-only DP step counts
             self.report(f"profiling {name} ({reps} reps per stage) ...", 0.0)
             with self.jobs.job(f"a profile of {name}"), self.features.suspended():  # real encoders, timed
                 out = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=control_hz, hold=self.compute_lock,

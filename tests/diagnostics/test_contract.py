@@ -193,3 +193,6 @@ def test_policy_without_capabilities_api(session):
         assert msg == "policy 'mean_colour' lacks input saliency: it reads only the mean colour of the image"
         r = c.post("/api/diagnostics/deletion", json={"policy": "mean_colour", "episodes": [EID], "frames": [3]})
         assert r.status_code == 422 and r.json()["detail"] == msg
+    with pytest.raises(MissingCapability) as e:  # the latency panel's session call
+        session.profile("mean_colour", EID, 0, reps=1, warmup=0)
+    assert str(e.value) == "policy 'mean_colour' lacks per-stage latency: it reads only the mean colour of the image"
