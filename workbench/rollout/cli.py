@@ -217,7 +217,7 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
 
     from .bridge import BridgeServer, is_loopback
     from .bridge_token import default_token_path, new_token, read_token_file, write_token_file
-    from .drivers import make_driver
+    from .driver_spec import make_driver
 
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, format="%(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)  # one line per connection is ours

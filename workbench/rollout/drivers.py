@@ -26,7 +26,6 @@ Threading contract (the bridge server relies on it):
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import threading
 import time
 from typing import Any, Protocol, runtime_checkable
@@ -206,26 +205,3 @@ class SimDriver:
 
     def close(self) -> None:
         self.env.close()
-
-
-def make_driver(spec: str, **kw: Any) -> Any:
-    """A driver from a command-line spec: ``sim:TASK`` (the built-in simulator; ``kw`` go to
-    ``make_env``), ``sim:robosuite/TASK`` (robosuite_driver.py) or ``package.module:Factory`` (called with ``kw``; must return a RobotDriver)."""
-    if spec.startswith("sim:robosuite/"):  # robosuite (run in .venv-robosuite: docs/simulator.md)
-        from .robosuite_driver import RobosuiteDriver
-
-        return RobosuiteDriver(spec[len("sim:robosuite/"):], **kw)
-    if spec.startswith("sim:"):
-        return SimDriver(spec[4:], **kw)
-    mod, sep, attr = spec.partition(":")
-    if not sep or not mod or not attr:
-        raise ValueError(f"driver {spec!r}: expected 'sim:TASK' or 'package.module:Factory'")
-    try:
-        factory = getattr(importlib.import_module(mod), attr)
-    except (ImportError, AttributeError) as e:
-        raise ValueError(f"driver {spec!r}: cannot import it ({e})") from None
-    drv = factory(**kw)
-    missing = [m for m in ("spec", "cameras", "reset", "send_action", "get_observation", "stop") if not hasattr(drv, m)]
-    if missing:
-        raise ValueError(f"driver {spec!r} lacks {', '.join(missing)} (see workbench.rollout.drivers.RobotDriver)")
-    return drv
