@@ -27,6 +27,12 @@ fi
 
 [ -x "$VENV/bin/python" ] || { echo "[setup] creating $VENV"; "$PY" -m venv "$VENV"; }
 
+# robosuite 1.5.2 needs MuJoCo 3.3, so it lives in its own .venv-robosuite (idempotent: a second run
+# returns at once); the test suite drives it through the robot bridge (docs/simulator.md)
+if [ "$want" = dev ]; then
+  bash scripts/robosuite_env.sh
+fi
+
 stamp="$VENV/.installed-$want"
 hash=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$hash" ]; then
