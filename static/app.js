@@ -70,7 +70,7 @@ async function main() {
       const ul = el("ul", {});
       for (const r of recs.recordings) {
         ul.append(el("li", {}, el("a", { href: `/api/recordings/${r.id}.rrd${q}` }, r.id + ".rrd"), " · ",
-          el("a", { href: `/api/recordings/${r.id}/viewer${q}` }, "open in rerun's web viewer"),
+          el("a", { href: `/api/recordings/${r.id}/viewer${q}`, target: "_blank", rel: "noopener" }, "open in rerun's web viewer"),
           ` (${(r.bytes / 1e6).toFixed(2)} MB)`));
       }
       rdiv.append(ul);

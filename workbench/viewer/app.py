@@ -30,7 +30,7 @@ import viser
 from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
-from . import defaults, plots, relay, rollout_panel, studies, timeline
+from . import defaults, links, plots, relay, rollout_panel, studies, timeline
 from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
@@ -57,6 +57,10 @@ class ClientViewer:
         self.render_parts: set[str] = set()  # the parts of the render in progress
         self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
         self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
+        self.tab_names: list[str] = []
+        self.linked = False  # the page's link was read (links.py): from now on the URL follows the view
+        self.link_query = ""  # the view's query last written to the page
+        self._link_note: list[Any] = []  # [note, (policy, episode, frame) asked, shown at that view yet]
         self._pick_default()
         self._story_defaults()  # policy, episode, frame and patch chosen before any panel draws
         from viser._gui_api import _apply_default_order  # viser 1.1.1 (pinned): the GUI's element order counter
@@ -105,6 +109,7 @@ class ClientViewer:
     def _tab(self, tabs: Any, name: str) -> Any:
         """Tab ``name`` of ``tabs`` as the GUI context; its plots are added when it is first shown."""
         tab = tabs.add_tab(name)
+        self.tab_names.append(name)
         self.plots.building = (name, tab)
         self.pictures.building = name
         return tab
@@ -124,14 +129,99 @@ class ClientViewer:
 
         self.relay = self.gui.add_text(relay.RELAY_LABEL, "", order=1e9)
 
+        self.link_out = self.gui.add_text(links.LINK_LABEL, "", order=1e9 + 1)  # the view's query, for the URL
+
         @self.relay.on_update
         def _(_) -> None:
-            pick = relay.Pick.parse(self.relay.value)
+            text = str(self.relay.value)
+            if text.startswith("url|"):  # the page's query, once on load (links.py)
+                self.on_link(text.split("|", 2)[2] if text.count("|") >= 2 else "")
+                return
+            if text.startswith("key|"):
+                self.on_key(text.split("|")[1])
+                return
+            pick = relay.Pick.parse(text)
             if pick is not None:
                 self.on_pick(pick)
 
         src = relay.script(self.relay._impl.uuid, list(self.pickers))
         self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
+        src = links.script(self.link_out._impl.uuid)
+        self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
+
+    # -- deep links and keys (workbench/viewer/links.py) -----------------------------------------
+
+    def on_link(self, q: str) -> None:
+        """Restore the view a link names (what cannot be restored is named on the status line)."""
+        sess, st = self.session, self.state
+
+        def frames(eid: str) -> int:
+            try:
+                return int(sess.frames(eid))
+            except SessionError:
+                return 0
+
+        r = links.parse(q, policies=sess.policy_names(), episodes=sess.episode_ids(), frames=frames, grid=self.grid,
+                        tabs=self.tab_names, current_policy=st.policy, current_episode=st.episode)
+        if r.asked:
+            if (r.policy and r.policy != st.policy) or (r.episode and r.episode != st.episode):
+                self.switch(policy=r.policy, episode=r.episode if r.episode != st.episode else None)
+            changes: dict[str, Any] = {}
+            if r.frame is not None:
+                changes["frame"] = r.frame
+            if r.patch is not None:
+                grid, hw = self.grid(), self.image_hw(self.state.episode)
+                if grid is not None and hw is not None:
+                    changes.update(patch=r.patch, pixel=defaults.cell_centre(r.patch, grid, hw),
+                                   selection_note="from the link")
+            if r.compare is not None:
+                changes["compare"] = r.compare
+                self.compare.sel.value = r.compare
+            self.update_state(**changes)
+            with self.session.lock:
+                view = (self.state.policy, self.state.episode, self.state.frame)
+            self._link_note = [r.note(), view, False] if r.ignored else []
+            self._label_now()
+            self.request("episode")
+        self.linked = True
+        self.write_link()
+
+    def view_query(self) -> str:
+        with self.session.lock:
+            st = self.state
+            return links.query(policy=st.policy, episode=st.episode, frame=st.frame if st.episode else None,
+                               patch=st.patch, tab=self.plots.current_tab, compare=st.compare)
+
+    def write_link(self) -> None:
+        """The page's URL shows the current view (once the page's own link was read)."""
+        if not self.linked or self.closed:
+            return
+        q = self.view_query()
+        if q != self.link_query:
+            self.link_query = q
+            self.link_out.value = q
+
+    def on_key(self, name: str) -> None:
+        """A key pressed in the page (not in a text field): frame, play/pause, episode, e-stop."""
+        c = self.controls
+        if name in ("left", "right"):
+            if self.state.episode is None:
+                return
+            c.stop_play()
+            n = self.session.frames(self.state.episode)
+            t = int(c.frame.value) + (1 if name == "right" else -1)
+            c.frame.value = int(min(max(t, 0), max(n - 1, 0)))  # the slider callback requests it
+        elif name == "space":
+            c.toggle_play()
+        elif name in ("prev_episode", "next_episode"):
+            eps = self.session.episode_ids()
+            if not eps:
+                return
+            i = eps.index(self.state.episode) if self.state.episode in eps else -1
+            c.stop_play()
+            self.switch(episode=eps[(i + (1 if name == "next_episode" else -1)) % len(eps)])
+        elif name == "estop":
+            self.rollout._command("estop")  # source "viewer", run or no run
 
     def on_pick(self, pick: relay.Pick) -> None:
         if pick.what.startswith("tab:"):  # the browser shows another tab: its plots and pictures are drawn now
@@ -140,6 +230,7 @@ class ClientViewer:
                 return
             self.plots.open_tab(name)
             self.request("tab")  # the render thread draws the pictures that waited for this tab
+            self.write_link()
             return
         if pick.what.startswith("plot:"):
             fn = self.plot_clicks.get(pick.what[5:])
@@ -262,6 +353,7 @@ class ClientViewer:
         with self.session.lock:
             st = ViewState(**vars(self.state))
         self.controls.show_selection(self, st)
+        self.write_link()
 
     def update_state(self, **changes: Any) -> None:
         """Change the view state (under the session lock: callbacks run on viser's thread pool)."""
@@ -394,13 +486,27 @@ class ClientViewer:
             print(f"render {ms:.0f} ms: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(),
                                                                                key=lambda kv: -kv[1])[:8]), flush=True)
         self.ready_frame = st.frame
+        self.write_link()
         if st.playing:
             return  # not "ready": the panels that only draw when stopped have not drawn this frame
+        note = self._link_status(st)
         if st.policy is None:
             self.set_status(f"{st.episode} frame {st.frame}: no policy loaded (load one in the *Data* tab) "
-                            f"· ready t={st.frame}")
+                            f"· ready t={st.frame}{note}")
         else:
-            self.set_status(f"{st.episode} frame {st.frame} · {st.policy} · {ms:.0f} ms · ready t={st.frame}")
+            self.set_status(f"{st.episode} frame {st.frame} · {st.policy} · {ms:.0f} ms · ready t={st.frame}{note}")
+
+    def _link_status(self, st: ViewState) -> str:
+        """The link's note while the view is the one the link opened (gone once the view moves on)."""
+        if not self._link_note:
+            return ""
+        note, view, seen = self._link_note
+        if (st.policy, st.episode, st.frame) == view:
+            self._link_note[2] = True
+            return f"\n\n**{note}**"
+        if seen:
+            self._link_note = []
+        return ""
 
     def _played(self, st: ViewState) -> None:
         """A frame was drawn during playback: the status line shows it and the rate achieved."""

@@ -12,6 +12,7 @@ import threading
 import time
 from typing import TYPE_CHECKING
 
+from . import links
 from .panel import NONE, Panel, options
 
 PLAY, PAUSE = "▶ play", "❚❚ pause"
@@ -40,6 +41,7 @@ class ControlsPanel(Panel):
         self.frame = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
         self.buttons = gui.add_button_group("Playback", list(BUTTONS))
         self.fps = gui.add_number("Play fps", 10.0, min=0.5, max=60.0, step=0.5)
+        self.keys_hint = gui.add_markdown(links.HINT)  # the page's keys (workbench/viewer/links.py)
         self._syncing = False
         self._play_thread: threading.Thread | None = None
 
