@@ -20,7 +20,11 @@ Two more figures of the server's limits:
   ``tests/app/soak_load.py``) for 20 s of warm-up and 40 s (15 s with --quick): the peak resident memory
   over the server with its policies loaded (goal <= the 64 MB budget + 120 MB, docs/app.md "Memory");
 - ``estop_banner_ms_p95``: e-stop latched during a live rollout -> the viewer's banner reaches a
-  client (``bench/estop_banner.py``; 5 latches with --quick, else 10; goal < 200 ms).
+  client (``bench/estop_banner.py``; 5 latches with --quick, else 10; goal < 200 ms);
+- ``deep_link_restore_ms_p50``: a deep link opened -> the status line says ``ready t=<frame>`` of the
+  linked episode and frame: a new client connects and sends the page's query as the browser's script
+  does (``workbench/viewer/links.py``), on frames no client has asked for (the model runs); 3 links
+  with --quick, else 6.
 
     .venv/bin/python bench/app.py [--quick] [--policy DIR] [--episodes DIR]
 """
@@ -81,6 +85,24 @@ async def playback(url: str, fps: float = 10.0, seconds: float = 6.0) -> dict:
     skipped = sum(max(d - 1, 0) for d in steps if d > 0)
     return {"fps_requested": fps, "fps_achieved": round((len(shown) - 1) / span, 2) if span > 0 else 0.0,
             "frames_shown": len(shown), "frames_skipped": skipped, "seconds": round(span, 2)}
+
+
+async def deep_link_ms(url: str, views: list[tuple[str, str, int]]) -> list[float]:
+    """For each ``(policy, episode, frame)``: connect a new client, send the link's query the way the
+    page's script does, and time until the status line says ``ready t=<frame>`` of that episode."""
+    from workbench.viewer import links
+    from workbench.viewer.relay import RELAY_LABEL
+
+    out = []
+    for pol, eid, t in views:
+        t0 = time.monotonic()
+        async with HeadlessViewer(url) as v:
+            await v.set(RELAY_LABEL, f"url|{time.time_ns()}|?" + links.query(policy=pol, episode=eid, frame=t))
+            end = f"ready t={t}"
+            t1 = await v.wait(lambda v: any(c.rstrip().endswith(end) and c.startswith(f"{eid} frame {t} ")
+                                            for c in v.markdown.values()), 180.0)
+        out.append((t1 - t0) * 1e3)
+    return out
 
 
 def pct(x: list[float]) -> dict:
@@ -223,6 +245,10 @@ def main() -> int:
         from estop_banner import measure as banner_latency  # bench/estop_banner.py
 
         banner = banner_latency(url, s.api, 5 if a.quick else 10)
+        ep_l = eps[-1]  # the last episode's last frames: no client has asked for them
+        nl = 3 if a.quick else 6
+        views = [(pname, ep_l["id"], ep_l["frames"] - 1 - 2 * i) for i in range(nl) if ep_l["frames"] - 1 - 2 * i > 16]
+        deep = asyncio.run(deep_link_ms(url, views))
     soak = soak_growth([a.policy], a.episodes, 15.0 if a.quick else 40.0)
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
@@ -236,7 +262,8 @@ def main() -> int:
            "target_memory_growth_mb_chunked_300mb": 16,
            "rss_growth_mb_8_clients": soak["growth_mb"], "soak_8_clients": soak,
            "target_rss_growth_mb_8_clients": 64 + 120,
-           "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200}
+           "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200,
+           "deep_link_restore_ms_p50": pct(deep)["p50_ms"] if deep else None, "deep_link_restore": pct(deep) if deep else None}
     print(json.dumps(out))
     return 0
 
