@@ -79,6 +79,11 @@ def test_open_selects_the_policy_and_episode_and_shows_the_episodes_task(studies
                 await v.wait_markdown("; see the Attention, Swaps and Support tabs", timeout=300)
                 msg = next(c for c in v.markdown.values() if c.startswith("opened **"))
                 eid, pol = re.match(r"opened \*\*(.+?)\*\* with policy \*\*(.+?)\*\* \(recorded again now\)", msg).groups()
+                # a deep link to the opened view (workbench/viewer/links.py): its keys name it
+                from urllib.parse import parse_qs, urlsplit
+
+                q = parse_qs(urlsplit(re.search(r"\[link to this view\]\((.+?)\)$", msg).group(1)).query)
+                assert (q["policy"], q["episode"], q["frame"]) == ([pol], [eid], ["0"])
                 # the dropdowns select what was opened
                 await v.wait(lambda v: v.value("Policy").get("value") == pol and v.value("Episode").get("value") == eid,
                              timeout=60)

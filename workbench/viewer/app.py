@@ -60,6 +60,7 @@ class ClientViewer:
         self.tab_names: list[str] = []
         self.linked = False  # the page's link was read (links.py): from now on the URL follows the view
         self.link_query = ""  # the view's query last written to the page
+        self.page_url = ""  # the page's URL as the browser sent it (the base of view_link)
         self._link_note: list[Any] = []  # [note, (policy, episode, frame) asked, shown at that view yet]
         self._pick_default()
         self._story_defaults()  # policy, episode, frame and patch chosen before any panel draws
@@ -152,7 +153,7 @@ class ClientViewer:
     # -- deep links and keys (workbench/viewer/links.py) -----------------------------------------
 
     def on_link(self, q: str) -> None:
-        """Restore the view a link names (what cannot be restored is named on the status line)."""
+        """Restore the view that the page's URL (or query) ``q`` names (what cannot be restored is named on the status line)."""
         sess, st = self.session, self.state
 
         def frames(eid: str) -> int:
@@ -161,6 +162,7 @@ class ClientViewer:
             except SessionError:
                 return 0
 
+        self.page_url = q if q.startswith(("http://", "https://")) else ""
         r = links.parse(q, policies=sess.policy_names(), episodes=sess.episode_ids(), frames=frames, grid=self.grid,
                         tabs=self.tab_names, current_policy=st.policy, current_episode=st.episode)
         if r.asked:
@@ -185,6 +187,12 @@ class ClientViewer:
             self.request("episode")
         self.linked = True
         self.write_link()
+
+    def view_link(self, **view: Any) -> str:
+        """A deep link to ``view`` (``links.query``'s keys) on this page's viewer URL (the API's viewer URL
+        when the page has not said where it is)."""
+        base = self.page_url or self.app.links().get("viewer", "") or "/"
+        return links.link(base, **view)
 
     def view_query(self) -> str:
         with self.session.lock:

@@ -128,6 +128,9 @@ class PanelContext(Protocol):
     def jump(self, frame: int) -> None:
         """Go to ``frame`` of the current episode."""
 
+    def view_link(self, **view: Any) -> str:
+        """A deep link (``workbench/viewer/links.py``) to ``view`` on this page's viewer URL."""
+
     def popout(self, title: str, items: list[tuple[str, Any]]) -> None:
         """A floating window with ``items`` (label, picture) at twice their size."""
 

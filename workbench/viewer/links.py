@@ -7,7 +7,7 @@ left as it is)::
 
 viser's client builds its websocket URL from the page URL without the query, so the server never
 sees the query by itself. The viewer sends :func:`script` to each browser tab (as it sends the click
-relay): on load it sends the page's query through the relay's hidden input (``url|<nonce>|<query>``),
+relay): on load it sends the page's URL through the relay's hidden input (``url|<nonce>|<url>``),
 the server restores that view (:func:`parse`: unknown names and out-of-range values are ignored and
 named on the status line), and from then on the server writes the view's query into a second hidden
 input which the script copies into the address bar with ``history.replaceState`` (no reload, no
@@ -75,11 +75,11 @@ class Restore:
 def parse(q: str, *, policies: list[str], episodes: list[str], frames: Callable[[str], int],
           grid: Callable[[str | None], tuple[int, int] | None], tabs: list[str],
           current_policy: str | None, current_episode: str | None) -> Restore:
-    """Check the view keys of query ``q`` against what the server has. ``frames(eid)`` is the episode's
+    """Check the view keys of query ``q`` (or of a whole URL) against what the server has. ``frames(eid)`` is the episode's
     frame count, ``grid(policy)`` its patch grid. A key that names nothing known, or a value out of
     range, is left out and named in ``ignored``; the rest is applied."""
     r = Restore()
-    pairs = parse_qsl(q.lstrip("?"), keep_blank_values=True)
+    pairs = parse_qsl(urlsplit(q).query if "?" in q else q, keep_blank_values=True)
     got: dict[str, str] = {}
     for k, v in pairs:
         if k in KEYS:
@@ -166,7 +166,7 @@ _JS = r"""
     }
     if (!sent) {
       if (!w.__wbSend) return;
-      sent = w.__wbSend('url|' + Date.now() + '|' + window.location.search);
+      sent = w.__wbSend('url|' + Date.now() + '|' + window.location.href.split('#')[0]);
       return;
     }
     if (wantTab && tabTries >= 0 && tabTries < 100) {

@@ -138,8 +138,9 @@ class StudiesPanel(Panel):
         self.v.switch(policy=out["policy"], episode=out["episode"])
         how = "recorded again now" if out["rerun"] else "recorded"
         same = "" if out["outcome_matches"] else " (**its outcome differs from the study's record**)"
+        link = self.v.view_link(policy=out["policy"], episode=out["episode"], frame=0)
         self.msg.content = (f"opened **{out['episode']}** with policy **{out['policy']}** ({how}{same}); "
-                            "see the Attention, Swaps and Support tabs")
+                            f"see the Attention, Swaps and Support tabs · [link to this view]({link})")
 
     def update(self, v: "PanelContext", part: str, st: "ViewState") -> None:  # no per-frame drawing
         pass
