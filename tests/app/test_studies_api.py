@@ -33,7 +33,7 @@ def client(study_dir, tmp_path):
     root, _ = study_dir
     session = Session([], [], data_roots=[tmp_path])
     lib = StudyLibrary([root])
-    with TestClient(create_app(session, ApiConfig(version="test", extras={"studies": lib}))) as c:
+    with TestClient(create_app(session, ApiConfig(version="test", viewer_url="http://127.0.0.1:9/", extras={"studies": lib}))) as c:
         c.session = session
         yield c
 
@@ -70,6 +70,11 @@ def test_cell_episodes_and_opening_one(client, study_dir):
     assert out["policy"] in client.session.policy_names()
     assert out["episode"] in client.session.episode_ids()
     assert client.session.episode_entry(out["episode"]).to_dict()["outcome"]["seed"] == 90001
+    from urllib.parse import parse_qs, urlsplit  # a deep link to the opened view (docs/app.md, "Links and keys")
+
+    u = urlsplit(out["link"])
+    assert (u.scheme, u.netloc, u.path) == ("http", "127.0.0.1:9", "/")
+    assert parse_qs(u.query) == {"policy": [out["policy"]], "episode": [out["episode"]], "frame": ["0"]}
     again = client.get(f"/api/studies/tiny/cells/{key}/episodes").json()["episodes"][1]
     assert again["recorded"] is True
     r2 = client.post(f"/api/studies/tiny/cells/{key}/episodes/1/open").json()

@@ -559,3 +559,5 @@ class OpenedEpisodeOut(Out):
     outcome_matches: Optional[bool]
     success: bool
     failure: Optional[str]
+    link: Optional[str] = Field(None, description="a deep link to the opened view in the viewer (docs/app.md, "
+                                              "\"Links and keys\"); null without a viewer")

@@ -78,4 +78,8 @@ def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str
     with session.jobs.job(f"opening an episode of {name}"):  # may record the episode again: a long job
         out = lib.open_episode(session, name, key, index)
     cfg.changed()
+    if cfg.viewer_url and out.get("episode"):
+        from ..viewer.links import link
+
+        out = {**out, "link": link(cfg.viewer_url, policy=out["policy"], episode=out["episode"], frame=0)}
     return ok(out)
