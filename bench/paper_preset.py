@@ -36,7 +36,7 @@ What is measured (prints ONE JSON line):
   processes (``stereopatch.distributed.launch_local``, as ``torchrun`` would start them) and one
   process at the same global batch, dropout off (dropout masks are each process's own);
 - ``stage_ms``: warm batch-1 p50/p95 of the RGB encoder, depth encoder, fusion, wrist and head
-  (``workbench.diagnostics.timing.profile_policy``) on ``--device``, their serial sums and the
+  (``workbench.diagnostics.engine.profile_policy``) on ``--device``, their serial sums and the
   headroom against 33.3 ms (30 Hz); with DP at 4 DDIM steps too unless ``--quick``.
 
 The viewer's server runs its policies on ``--device`` too (``workbench serve --device``). ``--quick`` (fewer frames,
@@ -166,7 +166,7 @@ def stage_figures(ckpt: Path, obs, device: str, reps: int, dp: bool) -> dict:
 
     from stereopatch.checkpoint import load_policy
     from stereopatch.device import describe, resolve_device
-    from workbench.diagnostics.timing import profile_policy
+    from workbench.diagnostics.engine import profile_policy
 
     dev = resolve_device(device)
     pol = load_policy(ckpt, device=dev)

@@ -943,9 +943,10 @@ class Session:
 
     def profile(self, name: str, eid: str | None = None, t: int = 0, *, reps: int = 20, warmup: int = 3,
                 control_hz: float = 30.0) -> list[Any]:
-        """:func:`workbench.diagnostics.timing.profile_policy` on a frame (cached per arguments)."""
-        from workbench.diagnostics.contract import Capability, as_diagnosable, require
-        from workbench.diagnostics.timing import profile_policy
+        """:func:`workbench.diagnostics.engine.profile_policy` on a frame (cached per arguments)."""
+        from workbench.diagnostics.adapter import as_diagnosable
+        from workbench.diagnostics.contract import Capability, require
+        from workbench.diagnostics.engine import profile_policy
 
         if eid is None:
             ids = self.episode_ids()

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from stereopatch.types import Observation
+from workbench.diagnostics.adapter import StereoPatchDiagnosable, as_diagnosable
 from workbench.diagnostics.contract import (BatchedPredictor, Capability, CameraSpec, DiagnosablePolicy,
-                                            MissingCapability, ObservationSpec, StereoPatchDiagnosable, TokenLayout,
-                                            TokenSlot, as_diagnosable)
+                                            MissingCapability, ObservationSpec, TokenLayout, TokenSlot)
 from workbench.diagnostics.engine import (FrameAnalysis, analyze_frame, frame_attention, frame_saliency,
                                           frame_tokens, predict_fn)
 
@@ -163,7 +163,7 @@ def test_policy_without_capabilities_engine(obs):
     with pytest.raises(MissingCapability, match="lacks input saliency"):
         frame_saliency(pol, obs)
     from workbench.diagnostics.probes import run_depth_edit
-    from workbench.diagnostics.timing import profile_policy
+    from workbench.diagnostics.engine import profile_policy
 
     with pytest.raises(MissingCapability, match="^policy 'mean_colour' lacks per-stage latency"):
         profile_policy(pol, obs)

@@ -12,9 +12,12 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``probe_study``: the probes over a dataset (``workbench probe-study``): resumable per-episode units,
   in process or on Ray, aggregate with intervals over frames and episodes, plot
 - ``contract``: the policy contract every diagnostic goes through (``DiagnosablePolicy``, observation spec,
-  token layouts, capabilities; a missing capability is a one-line ``MissingCapability``)
-- ``engine``: the bridge to ``stereopatch.policy.Policy`` (batched predictor, frame tokens, one-pass
-  frame analysis: forward with capture + saliency backward)
+  token layouts, capabilities; a missing capability is a one-line ``MissingCapability``); pure protocol
+- ``stereopatch_paths``: how a ``stereopatch.policy.Policy`` computes (batched predictor, frame tokens,
+  one-pass frame analysis: forward with capture + saliency backward, the per-stage latency profile)
+- ``adapter``: the contract of a StereoPatch Policy (``StereoPatchDiagnosable``, ``as_diagnosable``)
+- ``engine``: the entry points that take any policy (``analyze_frame``, ``frame_attention``,
+  ``frame_saliency``, ``predict_fn``, ``noise_fn``, ``profile_policy``)
 - ``cli``: the ``workbench attention | swap | saliency | support | profile | depth-edit | deletion`` commands
 
 Import the submodules directly; this package imports nothing heavy on its own.

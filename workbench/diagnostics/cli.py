@@ -528,7 +528,7 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
 
     from stereopatch.types import Observation
 
-    from .timing import profile_policy
+    from .engine import profile_policy
 
     if reps < 1:
         raise DiagnosticsInputError(f"--reps must be at least 1, got {reps}")

@@ -8,15 +8,15 @@ A diagnostic that needs a capability the policy lacks calls :func:`require`, whi
 :class:`MissingCapability` with one line ``policy X lacks <capability>: <why>`` (an HTTP 422 in the
 API, a one-line error on the command line) instead of failing somewhere inside.
 
-The bundled StereoPatch policies (``stereopatch.policy.Policy``) get the contract from
-:class:`StereoPatchDiagnosable`; :func:`as_diagnosable` wraps a Policy once (the wrapper is kept
-with the Policy object) and passes an object that already satisfies the protocol through.
+This module is the pure protocol and its data types; it imports nothing of the diagnostics. The
+bundled StereoPatch policies (``stereopatch.policy.Policy``) get the contract from
+``adapter.StereoPatchDiagnosable``; ``adapter.as_diagnosable`` wraps a Policy once (the wrapper is
+kept with the Policy object) and passes an object that already satisfies the protocol through.
 """
 
 from __future__ import annotations
 
 import enum
-import weakref
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
@@ -28,12 +28,8 @@ from workbench.errors import MissingCapability
 if TYPE_CHECKING:
     from stereopatch.types import Observation
 
-    from .engine import FrameAnalysis
-    from .saliency import Saliency
-    from .timing import LatencyBudget
-
 __all__ = ["Capability", "CameraSpec", "ObservationSpec", "TokenSlot", "TokenLayout", "DiagnosablePolicy",
-           "MissingCapability", "StereoPatchDiagnosable", "as_diagnosable", "require", "TOKEN_KINDS"]
+           "MissingCapability", "BatchedPredictor", "require", "TOKEN_KINDS"]
 
 
 class Capability(str, enum.Enum):
@@ -162,8 +158,9 @@ class DiagnosablePolicy(Protocol):
     predictor(steps, hold) batched ``predict(observations, noise) -> (normalised, robot units)``,
                           each ``(B, chunk, A)``; may offer ``swaps(rows, noise)`` (see engine)
     sample_noise(n, seed, steps)  per-observation sampler noise, observation axis first, or None
-    analyze(obs, ...)     one frame: actions, attention (``AttentionBundle`` or None) and saliency
-    saliency(obs, ...)    ``(Saliency, normalised actions (chunk, A))`` of one frame
+    analyze(obs, ...)     one frame: a ``stereopatch_paths.FrameAnalysis`` (actions, attention
+                          (``AttentionBundle`` or None) and saliency)
+    saliency(obs, ...)    ``(saliency.Saliency, normalised actions (chunk, A))`` of one frame
     profile(obs, ...)     per-stage latency budgets (``timing.LatencyBudget`` list)
     """
 
@@ -184,12 +181,12 @@ class DiagnosablePolicy(Protocol):
     def sample_noise(self, n: int, seed: int, steps: int | None = None) -> np.ndarray | None: ...
 
     def analyze(self, obs: "Observation", *, noise: Any = None, seed: int = 0, steps: int | None = None,
-                units: str = "normalized", with_points: bool = True, saliency: bool = True) -> "FrameAnalysis": ...
+                units: str = "normalized", with_points: bool = True, saliency: bool = True) -> Any: ...
 
     def saliency(self, obs: "Observation", *, noise: Any = None, seed: int = 0, steps: int | None = None,
-                 units: str = "normalized") -> "tuple[Saliency, np.ndarray]": ...
+                 units: str = "normalized") -> tuple[Any, np.ndarray]: ...
 
-    def profile(self, obs: "Observation", **kw: Any) -> "list[LatencyBudget]": ...
+    def profile(self, obs: "Observation", **kw: Any) -> list[Any]: ...
 
 
 def require(policy: DiagnosablePolicy, *caps: Capability) -> None:
@@ -198,137 +195,6 @@ def require(policy: DiagnosablePolicy, *caps: Capability) -> None:
     for cap in caps:
         if cap not in have:
             raise MissingCapability(f"policy {policy.name!r} lacks {cap.value}: {policy.lacks(cap)}")
-
-
-_WRAPPED: "weakref.WeakKeyDictionary[Any, StereoPatchDiagnosable]" = weakref.WeakKeyDictionary()
-
-
-def as_diagnosable(policy: Any) -> DiagnosablePolicy:
-    """``policy`` as a :class:`DiagnosablePolicy`: an object satisfying the protocol as it is, a
-    ``stereopatch.policy.Policy`` through its :class:`StereoPatchDiagnosable` (made once per Policy
-    object); anything else is a one-line :class:`MissingCapability`."""
-    if isinstance(policy, DiagnosablePolicy):
-        return policy
-    from stereopatch.policy import Policy
-
-    if isinstance(policy, Policy):
-        d = _WRAPPED.get(policy)
-        if d is None:
-            d = _WRAPPED[policy] = StereoPatchDiagnosable(policy)
-        return d
-    raise MissingCapability(f"policy of type {type(policy).__name__} lacks the diagnostics contract: it is "
-                            "neither a StereoPatch Policy nor a DiagnosablePolicy")
-
-
-class StereoPatchDiagnosable:
-    """The contract of a bundled ``stereopatch.policy.Policy`` (ACT or DP head, any perception variant).
-
-    Memory order (``token_layout``): ACT's encoder memory is ``[latent, O_t]``, DP conditions on
-    ``O_t``; ``O_t`` holds per observation step the perception tokens pooled ``token_pool`` x
-    ``token_pool`` (row-major on the pooled grid, one group per token group: fused ``rgbd``, or
-    ``rgb`` then ``depth`` for late concat), the wrist tokens, then one state token. The captured
-    attention (``attention_layout``) is the fusion's RGB-patch -> depth-patch cross-attention: its
-    keys are the scene camera's depth cells on the perception grid, row-major."""
-
-    scene_camera = "rgb"
-    wrist_camera = "wrist"
-
-    def __init__(self, policy: Any, name: str | None = None):
-        self.policy = policy
-        cfg = policy.cfg
-        self.name = name or str(getattr(cfg, "name", None) or type(policy).__name__)
-
-    # -- description ---------------------------------------------------------------------------
-
-    def _is_fused(self) -> bool:
-        return self.policy.perception.fusion is not None
-
-    def observation_spec(self) -> ObservationSpec:
-        cfg, P = self.policy.cfg, self.policy.perception
-        uses_depth = P.depth_encoder is not None or P.raw is not None
-        H, W = (int(x) for x in cfg.perception.image_size)
-        h, w = (int(x) for x in cfg.wrist.image_size)
-        return ObservationSpec(cameras=(CameraSpec(self.scene_camera, (H, W, 3), has_depth=uses_depth),
-                                        CameraSpec(self.wrist_camera, (h, w, 3))),
-                               state_dim=int(self.policy.state_dim), action_dim=int(self.policy.action_dim),
-                               state_units="robot units of the training episodes",
-                               action_units="robot units of the training episodes", grid=tuple(P.grid))
-
-    def capabilities(self) -> frozenset[Capability]:
-        P = self.policy.perception
-        caps = {Capability.BATCHED, Capability.SALIENCY, Capability.SUPPORT, Capability.LATENCY,
-                Capability.SWAPS_RGB}
-        if self._is_fused():
-            caps.add(Capability.ATTENTION)
-        if P.depth_encoder is not None or P.raw is not None:
-            caps |= {Capability.DEPTH_INPUT, Capability.SWAPS_DEPTH}
-        return frozenset(caps)
-
-    def lacks(self, capability: Capability) -> str:
-        variant = self.policy.perception.variant
-        if capability is Capability.ATTENTION:
-            return f"its perception variant {variant!r} has no cross-attention (only StereoPatch fusion has)"
-        if capability in (Capability.DEPTH_INPUT, Capability.SWAPS_DEPTH):
-            return f"its perception variant {variant!r} reads no depth map"
-        return "not offered by this policy"
-
-    def _streams(self) -> list[str]:
-        P = self.policy.perception
-        if P.token_groups == 2:
-            return ["rgb", "depth"]
-        if P.fusion is not None or P.raw is not None or (P.rgb_encoder is not None and P.depth_encoder is not None):
-            return ["rgbd"]
-        return ["rgb" if P.rgb_encoder is not None else "depth"]
-
-    def token_layout(self) -> TokenLayout:
-        from stereopatch.heads.observation import pooled_grid
-
-        pol = self.policy
-        ob = pol.obs  # the O_t assembly: pooling, wrist tokens, steps
-        pg = tuple(pooled_grid(tuple(pol.perception.grid), ob.pool))
-        streams = self._streams()
-        slots: list[TokenSlot] = []
-        if pol.head_kind == "act":
-            slots.append(TokenSlot("latent"))
-        for step in range(int(ob.n_obs_steps)):
-            for s in streams:
-                slots += TokenLayout.grid_cells(self.scene_camera, pg, s, step)
-            slots += [TokenSlot("wrist", self.wrist_camera, step=step) for _ in range(int(ob.n_wrist))]
-            slots.append(TokenSlot("state", step=step))
-        return TokenLayout(tuple(slots), {(self.scene_camera, s): pg for s in streams})
-
-    def attention_layout(self) -> TokenLayout:
-        grid = tuple(self.policy.perception.grid)
-        return TokenLayout(tuple(TokenLayout.grid_cells(self.scene_camera, grid, "depth")),
-                           {(self.scene_camera, "depth"): grid})
-
-    # -- computation (engine.py holds the StereoPatch paths) ------------------------------------
-
-    def predictor(self, steps: int | None = None, hold: AbstractContextManager | None = None):
-        from .engine import PolicyPredictor
-
-        return PolicyPredictor(self.policy, steps, hold)
-
-    def sample_noise(self, n: int, seed: int, steps: int | None = None) -> np.ndarray | None:
-        from .engine import _noise_np
-
-        return _noise_np(self.policy, n, seed, steps)
-
-    def analyze(self, obs, *, noise=None, seed=0, steps=None, units="normalized", with_points=True, saliency=True):
-        from .engine import stereopatch_analyze
-
-        return stereopatch_analyze(self.policy, obs, noise=noise, seed=seed, steps=steps, units=units,
-                                   with_points=with_points, saliency=saliency)
-
-    def saliency(self, obs, *, noise=None, seed=0, steps=None, units="normalized"):
-        from .engine import stereopatch_saliency
-
-        return stereopatch_saliency(self.policy, obs, noise=noise, seed=seed, steps=steps, units=units)
-
-    def profile(self, obs, **kw):
-        from .timing import stereopatch_profile
-
-        return stereopatch_profile(self.policy, obs, **kw)
 
 
 class BatchedPredictor:

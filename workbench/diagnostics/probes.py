@@ -34,7 +34,7 @@ its orders' curves, and every curve is averaged over frames. ``auc_X = (1/K) sum
 (the area under the step curve per deleted cell). Attention is faithful when ``auc_attention`` is
 well above ``auc_random``. The RGB deletion uses the same rankings on the RGB image.
 
-Both probes run as one batched pass over all (frame, edit) variants (``engine.PolicyPredictor.swaps``:
+Both probes run as one batched pass over all (frame, edit) variants (``stereopatch_paths.PolicyPredictor.swaps``:
 each distinct RGB image, depth map and wrist view is encoded once, the RGB-only fusion work runs
 once per frame); ``loop=True`` is the per-variant reference (one batch-1 prediction each). Noise:
 one sampler draw per frame, shared by all its variants (common random numbers).
@@ -712,7 +712,7 @@ def policy_dims(policy: Any, ep: Any) -> ActionDims:
     """The readout dimensions of ``policy``'s actions (a :class:`~.contract.DiagnosablePolicy` or a
     StereoPatch Policy), named by the episode's manifest (gripper range from its recorded env spec
     when present)."""
-    from .contract import as_diagnosable
+    from .adapter import as_diagnosable
 
     action_dim = as_diagnosable(policy).observation_spec().action_dim
     m = getattr(ep, "manifest", {}) or {}
@@ -786,7 +786,8 @@ def run_depth_edit(policy: Any, episodes: Sequence[Any], *, frames: Sequence[int
     """The depth-edit probe of ``policy`` on ``episodes``. Without ``frames``, the approach frames of
     each episode whose unedited chunk closes the gripper are kept (``per_episode`` of them, spread
     over the approach; all approach frames when no chunk closes), so that ``grasp_z`` is defined."""
-    from .contract import Capability, as_diagnosable, require
+    from .adapter import as_diagnosable
+    from .contract import Capability, require
     from .engine import noise_fn, predict_fn
 
     policy = as_diagnosable(policy)
@@ -836,7 +837,8 @@ def run_deletion(policy: Any, episodes: Sequence[Any], *, frames: Sequence[int] 
     ``(row, col)``); ``fill`` ``table`` (table plane, mean colour) or ``donor`` (``donor``'s images)."""
     from contextlib import nullcontext
 
-    from .contract import Capability, as_diagnosable, require
+    from .adapter import as_diagnosable
+    from .contract import Capability, require
     from .engine import analyze_frame, noise_fn, predict_fn
 
     policy = as_diagnosable(policy)

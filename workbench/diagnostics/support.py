@@ -196,7 +196,8 @@ def compare_support(policies: dict[str, Any], obs: Any, region: Region, *, k: fl
 
     image_hw = (int(obs.rgb.shape[0]), int(obs.rgb.shape[1]))
     out = []
-    from .contract import Capability, as_diagnosable, require
+    from .adapter import as_diagnosable
+    from .contract import Capability, require
 
     for label, pol in policies.items():
         d = as_diagnosable(pol)

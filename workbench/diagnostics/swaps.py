@@ -125,7 +125,7 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
     base use its draw. Inputs that occur more than once among the pairs are evaluated once: a base
     frame shared by several pairs (as automatic pairing produces), and a swapped input identical to its
     base (a frame swapped with itself: its delta is then exactly 0). With a predictor that has a
-    ``swaps`` method (``engine.PolicyPredictor``) the frozen features of each distinct image, and the
+    ``swaps`` method (``stereopatch_paths.PolicyPredictor``) the frozen features of each distinct image, and the
     fusion's single-modality work, are also computed once. Results do not depend on ``chunk_pairs``
     and equal :func:`swap_deltas_loop` up to float rounding.
     """
@@ -137,7 +137,7 @@ def swap_deltas(predict: PredictFn, pairs: Sequence[SwapPair], *, k: int = 10, u
     if not pairs:
         return []
     noise = _pair_noise(noise_fn, pairs, seed)
-    split = getattr(predict, "swaps", None)  # feature-sharing path of engine.PolicyPredictor
+    split = getattr(predict, "swaps", None)  # feature-sharing path of stereopatch_paths.PolicyPredictor
     if split is not None and not getattr(predict, "can_split_features", True):
         split = None
     obs: list[Any] = []

@@ -11,6 +11,10 @@ Stages: ``stereo_depth`` (OpenCV StereoSGBM on the frame's stereo pair through
 ``stereopatch.depth``; skipped for frames without a right image), ``rgb_encoder``,
 ``depth_encoder``, ``fusion`` (projections + fusion or the control), ``head`` (wrist encoder, state
 embedding, observation sequence and the action head; for DP one budget per DDIM step count).
+
+This module holds the generic pieces (timing, budgets, the stereo stage); a policy's profile is
+``engine.profile_policy`` (any policy with the per-stage latency capability), the StereoPatch
+stages ``stereopatch_paths.stereopatch_profile``.
 """
 
 from __future__ import annotations
@@ -146,108 +150,3 @@ def stereo_depth_stage(obs: Any, baseline: float | None = None) -> tuple[Callabl
                       depth_range=None if rng is None else (float(rng[0]), float(rng[1])))
     src = StereoSGBMDepth()
     return (lambda: src.compute(pair)), "stereopatch.depth.StereoSGBMDepth (OpenCV SGBM 3-way, 64 disp, block 5)"
-
-
-# ----------------------------------------------------------------------------------------------
-# a policy's stages
-
-_time_ms = time_ms
-
-
-def profile_policy(policy: Any, obs: Any, **kw: Any) -> list[LatencyBudget]:
-    """Warm batch-1 latency of every stage of ``policy`` (a :class:`~.contract.DiagnosablePolicy`, or
-    a StereoPatch Policy it wraps) on ``obs`` and the budgets: ``policy.profile(obs, **kw)``; a policy
-    without a per-stage profile is a one-line error. The StereoPatch stages: :func:`stereopatch_profile`."""
-    from .contract import Capability, as_diagnosable, require
-
-    d = as_diagnosable(policy)
-    require(d, Capability.LATENCY)
-    return d.profile(obs, **kw)
-
-
-def stereopatch_profile(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 5, control_hz: float = 30.0,
-                        dp_steps: Sequence[int] | None = None, stereo: bool = True,
-                        stereo_baseline: float | None = None, end_to_end: bool = True,
-                        hold: AbstractContextManager | None = None) -> list[LatencyBudget]:
-    """Warm batch-1 latency of every stage of a StereoPatch ``policy`` on observation ``obs`` and the budgets.
-
-    Stages are timed in isolation under ``torch.inference_mode`` through the Policy's public pieces:
-    ``stereo_depth`` (when ``stereo`` and the frame has a right image), ``rgb_encoder`` /
-    ``depth_encoder`` (or ``raw_patches`` for the raw RGB-D control), ``fusion``
-    (``perception_tokens``), ``wrist`` (``wrist_tokens``) and ``head`` (``actions_from_tokens``).
-    ACT gives one budget; DP one per DDIM step count in ``dp_steps`` (default: the configured count
-    and 4, 8, 16), each with ``head_per_step_ms`` in its extras. With ``end_to_end`` each budget's
-    extras also hold the measured ``policy.infer`` p50/p95 (the serial sum is an estimate of it).
-    ``hold`` (e.g. a shared compute lock) is taken around each single call, never for the whole
-    profile (see :func:`time_ms`).
-    For ``n_obs_steps > 1`` the fusion, wrist and head stages run on all steps (as ``infer`` does;
-    earlier steps' frozen features are cached, so the encoders run on one frame).
-    """
-    import torch
-
-    from .engine import frame_tokens
-
-    t, _ = policy.to_tensors(obs)
-    rgb, depth = t["rgb"], t["depth"]
-    P = policy.perception
-    sync = torch.cuda.synchronize if policy.device.type == "cuda" else None
-    gate = hold if hold is not None else nullcontext()
-
-    def time_ms(fn: Callable[[], Any], reps: int, warmup: int) -> list[float]:  # GPU work is asynchronous
-        return _time_ms(fn, reps, warmup, sync, hold)
-
-    samples: dict[str, list[float]] = {}
-    sources: dict[str, str] = {}
-    if stereo:
-        st = stereo_depth_stage(obs, stereo_baseline)
-        if st is not None:
-            fn, sources["stereo_depth"] = st
-            samples["stereo_depth"] = _time_ms(fn, reps, warmup, hold=hold)
-    with gate:
-        ft = frame_tokens(policy, obs, capture=False)
-    T_o = policy.n_obs_steps
-    wrist_img = t["wrist"]
-    if T_o > 1:
-        wrist_img = wrist_img[:, None].expand(1, T_o, *wrist_img.shape[1:]).contiguous()
-    T_full = ft.T_sp if ft.T_past is None else torch.cat([ft.T_past, ft.T_sp[:, None]], 1)
-    W_full = ft.wrist if ft.W_past is None else torch.cat([ft.W_past, ft.wrist[:, None]], 1)
-    with torch.inference_mode():
-        if P.rgb_encoder is not None:
-            samples["rgb_encoder"] = time_ms(lambda: P.rgb_encoder(rgb), reps, warmup)
-            sources["rgb_encoder"] = type(P.rgb_encoder).__name__
-        if P.depth_encoder is not None:
-            samples["depth_encoder"] = time_ms(lambda: P.depth_encoder(depth), reps, warmup)
-            sources["depth_encoder"] = type(P.depth_encoder).__name__
-        if getattr(P, "raw", None) is not None:
-            samples["raw_patches"] = time_ms(lambda: P.raw(rgb, depth), reps, warmup)
-        samples["fusion"] = time_ms(lambda: policy.perception_tokens(ft.feats), reps, warmup)
-        sources["fusion"] = f"perception variant {P.variant}"
-        samples["wrist"] = time_ms(lambda: policy.wrist_tokens(wrist_img), reps, warmup)
-        sources["wrist"] = type(policy.wrist).__name__
-        if policy.head_kind == "act":
-            configs: list[int | None] = [None]
-        else:
-            default = int(policy.cfg.dp.inference_steps)
-            configs = list(dict.fromkeys(dp_steps if dp_steps else [default, 4, 8, 16]))
-        out = []
-        for steps in configs:
-            noise = policy.sample_noise(1, seed=0, steps=steps)
-            head = time_ms(lambda: policy.actions_from_tokens(T_full, W_full, ft.state, noise=noise, steps=steps),
-                           reps, warmup)
-            label = "act" if steps is None else f"dp-ddim{steps}"
-            b = budget(label, {**samples, "head": head}, control_hz,
-                       {**sources, "head": label.upper() if steps is None else f"DP, {steps} DDIM steps"})
-            if steps is not None:
-                b.extras["ddim_steps"] = int(steps)
-                b.extras["head_per_step_ms"] = round(b.stages[-1].p50_ms / steps, 4)
-            if end_to_end:
-                nz = None if noise is None else noise[0]
-                hist = [] if T_o > 1 else None
-                e2e = StageTiming.from_samples(
-                    "infer", time_ms(lambda: policy.infer(obs, noise=nz, steps=steps, history=hist), reps, warmup))
-                b.extras["infer_p50_ms"] = round(e2e.p50_ms, 4)
-                b.extras["infer_p95_ms"] = round(e2e.p95_ms, 4)
-            b.extras["reps"] = int(reps)
-            b.extras["threads"] = int(torch.get_num_threads())
-            out.append(b)
-    return out

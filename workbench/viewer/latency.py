@@ -1,5 +1,5 @@
 """Latency panel: warm batch-1 latency per stage (p50/p95) of the primary policy on the current frame,
-serial sums and headroom against a control-rate budget (``diagnostics.timing.profile_policy``)."""
+serial sums and headroom against a control-rate budget (``diagnostics.engine.profile_policy``)."""
 
 from __future__ import annotations
 
