@@ -145,9 +145,8 @@ class ClientViewer:
             if pick is not None:
                 self.on_pick(pick)
 
-        src = relay.script(self.relay._impl.uuid, list(self.pickers))
-        self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
-        src = links.script(self.link_out._impl.uuid)
+        # one script: the click relay, then the deep links and keys (which send through the relay)
+        src = relay.script(self.relay._impl.uuid, list(self.pickers)) + "\n" + links.script(self.link_out._impl.uuid)
         self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
 
     # -- deep links and keys (workbench/viewer/links.py) -----------------------------------------
