@@ -143,6 +143,15 @@ def test_token_protected_viewer_through_the_proxy(browser, e2e_data, tmp_path):
             pg.wait_for_selector("canvas", timeout=60_000)
             pg.wait_for_function(READY.format(t=0), timeout=120_000)
             pg.screenshot(path=str(tmp_path / "proxied_viewer.png"))
+            # a deep link through the proxy: restored, and the URL keeps viser's websocket key
+            from workbench.viewer.links import link
+
+            pg.goto(link(s.info["viewer"], episode="stack_extract:ep1", frame=2))
+            pg.wait_for_function(READY.format(t=2), timeout=120_000)
+            pg.wait_for_function("() => { const q = new URLSearchParams(location.search); return q.get('frame') === '2'"
+                                 " && q.get('episode') === 'stack_extract:ep1' && q.get('policy') === 'tiny_sp'; }",
+                                 timeout=30_000)
+            assert "websocket=ws://" in pg.url and "/viewer/ws" in pg.url
             assert pg.gate.outside == []
             assert not [e for e in pg.errors if "pageerror" in e]
         finally:
