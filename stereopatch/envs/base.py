@@ -149,3 +149,14 @@ class Env(Protocol):
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]: ...
 
     def close(self) -> None: ...
+
+
+def xyz_gripper_action(action: Any) -> np.ndarray:
+    """``action`` as the tasks' float64 ``(4,)`` vector (target x, y, z in metres, gripper command),
+    refused with a ValueError naming the problem when it has another length or a non-finite value."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.shape[0] != 4:
+        raise ValueError(f"action: expected 4 values (x, y, z, gripper), got {a.shape[0]}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action: non-finite values {a.tolist()}")
+    return a

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco
 from ..types import CameraModel, Observation
-from .base import EnvSpec, StepInfo
+from .base import EnvSpec, StepInfo, xyz_gripper_action
 
 #: robosuite environment and its object of interest (a body name, for task_state) per task name
 TASKS: dict[str, dict[str, Any]] = {
@@ -145,11 +145,7 @@ class RobosuiteEnv:
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
         """Move towards the target xyz and set the gripper (module docstring) for one control step."""
         self._check_open()
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape[0] != 4:
-            raise ValueError(f"action: expected 4 values (x, y, z, gripper), got {a.shape[0]}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action: non-finite values {a.tolist()}")
+        a = xyz_gripper_action(action)
         self._obs_raw, _, _, _ = self._env.step(self.robosuite_action(a))
         self._steps += 1
         success = bool(self._env._check_success())

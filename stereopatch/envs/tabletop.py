@@ -36,7 +36,7 @@ import mujoco  # noqa: E402
 from ..config import PRESETS  # noqa: E402
 from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco  # noqa: E402
 from ..types import CameraModel, Observation  # noqa: E402
-from .base import EnvSpec, StepInfo  # noqa: E402
+from .base import EnvSpec, StepInfo, xyz_gripper_action  # noqa: E402
 
 TABLE_Z = 0.0
 # the observation image size of every named policy preset (compact 160x320, paper 320x640, the
@@ -389,11 +389,7 @@ class TabletopEnv:
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
         """Apply ``action`` (target xyz m + gripper command) for one control period."""
         self._check_open()
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape[0] != 4:
-            raise ValueError(f"action: expected 4 values (x, y, z, gripper), got {a.shape[0]}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action: non-finite values {a.tolist()}")
+        a = xyz_gripper_action(action)
         self._target = np.clip(a[:3], self._ws_low, self._ws_high)
         self._grip_cmd = float(np.clip(a[3], 0.0, 1.0))
         m, d = self.model, self.data
