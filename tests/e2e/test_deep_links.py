@@ -80,6 +80,16 @@ def test_a_link_restores_the_view_the_url_follows_it_and_keys_step_and_estop(pag
         httpx.post(server.api + "/api/rollout/clear_estop", timeout=30)  # the server is shared by the session
     page.wait_for_function(f"() => ({BANNER})() === null", timeout=15_000)
     page.screenshot(path=str(tmp_path / "deep_link.png"))
+
+    # the link to rerun's web viewer (Data tab's export) opens in a new tab
+    page.get_by_role("tab", name="Data", exact=True).click()
+    page.get_by_role("button", name="Export this episode to rerun (.rrd)").click()
+    rr = page.get_by_role("link", name="open in rerun's web viewer")
+    rr.wait_for(timeout=120_000)
+    page.wait_for_function("() => [...document.querySelectorAll('a')].some(a => a.textContent.includes(\"open in rerun's\")"
+                           " && a.target === '_blank' && a.rel === 'noopener')", timeout=15_000)
+    assert "/api/recordings/" in rr.get_attribute("href") and rr.get_attribute("href").split("?")[0].endswith("/viewer")
+    _wait_query(page, tab="Data")
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
 
