@@ -67,8 +67,15 @@ def test_a_link_restores_the_view_the_url_follows_it_and_keys_step_and_estop(pag
     assert _query(page)["episode"] == "stack_extract:ep1" and _query(page)["frame"] == "3"
     assert "ready t=3" in page.inner_text("body")
 
-    # e latches the e-stop, named "viewer"
+    # ] opens the next episode at its frame 0; [ goes back
     page.locator("body").click(position={"x": 5, "y": 5})
+    page.keyboard.press("]")
+    _wait_query(page, episode="stack_extract:ep2", frame=0)
+    page.wait_for_function("() => document.body.innerText.includes('stack_extract:ep2 frame 0 ·')", timeout=60_000)
+    page.keyboard.press("[")
+    _wait_query(page, episode="stack_extract:ep1", frame=0)
+
+    # e latches the e-stop, named "viewer"
     try:
         page.keyboard.press("e")
         page.wait_for_function(f"() => ({BANNER})() !== null", timeout=15_000)
