@@ -1,11 +1,11 @@
-"""Deep links (workbench/viewer/links.py): the query a view writes is the one a link restores, the
+"""Deep links (workbench/deeplinks.py): the query a view writes is the one a link restores, the
 viewer's own query keys are kept, and every bad key is named with its reason."""
 
 from __future__ import annotations
 
 from urllib.parse import parse_qs, urlsplit
 
-from workbench.viewer import links
+from workbench import deeplinks as links
 
 POLICIES, EPISODES, TABS = ["sp", "sp g2"], ["stack_extract:ep0", "stack_extract:ep1"], ["Images", "Attention"]
 

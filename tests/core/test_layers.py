@@ -48,7 +48,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("library studies", ["stereopatch.study"], False),
     # the workbench: shared helpers with no UI and no model state
     ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
-                               "workbench.netutil", "workbench.access", "workbench.compute"], False),
+                               "workbench.netutil", "workbench.access", "workbench.compute", "workbench.deeplinks"], False),
     # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
                            "workbench.rerun_web", "workbench.studies"], True),

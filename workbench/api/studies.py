@@ -79,7 +79,7 @@ def open_episode(session: SessionDep, cfg: ConfigDep, name: str = Name, key: str
         out = lib.open_episode(session, name, key, index)
     cfg.changed()
     if cfg.viewer_url and out.get("episode"):
-        from ..viewer.links import link
+        from ..deeplinks import link
 
         out = {**out, "link": link(cfg.viewer_url, policy=out["policy"], episode=out["episode"], frame=0)}
     return ok(out)
