@@ -13,6 +13,7 @@ import pytest
 from test_browser import READY
 from test_estop_viewer import BANNER
 
+from workbench.viewer.controls import PAUSE, PLAY
 from workbench.viewer.links import link
 
 pytestmark = pytest.mark.e2e
@@ -74,6 +75,14 @@ def test_a_link_restores_the_view_the_url_follows_it_and_keys_step_and_estop(pag
     page.wait_for_function("() => document.body.innerText.includes('stack_extract:ep2 frame 0 ·')", timeout=60_000)
     page.keyboard.press("[")
     _wait_query(page, episode="stack_extract:ep1", frame=0)
+    # space plays and pauses
+    page.keyboard.press(" ")
+    page.wait_for_function("() => document.body.innerText.includes('playing t=')", timeout=60_000)
+    page.get_by_role("button", name=PAUSE, exact=True).wait_for(timeout=15_000)  # the play button reads pause
+    page.keyboard.press(" ")
+    page.wait_for_function("() => /ready t=\\d/.test(document.body.innerText) && "
+                           "!document.body.innerText.includes('playing t=')", timeout=60_000)
+    page.get_by_role("button", name=PLAY, exact=True).wait_for(timeout=15_000)
 
     # e latches the e-stop, named "viewer"
     try:
