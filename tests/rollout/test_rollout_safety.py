@@ -139,7 +139,8 @@ def test_estop_is_one_state_machine_with_source_reason_and_time():
     e.trigger("api", "second press")  # latched already: the first source, reason and time stay
     st = e.state()
     assert st["state"] == "latched" and st["source"] == "viewer" and st["reason"] == "the cup tipped over"
-    assert before <= st["latched_at_ms"] <= time.time() * 1e3 and st["count"] == 1
+    # latched_at_ms is rounded to 0.1 ms, so it may fall up to 0.05 ms either side of the clock readings
+    assert before - 0.05 <= st["latched_at_ms"] <= time.time() * 1e3 + 0.05 and st["count"] == 1
     hhmmss = time.strftime("%H:%M:%S", time.localtime(st["latched_at_ms"] / 1e3))
     assert st["text"] == f"E-STOP LATCHED (viewer) at {hhmmss}: the cup tipped over"
     assert e.clear("cli") is True
