@@ -97,24 +97,23 @@ def scrub_paths(text: str, bases: dict[str | os.PathLike, str] | None = None) ->
 CAMPAIGN_PATHS = ("policy", "record")  # the header's paths (``policy`` may also be ``expert``)
 
 
-def campaign_for_file(campaign: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
-    """A campaign header as ``file`` stores it: its paths relative to ``file``."""
+def _map_campaign_paths(campaign: dict[str, Any], fn: Any) -> dict[str, Any]:
     out = dict(campaign)
     for k in CAMPAIGN_PATHS:
         v = out.get(k)
         if isinstance(v, str) and v and not (k == "policy" and v == "expert"):
-            out[k] = relative_path(v, file)
+            out[k] = fn(v)
     return out
+
+
+def campaign_for_file(campaign: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
+    """A campaign header as ``file`` stores it: its paths relative to ``file``."""
+    return _map_campaign_paths(campaign, lambda v: relative_path(v, file))
 
 
 def campaign_from_file(campaign: dict[str, Any], file: str | os.PathLike) -> dict[str, Any]:
     """A campaign header read from ``file``: its paths absolute again (``resolve_path``)."""
-    out = dict(campaign)
-    for k in CAMPAIGN_PATHS:
-        v = out.get(k)
-        if isinstance(v, str) and v and not (k == "policy" and v == "expert"):
-            out[k] = resolve_path(v, file)
-    return out
+    return _map_campaign_paths(campaign, lambda v: resolve_path(v, file))
 
 
 class ResultsFileError(ValueError):
