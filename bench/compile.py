@@ -6,7 +6,7 @@
   batch 1 (``Policy.perception_tokens``);
 - ``inference``: batch-1 tokens -> actions, the part of ``Policy.infer`` after the frozen encoders
   (perception tokens, wrist tokens, head; ``actions_from_tokens``);
-- ``train_step``: ``stereopatch.train.train`` with ``compile=True`` against ``compile=False`` (its
+- ``train_step``: ``stereopatch.training.train.train`` with ``compile=True`` against ``compile=False`` (its
   ``--compile`` flag): steps/s over the steps after the first (the first one compiles), cached
   features, on the bundled ``stack_extract`` episodes.
 
@@ -71,10 +71,10 @@ def main() -> int:
     a = ap.parse_args()
     import torch
 
-    from stereopatch.config import get_preset
-    from stereopatch.device import DeviceError, resolve_device, sync
-    from stereopatch.policy import build_policy
-    from stereopatch.train import TrainConfig, train
+    from stereopatch.core.config import get_preset
+    from stereopatch.core.device import DeviceError, resolve_device, sync
+    from stereopatch.model.policy import build_policy
+    from stereopatch.training.train import TrainConfig, train
 
     try:
         dev = resolve_device(a.device)

@@ -58,9 +58,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stereopatch.config import get_preset  # noqa: E402
-from stereopatch.policy import build_policy  # noqa: E402
-from stereopatch.types import CameraModel, Observation  # noqa: E402
+from stereopatch.core.config import get_preset  # noqa: E402
+from stereopatch.model.policy import build_policy  # noqa: E402
+from stereopatch.core.types import CameraModel, Observation  # noqa: E402
 from workbench.diagnostics.engine import analyze_frame, noise_fn, predict_fn  # noqa: E402
 from workbench.diagnostics.swaps import SwapPair, swap_deltas, swap_deltas_loop  # noqa: E402
 
@@ -198,7 +198,7 @@ def main() -> None:
     reps = 15 if args.quick else 40
 
     if args.policy:
-        from stereopatch.checkpoint import load_policy
+        from stereopatch.checkpoint.store import load_policy
 
         policy = load_policy(args.policy)
         untrained = False

@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from stereopatch.config import get_preset
-from stereopatch.perception import Perception
+from stereopatch.core.config import get_preset
+from stereopatch.model.perception import Perception
 
 
 def _p(xs, q):
@@ -25,7 +25,7 @@ def _p(xs, q):
 
 
 def _timeit(fn, reps, warmup=2, dev=None):
-    from stereopatch.device import sync
+    from stereopatch.core.device import sync
 
     for _ in range(warmup):
         fn()
@@ -49,7 +49,7 @@ def main() -> None:
     ap.add_argument("--defm", default=None, help="paper preset: local DeFM .pth file")
     ap.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:N or mps (encoders in bf16 autocast on CUDA)")
     args = ap.parse_args()
-    from stereopatch.device import describe, resolve_device
+    from stereopatch.core.device import describe, resolve_device
 
     dev = resolve_device(args.device)
     reps = 10 if args.quick else 50

@@ -62,7 +62,7 @@ def onnx_figures(tmp: Path, repeats: int) -> dict:
     import torch
 
     from stereo_toys import CostVolumeStereo, export_onnx
-    from stereopatch.depth import OnnxStereoDepth
+    from stereopatch.data.depth import OnnxStereoDepth
     from stereopatch.envs import make_env
 
     torch.set_num_threads(1)

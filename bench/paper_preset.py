@@ -23,17 +23,17 @@ What is measured (prints ONE JSON line):
   predicted chunk, attention on the cloud) and the status line; the pictures of the hidden tabs
   (Attention maps, Saliency, Support, Compare) are drawn when their tab is shown, and the saliency
   backward runs only when a panel that shows saliency is drawn (``workbench/viewer/panel.py``);
-- ``features_pass_s``: ``stereopatch features`` (``stereopatch.features.precompute``) over the second
+- ``features_pass_s``: ``stereopatch features`` (``stereopatch.training.features.precompute``) over the second
   episode, on ``--device``: the one pass;
 - ``cached_frame_change_ms_p50`` / ``_p95``: the same server and client on the second episode after
   that pass, again frames the viewer has not shown (its per-frame analysis cache holds none of
   them): the frozen features come from the disk cache, so only the trainable part runs. Goal: p95 <
   300 ms (``meets_300ms_p95``); ``cache_speedup`` = uncached p50 / cached p50;
-- ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.train.train`` at the paper preset with
+- ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.training.train.train`` at the paper preset with
   the frozen features from the cache / computed on the fly (same seed and batches;
   ``train_batch_size`` samples per step; the cache's one-off fill is outside both);
 - ``ddp2_vs_single_max_loss_diff``: max |loss difference| over the logged steps between two gloo
-  processes (``stereopatch.distributed.launch_local``, as ``torchrun`` would start them) and one
+  processes (``stereopatch.core.distributed.launch_local``, as ``torchrun`` would start them) and one
   process at the same global batch, dropout off (dropout masks are each process's own);
 - ``stage_ms``: warm batch-1 p50/p95 of the RGB encoder, depth encoder, fusion, wrist and head
   (``workbench.diagnostics.engine.profile_policy``) on ``--device``, their serial sums and the
@@ -120,7 +120,7 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
 
 def train_figures(cfg, data: list[str], tmp: Path, cache: Path, steps: int, steps_uncached: int, batch: int,
                   device: str, fill) -> dict:
-    from stereopatch.train import TrainConfig, train
+    from stereopatch.training.train import TrainConfig, train
 
     tc = TrainConfig(steps=steps, batch_size=batch, log_every=steps, val_every=10**9, ckpt_every=10**9,
                      val_fraction=0.0, warmup=2)
@@ -138,8 +138,8 @@ def train_figures(cfg, data: list[str], tmp: Path, cache: Path, steps: int, step
 
 def ddp_figures(cfg, data: str, tmp: Path, cache: Path, steps: int, batch: int) -> dict:
     """Two gloo processes against one at the same global batch (CPU, dropout off)."""
-    from stereopatch.config import to_dict
-    from stereopatch.distributed import launch_local
+    from stereopatch.core.config import to_dict
+    from stereopatch.core.distributed import launch_local
 
     cfg0 = dataclasses.replace(cfg, act=dataclasses.replace(cfg.act, dropout=0.0))
     cj = tmp / "ddp_config.json"
@@ -164,8 +164,8 @@ def ddp_figures(cfg, data: str, tmp: Path, cache: Path, steps: int, batch: int) 
 def stage_figures(ckpt: Path, obs, device: str, reps: int, dp: bool) -> dict:
     import torch
 
-    from stereopatch.checkpoint import load_policy
-    from stereopatch.device import describe, resolve_device
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.core.device import describe, resolve_device
     from workbench.diagnostics.engine import profile_policy
 
     dev = resolve_device(device)
@@ -173,8 +173,8 @@ def stage_figures(ckpt: Path, obs, device: str, reps: int, dp: bool) -> dict:
     out: dict = {"device": describe(dev)}
     budgets = profile_policy(pol, obs, reps=reps, warmup=1, control_hz=30.0, stereo=False, end_to_end=False)
     if dp:
-        from stereopatch.config import with_head
-        from stereopatch.policy import build_policy
+        from stereopatch.core.config import with_head
+        from stereopatch.model.policy import build_policy
 
         pd = build_policy(with_head(pol.cfg, "dp"), seed=0).to(dev).eval()
         budgets += profile_policy(pd, obs, reps=reps, warmup=1, control_hz=30.0, stereo=False, dp_steps=[4],
@@ -206,13 +206,13 @@ def main() -> int:
     a = ap.parse_args()
     import torch
 
-    from stereopatch.checkpoint import load_policy, save_policy
-    from stereopatch.config import get_preset
+    from stereopatch.checkpoint.store import load_policy, save_policy
+    from stereopatch.core.config import get_preset
     from stereopatch.data.store import open_episode
-    from stereopatch.device import DeviceError, resolve_device
+    from stereopatch.core.device import DeviceError, resolve_device
     from stereopatch.encoders.testing import paper_perception_with
-    from stereopatch.features import precompute
-    from stereopatch.policy import build_policy
+    from stereopatch.training.features import precompute
+    from stereopatch.model.policy import build_policy
 
     try:
         dev = resolve_device(a.device)
@@ -231,7 +231,7 @@ def main() -> int:
         tmp = Path(tmp_s)
         cfg = dataclasses.replace(get_preset("paper"), head="act")
         if a.smoke:
-            from stereopatch.config import ACTConfig
+            from stereopatch.core.config import ACTConfig
             from stereopatch.encoders.testing import tiny_paper_perception
 
             per, random_w = tiny_paper_perception(tmp / "weights"), True

@@ -28,10 +28,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stereopatch.checkpoint import load_policy, save_policy  # noqa: E402
-from stereopatch.config import get_preset  # noqa: E402
-from stereopatch.policy import build_policy  # noqa: E402
-from stereopatch.types import CameraModel, Observation  # noqa: E402
+from stereopatch.checkpoint.store import load_policy, save_policy  # noqa: E402
+from stereopatch.core.config import get_preset  # noqa: E402
+from stereopatch.model.policy import build_policy  # noqa: E402
+from stereopatch.core.types import CameraModel, Observation  # noqa: E402
 
 STAGES = ("rgb_encoder", "depth_encoder", "fusion", "wrist", "head", "total")
 
@@ -89,7 +89,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=None, help="every repetition count set to N (e.g. 1 for a smoke run)")
     ap.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:N or mps (encoders in bf16 autocast on CUDA)")
     args = ap.parse_args()
-    from stereopatch.device import describe, resolve_device
+    from stereopatch.core.device import describe, resolve_device
 
     dev = resolve_device(args.device)
     if args.threads:

@@ -11,12 +11,12 @@ Prints ONE JSON line:
   backbone (same input, same threads), for comparison;
 - ``onnx_vs_torch_max_abs``: max |torch tokens - ONNX backbone tokens| over two real frames (one per
   bundled task) at the preset's input size (the test suite asserts <= 1e-4);
-- ``cached_train_steps_per_s``: ``stereopatch.train.train`` at the preset (ACT head, untrained at
+- ``cached_train_steps_per_s``: ``stereopatch.training.train.train`` at the preset (ACT head, untrained at
   the start: a fresh policy) with the frozen features read from the feature cache, which is filled
   first by a one-step run outside the timing (``cache_fill_s``); on the first frames of two bundled
   ``stack_extract`` episodes, ``train_batch_size`` samples per step;
 - ``eval_steps_per_s``: closed-loop control steps per second in the ``stack_extract`` simulator
-  (``stereopatch.evaluate``'s loop: render, policy with temporal ensembling, physics) with the
+  (``stereopatch.evaluation.evaluate``'s loop: render, policy with temporal ensembling, physics) with the
   policy that training run saved (a few steps trained: effectively untrained, so the figure is the
   cost of the loop, not a success rate); the first step (warm-up) is outside the timing.
 
@@ -101,7 +101,7 @@ def encoder_figures(per, threads: int, reps: int) -> dict:
 def train_figures(cfg, data: str, tmp: Path, steps: int, batch: int) -> tuple[dict, Path]:
     import dataclasses
 
-    from stereopatch.train import TrainConfig, train
+    from stereopatch.training.train import TrainConfig, train
 
     tc = TrainConfig(steps=steps, batch_size=batch, log_every=steps, val_every=10**9, ckpt_every=10**9,
                      val_fraction=0.0, warmup=2)
@@ -116,8 +116,8 @@ def train_figures(cfg, data: str, tmp: Path, steps: int, batch: int) -> tuple[di
 
 
 def eval_figures(ckpt: Path, steps: int) -> dict:
-    from stereopatch.controllers import PolicyController
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.evaluation.controllers import PolicyController
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.envs import make_env
 
     env = make_env("stack_extract")
@@ -153,7 +153,7 @@ def main() -> int:
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
     import torch
 
-    from stereopatch.config import get_preset
+    from stereopatch.core.config import get_preset
 
     torch.set_num_threads(a.threads)
     cfg = get_preset(a.preset, head="act")

@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stereopatch.pointcloud import depth_to_points  # noqa: E402
+from stereopatch.data.pointcloud import depth_to_points  # noqa: E402
 from workbench.rollout.controllers import AsyncPolicyController, PolicyController  # noqa: E402
 from workbench.rollout.drivers import make_sim_env  # noqa: E402
 from workbench.rollout.recorder import RolloutRecorder  # noqa: E402
@@ -40,9 +40,9 @@ from workbench.rollout.runner import RunConfig, Runner  # noqa: E402
 
 
 def compact_policy():
-    from stereopatch.config import get_preset
-    from stereopatch.normalize import NormStats
-    from stereopatch.policy import build_policy
+    from stereopatch.core.config import get_preset
+    from stereopatch.core.normalize import NormStats
+    from stereopatch.model.policy import build_policy
 
     rng = np.random.default_rng(0)
     lo, hi = np.array([-0.1, -0.1, 0.05, 0.0]), np.array([0.1, 0.1, 0.2, 1.0])

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from stereopatch.depth import StereoSGBMDepth
+from stereopatch.data.depth import StereoSGBMDepth
 from stereopatch.envs import make_env, make_expert
 from stereopatch.envs.experts import run_expert_episode
 from stereopatch.envs.tabletop import TABLE_Z
-from stereopatch.geometry import backproject
+from stereopatch.core.geometry import backproject
 
 
 def steps_per_s(image_size: tuple[int, int], steps: int, render: bool = True) -> float:

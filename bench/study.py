@@ -69,7 +69,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer steps and episodes")
     a = ap.parse_args()
-    from stereopatch.raynet import LocalCluster
+    from stereopatch.core.raynet import LocalCluster
     from stereopatch.study.runner import run_study
     from stereopatch.study.spec import load_spec
 

@@ -31,10 +31,10 @@ def main() -> None:
     ap.add_argument("--preset", default="compact", choices=["compact", "paper"])
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from stereopatch.config import get_preset
+    from stereopatch.core.config import get_preset
     from stereopatch.envs.collect import collect_episodes
-    from stereopatch.evaluate import evaluate
-    from stereopatch.train import TrainConfig, train
+    from stereopatch.evaluation.evaluate import evaluate
+    from stereopatch.training.train import TrainConfig, train
 
     paper = a.preset == "paper"
     steps = (2 if a.quick else 4) if paper else (10 if a.quick else 40)

@@ -26,12 +26,12 @@ figures, and the limit each should keep (the table's last column):
   not counted). None.
 - ``long_files``: files of more than 700 lines. None.
 - ``json_converters``: the functions that turn values JSON cannot hold into ones it can. Counted:
-  ``stereopatch/jsonsafe.py`` as one (its ``jsonable``, the converter every JSON writer should use);
+  ``stereopatch/core/jsonsafe.py`` as one (its ``jsonable``, the converter every JSON writer should use);
   outside that file, (a) every function defined with a name that is ``jsonable``, ``jsonify`` or
   ``json_default`` or ends in ``_jsonable``, ``_jsonify`` or ``_json_default``; (b) every value passed
   as ``default=`` or ``cls=`` to ``json.dump`` / ``json.dumps`` (the json module under any name, or
   ``dump`` / ``dumps`` imported from it), ``default=str`` included, except a function of
-  ``stereopatch.jsonsafe``. A name counts once per file (``default=_json_default`` and the
+  ``stereopatch.core.jsonsafe``. A name counts once per file (``default=_json_default`` and the
   ``def _json_default`` of the same file are one converter; ``default=str`` twice in a file is one);
   every lambda or call counts on its own. Exactly 1.
 - ``swallowed_exceptions``: ``except Exception`` / ``except BaseException`` / bare ``except``
@@ -57,7 +57,7 @@ BEGIN, END = "<!-- code_metrics:begin -->", "<!-- code_metrics:end -->"
 REGENERATE = ".venv/bin/python scripts/code_metrics.py --write-docs"
 LIMITS = {"stereopatch_modules": 10, "upward_imports": 0, "import_circles": 0, "long_function_lines": 120,
           "long_file_lines": 700, "json_converters": 1}
-JSONSAFE = "stereopatch/jsonsafe.py"
+JSONSAFE = "stereopatch/core/jsonsafe.py"
 CONVERTER_NAME = re.compile(r"(^|_)(jsonable|jsonify|json_default)$")
 
 

@@ -139,7 +139,7 @@ out = sys.argv[1]
 rc = main(["train", *sys.argv[2:], "--out", out])
 if rc:
     sys.exit(rc)
-from stereopatch.checkpoint import load_policy
+from stereopatch.checkpoint.store import load_policy
 log = [json.loads(x) for x in pathlib.Path(out, "train_log.jsonl").read_text().splitlines() if x.strip()]
 p = load_policy(out, device=sys.argv[sys.argv.index("--device") + 1])
 prec = {b: e.precision_used() for b, e in (("rgb", p.perception.rgb_encoder), ("depth", p.perception.depth_encoder)) if e is not None}

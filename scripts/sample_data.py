@@ -137,7 +137,7 @@ def stage_policies(only: str | None) -> None:
             prev = [0] + [r["step"] for r in log]
             wall = sum((r["step"] - p) / max(r["steps_per_s"], 1e-9) for r, p in zip(log, prev))
             _record(f"train/{name}", wall, steps=steps, note="from train_log.jsonl")
-        from stereopatch.checkpoint import load_policy, save_policy
+        from stereopatch.checkpoint.store import load_policy, save_policy
 
         # inference-only weights (DP: the EMA copy) keep the bundled policies small
         save_policy(load_policy(run), dst, training_state=False)
@@ -145,7 +145,7 @@ def stage_policies(only: str | None) -> None:
             if (run / f).exists():
                 shutil.copy2(run / f, dst / f)
         if (dst / "run.json").exists():  # it names its data relative to itself: rebase them to the copy
-            from stereopatch.eval_results import relative_path, resolve_path
+            from stereopatch.evaluation.results import relative_path, resolve_path
 
             r = json.loads((dst / "run.json").read_text())
             r["data"] = [relative_path(resolve_path(d, run / "run.json"), dst / "run.json") for d in r.get("data", [])]

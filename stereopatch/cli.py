@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import sys
 
-from .cliutil import Command, Table, dispatch
+from stereopatch.core.cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
     "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
     "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
-    "train": Command("stereopatch.train_cli:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
-    "eval": Command("stereopatch.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
-    "features": Command("stereopatch.features:features_cli",
+    "train": Command("stereopatch.training.cli:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
+    "eval": Command("stereopatch.evaluation.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
+    "features": Command("stereopatch.training.features:features_cli",
                         "precompute a policy's frozen encoder features for episodes (shared feature cache)"),
-    "task-check": Command("stereopatch.taskcheck:task_check", "linear probes: is a task height-ambiguous in RGB and not in depth?"),
+    "task-check": Command("stereopatch.training.taskcheck:task_check", "linear probes: is a task height-ambiguous in RGB and not in depth?"),
     "episodes": {
         "info": Command("stereopatch.data.cli:episodes_info", "list stored episodes: frames, cameras, outcome, complete"),
     },
@@ -26,7 +26,7 @@ COMMANDS: Table = {
         "positions": Command("stereopatch.study.cli:positions", "replay a cell's episodes: where the gripper closes vs object and nearest anchor"),
     },
     "checkpoint": {
-        "info": Command("stereopatch.checkpoint_cli:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
+        "info": Command("stereopatch.checkpoint.cli:info", "summarise a policy checkpoint: config, parameters, encoders, stats"),
     },
 }
 
@@ -41,7 +41,7 @@ def presets(name: str | None = None, head: str | None = None) -> int:
     """
     import json
 
-    from .config import PRESETS, get_preset, to_dict
+    from stereopatch.core.config import PRESETS, get_preset, to_dict
 
     names = [name] if name else list(PRESETS)
     out = {n: to_dict(get_preset(n, head=head)) for n in names}

@@ -41,7 +41,7 @@ import numpy as np
 def object_box(ep, xy) -> list[float]:
     from stereopatch.envs.tabletop import TABLE_Z
     from stereopatch.envs.tasks import PickPlaceEnv
-    from stereopatch.geometry import project
+    from stereopatch.core.geometry import project
 
     h = PickPlaceEnv.HALF
     corners = np.array([[xy[0] + sx * h, xy[1] + sy * h, TABLE_Z + z] for sx in (-1, 1) for sy in (-1, 1)
@@ -53,7 +53,7 @@ def object_box(ep, xy) -> list[float]:
 def bias_tables(policy: str) -> list[dict]:
     """Per fusion block: the range (max - min, in logits) of the learned row and column offset tables
     and their value at offset 0 (zeros at initialisation)."""
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     out = []
     for b, blk in enumerate(load_policy(policy).perception.fusion.blocks):
@@ -94,7 +94,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from stereopatch.data.episode import open_episode
-    from stereopatch.evaluate import Campaign, EpisodeRunner, episode_options
+    from stereopatch.evaluation.evaluate import Campaign, EpisodeRunner, episode_options
     from stereopatch.study import cells as C
     from stereopatch.study.report import read_episodes, split_of
     from stereopatch.study.status import load_cells

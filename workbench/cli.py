@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from stereopatch.cliutil import Command, Table, dispatch
+from stereopatch.core.cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
     "serve": Command("workbench.server:serve",

@@ -46,9 +46,9 @@ def demo(task: str = "stack_extract", seed: int = 0, row: int = 5, col: int = 10
     """
     import torch
 
-    from stereopatch.config import compact_perception
-    from stereopatch.geometry import cell_index
-    from stereopatch.perception import Perception
+    from stereopatch.core.config import compact_perception
+    from stereopatch.core.geometry import cell_index
+    from stereopatch.model.perception import Perception
 
     torch.manual_seed(seed)
     perception = Perception(compact_perception("stereopatch"))

@@ -7,7 +7,7 @@ the HTTP status the API answers with (``status``); the viewer shows the message,
 tools print it. Anything else that escapes is a bug, not a user error.
 
 Damaged or invalid *data* (a checkpoint, an episode) is reported by the model library as a
-``stereopatch.validation.DataError`` whose ``kind`` says what went wrong; :func:`from_data_error`
+``stereopatch.core.validation.DataError`` whose ``kind`` says what went wrong; :func:`from_data_error`
 is the one place that turns it into a SessionError: ``invalid`` -> :class:`InvalidData` (422),
 ``missing`` -> :class:`NotFound` (404), ``not_allowed`` -> :class:`PathNotAllowed` (403).
 """

@@ -5,7 +5,7 @@ for the same frames again and again. :class:`SessionFeatures` gives every policy
 one shared ``FeatureMemo`` (``stereopatch.encoders.memo``: each distinct image goes through a
 frozen encoder at most once; policies with the same encoder weights share entries) and, before a
 frame is analysed, reads that frame's stored features from the feature cache that ``stereopatch
-features`` or training filled (``stereopatch.features.CachedFeatures``: verified reads, never a
+features`` or training filled (``stereopatch.training.features.CachedFeatures``: verified reads, never a
 computation, never a write). Latency profiles run with the memo suspended: they time the real
 encoders.
 
@@ -36,7 +36,7 @@ class SessionFeatures:
     def attach(self, policy: Any) -> None:
         """Attach the shared memo (and, unless the disk cache is off, a cache reader) to ``policy``."""
         from stereopatch.encoders.memo import attach_memo
-        from stereopatch.features import CachedFeatures
+        from stereopatch.training.features import CachedFeatures
 
         if self.cache_dir is False:
             attach_memo(policy.perception, self.memo)

@@ -31,7 +31,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from stereopatch.pointcloud import observation_points
+from stereopatch.data.pointcloud import observation_points
 
 from . import imaging
 from .episodes import xyz_dims

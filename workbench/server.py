@@ -262,7 +262,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         return 2
     limit_malloc_arenas()  # before torch and any thread start
     # the device last: resolving it imports torch (seconds), the refusals above answer at once
-    from stereopatch.device import DeviceError, resolve_device
+    from stereopatch.core.device import DeviceError, resolve_device
 
     try:
         dev = resolve_device(device)
@@ -310,7 +310,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     pols = list(policy) if policy else [str(p) for p in default_policy_dirs()]
     eps = list(episodes) if episodes else [str(p) for p in default_episode_dirs()]
     if depth_source != "rendered":  # fail now, not at the first rollout
-        from stereopatch.depth import make_depth_source
+        from stereopatch.data.depth import make_depth_source
 
         try:
             make_depth_source(depth_source)

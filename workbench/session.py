@@ -43,7 +43,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from stereopatch.validation import DataError, expand_user
+from stereopatch.core.validation import DataError, expand_user
 
 from .compute import FairLock, JobGate
 from .episodes import NamedEpisode, check_frame
@@ -464,7 +464,7 @@ class Session:
         """Register a checkpoint folder (``checkpoint.describe`` validates it and reads its config; no
         weights are loaded); returns its name. ``confine``: the path must lie inside the data roots.
         A checkpoint that would not load raises InvalidData (422) with describe's reason."""
-        from stereopatch.checkpoint import describe
+        from stereopatch.checkpoint.store import describe
 
         p = self.resolve(path) if confine else self._local_path(path)
         if not p.exists():
@@ -561,7 +561,7 @@ class Session:
         if not self._claim(key):
             return self.policy_entry(name).policy or self._raise_policy(ent)
         try:
-            from stereopatch.checkpoint import load_policy
+            from stereopatch.checkpoint.store import load_policy
 
             self.report(f"loading policy {name} ...", 0.0)
             t0 = time.perf_counter()

@@ -25,7 +25,7 @@ from typing import Any
 from stereopatch.study import cells as C
 from stereopatch.study.report import build_report, kind_of, read_episodes, split_of
 from stereopatch.study.status import CellDamaged, StudyFolderError, scan_cells
-from stereopatch.validation import DataError, check_inside
+from stereopatch.core.validation import DataError, check_inside
 
 from .errors import Conflict, InvalidData, NotFound, PathNotAllowed, SessionError
 
@@ -241,7 +241,7 @@ class StudyLibrary:
         rerun = not rec.is_dir() or _cameras_unplaced(rec)
         matches = True
         if rerun:
-            from stereopatch.evaluate import Campaign, EpisodeRunner
+            from stereopatch.evaluation.evaluate import Campaign, EpisodeRunner
 
             seed0 = int(cell["eval"]["seed"])
             n = C.eval_episodes(cell)

@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..config import to_dict
+from stereopatch.core.config import to_dict
 from .episode import Episode
 
 CACHE_VERSION = 2

@@ -126,7 +126,7 @@ def import_episodes(
         flip_vertical: robomimic: flip images/depth stored upside down (robomimic's own writer
             already stores them right way up).
     """
-    from ..validation import DataError
+    from stereopatch.core.validation import DataError
     from .importers import import_dataset
 
     opts: dict = {}
@@ -216,7 +216,7 @@ def export_episodes(
 
     from tqdm import tqdm
 
-    from ..validation import DataError
+    from stereopatch.core.validation import DataError
     from .exporters import export_lerobot
 
     bar = tqdm(total=0, unit="frame", desc=f"export {format}", disable=not progress)

@@ -11,7 +11,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from ..types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 from .episode_format import (DATA, EVENTS, MANIFEST, CorruptChunkError, EpisodeError, EpisodeMeta,
                              ManifestError, inside_episode, read_manifest, resolve_in_root)
 

@@ -14,10 +14,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..jsonsafe import jsonable
-from ..types import CameraModel
-from ..validation import (DataError, check_bool, check_int, check_inside, check_list, check_mapping,
-                          check_number, check_str)
+from stereopatch.core.jsonsafe import jsonable
+from stereopatch.core.types import CameraModel
+from stereopatch.core.validation import DataError, check_bool, check_int, check_inside, check_list, check_mapping, check_number, check_str
 
 SCHEMA = "stereopatch.episode"
 SCHEMA_VERSION = 1

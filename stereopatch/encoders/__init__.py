@@ -10,7 +10,7 @@ transformers.
 
 from __future__ import annotations
 
-from ..config import EncoderConfig
+from stereopatch.core.config import EncoderConfig
 from .base import FrozenEncoder
 
 

@@ -8,7 +8,7 @@ removed. Encoders are frozen: no parameter requires grad and the module stays in
 a parent calls ``train()`` (DINOv3's RoPE jitters coordinates in train mode).
 
 Precision: encoders that set ``autocast_ok`` (the ViTs) run ``encode`` under ``torch.autocast`` on
-CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.device``); ``precision = "float32"`` on an
+CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.core.device``); ``precision = "float32"`` on an
 encoder turns that off for exactness checks. Preprocessing always runs in float32 and the tokens are
 returned as float32. ``memo`` (a ``FeatureMemo``, set by the workbench) makes every distinct input
 image go through the network at most once.
@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..device import autocast, encoder_autocast_dtype, precision_name
-from ..types import ShapeError
+from stereopatch.core.device import autocast, encoder_autocast_dtype, precision_name
+from stereopatch.core.types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -40,7 +40,7 @@ class FrozenEncoder(nn.Module):
     n_prefix: int = 0  # prefix tokens the underlying model emits before the patch tokens
     in_channels: int = 3  # channels of the preprocessed input
     autocast_ok: bool = False  # run encode under autocast on CUDA ("auto" precision): the ViT encoders
-    precision: str = "auto"  # auto | float32 | bfloat16 | float16 (stereopatch.device)
+    precision: str = "auto"  # auto | float32 | bfloat16 | float16 (stereopatch.core.device)
     preprocess_version: int = 1  # bump when this class's preprocessing changes meaning (feature cache key)
     memo: Any = None  # a FeatureMemo: each distinct raw input encoded at most once (workbench)
 

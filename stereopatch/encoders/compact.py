@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import EncoderConfig
-from ..device import autocast
+from stereopatch.core.config import EncoderConfig
+from stereopatch.core.device import autocast
 from .base import FrozenEncoder, lower_nanmedian, resize_depth, rgb_constants, rgb_normalized
 
 

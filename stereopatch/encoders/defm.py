@@ -34,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import EncoderConfig
-from ..types import ShapeError
+from stereopatch.core.config import EncoderConfig
+from stereopatch.core.types import ShapeError
 from .base import FrozenEncoder
 
 DEFM_MEAN = (0.248880, 0.495620, 0.492858)

@@ -43,8 +43,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import EncoderConfig
-from ..types import ShapeError
+from stereopatch.core.config import EncoderConfig
+from stereopatch.core.types import ShapeError
 from .base import FrozenEncoder, imagenet_normalize, resize_depth, rgb_constants, rgb_normalized
 from .defm import _Attention, _LayerScale
 

@@ -23,7 +23,7 @@ import os
 
 import torch
 
-from ..config import EncoderConfig
+from stereopatch.core.config import EncoderConfig
 from .base import FrozenEncoder, rgb_constants, rgb_normalized
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"

@@ -51,7 +51,7 @@ def tiny_paper_perception(directory: str | Path, grid: tuple[int, int] = (20, 40
     paths at test speed. Returns the PerceptionConfig."""
     import dataclasses
 
-    from ..config import paper_perception
+    from stereopatch.core.config import paper_perception
 
     d = Path(directory)
     dv3 = save_random_dinov3(d / "dinov3_tiny", size="tiny", seed=seed)
@@ -66,7 +66,7 @@ def paper_perception_with(directory: str | Path, dinov3: str | None = None, defm
 
     Returns ``(PerceptionConfig, random_weights)`` where ``random_weights`` is True when either
     encoder is random (timings meaningful, features not)."""
-    from ..config import paper_perception
+    from stereopatch.core.config import paper_perception
 
     d = Path(directory)
     random_weights = not (dinov3 and defm)

@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..types import Observation
+from stereopatch.core.types import Observation
 
 
 @dataclass(frozen=True)

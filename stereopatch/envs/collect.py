@@ -18,7 +18,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
-from ..types import Observation
+from stereopatch.core.types import Observation
 from .base import StepInfo
 
 
@@ -60,7 +60,7 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
     from tqdm import tqdm
 
     from ..data.store import EpisodeWriter
-    from ..depth import make_depth_source
+    from stereopatch.data.depth import make_depth_source
     from .experts import make_expert
     from .tasks import make_env
 

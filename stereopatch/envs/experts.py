@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..types import Observation
+from stereopatch.core.types import Observation
 from .base import StepInfo
 from .tabletop import TabletopEnv
 

@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco
-from ..types import CameraModel, Observation
+from stereopatch.core.geometry import intrinsics_from_fovy, opencv_pose_from_mujoco
+from stereopatch.core.types import CameraModel, Observation
 from .base import EnvSpec, StepInfo, xyz_gripper_action
 
 #: robosuite environment and its object of interest (a body name, for task_state) per task name

@@ -33,9 +33,9 @@ import numpy as np
 from . import _gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import mujoco  # noqa: E402
 
-from ..config import PRESETS  # noqa: E402
-from ..geometry import intrinsics_from_fovy, opencv_pose_from_mujoco  # noqa: E402
-from ..types import CameraModel, Observation  # noqa: E402
+from stereopatch.core.config import PRESETS  # noqa: E402
+from stereopatch.core.geometry import intrinsics_from_fovy, opencv_pose_from_mujoco  # noqa: E402
+from stereopatch.core.types import CameraModel, Observation  # noqa: E402
 from .base import EnvSpec, StepInfo, xyz_gripper_action  # noqa: E402
 
 TABLE_Z = 0.0

@@ -13,7 +13,7 @@ the other layers unused; here the layers are chained and the last one's output i
 Layers follow DETR (post-norm, ReLU FFN, positional embeddings added to queries and keys in every
 attention layer, never to values). Loss: ``L1(A_hat, A) + kl_weight * KL(q(z|s,A) || N(0, I))``,
 KL summed over latent dimensions and averaged over the batch; L1 averaged over valid steps.
-All inputs and outputs are in normalised units (see ``stereopatch.normalize``).
+All inputs and outputs are in normalised units (see ``stereopatch.core.normalize``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import ACTConfig
+from stereopatch.core.config import ACTConfig
 
 
 def sinusoid_table(n: int, d: int) -> torch.Tensor:

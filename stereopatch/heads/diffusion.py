@@ -33,7 +33,7 @@ import math
 import torch
 from torch import nn
 
-from ..config import DPConfig
+from stereopatch.core.config import DPConfig
 
 
 def squared_cosine_alphas_cumprod(T: int, max_beta: float = 0.999) -> torch.Tensor:

@@ -36,7 +36,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from ..jsonsafe import dumps
+from stereopatch.core.jsonsafe import dumps
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -87,7 +87,7 @@ class _Scrubbed(io.TextIOBase):
         self._f, self._bases = f, bases
 
     def write(self, s: str) -> int:
-        from ..eval_results import scrub_paths
+        from stereopatch.evaluation.results import scrub_paths
 
         self._f.write(scrub_paths(s, self._bases))
         return len(s)
@@ -107,7 +107,7 @@ class _Scrubbed(io.TextIOBase):
 def logged(log: Path, title: str, root: str | Path | None = None) -> Iterator[None]:
     """Send this stage's prints (and its traceback, if it raises) to ``log``; the study folder
     ``root`` is written relative to the log, other machine folders by placeholder."""
-    from ..eval_results import relative_path
+    from stereopatch.evaluation.results import relative_path
 
     log.parent.mkdir(parents=True, exist_ok=True)
     bases = {str(root): relative_path(root, log)} if root is not None else {}
@@ -251,7 +251,7 @@ def _train_stage(cell: dict[str, Any], root: Path, out: Path, progress: Progress
                  device: str | None, threads: int | None) -> dict[str, Any]:
     import inspect
 
-    from ..train_cli import train_cli
+    from stereopatch.training.cli import train_cli
 
     if (out / "done.json").is_file():
         return read_json(out / "done.json")
@@ -308,7 +308,7 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
                executor: Any = None) -> dict[str, Any]:
     """Closed-loop evaluation of the cell's policy; episodes append to ``eval.results.jsonl`` as
     they finish (a killed evaluation continues there), the summary goes to ``eval.json``."""
-    from ..evaluate import evaluate, summary_for_file
+    from stereopatch.evaluation.evaluate import evaluate, summary_for_file
 
     root = Path(root)
     cdir = cell_dir(root, cell)

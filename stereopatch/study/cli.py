@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from ..jsonsafe import dumps
+from stereopatch.core.jsonsafe import dumps
 
 Spec = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SPEC.toml")]
 Dir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
@@ -33,7 +33,7 @@ def run(spec: Spec, out: str, ray_address: str | None = None, resume: bool = Fal
         dashboard: start Ray's dashboard (embedded instance only; bound to 127.0.0.1).
         quiet: no progress bars.
     """
-    from ..raynet import RayConnectError
+    from stereopatch.core.raynet import RayConnectError
     from .runner import StudyStateError, run_study
     from .spec import SpecError, load_spec
 

@@ -46,7 +46,7 @@ def replay_positions(out: str | Path, cell_name: str, split: str | None = "heldo
     import torch
 
     from ..envs import make_env
-    from ..evaluate import episode_options, make_controller, run_episode
+    from stereopatch.evaluation.evaluate import episode_options, make_controller, run_episode
 
     root = Path(out)
     _, cells = load_cells(root)

@@ -35,7 +35,7 @@ SPLITS = ("seen", "heldout")
 
 
 def wilson(k: int, n: int) -> tuple[float, float]:
-    from ..evaluate import wilson_interval
+    from stereopatch.evaluation.evaluate import wilson_interval
 
     return wilson_interval(k, n)
 

@@ -85,8 +85,8 @@ def _remote_fns():
                              threads=threads)
 
     def run_eval(cell, root, board):
-        from ..eval_ray import RayExecutor
-        from ..evaluate import EpisodeRunner
+        from stereopatch.evaluation.on_ray import RayExecutor
+        from stereopatch.evaluation.evaluate import EpisodeRunner
 
         board.update.remote(cell["key"], "eval", 0, C.eval_episodes(cell))
         return C.eval_stage(cell, root, reporter(board, cell["key"]),
@@ -103,7 +103,7 @@ def _remote_fns():
 
 
 def cell_state(root: Path, cell: dict[str, Any]) -> dict[str, Any]:
-    from ..eval_results import resolve_path
+    from stereopatch.evaluation.results import resolve_path
 
     path = C.cell_dir(root, cell) / "state.json"
     st = C.read_json(path, None) or {"status": CellState.PENDING.value, "attempts": {}, "errors": []}
@@ -137,7 +137,7 @@ def prepare(study: Study, out: str | Path, resume: bool) -> list[dict[str, Any]]
 def state_for_file(st: dict[str, Any], path: Path, root: Path) -> dict[str, Any]:
     """A cell's state as ``state.json`` stores it: each error's log relative to the file, its message
     and traceback without this machine's folders (the study folder relative to the file)."""
-    from ..eval_results import relative_path, scrub_paths
+    from stereopatch.evaluation.results import relative_path, scrub_paths
 
     bases = {str(root): relative_path(root, path)}
     errors = []
@@ -202,7 +202,7 @@ def _lock(root: Path):
 
 def _run(study: Study, root: Path, *, ray_address: str | None, resume: bool, stop_after: str, num_cpus: int | None,
          dashboard: bool, progress: bool, poll_s: float, t_start: float) -> dict[str, Any]:
-    from ..raynet import init_ray, shutdown_ray
+    from stereopatch.core.raynet import init_ray, shutdown_ray
     from .spec import check_resources
 
     if ray_address is None:  # the embedded instance has what this machine (or --num-cpus) gives it

@@ -52,8 +52,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from ..config import PERCEPTION_VARIANTS, PRESETS
-from ..validation import DataError, check_bool, check_choice, check_int, check_list, check_number, check_str
+from stereopatch.core.config import PERCEPTION_VARIANTS, PRESETS
+from stereopatch.core.validation import DataError, check_bool, check_choice, check_int, check_list, check_number, check_str
 
 HEADS = ("act", "dp")
 # pick_place anchor grid index = iy * 3 + ix; reduced coverage takes anchors in this order, so 4
@@ -179,7 +179,7 @@ def _seed(where: str, v: Any, span: int = 1) -> int:
 
 
 def _checked(fn, v: Any, where: str, **kw: Any) -> Any:
-    """A ``stereopatch.validation`` check whose DataError becomes a SpecError (same one-line text)."""
+    """A ``stereopatch.core.validation`` check whose DataError becomes a SpecError (same one-line text)."""
     try:
         return fn(v, where, **kw)
     except DataError as e:
@@ -196,7 +196,7 @@ def _list(where: str, v: Any) -> list:
 
 def train_options() -> set[str]:
     """Options of ``stereopatch train`` a spec's ``[train]`` table may set."""
-    from ..train_cli import train_cli
+    from stereopatch.training.cli import train_cli
 
     return set(inspect.signature(train_cli).parameters) - _TRAIN_RESERVED
 
@@ -244,7 +244,7 @@ def _config_file(v: str, where: str) -> None:
         raise DataError(f"config file {v!r} not found", field=where, kind="missing")
 
 
-# ranges of the training recipe's options (stereopatch.train.TrainConfig and the run's own); the
+# ranges of the training recipe's options (stereopatch.training.train.TrainConfig and the run's own); the
 # options that change the policy are checked by building its config (_check_policy_options)
 _TRAIN_RANGES: dict[str, Any] = {
     "steps": lambda v, w: check_int(v, w, min=1),
@@ -265,7 +265,7 @@ _TRAIN_RANGES: dict[str, Any] = {
 def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
     """Every ``[train]`` key: known, of its option's type, in its range; then the policy config the
     options resolve into, for every variant and head of the grid."""
-    from ..train_cli import train_cli
+    from stereopatch.training.cli import train_cli
 
     _unknown("[train]", train, train_options())
     hints = typing.get_type_hints(train_cli)
@@ -282,8 +282,8 @@ def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads:
 
 
 def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
-    from ..config import PolicyConfig, from_dict, get_preset, with_head
-    from ..train_cli import resolve_cli_config
+    from stereopatch.core.config import PolicyConfig, from_dict, get_preset, with_head
+    from stereopatch.training.cli import resolve_cli_config
 
     names = set(inspect.signature(resolve_cli_config).parameters) - {"cfg", "variant", "name"}
     over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in train.items() if k in names}
@@ -461,7 +461,7 @@ def _table(raw: dict[str, Any], name: str) -> dict[str, Any]:
 
 
 def _check_depth(v: Any) -> None:
-    from ..depth import DEPTH_SOURCES
+    from stereopatch.data.depth import DEPTH_SOURCES
 
     if not isinstance(v, str) or not (v in DEPTH_SOURCES and v != "onnx" or v.startswith("onnx:") and len(v) > 5):
         raise SpecError(f"[collect].depth: expected one of rendered, sgbm, onnx:PATH, got {v!r}")

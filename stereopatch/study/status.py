@@ -143,7 +143,7 @@ def study_status(out: str | Path) -> dict[str, Any]:
         errors = st.get("errors") if isinstance(st.get("errors"), list) else []
         last = errors[-1] if errors else None
         if isinstance(last, dict) and isinstance(last.get("log"), str) and last["log"]:
-            from ..eval_results import resolve_path  # state.json names its log relative to itself
+            from stereopatch.evaluation.results import resolve_path  # state.json names its log relative to itself
 
             last = {**last, "log": resolve_path(last["log"], C.cell_dir(root, c) / "state.json")}
         rows.append({"key": c["key"], "name": c["name"], "variant": c["variant"], "head": c["head"],

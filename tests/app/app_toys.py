@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from stereopatch.types import CameraModel
+from stereopatch.core.types import CameraModel
 
 H, W = 64, 128  # image size of the tiny policies: grid (4, 8) x patch 16
 
 
 def tiny_config(grid=(4, 8), variant: str = "stereopatch", head: str = "act"):
-    from stereopatch.config import ACTConfig, DPConfig, FusionConfig, WristConfig, compact_perception, get_preset
+    from stereopatch.core.config import ACTConfig, DPConfig, FusionConfig, WristConfig, compact_perception, get_preset
 
     perc = dataclasses.replace(compact_perception(variant, grid), fusion=FusionConfig(width=32, heads=2, blocks=2))
     return dataclasses.replace(
@@ -26,8 +26,8 @@ def tiny_config(grid=(4, 8), variant: str = "stereopatch", head: str = "act"):
 
 
 def save_tiny_policy(path: Path, grid=(4, 8), variant: str = "stereopatch", seed: int = 0) -> Path:
-    from stereopatch.checkpoint import save_policy
-    from stereopatch.policy import build_policy
+    from stereopatch.checkpoint.store import save_policy
+    from stereopatch.model.policy import build_policy
 
     pol = build_policy(tiny_config(grid, variant), seed=seed)
     save_policy(pol, path, training_state=False)

@@ -171,7 +171,7 @@ def test_the_cloud_starts_in_rgb_and_a_live_run_hides_the_recorded_scene(app_dat
     """The browser receives the point cloud in the colours of the RGB image (no attention overlay
     until it is asked for; asked for, a legend with its colour bar shows under the box); while a live rollout draws its layer (/live) the recorded episode's
     nodes are hidden (one table, one gripper), and they show again once the run stops."""
-    from stereopatch.pointcloud import observation_points
+    from stereopatch.data.pointcloud import observation_points
     from workbench.session import Session
     import sys
     from pathlib import Path

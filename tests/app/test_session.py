@@ -111,7 +111,7 @@ def test_swap_support_profile(session):
 def test_small_results_and_file_hashes_are_bounded(tmp_path, monkeypatch):
     """The session's cache of small results (timelines, profiles, automatic swaps) and the
     checkpoint hash memo keep only their newest entries."""
-    import stereopatch.checkpoint as ck
+    import stereopatch.checkpoint.store as ck
     from workbench import session as S
 
     s = S.Session()

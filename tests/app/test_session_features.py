@@ -15,8 +15,8 @@ def _session(app_data, cache):
 
 
 def test_session_serves_frames_from_the_feature_cache(app_data, tmp_path, monkeypatch):
-    from stereopatch.checkpoint import load_policy
-    from stereopatch.features import precompute
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.training.features import precompute
 
     cache = tmp_path / "features"
     eid = next(e for e in _session(app_data, cache).episode_ids() if e.endswith("ep1"))

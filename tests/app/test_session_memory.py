@@ -139,9 +139,9 @@ def test_memory_keeper_collects_cycles_after_a_poke():
 def test_feature_memo_entries_hold_their_own_bytes_only():
     """A batch encoded at once is stored row by row: each entry keeps its own tokens, not the whole
     batch's buffer (else the memo's byte count understated what it kept alive by up to the batch size)."""
-    from stereopatch.config import compact_perception
+    from stereopatch.core.config import compact_perception
     from stereopatch.encoders.memo import FeatureMemo, attach_memo
-    from stereopatch.perception import Perception
+    from stereopatch.model.perception import Perception
 
     p = Perception(compact_perception())
     memo = FeatureMemo()

@@ -85,7 +85,7 @@ def test_attention_on_the_point_cloud(app_data):
     toggling it off removes it (the RGB cloud is back), and a control policy gets none."""
     from app_toys import H, W, camera
 
-    from stereopatch.geometry import cell_depths, project
+    from stereopatch.core.geometry import cell_depths, project
     from workbench import imaging
     from workbench.session import Session
     from workbench.viewer import attention, scene3d

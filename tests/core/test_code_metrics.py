@@ -49,7 +49,7 @@ def test_sizes_and_lists_agree_with_the_tree(figures):
     assert [f["file"] for f in figures["long_files"]] == [
         str(p.relative_to(ROOT)) for p in sorted(files, key=lambda p: (-len(p.read_text().splitlines()), str(p)))
         if len(p.read_text().splitlines()) > 700]
-    assert figures["json_converter_list"][0]["file"] == "stereopatch/jsonsafe.py"
+    assert figures["json_converter_list"][0]["file"] == "stereopatch/core/jsonsafe.py"
     assert figures["json_converters"] == len(figures["json_converter_list"]) >= 1
 
 
@@ -62,7 +62,7 @@ def test_functions_are_measured_def_to_last_line_with_qualified_names(cm):
 
 def test_json_converters_follow_their_definition(cm):
     src = (
-        "import json as _json\nfrom json import dumps\nfrom stereopatch.jsonsafe import jsonable\n"
+        "import json as _json\nfrom json import dumps\nfrom stereopatch.core.jsonsafe import jsonable\n"
         "from stereopatch import jsonsafe\n"
         "def _json_default(x):\n    return str(x)\n"
         "def to_jsonable(x):\n    return x\n"
@@ -74,10 +74,10 @@ def test_json_converters_follow_their_definition(cm):
         "    _json.dumps(d, default=jsonable)\n    _json.dumps(d, default=jsonsafe.jsonable)\n"  # the one converter
         "    other.dumps(d, default=repr)\n"  # not the json module
     )
-    trees = {"stereopatch/jsonsafe.py": ast.parse("def jsonable(x):\n    return x\ndef _jsonify(x):\n    return x\n"),
+    trees = {"stereopatch/core/jsonsafe.py": ast.parse("def jsonable(x):\n    return x\ndef _jsonify(x):\n    return x\n"),
              "workbench/x.py": ast.parse(src)}
     got = [(c["file"], c["name"]) for c in cm.json_converters(trees)]
-    assert got == [("stereopatch/jsonsafe.py", "jsonable"), ("workbench/x.py", "_json_default"),
+    assert got == [("stereopatch/core/jsonsafe.py", "jsonable"), ("workbench/x.py", "_json_default"),
                    ("workbench/x.py", "to_jsonable"), ("workbench/x.py", "default=str"),
                    ("workbench/x.py", "default=lambda"), ("workbench/x.py", "default=lambda")], got
 

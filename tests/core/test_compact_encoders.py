@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from stereopatch.config import EncoderConfig
+from stereopatch.core.config import EncoderConfig
 from stereopatch.encoders import build_encoder
 from stereopatch.encoders.compact import _strides
 

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from stereopatch.config import PRESETS, FusionConfig, PolicyConfig, from_dict, get_preset, to_dict
+from stereopatch.core.config import PRESETS, FusionConfig, PolicyConfig, from_dict, get_preset, to_dict
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -38,9 +38,9 @@ def test_every_way_of_building_a_config_is_validated():
 
     import numpy as np
 
-    from stereopatch.config import ACTConfig, DPConfig, EncoderConfig, PerceptionConfig, WristConfig
+    from stereopatch.core.config import ACTConfig, DPConfig, EncoderConfig, PerceptionConfig, WristConfig
 
-    ConfigError = ValueError  # stereopatch.config.ConfigError, a ValueError (checked below)
+    ConfigError = ValueError  # stereopatch.core.config.ConfigError, a ValueError (checked below)
 
     with pytest.raises(ConfigError, match=r"^ACTConfig\.d_model: expected an integer, got '128' \(a string\)$"):
         ACTConfig(d_model="128")  # type: ignore[arg-type]
@@ -66,8 +66,8 @@ def test_every_way_of_building_a_config_is_validated():
     p = PerceptionConfig(grid=[np.int64(10), 20], image_size=[160, 320])  # type: ignore[arg-type]
     assert p.grid == (10, 20) and type(p.grid[0]) is int and hash(p) == hash(PerceptionConfig())
     assert type(EncoderConfig(depth_scale=1).depth_scale) is float
-    from stereopatch.config import ConfigError as CE
-    from stereopatch.validation import DataError
+    from stereopatch.core.config import ConfigError as CE
+    from stereopatch.core.validation import DataError
 
     with pytest.raises(CE) as ei:
         FusionConfig(heads=0)

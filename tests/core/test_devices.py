@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from stereopatch.device import (DeviceError, encoder_autocast_dtype, local_device, precision_name, resolve_device,
-                                to_device)
+from stereopatch.core.device import DeviceError, encoder_autocast_dtype, local_device, precision_name, resolve_device, to_device
 
 HAS_CUDA = torch.cuda.is_available()
 HAS_MPS = bool(getattr(torch.backends, "mps", None) and torch.backends.mps.is_available())

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from stereopatch.config import PERCEPTION_VARIANTS, FusionConfig, compact_perception
-from stereopatch.fusion import FusionBlock, StereoPatchFusion, relative_offsets
-from stereopatch.perception import Perception
-from stereopatch.types import ShapeError
+from stereopatch.core.config import PERCEPTION_VARIANTS, FusionConfig, compact_perception
+from stereopatch.model.fusion import FusionBlock, StereoPatchFusion, relative_offsets
+from stereopatch.model.perception import Perception
+from stereopatch.core.types import ShapeError
 
 GRIDS = [(10, 20), (20, 40), (30, 60)]
 
@@ -228,7 +228,7 @@ def test_tokens_indexed_refuses_the_raw_rgbd_control():
 
 
 def test_encoder_use_per_variant():
-    from stereopatch.perception import uses_encoders
+    from stereopatch.model.perception import uses_encoders
 
     assert uses_encoders("stereopatch") == (True, True)
     assert uses_encoders("appearance") == (True, False) and uses_encoders("geometry") == (False, True)
@@ -261,9 +261,9 @@ def test_locality_prior_initialises_the_offset_tables_and_defaults_to_zeros():
 
 
 def test_train_option_sets_the_locality_prior():
-    from stereopatch.config import get_preset
+    from stereopatch.core.config import get_preset
     from stereopatch.study.spec import train_options
-    from stereopatch.train_cli import resolve_cli_config
+    from stereopatch.training.cli import resolve_cli_config
 
     cfg = resolve_cli_config(get_preset("compact", head="act"), variant="stereopatch", fusion_bias_slope=0.5)
     assert cfg.perception.fusion.bias_init_slope == 0.5

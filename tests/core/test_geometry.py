@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from stereopatch import geometry as G
-from stereopatch.types import CameraModel, Observation, ShapeError
+from stereopatch.core import geometry as G
+from stereopatch.core.types import CameraModel, Observation, ShapeError
 
 
 def _camera(W=320, H=160, fovy=45.0):
@@ -111,7 +111,7 @@ def test_cell_depths_is_each_cells_median_of_its_valid_pixels():
     cell's finite, positive depths, NaN where it has none."""
     import numpy as np
 
-    from stereopatch.geometry import cell_depths
+    from stereopatch.core.geometry import cell_depths
 
     rng = np.random.default_rng(0)
     for hw, grid in (((40, 80), (5, 10)), ((37, 61), (5, 10))):

@@ -1,4 +1,4 @@
-"""stereopatch.jsonsafe: the one JSON converter. What it converts, what it refuses (naming the type
+"""stereopatch.core.jsonsafe: the one JSON converter. What it converts, what it refuses (naming the type
 and the key path), and a source check that no other JSON writer brings its own converter."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import pytest
 
-from stereopatch.jsonsafe import dumps, jsonable
+from stereopatch.core.jsonsafe import dumps, jsonable
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -104,7 +104,7 @@ def test_study_write_json_refuses_and_leaves_no_file(tmp_path):
 
 
 def test_an_episode_result_with_an_unknown_extra_is_refused():
-    from stereopatch.eval_results import EpisodeResult
+    from stereopatch.evaluation.results import EpisodeResult
 
     r = EpisodeResult(index=0, seed=1, success=True, milestones={}, failure=None, steps=3,
                       extras={"pos": np.array([0.5, 1.0], np.float32)})
@@ -161,9 +161,9 @@ def test_no_json_writer_outside_jsonsafe_brings_its_own_converter():
     for pkg in ("stereopatch", "workbench"):
         for path in sorted((ROOT / pkg).rglob("*.py")):
             rel = path.relative_to(ROOT).as_posix()
-            if rel == "stereopatch/jsonsafe.py":
+            if rel == "stereopatch/core/jsonsafe.py":
                 continue
             for line, what in _converter_calls(ast.parse(path.read_text(), rel)):
                 offenders.append(f"{rel}:{line}: {what}")
-    assert not offenders, ("JSON writers with their own converter (use stereopatch.jsonsafe.dumps / jsonable):\n"
+    assert not offenders, ("JSON writers with their own converter (use stereopatch.core.jsonsafe.dumps / jsonable):\n"
                            + "\n".join(offenders))

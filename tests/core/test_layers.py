@@ -26,24 +26,21 @@ ROOT = Path(__file__).resolve().parents[2]
 # free; across components they go to a lower layer, or to the same layer unless its components are
 # independent of each other (the engines, the front ends).
 LAYERS: list[tuple[str, list[str], bool]] = [
-    # the model library: plain data, geometry, configuration, JSON
-    ("library foundations", ["stereopatch", "stereopatch.types", "stereopatch.geometry", "stereopatch.config",
-                             "stereopatch.jsonsafe", "stereopatch.cliutil", "stereopatch.normalize",
-                             "stereopatch.executor", "stereopatch.validation", "stereopatch.device",
-                             "stereopatch.distributed", "stereopatch.raynet", "stereopatch.ema"], False),
+    # the model library: plain data, geometry, configuration, JSON (the folder stereopatch/core)
+    ("library foundations", ["stereopatch", "stereopatch.core"], False),
     # sensors, data and the simulator
-    ("library data", ["stereopatch.data", "stereopatch.depth", "stereopatch.pointcloud", "stereopatch.envs",
-                      "stereopatch.encoders"], False),
-    # the networks
-    ("library model parts", ["stereopatch.fusion", "stereopatch.controls", "stereopatch.wrist",
+    ("library data", ["stereopatch.data", "stereopatch.envs", "stereopatch.encoders"], False),
+    # the networks (the folders stereopatch/model and stereopatch/heads)
+    ("library model parts", ["stereopatch.model.fusion", "stereopatch.model.controls", "stereopatch.model.wrist",
                              "stereopatch.heads"], False),
-    ("library models", ["stereopatch.perception"], False),
-    ("library policy", ["stereopatch.policy"], False),
+    ("library models", ["stereopatch.model.perception"], False),
+    ("library policy", ["stereopatch.model", "stereopatch.model.policy"], False),
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
-    ("library workflows", ["stereopatch.controllers", "stereopatch.checkpoint", "stereopatch.checkpoint_format", "stereopatch.eval_results",
-                           "stereopatch.eval_report"], False),
-    ("library entry points", ["stereopatch.train", "stereopatch.train_cli", "stereopatch.checkpoint_cli", "stereopatch.evaluate", "stereopatch.taskcheck",
-                              "stereopatch.features", "stereopatch.cli", "stereopatch.eval_ray"], False),
+    ("library workflows", ["stereopatch.evaluation", "stereopatch.evaluation.controllers", "stereopatch.checkpoint",
+                           "stereopatch.checkpoint.store", "stereopatch.checkpoint.format",
+                           "stereopatch.evaluation.results", "stereopatch.evaluation.report"], False),
+    ("library entry points", ["stereopatch.training", "stereopatch.checkpoint.cli", "stereopatch.evaluation.evaluate",
+                              "stereopatch.evaluation.on_ray", "stereopatch.cli"], False),
     # studies: grids of collect -> train -> evaluate cells on Ray
     ("library studies", ["stereopatch.study"], False),
     # the workbench: shared helpers with no UI and no model state
@@ -289,9 +286,10 @@ def test_the_checker_sees_upward_imports(tmp_path, monkeypatch):
     """The checker itself: a planted upward, sideways and TYPE_CHECKING import are told apart."""
     pkg = tmp_path / "workbench"
     (pkg / "diagnostics").mkdir(parents=True)
-    (tmp_path / "stereopatch").mkdir()
+    (tmp_path / "stereopatch" / "core").mkdir(parents=True)
     (tmp_path / "stereopatch" / "__init__.py").write_text("")
-    (tmp_path / "stereopatch" / "types.py").write_text("from workbench import session\n")
+    (tmp_path / "stereopatch" / "core" / "__init__.py").write_text("")
+    (tmp_path / "stereopatch" / "core" / "types.py").write_text("from workbench import session\n")
     (pkg / "__init__.py").write_text("")
     (pkg / "session.py").write_text("from .diagnostics import engine\n")
     (pkg / "record.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .session import S\n"
@@ -308,7 +306,7 @@ def test_the_checker_sees_upward_imports(tmp_path, monkeypatch):
     finally:
         _MODULES.clear()
     text = "\n".join(bad)
-    assert "stereopatch.types -> workbench.session (the library never imports the workbench)" in text
+    assert "stereopatch.core.types -> workbench.session (the library never imports the workbench)" in text
     assert "workbench.diagnostics.engine -> workbench.session (upward" in text
     assert "workbench.record -> workbench.rollout.runner (sideways" in text
     assert "workbench.record -> workbench.session" not in text  # annotation-only import
@@ -343,3 +341,48 @@ def test_the_checker_sees_type_only_circles(tmp_path, monkeypatch):
     assert with_types == [["workbench.viewer.app", "workbench.viewer.panel"]], with_types
     assert executed == []
     assert "workbench/viewer/panel.py:3 (type-only)" in text, text
+
+
+def test_no_module_imports_an_old_library_path():
+    """The library's folders follow its layers; the old flat paths stay importable for one release
+    (stereopatch.MOVED) but nothing of ours, tests and scripts included, uses them."""
+    import stereopatch
+
+    old = set(stereopatch.MOVED)
+    files = _sources() + sorted((ROOT / "tests").rglob("*.py")) + sorted((ROOT / "scripts").rglob("*.py")) \
+        + sorted((ROOT / "bench").rglob("*.py")) + sorted((ROOT / "studies").rglob("*.py"))
+    bad = []
+    for path in files:
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n in old]
+    assert not bad, "old module paths (see stereopatch.MOVED):\n" + "\n".join(bad)
+
+
+def test_an_old_library_path_is_the_moved_module_with_a_warning():
+    import importlib
+    import subprocess
+    import sys
+
+    code = ("import warnings, importlib\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    import stereopatch.evaluate as old\n"
+            "import stereopatch.evaluation.evaluate as new\n"
+            "assert old is new, (old, new)\n"
+            "msgs = [str(x.message) for x in w if issubclass(x.category, DeprecationWarning)]\n"
+            "assert any('stereopatch.evaluate moved to stereopatch.evaluation.evaluate' in m for m in msgs), msgs\n"
+            "from stereopatch.checkpoint import load_policy\n"
+            "from stereopatch.checkpoint.store import load_policy as lp\n"
+            "assert load_policy is lp\n"
+            "import stereopatch\n"
+            "for o, n in stereopatch.MOVED.items():\n"
+            "    assert importlib.util.find_spec(n) is not None, n\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert importlib.util.find_spec("stereopatch.nothing_here") is None

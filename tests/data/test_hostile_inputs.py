@@ -34,7 +34,7 @@ from stereopatch.data.exporters import export_lerobot  # noqa: E402
 from stereopatch.data.importers import import_dataset  # noqa: E402
 from stereopatch.data.importers.common import MAX_FRAME_BYTES, MAX_IMAGE_SIDE  # noqa: E402
 from stereopatch.data.store import EpisodeMeta, EpisodeWriter, open_episode  # noqa: E402
-from stereopatch.validation import DataError  # noqa: E402
+from stereopatch.core.validation import DataError  # noqa: E402
 
 H, W, N, FPS = 16, 24, 3, 10
 ROOT = Path(__file__).resolve().parents[2]

@@ -16,12 +16,12 @@ h5py = pytest.importorskip("h5py")
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-from stereopatch import geometry as G  # noqa: E402
+from stereopatch.core import geometry as G  # noqa: E402
 from stereopatch.data.cli import import_episodes  # noqa: E402
 from stereopatch.data.importers import ImportFormatError, import_dataset  # noqa: E402
 from stereopatch.data.importers.lerobot import DEPTH_QMAX, dequantize_depth  # noqa: E402
 from stereopatch.data.store import PathEscapeError, open_episode  # noqa: E402
-from stereopatch.pointcloud import UncalibratedError, observation_points  # noqa: E402
+from stereopatch.data.pointcloud import UncalibratedError, observation_points  # noqa: E402
 
 H, W = 32, 48
 FPS = 10

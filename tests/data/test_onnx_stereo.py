@@ -16,8 +16,7 @@ cv2 = pytest.importorskip("cv2")
 from stereo_toys import CostVolumeStereo, export_onnx  # noqa: E402
 
 from stereopatch.data.store import open_episode  # noqa: E402
-from stereopatch.depth import (DepthSourceEnv, OnnxStereoDepth, StereoPair, disparity_to_depth,  # noqa: E402
-                               make_depth_source)
+from stereopatch.data.depth import DepthSourceEnv, OnnxStereoDepth, StereoPair, disparity_to_depth, make_depth_source
 from stereopatch.envs import make_env  # noqa: E402
 from stereopatch.envs.collect import collect_episodes  # noqa: E402
 

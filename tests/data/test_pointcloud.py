@@ -1,11 +1,10 @@
 import numpy as np
 import pytest
 
-from stereopatch import geometry as G
+from stereopatch.core import geometry as G
 from stereopatch.data.store import EpisodeMeta, EpisodeWriter, open_episode
-from stereopatch.pointcloud import (UncalibratedError, depth_to_points, load_ply, observation_points,
-                                    save_ply)
-from stereopatch.types import CameraModel, Observation
+from stereopatch.data.pointcloud import UncalibratedError, depth_to_points, load_ply, observation_points, save_ply
+from stereopatch.core.types import CameraModel, Observation
 
 H, W = 24, 32
 

@@ -13,12 +13,12 @@ h5py = pytest.importorskip("h5py")
 
 from robomimic_fixture import CAMERAS, H, W, render_scene, write_robomimic  # noqa: E402
 
-from stereopatch import geometry as G  # noqa: E402
+from stereopatch.core import geometry as G  # noqa: E402
 from stereopatch.data.cli import episodes_info, import_episodes  # noqa: E402
 from stereopatch.data.importers import ImportFormatError, import_dataset  # noqa: E402
 from stereopatch.data.importers.robomimic import EYE_IN_HAND_WHY  # noqa: E402
 from stereopatch.data.store import open_episode  # noqa: E402
-from stereopatch.pointcloud import observation_points  # noqa: E402
+from stereopatch.data.pointcloud import observation_points  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereopatch import geometry as G
+from stereopatch.core import geometry as G
 from stereopatch.data.store import (
     CorruptChunkError, EpisodeError, EpisodeMeta, EpisodeSet, EpisodeWriter, FrameError,
     ManifestError, PathEscapeError, benchmark, episode_summary, list_episodes, open_episode)
-from stereopatch.types import CameraModel
+from stereopatch.core.types import CameraModel
 
 H, W = 24, 32
 

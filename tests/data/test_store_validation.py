@@ -13,7 +13,7 @@ import pytest
 
 from stereopatch.data.store import (CorruptChunkError, EpisodeMeta, EpisodeWriter, ManifestError, PathEscapeError,
                                     episode_summary, open_episode)
-from stereopatch.validation import DataError
+from stereopatch.core.validation import DataError
 
 
 def _write(path, frames=3):

@@ -15,9 +15,9 @@ def tiny_token_model():
 @pytest.fixture(scope="session")
 def setup(tmp_path_factory):
     """A tiny checkpoint (4x8 grid), a finer one (8x16) and four small stack_extract episodes."""
-    from stereopatch.checkpoint import save_policy
+    from stereopatch.checkpoint.store import save_policy
     from stereopatch.data.store import EpisodeMeta, EpisodeWriter
-    from stereopatch.types import CameraModel
+    from stereopatch.core.types import CameraModel
 
     H, W = CLI_HW
     root = tmp_path_factory.mktemp("diag_cli")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 
 
 class TinyTokenModel(torch.nn.Module):
@@ -71,8 +71,7 @@ def tiny_policy_config(head: str = "act", grid=(4, 8), variant: str = "stereopat
     """A policy config small enough to build and run in milliseconds (images ``grid * 16`` pixels)."""
     import dataclasses
 
-    from stereopatch.config import (ACTConfig, DPConfig, FusionConfig, WristConfig, compact_perception,
-                                    get_preset)
+    from stereopatch.core.config import ACTConfig, DPConfig, FusionConfig, WristConfig, compact_perception, get_preset
 
     perc = dataclasses.replace(compact_perception(variant, grid), fusion=FusionConfig(width=32, heads=2, blocks=2))
     return dataclasses.replace(
@@ -85,7 +84,7 @@ def tiny_policy_config(head: str = "act", grid=(4, 8), variant: str = "stereopat
 
 
 def tiny_policy(head: str = "act", grid=(4, 8), variant: str = "stereopatch", n_obs_steps: int = 1, seed: int = 0):
-    from stereopatch.policy import build_policy
+    from stereopatch.model.policy import build_policy
 
     return build_policy(tiny_policy_config(head, grid, variant, n_obs_steps), seed=seed)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 from workbench.diagnostics.adapter import StereoPatchDiagnosable, as_diagnosable
 from workbench.diagnostics.contract import (BatchedPredictor, Capability, CameraSpec, DiagnosablePolicy,
                                             MissingCapability, ObservationSpec, TokenLayout, TokenSlot)

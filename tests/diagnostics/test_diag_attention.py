@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.types import CameraModel, Trace
+from stereopatch.core.types import CameraModel, Trace
 from workbench.diagnostics.attention import AttentionBundle, head_statistics_arrays
 
 GRID = (4, 6)
@@ -89,8 +89,8 @@ def test_maps_equal_rows_of_the_trace_and_bias_map_matches_tables(rng):
 
 
 def test_captured_trace_from_perception_rows():
-    from stereopatch.config import compact_perception
-    from stereopatch.perception import Perception
+    from stereopatch.core.config import compact_perception
+    from stereopatch.model.perception import Perception
 
     torch.manual_seed(0)
     p = Perception(compact_perception("stereopatch", (4, 8)))
@@ -132,7 +132,7 @@ def test_trace_without_attention_is_a_clear_error():
 
 @pytest.mark.parametrize("hw, grid", [((40, 60), (4, 6)), ((45, 61), (4, 6))])
 def test_vectorised_cell_points_equal_geometry(hw, grid, rng):
-    from stereopatch.geometry import cell_world_points
+    from stereopatch.core.geometry import cell_world_points
     from workbench.diagnostics.attention import world_cell_points
 
     H, W = hw

@@ -26,9 +26,9 @@ def _run(capsys, cmd, setup, *extra):
 
 
 def test_diagnostics_read_the_feature_cache_and_run_no_encoder(setup, capsys, tmp_path, monkeypatch):
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import list_episodes
-    from stereopatch.features import precompute
+    from stereopatch.training.features import precompute
 
     cache = str(tmp_path / "features")
     encoded = [_run(capsys, c, setup, "--cache-dir", cache) for c in COMMANDS]  # empty cache: the encoders run

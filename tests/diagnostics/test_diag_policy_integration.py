@@ -188,7 +188,7 @@ def test_swaps_on_controls_equal_loop(variant):
 
 
 def test_support_across_three_grids():
-    from stereopatch.geometry import cell_box
+    from stereopatch.core.geometry import cell_box
     from workbench.diagnostics.support import compare_support
 
     pols = {f"{g[0]}x{g[1]}": tiny_policy("act", grid=g, seed=i) for i, g in enumerate([(2, 4), (4, 8), (6, 12)])}
@@ -207,7 +207,7 @@ def _eta_policy():
 
     from diag_toys import tiny_policy_config
 
-    from stereopatch.policy import build_policy
+    from stereopatch.model.policy import build_policy
 
     cfg = tiny_policy_config("dp")
     return build_policy(dataclasses.replace(cfg, dp=dataclasses.replace(cfg.dp, ddim_eta=0.5)), seed=0)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stereopatch.geometry import cell_box
+from stereopatch.core.geometry import cell_box
 from workbench.diagnostics.support import footprint, grid_support, ring_cells
 
 IMG = (160, 320)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from diag_toys import run_cli, tiny_policy
 
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 from workbench.diagnostics import probes
 from workbench.diagnostics.probes import CellBox
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.config import EncoderConfig, get_preset
+from stereopatch.core.config import EncoderConfig, get_preset
 from stereopatch.encoders import build_encoder
 from stereopatch.encoders import dinov2 as d2
 
@@ -188,9 +188,9 @@ def test_inverse_depth_colouring_follows_its_definition():
 @pytest.mark.slow
 @needs_wheel
 def test_pretrained_presets_build_run_and_round_trip_a_checkpoint(wcache, frames, tmp_path):
-    from stereopatch.checkpoint import load_policy, save_policy
+    from stereopatch.checkpoint.store import load_policy, save_policy
     from stereopatch.data.store import list_episodes, open_episode
-    from stereopatch.policy import build_policy
+    from stereopatch.model.policy import build_policy
 
     for name, depth_kind in (("pretrained", "compact_depth"), ("pretrained_vitdepth", "dinov2s_depth")):
         cfg = get_preset(name)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.config import EncoderConfig
+from stereopatch.core.config import EncoderConfig
 from stereopatch.encoders import build_encoder
 from stereopatch.encoders.compact import receptive_margin
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from stereopatch.config import compact_perception
+from stereopatch.core.config import compact_perception
 from stereopatch.encoders.memo import FeatureMemo, attach_memo
-from stereopatch.perception import Perception
+from stereopatch.model.perception import Perception
 
 
 def _counting(enc):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.perception import Perception
+from stereopatch.model.perception import Perception
 
 pytest.importorskip("transformers")
 
@@ -55,7 +55,7 @@ def test_bfloat16_features_agree_with_float32_within_the_bound(tiny_paper, branc
 
 
 def test_auto_is_float32_off_cuda_and_compact_encoders_never_autocast(tiny_paper):
-    from stereopatch.config import compact_perception
+    from stereopatch.core.config import compact_perception
 
     rgb, depth = _inputs(1)
     enc = tiny_paper.rgb_encoder

@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stereopatch import config as spc
-from stereopatch.config import EncoderConfig
+from stereopatch.core import config as spc
+from stereopatch.core.config import EncoderConfig
 from stereopatch.encoders import build_encoder
 from stereopatch.encoders.defm import (
     DEFM_SPECS,
@@ -42,7 +42,7 @@ from stereopatch.encoders.defm import (
     official_layout,
     to_internal,
 )
-from stereopatch.types import ShapeError
+from stereopatch.core.types import ShapeError
 
 from stereopatch.encoders.dinov3 import DINOV3_MODEL_ID, DINOv3Encoder
 

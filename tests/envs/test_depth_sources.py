@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stereopatch.depth import (OnnxStereoDepth, RenderedDepth, StereoPair, StereoSGBMDepth, disparity_to_depth,
-                               make_depth_source)
+from stereopatch.data.depth import OnnxStereoDepth, RenderedDepth, StereoPair, StereoSGBMDepth, disparity_to_depth, make_depth_source
 from stereopatch.envs import make_env
 
 

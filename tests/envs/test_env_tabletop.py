@@ -7,7 +7,7 @@ import pytest
 
 from stereopatch.envs import Env, make_env
 from stereopatch.envs.tabletop import TABLE_Z
-from stereopatch.geometry import backproject, intrinsics_from_fovy, project
+from stereopatch.core.geometry import backproject, intrinsics_from_fovy, project
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +192,7 @@ def test_a_grasp_high_on_the_block_has_reached_it():
 def test_every_policy_preset_has_an_env(preset):
     """An env made for any named policy preset renders the observation size that preset's policy
     takes (a study or `collect` with a new preset must not fail at env construction)."""
-    from stereopatch.config import PRESETS
+    from stereopatch.core.config import PRESETS
 
     env = make_env("stack_extract", preset=preset, render=False)
     try:

@@ -38,7 +38,7 @@ import json, sys
 import numpy as np
 from robosuite.utils import camera_utils as CU
 from stereopatch.envs.robosuite_env import RobosuiteEnv, REFERENCE
-from stereopatch.geometry import backproject, project
+from stereopatch.core.geometry import backproject, project
 
 env = RobosuiteEnv("Lift")
 obs = env.reset(seed=7)
@@ -151,7 +151,7 @@ OTHERS = r'''
 import json
 import numpy as np
 from stereopatch.envs.robosuite_env import RobosuiteEnv
-from stereopatch.geometry import project
+from stereopatch.core.geometry import project
 out = {}
 for task in ("Stack", "PickPlaceCan", "NutAssemblySquare"):
     env = RobosuiteEnv(task)

@@ -25,9 +25,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from policy_toys import obs_list, tiny_cfg, tiny_stats  # noqa: E402
 
-from stereopatch.config import PolicyConfig, from_dict, to_dict  # noqa: E402
-from stereopatch.normalize import NormStats  # noqa: E402
-from stereopatch.policy import Policy, build_policy  # noqa: E402
+from stereopatch.core.config import PolicyConfig, from_dict, to_dict  # noqa: E402
+from stereopatch.core.normalize import NormStats  # noqa: E402
+from stereopatch.model.policy import Policy, build_policy  # noqa: E402
 
 GOLDEN_DIR = Path(__file__).resolve().parents[1] / "golden"
 HEADS = ("act", "dp")

@@ -7,11 +7,10 @@ import dataclasses
 import numpy as np
 import torch
 
-from stereopatch.config import (ACTConfig, DPConfig, EncoderConfig, FusionConfig, PerceptionConfig, PolicyConfig,
-                                WristConfig)
-from stereopatch.normalize import NormStats
-from stereopatch.policy import build_policy
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.config import ACTConfig, DPConfig, EncoderConfig, FusionConfig, PerceptionConfig, PolicyConfig, WristConfig
+from stereopatch.core.normalize import NormStats
+from stereopatch.model.policy import build_policy
+from stereopatch.core.types import CameraModel, Observation
 
 H, W = 16, 32  # images for a 4x8 grid at patch 4
 STATE, ACTION, CHUNK = 3, 2, 6

@@ -11,9 +11,9 @@ import pytest
 import torch
 from policy_toys import obs_list, tiny_cfg, tiny_policy
 
-from stereopatch.checkpoint import CheckpointError, describe, load_policy, save_policy, sha256_file
+from stereopatch.checkpoint.store import CheckpointError, describe, load_policy, save_policy, sha256_file
 from stereopatch.cli import main as cli_main
-from stereopatch.config import EncoderConfig
+from stereopatch.core.config import EncoderConfig
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +213,7 @@ def test_real_encoder_is_recorded_by_hash_not_copied(tmp_path):
     cfg = tiny_cfg("act")
     perc = dataclasses.replace(cfg.perception, image_size=(64, 128),
                                rgb=EncoderConfig(kind="dinov3", path=str(enc_dir), patch=16))
-    from stereopatch.policy import build_policy
+    from stereopatch.model.policy import build_policy
 
     p = build_policy(dataclasses.replace(cfg, perception=perc)).eval()
     d = save_policy(p, tmp_path / "ckpt")

@@ -10,7 +10,7 @@ import shutil
 import pytest
 from policy_toys import tiny_policy
 
-from stereopatch.checkpoint import CheckpointError, describe, load_policy, save_policy
+from stereopatch.checkpoint.store import CheckpointError, describe, load_policy, save_policy
 from stereopatch.cli import main as stereopatch_main
 from workbench.cli import main as workbench_main
 
@@ -131,7 +131,7 @@ def test_valid_checkpoints_have_no_problems(good, head):
 def test_a_constant_dimension_is_valid(tmp_path):
     import numpy as np
 
-    from stereopatch.normalize import NormStats
+    from stereopatch.core.normalize import NormStats
 
     p = tiny_policy("act")
     rng = np.random.default_rng(0)
@@ -145,10 +145,10 @@ def test_a_constant_dimension_is_valid(tmp_path):
 
 
 def test_any_command_raising_a_data_error_prints_one_line(good, tmp_path, capsys):
-    from stereopatch.cliutil import Command, dispatch
+    from stereopatch.core.cliutil import Command, dispatch
 
     d = _bad(good, tmp_path, lambda m: m.update(weights="x"))
-    table = {"describe": Command("stereopatch.checkpoint:describe", "describe a checkpoint")}
+    table = {"describe": Command("stereopatch.checkpoint.store:describe", "describe a checkpoint")}
     assert dispatch("prog", table, "test", ["describe", "--path", str(d)]) == 2
     err = capsys.readouterr().err
     assert err == f"prog describe: {d / 'config.json'}: weights: expected an object, got 'x' (a string)\n"

@@ -1,4 +1,4 @@
-"""One controller protocol for evaluation and live rollouts (stereopatch/controllers.py)."""
+"""One controller protocol for evaluation and live rollouts (stereopatch/evaluation/controllers.py)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from stereopatch import controllers as C
+from stereopatch.evaluation import controllers as C
 
 ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "sample_data" / "policies" / "stereopatch_act"
 
 
 def test_evaluation_and_the_workbench_share_the_factory_and_classes():
-    import stereopatch.evaluate as E
+    import stereopatch.evaluation.evaluate as E
     import workbench.rollout.controllers as W
 
     assert E.make_controller is C.make_controller and E.Controller is C.Controller
@@ -24,7 +24,7 @@ def test_evaluation_and_the_workbench_share_the_factory_and_classes():
 
 
 def test_policy_controller_checks_sizes_and_reports_its_decision():
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     pol = load_policy(POLICY)
     ctrl = C.PolicyController(pol, name="sp")
@@ -45,7 +45,7 @@ def test_expert_controller_refuses_an_unknown_task_and_a_blind_env():
 
 def test_the_expert_through_the_protocol_passes_the_step_info_in_evaluation():
     from stereopatch.envs import make_env
-    from stereopatch.evaluate import run_episode
+    from stereopatch.evaluation.evaluate import run_episode
 
     env = make_env("stack_extract")
     try:

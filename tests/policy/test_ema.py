@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from stereopatch.ema import EMA
+from stereopatch.core.ema import EMA
 
 
 def _net():
@@ -83,8 +83,8 @@ def test_bad_decay_is_refused():
 
 
 def test_policy_keeps_the_shadow_out_of_its_state_dict():
-    from stereopatch.config import get_preset
-    from stereopatch.policy import Policy
+    from stereopatch.core.config import get_preset
+    from stereopatch.model.policy import Policy
 
     p = Policy(get_preset("compact", head="dp"))
     n_state = len(p.state_dict())

@@ -9,7 +9,7 @@ import numpy as np
 
 from stereopatch.data.episode import open_episode
 from stereopatch.envs import make_env
-from stereopatch.evaluate import Campaign, EpisodeRunner
+from stereopatch.evaluation.evaluate import Campaign, EpisodeRunner
 
 
 def test_the_first_recorded_episode_stores_the_camera_pose_after_the_reset(tmp_path):

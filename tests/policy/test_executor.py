@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from policy_toys import obs_list, tiny_policy
 
-from stereopatch.executor import ChunkExecutor, ensemble
-from stereopatch.types import PolicyOutput
+from stereopatch.core.executor import ChunkExecutor, ensemble
+from stereopatch.core.types import PolicyOutput
 
 
 class ScriptedPolicy:

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from stereopatch.config import ACTConfig, DPConfig
+from stereopatch.core.config import ACTConfig, DPConfig
 from stereopatch.heads.act import ACTHead
 from stereopatch.heads.diffusion import DiffusionHead, ddim_timesteps, squared_cosine_alphas_cumprod
 from stereopatch.heads.observation import pool_token_groups, pooled_grid

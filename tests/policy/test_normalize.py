@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.normalize import NormStats, Normalizer, resolve_mode
+from stereopatch.core.normalize import NormStats, Normalizer, resolve_mode
 
 
 def test_minmax_maps_the_range_to_plus_minus_one_and_back():
@@ -54,7 +54,7 @@ def _stats_dict(**action):
 def test_constant_dimensions_have_std_zero_and_nothing_else_may():
     st = NormStats.from_dict(_stats_dict())  # action dim 1 never varies: min == max, std 0
     assert st.action.std[1] == 0.0
-    StatsError = ValueError  # stereopatch.normalize.StatsError (checked below)
+    StatsError = ValueError  # stereopatch.core.normalize.StatsError (checked below)
     cases = {
         "action.std[0]: std is 0 but min 0.0 < max 3.0: only a constant dimension": dict(std=[0.0, 0.0]),
         r"action.std[0]: a standard deviation must be >= 0, got -1.0": dict(std=[-1.0, 0.0]),
@@ -78,7 +78,7 @@ def test_constant_dimensions_have_std_zero_and_nothing_else_may():
         NormStats.from_dict({**_stats_dict(), "state": {"mean": [0.0]}})
     with pytest.raises(StatsError, match="std"):  # built in code: validated the same way
         NormStats(st.state, st.action.__class__((0.0,), (-1.0,), (0.0,), (0.0,)))
-    from stereopatch.normalize import StatsError as SE
+    from stereopatch.core.normalize import StatsError as SE
 
     with pytest.raises(SE):
         NormStats.from_dict(_stats_dict(std=[-1.0, 0.0]))

@@ -12,10 +12,10 @@ import pytest
 import torch
 from policy_toys import actions_for, tiny_cfg, tiny_policy, tiny_stats
 
-from stereopatch.config import LEGACY_VALUES, DPConfig, PolicyConfig, from_dict, get_preset, to_dict, with_head
-from stereopatch.executor import ChunkExecutor, default_mode
+from stereopatch.core.config import LEGACY_VALUES, DPConfig, PolicyConfig, from_dict, get_preset, to_dict, with_head
+from stereopatch.core.executor import ChunkExecutor, default_mode
 from stereopatch.heads.diffusion import SpatialSoftmax
-from stereopatch.policy import build_policy
+from stereopatch.model.policy import build_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "sample_data" / "policies"
@@ -30,7 +30,7 @@ def test_paper_preset_values_follow_the_paper():
     assert dp.dp.down_dims == (256, 512, 1024) and dp.dp.token_pool == 1
     assert dp.dp.obs_encoder == "spatial_softmax" and dp.dp.step_embed_dim == 256
     assert dp.n_obs_steps == 2 and dp.temporal_ensemble is None
-    from stereopatch.train import TRAIN_RECIPES
+    from stereopatch.training.train import TRAIN_RECIPES
 
     assert TRAIN_RECIPES["paper"] == {"steps": 80_000, "batch_size": 32}
     # the compact preset is the CPU default and keeps its pooled head tokens

@@ -8,9 +8,9 @@ import pytest
 import torch
 from policy_toys import ACTION, CHUNK, STATE, actions_for, obs_list, tiny_cfg, tiny_policy
 
-from stereopatch.config import PERCEPTION_VARIANTS
-from stereopatch.policy import TIMING_KEYS, Policy, validate_config
-from stereopatch.types import ObservationBatch, ShapeError
+from stereopatch.core.config import PERCEPTION_VARIANTS
+from stereopatch.model.policy import TIMING_KEYS, Policy, validate_config
+from stereopatch.core.types import ObservationBatch, ShapeError
 
 
 @pytest.mark.parametrize("head", ["act", "dp"])

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from stereopatch.envs.base import EnvSpec, StepInfo
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -224,10 +224,10 @@ class ScriptController:
 
 def save_compact_policy(path: Path, seed: int = 0) -> Path:
     """An untrained compact-preset StereoPatch-ACT policy saved as a checkpoint directory."""
-    from stereopatch.checkpoint import save_policy
-    from stereopatch.config import get_preset
-    from stereopatch.normalize import NormStats
-    from stereopatch.policy import build_policy
+    from stereopatch.checkpoint.store import save_policy
+    from stereopatch.core.config import get_preset
+    from stereopatch.core.normalize import NormStats
+    from stereopatch.model.policy import build_policy
 
     rng = np.random.default_rng(seed)
     lo, hi = np.array([-0.1, -0.1, 0.05, 0.0]), np.array([0.1, 0.1, 0.2, 1.0])
@@ -256,7 +256,7 @@ class FakePolicy:
         return None
 
     def infer(self, obs, **kw):
-        from stereopatch.types import PolicyOutput
+        from stereopatch.core.types import PolicyOutput
 
         time.sleep(self.delay_s)
         self.calls += 1

@@ -54,7 +54,7 @@ def test_diagnostics_script_on_a_tiny_study(tmp_path):
         assert 0 <= e["attention_self_mass"] <= e["attention_neighbourhood_mass"] <= 1
         assert e["attention_mean_distance"] >= 0
     # the bias figures are the trained model's own tables (read here through the policy loader)
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     pol = load_policy(C.train_dir(tmp_path, next(c for c in cells if c["variant"] == "stereopatch")))
     blocks = pol.perception.fusion.blocks

@@ -159,9 +159,9 @@ def test_resume_after_sigkill_skips_finished_cells_and_continues_training(tmp_pa
 
 
 def test_ray_evaluation_equals_the_serial_one(tmp_path):
-    from stereopatch.eval_ray import RayExecutor
-    from stereopatch.evaluate import EpisodeRunner, SerialExecutor, evaluate
-    from stereopatch.raynet import init_ray, shutdown_ray
+    from stereopatch.evaluation.on_ray import RayExecutor
+    from stereopatch.evaluation.evaluate import EpisodeRunner, SerialExecutor, evaluate
+    from stereopatch.core.raynet import init_ray, shutdown_ray
 
     def stable(s):
         return [{k: v for k, v in r.items() if k not in ("wall_s", "finished")} for r in s["results"]]
@@ -193,7 +193,7 @@ def test_train_gpu_request_follows_the_spec():
 
 
 def test_eval_cli_ray_address_local_gives_the_serial_results(tmp_path):
-    from stereopatch.evaluate import eval_cli
+    from stereopatch.evaluation.evaluate import eval_cli
 
     outs = {}
     for name, kw in (("serial", {}), ("ray", {"ray_address": "local"})):
@@ -206,7 +206,7 @@ def test_eval_cli_ray_address_local_gives_the_serial_results(tmp_path):
 
 
 def test_unreachable_ray_address_is_one_clear_line(tmp_path, capsys):
-    from stereopatch.raynet import free_port
+    from stereopatch.core.raynet import free_port
     from stereopatch.study.cli import run
 
     spec = tiny(tmp_path)

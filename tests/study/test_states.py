@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from stereopatch.jsonsafe import dumps
+from stereopatch.core.jsonsafe import dumps
 from stereopatch.study.runner import cell_state
 from stereopatch.study.states import FINISHED_STATES, TRANSITIONS, CellState, IllegalTransition, transition
 from stereopatch.study.status import load_cells, study_status

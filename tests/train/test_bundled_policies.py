@@ -41,7 +41,7 @@ def one_thread():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_bundled_policy_is_complete(name):
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     d = BUNDLED / name
     assert (d / "eval.json").exists(), f"{d} lacks eval.json: run `make sample-data`"
@@ -121,7 +121,7 @@ def test_agreement_accepts_a_resample_and_rejects_another_policy():
 
 @pytest.mark.slow
 def test_stereopatch_act_evaluation_agrees_with_the_recorded_campaign(one_thread):
-    from stereopatch.evaluate import evaluate
+    from stereopatch.evaluation.evaluate import evaluate
 
     d = BUNDLED / "stereopatch_act"
     recorded = json.loads((d / "eval.json").read_text())

@@ -1,5 +1,5 @@
 """Data-parallel training: two gloo processes give the single process's loss curve at the same global
-batch (the CLI path ``torchrun`` uses, started with ``stereopatch.distributed.launch_local``)."""
+batch (the CLI path ``torchrun`` uses, started with ``stereopatch.core.distributed.launch_local``)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.config import ACTConfig, FusionConfig, WristConfig, get_preset, to_dict
-from stereopatch.distributed import Dist, launch_local
+from stereopatch.core.config import ACTConfig, FusionConfig, WristConfig, get_preset, to_dict
+from stereopatch.core.distributed import Dist, launch_local
 
 pytestmark = pytest.mark.slow
 
@@ -44,7 +44,7 @@ def _curve(run):
 
 @pytest.mark.parametrize("head", ["act", "dp"])
 def test_two_processes_give_the_single_process_loss_curve(episodes, tmp_path, head):
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.cli import main
 
     argv = ["train", "--data", episodes, "--config", _config(tmp_path, head), "--head", head, "--steps", "5",

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from stereopatch.evaluate import eval_cli, evaluate
+from stereopatch.evaluation.evaluate import eval_cli, evaluate
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "sample_data" / "policies"
@@ -153,7 +153,7 @@ def test_killed_campaign_resumes_without_redoing_finished_episodes(tmp_path):
 
 @pytest.mark.parametrize("where", ["campaign_summary", "markdown_table"])
 def test_a_reporting_failure_after_the_last_episode_loses_nothing(tmp_path, monkeypatch, capsys, where):
-    import stereopatch.evaluate as ev
+    import stereopatch.evaluation.evaluate as ev
 
     def broken(*a, **k):
         raise RuntimeError("injected reporting failure")

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from stereopatch.eval_report import campaign_summary
-from stereopatch.eval_results import EpisodeResult, ResultsFileError, ResultsWriter, read_results
+from stereopatch.evaluation.report import campaign_summary
+from stereopatch.evaluation.results import EpisodeResult, ResultsFileError, ResultsWriter, read_results
 
 CAMPAIGN = {"policy": "expert", "policy_id": "expert", "task": "pick_place", "seed": 7, "episodes": 3,
             "env": {}, "schedule": "s", "milestone_order": ["reach", "grasp", "lift", "place"]}

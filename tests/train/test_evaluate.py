@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from stereopatch.evaluate import EpisodeResult, format_rate, markdown_table, summarize, wilson_interval
+from stereopatch.evaluation.evaluate import EpisodeResult, format_rate, markdown_table, summarize, wilson_interval
 
 
 @pytest.mark.parametrize("k,n,lo,hi", [
@@ -79,7 +79,7 @@ def test_a_milestone_missing_from_an_episode_breaks_its_chain():
 
 def test_expert_through_the_evaluation_loop_reports_its_success(tmp_path):
     from stereopatch.data.store import open_episode
-    from stereopatch.evaluate import evaluate
+    from stereopatch.evaluation.evaluate import evaluate
 
     s = evaluate("expert", "stack_extract", episodes=3, seed=0, record=str(tmp_path), progress=False)
     assert s["successes"] == 3, s["results"]

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.config import compact_perception
+from stereopatch.core.config import compact_perception
 from stereopatch.data.cache import FeatureCache, compute_episode_features, perception_key
 from stereopatch.data.store import EpisodeMeta, EpisodeWriter, open_episode
-from stereopatch.perception import Perception
+from stereopatch.model.perception import Perception
 
 
 def _episode(path, frames=6, seed=0):

@@ -27,11 +27,11 @@ def _run(argv, capsys):
 
 
 def test_features_then_training_reads_them(tmp_path, capsys):
-    from stereopatch.checkpoint import load_policy, save_policy
+    from stereopatch.checkpoint.store import load_policy, save_policy
     from stereopatch.data.cache import FeatureCache
     from stereopatch.data.episode import list_episodes, open_episode
-    from stereopatch.policy import build_policy
-    from stereopatch.train import TrainConfig, train
+    from stereopatch.model.policy import build_policy
+    from stereopatch.training.train import TrainConfig, train
 
     # the bundled policy's config, built here as training builds it: its frozen compact encoders are
     # drawn from their seed by torch's kernels, which differ in the last ulps between CPU kernel sets,

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from stereopatch.eval_report import campaign_summary
-from stereopatch.eval_results import (EpisodeResult, ResultsWriter, read_results, relative_path, resolve_path,
-                                      scrub_paths)
+from stereopatch.evaluation.report import campaign_summary
+from stereopatch.evaluation.results import EpisodeResult, ResultsWriter, read_results, relative_path, resolve_path, scrub_paths
 
 CAMPAIGN = {"policy_id": "sha256:x", "task": "stack_extract", "seed": 7, "episodes": 1, "env": {}, "schedule": "s",
             "milestone_order": ["reach", "grasp", "lift"], "record": None}
@@ -68,7 +67,7 @@ def test_an_old_header_with_an_absolute_policy_still_reads(tmp_path):
 
 
 def test_the_summary_json_names_policy_and_results_relative_to_itself(tmp_path):
-    from stereopatch.evaluate import eval_cli
+    from stereopatch.evaluation.evaluate import eval_cli
 
     pol = tmp_path / "policies" / "stereopatch_act"
     shutil.copytree(Path(__file__).resolve().parents[2] / "sample_data" / "policies" / "stereopatch_act", pol,
@@ -97,7 +96,7 @@ def test_scrub_paths_writes_the_study_relative_and_the_machine_by_placeholder(tm
             f'File "{Path(ray.__file__).resolve()}", line 9\n'
             f"'out': '{study}/train/abc', python {sys.prefix}/bin/python")
     got = scrub_paths(text, {str(study): "../.."})
-    assert 'File "<src>/stereopatch/evaluate.py"' in got
+    assert 'File "<src>/stereopatch/evaluation/evaluate.py"' in got
     assert 'File "<site-packages>/ray/__init__.py"' in got
     assert "'out': '../../train/abc'" in got and "<python>/bin/python" in got
     assert str(tmp_path) not in got and scrub_paths(got, {str(study): "../.."}) == got

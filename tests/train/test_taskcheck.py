@@ -1,6 +1,6 @@
 import numpy as np
 
-from stereopatch.taskcheck import linear_probe, local_features
+from stereopatch.training.taskcheck import linear_probe, local_features
 
 
 def _splits(n):

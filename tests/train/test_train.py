@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from stereopatch.config import ACTConfig, FusionConfig, WristConfig, get_preset
-from stereopatch.train import TrainConfig, train
+from stereopatch.core.config import ACTConfig, FusionConfig, WristConfig, get_preset
+from stereopatch.training.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_cached_and_uncached_training_give_the_same_loss_curve(episodes, tmp_pat
 
 @pytest.mark.parametrize("head", ["act", "dp"])
 def test_resume_continues_the_same_run(episodes, tmp_path, head):
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     cfg = _tiny(head)
     full = train(cfg, [episodes], str(tmp_path / "full"), TC, cache_dir=str(tmp_path / "cache"), progress=False)

@@ -28,8 +28,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from stereopatch.jsonsafe import jsonable
-from stereopatch.validation import DataError
+from stereopatch.core.jsonsafe import jsonable
+from stereopatch.core.validation import DataError
 
 from ..access import AccessPolicy
 from ..errors import SessionError, from_data_error

@@ -17,8 +17,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.requests import HTTPConnection
 
-from stereopatch.jsonsafe import jsonable
-from stereopatch.validation import DataError
+from stereopatch.core.jsonsafe import jsonable
+from stereopatch.core.validation import DataError
 
 from ..access import AccessPolicy
 from ..errors import SessionError

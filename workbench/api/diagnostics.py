@@ -187,7 +187,7 @@ class DeletionBody(Body):
 
 def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
     """The query patch: the cell under pixel (u, v) if given, else (row, col), else the centre."""
-    from stereopatch.geometry import pixel_to_cell
+    from stereopatch.core.geometry import pixel_to_cell
 
     if (body.u is None) != (body.v is None):
         raise SessionError("give both u and v (a pixel), or neither")

@@ -13,7 +13,7 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
   in process or on Ray, aggregate with intervals over frames and episodes, plot
 - ``contract``: the policy contract every diagnostic goes through (``DiagnosablePolicy``, observation spec,
   token layouts, capabilities; a missing capability is a one-line ``MissingCapability``); pure protocol
-- ``stereopatch_paths``: how a ``stereopatch.policy.Policy`` computes (batched predictor, frame tokens,
+- ``stereopatch_paths``: how a ``stereopatch.model.policy.Policy`` computes (batched predictor, frame tokens,
   one-pass frame analysis: forward with capture + saliency backward, the per-stage latency profile)
 - ``adapter``: the contract of a StereoPatch Policy (``StereoPatchDiagnosable``, ``as_diagnosable``)
 - ``engine``: the entry points that take any policy (``analyze_frame``, ``frame_attention``,

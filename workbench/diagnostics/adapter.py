@@ -1,6 +1,6 @@
 """The policy contract of the bundled StereoPatch policies (docs/diagnostics.md, "The policy contract").
 
-:class:`StereoPatchDiagnosable` gives a ``stereopatch.policy.Policy`` (ACT or DP head, any
+:class:`StereoPatchDiagnosable` gives a ``stereopatch.model.policy.Policy`` (ACT or DP head, any
 perception variant) the :class:`~.contract.DiagnosablePolicy` protocol; its computations are the
 StereoPatch paths in :mod:`.stereopatch_paths`. :func:`as_diagnosable` wraps a Policy once (the
 wrapper is kept with the Policy object) and passes an object that already satisfies the protocol
@@ -26,11 +26,11 @@ _WRAPPED: "weakref.WeakKeyDictionary[Any, StereoPatchDiagnosable]" = weakref.Wea
 
 def as_diagnosable(policy: Any) -> DiagnosablePolicy:
     """``policy`` as a :class:`DiagnosablePolicy`: an object satisfying the protocol as it is, a
-    ``stereopatch.policy.Policy`` through its :class:`StereoPatchDiagnosable` (made once per Policy
+    ``stereopatch.model.policy.Policy`` through its :class:`StereoPatchDiagnosable` (made once per Policy
     object); anything else is a one-line :class:`MissingCapability`."""
     if isinstance(policy, DiagnosablePolicy):
         return policy
-    from stereopatch.policy import Policy
+    from stereopatch.model.policy import Policy
 
     if isinstance(policy, Policy):
         d = _WRAPPED.get(policy)
@@ -42,7 +42,7 @@ def as_diagnosable(policy: Any) -> DiagnosablePolicy:
 
 
 class StereoPatchDiagnosable:
-    """The contract of a bundled ``stereopatch.policy.Policy`` (ACT or DP head, any perception variant).
+    """The contract of a bundled ``stereopatch.model.policy.Policy`` (ACT or DP head, any perception variant).
 
     Memory order (``token_layout``): ACT's encoder memory is ``[latent, O_t]``, DP conditions on
     ``O_t``; ``O_t`` holds per observation step the perception tokens pooled ``token_pool`` x

@@ -1,6 +1,6 @@
 """Cross-attention maps and head statistics for any RGB patch of one frame (docs/diagnostics.md).
 
-An :class:`AttentionBundle` is built once per frame from the captured :class:`~stereopatch.types.Trace`
+An :class:`AttentionBundle` is built once per frame from the captured :class:`~stereopatch.core.types.Trace`
 (one forward pass); every patch's maps, head statistics, bias maps and attended 3-D points are then
 slices of arrays it already holds, so clicking around a frame never re-runs the model.
 
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from stereopatch.geometry import backproject_pixels, cell_centers, cell_world_points, transform_points, valid_depth
-from stereopatch.types import CameraModel, Trace
+from stereopatch.core.geometry import backproject_pixels, cell_centers, cell_world_points, transform_points, valid_depth
+from stereopatch.core.types import CameraModel, Trace
 
 
 def _np(x: Any) -> np.ndarray:

@@ -9,7 +9,7 @@ Heavy imports (torch, the policy) happen inside the commands, so ``--help`` stay
 
 ``attention``, ``saliency``, ``swap`` and ``support`` read the frames' frozen features from the
 on-disk feature cache when ``stereopatch features`` (or training) stored them
-(``stereopatch.features.CachedFeatures``: verified reads, nothing computed or written), so no
+(``stereopatch.training.features.CachedFeatures``: verified reads, nothing computed or written), so no
 encoder runs on those frames; ``--cache-dir`` names the cache root, ``--no-feature-cache`` encodes
 every frame.
 """
@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional
 
-from stereopatch.jsonsafe import dumps
+from stereopatch.core.jsonsafe import dumps
 
 from ..episodes import NamedEpisode, check_frame
 
@@ -58,8 +58,8 @@ def _guarded(name: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
 
 def _load_policy(path: str, device: str = "auto"):
     """The policy on ``device``; an unavailable device is refused before any file is read."""
-    from stereopatch.checkpoint import load_policy
-    from stereopatch.device import resolve_device
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.core.device import resolve_device
 
     dev = resolve_device(device)
     p = Path(path)
@@ -111,7 +111,7 @@ def _serve_cached(pol: Any, frames: list[tuple[Any, int, Any]], cache_dir: Optio
     encoders (see the module docstring); returns the reader (None when turned off)."""
     if not enabled:
         return None
-    from stereopatch.features import CachedFeatures
+    from stereopatch.training.features import CachedFeatures
 
     reader = CachedFeatures(pol, cache_dir)
     for ep, t, obs in frames:
@@ -174,7 +174,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
         device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
-    from stereopatch.geometry import pixel_to_cell
+    from stereopatch.core.geometry import pixel_to_cell
 
     from .engine import frame_tokens
 
@@ -321,7 +321,7 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
 
     from .support import compare_support
 
-    from stereopatch.device import resolve_device
+    from stereopatch.core.device import resolve_device
 
     resolve_device(device)  # an unavailable device is refused before any file is read
     if (box is None) == (mask is None):
@@ -420,7 +420,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
     from .pairing import load_pairs, plan_stack_pairs
     from .swaps import SwapPair, summarize, swap_deltas
 
-    from stereopatch.device import resolve_device
+    from stereopatch.core.device import resolve_device
 
     resolve_device(device)  # an unavailable device is refused before the arguments' files are checked
     modes = sum([auto, pairs is not None, donor_episode is not None])
@@ -526,7 +526,7 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
     import numpy as np
     import torch
 
-    from stereopatch.types import Observation
+    from stereopatch.core.types import Observation
 
     from .engine import profile_policy
 
@@ -577,9 +577,9 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
 def _probe_setup(policy: str, episodes: str, episode: Optional[str], device: str):
     """Resolve the device first (an unavailable one is refused before any file is read), then load
     the policy and the episodes (all under --episodes, or the one --episode names)."""
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
-    from stereopatch.device import resolve_device
+    from stereopatch.core.device import resolve_device
 
     dev = resolve_device(device)
     if not Path(policy).exists():

@@ -9,7 +9,7 @@ A diagnostic that needs a capability the policy lacks calls :func:`require`, whi
 API, a one-line error on the command line) instead of failing somewhere inside.
 
 This module is the pure protocol and its data types; it imports nothing of the diagnostics. The
-bundled StereoPatch policies (``stereopatch.policy.Policy``) get the contract from
+bundled StereoPatch policies (``stereopatch.model.policy.Policy``) get the contract from
 ``adapter.StereoPatchDiagnosable``; ``adapter.as_diagnosable`` wraps a Policy once (the wrapper is
 kept with the Policy object) and passes an object that already satisfies the protocol through.
 """
@@ -26,7 +26,7 @@ import numpy as np
 from workbench.errors import MissingCapability
 
 if TYPE_CHECKING:
-    from stereopatch.types import Observation
+    from stereopatch.core.types import Observation
 
 __all__ = ["Capability", "CameraSpec", "ObservationSpec", "TokenSlot", "TokenLayout", "DiagnosablePolicy",
            "MissingCapability", "BatchedPredictor", "require", "TOKEN_KINDS"]

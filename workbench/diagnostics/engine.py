@@ -2,10 +2,10 @@
 
 The public entry points (:func:`analyze_frame`, :func:`frame_attention`, :func:`frame_saliency`,
 :func:`predict_fn`, :func:`noise_fn`, :func:`profile_policy`) take any
-:class:`~.contract.DiagnosablePolicy` (a bundled ``stereopatch.policy.Policy`` is wrapped by
+:class:`~.contract.DiagnosablePolicy` (a bundled ``stereopatch.model.policy.Policy`` is wrapped by
 :func:`~.adapter.as_diagnosable`), check the capability they need with :func:`~.contract.require`
 (a one-line ``policy X lacks ...`` error) and call the protocol only. How
-:class:`~.adapter.StereoPatchDiagnosable` implements it on a :class:`stereopatch.policy.Policy` is
+:class:`~.adapter.StereoPatchDiagnosable` implements it on a :class:`stereopatch.model.policy.Policy` is
 in :mod:`.stereopatch_paths` (one-pass frame analysis: forward with capture + saliency backward;
 static observation history); its names are re-exported here for callers that import them from
 the engine.
@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 
 from .adapter import StereoPatchDiagnosable, as_diagnosable
 from .attention import AttentionBundle
@@ -33,7 +33,7 @@ from .swaps import NoiseFn, PredictFn
 from .timing import LatencyBudget
 
 if TYPE_CHECKING:
-    from stereopatch.policy import Policy
+    from stereopatch.model.policy import Policy
 
 __all__ = ["analyze_frame", "frame_attention", "frame_saliency", "noise_fn", "predict_fn", "profile_policy",
            # the StereoPatch paths, re-exported

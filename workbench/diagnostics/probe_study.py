@@ -17,7 +17,7 @@ frames it reports: :func:`check_unit`) is reported and redone. The aggregate is 
 from the unit files, so it never depends on which run computed which unit.
 
 Units run in this process (default) or, with ``--ray-address``, as Ray tasks (``local``: an
-embedded Ray instance on 127.0.0.1 that the job starts and stops, ``stereopatch.raynet``, as
+embedded Ray instance on 127.0.0.1 that the job starts and stops, ``stereopatch.core.raynet``, as
 ``stereopatch study run`` and ``stereopatch eval --ray-address`` do; ``HOST:PORT``: a running
 cluster). Results do not depend on where a unit ran.
 
@@ -44,7 +44,7 @@ from typing import Any, Callable, Iterator, Literal, Optional, Sequence
 
 import numpy as np
 
-from stereopatch.jsonsafe import jsonable
+from stereopatch.core.jsonsafe import jsonable
 
 PROBES = ("depth-edit", "deletion")
 JOB_FILE = "probe_study.json"
@@ -391,7 +391,7 @@ def _unit_task(policy_path: str, device: str, ep_path: str, name: str, probe: st
                options: dict[str, Any]) -> dict[str, Any]:
     import torch
 
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
 
     from ..episodes import NamedEpisode
@@ -405,7 +405,7 @@ def _unit_task(policy_path: str, device: str, ep_path: str, name: str, probe: st
 
 def _serial(policy_path: str, device: str, todo: list[tuple[str, str, Path]], options: dict[str, Any]
             ) -> Iterator[tuple[tuple[str, str, Path], dict[str, Any] | None, str | None]]:
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
 
     from ..episodes import NamedEpisode
@@ -490,7 +490,7 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
         ray_info: dict[str, Any] = {}
         info = None
         if todo and ray_address is not None:  # connect (or start) first: a bad address changes nothing here
-            from stereopatch.raynet import init_ray
+            from stereopatch.core.raynet import init_ray
 
             info = init_ray(None if ray_address == "local" else ray_address)
             ray_info = {k: info[k] for k in ("address", "embedded")}
@@ -511,7 +511,7 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
                     bar.close()
         finally:
             if info is not None:
-                from stereopatch.raynet import shutdown_ray
+                from stereopatch.core.raynet import shutdown_ray
 
                 shutdown_ray(info)  # the instance this job started (or its connection)
         agg = aggregate(root, probes, [n for n, _ in eps], opts)
@@ -588,7 +588,7 @@ def probe_study(policy: str, episodes: str, out: str, probe: str = "both", resum
     """
     import json as _json
 
-    from stereopatch.device import resolve_device
+    from stereopatch.core.device import resolve_device
 
     from .cli import DiagnosticsInputError, _guarded
 
@@ -610,7 +610,7 @@ def probe_study(policy: str, episodes: str, out: str, probe: str = "both", resum
                                            "k": k, "per_episode": per_episode, "seed": seed, "n_boot": n_boot,
                                            "steps": steps, "block": block, "k_max": k_max, "n_random": n_random})
         except Exception as e:
-            from stereopatch.raynet import RayConnectError
+            from stereopatch.core.raynet import RayConnectError
 
             if isinstance(e, RayConnectError):
                 raise DiagnosticsInputError(str(e)) from None

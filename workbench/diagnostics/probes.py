@@ -49,8 +49,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from stereopatch.geometry import project, valid_depth
-from stereopatch.types import Observation
+from stereopatch.core.geometry import project, valid_depth
+from stereopatch.core.types import Observation
 
 from .swaps import PredictFn, rms
 

@@ -1,5 +1,5 @@
 """The StereoPatch paths behind the policy contract: how :class:`~.adapter.StereoPatchDiagnosable`
-computes on a :class:`stereopatch.policy.Policy` (explicit API, no hooks).
+computes on a :class:`stereopatch.model.policy.Policy` (explicit API, no hooks).
 
 The paths call the Policy's public pieces: ``infer`` (batched, with ``noise``), ``to_tensors``,
 ``features``, ``perception_tokens(capture=...)``, ``wrist_tokens``, ``actions_from_tokens`` (the
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 import torch
 
-from stereopatch.types import Observation, Trace
+from stereopatch.core.types import Observation, Trace
 
 from .attention import AttentionBundle
 from .saliency import Saliency, token_saliency
@@ -37,7 +37,7 @@ from .timing import LatencyBudget, StageTiming, budget, stereo_depth_stage
 from .timing import time_ms as _time_ms
 
 if TYPE_CHECKING:
-    from stereopatch.policy import Policy
+    from stereopatch.model.policy import Policy
 
 
 def _noise_np(policy: "Policy", n: int, seed: int, steps: int | None = None) -> np.ndarray | None:

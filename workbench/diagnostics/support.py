@@ -1,6 +1,6 @@
 """Patch-grid support of a target region (docs/diagnostics.md; the paper's RQ4 rho and N_eff).
 
-Pixel convention (as in ``stereopatch.geometry``): integer pixel coordinates are pixel centres, so an
+Pixel convention (as in ``stereopatch.core.geometry``): integer pixel coordinates are pixel centres, so an
 ``H x W`` image spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` and pixel ``(u, v)`` is the unit square
 around its centre. Cells tile that span evenly (``geometry.cell_box``).
 

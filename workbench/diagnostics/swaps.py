@@ -26,7 +26,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from stereopatch.types import Observation, ShapeError
+from stereopatch.core.types import Observation, ShapeError
 
 # predict(observations, noise (B, H_chunk, A) or None) -> (normalised (B, H_chunk, A), raw (B, H_chunk, A))
 PredictFn = Callable[[list[Observation], "np.ndarray | None"], tuple[np.ndarray, np.ndarray]]

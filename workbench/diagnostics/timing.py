@@ -8,7 +8,7 @@ not the percentile of the sum). Against a control rate ``control_hz`` (default 3
 ``fits = serial_p95_ms <= budget_ms``.
 
 Stages: ``stereo_depth`` (OpenCV StereoSGBM on the frame's stereo pair through
-``stereopatch.depth``; skipped for frames without a right image), ``rgb_encoder``,
+``stereopatch.data.depth``; skipped for frames without a right image), ``rgb_encoder``,
 ``depth_encoder``, ``fusion`` (projections + fusion or the control), ``head`` (wrist encoder, state
 embedding, observation sequence and the action head; for DP one budget per DDIM step count).
 
@@ -136,17 +136,17 @@ def stereo_depth_stage(obs: Any, baseline: float | None = None) -> tuple[Callabl
     """A zero-argument callable computing the frame's stereo depth, and what it runs; None when the
     frame has no right image or no camera.
 
-    Uses ``stereopatch.depth.StereoSGBMDepth`` (OpenCV StereoSGBM, 3-way, 64 disparities, block 5)
+    Uses ``stereopatch.data.depth.StereoSGBMDepth`` (OpenCV StereoSGBM, 3-way, 64 disparities, block 5)
     on ``obs.rgb`` / ``obs.rgb_right``; ``baseline`` (metres) overrides ``obs.extras['stereo_baseline']``
     (stored episodes may not carry it; the stage's cost barely depends on it).
     """
     if getattr(obs, "rgb_right", None) is None or getattr(obs, "camera", None) is None:
         return None
-    from stereopatch.depth import StereoPair, StereoSGBMDepth
+    from stereopatch.data.depth import StereoPair, StereoSGBMDepth
 
     b = baseline if baseline is not None else obs.extras.get("stereo_baseline", 0.06)
     rng = obs.extras.get("depth_range")
     pair = StereoPair(left=obs.rgb, right=obs.rgb_right, K=obs.camera.K, baseline=float(b),
                       depth_range=None if rng is None else (float(rng[0]), float(rng[1])))
     src = StereoSGBMDepth()
-    return (lambda: src.compute(pair)), "stereopatch.depth.StereoSGBMDepth (OpenCV SGBM 3-way, 64 disp, block 5)"
+    return (lambda: src.compute(pair)), "stereopatch.data.depth.StereoSGBMDepth (OpenCV SGBM 3-way, 64 disp, block 5)"

@@ -45,7 +45,7 @@ from collections import deque
 from typing import Any
 
 from stereopatch.envs.base import EnvSpec, StepInfo
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 
 from ..access import AccessPolicy, check_token_text, header_map
 from ..netutil import is_loopback  # noqa: F401 - re-exported for callers

@@ -12,7 +12,7 @@ from typing import Any, Callable
 import numpy as np
 
 from stereopatch.envs.base import EnvSpec, StepInfo
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 
 from .bridge_token import client_token
 from .protocol import (CLOSE_BAD_DATA, DEFAULT_CLIENT_MAX_FRAME_BYTES, DEFAULT_DEADMAN_S, DEFAULT_SETTLE_S,

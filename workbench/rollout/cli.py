@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from stereopatch.jsonsafe import dumps
+from stereopatch.core.jsonsafe import dumps
 
 from .envs import TOKEN_ENV, open_env
 
@@ -80,7 +80,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
 
     dev = None  # the scripted expert runs no model: no torch to load unless a device is named
     if policy != "expert" or device not in ("auto", "cpu"):
-        from stereopatch.device import resolve_device
+        from stereopatch.core.device import resolve_device
 
         dev = resolve_device(device)  # an unavailable device is refused before anything connects
     from .runner import RunConfig, Runner

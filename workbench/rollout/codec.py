@@ -28,7 +28,7 @@ import msgpack
 import numpy as np
 
 from stereopatch.envs.base import StepInfo
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 
 ND = "__nd__"
 DTYPES: dict[str, np.dtype] = {name: np.dtype(name).newbyteorder("<") for name in (

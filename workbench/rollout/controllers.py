@@ -1,8 +1,8 @@
-"""What the runner asks for actions: the library's controllers (``stereopatch/controllers.py``: a
+"""What the runner asks for actions: the library's controllers (``stereopatch/evaluation/controllers.py``: a
 policy through the chunk executor, the scripted expert) and, for live rollouts, an asynchronous
 policy controller that keeps inferring on the newest observation while the robot moves.
 
-All follow the one protocol of ``stereopatch.controllers.Controller`` (``reset``, ``act``,
+All follow the one protocol of ``stereopatch.evaluation.controllers.Controller`` (``reset``, ``act``,
 ``check``, ``last``, ``chunk_shape``). ``act`` runs on the runner's inference thread, never
 concurrently with itself.
 """
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from stereopatch.controllers import Decision, ExpertController, PolicyController  # noqa: F401
-from stereopatch.types import Observation
+from stereopatch.evaluation.controllers import Decision, ExpertController, PolicyController  # noqa: F401
+from stereopatch.core.types import Observation
 
 
 class AsyncPolicyController:
@@ -27,7 +27,7 @@ class AsyncPolicyController:
     step ``t0`` of the observation it was predicted from; entry ``t - t0`` is its action for ``t``):
 
     - ``ensemble``: ACT's temporal ensembling over every arrived chunk that covers ``t`` (weights
-      ``exp(-k i)``, oldest first, as in ``stereopatch.executor.ensemble``); the inference thread
+      ``exp(-k i)``, oldest first, as in ``stereopatch.core.executor.ensemble``); the inference thread
       re-plans on the newest observation as fast as it can;
     - ``queue``: the newest chunk from offset ``t - t0``; the next inference starts when the
       remaining actions of the first ``n_action_steps`` no longer cover the measured inference
@@ -92,7 +92,7 @@ class AsyncPolicyController:
         return [c for c in self._chunks if c[0] <= t < c[0] + H]
 
     def act(self, obs: Observation, info: Any = None) -> np.ndarray:
-        from stereopatch.executor import ensemble
+        from stereopatch.core.executor import ensemble
 
         t0_call = time.perf_counter()
         with self._cv:
@@ -160,12 +160,12 @@ def make_controller(policy: str, env: Any, *, mode: str | None = None, inference
     if policy == "expert":
         return ExpertController(env)
     if inference == "sync":
-        from stereopatch.controllers import make_controller as library_controller
+        from stereopatch.evaluation.controllers import make_controller as library_controller
 
         return library_controller(policy, env, mode=mode, device=device)
     from pathlib import Path
 
-    from stereopatch.checkpoint import load_policy
+    from stereopatch.checkpoint.store import load_policy
 
     return policy_controller(load_policy(policy, device=device), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
                              name=Path(policy).name)

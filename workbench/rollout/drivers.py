@@ -33,7 +33,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from stereopatch.envs.base import EnvSpec, StepInfo
-from stereopatch.types import CameraModel, Observation
+from stereopatch.core.types import CameraModel, Observation
 
 
 @runtime_checkable

@@ -19,7 +19,7 @@ def open_env(spec: str, token: str | None = None, depth_source: str | None = Non
     """``sim:TASK`` -> the embedded simulator; ``ws://HOST:PORT`` -> a BridgeEnv (control role).
 
     ``depth_source`` (``sgbm``, ``onnx:PATH``; default the environment's own depth) recomputes each
-    observation's depth from its stereo pair (``stereopatch.depth.with_depth_source``)."""
+    observation's depth from its stereo pair (``stereopatch.data.depth.with_depth_source``)."""
     if spec.startswith("sim:"):
         from .drivers import make_sim_env
 
@@ -34,7 +34,7 @@ def open_env(spec: str, token: str | None = None, depth_source: str | None = Non
         raise ValueError(f"env {spec!r}: expected sim:TASK or ws://HOST:PORT")
     if depth_source is None or depth_source == "rendered":
         return env
-    from stereopatch.depth import with_depth_source
+    from stereopatch.data.depth import with_depth_source
 
     try:
         return with_depth_source(env, depth_source)

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 
 from .controllers import Decision
 

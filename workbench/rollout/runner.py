@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from stereopatch.envs.base import StepInfo
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 
 from .controllers import Decision
 from .planner import Planner
@@ -435,7 +435,7 @@ class Runner:
 
     def _meta(self, obs: Observation, seed: int, i: int) -> Any:
         from stereopatch.data.store import EpisodeMeta
-        from stereopatch.types import CameraModel
+        from stereopatch.core.types import CameraModel
 
         cams = {"rgb": obs.camera}
         right = obs.extras.get("camera_right")

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from stereopatch.envs.base import StepInfo
-from stereopatch.types import Observation
+from stereopatch.core.types import Observation
 
 STEP_FIGURES = 100_000  # per-step figures kept (the newest), per series
 

@@ -24,7 +24,7 @@ import weakref
 from pathlib import Path
 from typing import Any, Callable
 
-from stereopatch.jsonsafe import jsonable
+from stereopatch.core.jsonsafe import jsonable
 
 from ..errors import Conflict, SessionError
 from .envs import open_env
@@ -137,7 +137,7 @@ class RolloutService:
                 raise RolloutConflict(f"{self.latch.state()['text']}: clear it first (clear_estop), then start")
             pol = None
             if policy != "expert":
-                from stereopatch.checkpoint import load_policy
+                from stereopatch.checkpoint.store import load_policy
 
                 path = self.policy_path(policy)  # NotFound for unknown names
                 try:

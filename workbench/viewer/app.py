@@ -318,7 +318,7 @@ class ClientViewer:
 
     @staticmethod
     def cell_of(px: tuple[float, float], grid: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
-        from stereopatch.geometry import pixel_to_cell
+        from stereopatch.core.geometry import pixel_to_cell
 
         r, c = pixel_to_cell(px[0], px[1], hw, grid)
         return int(r), int(c)

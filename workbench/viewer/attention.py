@@ -109,7 +109,7 @@ def highlight(v: "PanelContext", st: "ViewState") -> Highlight | None:
     maps = [own]
     other = v.compare.analysis if st.compare and st.scale == SHARED else None
     if other is not None and other.attention is not None and st.pixel is not None and v.obs is not None:
-        from stereopatch.geometry import pixel_to_cell
+        from stereopatch.core.geometry import pixel_to_cell
 
         rr, cc = pixel_to_cell(st.pixel[0], st.pixel[1], v.obs.rgb.shape[:2], other.attention.grid)
         maps.append(other.attention.maps(int(rr), int(cc)))  # one scale with the compared policy
@@ -256,7 +256,7 @@ class AttentionPanel(Panel):
         """Median valid depth (metres, camera z) of every depth cell of the frame (NaN: none valid)."""
         key = (st.episode, st.frame, grid)
         if self._depth_key != key or self._depths is None:
-            from stereopatch.geometry import cell_depths
+            from stereopatch.core.geometry import cell_depths
 
             self._depths = cell_depths(np.asarray(v.obs.depth, np.float64), grid)
             self._depth_key = key

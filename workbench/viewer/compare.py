@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stereopatch.geometry import pixel_to_cell
+from stereopatch.core.geometry import pixel_to_cell
 from workbench.diagnostics.swaps import rms
 
 from .. import imaging

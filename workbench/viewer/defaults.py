@@ -138,7 +138,7 @@ def carry_selection(pixel: Pixel | None, patch: Grid | None, note: str, old_grid
         return None, None, f"selection cleared: {policy or 'this policy'} has no patch grid"
     redefault = new_episode and note.startswith(DEFAULT)
     if pixel is not None and patch is not None and old_hw == new_hw and not redefault:
-        from stereopatch.geometry import pixel_to_cell
+        from stereopatch.core.geometry import pixel_to_cell
 
         r, c = pixel_to_cell(pixel[0], pixel[1], new_hw, new_grid)
         if old_grid != new_grid and old_grid is not None:
@@ -146,7 +146,7 @@ def carry_selection(pixel: Pixel | None, patch: Grid | None, note: str, old_grid
         return (int(r), int(c)), pixel, note
     dpx = default_pixel()
     if dpx is not None:
-        from stereopatch.geometry import pixel_to_cell
+        from stereopatch.core.geometry import pixel_to_cell
 
         r, c = pixel_to_cell(dpx[0], dpx[1], new_hw, new_grid)
         cell = (int(r), int(c))

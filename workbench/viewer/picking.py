@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from stereopatch.types import CameraModel
+from stereopatch.core.types import CameraModel
 
 
 def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:

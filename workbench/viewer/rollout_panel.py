@@ -297,7 +297,7 @@ class RolloutPanel:
         obs = f.obs
         self._ensure_layer()
         if obs.camera is not None:
-            from stereopatch.pointcloud import observation_points
+            from stereopatch.data.pointcloud import observation_points
 
             pts, cols = observation_points(obs, stride=3, depth_range=_range(obs))
             if len(pts):

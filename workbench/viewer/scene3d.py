@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stereopatch.geometry import pixel_to_cell, valid_depth
-from stereopatch.pointcloud import observation_points
+from stereopatch.core.geometry import pixel_to_cell, valid_depth
+from stereopatch.data.pointcloud import observation_points
 
 from .. import imaging
 from ..episodes import xyz_dims

@@ -68,7 +68,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ...validation import DataError
+from stereopatch.core.validation import DataError
 from ..episode import Episode, EpisodeSet, is_episode
 from ..importers.lerobot import (DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT, DEFAULT_DEPTH_USE_LOG,
                                  DEPTH_IMAGE_INFO, quantize_depth)

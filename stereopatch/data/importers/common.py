@@ -23,8 +23,8 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from ...types import CameraModel
-from ...validation import DataError
+from stereopatch.core.types import CameraModel
+from stereopatch.core.validation import DataError
 from ..episode_format import EpisodeMeta, PathEscapeError
 from ..store import EpisodeWriter
 

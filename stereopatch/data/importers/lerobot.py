@@ -42,8 +42,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from ...types import CameraModel
-from ...validation import DataError, check_number
+from stereopatch.core.types import CameraModel
+from stereopatch.core.validation import DataError, check_number
 from ..episode_format import EpisodeMeta, PathEscapeError, resolve_in_root
 from .common import EpisodeSource, ImportFormatError, check_frame_shape, check_length, decode_image_bytes, safe_key
 

@@ -55,8 +55,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from ...types import CameraModel
-from ...validation import DataError, check_number
+from stereopatch.core.types import CameraModel
+from stereopatch.core.validation import DataError, check_number
 from ..episode_format import EpisodeMeta
 from .common import (EpisodeSource, ImportFormatError, check_frame_shape, check_length, h5_blocks, numeric_key_order,
                      open_h5, safe_key)

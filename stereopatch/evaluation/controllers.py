@@ -1,0 +1,135 @@
+"""Controllers: what a closed loop asks for actions (evaluation campaigns and live rollouts alike).
+
+The one protocol, :class:`Controller`: ``reset(seed)`` starts an episode (expert noise and DP
+sampling are seeded with it), ``act(obs, info=None) -> action (A,)`` in robot units (``info`` is the
+previous step's :class:`~stereopatch.envs.base.StepInfo` where the loop has one: the scripted
+experts may read it), ``check(spec)`` refuses an environment of other sizes, and ``last`` holds a
+:class:`Decision` for the step just taken (the newest predicted chunk, whether it re-planned, the
+inference time). ``chunk_shape`` is ``(H_chunk, A)`` for controllers that predict chunks, else None.
+``act`` is never called concurrently with itself.
+
+:class:`PolicyController` runs a Policy through the chunk executor; :class:`ExpertController` runs
+the task's scripted expert. The workbench adds an asynchronous policy controller for live rollouts
+(``workbench/rollout/controllers.py``) with the same protocol.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from stereopatch.core.types import Observation
+
+
+class Controller(Protocol):
+    chunk_shape: tuple[int, int] | None
+    last: "Decision | None"
+
+    def check(self, spec: Any) -> None: ...
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, obs: Observation, info: Any = None) -> np.ndarray: ...
+
+
+@dataclass
+class Decision:
+    """One step's controller output: ``action (A,)``; ``chunk (H_chunk, A)`` or None; ``replanned``;
+    ``infer_ms`` (model time of this step's inference, 0 without one); ``act_ms`` (whole call)."""
+
+    action: np.ndarray
+    chunk: np.ndarray | None = None
+    replanned: bool = False
+    infer_ms: float = 0.0
+    act_ms: float = 0.0
+
+
+class PolicyController:
+    """A Policy run through ``stereopatch.core.executor.ChunkExecutor`` (chunk queue or temporal
+    ensembling, ``mode``). DP sampler noise is seeded per episode with the episode's seed."""
+
+    def __init__(self, policy: Any, *, mode: str | None = None, n_action_steps: int | None = None,
+                 k: float | None = None, steps: int | None = None, name: str = "policy"):
+        from stereopatch.core.executor import ChunkExecutor
+
+        self.policy = policy
+        self.name = name
+        self.executor = ChunkExecutor(policy, mode=mode, n_action_steps=n_action_steps, k=k, steps=steps)
+        self.mode = self.executor.mode
+        self.chunk_shape: tuple[int, int] | None = (int(policy.chunk), int(policy.action_dim))
+        self.last: Decision | None = None
+        self._chunk: np.ndarray | None = None
+
+    def check(self, spec: Any) -> None:
+        """Raise ValueError when the policy does not fit the environment's action/state sizes."""
+        if self.policy.action_dim != spec.action_dim or self.policy.state_dim != spec.state_dim:
+            raise ValueError(f"policy {self.name} has action_dim {self.policy.action_dim} / state_dim "
+                             f"{self.policy.state_dim}, the environment has {spec.action_dim} {list(spec.action_names)}"
+                             f" / {spec.state_dim} {list(spec.state_names)}")
+
+    def reset(self, seed: int | None = None) -> None:
+        self.executor.seed = seed
+        self.executor.reset()
+        self._chunk = None
+        self.last = None
+
+    def act(self, obs: Observation, info: Any = None) -> np.ndarray:
+        t = time.perf_counter()
+        action = np.asarray(self.executor.step(obs), dtype=np.float32)
+        replanned = bool(self.executor.replanned)
+        infer_ms = 0.0
+        if replanned and self.executor.last_output is not None:
+            out = self.executor.last_output
+            self._chunk = np.asarray(out.actions, dtype=np.float32).reshape(self.chunk_shape)
+            infer_ms = float(out.timing.get("total", 0.0))
+        self.last = Decision(action=action, chunk=self._chunk, replanned=replanned, infer_ms=infer_ms,
+                             act_ms=(time.perf_counter() - t) * 1e3)
+        return action
+
+
+class ExpertController:
+    """The task's scripted expert (needs the simulator's privileged ``task_state``: the embedded
+    simulator, or a bridge serving a ``sim:`` driver). Its noise is reseeded with the episode seed."""
+
+    name = "expert"
+
+    def __init__(self, env: Any, noise: float = 1.0):
+        from stereopatch.envs.experts import EXPERTS
+
+        task = env.spec.task
+        if task not in EXPERTS:
+            raise ValueError(f"no scripted expert for task {task!r}; known: {', '.join(sorted(EXPERTS))}")
+        if not hasattr(env, "task_state"):
+            raise ValueError("the scripted expert needs the simulator's state (task_state); this environment has none")
+        self.expert = EXPERTS[task](env, seed=None, noise=noise)
+        self.chunk_shape = None
+        self.last: Decision | None = None
+
+    def check(self, spec: Any) -> None:
+        pass
+
+    def reset(self, seed: int | None = None) -> None:
+        self.expert.reset(seed)
+        self.last = None
+
+    def act(self, obs: Observation, info: Any = None) -> np.ndarray:
+        t = time.perf_counter()
+        a = np.asarray(self.expert.act(obs) if info is None else self.expert.act(obs, info), dtype=np.float32)
+        self.last = Decision(action=a, act_ms=(time.perf_counter() - t) * 1e3)
+        return a
+
+
+def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None) -> Controller:
+    """``expert`` (the task's scripted expert) or a policy checkpoint directory (``load_policy`` on
+    ``device``, default CPU) run through the chunk executor; sizes checked against ``env.spec``."""
+    if policy == "expert":
+        return ExpertController(env)
+    from stereopatch.checkpoint.store import load_policy
+
+    ctrl = PolicyController(load_policy(policy, device=device), mode=mode, name=Path(policy).name)
+    ctrl.check(env.spec)
+    return ctrl
