@@ -38,14 +38,15 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     # what uses a whole policy: files on disk, training, evaluation, checks, the command line
     ("library workflows", ["stereopatch.evaluation", "stereopatch.evaluation.controllers", "stereopatch.checkpoint",
                            "stereopatch.checkpoint.store", "stereopatch.checkpoint.format",
-                           "stereopatch.evaluation.results", "stereopatch.evaluation.report"], False),
+                           "stereopatch.evaluation.results", "stereopatch.evaluation.report", "stereopatch.remote"], False),
     ("library entry points", ["stereopatch.training", "stereopatch.checkpoint.cli", "stereopatch.evaluation.evaluate",
                               "stereopatch.evaluation.on_ray", "stereopatch.cli"], False),
     # studies: grids of collect -> train -> evaluate cells on Ray
     ("library studies", ["stereopatch.study"], False),
     # the workbench: shared helpers with no UI and no model state
     ("workbench foundations", ["workbench", "workbench.errors", "workbench.imaging", "workbench.episodes",
-                               "workbench.netutil", "workbench.access", "workbench.compute", "workbench.deeplinks"], False),
+                               "workbench.netutil", "workbench.access", "workbench.compute", "workbench.deeplinks",
+                               "workbench.policycheck"], False),
     # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
                            "workbench.rerun_web", "workbench.studies"], True),
