@@ -21,7 +21,8 @@ def _x(g: dict[str, Any]) -> float:
 
 
 def _err(s: dict[str, Any]) -> tuple[float, float]:
-    lo, hi = s["ci95"]
+    # seeds pooled: the interval that includes seed-to-seed variation (report.seed_interval)
+    lo, hi = s["ci95_seeds"] if len(s.get("seed_rates") or ()) > 1 else s["ci95"]
     return max(0.0, s["rate"] - lo), max(0.0, hi - s["rate"])
 
 
@@ -66,7 +67,8 @@ def save_plots(rep: dict[str, Any], path: str | Path) -> Path:
     ax1.set_xticklabels([f"{t:g}" for t in ticks])
     ax1.set_xlim(ticks[0] - step * 0.5, ticks[-1] + step * 0.5) if ticks else None
     ax1.set_xlabel("demonstrations per anchor" if anchored else "demonstrations")
-    ax1.set_ylabel("success rate (95% Wilson interval)")
+    several = any(g.get("seeds", 1) > 1 for g in groups)
+    ax1.set_ylabel("success rate (95% Wilson interval" + (", seeds pooled with their spread)" if several else ")"))
     ax1.set_ylim(-0.02, 1.02)
     ax1.set_title("success vs coverage" + (" (solid: held-out, dashed: seen)" if split else ""))
     ax1.grid(alpha=0.3)

@@ -40,6 +40,28 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     return wilson_interval(k, n)
 
 
+def seed_interval(runs: list[tuple[int, int]]) -> dict[str, Any]:
+    """Seeds pooled with their seed-to-seed variation: ``runs`` is ``(successes, episodes)`` per
+    training seed. The pooled Wilson interval treats every episode as independent; when the seeds'
+    rates spread more than binomial noise allows, the episodes of one seed are not independent of
+    each other, so the interval is widened by the design effect ``D = max(1, s^2 / (p (1 - p) / n))``
+    (``s^2`` the sample variance of the per-seed rates, ``p`` the pooled rate, ``n`` the mean episodes
+    per seed): the Wilson interval of ``K / D`` successes in ``N / D`` episodes (a quasi-binomial
+    interval). One seed gives ``D = 1``: the plain Wilson interval."""
+    runs = [(int(k), int(n)) for k, n in runs]
+    K, N = sum(k for k, _ in runs), sum(n for _, n in runs)
+    rates = [k / n for k, n in runs if n]
+    p = K / N if N else 0.0
+    deff = 1.0
+    if len(rates) >= 2 and 0.0 < p < 1.0:
+        mean = sum(rates) / len(rates)
+        s2 = sum((r - mean) ** 2 for r in rates) / (len(rates) - 1)
+        deff = max(1.0, s2 / (p * (1 - p) / (N / len(runs))))
+    lo, hi = wilson(K / deff, N / deff) if N else (0.0, 1.0)
+    return {"seed_rates": rates, "seed_spread": [min(rates), max(rates)] if rates else None,
+            "design_effect": deff, "ci95_seeds": [lo, hi]}
+
+
 def cumulative_milestones(episodes: Iterable[dict[str, Any]], order: list[str]) -> dict[str, int]:
     """Episodes that reached each milestone *and every earlier one* (``order`` is the chain)."""
     counts = {m: 0 for m in order}
@@ -201,6 +223,10 @@ def build_report(out: str | Path, title: str | None = None) -> dict[str, Any]:
         rep = cell_report({"key": None, "name": f"{variant}-{head}-{label}", "task": task, "variant": variant,
                            "head": head, "coverage": cov, "seed": None, "eval": {"seed": None}}, pooled, order)
         rep.update(seeds=len(runs))
+        for sname, summ in rep["splits"].items():
+            per_seed = [(sum(1 for e in run if e.get("success") and (sname == "all" or split_of(e) == sname)),
+                         sum(1 for e in run if sname == "all" or split_of(e) == sname)) for run in runs]
+            summ.update(seed_interval(per_seed))
         for k in ("key", "seed", "eval", "eval_seed"):
             rep.pop(k)
         groups.append(rep)
@@ -214,12 +240,20 @@ def build_report(out: str | Path, title: str | None = None) -> dict[str, Any]:
 
 
 def fmt_rate(s: dict[str, Any], ci: bool = True) -> str:
+    """``k/n (p%) [lo-hi]``; seeds pooled (more than one seed rate) add the spread of the per-seed
+    rates and use the interval that includes seed-to-seed variation (:func:`seed_interval`)."""
     k, n = s["successes"], s["episodes"]
     if not n:
         return "-"
-    lo, hi = s["ci95"]
+    several = len(s.get("seed_rates") or ()) > 1
+    lo, hi = s["ci95_seeds"] if several else s["ci95"]
     txt = f"{k}/{n} ({100.0 * k / n:.1f}%)"
-    return txt + (f" [{100 * lo:.0f}-{100 * hi:.0f}]" if ci else "")
+    if ci:
+        txt += f" [{100 * lo:.0f}-{100 * hi:.0f}]"
+    if several:
+        a, b = s["seed_spread"]
+        txt += f" seeds {100 * a:.0f}-{100 * b:.0f}%"
+    return txt
 
 
 def markdown_report(rep: dict[str, Any]) -> str:

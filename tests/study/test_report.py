@@ -87,7 +87,19 @@ def test_report_splits_pooling_and_markdown(tmp_path):
     assert sp["splits"]["all"]["ci95"] == pytest.approx(list(wilson(5, 8)))
     assert rep["unfinished"] == [{"name": "geometry-act-9x2-s0", "key": "pending1", "status": "pending"}]
     md = markdown_report(rep)
-    assert "| stereopatch | 2 | 3/4 (75.0%) [30-95] | 2/4 (50.0%) [15-85] | 5/8 (62.5%) [31-86] |" in md
+    # seeds pooled with their spread (seed_interval): seen rates 2/2 and 1/2 spread more than binomial
+    # noise allows: s^2 = 0.125 against p(1-p)/n = 0.75*0.25/2 = 0.09375, design effect 4/3, so the
+    # interval is Wilson(3 / (4/3), 4 / (4/3)) = Wilson(2.25, 3) = [26-96]; held-out 1/2 and 1/2 do not
+    # spread (D = 1); all: 3/4 and 2/4, s^2 = 0.03125 < 0.625*0.375/4, D = 1
+    seen = sp["splits"]["seen"]
+    assert seen["seed_rates"] == [1.0, 0.5] and seen["seed_spread"] == [0.5, 1.0]
+    assert seen["design_effect"] == pytest.approx(4 / 3)
+    assert seen["ci95_seeds"] == pytest.approx(list(wilson(2.25, 3)))
+    assert sp["splits"]["heldout"]["design_effect"] == 1.0
+    assert sp["splits"]["all"]["ci95_seeds"] == pytest.approx(sp["splits"]["all"]["ci95"])
+    assert groups["patch_mlp"]["splits"]["all"]["design_effect"] == 1.0  # one seed: plain Wilson
+    assert ("| stereopatch | 2 | 3/4 (75.0%) [26-96] seeds 50-100% | 2/4 (50.0%) [15-85] seeds 50-50% "
+            "| 5/8 (62.5%) [31-86] seeds 50-75% |") in md
     assert "| patch_mlp | heldout (between 0/1, beyond 0/1) | 1/2 | 0/2 | 0/2 | 0/2 | empty 2 |" in md
     assert "Unfinished cells: geometry-act-9x2-s0 (pending)" in md
 
