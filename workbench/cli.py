@@ -32,6 +32,8 @@ COMMANDS: Table = {
                        "live closed-loop rollouts (embedded simulator or robot bridge), safety, recording, --json"),
     "bridge": Command("workbench.rollout.cli:bridge",
                       "serve a robot driver (sim:TASK or module:Factory) over the WebSocket robot bridge"),
+    "policy": {"check": Command("workbench.rollout.check:policy_check",
+                                "compare a policy's input/output features with episodes or an env; exit 2 on a mismatch")},
 }
 
 
