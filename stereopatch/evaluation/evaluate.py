@@ -188,14 +188,18 @@ def _torch_threads(n: int) -> Iterator[None]:
 
 class SerialExecutor:
     """Every episode in this process, in index order, with one torch thread (as every worker of
-    ``PoolExecutor`` has: results do not depend on the executor)."""
+    ``PoolExecutor`` has: results do not depend on the executor). ``runner_cls`` builds the
+    per-process runner (default :class:`EpisodeRunner`; a closed-loop probe passes its own)."""
+
+    def __init__(self, runner_cls: Callable[..., Any] | None = None) -> None:
+        self.runner_cls = runner_cls or EpisodeRunner
 
     def run(self, campaign: Campaign, indices: Sequence[int], *, overwrite_record: bool = False
             ) -> Iterator[EpisodeResult]:
         if not indices:
             return
         with _torch_threads(1):
-            runner = EpisodeRunner(campaign, overwrite_record)
+            runner = self.runner_cls(campaign, overwrite_record)
             try:
                 for i in indices:
                     yield runner.run(i)
@@ -206,13 +210,13 @@ class SerialExecutor:
 _POOL: dict[str, Any] = {}  # per worker process: the campaign and its EpisodeRunner
 
 
-def _pool_init(campaign: Campaign, overwrite_record: bool) -> None:
+def _pool_init(campaign: Campaign, overwrite_record: bool, runner_cls: Any = None) -> None:
     import threading
 
     import torch
 
     torch.set_num_threads(1)
-    _POOL.update(campaign=campaign, overwrite=overwrite_record, runner=None)
+    _POOL.update(campaign=campaign, overwrite=overwrite_record, runner=None, runner_cls=runner_cls or EpisodeRunner)
     parent = os.getppid()
 
     def orphan_watch() -> None:  # a killed campaign (SIGKILL) must not leave its workers behind
@@ -225,18 +229,20 @@ def _pool_init(campaign: Campaign, overwrite_record: bool) -> None:
 
 def _pool_run(i: int) -> dict[str, Any]:
     if _POOL["runner"] is None:  # built in the first task, so that its errors reach the caller
-        _POOL["runner"] = EpisodeRunner(_POOL["campaign"], _POOL["overwrite"])
+        _POOL["runner"] = _POOL["runner_cls"](_POOL["campaign"], _POOL["overwrite"])
     return asdict(_POOL["runner"].run(i))
 
 
 class PoolExecutor:
     """Episodes in ``workers`` spawned processes on this machine (each builds its env and controller
-    once, one torch thread each); results arrive as they finish."""
+    once, one torch thread each); results arrive as they finish. ``runner_cls``: as
+    :class:`SerialExecutor`'s (a module-level class: the workers import it)."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, runner_cls: Callable[..., Any] | None = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
+        self.runner_cls = runner_cls or EpisodeRunner
 
     def run(self, campaign: Campaign, indices: Sequence[int], *, overwrite_record: bool = False
             ) -> Iterator[EpisodeResult]:
@@ -245,7 +251,8 @@ class PoolExecutor:
         import multiprocessing as mp
 
         n = min(self.workers, len(indices))
-        with mp.get_context("spawn").Pool(n, initializer=_pool_init, initargs=(campaign, overwrite_record)) as pool:
+        with mp.get_context("spawn").Pool(n, initializer=_pool_init,
+                                          initargs=(campaign, overwrite_record, self.runner_cls)) as pool:
             for d in pool.imap_unordered(_pool_run, list(indices)):
                 yield EpisodeResult(**d)
 
