@@ -272,3 +272,22 @@ def test_run_checks_the_connected_ray_instance_and_stops_it(tmp_path, monkeypatc
         run_study(st, tmp_path / "out", num_cpus=1, progress=False)
     assert not ray.is_initialized()
     assert not list((tmp_path / "out" / "cells").glob("*/state.json"))  # no stage was started
+
+
+def test_the_seed_and_pretrained_studies_share_rq2s_episodes():
+    """The seeds study reuses RQ2's seed-0 cells (same keys) and the pretrained study its data and
+    evaluation episodes: a cell only differs in what the study varies."""
+    from pathlib import Path
+
+    studies = Path(__file__).resolve().parents[2] / "studies"
+    rq2 = load_spec(studies / "rq2_pick_place.toml")
+    seeds = load_spec(studies / "rq2_seeds.toml")
+    pre = load_spec(studies / "rq2_pretrained.toml")
+    rq2_keys = {c.key for c in rq2.cells}
+    assert {c.seed for c in seeds.cells} == {0, 1, 2}
+    assert {c.key for c in seeds.cells if c.seed == 0} <= rq2_keys
+    assert not {c.key for c in seeds.cells if c.seed != 0} & rq2_keys
+    r95 = next(c for c in rq2.cells if c.coverage.label == "9x5")
+    for c in pre.cells:
+        assert c.preset == "pretrained" and c.eval == r95.eval and c.collect == r95.collect
+        assert c.coverage.to_dict() == r95.coverage.to_dict()
