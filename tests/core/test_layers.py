@@ -40,7 +40,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
                            "stereopatch.checkpoint.store", "stereopatch.checkpoint.format",
                            "stereopatch.evaluation.results", "stereopatch.evaluation.report", "stereopatch.remote"], False),
     ("library entry points", ["stereopatch.training", "stereopatch.checkpoint.cli", "stereopatch.evaluation.evaluate",
-                              "stereopatch.evaluation.on_ray", "stereopatch.cli"], False),
+                              "stereopatch.evaluation.on_ray", "stereopatch.evaluation.paired", "stereopatch.cli"], False),
     # studies: grids of collect -> train -> evaluate cells on Ray
     ("library studies", ["stereopatch.study"], False),
     # the workbench: shared helpers with no UI and no model state
@@ -55,7 +55,7 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     # the two front ends over one Session
     ("workbench front ends", ["workbench.api", "workbench.viewer"], True),
     # processes
-    ("workbench entry points", ["workbench.server", "workbench.cli", "workbench.demo"], False),
+    ("workbench entry points", ["workbench.server", "workbench.cli", "workbench.demo", "workbench.closed_loop"], False),
 ]
 
 # third-party libraries that may be imported only where named (module or package prefixes)
