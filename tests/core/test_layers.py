@@ -49,13 +49,14 @@ LAYERS: list[tuple[str, list[str], bool]] = [
                                "workbench.policycheck"], False),
     # engines: diagnostics (numbers), live rollouts, rerun recordings; siblings never import each other
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
-                           "workbench.rerun_web", "workbench.studies"], True),
+                           "workbench.rerun_web", "workbench.studies", "workbench.triage"], True),
     # what is loaded, cached and locked
     ("workbench session", ["workbench.session", "workbench.features"], False),
     # the two front ends over one Session
     ("workbench front ends", ["workbench.api", "workbench.viewer"], True),
     # processes
-    ("workbench entry points", ["workbench.server", "workbench.cli", "workbench.demo", "workbench.closed_loop"], False),
+    ("workbench entry points", ["workbench.server", "workbench.cli", "workbench.demo", "workbench.commands",
+                                "workbench.closed_loop"], False),
 ]
 
 # third-party libraries that may be imported only where named (module or package prefixes)
