@@ -81,15 +81,20 @@ class PolicyFeatures:
         """One line per missing or non-finite normalisation statistic (empty when all is well)."""
         if self.stats is None:
             return []
-        need = {"meanstd": ("mean", "std"), "minmax": ("min", "max")}.get(self.stats_mode or "", ("mean", "std"))
+        modes = {"meanstd": ("mean", "std"), "minmax": ("min", "max")}
         out = []
         for key in ("state", "action"):
             feat = self.input(key) if key == "state" else self.output(key)
             dim = int(feat.shape[0]) if feat is not None and feat.shape else None
             st = self.stats.get(key)
             if not isinstance(st, Mapping):
+                if key == "state" and dim == 0:
+                    continue
                 out.append(f"{key}: normalisation statistics missing")
                 continue
+            need = modes.get(self.stats_mode or "")
+            if need is None:  # no declared mode: the pairs it gives must be whole; at least one pair
+                need = tuple(f for pair in modes.values() if any(x in st for x in pair) for f in pair) or ("mean", "std")
             for f in need:
                 v = st.get(f)
                 if v is None:
