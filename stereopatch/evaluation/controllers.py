@@ -124,12 +124,13 @@ class ExpertController:
 
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None) -> Controller:
-    """``expert`` (the task's scripted expert) or a policy checkpoint directory (``load_policy`` on
-    ``device``, default CPU) run through the chunk executor; sizes checked against ``env.spec``."""
+    """``expert`` (the task's scripted expert), a policy checkpoint directory (``load_policy`` on
+    ``device``, default CPU) or a policy server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``)
+    run through the chunk executor; sizes checked against ``env.spec``."""
     if policy == "expert":
         return ExpertController(env)
-    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.remote import open_policy, policy_label
 
-    ctrl = PolicyController(load_policy(policy, device=device), mode=mode, name=Path(policy).name)
+    ctrl = PolicyController(open_policy(policy, device=device), mode=mode, name=policy_label(policy))
     ctrl.check(env.spec)
     return ctrl

@@ -87,6 +87,10 @@ def policy_id(policy: str) -> str:
     ``config.json`` (which holds the weights' sha256) and ``stats.json``."""
     if policy == "expert":
         return "expert"
+    from stereopatch.remote import is_remote, remote_policy_id
+
+    if is_remote(policy):
+        return remote_policy_id(policy)
     h = hashlib.sha256()
     for name in ("config.json", "stats.json"):
         f = Path(policy) / name
@@ -125,7 +129,9 @@ class Campaign:
 
     def identity(self) -> dict[str, Any]:
         """The results file header's ``campaign``: what a resumed file must agree with."""
-        pol = self.policy if self.policy == "expert" else str(Path(self.policy).resolve())
+        from stereopatch.remote import is_remote
+
+        pol = self.policy if self.policy == "expert" or is_remote(self.policy) else str(Path(self.policy).resolve())
         return {"policy": pol, "policy_id": policy_id(self.policy), "task": self.task, "seed": int(self.seed),
                 "episodes": int(self.episodes), "env": jsonable(self.env_kw, what="env"), "schedule": SCHEDULE,
                 "milestone_order": milestone_order(self.task), "record": self.record}
@@ -341,7 +347,7 @@ def summary_for_file(summary: dict[str, Any], file: str | os.PathLike) -> dict[s
     reader resolves them against it: ``eval_results.resolve_path``)."""
     out = dict(summary)
     pol = out.get("policy")
-    if isinstance(pol, str) and pol and pol != "expert":
+    if isinstance(pol, str) and pol and pol != "expert" and not pol.startswith(("ws://", "wss://")):
         out["policy"] = relative_path(pol, file)
     if out.get("results_file"):
         out["results_file"] = relative_path(out["results_file"], file)
@@ -374,7 +380,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
     milestone only if it also reached every earlier one in the task's order.
 
     Args:
-        policy: a policy checkpoint directory, or ``expert`` for the task's scripted expert.
+        policy: a policy checkpoint directory, ``ws://HOST:PORT`` (a policy server; docs/policies.md), or ``expert`` for the task's scripted expert.
         task: built-in task (stack_extract, pick_place).
         episodes: number of rollouts.
         seed: first reset seed (pick seeds the policy was not trained on).
@@ -399,8 +405,10 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
             if policy is None:
                 raise SystemExit("eval: --policy is required (a checkpoint directory or 'expert'), "
                                  "unless --report-only FILE is given")
-            if policy != "expert" and not os.path.isdir(policy):
-                raise SystemExit(f"eval: policy {policy!r} is neither 'expert' nor a checkpoint directory")
+            from stereopatch.remote import is_remote
+
+            if policy != "expert" and not is_remote(policy) and not os.path.isdir(policy):
+                raise SystemExit(f"eval: policy {policy!r} is neither 'expert', a checkpoint directory nor ws://HOST:PORT")
             if episodes <= 0:
                 raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
             campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev)

@@ -94,14 +94,14 @@ def scrub_paths(text: str, bases: dict[str | os.PathLike, str] | None = None) ->
     return text
 
 
-CAMPAIGN_PATHS = ("policy", "record")  # the header's paths (``policy`` may also be ``expert``)
+CAMPAIGN_PATHS = ("policy", "record")  # the header's paths (``policy`` may also be ``expert`` or a ws:// server)
 
 
 def _map_campaign_paths(campaign: dict[str, Any], fn: Any) -> dict[str, Any]:
     out = dict(campaign)
     for k in CAMPAIGN_PATHS:
         v = out.get(k)
-        if isinstance(v, str) and v and not (k == "policy" and v == "expert"):
+        if isinstance(v, str) and v and not (k == "policy" and (v == "expert" or v.startswith(("ws://", "wss://")))):
             out[k] = fn(v)
     return out
 

@@ -40,6 +40,7 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 
 from stereopatch.core.types import Observation, PolicyOutput
+from stereopatch.core.validation import DataError
 
 from .features import Feature, PolicyFeatures
 
@@ -51,13 +52,16 @@ INSTALL_HINT = ("the policy server package is not installed in this environment:
 OBS_KEYS = ("rgb", "rgb_right", "wrist")
 
 
-class RemoteError(RuntimeError):
+class RemoteError(DataError):
     """A remote policy call failed: ``code`` (the protocol's error code, ``connection_lost``,
-    ``timeout``, ``unreachable``, ``refused``), a one-line message naming the server."""
+    ``timeout``, ``unreachable``, ``refused``, ``not_installed``), one line naming the server. A
+    ``DataError`` (kind ``not_allowed`` for a refusal, else ``invalid``), so that the command lines
+    print it as one line and the API maps it to a 4xx."""
 
     def __init__(self, url: str, code: str, message: str):
-        self.url, self.code, self.message = url, code, " ".join(str(message).split())
-        super().__init__(f"policy server {url}: {code}: {self.message}")
+        self.url, self.code, self.detail = url, code, " ".join(str(message).split())
+        super().__init__(f"policy server {url}: {code}: {self.detail}",
+                         kind="not_allowed" if code in ("refused", "unauthorized") else "invalid")
 
 
 def _protocol() -> Any:
@@ -136,7 +140,10 @@ class RemotePolicy:
         self.P = _protocol()
         from stereopatch_policy_server.token import client_token
 
-        self.url, token_file = parse_url(spec, allow)
+        try:
+            self.url, token_file = parse_url(spec, allow)
+        except ValueError as e:
+            raise RemoteError(spec, "refused", str(e)) from None
         try:
             self._token = client_token(self.url, token, token_file)
         except ValueError as e:
