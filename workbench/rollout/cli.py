@@ -45,8 +45,10 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
 
     Args:
-        policy: a policy checkpoint directory, or ``expert`` (the task's scripted expert; needs the
-            embedded simulator or a bridge serving a sim: driver).
+        policy: a policy checkpoint directory, ``ws://HOST:PORT[?token-file=PATH]`` (a policy server;
+            docs/policies.md), or ``expert`` (the task's scripted expert; needs the embedded simulator or
+            a bridge serving a sim: driver). A policy is first checked against the environment
+            (``workbench policy check``): on a mismatch the rollout is refused (exit 2) with the list.
         env: ``sim:TASK`` (stack_extract, pick_place) or ``ws://HOST:PORT`` (a ``workbench bridge``).
         token: bridge token (default: ``--token-file``, then the WORKBENCH_BRIDGE_TOKEN environment
             variable, then for a loopback bridge the token file ``workbench bridge`` wrote for its port).
@@ -75,54 +77,112 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         device: where the policy's inference runs (this side of a bridge): auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         quiet: no progress on stderr.
     """
-    from .controllers import make_controller
-    from .recorder import RolloutRecorder
+    from .runner import RunConfig
+    from .safety import SafetyConfig
 
-    dev = None  # the scripted expert runs no model: no torch to load unless a device is named
-    if policy != "expert" or device not in ("auto", "cpu"):
+    dev = _check_args(policy, env, episodes, token_file, allow_bridge, threads, device)
+    e = _open(env, token, token_file, depth_source)
+    ctrl = None
+    try:
+        try:
+            ctrl = _controller(policy, e, env, mode=mode, inference=inference, rate=rate, dev=dev)
+        except _Refused as ex:
+            for line in ex.lines:
+                print(line, file=sys.stderr, flush=True)
+            return 2
+        realtime = rate is None or rate > 0
+        cfg = RunConfig(episodes=episodes, seed=seed, realtime=realtime, rate_hz=rate if realtime else None,
+                        max_steps=max_steps)
+        safety = SafetyConfig(max_step_m=max_step_m, deadline_s=None if deadline_ms is None else deadline_ms / 1e3)
+        return _run(e, ctrl, cfg, safety, policy=policy, env=env, record=record, flush_every=flush_every,
+                    json_out=json_out, quiet=quiet)
+    finally:
+        getattr(ctrl, "close", lambda: None)()
+        getattr(getattr(ctrl, "policy", None), "close", lambda: None)()  # a policy server's connection
+        e.close()
+
+
+class _Refused(Exception):
+    """The contract check refused the rollout: ``lines`` to print."""
+
+    def __init__(self, lines: list[str]):
+        super().__init__(lines[0] if lines else "refused")
+        self.lines = lines
+
+
+def _check_args(policy: str, env: str, episodes: int, token_file: str | None, allow_bridge: tuple[str, ...],
+                threads: int, device: str) -> Any:
+    """Refuse bad arguments before anything connects (SystemExit); set torch threads; the device."""
+    from stereopatch.remote import is_remote
+
+    from .targets import set_default as allow_bridges
+
+    remote = is_remote(policy)
+    dev = None  # the scripted expert and a policy server run no model here: no torch to load unless a device is named
+    if (policy != "expert" and not remote) or device not in ("auto", "cpu"):
         from stereopatch.core.device import resolve_device
 
         dev = resolve_device(device)  # an unavailable device is refused before anything connects
-    from .runner import RunConfig, Runner
-    from .safety import SafetyConfig
+    if policy != "expert" and not remote and not os.path.isdir(policy):
+        raise SystemExit(f"rollout: policy {policy!r} is neither 'expert', a checkpoint directory nor ws://HOST:PORT")
+    if episodes < 1:
+        raise SystemExit("rollout: --episodes must be >= 1")
+    if token_file is not None and not env.startswith(("ws://", "wss://")):
+        raise SystemExit("rollout: --token-file is for a bridge (--env ws://HOST:PORT)")
+    try:
+        allow_bridges(allow_bridge)
+    except ValueError as ex:
+        raise SystemExit(f"rollout: {ex}") from None
+    if threads > 0 and policy != "expert" and not remote:
+        import torch
+
+        torch.set_num_threads(threads)
+    return dev
+
+
+def _open(env: str, token: str | None, token_file: str | None, depth_source: str) -> Any:
+    try:
+        return open_env(env, token, depth_source=depth_source, **({"token_file": token_file} if token_file else {}))
+    except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
+        detail = getattr(ex, "detail", None)
+        raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
+
+
+def _controller(policy: str, e: Any, env: str, *, mode: Any, inference: str, rate: float | None, dev: Any) -> Any:
+    """The controller, after the contract check (:class:`_Refused` with the mismatches)."""
+    from ..policycheck import ContractMismatch
+    from .check import check_rollout
+    from .controllers import make_controller
+
+    try:
+        ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev)
+    except Exception as ex:
+        raise SystemExit(f"rollout: {ex}") from None
+    if policy == "expert":
+        return ctrl
+    try:
+        check_rollout(ctrl.policy, getattr(ctrl, "name", policy), e, env)
+    except ContractMismatch as ex:
+        getattr(ctrl, "close", lambda: None)()
+        raise _Refused([f"rollout: mismatch: {m.line()}" for m in ex.mismatches]
+                       + [f"rollout: refused: policy {policy!r} does not match {env!r} "
+                          f"({len(ex.mismatches)} mismatch{'es' if len(ex.mismatches) != 1 else ''}; "
+                          f"see workbench policy check)"]) from None
+    return ctrl
+
+
+def _run(e: Any, ctrl: Any, cfg: Any, safety: Any, *, policy: str, env: str, record: str | None, flush_every: int,
+         json_out: bool, quiet: bool) -> int:
+    """Run the episodes, print progress and the summary; Ctrl-C latches the e-stop (130)."""
+    from .recorder import RolloutRecorder
+    from .runner import Runner
 
     def say(msg: str) -> None:
         if not quiet:
             print(msg, file=sys.stderr, flush=True)
 
-    if policy != "expert" and not os.path.isdir(policy):
-        raise SystemExit(f"rollout: policy {policy!r} is neither 'expert' nor a checkpoint directory")
-    if episodes < 1:
-        raise SystemExit("rollout: --episodes must be >= 1")
-    if token_file is not None and not env.startswith(("ws://", "wss://")):
-        raise SystemExit("rollout: --token-file is for a bridge (--env ws://HOST:PORT)")
-    from .targets import set_default as allow_bridges
-
+    recorder = RolloutRecorder(record, flush_every=flush_every) if record else None
     try:
-        allow_bridges(allow_bridge)
-    except ValueError as ex:
-        raise SystemExit(f"rollout: {ex}") from None
-    if threads > 0 and policy != "expert":
-        import torch
-
-        torch.set_num_threads(threads)
-    try:
-        e = open_env(env, token, depth_source=depth_source, **({"token_file": token_file} if token_file else {}))
-    except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
-        detail = getattr(ex, "detail", None)
-        raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
-    recorder = None
-    ctrl = None
-    try:
-        try:
-            ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev)
-        except Exception as ex:
-            raise SystemExit(f"rollout: {ex}") from None
-        realtime = rate is None or rate > 0
-        cfg = RunConfig(episodes=episodes, seed=seed, realtime=realtime, rate_hz=rate if realtime else None,
-                        max_steps=max_steps)
-        safety = SafetyConfig(max_step_m=max_step_m, deadline_s=None if deadline_ms is None else deadline_ms / 1e3)
-        recorder = RolloutRecorder(record, flush_every=flush_every) if record else None
         runner = Runner(e, ctrl, cfg, safety=safety, recorder=recorder, env_name=env, policy_name=policy)
         interrupted = threading.Event()
 
@@ -166,8 +226,6 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     finally:
         if recorder is not None:
             recorder.close()
-        getattr(ctrl, "close", lambda: None)()
-        e.close()
 
 
 def _f(x: Any) -> str:

@@ -155,7 +155,8 @@ class AsyncPolicyController:
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync", device: Any = None,
                     rate_hz: float | None = None) -> Any:
-    """``expert`` (the scripted expert) or a policy checkpoint directory (``load_policy``), run
+    """``expert`` (the scripted expert), a policy checkpoint directory (``load_policy``) or a policy
+    server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``), run
     through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``)."""
     if policy == "expert":
         return ExpertController(env)
@@ -163,12 +164,10 @@ def make_controller(policy: str, env: Any, *, mode: str | None = None, inference
         from stereopatch.evaluation.controllers import make_controller as library_controller
 
         return library_controller(policy, env, mode=mode, device=device)
-    from pathlib import Path
+    from stereopatch.remote import open_policy, policy_label
 
-    from stereopatch.checkpoint.store import load_policy
-
-    return policy_controller(load_policy(policy, device=device), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
-                             name=Path(policy).name)
+    return policy_controller(open_policy(policy, device=device), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
+                             name=policy_label(policy))
 
 
 def policy_controller(policy: Any, spec: Any, *, mode: str | None = None, inference: str = "sync",
