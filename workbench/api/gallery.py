@@ -125,15 +125,22 @@ def _rows(session, cfg, sid, outcome, split, failure, kind, sort, descending):
     return src, rows
 
 
-Outcome = Query("all", pattern="^(all|failed|succeeded)$")
-Sort = Query("index", pattern="^(" + "|".join(triage.SORT_KEYS) + ")$")
-Word = Query(None, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+def Outcome() -> Any:  # noqa: N802 - one fresh Query per parameter
+    return Query("all", pattern="^(all|failed|succeeded)$", description="which outcomes")
+
+
+def Sort() -> Any:  # noqa: N802
+    return Query("index", pattern="^(" + "|".join(triage.SORT_KEYS) + ")$", description="the column to sort by")
+
+
+def Word() -> Any:  # noqa: N802
+    return Query(None, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$", description="keep only this value")
 
 
 @router.get("/api/gallery/episodes", response_model=GalleryEpisodesOut, responses=responses(400, 404, 422))
 def episodes(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(),
-             outcome: str = Outcome, split: Optional[str] = Word, failure: Optional[str] = Word,
-             kind: Optional[str] = Word, sort: str = Sort, descending: bool = False,
+             outcome: str = Outcome(), split: Optional[str] = Word(), failure: Optional[str] = Word(),
+             kind: Optional[str] = Word(), sort: str = Sort(), descending: bool = False,
              offset: int = Query(0, ge=0, le=1_000_000), limit: int = Query(100, ge=1, le=1000)) -> JSONResponse:
     """A source's episodes, filtered and sorted (rows without the sort value last)."""
     src, rows = _rows(session, cfg, source_id, outcome, split, failure, kind, sort, descending)
@@ -144,9 +151,9 @@ def episodes(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(),
 @router.get("/api/gallery/episodes.csv", response_class=Response, responses={
     200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "the rows as CSV"},
     **responses(400, 404, 422)})
-def episodes_csv(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(), outcome: str = Outcome,
-                 split: Optional[str] = Word, failure: Optional[str] = Word, kind: Optional[str] = Word,
-                 sort: str = Sort, descending: bool = False) -> Response:
+def episodes_csv(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(), outcome: str = Outcome(),
+                 split: Optional[str] = Word(), failure: Optional[str] = Word(), kind: Optional[str] = Word(),
+                 sort: str = Sort(), descending: bool = False) -> Response:
     """The filtered, sorted rows as CSV (every row; ``triage.rows_csv``)."""
     src, rows = _rows(session, cfg, source_id, outcome, split, failure, kind, sort, descending)
     name = source_id.replace(":", "_").replace("/", "_")
