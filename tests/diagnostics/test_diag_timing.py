@@ -37,7 +37,7 @@ def test_diagnostics_never_import_ui_libraries():
     code = ("import sys\n"
             "import workbench.diagnostics.attention, workbench.diagnostics.swaps, workbench.diagnostics.saliency\n"
             "import workbench.diagnostics.support, workbench.diagnostics.timing, workbench.diagnostics.pairing\n"
-            "import workbench.diagnostics.engine, workbench.diagnostics.cli\n"
+            "import workbench.diagnostics.engine, workbench.commands.diagnostics\n"
             "bad = [m for m in ('viser', 'fastapi', 'rerun') if m in sys.modules]\n"
             "assert not bad, bad\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

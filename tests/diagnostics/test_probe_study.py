@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from diag_toys import run_cli
 
-from workbench.diagnostics import probe_study as ps
+from workbench.commands import probe_study as ps
 
 FAST = ["--h-mm", "-20", "0", "20", "--per-episode", "2", "--k-max", "3", "--n-random", "1", "--n-boot", "200",
         "--no-progress"]

@@ -7,10 +7,9 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``support``: patch-grid support of a target region (rho, coverage, N_eff)
 - ``timing``: warm batch-1 latency per stage against a control budget
 - ``pairing``: automatic stack_extract swap pairs (same location and phase, different heights)
-- ``probes``: counterfactual probes, batched: depth edits (slope of the grasp height against a depth
-  edit, and a control region) and deletion curves (attention vs random vs saliency, depth and RGB)
-- ``probe_study``: the probes over a dataset (``workbench probe-study``): resumable per-episode units,
-  in process or on Ray, aggregate with intervals over frames and episodes, plot
+- ``probes``: counterfactual probes, batched, one module per probe: ``probes.depth_edit`` (slope of
+  the grasp height against a depth edit, and a control region) and ``probes.deletion`` (deletion
+  curves: attention vs random vs saliency, depth and RGB); ``probes.common`` what they share
 - ``contract``: the policy contract every diagnostic goes through (``DiagnosablePolicy``, observation spec,
   token layouts, capabilities; a missing capability is a one-line ``MissingCapability``); pure protocol
 - ``stereopatch_paths``: how a ``stereopatch.model.policy.Policy`` computes (batched predictor, frame tokens,
@@ -18,7 +17,9 @@ and small dataclasses with ``to_dict()`` for JSON. Never imports viser, fastapi 
 - ``adapter``: the contract of a StereoPatch Policy (``StereoPatchDiagnosable``, ``as_diagnosable``)
 - ``engine``: the entry points that take any policy (``analyze_frame``, ``frame_attention``,
   ``frame_saliency``, ``predict_fn``, ``noise_fn``, ``profile_policy``)
-- ``cli``: the ``workbench attention | swap | saliency | support | profile | depth-edit | deletion`` commands
+
+The commands that run these headless (``workbench attention | swap | ... | probe-study``) are in
+``workbench.commands``, beside the other command-line modules.
 
 Import the submodules directly; this package imports nothing heavy on its own.
 """

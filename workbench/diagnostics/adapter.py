@@ -18,7 +18,7 @@ import numpy as np
 from .contract import (Capability, CameraSpec, DiagnosablePolicy, MissingCapability, ObservationSpec, TokenLayout,
                        TokenSlot)
 
-__all__ = ["StereoPatchDiagnosable", "as_diagnosable"]
+__all__ = ["StereoPatchDiagnosable", "as_diagnosable", "head_kind", "stored_features", "native_policy"]
 
 
 _WRAPPED: "weakref.WeakKeyDictionary[Any, StereoPatchDiagnosable]" = weakref.WeakKeyDictionary()
@@ -39,6 +39,38 @@ def as_diagnosable(policy: Any) -> DiagnosablePolicy:
         return d
     raise MissingCapability(f"policy of type {type(policy).__name__} lacks the diagnostics contract: it is "
                             "neither a StereoPatch Policy nor a DiagnosablePolicy")
+
+
+def native_policy(policy: Any) -> Any:
+    """The ``stereopatch.model.policy.Policy`` behind ``policy`` (a Policy or its wrapper), else None."""
+    from stereopatch.model.policy import Policy
+
+    if isinstance(policy, StereoPatchDiagnosable):
+        return policy.policy
+    return policy if isinstance(policy, Policy) else None
+
+
+def head_kind(policy: Any) -> str | None:
+    """``"act"`` / ``"dp"`` for a bundled StereoPatch policy; None for a policy outside the bundle
+    (the contract does not name heads)."""
+    pol = native_policy(policy)
+    return None if pol is None else str(pol.head_kind)
+
+
+def stored_features(policy: Any, frames: list[tuple[Any, int, Any]], cache_dir: Any = None) -> Any:
+    """Serve the frozen features of ``frames`` (``(episode, t, observation)``) that the on-disk feature
+    cache holds to a StereoPatch policy's encoders (``stereopatch.training.features.CachedFeatures``:
+    verified reads, nothing computed or written); returns the reader. A policy outside the bundle has
+    no frozen encoders to serve: None, nothing done."""
+    pol = native_policy(policy)
+    if pol is None:
+        return None
+    from stereopatch.training.features import CachedFeatures
+
+    reader = CachedFeatures(pol, cache_dir)
+    for ep, t, obs in frames:
+        reader.prime(ep, [t], [obs])
+    return reader
 
 
 class StereoPatchDiagnosable:

@@ -434,8 +434,8 @@ def stereopatch_profile(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 
     ``stereo_depth`` (when ``stereo`` and the frame has a right image), ``rgb_encoder`` /
     ``depth_encoder`` (or ``raw_patches`` for the raw RGB-D control), ``fusion``
     (``perception_tokens``), ``wrist`` (``wrist_tokens``) and ``head`` (``actions_from_tokens``).
-    ACT gives one budget; DP one per DDIM step count in ``dp_steps`` (default: the configured count
-    and 4, 8, 16), each with ``head_per_step_ms`` in its extras. With ``end_to_end`` each budget's
+    ACT gives one budget; DP one per DDIM step count in ``dp_steps`` (None in it: the configured
+    count; default: the configured count and 4, 8, 16), each with ``head_per_step_ms`` in its extras. With ``end_to_end`` each budget's
     extras also hold the measured ``policy.infer`` p50/p95 (the serial sum is an estimate of it).
     ``hold`` (e.g. a shared compute lock) is taken around each single call, never for the whole
     profile (see :func:`.timing.time_ms`).
@@ -483,7 +483,7 @@ def stereopatch_profile(policy: Any, obs: Any, *, reps: int = 30, warmup: int = 
             configs: list[int | None] = [None]
         else:
             default = int(policy.cfg.dp.inference_steps)
-            configs = list(dict.fromkeys(dp_steps if dp_steps else [default, 4, 8, 16]))
+            configs = list(dict.fromkeys(default if n is None else int(n) for n in (dp_steps or [default, 4, 8, 16])))
         out = []
         for steps in configs:
             noise = policy.sample_noise(1, seed=0, steps=steps)

@@ -1,6 +1,9 @@
 """``workbench attention | swap | saliency | support | profile | depth-edit | deletion``: the diagnostics, headless.
 
-Every command loads a policy checkpoint (``--policy DIR``), picks a frame from an episode folder
+Every command opens a policy (``--policy DIR``: a checkpoint folder; ``common.open_policy``) and
+reaches it through the policy contract only (``workbench.diagnostics.contract``: a capability the
+policy lacks is one line, ``policy X lacks <capability>: <why>``, and exit status 2), picks a frame
+from an episode folder
 (``--episodes DIR --episode NAME|INDEX --frame T``), prints a short text report, or with ``--json``
 one JSON object (schemas in docs/diagnostics.md; the probes ``depth-edit`` and ``deletion`` run over
 every episode unless ``--episode`` names one, and write ``--json OUT`` to a file, ``-`` for stdout). Bad input (unknown episode, frame out of range,
@@ -16,137 +19,28 @@ every frame.
 
 from __future__ import annotations
 
-import functools
 import json as _json
 import math
-import sys
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional
+from typing import Any, Literal, Optional
 
-from stereopatch.core.jsonsafe import dumps
-
-from ..episodes import NamedEpisode, check_frame
-
-PROG = "workbench"
-
-
-class DiagnosticsInputError(ValueError):
-    """Bad command-line input; the message says what is wrong and what is allowed."""
-
-
-def _guarded(name: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
-    """Turn the expected input errors of a command into one stderr line and exit status 2."""
-
-    def deco(fn: Callable[..., int]) -> Callable[..., int]:
-        @functools.wraps(fn)
-        def run(*args: Any, **kw: Any) -> int:
-            try:
-                return fn(*args, **kw)
-            except (ValueError, IndexError, KeyError, FileNotFoundError, NotADirectoryError) as e:
-                msg = e.args[0] if (isinstance(e, KeyError) and e.args) else str(e)
-                print(f"{PROG} {name}: {msg}", file=sys.stderr)
-                return 2
-
-        return run
-
-    return deco
-
-
-# ----------------------------------------------------------------------------------------------
-# loading
-
-
-def _load_policy(path: str, device: str = "auto"):
-    """The policy on ``device``; an unavailable device is refused before any file is read."""
-    from stereopatch.checkpoint.store import load_policy
-    from stereopatch.core.device import resolve_device
-
-    dev = resolve_device(device)
-    p = Path(path)
-    if not p.exists():
-        raise DiagnosticsInputError(f"policy checkpoint {path!r} does not exist")
-    return load_policy(p, device=dev)
-
-
-def _episodes(root: str) -> list[tuple[str, Path]]:
-    """``[(name, path)]`` of the episodes under ``root``; the name is the path relative to root."""
-    from stereopatch.data.store import list_episodes
-
-    r = Path(root)
-    if not r.exists():
-        raise DiagnosticsInputError(f"episode folder {root!r} does not exist")
-    paths = list_episodes(r)
-    if not paths:
-        raise DiagnosticsInputError(f"no episodes under {root!r}")
-    return [(p.name if p == r else str(p.relative_to(r)), p) for p in paths]
-
-
-def _select_episode(root: str, episode: str):
-    """Open the episode named ``episode`` (its name, its folder name, or its index in the sorted
-    listing) under ``root``."""
-    from stereopatch.data.store import open_episode
-
-    eps = _episodes(root)
-    names = [n for n, _ in eps]
-    hit = [p for n, p in eps if n == episode]
-    if not hit:
-        hit = [p for n, p in eps if p.name == episode]
-        if len(hit) > 1:
-            raise DiagnosticsInputError(f"episode name {episode!r} is ambiguous under {root!r}; use one of "
-                                        f"{', '.join(n for n, p in eps if p.name == episode)}")
-    if not hit and episode.lstrip("-").isdigit():
-        i = int(episode)
-        if not -len(eps) <= i < len(eps):
-            raise DiagnosticsInputError(f"episode index {i} is out of range: {root!r} holds {len(eps)} episodes "
-                                        f"(0..{len(eps) - 1})")
-        hit = [eps[i][1]]
-    if not hit:
-        shown = ", ".join(names[:8]) + (f", ... ({len(names)} in all)" if len(names) > 8 else "")
-        raise DiagnosticsInputError(f"unknown episode {episode!r} under {root!r}; known: {shown}")
-    return open_episode(hit[0])
+from ..episodes import NamedEpisode
+from .common import (DiagnosticsInputError, check_policy_frame, episodes_under, frame_of, frame_ref, guarded,
+                     open_policy, parse_ref, print_json, select_episode, write_json)
 
 
 def _serve_cached(pol: Any, frames: list[tuple[Any, int, Any]], cache_dir: Optional[str], enabled: bool) -> Any:
-    """Put the stored features of ``frames`` (``(episode, t, observation)``) into a memo on ``pol``'s
-    encoders (see the module docstring); returns the reader (None when turned off)."""
-    if not enabled:
-        return None
-    from stereopatch.training.features import CachedFeatures
+    """Put the stored features of ``frames`` (``(episode, t, observation)``) into a memo on the
+    policy's encoders (module docstring; a StereoPatch policy only); the reader, or None."""
+    from workbench.diagnostics.adapter import stored_features
 
-    reader = CachedFeatures(pol, cache_dir)
-    for ep, t, obs in frames:
-        reader.prime(ep, [t], [obs])
-    return reader
-
-
-def _frame(ep: Any, t: int):
-    return ep.observation(check_frame(ep.name, len(ep), t, negative=True, error=DiagnosticsInputError))
-
-
-def _check_policy_frame(policy: Any, obs: Any, where: str) -> None:
-    S = int(obs.state.shape[0])
-    if S != policy.state_dim:
-        raise DiagnosticsInputError(f"{where}: the frame's state has {S} dims but the policy expects "
-                                    f"{policy.state_dim}")
-
-
-def _print_json(d: Any) -> None:
-    print(dumps(d, what="output"))
-
-
-def _finite(x: float) -> float | None:
-    return x if (x is not None and math.isfinite(x)) else None
-
-
-def _frame_ref(ep: Any, t: int) -> dict[str, Any]:
-    return {"episode": ep.name, "frame": int(t if t >= 0 else len(ep) + t), "frames": len(ep)}
-
+    return stored_features(pol, frames, cache_dir) if enabled else None
 
 # ----------------------------------------------------------------------------------------------
 # attention
 
 
-@_guarded("attention")
+@guarded("attention")
 def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, row: Optional[int] = None,
               col: Optional[int] = None, u: Optional[float] = None, v: Optional[float] = None,
               maps: bool = False, points: bool = False, block: int = 0, head: Optional[int] = None,
@@ -176,14 +70,18 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
     """
     from stereopatch.core.geometry import pixel_to_cell
 
-    from .engine import frame_tokens
+    from workbench.diagnostics.attention import check_patch
+    from workbench.diagnostics.contract import Capability, require
+    from workbench.diagnostics.engine import frame_attention
 
-    pol = _load_policy(policy, device)
-    ep = _select_episode(episodes, episode)
-    obs = _frame(ep, frame)
-    _check_policy_frame(pol, obs, "attention")
+    op = open_policy(policy, device)
+    pol = op.policy
+    ep = select_episode(episodes, episode)
+    obs = frame_of(ep, frame)
+    check_policy_frame(pol, obs, "attention")
+    require(pol, Capability.ATTENTION, Capability.SUPPORT)
     H, W = obs.rgb.shape[:2]
-    grid = tuple(pol.perception.grid)
+    grid = tuple(pol.observation_spec().grid)
     if (u is None) != (v is None):
         raise DiagnosticsInputError("give both --u and --v (a pixel), or neither")
     if u is not None:
@@ -193,17 +91,11 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
         row, col = int(r_), int(c_)
     row = grid[0] // 2 if row is None else row
     col = grid[1] // 2 if col is None else col
-    from .attention import AttentionBundle, check_patch
-
     check_patch(row, col, grid)
     _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
-    ft = frame_tokens(pol, obs, capture=True)
-    if ft.trace is None or not ft.trace.alpha:
-        raise DiagnosticsInputError(f"the policy's perception ({pol.perception.variant}) has no cross-attention "
-                                    "(only StereoPatch fusion has attention maps)")
-    bundle = AttentionBundle.from_trace(ft.trace, depth=obs.depth, camera=obs.camera)
+    bundle = frame_attention(pol, obs)  # with the attended cells' world points (calibrated episodes)
     pa = bundle.patch(row, col)
-    out: dict[str, Any] = {"command": "attention", "policy": policy, **_frame_ref(ep, frame),
+    out: dict[str, Any] = {"command": "attention", "policy": op.label, **frame_ref(ep, frame),
                            "image_hw": [H, W], "blocks": bundle.blocks, "heads_per_block": bundle.heads,
                            **pa.to_dict(include_maps=maps)}
     if maps:
@@ -214,7 +106,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
             raise DiagnosticsInputError(f"episode {ep.name!r} is uncalibrated: no 3-D points")
         out["points"] = {"block": block, "head": head, **bundle.points(row, col, block, head).to_dict()}
     if json:
-        _print_json(out)
+        print_json(out)
         return 0
     print(f"attention of RGB patch ({row}, {col}) on the {grid[0]}x{grid[1]} grid, episode {ep.name} frame "
           f"{out['frame']}")
@@ -230,7 +122,7 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
 # saliency
 
 
-@_guarded("saliency")
+@guarded("saliency")
 def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
              units: Literal["normalized", "raw"] = "normalized", seed: int = 0, steps: Optional[int] = None,
              top: int = 5, maps: bool = False, save: Optional[str] = None,
@@ -258,26 +150,29 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
     """
     import numpy as np
 
-    from .engine import frame_saliency
+    from workbench.diagnostics.adapter import head_kind
+    from workbench.diagnostics.engine import frame_saliency
 
-    pol = _load_policy(policy, device)
-    ep = _select_episode(episodes, episode)
-    obs = _frame(ep, frame)
-    _check_policy_frame(pol, obs, "saliency")
+    op = open_policy(policy, device)
+    pol = op.policy
+    ep = select_episode(episodes, episode)
+    obs = frame_of(ep, frame)
+    check_policy_frame(pol, obs, "saliency")
     _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
     sal, _ = frame_saliency(pol, obs, seed=seed, steps=steps, units=units)
     m = sal.map
     order = np.argsort(m.ravel())[::-1][:max(0, top)]
     top_cells = [{"cell": [int(i // m.shape[1]), int(i % m.shape[1])], "score": float(m.ravel()[i])} for i in order]
-    out = {"command": "saliency", "policy": policy, **_frame_ref(ep, frame), "head": pol.head_kind,
-           "seed": seed if pol.head_kind == "dp" else None, "steps": steps,
+    sampled = pol.sample_noise(1, seed, steps) is not None  # the seed matters (DP): its sampler noise
+    out = {"command": "saliency", "policy": op.label, **frame_ref(ep, frame), "head": head_kind(pol),
+           "seed": seed if sampled else None, "steps": steps,
            **sal.to_dict(include_maps=maps), "top_cells": top_cells}
     if save:
         np.savez_compressed(save, perception=sal.perception, wrist=sal.wrist,
                             overlay=sal.overlay(mode=upsample, normalized=True), grid=np.array(sal.grid))
         out["saved"] = save
     if json:
-        _print_json(out)
+        print_json(out)
         return 0
     print(f"action-response saliency, episode {ep.name} frame {out['frame']} ({units} units), grid "
           f"{sal.grid[0]}x{sal.grid[1]}")
@@ -292,7 +187,7 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
 # support
 
 
-@_guarded("support")
+@guarded("support")
 def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: int = 0,
             box: Optional[tuple[float, float, float, float]] = None, mask: Optional[str] = None,
             k: float = 3.0, ring: int = 1, seed: int = 0, maps: bool = False, cache_dir: Optional[str] = None,
@@ -319,15 +214,15 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
     """
     import numpy as np
 
-    from .support import compare_support
+    from workbench.diagnostics.support import compare_support
 
     from stereopatch.core.device import resolve_device
 
     resolve_device(device)  # an unavailable device is refused before any file is read
     if (box is None) == (mask is None):
         raise DiagnosticsInputError("give the target as --box U0 V0 U1 V1 or as --mask FILE.npy (exactly one)")
-    ep = _select_episode(episodes, episode)
-    obs = _frame(ep, frame)
+    ep = select_episode(episodes, episode)
+    obs = frame_of(ep, frame)
     H, W = obs.rgb.shape[:2]
     if box is not None:
         u0, v0, u1, v1 = box
@@ -347,16 +242,16 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
         region = region.astype(bool)
     pols = {}
     for i, p in enumerate(policy):
-        pol = _load_policy(p, device)
-        _check_policy_frame(pol, obs, f"support ({p})")
-        _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
-        pols[p if p not in pols else f"{p}#{i + 1}"] = pol
+        op = open_policy(p, device)
+        check_policy_frame(op.policy, obs, f"support ({op.label})")
+        _serve_cached(op.policy, [(ep, frame, obs)], cache_dir, feature_cache)
+        pols[op.label if op.label not in pols else f"{op.label}#{i + 1}"] = op.policy
     results = compare_support(pols, obs, region, k=k, ring=ring, seed=seed)
-    out = {"command": "support", **_frame_ref(ep, frame), "image_hw": [H, W],
+    out = {"command": "support", **frame_ref(ep, frame), "image_hw": [H, W],
            "region": {"box": list(box)} if box is not None else {"mask": mask, "pixels": int(region.sum())},
            "k": k, "ring": ring, "results": [r.to_dict(include_maps=maps) for r in results]}
     if json:
-        _print_json(out)
+        print_json(out)
         return 0
     print(f"patch-grid support, episode {ep.name} frame {out['frame']}, k = {k}, ring = {ring} cells")
     for r in results:
@@ -370,14 +265,7 @@ def support(policy: tuple[str, ...], episodes: str, episode: str = "0", frame: i
 # swap
 
 
-def _ref(s: str) -> tuple[str, int]:
-    name, sep, t = s.rpartition("@")
-    if not sep or not t.lstrip("-").isdigit():
-        raise DiagnosticsInputError(f"frame reference {s!r} must be EPISODE@FRAME")
-    return name, int(t)
-
-
-@_guarded("swap")
+@guarded("swap")
 def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_episode: Optional[str] = None,
          donor_frame: int = 0, pairs: Optional[str] = None, auto: bool = False,
          phase: Literal["time", "gripper"] = "time", phases: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75),
@@ -416,9 +304,9 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: print one JSON object.
     """
-    from .engine import noise_fn, predict_fn
-    from .pairing import load_pairs, plan_stack_pairs
-    from .swaps import SwapPair, summarize, swap_deltas
+    from workbench.diagnostics.engine import noise_fn, predict_fn
+    from workbench.diagnostics.pairing import load_pairs, plan_stack_pairs
+    from workbench.diagnostics.swaps import SwapPair, summarize, swap_deltas
 
     from stereopatch.core.device import resolve_device
 
@@ -427,14 +315,15 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
     if modes != 1:
         raise DiagnosticsInputError("choose the pairs: --auto, --pairs FILE, or --donor-episode (with --episode, "
                                     "--frame, --donor-frame) — exactly one")
-    pol = _load_policy(policy, device)
+    op = open_policy(policy, device)
+    pol = op.policy
     swap_pairs: list[SwapPair] = []
     served: list[tuple[Any, int, Any]] = []  # (episode, frame, observation) of every pair, for the feature cache
     planned: list[dict[str, Any]] = []
     if auto:
         from stereopatch.data.store import open_episode
 
-        eps = [NamedEpisode(open_episode(p), n) for n, p in _episodes(episodes)]
+        eps = [NamedEpisode(open_episode(p), n) for n, p in episodes_under(episodes)]
         refs = plan_stack_pairs(eps, phases=phases, phase=phase, max_pairs=max_pairs)
         if not refs:
             raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs stack_extract episodes "
@@ -456,31 +345,31 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
             for i, it in enumerate(spec):
                 if not isinstance(it, dict) or "base" not in it or "donor" not in it:
                     raise DiagnosticsInputError(f"{pairs}: item {i} needs 'base' and 'donor' (\"EPISODE@FRAME\")")
-                items.append((_ref(str(it["base"])), _ref(str(it["donor"]))))
+                items.append((parse_ref(str(it["base"])), parse_ref(str(it["donor"]))))
         else:
             items = [((episode, frame), (donor_episode, donor_frame))]
         cache: dict[str, Any] = {}
         for (be, bt), (de, dt) in items:
             for e in (be, de):
                 if e not in cache:
-                    cache[e] = _select_episode(episodes, e)
-            b_obs, d_obs = _frame(cache[be], bt), _frame(cache[de], dt)
+                    cache[e] = select_episode(episodes, e)
+            b_obs, d_obs = frame_of(cache[be], bt), frame_of(cache[de], dt)
             served += [(cache[be], bt, b_obs), (cache[de], dt, d_obs)]
-            br, dr = _frame_ref(cache[be], bt), _frame_ref(cache[de], dt)
+            br, dr = frame_ref(cache[be], bt), frame_ref(cache[de], dt)
             swap_pairs.append(SwapPair(b_obs, d_obs, label=f"{br['episode']}@{br['frame']} <- "
                                        f"{dr['episode']}@{dr['frame']}", base_ref=br, donor_ref=dr))
-    _check_policy_frame(pol, swap_pairs[0].base, "swap")
+    check_policy_frame(pol, swap_pairs[0].base, "swap")
     _serve_cached(pol, served, cache_dir, feature_cache)
     results = swap_deltas(predict_fn(pol, steps), swap_pairs, k=k, units=units, noise_fn=noise_fn(pol, steps),
                           seed=seed, chunk_pairs=chunk_pairs)
     summ = summarize(results, n_boot=n_boot, seed=seed)
-    out = {"command": "swap", "policy": policy, "mode": "auto" if auto else ("file" if pairs else "single"),
+    out = {"command": "swap", "policy": op.label, "mode": "auto" if auto else ("file" if pairs else "single"),
            **summ.to_dict(include_pairs=per_pair)}
     if auto:
         out["phase"] = phase
         out["phases"] = list(phases)
     if json:
-        _print_json(out)
+        print_json(out)
         return 0
     ci = summ.ratio_ci95
     print(f"input swaps over {summ.pairs} pairs (first {summ.k} actions, {units} units)")
@@ -500,7 +389,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
 # profile
 
 
-@_guarded("profile")
+@guarded("profile")
 def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", frame: int = 0, reps: int = 30,
             warmup: int = 5, hz: float = 30.0, dp_steps: tuple[int, ...] = (), stereo: bool = True,
             stereo_baseline: Optional[float] = None, threads: Optional[int] = None,
@@ -528,7 +417,7 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
 
     from stereopatch.core.types import Observation
 
-    from .engine import profile_policy
+    from workbench.diagnostics.engine import profile_policy
 
     if reps < 1:
         raise DiagnosticsInputError(f"--reps must be at least 1, got {reps}")
@@ -536,27 +425,30 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
         raise DiagnosticsInputError(f"--hz must be positive, got {hz}")
     if threads:
         torch.set_num_threads(int(threads))
-    pol = _load_policy(policy, device)
+    op = open_policy(policy, device)
+    pol = op.policy
     if episodes is not None:
-        ep = _select_episode(episodes, episode)
-        obs = _frame(ep, frame)
-        src: dict[str, Any] = _frame_ref(ep, frame)
+        ep = select_episode(episodes, episode)
+        obs = frame_of(ep, frame)
+        src: dict[str, Any] = frame_ref(ep, frame)
     else:
-        H, W = pol.cfg.perception.image_size
-        h, w = pol.cfg.wrist.image_size
+        spec = pol.observation_spec()
+        scene = next((c for c in spec.cameras if c.has_depth), spec.cameras[0])
+        wrist = next((c for c in spec.cameras if c.name == "wrist"), scene)
+        (H, W), (h, w) = scene.image_shape[:2], wrist.image_shape[:2]
         rng = np.random.default_rng(0)
         obs = Observation(rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
                           depth=(0.8 + 0.4 * rng.random((H, W))).astype(np.float32),
                           wrist=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
-                          state=np.zeros(pol.state_dim, np.float32))
+                          state=np.zeros(spec.state_dim, np.float32))
         src = {"episode": None, "frame": None, "synthetic": True}
-    _check_policy_frame(pol, obs, "profile")
+    check_policy_frame(pol, obs, "profile")
     budgets = profile_policy(pol, obs, reps=reps, warmup=warmup, control_hz=hz, dp_steps=dp_steps or None,
                              stereo=stereo, stereo_baseline=stereo_baseline)
-    out = {"command": "profile", "policy": policy, **src, "image_hw": list(obs.rgb.shape[:2]),
+    out = {"command": "profile", "policy": op.label, **src, "image_hw": list(obs.rgb.shape[:2]),
            "budgets": [b.to_dict() for b in budgets]}
     if json:
-        _print_json(out)
+        print_json(out)
         return 0
     for b in budgets:
         print(f"{b.label}: serial p50 {b.serial_p50_ms:.2f} ms, p95 {b.serial_p95_ms:.2f} ms against "
@@ -575,36 +467,21 @@ def profile(policy: str, episodes: Optional[str] = None, episode: str = "0", fra
 
 
 def _probe_setup(policy: str, episodes: str, episode: Optional[str], device: str):
-    """Resolve the device first (an unavailable one is refused before any file is read), then load
+    """Resolve the device first (an unavailable one is refused before any file is read), then open
     the policy and the episodes (all under --episodes, or the one --episode names)."""
-    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
-    from stereopatch.core.device import resolve_device
 
-    dev = resolve_device(device)
-    if not Path(policy).exists():
-        raise DiagnosticsInputError(f"policy checkpoint {policy!r} does not exist")
-    pol = load_policy(Path(policy), device=dev)
+    op = open_policy(policy, device)
     if episode is not None:
-        ep = _select_episode(episodes, episode)
+        ep = select_episode(episodes, episode)
         eps = [NamedEpisode(ep, ep.name)]
     else:
-        eps = [NamedEpisode(open_episode(p), n) for n, p in _episodes(episodes)]
-    _check_policy_frame(pol, eps[0].observation(0), "probe")
-    return pol, eps
+        eps = [NamedEpisode(open_episode(p), n) for n, p in episodes_under(episodes)]
+    check_policy_frame(op.policy, eps[0].observation(0), "probe")
+    return op, eps
 
 
-def _write_json(out: dict[str, Any], target: Optional[str]) -> None:
-    if target in (None, "-"):
-        _print_json(out)
-        return
-    p = Path(target)
-    if p.parent and not p.parent.exists():
-        raise DiagnosticsInputError(f"folder {str(p.parent)!r} for --json does not exist")
-    p.write_text(dumps(out, what="output", indent=1) + "\n")
-
-
-@_guarded("depth-edit")
+@guarded("depth-edit")
 def depth_edit(policy: str, episodes: str, episode: Optional[str] = None, frames: tuple[int, ...] = (),
                region: str = "auto", h_mm: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0),
                readout: Literal["auto", "grasp_z", "z_mean"] = "auto", k: int = 10, per_episode: int = 4,
@@ -631,7 +508,7 @@ def depth_edit(policy: str, episodes: str, episode: Optional[str] = None, frames
         device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: write one JSON object to this file ('-': print it).
     """
-    from .probes import run_depth_edit
+    from workbench.diagnostics.probes import run_depth_edit
 
     if len(set(h_mm)) < 2:
         raise DiagnosticsInputError(f"--h-mm needs at least two different values, got {list(h_mm)}")
@@ -639,13 +516,13 @@ def depth_edit(policy: str, episodes: str, episode: Optional[str] = None, frames
         raise DiagnosticsInputError(f"--h-mm values must be finite, got {list(h_mm)}")
     if per_episode < 1:
         raise DiagnosticsInputError(f"--per-episode must be at least 1, got {per_episode}")
-    pol, eps = _probe_setup(policy, episodes, episode, device)
-    res = run_depth_edit(pol, eps, frames=list(frames) or None, region=region, h_mm=h_mm, readout=readout, k=k,
+    op, eps = _probe_setup(policy, episodes, episode, device)
+    res = run_depth_edit(op.policy, eps, frames=list(frames) or None, region=region, h_mm=h_mm, readout=readout, k=k,
                          seed=seed, n_boot=n_boot, per_episode=per_episode, steps=steps)
-    out = {"command": "depth-edit", "policy": policy, "episodes": episodes, "device": str(pol.device),
+    out = {"command": "depth-edit", "policy": op.label, "episodes": episodes, "device": op.device,
            **res.to_dict()}
     if json is not None:
-        _write_json(out, json)
+        write_json(out, json)
         if json == "-":
             return 0
     ci, cci = out["slope_ci95"], out["control_slope_ci95"]
@@ -662,7 +539,7 @@ def depth_edit(policy: str, episodes: str, episode: Optional[str] = None, frames
     return 0
 
 
-@_guarded("deletion")
+@guarded("deletion")
 def deletion(policy: str, episodes: str, episode: Optional[str] = None, frames: tuple[int, ...] = (),
              block: int = 0, k_max: int = 10, query: Optional[tuple[int, int]] = None, n_random: int = 3,
              fill: Literal["table", "donor"] = "table", donor: Optional[str] = None, k: int = 10,
@@ -691,7 +568,7 @@ def deletion(policy: str, episodes: str, episode: Optional[str] = None, frames: 
         device: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
         json: write one JSON object to this file ('-': print it).
     """
-    from .probes import run_deletion
+    from workbench.diagnostics.probes import run_deletion
 
     if k_max < 1:
         raise DiagnosticsInputError(f"--k-max must be at least 1, got {k_max}")
@@ -699,18 +576,18 @@ def deletion(policy: str, episodes: str, episode: Optional[str] = None, frames: 
         raise DiagnosticsInputError(f"--n-random must be at least 0, got {n_random}")
     if (fill == "donor") != (donor is not None):
         raise DiagnosticsInputError("--fill donor needs --donor EPISODE@FRAME (and --donor needs --fill donor)")
-    pol, eps = _probe_setup(policy, episodes, episode, device)
+    op, eps = _probe_setup(policy, episodes, episode, device)
     donor_obs = None
     if donor is not None:
-        de, dt = _ref(donor)
-        donor_obs = _frame(_select_episode(episodes, de), dt)
-    res = run_deletion(pol, eps, frames=list(frames) or None, query="auto" if query is None else tuple(query),
+        de, dt = parse_ref(donor)
+        donor_obs = frame_of(select_episode(episodes, de), dt)
+    res = run_deletion(op.policy, eps, frames=list(frames) or None, query="auto" if query is None else tuple(query),
                        block=block, k_max=k_max, n_random=n_random, fill=fill, donor=donor_obs, k_actions=k,
                        seed=seed, steps=steps, units=units)
-    out = {"command": "deletion", "policy": policy, "episodes": episodes, "device": str(pol.device),
+    out = {"command": "deletion", "policy": op.label, "episodes": episodes, "device": op.device,
            "block": block, "fill": fill, **res.to_dict()}
     if json is not None:
-        _write_json(out, json)
+        write_json(out, json)
         if json == "-":
             return 0
 

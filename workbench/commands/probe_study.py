@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import fcntl
 import math
-import os
 import re
 import sys
 import time
@@ -45,6 +44,8 @@ from typing import Any, Callable, Iterator, Literal, Optional, Sequence
 import numpy as np
 
 from stereopatch.core.jsonsafe import jsonable
+
+from .common import DiagnosticsInputError, episodes_under, guarded, open_policy
 
 PROBES = ("depth-edit", "deletion")
 JOB_FILE = "probe_study.json"
@@ -77,7 +78,7 @@ def unit_path(root: Path, probe: str, episode: str) -> Path:
 
 def run_unit(policy: Any, episode: Any, probe: str, options: dict[str, Any]) -> dict[str, Any]:
     """One unit: ``probe`` on the one ``episode`` (a ``NamedEpisode``) -> a JSON-safe dict."""
-    from .probes import run_deletion, run_depth_edit
+    from workbench.diagnostics.probes import run_deletion, run_depth_edit
 
     t0 = time.perf_counter()
     o = options
@@ -179,7 +180,7 @@ def read_unit(path: Path, probe: str, episode: str) -> tuple[dict[str, Any] | No
 
 
 def _boot_frames(values: np.ndarray, n_boot: int, seed: int) -> list[float | None]:
-    from .probes import bootstrap_mean_ci
+    from workbench.diagnostics.probes import bootstrap_mean_ci
 
     lo, hi = bootstrap_mean_ci(values, n_boot=n_boot, seed=seed)
     return [_f(lo), _f(hi)]
@@ -391,7 +392,6 @@ def _unit_task(policy_path: str, device: str, ep_path: str, name: str, probe: st
                options: dict[str, Any]) -> dict[str, Any]:
     import torch
 
-    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
 
     from ..episodes import NamedEpisode
@@ -399,18 +399,17 @@ def _unit_task(policy_path: str, device: str, ep_path: str, name: str, probe: st
     torch.set_num_threads(1)
     key = (policy_path, device)
     if _WORKER.get("key") != key:
-        _WORKER.update(key=key, policy=load_policy(Path(policy_path), device=device))
+        _WORKER.update(key=key, policy=open_policy(policy_path, device).policy)
     return run_unit(_WORKER["policy"], NamedEpisode(open_episode(ep_path), name), probe, options)
 
 
 def _serial(policy_path: str, device: str, todo: list[tuple[str, str, Path]], options: dict[str, Any]
             ) -> Iterator[tuple[tuple[str, str, Path], dict[str, Any] | None, str | None]]:
-    from stereopatch.checkpoint.store import load_policy
     from stereopatch.data.store import open_episode
 
     from ..episodes import NamedEpisode
 
-    pol = load_policy(Path(policy_path), device=device)
+    pol = open_policy(policy_path, device).policy
     for u in todo:
         probe, name, path = u
         try:
@@ -455,12 +454,10 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
     corrupt units found)."""
     from stereopatch.study.cells import write_json
 
-    from .cli import _episodes
-
     probes = probes_of(probe)
     if not Path(policy).is_dir():
         raise ProbeStudyError(f"policy checkpoint {policy!r} does not exist")
-    eps = _episodes(episodes)
+    eps = episodes_under(episodes)
     opts = dict(DEFAULT_OPTIONS, **(options or {}))
     bad = sorted(set(opts) - set(DEFAULT_OPTIONS))
     if bad:
@@ -590,9 +587,7 @@ def probe_study(policy: str, episodes: str, out: str, probe: str = "both", resum
 
     from stereopatch.core.device import resolve_device
 
-    from .cli import DiagnosticsInputError, _guarded
-
-    @_guarded("probe-study")
+    @guarded("probe-study")
     def run() -> int:
         if len(set(h_mm)) < 2 or not all(math.isfinite(h) for h in h_mm):
             raise DiagnosticsInputError(f"--h-mm needs at least two different finite values, got {list(h_mm)}")
