@@ -34,7 +34,7 @@ if [ "$want" = dev ]; then
 fi
 
 stamp="$VENV/.installed-$want"
-hash=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
+hash=$(cat pyproject.toml scripts/setup.sh packages/policy-server/pyproject.toml | sha256sum | cut -c1-16)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$hash" ]; then
   exit 0
 fi
@@ -48,6 +48,10 @@ fi
 extras=""
 [ "$want" = dev ] && extras="[dev]"
 quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".$extras"
+# the policy server package (numpy, msgpack, websockets only; docs/policies.md) and its two dependencies
+"$VENV/bin/python" -c "import msgpack, websockets" >/dev/null 2>&1 || \
+  quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check msgpack websockets
+quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e packages/policy-server
 if [ "$want" = dev ]; then
   # The official DeFM source (a PyPI wheel, code only, no weights) for the equivalence test of our
   # DeFM ViT. It is never installed: defm pins numpy<2 and needs torchvision.
