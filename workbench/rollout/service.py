@@ -123,9 +123,12 @@ class RolloutService:
     def start(self, env: str = "sim:stack_extract", policy: str = "expert", token: str | None = None,
               episodes: int = 1, seed: int = 0, rate: float | None = None, mode: str | None = None,
               max_steps: int | None = None, start_paused: bool = False, inference: str = "sync") -> dict[str, Any]:
-        """Start a rollout. ``policy``: ``expert`` or the name of a policy loaded in the Session;
+        """Start a rollout. ``policy``: ``expert``, the name of a policy loaded in the Session, or a
+        policy server ``ws://HOST:PORT``; the policy is checked against the environment first
+        (``check.check_rollout``: a mismatch is refused, 422, with every mismatch in the message);
         ``env``: ``sim:TASK`` or a bridge URL ``ws://HOST:PORT`` (``token`` for it); ``inference``:
         ``sync`` or ``async`` (see ``workbench rollout --help``)."""
+        from .check import check_rollout
         from .controllers import ExpertController, policy_controller
         from .recorder import RolloutRecorder
         from .runner import RunConfig, Runner
@@ -135,21 +138,22 @@ class RolloutService:
                 raise RolloutConflict("a rollout is already running: stop it first")
             if self.latch.is_set:
                 raise RolloutConflict(f"{self.latch.state()['text']}: clear it first (clear_estop), then start")
-            pol = None
-            if policy != "expert":
-                from stereopatch.checkpoint.store import load_policy
-
-                path = self.policy_path(policy)  # NotFound for unknown names
-                try:
-                    pol = load_policy(path)  # its own copy: diagnostics keep theirs
-                except Exception as e:
-                    raise SessionError(f"cannot load policy {policy!r}: {e}") from None
+            pol = None if policy == "expert" else self._open_policy(policy)
             try:
                 e = open_env(env, token, depth_source=self.depth_source)
             except TargetRefused as ex:
+                _close(pol)
                 raise BridgeNotAllowed(str(ex)) from None
             except Exception as ex:
+                _close(pol)
                 raise SessionError(f"cannot open {env!r}: {type(ex).__name__}: {ex}") from None
+            if pol is not None:
+                try:  # the contract check: nothing moves with features the policy was not trained on
+                    check_rollout(pol, policy, e, env)
+                except SessionError:
+                    e.close()
+                    _close(pol)
+                    raise
             try:
                 ctrl = ExpertController(e) if pol is None else policy_controller(
                     pol, e.spec, mode=mode, inference=inference, rate_hz=rate or None, name=policy)
@@ -161,6 +165,7 @@ class RolloutService:
                                 broadcast=self.broadcast, latch=self.latch)
             except Exception as ex:
                 e.close()
+                _close(pol)
                 raise SessionError(f"cannot start the rollout: {ex}") from None
             self.runner, self.policy, self._env, self.error = runner, pol, e, None
             self._rec, self.run_recorded = rec, []
@@ -174,9 +179,22 @@ class RolloutService:
             self._watcher.start()
         return self.status()
 
+    def _open_policy(self, policy: str) -> Any:
+        """The rollout's own copy of ``policy`` (diagnostics keep theirs): a loaded policy's name
+        (its checkpoint folder, or the ``ws://`` server it was registered from), or a policy server
+        ``ws://HOST:PORT`` named directly (loopback or allowed servers only, as for ``--policy``)."""
+        from stereopatch.remote import is_remote, open_policy
+
+        spec = policy if is_remote(policy) else str(self.policy_path(policy))  # NotFound for unknown names
+        try:
+            return open_policy(spec)
+        except Exception as e:
+            raise SessionError(f"cannot load policy {policy!r}: {e}") from None
+
     def _watch(self, runner: Any, env: Any, rec: Any, ctrl: Any) -> None:
         runner.wait()
         getattr(ctrl, "close", lambda: None)()
+        _close(getattr(ctrl, "policy", None))
         try:
             rec.close()
         finally:
@@ -307,6 +325,14 @@ class RolloutService:
             r.stop("server shutdown")
         self.wait(30)
         self.broadcast.close()
+
+
+def _close(policy: Any) -> None:
+    """Close a policy server's connection (a checkpoint policy has nothing to close)."""
+    try:
+        getattr(policy, "close", lambda: None)()
+    except Exception as e:  # closing must not hide what went wrong before
+        log.warning("rollout: closing the policy failed: %s", e)
 
 
 def recorded_row(path: Path) -> dict[str, Any]:
