@@ -27,7 +27,8 @@ _WRAPPED: "weakref.WeakKeyDictionary[Any, StereoPatchDiagnosable]" = weakref.Wea
 def as_diagnosable(policy: Any) -> DiagnosablePolicy:
     """``policy`` as a :class:`DiagnosablePolicy`: an object satisfying the protocol as it is, a
     ``stereopatch.model.policy.Policy`` through its :class:`StereoPatchDiagnosable` (made once per Policy
-    object); anything else is a one-line :class:`MissingCapability`."""
+    object), a ``stereopatch.remote.RemotePolicy`` through ``remote_paths.RemoteDiagnosable``; anything
+    else is a one-line :class:`MissingCapability`."""
     if isinstance(policy, DiagnosablePolicy):
         return policy
     from stereopatch.model.policy import Policy
@@ -36,6 +37,13 @@ def as_diagnosable(policy: Any) -> DiagnosablePolicy:
         d = _WRAPPED.get(policy)
         if d is None:
             d = _WRAPPED[policy] = StereoPatchDiagnosable(policy)
+        return d
+    from .remote_paths import RemoteDiagnosable, is_remote_policy
+
+    if is_remote_policy(policy):  # a policy server's policy (stereopatch.remote.RemotePolicy)
+        d = _WRAPPED.get(policy)
+        if d is None:
+            d = _WRAPPED[policy] = RemoteDiagnosable(policy)
         return d
     raise MissingCapability(f"policy of type {type(policy).__name__} lacks the diagnostics contract: it is "
                             "neither a StereoPatch Policy nor a DiagnosablePolicy")
