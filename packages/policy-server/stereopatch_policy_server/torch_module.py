@@ -140,7 +140,7 @@ class TorchModuleAdapter(PolicyAdapter):
         out_im = {k: g[i][0].permute(1, 2, 0).cpu().numpy() for i, k in enumerate(images)}
         out_d = {k: g[n_im + i][0, 0].cpu().numpy() for i, k in enumerate(depth)}
         a, an = self._out(a_n)
-        return {"images": out_im, "depth": out_d, "state": g[-1][0].cpu().numpy(), "objective": float(obj),
+        return {"images": out_im, "depth": out_d, "state": g[-1][0].cpu().numpy(), "objective": float(obj.detach()),
                 "actions": a, "actions_normalized": an}
 
     def profile(self, observation, repeats=5):
