@@ -63,13 +63,19 @@ class OpenedPolicy:
 
 def open_policy(spec: Any, device: str = "auto") -> OpenedPolicy:
     """The policy ``--policy`` names, as a DiagnosablePolicy: a checkpoint folder (loaded on
-    ``device``; an unavailable device is refused before any file is read), or, for Python callers,
-    an object that satisfies the contract (or a StereoPatch Policy) as it is."""
+    ``device``; an unavailable device is refused before any file is read), a policy server
+    ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``; it runs where the server runs), or, for
+    Python callers, an object that satisfies the contract (or a StereoPatch Policy) as it is."""
+    from stereopatch.remote import is_remote
+    from stereopatch.remote import open_policy as open_any
+
     from workbench.diagnostics.adapter import as_diagnosable
 
     if not isinstance(spec, (str, Path)):
         d = as_diagnosable(spec)
         return OpenedPolicy(d, d.name, "in process")
+    if is_remote(spec):
+        return OpenedPolicy(as_diagnosable(open_any(str(spec))), str(spec), "remote")
     from stereopatch.checkpoint.store import load_policy
     from stereopatch.core.device import resolve_device
 

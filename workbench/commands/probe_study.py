@@ -455,7 +455,10 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
     from stereopatch.study.cells import write_json
 
     probes = probes_of(probe)
-    if not Path(policy).is_dir():
+    from stereopatch.remote import is_remote
+
+    remote = is_remote(policy)
+    if not remote and not Path(policy).is_dir():
         raise ProbeStudyError(f"policy checkpoint {policy!r} does not exist")
     eps = episodes_under(episodes)
     opts = dict(DEFAULT_OPTIONS, **(options or {}))
@@ -469,8 +472,8 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
     lock = _lock(root)
     t0 = time.perf_counter()
     try:
-        job = {"policy": str(Path(policy).resolve()), "episodes": str(Path(episodes).resolve()), "probes": probes,
-               "options": jsonable(opts, what="options")}
+        job = {"policy": str(policy) if remote else str(Path(policy).resolve()),
+               "episodes": str(Path(episodes).resolve()), "probes": probes, "options": jsonable(opts, what="options")}
         check_folder(root, job, resume)
         todo, skipped, redone = [], 0, []
         for p in probes:

@@ -120,18 +120,6 @@ class PolicyPredictor:
         dev = pol.device
         T_o = pol.n_obs_steps
 
-        def unique(arrays: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
-            index: dict[int, int] = {}
-            uniq: list[np.ndarray] = []
-            idx = []
-            for a in arrays:
-                j = index.get(id(a))
-                if j is None:
-                    j = index[id(a)] = len(uniq)
-                    uniq.append(a)
-                idx.append(j)
-            return uniq, np.asarray(idx, dtype=np.int64)
-
         def held(fn, *args):
             with self.hold:
                 return fn(*args)
@@ -152,9 +140,9 @@ class PolicyPredictor:
                     canon[key] = canonical(p)
             return canon[key]
 
-        rgb_u, rgb_i = unique([canonical(r.rgb) for r, _, _ in rows])
-        dep_u, dep_i = unique([canonical(d.depth) for _, d, _ in rows])
-        wr_u, wr_i = unique([b.wrist for _, _, b in rows])
+        rgb_u, rgb_i = _unique_arrays([canonical(r.rgb) for r, _, _ in rows])
+        dep_u, dep_i = _unique_arrays([canonical(d.depth) for _, d, _ in rows])
+        wr_u, wr_i = _unique_arrays([b.wrist for _, _, b in rows])
         # distinct (RGB, depth) combinations: perception tokens depend on nothing else
         combo: dict[tuple[int, int], int] = {}
         row_combo = np.asarray([combo.setdefault((int(i), int(j)), len(combo)) for i, j in zip(rgb_i, dep_i)])
@@ -221,7 +209,6 @@ class PolicyPredictor:
             A = torch.cat([p[1] for p in parts])[back]
         return A_n.float().cpu().numpy(), A.float().cpu().numpy()
 
-
     def _encode(self, enc: Any, images: list[np.ndarray], parents: dict[int, np.ndarray] | None, max_batch: int,
                 stack) -> torch.Tensor:
         """Frozen features ``(U, N_p, C)`` of the distinct ``images``: those without a parent among
@@ -261,6 +248,20 @@ class PolicyPredictor:
                     put(ix, enc.encode_edited(stack([images[i] for i in ix]), stack([images[j] for j in up]),
                                               torch.stack([out[j] for j in up]), inv))
         return torch.stack(out)
+
+
+def _unique_arrays(arrays: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """The distinct arrays (by identity, in first-seen order) and each input's index among them."""
+    index: dict[int, int] = {}
+    uniq: list[np.ndarray] = []
+    idx = []
+    for a in arrays:
+        j = index.get(id(a))
+        if j is None:
+            j = index[id(a)] = len(uniq)
+            uniq.append(a)
+        idx.append(j)
+    return uniq, np.asarray(idx, dtype=np.int64)
 
 
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
