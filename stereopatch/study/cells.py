@@ -75,6 +75,8 @@ def cell_dir(root: Path, cell: dict[str, Any]) -> Path:
 
 
 def stage_done(root: Path, cell: dict[str, Any], stage: str) -> bool:
+    if cell.get("policy") and stage in ("collect", "train"):  # a served policy: nothing to collect or train
+        return True
     marker = {"collect": data_dir(root, cell) / "data.json", "train": train_dir(root, cell) / "done.json",
               "eval": cell_dir(root, cell) / "eval.json"}[stage]
     return marker.is_file()
@@ -328,7 +330,7 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
         watcher.start()
     try:
         with logged(cdir / "log.txt", f"eval {cell['name']} ({n} episodes from seed {cell['eval']['seed']})", root):
-            summary = evaluate(str(train_dir(root, cell)), cell["task"], n, seed=int(cell["eval"]["seed"]),
+            summary = evaluate(cell.get("policy") or str(train_dir(root, cell)), cell["task"], n, seed=int(cell["eval"]["seed"]),
                                progress=False, env_kw={"preset": cell["preset"]}, results=str(results),
                                resume=results.is_file(), executor=executor)
     finally:

@@ -31,6 +31,8 @@ The file (every table but ``[study]`` is optional)::
     [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10
     [resources] collect_cpus, train_cpus, train_gpus ("auto" | 0 | 1), eval_cpus
     [retries]   max = 2                 # attempts per stage after the first
+    [variant.NAME] policy = "ws://HOST:PORT"  # a served policy as variant NAME (nothing collected or
+                                              # trained for it: its cells are evaluated only)
 
 Every key is checked against its type and range before anything runs: ``[train]`` keys against
 ``stereopatch train``'s signature (types) and the ranges of the training recipe and of the policy
@@ -104,6 +106,7 @@ class Cell:
     train: dict[str, Any]
     eval: dict[str, Any]
     resources: dict[str, Any] = field(default_factory=dict)
+    policy: str | None = None  # a policy server ws://HOST:PORT ([variant.NAME].policy): evaluated only
 
     def data_config(self) -> dict[str, Any]:
         return {"task": self.task, "preset": self.preset, "coverage": self.coverage.to_dict(),
@@ -114,6 +117,8 @@ class Cell:
         return content_hash(self.data_config())
 
     def train_config(self) -> dict[str, Any]:
+        if self.policy is not None:  # nothing is trained: the served policy is the cell's policy
+            return {"variant": self.variant, "policy": self.policy}
         return {"data": self.data_key, "variant": self.variant, "head": self.head, "seed": self.seed,
                 "train": self.train}
 
@@ -131,6 +136,8 @@ class Cell:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        if self.policy is None:  # cell.json of a trained cell is what it always was
+            d.pop("policy")
         d["coverage"] = self.coverage.to_dict()
         d.update(key=self.key, data_key=self.data_key, train_key=self.train_key, name=self.name)
         return d
@@ -145,7 +152,7 @@ class Study:
     source: str = "spec"  # the spec file (or "spec"), named by errors found later (check_resources)
 
 
-_TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries"}
+_TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries", "variant"}
 _STUDY = {"name", "task", "preset", "variants", "heads", "seeds"}
 _COLLECT = {"seed", "noise", "depth"}
 _EVAL = {"seen", "heldout", "episodes", "seed", "chunk"}
@@ -376,9 +383,11 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
     if not isinstance(preset, str) or preset not in PRESETS:
         raise SpecError(f"[study]: unknown preset {preset!r}; known presets: {', '.join(sorted(PRESETS))}")
     variants = _list("[study].variants", st.get("variants", ["stereopatch"]))
+    served = _served_variants(raw, variants)
     for v in variants:
-        if v not in PERCEPTION_VARIANTS:
-            raise SpecError(f"[study]: unknown variant {v!r}; known variants: {', '.join(PERCEPTION_VARIANTS)}")
+        if v not in PERCEPTION_VARIANTS and not (isinstance(v, str) and v in served):
+            raise SpecError(f"[study]: unknown variant {v!r}; known variants: {', '.join(PERCEPTION_VARIANTS)} "
+                            f"(or a served policy: [variant.{v}] policy = \"ws://HOST:PORT\")")
     heads = _list("[study].heads", st.get("heads", ["act"]))
     for h in heads:
         if h not in HEADS:
@@ -404,7 +413,7 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
 
     train = dict(_table(raw, "train"))
     train.setdefault("steps", 2000)
-    _check_train(train, preset, variants, heads)
+    _check_train(train, preset, [v for v in variants if v in PERCEPTION_VARIANTS], heads)
 
     ev = dict(_table(raw, "eval"))
     _unknown("[eval]", ev, _EVAL)
@@ -444,13 +453,40 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
     n_retries = _int("[retries].max", retries.get("max", 2), 0, 100)
 
     cells = tuple(Cell(task=task, preset=preset, variant=v, head=h, seed=s, coverage=c, collect=collect,
-                       train=train, eval=ev, resources=res)
+                       train=train, eval=ev, resources=res, policy=served.get(v))
                   for c in coverages for h in heads for s in seeds for v in variants)
     keys = [c.key for c in cells]
     if len(set(keys)) != len(keys):
         raise SpecError(f"{source}: two cells resolve to the same configuration (duplicate coverage, variant or seed)")
     return Study(name=str(st.get("name", Path(source).stem)), cells=cells, retries=n_retries, raw=raw,
                  source=source)
+
+
+def _served_variants(raw: dict[str, Any], variants: list[Any]) -> dict[str, str]:
+    """``[variant.NAME] policy = "ws://HOST:PORT"``: variant name -> its policy server (checked for
+    form and the loopback / allow-list rule, never connected to here)."""
+    from stereopatch.remote.client import parse_url
+
+    table = _table(raw, "variant")
+    out = {}
+    for name, t in table.items():
+        where = f"[variant.{name}]"
+        if not isinstance(t, dict):
+            raise SpecError(f"{where}: expected a table, got {t!r}")
+        _unknown(where, t, {"policy"})
+        pol = t.get("policy")
+        if not isinstance(pol, str) or not pol.startswith(("ws://", "wss://")):
+            raise SpecError(f"{where}.policy: expected a policy server \"ws://HOST:PORT\", got {pol!r}")
+        if name in PERCEPTION_VARIANTS:
+            raise SpecError(f"{where}: {name!r} is a perception variant the study trains; name the served policy otherwise")
+        if name not in [v for v in variants if isinstance(v, str)]:
+            raise SpecError(f"{where}: {name!r} is not in [study].variants")
+        try:
+            parse_url(pol)
+        except ValueError as e:
+            raise SpecError(f"{where}.policy: {e}") from None
+        out[name] = pol
+    return out
 
 
 def _table(raw: dict[str, Any], name: str) -> dict[str, Any]:
