@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["open_policy", "is_remote", "remote_policy_id", "policy_label", "RemotePolicy", "RemoteError"]
+__all__ = ["open_policy", "is_remote", "describe", "remote_policy_id", "policy_label", "RemotePolicy", "RemoteError"]
 
 
 def is_remote(spec: Any) -> bool:
@@ -28,6 +28,30 @@ def open_policy(spec: str, **kw: Any) -> Any:
     from stereopatch.checkpoint.store import load_policy
 
     return load_policy(spec, **kw)
+
+
+def describe(spec: str, **kw: Any) -> dict[str, Any]:
+    """What a registry lists of a served policy, in ``stereopatch.checkpoint.store.describe``'s keys
+    (``path`` is the ``ws://`` spec; ``problems`` empty): connects once, says hello, closes. A server
+    that cannot be reached or refuses is a :class:`RemoteError` (a one-line ``DataError``)."""
+    from .client import RemotePolicy
+
+    with RemotePolicy(spec, **kw) as rp:
+        s = rp.spec
+        ex = s.get("extras") or {}
+        cams = s["cameras"]
+        scene = next((c for c, k in rp.camera_keys().items() if k == "rgb"), None)
+        shape = next((c["image_shape"][:2] for c in cams if c["name"] == scene), None)
+        norm = s.get("normalization") if isinstance(s.get("normalization"), dict) else {}
+        return {"path": spec, "name": rp.name, "remote": {"url": rp.url, "server": rp.hello.get("server"),
+                                                          "capabilities": sorted(rp.capabilities),
+                                                          "cameras": [c["name"] for c in cams]},
+                "head": str(ex.get("head") or "remote"),
+                "perception": {"variant": str(ex.get("perception") or "remote"), "grid": s.get("grid"),
+                               "image_size": None if shape is None else list(shape)},
+                "state_dim": int(s["state_dim"]), "action_dim": int(s["action_dim"]), "chunk": int(s["chunk"]),
+                "n_obs_steps": 1, "n_action_steps": rp.cfg.n_action_steps, "temporal_ensemble": rp.cfg.temporal_ensemble,
+                "normalization_mode": norm.get("mode"), "problems": []}
 
 
 def remote_policy_id(spec: str) -> str:
