@@ -396,7 +396,8 @@ class BridgeServer:
             sess.send({"type": "pong", "id": id_, "t": msg.get("t"), "server_time": time.time()})
         elif t in ("stop", "estop"):  # inline: never queued behind a running request, and it empties the queue
             if t == "stop" and sess.role != "control":
-                self._error(sess, id_, "forbidden", "observers cannot stop the robot (they may send estop)")
+                self._error(sess, id_, "forbidden", "observers cannot stop the robot (they may send estop)",
+                            role=sess.role, needs="control")
                 return True
             self._serve_stop(sess, id_, t)
         elif t == "status":
@@ -405,8 +406,10 @@ class BridgeServer:
             sess.ws.close(CLOSE_NORMAL, "bye")
             return False
         elif t in CONTROL_TYPES or t == "observe":
-            if t in CONTROL_TYPES and sess.role != "control":
-                self._error(sess, id_, "forbidden", f"'{t}' needs the control role")
+            if t in CONTROL_TYPES and sess.role != "control":  # an observer never moves the robot
+                self._error(sess, id_, "forbidden", f"'{t}' needs the control role: this client joined as an "
+                            "observer (it may request observations and send estop, never actions)",
+                            role=sess.role, needs="control")
                 return True
             if not sess.mailbox.put_request(t, msg, self._epoch):
                 self._reject(sess.ws, "overload", f"too many requests in flight (at most {MAX_IN_FLIGHT})",
@@ -627,6 +630,6 @@ class BridgeServer:
 
 
 # the client lives in bridge_client.py (kept apart for size); import it from here as before
-from .bridge_client import (BridgeCancelled, BridgeClosed, BridgeEnv, BridgeError, BridgeHeld,  # noqa: E402,F401
-                            BridgeRefused, BridgeRequestError, BridgeTimeout, BridgeUnreachable)
+from .bridge_client import (BridgeCancelled, BridgeClosed, BridgeEnv, BridgeError, BridgeForbidden,  # noqa: E402,F401
+                            BridgeHeld, BridgeRefused, BridgeRequestError, BridgeTimeout, BridgeUnreachable)
 

@@ -78,7 +78,17 @@ class BridgeCancelled(BridgeRequestError):
         return self.frame.get("by")
 
 
-_ERRORS = {"held": BridgeHeld, "cancelled": BridgeCancelled}
+class BridgeForbidden(BridgeRequestError):
+    """The request needs a role this client does not have (``needs``: ``control``): an observer
+    sent ``reset``, ``step``, ``release`` or ``stop``. Nothing was executed and the robot's state
+    is unchanged."""
+
+    @property
+    def needs(self) -> str | None:
+        return self.frame.get("needs")
+
+
+_ERRORS = {"held": BridgeHeld, "cancelled": BridgeCancelled, "forbidden": BridgeForbidden}
 
 
 def _upgrade_refusal(e: Exception) -> tuple[str, str] | None:
