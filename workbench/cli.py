@@ -31,6 +31,7 @@ COMMANDS: Table = {
     "rollout": Command("workbench.rollout.cli:rollout",
                        "live closed-loop rollouts (embedded simulator or robot bridge), safety, recording, --json"),
     "closed-loop-probe": Command("workbench.closed_loop:closed_loop_probe", "control vs intervention arm on the same start states (depth swap, occlusion, depth edit online): paired success difference"),
+    "shadow": Command("workbench.rollout.shadow:shadow_cli", "run a policy on a live stream (bridge observe role or sim) without acting: clips, limits, jumps, overruns"),
     "bridge": Command("workbench.rollout.cli:bridge",
                       "serve a robot driver (sim:TASK or module:Factory) over the WebSocket robot bridge"),
     "policy": {"check": Command("workbench.rollout.check:policy_check",
