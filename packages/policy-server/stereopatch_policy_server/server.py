@@ -132,6 +132,8 @@ class PolicyServer:
             raise ValueError(f"policy server: binding {host!r} (not loopback) requires a token")
         if token is not None:
             check_token_text(token)
+        if not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"policy server: port must be in 0..65535, got {port!r}")
         self.adapter, self.host, self.requested_port, self.token = adapter, host, int(port), token
         self.limits = limits or P.Limits()
         self.hello_timeout_s, self.ping_interval_s = float(hello_timeout_s), ping_interval_s
@@ -179,7 +181,8 @@ class PolicyServer:
             asyncio.run(self._main())
         except BaseException as e:  # reported to start(); a running server logs it
             self._error = e
-            log.error("policy server stopped: %s", e)
+            if self._port is not None:
+                log.error("policy server stopped: %s", e)
         finally:
             self._ready.set()
 

@@ -1,0 +1,149 @@
+"""``stereopatch-policy-server`` as a process: the ready line, the token file, a server killed in the
+middle of a request, and the package importing nothing of stereopatch or workbench."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stereopatch_policy_server
+from stereopatch_policy_server import protocol as P
+from stereopatch_policy_server.client import PolicyClient
+from stereopatch_policy_server.token import default_token_path
+from policy_server_helpers import T, obs
+
+HELPERS = str(Path(__file__).with_name("policy_server_helpers.py"))
+PKG = Path(stereopatch_policy_server.__file__).parent
+
+
+def _start(*args: str, env: dict | None = None) -> tuple[subprocess.Popen, dict]:
+    p = subprocess.Popen([sys.executable, "-m", "stereopatch_policy_server", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+    line = p.stdout.readline()
+    if not line:
+        p.wait(10)
+        raise AssertionError(f"the server did not start: {p.stderr.read()}")
+    return p, json.loads(line)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def test_ready_line_and_generated_token_file(tmp_path, rng):
+    env = {"XDG_RUNTIME_DIR": str(tmp_path)}
+    p, info = _start(f"{HELPERS}:linear", "--kwargs", '{"batched": false}', env=env)
+    try:
+        assert info["url"].startswith("ws://127.0.0.1:") and info["pid"] == p.pid and info["policy"] == "linear"
+        assert "batched" not in info["capabilities"]
+        port = int(info["url"].rsplit(":", 1)[1])
+        tf = Path(info["token_file"])
+        assert tf == tmp_path / "workbench" / f"policy-{port}.token"
+        assert stat.S_IMODE(tf.stat().st_mode) == 0o600 and stat.S_IMODE(tf.parent.stat().st_mode) == 0o700
+        token = tf.read_text().strip()
+        with PolicyClient(info["url"], token=token) as c:
+            assert c.infer([obs(rng)])[0].shape == (1, T, 3)
+        with pytest.raises(P.ProtocolError, match="unauthorized"):
+            PolicyClient(info["url"], token="not-the-token")
+        os.environ["XDG_RUNTIME_DIR"], old = str(tmp_path), os.environ.get("XDG_RUNTIME_DIR")
+        try:  # a loopback client finds the port's default token file by itself
+            assert default_token_path(port) == tf
+            with PolicyClient(info["url"]) as c:
+                c.reset()
+        finally:
+            if old is None:
+                os.environ.pop("XDG_RUNTIME_DIR")
+            else:
+                os.environ["XDG_RUNTIME_DIR"] = old
+    finally:
+        _stop(p)
+    assert p.returncode == 0 and not tf.exists()  # removed when the server stops
+
+
+def test_token_file_option_and_refusals(tmp_path):
+    tf = tmp_path / "t.token"
+    p, info = _start(f"{HELPERS}:linear", "--token-file", str(tf))
+    _stop(p)
+    assert info["token_file"] == str(tf) and tf.exists()  # a token file that was asked for is kept
+    tf.chmod(0o644)
+    r = subprocess.run([sys.executable, "-m", "stereopatch_policy_server", f"{HELPERS}:linear", "--token-file",
+                        str(tf)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "open to other users" in r.stderr and "Traceback" not in r.stderr
+    for args, words in [(["--no-token", "--host", "0.0.0.0"], "loopback only"),
+                        (["--kwargs", "[1]"], "must be a JSON map"),
+                        (["--kwargs", '{"nope": 1}'], "unexpected keyword argument"),
+                        (["--port", "-5", "--no-token"], "")]:
+        r = subprocess.run([sys.executable, "-m", "stereopatch_policy_server", f"{HELPERS}:linear", *args],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, "-m", "stereopatch_policy_server", "no_such_module_xyz:f", "--no-token"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot import 'no_such_module_xyz'" in r.stderr
+
+
+def test_server_killed_mid_request_gives_one_clear_error(rng):
+    p, info = _start(f"{HELPERS}:linear", "--kwargs", '{"delay_s": 3.0}', "--no-token")
+    try:
+        c = PolicyClient(info["url"], timeout_s=20)
+        threading.Timer(0.5, lambda: os.kill(p.pid, signal.SIGKILL)).start()
+        t0 = time.monotonic()
+        with pytest.raises(P.ProtocolError) as e:
+            c.infer([obs(rng)])
+        assert time.monotonic() - t0 < 3.0  # at once, not after the inference or the timeout
+        assert e.value.code == "connection_lost" and "went away during infer" in e.value.message
+        with pytest.raises(P.ProtocolError) as e2:  # and the client says so again, without hanging
+            c.infer([obs(rng)])
+        assert e2.value.code == "connection_lost" and "is closed" in e2.value.message
+        c.close()
+    finally:
+        p.wait(10)
+
+
+def test_the_package_imports_nothing_of_stereopatch_or_workbench():
+    code = ("import sys, stereopatch_policy_server as s, stereopatch_policy_server.protocol, "
+            "stereopatch_policy_server.adapter, stereopatch_policy_server.server, stereopatch_policy_server.client, "
+            "stereopatch_policy_server.token, stereopatch_policy_server.cli, stereopatch_policy_server.torch_module as t\n"
+            "t.example()\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('stereopatch', 'workbench'))\n"
+            "print(len([m for m in sys.modules if m.startswith('stereopatch_policy_server')]), bad)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=str(PKG.parent), env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr
+    n, bad = r.stdout.split(" ", 1)
+    assert int(n) >= 8 and bad.strip() == "[]"
+    allowed = set(sys.stdlib_module_names) | {"numpy", "msgpack", "websockets", "torch"}
+    files = sorted(PKG.glob("*.py"))
+    assert len(files) >= 8
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.Import):
+                tops = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                tops = [node.module.split(".")[0]]
+            else:
+                continue
+            for top in tops:
+                assert top in allowed, f"{f.name}:{node.lineno} imports {top}"
+        for node in ast.parse(f.read_text()).body:  # torch only lazily, inside functions, never at import
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(n.split(".")[0] == "torch" for n in names), f"{f.name}:{node.lineno} imports torch"
+    toml = (PKG.parent / "pyproject.toml").read_text()
+    assert 'dependencies = ["numpy>=1.24", "msgpack>=1.0", "websockets>=13"]' in toml
