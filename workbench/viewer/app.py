@@ -30,7 +30,7 @@ import viser
 from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
-from . import defaults, links, plots, relay, rollout_panel, studies, timeline
+from . import defaults, gallery, links, plots, relay, rollout_panel, studies, timeline
 from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
@@ -97,11 +97,13 @@ class ClientViewer:
             self.rollout = rollout_panel.RolloutPanel(self)
         with self._tab(tabs, "Studies"):  # study tables, plots, a cell's episodes (workbench/viewer/studies.py)
             self.studies = studies.StudiesPanel(self)
+        with self._tab(tabs, "Gallery"):  # failure triage across campaigns, cells, recordings (viewer/gallery.py)
+            self.gallery = gallery.GalleryPanel(self)
         self.plots.building = self.pictures.building = None
         self.plots.open_tab("Images")  # the tab the browser shows first
         self.scene3d = scene3d.ScenePanel(self)
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
-                       self.compare, self.swaps, self.probes, self.latency, self.data, self.timeline]
+                       self.compare, self.swaps, self.probes, self.latency, self.data, self.timeline, self.gallery]
         self._install_relay()
         self._thread = threading.Thread(target=self._loop, name=f"viewer-client-{client.client_id}", daemon=True)
         self._thread.start()
