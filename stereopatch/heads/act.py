@@ -14,6 +14,16 @@ Layers follow DETR (post-norm, ReLU FFN, positional embeddings added to queries 
 attention layer, never to values). Loss: ``L1(A_hat, A) + kl_weight * KL(q(z|s,A) || N(0, I))``,
 KL summed over latent dimensions and averaged over the batch; L1 averaged over valid steps.
 All inputs and outputs are in normalised units (see ``stereopatch.core.normalize``).
+
+Inference fast path (``ACTHead.predict`` with autograd off and the head in eval mode; equal to the
+plain path up to float rounding, tested at 1e-5): each attention's projections run as one matmul on
+weights concatenated once per weight version (``_Folded``), the positional terms of queries and keys
+(``W_q pos``, ``W_k pos``: constant per weights) are projected once, and the first decoder layer,
+whose input is all zeros, starts from its constants: its self-attention's values are all ``b_v``,
+so the layer's state after that sub-layer is ``LN(W_o b_v + b_o)`` on every query and its
+cross-attention queries ``W_q (that + query_pos) + b_q`` are fixed too. Nothing is cached while the
+weights train: every cache entry is keyed by the tensors' identity and in-place version counters, so
+an optimiser step or ``load_state_dict`` invalidates it.
 """
 
 from __future__ import annotations
@@ -57,6 +67,86 @@ class Attention(nn.Module):
                                            dropout_p=self.dropout if self.training else 0.0)
         return self.o(o.transpose(1, 2).reshape(B, Nq, d))
 
+    # -- inference fast path (no autograd, eval mode): one matmul per projection group ----------
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, d) -> (B, h, N, d/h)
+        B, N, d = x.shape
+        return x.view(B, N, self.heads, d // self.heads).transpose(1, 2)
+
+    def _out(self, o: torch.Tensor) -> torch.Tensor:
+        B, h, N, dh = o.shape
+        return self.o(o.transpose(1, 2).reshape(B, N, h * dh))
+
+    def pos_terms(self, pos: torch.Tensor, which: str) -> torch.Tensor:
+        """``pos @ W^T`` for ``which`` = ``qk`` (``(N, 2d)``, queries then keys) or ``k`` (``(N, d)``),
+        kept per weight version and ``pos``."""
+        ws = (self.q.weight, self.k.weight) if which == "qk" else (self.k.weight,)
+        return _folded(self).get("pos_" + which, _stamp(pos, *ws),
+                                 lambda: (pos @ torch.cat(ws).t(),))[0]
+
+    def fused_self(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """Equals ``forward(x + pos, x + pos, x)`` (no mask): ``[q; k; v] = x [W_q; W_k; W_v]^T + b``
+        in one matmul, plus the cached ``pos [W_q; W_k]^T`` on queries and keys."""
+        d = x.shape[-1]
+        W, b = _folded(self).get("qkv", _stamp(self.q.weight, self.k.weight, self.v.weight, self.q.bias,
+                                               self.k.bias, self.v.bias),
+                                 lambda: (torch.cat([self.q.weight, self.k.weight, self.v.weight]),
+                                          torch.cat([self.q.bias, self.k.bias, self.v.bias])))
+        qkv = F.linear(x, W, b)  # (B, N, 3d)
+        qk = qkv[..., :2 * d] + self.pos_terms(pos, "qk")
+        o = F.scaled_dot_product_attention(self._heads(qk[..., :d]), self._heads(qk[..., d:]),
+                                           self._heads(qkv[..., 2 * d:]))
+        return self._out(o)
+
+    def fused_cross(self, q: torch.Tensor, memory: torch.Tensor, mem_pos: torch.Tensor) -> torch.Tensor:
+        """Equals ``forward(q_in, memory + mem_pos, memory)`` given the projected queries
+        ``q = W_q q_in + b_q (B, Nq, d)``: keys and values in one matmul, the cached ``mem_pos W_k^T``
+        on the keys."""
+        d = memory.shape[-1]
+        W, b = _folded(self).get("kv", _stamp(self.k.weight, self.v.weight, self.k.bias, self.v.bias),
+                                 lambda: (torch.cat([self.k.weight, self.v.weight]), torch.cat([self.k.bias, self.v.bias])))
+        kv = F.linear(memory, W, b)  # (B, Nk, 2d)
+        k = kv[..., :d] + self.pos_terms(mem_pos, "k")
+        o = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(kv[..., d:]))
+        return self._out(o)
+
+
+
+def _stamp(*ts: torch.Tensor) -> tuple | None:
+    """Identity of tensors' current values: storage, shape and in-place version (bumped by every
+    optimiser step, ``copy_`` and ``load_state_dict``); None (nothing cached) when one of them is an
+    inference tensor, which keeps no version counter."""
+    if any(t.is_inference() for t in ts):
+        return None
+    return tuple((t.data_ptr(), tuple(t.shape), t._version, t.device.type, t.dtype) for t in ts)
+
+
+class _Folded:
+    """Per-module cache of tensors derived from weights (and fixed inputs), rebuilt when a stamp changes.
+    Kept in the module's ``__dict__`` (never in ``state_dict``); values are built outside inference
+    mode, without autograd."""
+
+    def __init__(self):
+        self._data: dict[str, tuple[tuple, tuple[torch.Tensor, ...]]] = {}
+
+    def get(self, name: str, stamp: tuple, make) -> tuple[torch.Tensor, ...]:
+        hit = self._data.get(name)
+        if stamp is not None and hit is not None and hit[0] == stamp:
+            return hit[1]
+        if stamp is None:
+            with torch.no_grad():
+                return tuple(make())
+        with torch.inference_mode(False), torch.no_grad():
+            val = tuple(t.detach().clone() for t in make())
+        self._data[name] = (stamp, val)
+        return val
+
+
+def _folded(m: nn.Module) -> _Folded:
+    f = m.__dict__.get("_folded")
+    if f is None:
+        f = m.__dict__["_folded"] = _Folded()
+    return f
+
 
 class FFN(nn.Sequential):
     def __init__(self, d: int, hidden: int, dropout: float):
@@ -78,6 +168,11 @@ class EncoderLayer(nn.Module):
         x = self.norm1(x + self.drop(self.attn(qk, qk, x, key_pad)))
         return self.norm2(x + self.drop(self.ffn(x)))
 
+    def fast(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """``forward(x, pos)`` at inference (no mask, no dropout) on the fused projections."""
+        x = self.norm1(x + self.attn.fused_self(x, pos))
+        return self.norm2(x + self.ffn(x))
+
 
 class DecoderLayer(nn.Module):
     """DETR decoder layer (post-norm): query self-attention, cross-attention to memory, FFN."""
@@ -96,6 +191,32 @@ class DecoderLayer(nn.Module):
         tgt = self.norm1(tgt + self.drop(self.self_attn(qk, qk, tgt)))
         tgt = self.norm2(tgt + self.drop(self.cross_attn(tgt + query_pos, memory + mem_pos, memory)))
         return self.norm3(tgt + self.drop(self.ffn(tgt)))
+
+    def fast(self, tgt: torch.Tensor | None, memory: torch.Tensor, mem_pos: torch.Tensor,
+             query_pos: torch.Tensor) -> torch.Tensor:
+        """``forward`` at inference on the fused projections; ``tgt=None`` means all zeros (the first
+        layer), where everything before the cross-attention's keys is a constant of the weights."""
+        B = memory.shape[0]
+        if tgt is None:
+            sa, ca = self.self_attn, self.cross_attn
+            t1, q = _folded(self).get(
+                "zero_input", _stamp(query_pos, sa.v.bias, sa.o.weight, sa.o.bias, self.norm1.weight, self.norm1.bias,
+                                     ca.q.weight, ca.q.bias),
+                lambda: self._zero_input_constants(query_pos))
+            tgt, q = t1.expand(B, -1, -1), q.expand(B, -1, -1)
+        else:
+            tgt = self.norm1(tgt + self.self_attn.fused_self(tgt, query_pos))
+            q = self.cross_attn.q(tgt + query_pos)
+        tgt = self.norm2(tgt + self.cross_attn.fused_cross(q, memory, mem_pos))
+        return self.norm3(tgt + self.ffn(tgt))
+
+    def _zero_input_constants(self, query_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For an all-zero input: the state after the self-attention sub-layer, ``LN(W_o b_v + b_o)``
+        on every query ``(1, n, d)``, and the cross-attention's projected queries ``(1, n, d)``."""
+        n = query_pos.shape[0]
+        sa = self.self_attn.o(self.self_attn.v.bias)  # the values are all b_v: any softmax averages to it
+        t1 = self.norm1(sa).expand(n, -1)
+        return t1[None].contiguous(), self.cross_attn.q(t1 + query_pos)[None]
 
 
 class ACTHead(nn.Module):
@@ -152,7 +273,14 @@ class ACTHead(nn.Module):
 
     def forward(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor | None = None,
                 actions: torch.Tensor | None = None, action_mask: torch.Tensor | None = None,
-                generator: torch.Generator | None = None, eps: torch.Tensor | None = None):
+                generator: torch.Generator | None = None, eps: torch.Tensor | None = None, fast: bool = True):
+        """``(A_hat (B, chunk, A), mu, logvar)``. Without ``actions``, with autograd off and the head in
+        eval mode it runs the fast path (module docstring) under ``torch.inference_mode``, unless
+        ``fast=False``; otherwise the plain, differentiable layers."""
+        if fast and actions is None and not (torch.is_grad_enabled() or self.training or O.requires_grad):
+            with torch.inference_mode():
+                A = self.predict_fast(O, pos)
+            return A.clone(), None, None  # an ordinary tensor again: callers may modify it or use it under autograd
         B = O.shape[0]
         if actions is not None:
             if state is None:
@@ -176,8 +304,23 @@ class ACTHead(nn.Module):
         return self.action_out(self.dec_norm(tgt)), mu, logvar
 
     def predict(self, O: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """Inference, z = 0: ``(B, chunk, A)`` normalised actions."""
+        """Inference, z = 0: ``(B, chunk, A)`` normalised actions (the fast path with autograd off in eval
+        mode; differentiable with autograd on, for saliency)."""
         return self(O, pos)[0]
+
+    def predict_fast(self, O: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """The inference fast path (eval mode, no autograd; ``forward`` calls it under inference mode)."""
+        B = O.shape[0]
+        (z_tok, src_pos) = _folded(self).get(
+            "src", _stamp(self.latent_in.bias, self.latent_pos, pos),
+            lambda: (self.latent_in.bias[None], torch.cat([self.latent_pos, pos], dim=0)))  # latent_in(0) = bias
+        src = torch.cat([z_tok.expand(B, 1, -1).to(O.dtype), O], dim=1)  # (B, 1 + N_o, d)
+        for layer in self.encoder:
+            src = layer.fast(src, src_pos)
+        tgt = None  # all zeros: the first decoder layer starts from its constants
+        for layer in self.decoder:
+            tgt = layer.fast(tgt, src, src_pos, self.queries)
+        return self.action_out(self.dec_norm(tgt))
 
     def loss(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor, actions: torch.Tensor,
              action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,

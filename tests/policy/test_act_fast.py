@@ -1,0 +1,99 @@
+"""ACT's inference fast path (fused projections, the positional terms projected once, the first decoder
+layer's constants) equals the plain forward within 1e-5, and its caches follow the weights."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stereopatch.core.config import ACTConfig
+from stereopatch.heads.act import ACTHead
+
+TOL = 1e-5
+
+
+def _head(d=32, heads=2, ffn=64, enc=2, dec=1, chunk=5, seed=0):
+    torch.manual_seed(seed)
+    cfg = ACTConfig(d_model=d, nheads=heads, enc_layers=enc, dec_layers=dec, cvae_layers=1, ffn_dim=ffn,
+                    latent_dim=8, dropout=0.1)
+    h = ACTHead(cfg, state_dim=3, action_dim=4, chunk=chunk).eval()
+    with torch.no_grad():  # non-zero biases, as after training (the folds use b_v, b_o, b_q, b_k)
+        for p in h.parameters():
+            if p.ndim == 1:
+                p.normal_(0.0, 0.2)
+    return h
+
+
+def _plain(h, O, pos):
+    with torch.no_grad():
+        return h(O, pos, fast=False)[0]
+
+
+@pytest.mark.parametrize("dec,batch", [(1, 1), (1, 3), (3, 1), (7, 2)])
+def test_fast_path_equals_the_plain_forward(dec, batch):
+    h = _head(dec=dec)
+    O, pos = torch.randn(batch, 9, 32), torch.randn(9, 32) * 0.3
+    ref = _plain(h, O, pos)
+    with torch.no_grad():
+        got = h.predict(O, pos)
+    assert got.shape == (batch, 5, 4) and not got.is_inference()
+    with torch.no_grad():
+        assert torch.equal(h(O, pos)[0], got)  # forward without actions takes the same path
+    assert float((got - ref).abs().max()) <= TOL
+    with torch.inference_mode():  # also from inside inference mode (inputs made there: nothing cached)
+        O_i, pos_i = O.clone(), pos.clone()
+        assert float((h.predict(O_i, pos_i) - ref).abs().max()) <= TOL
+
+
+def test_fast_path_at_lerobot_default_size():
+    """d 512, 8 heads, FFN 3200, 4 encoder / 1 decoder layers, chunk 100, 302 memory tokens."""
+    h = _head(d=512, heads=8, ffn=3200, enc=4, dec=1, chunk=100)
+    O, pos = torch.randn(1, 301, 512), torch.randn(301, 512) * 0.1
+    ref = _plain(h, O, pos)
+    with torch.no_grad():
+        got = h.predict(O, pos)
+    assert float((got - ref).abs().max()) <= TOL
+
+
+def test_caches_follow_the_weights():
+    h = _head(dec=2)
+    O, pos = torch.randn(2, 9, 32), torch.randn(9, 32) * 0.3
+    with torch.no_grad():
+        h.predict(O, pos)  # fills the caches
+    opt = torch.optim.SGD(h.parameters(), lr=0.5)
+    h.train()
+    h.loss(O, pos, torch.randn(2, 3), torch.randn(2, 5, 4))["loss"].backward()
+    opt.step()  # in-place updates bump every parameter's version
+    h.eval()
+    with torch.no_grad():
+        assert float((h.predict(O, pos) - _plain(h, O, pos)).abs().max()) <= TOL
+    other = _head(dec=2, seed=5)
+    h.load_state_dict(other.state_dict())  # copy_ into the same storage
+    with torch.no_grad():
+        assert float((h.predict(O, pos) - _plain(other, O, pos)).abs().max()) <= TOL
+    pos2 = pos + 1.0  # another positional table: its own projections
+    with torch.no_grad():
+        assert float((h.predict(O, pos2) - _plain(h, O, pos2)).abs().max()) <= TOL
+
+
+def test_autograd_and_training_mode_take_the_plain_path():
+    h = _head()
+    O, pos = torch.randn(1, 9, 32, requires_grad=True), torch.randn(9, 32) * 0.3
+    A = h.predict(O, pos)  # autograd on: differentiable (saliency)
+    A.pow(2).sum().backward()
+    assert O.grad is not None and float(O.grad.abs().sum()) > 0
+    h.train()  # dropout 0.1 active: two calls differ, as the plain forward in training mode does
+    with torch.no_grad():
+        torch.manual_seed(1)
+        a = h.predict(O.detach(), pos)
+        torch.manual_seed(2)
+        b = h.predict(O.detach(), pos)
+    assert float((a - b).abs().max()) > 1e-4
+
+
+def test_caches_stay_out_of_the_state_dict():
+    h = _head()
+    keys = set(h.state_dict())
+    with torch.no_grad():
+        h.predict(torch.randn(1, 9, 32), torch.randn(9, 32))
+    assert set(h.state_dict()) == keys
