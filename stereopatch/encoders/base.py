@@ -12,10 +12,21 @@ CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.core.device``); ``prec
 encoder turns that off for exactness checks. Preprocessing always runs in float32 and the tokens are
 returned as float32. ``memo`` (a ``FeatureMemo``, set by the workbench) makes every distinct input
 image go through the network at most once.
+
+``precision = "int8"`` (``EncoderConfig.precision``, an option, never a default; encoders that set
+``int8_ok``: the ViTs) runs a dynamically quantised copy of the network on the CPU: every
+``nn.Linear`` with int8 weights (per tensor) and int8 activations quantised per call
+(``torch.ao.quantization.quantize_dynamic``, fbgemm / oneDNN kernels; AVX2 here, VNNI where the CPU
+has it). The fp32 weights stay the module's weights (state dict, checkpoints, ``encoder_key``); the
+copy is built on first use and rebuilt when they change. ``precision_used()`` then says ``int8``,
+which is part of the feature-cache and memo keys, so int8 features never mix with fp32 ones.
+Accuracy bounds: docs/fidelity.md (Performance).
 """
 
 from __future__ import annotations
 
+import copy
+import warnings
 from typing import Any
 
 import numpy as np
@@ -27,6 +38,7 @@ from stereopatch.core.device import autocast, encoder_autocast_dtype, precision_
 from stereopatch.core.types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
+ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8")
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
@@ -41,6 +53,7 @@ class FrozenEncoder(nn.Module):
     in_channels: int = 3  # channels of the preprocessed input
     autocast_ok: bool = False  # run encode under autocast on CUDA ("auto" precision): the ViT encoders
     precision: str = "auto"  # auto | float32 | bfloat16 | float16 (stereopatch.core.device)
+    int8_ok: bool = False  # precision "int8" allowed: networks whose cost is in nn.Linear (the ViTs)
     preprocess_version: int = 1  # bump when this class's preprocessing changes meaning (feature cache key)
     memo: Any = None  # a FeatureMemo: each distinct raw input encoded at most once (workbench)
 
@@ -101,18 +114,51 @@ class FrozenEncoder(nn.Module):
         return {}
 
     # -- precision -------------------------------------------------------------------------------
+    def set_precision(self, precision: str) -> "FrozenEncoder":
+        """Set ``precision`` (one of ``ENCODER_PRECISIONS``), refusing ``int8`` where it does not apply."""
+        if precision not in ENCODER_PRECISIONS:
+            raise ValueError(f"unknown encoder precision {precision!r}; known: {', '.join(ENCODER_PRECISIONS)}")
+        if precision == "int8" and not self.int8_ok:
+            raise ValueError(f"encoder precision 'int8' applies to the ViT encoders (dinov3, defm, dinov2s, "
+                             f"dinov2s_depth), not to {type(self).__name__}: its cost is not in linear layers")
+        self.precision = precision
+        return self
+
     def autocast_dtype(self, device: torch.device | None = None) -> torch.dtype | None:
-        """The dtype ``encode`` runs in on ``device`` (default: where the weights are); None = float32."""
+        """The dtype ``encode`` runs in on ``device`` (default: where the weights are); None = float32
+        (also for ``int8``, whose quantised layers compute in int8 and return float32)."""
         if device is None:
             p = next(iter(self.parameters()), None)
             device = p.device if p is not None else torch.device("cpu")
-        if self.precision == "auto" and not self.autocast_ok:
+        if self.precision == "int8" or (self.precision == "auto" and not self.autocast_ok):
             return None
         return encoder_autocast_dtype(device, self.precision)
 
     def precision_used(self, device: torch.device | None = None) -> str:
-        """``float32``, ``bfloat16`` or ``float16``: the precision of this encoder's features on ``device``."""
+        """``float32``, ``bfloat16``, ``float16`` or ``int8``: the precision of this encoder's features
+        on ``device``."""
+        if self.precision == "int8":
+            return "int8"
         return precision_name(self.autocast_dtype(device))
+
+    def net(self) -> nn.Module:
+        """The network ``encode`` runs: ``self.model``, or its int8 copy under ``precision = "int8"``."""
+        if self.precision != "int8":
+            return self.model
+        params = list(self.model.parameters())
+        stamp = tuple((p.data_ptr(), p._version) for p in params)
+        hit = self.__dict__.get("_int8_net")
+        if hit is None or hit[0] != stamp:
+            if params and params[0].device.type != "cpu":
+                raise ValueError(f"encoder precision 'int8' runs on the CPU only (dynamic quantisation); this "
+                                 f"encoder is on {params[0].device}: use precision 'auto' there")
+            from torch.ao.quantization import quantize_dynamic
+
+            with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+                warnings.simplefilter("ignore")  # torch.ao's notice that torchao will host this API
+                q = quantize_dynamic(copy.deepcopy(self.model), {nn.Linear}, dtype=torch.qint8)
+            hit = self.__dict__["_int8_net"] = (stamp, q.eval())
+        return hit[1]
 
     micro_batch: int = 8  # images per preprocess + encode pass (see forward)
 
@@ -159,9 +205,12 @@ class FrozenEncoder(nn.Module):
         x = self.preprocess(raw)
         self.check_input(x)
         dtype = self.autocast_dtype(x.device)
-        with torch.no_grad(), autocast(x.device, dtype):
-            out = self.encode(x)
-        return self.check_output(out.float())
+        if self.precision == "int8" and x.device.type != "cpu":
+            raise ValueError(f"encoder precision 'int8' runs on the CPU only (dynamic quantisation), not on "
+                             f"{x.device}: use precision 'auto' there")
+        with torch.inference_mode(), autocast(x.device, dtype):
+            out = self.encode(x).float()
+        return self.check_output(out.clone())  # an ordinary tensor (usable under autograd) again
 
 
 # ----------------------------------------------------------------------------------------------

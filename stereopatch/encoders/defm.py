@@ -397,6 +397,7 @@ class DeFMEncoder(FrozenEncoder):
     in_channels = 3
     n_prefix = 1  # CLS; DeFM has no register tokens
     autocast_ok = True
+    int8_ok = True  # precision 'int8': its nn.Linear layers dynamically quantised (FrozenEncoder.net)
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int], *, spec: DeFMSpec | None = None):
         super().__init__(grid)
@@ -418,4 +419,4 @@ class DeFMEncoder(FrozenEncoder):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
-        return self.model(x)[:, self.n_prefix:]  # (B, N_p, D)
+        return self.net()(x)[:, self.n_prefix:]  # (B, N_p, D)

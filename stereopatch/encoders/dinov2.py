@@ -455,6 +455,7 @@ class DINOv2SEncoder(FrozenEncoder):
     in_channels = 3
     n_prefix = 1  # CLS; no registers
     autocast_ok = True
+    int8_ok = True  # precision 'int8': its nn.Linear layers dynamically quantised (FrozenEncoder.net)
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int]):
         super().__init__(grid)
@@ -474,7 +475,7 @@ class DINOv2SEncoder(FrozenEncoder):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
-        return self.model(x)[:, self.n_prefix:]  # (B, N_p, D)
+        return self.net()(x)[:, self.n_prefix:]  # (B, N_p, D)
 
 
 _TURBO: np.ndarray | None = None

@@ -98,6 +98,7 @@ class DINOv3Encoder(FrozenEncoder):
     modality = "rgb"
     in_channels = 3
     autocast_ok = True
+    int8_ok = True  # precision 'int8': its nn.Linear layers dynamically quantised (FrozenEncoder.net)
 
     def __init__(self, cfg: EncoderConfig, grid: tuple[int, int]):
         super().__init__(grid)
@@ -121,7 +122,7 @@ class DINOv3Encoder(FrozenEncoder):
         self.check_input(x)
         if self.model.training:  # RoPE jitters coordinates in train mode: never run it that way
             self.model.eval()
-        h = self.model(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)
+        h = self.net()(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)
         if h.shape[1] != self.n_prefix + self.n_tokens:
             raise RuntimeError(f"DINOv3 returned {h.shape[1]} tokens, expected {self.n_prefix} prefix + "
                                f"{self.n_tokens} patch tokens")

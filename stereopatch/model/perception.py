@@ -87,6 +87,13 @@ class Perception(nn.Module):
         """How many grid-shaped groups of N_p tokens the output holds (2 for late concat)."""
         return 2 if self.variant == "late_concat" else 1
 
+    def set_encoder_precision(self, precision: str) -> None:
+        """Set every frozen encoder's precision (``FrozenEncoder.set_precision``; ``int8``: the ViTs'
+        dynamically quantised CPU path). The feature-cache and memo keys follow (``precision_used``)."""
+        for enc in (self.rgb_encoder, self.depth_encoder):
+            if enc is not None:
+                enc.set_precision(precision)
+
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
 
