@@ -158,6 +158,7 @@ class RemotePolicy:
         self._ws: Any = None
         self.hello: dict[str, Any] = {}
         self.reconnects = 0
+        self.in_flight: str | None = None  # the request type awaiting its reply, if any
         self._connect()
         self.name = str(self.hello.get("policy") or "remote")
 
@@ -219,6 +220,7 @@ class RemotePolicy:
             except P.ProtocolError as e:
                 raise RemoteError(self.url, e.code, e.message) from None
             try:
+                self.in_flight = request_type
                 self._ws.send(data)
                 raw = self._ws.recv(timeout=self.timeout_s if timeout_s is None else timeout_s)
             except TimeoutError:
@@ -229,6 +231,8 @@ class RemotePolicy:
                 self._drop()
                 raise RemoteError(self.url, "connection_lost", f"the server went away during {request_type} "
                                   f"({type(e).__name__}); the next call reconnects") from None
+            finally:
+                self.in_flight = None
             try:
                 return P.check_reply(P.unpack(raw, P.DEFAULT_MAX_REPLY_BYTES * P.HARD_LIMIT_FACTOR), request_type, id_)
             except P.ProtocolError as e:
