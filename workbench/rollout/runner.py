@@ -39,12 +39,10 @@ be a simulator whose world does not move between steps.
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +50,7 @@ import numpy as np
 from stereopatch.envs.base import StepInfo
 from stereopatch.core.types import Observation
 
-from .controllers import Decision
+from .episode_io import episode_meta, episode_prefix, episode_result, outcome_word, recorded_frame  # noqa: F401
 from .planner import Planner
 from .publish import Broadcast, Subscription
 from .runstate import EpisodeState, RunStats
@@ -433,24 +431,6 @@ class Runner:
             with self._cv:
                 self._cv.notify_all()
 
-    def _meta(self, obs: Observation, seed: int, i: int) -> Any:
-        from stereopatch.data.store import EpisodeMeta
-        from stereopatch.core.types import CameraModel
-
-        cams = {"rgb": obs.camera}
-        right = obs.extras.get("camera_right")
-        if isinstance(right, CameraModel) and obs.rgb_right is not None:
-            cams["rgb_right"] = right
-        return EpisodeMeta(
-            fps=self.rate_hz, task=self.spec.task, cameras=cams, state_names=list(self.spec.state_names),
-            action_names=list(self.spec.action_names),
-            source={"recorder": "workbench.rollout", "env": self.env_name, "policy": self.policy_name, "seed": seed,
-                    "episode": i, "options": self.config.options},
-            extra={"safety": self.safety.config.to_dict(), "spec": self.spec.to_dict(),
-                   "mode": getattr(self.controller, "mode", None), "realtime": self.config.realtime,
-                   "rate_hz": self.rate_hz, "watchdog": {"max_obs_age_s": self.watchdog.max_obs_age_s,
-                                                         "deadline_s": self.watchdog.deadline_s}})
-
     def _episode(self, i: int) -> dict[str, Any] | None:
         """Episode ``i``: begin, tick until it ends, end. Returns its result (None when stopped
         before it began)."""
@@ -487,7 +467,7 @@ class Runner:
         self.safety.reset(obs.state)
         path = None
         if self.recorder is not None:
-            path = self.recorder.begin(f"{self._prefix(seed)}_incomplete", self._meta(obs, seed, i))
+            path = self.recorder.begin(f"{self._prefix(seed)}_incomplete", episode_meta(self, obs, seed, i))
         self._episode_i = i
         self._set(episode=i, seed=seed, step=0, path=str(path) if path else None, info=_info_dict(info),
                   action=None, chunk=None)
@@ -603,7 +583,8 @@ class Runner:
         timing = {"infer_ms": dec.infer_ms, "env_ms": env_ms, "obs_age_ms": age * 1e3,
                   "cycle_ms": (t_back - ep.obs_t) * 1e3}
         if self.recorder is not None:
-            self.recorder.frame(self._frame(obs, safe, dec, bool(ivs), timing, t_send - ep.t_start))
+            self.recorder.frame(recorded_frame(obs, safe, dec, bool(ivs), timing, t_send - ep.t_start,
+                                               getattr(self.controller, "chunk_shape", None)))
         self._step = k + 1
         self.broadcast.publish(LiveFrame(
             episode=i, step=k, obs=obs, next_obs=nxt, action=safe, policy_action=dec.action, chunk=dec.chunk,
@@ -641,18 +622,11 @@ class Runner:
             path = self.recorder.end(outcome, name=f"{self._prefix(seed)}_{word}")
             self._set(path=str(path))
         self._episode_i = -1
-        return {"episode": ep.index, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
-                "outcome": word, "success": bool(info.success), "failure": info.failure,
-                "milestones": dict(info.milestones), "steps": ep.step, "stopped": stopped, "interventions": n_iv,
-                "interventions_by_rule": by_rule, "clip_minor": n_minor, "path": str(path) if path else None,
-                "error": None}
+        return episode_result(ep.index, seed, self.policy_name, self.spec.task, word, info, ep.step, stopped, path,
+                              None, interventions=n_iv, interventions_by_rule=by_rule, clip_minor=n_minor)
 
     def _prefix(self, seed: int) -> str:
-        """The recorded episode's folder prefix (RunConfig.name, else ``<policy>_<task>_seed<S>``)."""
-        if self.config.name:
-            return f"{self.config.name}_{seed:06d}"
-        pol = Path(str(self.policy_name)).name if self.policy_name else "controller"
-        return f"{_safe(pol)}_{_safe(self.spec.task or 'env')}_seed{int(seed)}"
+        return episode_prefix(self.config.name, seed, self.policy_name, self.spec.task)
 
     def _watchdog(self, k: int, why: str, data: dict[str, Any]) -> None:
         """Hold for ``why``; one event (and one intervention) per hold, not per held tick. A hold
@@ -695,41 +669,8 @@ class Runner:
                                        name=f"{self._prefix(seed)}_interrupted")
             self._set(path=str(path))
         self._episode_i = -1
-        return {"episode": i, "seed": seed, "policy": self.policy_name or None, "task": self.spec.task,
-                "outcome": "interrupted", "success": False, "failure": info.failure,
-                "milestones": dict(info.milestones), "steps": k, "stopped": None,
-                "path": str(path) if path else None, "error": self.error}
-
-    def _frame(self, obs: Observation, action: np.ndarray, dec: Decision, intervened: bool,
-               timing: dict[str, float], t_wall: float) -> dict[str, Any]:
-        f: dict[str, Any] = {"rgb": obs.rgb, "depth": obs.depth, "wrist": obs.wrist, "state": obs.state,
-                             "action": action, "policy_action": dec.action,
-                             "replanned": np.bool_(dec.replanned), "intervened": np.bool_(intervened),
-                             "timestamp": np.float64(obs.timestamp), "t_wall": np.float64(t_wall),
-                             **{k: np.float32(v) for k, v in timing.items()}}
-        if obs.rgb_right is not None:
-            f["rgb_right"] = obs.rgb_right
-        shape = getattr(self.controller, "chunk_shape", None)
-        if shape is not None:
-            f["predicted_actions"] = dec.chunk if dec.chunk is not None else np.full(shape, np.nan, np.float32)
-        return f
-
-
-def outcome_word(success: bool, failure: str | None, stopped: str | None) -> str:
-    """The outcome part of a recorded episode's name: ``success``, ``stopped`` (ended by a stop
-    before success), ``failure`` (the task reported a failure class), ``unfinished`` (no verdict
-    when the step limit ended it); ``interrupted`` is given to episodes that broke off."""
-    if success:
-        return "success"
-    if stopped:
-        return "stopped"
-    return "failure" if failure else "unfinished"
-
-
-def _safe(name: str) -> str:
-    """A folder-name-safe piece of a name (letters, digits, ``.``, ``_``, ``-``)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip(".-") or "x"
-
+        return episode_result(i, seed, self.policy_name, self.spec.task, "interrupted", info, k, None, path,
+                              self.error)
 
 def _preempted(e: BaseException) -> bool:
     """A bridge refusal caused by a stop (cancelled, or held by a stop or e-stop), not a failure."""
