@@ -8,6 +8,7 @@ Prints ONE JSON line:
   ``stereopatch_policy_server.client``) minus p50 of in-process inference of the same policy
   (the same adapter called directly; goal < 5 ms); the calls alternate, so both see the same load.
   ``transport_ms_p50`` is the paired figure: p50 over calls of (round trip - the server's own time);
+  ``protocol_floor_ms_p50`` a ``reset`` round trip (the same thread wake-ups, no inference);
 - ``swap_batch_speedup``: 16 observations looped (16 requests) vs batched (one request);
 - ``attention_capture_ms_p50``: a ``capture`` round trip (per-layer, per-head attention);
 - ``lerobot_act_infer_ms_p50``: a tiny LeRobot ACT served from ``.venv-lerobot`` by the LeRobot
@@ -82,12 +83,12 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait(5)
 
 
-def _lerobot(reps: int, threads: int) -> dict:
+def _lerobot(reps: int, threads: int, factories: tuple[str, ...] = LEROBOT_FACTORIES) -> dict:
     py = LEROBOT_VENV / "bin" / "python"
     if not py.exists():
         return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"no {LEROBOT_VENV.name} (scripts/lerobot_env.sh)"}
     factory = None
-    for f in LEROBOT_FACTORIES:
+    for f in factories:
         mod = f.split(":")[0]
         r = subprocess.run([str(py), "-c", f"import importlib.util as u, sys; sys.exit(0 if u.find_spec({mod!r}) else 1)"],
                            capture_output=True, timeout=120)
@@ -96,7 +97,7 @@ def _lerobot(reps: int, threads: int) -> dict:
             break
     if factory is None:
         return {"lerobot_act_infer_ms_p50": None,
-                "lerobot_act_skipped": f"no LeRobot adapter in {LEROBOT_VENV.name} (looked for {', '.join(LEROBOT_FACTORIES)})"}
+                "lerobot_act_skipped": f"no LeRobot adapter in {LEROBOT_VENV.name} (looked for {', '.join(factories)})"}
     try:
         p, info = _start(str(py), factory, {}, threads)
     except (RuntimeError, OSError) as e:
@@ -124,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI)")
     ap.add_argument("--policy", default=str(ROOT / "sample_data" / "policies" / "stereopatch_act"))
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads on both sides (default 1)")
+    ap.add_argument("--lerobot-factory", action="append", default=[],
+                    help=f"MODULE:FACTORY of a tiny LeRobot ACT adapter in .venv-lerobot (default: {LEROBOT_FACTORIES})")
     args = ap.parse_args(argv)
     reps, swap_reps, cap_reps = (30, 3, 10) if args.quick else (200, 10, 50)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
@@ -159,6 +162,12 @@ def main(argv: list[str] | None = None) -> int:
             out["remote_overhead_ms_p50"] = round(out["remote_ms_p50"] - out["in_process_ms_p50"], 3)
             out["transport_ms_p50"] = _p50(np.asarray(rt) - np.asarray(srv))
             out["remote_equals_local_max_abs_diff"] = float(np.abs(r["actions"] - a_local).max())
+            floor = []
+            for _ in range(reps):  # the same wake-ups without inference: what the machine's load costs
+                t = time.perf_counter()
+                c.reset()
+                floor.append((time.perf_counter() - t) * 1e3)
+            out["protocol_floor_ms_p50"] = _p50(floor)
 
             batch = [_obs(c.spec, rng) for _ in range(16)]
             looped, batched = [], []
@@ -186,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                 out["attention_capture_ms_p50"] = None
     finally:
         _stop(p)
-    out.update(_lerobot(max(10, reps // 3), args.threads))
+    out.update(_lerobot(max(10, reps // 3), args.threads, tuple(args.lerobot_factory) or LEROBOT_FACTORIES))
     out["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
     return 0
