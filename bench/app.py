@@ -24,7 +24,13 @@ Two more figures of the server's limits:
 - ``deep_link_restore_ms_p50``: a deep link opened -> the status line says ``ready t=<frame>`` of the
   linked episode and frame: a new client connects and sends the page's query as the browser's script
   does (``workbench/viewer/links.py``), on frames no client has asked for (the model runs); 3 links
-  with --quick, else 6.
+  with --quick, else 6;
+- ``gallery_open_ms_p50``: the Gallery on a campaign of 100 recorded episodes (tiny 64x128 frames,
+  ``tests/app/gallery_toys.py``) registered with a third server: one open = its failed episodes listed,
+  sorted (``GET /api/gallery/episodes``), and the first page's 12 thumbnails drawn
+  (``GET /api/gallery/thumb.png``, each the episode's failure frame); 5 opens: the first one
+  (``cold_ms``) reads the results file and the recordings, the others find the rows, failure frames
+  and thumbnails cached (``workbench/triage.py``) as a reopened gallery does.
 
     .venv/bin/python bench/app.py [--quick] [--policy DIR] [--episodes DIR]
 """
@@ -203,6 +209,33 @@ def soak_growth(policy_dirs: list[str], episodes: str, seconds: float, cache_mb:
             "caches_total_mb": cache["total_mb"], "seconds": seconds, **counts}
 
 
+def gallery_open(policy: str, episodes: str, n: int = 100, reps: int = 5) -> dict:
+    """``gallery_open_ms_p50`` (see the module docstring)."""
+    import tempfile
+
+    import httpx
+
+    from gallery_toys import write_campaign
+    from servers import Served
+
+    with tempfile.TemporaryDirectory(prefix="bench-gallery-") as tmp:
+        res = write_campaign(Path(tmp), Path(policy), n=n, frames=6, name="bench")
+        with Served(["--policy", policy, "--episodes", episodes, "--no-warm", "--data-root", tmp, episodes]) as s:
+            r = httpx.post(s.api + "/api/gallery/sources", json={"path": str(res)}, timeout=60)
+            r.raise_for_status()
+            sid = r.json()["id"]
+            ms = []
+            with httpx.Client(base_url=s.api, timeout=60) as c:  # one connection, as a browser keeps it
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    rows = c.get("/api/gallery/episodes", params={"source": sid, "outcome": "failed", "sort": "index",
+                                                                  "limit": 100}).json()["rows"]
+                    for row in rows[:12]:
+                        c.get("/api/gallery/thumb.png", params={"source": sid, "index": row["index"]}).raise_for_status()
+                    ms.append((time.perf_counter() - t0) * 1e3)
+    return {**pct(ms), "cold_ms": round(ms[0], 1), "episodes": n, "listed": len(rows)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer frames")
@@ -250,6 +283,7 @@ def main() -> int:
         views = [(pname, ep_l["id"], ep_l["frames"] - 1 - 2 * i) for i in range(nl) if ep_l["frames"] - 1 - 2 * i > 16]
         deep = asyncio.run(deep_link_ms(url, views))
     soak = soak_growth([a.policy], a.episodes, 15.0 if a.quick else 40.0)
+    gallery = gallery_open(a.policy, a.episodes)
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
@@ -263,7 +297,8 @@ def main() -> int:
            "rss_growth_mb_8_clients": soak["growth_mb"], "soak_8_clients": soak,
            "target_rss_growth_mb_8_clients": 64 + 120,
            "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200,
-           "deep_link_restore_ms_p50": pct(deep)["p50_ms"] if deep else None, "deep_link_restore": pct(deep) if deep else None}
+           "deep_link_restore_ms_p50": pct(deep)["p50_ms"] if deep else None, "deep_link_restore": pct(deep) if deep else None,
+           "gallery_open_ms_p50": gallery["p50_ms"], "gallery_open": gallery}
     print(json.dumps(out))
     return 0
 

@@ -363,11 +363,38 @@ def failure_frame(actions: np.ndarray, states: np.ndarray, missed: str | None, s
     return n - 1, f"{what}: the last frame"
 
 
+_MEMO: "dict[tuple, Any]" = {}  # (what, path, manifest stamp, ...) -> value: failure frames and thumbnails
+_MEMO_MAX = 1024
+_MEMO_LOCK = threading.Lock()
+
+
+def _memo(key: tuple, path: str | os.PathLike, make: Any) -> Any:
+    """``make()`` cached under ``key`` until the recording's manifest changes (bounded, oldest out)."""
+    try:
+        st = (Path(path) / "manifest.json").stat()
+        stamp = (st.st_mtime_ns, st.st_size)
+    except OSError:
+        return make()
+    k = (*key, str(path), stamp)
+    with _MEMO_LOCK:
+        if k in _MEMO:
+            return _MEMO[k]
+    v = make()
+    with _MEMO_LOCK:
+        if len(_MEMO) >= _MEMO_MAX:
+            _MEMO.pop(next(iter(_MEMO)))
+        _MEMO[k] = v
+    return v
+
+
 def episode_failure_frame(path: str | os.PathLike, row: Row) -> tuple[int, str]:
-    """:func:`failure_frame` of the recorded episode at ``path`` for ``row``."""
-    ep = _open(path)
-    return failure_frame(np.asarray(ep.array("action")), np.asarray(ep.array("state")), row.first_missed, row.success,
-                         _gripper_dim(ep))
+    """:func:`failure_frame` of the recorded episode at ``path`` for ``row`` (cached per recording)."""
+    def make() -> tuple[int, str]:
+        ep = _open(path)
+        return failure_frame(np.asarray(ep.array("action")), np.asarray(ep.array("state")), row.first_missed,
+                             row.success, _gripper_dim(ep))
+
+    return _memo(("failure", row.first_missed, row.success), path, make)
 
 
 def divergence(a: np.ndarray, b: np.ndarray, low: Sequence[float] | None = None,
@@ -404,12 +431,15 @@ def thumbnail(path: str | os.PathLike, frame: int | None = None, width: int = 11
     """The reference RGB of a recorded episode's ``frame`` (default: its last frame) at ``width`` px."""
     import cv2
 
-    ep = _open(path)
-    n = len(ep)
-    t = n - 1 if frame is None else int(min(max(frame, 0), n - 1))
-    rgb = np.asarray(ep.frame(t, keys=("rgb",))["rgb"])
-    h = max(1, round(rgb.shape[0] * width / rgb.shape[1]))
-    return cv2.resize(rgb, (width, h), interpolation=cv2.INTER_AREA)
+    def make() -> np.ndarray:
+        ep = _open(path)
+        n = len(ep)
+        t = n - 1 if frame is None else int(min(max(frame, 0), n - 1))
+        rgb = np.asarray(ep.frame(t, keys=("rgb",))["rgb"])
+        h = max(1, round(rgb.shape[0] * width / rgb.shape[1]))
+        return cv2.resize(rgb, (width, h), interpolation=cv2.INTER_AREA)
+
+    return _memo(("thumb", frame, width), path, make)
 
 
 # ----------------------------------------------------------------------------------------------

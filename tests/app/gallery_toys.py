@@ -59,7 +59,7 @@ def write_campaign(root: Path, policy: Path, *, n: int = 6, frames: int = 6, see
         with EpisodeWriter(rec / f"eval_{seed + i:06d}", meta, fsync=False) as w:
             for t in range(frames):
                 rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-                rgb[:8, :8] = (10 * i, 200, 30)
+                rgb[:8, :8] = (10 * i % 256, 200, 30)
                 g = 1.0 if c <= t < c + 2 else 0.0
                 x = 0.01 * t + (shift * (t - diverge_at + 1) if t >= diverge_at else 0.0)
                 w.append({"rgb": rgb, "depth": np.full((H, W), 1.0, np.float32),

@@ -8,7 +8,7 @@ same start state); the table as CSV. Engine: ``workbench/triage.py``.
                                  &outcome=failed&split=heldout&failure=&kind=&sort=first_close_m&descending=
                                  &offset=&limit=
     GET  /api/gallery/episodes.csv  (same query)   the same rows as CSV
-    GET  /api/gallery/thumb.png  ?source=&index=&frame=   a recorded episode's frame, small (404: not recorded)
+    GET  /api/gallery/thumb.png  ?source=&index=&frame=   a recorded episode's frame (default: its failure frame), small
     POST /api/gallery/open       {source, index, compare}  -> policy, episode, failure frame, link
                                  (compare: a second source; its episode of the same seed opens too,
                                  with the frame where the two policies' actions diverge most)
@@ -166,12 +166,13 @@ def episodes_csv(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q
     **responses(400, 404, 422)})
 def thumb(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(), index: int = Query(ge=0, le=1_000_000),
           frame: Optional[int] = Query(None, ge=0), width: int = Query(112, ge=16, le=640)) -> Response:
-    """A recorded episode's frame (default: its last), ``width`` px wide; 404 when it is not recorded."""
+    """A recorded episode's frame (default: its failure frame), ``width`` px wide; 404 when it is not recorded."""
     src = source(session, cfg, source_id)
     row = _guard(lambda: triage.row_of(src, index))
     if row.recording is None:
         raise NotFound(f"{source_id} episode {index} is not recorded (open it to record it)")
-    return Response(imaging.png_bytes(triage.thumbnail(row.recording, frame, width)), media_type="image/png")
+    t = frame if frame is not None else triage.episode_failure_frame(row.recording, row)[0]
+    return Response(imaging.png_bytes(triage.thumbnail(row.recording, t, width)), media_type="image/png")
 
 
 def open_in(session, cfg, sid: str, index: int) -> dict[str, Any]:

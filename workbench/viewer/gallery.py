@@ -271,7 +271,7 @@ class GalleryPanel(Panel):
         if src is None:
             return
         name = src.id.replace(":", "_").replace("/", "_") + ".csv"
-        self.v.client.send_file_download(name, triage.rows_csv(self.rows()).encode())
+        self.v.client.send_file_download(name, triage.rows_csv(self.rows()).encode(), save_immediately=True)
         self.msg.content = f"sent **{name}** ({len(self.rows())} rows)"
 
     # -- the synced timeline ---------------------------------------------------------------------
