@@ -75,7 +75,7 @@ class ContractMismatch(SessionError):
 
 
 def _shape(s: Iterable[int]) -> str:
-    return "(" + ", ".join(str(int(x)) for x in s) + ")"
+    return str(tuple(int(x) for x in s))
 
 
 def _units_known(u: str | None) -> bool:
@@ -173,7 +173,7 @@ def env_features(spec: Any, name: str = "environment") -> DataFeatures:
 def _compare(pf: Feature, df: Feature | None, where: str) -> list[Mismatch]:
     k = pf.key
     if df is None:
-        what = f"camera {pf.camera!r} image" if pf.key in IMAGE_KEYS else pf.key
+        what = f"{k} (camera {pf.camera!r})" if pf.camera and pf.camera != k else k
         return [Mismatch(k, f"the policy reads {what} but {where} has no {k!r}", _shape(pf.shape), "missing")]
     out = []
     if tuple(pf.shape) != tuple(df.shape):

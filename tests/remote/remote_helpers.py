@@ -108,3 +108,23 @@ def wait_for(pred, timeout_s: float = 30.0, every_s: float = 0.05) -> bool:
             return True
         time.sleep(every_s)
     return bool(pred())
+
+
+def nan_adapter(checkpoint: str = ACT, nan_from: int = 2):
+    """The sample checkpoint served natively, except that from its ``nan_from``-th inference on it
+    returns NaN actions (a policy that blows up mid-rollout)."""
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.remote.serve_native import NativeAdapter
+
+    class NanAdapter(NativeAdapter):
+        calls = 0
+
+        def infer_batch(self, observations, seed=None):
+            a, an = super().infer_batch(observations, seed)
+            type(self).calls += 1
+            if type(self).calls >= nan_from:
+                a = a.copy()
+                a[:, :, 0] = float("nan")
+            return a, an
+
+    return NanAdapter(load_policy(checkpoint), "nan_act")

@@ -79,8 +79,8 @@ def policy_check(policy: str, episodes: str | None = None, env: str | None = Non
     else:
         for m in found:
             print(f"mismatch: {m.line()}", flush=True)
-        verdict = "matches" if not found else f"does not match ({len(found)} mismatch{'es' if len(found) != 1 else ''})"
-        print(f"policy check: {features.name} {verdict} {data.source}", flush=True)
+        n = f": {len(found)} mismatch{'es' if len(found) != 1 else ''}" if found else ""
+        print(f"policy check: {features.name} {'does not match' if found else 'matches'} {data.source}{n}", flush=True)
     return 0 if not found else 2
 
 
