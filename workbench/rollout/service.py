@@ -42,7 +42,7 @@ class RolloutConflict(Conflict):
     """A rollout command that does not fit the current run (409)."""
 
 
-PolicyPath = Callable[[str], Path]  # a loaded policy's name -> its checkpoint folder (NotFound if unknown)
+PolicyPath = Callable[[str], "Path | str"]  # a loaded policy's name -> its checkpoint folder or ws:// server (NotFound if unknown)
 Register = Callable[[Path], list[str]]  # a recorded episode folder -> the ids it was registered under
 
 
@@ -369,7 +369,8 @@ _SERVICES_LOCK = threading.Lock()
 
 def service_for(session: Any, record_root: str | Path | None = None) -> RolloutService:
     """The RolloutService of ``session`` (created on first use; one per Session): policies are
-    looked up by ``session.policy_entry(name).path``, recorded episodes registered with
+    looked up by ``session.policy_source(name)`` (a checkpoint folder or a ``ws://`` server; else
+    ``session.policy_entry(name).path``), recorded episodes registered with
     ``session.add_episodes(folder, confine=False)`` (outside the data roots, like the ones given at
     start-up). Rollouts record under ``record_root``, else the Session's recordings root
     (``session.recordings_path()``: ``serve --recordings``); the episodes already there are
@@ -377,8 +378,10 @@ def service_for(session: Any, record_root: str | Path | None = None) -> RolloutS
     service holds the Session weakly, so a dropped Session frees its service."""
     ref = weakref.ref(session)
 
-    def policy_path(name: str) -> Path:
-        return ref().policy_entry(name).path
+    def policy_path(name: str) -> Path | str:
+        s = ref()
+        source = getattr(s, "policy_source", None)  # a checkpoint folder, or a policy server's ws:// address
+        return source(name) if source is not None else s.policy_entry(name).path
 
     def register(folder: Path) -> list[str]:
         return ref().add_episodes(folder, confine=False)
