@@ -4,12 +4,15 @@ the server has (pure functions: the API and the viewer both use them; the browse
 
     policy=NAME  episode=ID  frame=T  patch=R,C  tab=NAME  compare=NAME
 
-Any other key of a URL (viser's ``websocket``) is kept as it is.
+Any other key of a URL (viser's ``websocket``) is kept as it is. The command-line tools' JSON
+outputs carry a link built by :func:`cli_link` (the ids ``workbench serve`` gives their episodes).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import parse_qsl, quote, urlencode, urlsplit, urlunsplit
 
@@ -121,3 +124,37 @@ def parse(q: str, *, policies: list[str], episodes: list[str], frames: Callable[
     return r
 
 
+
+
+DEFAULT_VIEWER = "http://127.0.0.1:8080/"  # ``workbench serve``'s default viewer address
+
+
+def episode_id(root: str | os.PathLike, path: str | os.PathLike) -> str:
+    """The id ``workbench serve --episodes ROOT`` gives the episode folder ``path`` under ``root``
+    (``<root name>:<path relative to root>``; an episode folder given itself: ``<parent>:<name>``)."""
+    r, p = Path(root).resolve(), Path(path).resolve()
+    if p == r:
+        return f"{r.parent.name}:{r.name}"
+    try:
+        return f"{r.name}:{p.relative_to(r).as_posix()}"
+    except ValueError:
+        return f"{p.parent.name}:{p.name}"
+
+
+def cli_link(*, policy: str | None = None, episodes: str | os.PathLike | None = None,
+             episode_path: str | os.PathLike | None = None, frame: int | None = None,
+             patch: tuple[int, int] | None = None, tab: str | None = None, compare: str | None = None,
+             base: str | None = None) -> str:
+    """The deep link a command's ``--json`` output carries (``link``): the view of ``workbench serve
+    --policy POLICY --episodes EPISODES`` on this policy, episode, frame, patch and tab. ``base``:
+    the viewer's URL (default: ``$WORKBENCH_VIEWER_URL``, else serve's default address). A policy
+    is named by its folder (a ``ws://`` policy by its address); the episode as the server names it."""
+    url = base or os.environ.get("WORKBENCH_VIEWER_URL") or DEFAULT_VIEWER
+
+    def name(p: str | None) -> str | None:
+        if not p:
+            return None
+        return p if "://" in p else Path(p).resolve().name
+
+    eid = episode_id(episodes, episode_path) if episodes is not None and episode_path is not None else None
+    return link(url, policy=name(policy), episode=eid, frame=frame, patch=patch, tab=tab, compare=name(compare))

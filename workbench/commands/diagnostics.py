@@ -277,8 +277,9 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
     first k actions with wrist view and state fixed, and d_depth / d_rgb; one batched pass over all pairs.
 
     Pairs: the base frame (--episode/--frame) with a donor (--donor-episode/--donor-frame); or a JSON
-    file (--pairs) of [{"base": "EP@T", "donor": "EP@T"}, ...]; or --auto: stack_extract frames at the
-    same stack location and phase with different stack heights, over every episode in --episodes.
+    file (--pairs) of [{"base": "EP@T", "donor": "EP@T"}, ...]; or --auto: the pairs of the episodes' task
+    over every episode in --episodes (pairing.plan_pairs: stack_extract frames at the same stack location
+    and phase with different stack heights; pick_place episodes with the object elsewhere).
 
     Args:
         policy: policy checkpoint folder.
@@ -288,7 +289,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         donor_episode: donor episode (name or index) for a single pair.
         donor_frame: donor frame for a single pair.
         pairs: JSON file listing pairs as {"base": "EP@T", "donor": "EP@T"}.
-        auto: pair stack_extract frames automatically (same location and phase, different heights).
+        auto: pair frames automatically by the episodes' task (stack_extract: same location and phase, different heights; pick_place: the object elsewhere).
         phase: --auto phase matching: normalised episode time, or time along the approach up to the first gripper closing.
         phases: --auto normalised phases tau in [0, 1] to sample in each episode pair.
         max_pairs: --auto: keep at most this many pairs, spread evenly over locations and heights (0 = all).
@@ -305,7 +306,7 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         json: print one JSON object.
     """
     from workbench.diagnostics.engine import noise_fn, predict_fn
-    from workbench.diagnostics.pairing import load_pairs, plan_stack_pairs
+    from workbench.diagnostics.pairing import PAIRS_NEED, PLANNERS, episode_task, load_pairs, plan_pairs
     from workbench.diagnostics.swaps import SwapPair, summarize, swap_deltas
 
     from stereopatch.core.device import resolve_device
@@ -324,10 +325,12 @@ def swap(policy: str, episodes: str, episode: str = "0", frame: int = 0, donor_e
         from stereopatch.data.store import open_episode
 
         eps = [NamedEpisode(open_episode(p), n) for n, p in episodes_under(episodes)]
-        refs = plan_stack_pairs(eps, phases=phases, phase=phase, max_pairs=max_pairs)
+        tasks = [episode_task(e) for e in eps if episode_task(e) in PLANNERS]
+        task = max(sorted(set(tasks)), key=tasks.count) if tasks else ""  # the pairs of most episodes' task
+        refs = plan_pairs(task, eps, phases=phases, phase=phase, max_pairs=max_pairs) if task else []
         if not refs:
-            raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs stack_extract episodes "
-                                        "at the same stack location with different stack heights")
+            raise DiagnosticsInputError(f"--auto found no pairs under {episodes!r}: it needs "
+                                        + (PAIRS_NEED[task] if task else " or ".join(PAIRS_NEED.values())))
         by_name = {e.name: e for e in eps}
         swap_pairs = load_pairs(refs, by_name)
         planned = [r.to_dict() for r in refs]
