@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 
 from .episodes import NamedEpisode
-from .errors import SessionError
+from .errors import MissingCapability, SessionError
 
 if TYPE_CHECKING:
     from workbench.diagnostics.contract import DiagnosablePolicy
@@ -40,6 +40,17 @@ class Analyses:
         from workbench.diagnostics.adapter import as_diagnosable
 
         return as_diagnosable(self.policy(name))
+
+    def require(self, name: str, *capabilities: Any) -> "DiagnosablePolicy":
+        """Policy ``name`` through the contract, after checking it offers ``capabilities``
+        (``contract.Capability`` values): else the one-line ``MissingCapability`` (HTTP 422) under the
+        name the Session knows it by."""
+        d = self.diagnosable(name)
+        have = d.capabilities()
+        for cap in capabilities:
+            if cap not in have:
+                raise MissingCapability(f"policy {name!r} lacks {cap.value}: {d.lacks(cap)}")
+        return d
 
     # -- frame analyses ------------------------------------------------------------------------
 
@@ -120,6 +131,7 @@ class Analyses:
         """One input swap: ``result`` (:class:`~workbench.diagnostics.swaps.SwapResult`) and the three
         predicted chunks ``chunks = {"base", "depth_swapped", "rgb_swapped"}`` (robot units,
         ``(chunk, A)``) and their normalised versions, with one shared sampler noise."""
+        from workbench.diagnostics.contract import Capability
         from workbench.diagnostics.engine import noise_fn, predict_fn
         from workbench.diagnostics.swaps import SwapPair, swap_deltas, swapped
 
@@ -127,6 +139,7 @@ class Analyses:
         self.check_compatible(name, b_obs)
         if b_obs.rgb.shape != d_obs.rgb.shape:
             raise SessionError(f"base frame {base} and donor frame {donor} have different image sizes")
+        self.require(name, Capability.BATCHED)
         key = ("swap", name, base, donor, int(k), units, int(seed))
 
         def compute() -> dict[str, Any]:
@@ -155,12 +168,14 @@ class Analyses:
         ``{"summary": SwapSummary, "pairs": [PairRef dicts]}``. ``task``: the pairs of that task among
         its episodes (``pairing.plan_pairs``: the viewer passes the open episode's task); None: the
         stack_extract pairs over every loaded episode (``pairing.plan_stack_pairs``)."""
+        from workbench.diagnostics.contract import Capability
         from workbench.diagnostics.engine import noise_fn, predict_fn
         from workbench.diagnostics.pairing import PAIRS_NEED, PLANNERS, load_pairs, plan_pairs, plan_stack_pairs
         from workbench.diagnostics.swaps import summarize, swap_deltas
 
         if task is not None and task not in PLANNERS:
             raise SessionError(f"no automatic swap pairs for task {task!r}; known: {', '.join(PLANNERS)}")
+        self.require(name, Capability.BATCHED)  # before the pairs are planned
         key = ("auto_swaps", name, int(k), int(seed), max_pairs, tuple(phases), task)
 
         def compute() -> dict[str, Any]:
@@ -275,14 +290,14 @@ class Analyses:
                 ring: int = 1) -> list[Any]:
         """:func:`workbench.diagnostics.support.grid_support` of ``box`` (pixels ``u0 v0 u1 v1``) on the
         saliency map of each policy in ``names`` (its own grid), from the cached frame analyses."""
-        from workbench.diagnostics.contract import Capability, require
+        from workbench.diagnostics.contract import Capability
         from workbench.diagnostics.support import grid_support
 
         obs = self.observation(eid, t)
         H, W = obs.rgb.shape[:2]
         out = []
         for n in names:
-            require(self.diagnosable(n), Capability.SUPPORT)
+            self.require(n, Capability.SALIENCY, Capability.SUPPORT)
             a = self.analysis(n, eid, t)
             try:
                 out.append(grid_support(a.saliency.map, tuple(float(x) for x in box), (H, W), k=k, ring=ring,
@@ -294,7 +309,7 @@ class Analyses:
     def profile(self, name: str, eid: str | None = None, t: int = 0, *, reps: int = 20, warmup: int = 3,
                 control_hz: float = 30.0) -> list[Any]:
         """:func:`workbench.diagnostics.engine.profile_policy` on a frame (cached per arguments)."""
-        from workbench.diagnostics.contract import Capability, require
+        from workbench.diagnostics.contract import Capability
         from workbench.diagnostics.engine import profile_policy
 
         if eid is None:
@@ -307,8 +322,7 @@ class Analyses:
         key = ("profile", name, eid, int(t), int(reps), int(warmup), float(control_hz))
 
         def compute() -> list[Any]:
-            d = self.diagnosable(name)
-            require(d, Capability.LATENCY)  # before the progress report and the job slot
+            d = self.require(name, Capability.LATENCY)  # before the progress report and the job slot
             self.report(f"profiling {name} ({reps} reps per stage) ...", 0.0)
             with self.jobs.job(f"a profile of {name}"), self.features.suspended():  # real encoders, timed
                 # a sampling head: its configured step count (None) and 4; a deterministic head ignores them

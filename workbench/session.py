@@ -53,9 +53,7 @@ from .episodes import check_frame
 from .errors import Busy, InvalidData, NotFound, PathNotAllowed, SessionError, from_data_error
 
 _LRU = LRU  # the name the memory tests know it by
-__all__ = ["Session", "PolicyEntry", "EpisodeEntry", "ProgressFn", "CACHE_SHARES", "DEFAULT_CACHE_MB", "MISC_ENTRIES",
-           "nbytes", "repo_root", "rss_mb", "default_policy_dirs", "default_episode_dirs", "default_recordings_root",
-           "open_recordings_root", "NotFound", "PathNotAllowed", "SessionError"]
+
 
 
 def rss_mb() -> float | None:
@@ -138,16 +136,17 @@ class PolicyEntry:
     error: str | None = None
     load_ms: float | None = None
     loadable: bool = True
+    remote: str | None = None  # the ws:// address of a policy server (None: a checkpoint folder)
 
     def to_dict(self) -> dict[str, Any]:
         i = self.info
-        return {"name": self.name, "path": str(self.path), "loaded": self.policy is not None,
+        return {"name": self.name, "path": self.remote or str(self.path), "loaded": self.policy is not None,
                 "loadable": self.loadable, "error": self.error, "head": i.get("head"),
                 "variant": (i.get("perception") or {}).get("variant"),
                 "grid": (i.get("perception") or {}).get("grid"),
                 "image_size": (i.get("perception") or {}).get("image_size"), "chunk": i.get("chunk"),
                 "state_dim": i.get("state_dim"), "action_dim": i.get("action_dim"),
-                "has_attention": (i.get("perception") or {}).get("variant") == "stereopatch",
+                "has_attention": i.get("has_attention", (i.get("perception") or {}).get("variant") == "stereopatch"),
                 "load_ms": None if self.load_ms is None else round(self.load_ms, 1)}
 
 
@@ -288,6 +287,8 @@ class Session(Analyses):
     def _default_roots(policies: Sequence[Any], episodes: Sequence[Any]) -> list[Path]:
         roots = [repo_root() / "sample_data"]
         for p, parent in [(p, True) for p in policies] + [(e, False) for e in episodes]:
+            if str(p).strip().lower().startswith(("ws://", "wss://")):
+                continue  # a policy server: no folder
             try:
                 r = expand_user(p).resolve()
             except DataError:
@@ -349,10 +350,14 @@ class Session(Analyses):
 
     def add_policy(self, path: str | os.PathLike, *, confine: bool = True, name: str | None = None) -> str:
         """Register a checkpoint folder (``checkpoint.describe`` validates it and reads its config; no
-        weights are loaded); returns its name. ``confine``: the path must lie inside the data roots.
-        A checkpoint that would not load raises InvalidData (422) with describe's reason."""
+        weights are loaded) or a policy server ``ws://HOST:PORT`` (:meth:`_add_remote`); returns its
+        name. ``confine``: the path must lie inside the data roots. A checkpoint that would not load
+        raises InvalidData (422) with describe's reason."""
         from stereopatch.checkpoint.store import describe
+        from stereopatch.remote import is_remote
 
+        if is_remote(path):
+            return self._add_remote(str(path), name=name)
         p = self.resolve(path) if confine else self._local_path(path)
         if not p.exists():
             raise NotFound(f"policy checkpoint {str(path)!r} does not exist")
@@ -372,6 +377,41 @@ class Session(Analyses):
             self.policies[n] = PolicyEntry(name=n, path=p, info=info)
             return n
 
+    def _add_remote(self, url: str, *, name: str | None = None) -> str:
+        """Register the policy a policy server serves (``stereopatch.remote.open_policy``: connected
+        now, so a server that is not there, refuses or speaks another protocol is one InvalidData
+        line). The entry's ``remote`` is the address, its ``info`` what the server's spec says (as
+        ``describe`` says it of a checkpoint), its ``policy`` the connected client."""
+        from stereopatch.remote import open_policy
+
+        url = url.strip()
+        with self.lock:
+            for n, ent in self.policies.items():
+                if ent.remote == url:
+                    return n
+        try:
+            rp = open_policy(url)
+        except DataError as e:
+            raise from_data_error(e, f"policy server {url!r}") from None
+        spec = rp.spec
+        cams = list(spec.get("cameras") or [])
+        scene = next((c for c in cams if c.get("has_depth")), cams[0] if cams else {})
+        grid = spec.get("grid")
+        info = {"head": rp.cfg.head, "chunk": rp.chunk, "state_dim": rp.state_dim, "action_dim": rp.action_dim,
+                "perception": {"variant": (spec.get("extras") or {}).get("variant"), "grid": grid,
+                               "image_size": list(scene.get("image_shape") or [])[:2] or None},
+                "has_attention": any("attention" in str(c) for c in rp.capabilities), "remote": url, "problems": []}
+        with self.lock:
+            n = _unique(name or rp.name, self.policies)
+            self.policies[n] = PolicyEntry(name=n, path=Path(url), info=info, policy=rp, remote=url)
+        return n
+
+    def policy_source(self, name: str) -> str:
+        """Where policy ``name`` comes from: its checkpoint folder, or its server's ``ws://`` address
+        (what ``stereopatch.remote.open_policy`` opens again, e.g. a rollout's own copy)."""
+        ent = self.policy_entry(name)
+        return ent.remote or str(ent.path)
+
     @staticmethod
     def _local_path(path: str | os.PathLike) -> Path:
         try:
@@ -381,10 +421,11 @@ class Session(Analyses):
 
     def _add_unloadable(self, path: str | os.PathLike, why: str) -> str:
         """List ``path`` as a policy that cannot be loaded (``loadable`` False, ``error`` = ``why``)."""
-        p = self._local_path(path)
+        remote = str(path).strip() if str(path).strip().lower().startswith(("ws://", "wss://")) else None
+        p = Path(remote) if remote else self._local_path(path)
         with self.lock:
             n = _unique(p.name or str(p), self.policies)
-            self.policies[n] = PolicyEntry(name=n, path=p, error=why, loadable=False)
+            self.policies[n] = PolicyEntry(name=n, path=p, error=why, loadable=False, remote=remote)
         self.messages.append(f"policy {n!r} cannot be loaded: {why}")
         return n
 

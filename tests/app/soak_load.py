@@ -113,7 +113,7 @@ async def _http_client(api: str, rng: random.Random, policies: list[str], episod
                 continue
             if r.status_code == 200:
                 counts["http_ok"] += 1
-            elif not (kind == "attention" and r.status_code == 400):  # a control variant has no attention
+            elif not (kind == "attention" and r.status_code == 422):  # a control variant lacks attention capture
                 counts["errors"] += 1
                 counts.setdefault("error_text", f"{r.status_code} {r.text[:200]}")
 

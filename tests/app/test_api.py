@@ -59,7 +59,8 @@ def test_attention(client):
     r = client.post("/api/diagnostics/attention", json={"policy": "tiny_sp", "episode": EP, "row": 9, "col": 0})
     assert r.status_code == 400 and "outside the 4x8" in r.json()["detail"]
     r = client.post("/api/diagnostics/attention", json={"policy": "tiny_mlp", "episode": EP})
-    assert r.status_code == 400 and "no cross-attention" in r.json()["detail"]
+    assert r.status_code == 422 and r.json()["detail"].startswith("policy 'tiny_mlp' lacks attention capture: ")
+    assert "no cross-attention" in r.json()["detail"]
 
 
 def test_saliency_swap_support_profile(client):

@@ -77,7 +77,7 @@ def test_prediction_is_the_forward_pass_cached_until_the_full_analysis(app_data)
     assert s.cached_prediction("tiny_sp", eid, 1) is p and s.cached_analysis("tiny_sp", eid, 1) is None
     full = s.analysis("tiny_sp", eid, 1)  # the backward too; it replaces the prediction
     assert full.saliency is not None
-    np.testing.assert_array_equal(full.actions, p.actions)
+    np.testing.assert_allclose(full.actions, p.actions, rtol=0, atol=1e-5)  # ACT's no-autograd fast path: rounding
     np.testing.assert_array_equal(full.attention.alpha, p.attention.alpha)
     assert s.cached_prediction("tiny_sp", eid, 1) is full and s.prediction("tiny_sp", eid, 1) is full
     assert ("prediction", "tiny_sp", eid, 1) not in s._analysis.data

@@ -189,6 +189,10 @@ def test_policy_without_capabilities_api(session):
     with TestClient(create_app(session, ApiConfig(version="test", viewer_url="http://127.0.0.1:1/"))) as c:
         r = c.post("/api/diagnostics/attention", json={"policy": "mean_colour", "episode": EID, "frame": 0})
         assert r.status_code == 422, r.text
+        assert r.json()["detail"] == ("policy 'mean_colour' lacks attention capture: it reads only the mean colour "
+                                      "of the image")
+        r = c.post("/api/diagnostics/saliency", json={"policy": "mean_colour", "episode": EID, "frame": 0})
+        assert r.status_code == 422, r.text
         msg = r.json()["detail"]
         assert msg == "policy 'mean_colour' lacks input saliency: it reads only the mean colour of the image"
         r = c.post("/api/diagnostics/deletion", json={"policy": "mean_colour", "episodes": [EID], "frames": [3]})

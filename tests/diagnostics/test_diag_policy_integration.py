@@ -124,8 +124,10 @@ def test_analysis_without_saliency_has_the_full_analysis_actions_and_attention(h
     full = analyze_frame(policy, obs, noise=noise)
     fwd = analyze_frame(policy, obs, noise=noise, saliency=False)
     assert fwd.saliency is None and full.saliency is not None
-    np.testing.assert_array_equal(fwd.actions, full.actions)
-    np.testing.assert_array_equal(fwd.actions_normalized, full.actions_normalized)
+    # the head without autograd takes ACT's inference fast path (fused projections): equal up to float
+    # rounding (stereopatch/heads/act.py tests it at 1e-5); the perception and its attention are the same
+    np.testing.assert_allclose(fwd.actions, full.actions, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(fwd.actions_normalized, full.actions_normalized, rtol=0, atol=1e-5)
     np.testing.assert_array_equal(fwd.attention.alpha, full.attention.alpha)
     assert "forward" in fwd.timing and "forward_backward" not in fwd.timing
     assert fwd.to_dict()["saliency"] is None

@@ -17,7 +17,8 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import ConfigDict, Field, field_validator, model_validator
 
-from ..errors import SessionError
+from ..diagnostics.contract import Capability
+from ..errors import MissingCapability, SessionError
 from .deps import Body, SessionDep, guarded, ok
 from .models import (FRAME_RULE, AttentionOut, DeletionOut, DepthEditOut, ProfileOut, SaliencyOut, SupportOut,
                      SwapOut, responses)
@@ -207,15 +208,18 @@ def _patch_for(body: AttentionBody, grid: tuple[int, int], hw: tuple[int, int]) 
 
 @router.post("/api/diagnostics/attention", response_model=AttentionOut, responses=responses(404, 422, rules={
     400: f"{FRAME_RULE}; a patch outside the policy's grid or a pixel outside the image; a block or head the "
-         "policy does not have; a policy without cross-attention; 3-D points of an uncalibrated episode"}))
+         "policy does not have; 3-D points of an uncalibrated episode",
+    422: "a policy that lacks a capability the diagnostic needs (attention capture, input saliency): "
+         "'policy X lacks <capability>: <why>'"}))
 def attention(body: AttentionBody, session: SessionDep) -> JSONResponse:
     """Cross-attention of one RGB patch: per block and head, statistics (and maps, points)."""
     obs = session.observation(body.episode, body.frame)
+    session.require(body.policy, Capability.ATTENTION)  # else 422: policy X lacks attention capture: ...
     a = session.analysis(body.policy, body.episode, body.frame)
     b = a.attention
     if b is None:
-        raise SessionError(f"policy {body.policy!r} has no cross-attention (only StereoPatch fusion has "
-                           "attention maps)")
+        raise MissingCapability(f"policy {body.policy!r} lacks {Capability.ATTENTION.value}: this frame's forward "
+                                "pass captured no attention map")
     r, c = _patch_for(body, b.grid, obs.rgb.shape[:2])
 
     def run() -> dict[str, Any]:

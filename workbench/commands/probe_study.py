@@ -45,9 +45,14 @@ import numpy as np
 
 from stereopatch.core.jsonsafe import jsonable
 
+from workbench.diagnostics.contract import Capability, require
+
 from .common import DiagnosticsInputError, episodes_under, guarded, open_policy
 
 PROBES = ("depth-edit", "deletion")
+# what each probe needs of the policy (as probes.run_depth_edit / run_deletion check it)
+NEEDS = {"depth-edit": (Capability.BATCHED, Capability.SUPPORT),
+         "deletion": (Capability.SALIENCY, Capability.BATCHED, Capability.SUPPORT)}
 JOB_FILE = "probe_study.json"
 AGGREGATE = "aggregate.json"
 
@@ -403,13 +408,12 @@ def _unit_task(policy_path: str, device: str, ep_path: str, name: str, probe: st
     return run_unit(_WORKER["policy"], NamedEpisode(open_episode(ep_path), name), probe, options)
 
 
-def _serial(policy_path: str, device: str, todo: list[tuple[str, str, Path]], options: dict[str, Any]
+def _serial(pol: Any, todo: list[tuple[str, str, Path]], options: dict[str, Any]
             ) -> Iterator[tuple[tuple[str, str, Path], dict[str, Any] | None, str | None]]:
     from stereopatch.data.store import open_episode
 
     from ..episodes import NamedEpisode
 
-    pol = open_policy(policy_path, device).policy
     for u in todo:
         probe, name, path = u
         try:
@@ -467,6 +471,9 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
         raise ProbeStudyError(f"unknown options {bad}; known: {sorted(DEFAULT_OPTIONS)}")
     if plot is not None and Path(plot).suffix.lower() not in (".png", ".svg"):
         raise ProbeStudyError(f"--plot {plot!r} must end in .png or .svg")
+    pol = open_policy(policy, device).policy  # a capability the probes need and the policy lacks: one line,
+    for p in probes:                          # before anything is written
+        require(pol, *NEEDS[p])
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     lock = _lock(root)
@@ -498,7 +505,7 @@ def run_probe_study(policy: str, episodes: str, out: str, *, probe: str = "both"
             prepare(root, job, resume)
             if todo:
                 bar = _progress(len(todo), progress)
-                runs = _serial(policy, device, todo, opts) if info is None else _on_ray(policy, device, todo, opts)
+                runs = _serial(pol, todo, opts) if info is None else _on_ray(policy, device, todo, opts)
                 try:
                     for (p, name, _), unit, err in runs:
                         if unit is not None:

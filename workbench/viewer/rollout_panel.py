@@ -329,12 +329,13 @@ class RolloutPanel:
         now = time.monotonic()
         if self._heat is not None and now - self._heat_t < ATTN_PERIOD_S:
             return self._heat
-        from workbench.diagnostics.attention import AttentionBundle
+        from workbench.diagnostics.engine import frame_attention
+        from workbench.errors import MissingCapability
 
-        out = pol.infer(obs, capture=True)
-        if out.trace is None or not out.trace.alpha:
+        try:  # through the policy contract: a policy without attention capture shows none
+            b = frame_attention(pol, obs, with_points=False)
+        except MissingCapability:
             return None
-        b = AttentionBundle.from_trace(out.trace)
         H_p, W_p = b.grid
         row, col = min(int(self.row.value), H_p - 1), min(int(self.col.value), W_p - 1)
         m = b.maps(row, col)[min(int(self.block.value), b.blocks - 1)].mean(axis=0)  # (H_p, W_p)
