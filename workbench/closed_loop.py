@@ -6,34 +6,11 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import tyro
 
 from stereopatch.core.jsonsafe import dumps
-
-
-def build_paired(policy: str, task: str, intervention: str, episodes: int, seed: int, *, cells: str | None = None,
-                 modality: str = "depth", h_mm: float = 30.0, donor_offset: int = 500_000, device: str = "cpu") -> Any:
-    """The checked :class:`~stereopatch.evaluation.paired.PairedCampaign` (ProbeError / ValueError
-    naming the problem otherwise: unknown intervention, task or policy, a bad patch set)."""
-    from stereopatch.evaluation.evaluate import milestone_order
-    from stereopatch.evaluation.paired import INTERVENTIONS, Intervention, PairedCampaign, ProbeError, parse_cells, \
-        policy_grid
-
-    if intervention not in INTERVENTIONS:
-        raise ProbeError(f"unknown intervention {intervention!r}; known: {', '.join(INTERVENTIONS)}")
-    if policy != "expert" and not os.path.isdir(policy):
-        raise ProbeError(f"policy {policy!r} is neither 'expert' nor a checkpoint directory")
-    if int(episodes) <= 0:
-        raise ProbeError(f"episodes must be positive, got {episodes}")
-    try:
-        milestone_order(task)
-    except KeyError as e:
-        raise ProbeError(str(e.args[0])) from None
-    iv = Intervention(intervention, grid=policy_grid(policy), cells=parse_cells(cells), modality=modality,
-                      h_mm=float(h_mm), donor_offset=int(donor_offset))
-    return PairedCampaign(policy, task, int(episodes), iv, seed=int(seed), device=device)
 
 
 def closed_loop_probe(policy: str, task: str = "stack_extract",
@@ -73,7 +50,7 @@ def closed_loop_probe(policy: str, task: str = "stack_extract",
         json_out: print the summary as one JSON line on stdout (else a readable summary).
         quiet: no progress bars.
     """
-    from stereopatch.evaluation.paired import ProbeError, format_summary, run_paired
+    from stereopatch.evaluation.paired import ProbeError, build_paired, format_summary, run_paired
     from stereopatch.evaluation.results import ResultsFileError
 
     try:

@@ -172,6 +172,29 @@ def policy_grid(policy: str) -> tuple[int, int]:
         raise ProbeError(f"policy {policy}: config.json names no patch grid ({type(e).__name__}: {e})") from None
 
 
+def build_paired(policy: str, task: str, intervention: str, episodes: int, seed: int, *, cells: Any = None,
+                 modality: str = "depth", h_mm: float = 30.0, donor_offset: int = DEFAULT_DONOR_OFFSET,
+                 device: str = "cpu") -> "PairedCampaign":
+    """A checked :class:`PairedCampaign` from plain settings (the command line's and the API's);
+    ProbeError naming the problem otherwise (an unknown intervention, task or policy folder, a bad
+    patch set). ``cells``: ``"R0,C0,R1,C1"`` or four integers (on the policy's patch grid)."""
+    from stereopatch.evaluation.evaluate import milestone_order
+
+    if intervention not in INTERVENTIONS:
+        raise ProbeError(f"unknown intervention {intervention!r}; known: {', '.join(INTERVENTIONS)}")
+    if policy != "expert" and not os.path.isdir(policy):
+        raise ProbeError(f"policy {policy!r} is neither 'expert' nor a checkpoint directory")
+    if int(episodes) <= 0:
+        raise ProbeError(f"episodes must be positive, got {episodes}")
+    try:
+        milestone_order(task)
+    except KeyError as e:
+        raise ProbeError(str(e.args[0])) from None
+    iv = Intervention(intervention, grid=policy_grid(policy), cells=parse_cells(cells), modality=modality,
+                      h_mm=float(h_mm), donor_offset=int(donor_offset))
+    return PairedCampaign(policy, task, int(episodes), iv, seed=int(seed), device=device)
+
+
 def _edges(n: int, parts: int) -> np.ndarray:
     return np.round(np.linspace(0, n, parts + 1)).astype(int)
 
@@ -444,6 +467,55 @@ def run_paired(paired: PairedCampaign, out: str | os.PathLike, *, resume: bool =
     return summary
 
 
+class ProbeJob:
+    """One paired campaign run on a background thread (the workbench's API starts these), into
+    ``folder/probe.json`` and its arms' results files. ``state``: ``running``, ``finished``,
+    ``error`` (``error``: the message); :meth:`progress` reads the files, so it is right at any
+    moment, and after a restart from the files alone (:func:`read_probe`)."""
+
+    def __init__(self, paired: PairedCampaign, folder: str | os.PathLike, *, resume: bool = False) -> None:
+        import threading
+
+        self.paired, self.folder = paired, Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.out = self.folder / "probe.json"
+        settings = {"policy": paired.policy, "task": paired.task, "episodes": int(paired.episodes),
+                    "seed": int(paired.seed), "intervention": paired.intervention.to_dict()}
+        (self.folder / "settings.json").write_text(json.dumps(settings, indent=1))
+        self.state, self.error, self.summary = "running", None, None
+        self.started = time.time()
+        self._resume = resume
+        self.thread = threading.Thread(target=self._run, name="closed-loop-probe", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            s = run_paired(self.paired, self.out, resume=self._resume, fsync=True)
+            tmp = self.out.with_name(f".{self.out.name}.tmp")
+            tmp.write_text(json.dumps(jsonable(s, what="closed-loop probe summary"), indent=1))
+            os.replace(tmp, self.out)
+            self.summary, self.state = s, "finished"
+        except Exception as e:  # noqa: BLE001 - reported through ``state`` / ``error``
+            self.error, self.state = f"{type(e).__name__}: {e}", "error"
+
+    def progress(self) -> dict[str, Any]:
+        return {**read_probe(self.folder), "state": self.state, "error": self.error}
+
+
+def read_probe(folder: str | os.PathLike) -> dict[str, Any]:
+    """What a probe folder holds: its settings, episodes done per arm and the summary of the pairs
+    finished so far (``summary`` None before the first pair)."""
+    folder = Path(folder)
+    settings = json.loads((folder / "settings.json").read_text()) if (folder / "settings.json").is_file() else {}
+    paths = arm_paths(folder / "probe.json")
+    done = {a: (len(read_results(p).episodes) if p.is_file() and p.stat().st_size else 0) for a, p in paths.items()}
+    summary = None
+    if all(done.values()):
+        summary = paired_summary(paths["control"], paths["intervention"])
+    state = "finished" if (folder / "probe.json").is_file() else "unfinished"
+    return {"id": folder.name, "settings": settings, "done": done, "summary": summary, "state": state}
+
+
 # ----------------------------------------------------------------------------------------------
 # statistics
 
@@ -551,4 +623,5 @@ def format_summary(s: dict[str, Any]) -> str:
 
 __all__ = ["ARMS", "ArmCampaign", "INTERVENTIONS", "Intervention", "PairedCampaign", "ProbeEnv", "ProbeError",
            "ProbeRunner", "arm_paths", "box_mask", "format_summary", "mcnemar_exact_p", "newcombe_paired_interval",
-           "paired_stats", "paired_summary", "parse_cells", "policy_grid", "run_paired", "target_cells"]
+           "paired_stats", "paired_summary", "parse_cells", "policy_grid", "read_probe", "run_paired", "target_cells",
+           "ProbeJob", "build_paired"]

@@ -1,0 +1,147 @@
+"""Closed-loop probe routes: start a paired campaign (control arm and intervention arm on the same
+start states) in the background and read its outcome and paired interval, also while it runs.
+Engine: ``stereopatch.evaluation.paired`` (docs/evaluation.md, "Closed-loop probes").
+
+    GET  /api/closed-loop          the probes of this server's recordings root (running and finished)
+    POST /api/closed-loop          {policy, task, intervention, episodes, seed, cells, modality, h_mm,
+                                    donor_offset}  -> 202 {id}: started (one at a time: 409 while one runs)
+    GET  /api/closed-loop/{id}     settings, episodes done per arm, the summary of the pairs so far
+                                   (per split: both arms' successes, difference, Newcombe interval, McNemar p)
+
+Probes live in ``<recordings>/.closed-loop/<id>/`` (``probe.json`` and the arms' results files), so
+the viewer's Closed loop tab and a later server read them too. Policies are the session's loaded
+policy names (or ``expert``).
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+from fastapi import APIRouter
+from fastapi import Path as PathParam
+from fastapi.responses import JSONResponse
+from pydantic import Field
+
+from ..errors import Conflict, NotFound, SessionError
+from .deps import Body, SessionDep, ok
+from .models import Out, responses
+
+router = APIRouter(tags=["closed-loop"])
+
+FOLDER = ".closed-loop"
+PROBE_ID = r"^[a-z0-9][a-z0-9_.-]{0,99}$"
+_JOBS: dict[str, Any] = {}  # id -> ProbeJob (this process's)
+_LOCK = threading.Lock()
+
+
+class ProbeBody(Body):
+    policy: str = Field(min_length=1, max_length=200, description="a loaded policy's name (GET /api/policies), or expert")
+    task: str = Field("stack_extract", pattern=r"^(stack_extract|pick_place)$")
+    intervention: str = Field(pattern=r"^(depth-swap|occlude|depth-edit)$",
+                              description="depth-swap, occlude or depth-edit (docs/evaluation.md)")
+    episodes: int = Field(8, ge=1, le=200, description="start states (episodes per arm)")
+    seed: int = Field(100000, ge=0, le=2**31 - 1)
+    cells: Optional[str] = Field(None, pattern=r"^\d{1,4},\d{1,4},\d{1,4},\d{1,4}$",
+                                 description="patch set R0,C0,R1,C1 (inclusive cells of the policy's patch grid)")
+    modality: str = Field("depth", pattern="^(depth|rgb|both)$")
+    h_mm: float = Field(30.0, ge=-500.0, le=500.0)
+    donor_offset: int = Field(500_000, ge=-(2**30), le=2**30)
+
+
+class ProbeStartedOut(Out):
+    id: str
+    state: str
+
+
+class ProbeOut(Out):
+    id: str
+    state: str
+    settings: dict[str, Any]
+    done: dict[str, int]
+    summary: Optional[dict[str, Any]] = None
+
+
+class ProbesOut(Out):
+    probes: list[dict[str, Any]]
+
+
+def probes_root(session: Any) -> Path:
+    return Path(session.recordings_path()) / FOLDER
+
+
+def _progress(folder: Path) -> dict[str, Any]:
+    from stereopatch.evaluation.paired import read_probe
+    from stereopatch.evaluation.results import ResultsFileError
+
+    job = _JOBS.get(folder.name)
+    try:
+        out = job.progress() if job is not None and job.folder == folder else read_probe(folder)
+    except (ResultsFileError, ValueError, OSError) as e:
+        return {"id": folder.name, "state": "error", "error": str(e), "settings": {}, "done": {}, "summary": None}
+    return out
+
+
+@router.get("/api/closed-loop", response_model=ProbesOut)
+def list_probes(session: SessionDep) -> JSONResponse:
+    """Every probe under the recordings root, newest first (the settings, episodes done per arm, state)."""
+    root = probes_root(session)
+    folders = sorted((p for p in root.iterdir() if p.is_dir()), key=lambda p: p.stat().st_mtime, reverse=True) \
+        if root.is_dir() else []
+    out = []
+    for f in folders:
+        d = _progress(f)
+        out.append({k: d.get(k) for k in ("id", "state", "settings", "done", "error")})
+    return ok({"probes": out})
+
+
+def _policy_path(session: Any, name: str) -> str:
+    if name == "expert":
+        return "expert"
+    if name not in session.policy_names():
+        raise NotFound(f"no policy {name!r} is loaded; loaded: {', '.join(session.policy_names()) or 'none'}")
+    entry = session.policy_entry(name)
+    if getattr(entry, "remote", None):
+        raise SessionError(f"policy {name!r} is served remotely: closed-loop probes run checkpoint folders")
+    return str(entry.path)
+
+
+@router.post("/api/closed-loop", status_code=202, response_model=ProbeStartedOut,
+             responses=responses(400, 404, 409, 422, rules={400: "an unknown intervention or task, a patch set "
+                                                               "missing (occlude) or outside the policy's grid"}))
+def start_probe(body: ProbeBody, session: SessionDep) -> JSONResponse:
+    """Start a closed-loop probe in the background (one at a time); poll GET /api/closed-loop/{id}."""
+    from stereopatch.evaluation.paired import ProbeError, ProbeJob, build_paired
+
+    with _LOCK:
+        if any(j.state == "running" for j in _JOBS.values()):
+            raise Conflict("a closed-loop probe is running already; wait for it to finish")
+        policy = _policy_path(session, body.policy)
+        try:
+            paired = build_paired(policy, body.task, body.intervention, body.episodes, body.seed, cells=body.cells,
+                                  modality=body.modality, h_mm=body.h_mm, donor_offset=body.donor_offset)
+        except ProbeError as e:
+            raise SessionError(str(e)) from None
+        name = re.sub(r"[^a-z0-9_.-]+", "-", f"{Path(policy).name}-{body.intervention}".lower()).strip("-.")
+        pid = f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"[:100]
+        folder = probes_root(session) / pid
+        n = 2
+        while folder.exists():
+            folder = probes_root(session) / f"{pid}-{n}"
+            n += 1
+        job = ProbeJob(paired, folder)
+        _JOBS[folder.name] = job
+    return ok({"id": folder.name, "state": job.state}, 202)
+
+
+@router.get("/api/closed-loop/{probe_id}", response_model=ProbeOut, responses=responses(404, 422))
+def probe(session: SessionDep,
+          probe_id: str = PathParam(pattern=PROBE_ID, description="a probe id (GET /api/closed-loop)")) -> JSONResponse:
+    """A probe's settings, progress and the paired summary of the pairs finished so far."""
+    folder = probes_root(session) / probe_id
+    if not folder.is_dir():
+        raise NotFound(f"no closed-loop probe {probe_id!r}")
+    return ok(_progress(folder))
