@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import sys
+from typing import Literal
 
 from stereopatch.core.cliutil import Command, Table, dispatch
 
 COMMANDS: Table = {
-    "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON"),
+    "presets": Command("stereopatch.cli:presets", "print the named config presets as JSON (the train command's tree)"),
     "collect": Command("stereopatch.envs.collect:collect", "record scripted-expert demonstrations of a built-in task"),
-    "train": Command("stereopatch.training.cli:train_cli", "train a policy (StereoPatch or a control; ACT or DP) on episodes"),
+    "train": Command("stereopatch.training.cli:main", "train a policy (StereoPatch or a control; ACT or DP) on episodes",
+                     raw=True),
     "eval": Command("stereopatch.evaluation.evaluate:eval_cli", "closed-loop evaluation campaign in the built-in simulator"),
     "features": Command("stereopatch.training.features:features_cli",
                         "precompute a policy's frozen encoder features for episodes (shared feature cache)"),
@@ -31,20 +33,29 @@ COMMANDS: Table = {
 }
 
 
-def presets(name: str | None = None, head: str | None = None) -> int:
-    """Print the named presets (or one of them) as JSON.
+def presets(name: str | None = None, head: Literal["act", "dp"] | None = None, stored: bool = False) -> int:
+    """Print the named presets (or one of them) as JSON, as ``stereopatch train`` names them: the
+    policy's and the perception's fields at the top, then ``rgb``, ``depth``, ``fusion``, ``wrist``,
+    ``act``, ``dp`` and the training recipe ``train`` (``act.d_model`` is ``--act.d-model``).
 
     Args:
-        name: a preset name (``compact`` or ``paper``); all presets when omitted.
+        name: a preset name (compact, paper, pretrained, pretrained_vitdepth); all presets when omitted.
         head: ``act`` or ``dp``: the presets as resolved for that head (DP: its observation steps,
-            chunk-queue execution).
+            chunk-queue execution), as ``stereopatch train --head`` resolves them.
+        stored: print the policy config as a checkpoint stores it (config.json: ``perception`` nested,
+            no training recipe) instead.
     """
     import json
 
     from stereopatch.core.config import PRESETS, get_preset, to_dict
 
     names = [name] if name else list(PRESETS)
-    out = {n: to_dict(get_preset(n, head=head)) for n in names}
+    if stored:
+        out = {n: to_dict(get_preset(n, head=head)) for n in names}
+    else:
+        from stereopatch.training.cli import base_config, flag_tree
+
+        out = {n: flag_tree(*base_config(n, head=head)) for n in names}
     print(json.dumps(out, indent=2))
     return 0
 

@@ -18,6 +18,7 @@ from typing import Callable, Sequence, Union
 class Command:
     target: str  # "package.module:function"
     help: str
+    raw: bool = False  # the function parses its own arguments: called as fn(args, prog=...)
 
 
 Table = dict[str, Union[Command, "dict[str, Command]"]]
@@ -61,7 +62,7 @@ def dispatch(prog: str, table: Table, description: str, argv: Sequence[str] | No
     from stereopatch.core.validation import DataError
 
     try:
-        result = tyro.cli(fn, args=rest, prog=f"{prog} {name}")
+        result = fn(rest, prog=f"{prog} {name}") if entry.raw else tyro.cli(fn, args=rest, prog=f"{prog} {name}")
     except DataError as e:  # invalid or missing data (a checkpoint, an episode, a config): one line, no traceback
         print(f"{prog} {name}: {e}", file=sys.stderr)
         return 2

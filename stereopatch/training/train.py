@@ -18,10 +18,11 @@ leaves a half-written one; ``--resume`` continues the same run bit for bit.
 Devices: ``--device auto|cpu|cuda[:N]|mps`` (``stereopatch.core.device``). Host batches bound for a GPU
 go through pinned memory; the frozen ViT encoders run under bfloat16 autocast on CUDA (the feature
 cache keys on that precision). Several GPUs (or CPU processes): start the same command under
-``torchrun --nproc-per-node N -m stereopatch.cli train ...``; ``--batch-size`` is then the global
+``torchrun --nproc-per-node N -m stereopatch.cli train ...``; ``--train.batch-size`` is then the global
 batch, split evenly over the processes, and the run matches a single process at that batch
-(``stereopatch.core.distributed``). ``TRAIN_RECIPES`` holds each preset's default steps and batch size
-(the paper's: 80k steps at batch 32).
+(``stereopatch.core.distributed``). ``TrainConfig`` (the run's settings) and ``TRAIN_RECIPES`` (each
+preset's steps and batch size; the paper's: 80k steps at batch 32) live in ``stereopatch.core.config``
+beside the policy configs and are re-exported here.
 """
 
 from __future__ import annotations
@@ -32,43 +33,18 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from stereopatch.core.config import PolicyConfig, to_dict
+from stereopatch.core.config import TRAIN_RECIPES, PolicyConfig, TrainConfig, to_dict, train_preset
 
 TRAIN_STATE_VERSION = 1
 
-# default steps / batch size per preset when the command line does not give them
-TRAIN_RECIPES: dict[str, dict[str, int]] = {
-    "compact": {"steps": 10_000, "batch_size": 32},
-    "paper": {"steps": 80_000, "batch_size": 32},  # the paper: 80,000 steps at batch size 32
-}
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Training run settings (the policy itself is described by PolicyConfig)."""
-
-    steps: int = 10_000
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    warmup: int = 200
-    grad_clip: float = 1.0
-    seed: int = 0
-    val_fraction: float = 0.1  # held-out episodes (at least one when there are >= 5 episodes)
-    val_every: int = 500
-    log_every: int = 50
-    ckpt_every: int = 2000
-    keep_ckpts: int = 2
-    state_noise: float = 0.0  # std of Gaussian noise on the state input, robot units
-    state_dropout: float = 0.0  # probability of zeroing the (normalised) state input per sample
-    use_cache: bool = True
+__all__ = ["TRAIN_RECIPES", "TrainConfig", "train", "train_preset", "EpisodeData", "split_episodes", "validation_loss",
+           "save_train_state", "load_train_state"]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -50,6 +50,9 @@ def test_unknown_command_is_named():
 def test_presets_command_prints_json():
     r = _run("stereopatch", "presets", "--name", "paper")
     assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["paper"]["grid"] == [20, 40]  # the train command's tree (--grid)
+    assert json.loads(r.stdout)["paper"]["train"]["steps"] == 80_000
+    r = _run("stereopatch", "presets", "--name", "paper", "--stored")  # as a checkpoint's config.json
     assert json.loads(r.stdout)["paper"]["perception"]["grid"] == [20, 40]
     r = _run("stereopatch", "presets", "--name", "nope")
     assert r.returncode == 2 and "known presets" in r.stderr
