@@ -56,7 +56,8 @@ class RobosuiteEnv:
     """A robosuite task (Panda, OSC_POSE) behind the project's Env protocol (module docstring)."""
 
     def __init__(self, task: str = "Lift", image_size: tuple[int, int] = (160, 320),
-                 wrist_size: tuple[int, int] = (64, 64), control_hz: float = 20.0, max_steps: int = 300) -> None:
+                 wrist_size: tuple[int, int] = (64, 64), control_hz: float = 20.0, max_steps: int = 300,
+                 render: bool = True) -> None:
         if task not in TASKS:
             raise ValueError(f"robosuite task {task!r}: expected one of {', '.join(TASKS)}")
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -70,6 +71,7 @@ class RobosuiteEnv:
         from robosuite.controllers import load_composite_controller_config
 
         self.task = task
+        self.render = bool(render)  # False: no camera rendering, blank images (expert statistics only)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.wrist_size = (int(wrist_size[0]), int(wrist_size[1]))
         cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
@@ -81,7 +83,7 @@ class RobosuiteEnv:
         (H, W), (h, w) = self.image_size, self.wrist_size
         self._env = robosuite.make(
             TASKS[task]["env_name"], robots="Panda", controller_configs=cfg, has_renderer=False,
-            has_offscreen_renderer=True, use_camera_obs=True, use_object_obs=True,
+            has_offscreen_renderer=bool(render), use_camera_obs=bool(render), use_object_obs=True,
             camera_names=[REFERENCE, WRIST], camera_heights=[H, h], camera_widths=[W, w],
             camera_depths=[True, False], control_freq=int(control_hz), horizon=10**9, ignore_done=True,
             reward_shaping=False)
@@ -179,8 +181,27 @@ class RobosuiteEnv:
         return np.asarray(self._env.sim.data.body_xpos[self._object_body], dtype=np.float64).copy()
 
     def task_state(self) -> dict[str, Any]:
-        """Privileged simulator state for tests and scripted experts (not part of Observation)."""
-        return {"gripper": self.eef_pos(), "object": self.object_pos(), "table_z": self.table_z}
+        """Privileged simulator state for tests and scripted experts (not part of Observation):
+        ``gripper`` and ``object`` positions (m, world), ``table_z``, ``object_half`` (the object's half
+        height, m) and, where the task has one, ``target``: where the object goes (PickPlaceCan: its
+        bin quadrant's centre on the bin floor; Stack: the top face of cubeB)."""
+        rs = self._env
+        out: dict[str, Any] = {"gripper": self.eef_pos(), "object": self.object_pos(), "table_z": self.table_z,
+                               "task": self.task}
+        if self.task == "Lift":
+            out["object_half"] = float(rs.cube.size[2])
+        elif self.task == "Stack":
+            out["object_half"] = float(rs.cubeA.size[2])
+            b = np.asarray(rs.sim.data.body_xpos[rs.sim.model.body_name2id("cubeB_main")], dtype=np.float64)
+            out["target"] = b + np.array([0.0, 0.0, float(rs.cubeB.size[2])])
+        elif self.task == "PickPlaceCan":
+            obj = rs.objects[rs.object_id]
+            out["object_half"] = float(obj.vertical_radius if hasattr(obj, "vertical_radius") else 0.06)
+            out["target"] = np.asarray(rs.target_bin_placements[rs.object_id], dtype=np.float64).copy()
+        return out
+
+    def step_count(self) -> int:
+        return self._steps
 
     def camera(self, name: str = REFERENCE) -> CameraModel:
         """``CameraModel`` of ``agentview`` or ``robot0_eye_in_hand`` at the current state."""
@@ -205,9 +226,14 @@ class RobosuiteEnv:
 
     def _observe(self) -> Observation:
         o = self._obs_raw
-        rgb = np.ascontiguousarray(o[f"{REFERENCE}_image"], dtype=np.uint8)
-        depth = self.metric_depth(o[f"{REFERENCE}_depth"][..., 0])
-        wrist = np.ascontiguousarray(o[f"{WRIST}_image"], dtype=np.uint8)
+        if self.render:
+            rgb = np.ascontiguousarray(o[f"{REFERENCE}_image"], dtype=np.uint8)
+            depth = self.metric_depth(o[f"{REFERENCE}_depth"][..., 0])
+            wrist = np.ascontiguousarray(o[f"{WRIST}_image"], dtype=np.uint8)
+        else:  # render=False: blank images (scripted-expert statistics read the privileged state only)
+            (H, W), (h, w) = self.image_size, self.wrist_size
+            rgb, wrist = np.zeros((H, W, 3), np.uint8), np.zeros((h, w, 3), np.uint8)
+            depth = np.zeros((H, W), np.float32)
         return Observation(rgb=rgb, depth=depth, wrist=wrist, state=self._state(), camera=self.camera(REFERENCE),
                            timestamp=float(self._env.sim.data.time),
                            extras={"camera_wrist": self.camera(WRIST), "step": self._steps,

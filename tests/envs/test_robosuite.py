@@ -180,6 +180,45 @@ def test_stack_pickplace_nutassembly_reset_step_render():
         assert 0.3 < r["median_depth"] < 3.0  # metres
 
 
+EXPERTS = r'''
+import json
+import numpy as np
+from stereopatch.envs.robosuite_env import RobosuiteEnv
+from stereopatch.envs.robosuite_experts import expert_success, make_robosuite_expert
+out = {t: expert_success(t, seeds) for t, seeds in (("Lift", [0, 1]), ("Stack", [0]), ("PickPlaceCan", [0]))}
+env = RobosuiteEnv("Lift", render=False)
+state = env.task_state()
+try:
+    make_robosuite_expert(env)
+    env.task = "NutAssemblySquare"
+    make_robosuite_expert(env)
+except KeyError as e:
+    out["nut"] = str(e)
+out["lift_state"] = {k: (np.asarray(v).tolist() if not isinstance(v, str) else v) for k, v in state.items()}
+env.close()
+print("EXPERTS " + json.dumps(out))
+'''
+
+
+@needs_robosuite
+def test_scripted_experts_succeed_from_privileged_state():
+    """Each expert on a few seeds, rolled without rendering (the 100-seed rates are bench/robosuite.py's):
+    Lift lifts the cube, Stack puts cubeA on cubeB, PickPlaceCan puts the can in its bin quadrant;
+    NutAssemblySquare has no expert and says why."""
+    p = subprocess.run([str(RS_PY), "-c", EXPERTS], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=540)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("EXPERTS ")]
+    assert p.returncode == 0 and lines, f"robosuite failed ({p.returncode}):\n{p.stderr[-3000:]}"
+    out = json.loads(lines[-1][8:])
+    for task in ("Lift", "Stack", "PickPlaceCan"):
+        r = out[task]
+        assert r["task"] == f"robosuite/{task}" and r["successes"] == r["episodes"], r
+        assert 0 < r["steps_mean"] < 300
+    assert "no scripted expert for robosuite/NutAssemblySquare" in out["nut"] and "rotation" in out["nut"]
+    st = out["lift_state"]
+    # at reset robosuite places the cube 1 cm above the table top (its sampler's z_offset); it drops on the first steps
+    assert 0.019 <= st["object_half"] <= 0.023 and -0.003 < st["object"][2] - st["table_z"] - st["object_half"] < 0.015
+
+
 @pytest.mark.skipif(importlib.util.find_spec("robosuite") is not None, reason="robosuite is installed in this environment")
 def test_without_robosuite_the_driver_says_how_to_build_it():
     """The project's own environment has no robosuite: the driver refuses in one line."""
