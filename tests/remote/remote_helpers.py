@@ -128,3 +128,25 @@ def nan_adapter(checkpoint: str = ACT, nan_from: int = 2):
             return a, an
 
     return NanAdapter(load_policy(checkpoint), "nan_act")
+
+
+def start_bridge(driver: str = "sim:pick_place", timeout_s: float = 120.0) -> tuple[subprocess.Popen, str]:
+    """``workbench bridge --driver DRIVER --no-token`` on 127.0.0.1 (a free port): the process and its URL."""
+    proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "bridge", "--driver", driver, "--port", "0",
+                             "--host", "127.0.0.1", "--no-token", "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env={**env(), "PYTHONUNBUFFERED": "1"}, cwd=ROOT)
+    got: list[str] = []
+
+    def read() -> None:
+        for line in proc.stdout:
+            if "serving" in line and "ws://" in line:
+                got.append(line.split(" on ", 1)[1].split()[0])
+                return
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if not got:
+        proc.kill()
+        raise RuntimeError("the bridge did not start")
+    return proc, got[0]

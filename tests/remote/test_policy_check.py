@@ -113,3 +113,19 @@ def test_env_features_name_the_cameras():
     assert lines[:2] == ["rgb: image shape differ (policy: (160, 320, 3); data: (96, 128, 3))",
                          "depth: image shape differ (policy: (160, 320); data: (96, 128))"]
     assert isinstance(d, DataFeatures) and len(lines) == 2
+
+
+def test_against_a_robot_bridge(misfit):
+    """``--env ws://`` observes a bridge (the observer role: nothing is driven)."""
+    proc, url = H.start_bridge("sim:pick_place")
+    try:
+        ok = H.run_cli("-m", "workbench.cli", "policy", "check", "--policy", H.ACT, "--env", url)
+        bad = H.run_cli("-m", "workbench.cli", "policy", "check", "--policy", misfit, "--env", url, "--json")
+    finally:
+        proc.terminate()
+        proc.wait(20)
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.strip() == f"policy check: stereopatch_act matches {url} (task pick_place)"
+    assert bad.returncode == 2
+    rep = json.loads(bad.stdout)
+    assert rep["lines"] == ["wrist: image shape differ (policy: (48, 48, 3); data: (64, 64, 3))"]
