@@ -18,7 +18,7 @@ from stereopatch_policy_server import protocol as P
 from stereopatch_policy_server.client import PolicyClient
 from stereopatch_policy_server.server import PolicyServer, serve
 from stereopatch_policy_server.torch_module import example
-from policy_server_helpers import H, S, T, W, LinearAdapter, obs
+from policy_server_helpers import T, LinearAdapter, obs
 
 TOKEN = "test-token-0123456789"
 
@@ -274,3 +274,26 @@ def test_binding_off_loopback_needs_a_token():
         PolicyServer(LinearAdapter(), host="0.0.0.0")
     with pytest.raises(ValueError, match="at least 8 characters"):
         PolicyServer(LinearAdapter(), token="short")
+
+
+def test_connections_share_one_worker_and_each_gets_its_own_replies(rng):
+    ad = LinearAdapter(delay_s=0.3)
+    batches = [[obs(rng)], [obs(rng), obs(rng)], [obs(rng)]]
+    out: dict = {}
+    with serve(ad) as srv:
+        def run(i):
+            with PolicyClient(srv.url) as c:
+                out[i] = c.infer(batches[i])
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]
+        t0 = time.monotonic()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        elapsed = time.monotonic() - t0
+    assert elapsed >= 0.85  # one at a time through the adapter: 3 x 0.3 s
+    ref = LinearAdapter()
+    for i, b in enumerate(batches):
+        assert np.array_equal(out[i][0], ref.infer_batch(b)[0])
+    assert sorted(ad.calls) == [1, 1, 2]

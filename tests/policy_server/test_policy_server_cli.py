@@ -128,23 +128,26 @@ def test_the_package_imports_nothing_of_stereopatch_or_workbench():
     assert r.returncode == 0, r.stderr
     n, bad = r.stdout.split(" ", 1)
     assert int(n) >= 8 and bad.strip() == "[]"
-    allowed = set(sys.stdlib_module_names) | {"numpy", "msgpack", "websockets", "torch"}
+    # anywhere: nothing of stereopatch or workbench; at import time: the standard library, numpy,
+    # msgpack, websockets; a framework (torch, lerobot, ...) only lazily, inside the functions that use it
+    top_allowed = set(sys.stdlib_module_names) | {"numpy", "msgpack", "websockets"}
     files = sorted(PKG.glob("*.py"))
     assert len(files) >= 8
     for f in files:
-        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+        tree = ast.parse(f.read_text(), str(f))
+        top_level = {id(n) for n in tree.body} | {id(n) for t in tree.body if isinstance(t, ast.Try)
+                                                   for n in t.body}
+        for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 tops = [a.name.split(".")[0] for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0:
-                tops = [node.module.split(".")[0]]
+                tops = [(node.module or "").split(".")[0]]
             else:
                 continue
             for top in tops:
-                assert top in allowed, f"{f.name}:{node.lineno} imports {top}"
-        for node in ast.parse(f.read_text()).body:  # torch only lazily, inside functions, never at import
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
-            assert not any(n.split(".")[0] == "torch" for n in names), f"{f.name}:{node.lineno} imports torch"
+                assert top not in ("stereopatch", "workbench"), f"{f.name}:{node.lineno} imports {top}"
+                if id(node) in top_level:
+                    assert top in top_allowed, f"{f.name}:{node.lineno} imports {top} at import time"
     toml = (PKG.parent / "pyproject.toml").read_text()
     assert 'dependencies = ["numpy>=1.24", "msgpack>=1.0", "websockets>=13"]' in toml
 
