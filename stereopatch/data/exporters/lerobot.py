@@ -451,7 +451,9 @@ def export_lerobot(sources: Sequence[str | os.PathLike], out: str | os.PathLike,
 
 def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_codec: str, depth_codec: str,
            q: dict[str, Any], robot_type: str | None, progress: Callable[[int, int], None] | None) -> dict[str, Any]:
-    import av
+    """The dataset written under ``root``: per episode its frames into the videos and a data table,
+    its row of meta/episodes (with its statistics); then the video features, tasks, stats and
+    info.json (last: it marks the dataset whole)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -461,6 +463,70 @@ def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_code
     for ep in eps:
         if ep.task not in tasks:
             tasks.append(ep.task)
+    streams, enc_fields = _open_streams(root, plan, rgb_codec, depth_codec, q)
+    count = {"done": 0, "total": sum(len(ep) for ep in eps)}
+    index = 0
+    rows: list[dict[str, Any]] = []
+    ep_stats: list[dict[str, dict[str, np.ndarray]]] = []
+    data_file, data_bytes, writer = 0, 0, None
+    try:
+        for e, ep in enumerate(eps):
+            n = len(ep)
+            if writer is not None and data_bytes >= DATA_FILE_MB * 1e6:
+                writer.close()
+                writer, data_file, data_bytes = None, data_file + 1, 0
+            row: dict[str, Any] = {"episode_index": e, "tasks": [ep.task], "length": n,
+                                   "data/chunk_index": 0, "data/file_index": data_file,
+                                   "dataset_from_index": index, "dataset_to_index": index + n}
+            starts = {k: s.start_episode() for k, s in streams.items()}
+            for k, (fi, t_from) in starts.items():
+                f = _feature_name(k)
+                row |= {f"videos/{f}/chunk_index": 0, f"videos/{f}/file_index": fi,
+                        f"videos/{f}/from_timestamp": t_from, f"videos/{f}/to_timestamp": t_from + n / plan.fps}
+            cols, cam_samples = _encode_episode(ep, plan, streams, q, progress, count)
+            # shape (1,) features are plain columns (HF datasets' Value), as LeRobot writes them
+            arrays = {k: np.stack(v).reshape((n,) if plan.vectors[k][1] == (1,) else (n,) + plan.vectors[k][1])
+                      for k, v in cols.items()}
+            book = {"timestamp": np.arange(n, dtype=np.float32) / np.float32(plan.fps),
+                    "frame_index": np.arange(n, dtype=np.int64), "episode_index": np.full(n, e, np.int64),
+                    "index": np.arange(index, index + n, dtype=np.int64),
+                    "task_index": np.full(n, tasks.index(ep.task), np.int64)}
+            table = pa.table({**{_feature_name(k): _arrow_column(v, plan.vectors[k][0]) for k, v in arrays.items()},
+                              **{k: _arrow_column(v, BOOKKEEPING[k]) for k, v in book.items()}})
+            if writer is None:
+                p = root / DATA_PATH.format(chunk_index=0, file_index=data_file)
+                p.parent.mkdir(parents=True, exist_ok=True)
+                writer = pq.ParquetWriter(p, table.schema, compression="snappy")
+            writer.write_table(table)
+            data_bytes += table.nbytes
+            st = _episode_stats(plan, arrays, book, cam_samples)
+            ep_stats.append(st)
+            rows.append(_episode_row(row, ep, st, ids[e]))
+            index += n
+    finally:
+        if writer is not None:
+            writer.close()
+        for s in streams.values():
+            s.close()
+    _video_features(root, plan, features, enc_fields, q)
+    pq.write_table(pa.Table.from_pylist(rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0))
+    _write_tasks(root, tasks)
+    stats = {f: S.aggregate([s[f] for s in ep_stats]) for f in ep_stats[0]}
+    (root / "meta" / "stats.json").write_text(json.dumps(S.to_json(stats), indent=4, allow_nan=False))
+    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(eps),
+            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": plan.fps,
+            "splits": {"train": f"0:{len(eps)}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if plan.cameras else None, "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4, allow_nan=False))  # last: marks it whole
+    return {"episodes": len(eps), "frames": index, "fps": plan.fps, "features": list(features),
+            "skipped_keys": plan.skipped, "tasks": tasks,
+            "depth_profile": plan.depth_profile if "depth" in plan.cameras else None}
+
+
+def _open_streams(root: Path, plan: _Plan, rgb_codec: str, depth_codec: str,
+                  q: dict[str, Any]) -> tuple[dict[str, "_VideoStream"], dict[str, dict[str, Any]]]:
+    """One video stream per camera key, and the encoder fields its feature's info records."""
     streams: dict[str, _VideoStream] = {}
     enc_fields: dict[str, dict[str, Any]] = {}
     native_depth = plan.depth_profile == "native"
@@ -479,90 +545,80 @@ def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_code
             streams[k] = _VideoStream(root, _feature_name(k), plan.fps, hw, enc, {**opts, **extra}, "yuv420p")
             enc_fields[k] = {"pix_fmt": "yuv420p", "g": opts["g"], "crf": opts["crf"], "preset": opts.get("preset"),
                              "fast_decode": 0, "video_backend": "pyav", "extra_options": extra}
-    total = sum(len(ep) for ep in eps)
-    done, index = 0, 0
-    rows: list[dict[str, Any]] = []
-    ep_stats: list[dict[str, dict[str, np.ndarray]]] = []
-    data_file, data_bytes, writer = 0, 0, None
-    try:
-        for e, ep in enumerate(eps):
-            n = len(ep)
-            if writer is not None and data_bytes >= DATA_FILE_MB * 1e6:
-                writer.close()
-                writer, data_file, data_bytes = None, data_file + 1, 0
-            row: dict[str, Any] = {"episode_index": e, "tasks": [ep.task], "length": n,
-                                   "data/chunk_index": 0, "data/file_index": data_file,
-                                   "dataset_from_index": index, "dataset_to_index": index + n}
-            starts = {k: s.start_episode() for k, s in streams.items()}
-            for k, (fi, t_from) in starts.items():
-                f = _feature_name(k)
-                row |= {f"videos/{f}/chunk_index": 0, f"videos/{f}/file_index": fi,
-                        f"videos/{f}/from_timestamp": t_from, f"videos/{f}/to_timestamp": t_from + n / plan.fps}
-            sample = set(S.sample_frame_indices(n).tolist())
-            cam_samples: dict[str, list[np.ndarray]] = {k: [] for k in plan.cameras}
-            cols: dict[str, list[np.ndarray]] = {k: [] for k in plan.vectors}
-            keys = list(plan.cameras) + list(plan.vectors)
-            block: dict[str, np.ndarray] = {}
-            for t in range(n):
-                if t % READ_BLOCK == 0:  # whole stored chunks at a time, not one frame per read
-                    block = {k: ep.array(k, t, min(n, t + READ_BLOCK)) for k in keys}
-                    for k in plan.vectors:
-                        _check_finite(ep, k, block[k], t)
-                fr = {k: v[t % READ_BLOCK] for k, v in block.items()}
-                for k, s in streams.items():
-                    img = fr[k]
-                    if k == "depth" and native_depth:
-                        frame = av.VideoFrame.from_ndarray(quantize_depth(img, **q), format="gray12le")
-                    elif k == "depth":  # lerobot-0.4: the 8-bit codes as a grey RGB image
-                        img = depth_image(img, q)
-                        frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-                    else:
-                        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-                    s.write(frame)
-                    if t in sample:
-                        cam_samples[k].append(np.where(np.isfinite(img), img, 0) if k == "depth" else img)
-                for k in plan.vectors:
-                    cols[k].append(np.asarray(fr[k]))
-                done += 1
-                if progress is not None:
-                    progress(done, total)
-            # shape (1,) features are plain columns (HF datasets' Value), as LeRobot writes them
-            arrays = {k: np.stack(v).reshape((n,) if plan.vectors[k][1] == (1,) else (n,) + plan.vectors[k][1])
-                      for k, v in cols.items()}
-            book = {"timestamp": np.arange(n, dtype=np.float32) / np.float32(plan.fps),
-                    "frame_index": np.arange(n, dtype=np.int64), "episode_index": np.full(n, e, np.int64),
-                    "index": np.arange(index, index + n, dtype=np.int64),
-                    "task_index": np.full(n, tasks.index(ep.task), np.int64)}
-            table = pa.table({**{_feature_name(k): _arrow_column(v, plan.vectors[k][0]) for k, v in arrays.items()},
-                              **{k: _arrow_column(v, BOOKKEEPING[k]) for k, v in book.items()}})
-            if writer is None:
-                p = root / DATA_PATH.format(chunk_index=0, file_index=data_file)
-                p.parent.mkdir(parents=True, exist_ok=True)
-                writer = pq.ParquetWriter(p, table.schema, compression="snappy")
-            writer.write_table(table)
-            data_bytes += table.nbytes
-            st = {_feature_name(k): S.vector_stats(v) for k, v in arrays.items()}
-            st |= {k: S.vector_stats(v) for k, v in book.items()}
-            # native depth in metres (its unit); everything decoded as RGB in [0, 1], as LeRobot reads it
-            st |= {_feature_name(k): S.image_stats(np.stack(v), 1.0 if k == "depth" and native_depth else 255.0)
-                   for k, v in cam_samples.items()}
-            ep_stats.append(st)
-            for f, fst in st.items():
-                row |= {f"stats/{f}/{s}": np.asarray(v).tolist() for s, v in fst.items()}
-            outcome = ep.outcome
-            row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                    "outcome/success": outcome.get("success"), "outcome/failure_class": outcome.get("failure_class"),
-                    "outcome/json": json.dumps(outcome, allow_nan=False),
-                    "calibration/cameras": json.dumps({k: (c.to_dict() if c is not None else None)
-                                                       for k, c in ep.cameras.items()}),
-                    "source/episode": ids[e]}
-            rows.append(row)
-            index += n
-    finally:
-        if writer is not None:
-            writer.close()
-        for s in streams.values():
-            s.close()
+    return streams, enc_fields
+
+
+def _encode_episode(ep: Episode, plan: _Plan, streams: dict[str, "_VideoStream"], q: dict[str, Any],
+                    progress: Callable[[int, int], None] | None,
+                    count: dict[str, int]) -> tuple[dict[str, list[np.ndarray]], dict[str, list[np.ndarray]]]:
+    """Every frame of ``ep`` into the video streams; returns the vector columns and the camera
+    frames sampled for the statistics. ``count["done"]`` advances per frame (``progress``)."""
+    import av
+
+    native_depth = plan.depth_profile == "native"
+    n = len(ep)
+    sample = set(S.sample_frame_indices(n).tolist())
+    cam_samples: dict[str, list[np.ndarray]] = {k: [] for k in plan.cameras}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in plan.vectors}
+    keys = list(plan.cameras) + list(plan.vectors)
+    block: dict[str, np.ndarray] = {}
+    for t in range(n):
+        if t % READ_BLOCK == 0:  # whole stored chunks at a time, not one frame per read
+            block = {k: ep.array(k, t, min(n, t + READ_BLOCK)) for k in keys}
+            for k in plan.vectors:
+                _check_finite(ep, k, block[k], t)
+        fr = {k: v[t % READ_BLOCK] for k, v in block.items()}
+        for k, s in streams.items():
+            img = fr[k]
+            if k == "depth" and native_depth:
+                frame = av.VideoFrame.from_ndarray(quantize_depth(img, **q), format="gray12le")
+            elif k == "depth":  # lerobot-0.4: the 8-bit codes as a grey RGB image
+                img = depth_image(img, q)
+                frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+            else:
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            s.write(frame)
+            if t in sample:
+                cam_samples[k].append(np.where(np.isfinite(img), img, 0) if k == "depth" else img)
+        for k in plan.vectors:
+            cols[k].append(np.asarray(fr[k]))
+        count["done"] += 1
+        if progress is not None:
+            progress(count["done"], count["total"])
+    return cols, cam_samples
+
+
+def _episode_stats(plan: _Plan, arrays: dict[str, np.ndarray], book: dict[str, np.ndarray],
+                   cam_samples: dict[str, list[np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
+    """One episode's statistics per feature."""
+    native_depth = plan.depth_profile == "native"
+    st = {_feature_name(k): S.vector_stats(v) for k, v in arrays.items()}
+    st |= {k: S.vector_stats(v) for k, v in book.items()}
+    # native depth in metres (its unit); everything decoded as RGB in [0, 1], as LeRobot reads it
+    st |= {_feature_name(k): S.image_stats(np.stack(v), 1.0 if k == "depth" and native_depth else 255.0)
+           for k, v in cam_samples.items()}
+    return st
+
+
+def _episode_row(row: dict[str, Any], ep: Episode, st: dict[str, dict[str, np.ndarray]],
+                 source: str) -> dict[str, Any]:
+    """The episode's row of meta/episodes: ``row`` with its statistics, outcome, calibration and source."""
+    for f, fst in st.items():
+        row |= {f"stats/{f}/{s}": np.asarray(v).tolist() for s, v in fst.items()}
+    outcome = ep.outcome
+    row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+            "outcome/success": outcome.get("success"), "outcome/failure_class": outcome.get("failure_class"),
+            "outcome/json": json.dumps(outcome, allow_nan=False),
+            "calibration/cameras": json.dumps({k: (c.to_dict() if c is not None else None)
+                                               for k, c in ep.cameras.items()}),
+            "source/episode": source}
+    return row
+
+
+def _video_features(root: Path, plan: _Plan, features: dict[str, Any], enc_fields: dict[str, dict[str, Any]],
+                    q: dict[str, Any]) -> None:
+    """Each camera feature's ``info``: the written video's stream info and how its depth reads back."""
+    native_depth = plan.depth_profile == "native"
     for k in plan.cameras:
         f = _feature_name(k)
         info = _video_info(root / VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0), enc_fields[k])
@@ -574,19 +630,6 @@ def _write(root: Path, eps: list[Episode], ids: list[str], plan: _Plan, rgb_code
                                       "depth_min": q["depth_min"], "depth_max": q["depth_max"],
                                       "shift": q["shift"], "use_log": q["use_log"], "depth_unit": "m"}
         features[f]["info"] = info
-    pq.write_table(pa.Table.from_pylist(rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0))
-    _write_tasks(root, tasks)
-    stats = {f: S.aggregate([s[f] for s in ep_stats]) for f in ep_stats[0]}
-    (root / "meta" / "stats.json").write_text(json.dumps(S.to_json(stats), indent=4, allow_nan=False))
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(eps),
-            "total_frames": index, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": plan.fps,
-            "splits": {"train": f"0:{len(eps)}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if plan.cameras else None, "features": features}
-    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4, allow_nan=False))  # last: marks it whole
-    return {"episodes": len(eps), "frames": index, "fps": plan.fps, "features": list(features),
-            "skipped_keys": plan.skipped, "tasks": tasks,
-            "depth_profile": plan.depth_profile if "depth" in plan.cameras else None}
 
 
 __all__ = ["CODEBASE_VERSION", "DEPTH_CODECS", "DEPTH_IMAGE_BITS", "DEPTH_IMAGE_INFO", "DEPTH_IMAGE_PIX_FMT", "DEPTH_PROFILES",
