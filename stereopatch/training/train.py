@@ -255,88 +255,37 @@ def train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, 
 def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig, *, resume: bool,
            cache_dir: str | None, progress: bool, stop_at: int | None, dev: torch.device, dist,
            compile: bool) -> dict[str, Any]:  # noqa: A002
+    """The run, in named steps: the episodes split, the policy built (or resumed), the data loaded,
+    the optimizer and RNGs set (or restored), run.json written, then the loop."""
     from tqdm import tqdm
 
-    from stereopatch.checkpoint.store import load_policy, save_policy
+    from stereopatch.checkpoint.store import save_policy
     from stereopatch.data.cache import default_cache_dir
-    from stereopatch.data.episode import list_episodes, open_episode
-    from stereopatch.core.normalize import NormStats
-    from stereopatch.model.policy import build_policy
+    from stereopatch.data.episode import open_episode
 
     main = dist.main
     out_p = Path(out)
-    paths: list[Path] = []
-    for d in data:
-        found = list_episodes(d)
-        if not found:
-            raise FileNotFoundError(f"no episodes under {d!r}")
-        paths += found
-    train_paths, val_paths = split_episodes(sorted(paths), tc.val_fraction, tc.seed)
+    train_paths, val_paths = split_episodes(sorted(_episode_paths(data)), tc.val_fraction, tc.seed)
     train_eps = [open_episode(p) for p in train_paths]
     val_eps = [open_episode(p) for p in val_paths]
     shard = dist.shard(tc.batch_size)  # also checks that the batch divides over the processes
-    if resume:
-        if not (out_p / "train_state.json").exists():
-            raise FileNotFoundError(f"--resume: {out_p}/train_state.json not found (nothing to resume)")
-        policy = load_policy(out_p)
-        policy_cfg = policy.cfg
-    else:
-        if out_p.exists() and any(out_p.iterdir()):
-            raise FileExistsError(f"{out_p} is not empty; use --resume to continue that run or pick another --out")
-        states = np.concatenate([e.array("state") for e in train_eps])
-        actions = np.concatenate([e.array("action") for e in train_eps])
-        policy = build_policy(policy_cfg, NormStats.from_arrays(states, actions), seed=tc.seed)
-    policy = policy.to(dev)
+    policy = _open_policy(policy_cfg, out_p, resume, train_eps, tc).to(dev)
+    policy_cfg = policy.cfg if resume else policy_cfg
     dist.barrier()  # every process has checked the run folder before the main one writes into it
     if main:
         out_p.mkdir(parents=True, exist_ok=True)
-    cache_root = cache_dir or str(default_cache_dir())
     show = progress and main
-    if main:  # the main process fills the feature cache; the others then read it
-        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, show)
-        val_data = EpisodeData(val_eps, policy, cache_root, tc.use_cache, show) if val_eps else None
-    dist.barrier()
-    if not main:
-        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, False)
-        val_data = None  # validation runs on the main process only
-
+    train_data, val_data = _load_data(train_eps, val_eps, policy, cache_dir or str(default_cache_dir()), tc, dist,
+                                      show)
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     torch.manual_seed(tc.seed)
-    step = 0
-    log: list[dict[str, Any]] = []
-    if resume:
-        meta = load_train_state(out_p, opt, rng, gen)
-        step = int(meta["step"])
-        log_path = out_p / "train_log.jsonl"
-        if log_path.exists():
-            log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()
-                   and json.loads(line)["step"] <= step]
-            if main:
-                log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
+    step, log = _restore(out_p, opt, rng, gen, main) if resume else (0, [])
     if main:
-        from stereopatch.evaluation.results import relative_path
-
-        # the data folders relative to run.json: the run folder moves between machines whole
-        (out_p / "run.json").write_text(json.dumps({
-            "policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc),
-            "data": [relative_path(d, out_p / "run.json") for d in data],
-            "train_episodes": len(train_eps), "val_episodes": len(val_eps), "device": str(dev),
-            "processes": dist.world}, indent=1))
-    loss_mod: torch.nn.Module = _LossModule(policy)
-    if dist.enabled:
-        from torch.nn.parallel import DistributedDataParallel
-
-        import inspect
-
-        # nothing here keeps rank-local buffers in sync-worthy state (no batch norm): skip the syncs
-        no_sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in
-                   inspect.signature(DistributedDataParallel.__init__).parameters else {"broadcast_buffers": False})
-        loss_mod = DistributedDataParallel(loss_mod, device_ids=[dev] if dev.type == "cuda" else None, **no_sync)
-    if compile:
-        loss_mod = torch.compile(loss_mod)
+        _write_run_json(out_p, policy_cfg, tc, data, len(train_eps), len(val_eps), dev, dist.world)
+    loss_mod = _loss_module(policy, dist, dev, compile)
     bar = tqdm(total=tc.steps, initial=step, desc=f"train {policy_cfg.name}", disable=not show, unit="step")
     t_last, n_last = time.perf_counter(), step
     loss_ema = None
@@ -345,31 +294,10 @@ def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig,
         policy.train()
         end = tc.steps if stop_at is None else min(tc.steps, int(stop_at))
         while step < end:
-            # every process draws the whole batch and its noise (same seeds) and trains on its slice
-            rows = rng.integers(0, len(train_data), tc.batch_size)
-            b = train_data.batch(rows[shard], dev)
-            state = b["state"]
-            if tc.state_noise > 0:
-                state = state + tc.state_noise * torch.randn((tc.batch_size, *state.shape[1:]), generator=gen)[shard].to(dev)
-            if tc.state_dropout > 0:
-                keep = (torch.rand(tc.batch_size, generator=gen) >= tc.state_dropout).float()[shard].to(dev)
-                centre = torch.as_tensor(policy.stats.state.mean, dtype=state.dtype, device=dev)
-                state = keep[:, None, None] * state + (1 - keep[:, None, None]) * centre
-            noise = _slice_noise(policy.loss_noise(tc.batch_size, gen), shard, dev)
-            valid = dist.all_sum(float(b["mask"].sum()), dev) / dist.world
-            # a tensor, not a Python float: torch.compile would specialise on each value (a recompile per step)
-            valid = torch.tensor(valid, dtype=torch.float32, device=dev)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, tc)
-            losses = loss_mod(b["feats"], b["wrist"], state, b["actions"], b["mask"], noise, valid)
-            opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            gnorm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
-            opt.step()
-            if policy.has_ema:
-                policy.ema_update()
+            vals, gnorm = _step(policy, loss_mod, opt, params, train_data, rng, gen, shard, tc, dist, dev)
             step += 1
-            vals = dist.all_mean({k: float(v.detach()) for k, v in losses.items()}, dev)
             lv = vals["loss"]
             loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
             bar.update(1)
@@ -399,6 +327,124 @@ def _train(policy_cfg: PolicyConfig, data: list[str], out: str, tc: TrainConfig,
     return {"step": step, "loss": log[-1]["loss"] if log else None, "val_loss": val[-1] if val else None,
             "log": log, "cache": train_data.cache_stats, "out": str(out_p), "device": str(dev),
             "processes": dist.world}
+
+
+def _episode_paths(data: list[str]) -> list[Path]:
+    """Every episode under the data folders; a folder without any is refused."""
+    from stereopatch.data.episode import list_episodes
+
+    paths: list[Path] = []
+    for d in data:
+        found = list_episodes(d)
+        if not found:
+            raise FileNotFoundError(f"no episodes under {d!r}")
+        paths += found
+    return paths
+
+
+def _open_policy(policy_cfg: PolicyConfig, out_p: Path, resume: bool, train_eps: list, tc: TrainConfig):
+    """The policy to train: the run's checkpoint when resuming, else a new one (normalised by the
+    training episodes' statistics) in an empty run folder."""
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.core.normalize import NormStats
+    from stereopatch.model.policy import build_policy
+
+    if resume:
+        if not (out_p / "train_state.json").exists():
+            raise FileNotFoundError(f"--resume: {out_p}/train_state.json not found (nothing to resume)")
+        return load_policy(out_p)
+    if out_p.exists() and any(out_p.iterdir()):
+        raise FileExistsError(f"{out_p} is not empty; use --resume to continue that run or pick another --out")
+    states = np.concatenate([e.array("state") for e in train_eps])
+    actions = np.concatenate([e.array("action") for e in train_eps])
+    return build_policy(policy_cfg, NormStats.from_arrays(states, actions), seed=tc.seed)
+
+
+def _load_data(train_eps: list, val_eps: list, policy, cache_root: str, tc: TrainConfig, dist,
+               show: bool) -> tuple[EpisodeData, EpisodeData | None]:
+    """The training (and, on the main process, validation) data; the main process fills the feature
+    cache, the others then read it."""
+    if dist.main:
+        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, show)
+        val_data = EpisodeData(val_eps, policy, cache_root, tc.use_cache, show) if val_eps else None
+    dist.barrier()
+    if not dist.main:
+        train_data = EpisodeData(train_eps, policy, cache_root, tc.use_cache, False)
+        val_data = None  # validation runs on the main process only
+    return train_data, val_data
+
+
+def _restore(out_p: Path, opt, rng, gen, main: bool) -> tuple[int, list[dict[str, Any]]]:
+    """A resumed run's step and log: optimizer and RNG states restored, the log cut back to that step
+    (the main process rewrites train_log.jsonl so)."""
+    meta = load_train_state(out_p, opt, rng, gen)
+    step = int(meta["step"])
+    log: list[dict[str, Any]] = []
+    log_path = out_p / "train_log.jsonl"
+    if log_path.exists():
+        log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()
+               and json.loads(line)["step"] <= step]
+        if main:
+            log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
+    return step, log
+
+
+def _write_run_json(out_p: Path, policy_cfg: PolicyConfig, tc: TrainConfig, data: list[str], n_train: int,
+                    n_val: int, dev: torch.device, world: int) -> None:
+    from stereopatch.evaluation.results import relative_path
+
+    # the data folders relative to run.json: the run folder moves between machines whole
+    (out_p / "run.json").write_text(json.dumps({
+        "policy": to_dict(policy_cfg), "train": dataclasses.asdict(tc),
+        "data": [relative_path(d, out_p / "run.json") for d in data],
+        "train_episodes": n_train, "val_episodes": n_val, "device": str(dev),
+        "processes": world}, indent=1))
+
+
+def _loss_module(policy, dist, dev: torch.device, compile: bool) -> torch.nn.Module:  # noqa: A002
+    """The loss as a module: wrapped in DistributedDataParallel when several processes train,
+    compiled when asked."""
+    loss_mod: torch.nn.Module = _LossModule(policy)
+    if dist.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        import inspect
+
+        # nothing here keeps rank-local buffers in sync-worthy state (no batch norm): skip the syncs
+        no_sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in
+                   inspect.signature(DistributedDataParallel.__init__).parameters else {"broadcast_buffers": False})
+        loss_mod = DistributedDataParallel(loss_mod, device_ids=[dev] if dev.type == "cuda" else None, **no_sync)
+    if compile:
+        loss_mod = torch.compile(loss_mod)
+    return loss_mod
+
+
+def _step(policy, loss_mod, opt, params, train_data: EpisodeData, rng, gen, shard: slice, tc: TrainConfig, dist,
+          dev: torch.device) -> tuple[dict[str, float], float]:
+    """One optimisation step (the learning rate already set); returns the losses averaged over the
+    processes and the gradient norm before clipping."""
+    # every process draws the whole batch and its noise (same seeds) and trains on its slice
+    rows = rng.integers(0, len(train_data), tc.batch_size)
+    b = train_data.batch(rows[shard], dev)
+    state = b["state"]
+    if tc.state_noise > 0:
+        state = state + tc.state_noise * torch.randn((tc.batch_size, *state.shape[1:]), generator=gen)[shard].to(dev)
+    if tc.state_dropout > 0:
+        keep = (torch.rand(tc.batch_size, generator=gen) >= tc.state_dropout).float()[shard].to(dev)
+        centre = torch.as_tensor(policy.stats.state.mean, dtype=state.dtype, device=dev)
+        state = keep[:, None, None] * state + (1 - keep[:, None, None]) * centre
+    noise = _slice_noise(policy.loss_noise(tc.batch_size, gen), shard, dev)
+    valid = dist.all_sum(float(b["mask"].sum()), dev) / dist.world
+    # a tensor, not a Python float: torch.compile would specialise on each value (a recompile per step)
+    valid = torch.tensor(valid, dtype=torch.float32, device=dev)
+    losses = loss_mod(b["feats"], b["wrist"], state, b["actions"], b["mask"], noise, valid)
+    opt.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    gnorm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
+    opt.step()
+    if policy.has_ema:
+        policy.ema_update()
+    return dist.all_mean({k: float(v.detach()) for k, v in losses.items()}, dev), gnorm
 
 
 def _save_all(policy, out_p: Path, step: int, opt, rng, gen, tc: TrainConfig, save_policy) -> None:

@@ -217,6 +217,46 @@ def _sparse_success(ds, n: int, block: int = 1 << 16) -> bool | None:
 
 
 def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_keys, fps, task, flip):
+    """One demo as an EpisodeSource: its layout read and checked from the HDF5 metadata, the keys
+    chosen, the metadata built; the frames are read when the source is iterated."""
+    where = f"data/{demo}"
+    env_args, n, shapes, extra_ds, success, cam_info = _read_layout(path, demo)
+    for k, (shp, dt) in shapes.items():
+        if shp[0] != n:
+            raise ImportFormatError(f"{path} {demo}: obs/{k} has {shp[0]} rows, actions {n}")
+        # bounded from the HDF5 metadata, before a row is read: (T, H, W[, C]) sides, bytes per frame
+        check_frame_shape(shp[1:], dt.itemsize, f"{where}/obs/{k}", file=path, image_dims=2 if len(shp) >= 3 else 0)
+    images = [k for k, (s, dt) in shapes.items() if len(s) == 4 and s[-1] == 3 and dt == np.uint8]
+    lowdim = [k for k, (s, dt) in shapes.items() if len(s) <= 2 and k != depth_key and dt.kind in "biuf"]
+    for name, key in (("rgb_camera", rgb_camera), ("wrist_camera", wrist_camera)):
+        if key is not None and key not in images:
+            raise ImportFormatError(f"{path} {demo}: {name} {key!r} is not one of the images {images}")
+    if depth_key is not None and depth_key not in shapes:
+        raise ImportFormatError(f"{path} {demo}: depth_key {depth_key!r} is not an obs key ({sorted(shapes)})")
+    ref, wrist = _cameras_of(images, rgb_camera, wrist_camera)
+    depth_key, depth_units = _depth_of(shapes, ref, depth_key, cam_info)
+    skeys, state_names = _state_of(path, demo, shapes, lowdim, state_keys)
+    key_of = {k: ("rgb" if k == ref else "wrist" if k == wrist else safe_key("image." + k)) for k in images}
+    for k, (s, _) in shapes.items():
+        if k not in key_of and k != depth_key and k not in lowdim and len(s) >= 3:
+            key_of[k] = safe_key("obs." + k)  # e.g. raw depth buffers
+    outcome: dict[str, Any] = {}
+    if success is not None:
+        outcome = {"success": success, "success_source": "sparse rewards"}
+    meta = _meta(path, demo, env_args, fps, task, flip, state_names, skeys, key_of, depth_key, depth_units,
+                 cam_info, {k: tuple(shapes[k][0][1:3]) for k in images})
+    name = safe_key(f"{path.stem}_{demo}" if prefix_file else demo)
+
+    def frames() -> Iterator[dict[str, np.ndarray]]:
+        return _frames(path, demo, n, key_of, lowdim, depth_key, skeys, extra_ds, flip)
+
+    return EpisodeSource(name=name, meta=meta, length=n, frames=frames, outcome=outcome)
+
+
+def _read_layout(path, demo):
+    """The demo's layout from the HDF5 metadata, checked before a row is read: the env args, the
+    frame count, every obs key's (shape, dtype), the extra per-step datasets, the sparse success and
+    the camera_info (None when absent)."""
     import h5py
 
     where = f"data/{demo}"
@@ -249,18 +289,12 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
             check_frame_shape(ds.shape[1:], ds.dtype.itemsize, f"{where}/{k}", file=path, image_dims=0)
         success = _sparse_success(g["rewards"], n) if "rewards" in g else None
         cam_info = read_camera_info(g.attrs["camera_info"], f"{path} {demo}") if "camera_info" in g.attrs else None
-    for k, (shp, dt) in shapes.items():
-        if shp[0] != n:
-            raise ImportFormatError(f"{path} {demo}: obs/{k} has {shp[0]} rows, actions {n}")
-        # bounded from the HDF5 metadata, before a row is read: (T, H, W[, C]) sides, bytes per frame
-        check_frame_shape(shp[1:], dt.itemsize, f"{where}/obs/{k}", file=path, image_dims=2 if len(shp) >= 3 else 0)
-    images = [k for k, (s, dt) in shapes.items() if len(s) == 4 and s[-1] == 3 and dt == np.uint8]
-    lowdim = [k for k, (s, dt) in shapes.items() if len(s) <= 2 and k != depth_key and dt.kind in "biuf"]
-    for name, key in (("rgb_camera", rgb_camera), ("wrist_camera", wrist_camera)):
-        if key is not None and key not in images:
-            raise ImportFormatError(f"{path} {demo}: {name} {key!r} is not one of the images {images}")
-    if depth_key is not None and depth_key not in shapes:
-        raise ImportFormatError(f"{path} {demo}: depth_key {depth_key!r} is not an obs key ({sorted(shapes)})")
+    return env_args, n, shapes, extra_ds, success, cam_info
+
+
+def _cameras_of(images: list[str], rgb_camera: str | None, wrist_camera: str | None) -> tuple[str | None, str | None]:
+    """The reference and wrist image keys: the named ones, else agentview (or the first image not on
+    the hand) and the first hand camera."""
 
     def handy(k: str) -> bool:
         return "eye_in_hand" in k or "wrist" in k
@@ -268,6 +302,12 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
     ref = rgb_camera or ("agentview_image" if "agentview_image" in images
                          else next((k for k in images if not handy(k)), None))
     wrist = wrist_camera or next((k for k in images if handy(k) and k != ref), None)
+    return ref, wrist
+
+
+def _depth_of(shapes, ref, depth_key, cam_info) -> tuple[str | None, dict[str, Any] | None]:
+    """The obs key imported as metric depth (``depth_key``, or the reference camera's ``_depth`` map
+    when camera_info says the file is robomimic's) and the note on its units."""
     depth_units: dict[str, Any] | None = None
     if depth_key is not None:
         depth_units = {"key": f"obs/{depth_key}", "unit": "m", "basis": "named by depth_key (taken as metres)"}
@@ -282,6 +322,11 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
                        if cam_info is None else f"{cand} is not a float map of the {ref} image's size")
                 depth_units = {"key": f"obs/{cand}", "unit": "unknown",
                                "basis": f"{why}; kept as obs.{cand} (name it with depth_key to import it as metres)"}
+    return depth_key, depth_units
+
+
+def _state_of(path, demo, shapes, lowdim, state_keys) -> tuple[list[str], list[str]]:
+    """The low-dimensional obs keys concatenated into ``state`` and the names of its entries."""
     skeys = list(state_keys) if state_keys is not None else (
         [k for k in DEFAULT_STATE_KEYS if k in lowdim] or sorted(lowdim))
     for k in skeys:
@@ -292,13 +337,13 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
         s = shapes[k][0]
         dim = int(np.prod(s[1:])) if len(s) > 1 else 1
         state_names += [f"{k}[{i}]" for i in range(dim)] if dim > 1 else [k]
-    key_of = {k: ("rgb" if k == ref else "wrist" if k == wrist else safe_key("image." + k)) for k in images}
-    for k, (s, _) in shapes.items():
-        if k not in key_of and k != depth_key and k not in lowdim and len(s) >= 3:
-            key_of[k] = safe_key("obs." + k)  # e.g. raw depth buffers
-    outcome: dict[str, Any] = {}
-    if success is not None:
-        outcome = {"success": success, "success_source": "sparse rewards"}
+    return skeys, state_names
+
+
+def _meta(path, demo, env_args, fps, task, flip, state_names, skeys, key_of, depth_key, depth_units, cam_info,
+          image_sizes) -> EpisodeMeta:
+    """The episode's metadata: frame rate (``fps``, else the env's control_freq, else 20), task,
+    state names, where each key came from, and the cameras calibrated from camera_info."""
     env_kwargs = env_args.get("env_kwargs") or {}
     if fps is None:
         try:
@@ -310,7 +355,7 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
     cameras: dict[str, CameraModel | None] = {}
     report: dict[str, dict[str, Any]] | None = None
     if cam_info is not None:
-        cameras, report = cameras_from_info(cam_info, {k: tuple(shapes[k][0][1:3]) for k in images}, key_of)
+        cameras, report = cameras_from_info(cam_info, image_sizes, key_of)
     meta = EpisodeMeta(
         fps=float(fps),
         task=task or str(env_args.get("env_name", "")),
@@ -326,33 +371,34 @@ def _source(path, demo, prefix_file, rgb_camera, wrist_camera, depth_key, state_
         meta.source["calibration"] = "robomimic camera_info" if cameras.get("rgb") is not None else "missing"
     if depth_units is not None:
         meta.source["depth_units"] = depth_units
-    name = safe_key(f"{path.stem}_{demo}" if prefix_file else demo)
+    return meta
 
-    def frames() -> Iterator[dict[str, np.ndarray]]:
-        with open_h5(path) as f:
-            g = f["data"][demo]
-            its: dict[str, Any] = {key: h5_blocks(g["obs"][k], n) for k, key in key_of.items()}
-            low = {k: h5_blocks(g["obs"][k], n) for k in lowdim}
-            dep = h5_blocks(g["obs"][depth_key], n) if depth_key else None
-            act = h5_blocks(g["actions"], n)
-            ext = {name: h5_blocks(g[k], n) for k, name in extra_ds.items()}
-            for _ in range(n):
-                fr: dict[str, np.ndarray] = {}
-                for key, it in its.items():
-                    img = next(it)
-                    fr[key] = img[::-1].copy() if flip and img.ndim >= 2 else img
-                lows = {k: np.asarray(next(it)) for k, it in low.items()}
-                fr["state"] = np.concatenate([lows[k].reshape(-1).astype(np.float32) for k in skeys]) \
-                    if skeys else np.zeros(0, np.float32)
-                for k, v in lows.items():
-                    fr[safe_key("obs." + k)] = v
-                if dep is not None:
-                    d = np.asarray(next(dep), dtype=np.float32)
-                    d = d[..., 0] if d.ndim == 3 else d
-                    fr["depth"] = d[::-1].copy() if flip else d
-                fr["action"] = next(act)
-                for k, it in ext.items():
-                    fr[k] = next(it)
-                yield fr
 
-    return EpisodeSource(name=name, meta=meta, length=n, frames=frames, outcome=outcome)
+def _frames(path, demo, n, key_of, lowdim, depth_key, skeys, extra_ds, flip) -> Iterator[dict[str, np.ndarray]]:
+    """The demo's frames, read block by block: images (flipped when asked), state, the low-dimensional
+    obs, depth, action and the extra per-step datasets."""
+    with open_h5(path) as f:
+        g = f["data"][demo]
+        its: dict[str, Any] = {key: h5_blocks(g["obs"][k], n) for k, key in key_of.items()}
+        low = {k: h5_blocks(g["obs"][k], n) for k in lowdim}
+        dep = h5_blocks(g["obs"][depth_key], n) if depth_key else None
+        act = h5_blocks(g["actions"], n)
+        ext = {name: h5_blocks(g[k], n) for k, name in extra_ds.items()}
+        for _ in range(n):
+            fr: dict[str, np.ndarray] = {}
+            for key, it in its.items():
+                img = next(it)
+                fr[key] = img[::-1].copy() if flip and img.ndim >= 2 else img
+            lows = {k: np.asarray(next(it)) for k, it in low.items()}
+            fr["state"] = np.concatenate([lows[k].reshape(-1).astype(np.float32) for k in skeys]) \
+                if skeys else np.zeros(0, np.float32)
+            for k, v in lows.items():
+                fr[safe_key("obs." + k)] = v
+            if dep is not None:
+                d = np.asarray(next(dep), dtype=np.float32)
+                d = d[..., 0] if d.ndim == 3 else d
+                fr["depth"] = d[::-1].copy() if flip else d
+            fr["action"] = next(act)
+            for k, it in ext.items():
+                fr[k] = next(it)
+            yield fr
