@@ -519,3 +519,56 @@ def budget_chart(budgets: Sequence[dict], *, width: int = 420) -> np.ndarray:
         text(out, n, (x + 12, y + 9), 0.32)
         x += tw + 22
     return out
+
+
+# -- exports: a map with its colour bar as PNG or SVG, its values as CSV -----------------------------
+
+
+def map_png(values: np.ndarray, vmin: float, vmax: float, cmap: str, title: str, *, scale: int = 1) -> bytes:
+    """A map (``(h, w)`` values, non-finite ones black) through ``cmap`` on ``[vmin, vmax]``, upscaled
+    by ``scale``, with its colour bar (``title``: the quantity and its unit) on the right, as PNG."""
+    img = upscale(colormap(values, vmin, vmax, cmap), scale)
+    return png_bytes(with_colorbar(img, vmin, vmax, cmap, title))
+
+
+def map_svg(values: np.ndarray, vmin: float, vmax: float, cmap: str, title: str, *, scale: int = 1,
+            ticks: int = 5) -> str:
+    """The same map as SVG: the map itself an embedded PNG (its cells exact), the colour bar in vector
+    form (a gradient of the colour map's 256 colours top = vmax, tick lines and labels as text, the
+    title along the bar), so it scales in a paper figure."""
+    import base64
+    from xml.sax.saxutils import escape
+
+    img = upscale(colormap(values, vmin, vmax, cmap), scale)
+    h, w = img.shape[:2]
+    h_bar = max(h, 48)
+    if not vmax > vmin:
+        vmax = vmin + max(abs(vmin) * 1e-6, 1e-12)
+    lut = colormap(np.linspace(vmax, vmin, 256)[:, None], vmin, vmax, cmap)[:, 0]
+    stops = "".join(f'<stop offset="{i / 255:.4f}" stop-color="rgb({r},{g},{b})"/>'
+                    for i, (r, g, b) in enumerate(lut.tolist()) if i % 8 == 0 or i == 255)
+    x0 = w + 8
+    labels = _ticks(vmin, vmax, ticks, "")
+    tick_svg = "".join(
+        f'<line x1="{x0 + BAR_W}" x2="{x0 + BAR_W + 4}" y1="{y:.1f}" y2="{y:.1f}" stroke="black"/>'
+        f'<text x="{x0 + BAR_W + 7}" y="{y + 4:.1f}" font-size="{TICK_PX}" font-family="sans-serif">{escape(t)}</text>'
+        for t, y in ((t, i * (h_bar - 1) / max(ticks - 1, 1)) for i, t in enumerate(labels)))
+    tw = x0 + BAR_W + 7 + max(len(t) for t in labels) * TICK_PX * 0.62 + 8
+    W = int(tw + LABEL_PX + 6)
+    png = base64.b64encode(png_bytes(img)).decode("ascii")
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" xmlns:xlink="http://www.w3.org/1999/xlink" width="{W}" '
+            f'height="{h_bar}" viewBox="0 0 {W} {h_bar}">'
+            f'<defs><linearGradient id="bar" x1="0" y1="0" x2="0" y2="1">{stops}</linearGradient></defs>'
+            f'<image x="0" y="0" width="{w}" height="{h}" image-rendering="pixelated" '
+            f'xlink:href="data:image/png;base64,{png}"/>'
+            f'<rect x="{x0}" y="0" width="{BAR_W}" height="{h_bar}" fill="url(#bar)" stroke="rgb(150,150,150)"/>'
+            f'{tick_svg}<text transform="translate({W - 4},{h_bar / 2:.1f}) rotate(-90)" text-anchor="middle" '
+            f'font-size="{LABEL_PX}" font-family="sans-serif">{escape(title)}</text></svg>')
+
+
+def map_csv(values: np.ndarray, unit: str = "") -> str:
+    """A map's values as CSV: a header ``row,col0,col1,...`` (and the unit), one line per row; NaN empty."""
+    v = np.asarray(values, np.float64)
+    head = "row\\col" + ("" if not unit else f" ({unit})") + "," + ",".join(str(c) for c in range(v.shape[1]))
+    lines = [head] + [f"{r}," + ",".join("" if not np.isfinite(x) else f"{x:.6g}" for x in v[r]) for r in range(v.shape[0])]
+    return "\n".join(lines) + "\n"

@@ -35,7 +35,7 @@ from ..access import AccessPolicy
 from ..errors import SessionError, from_data_error
 from ..rollout.service import service_for
 from ..session import Session
-from . import closed_loop, data, diagnostics, gallery, openapi, recordings, rollout, site, studies, viewer_proxy
+from . import closed_loop, data, diagnostics, exports, gallery, openapi, recordings, rollout, site, studies, viewer_proxy
 from .auth import Guard
 from .deps import ApiConfig
 
@@ -75,6 +75,6 @@ def create_app(session: Session, config: ApiConfig | None = None) -> FastAPI:
     if cfg.extras.get("on_change") is not None:
         rollouts.on_change("api", cfg.extras["on_change"])
     app.state.session, app.state.api_config, app.state.rollouts = session, cfg, rollouts
-    for module in (site, data, diagnostics, recordings, viewer_proxy, rollout, studies, gallery, closed_loop):
+    for module in (site, data, diagnostics, recordings, viewer_proxy, rollout, studies, gallery, closed_loop, exports):
         app.include_router(module.router)
     return app

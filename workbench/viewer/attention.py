@@ -194,9 +194,12 @@ class AttentionPanel(Panel):
             return
         b = a.attention
         if b is None:
-            self.where.content = (f"Policy **{st.policy}** has no cross-attention (perception variant "
-                                  f"`{v.session.policy_entry(st.policy).info.get('perception', {}).get('variant')}`): "
-                                  "only StereoPatch fusion has attention maps.")
+            from workbench.diagnostics.contract import Capability  # the contract's one line: why it has none
+
+            d = v.session.diagnosable(st.policy)
+            why = ("its forward pass captured no attention map on this frame" if Capability.ATTENTION in d.capabilities()
+                   else d.lacks(Capability.ATTENTION))
+            self.where.content = f"Policy **{st.policy}** lacks {Capability.ATTENTION.value}: {why}."
             self._blank(v, self.maps, self.bias, self.over)
             v.plots.clear(self.tables)
             self.stats.content = self.top.content = ""
