@@ -58,12 +58,13 @@ def remote_policy_id(spec: str) -> str:
     """What identifies a served policy (for a results file header): ``remote:sha256:...`` of the
     policy name and spec its server declares (connects once)."""
     import hashlib
-    import json
+
+    from stereopatch.core.jsonsafe import dumps
 
     from .client import RemotePolicy
 
     with RemotePolicy(spec) as rp:
-        text = json.dumps({"policy": rp.name, "spec": rp.spec}, sort_keys=True, default=str)
+        text = dumps({"policy": rp.name, "spec": rp.spec}, what="served policy spec", sort_keys=True)
     return "remote:sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
 
