@@ -202,7 +202,7 @@ class RemotePolicy:
         if ws is not None:
             try:
                 ws.close()
-            except Exception:
+            except Exception:  # noqa: BLE001 - a connection already broken: dropping it is all that is left
                 pass
 
     def call(self, msg: dict[str, Any], request_type: str, timeout_s: float | None = None) -> dict[str, Any]:
@@ -246,7 +246,7 @@ class RemotePolicy:
             if ws is not None:
                 try:
                     ws.send(self.P.pack(self.P.bye()))
-                except Exception:
+                except Exception:  # noqa: BLE001 - the goodbye is a courtesy: a server gone already needs none
                     pass
             self._drop()
 
@@ -259,7 +259,7 @@ class RemotePolicy:
     def __del__(self) -> None:
         try:
             self._drop()
-        except Exception:
+        except Exception:  # noqa: BLE001 - at interpreter exit the connection's modules may be gone already
             pass
 
     # -- what the server declared ------------------------------------------------------------------
