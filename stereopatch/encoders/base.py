@@ -14,11 +14,14 @@ returned as float32. ``memo`` (a ``FeatureMemo``, set by the workbench) makes ev
 image go through the network at most once.
 
 ``precision = "int8"`` (``EncoderConfig.precision``, an option, never a default; encoders that set
-``int8_ok``: the ViTs) runs a dynamically quantised copy of the network on the CPU: every
-``nn.Linear`` with int8 weights (per tensor) and int8 activations quantised per call
-(``torch.ao.quantization.quantize_dynamic``, fbgemm / oneDNN kernels; AVX2 here, VNNI where the CPU
-has it). The fp32 weights stay the module's weights (state dict, checkpoints, ``encoder_key``); the
-copy is built on first use and rebuilt when they change. ``precision_used()`` then says ``int8``,
+``int8_ok``: the ViTs) runs a dynamically quantised copy of the network on the CPU: the attention
+projections and the MLP input layers with int8 weights (per output channel) and int8 activations
+quantised per call (``torch.ao.quantization.quantize_dynamic``, fbgemm / oneDNN kernels; AVX2 here,
+VNNI where the CPU has it). The MLP output layers (``INT8_KEEP_FP32``) stay float32: their inputs
+carry the ViTs' activation outliers, which per-tensor activation scales cannot hold (on the pretrained
+DINOv2 ViT-S/14: 3.4-3.9% relative RMS of the features this way, 6.8% with them quantised too, 19% with
+every layer per tensor). The fp32 weights stay the module's weights (state dict, checkpoints,
+``encoder_key``); the copy is built on first use and rebuilt when they change. ``precision_used()`` then says ``int8``,
 which is part of the feature-cache and memo keys, so int8 features never mix with fp32 ones.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
@@ -39,6 +42,8 @@ from stereopatch.core.types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8")
+# linear layers kept float32 under int8: the MLP output projections (DINOv2 fc2, DeFM w3, DINOv3 down_proj)
+INT8_KEEP_FP32 = ("fc2", "w3", "down_proj")
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
@@ -152,11 +157,13 @@ class FrozenEncoder(nn.Module):
             if params and params[0].device.type != "cpu":
                 raise ValueError(f"encoder precision 'int8' runs on the CPU only (dynamic quantisation); this "
                                  f"encoder is on {params[0].device}: use precision 'auto' there")
-            from torch.ao.quantization import quantize_dynamic
+            from torch.ao.quantization import per_channel_dynamic_qconfig, quantize_dynamic
 
+            spec = {name: per_channel_dynamic_qconfig for name, m in self.model.named_modules()
+                    if isinstance(m, nn.Linear) and name.rsplit(".", 1)[-1] not in INT8_KEEP_FP32}
             with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
                 warnings.simplefilter("ignore")  # torch.ao's notice that torchao will host this API
-                q = quantize_dynamic(copy.deepcopy(self.model), {nn.Linear}, dtype=torch.qint8)
+                q = quantize_dynamic(copy.deepcopy(self.model), spec, dtype=torch.qint8)
             hit = self.__dict__["_int8_net"] = (stamp, q.eval())
         return hit[1]
 
