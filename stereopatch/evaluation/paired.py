@@ -44,6 +44,7 @@ import json
 import math
 import os
 import re
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +64,7 @@ DEFAULT_GRID = (10, 20)  # the scripted expert has no patch grid: cells refer to
 DEFAULT_DONOR_OFFSET = 500_000
 ARMS = ("control", "intervention")
 FORMAT = "stereopatch-closed-loop-probe"
+PROBES_FOLDER = ".closed-loop"  # where the workbench keeps its probes, under its recordings root
 
 
 class ProbeError(ValueError):
@@ -129,13 +131,9 @@ class Intervention:
                    donor_offset=int(d.get("donor_offset", DEFAULT_DONOR_OFFSET)))
 
     def text(self) -> str:
-        parts = [self.kind]
-        if self.cells is not None:
-            parts.append("cells " + ",".join(str(int(x)) for x in self.cells))
-        if self.kind == "occlude":
-            parts.append(self.modality)
-        if self.kind == "depth-edit":
-            parts.append(f"{float(self.h_mm):+g} mm")
+        parts = [self.kind] + ([] if self.cells is None else ["cells " + ",".join(str(int(x)) for x in self.cells)])
+        parts += [self.modality] if self.kind == "occlude" else [f"{float(self.h_mm):+g} mm"] \
+            if self.kind == "depth-edit" else []
         return " ".join(parts)
 
 
@@ -435,11 +433,25 @@ def _check_arm_file(path: Path, campaign: ArmCampaign) -> None:
 def executor_for(workers: int = 1, ray_address: str | None = None) -> contextlib.AbstractContextManager:
     """A context giving the executor of both arms: serial, ``workers`` processes, or Ray tasks."""
     if ray_address:
-        from stereopatch.evaluation.on_ray import ray_executor
-
-        return ray_executor(ray_address, ProbeRunner)
+        return _on_ray(ray_address)
     return contextlib.nullcontext(SerialExecutor(ProbeRunner) if int(workers) <= 1 else
                                   PoolExecutor(int(workers), ProbeRunner))
+
+
+@contextlib.contextmanager
+def _on_ray(address: str) -> Any:
+    """Ray tasks at ``address`` (``local``: an embedded cluster on 127.0.0.1); ProbeError when unreachable."""
+    from stereopatch.core.raynet import RayConnectError, init_ray, shutdown_ray
+    from stereopatch.evaluation.on_ray import RayExecutor
+
+    try:
+        info = init_ray(None if address == "local" else address)
+    except RayConnectError as e:
+        raise ProbeError(str(e)) from None
+    try:
+        yield RayExecutor(ProbeRunner)
+    finally:
+        shutdown_ray(info)
 
 
 def run_paired(paired: PairedCampaign, out: str | os.PathLike, *, resume: bool = False, workers: int = 1,
@@ -468,14 +480,12 @@ def run_paired(paired: PairedCampaign, out: str | os.PathLike, *, resume: bool =
 
 
 class ProbeJob:
-    """One paired campaign run on a background thread (the workbench's API starts these), into
+    """One paired campaign run on a background thread (:func:`start_probe`, :func:`resume_probe`), into
     ``folder/probe.json`` and its arms' results files. ``state``: ``running``, ``finished``,
     ``error`` (``error``: the message); :meth:`progress` reads the files, so it is right at any
     moment, and after a restart from the files alone (:func:`read_probe`)."""
 
     def __init__(self, paired: PairedCampaign, folder: str | os.PathLike, *, resume: bool = False) -> None:
-        import threading
-
         self.paired, self.folder = paired, Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.out = self.folder / "probe.json"
@@ -483,8 +493,7 @@ class ProbeJob:
                     "seed": int(paired.seed), "intervention": paired.intervention.to_dict()}
         (self.folder / "settings.json").write_text(json.dumps(settings, indent=1))
         self.state, self.error, self.summary = "running", None, None
-        self.started = time.time()
-        self._resume = resume
+        self.started, self._resume = time.time(), resume
         self.thread = threading.Thread(target=self._run, name="closed-loop-probe", daemon=True)
         self.thread.start()
 
@@ -509,11 +518,73 @@ def read_probe(folder: str | os.PathLike) -> dict[str, Any]:
     settings = json.loads((folder / "settings.json").read_text()) if (folder / "settings.json").is_file() else {}
     paths = arm_paths(folder / "probe.json")
     done = {a: (len(read_results(p).episodes) if p.is_file() and p.stat().st_size else 0) for a, p in paths.items()}
-    summary = None
-    if all(done.values()):
-        summary = paired_summary(paths["control"], paths["intervention"])
+    summary = paired_summary(paths["control"], paths["intervention"]) if all(done.values()) else None
     state = "finished" if (folder / "probe.json").is_file() else "unfinished"
     return {"id": folder.name, "settings": settings, "done": done, "summary": summary, "state": state}
+
+
+def list_probes(root: str | os.PathLike) -> list[Path]:
+    """The probe folders under ``root`` (each with a ``settings.json``), newest first."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and (p / "settings.json").is_file()]
+    return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
+
+
+class ProbeBusy(ProbeError):
+    """A closed-loop probe runs in this process already (one at a time: both arms use every core)."""
+
+
+_JOBS: dict[str, ProbeJob] = {}  # resolved folder -> this process's job (the API's and the viewer's)
+_JOBS_LOCK = threading.Lock()
+
+
+def start_probe(root: str | os.PathLike, paired: PairedCampaign) -> ProbeJob:
+    """Start ``paired`` on a background thread in a new folder under ``root``
+    (``YYYYmmdd-HHMMSS-<policy>-<intervention>``); ProbeBusy while another probe of this process runs."""
+    name = re.sub(r"[^a-z0-9_.-]+", "-", f"{Path(paired.policy).name}-{paired.intervention.kind}".lower()).strip("-.")
+    pid = f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"[:95]
+    with _JOBS_LOCK:
+        _refuse_if_running()
+        folder, n = Path(root) / pid, 2
+        while folder.exists():
+            folder, n = Path(root) / f"{pid}-{n}", n + 1
+        job = _JOBS[str(folder.resolve())] = ProbeJob(paired, folder)
+    return job
+
+
+def resume_probe(folder: str | os.PathLike, device: str = "cpu") -> ProbeJob:
+    """Continue an unfinished probe folder (its ``settings.json``): only the episodes its arms'
+    results files lack are run, as ``workbench closed-loop-probe --resume`` does."""
+    d = read_probe(folder := Path(folder))
+    if d["state"] == "finished":
+        raise ProbeError(f"closed-loop probe {folder.name} has finished already: nothing to resume")
+    st = d["settings"]
+    try:
+        iv = Intervention.from_dict(st["intervention"])
+        paired = build_paired(str(st["policy"]), str(st["task"]), iv.kind, int(st["episodes"]), int(st["seed"]),
+                              cells=iv.cells, modality=iv.modality, h_mm=iv.h_mm, donor_offset=iv.donor_offset,
+                              device=device)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ProbeError(f"closed-loop probe {folder.name}: settings.json cannot be resumed ({e!r})") from None
+    with _JOBS_LOCK:
+        _refuse_if_running()
+        job = _JOBS[str(folder.resolve())] = ProbeJob(paired, folder, resume=True)
+    return job
+
+
+def _refuse_if_running() -> None:
+    for k, j in _JOBS.items():
+        if j.state == "running":
+            raise ProbeBusy(f"closed-loop probe {Path(k).name} is running already; wait for it to finish")
+
+
+def probe_progress(folder: str | os.PathLike) -> dict[str, Any]:
+    """:func:`read_probe` of ``folder``, with the state and error of this process's job for it
+    (``running``, ``finished``, ``error``) where it has one."""
+    job = _JOBS.get(str(Path(folder).resolve()))
+    return job.progress() if job is not None else read_probe(folder)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -624,4 +695,5 @@ def format_summary(s: dict[str, Any]) -> str:
 __all__ = ["ARMS", "ArmCampaign", "INTERVENTIONS", "Intervention", "PairedCampaign", "ProbeEnv", "ProbeError",
            "ProbeRunner", "arm_paths", "box_mask", "format_summary", "mcnemar_exact_p", "newcombe_paired_interval",
            "paired_stats", "paired_summary", "parse_cells", "policy_grid", "read_probe", "run_paired", "target_cells",
-           "ProbeJob", "build_paired"]
+           "ProbeBusy", "ProbeJob", "build_paired", "list_probes", "PROBES_FOLDER", "probe_progress", "resume_probe",
+           "start_probe"]

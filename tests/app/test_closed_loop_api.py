@@ -70,3 +70,39 @@ def test_bad_input_is_4xx_with_the_reason(client, body, status, message):
     assert message in (j.get("detail") if isinstance(j.get("detail"), str) else j.get("message"))
     assert c.get("/api/closed-loop").json()["probes"] == []  # nothing started
     assert c.get("/api/closed-loop/no-such-probe").status_code == 404
+
+
+def test_an_unfinished_probe_resumes_running_only_what_it_lacks(client):
+    """A server stopped mid-probe leaves its settings and the episodes its arms finished; resume
+    runs only the rest (on the same seeds) and the summary covers every pair."""
+    import json
+
+    from stereopatch.evaluation.evaluate import SerialExecutor, run_campaign
+    from stereopatch.evaluation.paired import ProbeRunner, build_paired
+
+    c, session = client
+    folder = session.recordings_path() / ".closed-loop" / "stopped-probe"
+    folder.mkdir(parents=True)
+    paired = build_paired("expert", "stack_extract", "occlude", 2, 100000, cells="1,4,8,15")
+    (folder / "settings.json").write_text(json.dumps({"policy": "expert", "task": "stack_extract", "episodes": 2,
+                                                      "seed": 100000, "intervention": paired.intervention.to_dict()}))
+    paths = arm_paths(folder / "probe.json")
+    run_campaign(paired.arm("control"), paths["control"], executor=SerialExecutor(ProbeRunner), progress=False,
+                 fsync=False)
+    lines = paths["control"].read_text().splitlines()
+    paths["control"].write_text("\n".join(lines[:2]) + "\n")  # the header and episode 0: stopped there
+    d = c.get("/api/closed-loop/stopped-probe").json()
+    assert d["state"] == "unfinished" and d["done"] == {"control": 1, "intervention": 0} and d["summary"] is None
+    r = c.post("/api/closed-loop/stopped-probe/resume")
+    assert r.status_code == 202, r.text
+    d = _wait(c, "stopped-probe")
+    assert d["state"] == "finished" and d["done"] == {"control": 2, "intervention": 2}
+    runs = json.loads((folder / "probe.json").read_text())["runs"]
+    assert runs["control"]["episodes_resumed"] == 1 and runs["control"]["episodes_run"] == 1
+    assert runs["intervention"]["episodes_run"] == 2
+    rc, ri = read_results(paths["control"]), read_results(paths["intervention"])
+    assert [e.seed for e in rc.episodes] == [e.seed for e in ri.episodes] == [100000, 100001]
+    assert d["summary"]["splits"] == paired_summary(paths["control"], paths["intervention"])["splits"]
+    again = c.post("/api/closed-loop/stopped-probe/resume")
+    assert again.status_code == 400 and "has finished already" in again.json()["detail"]
+    assert c.post("/api/closed-loop/no-such-probe/resume").status_code == 404

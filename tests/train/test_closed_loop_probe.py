@@ -278,3 +278,43 @@ def test_depth_swap_runs_with_a_donor_scene(tmp_path):
     # the expert reads the simulator's state, not the observation: the swap changes pixels, not outcomes
     assert ri.episodes[0].extras["intervention"]["changed_fraction_mean"] > 0
     assert s["splits"]["all"]["table"]["control_only"] == s["splits"]["all"]["table"]["intervention_only"] == 0
+
+
+@pytest.mark.slow
+def test_a_probe_on_ray_equals_the_serial_one_per_split(tmp_path):
+    """Both arms as Ray tasks on an embedded cluster (as a study runs): the arms' files hold what the
+    serial run writes; pick_place has seen / held-out start states, so the summary has both splits,
+    each with the interval and p computed by hand from that split's pairs."""
+    pytest.importorskip("ray")
+    paired = PairedCampaign("expert", "pick_place", 2, Intervention("occlude", cells=(1, 4, 8, 15)), seed=515100)
+
+    def stable(path):
+        return [{k: v for k, v in vars(r).items() if k not in ("wall_s", "finished")}
+                for r in read_results(path).episodes]
+
+    serial = run_paired(paired, tmp_path / "serial.json", fsync=False)
+    dist = run_paired(paired, tmp_path / "ray.json", ray_address="local", fsync=False)
+    for arm in ("control", "intervention"):
+        assert stable(arm_paths(tmp_path / "ray.json")[arm]) == stable(arm_paths(tmp_path / "serial.json")[arm])
+    assert dist["splits"] == serial["splits"] and set(dist["splits"]) == {"all", "seen", "heldout"}
+    rc, ri = (read_results(arm_paths(tmp_path / "ray.json")[a]) for a in ("control", "intervention"))
+    assert [r.seed for r in rc.episodes] == [r.seed for r in ri.episodes] == [515100, 515101]
+    for name in ("all", "seen", "heldout"):
+        sel = [i for i, r in enumerate(rc.episodes) if name == "all" or r.split == name]
+        d, (lo, hi), p, (b, c) = _by_hand([rc.episodes[i].success for i in sel], [ri.episodes[i].success for i in sel])
+        st = dist["splits"][name]
+        assert st["pairs"] == len(sel) and (st["table"]["control_only"], st["table"]["intervention_only"]) == (b, c)
+        assert st["difference"] == pytest.approx(d) and st["mcnemar_p"] == pytest.approx(p)
+        assert st["difference_ci95"] == [pytest.approx(lo, abs=1e-12), pytest.approx(hi, abs=1e-12)]
+    assert dist["splits"]["seen"]["pairs"] == dist["splits"]["heldout"]["pairs"] == 1
+
+
+def test_an_unreachable_ray_address_is_one_line_exit_2(tmp_path, capsys):
+    from stereopatch.core.raynet import free_port
+    from workbench.cli import main
+
+    rc = main(["closed-loop-probe", "--policy", "expert", "--intervention", "occlude", "--cells", "0,0,1,1",
+               "--episodes", "1", "--out", str(tmp_path / "p.json"), "--quiet",
+               "--ray-address", f"127.0.0.1:{free_port()}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot connect to the Ray cluster" in err and len(err.strip().splitlines()) == 1, err

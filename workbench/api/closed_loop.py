@@ -7,6 +7,10 @@ Engine: ``stereopatch.evaluation.paired`` (docs/evaluation.md, "Closed-loop prob
                                     donor_offset}  -> 202 {id}: started (one at a time: 409 while one runs)
     GET  /api/closed-loop/{id}     settings, episodes done per arm, the summary of the pairs so far
                                    (per split: both arms' successes, difference, Newcombe interval, McNemar p)
+    POST /api/closed-loop/{id}/resume  -> 202: continue an unfinished probe (a server stopped mid-run),
+                                   running only the episodes its arms' files lack
+
+One probe runs at a time per server, whether the API or the viewer's Closed loop tab started it.
 
 Probes live in ``<recordings>/.closed-loop/<id>/`` (``probe.json`` and the arms' results files), so
 the viewer's Closed loop tab and a later server read them too. Policies are the session's loaded
@@ -15,9 +19,6 @@ policy names (or ``expert``).
 
 from __future__ import annotations
 
-import re
-import threading
-import time
 from pathlib import Path
 from typing import Any, Optional
 
@@ -32,10 +33,7 @@ from .models import Out, responses
 
 router = APIRouter(tags=["closed-loop"])
 
-FOLDER = ".closed-loop"
 PROBE_ID = r"^[a-z0-9][a-z0-9_.-]{0,99}$"
-_JOBS: dict[str, Any] = {}  # id -> ProbeJob (this process's)
-_LOCK = threading.Lock()
 
 
 class ProbeBody(Body):
@@ -70,16 +68,17 @@ class ProbesOut(Out):
 
 
 def probes_root(session: Any) -> Path:
-    return Path(session.recordings_path()) / FOLDER
+    from stereopatch.evaluation.paired import PROBES_FOLDER
+
+    return Path(session.recordings_path()) / PROBES_FOLDER
 
 
 def _progress(folder: Path) -> dict[str, Any]:
-    from stereopatch.evaluation.paired import read_probe
+    from stereopatch.evaluation.paired import probe_progress
     from stereopatch.evaluation.results import ResultsFileError
 
-    job = _JOBS.get(folder.name)
     try:
-        out = job.progress() if job is not None and job.folder == folder else read_probe(folder)
+        out = probe_progress(folder)
     except (ResultsFileError, ValueError, OSError) as e:
         return {"id": folder.name, "state": "error", "error": str(e), "settings": {}, "done": {}, "summary": None}
     return out
@@ -88,9 +87,9 @@ def _progress(folder: Path) -> dict[str, Any]:
 @router.get("/api/closed-loop", response_model=ProbesOut)
 def list_probes(session: SessionDep) -> JSONResponse:
     """Every probe under the recordings root, newest first (the settings, episodes done per arm, state)."""
-    root = probes_root(session)
-    folders = sorted((p for p in root.iterdir() if p.is_dir()), key=lambda p: p.stat().st_mtime, reverse=True) \
-        if root.is_dir() else []
+    from stereopatch.evaluation.paired import list_probes as folders_of
+
+    folders = folders_of(probes_root(session))
     out = []
     for f in folders:
         d = _progress(f)
@@ -114,27 +113,18 @@ def _policy_path(session: Any, name: str) -> str:
                                                                "missing (occlude) or outside the policy's grid"}))
 def start_probe(body: ProbeBody, session: SessionDep) -> JSONResponse:
     """Start a closed-loop probe in the background (one at a time); poll GET /api/closed-loop/{id}."""
-    from stereopatch.evaluation.paired import ProbeError, ProbeJob, build_paired
+    from stereopatch.evaluation.paired import ProbeBusy, ProbeError, build_paired, start_probe as start
 
-    with _LOCK:
-        if any(j.state == "running" for j in _JOBS.values()):
-            raise Conflict("a closed-loop probe is running already; wait for it to finish")
-        policy = _policy_path(session, body.policy)
-        try:
-            paired = build_paired(policy, body.task, body.intervention, body.episodes, body.seed, cells=body.cells,
-                                  modality=body.modality, h_mm=body.h_mm, donor_offset=body.donor_offset)
-        except ProbeError as e:
-            raise SessionError(str(e)) from None
-        name = re.sub(r"[^a-z0-9_.-]+", "-", f"{Path(policy).name}-{body.intervention}".lower()).strip("-.")
-        pid = f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"[:100]
-        folder = probes_root(session) / pid
-        n = 2
-        while folder.exists():
-            folder = probes_root(session) / f"{pid}-{n}"
-            n += 1
-        job = ProbeJob(paired, folder)
-        _JOBS[folder.name] = job
-    return ok({"id": folder.name, "state": job.state}, 202)
+    policy = _policy_path(session, body.policy)
+    try:
+        paired = build_paired(policy, body.task, body.intervention, body.episodes, body.seed, cells=body.cells,
+                              modality=body.modality, h_mm=body.h_mm, donor_offset=body.donor_offset)
+        job = start(probes_root(session), paired)
+    except ProbeBusy as e:
+        raise Conflict(str(e)) from None
+    except ProbeError as e:
+        raise SessionError(str(e)) from None
+    return ok({"id": job.folder.name, "state": job.state}, 202)
 
 
 @router.get("/api/closed-loop/{probe_id}", response_model=ProbeOut, responses=responses(404, 422))
@@ -145,3 +135,26 @@ def probe(session: SessionDep,
     if not folder.is_dir():
         raise NotFound(f"no closed-loop probe {probe_id!r}")
     return ok(_progress(folder))
+
+
+@router.post("/api/closed-loop/{probe_id}/resume", status_code=202, response_model=ProbeStartedOut,
+             responses=responses(400, 404, 409, 422, rules={400: "the probe has finished, or its settings "
+                                                               "cannot be run again (a policy folder gone)"}))
+def resume_probe(session: SessionDep,
+                 probe_id: str = PathParam(pattern=PROBE_ID, description="a probe id (GET /api/closed-loop)")
+                 ) -> JSONResponse:
+    """Continue an unfinished probe: only the episodes its arms' results files lack are run."""
+    from stereopatch.evaluation.paired import ProbeBusy, ProbeError, resume_probe as resume
+
+    folder = probes_root(session) / probe_id
+    if not (folder / "settings.json").is_file():
+        raise NotFound(f"no closed-loop probe {probe_id!r}")
+    if _progress(folder)["state"] == "running":
+        raise Conflict(f"closed-loop probe {probe_id} is running")
+    try:
+        job = resume(folder)
+    except ProbeBusy as e:
+        raise Conflict(str(e)) from None
+    except ProbeError as e:
+        raise SessionError(str(e)) from None
+    return ok({"id": folder.name, "state": job.state}, 202)
