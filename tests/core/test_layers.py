@@ -388,3 +388,57 @@ def test_an_old_library_path_is_the_moved_module_with_a_warning():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert importlib.util.find_spec("stereopatch.nothing_here") is None
+
+
+def _doc_rows(text: str, header: str) -> dict[str, set[str]]:
+    """The rows of the Markdown table of docs/architecture.md under ``header``: first cell -> the
+    backticked names of the row."""
+    import re
+
+    rows: dict[str, set[str]] = {}
+    start = text.index(header)
+    for line in text[start:].splitlines()[2:]:
+        if not line.startswith("|"):
+            break
+        cells = line.strip("|").split("|")
+        rows[cells[0].strip()] = set(re.findall(r"`([^`]+)`", "|".join(cells[1:])))
+    return rows
+
+
+def _named(component: str, names: set[str]) -> bool:
+    """``component`` is among ``names`` in full, by its tail (``model.controls`` for
+    ``stereopatch.model.controls``), or as the package of a named module."""
+    return any(component == n or component.endswith("." + n) or n.startswith(component + ".")
+               or n.startswith(component.split(".", 1)[-1] + ".") for n in names)
+
+
+def test_the_docs_layer_table_names_every_component_in_its_layer():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    rows = _doc_rows(text, "| layer (lowest first) | components | may import |")
+    assert list(rows) == [name for name, _, _ in LAYERS]
+    missing = [f"{layer}: {c}" for layer, comps, _ in LAYERS for c in comps
+               if c not in OURS and not _named(c, rows[layer])]
+    assert not missing, "docs/architecture.md's layer table lacks:\n" + "\n".join(missing)
+
+
+def test_the_docs_name_every_old_library_path_and_its_new_one():
+    """Each old path of stereopatch.MOVED is in the docs' old -> new table, on a row whose new cell
+    names the folder it moved to."""
+    import re
+
+    import stereopatch
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    rows = []
+    for line in text[text.index("| old path | new path |"):].splitlines()[2:]:
+        if not line.startswith("|"):
+            break
+        old_cell, new_cell = line.strip("|").split("|")[:2]
+        rows.append((set(re.findall(r"`([^`]+)`", old_cell)), new_cell))
+    missing = []
+    for old, new in stereopatch.MOVED.items():
+        tail = old.removeprefix("stereopatch.")
+        folder = new.rpartition(".")[0]
+        if not any((old in names or tail in names) and folder in new_cell for names, new_cell in rows):
+            missing.append(f"{old} -> {new}")
+    assert not missing, "docs/architecture.md's old path table lacks:\n" + "\n".join(missing)
