@@ -222,8 +222,9 @@ def import_circles(type_only: bool = True) -> list[list[str]]:
     """The import circles: each a set of two or more modules every one of which imports every other,
     directly or through the rest (a strongly connected component of :func:`import_edges`), sorted."""
     graph: dict[str, set[str]] = {m: set() for m in _all_modules()}
-    for a, b in import_edges(type_only):
-        graph[a].add(b)
+    for a, b in import_edges(type_only):  # setdefault: a module written while this runs is still a node
+        graph.setdefault(a, set()).add(b)
+        graph.setdefault(b, set())
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
