@@ -35,7 +35,10 @@ COMMANDS: Table = {
     "bridge": Command("workbench.rollout.cli:bridge",
                       "serve a robot driver (sim:TASK or module:Factory) over the WebSocket robot bridge"),
     "policy": {"check": Command("workbench.rollout.check:policy_check",
-                                "compare a policy's input/output features with episodes or an env; exit 2 on a mismatch")},
+                                "compare a policy's input/output features with episodes or an env; exit 2 on a mismatch"),
+               "serve-lerobot": Command("workbench.commands.serve_lerobot:serve_lerobot",
+                                        "serve a LeRobot ACT / Diffusion Policy pretrained_model/ from .venv-lerobot",
+                                        raw=True)},
 }
 
 
