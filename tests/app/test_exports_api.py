@@ -95,6 +95,11 @@ def test_attention_map_and_head_table(client):
     want = imaging.upscale(imaging.colormap(mean, 0.0, float(mean.max()), "viridis"), k)
     assert np.array_equal(img[:want.shape[0], :want.shape[1]], want)
     assert colorbar_strips(img[:, want.shape[1]:], cmaps=("viridis",))
+    # on the viewer's colour scale: vmin..vmax as asked
+    r = client.get("/api/export/attention.png", params={"policy": "tiny_sp", "episode": EP, "frame": 1, "row": 1,
+                                                         "col": 2, "block": 1, "head": 0, "vmin": 0, "vmax": 1})
+    want = imaging.upscale(imaging.colormap(m[1, 0], 0.0, 1.0, "viridis"), k)
+    assert np.array_equal(_png(r.content)[:want.shape[0], :want.shape[1]], want)
     r = client.get("/api/export/attention_heads.csv", params={"policy": "tiny_sp", "episode": EP, "frame": 1,
                                                                "row": 1, "col": 2})
     rows = list(csv.DictReader(io.StringIO(r.text)))
@@ -111,6 +116,8 @@ def test_attention_map_and_head_table(client):
      "outside the 4x8 grid"),
     ("/api/export/attention.png", {"policy": "tiny_sp", "episode": EP, "frame": 0, "row": 0, "col": 0, "block": 7},
      400, "block 7 does not exist"),
+    ("/api/export/attention.png", {"policy": "tiny_sp", "episode": EP, "frame": 0, "row": 0, "col": 0, "vmin": 0.5,
+                                   "vmax": 0.5}, 400, "not a finite range with vmax > vmin"),
     ("/api/export/attention.png", {"policy": "tiny_mlp", "episode": EP, "frame": 0, "row": 0, "col": 0}, 4, ""),
 ])
 def test_bad_export_requests_are_4xx(client, url, params, status, text):

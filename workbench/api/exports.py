@@ -4,7 +4,8 @@ and the tables as CSV (``workbench/imaging.py``: ``map_png``, ``map_svg``, ``map
     GET /api/export/depth.{png|svg|csv}       ?episode=&frame=           depth (m, turbo, the frame's 1..99 % range)
     GET /api/export/attention.{png|svg|csv}   ?policy=&episode=&frame=&row=&col=&block=&head=
                                               one block's head (or, without head, the heads' mean) over
-                                              the depth cells for the RGB patch (row, col); viridis, 0..max
+                                              the depth cells for the RGB patch (row, col); viridis on
+                                              vmin..vmax (default 0..max)
     GET /api/export/saliency.{png|svg|csv}    ?policy=&episode=&frame=   the StereoPatch tokens' saliency over
                                               the map's max (inferno, 0..1)
     GET /api/export/attention_heads.csv       ?policy=&episode=&frame=&row=&col=   the head statistics table
@@ -72,12 +73,16 @@ def _attention(session, policy: str, episode: str, frame: int, row: int, col: in
 
 @router.get("/api/export/attention.{fmt}", response_class=Response,
             responses={**FILE, **responses(404, 422, rules={400: f"{FRAME_RULE}; a patch, block or head the policy "
-                                                                 "does not have; a policy without cross-attention"})})
+                                                                 "does not have; a policy without cross-attention; "
+                                                                 "vmax not above vmin"})})
 def attention(session: SessionDep, fmt: str = FMT, policy: str = Query(min_length=1, max_length=200),
               episode: str = Query(min_length=1, max_length=1000), frame: int = Query(ge=0),
               row: int = Query(ge=0), col: int = Query(ge=0), block: int = Query(0, ge=0),
-              head: Optional[int] = Query(None, ge=0)) -> Response:
-    """One block's attention map for RGB patch (row, col): a head, or the mean of its heads."""
+              head: Optional[int] = Query(None, ge=0),
+              vmin: Optional[float] = Query(None, description="the colour scale's low end (default 0)"),
+              vmax: Optional[float] = Query(None, description="its high end (default: the map's max)")) -> Response:
+    """One block's attention map for RGB patch (row, col): a head, or the mean of its heads; on the
+    scale ``vmin``..``vmax`` (the viewer's colour scale) or 0..max."""
     b, pa = _attention(session, policy, episode, frame, row, col)
     maps = np.asarray(pa.maps, np.float64)
     if block >= maps.shape[0]:
@@ -86,8 +91,12 @@ def attention(session: SessionDep, fmt: str = FMT, policy: str = Query(min_lengt
         raise SessionError(f"head {head} does not exist: {policy!r} has {maps.shape[1]} heads per block")
     m = maps[block, head] if head is not None else maps[block].mean(0)
     what = f"head {head}" if head is not None else "head mean"
+    lo = 0.0 if vmin is None else vmin
+    hi = (float(m.max()) if m.size else 1.0) if vmax is None else vmax
+    if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+        raise SessionError(f"the colour scale vmin={lo:g}, vmax={hi:g} is not a finite range with vmax > vmin")
     return _answer(f"attention_{frame}_p{row}-{col}_b{block}_{'h' + str(head) if head is not None else 'mean'}", fmt, m,
-                   0.0, float(m.max()) if m.size else 1.0, "viridis", f"attention weight, block {block} {what}",
+                   lo, hi, "viridis", f"attention weight, block {block} {what}",
                    "weight", _scale(m.shape))
 
 

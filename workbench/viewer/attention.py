@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import imaging
-from . import relay
+from . import relay, saving
 from .panel import BLANK, Panel, md_table
 
 if TYPE_CHECKING:
@@ -132,6 +132,7 @@ class AttentionPanel(Panel):
         self.scale = gui.add_dropdown("Colour scale", list(SCALES), initial_value=v.state.scale)
         pics = v.pictures  # drawn when the tab is shown (panel.Pictures)
         self.maps = pics.add(gui, label="Attention maps", format="png")
+        self.save = gui.add_markdown("")  # the highlighted map and the head table as files (saving.py)
         self.sel = gui.add_dropdown("Highlight", ["block 0, " + MEAN], initial_value="block 0, " + MEAN)
         self.over = pics.add(gui, label=OVER_LABEL, format="png")  # exact colours of the bar
         v.pickable(OVER_LABEL, self._over_pixel)
@@ -202,7 +203,7 @@ class AttentionPanel(Panel):
             self.where.content = f"Policy **{st.policy}** lacks {Capability.ATTENTION.value}: {why}."
             self._blank(v, self.maps, self.bias, self.over)
             v.plots.clear(self.tables)
-            self.stats.content = self.top.content = ""
+            self.stats.content = self.top.content = self.save.content = ""
             self.cloud.disabled = True
             self.cloud_note.content = NO_CLOUD_NOTE
             self.cloud_key.visible = False
@@ -224,7 +225,7 @@ class AttentionPanel(Panel):
         if patch is None or not (0 <= patch[0] < b.grid[0] and 0 <= patch[1] < b.grid[1]):
             self.where.content = "No patch selected: click the RGB image (Images tab or the 3-D image plane)."
             self._blank(v, self.maps)
-            self.stats.content = self.top.content = ""
+            self.stats.content = self.top.content = self.save.content = ""
             return
         r, c = patch
         pa = b.patch(r, c)
@@ -242,6 +243,7 @@ class AttentionPanel(Panel):
         if st.attn_cloud:
             v.pictures.show(self.cloud_key, lambda: self.cloud_legend(hl))
         self.top.content = self.top_cells(v, st, hl)
+        self.save.content = self.save_links(v, st, hl)
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
             v.pictures.show(self.bias, lambda: imaging.mosaic(
                 pa.bias, [f"block {l}" for l in range(b.blocks)],
@@ -254,6 +256,16 @@ class AttentionPanel(Panel):
             "\n\nentropy normalised (1 = uniform); dist = mean attention distance in cells"
         px = f" at pixel ({st.pixel[0]:.0f}, {st.pixel[1]:.0f})" if st.pixel else ""
         self.where.content = f"RGB patch **({r}, {c})**{px} on the {b.grid[0]}x{b.grid[1]} grid, frame {st.frame}."
+
+    @staticmethod
+    def save_links(v: "PanelContext", st: "ViewState", hl: Highlight) -> str:
+        """Links that save the highlighted map (PNG / SVG with its bar, CSV) and the head table (CSV)."""
+        q = dict(policy=st.policy, episode=st.episode, frame=st.frame, row=hl.patch[0], col=hl.patch[1])
+        what = f"block {hl.block}, " + (MEAN if hl.head is None else f"head {hl.head}")
+        maps = saving.markdown(v, f"the highlight ({what})", "attention", block=hl.block, head=hl.head,
+                               vmin=f"{hl.lo:.6g}", vmax=f"{hl.hi:.6g}", **q)  # on the scale shown
+        table = saving.urls(v, "attention_heads", ("csv",), **q)
+        return maps + (f" · [head table CSV]({table['csv']})" if table else "")
 
     def cell_depths(self, v: "PanelContext", st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
         """Median valid depth (metres, camera z) of every depth cell of the frame (NaN: none valid)."""
@@ -325,4 +337,4 @@ class AttentionPanel(Panel):
         self._tables_key = self._bias_key = None
         self._blank(v, self.maps, self.bias, self.over, self.cloud_key)
         v.plots.clear(self.tables)
-        self.stats.content = self.top.content = ""
+        self.stats.content = self.top.content = self.save.content = ""

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import imaging
-from . import relay
+from . import relay, saving
 from .panel import BLANK, Panel
 
 RGB_LABEL = "Reference RGB + patch grid (click to pick a patch)"
@@ -32,6 +32,7 @@ class ImagesPanel(Panel):
         self._hw: tuple[int, int] | None = None
         v.pickable(RGB_LABEL, lambda p: relay.image_pixel(p.x, p.y, (0, 0), SCALE, self._hw) if self._hw else None)
         v.pickable(DEPTH_LABEL, lambda p: relay.image_pixel(p.x, p.y, (0, 0), SCALE, self._hw) if self._hw else None)
+        self.save = gui.add_markdown("")  # the depth map as PNG / SVG with its bar, or CSV (saving.py)
         self.pop = gui.add_button("Pop out the images at full size")
         self.pop.on_click(lambda _: v.popout("Images", [(RGB_LABEL, self.rgb.image), (DEPTH_LABEL, self.depth.image)]))
         self.wrist = gui.add_image(BLANK, label="Wrist view", format="jpeg")
@@ -57,6 +58,7 @@ class ImagesPanel(Panel):
             self.depth.image = imaging.with_colorbar(pic, lo, hi, "turbo", "depth (m)")
         if part != "frame":
             return
+        self.save.content = saving.markdown(v, "the depth map", "depth", episode=st.episode, frame=st.frame)
         self.wrist.image = imaging.upscale(obs.wrist, max(1, 128 // max(obs.wrist.shape[0], 1)))
         self.right.visible = obs.rgb_right is not None
         if obs.rgb_right is not None:
@@ -80,4 +82,4 @@ class ImagesPanel(Panel):
     def empty(self, v: "PanelContext") -> None:
         for h in (self.rgb, self.depth, self.wrist, self.right):
             h.image = BLANK
-        self.info.content = ""
+        self.info.content = self.save.content = ""

@@ -20,7 +20,9 @@ import numpy as np
 
 PRED, DEMO, COMP = "rgb(255,120,0)", "rgb(0,150,60)", "rgb(150,60,220)"
 SERIES = ["rgb(40,40,40)", "rgb(214,39,40)", "rgb(31,119,180)", "rgb(44,160,44)", "rgb(148,103,189)"]
-CONFIG = {"displayModeBar": False, "scrollZoom": False}
+# the toolbar holds one button: save the plot as a picture (PNG; the SVG beside it is the relay's, relay.py)
+CONFIG = {"displayModeBar": True, "modeBarButtons": [["toImage"]], "displaylogo": False, "scrollZoom": False,
+          "toImageButtonOptions": {"format": "png", "scale": 2}}
 
 
 class Figure(dict):

@@ -8,7 +8,9 @@ the click arrives through viser's own websocket as an ordinary GUI update (same 
 checks). ``x``/``y`` are in the image's own pixels (its natural size ``width`` x ``height``), or the
 clicked data coordinates of a plot (``what = "plot:<meta>"``, width and height 0). The server maps
 them to reference-image pixels with the layout it drew (:class:`Pick`). When the browser shows
-another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then).
+another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then). Each
+plot gets an *SVG* button beside its toolbar's PNG one (``Plotly.downloadImage``, named after the
+figure's ``layout.meta``).
 """
 
 from __future__ import annotations
@@ -32,7 +34,11 @@ _JS = r"""
     `div:has(> div.mantine-Flex-root label[for="${RELAY}"]) { display: none !important; }
      .wb-pickable { cursor: crosshair; outline: 1px dashed rgba(200,0,200,0.35); }
      .mantine-Table-table { table-layout: auto; max-width: 100%; }
-     .mantine-Table-table td, .mantine-Table-table th { overflow-wrap: anywhere; }`;
+     .mantine-Table-table td, .mantine-Table-table th { overflow-wrap: anywhere; }
+     .js-plotly-plot { position: relative; }
+     .wb-save-svg { position: absolute; top: 2px; right: 34px; z-index: 1002; font: 11px sans-serif;
+                    padding: 1px 5px; border: 1px solid rgb(190,190,190); border-radius: 3px;
+                    background: white; color: rgb(60,60,60); cursor: pointer; opacity: 0.85; }`;
   if (w.__wbInstalled) return;
   w.__wbInstalled = true;
   const send = (text) => {
@@ -80,6 +86,16 @@ _JS = r"""
       if (w.__wbLabels.has(labelOf(img))) img.classList.add('wb-pickable');
     }
     for (const gd of document.querySelectorAll('.js-plotly-plot')) {
+      if (w.Plotly && w.Plotly.downloadImage && !gd.querySelector(':scope > .wb-save-svg')) {
+        const b = document.createElement('button');  // beside the toolbar's PNG button: the plot as SVG
+        b.className = 'wb-save-svg'; b.textContent = 'SVG'; b.title = 'Download plot as SVG';
+        b.addEventListener('click', (e) => {
+          e.stopPropagation();
+          const name = String((gd.layout && gd.layout.meta) || 'plot').replace(/[^A-Za-z0-9_.-]+/g, '_');
+          w.Plotly.downloadImage(gd, {format: 'svg', filename: name});
+        });
+        gd.appendChild(b);
+      }
       if (gd.__wbClick || !gd.on) continue;
       gd.__wbClick = true;
       gd.on('plotly_click', (ev) => {

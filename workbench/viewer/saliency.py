@@ -12,7 +12,7 @@ import numpy as np
 from workbench.diagnostics.saliency import normalize_map, upsample
 
 from .. import imaging
-from . import relay
+from . import relay, saving
 from .panel import BLANK, Panel, start_saliency_timeline
 
 OVERLAY_LABEL = "StereoPatch-token saliency over RGB (click to pick a patch)"
@@ -32,6 +32,7 @@ class SaliencyPanel(Panel):
         self.summary = gui.add_markdown("")
         # drawn when the tab is shown (panel.Pictures): the saliency's backward pass runs then too
         self.overlay = v.pictures.add(gui, label=OVERLAY_LABEL, format="png")
+        self.save = gui.add_markdown("")  # the map as PNG / SVG with its bar, or CSV (saving.py)
         self.wrist = v.pictures.add(gui, label="Wrist-token saliency over the wrist view", format="png")
         self.alpha = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.6)
         self.pop = gui.add_button("Pop out the saliency maps at full size")
@@ -83,6 +84,8 @@ class SaliencyPanel(Panel):
 
         v.pictures.show(self.overlay, overlay)
         v.pictures.show(self.wrist, lambda: drawn()[1])
+        self.save.content = saving.markdown(v, "the saliency map", "saliency", policy=st.policy, episode=st.episode,
+                                            frame=st.frame)
 
     @staticmethod
     def draw(s, obs, alpha: float) -> tuple[np.ndarray, np.ndarray, str]:
@@ -124,4 +127,4 @@ class SaliencyPanel(Panel):
         v.pictures.show(self.wrist, BLANK)
         v.plots.clear(self.timeline)
         self._shown = None
-        self.summary.content = ""
+        self.summary.content = self.save.content = ""
