@@ -30,7 +30,7 @@ import viser
 from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
-from . import defaults, gallery, links, plots, relay, rollout_panel, studies, timeline
+from . import closed_loop, defaults, gallery, links, plots, relay, rollout_panel, studies, timeline
 from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
@@ -99,6 +99,8 @@ class ClientViewer:
             self.studies = studies.StudiesPanel(self)
         with self._tab(tabs, "Gallery"):  # failure triage across campaigns, cells, recordings (viewer/gallery.py)
             self.gallery = gallery.GalleryPanel(self)
+        with self._tab(tabs, "Closed loop"):  # paired control / intervention campaigns (viewer/closed_loop.py)
+            self.closed_loop = closed_loop.ClosedLoopPanel(self)
         self.plots.building = self.pictures.building = None
         self.plots.open_tab("Images")  # the tab the browser shows first
         self.scene3d = scene3d.ScenePanel(self)
