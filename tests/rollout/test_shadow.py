@@ -147,3 +147,60 @@ def test_a_sim_stream_left_alone_does_not_move():
         s.close()
     with pytest.raises(ShadowError, match="--token"):
         open_stream("sim:stack_extract", token="abcdefgh123")
+
+
+def test_overruns_and_stale_observations_follow_their_definitions(bridge, controller):
+    srv, drv = bridge
+    stream = BridgeStream(srv.url)
+    try:  # a 10 us deadline: every inference overruns; a 1 us age limit: every observation is stale
+        report = ShadowRun(stream, controller, ShadowConfig(ticks=2, rate_hz=0, deadline_s=1e-5,
+                                                            max_obs_age_s=1e-6)).run()
+        calm = ShadowRun(stream, controller, ShadowConfig(ticks=2, rate_hz=0, deadline_s=60.0,
+                                                          max_obs_age_s=60.0)).run()
+    finally:
+        stream.close()
+    for rep in (report, calm):
+        for t in rep["ticks"]:
+            assert t["overrun"] == (t["act_ms"] > rep["deadline_ms"])
+            assert t["stale"] == (t["obs_age_ms"] > rep["max_obs_age_ms"])
+    s = report["summary"]
+    assert s["overruns"] == 2 and report["deadline_ms"] == pytest.approx(0.01)
+    assert s["verdict"] == "review" and any("2 inference overruns (> 0 ms)" in r for r in s["reasons"])
+    assert s["stale"] == sum(t["obs_age_ms"] > 1e-3 for t in report["ticks"])
+    assert calm["summary"]["overruns"] == 0 and calm["summary"]["stale"] == 0
+    assert not any("overrun" in r or "stale" in r for r in calm["summary"]["reasons"])
+    assert srv.status()["steps"] == 0 and drv.env.info.step == 0  # still nothing executed
+
+
+def test_the_limits_view_draws_each_dimension_against_its_limits(bridge, controller):
+    srv, _ = bridge
+    stream = BridgeStream(srv.url)
+    try:
+        report = ShadowRun(stream, controller, ShadowConfig(ticks=1, rate_hz=0, jump_m=10.0)).run()
+    finally:
+        stream.close()
+    from workbench.rollout.shadow import draw_limits
+
+    size, names = 360, report["action_names"]
+    strip = size // len(names)
+    g = names.index("gripper")
+    hi = report["action_limits"]["high"][g]
+
+    def colours(pic):
+        part = pic[g * strip:(g + 1) * strip].astype(int)
+        blue = np.argwhere((part[..., 2] > 200) & (part[..., 0] < 100) & (part[..., 1] < 120))
+        red = np.argwhere((part[..., 0] > 180) & (part[..., 1] < 80) & (part[..., 2] < 80))
+        return blue, red
+
+    t = report["ticks"][0]
+    blue, red = colours(draw_limits(report, size))
+    assert len(blue) and (len(red) > 0) == bool(t["clips"] or t["outside_limits"] or t["jump"])  # red: flagged
+    # a chunk whose gripper command is 0.5 above its limit, flagged as the check would: red above the band
+    bad = dict(report["ticks"][0])
+    chunk = np.asarray(bad["chunk"], np.float64)
+    chunk[:, g] = hi + 0.5
+    bad.update(chunk=chunk.tolist(), outside_limits=list(range(len(chunk))), clips={"clip": [0]})
+    blue, red = colours(draw_limits({**report, "ticks": [bad]}, size))
+    assert len(red) > 50 and red[:, 0].max() < blue[:, 0].min()  # every red pixel above the upper limit line
+    pic = draw_report({**report, "ticks": [bad]}, None, size)
+    assert pic.shape == (size, 3 * size, 3)  # top view, side view, limits (no frame without a camera)

@@ -396,9 +396,11 @@ def _box_edges(lo: np.ndarray, hi: np.ndarray) -> list[tuple[np.ndarray, np.ndar
 
 
 def draw_report(report: dict[str, Any], obs: Any = None, size: int = 360) -> np.ndarray:
-    """An RGB picture (uint8) of every chunk against the workspace box: the newest frame with the
-    box and the chunks projected through its camera (when calibrated), a top view (x-y) and a side
-    view (x-z). Chunks with a flag are red, the others green; the box is yellow."""
+    """An RGB picture (uint8) of every chunk against the workspace box and the robot's action
+    limits: the newest frame with the box and the chunks projected through its camera (when
+    calibrated), a top view (x-y), a side view (x-z) and :func:`draw_limits` (every dimension
+    against its limits). Chunks with a flag are red, the others green; the workspace box is
+    yellow, the position limits blue."""
     import cv2
 
     names = report["action_names"]
@@ -406,6 +408,8 @@ def draw_report(report: dict[str, Any], obs: Any = None, size: int = 360) -> np.
         raise ShadowError(f"the actions ({', '.join(names)}) have no x, y, z to draw")
     pos = [names.index(n) for n in ("x", "y", "z")]
     lo, hi = np.asarray(report["workspace"]["low"]), np.asarray(report["workspace"]["high"])
+    lim = report["action_limits"]
+    a_lo, a_hi = np.asarray(lim["low"], np.float64)[pos], np.asarray(lim["high"], np.float64)[pos]
     chunks = [(np.asarray(t["chunk"])[:, pos], bool(t["clips"] or t["outside_limits"] or t["jump"]))
               for t in report["ticks"]]
     panels = []
@@ -418,10 +422,11 @@ def draw_report(report: dict[str, Any], obs: Any = None, size: int = 360) -> np.
             uv, z = project(np.atleast_2d(p), obs.camera)
             return None if not np.all(z > 0) else [(int(round(u)), int(round(v))) for u, v in uv]
 
-        for a, b in _box_edges(lo, hi):
+        for (a, b), colour, width in [(e, (230, 200, 0), 3) for e in _box_edges(lo, hi)] + \
+                [(e, (60, 90, 230), 1) for e in _box_edges(a_lo, a_hi)]:
             q = px(np.stack([a, b]))
             if q:
-                cv2.line(img, q[0], q[1], (230, 200, 0), 1, cv2.LINE_AA)
+                cv2.line(img, q[0], q[1], colour, width, cv2.LINE_AA)
         for c, bad in chunks:
             q = px(c)
             if q:
@@ -432,7 +437,7 @@ def draw_report(report: dict[str, Any], obs: Any = None, size: int = 360) -> np.
 
     def view(i: int, j: int, label: str) -> np.ndarray:
         pic = np.full((size, size, 3), 255, np.uint8)
-        pts = np.concatenate([np.stack([lo, hi])] + [c for c, _ in chunks])
+        pts = np.concatenate([np.stack([lo, hi, a_lo, a_hi])] + [c for c, _ in chunks])
         mn, mx = pts.min(0), pts.max(0)
         span = max(mx[i] - mn[i], mx[j] - mn[j], 1e-6) * 1.15
         cx, cy = (mn[i] + mx[i]) / 2, (mn[j] + mx[j]) / 2
@@ -442,15 +447,60 @@ def draw_report(report: dict[str, Any], obs: Any = None, size: int = 360) -> np.
                             -1).round().astype(np.int32)
 
         r = to(np.array([[lo[0], lo[1], lo[2]], [hi[0], hi[1], hi[2]]]))
-        cv2.rectangle(pic, tuple(int(v) for v in r[0]), tuple(int(v) for v in r[1]), (200, 160, 0), 1)
+        cv2.rectangle(pic, tuple(int(v) for v in r[0]), tuple(int(v) for v in r[1]), (230, 190, 0), 3)
+        r = to(np.stack([a_lo, a_hi]))
+        cv2.rectangle(pic, tuple(int(v) for v in r[0]), tuple(int(v) for v in r[1]), (60, 90, 230), 1)
         for c, bad in chunks:
             cv2.polylines(pic, [to(c)], False, (220, 30, 30) if bad else (30, 170, 50), 1, cv2.LINE_AA)
             cv2.circle(pic, tuple(int(v) for v in to(c[:1])[0]), 2, (0, 0, 0), -1)
         cv2.putText(pic, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(pic, "yellow: workspace box, blue: action limits", (8, size - 10), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (60, 60, 60), 1, cv2.LINE_AA)
         return pic
 
-    panels += [view(0, 1, "top view: x right, y up"), view(0, 2, "side view: x right, z up")]
+    panels += [view(0, 1, "top view: x right, y up"), view(0, 2, "side view: x right, z up"),
+               draw_limits(report, size)]
     return np.concatenate(panels, axis=1)
+
+
+def draw_limits(report: dict[str, Any], size: int = 360) -> np.ndarray:
+    """One strip per action dimension: every chunk's values over its steps (left to right) against
+    the robot's action limits (the band between the two blue lines, its values printed); a chunk
+    with a flag is red, the others green."""
+    import cv2
+
+    names, lim = report["action_names"], report["action_limits"]
+    lo, hi = np.asarray(lim["low"], np.float64), np.asarray(lim["high"], np.float64)
+    ticks = [(np.asarray(t["chunk"], np.float64), bool(t["clips"] or t["outside_limits"] or t["jump"]))
+             for t in report["ticks"]]
+    pic = np.full((size, size, 3), 255, np.uint8)
+    strip, left, right = size // max(1, len(names)), 8, size - 8
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for d, name in enumerate(names):
+        top, bot = d * strip + 18, (d + 1) * strip - 6
+        vals = np.concatenate([[lo[d], hi[d]]] + [c[:, d] for c, _ in ticks])
+        vals = vals[np.isfinite(vals)]
+        span = max(float(vals.max() - vals.min()), 1e-6)
+        v0, v1 = float(vals.min()) - 0.1 * span, float(vals.max()) + 0.1 * span
+
+        def y(v: np.ndarray) -> np.ndarray:
+            return np.round(bot - (np.asarray(v) - v0) / (v1 - v0) * (bot - top)).astype(np.int32)
+
+        cv2.rectangle(pic, (left, int(y(hi[d]))), (right, int(y(lo[d]))), (235, 240, 255), -1)
+        for v in (lo[d], hi[d]):
+            cv2.line(pic, (left, int(y(v))), (right, int(y(v))), (60, 90, 230), 1)
+        for c, bad in ticks:
+            col = c[:, d]
+            xs = np.round(np.linspace(left, right, len(col))).astype(np.int32) if len(col) > 1 else np.array([left])
+            ok, colour = np.isfinite(col), (220, 30, 30) if bad else (30, 170, 50)
+            pts = np.stack([xs[ok], y(col[ok])], -1)
+            cv2.polylines(pic, [pts], False, colour, 1, cv2.LINE_AA)
+            if len(pts) == 1:  # a one-step chunk (the scripted expert's)
+                cv2.circle(pic, (int(pts[0, 0]), int(pts[0, 1])), 3, colour, -1)
+        cv2.putText(pic, f"{name}: limits [{lo[d]:.3g}, {hi[d]:.3g}]", (left, d * strip + 13), font, 0.4,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(pic, "chunk steps ->", (right - 100, size - 4), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    return pic
 
 
 # ----------------------------------------------------------------------------------------------
