@@ -30,7 +30,9 @@ Two more figures of the server's limits:
   sorted (``GET /api/gallery/episodes``), and the first page's 12 thumbnails drawn
   (``GET /api/gallery/thumb.png``, each the episode's failure frame); 5 opens: the first one
   (``cold_ms``) reads the results file and the recordings, the others find the rows, failure frames
-  and thumbnails cached (``workbench/triage.py``) as a reopened gallery does.
+  and thumbnails cached (``workbench/triage.py``) as a reopened gallery does;
+- ``closed_loop_probe_overhead``: a closed-loop probe's paired run over two plain campaigns, from
+  ``bench/closed_loop_probe.py`` (its whole line under ``closed_loop_probe``; --quick passed on).
 
     .venv/bin/python bench/app.py [--quick] [--policy DIR] [--episodes DIR]
 """
@@ -236,6 +238,17 @@ def gallery_open(policy: str, episodes: str, n: int = 100, reps: int = 5) -> dic
     return {**pct(ms), "cold_ms": round(ms[0], 1), "episodes": n, "listed": len(rows)}
 
 
+def closed_loop_probe(quick: bool) -> dict:
+    """bench/closed_loop_probe.py's JSON line (``closed_loop_probe_overhead``), or its error."""
+    import subprocess
+
+    p = subprocess.run([sys.executable, str(ROOT / "bench" / "closed_loop_probe.py"), *(["--quick"] if quick else [])],
+                       capture_output=True, text=True, timeout=3600, cwd=ROOT)
+    if p.returncode != 0 or not p.stdout.strip():
+        return {"error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer frames")
@@ -284,6 +297,7 @@ def main() -> int:
         deep = asyncio.run(deep_link_ms(url, views))
     soak = soak_growth([a.policy], a.episodes, 15.0 if a.quick else 40.0)
     gallery = gallery_open(a.policy, a.episodes)
+    probe = closed_loop_probe(a.quick)
     out = {"bench": "app", "quick": a.quick, "policy": Path(a.policy).name, "episodes": Path(a.episodes).name,
            "threads": a.threads, "startup_s": round(startup, 2),
            "frame_change_1_client_uncached": pct(single), "frame_change_1_client_cached": pct(cached),
@@ -298,7 +312,8 @@ def main() -> int:
            "target_rss_growth_mb_8_clients": 64 + 120,
            "estop_banner_ms_p95": banner["p95_ms"], "estop_banner": banner, "target_estop_banner_ms_p95": 200,
            "deep_link_restore_ms_p50": pct(deep)["p50_ms"] if deep else None, "deep_link_restore": pct(deep) if deep else None,
-           "gallery_open_ms_p50": gallery["p50_ms"], "gallery_open": gallery}
+           "gallery_open_ms_p50": gallery["p50_ms"], "gallery_open": gallery,
+           "closed_loop_probe_overhead": probe.get("closed_loop_probe_overhead"), "closed_loop_probe": probe}
     print(json.dumps(out))
     return 0
 
