@@ -14,7 +14,8 @@ LeRobot ACT and Diffusion Policy built with LeRobot's own classes and processors
 
 The references use the policy and processors built here, never the server package's loader; the
 depth image is the export's quantiser (``stereopatch_policy_server.lerobot.depth_to_image``), as a
-LeRobot dataset exported by the project holds it.
+LeRobot dataset exported by the project holds it, with the quantiser settings of the dataset's
+``meta/info.json`` (written beside, named by ``train_config.json``, as ``lerobot-train`` leaves them).
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ torch.set_num_threads(1)
 H, W, WH = 64, 96, 32  # scene image, wrist image
 STATE, ACTION = 4, 4
 N_OBS, N_ROLL, SEED = 3, 12, 7
+STATE_NAMES, ACTION_NAMES = ["x", "y", "z", "gripper"], ["dx", "dy", "dz", "gripper"]
+# the depth image's quantiser as the training dataset's meta/info.json declares it (not the defaults)
+DEPTH_Q = {"profile": "lerobot-0.4", "bits": 8, "depth_min": 0.05, "depth_max": 4.0, "shift": 1.0, "use_log": True}
 
 
 def features(kind: str):
@@ -101,12 +105,13 @@ def flat(o, prefix):
 
 def lerobot_batch(policy, pre, o):
     """The observation as LeRobot's own eval loop feeds select_action (preprocess_observation + the
-    policy's preprocessor); the depth image made by the export's quantiser (default settings)."""
+    policy's preprocessor); the depth image made by the export's quantiser (the dataset's settings)."""
     from lerobot.envs.utils import preprocess_observation
 
     from stereopatch_policy_server.lerobot import DEFAULT_DEPTH_IMAGE, depth_to_image
 
-    pixels = {"rgb": o["images"]["rgb"][None], "depth": depth_to_image(o["depth"]["rgb"], DEFAULT_DEPTH_IMAGE)[None]}
+    q = {k: v for k, v in DEPTH_Q.items() if k in DEFAULT_DEPTH_IMAGE}
+    pixels = {"rgb": o["images"]["rgb"][None], "depth": depth_to_image(o["depth"]["rgb"], q)[None]}
     if "observation.images.wrist" in policy.config.image_features:
         pixels["wrist"] = o["images"]["wrist"][None]
     return pre(preprocess_observation({"pixels": pixels, "agent_pos": o["state"][None]}))
@@ -180,6 +185,14 @@ def build(kind: str, out: Path) -> dict:
     policy.save_pretrained(folder)
     pre.save_pretrained(folder)
     post.save_pretrained(folder)
+    # the training dataset's info, as lerobot-train leaves it reachable (train_config.json -> dataset.root)
+    meta = out / "dataset" / "meta"
+    meta.mkdir(parents=True, exist_ok=True)
+    (meta / "info.json").write_text(json.dumps({"features": {
+        "observation.state": {"dtype": "float32", "shape": [STATE], "names": STATE_NAMES},
+        "action": {"dtype": "float32", "shape": [ACTION], "names": {"motors": ACTION_NAMES}},
+        "observation.images.depth": {"dtype": "video", "shape": [H, W, 3], "info": {"stereopatch.depth_image": DEPTH_Q}}}}))
+    (folder / "train_config.json").write_text(json.dumps({"dataset": {"root": str(out / "dataset")}}))
     obs, roll = observations(N_OBS), observations(N_ROLL, seed=100)
     n_exec = int(policy.config.n_action_steps)
     ref = {}

@@ -107,6 +107,10 @@ def test_act_hello_spec_and_token_layout(act):
     assert cams["wrist"]["image_shape"] == [32, 32, 3] and not cams["wrist"]["has_depth"]
     assert (r.chunk, r.action_dim, r.state_dim) == (10, 4, 4)
     assert r.cfg.n_action_steps == 5 and r.cfg.temporal_ensemble is None
+    assert r.spec["state_names"] == ["x", "y", "z", "gripper"] and r.spec["action_names"] == ["dx", "dy", "dz", "gripper"]
+    dq = r.spec["extras"]["depth_image"]  # the training dataset's quantiser, read from its meta/info.json
+    assert (dq["feature"], dq["camera"], dq["depth_max"], dq["shift"]) == ("observation.images.depth", "rgb", 4.0, 1.0)
+    assert r.spec["extras"]["lacks"]["seeded"].startswith("ACT is deterministic")
     assert r.spec["normalization"]["mode"] == "mean_std" and len(r.spec["normalization"]["action"]["std"]) == 4
     lay = r.token_layout  # [latent, state, rgb grid, depth grid, wrist grid] in LeRobot's memory order
     grids = {(g["camera"], g["stream"]): g["grid"] for g in lay["grids"]}
@@ -272,6 +276,18 @@ def test_pickle_checkpoint_refused(act, tmp_path):
     r = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "serve-lerobot", "--checkpoint", str(bad)],
                        capture_output=True, text=True, env=ENV, timeout=60, cwd=str(ROOT))
     assert r.returncode == 2 and "model.safetensors missing" in r.stderr
+
+
+def test_depth_image_is_the_exports_lerobot_profile(rng):
+    """The server turns metric depth into exactly the frame the lerobot-0.4 export profile writes."""
+    from stereopatch.data.exporters.lerobot import depth_image
+    from stereopatch_policy_server.lerobot import DEFAULT_DEPTH_IMAGE, depth_to_image
+
+    d = rng.uniform(0.0, 12.0, (40, 50)).astype(np.float32)
+    d[0, :5] = [0.0, -1.0, np.nan, np.inf, 10.0]
+    for q in (dict(DEFAULT_DEPTH_IMAGE), {"depth_min": 0.05, "depth_max": 4.0, "shift": 1.0, "use_log": True}):
+        q = {k: v for k, v in q.items() if k != "bits"}
+        np.testing.assert_array_equal(depth_to_image(d, q), depth_image(d, q))
 
 
 def test_serve_lerobot_without_the_environment_says_what_to_do(tmp_path):

@@ -19,7 +19,8 @@ except a depth image: a feature named ``depth`` (or one whose dataset info carri
 the scene camera's depth (``has_depth``): the metric depth map that arrives is turned into the same
 8-bit log-quantised grey image the export wrote (R = G = B = code; quantiser settings from the
 training dataset's ``meta/info.json`` when reachable, else the export's defaults) and given to the
-policy under its feature name. ``observation.state`` is the state.
+policy under its feature name. ``observation.state`` is the state; the state and action names are
+the training dataset's (``meta/info.json``) when reachable, for the contract check.
 
 ACT (``ACTPolicy``): ``infer`` is ``predict_action_chunk`` (the whole chunk, batched: one pass for B
 observations); the policy's action queue and temporal ensembler are never touched by the server
@@ -123,18 +124,33 @@ def find_pretrained_model(path: str | os.PathLike) -> Path:
     return p
 
 
-def _depth_image_settings(folder: Path, feature: str) -> dict[str, Any] | None:
-    """The depth-image quantiser the training dataset declared for ``feature`` (from
-    ``train_config.json`` -> dataset root -> ``meta/info.json``), or None."""
+def dataset_info(folder: Path) -> dict[str, Any] | None:
+    """The training dataset's ``meta/info.json`` (``train_config.json`` -> ``dataset.root``), or None
+    when the checkpoint does not say or the dataset is not on this machine."""
     try:
         train = json.loads((folder / "train_config.json").read_text())
         root = (train.get("dataset") or {}).get("root")
         info = json.loads((Path(root) / "meta" / "info.json").read_text()) if root else None
     except (OSError, ValueError, TypeError):
         return None
+    return info if isinstance(info, dict) else None
+
+
+def _depth_image_settings(info: Mapping[str, Any] | None, feature: str) -> dict[str, Any] | None:
+    """The depth-image quantiser the training dataset declared for ``feature``, or None."""
     feat = ((info or {}).get("features") or {}).get(feature) or {}
     q = (feat.get("info") or {}).get(DEPTH_INFO_KEY)
     return dict(q) if isinstance(q, dict) else None
+
+
+def _feature_names(info: Mapping[str, Any] | None, feature: str, dim: int) -> list[str] | None:
+    """The dataset's names of a vector feature (a list of ``dim`` strings, or a map holding one), or None."""
+    names = (((info or {}).get("features") or {}).get(feature) or {}).get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and len(names) == dim and all(isinstance(n, str) for n in names):
+        return names
+    return None
 
 
 def depth_to_image(depth: np.ndarray, q: Mapping[str, Any]) -> np.ndarray:
@@ -190,7 +206,8 @@ class LeRobotAdapter(PolicyAdapter):
 
     def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, *, name: str | None = None,
                  depth_image: Mapping[str, Any] | None = None, depth_feature: str | None = None,
-                 scene_camera: str | None = None):
+                 scene_camera: str | None = None,
+                 feature_names: Mapping[str, Sequence[str] | None] | None = None):
         import torch
 
         self.torch = torch
@@ -212,6 +229,7 @@ class LeRobotAdapter(PolicyAdapter):
             raise AdapterError("the policy takes a depth image but no camera image to register it to")
         self.scene = scene_camera or ("rgb" if "rgb" in cams else (cams[0] if cams else None))
         self.depth_q = dict(DEFAULT_DEPTH_IMAGE, **(depth_image or {}))
+        self.names = {k: list(v) for k, v in (feature_names or {}).items() if v}  # the dataset's state / action names
         shapes = {k: tuple(int(s) for s in cfg.input_features[k].shape) for k in self.image_keys}
         self.shapes = shapes
         if self.depth_key is not None and shapes[self.depth_key] != shapes[self._key_of(self.scene)]:
@@ -328,8 +346,8 @@ class LeRobotAdapter(PolicyAdapter):
             extras["spatial_softmax"] = {k: dict(m) for k, m in self.kp_maps.items()}
         scene_grid = self.grids.get(self._key_of(self.scene)) if self.scene and self.grids else None
         return P.make_spec(cams, self.state_dim, self.action_dim, chunk,
-                           state_units="robot units of the training dataset",
-                           action_units="robot units of the training dataset",
+                           state_units="robot units", action_units="robot units",
+                           state_names=self.names.get("state"), action_names=self.names.get("action"),
                            grid=None if scene_grid is None else list(scene_grid), normalization=self._stats(),
                            extras=extras)
 
@@ -615,14 +633,20 @@ def load(checkpoint: str, device: str = "cpu", name: str | None = None,
         policy = get_policy_class(cfg.type).from_pretrained(str(folder), config=cfg, local_files_only=True)
         pre, post = make_pre_post_processors(cfg, pretrained_path=str(folder),
                                              preprocessor_overrides={"device_processor": {"device": device}})
+    info = dataset_info(folder)
     depth_feature = next((k for k in cfg.image_features if k == IMAGE_PREFIX + "depth"), None)
     if depth_feature is None:
-        depth_feature = next((k for k in cfg.image_features if _depth_image_settings(folder, k)), None)
-    q = dict(_depth_image_settings(folder, depth_feature) or {}) if depth_feature else {}
+        depth_feature = next((k for k in cfg.image_features if _depth_image_settings(info, k)), None)
+    q = dict(_depth_image_settings(info, depth_feature) or {}) if depth_feature else {}
     q.update(depth_image or {})
     q = {k: v for k, v in q.items() if k in DEFAULT_DEPTH_IMAGE}
-    return LeRobotAdapter(policy, pre, post, name=name or f"lerobot-{cfg.type}:{folder.parent.name}",
-                          depth_image=q, depth_feature=depth_feature)
+    names = {}
+    if cfg.robot_state_feature:
+        names["state"] = _feature_names(info, "observation.state", int(cfg.robot_state_feature.shape[0]))
+    names["action"] = _feature_names(info, "action", int(cfg.action_feature.shape[0]))
+    run = next((p.name for p in folder.parents if p.name not in ("checkpoints", "last") and not p.name.isdigit()), "")
+    return LeRobotAdapter(policy, pre, post, name=name or f"lerobot-{cfg.type}:{run}", depth_image=q,
+                          depth_feature=depth_feature, feature_names=names)
 
 
 def _parser() -> argparse.ArgumentParser:
