@@ -120,3 +120,44 @@ def test_start_a_probe_from_the_tab_and_read_its_paired_interval(page, probe_ser
     page.screenshot(path=str(tmp_path / "closed_loop.png"), full_page=True)
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
+
+
+def test_resume_an_unfinished_probe_from_the_tab(page, probe_server):
+    """A probe stopped with its server (its settings and the control arm's first episode) is listed
+    as unfinished; Resume runs only the episodes its arms lack, on the same seeds."""
+    import json
+    from pathlib import Path
+
+    from stereopatch.evaluation.evaluate import SerialExecutor, run_campaign
+    from stereopatch.evaluation.paired import ProbeRunner, arm_paths, build_paired
+    from stereopatch.evaluation.results import read_results
+    from workbench.viewer.closed_loop import PROBE, RESUME
+
+    folder = Path(probe_server.rec) / ".closed-loop" / "stopped-expert-occlude"
+    folder.mkdir(parents=True)
+    paired = build_paired("expert", "stack_extract", "occlude", 2, 200000, cells="1,4,8,15")
+    (folder / "settings.json").write_text(json.dumps({"policy": "expert", "task": "stack_extract", "episodes": 2,
+                                                      "seed": 200000, "intervention": paired.intervention.to_dict()}))
+    paths = arm_paths(folder / "probe.json")
+    run_campaign(paired.arm("control"), paths["control"], executor=SerialExecutor(ProbeRunner), progress=False,
+                 fsync=False)
+    paths["control"].write_text("\n".join(paths["control"].read_text().splitlines()[:2]) + "\n")
+
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(link(probe_server.info["viewer"], tab="Closed loop"))
+    page.wait_for_selector("canvas", timeout=60_000)
+    page.wait_for_function(READY.format(t=0), timeout=120_000)
+    _choose(page, PROBE, folder.name)
+    _has(page, "state unfinished; done control 1, intervention 0")
+    _has(page, "No finished pair yet.")
+    page.get_by_role("button", name=RESUME, exact=True).click()
+    _has(page, f"resumed probe {folder.name}")
+    _has(page, "state finished; done control 2, intervention 2", timeout=300_000)
+    _has(page, "95% interval (Newcombe)")
+    runs = json.loads((folder / "probe.json").read_text())["runs"]
+    assert (runs["control"]["episodes_resumed"], runs["control"]["episodes_run"]) == (1, 1)
+    assert runs["intervention"]["episodes_run"] == 2
+    assert [r.seed for r in read_results(paths["intervention"]).episodes] == [200000, 200001]
+    assert page.get_by_role("button", name=RESUME, exact=True).is_disabled()  # nothing left to resume
+    assert not [e for e in page.errors if "pageerror" in e]
+    assert page.gate.outside == []
