@@ -11,9 +11,10 @@ Prints ONE JSON line:
   ``protocol_floor_ms_p50`` a ``reset`` round trip (the same thread wake-ups, no inference);
 - ``swap_batch_speedup``: 16 observations looped (16 requests) vs batched (one request);
 - ``attention_capture_ms_p50``: a ``capture`` round trip (per-layer, per-head attention);
-- ``lerobot_act_infer_ms_p50``: a tiny LeRobot ACT served from ``.venv-lerobot`` by the LeRobot
-  adapter of the server package, batch 1; null with ``lerobot_act_skipped`` (the reason) when that
-  environment or adapter is missing.
+- ``lerobot_act_infer_ms_p50``: a tiny LeRobot ACT (LeRobot's own classes, random weights, built by
+  ``tests/lerobot/lerobot_tiny.py``) served from ``.venv-lerobot`` by
+  ``stereopatch_policy_server.lerobot``, batch 1 (and ``lerobot_act_capture_ms_p50``); null with
+  ``lerobot_act_skipped`` (the reason) when that environment or adapter is missing.
 
 The policy is a bundled StereoPatch compact policy (``sample_data/policies/stereopatch_act``),
 served by ``stereopatch.remote.serve_native`` in a child process (``python -m
@@ -30,6 +31,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -42,7 +44,7 @@ from stereopatch_policy_server import protocol as P  # noqa: E402
 from stereopatch_policy_server.client import PolicyClient  # noqa: E402
 
 LEROBOT_VENV = ROOT / ".venv-lerobot"
-LEROBOT_FACTORIES = ("stereopatch_policy_server.lerobot_adapter:tiny_act", "stereopatch_policy_server.lerobot:tiny_act")
+LEROBOT_BUILDER = ROOT / "tests" / "lerobot" / "lerobot_tiny.py"
 
 
 def _p50(xs) -> float:
@@ -83,41 +85,54 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait(5)
 
 
-def _lerobot(reps: int, threads: int, factories: tuple[str, ...] = LEROBOT_FACTORIES) -> dict:
+def _lerobot(reps: int, threads: int) -> dict:
+    """A tiny LeRobot ACT (LeRobot's own classes and processors, random weights: built by
+    tests/lerobot/lerobot_tiny.py) served from .venv-lerobot by ``stereopatch_policy_server.lerobot``."""
     py = LEROBOT_VENV / "bin" / "python"
     if not py.exists():
         return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"no {LEROBOT_VENV.name} (scripts/lerobot_env.sh)"}
-    factory = None
-    for f in factories:
-        mod = f.split(":")[0]
-        r = subprocess.run([str(py), "-c", f"import importlib.util as u, sys; sys.exit(0 if u.find_spec({mod!r}) else 1)"],
-                           capture_output=True, timeout=120)
-        if r.returncode == 0:
-            factory = f
-            break
-    if factory is None:
-        return {"lerobot_act_infer_ms_p50": None,
-                "lerobot_act_skipped": f"no LeRobot adapter in {LEROBOT_VENV.name} (looked for {', '.join(factories)})"}
-    try:
-        p, info = _start(str(py), factory, {}, threads)
-    except (RuntimeError, OSError) as e:
-        return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"{factory} failed to start: {e}"}
-    try:
-        with PolicyClient(info["url"]) as c:
-            rng = np.random.default_rng(1)
-            o = _obs(c.spec, rng)
-            for _ in range(3):
-                c.infer([o])
-            ts = []
-            for _ in range(reps):
-                t = time.perf_counter()
-                c.infer([o])
-                ts.append((time.perf_counter() - t) * 1e3)
-        return {"lerobot_act_infer_ms_p50": _p50(ts), "lerobot_act_factory": factory}
-    except P.ProtocolError as e:
-        return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"{factory}: {e}"}
-    finally:
-        _stop(p)
+    if not LEROBOT_BUILDER.exists():
+        return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"no {LEROBOT_BUILDER.relative_to(ROOT)}"}
+    r = subprocess.run([str(py), "-c", "import stereopatch_policy_server.lerobot"], capture_output=True, text=True,
+                       timeout=300)
+    if r.returncode != 0:
+        return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": "stereopatch_policy_server.lerobot does not "
+                f"import in {LEROBOT_VENV.name}: {(r.stderr.strip().splitlines() or ['?'])[-1]}"}
+    with tempfile.TemporaryDirectory(prefix="bench-lerobot-act-") as tmp:
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"}
+        r = subprocess.run([str(py), str(LEROBOT_BUILDER), "build", "act", tmp], capture_output=True, text=True,
+                           timeout=600, env=env, cwd=str(ROOT))
+        if r.returncode != 0:
+            return {"lerobot_act_infer_ms_p50": None,
+                    "lerobot_act_skipped": f"building the tiny ACT failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}"}
+        try:
+            p, info = _start(str(py), "stereopatch_policy_server.lerobot:load", {"checkpoint": tmp}, threads)
+        except (RuntimeError, OSError) as e:
+            return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"the LeRobot server failed to start: {e}"}
+        try:
+            with PolicyClient(info["url"]) as c:
+                o = _obs(c.spec, np.random.default_rng(1))
+                for _ in range(3):
+                    c.infer([o])
+                ts = []
+                for _ in range(reps):
+                    t = time.perf_counter()
+                    c.infer([o])
+                    ts.append((time.perf_counter() - t) * 1e3)
+                out = {"lerobot_act_infer_ms_p50": _p50(ts), "lerobot_act_chunk": c.spec["chunk"]}
+                if "attention" in c.capabilities:
+                    ts = []
+                    for _ in range(max(3, reps // 3)):
+                        t = time.perf_counter()
+                        cap = c.capture(o)
+                        ts.append((time.perf_counter() - t) * 1e3)
+                    out["lerobot_act_capture_ms_p50"] = _p50(ts)
+                    out["lerobot_act_attention_layers"] = len(cap["layers"])
+                return out
+        except P.ProtocolError as e:
+            return {"lerobot_act_infer_ms_p50": None, "lerobot_act_skipped": f"the LeRobot server: {e}"}
+        finally:
+            _stop(p)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,8 +140,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI)")
     ap.add_argument("--policy", default=str(ROOT / "sample_data" / "policies" / "stereopatch_act"))
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads on both sides (default 1)")
-    ap.add_argument("--lerobot-factory", action="append", default=[],
-                    help=f"MODULE:FACTORY of a tiny LeRobot ACT adapter in .venv-lerobot (default: {LEROBOT_FACTORIES})")
     args = ap.parse_args(argv)
     reps, swap_reps, cap_reps = (30, 3, 10) if args.quick else (200, 10, 50)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
@@ -195,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
                 out["attention_capture_ms_p50"] = None
     finally:
         _stop(p)
-    out.update(_lerobot(max(10, reps // 3), args.threads, tuple(args.lerobot_factory) or LEROBOT_FACTORIES))
+    out.update(_lerobot(max(10, reps // 3), args.threads))
     out["load_avg_1m_at_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
     return 0
