@@ -8,21 +8,24 @@ removed. Encoders are frozen: no parameter requires grad and the module stays in
 a parent calls ``train()`` (DINOv3's RoPE jitters coordinates in train mode).
 
 Precision: encoders that set ``autocast_ok`` (the ViTs) run ``encode`` under ``torch.autocast`` on
-CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.core.device``); ``precision = "float32"`` on an
-encoder turns that off for exactness checks. Preprocessing always runs in float32 and the tokens are
-returned as float32. ``memo`` (a ``FeatureMemo``, set by the workbench) makes every distinct input
-image go through the network at most once.
+CUDA (bfloat16, float16 on GPUs without it; ``stereopatch.core.device``); ``precision = "float32"``
+on an encoder turns that off for exactness checks; ``bfloat16`` on the CPU is an option (autocast:
+linear layers and attention in bfloat16, fast where the CPU has AVX-512 BF16, emulated and slow where
+it has not). Preprocessing always runs in float32 and the tokens are returned as float32. ``memo``
+(a ``FeatureMemo``, set by the workbench) makes every distinct input image go through the network at
+most once.
 
-``precision = "int8"`` (``EncoderConfig.precision``, an option, never a default; encoders that set
-``int8_ok``: the ViTs) runs a dynamically quantised copy of the network on the CPU: the attention
-projections and the MLP input layers with int8 weights (per output channel) and int8 activations
-quantised per call (``torch.ao.quantization.quantize_dynamic``, fbgemm / oneDNN kernels; AVX2 here,
-VNNI where the CPU has it). The MLP output layers (``INT8_KEEP_FP32``) stay float32: their inputs
-carry the ViTs' activation outliers, which per-tensor activation scales cannot hold (on the pretrained
-DINOv2 ViT-S/14: 3.4-3.9% relative RMS of the features this way, 6.8% with them quantised too, 19% with
-every layer per tensor). The fp32 weights stay the module's weights (state dict, checkpoints,
-``encoder_key``); the copy is built on first use and rebuilt when they change. ``precision_used()`` then says ``int8``,
-which is part of the feature-cache and memo keys, so int8 features never mix with fp32 ones.
+``precision = "int8"`` (``set_precision`` / ``Perception.set_encoder_precision``, an option, never a
+default; encoders that set ``int8_ok``: the ViTs) runs a dynamically quantised copy of the network on
+the CPU: the attention projections and the MLP input layers with int8 weights (per output channel)
+and int8 activations quantised per call (``torch.ao.quantization.quantize_dynamic``, fbgemm / oneDNN
+kernels: AVX2, or AVX-512 VNNI where the CPU has it). The MLP output layers (``INT8_KEEP_FP32``)
+stay float32: their inputs carry the ViTs' activation outliers, which per-tensor activation scales
+cannot hold (on the pretrained DINOv2 ViT-S/14: 3.4-3.9% relative RMS of the features this way, 6.8%
+with them quantised too, 19% with every layer per tensor). The fp32 weights stay the module's weights
+(state dict, checkpoints, ``encoder_key``); the copy is built on first use and rebuilt when they
+change. ``precision_used()`` then says ``int8``, which is part of the feature-cache and memo keys, so
+int8 features never mix with fp32 ones.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
 
