@@ -9,6 +9,8 @@
 #   paper_preset     bench/paper_preset.py: head tokens, feature cache, training steps/s, stages vs 30 Hz
 #   train_eager      a short `stereopatch train --preset paper --device cuda` (encoders in bf16 autocast)
 #   train_compile    the same with --compile (unless --no-compile)
+#   vs_lerobot       bench/vs_lerobot.py --quick --device cuda: the paper preset and the ACT head against LeRobot's
+#                    ACT (its keys; a skip line without .venv-lerobot; not run by --smoke)
 # and a last line {"check": "summary", ...} with the device and the checks that failed.
 #
 # Encoders are random-weight real architectures built locally (nothing is downloaded); set
@@ -27,7 +29,7 @@ SMOKE=0
 COMPILE=auto
 QUICK=0
 ONLY=
-CHECKS=",encode_fuse,policy_latency,paper_preset,train_eager,train_compile,"
+CHECKS=",encode_fuse,policy_latency,paper_preset,train_eager,train_compile,vs_lerobot,"
 OUT=gpu_check.jsonl
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -38,7 +40,7 @@ while [ $# -gt 0 ]; do
         --out) shift; OUT="${1:?--out needs a file}" ;;
         --out=*) OUT="${1#--out=}" ;;
         --only) shift; ONLY=",${1:?--only needs check names},"; ONLY=${ONLY// /} ;;
-        -h|--help) sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "gpu_check: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -160,6 +162,11 @@ fi
 run train_eager "$PYTHON" -c "$TRAIN_PY" "$WORK/train_eager" "${TRAIN[@]}"
 if [ "$COMPILE" = 1 ]; then
     run train_compile "$PYTHON" -c "$TRAIN_PY" "$WORK/train_compile" "${TRAIN[@]}" --compile
+fi
+if [ "$SMOKE" = 1 ]; then
+    echo "gpu_check: vs_lerobot: not run (--smoke: it times the paper preset)"
+else
+    run vs_lerobot "$PYTHON" bench/vs_lerobot.py --quick --device "$DEVICE"
 fi
 
 "$PYTHON" - "$OUT" "$DEVICE" "$SMOKE" "$COMPILE" "$GPU" "${FAILED[@]}" <<'EOF'
