@@ -30,7 +30,7 @@ import viser
 from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
-from . import closed_loop, defaults, gallery, links, plots, relay, rollout_panel, studies, timeline
+from . import closed_loop, defaults, gallery, hover, links, plots, relay, rollout_panel, studies, timeline
 from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
@@ -242,6 +242,12 @@ class ClientViewer:
             self.plots.open_tab(name)
             self.request("tab")  # the render thread draws the pictures that waited for this tab
             self.write_link()
+            return
+        if pick.what.startswith("hover:"):  # the mouse over a picture: the read-out line (hover.py)
+            fn = self.pickers.get(pick.what[6:])
+            px = fn(pick) if fn is not None else None
+            if px is not None:
+                self.controls.hover.content = hover.readout(self, pick.what[6:], px)
             return
         if pick.what.startswith("plot:"):
             fn = self.plot_clicks.get(pick.what[5:])

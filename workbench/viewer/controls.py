@@ -32,6 +32,7 @@ class ControlsPanel(Panel):
         self.v = v
         self.status = gui.add_markdown("starting ...")
         self.selection = gui.add_markdown("")  # the selected patch: always drawn from the view state
+        self.hover = gui.add_markdown("")  # what lies under the mouse on a picture (hover.py)
         self.progress = gui.add_progress_bar(100.0, visible=False)
         self.progress_text = gui.add_markdown("", visible=False)
         self.policy = gui.add_dropdown("Policy", options(v.session.policy_names()),

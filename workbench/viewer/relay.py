@@ -8,9 +8,10 @@ the click arrives through viser's own websocket as an ordinary GUI update (same 
 checks). ``x``/``y`` are in the image's own pixels (its natural size ``width`` x ``height``), or the
 clicked data coordinates of a plot (``what = "plot:<meta>"``, width and height 0). The server maps
 them to reference-image pixels with the layout it drew (:class:`Pick`). When the browser shows
-another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then). Each
-plot gets an *SVG* button beside its toolbar's PNG one (``Plotly.downloadImage``, named after the
-figure's ``layout.meta``).
+another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then). The
+mouse moving over a pickable picture sends ``hover:<label>`` the same way (at most every 120 ms;
+``hover.py`` answers with the read-out line). Each plot gets an *SVG* button beside its toolbar's
+PNG one (``Plotly.downloadImage``, named after the figure's ``layout.meta``).
 """
 
 from __future__ import annotations
@@ -65,6 +66,26 @@ _JS = r"""
     const x = (e.clientX - r.left) * img.naturalWidth / r.width;
     const y = (e.clientY - r.top) * img.naturalHeight / r.height;
     send([label, x.toFixed(2), y.toFixed(2), img.naturalWidth, img.naturalHeight, Date.now()].join('|'));
+  }, true);
+  let hoverAt = 0, hoverKey = '', hoverLast = null, hoverTimer = null;  // hover read-outs (hover.py)
+  const hoverSend = () => {
+    hoverTimer = null;
+    if (!hoverLast || hoverLast[0] === hoverKey) return;
+    hoverAt = Date.now(); hoverKey = hoverLast[0];
+    send(hoverLast[1].concat([hoverAt]).join('|'));
+  };
+  document.addEventListener('mousemove', (e) => {
+    const img = e.target && e.target.closest ? e.target.closest('img') : null;
+    if (!img || !img.naturalWidth) return;
+    const label = labelOf(img);
+    if (!w.__wbLabels.has(label)) return;
+    const r = img.getBoundingClientRect();
+    const x = (e.clientX - r.left) * img.naturalWidth / r.width;
+    const y = (e.clientY - r.top) * img.naturalHeight / r.height;
+    hoverLast = [label + '|' + Math.floor(x) + '|' + Math.floor(y),
+                 ['hover:' + label, x.toFixed(2), y.toFixed(2), img.naturalWidth, img.naturalHeight]];
+    const wait = 120 - (Date.now() - hoverAt);  // at most one per 120 ms; the last position always goes
+    if (wait <= 0) hoverSend(); else if (!hoverTimer) hoverTimer = setTimeout(hoverSend, wait);
   }, true);
   const tabs = () => {  // the tabs shown: the server draws a tab's plots once it is shown
     const now = [...document.querySelectorAll('[role="tab"][aria-selected="true"]')].map(t => t.textContent.trim());
