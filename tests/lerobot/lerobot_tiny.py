@@ -32,10 +32,11 @@ import torch
 
 torch.set_num_threads(1)
 
-H, W, WH = 64, 96, 32  # scene image, wrist image
+# scene image, wrist image (LEROBOT_TINY_SHAPES="H,W,WH" builds another size, e.g. a simulator's)
+H, W, WH = (int(x) for x in os.environ.get("LEROBOT_TINY_SHAPES", "64,96,32").split(","))
 STATE, ACTION = 4, 4
 N_OBS, N_ROLL, SEED = 3, 12, 7
-STATE_NAMES, ACTION_NAMES = ["x", "y", "z", "gripper"], ["dx", "dy", "dz", "gripper"]
+STATE_NAMES, ACTION_NAMES = ["x", "y", "z", "opening"], ["x", "y", "z", "gripper"]  # the simulator's
 # the depth image's quantiser as the training dataset's meta/info.json declares it (not the defaults)
 DEPTH_Q = {"profile": "lerobot-0.4", "bits": 8, "depth_min": 0.05, "depth_max": 4.0, "shift": 1.0, "use_log": True}
 

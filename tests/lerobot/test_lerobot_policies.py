@@ -107,11 +107,12 @@ def test_act_hello_spec_and_token_layout(act):
     assert cams["wrist"]["image_shape"] == [32, 32, 3] and not cams["wrist"]["has_depth"]
     assert (r.chunk, r.action_dim, r.state_dim) == (10, 4, 4)
     assert r.cfg.n_action_steps == 5 and r.cfg.temporal_ensemble is None
-    assert r.spec["state_names"] == ["x", "y", "z", "gripper"] and r.spec["action_names"] == ["dx", "dy", "dz", "gripper"]
+    assert r.spec["state_names"] == ["x", "y", "z", "opening"] and r.spec["action_names"] == ["x", "y", "z", "gripper"]
     dq = r.spec["extras"]["depth_image"]  # the training dataset's quantiser, read from its meta/info.json
     assert (dq["feature"], dq["camera"], dq["depth_max"], dq["shift"]) == ("observation.images.depth", "rgb", 4.0, 1.0)
     assert r.spec["extras"]["lacks"]["seeded"].startswith("ACT is deterministic")
-    assert r.spec["normalization"]["mode"] == "mean_std" and len(r.spec["normalization"]["action"]["std"]) == 4
+    assert r.spec["normalization"]["mode"] == "meanstd" and len(r.spec["normalization"]["action"]["std"]) == 4
+    assert r.features().stats_problems() == []  # the contract check finds the processor's statistics whole
     lay = r.token_layout  # [latent, state, rgb grid, depth grid, wrist grid] in LeRobot's memory order
     grids = {(g["camera"], g["stream"]): g["grid"] for g in lay["grids"]}
     assert grids == {("rgb", None): [2, 3], ("rgb", "depth"): [2, 3], ("wrist", None): [1, 1]}

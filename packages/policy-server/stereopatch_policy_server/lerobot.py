@@ -314,7 +314,9 @@ class LeRobotAdapter(PolicyAdapter):
         if not out:
             return None
         modes = {str(k): str(getattr(v, "value", v)).lower() for k, v in self.cfg.normalization_mapping.items()}
-        return {"mode": modes.get("ACTION", "mean_std"), "modes": modes, **out}
+        # the contract check's names of the action's mode: meanstd / minmax (identity: none needed)
+        mode = {"mean_std": "meanstd", "min_max": "minmax"}.get(modes.get("ACTION", "mean_std"), modes.get("ACTION"))
+        return {"mode": mode, "lerobot_modes": [f"{k}={v}" for k, v in modes.items()], **out}
 
     def _make_spec(self) -> dict[str, Any]:
         cfg = self.cfg
