@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from stereopatch.core.config import PolicyConfig
-from stereopatch.core.device import sync
+from stereopatch.core.device import autocast, sync
 from stereopatch.core.ema import EMA
 from stereopatch.heads.act import ACTHead
 from stereopatch.heads.diffusion import DiffusionHead, horizon_multiple
@@ -48,6 +48,7 @@ from stereopatch.core.types import Observation, ObservationBatch, PolicyOutput, 
 from stereopatch.model.wrist import WristEncoder
 
 TIMING_KEYS = ("rgb_encoder", "depth_encoder", "fusion", "wrist", "head", "total")
+HEAD_PRECISIONS = ("float32", "bfloat16")
 ObsLike = Observation | ObservationBatch | Sequence[Observation]
 
 
@@ -115,6 +116,8 @@ class _Nets(nn.Module):
 
 class Policy(nn.Module):
     """A StereoPatch policy (see the module docstring for the method overview)."""
+
+    head_precision: str = "float32"  # the trainable model's inference precision (set_head_precision)
 
     def __init__(self, cfg: PolicyConfig, stats: NormStats | None = None, *, rgb_encoder: nn.Module | None = None,
                  depth_encoder: nn.Module | None = None):
@@ -380,6 +383,17 @@ class Policy(nn.Module):
             return self._head(nets, self._steps(T, 3, "T_sp"), self._steps(W, 3, "wrist_tokens"),
                               self.normalizer.normalize_state(s), noise, steps)
 
+    def set_head_precision(self, precision: str) -> "Policy":
+        """``float32`` (the default) or ``bfloat16``: an option that runs fusion, wrist encoder and head
+        under ``torch.autocast`` in bfloat16 for inference without autograd and without capture
+        (training, saliency and attention capture stay float32); actions are returned as float32.
+        Fast on CPUs with AVX-512 BF16 and on GPUs; the actions' error is bounded in
+        tests/policy/test_act_fast.py and measured in docs/fidelity.md (Performance)."""
+        if precision not in HEAD_PRECISIONS:
+            raise ValueError(f"unknown head precision {precision!r}; known: {', '.join(HEAD_PRECISIONS)}")
+        self.head_precision = precision
+        return self
+
     def forward_from_features(self, feats: dict[str, torch.Tensor], wrist: torch.Tensor, state: torch.Tensor,
                               *, capture: bool = False, noise: torch.Tensor | np.ndarray | None = None,
                               steps: int | None = None, grad: bool = False, timing: dict | None = None,
@@ -392,14 +406,16 @@ class Policy(nn.Module):
         f = self._feat_steps(feats)
         w = self._steps(wrist, 4, "wrist")
         s = self._steps(state, 2, "state").float()
-        with torch.set_grad_enabled(grad), self._eval(nets):
+        reduced = self.head_precision != "float32" and not grad and not capture
+        dtype = getattr(torch, self.head_precision) if reduced else None
+        with torch.set_grad_enabled(grad), self._eval(nets), autocast(s.device, dtype):
             T, trace = self._tokens(nets, f, capture, timing)
             t0 = time.perf_counter()
             W = self._wrist(nets, w)
             if timing is not None:
                 sync(W.device)  # GPU work is asynchronous: each stage ends when it has run
             t1 = time.perf_counter()
-            A = self._head(nets, T, W, self.normalizer.normalize_state(s), noise, steps)
+            A = self._head(nets, T, W, self.normalizer.normalize_state(s), noise, steps).float()
             if timing is not None:
                 sync(A.device)
             t2 = time.perf_counter()

@@ -97,3 +97,47 @@ def test_caches_stay_out_of_the_state_dict():
     with torch.no_grad():
         h.predict(torch.randn(1, 9, 32), torch.randn(9, 32))
     assert set(h.state_dict()) == keys
+
+
+# The bfloat16 head option (Policy.set_head_precision): an approximation with a stated bound, not the
+# exact fast path above. bfloat16 keeps 8 mantissa bits; measured on the bundled policies' actions
+# (normalised units): relative RMS 0.2-0.3% (ACT), 1.0% (DP), LeRobot-size ACT head 0.6%.
+# Bound: 3%.
+BF16_REL_RMS_BOUND = 0.03
+
+
+@pytest.mark.parametrize("name", ["stereopatch_act", "stereopatch_dp"])
+def test_bfloat16_head_option_stays_within_its_bound(name):
+    from pathlib import Path
+
+    import numpy as np
+
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.data.store import list_episodes, open_episode
+
+    root = Path(__file__).resolve().parents[2] / "sample_data"
+    policy = load_policy(root / "policies" / name)
+    ep = open_episode(list_episodes(root / "episodes" / "stack_extract")[0])
+    obs = [ep.observation(t) for t in (0, len(ep) // 2)]
+    noise = policy.sample_noise(len(obs), generator=torch.Generator().manual_seed(0))
+    ref = policy.infer(obs, noise=noise)
+    assert policy.set_head_precision("bfloat16") is policy and policy.head_precision == "bfloat16"
+    try:
+        got = policy.infer(obs, noise=noise)
+        cap = policy.infer(obs, noise=noise, capture=True)  # capture stays float32: the exact actions
+    finally:
+        policy.set_head_precision("float32")
+    a, b = got.actions_normalized.astype(np.float64), ref.actions_normalized.astype(np.float64)
+    rel = float(np.sqrt(((a - b) ** 2).mean() / (b ** 2).mean()))
+    assert got.actions.dtype == np.float32 and got.actions.shape == ref.actions.shape
+    assert 0 < rel < BF16_REL_RMS_BOUND, rel
+    np.testing.assert_allclose(cap.actions_normalized, ref.actions_normalized, atol=1e-5)
+    np.testing.assert_array_equal(policy.infer(obs, noise=noise).actions, ref.actions)  # float32 again
+
+
+def test_unknown_head_precision_is_refused():
+    from stereopatch.core.config import get_preset
+    from stereopatch.model.policy import build_policy
+
+    with pytest.raises(ValueError, match="unknown head precision 'int8'; known: float32, bfloat16"):
+        build_policy(get_preset("compact", head="act"), seed=0).set_head_precision("int8")
