@@ -7,7 +7,8 @@ LeRobot ACT and Diffusion Policy built with LeRobot's own classes and processors
         ``roll.T.*``) and what LeRobot itself returns for them: ``select.I`` (the first
         n_action_steps actions of ``select_action`` after a reset; DP after ``torch.manual_seed(7)``),
         ACT: ``mha_avg.NAME`` (each nn.MultiheadAttention called with ``average_attn_weights=True``
-        on obs 0) and ``rollout`` (``select_action`` step by step over the ``roll`` observations);
+        on obs 0), ``rollout`` (``select_action`` step by step over the ``roll`` observations) and
+        ``rollout_ensemble`` (the same with LeRobot's temporal ensembler, k = 0.01);
         DP: ``keypoints.KEY`` (the spatial softmax's own output for obs 0, normalised x, y).
     python tests/lerobot/lerobot_tiny.py check KIND OUT   # the in-process checks of the adapter (JSON)
     python tests/lerobot/lerobot_tiny.py all KIND OUT     # both, in one process (one LeRobot import)
@@ -206,6 +207,14 @@ def build(kind: str, out: Path) -> dict:
         ref.update({f"mha_avg.{k}": v for k, v in _mha_averages(policy, pre, obs[0]).items()})
         policy.reset()
         ref["rollout"] = np.stack([post(policy.select_action(lerobot_batch(policy, pre, o))).numpy()[0] for o in roll])
+        # the same weights with LeRobot's temporal ensembling (k = 0.01, a chunk every step)
+        from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
+
+        policy.config.n_action_steps, policy.config.temporal_ensemble_coeff = 1, 0.01
+        policy.temporal_ensembler = ACTTemporalEnsembler(0.01, policy.config.chunk_size)
+        policy.reset()
+        ref["rollout_ensemble"] = np.stack([post(policy.select_action(lerobot_batch(policy, pre, o))).numpy()[0]
+                                            for o in roll])
     else:
         ref.update({f"keypoints.{k}": v for k, v in _keypoints(policy, pre, obs[0]).items()})
     np.savez(out / "reference.npz", **ref)

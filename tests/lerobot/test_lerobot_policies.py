@@ -173,6 +173,11 @@ def test_act_rollout_capture_on_equals_off_and_lerobot_step_for_step(act):
     on, off = rollout(True), rollout(False)
     assert np.array_equal(on, off)
     assert np.abs(off - act.ref["rollout"]).max() <= TOL
+    # temporal ensembling on this side (a chunk every step, k = 0.01) = LeRobot's ACTTemporalEnsembler
+    ctl = PolicyController(act.remote, mode="ensemble", n_action_steps=1, k=0.01, name="lerobot_act")
+    ctl.reset(seed=0)
+    ens = np.stack([ctl.act(act.obs(f"roll.{t}")) for t in range(12)])
+    assert np.abs(ens - act.ref["rollout_ensemble"]).max() <= TOL and np.abs(ens - off).max() > 1e-3
 
 
 @needs_lerobot

@@ -128,10 +128,13 @@ def dataset_info(folder: Path) -> dict[str, Any] | None:
     """The training dataset's ``meta/info.json`` (``train_config.json`` -> ``dataset.root``), or None
     when the checkpoint does not say or the dataset is not on this machine."""
     try:
-        train = json.loads((folder / "train_config.json").read_text())
-        root = (train.get("dataset") or {}).get("root")
+        ds = json.loads((folder / "train_config.json").read_text()).get("dataset") or {}
+        root, repo = ds.get("root"), ds.get("repo_id")
+        if not root and isinstance(repo, str) and repo:  # LeRobot's cache of a hub dataset
+            home = os.environ.get("HF_LEROBOT_HOME") or str(Path("~/.cache/huggingface/lerobot").expanduser())
+            root = str(Path(home) / repo)
         info = json.loads((Path(root) / "meta" / "info.json").read_text()) if root else None
-    except (OSError, ValueError, TypeError):
+    except (OSError, ValueError, TypeError, AttributeError):
         return None
     return info if isinstance(info, dict) else None
 
