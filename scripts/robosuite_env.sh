@@ -5,7 +5,8 @@
 #
 # robosuite 1.5.2 fails on the project's MuJoCo 4.x (an AssertionError while building the Panda
 # robot) and works on mujoco==3.3.7, so it cannot share .venv. Only the robot-bridge side of the
-# project goes in (its import path is numpy + msgpack + websockets + tyro: no torch, no viewer).
+# project goes in (its import path is numpy + msgpack + websockets + tyro: no torch, no viewer; zarr so that
+# `stereopatch collect --task robosuite/TASK` can also be run here directly and write native episodes).
 # robosuite is installed --no-deps with an explicit list: of its declared requirements, mink /
 # qpsolvers (whole-body IK, optional) and pynput (keyboard teleoperation) are not needed, opencv-python
 # is replaced by opencv-python-headless (robosuite imports cv2 at import time, for its viewer)
@@ -40,7 +41,7 @@ echo "[robosuite_env] installing robosuite 1.5.2 + mujoco 3.3.7 into $VENV"
 quiet() { "$@" 2> >(grep -v -e "is ignored: it is neither a file nor a directory" >&2); }
 pipi() { quiet "$VENV/bin/python" -m pip install -q --disable-pip-version-check "$@"; }
 pipi --upgrade pip >/dev/null 2>&1 || true
-pipi "mujoco==3.3.7" "numpy>=2" "scipy>=1.10" "numba>=0.60" "termcolor" "pillow" "tqdm" "h5py>=3.10" "opencv-python-headless>=4.9" \
+pipi "mujoco==3.3.7" "numpy>=2" "scipy>=1.10" "numba>=0.60" "termcolor" "pillow" "tqdm" "zarr>=3" "h5py>=3.10" "opencv-python-headless>=4.9" \
      "msgpack>=1.0" "websockets>=13" "tyro>=0.9" || fail "pip install of robosuite's dependencies"
 pipi --no-deps "robosuite==1.5.2" || fail "pip install robosuite==1.5.2"
 # the project itself, without its dependencies (torch, mujoco 4, the viewer): only the bridge runs here

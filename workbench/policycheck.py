@@ -141,7 +141,8 @@ def episodes_features(folder: str | Path, limit: int | None = None) -> DataFeatu
 
 def env_features(spec: Any, name: str = "environment") -> DataFeatures:
     """The features of an environment's ``EnvSpec``: the first camera is ``rgb`` (with a registered
-    ``depth``), a camera named ``right`` is ``rgb_right``, one named ``wrist`` is ``wrist``; state and
+    ``depth``), a camera named ``right`` is ``rgb_right``, one named ``wrist`` (or robosuite's ``*_eye_in_hand``) is
+    ``wrist``; state and
     action float32 with the spec's names."""
     cams = list(spec.camera_names)
     sizes = {k: tuple(int(x) for x in v) for k, v in dict(spec.image_sizes).items()}
@@ -152,7 +153,7 @@ def env_features(spec: Any, name: str = "environment") -> DataFeatures:
     if cams:
         roles["rgb"] = cams[0]
     for c in cams[1:]:
-        if c == "wrist" or c.endswith("wrist"):
+        if c == "wrist" or c.endswith("wrist") or c.endswith("eye_in_hand"):  # robosuite: robot0_eye_in_hand
             roles.setdefault("wrist", c)
         elif c in ("right", "rgb_right") or c.endswith("right"):
             roles.setdefault("rgb_right", c)

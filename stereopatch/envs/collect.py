@@ -64,6 +64,12 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
     from .experts import make_expert
     from .tasks import make_env
 
+    if task.startswith(ROBOSUITE):
+        if split is not None or depth != "rendered" or options:
+            raise ValueError(f"{task}: --split, --depth and reset options apply to the built-in tasks only "
+                             "(robosuite renders its own metric depth)")
+        return collect_robosuite(task, episodes, out, seed, noise=noise, overwrite=overwrite, fsync=fsync,
+                                 progress=progress, env_kwargs={"preset": preset, **(env_kwargs or {})})
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
@@ -108,6 +114,86 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
     return summary
 
 
+ROBOSUITE = "robosuite/"
+
+
+def robosuite_episode_meta(env: Any, seed: int, expert: Any):
+    """The EpisodeMeta of an episode recorded from a robosuite task (reference camera ``rgb``, the
+    eye-in-hand ``wrist``; no right camera)."""
+    from ..data.store import EpisodeMeta
+
+    spec = env.spec
+    ref, wrist = spec.camera_names[0], spec.camera_names[1]
+    return EpisodeMeta(
+        fps=float(spec.control_hz), task=spec.task,
+        cameras={"rgb": env.camera(ref)},
+        state_names=list(spec.state_names), action_names=list(spec.action_names),
+        units={"state": "m (xyz, opening)",
+               "action": "m (target xyz), gripper command 0 open .. 1 closed"},
+        source={"recorder": "stereopatch collect", "simulator": str(spec.extras.get("simulator", "robosuite")),
+                "seed": int(seed), "options": {}, "expert": type(expert).__name__,
+                "expert_noise": float(expert.noise), "depth_source": "rendered"},
+        extra={"env_spec": spec.to_dict(), "wrist_K": env.camera(wrist).K.tolist(),
+               "wrist_note": "the wrist camera moves with the gripper; its pose is not stored"},
+    )
+
+
+def collect_robosuite(task: str, episodes: int, out: str | os.PathLike, seed: int = 0, *, noise: float = 1.0,
+                      overwrite: bool = False, fsync: bool = True, progress: bool = True,
+                      env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Record ``episodes`` scripted-expert episodes of ``robosuite/TASK``; the same summary as
+    :func:`collect_episodes`. robosuite runs where ``make_env`` puts it (in this process when it is
+    importable, else in a ``.venv-robosuite`` child process); the episodes are written here."""
+    from tqdm import tqdm
+
+    from ..data.store import EpisodeWriter
+    from .experts import make_expert
+    from .tasks import make_env
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    env = make_env(task, **dict(env_kwargs or {}))
+    try:
+        expert = make_expert(env, noise=noise)
+    except BaseException:
+        env.close()
+        raise
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"task": task, "episodes": 0, "successes": 0, "failures": {}, "frames": 0,
+                               "out": str(out), "paths": []}
+    t0 = time.perf_counter()
+    bar = tqdm(range(episodes), desc=f"collect {task}", unit="ep", disable=not progress)
+    try:
+        for i in bar:
+            s = int(seed) + i
+            path = out / f"episode_{i:06d}"
+            obs = env.reset(seed=s)
+            expert.reset(s)
+            info: StepInfo = env.info
+            with EpisodeWriter(path, robosuite_episode_meta(env, s, expert), flush_every=20, overwrite=overwrite,
+                               fsync=fsync) as w:
+                while not info.done:
+                    action = expert.act(obs, info)
+                    w.append({"rgb": obs.rgb, "depth": obs.depth, "wrist": obs.wrist, "state": obs.state,
+                              "action": np.asarray(action, dtype=np.float32), "timestamp": np.float64(obs.timestamp)})
+                    obs, info = env.step(action)
+                w.close({**info.outcome(), "seed": s})
+            summary["episodes"] += 1
+            summary["successes"] += int(info.success)
+            summary["frames"] += info.step
+            if info.failure:
+                summary["failures"][info.failure] = summary["failures"].get(info.failure, 0) + 1
+            summary["paths"].append(str(path))
+            bar.set_postfix(success=f"{summary['successes']}/{summary['episodes']}")
+    finally:
+        bar.close()
+        env.close()
+    summary["success_rate"] = summary["successes"] / max(summary["episodes"], 1)
+    summary["seconds"] = time.perf_counter() - t0
+    return summary
+
+
 def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episodes", seed: int = 0,
             preset: str = "compact", split: str | None = None,
             depth: Annotated[str, tyro.conf.arg(aliases=("--depth-source",))] = "rendered", noise: float = 1.0,
@@ -117,7 +203,8 @@ def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episode
     Prints one JSON line with the summary (episodes, successes, failure classes, frames, seconds).
 
     Args:
-        task: built-in task (stack_extract, pick_place).
+        task: built-in task (stack_extract, pick_place) or robosuite/TASK (Lift, Stack, PickPlaceCan:
+            robosuite runs in a .venv-robosuite child process when it is not installed here).
         episodes: number of episodes; episode i uses seed SEED + i.
         out: output folder; episodes go to OUT/episode_XXXXXX.
         seed: seed of the first episode.

@@ -15,91 +15,16 @@ Actions are what the env takes: target gripper xyz (m) + gripper command (0 open
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
 from stereopatch.core.types import Observation
 from .base import StepInfo
+from .phases import Phase, ScriptedExpert
 from .tabletop import TabletopEnv
 
-
-@dataclass
-class Phase:
-    """Move the target linearly to ``goal`` over ``steps`` control steps, gripper at ``grip``.
-    ``goal=None`` holds the position reached by the previous phase."""
-
-    name: str
-    goal: np.ndarray | None
-    speed: float  # m/s, sets the duration from the distance
-    grip: float
-    min_steps: int = 1
-    extra_steps: int = 0  # hold the goal this many steps after arriving
-
-
-class ScriptedExpert:
-    """Phase-sequence expert; subclasses implement ``plan(state) -> list[Phase]``."""
-
-    def __init__(self, env: TabletopEnv, seed: int | None = None, noise: float = 1.0) -> None:
-        self.env = env
-        self.noise = float(noise)
-        self.rng = np.random.default_rng(seed)
-        self._phases: list[Phase] = []
-        self._i = 0
-        self._k = 0
-        self._n = 0
-        self._start = np.zeros(3)
-        self._pos = np.zeros(3)
-        self.phase_name = ""
-
-    def plan(self, state: dict[str, Any]) -> list[Phase]:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def reset(self, seed: int | None = None) -> None:
-        """Plan a new episode; call after ``env.reset``. ``seed`` reseeds the expert's noise."""
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
-        state = self.env.task_state()
-        self._phases = self.plan(state)
-        self._pos = np.asarray(state["gripper"], dtype=np.float64).copy()
-        self._i = -1
-        self._next_phase()
-
-    def _next_phase(self) -> None:
-        self._i += 1
-        self._k = 0
-        self._start = self._pos.copy()
-        if self._i >= len(self._phases):
-            self.phase_name = "done"
-            self._n = 1 << 30
-            return
-        ph = self._phases[self._i]
-        goal = self._start if ph.goal is None else ph.goal
-        dist = float(np.linalg.norm(goal - self._start))
-        rate = self.env.spec.control_hz
-        self._n = max(ph.min_steps, int(np.ceil(dist * rate / max(ph.speed, 1e-6))))
-        self.phase_name = ph.name
-
-    def _jitter(self, sigma: float, clip: float, size: int = 3) -> np.ndarray:
-        return np.clip(self.rng.normal(0.0, sigma * self.noise, size), -clip * self.noise, clip * self.noise)
-
-    def act(self, obs: Observation | None = None, info: StepInfo | None = None) -> np.ndarray:
-        """The next action ``(4,) float32``: target xyz (m) + gripper command."""
-        if self._i >= len(self._phases):
-            return np.array([*self._pos, self._phases[-1].grip if self._phases else 0.0], dtype=np.float32)
-        ph = self._phases[self._i]
-        total = self._n + ph.extra_steps
-        self._k += 1
-        goal = self._start if ph.goal is None else ph.goal
-        s = min(1.0, self._k / self._n)
-        self._pos = self._start + s * (goal - self._start)
-        target = self._pos + self._jitter(0.0008, 0.002)
-        grip = ph.grip
-        if self._k >= total:
-            self._next_phase()
-        lo, hi = self.env.spec.action_low, self.env.spec.action_high
-        return np.clip(np.array([*target, grip], dtype=np.float32), lo, hi)
+__all__ = ["EXPERTS", "Phase", "ScriptedExpert", "make_expert", "run_expert_episode"]
 
 
 class StackExtractExpert(ScriptedExpert):
@@ -162,10 +87,19 @@ EXPERTS: dict[str, Callable[..., ScriptedExpert]] = {
 }
 
 
+def _register_robosuite_experts() -> None:
+    from .robosuite_experts import EXPERTS as RS_EXPERTS
+
+    EXPERTS.update({f"robosuite/{k}": v for k, v in RS_EXPERTS.items()})
+
+
+_register_robosuite_experts()
+
+
 def make_expert(env: TabletopEnv, seed: int | None = None, noise: float = 1.0, **kw: Any) -> ScriptedExpert:
     """The scripted expert of ``env``'s task. ``noise`` scales its waypoint/action noise (0 = none);
     ``kw`` goes to the expert class (e.g. ``grasp_dz`` for stack_extract)."""
-    name = getattr(env, "task_name", "")
+    name = getattr(env, "task_name", "") or getattr(getattr(env, "spec", None), "task", "")
     if name not in EXPERTS:
         raise KeyError(f"no scripted expert for task {name!r}; known: {', '.join(sorted(EXPERTS))}")
     return EXPERTS[name](env, seed=seed, noise=noise, **kw)

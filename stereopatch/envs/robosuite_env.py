@@ -24,8 +24,17 @@ OpenCV row order (row 0 at the top: robosuite's ``IMAGE_CONVENTION`` is set to `
   0.05 m / 0.5 rad) the position delta ``clip(target - eef, +-0.05 m) / 0.05``, a zero orientation
   delta (OSC holds the current orientation, up to slow drift) and the gripper ``2 * command - 1``
   (-1 open, +1 closed).
-- **state** (8,): end-effector xyz (m), its orientation quaternion (x, y, z, w), finger opening (m).
+- **state** (4,): end-effector xyz (m) and finger opening (m), the built-in tabletop's state, so that the
+  presets' policies fit both simulators unchanged. OSC holds the hand's orientation (the actions
+  never rotate it), so its quaternion (x, y, z, w) is not part of the state: it is in
+  ``Observation.extras["eef_quat"]``.
 - **success**: the task's own ``_check_success``.
+- **milestones** (cumulative, in this order): ``reach`` (the grip site within 3 cm of the object's
+  centre), ``grasp`` (robosuite's ``_check_grasp`` of the gripper's finger pads on the object),
+  ``lift`` (the object 2 cm above the lowest it has been this episode: robosuite drops it onto the
+  table after the reset; for Lift this is the task's own rule, the cube's centre 4 cm above the table), and for Stack / PickPlaceCan / NutAssemblySquare ``place`` (cubeA touches cubeB;
+  the can lies in its bin quadrant; the nut is on its peg), whether or not the hand has let go yet
+  (robosuite's success also needs that).
 """
 
 from __future__ import annotations
@@ -41,11 +50,15 @@ from .base import EnvSpec, StepInfo, xyz_gripper_action
 
 #: robosuite environment and its object of interest (a body name, for task_state) per task name
 TASKS: dict[str, dict[str, Any]] = {
-    "Lift": {"env_name": "Lift", "object": "cube_main"},
-    "Stack": {"env_name": "Stack", "object": "cubeA_main"},
-    "PickPlaceCan": {"env_name": "PickPlaceCan", "object": "Can_main"},
-    "NutAssemblySquare": {"env_name": "NutAssemblySquare", "object": "SquareNut_main"},
+    "Lift": {"env_name": "Lift", "object": "cube_main", "milestones": ("reach", "grasp", "lift")},
+    "Stack": {"env_name": "Stack", "object": "cubeA_main", "milestones": ("reach", "grasp", "lift", "place")},
+    "PickPlaceCan": {"env_name": "PickPlaceCan", "object": "Can_main",
+                     "milestones": ("reach", "grasp", "lift", "place")},
+    "NutAssemblySquare": {"env_name": "NutAssemblySquare", "object": "SquareNut_main",
+                          "milestones": ("reach", "grasp", "lift", "place")},
 }
+REACH_M = 0.03  # grip site to object centre for ``reach``
+LIFT_M = 0.02  # object above its lowest height this episode for ``lift``
 REFERENCE = "agentview"
 WRIST = "robot0_eye_in_hand"
 POS_STEP = 0.05  # metres per control step at full OSC input (output_max)
@@ -67,6 +80,8 @@ class RobosuiteEnv:
         except ImportError as e:  # a ValueError: `workbench bridge` answers it in one line
             raise ValueError(f"robosuite is not installed in this python ({e}): build .venv-robosuite with "
                              "`bash scripts/robosuite_env.sh` and run this with .venv-robosuite/bin/python") from None
+        import mujoco  # after robosuite: without it, nothing of MuJoCo is loaded
+
         macros.IMAGE_CONVENTION = "opencv"  # row 0 at the top (read when the camera sensors are made)
         from robosuite.controllers import load_composite_controller_config
 
@@ -107,13 +122,15 @@ class RobosuiteEnv:
         self._spec = EnvSpec(
             action_low=np.array([*ws_low, 0.0], np.float32), action_high=np.array([*ws_high, 1.0], np.float32),
             action_names=("x", "y", "z", "gripper"),
-            state_names=("x", "y", "z", "qx", "qy", "qz", "qw", "opening"), control_hz=float(control_hz),
+            state_names=("x", "y", "z", "opening"), control_hz=float(control_hz),
             camera_names=(REFERENCE, WRIST), image_sizes={REFERENCE: self.image_size, WRIST: self.wrist_size},
             workspace_low=ws_low, workspace_high=ws_high, max_steps=int(max_steps), task=f"robosuite/{task}",
             depth_range=(0.3, 3.0),
-            extras={"table_z": self.table_z, "gripper_command": "0 = open, 1 = closed", "milestones": [],
-                    "simulator": "robosuite 1.5.2", "controller": "OSC_POSE (delta)"})
+            extras={"table_z": self.table_z, "gripper_command": "0 = open, 1 = closed", "milestones": list(TASKS[task]["milestones"]),
+                    "simulator": f"robosuite {robosuite.__version__} on mujoco {mujoco.__version__}", "controller": "OSC_POSE (delta)"})
         self._steps = 0
+        self._milestones = {k: False for k in TASKS[task]["milestones"]}
+        self._z0 = 0.0
         self._info = StepInfo()
         self._closed = False
 
@@ -141,7 +158,9 @@ class RobosuiteEnv:
             self._env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
         self._obs_raw = self._env.reset()
         self._steps = 0
-        self._info = StepInfo(success=bool(self._env._check_success()), step=0)
+        self._z0 = float(self.object_pos()[2])
+        self._milestones = {k: False for k in self._milestones}
+        self._info = StepInfo(success=bool(self._env._check_success()), milestones=dict(self._milestones), step=0)
         return self._observe()
 
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
@@ -155,9 +174,36 @@ class RobosuiteEnv:
         failure = "timeout" if done and not success else None
         if self._info.done:  # keep the first verdict once the episode is over
             success, failure, done = self._info.success, self._info.failure, True
-        self._info = StepInfo(success=success, failure=failure, done=done, step=self._steps,
-                              extras={"object_z": float(self.object_pos()[2])})
+        for k, v in self._reached(success).items():
+            self._milestones[k] = self._milestones[k] or v
+        self._info = StepInfo(success=success, milestones=dict(self._milestones), failure=failure, done=done,
+                              step=self._steps, extras={"object_z": float(self.object_pos()[2])})
         return self._observe(), self._info
+
+    def _reached(self, success: bool) -> dict[str, bool]:
+        """This step's milestones (module docstring), before accumulation."""
+        rs, obj = self._env, self.object_pos()
+        self._z0 = min(self._z0, float(obj[2]))
+        grip = np.asarray(rs.sim.data.site_xpos[rs.robots[0].eef_site_id["right"]], dtype=np.float64)
+        if self.task == "Lift":
+            geoms = rs.cube
+        elif self.task == "Stack":
+            geoms = rs.cubeA
+        elif self.task == "PickPlaceCan":
+            geoms = rs.objects[rs.object_id]
+        else:
+            geoms = rs.nuts[rs.nut_id]
+        out = {"reach": bool(np.linalg.norm(grip - obj) < REACH_M),
+               "grasp": bool(rs._check_grasp(gripper=rs.robots[0].gripper, object_geoms=geoms)),
+               "lift": bool(obj[2] > self._z0 + LIFT_M or (self.task == "Lift" and success))}
+        if "place" in self._milestones:
+            if self.task == "Stack":
+                out["place"] = bool(rs.check_contact(rs.cubeA, rs.cubeB))
+            elif self.task == "PickPlaceCan":
+                out["place"] = bool(not rs.not_in_bin(obj, rs.object_id))
+            else:
+                out["place"] = bool(success)
+        return out
 
     def robosuite_action(self, action: np.ndarray) -> np.ndarray:
         """robosuite's 7-vector (OSC delta position, zero rotation, gripper) for a project action."""
@@ -222,7 +268,7 @@ class RobosuiteEnv:
     def _state(self) -> np.ndarray:
         o = self._obs_raw
         q = np.asarray(o["robot0_gripper_qpos"], dtype=np.float64)
-        return np.array([*o["robot0_eef_pos"], *o["robot0_eef_quat"], abs(q[0] - q[1])], dtype=np.float32)
+        return np.array([*o["robot0_eef_pos"], abs(q[0] - q[1])], dtype=np.float32)
 
     def _observe(self) -> Observation:
         o = self._obs_raw
@@ -237,6 +283,7 @@ class RobosuiteEnv:
         return Observation(rgb=rgb, depth=depth, wrist=wrist, state=self._state(), camera=self.camera(REFERENCE),
                            timestamp=float(self._env.sim.data.time),
                            extras={"camera_wrist": self.camera(WRIST), "step": self._steps,
+                                   "eef_quat": [float(x) for x in o["robot0_eef_quat"]],
                                    "depth_range": self._spec.depth_range}).validate()
 
     def _check_open(self) -> None:

@@ -1,6 +1,6 @@
 """Scripted experts for the robosuite tasks, from privileged state (docs/simulator.md, "robosuite").
 
-The same phase-sequence machinery as the built-in tasks' experts (``experts.ScriptedExpert``: each
+The same phase-sequence machinery as the built-in tasks' experts (``phases.ScriptedExpert``: each
 phase moves the target linearly to a goal over a duration fixed when it starts, with small noise on
 waypoints and actions). Every expert grasps top-down with the Panda's default downward orientation
 (the action is target xyz + gripper; OSC holds the orientation):
@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .experts import Phase, ScriptedExpert
+from .phases import Phase, ScriptedExpert
 
 SAFE_DZ = 0.10  # carry height above the object's start / the target (m)
 

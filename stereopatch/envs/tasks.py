@@ -364,9 +364,33 @@ class PickPlaceEnv(TabletopEnv):
         return spec
 
 
-TASKS: dict[str, Callable[..., TabletopEnv]] = {
+class RobosuiteTask:
+    """``robosuite/TASK`` in the task registry: builds the robosuite env (directly where robosuite is
+    importable, else in a ``.venv-robosuite`` child process: ``robosuite_proc``); its milestones."""
+
+    def __init__(self, name: str) -> None:
+        from .robosuite_env import TASKS as RS_TASKS
+
+        self.name = name
+        self.milestone_names = tuple(RS_TASKS[name]["milestones"])
+
+    def __call__(self, **kw: Any) -> Any:
+        import importlib.util
+
+        if importlib.util.find_spec("robosuite") is not None:
+            from .robosuite_env import RobosuiteEnv
+
+            return RobosuiteEnv(self.name, **kw)
+        from .robosuite_proc import RobosuiteProcessEnv
+
+        return RobosuiteProcessEnv(self.name, **kw)
+
+
+ROBOSUITE_TASKS = ("Lift", "Stack", "PickPlaceCan", "NutAssemblySquare")
+TASKS: dict[str, Callable[..., Any]] = {
     "stack_extract": StackExtractEnv,
     "pick_place": PickPlaceEnv,
+    **{f"robosuite/{t}": RobosuiteTask(t) for t in ROBOSUITE_TASKS},
 }
 
 
@@ -374,7 +398,8 @@ def make_env(task: str, *, preset: str | None = None, **kw: Any) -> TabletopEnv:
     """Build the built-in simulator for ``task``.
 
     Args:
-        task: one of ``TASKS`` (``stack_extract``, ``pick_place``).
+        task: one of ``TASKS`` (``stack_extract``, ``pick_place``, ``robosuite/Lift``, ``robosuite/Stack``,
+            ``robosuite/PickPlaceCan``, ``robosuite/NutAssemblySquare``).
         preset: ``compact`` (160x320 top images, the default) or ``paper`` (320x640).
         **kw: TabletopConfig fields (``image_size``, ``render``, ``max_steps``, ...) and task options
             (``split`` for pick_place).
@@ -388,4 +413,9 @@ def make_env(task: str, *, preset: str | None = None, **kw: Any) -> TabletopEnv:
     for key in ("image_size", "wrist_size"):  # lists from JSON / the CLI
         if key in kw:
             kw[key] = tuple(int(v) for v in kw[key])
+    if isinstance(TASKS[task], RobosuiteTask):
+        extra = sorted(set(kw) - {"image_size", "wrist_size", "control_hz", "max_steps", "render"})
+        if extra:
+            raise ValueError(f"{task}: unknown options {extra} (robosuite tasks take image_size, wrist_size, "
+                             "control_hz, max_steps, render)")
     return TASKS[task](**kw)

@@ -159,7 +159,11 @@ class EpisodeRunner:
             from stereopatch.data.store import EpisodeMeta, EpisodeWriter
 
             spec = env.spec
-            cams = {"rgb": env.camera("left"), "rgb_right": env.camera("right")} if hasattr(env, "camera") else {}
+            cams = {}
+            if hasattr(env, "camera"):  # the reference camera; the right one where there is a stereo pair
+                cams["rgb"] = env.camera(spec.camera_names[0])
+                if spec.stereo_baseline > 0:
+                    cams["rgb_right"] = env.camera("right")
             meta = EpisodeMeta(fps=spec.control_hz, task=c.task, cameras=cams, action_names=list(spec.action_names),
                                state_names=list(spec.state_names))
             return EpisodeWriter(Path(c.record) / f"eval_{c.seed + i:06d}", meta, overwrite=self.overwrite_record)

@@ -276,6 +276,6 @@ def test_rollout_env_pattern_names_the_simulator_tasks(doc, client):
     from stereopatch.envs.tasks import TASKS
 
     pattern = doc["components"]["schemas"]["StartBody"]["properties"]["env"]["pattern"]
-    assert set(re.search(r"sim:\(([a-z_|]+)\)", pattern).group(1).split("|")) == set(TASKS)
+    assert set(re.search(r"sim:\(([A-Za-z_/|]+)\)", pattern).group(1).split("|")) == set(TASKS)
     r = client.post("/api/rollout/start", json={"env": "sim:no_such_task"})
     assert r.status_code == 422 and "should match pattern" in r.json()["message"]

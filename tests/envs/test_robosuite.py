@@ -85,12 +85,12 @@ env.reset(seed=7); a = env.object_pos()
 env.reset(seed=8); b = env.object_pos()
 out["same_seed"], out["other_seed"] = float(np.abs(a - obj).max()), float(np.abs(b - obj).max())
 # steps: a target 10 cm above the hand raises it; the gripper command closes the fingers
-z0, open0 = float(env.eef_pos()[2]), float(obs.state[7])
+z0, open0 = float(env.eef_pos()[2]), float(obs.state[3])
 target = env.eef_pos() + np.array([0.0, 0.0, 0.10])
 for _ in range(3):
     o2, info = env.step(np.array([*target, 1.0], np.float32))
 out["rs_action"] = env.robosuite_action(np.array([*(env.eef_pos() + [0.2, -0.01, 0.0]), 0.0])).tolist()
-out["dz"], out["d_open"] = float(env.eef_pos()[2] - z0), float(o2.state[7] - open0)
+out["dz"], out["d_open"] = float(env.eef_pos()[2] - z0), float(o2.state[3] - open0)
 out["step"], out["success"], out["success_rs"] = info.step, info.success, bool(rs._check_success())
 try:
     env.step(np.zeros(3, np.float32))
@@ -112,7 +112,7 @@ def probe() -> dict:
 @needs_robosuite
 def test_reset_step_render_shapes(probe):
     assert probe["rgb"] == [160, 320, 3] and probe["depth"] == [160, 320] and probe["wrist"] == [64, 64, 3]
-    assert probe["state"] == [8] and probe["dtypes"] == ["uint8", "float32", "uint8"]
+    assert probe["state"] == [4] and probe["dtypes"] == ["uint8", "float32", "uint8"]
     assert probe["rgb_std"] > 5 and probe["wrist_std"] > 2  # real renders, not blank frames
     assert probe["step"] == 3 and probe["success"] is False and probe["success_rs"] is False
     assert 0.01 < probe["dz"] < 0.1  # three OSC steps towards a target 10 cm up (the arm lags its goal)

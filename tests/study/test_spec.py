@@ -45,7 +45,8 @@ def test_keys_are_content_hashes_eval_changes_keep_the_training():
 
 @pytest.mark.parametrize("study, needle", [
     ({"name": "t"}, "missing 'task'"),
-    ({"task": "juggle"}, "unknown task 'juggle'; known tasks: pick_place, stack_extract"),
+    ({"task": "juggle"}, "unknown task 'juggle'; known tasks: pick_place, robosuite/Lift, robosuite/NutAssemblySquare, "
+                         "robosuite/PickPlaceCan, robosuite/Stack, stack_extract"),
     ({"task": "pick_place", "variants": ["stereopatch", "rgb_only"]}, "unknown variant 'rgb_only'; known variants:"),
     ({"task": "pick_place", "heads": ["mlp"]}, "unknown head 'mlp'"),
     ({"task": "pick_place", "preset": "huge"}, "unknown preset 'huge'"),

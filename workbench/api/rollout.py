@@ -22,7 +22,8 @@ from .models import RolloutStatusOut, responses
 
 router = APIRouter(tags=["rollout"])
 # the simulator's tasks (stereopatch/envs/tasks.py TASKS, checked by tests/app/test_openapi.py) or a bridge
-ENV_PATTERN = r"^(sim:(pick_place|stack_extract)|wss?://\S+)$"
+ENV_PATTERN = (r"^(sim:(pick_place|stack_extract|robosuite/Lift|robosuite/Stack|robosuite/PickPlaceCan|"
+               r"robosuite/NutAssemblySquare)|wss?://\S+)$")
 
 
 class StartBody(Body):
