@@ -305,6 +305,10 @@ def test_serve_lerobot_without_the_environment_says_what_to_do(tmp_path):
                         "--python", str(tmp_path / "no-such-python")], capture_output=True, text=True, env=ENV,
                        timeout=60, cwd=str(ROOT))
     assert r.returncode == 2 and "not an executable Python" in r.stderr
+    (folder / "config.json").write_text(json.dumps({"type": "pi0"}))
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "serve-lerobot", "--checkpoint", str(folder)],
+                       capture_output=True, text=True, env=ENV, timeout=60, cwd=str(ROOT))
+    assert r.returncode == 2 and "policy type 'pi0' is not served (supported: act, diffusion)" in r.stderr
     r = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "serve-lerobot", "--help"], capture_output=True,
                        text=True, env=ENV, timeout=60, cwd=str(ROOT))
     assert r.returncode == 0 and "--checkpoint" in r.stdout and ".venv-lerobot" in r.stdout
