@@ -2,6 +2,7 @@
 encoder features of unchanged frames buy, in live simulator rollouts of a bundled policy.
 
     .venv/bin/python bench/closed_loop_reuse.py [--quick] [--episodes N] [--policy DIR] [--task T] [--threads 1]
+                                                [--modes ensemble,queue] [--head-precision bfloat16]
 
 The bundled ``stereopatch_act`` (chunk 10, ``n_action_steps`` 5, temporal ensembling k = 0.01) runs
 ``--episodes`` episodes of ``stack_extract`` (reset seeds 100000 + i, the bundled evaluation's) in
@@ -18,7 +19,9 @@ episode's earlier frames: ``unchanged_frame_fraction`` is the share of encoder i
 have answered, ``digest_ms_p50`` what the lookup costs per frame. Actions are never changed by the
 memo (it returns the encoder's own outputs), so its saving is that share of the encoder time
 (``encoder_ms_per_inference``; for the paper preset scale by its encoder ms, bench/vs_lerobot.py).
-Prints ONE JSON line, with ``load_before`` / ``load_after``. ``--quick``: 10 episodes per mode.
+``--head-precision bfloat16`` runs the policy with that option (``Policy.set_head_precision``): its
+closed-loop success against the float32 run's. Prints ONE JSON line, with ``load_before`` /
+``load_after``. ``--quick``: 10 episodes per mode.
 """
 
 from __future__ import annotations
@@ -123,6 +126,8 @@ def main() -> int:
     ap.add_argument("--task", default="stack_extract")
     ap.add_argument("--seed", type=int, default=100000)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--modes", default="ensemble,queue", help="ensemble and/or queue (queue: both chunk lengths)")
+    ap.add_argument("--head-precision", default="float32", choices=("float32", "bfloat16"))
     a = ap.parse_args()
     out: dict = {"bench": "closed_loop_reuse", "load_before": load(), "threads": a.threads}
     import torch
@@ -131,16 +136,21 @@ def main() -> int:
 
     torch.set_num_threads(a.threads)
     episodes = a.episodes or (10 if a.quick else 50)
-    policy = load_policy(a.policy)
+    policy = load_policy(a.policy).set_head_precision(a.head_precision)
     chunk, n_cfg = int(policy.chunk), int(policy.cfg.n_action_steps)
-    modes = [("ensemble", None), ("queue", n_cfg)] + ([("queue", chunk)] if chunk != n_cfg else [])
+    wanted = a.modes.split(",")
+    modes = ([("ensemble", None)] if "ensemble" in wanted else []) + (
+        [("queue", n_cfg)] + ([("queue", chunk)] if chunk != n_cfg else []) if "queue" in wanted else [])
+    if not modes or set(wanted) - {"ensemble", "queue"}:
+        raise SystemExit(f"--modes: a comma list of ensemble, queue; got {a.modes!r}")
     t0 = time.perf_counter()
     res = {(m if m == "ensemble" else f"queue_{n}"): run_mode(policy, a.task, m, n, episodes, a.seed) for m, n in modes}
-    ens = res["ensemble"]
-    out.update(policy=Path(a.policy).name, task=a.task, episodes=episodes, chunk=chunk, modes=res,
-               act_ms_per_step_ratio={k: round(ens["act_ms_per_step_mean"] / v["act_ms_per_step_mean"], 2)
-                                      for k, v in res.items() if k != "ensemble"},
-               unchanged_frame_fraction=ens["unchanged_frame_fraction"],
+    ens = res.get("ensemble")
+    out.update(policy=Path(a.policy).name, task=a.task, episodes=episodes, chunk=chunk, head_precision=a.head_precision,
+               modes=res, act_ms_per_step_ratio=None if ens is None else {
+                   k: round(ens["act_ms_per_step_mean"] / v["act_ms_per_step_mean"], 2) for k, v in res.items()
+                   if k != "ensemble"},
+               unchanged_frame_fraction=next(iter(res.values()))["unchanged_frame_fraction"],
                wall_s=round(time.perf_counter() - t0, 1), load_after=load())
     print(json.dumps(out))
     return 0
