@@ -57,6 +57,7 @@ class ClientViewer:
         self.render_parts: set[str] = set()  # the parts of the render in progress
         self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
         self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
+        self.browser_fps: tuple[float, float] | None = None  # (rate, monotonic time): what the browser drew
         self.tab_names: list[str] = []
         self.linked = False  # the page's link was read (links.py): from now on the URL follows the view
         self.link_query = ""  # the view's query last written to the page
@@ -150,7 +151,8 @@ class ClientViewer:
                 self.on_pick(pick)
 
         # one script: the click relay, then the deep links and keys (which send through the relay)
-        src = relay.script(self.relay._impl.uuid, list(self.pickers)) + "\n" + links.script(self.link_out._impl.uuid)
+        src = (relay.script(self.relay._impl.uuid, list(self.pickers), drawn=images.RGB_LABEL) + "\n"
+               + links.script(self.link_out._impl.uuid))
         self.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=src))
 
     # -- deep links and keys (workbench/viewer/links.py) -----------------------------------------
@@ -248,6 +250,12 @@ class ClientViewer:
             px = fn(pick) if fn is not None else None
             if px is not None:
                 self.controls.hover.content = hover.readout(self, pick.what[6:], px)
+            return
+        if pick.what.startswith("fps:"):  # the page's count of RGB pictures drawn per second (relay.py)
+            try:
+                self.browser_fps = (float(pick.what[4:]), time.monotonic())
+            except ValueError:
+                pass  # a malformed report: ignored, the server's own count is shown
             return
         if pick.what.startswith("plot:"):
             fn = self.plot_clicks.get(pick.what[5:])
@@ -531,7 +539,12 @@ class ClientViewer:
         self.drawn = [d for d in self.drawn if now - d[0] < 2.0] + [(now, st.frame)]
         span = self.drawn[-1][0] - self.drawn[0][0]
         fps = (len(self.drawn) - 1) / span if span > 0 else 0.0
-        self.set_status(f"{st.episode} · {st.policy} · **playing** t={st.frame} at {fps:.1f} fps (asked {st.fps:g})")
+        b = self.browser_fps
+        if b is not None and now - b[1] < 2.5:  # the rate the page reports its RGB picture redrawn at
+            self.set_status(f"{st.episode} · {st.policy} · **playing** t={st.frame} at {b[0]:.1f} fps drawn by the "
+                            f"browser (sent {fps:.1f}, asked {st.fps:g})")
+        else:
+            self.set_status(f"{st.episode} · {st.policy} · **playing** t={st.frame} at {fps:.1f} fps (asked {st.fps:g})")
 
     def _superseded(self) -> bool:
         with self._cond:

@@ -10,7 +10,9 @@ clicked data coordinates of a plot (``what = "plot:<meta>"``, width and height 0
 them to reference-image pixels with the layout it drew (:class:`Pick`). When the browser shows
 another tab the script sends ``tab:<name>`` (the server adds and fills that tab's plots then). The
 mouse moving over a pickable picture sends ``hover:<label>`` the same way (at most every 120 ms;
-``hover.py`` answers with the read-out line). Each plot gets an *SVG* button beside its toolbar's
+``hover.py`` answers with the read-out line). During playback it counts the RGB picture's redraws
+(its ``load`` events, over the last 2 s) and sends ``fps:<rate>`` twice a second: the status line
+shows the rate the browser draws, beside the rate the server sent. Each plot gets an *SVG* button beside its toolbar's
 PNG one (``Plotly.downloadImage``, named after the figure's ``layout.meta``).
 """
 
@@ -23,7 +25,7 @@ RELAY_LABEL = "pick relay"
 
 _JS = r"""
 (() => {
-  const RELAY = __RELAY__, LABELS = __LABELS__;
+  const RELAY = __RELAY__, LABELS = __LABELS__, DRAWN = __DRAWN__;
   const w = window;
   w.__wbRelay = RELAY; w.__wbLabels = new Set(LABELS); w.__wbTabs = '';
   if (!document.getElementById('wb-style')) {
@@ -65,6 +67,7 @@ _JS = r"""
     const r = img.getBoundingClientRect();
     const x = (e.clientX - r.left) * img.naturalWidth / r.width;
     const y = (e.clientY - r.top) * img.naturalHeight / r.height;
+    if (hoverTimer) { clearTimeout(hoverTimer); hoverTimer = null; }  // the click is the last word
     send([label, x.toFixed(2), y.toFixed(2), img.naturalWidth, img.naturalHeight, Date.now()].join('|'));
   }, true);
   let hoverAt = 0, hoverKey = '', hoverLast = null, hoverTimer = null;  // hover read-outs (hover.py)
@@ -87,6 +90,18 @@ _JS = r"""
     const wait = 120 - (Date.now() - hoverAt);  // at most one per 120 ms; the last position always goes
     if (wait <= 0) hoverSend(); else if (!hoverTimer) hoverTimer = setTimeout(hoverSend, wait);
   }, true);
+  const drawnAt = [];  // the RGB picture's redraws (each a new image decoded): the rate the page draws
+  document.addEventListener('load', (e) => {
+    const img = e.target;
+    if (img instanceof HTMLImageElement && img.offsetParent && labelOf(img) === DRAWN) drawnAt.push(performance.now());
+  }, true);
+  setInterval(() => {
+    const now = performance.now();
+    while (drawnAt.length && now - drawnAt[0] > 2000) drawnAt.shift();
+    if (drawnAt.length < 3 || now - drawnAt[drawnAt.length - 1] > 1000) return;  // not playing
+    const fps = (drawnAt.length - 1) * 1000 / (drawnAt[drawnAt.length - 1] - drawnAt[0]);
+    send(['fps:' + fps.toFixed(2), 0, 0, 0, 0, Date.now()].join('|'));
+  }, 500);
   const tabs = () => {  // the tabs shown: the server draws a tab's plots once it is shown
     const now = [...document.querySelectorAll('[role="tab"][aria-selected="true"]')].map(t => t.textContent.trim());
     const key = now.join('\n');
@@ -132,9 +147,11 @@ _JS = r"""
 """
 
 
-def script(relay_uuid: str, labels: list[str]) -> str:
-    """The browser script for the hidden input ``relay_uuid`` and the pickable image ``labels``."""
-    return _JS.replace("__RELAY__", json.dumps(relay_uuid)).replace("__LABELS__", json.dumps(sorted(set(labels))))
+def script(relay_uuid: str, labels: list[str], drawn: str = "") -> str:
+    """The browser script for the hidden input ``relay_uuid``, the pickable image ``labels`` and the
+    picture ``drawn`` whose redraws the page counts during playback (``fps:<rate>``)."""
+    return (_JS.replace("__RELAY__", json.dumps(relay_uuid)).replace("__LABELS__", json.dumps(sorted(set(labels))))
+            .replace("__DRAWN__", json.dumps(drawn)))
 
 
 @dataclass(frozen=True)
