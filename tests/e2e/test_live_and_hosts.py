@@ -23,6 +23,10 @@ HOSTS = (NAME, "127.0.0.1")
 LIVE_NODES = """() => Object.entries(window.__viserSceneTree.getState())
     .filter(([k, v]) => k.startsWith('/live') && v.effectiveVisibility !== false).map(([k]) => k)"""
 RECORDED_NODES = "() => Object.keys(window.__viserSceneTree.getState()).filter(k => k.startsWith('/world/'))"
+# the recorded episode's nodes the browser draws now (hidden while a live layer is shown: one cloud, one gripper)
+RECORDED_SHOWN = """() => Object.entries(window.__viserSceneTree.getState())
+    .filter(([k, v]) => ['/world/points', '/world/gripper', '/world/camera'].includes(k) && v.effectiveVisibility !== false)
+    .map(([k]) => k).sort()"""
 # when the e-stop banner first is in the document, and when the first frame showing it is drawn
 WATCH_BANNER = """() => {
   window.__banners = [];
@@ -139,6 +143,7 @@ def test_live_run_has_its_own_layer_cleared_on_stop_and_an_estop_banner_within_2
     try:
         pg.wait_for_function(f"() => ({LIVE_NODES})().includes('/live/points')", timeout=60_000)
         pg.wait_for_function("() => document.body.innerText.includes('LIVE sim:stack_extract')", timeout=30_000)
+        pg.wait_for_function(f"() => ({RECORDED_SHOWN})().length === 0", timeout=15_000)  # the recorded scene hides
         pg.screenshot(path=str(tmp_path / "live.png"))
         # five latches: latch time (server, epoch ms) -> first frame drawn with the banner (browser)
         pg.evaluate(WATCH_BANNER)
@@ -166,6 +171,7 @@ def test_live_run_has_its_own_layer_cleared_on_stop_and_an_estop_banner_within_2
     finally:
         httpx.post(named.api + "/api/rollout/stop", timeout=30)
     assert pg.evaluate(RECORDED_NODES) == recorded  # the recorded scene is as it was
+    pg.wait_for_function(f"() => ({RECORDED_SHOWN})().length === 3", timeout=15_000)  # and shown again
     pg.screenshot(path=str(tmp_path / "after_stop.png"))
     assert pg.gate.outside == []
     assert not [e for e in pg.errors if "pageerror" in e]
