@@ -189,6 +189,11 @@ def test_act_in_the_workbench_contract(act):
     d = as_diagnosable(act.remote)
     fa = d.analyze(act.obs("obs.1"), units="normalized")
     assert len(fa.layers) == 4 and fa.layout is not None and len(fa.layout.slots) == 15
+    # the encoder's self-attention from each RGB cell over the depth cells: the attention panels' maps
+    alpha = fa.attention.alpha
+    assert alpha.shape == (2, 4, 6, 6) and fa.attention.grid == (2, 3) and np.abs(alpha.sum(-1) - 1).max() <= TOL
+    w = fa.layers[1]["weights"][:, 2:8, 8:14]  # rows: rgb cells (slots 2-7), columns: depth cells (8-13)
+    np.testing.assert_allclose(alpha[1], w / w.sum(-1, keepdims=True), atol=TOL, rtol=0)
     sal = act.remote.saliency_maps(act.obs("obs.1"))
     assert set(sal["images"]) == {"rgb", "wrist"} and sal["images"]["rgb"].shape == (64, 96, 3)
     assert sal["depth"]["rgb"].shape == (64, 96) and np.abs(sal["depth"]["rgb"]).sum() > 0

@@ -55,6 +55,29 @@ def layout_from_wire(d: Mapping[str, Any] | None) -> TokenLayout | None:
     return TokenLayout(slots, grids)
 
 
+def _memory_alpha(layers: list[dict[str, Any]], layout: TokenLayout, scene: str, n: int) -> np.ndarray | None:
+    """A memory-wide self-attention (an ACT encoder: latent, state, every camera's grid) as the
+    bundle's RGB-patch -> depth-cell maps: per ``self`` layer, the rows of the scene camera's image
+    cells and the columns of its depth-stream cells (its image cells when no depth is in the
+    memory), row-major, each row renormalised over those cells (the softmax's own ratios: where
+    among them the patch looks; the share they get is in the raw layers). None when the layout has
+    no such grid of ``n`` cells."""
+    def grid_of(stream: str | None) -> list[int]:
+        idx = [(s.cell, i) for i, s in enumerate(layout.slots)
+               if s.kind == "camera_cell" and s.camera == scene and s.stream == stream]
+        return [i for _, i in sorted(idx)]
+
+    q = grid_of(None)
+    k = grid_of("depth") or q
+    selfs = [np.asarray(la["weights"], np.float32) for la in layers
+             if la["kind"] == "self" and la["weights"].shape[1:] == (len(layout), len(layout))]
+    if len(q) != n or len(k) != n or not selfs:
+        return None
+    alpha = np.stack([w[:, q][:, :, k] for w in selfs]).astype(np.float64)  # (L, heads, N_p, N_p)
+    total = alpha.sum(-1, keepdims=True)
+    return np.divide(alpha, total, out=np.zeros_like(alpha), where=total > 0).astype(np.float32)
+
+
 @dataclass
 class RemoteFrameAnalysis(FrameAnalysis):
     """A :class:`FrameAnalysis` with the captured layers as the server sent them: ``layers``
@@ -157,8 +180,11 @@ class RemoteDiagnosable:
         cells = [i for i, s in enumerate(layout.slots) if s.kind == "camera_cell" and s.camera == scene]
         cross = [la for la in layers if la["kind"] == "cross" and la["weights"].shape[1:] == (n, n)]
         if len(cells) != n or len(layout) != n or not cross:
-            return None
-        alpha = np.stack([np.asarray(la["weights"], np.float32) for la in cross])  # (L, heads, N_p, N_p)
+            alpha = _memory_alpha(layers, layout, scene, n)
+            if alpha is None:
+                return None
+        else:
+            alpha = np.stack([np.asarray(la["weights"], np.float32) for la in cross])  # (L, heads, N_p, N_p)
         L = alpha.shape[0]
         ok = with_points and getattr(obs, "camera", None) is not None
         return AttentionBundle(alpha=alpha, b_row=np.zeros((L, 2 * int(grid[0]) - 1), np.float32),
