@@ -81,9 +81,13 @@ def default_policy_dirs() -> list[Path]:
 
 
 def default_episode_dirs() -> list[Path]:
-    """``sample_data/episodes/*`` (one folder per task); empty when missing."""
-    d = repo_root() / "sample_data" / "episodes"
-    return sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.is_dir() else []
+    """``sample_data/episodes/*`` (one folder per task), then the bundled robosuite recordings
+    ``sample_data/robosuite/*``; empty when missing."""
+    out: list[Path] = []
+    for d in (repo_root() / "sample_data" / "episodes", repo_root() / "sample_data" / "robosuite"):
+        if d.is_dir():
+            out += sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
+    return out
 
 
 RECORDINGS_ENV = "WORKBENCH_RECORDINGS"  # overrides the default recordings root (the tests set it)
