@@ -1,7 +1,8 @@
 """Saving what the viewer shows, in a real browser: the Images tab's depth map and the Attention tab's
 highlighted map as PNG / SVG with their colour bar and as CSV, the head table as CSV (links that
-name the view on screen, files read back against the frame's own numbers), and a plot through its
-toolbar's PNG button and the SVG button beside it (real downloads)."""
+name the view on screen, files read back against the frame's own numbers), a table on screen through
+its own CSV button, and a plot through its toolbar's PNG button and the SVG button beside it (real
+downloads)."""
 
 from __future__ import annotations
 
@@ -84,7 +85,15 @@ def test_maps_and_tables_save_as_png_svg_csv_and_plots_download(page, server, e2
     assert colorbar_strips(img, cmaps=("viridis",))
     table = list(csv.DictReader(io.StringIO(page.request.get(att["head table CSV"]).text())))
     assert [(int(t["block"]), int(t["head"])) for t in table][:2] == [(0, 0), (0, 1)]
-    # another highlight: the links follow it
+    # the table on screen: its own CSV button under it (the cells as shown, 4 significant digits)
+    tb = page.locator("table.mantine-Table-table", has_text="entropy").first
+    with page.expect_download(timeout=60_000) as dl:
+        tb.locator("xpath=following-sibling::button[1]").click()
+    shown = list(csv.reader(open(dl.value.path(), encoding="utf-8")))
+    assert shown[0] == ["block", "head", "entropy", "dist", "self", "3x3", "peak", "w"]
+    assert len(shown) == 1 + len(table) and shown[1][:2] == ["0", "0"]
+    assert float(shown[1][2]) == pytest.approx(float(table[0]["entropy"]), rel=1e-3)
+        # another highlight: the links follow it
     page.get_by_label("Highlight").click()
     page.get_by_role("option", name="block 1, head 0", exact=True).click()
     page.wait_for_function("() => document.body.innerText.includes('Save the highlight (block 1, head 0)')",

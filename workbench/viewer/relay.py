@@ -13,7 +13,8 @@ mouse moving over a pickable picture sends ``hover:<label>`` the same way (at mo
 ``hover.py`` answers with the read-out line). During playback it counts the RGB picture's redraws
 (its ``load`` events, over the last 2 s) and sends ``fps:<rate>`` twice a second: the status line
 shows the rate the browser draws, beside the rate the server sent. Each plot gets an *SVG* button beside its toolbar's
-PNG one (``Plotly.downloadImage``, named after the figure's ``layout.meta``).
+PNG one (``Plotly.downloadImage``, named after the figure's ``layout.meta``), and each table a *Save
+table as CSV* button under it (the cells as shown, made into a file in the page).
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ _JS = r"""
      .mantine-Table-table { table-layout: auto; max-width: 100%; }
      .mantine-Table-table td, .mantine-Table-table th { overflow-wrap: anywhere; }
      .js-plotly-plot { position: relative; }
+     .wb-save-csv { font: 11px sans-serif; margin: 2px 0 6px; padding: 1px 6px; border: 1px solid rgb(190,190,190);
+                    border-radius: 3px; background: white; color: rgb(60,60,60); cursor: pointer; }
      .wb-save-svg { position: absolute; top: 2px; right: 34px; z-index: 1002; font: 11px sans-serif;
                     padding: 1px 5px; border: 1px solid rgb(190,190,190); border-radius: 3px;
                     background: white; color: rgb(60,60,60); cursor: pointer; opacity: 0.85; }`;
@@ -120,6 +123,23 @@ _JS = r"""
     tabs();
     for (const img of document.querySelectorAll('img')) {
       if (w.__wbLabels.has(labelOf(img))) img.classList.add('wb-pickable');
+    }
+    for (const tb of document.querySelectorAll('table.mantine-Table-table')) {  // every table: a CSV button
+      if (tb.nextElementSibling && tb.nextElementSibling.classList.contains('wb-save-csv')) continue;
+      const b = document.createElement('button');
+      b.className = 'wb-save-csv'; b.textContent = 'Save table as CSV';
+      b.addEventListener('click', () => {
+        const q = (t) => /[",\n]/.test(t) ? '"' + t.replace(/"/g, '""') + '"' : t;
+        const text = [...tb.querySelectorAll('tr')].map(tr => [...tr.querySelectorAll('th,td')]
+          .map(c => q(c.innerText.trim())).join(',')).join('\n') + '\n';
+        const a = document.createElement('a');
+        a.href = URL.createObjectURL(new Blob([text], {type: 'text/csv'}));
+        const head = [...tb.querySelectorAll('th')].slice(0, 2).map(c => c.innerText.trim()).join('_');
+        a.download = 'table_' + (head.replace(/[^A-Za-z0-9_.-]+/g, '_') || 'rows') + '.csv';
+        document.body.appendChild(a); a.click(); a.remove();
+        setTimeout(() => URL.revokeObjectURL(a.href), 10000);
+      });
+      tb.insertAdjacentElement('afterend', b);
     }
     for (const gd of document.querySelectorAll('.js-plotly-plot')) {
       if (w.Plotly && w.Plotly.downloadImage && !gd.querySelector(':scope > .wb-save-svg')) {
