@@ -8,12 +8,18 @@ run: setup
 # pytest exits 5 when it collects no test: that is a failure, never a pass. No test reads a terminal:
 # stdin is /dev/null, so nothing can wait on an input that never comes. The whole suite runs under
 # the machine's own CPU kernel set, then the numeric tests again under a second one (test-kernels);
-# both run, and either failing fails `make test`.
+# both run, and either failing fails `make test`. LeRobot lives in its own environment
+# (.venv-lerobot, scripts/lerobot_env.sh: about 7 GB and a few minutes fresh), built in the background
+# while the first pass runs; its tests (tests/lerobot) run once it is there.
 test: setup-dev
-	@.venv/bin/python -m pytest -q tests </dev/null; rc=$$?; \
+	@bash scripts/lerobot_env.sh > .lerobot_env.log 2>&1 & lr=$$!; \
+	.venv/bin/python -m pytest -q tests --ignore=tests/lerobot </dev/null; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; rc=1; fi; \
+	if wait $$lr; then \
+	  .venv/bin/python -m pytest -q tests/lerobot </dev/null; rc3=$$?; \
+	else echo "scripts/lerobot_env.sh failed (the LeRobot tests cannot run):" >&2; tail -20 .lerobot_env.log >&2; rc3=1; fi; \
 	$(MAKE) --no-print-directory test-kernels-only; rc2=$$?; \
-	if [ $$rc -ne 0 ]; then exit $$rc; fi; exit $$rc2
+	if [ $$rc -ne 0 ]; then exit $$rc; fi; if [ $$rc3 -ne 0 ]; then exit $$rc3; fi; exit $$rc2
 
 # The tests that touch numerics (policy, training, evaluation, diagnostics, studies, encoders, the
 # simulator, golden files) under a second CPU kernel set (scripts/kernel_set.py: `default` where the

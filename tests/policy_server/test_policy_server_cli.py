@@ -152,37 +152,6 @@ def test_the_package_imports_nothing_of_stereopatch_or_workbench():
     assert 'dependencies = ["numpy>=1.24", "msgpack>=1.0", "websockets>=13"]' in toml
 
 
-LEROBOT_PY = Path(__file__).resolve().parents[2] / ".venv-lerobot" / "bin" / "python"
-
-
-@pytest.mark.skipif(not LEROBOT_PY.exists(), reason="no .venv-lerobot (scripts/lerobot_env.sh)")
-def test_served_from_another_environment_equals_the_module_here(rng):
-    """The package in .venv-lerobot (its own Python and torch) serves the example; this environment's
-    copy of the same seeded module gives the same chunk."""
-    from stereopatch_policy_server.torch_module import example
-
-    p = subprocess.Popen([str(LEROBOT_PY), "-m", "stereopatch_policy_server",
-                          "stereopatch_policy_server.torch_module:example", "--no-token", "--threads", "1"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "OMP_NUM_THREADS": "1"})
-    try:
-        info = json.loads(p.stdout.readline())
-        here = example()
-        o = [P.observation({"front": rng.integers(0, 256, (48, 64, 3), dtype=np.uint8),
-                            "wrist": rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)}, rng.normal(size=7),
-                           depth={"front": rng.uniform(0.3, 2.0, (48, 64))}) for _ in range(3)]
-        with PolicyClient(info["url"]) as c:
-            a, a_n = c.infer(o)
-            cap = c.capture(o[0])
-        ref, ref_n = here.infer_batch([P.check_observation(x) for x in o])
-        np.testing.assert_allclose(a, ref, atol=1e-5)
-        np.testing.assert_allclose(a_n, ref_n, atol=1e-5)
-        np.testing.assert_allclose(cap["layers"][1]["weights"], here.capture(P.check_observation(o[0]))["layers"][1]["weights"],
-                                   atol=1e-5)
-    finally:
-        _stop(p)
-
-
 def test_a_connection_without_hello_is_closed_with_unauthorized():
     from websockets.sync.client import connect
 
