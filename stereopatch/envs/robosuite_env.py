@@ -32,9 +32,10 @@ OpenCV row order (row 0 at the top: robosuite's ``IMAGE_CONVENTION`` is set to `
 - **milestones** (cumulative, in this order): ``reach`` (the grip site within 3 cm of the object's
   centre), ``grasp`` (robosuite's ``_check_grasp`` of the gripper's finger pads on the object),
   ``lift`` (the object 2 cm above the lowest it has been this episode: robosuite drops it onto the
-  table after the reset; for Lift this is the task's own rule, the cube's centre 4 cm above the table), and for Stack / PickPlaceCan / NutAssemblySquare ``place`` (cubeA touches cubeB;
-  the can lies in its bin quadrant; the nut is on its peg), whether or not the hand has let go yet
-  (robosuite's success also needs that).
+  table after the reset; for Lift this is the task's own rule, the cube's centre 4 cm above the
+  table), and for Stack / PickPlaceCan / NutAssemblySquare ``place`` (cubeA touches cubeB with its
+  centre above cubeB's top face; the can lies in its bin quadrant; the nut is on its peg), whether
+  or not the hand has let go yet (robosuite's success also needs that).
 """
 
 from __future__ import annotations
@@ -197,8 +198,9 @@ class RobosuiteEnv:
                "grasp": bool(rs._check_grasp(gripper=rs.robots[0].gripper, object_geoms=geoms)),
                "lift": bool(obj[2] > self._z0 + LIFT_M or (self.task == "Lift" and success))}
         if "place" in self._milestones:
-            if self.task == "Stack":
-                out["place"] = bool(rs.check_contact(rs.cubeA, rs.cubeB))
+            if self.task == "Stack":  # on cubeB: touching it, centre above its top face (not pushed beside it)
+                b = rs.sim.data.body_xpos[rs.sim.model.body_name2id("cubeB_main")]
+                out["place"] = bool(rs.check_contact(rs.cubeA, rs.cubeB) and obj[2] > b[2] + float(rs.cubeB.size[2]))
             elif self.task == "PickPlaceCan":
                 out["place"] = bool(not rs.not_in_bin(obj, rs.object_id))
             else:

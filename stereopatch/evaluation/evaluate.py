@@ -385,7 +385,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
 
     Args:
         policy: a policy checkpoint directory, ``ws://HOST:PORT`` (a policy server; docs/policies.md), or ``expert`` for the task's scripted expert.
-        task: built-in task (stack_extract, pick_place).
+        task: built-in task (stack_extract, pick_place) or robosuite/TASK (Lift, Stack, PickPlaceCan; robosuite runs in a .venv-robosuite child process: docs/simulator.md).
         episodes: number of rollouts.
         seed: first reset seed (pick seeds the policy was not trained on).
         workers: worker processes on this machine.
