@@ -3,6 +3,8 @@ and opening one loads the cell's policy and that episode in the viewer (then its
 
 from __future__ import annotations
 
+from urllib.parse import parse_qs, urlsplit
+
 import pytest
 
 from test_browser import IMG_FINGERPRINT, READY, _open_viewer
@@ -32,5 +34,18 @@ def test_studies_panel_table_episodes_and_open(page, study_server, tmp_path):
     page.get_by_role("tab", name="Attention").click()
     page.wait_for_function(f"() => ({IMG_FINGERPRINT})('Attention maps') !== null", timeout=60_000)
     page.screenshot(path=str(tmp_path / "studies_opened.png"), full_page=True)
+    # the message's deep link restores the opened view in a new page (policy, episode, frame)
+    page.get_by_role("tab", name="Studies").click()
+    href = page.get_by_role("link", name="link to this view").first.get_attribute("href")
+    q = {k: v[0] for k, v in parse_qs(urlsplit(href).query).items()}
+    assert q["policy"] == "stereopatch-act-2-s0" and q["frame"] == "0"
+    other = page.context.new_page()
+    try:
+        other.goto(href)
+        other.wait_for_function(READY.format(t=0), timeout=180_000)
+        assert f"{q['episode']} frame 0 · stereopatch-act-2-s0" in other.inner_text("body")
+        assert "link: ignored" not in other.inner_text("body")
+    finally:
+        other.close()
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
