@@ -111,5 +111,14 @@ def test_side_by_side_on_one_synced_timeline_and_csv(page, gallery_server, tmp_p
     rows = list(csv.DictReader(io.StringIO(text)))
     assert [int(r["index"]) for r in rows] == [1, 3, 5, 7] and {r["failure"] for r in rows} == {"empty", "multi"}
     assert dl.value.suggested_filename == "campaign_gA.csv"
+    # sorted by failure class: the empty grasps first (1, 5), then the multi-object ones (3, 7); the table follows
+    _choose(page, "Sort by", "failure")
+    page.wait_for_function("""() => { const t = [...document.querySelectorAll('table')].find(t => t.innerText.includes('first close'));
+        return t && [...t.querySelectorAll('tbody tr')].map(r => r.cells[0].innerText.trim()).join(',') === '1,5,3,7'; }""",
+                           timeout=60_000)
+    with page.expect_download(timeout=60_000) as dl:
+        page.get_by_role("button", name=CSV, exact=True).click()
+    rows = list(csv.DictReader(io.StringIO(open(dl.value.path(), encoding="utf-8").read())))
+    assert [int(r["index"]) for r in rows] == [1, 5, 3, 7]
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
