@@ -1,6 +1,7 @@
 """The recordings root in a real browser: live runs of ``workbench serve --recordings DIR`` record
 there, the Rollout tab's "recorded:" line names only the current run's files (never the previous
-run's while a new one records), and after a restart the recordings are listed again."""
+run's while a new one records), and after a restart the recordings are listed again, with their
+interventions and minor clips (counted apart) as the recordings hold them."""
 
 from __future__ import annotations
 
@@ -58,3 +59,11 @@ def test_runs_record_under_the_root_the_line_is_the_current_runs_and_a_restart_l
                              "document.body.innerText.includes('expert_stack_extract_seed6_stopped')", timeout=60_000)
         ids = {e["id"] for e in httpx.get(s.api + "/api/episodes", timeout=30).json()["episodes"]}
         assert {first, "rec:expert_stack_extract_seed6_stopped"} <= ids
+        # the table's interventions and minor clips (tiny clips counted apart) are the recordings' own
+        api = {r["name"]: r for r in httpx.get(s.api + "/api/rollout/status", timeout=30).json()["recordings"]}
+        table = pg.evaluate("""() => { const t = [...document.querySelectorAll('table')].find(t => t.innerText.includes('minor clips'));
+            return t ? [...t.querySelectorAll('tbody tr')].map(r => [...r.cells].map(c => c.innerText.trim())) : null; }""")
+        assert table, "no recordings table with a minor clips column"
+        for cells in table:
+            row = api[cells[0]]
+            assert cells[2:4] == [str(row["seed"]), row["outcome"]] and cells[6] == str(row.get("clip_minor") or 0), cells
