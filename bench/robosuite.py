@@ -12,6 +12,9 @@ script, started with the project's python, re-runs itself there. Prints one JSON
   over the steps timed);
 - ``expert_success``: per task, the scripted expert's success rate over ``--seeds`` reset seeds (100 by
   default, 5 with ``--quick``), rolled without rendering; ``expert_mean_steps`` per task;
+- ``expert_success_measured``: the 100-seed rates measured once (``MEASURED_EXPERT_SUCCESS``: seeds
+  0..99 per task, no rendering, niced, interleaved across tasks; docs/simulator.md), printed beside
+  the live figure so that ``--quick`` (5 seeds) can be read against them;
 - ``threads`` (1), ``load_before`` / ``load_after`` (1-minute load average).
 """
 
@@ -26,7 +29,15 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# this file is named robosuite.py: run as a script, its folder would shadow the robosuite package
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 RS_PY = ROOT / ".venv-robosuite" / "bin" / "python"
+# the scripted experts over reset seeds 0..99 (render=False), measured on the shared 2-core CPU
+MEASURED_EXPERT_SUCCESS: dict[str, dict] = {  # 2026-12-24, 1-minute load 6.6-17, about 51 min for the 300 episodes
+    "robosuite/Lift": {"successes": 100, "episodes": 100, "failed_seeds": [], "steps_mean": 47.8},
+    "robosuite/PickPlaceCan": {"successes": 100, "episodes": 100, "failed_seeds": [], "steps_mean": 164.9},
+    "robosuite/Stack": {"successes": 94, "episodes": 100, "failed_seeds": [14, 34, 45, 70, 80, 88], "steps_mean": 124.3},
+}
 
 
 def _in_robosuite_venv() -> bool:
@@ -76,6 +87,8 @@ def run(quick: bool, seeds: int | None) -> dict:
     return {"env_steps_per_s": round(r_sps, 2), "physics_steps_per_s": round(p_sps, 2),
             "render_ms_p50": round(1000 * (float(np.median(r_t)) - float(np.median(p_t))), 1),
             "expert_success": success, "expert_mean_steps": mean_steps, "expert_seeds": n,
+            "expert_success_measured": {t: {"rate": m["successes"] / m["episodes"], "seeds": m["episodes"]}
+                                        for t, m in MEASURED_EXPERT_SUCCESS.items()},
             "image_size": [160, 320], "wrist_size": [64, 64], "threads": 1,
             "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2)}
 
