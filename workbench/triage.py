@@ -53,7 +53,9 @@ import numpy as np
 
 SORT_KEYS = ("index", "seed", "first_close_m", "steps", "failure", "split", "outcome")
 OUTCOMES = ("all", "failed", "succeeded")
-SOURCE_RE = re.compile(r"^(campaign:[^/\s]{1,200}|study:[^/\s]{1,200}/[0-9a-f]{6,64}|recordings)$")
+# names: no "/", no space or control character (spelt out, not \s: Python, the schema's ECMA regex and
+# pydantic's Rust regex disagree on what \s holds, and the schema must state exactly this rule)
+SOURCE_RE = re.compile(r"^(campaign:[^/\x00-\x20\x7f]{1,200}|study:[^/\x00-\x20\x7f]{1,200}/[0-9a-f]{6,64}|recordings)$")
 
 
 class TriageError(ValueError):
