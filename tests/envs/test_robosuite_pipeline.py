@@ -131,3 +131,49 @@ def test_unknown_robosuite_option_is_refused():
 
     with pytest.raises(ValueError, match=r"robosuite/Lift: unknown options \['split'\]"):
         make_env("robosuite/Lift", split="seen")
+
+
+def test_live_rollout_api_with_estop_on_sim_robosuite(tmp_path):
+    """The workbench's live rollout (what the Rollout panel drives) on robosuite: the expert runs, an
+    e-stop holds the robot, clear + resume finish the episode with robosuite's success."""
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from workbench.api import ApiConfig, create_app
+    from workbench.rollout.service import service_for
+    from workbench.session import Session
+
+    def wait_for(cond, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            time.sleep(0.05)
+        return False
+
+    session = Session([], [], data_roots=[tmp_path], recordings_dir=str(tmp_path / "recordings"))
+    try:
+        with TestClient(create_app(session, ApiConfig())) as c:
+            r = c.post("/api/rollout/start", json={"env": "sim:robosuite/Lift", "policy": "expert", "seed": 4})
+            assert r.status_code == 200, r.text
+            svc = service_for(session)
+            assert wait_for(lambda: svc.runner.state == "running" and svc.runner.snapshot()["step"] >= 3, 300)
+            assert c.post("/api/rollout/estop").json()["estop"]["latched"]
+            assert wait_for(lambda: svc.runner.state == "estopped", 30)
+            step = svc.runner.snapshot()["step"]
+            time.sleep(1.0)
+            assert svc.runner.snapshot()["step"] == step  # held
+            assert c.post("/api/rollout/clear_estop").status_code == 200
+            assert wait_for(lambda: svc.runner.state == "paused", 30)
+            assert c.post("/api/rollout/resume").status_code == 200
+            assert svc.wait(600)
+            st = c.get("/api/rollout/status").json()
+            assert st["state"] == "finished", st.get("error")
+            (res,) = st["results"]
+            assert res["success"] and res["milestones"] == {"reach": True, "grasp": True, "lift": True}
+            assert st["stats"]["interventions_by_rule"]["e-stop"] == 1
+            row = st["recordings"][0]
+            assert (row["task"], row["seed"], row["outcome"]) == ("robosuite/Lift", 4, "success")
+    finally:
+        service_for(session).close()

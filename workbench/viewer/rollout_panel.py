@@ -47,7 +47,7 @@ from .panel import BLANK, md_table
 if TYPE_CHECKING:
     from .context import PanelContext
 
-ENVS = ("sim:stack_extract", "sim:pick_place", "bridge")
+ENVS = ("sim:stack_extract", "sim:pick_place", "sim:robosuite/Lift", "sim:robosuite/PickPlaceCan", "bridge")
 MAX_FPS = 10.0
 SCENE_FPS = 4.0  # the live 3-D layer (a point cloud each time: heavy for a browser rendering in software)
 ATTN_PERIOD_S = 1.0
