@@ -179,7 +179,7 @@ def test_damaged_cells_are_listed_with_their_reason_and_the_rest_is_served(damag
     assert r.status_code == 200, r.text
     (s,) = r.json()["studies"]
     assert s["name"] == "rq2_pick_place" and s["task"] == "pick_place"
-    assert s["cells"] == len(keys) == 15 and s["finished"] == 13
+    assert s["cells"] == len(keys) == 16 and s["finished"] == 14
     by_key = {d["key"]: d for d in s["damaged"]}
     assert sorted(by_key) == sorted(keys[:2])
     assert by_key[keys[0]] == {"key": keys[0], "name": damaged.no_eval["name"],
@@ -188,7 +188,7 @@ def test_damaged_cells_are_listed_with_their_reason_and_the_rest_is_served(damag
     rep = c.get("/api/studies/rq2_pick_place")
     assert rep.status_code == 200
     rep = rep.json()
-    assert len(rep["cells"]) == 13 and not rep["unfinished"]
+    assert len(rep["cells"]) == 14 and not rep["unfinished"]
     assert {d["key"] for d in rep["damaged"]} == set(keys[:2])
     assert keys[0] not in {x["key"] for x in rep["cells"]} and keys[1] not in {x["key"] for x in rep["cells"]}
     for x in rep["cells"]:  # the served cells are whole: 40 seen + 40 held-out episodes each
@@ -221,7 +221,7 @@ def test_a_results_line_that_is_no_episode_record_damages_only_its_cell(tmp_path
     lib = StudyLibrary([root])
     (s,) = [lib.summary(n) for n in lib.names()]
     assert [d["key"] for d in s["damaged"]] == [keys[3]] and why in s["damaged"][0]["reason"]
-    assert s["finished"] == 14
+    assert s["finished"] == len(keys) - 1
 
 
 def test_a_torn_last_line_is_not_damage(tmp_path):
@@ -340,7 +340,7 @@ def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_p
 
         async def run() -> None:
             async with HeadlessViewer(f"ws://127.0.0.1:{s.info['viewer_port']}") as v:
-                await v.wait_markdown("14 finished, 0 unfinished, 1 damaged", timeout=120)
+                await v.wait_markdown(f"{len(keys) - 1} finished, 0 unfinished, 1 damaged", timeout=120)
                 assert v.has_markdown("**Damaged cells** (left out)")
                 assert v.has_markdown(f"| {cell['name']} | cell.json: missing 'eval' (a table) |")
                 # the bundled cells ship no policy: Open is disabled and the reason says how to get it
@@ -374,10 +374,10 @@ def test_study_status_and_report_commands_list_a_damaged_cell(tmp_path, capsys):
     cell = _edit_cell(root, keys[0], lambda c: c.update(train_key="../../outside/pol"))
     assert status(str(root)) == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[0].endswith("1 damaged, 14 done")
+    assert out.splitlines()[0].endswith(f"1 damaged, {len(keys) - 1} done")
     assert f"{cell['name']:<34} damaged      cell.json: train_key '../../outside/pol' is not a cell key" in out
     assert report(str(root), json=str(tmp_path / "r.json"), markdown=str(tmp_path / "r.md")) == 0
     md = (tmp_path / "r.md").read_text()
     assert f"Damaged cells (left out): {cell['name']} (cell.json: train_key '../../outside/pol'" in md
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert [d["key"] for d in rep["damaged"]] == [keys[0]] and len(rep["cells"]) == 14
+    assert [d["key"] for d in rep["damaged"]] == [keys[0]] and len(rep["cells"]) == len(keys) - 1
