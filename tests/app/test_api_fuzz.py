@@ -61,6 +61,8 @@ UNSTATABLE = {
     "a probe's work (episodes x frames x edits)": r"would evaluate .* inputs; at most \d+ per request",
     "a path the file system can hold": r"path .* cannot be used: File name too long",
     "a support box inside the frame's image": r"box .* lies outside the \d+x\d+ image",
+    "an intervention's own parameters (occlude: a patch set)": r"occlude needs a patch set",
+    "a policy whose features fit the environment (the contract check)": r"does not match sim:\S+ \(task ",
 }
 
 
