@@ -62,6 +62,7 @@ UNSTATABLE = {
     "a path the file system can hold": r"path .* cannot be used: File name too long",
     "a support box inside the frame's image": r"box .* lies outside the \d+x\d+ image",
     "an intervention's own parameters (occlude: a patch set)": r"occlude needs a patch set",
+    "a patch set's corners (R0 <= R1, C0 <= C1)": r"patch set .* is empty: need R0 <= R1 and C0 <= C1",
     "a policy whose features fit the environment (the contract check)": r"does not match sim:\S+ \(task ",
 }
 
