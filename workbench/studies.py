@@ -210,6 +210,12 @@ class StudyLibrary:
         command that trains the missing policies again and keeps the finished evaluations (the study
         folder relative to the working directory when it lies inside it)."""
         cell = self.cell(name, key)
+        served = cell.get("policy")
+        if isinstance(served, str) and served.startswith(("ws://", "wss://")):
+            return (f"the policy of cell {cell['name']} was served by a policy server ({served}), not trained "
+                    f"by the study: start that server again (for a LeRobot checkpoint: `workbench policy "
+                    f"serve-lerobot --checkpoint DIR`) and open its episodes with `workbench serve --policy "
+                    f"{served}` (docs/policies.md)")
         policy = self._policy_dir(name, cell)
         if policy is not None and (policy / "config.json").is_file():
             return None

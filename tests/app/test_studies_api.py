@@ -297,10 +297,16 @@ def test_opening_an_episode_of_the_bundled_study_is_refused_with_the_retraining_
             assert c.get(f"/api/studies/rq2_pick_place/cells/{k}/episodes").json()["policy_available"] is False
             r = c.post(f"/api/studies/rq2_pick_place/cells/{k}/episodes/0/open")
             assert r.status_code == 409, r.text
-            want = (f"the policy of cell {cell['name']} is not bundled with study 'rq2_pick_place' "
-                    f"(no train/{cell['train_key']}/config.json): re-train it with "
-                    f"`stereopatch study run SPEC.toml --out {root.resolve()} --resume --stop-after train` "
-                    "(SPEC.toml: the study's spec; the finished evaluations are kept)")
+            if str(cell.get("policy", "")).startswith("ws://"):  # a served cell (LeRobot's ACT): serve it again
+                want = (f"the policy of cell {cell['name']} was served by a policy server ({cell['policy']}), not "
+                        "trained by the study: start that server again (for a LeRobot checkpoint: `workbench policy "
+                        "serve-lerobot --checkpoint DIR`) and open its episodes with `workbench serve --policy "
+                        f"{cell['policy']}` (docs/policies.md)")
+            else:
+                want = (f"the policy of cell {cell['name']} is not bundled with study 'rq2_pick_place' "
+                        f"(no train/{cell['train_key']}/config.json): re-train it with "
+                        f"`stereopatch study run SPEC.toml --out {root.resolve()} --resume --stop-after train` "
+                        "(SPEC.toml: the study's spec; the finished evaluations are kept)")
             assert r.json()["detail"] == want
             assert lib.open_refusal("rq2_pick_place", k) == want
         assert session.policy_names() == [] and session.episode_ids() == []
