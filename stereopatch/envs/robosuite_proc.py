@@ -127,7 +127,7 @@ class RobosuiteProcessEnv:
     def __del__(self) -> None:  # a forgotten env must not leave its child behind
         try:
             self.close()
-        except Exception:
+        except Exception:  # interpreter exit: the socket or the child may already be gone, nothing to report to
             pass
 
     # ---------------------------------------------------------------------------- plumbing

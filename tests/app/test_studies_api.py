@@ -357,18 +357,31 @@ def test_the_studies_panel_lists_damaged_cells_with_their_reason(app_data, tmp_p
         asyncio.run(run())
 
 
-def test_a_training_that_saves_no_policy_is_not_marked_done(study_dir, tmp_path):
-    """A cell whose training ends without a policy (steps = -5 slipped past the spec: written by
-    hand or by an older version) fails its attempt instead of writing done.json, so --resume
-    trains it again rather than evaluating a policy that is not there."""
+def test_a_training_that_saves_no_policy_is_not_marked_done(study_dir, tmp_path, monkeypatch):
+    """A cell whose training ends without a policy fails its attempt instead of writing done.json, so
+    --resume trains it again rather than evaluating a policy that is not there. Two ways there: steps
+    = -5 slipped past the spec (written by hand or by an older version), which the training's own
+    config check now refuses before anything runs, and a training command that exits 0 having saved
+    nothing (stood in for here: the stage's bookkeeping is what is under test)."""
+    from stereopatch.core.validation import DataError
+    import stereopatch.training.cli as train_cli_module
+
     root, cells = study_dir
     cell = json.loads(json.dumps(cells[1]))
     cell["train"]["steps"] = -5
     shutil.copytree(C.data_dir(root, cell), C.data_dir(tmp_path, cell))
+    with pytest.raises(DataError, match=r"--train\.steps: must be >= 1, got -5"):
+        C.train_stage(cell, tmp_path)
+    assert not (C.train_dir(tmp_path, cell) / "done.json").exists()
+    assert not C.stage_done(tmp_path, cell, "train")
+
+    cell["train"]["steps"] = 4
+    monkeypatch.setattr(train_cli_module, "train_cli", lambda **kw: 0)
     with pytest.raises(RuntimeError, match="stereopatch train finished without a policy in .* \\(no ") as e:
         C.train_stage(cell, tmp_path)
     missing = str(e.value).rsplit("(no ", 1)[1].rstrip(")").split(", ")
-    assert missing and all(not (C.train_dir(tmp_path, cell) / f).exists() for f in missing)
+    assert missing == ["config.json", "stats.json", "model.safetensors"]
+    assert all(not (C.train_dir(tmp_path, cell) / f).exists() for f in missing)
     assert not (C.train_dir(tmp_path, cell) / "done.json").exists()
     assert not C.stage_done(tmp_path, cell, "train")
 
