@@ -94,7 +94,14 @@ COMMANDS = [
     (_workbench, ["profile", "--policy", "/nonexistent"]),
     (_stereopatch, ["eval", "--policy", "/nonexistent", "--episodes", "2"]),
     (_workbench, ["rollout", "--policy", "/nonexistent"]),
+    (_workbench, ["shadow", "--policy", "/nonexistent"]),
+    (_workbench, ["closed-loop-probe", "--policy", "/nonexistent", "--out", "/nonexistent/o"]),
+    (_workbench, ["policy", "check", "--policy", "/nonexistent", "--env", "sim:pick_place"]),
 ]
+
+
+def _words(argv):  # the command's own words ("policy check"), before its first option
+    return [a for a in argv[:2] if not a.startswith("-")][: 2 if len(argv) > 1 and not argv[1].startswith("-") else 1]
 
 
 @pytest.mark.parametrize("run,argv", COMMANDS, ids=[" ".join(a[:1]) for _, a in COMMANDS])
@@ -109,7 +116,7 @@ def test_every_command_refuses_an_unavailable_device(run, argv, capsys):
 @pytest.mark.parametrize("run,argv", COMMANDS, ids=[" ".join(a[:1]) for _, a in COMMANDS])
 def test_every_command_documents_device(run, argv, capsys):
     with pytest.raises(SystemExit) as ei:
-        run([argv[0], "--help"])
+        run([*_words(argv), "--help"])
     assert ei.value.code == 0
     out = capsys.readouterr().out
     assert "--device" in out and "cuda:N" in out
@@ -131,6 +138,7 @@ NO_DEVICE = {
     "workbench version": "prints versions",
     "workbench demo": "the compact preset's one-frame demo (CPU)",
     "workbench bridge": "serves a robot driver; the policy runs on the other side (workbench rollout --device)",
+    "workbench policy serve-lerobot": "its --device is LeRobot's torch device in .venv-lerobot, checked by the server there",
 }
 
 
@@ -146,6 +154,6 @@ def test_every_command_is_classified_and_model_commands_take_device():
     from workbench.cli import COMMANDS as W
 
     every = {f"stereopatch {c}" for c in _leaves(S)} | {f"workbench {c}" for c in _leaves(W)}
-    checked = {f"{'stereopatch' if run is _stereopatch else 'workbench'} {argv[0]}" for run, argv in COMMANDS}
+    checked = {f"{'stereopatch' if run is _stereopatch else 'workbench'} {' '.join(_words(argv))}" for run, argv in COMMANDS}
     assert not set(NO_DEVICE) - every, "listed commands that do not exist"
     assert every - set(NO_DEVICE) == checked, "commands neither checked for --device nor listed in NO_DEVICE"

@@ -48,7 +48,7 @@ def policy_check(policy: str, episodes: str | None = None, env: str | None = Non
         token: bridge token (``--env ws://``), as for ``workbench rollout``.
         token_file: file holding the bridge token.
         allow_bridge: ``HOST:PORT`` of a bridge ``--env`` may name (repeatable; default loopback only).
-        device: where a checkpoint policy is loaded (its features only are read).
+        device: where a checkpoint policy is loaded (its features only are read): auto, cpu, cuda, cuda:N or mps.
     """
     from stereopatch.core.jsonsafe import dumps
 
@@ -56,6 +56,15 @@ def policy_check(policy: str, episodes: str | None = None, env: str | None = Non
 
     if (episodes is None) == (env is None):
         raise SystemExit("policy check: give one of --episodes DIR and --env sim:TASK|ws://HOST:PORT")
+    from stereopatch.core.device import DeviceError, resolve_device
+    from stereopatch.remote import is_remote
+
+    if not is_remote(policy):  # an unavailable device first, as every model command does
+        try:
+            resolve_device(device)
+        except DeviceError as e:
+            print(f"policy check: {e}", file=sys.stderr, flush=True)
+            return 2
     try:
         features = _policy_features(policy, device)
     except SystemExit:

@@ -545,6 +545,9 @@ def shadow_cli(policy: str, source: str = "sim:stack_extract", ticks: int = 20, 
         if policy != "expert":
             import os
 
+            from stereopatch.core.device import resolve_device
+
+            resolve_device(device)  # an unavailable device first, as every model command does
             if not os.path.isdir(policy):
                 raise ShadowError(f"policy {policy!r} is neither 'expert' nor a checkpoint directory")
         stream = open_stream(source, seed=seed, drive=drive, token=token, token_file=token_file)
