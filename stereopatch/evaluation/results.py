@@ -75,7 +75,7 @@ def resolve_path(value: str | os.PathLike, file: str | os.PathLike) -> str:
 def _machine_prefixes() -> tuple[tuple[str, str], ...]:
     """(prefix, placeholder): where this Python, its packages, this source tree and home live."""
     paths = sysconfig.get_paths()
-    src = Path(__file__).resolve().parents[1]  # the folder that holds the stereopatch package
+    src = Path(__file__).resolve().parents[2]  # the folder that holds the stereopatch package
     out = [(paths.get("purelib", ""), "<site-packages>"), (paths.get("platlib", ""), "<site-packages>"),
            (str(src), "<src>"), (sys.prefix, "<python>"), (sys.base_prefix, "<python>"), (str(Path.home()), "~")]
     return tuple((p.rstrip("/\\"), label) for p, label in out if len(p.rstrip("/\\")) > 1)

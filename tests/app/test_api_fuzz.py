@@ -42,7 +42,10 @@ EPISODES = ["stack_extract:ep0", "stack_extract:ep1", "stack_extract:ep2"]
 # no 2xx possible in this set-up: no rollout runs between cases (each is 3 steps), and the sample
 # study (if any) has no finished cell to plot and no policy to open
 NO_SUCCESS_HERE = {f"POST /api/rollout/{c}" for c in ("pause", "resume", "step", "stop")} | {
-    "GET /api/studies/{name}/plot.png", "POST /api/studies/{name}/cells/{key}/episodes/{index}/open"}
+    "GET /api/studies/{name}/plot.png", "POST /api/studies/{name}/cells/{key}/episodes/{index}/open",
+    # the one probe started here (one episode per arm) has finished before the fuzzing reaches it, and
+    # a finished probe is not resumed (409)
+    "POST /api/closed-loop/{probe_id}/resume"}
 # what a schema-valid request may be refused for (400 / 422 with this in its message): the rules the
 # schema cannot state, because they depend on the data or relate two values
 UNSTATABLE = {
@@ -62,6 +65,7 @@ UNSTATABLE = {
     "a path the file system can hold": r"path .* cannot be used: File name too long",
     "a support box inside the frame's image": r"box .* lies outside the \d+x\d+ image",
     "an intervention's own parameters (occlude: a patch set)": r"occlude needs a patch set",
+    "swap pairs of episodes with images of one size": r"swap pair .* differ in size",
     "a patch set's corners (R0 <= R1, C0 <= C1)": r"patch set .* is empty: need R0 <= R1 and C0 <= C1",
     "a policy whose features fit the environment (the contract check)": r"does not match sim:\S+ \(task ",
 }
@@ -93,8 +97,23 @@ def refuses_valid_data_only_for_unstatable_rules(ctx, response, case):
     return None
 
 
+@pytest.fixture(scope="module")
+def campaign(app_data):
+    """A one-episode recorded campaign inside the data root (the scripted expert: seconds), for the
+    gallery routes to list, draw, open and register."""
+    from stereopatch.evaluation.evaluate import eval_cli
+
+    out = app_data["root"] / "campaign"
+    out.mkdir(exist_ok=True)
+    results = out / "expert.results.jsonl"
+    if not results.is_file():
+        assert eval_cli(policy="expert", task="stack_extract", episodes=1, seed=100000, results=str(results),
+                        json_out=str(out / "expert.json"), record=str(out / "episodes"), quiet=True) == 0
+    return results
+
+
 @pytest.fixture(scope="module", params=[False, True], ids=["no-token", "token"])
-def served(request, app_data, tmp_path_factory):
+def served(request, app_data, campaign, tmp_path_factory):
     pols = app_data["policies"]
     args = ["--policy", *(str(pols / p) for p in POLICIES), "--episodes", str(app_data["stack"]),
             "--data-root", str(app_data["root"]), "--no-warm"]
@@ -114,6 +133,19 @@ def served(request, app_data, tmp_path_factory):
         s.recording = rec.json()["id"]
         studies = httpx.get(s.api + "/api/studies", headers=headers, timeout=60).json()["studies"]
         s.studies = [x["name"] for x in studies] or ["none"]
+        s.campaign = str(campaign)
+        added = httpx.post(s.api + "/api/gallery/sources", json={"path": str(campaign), "name": "fuzzcampaign"},
+                           headers=headers, timeout=60)
+        assert added.status_code == 201, added.text
+        ids = [x["id"] for x in httpx.get(s.api + "/api/gallery", headers=headers, timeout=60).json()["sources"]]
+        # mostly the sources whose episodes can be drawn and opened here (the bundled study's cells ship
+        # no policies: their Open is a 409), and one study cell
+        s.sources = [i for i in ids if not i.startswith("study:")] * 2 + [i for i in ids if i.startswith("study:")][:1]
+        probe = httpx.post(s.api + "/api/closed-loop", json={"policy": "expert", "intervention": "occlude",
+                                                             "cells": "0,0,0,0", "episodes": 1},
+                           headers=headers, timeout=60)
+        assert probe.status_code == 202, probe.text
+        s.probes = [probe.json()["id"]]
         s.cells = {}  # each study's cell keys: a drawn key is made one of the drawn study's own
         for name in s.studies if studies else []:
             rep = httpx.get(f"{s.api}/api/studies/{name}", headers=headers, timeout=60).json()
@@ -130,6 +162,15 @@ def _real(value, names: list[str]):
 
 def _int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _wait_for_probes(served, limit_s: float = 120.0) -> None:
+    t_end = time.monotonic() + limit_s
+    while time.monotonic() < t_end:
+        probes = httpx.get(served.api + "/api/closed-loop", headers=served.headers, timeout=30).json()["probes"]
+        if not any(p.get("state") == "running" for p in probes):
+            return
+        time.sleep(0.5)
 
 
 def _map_case(served, case):
@@ -152,8 +193,17 @@ def _map_case(served, case):
             pp["key"] = _real(pp["key"], served.cells.get(pp.get("name")) or ["00000000"])
         if _int(pp.get("index")) and pp["index"] % 3:
             pp["index"] = pp["index"] % 4
+        if "probe_id" in pp:
+            pp["probe_id"] = _real(pp["probe_id"], served.probes)
     if isinstance(case.query, dict) and "policy" in case.query:
         case.query["policy"] = _real(case.query["policy"], POLICIES)
+    if isinstance(case.query, dict) and path.startswith("/api/gallery"):
+        if "source" in case.query:
+            case.query["source"] = _real(case.query["source"], served.sources)
+        if _int(case.query.get("index")) and case.query["index"] % 3:
+            case.query["index"] = 0
+        if _int(case.query.get("frame")) and case.query["frame"] % 3:
+            case.query["frame"] = case.query["frame"] % 4
     b = case.body
     if not isinstance(b, dict):
         return case
@@ -172,6 +222,20 @@ def _map_case(served, case):
             b[ref]["episode"] = _real(b[ref]["episode"], EPISODES)
     if _int(b.get("frame")) and b["frame"] % 3:
         b["frame"] = b["frame"] % 4
+    if path == "/api/closed-loop" and _int(b.get("episodes")):
+        b["episodes"] = 1  # bounded work: one start state per arm
+    if path == "/api/gallery/open":
+        _wait_for_probes(served)  # a probe the fuzzing started holds the session's one long job (409)
+        if "source" in b:
+            b["source"] = _real(b["source"], served.sources)
+        if isinstance(b.get("compare"), str) and len(b["compare"]) % 3:  # mostly itself: the same seeds
+            b["compare"] = b["source"]
+        if _int(b.get("index")) and b["index"] % 3:
+            b["index"] = 0
+    if path == "/api/gallery/sources" and "path" in b:
+        b["path"] = _real(b["path"], [served.campaign])
+        if isinstance(b.get("name"), str) and len(b["name"]) % 3:
+            b.pop("name")
     if "path" in b and path in ("/api/policies", "/api/episodes"):
         b["path"] = _real(b["path"], ["policies/tiny_sp"] if path == "/api/policies" else ["episodes/stack_extract"])
     box = b.get("box")

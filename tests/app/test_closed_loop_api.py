@@ -104,5 +104,5 @@ def test_an_unfinished_probe_resumes_running_only_what_it_lacks(client):
     assert [e.seed for e in rc.episodes] == [e.seed for e in ri.episodes] == [100000, 100001]
     assert d["summary"]["splits"] == paired_summary(paths["control"], paths["intervention"])["splits"]
     again = c.post("/api/closed-loop/stopped-probe/resume")
-    assert again.status_code == 400 and "has finished already" in again.json()["detail"]
+    assert again.status_code == 409 and "has finished already" in again.json()["detail"]
     assert c.post("/api/closed-loop/no-such-probe/resume").status_code == 404

@@ -102,7 +102,8 @@ def test_step_moves_towards_the_target_and_clips(stack_env):
 
 
 def test_unknown_task_lists_the_known_ones():
-    with pytest.raises(KeyError, match="known tasks: pick_place, stack_extract"):
+    with pytest.raises(KeyError, match="known tasks: pick_place, robosuite/Lift, robosuite/NutAssemblySquare, robosuite/PickPlaceCan, "
+                                        "robosuite/Stack, stack_extract"):
         make_env("stack_extrac")
     with pytest.raises(KeyError, match="known presets"):
         make_env("pick_place", preset="huge")

@@ -72,8 +72,10 @@ def test_batched_infer_equals_the_module_called_directly(torch_server, rng):
     with torch.inference_mode():
         ref = ad.module(imgs, dep, st).numpy()
     assert a.shape == (5, 8, 7) and a_n.dtype == np.float32
-    assert np.array_equal(a_n, ref)  # the same computation, bit for bit
-    assert np.array_equal(a, (torch.from_numpy(ref) * 0.5).numpy())  # robot units: std 0.5, mean 0
+    # the same computation; the server's thread count may differ from this process's, and a matmul's
+    # blocking (so its float32 rounding) follows the thread count: equal to rounding, not bit for bit
+    np.testing.assert_allclose(a_n, ref, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(a, a_n * 0.5, rtol=0, atol=1e-7)  # robot units: std 0.5, mean 0
     for i in (0, 3):  # one at a time: the same chunk to float32 rounding of the batched matmuls
         with PolicyClient(torch_server.url, token=TOKEN) as c:
             np.testing.assert_allclose(c.infer([batch[i]])[1][0], ref[i], rtol=0, atol=2e-6)

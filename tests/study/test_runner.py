@@ -54,7 +54,7 @@ max = {retries}
 
 def test_a_raising_stage_is_retried_then_reported_with_its_log(tmp_path):
     # the spec check refuses lr = -1 up front; a stage that raises at run time is made by changing the
-    # checked cell afterwards (AdamW then refuses the negative learning rate inside the train stage)
+    # checked cell afterwards (the training's own config check then refuses it inside the train stage)
     with pytest.raises(SpecError, match=r"\[train\]\.lr"):
         load_spec(tiny(tmp_path, lr=-1.0, retries=1))
     study = load_spec(tiny(tmp_path, retries=1))
@@ -63,18 +63,18 @@ def test_a_raising_stage_is_retried_then_reported_with_its_log(tmp_path):
     s = run_study(study, out, num_cpus=2, progress=False)
     assert s["done"] == 0 and len(s["failed"]) == 1
     f = s["failed"][0]
-    assert f["stage"] == "train" and "Invalid learning rate" in f["error"]
+    assert f["stage"] == "train" and "--train.lr: must be > 0, got -1.0" in f["error"]
     cell = study.cells[0].to_dict()
     st = read_json(out / "cells" / cell["key"] / "state.json")
     assert st["status"] == "failed" and st["failed_stage"] == "train"
     assert CellState.parse(st["status"]) is CellState.FAILED
     assert st["attempts"]["train"] == 2  # the first attempt and one retry
-    assert len(st["errors"]) == 2 and all("Invalid learning rate" in e["traceback"] for e in st["errors"])
+    assert len(st["errors"]) == 2 and all("--train.lr: must be > 0" in e["traceback"] for e in st["errors"])
     log = Path(f["log"]).read_text()
-    assert log.count("=== train patch_mlp-act-2-s0") == 2 and "ValueError: Invalid learning rate" in log
+    assert log.count("=== train patch_mlp-act-2-s0") == 2 and "DataError: --train.lr: must be > 0, got -1.0" in log
     assert (out / "data" / cell["data_key"] / "data.json").is_file()  # collection itself succeeded
     txt = format_status(study_status(out))
-    assert "failed in train: ValueError: Invalid learning rate" in txt and f["log"] in txt
+    assert "failed in train: DataError: --train.lr: must be > 0, got -1.0" in txt and f["log"] in txt
     # the CLI's exit status says so too, and a second driver on the same folder is refused
     with pytest.raises(StudyStateError, match="already holds study 'tiny'; pass --resume"):
         run_study(study, out, num_cpus=1, progress=False)

@@ -92,7 +92,7 @@ def test_scrub_paths_writes_the_study_relative_and_the_machine_by_placeholder(tm
     import ray  # an installed package, for its path
 
     study = tmp_path / "study"
-    text = (f'File "{Path(__file__).resolve().parents[2] / "stereopatch" / "evaluate.py"}", line 3\n'
+    text = (f'File "{Path(__file__).resolve().parents[2] / "stereopatch" / "evaluation" / "evaluate.py"}", line 3\n'
             f'File "{Path(ray.__file__).resolve()}", line 9\n'
             f"'out': '{study}/train/abc', python {sys.prefix}/bin/python")
     got = scrub_paths(text, {str(study): "../.."})

@@ -138,8 +138,9 @@ def probe(session: SessionDep,
 
 
 @router.post("/api/closed-loop/{probe_id}/resume", status_code=202, response_model=ProbeStartedOut,
-             responses=responses(400, 404, 409, 422, rules={400: "the probe has finished, or its settings "
-                                                               "cannot be run again (a policy folder gone)"}))
+             responses=responses(400, 404, 409, 422, rules={400: "the probe's settings cannot be run again "
+                                                               "(a policy folder gone)",
+                                                          409: "the probe is running, or has finished already"}))
 def resume_probe(session: SessionDep,
                  probe_id: str = PathParam(pattern=PROBE_ID, description="a probe id (GET /api/closed-loop)")
                  ) -> JSONResponse:
@@ -156,5 +157,7 @@ def resume_probe(session: SessionDep,
     except ProbeBusy as e:
         raise Conflict(str(e)) from None
     except ProbeError as e:
+        if "has finished already" in str(e):  # the probe's state, not the request: a conflict
+            raise Conflict(str(e)) from None
         raise SessionError(str(e)) from None
     return ok({"id": folder.name, "state": job.state}, 202)
