@@ -377,7 +377,13 @@ class RobosuiteTask:
     def __call__(self, **kw: Any) -> Any:
         import importlib.util
 
-        if importlib.util.find_spec("robosuite") is not None:
+        try:
+            spec = importlib.util.find_spec("robosuite")
+        except (ImportError, ValueError):  # a broken entry in sys.modules: not the installed package
+            spec = None
+        # robosuite is a package: a module that merely shares its name (bench/robosuite.py, with bench/ on
+        # sys.path or already imported) is not robosuite, and the child process in .venv-robosuite runs it
+        if spec is not None and spec.submodule_search_locations is not None:
             from .robosuite_env import RobosuiteEnv
 
             return RobosuiteEnv(self.name, **kw)
