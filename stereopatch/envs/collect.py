@@ -99,19 +99,12 @@ def collect_episodes(task: str, episodes: int, out: str | os.PathLike, seed: int
                     w.append(_frame(obs, action, d))
                     obs, info = env.step(action)
                 w.close({**info.outcome(), "seed": s})
-            summary["episodes"] += 1
-            summary["successes"] += int(info.success)
-            summary["frames"] += info.step
-            if info.failure:
-                summary["failures"][info.failure] = summary["failures"].get(info.failure, 0) + 1
-            summary["paths"].append(str(path))
+            _count(summary, info, path)
             bar.set_postfix(success=f"{summary['successes']}/{summary['episodes']}")
     finally:
         bar.close()
         env.close()
-    summary["success_rate"] = summary["successes"] / max(summary["episodes"], 1)
-    summary["seconds"] = time.perf_counter() - t0
-    return summary
+    return _finished(summary, t0)
 
 
 ROBOSUITE = "robosuite/"
@@ -179,19 +172,12 @@ def collect_robosuite(task: str, episodes: int, out: str | os.PathLike, seed: in
                               "action": np.asarray(action, dtype=np.float32), "timestamp": np.float64(obs.timestamp)})
                     obs, info = env.step(action)
                 w.close({**info.outcome(), "seed": s})
-            summary["episodes"] += 1
-            summary["successes"] += int(info.success)
-            summary["frames"] += info.step
-            if info.failure:
-                summary["failures"][info.failure] = summary["failures"].get(info.failure, 0) + 1
-            summary["paths"].append(str(path))
+            _count(summary, info, path)
             bar.set_postfix(success=f"{summary['successes']}/{summary['episodes']}")
     finally:
         bar.close()
         env.close()
-    summary["success_rate"] = summary["successes"] / max(summary["episodes"], 1)
-    summary["seconds"] = time.perf_counter() - t0
-    return summary
+    return _finished(summary, t0)
 
 
 def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episodes", seed: int = 0,
@@ -222,3 +208,19 @@ def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episode
     summary.pop("paths")
     print(json.dumps(summary))
     return 0
+
+
+def _count(summary: dict[str, Any], info: Any, path: Path) -> None:
+    """One recorded episode into a collection's summary: its outcome, frames, failure class, path."""
+    summary["episodes"] += 1
+    summary["successes"] += int(info.success)
+    summary["frames"] += info.step
+    if info.failure:
+        summary["failures"][info.failure] = summary["failures"].get(info.failure, 0) + 1
+    summary["paths"].append(str(path))
+
+
+def _finished(summary: dict[str, Any], t0: float) -> dict[str, Any]:
+    summary["success_rate"] = summary["successes"] / max(summary["episodes"], 1)
+    summary["seconds"] = time.perf_counter() - t0
+    return summary
