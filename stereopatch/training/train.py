@@ -357,7 +357,22 @@ def _open_policy(policy_cfg: PolicyConfig, out_p: Path, resume: bool, train_eps:
         raise FileExistsError(f"{out_p} is not empty; use --resume to continue that run or pick another --out")
     states = np.concatenate([e.array("state") for e in train_eps])
     actions = np.concatenate([e.array("action") for e in train_eps])
+    _check_widths(policy_cfg, states, actions)
     return build_policy(policy_cfg, NormStats.from_arrays(states, actions), seed=tc.seed)
+
+
+def _check_widths(policy_cfg: PolicyConfig, states: np.ndarray, actions: np.ndarray) -> None:
+    """The episodes' state and action widths are the policy's (else one line naming the flag to set,
+    not a matrix-shape error from the first batch)."""
+    from stereopatch.core.validation import DataError
+
+    for what, arr, want, flag in (("state", states, policy_cfg.state_dim, "--state-dim"),
+                                  ("action", actions, policy_cfg.action_dim, "--action-dim")):
+        width = int(arr.shape[1]) if arr.ndim == 2 else None
+        if width != want:
+            raise DataError(f"the training episodes' {what} is {width if width is not None else arr.shape} wide but "
+                            f"the policy's {what}_dim is {want}: pass {flag} {width} (or train on episodes of "
+                            f"width {want})")
 
 
 def _load_data(train_eps: list, val_eps: list, policy, cache_root: str, tc: TrainConfig, dist,

@@ -77,3 +77,17 @@ def test_refuses_to_overwrite_a_run_and_to_resume_nothing(episodes, tmp_path):
         train(_tiny(), [episodes], str(tmp_path / "empty"), TC, resume=True, progress=False)
     with pytest.raises(Exception, match="not a folder"):
         train(_tiny(), [str(tmp_path / "nowhere")], str(tmp_path / "x"), TC, progress=False)
+
+
+@pytest.mark.parametrize("field, flag", [("state_dim", "--state-dim"), ("action_dim", "--action-dim")])
+def test_episodes_of_another_width_are_one_line_naming_the_flag(episodes, tmp_path, field, flag):
+    """The tabletop's state and action are 4 wide: a policy built for 7 is refused before any batch,
+    naming the width the episodes have and the flag that sets it, and nothing is written."""
+    from stereopatch.core.validation import DataError
+
+    cfg = dataclasses.replace(_tiny(), **{field: 7})
+    what = field.split("_")[0]
+    with pytest.raises(DataError, match=rf"the training episodes' {what} is 4 wide but the policy's {field} is 7: "
+                                        rf"pass {flag} 4"):
+        train(cfg, [episodes], str(tmp_path / "run"), TC, progress=False, cache_dir=str(tmp_path / "cache"))
+    assert not (tmp_path / "run" / "model.safetensors").exists()
