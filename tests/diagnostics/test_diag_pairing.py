@@ -7,16 +7,17 @@ from stereopatch.data.store import EpisodeMeta, EpisodeWriter, open_episode
 from workbench.diagnostics.pairing import approach_end, load_pairs, phase_frame, plan_stack_pairs, stack_info
 
 
-def _write(path, n_blocks, location, frames=9, close_at=5, extra=True, task="stack_extract", height_m=None):
+def _write(path, n_blocks, location, frames=9, close_at=5, extra=True, task="stack_extract", height_m=None,
+           hw=(16, 32)):
     rng = np.random.default_rng(n_blocks * 10 + location)
     meta = EpisodeMeta(fps=10, task=task, action_names=["x", "y", "z", "gripper"],
                        extra={"task_state": {"n_blocks": n_blocks, "location": location}} if extra else {})
     with EpisodeWriter(path, meta, fsync=False) as w:
         for t in range(frames):
-            depth = np.full((16, 32), 1.2, np.float32)
+            depth = np.full(hw, 1.2, np.float32)
             if height_m is not None:
                 depth[6:10, 4 + 6 * location:8 + 6 * location] = 1.2 - height_m
-            w.append({"rgb": rng.integers(0, 255, (16, 32, 3), dtype=np.uint8), "depth": depth,
+            w.append({"rgb": rng.integers(0, 255, (*hw, 3), dtype=np.uint8), "depth": depth,
                       "wrist": np.zeros((8, 8, 3), np.uint8), "state": np.zeros(4, np.float32),
                       "action": np.array([0, 0, 0, 1.0 if t < close_at else 0.0], np.float32)})
         w.close({"success": True})

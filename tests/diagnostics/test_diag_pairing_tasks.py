@@ -30,3 +30,15 @@ def test_pairs_follow_the_task_and_use_only_its_episodes(tmp_path):
     assert len(plan_object_pairs(pick, phases=(0.0, 0.25, 0.5, 0.75), max_pairs=5)) == 5
     with pytest.raises(ValueError, match="no automatic swap pairs for task 'lift'; known: stack_extract, pick_place"):
         plan_pairs("lift", eps)
+
+
+def test_pairs_join_only_episodes_whose_images_have_one_size(tmp_path):
+    """A swap needs base and donor images of one size: episodes recorded at another camera size (a
+    campaign's recordings beside the bundled ones) pair among themselves, never across."""
+    small = [_write(tmp_path / n, 1, 0, extra=False, task="pick_place") for n in ("a1", "a2")]
+    big = [_write(tmp_path / n, 1, 0, extra=False, task="pick_place", hw=(24, 48)) for n in ("b1", "b2", "b3")]
+    refs = plan_pairs("pick_place", small + big, phases=(0.0,))
+    assert [(r.base_episode, r.donor_episode) for r in refs] == [
+        ("a1", "a2"), ("b1", "b2"), ("b2", "b3"), ("b3", "b1")]
+    assert len(plan_pairs("pick_place", small + big, phases=(0.0, 1.0), max_pairs=3)) == 3
+    assert plan_pairs("pick_place", small[:1] + big[:1]) == []  # one of each size: nothing to pair

@@ -288,9 +288,32 @@ PAIRS_NEED = {"stack_extract": "stack_extract episodes at the same stack locatio
               "pick_place": "two pick_place episodes"}
 
 
+def _image_shapes(ep: Any) -> Any:
+    """The shapes of an episode's RGB and depth images (None where its first frame cannot be read)."""
+    try:
+        fr = ep.frame(0, keys=("rgb", "depth"))
+        return tuple(tuple(np.shape(fr[k])) for k in ("rgb", "depth"))
+    except Exception:  # noqa: BLE001 - an unreadable episode pairs with nothing; the planner skips it
+        return None
+
+
 def plan_pairs(task: str, episodes: Sequence[Any], **kw: Any) -> list[PairRef]:
     """The automatic pairs of ``task`` among the ``episodes`` recorded on that task (see
-    :data:`PLANNERS`); a task without a planner raises ValueError naming the known ones."""
+    :data:`PLANNERS`), each pair from episodes whose images have one size (a swap needs that: the
+    recordings of a campaign at another camera size pair among themselves); a task without a planner
+    raises ValueError naming the known ones."""
     if task not in PLANNERS:
         raise ValueError(f"no automatic swap pairs for task {task!r}; known: {', '.join(PLANNERS)}")
-    return PLANNERS[task]([e for e in episodes if episode_task(e) == task], **kw)
+    groups: dict[Any, list[Any]] = {}
+    for e in episodes:
+        if episode_task(e) == task:
+            groups.setdefault(_image_shapes(e), []).append(e)
+    groups.pop(None, None)
+    if len(groups) <= 1:
+        return PLANNERS[task](next(iter(groups.values()), []), **kw)
+    out = [r for key in sorted(groups, key=repr) for r in PLANNERS[task](groups[key], **kw)]
+    max_pairs = kw.get("max_pairs")
+    if max_pairs and len(out) > max_pairs:  # spread over all groups, as each planner spreads its own
+        keep = np.unique(np.linspace(0, len(out) - 1, int(max_pairs)).round().astype(int))
+        out = [out[i] for i in keep]
+    return out
