@@ -73,6 +73,6 @@ def test_hovering_a_picture_reads_out_pixel_cell_depth_and_attention(page, serve
     line = _hover(page, OVERLAY_LABEL, 10, 5)
     m = np.asarray(s.analysis("tiny_sp", EP, FRAME).saliency.map, np.float64)
     got = re.search(r"saliency (\S+) of its max", line)
-    assert line.startswith("Hover (StereoPatch-token saliency over RGB): pixel (10, 5) · cell (0, 0) of 4x8"), line
+    assert line.startswith("Hover (Scene-token saliency over RGB): pixel (10, 5) · cell (0, 0) of 4x8"), line
     assert got and float(got.group(1)) == pytest.approx(m[0, 0] / m.max(), rel=2e-3), line
     assert not [e for e in page.errors if "pageerror" in e]

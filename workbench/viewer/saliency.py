@@ -15,7 +15,7 @@ from .. import imaging
 from . import relay, saving
 from .panel import BLANK, Panel, start_saliency_timeline
 
-OVERLAY_LABEL = "StereoPatch-token saliency over RGB (click to pick a patch)"
+OVERLAY_LABEL = "Scene-token saliency over RGB (click to pick a patch)"
 SAL_UNIT = "saliency / map max"
 
 if TYPE_CHECKING:
