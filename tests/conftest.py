@@ -87,3 +87,36 @@ def pytest_sessionfinish(session, exitstatus):
         except psutil.Error:
             pass
     psutil.wait_procs(alive, timeout=5)
+
+
+# --- nothing runs at real-time priority -----------------------------------------------------------
+# Where the kernel lets a root process do it, a library called in-process has been seen to leave the
+# test process's main thread (and some gRPC threads) in SCHED_FIFO at priority 99; every server,
+# simulator child and browser a later test starts inherits it, and two busy Chromium renderers at
+# real-time priority starve everything else on a 2-core machine (a browser test then times out).
+# After each test the process's threads are put back to the normal policy, and the first test that
+# left them so is named once in the output, so the culprit can be found.
+_RT_SEEN: list[str] = []
+
+
+def _unset_realtime() -> bool:
+    if not hasattr(os, "sched_getscheduler"):
+        return False
+    found = False
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                found = True
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # a thread that ended meanwhile, or no permission: nothing to undo
+            continue
+    return found
+
+
+@pytest.fixture(autouse=True)
+def _no_realtime_priority(request):
+    yield
+    if _unset_realtime() and not _RT_SEEN:
+        _RT_SEEN.append(request.node.nodeid)
+        print(f"\nconftest: {request.node.nodeid} left this process at real-time priority (SCHED_FIFO/RR): "
+              "put back to SCHED_OTHER", file=sys.stderr)
