@@ -152,9 +152,12 @@ def test_colour_bars_tables_picking_selection_label_and_play_state(page, server,
     _check_tab(page, "Compare")
     _tab(page, "Support")
     page.get_by_role("button", name="Draw a target box (click two corners on the RGB image)").click()
+    # each click is answered before the next (the server may handle a pick before the button's message
+    # on a loaded machine; a hidden tab's text is in textContent, not in innerText)
+    page.wait_for_function("() => document.body.textContent.includes('Click the first corner')", timeout=60_000)
     _tab(page, "Images")
     _pick(page, RGB_LABEL, 0.30, 0.30)
-    page.wait_for_timeout(600)
+    page.wait_for_function("() => document.body.textContent.includes('First corner at')", timeout=60_000)
     _pick(page, RGB_LABEL, 0.55, 0.70)
     _tab(page, "Support")
     page.wait_for_function("() => document.body.innerText.includes('N_eff')", timeout=60_000)

@@ -129,6 +129,7 @@ class FakeDriver:
         self.state = np.array([0.0, 0.0, 0.1, 0.09], np.float32)
         self.step_s = step_s
         self.stops: list[float] = []
+        self.step_ends: list[float] = []  # when each send_action returned (time.monotonic)
         self.actions: list[np.ndarray] = []
 
     @property
@@ -154,6 +155,7 @@ class FakeDriver:
             time.sleep(self.step_s)
         self.actions.append(np.array(action))
         self.state[:3] = action[:3]
+        self.step_ends.append(time.monotonic())
         return None
 
     def get_observation(self):

@@ -255,7 +255,9 @@ def test_stop_is_served_while_a_step_is_running():
         # driver.stop() came at once, while the step ran (not after it) ...
         assert drv.stops and drv.stops[0] - t0 < 0.3 and drv.stops[0] < t0 + 0.4
         # ... and the acknowledgement only once that step had returned and been answered
-        assert done and done[0] <= t1 and env.last_stop["running"]["type"] == "step"
+        # (the driver's own clock: the client thread that appends to `done` may be scheduled after hold()
+        # has returned, so its time says nothing about the order on the wire)
+        assert done and drv.step_ends and drv.step_ends[0] <= t1 and env.last_stop["running"]["type"] == "step"
         assert env.last_stop["settle_ms"] > 100
 
 

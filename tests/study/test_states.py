@@ -89,11 +89,16 @@ def test_an_unknown_status_is_refused_naming_it():
 
 @pytest.mark.parametrize("study", sorted(p.parent.name for p in (ROOT / "sample_data" / "studies").glob("*/study.json")))
 def test_the_bundled_studies_states_read_as_members(study):
+    # a bundled study is finished or resumable: an evaluated cell reads as done, the others as waiting
+    # (never a running state that no process owns, never a spelling the machine does not know)
     out = ROOT / "sample_data" / "studies" / study
     _, cells = load_cells(out)
     assert cells
+    waiting = {CellState.PENDING, CellState.QUEUED}
     for c in cells:
-        on_disk = json.loads((out / "cells" / c["key"] / "state.json").read_text())["status"]
-        assert CellState.parse(on_disk) is CellState.DONE
-        assert CellState.parse(cell_state(out, c)["status"]) is CellState.DONE  # what a --resume reads
-    assert {CellState.parse(r["status"]) for r in study_status(out)["cells"]} == {CellState.DONE}
+        d = out / "cells" / c["key"]
+        want = {CellState.DONE} if (d / "eval.json").is_file() else waiting
+        on_disk = json.loads((d / "state.json").read_text())["status"]
+        assert CellState.parse(on_disk) in want, (c["key"], on_disk)
+        assert CellState.parse(cell_state(out, c)["status"]) in want  # what a --resume reads
+    assert {CellState.parse(r["status"]) for r in study_status(out)["cells"]} <= waiting | {CellState.DONE}
