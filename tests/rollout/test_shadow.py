@@ -13,8 +13,8 @@ import pytest
 
 from workbench.rollout.bridge import BridgeEnv, BridgeForbidden, BridgeRequestError, BridgeServer
 from workbench.rollout.drivers import SimDriver
-from workbench.rollout.shadow import (BridgeStream, ShadowConfig, ShadowError, ShadowRun, SimStream, chunk_jump,
-                                      draw_report, open_stream, report_text)
+from workbench.rollout.shadow import (FLAGS, BridgeStream, ShadowConfig, ShadowError, ShadowRun, SimStream,
+                                      chunk_jump, draw_report, open_stream, report_text, tick_flags)
 
 ROOT = Path(__file__).resolve().parents[2]
 POLICY = str(ROOT / "sample_data" / "policies" / "patch_mlp_act")
@@ -204,3 +204,47 @@ def test_the_limits_view_draws_each_dimension_against_its_limits(bridge, control
     assert len(red) > 50 and red[:, 0].max() < blue[:, 0].min()  # every red pixel above the upper limit line
     pic = draw_report({**report, "ticks": [bad]}, None, size)
     assert pic.shape == (size, 3 * size, 3)  # top view, side view, limits (no frame without a camera)
+
+
+TIMINGS = ("t_s", "obs_age_ms", "infer_ms", "act_ms")
+
+
+def _untimed(report: dict) -> dict:
+    """The report without what the clock decides (timings; overrun and stale are made certain by
+    the config of the test that calls this)."""
+    r = {k: v for k, v in report.items() if k != "wall_s"}
+    r["summary"] = {k: v for k, v in report["summary"].items() if not k.startswith("infer_ms")}
+    r["ticks"] = [{k: v for k, v in t.items() if k not in TIMINGS} for t in report["ticks"]]
+    return r
+
+
+def test_on_tick_sees_every_tick_in_order_and_changes_nothing(bridge, controller):
+    srv, drv = bridge
+    cfg = ShadowConfig(ticks=3, rate_hz=0, deadline_s=60.0, max_obs_age_s=60.0)
+    seen: list[tuple[dict, str, int]] = []
+    stream = BridgeStream(srv.url)
+    try:
+        plain = ShadowRun(stream, controller, cfg).run()
+        run = ShadowRun(stream, controller, cfg, on_tick=lambda t: seen.append((t, json.dumps(t), len(seen))))
+        report = run.run()
+        # a callback may end the run: stop() on the second tick, nothing after it
+        stopped: list[int] = []
+        short = ShadowRun(stream, controller, ShadowConfig(ticks=5, rate_hz=0),
+                          on_tick=lambda t: (stopped.append(t["tick"]), t["tick"] == 1 and short.stop()))
+        cut = short.run()
+    finally:
+        stream.close()
+    assert [t["tick"] for t, _, _ in seen] == [0, 1, 2] == [i for _, _, i in seen]  # once per tick, in order
+    assert all(t is r for (t, _, _), r in zip(seen, report["ticks"]))  # the report's own entry
+    assert [json.loads(text) for _, text, _ in seen] == json.loads(json.dumps(report["ticks"]))  # complete when called
+    assert _untimed(report) == _untimed(plain)  # the callback changes nothing in the report
+    assert stopped == [0, 1] and cut["summary"]["ticks"] == 2
+    assert srv.status()["steps"] == 0 and drv.env.info.step == 0
+
+
+def test_tick_flags_name_what_the_report_flags():
+    clean = {"clips": {}, "outside_limits": [], "jump": False, "overrun": False, "stale": False}
+    assert tick_flags(clean) == []
+    every = {"clips": {"clip": [0]}, "outside_limits": [2], "jump": True, "overrun": True, "stale": True}
+    assert tick_flags(every) == list(FLAGS)
+    assert tick_flags({**clean, "jump": True, "stale": True}) == ["jump", "stale"]

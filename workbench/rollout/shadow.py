@@ -33,7 +33,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, Callable
 
 import numpy as np
 import tyro
@@ -222,6 +222,19 @@ def check_chunk(chunk: np.ndarray, state: np.ndarray, safety: SafetyFilter, limi
             "outside_limits": outside, "outside_dims": sorted(outside_dims), "outside_limits_minor": outside_minor}
 
 
+FLAGS = ("clip", "outside limits", "jump", "overrun", "stale")
+
+
+def tick_flags(tick: dict[str, Any]) -> list[str]:
+    """What was flagged in one tick of the report, in :data:`FLAGS` order: ``clip`` (the safety
+    filter would change an action beyond its tolerance), ``outside limits`` (the bridge would refuse
+    an action), ``jump`` (from the previous chunk), ``overrun`` (inference past the deadline),
+    ``stale`` (an old observation). Empty for a clean tick."""
+    got = {"clip": bool(tick["clips"]), "outside limits": bool(tick["outside_limits"]), "jump": bool(tick["jump"]),
+           "overrun": bool(tick["overrun"]), "stale": bool(tick["stale"])}
+    return [f for f in FLAGS if got[f]]
+
+
 def chunk_jump(prev: np.ndarray | None, cur: np.ndarray, pos: list[int], shift: int = 1) -> float | None:
     """Largest position distance (m) between ``cur`` and ``prev`` shifted by ``shift`` steps, over
     the steps they share; None without a previous chunk, position dims or a shared step."""
@@ -240,11 +253,15 @@ def chunk_jump(prev: np.ndarray | None, cur: np.ndarray, pos: list[int], shift: 
 
 class ShadowRun:
     """Shadow ``controller`` on ``stream`` (see the module docstring); ``stop()`` from any thread
-    ends it after the current tick."""
+    ends it after the current tick. ``on_tick(tick)``: called on the run's thread with each tick's
+    entry of the report (the same dict, to be read, not changed) as soon as it is checked, before
+    the wait for the next tick (its time is in no tick's timings; the viewer draws the chunk
+    there)."""
 
     def __init__(self, stream: Any, controller: Any, config: ShadowConfig | None = None, *,
-                 safety: SafetyConfig | None = None, policy_name: str = "") -> None:
-        self.stream, self.controller = stream, controller
+                 safety: SafetyConfig | None = None, policy_name: str = "",
+                 on_tick: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.stream, self.controller, self.on_tick = stream, controller, on_tick
         self.config = cfg = config or ShadowConfig()
         self.spec = spec = stream.spec
         check = getattr(controller, "check", None)
@@ -310,6 +327,8 @@ class ShadowRun:
                           "act_ms": act_ms, "overrun": act_ms > self.deadline_s * 1e3, "stale": age > self.max_age_s,
                           "state": state.tolist(), "chunk": chunk.tolist(), "jump_m": jump,
                           "jump": jump is not None and jump > self.jump_m, **checks})
+            if self.on_tick is not None:
+                self.on_tick(ticks[-1])
             next_tick += self.period
             if next_tick < time.perf_counter():
                 next_tick = time.perf_counter()
