@@ -116,22 +116,37 @@ def cell_state(root: Path, cell: dict[str, Any]) -> dict[str, Any]:
 
 
 def prepare(study: Study, out: str | Path, resume: bool) -> list[dict[str, Any]]:
-    """Check the output folder, write ``study.json`` and each cell's ``cell.json``."""
+    """Check the output folder, write ``study.json`` and each cell's ``cell.json``; a resume keeps
+    what ``study.json`` holds beyond the spec (:func:`merged_manifest`)."""
     root = Path(out)
     manifest = root / "study.json"
+    old: Any = {}
     if manifest.is_file():
         old = C.read_json(manifest, {})
+        old = old if isinstance(old, dict) else {}
         if not resume:
             raise StudyStateError(f"{root} already holds study {old.get('name')!r}; "
                                   "pass --resume to continue it (finished cells are kept) or pick another --out")
     elif root.exists() and any(not p.name.startswith(".") for p in root.iterdir()) and not resume:
         raise StudyStateError(f"{root} is not empty and holds no study; pick another --out")
     cells = [c.to_dict() for c in study.cells]
-    C.write_json(manifest, {"name": study.name, "retries": study.retries, "spec": study.raw,
-                            "cells": [c["key"] for c in cells]})
+    C.write_json(manifest, merged_manifest(old, {"name": study.name, "retries": study.retries, "spec": study.raw,
+                                                 "cells": [c["key"] for c in cells]}))
     for c in cells:
         C.write_json(C.cell_dir(root, c) / "cell.json", c)
     return cells
+
+
+def merged_manifest(old: dict[str, Any], ours: dict[str, Any]) -> dict[str, Any]:
+    """``study.json`` as a resumed run writes it: the spec's own keys (``ours``) replace theirs, every
+    other key of the file stays, and so does every cell it lists that the spec has not (a cell
+    evaluated elsewhere and copied in, such as a served policy's), after the spec's cells."""
+    cells = list(ours["cells"])
+    kept = old.get("cells") if isinstance(old.get("cells"), list) else []
+    for k in kept:
+        if k not in cells:
+            cells.append(k)
+    return {**old, **ours, "cells": cells}
 
 
 def state_for_file(st: dict[str, Any], path: Path, root: Path) -> dict[str, Any]:
