@@ -1,16 +1,20 @@
 """Regenerate everything in ``sample_data/`` from scratch: seeded, reproducible, resumable.
 
-    .venv/bin/python scripts/sample_data.py [--stage all|demos|episodes|policies|eval|readme] [--only NAME]
+    .venv/bin/python scripts/sample_data.py [--stage all|demos|episodes|robosuite|taskcheck|policies|eval|readme]
+                                            [--only NAME]
 
 Stages (each skips work that is already complete, so an interrupted run continues where it stopped):
 
 1. ``demos``     scripted-expert demonstrations of stack_extract for training (build/demos/, not in git)
 2. ``episodes``  a few recorded episodes of each task for the workbench (sample_data/episodes/<task>/)
+   ``robosuite``  two small robosuite Lift episodes for the workbench (sample_data/robosuite/Lift/;
+                 builds .venv-robosuite with scripts/robosuite_env.sh where they are missing)
    ``taskcheck`` linear probes: stack height from frozen RGB / depth features (task_check.json)
 3. ``policies``  train the bundled policies (build/runs/<name>/, resumable), then copy the policy
                  checkpoint (weights, config, stats; no optimizer state) to sample_data/policies/<name>/
 4. ``eval``      closed-loop evaluation of each bundled policy on unseen seeds -> eval.json / eval.md
 5. ``readme``    sample_data/README.md with the exact commands, settings and measured wall times
+                 (from what is already there: it runs nothing else, so ``--stage readme`` alone is cheap)
 
 Wall times of every stage are recorded in sample_data/BUILD.json.
 """
@@ -41,6 +45,10 @@ POLICIES = {
     "patch_mlp_act": ["--variant", "patch_mlp", "--head", "act", "--steps", "4000"],
     "stereopatch_dp": ["--variant", "stereopatch", "--head", "dp", "--steps", "3000", "--dp-down-dims", "32", "64", "128"],
 }
+# robosuite's Lift at a size kept small for the repository (policies use 160 x 320 and 64 x 64)
+ROBOSUITE_EPISODES = {"task": "robosuite/Lift", "episodes": 2, "seed": 90_000,
+                      "env_kwargs": {"image_size": (80, 160), "wrist_size": (32, 32)}}
+ROBOSUITE_OUT = SAMPLE / "robosuite" / "Lift"
 EVAL = {"task": "stack_extract", "episodes": 50, "seed": 100_000}
 POLICY_FILES = ("train_log.jsonl", "run.json")  # beside the inference-only checkpoint
 
@@ -104,6 +112,55 @@ def stage_episodes() -> None:
         _run([str(BIN / "stereopatch"), "collect", "--task", task, "--episodes", str(spec["episodes"]),
               "--out", str(out), "--seed", str(spec["seed"]), "--overwrite"])
         _record(f"episodes/{task}", time.perf_counter() - t, **spec)
+
+
+def stage_robosuite() -> None:
+    spec = ROBOSUITE_EPISODES
+    if _episodes_complete(ROBOSUITE_OUT, spec["episodes"]):
+        print(f"robosuite: {ROBOSUITE_OUT} complete")
+        return
+    _run(["bash", str(ROOT / "scripts" / "robosuite_env.sh")])  # idempotent: returns at once when built
+    t = time.perf_counter()
+    # the CLI has no image-size options: the collection's own function, as the CLI calls it
+    _run([sys.executable, "-c", "from stereopatch.envs.collect import collect_episodes; "
+          f"collect_episodes({spec['task']!r}, {spec['episodes']}, {str(ROBOSUITE_OUT)!r}, seed={spec['seed']}, "
+          f"env_kwargs={spec['env_kwargs']!r}, overwrite=True)"])
+    _record(spec["task"], time.perf_counter() - t, episodes=spec["episodes"], seed=spec["seed"])
+
+
+def _robosuite_section() -> str:
+    """sample_data/README.md's lines on the robosuite episodes, from their manifests."""
+    spec, rows, size = ROBOSUITE_EPISODES, [], 0
+    for m in sorted(ROBOSUITE_OUT.glob("episode_*/manifest.json")):
+        man, ep = json.loads(m.read_text()), m.parent
+        size += sum(f.stat().st_size for f in ep.rglob("*") if f.is_file())
+        out = man.get("outcome") or {}
+        ms = [k for k, v in (out.get("milestones") or {}).items() if v]
+        what = "success" if out.get("success") else f"failed ({out.get('failure_class') or 'timeout'})"
+        rows.append(f"| `{ep.parent.name}/{ep.name}` | {out.get('seed')} | {out.get('steps')} | {what}"
+                    + (f" ({', '.join(ms)})" if ms else "") + " |")
+    if not rows:
+        return ""
+    (h, w), (wh, ww) = spec["env_kwargs"]["image_size"], spec["env_kwargs"]["wrist_size"]
+    return f"""## robosuite episodes (`robosuite/Lift/`, in git)
+
+{len(rows)} scripted-expert episodes of robosuite 1.5.2's Lift (Panda arm, OSC_POSE controller;
+[docs/simulator.md](../docs/simulator.md#robosuite)), recorded from the project's environment
+(robosuite itself runs in a `.venv-robosuite` child process) and kept small for the repository: the
+scene camera `agentview` at {h} x {w} with metric depth and the eye-in-hand wrist view at {wh} x {ww}
+(policies use 160 x 320 and 64 x 64; record those with `stereopatch collect --task robosuite/Lift`);
+{size / len(rows) / 1e3:.0f} KB per episode. `workbench serve` (`make run`) lists them beside `episodes/*`.
+Stage **robosuite** (`--stage robosuite`) makes them with `bash scripts/robosuite_env.sh` and
+
+```python
+from stereopatch.envs.collect import collect_episodes
+collect_episodes({spec['task']!r}, {spec['episodes']}, 'sample_data/robosuite/Lift', seed={spec['seed']},
+                 env_kwargs={{'image_size': {(h, w)}, 'wrist_size': {(wh, ww)}}})
+```
+
+| episode | seed | steps | outcome |
+|---|---|---|---|
+""" + "\n".join(rows) + "\n\n"
 
 
 def _train_state(run: Path) -> int:
@@ -233,7 +290,7 @@ The depth features hold the height (near-perfect where the stack is); the RGB fe
 better than chance. A linear read-out over the whole grid is weaker for depth because the stack's
 cell moves with its location and the gripper's own depth varies.
 
-""" if tc else "") + f"""## Results (closed loop, {EVAL['task']}, {EVAL['episodes']} unseen seeds)
+""" if tc else "") + _robosuite_section() + f"""## Results (closed loop, {EVAL['task']}, {EVAL['episodes']} unseen seeds)
 
 | policy | success | 95% Wilson CI | milestones | failures |
 |---|---|---|---|---|
@@ -251,7 +308,7 @@ cell moves with its location and the gripper's own depth varies.
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--stage", default="all",
-                    choices=["all", "demos", "episodes", "taskcheck", "policies", "eval", "readme"])
+                    choices=["all", "demos", "episodes", "robosuite", "taskcheck", "policies", "eval", "readme"])
     ap.add_argument("--only", default=None, help="only this policy (policies / eval stages)")
     ap.add_argument("--jobs", type=int, default=2, help="policies trained at the same time (one CPU thread each)")
     a = ap.parse_args()
@@ -261,6 +318,8 @@ def main() -> None:
         stage_demos()
     if a.stage in ("all", "episodes"):
         stage_episodes()
+    if a.stage in ("all", "robosuite"):
+        stage_robosuite()
     if a.stage in ("all", "taskcheck"):
         stage_taskcheck()
     if a.stage in ("all", "policies"):
