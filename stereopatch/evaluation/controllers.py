@@ -48,6 +48,30 @@ class Decision:
     act_ms: float = 0.0
 
 
+class ExecutionError(ValueError):
+    """An execution option that does not fit the policy (``--n-action-steps`` against its chunk
+    length, or with ``--mode ensemble``): one line naming the flag."""
+
+
+def reuse_mode(mode: str | None, n_action_steps: int | None, chunk: int | None = None) -> str | None:
+    """The executor mode for chunk reuse (``--n-action-steps N``, LeRobot's ``n_action_steps``): infer
+    once, execute the chunk's first N actions, then infer again, i.e. the ``queue`` mode with N
+    actions per chunk. Without N, ``mode`` is returned unchanged (the policy's default: temporal
+    ensembling for ACT with ``temporal_ensemble``, one inference every step). N with
+    ``mode="ensemble"`` is refused (ensembling infers every step and reuses no chunk), as is N
+    outside ``1..chunk`` when the policy's ``chunk`` length is given (:class:`ExecutionError`)."""
+    if n_action_steps is None:
+        return mode
+    if mode == "ensemble":
+        raise ExecutionError(f"--n-action-steps {n_action_steps} reuses the chunk between inferences (queue "
+                             "execution); --mode ensemble infers every step: give one of them")
+    if isinstance(n_action_steps, bool) or not isinstance(n_action_steps, int) or n_action_steps < 1 or (
+            chunk is not None and n_action_steps > chunk):
+        upto = f"1..{chunk} (the policy's chunk length is {chunk})" if chunk is not None else ">= 1"
+        raise ExecutionError(f"--n-action-steps must be in {upto}, got {n_action_steps!r}")
+    return "queue"
+
+
 class PolicyController:
     """A Policy run through ``stereopatch.core.executor.ChunkExecutor`` (chunk queue or temporal
     ensembling, ``mode``). DP sampler noise is seeded per episode with the episode's seed."""
@@ -123,14 +147,25 @@ class ExpertController:
         return a
 
 
-def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None) -> Controller:
+def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None,
+                    n_action_steps: int | None = None) -> Controller:
     """``expert`` (the task's scripted expert), a policy checkpoint directory (``load_policy`` on
     ``device``, default CPU) or a policy server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``)
-    run through the chunk executor; sizes checked against ``env.spec``."""
+    run through the chunk executor; sizes checked against ``env.spec``. ``n_action_steps``: reuse
+    each chunk for that many steps (:func:`reuse_mode`; not for the expert)."""
     if policy == "expert":
+        if n_action_steps is not None:
+            raise ExecutionError("--n-action-steps is for a policy: the scripted expert predicts no chunks")
         return ExpertController(env)
     from stereopatch.remote import open_policy, policy_label
 
-    ctrl = PolicyController(open_policy(policy, device=device), mode=mode, name=policy_label(policy))
-    ctrl.check(env.spec)
+    reuse_mode(mode, n_action_steps)  # refused before a policy loads
+    pol = open_policy(policy, device=device)
+    try:
+        mode = reuse_mode(mode, n_action_steps, int(pol.chunk))
+        ctrl = PolicyController(pol, mode=mode, n_action_steps=n_action_steps, name=policy_label(policy))
+        ctrl.check(env.spec)
+    except BaseException:
+        getattr(pol, "close", lambda: None)()  # a policy server's connection
+        raise
     return ctrl

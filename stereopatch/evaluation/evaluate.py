@@ -122,6 +122,7 @@ class Campaign:
     env_kw: dict[str, Any] = field(default_factory=dict)
     record: str | None = None
     device: str = "cpu"  # where the policy runs (not part of the identity: a resume may move it)
+    n_action_steps: int | None = None  # reuse each chunk this many steps (queue); None: the policy's execution
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -134,7 +135,8 @@ class Campaign:
         pol = self.policy if self.policy == "expert" or is_remote(self.policy) else str(Path(self.policy).resolve())
         return {"policy": pol, "policy_id": policy_id(self.policy), "task": self.task, "seed": int(self.seed),
                 "episodes": int(self.episodes), "env": jsonable(self.env_kw, what="env"), "schedule": SCHEDULE,
-                "milestone_order": milestone_order(self.task), "record": self.record}
+                "milestone_order": milestone_order(self.task), "record": self.record,
+                **({"n_action_steps": int(self.n_action_steps)} if self.n_action_steps is not None else {})}
 
 
 class EpisodeRunner:
@@ -146,7 +148,8 @@ class EpisodeRunner:
         self.campaign, self.overwrite_record = campaign, overwrite_record
         self.env = make_env(campaign.task, **campaign.env_kw)
         try:
-            self.ctrl = make_controller(campaign.policy, self.env, device=campaign.device)
+            self.ctrl = make_controller(campaign.policy, self.env, device=campaign.device,
+                                        n_action_steps=campaign.n_action_steps)
         except BaseException:
             self.env.close()
             raise
@@ -316,13 +319,16 @@ def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Ex
 
 def evaluate(policy: str, task: str, episodes: int, seed: int = 1000, workers: int = 1, record: str | None = None,
              progress: bool = True, env_kw: dict[str, Any] | None = None, *, results: str | os.PathLike | None = None,
-             resume: bool = False, executor: Executor | None = None, fsync: bool = True) -> dict[str, Any]:
+             resume: bool = False, executor: Executor | None = None, fsync: bool = True,
+             n_action_steps: int | None = None) -> dict[str, Any]:
     """Run a campaign; returns the summary dict (per-episode results under ``results``).
 
     ``results``: the results file (JSON lines) the episodes are appended to; ``resume`` continues
     the campaign it holds. Without ``results`` a temporary file is used and removed afterwards.
-    ``executor`` replaces the default (``SerialExecutor`` for one worker, else ``PoolExecutor``)."""
-    campaign = Campaign(policy, task, int(episodes), int(seed), dict(env_kw or {}), record)
+    ``executor`` replaces the default (``SerialExecutor`` for one worker, else ``PoolExecutor``).
+    ``n_action_steps``: reuse each chunk for that many steps (``controllers.reuse_mode``)."""
+    campaign = Campaign(policy, task, int(episodes), int(seed), dict(env_kw or {}), record,
+                        n_action_steps=n_action_steps)
     if executor is None:
         executor = SerialExecutor() if int(workers) <= 1 else PoolExecutor(int(workers))
     if results is not None:
@@ -368,11 +374,36 @@ def write_report(summary: dict[str, Any], json_out: str | None = None, markdown:
     return table
 
 
+def _reuse_refused(policy: str, n_action_steps: int | None) -> str | None:
+    """Why ``--n-action-steps`` does not fit ``policy`` (its chunk length read from the checkpoint's
+    config, or asked of a policy server), or None."""
+    from stereopatch.evaluation.controllers import ExecutionError, reuse_mode
+
+    if n_action_steps is None:
+        return None
+    if policy == "expert":
+        return "--n-action-steps is for a policy: the scripted expert predicts no chunks"
+    try:
+        reuse_mode(None, n_action_steps)
+        from stereopatch.remote import describe, is_remote
+
+        if is_remote(policy):
+            chunk = int(describe(policy)["chunk"])
+        else:
+            from stereopatch.checkpoint.store import read_meta
+
+            chunk = int(read_meta(policy)[2].chunk)
+        reuse_mode(None, n_action_steps, chunk)
+    except ExecutionError as e:
+        return str(e)
+    return None
+
+
 def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: int = 50, seed: int = 1000,
              workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
              markdown: str | None = None, record: str | None = None, results: str | None = None,
              resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
-             device: str = "auto", quiet: bool = False) -> int:
+             device: str = "auto", n_action_steps: int | None = None, quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -397,6 +428,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         report_only: only write the report (--json, --markdown, printed table) from this results file (or an older summary JSON); runs nothing.
         ray_address: run the episodes as tasks on this Ray cluster (HOST:PORT; ``local`` starts one on 127.0.0.1) instead of --workers processes; results are the same.
         device: where the policy runs: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one; each worker loads its own copy there).
+        n_action_steps: reuse each predicted chunk: infer once, execute its first N actions, then infer again (1..the policy's chunk length; queue execution, no temporal ensembling). Default: the policy's own execution (ACT with temporal ensembling infers every step). Recorded in the results file and the summary (``n_action_steps``); a resume must give the same N.
         quiet: no progress bar.
     """
     try:
@@ -415,7 +447,11 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
                 raise SystemExit(f"eval: policy {policy!r} is neither 'expert', a checkpoint directory nor ws://HOST:PORT")
             if episodes <= 0:
                 raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
-            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev)
+            refused = _reuse_refused(policy, n_action_steps)
+            if refused:
+                print(f"eval: {refused}", file=sys.stderr)
+                return 2
+            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev, n_action_steps=n_action_steps)
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:
                 print(f"eval: results file {path}", file=sys.stderr)

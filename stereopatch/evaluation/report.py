@@ -124,6 +124,7 @@ def campaign_summary(res: Results) -> dict[str, Any]:
     s = summarize(eps, camp.get("milestone_order"))
     missing = res.missing
     s.update({"policy": camp.get("policy"), "task": camp.get("task"), "seed": camp.get("seed"),
+              "n_action_steps": camp.get("n_action_steps"),  # None: the policy's own execution
               "episodes_planned": res.expected, "complete": not missing, "missing": missing,
               "episode_wall_s": float(sum(r.wall_s for r in eps)), "results_file": str(res.path),
               "results": [asdict(r) for r in eps]})
@@ -131,12 +132,15 @@ def campaign_summary(res: Results) -> dict[str, Any]:
 
 
 def report_title(summary: dict[str, Any]) -> str:
-    """``<policy> on <task> (seeds a..b)``, with ``k of N episodes`` when incomplete."""
+    """``<policy> on <task> (seeds a..b)``, with ``N actions per inference`` for a campaign that reused
+    chunks (``--n-action-steps``) and ``k of N episodes`` when incomplete."""
     pol = summary.get("policy") or "?"
     name = pol if pol == "expert" else Path(str(pol)).name
     seed, n = summary.get("seed"), summary.get("episodes_planned", summary["episodes"])
     seeds = f"seeds {seed}..{seed + n - 1}" if isinstance(seed, int) and n else "seeds ?"
     title = f"{name} on {summary.get('task')} ({seeds})"
+    if summary.get("n_action_steps"):
+        title += f", {summary['n_action_steps']} actions per inference"
     if not summary.get("complete", True):
         title += f", incomplete: {summary['episodes']} of {n} episodes"
     return title

@@ -6,7 +6,8 @@ episodes finish (not necessarily index order when several workers run)::
 
     {"type": "campaign", "format": "stereopatch-eval-results", "version": 1,
      "campaign": {"policy": ..., "policy_id": ..., "task": ..., "seed": ..., "episodes": ...,
-                  "env": {...}, "schedule": ..., "milestone_order": [...]},
+                  "env": {...}, "schedule": ..., "milestone_order": [...],
+                  "n_action_steps": N (only for a campaign that reuses chunks: ``--n-action-steps``)},
      "info": {"created": ..., "stereopatch": ...}}
     {"type": "episode", "index": 0, "seed": 1000, "success": true, "milestones": {...}, ...}
 
@@ -45,7 +46,7 @@ from stereopatch.core.jsonsafe import dumps
 FORMAT = "stereopatch-eval-results"
 VERSION = 1
 # what must agree for a results file to continue a campaign (``policy`` itself may move: its id counts)
-IDENTITY_KEYS = ("policy_id", "task", "seed", "episodes", "env", "schedule")
+IDENTITY_KEYS = ("policy_id", "task", "seed", "episodes", "env", "schedule", "n_action_steps")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,6 +266,8 @@ def _from_summary(path: Path, s: dict[str, Any]) -> Results:
     campaign["episodes"] = int(s.get("episodes") or len(eps))
     if s.get("milestone_order"):
         campaign["milestone_order"] = list(s["milestone_order"])
+    if s.get("n_action_steps") is not None:  # a campaign that reused chunks (--n-action-steps)
+        campaign["n_action_steps"] = int(s["n_action_steps"])
     header = {"type": "campaign", "format": FORMAT, "version": 0, "campaign": campaign}
     return Results(path, header, sorted(eps, key=lambda r: r.index), legacy=True)
 

@@ -36,7 +36,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             episodes: int = 1, seed: int = 0,
             record: str | None = None, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
             rate: float | None = None, mode: Literal["queue", "ensemble"] | None = None,
-            inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
+            n_action_steps: int | None = None, inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
             depth_source: str = "rendered", device: str = "auto", quiet: bool = False) -> int:
@@ -59,6 +59,10 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         json_out: print the summary as one JSON line on stdout.
         rate: control rate in Hz (default: the environment's); 0 runs as fast as possible.
         mode: chunk execution (default: the policy's: ensemble for ACT with temporal_ensemble).
+        n_action_steps: reuse each predicted chunk: infer once, execute its first N actions, then infer
+            again (1..the policy's chunk length; queue execution, so not with ``--mode ensemble``). With
+            ``--inference async`` the next inference starts early enough for its chunk to arrive before
+            the N actions are used up. Default: the policy's own execution.
         inference: ``sync``: the action for observation t is inferred from it before the next tick
             (the chunk executor's semantics, reproducible; a late one holds the robot); ``async``:
             inference runs continuously on the newest observation and each step uses the chunks
@@ -80,12 +84,20 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     from .runner import RunConfig
     from .safety import SafetyConfig
 
+    from stereopatch.evaluation.controllers import ExecutionError, reuse_mode
+
+    try:
+        reuse_mode(mode, n_action_steps)  # before anything connects; the chunk length once the policy is loaded
+    except ExecutionError as ex:
+        print(f"rollout: {ex}", file=sys.stderr, flush=True)
+        return 2
     dev = _check_args(policy, env, episodes, token_file, allow_bridge, threads, device)
     e = _open(env, token, token_file, depth_source)
     ctrl = None
     try:
         try:
-            ctrl = _controller(policy, e, env, mode=mode, inference=inference, rate=rate, dev=dev)
+            ctrl = _controller(policy, e, env, mode=mode, inference=inference, rate=rate, dev=dev,
+                               n_action_steps=n_action_steps)
         except _Refused as ex:
             for line in ex.lines:
                 print(line, file=sys.stderr, flush=True)
@@ -148,14 +160,21 @@ def _open(env: str, token: str | None, token_file: str | None, depth_source: str
         raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
 
 
-def _controller(policy: str, e: Any, env: str, *, mode: Any, inference: str, rate: float | None, dev: Any) -> Any:
-    """The controller, after the contract check (:class:`_Refused` with the mismatches)."""
+def _controller(policy: str, e: Any, env: str, *, mode: Any, inference: str, rate: float | None, dev: Any,
+                n_action_steps: int | None = None) -> Any:
+    """The controller, after the contract check (:class:`_Refused` with the mismatches, or with an
+    execution option that does not fit the policy)."""
+    from stereopatch.evaluation.controllers import ExecutionError
+
     from ..policycheck import ContractMismatch
     from .check import check_rollout
     from .controllers import make_controller
 
     try:
-        ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev)
+        ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev,
+                               n_action_steps=n_action_steps)
+    except ExecutionError as ex:
+        raise _Refused([f"rollout: {ex}"]) from None
     except Exception as ex:
         raise SystemExit(f"rollout: {ex}") from None
     if policy == "expert":
@@ -208,6 +227,9 @@ def _run(e: Any, ctrl: Any, cfg: Any, safety: Any, *, policy: str, env: str, rec
         finally:
             signal.signal(signal.SIGINT, old)
         out = summary(runner, policy=policy, env=env, record=record)
+        ex = getattr(ctrl, "executor", ctrl)  # the execution the run used (--mode / --n-action-steps)
+        out.update(mode=getattr(ctrl, "mode", None),
+                   n_action_steps=getattr(ex, "n_action_steps", None) if getattr(ctrl, "mode", None) == "queue" else None)
         if recorder is not None:
             recorder.close()
             if recorder.error:

@@ -154,30 +154,41 @@ class AsyncPolicyController:
 
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync", device: Any = None,
-                    rate_hz: float | None = None) -> Any:
+                    rate_hz: float | None = None, n_action_steps: int | None = None) -> Any:
     """``expert`` (the scripted expert), a policy checkpoint directory (``load_policy``) or a policy
     server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``), run
-    through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``)."""
-    if policy == "expert":
-        return ExpertController(env)
-    if inference == "sync":
-        from stereopatch.evaluation.controllers import make_controller as library_controller
+    through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``).
+    ``n_action_steps``: reuse each chunk for that many steps (``stereopatch.evaluation.controllers.reuse_mode``;
+    an :class:`~stereopatch.evaluation.controllers.ExecutionError` when it does not fit)."""
+    from stereopatch.evaluation.controllers import make_controller as library_controller, reuse_mode
 
-        return library_controller(policy, env, mode=mode, device=device)
+    if policy == "expert" or inference == "sync":
+        return library_controller(policy, env, mode=mode, device=device, n_action_steps=n_action_steps)
     from stereopatch.remote import open_policy, policy_label
 
-    return policy_controller(open_policy(policy, device=device), env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
-                             name=policy_label(policy))
+    reuse_mode(mode, n_action_steps)  # refused before a policy loads
+    pol = open_policy(policy, device=device)
+    try:
+        return policy_controller(pol, env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
+                                 name=policy_label(policy), n_action_steps=n_action_steps)
+    except BaseException:
+        getattr(pol, "close", lambda: None)()
+        raise
 
 
 def policy_controller(policy: Any, spec: Any, *, mode: str | None = None, inference: str = "sync",
-                      rate_hz: float | None = None, name: str = "policy") -> Any:
-    """A loaded Policy as a controller for an environment with ``spec`` (sizes checked)."""
+                      rate_hz: float | None = None, name: str = "policy", n_action_steps: int | None = None) -> Any:
+    """A loaded Policy as a controller for an environment with ``spec`` (sizes checked); with
+    ``n_action_steps`` each chunk is reused for that many steps (queue execution)."""
+    from stereopatch.evaluation.controllers import reuse_mode
+
     if inference not in ("sync", "async"):
         raise ValueError(f"inference must be 'sync' or 'async', got {inference!r}")
+    mode = reuse_mode(mode, n_action_steps, int(policy.chunk))
     if inference == "async":
-        ctrl: Any = AsyncPolicyController(policy, mode=mode, rate_hz=rate_hz or spec.control_hz, name=name)
+        ctrl: Any = AsyncPolicyController(policy, mode=mode, n_action_steps=n_action_steps,
+                                          rate_hz=rate_hz or spec.control_hz, name=name)
     else:
-        ctrl = PolicyController(policy, mode=mode, name=name)
+        ctrl = PolicyController(policy, mode=mode, n_action_steps=n_action_steps, name=name)
     ctrl.check(spec)
     return ctrl
