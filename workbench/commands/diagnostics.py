@@ -36,6 +36,17 @@ def _serve_cached(pol: Any, frames: list[tuple[Any, int, Any]], cache_dir: Optio
 
     return stored_features(pol, frames, cache_dir) if enabled else None
 
+
+def _policy_frame(policy: str, episodes: str, episode: str, frame: int, device: str, what: str) -> tuple[Any, Any, Any]:
+    """``(opened policy, episode, observation)`` of a one-frame command: the device resolved first
+    (an unavailable one is refused before any file is read), then the episode and its frame, checked
+    against the policy's inputs (``what`` names the command in the refusal)."""
+    op = open_policy(policy, device)
+    ep = select_episode(episodes, episode)
+    obs = frame_of(ep, frame)
+    check_policy_frame(op.policy, obs, what)
+    return op, ep, obs
+
 # ----------------------------------------------------------------------------------------------
 # attention
 
@@ -74,11 +85,8 @@ def attention(policy: str, episodes: str, episode: str = "0", frame: int = 0, ro
     from workbench.diagnostics.contract import Capability, require
     from workbench.diagnostics.engine import frame_attention
 
-    op = open_policy(policy, device)
+    op, ep, obs = _policy_frame(policy, episodes, episode, frame, device, "attention")
     pol = op.policy
-    ep = select_episode(episodes, episode)
-    obs = frame_of(ep, frame)
-    check_policy_frame(pol, obs, "attention")
     require(pol, Capability.ATTENTION, Capability.SUPPORT)
     H, W = obs.rgb.shape[:2]
     grid = tuple(pol.observation_spec().grid)
@@ -153,11 +161,8 @@ def saliency(policy: str, episodes: str, episode: str = "0", frame: int = 0,
     from workbench.diagnostics.adapter import head_kind
     from workbench.diagnostics.engine import frame_saliency
 
-    op = open_policy(policy, device)
+    op, ep, obs = _policy_frame(policy, episodes, episode, frame, device, "saliency")
     pol = op.policy
-    ep = select_episode(episodes, episode)
-    obs = frame_of(ep, frame)
-    check_policy_frame(pol, obs, "saliency")
     _serve_cached(pol, [(ep, frame, obs)], cache_dir, feature_cache)
     sal, _ = frame_saliency(pol, obs, seed=seed, steps=steps, units=units)
     m = sal.map
