@@ -332,7 +332,8 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
         with logged(cdir / "log.txt", f"eval {cell['name']} ({n} episodes from seed {cell['eval']['seed']})", root):
             summary = evaluate(cell.get("policy") or str(train_dir(root, cell)), cell["task"], n, seed=int(cell["eval"]["seed"]),
                                progress=False, env_kw={"preset": cell["preset"]}, results=str(results),
-                               resume=results.is_file(), executor=executor)
+                               resume=results.is_file(), executor=executor,
+                               n_action_steps=cell["eval"].get("n_action_steps"))
     finally:
         stop.set()
         if watcher:

@@ -28,7 +28,8 @@ The file (every table but ``[study]`` is optional)::
 
     [collect]   seed = 0, noise = 1.0
     [train]     steps, batch_size, lr and any other option of ``stereopatch train``
-    [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10
+    [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10;
+                n_action_steps = N (optional: ``stereopatch eval --n-action-steps``, 1..the policies' chunk)
     [resources] collect_cpus, train_cpus, train_gpus ("auto" | 0 | 1), eval_cpus
     [retries]   max = 2                 # attempts per stage after the first
     [variant.NAME] policy = "ws://HOST:PORT"  # a served policy as variant NAME (nothing collected or
@@ -155,7 +156,7 @@ class Study:
 _TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries", "variant"}
 _STUDY = {"name", "task", "preset", "variants", "heads", "seeds"}
 _COLLECT = {"seed", "noise", "depth"}
-_EVAL = {"seen", "heldout", "episodes", "seed", "chunk"}
+_EVAL = {"seen", "heldout", "episodes", "seed", "chunk", "n_action_steps"}
 _RES = {"collect_cpus", "train_cpus", "train_gpus", "eval_cpus"}
 _TRAIN_RESERVED = {"data", "out", "variant", "head", "seed", "resume", "quiet", "preset", "cache_dir", "name"}
 
@@ -269,9 +270,9 @@ _TRAIN_RANGES: dict[str, Any] = {
 }
 
 
-def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
+def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> set[int]:
     """Every ``[train]`` key: known, of its option's type, in its range; then the policy config the
-    options resolve into, for every variant and head of the grid."""
+    options resolve into, for every variant and head of the grid (their chunk lengths returned)."""
     from stereopatch.training.cli import train_cli
 
     _unknown("[train]", train, train_options())
@@ -285,15 +286,16 @@ def _check_train(train: dict[str, Any], preset: str, variants: list[str], heads:
                 rule(v, where)
         except DataError as e:
             raise SpecError(str(e)) from None
-    _check_policy_options(train, preset, variants, heads)
+    return _check_policy_options(train, preset, variants, heads)
 
 
-def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> None:
+def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str], heads: list[str]) -> set[int]:
     from stereopatch.core.config import PolicyConfig, from_dict, get_preset, with_head
     from stereopatch.training.cli import resolve_cli_config
 
     names = set(inspect.signature(resolve_cli_config).parameters) - {"cfg", "variant", "name"}
     over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in train.items() if k in names}
+    chunks: set[int] = set()
     for head in heads:
         if "config" in train:
             try:
@@ -307,7 +309,7 @@ def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str
             base = get_preset(preset, head=head)
         for variant in variants:
             try:
-                resolve_cli_config(base, variant=variant, **over)
+                chunks.add(int(resolve_cli_config(base, variant=variant, **over).chunk))
                 continue
             except (ValueError, TypeError) as e:
                 together = e
@@ -319,6 +321,7 @@ def _check_policy_options(train: dict[str, Any], preset: str, variants: list[str
                                     f"{_one_line(e)}") from None
             raise SpecError(f"[train]: {', '.join(sorted(over))} do not fit together for {variant}-{head}: "
                             f"{_one_line(together)}")
+    return chunks
 
 
 def _one_line(e: BaseException) -> str:
@@ -413,13 +416,15 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
 
     train = dict(_table(raw, "train"))
     train.setdefault("steps", 2000)
-    _check_train(train, preset, [v for v in variants if v in PERCEPTION_VARIANTS], heads)
+    chunks = _check_train(train, preset, [v for v in variants if v in PERCEPTION_VARIANTS], heads)
 
     ev = dict(_table(raw, "eval"))
     _unknown("[eval]", ev, _EVAL)
     ev.setdefault("seed", 100_000)
     ev.setdefault("chunk", 10)
     _int("[eval].chunk", ev["chunk"], 1)
+    if "n_action_steps" in ev:  # chunk reuse (``stereopatch eval --n-action-steps``); absent: cell keys as before
+        _int("[eval].n_action_steps", ev["n_action_steps"], 1, min(chunks) if chunks else None)
     if task in ANCHOR_TASKS:
         if "episodes" in ev:
             raise SpecError(f"[eval]: {task} is evaluated per split; give 'seen' and 'heldout', not 'episodes'")

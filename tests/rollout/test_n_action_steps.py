@@ -7,6 +7,7 @@ Counts and equalities are within one run (never a closed-loop trajectory compare
 from __future__ import annotations
 
 import json
+import re
 import math
 from pathlib import Path
 
@@ -146,3 +147,18 @@ def test_rollout_runs_with_n_and_refuses_bad_values_with_exit_2(capsys):
     assert rollout(POLICY, **common, json_out=True) == 0  # the default: the policy's temporal ensembling
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["mode"] == "ensemble" and s["n_action_steps"] is None
+
+
+def test_a_study_spec_passes_n_to_its_evaluations_and_checks_it_against_the_chunk():
+    from stereopatch.study.spec import SpecError, parse_spec
+
+    raw = {"study": {"name": "reuse", "task": "stack_extract", "variants": ["patch_mlp"]},
+           "coverage": [{"demos": 2}], "train": {"steps": 3, "chunk": 8}, "eval": {"episodes": 2, "seed": 70000}}
+    plain = parse_spec(raw).cells[0]
+    assert "n_action_steps" not in plain.eval
+    reuse = parse_spec({**raw, "eval": {**raw["eval"], "n_action_steps": 8}}).cells[0]
+    assert reuse.eval["n_action_steps"] == 8 and reuse.key != plain.key and reuse.train_key == plain.train_key
+    for bad, msg in [(9, "[eval].n_action_steps: expected an integer <= 8, got 9"),
+                     (0, "[eval].n_action_steps: expected an integer >= 1, got 0")]:
+        with pytest.raises(SpecError, match=re.escape(msg)):
+            parse_spec({**raw, "eval": {**raw["eval"], "n_action_steps": bad}})
