@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from process_helpers import stop
 
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT_PY = ROOT / ".venv-lerobot" / "bin" / "python"
@@ -45,16 +45,6 @@ def _serve(folder: Path, *extra: str) -> tuple[subprocess.Popen, dict]:
     return p, json.loads(line)
 
 
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-
-
 class Tiny:
     def __init__(self, kind: str, root: Path):
         self.kind, self.dir = kind, root / kind
@@ -76,7 +66,7 @@ class Tiny:
 
     def close(self):
         self.remote.close()
-        _stop(self.proc)
+        stop(self.proc, wait_s=15)
 
 
 @pytest.fixture(scope="module")

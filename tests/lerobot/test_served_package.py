@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from process_helpers import stop
 
 from stereopatch_policy_server import protocol as P
 from stereopatch_policy_server.client import PolicyClient
@@ -20,16 +20,6 @@ from stereopatch_policy_server.client import PolicyClient
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT_PY = ROOT / ".venv-lerobot" / "bin" / "python"
 READY = LEROBOT_PY.exists() and (ROOT / ".venv-lerobot" / ".installed").exists()
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 @pytest.mark.skipif(not READY, reason="no .venv-lerobot (scripts/lerobot_env.sh; `make test` builds it first)")
@@ -57,4 +47,4 @@ def test_served_from_another_environment_equals_the_module_here(rng):
         np.testing.assert_allclose(cap["layers"][1]["weights"], here.capture(P.check_observation(o[0]))["layers"][1]["weights"],
                                    atol=1e-5)
     finally:
-        _stop(p)
+        stop(p)

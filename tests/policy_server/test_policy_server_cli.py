@@ -22,6 +22,7 @@ from stereopatch_policy_server import protocol as P
 from stereopatch_policy_server.client import PolicyClient
 from stereopatch_policy_server.token import default_token_path
 from policy_server_helpers import T, obs
+from process_helpers import stop
 
 HELPERS = str(Path(__file__).with_name("policy_server_helpers.py"))
 PKG = Path(stereopatch_policy_server.__file__).parent
@@ -35,16 +36,6 @@ def _start(*args: str, env: dict | None = None) -> tuple[subprocess.Popen, dict]
         p.wait(10)
         raise AssertionError(f"the server did not start: {p.stderr.read()}")
     return p, json.loads(line)
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 def test_ready_line_and_generated_token_file(tmp_path, rng):
@@ -73,14 +64,14 @@ def test_ready_line_and_generated_token_file(tmp_path, rng):
             else:
                 os.environ["XDG_RUNTIME_DIR"] = old
     finally:
-        _stop(p)
+        stop(p)
     assert p.returncode == 0 and not tf.exists()  # removed when the server stops
 
 
 def test_token_file_option_and_refusals(tmp_path):
     tf = tmp_path / "t.token"
     p, info = _start(f"{HELPERS}:linear", "--token-file", str(tf))
-    _stop(p)
+    stop(p)
     assert info["token_file"] == str(tf) and tf.exists()  # a token file that was asked for is kept
     tf.chmod(0o644)
     r = subprocess.run([sys.executable, "-m", "stereopatch_policy_server", f"{HELPERS}:linear", "--token-file",
