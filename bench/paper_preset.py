@@ -28,7 +28,13 @@ What is measured (prints ONE JSON line):
 - ``cached_frame_change_ms_p50`` / ``_p95``: the same server and client on the second episode after
   that pass, again frames the viewer has not shown (its per-frame analysis cache holds none of
   them): the frozen features come from the disk cache, so only the trainable part runs. Goal: p95 <
-  300 ms (``meets_300ms_p95``); ``cache_speedup`` = uncached p50 / cached p50;
+  300 ms (``meets_300ms_p95``); ``cache_speedup`` = uncached p50 / cached p50. The second episode is
+  longer (13 frames with ``--quick``, 21 without; the first keeps 7 / 16), so this walk has 12 (20)
+  frame changes;
+- ``viewer_frame_change_ms_p50`` / ``_p95``: that cached walk under the performance goal's name (a
+  cached frame change at the paper preset, p95 < 150 ms at load 2: ``meets_150ms_p95``), with
+  ``viewer_frame_changes`` and the 1-minute load average just before and after the walk
+  (``viewer_frame_change_load_before`` / ``_after``);
 - ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.training.train.train`` at the paper preset with
   the frozen features from the cache / computed on the fly (same seed and batches;
   ``train_batch_size`` samples per step; the cache's one-off fill is outside both);
@@ -72,16 +78,18 @@ def pct(xs: list[float], q: float) -> float | None:
     return round(float(np.percentile(np.asarray(xs), q)), 1) if xs else None
 
 
-def short_episodes(dst: Path, frames: int, n: int = 2) -> list[Path]:
-    """The first ``frames`` frames of ``n`` bundled stack_extract episodes, written as episodes of their own."""
+def short_episodes(dst: Path, frames: int | list[int], n: int = 2) -> list[Path]:
+    """The first ``frames`` frames (one count, or one per episode) of ``n`` bundled stack_extract
+    episodes, written as episodes of their own."""
     from stereopatch.data.store import EpisodeWriter, list_episodes, open_episode
 
+    counts = [frames] * n if isinstance(frames, int) else list(frames)
     out = []
-    for i, src in enumerate(list_episodes(SOURCE_EPISODES)[:n]):
+    for i, src in enumerate(list_episodes(SOURCE_EPISODES)[:len(counts)]):
         ep = open_episode(src)
         p = dst / f"ep{i}"
         with EpisodeWriter(p, ep.meta, fsync=False) as w:
-            for t in range(min(frames, len(ep))):
+            for t in range(min(counts[i], len(ep))):
                 w.append(ep.frame(t))
             w.close(ep.manifest.get("outcome"))
         out.append(p)
@@ -89,7 +97,7 @@ def short_episodes(dst: Path, frames: int, n: int = 2) -> list[Path]:
 
 
 def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute,
-                   device: str = "cpu") -> dict:
+                   device: str = "cpu", n_cached: int | None = None) -> dict:
     """Frame changes without and with the feature cache (see the module docstring)."""
     import httpx
     from servers import Served
@@ -109,10 +117,16 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
         t0 = time.monotonic()
         precompute()
         pass_s = time.monotonic() - t0
-        cached = asyncio.run(frame_change_ms(url, frames, episode=eids[1], first_timeout=300))
-    p50u, p50c = pct(uncached, 50), pct(cached, 50)
+        load_before = round(os.getloadavg()[0], 2)
+        cached = asyncio.run(frame_change_ms(url, list(range(1, n_cached or n_frames)), episode=eids[1],
+                                             first_timeout=300))
+        load_after = round(os.getloadavg()[0], 2)
+    p50u, p50c, p95c = pct(uncached, 50), pct(cached, 50), pct(cached, 95)
     return {"uncached_frame_change_ms_p50": p50u, "uncached_frame_change_ms_p95": pct(uncached, 95),
-            "cached_frame_change_ms_p50": p50c, "cached_frame_change_ms_p95": pct(cached, 95),
+            "cached_frame_change_ms_p50": p50c, "cached_frame_change_ms_p95": p95c,
+            "viewer_frame_change_ms_p50": p50c, "viewer_frame_change_ms_p95": p95c,
+            "viewer_frame_change_load_before": load_before, "viewer_frame_change_load_after": load_after,
+            "viewer_frame_changes": len(cached), "meets_150ms_p95": p95c is not None and p95c < 150.0,
             "cache_speedup": round(p50u / p50c, 2) if p50c else None, "frame_changes": len(frames),
             "features_pass_s": round(pass_s, 2), "viewer_uncached_walk_s": round(viewer_uncached_s, 1),
             "frame_change_ms": {"uncached": [round(x, 1) for x in uncached], "cached": [round(x, 1) for x in cached]}}
@@ -222,8 +236,10 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     q = a.quick
     n_frames, steps, steps_u, batch, ddp_steps, reps = (7, 3, 2, 4, 2, 3) if q else (16, 6, 3, 8, 4, 20)
+    n_cached = 13 if q else 21  # the cached episode's frames: 12 (20) frame changes for the viewer's p95
     if a.smoke:
         n_frames, steps, steps_u, batch, ddp_steps, reps = 3, 2, 1, 2, 1, 2
+        n_cached = 3
     t_start = time.monotonic()
     out: dict = {"bench": "paper_preset", "quick": q, "smoke": a.smoke, "threads": a.threads, "cpus": os.cpu_count(),
                  "torch": torch.__version__, "load_avg_1m_at_start": round(os.getloadavg()[0], 2)}
@@ -247,7 +263,7 @@ def main() -> int:
         out.update(head_tokens=int(pol.head_tokens), grid=list(per.grid), image_hw=list(per.image_size), encoders=enc)
         ckpt = save_policy(pol, tmp / "policy", training_state=False)
         del pol
-        eps = short_episodes(tmp / "episodes", n_frames)
+        eps = short_episodes(tmp / "episodes", [n_frames, n_cached])
         cache = tmp / "features"
         obs = open_episode(eps[0]).observation(0)
         t0 = time.monotonic()
@@ -263,7 +279,7 @@ def main() -> int:
             one_pass()
             out["features_pass_s"] = round(time.monotonic() - t0, 2)
         else:
-            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev)))
+            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev), n_cached))
             out["meets_300ms_p95"] = bool(out["cached_frame_change_ms_p95"] is not None
                                           and out["cached_frame_change_ms_p95"] < 300.0)
         secs["viewer"] = round(time.monotonic() - t0, 1)
