@@ -129,6 +129,9 @@ class RolloutPanel:
             self.row = gui.add_number("Patch row", 5, min=0, max=255, step=1)
             self.col = gui.add_number("Patch column", 10, min=0, max=255, step=1)
             self.block = gui.add_number("Fusion block", 0, min=0, max=15, step=1)
+        from .shadow_panel import ShadowPanel  # shadow mode: this panel's environment and controller, nothing executed
+
+        self.shadow = ShadowPanel(v, self._source, lambda: self.policy.value, lambda: int(self.seed.value))
         # the live scene layer: made on the first live frame, removed on stop / episode switch
         self.layer: Any = None
         self.cloud: Any = None
@@ -169,6 +172,12 @@ class RolloutPanel:
 
         self._thread = threading.Thread(target=self._loop, name=f"rollout-panel-{v.client.client_id}", daemon=True)
         self._thread.start()
+
+    def _source(self) -> tuple[str, str | None]:
+        """The chosen environment (``sim:TASK`` or the bridge URL) and the bridge token (None: none typed)."""
+        if self.env.value == "bridge":
+            return self.url.value.strip(), self.token.value.strip() or None
+        return self.env.value, None
 
     def _controllers(self) -> list[str]:
         return ["expert", *self.v.session.policy_names()]
@@ -412,6 +421,7 @@ class RolloutPanel:
 
     def close(self) -> None:
         self._closed.set()
+        self.shadow.close()
         self.svc.on_estop(id(self), None)
         self._sub.close()
         if threading.current_thread() is not self._thread:
