@@ -252,7 +252,8 @@ class StudyLibrary:
             seed0 = int(cell["eval"]["seed"])
             n = C.eval_episodes(cell)
             runner = EpisodeRunner(Campaign(str(policy_dir), cell["task"], n, seed0, {"preset": cell["preset"]},
-                                            str(rec_root)), overwrite_record=True)
+                                            str(rec_root), n_action_steps=cell["eval"].get("n_action_steps")),
+                                   overwrite_record=True)
             try:
                 r = runner.run(index)
             finally:

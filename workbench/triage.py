@@ -464,7 +464,8 @@ def record_campaign_episode(src: Source, row: Row, out_root: str | os.PathLike) 
     torch.set_num_threads(1)
     try:
         runner = EpisodeRunner(Campaign(str(src.policy), str(c.get("task") or src.task), int(c.get("episodes") or len(src.rows)),
-                                        int(c.get("seed") or 0), dict(c.get("env") or {}), str(out_root)),
+                                        int(c.get("seed") or 0), dict(c.get("env") or {}), str(out_root),
+                                        n_action_steps=c.get("n_action_steps")),  # the campaign's execution
                                overwrite_record=True)
         try:
             r = runner.run(int(row.index))
