@@ -23,8 +23,8 @@ from workbench.deeplinks import link
 from workbench.rollout.bridge import BridgeEnv, BridgeServer
 from workbench.rollout.drivers import SimDriver
 from workbench.rollout.shadow import tick_flags
-from workbench.viewer.shadow_panel import (CLEAN, DOWNLOAD, FLAGGED, KEEP, START, THICK, THIN, WORKSPACE, box_segments,
-                                           segments)
+from workbench.viewer.shadow_panel import (CLEAN, DOWNLOAD, FLAGGED, KEEP, START, STOP, THICK, THIN, WORKSPACE,
+                                           box_segments, segments)
 
 pytestmark = pytest.mark.e2e
 
@@ -45,10 +45,13 @@ SHADOW_NODES = """() => Object.fromEntries(Object.entries(window.__viserSceneTre
 @pytest.fixture(scope="module")
 def robot():
     drv = SimDriver("stack_extract")
-    with BridgeServer(drv, token=TOKEN, deadman_s=5.0) as srv:
-        with BridgeEnv(srv.url, TOKEN) as ctl:  # the robot's controller resets it once, then leaves
-            ctl.reset(seed=3)
-        yield srv, drv
+    try:
+        with BridgeServer(drv, token=TOKEN, deadman_s=5.0) as srv:
+            with BridgeEnv(srv.url, TOKEN) as ctl:  # the robot's controller resets it once, then leaves
+                ctl.reset(seed=3)
+            yield srv, drv
+    finally:
+        drv.close()  # its renderer now, on this thread (not whenever the collector gets to it)
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +71,12 @@ def _colour(node: dict) -> tuple[int, ...]:
 
 def _has(page, text: str, timeout: int = 60_000) -> None:
     page.wait_for_function("(t) => document.body.innerText.includes(t)", arg=text, timeout=timeout, polling=250)
+
+
+def _running(page, ticks: int = 2) -> None:
+    """Wait until a run's status line shows at least ``ticks`` ticks (it moves on every tick)."""
+    page.wait_for_function("(n) => { const m = document.body.innerText.match(/shadow running · tick (\\d+)\\//); "
+                           "return m !== null && parseInt(m[1]) >= n; }", arg=ticks, timeout=60_000, polling=250)
 
 
 def _download(page) -> dict:
@@ -106,9 +115,7 @@ def _check_scene(page, report: dict) -> None:
     assert _colour(box) == WORKSPACE and box["shown"]
 
 
-def test_shadow_draws_each_chunk_in_3d_and_executes_nothing(page, shadow_server, robot, tmp_path):
-    srv, drv = robot
-    steps0, sim0, stops0 = srv.status()["steps"], drv.env.info.step, srv.stop_count
+def _open_on_the_bridge(page, shadow_server, srv) -> None:
     page.set_viewport_size({"width": 1600, "height": 1000})
     page.goto(link(shadow_server.info["viewer"], tab="Rollout"))
     page.wait_for_selector("canvas", timeout=60_000)
@@ -117,6 +124,21 @@ def test_shadow_draws_each_chunk_in_3d_and_executes_nothing(page, shadow_server,
     _set(page, "Bridge URL", srv.url)
     _set(page, "Bridge token", TOKEN)
     _choose(page, "Controller", "patch_mlp_act")
+
+
+def _clients_become(srv, n: int, timeout_s: float = 30.0) -> int:
+    import time
+
+    end = time.monotonic() + timeout_s
+    while (got := srv.status()["clients"]) != n and time.monotonic() < end:
+        time.sleep(0.1)
+    return got
+
+
+def test_shadow_draws_each_chunk_in_3d_and_executes_nothing(page, shadow_server, robot, tmp_path):
+    srv, drv = robot
+    steps0, sim0, stops0 = srv.status()["steps"], drv.env.info.step, srv.stop_count
+    _open_on_the_bridge(page, shadow_server, srv)
     _set(page, "Shadow ticks", str(TICKS))
     assert not page.evaluate(SHADOW_NODES)
     page.get_by_role("button", name=START, exact=True).click()
@@ -153,3 +175,27 @@ def test_shadow_draws_each_chunk_in_3d_and_executes_nothing(page, shadow_server,
         shutil.copy(shot, os.environ["WORKBENCH_SHADOW_SCREENSHOT"])
     assert not [e for e in page.errors if "pageerror" in e]
     assert page.gate.outside == []
+
+
+def test_stop_and_closing_the_tab_end_the_shadow(page, shadow_server, robot):
+    """Stop ends a long run after its current tick (a report with the ticks so far); a tab closed
+    during a run ends it too: the shadow's observer connection leaves the bridge."""
+    srv, drv = robot
+    assert _clients_become(srv, 0) == 0
+    _open_on_the_bridge(page, shadow_server, srv)
+    _set(page, "Shadow ticks", "10000")
+    page.get_by_role("button", name=START, exact=True).click()
+    _running(page)
+    assert srv.status()["clients"] == 1  # the shadow's observer
+    page.get_by_role("button", name=STOP, exact=True).click()
+    _has(page, "shadow finished · ")
+    report = _download(page)
+    assert 2 <= report["summary"]["ticks"] < 10000 and f"{report['summary']['ticks']}/10000 ticks" in \
+        page.inner_text("body")
+    assert _clients_become(srv, 0) == 0
+    page.get_by_role("button", name=START, exact=True).click()
+    _running(page)
+    assert srv.status()["clients"] == 1
+    page.close()  # the browser tab goes: the viewer closes its panels, the run ends after its tick
+    assert _clients_become(srv, 0) == 0
+    assert srv.status()["steps"] == 0 and drv.env.info.step == 0

@@ -23,10 +23,13 @@ POLICY = str(ROOT / "sample_data" / "policies" / "patch_mlp_act")
 @pytest.fixture(scope="module")
 def bridge():
     drv = SimDriver("stack_extract")
-    with BridgeServer(drv, deadman_s=5.0) as srv:
-        with BridgeEnv(srv.url) as ctl:  # the robot's controller resets it once, then leaves
-            ctl.reset(seed=3)
-        yield srv, drv
+    try:
+        with BridgeServer(drv, deadman_s=5.0) as srv:
+            with BridgeEnv(srv.url) as ctl:  # the robot's controller resets it once, then leaves
+                ctl.reset(seed=3)
+            yield srv, drv
+    finally:
+        drv.close()  # its renderer now, on this thread (not whenever the collector gets to it)
 
 
 @pytest.fixture(scope="module")
