@@ -178,11 +178,17 @@ def test_shadow_draws_each_chunk_in_3d_and_executes_nothing(page, shadow_server,
 
 
 def test_stop_and_closing_the_tab_end_the_shadow(page, shadow_server, robot):
-    """Stop ends a long run after its current tick (a report with the ticks so far); a tab closed
-    during a run ends it too: the shadow's observer connection leaves the bridge."""
+    """A wrong bridge token is refused with the bridge's reason; Stop ends a long run after its
+    current tick (a report with the ticks so far); a tab closed during a run ends it too: the
+    shadow's observer connection leaves the bridge."""
     srv, drv = robot
     assert _clients_become(srv, 0) == 0
     _open_on_the_bridge(page, shadow_server, srv)
+    _set(page, "Bridge token", "not-the-token-1")  # refused by the bridge: said in the status line, nothing runs
+    page.get_by_role("button", name=START, exact=True).click()
+    _has(page, "shadow failed · ")
+    assert "wrong token" in page.inner_text("body") and page.get_by_role("button", name=START, exact=True).count()
+    _set(page, "Bridge token", TOKEN)
     _set(page, "Shadow ticks", "10000")
     page.get_by_role("button", name=START, exact=True).click()
     _running(page)

@@ -111,6 +111,7 @@ class ShadowPanel:
         self._run: Any = None
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
+        self._want_stop = threading.Event()  # Stop pressed (maybe while the stream or the policy still opens)
         self.report: dict[str, Any] | None = None
         self.ticks_seen: list[dict[str, Any]] = []
         self.chunks: dict[int, tuple[Any, Any]] = {}  # tick -> (polyline, step points) in the scene
@@ -130,6 +131,7 @@ class ShadowPanel:
             if self.running:
                 return
             self.report, self.ticks_seen = None, []
+            self._want_stop.clear()
             self.download.disabled = True
             self.summary.content = ""
             self._clear_scene()
@@ -141,6 +143,7 @@ class ShadowPanel:
             self._thread.start()
 
     def stop(self) -> None:
+        self._want_stop.set()
         run = self._run
         if run is not None:
             run.stop()
@@ -154,13 +157,13 @@ class ShadowPanel:
 
     # -- the run (its own thread) -----------------------------------------------------------------
     def _open(self) -> tuple[Any, Any, str]:
-        """(stream, controller, source) of the Rollout panel's choice; ShadowError / SessionError say why not."""
+        """(stream, controller, its name) of the Rollout panel's choice; the errors say why not."""
         source, token = self._source()
         name = self._policy()
         stream = shadow.open_stream(source, seed=int(self._seed()), drive=self.drive.value if source.startswith("sim:")
                                     else "none", token=token)
         try:
-            return stream, self._controller(name, stream), source
+            return stream, self._controller(name, stream), name
         except BaseException:
             stream.close()
             raise
@@ -182,13 +185,12 @@ class ShadowPanel:
     def _work(self, total: int) -> None:
         stream = ctrl = None
         try:
-            stream, ctrl, source = self._open()
+            stream, ctrl, name = self._open()
             ms = float(self.deadline.value or 0.0)
             cfg = shadow.ShadowConfig(ticks=total, seed=int(self._seed()), deadline_s=ms / 1e3 if ms > 0 else None)
-            run = shadow.ShadowRun(stream, ctrl, cfg,
-                                   policy_name=self._policy(), on_tick=lambda t: self._tick(t, total))
+            run = shadow.ShadowRun(stream, ctrl, cfg, policy_name=name, on_tick=lambda t: self._tick(t, total))
             self._run = run
-            if self._closed.is_set():
+            if self._want_stop.is_set() or self._closed.is_set():  # stopped while it opened: no tick runs
                 run.stop()
             self._draw_boxes(run)
             report = run.run()
