@@ -24,7 +24,9 @@ checks every predicted chunk against what a live run would do with it:
 The report (:meth:`ShadowRun.run`, JSON) holds every tick (chunk, flags, timings) and a summary with
 a verdict: ``clear`` when nothing was flagged, else ``review`` with the reasons; :func:`report_text`
 is the readable version and :func:`draw_report` draws every chunk in 3-D against the workspace box
-(projected through the reference camera onto the newest frame, plus top and side views).
+(projected through the reference camera onto the newest frame, plus top and side views). The
+viewer's Rollout tab (``workbench/viewer/shadow_panel.py``) runs the same engine and draws each
+chunk into its interactive 3-D scene as it comes (``ShadowRun(on_tick=...)``); nothing here knows it.
 """
 
 from __future__ import annotations
