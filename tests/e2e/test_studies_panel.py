@@ -42,8 +42,10 @@ def test_studies_panel_table_episodes_and_open(page, study_server, tmp_path):
     other = page.context.new_page()
     try:
         other.goto(href)
-        other.wait_for_function(READY.format(t=0), timeout=180_000)
-        assert f"{q['episode']} frame 0 · stereopatch-act-2-s0" in other.inner_text("body")
+        # (the page may be ready at frame 0 of the default view before the link's policy and episode load)
+        want = f"{q['episode']} frame 0 · stereopatch-act-2-s0"
+        other.wait_for_function("(w) => document.body.innerText.includes(w) && " + READY.format(t=0)[6:], arg=want,
+                                timeout=180_000)
         assert "link: ignored" not in other.inner_text("body")
     finally:
         other.close()
