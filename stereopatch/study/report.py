@@ -258,8 +258,12 @@ def fmt_rate(s: dict[str, Any], ci: bool = True) -> str:
 
 def markdown_report(rep: dict[str, Any]) -> str:
     order = rep["milestone_order"]
+    pooled = any(int(g.get("seeds") or 1) > 1 for g in rep["groups"])
+    interval = ("the 95% Wilson interval in brackets (a row with several training seeds: their episodes "
+                "pooled, the interval widened by the design effect of the seeds' spread, then that spread as "
+                "`seeds lo-hi%`)" if pooled else "the 95% Wilson interval in brackets")
     lines = [f"# {rep['name']}", "",
-             f"Task `{rep['task']}`; success k/N (%) with the 95% Wilson interval in brackets; milestones are "
+             f"Task `{rep['task']}`; success k/N (%) with {interval}; milestones are "
              "cumulative (an episode counts for a milestone only if it reached every earlier one too). "
              f"Generated {rep['generated']}.", ""]
     by_cov: dict[str, list[dict[str, Any]]] = {}
