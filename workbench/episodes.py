@@ -16,10 +16,12 @@ from typing import Any, Sequence
 def check_frame(name: str, n: int, t: int, *, negative: bool = False, error: type[Exception] = ValueError) -> int:
     """Frame ``t`` of the ``n``-frame episode ``name`` as an index in ``0..n-1``; raises ``error``
     (a ValueError subclass of the caller's) saying what the range is. ``negative``: ``-1`` is the last
-    frame, ``-n`` the first."""
+    frame, ``-n`` the first. An episode with no frames (a rollout stopped before its first step) has
+    no frame in range: the same error, the same rule, as a frame past the end of any other episode."""
     t = int(t)
     if n == 0:
-        raise error(f"episode {name!r} has no frames")
+        raise error(f"frame {t} is out of range for episode {name!r} with 0 frames (it is empty: nothing was "
+                    f"recorded before it ended)")
     lo = -n if negative else 0
     if not lo <= t < n:
         raise error(f"frame {t} is out of range for episode {name!r} with {n} frames (0..{n - 1})")

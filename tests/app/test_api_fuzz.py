@@ -49,6 +49,8 @@ NO_SUCCESS_HERE = {f"POST /api/rollout/{c}" for c in ("pause", "resume", "step",
 # what a schema-valid request may be refused for (400 / 422 with this in its message): the rules the
 # schema cannot state, because they depend on the data or relate two values
 UNSTATABLE = {
+    # also every frame of an empty episode: a rollout a case started paused and another stopped before its
+    # first step is recorded with 0 frames, and the fuzzing draws its id from the answers it has seen
     "frame past the episode's end": r"frame \d+ is out of range for episode .* with \d+ frames",
     "patch outside the policy's grid": r"patch \(\d+, \d+\) is outside the \d+x\d+ patch grid",
     "pixel outside the image": r"pixel \(.*\) is outside the \d+x\d+ image",
