@@ -393,6 +393,8 @@ def episode_failure_frame(path: str | os.PathLike, row: Row) -> tuple[int, str]:
     """:func:`failure_frame` of the recorded episode at ``path`` for ``row`` (cached per recording)."""
     def make() -> tuple[int, str]:
         ep = _open(path)
+        if len(ep) == 0:  # a rollout stopped before its first step writes no arrays
+            return 0, "the recording has no frames"
         return failure_frame(np.asarray(ep.array("action")), np.asarray(ep.array("state")), row.first_missed,
                              row.success, _gripper_dim(ep))
 
@@ -436,6 +438,10 @@ def thumbnail(path: str | os.PathLike, frame: int | None = None, width: int = 11
     def make() -> np.ndarray:
         ep = _open(path)
         n = len(ep)
+        if n == 0:  # a rollout stopped before its first step: the frame-range rule, as for frames
+            raise TriageError(f"frame {0 if frame is None else int(frame)} is out of range for episode "
+                              f"{os.path.basename(os.fspath(path))!r} with 0 frames (it is empty: nothing was "
+                              "recorded before it ended)")
         t = n - 1 if frame is None else int(min(max(frame, 0), n - 1))
         rgb = np.asarray(ep.frame(t, keys=("rgb",))["rgb"])
         h = max(1, round(rgb.shape[0] * width / rgb.shape[1]))

@@ -73,4 +73,11 @@ def test_frames_of_a_rollout_stopped_before_its_first_step(app_data):
         doc = c.get("/openapi.json").json()
         for route in ("/api/episodes/{episode_id}/frames/{t}", "/api/episodes/{episode_id}/frames/{t}/{image}.png"):
             assert "400" in doc["paths"][route]["get"]["responses"], route
+        # the gallery's thumbnail of that recording: the same rule (it was a server error)
+        rows = c.get("/api/gallery/episodes", params={"source": "recordings"}).json()
+        idx = [r["index"] for r in rows["rows"] if r["recorded"]]
+        assert len(idx) == 1, rows  # the stopped run is the only recording of this data root
+        for q in ({}, {"frame": 0}):
+            r = c.get("/api/gallery/thumb.png", params={"source": "recordings", "index": idx[0], "width": 288, **q})
+            assert r.status_code == 400 and re.search(PAST_THE_END, r.json()["detail"]), (q, r.status_code, r.text)
         assert c.get("/api/health").status_code == 200  # and the server is fine

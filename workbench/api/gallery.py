@@ -172,7 +172,7 @@ def thumb(session: SessionDep, cfg: ConfigDep, source_id: str = _source_q(), ind
     if row.recording is None:
         raise NotFound(f"{source_id} episode {index} is not recorded (open it to record it)")
     t = frame if frame is not None else triage.episode_failure_frame(row.recording, row)[0]
-    return Response(imaging.png_bytes(triage.thumbnail(row.recording, t, width)), media_type="image/png")
+    return Response(imaging.png_bytes(_guard(lambda: triage.thumbnail(row.recording, t, width))), media_type="image/png")
 
 
 def open_in(session, cfg, sid: str, index: int) -> dict[str, Any]:
