@@ -53,6 +53,8 @@ UNSTATABLE = {
     # first step is recorded with 0 frames, and the fuzzing draws its id from the answers it has seen
     "frame past the episode's end": r"frame \d+ is out of range for episode .* with \d+ frames",
     "patch outside the policy's grid": r"patch \(\d+, \d+\) is outside the \d+x\d+ patch grid",
+    # a recording of a rollout stopped before its first step has no frames: comparing it is data-dependent too
+    "an empty recording in a comparison": r"one of the two episodes has no frames",
     "pixel outside the image": r"pixel \(.*\) is outside the \d+x\d+ image",
     "block or head beyond the policy's": r"(block|head) \d+ does not exist",
     "a policy without cross-attention": r"has no cross-attention",
