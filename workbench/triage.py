@@ -51,6 +51,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from .episodes import check_frame
+
 SORT_KEYS = ("index", "seed", "first_close_m", "steps", "failure", "split", "outcome")
 OUTCOMES = ("all", "failed", "succeeded")
 # names: no "/", no space or control character (spelt out, not \s: Python, the schema's ECMA regex and
@@ -439,9 +441,7 @@ def thumbnail(path: str | os.PathLike, frame: int | None = None, width: int = 11
         ep = _open(path)
         n = len(ep)
         if n == 0:  # a rollout stopped before its first step: the frame-range rule, as for frames
-            raise TriageError(f"frame {0 if frame is None else int(frame)} is out of range for episode "
-                              f"{os.path.basename(os.fspath(path))!r} with 0 frames (it is empty: nothing was "
-                              "recorded before it ended)")
+            check_frame(os.path.basename(os.fspath(path)), 0, frame or 0, error=TriageError)
         t = n - 1 if frame is None else int(min(max(frame, 0), n - 1))
         rgb = np.asarray(ep.frame(t, keys=("rgb",))["rgb"])
         h = max(1, round(rgb.shape[0] * width / rgb.shape[1]))
