@@ -126,10 +126,13 @@ def obs_bytes(o: Any) -> int:
 
 def analysis_bytes(a: Any) -> int:
     """A cached analysis: what it holds now plus what it computes lazily (head statistics: six
-    ``(L, heads, N_p)`` arrays; the attended cells' world points)."""
+    ``(L, heads, N_p)`` arrays; the attended cells' world points; the weights ``(L, heads, N_p, N_p)``
+    of a bundle that computes them when read)."""
     n = nbytes(a)
     b = a.attention
     if b is not None:
-        L, heads, n_p = (int(x) for x in b.alpha.shape[:3])
+        L, heads, n_p = int(b.blocks), int(b.heads), int(b.grid[0]) * int(b.grid[1])
         n += 6 * 8 * L * heads * n_p + 3 * 8 * n_p
+        if getattr(b, "computed", True) is False:  # diagnostics.attention_rows.RowAttention: and its kept rows
+            n += 4 * L * heads * n_p * (n_p + int(getattr(b, "ROWS_KEPT", 0)))
     return n

@@ -255,10 +255,14 @@ class AttentionBundle:
     def heads(self) -> int:
         return int(self.alpha.shape[1])
 
+    def rows(self, p: int) -> np.ndarray:
+        """``(L, heads, N_p)``: the attention rows of RGB patch ``p`` (flat index), every block and head."""
+        return self.alpha[:, :, int(p), :]
+
     def maps(self, row: int, col: int) -> np.ndarray:
         """``(L, heads, H_p, W_p)`` attention of RGB patch ``(row, col)`` over the depth cells."""
         p = check_patch(row, col, self.grid)
-        return self.alpha[:, :, p, :].reshape(self.blocks, self.heads, *self.grid)
+        return self.rows(p).reshape(self.blocks, self.heads, *self.grid)
 
     def statistics(self) -> dict[str, np.ndarray]:
         """Head statistics of every patch, ``(L, heads, N_p)`` arrays (computed once, then cached)."""
@@ -272,7 +276,7 @@ class AttentionBundle:
         if self._stats is not None:
             st = {k: v[:, :, p] for k, v in self._stats.items()}
         else:  # this patch's rows only (every patch's are computed once by :meth:`statistics`)
-            st = head_statistics_rows(self.alpha[:, :, p, :], p, self.grid)
+            st = head_statistics_rows(self.rows(p), p, self.grid)
         W_p = self.grid[1]
         out = []
         for l in range(self.blocks):
@@ -312,7 +316,8 @@ class AttentionBundle:
         if head is not None and not 0 <= head < self.heads:
             raise IndexError(f"head {head} does not exist (blocks have {self.heads} heads)")
         p = check_patch(row, col, self.grid)
-        w = self.alpha[block, :, p, :].mean(0) if head is None else self.alpha[block, head, p, :]  # (N_p,)
+        a = self.rows(p)[block]  # (heads, N_p)
+        w = a.mean(0) if head is None else a[head]  # (N_p,)
         pts = self.cell_points.reshape(-1, 3)
         keep = np.isfinite(pts).all(-1) & (w >= min_weight)
         idx = np.nonzero(keep)[0]

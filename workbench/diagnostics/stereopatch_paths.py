@@ -291,14 +291,23 @@ class FrameTokens:
     T_past: torch.Tensor | None = None
     W_past: torch.Tensor | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    queries: dict[str, Any] | None = None  # with ``rows``: what attention_rows.RowAttention is built from
 
 
-def frame_tokens(policy: "Policy", obs: Observation | Sequence[Observation], capture: bool = True) -> FrameTokens:
-    """Frozen features, perception tokens (+ Trace when ``capture``) and wrist tokens of a frame."""
+def frame_tokens(policy: "Policy", obs: Observation | Sequence[Observation], capture: bool = True, *,
+                 rows: bool = False) -> FrameTokens:
+    """Frozen features, perception tokens (+ Trace when ``capture``) and wrist tokens of a frame.
+
+    ``rows`` (with ``capture``): the fused attention of plain inference, keeping each block's queries
+    and keys in ``queries`` instead of a Trace of weights (:mod:`.attention_rows`; the capture path
+    for a perception it does not cover)."""
+    from .attention_rows import tokens_with_queries
+
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
     t, _ = policy.to_tensors(obs)
     feats = policy.features(t["rgb"], t["depth"], timing=timing)
+    one_step = feats
     T_o = policy.n_obs_steps
     wrist_img, state = t["wrist"], t["state"]
     if T_o > 1:  # static history: the frame repeated on the step axis
@@ -306,16 +315,24 @@ def frame_tokens(policy: "Policy", obs: Observation | Sequence[Observation], cap
         wrist_img = wrist_img[:, None].expand(wrist_img.shape[0], T_o, *wrist_img.shape[1:]).contiguous()
         state = state[:, None].expand(state.shape[0], T_o, state.shape[-1]).contiguous()
     t1 = time.perf_counter()
+    queries = None
     with torch.no_grad():
-        T, trace = policy.perception_tokens(feats, capture=capture)
+        got = tokens_with_queries(policy, one_step) if capture and rows else None
+        if got is not None:  # one step's tokens: the static history's steps are the same frame
+            T, queries = got
+            trace = None
+            if T_o > 1:
+                T = T[:, None].expand(T.shape[0], T_o, *T.shape[1:])
+        else:
+            T, trace = policy.perception_tokens(feats, capture=capture)
         W = policy.wrist_tokens(wrist_img)
     t2 = time.perf_counter()
     timing["tokens"] = (t2 - t1) * 1e3
     timing["features"] = (t1 - t0) * 1e3
     if T_o > 1:
         return FrameTokens(feats=feats, T_sp=T[:, -1], wrist=W[:, -1], state=state, trace=trace,
-                           T_past=T[:, :-1], W_past=W[:, :-1], timing=timing)
-    return FrameTokens(feats=feats, T_sp=T, wrist=W, state=state, trace=trace, timing=timing)
+                           T_past=T[:, :-1], W_past=W[:, :-1], timing=timing, queries=queries)
+    return FrameTokens(feats=feats, T_sp=T, wrist=W, state=state, trace=trace, timing=timing, queries=queries)
 
 
 def token_action_fn(policy: "Policy", ft: FrameTokens, noise: torch.Tensor | None = None, steps: int | None = None,
@@ -391,18 +408,30 @@ class FrameAnalysis:
 
 def stereopatch_analyze(policy: "Policy", obs: Observation, *, noise: Any = None, seed: int = 0,
                         steps: int | None = None, units: str = "normalized", with_points: bool = True,
-                        saliency: bool = True) -> FrameAnalysis:
-    """:func:`analyze_frame` of a StereoPatch Policy: one forward with capture, one backward."""
+                        saliency: bool = True, rows: bool = True) -> FrameAnalysis:
+    """:func:`analyze_frame` of a StereoPatch Policy: one forward with capture, one backward.
+
+    ``rows`` (the default): the attention is a :class:`~.attention_rows.RowAttention` (the fused
+    forward keeps the queries and keys; weights computed when read; ``trace`` is None); False: the
+    capture path's Trace and the weights it kept (equal up to float rounding). Without ``saliency``
+    the head runs in the policy's ``head_precision`` (``Policy.set_head_precision``: bfloat16 is an
+    option; the fusion and its attention stay float32); the saliency's backward is float32 always."""
+    from stereopatch.core.device import autocast
+
+    from .attention_rows import RowAttention
+
     t0 = time.perf_counter()
-    ft = frame_tokens(policy, obs, capture=True)
+    ft = frame_tokens(policy, obs, capture=True, rows=rows)
     if saliency:
         sal, A_units = stereopatch_saliency(policy, obs, noise=noise, seed=seed, steps=steps, units=units, ft=ft)
     else:
         sal = None
-        with torch.no_grad():
+        prec = getattr(policy, "head_precision", "float32")
+        dtype = None if prec == "float32" else getattr(torch, prec)
+        with torch.no_grad(), autocast(policy.device, dtype):
             fn = token_action_fn(policy, ft, _resolve_noise(policy, noise, seed, steps), steps, units)
             lift = (lambda x: x if x.dtype == torch.float64 else x.float())  # as token_saliency does
-            A_units = fn(lift(ft.T_sp), lift(ft.wrist))[0].detach().cpu().numpy()
+            A_units = fn(lift(ft.T_sp), lift(ft.wrist))[0].detach().float().cpu().numpy()
     t1 = time.perf_counter()
     with torch.no_grad():
         A = torch.as_tensor(A_units)[None].to(policy.device)
@@ -415,9 +444,11 @@ def stereopatch_analyze(policy: "Policy", obs: Observation, *, noise: Any = None
     if trace is not None:
         trace.wrist = ft.wrist.detach()
     att = None
-    if trace is not None and trace.alpha:
-        att = AttentionBundle.from_trace(trace, depth=obs.depth if with_points else None,
-                                         camera=obs.camera if with_points else None)
+    where = {"depth": obs.depth if with_points else None, "camera": obs.camera if with_points else None}
+    if ft.queries is not None:
+        att = RowAttention(**ft.queries, **where)
+    elif trace is not None and trace.alpha:
+        att = AttentionBundle.from_trace(trace, **where)
     t2 = time.perf_counter()
     timing = {**ft.timing, ("forward_backward" if saliency else "forward"): (t1 - t0) * 1e3,
               "bundle": (t2 - t1) * 1e3, "total": (t2 - t0) * 1e3}

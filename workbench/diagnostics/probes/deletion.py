@@ -188,7 +188,7 @@ def analysis_rankings(analysis: Any, query: tuple[int, int], block: int) -> dict
         r, c = query
         if not (0 <= r < grid[0] and 0 <= c < grid[1]):
             raise ValueError(f"query patch ({r}, {c}) is outside the {grid[0]}x{grid[1]} patch grid")
-        out["attention"] = rank_cells(att.alpha[int(block), :, r * grid[1] + c, :].mean(0))
+        out["attention"] = rank_cells(att.rows(r * grid[1] + c)[int(block)].mean(0))
     return out
 
 
