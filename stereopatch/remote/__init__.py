@@ -50,7 +50,7 @@ def describe(spec: str, **kw: Any) -> dict[str, Any]:
                 "perception": {"variant": str(ex.get("perception") or "remote"), "grid": s.get("grid"),
                                "image_size": None if shape is None else list(shape)},
                 "state_dim": int(s["state_dim"]), "action_dim": int(s["action_dim"]), "chunk": int(s["chunk"]),
-                "n_obs_steps": 1, "n_action_steps": rp.cfg.n_action_steps, "temporal_ensemble": rp.cfg.temporal_ensemble,
+                "n_obs_steps": rp.n_obs_steps, "n_action_steps": rp.cfg.n_action_steps, "temporal_ensemble": rp.cfg.temporal_ensemble,
                 "normalization_mode": norm.get("mode"), "problems": []}
 
 

@@ -3,8 +3,9 @@
 :class:`RemotePolicy` speaks the server package's protocol (``stereopatch_policy_server.protocol``:
 WebSocket + msgpack, hello with version and token) and offers what the project's runners ask of a
 policy: ``infer(obs, noise=, steps=, history=) -> PolicyOutput`` (robot units, ``(chunk, A)`` or
-``(B, chunk, A)``), ``chunk``, ``action_dim``, ``state_dim``, ``n_obs_steps`` (1: the server keeps
-any history), ``cfg`` (``head``, ``n_action_steps``, ``temporal_ensemble`` from the spec's extras),
+``(B, chunk, A)``), ``chunk``, ``action_dim``, ``state_dim``, ``n_obs_steps`` (the spec's, for a
+server offering ``history``, else 1: the chunk executor then keeps the last ``n_obs_steps - 1``
+observations and every inference sends them as the request's ``history``), ``cfg`` (``head``, ``n_action_steps``, ``temporal_ensemble`` from the spec's extras),
 ``reset()``, ``sample_noise`` (a seed per call for policies that are ``seeded``); plus the
 diagnostics calls ``capture``, ``saliency_maps``, ``profile_stages`` and ``features()`` for the
 contract check.
@@ -287,7 +288,13 @@ class RemotePolicy:
     def state_dim(self) -> int:
         return int(self.spec["state_dim"])
 
-    n_obs_steps = 1  # the server keeps any observation history (reset() clears it)
+    @property
+    def n_obs_steps(self) -> int:
+        """The steps the policy conditions on (spec extras ``n_obs_steps``) when the server offers
+        ``history``, else 1. The server keeps no history: the caller sends it (``infer(history=)``)."""
+        n = (self.spec.get("extras") or {}).get("n_obs_steps")
+        ok = "history" in self.capabilities and isinstance(n, int) and not isinstance(n, bool) and n >= 1
+        return min(int(n), self.P.MAX_HISTORY + 1) if ok else 1
 
     @property
     def cfg(self) -> SimpleNamespace:
@@ -377,16 +384,30 @@ class RemotePolicy:
             s = 0 if seed is None else int(seed)
         return np.full((int(batch_size),), s, np.int64)
 
-    def infer_batch(self, observations: Sequence[Observation], seed: int | None = None) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """``(actions (B, chunk, A) robot units, normalised or None, server ms)``, split by the server's ``max_batch``."""
+    def _history(self, history: Sequence[Observation] | None) -> list[dict[str, Any]] | None:
+        """One observation's earlier observations (oldest first), the last ``n_obs_steps - 1``, encoded;
+        None when the policy reads none."""
+        n = self.n_obs_steps
+        if history is None or n <= 1:
+            return None
+        return [self.encode(h) for h in list(history)[-(n - 1):]]
+
+    def infer_batch(self, observations: Sequence[Observation], seed: int | None = None,
+                    history: Sequence[Sequence[Observation]] | None = None) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """``(actions (B, chunk, A) robot units, normalised or None, server ms)``, split by the server's ``max_batch``.
+        ``history``: per observation, the earlier observations of its rollout (oldest first)."""
         obs = list(observations)
         if not obs:
             raise ValueError("infer_batch needs at least one observation")
+        if history is not None and len(history) != len(obs):
+            raise ValueError(f"history holds {len(history)} lists for {len(obs)} observations")
         enc = [self.encode(o) for o in obs]
+        hist = None if history is None or self.n_obs_steps <= 1 else [self._history(h) for h in history]
         mb = int(self.limits.max_batch)
         parts, server_ms = [], 0.0
         for s in range(0, len(enc), mb):
-            r = self.call(self.P.infer(next(self._ids), enc[s:s + mb], seed), "infer")
+            r = self.call(self.P.infer(next(self._ids), enc[s:s + mb], seed, None if hist is None else hist[s:s + mb]),
+                          "infer")
             parts.append((r["actions"], r.get("actions_normalized")))
             server_ms += float(r.get("server_ms") or 0.0)
         A = np.concatenate([p[0] for p in parts])
@@ -396,13 +417,22 @@ class RemotePolicy:
     def infer(self, obs: Any, *, capture: bool = False, noise: Any = None, steps: int | None = None,
               history: Any = None) -> PolicyOutput:
         """As ``Policy.infer``: one Observation -> ``actions (chunk, A)``; a list -> ``(B, chunk, A)``;
-        robot units; ``timing`` holds ``total``, ``server`` and ``network`` ms. ``capture`` and
-        ``history`` are not offered remotely (the server keeps history)."""
+        robot units; ``timing`` holds ``total``, ``server`` and ``network`` ms. ``history``: the earlier
+        steps, oldest first, each one Observation or a batch (a list) as the chunk executor passes them;
+        sent to a server offering ``history``. ``capture`` is not offered remotely (see :meth:`capture`)."""
         if capture:
             raise ValueError("a remote policy captures attention through capture(), not infer(capture=True)")
         t0 = time.perf_counter()
         single = isinstance(obs, Observation)
-        A, An, server_ms = self.infer_batch([obs] if single else list(obs), self._seed(noise))
+        batch = [obs] if single else list(obs)
+        per_obs = None
+        if history is not None and self.n_obs_steps > 1:
+            past = [[h] if isinstance(h, Observation) else list(h) for h in history]
+            if any(len(h) != len(batch) for h in past):
+                raise ValueError(f"every history step must hold {len(batch)} observations (this call's batch); "
+                                 f"call reset() between episodes or batch sizes")
+            per_obs = [[h[i] for h in past] for i in range(len(batch))]
+        A, An, server_ms = self.infer_batch(batch, self._seed(noise), per_obs)
         total = (time.perf_counter() - t0) * 1e3
         if single:
             A, An = A[0], None if An is None else An[0]
@@ -414,16 +444,21 @@ class RemotePolicy:
         if "reset" in self.capabilities:
             self.call(self.P.reset(next(self._ids)), "reset")
 
-    def capture(self, obs: Observation, seed: int | None = None) -> dict[str, Any]:
+    def capture(self, obs: Observation, seed: int | None = None, history: Sequence[Observation] | None = None
+                ) -> dict[str, Any]:
         """Attention capture of one frame: ``token_layout``, ``layers`` (name, kind, weights (heads, Q, K)),
-        ``actions`` (1, chunk, A)."""
+        ``actions`` (1, chunk, A). ``history``: the frames before it (oldest first; else the frame is
+        repeated for a policy that reads earlier steps); no rollout's history is touched."""
         self._need("attention", "capture")
-        return self.call(self.P.capture(next(self._ids), self.encode(obs), seed), "capture")
+        return self.call(self.P.capture(next(self._ids), self.encode(obs), seed, self._history(history)), "capture")
 
-    def saliency_maps(self, obs: Observation, seed: int | None = None, units: str = "normalized") -> dict[str, Any]:
-        """Input saliency of one frame: gradients per camera image and depth map (see the protocol)."""
+    def saliency_maps(self, obs: Observation, seed: int | None = None, units: str = "normalized",
+                      history: Sequence[Observation] | None = None) -> dict[str, Any]:
+        """Input saliency of one frame: gradients per camera image and depth map (see the protocol);
+        ``history`` as for :meth:`capture`."""
         self._need("saliency", "saliency")
-        return self.call(self.P.saliency(next(self._ids), self.encode(obs), seed, units), "saliency")
+        return self.call(self.P.saliency(next(self._ids), self.encode(obs), seed, units, self._history(history)),
+                         "saliency")
 
     def profile_stages(self, obs: Observation, repeats: int = 5) -> dict[str, Any]:
         """Per-stage latency measured by the server (median over ``repeats``)."""

@@ -9,7 +9,10 @@ LeRobot ACT and Diffusion Policy built with LeRobot's own classes and processors
         ACT: ``mha_avg.NAME`` (each nn.MultiheadAttention called with ``average_attn_weights=True``
         on obs 0), ``rollout`` (``select_action`` step by step over the ``roll`` observations) and
         ``rollout_ensemble`` (the same with LeRobot's temporal ensembler, k = 0.01);
-        DP: ``keypoints.KEY`` (the spatial softmax's own output for obs 0, normalised x, y).
+        DP: ``keypoints.KEY`` (the spatial softmax's own output for obs 0, normalised x, y) and
+        ``rollout`` (``select_action`` step by step over the ``roll`` observations, n_obs_steps = 2,
+        with ``torch.manual_seed(rollout_seeds[k])`` before the k-th chunk's step: the seeds the
+        project's chunk executor draws for episode seed 0).
     python tests/lerobot/lerobot_tiny.py check KIND OUT   # the in-process checks of the adapter (JSON)
     python tests/lerobot/lerobot_tiny.py all KIND OUT     # both, in one process (one LeRobot import)
 
@@ -37,6 +40,7 @@ torch.set_num_threads(1)
 H, W, WH = (int(x) for x in os.environ.get("LEROBOT_TINY_SHAPES", "64,96,32").split(","))
 STATE, ACTION = 4, 4
 N_OBS, N_ROLL, SEED = 3, 12, 7
+EPISODE_SEED = 0  # the served DP rollout's episode seed (PolicyController.reset(seed=0))
 STATE_NAMES, ACTION_NAMES = ["x", "y", "z", "opening"], ["x", "y", "z", "gripper"]  # the simulator's
 # the depth image's quantiser as the training dataset's meta/info.json declares it (not the defaults)
 DEPTH_Q = {"profile": "lerobot-0.4", "bits": 8, "depth_min": 0.05, "depth_max": 4.0, "shift": 1.0, "use_log": True}
@@ -178,6 +182,26 @@ def _keypoints(policy, pre, o) -> dict:
     return {k: kp[0, -1, i].numpy() for i, k in enumerate(keys)}
 
 
+def executor_seeds(n: int, seed: int = EPISODE_SEED) -> list[int]:
+    """The sampler seeds the project's chunk executor sends with its first ``n`` chunks for an episode
+    seeded ``seed`` (stereopatch.core.executor: a torch Generator, one draw per chunk, as
+    RemotePolicy.sample_noise draws them)."""
+    g = torch.Generator().manual_seed(seed)
+    return [int(torch.randint(0, 2 ** 62, (1,), generator=g).item()) for _ in range(n)]
+
+
+def dp_rollout(policy, pre, post, roll, seeds) -> np.ndarray:
+    """LeRobot's own rollout: reset, then select_action every step (observation queue of n_obs_steps,
+    a chunk when the action queue is empty, after ``torch.manual_seed`` of that chunk's seed)."""
+    policy.reset()
+    n_exec, acts = int(policy.config.n_action_steps), []
+    for t, o in enumerate(roll):
+        if t % n_exec == 0:
+            torch.manual_seed(seeds[t // n_exec])
+        acts.append(post(policy.select_action(lerobot_batch(policy, pre, o))).numpy()[0])
+    return np.stack(acts)
+
+
 def build(kind: str, out: Path) -> dict:
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -217,6 +241,9 @@ def build(kind: str, out: Path) -> dict:
                                             for o in roll])
     else:
         ref.update({f"keypoints.{k}": v for k, v in _keypoints(policy, pre, obs[0]).items()})
+        seeds = executor_seeds(-(-N_ROLL // n_exec))
+        ref["rollout_seeds"] = np.asarray(seeds, np.int64)
+        ref["rollout"] = dp_rollout(policy, pre, post, roll, seeds)
     np.savez(out / "reference.npz", **ref)
     return {"folder": str(folder), "files": sorted(f.name for f in folder.iterdir()), "n_action_steps": n_exec}
 
@@ -235,8 +262,8 @@ def check(kind: str, out: Path) -> dict:
         acts = []
         for t, o in enumerate(observations(N_ROLL, seed=100)):
             if with_capture:
-                ad.capture(o, seed=t)
-                ad.saliency(o, seed=t)
+                ad.capture(o, seed=t, history=obs)
+                ad.saliency(o, seed=t, history=obs[:1])
                 if kind == "diffusion":
                     ad.keypoints(o)
             if kind == "diffusion":

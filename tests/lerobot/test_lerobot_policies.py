@@ -218,6 +218,52 @@ def test_dp_seeded_actions_equal_lerobot_select_action(dp):
 
 
 @needs_lerobot
+def test_dp_rollout_with_history_equals_lerobot_select_action_step_for_step(dp):
+    """n_obs_steps = 2: the project's chunk executor over the protocol sends each chunk's request the
+    previous step's observation (the server keeps none) and equals LeRobot's own select_action rollout
+    (observation queue filled with the first observation after reset, a chunk when the action queue is
+    empty) over three chunks, with the seeds the executor draws; a reset forgets the last episode's
+    steps; capture and saliency requests between the steps (with a history of their own) change
+    nothing."""
+    from stereopatch.evaluation.controllers import PolicyController
+
+    r, ref = dp.remote, dp.ref["rollout"]
+    assert "history" in r.capabilities and r.n_obs_steps == 2
+    ctl = PolicyController(r, name="lerobot_dp")
+    assert ctl.executor.n_action_steps == 4 and len(ref) == 12
+
+    def rollout(diagnose: bool, steps: int = 12) -> np.ndarray:
+        out = []
+        for t in range(steps):
+            o = dp.obs(f"roll.{t}")
+            if diagnose:  # a recorded frame with its own previous frame, and one given none
+                r.capture(dp.obs("obs.1"), seed=3, history=[dp.obs("obs.0")])
+                r.saliency_maps(dp.obs("obs.2"), seed=3)
+            out.append(ctl.act(o))
+        return np.stack(out)
+
+    ctl.reset(seed=0)
+    rollout(False, steps=6)  # an episode cut short: its steps must not reach the next one
+    ctl.reset(seed=0)
+    off = rollout(False)
+    assert np.abs(off - ref).max() <= TOL, np.abs(off - ref).max(axis=1)
+    ctl.reset(seed=0)
+    assert np.array_equal(rollout(True), off)
+    # without the history the second and third chunks would differ (the frame repeated)
+    seeds = [int(s) for s in dp.ref["rollout_seeds"]]
+    alone = r.infer_batch([dp.obs("roll.4")], seed=seeds[1])[0][0]
+    assert np.abs(alone - ref[4:8]).max() > 1e-3
+    with_prev = r.infer_batch([dp.obs("roll.4")], seed=seeds[1], history=[[dp.obs("roll.3")]])[0][0]
+    assert np.abs(with_prev - ref[4:8]).max() <= TOL
+    # a diagnostic call's history: the recorded frame before it (else the frame repeated, = no history)
+    cap = r.capture(dp.obs("roll.4"), seed=seeds[1], history=[dp.obs("roll.3")])
+    np.testing.assert_allclose(cap["actions"][0], ref[4:8], atol=TOL, rtol=0)
+    sal = r.saliency_maps(dp.obs("roll.4"), seed=seeds[1], history=[dp.obs("roll.3")])
+    np.testing.assert_allclose(sal["actions"][0], ref[4:8], atol=TOL, rtol=0)
+    np.testing.assert_allclose(r.capture(dp.obs("roll.4"), seed=seeds[1])["actions"][0], alone, atol=TOL, rtol=0)
+
+
+@needs_lerobot
 def test_dp_spatial_softmax_maps_and_keypoints(dp):
     cap = dp.remote.capture(dp.obs("obs.0"), seed=7)
     lay = cap["token_layout"]

@@ -116,12 +116,20 @@ def test_requests_round_trip_and_are_checked_against_spec_and_limits(rng):
          "malformed", "uint8 (H, W, 3)"),
         (P.infer(4, batch[:1], seed=-1), "malformed", "seed must be nil or an int"),
         (P.profile(4, batch[0], repeats=1000), "capability_missing", "lacks 'profile'"),
+        (P.infer(4, batch[:2], history=[[batch[2]]]), "malformed", "a list of 2 lists (one per observation)"),
+        (P.infer(4, batch[:1], history=[[batch[2]] * 17]), "too_large", "history[0] holds 17 observations, at most 16"),
+        (P.infer(4, batch[:1], history=[[{**batch[2], "state": np.zeros(2, np.float32)}]]), "malformed",
+         "history[0][0].state has 2 values"),
+        ({**P.infer(4, batch[:1]), "history": [batch[2]]}, "malformed", "history[0] must be a list of observations"),
     ]
     for msg, code, words in cases:
         with pytest.raises(P.ProtocolError) as e:
             P.check_request(P.unpack(P.pack(msg)), spec, limits, sorted(ad.capabilities))
         assert e.value.code == code and words in e.value.message, (msg.get("type"), e.value)
         assert e.value.id == (msg.get("id") if isinstance(msg.get("id"), int) else None)
+    req = P.check_request(P.unpack(P.pack(P.infer(6, batch[:2], history=[[], batch[1:]]))), spec, limits, [])
+    assert req["history"][0] == [] and req["history"][1][1]["state"].tobytes() == batch[2]["state"].tobytes()
+    assert P.check_request(P.unpack(P.pack(P.infer(6, batch[:1]))), spec, limits, [])["history"] is None
     big = P.observation({"front": np.zeros((25, 4, 3), np.uint8)}, np.zeros(S))
     with pytest.raises(P.ProtocolError) as e:
         P.check_request(P.unpack(P.pack(P.infer(9, [big]))), None, limits, None)

@@ -18,7 +18,7 @@ from stereopatch_policy_server import protocol as P
 from stereopatch_policy_server.client import PolicyClient
 from stereopatch_policy_server.server import PolicyServer, serve
 from stereopatch_policy_server.torch_module import example
-from policy_server_helpers import T, LinearAdapter, obs
+from policy_server_helpers import A, T, LinearAdapter, obs
 
 TOKEN = "test-token-0123456789"
 
@@ -195,6 +195,44 @@ def test_looped_and_batched_servers_agree(rng):
     np.testing.assert_allclose(a1, a2, atol=1e-6)
     ref = LinearAdapter().infer_batch(batch)
     assert np.array_equal(a1, ref[0]) and np.array_equal(n1, ref[1])
+
+
+class HistoryAdapter(LinearAdapter):
+    """Conditions on the mean features of [history..., observation] (offers ``history``)."""
+
+    def __init__(self, batched: bool = True):
+        super().__init__(batched=batched)
+        self.capabilities = self.capabilities | {"history"}
+        self.seen: list[list[int]] = []  # the history length of every observation inferred
+
+    def features_with(self, o, h):
+        return np.mean([self.features(x) for x in [*(h or []), o]], axis=0)
+
+    def infer_batch(self, observations, seed=None, history=None):
+        hist = history or [[] for _ in observations]
+        self.calls.append(len(observations))
+        self.seen.append([len(h) for h in hist])
+        a_n = np.tanh(np.stack([self.features_with(o, h) for o, h in zip(observations, hist)]) @ self.M)
+        a_n = a_n.reshape(-1, T, A)
+        return 2.0 * a_n + 1.0, a_n
+
+
+def test_history_reaches_an_adapter_that_reads_it_and_no_other(rng):
+    """A request's history goes to a ``history`` adapter per observation (batched or looped by the
+    server); the server stores none; an adapter without ``history`` is called as before."""
+    batch, past = [obs(rng) for _ in range(2)], [obs(rng) for _ in range(3)]
+    for batched in (True, False):
+        ad = HistoryAdapter(batched=batched)
+        with serve(ad) as srv, PolicyClient(srv.url) as c:
+            a, _ = c.infer(batch, history=[past[:1], past])
+            ref = HistoryAdapter().infer_batch(batch, history=[past[:1], past])[0]
+            np.testing.assert_allclose(a, ref, atol=1e-6)
+            a0, _ = c.infer(batch)  # no history: nothing kept from the last request
+            np.testing.assert_allclose(a0, HistoryAdapter().infer_batch(batch)[0], atol=1e-6)
+        assert ad.seen == ([[1, 3], [0, 0]] if batched else [[1], [3], [0], [0]])
+    with serve(LinearAdapter()) as srv, PolicyClient(srv.url) as c:  # infer_batch(observations, seed) only
+        a, _ = c.infer(batch, history=[past, past])
+        np.testing.assert_array_equal(a, LinearAdapter().infer_batch(batch)[0].astype(np.float32))
 
 
 def test_nan_actions_and_adapter_failures_are_typed_errors(rng):

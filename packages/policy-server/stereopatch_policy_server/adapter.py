@@ -34,7 +34,9 @@ class PolicyAdapter:
         name: a short name for messages and the server's hello.
         capabilities: names from ``protocol.CAPABILITIES`` this adapter offers: ``batched`` (infer_batch
             runs B observations in one pass), ``normalized_actions``, ``attention`` (:meth:`capture`),
-            ``saliency``, ``depth_input`` (reads depth), ``profile``, ``reset``, ``seeded``.
+            ``saliency``, ``depth_input`` (reads depth), ``profile``, ``reset``, ``seeded``, ``history``
+            (conditions on earlier steps: :meth:`infer_batch`, :meth:`capture` and :meth:`saliency`
+            are called with ``history=`` when a request carries one).
     """
 
     name: str = "policy"
@@ -52,13 +54,16 @@ class PolicyAdapter:
                     ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(actions (B, chunk, A) in robot units, normalised actions (B, chunk, A) or None)``.
         Must not depend on how the observations are batched (observation i with seed s gives the
-        same chunk alone or in a batch)."""
+        same chunk alone or in a batch). A ``history`` adapter also takes ``history=``: per
+        observation, a list of the earlier observations of its rollout (oldest first, maybe empty;
+        the server never stores them)."""
         raise NotImplementedError
 
     def capture(self, observation: Observation, seed: int | None = None) -> dict[str, Any]:
         """One explicit inference with attention capture: ``{"token_layout", "layers": [{"name",
         "kind": "cross"|"self", "weights": (heads, Q, K)}], "actions" (1, chunk, A),
-        "actions_normalized"}``. Must leave any action queue / ensembling state untouched."""
+        "actions_normalized"}``. Must leave any action queue / ensembling state untouched. A
+        ``history`` adapter also takes ``history=`` (the earlier observations, oldest first)."""
         raise NotImplementedError
 
     def saliency(self, observation: Observation, seed: int | None = None, units: str = "normalized"

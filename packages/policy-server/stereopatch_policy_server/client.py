@@ -102,17 +102,20 @@ class PolicyClient:
         self.close()
 
     # -- calls ------------------------------------------------------------------------------------
-    def infer(self, observations: Sequence[Mapping[str, Any]], seed: int | None = None
-              ) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(actions (B, chunk, A) robot units, normalised or None)``."""
-        r = self.request(P.infer(0, observations, seed))
+    def infer(self, observations: Sequence[Mapping[str, Any]], seed: int | None = None,
+              history: Sequence[Sequence[Mapping[str, Any]]] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(actions (B, chunk, A) robot units, normalised or None)``; ``history``: per observation,
+        the earlier observations of its rollout (oldest first)."""
+        r = self.request(P.infer(0, observations, seed, history))
         return r["actions"], r["actions_normalized"]
 
-    def capture(self, observation: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
-        return self.request(P.capture(0, observation, seed))
+    def capture(self, observation: Mapping[str, Any], seed: int | None = None,
+                history: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+        return self.request(P.capture(0, observation, seed, history))
 
-    def saliency(self, observation: Mapping[str, Any], seed: int | None = None, units: str = "normalized") -> dict[str, Any]:
-        return self.request(P.saliency(0, observation, seed, units))
+    def saliency(self, observation: Mapping[str, Any], seed: int | None = None, units: str = "normalized",
+                 history: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+        return self.request(P.saliency(0, observation, seed, units, history))
 
     def profile(self, observation: Mapping[str, Any], repeats: int = 5) -> dict[str, Any]:
         return self.request(P.profile(0, observation, repeats))

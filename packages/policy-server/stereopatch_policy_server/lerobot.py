@@ -35,20 +35,24 @@ grid covers that camera's pixels ``[r * sh, (r + 1) * sh) x [c * sw, (c + 1) * s
 ``(sh, sw) = image size / grid`` (the backbone's stride, 32 for a ResNet, 16 with a dilated final
 stage: spec extras ``backbone_stride``).
 
-Diffusion Policy (``DiffusionPolicy``): ``infer`` runs LeRobot's ``generate_actions`` with the
-observation repeated ``n_obs_steps`` times (what ``select_action`` does on an episode's first step);
-a request's ``seed`` seeds torch's generator for the sampler's initial noise and every DDPM step,
-per observation (so a batch gives each observation the chunk it gets alone, ``seeded``), which
-equals ``torch.manual_seed(seed); policy.select_action(obs)`` after a reset. ``saliency``
-differentiates through the whole sampler from that seed. ``capture`` returns, beside that seed's
+Diffusion Policy (``DiffusionPolicy``, its part in ``lerobot_dp.py``): ``infer`` runs LeRobot's
+``generate_actions`` on the ``n_obs_steps`` frames LeRobot's observation queue holds at that step:
+the request's ``history`` (the rollout's earlier observations; capability ``history`` when
+``n_obs_steps > 1``) and the observation, padded in front with the oldest (the observation itself
+when no history is given: what ``select_action`` does on an episode's first step). A request's
+``seed`` seeds torch's generator for the sampler's initial noise and every DDPM step, per
+observation (so a batch gives each observation the chunk it gets alone, ``seeded``): with its
+history, that equals ``torch.manual_seed(seed); policy.select_action(obs)`` at a step where
+LeRobot's action queue is empty. ``saliency`` differentiates through the whole sampler from that
+seed (the gradients are the current observation's). ``capture`` returns, beside that seed's
 chunk, each camera's spatial-softmax maps as one ``cross`` layer (1 head; the K keypoints as queries
 over the memory of every camera's feature grid, zero outside the camera's own cells; each row sums to
 1 and its expected cell position is LeRobot's keypoint). The grid is that of the centre crop (and
 resize) LeRobot applies at evaluation: spec extras ``spatial_softmax`` give per camera its ``grid``,
 ``resize``, ``crop`` and ``offset`` (:func:`keypoint_pixels` maps a keypoint to the camera's pixels;
 ``keypoints`` returns them in process). A policy that keeps no attention (the UNet) has no
-attention maps beyond these; n_obs_steps > 1 policies see the current frame repeated (the server
-keeps no history: what ``select_action`` does on an episode's first step).
+attention maps beyond these. ``capture`` and ``saliency`` take a ``history`` too (else the frame is
+repeated); ``keypoints`` and ``profile`` read the current frame only.
 
 Both: ``saliency`` (gradients per camera image in [0, 1] units, per depth map per metre through the
 quantiser's continuous form, and the state), ``profile`` (per stage: inputs, preprocessor, backbone /
@@ -71,6 +75,7 @@ import numpy as np
 
 from . import protocol as P
 from .adapter import AdapterError, PolicyAdapter
+from .lerobot_dp import DiffusionParts, keypoint_pixels  # noqa: F401 - keypoint_pixels: this module's API too
 
 PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
 REQUIRED_FILES = ("config.json", "model.safetensors")
@@ -186,25 +191,11 @@ def _depth_image_slope(depth: np.ndarray, q: Mapping[str, Any]) -> np.ndarray:
     return np.where(inside, slope, 0.0).astype(np.float32)
 
 
-def keypoint_pixels(kp: np.ndarray, m: Mapping[str, Any], image_hw: Sequence[int]) -> np.ndarray:
-    """Spatial-softmax keypoints ``(K, 2)`` in [-1, 1] (x, y over the feature grid's cell centres) ->
-    (x, y) pixels of the camera image: cell -> crop pixels -> resized image (the crop's offset) ->
-    the image (the resize's scale)."""
-    fh, fw = m["grid"]
-    (ch, cw), (oy, ox), (rh, rw) = m["crop"], m["offset"], m["resize"]
-    H, W = image_hw
-    x = (np.asarray(kp[:, 0], np.float64) + 1) / 2 * (fw - 1)
-    y = (np.asarray(kp[:, 1], np.float64) + 1) / 2 * (fh - 1)
-    px = ((x + 0.5) * cw / fw - 0.5 + ox + 0.5) * W / rw - 0.5
-    py = ((y + 0.5) * ch / fh - 0.5 + oy + 0.5) * H / rh - 0.5
-    return np.stack([px, py], -1).astype(np.float32)
-
-
 # ----------------------------------------------------------------------------------------------
 # the adapter
 
 
-class LeRobotAdapter(PolicyAdapter):
+class LeRobotAdapter(DiffusionParts, PolicyAdapter):
     """A LeRobot ACT or Diffusion Policy with its pre/post processors (see the module docstring)."""
 
     def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, *, name: str | None = None,
@@ -249,6 +240,8 @@ class LeRobotAdapter(PolicyAdapter):
         self._init_act() if self.kind == "act" else self._init_dp()
         caps = {"normalized_actions", "saliency", "profile", "reset", "attention"}
         caps.add("batched" if self.kind == "act" else "seeded")
+        if self.kind == "diffusion" and int(cfg.n_obs_steps) > 1:
+            caps.add("history")
         if self.depth_key is not None:
             caps.add("depth_input")
         self.capabilities = frozenset(caps)
@@ -279,28 +272,6 @@ class LeRobotAdapter(PolicyAdapter):
             cam, stream = (self.scene, "depth") if k == self.depth_key else (self.cam_of_key[k], None)
             slots += P.camera_cells(cam, self.grids[k], stream)
             grids[(cam, stream)] = self.grids[k]
-        self._layout = P.token_layout(slots, grids)
-
-    def _init_dp(self) -> None:
-        """The spatial softmax's feature grid of every camera and how it maps to the camera's pixels
-        (LeRobot's eval preprocessing: optional resize, then the centre crop)."""
-        torch = self.torch
-        enc = self.policy.diffusion.rgb_encoder
-        self.encoders = {k: (enc[i] if isinstance(enc, torch.nn.ModuleList) else enc) for i, k in enumerate(self.image_keys)}
-        self.kp_maps: dict[str, dict[str, Any]] = {}
-        slots, grids = [], {}
-        for k in self.image_keys:
-            e, (_, H, W) = self.encoders[k], self.shapes[k]
-            rh, rw = tuple(self.cfg.resize_shape) if getattr(self.cfg, "resize_shape", None) else (H, W)
-            ch, cw = tuple(self.cfg.crop_shape) if e.do_crop else (rh, rw)
-            fh, fw = int(e.pool._in_h), int(e.pool._in_w)
-            cam, stream = (self.scene, "depth") if k == self.depth_key else (self.cam_of_key[k], None)
-            self.kp_maps[k] = {"camera": cam, "stream": stream, "grid": [fh, fw], "resize": [rh, rw],
-                               "crop": [ch, cw], "offset": [int(round((rh - ch) / 2.0)), int(round((rw - cw) / 2.0))],
-                               "keypoints": int(e.pool._out_c)}
-            slots += P.camera_cells(cam, (fh, fw), stream)
-            grids[(cam, stream)] = (fh, fw)
-        self.grids = {k: tuple(m["grid"]) for k, m in self.kp_maps.items()}
         self._layout = P.token_layout(slots, grids)
 
     def _stats(self) -> dict[str, Any] | None:
@@ -361,7 +332,8 @@ class LeRobotAdapter(PolicyAdapter):
         why = {"seeded": "ACT is deterministic at inference (LeRobot feeds its decoder a zero latent)",
                "batched": "one sampler run per observation, each from the request's seed (so a batch "
                           "gives each observation the chunk it gets alone)",
-               "depth_input": "the policy reads no depth image (no observation.images.depth feature)"}
+               "depth_input": "the policy reads no depth image (no observation.images.depth feature)",
+               "history": "the policy conditions on the current observation only (n_obs_steps = 1)"}
         out = {c: why.get(c, "not offered by the LeRobot adapter") for c in P.CAPABILITIES if c not in self.capabilities}
         if self.kind == "act":
             out["attention (not captured)"] = ("the decoder's self-attention among the action queries and the VAE "
@@ -405,15 +377,6 @@ class LeRobotAdapter(PolicyAdapter):
     def _post(self, a_n: Any) -> np.ndarray:
         return self.post(a_n).detach().float().cpu().numpy()
 
-    # -- DP internals ------------------------------------------------------------------------------
-    def _dp_history(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """LeRobot's select_action stacking with the observation repeated n_obs_steps times."""
-        torch, n = self.torch, int(self.cfg.n_obs_steps)
-        out = {"observation.state": torch.stack([batch["observation.state"]] * n, dim=1)}
-        imgs = torch.stack([batch[k] for k in self.image_keys], dim=-4)
-        out["observation.images"] = torch.stack([imgs] * n, dim=1)
-        return out
-
     @contextlib.contextmanager
     def _seeded(self, seed: int | None):
         torch = self.torch
@@ -428,7 +391,7 @@ class LeRobotAdapter(PolicyAdapter):
         return fn(self.policy, batch)
 
     # -- the protocol's calls ---------------------------------------------------------------------
-    def infer_batch(self, observations, seed=None):
+    def infer_batch(self, observations, seed=None, history=None):
         torch = self.torch
         if self.kind == "act":
             with torch.inference_mode():
@@ -436,16 +399,14 @@ class LeRobotAdapter(PolicyAdapter):
                 a_n = self._act_chunk(self._prepare(raw))
                 return self._post(a_n), a_n.float().cpu().numpy()
         outs, outs_n = [], []
-        for o in observations:  # per observation, each from the request's seed (batch-invariant)
-            with torch.inference_mode(), self._seeded(seed):
-                raw, _ = self._raw_batch([o])
-                a_n = self.policy.diffusion.generate_actions(self._dp_history(self._prepare(raw)))
+        for i, o in enumerate(observations):  # per observation, each from the request's seed (batch-invariant)
+            a_n, _ = self._dp_chunk(o, None if history is None else history[i], seed)
             outs.append(self._post(a_n))
             outs_n.append(a_n.float().cpu().numpy())
         return np.concatenate(outs), np.concatenate(outs_n)
 
-    def capture(self, observation, seed=None):
-        return self._capture_act(observation) if self.kind == "act" else self._capture_dp(observation, seed)
+    def capture(self, observation, seed=None, history=None):
+        return self._capture_act(observation) if self.kind == "act" else self._capture_dp(observation, seed, history)
 
     def _capture_act(self, observation):
         """One explicit ``predict_action_chunk`` call with every attention module asked for its
@@ -484,54 +445,12 @@ class LeRobotAdapter(PolicyAdapter):
         return {"token_layout": self._layout, "layers": layers, "actions": self._post(a_n),
                 "actions_normalized": a_n.float().cpu().numpy()}
 
-    def spatial_softmax(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """Each camera's spatial-softmax maps ``(K, h * w)`` (rows sum to 1) and LeRobot's own keypoints
-        ``(K, 2)`` (normalised [-1, 1] x, y of the feature grid) for the first observation of the
-        preprocessed ``batch``: the camera's image through its encoder (resize, centre crop, backbone),
-        the softmax read at the pool's input."""
+    def saliency(self, observation, seed=None, units="normalized", history=None):
+        """Gradients with respect to the current observation (DP: the last of its frames; without a
+        history its padding copies are the same leaf, as the repeated frame is in LeRobot's queue)."""
         torch = self.torch
-        out: dict[str, Any] = {}
-        for k in self.image_keys:
-            e = self.encoders[k]
-            got: list[Any] = []
-            h = e.pool.register_forward_hook(lambda m, a, o: got.append((a[0].detach(), o.detach())))
-            try:
-                with torch.inference_mode():
-                    e(batch[k][:1])
-            finally:
-                h.remove()
-            feats, kp = got[0]
-            if e.pool.nets is not None:
-                with torch.inference_mode():
-                    feats = e.pool.nets(feats)
-            maps = torch.softmax(feats.reshape(feats.shape[1], -1).float(), dim=-1)
-            out[k] = {"maps": maps.cpu().numpy(), "keypoints": kp[0].float().cpu().numpy()}
-        return out
-
-    def _capture_dp(self, observation, seed):
-        """The sampler's chunk from ``seed`` and each camera's spatial-softmax maps, one layer per camera
-        (1 head, its K keypoints as queries over the memory of every camera's feature grid; zero
-        outside the camera's own cells)."""
-        torch = self.torch
-        with torch.inference_mode(), self._seeded(seed):
-            raw, _ = self._raw_batch([observation])
-            batch = self._prepare(raw)
-            a_n = self.policy.diffusion.generate_actions(self._dp_history(batch))
-        ss = self.spatial_softmax(batch)
-        L, start, layers = self._layout["length"], 0, []
-        for k in self.image_keys:
-            m = ss[k]["maps"]
-            w = np.zeros((1, m.shape[0], L), np.float32)
-            w[0, :, start:start + m.shape[1]] = m
-            start += m.shape[1]
-            layers.append({"name": f"spatial_softmax:{self.kp_maps[k]['camera']}"
-                                   + (":depth" if k == self.depth_key else ""), "kind": "cross", "weights": w})
-        return {"token_layout": self._layout, "layers": layers, "actions": self._post(a_n),
-                "actions_normalized": a_n.float().cpu().numpy()}
-
-    def saliency(self, observation, seed=None, units="normalized"):
-        torch = self.torch
-        raw, depths = self._raw_batch([observation])
+        frames, index = self._dp_frames(observation, history) if self.kind == "diffusion" else ([observation], [0])
+        raw, depths = self._raw_batch(frames)
         leaves = {k: v.detach().clone().requires_grad_(True) for k, v in raw.items()}
         ctx = self._seeded(seed) if self.kind == "diffusion" else contextlib.nullcontext()
         with torch.enable_grad(), ctx:
@@ -539,33 +458,21 @@ class LeRobotAdapter(PolicyAdapter):
             if self.kind == "act":
                 a_n = self._act_chunk(batch, grad=True)
             else:
-                a_n = self.policy.diffusion.generate_actions(self._dp_history(batch))
+                a_n = self.policy.diffusion.generate_actions(self._dp_stack(batch, index))
             target = a_n if units == "normalized" else self.post(a_n)
             obj = 0.5 * (target ** 2).sum()
             keys = list(leaves)
             grads = torch.autograd.grad(obj, [leaves[k] for k in keys], allow_unused=True)
         g = {k: (torch.zeros_like(leaves[k]) if gr is None else gr).detach() for k, gr in zip(keys, grads)}
-        images = {cam: g[k][0].permute(1, 2, 0).float().cpu().numpy() for k, cam in self.cam_of_key.items()}
+        images = {cam: g[k][-1].permute(1, 2, 0).float().cpu().numpy() for k, cam in self.cam_of_key.items()}
         depth = {}
         if self.depth_key is not None:
-            gd = g[self.depth_key][0].sum(0).float().cpu().numpy()  # R = G = B = code / qmax
-            depth[self.scene] = gd * _depth_image_slope(depths[0], self.depth_q)
-        state = g["observation.state"][0].float().cpu().numpy() if "observation.state" in g else None
+            gd = g[self.depth_key][-1].sum(0).float().cpu().numpy()  # R = G = B = code / qmax
+            depth[self.scene] = gd * _depth_image_slope(depths[-1], self.depth_q)
+        state = g["observation.state"][-1].float().cpu().numpy() if "observation.state" in g else None
         a_n = a_n.detach()
         return {"images": images, "depth": depth, "state": state, "objective": float(obj.detach()),
                 "actions": self._post(a_n), "actions_normalized": a_n.float().cpu().numpy()}
-
-    def keypoints(self, observation, seed=None) -> dict[str, np.ndarray]:
-        """Diffusion Policy: each camera image's spatial-softmax keypoints ``(K, 2)`` as (x, y) pixels of
-        that image (LeRobot's keypoints on the feature grid mapped back through the centre crop and the
-        resize; the depth image's under ``CAMERA:depth``). For ACT: AdapterError."""
-        if self.kind != "diffusion":
-            raise AdapterError("keypoints are Diffusion Policy's (spatial softmax); ACT has attention (capture)")
-        with self.torch.inference_mode():
-            raw, _ = self._raw_batch([observation])
-            ss = self.spatial_softmax(self._prepare(raw))
-        return {self.kp_maps[k]["camera"] + (":depth" if k == self.depth_key else ""): keypoint_pixels(
-            ss[k]["keypoints"], self.kp_maps[k], self.shapes[k][1:]) for k in self.image_keys}
 
     def profile(self, observation, repeats=5):
         torch = self.torch
@@ -591,7 +498,8 @@ class LeRobotAdapter(PolicyAdapter):
                     batch = self._prepare(raw)
                     t2 = time.perf_counter()
                     a_n = (self._act_chunk(batch) if self.kind == "act"
-                           else self.policy.diffusion.generate_actions(self._dp_history(batch)))
+                           else self.policy.diffusion.generate_actions(
+                               self._dp_stack(batch, [0] * int(self.cfg.n_obs_steps))))
                     t3 = time.perf_counter()
                     self._post(a_n)
                     t4 = time.perf_counter()
@@ -609,7 +517,7 @@ class LeRobotAdapter(PolicyAdapter):
         return [{"name": k, "ms": float(np.median(v))} for k, v in rows.items()]
 
     def reset(self) -> None:
-        self.policy.reset()  # nothing the server uses is per episode; LeRobot's queues are cleared anyway
+        self.policy.reset()  # the server keeps nothing per episode (a request brings its history); LeRobot's queues too
 
 
 # ----------------------------------------------------------------------------------------------

@@ -51,14 +51,23 @@ after the reply)
                   "max_image_side", "max_reply_bytes"}}
               The first message must be ``hello`` (else ``unauthorized``, fatal); a connection
               silent for 5 s is closed.
-    infer     {"id", "observations": [B observations], "seed": int or nil}
+    infer     {"id", "observations": [B observations], "seed": int or nil,
+               "history": [B lists of earlier observations, oldest first] or nil}
               -> {"type": "infer_result", "id", "actions": float32 (B, chunk, A) robot units,
                   "actions_normalized": float32 (B, chunk, A) or nil, "chunk": [chunk, A],
                   "server_ms": float}
               B <= ``max_batch``; B > 1 needs no capability (a server without ``batched`` loops),
               ``batched`` says the policy runs the batch in one pass. ``seed`` fixes a stochastic
               policy's noise (observation i gets the same noise whatever the batch: ``seeded``).
-    capture   {"id", "observation": observation, "seed": int or nil}          needs ``attention``
+              ``history`` (needs nothing; used by a ``history`` policy, ignored by others): for each
+              observation the steps before it in its rollout, at most 16; a policy that conditions
+              on ``n_obs_steps`` (spec extras) steps reads the last ``n_obs_steps - 1`` and pads a
+              shorter list in front with its oldest entry (the current observation when empty), as
+              LeRobot's queues do after a reset. The server keeps no history: a rollout's client
+              sends it (it saw every step), so a reconnect, another connection or a diagnostic call
+              cannot change a rollout.
+    capture   {"id", "observation": observation, "seed": int or nil, "history": [observations] or nil}
+              needs ``attention``
               -> {"type": "capture_result", "id", "token_layout": layout,
                   "layers": [{"name": str, "kind": "cross" | "self", "weights": float32 (heads, Q, K)}],
                   "actions", "actions_normalized" (as infer, B = 1), "server_ms"}
@@ -66,8 +75,8 @@ after the reply)
               Q = the action queries, ``self``: Q = K (memory tokens attending to memory tokens).
               Rows are softmax weights (non-negative, summing to 1). A capture is an explicit
               inference call: it must not advance a policy's action queue or ensembling.
-    saliency  {"id", "observation": observation, "seed": int or nil, "units": "normalized" | "raw"}
-              needs ``saliency``
+    saliency  {"id", "observation": observation, "seed": int or nil, "units": "normalized" | "raw",
+               "history": [observations] or nil}                                 needs ``saliency``
               -> {"type": "saliency_result", "id", "images": {camera: float32 (H, W, 3)},
                   "depth": {camera: float32 (H, W)}, "state": float32 (S,) or nil,
                   "objective": float, "actions", "actions_normalized", "seed", "server_ms"}
@@ -75,6 +84,7 @@ after the reply)
               ``units`` is ``raw``) with respect to each camera image (pixel values scaled to
               [0, 1]), each depth map (per metre; only cameras with depth) and the state. A
               stochastic policy differentiates through its sampler from the noise ``seed`` fixes.
+              ``history`` as for infer (the gradients are the current observation's).
     profile   {"id", "observation": observation, "repeats": 1..100}             needs ``profile``
               -> {"type": "profile_result", "id", "stages": [{"name": str, "ms": float}],
                   "total_ms": float, "repeats": int, "server_ms"}   (median over repeats, per stage)
@@ -111,12 +121,14 @@ Versioning
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-import msgpack
 import numpy as np
+
+from .wire import (  # noqa: F401 - the wire layer, part of this module's API
+    DTYPES, ERROR_CODES, FATAL_CODES, LOCAL_ERROR_CODES, MAX_DEPTH, MAX_DIM, MAX_ELEMENTS, MAX_NDIM, ND,
+    ProtocolError, _int_or_none, _malformed, _short, decode_array, encode_array, error, pack, unpack)
 
 PROTOCOL_VERSION = 1
 SERVER_NAME = "stereopatch-policy-server"
@@ -133,48 +145,15 @@ REQUEST_TYPES = ("hello", "infer", "capture", "saliency", "profile", "reset", "b
 REPLY_TYPES = {"hello": "hello", "infer": "infer_result", "capture": "capture_result",
                "saliency": "saliency_result", "profile": "profile_result", "reset": "reset_result"}
 CAPABILITIES = ("batched", "normalized_actions", "attention", "saliency", "depth_input", "profile", "reset",
-                "seeded")
+                "seeded", "history")
+MAX_HISTORY = 16  # earlier observations per observation (a request's ``history``)
 NEEDS = {"capture": "attention", "saliency": "saliency", "profile": "profile", "reset": "reset"}
 TOKEN_KINDS = ("camera_cell", "state", "latent", "wrist", "other")
 ATTENTION_KINDS = ("cross", "self")
-ERROR_CODES = ("version_mismatch", "unauthorized", "too_large", "malformed", "unknown_type",
-               "capability_missing", "policy_error", "nan_output")
-FATAL_CODES = frozenset({"version_mismatch", "unauthorized"})
-LOCAL_ERROR_CODES = ("connection_lost", "timeout")
-
 # WebSocket close codes (RFC 6455)
 CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_PROTOCOL, CLOSE_POLICY, CLOSE_TOO_BIG, CLOSE_INTERNAL = (
     1000, 1001, 1002, 1008, 1009, 1011)
 CLOSE_FOR = {"version_mismatch": CLOSE_PROTOCOL, "unauthorized": CLOSE_POLICY}
-
-ND = "__nd__"
-DTYPES: dict[str, np.dtype] = {name: np.dtype(name).newbyteorder("<") for name in (
-    "bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float16", "float32",
-    "float64")}
-MAX_NDIM = 8
-MAX_DIM = 2 ** 31 - 1
-MAX_ELEMENTS = 2 ** 40
-MAX_DEPTH = 32
-
-
-class ProtocolError(Exception):
-    """A typed protocol error: ``code`` (one of :data:`ERROR_CODES` or :data:`LOCAL_ERROR_CODES`),
-    a one-line ``message``, the request ``id`` it answers (or None) and whether it is ``fatal``."""
-
-    def __init__(self, code: str, message: str, id: int | None = None, fatal: bool | None = None):
-        message = " ".join(str(message).split()) or code
-        super().__init__(f"{code}: {message}")
-        self.code, self.message, self.id = code, message, id
-        self.fatal = code in FATAL_CODES if fatal is None else bool(fatal)
-
-    def to_message(self) -> dict[str, Any]:
-        """The ``error`` frame of this error."""
-        return error(self.code, self.message, self.id, self.fatal)
-
-
-def _malformed(msg: str, id: int | None = None) -> ProtocolError:
-    return ProtocolError("malformed", msg, id)
-
 
 @dataclass(frozen=True)
 class Limits:
@@ -204,130 +183,6 @@ class Limits:
                        **({"max_reply_bytes": d["max_reply_bytes"]} if "max_reply_bytes" in d else {}))
         except ValueError as e:
             raise _malformed(f"hello.limits: {e}") from None
-
-
-# ----------------------------------------------------------------------------------------------
-# arrays and frames
-
-
-def encode_array(a: Any) -> dict[str, Any]:
-    """A numpy array as the tagged map ``{"__nd__": dtype, "shape": [...], "data": bytes}``; raises
-    ProtocolError (malformed) for object, string, void and complex dtypes."""
-    a = np.asarray(a)
-    name = a.dtype.name
-    if name not in DTYPES:
-        raise _malformed(f"array dtype {a.dtype} cannot travel (allowed: {', '.join(DTYPES)})")
-    if a.ndim > MAX_NDIM:
-        raise _malformed(f"array has {a.ndim} dimensions, at most {MAX_NDIM} travel")
-    a = np.asarray(a, dtype=DTYPES[name], order="C")
-    return {ND: name, "shape": [int(s) for s in a.shape], "data": a.tobytes()}
-
-
-def decode_array(d: Mapping[str, Any]) -> np.ndarray:
-    """The inverse of :func:`encode_array`; raises ProtocolError (malformed)."""
-    if set(d) != {ND, "shape", "data"}:
-        raise _malformed(f"array map must have exactly the keys {ND!r}, 'shape', 'data'; got {sorted(map(str, d))}")
-    name, shape, data = d[ND], d["shape"], d["data"]
-    if not isinstance(name, str) or name not in DTYPES:
-        raise _malformed(f"array dtype {_short(name)} is not allowed (allowed: {', '.join(DTYPES)})")
-    if (not isinstance(shape, list) or len(shape) > MAX_NDIM
-            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape)):
-        raise _malformed(f"array shape must be a list of at most {MAX_NDIM} ints in 0..{MAX_DIM}, got {_short(shape)}")
-    if math.prod(max(s, 1) for s in shape) > MAX_ELEMENTS:
-        raise _malformed(f"array shape {shape} is too large")
-    if not isinstance(data, bytes):
-        raise _malformed(f"array data must be bin, got {type(data).__name__}")
-    dt = DTYPES[name]
-    n = math.prod(shape) * dt.itemsize
-    if n != len(data):
-        raise _malformed(f"array of {name} {shape} needs {n} bytes, the message holds {len(data)}")
-    try:
-        return np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
-    except (ValueError, MemoryError) as e:
-        raise _malformed(f"array of {name} {shape} cannot be built: {e}") from None
-
-
-def _short(x: Any, n: int = 60) -> str:
-    r = repr(x)
-    return r if len(r) <= n else r[:n] + "..."
-
-
-def _default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return encode_array(obj)
-    if isinstance(obj, np.generic):
-        if obj.dtype.kind in "biuf":
-            return obj.item()
-        raise _malformed(f"numpy scalar of dtype {obj.dtype} cannot travel")
-    if isinstance(obj, tuple):
-        return list(obj)
-    raise _malformed(f"{type(obj).__name__} cannot travel (numbers, strings, bytes, lists, string-keyed maps "
-                     "and numeric numpy arrays only)")
-
-
-def pack(msg: Mapping[str, Any]) -> bytes:
-    """Encode one message (a map with a string ``type``); numpy arrays become tagged maps."""
-    if not isinstance(msg, Mapping) or not isinstance(msg.get("type"), str):
-        raise _malformed("a message must be a map with a string 'type'")
-    try:
-        return msgpack.packb(dict(msg), default=_default, use_bin_type=True, strict_types=False)
-    except ProtocolError:
-        raise
-    except (TypeError, ValueError, OverflowError) as e:
-        raise _malformed(f"message cannot be encoded: {e}") from None
-
-
-def _refuse_ext(code: int, data: bytes) -> Any:
-    raise _malformed(f"msgpack ext type {code} is not part of the protocol")
-
-
-def _walk(x: Any, depth: int) -> Any:
-    if depth > MAX_DEPTH:
-        raise _malformed(f"message nests deeper than {MAX_DEPTH} levels")
-    if isinstance(x, dict):
-        if ND in x:
-            return decode_array(x)
-        for k in x:
-            if not isinstance(k, str):
-                raise _malformed(f"map keys must be strings, got {type(k).__name__}")
-        return {k: _walk(v, depth + 1) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_walk(v, depth + 1) for v in x]
-    if x is None or isinstance(x, (bool, int, float, str, bytes)):
-        return x
-    raise _malformed(f"value of type {type(x).__name__} is not part of the protocol")
-
-
-def unpack(data: Any, max_bytes: int | None = None) -> dict[str, Any]:
-    """Decode one message. The size is checked first (``too_large``, before any decoding); then it
-    must be a binary msgpack map with a string ``type`` whose arrays are valid (``malformed``).
-    Nothing but :class:`ProtocolError` escapes."""
-    if isinstance(data, str):
-        raise _malformed("text frames are not part of the protocol (send binary msgpack)")
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise _malformed(f"a message must be bytes, got {type(data).__name__}")
-    if max_bytes is not None and len(data) > max_bytes:
-        raise ProtocolError("too_large", f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
-    try:
-        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False, ext_hook=_refuse_ext, use_list=True,
-                              timestamp=0)
-    except ProtocolError:
-        raise
-    except Exception as e:  # msgpack raises several unrelated types for garbage
-        raise _malformed(f"not valid msgpack ({type(e).__name__})") from None
-    if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
-        raise _malformed("a message must be a map with a string 'type'")
-    try:
-        return _walk(obj, 0)
-    except ProtocolError as e:
-        e.id = _int_or_none(obj.get("id"))
-        raise
-    except Exception as e:  # a decoder bug must still read as a refused message
-        raise _malformed(f"message cannot be decoded ({type(e).__name__}: {e})") from None
-
-
-def _int_or_none(x: Any) -> int | None:
-    return x if isinstance(x, int) and not isinstance(x, bool) else None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -550,17 +405,29 @@ def hello(token: str | None, client: str = "client") -> dict[str, Any]:
     return {"type": "hello", "protocol": PROTOCOL_VERSION, "token": token, "client": str(client)}
 
 
-def infer(id: int, observations: Sequence[Mapping[str, Any]], seed: int | None = None) -> dict[str, Any]:
-    return {"type": "infer", "id": int(id), "observations": [dict(o) for o in observations], "seed": seed}
+def _with_history(msg: dict[str, Any], history: Any) -> dict[str, Any]:
+    if history is not None:
+        msg["history"] = [[dict(o) for o in h] for h in history] if msg["type"] == "infer" else [dict(o) for o in history]
+    return msg
 
 
-def capture(id: int, observation: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
-    return {"type": "capture", "id": int(id), "observation": dict(observation), "seed": seed}
+def infer(id: int, observations: Sequence[Mapping[str, Any]], seed: int | None = None,
+          history: Sequence[Sequence[Mapping[str, Any]]] | None = None) -> dict[str, Any]:
+    """``history``: per observation, the earlier observations of its rollout (oldest first)."""
+    msg = {"type": "infer", "id": int(id), "observations": [dict(o) for o in observations], "seed": seed}
+    return _with_history(msg, history)
+
+
+def capture(id: int, observation: Mapping[str, Any], seed: int | None = None,
+            history: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    msg = {"type": "capture", "id": int(id), "observation": dict(observation), "seed": seed}
+    return _with_history(msg, history)
 
 
 def saliency(id: int, observation: Mapping[str, Any], seed: int | None = None,
-             units: str = "normalized") -> dict[str, Any]:
-    return {"type": "saliency", "id": int(id), "observation": dict(observation), "seed": seed, "units": units}
+             units: str = "normalized", history: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    msg = {"type": "saliency", "id": int(id), "observation": dict(observation), "seed": seed, "units": units}
+    return _with_history(msg, history)
 
 
 def profile(id: int, observation: Mapping[str, Any], repeats: int = 5) -> dict[str, Any]:
@@ -580,6 +447,15 @@ def _seed(msg: Mapping[str, Any], id: int | None) -> int | None:
     if s is not None and (not isinstance(s, int) or isinstance(s, bool) or not 0 <= s < 2 ** 63):
         raise _malformed(f"{msg['type']}.seed must be nil or an int in 0..2^63-1, got {_short(s)}", id)
     return s
+
+
+def _history(h: Any, spec: Mapping[str, Any] | None, limits: Limits | None, where: str) -> list[dict[str, Any]]:
+    """One observation's ``history``: a list of at most :data:`MAX_HISTORY` observations."""
+    if not isinstance(h, list):
+        raise _malformed(f"{where} must be a list of observations (oldest first)")
+    if len(h) > MAX_HISTORY:
+        raise ProtocolError("too_large", f"{where} holds {len(h)} observations, at most {MAX_HISTORY} are served")
+    return [check_observation(o, spec, limits, f"{where}[{j}]") for j, o in enumerate(h)]
 
 
 def check_hello(msg: Mapping[str, Any]) -> dict[str, Any]:
@@ -626,9 +502,16 @@ def check_request(msg: Mapping[str, Any], spec: Mapping[str, Any] | None = None,
                                                  f"{limits.max_batch}", id)
             out["observations"] = [check_observation(o, spec, limits, f"observations[{i}]") for i, o in enumerate(obs)]
             out["seed"] = _seed(msg, id)
+            hist = msg.get("history")
+            if hist is not None and (not isinstance(hist, list) or len(hist) != len(obs)):
+                raise _malformed(f"infer.history must be nil or a list of {len(obs)} lists (one per observation)", id)
+            out["history"] = None if hist is None else [_history(h, spec, limits, f"history[{i}]")
+                                                        for i, h in enumerate(hist)]
         elif t in ("capture", "saliency", "profile"):
             out["observation"] = check_observation(msg.get("observation"), spec, limits)
             out["seed"] = _seed(msg, id)
+            hist = msg.get("history") if t != "profile" else None
+            out["history"] = None if hist is None else _history(hist, spec, limits, "history")
             if t == "saliency":
                 u = msg.get("units", "normalized")
                 if u not in ("normalized", "raw"):
@@ -655,11 +538,6 @@ def server_hello(policy: str, session: int, capabilities: Sequence[str], spec: M
             "policy": str(policy), "session": int(session), "capabilities": sorted(set(capabilities)),
             "spec": dict(spec), "token_layout": None if token_layout is None else dict(token_layout),
             "limits": limits.to_dict()}
-
-
-def error(code: str, message: str, id: int | None = None, fatal: bool | None = None) -> dict[str, Any]:
-    return {"type": "error", "id": id, "code": code, "message": " ".join(str(message).split()),
-            "fatal": code in FATAL_CODES if fatal is None else bool(fatal)}
 
 
 def check_actions(actions: Any, batch: int, spec: Mapping[str, Any], what: str = "actions") -> np.ndarray:

@@ -334,18 +334,24 @@ class PolicyServer:
             raise P.ProtocolError("policy_error", f"normalised actions {list(an.shape)} differ from actions {list(a.shape)}")
         return a, an
 
+    def _history_kw(self, history: Any) -> dict[str, Any]:
+        """``history=`` for an adapter that reads one (capability ``history``); other adapters are
+        called as before (the protocol says a policy without it ignores the history)."""
+        return {"history": history} if history is not None and "history" in self.capabilities else {}
+
     def _do_infer(self, req: dict[str, Any], t0: float) -> dict[str, Any]:
-        obs, seed = req["observations"], req["seed"]
+        obs, seed, hist = req["observations"], req["seed"], req.get("history")
         if "batched" in self.capabilities or len(obs) == 1:
-            a, an = self._actions(self.adapter.infer_batch(obs, seed), len(obs))
+            a, an = self._actions(self.adapter.infer_batch(obs, seed, **self._history_kw(hist)), len(obs))
         else:  # the server loops: one observation per call
-            parts = [self._actions(self.adapter.infer_batch([o], seed), 1) for o in obs]
+            parts = [self._actions(self.adapter.infer_batch([o], seed, **self._history_kw(
+                None if hist is None else [hist[i]])), 1) for i, o in enumerate(obs)]
             a = np.concatenate([p[0] for p in parts])
             an = None if any(p[1] is None for p in parts) else np.concatenate([p[1] for p in parts])
         return P.infer_result(req["id"], a, an, self._ms(t0))
 
     def _do_capture(self, req: dict[str, Any], t0: float) -> dict[str, Any]:
-        out = self.adapter.capture(req["observation"], req["seed"])
+        out = self.adapter.capture(req["observation"], req["seed"], **self._history_kw(req.get("history")))
         layout = P.check_token_layout(out.get("token_layout") or self.layout)
         layers = P.check_layers(out.get("layers"), layout)
         a, an = self._actions((out.get("actions"), out.get("actions_normalized")), 1)
@@ -353,7 +359,7 @@ class PolicyServer:
 
     def _do_saliency(self, req: dict[str, Any], t0: float) -> dict[str, Any]:
         obs = req["observation"]
-        out = self.adapter.saliency(obs, req["seed"], req["units"])
+        out = self.adapter.saliency(obs, req["seed"], req["units"], **self._history_kw(req.get("history")))
         images, depth = out.get("images") or {}, out.get("depth") or {}
         for cam, g in images.items():
             g = np.asarray(g)
