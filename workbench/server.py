@@ -198,7 +198,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           threads: int = 1, warm: bool = True, quiet: bool = False,
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-          depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024) -> int:
+          depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
+          head_precision: str = "float32") -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -230,6 +231,9 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         cache_mb: memory for every cache together, in MB (at least 16): frame analyses 1/2, observations
             1/4, encoder features 3/16, other results (timelines, swaps, profiles, probes) 1/16. /api/health
             reports each cache and the process's resident memory (docs/app.md, "Memory").
+        head_precision: float32 (the default) or bfloat16: an opt-in that runs the loaded policies' heads
+            in bfloat16 autocast for the viewer's frames and plain inference (faster on CPUs with AVX-512
+            BF16; actions within a bounded error, attention maps and saliency float32; docs/fidelity.md).
     """
     try:
         token, notes = read_token(token, token_file)
@@ -240,6 +244,10 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         print(f"workbench serve: warning: {n}", file=sys.stderr)
     if int(cache_mb) < 16:
         print(f"workbench serve: --cache-mb must be at least 16 (got {cache_mb})", file=sys.stderr)
+        return 2
+    if head_precision not in ("float32", "bfloat16"):  # stereopatch.model.policy.HEAD_PRECISIONS
+        print(f"workbench serve: --head-precision must be float32 or bfloat16 (got {head_precision!r})",
+              file=sys.stderr)
         return 2
     from .rollout.targets import set_default as allow_bridges
 
@@ -273,7 +281,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
     try:
         return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
-                    warm, quiet, study, stops, depth_source, str(dev), int(cache_mb))
+                    warm, quiet, study, stops, depth_source, str(dev), int(cache_mb), head_precision)
     except (_Stop, KeyboardInterrupt):
         return 0
     finally:
@@ -291,7 +299,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
-         depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024) -> int:
+         depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
+         head_precision: str = "float32") -> int:
     import torch
     import uvicorn
 
@@ -318,7 +327,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
             print(f"workbench serve: --depth-source {depth_source}: {e}", file=sys.stderr)
             return 2
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
-                      recordings_dir=recordings, device=device, cache_mb=cache_mb)
+                      recordings_dir=recordings, device=device, cache_mb=cache_mb, head_precision=head_precision)
 
     def close_rollout() -> None:
         from .rollout.service import close_service

@@ -55,7 +55,6 @@ from .errors import Busy, InvalidData, NotFound, PathNotAllowed, SessionError, f
 _LRU = LRU  # the name the memory tests know it by
 
 
-
 def rss_mb() -> float | None:
     """This process's resident memory in MB (Linux ``/proc``; None elsewhere)."""
     try:
@@ -234,13 +233,14 @@ class Session(Analyses):
     ``policies`` / ``episodes``: checkpoint folders / episode folders or roots to register now;
     ``data_roots``: folders user-supplied paths must stay inside (default: ``sample_data`` plus the
     folders holding what was given here); ``cache_mb``: the memory budget of every cache together
-    (module docstring). Nothing heavy happens here: policies load on first use.
+    (module docstring). Nothing heavy happens here: policies load on first use. ``head_precision``:
+    ``Policy.set_head_precision`` of every policy loaded (bfloat16 is the viewer's opt-in, never a default).
     """
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = DEFAULT_CACHE_MB,
                  recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None,
-                 device: str = "cpu"):
+                 device: str = "cpu", head_precision: str = "float32"):
         from .features import SessionFeatures
 
         self.lock = threading.RLock()
@@ -259,7 +259,7 @@ class Session(Analyses):
         self._misc = LRU(share["results"], nbytes, max_entries=MISC_ENTRIES)
         # frozen features: disk cache + shared memo
         self.features = SessionFeatures(feature_cache, memo_mb=max(1, share["features"] >> 20))
-        self.device = device  # where loaded policies run (checked by the caller: serve --device)
+        self.device, self.head_precision = device, head_precision  # checked by the caller (serve --device)
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
         self.progress: dict[str, Any] = {"message": "idle", "fraction": 1.0, "time": time.time()}
@@ -499,7 +499,7 @@ class Session(Analyses):
             t0 = time.perf_counter()
             try:
                 with self.compute_lock:
-                    pol = load_policy(ent.path, device=self.device)
+                    pol = load_policy(ent.path, device=self.device).set_head_precision(self.head_precision)
                     self.features.attach(pol)
             except (OSError, ValueError) as e:
                 with self.lock:
