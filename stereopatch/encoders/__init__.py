@@ -8,7 +8,8 @@ depth: ``encoders.dinov2``). Real encoders are imported lazily so the default in
 transformers.
 
 Precision: ``cfg.precision`` when the config carries it (``auto`` otherwise) is applied with
-``FrozenEncoder.set_precision`` (``int8``: the ViTs' dynamically quantised CPU path, an option).
+``FrozenEncoder.set_precision`` (``int8``: the ViTs' dynamically quantised CPU path; ``ort-float32`` /
+``ort-int8``: their exported graph in ONNX Runtime, ``encoders.ort``; options all three).
 """
 
 from __future__ import annotations

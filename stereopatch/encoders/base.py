@@ -26,13 +26,21 @@ with them quantised too, 19% with every layer per tensor). The fp32 weights stay
 (state dict, checkpoints, ``encoder_key``); the copy is built on first use and rebuilt when they
 change. ``precision_used()`` then says ``int8``, which is part of the feature-cache and memo keys, so
 int8 features never mix with fp32 ones.
+
+``precision = "ort-float32"`` / ``"ort-int8"`` (options as well, the ViTs on the CPU) run the network's
+graph, exported locally to ONNX and cached in the weights cache, in ONNX Runtime: as it is, or
+dynamically quantised (int8 weights per output channel, uint8 activations per call, the same
+``INT8_KEEP_FP32`` layers kept float32): ``stereopatch.encoders.ort``. Their names are their
+``precision_used()``, so their features are keyed apart too.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
 
 from __future__ import annotations
 
 import copy
+import os
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,7 +52,11 @@ from stereopatch.core.device import autocast, encoder_autocast_dtype, precision_
 from stereopatch.core.types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
-ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8")
+# ONNX Runtime on the CPU (encoders.ort): the exported graph in float32, or dynamically quantised to int8
+ORT_PRECISIONS = ("ort-float32", "ort-int8")
+ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8", *ORT_PRECISIONS)
+# precisions that name their own CPU path instead of an autocast dtype (precision_used returns them as they are)
+OWN_PATH_PRECISIONS = ("int8", *ORT_PRECISIONS)
 # linear layers kept float32 under int8: the MLP output projections (DINOv2 fc2, DeFM w3, DINOv3 down_proj)
 INT8_KEEP_FP32 = ("fc2", "w3", "down_proj")
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -126,8 +138,8 @@ class FrozenEncoder(nn.Module):
         """Set ``precision`` (one of ``ENCODER_PRECISIONS``), refusing ``int8`` where it does not apply."""
         if precision not in ENCODER_PRECISIONS:
             raise ValueError(f"unknown encoder precision {precision!r}; known: {', '.join(ENCODER_PRECISIONS)}")
-        if precision == "int8" and not self.int8_ok:
-            raise ValueError(f"encoder precision 'int8' applies to the ViT encoders (dinov3, defm, dinov2s, "
+        if precision in OWN_PATH_PRECISIONS and not self.int8_ok:
+            raise ValueError(f"encoder precision {precision!r} applies to the ViT encoders (dinov3, defm, dinov2s, "
                              f"dinov2s_depth), not to {type(self).__name__}: its cost is not in linear layers")
         self.precision = precision
         return self
@@ -138,15 +150,15 @@ class FrozenEncoder(nn.Module):
         if device is None:
             p = next(iter(self.parameters()), None)
             device = p.device if p is not None else torch.device("cpu")
-        if self.precision == "int8" or (self.precision == "auto" and not self.autocast_ok):
+        if self.precision in OWN_PATH_PRECISIONS or (self.precision == "auto" and not self.autocast_ok):
             return None
         return encoder_autocast_dtype(device, self.precision)
 
     def precision_used(self, device: torch.device | None = None) -> str:
-        """``float32``, ``bfloat16``, ``float16`` or ``int8``: the precision of this encoder's features
-        on ``device``."""
-        if self.precision == "int8":
-            return "int8"
+        """``float32``, ``bfloat16``, ``float16``, ``int8``, ``ort-float32`` or ``ort-int8``: the precision
+        of this encoder's features on ``device`` (part of the feature-cache and memo keys)."""
+        if self.precision in OWN_PATH_PRECISIONS:
+            return self.precision
         return precision_name(self.autocast_dtype(device))
 
     def net(self) -> nn.Module:
@@ -215,9 +227,9 @@ class FrozenEncoder(nn.Module):
         x = self.preprocess(raw)
         self.check_input(x)
         dtype = self.autocast_dtype(x.device)
-        if self.precision == "int8" and x.device.type != "cpu":
-            raise ValueError(f"encoder precision 'int8' runs on the CPU only (dynamic quantisation), not on "
-                             f"{x.device}: use precision 'auto' there")
+        if self.precision in OWN_PATH_PRECISIONS and x.device.type != "cpu":
+            raise ValueError(f"encoder precision {self.precision!r} runs on the CPU only (int8: dynamic quantisation, "
+                             f"ort-*: ONNX Runtime), not on {x.device}: use precision 'auto' there")
         with torch.inference_mode(), autocast(x.device, dtype):
             out = self.encode(x).float()
         return self.check_output(out.clone())  # an ordinary tensor (usable under autograd) again
@@ -225,6 +237,17 @@ class FrozenEncoder(nn.Module):
 
 # ----------------------------------------------------------------------------------------------
 # shared preprocessing utilities
+
+
+def weights_cache_dir() -> Path:
+    """``$STEREOPATCH_WEIGHTS_CACHE``, else ``$XDG_CACHE_HOME/stereopatch/weights`` (``~/.cache/...``),
+    beside the feature cache's default ``.../stereopatch/features``: extracted weights (dinov2s) and
+    exported ONNX graphs (the ``ort-*`` precisions)."""
+    env = os.environ.get("STEREOPATCH_WEIGHTS_CACHE")
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "stereopatch" / "weights"
 
 
 def rgb_to_float(rgb: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

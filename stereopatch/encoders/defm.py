@@ -36,7 +36,8 @@ from torch import nn
 
 from stereopatch.core.config import EncoderConfig
 from stereopatch.core.types import ShapeError
-from .base import FrozenEncoder
+from .base import ORT_PRECISIONS, FrozenEncoder
+from .ort import ort_tokens
 
 DEFM_MEAN = (0.248880, 0.495620, 0.492858)
 DEFM_STD = (0.139357, 0.271314, 0.297177)
@@ -419,4 +420,6 @@ class DeFMEncoder(FrozenEncoder):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
+        if self.precision in ORT_PRECISIONS:
+            return ort_tokens(self, x)[:, self.n_prefix:]
         return self.net()(x)[:, self.n_prefix:]  # (B, N_p, D)

@@ -24,7 +24,8 @@ import os
 import torch
 
 from stereopatch.core.config import EncoderConfig
-from .base import FrozenEncoder, rgb_constants, rgb_normalized
+from .base import ORT_PRECISIONS, FrozenEncoder, rgb_constants, rgb_normalized
+from .ort import ort_tokens
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"
 _WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
@@ -122,7 +123,10 @@ class DINOv3Encoder(FrozenEncoder):
         self.check_input(x)
         if self.model.training:  # RoPE jitters coordinates in train mode: never run it that way
             self.model.eval()
-        h = self.net()(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)
+        if self.precision in ORT_PRECISIONS:  # the exported graph (encoders.ort)
+            h = ort_tokens(self, x)
+        else:
+            h = self.net()(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)
         if h.shape[1] != self.n_prefix + self.n_tokens:
             raise RuntimeError(f"DINOv3 returned {h.shape[1]} tokens, expected {self.n_prefix} prefix + "
                                f"{self.n_tokens} patch tokens")

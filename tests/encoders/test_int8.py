@@ -91,7 +91,8 @@ def test_int8_is_refused_for_conv_stems_and_unknown_names():
     p = Perception(compact_perception())
     with pytest.raises(ValueError, match="'int8' applies to the ViT encoders .* not to CompactRGBEncoder"):
         p.set_encoder_precision("int8")
-    with pytest.raises(ValueError, match="unknown encoder precision 'int4'; known: auto, float32, bfloat16, float16, int8"):
+    with pytest.raises(ValueError, match="unknown encoder precision .int4.; known: auto, float32, bfloat16, float16, int8, "
+                                         "ort-float32, ort-int8"):
         p.rgb_encoder.set_precision("int4")
 
 

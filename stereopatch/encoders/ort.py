@@ -1,0 +1,247 @@
+"""ONNX Runtime execution of the frozen ViTs: the ``ort-float32`` and ``ort-int8`` encoder precisions.
+
+Options, never defaults (``FrozenEncoder.set_precision``; the ViT encoders only, on the CPU). The
+network is exported locally to ONNX (``torch.onnx.export``, the TorchScript-based exporter) for the
+encoder's one input size, batch 1, with the position table of its patch grid folded in as a
+constant, and run by an ``onnxruntime.InferenceSession`` (CPU execution provider, all graph
+optimisations, ``intra_op_num_threads`` = ``torch.get_num_threads()`` when the session is made):
+
+- ``ort-float32``: the exported graph as it is (fused LayerNorm, GELU, attention and MatMul + Add);
+  equal to the torch network up to float rounding (relative RMS about 1e-6).
+- ``ort-int8``: that graph through ``onnxruntime.quantization.quantize_dynamic``: every weight
+  MatMul but the MLP output layers (``INT8_KEEP_FP32``, as the ``int8`` option) with int8 weights
+  per output channel and uint8 activations quantised per call over the whole image (asymmetric, the
+  full 8 bits; torch's dynamic path keeps 7); the attention products (Q K^T, P V) stay float32.
+
+Each image of a batch runs on its own (batch 1): with per-call activation scales an image's features
+would otherwise depend on the images beside it, and the memo / feature cache key single images.
+
+Graphs are cached as files in the weights cache (``weights_cache_dir() / "onnx"``), named by a
+sha256 of what they depend on: the encoder class, grid, input size, architecture spec, every weight
+tensor, the precision, this module's recipe version and the torch / onnxruntime versions. A later
+process (or encoder object) with the same weights loads the file instead of exporting again; an
+unreadable file is exported again. Sessions are kept per encoder (in memory, beside the encoder, not
+in it: a session cannot be copied or pickled) and remade only when the weights, the precision or the
+thread count change. Accuracy and time: docs/fidelity.md (Encoder precision options).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import threading
+import warnings
+import weakref
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .base import INT8_KEEP_FP32, ORT_PRECISIONS, weights_cache_dir
+
+RECIPE_VERSION = 1  # bump when the export or quantisation recipe changes what a cached graph computes
+OPSET = 17
+_INSTALL = "pip install onnxruntime onnx (or 'stereopatch-workbench[onnx]' plus onnx)"
+
+
+class FixedGridViT(nn.Module):
+    """A DeFM / DINOv2 ViT (``patch_embed``, ``cls_token``, ``position_table``, ``blocks``, ``norm``) at
+    one patch grid, the position table resampled once and held as a constant: ``(B, 3, h, w)`` ->
+    ``(B, 1 + N_p, D)``, the same tokens as the ViT's own forward."""
+
+    def __init__(self, vit: nn.Module, grid: tuple[int, int]):
+        super().__init__()
+        self.vit = vit
+        with torch.no_grad():
+            self.register_buffer("pos", vit.position_table(*grid).detach().clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        v = self.vit
+        embed = getattr(v.patch_embed, "proj", v.patch_embed)
+        t = embed(x).flatten(2).transpose(1, 2)
+        t = torch.cat([v.cls_token.expand(x.shape[0], -1, -1), t], dim=1) + self.pos
+        for blk in v.blocks:
+            t = blk(t)
+        return v.norm(t)
+
+
+class LastHiddenState(nn.Module):
+    """A transformers vision model as ``pixel_values -> last_hidden_state`` (the DINOv3 ViT)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(pixel_values=x).last_hidden_state
+
+
+def export_module(enc: Any) -> nn.Module:
+    """The module whose graph is exported for ``enc``: input ``(1, 3, h, w)`` -> every token."""
+    if hasattr(enc.model, "position_table"):
+        return FixedGridViT(enc.model, enc.grid).eval()
+    return LastHiddenState(enc.model).eval()
+
+
+def _versions() -> dict[str, str]:
+    import onnxruntime
+
+    return {"torch": torch.__version__.split("+")[0], "onnxruntime": onnxruntime.__version__}
+
+
+def weights_digest(enc: Any) -> str:
+    """sha256 (hex) of every weight tensor of ``enc.model`` (names, dtypes, bytes)."""
+    h = hashlib.sha256()
+    for name, t in sorted(enc.model.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def graph_digest(enc: Any, precision: str, weights: str | None = None) -> str:
+    """sha256 (hex) of everything the cached graph of ``enc`` at ``precision`` depends on (``weights``:
+    ``weights_digest(enc)``, computed when not given)."""
+    ident = {"class": type(enc).__name__, "grid": list(enc.grid), "input_size": list(enc.input_size()),
+             "in_channels": int(enc.in_channels), "spec": repr(getattr(enc, "spec", None)),
+             "config": repr(getattr(enc.model, "config", None)), "precision": precision,
+             "recipe": RECIPE_VERSION, "opset": OPSET, "keep_fp32": list(INT8_KEEP_FP32), **_versions(),
+             "weights": weights or weights_digest(enc)}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
+
+
+def _export_fp32(enc: Any, dst: Path) -> None:
+    h, w = enc.input_size()
+    example = torch.zeros(1, enc.in_channels, h, w)
+    with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+        warnings.simplefilter("ignore")  # the exporter's notices (tracer warnings, its deprecation)
+        torch.onnx.export(export_module(enc), (example,), str(dst), input_names=["x"], output_names=["tokens"],
+                          dynamo=False, opset_version=OPSET, do_constant_folding=True)
+
+
+def keep_fp32_nodes(graph_path: Path) -> list[str]:
+    """Names of the graph's MatMul nodes of the layers ``INT8_KEEP_FP32`` keeps float32 (the exporter
+    names nodes by module path: ``/blocks.0/mlp/fc2/MatMul``)."""
+    import onnx
+
+    g = onnx.load(str(graph_path), load_external_data=False).graph
+    return [n.name for n in g.node if n.op_type == "MatMul" and any(p in INT8_KEEP_FP32 for p in n.name.split("/"))]
+
+
+def _quantize(src: Path, dst: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    root = logging.getLogger()
+    quiet, spare = _Silence(), logging.NullHandler()  # its advice to pre-process: logged on the root logger
+    root.addFilter(quiet)
+    root.addHandler(spare)  # a handler there: logging.warning does not install basicConfig's own
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_dynamic(str(src), str(dst), per_channel=True, weight_type=QuantType.QInt8,
+                             op_types_to_quantize=["MatMul"], nodes_to_exclude=keep_fp32_nodes(src),
+                             extra_options={"MatMulConstBOnly": True})
+    finally:
+        root.removeFilter(quiet)
+        root.removeHandler(spare)
+
+
+class _Silence(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Please consider to run pre-processing")
+
+
+def _atomic(build, dst: Path) -> None:
+    """Write ``dst`` through ``build(tmp_path)`` and a rename, so a reader never sees half a file."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=dst.stem + ".", suffix=".tmp.onnx")
+    os.close(fd)
+    try:
+        build(Path(tmp))
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def graph_path(enc: Any, precision: str, *, rebuild: bool = False) -> Path:
+    """The cached ONNX graph of ``enc`` at ``precision`` (``ort-float32`` / ``ort-int8``), exported
+    (and quantised) first when the cache does not hold it or ``rebuild``."""
+    if precision not in ORT_PRECISIONS:
+        raise ValueError(f"not an ONNX Runtime precision: {precision!r}; known: {', '.join(ORT_PRECISIONS)}")
+    d, wd = weights_cache_dir() / "onnx", weights_digest(enc)
+    fp32 = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, 'ort-float32', wd)[:20]}.onnx"
+    if rebuild or not fp32.is_file():
+        _atomic(lambda p: _export_fp32(enc, p), fp32)
+    if precision == "ort-float32":
+        return fp32
+    q = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, precision, wd)[:20]}.int8.onnx"
+    if rebuild or not q.is_file():
+        _atomic(lambda p: _quantize(fp32, p), q)
+    return q
+
+
+class OrtNet:
+    """An ``onnxruntime`` session over one cached graph: ``(B, 3, h, w)`` float -> ``(B, prefix + N_p, D)``
+    float32, each image run on its own."""
+
+    def __init__(self, path: Path, threads: int):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = max(1, int(threads))
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.path = path
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type != "cpu":
+            raise ValueError(f"the ONNX Runtime encoder precisions run on the CPU, not on {x.device}")
+        a = x.detach().to(torch.float32).contiguous().numpy()
+        outs = [self.session.run(None, {"x": a[i:i + 1]})[0] for i in range(a.shape[0])]
+        return torch.from_numpy(np.concatenate(outs) if len(outs) != 1 else outs[0])
+
+
+_SESSIONS: "weakref.WeakKeyDictionary[Any, tuple[tuple, OrtNet]]" = weakref.WeakKeyDictionary()
+_LOCK = threading.Lock()
+
+
+def ort_net(enc: Any) -> OrtNet:
+    """The session for ``enc`` at its precision (made on first use; remade when the weights, the
+    precision or ``torch.get_num_threads()`` change)."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        raise ImportError(f"encoder precision {enc.precision!r} needs onnxruntime and onnx: {_INSTALL}") from None
+    params = list(enc.model.parameters())
+    if params and params[0].device.type != "cpu":
+        raise ValueError(f"encoder precision {enc.precision!r} runs on the CPU only (ONNX Runtime); this encoder "
+                         f"is on {params[0].device}: use precision 'auto' there")
+    stamp = (tuple((p.data_ptr(), p._version) for p in params), enc.precision, torch.get_num_threads())
+    with _LOCK:
+        hit = _SESSIONS.get(enc)
+        if hit is not None and hit[0] == stamp:
+            return hit[1]
+        path = graph_path(enc, enc.precision)
+        try:
+            net = OrtNet(path, stamp[2])
+        except Exception:  # noqa: BLE001 - a damaged cache file: export it again, once
+            net = OrtNet(graph_path(enc, enc.precision, rebuild=True), stamp[2])
+        _SESSIONS[enc] = (stamp, net)
+        return net
+
+
+def ort_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
+    """Every token ``(B, prefix + N_p, D)`` of the preprocessed input ``x`` through ``enc``'s session."""
+    return ort_net(enc)(x)
+
+
+__all__ = ["FixedGridViT", "LastHiddenState", "OrtNet", "export_module", "graph_digest", "graph_path",
+           "keep_fp32_nodes", "ort_net", "ort_tokens", "weights_digest"]
