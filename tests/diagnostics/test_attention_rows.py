@@ -52,7 +52,8 @@ def _same_attention(new: AttentionBundle, old: AttentionBundle, patches) -> None
         for hn, ho in zip(new.head_stats(r, c), old.head_stats(r, c)):
             assert hn.peak_cell == ho.peak_cell or abs(hn.peak_weight - ho.peak_weight) < TOL
             for k in ("entropy", "mean_distance", "self_mass", "neighbourhood_mass", "peak_weight"):
-                assert getattr(hn, k) == pytest.approx(getattr(ho, k), abs=TOL)
+                # weights within 1e-5; the mean distance (up to 9 cells here) within 1e-5 of its size
+                assert getattr(hn, k) == pytest.approx(getattr(ho, k), rel=TOL, abs=TOL)
         pn, po = new.points(r, c, block=1), old.points(r, c, block=1)
         np.testing.assert_array_equal(pn.cells, po.cells)
         np.testing.assert_allclose(pn.weights, po.weights, rtol=0, atol=TOL)
@@ -79,7 +80,7 @@ def test_rows_path_equals_the_capture_path(head, saliency, act, dp):
     np.testing.assert_allclose(new.attention.alpha.sum(-1), 1.0, atol=1e-5)
     for k, v in old.attention.statistics().items():
         if k != "peak":
-            np.testing.assert_allclose(new.attention.statistics()[k], v, rtol=0, atol=TOL)
+            np.testing.assert_allclose(new.attention.statistics()[k], v, rtol=TOL, atol=TOL)
     if saliency:
         np.testing.assert_allclose(new.saliency.perception, old.saliency.perception, rtol=1e-4, atol=1e-6)
         np.testing.assert_allclose(new.saliency.wrist, old.saliency.wrist, rtol=1e-4, atol=1e-6)
