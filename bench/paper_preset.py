@@ -4,6 +4,7 @@ batch-1 inference latency per stage against the paper's 30 Hz budget.
 
     .venv/bin/python bench/paper_preset.py [--quick] [--device auto|cpu|cuda[:N]|mps] [--threads N]
                                            [--dinov3 DIR] [--defm FILE] [--no-viewer] [--no-ddp] [--smoke]
+                                           [--viewer-bf16]
 
 Without ``--dinov3`` / ``--defm`` the encoders are the real architectures (DINOv3 ViT-S/16 at 640x320,
 DeFM ViT-S/14 at 560x280) with random weights, built locally into a temporary folder (nothing is
@@ -34,7 +35,9 @@ What is measured (prints ONE JSON line):
 - ``viewer_frame_change_ms_p50`` / ``_p95``: that cached walk under the performance goal's name (a
   cached frame change at the paper preset, p95 < 150 ms at load 2: ``meets_150ms_p95``), with
   ``viewer_frame_changes`` and the 1-minute load average just before and after the walk
-  (``viewer_frame_change_load_before`` / ``_after``);
+  (``viewer_frame_change_load_before`` / ``_after``); with ``--viewer-bf16`` the same walk on a second
+  server started with ``--head-precision bfloat16`` (the head's opt-in; attention float32):
+  ``viewer_frame_change_ms_p50_bf16`` / ``_p95_bf16``, ``meets_150ms_p95_bf16`` and its loads;
 - ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.training.train.train`` at the paper preset with
   the frozen features from the cache / computed on the fly (same seed and batches;
   ``train_batch_size`` samples per step; the cache's one-off fill is outside both);
@@ -97,17 +100,17 @@ def short_episodes(dst: Path, frames: int | list[int], n: int = 2) -> list[Path]
 
 
 def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute,
-                   device: str = "cpu", n_cached: int | None = None) -> dict:
-    """Frame changes without and with the feature cache (see the module docstring)."""
+                   device: str = "cpu", n_cached: int | None = None, bf16: bool = False) -> dict:
+    """Frame changes without and with the feature cache (see the module docstring); with ``bf16`` the
+    cached walk again on a second server with ``--head-precision bfloat16``."""
     import httpx
     from servers import Served
 
     from workbench.viewer.wsclient import frame_change_ms
 
     env = {"STEREOPATCH_FEATURE_CACHE": str(cache), "OMP_NUM_THREADS": str(threads)}
-    with Served(["--policy", str(ckpt), "--episodes", str(eps_root), "--threads", str(threads), "--no-warm",
-                 "--device", device],
-                env=env, timeout=180) as s:
+    args = ["--policy", str(ckpt), "--episodes", str(eps_root), "--threads", str(threads), "--no-warm", "--device", device]
+    with Served(args, env=env, timeout=180) as s:
         url = f"ws://127.0.0.1:{s.info['viewer_port']}"
         eids = sorted(e["id"] for e in httpx.get(s.api + "/api/episodes", timeout=30).json()["episodes"])
         frames = list(range(1, n_frames))
@@ -121,6 +124,18 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
         cached = asyncio.run(frame_change_ms(url, list(range(1, n_cached or n_frames)), episode=eids[1],
                                              first_timeout=300))
         load_after = round(os.getloadavg()[0], 2)
+    low: dict = {}
+    if bf16:  # a fresh server: its analysis cache holds none of these frames
+        with Served([*args, "--head-precision", "bfloat16"], env=env, timeout=180) as s:
+            url = f"ws://127.0.0.1:{s.info['viewer_port']}"
+            lb = round(os.getloadavg()[0], 2)
+            ms = asyncio.run(frame_change_ms(url, list(range(1, n_cached or n_frames)), episode=eids[1],
+                                             first_timeout=300))
+        low = {"viewer_frame_change_ms_p50_bf16": pct(ms, 50), "viewer_frame_change_ms_p95_bf16": pct(ms, 95),
+               "meets_150ms_p95_bf16": bool(ms) and pct(ms, 95) < 150.0,
+               "viewer_frame_change_load_before_bf16": lb,
+               "viewer_frame_change_load_after_bf16": round(os.getloadavg()[0], 2),
+               "frame_change_ms_bf16": [round(x, 1) for x in ms]}
     p50u, p50c, p95c = pct(uncached, 50), pct(cached, 50), pct(cached, 95)
     return {"uncached_frame_change_ms_p50": p50u, "uncached_frame_change_ms_p95": pct(uncached, 95),
             "cached_frame_change_ms_p50": p50c, "cached_frame_change_ms_p95": p95c,
@@ -129,7 +144,8 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
             "viewer_frame_changes": len(cached), "meets_150ms_p95": p95c is not None and p95c < 150.0,
             "cache_speedup": round(p50u / p50c, 2) if p50c else None, "frame_changes": len(frames),
             "features_pass_s": round(pass_s, 2), "viewer_uncached_walk_s": round(viewer_uncached_s, 1),
-            "frame_change_ms": {"uncached": [round(x, 1) for x in uncached], "cached": [round(x, 1) for x in cached]}}
+            "frame_change_ms": {"uncached": [round(x, 1) for x in uncached], "cached": [round(x, 1) for x in cached]},
+            **low}
 
 
 def train_figures(cfg, data: list[str], tmp: Path, cache: Path, steps: int, steps_uncached: int, batch: int,
@@ -216,6 +232,8 @@ def main() -> int:
     ap.add_argument("--defm", default=None, help="a local DeFM .pth file (default: random weights)")
     ap.add_argument("--no-viewer", action="store_true", help="leave out the viewer's frame changes")
     ap.add_argument("--no-ddp", action="store_true", help="leave out the data-parallel comparison")
+    ap.add_argument("--viewer-bf16", action="store_true",
+                    help="walk the cached frames again with workbench serve --head-precision bfloat16 (the opt-in)")
     ap.add_argument("--smoke", action="store_true", help="tiny encoders and head, a few frames: plumbing only")
     a = ap.parse_args()
     import torch
@@ -279,7 +297,8 @@ def main() -> int:
             one_pass()
             out["features_pass_s"] = round(time.monotonic() - t0, 2)
         else:
-            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev), n_cached))
+            out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev), n_cached,
+                                      bf16=a.viewer_bf16))
             out["meets_300ms_p95"] = bool(out["cached_frame_change_ms_p95"] is not None
                                           and out["cached_frame_change_ms_p95"] < 300.0)
         secs["viewer"] = round(time.monotonic() - t0, 1)
