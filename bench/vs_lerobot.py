@@ -1,7 +1,7 @@
 """The project against LeRobot on the same CPU, in one run: ACT heads at equal size and whole policies.
 
     .venv/bin/python bench/vs_lerobot.py [--quick] [--rounds N] [--threads 1] [--device cpu|cuda]
-                                         [--lerobot-python PATH]
+                                         [--lerobot-python PATH] [--dp [--dp-rounds N] [--dp-only]]
 
 LeRobot runs in its own venv (``.venv-lerobot``, built by ``scripts/lerobot_env.sh``) as a subprocess
 that times its own code (``bench/vs_lerobot_worker.py``); this process times the project's. Both
@@ -28,6 +28,16 @@ are medians over rounds. Prints ONE JSON line:
   null when the wheel is not installed);
 - ``rounds``, ``load_before``, ``load_after`` (1-minute load averages: other work inflates every
   figure), and per-side p50 / p95 and per-round ratios.
+
+``--dp`` (opt-in: a LeRobot DP inference at its defaults takes tens of seconds on a CPU) adds Diffusion
+Policy: ``dp_ratio_p50`` = LeRobot's ``DiffusionPolicy`` at its defaults (``DiffusionConfig()``: DDPM,
+100 inference steps, UNet 512/1024/2048, ResNet-18 with spatial softmax, n_obs_steps 2; the same
+480x640 camera and 14-dim state as the ACT comparison; ``reset`` + ``select_action``, the step that
+samples a chunk) / the project's ``paper`` preset with the DP head at 4 DDIM steps (``Policy.infer``,
+the random-weight encoders as above), per round, median over ``--dp-rounds`` (default 1) rounds;
+``lerobot_dp_infer_ms_p50``, ``project_dp_infer_ms_p50``, ``dp_rounds`` and ``dp`` (both sides'
+settings). ``--dp-only`` skips the ACT comparison (its keys null, ``rounds`` 0). Without ``--dp``
+these keys are absent.
 
 Without the LeRobot venv (or while ``scripts/lerobot_env.sh`` has not finished it: no ``.installed``
 stamp) it prints ``{"bench": "vs_lerobot", "skipped": "<why>", ...}`` with the ratio keys null and
@@ -90,10 +100,10 @@ def sync(device) -> None:
 class LeRobotSide:
     """The worker subprocess in the LeRobot venv (see ``bench/vs_lerobot_worker.py``)."""
 
-    def __init__(self, python: str, threads: int, device: str = "cpu"):
+    def __init__(self, python: str, threads: int, device: str = "cpu", dp: bool = False):
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": ""}
         self.p = subprocess.Popen([python, str(ROOT / "bench" / "vs_lerobot_worker.py"), "--threads", str(threads),
-                                   "--device", device],
+                                   "--device", device, *(["--dp"] if dp else [])],
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env=env)
         self.info = self._read()
@@ -228,72 +238,48 @@ def interleaved(lr, calls: dict, rounds: int, reps: dict, precisions: dict[str, 
     return sides, ratios
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 rounds of few repetitions")
-    ap.add_argument("--rounds", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--device", default="cpu", help="cpu or cuda (cuda: the int8 / bf16 keys are null)")
-    default_py = str(ROOT / ".venv-lerobot" / "bin" / "python")
-    ap.add_argument("--lerobot-python", default=default_py)
-    a = ap.parse_args()
-    out: dict = {"bench": "vs_lerobot", "quick": a.quick, "threads": a.threads, "batch": 1, "device": a.device,
-                 "load_before": load(), **{k: None for k in KEYS}, "rounds": 0, "lerobot_size": LEROBOT_SIZE}
-    why = lerobot_missing(a.lerobot_python, default_py)
-    if why:
-        out.update(skipped=why, load_after=load())
-        print(json.dumps(out))
-        return 0
+def compare_act(a, lr, per, dev, out: dict) -> None:
+    """The ACT comparison (head at equal size, whole policies; the module docstring's keys) into ``out``."""
     import torch
 
     from stereopatch.core.config import get_preset
-    from stereopatch.encoders.testing import paper_perception_with
     from stereopatch.model.policy import build_policy
     from policy_latency import _obs
 
-    torch.set_num_threads(a.threads)
-    dev = torch.device(a.device)
     precisions = ("float32", "bfloat16", "int8") if dev.type == "cpu" else ("auto",)
     rounds = a.rounds or (3 if a.quick else 7)
     reps = {"head": 3, "whole": 2} if a.quick else {"head": 7, "whole": 4}
-    t0 = time.monotonic()
-    lr = LeRobotSide(a.lerobot_python, a.threads, a.device)
-    try:
-        with tempfile.TemporaryDirectory(prefix="vs-lerobot-") as tmp:
-            per, _ = paper_perception_with(Path(tmp))
-            cfg = dataclasses.replace(get_preset("paper", head="act"), perception=per)
-            pol = build_policy(cfg, seed=0).eval().to(dev)
-            obs = _obs(cfg)
-            head, head_call = project_head(dev)
-            pe = pol.perception
-            if dev.type == "cpu":
-                feature_errors(pe, out)
-            enc_ms: dict[str, list[float]] = {p: [] for p in precisions}
+    cfg = dataclasses.replace(get_preset("paper", head="act"), perception=per)
+    pol = build_policy(cfg, seed=0).eval().to(dev)
+    obs = _obs(cfg)
+    head, head_call = project_head(dev)
+    pe = pol.perception
+    if dev.type == "cpu":
+        feature_errors(pe, out)
+    enc_ms: dict[str, list[float]] = {p: [] for p in precisions}
 
-            def whole(prec):  # bfloat16: the encoders and the head (Policy.set_head_precision)
-                def run():
-                    pe.set_encoder_precision(prec)
-                    pol.set_head_precision("bfloat16" if prec == "bfloat16" else "float32")
-                    try:
-                        return timed(lambda: pol.infer(obs), reps["whole"], device=dev, each=lambda o: enc_ms[prec].append(
-                            o.timing["rgb_encoder"] + o.timing["depth_encoder"]))
-                    finally:
-                        pe.set_encoder_precision("auto")
-                        pol.set_head_precision("float32")
-                return run
+    def whole(prec):  # bfloat16: the encoders and the head (Policy.set_head_precision)
+        def run():
+            pe.set_encoder_precision(prec)
+            pol.set_head_precision("bfloat16" if prec == "bfloat16" else "float32")
+            try:
+                return timed(lambda: pol.infer(obs), reps["whole"], device=dev, each=lambda o: enc_ms[prec].append(
+                    o.timing["rgb_encoder"] + o.timing["depth_encoder"]))
+            finally:
+                pe.set_encoder_precision("auto")
+                pol.set_head_precision("float32")
+        return run
 
-            def head_bf16():
-                with torch.autocast(dev.type, dtype=torch.bfloat16):
-                    return head_call()
+    def head_bf16():
+        with torch.autocast(dev.type, dtype=torch.bfloat16):
+            return head_call()
 
-            calls = {("head", "float32"): lambda: timed(head_call, reps["head"], device=dev),
-                     ("head", "bfloat16"): lambda: timed(head_bf16, reps["head"], device=dev),
-                     **{("whole", p): whole(p) for p in precisions}}
-            sides, ratios = interleaved(lr, calls, rounds, reps,
-                                        {"head": ("float32", "bfloat16") if dev.type == "cpu" else ("float32",),
-                                         "whole": precisions})
-    finally:
-        lr.close()
+    calls = {("head", "float32"): lambda: timed(head_call, reps["head"], device=dev),
+             ("head", "bfloat16"): lambda: timed(head_bf16, reps["head"], device=dev),
+             **{("whole", p): whole(p) for p in precisions}}
+    sides, ratios = interleaved(lr, calls, rounds, reps,
+                                {"head": ("float32", "bfloat16") if dev.type == "cpu" else ("float32",),
+                                 "whole": precisions})
     med = {k: round(float(np.median(v)), 3) for k, v in ratios.items()}
     whole_key = "whole" if "whole" in med else "whole_auto"
     out.update(rounds=rounds, reps_per_round=reps, head_ratio_p50=med["head"], head_ratio_p50_bf16=med.get("head_bf16"),
@@ -307,11 +293,90 @@ def main() -> int:
                                            and not n.startswith("cls") and not n.startswith("latent_params")),
                        "project_paper_policy": sum(p.numel() for p in pol.parameters()),
                        "lerobot_head": lr.info["head_params"], "lerobot_whole": lr.info["whole_params"]},
-               lerobot=lr.info.get("lerobot"), lerobot_torch=lr.info.get("torch"), torch=torch.__version__,
                goals={"head_1_3x": med["head"] >= 1.3,
                       "head_bf16_1_3x": med["head_bf16"] >= 1.3 if "head_bf16" in med else None, "paper_whole_at_most_lerobot": med[whole_key] >= 1.0,
                       **{f"paper_whole{sx}_at_most_lerobot": med["whole" + sx] >= 1.0 if "whole" + sx in med else None
-                         for sx in SUFFIX.values()}},
+                         for sx in SUFFIX.values()}})
+
+
+DP_KEYS = ("dp_ratio_p50", "lerobot_dp_infer_ms_p50", "project_dp_infer_ms_p50")
+
+
+def compare_dp(lr, per, dev, rounds: int, out: dict) -> None:
+    """LeRobot's DP at its defaults against the project's ``paper`` DP at 4 DDIM steps: ``rounds``
+    rounds, the side that goes first alternating, one LeRobot inference (after one warm-up in the
+    first round) and three project inferences per round; ratio = LeRobot median / project median."""
+    import dataclasses as dc
+
+    from stereopatch.core.config import get_preset
+    from stereopatch.model.policy import build_policy
+    from policy_latency import _obs
+
+    cfg = dc.replace(get_preset("paper", head="dp"), perception=per)
+    pol = build_policy(cfg, seed=0).eval().to(dev)
+    obs, steps = _obs(cfg), 4
+    sides: dict[str, list[float]] = {"lerobot": [], "project": []}
+    ratios = []
+    for r in range(rounds):
+        res = {}
+        for side in (("project", "lerobot") if r % 2 == 0 else ("lerobot", "project")):
+            if side == "lerobot":
+                res[side] = lr.time("dp", 1, warmup=1 if r == 0 else 0)
+            else:
+                pol.reset()
+                res[side] = timed(lambda: pol.infer(obs, steps=steps), 3, warmup=1, device=dev)
+            sides[side].extend(res[side])
+        ratios.append(float(np.median(res["lerobot"]) / np.median(res["project"])))
+    out.update(dp_ratio_p50=round(float(np.median(ratios)), 3), lerobot_dp_infer_ms_p50=pct(sides["lerobot"], 50),
+               project_dp_infer_ms_p50=pct(sides["project"], 50), dp_rounds=rounds,
+               dp_ratios_per_round=[round(x, 3) for x in ratios],
+               dp={"lerobot": lr.info.get("dp"),
+                   "project": {"preset": "paper", "head": "dp", "ddim_steps": steps, "n_obs_steps": cfg.n_obs_steps,
+                               "chunk": cfg.chunk, "down_dims": list(cfg.dp.down_dims),
+                               "params": sum(p.numel() for p in pol.parameters())}})
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="3 rounds of few repetitions")
+    ap.add_argument("--rounds", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (cuda: the int8 / bf16 keys are null)")
+    default_py = str(ROOT / ".venv-lerobot" / "bin" / "python")
+    ap.add_argument("--lerobot-python", default=default_py)
+    ap.add_argument("--dp", action="store_true", help="add LeRobot's Diffusion Policy at its defaults against the "
+                                                      "paper DP at 4 DDIM steps (tens of seconds per LeRobot inference)")
+    ap.add_argument("--dp-rounds", type=int, default=1)
+    ap.add_argument("--dp-only", action="store_true", help="the DP comparison alone (implies --dp)")
+    a = ap.parse_args()
+    a.dp = a.dp or a.dp_only
+    out: dict = {"bench": "vs_lerobot", "quick": a.quick, "threads": a.threads, "batch": 1, "device": a.device,
+                 "load_before": load(), **{k: None for k in KEYS}, "rounds": 0, "lerobot_size": LEROBOT_SIZE}
+    if a.dp:
+        out.update({k: None for k in DP_KEYS}, dp_rounds=0)
+    why = lerobot_missing(a.lerobot_python, default_py)
+    if why:
+        out.update(skipped=why, load_after=load())
+        print(json.dumps(out))
+        return 0
+    import torch
+
+    from stereopatch.encoders.testing import paper_perception_with
+
+    torch.set_num_threads(a.threads)
+    dev = torch.device(a.device)
+    t0 = time.monotonic()
+    lr = LeRobotSide(a.lerobot_python, a.threads, a.device, dp=a.dp)
+    try:
+        with tempfile.TemporaryDirectory(prefix="vs-lerobot-") as tmp:
+            per, _ = paper_perception_with(Path(tmp))
+            if not a.dp_only:
+                compare_act(a, lr, per, dev, out)
+            if a.dp:
+                compare_dp(lr, per, dev, max(1, a.dp_rounds), out)
+    finally:
+        lr.close()
+    out.update(lerobot=lr.info.get("lerobot"), lerobot_torch=lr.info.get("torch"), torch=torch.__version__,
                wall_s=round(time.monotonic() - t0, 1), load_after=load())
     print(json.dumps(out))
     return 0

@@ -1,9 +1,10 @@
 """The LeRobot side of ``bench/vs_lerobot.py``: run by the LeRobot venv's interpreter, it builds
-LeRobot's own ACT at its defaults and times its own code, on request, one JSON line per request.
+LeRobot's own ACT (and with ``--dp`` its Diffusion Policy) at its defaults and times its own code, on
+request, one JSON line per request.
 
-    .venv-lerobot/bin/python bench/vs_lerobot_worker.py [--threads 1] [--device cpu|cuda]
+    .venv-lerobot/bin/python bench/vs_lerobot_worker.py [--threads 1] [--device cpu|cuda] [--dp]
 
-stdin, one JSON object a line: ``{"what": "head" | "whole", "reps": N, "warmup": W}``;
+stdin, one JSON object a line: ``{"what": "head" | "whole" | "dp", "reps": N, "warmup": W}``;
 stdout: ``{"what": ..., "ms": [N wall-clock milliseconds]}``. The first line written is
 ``{"ready": true, ...}`` with the versions and parameter counts.
 
@@ -13,7 +14,12 @@ stdout: ``{"what": ..., "ms": [N wall-clock milliseconds]}``. The first line wri
   over 2 + 15 x 20 = 302 memory tokens, 100-step chunk;
 - ``head``: the transformer alone, as ``ACT.forward`` calls it: ``model.encoder`` over 302 random
   tokens with their positional embeddings, ``model.decoder`` from zeros with the learned query
-  embeddings, ``model.action_head``; under ``torch.no_grad`` (what ``predict_action_chunk`` uses).
+  embeddings, ``model.action_head``; under ``torch.no_grad`` (what ``predict_action_chunk`` uses);
+- ``dp`` (with ``--dp``): ``DiffusionPolicy`` at LeRobot's defaults (``DiffusionConfig()``: ResNet-18
+  with group norm and 32 spatial-softmax keypoints, no crop, UNet 512/1024/2048, DDPM with 100
+  inference steps, n_obs_steps 2, horizon 16, n_action_steps 8) on the same camera and state:
+  ``reset`` then ``select_action``, the step at which LeRobot samples a chunk (the queue filled with
+  the observation, the whole sampler run).
 
 This file never imports the project (the LeRobot venv does not have it installed).
 """
@@ -26,10 +32,32 @@ import sys
 import time
 
 
+def diffusion(device: str, input_features, output_features, batch):
+    """LeRobot's Diffusion Policy at its defaults, its timed call and what it is."""
+    import torch
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    cfg = DiffusionConfig(device=device, input_features=input_features, output_features=output_features)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg).eval().to(torch.device(device))
+
+    def call():
+        policy.reset()
+        return policy.select_action(dict(batch))
+
+    steps = cfg.num_inference_steps or cfg.num_train_timesteps
+    return call, {"params": sum(p.numel() for p in policy.parameters()), "inference_steps": steps,
+                  "scheduler": cfg.noise_scheduler_type, "n_obs_steps": cfg.n_obs_steps, "horizon": cfg.horizon,
+                  "n_action_steps": cfg.n_action_steps, "down_dims": list(cfg.down_dims),
+                  "crop_shape": None if cfg.crop_shape is None else list(cfg.crop_shape)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dp", action="store_true", help="build LeRobot's Diffusion Policy too (request 'dp')")
     a = ap.parse_args()
     import torch
 
@@ -69,10 +97,13 @@ def main() -> int:
 
     fns = {"head": head, "whole": whole}
     n_head = sum(p.numel() for mod in (m.encoder, m.decoder, m.action_head, m.decoder_pos_embed) for p in mod.parameters())
-    print(json.dumps({"ready": True, "lerobot": lerobot.__version__, "torch": torch.__version__,
-                      "threads": torch.get_num_threads(), "whole_params": sum(p.numel() for p in policy.parameters()),
-                      "head_params": n_head, "chunk": cfg.chunk_size, "d_model": cfg.dim_model,
-                      "memory_tokens": n_mem, "out_shape": list(whole().shape)}), flush=True)
+    info = {"ready": True, "lerobot": lerobot.__version__, "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "whole_params": sum(p.numel() for p in policy.parameters()),
+            "head_params": n_head, "chunk": cfg.chunk_size, "d_model": cfg.dim_model,
+            "memory_tokens": n_mem, "out_shape": list(whole().shape)}
+    if a.dp:
+        fns["dp"], info["dp"] = diffusion(a.device, cfg.input_features, cfg.output_features, batch)
+    print(json.dumps(info), flush=True)
     for line in sys.stdin:
         if not line.strip():
             continue
