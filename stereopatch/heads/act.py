@@ -23,7 +23,10 @@ whose input is all zeros, starts from its constants: its self-attention's values
 so the layer's state after that sub-layer is ``LN(W_o b_v + b_o)`` on every query and its
 cross-attention queries ``W_q (that + query_pos) + b_q`` are fixed too. Nothing is cached while the
 weights train: every cache entry is keyed by the tensors' identity and in-place version counters, so
-an optimiser step or ``load_state_dict`` invalidates it.
+an optimiser step or ``load_state_dict`` invalidates it, and by the autocast state it was computed
+under (``Policy.set_head_precision``: constants folded in bfloat16 are other numbers, and another
+dtype, than the float32 ones), so each precision keeps its own entry and switching back and forth
+never mixes them.
 """
 
 from __future__ import annotations
@@ -120,24 +123,34 @@ def _stamp(*ts: torch.Tensor) -> tuple | None:
     return tuple((t.data_ptr(), tuple(t.shape), t._version, t.device.type, t.dtype) for t in ts)
 
 
+def _autocast_state(stamp: tuple) -> tuple:
+    """The autocast state that decides what ``make`` computes on the stamped tensors' devices:
+    ``(device type, enabled, dtype)`` per device type (the dtype only where autocast is on)."""
+    kinds = sorted({entry[3] for entry in stamp})
+    return tuple((k, True, torch.get_autocast_dtype(k)) if torch.is_autocast_enabled(k) else (k, False, None)
+                 for k in kinds)
+
+
 class _Folded:
     """Per-module cache of tensors derived from weights (and fixed inputs), rebuilt when a stamp changes.
-    Kept in the module's ``__dict__`` (never in ``state_dict``); values are built outside inference
-    mode, without autograd."""
+    One entry per name and autocast state (a value folded under bfloat16 autocast is a bfloat16 tensor
+    of rounded numbers, never the float32 one). Kept in the module's ``__dict__`` (never in
+    ``state_dict``); values are built outside inference mode, without autograd."""
 
     def __init__(self):
-        self._data: dict[str, tuple[tuple, tuple[torch.Tensor, ...]]] = {}
+        self._data: dict[tuple[str, tuple], tuple[tuple, tuple[torch.Tensor, ...]]] = {}
 
-    def get(self, name: str, stamp: tuple, make) -> tuple[torch.Tensor, ...]:
-        hit = self._data.get(name)
-        if stamp is not None and hit is not None and hit[0] == stamp:
-            return hit[1]
+    def get(self, name: str, stamp: tuple | None, make) -> tuple[torch.Tensor, ...]:
         if stamp is None:
             with torch.no_grad():
                 return tuple(make())
+        key = (name, _autocast_state(stamp))
+        hit = self._data.get(key)
+        if hit is not None and hit[0] == stamp:
+            return hit[1]
         with torch.inference_mode(False), torch.no_grad():
             val = tuple(t.detach().clone() for t in make())
-        self._data[name] = (stamp, val)
+        self._data[key] = (stamp, val)
         return val
 
 
