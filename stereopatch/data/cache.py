@@ -16,7 +16,9 @@ fills it ahead of time). Layout::
   the old entries are never read for it;
 - the *episode fingerprint* hashes the episode's manifest bytes and the size and mtime of every
   data file, so a re-recorded or appended episode gets a new entry and is never served stale; the
-  entries of earlier versions of the same episode are deleted when the new one is written;
+  entries of earlier versions of the same episode are deleted when the new one is written; it is
+  memoised per Episode object and recomputed whenever the manifest's bytes or the stats of the
+  manifest, events file or folders change (every frame write republishes the manifest);
 - each file stores per-key ``(T, N_p, C)`` float32 features and, in its metadata, the SHA-256 of
   every frame of every tensor. Every read is verified: a whole-episode read checks every frame, a
   one-frame read (the workbench) checks that frame. A file that fails to load, or whose content
@@ -35,6 +37,7 @@ import json
 import os
 import threading
 import warnings
+import weakref
 from pathlib import Path
 from typing import Any, Callable
 
@@ -117,10 +120,61 @@ def perception_key(perception, device: torch.device | str | None = None) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
+# episode object -> (stamp, fingerprint); weak keys: an entry lives as long as its Episode
+_FINGERPRINTS: "weakref.WeakKeyDictionary[Any, tuple[tuple, str]]" = weakref.WeakKeyDictionary()
+_FINGERPRINTS_LOCK = threading.Lock()
+
+
+def _stat_stamp(p: Path) -> tuple:
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        return ()
+    return (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def _fingerprint_stamp(root: Path) -> tuple:
+    """What the memoised fingerprint is checked against on every call (tens of microseconds, not a walk
+    of every data file): the manifest's bytes and the stats of the manifest, the events file and the
+    episode's folders. Every write of frame data (``EpisodeWriter.flush``) republishes the manifest
+    with its new frame count, and a re-recorded or overwritten episode is a new manifest file."""
+    data = root / "data"
+    dirs = [root, data]
+    try:
+        dirs += sorted(e.path for e in os.scandir(data) if e.is_dir())
+    except FileNotFoundError:
+        pass
+    return (str(root), (root / "manifest.json").read_bytes(), _stat_stamp(root / "manifest.json"),
+            _stat_stamp(root / "events.jsonl"), tuple(_stat_stamp(Path(d)) for d in dirs))
+
+
 def episode_fingerprint(ep: Episode) -> str:
-    """Hash of the episode's manifest bytes and the (path, size, mtime) of all its files."""
-    h = hashlib.sha256()
+    """Hash of the episode's manifest bytes and the (path, size, mtime) of all its files.
+
+    Memoised per episode object (reading one cached frame must not walk every data file of the
+    episode): the memo is kept while the object lives and reused only while the manifest's bytes and
+    the stats of the manifest, events file and folders are unchanged (``_fingerprint_stamp``);
+    otherwise it is computed afresh."""
     root = Path(ep.path)
+    stamp = _fingerprint_stamp(root)
+    with _FINGERPRINTS_LOCK:
+        try:
+            hit = _FINGERPRINTS.get(ep)
+        except TypeError:  # not weak-referenceable: compute every time
+            hit = None
+    if hit is not None and hit[0] == stamp:
+        return hit[1]
+    fp = _episode_fingerprint_fresh(root)
+    with _FINGERPRINTS_LOCK:
+        try:
+            _FINGERPRINTS[ep] = (stamp, fp)
+        except TypeError:
+            pass
+    return fp
+
+
+def _episode_fingerprint_fresh(root: Path) -> str:
+    h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         if p.is_file():
             st = p.stat()

@@ -212,3 +212,49 @@ def test_default_root_follows_the_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("STEREOPATCH_FEATURE_CACHE")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert default_cache_dir() == tmp_path / "xdg" / "stereopatch" / "features"
+
+
+def test_episode_fingerprint_memo_matches_a_fresh_computation_and_follows_changes(tmp_path, monkeypatch):
+    from stereopatch.data import cache as cache_mod
+    from stereopatch.data.cache import _episode_fingerprint_fresh, episode_fingerprint
+
+    path = tmp_path / "ep0"
+    meta = EpisodeMeta(fps=10, task="synthetic")
+    frame = {"rgb": np.zeros((8, 8, 3), np.uint8), "action": np.zeros(2, np.float32)}
+    w = EpisodeWriter(path, meta, flush_every=100, fsync=False)
+    for _ in range(3):
+        w.append(frame)
+    w.flush()
+    ep = open_episode(path)
+    fp = episode_fingerprint(ep)
+    assert fp == _episode_fingerprint_fresh(ep.path)
+    assert ep in cache_mod._FINGERPRINTS  # memoised for this object
+    calls = []
+    orig = cache_mod._episode_fingerprint_fresh
+    monkeypatch.setattr(cache_mod, "_episode_fingerprint_fresh", lambda root: calls.append(root) or orig(root))
+    assert episode_fingerprint(ep) == fp and calls == []  # unchanged: served from the memo
+    w.append(frame)  # the episode grows while the same object is held
+    w.flush()
+    fp2 = episode_fingerprint(ep)
+    assert len(calls) == 1 and fp2 != fp and fp2 == orig(ep.path)
+    w.event(3, "note", {"text": "hello"})  # an event only (the manifest is not rewritten)
+    fp3 = episode_fingerprint(ep)
+    assert len(calls) == 2 and fp3 != fp2 and fp3 == orig(ep.path)
+    w.close({"success": True})
+    fp4 = episode_fingerprint(ep)
+    assert fp4 not in (fp, fp2, fp3) and fp4 == orig(ep.path)
+    # re-recorded in the same folder: the old object gets the new content's fingerprint
+    import shutil
+
+    shutil.rmtree(path)
+    with EpisodeWriter(path, meta, fsync=False) as w2:
+        for _ in range(4):
+            w2.append({"rgb": np.ones((8, 8, 3), np.uint8), "action": np.zeros(2, np.float32)})
+    fp5 = episode_fingerprint(ep)
+    assert fp5 != fp4 and fp5 == orig(ep.path) == episode_fingerprint(open_episode(path))
+    ep_path = ep.path
+    del ep
+    import gc
+
+    gc.collect()
+    assert all(e.path != ep_path for e in list(cache_mod._FINGERPRINTS.keys()))  # no entry outlives its object
