@@ -18,7 +18,7 @@ def closed_loop_probe(policy: str, task: str = "stack_extract",
                       episodes: int = 20, seed: int = 100000, cells: str | None = None,
                       modality: Literal["depth", "rgb", "both"] = "depth", h_mm: float = 30.0,
                       donor_offset: int = 500_000, out: str | None = None, resume: bool = False, workers: int = 1,
-                      ray_address: str | None = None, device: str = "auto",
+                      ray_address: str | None = None, device: str = "auto", n_action_steps: int | None = None,
                       json_out: Annotated[bool, tyro.conf.arg(name="json")] = False, quiet: bool = False) -> int:
     """Closed-loop probe: the same start states twice, as a control arm and as an intervention arm
     whose observations are edited online at every step; the success difference with a paired 95%
@@ -47,6 +47,7 @@ def closed_loop_probe(policy: str, task: str = "stack_extract",
         workers: worker processes on this machine.
         ray_address: run the episodes as Ray tasks (HOST:PORT; ``local`` starts one on 127.0.0.1).
         device: where the policy runs: auto, cpu, cuda, cuda:N or mps.
+        n_action_steps: both arms reuse each predicted chunk: infer once, execute its first N actions, then infer again (1..the policy's chunk length; queue execution), as ``stereopatch eval --n-action-steps``. Default: the policy's own execution. Recorded in both arms' results files and the summary; a resume must give the same N.
         json_out: print the summary as one JSON line on stdout (else a readable summary).
         quiet: no progress bars.
     """
@@ -60,7 +61,7 @@ def closed_loop_probe(policy: str, task: str = "stack_extract",
 
             dev = str(resolve_device(device))
         paired = build_paired(policy, task, intervention, episodes, seed, cells=cells, modality=modality,
-                              h_mm=h_mm, donor_offset=donor_offset, device=dev)
+                              h_mm=h_mm, donor_offset=donor_offset, device=dev, n_action_steps=n_action_steps)
         if workers < 1:
             raise ProbeError(f"workers must be >= 1, got {workers}")
         name = "expert" if policy == "expert" else Path(policy).resolve().name

@@ -55,7 +55,7 @@ import numpy as np
 from stereopatch.core.jsonsafe import jsonable
 from stereopatch.core.types import Observation
 from stereopatch.evaluation.evaluate import Campaign, EpisodeRunner, PoolExecutor, SerialExecutor, run_campaign
-from stereopatch.evaluation.report import Z95, wilson_interval
+from stereopatch.evaluation.paired_stats import mcnemar_exact_p, newcombe_paired_interval, paired_stats
 from stereopatch.evaluation.results import EpisodeResult, ResultsFileError, read_results
 
 INTERVENTIONS = ("depth-swap", "occlude", "depth-edit")
@@ -172,11 +172,12 @@ def policy_grid(policy: str) -> tuple[int, int]:
 
 def build_paired(policy: str, task: str, intervention: str, episodes: int, seed: int, *, cells: Any = None,
                  modality: str = "depth", h_mm: float = 30.0, donor_offset: int = DEFAULT_DONOR_OFFSET,
-                 device: str = "cpu") -> "PairedCampaign":
+                 device: str = "cpu", n_action_steps: int | None = None) -> "PairedCampaign":
     """A checked :class:`PairedCampaign` from plain settings (the command line's and the API's);
     ProbeError naming the problem otherwise (an unknown intervention, task or policy folder, a bad
-    patch set). ``cells``: ``"R0,C0,R1,C1"`` or four integers (on the policy's patch grid)."""
-    from stereopatch.evaluation.evaluate import milestone_order
+    patch set, an ``n_action_steps`` outside ``1..`` the policy's chunk length, as ``stereopatch eval``
+    refuses it). ``cells``: ``"R0,C0,R1,C1"`` or four integers (on the policy's patch grid)."""
+    from stereopatch.evaluation.evaluate import _reuse_refused, milestone_order
 
     if intervention not in INTERVENTIONS:
         raise ProbeError(f"unknown intervention {intervention!r}; known: {', '.join(INTERVENTIONS)}")
@@ -188,9 +189,13 @@ def build_paired(policy: str, task: str, intervention: str, episodes: int, seed:
         milestone_order(task)
     except KeyError as e:
         raise ProbeError(str(e.args[0])) from None
+    refused = _reuse_refused(policy, n_action_steps)
+    if refused:
+        raise ProbeError(refused)
     iv = Intervention(intervention, grid=policy_grid(policy), cells=parse_cells(cells), modality=modality,
                       h_mm=float(h_mm), donor_offset=int(donor_offset))
-    return PairedCampaign(policy, task, int(episodes), iv, seed=int(seed), device=device)
+    return PairedCampaign(policy, task, int(episodes), iv, seed=int(seed), device=device,
+                          n_action_steps=None if n_action_steps is None else int(n_action_steps))
 
 
 def _edges(n: int, parts: int) -> np.ndarray:
@@ -393,7 +398,9 @@ class ProbeRunner(EpisodeRunner):
 
 @dataclass(frozen=True)
 class PairedCampaign:
-    """Both arms: ``policy`` on ``task``, ``episodes`` start states from ``seed`` (shared)."""
+    """Both arms: ``policy`` on ``task``, ``episodes`` start states from ``seed`` (shared);
+    ``n_action_steps``: both arms reuse each chunk that many steps (``--n-action-steps``, as
+    ``stereopatch eval``; recorded in both arms' results files), None: the policy's own execution."""
 
     policy: str
     task: str
@@ -402,12 +409,13 @@ class PairedCampaign:
     seed: int = 1000
     env_kw: dict[str, Any] = field(default_factory=dict)
     device: str = "cpu"
+    n_action_steps: int | None = None
 
     def arm(self, name: str) -> ArmCampaign:
         if name not in ARMS:
             raise ProbeError(f"arm must be one of {ARMS}, got {name!r}")
         return ArmCampaign(self.policy, self.task, int(self.episodes), int(self.seed), dict(self.env_kw), None,
-                           device=self.device, arm=name,
+                           device=self.device, n_action_steps=self.n_action_steps, arm=name,
                            intervention=self.intervention.to_dict() if name == "intervention" else {})
 
 
@@ -490,7 +498,8 @@ class ProbeJob:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.out = self.folder / "probe.json"
         settings = {"policy": paired.policy, "task": paired.task, "episodes": int(paired.episodes),
-                    "seed": int(paired.seed), "intervention": paired.intervention.to_dict()}
+                    "seed": int(paired.seed), "intervention": paired.intervention.to_dict(),
+                    "n_action_steps": paired.n_action_steps}
         (self.folder / "settings.json").write_text(json.dumps(settings, indent=1))
         self.state, self.error, self.summary = "running", None, None
         self.started, self._resume = time.time(), resume
@@ -565,7 +574,7 @@ def resume_probe(folder: str | os.PathLike, device: str = "cpu") -> ProbeJob:
         iv = Intervention.from_dict(st["intervention"])
         paired = build_paired(str(st["policy"]), str(st["task"]), iv.kind, int(st["episodes"]), int(st["seed"]),
                               cells=iv.cells, modality=iv.modality, h_mm=iv.h_mm, donor_offset=iv.donor_offset,
-                              device=device)
+                              device=device, n_action_steps=st.get("n_action_steps"))
     except (KeyError, TypeError, ValueError) as e:
         raise ProbeError(f"closed-loop probe {folder.name}: settings.json cannot be resumed ({e!r})") from None
     with _JOBS_LOCK:
@@ -591,63 +600,12 @@ def probe_progress(folder: str | os.PathLike) -> dict[str, Any]:
 # statistics
 
 
-def mcnemar_exact_p(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value of ``b`` vs ``c`` discordant pairs (module docstring)."""
-    b, c = int(b), int(c)
-    if b < 0 or c < 0:
-        raise ValueError(f"discordant counts must be >= 0, got {b}, {c}")
-    m = b + c
-    if m == 0:
-        return 1.0
-    k = min(b, c)
-    tail = sum(math.comb(m, j) for j in range(k + 1)) / 2.0 ** m
-    return min(1.0, 2.0 * tail)
-
-
-def newcombe_paired_interval(both: int, only_1: int, only_2: int, neither: int, z: float = Z95
-                             ) -> tuple[float, float]:
-    """Newcombe's method-10 interval of ``p1 - p2`` from a paired 2x2 table: ``both`` (success in
-    1 and 2), ``only_1`` (1 only), ``only_2`` (2 only), ``neither`` (module docstring)."""
-    e, f, g, h = (int(x) for x in (both, only_1, only_2, neither))
-    n = e + f + g + h
-    if n <= 0:
-        return -1.0, 1.0
-    p1, p2 = (e + f) / n, (e + g) / n
-    l1, u1 = wilson_interval(e + f, n, z)
-    l2, u2 = wilson_interval(e + g, n, z)
-    den = (e + f) * (g + h) * (e + g) * (f + h)
-    phi = (e * h - f * g) / math.sqrt(den) if den > 0 else 0.0
-    d = p1 - p2
-    dl = math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
-    du = math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
-    return max(-1.0, d - dl), min(1.0, d + du)
-
-
-def paired_stats(control: Sequence[bool], intervention: Sequence[bool]) -> dict[str, Any]:
-    """The paired comparison of two success lists (same start states, same order)."""
-    if len(control) != len(intervention):
-        raise ValueError(f"paired lists differ in length: {len(control)} and {len(intervention)}")
-    cs, ts = [bool(x) for x in control], [bool(x) for x in intervention]
-    n = len(cs)
-    both = sum(c and t for c, t in zip(cs, ts))
-    only_c = sum(c and not t for c, t in zip(cs, ts))  # b: the intervention broke it
-    only_t = sum(t and not c for c, t in zip(cs, ts))  # c: the intervention fixed it
-    neither = n - both - only_c - only_t
-    lo, hi = newcombe_paired_interval(both, only_t, only_c, neither)
-    return {"pairs": n, "control_successes": both + only_c, "intervention_successes": both + only_t,
-            "control_rate": (both + only_c) / n if n else None,
-            "intervention_rate": (both + only_t) / n if n else None,
-            "difference": (only_t - only_c) / n if n else None, "difference_ci95": [lo, hi],
-            "table": {"both": both, "control_only": only_c, "intervention_only": only_t, "neither": neither},
-            "mcnemar_p": mcnemar_exact_p(only_c, only_t), "interval": "newcombe-10", "test": "mcnemar-exact"}
-
-
 def paired_summary(control_file: str | os.PathLike, intervention_file: str | os.PathLike) -> dict[str, Any]:
     """The probe's summary from the two results files: pairs by episode index (episodes both arms
     have; a pair whose seeds differ is refused), statistics over all pairs and per split."""
     rc, ri = read_results(control_file), read_results(intervention_file)
     cc, ci = rc.campaign, ri.campaign
-    for k in ("policy_id", "task", "seed", "episodes"):
+    for k in ("policy_id", "task", "seed", "episodes", "n_action_steps"):
         if cc.get(k) != ci.get(k):
             raise ResultsFileError(f"the arms are not paired: {k} is {cc.get(k)!r} in {control_file} and "
                                    f"{ci.get(k)!r} in {intervention_file}")
@@ -666,7 +624,7 @@ def paired_summary(control_file: str | os.PathLike, intervention_file: str | os.
         splits[name] = paired_stats([p["control"] for p in sel], [p["intervention"] for p in sel])
     expected = int(cc.get("episodes") or 0)
     return {"format": FORMAT, "version": 1, "policy": cc.get("policy"), "task": cc.get("task"),
-            "seed": cc.get("seed"), "episodes": expected,
+            "seed": cc.get("seed"), "episodes": expected, "n_action_steps": cc.get("n_action_steps"),
             "intervention": (ci.get("probe") or {}).get("intervention"), "splits": splits, "pairs": pairs,
             "complete": len(idx) == expected and not rc.missing and not ri.missing,
             "missing": {"control": rc.missing, "intervention": ri.missing},
@@ -677,7 +635,8 @@ def format_summary(s: dict[str, Any]) -> str:
     """A few readable lines: per split, both arms' rates, the difference with its interval, p."""
     iv = s.get("intervention") or {}
     lines = [f"closed-loop probe: {Intervention.from_dict(iv).text() if iv else '?'} on {s.get('task')} "
-             f"({s.get('episodes')} start states from seed {s.get('seed')})"]
+             f"({s.get('episodes')} start states from seed {s.get('seed')}"
+             + (f", {s['n_action_steps']} actions per inference" if s.get("n_action_steps") else "") + ")"]
     for name, st in s["splits"].items():
         if not st["pairs"]:
             continue
