@@ -102,6 +102,9 @@ def test_attention_on_the_point_cloud(app_data):
             async with HeadlessViewer(url) as v:
                 await v.wait_markdown("ready t=", timeout=60)
                 assert v.cloud(scene3d.CLOUD_NODE) is None  # the cloud opens in its RGB colours
+                # the browser shows the Attention tab (its checkbox and texts are there; hidden, its
+                # texts wait for the tab to be shown)
+                await v.set(RELAY_LABEL, "tab:Attention|0|0|0|0|1")
                 await v.set(attention.CLOUD_LABEL, True)
                 await v.wait(lambda v: v.cloud(scene3d.CLOUD_NODE) is not None
                              and v.clouds["/world/points"]["visible"] is False, timeout=30)
@@ -190,6 +193,7 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
     panel that shows saliency is drawn (the Saliency tab shown), and its numbers are the frame's."""
     from workbench.session import Session
     from workbench.viewer.app import ViewerApp
+    from workbench.viewer.attention import highlight
     from workbench.viewer.saliency import OVERLAY_LABEL
 
     pols = app_data["policies"]
@@ -207,6 +211,11 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
                 assert _picture(v, "Attention maps").shape == blank  # hidden: never drawn
                 assert _picture(v, OVERLAY_LABEL).shape == blank
                 assert _picture(v, RGB_LABEL).shape != blank  # the Images tab, shown
+                att = cv.attention
+                built = []  # the Attention tab's costly texts (top cells, head table) as they are built
+                top_cells, stats_table = att.top_cells, att.stats_table
+                att.top_cells = lambda *a: built.append(("top", a[1].frame)) or top_cells(*a)
+                att.stats_table = lambda *a: built.append(("stats",)) or stats_table(*a)
                 t = 2 if t0 != 2 else 1
                 await v.set("Frame", t)
                 await v.wait_markdown(f"ready t={t}", timeout=60)
@@ -214,9 +223,18 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
                 assert session.cached_analysis(pol, eid, t) is None  # no backward ran
                 assert session.cached_prediction(pol, eid, t).saliency is None
                 await v.wait_markdown(f"grid, frame {t}.", timeout=10)  # the tab's text follows the frame
-                # the browser shows the Attention tab: its pictures of frame t are drawn
+                # ... but its head table and most attended cells are not built while the tab is hidden
+                assert built == [] and all(cv.pictures.deferred(h) for h in (att.stats, att.top, att.save))
+                assert att.top.content == att.stats.content == "" and not v.has_markdown("Most attended depth cells")
+                # the browser shows the Attention tab: its pictures and texts of frame t are drawn
                 await v.set(RELAY_LABEL, "tab:Attention|0|0|0|0|5")
                 await v.wait(lambda v: _picture(v, "Attention maps").shape != blank, timeout=30)
+                await v.wait_markdown("Most attended depth cells", timeout=10)
+                assert sorted(built) == [("stats",), ("top", t)]  # built once, for the frame shown
+                hl_t = highlight(cv, cv.state)
+                assert att.top.content == top_cells(cv.obs, cv.state, hl_t) and v.has_markdown(att.top.content)
+                assert att.stats.content == stats_table(cv.analysis.attention.patch(*hl_t.patch).stats)
+                assert v.has_markdown(att.stats.content) and not cv.pictures.deferred(att.top)
                 at_t = _picture(v, "Attention maps")
                 np.testing.assert_array_equal(at_t[..., ::-1], cv.attention.maps.image)  # what the panel drew
                 # while it is shown, a frame change draws it before the status line says ready
@@ -224,6 +242,8 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
                 await v.wait_markdown(f"ready t={t0}", timeout=60)
                 assert not np.array_equal(_picture(v, "Attention maps"), at_t)
                 np.testing.assert_array_equal(_picture(v, "Attention maps")[..., ::-1], cv.attention.maps.image)
+                assert ("top", t0) in built and att.top.content == top_cells(cv.obs, cv.state, highlight(cv, cv.state))
+                await v.wait_markdown(att.top.content, timeout=10)
                 assert session.cached_analysis(pol, eid, t0) is None
                 # the Saliency tab: the backward runs now, and the panel shows that frame's numbers
                 await v.set(RELAY_LABEL, "tab:Saliency|0|0|0|0|6")

@@ -132,7 +132,7 @@ class AttentionPanel(Panel):
         self.scale = gui.add_dropdown("Colour scale", list(SCALES), initial_value=v.state.scale)
         pics = v.pictures  # drawn when the tab is shown (panel.Pictures)
         self.maps = pics.add(gui, label="Attention maps", format="png")
-        self.save = gui.add_markdown("")  # the highlighted map and the head table as files (saving.py)
+        self.save = pics.add_text(gui)  # the highlighted map and the head table as files (saving.py)
         self.sel = gui.add_dropdown("Highlight", ["block 0, " + MEAN], initial_value="block 0, " + MEAN)
         self.over = pics.add(gui, label=OVER_LABEL, format="png")  # exact colours of the bar
         v.pickable(OVER_LABEL, self._over_pixel)
@@ -140,10 +140,10 @@ class AttentionPanel(Panel):
         self.cloud_note = gui.add_markdown(CLOUD_NOTE)
         self.cloud_key = pics.add(gui, label=CLOUD_LEGEND, format="png")  # the overlay's colour bar and legend
         self.cloud_key.visible = bool(v.state.attn_cloud)
-        self.top = gui.add_markdown("")
+        self.top = pics.add_text(gui)  # built when the tab is shown, like the pictures
         self._depth_key: tuple | None = None
         self._depths: np.ndarray | None = None
-        self.stats = gui.add_markdown("")
+        self.stats = pics.add_text(gui)
         self.bias = pics.add(gui, label="Relative-bias maps B[p, :]", format="png")
         self.tables = v.plots.add("Bias tables b_row / b_col", aspect=0.75)
         self.pop = gui.add_button("Pop out the maps at full size")
@@ -203,7 +203,7 @@ class AttentionPanel(Panel):
             self.where.content = f"Policy **{st.policy}** lacks {Capability.ATTENTION.value}: {why}."
             self._blank(v, self.maps, self.bias, self.over)
             v.plots.clear(self.tables)
-            self.stats.content = self.top.content = self.save.content = ""
+            self._no_text(v)
             self.cloud.disabled = True
             self.cloud_note.content = NO_CLOUD_NOTE
             self.cloud_key.visible = False
@@ -225,7 +225,7 @@ class AttentionPanel(Panel):
         if patch is None or not (0 <= patch[0] < b.grid[0] and 0 <= patch[1] < b.grid[1]):
             self.where.content = "No patch selected: click the RGB image (Images tab or the 3-D image plane)."
             self._blank(v, self.maps)
-            self.stats.content = self.top.content = self.save.content = ""
+            self._no_text(v)
             return
         r, c = patch
         pa = b.patch(r, c)
@@ -242,18 +242,15 @@ class AttentionPanel(Panel):
         v.pictures.show(self.over, lambda: self.overlay_picture(obs, hl.weights, vr, hl.what, (r, c), b.grid))
         if st.attn_cloud:
             v.pictures.show(self.cloud_key, lambda: self.cloud_legend(hl))
-        self.top.content = self.top_cells(v, st, hl)
-        self.save.content = self.save_links(v, st, hl)
+        v.pictures.text(self.top, lambda: self.top_cells(obs, st, hl))
+        v.pictures.text(self.save, lambda: self.save_links(v, st, hl))
         if self._bias_key != (st.policy, r, c):  # the bias depends on the patch, not on the frame
             v.pictures.show(self.bias, lambda: imaging.mosaic(
                 pa.bias, [f"block {l}" for l in range(b.blocks)],
                 cell_px=max(2, (imaging.DISPLAY_W - 12 - 110) // (b.blocks * b.grid[1])),
                 cols=b.blocks, cmap=BIAS_CMAP, marker=(r, c), shared_scale=True, unit=BIAS_UNIT))
             self._bias_key = (st.policy, r, c)
-        rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
-                 f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in pa.stats]
-        self.stats.content = md_table(["block", "head", "entropy", "dist", "self", "3x3", "peak", "w"], rows) + \
-            "\n\nentropy normalised (1 = uniform); dist = mean attention distance in cells"
+        v.pictures.text(self.stats, lambda: self.stats_table(pa.stats))
         px = f" at pixel ({st.pixel[0]:.0f}, {st.pixel[1]:.0f})" if st.pixel else ""
         self.where.content = f"RGB patch **({r}, {c})**{px} on the {b.grid[0]}x{b.grid[1]} grid, frame {st.frame}."
 
@@ -267,20 +264,30 @@ class AttentionPanel(Panel):
         table = saving.urls(v, "attention_heads", ("csv",), **q)
         return maps + (f" · [head table CSV]({table['csv']})" if table else "")
 
-    def cell_depths(self, v: "PanelContext", st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
-        """Median valid depth (metres, camera z) of every depth cell of the frame (NaN: none valid)."""
+    @staticmethod
+    def stats_table(stats) -> str:
+        """The head statistics of the patch as a markdown table."""
+        rows = [[s.block, s.head, s.entropy, s.mean_distance, s.self_mass, s.neighbourhood_mass,
+                 f"({s.peak_cell[0]}, {s.peak_cell[1]})", s.peak_weight] for s in stats]
+        return md_table(["block", "head", "entropy", "dist", "self", "3x3", "peak", "w"], rows) + \
+            "\n\nentropy normalised (1 = uniform); dist = mean attention distance in cells"
+
+    def cell_depths(self, obs, st: "ViewState", grid: tuple[int, int]) -> np.ndarray:
+        """Median valid depth (metres, camera z) of every depth cell of frame ``st.frame`` (its
+        observation ``obs``; NaN: none valid)."""
         key = (st.episode, st.frame, grid)
         if self._depth_key != key or self._depths is None:
             from stereopatch.core.geometry import cell_depths
 
-            self._depths = cell_depths(np.asarray(v.obs.depth, np.float64), grid)
+            self._depths = cell_depths(np.asarray(obs.depth, np.float64), grid)
             self._depth_key = key
         return self._depths
 
-    def top_cells(self, v: "PanelContext", st: "ViewState", hl: Highlight, k: int = 3) -> str:
-        """The ``k`` most attended depth cells of the highlight, with weight and depth, as markdown."""
+    def top_cells(self, obs, st: "ViewState", hl: Highlight, k: int = 3) -> str:
+        """The ``k`` most attended depth cells of the highlight, with weight and depth (of frame
+        ``st.frame``, observation ``obs``), as markdown."""
         flat = hl.weights.ravel()
-        z = self.cell_depths(v, st, hl.grid)
+        z = self.cell_depths(obs, st, hl.grid)
         rows = []
         for i, j in enumerate(np.argsort(-flat, kind="stable")[:k]):
             rr, cc = divmod(int(j), hl.grid[1])
@@ -337,4 +344,8 @@ class AttentionPanel(Panel):
         self._tables_key = self._bias_key = None
         self._blank(v, self.maps, self.bias, self.over, self.cloud_key)
         v.plots.clear(self.tables)
-        self.stats.content = self.top.content = self.save.content = ""
+        self._no_text(v)
+
+    def _no_text(self, v: "PanelContext") -> None:
+        for h in (self.stats, self.top, self.save):
+            v.pictures.text(h, "")

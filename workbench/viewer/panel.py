@@ -34,18 +34,26 @@ class Pictures:
     drawn: the latest one waits as the function that draws it (not even built) and is drawn when its
     tab is shown (:meth:`open_tab`, on the render thread); a picture of the shown tab, or outside the
     tabs, is drawn at once. So a frame change draws and sends only what the user sees, and a tab
-    shows the current frame as soon as it is opened."""
+    shows the current frame as soon as it is opened. A markdown element registered with
+    :meth:`add_text` is treated the same way by :meth:`text` (its text is not even built while its tab
+    is hidden)."""
 
     def __init__(self, current_tab: Callable[[], str | None]):
         self.current_tab = current_tab
         self.building: str | None = None  # the tab whose panel is being built
         self._tab: dict[int, str | None] = {}  # id(handle) -> its tab (None: outside the tabs)
-        self._pending: dict[int, tuple[Any, Callable[[], np.ndarray]]] = {}
+        self._pending: dict[int, tuple[Any, str, Callable[[], Any]]] = {}  # id(handle) -> (handle, attribute, fn)
         self._lock = threading.Lock()
 
     def add(self, gui: Any, *, label: str, format: str) -> Any:
         """A GUI picture (blank until drawn) in the tab being built."""
         h = gui.add_image(BLANK, label=label, format=format)
+        self._tab[id(h)] = self.building
+        return h
+
+    def add_text(self, gui: Any, content: str = "") -> Any:
+        """A GUI markdown element in the tab being built, whose text :meth:`text` sets."""
+        h = gui.add_markdown(content)
         self._tab[id(h)] = self.building
         return h
 
@@ -56,12 +64,20 @@ class Pictures:
     def show(self, h: Any, pic: "np.ndarray | Callable[[], np.ndarray]") -> None:
         """Show ``pic`` (a picture, or a function that draws it) in ``h``: now if its tab is shown, else
         when the tab is next shown."""
+        self._put(h, "image", pic)
+
+    def text(self, h: Any, content: "str | Callable[[], str]") -> None:
+        """Set the text of ``h`` (from :meth:`add_text`) to ``content`` (a string, or a function that
+        builds it): now if its tab is shown, else when the tab is next shown."""
+        self._put(h, "content", content)
+
+    def _put(self, h: Any, attr: str, value: Any) -> None:
         with self._lock:
             if not self.shown(h):
-                self._pending[id(h)] = (h, pic if callable(pic) else (lambda: pic))
+                self._pending[id(h)] = (h, attr, value if callable(value) else (lambda: value))
                 return
             self._pending.pop(id(h), None)
-        h.image = pic() if callable(pic) else pic
+        setattr(h, attr, value() if callable(value) else value)
 
     def deferred(self, h: Any) -> bool:
         """True while ``h`` waits for its tab (its ``image`` is older than what it will show)."""
@@ -69,13 +85,13 @@ class Pictures:
             return id(h) in self._pending
 
     def open_tab(self, name: str) -> int:
-        """Draw the pictures of tab ``name`` that waited for it; returns how many."""
+        """Draw the pictures (and build the texts) of tab ``name`` that waited for it; returns how many."""
         with self._lock:
             todo = [(k, hp) for k, hp in self._pending.items() if self._tab.get(k) == name]
             for k, _ in todo:
                 del self._pending[k]
-        for _, (h, fn) in todo:
-            h.image = fn()
+        for _, (h, attr, fn) in todo:
+            setattr(h, attr, fn())
         return len(todo)
 
 
