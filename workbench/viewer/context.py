@@ -51,11 +51,15 @@ class ViewerHandle(Protocol):
 
 
 class PictureBoard(Protocol):
-    """The GUI pictures of the tabs (``panel.Pictures``): drawn when their tab is shown."""
+    """The GUI pictures and texts of the tabs (``panel.Pictures``): drawn when their tab is shown."""
 
     def add(self, gui: Any, *, label: str, format: str) -> Any: ...
 
     def show(self, h: Any, pic: np.ndarray | Callable[[], np.ndarray]) -> None: ...
+
+    def add_text(self, gui: Any, content: str = "") -> Any: ...
+
+    def text(self, h: Any, content: str | Callable[[], str]) -> None: ...
 
 
 class PixelTarget(Protocol):
