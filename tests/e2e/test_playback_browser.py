@@ -21,7 +21,9 @@ COUNT = """(label) => {
   const img = t && t.parentElement.querySelector('img');
   window.__srcs = [];
   if (!img) return false;
-  new MutationObserver(() => window.__srcs.push(performance.now())).observe(img, {attributes: true, attributeFilter: ['src']});
+  // a redraw is a new picture decoded (its load event), as the page counts it: a src replaced before its
+  // picture loaded is never drawn, and a starved browser skips such pictures
+  img.addEventListener('load', () => window.__srcs.push(performance.now()));
   return true;
 }"""
 RATE = r"playing t=\d+ at ([\d.]+) fps drawn by the browser \(sent ([\d.]+), asked 4\)"
