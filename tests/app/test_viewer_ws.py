@@ -234,7 +234,8 @@ def test_hidden_tabs_are_drawn_when_shown_and_a_frame_change_runs_no_backward(ap
                 hl_t = highlight(cv, cv.state)
                 assert att.top.content == top_cells(cv.obs, cv.state, hl_t) and v.has_markdown(att.top.content)
                 assert att.stats.content == stats_table(cv.analysis.attention.patch(*hl_t.patch).stats)
-                assert v.has_markdown(att.stats.content) and not cv.pictures.deferred(att.top)
+                await v.wait_markdown(att.stats.content, timeout=10)  # its own message, maybe after the top cells'
+                assert not cv.pictures.deferred(att.top)
                 at_t = _picture(v, "Attention maps")
                 np.testing.assert_array_equal(at_t[..., ::-1], cv.attention.maps.image)  # what the panel drew
                 # while it is shown, a frame change draws it before the status line says ready

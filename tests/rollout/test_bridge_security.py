@@ -28,7 +28,8 @@ from workbench.rollout.codec import pack, unpack
 from rollout_helpers import ROOT, BridgeProcess, FakeDriver, RawBridge, wait_for
 
 HERE = Path(__file__).resolve().parent
-FAST = ("--driver", "rollout_helpers:FakeDriver")  # the command-line path without a simulator
+FAST = ("--driver", "rollout_helpers:FakeDriver", "--deadman-ms", "10000")  # the command-line path without a simulator; a
+# long dead-man timer, so a starved test process between two calls does not find the robot held
 FAST_ENV = {"PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
 A = np.array([0.0, 0.0, 0.1, 0.0], np.float32)
 
