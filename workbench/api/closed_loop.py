@@ -4,7 +4,8 @@ Engine: ``stereopatch.evaluation.paired`` (docs/evaluation.md, "Closed-loop prob
 
     GET  /api/closed-loop          the probes of this server's recordings root (running and finished)
     POST /api/closed-loop          {policy, task, intervention, episodes, seed, cells, modality, h_mm,
-                                    donor_offset}  -> 202 {id}: started (one at a time: 409 while one runs)
+                                    donor_offset, n_action_steps}  -> 202 {id, n_action_steps}: started
+                                   (one at a time: 409 while one runs)
     GET  /api/closed-loop/{id}     settings, episodes done per arm, the summary of the pairs so far
                                    (per split: both arms' successes, difference, Newcombe interval, McNemar p)
     POST /api/closed-loop/{id}/resume  -> 202: continue an unfinished probe (a server stopped mid-run),
@@ -48,11 +49,17 @@ class ProbeBody(Body):
     modality: str = Field("depth", pattern="^(depth|rgb|both)$")
     h_mm: float = Field(30.0, ge=-500.0, le=500.0)
     donor_offset: int = Field(500_000, ge=-(2**30), le=2**30)
+    n_action_steps: Optional[int] = Field(
+        None, ge=1, description="both arms reuse each predicted chunk: infer once, execute its first N actions, then "
+                                "infer again (at most the policy's chunk length: 400 above it; 400 for expert, which "
+                                "predicts no chunks); omitted or null: the policy's own execution")
 
 
 class ProbeStartedOut(Out):
     id: str
     state: str
+    n_action_steps: Optional[int] = Field(None, description="the chunk reuse both arms run with (null: the "
+                                                            "policy's own execution); also in the probe's settings")
 
 
 class ProbeOut(Out):
@@ -110,7 +117,9 @@ def _policy_path(session: Any, name: str) -> str:
 
 @router.post("/api/closed-loop", status_code=202, response_model=ProbeStartedOut,
              responses=responses(400, 404, 409, 422, rules={400: "an unknown intervention or task, a patch set "
-                                                               "missing (occlude) or outside the policy's grid"}))
+                                                               "missing (occlude) or outside the policy's grid, "
+                                                               "n_action_steps over the policy's chunk length "
+                                                               "or given for expert"}))
 def start_probe(body: ProbeBody, session: SessionDep) -> JSONResponse:
     """Start a closed-loop probe in the background (one at a time); poll GET /api/closed-loop/{id}."""
     from stereopatch.evaluation.paired import ProbeBusy, ProbeError, build_paired, start_probe as start
@@ -118,13 +127,14 @@ def start_probe(body: ProbeBody, session: SessionDep) -> JSONResponse:
     policy = _policy_path(session, body.policy)
     try:
         paired = build_paired(policy, body.task, body.intervention, body.episodes, body.seed, cells=body.cells,
-                              modality=body.modality, h_mm=body.h_mm, donor_offset=body.donor_offset)
+                              modality=body.modality, h_mm=body.h_mm, donor_offset=body.donor_offset,
+                              n_action_steps=body.n_action_steps)
         job = start(probes_root(session), paired)
     except ProbeBusy as e:
         raise Conflict(str(e)) from None
-    except ProbeError as e:
-        raise SessionError(str(e)) from None
-    return ok({"id": job.folder.name, "state": job.state}, 202)
+    except ProbeError as e:  # the engine's messages name the command line's flag: name the field instead
+        raise SessionError(str(e).replace("--n-action-steps", "n_action_steps")) from None
+    return ok({"id": job.folder.name, "state": job.state, "n_action_steps": paired.n_action_steps}, 202)
 
 
 @router.get("/api/closed-loop/{probe_id}", response_model=ProbeOut, responses=responses(404, 422))
@@ -159,5 +169,5 @@ def resume_probe(session: SessionDep,
     except ProbeError as e:
         if "has finished already" in str(e):  # the probe's state, not the request: a conflict
             raise Conflict(str(e)) from None
-        raise SessionError(str(e)) from None
-    return ok({"id": folder.name, "state": job.state}, 202)
+        raise SessionError(str(e).replace("--n-action-steps", "n_action_steps")) from None
+    return ok({"id": folder.name, "state": job.state, "n_action_steps": job.paired.n_action_steps}, 202)
