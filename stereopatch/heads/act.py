@@ -75,9 +75,9 @@ class Attention(nn.Module):
         B, N, d = x.shape
         return x.view(B, N, self.heads, d // self.heads).transpose(1, 2)
 
-    def _out(self, o: torch.Tensor) -> torch.Tensor:
+    def _out(self, o: torch.Tensor, onednn: bool = False) -> torch.Tensor:
         B, h, N, dh = o.shape
-        return self.o(o.transpose(1, 2).reshape(B, N, h * dh))
+        return _dense(o.transpose(1, 2).reshape(B, N, h * dh), self.o, onednn)
 
     def pos_terms(self, pos: torch.Tensor, which: str) -> torch.Tensor:
         """``pos @ W^T`` for ``which`` = ``qk`` (``(N, 2d)``, queries then keys) or ``k`` (``(N, d)``),
@@ -86,31 +86,32 @@ class Attention(nn.Module):
         return _folded(self).get("pos_" + which, _stamp(pos, *ws),
                                  lambda: (pos @ torch.cat(ws).t(),))[0]
 
-    def fused_self(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    def fused_self(self, x: torch.Tensor, pos: torch.Tensor, onednn: bool = False) -> torch.Tensor:
         """Equals ``forward(x + pos, x + pos, x)`` (no mask): ``[q; k; v] = x [W_q; W_k; W_v]^T + b``
         in one matmul, plus the cached ``pos [W_q; W_k]^T`` on queries and keys."""
         d = x.shape[-1]
-        W, b = _folded(self).get("qkv", _stamp(self.q.weight, self.k.weight, self.v.weight, self.q.bias,
-                                               self.k.bias, self.v.bias),
-                                 lambda: (torch.cat([self.q.weight, self.k.weight, self.v.weight]),
-                                          torch.cat([self.q.bias, self.k.bias, self.v.bias])))
-        qkv = F.linear(x, W, b)  # (B, N, 3d)
+        stamp = _stamp(self.q.weight, self.k.weight, self.v.weight, self.q.bias, self.k.bias, self.v.bias)
+        W, b = _folded(self).get("qkv", stamp, lambda: (torch.cat([self.q.weight, self.k.weight, self.v.weight]),
+                                                        torch.cat([self.q.bias, self.k.bias, self.v.bias])))
+        qkv = _packed(x, self, "qkv", W, b, stamp) if onednn else F.linear(x, W, b)  # (B, N, 3d)
         qk = qkv[..., :2 * d] + self.pos_terms(pos, "qk")
         o = F.scaled_dot_product_attention(self._heads(qk[..., :d]), self._heads(qk[..., d:]),
                                            self._heads(qkv[..., 2 * d:]))
-        return self._out(o)
+        return self._out(o, onednn)
 
-    def fused_cross(self, q: torch.Tensor, memory: torch.Tensor, mem_pos: torch.Tensor) -> torch.Tensor:
+    def fused_cross(self, q: torch.Tensor, memory: torch.Tensor, mem_pos: torch.Tensor,
+                    onednn: bool = False) -> torch.Tensor:
         """Equals ``forward(q_in, memory + mem_pos, memory)`` given the projected queries
         ``q = W_q q_in + b_q (B, Nq, d)``: keys and values in one matmul, the cached ``mem_pos W_k^T``
         on the keys."""
         d = memory.shape[-1]
-        W, b = _folded(self).get("kv", _stamp(self.k.weight, self.v.weight, self.k.bias, self.v.bias),
-                                 lambda: (torch.cat([self.k.weight, self.v.weight]), torch.cat([self.k.bias, self.v.bias])))
-        kv = F.linear(memory, W, b)  # (B, Nk, 2d)
+        stamp = _stamp(self.k.weight, self.v.weight, self.k.bias, self.v.bias)
+        W, b = _folded(self).get("kv", stamp, lambda: (torch.cat([self.k.weight, self.v.weight]),
+                                                       torch.cat([self.k.bias, self.v.bias])))
+        kv = _packed(memory, self, "kv", W, b, stamp) if onednn else F.linear(memory, W, b)  # (B, Nk, 2d)
         k = kv[..., :d] + self.pos_terms(mem_pos, "k")
         o = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(kv[..., d:]))
-        return self._out(o)
+        return self._out(o, onednn)
 
 
 
@@ -161,9 +162,37 @@ def _folded(m: nn.Module) -> _Folded:
     return f
 
 
+LINEAR_BACKENDS = ("aten", "onednn")
+
+
+def onednn_available() -> bool:
+    """Whether this torch has the oneDNN linear kernels the ``onednn`` linear backend runs on."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def _packed(x: torch.Tensor, owner: nn.Module, key: str, W: torch.Tensor, b: torch.Tensor | None,
+            stamp: tuple | None, relu: bool = False) -> torch.Tensor:
+    """``F.linear(x, W, b)`` (then ReLU when ``relu``) on oneDNN, with ``W`` reordered into oneDNN's
+    blocked layout once per weight version (``stamp``, the stamp ``W`` was built under)."""
+    (pk,) = _folded(owner).get("onednn_" + key, stamp, lambda: (torch.ops.mkldnn._reorder_linear_weight(W),))
+    return torch.ops.mkldnn._linear_pointwise(x, pk, b, "relu" if relu else "none", [], "")
+
+
+def _dense(x: torch.Tensor, lin: nn.Linear, onednn: bool, relu: bool = False) -> torch.Tensor:
+    """``lin(x)`` (then ReLU when ``relu``) on the chosen linear backend."""
+    if onednn:
+        return _packed(x, lin, "weight", lin.weight, lin.bias, _stamp(lin.weight), relu)
+    y = lin(x)
+    return F.relu(y) if relu else y
+
+
 class FFN(nn.Sequential):
     def __init__(self, d: int, hidden: int, dropout: float):
         super().__init__(nn.Linear(d, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, d))
+
+    def fast(self, x: torch.Tensor, onednn: bool) -> torch.Tensor:
+        """``forward`` at inference (no dropout) on the chosen linear backend."""
+        return _dense(_dense(x, self[0], onednn, relu=True), self[3], onednn)
 
 
 class EncoderLayer(nn.Module):
@@ -181,10 +210,10 @@ class EncoderLayer(nn.Module):
         x = self.norm1(x + self.drop(self.attn(qk, qk, x, key_pad)))
         return self.norm2(x + self.drop(self.ffn(x)))
 
-    def fast(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    def fast(self, x: torch.Tensor, pos: torch.Tensor, onednn: bool = False) -> torch.Tensor:
         """``forward(x, pos)`` at inference (no mask, no dropout) on the fused projections."""
-        x = self.norm1(x + self.attn.fused_self(x, pos))
-        return self.norm2(x + self.ffn(x))
+        x = self.norm1(x + self.attn.fused_self(x, pos, onednn))
+        return self.norm2(x + self.ffn.fast(x, onednn))
 
 
 class DecoderLayer(nn.Module):
@@ -206,7 +235,7 @@ class DecoderLayer(nn.Module):
         return self.norm3(tgt + self.drop(self.ffn(tgt)))
 
     def fast(self, tgt: torch.Tensor | None, memory: torch.Tensor, mem_pos: torch.Tensor,
-             query_pos: torch.Tensor) -> torch.Tensor:
+             query_pos: torch.Tensor, onednn: bool = False) -> torch.Tensor:
         """``forward`` at inference on the fused projections; ``tgt=None`` means all zeros (the first
         layer), where everything before the cross-attention's keys is a constant of the weights."""
         B = memory.shape[0]
@@ -218,10 +247,10 @@ class DecoderLayer(nn.Module):
                 lambda: self._zero_input_constants(query_pos))
             tgt, q = t1.expand(B, -1, -1), q.expand(B, -1, -1)
         else:
-            tgt = self.norm1(tgt + self.self_attn.fused_self(tgt, query_pos))
-            q = self.cross_attn.q(tgt + query_pos)
-        tgt = self.norm2(tgt + self.cross_attn.fused_cross(q, memory, mem_pos))
-        return self.norm3(tgt + self.ffn(tgt))
+            tgt = self.norm1(tgt + self.self_attn.fused_self(tgt, query_pos, onednn))
+            q = _dense(tgt + query_pos, self.cross_attn.q, onednn)
+        tgt = self.norm2(tgt + self.cross_attn.fused_cross(q, memory, mem_pos, onednn))
+        return self.norm3(tgt + self.ffn.fast(tgt, onednn))
 
     def _zero_input_constants(self, query_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For an all-zero input: the state after the self-attention sub-layer, ``LN(W_o b_v + b_o)``
@@ -238,6 +267,8 @@ class ACTHead(nn.Module):
     ``forward`` returns ``(A_hat (B, chunk, A), mu, logvar)``; mu/logvar ``(B, latent)`` are None at
     inference (no actions given, z = 0).
     """
+
+    linear_backend = "aten"  # the fast path's linear layers (set_linear_backend)
 
     def __init__(self, cfg: ACTConfig, state_dim: int, action_dim: int, chunk: int):
         super().__init__()
@@ -316,6 +347,18 @@ class ACTHead(nn.Module):
             tgt = layer(tgt, src, src_pos, self.queries)
         return self.action_out(self.dec_norm(tgt)), mu, logvar
 
+    def set_linear_backend(self, backend: str) -> "ACTHead":
+        """The inference fast path's linear layers: ``aten`` (the default: ``F.linear``, MKL on x86) or
+        ``onednn`` (oneDNN kernels on weights reordered into its blocked layout once per weight
+        version; float32 on the CPU only: under autocast, on a GPU or in another dtype the fast path
+        keeps ``aten``). The plain path (training, autograd, ``fast=False``) is never affected."""
+        if backend not in LINEAR_BACKENDS:
+            raise ValueError(f"unknown ACT linear backend {backend!r}; known: {', '.join(LINEAR_BACKENDS)}")
+        if backend == "onednn" and not onednn_available():
+            raise ValueError("the onednn linear backend needs a torch built with oneDNN (torch.backends.mkldnn)")
+        self.linear_backend = backend
+        return self
+
     def predict(self, O: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """Inference, z = 0: ``(B, chunk, A)`` normalised actions (the fast path with autograd off in eval
         mode; differentiable with autograd on, for saliency)."""
@@ -328,12 +371,14 @@ class ACTHead(nn.Module):
             "src", _stamp(self.latent_in.bias, self.latent_pos, pos),
             lambda: (self.latent_in.bias[None], torch.cat([self.latent_pos, pos], dim=0)))  # latent_in(0) = bias
         src = torch.cat([z_tok.expand(B, 1, -1).to(O.dtype), O], dim=1)  # (B, 1 + N_o, d)
+        onednn = (self.linear_backend == "onednn" and O.device.type == "cpu" and O.dtype == torch.float32
+                  and not torch.is_autocast_enabled("cpu"))
         for layer in self.encoder:
-            src = layer.fast(src, src_pos)
+            src = layer.fast(src, src_pos, onednn)
         tgt = None  # all zeros: the first decoder layer starts from its constants
         for layer in self.decoder:
-            tgt = layer.fast(tgt, src, src_pos, self.queries)
-        return self.action_out(self.dec_norm(tgt))
+            tgt = layer.fast(tgt, src, src_pos, self.queries, onednn)
+        return _dense(self.dec_norm(tgt), self.action_out, onednn)
 
     def loss(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor, actions: torch.Tensor,
              action_mask: torch.Tensor | None = None, generator: torch.Generator | None = None,

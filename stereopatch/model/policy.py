@@ -394,6 +394,17 @@ class Policy(nn.Module):
         self.head_precision = precision
         return self
 
+    def set_head_backend(self, backend: str) -> "Policy":
+        """``aten`` (the default) or ``onednn``: the ACT head's inference fast path on oneDNN linear
+        kernels (``ACTHead.set_linear_backend``; float32 on the CPU, equal to the plain forward within
+        1e-5); measured in docs/fidelity.md. Diffusion Policy heads have only ``aten``."""
+        if self.head_kind == "act":
+            self.head.set_linear_backend(backend)  # refuses an unknown name
+        elif backend != "aten":
+            raise ValueError(f"head backend {backend!r} is for ACT heads; this policy's head is {self.head_kind!r} "
+                             "(known: aten)")
+        return self
+
     def forward_from_features(self, feats: dict[str, torch.Tensor], wrist: torch.Tensor, state: torch.Tensor,
                               *, capture: bool = False, noise: torch.Tensor | np.ndarray | None = None,
                               steps: int | None = None, grad: bool = False, timing: dict | None = None,
