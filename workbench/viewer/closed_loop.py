@@ -28,6 +28,7 @@ START = "Start closed-loop probe"
 RESUME = "Resume this probe"
 PROBE = "Closed-loop probe"
 CELLS = "Patch set R0,C0,R1,C1"
+N_STEPS = "Actions per inference"
 TASKS = ("stack_extract", "pick_place")
 POLL_S = 1.0
 
@@ -54,6 +55,22 @@ def policy_path(session: Any, name: str) -> str:
     if getattr(entry, "remote", None):
         raise ProbeError(f"policy {name!r} is served remotely: closed-loop probes run checkpoint folders")
     return str(entry.path)
+
+
+def reuse_steps(value: Any) -> int | None:
+    """The tab's *Actions per inference* as the probe's ``n_action_steps``: 0 or empty is None (the
+    policy's own execution); anything but a whole number is a ProbeError naming the input."""
+    from stereopatch.evaluation.paired import ProbeError
+
+    if value is None or not str(value).strip():
+        return None
+    try:
+        v = float(value)
+    except ValueError:
+        raise ProbeError(f"{N_STEPS} must be a whole number (0: the policy's own execution), got {value!r}") from None
+    if not v.is_integer():
+        raise ProbeError(f"{N_STEPS} must be a whole number (0: the policy's own execution), got {value!r}")
+    return int(v) or None
 
 
 def probe_picture(summary: dict[str, Any], width: int = 640) -> np.ndarray:
@@ -105,7 +122,8 @@ def probe_markdown(d: dict[str, Any]) -> str:
     iv = st.get("intervention") or {}
     head = (f"**{Path(str(st.get('policy', '?'))).name}** on {st.get('task', '?')}, intervention "
             f"**{iv.get('kind', '?')}**" + (f" cells {iv['cells']}" if iv.get("cells") else "") +
-            f"; {st.get('episodes', '?')} start states from seed {st.get('seed', '?')}; "
+            f"; {st.get('episodes', '?')} start states from seed {st.get('seed', '?')}; " +
+            (f"{st['n_action_steps']} actions per inference; " if st.get("n_action_steps") else "") +
             f"state {d.get('state')}; done control {d.get('done', {}).get('control', 0)}, "
             f"intervention {d.get('done', {}).get('intervention', 0)}")
     if d.get("error"):
@@ -146,11 +164,14 @@ class ClosedLoopPanel(Panel):
         self.h_mm = gui.add_number("Depth edit (mm)", 30.0, min=-500.0, max=500.0, step=1.0)
         self.episodes = gui.add_number("Start states", 4, min=1, max=200, step=1)
         self.seed = gui.add_number("First seed", 100000, min=0, max=2**31 - 1, step=1)
+        self.n_steps = gui.add_number(N_STEPS, 0, min=0, step=1)
         self.start = gui.add_button(START)
         self.status = gui.add_markdown(
             "Both arms share the reset seeds (start state i: first seed + i). Patch set: inclusive cells of the "
             "policy's patch grid (the expert's: 10x20); empty edits the target's region (depth edit) or swaps "
-            "the whole depth map (depth swap). The probe runs in the background, one at a time per server.")
+            "the whole depth map (depth swap). Actions per inference: N reuses each predicted chunk for N steps in "
+            "both arms (1..the policy's chunk length); 0 or empty runs the policy's own execution. The probe "
+            "runs in the background, one at a time per server.")
         self.probe = gui.add_dropdown(PROBE, [NONE])
         self.refresh = gui.add_button("Refresh")
         self.resume = gui.add_button(RESUME, disabled=True)
@@ -173,12 +194,15 @@ class ClosedLoopPanel(Panel):
         try:
             paired = build_paired(policy_path(self.v.session, str(self.policy.value)), str(self.task.value),
                                   str(self.kind.value), int(self.episodes.value), int(self.seed.value), cells=cells,
-                                  modality=str(self.modality.value), h_mm=float(self.h_mm.value))
+                                  modality=str(self.modality.value), h_mm=float(self.h_mm.value),
+                                  n_action_steps=reuse_steps(self.n_steps.value))
             job = start_probe(_root(self.v.session), paired)
-        except (ProbeError, SessionError) as e:
-            self.status.content = f"**cannot start the probe:** {e}"
+        except (ProbeError, SessionError) as e:  # the engine names the command line's flag: name the input
+            self.status.content = f"**cannot start the probe:** {str(e).replace('--n-action-steps', N_STEPS)}"
             return
-        self.status.content = f"started probe **{job.folder.name}** ({paired.intervention.text()})"
+        n = paired.n_action_steps
+        self.status.content = (f"started probe **{job.folder.name}** ({paired.intervention.text()}"
+                               + (f"; {n} actions per inference" if n else "") + ")")
         self.reload(select=job.folder.name)
         self._poll()
 
