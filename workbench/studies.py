@@ -31,9 +31,12 @@ from .errors import Conflict, InvalidData, NotFound, PathNotAllowed, SessionErro
 
 
 def default_study_dirs() -> list[Path]:
-    """Every study folder under the repository's ``sample_data/studies``."""
+    """Every study folder under the repository's ``sample_data/studies``: its folders, and the folders
+    of a group that holds one study per task (``rq1/lift``, ``rq1/can``)."""
     root = Path(__file__).resolve().parent.parent / "sample_data" / "studies"
-    return sorted(p for p in root.glob("*") if (p / "study.json").is_file()) if root.is_dir() else []
+    if not root.is_dir():
+        return []
+    return sorted(p for pattern in ("*", "*/*") for p in root.glob(pattern) if (p / "study.json").is_file())
 
 
 def _cameras_unplaced(rec: Path) -> bool:

@@ -400,3 +400,17 @@ def test_study_status_and_report_commands_list_a_damaged_cell(tmp_path, capsys):
     assert f"Damaged cells (left out): {cell['name']} (cell.json: train_key '../../outside/pol'" in md
     rep = json.loads((tmp_path / "r.json").read_text())
     assert [d["key"] for d in rep["damaged"]] == [keys[0]] and len(rep["cells"]) == len(keys) - 1
+
+
+def test_the_default_library_lists_the_bundled_studies_and_a_group_of_one_study_per_task():
+    from workbench.studies import default_study_dirs
+
+    root = BUNDLED.parent
+    dirs = default_study_dirs()
+    assert dirs == sorted(dirs) and all((d / "study.json").is_file() for d in dirs)
+    rel = {str(d.relative_to(root)) for d in dirs}
+    assert {"rq2", "rq2_seeds", "rq2_pretrained", "rq1/lift"} <= rel and "rq1" not in rel  # a group is no study
+    lib = StudyLibrary(dirs)
+    assert "rq1_robosuite_lift" in lib.names()  # named by its manifest, not by its folder
+    rep = lib.report("rq1_robosuite_lift")
+    assert rep["task"] == "robosuite/Lift"

@@ -87,7 +87,9 @@ def test_an_unknown_status_is_refused_naming_it():
         CellState.parse(None)
 
 
-@pytest.mark.parametrize("study", sorted(p.parent.name for p in (ROOT / "sample_data" / "studies").glob("*/study.json")))
+@pytest.mark.parametrize("study", sorted(str(p.parent.relative_to(ROOT / "sample_data" / "studies"))
+                                         for pattern in ("*/study.json", "*/*/study.json")
+                                         for p in (ROOT / "sample_data" / "studies").glob(pattern)))
 def test_the_bundled_studies_states_read_as_members(study):
     # a bundled study is finished or resumable: an evaluated cell reads as done, the others as waiting
     # (never a running state that no process owns, never a spelling the machine does not know)
