@@ -13,7 +13,10 @@ are medians over rounds. Prints ONE JSON line:
   (LeRobot's defaults: d_model 512, 8 heads, FFN 3200, 4 encoder / 1 decoder layers, chunk 100,
   302 memory tokens), both from 302 random tokens: > 1 means the project is faster;
   ``head_ratio_p50_bf16``: the same with the project's head under bfloat16 autocast (the
-  ``Policy.set_head_precision`` option; LeRobot stays float32);
+  ``Policy.set_head_precision`` option; LeRobot stays float32); ``head_ratio_p50_onednn``: the same
+  with the project's head on its ``onednn`` linear backend (``Policy.set_head_backend``, float32),
+  and ``head_onednn_max_abs_err``: that head's largest absolute difference from the plain float32
+  forward (``fast=False``) on the timed input (the option's bound is 1e-5);
 - ``whole_policy_ratio_p50``: LeRobot's default ACT (one 480x640 camera, ResNet-18 without pretrained
   weights, ``predict_action_chunk``) / the project's ``paper`` preset (DINOv3 ViT-S/16 at 640x320 +
   DeFM ViT-S/14 at 560x280 with random weights built locally, StereoPatch fusion, ACT over 806
@@ -70,7 +73,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 SUFFIX = {"int8": "_int8", "bfloat16": "_bf16", "ort-int8": "_ort_int8"}
 # with these encoder options the whole policy also runs the head's bfloat16 option (Policy.set_head_precision)
 HEAD_BF16_WITH = ("bfloat16", "ort-int8")
-KEYS = ("head_ratio_p50", "head_ratio_p50_bf16", "whole_policy_ratio_p50", "whole_policy_ratio_p50_int8", "whole_policy_ratio_p50_bf16",
+KEYS = ("head_ratio_p50", "head_ratio_p50_bf16", "head_ratio_p50_onednn", "head_onednn_max_abs_err",
+        "whole_policy_ratio_p50", "whole_policy_ratio_p50_int8", "whole_policy_ratio_p50_bf16",
         "whole_policy_ratio_p50_ort_int8", "encoder_ms_p50", "encoder_ms_p50_int8", "encoder_ms_p50_bf16",
         "encoder_ms_p50_ort_int8", "encoder_feature_rel_rms", "encoder_feature_rel_rms_bf16",
         "encoder_feature_rel_rms_ort_int8", "encoder_feature_rel_rms_pretrained", "encoder_feature_rel_rms_pretrained_bf16",
@@ -170,6 +174,16 @@ def project_head(device):
         with torch.no_grad():
             return head.predict(O, pos)
 
+    def onednn_err():
+        with torch.no_grad():
+            ref = head(O, pos, fast=False)[0]
+            head.set_linear_backend("onednn")
+            try:
+                return float((head.predict(O, pos) - ref).abs().max())
+            finally:
+                head.set_linear_backend("aten")
+
+    call.onednn_err = onednn_err
     return head, call
 
 
@@ -281,15 +295,25 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
         with torch.autocast(dev.type, dtype=torch.bfloat16):
             return head_call()
 
+    def head_onednn():
+        head.set_linear_backend("onednn")
+        try:
+            return timed(head_call, reps["head"], device=dev)
+        finally:
+            head.set_linear_backend("aten")
+
     calls = {("head", "float32"): lambda: timed(head_call, reps["head"], device=dev),
              ("head", "bfloat16"): lambda: timed(head_bf16, reps["head"], device=dev),
+             ("head", "onednn"): head_onednn,
              **{("whole", p): whole(p) for p in precisions}}
     sides, ratios = interleaved(lr, calls, rounds, reps,
-                                {"head": ("float32", "bfloat16") if dev.type == "cpu" else ("float32",),
+                                {"head": ("float32", "bfloat16", "onednn") if dev.type == "cpu" else ("float32",),
                                  "whole": precisions})
     med = {k: round(float(np.median(v)), 3) for k, v in ratios.items()}
     whole_key = "whole" if "whole" in med else "whole_auto"
     out.update(rounds=rounds, reps_per_round=reps, head_ratio_p50=med["head"], head_ratio_p50_bf16=med.get("head_bf16"),
+               head_ratio_p50_onednn=med.get("head_onednn"),
+               head_onednn_max_abs_err=float(f"{head_call.onednn_err():.3g}") if dev.type == "cpu" else None,
                whole_policy_ratio_p50=med[whole_key],
                **{"whole_policy_ratio_p50" + sx: med.get("whole" + sx) for sx in SUFFIX.values()},
                ratios_per_round={k: [round(x, 3) for x in v] for k, v in ratios.items()},
@@ -301,7 +325,9 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
                        "project_paper_policy": sum(p.numel() for p in pol.parameters()),
                        "lerobot_head": lr.info["head_params"], "lerobot_whole": lr.info["whole_params"]},
                goals={"head_1_3x": med["head"] >= 1.3,
-                      "head_bf16_1_3x": med["head_bf16"] >= 1.3 if "head_bf16" in med else None, "paper_whole_at_most_lerobot": med[whole_key] >= 1.0,
+                      "head_bf16_1_3x": med["head_bf16"] >= 1.3 if "head_bf16" in med else None,
+                      "head_onednn_1_3x": med["head_onednn"] >= 1.3 if "head_onednn" in med else None,
+                      "paper_whole_at_most_lerobot": med[whole_key] >= 1.0,
                       **{f"paper_whole{sx}_at_most_lerobot": med["whole" + sx] >= 1.0 if "whole" + sx in med else None
                          for sx in SUFFIX.values()}})
 
