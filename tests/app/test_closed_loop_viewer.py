@@ -50,16 +50,21 @@ def test_the_tabs_actions_per_inference_reach_the_started_probe(app_data, tmp_pa
                                       "policy's chunk length is 10), got 11", timeout=120)
                 assert not (rec / ".closed-loop").exists()  # nothing started
                 ids: list[str] = []
-                for n in (4, 0):
+                for n, seed in ((4, 100004), (0, 100000)):  # a seed of its own: the tab's line of this probe
                     await v.set(N_STEPS, n)
+                    await v.set("First seed", seed)
                     await v.set(START, True)
                     await v.wait(lambda v: _started(v, set(ids)) is not None, timeout=120)
                     ids.append(_started(v, set(ids)))
                     line = next(c for c in v.markdown.values() if c.startswith(f"started probe **{ids[-1]}**"))
                     assert line.endswith("; 4 actions per inference)") is (n == 4), line
-                    await v.wait(lambda v: any(c.startswith("**patch_mlp_act**") and "state finished;" in c
-                                               for c in v.markdown.values()), timeout=300)
-                    head = next(c for c in v.markdown.values() if c.startswith("**patch_mlp_act**"))
+
+                    def this(c: str, seed: int = seed) -> bool:
+                        return c.startswith("**patch_mlp_act**") and f"from seed {seed}; " in c
+
+                    await v.wait(lambda v: any(this(c) and "state finished;" in c for c in v.markdown.values()),
+                                 timeout=300)
+                    head = next(c for c in v.markdown.values() if this(c))
                     assert ("4 actions per inference; state finished" in head) is (n == 4), head
                 return ids
 
