@@ -26,7 +26,9 @@ weights train: every cache entry is keyed by the tensors' identity and in-place 
 an optimiser step or ``load_state_dict`` invalidates it, and by the autocast state it was computed
 under (``Policy.set_head_precision``: constants folded in bfloat16 are other numbers, and another
 dtype, than the float32 ones), so each precision keeps its own entry and switching back and forth
-never mixes them.
+never mixes them. ``set_linear_backend("onednn")`` (opt-in; ``Policy.set_head_backend``) runs the fast
+path's linear layers on oneDNN kernels with each weight reordered into oneDNN's blocked layout once
+per weight version (the same stamps), float32 on the CPU only; equal to the plain path within 1e-5.
 """
 
 from __future__ import annotations
