@@ -53,7 +53,8 @@ from stereopatch.core.types import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 # ONNX Runtime on the CPU (encoders.ort): the exported graph in float32, or dynamically quantised to int8
-ORT_PRECISIONS = ("ort-float32", "ort-int8")
+# (ort-int8-all: every weight MatMul, on a graph with fused attention)
+ORT_PRECISIONS = ("ort-float32", "ort-int8", "ort-int8-all")
 ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8", *ORT_PRECISIONS)
 # precisions that name their own CPU path instead of an autocast dtype (precision_used returns them as they are)
 OWN_PATH_PRECISIONS = ("int8", *ORT_PRECISIONS)

@@ -1,4 +1,5 @@
-"""ONNX Runtime execution of the frozen ViTs: the ``ort-float32`` and ``ort-int8`` encoder precisions.
+"""ONNX Runtime execution of the frozen ViTs: the ``ort-float32``, ``ort-int8`` and ``ort-int8-all`` encoder
+precisions.
 
 Options, never defaults (``FrozenEncoder.set_precision``; the ViT encoders only, on the CPU). The
 network is exported locally to ONNX (``torch.onnx.export``, the TorchScript-based exporter) for the
@@ -12,6 +13,11 @@ optimisations, ``intra_op_num_threads`` = ``torch.get_num_threads()`` when the s
   MatMul but the MLP output layers (``INT8_KEEP_FP32``, as the ``int8`` option) with int8 weights
   per output channel and uint8 activations quantised per call over the whole image (asymmetric, the
   full 8 bits; torch's dynamic path keeps 7); the attention products (Q K^T, P V) stay float32.
+- ``ort-int8-all``: every weight MatMul int8, the MLP output layers as well, on a graph whose attention
+  is one fused ``com.microsoft.MultiHeadAttention`` node per layer (float32: softmax(Q K^T) V in one
+  kernel, no N x N tensor written out): the fastest option, with the largest error (docs/fidelity.md).
+  The attention products stay float32: with per-call scales an int8 P V loses the small attention
+  weights (measured: 68% relative RMS on the pretrained DINOv2).
 
 Each image of a batch runs on its own (batch 1): with per-call activation scales an image's features
 would otherwise depend on the images beside it, and the memo / feature cache key single images.
@@ -115,13 +121,70 @@ def graph_digest(enc: Any, precision: str, weights: str | None = None) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
 
 
-def _export_fp32(enc: Any, dst: Path) -> None:
+def attention_shape(enc: Any) -> tuple[int, int, int]:
+    """``(heads, width, layers)`` of ``enc``'s ViT (DeFM / DINOv2 blocks, or a transformers config)."""
+    m = enc.model
+    if hasattr(m, "blocks"):
+        return int(m.blocks[0].attn.heads), int(m.cls_token.shape[-1]), len(m.blocks)
+    c = m.config
+    return int(c.num_attention_heads), int(c.hidden_size), int(c.num_hidden_layers)
+
+
+def _mha_symbolic(heads: int, width: int):
+    """An ONNX symbolic of ``aten::scaled_dot_product_attention`` on ``(1, heads, N, width / heads)``
+    tensors: one ``com.microsoft.MultiHeadAttention`` node (inputs and output ``(1, N, width)``)."""
+    from torch.onnx import symbolic_helper as sh
+
+    dh = width // heads
+
+    def given(v) -> bool:
+        return v is not None and not sh._is_none(v)
+
+    def symbolic(g, q, k, v, attn_mask=None, dropout_p=None, is_causal=None, scale=None, enable_gqa=None):
+        if given(attn_mask) or (given(is_causal) and sh._maybe_get_const(is_causal, "b")):
+            raise ValueError("fused attention export: a mask or causal attention is not supported")
+        sc = sh._maybe_get_const(scale, "f") if given(scale) else float(dh) ** -0.5
+        if not isinstance(sc, float):
+            raise ValueError("fused attention export: the attention scale is not a constant")
+        to3 = g.op("Constant", value_t=torch.tensor([1, -1, width], dtype=torch.int64))
+        to4 = g.op("Constant", value_t=torch.tensor([1, -1, heads, dh], dtype=torch.int64))
+
+        def bsd(t):  # (1, H, N, dh) -> (1, N, H * dh)
+            return g.op("Reshape", g.op("Transpose", t, perm_i=[0, 2, 1, 3]), to3)
+
+        o = g.op("com.microsoft::MultiHeadAttention", bsd(q), bsd(k), bsd(v), num_heads_i=heads, scale_f=sc)
+        return g.op("Transpose", g.op("Reshape", o, to4), perm_i=[0, 2, 1, 3])
+
+    return symbolic
+
+
+_EXPORT_LOCK = threading.Lock()  # the fused-attention symbolic is registered process-wide while it exports
+
+
+def _export_fp32(enc: Any, dst: Path, fused_attention: bool = False) -> None:
+    """Export ``enc``'s network to ``dst`` (``fused_attention``: each attention as one MultiHeadAttention node)."""
     h, w = enc.input_size()
     example = torch.zeros(1, enc.in_channels, h, w)
-    with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+    heads, width, layers = attention_shape(enc) if fused_attention else (0, 0, 0)
+    kw: dict[str, Any] = {"custom_opsets": {"com.microsoft": 1}} if fused_attention else {}
+    with _EXPORT_LOCK, warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
         warnings.simplefilter("ignore")  # the exporter's notices (tracer warnings, its deprecation)
-        torch.onnx.export(export_module(enc), (example,), str(dst), input_names=["x"], output_names=["tokens"],
-                          dynamo=False, opset_version=OPSET, do_constant_folding=True)
+        if fused_attention:
+            torch.onnx.register_custom_op_symbolic("aten::scaled_dot_product_attention",
+                                                   _mha_symbolic(heads, width), OPSET)
+        try:
+            torch.onnx.export(export_module(enc), (example,), str(dst), input_names=["x"], output_names=["tokens"],
+                              dynamo=False, opset_version=OPSET, do_constant_folding=True, **kw)
+        finally:
+            if fused_attention:
+                torch.onnx.unregister_custom_op_symbolic("aten::scaled_dot_product_attention", OPSET)
+    if fused_attention:
+        import onnx
+
+        found = sum(n.op_type == "MultiHeadAttention" for n in onnx.load(str(dst), load_external_data=False).graph.node)
+        if found != layers:
+            raise RuntimeError(f"fused attention export of {type(enc).__name__}: {found} MultiHeadAttention nodes "
+                               f"for {layers} layers (its attention does not call scaled_dot_product_attention)")
 
 
 def keep_fp32_nodes(graph_path: Path) -> list[str]:
@@ -133,7 +196,9 @@ def keep_fp32_nodes(graph_path: Path) -> list[str]:
     return [n.name for n in g.node if n.op_type == "MatMul" and any(p in INT8_KEEP_FP32 for p in n.name.split("/"))]
 
 
-def _quantize(src: Path, dst: Path) -> None:
+def _quantize(src: Path, dst: Path, keep_fp32: bool = True) -> None:
+    """Dynamic int8 of the weight MatMuls of ``src`` (``keep_fp32``: not those ``keep_fp32_nodes`` names)."""
+    import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     root = logging.getLogger()
@@ -144,8 +209,10 @@ def _quantize(src: Path, dst: Path) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             quantize_dynamic(str(src), str(dst), per_channel=True, weight_type=QuantType.QInt8,
-                             op_types_to_quantize=["MatMul"], nodes_to_exclude=keep_fp32_nodes(src),
-                             extra_options={"MatMulConstBOnly": True})
+                             op_types_to_quantize=["MatMul"],
+                             nodes_to_exclude=keep_fp32_nodes(src) if keep_fp32 else [],
+                             extra_options={"MatMulConstBOnly": True,  # float tensors after a com.microsoft node
+                                            "DefaultTensorType": onnx.TensorProto.FLOAT})
     finally:
         root.removeFilter(quiet)
         root.removeHandler(spare)
@@ -170,19 +237,22 @@ def _atomic(build, dst: Path) -> None:
 
 
 def graph_path(enc: Any, precision: str, *, rebuild: bool = False) -> Path:
-    """The cached ONNX graph of ``enc`` at ``precision`` (``ort-float32`` / ``ort-int8``), exported
-    (and quantised) first when the cache does not hold it or ``rebuild``."""
+    """The cached ONNX graph of ``enc`` at ``precision`` (one of ``ORT_PRECISIONS``), exported (and
+    quantised) first when the cache does not hold it or ``rebuild``. ``ort-int8-all`` quantises a float32
+    graph of its own, exported with fused attention (cached as well; no option runs it as it is)."""
     if precision not in ORT_PRECISIONS:
         raise ValueError(f"not an ONNX Runtime precision: {precision!r}; known: {', '.join(ORT_PRECISIONS)}")
     d, wd = weights_cache_dir() / "onnx", weights_digest(enc)
-    fp32 = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, 'ort-float32', wd)[:20]}.onnx"
+    fused = precision == "ort-int8-all"
+    base = "ort-float32-fused-attention" if fused else "ort-float32"
+    fp32 = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, base, wd)[:20]}.onnx"
     if rebuild or not fp32.is_file():
-        _atomic(lambda p: _export_fp32(enc, p), fp32)
+        _atomic(lambda p: _export_fp32(enc, p, fused_attention=fused), fp32)
     if precision == "ort-float32":
         return fp32
     q = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, precision, wd)[:20]}.int8.onnx"
     if rebuild or not q.is_file():
-        _atomic(lambda p: _quantize(fp32, p), q)
+        _atomic(lambda p: _quantize(fp32, p, keep_fp32=not fused), q)
     return q
 
 
@@ -243,5 +313,5 @@ def ort_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
     return ort_net(enc)(x)
 
 
-__all__ = ["FixedGridViT", "LastHiddenState", "OrtNet", "export_module", "graph_digest", "graph_path",
+__all__ = ["FixedGridViT", "LastHiddenState", "OrtNet", "attention_shape", "export_module", "graph_digest", "graph_path",
            "keep_fp32_nodes", "ort_net", "ort_tokens", "weights_digest"]
