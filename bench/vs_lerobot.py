@@ -23,7 +23,9 @@ are medians over rounds. Prints ONE JSON line:
   tokens, ``Policy.infer``); ``whole_policy_ratio_p50_int8`` the same with the ``int8`` encoder option,
   ``whole_policy_ratio_p50_bf16`` with the ``bfloat16`` options of both encoders and the head,
   ``whole_policy_ratio_p50_ort_int8`` with the ``ort-int8`` encoders (ONNX Runtime, dynamically
-  quantised; ``stereopatch/encoders/ort.py``) and the head's ``bfloat16`` option;
+  quantised; ``stereopatch/encoders/ort.py``) and the head's ``bfloat16`` option,
+  ``whole_policy_ratio_p50_ort_int8_all`` the same with the ``ort-int8-all`` encoders (fused attention,
+  every weight MatMul int8; its ``encoder_ms_p50`` / ``encoder_feature_rel_rms`` keys end ``_ort_int8_all``);
 - ``encoder_ms_p50`` (both frozen encoders of one paper-preset inference, float32) and
   ``encoder_ms_p50_int8`` / ``_bf16`` / ``_ort_int8``;
 - ``encoder_feature_rel_rms`` (``_bf16``, ``_ort_int8``): relative RMS of the int8 (bfloat16,
@@ -70,15 +72,16 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 # the reduced-precision encoder options on the CPU (ort-int8: ONNX Runtime, stereopatch/encoders/ort.py)
-SUFFIX = {"int8": "_int8", "bfloat16": "_bf16", "ort-int8": "_ort_int8"}
+SUFFIX = {"int8": "_int8", "bfloat16": "_bf16", "ort-int8": "_ort_int8", "ort-int8-all": "_ort_int8_all"}
 # with these encoder options the whole policy also runs the head's bfloat16 option (Policy.set_head_precision)
-HEAD_BF16_WITH = ("bfloat16", "ort-int8")
+HEAD_BF16_WITH = ("bfloat16", "ort-int8", "ort-int8-all")
 KEYS = ("head_ratio_p50", "head_ratio_p50_bf16", "head_ratio_p50_onednn", "head_onednn_max_abs_err",
         "whole_policy_ratio_p50", "whole_policy_ratio_p50_int8", "whole_policy_ratio_p50_bf16",
         "whole_policy_ratio_p50_ort_int8", "encoder_ms_p50", "encoder_ms_p50_int8", "encoder_ms_p50_bf16",
         "encoder_ms_p50_ort_int8", "encoder_feature_rel_rms", "encoder_feature_rel_rms_bf16",
         "encoder_feature_rel_rms_ort_int8", "encoder_feature_rel_rms_pretrained", "encoder_feature_rel_rms_pretrained_bf16",
-        "encoder_feature_rel_rms_pretrained_ort_int8")
+        "encoder_feature_rel_rms_pretrained_ort_int8", "whole_policy_ratio_p50_ort_int8_all", "encoder_ms_p50_ort_int8_all",
+        "encoder_feature_rel_rms_ort_int8_all", "encoder_feature_rel_rms_pretrained_ort_int8_all")
 LEROBOT_SIZE = dict(d_model=512, nheads=8, ffn_dim=3200, enc_layers=4, dec_layers=1, chunk=100, memory_tokens=302)
 
 
@@ -267,7 +270,7 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
     from stereopatch.model.policy import build_policy
     from policy_latency import _obs
 
-    precisions = ("float32", "bfloat16", "int8", "ort-int8") if dev.type == "cpu" else ("auto",)
+    precisions = ("float32", "bfloat16", "int8", "ort-int8", "ort-int8-all") if dev.type == "cpu" else ("auto",)
     rounds = a.rounds or (3 if a.quick else 7)
     reps = {"head": 3, "whole": 2} if a.quick else {"head": 7, "whole": 4}
     cfg = dataclasses.replace(get_preset("paper", head="act"), perception=per)
