@@ -72,6 +72,8 @@ UNSTATABLE = {
     "swap pairs of episodes with images of one size": r"swap pair .* differ in size",
     "a patch set's corners (R0 <= R1, C0 <= C1)": r"patch set .* is empty: need R0 <= R1 and C0 <= C1",
     "a policy whose features fit the environment (the contract check)": r"does not match sim:\S+ \(task ",
+    "chunk reuse within the policy's chunk": r"n_action_steps must be in 1\.\.\d+ \(the policy's chunk length is \d+\)",
+    "chunk reuse for a policy, not the scripted expert": r"n_action_steps is for a policy",
 }
 
 
