@@ -156,7 +156,7 @@ class FrozenEncoder(nn.Module):
         return encoder_autocast_dtype(device, self.precision)
 
     def precision_used(self, device: torch.device | None = None) -> str:
-        """``float32``, ``bfloat16``, ``float16``, ``int8``, ``ort-float32`` or ``ort-int8``: the precision
+        """``float32``, ``bfloat16``, ``float16``, ``int8`` or one of ``ORT_PRECISIONS``: the precision
         of this encoder's features on ``device`` (part of the feature-cache and memo keys)."""
         if self.precision in OWN_PATH_PRECISIONS:
             return self.precision
