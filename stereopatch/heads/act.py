@@ -38,6 +38,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from stereopatch.core.config import ACTConfig
+from stereopatch.core.linear import LINEAR_BACKENDS, check_backend, onednn_available  # noqa: F401 - re-exported
+from stereopatch.core.linear import Folded as _Folded, dense as _dense, folded as _folded  # noqa: F401
+from stereopatch.core.linear import packed as _packed, stamp as _stamp
 
 
 def sinusoid_table(n: int, d: int) -> torch.Tensor:
@@ -115,77 +118,6 @@ class Attention(nn.Module):
         o = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(kv[..., d:]))
         return self._out(o, onednn)
 
-
-
-def _stamp(*ts: torch.Tensor) -> tuple | None:
-    """Identity of tensors' current values: storage, shape and in-place version (bumped by every
-    optimiser step, ``copy_`` and ``load_state_dict``); None (nothing cached) when one of them is an
-    inference tensor, which keeps no version counter."""
-    if any(t.is_inference() for t in ts):
-        return None
-    return tuple((t.data_ptr(), tuple(t.shape), t._version, t.device.type, t.dtype) for t in ts)
-
-
-def _autocast_state(stamp: tuple) -> tuple:
-    """The autocast state that decides what ``make`` computes on the stamped tensors' devices:
-    ``(device type, enabled, dtype)`` per device type (the dtype only where autocast is on)."""
-    kinds = sorted({entry[3] for entry in stamp})
-    return tuple((k, True, torch.get_autocast_dtype(k)) if torch.is_autocast_enabled(k) else (k, False, None)
-                 for k in kinds)
-
-
-class _Folded:
-    """Per-module cache of tensors derived from weights (and fixed inputs), rebuilt when a stamp changes.
-    One entry per name and autocast state (a value folded under bfloat16 autocast is a bfloat16 tensor
-    of rounded numbers, never the float32 one). Kept in the module's ``__dict__`` (never in
-    ``state_dict``); values are built outside inference mode, without autograd."""
-
-    def __init__(self):
-        self._data: dict[tuple[str, tuple], tuple[tuple, tuple[torch.Tensor, ...]]] = {}
-
-    def get(self, name: str, stamp: tuple | None, make) -> tuple[torch.Tensor, ...]:
-        if stamp is None:
-            with torch.no_grad():
-                return tuple(make())
-        key = (name, _autocast_state(stamp))
-        hit = self._data.get(key)
-        if hit is not None and hit[0] == stamp:
-            return hit[1]
-        with torch.inference_mode(False), torch.no_grad():
-            val = tuple(t.detach().clone() for t in make())
-        self._data[key] = (stamp, val)
-        return val
-
-
-def _folded(m: nn.Module) -> _Folded:
-    f = m.__dict__.get("_folded")
-    if f is None:
-        f = m.__dict__["_folded"] = _Folded()
-    return f
-
-
-LINEAR_BACKENDS = ("aten", "onednn")
-
-
-def onednn_available() -> bool:
-    """Whether this torch has the oneDNN linear kernels the ``onednn`` linear backend runs on."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-
-
-def _packed(x: torch.Tensor, owner: nn.Module, key: str, W: torch.Tensor, b: torch.Tensor | None,
-            stamp: tuple | None, relu: bool = False) -> torch.Tensor:
-    """``F.linear(x, W, b)`` (then ReLU when ``relu``) on oneDNN, with ``W`` reordered into oneDNN's
-    blocked layout once per weight version (``stamp``, the stamp ``W`` was built under)."""
-    (pk,) = _folded(owner).get("onednn_" + key, stamp, lambda: (torch.ops.mkldnn._reorder_linear_weight(W),))
-    return torch.ops.mkldnn._linear_pointwise(x, pk, b, "relu" if relu else "none", [], "")
-
-
-def _dense(x: torch.Tensor, lin: nn.Linear, onednn: bool, relu: bool = False) -> torch.Tensor:
-    """``lin(x)`` (then ReLU when ``relu``) on the chosen linear backend."""
-    if onednn:
-        return _packed(x, lin, "weight", lin.weight, lin.bias, _stamp(lin.weight), relu)
-    y = lin(x)
-    return F.relu(y) if relu else y
 
 
 class FFN(nn.Sequential):
@@ -354,11 +286,7 @@ class ACTHead(nn.Module):
         ``onednn`` (oneDNN kernels on weights reordered into its blocked layout once per weight
         version; float32 on the CPU only: under autocast, on a GPU or in another dtype the fast path
         keeps ``aten``). The plain path (training, autograd, ``fast=False``) is never affected."""
-        if backend not in LINEAR_BACKENDS:
-            raise ValueError(f"unknown ACT linear backend {backend!r}; known: {', '.join(LINEAR_BACKENDS)}")
-        if backend == "onednn" and not onednn_available():
-            raise ValueError("the onednn linear backend needs a torch built with oneDNN (torch.backends.mkldnn)")
-        self.linear_backend = backend
+        self.linear_backend = check_backend(backend, "ACT")
         return self
 
     def predict(self, O: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:

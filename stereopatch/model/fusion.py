@@ -11,6 +11,11 @@ The bias tables are learned, one pair per block, shared across heads; softmax is
 N_p depth tokens; depth is never updated by RGB. Two paths compute the same function: the fast path
 uses fused ``scaled_dot_product_attention`` with the additive bias; the capture path computes the
 softmax explicitly and returns the attention weights (no hooks).
+
+Linear backend (``StereoPatchFusion.set_linear_backend``, ``Policy.set_fusion_backend``): ``aten``
+(the default, ``F.linear``) or ``onednn``, every linear layer of the blocks on oneDNN kernels with
+its weight reordered once per weight version (``stereopatch.core.linear``), at inference only (eval
+mode, autograd off, float32 on the CPU, no autocast); equal to ``aten`` within float rounding.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stereopatch.core.config import FusionConfig
+from stereopatch.core.linear import check_backend, dense, use_onednn
 
 
 def grid_encoding(grid: tuple[int, int], dim: int) -> torch.Tensor:
@@ -57,6 +63,8 @@ def relative_offsets(grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]
 class SelfAttention(nn.Module):
     """Pre-norm multi-head self-attention with the grid encoding added to queries and keys, residual."""
 
+    linear_backend = "aten"  # StereoPatchFusion.set_linear_backend
+
     def __init__(self, dim: int, heads: int, dropout: float = 0.0):
         super().__init__()
         self.heads = heads
@@ -69,15 +77,18 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:  # (B, N, C) -> (B, N, C)
         B, N, C = x.shape
         h = self.norm(x)
-        q, k = self.qk(h + P).chunk(2, dim=-1)
-        v = self.v(h)
+        on = use_onednn(self.linear_backend, x, self.training)
+        q, k = dense(h + P, self.qk, on).chunk(2, dim=-1)
+        v = dense(h, self.v, on)
         q, k, v = (t.view(B, N, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
         o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return x + self.out(o.transpose(1, 2).reshape(B, N, C))
+        return x + dense(o.transpose(1, 2).reshape(B, N, C), self.out, on)
 
 
 class FusionBlock(nn.Module):
     """One asymmetric StereoPatch block (see module docstring)."""
+
+    linear_backend = "aten"  # StereoPatchFusion.set_linear_backend
 
     def __init__(self, dim: int, heads: int, grid: tuple[int, int], ffn_mult: int = 2, dropout: float = 0.0,
                  bias_init_slope: float = 0.0):
@@ -120,14 +131,16 @@ class FusionBlock(nn.Module):
         B, N, C = D.shape
         h = self.heads
         Dbar = self.sa_d(D, P)
-        k = self.w_k(Dbar + P).view(B, N, h, C // h).transpose(1, 2)
-        v = self.w_v(Dbar).view(B, N, h, C // h).transpose(1, 2)
+        on = use_onednn(self.linear_backend, D, self.training)
+        k = dense(Dbar + P, self.w_k, on).view(B, N, h, C // h).transpose(1, 2)
+        v = dense(Dbar, self.w_v, on).view(B, N, h, C // h).transpose(1, 2)
         return Dbar, k, v
 
     def query(self, Rbar: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """Retrieval queries ``q (B, heads, N_p, d)`` from the self-attended RGB field ``Rbar``."""
         B, N, C = Rbar.shape
-        return self.w_q(self.norm_q(Rbar + P)).view(B, N, self.heads, C // self.heads).transpose(1, 2)
+        on = use_onednn(self.linear_backend, Rbar, self.training)
+        return dense(self.norm_q(Rbar + P), self.w_q, on).view(B, N, self.heads, C // self.heads).transpose(1, 2)
 
     def retrieve(self, Rbar: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, capture: bool = False):
         """Cross-attention from RGB queries to depth keys/values, then the residual FFN:
@@ -143,8 +156,11 @@ class FusionBlock(nn.Module):
             g = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype),
                                                dropout_p=self.dropout if self.training else 0.0)
         g = g.transpose(1, 2).reshape(B, N, C)
-        Rt = Rbar + self.w_o(g)
-        return Rt + self.ffn(self.norm_ffn(Rt)), alpha
+        if not use_onednn(self.linear_backend, g, self.training):
+            Rt = Rbar + self.w_o(g)
+            return Rt + self.ffn(self.norm_ffn(Rt)), alpha
+        Rt = Rbar + dense(g, self.w_o, True)
+        return Rt + dense(self.ffn[1](dense(self.norm_ffn(Rt), self.ffn[0], True)), self.ffn[2], True), alpha
 
     def forward(self, R: torch.Tensor, D: torch.Tensor, P: torch.Tensor, capture: bool = False):
         """``R, D (B, N_p, C)`` -> ``(R_next, D_next, alpha)``; alpha ``(B, heads, N_p, N_p)`` only when
@@ -166,6 +182,23 @@ class StereoPatchFusion(nn.Module):
         self.blocks = nn.ModuleList(
             FusionBlock(cfg.width, cfg.heads, grid, cfg.ffn_mult, cfg.dropout, cfg.bias_init_slope)
             for _ in range(cfg.blocks))
+
+    @property
+    def linear_backend(self) -> str:
+        """``aten`` or ``onednn``: the blocks' linear layers at inference (:meth:`set_linear_backend`)."""
+        return self.blocks[0].linear_backend if len(self.blocks) else "aten"
+
+    def set_linear_backend(self, backend: str) -> "StereoPatchFusion":
+        """Every block's linear layers (self-attention projections, retrieval projections, FFN) at
+        inference: ``aten`` (the default: ``F.linear``) or ``onednn`` (oneDNN kernels on weights
+        reordered once per weight version; only in eval mode with autograd off, float32 on the CPU,
+        outside autocast; the capture path too). Training and gradients (saliency) always keep
+        ``F.linear``."""
+        check_backend(backend, "fusion")
+        for m in self.modules():
+            if isinstance(m, (FusionBlock, SelfAttention)):
+                m.linear_backend = backend
+        return self
 
     def forward(self, R0: torch.Tensor, D0: torch.Tensor, capture: bool = False):
         """Returns ``(T_sp (B, N_p, C), extras)`` where extras has lists ``alpha``, ``b_row``, ``b_col``

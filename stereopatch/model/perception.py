@@ -20,6 +20,7 @@ from torch import nn
 
 from stereopatch.core.config import PerceptionConfig
 from stereopatch.core.device import sync
+from stereopatch.core.linear import check_backend, dense, use_onednn
 from stereopatch.model.controls import AppearanceOnly, GeometryOnly, LateConcat, PatchMLP, RawRGBDEmbed, RawRGBDPatches
 from stereopatch.encoders import FrozenEncoder, build_encoder
 from stereopatch.model.fusion import StereoPatchFusion
@@ -44,6 +45,8 @@ def uses_encoders(variant: str) -> tuple[bool, bool]:
 
 class Perception(nn.Module):
     """Observation images -> observation tokens for the policy head (see module docstring)."""
+
+    linear_backend = "aten"  # the projections' and the fusion's linear layers at inference (set_linear_backend)
 
     def __init__(self, cfg: PerceptionConfig, rgb_encoder: FrozenEncoder | None = None,
                  depth_encoder: FrozenEncoder | None = None):
@@ -94,6 +97,22 @@ class Perception(nn.Module):
             if enc is not None:
                 enc.set_precision(precision)
 
+    def set_linear_backend(self, backend: str) -> None:
+        """``aten`` (the default) or ``onednn``: the projections Pi_R / Pi_D and every StereoPatch fusion
+        block's linear layers on oneDNN kernels at inference (``StereoPatchFusion.set_linear_backend``;
+        eval mode, autograd off, float32 on the CPU). The controls' own layers keep ``aten``."""
+        self.linear_backend = check_backend(backend, "fusion")
+        if self.fusion is not None:
+            self.fusion.set_linear_backend(backend)
+
+    def _project(self, feats: dict[str, torch.Tensor]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(R0, D0)``: the projected fields (None for a branch the variant does not use)."""
+        out = []
+        for key, lin in (("rgb", self.proj_rgb), ("depth", self.proj_depth)):
+            x = feats[key] if lin is not None else None
+            out.append(None if x is None else dense(x, lin, use_onednn(self.linear_backend, x, self.training)))
+        return out[0], out[1]
+
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
 
@@ -137,8 +156,7 @@ class Perception(nn.Module):
                timing: dict | None = None) -> tuple[torch.Tensor, Trace | None]:
         """Trainable part: projections + fusion / control -> ``(T (B, N_out, C), Trace | None)``."""
         t = time.perf_counter()
-        R0 = self.proj_rgb(feats["rgb"]) if self.proj_rgb is not None else None  # (B, N_p, C)
-        D0 = self.proj_depth(feats["depth"]) if self.proj_depth is not None else None
+        R0, D0 = self._project(feats)  # (B, N_p, C) each
         extras = {"alpha": [], "b_row": [], "b_col": []}
         if self.fusion is not None:
             T, extras = self.fusion(R0, D0, capture=capture)
@@ -174,8 +192,7 @@ class Perception(nn.Module):
         if not self.splits_modalities:
             raise ValueError("the raw RGB-D control mixes RGB and depth in its frozen features; "
                              "its rows cannot be combined from separate fields")
-        R0 = self.proj_rgb(feats["rgb"]) if self.proj_rgb is not None else None  # (U_r, N_p, C)
-        D0 = self.proj_depth(feats["depth"]) if self.proj_depth is not None else None  # (U_d, N_p, C)
+        R0, D0 = self._project(feats)  # (U_r, N_p, C), (U_d, N_p, C)
         if self.fusion is not None:
             return self.fusion.forward_indexed(R0, D0, rgb_index, depth_index)
         R = None if R0 is None else R0[torch.as_tensor(rgb_index, dtype=torch.long, device=R0.device)]

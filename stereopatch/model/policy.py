@@ -40,6 +40,7 @@ from stereopatch.core.config import PolicyConfig
 from stereopatch.core.device import autocast, sync
 from stereopatch.core.ema import EMA
 from stereopatch.heads.act import ACTHead
+from stereopatch.core.linear import check_backend
 from stereopatch.heads.diffusion import DiffusionHead, horizon_multiple
 from stereopatch.heads.observation import ObservationSequence
 from stereopatch.core.normalize import NormStats, Normalizer, resolve_mode
@@ -401,9 +402,28 @@ class Policy(nn.Module):
         if self.head_kind == "act":
             self.head.set_linear_backend(backend)  # refuses an unknown name
         elif backend != "aten":
+            check_backend(backend, "head")
             raise ValueError(f"head backend {backend!r} is for ACT heads; this policy's head is {self.head_kind!r} "
                              "(known: aten)")
         return self
+
+    @property
+    def head_backend(self) -> str:
+        """The head's linear backend (:meth:`set_head_backend`): ``aten`` or ``onednn``."""
+        return getattr(self.head, "linear_backend", "aten")
+
+    def set_fusion_backend(self, backend: str) -> "Policy":
+        """``aten`` (the default) or ``onednn``: the perception's projections and StereoPatch fusion blocks
+        on oneDNN linear kernels at inference (``Perception.set_linear_backend``; weights reordered once
+        per weight version; eval mode without autograd, float32 on the CPU; equal to ``aten`` within 1e-5,
+        tests/policy/test_fusion_onednn.py). Any head kind; training and saliency keep ``F.linear``."""
+        self.perception.set_linear_backend(backend)
+        return self
+
+    @property
+    def fusion_backend(self) -> str:
+        """The perception's linear backend (:meth:`set_fusion_backend`): ``aten`` or ``onednn``."""
+        return self.perception.linear_backend
 
     def forward_from_features(self, feats: dict[str, torch.Tensor], wrist: torch.Tensor, state: torch.Tensor,
                               *, capture: bool = False, noise: torch.Tensor | np.ndarray | None = None,
