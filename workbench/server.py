@@ -199,7 +199,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
-          head_precision: str = "float32") -> int:
+          head_precision: str = "float32", head_backend: str = "aten") -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -234,6 +234,10 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         head_precision: float32 (the default) or bfloat16: an opt-in that runs the loaded policies' heads
             in bfloat16 autocast for the viewer's frames and plain inference (faster on CPUs with AVX-512
             BF16; actions within a bounded error, attention maps and saliency float32; docs/fidelity.md).
+        head_backend: aten (the default) or onednn: an opt-in that runs the loaded policies' fusion and
+            ACT head linear layers on oneDNN kernels at inference (float32 on the CPU; equal to aten within
+            1e-5, about 2x faster than MKL on some CPUs; docs/policy.md). A Diffusion Policy named with
+            --policy is refused (its head has only aten); one of the default set keeps its aten head.
     """
     try:
         token, notes = read_token(token, token_file)
@@ -248,6 +252,8 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     if head_precision not in ("float32", "bfloat16"):  # stereopatch.model.policy.HEAD_PRECISIONS
         print(f"workbench serve: --head-precision must be float32 or bfloat16 (got {head_precision!r})",
               file=sys.stderr)
+        return 2
+    if _backend_refused(policy, head_backend):
         return 2
     from .rollout.targets import set_default as allow_bridges
 
@@ -281,7 +287,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
     stops: list[Callable[[], None]] = []  # clean-up, run in reverse order
     try:
         return _run(policy, episodes, host, port, viewer_port, token, allow_host, data_root, recordings, threads,
-                    warm, quiet, study, stops, depth_source, str(dev), int(cache_mb), head_precision)
+                    warm, quiet, study, stops, depth_source, str(dev), int(cache_mb), head_precision, head_backend)
     except (_Stop, KeyboardInterrupt):
         return 0
     finally:
@@ -296,11 +302,38 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
             signal.signal(s, h)
 
 
+def _backend_refused(policy: tuple[str, ...], backend: str) -> bool:
+    """Print why ``--head-backend`` cannot serve these policies (True), or warn about the default set's
+    Diffusion Policies, whose heads keep aten (False)."""
+    from .session import default_policy_dirs
+
+    if backend not in ("aten", "onednn"):  # stereopatch.core.linear.LINEAR_BACKENDS
+        print(f"workbench serve: --head-backend must be aten or onednn (got {backend!r})", file=sys.stderr)
+        return True
+    if backend == "aten":
+        return False
+    from stereopatch.checkpoint.store import read_meta
+    from stereopatch.model.policy import head_backend_refusal
+
+    for p in policy or default_policy_dirs():
+        try:
+            why = head_backend_refusal(read_meta(p)[2].head, backend)
+        except (OSError, ValueError):
+            continue  # listed with its problem by the session, as without the option
+        if why and policy:
+            print(f"workbench serve: --head-backend {backend}: policy {str(p)!r}: {why}", file=sys.stderr)
+            return True
+        if why:
+            print(f"workbench serve: warning: --head-backend {backend}: {Path(p).name} keeps its aten head ({why}); "
+                  "its fusion runs onednn", file=sys.stderr)
+    return False
+
+
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
          depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
-         head_precision: str = "float32") -> int:
+         head_precision: str = "float32", head_backend: str = "aten") -> int:
     import torch
     import uvicorn
 
@@ -327,7 +360,8 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
             print(f"workbench serve: --depth-source {depth_source}: {e}", file=sys.stderr)
             return 2
     session = Session(pols, eps, data_roots=[Path(r) for r in data_root] if data_root else None,
-                      recordings_dir=recordings, device=device, cache_mb=cache_mb, head_precision=head_precision)
+                      recordings_dir=recordings, device=device, cache_mb=cache_mb, head_precision=head_precision,
+                      head_backend=head_backend)
 
     def close_rollout() -> None:
         from .rollout.service import close_service

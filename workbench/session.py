@@ -233,14 +233,15 @@ class Session(Analyses):
     ``policies`` / ``episodes``: checkpoint folders / episode folders or roots to register now;
     ``data_roots``: folders user-supplied paths must stay inside (default: ``sample_data`` plus the
     folders holding what was given here); ``cache_mb``: the memory budget of every cache together
-    (module docstring). Nothing heavy happens here: policies load on first use. ``head_precision``:
-    ``Policy.set_head_precision`` of every policy loaded (bfloat16 is the viewer's opt-in, never a default).
+    (module docstring). Nothing heavy happens here: policies load on first use. ``head_precision`` /
+    ``head_backend``: ``Policy.set_head_precision`` / ``set_linear_backend(strict=False)`` of every policy
+    loaded (bfloat16 and onednn are opt-ins, never defaults; a DP head keeps aten, its fusion follows).
     """
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = DEFAULT_CACHE_MB,
                  recordings_dir: str | os.PathLike | None = None, feature_cache: str | os.PathLike | None | bool = None,
-                 device: str = "cpu", head_precision: str = "float32"):
+                 device: str = "cpu", head_precision: str = "float32", head_backend: str = "aten"):
         from .features import SessionFeatures
 
         self.lock = threading.RLock()
@@ -259,7 +260,7 @@ class Session(Analyses):
         self._misc = LRU(share["results"], nbytes, max_entries=MISC_ENTRIES)
         # frozen features: disk cache + shared memo
         self.features = SessionFeatures(feature_cache, memo_mb=max(1, share["features"] >> 20))
-        self.device, self.head_precision = device, head_precision  # checked by the caller (serve --device)
+        self.device, self.head_precision, self.head_backend = device, head_precision, head_backend  # checked by serve
         self._pending: dict[Any, threading.Event] = {}
         self._listeners: list[ProgressFn] = []
         self.progress: dict[str, Any] = {"message": "idle", "fraction": 1.0, "time": time.time()}
@@ -500,6 +501,7 @@ class Session(Analyses):
             try:
                 with self.compute_lock:
                     pol = load_policy(ent.path, device=self.device).set_head_precision(self.head_precision)
+                    pol.set_linear_backend(self.head_backend, strict=False)
                     self.features.attach(pol)
             except (OSError, ValueError) as e:
                 with self.lock:

@@ -148,19 +148,22 @@ class ExpertController:
 
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None,
-                    n_action_steps: int | None = None) -> Controller:
+                    n_action_steps: int | None = None, head_backend: str = "aten") -> Controller:
     """``expert`` (the task's scripted expert), a policy checkpoint directory (``load_policy`` on
     ``device``, default CPU) or a policy server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``)
     run through the chunk executor; sizes checked against ``env.spec``. ``n_action_steps``: reuse
-    each chunk for that many steps (:func:`reuse_mode`; not for the expert)."""
+    each chunk for that many steps (:func:`reuse_mode`; not for the expert). ``head_backend``:
+    ``Policy.set_linear_backend`` of a loaded checkpoint (:func:`open_with_backend`)."""
     if policy == "expert":
         if n_action_steps is not None:
             raise ExecutionError("--n-action-steps is for a policy: the scripted expert predicts no chunks")
+        if head_backend != "aten":
+            raise ExecutionError("--head-backend is for a policy: the scripted expert runs no network")
         return ExpertController(env)
-    from stereopatch.remote import open_policy, policy_label
+    from stereopatch.remote import policy_label
 
     reuse_mode(mode, n_action_steps)  # refused before a policy loads
-    pol = open_policy(policy, device=device)
+    pol = open_with_backend(policy, device, head_backend)
     try:
         mode = reuse_mode(mode, n_action_steps, int(pol.chunk))
         ctrl = PolicyController(pol, mode=mode, n_action_steps=n_action_steps, name=policy_label(policy))
@@ -169,3 +172,21 @@ def make_controller(policy: str, env: Any, *, mode: str | None = None, device: A
         getattr(pol, "close", lambda: None)()  # a policy server's connection
         raise
     return ctrl
+
+
+def open_with_backend(policy: str, device: Any = None, head_backend: str = "aten") -> Any:
+    """``stereopatch.remote.open_policy``, then ``Policy.set_linear_backend(head_backend)`` (the fusion's
+    and the ACT head's linear layers): an :class:`ExecutionError` naming ``--head-backend`` for an
+    unknown name, a policy server (it runs its own backend) or a Diffusion Policy head with ``onednn``."""
+    from stereopatch.remote import is_remote, open_policy
+
+    if head_backend != "aten" and is_remote(policy):
+        raise ExecutionError(f"--head-backend {head_backend} is for a policy checkpoint: a policy server "
+                             f"({policy}) runs its own backend")
+    pol = open_policy(policy, device=device)
+    if head_backend != "aten":
+        try:
+            pol.set_linear_backend(head_backend)
+        except ValueError as e:
+            raise ExecutionError(f"--head-backend {head_backend}: {e}") from None
+    return pol

@@ -123,6 +123,7 @@ class Campaign:
     record: str | None = None
     device: str = "cpu"  # where the policy runs (not part of the identity: a resume may move it)
     n_action_steps: int | None = None  # reuse each chunk this many steps (queue); None: the policy's execution
+    head_backend: str = "aten"  # Policy.set_linear_backend; recorded in the identity when not aten
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -136,7 +137,8 @@ class Campaign:
         return {"policy": pol, "policy_id": policy_id(self.policy), "task": self.task, "seed": int(self.seed),
                 "episodes": int(self.episodes), "env": jsonable(self.env_kw, what="env"), "schedule": SCHEDULE,
                 "milestone_order": milestone_order(self.task), "record": self.record,
-                **({"n_action_steps": int(self.n_action_steps)} if self.n_action_steps is not None else {})}
+                **({"n_action_steps": int(self.n_action_steps)} if self.n_action_steps is not None else {}),
+                **({"head_backend": self.head_backend} if self.head_backend != "aten" else {})}
 
 
 class EpisodeRunner:
@@ -149,7 +151,7 @@ class EpisodeRunner:
         self.env = make_env(campaign.task, **campaign.env_kw)
         try:
             self.ctrl = make_controller(campaign.policy, self.env, device=campaign.device,
-                                        n_action_steps=campaign.n_action_steps)
+                                        n_action_steps=campaign.n_action_steps, head_backend=campaign.head_backend)
         except BaseException:
             self.env.close()
             raise
@@ -320,15 +322,16 @@ def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Ex
 def evaluate(policy: str, task: str, episodes: int, seed: int = 1000, workers: int = 1, record: str | None = None,
              progress: bool = True, env_kw: dict[str, Any] | None = None, *, results: str | os.PathLike | None = None,
              resume: bool = False, executor: Executor | None = None, fsync: bool = True,
-             n_action_steps: int | None = None) -> dict[str, Any]:
+             n_action_steps: int | None = None, head_backend: str = "aten") -> dict[str, Any]:
     """Run a campaign; returns the summary dict (per-episode results under ``results``).
 
     ``results``: the results file (JSON lines) the episodes are appended to; ``resume`` continues
     the campaign it holds. Without ``results`` a temporary file is used and removed afterwards.
     ``executor`` replaces the default (``SerialExecutor`` for one worker, else ``PoolExecutor``).
-    ``n_action_steps``: reuse each chunk for that many steps (``controllers.reuse_mode``)."""
+    ``n_action_steps``: reuse each chunk for that many steps (``controllers.reuse_mode``);
+    ``head_backend``: ``Policy.set_linear_backend`` of the loaded policy (``controllers.open_with_backend``)."""
     campaign = Campaign(policy, task, int(episodes), int(seed), dict(env_kw or {}), record,
-                        n_action_steps=n_action_steps)
+                        n_action_steps=n_action_steps, head_backend=head_backend)
     if executor is None:
         executor = SerialExecutor() if int(workers) <= 1 else PoolExecutor(int(workers))
     if results is not None:
@@ -399,11 +402,34 @@ def _reuse_refused(policy: str, n_action_steps: int | None) -> str | None:
     return None
 
 
+def _backend_refused(policy: str, head_backend: str) -> str | None:
+    """Why ``--head-backend`` does not fit ``policy`` (its head kind read from the checkpoint's config),
+    or None; ``Policy.set_linear_backend`` refuses the same when the policy loads."""
+    from stereopatch.core.linear import LINEAR_BACKENDS
+
+    if head_backend not in LINEAR_BACKENDS:
+        return f"--head-backend must be {' or '.join(LINEAR_BACKENDS)} (got {head_backend!r})"
+    if head_backend == "aten":
+        return None
+    from stereopatch.remote import is_remote
+
+    if policy == "expert":
+        return "--head-backend is for a policy: the scripted expert runs no network"
+    if is_remote(policy):
+        return f"--head-backend {head_backend} is for a policy checkpoint: a policy server ({policy}) runs its own backend"
+    from stereopatch.checkpoint.store import read_meta
+    from stereopatch.model.policy import head_backend_refusal
+
+    why = head_backend_refusal(read_meta(policy)[2].head, head_backend)
+    return f"--head-backend {head_backend}: {why}" if why else None
+
+
 def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: int = 50, seed: int = 1000,
              workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
              markdown: str | None = None, record: str | None = None, results: str | None = None,
              resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
-             device: str = "auto", n_action_steps: int | None = None, quiet: bool = False) -> int:
+             device: str = "auto", n_action_steps: int | None = None, head_backend: str = "aten",
+             quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -429,6 +455,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         ray_address: run the episodes as tasks on this Ray cluster (HOST:PORT; ``local`` starts one on 127.0.0.1) instead of --workers processes; results are the same.
         device: where the policy runs: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one; each worker loads its own copy there).
         n_action_steps: reuse each predicted chunk: infer once, execute its first N actions, then infer again (1..the policy's chunk length; queue execution, no temporal ensembling). Default: the policy's own execution (ACT with temporal ensembling infers every step). Recorded in the results file and the summary (``n_action_steps``); a resume must give the same N.
+        head_backend: aten (the default) or onednn: the policy's fusion and ACT head linear layers on oneDNN kernels at inference (float32 on the CPU, equal to aten within 1e-5; docs/policy.md); refused for the expert, a policy server and a Diffusion Policy head. Recorded in the results file when not aten (a resume must agree).
         quiet: no progress bar.
     """
     try:
@@ -447,11 +474,12 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
                 raise SystemExit(f"eval: policy {policy!r} is neither 'expert', a checkpoint directory nor ws://HOST:PORT")
             if episodes <= 0:
                 raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
-            refused = _reuse_refused(policy, n_action_steps)
+            refused = _reuse_refused(policy, n_action_steps) or _backend_refused(policy, head_backend)
             if refused:
                 print(f"eval: {refused}", file=sys.stderr)
                 return 2
-            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev, n_action_steps=n_action_steps)
+            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev, n_action_steps=n_action_steps,
+                                head_backend=head_backend)
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:
                 print(f"eval: results file {path}", file=sys.stderr)

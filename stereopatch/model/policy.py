@@ -115,6 +115,14 @@ class _Nets(nn.Module):
         return mods
 
 
+def head_backend_refusal(head_kind: str, backend: str) -> str | None:
+    """Why a head of ``head_kind`` (``act`` / ``dp``) cannot run the linear backend ``backend``, or None
+    (``Policy.set_head_backend``'s refusal, for callers that check before a policy loads)."""
+    if head_kind == "act" or backend == "aten":
+        return None
+    return f"head backend {backend!r} is for ACT heads; this policy's head is {head_kind!r} (known: aten)"
+
+
 class Policy(nn.Module):
     """A StereoPatch policy (see the module docstring for the method overview)."""
 
@@ -401,11 +409,22 @@ class Policy(nn.Module):
         1e-5); measured in docs/fidelity.md. Diffusion Policy heads have only ``aten``."""
         if self.head_kind == "act":
             self.head.set_linear_backend(backend)  # refuses an unknown name
-        elif backend != "aten":
+        else:
             check_backend(backend, "head")
-            raise ValueError(f"head backend {backend!r} is for ACT heads; this policy's head is {self.head_kind!r} "
-                             "(known: aten)")
+            refused = head_backend_refusal(self.head_kind, backend)
+            if refused:
+                raise ValueError(refused)
         return self
+
+    def set_linear_backend(self, backend: str, *, strict: bool = True) -> "Policy":
+        """The head's and the fusion's linear backend together (:meth:`set_head_backend`, then
+        :meth:`set_fusion_backend`): what ``--head-backend`` of ``workbench serve`` / ``rollout`` and
+        ``stereopatch eval`` sets. A Diffusion Policy head refuses ``onednn`` (nothing changed then);
+        with ``strict=False`` it keeps ``aten`` and only the fusion takes ``backend``."""
+        check_backend(backend, "head")
+        if strict or head_backend_refusal(self.head_kind, backend) is None:
+            self.set_head_backend(backend)
+        return self.set_fusion_backend(backend)
 
     @property
     def head_backend(self) -> str:

@@ -39,7 +39,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             n_action_steps: int | None = None, inference: Literal["sync", "async"] = "sync", max_steps: int | None = None,
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-            depth_source: str = "rendered", device: str = "auto", quiet: bool = False) -> int:
+            depth_source: str = "rendered", device: str = "auto", head_backend: str = "aten",
+            quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
@@ -79,6 +80,9 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             environment's own), ``sgbm`` (OpenCV on the stereo pair) or ``onnx:PATH`` (a stereo
             network exported to ONNX; docs/interop.md).
         device: where the policy's inference runs (this side of a bridge): auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one).
+        head_backend: aten (the default) or onednn: the policy's fusion and ACT head linear layers on oneDNN
+            kernels at inference (float32 on the CPU, equal to aten within 1e-5; docs/policy.md); refused
+            for the expert, a policy server and a Diffusion Policy head.
         quiet: no progress on stderr.
     """
     from .runner import RunConfig
@@ -88,6 +92,8 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
 
     try:
         reuse_mode(mode, n_action_steps)  # before anything connects; the chunk length once the policy is loaded
+        if head_backend not in ("aten", "onednn"):  # stereopatch.core.linear.LINEAR_BACKENDS
+            raise ExecutionError(f"--head-backend must be aten or onednn (got {head_backend!r})")
     except ExecutionError as ex:
         print(f"rollout: {ex}", file=sys.stderr, flush=True)
         return 2
@@ -97,7 +103,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
     try:
         try:
             ctrl = _controller(policy, e, env, mode=mode, inference=inference, rate=rate, dev=dev,
-                               n_action_steps=n_action_steps)
+                               n_action_steps=n_action_steps, head_backend=head_backend)
         except _Refused as ex:
             for line in ex.lines:
                 print(line, file=sys.stderr, flush=True)
@@ -161,7 +167,7 @@ def _open(env: str, token: str | None, token_file: str | None, depth_source: str
 
 
 def _controller(policy: str, e: Any, env: str, *, mode: Any, inference: str, rate: float | None, dev: Any,
-                n_action_steps: int | None = None) -> Any:
+                n_action_steps: int | None = None, head_backend: str = "aten") -> Any:
     """The controller, after the contract check (:class:`_Refused` with the mismatches, or with an
     execution option that does not fit the policy)."""
     from stereopatch.evaluation.controllers import ExecutionError
@@ -172,7 +178,7 @@ def _controller(policy: str, e: Any, env: str, *, mode: Any, inference: str, rat
 
     try:
         ctrl = make_controller(policy, e, mode=mode, inference=inference, rate_hz=rate or None, device=dev,
-                               n_action_steps=n_action_steps)
+                               n_action_steps=n_action_steps, head_backend=head_backend)
     except ExecutionError as ex:
         raise _Refused([f"rollout: {ex}"]) from None
     except Exception as ex:

@@ -154,20 +154,22 @@ class AsyncPolicyController:
 
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, inference: str = "sync", device: Any = None,
-                    rate_hz: float | None = None, n_action_steps: int | None = None) -> Any:
+                    rate_hz: float | None = None, n_action_steps: int | None = None, head_backend: str = "aten") -> Any:
     """``expert`` (the scripted expert), a policy checkpoint directory (``load_policy``) or a policy
     server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``), run
     through the chunk executor (``inference="sync"``) or :class:`AsyncPolicyController` (``async``).
     ``n_action_steps``: reuse each chunk for that many steps (``stereopatch.evaluation.controllers.reuse_mode``;
-    an :class:`~stereopatch.evaluation.controllers.ExecutionError` when it does not fit)."""
-    from stereopatch.evaluation.controllers import make_controller as library_controller, reuse_mode
+    an :class:`~stereopatch.evaluation.controllers.ExecutionError` when it does not fit); ``head_backend``:
+    ``Policy.set_linear_backend`` of a loaded checkpoint (refused for a policy server or a DP head)."""
+    from stereopatch.evaluation.controllers import make_controller as library_controller, open_with_backend, reuse_mode
 
     if policy == "expert" or inference == "sync":
-        return library_controller(policy, env, mode=mode, device=device, n_action_steps=n_action_steps)
-    from stereopatch.remote import open_policy, policy_label
+        return library_controller(policy, env, mode=mode, device=device, n_action_steps=n_action_steps,
+                                  head_backend=head_backend)
+    from stereopatch.remote import policy_label
 
     reuse_mode(mode, n_action_steps)  # refused before a policy loads
-    pol = open_policy(policy, device=device)
+    pol = open_with_backend(policy, device, head_backend)
     try:
         return policy_controller(pol, env.spec, mode=mode, inference=inference, rate_hz=rate_hz,
                                  name=policy_label(policy), n_action_steps=n_action_steps)
