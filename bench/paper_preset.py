@@ -4,7 +4,7 @@ batch-1 inference latency per stage against the paper's 30 Hz budget.
 
     .venv/bin/python bench/paper_preset.py [--quick] [--device auto|cpu|cuda[:N]|mps] [--threads N]
                                            [--dinov3 DIR] [--defm FILE] [--no-viewer] [--no-ddp] [--smoke]
-                                           [--viewer-bf16]
+                                           [--viewer-bf16] [--viewer-onednn] [--no-train]
 
 Without ``--dinov3`` / ``--defm`` the encoders are the real architectures (DINOv3 ViT-S/16 at 640x320,
 DeFM ViT-S/14 at 560x280) with random weights, built locally into a temporary folder (nothing is
@@ -37,7 +37,10 @@ What is measured (prints ONE JSON line):
   ``viewer_frame_changes`` and the 1-minute load average just before and after the walk
   (``viewer_frame_change_load_before`` / ``_after``); with ``--viewer-bf16`` the same walk on a second
   server started with ``--head-precision bfloat16`` (the head's opt-in; attention float32):
-  ``viewer_frame_change_ms_p50_bf16`` / ``_p95_bf16``, ``meets_150ms_p95_bf16`` and its loads;
+  ``viewer_frame_change_ms_p50_bf16`` / ``_p95_bf16``, ``meets_150ms_p95_bf16`` and its loads; with
+  ``--viewer-onednn`` the same on a server started with ``--head-backend onednn`` (fusion and ACT head
+  linear layers on oneDNN, float32): ``viewer_frame_change_ms_p50_onednn`` / ``_p95_onednn``,
+  ``meets_150ms_p95_onednn``, ``frame_change_ms_onednn`` and its loads;
 - ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.training.train.train`` at the paper preset with
   the frozen features from the cache / computed on the fly (same seed and batches;
   ``train_batch_size`` samples per step; the cache's one-off fill is outside both);
@@ -52,7 +55,7 @@ The viewer's server runs its policies on ``--device`` too (``workbench serve --d
 steps and repetitions) finishes within a few minutes on a 2-core CPU. ``--smoke`` checks the
 plumbing in seconds (``scripts/gpu_check.sh --smoke``): tiny random encoders of the real structure
 (patch 16 / 14, the real loaders) on the paper's 20x40 grid with a tiny ACT head, a few frames and
-steps; its figures are not the paper preset's. ``--no-viewer`` / ``--no-ddp`` leave those parts out. Load averages at start and end
+steps; its figures are not the paper preset's. ``--no-viewer`` / ``--no-ddp`` / ``--no-train`` leave those parts out. Load averages at start and end
 are in the output: other work on the machine inflates every figure.
 """
 
@@ -99,10 +102,14 @@ def short_episodes(dst: Path, frames: int | list[int], n: int = 2) -> list[Path]
     return out
 
 
+VIEWER_OPTIONS = {"bf16": ["--head-precision", "bfloat16"], "onednn": ["--head-backend", "onednn"]}
+
+
 def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute,
-                   device: str = "cpu", n_cached: int | None = None, bf16: bool = False) -> dict:
-    """Frame changes without and with the feature cache (see the module docstring); with ``bf16`` the
-    cached walk again on a second server with ``--head-precision bfloat16``."""
+                   device: str = "cpu", n_cached: int | None = None, bf16: bool = False, onednn: bool = False) -> dict:
+    """Frame changes without and with the feature cache (see the module docstring); with ``bf16`` /
+    ``onednn`` the cached walk again on a fresh server per option (``VIEWER_OPTIONS``), keys suffixed
+    ``_bf16`` / ``_onednn``."""
     import httpx
     from servers import Served
 
@@ -125,17 +132,19 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
                                              first_timeout=300))
         load_after = round(os.getloadavg()[0], 2)
     low: dict = {}
-    if bf16:  # a fresh server: its analysis cache holds none of these frames
-        with Served([*args, "--head-precision", "bfloat16"], env=env, timeout=180) as s:
+    for key, flags in VIEWER_OPTIONS.items():
+        if not {"bf16": bf16, "onednn": onednn}[key]:
+            continue
+        with Served([*args, *flags], env=env, timeout=180) as s:  # fresh: its analysis cache holds none of these frames
             url = f"ws://127.0.0.1:{s.info['viewer_port']}"
             lb = round(os.getloadavg()[0], 2)
             ms = asyncio.run(frame_change_ms(url, list(range(1, n_cached or n_frames)), episode=eids[1],
                                              first_timeout=300))
-        low = {"viewer_frame_change_ms_p50_bf16": pct(ms, 50), "viewer_frame_change_ms_p95_bf16": pct(ms, 95),
-               "meets_150ms_p95_bf16": bool(ms) and pct(ms, 95) < 150.0,
-               "viewer_frame_change_load_before_bf16": lb,
-               "viewer_frame_change_load_after_bf16": round(os.getloadavg()[0], 2),
-               "frame_change_ms_bf16": [round(x, 1) for x in ms]}
+        low.update({f"viewer_frame_change_ms_p50_{key}": pct(ms, 50), f"viewer_frame_change_ms_p95_{key}": pct(ms, 95),
+                    f"meets_150ms_p95_{key}": bool(ms) and pct(ms, 95) < 150.0,
+                    f"viewer_frame_change_load_before_{key}": lb,
+                    f"viewer_frame_change_load_after_{key}": round(os.getloadavg()[0], 2),
+                    f"frame_change_ms_{key}": [round(x, 1) for x in ms]})
     p50u, p50c, p95c = pct(uncached, 50), pct(cached, 50), pct(cached, 95)
     return {"uncached_frame_change_ms_p50": p50u, "uncached_frame_change_ms_p95": pct(uncached, 95),
             "cached_frame_change_ms_p50": p50c, "cached_frame_change_ms_p95": p95c,
@@ -234,6 +243,9 @@ def main() -> int:
     ap.add_argument("--no-ddp", action="store_true", help="leave out the data-parallel comparison")
     ap.add_argument("--viewer-bf16", action="store_true",
                     help="walk the cached frames again with workbench serve --head-precision bfloat16 (the opt-in)")
+    ap.add_argument("--viewer-onednn", action="store_true",
+                    help="walk the cached frames again with workbench serve --head-backend onednn (the opt-in)")
+    ap.add_argument("--no-train", action="store_true", help="leave out the training steps/s")
     ap.add_argument("--smoke", action="store_true", help="tiny encoders and head, a few frames: plumbing only")
     a = ap.parse_args()
     import torch
@@ -298,7 +310,7 @@ def main() -> int:
             out["features_pass_s"] = round(time.monotonic() - t0, 2)
         else:
             out.update(viewer_figures(ckpt, tmp / "episodes", cache, a.threads, n_frames, one_pass, str(dev), n_cached,
-                                      bf16=a.viewer_bf16))
+                                      bf16=a.viewer_bf16, onednn=a.viewer_onednn))
             out["meets_300ms_p95"] = bool(out["cached_frame_change_ms_p95"] is not None
                                           and out["cached_frame_change_ms_p95"] < 300.0)
         secs["viewer"] = round(time.monotonic() - t0, 1)
@@ -306,8 +318,9 @@ def main() -> int:
         def fill() -> None:  # the other episode too (the viewer's pass stored the second one)
             precompute(load_policy(ckpt, device=dev), eps, str(cache), progress=False)
 
-        out.update(train_figures(cfg, [str(tmp / "episodes")], tmp, cache, steps, steps_u, batch, str(dev), fill))
-        secs["train"] = round(time.monotonic() - t0, 1)
+        if not a.no_train:
+            out.update(train_figures(cfg, [str(tmp / "episodes")], tmp, cache, steps, steps_u, batch, str(dev), fill))
+            secs["train"] = round(time.monotonic() - t0, 1)
         if not a.no_ddp:
             t0 = time.monotonic()
             out.update(ddp_figures(cfg, str(tmp / "episodes"), tmp, cache, ddp_steps, 4))

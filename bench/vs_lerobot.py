@@ -25,7 +25,10 @@ are medians over rounds. Prints ONE JSON line:
   ``whole_policy_ratio_p50_ort_int8`` with the ``ort-int8`` encoders (ONNX Runtime, dynamically
   quantised; ``stereopatch/encoders/ort.py``) and the head's ``bfloat16`` option,
   ``whole_policy_ratio_p50_ort_int8_all`` the same with the ``ort-int8-all`` encoders (fused attention,
-  every weight MatMul int8; its ``encoder_ms_p50`` / ``encoder_feature_rel_rms`` keys end ``_ort_int8_all``);
+  every weight MatMul int8; its ``encoder_ms_p50`` / ``encoder_feature_rel_rms`` keys end ``_ort_int8_all``),
+  ``whole_policy_ratio_p50_fastest`` (and ``encoder_ms_p50_fastest``) the fastest combination: the
+  ``ort-int8-all`` encoders with the fusion and the ACT head on their ``onednn`` linear backend, the
+  head in float32 (``Policy.set_linear_backend``);
 - ``encoder_ms_p50`` (both frozen encoders of one paper-preset inference, float32) and
   ``encoder_ms_p50_int8`` / ``_bf16`` / ``_ort_int8``;
 - ``encoder_feature_rel_rms`` (``_bf16``, ``_ort_int8``): relative RMS of the int8 (bfloat16,
@@ -81,7 +84,11 @@ KEYS = ("head_ratio_p50", "head_ratio_p50_bf16", "head_ratio_p50_onednn", "head_
         "encoder_ms_p50_ort_int8", "encoder_feature_rel_rms", "encoder_feature_rel_rms_bf16",
         "encoder_feature_rel_rms_ort_int8", "encoder_feature_rel_rms_pretrained", "encoder_feature_rel_rms_pretrained_bf16",
         "encoder_feature_rel_rms_pretrained_ort_int8", "whole_policy_ratio_p50_ort_int8_all", "encoder_ms_p50_ort_int8_all",
-        "encoder_feature_rel_rms_ort_int8_all", "encoder_feature_rel_rms_pretrained_ort_int8_all")
+        "encoder_feature_rel_rms_ort_int8_all", "encoder_feature_rel_rms_pretrained_ort_int8_all",
+        "whole_policy_ratio_p50_fastest", "encoder_ms_p50_fastest")
+# the fastest whole policy on the CPU: ort-int8-all encoders, fusion and ACT head on the onednn linear
+# backend (Policy.set_linear_backend), the head in float32
+FASTEST = "fastest"
 LEROBOT_SIZE = dict(d_model=512, nheads=8, ffn_dim=3200, enc_layers=4, dec_layers=1, chunk=100, memory_tokens=302)
 
 
@@ -270,7 +277,7 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
     from stereopatch.model.policy import build_policy
     from policy_latency import _obs
 
-    precisions = ("float32", "bfloat16", "int8", "ort-int8", "ort-int8-all") if dev.type == "cpu" else ("auto",)
+    precisions = ("float32", "bfloat16", "int8", "ort-int8", "ort-int8-all", FASTEST) if dev.type == "cpu" else ("auto",)
     rounds = a.rounds or (3 if a.quick else 7)
     reps = {"head": 3, "whole": 2} if a.quick else {"head": 7, "whole": 4}
     cfg = dataclasses.replace(get_preset("paper", head="act"), perception=per)
@@ -284,14 +291,16 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
 
     def whole(prec):  # bfloat16 / ort-int8: these encoders and the head in bfloat16 (Policy.set_head_precision)
         def run():
-            pe.set_encoder_precision(prec)
+            pe.set_encoder_precision("ort-int8-all" if prec == FASTEST else prec)
             pol.set_head_precision("bfloat16" if prec in HEAD_BF16_WITH else "float32")
+            pol.set_linear_backend("onednn" if prec == FASTEST else "aten")
             try:
                 return timed(lambda: pol.infer(obs), reps["whole"], device=dev, each=lambda o: enc_ms[prec].append(
                     o.timing["rgb_encoder"] + o.timing["depth_encoder"]))
             finally:
                 pe.set_encoder_precision("auto")
                 pol.set_head_precision("float32")
+                pol.set_linear_backend("aten")
         return run
 
     def head_bf16():
@@ -319,6 +328,8 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
                head_onednn_max_abs_err=float(f"{head_call.onednn_err():.3g}") if dev.type == "cpu" else None,
                whole_policy_ratio_p50=med[whole_key],
                **{"whole_policy_ratio_p50" + sx: med.get("whole" + sx) for sx in SUFFIX.values()},
+               whole_policy_ratio_p50_fastest=med.get("whole_" + FASTEST),
+               encoder_ms_p50_fastest=pct(enc_ms[FASTEST], 50) if FASTEST in enc_ms else None,
                ratios_per_round={k: [round(x, 3) for x in v] for k, v in ratios.items()},
                ms={k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in sides.items()},
                encoder_ms_p50=pct(enc_ms[precisions[0]], 50),
@@ -332,7 +343,7 @@ def compare_act(a, lr, per, dev, out: dict) -> None:
                       "head_onednn_1_3x": med["head_onednn"] >= 1.3 if "head_onednn" in med else None,
                       "paper_whole_at_most_lerobot": med[whole_key] >= 1.0,
                       **{f"paper_whole{sx}_at_most_lerobot": med["whole" + sx] >= 1.0 if "whole" + sx in med else None
-                         for sx in SUFFIX.values()}})
+                         for sx in (*SUFFIX.values(), "_" + FASTEST)}})
 
 
 DP_KEYS = ("dp_ratio_p50", "lerobot_dp_infer_ms_p50", "project_dp_infer_ms_p50")
