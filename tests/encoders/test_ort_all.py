@@ -158,3 +158,18 @@ def test_int8_all_on_the_pretrained_dinov2_stays_within_its_bound(cache_dir):
         cos = torch.nn.functional.cosine_similarity(got.double(), ref.double(), dim=-1)
         assert 0 < _rel(got, ref) < PRETRAINED_BOUND, (kind, _rel(got, ref))
         assert float(cos.mean()) > PRETRAINED_COSINE, (kind, float(cos.mean()))
+
+
+def test_a_vit_whose_attention_cannot_be_fused_is_refused_in_one_line(tmp_path, frames, monkeypatch):
+    """An attention that does not go through ``scaled_dot_product_attention`` (transformers' eager one)
+    leaves no node to fuse: the export says so instead of quantising an unfused graph."""
+    from stereopatch.encoders.testing import tiny_paper_perception
+
+    monkeypatch.setenv("STEREOPATCH_WEIGHTS_CACHE", str(tmp_path / "weights"))
+    enc = Perception(tiny_paper_perception(tmp_path / "tiny", grid=(10, 20))).rgb_encoder
+    enc.model.config._attn_implementation = "eager"
+    enc.set_precision("ort-int8-all")
+    with pytest.raises(RuntimeError, match=r"fused attention export of DINOv3Encoder: 0 MultiHeadAttention nodes "
+                                           r"for 2 layers \(its attention does not call scaled_dot_product_attention\)"):
+        enc(frames[0])
+    assert not list((tmp_path / "weights" / "onnx").glob("*.onnx"))  # no graph (nor a half-written file) cached
