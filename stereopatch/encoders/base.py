@@ -27,10 +27,11 @@ with them quantised too, 19% with every layer per tensor). The fp32 weights stay
 change. ``precision_used()`` then says ``int8``, which is part of the feature-cache and memo keys, so
 int8 features never mix with fp32 ones.
 
-``precision = "ort-float32"`` / ``"ort-int8"`` (options as well, the ViTs on the CPU) run the network's
-graph, exported locally to ONNX and cached in the weights cache, in ONNX Runtime: as it is, or
-dynamically quantised (int8 weights per output channel, uint8 activations per call, the same
-``INT8_KEEP_FP32`` layers kept float32): ``stereopatch.encoders.ort``. Their names are their
+``precision = "ort-float32"`` / ``"ort-int8"`` / ``"ort-int8-all"`` (options as well, the ViTs on the
+CPU) run the network's graph, exported locally to ONNX and cached in the weights cache, in ONNX
+Runtime: as it is, or dynamically quantised (int8 weights per output channel, uint8 activations per
+call, the same ``INT8_KEEP_FP32`` layers kept float32; ``ort-int8-all``: those too, on a graph with
+each attention fused into one node): ``stereopatch.encoders.ort``. Their names are their
 ``precision_used()``, so their features are keyed apart too.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
