@@ -38,9 +38,12 @@ What is measured (prints ONE JSON line):
   (``viewer_frame_change_load_before`` / ``_after``); with ``--viewer-bf16`` the same walk on a second
   server started with ``--head-precision bfloat16`` (the head's opt-in; attention float32):
   ``viewer_frame_change_ms_p50_bf16`` / ``_p95_bf16``, ``meets_150ms_p95_bf16`` and its loads; with
-  ``--viewer-onednn`` the same on a server started with ``--head-backend onednn`` (fusion and ACT head
-  linear layers on oneDNN, float32): ``viewer_frame_change_ms_p50_onednn`` / ``_p95_onednn``,
-  ``meets_150ms_p95_onednn``, ``frame_change_ms_onednn`` and its loads;
+  ``--viewer-onednn`` the cached walk on two fresh servers up at once, one plain and one started with
+  ``--head-backend onednn`` (fusion and ACT head linear layers on oneDNN, float32), each frame shown
+  on both in turn (the order alternating): ``viewer_frame_change_ms_p50_onednn`` / ``_p95_onednn``,
+  ``meets_150ms_p95_onednn``, the plain server's figures of the same walk
+  (``viewer_frame_change_ms_p50_aten_paired`` / ``_p95_aten_paired``), the median per-frame ratio
+  ``viewer_onednn_speedup_paired`` (plain / onednn), ``frame_change_ms_onednn`` and its loads;
 - ``train_steps_per_s_cached`` / ``_uncached``: ``stereopatch.training.train.train`` at the paper preset with
   the frozen features from the cache / computed on the fly (same seed and batches;
   ``train_batch_size`` samples per step; the cache's one-off fill is outside both);
@@ -67,6 +70,7 @@ import dataclasses
 import json
 import os
 import sys
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -102,14 +106,61 @@ def short_episodes(dst: Path, frames: int | list[int], n: int = 2) -> list[Path]
     return out
 
 
-VIEWER_OPTIONS = {"bf16": ["--head-precision", "bfloat16"], "onednn": ["--head-backend", "onednn"]}
+VIEWER_OPTIONS = {"bf16": ["--head-precision", "bfloat16"]}
+
+
+async def paired_walk(urls: list[str], frames: list[int], episode: str, first_timeout: float = 300.0,
+                      timeout: float = 120.0) -> list[list[float]]:
+    """Frame changes as a browser sees them (``wsclient.frame_change_ms``'s timing) on several servers
+    up at once: one headless client each, every frame shown on each server in turn, the order
+    alternating from frame to frame, so that the machine's load hits all of them alike."""
+    import contextlib
+
+    from workbench.viewer.wsclient import HeadlessViewer, _ready
+
+    out: list[list[float]] = [[] for _ in urls]
+    async with contextlib.AsyncExitStack() as stack:
+        vs = [await stack.enter_async_context(HeadlessViewer(u)) for u in urls]
+        for v in vs:
+            await v.wait(lambda v: any("ready t=" in c for c in v.markdown.values()), first_timeout)
+            await v.set("Episode", episode)
+            await v.wait(lambda v: _ready(v, 0, episode), first_timeout)  # a new episode opens at frame 0
+        for i, t in enumerate(frames):
+            for j in (range(len(vs)) if i % 2 == 0 else reversed(range(len(vs)))):
+                t0 = time.monotonic()
+                await vs[j].set("Frame", int(t))
+                t1 = await vs[j].wait(lambda v, t=t: _ready(v, t, episode), timeout)
+                out[j].append((t1 - t0) * 1e3)
+    return out
+
+
+def onednn_paired(args: list[str], env: dict, frames: list[int], episode: str) -> dict:
+    """The cached walk on two fresh servers up at once, ``aten`` and ``--head-backend onednn``, frames
+    interleaved (:func:`paired_walk`): the ``_onednn`` keys, the same walk's ``aten`` figures
+    (``_aten_paired``) and the median per-frame ratio (``viewer_onednn_speedup_paired``)."""
+    from servers import Served
+
+    with Served(args, env=env, timeout=180) as a, Served([*args, "--head-backend", "onednn"], env=env, timeout=180) as b:
+        lb = round(os.getloadavg()[0], 2)
+        ms_a, ms_b = asyncio.run(paired_walk([f"ws://127.0.0.1:{s.info['viewer_port']}" for s in (a, b)], frames,
+                                             episode))
+    return {"viewer_frame_change_ms_p50_onednn": pct(ms_b, 50), "viewer_frame_change_ms_p95_onednn": pct(ms_b, 95),
+            "meets_150ms_p95_onednn": bool(ms_b) and pct(ms_b, 95) < 150.0,
+            "viewer_frame_change_ms_p50_aten_paired": pct(ms_a, 50),
+            "viewer_frame_change_ms_p95_aten_paired": pct(ms_a, 95),
+            "viewer_onednn_speedup_paired": round(statistics.median(x / y for x, y in zip(ms_a, ms_b)), 3)
+            if ms_b else None,
+            "viewer_frame_change_load_before_onednn": lb,
+            "viewer_frame_change_load_after_onednn": round(os.getloadavg()[0], 2),
+            "frame_change_ms_onednn": [round(x, 1) for x in ms_b],
+            "frame_change_ms_aten_paired": [round(x, 1) for x in ms_a]}
 
 
 def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_frames: int, precompute,
                    device: str = "cpu", n_cached: int | None = None, bf16: bool = False, onednn: bool = False) -> dict:
-    """Frame changes without and with the feature cache (see the module docstring); with ``bf16`` /
-    ``onednn`` the cached walk again on a fresh server per option (``VIEWER_OPTIONS``), keys suffixed
-    ``_bf16`` / ``_onednn``."""
+    """Frame changes without and with the feature cache (see the module docstring); with ``bf16`` the
+    cached walk again on a fresh server with ``--head-precision bfloat16`` (keys ``_bf16``), with
+    ``onednn`` on two fresh servers, aten and ``--head-backend onednn``, interleaved (:func:`onednn_paired`)."""
     import httpx
     from servers import Served
 
@@ -132,8 +183,10 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
                                              first_timeout=300))
         load_after = round(os.getloadavg()[0], 2)
     low: dict = {}
+    if onednn:
+        low.update(onednn_paired(args, env, list(range(1, n_cached or n_frames)), eids[1]))
     for key, flags in VIEWER_OPTIONS.items():
-        if not {"bf16": bf16, "onednn": onednn}[key]:
+        if not {"bf16": bf16}[key]:
             continue
         with Served([*args, *flags], env=env, timeout=180) as s:  # fresh: its analysis cache holds none of these frames
             url = f"ws://127.0.0.1:{s.info['viewer_port']}"
