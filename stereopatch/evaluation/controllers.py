@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -148,22 +148,26 @@ class ExpertController:
 
 
 def make_controller(policy: str, env: Any, *, mode: str | None = None, device: Any = None,
-                    n_action_steps: int | None = None, head_backend: str = "aten") -> Controller:
+                    n_action_steps: int | None = None, head_backend: str = "aten",
+                    encoder_precision: str | None = None) -> Controller:
     """``expert`` (the task's scripted expert), a policy checkpoint directory (``load_policy`` on
     ``device``, default CPU) or a policy server ``ws://HOST:PORT`` (``stereopatch.remote.open_policy``)
     run through the chunk executor; sizes checked against ``env.spec``. ``n_action_steps``: reuse
     each chunk for that many steps (:func:`reuse_mode`; not for the expert). ``head_backend``:
-    ``Policy.set_linear_backend`` of a loaded checkpoint (:func:`open_with_backend`)."""
+    ``Policy.set_linear_backend`` of a loaded checkpoint (:func:`open_with_backend`); ``encoder_precision``:
+    its ViT encoders' precision (:func:`set_vit_precision`; None keeps the checkpoint's)."""
     if policy == "expert":
         if n_action_steps is not None:
             raise ExecutionError("--n-action-steps is for a policy: the scripted expert predicts no chunks")
         if head_backend != "aten":
             raise ExecutionError("--head-backend is for a policy: the scripted expert runs no network")
+        if encoder_precision is not None:
+            raise ExecutionError("--encoder-precision is for a policy: the scripted expert runs no encoder")
         return ExpertController(env)
     from stereopatch.remote import policy_label
 
     reuse_mode(mode, n_action_steps)  # refused before a policy loads
-    pol = open_with_backend(policy, device, head_backend)
+    pol = open_with_backend(policy, device, head_backend, encoder_precision)
     try:
         mode = reuse_mode(mode, n_action_steps, int(pol.chunk))
         ctrl = PolicyController(pol, mode=mode, n_action_steps=n_action_steps, name=policy_label(policy))
@@ -174,19 +178,72 @@ def make_controller(policy: str, env: Any, *, mode: str | None = None, device: A
     return ctrl
 
 
-def open_with_backend(policy: str, device: Any = None, head_backend: str = "aten") -> Any:
+def open_with_backend(policy: str, device: Any = None, head_backend: str = "aten",
+                      encoder_precision: str | None = None) -> Any:
     """``stereopatch.remote.open_policy``, then ``Policy.set_linear_backend(head_backend)`` (the fusion's
     and the ACT head's linear layers): an :class:`ExecutionError` naming ``--head-backend`` for an
-    unknown name, a policy server (it runs its own backend) or a Diffusion Policy head with ``onednn``."""
+    unknown name, a policy server (it runs its own backend) or a Diffusion Policy head with ``onednn``.
+    ``encoder_precision`` (not None): :func:`set_vit_precision` on the loaded policy."""
     from stereopatch.remote import is_remote, open_policy
 
     if head_backend != "aten" and is_remote(policy):
         raise ExecutionError(f"--head-backend {head_backend} is for a policy checkpoint: a policy server "
                              f"({policy}) runs its own backend")
+    if encoder_precision is not None:
+        why = encoder_precision_refusal(encoder_precision)
+        if why or is_remote(policy):
+            raise ExecutionError(why or f"--encoder-precision {encoder_precision} is for a policy checkpoint: "
+                                        f"a policy server ({policy}) runs its own encoders")
     pol = open_policy(policy, device=device)
-    if head_backend != "aten":
-        try:
-            pol.set_linear_backend(head_backend)
-        except ValueError as e:
-            raise ExecutionError(f"--head-backend {head_backend}: {e}") from None
+    try:
+        if head_backend != "aten":
+            try:
+                pol.set_linear_backend(head_backend)
+            except ValueError as e:
+                raise ExecutionError(f"--head-backend {head_backend}: {e}") from None
+        if encoder_precision is not None:
+            set_vit_precision(pol, encoder_precision)
+    except BaseException:
+        getattr(pol, "close", lambda: None)()
+        raise
     return pol
+
+
+# the frozen ViT encoder kinds (FrozenEncoder.int8_ok): the ones the reduced-precision options are for
+VIT_ENCODER_KINDS = ("dinov3", "defm", "dinov2s", "dinov2s_depth")
+# what --encoder-precision takes (encoders.base.ENCODER_PRECISIONS but "auto", the checkpoint's default)
+FLAG_PRECISIONS = ("float32", "bfloat16", "float16", "int8", "ort-float32", "ort-int8", "ort-int8-all")
+
+
+def encoder_precision_refusal(precision: str, kinds: Sequence[str] | None = None) -> str | None:
+    """Why ``--encoder-precision precision`` does not fit a policy whose encoder kinds are ``kinds``
+    (None: not checked), or None: an unknown name, or no ViT encoder among ``kinds``."""
+    if precision not in FLAG_PRECISIONS:
+        return f"--encoder-precision must be one of {', '.join(FLAG_PRECISIONS)} (got {precision!r})"
+    if kinds is not None and not any(k in VIT_ENCODER_KINDS for k in kinds):
+        return (f"--encoder-precision {precision} is for the frozen ViT encoders ({', '.join(VIT_ENCODER_KINDS)}); "
+                f"this policy's encoders are {', '.join(kinds) or 'none'}")
+    return None
+
+
+def set_vit_precision(policy: Any, precision: str) -> list[str]:
+    """``FrozenEncoder.set_precision(precision)`` on each ViT encoder of ``policy``'s perception
+    (``int8_ok``); the others (compact stand-ins) keep theirs. Returns the encoders' class names it was
+    set on; an :class:`ExecutionError` naming ``--encoder-precision`` when there is none or one refuses."""
+    why = encoder_precision_refusal(precision)
+    if why:
+        raise ExecutionError(why)
+    perception = getattr(policy, "perception", None)
+    encs = [e for e in (getattr(perception, "rgb_encoder", None), getattr(perception, "depth_encoder", None))
+            if e is not None]
+    vits = [e for e in encs if getattr(e, "int8_ok", False)]
+    if not vits:
+        kinds = [getattr(getattr(e, "cfg", None), "kind", None) or type(e).__name__ for e in encs]
+        raise ExecutionError(encoder_precision_refusal(precision, kinds) or
+                             f"--encoder-precision {precision}: the policy has no frozen ViT encoder")
+    for e in vits:
+        try:
+            e.set_precision(precision)
+        except ValueError as err:
+            raise ExecutionError(f"--encoder-precision {precision}: {err}") from None
+    return [type(e).__name__ for e in vits]

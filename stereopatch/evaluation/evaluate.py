@@ -124,6 +124,7 @@ class Campaign:
     device: str = "cpu"  # where the policy runs (not part of the identity: a resume may move it)
     n_action_steps: int | None = None  # reuse each chunk this many steps (queue); None: the policy's execution
     head_backend: str = "aten"  # Policy.set_linear_backend; recorded in the identity when not aten
+    encoder_precision: str | None = None  # the ViT encoders' precision (controllers.set_vit_precision); None: float32
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -138,7 +139,8 @@ class Campaign:
                 "episodes": int(self.episodes), "env": jsonable(self.env_kw, what="env"), "schedule": SCHEDULE,
                 "milestone_order": milestone_order(self.task), "record": self.record,
                 **({"n_action_steps": int(self.n_action_steps)} if self.n_action_steps is not None else {}),
-                **({"head_backend": self.head_backend} if self.head_backend != "aten" else {})}
+                **({"head_backend": self.head_backend} if self.head_backend != "aten" else {}),
+                **({"encoder_precision": self.encoder_precision} if self.encoder_precision is not None else {})}
 
 
 class EpisodeRunner:
@@ -151,7 +153,8 @@ class EpisodeRunner:
         self.env = make_env(campaign.task, **campaign.env_kw)
         try:
             self.ctrl = make_controller(campaign.policy, self.env, device=campaign.device,
-                                        n_action_steps=campaign.n_action_steps, head_backend=campaign.head_backend)
+                                        n_action_steps=campaign.n_action_steps, head_backend=campaign.head_backend,
+                                        encoder_precision=campaign.encoder_precision)
         except BaseException:
             self.env.close()
             raise
@@ -322,16 +325,18 @@ def run_campaign(campaign: Campaign, results: str | os.PathLike, *, executor: Ex
 def evaluate(policy: str, task: str, episodes: int, seed: int = 1000, workers: int = 1, record: str | None = None,
              progress: bool = True, env_kw: dict[str, Any] | None = None, *, results: str | os.PathLike | None = None,
              resume: bool = False, executor: Executor | None = None, fsync: bool = True,
-             n_action_steps: int | None = None, head_backend: str = "aten") -> dict[str, Any]:
+             n_action_steps: int | None = None, head_backend: str = "aten",
+             encoder_precision: str | None = None) -> dict[str, Any]:
     """Run a campaign; returns the summary dict (per-episode results under ``results``).
 
     ``results``: the results file (JSON lines) the episodes are appended to; ``resume`` continues
     the campaign it holds. Without ``results`` a temporary file is used and removed afterwards.
     ``executor`` replaces the default (``SerialExecutor`` for one worker, else ``PoolExecutor``).
     ``n_action_steps``: reuse each chunk for that many steps (``controllers.reuse_mode``);
-    ``head_backend``: ``Policy.set_linear_backend`` of the loaded policy (``controllers.open_with_backend``)."""
+    ``head_backend``: ``Policy.set_linear_backend`` of the loaded policy (``controllers.open_with_backend``);
+    ``encoder_precision``: its ViT encoders' precision (``controllers.set_vit_precision``; None: as loaded)."""
     campaign = Campaign(policy, task, int(episodes), int(seed), dict(env_kw or {}), record,
-                        n_action_steps=n_action_steps, head_backend=head_backend)
+                        n_action_steps=n_action_steps, head_backend=head_backend, encoder_precision=encoder_precision)
     if executor is None:
         executor = SerialExecutor() if int(workers) <= 1 else PoolExecutor(int(workers))
     if results is not None:
@@ -424,12 +429,34 @@ def _backend_refused(policy: str, head_backend: str) -> str | None:
     return f"--head-backend {head_backend}: {why}" if why else None
 
 
+def _precision_refused(policy: str, precision: str | None) -> str | None:
+    """Why ``--encoder-precision`` does not fit ``policy`` (its encoder kinds read from the checkpoint's
+    config), or None; ``controllers.set_vit_precision`` refuses the same when the policy loads."""
+    from stereopatch.evaluation.controllers import encoder_precision_refusal
+
+    if precision is None:
+        return None
+    why = encoder_precision_refusal(precision)
+    if why:
+        return why
+    from stereopatch.remote import is_remote
+
+    if policy == "expert":
+        return "--encoder-precision is for a policy: the scripted expert runs no encoder"
+    if is_remote(policy):
+        return f"--encoder-precision {precision} is for a policy checkpoint: a policy server ({policy}) runs its own encoders"
+    from stereopatch.checkpoint.store import read_meta
+
+    per = read_meta(policy)[2].perception
+    return encoder_precision_refusal(precision, [c.kind for c in (per.rgb, per.depth) if c is not None])
+
+
 def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: int = 50, seed: int = 1000,
              workers: int = 1, json_out: Annotated[str | None, tyro.conf.arg(name="json")] = None,
              markdown: str | None = None, record: str | None = None, results: str | None = None,
              resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
              device: str = "auto", n_action_steps: int | None = None, head_backend: str = "aten",
-             quiet: bool = False) -> int:
+             encoder_precision: str | None = None, quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -456,6 +483,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         device: where the policy runs: auto, cpu, cuda, cuda:N or mps (auto: the first GPU when torch sees one; each worker loads its own copy there).
         n_action_steps: reuse each predicted chunk: infer once, execute its first N actions, then infer again (1..the policy's chunk length; queue execution, no temporal ensembling). Default: the policy's own execution (ACT with temporal ensembling infers every step). Recorded in the results file and the summary (``n_action_steps``); a resume must give the same N.
         head_backend: aten (the default) or onednn: the policy's fusion and ACT head linear layers on oneDNN kernels at inference (float32 on the CPU, equal to aten within 1e-5; docs/policy.md); refused for the expert, a policy server and a Diffusion Policy head. Recorded in the results file when not aten (a resume must agree).
+        encoder_precision: the frozen ViT encoders' precision: float32, bfloat16, float16, int8, ort-float32, ort-int8 or ort-int8-all (docs/fidelity.md, "Encoder precision options", for each one's measured bound). Default: none given, the checkpoint's own (float32 on the CPU). Set on every evaluated policy (each worker's too) on its ViT encoders only: compact stand-ins keep float32, and a policy without a ViT encoder, the expert and a policy server are refused. Recorded in the results file and the summary when given (a resume must agree).
         quiet: no progress bar.
     """
     try:
@@ -474,12 +502,13 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
                 raise SystemExit(f"eval: policy {policy!r} is neither 'expert', a checkpoint directory nor ws://HOST:PORT")
             if episodes <= 0:
                 raise SystemExit(f"eval: --episodes must be positive, got {episodes}")
-            refused = _reuse_refused(policy, n_action_steps) or _backend_refused(policy, head_backend)
+            refused = (_reuse_refused(policy, n_action_steps) or _backend_refused(policy, head_backend)
+                       or _precision_refused(policy, encoder_precision))
             if refused:
                 print(f"eval: {refused}", file=sys.stderr)
                 return 2
             campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev, n_action_steps=n_action_steps,
-                                head_backend=head_backend)
+                                head_backend=head_backend, encoder_precision=encoder_precision)
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:
                 print(f"eval: results file {path}", file=sys.stderr)

@@ -128,6 +128,8 @@ def campaign_summary(res: Results) -> dict[str, Any]:
               "episodes_planned": res.expected, "complete": not missing, "missing": missing,
               "episode_wall_s": float(sum(r.wall_s for r in eps)), "results_file": str(res.path),
               "results": [asdict(r) for r in eps]})
+    if camp.get("encoder_precision"):  # a reduced-precision encoder option (--encoder-precision)
+        s["encoder_precision"] = camp["encoder_precision"]
     return s
 
 
@@ -141,6 +143,8 @@ def report_title(summary: dict[str, Any]) -> str:
     title = f"{name} on {summary.get('task')} ({seeds})"
     if summary.get("n_action_steps"):
         title += f", {summary['n_action_steps']} actions per inference"
+    if summary.get("encoder_precision"):
+        title += f", encoders {summary['encoder_precision']}"
     if not summary.get("complete", True):
         title += f", incomplete: {summary['episodes']} of {n} episodes"
     return title

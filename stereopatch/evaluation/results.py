@@ -46,7 +46,7 @@ from stereopatch.core.jsonsafe import dumps
 FORMAT = "stereopatch-eval-results"
 VERSION = 1
 # what must agree for a results file to continue a campaign (``policy`` itself may move: its id counts)
-IDENTITY_KEYS = ("policy_id", "task", "seed", "episodes", "env", "schedule", "n_action_steps")
+IDENTITY_KEYS = ("policy_id", "task", "seed", "episodes", "env", "schedule", "n_action_steps", "encoder_precision")
 
 
 # ----------------------------------------------------------------------------------------------
