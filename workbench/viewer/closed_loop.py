@@ -65,12 +65,12 @@ def reuse_steps(value: Any) -> int | None:
     if value is None or not str(value).strip():
         return None
     try:
-        v = float(value)
+        number = float(value)  # (not ``v``: panels call their viewer context ``v``)
     except ValueError:
         raise ProbeError(f"{N_STEPS} must be a whole number (0: the policy's own execution), got {value!r}") from None
-    if not v.is_integer():
+    if not number.is_integer():
         raise ProbeError(f"{N_STEPS} must be a whole number (0: the policy's own execution), got {value!r}")
-    return int(v) or None
+    return int(number) or None
 
 
 def probe_picture(summary: dict[str, Any], width: int = 640) -> np.ndarray:
