@@ -292,3 +292,15 @@ def test_the_seed_and_pretrained_studies_share_rq2s_episodes():
     for c in pre.cells:
         assert c.preset == "pretrained" and c.eval == r95.eval and c.collect == r95.collect
         assert c.coverage.to_dict() == r95.coverage.to_dict()
+
+
+def test_the_pretrained_seeds_spec_repeats_the_deciding_pretrained_cells_with_new_seeds():
+    from pathlib import Path
+
+    studies = Path(__file__).resolve().parents[2] / "studies"
+    pre = load_spec(studies / "rq2_pretrained.toml")
+    seeds = load_spec(studies / "rq2_pretrained_seeds.toml")
+    assert {(c.variant, c.seed) for c in seeds.cells} == {(v, s) for v in ("stereopatch", "patch_mlp") for s in (0, 1, 2)}
+    pre_keys = {c.key for c in pre.cells}
+    assert {c.key for c in seeds.cells if c.seed == 0} <= pre_keys  # seed 0 is the grid's own cells
+    assert not {c.key for c in seeds.cells if c.seed != 0} & pre_keys
