@@ -74,6 +74,8 @@ UNSTATABLE = {
     "a policy whose features fit the environment (the contract check)": r"does not match sim:\S+ \(task ",
     "chunk reuse within the policy's chunk": r"n_action_steps must be in 1\.\.\d+ \(the policy's chunk length is \d+\)",
     "chunk reuse for a policy, not the scripted expert": r"n_action_steps is for a policy",
+    # two fields together: the scripted expert exists for some tasks only (robosuite's Square has none)
+    "a scripted expert for the environment's task": r"no scripted expert for task '[^']+'; known: ",
 }
 
 
