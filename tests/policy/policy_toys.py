@@ -65,3 +65,25 @@ def actions_for(policy, n: int, seed: int = 0) -> torch.Tensor:
     t = np.linspace(0, 1, policy.horizon)[None, :, None]
     a = rng.uniform(-3.0, 1.0, (n, 1, ACTION)) + rng.normal(0, 0.8, (n, 1, ACTION)) * np.sin(3 * t + rng.uniform(0, 3, (n, 1, ACTION)))
     return torch.tensor(np.clip(a, -3.0, 1.0), dtype=torch.float32)
+
+
+def tiny_act_head(d=32, heads=2, ffn=64, enc=2, dec=1, chunk=5, seed=0):
+    """A small ACT head in eval mode with non-zero biases, as after training (the fast path's folds
+    use b_v, b_o, b_q, b_k)."""
+    from stereopatch.heads.act import ACTHead
+
+    torch.manual_seed(seed)
+    cfg = ACTConfig(d_model=d, nheads=heads, enc_layers=enc, dec_layers=dec, cvae_layers=1, ffn_dim=ffn,
+                    latent_dim=8, dropout=0.1)
+    h = ACTHead(cfg, state_dim=3, action_dim=4, chunk=chunk).eval()
+    with torch.no_grad():
+        for p in h.parameters():
+            if p.ndim == 1:
+                p.normal_(0.0, 0.2)
+    return h
+
+
+def plain_actions(h, O, pos):
+    """The head's plain (unfused) forward: the reference every fast path is compared with."""
+    with torch.no_grad():
+        return h(O, pos, fast=False)[0]

@@ -8,30 +8,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_toys import obs_list, tiny_policy
+from policy_toys import obs_list, plain_actions, tiny_act_head, tiny_policy
 
-from stereopatch.core.config import ACTConfig
-from stereopatch.heads.act import ACTHead, onednn_available
+from stereopatch.heads.act import onednn_available
 
 TOL = 1e-5
 pytestmark = pytest.mark.skipif(not onednn_available(), reason="this torch has no oneDNN")
 
 
-def _head(d=32, heads=2, ffn=64, enc=2, dec=1, chunk=5, seed=0):
-    torch.manual_seed(seed)
-    cfg = ACTConfig(d_model=d, nheads=heads, enc_layers=enc, dec_layers=dec, cvae_layers=1, ffn_dim=ffn,
-                    latent_dim=8, dropout=0.1)
-    h = ACTHead(cfg, state_dim=3, action_dim=4, chunk=chunk).eval()
-    with torch.no_grad():  # non-zero biases, as after training (the folds use b_v, b_o, b_q, b_k)
-        for p in h.parameters():
-            if p.ndim == 1:
-                p.normal_(0.0, 0.2)
-    return h
-
-
-def _plain(h, O, pos):
-    with torch.no_grad():
-        return h(O, pos, fast=False)[0]
+_head, _plain = tiny_act_head, plain_actions
 
 
 def _predict(h, O, pos, backend):

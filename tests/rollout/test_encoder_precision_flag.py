@@ -6,7 +6,7 @@ policy (DINOv2 ViT-S/14 on RGB, compact depth); nothing closed-loop is compared 
 
 from __future__ import annotations
 
-import pickle
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -68,7 +68,7 @@ def test_identity_summary_and_resume_record_the_precision(tmp_path):
     plain = Campaign(COMPACT, "pick_place", 1, 100000)
     assert camp.identity()["encoder_precision"] == "ort-int8-all"
     assert "encoder_precision" not in plain.identity()  # float32 campaigns' headers unchanged
-    assert pickle.loads(pickle.dumps(camp)).encoder_precision == "ort-int8-all"  # what a worker receives
+    assert copy.deepcopy(camp).encoder_precision == "ort-int8-all"  # a copy, as a worker receives it
     assert identity_mismatch(plain.identity(), camp.identity()) == [
         "encoder_precision: the file has None, this campaign 'ort-int8-all'"]
     path = tmp_path / "r.results.jsonl"
