@@ -118,6 +118,22 @@ class Attention(nn.Module):
         o = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(kv[..., d:]))
         return self._out(o, onednn)
 
+    def cross_in_input_space(self, q: torch.Tensor, memory: torch.Tensor, mem_keys: torch.Tensor,
+                             onednn: bool = False) -> torch.Tensor:
+        """Equals :meth:`fused_cross` (``mem_keys = memory + mem_pos``) without projecting the memory:
+        with few queries it is cheaper to take each head's query back through ``W_k``. Head ``i``'s
+        scores ``q_i (W_k,i (m + pos) + b_k,i)`` are ``(q_i W_k,i) (m + pos)`` plus ``q_i b_k,i``, the
+        same for every key (softmax drops it); its output ``alpha_i (W_v,i m + b_v,i)`` is
+        ``(alpha_i m) W_v,i^T + b_v,i`` (each row of ``alpha_i`` sums to 1). Per query, the memory's
+        ``N_k x d x 2d`` projection becomes ``heads x N_k x d`` twice."""
+        B, Nq, d = q.shape
+        h, dh = self.heads, d // self.heads
+        qi = torch.matmul(self._heads(q), self.k.weight.view(h, dh, d)).mul_(dh ** -0.5)  # (B, h, Nq, d)
+        scores = torch.bmm(qi.view(B, h * Nq, d), mem_keys.transpose(1, 2))  # (B, h Nq, Nk)
+        ctx = torch.bmm(scores.softmax(dim=-1), memory).view(B, h, Nq, d)  # alpha_i m
+        o = torch.matmul(ctx, self.v.weight.view(h, dh, d).transpose(1, 2)).add_(self.v.bias.view(h, 1, dh))
+        return self._out(o, onednn)
+
 
 
 class FFN(nn.Sequential):
@@ -169,9 +185,11 @@ class DecoderLayer(nn.Module):
         return self.norm3(tgt + self.drop(self.ffn(tgt)))
 
     def fast(self, tgt: torch.Tensor | None, memory: torch.Tensor, mem_pos: torch.Tensor,
-             query_pos: torch.Tensor, onednn: bool = False) -> torch.Tensor:
+             query_pos: torch.Tensor, onednn: bool = False, mem_keys: torch.Tensor | None = None) -> torch.Tensor:
         """``forward`` at inference on the fused projections; ``tgt=None`` means all zeros (the first
-        layer), where everything before the cross-attention's keys is a constant of the weights."""
+        layer), where everything before the cross-attention's keys is a constant of the weights.
+        ``mem_keys`` (``memory + mem_pos``, float32 outside autocast): the cross-attention in the
+        memory's input space (:meth:`Attention.cross_in_input_space`) instead of projecting it."""
         B = memory.shape[0]
         if tgt is None:
             sa, ca = self.self_attn, self.cross_attn
@@ -183,7 +201,11 @@ class DecoderLayer(nn.Module):
         else:
             tgt = self.norm1(tgt + self.self_attn.fused_self(tgt, query_pos, onednn))
             q = _dense(tgt + query_pos, self.cross_attn.q, onednn)
-        tgt = self.norm2(tgt + self.cross_attn.fused_cross(q, memory, mem_pos, onednn))
+        if mem_keys is not None:
+            ca = self.cross_attn.cross_in_input_space(q, memory, mem_keys, onednn)
+        else:
+            ca = self.cross_attn.fused_cross(q, memory, mem_pos, onednn)
+        tgt = self.norm2(tgt + ca)
         return self.norm3(tgt + self.ffn.fast(tgt, onednn))
 
     def _zero_input_constants(self, query_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -306,8 +328,10 @@ class ACTHead(nn.Module):
         for layer in self.encoder:
             src = layer.fast(src, src_pos, onednn)
         tgt = None  # all zeros: the first decoder layer starts from its constants
+        # float32 (no autocast): the cross-attentions in the memory's input space, its keys' input once
+        mem_keys = None if torch.is_autocast_enabled(src.device.type) else src + src_pos
         for layer in self.decoder:
-            tgt = layer.fast(tgt, src, src_pos, self.queries, onednn)
+            tgt = layer.fast(tgt, src, src_pos, self.queries, onednn, mem_keys)
         return _dense(self.dec_norm(tgt), self.action_out, onednn)
 
     def loss(self, O: torch.Tensor, pos: torch.Tensor, state: torch.Tensor, actions: torch.Tensor,
