@@ -10,6 +10,8 @@ weight reordered into oneDNN's blocked layout once per weight version: on CPUs w
 ``F.linear`` goes to MKL's sgemm at a fraction of the core's peak it is about 2x faster, and equal
 to ``F.linear`` within float rounding. Used by the ACT head's fast path and by StereoPatch fusion at
 inference (``Policy.set_head_backend`` / ``Policy.set_fusion_backend``); never under autograd.
+The same backend's :func:`attention` runs an attention's two products on oneDNN too, a block of
+query rows at a time (the block's scores stay in cache through the softmax).
 """
 
 from __future__ import annotations
@@ -87,6 +89,38 @@ def dense(x: torch.Tensor, lin: nn.Linear, onednn: bool, relu: bool = False) -> 
         return packed(x, lin, "weight", lin.weight, lin.bias, stamp(lin.weight), relu)
     y = lin(x)
     return F.relu(y) if relu else y
+
+
+_ATTN_BLOCK = 320_000  # score entries (plus as many bias entries) per block of query rows: about 1.3 MB
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
+              bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``softmax(q k^T scale + bias) v`` per head with the heads merged: ``q (B, h, N_q, d)``, ``k, v
+    (B, h, N_k, d)`` (any strides), ``bias (N_q, N_k)`` shared by every head and batch item ->
+    ``(B, N_q, h d)``, what ``scaled_dot_product_attention`` gives (then the usual
+    ``transpose(1, 2).reshape``) within float rounding. Float32 on the CPU at inference (the ``onednn``
+    backend, :func:`use_onednn`): both products on oneDNN (``k`` and ``v^T`` per head as plain
+    weights), the bias added by the first product's post-op, the softmax in place, a block of query
+    rows at a time (``_ATTN_BLOCK``). On this project's CPU at head width 64 (806 tokens) it took
+    0.7x the fused kernel's time; at width 32 without a bias 0.8x, with one about the same (so the
+    fusion's retrieval keeps the fused kernel: docs/fidelity.md)."""
+    B, h, n_q, d = q.shape
+    n_k = k.shape[2]
+    out = q.new_empty(B, n_q, h * d)
+    rows = max(1, _ATTN_BLOCK // (n_k * (1 if bias is None else 2)))
+    lin = torch.ops.mkldnn._linear_pointwise
+    for b in range(B):
+        for i in range(h):
+            kh, vt, qh = k[b, i].contiguous(), v[b, i].t().contiguous(), q[b, i] * scale
+            for r in range(0, n_q, rows):
+                if bias is None:
+                    s = lin(qh[r:r + rows], kh, None, "none", [], "")
+                else:
+                    s = lin.binary(qh[r:r + rows], bias[r:r + rows], kh, None, "add")
+                torch._softmax(s, -1, False, out=s)
+                out[b, r:r + rows, i * d:(i + 1) * d] = lin(s, vt, None, "none", [], "")
+    return out
 
 
 def check_backend(backend: str, what: str) -> str:

@@ -40,7 +40,7 @@ from torch import nn
 from stereopatch.core.config import ACTConfig
 from stereopatch.core.linear import LINEAR_BACKENDS, check_backend, onednn_available  # noqa: F401 - re-exported
 from stereopatch.core.linear import Folded as _Folded, dense as _dense, folded as _folded  # noqa: F401
-from stereopatch.core.linear import packed as _packed, stamp as _stamp
+from stereopatch.core.linear import attention as _attention, packed as _packed, stamp as _stamp
 
 
 def sinusoid_table(n: int, d: int) -> torch.Tensor:
@@ -100,9 +100,10 @@ class Attention(nn.Module):
                                                         torch.cat([self.q.bias, self.k.bias, self.v.bias])))
         qkv = _packed(x, self, "qkv", W, b, stamp) if onednn else F.linear(x, W, b)  # (B, N, 3d)
         qk = qkv[..., :2 * d] + self.pos_terms(pos, "qk")
-        o = F.scaled_dot_product_attention(self._heads(qk[..., :d]), self._heads(qk[..., d:]),
-                                           self._heads(qkv[..., 2 * d:]))
-        return self._out(o, onednn)
+        q, k, v = self._heads(qk[..., :d]), self._heads(qk[..., d:]), self._heads(qkv[..., 2 * d:])
+        if onednn:  # both products on oneDNN too, heads merged on the way out
+            return _dense(_attention(q, k, v, (d // self.heads) ** -0.5), self.o, True)
+        return self._out(F.scaled_dot_product_attention(q, k, v))
 
     def fused_cross(self, q: torch.Tensor, memory: torch.Tensor, mem_pos: torch.Tensor,
                     onednn: bool = False) -> torch.Tensor:
@@ -118,6 +119,13 @@ class Attention(nn.Module):
         o = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(kv[..., d:]))
         return self._out(o, onednn)
 
+    def input_space_cheaper(self, n_q: int, n_k: int, d: int) -> bool:
+        """Whether :meth:`cross_in_input_space` does fewer multiply-adds than :meth:`fused_cross` for
+        ``n_q`` queries over ``n_k`` keys of width ``d``: ``2 n_q d^2 + 2 heads n_q n_k d`` against
+        ``2 n_k d^2 + 2 n_q n_k d`` (the paper's head: 10 queries, 4 heads, 806 keys of 256 channels;
+        not LeRobot's 100 queries, 8 heads over 302 keys of 512)."""
+        return n_q * d + self.heads * n_q * n_k < n_k * d + n_q * n_k
+
     def cross_in_input_space(self, q: torch.Tensor, memory: torch.Tensor, mem_keys: torch.Tensor,
                              onednn: bool = False) -> torch.Tensor:
         """Equals :meth:`fused_cross` (``mem_keys = memory + mem_pos``) without projecting the memory:
@@ -125,7 +133,7 @@ class Attention(nn.Module):
         scores ``q_i (W_k,i (m + pos) + b_k,i)`` are ``(q_i W_k,i) (m + pos)`` plus ``q_i b_k,i``, the
         same for every key (softmax drops it); its output ``alpha_i (W_v,i m + b_v,i)`` is
         ``(alpha_i m) W_v,i^T + b_v,i`` (each row of ``alpha_i`` sums to 1). Per query, the memory's
-        ``N_k x d x 2d`` projection becomes ``heads x N_k x d`` twice."""
+        ``N_k x d x 2d`` projection becomes ``heads x N_k x d`` twice (:meth:`input_space_cheaper`)."""
         B, Nq, d = q.shape
         h, dh = self.heads, d // self.heads
         qi = torch.matmul(self._heads(q), self.k.weight.view(h, dh, d)).mul_(dh ** -0.5)  # (B, h, Nq, d)
@@ -201,7 +209,7 @@ class DecoderLayer(nn.Module):
         else:
             tgt = self.norm1(tgt + self.self_attn.fused_self(tgt, query_pos, onednn))
             q = _dense(tgt + query_pos, self.cross_attn.q, onednn)
-        if mem_keys is not None:
+        if mem_keys is not None and self.cross_attn.input_space_cheaper(q.shape[1], memory.shape[1], memory.shape[2]):
             ca = self.cross_attn.cross_in_input_space(q, memory, mem_keys, onednn)
         else:
             ca = self.cross_attn.fused_cross(q, memory, mem_pos, onednn)
