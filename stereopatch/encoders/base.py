@@ -27,11 +27,12 @@ with them quantised too, 19% with every layer per tensor). The fp32 weights stay
 change. ``precision_used()`` then says ``int8``, which is part of the feature-cache and memo keys, so
 int8 features never mix with fp32 ones.
 
-``precision = "ort-float32"`` / ``"ort-int8"`` / ``"ort-int8-all"`` (options as well, the ViTs on the
-CPU) run the network's graph, exported locally to ONNX and cached in the weights cache, in ONNX
+``precision = "ort-float32"`` / ``"ort-int8"`` / ``"ort-int8-all"`` / ``"ort-int8-lean"`` (options as well,
+the ViTs on the CPU) run the network's graph, exported locally to ONNX and cached in the weights cache, in ONNX
 Runtime: as it is, or dynamically quantised (int8 weights per output channel, uint8 activations per
 call, the same ``INT8_KEEP_FP32`` layers kept float32; ``ort-int8-all``: those too, on a graph with
-each attention fused into one node): ``stereopatch.encoders.ort``. Their names are their
+each attention fused into one node; ``ort-int8-lean``: that quantisation on a leaner graph,
+``stereopatch.encoders.ort_lean``): ``stereopatch.encoders.ort``. Their names are their
 ``precision_used()``, so their features are keyed apart too.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
@@ -55,7 +56,8 @@ from stereopatch.core.types import ShapeError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 # ONNX Runtime on the CPU (encoders.ort): the exported graph in float32, or dynamically quantised to int8
 # (ort-int8-all: every weight MatMul, on a graph with fused attention)
-ORT_PRECISIONS = ("ort-float32", "ort-int8", "ort-int8-all")
+# (ort-int8-lean: the same quantisation as ort-int8-all on a leaner graph, encoders.ort_lean)
+ORT_PRECISIONS = ("ort-float32", "ort-int8", "ort-int8-all", "ort-int8-lean")
 ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8", *ORT_PRECISIONS)
 # precisions that name their own CPU path instead of an autocast dtype (precision_used returns them as they are)
 OWN_PATH_PRECISIONS = ("int8", *ORT_PRECISIONS)

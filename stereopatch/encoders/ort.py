@@ -1,5 +1,5 @@
-"""ONNX Runtime execution of the frozen ViTs: the ``ort-float32``, ``ort-int8`` and ``ort-int8-all`` encoder
-precisions.
+"""ONNX Runtime execution of the frozen ViTs: the ``ort-float32``, ``ort-int8``, ``ort-int8-all`` and
+``ort-int8-lean`` encoder precisions.
 
 Options, never defaults (``FrozenEncoder.set_precision``; the ViT encoders only, on the CPU). The
 network is exported locally to ONNX (``torch.onnx.export``, the TorchScript-based exporter) for the
@@ -18,6 +18,10 @@ optimisations, ``intra_op_num_threads`` = ``torch.get_num_threads()`` when the s
   kernel, no N x N tensor written out): the fastest option, with the largest error (docs/fidelity.md).
   The attention products stay float32: with per-call scales an int8 P V loses the small attention
   weights (measured: 68% relative RMS on the pretrained DINOv2).
+- ``ort-int8-lean``: ``ort-int8-all``'s quantisation on a leaner float32 graph (``ort_lean.LeanViT``: no
+  ``Split`` of fused projections, DINOv3's rotary embedding as one ``com.microsoft.RotaryEmbedding``
+  node per query and key): the same features up to float rounding before each quantisation, less time
+  outside the attention (docs/fidelity.md).
 
 Each image of a batch runs on its own (batch 1): with per-call activation scales an image's features
 would otherwise depend on the images beside it, and the memo / feature cache key single images.
@@ -49,6 +53,7 @@ import torch
 from torch import nn
 
 from .base import INT8_KEEP_FP32, ORT_PRECISIONS, weights_cache_dir
+from .ort_lean import LEAN_VERSION, LeanViT
 
 RECIPE_VERSION = 1  # bump when the export or quantisation recipe changes what a cached graph computes
 OPSET = 17
@@ -161,8 +166,10 @@ def _mha_symbolic(heads: int, width: int):
 _EXPORT_LOCK = threading.Lock()  # the fused-attention symbolic is registered process-wide while it exports
 
 
-def _export_fp32(enc: Any, dst: Path, fused_attention: bool = False) -> None:
-    """Export ``enc``'s network to ``dst`` (``fused_attention``: each attention as one MultiHeadAttention node)."""
+def _export_fp32(enc: Any, dst: Path, fused_attention: bool = False, lean: bool = False) -> None:
+    """Export ``enc``'s network to ``dst`` (``fused_attention``: each attention as one MultiHeadAttention node;
+    ``lean``: ``ort_lean.LeanViT``'s form of it, fused attention included)."""
+    fused_attention = fused_attention or lean
     h, w = enc.input_size()
     example = torch.zeros(1, enc.in_channels, h, w)
     heads, width, layers = attention_shape(enc) if fused_attention else (0, 0, 0)
@@ -173,7 +180,8 @@ def _export_fp32(enc: Any, dst: Path, fused_attention: bool = False) -> None:
             torch.onnx.register_custom_op_symbolic("aten::scaled_dot_product_attention",
                                                    _mha_symbolic(heads, width), OPSET)
         try:
-            torch.onnx.export(export_module(enc), (example,), str(dst), input_names=["x"], output_names=["tokens"],
+            module = LeanViT(enc).eval() if lean else export_module(enc)
+            torch.onnx.export(module, (example,), str(dst), input_names=["x"], output_names=["tokens"],
                               dynamo=False, opset_version=OPSET, do_constant_folding=True, **kw)
         finally:
             if fused_attention:
@@ -239,20 +247,22 @@ def _atomic(build, dst: Path) -> None:
 def graph_path(enc: Any, precision: str, *, rebuild: bool = False) -> Path:
     """The cached ONNX graph of ``enc`` at ``precision`` (one of ``ORT_PRECISIONS``), exported (and
     quantised) first when the cache does not hold it or ``rebuild``. ``ort-int8-all`` quantises a float32
-    graph of its own, exported with fused attention (cached as well; no option runs it as it is)."""
+    graph of its own, exported with fused attention, ``ort-int8-lean`` one exported from ``ort_lean.LeanViT``
+    (each cached as well; no option runs them as they are)."""
     if precision not in ORT_PRECISIONS:
         raise ValueError(f"not an ONNX Runtime precision: {precision!r}; known: {', '.join(ORT_PRECISIONS)}")
     d, wd = weights_cache_dir() / "onnx", weights_digest(enc)
-    fused = precision == "ort-int8-all"
-    base = "ort-float32-fused-attention" if fused else "ort-float32"
+    fused, lean = precision == "ort-int8-all", precision == "ort-int8-lean"
+    base = "ort-float32-fused-attention" if fused else f"ort-float32-lean-v{LEAN_VERSION}" if lean else "ort-float32"
     fp32 = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, base, wd)[:20]}.onnx"
     if rebuild or not fp32.is_file():
-        _atomic(lambda p: _export_fp32(enc, p, fused_attention=fused), fp32)
+        _atomic(lambda p: _export_fp32(enc, p, fused_attention=fused, lean=lean), fp32)
     if precision == "ort-float32":
         return fp32
-    q = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, precision, wd)[:20]}.int8.onnx"
+    qname = f"{precision}-v{LEAN_VERSION}" if lean else precision
+    q = d / f"{type(enc).__name__.lower()}-{graph_digest(enc, qname, wd)[:20]}.int8.onnx"
     if rebuild or not q.is_file():
-        _atomic(lambda p: _quantize(fp32, p, keep_fp32=not fused), q)
+        _atomic(lambda p: _quantize(fp32, p, keep_fp32=not (fused or lean)), q)
     return q
 
 
