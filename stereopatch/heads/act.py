@@ -101,7 +101,7 @@ class Attention(nn.Module):
         qkv = _packed(x, self, "qkv", W, b, stamp) if onednn else F.linear(x, W, b)  # (B, N, 3d)
         qk = qkv[..., :2 * d] + self.pos_terms(pos, "qk")
         q, k, v = self._heads(qk[..., :d]), self._heads(qk[..., d:]), self._heads(qkv[..., 2 * d:])
-        if onednn:  # both products on oneDNN too, heads merged on the way out
+        if onednn and x.shape[1] >= 128:  # both products on oneDNN too (the encoder's, not 10 queries'), heads merged
             return _dense(_attention(q, k, v, (d // self.heads) ** -0.5), self.o, True)
         return self._out(F.scaled_dot_product_attention(q, k, v))
 

@@ -10,12 +10,16 @@ Block l (paper section III-C; docs/model.md):
 The bias tables are learned, one pair per block, shared across heads; softmax is global over all
 N_p depth tokens; depth is never updated by RGB. Two paths compute the same function: the fast path
 uses fused ``scaled_dot_product_attention`` with the additive bias; the capture path computes the
-softmax explicitly and returns the attention weights (no hooks).
+softmax explicitly and returns the attention weights (no hooks). At inference (eval mode, autograd
+off) the bias is built once per version of its tables and the capture path adds it in the score
+product (``baddbmm``) and takes the softmax in place; training and gradients keep the plain formulas.
 
 Linear backend (``StereoPatchFusion.set_linear_backend``, ``Policy.set_fusion_backend``): ``aten``
 (the default, ``F.linear``) or ``onednn``, every linear layer of the blocks on oneDNN kernels with
 its weight reordered once per weight version (``stereopatch.core.linear``), at inference only (eval
-mode, autograd off, float32 on the CPU, no autocast); equal to ``aten`` within float rounding.
+mode, autograd off, float32 on the CPU, no autocast), and the self-attentions' two products too
+(``stereopatch.core.linear.attention``; the retrieval keeps the fused kernel, as fast at width 32
+with a bias); equal to ``aten`` within float rounding.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stereopatch.core.config import FusionConfig
-from stereopatch.core.linear import check_backend, dense, use_onednn
+from stereopatch.core.linear import attention, check_backend, dense, folded, stamp, use_onednn
 
 
 def grid_encoding(grid: tuple[int, int], dim: int) -> torch.Tensor:
@@ -81,6 +85,8 @@ class SelfAttention(nn.Module):
         q, k = dense(h + P, self.qk, on).chunk(2, dim=-1)
         v = dense(h, self.v, on)
         q, k, v = (t.view(B, N, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
+        if on:  # both products on oneDNN too, heads merged on the way out
+            return x + dense(attention(q, k, v, (C // self.heads) ** -0.5), self.out, True)
         o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         return x + dense(o.transpose(1, 2).reshape(B, N, C), self.out, on)
 
@@ -118,6 +124,11 @@ class FusionBlock(nn.Module):
         b_col[x_j - x_p]``: the (H_p, H_p) row table and (W_p, W_p) column table are gathered and
         broadcast-added on the (H_p, W_p, H_p, W_p) grid (the same sums as gathering over all N_p^2
         pairs with :func:`relative_offsets`, without N_p^2-sized index buffers)."""
+        if not (self.training or torch.is_grad_enabled()):  # inference: once per version of the tables
+            return folded(self).get("bias", stamp(self.b_row, self.b_col), lambda: (self._bias(),))[0]
+        return self._bias()
+
+    def _bias(self) -> torch.Tensor:
         H_p, W_p = self.grid
         rows = self.b_row[self.idx_row]  # (H_p, H_p): [y_p, y_j]
         cols = self.b_col[self.idx_col]  # (W_p, W_p): [x_p, x_j]
@@ -148,7 +159,15 @@ class FusionBlock(nn.Module):
         B, N, C = Rbar.shape
         bias = self.bias()  # (N, N), shared across heads and batch
         alpha = None
-        if capture:
+        if capture and not (self.training or torch.is_grad_enabled() or torch.is_autocast_enabled(q.device.type)):
+            # inference: no pass over the scores beyond the product that adds the bias and the softmax
+            h = self.heads
+            qs = q.reshape(B * h, N, C // h) * (1.0 / math.sqrt(C // h))
+            alpha = torch.baddbmm(bias, qs, k.reshape(B * h, N, C // h).transpose(1, 2))  # (B h, N, N)
+            torch._softmax(alpha, -1, False, out=alpha)
+            g = torch.bmm(alpha, v.reshape(B * h, N, C // h)).view(B, h, N, C // h)
+            alpha = alpha.view(B, h, N, N)
+        elif capture:
             scores = q @ k.transpose(-2, -1) / math.sqrt(C // self.heads) + bias  # (B, h, N, N)
             alpha = scores.softmax(dim=-1)
             g = alpha @ v

@@ -38,7 +38,8 @@ def test_cross_attention_in_input_space_equals_the_projected_one(nq, heads):
     head = tiny_act_head(d=64, heads=heads)
     attn = head.decoder[0].cross_attn
     g = torch.Generator().manual_seed(1)
-    q, memory, pos = torch.randn(2, nq, 64, generator=g), torch.randn(2, 40, 64, generator=g), torch.randn(40, 64, generator=g)
+    q, memory = torch.randn(2, nq, 64, generator=g), torch.randn(2, 40, 64, generator=g)
+    pos = torch.randn(40, 64, generator=g)
     with torch.no_grad():
         ref = attn.fused_cross(q, memory, pos)
         got = attn.cross_in_input_space(q, memory, memory + pos)
@@ -63,3 +64,66 @@ def test_act_head_at_the_paper_shape_equals_the_plain_forward(backend):
     with torch.no_grad():
         got = h.predict(O, pos)
     assert float((got - ref).abs().max()) <= TOL
+
+
+def _fusion(width=32, heads=4, grid=(4, 6), seed=0):
+    from stereopatch.core.config import FusionConfig
+    from stereopatch.model.fusion import StereoPatchFusion
+
+    torch.manual_seed(seed)
+    f = StereoPatchFusion(FusionConfig(width=width, heads=heads, blocks=2, ffn_mult=2), grid).eval()
+    with torch.no_grad():  # non-zero biases and bias tables, as after training
+        for p in f.parameters():
+            if p.ndim == 1:
+                p.normal_(0.0, 0.3)
+    return f
+
+
+def _plain_fusion(f, R, D):
+    """The training path's formulas (autograd on: no cached bias, the explicit capture softmax)."""
+    with torch.enable_grad():
+        T, ex = f(R, D, capture=True)
+    return T.detach(), [a.detach() for a in ex["alpha"]]
+
+
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
+def test_fusion_inference_paths_equal_the_plain_path(backend):
+    f = _fusion().set_linear_backend(backend)
+    g = torch.Generator().manual_seed(3)
+    R, D = torch.randn(3, 24, 32, generator=g), torch.randn(2, 24, 32, generator=g)
+    ri, di = torch.tensor([0, 2, 1, 0]), torch.tensor([1, 0, 1, 0])
+    ref_T, ref_alpha = _plain_fusion(f, R[ri], D[di])
+    with torch.no_grad():
+        T_fast, ex_fast = f(R[ri], D[di])
+        T_cap, ex_cap = f(R[ri], D[di], capture=True)
+        T_idx = f.forward_indexed(R, D, ri, di)
+    assert ex_fast["alpha"] == [] and len(ex_cap["alpha"]) == 2
+    for T in (T_fast, T_cap, T_idx):
+        assert float((T - ref_T).abs().max()) <= TOL
+    for a, ref in zip(ex_cap["alpha"], ref_alpha):
+        assert a.shape == ref.shape == (4, 4, 24, 24) and a.dtype == torch.float32
+        assert float((a - ref).abs().max()) <= TOL
+
+
+def test_fusion_cached_bias_follows_the_tables():
+    f = _fusion()
+    blk = f.blocks[0]
+    with torch.no_grad():
+        first = blk.bias()
+        assert blk.bias() is first  # built once per version of the tables
+        blk.b_row.add_(0.5)  # an in-place change (an optimiser step, load_state_dict)
+        again = blk.bias()
+    with torch.enable_grad():
+        plain = blk.bias()
+    assert plain.requires_grad and torch.equal(again, plain.detach())
+    assert not torch.equal(first, again)
+
+
+def test_fusion_capture_keeps_gradients():
+    f = _fusion()
+    g = torch.Generator().manual_seed(4)
+    R = torch.randn(1, 24, 32, generator=g, requires_grad=True)
+    T, ex = f(R, torch.randn(1, 24, 32, generator=g), capture=True)
+    T.pow(2).sum().backward()
+    assert R.grad is not None and float(R.grad.abs().sum()) > 0
+    assert all(blk.b_row.grad is not None for blk in f.blocks)
