@@ -31,7 +31,6 @@ from ..errors import SessionError
 from ..session import Session
 from . import attention, compare, controls, data, images, latency, probes, saliency, scene3d, support, swaps
 from . import closed_loop, defaults, gallery, hover, links, plots, relay, rollout_panel, studies, timeline
-from .ahead import ModelAhead
 from .panel import Pictures, ShownAnalysis
 from .state import ViewState
 
@@ -109,7 +108,6 @@ class ClientViewer:
         self.panels = [self.controls, self.images, self.scene3d, self.attention, self.saliency, self.support,
                        self.compare, self.swaps, self.probes, self.latency, self.data, self.timeline, self.gallery]
         self._install_relay()
-        self.ahead = ModelAhead(self.session, f"viewer-model-{client.client_id}")
         self._thread = threading.Thread(target=self._loop, name=f"viewer-client-{client.client_id}", daemon=True)
         self._thread.start()
         self.request("lists", "episode")
@@ -400,13 +398,6 @@ class ClientViewer:
         present = [p for p in ORDER if p in among and p in self.render_parts]
         return not present or present[-1] == part
 
-    def first_part(self, part: str, among: tuple[str, ...]) -> bool:
-        """True when ``part`` is the first of ``among`` (in drawing order) in the render in progress: a
-        picture that does not read the analysis draws once, before the analysis part (while the
-        model runs, :mod:`.ahead`)."""
-        present = [p for p in ORDER if p in among and p in self.render_parts]
-        return not present or present[0] == part
-
     def grid(self, policy: str | None = None) -> tuple[int, int] | None:
         """The patch grid ``(H_p, W_p)`` of ``policy`` (default: the primary one), from its config."""
         name = policy or self.state.policy
@@ -433,7 +424,6 @@ class ClientViewer:
             self._cond.notify()
         self.update_state(playing=False)
         self.rollout.close()
-        self.ahead.close()
 
     # -- render thread ---------------------------------------------------------------------------
 
@@ -488,15 +478,11 @@ class ClientViewer:
             self.obs = self.session.observation(st.episode, st.frame)
             self.analysis = None
             self.timings["observation"] = (time.perf_counter() - tp) * 1e3
-        cached = None
-        if "analysis" in parts and st.policy is not None:
-            cached = self.session.cached_prediction(st.policy, st.episode, st.frame)
-            if cached is None and not st.playing and not self._superseded():
-                self.ahead.start(st.policy, st.episode, st.frame)  # the forward runs while the frame's panels draw
         for name in ORDER:
             if name not in parts:
                 continue
             if name == "analysis" and st.policy is not None:
+                cached = self.session.cached_prediction(st.policy, st.episode, st.frame)
                 if cached is None and st.playing:
                     self.analysis = None  # playback drops the model run, not the frame (chunk hidden)
                     continue
@@ -505,7 +491,7 @@ class ClientViewer:
                 tp = time.perf_counter()
                 # the forward pass; the saliency's backward runs when a panel drawn reads it
                 self.analysis = ShownAnalysis(self.session, st.policy, st.episode, st.frame,
-                                              cached if cached is not None else self.ahead.result(st.policy, st.episode, st.frame))
+                                              self.session.prediction(st.policy, st.episode, st.frame))
                 self.timings["analysis"] = (time.perf_counter() - tp) * 1e3
             with self.client.atomic():  # one wake-up of viser's sender per part, not one per message
                 for p in panels:

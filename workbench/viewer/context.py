@@ -11,8 +11,8 @@ included, and a panel is typed against what it may use, not against the whole vi
   (a ``panel.ShownAnalysis``, or None before the policy ran), ``grid`` (a policy's patch grid);
 - the view and the selection: ``state`` (policy, episode, frame, selected patch and pixel, ...) and
   the ways to change it: ``update_state``, ``select_pixel``, ``switch``, ``jump``;
-- drawing: ``request(*parts)`` (a redraw of those parts on the render thread), ``render_parts``,
-  ``first_part`` and ``last_part`` (the render in progress), ``plots`` and ``pictures`` (figures and pictures of the tabs,
+- drawing: ``request(*parts)`` (a redraw of those parts on the render thread), ``render_parts`` and
+  ``last_part`` (the render in progress), ``plots`` and ``pictures`` (figures and pictures of the tabs,
   drawn when their tab is shown), ``popout`` (a floating window);
 - clicks: ``pickable`` (a GUI picture whose clicks select a pixel), ``on_plot_click``;
 - the few panels others forward to: ``attention`` and ``support`` take a clicked pixel, ``compare``
@@ -122,9 +122,6 @@ class PanelContext(Protocol):
 
     def last_part(self, part: str, among: tuple[str, ...]) -> bool:
         """True when ``part`` is the last of ``among`` drawn in the render in progress."""
-
-    def first_part(self, part: str, among: tuple[str, ...]) -> bool:
-        """True when ``part`` is the first of ``among`` drawn in the render in progress."""
 
     def select_pixel(self, px: tuple[float, float], note: str = "") -> None:
         """Select the patch under reference-image pixel ``px``."""

@@ -50,7 +50,7 @@ class ImagesPanel(Panel):
         if rng is None:  # one colour scale per episode (from its first frame shown)
             rng = self._ranges[st.episode] = imaging.depth_with_colorbar(obs.depth)[1]
         lo, hi = rng
-        if v.first_part(part, ("frame", "patch", "support")):  # drawn once, before the model's result is read
+        if v.last_part(part, ("frame", "patch", "support")):
             self.rgb.image = self.rgb_with_grid(obs.rgb, grid, st)
             pic = imaging.upscale(imaging.depth_picture(obs.depth, (lo, hi)), SCALE)
             if grid is not None:

@@ -223,14 +223,9 @@ class ScenePanel(Panel):
                 self._vis(self.comp, False)
         elif part == "patch":
             self._draw_attention(v, st)
-            if obs.camera is not None and "frame" not in v.render_parts:  # else the frame part drew it
-                self._draw_plane_image(obs, st)
-
-    def _draw_plane_image(self, obs: Any, st: "ViewState") -> None:
-        """The reference image on the camera's image plane, with the grid, the selected patch and the box."""
-        grid = self.v.grid()
-        self.image.image = (imaging.patch_grid(obs.rgb, grid, scale=2, highlight=st.patch, box=st.box) if grid
-                            else obs.rgb)
+            grid = v.grid()
+            if obs.camera is not None and grid is not None:
+                self.image.image = imaging.patch_grid(obs.rgb, grid, scale=2, highlight=st.patch, box=st.box)
 
     def _draw_frame(self, obs: Any, ep: Any, st: "ViewState", dims: list[int] | None) -> None:
         cam = obs.camera
@@ -259,7 +254,9 @@ class ScenePanel(Panel):
             segs = [np.stack([np.zeros(3), k]) for k in c] + [np.stack([c[i], c[(i + 1) % 4]]) for i in range(4)]
             self.frustum.points = np.asarray(segs, np.float32)
             self.frustum.visible = True
-            self._draw_plane_image(obs, st)  # here, not in the patch part: it does not read the analysis
+            grid = self.v.grid()
+            if "patch" not in self.v.render_parts:  # else the patch part draws it with the highlight
+                self.image.image = imaging.patch_grid(obs.rgb, grid, scale=2) if grid else obs.rgb
             self.image.render_width = plane["width"]
             self.image.render_height = plane["height"]
             self.image.position = plane["center"]
