@@ -14,6 +14,7 @@ keeps what is loaded, the caches and the locks; every number comes from ``workbe
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
@@ -85,12 +86,15 @@ class Analyses:
         obs = self.observation(eid, t)
         self.check_compatible(name, obs)
         pol, d = self.policy(name), self.diagnosable(name)
+        t0 = time.perf_counter()
         self.features.prime(pol, self.episode(eid), [t], [obs])
+        read_ms = (time.perf_counter() - t0) * 1e3
         with self.compute_lock:
             a = analyze_frame(d, obs, saliency=saliency)
         # the cached analysis keeps what the panels and routes read; the raw capture (a second copy
-        # of every attention map, the token tensors) is dropped: no reader of the cache uses it
-        return dataclasses.replace(a, trace=None)
+        # of every attention map, the token tensors) is dropped: no reader of the cache uses it.
+        # timing: the model's parts (ms) and ``features_read``, the stored features' read before it
+        return dataclasses.replace(a, trace=None, timing={**(a.timing or {}), "features_read": read_ms})
 
     def cached_analysis(self, name: str, eid: str, t: int) -> Any:
         """The cached analysis or None (never computes)."""

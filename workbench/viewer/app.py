@@ -478,6 +478,7 @@ class ClientViewer:
             self.obs = self.session.observation(st.episode, st.frame)
             self.analysis = None
             self.timings["observation"] = (time.perf_counter() - tp) * 1e3
+        model: dict[str, float] | None = None  # the frame analysis' timing when the model ran here
         for name in ORDER:
             if name not in parts:
                 continue
@@ -493,6 +494,7 @@ class ClientViewer:
                 self.analysis = ShownAnalysis(self.session, st.policy, st.episode, st.frame,
                                               self.session.prediction(st.policy, st.episode, st.frame))
                 self.timings["analysis"] = (time.perf_counter() - tp) * 1e3
+                model = None if cached is not None else dict(self.analysis.timing or {})
             with self.client.atomic():  # one wake-up of viser's sender per part, not one per message
                 for p in panels:
                     if name in p.parts:
@@ -516,6 +518,8 @@ class ClientViewer:
         if st.playing:
             return  # not "ready": the panels that only draw when stopped have not drawn this frame
         note = self._link_status(st)
+        if "analysis" in parts:  # the Latency tab's breakdown (built when that tab is shown)
+            self.latency.show_frame_change(st.frame, ms, dict(self.timings), model)
         if st.policy is None:
             self.set_status(f"{st.episode} frame {st.frame}: no policy loaded (load one in the *Data* tab) "
                             f"· ready t={st.frame}{note}")
