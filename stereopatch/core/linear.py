@@ -91,7 +91,7 @@ def dense(x: torch.Tensor, lin: nn.Linear, onednn: bool, relu: bool = False) -> 
     return F.relu(y) if relu else y
 
 
-_ATTN_BLOCK = 320_000  # score entries (plus as many bias entries) per block of query rows: about 1.3 MB
+_ATTN_BLOCK = 340_000  # score entries (plus as many bias entries) per block of query rows: about 1.4 MB
 
 
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
@@ -109,6 +109,7 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
     n_k = k.shape[2]
     out = q.new_empty(B, n_q, h * d)
     rows = max(1, _ATTN_BLOCK // (n_k * (1 if bias is None else 2)))
+    rows = -(-n_q // -(-n_q // rows))  # blocks of equal size: 806 rows as 2 x 403 (faster than 3 or 1 here)
     lin = torch.ops.mkldnn._linear_pointwise
     for b in range(B):
         for i in range(h):
