@@ -96,6 +96,18 @@ class Analyses:
         # timing: the model's parts (ms) and ``features_read``, the stored features' read before it
         return dataclasses.replace(a, trace=None, timing={**(a.timing or {}), "features_read": read_ms})
 
+    def read_ahead(self, name: str, eid: str, t: int) -> bool:
+        """Read what a frame analysis of frame ``t`` reads before its model runs, computing nothing: the
+        observation (into the Session's cache) and, when policy ``name`` is loaded, its stored features
+        (into the encoders' memo). False, reading nothing, for a frame outside the episode, a policy
+        not loaded yet or a frame already analysed (the viewer reads the next frame while idle)."""
+        ent = self.policy_entry(name)
+        if ent.policy is None or not 0 <= int(t) < self.frames(eid) or self.cached_prediction(name, eid, t) is not None:
+            return False
+        obs = self.observation(eid, int(t))
+        self.features.prime(ent.policy, self.episode(eid), [int(t)], [obs])
+        return True
+
     def cached_analysis(self, name: str, eid: str, t: int) -> Any:
         """The cached analysis or None (never computes)."""
         with self.lock:

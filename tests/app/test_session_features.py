@@ -48,3 +48,34 @@ def test_session_serves_frames_from_the_feature_cache(app_data, tmp_path, monkey
     calls.clear()
     s.profile("tiny_sp", eid, 0, reps=2, warmup=0)  # the profile times the real encoders, memo or not
     assert len(calls) >= 4
+
+
+def test_read_ahead_reads_the_frame_and_its_features_and_computes_nothing(app_data, tmp_path, monkeypatch):
+    """``Session.read_ahead`` (the viewer calls it for the next frame while idle): the observation and
+    the stored features of a frame, no encoder, no model; then that frame's analysis reads neither
+    again and equals the analysis without reading ahead. Nothing for a policy not loaded yet, a frame
+    outside the episode or a frame already analysed."""
+    from stereopatch.checkpoint.store import load_policy
+    from stereopatch.training.features import precompute
+
+    cache = tmp_path / "features"
+    precompute(load_policy(app_data["policies"] / "tiny_sp"), [app_data["stack"] / "ep1"], str(cache), progress=False)
+    s = _session(app_data, cache)
+    eid = next(e for e in s.episode_ids() if e.endswith("ep1"))
+    assert s.read_ahead("tiny_sp", eid, 1) is False  # not loaded: reading ahead never loads a policy
+    ref = _session(app_data, cache).prediction("tiny_sp", eid, 1)
+    s.prediction("tiny_sp", eid, 0)  # loads the policy
+    calls, reads = [], []
+    monkeypatch.setattr(FrozenEncoder, "encode_raw", lambda self, raw: calls.append(raw.shape[0]))
+    real_obs = type(s.episode(eid)).observation
+    monkeypatch.setattr(type(s.episode(eid)), "observation", lambda ep, t: reads.append(t) or real_obs(ep, t))
+    n = s.features.summary()["frames_from_disk_cache"]
+    assert s.read_ahead("tiny_sp", eid, 1) is True
+    assert reads == [1] and calls == [] and s.cached_prediction("tiny_sp", eid, 1) is None  # read, not computed
+    assert s.features.summary()["frames_from_disk_cache"] == n + 1
+    a = s.prediction("tiny_sp", eid, 1)
+    assert reads == [1] and calls == [] and s.features.summary()["frames_from_disk_cache"] == n + 1  # nothing re-read
+    np.testing.assert_array_equal(a.actions, ref.actions)
+    assert s.read_ahead("tiny_sp", eid, 1) is False  # analysed already
+    assert s.read_ahead("tiny_sp", eid, s.frames(eid)) is False and s.read_ahead("tiny_sp", eid, -1) is False
+    assert reads == [1]

@@ -54,6 +54,7 @@ class ClientViewer:
         self.obs: Any = None
         self.analysis: Any = None
         self.ready_frame: int | None = None
+        self._step = 1  # the direction of the last frame change: the frame read ahead is ready_frame + _step
         self.render_parts: set[str] = set()  # the parts of the render in progress
         self.timings: dict[str, float] = {}  # ms per panel part of the last render (for profiling)
         self.drawn: list[tuple[float, int]] = []  # (monotonic time, frame) of frames drawn while playing
@@ -475,6 +476,8 @@ class ClientViewer:
             return
         if "frame" in parts:
             tp = time.perf_counter()
+            if st.frame != self.ready_frame and self.ready_frame is not None:
+                self._step = 1 if st.frame > self.ready_frame else -1
             self.obs = self.session.observation(st.episode, st.frame)
             self.analysis = None
             self.timings["observation"] = (time.perf_counter() - tp) * 1e3
@@ -526,6 +529,19 @@ class ClientViewer:
         else:
             self.set_status(f"{st.episode} frame {st.frame} · {st.policy} · {ms:.0f} ms · ready t={st.frame}{note}")
         self.client.flush()  # the status line goes out now, not at viser's next message window
+        self._read_ahead(st)
+
+    def _read_ahead(self, st: ViewState) -> None:
+        """While nothing waits to be drawn: read the next frame's observation and stored features (in
+        the direction of the last frame change; ``Session.read_ahead``, no model), so a frame change
+        to it starts its model at once. A read that fails is left for that frame change to report."""
+        with self._cond:
+            if self._dirty or self._closed or st.playing or st.policy is None or st.episode is None:
+                return
+        try:
+            self.session.read_ahead(st.policy, st.episode, st.frame + self._step)
+        except Exception:  # noqa: BLE001 - reading ahead is a guess: the frame change to that frame reports any problem
+            pass
 
     def _link_status(self, st: ViewState) -> str:
         """The link's note while the view is the one the link opened (gone once the view moves on)."""
