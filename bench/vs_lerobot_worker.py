@@ -5,7 +5,8 @@ request, one JSON line per request.
     .venv-lerobot/bin/python bench/vs_lerobot_worker.py [--threads 1] [--device cpu|cuda] [--dp]
 
 stdin, one JSON object a line: ``{"what": "head" | "whole" | "dp", "reps": N, "warmup": W}``;
-stdout: ``{"what": ..., "ms": [N wall-clock milliseconds]}``. The first line written is
+stdout: ``{"what": ..., "ms": [N wall-clock milliseconds], "cpu_ms": [the same calls' CPU time of this
+thread, ms]}``. The first line written is
 ``{"ready": true, ...}`` with the versions and parameter counts.
 
 - ``whole``: ``ACTPolicy.predict_action_chunk`` (LeRobot's batch-1 inference entry, under its own
@@ -111,14 +112,15 @@ def main() -> int:
         f = fns[req["what"]]
         for _ in range(int(req.get("warmup", 1))):
             f()
-        ms = []
+        ms, cpu = [], []
         for _ in range(int(req["reps"])):
-            t = time.perf_counter()
+            c, t = time.thread_time(), time.perf_counter()
             f()
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
             ms.append((time.perf_counter() - t) * 1e3)
-        print(json.dumps({"what": req["what"], "ms": ms}), flush=True)
+            cpu.append((time.thread_time() - c) * 1e3)
+        print(json.dumps({"what": req["what"], "ms": ms, "cpu_ms": cpu}), flush=True)
     return 0
 
 
