@@ -102,9 +102,10 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
     ``transpose(1, 2).reshape``) within float rounding. Float32 on the CPU at inference (the ``onednn``
     backend, :func:`use_onednn`): both products on oneDNN (``k`` and ``v^T`` per head as plain
     weights), the bias added by the first product's post-op, the softmax in place, a block of query
-    rows at a time (``_ATTN_BLOCK``). On this project's CPU at head width 64 (806 tokens) it took
-    0.7x the fused kernel's time; at width 32 without a bias 0.8x, with one about the same (so the
-    fusion's retrieval keeps the fused kernel: docs/fidelity.md)."""
+    rows at a time (``_ATTN_BLOCK``). On this project's CPU, timed alone, at head width 64 (806
+    tokens) it took 0.7x the fused kernel's time, at width 32 without a bias 0.8-0.9x, with one about
+    the same (so the fusion's retrieval keeps the fused kernel); inside the whole ACT head and fusion
+    on ``onednn`` about 0.93x (docs/fidelity.md)."""
     B, h, n_q, d = q.shape
     n_k = k.shape[2]
     out = q.new_empty(B, n_q, h * d)
