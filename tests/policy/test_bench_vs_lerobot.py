@@ -42,3 +42,37 @@ def test_an_unfinished_default_venv_is_skipped_too(tmp_path):
     (tmp_path / ".venv-lerobot" / ".installed").write_text("x")
     assert lerobot_missing(str(py), str(py)) is None
     assert lerobot_missing(str(py), str(tmp_path / "other" / "bin" / "python")) is None  # an explicit interpreter
+
+
+def test_variants_are_checked_and_the_new_keys_are_in_the_skip_line(tmp_path):
+    py = tmp_path / "nowhere" / "bin" / "python"
+    r = subprocess.run([sys.executable, str(BENCH), "--quick", "--variants", "fastest,nope", "--lerobot-python", str(py)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and not r.stdout
+    assert ("--variants: unknown 'nope'; known: float32, bfloat16, int8, ort-int8, ort-int8-all, fastest_ort_int8_all, "
+            "fastest") in r.stderr
+    r = subprocess.run([sys.executable, str(BENCH), "--quick", "--variants", "fastest", "--lerobot-python", str(py)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    d = json.loads(r.stdout)
+    for k in ("whole_policy_ratio_p50_fastest", "whole_policy_ratio_p50_fastest_ort_int8_all",
+              "whole_policy_cpu_ratio_p50_fastest", "encoder_feature_rel_rms_ort_int8_lean"):
+        assert k in d and d[k] is None, k
+
+
+def test_timed_reports_the_calling_threads_cpu_time_beside_the_wall_clock():
+    import time
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        from vs_lerobot import timed
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+
+    def busy():
+        t = time.thread_time()
+        while time.thread_time() - t < 0.03:
+            pass
+
+    slept, worked = timed(lambda: time.sleep(0.03), 2, warmup=0), timed(busy, 2, warmup=0)
+    assert len(slept) == len(slept.cpu) == 2 and min(slept) >= 30 and max(slept.cpu) < 10  # waiting is no CPU time
+    assert min(worked.cpu) >= 30 and all(w >= c - 1 for w, c in zip(worked, worked.cpu))
