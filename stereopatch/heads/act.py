@@ -136,10 +136,10 @@ class Attention(nn.Module):
         ``N_k x d x 2d`` projection becomes ``heads x N_k x d`` twice (:meth:`input_space_cheaper`)."""
         B, Nq, d = q.shape
         h, dh = self.heads, d // self.heads
-        qi = torch.matmul(self._heads(q), self.k.weight.view(h, dh, d)).mul_(dh ** -0.5)  # (B, h, Nq, d)
+        qi = torch.matmul(self._heads(q), self.k.weight.reshape(h, dh, d)).mul_(dh ** -0.5)  # (B, h, Nq, d)
         scores = torch.bmm(qi.view(B, h * Nq, d), mem_keys.transpose(1, 2))  # (B, h Nq, Nk)
         ctx = torch.bmm(scores.softmax(dim=-1), memory).view(B, h, Nq, d)  # alpha_i m
-        o = torch.matmul(ctx, self.v.weight.view(h, dh, d).transpose(1, 2)).add_(self.v.bias.view(h, 1, dh))
+        o = torch.matmul(ctx, self.v.weight.reshape(h, dh, d).transpose(1, 2)).add_(self.v.bias.view(h, 1, dh))
         return self._out(o, onednn)
 
 
