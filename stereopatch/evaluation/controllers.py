@@ -23,6 +23,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from stereopatch.core.types import Observation
+from stereopatch.encoders.base import ENCODER_PRECISIONS
 
 
 class Controller(Protocol):
@@ -211,8 +212,8 @@ def open_with_backend(policy: str, device: Any = None, head_backend: str = "aten
 
 # the frozen ViT encoder kinds (FrozenEncoder.int8_ok): the ones the reduced-precision options are for
 VIT_ENCODER_KINDS = ("dinov3", "defm", "dinov2s", "dinov2s_depth")
-# what --encoder-precision takes (encoders.base.ENCODER_PRECISIONS but "auto", the checkpoint's default)
-FLAG_PRECISIONS = ("float32", "bfloat16", "float16", "int8", "ort-float32", "ort-int8", "ort-int8-all")
+# what --encoder-precision takes: every encoder precision but "auto" (the checkpoint's default)
+FLAG_PRECISIONS = tuple(p for p in ENCODER_PRECISIONS if p != "auto")
 
 
 def encoder_precision_refusal(precision: str, kinds: Sequence[str] | None = None) -> str | None:
