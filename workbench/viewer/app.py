@@ -38,6 +38,7 @@ PROFILE = bool(os.environ.get("WORKBENCH_PROFILE"))
 CONTROL_WIDTH = 760  # px of the control column: maps and tables readable at 1600x1000
 ORDER = ("lists", "episode", "frame", "analysis", "patch", "compare", "support")
 POPOUT = " (pop-out)"  # the tab name of a pop-out window ends with this
+READ_AHEAD_IDLE_S = 0.05  # idle time after a frame is drawn before the next one is read ahead
 
 
 class ClientViewer:
@@ -532,11 +533,17 @@ class ClientViewer:
         self._read_ahead(st)
 
     def _read_ahead(self, st: ViewState) -> None:
-        """While nothing waits to be drawn: read the next frame's observation and stored features (in
-        the direction of the last frame change; ``Session.read_ahead``, no model), so a frame change
-        to it starts its model at once. A read that fails is left for that frame change to report."""
+        """Once the viewer has been idle for ``READ_AHEAD_IDLE_S``: read the next frame's observation
+        and stored features (in the direction of the last frame change; ``Session.read_ahead``, no
+        model), so a frame change to it after a pause starts its model at once. A request that comes
+        sooner (the next frame change of a drag or of a script) is drawn instead, at once: the read
+        would only delay it. A read that fails is left for that frame change to report."""
+        if st.playing or st.policy is None or st.episode is None:
+            return
         with self._cond:
-            if self._dirty or self._closed or st.playing or st.policy is None or st.episode is None:
+            if not self._dirty and not self._closed:
+                self._cond.wait(READ_AHEAD_IDLE_S)  # request() wakes it
+            if self._dirty or self._closed:
                 return
         try:
             self.session.read_ahead(st.policy, st.episode, st.frame + self._step)
