@@ -81,3 +81,41 @@ def test_latency_tab_shows_the_last_frame_change(app_data):
                 assert "model (cached: not run)" in _rows(_breakdown(v))
 
         asyncio.run(run())
+
+
+def test_the_next_frame_is_read_ahead_after_an_idle_pause_only(app_data, monkeypatch):
+    """After 50 ms without a request the viewer reads the next frame in the direction of the last
+    frame change ahead (``Session.read_ahead``); frame changes that follow each other at once read
+    nothing ahead (the read would delay them)."""
+    from workbench.session import Session
+    from workbench.viewer import app as viewer_app
+    from workbench.viewer.app import ViewerApp
+
+    idle = 1.0  # a longer idle time than the viewer's 50 ms: "at once" holds on a loaded machine too
+    monkeypatch.setattr(viewer_app, "READ_AHEAD_IDLE_S", idle)
+
+    session = Session([app_data["policies"] / "tiny_sp"], [app_data["stack"]])
+    asked: list[int] = []
+    real = session.read_ahead
+    session.read_ahead = lambda name, eid, t: asked.append(int(t)) or real(name, eid, t)
+    app = ViewerApp(session, port=0)
+    try:
+        async def run() -> None:
+            async with HeadlessViewer(f"ws://127.0.0.1:{app.port}") as v:
+                await v.wait(lambda v: any("ready t=" in c for c in v.markdown.values()), 120)
+                await v.set("Episode", EID)
+                await v.wait(lambda v: _ready(v, 0, EID), 120)
+                await asyncio.sleep(1.5 * idle)
+                assert asked[-1:] == [1]  # idle after frame 0: frame 1 read ahead
+                assert session.cached_prediction("tiny_sp", EID, 1) is None  # read, not analysed
+                asked.clear()
+                for t in (3, 2):  # each request sent as soon as the frame before is ready
+                    await v.set("Frame", t)
+                    await v.wait(lambda v, t=t: _ready(v, t, EID), 60)
+                assert 4 not in asked  # frame 3 was followed at once: nothing read ahead after it
+                await asyncio.sleep(1.5 * idle)
+                assert asked[-1:] == [1]  # after 3 -> 2 the direction is backwards
+
+        asyncio.run(run())
+    finally:
+        app.stop()
