@@ -1,7 +1,8 @@
 """The Latency tab says where the viewer's last frame change went on the server: the observation read,
 the model (stored features read, frozen features, fusion and wrist, head) or "cached: not run", each
 panel's drawing and the rest, adding up to the milliseconds of the status line; its text is built
-only while the tab is shown, and follows the frame changes from then on."""
+only while the tab is shown, and follows the frame changes from then on. And what a frame change
+reads before its model can be read ahead: the next frame, after an idle pause only."""
 
 from __future__ import annotations
 
