@@ -2,7 +2,8 @@
 fused forward that keeps each block's queries and keys equals the capture path (actions, tokens,
 every attention weight, maps, statistics, points) within 1e-5, on ACT, on DP with a static history,
 with peaked attention and random bias tables; a frame's rows are computed without the whole
-weights; the head's bfloat16 option changes the actions within its bound and nothing else."""
+weights; the head's bfloat16 option changes the actions within its bound and nothing else; the frame forward calls the kernels
+of one plain inference (the perception's projections on the policy's linear backend too)."""
 
 import numpy as np
 import pytest
@@ -130,3 +131,48 @@ def test_head_bfloat16_option_bounds_the_actions_and_keeps_the_attention(act):
     assert rel < 0.03  # the option's tested bound (tests/policy/test_act_fast.py)
     np.testing.assert_array_equal(low.attention.rows(5), ref.attention.rows(5))
     np.testing.assert_allclose(full.actions, ref.actions, rtol=0, atol=TOL)
+
+
+KERNELS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::linear", "mkldnn::_linear_pointwise", "aten::_softmax",
+           "aten::scaled_dot_product_attention", "aten::convolution")
+
+
+def _kernel_calls(fn) -> dict[str, int]:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    return {e.key: e.count for e in prof.key_averages() if e.key in KERNELS}
+
+
+@pytest.mark.parametrize("backend", ["aten", "onednn"])
+def test_frame_forward_runs_the_kernels_of_one_plain_inference(backend):
+    """The viewer's frame forward (``analyze_frame`` without saliency, the rows path) calls the same
+    matrix products, linear kernels, softmaxes and attention kernels as one plain inference of the
+    policy's pieces (``features``, ``perception_tokens``, ``wrist_tokens``, ``actions_from_tokens``):
+    nothing run twice, no weights captured, and every linear layer, the perception's projections
+    included, on the policy's linear backend (on ``onednn`` none falls back to ``addmm``)."""
+    from stereopatch.core.linear import onednn_available
+
+    if backend == "onednn" and not onednn_available():
+        pytest.skip("this torch has no oneDNN")
+    pol = tiny_policy("act").eval()
+    pol.set_linear_backend(backend)
+    obs = _obs(5)
+
+    def plain():
+        with torch.inference_mode():
+            t, _ = pol.to_tensors(obs)
+            T, _ = pol.perception_tokens(pol.features(t["rgb"], t["depth"]))
+            pol.actions_from_tokens(T, pol.wrist_tokens(t["wrist"]), t["state"])
+
+    def frame():
+        a = analyze_frame(pol, obs, saliency=False)
+        assert isinstance(a.attention, RowAttention) and not a.attention.computed
+
+    for fn in (plain, frame):  # warm: the oneDNN weights are packed on the first call
+        fn()
+    want, got = _kernel_calls(plain), _kernel_calls(frame)
+    assert want and got == want
+    if backend == "onednn":
+        assert want.get("mkldnn::_linear_pointwise", 0) > 0

@@ -70,7 +70,8 @@ def tokens_with_queries(policy: "Policy", feats: dict[str, torch.Tensor]
     qs: list[torch.Tensor] = []
     ks: list[torch.Tensor] = []
     with policy._eval(nets):
-        R, D = P.proj_rgb(f["rgb"].flatten(0, 1)), P.proj_depth(f["depth"].flatten(0, 1))
+        # the perception's own projections (on its linear backend, as perception_tokens runs them)
+        R, D = P._project({k: f[k].flatten(0, 1) for k in ("rgb", "depth")})
         if R.shape[1] != N or D.shape[1] != N:  # the fusion's own message
             fus(R, D)
         for blk in fus.blocks:  # StereoPatchFusion.forward, keeping q and k
