@@ -18,7 +18,7 @@ from websockets.sync.client import connect
 from workbench.rollout.bridge import (PROTOCOL_VERSION, BridgeEnv, BridgeHeld, BridgeRefused, BridgeRequestError,
                                       BridgeServer)
 from workbench.rollout.codec import pack, unpack
-from rollout_helpers import BridgeProcess, FakeDriver
+from rollout_helpers import BridgeProcess, FakeDriver, wait_for
 
 TOKEN = "s3cret-token"
 DEADMAN_S = 0.3
@@ -204,6 +204,8 @@ def test_heartbeats_keep_an_idle_client_alive_and_a_stalled_one_held(fake_server
             env.step(np.array([0, 0, 0.1, 0], np.float32))
         env.release()
         env.step(np.array([0, 0, 0.1, 0], np.float32))
+    # the server learns of the close on its own thread: connect again once it has let go of the robot
+    assert wait_for(lambda: srv.status()["controller"] is None, timeout=5)
     with BridgeEnv(srv.url, liveness_s=10.0) as env:
         env.reset(seed=0)
         env.step(np.array([0, 0, 0.1, 0], np.float32))

@@ -20,6 +20,12 @@ HIGH = np.array([0.25, 0.15, 0.25, 1.0], np.float32)
 OK = np.array([0.0, 0.0, 0.1, 0.0], np.float32)
 
 
+def released(srv) -> None:
+    """Wait until the server has dropped the last controlling client (it learns of a close on its
+    own thread, so a client that connects at once can still find the robot controlled)."""
+    assert wait_for(lambda: srv.status()["controller"] is None, timeout=5)
+
+
 @pytest.fixture
 def server():
     drv = FakeDriver()
@@ -33,6 +39,7 @@ def test_welcome_announces_the_enforced_limits(server):
         lim = c.welcome["action_limits"]
         assert lim["policy"] == "reject" and lim["names"] == ["x", "y", "z", "gripper"]
         assert lim["low"] == [float(v) for v in LOW] and lim["high"] == [float(v) for v in HIGH]
+    released(srv)
     with BridgeEnv(srv.url) as env:
         assert env.action_limits == lim
 
@@ -93,6 +100,7 @@ def test_zero_size_array_with_huge_dims_gets_an_error_frame(server):
         r = c.recv()
         assert r["type"] == "error" and r["code"] == "bad_frame" and r["fatal"] and "shape" in r["message"]
         assert c.close_code() == 1007
+    released(srv)
     with RawBridge(srv.url) as c:  # the server is fine
         assert c.call({"type": "status", "id": 1})["type"] == "status"
 
