@@ -6,6 +6,9 @@ from __future__ import annotations
 import logging
 import json
 import os
+import threading
+import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -16,6 +19,64 @@ from .episode_format import (DATA, EVENTS, MANIFEST, CorruptChunkError, EpisodeE
                              ManifestError, inside_episode, read_manifest, resolve_in_root)
 
 log = logging.getLogger("stereopatch.data")
+
+
+class _ChunkCache:
+    """Decoded chunks of one-frame reads, shared by every Episode of the process, bounded in bytes.
+
+    An image chunk holds several frames (``chunk_frames``), and zarr decodes (and checks) the whole
+    chunk to return one frame; keeping it decoded serves the chunk's other frames without decoding it
+    again (the viewer stepping through frames). An entry is keyed by the chunk file's path, inode, size,
+    mtime and ctime: a rewritten chunk (zarr writes through a temporary file and a rename; a change in
+    place changes mtime and ctime) is another key and is read and checked afresh. A chunk file changed
+    less than ``RACY_S`` ago is not kept (file times are coarse: a change in place within the same tick
+    could otherwise keep its old key). ``STEREOPATCH_CHUNK_CACHE_MB`` sets the bound (0: off)."""
+
+    RACY_S = 2.0
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.data: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.bytes = 0
+        self.stats = {"hits": 0, "misses": 0}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(path: Path, st: os.stat_result) -> tuple | None:
+        """The entry's key for chunk file ``path`` with stats ``st``; None when it changed too recently."""
+        if time.time_ns() - max(st.st_mtime_ns, st.st_ctime_ns) < _ChunkCache.RACY_S * 1e9:
+            return None
+        return (str(path), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+    def get(self, key: tuple | None) -> np.ndarray | None:
+        if key is None or self.max_bytes <= 0:
+            return None
+        with self._lock:
+            block = self.data.get(key)
+            if block is not None:
+                self.data.move_to_end(key)
+            self.stats["hits" if block is not None else "misses"] += 1
+        return block
+
+    def put(self, key: tuple | None, block: np.ndarray) -> None:
+        if key is None or block.nbytes > self.max_bytes:
+            return
+        block.flags.writeable = False  # served by copies only
+        with self._lock:
+            old = self.data.pop(key, None)
+            self.bytes += block.nbytes - (old.nbytes if old is not None else 0)
+            self.data[key] = block
+            while self.bytes > self.max_bytes:
+                _, b = self.data.popitem(last=False)
+                self.bytes -= b.nbytes
+
+    def clear(self) -> None:
+        with self._lock:
+            self.data.clear()
+            self.bytes = 0
+
+
+CHUNKS = _ChunkCache(int(float(os.environ.get("STEREOPATCH_CHUNK_CACHE_MB", "64")) * 2 ** 20))
 
 
 class Episode:
@@ -101,7 +162,7 @@ class Episode:
         """All arrays (or ``keys``) of frame ``t`` (negative counts from the end)."""
         t = self._index(t)
         keys = list(keys if keys is not None else self.keys)
-        return {k: v[0] for k, v in self._read_many(keys, t, t + 1).items()}
+        return self._read_frame(keys, t)
 
     def observation(self, t: int) -> Observation:
         """Frame ``t`` as an Observation. Missing images/depth/state are filled with zeros (their
@@ -216,16 +277,46 @@ class Episode:
         cf = int(self.manifest["arrays"][key]["chunk_frames"])
         chunks = range(start // cf, (stop - 1) // cf + 1)
         for c in chunks:  # zarr returns the fill value for a missing chunk: treat it as damage
-            rel = arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
-            if not inside_episode(self.path, f"{DATA}/{key}/{rel}").is_file():  # symlinks may not lead out
-                raise self._chunk_error(key, c, cf, "missing")
+            self._chunk_file(key, arr, c, cf)
         return chunks
 
-    def _read_many(self, keys: list[str], start: int, stop: int) -> dict[str, np.ndarray]:
-        """Several keys at once: one round trip through zarr's event loop for all of them."""
-        arrays = {k: self._array(k, stop) for k in keys}
+    def _chunk_file(self, key: str, arr, c: int, cf: int) -> Path:
+        """Chunk ``c``'s file of array ``key`` (symlinks may not lead out; CorruptChunkError when missing)."""
+        rel = arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
+        p = inside_episode(self.path, f"{DATA}/{key}/{rel}")
+        if not p.is_file():
+            raise self._chunk_error(key, c, cf, "missing")
+        return p
+
+    def _read_frame(self, keys: list[str], t: int) -> dict[str, np.ndarray]:
+        """Frame ``t`` of ``keys``: each from its decoded chunk in ``CHUNKS`` when kept there, else its
+        whole chunk read (and checked) as ``_read_many`` reads, kept, and the frame copied out."""
+        out: dict[str, np.ndarray] = {}
+        todo: dict[str, tuple] = {}  # key -> (cache key, first frame, stop)
+        for k in keys:
+            arr = self._array(k, t + 1)
+            cf = int(self.manifest["arrays"][k]["chunk_frames"])
+            c = t // cf
+            path = self._chunk_file(k, arr, c, cf)
+            ck = CHUNKS.key(path, path.stat()) if CHUNKS.max_bytes > 0 else None
+            block = CHUNKS.get(ck)
+            if block is not None and block.shape[0] > t - c * cf:
+                out[k] = block[t - c * cf].copy()
+            else:
+                todo[k] = (ck, c * cf, min((c + 1) * cf, int(arr.shape[0])))
+        if todo:
+            for k, block in self._read_many({k: v[1:] for k, v in todo.items()}).items():
+                CHUNKS.put(todo[k][0], block)
+                out[k] = block[t - todo[k][1]].copy()
+        return {k: out[k] for k in keys}
+
+    def _read_many(self, ranges: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+        """Several keys at once, frames ``[start, stop)`` of each: one round trip through zarr's event
+        loop for all of them."""
+        keys = list(ranges)
+        arrays = {k: self._array(k, b) for k, (_, b) in ranges.items()}
         for k, arr in arrays.items():
-            self._check_chunks(k, arr, start, stop)
+            self._check_chunks(k, arr, *ranges[k])
         if len(keys) > 1:
             try:
                 import asyncio
@@ -233,13 +324,13 @@ class Episode:
                 from zarr.core.sync import sync
 
                 async def gather():
-                    return await asyncio.gather(*(a.async_array.getitem(slice(start, stop))
-                                                  for a in arrays.values()))
+                    return await asyncio.gather(*(a.async_array.getitem(slice(*ranges[k]))
+                                                  for k, a in arrays.items()))
 
                 return {k: np.asarray(v) for k, v in zip(keys, sync(gather()))}
             except Exception as e:  # read key by key below, so that an error names its key and frames
                 log.debug("episode %s: batched read failed (%s); reading key by key", self.path, e)
-        return {k: self._read(k, start, stop) for k in keys}
+        return {k: self._read(k, *ranges[k]) for k in keys}
 
     def _read(self, key: str, start: int, stop: int) -> np.ndarray:
         arr = self._array(key, stop)
