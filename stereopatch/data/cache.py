@@ -60,13 +60,41 @@ def default_cache_dir() -> Path:
     return Path(base).expanduser() / "stereopatch" / "features"
 
 
-def _sha(b: bytes) -> str:
+def _sha(b) -> str:
+    """SHA-256 of a bytes-like object (a C-contiguous array's buffer is hashed in place, not copied)."""
     return hashlib.sha256(b).hexdigest()
 
 
 def _frame_hashes(a: np.ndarray) -> list[str]:
     a = np.ascontiguousarray(a)
-    return [_sha(a[t].tobytes()) for t in range(a.shape[0])]
+    return [_sha(a[t]) for t in range(a.shape[0])]
+
+
+_DTYPES = {"F32": np.float32, "F16": np.float16, "F64": np.float64}
+
+
+def _tensor_layout(path: Path) -> tuple[int, dict[str, tuple[np.dtype, tuple[int, ...], int]]]:
+    """Where each tensor's bytes lie in a safetensors file (its documented layout: an 8-byte little-endian
+    header length, the JSON header, then the data): ``(data start, {key: (dtype, shape, begin)})``,
+    checked against the file's size (ValueError when the header does not describe the file)."""
+    with open(path, "rb") as fh:
+        n = int.from_bytes(fh.read(8), "little")
+        size = os.fstat(fh.fileno()).st_size
+        if not 0 < n <= size - 8:
+            raise ValueError(f"header length {n} does not fit the file's {size} bytes")
+        head = json.loads(fh.read(n))
+    start, out = 8 + n, {}
+    for k, v in head.items():
+        if k == "__metadata__":
+            continue
+        dt = _DTYPES.get(v.get("dtype"))
+        shape = tuple(int(x) for x in v["shape"])
+        begin, end = (int(x) for x in v["data_offsets"])
+        if dt is None or len(shape) < 1 or end - begin != int(np.prod(shape)) * np.dtype(dt).itemsize \
+                or not 0 <= begin <= end <= size - start:
+            raise ValueError(f"tensor {k}: {v} does not describe a readable array")
+        out[k] = (np.dtype(dt), shape, begin)
+    return start, out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,10 +266,13 @@ class FeatureCache:
             return hit
         from safetensors import safe_open
 
-        with safe_open(str(path), framework="numpy") as f:
+        with safe_open(str(path), framework="numpy") as f:  # safetensors checks the header
             meta = dict(f.metadata() or {})
             keys = list(f.keys())
-        hdr = {"frames": int(meta.get("frames", -1)), "keys": keys,
+        start, layout = _tensor_layout(path)
+        if set(layout) != set(keys):
+            raise ValueError(f"the header lists {sorted(layout)}, safetensors reads {sorted(keys)}")
+        hdr = {"frames": int(meta.get("frames", -1)), "keys": keys, "data_start": start, "layout": layout,
                "frame_sha256": json.loads(meta.get("frame_sha256", "{}")), "perception_key": meta.get("perception_key")}
         with self._lock:
             self._meta[mk] = hdr
@@ -307,17 +338,24 @@ class FeatureCache:
         path = self.path_for(ep)
         if not path.is_file():
             return None
-        from safetensors import safe_open
-
+        t = int(t)
         try:
             hdr = self._header(path)
             if hdr["perception_key"] != self.key or hdr["frames"] != len(ep):
                 raise ValueError("written for another perception or another length of the episode")
+            if not 0 <= t < hdr["frames"]:
+                raise ValueError(f"frame {t} is outside the file's {hdr['frames']} frames")
             out = {}
-            with safe_open(str(path), framework="numpy") as f:
-                for k in f.keys():
-                    a = np.ascontiguousarray(f.get_slice(k)[int(t):int(t) + 1])[0]
-                    if _sha(a.tobytes()) != hdr["frame_sha256"][k][int(t)]:
+            with open(path, "rb", buffering=0) as fh:  # the frame's bytes only, read once, into their array
+                for k in hdr["keys"]:
+                    dt, shape, begin = hdr["layout"][k]
+                    if shape[0] != hdr["frames"]:
+                        raise ValueError(f"{k}: {shape[0]} frames stored, the header says {hdr['frames']}")
+                    a = np.empty(shape[1:], dt)
+                    got = os.preadv(fh.fileno(), [memoryview(a).cast("B")], hdr["data_start"] + begin + t * a.nbytes)
+                    if got != a.nbytes:
+                        raise ValueError(f"{k}: frame {t} is cut short ({got} of {a.nbytes} bytes)")
+                    if _sha(a) != hdr["frame_sha256"][k][t]:
                         raise ValueError(f"content hash mismatch for {k} at frame {t}")
                     out[k] = a
             return out

@@ -186,6 +186,35 @@ def test_one_frame_reads_are_verified(tmp_path, perception):
     assert cache.frame(ep, 0) is not None  # other frames still verify
 
 
+def test_one_frame_reads_serve_copies_and_refuse_a_cut_or_rewritten_file(tmp_path, perception):
+    import os
+
+    ep = _episode(tmp_path / "ep0", frames=5)
+    cache = FeatureCache(tmp_path / "cache", perception)
+    full = cache.get(ep)
+    one = cache.frame(ep, 3)
+    assert all(a.flags.writeable and a.flags.c_contiguous and a.dtype == np.float32 for a in one.values())
+    one["rgb"][:] = 0  # the caller's array: the next read is unaffected
+    np.testing.assert_array_equal(cache.frame(ep, 3)["rgb"], full["rgb"][3])
+    with pytest.warns(UserWarning, match="cannot serve frame 5"):
+        assert cache.frame(ep, 5) is None  # past the stored frames
+    path = cache.path_for(ep)
+    raw = path.read_bytes()
+    path.write_bytes(raw[:-1000])  # cut short: safetensors' header no longer matches the file
+    with pytest.warns(UserWarning, match="cannot serve frame 4"):
+        assert cache.frame(ep, 4) is None
+    n = int.from_bytes(raw[:8], "little")
+    bad = bytearray(raw)
+    bad[8:8 + n] = bad[8:8 + n].replace(b'"data_offsets":[0,', b'"data_offsets":[9,', 1)  # same size, wrong offsets
+    path.write_bytes(bytes(bad))
+    os.utime(path, ns=(0, 123))  # another (size, mtime): the header is parsed again
+    with pytest.warns(UserWarning, match="cannot serve frame 1"):
+        assert cache.frame(ep, 1) is None
+    path.write_bytes(raw)
+    for t in range(5):
+        np.testing.assert_array_equal(cache.frame(ep, t)["depth"], full["depth"][t])
+
+
 def test_entries_of_an_earlier_version_of_an_episode_are_removed(tmp_path, perception):
     import shutil
 
