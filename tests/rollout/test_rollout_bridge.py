@@ -192,6 +192,21 @@ def fake_server():
         yield srv, drv
 
 
+def test_a_client_that_said_bye_has_let_go_of_the_robot_when_close_returns(fake_server):
+    """close() says bye and waits for the bridge to release the robot before it closes, so a client
+    that connects as controller right after close() returns is never refused as busy."""
+    srv, drv = fake_server
+    for i in range(4):
+        env = BridgeEnv(srv.url, client=f"round-{i}")
+        env.reset(seed=i)
+        env.step(np.array([0, 0, 0.1, 0], np.float32))
+        assert srv.status()["controller"] is not None
+        env.close()
+        assert srv.status()["controller"] is None  # no waiting: released before the close
+    with BridgeEnv(srv.url) as env:  # and the next controller is welcome at once
+        env.reset(seed=9)
+
+
 def test_heartbeats_keep_an_idle_client_alive_and_a_stalled_one_held(fake_server):
     srv, drv = fake_server
     with BridgeEnv(srv.url, liveness_s=0.1) as env:

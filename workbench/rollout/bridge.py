@@ -372,6 +372,8 @@ class BridgeServer:
 
     def _end_session(self, sess: ClientSession) -> None:
         with self._lock:
+            if sess not in self._sessions:  # ended already (bye, then the connection's close)
+                return
             self._sessions.discard(sess)
             was_controller = self._controller is sess
         if was_controller:
@@ -402,7 +404,8 @@ class BridgeServer:
             self._serve_stop(sess, id_, t)
         elif t == "status":
             sess.send({"type": "status", "id": id_, **self.status()})
-        elif t == "bye":
+        elif t == "bye":  # let go of the robot first: a client that reconnects after bye finds it free
+            self._end_session(sess)
             sess.ws.close(CLOSE_NORMAL, "bye")
             return False
         elif t in CONTROL_TYPES or t == "observe":

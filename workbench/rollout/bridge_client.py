@@ -127,6 +127,7 @@ class BridgeEnv:
     """
 
     hold_is_threadsafe = True
+    BYE_WAIT_S = 2.0  # close(): how long to wait for the bridge to let go of the robot and close
     hold_latches = True  # after hold()/estop() the server refuses steps until release() or reset
 
     def __init__(self, url: str, token: str | None = None, *, role: str = "control", timeout_s: float = 10.0,
@@ -310,6 +311,10 @@ class BridgeEnv:
         if not self._closed.is_set():
             try:
                 self._send({"type": "bye"})
+                # the bridge lets go of the robot, then closes: wait for that, so that a client that
+                # connects right after this returns finds the robot free
+                if threading.current_thread() is not self._reader:
+                    self._reader.join(timeout=self.BYE_WAIT_S)
             except BridgeError:
                 pass
         try:
