@@ -31,36 +31,6 @@ PRETRAINED_INT8_COSINE = 0.999
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("weights")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("STEREOPATCH_WEIGHTS_CACHE", str(d))
-        yield d
-
-
-@pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    from stereopatch.encoders.testing import tiny_paper_perception
-
-    d = tmp_path_factory.mktemp("tiny_paper")
-    return d, tiny_paper_perception(d, grid=(10, 20))
-
-
-@pytest.fixture(scope="module")
-def tiny_paper(tiny_dir, cache_dir):
-    return Perception(tiny_dir[1])
-
-
-@pytest.fixture(scope="module")
-def frames():
-    from stereopatch.data.store import list_episodes, open_episode
-
-    ep = open_episode(list_episodes(ROOT / "sample_data" / "episodes" / "stack_extract")[0])
-    obs = [ep.observation(t) for t in (0, len(ep) // 2)]
-    return torch.from_numpy(np.stack([o.rgb for o in obs])), torch.from_numpy(np.stack([o.depth for o in obs]))
-
-
 def _rel(got, ref):
     return float((got - ref).double().pow(2).mean().sqrt() / ref.double().pow(2).mean().sqrt())
 

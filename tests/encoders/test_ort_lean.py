@@ -35,33 +35,15 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("weights")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("STEREOPATCH_WEIGHTS_CACHE", str(d))
-        yield d
-
-
-@pytest.fixture(scope="module")
-def tiny_paper(tmp_path_factory, cache_dir):
-    from stereopatch.encoders.testing import tiny_paper_perception
-
-    per = Perception(tiny_paper_perception(tmp_path_factory.mktemp("tiny_paper"), grid=(10, 20)))
+def tiny_paper(tiny_paper):
+    """conftest's tiny paper perception with its DINOv3 layer scales made random."""
+    per = tiny_paper
     with torch.no_grad():  # layer scales away from 1 (the random DINOv3 has ones): the lean graph must apply them
         g = torch.Generator().manual_seed(1)
         for layer in per.rgb_encoder.model.model.layer:
             for ls in (layer.layer_scale1, layer.layer_scale2):
                 ls.lambda1.copy_(torch.randn(ls.lambda1.shape, generator=g))
     return per
-
-
-@pytest.fixture(scope="module")
-def frames():
-    from stereopatch.data.store import list_episodes, open_episode
-
-    ep = open_episode(list_episodes(ROOT / "sample_data" / "episodes" / "stack_extract")[0])
-    obs = [ep.observation(t) for t in (0, len(ep) // 2)]
-    return torch.from_numpy(np.stack([o.rgb for o in obs])), torch.from_numpy(np.stack([o.depth for o in obs]))
 
 
 def _rel(got, ref):
