@@ -183,7 +183,8 @@ def collect_robosuite(task: str, episodes: int, out: str | os.PathLike, seed: in
 def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episodes", seed: int = 0,
             preset: str = "compact", split: str | None = None,
             depth: Annotated[str, tyro.conf.arg(aliases=("--depth-source",))] = "rendered", noise: float = 1.0,
-            overwrite: bool = False, fsync: bool = True, progress: bool = True) -> int:
+            overwrite: bool = False, fsync: bool = True, progress: bool = True,
+            render_samples: int | None = None) -> int:
     """Record scripted-expert demonstrations of a built-in task as native episodes.
 
     Prints one JSON line with the summary (episodes, successes, failure classes, frames, seconds).
@@ -202,9 +203,15 @@ def collect(task: str = "stack_extract", episodes: int = 10, out: str = "episode
         overwrite: replace existing episode folders.
         fsync: fsync every flush (turn off only for scratch data).
         progress: show a progress bar.
+        render_samples: robosuite tasks only: the renderer's multisample anti-aliasing, 0 (off, about 3x
+            faster renders in software GL) to 16; default robosuite's own (4). Evaluate the policies
+            trained on these episodes with the same value (``stereopatch eval --render-samples``).
     """
+    if render_samples is not None and not task.startswith(ROBOSUITE):
+        raise SystemExit(f"collect: --render-samples applies to robosuite tasks only, not {task!r}")
     summary = collect_episodes(task, episodes, out, seed, preset=preset, split=split, depth=depth, noise=noise,
-                               overwrite=overwrite, fsync=fsync, progress=progress)
+                               overwrite=overwrite, fsync=fsync, progress=progress,
+                               env_kwargs=None if render_samples is None else {"render_samples": render_samples})
     summary.pop("paths")
     print(json.dumps(summary))
     return 0

@@ -28,6 +28,11 @@ OpenCV row order (row 0 at the top: robosuite's ``IMAGE_CONVENTION`` is set to `
   presets' policies fit both simulators unchanged. OSC holds the hand's orientation (the actions
   never rotate it), so its quaternion (x, y, z, w) is not part of the state: it is in
   ``Observation.extras["eef_quat"]``.
+- **rendering**: robosuite's own offscreen renderer; ``render_samples`` sets MuJoCo's multisample
+  anti-aliasing of that buffer (``<visual><quality offsamples>``, through robosuite's
+  ``set_xml_processor``): None keeps robosuite's default (4 samples), 0 turns it off (edges are
+  not smoothed; about 3x faster renders in software GL on this project's CPUs; docs/simulator.md).
+  Demonstrations and evaluations of one policy should use the same value: ``spec.extras`` records it.
 - **success**: the task's own ``_check_success``.
 - **milestones** (cumulative, in this order): ``reach`` (the grip site within 3 cm of the object's
   centre), ``grasp`` (robosuite's ``_check_grasp`` of the gripper's finger pads on the object),
@@ -62,8 +67,24 @@ REACH_M = 0.03  # grip site to object centre for ``reach``
 LIFT_M = 0.02  # object above its lowest height this episode for ``lift``
 REFERENCE = "agentview"
 WRIST = "robot0_eye_in_hand"
+MAX_RENDER_SAMPLES = 16  # MuJoCo's offscreen multisampling: 0 (off) .. 16
 POS_STEP = 0.05  # metres per control step at full OSC input (output_max)
 ROT_STEP = 0.5  # radians per control step at full OSC input
+
+
+def _with_render_samples(xml: str, n: int) -> str:
+    """robosuite's model XML with ``<visual><quality offsamples="n"/>`` set (elements made if absent)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    visual = root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", str(int(n)))
+    return ET.tostring(root, encoding="unicode")
 
 
 class RobosuiteEnv:
@@ -71,9 +92,13 @@ class RobosuiteEnv:
 
     def __init__(self, task: str = "Lift", image_size: tuple[int, int] = (160, 320),
                  wrist_size: tuple[int, int] = (64, 64), control_hz: float = 20.0, max_steps: int = 300,
-                 render: bool = True) -> None:
+                 render: bool = True, render_samples: int | None = None) -> None:
         if task not in TASKS:
             raise ValueError(f"robosuite task {task!r}: expected one of {', '.join(TASKS)}")
+        if render_samples is not None and (isinstance(render_samples, bool) or not isinstance(render_samples, int)
+                                           or not 0 <= render_samples <= MAX_RENDER_SAMPLES):
+            raise ValueError(f"render_samples must be an integer 0..{MAX_RENDER_SAMPLES} (or None for robosuite's "
+                             f"default), got {render_samples!r}")
         os.environ.setdefault("MUJOCO_GL", "egl")
         try:
             import robosuite
@@ -103,6 +128,8 @@ class RobosuiteEnv:
             camera_names=[REFERENCE, WRIST], camera_heights=[H, h], camera_widths=[W, w],
             camera_depths=[True, False], control_freq=int(control_hz), horizon=10**9, ignore_done=True,
             reward_shaping=False)
+        if render_samples is not None:  # every reset rebuilds the sim from the XML: set it there
+            self._env.set_xml_processor(lambda xml: _with_render_samples(xml, int(render_samples)))
         self._obs_raw = self._env.reset()
         sim = self._env.sim
         self._cam_ids = {n: sim.model.camera_name2id(n) for n in (REFERENCE, WRIST)}
@@ -117,6 +144,7 @@ class RobosuiteEnv:
         tx, ty = float(centre[0]), float(centre[1])
         ws_low = np.array([tx - half[0], ty - half[1], self.table_z + 0.005], dtype=np.float32)
         ws_high = np.array([tx + half[0], ty + half[1], self.table_z + 0.45], dtype=np.float32)
+        self.render_samples = int(sim.model._model.vis.quality.offsamples)
         extent = float(sim.model.stat.extent)
         self.near = float(sim.model.vis.map.znear) * extent
         self.far = float(sim.model.vis.map.zfar) * extent
@@ -128,7 +156,8 @@ class RobosuiteEnv:
             workspace_low=ws_low, workspace_high=ws_high, max_steps=int(max_steps), task=f"robosuite/{task}",
             depth_range=(0.3, 3.0),
             extras={"table_z": self.table_z, "gripper_command": "0 = open, 1 = closed", "milestones": list(TASKS[task]["milestones"]),
-                    "simulator": f"robosuite {robosuite.__version__} on mujoco {mujoco.__version__}", "controller": "OSC_POSE (delta)"})
+                    "simulator": f"robosuite {robosuite.__version__} on mujoco {mujoco.__version__}", "controller": "OSC_POSE (delta)",
+                    "render_samples": self.render_samples})
         self._steps = 0
         self._milestones = {k: False for k in TASKS[task]["milestones"]}
         self._z0 = 0.0

@@ -393,6 +393,7 @@ class RobosuiteTask:
 
 
 ROBOSUITE_TASKS = ("Lift", "Stack", "PickPlaceCan", "NutAssemblySquare")
+ROBOSUITE_OPTIONS = ("image_size", "wrist_size", "control_hz", "max_steps", "render", "render_samples")
 TASKS: dict[str, Callable[..., Any]] = {
     "stack_extract": StackExtractEnv,
     "pick_place": PickPlaceEnv,
@@ -420,8 +421,7 @@ def make_env(task: str, *, preset: str | None = None, **kw: Any) -> TabletopEnv:
         if key in kw:
             kw[key] = tuple(int(v) for v in kw[key])
     if isinstance(TASKS[task], RobosuiteTask):
-        extra = sorted(set(kw) - {"image_size", "wrist_size", "control_hz", "max_steps", "render"})
+        extra = sorted(set(kw) - set(ROBOSUITE_OPTIONS))
         if extra:
-            raise ValueError(f"{task}: unknown options {extra} (robosuite tasks take image_size, wrist_size, "
-                             "control_hz, max_steps, render)")
+            raise ValueError(f"{task}: unknown options {extra} (robosuite tasks take {', '.join(ROBOSUITE_OPTIONS)})")
     return TASKS[task](**kw)

@@ -456,7 +456,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
              markdown: str | None = None, record: str | None = None, results: str | None = None,
              resume: bool = False, report_only: str | None = None, ray_address: str | None = None,
              device: str = "auto", n_action_steps: int | None = None, head_backend: str = "aten",
-             encoder_precision: str | None = None, quiet: bool = False) -> int:
+             encoder_precision: str | None = None, render_samples: int | None = None, quiet: bool = False) -> int:
     """Closed-loop evaluation of a policy (or ``expert``) in the built-in simulator.
 
     Episode i uses reset seed SEED + i; on pick_place even episodes are at seen (anchor) positions
@@ -484,6 +484,7 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
         n_action_steps: reuse each predicted chunk: infer once, execute its first N actions, then infer again (1..the policy's chunk length; queue execution, no temporal ensembling). Default: the policy's own execution (ACT with temporal ensembling infers every step). Recorded in the results file and the summary (``n_action_steps``); a resume must give the same N.
         head_backend: aten (the default) or onednn: the policy's fusion and ACT head linear layers on oneDNN kernels at inference (float32 on the CPU, equal to aten within 1e-5; docs/policy.md); refused for the expert, a policy server and a Diffusion Policy head. Recorded in the results file when not aten (a resume must agree).
         encoder_precision: the frozen ViT encoders' precision: float32, bfloat16, float16, int8, ort-float32, ort-int8, ort-int8-all or ort-int8-lean (docs/fidelity.md, "Encoder precision options", for each one's measured bound). Default: none given, the checkpoint's own (float32 on the CPU). Set on every evaluated policy (each worker's too) on its ViT encoders only: compact stand-ins keep float32, and a policy without a ViT encoder, the expert and a policy server are refused. Recorded in the results file and the summary when given (a resume must agree).
+        render_samples: robosuite tasks only: the renderer's multisample anti-aliasing, 0 (off) to 16; default robosuite's own (4). Give the value the policy's demonstrations were recorded with (``stereopatch collect --render-samples``, a study's ``[env]``). Part of the campaign's identity (a resume must agree).
         quiet: no progress bar.
     """
     try:
@@ -507,7 +508,11 @@ def eval_cli(policy: str | None = None, task: str = "stack_extract", episodes: i
             if refused:
                 print(f"eval: {refused}", file=sys.stderr)
                 return 2
-            campaign = Campaign(policy, task, episodes, seed, {}, record, device=dev, n_action_steps=n_action_steps,
+            if render_samples is not None and not task.startswith("robosuite/"):
+                print(f"eval: --render-samples applies to robosuite tasks only, not {task!r}", file=sys.stderr)
+                return 2
+            env_kw = {} if render_samples is None else {"render_samples": render_samples}
+            campaign = Campaign(policy, task, episodes, seed, env_kw, record, device=dev, n_action_steps=n_action_steps,
                                 head_backend=head_backend, encoder_precision=encoder_precision)
             path = Path(results) if results else default_results_path(campaign, json_out, markdown)
             if not quiet:

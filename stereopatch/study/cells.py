@@ -154,7 +154,8 @@ def collect_stage(cell: dict[str, Any], root: str | Path, progress: Progress | N
                 tmp = stage / "try"
                 shutil.rmtree(tmp, ignore_errors=True)
                 s = collect_episodes(cell["task"], 1, tmp, seed, preset=cell["preset"], depth=col["depth"],
-                                     noise=float(col["noise"]), progress=False, options=options or None)
+                                     noise=float(col["noise"]), progress=False, options=options or None,
+                                     env_kwargs=cell.get("env") or None)
                 seed, tried = seed + 1, tried + 1
                 if s["successes"] == 1:
                     os.replace(s["paths"][0], stage / f"episode_{kept:06d}")
@@ -331,7 +332,8 @@ def eval_stage(cell: dict[str, Any], root: str | Path, progress: Progress | None
     try:
         with logged(cdir / "log.txt", f"eval {cell['name']} ({n} episodes from seed {cell['eval']['seed']})", root):
             summary = evaluate(cell.get("policy") or str(train_dir(root, cell)), cell["task"], n, seed=int(cell["eval"]["seed"]),
-                               progress=False, env_kw={"preset": cell["preset"]}, results=str(results),
+                               progress=False, env_kw={"preset": cell["preset"], **(cell.get("env") or {})},
+                               results=str(results),
                                resume=results.is_file(), executor=executor,
                                n_action_steps=cell["eval"].get("n_action_steps"))
     finally:

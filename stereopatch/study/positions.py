@@ -60,7 +60,7 @@ def replay_positions(out: str | Path, cell_name: str, split: str | None = "heldo
     eps = eps[:limit] if limit else eps
     old = torch.get_num_threads()
     torch.set_num_threads(1)
-    env = make_env(cell["task"], preset=cell["preset"])
+    env = make_env(cell["task"], preset=cell["preset"], **(cell.get("env") or {}))
     try:
         anchors = np.asarray(env.anchors)
         ctrl = _Recorder(make_controller(str(policy), env))

@@ -26,6 +26,8 @@ The file (every table but ``[study]`` is optional)::
     demos_per_anchor = 2
     # stack_extract (no anchors): demos = 20
 
+    [env]       render_samples = 0 (robosuite tasks only: the renderer's anti-aliasing; part of the data
+                key, used by collection and evaluation alike; absent: keys as before)
     [collect]   seed = 0, noise = 1.0
     [train]     steps, batch_size, lr and any other option of ``stereopatch train``
     [eval]      seen = 40, heldout = 40 (pick_place) or episodes = 50; seed = 100000; chunk = 10;
@@ -108,10 +110,13 @@ class Cell:
     eval: dict[str, Any]
     resources: dict[str, Any] = field(default_factory=dict)
     policy: str | None = None  # a policy server ws://HOST:PORT ([variant.NAME].policy): evaluated only
+    env: dict[str, Any] = field(default_factory=dict)  # [env]: options of the task's environment
 
     def data_config(self) -> dict[str, Any]:
-        return {"task": self.task, "preset": self.preset, "coverage": self.coverage.to_dict(),
-                "collect": self.collect}
+        d = {"task": self.task, "preset": self.preset, "coverage": self.coverage.to_dict(), "collect": self.collect}
+        if self.env:  # without [env] the data key (and so every key) is what it always was
+            d["env"] = self.env
+        return d
 
     @property
     def data_key(self) -> str:
@@ -139,6 +144,8 @@ class Cell:
         d = asdict(self)
         if self.policy is None:  # cell.json of a trained cell is what it always was
             d.pop("policy")
+        if not self.env:
+            d.pop("env")
         d["coverage"] = self.coverage.to_dict()
         d.update(key=self.key, data_key=self.data_key, train_key=self.train_key, name=self.name)
         return d
@@ -153,7 +160,8 @@ class Study:
     source: str = "spec"  # the spec file (or "spec"), named by errors found later (check_resources)
 
 
-_TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries", "variant"}
+_TOP = {"study", "coverage", "collect", "train", "eval", "resources", "retries", "variant", "env"}
+_ENV_ROBOSUITE = {"render_samples": 16}  # [env] key -> its largest value (robosuite tasks)
 _STUDY = {"name", "task", "preset", "variants", "heads", "seeds"}
 _COLLECT = {"seed", "noise", "depth"}
 _EVAL = {"seen", "heldout", "episodes", "seed", "chunk", "n_action_steps"}
@@ -403,6 +411,8 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
         raise SpecError(f"{source}: missing [[coverage]] (at least one coverage level)")
     coverages = [_coverage(task, i, c) for i, c in enumerate(_list("coverage", cov_raw))]
 
+    env = _env_table(raw, task)
+
     # collection may skip failed expert episodes: reserve 100 seeds per demonstration
     n_demo_seeds = 100 * max(c.demos for c in coverages)
     collect = dict(_table(raw, "collect"))
@@ -458,13 +468,26 @@ def _parse_spec(raw: dict[str, Any], source: str) -> Study:
     n_retries = _int("[retries].max", retries.get("max", 2), 0, 100)
 
     cells = tuple(Cell(task=task, preset=preset, variant=v, head=h, seed=s, coverage=c, collect=collect,
-                       train=train, eval=ev, resources=res, policy=served.get(v))
+                       train=train, eval=ev, resources=res, policy=served.get(v), env=env)
                   for c in coverages for h in heads for s in seeds for v in variants)
     keys = [c.key for c in cells]
     if len(set(keys)) != len(keys):
         raise SpecError(f"{source}: two cells resolve to the same configuration (duplicate coverage, variant or seed)")
     return Study(name=str(st.get("name", Path(source).stem)), cells=cells, retries=n_retries, raw=raw,
                  source=source)
+
+
+def _env_table(raw: dict[str, Any], task: str) -> dict[str, Any]:
+    """``[env]``: options of the task's environment, for collection and evaluation alike."""
+    env = dict(_table(raw, "env"))
+    if env and not task.startswith("robosuite/"):
+        raise SpecError(f"[env]: {task} takes no environment options (robosuite tasks take "
+                        f"{', '.join(sorted(_ENV_ROBOSUITE))})")
+    _unknown("[env]", env, set(_ENV_ROBOSUITE))
+    for k, hi in _ENV_ROBOSUITE.items():
+        if k in env:
+            _int(f"[env].{k}", env[k], 0, hi)
+    return env
 
 
 def _served_variants(raw: dict[str, Any], variants: list[Any]) -> dict[str, str]:

@@ -180,6 +180,73 @@ def test_stack_pickplace_nutassembly_reset_step_render():
         assert 0.3 < r["median_depth"] < 3.0  # metres
 
 
+SAMPLES = r"""
+import json
+import numpy as np
+from stereopatch.envs.robosuite_env import RobosuiteEnv
+out = {}
+envs = {n: RobosuiteEnv("PickPlaceCan", render_samples=n) for n in (None, 0)}
+for n, env in envs.items():
+    obs = env.reset(seed=3)
+    out[str(n)] = {"extras": env.spec.extras["render_samples"], "attr": env.render_samples}
+    env.reset(seed=4)  # a reset rebuilds the sim from the XML: the setting stays
+    out[str(n)]["after_reset"] = int(env.robosuite_env.sim.model._model.vis.quality.offsamples)
+a, b = envs[None].reset(seed=5), envs[0].reset(seed=5)
+out["rgb_mean_abs_diff"] = float(np.abs(a.rgb.astype(float) - b.rgb.astype(float)).mean())
+out["rgb_px_changed"] = float((np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(-1) > 0).mean())
+out["depth_median_abs_diff"] = float(np.median(np.abs(a.depth - b.depth)))
+out["object_same"] = float(np.abs(envs[None].object_pos() - envs[0].object_pos()).max())
+for env in envs.values():
+    env.close()
+try:
+    RobosuiteEnv("Lift", render_samples=99)
+except ValueError as e:
+    out["bad"] = str(e)
+print("SAMPLES " + json.dumps(out))
+"""
+
+
+@needs_robosuite
+def test_render_samples_turns_off_antialiasing_and_keeps_the_scene():
+    """render_samples=0: MuJoCo's offscreen multisampling off (robosuite's default is 4), kept over
+    resets, recorded in the spec; the same scene (object, depth) with only edge pixels changed."""
+    p = subprocess.run([str(RS_PY), "-c", SAMPLES], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=540)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("SAMPLES ")]
+    assert p.returncode == 0 and lines, f"robosuite failed ({p.returncode}):\n{p.stderr[-3000:]}"
+    out = json.loads(lines[-1][8:])
+    assert out["None"]["extras"] == out["None"]["attr"] == out["None"]["after_reset"] == 4  # robosuite's default
+    assert out["0"]["extras"] == out["0"]["attr"] == out["0"]["after_reset"] == 0
+    # the same scene; multisampling's depth resolve is off by about a millimetre (the table plane:
+    # 0.8 mm median error with 4 samples, under 1 um without), so depth agrees to a few millimetres
+    assert out["object_same"] < 1e-9 and out["depth_median_abs_diff"] < 5e-3
+    assert 0.0 < out["rgb_px_changed"] < 0.5 and 0.0 < out["rgb_mean_abs_diff"] < 10.0
+    assert "render_samples must be an integer 0..16" in out["bad"] and "99" in out["bad"]
+
+
+def test_render_samples_xml_edit_keeps_the_rest_of_the_model():
+    import xml.etree.ElementTree as ET
+
+    from stereopatch.envs.robosuite_env import _with_render_samples
+
+    for xml in ('<mujoco><worldbody/></mujoco>', '<mujoco><visual><map znear="0.001"/></visual></mujoco>',
+                '<mujoco><visual><quality shadowsize="2048" offsamples="4"/></visual></mujoco>'):
+        root = ET.fromstring(_with_render_samples(xml, 0))
+        q = root.find("visual/quality")
+        assert q is not None and q.get("offsamples") == "0"
+        assert len(root.findall("visual")) == 1 and len(root.findall("visual/quality")) == 1
+    root = ET.fromstring(_with_render_samples('<mujoco><visual><map znear="0.001"/><quality shadowsize="2048"/>'
+                                              '</visual><worldbody/></mujoco>', 2))
+    assert root.find("visual/map").get("znear") == "0.001" and root.find("worldbody") is not None
+    assert root.find("visual/quality").get("shadowsize") == "2048" and root.find("visual/quality").get("offsamples") == "2"
+
+
+def test_make_env_names_the_robosuite_options():
+    from stereopatch.envs import make_env
+
+    with pytest.raises(ValueError, match="render_samples"):
+        make_env("robosuite/Lift", antialias=0)
+
+
 EXPERTS = r'''
 import json
 import numpy as np

@@ -31,7 +31,8 @@ def _env() -> dict[str, str]:
 def collected(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("rs") / "lift"
     p = subprocess.run([sys.executable, "-m", "stereopatch.cli", "collect", "--task", "robosuite/Lift", "--episodes",
-                        "1", "--seed", "5", "--out", str(out), "--no-progress", "--no-fsync"], cwd=ROOT, env=_env(),
+                        "1", "--seed", "5", "--out", str(out), "--no-progress", "--no-fsync", "--render-samples", "0"],
+                       cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     return out, json.loads(p.stdout.strip().splitlines()[-1])
@@ -66,6 +67,7 @@ def test_collect_records_the_expert_with_milestones(collected):
     assert ep.camera is not None and (ep.camera.height, ep.camera.width) == (160, 320)
     assert ep.meta.source["simulator"].startswith("robosuite 1.5.2 on mujoco 3.3")
     assert ep.meta.source["expert"] == "LiftExpert" and ep.meta.extra["env_spec"]["task"] == "robosuite/Lift"
+    assert ep.meta.extra["env_spec"]["extras"]["render_samples"] == 0  # --render-samples 0 reached the renderer
     # the lifted cube: its last recorded state is well above where the episode started
     assert ep.frame(len(ep) - 1)["state"][2] > f["state"][2] - 0.2
 
@@ -104,9 +106,12 @@ def test_expert_campaign_counts_the_milestones(tmp_path):
     """The scripted expert through the campaign: robosuite's own success and every milestone."""
     from stereopatch.evaluation.evaluate import Campaign, run_campaign
 
-    s = run_campaign(Campaign("expert", "robosuite/Lift", 1, seed=7), tmp_path / "e.results.jsonl", progress=False,
-                     fsync=False)
+    path = tmp_path / "e.results.jsonl"
+    s = run_campaign(Campaign("expert", "robosuite/Lift", 1, seed=7, env_kw={"render_samples": 0}), path,
+                     progress=False, fsync=False)
     assert s["successes"] == 1 and s["milestones"] == {"reach": 1, "grasp": 1, "lift": 1}
+    header = json.loads(path.read_text().splitlines()[0])
+    assert header["campaign"]["env"] == {"render_samples": 0}  # part of the campaign's identity (a resume must agree)
 
 
 def test_workbench_rollout_on_sim_robosuite(trained, tmp_path):

@@ -44,3 +44,45 @@ def test_robosuite_tasks_have_no_seen_heldout_split():
         parse_spec(raw)
     with pytest.raises(SpecError, match="robosuite/Lift has no anchor grid; give 'demos'"):
         parse_spec({"study": {"task": "robosuite/Lift"}, "coverage": [{"anchors": 9, "demos_per_anchor": 2}]})
+
+
+def _lift(**extra):
+    return {"study": {"task": "robosuite/Lift", "variants": ["stereopatch"]}, "coverage": [{"demos": 2}],
+            "eval": {"episodes": 2}, **extra}
+
+
+def test_env_table_reaches_the_cells_and_their_data_key():
+    plain, fast = parse_spec(_lift()).cells[0], parse_spec(_lift(env={"render_samples": 0})).cells[0]
+    assert plain.env == {} and fast.env == {"render_samples": 0}
+    # other images are other data: every key moves; without [env] cell.json is what it always was
+    assert fast.data_key != plain.data_key and fast.train_key != plain.train_key and fast.key != plain.key
+    assert "env" not in plain.to_dict() and fast.to_dict()["env"] == {"render_samples": 0}
+    assert fast.data_config()["env"] == {"render_samples": 0} and "env" not in plain.data_config()
+
+
+def test_specs_without_env_keep_their_bundled_cell_keys():
+    bundled = STUDIES.parent / "sample_data" / "studies" / "rq1" / "lift" / "cells"
+    assert {c.key for c in load_spec(SPECS["robosuite/Lift"]).cells} == {p.name for p in bundled.iterdir()}
+
+
+@pytest.mark.parametrize("raw, msg", [
+    ({"study": {"task": "pick_place"}, "coverage": [{"anchors": 9, "demos_per_anchor": 2}],
+      "env": {"render_samples": 0}}, r"\[env\]: pick_place takes no environment options \(robosuite tasks take render_samples\)"),
+    (_lift(env={"antialias": 0}), r"\[env\]: unknown key\(s\) 'antialias'; known: render_samples"),
+    (_lift(env={"render_samples": 99}), r"\[env\].render_samples"),
+    (_lift(env={"render_samples": "0"}), r"\[env\].render_samples"),
+    (_lift(env={"render_samples": -1}), r"\[env\].render_samples"),
+])
+def test_env_table_refusals_name_the_key(raw, msg):
+    with pytest.raises(SpecError, match=msg):
+        parse_spec(raw)
+
+
+def test_render_samples_flags_refuse_builtin_tasks(capsys):
+    from stereopatch.envs.collect import collect
+    from stereopatch.evaluation.evaluate import eval_cli
+
+    assert eval_cli(policy="expert", task="pick_place", episodes=1, render_samples=0, quiet=True) == 2
+    assert "--render-samples applies to robosuite tasks only, not 'pick_place'" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--render-samples applies to robosuite tasks only"):
+        collect(task="stack_extract", episodes=1, render_samples=0)

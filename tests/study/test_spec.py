@@ -300,7 +300,7 @@ def test_the_pretrained_seeds_spec_repeats_the_deciding_pretrained_cells_with_ne
     studies = Path(__file__).resolve().parents[2] / "studies"
     pre = load_spec(studies / "rq2_pretrained.toml")
     seeds = load_spec(studies / "rq2_pretrained_seeds.toml")
-    assert {(c.variant, c.seed) for c in seeds.cells} == {(v, s) for v in ("stereopatch", "patch_mlp") for s in (0, 1, 2)}
+    assert {(c.variant, c.seed) for c in seeds.cells} == {(v, s) for v in ("stereopatch", "patch_mlp", "appearance") for s in (0, 1, 2)}
     pre_keys = {c.key for c in pre.cells}
     assert {c.key for c in seeds.cells if c.seed == 0} <= pre_keys  # seed 0 is the grid's own cells
     assert not {c.key for c in seeds.cells if c.seed != 0} & pre_keys
