@@ -244,10 +244,22 @@ def depth_picture(depth: np.ndarray, depth_range: tuple[float, float], cmap: str
     return colormap(np.where(ok, d, np.nan), depth_range[0], depth_range[1], cmap)
 
 
+_RESIZABLE = {np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.int32, np.float32, np.float64)}
+
+
 def upscale(img: np.ndarray, factor: int) -> np.ndarray:
-    """Nearest-neighbour upscaling by an integer factor (keeps cell edges sharp)."""
+    """Nearest-neighbour upscaling by an integer factor (keeps cell edges sharp): every pixel becomes an
+    ``f x f`` block, equal to ``np.repeat`` along both axes (OpenCV's exact nearest resize, about 10x
+    faster, for the images it takes)."""
     f = max(1, int(factor))
-    return np.repeat(np.repeat(img, f, axis=0), f, axis=1) if f > 1 else img
+    if f == 1:
+        return img
+    a = np.asarray(img)
+    if a.ndim in (2, 3) and a.size and a.dtype in _RESIZABLE and (a.ndim == 2 or a.shape[2] <= 4) \
+            and max(a.shape[0], a.shape[1]) * f < 2 ** 15:
+        out = cv2.resize(np.ascontiguousarray(a), (a.shape[1] * f, a.shape[0] * f), interpolation=cv2.INTER_NEAREST_EXACT)
+        return out.reshape((a.shape[0] * f, a.shape[1] * f) + a.shape[2:])
+    return np.repeat(np.repeat(a, f, axis=0), f, axis=1)
 
 
 def patch_grid(rgb: np.ndarray, grid: tuple[int, int], *, scale: int = 2, highlight: tuple[int, int] | None = None,

@@ -65,3 +65,20 @@ def test_render_helpers():
     bc = imaging.budget_chart([{"label": "act", "serial_p50_ms": 3, "serial_p95_ms": 4, "budget_ms": 33.3,
                                 "stages": [{"name": "rgb", "p50_ms": 1.0}, {"name": "head", "p50_ms": 2.0}]}])
     assert bc.shape[1] == 420
+
+
+def test_upscale_equals_repeating_every_pixel(rng):
+    """Nearest-neighbour upscaling: every pixel an f x f block, for every dtype and shape the viewer
+    draws (OpenCV's resize where it applies, np.repeat otherwise), NaN and infinities kept."""
+    for dt in (np.uint8, np.int8, np.uint16, np.int16, np.int32, np.float32, np.float64, bool, np.int64):
+        for shape in ((1, 1), (7, 5), (16, 40), (12, 20, 3), (5, 6, 1), (3, 9, 4), (4, 4, 7), (2, 3, 4, 2), (160, 320, 3)):
+            a = (rng.standard_normal(shape) * 100).astype(dt)
+            if a.dtype.kind == "f":
+                a.flat[::7] = np.nan
+                a.flat[1::11] = np.inf
+            for f in ((2, 3) if a.size > 5000 else (1, 2, 3, 5, 8, 24, 33)):
+                got, want = imaging.upscale(a, f), np.repeat(np.repeat(a, f, axis=0), f, axis=1)
+                assert got.shape == want.shape and got.dtype == want.dtype, (dt, shape, f)
+                np.testing.assert_array_equal(got, want, err_msg=f"{dt} {shape} x{f}")
+    view = np.arange(2 * 6 * 4, dtype=np.uint8).reshape(2, 6, 4)[:, ::2, :3]  # not contiguous
+    np.testing.assert_array_equal(imaging.upscale(view, 4), np.repeat(np.repeat(view, 4, axis=0), 4, axis=1))

@@ -515,8 +515,10 @@ class ClientViewer:
             self.timings["tab"] = (time.perf_counter() - tp) * 1e3
         ms = (time.perf_counter() - t0) * 1e3
         if PROFILE:
-            print(f"render {ms:.0f} ms: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(),
-                                                                               key=lambda kv: -kv[1])[:8]), flush=True)
+            parts_ms = ", ".join(f"{k} {v:.0f}" for k, v in sorted(self.timings.items(), key=lambda kv: -kv[1])[:8])
+            inner = "" if not model else " (model: " + ", ".join(
+                f"{k} {float(v):.1f}" for k, v in model.items() if isinstance(v, (int, float))) + ")"
+            print(f"render {ms:.0f} ms: {parts_ms}{inner}", flush=True)
         self.ready_frame = st.frame
         self.write_link()
         if st.playing:
