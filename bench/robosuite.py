@@ -10,6 +10,11 @@ script, started with the project's python, re-runs itself there. Prints one JSON
   ``physics_steps_per_s`` the same without rendering;
 - ``render_ms_p50``: the rendering share of one step (a rendered step minus an unrendered one, p50
   over the steps timed);
+- ``env_steps_per_s_render_samples_0`` / ``render_samples_0_speedup``: the same rendered steps with the
+  renderer's anti-aliasing off (``render_samples=0``) against robosuite's default (4 samples), two
+  environments, each in its own child process (one process cannot hold two robosuite renderers: their
+  GL contexts are not made current per render), stepped in alternating blocks of 5 steps in one run;
+  the speedup is the ratio of their median step times;
 - ``expert_success``: per task, the scripted expert's success rate over ``--seeds`` reset seeds (100 by
   default, 5 with ``--quick``), rolled without rendering; ``expert_mean_steps`` per task;
 - ``expert_success_measured``: the 100-seed rates measured once (``MEASURED_EXPERT_SUCCESS``: seeds
@@ -27,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 # this file is named robosuite.py: run as a script, its folder would shadow the robosuite package
@@ -69,6 +75,41 @@ def _steps_per_s(task: str, render: bool, steps: int) -> tuple[float, list[float
         env.close()
 
 
+def _paired_render_samples(task: str, steps: int) -> dict[str, float]:
+    """Rendered steps of ``task`` with robosuite's default anti-aliasing and with it off, interleaved."""
+    import numpy as np
+
+    from stereopatch.envs.robosuite_experts import make_robosuite_expert
+    from stereopatch.envs.robosuite_proc import RobosuiteProcessEnv
+
+    envs = {n: RobosuiteProcessEnv(task, max_steps=10**6, **({} if n is None else {"render_samples": n}))
+            for n in (None, 0)}
+    try:
+        state = {}
+        for n, env in envs.items():
+            expert = make_robosuite_expert(env, noise=1.0)
+            env.reset(seed=0)
+            expert.reset(seed=0)
+            _, info = env.step(expert.act(None, env.info))  # warm the renderer
+            state[n] = [expert, info]
+        times: dict[Any, list[float]] = {n: [] for n in envs}
+        for block in range(max(1, steps // 5)):
+            for n in (list(envs) if block % 2 == 0 else list(envs)[::-1]):
+                expert, info = state[n]
+                for _ in range(5):
+                    t = time.perf_counter()
+                    _, info = envs[n].step(expert.act(None, info))
+                    times[n].append(time.perf_counter() - t)
+                state[n][1] = info
+        med = {n: float(np.median(v)) for n, v in times.items()}
+        return {"env_steps_per_s_render_samples_0": round(1.0 / med[0], 2),
+                "env_steps_per_s_render_samples_default": round(1.0 / med[None], 2),
+                "render_samples_0_speedup": round(med[None] / med[0], 2)}
+    finally:
+        for env in envs.values():
+            env.close()
+
+
 def run(quick: bool, seeds: int | None) -> dict:
     import numpy as np
 
@@ -78,6 +119,7 @@ def run(quick: bool, seeds: int | None) -> dict:
     steps = 20 if quick else 100
     r_sps, r_t = _steps_per_s("Lift", True, steps)
     p_sps, p_t = _steps_per_s("Lift", False, steps)
+    paired = _paired_render_samples("Lift", steps)
     n = seeds if seeds is not None else (5 if quick else 100)
     success, mean_steps = {}, {}
     for task in sorted(EXPERTS):
@@ -86,7 +128,7 @@ def run(quick: bool, seeds: int | None) -> dict:
         mean_steps[f"robosuite/{task}"] = r["steps_mean"]
     return {"env_steps_per_s": round(r_sps, 2), "physics_steps_per_s": round(p_sps, 2),
             "render_ms_p50": round(1000 * (float(np.median(r_t)) - float(np.median(p_t))), 1),
-            "expert_success": success, "expert_mean_steps": mean_steps, "expert_seeds": n,
+            **paired, "expert_success": success, "expert_mean_steps": mean_steps, "expert_seeds": n,
             "expert_success_measured": {t: {"rate": m["successes"] / m["episodes"], "seeds": m["episodes"]}
                                         for t, m in MEASURED_EXPERT_SUCCESS.items()},
             "image_size": [160, 320], "wrist_size": [64, 64], "threads": 1,

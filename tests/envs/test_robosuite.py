@@ -184,20 +184,20 @@ SAMPLES = r"""
 import json
 import numpy as np
 from stereopatch.envs.robosuite_env import RobosuiteEnv
-out = {}
-envs = {n: RobosuiteEnv("PickPlaceCan", render_samples=n) for n in (None, 0)}
-for n, env in envs.items():
-    obs = env.reset(seed=3)
+out, obs, obj = {}, {}, {}
+for n in (None, 0):  # one at a time: robosuite's renderers do not make their GL context current per render
+    env = RobosuiteEnv("PickPlaceCan", render_samples=n)
+    env.reset(seed=3)
     out[str(n)] = {"extras": env.spec.extras["render_samples"], "attr": env.render_samples}
     env.reset(seed=4)  # a reset rebuilds the sim from the XML: the setting stays
     out[str(n)]["after_reset"] = int(env.robosuite_env.sim.model._model.vis.quality.offsamples)
-a, b = envs[None].reset(seed=5), envs[0].reset(seed=5)
+    obs[n], obj[n] = env.reset(seed=5), env.object_pos()
+    env.close()
+a, b = obs[None], obs[0]
 out["rgb_mean_abs_diff"] = float(np.abs(a.rgb.astype(float) - b.rgb.astype(float)).mean())
 out["rgb_px_changed"] = float((np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(-1) > 0).mean())
 out["depth_median_abs_diff"] = float(np.median(np.abs(a.depth - b.depth)))
-out["object_same"] = float(np.abs(envs[None].object_pos() - envs[0].object_pos()).max())
-for env in envs.values():
-    env.close()
+out["object_same"] = float(np.abs(obj[None] - obj[0]).max())
 try:
     RobosuiteEnv("Lift", render_samples=99)
 except ValueError as e:
