@@ -297,6 +297,19 @@ def test_without_robosuite_the_driver_says_how_to_build_it():
         "with `bash scripts/robosuite_env.sh` and run this with .venv-robosuite/bin/python"]
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--driver", "sim:stack_extract", "--render-samples", "0"],
+     "bridge: --render-samples is for sim:robosuite/TASK drivers (got --driver 'sim:stack_extract')"),
+    (["--driver", "sim:robosuite/Lift", "--render-samples", "17"], "bridge: --render-samples must be 0..16 (got 17)"),
+    (["--driver", "sim:robosuite/Lift", "--render-samples", "-1"], "bridge: --render-samples must be 0..16 (got -1)"),
+])
+def test_bridge_refuses_a_render_samples_that_does_not_fit(args, message):
+    """Checked before any driver is built (so also where robosuite is not installed): one line, exit 1."""
+    p = subprocess.run([sys.executable, "-m", "workbench.cli", "bridge", *args, "--port", "0"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert (p.returncode, p.stdout, p.stderr.strip().splitlines()) == (1, "", [message])
+
+
 @needs_robosuite
 def test_bridge_round_trip(tmp_path):
     from workbench.rollout.bridge_client import BridgeEnv
@@ -305,7 +318,7 @@ def test_bridge_round_trip(tmp_path):
     env = {**_env(), "XDG_RUNTIME_DIR": str(tmp_path)}
     proc = subprocess.Popen([str(RS_PY), "-m", "workbench.cli", "bridge", "--driver", "sim:robosuite/Lift",
                              "--port", "0", "--host", "127.0.0.1", "--token-file", str(token_file),
-                             "--deadman-ms", "5000"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             "--deadman-ms", "5000", "--render-samples", "0"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
     try:
         buf, url, printed_token = b"", None, None
@@ -325,6 +338,7 @@ def test_bridge_round_trip(tmp_path):
             spec = client.spec
             assert spec.task == "robosuite/Lift" and spec.camera_names == ("agentview", "robot0_eye_in_hand")
             assert spec.action_names == ("x", "y", "z", "gripper") and spec.image_sizes["agentview"] == (160, 320)
+            assert spec.extras["render_samples"] == 0  # --render-samples reached the renderer
             obs = client.reset(seed=3)
             assert obs.rgb.shape == (160, 320, 3) and obs.depth.shape == (160, 320) and obs.wrist.shape == (64, 64, 3)
             assert obs.camera is not None and (obs.camera.height, obs.camera.width) == (160, 320)

@@ -268,10 +268,25 @@ def _line(r: dict[str, Any]) -> str:
     return f"episode {r['episode']} (seed {r['seed']}): {verdict} after {r.get('steps', 0)} steps{why}{where}"
 
 
+def _render_samples_kw(driver: str, render_samples: int | None) -> dict[str, int]:
+    """``--render-samples`` as the driver's keyword (empty when not given), or SystemExit naming the
+    flag: for robosuite drivers only, an integer 0..16."""
+    if render_samples is None:
+        return {}
+    if not driver.startswith("sim:robosuite/"):
+        raise SystemExit(f"bridge: --render-samples is for sim:robosuite/TASK drivers (got --driver {driver!r})")
+    from stereopatch.envs.robosuite_env import MAX_RENDER_SAMPLES
+
+    if not 0 <= render_samples <= MAX_RENDER_SAMPLES:
+        raise SystemExit(f"bridge: --render-samples must be 0..{MAX_RENDER_SAMPLES} (got {render_samples})")
+    return {"render_samples": int(render_samples)}
+
+
 def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127.0.0.1", token: str | None = None,
            token_file: str | None = None, no_token: bool = False,
            allow_host: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
-           deadman_ms: float = 500.0, max_frame_kb: int = 1024, max_clients: int = 8, quiet: bool = False) -> int:
+           deadman_ms: float = 500.0, max_frame_kb: int = 1024, max_clients: int = 8,
+           render_samples: int | None = None, quiet: bool = False) -> int:
     """Serve a robot driver over the robot bridge (WebSocket + msgpack; docs/rollout.md).
 
     A token is required by default: without ``--token`` / ``--token-file`` /
@@ -297,6 +312,10 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
         deadman_ms: stop the robot when the controlling client has been quiet this long.
         max_frame_kb: largest frame a client may send.
         max_clients: connections at once (one controls, the others observe).
+        render_samples: ``sim:robosuite/TASK`` only: the renderer's multisample anti-aliasing, 0 (off,
+            about 2x faster steps here) to 16; default robosuite's own (4). Serve a policy the value its
+            demonstrations were recorded with (``stereopatch collect --render-samples``, a study's
+            ``[env]``); the driver's spec reports it (``extras["render_samples"]``).
         quiet: log only warnings.
     """
     import logging
@@ -337,8 +356,9 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
         token, source = env_token, f"from {TOKEN_ENV}"
     elif not no_token:
         token, source = new_token(), "generated"
+    driver_kw = _render_samples_kw(driver, render_samples)
     try:
-        drv = make_driver(driver)
+        drv = make_driver(driver, **driver_kw)
     except (ValueError, KeyError) as e:
         raise SystemExit(f"bridge: {e}") from None
     try:
