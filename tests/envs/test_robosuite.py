@@ -310,6 +310,19 @@ def test_bridge_refuses_a_render_samples_that_does_not_fit(args, message):
     assert (p.returncode, p.stdout, p.stderr.strip().splitlines()) == (1, "", [message])
 
 
+def test_rollout_refuses_a_render_samples_that_does_not_fit(capsys):
+    """``workbench rollout --render-samples`` is for ``--env sim:robosuite/TASK``, 0..16: exit 2, one line."""
+    from workbench.rollout.cli import rollout
+
+    for env, n, msg in [("sim:stack_extract", 0, "rollout: --render-samples is for --env sim:robosuite/TASK (got "
+                                                 "--env 'sim:stack_extract'; behind a bridge give it to workbench bridge)"),
+                        ("ws://127.0.0.1:9", 0, "rollout: --render-samples is for --env sim:robosuite/TASK"),
+                        ("sim:robosuite/Lift", 17, "rollout: --render-samples must be 0..16 (got 17)")]:
+        assert rollout("expert", env=env, render_samples=n, quiet=True) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(msg) and len(err.strip().splitlines()) == 1, err
+
+
 @needs_robosuite
 def test_bridge_round_trip(tmp_path):
     from workbench.rollout.bridge_client import BridgeEnv

@@ -117,7 +117,7 @@ def test_expert_campaign_counts_the_milestones(tmp_path):
 def test_workbench_rollout_on_sim_robosuite(trained, tmp_path):
     p = subprocess.run([sys.executable, "-m", "workbench.cli", "rollout", "--policy", str(trained), "--env",
                         "sim:robosuite/Lift", "--max-steps", "3", "--rate", "0", "--json", "--quiet", "--record",
-                        str(tmp_path / "ro")], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+                        str(tmp_path / "ro"), "--render-samples", "0"], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["env"] == "sim:robosuite/Lift" and summary["steps"] == 3 and summary["error"] is None
@@ -129,6 +129,7 @@ def test_workbench_rollout_on_sim_robosuite(trained, tmp_path):
     assert len(eps) == 1
     ep = open_episode(eps[0])
     assert len(ep) == 3 and ep.frame(0)["rgb"].shape == (160, 320, 3) and ep.frame(0)["state"].shape == (4,)
+    assert ep.meta.extra["spec"]["extras"]["render_samples"] == 0  # --render-samples reached the renderer
 
 
 def test_unknown_robosuite_option_is_refused():

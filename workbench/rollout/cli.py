@@ -40,7 +40,7 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
             deadline_ms: float | None = None, max_step_m: float = 0.03, flush_every: int = 5, threads: int = 1,
             allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
             depth_source: str = "rendered", device: str = "auto", head_backend: str = "aten",
-            quiet: bool = False) -> int:
+            render_samples: int | None = None, quiet: bool = False) -> int:
     """Live closed-loop rollouts, headless: the embedded simulator or a robot behind a bridge.
 
     Ctrl-C latches the e-stop (the robot is held), records it and ends the run (exit code 130).
@@ -83,6 +83,9 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         head_backend: aten (the default) or onednn: the policy's fusion and ACT head linear layers on oneDNN
             kernels at inference (float32 on the CPU, equal to aten within 1e-5; docs/policy.md); refused
             for the expert, a policy server and a Diffusion Policy head.
+        render_samples: ``--env sim:robosuite/TASK`` only: the renderer's multisample anti-aliasing, 0
+            (off) to 16; default robosuite's own (4). Give the value the policy's demonstrations were
+            recorded with (behind a bridge: ``workbench bridge --render-samples``).
         quiet: no progress on stderr.
     """
     from .runner import RunConfig
@@ -94,11 +97,12 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         reuse_mode(mode, n_action_steps)  # before anything connects; the chunk length once the policy is loaded
         if head_backend not in ("aten", "onednn"):  # stereopatch.core.linear.LINEAR_BACKENDS
             raise ExecutionError(f"--head-backend must be aten or onednn (got {head_backend!r})")
+        env_kw = _render_samples_env_kw(env, render_samples)
     except ExecutionError as ex:
         print(f"rollout: {ex}", file=sys.stderr, flush=True)
         return 2
     dev = _check_args(policy, env, episodes, token_file, allow_bridge, threads, device)
-    e = _open(env, token, token_file, depth_source)
+    e = _open(env, token, token_file, depth_source, **env_kw)
     ctrl = None
     try:
         try:
@@ -158,9 +162,27 @@ def _check_args(policy: str, env: str, episodes: int, token_file: str | None, al
     return dev
 
 
-def _open(env: str, token: str | None, token_file: str | None, depth_source: str) -> Any:
+def _render_samples_env_kw(env: str, render_samples: int | None) -> dict[str, int]:
+    """``--render-samples`` as the environment's keyword (empty when not given), or an ExecutionError
+    naming the flag: for ``sim:robosuite/TASK`` only, an integer 0..16."""
+    from stereopatch.evaluation.controllers import ExecutionError
+
+    if render_samples is None:
+        return {}
+    if not env.startswith("sim:robosuite/"):
+        raise ExecutionError(f"--render-samples is for --env sim:robosuite/TASK (got --env {env!r}; behind a "
+                             f"bridge give it to workbench bridge)")
+    from stereopatch.envs.robosuite_env import MAX_RENDER_SAMPLES
+
+    if not 0 <= render_samples <= MAX_RENDER_SAMPLES:
+        raise ExecutionError(f"--render-samples must be 0..{MAX_RENDER_SAMPLES} (got {render_samples})")
+    return {"render_samples": int(render_samples)}
+
+
+def _open(env: str, token: str | None, token_file: str | None, depth_source: str, **env_kw: Any) -> Any:
     try:
-        return open_env(env, token, depth_source=depth_source, **({"token_file": token_file} if token_file else {}))
+        return open_env(env, token, depth_source=depth_source, **({"token_file": token_file} if token_file else {}),
+                        **env_kw)
     except Exception as ex:  # the operator's own terminal: say what happened (BridgeUnreachable.detail)
         detail = getattr(ex, "detail", None)
         raise SystemExit(f"rollout: cannot open env {env!r}: {ex}{f' ({detail})' if detail else ''}") from None
