@@ -199,7 +199,7 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
           allow_bridge: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           study: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
           depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
-          head_precision: str = "float32", head_backend: str = "aten") -> int:
+          head_precision: str = "float32", head_backend: str = "auto") -> int:
     """Start the browser workbench: HTTP API + landing page, and the 3-D viewer.
 
     Args:
@@ -234,10 +234,13 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
         head_precision: float32 (the default) or bfloat16: an opt-in that runs the loaded policies' heads
             in bfloat16 autocast for the viewer's frames and plain inference (faster on CPUs with AVX-512
             BF16; actions within a bounded error, attention maps and saliency float32; docs/fidelity.md).
-        head_backend: aten (the default) or onednn: an opt-in that runs the loaded policies' fusion and
-            ACT head linear layers on oneDNN kernels at inference (float32 on the CPU; equal to aten within
-            1e-5, about 2x faster than MKL on some CPUs; docs/policy.md). A Diffusion Policy named with
-            --policy is refused (its head has only aten); one of the default set keeps its aten head.
+        head_backend: auto (the default), aten or onednn: the linear kernels of the loaded policies' fusion
+            and ACT head at inference. onednn runs them on oneDNN (float32 on the CPU; equal to aten within
+            1e-5, faster per frame change; docs/fidelity.md); auto picks onednn for ACT policies on a CPU
+            device where oneDNN works (checked once at start) and aten otherwise (Diffusion Policies, GPUs);
+            /api/health reports what each loaded policy runs. A Diffusion Policy named with --policy is
+            refused under onednn (its head has only aten); one of the default set keeps its aten head.
+            workbench rollout and stereopatch eval keep aten unless told.
     """
     try:
         token, notes = read_token(token, token_file)
@@ -304,13 +307,15 @@ def serve(policy: tuple[str, ...] = (), episodes: tuple[str, ...] = (), host: st
 
 def _backend_refused(policy: tuple[str, ...], backend: str) -> bool:
     """Print why ``--head-backend`` cannot serve these policies (True), or warn about the default set's
-    Diffusion Policies, whose heads keep aten (False)."""
+    Diffusion Policies, whose heads keep aten under ``onednn`` (False; ``auto`` warns about nothing)."""
     from .session import default_policy_dirs
 
-    if backend not in ("aten", "onednn"):  # stereopatch.core.linear.LINEAR_BACKENDS
-        print(f"workbench serve: --head-backend must be aten or onednn (got {backend!r})", file=sys.stderr)
+    from .backends import HEAD_BACKENDS
+
+    if backend not in HEAD_BACKENDS:
+        print(f"workbench serve: --head-backend must be auto, aten or onednn (got {backend!r})", file=sys.stderr)
         return True
-    if backend == "aten":
+    if backend != "onednn":  # auto keeps a Diffusion Policy's head (and fusion) on aten, silently
         return False
     from stereopatch.checkpoint.store import read_meta
     from stereopatch.model.policy import head_backend_refusal
@@ -333,13 +338,14 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
          depth_source: str = "rendered", device: str = "cpu", cache_mb: int = 1024,
-         head_precision: str = "float32", head_backend: str = "aten") -> int:
+         head_precision: str = "float32", head_backend: str = "auto") -> int:
     import torch
     import uvicorn
 
     from . import __version__
     from .access import AccessPolicy
     from .api import ApiConfig, create_app
+    from .backends import describe_head_backend, resolve_head_backend
     from .errors import SessionError
     from .rerun_web import RerunWebViewer
     from .session import Session, default_episode_dirs, default_policy_dirs
@@ -409,7 +415,8 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
     info = {"event": "ready", "url": f"{api_url}/", "api": api_url, "docs": f"{api_url}/docs",
             "viewer": viewer_url, "api_port": api_port, "viewer_port": viewer.port, "pid": os.getpid(),
             "policies": session.policy_names(), "episodes": len(session.episode_ids()),
-            "token_required": bool(token), "recordings": recordings, "recorded": len(rollouts.recordings)}
+            "token_required": bool(token), "recordings": recordings, "recorded": len(rollouts.recordings),
+            "head_backend": {"requested": head_backend, "act": resolve_head_backend(head_backend, "act", device)}}
     print(f"StereoPatch Workbench {__version__}")
     print(f"  landing page + API  {api_url}/")
     print(f"  API docs            {api_url}/docs")
@@ -418,6 +425,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
         print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
               "or send 'Authorization: Bearer <TOKEN>'")
     print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
+    print(f"  head backend        {describe_head_backend(head_backend, device)}")
     bad = sum(1 for r in rollouts.recordings if r.get("error"))
     print(f"  recordings          {recordings} ({len(rollouts.recordings)} recorded episodes listed"
           + (f", {bad} of them damaged)" if bad else ")"))

@@ -47,6 +47,7 @@ import numpy as np
 from stereopatch.core.validation import DataError, expand_user
 
 from .analyses import Analyses, ProgressFn
+from .backends import policy_backend
 from .caches import CACHE_SHARES, DEFAULT_CACHE_MB, LRU, MISC_ENTRIES, analysis_bytes, nbytes, obs_bytes
 from .compute import FairLock, JobGate
 from .episodes import check_frame
@@ -233,10 +234,9 @@ class Session(Analyses):
     ``policies`` / ``episodes``: checkpoint folders / episode folders or roots to register now;
     ``data_roots``: folders user-supplied paths must stay inside (default: ``sample_data`` plus the
     folders holding what was given here); ``cache_mb``: the memory budget of every cache together
-    (module docstring). Nothing heavy happens here: policies load on first use. ``head_precision`` /
-    ``head_backend``: ``Policy.set_head_precision`` / ``set_linear_backend(strict=False)`` of every policy
-    loaded (bfloat16 and onednn are opt-ins, never defaults; a DP head keeps aten, its fusion follows).
-    """
+    (module docstring). Nothing heavy happens here: policies load on first use. ``head_precision``:
+    ``Policy.set_head_precision`` of every policy loaded (bfloat16 is an opt-in); ``head_backend``: aten,
+    onednn (a DP head keeps aten, its fusion follows) or auto (serve's default; ``workbench/backends.py``)."""
 
     def __init__(self, policies: Sequence[str | os.PathLike] = (), episodes: Sequence[str | os.PathLike] = (),
                  data_roots: Sequence[str | os.PathLike] | None = None, *, cache_mb: int = DEFAULT_CACHE_MB,
@@ -501,7 +501,7 @@ class Session(Analyses):
             try:
                 with self.compute_lock:
                     pol = load_policy(ent.path, device=self.device).set_head_precision(self.head_precision)
-                    pol.set_linear_backend(self.head_backend, strict=False)
+                    pol.set_linear_backend(policy_backend(pol, self.head_backend), strict=False)
                     self.features.attach(pol)
             except (OSError, ValueError) as e:
                 with self.lock:

@@ -51,7 +51,8 @@ LAYERS: list[tuple[str, list[str], bool]] = [
     ("workbench engines", ["workbench.diagnostics", "workbench.rollout", "workbench.record",
                            "workbench.rerun_web", "workbench.studies", "workbench.triage"], True),
     # what is loaded, cached and locked
-    ("workbench session", ["workbench.session", "workbench.features", "workbench.analyses", "workbench.caches"], False),
+    ("workbench session", ["workbench.session", "workbench.features", "workbench.analyses", "workbench.caches",
+                           "workbench.backends"], False),
     # the two front ends over one Session
     ("workbench front ends", ["workbench.api", "workbench.viewer"], True),
     # processes

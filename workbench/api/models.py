@@ -100,6 +100,13 @@ class CacheInfo(Out):
     rss_mb: Optional[float] = Field(None, description="the server process's resident memory, in MB")
 
 
+class HeadBackendInfo(Out):
+    requested: str = Field(description="serve --head-backend as given: auto, aten or onednn")
+    act: str = Field(description="the linear backend an ACT policy's fusion and head get here (auto resolved)")
+    policies: dict[str, dict[str, str]] = Field(
+        description="per loaded checkpoint policy, the backend its head and its fusion run: {name: {head, fusion}}")
+
+
 class HealthOut(Out):
     status: Literal["ok"]
     version: str
@@ -111,6 +118,7 @@ class HealthOut(Out):
     messages: list[str]
     cache: CacheInfo
     data_roots: list[str]
+    head_backend: Optional[HeadBackendInfo] = None
 
 
 class LinksOut(Out):

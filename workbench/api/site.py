@@ -17,6 +17,7 @@ from fastapi import APIRouter
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
+from ..backends import backend_report
 from ..errors import NotFound
 from .deps import ConfigDep, SessionDep, ok
 from .models import HealthOut, LinksOut
@@ -30,10 +31,13 @@ router = APIRouter()
 def health(session: SessionDep, cfg: ConfigDep) -> JSONResponse:
     """Liveness and what is loaded."""
     s = session.summary()
+    with session.lock:
+        loaded = {n: e.policy for n, e in session.policies.items() if e.policy is not None}
     return ok({"status": "ok", "version": cfg.version, "policies": len(s["policies"]), "episodes": s["episodes"],
                "viewer_url": cfg.viewer_url, "token_required": cfg.token is not None,
                "progress": s["progress"], "messages": s["messages"], "cache": s["cache"],
-               "data_roots": s["data_roots"]})
+               "data_roots": s["data_roots"],
+               "head_backend": backend_report(session.head_backend, session.device, loaded)})
 
 
 @router.get("/docs", include_in_schema=False)
