@@ -35,10 +35,14 @@ What is measured (prints ONE JSON line):
 - ``viewer_frame_change_ms_p50`` / ``_p95``: that cached walk under the performance goal's name (a
   cached frame change at the paper preset, p95 < 150 ms at load 2: ``meets_150ms_p95``), with
   ``viewer_frame_changes`` and the 1-minute load average just before and after the walk
-  (``viewer_frame_change_load_before`` / ``_after``); with ``--viewer-bf16`` the same walk on a second
+  (``viewer_frame_change_load_before`` / ``_after``). The server runs serve's default head backend
+  (``--head-backend auto``: ``onednn`` for this ACT policy on a CPU, ``aten`` on a GPU); what the loaded
+  policy ran is ``viewer_head_backend`` / ``viewer_fusion_backend`` (from ``/api/health``, the option
+  as given in ``viewer_head_backend_requested``); with ``--viewer-bf16`` the same walk on a second
   server started with ``--head-precision bfloat16`` (the head's opt-in; attention float32):
   ``viewer_frame_change_ms_p50_bf16`` / ``_p95_bf16``, ``meets_150ms_p95_bf16`` and its loads; with
-  ``--viewer-onednn`` the cached walk on two fresh servers up at once, one plain and one started with
+  ``--viewer-onednn`` the cached walk on two fresh servers up at once, one plain (started with an
+  explicit ``--head-backend aten``) and one started with
   ``--head-backend onednn`` (fusion and ACT head linear layers on oneDNN, float32), each frame shown
   on both in turn (the order alternating): ``viewer_frame_change_ms_p50_onednn`` / ``_p95_onednn``,
   ``meets_150ms_p95_onednn``, the plain server's figures of the same walk
@@ -135,12 +139,13 @@ async def paired_walk(urls: list[str], frames: list[int], episode: str, first_ti
 
 
 def onednn_paired(args: list[str], env: dict, frames: list[int], episode: str) -> dict:
-    """The cached walk on two fresh servers up at once, ``aten`` and ``--head-backend onednn``, frames
+    """The cached walk on two fresh servers up at once, ``--head-backend aten`` and ``onednn``, frames
     interleaved (:func:`paired_walk`): the ``_onednn`` keys, the same walk's ``aten`` figures
     (``_aten_paired``) and the median per-frame ratio (``viewer_onednn_speedup_paired``)."""
     from servers import Served
 
-    with Served(args, env=env, timeout=180) as a, Served([*args, "--head-backend", "onednn"], env=env, timeout=180) as b:
+    with (Served([*args, "--head-backend", "aten"], env=env, timeout=180) as a,
+          Served([*args, "--head-backend", "onednn"], env=env, timeout=180) as b):
         lb = round(os.getloadavg()[0], 2)
         ms_a, ms_b = asyncio.run(paired_walk([f"ws://127.0.0.1:{s.info['viewer_port']}" for s in (a, b)], frames,
                                              episode))
@@ -182,6 +187,7 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
         cached = asyncio.run(frame_change_ms(url, list(range(1, n_cached or n_frames)), episode=eids[1],
                                              first_timeout=300))
         load_after = round(os.getloadavg()[0], 2)
+        ran = httpx.get(s.api + "/api/health", timeout=30).json().get("head_backend") or {}
     low: dict = {}
     if onednn:
         low.update(onednn_paired(args, env, list(range(1, n_cached or n_frames)), eids[1]))
@@ -204,6 +210,9 @@ def viewer_figures(ckpt: Path, eps_root: Path, cache: Path, threads: int, n_fram
             "viewer_frame_change_ms_p50": p50c, "viewer_frame_change_ms_p95": p95c,
             "viewer_frame_change_load_before": load_before, "viewer_frame_change_load_after": load_after,
             "viewer_frame_changes": len(cached), "meets_150ms_p95": p95c is not None and p95c < 150.0,
+            "viewer_head_backend_requested": ran.get("requested"),
+            "viewer_head_backend": (ran.get("policies") or {}).get(ckpt.name, {}).get("head"),
+            "viewer_fusion_backend": (ran.get("policies") or {}).get(ckpt.name, {}).get("fusion"),
             "cache_speedup": round(p50u / p50c, 2) if p50c else None, "frame_changes": len(frames),
             "features_pass_s": round(pass_s, 2), "viewer_uncached_walk_s": round(viewer_uncached_s, 1),
             "frame_change_ms": {"uncached": [round(x, 1) for x in uncached], "cached": [round(x, 1) for x in cached]},
@@ -297,7 +306,7 @@ def main() -> int:
     ap.add_argument("--viewer-bf16", action="store_true",
                     help="walk the cached frames again with workbench serve --head-precision bfloat16 (the opt-in)")
     ap.add_argument("--viewer-onednn", action="store_true",
-                    help="walk the cached frames again with workbench serve --head-backend onednn (the opt-in)")
+                    help="walk the cached frames again on two servers, --head-backend aten and onednn, interleaved")
     ap.add_argument("--no-train", action="store_true", help="leave out the training steps/s")
     ap.add_argument("--smoke", action="store_true", help="tiny encoders and head, a few frames: plumbing only")
     a = ap.parse_args()
