@@ -334,6 +334,30 @@ def _backend_refused(policy: tuple[str, ...], backend: str) -> bool:
     return False
 
 
+def _print_ready(info: dict[str, Any], session: Any, recorded: list[dict[str, Any]], backend_line: str) -> None:
+    """The startup output: where everything is, what is loaded, then the ready line (``WORKBENCH {json}``)."""
+    from . import __version__
+
+    api_url = info["api"]
+    print(f"StereoPatch Workbench {__version__}")
+    print(f"  landing page + API  {api_url}/")
+    print(f"  API docs            {api_url}/docs")
+    print(f"  3-D viewer          {info['viewer']}")
+    if info["token_required"]:
+        print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
+              "or send 'Authorization: Bearer <TOKEN>'")
+    print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
+    print(f"  head backend        {backend_line}")
+    bad = sum(1 for r in recorded if r.get("error"))
+    print(f"  recordings          {info['recordings']} ({len(recorded)} recorded episodes listed"
+          + (f", {bad} of them damaged)" if bad else ")"))
+    for m in session.messages:
+        print(f"  note: {m}")
+    if not session.policy_names() or not session.episode_ids():
+        print("  (nothing to show yet: pass --policy DIR / --episodes DIR, or generate sample_data)")
+    print("WORKBENCH " + json.dumps(info), flush=True)
+
+
 def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: int, viewer_port: int,
          token: Optional[str], allow_host: tuple[str, ...], data_root: tuple[str, ...], recordings: Optional[str],
          threads: int, warm: bool, quiet: bool, study: tuple[str, ...], stops: list[Callable[[], None]],
@@ -417,23 +441,7 @@ def _run(policy: tuple[str, ...], episodes: tuple[str, ...], host: str, port: in
             "policies": session.policy_names(), "episodes": len(session.episode_ids()),
             "token_required": bool(token), "recordings": recordings, "recorded": len(rollouts.recordings),
             "head_backend": {"requested": head_backend, "act": resolve_head_backend(head_backend, "act", device)}}
-    print(f"StereoPatch Workbench {__version__}")
-    print(f"  landing page + API  {api_url}/")
-    print(f"  API docs            {api_url}/docs")
-    print(f"  3-D viewer          {viewer_url}")
-    if token:
-        print(f"  token required: open {api_url}/?token=<TOKEN> once in the browser (it is kept in a cookie), "
-              "or send 'Authorization: Bearer <TOKEN>'")
-    print(f"  policies: {', '.join(session.policy_names()) or 'none'}; episodes: {len(session.episode_ids())}")
-    print(f"  head backend        {describe_head_backend(head_backend, device)}")
-    bad = sum(1 for r in rollouts.recordings if r.get("error"))
-    print(f"  recordings          {recordings} ({len(rollouts.recordings)} recorded episodes listed"
-          + (f", {bad} of them damaged)" if bad else ")"))
-    for m in session.messages:
-        print(f"  note: {m}")
-    if not session.policy_names() or not session.episode_ids():
-        print("  (nothing to show yet: pass --policy DIR / --episodes DIR, or generate sample_data)")
-    print("WORKBENCH " + json.dumps(info), flush=True)
+    _print_ready(info, session, rollouts.recordings, describe_head_backend(head_backend, device))
     if warm and session.loadable_policy_names():
         def warm_up() -> None:
             try:
