@@ -32,8 +32,9 @@ the ViTs on the CPU) run the network's graph, exported locally to ONNX and cache
 Runtime: as it is, or dynamically quantised (int8 weights per output channel, uint8 activations per
 call, the same ``INT8_KEEP_FP32`` layers kept float32; ``ort-int8-all``: those too, on a graph with
 each attention fused into one node; ``ort-int8-lean``: that quantisation on a leaner graph,
-``stereopatch.encoders.ort_lean``): ``stereopatch.encoders.ort``. Their names are their
-``precision_used()``, so their features are keyed apart too.
+``stereopatch.encoders.ort_lean``): ``stereopatch.encoders.ort``. ``precision = "ov-int8"`` runs the plain
+exported graph, its weight MatMuls statically quantised (int8, calibrated on bundled frames), in OpenVINO:
+``stereopatch.encoders.ov``. Their names are their ``precision_used()``, so their features are keyed apart too.
 Accuracy bounds: docs/fidelity.md (Performance).
 """
 
@@ -58,9 +59,13 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 # (ort-int8-all: every weight MatMul, on a graph with fused attention)
 # (ort-int8-lean: the same quantisation as ort-int8-all on a leaner graph, encoders.ort_lean)
 ORT_PRECISIONS = ("ort-float32", "ort-int8", "ort-int8-all", "ort-int8-lean")
-ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8", *ORT_PRECISIONS)
+# OpenVINO on the CPU (encoders.ov): the plain exported graph, its weight MatMuls statically quantised (QDQ)
+OV_PRECISIONS = ("ov-int8",)
+# precisions that run the exported ONNX graph instead of the torch network (encoders.ort.ort_tokens)
+GRAPH_PRECISIONS = (*ORT_PRECISIONS, *OV_PRECISIONS)
+ENCODER_PRECISIONS = ("auto", "float32", "bfloat16", "float16", "int8", *GRAPH_PRECISIONS)
 # precisions that name their own CPU path instead of an autocast dtype (precision_used returns them as they are)
-OWN_PATH_PRECISIONS = ("int8", *ORT_PRECISIONS)
+OWN_PATH_PRECISIONS = ("int8", *GRAPH_PRECISIONS)
 # linear layers kept float32 under int8: the MLP output projections (DINOv2 fc2, DeFM w3, DINOv3 down_proj)
 INT8_KEEP_FP32 = ("fc2", "w3", "down_proj")
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -159,7 +164,7 @@ class FrozenEncoder(nn.Module):
         return encoder_autocast_dtype(device, self.precision)
 
     def precision_used(self, device: torch.device | None = None) -> str:
-        """``float32``, ``bfloat16``, ``float16``, ``int8`` or one of ``ORT_PRECISIONS``: the precision
+        """``float32``, ``bfloat16``, ``float16``, ``int8`` or one of ``GRAPH_PRECISIONS``: the precision
         of this encoder's features on ``device`` (part of the feature-cache and memo keys)."""
         if self.precision in OWN_PATH_PRECISIONS:
             return self.precision
@@ -233,7 +238,7 @@ class FrozenEncoder(nn.Module):
         dtype = self.autocast_dtype(x.device)
         if self.precision in OWN_PATH_PRECISIONS and x.device.type != "cpu":
             raise ValueError(f"encoder precision {self.precision!r} runs on the CPU only (int8: dynamic quantisation, "
-                             f"ort-*: ONNX Runtime), not on {x.device}: use precision 'auto' there")
+                             f"ort-*: ONNX Runtime, ov-*: OpenVINO), not on {x.device}: use precision 'auto' there")
         with torch.inference_mode(), autocast(x.device, dtype):
             out = self.encode(x).float()
         return self.check_output(out.clone())  # an ordinary tensor (usable under autograd) again

@@ -45,7 +45,7 @@ from torch import nn
 
 from stereopatch.core.config import EncoderConfig
 from stereopatch.core.types import ShapeError
-from .base import (FrozenEncoder, ORT_PRECISIONS, imagenet_normalize, resize_depth, rgb_constants, rgb_normalized,
+from .base import (FrozenEncoder, GRAPH_PRECISIONS, imagenet_normalize, resize_depth, rgb_constants, rgb_normalized,
                    weights_cache_dir)
 from .defm import _Attention, _LayerScale
 from .ort import ort_tokens
@@ -467,7 +467,7 @@ class DINOv2SEncoder(FrozenEncoder):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
-        if self.precision in ORT_PRECISIONS:
+        if self.precision in GRAPH_PRECISIONS:
             return ort_tokens(self, x)[:, self.n_prefix:]
         return self.net()(x)[:, self.n_prefix:]  # (B, N_p, D)
 

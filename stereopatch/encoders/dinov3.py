@@ -24,7 +24,7 @@ import os
 import torch
 
 from stereopatch.core.config import EncoderConfig
-from .base import ORT_PRECISIONS, FrozenEncoder, rgb_constants, rgb_normalized
+from .base import GRAPH_PRECISIONS, FrozenEncoder, rgb_constants, rgb_normalized
 from .ort import ort_tokens
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"
@@ -123,7 +123,7 @@ class DINOv3Encoder(FrozenEncoder):
         self.check_input(x)
         if self.model.training:  # RoPE jitters coordinates in train mode: never run it that way
             self.model.eval()
-        if self.precision in ORT_PRECISIONS:  # the exported graph (encoders.ort)
+        if self.precision in GRAPH_PRECISIONS:  # the exported graph (encoders.ort)
             h = ort_tokens(self, x)
         else:
             h = self.net()(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)

@@ -109,7 +109,7 @@ def test_int8_all_refusals(tiny_paper):
     with pytest.raises(ValueError, match="'ort-int8-all' applies to the ViT encoders .* not to CompactRGBEncoder"):
         p.set_encoder_precision("ort-int8-all")
     with pytest.raises(ValueError, match="unknown encoder precision 'ort-int8-al'; known: auto, float32, bfloat16, "
-                                         "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean$"):
+                                         "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean, ov-int8$"):
         tiny_paper.rgb_encoder.set_precision("ort-int8-al")
     with pytest.raises(ValueError, match="not an ONNX Runtime precision: 'int8'; known: ort-float32, ort-int8, "
                                          "ort-int8-all, ort-int8-lean$"):

@@ -170,7 +170,7 @@ def test_lean_refusals(tiny_paper, tmp_path):
     with pytest.raises(ValueError, match="'ort-int8-lean' applies to the ViT encoders .* not to CompactRGBEncoder"):
         p.set_encoder_precision("ort-int8-lean")
     with pytest.raises(ValueError, match="unknown encoder precision 'ort-int8-leen'; known: auto, float32, bfloat16, "
-                                         "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean$"):
+                                         "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean, ov-int8$"):
         tiny_paper.rgb_encoder.set_precision("ort-int8-leen")
     with pytest.raises(ValueError, match="not an ONNX Runtime precision: 'lean'; known: ort-float32, ort-int8, "
                                          "ort-int8-all, ort-int8-lean$"):

@@ -35,7 +35,7 @@ def test_cli_refusals_are_one_line_and_run_nothing(tmp_path, capsys):
     from stereopatch.evaluation.evaluate import eval_cli
 
     for kw, msg in [({"encoder_precision": "int4"}, "eval: --encoder-precision must be one of float32, bfloat16, "
-                     "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean (got 'int4')"),
+                     "float16, int8, ort-float32, ort-int8, ort-int8-all, ort-int8-lean, ov-int8 (got 'int4')"),
                     ({"encoder_precision": "auto"}, "eval: --encoder-precision must be one of"),
                     ({"encoder_precision": "ort-int8"}, "eval: " + COMPACT_WHY),
                     ({"policy": "expert", "encoder_precision": "bfloat16"},
