@@ -8,7 +8,8 @@ pretrained DINOv2 ViT-S/14 (``dinov2s``, RGB and colourised depth) at the same 2
 encoder precision: ``float32``, ``bfloat16`` (torch autocast), ``int8`` (torch dynamic quantisation),
 ``ort-float32``, ``ort-int8``, ``ort-int8-all`` and ``ort-int8-lean`` (ONNX Runtime on the locally exported
 graph; the last two with every weight MatMul int8 and fused attention, ``ort-int8-lean`` on a leaner graph;
-``stereopatch.encoders.ort``).
+``stereopatch.encoders.ort``) and ``ov-int8`` (the plain graph's weight MatMuls statically quantised, run by
+OpenVINO; ``stereopatch.encoders.ov``; left out of the default list when openvino is not installed).
 
 Prints ONE JSON line:
 
@@ -38,6 +39,7 @@ Prints ONE JSON line:
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import sys
@@ -49,7 +51,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-PRECISIONS = ("float32", "bfloat16", "int8", "ort-float32", "ort-int8", "ort-int8-all", "ort-int8-lean")
+PRECISIONS = ("float32", "bfloat16", "int8", "ort-float32", "ort-int8", "ort-int8-all", "ort-int8-lean",
+              *(("ov-int8",) if importlib.util.find_spec("openvino") is not None else ()))
 
 
 def load() -> float:

@@ -50,12 +50,15 @@ def test_variants_are_checked_and_the_new_keys_are_in_the_skip_line(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and not r.stdout
     assert ("--variants: unknown 'nope'; known: float32, bfloat16, int8, ort-int8, ort-int8-all, fastest_ort_int8_all, "
-            "fastest") in r.stderr
+            "fastest_ort_int8_lean, fastest") in r.stderr
     r = subprocess.run([sys.executable, str(BENCH), "--quick", "--variants", "fastest", "--lerobot-python", str(py)],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     d = json.loads(r.stdout)
     for k in ("whole_policy_ratio_p50_fastest", "whole_policy_ratio_p50_fastest_ort_int8_all",
-              "whole_policy_cpu_ratio_p50_fastest", "encoder_feature_rel_rms_ort_int8_lean"):
+              "whole_policy_cpu_ratio_p50_fastest", "encoder_feature_rel_rms_ort_int8_lean",
+              "whole_policy_ratio_p50_ov_int8", "encoder_ms_p50_ov_int8", "encoder_feature_rel_rms_ov_int8",
+              "encoder_feature_rel_rms_pretrained_ov_int8", "whole_policy_ratio_p50_fastest_ort_int8_lean",
+              "whole_policy_cpu_ratio_p50_fastest_ort_int8_lean"):
         assert k in d and d[k] is None, k
 
 
