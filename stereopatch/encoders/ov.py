@@ -6,8 +6,9 @@ Softmax, no ``com.microsoft`` operators) is statically quantised in QDQ form by
 ``onnxruntime.quantization.quantize_static`` and run by OpenVINO's CPU plugin:
 
 - only the weight MatMuls (those whose second input is a weight) get ``QuantizeLinear`` /
-  ``DequantizeLinear`` pairs: int8 weights per output channel, uint8 activations per tensor at a fixed
-  scale and zero point (``RECIPE``), the attention products (Q K^T, P V), LayerNorms and additions float;
+  ``DequantizeLinear`` pairs, all but the MLP output layers (``INT8_KEEP_FP32``): int8 weights per output
+  channel, uint8 activations per tensor at a fixed scale and zero point (``RECIPE``); the MLP output layers,
+  the attention products (Q K^T, P V), LayerNorms and additions stay float;
 - the activation scales come from MinMax calibration on fixed bundled frames
   (``calibration_inputs``: three frames of the first episode of each bundled task, its RGB for an RGB
   ViT, its depth for a depth ViT, through the encoder's own preprocessing), so they are the same on
@@ -46,11 +47,12 @@ from .base import INT8_KEEP_FP32, OV_PRECISIONS, weights_cache_dir
 from .ort import _atomic, graph_digest, graph_path, weights_digest
 
 OV_RECIPE_VERSION = 1  # bump when the quantisation recipe or the calibration frames change what a cached graph computes
-# the quantisation: int8 weights per output channel (symmetric), uint8 activations per tensor with a zero
-# point (asymmetric: a GELU output's range is nearly all positive), every weight MatMul (keep_fp32 True: the MLP
-# output layers, INT8_KEEP_FP32, left float). Measured (docs/fidelity.md): symmetric int8 activations double the
-# error on the pretrained DINOv2; the MLP output layers kept float cut it by a fifth at 1.1-1.3x the time.
-RECIPE = {"per_channel": True, "activation": "uint8", "symmetric": False, "keep_fp32": False}
+# the quantisation: int8 weights per output channel (symmetric), uint8 activations per tensor with a zero point
+# (asymmetric), the MLP output layers (INT8_KEEP_FP32) left float as the int8 and ort-int8 options leave them: their
+# inputs carry the ViTs' activation outliers, which one static scale per tensor holds worse than a per-call one.
+# Measured on the pretrained DINOv2 (docs/fidelity.md): 3.7% relative RMS this way; 4.5% with those layers int8
+# too (1.1x faster); symmetric int8 activations 4.8% / 9.7%.
+RECIPE = {"per_channel": True, "activation": "uint8", "symmetric": False, "keep_fp32": True}
 CALIBRATION_TASKS = ("pick_place", "stack_extract")  # the first episode of each, frames 0, n / 3, 2 n / 3
 CALIBRATION_ROOT = Path(__file__).resolve().parents[2] / "sample_data" / "episodes"
 INSTALL = "pip install -e '.[openvino]' (or pip install openvino==2026.5.1)"

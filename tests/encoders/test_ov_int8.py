@@ -28,9 +28,9 @@ needs_openvino = pytest.mark.skipif(importlib.util.find_spec("openvino") is None
                                     reason="openvino not installed (pip install -e '.[openvino]')")
 pytestmark = needs_openvino
 
-# Measured (docs/fidelity.md): the pretrained DINOv2 ViT-S/14 at 20x40 on four bundled frames 4.5% (RGB) / 4.5%
-# (colourised depth), mean per-token cosine 0.9989 / 0.9990 (bf16 on this CPU; f32: 4.3%); the random paper
-# DINOv3 2.9%, DeFM 0.2%. Bounds: ort-int8-all's, 5% and mean cosine 0.998 pretrained, 5% and 0.995 tiny random.
+# Measured (docs/fidelity.md): the pretrained DINOv2 ViT-S/14 at 20x40 on four bundled frames 3.7% (RGB) / 3.8%
+# (colourised depth), mean per-token cosine 0.9993 / 0.9992 (bf16 on this CPU; f32: 3.7%); the random paper
+# DINOv3 2.2%, DeFM 0.2%. Bounds: ort-int8-all's, 5% and mean cosine 0.998 pretrained, 5% and 0.995 tiny random.
 INT8_BOUND = 0.05
 INT8_COSINE = 0.995
 PRETRAINED_BOUND = 0.05
@@ -81,12 +81,15 @@ def test_ov_int8_runs_its_qdq_graph_within_the_bound(tiny_paper, frames, cache_d
     # QuantizeLinear / DequantizeLinear pair, no com.microsoft operator (OpenVINO reads plain ONNX)
     fp32 = graph_path(enc, "ort-float32")
     layers = attention_shape(enc)[2]
-    weights = weight_matmuls(fp32, keep_fp32=False)
-    assert len(weights) == (6 if branch == "rgb" else 4) * layers, weights  # DINOv3: q, k, v, o, up, down; DeFM: qkv, proj, w12, w3
+    every = weight_matmuls(fp32, keep_fp32=False)
+    assert len(every) == (6 if branch == "rgb" else 4) * layers, every  # DINOv3: q, k, v, o, up, down; DeFM: qkv, proj, w12, w3
+    weights = weight_matmuls(fp32, keep_fp32=True)  # the MLP output layers (down_proj, w3) stay float
+    assert len(weights) == len(every) - layers and all("down_proj" not in n and "/w3/" not in n for n in weights)
     ops, plain = _ops(net.path), _ops(fp32)
     assert ops["other_domains"] == [] and plain["QuantizeLinear"] == 0
     assert ops["MatMul"] == plain["MatMul"]  # the attention products stay MatMuls in float
     assert ops["QuantizeLinear"] >= len(weights) and ops["DequantizeLinear"] >= 2 * len(weights), ops
+    assert ops["QuantizeLinear"] < len(every) + len(weights)  # one per quantised input and weight at most
     assert torch.equal(enc(x), ref)  # torch float32 again, bit for bit
 
 
@@ -104,7 +107,7 @@ def test_ov_int8_calibration_is_fixed_and_names_the_graph(tiny_paper, cache_dir)
     assert np.array_equal(a[0], pre)
     d = ov_digest(enc, a)
     assert ov_digest(enc, [x + 1e-3 for x in a]) != d  # other calibration inputs: another graph
-    assert ov_digest(enc, a, {"keep_fp32": True}) != d  # another recipe: another graph
+    assert ov_digest(enc, a, {"keep_fp32": False}) != d  # another recipe: another graph
     assert ov_digest(tiny_paper.rgb_encoder, calibration_inputs(tiny_paper.rgb_encoder)) != d
     assert d[:20] in ov_graph_path(enc).name
 
