@@ -37,7 +37,7 @@ from torch import nn
 from stereopatch.core.config import EncoderConfig
 from stereopatch.core.types import ShapeError
 from .base import GRAPH_PRECISIONS, FrozenEncoder
-from .ort import ort_tokens
+from .ov import graph_tokens
 
 DEFM_MEAN = (0.248880, 0.495620, 0.492858)
 DEFM_STD = (0.139357, 0.271314, 0.297177)
@@ -421,5 +421,5 @@ class DeFMEncoder(FrozenEncoder):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         self.check_input(x)
         if self.precision in GRAPH_PRECISIONS:
-            return ort_tokens(self, x)[:, self.n_prefix:]
+            return graph_tokens(self, x)[:, self.n_prefix:]
         return self.net()(x)[:, self.n_prefix:]  # (B, N_p, D)

@@ -25,7 +25,7 @@ import torch
 
 from stereopatch.core.config import EncoderConfig
 from .base import GRAPH_PRECISIONS, FrozenEncoder, rgb_constants, rgb_normalized
-from .ort import ort_tokens
+from .ov import graph_tokens
 
 DINOV3_MODEL_ID = "facebook/dinov3-vits16-pretrain-lvd1689m"
 _WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
@@ -124,7 +124,7 @@ class DINOv3Encoder(FrozenEncoder):
         if self.model.training:  # RoPE jitters coordinates in train mode: never run it that way
             self.model.eval()
         if self.precision in GRAPH_PRECISIONS:  # the exported graph (encoders.ort)
-            h = ort_tokens(self, x)
+            h = graph_tokens(self, x)
         else:
             h = self.net()(pixel_values=x).last_hidden_state  # (B, n_prefix + N_p, hidden)
         if h.shape[1] != self.n_prefix + self.n_tokens:

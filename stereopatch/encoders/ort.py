@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .base import INT8_KEEP_FP32, ORT_PRECISIONS, OV_PRECISIONS, weights_cache_dir
+from .base import INT8_KEEP_FP32, ORT_PRECISIONS, weights_cache_dir
 from .ort_lean import LEAN_VERSION, LeanViT
 
 RECIPE_VERSION = 1  # bump when the export or quantisation recipe changes what a cached graph computes
@@ -319,12 +319,7 @@ def ort_net(enc: Any) -> OrtNet:
 
 
 def ort_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
-    """Every token ``(B, prefix + N_p, D)`` of the preprocessed input ``x`` through ``enc``'s session (for
-    ``ov-int8``: its OpenVINO compiled model, ``encoders.ov``)."""
-    if enc.precision in OV_PRECISIONS:
-        from .ov import ov_tokens
-
-        return ov_tokens(enc, x)
+    """Every token ``(B, prefix + N_p, D)`` of the preprocessed input ``x`` through ``enc``'s session."""
     return ort_net(enc)(x)
 
 

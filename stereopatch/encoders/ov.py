@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from .base import INT8_KEEP_FP32, OV_PRECISIONS, weights_cache_dir
-from .ort import _atomic, graph_digest, graph_path, weights_digest
+from .ort import _atomic, graph_digest, graph_path, ort_tokens, weights_digest
 
 OV_RECIPE_VERSION = 1  # bump when the quantisation recipe or the calibration frames change what a cached graph computes
 # the quantisation: int8 weights per output channel (symmetric), uint8 activations per tensor with a zero point
@@ -246,5 +246,11 @@ def ov_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
     return ov_net(enc)(x)
 
 
-__all__ = ["OvNet", "calibration_frames", "calibration_inputs", "import_openvino", "ov_digest", "ov_graph_path",
+def graph_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
+    """Every token of ``x`` through ``enc``'s exported graph at its precision (one of ``GRAPH_PRECISIONS``):
+    OpenVINO for ``ov-int8``, ONNX Runtime (``ort.ort_tokens``) for the ``ort-*`` ones. What the ViT encoders call."""
+    return ov_tokens(enc, x) if enc.precision in OV_PRECISIONS else ort_tokens(enc, x)
+
+
+__all__ = ["OvNet", "graph_tokens", "calibration_frames", "calibration_inputs", "import_openvino", "ov_digest", "ov_graph_path",
            "ov_net", "ov_tokens", "quantize_qdq", "weight_matmuls"]
