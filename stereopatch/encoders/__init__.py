@@ -10,7 +10,7 @@ transformers.
 Precision: ``cfg.precision`` when the config carries it (``auto`` otherwise) is applied with
 ``FrozenEncoder.set_precision`` (``int8``: the ViTs' dynamically quantised CPU path; ``ort-float32`` /
 ``ort-int8`` / ``ort-int8-all`` / ``ort-int8-lean``: their exported graph in ONNX Runtime, ``encoders.ort``;
-options all).
+``ov-int8``: the exported graph statically quantised and run by OpenVINO, ``encoders.ov``; options all).
 """
 
 from __future__ import annotations
