@@ -409,8 +409,17 @@ def test_the_default_library_lists_the_bundled_studies_and_a_group_of_one_study_
     dirs = default_study_dirs()
     assert dirs == sorted(dirs) and all((d / "study.json").is_file() for d in dirs)
     rel = {str(d.relative_to(root)) for d in dirs}
-    assert {"rq2", "rq2_seeds", "rq2_pretrained", "rq1/lift"} <= rel and "rq1" not in rel  # a group is no study
+    assert {"rq2", "rq2_seeds", "rq2_pretrained", "rq2_pretrained_seeds", "rq1/lift", "rq1/can"} <= rel
+    assert "rq1" not in rel  # a group is no study
     lib = StudyLibrary(dirs)
-    assert "rq1_robosuite_lift" in lib.names()  # named by its manifest, not by its folder
+    assert {"rq1_robosuite_lift", "rq1_robosuite_can"} <= set(lib.names())  # named by their manifests, not folders
     rep = lib.report("rq1_robosuite_lift")
     assert rep["task"] == "robosuite/Lift"
+    can = lib.report("rq1_robosuite_can")
+    assert can["task"] == "robosuite/PickPlaceCan" and can["milestone_order"] == ["reach", "grasp", "lift", "place"]
+    for cell in can["cells"]:  # each finished cell's counts are its bundled episodes' (success and milestones)
+        lines = (root / "rq1" / "can" / "cells" / cell["key"] / "eval.results.jsonl").read_text().splitlines()
+        eps = [r for r in map(json.loads, lines) if r.get("type") != "campaign"]
+        got = cell["splits"]["all"]
+        assert (got["episodes"], got["successes"]) == (len(eps), sum(bool(r["success"]) for r in eps))
+        assert got["milestones"]["place"] == sum(bool(r["milestones"]["place"]) for r in eps)
