@@ -300,21 +300,30 @@ def ort_net(enc: Any) -> OrtNet:
         import onnxruntime  # noqa: F401
     except ImportError:
         raise ImportError(f"encoder precision {enc.precision!r} needs onnxruntime and onnx: {_INSTALL}") from None
+    return cached_net(enc, _SESSIONS, "ONNX Runtime",
+                      lambda rebuild, threads: OrtNet(graph_path(enc, enc.precision, rebuild=rebuild), threads))
+
+
+def cached_net(enc: Any, cache: "weakref.WeakKeyDictionary[Any, tuple[tuple, Any]]", runtime: str,
+               make: Any) -> Any:
+    """``enc``'s runnable graph from ``cache``, made by ``make(rebuild, threads)`` on first use and again
+    when the weights, the precision or ``torch.get_num_threads()`` change; when the cached graph file
+    does not load (damaged), made once more with ``rebuild=True``. ValueError off the CPU (``runtime``
+    names the engine in the message)."""
     params = list(enc.model.parameters())
     if params and params[0].device.type != "cpu":
-        raise ValueError(f"encoder precision {enc.precision!r} runs on the CPU only (ONNX Runtime); this encoder "
+        raise ValueError(f"encoder precision {enc.precision!r} runs on the CPU only ({runtime}); this encoder "
                          f"is on {params[0].device}: use precision 'auto' there")
     stamp = (tuple((p.data_ptr(), p._version) for p in params), enc.precision, torch.get_num_threads())
     with _LOCK:
-        hit = _SESSIONS.get(enc)
+        hit = cache.get(enc)
         if hit is not None and hit[0] == stamp:
             return hit[1]
-        path = graph_path(enc, enc.precision)
         try:
-            net = OrtNet(path, stamp[2])
-        except Exception:  # noqa: BLE001 - a damaged cache file: export it again, once
-            net = OrtNet(graph_path(enc, enc.precision, rebuild=True), stamp[2])
-        _SESSIONS[enc] = (stamp, net)
+            net = make(False, stamp[2])
+        except Exception:  # noqa: BLE001 - a damaged cache file: export / quantise it again, once
+            net = make(True, stamp[2])
+        cache[enc] = (stamp, net)
         return net
 
 
@@ -323,5 +332,5 @@ def ort_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
     return ort_net(enc)(x)
 
 
-__all__ = ["FixedGridViT", "LastHiddenState", "OrtNet", "attention_shape", "export_module", "graph_digest", "graph_path",
+__all__ = ["FixedGridViT", "LastHiddenState", "OrtNet", "attention_shape", "cached_net", "export_module", "graph_digest", "graph_path",
            "keep_fp32_nodes", "ort_net", "ort_tokens", "weights_digest"]

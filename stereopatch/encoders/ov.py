@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from .base import INT8_KEEP_FP32, OV_PRECISIONS, weights_cache_dir
-from .ort import _atomic, graph_digest, graph_path, ort_tokens, weights_digest
+from .ort import _atomic, cached_net, graph_digest, graph_path, ort_tokens, weights_digest
 
 OV_RECIPE_VERSION = 1  # bump when the quantisation recipe or the calibration frames change what a cached graph computes
 # the quantisation: int8 weights per output channel (symmetric), uint8 activations per tensor with a zero point
@@ -209,7 +209,6 @@ class OvNet:
 
 
 _NETS: "weakref.WeakKeyDictionary[Any, tuple[tuple, OvNet]]" = weakref.WeakKeyDictionary()
-_LOCK = threading.Lock()
 
 
 def ov_net(enc: Any) -> OvNet:
@@ -224,21 +223,8 @@ def ov_net(enc: Any) -> OvNet:
     except ImportError:
         raise ImportError(f"encoder precision {enc.precision!r} quantises with onnxruntime and onnx: "
                           f"{INSTALL}, plus onnxruntime and onnx") from None
-    params = list(enc.model.parameters())
-    if params and params[0].device.type != "cpu":
-        raise ValueError(f"encoder precision {enc.precision!r} runs on the CPU only (OpenVINO); this encoder "
-                         f"is on {params[0].device}: use precision 'auto' there")
-    stamp = (tuple((p.data_ptr(), p._version) for p in params), enc.precision, torch.get_num_threads())
-    with _LOCK:
-        hit = _NETS.get(enc)
-        if hit is not None and hit[0] == stamp:
-            return hit[1]
-        try:
-            net = OvNet(ov_graph_path(enc), stamp[2])
-        except Exception:  # noqa: BLE001 - a damaged cache file: quantise it again, once
-            net = OvNet(ov_graph_path(enc, rebuild=True), stamp[2])
-        _NETS[enc] = (stamp, net)
-        return net
+    return cached_net(enc, _NETS, "OpenVINO",
+                      lambda rebuild, threads: OvNet(ov_graph_path(enc, rebuild=rebuild), threads))
 
 
 def ov_tokens(enc: Any, x: torch.Tensor) -> torch.Tensor:
