@@ -97,7 +97,11 @@ def rollout(policy: str, env: str = "sim:stack_extract", token: str | None = Non
         reuse_mode(mode, n_action_steps)  # before anything connects; the chunk length once the policy is loaded
         if head_backend not in ("aten", "onednn"):  # stereopatch.core.linear.LINEAR_BACKENDS
             raise ExecutionError(f"--head-backend must be aten or onednn (got {head_backend!r})")
-        env_kw = _render_samples_env_kw(env, render_samples)
+        try:
+            env_kw = _render_samples_kw(env, render_samples, f"--render-samples is for --env sim:robosuite/TASK (got "
+                                        f"--env {env!r}; behind a bridge give it to workbench bridge)")
+        except ValueError as ex:
+            raise ExecutionError(str(ex)) from None
     except ExecutionError as ex:
         print(f"rollout: {ex}", file=sys.stderr, flush=True)
         return 2
@@ -162,20 +166,18 @@ def _check_args(policy: str, env: str, episodes: int, token_file: str | None, al
     return dev
 
 
-def _render_samples_env_kw(env: str, render_samples: int | None) -> dict[str, int]:
-    """``--render-samples`` as the environment's keyword (empty when not given), or an ExecutionError
-    naming the flag: for ``sim:robosuite/TASK`` only, an integer 0..16."""
-    from stereopatch.evaluation.controllers import ExecutionError
-
+def _render_samples_kw(spec: str, render_samples: int | None, refusal: str) -> dict[str, int]:
+    """``--render-samples`` as the keyword of a ``sim:robosuite/TASK`` environment or driver ``spec``
+    (empty when not given); ValueError with ``refusal`` for any other spec, or naming the flag for a
+    value outside 0..16 (``bridge`` and ``rollout`` say it in their own words and exit codes)."""
     if render_samples is None:
         return {}
-    if not env.startswith("sim:robosuite/"):
-        raise ExecutionError(f"--render-samples is for --env sim:robosuite/TASK (got --env {env!r}; behind a "
-                             f"bridge give it to workbench bridge)")
+    if not spec.startswith("sim:robosuite/"):
+        raise ValueError(refusal)
     from stereopatch.envs.robosuite_env import MAX_RENDER_SAMPLES
 
     if not 0 <= render_samples <= MAX_RENDER_SAMPLES:
-        raise ExecutionError(f"--render-samples must be 0..{MAX_RENDER_SAMPLES} (got {render_samples})")
+        raise ValueError(f"--render-samples must be 0..{MAX_RENDER_SAMPLES} (got {render_samples})")
     return {"render_samples": int(render_samples)}
 
 
@@ -290,20 +292,6 @@ def _line(r: dict[str, Any]) -> str:
     return f"episode {r['episode']} (seed {r['seed']}): {verdict} after {r.get('steps', 0)} steps{why}{where}"
 
 
-def _render_samples_kw(driver: str, render_samples: int | None) -> dict[str, int]:
-    """``--render-samples`` as the driver's keyword (empty when not given), or SystemExit naming the
-    flag: for robosuite drivers only, an integer 0..16."""
-    if render_samples is None:
-        return {}
-    if not driver.startswith("sim:robosuite/"):
-        raise SystemExit(f"bridge: --render-samples is for sim:robosuite/TASK drivers (got --driver {driver!r})")
-    from stereopatch.envs.robosuite_env import MAX_RENDER_SAMPLES
-
-    if not 0 <= render_samples <= MAX_RENDER_SAMPLES:
-        raise SystemExit(f"bridge: --render-samples must be 0..{MAX_RENDER_SAMPLES} (got {render_samples})")
-    return {"render_samples": int(render_samples)}
-
-
 def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127.0.0.1", token: str | None = None,
            token_file: str | None = None, no_token: bool = False,
            allow_host: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
@@ -378,7 +366,11 @@ def bridge(driver: str = "sim:stack_extract", port: int = 8765, host: str = "127
         token, source = env_token, f"from {TOKEN_ENV}"
     elif not no_token:
         token, source = new_token(), "generated"
-    driver_kw = _render_samples_kw(driver, render_samples)
+    try:
+        driver_kw = _render_samples_kw(driver, render_samples, f"--render-samples is for sim:robosuite/TASK drivers "
+                                       f"(got --driver {driver!r})")
+    except ValueError as e:
+        raise SystemExit(f"bridge: {e}") from None
     try:
         drv = make_driver(driver, **driver_kw)
     except (ValueError, KeyError) as e:
